@@ -1,0 +1,1 @@
+//! Learning: MLPs, the reward ensemble (Bradley–Terry), PPO, rollouts, query selection, label schedule, simulated teachers.

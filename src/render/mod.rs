@@ -1,0 +1,1 @@
+//! Scene → frames (off-screen rasterisation) → clip files: filmstrip PNGs for the player, GIFs for download.

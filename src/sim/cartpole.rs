@@ -1,0 +1,317 @@
+//! CartPole on rapier2d: a cart on a prismatic joint, a pole on a revolute joint, the task of CartPole-v1.
+
+use super::{Action, ActionSpace, Color, Env, Scene, Shape, Transition, View};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier2d::prelude::*;
+
+const GRAVITY: f32 = 9.8;
+const CART_MASS: f32 = 1.0;
+const POLE_MASS: f32 = 0.1;
+/// Half the pole's length, as gymnasium's `length`.
+const POLE_HALF_LENGTH: f32 = 0.5;
+const FORCE_MAG: f32 = 10.0;
+const TAU: f32 = 0.02;
+const THETA_THRESHOLD: f32 = 12.0 * std::f32::consts::PI / 180.0;
+const X_THRESHOLD: f32 = 2.4;
+/// End stops of the track, beyond the success region, so fixed-horizon rollouts stay on screen.
+const TRACK_LIMIT: f32 = 3.6;
+const MAX_EPISODE_STEPS: usize = 500;
+
+/// gymnasium's CartPole-v1 dynamics simulated by rapier's reduced-coordinate multibody solver.
+pub struct CartPole {
+    world: PhysicsWorld,
+    cart: RigidBodyHandle,
+    pole: RigidBodyHandle,
+    joint: MultibodyJointHandle,
+}
+
+impl Default for CartPole {
+    fn default() -> Self {
+        CartPole::new()
+    }
+}
+
+impl CartPole {
+    pub fn new() -> CartPole {
+        let mut cartpole = CartPole::build();
+        cartpole.set_state([0.0; 4]);
+        cartpole
+    }
+
+    fn build() -> CartPole {
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vector::new(0.0, -GRAVITY);
+        world.integration_parameters.dt = TAU;
+        let ground = world.bodies.insert(RigidBodyBuilder::fixed());
+        // No colliders: the cart and pole never touch anything, so the mass is given directly.
+        let cart = world.bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .additional_mass_properties(MassProperties::new(Vector::ZERO, CART_MASS, 1.0)),
+        );
+        let pole_length = 2.0 * POLE_HALF_LENGTH;
+        // A uniform rod pivoting at its lower end; the body's origin is the pivot.
+        let pole_inertia = POLE_MASS * pole_length * pole_length / 12.0;
+        let pole = world.bodies.insert(RigidBodyBuilder::dynamic().additional_mass_properties(
+            MassProperties::new(Vector::new(0.0, POLE_HALF_LENGTH), POLE_MASS, pole_inertia),
+        ));
+        let track = PrismaticJointBuilder::new(Vector::X).limits([-TRACK_LIMIT, TRACK_LIMIT]);
+        let joint = world
+            .multibody_joints
+            .insert(ground, cart, track, true)
+            .expect("the ground-cart joint forms a tree");
+        world
+            .multibody_joints
+            .insert(cart, pole, RevoluteJointBuilder::new(), true)
+            .expect("the cart-pole joint forms a tree");
+        CartPole {
+            world,
+            cart,
+            pole,
+            joint,
+        }
+    }
+
+    /// Sets gymnasium's state `[x, x_dot, theta, theta_dot]` (theta > 0 leans right).
+    pub fn set_state(&mut self, state: [f32; 4]) {
+        let [x, x_dot, theta, theta_dot] = state;
+        let bodies = &mut self.world.bodies;
+        if let Some((multibody, _)) = self.world.multibody_joints.get_mut(self.joint) {
+            // Generalised coordinates: [cart slide, pole rotation (counter-clockwise)].
+            let current = [
+                multibody_coord(multibody, 1, 0),
+                multibody_coord(multibody, 2, 2),
+            ];
+            multibody.apply_displacements(&[x - current[0], -theta - current[1]]);
+            let mut velocity = multibody.generalized_velocity_mut();
+            velocity[0] = x_dot;
+            velocity[1] = -theta_dot;
+            multibody.forward_kinematics(bodies, false);
+            multibody.update_rigid_bodies(bodies, false);
+        }
+    }
+
+    /// gymnasium's state `[x, x_dot, theta, theta_dot]`.
+    pub fn state(&self) -> [f32; 4] {
+        let cart = &self.world.bodies[self.cart];
+        let pole = &self.world.bodies[self.pole];
+        [
+            cart.translation().x,
+            cart.linvel().x,
+            -pole.rotation().angle(),
+            -pole.angvel(),
+        ]
+    }
+
+    fn in_success_region(state: &[f32; 4]) -> bool {
+        state[0].abs() <= X_THRESHOLD && state[2].abs() <= THETA_THRESHOLD
+    }
+}
+
+/// Joint coordinate `axis` of multibody link `link` (0 is the fixed root).
+fn multibody_coord(multibody: &Multibody, link: usize, axis: usize) -> f32 {
+    multibody
+        .link(link)
+        .map(|l| l.joint.coords()[axis])
+        .unwrap_or(0.0)
+}
+
+impl Env for CartPole {
+    fn id(&self) -> &'static str {
+        "cartpole"
+    }
+
+    fn observation_dim(&self) -> usize {
+        4
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace::Discrete(2)
+    }
+
+    fn max_episode_steps(&self) -> usize {
+        MAX_EPISODE_STEPS
+    }
+
+    fn fps(&self) -> f32 {
+        1.0 / TAU
+    }
+
+    fn reset(&mut self, seed: u64) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        // Rebuilding keeps episodes independent of the solver's warm-start caches.
+        *self = CartPole::build();
+        let state: [f32; 4] = std::array::from_fn(|_| rng.gen_range(-0.05..0.05));
+        self.set_state(state);
+        state.to_vec()
+    }
+
+    fn step(&mut self, action: &Action) -> Transition {
+        let push = match action {
+            Action::Discrete(1) => FORCE_MAG,
+            Action::Discrete(_) => -FORCE_MAG,
+            Action::Continuous(v) => v.first().copied().unwrap_or(0.0).clamp(-1.0, 1.0) * FORCE_MAG,
+        };
+        let cart = &mut self.world.bodies[self.cart];
+        cart.reset_forces(true);
+        cart.add_force(Vector::new(push, 0.0), true);
+        self.world.step();
+        let state = self.state();
+        let in_region = CartPole::in_success_region(&state);
+        Transition {
+            obs: state.to_vec(),
+            reward: if in_region { 1.0 } else { 0.0 },
+            episode_reward: 1.0,
+            terminated: !in_region,
+        }
+    }
+
+    fn render_state(&self) -> Vec<f32> {
+        let s = self.state();
+        vec![s[0], s[2]]
+    }
+
+    fn scene(&self, render_state: &[f32]) -> Scene {
+        const SKY: Color = [246, 247, 251];
+        const TRACK: Color = [120, 126, 140];
+        const LIMIT: Color = [214, 84, 84];
+        const CART: Color = [40, 70, 140];
+        const POLE: Color = [226, 150, 40];
+        const AXLE: Color = [30, 30, 30];
+        let x = render_state.first().copied().unwrap_or(0.0);
+        let theta = render_state.get(1).copied().unwrap_or(0.0);
+        let pole_length = 2.0 * POLE_HALF_LENGTH;
+        let tip = [x + pole_length * theta.sin(), pole_length * theta.cos()];
+        let mut shapes = vec![
+            Shape::Line {
+                from: [-TRACK_LIMIT - 0.2, -0.16],
+                to: [TRACK_LIMIT + 0.2, -0.16],
+                width: 0.04,
+                color: TRACK,
+            },
+        ];
+        // Marks at the edges of the success region.
+        for edge in [-X_THRESHOLD, X_THRESHOLD] {
+            shapes.push(Shape::Line {
+                from: [edge, -0.28],
+                to: [edge, -0.04],
+                width: 0.04,
+                color: LIMIT,
+            });
+        }
+        shapes.extend([
+            Shape::Rect {
+                center: [x, 0.0],
+                half_extents: [0.25, 0.14],
+                angle: 0.0,
+                color: CART,
+            },
+            Shape::Line {
+                from: [x, 0.0],
+                to: tip,
+                width: 0.08,
+                color: POLE,
+            },
+            Shape::Circle {
+                center: [x, 0.0],
+                radius: 0.05,
+                color: AXLE,
+            },
+        ]);
+        Scene {
+            view: View {
+                x_min: -TRACK_LIMIT - 0.4,
+                x_max: TRACK_LIMIT + 0.4,
+                y_min: -1.45,
+                y_max: 1.55,
+            },
+            background: SKY,
+            shapes,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// gymnasium's CartPole-v1 Euler step, for comparing the rapier simulation against.
+    fn gymnasium_step(s: [f32; 4], force: f32) -> [f32; 4] {
+        let [x, x_dot, theta, theta_dot] = s;
+        let total_mass = CART_MASS + POLE_MASS;
+        let polemass_length = POLE_MASS * POLE_HALF_LENGTH;
+        let (sin, cos) = theta.sin_cos();
+        let temp = (force + polemass_length * theta_dot * theta_dot * sin) / total_mass;
+        let theta_acc = (GRAVITY * sin - cos * temp)
+            / (POLE_HALF_LENGTH * (4.0 / 3.0 - POLE_MASS * cos * cos / total_mass));
+        let x_acc = temp - polemass_length * theta_acc * cos / total_mass;
+        // Semi-implicit Euler, as rapier integrates.
+        let x_dot = x_dot + TAU * x_acc;
+        let theta_dot = theta_dot + TAU * theta_acc;
+        [x + TAU * x_dot, x_dot, theta + TAU * theta_dot, theta_dot]
+    }
+
+    #[test]
+    fn same_seed_same_trajectory() {
+        let run = |seed| {
+            let mut env = CartPole::new();
+            let mut obs = vec![env.reset(seed)];
+            for t in 0..200 {
+                obs.push(env.step(&Action::Discrete(t % 3 % 2)).obs);
+            }
+            obs
+        };
+        assert_eq!(run(7), run(7));
+        assert_ne!(run(7), run(8));
+    }
+
+    #[test]
+    fn reset_state_is_read_back_exactly_enough() {
+        let mut env = CartPole::new();
+        let obs = env.reset(3);
+        let state = env.state();
+        for (a, b) in obs.iter().zip(state) {
+            assert!((a - b).abs() < 1e-5, "{obs:?} vs {state:?}");
+        }
+    }
+
+    #[test]
+    fn dynamics_match_gymnasium_equations() {
+        let mut env = CartPole::new();
+        let start = [0.1, -0.2, 0.05, 0.3];
+        env.set_state(start);
+        let mut reference = start;
+        for t in 0..40 {
+            let action = if t % 4 < 2 { 1 } else { 0 };
+            let force = if action == 1 { FORCE_MAG } else { -FORCE_MAG };
+            env.step(&Action::Discrete(action));
+            reference = gymnasium_step(reference, force);
+        }
+        let got = env.state();
+        for i in 0..4 {
+            assert!(
+                (got[i] - reference[i]).abs() < 0.02 + 0.02 * reference[i].abs(),
+                "component {i}: rapier {got:?} vs equations {reference:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn unpushed_pole_falls_and_ends_the_episode() {
+        let mut env = CartPole::new();
+        env.set_state([0.0, 0.0, 0.05, 0.0]);
+        let mut steps = 0;
+        loop {
+            // Alternate pushes so the cart stays near the middle while the pole falls.
+            let t = env.step(&Action::Discrete(steps % 2));
+            steps += 1;
+            if t.terminated {
+                assert_eq!(t.reward, 0.0);
+                break;
+            }
+            assert_eq!(t.reward, 1.0);
+            assert!(steps < 200, "the pole never fell");
+        }
+        assert!(env.state()[2] > THETA_THRESHOLD);
+    }
+}

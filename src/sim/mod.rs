@@ -1,0 +1,101 @@
+//! Environments on rapier2d behind one `Env` trait, their spaces, a registry by id, and scenes to draw.
+
+mod cartpole;
+mod scene;
+
+pub use cartpole::CartPole;
+pub use scene::{Color, Scene, Shape, View};
+
+/// What an agent may do in an environment.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActionSpace {
+    /// `n` mutually exclusive actions, numbered `0..n`.
+    Discrete(usize),
+    /// A box of real vectors; each component clipped to `[low[i], high[i]]`.
+    Continuous { low: Vec<f32>, high: Vec<f32> },
+}
+
+impl ActionSpace {
+    /// Width of an action once encoded for a network (one-hot for discrete spaces).
+    pub fn encoded_dim(&self) -> usize {
+        match self {
+            ActionSpace::Discrete(n) => *n,
+            ActionSpace::Continuous { low, .. } => low.len(),
+        }
+    }
+
+    /// Appends the network encoding of a stored action (see [`Action::to_stored`]) to `out`.
+    pub fn encode_stored(&self, stored: &[f32], out: &mut Vec<f32>) {
+        match self {
+            ActionSpace::Discrete(n) => {
+                let index = stored.first().copied().unwrap_or(0.0) as usize;
+                out.extend((0..*n).map(|i| if i == index { 1.0 } else { 0.0 }));
+            }
+            ActionSpace::Continuous { .. } => out.extend_from_slice(stored),
+        }
+    }
+}
+
+/// One action, in the form of its space.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    Discrete(usize),
+    Continuous(Vec<f32>),
+}
+
+impl Action {
+    /// The action as a flat vector for storage: the index for discrete actions.
+    pub fn to_stored(&self) -> Vec<f32> {
+        match self {
+            Action::Discrete(i) => vec![*i as f32],
+            Action::Continuous(v) => v.clone(),
+        }
+    }
+}
+
+/// What one step of an environment produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transition {
+    /// Observation after the step.
+    pub obs: Vec<f32>,
+    /// Hidden true reward of the fixed-horizon task that feedback rollouts run
+    /// (CartPole: 1 while the state is in the success region). Never shown to learners.
+    pub reward: f32,
+    /// Reward of the gymnasium namesake, summed until `terminated` for evaluation returns.
+    pub episode_reward: f32,
+    /// The namesake's termination condition holds: evaluation episodes end here,
+    /// feedback rollouts carry on to the fixed horizon.
+    pub terminated: bool,
+}
+
+/// A simulated task. Same seed, same actions ⇒ same trajectory.
+pub trait Env: Send {
+    /// Registry id, e.g. `"cartpole"`.
+    fn id(&self) -> &'static str;
+    /// Length of an observation vector.
+    fn observation_dim(&self) -> usize;
+    fn action_space(&self) -> ActionSpace;
+    /// Episode length: the evaluation time limit and the feedback rollouts' fixed horizon.
+    fn max_episode_steps(&self) -> usize;
+    /// Steps per second of simulated time; clips play at this frame rate.
+    fn fps(&self) -> f32;
+    /// Starts a new episode from `seed`; returns the first observation.
+    fn reset(&mut self, seed: u64) -> Vec<f32>;
+    /// Advances one step. Continuous actions are clipped to the space.
+    fn step(&mut self, action: &Action) -> Transition;
+    /// A compact vector from which [`Env::scene`] redraws the current frame.
+    fn render_state(&self) -> Vec<f32>;
+    /// The shapes to draw for a stored render state, with the env's fixed camera.
+    fn scene(&self, render_state: &[f32]) -> Scene;
+}
+
+/// Ids of every registered environment.
+pub const ENV_IDS: &[&str] = &["cartpole"];
+
+/// Builds a fresh environment by registry id, or `None` for an unknown id.
+pub fn make(id: &str) -> Option<Box<dyn Env>> {
+    match id {
+        "cartpole" => Some(Box::new(CartPole::new())),
+        _ => None,
+    }
+}
