@@ -1,0 +1,392 @@
+//! Clips: every frame of a segment tiled into one filmstrip PNG for the player, or a looping GIF.
+
+use super::raster::{draw_frame, Palette, Tile};
+use crate::sim::Env;
+use anyhow::{bail, ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+
+/// Longest side of a filmstrip; browsers refuse images somewhere past 16k–32k px.
+pub const MAX_FILMSTRIP_SIDE: u32 = 8192;
+
+/// How the player finds frame `i` in a filmstrip: column `i % columns`, row `i / columns`,
+/// each tile `width × height` pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClipMeta {
+    pub frames: u32,
+    pub fps: f32,
+    pub width: u32,
+    pub height: u32,
+    pub columns: u32,
+    pub rows: u32,
+}
+
+/// The grid for `frames` tiles of `width × height`: roughly square, so neither side nears the
+/// browser limit, with each side at most [`MAX_FILMSTRIP_SIDE`].
+pub fn filmstrip_layout(frames: u32, width: u32, height: u32) -> Result<(u32, u32)> {
+    ensure!(frames > 0, "a clip needs at least one frame");
+    ensure!(
+        width > 0 && height > 0,
+        "frame size {width}×{height} is empty"
+    );
+    let max_columns = MAX_FILMSTRIP_SIDE / width;
+    let max_rows = MAX_FILMSTRIP_SIDE / height;
+    ensure!(
+        max_columns > 0 && max_rows > 0,
+        "frame size {width}×{height} exceeds {MAX_FILMSTRIP_SIDE} px"
+    );
+    let square = (f64::from(frames) * f64::from(height) / f64::from(width))
+        .sqrt()
+        .ceil() as u32;
+    let columns = square.clamp(1, max_columns).min(frames);
+    let rows = frames.div_ceil(columns);
+    if rows > max_rows {
+        bail!("{frames} frames of {width}×{height} do not fit in {MAX_FILMSTRIP_SIDE}² px");
+    }
+    Ok((columns, rows))
+}
+
+/// Draws every frame into one palette-indexed filmstrip buffer, the step counter on each.
+fn draw_filmstrip(
+    env: &dyn Env,
+    render_states: &[Vec<f32>],
+    width: u32,
+    height: u32,
+) -> Result<(Vec<u8>, Palette, ClipMeta)> {
+    let frames = u32::try_from(render_states.len()).context("too many frames")?;
+    let (columns, rows) = filmstrip_layout(frames, width, height)?;
+    let stride = (columns * width) as usize;
+    let mut indices = vec![0u8; stride * (rows * height) as usize];
+    let mut palette = Palette::default();
+    for (i, state) in render_states.iter().enumerate() {
+        let (col, row) = (i as u32 % columns, i as u32 / columns);
+        let origin = (row * height) as usize * stride + (col * width) as usize;
+        let mut tile = Tile {
+            pixels: &mut indices[origin..],
+            stride,
+            width,
+            height,
+        };
+        draw_frame(&mut tile, &mut palette, &env.scene(state), Some(i as u32));
+    }
+    // Unused slots after the last frame take the first frame's background, which compresses to nothing.
+    let meta = ClipMeta {
+        frames,
+        fps: env.fps(),
+        width,
+        height,
+        columns,
+        rows,
+    };
+    Ok((indices, palette, meta))
+}
+
+/// Renders the clip as one indexed-colour PNG with all frames tiled (see [`ClipMeta`]).
+pub fn render_filmstrip(
+    env: &dyn Env,
+    render_states: &[Vec<f32>],
+    width: u32,
+    height: u32,
+) -> Result<(Vec<u8>, ClipMeta)> {
+    let (indices, palette, meta) = draw_filmstrip(env, render_states, width, height)?;
+    let png = encode_indexed_png(&indices, &palette, meta.columns * width, meta.rows * height)?;
+    Ok((png, meta))
+}
+
+fn encode_indexed_png(
+    indices: &[u8],
+    palette: &Palette,
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>> {
+    // Few colours: pack to 4 bits when they fit, halving what deflate has to chew through.
+    let (depth, packed) = if palette.len() <= 16 {
+        (png::BitDepth::Four, pack_nibbles(indices, width as usize))
+    } else {
+        (png::BitDepth::Eight, indices.to_vec())
+    };
+    let mut out = Vec::with_capacity(packed.len() / 16);
+    {
+        let mut encoder = png::Encoder::new(&mut out, width, height);
+        encoder.set_color(png::ColorType::Indexed);
+        encoder.set_depth(depth);
+        encoder.set_palette(palette.to_rgb_bytes());
+        // Consecutive frames sit side by side and repeat each other: plain LZ77 finds that,
+        // and indexed data gains nothing from prediction filters. zlib level 1 is the sweet
+        // spot measured on CartPole (fdeflate's ultra-fast mode misses the cross-frame
+        // matches and doubles the size; higher levels halve it again at 3× the time).
+        // The compression setting resets the filter, so it goes first.
+        encoder.set_deflate_compression(png::DeflateCompression::Level(1));
+        encoder.set_filter(png::Filter::NoFilter);
+        let mut writer = encoder.write_header().context("png header")?;
+        writer.write_image_data(&packed).context("png data")?;
+        writer.finish().context("png end")?;
+    }
+    Ok(out)
+}
+
+/// Two 4-bit indices per byte, high nibble first, each row padded to a whole byte.
+fn pack_nibbles(indices: &[u8], width: usize) -> Vec<u8> {
+    let width = width.max(1);
+    let row_bytes = width.div_ceil(2);
+    let mut packed = vec![0u8; row_bytes * (indices.len() / width)];
+    for (row, out) in indices
+        .chunks_exact(width)
+        .zip(packed.chunks_exact_mut(row_bytes))
+    {
+        for (pair, byte) in row.chunks_exact(2).zip(out.iter_mut()) {
+            *byte = pair[0] << 4 | (pair[1] & 0x0f);
+        }
+        if width % 2 == 1 {
+            out[row_bytes - 1] = row[width - 1] << 4;
+        }
+    }
+    packed
+}
+
+/// Renders the clip as an animated GIF that loops forever at the environment's frame rate.
+pub fn render_gif(
+    env: &dyn Env,
+    render_states: &[Vec<f32>],
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>> {
+    let w16 = u16::try_from(width).context("GIF width exceeds 65535")?;
+    let h16 = u16::try_from(height).context("GIF height exceeds 65535")?;
+    let frames = u32::try_from(render_states.len()).context("too many frames")?;
+    ensure!(frames > 0, "a clip needs at least one frame");
+    ensure!(
+        width > 0 && height > 0,
+        "frame size {width}×{height} is empty"
+    );
+    let fps = env.fps();
+    ensure!(
+        fps.is_finite() && fps > 0.0,
+        "frame rate {fps} is not positive"
+    );
+
+    let (w, h) = (width as usize, height as usize);
+    let mut palette = Palette::default();
+    let mut frames_indices = Vec::with_capacity(render_states.len());
+    for (i, state) in render_states.iter().enumerate() {
+        let mut pixels = vec![0u8; w * h];
+        let mut tile = Tile {
+            pixels: &mut pixels,
+            stride: w,
+            width,
+            height,
+        };
+        draw_frame(&mut tile, &mut palette, &env.scene(state), Some(i as u32));
+        frames_indices.push(pixels);
+    }
+
+    let mut out = Vec::new();
+    {
+        let mut encoder = gif::Encoder::new(&mut out, w16, h16, &palette.to_rgb_bytes())?;
+        encoder.set_repeat(gif::Repeat::Infinite)?;
+        let mut previous: Option<&Vec<u8>> = None;
+        for (i, pixels) in frames_indices.iter().enumerate() {
+            // GIF delays are whole centiseconds: round the running total so the clip keeps time.
+            let centis = |n: usize| (n as f64 * 100.0 / f64::from(fps)).round() as i64;
+            let delay = (centis(i + 1) - centis(i)).clamp(1, i64::from(u16::MAX)) as u16;
+            // Only the rectangle that changed since the previous frame is stored.
+            let [x0, y0, x1, y1] = match previous {
+                Some(before) => changed_rect(before, pixels, w, h).unwrap_or([0, 0, 1, 1]),
+                None => [0, 0, w, h],
+            };
+            let mut sub = Vec::with_capacity((x1 - x0) * (y1 - y0));
+            for y in y0..y1 {
+                sub.extend_from_slice(&pixels[y * w + x0..y * w + x1]);
+            }
+            let mut frame =
+                gif::Frame::from_indexed_pixels((x1 - x0) as u16, (y1 - y0) as u16, sub, None);
+            frame.left = x0 as u16;
+            frame.top = y0 as u16;
+            frame.delay = delay;
+            frame.dispose = gif::DisposalMethod::Keep;
+            encoder.write_frame(&frame)?;
+            previous = Some(pixels);
+        }
+    }
+    Ok(out)
+}
+
+/// The bounding box `[x0, y0, x1, y1)` of pixels that differ, or `None` if none do.
+fn changed_rect(before: &[u8], after: &[u8], w: usize, h: usize) -> Option<[usize; 4]> {
+    let row_differs = |y: usize| before[y * w..(y + 1) * w] != after[y * w..(y + 1) * w];
+    let y0 = (0..h).find(|&y| row_differs(y))?;
+    let y1 = (y0..h).rev().find(|&y| row_differs(y)).map_or(y0, |y| y) + 1;
+    let mut x0 = w;
+    let mut x1 = 0;
+    for y in y0..y1 {
+        let (b, a) = (&before[y * w..(y + 1) * w], &after[y * w..(y + 1) * w]);
+        if let Some(first) = (0..w).find(|&x| b[x] != a[x]) {
+            x0 = x0.min(first);
+            let last = (first..w)
+                .rev()
+                .find(|&x| b[x] != a[x])
+                .map_or(first, |x| x);
+            x1 = x1.max(last + 1);
+        }
+    }
+    Some([x0, y0, x1, y1])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::rasterize;
+    use crate::sim::{self, Action};
+    use std::time::Instant;
+
+    /// A CartPole rollout's render states, pushed about so frames differ.
+    fn cartpole_states(n: usize) -> (Box<dyn Env>, Vec<Vec<f32>>) {
+        let mut env = sim::make("cartpole").expect("cartpole is registered");
+        env.reset(3);
+        let mut states = Vec::with_capacity(n);
+        for t in 0..n {
+            states.push(env.render_state());
+            env.step(&Action::Discrete((t / 7) % 2));
+        }
+        (env, states)
+    }
+
+    #[test]
+    fn layouts_are_roughly_square_and_within_limits() {
+        assert_eq!(filmstrip_layout(75, 320, 240).ok(), Some((8, 10)));
+        assert_eq!(filmstrip_layout(1, 320, 240).ok(), Some((1, 1)));
+        let (c, r) = filmstrip_layout(850, 320, 240).expect("850 frames fit");
+        assert!(c * 320 <= MAX_FILMSTRIP_SIDE && r * 240 <= MAX_FILMSTRIP_SIDE && c * r >= 850);
+        assert!(filmstrip_layout(2000, 320, 240).is_err());
+        assert!(filmstrip_layout(0, 320, 240).is_err());
+        assert!(filmstrip_layout(5, 9000, 10).is_err());
+    }
+
+    #[test]
+    fn the_filmstrip_decodes_to_the_grid_and_holds_each_frame() {
+        let (env, states) = cartpole_states(50);
+        let (png, meta) = render_filmstrip(env.as_ref(), &states, 320, 240).expect("renders");
+        assert_eq!(
+            (meta.frames, meta.fps, meta.width, meta.height),
+            (50, 50.0, 320, 240)
+        );
+        let image = image::load_from_memory_with_format(&png, image::ImageFormat::Png)
+            .expect("decodes")
+            .to_rgb8();
+        assert_eq!(image.dimensions(), (meta.columns * 320, meta.rows * 240));
+        for i in [0usize, 1, 37, 49] {
+            let direct = rasterize(&env.scene(&states[i]), 320, 240, Some(i as u32));
+            let (x0, y0) = (
+                (i as u32 % meta.columns) * 320,
+                (i as u32 / meta.columns) * 240,
+            );
+            let tile = image::imageops::crop_imm(&image, x0, y0, 320, 240).to_image();
+            let differing = tile
+                .as_raw()
+                .chunks(3)
+                .zip(direct.pixels.chunks(3))
+                .filter(|(a, b)| a != b)
+                .count();
+            // Later frames share the clip's palette: once it has no room for more edge
+            // blends, a few rim pixels are drawn hard instead of half-blended.
+            let allowed = if i == 0 { 0 } else { 320 * 240 / 200 };
+            assert!(
+                differing <= allowed,
+                "frame {i}: {differing} pixels differ from a direct rasterisation"
+            );
+        }
+    }
+
+    #[test]
+    fn the_gif_loops_with_one_frame_per_state() {
+        use image::AnimationDecoder;
+        let (env, states) = cartpole_states(20);
+        let bytes = render_gif(env.as_ref(), &states, 160, 120).expect("renders");
+        let decoder =
+            image::codecs::gif::GifDecoder::new(std::io::Cursor::new(&bytes)).expect("gif header");
+        let frames = decoder
+            .into_frames()
+            .collect_frames()
+            .expect("frames decode");
+        assert_eq!(frames.len(), 20);
+        let (num, den) = frames[3].delay().numer_denom_ms();
+        assert_eq!(num / den, 20, "50 fps is 20 ms a frame");
+        // The composited last frame matches a direct rasterisation.
+        let direct = rasterize(&env.scene(&states[19]), 160, 120, Some(19));
+        let last = frames[19].buffer();
+        let rgb: Vec<u8> = last.pixels().flat_map(|p| [p[0], p[1], p[2]]).collect();
+        assert!(rgb == direct.pixels);
+        // NETSCAPE2.0 loop extension.
+        assert!(bytes.windows(11).any(|w| w == b"NETSCAPE2.0"));
+    }
+
+    #[test]
+    fn empty_clips_are_refused() {
+        let env = sim::make("cartpole").expect("cartpole is registered");
+        assert!(render_filmstrip(env.as_ref(), &[], 320, 240).is_err());
+        assert!(render_gif(env.as_ref(), &[], 320, 240).is_err());
+    }
+
+    /// `cargo test --lib render::clip::tests::measure -- --ignored --nocapture`
+    #[test]
+    #[ignore = "prints timings; run by hand"]
+    fn measure_a_75_frame_cartpole_clip() {
+        let (env, states) = cartpole_states(75);
+        let runs = 20;
+        let mut draw = 0.0;
+        let mut total = 0.0;
+        let mut bytes = 0;
+        for _ in 0..runs {
+            let start = Instant::now();
+            let _ = draw_filmstrip(env.as_ref(), &states, 320, 240).expect("draws");
+            draw += start.elapsed().as_secs_f64();
+            let start = Instant::now();
+            let (png, _) = render_filmstrip(env.as_ref(), &states, 320, 240).expect("renders");
+            total += start.elapsed().as_secs_f64();
+            bytes = png.len();
+        }
+        let start = Instant::now();
+        let gif = render_gif(env.as_ref(), &states, 320, 240).expect("renders");
+        let gif_ms = start.elapsed().as_secs_f64() * 1e3;
+        let (indices, palette, meta) =
+            draw_filmstrip(env.as_ref(), &states, 320, 240).expect("draws");
+        let start = Instant::now();
+        let packed = pack_nibbles(&indices, (meta.columns * 320) as usize);
+        let pack_ms = start.elapsed().as_secs_f64() * 1e3;
+        let start = Instant::now();
+        let _ = encode_indexed_png(&indices, &palette, meta.columns * 320, meta.rows * 240)
+            .expect("encodes");
+        println!(
+            "pack {pack_ms:.2} ms ({} bytes), pack+encode {:.2} ms",
+            packed.len(),
+            start.elapsed().as_secs_f64() * 1e3
+        );
+        println!(
+            "75 frames 320x240: draw {:.2} ms ({:.3} ms/frame), filmstrip {:.2} ms, {} bytes, {} colours; gif {:.1} ms, {} bytes",
+            draw * 1e3 / runs as f64,
+            draw * 1e3 / runs as f64 / 75.0,
+            total * 1e3 / runs as f64,
+            bytes,
+            palette.len(),
+            gif_ms,
+            gif.len()
+        );
+        if let Ok(dir) = std::env::var("CLICKER_RENDER_SAMPLES") {
+            let (png, meta) = render_filmstrip(env.as_ref(), &states, 320, 240).expect("renders");
+            let _ = std::fs::write(format!("{dir}/filmstrip.png"), &png);
+            let _ = std::fs::write(format!("{dir}/clip.gif"), &gif);
+            let _ = std::fs::write(
+                format!("{dir}/meta.json"),
+                serde_json::to_vec(&meta).unwrap_or_default(),
+            );
+            let frame = rasterize(&env.scene(&[1.0, 0.3]), 320, 240, Some(37));
+            let mut one = Vec::new();
+            {
+                let mut enc = png::Encoder::new(&mut one, 320, 240);
+                enc.set_color(png::ColorType::Rgb);
+                let mut w = enc.write_header().expect("header");
+                w.write_image_data(&frame.pixels).expect("data");
+            }
+            let _ = std::fs::write(format!("{dir}/frame.png"), &one);
+        }
+    }
+}

@@ -1,0 +1,208 @@
+//! Content-addressed clip files: keys hashed from what was drawn, written once, atomically.
+
+use sha2::{Digest, Sha256};
+use std::fs;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Bumped whenever the pixels for the same render states change, so old clips are not reused.
+pub const RENDERER_VERSION: &str = "clicker-render-1";
+
+/// Hex characters in a key made by [`clip_key`] (128 bits).
+pub const CLIP_KEY_LEN: usize = 32;
+
+/// The content address of a clip: sha256 over the renderer version, environment id, frame
+/// size and every render state's f32 bytes (each part length-prefixed), first 32 hex chars.
+pub fn clip_key(env_id: &str, render_states: &[Vec<f32>], width: u32, height: u32) -> String {
+    let mut hasher = Sha256::new();
+    let mut part = |bytes: &[u8]| {
+        hasher.update((bytes.len() as u64).to_le_bytes());
+        hasher.update(bytes);
+    };
+    part(RENDERER_VERSION.as_bytes());
+    part(env_id.as_bytes());
+    part(&width.to_le_bytes());
+    part(&height.to_le_bytes());
+    part(&(render_states.len() as u64).to_le_bytes());
+    for state in render_states {
+        let bytes: Vec<u8> = state.iter().flat_map(|v| v.to_le_bytes()).collect();
+        part(&bytes);
+    }
+    let digest = hasher.finalize();
+    hex::encode(&digest[..CLIP_KEY_LEN / 2])
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ClipStoreError {
+    #[error("clip key must be 1 to 64 lowercase hex characters")]
+    InvalidKey,
+    #[error("clip extension must be 1 to 8 lowercase letters or digits")]
+    InvalidExtension,
+    #[error("clip store i/o: {0}")]
+    Io(#[from] io::Error),
+}
+
+/// A directory of immutable clip files named `<key>.<ext>`.
+#[derive(Debug, Clone)]
+pub struct ClipStore {
+    dir: PathBuf,
+}
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+fn valid_key(key: &str) -> bool {
+    (1..=64).contains(&key.len())
+        && key
+            .bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+}
+
+fn valid_ext(ext: &str) -> bool {
+    (1..=8).contains(&ext.len())
+        && ext
+            .bytes()
+            .all(|b| b.is_ascii_digit() || b.is_ascii_lowercase())
+}
+
+impl ClipStore {
+    /// Opens the store at `dir`, creating the directory if needed.
+    pub fn new(dir: impl Into<PathBuf>) -> Result<ClipStore, ClipStoreError> {
+        let dir = dir.into();
+        fs::create_dir_all(&dir)?;
+        Ok(ClipStore { dir })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Where the clip lives; only validated keys and extensions ever become paths.
+    pub fn path(&self, key: &str, ext: &str) -> Result<PathBuf, ClipStoreError> {
+        if !valid_key(key) {
+            return Err(ClipStoreError::InvalidKey);
+        }
+        if !valid_ext(ext) {
+            return Err(ClipStoreError::InvalidExtension);
+        }
+        Ok(self.dir.join(format!("{key}.{ext}")))
+    }
+
+    /// Whether the clip is stored; an invalid key is simply not there.
+    pub fn exists(&self, key: &str, ext: &str) -> bool {
+        self.path(key, ext).is_ok_and(|p| p.is_file())
+    }
+
+    /// Stores `bytes` under the key unless it is already present (content addressing: the
+    /// same key means the same bytes). Written to a temporary file, synced, then renamed, so
+    /// readers see the whole file or none. Returns whether this call stored it.
+    pub fn write(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<bool, ClipStoreError> {
+        let path = self.path(key, ext)?;
+        if path.is_file() {
+            return Ok(false);
+        }
+        let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let temp = self
+            .dir
+            .join(format!(".{key}.{ext}.{}.{n}.tmp", std::process::id()));
+        let result = (|| {
+            let mut file = fs::File::create(&temp)?;
+            file.write_all(bytes)?;
+            file.sync_all()?;
+            // A racing writer of the same key wrote identical bytes, so either rename may win.
+            fs::rename(&temp, &path)
+        })();
+        if let Err(e) = result {
+            let _ = fs::remove_file(&temp);
+            return Err(e.into());
+        }
+        Ok(true)
+    }
+
+    /// The stored bytes, or `None` if the clip is not stored.
+    pub fn read(&self, key: &str, ext: &str) -> Result<Option<Vec<u8>>, ClipStoreError> {
+        let path = self.path(key, ext)?;
+        match fs::read(path) {
+            Ok(bytes) => Ok(Some(bytes)),
+            Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e.into()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn states(v: f32) -> Vec<Vec<f32>> {
+        vec![vec![0.0, 0.1], vec![v, 0.2]]
+    }
+
+    #[test]
+    fn clip_keys_are_stable_hex_and_change_with_any_input() {
+        let key = clip_key("cartpole", &states(1.0), 320, 240);
+        assert_eq!(key.len(), CLIP_KEY_LEN);
+        assert!(valid_key(&key));
+        assert_eq!(key, clip_key("cartpole", &states(1.0), 320, 240));
+        let others = [
+            clip_key("cartpole", &states(1.0001), 320, 240),
+            clip_key("hopper", &states(1.0), 320, 240),
+            clip_key("cartpole", &states(1.0), 240, 320),
+            clip_key("cartpole", &states(1.0)[..1], 320, 240),
+            // Same floats, regrouped into different states.
+            clip_key("cartpole", &[vec![0.0], vec![0.1, 1.0, 0.2]], 320, 240),
+        ];
+        for other in &others {
+            assert_ne!(&key, other);
+        }
+    }
+
+    #[test]
+    fn a_stored_clip_reads_back_and_is_never_overwritten() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = ClipStore::new(dir.path().join("clips")).expect("store");
+        let key = clip_key("cartpole", &states(1.0), 320, 240);
+        assert!(!store.exists(&key, "png"));
+        assert!(store.read(&key, "png").expect("reads").is_none());
+        assert!(store.write(&key, "png", b"first").expect("writes"));
+        assert!(!store.write(&key, "png", b"second").expect("writes"));
+        assert_eq!(
+            store.read(&key, "png").expect("reads").as_deref(),
+            Some(&b"first"[..])
+        );
+        assert!(store.exists(&key, "png"));
+        assert!(!store.exists(&key, "gif"));
+        let leftovers = fs::read_dir(store.dir()).expect("lists").count();
+        assert_eq!(leftovers, 1, "no temporary files are left behind");
+    }
+
+    #[test]
+    fn keys_that_are_not_hex_never_become_paths() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = ClipStore::new(dir.path()).expect("store");
+        for bad in [
+            "",
+            "../etc/passwd",
+            "ABCDEF",
+            "abc/def",
+            "abc.png",
+            "zz",
+            &"a".repeat(65),
+        ] {
+            assert!(
+                matches!(store.path(bad, "png"), Err(ClipStoreError::InvalidKey)),
+                "{bad:?}"
+            );
+            assert!(!store.exists(bad, "png"));
+            assert!(store.write(bad, "png", b"x").is_err());
+        }
+        assert!(matches!(
+            store.path("abc", "p/g"),
+            Err(ClipStoreError::InvalidExtension)
+        ));
+        assert!(matches!(
+            store.path("abc", ""),
+            Err(ClipStoreError::InvalidExtension)
+        ));
+    }
+}
