@@ -1,0 +1,364 @@
+// The /label page: two clips in lockstep, four answers, the next pair preloaded while the
+// trainer watches, and every answer stored (2xx) before the next pair is shown.
+//
+// Hooks for browser tests: document.body.dataset.state is "waiting" | "ready" | "saving";
+// #label-app carries data-task-id (the task on screen, "" when none) and data-frame.
+'use strict';
+
+(function () {
+  const API = '/api/v1';
+  const POLL_MS = 2000;
+  const RETRY_MIN_MS = 500;
+  const RETRY_MAX_MS = 15000;
+  const PENDING_KEY = 'clicker.pendingLabel';
+  const KEY_CHOICES = { ArrowLeft: 'left', ArrowRight: 'right', ArrowUp: 'equal', ArrowDown: 'cant_tell' };
+
+  const app = document.getElementById('label-app');
+  if (!app || typeof ClipPlayer === 'undefined') return;
+  const el = {
+    left: document.getElementById('clip-left'),
+    right: document.getElementById('clip-right'),
+    pair: app.querySelector('.pair'),
+    prompt: document.getElementById('prompt'),
+    waiting: document.getElementById('waiting'),
+    saving: document.getElementById('saving'),
+    error: document.getElementById('error'),
+    count: document.getElementById('count'),
+    frame: document.getElementById('frame'),
+    pause: document.getElementById('pause'),
+    speed: document.getElementById('speed'),
+    choices: Array.from(app.querySelectorAll('[data-choice]')),
+    controls: Array.from(app.querySelectorAll('[data-control]')),
+  };
+
+  let state = null;
+  let current = null; // {task, clock, shownAt}
+  let next = null; // {task, ready: Promise<boolean>} — fetched and preloading
+  let prefetching = null; // Promise while a prefetch request is in flight
+  let prefetchTimer = null;
+  let speed = 1; // kept from pair to pair
+
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+  function setState(value) {
+    state = value;
+    document.body.dataset.state = value;
+    const inputOff = value !== 'ready';
+    for (const button of el.choices) button.disabled = inputOff;
+    for (const button of el.controls) button.disabled = value === 'waiting';
+    el.saving.hidden = value !== 'saving';
+    el.waiting.hidden = value !== 'waiting';
+    el.pair.classList.toggle('is-empty', current === null);
+  }
+
+  function showError(message) {
+    el.error.textContent = message || '';
+    el.error.hidden = !message;
+  }
+
+  function showCount(n) {
+    if (typeof n === 'number') {
+      el.count.textContent = n + ' labelled';
+      el.count.hidden = false;
+    }
+  }
+
+  // ---- talking to the server -------------------------------------------------------
+
+  class HttpError extends Error {
+    constructor(status, code, message) {
+      super(message);
+      this.status = status;
+      this.code = code;
+    }
+  }
+
+  async function errorFrom(response) {
+    let code = 'http_' + response.status;
+    let message = 'The server answered ' + response.status + '.';
+    try {
+      const body = await response.json();
+      if (body && body.error) {
+        code = body.error.code || code;
+        message = body.error.message || message;
+      }
+    } catch (_) {
+      // Not JSON: keep the generic message.
+    }
+    return new HttpError(response.status, code, message);
+  }
+
+  // The next task, or null when none is available yet (204). Excludes tasks on this page.
+  async function fetchTask(exclude) {
+    const ids = exclude.filter((id) => id !== null && id !== undefined);
+    const query = ids.length ? '?exclude=' + encodeURIComponent(ids.join(',')) : '';
+    const response = await fetch(API + '/tasks/next' + query, {
+      credentials: 'same-origin',
+      headers: { Accept: 'application/json' },
+      cache: 'no-store',
+    });
+    if (response.status === 204) return null;
+    if (!response.ok) throw await errorFrom(response);
+    const task = await response.json();
+    if (!task || !Array.isArray(task.clips) || task.clips.length < 2) {
+      throw new HttpError(500, 'bad_task', 'The server sent a task without two clips.');
+    }
+    return task;
+  }
+
+  function preload(task) {
+    return Promise.all(task.clips.slice(0, 2).map((clip) => ClipPlayer.preload(clip))).then(
+      () => true,
+      () => false,
+    );
+  }
+
+  function transient(error) {
+    // Network failures, timeouts, rate limits and server errors are worth retrying.
+    return !(error instanceof HttpError) || error.status >= 500 || error.status === 408 || error.status === 429;
+  }
+
+  function randomKey() {
+    if (window.crypto && typeof window.crypto.randomUUID === 'function') return window.crypto.randomUUID();
+    return Date.now().toString(36) + '-' + Math.random().toString(36).slice(2);
+  }
+
+  function remember(answer) {
+    try {
+      if (answer) localStorage.setItem(PENDING_KEY, JSON.stringify(answer));
+      else localStorage.removeItem(PENDING_KEY);
+    } catch (_) {
+      // Storage may be unavailable (private mode); the in-page retry still holds the answer.
+    }
+  }
+
+  function pendingAnswer() {
+    try {
+      const answer = JSON.parse(localStorage.getItem(PENDING_KEY) || 'null');
+      return answer && answer.taskId && answer.choice ? answer : null;
+    } catch (_) {
+      return null;
+    }
+  }
+
+  // Stores one answer, retrying transient failures with backoff until the server has it.
+  // Resolves with the server's JSON, or rejects with a non-transient HttpError (4xx).
+  async function submit(answer) {
+    remember(answer);
+    el.saving.textContent = 'saving…';
+    let delay = RETRY_MIN_MS;
+    for (let attempt = 1; ; attempt++) {
+      try {
+        const response = await fetch(API + '/tasks/' + encodeURIComponent(answer.taskId) + '/label', {
+          method: 'POST',
+          credentials: 'same-origin',
+          headers: {
+            'Content-Type': 'application/json',
+            Accept: 'application/json',
+            'Idempotency-Key': answer.key,
+          },
+          body: JSON.stringify({ choice: answer.choice, response_ms: answer.responseMs }),
+        });
+        if (response.ok) {
+          remember(null);
+          return response.json().catch(() => ({}));
+        }
+        const error = await errorFrom(response);
+        // A retry after a lost response may find the answer already stored.
+        if (attempt > 1 && error.status === 409) {
+          remember(null);
+          return {};
+        }
+        throw error;
+      } catch (error) {
+        if (!transient(error)) {
+          remember(null);
+          throw error;
+        }
+        el.saving.textContent = 'saving… (connection trouble, retrying)';
+        await sleep(delay);
+        delay = Math.min(delay * 2, RETRY_MAX_MS);
+      }
+    }
+  }
+
+  // ---- showing tasks ------------------------------------------------------------------
+
+  function excluded() {
+    return [current && current.task.id, next && next.task.id];
+  }
+
+  // Fetches the task after the current one and loads its clips, in the background.
+  function prefetch() {
+    if (next || prefetching) return;
+    clearTimeout(prefetchTimer);
+    prefetching = fetchTask(excluded())
+      .then((task) => {
+        if (task && (!current || task.id !== current.task.id)) {
+          next = { task, ready: preload(task) };
+        } else if (current) {
+          prefetchTimer = setTimeout(prefetch, POLL_MS);
+        }
+      })
+      .catch(() => {
+        if (current) prefetchTimer = setTimeout(prefetch, POLL_MS * 2);
+      })
+      .finally(() => {
+        prefetching = null;
+      });
+  }
+
+  function clearTask() {
+    if (current) current.clock.stop();
+    current = null;
+    app.dataset.taskId = '';
+    app.dataset.frame = '';
+    if (el.frame) el.frame.textContent = '';
+  }
+
+  async function show(task) {
+    const players = [new ClipPlayer(el.left, task.clips[0]), new ClipPlayer(el.right, task.clips[1])];
+    await Promise.all(players.map((p) => p.load()));
+    const clock = new Lockstep(players, {
+      onFrame: (frame) => {
+        app.dataset.frame = String(frame);
+        if (el.frame) el.frame.textContent = 'frame ' + (frame + 1) + ' / ' + clock.frames;
+      },
+    });
+    clock.setSpeed(speed);
+    current = { task, clock, shownAt: 0 };
+    el.prompt.textContent = task.prompt || 'Which clip is better?';
+    app.dataset.taskId = String(task.id);
+    clock.start();
+    el.pause.textContent = 'Pause';
+    el.speed.textContent = clock.speed + '×';
+    current.shownAt = performance.now();
+    setState('ready');
+    prefetch();
+  }
+
+  // Shows the preloaded pair if there is one, else asks the server until a task comes.
+  async function advance() {
+    clearTask();
+    setState('waiting');
+    for (;;) {
+      let task = null;
+      if (next) {
+        const candidate = next;
+        next = null;
+        if (await candidate.ready) task = candidate.task;
+      }
+      if (!task) {
+        if (prefetching) await prefetching;
+        if (next) continue;
+        try {
+          task = await fetchTask([]);
+        } catch (error) {
+          if (!transient(error)) {
+            showError(error.message);
+            if (error.status === 401 || error.status === 403) return;
+          }
+        }
+      }
+      if (task) {
+        try {
+          await show(task);
+          return;
+        } catch (error) {
+          showError('Could not load the clips; trying the next pair.');
+        }
+      }
+      await sleep(POLL_MS);
+    }
+  }
+
+  async function answer(choice) {
+    if (state !== 'ready' || !current) return;
+    const pending = {
+      taskId: current.task.id,
+      choice,
+      responseMs: Math.max(0, Math.round(performance.now() - current.shownAt)),
+      key: randomKey(),
+    };
+    setState('saving');
+    showError('');
+    try {
+      const result = await submit(pending);
+      showCount(result.labels_by_you);
+    } catch (error) {
+      showError(error.message);
+      if (error.status === 401 || error.status === 403) {
+        clearTask();
+        setState('waiting');
+        el.waiting.hidden = true;
+        return;
+      }
+    }
+    await advance();
+  }
+
+  // ---- input ----------------------------------------------------------------------------
+
+  function control(name) {
+    if (!current) return;
+    const clock = current.clock;
+    if (name === 'pause') {
+      el.pause.textContent = clock.toggle() ? 'Play' : 'Pause';
+    } else if (name === 'back') {
+      clock.step(-1);
+      el.pause.textContent = 'Play';
+    } else if (name === 'forward') {
+      clock.step(1);
+      el.pause.textContent = 'Play';
+    } else if (name === 'speed') {
+      speed = clock.cycleSpeed();
+      el.speed.textContent = speed + '×';
+    }
+  }
+
+  document.addEventListener('keydown', (event) => {
+    if (event.altKey || event.ctrlKey || event.metaKey) return;
+    const target = event.target;
+    if (target && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) return;
+    const choice = KEY_CHOICES[event.key];
+    if (choice) {
+      event.preventDefault();
+      if (!event.repeat) answer(choice);
+      return;
+    }
+    const controls = { ' ': 'pause', ',': 'back', '.': 'forward', s: 'speed' };
+    const name = controls[event.key];
+    if (name) {
+      event.preventDefault();
+      control(name);
+    }
+  });
+
+  for (const button of el.choices) {
+    button.addEventListener('click', () => answer(button.dataset.choice));
+  }
+  for (const button of el.controls) {
+    button.addEventListener('click', () => control(button.dataset.control));
+  }
+
+  // ---- start ------------------------------------------------------------------------------
+
+  async function start() {
+    setState('waiting');
+    showError('');
+    const pending = pendingAnswer();
+    if (pending) {
+      // An answer from a previous visit never reached the server: store it first.
+      setState('saving');
+      try {
+        const result = await submit(pending);
+        showCount(result.labels_by_you);
+      } catch (error) {
+        showError(error.message);
+      }
+    }
+    await advance();
+  }
+
+  start();
+})();

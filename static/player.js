@@ -1,0 +1,206 @@
+// Clip player for filmstrips: one PNG holds every frame of a clip, tiled in a grid
+// (frame i at column i % columns, row floor(i / columns), each width × height pixels).
+// ClipPlayer draws one frame onto a canvas; Lockstep drives several players from one
+// requestAnimationFrame loop so they always show the same frame index.
+'use strict';
+
+(function (global) {
+  // Images already requested, by URL, so preloading the next pair and then showing it
+  // costs one request per clip.
+  const images = new Map();
+  const MAX_CACHED_IMAGES = 8;
+
+  function loadImage(url) {
+    let entry = images.get(url);
+    if (!entry) {
+      entry = new Promise((resolve, reject) => {
+        const img = new Image();
+        img.decoding = 'async';
+        img.onload = () => {
+          // Decode before first use so the first drawImage does not stall a frame, but never
+          // wait on decode() for long: some browsers (headless ones) leave it pending.
+          const decoded = typeof img.decode === 'function' ? img.decode().catch(() => {}) : null;
+          const shortly = new Promise((done) => setTimeout(done, 150));
+          Promise.race([decoded || Promise.resolve(), shortly]).then(() => resolve(img));
+        };
+        img.onerror = () => {
+          images.delete(url);
+          reject(new Error('could not load clip ' + url));
+        };
+        img.src = url;
+      });
+      images.set(url, entry);
+      while (images.size > MAX_CACHED_IMAGES) {
+        images.delete(images.keys().next().value);
+      }
+    }
+    return entry;
+  }
+
+  function checkClip(clip) {
+    for (const key of ['frames', 'width', 'height', 'columns', 'rows', 'fps']) {
+      if (!(Number(clip[key]) > 0)) throw new Error('clip.' + key + ' must be positive');
+    }
+    if (typeof clip.url !== 'string' || clip.url === '') throw new Error('clip.url is missing');
+  }
+
+  class ClipPlayer {
+    // `clip` = {url, frames, fps, width, height, columns, rows}.
+    constructor(canvas, clip) {
+      checkClip(clip);
+      this.canvas = canvas;
+      this.clip = clip;
+      this.image = null;
+      this.shown = -1;
+      canvas.width = clip.width;
+      canvas.height = clip.height;
+      this.context = canvas.getContext('2d');
+      this.loaded = loadImage(clip.url).then((img) => {
+        this.image = img;
+        this.draw(Math.max(this.shown, 0), true);
+        return this;
+      });
+    }
+
+    // Resolves with the player once its filmstrip is loaded and decoded.
+    load() {
+      return this.loaded;
+    }
+
+    // Starts fetching a clip's filmstrip without a canvas; resolves when it is decoded.
+    static preload(clip) {
+      checkClip(clip);
+      return loadImage(clip.url);
+    }
+
+    get frames() {
+      return this.clip.frames;
+    }
+
+    isLoaded() {
+      return this.image !== null;
+    }
+
+    // Shows frame `i` (clamped to the clip, so a shorter clip holds its last frame).
+    draw(i, force) {
+      const { frames, width, height, columns } = this.clip;
+      const frame = Math.min(Math.max(Math.floor(i), 0), frames - 1);
+      if (!this.image) {
+        this.shown = frame;
+        return;
+      }
+      if (frame === this.shown && !force) return;
+      const sx = (frame % columns) * width;
+      const sy = Math.floor(frame / columns) * height;
+      this.context.drawImage(this.image, sx, sy, width, height, 0, 0, width, height);
+      this.shown = frame;
+    }
+
+    // Frame index on screen, or -1 before anything is drawn.
+    shownFrame() {
+      return this.image ? this.shown : -1;
+    }
+  }
+
+  const SPEEDS = [1, 0.5, 0.25];
+
+  // One clock for several players: same frame index at the same moment, looping over the
+  // longest clip at the first clip's frame rate.
+  class Lockstep {
+    constructor(players, options) {
+      this.players = players.slice();
+      this.onFrame = (options && options.onFrame) || null;
+      this.fps = this.players.length ? this.players[0].clip.fps : 1;
+      this.frames = Math.max(1, ...this.players.map((p) => p.frames));
+      this.position = 0; // in frames, fractional
+      this.speed = 1;
+      this.paused = false;
+      this.lastTime = null;
+      this.handle = null;
+      this.frame = -1;
+      this.tick = this.tick.bind(this);
+    }
+
+    start() {
+      if (this.handle === null) this.handle = requestAnimationFrame(this.tick);
+      this.render();
+      return this;
+    }
+
+    stop() {
+      if (this.handle !== null) cancelAnimationFrame(this.handle);
+      this.handle = null;
+      this.lastTime = null;
+    }
+
+    tick(now) {
+      this.handle = requestAnimationFrame(this.tick);
+      if (this.lastTime !== null && !this.paused) {
+        // A hidden tab pauses rAF; on return carry on rather than jump far ahead.
+        const dt = Math.min((now - this.lastTime) / 1000, 0.25);
+        this.position = (this.position + dt * this.fps * this.speed) % this.frames;
+      }
+      this.lastTime = now;
+      this.render();
+    }
+
+    render() {
+      const frame = Math.floor(this.position) % this.frames;
+      for (const player of this.players) player.draw(frame);
+      if (frame !== this.frame) {
+        this.frame = frame;
+        if (this.onFrame) this.onFrame(frame);
+      }
+    }
+
+    // The frame index every player is showing.
+    currentFrame() {
+      return Math.floor(this.position) % this.frames;
+    }
+
+    pause() {
+      this.paused = true;
+    }
+
+    resume() {
+      this.paused = false;
+    }
+
+    toggle() {
+      this.paused = !this.paused;
+      return this.paused;
+    }
+
+    isPaused() {
+      return this.paused;
+    }
+
+    // Pauses and moves `delta` frames (±1), wrapping around the loop.
+    step(delta) {
+      this.paused = true;
+      const n = this.frames;
+      this.position = (((this.currentFrame() + Math.round(delta)) % n) + n) % n;
+      this.render();
+    }
+
+    seek(frame) {
+      const n = this.frames;
+      this.position = ((Math.floor(frame) % n) + n) % n;
+      this.render();
+    }
+
+    setSpeed(speed) {
+      if (SPEEDS.includes(speed)) this.speed = speed;
+      return this.speed;
+    }
+
+    // 1× → 0.5× → 0.25× → 1×.
+    cycleSpeed() {
+      return this.setSpeed(SPEEDS[(SPEEDS.indexOf(this.speed) + 1) % SPEEDS.length]);
+    }
+  }
+
+  Lockstep.SPEEDS = SPEEDS;
+  global.ClipPlayer = ClipPlayer;
+  global.Lockstep = Lockstep;
+})(window);
