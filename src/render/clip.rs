@@ -331,17 +331,18 @@ mod tests {
     #[ignore = "prints timings; run by hand"]
     fn measure_a_75_frame_cartpole_clip() {
         let (env, states) = cartpole_states(75);
+        // Best of 20: the machine is shared, and the minimum is what the code costs.
         let runs = 20;
-        let mut draw = 0.0;
-        let mut total = 0.0;
+        let mut draw = f64::MAX;
+        let mut total = f64::MAX;
         let mut bytes = 0;
         for _ in 0..runs {
             let start = Instant::now();
             let _ = draw_filmstrip(env.as_ref(), &states, 320, 240).expect("draws");
-            draw += start.elapsed().as_secs_f64();
+            draw = draw.min(start.elapsed().as_secs_f64());
             let start = Instant::now();
             let (png, _) = render_filmstrip(env.as_ref(), &states, 320, 240).expect("renders");
-            total += start.elapsed().as_secs_f64();
+            total = total.min(start.elapsed().as_secs_f64());
             bytes = png.len();
         }
         let start = Instant::now();
@@ -362,9 +363,9 @@ mod tests {
         );
         println!(
             "75 frames 320x240: draw {:.2} ms ({:.3} ms/frame), filmstrip {:.2} ms, {} bytes, {} colours; gif {:.1} ms, {} bytes",
-            draw * 1e3 / runs as f64,
-            draw * 1e3 / runs as f64 / 75.0,
-            total * 1e3 / runs as f64,
+            draw * 1e3,
+            draw * 1e3 / 75.0,
+            total * 1e3,
             bytes,
             palette.len(),
             gif_ms,
