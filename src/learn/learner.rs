@@ -1,0 +1,352 @@
+//! The synchronous learning loop a worker wraps: rollouts, PPO on r̂, the candidate pool, reward refits.
+
+use super::ppo::{Ppo, PpoConfig, UpdateStats};
+use super::query::{select_pairs, QuerySelection};
+use super::reward::{FitReport, RewardConfig, RewardEnsemble};
+use super::rollout::{self, Evaluation, RewardSource, Rollouts};
+use super::schedule::LabelSchedule;
+use super::segment::{Preference, Segment};
+use super::teacher::Teacher;
+use crate::sim::{self, ActionSpace};
+use anyhow::{Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// Everything that defines a learning run.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct LearnerConfig {
+    pub env_id: String,
+    pub seed: u64,
+    pub ppo: PpoConfig,
+    pub reward: RewardConfig,
+    /// Steps per segment (cartpole: 50 steps = 1 s at 50 fps).
+    pub segment_len: usize,
+    /// Most recent segments kept as query candidates.
+    pub pool_size: usize,
+    pub query: QuerySelection,
+}
+
+impl LearnerConfig {
+    pub fn for_env(id: &str, seed: u64) -> LearnerConfig {
+        LearnerConfig {
+            env_id: id.to_string(),
+            seed,
+            ppo: PpoConfig::for_env(id),
+            reward: RewardConfig::default(),
+            segment_len: 50,
+            pool_size: 400,
+            query: QuerySelection::default(),
+        }
+    }
+}
+
+/// What one training iteration did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct IterationReport {
+    pub env_steps: usize,
+    pub policy_version: i64,
+    /// PPO updated the policy (false while no reward model exists).
+    pub updated: bool,
+    pub stats: Option<UpdateStats>,
+    /// Mean true return of fixed-horizon episodes that ended in this iteration.
+    pub mean_true_episode_return: Option<f32>,
+    pub new_segments: usize,
+}
+
+/// A resumable snapshot of a learner (the candidate pool and optimiser moments are not kept).
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    pub policy: Vec<u8>,
+    pub reward: Option<Vec<u8>>,
+    pub env_steps: usize,
+    pub policy_version: i64,
+    pub reward_version: i64,
+}
+
+/// Policy, reward model and candidate pool of one experiment.
+pub struct Learner {
+    cfg: LearnerConfig,
+    obs_dim: usize,
+    action_space: ActionSpace,
+    ppo: Ppo,
+    rollouts: Rollouts,
+    ensemble: Option<RewardEnsemble>,
+    pool: VecDeque<Arc<Segment>>,
+    env_steps: usize,
+    policy_version: i64,
+    reward_version: i64,
+    rng: ChaCha8Rng,
+}
+
+impl Learner {
+    pub fn new(cfg: LearnerConfig) -> Result<Self> {
+        let env = sim::make(&cfg.env_id).with_context(|| format!("unknown environment {:?}", cfg.env_id))?;
+        let (obs_dim, action_space) = (env.observation_dim(), env.action_space());
+        let ppo = Ppo::new(obs_dim, action_space.clone(), cfg.ppo.clone(), cfg.seed)?;
+        let rollouts = Rollouts::new(&cfg.env_id, cfg.ppo.num_envs, cfg.segment_len, cfg.seed.wrapping_add(1))?;
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(2));
+        Ok(Learner {
+            obs_dim,
+            action_space,
+            ppo,
+            rollouts,
+            ensemble: None,
+            pool: VecDeque::new(),
+            env_steps: 0,
+            policy_version: 0,
+            reward_version: 0,
+            rng,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &LearnerConfig {
+        &self.cfg
+    }
+    pub fn env_steps(&self) -> usize {
+        self.env_steps
+    }
+    pub fn policy_version(&self) -> i64 {
+        self.policy_version
+    }
+    pub fn reward_version(&self) -> i64 {
+        self.reward_version
+    }
+    pub fn ppo(&self) -> &Ppo {
+        &self.ppo
+    }
+    pub fn ensemble(&self) -> Option<&RewardEnsemble> {
+        self.ensemble.as_ref()
+    }
+    /// Query candidates, oldest first.
+    pub fn pool(&self) -> impl Iterator<Item = &Arc<Segment>> {
+        self.pool.iter()
+    }
+    pub fn pool_len(&self) -> usize {
+        self.pool.len()
+    }
+
+    /// Refits the reward model on `prefs` (creating it on first use) and bumps `reward_version`.
+    pub fn fit_reward(&mut self, prefs: &[Preference]) -> Result<FitReport> {
+        if self.ensemble.is_none() {
+            let seed = self.cfg.seed.wrapping_add(3);
+            self.ensemble = Some(RewardEnsemble::new(self.obs_dim, &self.action_space, self.cfg.reward.clone(), seed)?);
+        }
+        let ensemble = self.ensemble.as_mut().context("reward model missing")?;
+        let report = ensemble.fit(prefs)?;
+        self.reward_version += 1;
+        Ok(report)
+    }
+
+    /// One PPO iteration: a rollout on r̂ then an update. Before any reward model exists the
+    /// untrained policy only collects segments (so the first labels come from it).
+    pub fn train_iteration(&mut self) -> Result<IterationReport> {
+        let (collected, stats) = match &self.ensemble {
+            None => (self.rollouts.collect(&mut self.ppo, RewardSource::True, self.policy_version)?, None),
+            Some(ensemble) => {
+                let c = self.rollouts.collect(&mut self.ppo, RewardSource::Learned(ensemble), self.policy_version)?;
+                let progress = self.env_steps as f32 / self.cfg.ppo.total_timesteps.max(1) as f32;
+                let stats = self.ppo.update(&c.buffer, progress)?;
+                (c, Some(stats))
+            }
+        };
+        self.env_steps += collected.env_steps;
+        let updated = stats.is_some();
+        if updated {
+            self.policy_version += 1;
+        }
+        let new_segments = collected.segments.len();
+        for s in collected.segments {
+            if self.pool.len() >= self.cfg.pool_size.max(1) {
+                self.pool.pop_front();
+            }
+            self.pool.push_back(Arc::new(s));
+        }
+        Ok(IterationReport {
+            env_steps: self.env_steps,
+            policy_version: self.policy_version,
+            updated,
+            stats,
+            mean_true_episode_return: collected.mean_true_episode_return,
+            new_segments,
+        })
+    }
+
+    /// Up to `n` pairs from the pool for labelling, chosen by `cfg.query`.
+    pub fn propose_pairs(&mut self, n: usize) -> Result<Vec<(Arc<Segment>, Arc<Segment>)>> {
+        let pool = self.pool.make_contiguous();
+        let pairs = select_pairs(pool, n, &self.cfg.query, self.ensemble.as_ref(), &mut self.rng)?;
+        Ok(pairs.into_iter().map(|(a, b)| (pool[a].clone(), pool[b].clone())).collect())
+    }
+
+    /// Greedy episodes of the namesake task.
+    pub fn evaluate(&self, episodes: usize, seed: u64) -> Result<Evaluation> {
+        rollout::evaluate(&self.cfg.env_id, &self.ppo, episodes, seed)
+    }
+
+    pub fn checkpoint(&self) -> Result<Checkpoint> {
+        Ok(Checkpoint {
+            policy: self.ppo.to_bytes()?,
+            reward: self.ensemble.as_ref().map(|e| e.to_bytes()).transpose()?,
+            env_steps: self.env_steps,
+            policy_version: self.policy_version,
+            reward_version: self.reward_version,
+        })
+    }
+
+    /// A learner resumed from `checkpoint` (fresh rollouts, empty pool, zeroed Adam moments).
+    pub fn restore(cfg: LearnerConfig, checkpoint: &Checkpoint) -> Result<Self> {
+        let mut learner = Learner::new(cfg)?;
+        learner.ppo = Ppo::from_bytes(
+            learner.obs_dim,
+            learner.action_space.clone(),
+            learner.cfg.ppo.clone(),
+            learner.cfg.seed.wrapping_add(checkpoint.policy_version as u64),
+            &checkpoint.policy,
+        )?;
+        if let Some(bytes) = &checkpoint.reward {
+            learner.ensemble =
+                Some(RewardEnsemble::from_bytes(learner.obs_dim, &learner.action_space, learner.cfg.reward.clone(), bytes)?);
+        }
+        learner.env_steps = checkpoint.env_steps;
+        learner.policy_version = checkpoint.policy_version;
+        learner.reward_version = checkpoint.reward_version;
+        Ok(learner)
+    }
+}
+
+/// How a simulated-teacher run went.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SimulatedRun {
+    pub evaluation: Evaluation,
+    /// Queries answered (including "can't tell").
+    pub labels: usize,
+    pub refits: usize,
+    pub env_steps: usize,
+    pub last_fit: Option<FitReport>,
+    pub wall_seconds: f64,
+}
+
+/// Runs the whole loop in memory with a simulated teacher answering instantly: labels arrive
+/// per [`LabelSchedule`] (a quarter from the random policy), the reward model is refit after
+/// every `refit_every` new labels, PPO trains for `cfg.ppo.total_timesteps`; then `eval_episodes`
+/// greedy episodes are scored.
+pub fn simulate(cfg: LearnerConfig, teacher: &Teacher, total_labels: usize, refit_every: usize, eval_episodes: usize) -> Result<SimulatedRun> {
+    let started = std::time::Instant::now();
+    let total_timesteps = cfg.ppo.total_timesteps;
+    let schedule = LabelSchedule::new(Some(total_labels), total_timesteps);
+    let mut teacher_rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(4));
+    let seed = cfg.seed;
+    let mut learner = Learner::new(cfg)?;
+    let mut prefs: Vec<Preference> = Vec::new();
+    let (mut asked, mut refits, mut last_fit) = (0usize, 0usize, None);
+    // Enough random-policy segments that the first batch has distinct pairs to choose from.
+    let initial = schedule.labels_wanted(0);
+    while learner.pool_len() < (2 * initial).max(8) {
+        learner.train_iteration()?;
+    }
+    loop {
+        let wanted = if learner.ensemble().is_none() { initial } else { schedule.labels_wanted(learner.env_steps()) };
+        let due = wanted.saturating_sub(asked);
+        if due > 0 && (learner.ensemble().is_none() || due >= refit_every || wanted >= total_labels) {
+            for (left, right) in learner.propose_pairs(due)? {
+                asked += 1;
+                let choice = teacher.choose(&left.true_rewards, &right.true_rewards, &mut teacher_rng);
+                if let Some(mu_left) = choice.mu_left() {
+                    prefs.push(Preference { left, right, mu_left });
+                }
+            }
+            if !prefs.is_empty() {
+                last_fit = Some(learner.fit_reward(&prefs)?);
+                refits += 1;
+            }
+        }
+        if learner.env_steps() >= total_timesteps {
+            break;
+        }
+        learner.train_iteration()?;
+    }
+    let evaluation = learner.evaluate(eval_episodes, seed.wrapping_add(1000))?;
+    Ok(SimulatedRun {
+        evaluation,
+        labels: asked,
+        refits,
+        env_steps: learner.env_steps(),
+        last_fit,
+        wall_seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_learner_taught_by_an_oracle_balances_the_pole() {
+        let mut cfg = LearnerConfig::for_env("cartpole", 0);
+        cfg.ppo.total_timesteps = 60_000;
+        let run = simulate(cfg, &Teacher::Oracle, 100, 10, 10).unwrap();
+        eprintln!("{run:?}");
+        assert!(run.evaluation.mean_return >= 150.0, "{run:?}");
+    }
+
+    #[test]
+    fn ppo_on_the_true_reward_improves_cartpole() {
+        let cfg = PpoConfig { total_timesteps: 30_000, ..PpoConfig::for_env("cartpole") };
+        let mut ppo = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), 0).unwrap();
+        let before = rollout::evaluate("cartpole", &ppo, 10, 7).unwrap().mean_return;
+        let mut rollouts = Rollouts::new("cartpole", cfg.num_envs, 50, 1).unwrap();
+        let mut steps = 0;
+        while steps < cfg.total_timesteps {
+            let c = rollouts.collect(&mut ppo, RewardSource::True, 0).unwrap();
+            steps += c.env_steps;
+            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32).unwrap();
+        }
+        let after = rollout::evaluate("cartpole", &ppo, 10, 7).unwrap().mean_return;
+        eprintln!("true-reward PPO: {before} → {after}");
+        assert!(after >= 150.0 && after > before + 100.0, "{before} → {after}");
+    }
+
+    #[test]
+    fn a_checkpoint_restores_the_same_policy_and_reward() {
+        let mut learner = Learner::new(LearnerConfig::for_env("cartpole", 5)).unwrap();
+        learner.train_iteration().unwrap();
+        let pairs = learner.propose_pairs(6).unwrap();
+        let prefs: Vec<Preference> = pairs
+            .into_iter()
+            .map(|(left, right)| Preference { mu_left: 0.5, left, right })
+            .collect();
+        learner.fit_reward(&prefs).unwrap();
+        let report = learner.train_iteration().unwrap();
+        assert!(report.updated && learner.policy_version() == 1 && learner.reward_version() == 1);
+        let ck = learner.checkpoint().unwrap();
+        let restored = Learner::restore(learner.config().clone(), &ck).unwrap();
+        let obs = [0.01, 0.0, -0.02, 0.1];
+        assert_eq!(restored.ppo().greedy_action(&obs).unwrap(), learner.ppo().greedy_action(&obs).unwrap());
+        let seg = &prefs[0].left;
+        assert_eq!(
+            restored.ensemble().unwrap().predict_segment(seg).unwrap(),
+            learner.ensemble().unwrap().predict_segment(seg).unwrap()
+        );
+        assert_eq!(restored.env_steps(), learner.env_steps());
+    }
+
+    /// The product benchmark: `cargo test --release --lib -- --ignored oracle_benchmark --nocapture`.
+    #[test]
+    #[ignore]
+    fn oracle_benchmark_reaches_475_from_100_labels() {
+        let labels: usize = std::env::var("CLICKER_BENCH_LABELS").ok().and_then(|s| s.parse().ok()).unwrap_or(100);
+        let mut all_ok = true;
+        for seed in 0..3 {
+            let run = simulate(LearnerConfig::for_env("cartpole", seed), &Teacher::Oracle, labels, 10, 20).unwrap();
+            eprintln!(
+                "seed {seed}: mean return {:.1}, wall {:.1} s, labels {}, refits {}, env steps {}, last fit {:?}",
+                run.evaluation.mean_return, run.wall_seconds, run.labels, run.refits, run.env_steps, run.last_fit
+            );
+            all_ok &= run.evaluation.mean_return >= 475.0 && run.wall_seconds <= 120.0;
+        }
+        assert!(all_ok);
+    }
+}

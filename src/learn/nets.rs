@@ -1,0 +1,212 @@
+//! Multilayer perceptrons on candle-nn with CleanRL's orthogonal `layer_init`, and safetensors helpers.
+
+use anyhow::{anyhow, Context, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Linear, Module, VarMap};
+use rand::Rng;
+use rand_distr::StandardNormal;
+use std::collections::HashMap;
+
+/// CleanRL's gain for hidden layers.
+pub const HIDDEN_GAIN: f64 = std::f64::consts::SQRT_2;
+/// CleanRL's gain for the actor's output layer: near-uniform initial policy.
+pub const ACTOR_HEAD_GAIN: f64 = 0.01;
+/// CleanRL's gain for the critic's output layer.
+pub const CRITIC_HEAD_GAIN: f64 = 1.0;
+
+/// Nonlinearity between layers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Activation {
+    Tanh,
+    /// Leaky ReLU with this negative slope.
+    LeakyRelu(f64),
+}
+
+/// A stack of linear layers with an activation after every layer but the last.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    activation: Activation,
+}
+
+/// A `[rows, cols]` matrix with orthonormal rows or columns (whichever are fewer), times `gain`,
+/// from Gram–Schmidt on a Gaussian matrix — as `torch.nn.init.orthogonal_`.
+pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut impl Rng) -> Vec<f32> {
+    let (long, short) = (rows.max(cols), rows.min(cols));
+    // `short` vectors of length `long`, made orthonormal.
+    let mut basis: Vec<Vec<f64>> = Vec::with_capacity(short);
+    while basis.len() < short {
+        let mut v: Vec<f64> = (0..long).map(|_| rng.sample(StandardNormal)).collect();
+        for b in &basis {
+            let dot: f64 = v.iter().zip(b).map(|(x, y)| x * y).sum();
+            v.iter_mut().zip(b).for_each(|(x, y)| *x -= dot * y);
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if norm > 1e-6 {
+            v.iter_mut().for_each(|x| *x /= norm);
+            basis.push(v);
+        }
+    }
+    let mut out = vec![0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            let x = if rows >= cols { basis[c][r] } else { basis[r][c] };
+            out[r * cols + c] = (x * gain) as f32;
+        }
+    }
+    out
+}
+
+/// Inserts a new trainable variable into `varmap` and returns its tensor.
+pub fn new_var(varmap: &VarMap, name: &str, data: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
+    let tensor = Tensor::from_vec(data, shape, &Device::Cpu)?;
+    let var = Var::from_tensor(&tensor)?;
+    let out = var.as_tensor().clone();
+    varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow!("variable map lock poisoned"))?
+        .insert(name.to_string(), var);
+    Ok(out)
+}
+
+impl Mlp {
+    /// Layers `sizes[0] → sizes[1] → … → sizes.last()`, named `{prefix}.{i}.weight|bias` in
+    /// `varmap`; weights orthogonal with `hidden_gain` (last layer `output_gain`), biases 0.
+    pub fn new(
+        varmap: &VarMap,
+        prefix: &str,
+        sizes: &[usize],
+        activation: Activation,
+        hidden_gain: f64,
+        output_gain: f64,
+        rng: &mut impl Rng,
+    ) -> Result<Mlp> {
+        if sizes.len() < 2 {
+            anyhow::bail!("an MLP needs at least an input and an output size, got {sizes:?}");
+        }
+        let mut layers = Vec::with_capacity(sizes.len() - 1);
+        for (i, pair) in sizes.windows(2).enumerate() {
+            let (fan_in, fan_out) = (pair[0], pair[1]);
+            let gain = if i + 2 == sizes.len() { output_gain } else { hidden_gain };
+            let w = orthogonal(fan_out, fan_in, gain, rng);
+            let weight = new_var(varmap, &format!("{prefix}.{i}.weight"), w, &[fan_out, fan_in])?;
+            let bias = new_var(varmap, &format!("{prefix}.{i}.bias"), vec![0.0; fan_out], &[fan_out])?;
+            layers.push(Linear::new(weight, Some(bias)));
+        }
+        Ok(Mlp { layers, activation })
+    }
+
+    /// `[batch, sizes[0]] → [batch, sizes.last()]`.
+    pub fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let mut h = xs.clone();
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i < last {
+                h = match self.activation {
+                    Activation::Tanh => h.tanh()?,
+                    Activation::LeakyRelu(slope) => candle_nn::ops::leaky_relu(&h, slope)?,
+                };
+            }
+        }
+        Ok(h)
+    }
+
+    /// The weight matrices (not biases), for an L2 penalty.
+    pub fn weights(&self) -> Vec<&Tensor> {
+        self.layers.iter().map(|l| l.weight()).collect()
+    }
+}
+
+/// Serialises named f32 tensors to safetensors bytes.
+pub fn tensors_to_bytes(tensors: &[(String, Tensor)]) -> Result<Vec<u8>> {
+    let mut raw: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let values = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        raw.push((name.clone(), t.dims().to_vec(), bytes));
+    }
+    let views = raw
+        .iter()
+        .map(|(name, shape, bytes)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+                .map(|v| (name.clone(), v))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    Ok(safetensors::tensor::serialize(views, None)?)
+}
+
+/// Parses safetensors bytes of f32 tensors.
+pub fn tensors_from_bytes(bytes: &[u8]) -> Result<HashMap<String, Tensor>> {
+    let st = safetensors::SafeTensors::deserialize(bytes).context("not a safetensors buffer")?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            anyhow::bail!("tensor {name} is {:?}, expected F32", view.dtype());
+        }
+        let values: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        out.insert(name, Tensor::from_vec(values, view.shape(), &Device::Cpu)?);
+    }
+    Ok(out)
+}
+
+/// All variables of `varmap`, sorted by name, for saving.
+pub fn varmap_tensors(varmap: &VarMap, prefix: &str) -> Result<Vec<(String, Tensor)>> {
+    let data = varmap.data().lock().map_err(|_| anyhow!("variable map lock poisoned"))?;
+    let mut out: Vec<(String, Tensor)> = data
+        .iter()
+        .map(|(k, v)| (format!("{prefix}{k}"), v.as_tensor().clone()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(out)
+}
+
+/// Overwrites every variable of `varmap` from `tensors[prefix + name]`; all must be present.
+pub fn load_varmap(varmap: &VarMap, prefix: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    let data = varmap.data().lock().map_err(|_| anyhow!("variable map lock poisoned"))?;
+    for (name, var) in data.iter() {
+        let key = format!("{prefix}{name}");
+        let t = tensors.get(&key).with_context(|| format!("missing tensor {key}"))?;
+        var.set(t).with_context(|| format!("tensor {key} has the wrong shape"))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn orthogonal_matrices_have_orthonormal_rows_times_gain() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let (rows, cols) = (3, 8);
+        let m = orthogonal(rows, cols, 2.0, &mut rng);
+        for i in 0..rows {
+            for j in 0..rows {
+                let dot: f32 = (0..cols).map(|c| m[i * cols + c] * m[j * cols + c]).sum();
+                let want = if i == j { 4.0 } else { 0.0 };
+                assert!((dot - want).abs() < 1e-4, "{i},{j}: {dot}");
+            }
+        }
+    }
+
+    #[test]
+    fn an_mlp_round_trips_through_safetensors() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let varmap = VarMap::new();
+        let mlp = Mlp::new(&varmap, "m", &[3, 5, 2], Activation::Tanh, HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        let x = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
+        let y = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        let bytes = tensors_to_bytes(&varmap_tensors(&varmap, "p.").unwrap()).unwrap();
+        let other = VarMap::new();
+        let mlp2 = Mlp::new(&other, "m", &[3, 5, 2], Activation::Tanh, HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        load_varmap(&other, "p.", &tensors_from_bytes(&bytes).unwrap()).unwrap();
+        assert_eq!(mlp2.forward(&x).unwrap().to_vec2::<f32>().unwrap(), y);
+    }
+}

@@ -1,0 +1,570 @@
+//! The reward ensemble of Christiano et al. (2017): Bradley–Terry over segment sums, bootstrap, adaptive L2.
+
+use super::nets::{self, Activation, Mlp, HIDDEN_GAIN};
+use super::segment::{Preference, Segment};
+use crate::sim::ActionSpace;
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor, D};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Hyperparameters of the reward ensemble (REFERENCE §1).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct RewardConfig {
+    /// Ensemble size (3 in the paper; 1 is the "no ensemble" ablation).
+    pub members: usize,
+    /// Width of each of the two hidden layers.
+    pub hidden: usize,
+    /// Negative slope of the leaky ReLUs.
+    pub leaky_slope: f64,
+    /// Probability the labeller answered uniformly at random (P = (1−ε)·P̂ + ε/2).
+    pub label_noise: f32,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Pairs per gradient step.
+    pub batch_pairs: usize,
+    /// Passes over each member's bootstrap sample per fit (warm-started, so few are needed).
+    pub epochs: usize,
+    /// Lower bound on gradient steps per member per fit (small data sets need more epochs).
+    pub min_steps: usize,
+    /// Upper bound on gradient steps per member per fit: bounds the cost of a refit.
+    pub max_steps: usize,
+    /// Initial L2 coefficient (penalty `l2 · Σ‖W‖²` added to the mean pair loss).
+    pub l2_init: f64,
+    /// Adapt L2 after each fit to keep val/train loss within `[l2_ratio_low, l2_ratio_high]`.
+    pub adapt_l2: bool,
+    pub l2_ratio_low: f32,
+    pub l2_ratio_high: f32,
+    /// Fraction of preferences held out for validation (1/e in the paper).
+    pub validation_fraction: f64,
+    /// Only the most recent this many preferences are trained on.
+    pub label_buffer: usize,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            members: 3,
+            hidden: 64,
+            leaky_slope: 0.01,
+            label_noise: 0.1,
+            learning_rate: 1e-3,
+            batch_pairs: 32,
+            epochs: 8,
+            min_steps: 40,
+            max_steps: 120,
+            l2_init: 1e-4,
+            adapt_l2: true,
+            l2_ratio_low: 1.1,
+            l2_ratio_high: 1.5,
+            validation_fraction: (-1.0f64).exp(),
+            label_buffer: 3000,
+        }
+    }
+}
+
+/// What one fit measured.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FitReport {
+    /// Mean cross-entropy (with the noise term, no penalty) on the training split, over members.
+    pub train_loss: f32,
+    /// The same on the validation split (NaN when it is empty).
+    pub val_loss: f32,
+    /// Fraction of non-equal validation pairs whose preferred side r̂ ranks higher (NaN if none).
+    pub val_accuracy: f32,
+    /// L2 coefficient to be used by the next fit.
+    pub l2: f64,
+    /// Preferences used (after the label-buffer cap).
+    pub pairs: usize,
+}
+
+struct Member {
+    varmap: VarMap,
+    mlp: Mlp,
+    opt: AdamW,
+    /// Normalisation: r̂ᵢ = (raw − mean) / std.
+    mean: f32,
+    std: f32,
+}
+
+/// An ensemble of reward predictors r̂(o, a), each normalised; r̂ is their mean.
+pub struct RewardEnsemble {
+    obs_dim: usize,
+    action_space: ActionSpace,
+    cfg: RewardConfig,
+    members: Vec<Member>,
+    l2: f64,
+    rng: ChaCha8Rng,
+}
+
+/// Bradley–Terry cross-entropy with a uniform-answer noise term, averaged over pairs.
+///
+/// `sum_left`, `sum_right`, `mu_left`: `[pairs]`; P̂ = σ(Σ_left − Σ_right), P = (1−ε)P̂ + ε/2,
+/// loss = −(μ ln P + (1−μ) ln(1−P)).
+pub fn bradley_terry_loss(
+    sum_left: &Tensor,
+    sum_right: &Tensor,
+    mu_left: &Tensor,
+    noise: f32,
+) -> candle_core::Result<Tensor> {
+    let diff = (sum_left - sum_right)?;
+    let keep = 1.0 - noise as f64;
+    let floor = noise as f64 / 2.0;
+    let p_left = ((candle_nn::ops::sigmoid(&diff)? * keep)? + floor)?;
+    let p_right = ((candle_nn::ops::sigmoid(&diff.neg()?)? * keep)? + floor)?;
+    let mu_right = (mu_left.ones_like()? - mu_left)?;
+    let ll = ((mu_left * p_left.log()?)? + (mu_right * p_right.log()?)?)?;
+    ll.mean_all()?.neg()
+}
+
+/// Rows of (observation ++ encoded action) of a segment, `[len, obs_dim + act_dim]` flattened.
+fn encode_segment(seg: &Segment, space: &ActionSpace, out: &mut Vec<f32>) {
+    for (o, a) in seg.observations.iter().zip(&seg.actions) {
+        out.extend_from_slice(o);
+        space.encode_stored(a, out);
+    }
+}
+
+/// Stable hash of a pair's identity, so a preference stays in the same split across refits.
+fn pair_key(p: &Preference) -> u64 {
+    let mut h: u64 = 0x9E37_79B9_7F4A_7C15;
+    for x in [
+        p.left.env_seed,
+        p.left.start_step as u64,
+        p.left.policy_version as u64,
+        p.right.env_seed,
+        p.right.start_step as u64,
+        p.right.policy_version as u64,
+    ] {
+        h = splitmix64(h ^ x);
+    }
+    h
+}
+
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// A preference with both segments encoded once per fit.
+struct EncodedPair {
+    left: Vec<f32>,
+    right: Vec<f32>,
+    left_len: usize,
+    right_len: usize,
+    mu: f32,
+}
+
+impl RewardEnsemble {
+    pub fn new(obs_dim: usize, action_space: &ActionSpace, cfg: RewardConfig, seed: u64) -> Result<Self> {
+        super::pin_compute_threads();
+        if cfg.members == 0 {
+            anyhow::bail!("a reward ensemble needs at least one member");
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let in_dim = obs_dim + action_space.encoded_dim();
+        let mut members = Vec::with_capacity(cfg.members);
+        for i in 0..cfg.members {
+            let varmap = VarMap::new();
+            let mlp = Mlp::new(
+                &varmap,
+                &format!("r{i}"),
+                &[in_dim, cfg.hidden, cfg.hidden, 1],
+                Activation::LeakyRelu(cfg.leaky_slope),
+                HIDDEN_GAIN,
+                1.0,
+                &mut rng,
+            )?;
+            let opt = AdamW::new(
+                varmap.all_vars(),
+                ParamsAdamW { lr: cfg.learning_rate, weight_decay: 0.0, ..ParamsAdamW::default() },
+            )?;
+            members.push(Member { varmap, mlp, opt, mean: 0.0, std: 1.0 });
+        }
+        Ok(RewardEnsemble { obs_dim, action_space: action_space.clone(), l2: cfg.l2_init, cfg, members, rng })
+    }
+
+    pub fn config(&self) -> &RewardConfig {
+        &self.cfg
+    }
+
+    /// Current L2 coefficient.
+    pub fn l2(&self) -> f64 {
+        self.l2
+    }
+
+    fn in_dim(&self) -> usize {
+        self.obs_dim + self.action_space.encoded_dim()
+    }
+
+    /// Raw per-step outputs of one member, `[rows]`.
+    fn member_raw(&self, m: &Member, rows: &[f32]) -> Result<Vec<f32>> {
+        let n = rows.len() / self.in_dim();
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let x = Tensor::from_slice(rows, (n, self.in_dim()), &Device::Cpu)?;
+        Ok(m.mlp.forward(&x)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// Per-pair segment sums `[pairs, 2]` of one member (with autograd).
+    fn batch_sums(&self, m: &Member, batch: &[&EncodedPair]) -> candle_core::Result<Tensor> {
+        let in_dim = self.in_dim();
+        let max_len = batch.iter().map(|p| p.left_len.max(p.right_len)).max().unwrap_or(0).max(1);
+        let mut x = vec![0f32; batch.len() * 2 * max_len * in_dim]; // [pairs, 2, max_len, in_dim]
+        let mut mask = vec![0f32; batch.len() * 2 * max_len]; // [pairs, 2, max_len]
+        for (i, p) in batch.iter().enumerate() {
+            for (side, (data, len)) in [(&p.left, p.left_len), (&p.right, p.right_len)].into_iter().enumerate() {
+                let row = (i * 2 + side) * max_len;
+                x[row * in_dim..(row + len) * in_dim].copy_from_slice(data);
+                mask[row..row + len].iter_mut().for_each(|v| *v = 1.0);
+            }
+        }
+        let x = Tensor::from_vec(x, (batch.len() * 2 * max_len, in_dim), &Device::Cpu)?;
+        let mask = Tensor::from_vec(mask, (batch.len(), 2, max_len), &Device::Cpu)?;
+        let r = m.mlp.forward(&x)?.reshape((batch.len(), 2, max_len))?;
+        (r * mask)?.sum(D::Minus1)
+    }
+
+    fn pair_loss(&self, m: &Member, batch: &[&EncodedPair]) -> candle_core::Result<Tensor> {
+        let sums = self.batch_sums(m, batch)?;
+        let mu: Vec<f32> = batch.iter().map(|p| p.mu).collect();
+        let mu = Tensor::from_vec(mu, batch.len(), &Device::Cpu)?;
+        bradley_terry_loss(&sums.narrow(1, 0, 1)?.squeeze(1)?, &sums.narrow(1, 1, 1)?.squeeze(1)?, &mu, self.cfg.label_noise)
+    }
+
+    /// Mean loss of one member over `pairs`, in chunks, without gradients.
+    fn eval_loss(&self, m: &Member, pairs: &[&EncodedPair]) -> Result<f32> {
+        if pairs.is_empty() {
+            return Ok(f32::NAN);
+        }
+        let mut total = 0.0;
+        for chunk in pairs.chunks(self.cfg.batch_pairs.max(1) * 4) {
+            total += self.pair_loss(m, chunk)?.detach().to_scalar::<f32>()? * chunk.len() as f32;
+        }
+        Ok(total / pairs.len() as f32)
+    }
+
+    /// Refits every member on its own bootstrap resample of the training split, warm-started
+    /// from the current weights; then renormalises and adapts the L2 coefficient.
+    pub fn fit(&mut self, prefs: &[Preference]) -> Result<FitReport> {
+        let prefs = &prefs[prefs.len().saturating_sub(self.cfg.label_buffer)..];
+        let encode = |p: &Preference| {
+            let (mut left, mut right) = (Vec::new(), Vec::new());
+            encode_segment(&p.left, &self.action_space, &mut left);
+            encode_segment(&p.right, &self.action_space, &mut right);
+            EncodedPair { left, right, left_len: p.left.len(), right_len: p.right.len(), mu: p.mu_left }
+        };
+        let threshold = (self.cfg.validation_fraction * u64::MAX as f64) as u64;
+        let mut train: Vec<EncodedPair> = Vec::new();
+        let mut val: Vec<EncodedPair> = Vec::new();
+        let mut val_prefs: Vec<&Preference> = Vec::new();
+        for p in prefs {
+            // Keep at least one training pair so the first fits have data.
+            if pair_key(p) < threshold && prefs.len() > 2 {
+                val.push(encode(p));
+                val_prefs.push(p);
+            } else {
+                train.push(encode(p));
+            }
+        }
+        if train.is_empty() {
+            anyhow::bail!("no preferences to fit the reward model on");
+        }
+        let train_refs: Vec<&EncodedPair> = train.iter().collect();
+        let val_refs: Vec<&EncodedPair> = val.iter().collect();
+        let batch = self.cfg.batch_pairs.max(1);
+        let steps = (self.cfg.epochs * train.len().div_ceil(batch)).clamp(self.cfg.min_steps, self.cfg.max_steps.max(self.cfg.min_steps));
+        let l2 = self.l2;
+        let mut members = std::mem::take(&mut self.members);
+        let result = (|| -> Result<(f32, f32)> {
+            let (mut train_loss, mut val_loss) = (0.0, 0.0);
+            for m in members.iter_mut() {
+                let sample: Vec<usize> = (0..train.len()).map(|_| self.rng.gen_range(0..train.len())).collect();
+                let mut order = sample.clone();
+                let mut cursor = order.len();
+                for _ in 0..steps {
+                    let mut mb: Vec<&EncodedPair> = Vec::with_capacity(batch);
+                    while mb.len() < batch.min(sample.len()) {
+                        if cursor == order.len() {
+                            order.shuffle(&mut self.rng);
+                            cursor = 0;
+                        }
+                        mb.push(&train[order[cursor]]);
+                        cursor += 1;
+                    }
+                    let mut loss = self.pair_loss(m, &mb)?;
+                    if l2 > 0.0 {
+                        let mut penalty = Tensor::zeros((), candle_core::DType::F32, &Device::Cpu)?;
+                        for w in m.mlp.weights() {
+                            penalty = (penalty + w.sqr()?.sum_all()?)?;
+                        }
+                        loss = (loss + (penalty * l2)?)?;
+                    }
+                    m.opt.backward_step(&loss)?;
+                }
+                train_loss += self.eval_loss(m, &train_refs)?;
+                val_loss += self.eval_loss(m, &val_refs)?;
+                // Normalise over the states of the training segments.
+                let mut rows = Vec::new();
+                for p in &train {
+                    rows.extend_from_slice(&p.left);
+                    rows.extend_from_slice(&p.right);
+                }
+                let raw = self.member_raw(m, &rows)?;
+                let n = raw.len().max(1) as f32;
+                let mean = raw.iter().sum::<f32>() / n;
+                let var = raw.iter().map(|r| (r - mean).powi(2)).sum::<f32>() / n;
+                m.mean = mean;
+                m.std = var.sqrt().max(1e-6);
+            }
+            let k = members.len() as f32;
+            Ok((train_loss / k, val_loss / k))
+        })();
+        self.members = members;
+        let (train_loss, val_loss) = result?;
+        if self.cfg.adapt_l2 && val_loss.is_finite() && train_loss > 0.0 {
+            let ratio = val_loss / train_loss;
+            if ratio > self.cfg.l2_ratio_high {
+                self.l2 = (self.l2 * 2.0).min(1.0);
+            } else if ratio < self.cfg.l2_ratio_low {
+                self.l2 = (self.l2 / 2.0).max(1e-7);
+            }
+        }
+        let val_pairs: Vec<(&Segment, &Segment, f32)> = val_prefs
+            .iter()
+            .filter(|p| p.mu_left != 0.5)
+            .map(|p| (p.left.as_ref(), p.right.as_ref(), p.mu_left))
+            .collect();
+        let val_accuracy = if val_pairs.is_empty() {
+            f32::NAN
+        } else {
+            let segs: Vec<&Segment> = val_pairs.iter().flat_map(|(l, r, _)| [*l, *r]).collect();
+            let sums = self.segment_returns(&segs)?;
+            let correct = val_pairs
+                .iter()
+                .enumerate()
+                .filter(|(i, (_, _, mu))| (sums[2 * i] > sums[2 * i + 1]) == (*mu > 0.5))
+                .count();
+            correct as f32 / val_pairs.len() as f32
+        };
+        Ok(FitReport { train_loss, val_loss, val_accuracy, l2: self.l2, pairs: prefs.len() })
+    }
+
+    /// r̂ for `n` steps: `observations` is `[n * obs_dim]`, `actions` `[n]` stored actions.
+    pub fn predict_rows(&self, observations: &[f32], actions: &[Vec<f32>]) -> Result<Vec<f32>> {
+        let n = actions.len();
+        if observations.len() != n * self.obs_dim {
+            anyhow::bail!("{} observation values for {n} actions of obs_dim {}", observations.len(), self.obs_dim);
+        }
+        let mut rows = Vec::with_capacity(n * self.in_dim());
+        for (o, a) in observations.chunks_exact(self.obs_dim.max(1)).zip(actions) {
+            rows.extend_from_slice(o);
+            self.action_space.encode_stored(a, &mut rows);
+        }
+        self.predict_encoded(&rows)
+    }
+
+    fn predict_encoded(&self, rows: &[f32]) -> Result<Vec<f32>> {
+        let mut out = vec![0f32; rows.len() / self.in_dim()];
+        let k = self.members.len() as f32;
+        for m in &self.members {
+            for (o, r) in out.iter_mut().zip(self.member_raw(m, rows)?) {
+                *o += (r - m.mean) / m.std / k;
+            }
+        }
+        Ok(out)
+    }
+
+    /// r̂ of each step of a segment.
+    pub fn predict_segment(&self, seg: &Segment) -> Result<Vec<f32>> {
+        let mut rows = Vec::new();
+        encode_segment(seg, &self.action_space, &mut rows);
+        self.predict_encoded(&rows)
+    }
+
+    /// Σ r̂ (normalised ensemble mean) of each segment, in one batched pass.
+    pub fn segment_returns(&self, segs: &[&Segment]) -> Result<Vec<f32>> {
+        let per_member = self.member_segment_returns(segs)?;
+        let k = self.members.len() as f32;
+        Ok((0..segs.len())
+            .map(|j| {
+                per_member
+                    .iter()
+                    .zip(&self.members)
+                    .map(|(sums, m)| (sums[j] - m.mean * segs[j].len() as f32) / m.std / k)
+                    .sum()
+            })
+            .collect())
+    }
+
+    /// `[member][segment]`: raw (unnormalised) Σ r̂ᵢ of each segment, in one batched pass per member.
+    pub fn member_segment_returns(&self, segs: &[&Segment]) -> Result<Vec<Vec<f32>>> {
+        let mut rows = Vec::new();
+        for s in segs {
+            encode_segment(s, &self.action_space, &mut rows);
+        }
+        let mut out = Vec::with_capacity(self.members.len());
+        for m in &self.members {
+            let raw = self.member_raw(m, &rows)?;
+            let mut sums = Vec::with_capacity(segs.len());
+            let mut at = 0;
+            for s in segs {
+                sums.push(raw[at..at + s.len()].iter().sum());
+                at += s.len();
+            }
+            out.push(sums);
+        }
+        Ok(out)
+    }
+
+    /// Variance across members of P̂[a ≻ b] (each member's own Bradley–Terry model).
+    pub fn preference_variance(&self, a: &Segment, b: &Segment) -> Result<f32> {
+        let sums = self.member_segment_returns(&[a, b])?;
+        Ok(variance_of_preferences(sums.iter().map(|s| s[0] - s[1])))
+    }
+
+    /// Fraction of pairs where the sign of Σr̂ difference matches the true return difference
+    /// (true ties excluded; NaN when every pair ties).
+    pub fn accuracy_against_truth(&self, pairs: &[(&Segment, &Segment)]) -> Result<f32> {
+        let segs: Vec<&Segment> = pairs.iter().flat_map(|(a, b)| [*a, *b]).collect();
+        let sums = self.segment_returns(&segs)?;
+        let (mut counted, mut correct) = (0usize, 0usize);
+        for (i, (a, b)) in pairs.iter().enumerate() {
+            let truth = a.true_return() - b.true_return();
+            if truth == 0.0 {
+                continue;
+            }
+            counted += 1;
+            if (sums[2 * i] - sums[2 * i + 1] > 0.0) == (truth > 0.0) {
+                correct += 1;
+            }
+        }
+        Ok(if counted == 0 { f32::NAN } else { correct as f32 / counted as f32 })
+    }
+
+    /// Weights of every member plus normalisation constants and the L2 coefficient, as safetensors.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let mut tensors = Vec::new();
+        for (i, m) in self.members.iter().enumerate() {
+            tensors.extend(nets::varmap_tensors(&m.varmap, &format!("member{i}."))?);
+        }
+        let means: Vec<f32> = self.members.iter().map(|m| m.mean).collect();
+        let stds: Vec<f32> = self.members.iter().map(|m| m.std).collect();
+        let k = self.members.len();
+        tensors.push(("norm_mean".into(), Tensor::from_vec(means, k, &Device::Cpu)?));
+        tensors.push(("norm_std".into(), Tensor::from_vec(stds, k, &Device::Cpu)?));
+        tensors.push(("l2".into(), Tensor::from_vec(vec![self.l2 as f32], 1, &Device::Cpu)?));
+        nets::tensors_to_bytes(&tensors)
+    }
+
+    /// Rebuilds an ensemble saved by [`RewardEnsemble::to_bytes`] (optimiser state starts fresh).
+    pub fn from_bytes(obs_dim: usize, action_space: &ActionSpace, cfg: RewardConfig, bytes: &[u8]) -> Result<Self> {
+        let mut ensemble = RewardEnsemble::new(obs_dim, action_space, cfg, 0)?;
+        let tensors = nets::tensors_from_bytes(bytes)?;
+        for (i, m) in ensemble.members.iter().enumerate() {
+            nets::load_varmap(&m.varmap, &format!("member{i}."), &tensors)?;
+        }
+        let means = tensors.get("norm_mean").context("missing norm_mean")?.to_vec1::<f32>()?;
+        let stds = tensors.get("norm_std").context("missing norm_std")?.to_vec1::<f32>()?;
+        if means.len() != ensemble.members.len() || stds.len() != ensemble.members.len() {
+            anyhow::bail!("saved ensemble has {} members, config wants {}", means.len(), ensemble.members.len());
+        }
+        for (m, (mean, std)) in ensemble.members.iter_mut().zip(means.into_iter().zip(stds)) {
+            m.mean = mean;
+            m.std = std;
+        }
+        let l2 = tensors.get("l2").context("missing l2")?.to_vec1::<f32>()?;
+        ensemble.l2 = l2.first().copied().context("empty l2")? as f64;
+        Ok(ensemble)
+    }
+}
+
+/// Population variance of σ(dᵢ) over members' segment-sum differences dᵢ.
+fn variance_of_preferences(diffs: impl Iterator<Item = f32>) -> f32 {
+    let p: Vec<f32> = diffs.map(|d| 1.0 / (1.0 + (-d).exp())).collect();
+    let n = p.len().max(1) as f32;
+    let mean = p.iter().sum::<f32>() / n;
+    p.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n
+}
+
+/// Variance of P̂ across members for pairs given by per-member segment sums `[member][segment]`.
+pub fn pair_variance(member_sums: &[Vec<f32>], a: usize, b: usize) -> f32 {
+    variance_of_preferences(member_sums.iter().map(|s| s[a] - s[b]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    #[test]
+    fn the_bradley_terry_loss_with_noise_matches_a_hand_computation() {
+        let dev = Device::Cpu;
+        // Pair 1: sums 2 vs 1, left preferred. P̂ = σ(1) = 0.731059; P = 0.9·P̂ + 0.05 = 0.707953.
+        // Pair 2: sums 0 vs 0, equal. P = 0.5 both ways; loss = ln 2 = 0.693147.
+        let left = Tensor::new(&[2.0f32, 0.0], &dev).unwrap();
+        let right = Tensor::new(&[1.0f32, 0.0], &dev).unwrap();
+        let mu = Tensor::new(&[1.0f32, 0.5], &dev).unwrap();
+        let loss = bradley_terry_loss(&left, &right, &mu, 0.1).unwrap().to_scalar::<f32>().unwrap();
+        let want = (-(0.707_953f32).ln() + std::f32::consts::LN_2) / 2.0;
+        assert!((loss - want).abs() < 1e-5, "{loss} vs {want}");
+        // Without noise, pair 1 alone: −ln σ(1) = 0.313262.
+        let one = bradley_terry_loss(&left.narrow(0, 0, 1).unwrap(), &right.narrow(0, 0, 1).unwrap(), &mu.narrow(0, 0, 1).unwrap(), 0.0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((one - 0.313_262).abs() < 1e-5, "{one}");
+    }
+
+    fn segment(seed: u64, obs: impl Fn(usize) -> Vec<f32>, reward: impl Fn(&[f32]) -> f32) -> Segment {
+        let observations: Vec<Vec<f32>> = (0..10).map(obs).collect();
+        Segment {
+            env_seed: seed,
+            start_step: 0,
+            policy_version: 0,
+            true_rewards: observations.iter().map(|o| reward(o)).collect(),
+            actions: vec![vec![0.0]; 10],
+            render_states: vec![vec![]; 10],
+            observations,
+        }
+    }
+
+    #[test]
+    fn the_ensemble_learns_which_half_of_the_line_is_good_and_round_trips() {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let reward = |o: &[f32]| if o[0] > 0.0 { 1.0 } else { 0.0 };
+        let segs: Vec<Arc<Segment>> = (0..60)
+            .map(|i| {
+                let c: f32 = rng.gen_range(-1.0..1.0);
+                Arc::new(segment(i, |t| vec![c + 0.05 * t as f32 - 0.25], reward))
+            })
+            .collect();
+        let prefs: Vec<Preference> = (0..60)
+            .map(|i| {
+                let (l, r) = (segs[i].clone(), segs[(i * 7 + 1) % 60].clone());
+                let d = l.true_return() - r.true_return();
+                let mu_left = if d > 0.0 { 1.0 } else if d < 0.0 { 0.0 } else { 0.5 };
+                Preference { left: l, right: r, mu_left }
+            })
+            .collect();
+        let space = ActionSpace::Discrete(2);
+        let mut ensemble = RewardEnsemble::new(1, &space, RewardConfig::default(), 0).unwrap();
+        for _ in 0..3 {
+            ensemble.fit(&prefs).unwrap();
+        }
+        let pairs: Vec<(&Segment, &Segment)> = (0..59).map(|i| (segs[i].as_ref(), segs[i + 1].as_ref())).collect();
+        let acc = ensemble.accuracy_against_truth(&pairs).unwrap();
+        assert!(acc > 0.85, "accuracy {acc}");
+        let restored = RewardEnsemble::from_bytes(1, &space, RewardConfig::default(), &ensemble.to_bytes().unwrap()).unwrap();
+        let a = ensemble.predict_segment(&segs[0]).unwrap();
+        let b = restored.predict_segment(&segs[0]).unwrap();
+        assert_eq!(a, b);
+        assert!(ensemble.preference_variance(&segs[0], &segs[1]).unwrap() >= 0.0);
+    }
+}
