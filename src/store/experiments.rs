@@ -1,0 +1,173 @@
+//! Experiments: creation, lookup, status and the worker's progress counters.
+
+use super::{now_ms, Store, StoreError};
+use crate::domain::ExperimentId;
+use serde::Serialize;
+
+/// Where an experiment's worker stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExperimentStatus {
+    Running,
+    Paused,
+    Finished,
+    Failed,
+}
+
+impl ExperimentStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ExperimentStatus::Running => "running",
+            ExperimentStatus::Paused => "paused",
+            ExperimentStatus::Finished => "finished",
+            ExperimentStatus::Failed => "failed",
+        }
+    }
+
+    fn from_db(s: &str) -> ExperimentStatus {
+        match s {
+            "paused" => ExperimentStatus::Paused,
+            "finished" => ExperimentStatus::Finished,
+            "failed" => ExperimentStatus::Failed,
+            _ => ExperimentStatus::Running,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct NewExperiment {
+    pub name: String,
+    pub env_id: String,
+    /// Serialized `ExperimentConfig`.
+    pub config_json: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct ExperimentRow {
+    pub id: ExperimentId,
+    pub name: String,
+    pub env_id: String,
+    pub config_json: String,
+    pub status: ExperimentStatus,
+    pub error: Option<String>,
+    pub env_steps: i64,
+    pub policy_version: i64,
+    pub reward_model_version: i64,
+    pub created_at: i64,
+}
+
+type Row = (
+    i64,
+    String,
+    String,
+    String,
+    String,
+    Option<String>,
+    i64,
+    i64,
+    i64,
+    i64,
+);
+
+const COLUMNS: &str = "id, name, env_id, config, status, error, env_steps, policy_version, \
+                       reward_model_version, created_at";
+
+fn from_row(r: Row) -> ExperimentRow {
+    ExperimentRow {
+        id: ExperimentId(r.0),
+        name: r.1,
+        env_id: r.2,
+        config_json: r.3,
+        status: ExperimentStatus::from_db(&r.4),
+        error: r.5,
+        env_steps: r.6,
+        policy_version: r.7,
+        reward_model_version: r.8,
+        created_at: r.9,
+    }
+}
+
+impl Store {
+    pub async fn create_experiment(&self, new: &NewExperiment) -> Result<ExperimentId, StoreError> {
+        let now = now_ms();
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO experiments (name, env_id, config, created_at, updated_at)
+             VALUES (?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(&new.name)
+        .bind(&new.env_id)
+        .bind(&new.config_json)
+        .bind(now)
+        .bind(now)
+        .fetch_one(self.pool())
+        .await?;
+        Ok(ExperimentId(id))
+    }
+
+    pub async fn experiment(&self, id: ExperimentId) -> Result<Option<ExperimentRow>, StoreError> {
+        let sql = format!("SELECT {COLUMNS} FROM experiments WHERE id = ?");
+        let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(id.0)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(from_row))
+    }
+
+    pub async fn experiment_by_name(
+        &self,
+        name: &str,
+    ) -> Result<Option<ExperimentRow>, StoreError> {
+        let sql = format!("SELECT {COLUMNS} FROM experiments WHERE name = ?");
+        let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(name)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(from_row))
+    }
+
+    pub async fn list_experiments(&self) -> Result<Vec<ExperimentRow>, StoreError> {
+        let sql = format!("SELECT {COLUMNS} FROM experiments ORDER BY id");
+        let rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .fetch_all(self.pool())
+            .await?;
+        Ok(rows.into_iter().map(from_row).collect())
+    }
+
+    pub async fn set_experiment_status(
+        &self,
+        id: ExperimentId,
+        status: ExperimentStatus,
+        error: Option<&str>,
+    ) -> Result<(), StoreError> {
+        sqlx::query("UPDATE experiments SET status = ?, error = ?, updated_at = ? WHERE id = ?")
+            .bind(status.as_str())
+            .bind(error)
+            .bind(now_ms())
+            .bind(id.0)
+            .execute(self.pool())
+            .await?;
+        Ok(())
+    }
+
+    /// The worker's counters, written after each training iteration.
+    pub async fn record_progress(
+        &self,
+        id: ExperimentId,
+        env_steps: i64,
+        policy_version: i64,
+        reward_model_version: i64,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE experiments SET env_steps = ?, policy_version = ?, reward_model_version = ?,
+             updated_at = ? WHERE id = ?",
+        )
+        .bind(env_steps)
+        .bind(policy_version)
+        .bind(reward_model_version)
+        .bind(now_ms())
+        .bind(id.0)
+        .execute(self.pool())
+        .await?;
+        Ok(())
+    }
+}

@@ -1,0 +1,148 @@
+//! Labels: one row per answer, written with its task's counter in one transaction.
+
+use super::{now_ms, Store, StoreError};
+use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
+
+#[derive(Debug, Clone)]
+pub struct NewLabel {
+    pub task: TaskId,
+    pub trainer: TrainerId,
+    pub choice: Choice,
+    pub response_ms: Option<i64>,
+    pub idempotency_key: Option<String>,
+}
+
+/// What happened to a submitted label.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LabelInsert {
+    /// Stored now, with this id.
+    Inserted(i64),
+    /// The same idempotency key was used before: this is the first result.
+    Replayed(i64),
+    /// This trainer already labelled this task (with another or no key).
+    AlreadyLabelled,
+    /// No such task.
+    NoTask,
+}
+
+#[derive(Debug, Clone)]
+pub struct LabelRow {
+    pub id: i64,
+    pub task_id: TaskId,
+    pub trainer_id: TrainerId,
+    pub choice: Choice,
+    pub left_segment_id: i64,
+    pub right_segment_id: i64,
+    pub response_ms: Option<i64>,
+    pub created_at: i64,
+}
+
+/// id, task, trainer, choice, left segment, right segment, response ms, created at.
+type LabelTuple = (i64, i64, i64, String, i64, i64, Option<i64>, i64);
+
+impl Store {
+    /// Stores a label durably (the commit is fsynced) and counts it on its task.
+    pub async fn insert_label(&self, label: &NewLabel) -> Result<LabelInsert, StoreError> {
+        let mut tx = self.pool().begin().await?;
+        // Writing first takes the write lock at once, so the transaction never has to
+        // upgrade a read lock (which SQLite refuses under contention instead of waiting).
+        let inserted: Option<i64> = sqlx::query_scalar(
+            "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
+             idempotency_key, created_at)
+             SELECT t.id, t.experiment_id, ?, ?, ?, ?, ? FROM tasks t WHERE t.id = ?
+             ON CONFLICT DO NOTHING RETURNING id",
+        )
+        .bind(label.trainer.0)
+        .bind(label.choice.as_str())
+        .bind(label.response_ms)
+        .bind(&label.idempotency_key)
+        .bind(now_ms())
+        .bind(label.task.0)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(id) = inserted else {
+            let outcome = if let Some(key) = &label.idempotency_key {
+                let first: Option<i64> = sqlx::query_scalar(
+                    "SELECT id FROM labels WHERE trainer_id = ? AND idempotency_key = ?",
+                )
+                .bind(label.trainer.0)
+                .bind(key)
+                .fetch_optional(&mut *tx)
+                .await?;
+                first.map(LabelInsert::Replayed)
+            } else {
+                None
+            };
+            let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM tasks WHERE id = ?")
+                .bind(label.task.0)
+                .fetch_optional(&mut *tx)
+                .await?;
+            tx.rollback().await?;
+            return Ok(match (outcome, exists) {
+                (Some(replayed), _) => replayed,
+                (None, None) => LabelInsert::NoTask,
+                (None, Some(_)) => LabelInsert::AlreadyLabelled,
+            });
+        };
+        sqlx::query("UPDATE tasks SET labels_count = labels_count + 1 WHERE id = ?")
+            .bind(label.task.0)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM leases WHERE task_id = ? AND trainer_id = ?")
+            .bind(label.task.0)
+            .bind(label.trainer.0)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(LabelInsert::Inserted(id))
+    }
+
+    /// Labels of an experiment with id > `after`, oldest first, with their pairs' segment ids.
+    pub async fn labels_after(
+        &self,
+        experiment: ExperimentId,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<LabelRow>, StoreError> {
+        let rows: Vec<LabelTuple> = sqlx::query_as(
+            "SELECT l.id, l.task_id, l.trainer_id, l.choice, t.left_segment_id, t.right_segment_id,
+             l.response_ms, l.created_at
+             FROM labels l JOIN tasks t ON t.id = l.task_id
+             WHERE l.experiment_id = ? AND l.id > ? ORDER BY l.id LIMIT ?",
+        )
+        .bind(experiment.0)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .filter_map(|r| {
+                Some(LabelRow {
+                    id: r.0,
+                    task_id: TaskId(r.1),
+                    trainer_id: TrainerId(r.2),
+                    choice: Choice::parse(&r.3).ok()?,
+                    left_segment_id: r.4,
+                    right_segment_id: r.5,
+                    response_ms: r.6,
+                    created_at: r.7,
+                })
+            })
+            .collect())
+    }
+
+    pub async fn count_labels(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE experiment_id = ?")
+            .bind(experiment.0)
+            .fetch_one(self.pool())
+            .await
+    }
+
+    pub async fn count_labels_by_trainer(&self, trainer: TrainerId) -> Result<i64, StoreError> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE trainer_id = ?")
+            .bind(trainer.0)
+            .fetch_one(self.pool())
+            .await
+    }
+}

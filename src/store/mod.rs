@@ -1,0 +1,78 @@
+//! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
+
+mod experiments;
+mod labels;
+mod models;
+mod segments;
+mod tasks;
+mod trainers;
+
+pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
+pub use labels::{LabelInsert, LabelRow, NewLabel};
+pub use models::{MetricPoint, ModelKind, ModelRow};
+pub use segments::{NewSegment, SegmentRow};
+pub use tasks::{TaskRow, TaskTruth};
+pub use trainers::{Role, TrainerRow};
+
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::SqlitePool;
+use std::path::Path;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// Errors from the database layer.
+pub type StoreError = sqlx::Error;
+
+/// The database: a pool of connections to one SQLite file.
+#[derive(Clone, Debug)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+/// The database file inside a data directory.
+pub const DB_FILE: &str = "clicker.db";
+
+impl Store {
+    /// Opens (creating if missing) `data_dir/clicker.db` in WAL mode and runs migrations.
+    pub async fn open(data_dir: &Path) -> Result<Store, StoreError> {
+        std::fs::create_dir_all(data_dir)?;
+        let options = SqliteConnectOptions::new()
+            .filename(data_dir.join(DB_FILE))
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // FULL: a commit is fsynced before it returns, so an acknowledged label survives
+            // a power cut as well as a killed process.
+            .synchronous(SqliteSynchronous::Full)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("./migrations").run(&pool).await?;
+        Ok(Store { pool })
+    }
+
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// Checks the database answers (for `/healthz`).
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1")
+            .execute(&self.pool)
+            .await
+            .map(|_| ())
+    }
+
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+/// Milliseconds since the Unix epoch, the timestamp format of every table.
+pub fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}

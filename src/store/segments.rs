@@ -1,0 +1,111 @@
+//! Segments: the stored steps of a rollout window, its hidden true return and its clip.
+
+use super::{now_ms, Store, StoreError};
+use crate::domain::{ExperimentId, SegmentId};
+
+#[derive(Debug, Clone)]
+pub struct NewSegment {
+    pub policy_version: i64,
+    pub env_seed: i64,
+    pub start_step: i64,
+    pub length: i64,
+    /// JSON of the steps (observations, actions, true rewards, render states).
+    pub data_json: String,
+    pub true_return: f64,
+    pub clip_key: String,
+    pub clip_meta_json: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct SegmentRow {
+    pub id: SegmentId,
+    pub experiment_id: ExperimentId,
+    pub env_id: String,
+    pub policy_version: i64,
+    pub length: i64,
+    pub data_json: String,
+    pub true_return: f64,
+    pub clip_key: String,
+    pub clip_meta_json: String,
+}
+
+type Row = (i64, i64, String, i64, i64, String, f64, String, String);
+
+const SELECT: &str = "SELECT s.id, s.experiment_id, e.env_id, s.policy_version, s.length, s.data, \
+                      s.true_return, s.clip_key, s.clip_meta \
+                      FROM segments s JOIN experiments e ON e.id = s.experiment_id";
+
+fn from_row(r: Row) -> SegmentRow {
+    SegmentRow {
+        id: SegmentId(r.0),
+        experiment_id: ExperimentId(r.1),
+        env_id: r.2,
+        policy_version: r.3,
+        length: r.4,
+        data_json: r.5,
+        true_return: r.6,
+        clip_key: r.7,
+        clip_meta_json: r.8,
+    }
+}
+
+impl Store {
+    pub async fn insert_segment(
+        &self,
+        experiment: ExperimentId,
+        s: &NewSegment,
+    ) -> Result<SegmentId, StoreError> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
+             data, true_return, clip_key, clip_meta, created_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(experiment.0)
+        .bind(s.policy_version)
+        .bind(s.env_seed)
+        .bind(s.start_step)
+        .bind(s.length)
+        .bind(&s.data_json)
+        .bind(s.true_return)
+        .bind(&s.clip_key)
+        .bind(&s.clip_meta_json)
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await?;
+        Ok(SegmentId(id))
+    }
+
+    pub async fn segment(&self, id: SegmentId) -> Result<Option<SegmentRow>, StoreError> {
+        let sql = format!("{SELECT} WHERE s.id = ?");
+        let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(id.0)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(from_row))
+    }
+
+    /// Any segment drawn by a clip (the same clip may serve several identical segments).
+    pub async fn segment_by_clip_key(&self, key: &str) -> Result<Option<SegmentRow>, StoreError> {
+        let sql = format!("{SELECT} WHERE s.clip_key = ? LIMIT 1");
+        let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(key)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(from_row))
+    }
+
+    /// Up to `limit` segments of an experiment picked at random (for evaluating the reward model).
+    pub async fn sample_segments(
+        &self,
+        experiment: ExperimentId,
+        limit: i64,
+    ) -> Result<Vec<SegmentRow>, StoreError> {
+        let sql = format!("{SELECT} WHERE s.experiment_id = ? ORDER BY random() LIMIT ?");
+        let rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(experiment.0)
+            .bind(limit)
+            .fetch_all(self.pool())
+            .await?;
+        Ok(rows.into_iter().map(from_row).collect())
+    }
+}
