@@ -1,6 +1,16 @@
 //! Clicker: train reinforcement-learning agents from crowdsourced human feedback.
 
+pub mod app;
+pub mod bench;
+pub mod config;
 pub mod domain;
+pub mod http;
 pub mod learn;
+pub mod oracle;
 pub mod render;
 pub mod sim;
+pub mod store;
+pub mod worker;
+
+pub use app::App;
+pub use config::Config;

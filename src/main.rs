@@ -1,1 +1,224 @@
-fn main(){}
+//! The `clicker` command: parse the command line and call the library.
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use clicker::bench::{self, LearnBenchOptions};
+use clicker::config::{Config, FileConfig, Secret};
+use clicker::learn::Teacher;
+use clicker::oracle::{run_oracle, OracleOptions};
+use clicker::App;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "clicker",
+    version,
+    about = "Train RL agents from crowdsourced human feedback"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    serve: ServeArgs,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve the labelling pages, the API and the workers (the default).
+    Serve(ServeArgs),
+    /// Print benchmark figures as JSON.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+    /// Run a simulated teacher that labels through the REST API.
+    Oracle(OracleArgs),
+}
+
+#[derive(Args, Clone, Default)]
+struct ServeArgs {
+    /// Address to listen on [default: 127.0.0.1:3000].
+    #[arg(long, env = "CLICKER_BIND")]
+    bind: Option<SocketAddr>,
+    /// Directory of the SQLite file and clip cache [default: ./data].
+    #[arg(long, env = "CLICKER_DATA_DIR")]
+    data_dir: Option<PathBuf>,
+    /// Admin token; generated and printed when unset.
+    #[arg(long, env = "CLICKER_ADMIN_TOKEN", hide_env_values = true)]
+    admin_token: Option<String>,
+    /// Environment of the default experiment made on first run [default: cartpole].
+    #[arg(long, env = "CLICKER_ENV")]
+    env: Option<String>,
+    /// A TOML file of settings (flags and CLICKER_* variables override it).
+    #[arg(long, env = "CLICKER_CONFIG")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The whole loop through HTTP: a simulated teacher labels, the worker learns.
+    Learn {
+        #[arg(long, default_value = "cartpole")]
+        env: String,
+        #[arg(long, default_value_t = 100)]
+        labels: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// PPO budget in env steps [default: the environment's].
+        #[arg(long)]
+        timesteps: Option<u64>,
+        #[arg(long, default_value = "oracle")]
+        teacher: String,
+        /// Print one JSON line (the only output format; kept for scripts).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args)]
+struct OracleArgs {
+    #[arg(long, default_value = "http://127.0.0.1:3000")]
+    url: String,
+    #[arg(long, env = "CLICKER_ADMIN_TOKEN", hide_env_values = true)]
+    admin_token: String,
+    /// oracle | stochastic | myopic | mistake | skip | equal
+    #[arg(long, default_value = "oracle")]
+    teacher: String,
+    /// Only label this experiment's tasks.
+    #[arg(long)]
+    experiment: Option<i64>,
+    /// Stop after this many labels.
+    #[arg(long)]
+    labels: Option<usize>,
+    /// Stop after this many seconds without a task.
+    #[arg(long)]
+    idle_exit_s: Option<u64>,
+    /// Pause before each answer, in milliseconds.
+    #[arg(long, default_value_t = 0)]
+    delay_ms: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let quiet = matches!(cli.command, Some(Command::Bench(_)));
+    init_tracing(quiet);
+    clicker::learn::pin_compute_threads();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        match cli.command {
+            None => serve(cli.serve).await,
+            Some(Command::Serve(args)) => serve(args).await,
+            Some(Command::Bench(BenchCommand::Learn {
+                env,
+                labels,
+                seed,
+                timesteps,
+                teacher,
+                json: _,
+            })) => {
+                let teacher = Teacher::parse(&teacher).map_err(|e| anyhow::anyhow!(e))?;
+                let report = bench::learn(LearnBenchOptions {
+                    env,
+                    labels,
+                    seed,
+                    total_timesteps: timesteps,
+                    teacher,
+                })
+                .await?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
+            Some(Command::Oracle(args)) => oracle(args).await,
+        }
+    })
+}
+
+fn init_tracing(quiet: bool) {
+    let default = if quiet {
+        "warn"
+    } else {
+        "info,sqlx=warn,tower_http=warn"
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
+    let mut config = Config::default();
+    if let Some(path) = &args.config {
+        FileConfig::read(path)?.apply(&mut config);
+    }
+    if let Some(bind) = args.bind {
+        config.bind = bind;
+    }
+    if let Some(dir) = args.data_dir {
+        config.data_dir = dir;
+    }
+    if let Some(token) = args.admin_token {
+        config.admin_token = Some(Secret::new(token));
+    }
+    if let Some(env) = args.env {
+        config.default_env = env;
+    }
+    Ok(config)
+}
+
+async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let app = App::start(server_config(args)?).await?;
+    println!(
+        "Clicker is serving on {} — label at {}/label",
+        app.url(),
+        app.url()
+    );
+    app.serve_until(shutdown_signal()).await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = terminate => {} }
+}
+
+async fn oracle(args: OracleArgs) -> anyhow::Result<()> {
+    let teacher = Teacher::parse(&args.teacher).map_err(|e| anyhow::anyhow!(e))?;
+    let report = run_oracle(
+        OracleOptions {
+            url: args.url,
+            admin_token: args.admin_token,
+            teacher,
+            experiment: args.experiment,
+            max_labels: args.labels,
+            idle_timeout: args.idle_exit_s.map(Duration::from_secs),
+            delay: Duration::from_millis(args.delay_ms),
+            seed: args.seed,
+        },
+        Arc::new(AtomicBool::new(false)),
+    )
+    .await
+    .context("the oracle stopped")?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}

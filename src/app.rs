@@ -1,0 +1,176 @@
+//! App: wires store, clip cache, workers and router into a running server (used by `serve`, benches and tests).
+
+use crate::config::{Config, Secret};
+use crate::domain::ExperimentId;
+use crate::http::{self, hash_token, new_token, AppState};
+use crate::render::ClipStore;
+use crate::store::{ExperimentStatus, NewExperiment, Store};
+use crate::worker::{WorkerContext, Workers};
+use anyhow::Context;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// Name of the experiment created on first run.
+pub const DEFAULT_EXPERIMENT: &str = "default";
+
+/// A server listening on a socket, with its workers.
+pub struct App {
+    pub addr: SocketAddr,
+    pub state: AppState,
+    pub admin_token: Secret,
+    shutdown: Option<oneshot::Sender<()>>,
+    server: Option<JoinHandle<std::io::Result<()>>>,
+}
+
+impl App {
+    /// Opens the database (creating it), makes the default experiment if there is none,
+    /// binds the socket, starts workers of running experiments, and serves.
+    pub async fn start(config: Config) -> anyhow::Result<App> {
+        let store = Store::open(&config.data_dir).await.with_context(|| {
+            format!("cannot open the database in {}", config.data_dir.display())
+        })?;
+        let clips = Arc::new(ClipStore::new(config.data_dir.join("clips"))?);
+        let admin_token = match &config.admin_token {
+            Some(token) => token.clone(),
+            None => {
+                let token = Secret::new(new_token());
+                // Printed once so the researcher can use it; it is never logged again.
+                println!(
+                    "admin token (set CLICKER_ADMIN_TOKEN to choose one): {}",
+                    token.expose()
+                );
+                token
+            }
+        };
+        store
+            .set_admin_token_hash(&hash_token(admin_token.expose()))
+            .await?;
+        ensure_default_experiment(&store, &config).await?;
+
+        let listener = tokio::net::TcpListener::bind(config.bind)
+            .await
+            .with_context(|| format!("cannot listen on {}", config.bind))?;
+        let addr = listener.local_addr()?;
+        let state = AppState {
+            store: store.clone(),
+            clips,
+            config: Arc::new(config),
+            workers: Workers::new(),
+        };
+        if state.config.start_workers {
+            start_workers(&state).await?;
+        }
+        let (tx, rx) = oneshot::channel::<()>();
+        let router = http::router(state.clone());
+        let server = tokio::spawn(async move {
+            axum::serve(listener, router)
+                .with_graceful_shutdown(async {
+                    let _ = rx.await;
+                })
+                .await
+        });
+        tracing::info!("listening on http://{addr}");
+        Ok(App {
+            addr,
+            state,
+            admin_token,
+            shutdown: Some(tx),
+            server: Some(server),
+        })
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Starts the worker of one experiment (e.g. one created after start-up).
+    pub fn start_worker(&self, experiment: ExperimentId) {
+        self.state
+            .workers
+            .start(worker_context(&self.state), experiment);
+    }
+
+    /// Waits until the server stops by itself (it only does on error) or `signal` fires.
+    pub async fn serve_until(
+        mut self,
+        signal: impl std::future::Future<Output = ()>,
+    ) -> anyhow::Result<()> {
+        let server = self.server.take();
+        if let Some(mut server) = server {
+            tokio::select! {
+                result = &mut server => { result??; }
+                _ = signal => {
+                    tracing::info!("shutting down: draining requests and checkpointing workers");
+                    if let Some(tx) = self.shutdown.take() { let _ = tx.send(()); }
+                    server.await??;
+                }
+            }
+        }
+        self.stop_workers().await;
+        self.state.store.close().await;
+        Ok(())
+    }
+
+    /// Stops accepting requests, drains them, checkpoints workers and closes the database.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        if let Some(server) = self.server.take() {
+            server.await??;
+        }
+        self.stop_workers().await;
+        self.state.store.close().await;
+        Ok(())
+    }
+
+    async fn stop_workers(&self) {
+        let workers = self.state.workers.clone();
+        let _ = tokio::task::spawn_blocking(move || workers.shutdown()).await;
+    }
+}
+
+fn worker_context(state: &AppState) -> WorkerContext {
+    WorkerContext {
+        store: state.store.clone(),
+        clips: state.clips.clone(),
+        runtime: tokio::runtime::Handle::current(),
+    }
+}
+
+async fn start_workers(state: &AppState) -> anyhow::Result<()> {
+    for experiment in state.store.list_experiments().await? {
+        if experiment.status == ExperimentStatus::Running {
+            state.workers.start(worker_context(state), experiment.id);
+        }
+    }
+    Ok(())
+}
+
+async fn ensure_default_experiment(store: &Store, config: &Config) -> anyhow::Result<()> {
+    if !store.list_experiments().await?.is_empty() {
+        return Ok(());
+    }
+    if crate::sim::make(&config.default_env).is_none() {
+        anyhow::bail!(
+            "unknown environment {:?}; known: {}",
+            config.default_env,
+            crate::sim::ENV_IDS.join(", ")
+        );
+    }
+    config
+        .default_experiment
+        .validate()
+        .map_err(|e| anyhow::anyhow!("default experiment: {e}"))?;
+    let id = store
+        .create_experiment(&NewExperiment {
+            name: DEFAULT_EXPERIMENT.into(),
+            env_id: config.default_env.clone(),
+            config_json: serde_json::to_string(&config.default_experiment)?,
+        })
+        .await?;
+    tracing::info!(experiment = %id, env = %config.default_env, "created the default experiment");
+    Ok(())
+}

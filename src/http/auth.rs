@@ -1,0 +1,194 @@
+//! Who is calling: bearer tokens and session cookies resolved to trainers and admins, as extractors.
+
+use super::{AppError, AppState};
+use crate::domain::TrainerId;
+use crate::store::Role;
+use axum::extract::FromRequestParts;
+use axum::http::request::Parts;
+use axum::http::{header, HeaderMap, Method};
+use rand::RngCore;
+use sha2::{Digest, Sha256};
+
+/// Name of the trainer session cookie.
+pub const SESSION_COOKIE: &str = "clicker_session";
+
+/// An authenticated caller: a trainer, or the admin.
+#[derive(Debug, Clone)]
+pub struct Caller {
+    pub id: TrainerId,
+    pub role: Role,
+}
+
+impl Caller {
+    pub fn is_admin(&self) -> bool {
+        self.role == Role::Admin
+    }
+}
+
+/// The admin, or a 401/403.
+#[derive(Debug, Clone)]
+pub struct Admin(pub Caller);
+
+/// A caller if credentials were sent; a bad credential is still an error, never `None`.
+#[derive(Debug, Clone)]
+pub struct MaybeCaller(pub Option<Caller>);
+
+/// A fresh random secret token: 32 bytes as hex.
+pub fn new_token() -> String {
+    let mut bytes = [0u8; 32];
+    rand::thread_rng().fill_bytes(&mut bytes);
+    hex::encode(bytes)
+}
+
+/// How tokens are stored: SHA-256, hex. Tokens are random 256-bit values, so a fast hash
+/// is enough; looking rows up by hash also keeps the comparison off the secret itself.
+pub fn hash_token(token: &str) -> String {
+    hex::encode(Sha256::digest(token.as_bytes()))
+}
+
+enum Credential {
+    Bearer(String),
+    Cookie(String),
+}
+
+fn credential(headers: &HeaderMap) -> Result<Option<Credential>, AppError> {
+    if let Some(value) = headers.get(header::AUTHORIZATION) {
+        let value = value
+            .to_str()
+            .map_err(|_| AppError::Unauthorized("Authorization header is not valid text".into()))?;
+        let token = value.strip_prefix("Bearer ").ok_or_else(|| {
+            AppError::Unauthorized("Authorization header must be \"Bearer <token>\"".into())
+        })?;
+        return Ok(Some(Credential::Bearer(token.trim().to_string())));
+    }
+    Ok(session_cookie(headers).map(Credential::Cookie))
+}
+
+/// The session token from the Cookie header, if any.
+pub fn session_cookie(headers: &HeaderMap) -> Option<String> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().split_once('='))
+        .find(|(name, _)| *name == SESSION_COOKIE)
+        .map(|(_, value)| value.to_string())
+}
+
+/// Cookie-authenticated writes must come from our own pages: a browser always sends
+/// `Origin` on cross-site POSTs, so one that names another host is refused (CSRF).
+fn check_same_origin(parts: &Parts) -> Result<(), AppError> {
+    if matches!(parts.method, Method::GET | Method::HEAD | Method::OPTIONS) {
+        return Ok(());
+    }
+    let Some(origin) = parts.headers.get(header::ORIGIN) else {
+        return Ok(());
+    };
+    let host = parts
+        .headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("");
+    let origin = origin.to_str().unwrap_or("");
+    let origin_host = origin
+        .split_once("://")
+        .map(|(_, rest)| rest)
+        .unwrap_or(origin);
+    if origin_host == host {
+        Ok(())
+    } else {
+        Err(AppError::Forbidden(
+            "cross-origin request refused: this endpoint only accepts writes from Clicker's own pages"
+                .into(),
+        ))
+    }
+}
+
+async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppError> {
+    let Some(credential) = credential(&parts.headers)? else {
+        return Ok(None);
+    };
+    let (token, from_cookie) = match credential {
+        Credential::Bearer(t) => (t, false),
+        Credential::Cookie(t) => (t, true),
+    };
+    let found = state
+        .store
+        .trainer_by_token_hash(&hash_token(&token))
+        .await?;
+    match found {
+        Some(row) => {
+            if from_cookie {
+                check_same_origin(parts)?;
+            }
+            Ok(Some(Caller {
+                id: row.id,
+                role: row.role,
+            }))
+        }
+        // A stale cookie (e.g. a deleted database) is no identity, not an error: pages make a new one.
+        None if from_cookie => Ok(None),
+        None => Err(AppError::Unauthorized("unknown or revoked token".into())),
+    }
+}
+
+impl FromRequestParts<AppState> for Caller {
+    type Rejection = AppError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        resolve(parts, state).await?.ok_or_else(|| {
+            AppError::Unauthorized(
+                "sign in first: send \"Authorization: Bearer <token>\" or open /label for a session"
+                    .into(),
+            )
+        })
+    }
+}
+
+impl FromRequestParts<AppState> for Admin {
+    type Rejection = AppError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        let caller = Caller::from_request_parts(parts, state).await?;
+        if caller.is_admin() {
+            Ok(Admin(caller))
+        } else {
+            Err(AppError::Forbidden(
+                "this route needs the admin token".into(),
+            ))
+        }
+    }
+}
+
+impl FromRequestParts<AppState> for MaybeCaller {
+    type Rejection = AppError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        Ok(MaybeCaller(resolve(parts, state).await?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_session_cookie_is_found_among_others() {
+        let mut headers = HeaderMap::new();
+        headers.insert(
+            header::COOKIE,
+            "a=1; clicker_session=abc123; b=2".parse().unwrap(),
+        );
+        assert_eq!(session_cookie(&headers).as_deref(), Some("abc123"));
+    }
+
+    #[test]
+    fn tokens_are_random_and_hashes_stable() {
+        let (a, b) = (new_token(), new_token());
+        assert_ne!(a, b);
+        assert_eq!(a.len(), 64);
+        assert_eq!(hash_token(&a), hash_token(&a));
+        assert_ne!(hash_token(&a), a);
+    }
+}

@@ -1,0 +1,93 @@
+//! Clip files: content-addressed filmstrip PNGs and GIFs, immutable, with long cache lifetimes and ETags.
+
+use super::{AppError, AppState};
+use crate::render;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
+
+pub fn router() -> Router<AppState> {
+    Router::new().route("/clips/{file}", get(clip_file))
+}
+
+fn valid_key(key: &str) -> bool {
+    key.len() == 32
+        && key
+            .bytes()
+            .all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase())
+}
+
+async fn clip_file(
+    State(state): State<AppState>,
+    Path(file): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, AppError> {
+    let (key, ext) = file
+        .rsplit_once('.')
+        .filter(|(key, ext)| valid_key(key) && matches!(*ext, "png" | "gif"))
+        .ok_or_else(|| AppError::NotFound(format!("no clip named {file:?}")))?;
+    let etag = format!("\"{key}.{ext}\"");
+    if headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v == etag)
+    {
+        return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response());
+    }
+    let cached = state
+        .clips
+        .read(key, ext)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot read clip {key}: {e}")))?;
+    let bytes = match cached {
+        Some(bytes) => bytes,
+        None if ext == "gif" => render_gif(&state, key).await?,
+        None => return Err(AppError::NotFound(format!("no clip named {file:?}"))),
+    };
+    let content_type = if ext == "png" {
+        "image/png"
+    } else {
+        "image/gif"
+    };
+    Ok((
+        StatusCode::OK,
+        [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (
+                header::CACHE_CONTROL,
+                "public, max-age=31536000, immutable".to_string(),
+            ),
+            (header::ETAG, etag),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+/// GIFs are for downloads: drawn on first request from the stored segment, then cached.
+async fn render_gif(state: &AppState, key: &str) -> Result<Vec<u8>, AppError> {
+    let segment = state
+        .store
+        .segment_by_clip_key(key)
+        .await?
+        .ok_or_else(|| AppError::NotFound(format!("no clip with key {key}")))?;
+    let clips = state.clips.clone();
+    let key = key.to_string();
+    tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
+        let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
+        let env = crate::sim::make(&segment.env_id)
+            .ok_or_else(|| anyhow::anyhow!("unknown environment {}", segment.env_id))?;
+        let bytes = render::render_gif(
+            env.as_ref(),
+            &data.render_states,
+            render::DEFAULT_WIDTH,
+            render::DEFAULT_HEIGHT,
+        )?;
+        clips.write(&key, "gif", &bytes)?;
+        Ok(bytes)
+    })
+    .await
+    .map_err(|e| AppError::Internal(anyhow::anyhow!("gif rendering panicked: {e}")))?
+    .map_err(AppError::Internal)
+}
