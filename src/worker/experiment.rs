@@ -1,0 +1,514 @@
+//! One experiment's loop step: pull labels, refit r̂, train PPO, keep the queue of rendered pairs a little ahead.
+
+use super::WorkerContext;
+use crate::config::{ExperimentConfig, QueryMode};
+use crate::domain::{ExperimentId, SegmentId};
+use crate::learn::{
+    Checkpoint, LabelSchedule, Learner, LearnerConfig, Preference, QuerySelection, Segment,
+};
+use crate::render;
+use crate::store::{ExperimentStatus, ModelKind, NewSegment};
+use anyhow::Context;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::{HashMap, VecDeque};
+use std::future::Future;
+use std::sync::Arc;
+
+/// What one call of [`ExperimentWorker::run_once`] achieved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// Something was done; call again.
+    Progressed,
+    /// Nothing to do until trainers answer.
+    WaitingForLabels,
+    /// Training budget spent and every label wanted is in.
+    Finished,
+}
+
+/// Newest labels the reward model trains on (the Atari buffer of REFERENCE §1).
+const LABEL_BUFFER: usize = 3000;
+/// Reward-model weights kept per experiment (older versions keep only their metrics).
+const KEEP_REWARD_MODELS: i64 = 5;
+const KEEP_CHECKPOINTS: i64 = 2;
+
+/// The state of one experiment's worker, driven one step at a time.
+pub struct ExperimentWorker {
+    id: ExperimentId,
+    env_id: String,
+    config: ExperimentConfig,
+    ctx: WorkerContext,
+    learner: Learner,
+    schedule: LabelSchedule,
+    /// Trainable labels, newest last.
+    preferences: VecDeque<Preference>,
+    /// Segments of stored tasks, by id, while a preference or a pending pair holds them.
+    segments: HashMap<SegmentId, Arc<Segment>>,
+    last_label_id: i64,
+    labels_received: usize,
+    trainable_at_last_fit: usize,
+    trainable_received: usize,
+    tasks_created: usize,
+    iterations: u64,
+    rng: ChaCha8Rng,
+}
+
+impl ExperimentWorker {
+    /// Loads an experiment, resuming from its last checkpoint if it has one.
+    pub fn load(ctx: WorkerContext, id: ExperimentId) -> anyhow::Result<ExperimentWorker> {
+        let row = block_on(&ctx, ctx.store.experiment(id))?
+            .with_context(|| format!("experiment {id} does not exist"))?;
+        let config: ExperimentConfig = serde_json::from_str(&row.config_json)
+            .with_context(|| format!("experiment {id} has an invalid config"))?;
+        let learner_config = learner_config(&row.env_id, &config);
+        let checkpoint = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Checkpoint))?;
+        let reward = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Reward))?;
+        let (learner, iterations) = match checkpoint {
+            Some(row) => {
+                let meta: CheckpointMeta = serde_json::from_str(&row.metrics_json)?;
+                let reward_bytes = reward
+                    .filter(|r| r.version == meta.reward_version)
+                    .map(|r| r.weights);
+                let checkpoint = Checkpoint {
+                    policy: row.weights,
+                    reward: reward_bytes,
+                    env_steps: meta.env_steps,
+                    policy_version: meta.policy_version,
+                    reward_version: meta.reward_version,
+                };
+                tracing::info!(%id, env_steps = meta.env_steps, "resuming from checkpoint");
+                (
+                    Learner::restore(learner_config, &checkpoint)?,
+                    meta.iterations,
+                )
+            }
+            None => (Learner::new(learner_config)?, 0),
+        };
+        let schedule =
+            LabelSchedule::new(config.total_labels, learner.config().ppo.total_timesteps);
+        let tasks_created = block_on(&ctx, ctx.store.count_tasks(id))? as usize;
+        let mut worker = ExperimentWorker {
+            id,
+            env_id: row.env_id,
+            rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x5eed_0f9a_1e00),
+            config,
+            ctx,
+            learner,
+            schedule,
+            preferences: VecDeque::new(),
+            segments: HashMap::new(),
+            last_label_id: 0,
+            labels_received: 0,
+            trainable_at_last_fit: 0,
+            trainable_received: 0,
+            tasks_created,
+            iterations,
+        };
+        worker.pull_labels()?;
+        worker.trainable_at_last_fit = if worker.learner.reward_version() > 0 {
+            worker.trainable_received
+        } else {
+            0
+        };
+        Ok(worker)
+    }
+
+    pub fn learner(&self) -> &Learner {
+        &self.learner
+    }
+
+    /// One step of the loop.
+    pub fn run_once(&mut self) -> anyhow::Result<Outcome> {
+        let mut progressed = false;
+        self.pull_labels()?;
+        if self.should_refit() {
+            self.refit()?;
+            progressed = true;
+        }
+        let has_reward = self.learner.reward_version() > 0;
+        let budget_left = self.learner.env_steps() < self.learner.config().ppo.total_timesteps;
+        if has_reward && budget_left && self.labels_keep_up() {
+            self.train()?;
+            progressed = true;
+        } else if !has_reward && self.learner.pool_len() < self.pool_needed() {
+            // Before the first reward model: roll out the initial policy for candidate segments.
+            self.train()?;
+            progressed = true;
+        }
+        if self.fill_queue()? > 0 {
+            progressed = true;
+        }
+        if !budget_left && self.all_labels_in() {
+            self.finish()?;
+            return Ok(Outcome::Finished);
+        }
+        Ok(if progressed {
+            Outcome::Progressed
+        } else {
+            Outcome::WaitingForLabels
+        })
+    }
+
+    /// Reads labels that arrived since the last call into the preference buffer.
+    fn pull_labels(&mut self) -> anyhow::Result<()> {
+        loop {
+            let rows = block_on(
+                &self.ctx,
+                self.ctx
+                    .store
+                    .labels_after(self.id, self.last_label_id, 500),
+            )?;
+            if rows.is_empty() {
+                return Ok(());
+            }
+            for row in rows {
+                self.last_label_id = row.id;
+                self.labels_received += 1;
+                let Some(mu_left) = row.choice.mu_left() else {
+                    continue;
+                };
+                let left = self.segment(SegmentId(row.left_segment_id))?;
+                let right = self.segment(SegmentId(row.right_segment_id))?;
+                self.preferences.push_back(Preference {
+                    left,
+                    right,
+                    mu_left,
+                });
+                self.trainable_received += 1;
+                if self.preferences.len() > LABEL_BUFFER {
+                    self.preferences.pop_front();
+                }
+            }
+            self.forget_unused_segments();
+        }
+    }
+
+    fn segment(&mut self, id: SegmentId) -> anyhow::Result<Arc<Segment>> {
+        if let Some(s) = self.segments.get(&id) {
+            return Ok(s.clone());
+        }
+        let row = block_on(&self.ctx, self.ctx.store.segment(id))?
+            .with_context(|| format!("label refers to missing segment {id}"))?;
+        let segment: Arc<Segment> = Arc::new(
+            serde_json::from_str(&row.data_json)
+                .with_context(|| format!("segment {id} has unreadable data"))?,
+        );
+        self.segments.insert(id, segment.clone());
+        Ok(segment)
+    }
+
+    /// Keeps memory bounded: a cached segment no preference refers to is dropped.
+    fn forget_unused_segments(&mut self) {
+        self.segments.retain(|_, s| Arc::strong_count(s) > 1);
+    }
+
+    fn should_refit(&self) -> bool {
+        let new = self.trainable_received - self.trainable_at_last_fit;
+        if self.learner.reward_version() == 0 {
+            return self.trainable_received >= self.config.first_fit_labels.max(1);
+        }
+        new >= self.config.refit_every_labels.max(1) || (new > 0 && self.all_labels_in())
+    }
+
+    fn refit(&mut self) -> anyhow::Result<()> {
+        let prefs: Vec<Preference> = self.preferences.iter().cloned().collect();
+        let report = self.learner.fit_reward(&prefs)?;
+        self.trainable_at_last_fit = self.trainable_received;
+        let version = self.learner.reward_version();
+        let bytes = self
+            .learner
+            .ensemble()
+            .context("a fitted learner has a reward model")?
+            .to_bytes()?;
+        let metrics = serde_json::json!({
+            "train_loss": report.train_loss,
+            "val_loss": report.val_loss,
+            "val_accuracy": report.val_accuracy,
+            "l2": report.l2,
+            "pairs": report.pairs,
+            "labels": self.labels_received,
+        });
+        let store = &self.ctx.store;
+        let env_steps = self.learner.env_steps() as i64;
+        block_on(
+            &self.ctx,
+            store.save_model(
+                self.id,
+                ModelKind::Reward,
+                version,
+                &bytes,
+                &metrics.to_string(),
+                KEEP_REWARD_MODELS,
+            ),
+        )?;
+        if report.val_accuracy.is_finite() {
+            block_on(
+                &self.ctx,
+                store.record_metric(
+                    self.id,
+                    env_steps,
+                    "reward_val_accuracy",
+                    report.val_accuracy as f64,
+                ),
+            )?;
+        }
+        self.record_progress()?;
+        tracing::debug!(experiment = %self.id, version, pairs = report.pairs, val_accuracy = report.val_accuracy, "reward model refit");
+        Ok(())
+    }
+
+    /// Trainers keep up with the label schedule: every label it wants by now is in.
+    /// Without this, PPO would spend its budget on a stale reward while people label.
+    fn labels_keep_up(&self) -> bool {
+        if self.config.total_labels.is_none() {
+            return true;
+        }
+        self.labels_received >= self.schedule.labels_wanted(self.learner.env_steps())
+    }
+
+    fn all_labels_in(&self) -> bool {
+        match self.config.total_labels {
+            Some(total) => self.labels_received >= total,
+            None => true,
+        }
+    }
+
+    fn pool_needed(&self) -> usize {
+        (2 * self.config.queue_ahead).max(16)
+    }
+
+    fn train(&mut self) -> anyhow::Result<()> {
+        let report = self.learner.train_iteration()?;
+        if report.updated {
+            self.iterations += 1;
+            let store = &self.ctx.store;
+            let env_steps = self.learner.env_steps() as i64;
+            if let Some(r) = report.mean_true_episode_return {
+                block_on(
+                    &self.ctx,
+                    store.record_metric(self.id, env_steps, "rollout_true_return", r as f64),
+                )?;
+            }
+            if self
+                .iterations
+                .is_multiple_of(self.config.eval_every_iterations.max(1))
+            {
+                let eval = self.learner.evaluate(
+                    self.config.eval_episodes,
+                    self.config.seed + self.iterations,
+                )?;
+                block_on(
+                    &self.ctx,
+                    store.record_metric(
+                        self.id,
+                        env_steps,
+                        "mean_true_return",
+                        eval.mean_return as f64,
+                    ),
+                )?;
+            }
+            if self
+                .iterations
+                .is_multiple_of(self.config.checkpoint_every_iterations.max(1))
+            {
+                self.checkpoint()?;
+            }
+        }
+        self.record_progress()
+    }
+
+    fn record_progress(&self) -> anyhow::Result<()> {
+        block_on(
+            &self.ctx,
+            self.ctx.store.record_progress(
+                self.id,
+                self.learner.env_steps() as i64,
+                self.learner.policy_version(),
+                self.learner.reward_version(),
+            ),
+        )?;
+        Ok(())
+    }
+
+    /// How many tasks should exist by now: the schedule's wish for the next iteration,
+    /// but never more than `queue_ahead` beyond what trainers have answered.
+    fn tasks_wanted(&self) -> usize {
+        let next_steps = self.learner.env_steps() + self.learner.config().ppo.batch_size();
+        let scheduled = match self.config.total_labels {
+            Some(_) => self.schedule.labels_wanted(next_steps),
+            None => usize::MAX,
+        };
+        let redundancy = self.config.redundancy.max(1) as usize;
+        let answered_tasks = self.labels_received / redundancy;
+        scheduled
+            .min(answered_tasks + self.config.queue_ahead)
+            .min(self.config.total_labels.unwrap_or(usize::MAX))
+    }
+
+    /// Renders and queues new pairs; returns how many.
+    fn fill_queue(&mut self) -> anyhow::Result<usize> {
+        let wanted = self.tasks_wanted();
+        if wanted <= self.tasks_created || self.learner.pool_len() < 2 {
+            return Ok(0);
+        }
+        let n = wanted - self.tasks_created;
+        let pairs = self.learner.propose_pairs(n)?;
+        for (left, right) in &pairs {
+            let left_id = self.store_segment(left)?;
+            let right_id = self.store_segment(right)?;
+            // Show each pair in a random order so position carries no information.
+            let (a, b) = if [true, false].choose(&mut self.rng) == Some(&true) {
+                (left_id, right_id)
+            } else {
+                (right_id, left_id)
+            };
+            block_on(
+                &self.ctx,
+                self.ctx
+                    .store
+                    .insert_pair_task(self.id, a, b, 0.0, self.config.redundancy),
+            )?;
+            self.tasks_created += 1;
+        }
+        Ok(pairs.len())
+    }
+
+    fn store_segment(&mut self, segment: &Arc<Segment>) -> anyhow::Result<SegmentId> {
+        let env = crate::sim::make(&self.env_id)
+            .with_context(|| format!("unknown environment {}", self.env_id))?;
+        let (width, height) = (render::DEFAULT_WIDTH, render::DEFAULT_HEIGHT);
+        let key = render::clip_key(&self.env_id, &segment.render_states, width, height);
+        let (png, meta) =
+            render::render_filmstrip(env.as_ref(), &segment.render_states, width, height)?;
+        self.ctx.clips.write(&key, "png", &png)?;
+        let new = NewSegment {
+            policy_version: segment.policy_version,
+            env_seed: segment.env_seed as i64,
+            start_step: segment.start_step as i64,
+            length: segment.len() as i64,
+            data_json: serde_json::to_string(segment.as_ref())?,
+            true_return: segment.true_return() as f64,
+            clip_key: key,
+            clip_meta_json: serde_json::to_string(&meta)?,
+        };
+        let id = block_on(&self.ctx, self.ctx.store.insert_segment(self.id, &new))?;
+        Ok(id)
+    }
+
+    /// Saves everything needed to resume: policy weights here, the reward model by version.
+    pub fn checkpoint(&self) -> anyhow::Result<()> {
+        let checkpoint = self.learner.checkpoint()?;
+        let meta = CheckpointMeta {
+            env_steps: checkpoint.env_steps,
+            policy_version: checkpoint.policy_version,
+            reward_version: checkpoint.reward_version,
+            iterations: self.iterations,
+        };
+        block_on(
+            &self.ctx,
+            self.ctx.store.save_model(
+                self.id,
+                ModelKind::Checkpoint,
+                checkpoint.policy_version,
+                &checkpoint.policy,
+                &serde_json::to_string(&meta)?,
+                KEEP_CHECKPOINTS,
+            ),
+        )?;
+        Ok(())
+    }
+
+    /// Final evaluation, the reward model's agreement with the truth, a checkpoint, and done.
+    fn finish(&mut self) -> anyhow::Result<()> {
+        let env_steps = self.learner.env_steps() as i64;
+        let eval = self.learner.evaluate(
+            self.config.final_eval_episodes,
+            self.config.seed + 1_000_003,
+        )?;
+        let store = self.ctx.store.clone();
+        block_on(
+            &self.ctx,
+            store.record_metric(
+                self.id,
+                env_steps,
+                "final_mean_true_return",
+                eval.mean_return as f64,
+            ),
+        )?;
+        block_on(
+            &self.ctx,
+            store.record_metric(
+                self.id,
+                env_steps,
+                "mean_true_return",
+                eval.mean_return as f64,
+            ),
+        )?;
+        if let Some(accuracy) = self.reward_accuracy()? {
+            block_on(
+                &self.ctx,
+                store.record_metric(self.id, env_steps, "reward_accuracy", accuracy as f64),
+            )?;
+        }
+        self.checkpoint()?;
+        self.record_progress()?;
+        block_on(
+            &self.ctx,
+            store.set_experiment_status(self.id, ExperimentStatus::Finished, None),
+        )?;
+        Ok(())
+    }
+
+    /// Agreement of r̂ with the true return on random pairs of this experiment's segments.
+    fn reward_accuracy(&mut self) -> anyhow::Result<Option<f32>> {
+        let Some(ensemble) = self.learner.ensemble() else {
+            return Ok(None);
+        };
+        let rows = block_on(&self.ctx, self.ctx.store.sample_segments(self.id, 200))?;
+        let segments: Vec<Segment> = rows
+            .iter()
+            .filter_map(|r| serde_json::from_str(&r.data_json).ok())
+            .collect();
+        let mut pairs = Vec::new();
+        for i in 0..segments.len() {
+            for j in (i + 1)..segments.len() {
+                pairs.push((&segments[i], &segments[j]));
+            }
+        }
+        pairs.shuffle(&mut self.rng);
+        pairs.truncate(2000);
+        if pairs.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(ensemble.accuracy_against_truth(&pairs)?))
+    }
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct CheckpointMeta {
+    env_steps: usize,
+    policy_version: i64,
+    reward_version: i64,
+    iterations: u64,
+}
+
+fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig {
+    let mut learner = LearnerConfig::for_env(env_id, config.seed);
+    learner.segment_len = config.segment_len;
+    if let Some(total) = config.total_timesteps {
+        learner.ppo.total_timesteps = total as usize;
+    }
+    learner.query = match config.query {
+        QueryMode::Disagreement => QuerySelection::Disagreement {
+            oversample: config.oversample,
+        },
+        QueryMode::Uniform => QuerySelection::Uniform,
+    };
+    learner
+}
+
+/// Runs a database call from the worker's own (non-runtime) thread.
+fn block_on<T>(ctx: &WorkerContext, f: impl Future<Output = T>) -> T {
+    ctx.runtime.block_on(f)
+}

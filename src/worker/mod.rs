@@ -1,0 +1,190 @@
+//! Workers: one thread per running experiment running the loop of rollouts, queries, refits and PPO; start, wake, shut down.
+
+mod experiment;
+
+pub use experiment::{ExperimentWorker, Outcome};
+
+use crate::domain::ExperimentId;
+use crate::render::ClipStore;
+use crate::store::{ExperimentStatus, Store};
+use std::collections::HashMap;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// What a worker needs from the rest of the application.
+#[derive(Clone)]
+pub struct WorkerContext {
+    pub store: Store,
+    pub clips: Arc<ClipStore>,
+    /// The server's runtime, for the database calls the worker's thread blocks on.
+    pub runtime: tokio::runtime::Handle,
+}
+
+/// A wake-up signal: a counter under a mutex, so a wake sent while the worker is busy is not lost.
+#[derive(Default)]
+pub struct Wake {
+    pending: Mutex<u64>,
+    signal: Condvar,
+}
+
+impl Wake {
+    pub fn notify(&self) {
+        if let Ok(mut pending) = self.pending.lock() {
+            *pending += 1;
+            self.signal.notify_all();
+        }
+    }
+
+    /// Waits until notified or `timeout` passes; consumes pending wake-ups.
+    pub fn wait(&self, timeout: Duration) {
+        let Ok(mut pending) = self.pending.lock() else {
+            return;
+        };
+        if *pending == 0 {
+            match self.signal.wait_timeout(pending, timeout) {
+                Ok((guard, _)) => pending = guard,
+                Err(_) => return,
+            }
+        }
+        *pending = 0;
+    }
+}
+
+struct Running {
+    wake: Arc<Wake>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+/// The set of experiment workers in this process.
+#[derive(Clone, Default)]
+pub struct Workers {
+    running: Arc<Mutex<HashMap<ExperimentId, Running>>>,
+}
+
+impl Workers {
+    pub fn new() -> Workers {
+        Workers::default()
+    }
+
+    /// Starts the worker thread of `experiment` unless one is already running.
+    pub fn start(&self, ctx: WorkerContext, experiment: ExperimentId) {
+        let Ok(mut running) = self.running.lock() else {
+            return;
+        };
+        if running
+            .get(&experiment)
+            .is_some_and(|r| r.thread.as_ref().is_some_and(|t| !t.is_finished()))
+        {
+            return;
+        }
+        let wake = Arc::new(Wake::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = std::thread::Builder::new()
+            .name(format!("worker-{experiment}"))
+            .spawn({
+                let (wake, stop) = (wake.clone(), stop.clone());
+                move || run_worker(ctx, experiment, wake, stop)
+            });
+        match thread {
+            Ok(thread) => {
+                running.insert(
+                    experiment,
+                    Running {
+                        wake,
+                        stop,
+                        thread: Some(thread),
+                    },
+                );
+            }
+            Err(e) => tracing::error!(%experiment, error = %e, "cannot spawn worker thread"),
+        }
+    }
+
+    /// Tells an experiment's worker that labels arrived.
+    pub fn wake(&self, experiment: ExperimentId) {
+        if let Ok(running) = self.running.lock() {
+            if let Some(r) = running.get(&experiment) {
+                r.wake.notify();
+            }
+        }
+    }
+
+    /// True while the experiment's worker thread is alive.
+    pub fn is_running(&self, experiment: ExperimentId) -> bool {
+        self.running.lock().is_ok_and(|running| {
+            running
+                .get(&experiment)
+                .is_some_and(|r| r.thread.as_ref().is_some_and(|t| !t.is_finished()))
+        })
+    }
+
+    /// Asks every worker to checkpoint and stop, and waits for them.
+    pub fn shutdown(&self) {
+        let threads: Vec<JoinHandle<()>> = match self.running.lock() {
+            Ok(mut running) => running
+                .values_mut()
+                .filter_map(|r| {
+                    r.stop.store(true, Ordering::SeqCst);
+                    r.wake.notify();
+                    r.thread.take()
+                })
+                .collect(),
+            Err(_) => Vec::new(),
+        };
+        for thread in threads {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// The worker thread: the loop with a panic boundary; a failure marks the experiment failed.
+fn run_worker(
+    ctx: WorkerContext,
+    experiment: ExperimentId,
+    wake: Arc<Wake>,
+    stop: Arc<AtomicBool>,
+) {
+    let result = std::panic::catch_unwind(AssertUnwindSafe(|| -> anyhow::Result<()> {
+        let mut worker = ExperimentWorker::load(ctx.clone(), experiment)?;
+        tracing::info!(%experiment, "worker started");
+        loop {
+            if stop.load(Ordering::SeqCst) {
+                worker.checkpoint()?;
+                tracing::info!(%experiment, "worker stopped at shutdown");
+                return Ok(());
+            }
+            match worker.run_once()? {
+                Outcome::Progressed => {}
+                Outcome::WaitingForLabels => wake.wait(Duration::from_millis(500)),
+                Outcome::Finished => {
+                    tracing::info!(%experiment, "experiment finished");
+                    return Ok(());
+                }
+            }
+        }
+    }));
+    let failure = match result {
+        Ok(Ok(())) => None,
+        Ok(Err(e)) => Some(format!("{e:#}")),
+        Err(panic) => Some(
+            panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "worker panicked".into()),
+        ),
+    };
+    if let Some(message) = failure {
+        tracing::error!(%experiment, error = %message, "worker failed");
+        let store = ctx.store.clone();
+        let _ = ctx.runtime.block_on(store.set_experiment_status(
+            experiment,
+            ExperimentStatus::Failed,
+            Some(&message),
+        ));
+    }
+}
