@@ -1,0 +1,409 @@
+//! The REST API and pages over real HTTP: tasks, labels, roles and bad input.
+
+mod common;
+
+use common::{TestApp, ADMIN_TOKEN};
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+#[tokio::test]
+async fn healthz_answers_ok() {
+    let app = TestApp::spawn().await;
+    let response = app.get("/healthz", None).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["status"], "ok");
+}
+
+#[tokio::test]
+async fn a_fresh_database_has_the_default_cartpole_experiment() {
+    let app = TestApp::spawn().await;
+    let body: Value = app
+        .get("/api/v1/experiments", None)
+        .await
+        .json()
+        .await
+        .unwrap();
+    let experiments = body["experiments"].as_array().unwrap();
+    assert_eq!(experiments.len(), 1);
+    let e = &experiments[0];
+    assert_eq!(e["env"], "cartpole");
+    for key in [
+        "id",
+        "labels",
+        "reward_model_version",
+        "policy_version",
+        "env_steps",
+    ] {
+        assert!(e.get(key).is_some(), "missing {key} in {e}");
+    }
+    assert!(
+        e.get("mean_true_return").is_none(),
+        "true returns leak to the public: {e}"
+    );
+}
+
+#[tokio::test]
+async fn only_admins_see_true_returns_of_an_experiment() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let as_trainer: Value = app
+        .get("/api/v1/experiments/1", Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert!(as_trainer.get("mean_true_return").is_none());
+    let as_admin: Value = app
+        .get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert!(as_admin.get("mean_true_return").is_some(), "{as_admin}");
+}
+
+#[tokio::test]
+async fn next_task_is_204_when_nothing_is_queued() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let response = app.get("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+}
+
+#[tokio::test]
+async fn a_trainer_labels_a_pair_and_the_label_is_stored() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let task_id = app.seed_pair(10.0, 20.0).await;
+    let task: Value = app
+        .get("/api/v1/tasks/next", Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(task["id"], task_id.0);
+    assert_eq!(task["kind"], "pair");
+    let clips = task["clips"].as_array().unwrap();
+    assert_eq!(clips.len(), 2);
+    assert!(clips[0]["url"].as_str().unwrap().starts_with("/clips/"));
+    assert_eq!(clips[0]["frames"], 1);
+    assert!(
+        !task.to_string().contains("true_return"),
+        "truth leaked: {task}"
+    );
+
+    let response = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", task_id.0),
+            Some(&trainer),
+            &json!({"choice": "right", "response_ms": 2300}),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let labels = app
+        .store()
+        .labels_after(clicker::domain::ExperimentId(1), 0, 10)
+        .await
+        .unwrap();
+    assert_eq!(labels.len(), 1);
+    assert_eq!(labels[0].choice, clicker::domain::Choice::Right);
+    assert_eq!(labels[0].response_ms, Some(2300));
+    let experiment: Value = app
+        .get("/api/v1/experiments/1", None)
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(experiment["labels"], 1);
+}
+
+#[tokio::test]
+async fn a_trainer_cannot_label_the_same_pair_twice() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    let path = format!("/api/v1/tasks/{}/label", task.0);
+    let first = app
+        .post_json(&path, Some(&trainer), &json!({"choice": "left"}))
+        .await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let second = app
+        .post_json(&path, Some(&trainer), &json!({"choice": "right"}))
+        .await;
+    assert_eq!(second.status(), StatusCode::CONFLICT);
+    let body: Value = second.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "conflict");
+}
+
+#[tokio::test]
+async fn a_retried_post_with_the_same_idempotency_key_returns_the_first_label() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    let post = || {
+        app.http
+            .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
+            .bearer_auth(&trainer)
+            .header("Idempotency-Key", "abc-1")
+            .json(&json!({"choice": "equal"}))
+            .send()
+    };
+    let first = post().await.unwrap();
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let first: Value = first.json().await.unwrap();
+    let again = post().await.unwrap();
+    assert_eq!(again.status(), StatusCode::OK);
+    let again: Value = again.json().await.unwrap();
+    assert_eq!(first["label_id"], again["label_id"]);
+    let count = app
+        .store()
+        .count_labels(clicker::domain::ExperimentId(1))
+        .await
+        .unwrap();
+    assert_eq!(count, 1);
+}
+
+#[tokio::test]
+async fn bad_label_bodies_get_clear_4xx_errors() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    let path = format!("/api/v1/tasks/{}/label", task.0);
+    let cases = [
+        (
+            json!({"choice": "up"}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "choice",
+        ),
+        (json!({}), StatusCode::UNPROCESSABLE_ENTITY, "choice"),
+        (
+            json!({"choice": "left", "response_ms": -5}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "response_ms",
+        ),
+        (
+            json!({"choice": "left", "colour": "red"}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "colour",
+        ),
+        (
+            json!({"choice": 3}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "choice",
+        ),
+    ];
+    for (body, status, mentions) in cases {
+        let response = app.post_json(&path, Some(&trainer), &body).await;
+        assert_eq!(response.status(), status, "for {body}");
+        let error: Value = response.json().await.unwrap();
+        let message = error["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains(mentions),
+            "{message:?} should mention {mentions}"
+        );
+    }
+    let malformed = app
+        .http
+        .post(format!("{}{path}", app.url))
+        .bearer_auth(&trainer)
+        .header("content-type", "application/json")
+        .body("{\"choice\": ")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(malformed.status(), StatusCode::BAD_REQUEST);
+    let not_json = app
+        .http
+        .post(format!("{}{path}", app.url))
+        .bearer_auth(&trainer)
+        .body("choice=left")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(not_json.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let huge = app
+        .http
+        .post(format!("{}{path}", app.url))
+        .bearer_auth(&trainer)
+        .header("content-type", "application/json")
+        .body(format!("{{\"choice\": \"{}\"}}", "x".repeat(200_000)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(huge.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    for (path, status) in [
+        ("/api/v1/tasks/999/label", StatusCode::NOT_FOUND),
+        ("/api/v1/tasks/abc/label", StatusCode::NOT_FOUND),
+    ] {
+        let response = app
+            .post_json(path, Some(&trainer), &json!({"choice": "left"}))
+            .await;
+        assert_eq!(response.status(), status, "{path}");
+    }
+    assert_eq!(
+        app.store()
+            .count_labels(clicker::domain::ExperimentId(1))
+            .await
+            .unwrap(),
+        0
+    );
+}
+
+#[tokio::test]
+async fn admin_routes_refuse_trainers_and_strangers() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    for path in [
+        format!("/api/v1/tasks/{}/truth", task.0),
+        "/api/v1/segments/1".to_string(),
+    ] {
+        assert_eq!(
+            app.get(&path, None).await.status(),
+            StatusCode::UNAUTHORIZED,
+            "{path}"
+        );
+        assert_eq!(
+            app.get(&path, Some("not-a-token")).await.status(),
+            StatusCode::UNAUTHORIZED,
+            "{path}"
+        );
+        assert_eq!(
+            app.get(&path, Some(&trainer)).await.status(),
+            StatusCode::FORBIDDEN,
+            "{path}"
+        );
+        assert_eq!(
+            app.get(&path, Some(ADMIN_TOKEN)).await.status(),
+            StatusCode::OK,
+            "{path}"
+        );
+    }
+    let create = app
+        .post_json(
+            "/api/v1/trainers",
+            Some(&trainer),
+            &json!({"display_name": "x"}),
+        )
+        .await;
+    assert_eq!(create.status(), StatusCode::FORBIDDEN);
+    let truth: Value = app
+        .get(
+            &format!("/api/v1/tasks/{}/truth", task.0),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(truth["left_return"], 1.0);
+    assert_eq!(truth["right_return"], 2.0);
+}
+
+#[tokio::test]
+async fn a_leased_task_is_skipped_by_other_trainers_until_labelled() {
+    let app = TestApp::spawn().await;
+    let (a, b) = (app.new_trainer("a").await, app.new_trainer("b").await);
+    let task = app.seed_pair(1.0, 2.0).await;
+    let got: Value = app
+        .get("/api/v1/tasks/next", Some(&a))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(got["id"], task.0);
+    assert_eq!(
+        app.get("/api/v1/tasks/next", Some(&b)).await.status(),
+        StatusCode::NO_CONTENT
+    );
+    // The holder asking again gets the same task back (a reload loses nothing).
+    let again: Value = app
+        .get("/api/v1/tasks/next", Some(&a))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again["id"], task.0);
+    // Preloading: excluding the shown task leaves nothing else.
+    let excluded = app
+        .get(&format!("/api/v1/tasks/next?exclude={}", task.0), Some(&a))
+        .await;
+    assert_eq!(excluded.status(), StatusCode::NO_CONTENT);
+    let bad = app.get("/api/v1/tasks/next?exclude=x", Some(&a)).await;
+    assert_eq!(bad.status(), StatusCode::BAD_REQUEST);
+}
+
+#[tokio::test]
+async fn the_label_page_gives_a_new_visitor_an_httponly_samesite_session() {
+    let app = TestApp::spawn().await;
+    let response = app.get("/label", None).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let cookie = response
+        .headers()
+        .get("set-cookie")
+        .expect("a session cookie")
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(cookie.starts_with("clicker_session="), "{cookie}");
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Lax"),
+        "{cookie}"
+    );
+    let session = cookie.split(';').next().unwrap().to_string();
+    let task = app.seed_pair(1.0, 2.0).await;
+    let with_cookie = |origin: Option<&str>| {
+        let mut req = app
+            .http
+            .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
+            .header("cookie", &session)
+            .json(&json!({"choice": "left"}));
+        if let Some(o) = origin {
+            req = req.header("origin", o);
+        }
+        req.send()
+    };
+    let forged = with_cookie(Some("http://evil.example")).await.unwrap();
+    assert_eq!(forged.status(), StatusCode::FORBIDDEN);
+    let own = with_cookie(Some(&app.url)).await.unwrap();
+    assert_eq!(own.status(), StatusCode::CREATED);
+}
+
+#[tokio::test]
+async fn clips_are_immutable_with_etags() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    app.seed_pair(1.0, 2.0).await;
+    let task: Value = app
+        .get("/api/v1/tasks/next", Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let url = task["clips"][0]["url"].as_str().unwrap();
+    let response = app.get(url, None).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let headers = response.headers().clone();
+    assert!(headers["cache-control"]
+        .to_str()
+        .unwrap()
+        .contains("immutable"));
+    let etag = headers["etag"].to_str().unwrap().to_string();
+    let cached = app
+        .http
+        .get(format!("{}{url}", app.url))
+        .header("if-none-match", etag)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(cached.status(), StatusCode::NOT_MODIFIED);
+    assert_eq!(
+        app.get("/clips/../../etc/passwd", None).await.status(),
+        StatusCode::NOT_FOUND
+    );
+    assert_eq!(
+        app.get("/clips/zzzz.png", None).await.status(),
+        StatusCode::NOT_FOUND
+    );
+}

@@ -1,0 +1,218 @@
+//! A real browser on /label: headless Chromium driven over WebDriver presses arrow keys, and label rows appear.
+
+mod common;
+
+use common::TestApp;
+use serde_json::{json, Value};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Chromium and ChromeDriver from Debian's packages (installed by `.ci/run`).
+const CHROMIUM: &str = "/usr/bin/chromium";
+const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
+
+struct Driver {
+    child: Child,
+    base: String,
+    session: String,
+    http: reqwest::Client,
+    _profile: tempfile::TempDir,
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Driver {
+    /// Starts ChromeDriver and a headless Chromium session, or `None` where they are not installed.
+    async fn start() -> Option<Driver> {
+        if !std::path::Path::new(CHROMEDRIVER).exists() || !std::path::Path::new(CHROMIUM).exists()
+        {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI must install chromium and chromium-driver (.ci/run does)"
+            );
+            eprintln!("skipping: {CHROMEDRIVER} or {CHROMIUM} is not installed");
+            return None;
+        }
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let child = Command::new(CHROMEDRIVER)
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("chromedriver starts");
+        let http = reqwest::Client::new();
+        let base = format!("http://127.0.0.1:{port}");
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            let ready = http.get(format!("{base}/status")).send().await;
+            if let Ok(r) = ready {
+                let status: Value = r.json().await.unwrap_or_default();
+                if status["value"]["ready"] == true {
+                    break;
+                }
+            }
+            assert!(
+                Instant::now() < deadline,
+                "chromedriver did not become ready"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let profile = tempfile::tempdir().expect("profile dir");
+        let capabilities = json!({"capabilities": {"alwaysMatch": {
+            "browserName": "chrome",
+            "goog:chromeOptions": {
+                "binary": CHROMIUM,
+                "args": [
+                    "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                    "--disable-quic", "--no-first-run", "--disable-background-networking",
+                    "--disable-component-update", "--disable-sync", "--window-size=1000,800",
+                    format!("--user-data-dir={}", profile.path().display()),
+                ]
+            }
+        }}});
+        let created: Value = http
+            .post(format!("{base}/session"))
+            .json(&capabilities)
+            .send()
+            .await
+            .expect("new session")
+            .json()
+            .await
+            .expect("session json");
+        let session = created["value"]["sessionId"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no session: {created}"))
+            .to_string();
+        Some(Driver {
+            child,
+            base,
+            session,
+            http,
+            _profile: profile,
+        })
+    }
+
+    async fn command(&self, path: &str, body: Value) -> Value {
+        let url = format!("{}/session/{}{path}", self.base, self.session);
+        let response: Value = self
+            .http
+            .post(url)
+            .json(&body)
+            .send()
+            .await
+            .expect("webdriver command")
+            .json()
+            .await
+            .expect("webdriver json");
+        response["value"].clone()
+    }
+
+    async fn goto(&self, url: &str) {
+        self.command("/url", json!({"url": url})).await;
+    }
+
+    async fn eval(&self, script: &str) -> Value {
+        self.command("/execute/sync", json!({"script": script, "args": []}))
+            .await
+    }
+
+    async fn press(&self, key: &str) {
+        self.command(
+            "/actions",
+            json!({"actions": [{"type": "key", "id": "keyboard", "actions": [
+                {"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}
+            ]}]}),
+        )
+        .await;
+    }
+
+    /// Waits until the page shows a task other than `previous`, ready for input.
+    async fn wait_ready(&self, previous: Option<&str>) -> String {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            let state = self
+                .eval(
+                    "const c = document.querySelector('[data-task-id]');\
+                     return [document.body.dataset.state || '', c ? c.dataset.taskId : ''];",
+                )
+                .await;
+            let (page_state, task) = (
+                state[0].as_str().unwrap_or(""),
+                state[1].as_str().unwrap_or(""),
+            );
+            if page_state == "ready" && !task.is_empty() && Some(task) != previous {
+                return task.to_string();
+            }
+            assert!(
+                Instant::now() < deadline,
+                "page never became ready with a new task (state {page_state:?}, task {task:?})"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+}
+
+const ARROW_LEFT: &str = "\u{E012}";
+const ARROW_UP: &str = "\u{E013}";
+const ARROW_RIGHT: &str = "\u{E014}";
+
+#[tokio::test]
+async fn arrow_keys_on_the_label_page_store_labels() {
+    let app = TestApp::spawn().await;
+    for i in 0..3 {
+        app.seed_rendered_pair(i as f32 * 0.1).await;
+    }
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver.goto(&format!("{}/label", app.url)).await;
+    let mut shown = driver.wait_ready(None).await;
+    let mut expected = Vec::new();
+    for (key, choice) in [
+        (ARROW_LEFT, "left"),
+        (ARROW_RIGHT, "right"),
+        (ARROW_UP, "equal"),
+    ] {
+        driver.press(key).await;
+        expected.push((shown.clone(), choice));
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while (app
+            .store()
+            .count_labels(clicker::domain::ExperimentId(1))
+            .await
+            .unwrap() as usize)
+            < expected.len()
+        {
+            assert!(
+                Instant::now() < deadline,
+                "the label for {choice} was not stored"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        if expected.len() < 3 {
+            shown = driver.wait_ready(Some(&shown)).await;
+        }
+    }
+    let labels = app
+        .store()
+        .labels_after(clicker::domain::ExperimentId(1), 0, 10)
+        .await
+        .unwrap();
+    let stored: Vec<(String, &str)> = labels
+        .iter()
+        .map(|l| (l.task_id.0.to_string(), l.choice.as_str()))
+        .collect();
+    let expected: Vec<(String, &str)> = expected.into_iter().collect();
+    assert_eq!(stored, expected);
+    assert!(labels
+        .iter()
+        .all(|l| l.response_ms.is_some_and(|ms| ms >= 0)));
+}

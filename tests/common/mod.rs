@@ -1,0 +1,184 @@
+//! TestApp: the real server on a random port with a fresh database, and typed helpers to drive it.
+#![allow(dead_code)]
+
+use clicker::config::{Config, ExperimentConfig, Secret};
+use clicker::domain::{ExperimentId, SegmentId, TaskId};
+use clicker::store::NewSegment;
+use clicker::App;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+pub const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
+
+pub struct TestApp {
+    pub app: App,
+    pub url: String,
+    pub http: reqwest::Client,
+    _dir: tempfile::TempDir,
+}
+
+impl TestApp {
+    /// A server without workers, so tests decide what is queued.
+    pub async fn spawn() -> TestApp {
+        TestApp::spawn_with(|_| {}).await
+    }
+
+    pub async fn spawn_with(adjust: impl FnOnce(&mut Config)) -> TestApp {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut config = Config {
+            bind: "127.0.0.1:0".parse().expect("addr"),
+            data_dir: dir.path().to_path_buf(),
+            admin_token: Some(Secret::new(ADMIN_TOKEN)),
+            start_workers: false,
+            default_experiment: ExperimentConfig::default(),
+            ..Config::default()
+        };
+        adjust(&mut config);
+        let app = App::start(config).await.expect("app starts");
+        let url = app.url();
+        TestApp {
+            app,
+            url,
+            http: reqwest::Client::new(),
+            _dir: dir,
+        }
+    }
+
+    pub fn store(&self) -> &clicker::store::Store {
+        &self.app.state.store
+    }
+
+    pub async fn get(&self, path: &str, token: Option<&str>) -> reqwest::Response {
+        let mut req = self.http.get(format!("{}{path}", self.url));
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        req.send().await.expect("request")
+    }
+
+    pub async fn post_json(
+        &self,
+        path: &str,
+        token: Option<&str>,
+        body: &Value,
+    ) -> reqwest::Response {
+        let mut req = self.http.post(format!("{}{path}", self.url)).json(body);
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        req.send().await.expect("request")
+    }
+
+    /// A new trainer made through the admin API; returns its bearer token.
+    pub async fn new_trainer(&self, name: &str) -> String {
+        let response = self
+            .post_json(
+                "/api/v1/trainers",
+                Some(ADMIN_TOKEN),
+                &json!({"display_name": name}),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        let body: Value = response.json().await.expect("json");
+        body["token"].as_str().expect("token").to_string()
+    }
+
+    /// Queues a pair task of two stored segments with the given true returns.
+    pub async fn seed_pair(&self, left_return: f64, right_return: f64) -> TaskId {
+        let experiment = ExperimentId(1);
+        let left = self.seed_segment(experiment, left_return).await;
+        let right = self.seed_segment(experiment, right_return).await;
+        self.store()
+            .insert_pair_task(experiment, left, right, 0.0, 1)
+            .await
+            .expect("task")
+    }
+
+    /// Queues a pair of real CartPole clips (20 frames, pole tilting by `tilt` radians).
+    pub async fn seed_rendered_pair(&self, tilt: f32) -> TaskId {
+        let experiment = ExperimentId(1);
+        let env = clicker::sim::make("cartpole").expect("cartpole");
+        let mut ids = Vec::new();
+        for side in [-1.0f32, 1.0] {
+            let states: Vec<Vec<f32>> = (0..20)
+                .map(|t| vec![side * 0.05 * t as f32, side * tilt * t as f32 / 20.0])
+                .collect();
+            let (w, h) = (
+                clicker::render::DEFAULT_WIDTH,
+                clicker::render::DEFAULT_HEIGHT,
+            );
+            let key = clicker::render::clip_key("cartpole", &states, w, h);
+            let (png, meta) =
+                clicker::render::render_filmstrip(env.as_ref(), &states, w, h).expect("clip");
+            self.app
+                .state
+                .clips
+                .write(&key, "png", &png)
+                .expect("clip written");
+            let data = json!({
+                "env_seed": 1, "start_step": 0, "policy_version": 0,
+                "observations": vec![vec![0.0f32; 4]; 20], "actions": vec![vec![1.0f32]; 20],
+                "true_rewards": vec![1.0f32; 20], "render_states": states,
+            });
+            let id = self
+                .store()
+                .insert_segment(
+                    experiment,
+                    &NewSegment {
+                        policy_version: 0,
+                        env_seed: 1,
+                        start_step: 0,
+                        length: 20,
+                        data_json: data.to_string(),
+                        true_return: 20.0,
+                        clip_key: key,
+                        clip_meta_json: serde_json::to_string(&meta).expect("meta"),
+                    },
+                )
+                .await
+                .expect("segment");
+            ids.push(id);
+        }
+        self.store()
+            .insert_pair_task(experiment, ids[0], ids[1], 0.0, 1)
+            .await
+            .expect("task")
+    }
+
+    async fn seed_segment(&self, experiment: ExperimentId, true_return: f64) -> SegmentId {
+        let key = rand_key();
+        self.app
+            .state
+            .clips
+            .write(&key, "png", b"\x89PNG fake clip")
+            .expect("clip written");
+        let data = json!({
+            "env_seed": 1, "start_step": 0, "policy_version": 0,
+            "observations": [[0.0, 0.0, 0.0, 0.0]], "actions": [[1.0]],
+            "true_rewards": [true_return], "render_states": [[0.0, 0.0]],
+        });
+        self.store()
+            .insert_segment(
+                experiment,
+                &NewSegment {
+                    policy_version: 0,
+                    env_seed: 1,
+                    start_step: 0,
+                    length: 1,
+                    data_json: data.to_string(),
+                    true_return,
+                    clip_key: key,
+                    clip_meta_json: json!({"frames": 1, "fps": 50.0, "width": 320, "height": 240, "columns": 1, "rows": 1}).to_string(),
+                },
+            )
+            .await
+            .expect("segment")
+    }
+}
+
+fn rand_key() -> String {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(1);
+    let n = NEXT.fetch_add(1, Ordering::SeqCst);
+    clicker::http::hash_token(&format!("segment-{n}"))[..32].to_string()
+}

@@ -1,0 +1,191 @@
+//! The worker loop driven one step at a time against a real database: labels in, reward models and policies out, resume after restart.
+
+mod common;
+
+use clicker::config::ExperimentConfig;
+use clicker::domain::{ExperimentId, TrainerId};
+use clicker::learn::{Segment, Teacher};
+use clicker::store::{NewLabel, Role, Store};
+use clicker::worker::{ExperimentWorker, Outcome, WorkerContext};
+use common::TestApp;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tokio::runtime::Handle;
+
+const EXPERIMENT: ExperimentId = ExperimentId(1);
+
+fn small_experiment() -> ExperimentConfig {
+    ExperimentConfig {
+        seed: 3,
+        total_labels: Some(20),
+        total_timesteps: Some(4096),
+        first_fit_labels: 5,
+        refit_every_labels: 5,
+        eval_every_iterations: 2,
+        eval_episodes: 2,
+        final_eval_episodes: 3,
+        checkpoint_every_iterations: 2,
+        ..ExperimentConfig::default()
+    }
+}
+
+/// Answers every task open to `trainer` as the oracle teacher would; returns how many.
+fn label_open_tasks(rt: &Handle, store: &Store, trainer: TrainerId, rng: &mut ChaCha8Rng) -> usize {
+    let mut answered = 0;
+    while let Some(task) = rt
+        .block_on(store.lease_next_task(trainer, Some(EXPERIMENT), &[], 60_000))
+        .expect("lease")
+    {
+        let rewards = |id| -> Vec<f32> {
+            let row = rt
+                .block_on(store.segment(id))
+                .expect("query")
+                .expect("segment");
+            let segment: Segment = serde_json::from_str(&row.data_json).expect("segment data");
+            segment.true_rewards
+        };
+        let choice = Teacher::Oracle.choose(
+            &rewards(task.left_segment_id),
+            &rewards(task.right_segment_id),
+            rng,
+        );
+        rt.block_on(store.insert_label(&NewLabel {
+            task: task.id,
+            trainer,
+            choice,
+            response_ms: Some(1),
+            idempotency_key: None,
+        }))
+        .expect("label stored");
+        answered += 1;
+    }
+    answered
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    let ctx = WorkerContext {
+        store: app.store().clone(),
+        clips: app.app.state.clips.clone(),
+        runtime: Handle::current(),
+    };
+    let store = app.store().clone();
+    let trainer = store
+        .create_trainer("oracle", Role::Trainer, "oracle-hash")
+        .await
+        .unwrap();
+    let steps = tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for step in 0..2000 {
+            if worker.run_once().expect("worker step") == Outcome::Finished {
+                return step;
+            }
+            label_open_tasks(&rt, &store, trainer, &mut rng);
+        }
+        panic!("the worker never finished");
+    })
+    .await
+    .unwrap();
+    assert!(steps > 8, "finished suspiciously fast, in {steps} steps");
+
+    let store = app.store();
+    let experiment = store.experiment(EXPERIMENT).await.unwrap().unwrap();
+    assert_eq!(
+        experiment.status,
+        clicker::store::ExperimentStatus::Finished
+    );
+    assert_eq!(store.count_labels(EXPERIMENT).await.unwrap(), 20);
+    assert_eq!(
+        store.count_tasks(EXPERIMENT).await.unwrap(),
+        20,
+        "no pair beyond the budget"
+    );
+    assert!(experiment.env_steps >= 4096, "{}", experiment.env_steps);
+    // 8 iterations of 512 steps, less the one or two that rolled out the initial policy for
+    // the first pairs before any reward model existed.
+    assert!(
+        experiment.policy_version >= 6,
+        "{}",
+        experiment.policy_version
+    );
+    // First fit at 5 labels, then every 5: 5, 10, 15, 20.
+    assert!(
+        experiment.reward_model_version >= 4,
+        "{}",
+        experiment.reward_model_version
+    );
+    let final_return = store
+        .latest_metric(EXPERIMENT, "final_mean_true_return")
+        .await
+        .unwrap();
+    assert!(
+        final_return.is_some_and(|m| m.value >= 1.0 && m.value <= 500.0),
+        "{final_return:?}"
+    );
+    assert!(store
+        .latest_metric(EXPERIMENT, "reward_accuracy")
+        .await
+        .unwrap()
+        .is_some());
+    // Every queued clip was rendered into the cache.
+    let segment = store
+        .segment(clicker::domain::SegmentId(1))
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(app
+        .app
+        .state
+        .clips
+        .read(&segment.clip_key, "png")
+        .unwrap()
+        .is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_worker_resumes_from_its_checkpoint() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    let ctx = WorkerContext {
+        store: app.store().clone(),
+        clips: app.app.state.clips.clone(),
+        runtime: Handle::current(),
+    };
+    let store = app.store().clone();
+    let trainer = store
+        .create_trainer("oracle", Role::Trainer, "oracle-hash")
+        .await
+        .unwrap();
+    let (steps_before, reward_before) = tokio::task::spawn_blocking({
+        let ctx = ctx.clone();
+        move || {
+            let rt = ctx.runtime.clone();
+            let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            while worker.learner().policy_version() < 4 {
+                worker.run_once().expect("worker step");
+                label_open_tasks(&rt, &store, trainer, &mut rng);
+            }
+            worker.checkpoint().expect("checkpoint");
+            (
+                worker.learner().env_steps(),
+                worker.learner().reward_version(),
+            )
+        }
+    })
+    .await
+    .unwrap();
+    assert!(steps_before > 0 && reward_before > 0);
+    let resumed = tokio::task::spawn_blocking(move || {
+        let worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker reloads");
+        (
+            worker.learner().env_steps(),
+            worker.learner().reward_version(),
+        )
+    })
+    .await
+    .unwrap();
+    assert_eq!(resumed, (steps_before, reward_before));
+}
