@@ -109,7 +109,8 @@ impl EnvId {
     pub fn parse(s: &str) -> Result<EnvId, String> {
         let ok = !s.is_empty()
             && s.len() <= 64
-            && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+            && s.bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
         if ok {
             Ok(EnvId(s.to_string()))
         } else {

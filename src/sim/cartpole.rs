@@ -46,15 +46,24 @@ impl CartPole {
         let ground = world.bodies.insert(RigidBodyBuilder::fixed());
         // No colliders: the cart and pole never touch anything, so the mass is given directly.
         let cart = world.bodies.insert(
-            RigidBodyBuilder::dynamic()
-                .additional_mass_properties(MassProperties::new(Vector::ZERO, CART_MASS, 1.0)),
+            RigidBodyBuilder::dynamic().additional_mass_properties(MassProperties::new(
+                Vector::ZERO,
+                CART_MASS,
+                1.0,
+            )),
         );
         let pole_length = 2.0 * POLE_HALF_LENGTH;
         // A uniform rod pivoting at its lower end; the body's origin is the pivot.
         let pole_inertia = POLE_MASS * pole_length * pole_length / 12.0;
-        let pole = world.bodies.insert(RigidBodyBuilder::dynamic().additional_mass_properties(
-            MassProperties::new(Vector::new(0.0, POLE_HALF_LENGTH), POLE_MASS, pole_inertia),
-        ));
+        let pole = world
+            .bodies
+            .insert(
+                RigidBodyBuilder::dynamic().additional_mass_properties(MassProperties::new(
+                    Vector::new(0.0, POLE_HALF_LENGTH),
+                    POLE_MASS,
+                    pole_inertia,
+                )),
+            );
         let track = PrismaticJointBuilder::new(Vector::X).limits([-TRACK_LIMIT, TRACK_LIMIT]);
         let joint = world
             .multibody_joints
@@ -215,14 +224,12 @@ impl Env for CartPole {
         let theta = render_state.get(1).copied().unwrap_or(0.0);
         let pole_length = 2.0 * POLE_HALF_LENGTH;
         let tip = [x + pole_length * theta.sin(), pole_length * theta.cos()];
-        let mut shapes = vec![
-            Shape::Line {
-                from: [-TRACK_LIMIT - 0.2, -0.16],
-                to: [TRACK_LIMIT + 0.2, -0.16],
-                width: 0.04,
-                color: TRACK,
-            },
-        ];
+        let mut shapes = vec![Shape::Line {
+            from: [-TRACK_LIMIT - 0.2, -0.16],
+            to: [TRACK_LIMIT + 0.2, -0.16],
+            width: 0.04,
+            color: TRACK,
+        }];
         // Marks at the edges of the success region.
         for edge in [-X_THRESHOLD, X_THRESHOLD] {
             shapes.push(Shape::Line {
