@@ -13,6 +13,11 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
+// Training allocates and frees many mid-sized tensors; glibc's malloc hands those to mmap
+// and back, and the page faults cost a fifth of a learning run's time. mimalloc reuses them.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "clicker",
