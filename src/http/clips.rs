@@ -78,12 +78,8 @@ async fn render_gif(state: &AppState, key: &str) -> Result<Vec<u8>, AppError> {
         let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
         let env = crate::sim::make(&segment.env_id)
             .ok_or_else(|| anyhow::anyhow!("unknown environment {}", segment.env_id))?;
-        let bytes = render::render_gif(
-            env.as_ref(),
-            &data.render_states,
-            render::DEFAULT_WIDTH,
-            render::DEFAULT_HEIGHT,
-        )?;
+        let meta: render::ClipMeta = serde_json::from_str(&segment.clip_meta_json)?;
+        let bytes = render::render_gif(env.as_ref(), &data.render_states, meta.width, meta.height)?;
         clips.write(&key, "gif", &bytes)?;
         Ok(bytes)
     })

@@ -314,7 +314,17 @@ mod tests {
         let direct = rasterize(&env.scene(&states[19]), 160, 120, Some(19));
         let last = frames[19].buffer();
         let rgb: Vec<u8> = last.pixels().flat_map(|p| [p[0], p[1], p[2]]).collect();
-        assert!(rgb == direct.pixels);
+        // Frames share one palette, so a few edge pixels of later frames are drawn hard
+        // instead of half-blended (as for the filmstrip): allow 0.5 % of pixels to differ.
+        let differing = rgb
+            .chunks(3)
+            .zip(direct.pixels.chunks(3))
+            .filter(|(a, b)| a != b)
+            .count();
+        assert!(
+            differing * 200 <= rgb.len() / 3,
+            "{differing} pixels differ"
+        );
         // NETSCAPE2.0 loop extension.
         assert!(bytes.windows(11).any(|w| w == b"NETSCAPE2.0"));
     }

@@ -407,9 +407,13 @@ mod tests {
     #[test]
     fn a_wide_view_is_letterboxed_with_the_background() {
         let (frame, camera) = cartpole_frame([0.0, 0.0]);
+        let view = sim::make("cartpole")
+            .expect("cartpole")
+            .scene(&[0.0, 0.0])
+            .view;
         // CartPole's view is wider than 4:3: full width used, bands above and below.
-        let left = camera.project([-4.0, 0.0]);
-        let right = camera.project([4.0, 0.0]);
+        let left = camera.project([view.x_min, 0.0]);
+        let right = camera.project([view.x_max, 0.0]);
         assert!(left[0].abs() < 0.01 && (right[0] - 320.0).abs() < 0.01);
         assert_eq!(frame.pixel(160, 2), Some([246, 247, 251]));
     }

@@ -14,8 +14,9 @@ const FORCE_MAG: f32 = 10.0;
 const TAU: f32 = 0.02;
 const THETA_THRESHOLD: f32 = 12.0 * std::f32::consts::PI / 180.0;
 const X_THRESHOLD: f32 = 2.4;
-/// End stops of the track, beyond the success region, so fixed-horizon rollouts stay on screen.
-const TRACK_LIMIT: f32 = 3.6;
+/// End stops of the track, just beyond the success region, so fixed-horizon rollouts stay
+/// on screen and the camera can stay close enough for a phone.
+const TRACK_LIMIT: f32 = 2.7;
 const MAX_EPISODE_STEPS: usize = 500;
 
 /// gymnasium's CartPole-v1 dynamics simulated by rapier's reduced-coordinate multibody solver.
@@ -260,10 +261,10 @@ impl Env for CartPole {
         ]);
         Scene {
             view: View {
-                x_min: -TRACK_LIMIT - 0.4,
-                x_max: TRACK_LIMIT + 0.4,
-                y_min: -1.45,
-                y_max: 1.55,
+                x_min: -TRACK_LIMIT - 0.3,
+                x_max: TRACK_LIMIT + 0.3,
+                y_min: -1.2,
+                y_max: 1.25,
             },
             background: SKY,
             shapes,
