@@ -475,18 +475,24 @@ impl ExperimentWorker {
             .iter()
             .filter_map(|r| serde_json::from_str(&r.data_json).ok())
             .collect();
-        let mut pairs = Vec::new();
+        // Predicted returns once per segment (a small batch), then every pair compared:
+        // batching the pairs themselves would repeat each segment ~20 times in memory.
+        let refs: Vec<&Segment> = segments.iter().collect();
+        let predicted = ensemble.segment_returns(&refs)?;
+        let (mut counted, mut agreed) = (0usize, 0usize);
         for i in 0..segments.len() {
             for j in (i + 1)..segments.len() {
-                pairs.push((&segments[i], &segments[j]));
+                let truth = segments[i].true_return() - segments[j].true_return();
+                if truth == 0.0 {
+                    continue;
+                }
+                counted += 1;
+                if (predicted[i] - predicted[j] > 0.0) == (truth > 0.0) {
+                    agreed += 1;
+                }
             }
         }
-        pairs.shuffle(&mut self.rng);
-        pairs.truncate(2000);
-        if pairs.is_empty() {
-            return Ok(None);
-        }
-        Ok(Some(ensemble.accuracy_against_truth(&pairs)?))
+        Ok((counted > 0).then(|| agreed as f32 / counted as f32))
     }
 }
 
