@@ -18,6 +18,13 @@ const X_THRESHOLD: f32 = 2.4;
 /// on screen and the camera can stay close enough for a phone.
 const TRACK_LIMIT: f32 = 2.7;
 const MAX_EPISODE_STEPS: usize = 500;
+/// Feedback rollouts run 2 s episodes. Once the pole is down it stays down, so in 500-step
+/// episodes a failing policy spends ~96 % of its steps hanging: nearly every pair of
+/// segments ties, and PPO learns to exploit r̂ on hanging states instead of balancing.
+/// With 100 steps every episode gives two segments, one from the start. Measured with the
+/// oracle and 100 labels: seeds 0-4 all reach 500 at 100 steps; at 200 steps seed 2
+/// stayed at 61; at 500 steps seeds 0 and 1 learnt to drop the pole (return 9).
+const FEEDBACK_HORIZON: usize = 100;
 
 /// gymnasium's CartPole-v1 dynamics simulated by rapier's reduced-coordinate multibody solver.
 pub struct CartPole {
@@ -174,6 +181,10 @@ impl Env for CartPole {
 
     fn max_episode_steps(&self) -> usize {
         MAX_EPISODE_STEPS
+    }
+
+    fn feedback_horizon(&self) -> usize {
+        FEEDBACK_HORIZON
     }
 
     fn fps(&self) -> f32 {

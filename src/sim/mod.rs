@@ -75,8 +75,14 @@ pub trait Env: Send {
     /// Length of an observation vector.
     fn observation_dim(&self) -> usize;
     fn action_space(&self) -> ActionSpace;
-    /// Episode length: the evaluation time limit and the feedback rollouts' fixed horizon.
+    /// Episode length of the namesake task: the evaluation time limit.
     fn max_episode_steps(&self) -> usize;
+    /// Fixed length of the episodes that feedback and training rollouts run (no early
+    /// termination). Defaults to the evaluation's length; a task whose failures are
+    /// absorbing may choose shorter episodes so that most segments are not all failure.
+    fn feedback_horizon(&self) -> usize {
+        self.max_episode_steps()
+    }
     /// Steps per second of simulated time; clips play at this frame rate.
     fn fps(&self) -> f32;
     /// Starts a new episode from `seed`; returns the first observation.
