@@ -161,7 +161,7 @@ impl Default for ExperimentConfig {
             redundancy: 1,
             queue_ahead: 6,
             first_fit_labels: 10,
-            refit_every_labels: 5,
+            refit_every_labels: 10,
             eval_every_iterations: 10,
             eval_episodes: 5,
             final_eval_episodes: 20,

@@ -82,10 +82,16 @@ pub struct Learner {
 
 impl Learner {
     pub fn new(cfg: LearnerConfig) -> Result<Self> {
-        let env = sim::make(&cfg.env_id).with_context(|| format!("unknown environment {:?}", cfg.env_id))?;
+        let env = sim::make(&cfg.env_id)
+            .with_context(|| format!("unknown environment {:?}", cfg.env_id))?;
         let (obs_dim, action_space) = (env.observation_dim(), env.action_space());
         let ppo = Ppo::new(obs_dim, action_space.clone(), cfg.ppo.clone(), cfg.seed)?;
-        let rollouts = Rollouts::new(&cfg.env_id, cfg.ppo.num_envs, cfg.segment_len, cfg.seed.wrapping_add(1))?;
+        let rollouts = Rollouts::new(
+            &cfg.env_id,
+            cfg.ppo.num_envs,
+            cfg.segment_len,
+            cfg.seed.wrapping_add(1),
+        )?;
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(2));
         Ok(Learner {
             obs_dim,
@@ -132,7 +138,12 @@ impl Learner {
     pub fn fit_reward(&mut self, prefs: &[Preference]) -> Result<FitReport> {
         if self.ensemble.is_none() {
             let seed = self.cfg.seed.wrapping_add(3);
-            self.ensemble = Some(RewardEnsemble::new(self.obs_dim, &self.action_space, self.cfg.reward.clone(), seed)?);
+            self.ensemble = Some(RewardEnsemble::new(
+                self.obs_dim,
+                &self.action_space,
+                self.cfg.reward.clone(),
+                seed,
+            )?);
         }
         let ensemble = self.ensemble.as_mut().context("reward model missing")?;
         let report = ensemble.fit(prefs)?;
@@ -144,9 +155,17 @@ impl Learner {
     /// untrained policy only collects segments (so the first labels come from it).
     pub fn train_iteration(&mut self) -> Result<IterationReport> {
         let (collected, stats) = match &self.ensemble {
-            None => (self.rollouts.collect(&mut self.ppo, RewardSource::True, self.policy_version)?, None),
+            None => (
+                self.rollouts
+                    .collect(&mut self.ppo, RewardSource::True, self.policy_version)?,
+                None,
+            ),
             Some(ensemble) => {
-                let c = self.rollouts.collect(&mut self.ppo, RewardSource::Learned(ensemble), self.policy_version)?;
+                let c = self.rollouts.collect(
+                    &mut self.ppo,
+                    RewardSource::Learned(ensemble),
+                    self.policy_version,
+                )?;
                 let progress = self.env_steps as f32 / self.cfg.ppo.total_timesteps.max(1) as f32;
                 let stats = self.ppo.update(&c.buffer, progress)?;
                 (c, Some(stats))
@@ -177,8 +196,17 @@ impl Learner {
     /// Up to `n` pairs from the pool for labelling, chosen by `cfg.query`.
     pub fn propose_pairs(&mut self, n: usize) -> Result<Vec<(Arc<Segment>, Arc<Segment>)>> {
         let pool = self.pool.make_contiguous();
-        let pairs = select_pairs(pool, n, &self.cfg.query, self.ensemble.as_ref(), &mut self.rng)?;
-        Ok(pairs.into_iter().map(|(a, b)| (pool[a].clone(), pool[b].clone())).collect())
+        let pairs = select_pairs(
+            pool,
+            n,
+            &self.cfg.query,
+            self.ensemble.as_ref(),
+            &mut self.rng,
+        )?;
+        Ok(pairs
+            .into_iter()
+            .map(|(a, b)| (pool[a].clone(), pool[b].clone()))
+            .collect())
     }
 
     /// Greedy episodes of the namesake task.
@@ -203,12 +231,19 @@ impl Learner {
             learner.obs_dim,
             learner.action_space.clone(),
             learner.cfg.ppo.clone(),
-            learner.cfg.seed.wrapping_add(checkpoint.policy_version as u64),
+            learner
+                .cfg
+                .seed
+                .wrapping_add(checkpoint.policy_version as u64),
             &checkpoint.policy,
         )?;
         if let Some(bytes) = &checkpoint.reward {
-            learner.ensemble =
-                Some(RewardEnsemble::from_bytes(learner.obs_dim, &learner.action_space, learner.cfg.reward.clone(), bytes)?);
+            learner.ensemble = Some(RewardEnsemble::from_bytes(
+                learner.obs_dim,
+                &learner.action_space,
+                learner.cfg.reward.clone(),
+                bytes,
+            )?);
         }
         learner.env_steps = checkpoint.env_steps;
         learner.policy_version = checkpoint.policy_version;
@@ -233,7 +268,13 @@ pub struct SimulatedRun {
 /// per [`LabelSchedule`] (a quarter from the random policy), the reward model is refit after
 /// every `refit_every` new labels, PPO trains for `cfg.ppo.total_timesteps`; then `eval_episodes`
 /// greedy episodes are scored.
-pub fn simulate(cfg: LearnerConfig, teacher: &Teacher, total_labels: usize, refit_every: usize, eval_episodes: usize) -> Result<SimulatedRun> {
+pub fn simulate(
+    cfg: LearnerConfig,
+    teacher: &Teacher,
+    total_labels: usize,
+    refit_every: usize,
+    eval_episodes: usize,
+) -> Result<SimulatedRun> {
     let started = std::time::Instant::now();
     let total_timesteps = cfg.ppo.total_timesteps;
     let schedule = LabelSchedule::new(Some(total_labels), total_timesteps);
@@ -248,14 +289,24 @@ pub fn simulate(cfg: LearnerConfig, teacher: &Teacher, total_labels: usize, refi
         learner.train_iteration()?;
     }
     loop {
-        let wanted = if learner.ensemble().is_none() { initial } else { schedule.labels_wanted(learner.env_steps()) };
+        let wanted = if learner.ensemble().is_none() {
+            initial
+        } else {
+            schedule.labels_wanted(learner.env_steps())
+        };
         let due = wanted.saturating_sub(asked);
-        if due > 0 && (learner.ensemble().is_none() || due >= refit_every || wanted >= total_labels) {
+        if due > 0 && (learner.ensemble().is_none() || due >= refit_every || wanted >= total_labels)
+        {
             for (left, right) in learner.propose_pairs(due)? {
                 asked += 1;
-                let choice = teacher.choose(&left.true_rewards, &right.true_rewards, &mut teacher_rng);
+                let choice =
+                    teacher.choose(&left.true_rewards, &right.true_rewards, &mut teacher_rng);
                 if let Some(mu_left) = choice.mu_left() {
-                    prefs.push(Preference { left, right, mu_left });
+                    prefs.push(Preference {
+                        left,
+                        right,
+                        mu_left,
+                    });
                 }
             }
             if !prefs.is_empty() {
@@ -294,19 +345,30 @@ mod tests {
 
     #[test]
     fn ppo_on_the_true_reward_improves_cartpole() {
-        let cfg = PpoConfig { total_timesteps: 30_000, ..PpoConfig::for_env("cartpole") };
+        let cfg = PpoConfig {
+            total_timesteps: 30_000,
+            ..PpoConfig::for_env("cartpole")
+        };
         let mut ppo = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), 0).unwrap();
-        let before = rollout::evaluate("cartpole", &ppo, 10, 7).unwrap().mean_return;
+        let before = rollout::evaluate("cartpole", &ppo, 10, 7)
+            .unwrap()
+            .mean_return;
         let mut rollouts = Rollouts::new("cartpole", cfg.num_envs, 50, 1).unwrap();
         let mut steps = 0;
         while steps < cfg.total_timesteps {
             let c = rollouts.collect(&mut ppo, RewardSource::True, 0).unwrap();
             steps += c.env_steps;
-            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32).unwrap();
+            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32)
+                .unwrap();
         }
-        let after = rollout::evaluate("cartpole", &ppo, 10, 7).unwrap().mean_return;
+        let after = rollout::evaluate("cartpole", &ppo, 10, 7)
+            .unwrap()
+            .mean_return;
         eprintln!("true-reward PPO: {before} → {after}");
-        assert!(after >= 150.0 && after > before + 100.0, "{before} → {after}");
+        assert!(
+            after >= 150.0 && after > before + 100.0,
+            "{before} → {after}"
+        );
     }
 
     #[test]
@@ -316,7 +378,11 @@ mod tests {
         let pairs = learner.propose_pairs(6).unwrap();
         let prefs: Vec<Preference> = pairs
             .into_iter()
-            .map(|(left, right)| Preference { mu_left: 0.5, left, right })
+            .map(|(left, right)| Preference {
+                mu_left: 0.5,
+                left,
+                right,
+            })
             .collect();
         learner.fit_reward(&prefs).unwrap();
         let report = learner.train_iteration().unwrap();
@@ -324,7 +390,10 @@ mod tests {
         let ck = learner.checkpoint().unwrap();
         let restored = Learner::restore(learner.config().clone(), &ck).unwrap();
         let obs = [0.01, 0.0, -0.02, 0.1];
-        assert_eq!(restored.ppo().greedy_action(&obs).unwrap(), learner.ppo().greedy_action(&obs).unwrap());
+        assert_eq!(
+            restored.ppo().greedy_action(&obs).unwrap(),
+            learner.ppo().greedy_action(&obs).unwrap()
+        );
         let seg = &prefs[0].left;
         assert_eq!(
             restored.ensemble().unwrap().predict_segment(seg).unwrap(),
@@ -337,10 +406,20 @@ mod tests {
     #[test]
     #[ignore]
     fn oracle_benchmark_reaches_475_from_100_labels() {
-        let labels: usize = std::env::var("CLICKER_BENCH_LABELS").ok().and_then(|s| s.parse().ok()).unwrap_or(100);
+        let labels: usize = std::env::var("CLICKER_BENCH_LABELS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(100);
         let mut all_ok = true;
         for seed in 0..3 {
-            let run = simulate(LearnerConfig::for_env("cartpole", seed), &Teacher::Oracle, labels, 10, 20).unwrap();
+            let run = simulate(
+                LearnerConfig::for_env("cartpole", seed),
+                &Teacher::Oracle,
+                labels,
+                10,
+                20,
+            )
+            .unwrap();
             eprintln!(
                 "seed {seed}: mean return {:.1}, wall {:.1} s, labels {}, refits {}, env steps {}, last fit {:?}",
                 run.evaluation.mean_return, run.wall_seconds, run.labels, run.refits, run.env_steps, run.last_fit

@@ -274,8 +274,14 @@ impl ExperimentWorker {
         }
     }
 
+    /// Segments of the initial policy to gather before the first pairs are chosen: twice
+    /// the first batch of labels, so that batch has distinct segments to compare.
     fn pool_needed(&self) -> usize {
-        (2 * self.config.queue_ahead).max(16)
+        let first_batch = match self.config.total_labels {
+            Some(_) => self.schedule.labels_wanted(0),
+            None => self.config.first_fit_labels,
+        };
+        (2 * first_batch).max(2 * self.config.queue_ahead).max(16)
     }
 
     fn train(&mut self) -> anyhow::Result<()> {
