@@ -234,11 +234,24 @@ pub struct SimulatedRun {
 /// every `refit_every` new labels, PPO trains for `cfg.ppo.total_timesteps`; then `eval_episodes`
 /// greedy episodes are scored.
 pub fn simulate(cfg: LearnerConfig, teacher: &Teacher, total_labels: usize, refit_every: usize, eval_episodes: usize) -> Result<SimulatedRun> {
+    simulate_with(cfg, teacher, total_labels, refit_every, eval_episodes, |_, _| {})
+}
+
+/// [`simulate`], calling `on_iteration` after every training iteration (for progress logs).
+pub fn simulate_with(
+    cfg: LearnerConfig,
+    teacher: &Teacher,
+    total_labels: usize,
+    refit_every: usize,
+    eval_episodes: usize,
+    mut on_iteration: impl FnMut(&Learner, &IterationReport),
+) -> Result<SimulatedRun> {
     let started = std::time::Instant::now();
     let total_timesteps = cfg.ppo.total_timesteps;
     let schedule = LabelSchedule::new(Some(total_labels), total_timesteps);
     let mut teacher_rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(4));
     let seed = cfg.seed;
+    let verbose = std::env::var_os("CLICKER_LEARN_VERBOSE").is_some();
     let mut learner = Learner::new(cfg)?;
     let mut prefs: Vec<Preference> = Vec::new();
     let (mut asked, mut refits, mut last_fit) = (0usize, 0usize, None);
@@ -259,14 +272,40 @@ pub fn simulate(cfg: LearnerConfig, teacher: &Teacher, total_labels: usize, refi
                 }
             }
             if !prefs.is_empty() {
-                last_fit = Some(learner.fit_reward(&prefs)?);
+                let fit_started = std::time::Instant::now();
+                let fit = learner.fit_reward(&prefs)?;
+                if verbose {
+                    let pool: Vec<&Arc<Segment>> = learner.pool().collect();
+                    let pairs: Vec<(&Segment, &Segment)> =
+                        (0..pool.len().saturating_sub(7)).map(|i| (pool[i].as_ref(), pool[i + 7].as_ref())).collect();
+                    let acc = learner.ensemble().map(|e| e.accuracy_against_truth(&pairs)).transpose()?;
+                    let equal = prefs.iter().filter(|p| p.mu_left == 0.5).count();
+                    eprintln!("  pool accuracy {acc:?}, equal labels {equal}/{}", prefs.len());
+                    if let Some(e) = learner.ensemble() {
+                        let probes: [(&str, [f32; 4]); 6] = [
+                            ("upright still", [0.0, 0.0, 0.0, 0.0]),
+                            ("upright x=2", [2.0, 0.0, 0.05, 0.0]),
+                            ("upright x=3", [3.0, 0.0, 0.0, 0.0]),
+                            ("tilted 0.3", [0.0, 0.0, 0.3, 1.0]),
+                            ("hanging still", [0.0, 0.0, 3.1, 0.0]),
+                            ("hanging swing", [0.5, 1.0, 2.5, 5.0]),
+                        ];
+                        let obs: Vec<f32> = probes.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+                        let r = e.predict_rows(&obs, &vec![vec![0.0]; probes.len()])?;
+                        let line: Vec<String> = probes.iter().zip(r).map(|((n, _), r)| format!("{n} {r:.2}")).collect();
+                        eprintln!("  r̂: {}", line.join(", "));
+                    }
+                    eprintln!("fit at {} steps, {} labels, {:.2}s: {fit:?}", learner.env_steps(), asked, fit_started.elapsed().as_secs_f64());
+                }
+                last_fit = Some(fit);
                 refits += 1;
             }
         }
         if learner.env_steps() >= total_timesteps {
             break;
         }
-        learner.train_iteration()?;
+        let report = learner.train_iteration()?;
+        on_iteration(&learner, &report);
     }
     let evaluation = learner.evaluate(eval_episodes, seed.wrapping_add(1000))?;
     Ok(SimulatedRun {
@@ -348,5 +387,73 @@ mod tests {
             all_ok &= run.evaluation.mean_return >= 475.0 && run.wall_seconds <= 120.0;
         }
         assert!(all_ok);
+    }
+}
+
+#[cfg(test)]
+mod tuning {
+    use super::*;
+
+    fn env_usize(name: &str, default: usize) -> usize {
+        std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+    }
+
+    /// Learning curve of PPO on the true reward: `cargo test --release --lib -- --ignored true_reward_curve --nocapture`.
+    /// One oracle run with knobs: `SEED=0 STEPS=100000 LABELS=100 cargo test --release --lib -- --ignored oracle_run --nocapture`.
+    #[test]
+    #[ignore]
+    fn oracle_run() {
+        let mut cfg = LearnerConfig::for_env("cartpole", env_usize("SEED", 0) as u64);
+        cfg.ppo.total_timesteps = env_usize("STEPS", cfg.ppo.total_timesteps);
+        if let Some(lr) = std::env::var("LR").ok().and_then(|s| s.parse().ok()) {
+            cfg.ppo.learning_rate = lr;
+        }
+        cfg.reward.min_steps = env_usize("RMIN", cfg.reward.min_steps);
+        cfg.reward.max_steps = env_usize("RMAX", cfg.reward.max_steps);
+        cfg.reward.batch_pairs = env_usize("RBATCH", cfg.reward.batch_pairs);
+        if let Some(lr) = std::env::var("RLR").ok().and_then(|s| s.parse().ok()) {
+            cfg.reward.learning_rate = lr;
+        }
+        if std::env::var_os("UNIFORM").is_some() {
+            cfg.query = QuerySelection::Uniform;
+        }
+        let started = std::time::Instant::now();
+        let mut it = 0;
+        let run = simulate_with(cfg, &Teacher::Oracle, env_usize("LABELS", 100), env_usize("REFIT", 10), 20, |l, r| {
+            it += 1;
+            if it % 10 == 0 {
+                let e = l.evaluate(5, 7).unwrap().mean_return;
+                eprintln!("{} steps {:.1}s eval {e:.0} train {:?}", r.env_steps, started.elapsed().as_secs_f64(), r.mean_true_episode_return);
+            }
+        })
+        .unwrap();
+        eprintln!("RESULT mean {:.1} wall {:.1}s labels {} refits {} steps {}", run.evaluation.mean_return, run.wall_seconds, run.labels, run.refits, run.env_steps);
+    }
+
+    #[test]
+    #[ignore]
+    fn true_reward_curve() {
+        let lr: f64 = std::env::var("LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
+        let cfg = PpoConfig {
+            total_timesteps: env_usize("STEPS", 150_000),
+            learning_rate: lr,
+            num_envs: env_usize("ENVS", 4),
+            num_steps: env_usize("NSTEPS", 128),
+            ..PpoConfig::for_env("cartpole")
+        };
+        let started = std::time::Instant::now();
+        let mut ppo = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), env_usize("SEED", 0) as u64).unwrap();
+        let mut rollouts = Rollouts::new("cartpole", cfg.num_envs, 50, 1).unwrap();
+        let (mut steps, mut it) = (0, 0);
+        while steps < cfg.total_timesteps {
+            let c = rollouts.collect(&mut ppo, RewardSource::True, 0).unwrap();
+            steps += c.env_steps;
+            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32).unwrap();
+            it += 1;
+            if it % 10 == 0 {
+                let e = rollout::evaluate("cartpole", &ppo, 5, 7).unwrap().mean_return;
+                eprintln!("{steps} steps {:.1}s eval {e:.0} train {:?}", started.elapsed().as_secs_f64(), c.mean_true_episode_return);
+            }
+        }
     }
 }

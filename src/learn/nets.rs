@@ -98,7 +98,33 @@ impl Mlp {
     }
 
     /// `[batch, sizes[0]] → [batch, sizes.last()]`.
+    ///
+    /// Same maths as `candle_nn::Linear::forward`, but the bias is added as `ones · bᵀ` (an
+    /// outer product) and leaky ReLU as `s·x + (1−s)·relu(x)`: candle's backward passes of a
+    /// broadcast add (a strided sum over the batch) and of `maximum`/`minimum` were measured
+    /// to cost several times the matmuls on the reward model's 3000-row batches.
     pub fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let rows = xs.dim(0)?;
+        let ones = Tensor::ones((rows, 1), xs.dtype(), xs.device())?;
+        let mut h = xs.clone();
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = h.matmul(&layer.weight().t()?)?;
+            if let Some(b) = layer.bias() {
+                h = (h + ones.matmul(&b.unsqueeze(0)?)?)?;
+            }
+            if i < last {
+                h = match self.activation {
+                    Activation::Tanh => h.tanh()?,
+                    Activation::LeakyRelu(slope) => ((&h * slope)? + (h.relu()? * (1.0 - slope))?)?,
+                };
+            }
+        }
+        Ok(h)
+    }
+
+    /// The plain `candle_nn::Linear` forward, kept to check [`Mlp::forward`] against.
+    pub fn forward_reference(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let mut h = xs.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
@@ -193,6 +219,20 @@ mod tests {
                 let want = if i == j { 4.0 } else { 0.0 };
                 assert!((dot - want).abs() < 1e-4, "{i},{j}: {dot}");
             }
+        }
+    }
+
+    #[test]
+    fn the_fast_forward_matches_candle_linear() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let varmap = VarMap::new();
+        let mlp = Mlp::new(&varmap, "m", &[3, 8, 2], Activation::LeakyRelu(0.01), HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        varmap.data().lock().unwrap()["m.0.bias"].set(&Tensor::new(&[0.3f32; 8], &Device::Cpu).unwrap()).unwrap();
+        let x = Tensor::new(&[[0.1f32, -0.9, 0.3], [1.0, 0.5, -2.0]], &Device::Cpu).unwrap();
+        let a = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        let b = mlp.forward_reference(&x).unwrap().to_vec2::<f32>().unwrap();
+        for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
+            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
         }
     }
 

@@ -5,10 +5,16 @@ use super::segment::{Preference, Segment};
 use crate::sim::ActionSpace;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, D};
+#[cfg(test)]
+use candle_core::Var;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// Gain of the predictors' output layer: small, so a fresh model predicts P̂ ≈ ½ instead of
+/// saturating on 50-step sums (measured: gain 1 left the first fits stuck at losses above ln 2).
+const REWARD_HEAD_GAIN: f64 = 0.01;
 
 /// Hyperparameters of the reward ensemble (REFERENCE §1).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -51,11 +57,11 @@ impl Default for RewardConfig {
             leaky_slope: 0.01,
             label_noise: 0.1,
             learning_rate: 1e-3,
-            batch_pairs: 32,
+            batch_pairs: 16,
             epochs: 8,
-            min_steps: 40,
-            max_steps: 120,
-            l2_init: 1e-4,
+            min_steps: 60,
+            max_steps: 150,
+            l2_init: 1e-3,
             adapt_l2: true,
             l2_ratio_low: 1.1,
             l2_ratio_high: 1.5,
@@ -96,6 +102,11 @@ pub struct RewardEnsemble {
     cfg: RewardConfig,
     members: Vec<Member>,
     l2: f64,
+    /// `[in_dim]` input standardisation, fixed at the first fit from its training states
+    /// (observations such as angular velocities reach tens; unscaled they made the fits
+    /// extrapolate wildly between hanging-pole states).
+    input_mean: Vec<f32>,
+    input_std: Vec<f32>,
     rng: ChaCha8Rng,
 }
 
@@ -176,7 +187,7 @@ impl RewardEnsemble {
                 &[in_dim, cfg.hidden, cfg.hidden, 1],
                 Activation::LeakyRelu(cfg.leaky_slope),
                 HIDDEN_GAIN,
-                1.0,
+                REWARD_HEAD_GAIN,
                 &mut rng,
             )?;
             let opt = AdamW::new(
@@ -185,7 +196,16 @@ impl RewardEnsemble {
             )?;
             members.push(Member { varmap, mlp, opt, mean: 0.0, std: 1.0 });
         }
-        Ok(RewardEnsemble { obs_dim, action_space: action_space.clone(), l2: cfg.l2_init, cfg, members, rng })
+        Ok(RewardEnsemble {
+            obs_dim,
+            action_space: action_space.clone(),
+            l2: cfg.l2_init,
+            cfg,
+            members,
+            input_mean: Vec::new(),
+            input_std: Vec::new(),
+            rng,
+        })
     }
 
     pub fn config(&self) -> &RewardConfig {
@@ -201,13 +221,43 @@ impl RewardEnsemble {
         self.obs_dim + self.action_space.encoded_dim()
     }
 
+    /// Standardises rows of `[n, in_dim]` in place (identity before the first fit).
+    fn standardise(&self, rows: &mut [f32]) {
+        if self.input_mean.len() != self.in_dim() {
+            return;
+        }
+        for row in rows.chunks_exact_mut(self.in_dim()) {
+            for ((x, m), s) in row.iter_mut().zip(&self.input_mean).zip(&self.input_std) {
+                *x = (*x - m) / s;
+            }
+        }
+    }
+
+    /// Fixes the input standardisation from `[n, in_dim]` rows.
+    fn fit_input_scale(&mut self, rows: &[f32]) {
+        let d = self.in_dim();
+        let n = (rows.len() / d).max(1) as f32;
+        let mut mean = vec![0f32; d];
+        for row in rows.chunks_exact(d) {
+            mean.iter_mut().zip(row).for_each(|(m, x)| *m += x / n);
+        }
+        let mut var = vec![0f32; d];
+        for row in rows.chunks_exact(d) {
+            var.iter_mut().zip(row.iter().zip(&mean)).for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
+        }
+        self.input_std = var.into_iter().map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 }).collect();
+        self.input_mean = mean;
+    }
+
     /// Raw per-step outputs of one member, `[rows]`.
     fn member_raw(&self, m: &Member, rows: &[f32]) -> Result<Vec<f32>> {
         let n = rows.len() / self.in_dim();
         if n == 0 {
             return Ok(Vec::new());
         }
-        let x = Tensor::from_slice(rows, (n, self.in_dim()), &Device::Cpu)?;
+        let mut rows = rows.to_vec();
+        self.standardise(&mut rows);
+        let x = Tensor::from_vec(rows, (n, self.in_dim()), &Device::Cpu)?;
         Ok(m.mlp.forward(&x)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
@@ -224,6 +274,7 @@ impl RewardEnsemble {
                 mask[row..row + len].iter_mut().for_each(|v| *v = 1.0);
             }
         }
+        self.standardise(&mut x);
         let x = Tensor::from_vec(x, (batch.len() * 2 * max_len, in_dim), &Device::Cpu)?;
         let mask = Tensor::from_vec(mask, (batch.len(), 2, max_len), &Device::Cpu)?;
         let r = m.mlp.forward(&x)?.reshape((batch.len(), 2, max_len))?;
@@ -275,7 +326,14 @@ impl RewardEnsemble {
         if train.is_empty() {
             anyhow::bail!("no preferences to fit the reward model on");
         }
-        let train_refs: Vec<&EncodedPair> = train.iter().collect();
+        if self.input_mean.is_empty() {
+            let mut rows = Vec::new();
+            for p in &train {
+                rows.extend_from_slice(&p.left);
+                rows.extend_from_slice(&p.right);
+            }
+            self.fit_input_scale(&rows);
+        }
         let val_refs: Vec<&EncodedPair> = val.iter().collect();
         let batch = self.cfg.batch_pairs.max(1);
         let steps = (self.cfg.epochs * train.len().div_ceil(batch)).clamp(self.cfg.min_steps, self.cfg.max_steps.max(self.cfg.min_steps));
@@ -307,7 +365,12 @@ impl RewardEnsemble {
                     }
                     m.opt.backward_step(&loss)?;
                 }
-                train_loss += self.eval_loss(m, &train_refs)?;
+                // Training loss on what this member was trained on (its distinct in-bag pairs).
+                let mut in_bag = sample.clone();
+                in_bag.sort_unstable();
+                in_bag.dedup();
+                let in_bag: Vec<&EncodedPair> = in_bag.into_iter().map(|i| &train[i]).collect();
+                train_loss += self.eval_loss(m, &in_bag)?;
                 val_loss += self.eval_loss(m, &val_refs)?;
                 // Normalise over the states of the training segments.
                 let mut rows = Vec::new();
@@ -458,6 +521,9 @@ impl RewardEnsemble {
         let k = self.members.len();
         tensors.push(("norm_mean".into(), Tensor::from_vec(means, k, &Device::Cpu)?));
         tensors.push(("norm_std".into(), Tensor::from_vec(stds, k, &Device::Cpu)?));
+        let d = self.input_mean.len();
+        tensors.push(("input_mean".into(), Tensor::from_vec(self.input_mean.clone(), d, &Device::Cpu)?));
+        tensors.push(("input_std".into(), Tensor::from_vec(self.input_std.clone(), d, &Device::Cpu)?));
         tensors.push(("l2".into(), Tensor::from_vec(vec![self.l2 as f32], 1, &Device::Cpu)?));
         nets::tensors_to_bytes(&tensors)
     }
@@ -478,6 +544,8 @@ impl RewardEnsemble {
             m.mean = mean;
             m.std = std;
         }
+        ensemble.input_mean = tensors.get("input_mean").context("missing input_mean")?.to_vec1::<f32>()?;
+        ensemble.input_std = tensors.get("input_std").context("missing input_std")?.to_vec1::<f32>()?;
         let l2 = tensors.get("l2").context("missing l2")?.to_vec1::<f32>()?;
         ensemble.l2 = l2.first().copied().context("empty l2")? as f64;
         Ok(ensemble)
@@ -566,5 +634,80 @@ mod tests {
         let b = restored.predict_segment(&segs[0]).unwrap();
         assert_eq!(a, b);
         assert!(ensemble.preference_variance(&segs[0], &segs[1]).unwrap() >= 0.0);
+    }
+}
+
+#[cfg(test)]
+mod bench {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn fit_step_cost() {
+        crate::learn::pin_compute_threads();
+        let varmap = VarMap::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mlp = Mlp::new(&varmap, "r", &[6, 64, 64, 1], Activation::LeakyRelu(0.01), HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (3200, 6), &Device::Cpu).unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let y = mlp.forward(&x).unwrap();
+            let l = y.sqr().unwrap().mean_all().unwrap();
+            opt.backward_step(&l).unwrap();
+        }
+        eprintln!("fwd+bwd+adam: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let _ = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        }
+        eprintln!("fwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        let m2 = Mlp::new(&varmap, "q", &[6, 64, 64, 1], Activation::Tanh, HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let y = m2.forward(&x).unwrap();
+            let l = y.sqr().unwrap().mean_all().unwrap();
+            let _ = l.backward().unwrap();
+        }
+        eprintln!("tanh fwd+bwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        let w1 = Var::randn(0f32, 0.3, (6, 64), &Device::Cpu).unwrap();
+        let w2 = Var::randn(0f32, 0.1, (64, 64), &Device::Cpu).unwrap();
+        let w3 = Var::randn(0f32, 0.1, (64, 1), &Device::Cpu).unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let h = x.matmul(w1.as_tensor()).unwrap();
+            let h = h.relu().unwrap();
+            let h = h.matmul(w2.as_tensor()).unwrap().relu().unwrap();
+            let y = h.matmul(w3.as_tensor()).unwrap();
+            let l = y.sqr().unwrap().mean_all().unwrap();
+            let _ = l.backward().unwrap();
+        }
+        eprintln!("plain matmul relu fwd+bwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let h = x.matmul(w1.as_tensor()).unwrap();
+            let h = h.matmul(w2.as_tensor()).unwrap();
+            let y = h.matmul(w3.as_tensor()).unwrap();
+            let l = y.sqr().unwrap().mean_all().unwrap();
+            let _ = l.backward().unwrap();
+        }
+        eprintln!("plain matmul linear fwd+bwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        let g = Tensor::randn(0f32, 1.0, (3200, 64), &Device::Cpu).unwrap();
+        let h = Tensor::randn(0f32, 1.0, (3200, 64), &Device::Cpu).unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let _ = h.t().unwrap().matmul(&g).unwrap();
+        }
+        eprintln!("h^T g: {:.2} ms", t.elapsed().as_secs_f64() * 50.0);
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let _ = h.t().unwrap().contiguous().unwrap().matmul(&g).unwrap();
+        }
+        eprintln!("contig h^T g: {:.2} ms", t.elapsed().as_secs_f64() * 50.0);
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let _ = g.sum_keepdim(0).unwrap();
+        }
+        eprintln!("sum0: {:.2} ms", t.elapsed().as_secs_f64() * 50.0);
     }
 }
