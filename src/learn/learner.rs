@@ -282,6 +282,17 @@ pub fn simulate_with(
                     let equal = prefs.iter().filter(|p| p.mu_left == 0.5).count();
                     eprintln!("  pool accuracy {acc:?}, equal labels {equal}/{}", prefs.len());
                     if let Some(e) = learner.ensemble() {
+                        let (mut on, mut off, mut n_on, mut n_off) = (0.0, 0.0, 0, 0);
+                        let mut lo_on = f32::INFINITY;
+                        let mut hi_off = f32::NEG_INFINITY;
+                        let mut hi_state = Vec::new();
+                        for seg in &pool {
+                            for ((r, t), o) in e.predict_segment(seg)?.into_iter().zip(&seg.true_rewards).zip(&seg.observations) {
+                                if *t > 0.5 { on += r; n_on += 1; lo_on = lo_on.min(r); } else { off += r; n_off += 1; if r > hi_off { hi_off = r; hi_state = o.clone(); } }
+                            }
+                        }
+                        eprintln!("  best outside state {hi_state:?}");
+                        eprintln!("  pool steps: r̂ in region {:.2} (n {n_on}, min {lo_on:.2}), outside {:.2} (n {n_off}, max {hi_off:.2})", on / n_on.max(1) as f32, off / n_off.max(1) as f32);
                         let probes: [(&str, [f32; 4]); 6] = [
                             ("upright still", [0.0, 0.0, 0.0, 0.0]),
                             ("upright x=2", [2.0, 0.0, 0.05, 0.0]),
@@ -414,6 +425,9 @@ mod tuning {
         if let Some(lr) = std::env::var("RLR").ok().and_then(|s| s.parse().ok()) {
             cfg.reward.learning_rate = lr;
         }
+        if std::env::var_os("NOACT").is_some() {
+            cfg.reward.use_actions = false;
+        }
         if std::env::var_os("UNIFORM").is_some() {
             cfg.query = QuerySelection::Uniform;
         }
@@ -455,5 +469,31 @@ mod tuning {
                 eprintln!("{steps} steps {:.1}s eval {e:.0} train {:?}", started.elapsed().as_secs_f64(), c.mean_true_episode_return);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod sim_probe {
+    #[test]
+    #[ignore]
+    fn theta_range_under_random_actions() {
+        use crate::sim::{make, Action};
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut env = make("cartpole").unwrap();
+        let mut max = [0f32; 4];
+        for ep in 0..20 {
+            env.reset(ep);
+            for _ in 0..500 {
+                let o = env.step(&Action::Discrete(rng.gen_range(0..2))).obs;
+                if o[2].abs() > 3.3 && max[2] < 3.3 {
+                    eprintln!("first |θ| > 3.3: {o:?}, render {:?}", env.render_state());
+                }
+                for i in 0..4 {
+                    max[i] = max[i].max(o[i].abs());
+                }
+            }
+        }
+        eprintln!("max |obs| {max:?}");
     }
 }

@@ -47,6 +47,9 @@ pub struct RewardConfig {
     pub validation_fraction: f64,
     /// Only the most recent this many preferences are trained on.
     pub label_buffer: usize,
+    /// Feed the action to the predictors (the paper's r̂(o, a)). When false the action
+    /// columns are zeros, so r̂ depends on the observation only.
+    pub use_actions: bool,
 }
 
 impl Default for RewardConfig {
@@ -67,6 +70,7 @@ impl Default for RewardConfig {
             l2_ratio_high: 1.5,
             validation_fraction: (-1.0f64).exp(),
             label_buffer: 3000,
+            use_actions: true,
         }
     }
 }
@@ -130,11 +134,13 @@ pub fn bradley_terry_loss(
     ll.mean_all()?.neg()
 }
 
-/// Rows of (observation ++ encoded action) of a segment, `[len, obs_dim + act_dim]` flattened.
-fn encode_segment(seg: &Segment, space: &ActionSpace, out: &mut Vec<f32>) {
-    for (o, a) in seg.observations.iter().zip(&seg.actions) {
-        out.extend_from_slice(o);
+/// Appends one row of (observation ++ encoded action); zeros for the action unless `use_actions`.
+fn encode_row(o: &[f32], a: &[f32], space: &ActionSpace, use_actions: bool, out: &mut Vec<f32>) {
+    out.extend_from_slice(o);
+    if use_actions {
         space.encode_stored(a, out);
+    } else {
+        out.extend(std::iter::repeat(0.0).take(space.encoded_dim()));
     }
 }
 
@@ -219,6 +225,13 @@ impl RewardEnsemble {
 
     fn in_dim(&self) -> usize {
         self.obs_dim + self.action_space.encoded_dim()
+    }
+
+    /// Rows of (observation ++ encoded action) of a segment, `[len, in_dim]` flattened.
+    fn encode_segment(&self, seg: &Segment, out: &mut Vec<f32>) {
+        for (o, a) in seg.observations.iter().zip(&seg.actions) {
+            encode_row(o, a, &self.action_space, self.cfg.use_actions, out);
+        }
     }
 
     /// Standardises rows of `[n, in_dim]` in place (identity before the first fit).
@@ -306,8 +319,8 @@ impl RewardEnsemble {
         let prefs = &prefs[prefs.len().saturating_sub(self.cfg.label_buffer)..];
         let encode = |p: &Preference| {
             let (mut left, mut right) = (Vec::new(), Vec::new());
-            encode_segment(&p.left, &self.action_space, &mut left);
-            encode_segment(&p.right, &self.action_space, &mut right);
+            self.encode_segment(&p.left, &mut left);
+            self.encode_segment(&p.right, &mut right);
             EncodedPair { left, right, left_len: p.left.len(), right_len: p.right.len(), mu: p.mu_left }
         };
         let threshold = (self.cfg.validation_fraction * u64::MAX as f64) as u64;
@@ -426,8 +439,7 @@ impl RewardEnsemble {
         }
         let mut rows = Vec::with_capacity(n * self.in_dim());
         for (o, a) in observations.chunks_exact(self.obs_dim.max(1)).zip(actions) {
-            rows.extend_from_slice(o);
-            self.action_space.encode_stored(a, &mut rows);
+            encode_row(o, a, &self.action_space, self.cfg.use_actions, &mut rows);
         }
         self.predict_encoded(&rows)
     }
@@ -446,7 +458,7 @@ impl RewardEnsemble {
     /// r̂ of each step of a segment.
     pub fn predict_segment(&self, seg: &Segment) -> Result<Vec<f32>> {
         let mut rows = Vec::new();
-        encode_segment(seg, &self.action_space, &mut rows);
+        self.encode_segment(seg, &mut rows);
         self.predict_encoded(&rows)
     }
 
@@ -469,7 +481,7 @@ impl RewardEnsemble {
     pub fn member_segment_returns(&self, segs: &[&Segment]) -> Result<Vec<Vec<f32>>> {
         let mut rows = Vec::new();
         for s in segs {
-            encode_segment(s, &self.action_space, &mut rows);
+            self.encode_segment(s, &mut rows);
         }
         let mut out = Vec::with_capacity(self.members.len());
         for m in &self.members {
