@@ -84,7 +84,7 @@ impl PpoConfig {
     /// ~100k steps, and a larger learning rate gets there within the 120 s budget.
     pub fn for_env(id: &str) -> PpoConfig {
         match id {
-            "cartpole" => PpoConfig { total_timesteps: 100_000, learning_rate: 1e-3, ..PpoConfig::default() },
+            "cartpole" => PpoConfig { total_timesteps: 400_000, learning_rate: 1e-3, ..PpoConfig::default() },
             _ => PpoConfig::default(),
         }
     }

@@ -50,6 +50,15 @@ pub struct RewardConfig {
     /// Feed the action to the predictors (the paper's r̂(o, a)). When false the action
     /// columns are zeros, so r̂ depends on the observation only.
     pub use_actions: bool,
+    /// Squash each member's per-step output with tanh (as B-Pref/PEBBLE's reward nets do):
+    /// bounds r̂ on states far from the labelled ones. Without it, PPO on CartPole found
+    /// states (cart at an end stop, pole spinning) where r̂ extrapolated to 6σ and its policy
+    /// entropy collapsed within 15k steps.
+    pub output_tanh: bool,
+    /// Standardised inputs are clipped to ±this many standard deviations: r̂ on states beyond
+    /// the labelled range is then that of the range's edge, not a linear extrapolation (PPO on
+    /// CartPole otherwise found cart speeds of 6σ at the end stops where r̂ reached 4.5σ).
+    pub input_clip: f32,
 }
 
 impl Default for RewardConfig {
@@ -71,6 +80,8 @@ impl Default for RewardConfig {
             validation_fraction: (-1.0f64).exp(),
             label_buffer: 3000,
             use_actions: true,
+            output_tanh: false,
+            input_clip: 3.0,
         }
     }
 }
@@ -227,6 +238,16 @@ impl RewardEnsemble {
         self.obs_dim + self.action_space.encoded_dim()
     }
 
+    /// Per-step raw output of one member, `[rows, 1]`.
+    fn member_forward(&self, m: &Member, x: &Tensor) -> candle_core::Result<Tensor> {
+        let out = m.mlp.forward(x)?;
+        if self.cfg.output_tanh {
+            out.tanh()
+        } else {
+            Ok(out)
+        }
+    }
+
     /// Rows of (observation ++ encoded action) of a segment, `[len, in_dim]` flattened.
     fn encode_segment(&self, seg: &Segment, out: &mut Vec<f32>) {
         for (o, a) in seg.observations.iter().zip(&seg.actions) {
@@ -241,7 +262,7 @@ impl RewardEnsemble {
         }
         for row in rows.chunks_exact_mut(self.in_dim()) {
             for ((x, m), s) in row.iter_mut().zip(&self.input_mean).zip(&self.input_std) {
-                *x = (*x - m) / s;
+                *x = ((*x - m) / s).clamp(-self.cfg.input_clip, self.cfg.input_clip);
             }
         }
     }
@@ -271,7 +292,7 @@ impl RewardEnsemble {
         let mut rows = rows.to_vec();
         self.standardise(&mut rows);
         let x = Tensor::from_vec(rows, (n, self.in_dim()), &Device::Cpu)?;
-        Ok(m.mlp.forward(&x)?.flatten_all()?.to_vec1::<f32>()?)
+        Ok(self.member_forward(m, &x)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
     /// Per-pair segment sums `[pairs, 2]` of one member (with autograd).
@@ -290,7 +311,7 @@ impl RewardEnsemble {
         self.standardise(&mut x);
         let x = Tensor::from_vec(x, (batch.len() * 2 * max_len, in_dim), &Device::Cpu)?;
         let mask = Tensor::from_vec(mask, (batch.len(), 2, max_len), &Device::Cpu)?;
-        let r = m.mlp.forward(&x)?.reshape((batch.len(), 2, max_len))?;
+        let r = self.member_forward(m, &x)?.reshape((batch.len(), 2, max_len))?;
         (r * mask)?.sum(D::Minus1)
     }
 
