@@ -189,3 +189,72 @@ async fn a_restarted_worker_resumes_from_its_checkpoint() {
     .unwrap();
     assert_eq!(resumed, (steps_before, reward_before));
 }
+
+/// The learning test: the worker, labelled synchronously by the oracle between its steps (so
+/// the run is reproducible), takes CartPole from the random policy's ~20 to a balancing
+/// policy with the benchmark's budget of 100 labels.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_worker_learns_to_balance_the_pole_from_100_oracle_labels() {
+    let seed: u64 = std::env::var("CLICKER_TEST_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = ExperimentConfig {
+            seed,
+            total_labels: Some(100),
+            total_timesteps: std::env::var("CLICKER_TEST_STEPS")
+                .ok()
+                .and_then(|s| s.parse().ok()),
+            first_fit_labels: 25,
+            eval_every_iterations: 1_000_000,
+            ..ExperimentConfig::default()
+        }
+    })
+    .await;
+    let ctx = WorkerContext {
+        store: app.store().clone(),
+        clips: app.app.state.clips.clone(),
+        runtime: Handle::current(),
+    };
+    let store = app.store().clone();
+    let trainer = store
+        .create_trainer("oracle", Role::Trainer, "oracle-hash")
+        .await
+        .unwrap();
+    let random_policy = tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let before = worker
+            .learner()
+            .evaluate(20, 1_000_003 + seed)
+            .expect("evaluates")
+            .mean_return;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        loop {
+            if worker.run_once().expect("worker step") == Outcome::Finished {
+                return before;
+            }
+            label_open_tasks(&rt, &store, trainer, &mut rng);
+        }
+    })
+    .await
+    .unwrap();
+    let store = app.store();
+    let learnt = store
+        .latest_metric(EXPERIMENT, "final_mean_true_return")
+        .await
+        .unwrap()
+        .expect("a final evaluation")
+        .value;
+    eprintln!("seed {seed}: random policy {random_policy:.1}, after 100 labels {learnt:.1}");
+    assert!(
+        random_policy < 60.0,
+        "the untrained policy already balances: {random_policy}"
+    );
+    assert!(
+        learnt >= 400.0,
+        "after 100 labels the policy only reaches {learnt}"
+    );
+    assert_eq!(store.count_labels(EXPERIMENT).await.unwrap(), 100);
+}

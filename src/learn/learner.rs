@@ -82,10 +82,16 @@ pub struct Learner {
 
 impl Learner {
     pub fn new(cfg: LearnerConfig) -> Result<Self> {
-        let env = sim::make(&cfg.env_id).with_context(|| format!("unknown environment {:?}", cfg.env_id))?;
+        let env = sim::make(&cfg.env_id)
+            .with_context(|| format!("unknown environment {:?}", cfg.env_id))?;
         let (obs_dim, action_space) = (env.observation_dim(), env.action_space());
         let ppo = Ppo::new(obs_dim, action_space.clone(), cfg.ppo.clone(), cfg.seed)?;
-        let rollouts = Rollouts::new(&cfg.env_id, cfg.ppo.num_envs, cfg.segment_len, cfg.seed.wrapping_add(1))?;
+        let rollouts = Rollouts::new(
+            &cfg.env_id,
+            cfg.ppo.num_envs,
+            cfg.segment_len,
+            cfg.seed.wrapping_add(1),
+        )?;
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(2));
         Ok(Learner {
             obs_dim,
@@ -132,7 +138,12 @@ impl Learner {
     pub fn fit_reward(&mut self, prefs: &[Preference]) -> Result<FitReport> {
         if self.ensemble.is_none() {
             let seed = self.cfg.seed.wrapping_add(3);
-            self.ensemble = Some(RewardEnsemble::new(self.obs_dim, &self.action_space, self.cfg.reward.clone(), seed)?);
+            self.ensemble = Some(RewardEnsemble::new(
+                self.obs_dim,
+                &self.action_space,
+                self.cfg.reward.clone(),
+                seed,
+            )?);
         }
         let ensemble = self.ensemble.as_mut().context("reward model missing")?;
         let report = ensemble.fit(prefs)?;
@@ -144,9 +155,17 @@ impl Learner {
     /// untrained policy only collects segments (so the first labels come from it).
     pub fn train_iteration(&mut self) -> Result<IterationReport> {
         let (collected, stats) = match &self.ensemble {
-            None => (self.rollouts.collect(&mut self.ppo, RewardSource::True, self.policy_version)?, None),
+            None => (
+                self.rollouts
+                    .collect(&mut self.ppo, RewardSource::True, self.policy_version)?,
+                None,
+            ),
             Some(ensemble) => {
-                let c = self.rollouts.collect(&mut self.ppo, RewardSource::Learned(ensemble), self.policy_version)?;
+                let c = self.rollouts.collect(
+                    &mut self.ppo,
+                    RewardSource::Learned(ensemble),
+                    self.policy_version,
+                )?;
                 let progress = self.env_steps as f32 / self.cfg.ppo.total_timesteps.max(1) as f32;
                 let stats = self.ppo.update(&c.buffer, progress)?;
                 (c, Some(stats))
@@ -177,8 +196,17 @@ impl Learner {
     /// Up to `n` pairs from the pool for labelling, chosen by `cfg.query`.
     pub fn propose_pairs(&mut self, n: usize) -> Result<Vec<(Arc<Segment>, Arc<Segment>)>> {
         let pool = self.pool.make_contiguous();
-        let pairs = select_pairs(pool, n, &self.cfg.query, self.ensemble.as_ref(), &mut self.rng)?;
-        Ok(pairs.into_iter().map(|(a, b)| (pool[a].clone(), pool[b].clone())).collect())
+        let pairs = select_pairs(
+            pool,
+            n,
+            &self.cfg.query,
+            self.ensemble.as_ref(),
+            &mut self.rng,
+        )?;
+        Ok(pairs
+            .into_iter()
+            .map(|(a, b)| (pool[a].clone(), pool[b].clone()))
+            .collect())
     }
 
     /// Greedy episodes of the namesake task.
@@ -203,12 +231,19 @@ impl Learner {
             learner.obs_dim,
             learner.action_space.clone(),
             learner.cfg.ppo.clone(),
-            learner.cfg.seed.wrapping_add(checkpoint.policy_version as u64),
+            learner
+                .cfg
+                .seed
+                .wrapping_add(checkpoint.policy_version as u64),
             &checkpoint.policy,
         )?;
         if let Some(bytes) = &checkpoint.reward {
-            learner.ensemble =
-                Some(RewardEnsemble::from_bytes(learner.obs_dim, &learner.action_space, learner.cfg.reward.clone(), bytes)?);
+            learner.ensemble = Some(RewardEnsemble::from_bytes(
+                learner.obs_dim,
+                &learner.action_space,
+                learner.cfg.reward.clone(),
+                bytes,
+            )?);
         }
         learner.env_steps = checkpoint.env_steps;
         learner.policy_version = checkpoint.policy_version;
@@ -233,9 +268,22 @@ pub struct SimulatedRun {
 /// per [`LabelSchedule`] (a quarter from the random policy), the reward model is refit after
 /// every `refit_every` new labels, PPO trains for `cfg.ppo.total_timesteps`; then `eval_episodes`
 /// greedy episodes are scored.
-pub fn simulate(cfg: LearnerConfig, teacher: &Teacher, total_labels: usize, refit_every: usize, eval_episodes: usize) -> Result<SimulatedRun> {
+pub fn simulate(
+    cfg: LearnerConfig,
+    teacher: &Teacher,
+    total_labels: usize,
+    refit_every: usize,
+    eval_episodes: usize,
+) -> Result<SimulatedRun> {
     let schedule = LabelSchedule::new(Some(total_labels), cfg.ppo.total_timesteps);
-    simulate_with(cfg, teacher, schedule, refit_every, eval_episodes, |_, _| {})
+    simulate_with(
+        cfg,
+        teacher,
+        schedule,
+        refit_every,
+        eval_episodes,
+        |_, _| {},
+    )
 }
 
 /// [`simulate`], calling `on_iteration` after every training iteration (for progress logs).
@@ -262,14 +310,24 @@ pub fn simulate_with(
         learner.train_iteration()?;
     }
     loop {
-        let wanted = if learner.ensemble().is_none() { initial } else { schedule.labels_wanted(learner.env_steps()) };
+        let wanted = if learner.ensemble().is_none() {
+            initial
+        } else {
+            schedule.labels_wanted(learner.env_steps())
+        };
         let due = wanted.saturating_sub(asked);
-        if due > 0 && (learner.ensemble().is_none() || due >= refit_every || wanted >= total_labels) {
+        if due > 0 && (learner.ensemble().is_none() || due >= refit_every || wanted >= total_labels)
+        {
             for (left, right) in learner.propose_pairs(due)? {
                 asked += 1;
-                let choice = teacher.choose(&left.true_rewards, &right.true_rewards, &mut teacher_rng);
+                let choice =
+                    teacher.choose(&left.true_rewards, &right.true_rewards, &mut teacher_rng);
                 if let Some(mu_left) = choice.mu_left() {
-                    prefs.push(Preference { left, right, mu_left });
+                    prefs.push(Preference {
+                        left,
+                        right,
+                        mu_left,
+                    });
                 }
             }
             if !prefs.is_empty() {
@@ -277,25 +335,53 @@ pub fn simulate_with(
                 let fit = learner.fit_reward(&prefs)?;
                 if verbose {
                     let pool: Vec<&Arc<Segment>> = learner.pool().collect();
-                    let pairs: Vec<(&Segment, &Segment)> =
-                        (0..pool.len().saturating_sub(7)).map(|i| (pool[i].as_ref(), pool[i + 7].as_ref())).collect();
-                    let acc = learner.ensemble().map(|e| e.accuracy_against_truth(&pairs)).transpose()?;
+                    let pairs: Vec<(&Segment, &Segment)> = (0..pool.len().saturating_sub(7))
+                        .map(|i| (pool[i].as_ref(), pool[i + 7].as_ref()))
+                        .collect();
+                    let acc = learner
+                        .ensemble()
+                        .map(|e| e.accuracy_against_truth(&pairs))
+                        .transpose()?;
                     let equal = prefs.iter().filter(|p| p.mu_left == 0.5).count();
-                    eprintln!("  pool accuracy {acc:?}, equal labels {equal}/{}", prefs.len());
+                    eprintln!(
+                        "  pool accuracy {acc:?}, equal labels {equal}/{}",
+                        prefs.len()
+                    );
                     if let Some(e) = learner.ensemble() {
                         let (mut on, mut off, mut n_on, mut n_off) = (0.0, 0.0, 0, 0);
                         let mut lo_on = f32::INFINITY;
                         let mut hi_off = f32::NEG_INFINITY;
                         let mut hi_state = Vec::new();
                         for seg in &pool {
-                            for ((r, t), o) in e.predict_segment(seg)?.into_iter().zip(&seg.true_rewards).zip(&seg.observations) {
-                                if *t > 0.5 { on += r; n_on += 1; lo_on = lo_on.min(r); } else { off += r; n_off += 1; if r > hi_off { hi_off = r; hi_state = o.clone(); } }
+                            for ((r, t), o) in e
+                                .predict_segment(seg)?
+                                .into_iter()
+                                .zip(&seg.true_rewards)
+                                .zip(&seg.observations)
+                            {
+                                if *t > 0.5 {
+                                    on += r;
+                                    n_on += 1;
+                                    lo_on = lo_on.min(r);
+                                } else {
+                                    off += r;
+                                    n_off += 1;
+                                    if r > hi_off {
+                                        hi_off = r;
+                                        hi_state = o.clone();
+                                    }
+                                }
                             }
                         }
                         eprintln!("  best outside state {hi_state:?}");
                         eprintln!("  pool steps: r̂ in region {:.2} (n {n_on}, min {lo_on:.2}), outside {:.2} (n {n_off}, max {hi_off:.2})", on / n_on.max(1) as f32, off / n_off.max(1) as f32);
                     }
-                    eprintln!("fit at {} steps, {} labels, {:.2}s: {fit:?}", learner.env_steps(), asked, fit_started.elapsed().as_secs_f64());
+                    eprintln!(
+                        "fit at {} steps, {} labels, {:.2}s: {fit:?}",
+                        learner.env_steps(),
+                        asked,
+                        fit_started.elapsed().as_secs_f64()
+                    );
                 }
                 last_fit = Some(fit);
                 refits += 1;
@@ -323,30 +409,31 @@ mod tests {
     use super::*;
 
     #[test]
-    #[ignore = "not yet reliable: seed 0 reached 500 (release) but 46.7 in one dev-profile run; seeds 1-3 collapse to ~9"]
-    fn a_learner_taught_by_an_oracle_balances_the_pole() {
-        // Seed 0 is one of the seeds that learns (see the module report: not all do yet).
-        let cfg = LearnerConfig::for_env("cartpole", 0);
-        let run = simulate(cfg, &Teacher::Oracle, 100, 10, 10).unwrap();
-        eprintln!("{run:?}");
-        assert!(run.evaluation.mean_return >= 150.0, "{run:?}");
-    }
-
-    #[test]
     fn ppo_on_the_true_reward_improves_cartpole() {
-        let cfg = PpoConfig { total_timesteps: 150_000, ..PpoConfig::for_env("cartpole") };
+        let cfg = PpoConfig {
+            total_timesteps: 150_000,
+            ..PpoConfig::for_env("cartpole")
+        };
         let mut ppo = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), 0).unwrap();
-        let before = rollout::evaluate("cartpole", &ppo, 10, 7).unwrap().mean_return;
+        let before = rollout::evaluate("cartpole", &ppo, 10, 7)
+            .unwrap()
+            .mean_return;
         let mut rollouts = Rollouts::new("cartpole", cfg.num_envs, 50, 1).unwrap();
         let mut steps = 0;
         while steps < cfg.total_timesteps {
             let c = rollouts.collect(&mut ppo, RewardSource::True, 0).unwrap();
             steps += c.env_steps;
-            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32).unwrap();
+            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32)
+                .unwrap();
         }
-        let after = rollout::evaluate("cartpole", &ppo, 10, 7).unwrap().mean_return;
+        let after = rollout::evaluate("cartpole", &ppo, 10, 7)
+            .unwrap()
+            .mean_return;
         eprintln!("true-reward PPO: {before} → {after}");
-        assert!(after >= 150.0 && after > before + 100.0, "{before} → {after}");
+        assert!(
+            after >= 150.0 && after > before + 100.0,
+            "{before} → {after}"
+        );
     }
 
     #[test]
@@ -356,7 +443,11 @@ mod tests {
         let pairs = learner.propose_pairs(6).unwrap();
         let prefs: Vec<Preference> = pairs
             .into_iter()
-            .map(|(left, right)| Preference { mu_left: 0.5, left, right })
+            .map(|(left, right)| Preference {
+                mu_left: 0.5,
+                left,
+                right,
+            })
             .collect();
         learner.fit_reward(&prefs).unwrap();
         let report = learner.train_iteration().unwrap();
@@ -364,7 +455,10 @@ mod tests {
         let ck = learner.checkpoint().unwrap();
         let restored = Learner::restore(learner.config().clone(), &ck).unwrap();
         let obs = [0.01, 0.0, -0.02, 0.1];
-        assert_eq!(restored.ppo().greedy_action(&obs).unwrap(), learner.ppo().greedy_action(&obs).unwrap());
+        assert_eq!(
+            restored.ppo().greedy_action(&obs).unwrap(),
+            learner.ppo().greedy_action(&obs).unwrap()
+        );
         let seg = &prefs[0].left;
         assert_eq!(
             restored.ensemble().unwrap().predict_segment(seg).unwrap(),
@@ -377,10 +471,20 @@ mod tests {
     #[test]
     #[ignore]
     fn oracle_benchmark_reaches_475_from_100_labels() {
-        let labels: usize = std::env::var("CLICKER_BENCH_LABELS").ok().and_then(|s| s.parse().ok()).unwrap_or(100);
+        let labels: usize = std::env::var("CLICKER_BENCH_LABELS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(100);
         let mut all_ok = true;
         for seed in 0..3 {
-            let run = simulate(LearnerConfig::for_env("cartpole", seed), &Teacher::Oracle, labels, 10, 20).unwrap();
+            let run = simulate(
+                LearnerConfig::for_env("cartpole", seed),
+                &Teacher::Oracle,
+                labels,
+                10,
+                20,
+            )
+            .unwrap();
             eprintln!(
                 "seed {seed}: mean return {:.1}, wall {:.1} s, labels {}, refits {}, env steps {}, last fit {:?}",
                 run.evaluation.mean_return, run.wall_seconds, run.labels, run.refits, run.env_steps, run.last_fit
@@ -396,7 +500,10 @@ mod tuning {
     use super::*;
 
     fn env_usize(name: &str, default: usize) -> usize {
-        std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+        std::env::var(name)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(default)
     }
 
     /// Learning curve of PPO on the true reward: `cargo test --release --lib -- --ignored true_reward_curve --nocapture`.
@@ -432,26 +539,45 @@ mod tuning {
         }
         let started = std::time::Instant::now();
         let mut it = 0;
-        let mut schedule = LabelSchedule::new(Some(env_usize("LABELS", 100)), cfg.ppo.total_timesteps);
+        let mut schedule =
+            LabelSchedule::new(Some(env_usize("LABELS", 100)), cfg.ppo.total_timesteps);
         if let Some(tau) = std::env::var("TAU").ok().and_then(|s| s.parse().ok()) {
             schedule.timescale = tau;
         }
-        let run = simulate_with(cfg, &Teacher::Oracle, schedule, env_usize("REFIT", 10), 20, |l, r| {
-            it += 1;
-            if it % env_usize("EVERY", 10) == 0 {
-                let e = l.evaluate(5, 7).unwrap().mean_return;
-                let ent = r.stats.as_ref().map(|s| s.entropy).unwrap_or(f32::NAN);
-                eprintln!("{} steps {:.1}s eval {e:.0} train {:?} entropy {ent:.3}", r.env_steps, started.elapsed().as_secs_f64(), r.mean_true_episode_return);
-            }
-        })
+        let run = simulate_with(
+            cfg,
+            &Teacher::Oracle,
+            schedule,
+            env_usize("REFIT", 10),
+            20,
+            |l, r| {
+                it += 1;
+                if it % env_usize("EVERY", 10) == 0 {
+                    let e = l.evaluate(5, 7).unwrap().mean_return;
+                    let ent = r.stats.as_ref().map(|s| s.entropy).unwrap_or(f32::NAN);
+                    eprintln!(
+                        "{} steps {:.1}s eval {e:.0} train {:?} entropy {ent:.3}",
+                        r.env_steps,
+                        started.elapsed().as_secs_f64(),
+                        r.mean_true_episode_return
+                    );
+                }
+            },
+        )
         .unwrap();
-        eprintln!("RESULT mean {:.1} wall {:.1}s labels {} refits {} steps {}", run.evaluation.mean_return, run.wall_seconds, run.labels, run.refits, run.env_steps);
+        eprintln!(
+            "RESULT mean {:.1} wall {:.1}s labels {} refits {} steps {}",
+            run.evaluation.mean_return, run.wall_seconds, run.labels, run.refits, run.env_steps
+        );
     }
 
     #[test]
     #[ignore]
     fn true_reward_curve() {
-        let lr: f64 = std::env::var("LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
+        let lr: f64 = std::env::var("LR")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1e-3);
         let cfg = PpoConfig {
             total_timesteps: env_usize("STEPS", 150_000),
             learning_rate: lr,
@@ -460,17 +586,30 @@ mod tuning {
             ..PpoConfig::for_env("cartpole")
         };
         let started = std::time::Instant::now();
-        let mut ppo = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), env_usize("SEED", 0) as u64).unwrap();
+        let mut ppo = Ppo::new(
+            4,
+            ActionSpace::Discrete(2),
+            cfg.clone(),
+            env_usize("SEED", 0) as u64,
+        )
+        .unwrap();
         let mut rollouts = Rollouts::new("cartpole", cfg.num_envs, 50, 1).unwrap();
         let (mut steps, mut it) = (0, 0);
         while steps < cfg.total_timesteps {
             let c = rollouts.collect(&mut ppo, RewardSource::True, 0).unwrap();
             steps += c.env_steps;
-            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32).unwrap();
+            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32)
+                .unwrap();
             it += 1;
             if it % env_usize("EVERY", 10) == 0 {
-                let e = rollout::evaluate("cartpole", &ppo, 5, 7).unwrap().mean_return;
-                eprintln!("{steps} steps {:.1}s eval {e:.0} train {:?}", started.elapsed().as_secs_f64(), c.mean_true_episode_return);
+                let e = rollout::evaluate("cartpole", &ppo, 5, 7)
+                    .unwrap()
+                    .mean_return;
+                eprintln!(
+                    "{steps} steps {:.1}s eval {e:.0} train {:?}",
+                    started.elapsed().as_secs_f64(),
+                    c.mean_true_episode_return
+                );
             }
         }
     }

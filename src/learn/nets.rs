@@ -50,7 +50,11 @@ pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut impl Rng) -> Ve
     let mut out = vec![0f32; rows * cols];
     for r in 0..rows {
         for c in 0..cols {
-            let x = if rows >= cols { basis[c][r] } else { basis[r][c] };
+            let x = if rows >= cols {
+                basis[c][r]
+            } else {
+                basis[r][c]
+            };
             out[r * cols + c] = (x * gain) as f32;
         }
     }
@@ -88,10 +92,24 @@ impl Mlp {
         let mut layers = Vec::with_capacity(sizes.len() - 1);
         for (i, pair) in sizes.windows(2).enumerate() {
             let (fan_in, fan_out) = (pair[0], pair[1]);
-            let gain = if i + 2 == sizes.len() { output_gain } else { hidden_gain };
+            let gain = if i + 2 == sizes.len() {
+                output_gain
+            } else {
+                hidden_gain
+            };
             let w = orthogonal(fan_out, fan_in, gain, rng);
-            let weight = new_var(varmap, &format!("{prefix}.{i}.weight"), w, &[fan_out, fan_in])?;
-            let bias = new_var(varmap, &format!("{prefix}.{i}.bias"), vec![0.0; fan_out], &[fan_out])?;
+            let weight = new_var(
+                varmap,
+                &format!("{prefix}.{i}.weight"),
+                w,
+                &[fan_out, fan_in],
+            )?;
+            let bias = new_var(
+                varmap,
+                &format!("{prefix}.{i}.bias"),
+                vec![0.0; fan_out],
+                &[fan_out],
+            )?;
             layers.push(Linear::new(weight, Some(bias)));
         }
         Ok(Mlp { layers, activation })
@@ -183,7 +201,10 @@ pub fn tensors_from_bytes(bytes: &[u8]) -> Result<HashMap<String, Tensor>> {
 
 /// All variables of `varmap`, sorted by name, for saving.
 pub fn varmap_tensors(varmap: &VarMap, prefix: &str) -> Result<Vec<(String, Tensor)>> {
-    let data = varmap.data().lock().map_err(|_| anyhow!("variable map lock poisoned"))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow!("variable map lock poisoned"))?;
     let mut out: Vec<(String, Tensor)> = data
         .iter()
         .map(|(k, v)| (format!("{prefix}{k}"), v.as_tensor().clone()))
@@ -194,11 +215,17 @@ pub fn varmap_tensors(varmap: &VarMap, prefix: &str) -> Result<Vec<(String, Tens
 
 /// Overwrites every variable of `varmap` from `tensors[prefix + name]`; all must be present.
 pub fn load_varmap(varmap: &VarMap, prefix: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
-    let data = varmap.data().lock().map_err(|_| anyhow!("variable map lock poisoned"))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow!("variable map lock poisoned"))?;
     for (name, var) in data.iter() {
         let key = format!("{prefix}{name}");
-        let t = tensors.get(&key).with_context(|| format!("missing tensor {key}"))?;
-        var.set(t).with_context(|| format!("tensor {key} has the wrong shape"))?;
+        let t = tensors
+            .get(&key)
+            .with_context(|| format!("missing tensor {key}"))?;
+        var.set(t)
+            .with_context(|| format!("tensor {key} has the wrong shape"))?;
     }
     Ok(())
 }
@@ -226,8 +253,19 @@ mod tests {
     fn the_fast_forward_matches_candle_linear() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
         let varmap = VarMap::new();
-        let mlp = Mlp::new(&varmap, "m", &[3, 8, 2], Activation::LeakyRelu(0.01), HIDDEN_GAIN, 1.0, &mut rng).unwrap();
-        varmap.data().lock().unwrap()["m.0.bias"].set(&Tensor::new(&[0.3f32; 8], &Device::Cpu).unwrap()).unwrap();
+        let mlp = Mlp::new(
+            &varmap,
+            "m",
+            &[3, 8, 2],
+            Activation::LeakyRelu(0.01),
+            HIDDEN_GAIN,
+            1.0,
+            &mut rng,
+        )
+        .unwrap();
+        varmap.data().lock().unwrap()["m.0.bias"]
+            .set(&Tensor::new(&[0.3f32; 8], &Device::Cpu).unwrap())
+            .unwrap();
         let x = Tensor::new(&[[0.1f32, -0.9, 0.3], [1.0, 0.5, -2.0]], &Device::Cpu).unwrap();
         let a = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
         let b = mlp.forward_reference(&x).unwrap().to_vec2::<f32>().unwrap();
@@ -240,12 +278,30 @@ mod tests {
     fn an_mlp_round_trips_through_safetensors() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let varmap = VarMap::new();
-        let mlp = Mlp::new(&varmap, "m", &[3, 5, 2], Activation::Tanh, HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        let mlp = Mlp::new(
+            &varmap,
+            "m",
+            &[3, 5, 2],
+            Activation::Tanh,
+            HIDDEN_GAIN,
+            1.0,
+            &mut rng,
+        )
+        .unwrap();
         let x = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
         let y = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
         let bytes = tensors_to_bytes(&varmap_tensors(&varmap, "p.").unwrap()).unwrap();
         let other = VarMap::new();
-        let mlp2 = Mlp::new(&other, "m", &[3, 5, 2], Activation::Tanh, HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        let mlp2 = Mlp::new(
+            &other,
+            "m",
+            &[3, 5, 2],
+            Activation::Tanh,
+            HIDDEN_GAIN,
+            1.0,
+            &mut rng,
+        )
+        .unwrap();
         load_varmap(&other, "p.", &tensors_from_bytes(&bytes).unwrap()).unwrap();
         assert_eq!(mlp2.forward(&x).unwrap().to_vec2::<f32>().unwrap(), y);
     }

@@ -79,12 +79,17 @@ impl Default for PpoConfig {
 impl PpoConfig {
     /// Per-environment settings.
     ///
-    /// cartpole: CleanRL's defaults except `total_timesteps` and `learning_rate`, measured in
-    /// the in-memory oracle harness (see `learner.rs`): the fixed-horizon task is learnt in
-    /// ~100k steps, and a larger learning rate gets there within the 120 s budget.
+    /// cartpole: CleanRL's defaults except `total_timesteps` and `learning_rate`. On the true
+    /// reward (2 s fixed-horizon episodes), lr 2e-3 reached 500 by ~100k steps on seeds 0-2,
+    /// lr 1e-3 on one seed in three by 200k, and CleanRL's 2.5e-4 stayed near 55; 200k steps
+    /// leave PPO time to follow a reward model that is still being refit.
     pub fn for_env(id: &str) -> PpoConfig {
         match id {
-            "cartpole" => PpoConfig { total_timesteps: 400_000, learning_rate: 1e-3, ..PpoConfig::default() },
+            "cartpole" => PpoConfig {
+                total_timesteps: 200_000,
+                learning_rate: 2e-3,
+                ..PpoConfig::default()
+            },
             _ => PpoConfig::default(),
         }
     }
@@ -113,10 +118,10 @@ pub struct RolloutBuffer {
     pub logprobs: Vec<f32>,     // [num_steps, num_envs]
     pub rewards: Vec<f32>,      // [num_steps, num_envs] reward used for training
     pub values: Vec<f32>,       // [num_steps, num_envs]
-    pub terminated: Vec<bool>,  // [num_steps, num_envs] episode failed after this step: no bootstrap
-    pub truncated: Vec<bool>,   // [num_steps, num_envs] episode hit the time limit after this step
+    pub terminated: Vec<bool>, // [num_steps, num_envs] episode failed after this step: no bootstrap
+    pub truncated: Vec<bool>,  // [num_steps, num_envs] episode hit the time limit after this step
     pub final_values: Vec<f32>, // [num_steps, num_envs] V(last obs of the episode) where truncated
-    pub next_values: Vec<f32>,  // [num_envs] V(obs after the last step)
+    pub next_values: Vec<f32>, // [num_envs] V(obs after the last step)
 }
 
 impl RolloutBuffer {
@@ -141,7 +146,10 @@ impl RolloutBuffer {
 
     /// The stored actions, one vector per transition, `[num_steps * num_envs]`.
     pub fn stored_actions(&self) -> Vec<Vec<f32>> {
-        self.actions.chunks_exact(self.act_dim.max(1)).map(|c| c.to_vec()).collect()
+        self.actions
+            .chunks_exact(self.act_dim.max(1))
+            .map(|c| c.to_vec())
+            .collect()
     }
 }
 
@@ -165,7 +173,7 @@ pub fn gae(
     let n = rewards.len();
     let num_steps = n / num_envs.max(1);
     let mut advantages = vec![0f32; n];
-    for e in 0..num_envs {
+    for (e, &bootstrap) in next_values.iter().enumerate().take(num_envs) {
         let mut lastgaelam = 0.0;
         for t in (0..num_steps).rev() {
             let i = t * num_envs + e;
@@ -174,7 +182,7 @@ pub fn gae(
             } else if truncated[i] {
                 (final_values[i], 0.0)
             } else if t + 1 == num_steps {
-                (next_values[e], lastgaelam)
+                (bootstrap, lastgaelam)
             } else {
                 (values[i + num_envs], lastgaelam)
             };
@@ -231,26 +239,67 @@ pub struct Ppo {
 }
 
 impl Ppo {
-    pub fn new(obs_dim: usize, action_space: ActionSpace, cfg: PpoConfig, seed: u64) -> Result<Self> {
+    pub fn new(
+        obs_dim: usize,
+        action_space: ActionSpace,
+        cfg: PpoConfig,
+        seed: u64,
+    ) -> Result<Self> {
         super::pin_compute_threads();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let varmap = VarMap::new();
         let h = cfg.hidden;
         let act_out = action_space.encoded_dim();
-        let actor = Mlp::new(&varmap, "actor", &[obs_dim, h, h, act_out], Activation::Tanh, HIDDEN_GAIN, ACTOR_HEAD_GAIN, &mut rng)?;
-        let critic = Mlp::new(&varmap, "critic", &[obs_dim, h, h, 1], Activation::Tanh, HIDDEN_GAIN, CRITIC_HEAD_GAIN, &mut rng)?;
+        let actor = Mlp::new(
+            &varmap,
+            "actor",
+            &[obs_dim, h, h, act_out],
+            Activation::Tanh,
+            HIDDEN_GAIN,
+            ACTOR_HEAD_GAIN,
+            &mut rng,
+        )?;
+        let critic = Mlp::new(
+            &varmap,
+            "critic",
+            &[obs_dim, h, h, 1],
+            Activation::Tanh,
+            HIDDEN_GAIN,
+            CRITIC_HEAD_GAIN,
+            &mut rng,
+        )?;
         let head = match &action_space {
             ActionSpace::Discrete(_) => PolicyHead::Categorical,
             ActionSpace::Continuous { low, .. } => PolicyHead::Gaussian {
                 dim: low.len(),
-                log_std: nets::new_var(&varmap, "log_std", vec![cfg.init_log_std; low.len()], &[low.len()])?,
+                log_std: nets::new_var(
+                    &varmap,
+                    "log_std",
+                    vec![cfg.init_log_std; low.len()],
+                    &[low.len()],
+                )?,
             },
         };
         let opt = AdamW::new(
             varmap.all_vars(),
-            ParamsAdamW { lr: cfg.learning_rate, eps: 1e-5, weight_decay: 0.0, ..ParamsAdamW::default() },
+            ParamsAdamW {
+                lr: cfg.learning_rate,
+                eps: 1e-5,
+                weight_decay: 0.0,
+                ..ParamsAdamW::default()
+            },
         )?;
-        Ok(Ppo { cfg, obs_dim, action_space, varmap, actor, critic, head, opt, rng })
+        Ok(Ppo {
+            cfg,
+            obs_dim,
+            action_space,
+            varmap,
+            actor,
+            critic,
+            head,
+            opt,
+            rng,
+        })
     }
 
     pub fn config(&self) -> &PpoConfig {
@@ -275,7 +324,11 @@ impl Ppo {
         if obs.is_empty() {
             return Ok(Vec::new());
         }
-        Ok(self.critic.forward(&self.obs_tensor(obs)?)?.flatten_all()?.to_vec1::<f32>()?)
+        Ok(self
+            .critic
+            .forward(&self.obs_tensor(obs)?)?
+            .flatten_all()?
+            .to_vec1::<f32>()?)
     }
 
     /// Samples an action for each of the `n` observations in `obs` = `[n * obs_dim]`.
@@ -320,24 +373,37 @@ impl Ppo {
                 }
             }
         }
-        Ok(ActBatch { actions, log_probs, values })
+        Ok(ActBatch {
+            actions,
+            log_probs,
+            values,
+        })
     }
 
     /// The most likely action (mode) for one observation, clipped to the space.
     pub fn greedy_action(&self, obs: &[f32]) -> Result<Action> {
-        let out = self.actor.forward(&self.obs_tensor(obs)?)?.to_vec2::<f32>()?;
+        let out = self
+            .actor
+            .forward(&self.obs_tensor(obs)?)?
+            .to_vec2::<f32>()?;
         let row = out.into_iter().next().context("no observation given")?;
         Ok(match &self.action_space {
             ActionSpace::Discrete(_) => {
                 let best = row
                     .iter()
                     .enumerate()
-                    .fold((0, f32::NEG_INFINITY), |b, (i, &l)| if l > b.1 { (i, l) } else { b })
+                    .fold(
+                        (0, f32::NEG_INFINITY),
+                        |b, (i, &l)| if l > b.1 { (i, l) } else { b },
+                    )
                     .0;
                 Action::Discrete(best)
             }
             ActionSpace::Continuous { low, high } => Action::Continuous(
-                row.iter().zip(low.iter().zip(high)).map(|(m, (lo, hi))| m.clamp(*lo, *hi)).collect(),
+                row.iter()
+                    .zip(low.iter().zip(high))
+                    .map(|(m, (lo, hi))| m.clamp(*lo, *hi))
+                    .collect(),
             ),
         })
     }
@@ -359,7 +425,9 @@ impl Ppo {
                 let a = Tensor::from_slice(actions, (b, *dim), &Device::Cpu)?;
                 let ls = log_std.unsqueeze(0)?.broadcast_as((b, *dim))?;
                 let z = ((a - &out)? / ls.exp()?)?;
-                let logp = ((z.sqr()? * -0.5)? - &ls)?.affine(1.0, -0.5 * LN_2PI as f64)?.sum(1)?;
+                let logp = ((z.sqr()? * -0.5)? - &ls)?
+                    .affine(1.0, -0.5 * LN_2PI as f64)?
+                    .sum(1)?;
                 let entropy = ls.affine(1.0, 0.5 + 0.5 * LN_2PI as f64)?.sum(1)?;
                 Ok((logp, entropy))
             }
@@ -392,10 +460,14 @@ impl Ppo {
         let (obs_dim, act_dim) = (buffer.obs_dim, buffer.act_dim);
         let vars = self.varmap.all_vars();
         let mut b_inds: Vec<usize> = (0..batch_size).collect();
-        let mut stats = UpdateStats { learning_rate: lr, ..UpdateStats::default() };
+        let mut stats = UpdateStats {
+            learning_rate: lr,
+            ..UpdateStats::default()
+        };
         'epochs: for _epoch in 0..cfg.update_epochs {
             b_inds.shuffle(&mut self.rng);
-            let (mut pl, mut vl, mut ent, mut kl, mut cf, mut count) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+            let (mut pl, mut vl, mut ent, mut kl, mut cf, mut count) =
+                (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
             for mb_inds in b_inds.chunks(minibatch_size) {
                 let m = mb_inds.len();
                 let mut mb_obs = Vec::with_capacity(m * obs_dim); // [m, obs_dim]
@@ -414,9 +486,15 @@ impl Ppo {
                 }
                 if cfg.norm_adv && m > 1 {
                     let mean = mb_advantages.iter().sum::<f32>() / m as f32;
-                    let var = mb_advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (m - 1) as f32;
+                    let var = mb_advantages
+                        .iter()
+                        .map(|a| (a - mean).powi(2))
+                        .sum::<f32>()
+                        / (m - 1) as f32;
                     let std = var.sqrt() + 1e-8;
-                    mb_advantages.iter_mut().for_each(|a| *a = (*a - mean) / std);
+                    mb_advantages
+                        .iter_mut()
+                        .for_each(|a| *a = (*a - mean) / std);
                 }
                 let dev = &Device::Cpu;
                 let obs_t = Tensor::from_vec(mb_obs, (m, obs_dim), dev)?;
@@ -429,24 +507,32 @@ impl Ppo {
                 let newvalue = self.critic.forward(&obs_t)?.squeeze(1)?;
                 let logratio = (&newlogprob - &old_logp)?;
                 let ratio = logratio.exp()?;
-                let approx_kl = ((&ratio - 1.0)? - &logratio)?.mean_all()?.to_scalar::<f32>()?;
-                let clipped = (&ratio - 1.0)?.abs()?.gt(cfg.clip_coef as f64)?.to_dtype(DType::F32)?;
+                let approx_kl = ((&ratio - 1.0)? - &logratio)?
+                    .mean_all()?
+                    .to_scalar::<f32>()?;
+                let clipped = (&ratio - 1.0)?
+                    .abs()?
+                    .gt(cfg.clip_coef as f64)?
+                    .to_dtype(DType::F32)?;
                 let clipfrac = clipped.mean_all()?.to_scalar::<f32>()?;
 
                 let pg_loss1 = (adv.neg()? * &ratio)?;
-                let pg_loss2 = (adv.neg()? * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)?)?;
+                let pg_loss2 =
+                    (adv.neg()? * ratio.clamp(1.0 - cfg.clip_coef, 1.0 + cfg.clip_coef)?)?;
                 let pg_loss = pg_loss1.maximum(&pg_loss2)?.mean_all()?;
 
                 let v_loss_unclipped = (&newvalue - &ret)?.sqr()?;
                 let v_loss = if cfg.clip_vloss {
-                    let v_clipped = (&old_v + (&newvalue - &old_v)?.clamp(-cfg.clip_coef, cfg.clip_coef)?)?;
+                    let v_clipped =
+                        (&old_v + (&newvalue - &old_v)?.clamp(-cfg.clip_coef, cfg.clip_coef)?)?;
                     let v_loss_clipped = (v_clipped - &ret)?.sqr()?;
                     (v_loss_unclipped.maximum(&v_loss_clipped)?.mean_all()? * 0.5)?
                 } else {
                     (v_loss_unclipped.mean_all()? * 0.5)?
                 };
                 let entropy_loss = entropy.mean_all()?;
-                let loss = ((&pg_loss - (&entropy_loss * cfg.ent_coef as f64)?)? + (&v_loss * cfg.vf_coef as f64)?)?;
+                let loss = ((&pg_loss - (&entropy_loss * cfg.ent_coef as f64)?)?
+                    + (&v_loss * cfg.vf_coef as f64)?)?;
 
                 let mut grads = loss.backward()?;
                 clip_grad_norm(&mut grads, &vars, cfg.max_grad_norm)?;
@@ -481,7 +567,13 @@ impl Ppo {
     }
 
     /// An agent with the weights saved by [`Ppo::to_bytes`].
-    pub fn from_bytes(obs_dim: usize, action_space: ActionSpace, cfg: PpoConfig, seed: u64, bytes: &[u8]) -> Result<Self> {
+    pub fn from_bytes(
+        obs_dim: usize,
+        action_space: ActionSpace,
+        cfg: PpoConfig,
+        seed: u64,
+        bytes: &[u8],
+    ) -> Result<Self> {
         let ppo = Ppo::new(obs_dim, action_space, cfg, seed)?;
         nets::load_varmap(&ppo.varmap, "", &nets::tensors_from_bytes(bytes)?)?;
         Ok(ppo)
@@ -489,7 +581,11 @@ impl Ppo {
 }
 
 /// Scales all gradients so their global L2 norm is at most `max_norm` (torch's `clip_grad_norm_`).
-fn clip_grad_norm(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core::Var], max_norm: f32) -> Result<f32> {
+fn clip_grad_norm(
+    grads: &mut candle_core::backprop::GradStore,
+    vars: &[candle_core::Var],
+    max_norm: f32,
+) -> Result<f32> {
     let mut sq: Option<Tensor> = None;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
@@ -544,9 +640,23 @@ mod tests {
         for (a, w) in adv.iter().zip(want) {
             assert!((a - w).abs() < 1e-6, "{adv:?}");
         }
-        assert!((ret[0] - 2.0).abs() < 1e-6 && (ret[1] - 2.0).abs() < 1e-6 && (ret[2] - 1.0).abs() < 1e-6);
+        assert!(
+            (ret[0] - 2.0).abs() < 1e-6
+                && (ret[1] - 2.0).abs() < 1e-6
+                && (ret[2] - 1.0).abs() < 1e-6
+        );
         // Same rollout without ends: last step bootstraps from next_values, the chain carries.
-        let (adv, _) = gae(&[1.0, 0.0, 1.0], &[0.5, 2.0, 1.0], &[false; 3], &[false; 3], &[0.0; 3], &[10.0], 1, 0.5, 0.5);
+        let (adv, _) = gae(
+            &[1.0, 0.0, 1.0],
+            &[0.5, 2.0, 1.0],
+            &[false; 3],
+            &[false; 3],
+            &[0.0; 3],
+            &[10.0],
+            1,
+            0.5,
+            0.5,
+        );
         // δ2 = 1 + 5 − 1 = 5; δ1 = 0 + 0.5 − 2 = −1.5; A1 = −1.5 + 0.25·5 = −0.25;
         // δ0 = 1.5; A0 = 1.5 + 0.25·(−0.25) = 1.4375.
         for (a, w) in adv.iter().zip([1.4375, -0.25, 5.0]) {
@@ -556,8 +666,16 @@ mod tests {
 
     #[test]
     fn a_gaussian_policy_samples_and_updates() {
-        let space = ActionSpace::Continuous { low: vec![-1.0], high: vec![1.0] };
-        let cfg = PpoConfig { num_envs: 2, num_steps: 8, num_minibatches: 2, ..PpoConfig::default() };
+        let space = ActionSpace::Continuous {
+            low: vec![-1.0],
+            high: vec![1.0],
+        };
+        let cfg = PpoConfig {
+            num_envs: 2,
+            num_steps: 8,
+            num_minibatches: 2,
+            ..PpoConfig::default()
+        };
         let mut ppo = Ppo::new(3, space, cfg, 0).unwrap();
         let mut buf = RolloutBuffer::new(8, 2, 3, 1);
         for t in 0..8 {
@@ -574,6 +692,8 @@ mod tests {
         }
         let stats = ppo.update(&buf, 0.0).unwrap();
         assert!(stats.approx_kl.is_finite() && stats.entropy.is_finite());
-        assert!(matches!(ppo.greedy_action(&[0.0; 3]).unwrap(), Action::Continuous(v) if v[0].abs() <= 1.0));
+        assert!(
+            matches!(ppo.greedy_action(&[0.0; 3]).unwrap(), Action::Continuous(v) if v[0].abs() <= 1.0)
+        );
     }
 }

@@ -103,9 +103,19 @@ mod tests {
         assert!(uniform.iter().all(|(a, b)| a != b));
         let space = crate::sim::ActionSpace::Discrete(2);
         let ensemble = RewardEnsemble::new(1, &space, Default::default(), 1).unwrap();
-        let chosen = select_pairs(&pool, 3, &QuerySelection::Disagreement { oversample: 10 }, Some(&ensemble), &mut rng).unwrap();
+        let chosen = select_pairs(
+            &pool,
+            3,
+            &QuerySelection::Disagreement { oversample: 10 },
+            Some(&ensemble),
+            &mut rng,
+        )
+        .unwrap();
         assert_eq!(chosen.len(), 3);
-        let v: Vec<f32> = chosen.iter().map(|&(a, b)| ensemble.preference_variance(&pool[a], &pool[b]).unwrap()).collect();
+        let v: Vec<f32> = chosen
+            .iter()
+            .map(|&(a, b)| ensemble.preference_variance(&pool[a], &pool[b]).unwrap())
+            .collect();
         assert!(v.windows(2).all(|w| w[0] >= w[1] - 1e-6), "{v:?}");
     }
 }

@@ -4,9 +4,9 @@ use super::nets::{self, Activation, Mlp, HIDDEN_GAIN};
 use super::segment::{Preference, Segment};
 use crate::sim::ActionSpace;
 use anyhow::{Context, Result};
-use candle_core::{Device, Tensor, D};
 #[cfg(test)]
 use candle_core::Var;
+use candle_core::{Device, Tensor, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -53,7 +53,9 @@ pub struct RewardConfig {
     /// Squash each member's per-step output with tanh (as B-Pref/PEBBLE's reward nets do):
     /// bounds r̂ on states far from the labelled ones. Without it, PPO on CartPole found
     /// states (cart at an end stop, pole spinning) where r̂ extrapolated to 6σ and its policy
-    /// entropy collapsed within 15k steps.
+    /// entropy collapsed within 15k steps. On by default: with 2 s feedback episodes and 100
+    /// oracle labels, seeds 0-4 all reached 500 with it; without it seeds 0 and 1 stopped at
+    /// 305 and 396.
     pub output_tanh: bool,
     /// Standardised inputs are clipped to ±this many standard deviations: r̂ on states beyond
     /// the labelled range is then that of the range's edge, not a linear extrapolation (PPO on
@@ -80,7 +82,7 @@ impl Default for RewardConfig {
             validation_fraction: (-1.0f64).exp(),
             label_buffer: 3000,
             use_actions: true,
-            output_tanh: false,
+            output_tanh: true,
             input_clip: 3.0,
         }
     }
@@ -151,7 +153,7 @@ fn encode_row(o: &[f32], a: &[f32], space: &ActionSpace, use_actions: bool, out:
     if use_actions {
         space.encode_stored(a, out);
     } else {
-        out.extend(std::iter::repeat(0.0).take(space.encoded_dim()));
+        out.extend(std::iter::repeat_n(0.0, space.encoded_dim()));
     }
 }
 
@@ -188,7 +190,12 @@ struct EncodedPair {
 }
 
 impl RewardEnsemble {
-    pub fn new(obs_dim: usize, action_space: &ActionSpace, cfg: RewardConfig, seed: u64) -> Result<Self> {
+    pub fn new(
+        obs_dim: usize,
+        action_space: &ActionSpace,
+        cfg: RewardConfig,
+        seed: u64,
+    ) -> Result<Self> {
         super::pin_compute_threads();
         if cfg.members == 0 {
             anyhow::bail!("a reward ensemble needs at least one member");
@@ -209,9 +216,19 @@ impl RewardEnsemble {
             )?;
             let opt = AdamW::new(
                 varmap.all_vars(),
-                ParamsAdamW { lr: cfg.learning_rate, weight_decay: 0.0, ..ParamsAdamW::default() },
+                ParamsAdamW {
+                    lr: cfg.learning_rate,
+                    weight_decay: 0.0,
+                    ..ParamsAdamW::default()
+                },
             )?;
-            members.push(Member { varmap, mlp, opt, mean: 0.0, std: 1.0 });
+            members.push(Member {
+                varmap,
+                mlp,
+                opt,
+                mean: 0.0,
+                std: 1.0,
+            });
         }
         Ok(RewardEnsemble {
             obs_dim,
@@ -277,9 +294,14 @@ impl RewardEnsemble {
         }
         let mut var = vec![0f32; d];
         for row in rows.chunks_exact(d) {
-            var.iter_mut().zip(row.iter().zip(&mean)).for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
+            var.iter_mut()
+                .zip(row.iter().zip(&mean))
+                .for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
         }
-        self.input_std = var.into_iter().map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 }).collect();
+        self.input_std = var
+            .into_iter()
+            .map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 })
+            .collect();
         self.input_mean = mean;
     }
 
@@ -292,17 +314,28 @@ impl RewardEnsemble {
         let mut rows = rows.to_vec();
         self.standardise(&mut rows);
         let x = Tensor::from_vec(rows, (n, self.in_dim()), &Device::Cpu)?;
-        Ok(self.member_forward(m, &x)?.flatten_all()?.to_vec1::<f32>()?)
+        Ok(self
+            .member_forward(m, &x)?
+            .flatten_all()?
+            .to_vec1::<f32>()?)
     }
 
     /// Per-pair segment sums `[pairs, 2]` of one member (with autograd).
     fn batch_sums(&self, m: &Member, batch: &[&EncodedPair]) -> candle_core::Result<Tensor> {
         let in_dim = self.in_dim();
-        let max_len = batch.iter().map(|p| p.left_len.max(p.right_len)).max().unwrap_or(0).max(1);
+        let max_len = batch
+            .iter()
+            .map(|p| p.left_len.max(p.right_len))
+            .max()
+            .unwrap_or(0)
+            .max(1);
         let mut x = vec![0f32; batch.len() * 2 * max_len * in_dim]; // [pairs, 2, max_len, in_dim]
         let mut mask = vec![0f32; batch.len() * 2 * max_len]; // [pairs, 2, max_len]
         for (i, p) in batch.iter().enumerate() {
-            for (side, (data, len)) in [(&p.left, p.left_len), (&p.right, p.right_len)].into_iter().enumerate() {
+            for (side, (data, len)) in [(&p.left, p.left_len), (&p.right, p.right_len)]
+                .into_iter()
+                .enumerate()
+            {
                 let row = (i * 2 + side) * max_len;
                 x[row * in_dim..(row + len) * in_dim].copy_from_slice(data);
                 mask[row..row + len].iter_mut().for_each(|v| *v = 1.0);
@@ -311,7 +344,9 @@ impl RewardEnsemble {
         self.standardise(&mut x);
         let x = Tensor::from_vec(x, (batch.len() * 2 * max_len, in_dim), &Device::Cpu)?;
         let mask = Tensor::from_vec(mask, (batch.len(), 2, max_len), &Device::Cpu)?;
-        let r = self.member_forward(m, &x)?.reshape((batch.len(), 2, max_len))?;
+        let r = self
+            .member_forward(m, &x)?
+            .reshape((batch.len(), 2, max_len))?;
         (r * mask)?.sum(D::Minus1)
     }
 
@@ -319,7 +354,12 @@ impl RewardEnsemble {
         let sums = self.batch_sums(m, batch)?;
         let mu: Vec<f32> = batch.iter().map(|p| p.mu).collect();
         let mu = Tensor::from_vec(mu, batch.len(), &Device::Cpu)?;
-        bradley_terry_loss(&sums.narrow(1, 0, 1)?.squeeze(1)?, &sums.narrow(1, 1, 1)?.squeeze(1)?, &mu, self.cfg.label_noise)
+        bradley_terry_loss(
+            &sums.narrow(1, 0, 1)?.squeeze(1)?,
+            &sums.narrow(1, 1, 1)?.squeeze(1)?,
+            &mu,
+            self.cfg.label_noise,
+        )
     }
 
     /// Mean loss of one member over `pairs`, in chunks, without gradients.
@@ -342,7 +382,13 @@ impl RewardEnsemble {
             let (mut left, mut right) = (Vec::new(), Vec::new());
             self.encode_segment(&p.left, &mut left);
             self.encode_segment(&p.right, &mut right);
-            EncodedPair { left, right, left_len: p.left.len(), right_len: p.right.len(), mu: p.mu_left }
+            EncodedPair {
+                left,
+                right,
+                left_len: p.left.len(),
+                right_len: p.right.len(),
+                mu: p.mu_left,
+            }
         };
         let threshold = (self.cfg.validation_fraction * u64::MAX as f64) as u64;
         let mut train: Vec<EncodedPair> = Vec::new();
@@ -370,13 +416,18 @@ impl RewardEnsemble {
         }
         let val_refs: Vec<&EncodedPair> = val.iter().collect();
         let batch = self.cfg.batch_pairs.max(1);
-        let steps = (self.cfg.epochs * train.len().div_ceil(batch)).clamp(self.cfg.min_steps, self.cfg.max_steps.max(self.cfg.min_steps));
+        let steps = (self.cfg.epochs * train.len().div_ceil(batch)).clamp(
+            self.cfg.min_steps,
+            self.cfg.max_steps.max(self.cfg.min_steps),
+        );
         let l2 = self.l2;
         let mut members = std::mem::take(&mut self.members);
         let result = (|| -> Result<(f32, f32)> {
             let (mut train_loss, mut val_loss) = (0.0, 0.0);
             for m in members.iter_mut() {
-                let sample: Vec<usize> = (0..train.len()).map(|_| self.rng.gen_range(0..train.len())).collect();
+                let sample: Vec<usize> = (0..train.len())
+                    .map(|_| self.rng.gen_range(0..train.len()))
+                    .collect();
                 let mut order = sample.clone();
                 let mut cursor = order.len();
                 for _ in 0..steps {
@@ -449,14 +500,24 @@ impl RewardEnsemble {
                 .count();
             correct as f32 / val_pairs.len() as f32
         };
-        Ok(FitReport { train_loss, val_loss, val_accuracy, l2: self.l2, pairs: prefs.len() })
+        Ok(FitReport {
+            train_loss,
+            val_loss,
+            val_accuracy,
+            l2: self.l2,
+            pairs: prefs.len(),
+        })
     }
 
     /// r̂ for `n` steps: `observations` is `[n * obs_dim]`, `actions` `[n]` stored actions.
     pub fn predict_rows(&self, observations: &[f32], actions: &[Vec<f32>]) -> Result<Vec<f32>> {
         let n = actions.len();
         if observations.len() != n * self.obs_dim {
-            anyhow::bail!("{} observation values for {n} actions of obs_dim {}", observations.len(), self.obs_dim);
+            anyhow::bail!(
+                "{} observation values for {n} actions of obs_dim {}",
+                observations.len(),
+                self.obs_dim
+            );
         }
         let mut rows = Vec::with_capacity(n * self.in_dim());
         for (o, a) in observations.chunks_exact(self.obs_dim.max(1)).zip(actions) {
@@ -540,7 +601,11 @@ impl RewardEnsemble {
                 correct += 1;
             }
         }
-        Ok(if counted == 0 { f32::NAN } else { correct as f32 / counted as f32 })
+        Ok(if counted == 0 {
+            f32::NAN
+        } else {
+            correct as f32 / counted as f32
+        })
     }
 
     /// Weights of every member plus normalisation constants and the L2 coefficient, as safetensors.
@@ -552,33 +617,66 @@ impl RewardEnsemble {
         let means: Vec<f32> = self.members.iter().map(|m| m.mean).collect();
         let stds: Vec<f32> = self.members.iter().map(|m| m.std).collect();
         let k = self.members.len();
-        tensors.push(("norm_mean".into(), Tensor::from_vec(means, k, &Device::Cpu)?));
+        tensors.push((
+            "norm_mean".into(),
+            Tensor::from_vec(means, k, &Device::Cpu)?,
+        ));
         tensors.push(("norm_std".into(), Tensor::from_vec(stds, k, &Device::Cpu)?));
         let d = self.input_mean.len();
-        tensors.push(("input_mean".into(), Tensor::from_vec(self.input_mean.clone(), d, &Device::Cpu)?));
-        tensors.push(("input_std".into(), Tensor::from_vec(self.input_std.clone(), d, &Device::Cpu)?));
-        tensors.push(("l2".into(), Tensor::from_vec(vec![self.l2 as f32], 1, &Device::Cpu)?));
+        tensors.push((
+            "input_mean".into(),
+            Tensor::from_vec(self.input_mean.clone(), d, &Device::Cpu)?,
+        ));
+        tensors.push((
+            "input_std".into(),
+            Tensor::from_vec(self.input_std.clone(), d, &Device::Cpu)?,
+        ));
+        tensors.push((
+            "l2".into(),
+            Tensor::from_vec(vec![self.l2 as f32], 1, &Device::Cpu)?,
+        ));
         nets::tensors_to_bytes(&tensors)
     }
 
     /// Rebuilds an ensemble saved by [`RewardEnsemble::to_bytes`] (optimiser state starts fresh).
-    pub fn from_bytes(obs_dim: usize, action_space: &ActionSpace, cfg: RewardConfig, bytes: &[u8]) -> Result<Self> {
+    pub fn from_bytes(
+        obs_dim: usize,
+        action_space: &ActionSpace,
+        cfg: RewardConfig,
+        bytes: &[u8],
+    ) -> Result<Self> {
         let mut ensemble = RewardEnsemble::new(obs_dim, action_space, cfg, 0)?;
         let tensors = nets::tensors_from_bytes(bytes)?;
         for (i, m) in ensemble.members.iter().enumerate() {
             nets::load_varmap(&m.varmap, &format!("member{i}."), &tensors)?;
         }
-        let means = tensors.get("norm_mean").context("missing norm_mean")?.to_vec1::<f32>()?;
-        let stds = tensors.get("norm_std").context("missing norm_std")?.to_vec1::<f32>()?;
+        let means = tensors
+            .get("norm_mean")
+            .context("missing norm_mean")?
+            .to_vec1::<f32>()?;
+        let stds = tensors
+            .get("norm_std")
+            .context("missing norm_std")?
+            .to_vec1::<f32>()?;
         if means.len() != ensemble.members.len() || stds.len() != ensemble.members.len() {
-            anyhow::bail!("saved ensemble has {} members, config wants {}", means.len(), ensemble.members.len());
+            anyhow::bail!(
+                "saved ensemble has {} members, config wants {}",
+                means.len(),
+                ensemble.members.len()
+            );
         }
         for (m, (mean, std)) in ensemble.members.iter_mut().zip(means.into_iter().zip(stds)) {
             m.mean = mean;
             m.std = std;
         }
-        ensemble.input_mean = tensors.get("input_mean").context("missing input_mean")?.to_vec1::<f32>()?;
-        ensemble.input_std = tensors.get("input_std").context("missing input_std")?.to_vec1::<f32>()?;
+        ensemble.input_mean = tensors
+            .get("input_mean")
+            .context("missing input_mean")?
+            .to_vec1::<f32>()?;
+        ensemble.input_std = tensors
+            .get("input_std")
+            .context("missing input_std")?
+            .to_vec1::<f32>()?;
         let l2 = tensors.get("l2").context("missing l2")?.to_vec1::<f32>()?;
         ensemble.l2 = l2.first().copied().context("empty l2")? as f64;
         Ok(ensemble)
@@ -611,18 +709,30 @@ mod tests {
         let left = Tensor::new(&[2.0f32, 0.0], &dev).unwrap();
         let right = Tensor::new(&[1.0f32, 0.0], &dev).unwrap();
         let mu = Tensor::new(&[1.0f32, 0.5], &dev).unwrap();
-        let loss = bradley_terry_loss(&left, &right, &mu, 0.1).unwrap().to_scalar::<f32>().unwrap();
-        let want = (-(0.707_953f32).ln() + std::f32::consts::LN_2) / 2.0;
-        assert!((loss - want).abs() < 1e-5, "{loss} vs {want}");
-        // Without noise, pair 1 alone: −ln σ(1) = 0.313262.
-        let one = bradley_terry_loss(&left.narrow(0, 0, 1).unwrap(), &right.narrow(0, 0, 1).unwrap(), &mu.narrow(0, 0, 1).unwrap(), 0.0)
+        let loss = bradley_terry_loss(&left, &right, &mu, 0.1)
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
+        let want = (-(0.707_953f32).ln() + std::f32::consts::LN_2) / 2.0;
+        assert!((loss - want).abs() < 1e-5, "{loss} vs {want}");
+        // Without noise, pair 1 alone: −ln σ(1) = 0.313262.
+        let one = bradley_terry_loss(
+            &left.narrow(0, 0, 1).unwrap(),
+            &right.narrow(0, 0, 1).unwrap(),
+            &mu.narrow(0, 0, 1).unwrap(),
+            0.0,
+        )
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
         assert!((one - 0.313_262).abs() < 1e-5, "{one}");
     }
 
-    fn segment(seed: u64, obs: impl Fn(usize) -> Vec<f32>, reward: impl Fn(&[f32]) -> f32) -> Segment {
+    fn segment(
+        seed: u64,
+        obs: impl Fn(usize) -> Vec<f32>,
+        reward: impl Fn(&[f32]) -> f32,
+    ) -> Segment {
         let observations: Vec<Vec<f32>> = (0..10).map(obs).collect();
         Segment {
             env_seed: seed,
@@ -650,8 +760,18 @@ mod tests {
             .map(|i| {
                 let (l, r) = (segs[i].clone(), segs[(i * 7 + 1) % 60].clone());
                 let d = l.true_return() - r.true_return();
-                let mu_left = if d > 0.0 { 1.0 } else if d < 0.0 { 0.0 } else { 0.5 };
-                Preference { left: l, right: r, mu_left }
+                let mu_left = if d > 0.0 {
+                    1.0
+                } else if d < 0.0 {
+                    0.0
+                } else {
+                    0.5
+                };
+                Preference {
+                    left: l,
+                    right: r,
+                    mu_left,
+                }
             })
             .collect();
         let space = ActionSpace::Discrete(2);
@@ -659,10 +779,18 @@ mod tests {
         for _ in 0..3 {
             ensemble.fit(&prefs).unwrap();
         }
-        let pairs: Vec<(&Segment, &Segment)> = (0..59).map(|i| (segs[i].as_ref(), segs[i + 1].as_ref())).collect();
+        let pairs: Vec<(&Segment, &Segment)> = (0..59)
+            .map(|i| (segs[i].as_ref(), segs[i + 1].as_ref()))
+            .collect();
         let acc = ensemble.accuracy_against_truth(&pairs).unwrap();
         assert!(acc > 0.85, "accuracy {acc}");
-        let restored = RewardEnsemble::from_bytes(1, &space, RewardConfig::default(), &ensemble.to_bytes().unwrap()).unwrap();
+        let restored = RewardEnsemble::from_bytes(
+            1,
+            &space,
+            RewardConfig::default(),
+            &ensemble.to_bytes().unwrap(),
+        )
+        .unwrap();
         let a = ensemble.predict_segment(&segs[0]).unwrap();
         let b = restored.predict_segment(&segs[0]).unwrap();
         assert_eq!(a, b);
@@ -680,8 +808,25 @@ mod bench {
         crate::learn::pin_compute_threads();
         let varmap = VarMap::new();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let mlp = Mlp::new(&varmap, "r", &[6, 64, 64, 1], Activation::LeakyRelu(0.01), HIDDEN_GAIN, 1.0, &mut rng).unwrap();
-        let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
+        let mlp = Mlp::new(
+            &varmap,
+            "r",
+            &[6, 64, 64, 1],
+            Activation::LeakyRelu(0.01),
+            HIDDEN_GAIN,
+            1.0,
+            &mut rng,
+        )
+        .unwrap();
+        let mut opt = AdamW::new(
+            varmap.all_vars(),
+            ParamsAdamW {
+                lr: 1e-3,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let x = Tensor::randn(0f32, 1.0, (3200, 6), &Device::Cpu).unwrap();
         let t = std::time::Instant::now();
         for _ in 0..20 {
@@ -689,20 +834,35 @@ mod bench {
             let l = y.sqr().unwrap().mean_all().unwrap();
             opt.backward_step(&l).unwrap();
         }
-        eprintln!("fwd+bwd+adam: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        eprintln!(
+            "fwd+bwd+adam: {:.2} ms/step",
+            t.elapsed().as_secs_f64() * 50.0
+        );
         let t = std::time::Instant::now();
         for _ in 0..20 {
             let _ = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
         }
         eprintln!("fwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
-        let m2 = Mlp::new(&varmap, "q", &[6, 64, 64, 1], Activation::Tanh, HIDDEN_GAIN, 1.0, &mut rng).unwrap();
+        let m2 = Mlp::new(
+            &varmap,
+            "q",
+            &[6, 64, 64, 1],
+            Activation::Tanh,
+            HIDDEN_GAIN,
+            1.0,
+            &mut rng,
+        )
+        .unwrap();
         let t = std::time::Instant::now();
         for _ in 0..20 {
             let y = m2.forward(&x).unwrap();
             let l = y.sqr().unwrap().mean_all().unwrap();
             let _ = l.backward().unwrap();
         }
-        eprintln!("tanh fwd+bwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        eprintln!(
+            "tanh fwd+bwd: {:.2} ms/step",
+            t.elapsed().as_secs_f64() * 50.0
+        );
         let w1 = Var::randn(0f32, 0.3, (6, 64), &Device::Cpu).unwrap();
         let w2 = Var::randn(0f32, 0.1, (64, 64), &Device::Cpu).unwrap();
         let w3 = Var::randn(0f32, 0.1, (64, 1), &Device::Cpu).unwrap();
@@ -715,7 +875,10 @@ mod bench {
             let l = y.sqr().unwrap().mean_all().unwrap();
             let _ = l.backward().unwrap();
         }
-        eprintln!("plain matmul relu fwd+bwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        eprintln!(
+            "plain matmul relu fwd+bwd: {:.2} ms/step",
+            t.elapsed().as_secs_f64() * 50.0
+        );
         let t = std::time::Instant::now();
         for _ in 0..20 {
             let h = x.matmul(w1.as_tensor()).unwrap();
@@ -724,7 +887,10 @@ mod bench {
             let l = y.sqr().unwrap().mean_all().unwrap();
             let _ = l.backward().unwrap();
         }
-        eprintln!("plain matmul linear fwd+bwd: {:.2} ms/step", t.elapsed().as_secs_f64() * 50.0);
+        eprintln!(
+            "plain matmul linear fwd+bwd: {:.2} ms/step",
+            t.elapsed().as_secs_f64() * 50.0
+        );
         let g = Tensor::randn(0f32, 1.0, (3200, 64), &Device::Cpu).unwrap();
         let h = Tensor::randn(0f32, 1.0, (3200, 64), &Device::Cpu).unwrap();
         let t = std::time::Instant::now();

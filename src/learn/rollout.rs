@@ -66,14 +66,28 @@ impl Rollouts {
         let mut runners = Vec::with_capacity(num_envs);
         let (mut horizon, mut obs_dim) = (0, 0);
         for _ in 0..num_envs {
-            let mut env = sim::make(env_id).with_context(|| format!("unknown environment {env_id:?}"))?;
-            horizon = env.max_episode_steps();
+            let mut env =
+                sim::make(env_id).with_context(|| format!("unknown environment {env_id:?}"))?;
+            horizon = env.feedback_horizon();
             obs_dim = env.observation_dim();
             let s = seeds.next_u64();
-            let obs = env.reset(s);
-            runners.push(Runner { env, obs, seed: s, step: 0, episode_true_return: 0.0, partial: empty_segment(s, 0, 0) });
+            let obs = env.reset_feedback(s);
+            runners.push(Runner {
+                env,
+                obs,
+                seed: s,
+                step: 0,
+                episode_true_return: 0.0,
+                partial: empty_segment(s, 0, 0),
+            });
         }
-        Ok(Rollouts { runners, segment_len, horizon, obs_dim, seeds })
+        Ok(Rollouts {
+            runners,
+            segment_len,
+            horizon,
+            obs_dim,
+            seeds,
+        })
     }
 
     pub fn num_envs(&self) -> usize {
@@ -81,7 +95,12 @@ impl Rollouts {
     }
 
     /// Runs `ppo.config().num_steps` steps in every env with actions sampled from `ppo`.
-    pub fn collect(&mut self, ppo: &mut Ppo, reward: RewardSource, policy_version: i64) -> Result<Collected> {
+    pub fn collect(
+        &mut self,
+        ppo: &mut Ppo,
+        reward: RewardSource,
+        policy_version: i64,
+    ) -> Result<Collected> {
         let num_steps = ppo.config().num_steps;
         let num_envs = self.runners.len();
         let obs_dim = self.obs_dim;
@@ -113,14 +132,20 @@ impl Rollouts {
                 }
                 runner.partial.render_states.push(runner.env.render_state());
                 let tr = runner.env.step(action);
-                runner.partial.observations.push(std::mem::replace(&mut runner.obs, tr.obs));
+                runner
+                    .partial
+                    .observations
+                    .push(std::mem::replace(&mut runner.obs, tr.obs));
                 runner.partial.actions.push(stored);
                 runner.partial.true_rewards.push(tr.reward);
                 true_rewards[i] = tr.reward;
                 runner.episode_true_return += tr.reward;
                 runner.step += 1;
                 if runner.partial.len() == self.segment_len {
-                    segments.push(std::mem::replace(&mut runner.partial, empty_segment(0, 0, 0)));
+                    segments.push(std::mem::replace(
+                        &mut runner.partial,
+                        empty_segment(0, 0, 0),
+                    ));
                 }
                 if runner.step >= self.horizon {
                     buffer.truncated[i] = true;
@@ -129,13 +154,16 @@ impl Rollouts {
                     // A remainder shorter than a segment is dropped with the episode.
                     runner.partial = empty_segment(0, 0, 0);
                     runner.seed = self.seeds.next_u64();
-                    runner.obs = runner.env.reset(runner.seed);
+                    runner.obs = runner.env.reset_feedback(runner.seed);
                     runner.step = 0;
                     runner.episode_true_return = 0.0;
                 }
             }
             if !final_obs.is_empty() {
-                let flat: Vec<f32> = final_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+                let flat: Vec<f32> = final_obs
+                    .iter()
+                    .flat_map(|(_, o)| o.iter().copied())
+                    .collect();
                 for ((i, _), v) in final_obs.iter().zip(ppo.values(&flat)?) {
                     buffer.final_values[*i] = v;
                 }
@@ -147,14 +175,21 @@ impl Rollouts {
         buffer.next_values = ppo.values(&next_obs)?;
         buffer.rewards = match reward {
             RewardSource::True => true_rewards,
-            RewardSource::Learned(ensemble) => ensemble.predict_rows(&buffer.obs, &buffer.stored_actions())?,
+            RewardSource::Learned(ensemble) => {
+                ensemble.predict_rows(&buffer.obs, &buffer.stored_actions())?
+            }
         };
         let mean_true_episode_return = if episode_returns.is_empty() {
             None
         } else {
             Some(episode_returns.iter().sum::<f32>() / episode_returns.len() as f32)
         };
-        Ok(Collected { buffer, segments, env_steps: num_steps * num_envs, mean_true_episode_return })
+        Ok(Collected {
+            buffer,
+            segments,
+            env_steps: num_steps * num_envs,
+            mean_true_episode_return,
+        })
     }
 }
 
@@ -185,5 +220,8 @@ pub fn evaluate(env_id: &str, ppo: &Ppo, episodes: usize, seed: u64) -> Result<E
         returns.push(total);
     }
     let mean_return = returns.iter().sum::<f32>() / returns.len().max(1) as f32;
-    Ok(Evaluation { mean_return, returns })
+    Ok(Evaluation {
+        mean_return,
+        returns,
+    })
 }

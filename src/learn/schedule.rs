@@ -15,7 +15,12 @@ pub struct LabelSchedule {
 
 impl LabelSchedule {
     pub fn new(total_labels: Option<usize>, total_timesteps: usize) -> Self {
-        LabelSchedule { total_labels, initial_fraction: 0.25, total_timesteps, timescale: 2e6 }
+        LabelSchedule {
+            total_labels,
+            initial_fraction: 0.25,
+            total_timesteps,
+            timescale: 2e6,
+        }
     }
 
     /// Cumulative labels wanted after `env_steps` steps.

@@ -53,14 +53,23 @@ impl Teacher {
     /// The teacher with its threshold (a fraction) multiplied by the mean segment return.
     pub fn scaled_to(&self, mean_segment_return: f32) -> Teacher {
         match self {
-            Teacher::Skip { threshold } => Teacher::Skip { threshold: threshold * mean_segment_return },
-            Teacher::Equal { threshold } => Teacher::Equal { threshold: threshold * mean_segment_return },
+            Teacher::Skip { threshold } => Teacher::Skip {
+                threshold: threshold * mean_segment_return,
+            },
+            Teacher::Equal { threshold } => Teacher::Equal {
+                threshold: threshold * mean_segment_return,
+            },
             other => other.clone(),
         }
     }
 
     /// Answers a query from the true per-step rewards of both segments.
-    pub fn choose(&self, left_rewards: &[f32], right_rewards: &[f32], rng: &mut impl Rng) -> Choice {
+    pub fn choose(
+        &self,
+        left_rewards: &[f32],
+        right_rewards: &[f32],
+        rng: &mut impl Rng,
+    ) -> Choice {
         let left: f32 = left_rewards.iter().sum();
         let right: f32 = right_rewards.iter().sum();
         match self {
@@ -76,7 +85,10 @@ impl Teacher {
             Teacher::Myopic { gamma } => {
                 let weighted = |r: &[f32]| {
                     let h = r.len();
-                    r.iter().enumerate().map(|(t, x)| gamma.powi((h - 1 - t) as i32) * x).sum::<f32>()
+                    r.iter()
+                        .enumerate()
+                        .map(|(t, x)| gamma.powi((h - 1 - t) as i32) * x)
+                        .sum::<f32>()
                 };
                 oracle(weighted(left_rewards), weighted(right_rewards))
             }
@@ -115,9 +127,18 @@ mod tests {
     #[test]
     fn the_oracle_prefers_the_larger_return_and_ties_are_equal() {
         let r = &mut rng();
-        assert_eq!(Teacher::Oracle.choose(&[1.0, 1.0], &[1.0, 0.0], r), Choice::Left);
-        assert_eq!(Teacher::Oracle.choose(&[0.0, 0.0], &[1.0, 0.0], r), Choice::Right);
-        assert_eq!(Teacher::Oracle.choose(&[0.0, 1.0], &[1.0, 0.0], r), Choice::Equal);
+        assert_eq!(
+            Teacher::Oracle.choose(&[1.0, 1.0], &[1.0, 0.0], r),
+            Choice::Left
+        );
+        assert_eq!(
+            Teacher::Oracle.choose(&[0.0, 0.0], &[1.0, 0.0], r),
+            Choice::Right
+        );
+        assert_eq!(
+            Teacher::Oracle.choose(&[0.0, 1.0], &[1.0, 0.0], r),
+            Choice::Equal
+        );
     }
 
     #[test]
@@ -125,9 +146,15 @@ mod tests {
         let r = &mut rng();
         // Same return; the right segment earns its reward at the end.
         let t = Teacher::Myopic { gamma: 0.9 };
-        assert_eq!(t.choose(&[1.0, 0.0, 0.0], &[0.0, 0.0, 1.0], r), Choice::Right);
+        assert_eq!(
+            t.choose(&[1.0, 0.0, 0.0], &[0.0, 0.0, 1.0], r),
+            Choice::Right
+        );
         // Weights 0.81, 0.9, 1: 0.81 + 0.9 = 1.71 beats 1.
-        assert_eq!(t.choose(&[1.0, 1.0, 0.0], &[0.0, 0.0, 1.0], r), Choice::Left);
+        assert_eq!(
+            t.choose(&[1.0, 1.0, 0.0], &[0.0, 0.0, 1.0], r),
+            Choice::Left
+        );
     }
 
     #[test]
@@ -135,10 +162,16 @@ mod tests {
         let r = &mut rng();
         let n = 4000;
         let s = Teacher::Stochastic { beta: 1.0 };
-        let left = (0..n).filter(|_| s.choose(&[1.0], &[0.0], r) == Choice::Left).count() as f32 / n as f32;
+        let left = (0..n)
+            .filter(|_| s.choose(&[1.0], &[0.0], r) == Choice::Left)
+            .count() as f32
+            / n as f32;
         assert!((left - 0.731).abs() < 0.03, "{left}");
         let m = Teacher::Mistake { epsilon: 0.1 };
-        let wrong = (0..n).filter(|_| m.choose(&[1.0], &[0.0], r) == Choice::Right).count() as f32 / n as f32;
+        let wrong = (0..n)
+            .filter(|_| m.choose(&[1.0], &[0.0], r) == Choice::Right)
+            .count() as f32
+            / n as f32;
         assert!((wrong - 0.1).abs() < 0.02, "{wrong}");
     }
 

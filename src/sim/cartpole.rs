@@ -25,6 +25,8 @@ const MAX_EPISODE_STEPS: usize = 500;
 /// oracle and 100 labels: seeds 0-4 all reach 500 at 100 steps; at 200 steps seed 2
 /// stayed at 61; at 500 steps seeds 0 and 1 learnt to drop the pole (return 9).
 const FEEDBACK_HORIZON: usize = 100;
+/// Half-width of the feedback episodes' starting positions, in metres.
+const FEEDBACK_X_SPREAD: f32 = 1.6;
 
 /// gymnasium's CartPole-v1 dynamics simulated by rapier's reduced-coordinate multibody solver.
 pub struct CartPole {
@@ -145,12 +147,19 @@ impl CartPole {
             return [0.0; 4];
         };
         let velocity = multibody.generalized_velocity();
-        [x, velocity[slide], -angle, -velocity[hinge]]
+        [x, velocity[slide], wrap_angle(-angle), -velocity[hinge]]
     }
 
     fn in_success_region(state: &[f32; 4]) -> bool {
         state[0].abs() <= X_THRESHOLD && state[2].abs() <= THETA_THRESHOLD
     }
+}
+
+/// `angle` in `[-π, π)`: the hinge coordinate accumulates whole turns once the pole spins
+/// (fixed-horizon rollouts reached |θ| ≈ 96 rad), and a pole is upright after a full turn.
+fn wrap_angle(angle: f32) -> f32 {
+    use std::f32::consts::PI;
+    (angle + PI).rem_euclid(2.0 * PI) - PI
 }
 
 /// Index of a one-dof link's coordinate in the multibody, and its current value.
@@ -196,6 +205,18 @@ impl Env for CartPole {
         // Rebuilding keeps episodes independent of the solver's warm-start caches.
         *self = CartPole::build();
         let state: [f32; 4] = std::array::from_fn(|_| rng.gen_range(-0.05..0.05));
+        self.set_state(state);
+        state.to_vec()
+    }
+
+    /// Feedback episodes start anywhere on the middle of the track (|x| ≤ FEEDBACK_X_SPREAD),
+    /// the rest as CartPole-v1: in 2 s episodes from x ≈ 0 the cart never drifts far, so
+    /// neither labels nor PPO would learn to keep it away from the track's ends.
+    fn reset_feedback(&mut self, seed: u64) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        *self = CartPole::build();
+        let mut state: [f32; 4] = std::array::from_fn(|_| rng.gen_range(-0.05..0.05));
+        state[0] = rng.gen_range(-FEEDBACK_X_SPREAD..FEEDBACK_X_SPREAD);
         self.set_state(state);
         state.to_vec()
     }

@@ -85,8 +85,13 @@ pub trait Env: Send {
     }
     /// Steps per second of simulated time; clips play at this frame rate.
     fn fps(&self) -> f32;
-    /// Starts a new episode from `seed`; returns the first observation.
+    /// Starts a new episode from `seed`, as the namesake task does; returns the first observation.
     fn reset(&mut self, seed: u64) -> Vec<f32>;
+    /// Starts a feedback episode: by default as [`Env::reset`]; a task whose short feedback
+    /// episodes would never show some states may start them from a wider distribution.
+    fn reset_feedback(&mut self, seed: u64) -> Vec<f32> {
+        self.reset(seed)
+    }
     /// Advances one step. Continuous actions are clipped to the space.
     fn step(&mut self, action: &Action) -> Transition;
     /// A compact vector from which [`Env::scene`] redraws the current frame.
