@@ -62,9 +62,8 @@ fn label_open_tasks(rt: &Handle, store: &Store, trainer: TrainerId, rng: &mut Ch
     answered
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
-    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+/// What a worker needs from the test server, and an oracle trainer to label with.
+async fn worker_and_oracle(app: &TestApp) -> (WorkerContext, Store, TrainerId) {
     let ctx = WorkerContext {
         store: app.store().clone(),
         clips: app.app.state.clips.clone(),
@@ -75,6 +74,13 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
         .create_trainer("oracle", Role::Trainer, "oracle-hash")
         .await
         .unwrap();
+    (ctx, store, trainer)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
     let steps = tokio::task::spawn_blocking(move || {
         let rt = ctx.runtime.clone();
         let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
@@ -148,16 +154,7 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_restarted_worker_resumes_from_its_checkpoint() {
     let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
-    let ctx = WorkerContext {
-        store: app.store().clone(),
-        clips: app.app.state.clips.clone(),
-        runtime: Handle::current(),
-    };
-    let store = app.store().clone();
-    let trainer = store
-        .create_trainer("oracle", Role::Trainer, "oracle-hash")
-        .await
-        .unwrap();
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
     let (steps_before, reward_before) = tokio::task::spawn_blocking({
         let ctx = ctx.clone();
         move || {
@@ -212,16 +209,7 @@ async fn the_worker_learns_to_balance_the_pole_from_100_oracle_labels() {
         }
     })
     .await;
-    let ctx = WorkerContext {
-        store: app.store().clone(),
-        clips: app.app.state.clips.clone(),
-        runtime: Handle::current(),
-    };
-    let store = app.store().clone();
-    let trainer = store
-        .create_trainer("oracle", Role::Trainer, "oracle-hash")
-        .await
-        .unwrap();
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
     let random_policy = tokio::task::spawn_blocking(move || {
         let rt = ctx.runtime.clone();
         let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");

@@ -230,7 +230,6 @@ impl ExperimentWorker {
             "labels": self.labels_received,
         });
         let store = &self.ctx.store;
-        let env_steps = self.learner.env_steps() as i64;
         block_on(
             &self.ctx,
             store.save_model(
@@ -243,15 +242,7 @@ impl ExperimentWorker {
             ),
         )?;
         if report.val_accuracy.is_finite() {
-            block_on(
-                &self.ctx,
-                store.record_metric(
-                    self.id,
-                    env_steps,
-                    "reward_val_accuracy",
-                    report.val_accuracy as f64,
-                ),
-            )?;
+            self.record_metric("reward_val_accuracy", report.val_accuracy as f64)?;
         }
         self.record_progress()?;
         tracing::debug!(experiment = %self.id, version, pairs = report.pairs, val_accuracy = report.val_accuracy, "reward model refit");
@@ -288,13 +279,8 @@ impl ExperimentWorker {
         let report = self.learner.train_iteration()?;
         if report.updated {
             self.iterations += 1;
-            let store = &self.ctx.store;
-            let env_steps = self.learner.env_steps() as i64;
             if let Some(r) = report.mean_true_episode_return {
-                block_on(
-                    &self.ctx,
-                    store.record_metric(self.id, env_steps, "rollout_true_return", r as f64),
-                )?;
+                self.record_metric("rollout_true_return", r as f64)?;
             }
             if self
                 .iterations
@@ -304,15 +290,7 @@ impl ExperimentWorker {
                     self.config.eval_episodes,
                     self.config.seed + self.iterations,
                 )?;
-                block_on(
-                    &self.ctx,
-                    store.record_metric(
-                        self.id,
-                        env_steps,
-                        "mean_true_return",
-                        eval.mean_return as f64,
-                    ),
-                )?;
+                self.record_metric("mean_true_return", eval.mean_return as f64)?;
             }
             if self
                 .iterations
@@ -322,6 +300,18 @@ impl ExperimentWorker {
             }
         }
         self.record_progress()
+    }
+
+    /// Appends a point to one of the experiment's series, at the current env step.
+    fn record_metric(&self, name: &str, value: f64) -> anyhow::Result<()> {
+        let env_steps = self.learner.env_steps() as i64;
+        block_on(
+            &self.ctx,
+            self.ctx
+                .store
+                .record_metric(self.id, env_steps, name, value),
+        )?;
+        Ok(())
     }
 
     fn record_progress(&self) -> anyhow::Result<()> {
@@ -432,35 +422,15 @@ impl ExperimentWorker {
 
     /// Final evaluation, the reward model's agreement with the truth, a checkpoint, and done.
     fn finish(&mut self) -> anyhow::Result<()> {
-        let env_steps = self.learner.env_steps() as i64;
         let eval = self.learner.evaluate(
             self.config.final_eval_episodes,
             self.config.seed + 1_000_003,
         )?;
         let store = self.ctx.store.clone();
-        block_on(
-            &self.ctx,
-            store.record_metric(
-                self.id,
-                env_steps,
-                "final_mean_true_return",
-                eval.mean_return as f64,
-            ),
-        )?;
-        block_on(
-            &self.ctx,
-            store.record_metric(
-                self.id,
-                env_steps,
-                "mean_true_return",
-                eval.mean_return as f64,
-            ),
-        )?;
+        self.record_metric("final_mean_true_return", eval.mean_return as f64)?;
+        self.record_metric("mean_true_return", eval.mean_return as f64)?;
         if let Some(accuracy) = self.reward_accuracy()? {
-            block_on(
-                &self.ctx,
-                store.record_metric(self.id, env_steps, "reward_accuracy", accuracy as f64),
-            )?;
+            self.record_metric("reward_accuracy", accuracy as f64)?;
         }
         self.checkpoint()?;
         self.record_progress()?;
