@@ -63,7 +63,6 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         seed: options.seed,
         total_labels: Some(options.labels),
         total_timesteps: options.total_timesteps,
-        first_fit_labels: options.labels.div_ceil(4),
         // Periodic evaluations only feed the dashboard; the figure is the final evaluation.
         eval_every_iterations: 1_000_000,
         ..ExperimentConfig::default()

@@ -134,8 +134,11 @@ pub struct ExperimentConfig {
     pub redundancy: i64,
     /// Unlabelled tasks kept queued ahead of trainers.
     pub queue_ahead: usize,
-    /// Labels needed before the first reward-model fit (and so before PPO starts).
-    pub first_fit_labels: usize,
+    /// Labels needed before the first reward-model fit (and so before PPO starts); `None`
+    /// waits for the schedule's whole first batch from the initial policy (25 % of the
+    /// budget), or 10 labels when the budget is open. A first model fitted on fewer of those
+    /// labels than PPO then trains on was seen to collapse the policy for good.
+    pub first_fit_labels: Option<usize>,
     /// New labels that trigger a refit of the reward model.
     pub refit_every_labels: usize,
     /// PPO iterations between evaluations on the true reward.
@@ -160,7 +163,7 @@ impl Default for ExperimentConfig {
             oversample: 10,
             redundancy: 1,
             queue_ahead: 6,
-            first_fit_labels: 10,
+            first_fit_labels: None,
             refit_every_labels: 10,
             eval_every_iterations: 10,
             eval_episodes: 5,

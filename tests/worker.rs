@@ -19,7 +19,7 @@ fn small_experiment() -> ExperimentConfig {
         seed: 3,
         total_labels: Some(20),
         total_timesteps: Some(4096),
-        first_fit_labels: 5,
+        first_fit_labels: Some(5),
         refit_every_labels: 5,
         eval_every_iterations: 2,
         eval_episodes: 2,
@@ -203,7 +203,6 @@ async fn the_worker_learns_to_balance_the_pole_from_100_oracle_labels() {
             total_timesteps: std::env::var("CLICKER_TEST_STEPS")
                 .ok()
                 .and_then(|s| s.parse().ok()),
-            first_fit_labels: 25,
             eval_every_iterations: 1_000_000,
             ..ExperimentConfig::default()
         }

@@ -203,10 +203,18 @@ impl ExperimentWorker {
         self.segments.retain(|_, s| Arc::strong_count(s) > 1);
     }
 
+    fn first_fit_labels(&self) -> usize {
+        let default = match self.config.total_labels {
+            Some(_) => self.schedule.labels_wanted(0),
+            None => 10,
+        };
+        self.config.first_fit_labels.unwrap_or(default).max(1)
+    }
+
     fn should_refit(&self) -> bool {
         let new = self.trainable_received - self.trainable_at_last_fit;
         if self.learner.reward_version() == 0 {
-            return self.trainable_received >= self.config.first_fit_labels.max(1);
+            return self.trainable_received >= self.first_fit_labels();
         }
         new >= self.config.refit_every_labels.max(1) || (new > 0 && self.all_labels_in())
     }
@@ -270,7 +278,7 @@ impl ExperimentWorker {
     fn pool_needed(&self) -> usize {
         let first_batch = match self.config.total_labels {
             Some(_) => self.schedule.labels_wanted(0),
-            None => self.config.first_fit_labels,
+            None => self.first_fit_labels(),
         };
         (2 * first_batch).max(2 * self.config.queue_ahead).max(16)
     }
