@@ -63,6 +63,8 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         seed: options.seed,
         total_labels: Some(options.labels),
         total_timesteps: options.total_timesteps,
+        // The teacher answers before PPO goes on, so the figure is reproducible from the seed.
+        lockstep_labels: true,
         // Periodic evaluations only feed the dashboard; the figure is the final evaluation.
         eval_every_iterations: 1_000_000,
         ..ExperimentConfig::default()

@@ -141,6 +141,10 @@ pub struct ExperimentConfig {
     pub first_fit_labels: Option<usize>,
     /// New labels that trigger a refit of the reward model.
     pub refit_every_labels: usize,
+    /// PPO also waits until every queued task is answered: labels then reach the learner at
+    /// the same points of training in every run, so a run with a simulated teacher is
+    /// reproducible from its seed (benchmarks). People should not wait on this: off by default.
+    pub lockstep_labels: bool,
     /// PPO iterations between evaluations on the true reward.
     pub eval_every_iterations: u64,
     /// Episodes per periodic evaluation.
@@ -165,6 +169,7 @@ impl Default for ExperimentConfig {
             queue_ahead: 6,
             first_fit_labels: None,
             refit_every_labels: 10,
+            lockstep_labels: false,
             eval_every_iterations: 10,
             eval_episodes: 5,
             final_eval_episodes: 20,

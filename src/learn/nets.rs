@@ -199,6 +199,19 @@ pub fn tensors_from_bytes(bytes: &[u8]) -> Result<HashMap<String, Tensor>> {
     Ok(out)
 }
 
+/// All variables of `varmap`, sorted by name. `VarMap::all_vars` follows a `HashMap`'s
+/// per-process order, and sums over it (the gradient norm) then round differently from
+/// run to run, so a seeded run would not repeat itself.
+pub fn sorted_vars(varmap: &VarMap) -> Result<Vec<Var>> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow!("variable map lock poisoned"))?;
+    let mut named: Vec<(&String, &Var)> = data.iter().collect();
+    named.sort_by(|a, b| a.0.cmp(b.0));
+    Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
+}
+
 /// All variables of `varmap`, sorted by name, for saving.
 pub fn varmap_tensors(varmap: &VarMap, prefix: &str) -> Result<Vec<(String, Tensor)>> {
     let data = varmap

@@ -82,12 +82,15 @@ impl PpoConfig {
     /// cartpole: CleanRL's defaults except `total_timesteps` and `learning_rate`. On the true
     /// reward (2 s fixed-horizon episodes), lr 2e-3 reached 500 by ~100k steps on seeds 0-2,
     /// lr 1e-3 on one seed in three by 200k, and CleanRL's 2.5e-4 stayed near 55; 200k steps
-    /// leave PPO time to follow a reward model that is still being refit.
+    /// leave PPO time to follow a reward model that is still being refit. `ent_coef` 0.02:
+    /// with 0.01 the policy of seed 1 collapsed onto an early r̂ (bench learn, 100 labels:
+    /// 500 / 9 / 500 for seeds 0-2; with 0.02, 454 / 500 / 500).
     pub fn for_env(id: &str) -> PpoConfig {
         match id {
             "cartpole" => PpoConfig {
                 total_timesteps: 200_000,
                 learning_rate: 2e-3,
+                ent_coef: 0.02,
                 ..PpoConfig::default()
             },
             _ => PpoConfig::default(),
@@ -281,7 +284,7 @@ impl Ppo {
             },
         };
         let opt = AdamW::new(
-            varmap.all_vars(),
+            nets::sorted_vars(&varmap)?,
             ParamsAdamW {
                 lr: cfg.learning_rate,
                 eps: 1e-5,
@@ -458,7 +461,7 @@ impl Ppo {
         let batch_size = buffer.num_steps * buffer.num_envs;
         let minibatch_size = (batch_size / cfg.num_minibatches.max(1)).max(1);
         let (obs_dim, act_dim) = (buffer.obs_dim, buffer.act_dim);
-        let vars = self.varmap.all_vars();
+        let vars = nets::sorted_vars(&self.varmap)?;
         let mut b_inds: Vec<usize> = (0..batch_size).collect();
         let mut stats = UpdateStats {
             learning_rate: lr,

@@ -215,7 +215,7 @@ impl RewardEnsemble {
                 &mut rng,
             )?;
             let opt = AdamW::new(
-                varmap.all_vars(),
+                nets::sorted_vars(&varmap)?,
                 ParamsAdamW {
                     lr: cfg.learning_rate,
                     weight_decay: 0.0,
@@ -819,7 +819,7 @@ mod bench {
         )
         .unwrap();
         let mut opt = AdamW::new(
-            varmap.all_vars(),
+            nets::sorted_vars(&varmap)?,
             ParamsAdamW {
                 lr: 1e-3,
                 weight_decay: 0.0,

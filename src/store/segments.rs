@@ -94,13 +94,17 @@ impl Store {
         Ok(row.map(from_row))
     }
 
-    /// Up to `limit` segments of an experiment picked at random (for evaluating the reward model).
+    /// Up to `limit` segments of an experiment spread over its history (for evaluating the
+    /// reward model). The order is a fixed hash of the id, not `random()`, so a benchmark
+    /// run reports the same figure when it is repeated.
     pub async fn sample_segments(
         &self,
         experiment: ExperimentId,
         limit: i64,
     ) -> Result<Vec<SegmentRow>, StoreError> {
-        let sql = format!("{SELECT} WHERE s.experiment_id = ? ORDER BY random() LIMIT ?");
+        let sql = format!(
+            "{SELECT} WHERE s.experiment_id = ? ORDER BY (s.id * 2654435761) % 4294967291 LIMIT ?"
+        );
         let rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(experiment.0)
             .bind(limit)

@@ -122,6 +122,11 @@ impl ExperimentWorker {
     pub fn run_once(&mut self) -> anyhow::Result<Outcome> {
         let mut progressed = false;
         self.pull_labels()?;
+        if self.config.lockstep_labels && !self.queue_answered() {
+            // Act only once every queued task is answered, so each refit, PPO iteration and
+            // query sees the same labels in every run.
+            return Ok(Outcome::WaitingForLabels);
+        }
         if self.should_refit() {
             self.refit()?;
             progressed = true;
@@ -264,6 +269,11 @@ impl ExperimentWorker {
             return true;
         }
         self.labels_received >= self.schedule.labels_wanted(self.learner.env_steps())
+    }
+
+    /// Every task queued so far has all the labels it wants.
+    fn queue_answered(&self) -> bool {
+        self.labels_received >= self.tasks_created * self.config.redundancy.max(1) as usize
     }
 
     fn all_labels_in(&self) -> bool {
