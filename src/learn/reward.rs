@@ -819,7 +819,7 @@ mod bench {
         )
         .unwrap();
         let mut opt = AdamW::new(
-            nets::sorted_vars(&varmap)?,
+            nets::sorted_vars(&varmap).unwrap(),
             ParamsAdamW {
                 lr: 1e-3,
                 weight_decay: 0.0,
