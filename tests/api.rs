@@ -203,34 +203,17 @@ async fn bad_label_bodies_get_clear_4xx_errors() {
             "{message:?} should mention {mentions}"
         );
     }
+    const JSON: Option<&str> = Some("application/json");
     let malformed = app
-        .http
-        .post(format!("{}{path}", app.url))
-        .bearer_auth(&trainer)
-        .header("content-type", "application/json")
-        .body("{\"choice\": ")
-        .send()
-        .await
-        .unwrap();
+        .post_raw(&path, &trainer, JSON, "{\"choice\": ".into())
+        .await;
     assert_eq!(malformed.status(), StatusCode::BAD_REQUEST);
     let not_json = app
-        .http
-        .post(format!("{}{path}", app.url))
-        .bearer_auth(&trainer)
-        .body("choice=left")
-        .send()
-        .await
-        .unwrap();
+        .post_raw(&path, &trainer, None, "choice=left".into())
+        .await;
     assert_eq!(not_json.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
-    let huge = app
-        .http
-        .post(format!("{}{path}", app.url))
-        .bearer_auth(&trainer)
-        .header("content-type", "application/json")
-        .body(format!("{{\"choice\": \"{}\"}}", "x".repeat(200_000)))
-        .send()
-        .await
-        .unwrap();
+    let huge_body = format!("{{\"choice\": \"{}\"}}", "x".repeat(200_000));
+    let huge = app.post_raw(&path, &trainer, JSON, huge_body).await;
     assert_eq!(huge.status(), StatusCode::PAYLOAD_TOO_LARGE);
     for (path, status) in [
         ("/api/v1/tasks/999/label", StatusCode::NOT_FOUND),

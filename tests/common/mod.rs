@@ -69,6 +69,25 @@ impl TestApp {
         req.send().await.expect("request")
     }
 
+    /// POSTs a raw body with an optional Content-Type, for malformed-input tests.
+    pub async fn post_raw(
+        &self,
+        path: &str,
+        token: &str,
+        content_type: Option<&str>,
+        body: String,
+    ) -> reqwest::Response {
+        let mut req = self
+            .http
+            .post(format!("{}{path}", self.url))
+            .bearer_auth(token)
+            .body(body);
+        if let Some(ct) = content_type {
+            req = req.header("content-type", ct);
+        }
+        req.send().await.expect("request")
+    }
+
     /// A new trainer made through the admin API; returns its bearer token.
     pub async fn new_trainer(&self, name: &str) -> String {
         let response = self
