@@ -3,7 +3,7 @@
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use clicker::bench::{self, LearnBenchOptions};
-use clicker::config::{Config, FileConfig, Secret};
+use clicker::config::{Config, FileConfig};
 use clicker::learn::Teacher;
 use clicker::oracle::{run_oracle, OracleOptions};
 use clicker::App;
@@ -164,18 +164,15 @@ fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
     if let Some(path) = &args.config {
         FileConfig::read(path)?.apply(&mut config);
     }
-    if let Some(bind) = args.bind {
-        config.bind = bind;
+    // Flags and CLICKER_* variables are the last layer, laid on the same way as the file.
+    FileConfig {
+        bind: args.bind,
+        data_dir: args.data_dir,
+        admin_token: args.admin_token,
+        default_env: args.env,
+        ..FileConfig::default()
     }
-    if let Some(dir) = args.data_dir {
-        config.data_dir = dir;
-    }
-    if let Some(token) = args.admin_token {
-        config.admin_token = Some(Secret::new(token));
-    }
-    if let Some(env) = args.env {
-        config.default_env = env;
-    }
+    .apply(&mut config);
     Ok(config)
 }
 
