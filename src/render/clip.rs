@@ -1,7 +1,7 @@
 //! Clips: every frame of a segment tiled into one filmstrip PNG for the player, or a looping GIF.
 
 use super::raster::{draw_frame, Palette, Tile};
-use crate::sim::Env;
+use crate::sim::{Env, Scene};
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
@@ -57,6 +57,7 @@ fn draw_filmstrip(
     let stride = (columns * width) as usize;
     let mut indices = vec![0u8; stride * (rows * height) as usize];
     let mut palette = Palette::default();
+    let view = env.clip_view(render_states);
     for (i, state) in render_states.iter().enumerate() {
         let (col, row) = (i as u32 % columns, i as u32 / columns);
         let origin = (row * height) as usize * stride + (col * width) as usize;
@@ -66,7 +67,11 @@ fn draw_filmstrip(
             width,
             height,
         };
-        draw_frame(&mut tile, &mut palette, &env.scene(state), Some(i as u32));
+        let scene = Scene {
+            view,
+            ..env.scene(state)
+        };
+        draw_frame(&mut tile, &mut palette, &scene, Some(i as u32));
     }
     // Unused slots after the last frame take the first frame's background, which compresses to nothing.
     let meta = ClipMeta {
@@ -167,6 +172,7 @@ pub fn render_gif(
     let (w, h) = (width as usize, height as usize);
     let mut palette = Palette::default();
     let mut frames_indices = Vec::with_capacity(render_states.len());
+    let view = env.clip_view(render_states);
     for (i, state) in render_states.iter().enumerate() {
         let mut pixels = vec![0u8; w * h];
         let mut tile = Tile {
@@ -175,7 +181,11 @@ pub fn render_gif(
             width,
             height,
         };
-        draw_frame(&mut tile, &mut palette, &env.scene(state), Some(i as u32));
+        let scene = Scene {
+            view,
+            ..env.scene(state)
+        };
+        draw_frame(&mut tile, &mut palette, &scene, Some(i as u32));
         frames_indices.push(pixels);
     }
 

@@ -96,8 +96,15 @@ pub trait Env: Send {
     fn step(&mut self, action: &Action) -> Transition;
     /// A compact vector from which [`Env::scene`] redraws the current frame.
     fn render_state(&self) -> Vec<f32>;
-    /// The shapes to draw for a stored render state, with the env's fixed camera.
+    /// The shapes to draw for a stored render state, with the env's camera for that state.
     fn scene(&self, render_state: &[f32]) -> Scene;
+    /// The one camera every frame of a clip is drawn with, so motion reads against a still
+    /// background and both clips of a pair share a framing. Default: the first frame's view
+    /// (a fixed camera); a task that travels (hopper) anchors it where the clip starts.
+    fn clip_view(&self, render_states: &[Vec<f32>]) -> View {
+        let first = render_states.first().map_or(&[][..], |s| &s[..]);
+        self.scene(first).view
+    }
 }
 
 /// Ids of every registered environment.

@@ -391,12 +391,8 @@ impl ExperimentWorker {
     fn store_segment(&mut self, segment: &Arc<Segment>) -> anyhow::Result<SegmentId> {
         let env = crate::sim::make(&self.env_id)
             .with_context(|| format!("unknown environment {}", self.env_id))?;
-        let first = segment
-            .render_states
-            .first()
-            .map(Vec::as_slice)
-            .unwrap_or(&[]);
-        let (width, height) = render::frame_size(&env.scene(first).view, render::DEFAULT_WIDTH);
+        let view = env.clip_view(&segment.render_states);
+        let (width, height) = render::frame_size(&view, render::DEFAULT_WIDTH);
         let key = render::clip_key(&self.env_id, &segment.render_states, width, height);
         let (png, meta) =
             render::render_filmstrip(env.as_ref(), &segment.render_states, width, height)?;
