@@ -5,7 +5,7 @@ use crate::config::{Config, ExperimentConfig, Secret};
 use crate::http::new_token;
 use crate::learn::Teacher;
 use crate::oracle::{run_oracle, OracleOptions};
-use anyhow::{bail, Context};
+use anyhow::{bail, ensure, Context};
 use serde::Serialize;
 use serde_json::Value;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -136,5 +136,126 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         env_steps: experiment["env_steps"].as_i64().unwrap_or(0),
         wall_s: started.elapsed().as_secs_f64(),
         reward_accuracy: experiment["reward_accuracy"].as_f64(),
+    })
+}
+
+/// What `clicker bench rl` runs.
+#[derive(Debug, Clone)]
+pub struct RlBenchOptions {
+    pub env: String,
+    /// Env steps of training; the environment's default PPO budget when `None`.
+    pub steps: Option<usize>,
+    pub seed: u64,
+    /// PPO hyperparameters overriding the environment's defaults, `name=value` with
+    /// CleanRL's names (e.g. `num_envs=8`).
+    pub overrides: Vec<String>,
+}
+
+/// `cfg` with each `name=value` of `overrides` laid on, values parsed as JSON (bare words as
+/// strings), so every field of [`PpoConfig`](crate::learn::PpoConfig) can be set by name.
+pub fn override_ppo(
+    cfg: &crate::learn::PpoConfig,
+    overrides: &[String],
+) -> anyhow::Result<crate::learn::PpoConfig> {
+    let mut value = serde_json::to_value(cfg)?;
+    let fields = value
+        .as_object_mut()
+        .context("PPO settings serialise to an object")?;
+    for pair in overrides {
+        let (name, raw) = pair
+            .split_once('=')
+            .with_context(|| format!("{pair:?} is not name=value"))?;
+        let name = name.trim();
+        ensure!(
+            fields.contains_key(name),
+            "unknown PPO setting {name:?}; known: {}",
+            fields.keys().cloned().collect::<Vec<_>>().join(", ")
+        );
+        let parsed = serde_json::from_str(raw.trim())
+            .unwrap_or_else(|_| Value::String(raw.trim().to_string()));
+        fields.insert(name.to_string(), parsed);
+    }
+    serde_json::from_value(value).context("a PPO setting has a value of the wrong type")
+}
+
+/// The one JSON line `clicker bench rl` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct RlBenchReport {
+    pub env: String,
+    pub reward: &'static str,
+    pub env_steps: usize,
+    pub wall_s: f64,
+    /// Env steps per second of wall time, training included (evaluation excluded).
+    pub steps_per_s: f64,
+    /// Of `wall_s`: acting and stepping the environments.
+    pub collect_s: f64,
+    /// Of `wall_s`: PPO's gradient epochs.
+    pub update_s: f64,
+    pub mean_true_return: f32,
+    pub eval_episodes: usize,
+    pub seed: u64,
+    /// The PPO settings used.
+    pub ppo: crate::learn::PpoConfig,
+}
+
+/// PPO on the environment's true reward, on this thread: rollouts, updates, then the same
+/// final evaluation as `bench learn` — a baseline for other RL libraries and for
+/// learning from feedback.
+pub fn rl(options: RlBenchOptions) -> anyhow::Result<RlBenchReport> {
+    use crate::learn::{evaluate, Ppo, PpoConfig, RewardSource, Rollouts};
+    let env = crate::sim::make(&options.env).with_context(|| {
+        format!(
+            "unknown environment {:?}; known: {}",
+            options.env,
+            crate::sim::ENV_IDS.join(", ")
+        )
+    })?;
+    let mut cfg = override_ppo(&PpoConfig::for_env(&options.env), &options.overrides)?;
+    if let Some(steps) = options.steps {
+        ensure!(steps > 0, "--steps must be at least 1");
+        cfg.total_timesteps = steps;
+    }
+    let total = cfg.total_timesteps;
+    let used = cfg.clone();
+    let segment_len = env.feedback_horizon().max(1);
+    let mut ppo = Ppo::new(env.observation_dim(), env.action_space(), cfg, options.seed)?;
+    let mut rollouts = Rollouts::new(
+        &options.env,
+        ppo.config().num_envs,
+        segment_len,
+        options.seed,
+    )?;
+    let started = Instant::now();
+    let mut env_steps = 0;
+    let (mut collect_s, mut update_s) = (0.0, 0.0);
+    while env_steps < total {
+        let phase = Instant::now();
+        let collected = rollouts.collect(&mut ppo, RewardSource::True, 0)?;
+        collect_s += phase.elapsed().as_secs_f64();
+        env_steps += collected.env_steps;
+        let phase = Instant::now();
+        ppo.update(&collected.buffer, env_steps as f32 / total as f32)?;
+        update_s += phase.elapsed().as_secs_f64();
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let eval_episodes = ExperimentConfig::default().final_eval_episodes;
+    let evaluation = evaluate(
+        &options.env,
+        &ppo,
+        eval_episodes,
+        options.seed.wrapping_add(1000),
+    )?;
+    Ok(RlBenchReport {
+        env: options.env,
+        reward: "true",
+        env_steps,
+        wall_s,
+        steps_per_s: env_steps as f64 / wall_s.max(1e-9),
+        collect_s,
+        update_s,
+        mean_true_return: evaluation.mean_return,
+        eval_episodes,
+        seed: options.seed,
+        ppo: used,
     })
 }

@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use clicker::bench::{self, LearnBenchOptions};
+use clicker::bench::{self, LearnBenchOptions, RlBenchOptions};
 use clicker::config::{Config, FileConfig};
 use clicker::learn::Teacher;
 use clicker::oracle::{run_oracle, OracleOptions};
@@ -80,6 +80,25 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// PPO alone on the environment's true reward: training speed and return.
+    Rl {
+        #[arg(long, default_value = "cartpole")]
+        env: String,
+        /// Which reward PPO trains on; only the true reward is a baseline.
+        #[arg(long, default_value = "true", value_parser = ["true"])]
+        reward: String,
+        /// Env steps of training [default: the environment's PPO budget].
+        #[arg(long)]
+        steps: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Override a PPO setting, `name=value` with CleanRL's names; repeatable.
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        overrides: Vec<String>,
+        /// Print one JSON line (the only output format; kept for scripts).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Args)]
@@ -137,6 +156,25 @@ fn main() -> anyhow::Result<()> {
                     teacher,
                 })
                 .await?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
+            Some(Command::Bench(BenchCommand::Rl {
+                env,
+                steps,
+                seed,
+                overrides,
+                ..
+            })) => {
+                let report = tokio::task::spawn_blocking(move || {
+                    bench::rl(RlBenchOptions {
+                        env,
+                        steps,
+                        seed,
+                        overrides,
+                    })
+                })
+                .await??;
                 println!("{}", serde_json::to_string(&report)?);
                 Ok(())
             }

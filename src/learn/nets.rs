@@ -133,7 +133,7 @@ impl Mlp {
             }
             if i < last {
                 h = match self.activation {
-                    Activation::Tanh => h.tanh()?,
+                    Activation::Tanh => h.apply_op1(FastTanh)?,
                     Activation::LeakyRelu(slope) => ((&h * slope)? + (h.relu()? * (1.0 - slope))?)?,
                 };
             }
@@ -160,6 +160,82 @@ impl Mlp {
     /// The weight matrices (not biases), for an L2 penalty.
     pub fn weights(&self) -> Vec<&Tensor> {
         self.layers.iter().map(|l| l.weight()).collect()
+    }
+}
+
+/// tanh as a vectorisable rational function (the minimax approximation Eigen and XLA use,
+/// within a few ulp of `f32::tanh`), with candle's backward `(1 − y²)·g`.
+///
+/// Measured on `bench rl` (cartpole): libm's scalar `tanhf` took 38 % of PPO's time; this
+/// loop compiles to SIMD and all but disappears from the profile.
+#[derive(Clone, Copy, Debug)]
+pub struct FastTanh;
+
+/// Beyond this |x|, tanh(x) rounds to ±1 in f32.
+const TANH_CLAMP: f32 = 7.905_311;
+/// Below this |x|, tanh(x) = x in f32.
+const TANH_TINY: f32 = 0.0004;
+/// Odd numerator coefficients α₁ … α₁₃.
+const TANH_ALPHA: [f32; 7] = [
+    4.893_524_6e-3,
+    6.372_619_3e-4,
+    1.485_722_4e-5,
+    5.122_297e-8,
+    -8.604_672e-11,
+    2.000_188e-13,
+    -2.760_768_5e-16,
+];
+/// Even denominator coefficients β₀ … β₆.
+const TANH_BETA: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347e-4, 1.198_258_4e-6];
+
+/// The rational approximation of tanh for one value.
+#[inline(always)]
+pub fn fast_tanh(x: f32) -> f32 {
+    let c = x.clamp(-TANH_CLAMP, TANH_CLAMP);
+    let x2 = c * c;
+    let [a1, a3, a5, a7, a9, a11, a13] = TANH_ALPHA;
+    let p = c * (a1 + x2 * (a3 + x2 * (a5 + x2 * (a7 + x2 * (a9 + x2 * (a11 + x2 * a13))))));
+    let [b0, b2, b4, b6] = TANH_BETA;
+    let q = b0 + x2 * (b2 + x2 * (b4 + x2 * b6));
+    if x.abs() < TANH_TINY {
+        x
+    } else {
+        p / q
+    }
+}
+
+impl candle_core::CustomOp1 for FastTanh {
+    fn name(&self) -> &'static str {
+        "fast-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let candle_core::CpuStorage::F32(data) = storage else {
+            return Err(candle_core::Error::Msg("fast-tanh takes f32 tensors".into()));
+        };
+        let out: Vec<f32> = match layout.contiguous_offsets() {
+            Some((start, end)) => data[start..end].iter().map(|&x| fast_tanh(x)).collect(),
+            None => {
+                return Err(candle_core::Error::Msg(
+                    "fast-tanh takes contiguous tensors".into(),
+                ))
+            }
+        };
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let slope = res.sqr()?.affine(-1.0, 1.0)?;
+        Ok(Some(grad_res.mul(&slope)?))
     }
 }
 
@@ -247,6 +323,26 @@ pub fn load_varmap(varmap: &VarMap, prefix: &str, tensors: &HashMap<String, Tens
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    #[test]
+    fn fast_tanh_matches_libm_and_its_gradient_is_one_minus_the_square() {
+        let mut worst = 0f32;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4;
+            worst = worst.max((fast_tanh(x) - x.tanh()).abs());
+        }
+        assert!(worst < 1e-6, "largest error {worst}");
+        assert_eq!(fast_tanh(50.0), 1.0);
+        assert_eq!(fast_tanh(-50.0), -1.0);
+        let x = Var::new(&[-2.0f32, -0.3, 0.0, 0.7, 3.0], &Device::Cpu).unwrap();
+        let y = x.as_tensor().apply_op1(FastTanh).unwrap();
+        let grads = y.sum_all().unwrap().backward().unwrap();
+        let g = grads.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        for (x, g) in [-2.0f32, -0.3, 0.0, 0.7, 3.0].iter().zip(g) {
+            let want = 1.0 - x.tanh().powi(2);
+            assert!((g - want).abs() < 1e-6, "d tanh({x}) = {g}, want {want}");
+        }
+    }
 
     #[test]
     fn orthogonal_matrices_have_orthonormal_rows_times_gain() {

@@ -53,6 +53,9 @@ impl CartPole {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, -GRAVITY);
         world.integration_parameters.dt = TAU;
+        // One solver pass per step: gymnasium integrates one Euler step of TAU, and rapier's
+        // default four substeps cost 4× the time (most of an env step) for no closer match.
+        world.integration_parameters.num_solver_iterations = 1;
         let ground = world.bodies.insert(RigidBodyBuilder::fixed());
         // No colliders: the cart and pole never touch anything, so the mass is given directly.
         let cart = world.bodies.insert(
