@@ -41,8 +41,9 @@ const REWARD_DIST_WEIGHT: f32 = 1.0;
 /// Weight of the control term (reacher_v5.py constructor: `reward_control_weight=1`; an
 /// older docstring says 0.1, the code's default is 1).
 const REWARD_CONTROL_WEIGHT: f32 = 1.0;
-/// Half-side of the arena's wall square, m (reacher.xml: `sideS` … at ±.3).
-const ARENA_HALF: f32 = 0.3;
+/// Half-side of the arena square as drawn, m. reacher.xml's walls stand at ±.3 and touch
+/// nothing; drawn just outside the 0.21 m reach instead, the arm fills more of the frame.
+const ARENA_HALF: f32 = 0.24;
 /// Earlier fingertip positions kept for the trail, one per step.
 const TRAIL_LEN: usize = 4;
 
@@ -333,7 +334,7 @@ impl Env for Reacher {
         let target = [at(2), at(3)];
         let elbow = [UPPER_LENGTH * q[0].cos(), UPPER_LENGTH * q[0].sin()];
         let tip = fingertip(q);
-        let wall = 0.04;
+        let wall = 0.02;
         let mut shapes = vec![
             Shape::Rect {
                 center: [0.0, 0.0],
@@ -400,7 +401,7 @@ impl Env for Reacher {
             },
         ]);
         // 4:3 around the arena.
-        let half_y = ARENA_HALF + 0.025;
+        let half_y = ARENA_HALF + 0.015;
         let half_x = half_y * 4.0 / 3.0;
         Scene {
             view: View {
