@@ -1,10 +1,12 @@
 //! Environments on rapier2d behind one `Env` trait, their spaces, a registry by id, and scenes to draw.
 
 mod cartpole;
+mod pickplace;
 mod reacher;
 mod scene;
 
 pub use cartpole::CartPole;
+pub use pickplace::PickPlace;
 pub use reacher::Reacher;
 pub use scene::{Color, Scene, Shape, View};
 
@@ -110,13 +112,14 @@ pub trait Env: Send {
 }
 
 /// Ids of every registered environment.
-pub const ENV_IDS: &[&str] = &["cartpole", "reacher"];
+pub const ENV_IDS: &[&str] = &["cartpole", "reacher", "pick-place"];
 
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
     match id {
         "cartpole" => Some(Box::new(CartPole::new())),
         "reacher" => Some(Box::new(Reacher::new())),
+        "pick-place" => Some(Box::new(PickPlace::new())),
         _ => None,
     }
 }
