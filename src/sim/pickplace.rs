@@ -1,11 +1,4 @@
 //! Pick-and-place in side view on rapier2d: a gripper carries a box across a table into a marked zone.
-//!
-//! The task of the seed "Teaching a Robot New Tasks through Imitation and Feedback"
-//! (REFERENCE.md §2, "Graded words"), in two dimensions: its action commands up, down, left
-//! and right (front and back have no use in a side view), and its Goal reward of +100.
-//! Grasp and release are automatic, which keeps the seed's four actions: lowering the open
-//! gripper onto the box (box between the fingers, palm meeting its top) closes it; lowering
-//! the held box onto the table opens it.
 
 use super::{Action, ActionSpace, Color, Env, Scene, Shape, Transition, View};
 use rand::{Rng, SeedableRng};
@@ -84,9 +77,15 @@ const LEFT: usize = PickPlace::LEFT;
 #[cfg(test)]
 const RIGHT: usize = PickPlace::RIGHT;
 
-/// Pick-and-place: a kinematic gripper above a fixed table, a dynamic box resting on it under
-/// gravity and friction, and a target zone. A held box is made kinematic and carried with
-/// the gripper at the offset it was grasped at.
+/// The pick-and-place task of the seed "Teaching a Robot New Tasks through Imitation and
+/// Feedback" (REFERENCE.md §2, "Graded words") in two dimensions: its action commands up,
+/// down, left and right (front and back have no use in a side view) and its Goal reward.
+///
+/// A kinematic gripper moves over a fixed table; a dynamic box rests on it under gravity and
+/// friction; a zone on the table is the target. Grasp and release are automatic, which keeps
+/// the seed's four actions: lowering the open gripper onto the box (box between the fingers,
+/// palm meeting its top) closes it; lowering the held box onto the table opens it. A held
+/// box is made kinematic and carried at the offset it was grasped at.
 pub struct PickPlace {
     world: PhysicsWorld,
     gripper: RigidBodyHandle,
