@@ -467,7 +467,7 @@ impl Ppo {
             learning_rate: lr,
             ..UpdateStats::default()
         };
-        'epochs: for _epoch in 0..cfg.update_epochs {
+        'epochs: for epoch in 0..cfg.update_epochs {
             b_inds.shuffle(&mut self.rng);
             let (mut pl, mut vl, mut ent, mut kl, mut cf, mut count) =
                 (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
@@ -510,14 +510,20 @@ impl Ppo {
                 let newvalue = self.critic.forward(&obs_t)?.squeeze(1)?;
                 let logratio = (&newlogprob - &old_logp)?;
                 let ratio = logratio.exp()?;
-                let approx_kl = ((&ratio - 1.0)? - &logratio)?
-                    .mean_all()?
-                    .to_scalar::<f32>()?;
-                let clipped = (&ratio - 1.0)?
-                    .abs()?
-                    .gt(cfg.clip_coef as f64)?
-                    .to_dtype(DType::F32)?;
-                let clipfrac = clipped.mean_all()?.to_scalar::<f32>()?;
+                // Diagnostics only (reported for the last epoch) unless they stop the epochs.
+                let (approx_kl, clipfrac) =
+                    if cfg.target_kl.is_some() || epoch + 1 == cfg.update_epochs {
+                        let approx_kl = ((&ratio - 1.0)? - &logratio)?
+                            .mean_all()?
+                            .to_scalar::<f32>()?;
+                        let clipped = (&ratio - 1.0)?
+                            .abs()?
+                            .gt(cfg.clip_coef as f64)?
+                            .to_dtype(DType::F32)?;
+                        (approx_kl, clipped.mean_all()?.to_scalar::<f32>()?)
+                    } else {
+                        (0.0, 0.0)
+                    };
 
                 let pg_loss1 = (adv.neg()? * &ratio)?;
                 let pg_loss2 =
@@ -589,20 +595,20 @@ fn clip_grad_norm(
     vars: &[candle_core::Var],
     max_norm: f32,
 ) -> Result<f32> {
-    let mut sq: Option<Tensor> = None;
+    // Summed here rather than as tensor ops: two candle ops per variable cost more than the
+    // copy on networks this small.
+    let mut sq = 0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            let s = g.sqr()?.sum_all()?;
-            sq = Some(match sq {
-                Some(acc) => (acc + s)?,
-                None => s,
-            });
+            sq += g
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .map(|x| f64::from(*x) * f64::from(*x))
+                .sum::<f64>();
         }
     }
-    let norm = match sq {
-        Some(s) => s.to_scalar::<f32>()?.sqrt(),
-        None => return Ok(0.0),
-    };
+    let norm = sq.sqrt() as f32;
     let scale = max_norm / (norm + 1e-6);
     if scale < 1.0 {
         for v in vars {

@@ -13,7 +13,12 @@ pub const MAX_FILMSTRIP_SIDE: u32 = 8192;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ClipMeta {
     pub frames: u32,
+    /// Playback rate: the env's steps per second over `steps_per_frame`, i.e. real time.
     pub fps: f32,
+    /// Env steps between consecutive frames; frame `i` shows step `i · steps_per_frame` of
+    /// the segment (for tying a press on a frame to the step it shows).
+    #[serde(default = "one")]
+    pub steps_per_frame: u32,
     pub width: u32,
     pub height: u32,
     pub columns: u32,
@@ -45,6 +50,28 @@ pub fn filmstrip_layout(frames: u32, width: u32, height: u32) -> Result<(u32, u3
     Ok((columns, rows))
 }
 
+fn one() -> u32 {
+    1
+}
+
+/// The states a clip shows (every `clip_stride`-th), each with the step number it is drawn
+/// with, and the stride.
+fn clip_frames<'a>(env: &dyn Env, render_states: &'a [Vec<f32>]) -> (Vec<(u32, &'a [f32])>, u32) {
+    let stride = env.clip_stride().max(1);
+    let frames = render_states
+        .iter()
+        .enumerate()
+        .step_by(stride)
+        .map(|(step, state)| (step as u32, state.as_slice()))
+        .collect();
+    (frames, stride as u32)
+}
+
+/// The playback rate of `env`'s clips: real time at one frame per `stride` steps.
+fn clip_fps(env: &dyn Env, stride: u32) -> f32 {
+    env.fps() / stride as f32
+}
+
 /// Draws every frame into one palette-indexed filmstrip buffer, the step counter on each.
 fn draw_filmstrip(
     env: &dyn Env,
@@ -52,13 +79,14 @@ fn draw_filmstrip(
     width: u32,
     height: u32,
 ) -> Result<(Vec<u8>, Palette, ClipMeta)> {
-    let frames = u32::try_from(render_states.len()).context("too many frames")?;
+    let (shown, steps_per_frame) = clip_frames(env, render_states);
+    let frames = u32::try_from(shown.len()).context("too many frames")?;
     let (columns, rows) = filmstrip_layout(frames, width, height)?;
     let stride = (columns * width) as usize;
     let mut indices = vec![0u8; stride * (rows * height) as usize];
     let mut palette = Palette::default();
     let view = env.clip_view(render_states);
-    for (i, state) in render_states.iter().enumerate() {
+    for (i, (step, state)) in shown.into_iter().enumerate() {
         let (col, row) = (i as u32 % columns, i as u32 / columns);
         let origin = (row * height) as usize * stride + (col * width) as usize;
         let mut tile = Tile {
@@ -71,12 +99,13 @@ fn draw_filmstrip(
             view,
             ..env.scene(state)
         };
-        draw_frame(&mut tile, &mut palette, &scene, Some(i as u32));
+        draw_frame(&mut tile, &mut palette, &scene, Some(step));
     }
     // Unused slots after the last frame take the first frame's background, which compresses to nothing.
     let meta = ClipMeta {
         frames,
-        fps: env.fps(),
+        fps: clip_fps(env, steps_per_frame),
+        steps_per_frame,
         width,
         height,
         columns,
@@ -157,13 +186,13 @@ pub fn render_gif(
 ) -> Result<Vec<u8>> {
     let w16 = u16::try_from(width).context("GIF width exceeds 65535")?;
     let h16 = u16::try_from(height).context("GIF height exceeds 65535")?;
-    let frames = u32::try_from(render_states.len()).context("too many frames")?;
-    ensure!(frames > 0, "a clip needs at least one frame");
+    let (shown, stride) = clip_frames(env, render_states);
+    ensure!(!shown.is_empty(), "a clip needs at least one frame");
     ensure!(
         width > 0 && height > 0,
         "frame size {width}×{height} is empty"
     );
-    let fps = env.fps();
+    let fps = clip_fps(env, stride);
     ensure!(
         fps.is_finite() && fps > 0.0,
         "frame rate {fps} is not positive"
@@ -171,9 +200,9 @@ pub fn render_gif(
 
     let (w, h) = (width as usize, height as usize);
     let mut palette = Palette::default();
-    let mut frames_indices = Vec::with_capacity(render_states.len());
+    let mut frames_indices = Vec::with_capacity(shown.len());
     let view = env.clip_view(render_states);
-    for (i, state) in render_states.iter().enumerate() {
+    for (step, state) in shown {
         let mut pixels = vec![0u8; w * h];
         let mut tile = Tile {
             pixels: &mut pixels,
@@ -185,7 +214,7 @@ pub fn render_gif(
             view,
             ..env.scene(state)
         };
-        draw_frame(&mut tile, &mut palette, &scene, Some(i as u32));
+        draw_frame(&mut tile, &mut palette, &scene, Some(step));
         frames_indices.push(pixels);
     }
 

@@ -87,8 +87,13 @@ pub trait Env: Send {
     fn feedback_horizon(&self) -> usize {
         self.max_episode_steps()
     }
-    /// Steps per second of simulated time; clips play at this frame rate.
+    /// Steps per second of simulated time.
     fn fps(&self) -> f32;
+    /// Env steps per clip frame: a task simulated faster than a person can follow (hopper,
+    /// 125 steps/s) shows every k-th step. Clips play in real time at `fps / clip_stride`.
+    fn clip_stride(&self) -> usize {
+        1
+    }
     /// Starts a new episode from `seed`, as the namesake task does; returns the first observation.
     fn reset(&mut self, seed: u64) -> Vec<f32>;
     /// Starts a feedback episode: by default as [`Env::reset`]; a task whose short feedback
