@@ -1,9 +1,12 @@
 //! Environments on rapier2d behind one `Env` trait, their spaces, a registry by id, and scenes to draw.
 
 mod cartpole;
+mod chain;
+mod mountaincar;
 mod scene;
 
 pub use cartpole::CartPole;
+pub use mountaincar::MountainCar;
 pub use scene::{Color, Scene, Shape, View};
 
 /// What an agent may do in an environment.
@@ -108,12 +111,14 @@ pub trait Env: Send {
 }
 
 /// Ids of every registered environment.
-pub const ENV_IDS: &[&str] = &["cartpole"];
+pub const ENV_IDS: &[&str] = &["cartpole", "mountaincar", "mountaincar-continuous"];
 
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
     match id {
         "cartpole" => Some(Box::new(CartPole::new())),
+        "mountaincar" => Some(Box::new(MountainCar::discrete())),
+        "mountaincar-continuous" => Some(Box::new(MountainCar::continuous())),
         _ => None,
     }
 }
