@@ -3,10 +3,12 @@
 mod cartpole;
 mod chain;
 mod mountaincar;
+mod pendulum;
 mod scene;
 
 pub use cartpole::CartPole;
 pub use mountaincar::MountainCar;
+pub use pendulum::Pendulum;
 pub use scene::{Color, Scene, Shape, View};
 
 /// What an agent may do in an environment.
@@ -111,7 +113,12 @@ pub trait Env: Send {
 }
 
 /// Ids of every registered environment.
-pub const ENV_IDS: &[&str] = &["cartpole", "mountaincar", "mountaincar-continuous"];
+pub const ENV_IDS: &[&str] = &[
+    "cartpole",
+    "mountaincar",
+    "mountaincar-continuous",
+    "pendulum",
+];
 
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
@@ -119,6 +126,7 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
         "cartpole" => Some(Box::new(CartPole::new())),
         "mountaincar" => Some(Box::new(MountainCar::discrete())),
         "mountaincar-continuous" => Some(Box::new(MountainCar::continuous())),
+        "pendulum" => Some(Box::new(Pendulum::new())),
         _ => None,
     }
 }
