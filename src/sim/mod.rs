@@ -1,11 +1,13 @@
 //! Environments on rapier2d behind one `Env` trait, their spaces, a registry by id, and scenes to draw.
 
+mod acrobot;
 mod cartpole;
 mod chain;
 mod mountaincar;
 mod pendulum;
 mod scene;
 
+pub use acrobot::Acrobot;
 pub use cartpole::CartPole;
 pub use mountaincar::MountainCar;
 pub use pendulum::Pendulum;
@@ -127,6 +129,7 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
         "mountaincar" => Some(Box::new(MountainCar::discrete())),
         "mountaincar-continuous" => Some(Box::new(MountainCar::continuous())),
         "pendulum" => Some(Box::new(Pendulum::new())),
+        "acrobot" => Some(Box::new(Acrobot::new())),
         _ => None,
     }
 }
