@@ -33,7 +33,7 @@ const START_SPREAD: f32 = 0.1;
 /// The tip must rise this far above the pivot, metres (gymnasium `_terminal`).
 const BAR_HEIGHT: f32 = 1.0;
 /// Acrobot-v1's time limit (gymnasium registration).
-const MAX_EPISODE_STEPS: usize = 200 + 300;
+const MAX_EPISODE_STEPS: usize = 500;
 /// Feedback episodes of 40 s: long enough to pump the swing up from rest and over the bar
 /// (trained policies need 60–100 steps), short enough that every fourth segment starts near
 /// rest, where the pumping is learnt.
@@ -521,6 +521,32 @@ mod tests {
         let early: f32 = rewards.iter().take(10).sum();
         let late: f32 = rewards.iter().rev().skip(1).take(10).sum();
         assert!(late > early, "{early} then {late}");
+    }
+
+    /// Segments of a random policy that miss the bar: their hidden returns all differ.
+    #[test]
+    fn failing_segments_do_not_tie() {
+        use rand::Rng;
+        let mut env = Acrobot::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut returns = Vec::new();
+        for seed in 0..10 {
+            env.reset(seed);
+            for _ in 0..4 {
+                let (mut segment, mut missed) = (0.0, true);
+                for _ in 0..50 {
+                    let t = env.step(&Action::Discrete(rng.gen_range(0..3)));
+                    segment += t.reward;
+                    missed &= !t.terminated;
+                }
+                if missed {
+                    returns.push(segment);
+                }
+            }
+        }
+        assert!(returns.len() > 20);
+        returns.sort_by(f32::total_cmp);
+        assert!(returns.windows(2).all(|w| w[1] > w[0]), "{returns:?}");
     }
 
     #[test]

@@ -599,6 +599,29 @@ mod tests {
         assert_eq!(at_goal, AT_GOAL_REWARD);
     }
 
+    /// Segments of a random policy that all miss the flag: the hidden returns of 40 such
+    /// 50-step segments are all different, so the oracle teacher never calls a tie.
+    #[test]
+    fn failing_segments_do_not_tie() {
+        let mut env = MountainCar::discrete();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut returns = Vec::new();
+        for seed in 0..10 {
+            env.reset(seed);
+            for _ in 0..4 {
+                let segment: f32 = (0..50)
+                    .map(|_| env.step(&Action::Discrete(rng.gen_range(0..3))).reward)
+                    .sum();
+                assert!(segment < 0.0, "a random segment reached the flag");
+                returns.push(segment);
+            }
+        }
+        returns.sort_by(f32::total_cmp);
+        assert!(returns.windows(2).all(|w| w[1] > w[0]), "{returns:?}");
+        // Spread over a few units, against −50 for each under gymnasium's reward.
+        assert!(returns[returns.len() - 1] - returns[0] > 3.0, "{returns:?}");
+    }
+
     #[test]
     fn feedback_episodes_start_anywhere_left_of_the_flag() {
         let mut env = MountainCar::discrete();
