@@ -215,7 +215,9 @@ impl candle_core::CustomOp1 for FastTanh {
         layout: &candle_core::Layout,
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let candle_core::CpuStorage::F32(data) = storage else {
-            return Err(candle_core::Error::Msg("fast-tanh takes f32 tensors".into()));
+            return Err(candle_core::Error::Msg(
+                "fast-tanh takes f32 tensors".into(),
+            ));
         };
         let out: Vec<f32> = match layout.contiguous_offsets() {
             Some((start, end)) => data[start..end].iter().map(|&x| fast_tanh(x)).collect(),

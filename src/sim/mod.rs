@@ -1,11 +1,18 @@
 //! Environments on rapier2d behind one `Env` trait, their spaces, a registry by id, and scenes to draw.
 
+mod acrobot;
 mod cartpole;
+mod chain;
+mod mountaincar;
+mod pendulum;
 mod pickplace;
 mod reacher;
 mod scene;
 
+pub use acrobot::Acrobot;
 pub use cartpole::CartPole;
+pub use mountaincar::MountainCar;
+pub use pendulum::Pendulum;
 pub use pickplace::PickPlace;
 pub use reacher::Reacher;
 pub use scene::{Color, Scene, Shape, View};
@@ -117,7 +124,15 @@ pub trait Env: Send {
 }
 
 /// Ids of every registered environment.
-pub const ENV_IDS: &[&str] = &["cartpole", "reacher", "pick-place"];
+pub const ENV_IDS: &[&str] = &[
+    "cartpole",
+    "mountaincar",
+    "mountaincar-continuous",
+    "pendulum",
+    "acrobot",
+    "reacher",
+    "pick-place",
+];
 
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
@@ -125,6 +140,10 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
         "cartpole" => Some(Box::new(CartPole::new())),
         "reacher" => Some(Box::new(Reacher::new())),
         "pick-place" => Some(Box::new(PickPlace::new())),
+        "mountaincar" => Some(Box::new(MountainCar::discrete())),
+        "mountaincar-continuous" => Some(Box::new(MountainCar::continuous())),
+        "pendulum" => Some(Box::new(Pendulum::new())),
+        "acrobot" => Some(Box::new(Acrobot::new())),
         _ => None,
     }
 }
