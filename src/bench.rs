@@ -259,3 +259,118 @@ pub fn rl(options: RlBenchOptions) -> anyhow::Result<RlBenchReport> {
         ppo: used,
     })
 }
+
+/// What `clicker bench clips` measures.
+#[derive(Debug, Clone)]
+pub struct ClipBenchOptions {
+    pub env: String,
+    /// Clip length in seconds of simulated time.
+    pub seconds: f32,
+    pub width: u32,
+    pub height: u32,
+    /// How many different clips to render (the figures are medians).
+    pub clips: usize,
+    pub seed: u64,
+}
+
+impl Default for ClipBenchOptions {
+    fn default() -> Self {
+        ClipBenchOptions {
+            env: "cartpole".into(),
+            seconds: 1.5,
+            width: crate::render::DEFAULT_WIDTH,
+            height: crate::render::DEFAULT_HEIGHT,
+            clips: 30,
+            seed: 0,
+        }
+    }
+}
+
+/// The one JSON line `clicker bench clips` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct ClipBenchReport {
+    pub env: String,
+    pub frames: u32,
+    pub width: u32,
+    pub height: u32,
+    /// Median wall time to draw and encode one player clip (filmstrip PNG), on this thread.
+    pub ms_per_clip: f64,
+    /// Median size of one player clip.
+    pub bytes_per_clip: usize,
+    /// 1000 / `ms_per_clip`: clips one core renders per second.
+    pub clips_per_s: f64,
+    /// Median time and size of the same clip as a GIF (downloads).
+    pub gif_ms_per_clip: f64,
+    pub gif_bytes_per_clip: usize,
+    pub clips: usize,
+}
+
+/// Renders `clips` clips of a random policy's feedback rollouts (each from its own seed) and
+/// reports medians. The rollouts are made before the clock starts: only drawing and
+/// encoding are timed.
+pub fn clips(options: ClipBenchOptions) -> anyhow::Result<ClipBenchReport> {
+    use rand::SeedableRng;
+    let mut env = crate::sim::make(&options.env).with_context(|| {
+        format!(
+            "unknown environment {:?}; known: {}",
+            options.env,
+            crate::sim::ENV_IDS.join(", ")
+        )
+    })?;
+    ensure!(options.clips > 0, "--clips must be at least 1");
+    ensure!(
+        options.seconds > 0.0 && options.seconds <= 60.0,
+        "--seconds must be in (0, 60]"
+    );
+    let steps = ((options.seconds * env.fps()).round() as usize).max(1);
+    let space = env.action_space();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(options.seed);
+    let mut rollouts = Vec::with_capacity(options.clips);
+    for i in 0..options.clips {
+        env.reset_feedback(options.seed.wrapping_add(i as u64));
+        let mut states = Vec::with_capacity(steps);
+        for _ in 0..steps {
+            states.push(env.render_state());
+            env.step(&space.sample(&mut rng));
+        }
+        rollouts.push(states);
+    }
+    let (mut times, mut sizes, mut gif_times, mut gif_sizes) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut frames = 0;
+    for states in &rollouts {
+        let started = Instant::now();
+        let (png, meta) =
+            crate::render::render_filmstrip(env.as_ref(), states, options.width, options.height)?;
+        times.push(started.elapsed().as_secs_f64() * 1e3);
+        sizes.push(png.len());
+        frames = meta.frames;
+        let started = Instant::now();
+        let gif = crate::render::render_gif(env.as_ref(), states, options.width, options.height)?;
+        gif_times.push(started.elapsed().as_secs_f64() * 1e3);
+        gif_sizes.push(gif.len());
+    }
+    let ms_per_clip = median_f64(&mut times);
+    Ok(ClipBenchReport {
+        env: options.env,
+        frames,
+        width: options.width,
+        height: options.height,
+        ms_per_clip,
+        bytes_per_clip: median_usize(&mut sizes),
+        clips_per_s: 1e3 / ms_per_clip.max(1e-9),
+        gif_ms_per_clip: median_f64(&mut gif_times),
+        gif_bytes_per_clip: median_usize(&mut gif_sizes),
+        clips: options.clips,
+    })
+}
+
+fn median_f64(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values.get(values.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn median_usize(values: &mut [usize]) -> usize {
+    values.sort_unstable();
+    values.get(values.len() / 2).copied().unwrap_or(0)
+}

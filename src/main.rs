@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use clicker::bench::{self, LearnBenchOptions, RlBenchOptions};
+use clicker::bench::{self, ClipBenchOptions, LearnBenchOptions, RlBenchOptions};
 use clicker::config::{Config, FileConfig};
 use clicker::learn::Teacher;
 use clicker::oracle::{run_oracle, OracleOptions};
@@ -76,6 +76,26 @@ enum BenchCommand {
         timesteps: Option<u64>,
         #[arg(long, default_value = "oracle")]
         teacher: String,
+        /// Print one JSON line (the only output format; kept for scripts).
+        #[arg(long)]
+        json: bool,
+    },
+    /// Drawing and encoding clips: time and size per clip.
+    Clips {
+        #[arg(long, default_value = "cartpole")]
+        env: String,
+        /// Clip length in seconds of simulated time.
+        #[arg(long, default_value_t = 1.5)]
+        seconds: f32,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        /// Different clips to render; figures are medians.
+        #[arg(long, default_value_t = 30)]
+        clips: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         /// Print one JSON line (the only output format; kept for scripts).
         #[arg(long)]
         json: bool,
@@ -172,6 +192,29 @@ fn main() -> anyhow::Result<()> {
                         steps,
                         seed,
                         overrides,
+                    })
+                })
+                .await??;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
+            Some(Command::Bench(BenchCommand::Clips {
+                env,
+                seconds,
+                width,
+                height,
+                clips,
+                seed,
+                ..
+            })) => {
+                let report = tokio::task::spawn_blocking(move || {
+                    bench::clips(ClipBenchOptions {
+                        env,
+                        seconds,
+                        width,
+                        height,
+                        clips,
+                        seed,
                     })
                 })
                 .await??;

@@ -35,6 +35,19 @@ impl ActionSpace {
         }
     }
 
+    /// An action drawn uniformly from the space (a random policy).
+    pub fn sample(&self, rng: &mut impl rand::Rng) -> Action {
+        match self {
+            ActionSpace::Discrete(n) => Action::Discrete(rng.gen_range(0..(*n).max(1))),
+            ActionSpace::Continuous { low, high } => Action::Continuous(
+                low.iter()
+                    .zip(high)
+                    .map(|(l, h)| if l < h { rng.gen_range(*l..=*h) } else { *l })
+                    .collect(),
+            ),
+        }
+    }
+
     /// Appends the network encoding of a stored action (see [`Action::to_stored`]) to `out`.
     pub fn encode_stored(&self, stored: &[f32], out: &mut Vec<f32>) {
         match self {
@@ -145,5 +158,45 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
         "pendulum" => Some(Box::new(Pendulum::new())),
         "acrobot" => Some(Box::new(Acrobot::new())),
         _ => None,
+    }
+}
+
+#[cfg(test)]
+mod registry_tests {
+    use super::*;
+
+    /// Every registered id builds an env that reports that id, replays a seed exactly, and
+    /// draws a scene for its first state.
+    #[test]
+    fn every_registered_env_is_deterministic_and_drawable() {
+        for id in ENV_IDS {
+            let run = |seed| {
+                let mut env = make(id).expect("registered ids build");
+                assert_eq!(env.id(), *id);
+                let mut trace = vec![env.reset(seed)];
+                let space = env.action_space();
+                for t in 0..30 {
+                    let action = match &space {
+                        ActionSpace::Discrete(n) => Action::Discrete(t % n),
+                        ActionSpace::Continuous { low, high } => Action::Continuous(
+                            low.iter()
+                                .zip(high)
+                                .map(|(l, h)| if t % 3 == 0 { *l } else { *h })
+                                .collect(),
+                        ),
+                    };
+                    let tr = env.step(&action);
+                    assert_eq!(tr.obs.len(), env.observation_dim(), "{id}");
+                    assert!(tr.obs.iter().all(|x| x.is_finite()), "{id}: {:?}", tr.obs);
+                    trace.push(tr.obs);
+                }
+                let scene = env.scene(&env.render_state());
+                assert!(!scene.shapes.is_empty(), "{id} draws nothing");
+                trace
+            };
+            assert_eq!(run(5), run(5), "{id} is not deterministic");
+            assert_ne!(run(5), run(6), "{id} ignores its seed");
+        }
+        assert!(make("no-such-env").is_none());
     }
 }
