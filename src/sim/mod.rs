@@ -1,9 +1,11 @@
 //! Environments on rapier2d behind one `Env` trait, their spaces, a registry by id, and scenes to draw.
 
 mod cartpole;
+mod hopper;
 mod scene;
 
 pub use cartpole::CartPole;
+pub use hopper::Hopper;
 pub use scene::{Color, Scene, Shape, View};
 
 /// What an agent may do in an environment.
@@ -108,12 +110,14 @@ pub trait Env: Send {
 }
 
 /// Ids of every registered environment.
-pub const ENV_IDS: &[&str] = &["cartpole"];
+pub const ENV_IDS: &[&str] = &["cartpole", "hopper", "hopper-backflip"];
 
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
     match id {
         "cartpole" => Some(Box::new(CartPole::new())),
+        "hopper" => Some(Box::new(Hopper::new())),
+        "hopper-backflip" => Some(Box::new(Hopper::backflip())),
         _ => None,
     }
 }
