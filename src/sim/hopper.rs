@@ -100,15 +100,20 @@ const FEEDBACK_HORIZON: usize = 500;
 
 // hopper-backflip: the true reward of the Christiano et al. (2017) "novel behaviour".
 /// Reward per rad/s of backward (counter-clockwise) torso rotation: one full turn summed over
-/// its steps pays `0.5 · 2π / DT ≈ 393`, the scale of Hopper's forward reward for ~3 m.
-const BACKFLIP_ROTATION_WEIGHT: f32 = 0.5;
-/// Paid once per full backward turn when the hopper lands it upright on its foot: as much
-/// as the rotation itself, so a landed flip is worth twice a flip that crashes.
-const LANDING_BONUS: f32 = 400.0;
+/// its steps pays `0.25 · 2π / DT ≈ 196`, like Hopper's forward reward for 1.6 m.
+const BACKFLIP_ROTATION_WEIGHT: f32 = 0.25;
+/// Paid once per full backward turn when the hopper lands it upright on its foot. Five
+/// times the turn's rotation reward, so one landed flip (~1200) beats tumbling through
+/// several turns and crashing, and a 50-step segment with a landing beats any without.
+const LANDING_BONUS: f32 = 1000.0;
 /// A landing is within this much of a whole number of backward turns, rad (~29°).
 const LANDING_ANGLE: f32 = 0.5;
-/// The foot is on the ground when its centre is below this height, m (resting: 0.06).
-const LANDING_FOOT_Z: f32 = 0.15;
+/// A part touches the ground when its surface is within this of it, m (rapier lets contacts
+/// sink a little).
+const TOUCH_GAP: f32 = 0.02;
+/// Backward rotation a turn must have made in flight (no part touching the ground), rad, to
+/// earn the landing bonus: a backflip, not a backward roll over the torso.
+const FLIGHT_ROTATION: f32 = PI;
 /// Rotation only pays while the torso is off the ground, m: rolling over on the ground is not
 /// a backflip. An inverted torso mid-flip stays above ~0.3 m.
 const AIRBORNE_TORSO_Z: f32 = 0.25;
@@ -138,6 +143,8 @@ pub struct Hopper {
     hip: MultibodyJointHandle,
     /// Backward turns already paid the landing bonus.
     turns_landed: i32,
+    /// Backward rotation made in flight since the last landing bonus, rad.
+    flight_rotation: f32,
     /// Consecutive steps the torso has spent on the ground (backflip termination).
     steps_lying: usize,
 }
@@ -185,10 +192,14 @@ impl Hopper {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, -GRAVITY);
         world.integration_parameters.dt = TIMESTEP;
-        // The body collides with the ground only: MuJoCo skips parent-child contacts, and the
-        // other pairs (e.g. torso against foot) would need a 150° fold to touch.
-        let body_groups =
-            InteractionGroups::new(Group::GROUP_1, Group::GROUP_2, Default::default());
+        // The parts collide with the ground and with each other, but for the hinged pairs
+        // (`contacts_enabled(false)` below), as MuJoCo skips parent-child contacts: a tight
+        // tuck presses the leg against the torso.
+        let body_groups = InteractionGroups::new(
+            Group::GROUP_1,
+            Group::GROUP_1 | Group::GROUP_2,
+            Default::default(),
+        );
         let ground_groups =
             InteractionGroups::new(Group::GROUP_2, Group::GROUP_1, Default::default());
         let ground = world.bodies.insert(RigidBodyBuilder::fixed());
@@ -275,6 +286,7 @@ impl Hopper {
                 .local_anchor1(Vector::new(parent[0], parent[1]))
                 .local_anchor2(Vector::new(child[0], child[1]))
                 .limits(range)
+                .contacts_enabled(false)
         };
         // The torso has no joint to the world: it becomes the multibody's free root.
         let joints = &mut world.multibody_joints;
@@ -311,6 +323,7 @@ impl Hopper {
             foot,
             hip,
             turns_landed: 0,
+            flight_rotation: 0.0,
             steps_lying: 0,
         };
         let hinge_dofs = hopper.hinge_dofs();
@@ -466,22 +479,98 @@ impl Hopper {
     /// The backflip's reward for a step from `before` to `after`, paying landings once.
     fn backflip_reward(&mut self, before: &State, after: &State) -> f32 {
         let torso_z = after.qpos[1];
+        let turned = after.backward_angle - before.backward_angle;
         let rotation = if torso_z >= AIRBORNE_TORSO_Z {
-            BACKFLIP_ROTATION_WEIGHT * (after.backward_angle - before.backward_angle) / DT
+            BACKFLIP_ROTATION_WEIGHT * turned / DT
         } else {
             0.0
         };
+        let skeleton = Skeleton::of(&render_state_of(after));
+        if skeleton.lowest_surface() > TOUCH_GAP {
+            self.flight_rotation += turned;
+        }
         let turns = (after.backward_angle / TAU).round();
         let upright = (after.backward_angle - turns * TAU).abs() < LANDING_ANGLE;
-        let foot_z = self.world.bodies[self.foot].translation().y;
-        let landed = upright && foot_z < LANDING_FOOT_Z && torso_z > HEALTHY_Z_MIN;
+        let on_foot =
+            skeleton.foot.iter().map(|p| p[1]).fold(f32::MAX, f32::min) - FOOT_RADIUS < TOUCH_GAP;
+        let landed = upright && on_foot && torso_z > HEALTHY_Z_MIN;
         let turns = turns as i32;
         let mut bonus = 0.0;
         if landed && turns > self.turns_landed {
-            bonus = LANDING_BONUS * (turns - self.turns_landed) as f32;
+            if self.flight_rotation >= FLIGHT_ROTATION {
+                bonus = LANDING_BONUS * (turns - self.turns_landed) as f32;
+            }
+            // A turn rolled over the ground is spent either way.
             self.turns_landed = turns;
+            self.flight_rotation = 0.0;
         }
         rotation + bonus
+    }
+}
+
+/// The render state of `state`: `[x, z, angle, thigh, leg, foot]`.
+fn render_state_of(state: &State) -> [f32; 6] {
+    [
+        state.qpos[0],
+        state.qpos[1],
+        state.backward_angle,
+        state.qpos[3],
+        state.qpos[4],
+        state.qpos[5],
+    ]
+}
+
+/// The hopper's joints in the world, by forward kinematics from a render state.
+struct Skeleton {
+    torso_top: [f32; 2],
+    hip: [f32; 2],
+    knee: [f32; 2],
+    ankle: [f32; 2],
+    /// Heel and toe.
+    foot: [[f32; 2]; 2],
+}
+
+impl Skeleton {
+    fn of(render_state: &[f32]) -> Skeleton {
+        let get = |i: usize| render_state.get(i).copied().unwrap_or(0.0);
+        let z = if render_state.len() > 1 {
+            get(1)
+        } else {
+            TORSO_Z
+        };
+        let (centre, angle) = ([get(0), z], get(2));
+        let thigh_angle = angle + get(3);
+        let leg_angle = thigh_angle + get(4);
+        let foot_angle = leg_angle + get(5);
+        let hip = offset(centre, angle, [0.0, HIP_Z - TORSO_Z]);
+        let knee = offset(hip, thigh_angle, [0.0, KNEE_Z - HIP_Z]);
+        let ankle = offset(knee, leg_angle, [0.0, ANKLE_Z - KNEE_Z]);
+        Skeleton {
+            torso_top: offset(centre, angle, [0.0, TORSO_TOP_Z - TORSO_Z]),
+            hip,
+            knee,
+            ankle,
+            foot: [
+                offset(ankle, foot_angle, [HEEL_X, 0.0]),
+                offset(ankle, foot_angle, [TOE_X, 0.0]),
+            ],
+        }
+    }
+
+    /// Height of the body's lowest surface above the ground, m.
+    fn lowest_surface(&self) -> f32 {
+        let capsule_ends = [
+            (self.torso_top, TORSO_RADIUS),
+            (self.hip, TORSO_RADIUS.min(THIGH_RADIUS)),
+            (self.knee, LEG_RADIUS.min(THIGH_RADIUS)),
+            (self.ankle, LEG_RADIUS),
+            (self.foot[0], FOOT_RADIUS),
+            (self.foot[1], FOOT_RADIUS),
+        ];
+        capsule_ends
+            .iter()
+            .map(|(p, radius)| p[1] - radius)
+            .fold(f32::MAX, f32::min)
     }
 }
 
@@ -587,15 +676,7 @@ impl Env for Hopper {
     /// `[x, z, angle, thigh, leg, foot]`: the torso centre, its counter-clockwise angle
     /// (rapier's, = −rooty) and the three hinge angles.
     fn render_state(&self) -> Vec<f32> {
-        let s = self.state();
-        vec![
-            s.qpos[0],
-            s.qpos[1],
-            s.backward_angle,
-            s.qpos[3],
-            s.qpos[4],
-            s.qpos[5],
-        ]
+        render_state_of(&self.state()).to_vec()
     }
 
     fn scene(&self, render_state: &[f32]) -> Scene {
@@ -664,26 +745,14 @@ fn offset(p: [f32; 2], angle: f32, v: [f32; 2]) -> [f32; 2] {
 
 /// The ground with its ruler, then the hopper drawn by forward kinematics from a render state.
 fn hopper_shapes(render_state: &[f32]) -> Vec<Shape> {
-    let get = |i: usize| render_state.get(i).copied().unwrap_or(0.0);
-    let (x, z, angle) = (
-        get(0),
-        if render_state.len() > 1 {
-            get(1)
-        } else {
-            TORSO_Z
-        },
-        get(2),
-    );
-    let thigh_angle = angle + get(3);
-    let leg_angle = thigh_angle + get(4);
-    let foot_angle = leg_angle + get(5);
-    let centre = [x, z];
-    let top = offset(centre, angle, [0.0, TORSO_TOP_Z - TORSO_Z]);
-    let hip = offset(centre, angle, [0.0, HIP_Z - TORSO_Z]);
-    let knee = offset(hip, thigh_angle, [0.0, KNEE_Z - HIP_Z]);
-    let ankle = offset(knee, leg_angle, [0.0, ANKLE_Z - KNEE_Z]);
-    let heel = offset(ankle, foot_angle, [HEEL_X, 0.0]);
-    let toe = offset(ankle, foot_angle, [TOE_X, 0.0]);
+    let x = render_state.first().copied().unwrap_or(0.0);
+    let Skeleton {
+        torso_top,
+        hip,
+        knee,
+        ankle,
+        foot: [heel, toe],
+    } = Skeleton::of(render_state);
 
     let mut shapes = vec![Shape::Rect {
         center: [x, 0.5 * VIEW_BOTTOM],
@@ -717,7 +786,7 @@ fn hopper_shapes(render_state: &[f32]) -> Vec<Shape> {
         line(heel, toe, FOOT_RADIUS, FOOT),
         line(knee, ankle, LEG_RADIUS, LEG),
         line(hip, knee, THIGH_RADIUS, THIGH),
-        line(top, hip, TORSO_RADIUS, TORSO),
+        line(torso_top, hip, TORSO_RADIUS, TORSO),
     ]);
     for joint in [hip, knee, ankle] {
         shapes.push(Shape::Circle {
@@ -997,21 +1066,34 @@ mod tests {
     }
 
     #[test]
-    fn backflip_landing_bonus_is_paid_once_per_turn() {
-        let mut env = Hopper::backflip();
-        // Standing on the foot one full backward turn from the start.
-        env.perturb([0.0, 0.0, -TAU, 0.0, 0.0, 0.0], [0.0; 6]);
-        let obs = env.observe(&env.state());
-        assert!((obs[2] - 1.0).abs() < 1e-4, "cos of a whole turn: {obs:?}");
-        let first = env.step(&Action::Continuous(vec![0.0; 3])).reward;
-        let second = env.step(&Action::Continuous(vec![0.0; 3])).reward;
-        assert!((first - LANDING_BONUS).abs() < 5.0, "{first}");
-        assert!(second.abs() < 5.0, "{second}");
+    /// Dropped 4 cm onto its foot (as every episode starts) one full backward turn from the
+    /// start: paid once if the turn was made in flight, never for a turn rolled on the ground.
+    fn backflip_landing_bonus_is_paid_once_per_flown_turn() {
+        let drop = |flown: f32| {
+            let mut env = Hopper::backflip();
+            env.perturb([0.0, 0.0, -TAU, 0.0, 0.0, 0.0], [0.0; 6]);
+            env.flight_rotation = flown;
+            let obs = env.observe(&env.state());
+            assert!((obs[2] - 1.0).abs() < 1e-4, "cos of a whole turn: {obs:?}");
+            let mut returns = [0.0; 2];
+            for t in 0..60 {
+                returns[t / 30] += env.step(&Action::Continuous(vec![0.0; 3])).reward;
+            }
+            assert_eq!(env.turns_landed, 1);
+            returns
+        };
+        let [landing, after] = drop(TAU);
+        assert!((landing - LANDING_BONUS).abs() < 5.0, "{landing}");
+        assert!(after.abs() < 5.0, "{after}");
+        let [rolled, _] = drop(0.5);
+        assert!(rolled.abs() < 5.0, "{rolled}");
         // Standing without having turned pays nothing.
         let mut env = Hopper::backflip();
         env.reset(0);
-        let tr = env.step(&Action::Continuous(vec![0.0; 3]));
-        assert!(tr.reward.abs() < 5.0, "{}", tr.reward);
+        let total: f32 = (0..30)
+            .map(|_| env.step(&Action::Continuous(vec![0.0; 3])).reward)
+            .sum();
+        assert!(total.abs() < 5.0, "{total}");
     }
 
     #[test]
