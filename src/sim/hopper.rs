@@ -112,8 +112,9 @@ const LANDING_ANGLE: f32 = 0.5;
 /// sink a little).
 const TOUCH_GAP: f32 = 0.02;
 /// Backward rotation a turn must have made in flight (no part touching the ground), rad, to
-/// earn the landing bonus: a backflip, not a backward roll over the torso.
-const FLIGHT_ROTATION: f32 = PI;
+/// earn the landing bonus: three quarters of it, a backflip, not a jump onto the back and a
+/// roll over (an open-loop search found one with ~π in flight).
+const FLIGHT_ROTATION: f32 = 1.5 * PI;
 /// Rotation only pays while the torso is off the ground, m: rolling over on the ground is not
 /// a backflip. An inverted torso mid-flip stays above ~0.3 m.
 const AIRBORNE_TORSO_Z: f32 = 0.25;
