@@ -95,7 +95,8 @@ const MAX_EPISODE_STEPS: usize = 1000;
 /// Feedback rollouts run 4 s. A random policy falls within ~0.3 s and a fallen hopper earns
 /// only its small control cost, so at 1000 steps nearly every early segment ties at ~0;
 /// 500 steps keep the start (and the fall) in a fifth of the segments while leaving room
-/// for many hops, so lunging and falling scores below hopping on.
+/// for many hops, so lunging and falling scores below hopping on. The backflip shares it:
+/// 4 s hold two or three flips, and a crashed hopper lies still for the rest.
 const FEEDBACK_HORIZON: usize = 500;
 
 // hopper-backflip: the true reward of the Christiano et al. (2017) "novel behaviour".
