@@ -3,6 +3,7 @@
 mod acrobot;
 mod cartpole;
 mod chain;
+mod hopper;
 mod mountaincar;
 mod pendulum;
 mod pickplace;
@@ -11,6 +12,7 @@ mod scene;
 
 pub use acrobot::Acrobot;
 pub use cartpole::CartPole;
+pub use hopper::Hopper;
 pub use mountaincar::MountainCar;
 pub use pendulum::Pendulum;
 pub use pickplace::PickPlace;
@@ -145,6 +147,8 @@ pub const ENV_IDS: &[&str] = &[
     "acrobot",
     "reacher",
     "pick-place",
+    "hopper",
+    "hopper-backflip",
 ];
 
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
@@ -157,6 +161,8 @@ pub fn make(id: &str) -> Option<Box<dyn Env>> {
         "mountaincar-continuous" => Some(Box::new(MountainCar::continuous())),
         "pendulum" => Some(Box::new(Pendulum::new())),
         "acrobot" => Some(Box::new(Acrobot::new())),
+        "hopper" => Some(Box::new(Hopper::new())),
+        "hopper-backflip" => Some(Box::new(Hopper::backflip())),
         _ => None,
     }
 }
