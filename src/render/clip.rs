@@ -1,7 +1,7 @@
 //! Clips: every frame of a segment tiled into one filmstrip PNG for the player, or a looping GIF.
 
-use super::raster::{draw_frame, Palette, Tile};
-use crate::sim::{Env, Scene};
+use super::raster::{draw_frame, reserve_colors, Palette, Tile};
+use crate::sim::{Env, Scene, View};
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
@@ -67,6 +67,20 @@ fn clip_frames<'a>(env: &dyn Env, render_states: &'a [Vec<f32>]) -> (Vec<(u32, &
     (frames, stride as u32)
 }
 
+/// Each shown frame's step number and scene, drawn with the clip's one camera.
+fn clip_scenes(env: &dyn Env, shown: &[(u32, &[f32])], view: View) -> Vec<(u32, Scene)> {
+    shown
+        .iter()
+        .map(|&(step, state)| {
+            let scene = Scene {
+                view,
+                ..env.scene(state)
+            };
+            (step, scene)
+        })
+        .collect()
+}
+
 /// The playback rate of `env`'s clips: real time at one frame per `stride` steps.
 fn clip_fps(env: &dyn Env, stride: u32) -> f32 {
     env.fps() / stride as f32
@@ -84,9 +98,11 @@ fn draw_filmstrip(
     let (columns, rows) = filmstrip_layout(frames, width, height)?;
     let stride = (columns * width) as usize;
     let mut indices = vec![0u8; stride * (rows * height) as usize];
-    let mut palette = Palette::default();
     let view = env.clip_view(render_states);
-    for (i, (step, state)) in shown.into_iter().enumerate() {
+    let scenes = clip_scenes(env, &shown, view);
+    let mut palette = Palette::default();
+    reserve_colors(&mut palette, scenes.iter().map(|(_, scene)| scene));
+    for (i, (step, scene)) in scenes.iter().enumerate() {
         let (col, row) = (i as u32 % columns, i as u32 / columns);
         let origin = (row * height) as usize * stride + (col * width) as usize;
         let mut tile = Tile {
@@ -95,11 +111,7 @@ fn draw_filmstrip(
             width,
             height,
         };
-        let scene = Scene {
-            view,
-            ..env.scene(state)
-        };
-        draw_frame(&mut tile, &mut palette, &scene, Some(step));
+        draw_frame(&mut tile, &mut palette, scene, Some(*step));
     }
     // Unused slots after the last frame take the first frame's background, which compresses to nothing.
     let meta = ClipMeta {
@@ -199,10 +211,12 @@ pub fn render_gif(
     );
 
     let (w, h) = (width as usize, height as usize);
-    let mut palette = Palette::default();
-    let mut frames_indices = Vec::with_capacity(shown.len());
     let view = env.clip_view(render_states);
-    for (step, state) in shown {
+    let scenes = clip_scenes(env, &shown, view);
+    let mut palette = Palette::default();
+    reserve_colors(&mut palette, scenes.iter().map(|(_, scene)| scene));
+    let mut frames_indices = Vec::with_capacity(scenes.len());
+    for (step, scene) in &scenes {
         let mut pixels = vec![0u8; w * h];
         let mut tile = Tile {
             pixels: &mut pixels,
@@ -210,11 +224,7 @@ pub fn render_gif(
             width,
             height,
         };
-        let scene = Scene {
-            view,
-            ..env.scene(state)
-        };
-        draw_frame(&mut tile, &mut palette, &scene, Some(step));
+        draw_frame(&mut tile, &mut palette, scene, Some(*step));
         frames_indices.push(pixels);
     }
 

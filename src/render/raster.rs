@@ -185,14 +185,7 @@ pub(crate) fn draw_frame(
         draw_shape(tile, palette, &camera, shape);
     }
     if let Some(step) = step {
-        let luma = u32::from(scene.background[0]) * 3
-            + u32::from(scene.background[1]) * 6
-            + u32::from(scene.background[2]);
-        let color = if luma > 1280 {
-            LABEL_COLOR
-        } else {
-            LABEL_COLOR_ON_DARK
-        };
+        let color = label_color(scene.background);
         let scale = (tile.height / 120).max(1);
         let text = format!("t={step}");
         super::font::draw_text(
@@ -203,6 +196,36 @@ pub(crate) fn draw_frame(
             3 * scale,
             scale,
         );
+    }
+}
+
+/// The step counter's colour on `background`.
+fn label_color(background: Color) -> Color {
+    let luma =
+        u32::from(background[0]) * 3 + u32::from(background[1]) * 6 + u32::from(background[2]);
+    if luma > 1280 {
+        LABEL_COLOR
+    } else {
+        LABEL_COLOR_ON_DARK
+    }
+}
+
+/// Enters every solid colour of `scenes` (backgrounds, shapes, step counters) in the palette
+/// before any frame is drawn, so edge blends of the first frames cannot use up the room of
+/// the 4-bit palette before a colour that only appears later (a trail, a target) arrives.
+pub(crate) fn reserve_colors<'a>(
+    palette: &mut Palette,
+    scenes: impl IntoIterator<Item = &'a Scene>,
+) {
+    for scene in scenes {
+        palette.index(scene.background);
+        palette.index(label_color(scene.background));
+        for shape in &scene.shapes {
+            let (Shape::Rect { color, .. }
+            | Shape::Circle { color, .. }
+            | Shape::Line { color, .. }) = shape;
+            palette.index(*color);
+        }
     }
 }
 

@@ -576,6 +576,9 @@ impl Skeleton {
     }
 }
 
+/// Env steps per clip frame.
+const CLIP_STRIDE: usize = 4;
+
 impl Env for Hopper {
     fn id(&self) -> &'static str {
         match self.task {
@@ -610,6 +613,12 @@ impl Env for Hopper {
 
     fn fps(&self) -> f32 {
         FPS
+    }
+
+    /// Clips show every 4th step: 31.25 frames/s in real time, as smooth as a person
+    /// follows and a quarter of the frames to encode and send.
+    fn clip_stride(&self) -> usize {
+        CLIP_STRIDE
     }
 
     fn reset(&mut self, seed: u64) -> Vec<f32> {
