@@ -5,6 +5,7 @@ pub mod bench;
 pub mod config;
 pub mod domain;
 pub mod http;
+pub mod inspect;
 pub mod learn;
 pub mod oracle;
 pub mod render;

@@ -4,6 +4,8 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use clicker::bench::{self, ClipBenchOptions, LearnBenchOptions, RlBenchOptions};
 use clicker::config::{Config, FileConfig};
+use clicker::domain::ExperimentId;
+use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::Teacher;
 use clicker::oracle::{run_oracle, OracleOptions};
 use clicker::App;
@@ -40,6 +42,33 @@ enum Command {
     Bench(BenchCommand),
     /// Run a simulated teacher that labels through the REST API.
     Oracle(OracleArgs),
+    /// Draw one episode of a task to a clip file (GIF, or the player's PNG filmstrip).
+    Render(RenderArgs),
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    #[arg(long, default_value = "cartpole")]
+    env: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// random | latest (the newest checkpoint of --experiment in --data-dir)
+    #[arg(long, default_value = "random")]
+    policy: String,
+    /// Output file: .gif, or .png for the player's filmstrip (layout in FILE.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Data directory of the server whose policy `latest` reads.
+    #[arg(long, env = "CLICKER_DATA_DIR", default_value = "data")]
+    data_dir: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    experiment: i64,
+    /// At most this many env steps [default: the episode's time limit].
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Frame width in pixels; the height follows the camera.
+    #[arg(long, default_value_t = 320)]
+    width: u32,
 }
 
 #[derive(Args, Clone, Default)]
@@ -146,9 +175,19 @@ struct OracleArgs {
     seed: u64,
 }
 
-fn main() -> anyhow::Result<()> {
-    let cli = Cli::parse();
-    let quiet = matches!(cli.command, Some(Command::Bench(_)));
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            // The chain of causes on one line, without a backtrace: these are users' errors.
+            eprintln!("error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let quiet = matches!(cli.command, Some(Command::Bench(_) | Command::Render(_)));
     init_tracing(quiet);
     clicker::learn::pin_compute_threads();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -222,6 +261,27 @@ fn main() -> anyhow::Result<()> {
                 Ok(())
             }
             Some(Command::Oracle(args)) => oracle(args).await,
+            Some(Command::Render(args)) => {
+                let policy = match args.policy.as_str() {
+                    "random" => RenderPolicy::Random,
+                    "latest" => RenderPolicy::Latest {
+                        data_dir: args.data_dir,
+                        experiment: ExperimentId(args.experiment),
+                    },
+                    other => anyhow::bail!("--policy must be random or latest, not {other:?}"),
+                };
+                let report = render_episode(RenderOptions {
+                    env: args.env,
+                    seed: args.seed,
+                    policy,
+                    out: args.out,
+                    max_steps: args.steps,
+                    width: args.width,
+                })
+                .await?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
         }
     })
 }

@@ -2,7 +2,7 @@
 
 mod experiment;
 
-pub use experiment::{ExperimentWorker, Outcome};
+pub use experiment::{learner_config, ExperimentWorker, Outcome};
 
 use crate::domain::ExperimentId;
 use crate::render::ClipStore;

@@ -1,0 +1,257 @@
+//! `clicker render`: one episode of any task drawn to a clip file, under a random or an experiment's latest policy.
+
+use crate::config::ExperimentConfig;
+use crate::domain::ExperimentId;
+use crate::learn::Ppo;
+use crate::render::{self, ClipMeta, MAX_FILMSTRIP_SIDE};
+use crate::sim::{self, Action, Env};
+use crate::store::{ModelKind, Store};
+use anyhow::{bail, ensure, Context, Result};
+use rand::SeedableRng;
+use serde::Serialize;
+use std::path::PathBuf;
+
+/// Who acts in the rendered episode.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RenderPolicy {
+    /// Uniformly random actions.
+    Random,
+    /// The newest policy checkpoint of an experiment, acting greedily.
+    Latest {
+        data_dir: PathBuf,
+        experiment: ExperimentId,
+    },
+}
+
+#[derive(Debug, Clone)]
+pub struct RenderOptions {
+    pub env: String,
+    pub seed: u64,
+    pub policy: RenderPolicy,
+    /// `.gif` for a looping GIF, `.png` for the player's filmstrip (its layout is written
+    /// next to it as `FILE.json`).
+    pub out: PathBuf,
+    /// At most this many env steps; the episode's time limit when `None`.
+    pub max_steps: Option<usize>,
+    pub width: u32,
+}
+
+/// What `clicker render` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct RenderReport {
+    pub out: PathBuf,
+    pub env: String,
+    pub policy: String,
+    pub steps: usize,
+    pub frames: u32,
+    pub fps: f32,
+    pub bytes: usize,
+    /// The namesake's return of the episode shown.
+    pub episode_return: f32,
+    /// The episode ended by the namesake's termination (not the step limit).
+    pub terminated: bool,
+}
+
+/// Runs one evaluation episode from `seed` and writes it as a clip.
+pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
+    let mut env = sim::make(&options.env).with_context(|| {
+        format!(
+            "unknown environment {:?}; known: {}",
+            options.env,
+            sim::ENV_IDS.join(", ")
+        )
+    })?;
+    let extension = options
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let gif = match extension.as_deref() {
+        Some("gif") => true,
+        Some("png") => false,
+        _ => bail!(
+            "--out {} must end in .gif (download) or .png (player filmstrip)",
+            options.out.display()
+        ),
+    };
+    ensure!(
+        (16..=1920).contains(&options.width),
+        "--width must be between 16 and 1920 pixels"
+    );
+    let (policy, label) = match &options.policy {
+        RenderPolicy::Random => (None, "random".to_string()),
+        RenderPolicy::Latest {
+            data_dir,
+            experiment,
+        } => {
+            let (ppo, version) = latest_policy(env.as_ref(), data_dir, *experiment).await?;
+            (
+                Some(ppo),
+                format!("experiment {experiment} policy v{version}"),
+            )
+        }
+    };
+    let (width, height) = render::frame_size(&env.clip_view(&[env.render_state()]), options.width);
+    // A filmstrip holds a bounded number of frames; longer episodes are cut there.
+    let max_frames = ((MAX_FILMSTRIP_SIDE / width) * (MAX_FILMSTRIP_SIDE / height)) as usize;
+    let limit = options
+        .max_steps
+        .unwrap_or(env.max_episode_steps())
+        .min(max_frames * env.clip_stride().max(1))
+        .max(1);
+    let space = env.action_space();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(options.seed);
+    let mut obs = env.reset(options.seed);
+    let mut states = Vec::with_capacity(limit + 1);
+    let (mut episode_return, mut terminated) = (0.0, false);
+    while states.len() < limit && !terminated {
+        states.push(env.render_state());
+        let action: Action = match &policy {
+            Some(ppo) => ppo.greedy_action(&obs)?,
+            None => space.sample(&mut rng),
+        };
+        let transition = env.step(&action);
+        episode_return += transition.episode_reward;
+        terminated = transition.terminated;
+        obs = transition.obs;
+    }
+    let steps = states.len();
+    // The last state shown is the one the episode ended in.
+    states.push(env.render_state());
+    let (bytes, meta) = if gif {
+        let bytes = render::render_gif(env.as_ref(), &states, width, height)?;
+        let meta = ClipMeta {
+            frames: states.len().div_ceil(env.clip_stride().max(1)) as u32,
+            fps: env.fps() / env.clip_stride().max(1) as f32,
+            steps_per_frame: env.clip_stride().max(1) as u32,
+            width,
+            height,
+            columns: 1,
+            rows: 1,
+        };
+        (bytes, meta)
+    } else {
+        render::render_filmstrip(env.as_ref(), &states, width, height)?
+    };
+    std::fs::write(&options.out, &bytes)
+        .with_context(|| format!("cannot write {}", options.out.display()))?;
+    if !gif {
+        let sidecar = PathBuf::from(format!("{}.json", options.out.display()));
+        std::fs::write(&sidecar, serde_json::to_vec_pretty(&meta)?)
+            .with_context(|| format!("cannot write {}", sidecar.display()))?;
+    }
+    Ok(RenderReport {
+        out: options.out,
+        env: options.env,
+        policy: label,
+        steps,
+        frames: meta.frames,
+        fps: meta.fps,
+        bytes: bytes.len(),
+        episode_return,
+        terminated,
+    })
+}
+
+/// The newest policy checkpoint of `experiment` in the database under `data_dir`.
+async fn latest_policy(
+    env: &dyn Env,
+    data_dir: &std::path::Path,
+    experiment: ExperimentId,
+) -> Result<(Ppo, i64)> {
+    ensure!(
+        data_dir.join(crate::store::DB_FILE).exists(),
+        "no database in {} (pass --data-dir of a server that has run)",
+        data_dir.display()
+    );
+    let store = Store::open(data_dir).await?;
+    let row = store
+        .experiment(experiment)
+        .await?
+        .with_context(|| format!("no experiment {experiment}"))?;
+    ensure!(
+        row.env_id == env.id(),
+        "experiment {experiment} trains {:?}, not {:?}",
+        row.env_id,
+        env.id()
+    );
+    let config: ExperimentConfig = serde_json::from_str(&row.config_json)
+        .with_context(|| format!("experiment {experiment} has an invalid config"))?;
+    let checkpoint = store
+        .latest_model(experiment, ModelKind::Checkpoint)
+        .await?
+        .with_context(|| format!("experiment {experiment} has no policy checkpoint yet"))?;
+    store.close().await;
+    let learner = crate::worker::learner_config(&row.env_id, &config);
+    let ppo = Ppo::from_bytes(
+        env.observation_dim(),
+        env.action_space(),
+        learner.ppo,
+        config.seed,
+        &checkpoint.weights,
+    )?;
+    Ok((ppo, checkpoint.version))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options(out: PathBuf, policy: RenderPolicy) -> RenderOptions {
+        RenderOptions {
+            env: "pendulum".into(),
+            seed: 4,
+            policy,
+            out,
+            max_steps: Some(40),
+            width: 160,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_random_episode_is_written_as_a_filmstrip_with_its_layout_or_a_gif() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let png = dir.path().join("clip.png");
+        let report = render_episode(options(png.clone(), RenderPolicy::Random))
+            .await
+            .expect("renders");
+        assert_eq!((report.steps, report.frames), (40, 41));
+        let meta: ClipMeta = serde_json::from_slice(
+            &std::fs::read(dir.path().join("clip.png.json")).expect("layout written"),
+        )
+        .expect("layout parses");
+        let image = image::open(&png).expect("png decodes");
+        assert_eq!(
+            (image.width(), image.height()),
+            (meta.columns * meta.width, meta.rows * meta.height)
+        );
+        let gif = dir.path().join("clip.gif");
+        render_episode(options(gif.clone(), RenderPolicy::Random))
+            .await
+            .expect("renders");
+        assert!(std::fs::read(&gif)
+            .expect("gif written")
+            .starts_with(b"GIF89a"));
+    }
+
+    #[tokio::test]
+    async fn bad_requests_say_what_is_wrong() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let err = render_episode(options(dir.path().join("x.mp4"), RenderPolicy::Random))
+            .await
+            .expect_err("mp4 is not written");
+        assert!(err.to_string().contains(".gif"), "{err}");
+        let latest = RenderPolicy::Latest {
+            data_dir: dir.path().to_path_buf(),
+            experiment: ExperimentId(1),
+        };
+        let err = render_episode(options(dir.path().join("x.gif"), latest))
+            .await
+            .expect_err("no database");
+        assert!(err.to_string().contains("no database"), "{err}");
+        let mut unknown = options(dir.path().join("x.gif"), RenderPolicy::Random);
+        unknown.env = "nope".into();
+        let err = render_episode(unknown).await.expect_err("unknown env");
+        assert!(err.to_string().contains("known:"), "{err}");
+    }
+}
