@@ -202,42 +202,25 @@ pub struct RlBenchReport {
 /// final evaluation as `bench learn` — a baseline for other RL libraries and for
 /// learning from feedback.
 pub fn rl(options: RlBenchOptions) -> anyhow::Result<RlBenchReport> {
-    use crate::learn::{evaluate, Ppo, PpoConfig, RewardSource, Rollouts};
-    let env = crate::sim::make(&options.env).with_context(|| {
-        format!(
+    use crate::learn::{evaluate, train_on_true_reward, PpoConfig};
+    if crate::sim::make(&options.env).is_none() {
+        bail!(
             "unknown environment {:?}; known: {}",
             options.env,
             crate::sim::ENV_IDS.join(", ")
-        )
-    })?;
+        );
+    }
     let mut cfg = override_ppo(&PpoConfig::for_env(&options.env), &options.overrides)?;
     if let Some(steps) = options.steps {
         ensure!(steps > 0, "--steps must be at least 1");
         cfg.total_timesteps = steps;
     }
-    let total = cfg.total_timesteps;
     let used = cfg.clone();
-    let segment_len = env.feedback_horizon().max(1);
-    let mut ppo = Ppo::new(env.observation_dim(), env.action_space(), cfg, options.seed)?;
-    let mut rollouts = Rollouts::new(
-        &options.env,
-        ppo.config().num_envs,
-        segment_len,
-        options.seed,
-    )?;
     let started = Instant::now();
-    let mut env_steps = 0;
-    let (mut collect_s, mut update_s) = (0.0, 0.0);
-    while env_steps < total {
-        let phase = Instant::now();
-        let collected = rollouts.collect(&mut ppo, RewardSource::True, 0)?;
-        collect_s += phase.elapsed().as_secs_f64();
-        env_steps += collected.env_steps;
-        let phase = Instant::now();
-        ppo.update(&collected.buffer, env_steps as f32 / total as f32)?;
-        update_s += phase.elapsed().as_secs_f64();
-    }
+    let run = train_on_true_reward(&options.env, cfg, options.seed)?;
     let wall_s = started.elapsed().as_secs_f64();
+    let (ppo, env_steps) = (run.ppo, run.env_steps);
+    let (collect_s, update_s) = (run.collect_s, run.update_s);
     let eval_episodes = ExperimentConfig::default().final_eval_episodes;
     let evaluation = evaluate(
         &options.env,

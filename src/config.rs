@@ -125,8 +125,8 @@ pub struct ExperimentConfig {
     pub total_labels: Option<usize>,
     /// PPO's training budget in environment steps; `None` takes the environment's default.
     pub total_timesteps: Option<u64>,
-    /// Steps per segment (one clip).
-    pub segment_len: usize,
+    /// Steps per segment (one clip); `None` takes the environment's default.
+    pub segment_len: Option<usize>,
     pub query: QueryMode,
     /// Oversampling factor of candidate pairs for disagreement selection.
     pub oversample: usize,
@@ -162,7 +162,7 @@ impl Default for ExperimentConfig {
             // The benchmark's budget: enough for CartPole, ~5-7 minutes of one person's time.
             total_labels: Some(100),
             total_timesteps: None,
-            segment_len: 50,
+            segment_len: None,
             query: QueryMode::Disagreement,
             oversample: 10,
             redundancy: 1,
@@ -181,11 +181,10 @@ impl Default for ExperimentConfig {
 impl ExperimentConfig {
     /// Checks ranges; the message names the offending field.
     pub fn validate(&self) -> Result<(), String> {
-        if !(10..=200).contains(&self.segment_len) {
-            return Err(format!(
-                "segment_len must be 10-200 steps; got {}",
-                self.segment_len
-            ));
+        if let Some(len) = self.segment_len {
+            if !(10..=200).contains(&len) {
+                return Err(format!("segment_len must be 10-200 steps; got {len}"));
+            }
         }
         if !(1..=10).contains(&self.redundancy) {
             return Err(format!("redundancy must be 1-10; got {}", self.redundancy));

@@ -35,7 +35,7 @@ impl LearnerConfig {
             seed,
             ppo: PpoConfig::for_env(id),
             reward: RewardConfig::default(),
-            segment_len: 50,
+            segment_len: super::defaults::env_defaults(id).segment_len,
             pool_size: 400,
             query: QuerySelection::default(),
         }
@@ -414,18 +414,13 @@ mod tests {
             total_timesteps: 150_000,
             ..PpoConfig::for_env("cartpole")
         };
-        let mut ppo = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), 0).unwrap();
-        let before = rollout::evaluate("cartpole", &ppo, 10, 7)
+        let untrained = Ppo::new(4, ActionSpace::Discrete(2), cfg.clone(), 0).unwrap();
+        let before = rollout::evaluate("cartpole", &untrained, 10, 7)
             .unwrap()
             .mean_return;
-        let mut rollouts = Rollouts::new("cartpole", cfg.num_envs, 50, 1).unwrap();
-        let mut steps = 0;
-        while steps < cfg.total_timesteps {
-            let c = rollouts.collect(&mut ppo, RewardSource::True, 0).unwrap();
-            steps += c.env_steps;
-            ppo.update(&c.buffer, steps as f32 / cfg.total_timesteps as f32)
-                .unwrap();
-        }
+        let ppo = rollout::train_on_true_reward("cartpole", cfg, 0)
+            .unwrap()
+            .ppo;
         let after = rollout::evaluate("cartpole", &ppo, 10, 7)
             .unwrap()
             .mean_return;
@@ -433,6 +428,44 @@ mod tests {
         assert!(
             after >= 150.0 && after > before + 100.0,
             "{before} → {after}"
+        );
+    }
+
+    /// Continuous control: a diagonal-Gaussian policy with normalised observations and
+    /// rewards learns to reach. The untrained policy's greedy, near-zero torques leave the tip
+    /// where it starts (−13.8 on these episodes); 60k steps measured −6.3.
+    #[test]
+    fn ppo_on_the_true_reward_improves_reacher() {
+        let cfg = PpoConfig {
+            total_timesteps: 60_000,
+            ..PpoConfig::for_env("reacher")
+        };
+        let env = crate::sim::make("reacher").unwrap();
+        let untrained =
+            Ppo::new(env.observation_dim(), env.action_space(), cfg.clone(), 3).unwrap();
+        let before = rollout::evaluate("reacher", &untrained, 10, 7)
+            .unwrap()
+            .mean_return;
+        let run = rollout::train_on_true_reward("reacher", cfg, 3).unwrap();
+        let after = rollout::evaluate("reacher", &run.ppo, 10, 7)
+            .unwrap()
+            .mean_return;
+        eprintln!("true-reward PPO on reacher: {before} → {after}");
+        assert!(after >= -15.0 && after > before + 5.0, "{before} → {after}");
+        // The normalisation statistics travel with the weights.
+        let bytes = run.ppo.to_bytes().unwrap();
+        let restored = Ppo::from_bytes(
+            env.observation_dim(),
+            env.action_space(),
+            run.ppo.config().clone(),
+            3,
+            &bytes,
+        )
+        .unwrap();
+        let obs = [0.3, 0.9, 0.2, -0.1, 0.05, 0.1, 1.0, -2.0, 0.02, -0.04];
+        assert_eq!(
+            run.ppo.greedy_action(&obs).unwrap(),
+            restored.greedy_action(&obs).unwrap()
         );
     }
 

@@ -1,5 +1,6 @@
 //! Learning: MLPs, the reward ensemble (Bradley–Terry), PPO, rollouts, query selection, label schedule, simulated teachers.
 
+pub mod defaults;
 pub mod learner;
 pub mod nets;
 pub mod ppo;
@@ -10,11 +11,14 @@ pub mod schedule;
 pub mod segment;
 pub mod teacher;
 
+pub use defaults::{env_defaults, EnvDefaults};
 pub use learner::{Checkpoint, IterationReport, Learner, LearnerConfig};
 pub use ppo::{gae, Ppo, PpoConfig, RolloutBuffer, UpdateStats};
 pub use query::{select_pairs, QuerySelection};
 pub use reward::{bradley_terry_loss, FitReport, RewardConfig, RewardEnsemble};
-pub use rollout::{evaluate, Collected, Evaluation, RewardSource, Rollouts};
+pub use rollout::{
+    evaluate, train_on_true_reward, Collected, Evaluation, RewardSource, Rollouts, TrueRewardRun,
+};
 pub use schedule::LabelSchedule;
 pub use segment::{Preference, Segment};
 pub use teacher::Teacher;

@@ -49,6 +49,14 @@ pub struct PpoConfig {
     pub hidden: usize,
     /// Initial log standard deviation of a Gaussian policy (continuous actions).
     pub init_log_std: f32,
+    /// Normalise observations by running mean and variance, clipped to ±10 (CleanRL's
+    /// continuous-action script wraps envs in `NormalizeObservation`).
+    #[serde(default)]
+    pub norm_obs: bool,
+    /// Scale rewards by the running standard deviation of the discounted return, clipped to
+    /// ±10 (gymnasium's `NormalizeReward`, as CleanRL's continuous-action script).
+    #[serde(default)]
+    pub norm_reward: bool,
 }
 
 impl Default for PpoConfig {
@@ -72,29 +80,16 @@ impl Default for PpoConfig {
             total_timesteps: 500_000,
             hidden: 64,
             init_log_std: 0.0,
+            norm_obs: false,
+            norm_reward: false,
         }
     }
 }
 
 impl PpoConfig {
-    /// Per-environment settings.
-    ///
-    /// cartpole: CleanRL's defaults except `total_timesteps` and `learning_rate`. On the true
-    /// reward (2 s fixed-horizon episodes), lr 2e-3 reached 500 by ~100k steps on seeds 0-2,
-    /// lr 1e-3 on one seed in three by 200k, and CleanRL's 2.5e-4 stayed near 55; 200k steps
-    /// leave PPO time to follow a reward model that is still being refit. `ent_coef` 0.02:
-    /// with 0.01 the policy of seed 1 collapsed onto an early r̂ (bench learn, 100 labels:
-    /// 500 / 9 / 500 for seeds 0-2; with 0.02, 454 / 500 / 500).
+    /// The environment's default settings (see [`super::defaults::env_defaults`]).
     pub fn for_env(id: &str) -> PpoConfig {
-        match id {
-            "cartpole" => PpoConfig {
-                total_timesteps: 200_000,
-                learning_rate: 2e-3,
-                ent_coef: 0.02,
-                ..PpoConfig::default()
-            },
-            _ => PpoConfig::default(),
-        }
+        super::defaults::env_defaults(id).ppo
     }
 
     /// `num_envs · num_steps`.
@@ -239,7 +234,101 @@ pub struct Ppo {
     head: PolicyHead,
     opt: AdamW,
     rng: ChaCha8Rng,
+    /// Observation statistics, frozen during a rollout and updated after each update.
+    obs_stats: RunningMeanStd,
+    /// Statistics of the discounted return, for reward scaling.
+    return_stats: RunningMeanStd,
+    /// Each env's running discounted return, carried across rollouts.
+    discounted_returns: Vec<f32>,
 }
+
+/// Running mean and variance (Chan et al.'s parallel update, as gymnasium's `RunningMeanStd`).
+#[derive(Clone, Debug)]
+struct RunningMeanStd {
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    count: f64,
+}
+
+impl RunningMeanStd {
+    fn new(dim: usize) -> Self {
+        RunningMeanStd {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 1e-4,
+        }
+    }
+
+    /// Folds in `rows` vectors of `self.mean.len()` values each.
+    fn update(&mut self, data: &[f32]) {
+        let dim = self.mean.len().max(1);
+        let n = (data.len() / dim) as f64;
+        if n == 0.0 {
+            return;
+        }
+        for k in 0..self.mean.len() {
+            let column = data.iter().skip(k).step_by(dim).map(|x| f64::from(*x));
+            let batch_mean = column.clone().sum::<f64>() / n;
+            let batch_var = column.map(|x| (x - batch_mean).powi(2)).sum::<f64>() / n;
+            let delta = batch_mean - self.mean[k];
+            let total = self.count + n;
+            self.mean[k] += delta * n / total;
+            let m2 =
+                self.var[k] * self.count + batch_var * n + delta * delta * self.count * n / total;
+            self.var[k] = m2 / total;
+        }
+        self.count += n;
+        // Kept at the precision they are saved with, so a restored agent acts exactly alike.
+        let round = |x: &mut f64| *x = f64::from(*x as f32);
+        self.mean.iter_mut().for_each(round);
+        self.var.iter_mut().for_each(round);
+        round(&mut self.count);
+    }
+
+    fn to_tensors(&self, prefix: &str) -> Result<Vec<(String, Tensor)>> {
+        let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
+        let dev = &Device::Cpu;
+        Ok(vec![
+            (format!("{prefix}.mean"), Tensor::new(f(&self.mean), dev)?),
+            (format!("{prefix}.var"), Tensor::new(f(&self.var), dev)?),
+            (
+                format!("{prefix}.count"),
+                Tensor::new(&[self.count as f32], dev)?,
+            ),
+        ])
+    }
+
+    /// Reads statistics saved by [`RunningMeanStd::to_tensors`]; absent ones (weights from
+    /// before normalisation existed) leave the defaults.
+    fn load(
+        &mut self,
+        prefix: &str,
+        tensors: &std::collections::HashMap<String, Tensor>,
+    ) -> Result<()> {
+        let read = |name: &str| -> Result<Option<Vec<f64>>> {
+            match tensors.get(&format!("{prefix}.{name}")) {
+                Some(t) => Ok(Some(
+                    t.to_vec1::<f32>()?.into_iter().map(f64::from).collect(),
+                )),
+                None => Ok(None),
+            }
+        };
+        if let (Some(mean), Some(var), Some(count)) = (read("mean")?, read("var")?, read("count")?)
+        {
+            anyhow::ensure!(
+                mean.len() == self.mean.len() && var.len() == self.var.len(),
+                "saved {prefix} statistics have the wrong size"
+            );
+            self.mean = mean;
+            self.var = var;
+            self.count = count.first().copied().unwrap_or(1e-4);
+        }
+        Ok(())
+    }
+}
+
+/// Clip of normalised observations and scaled rewards.
+const NORM_CLIP: f32 = 10.0;
 
 impl Ppo {
     pub fn new(
@@ -249,6 +338,7 @@ impl Ppo {
         seed: u64,
     ) -> Result<Self> {
         super::pin_compute_threads();
+        let cfg_num_envs = cfg.num_envs;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let varmap = VarMap::new();
         let h = cfg.hidden;
@@ -302,6 +392,9 @@ impl Ppo {
             head,
             opt,
             rng,
+            obs_stats: RunningMeanStd::new(obs_dim),
+            return_stats: RunningMeanStd::new(1),
+            discounted_returns: vec![0.0; cfg_num_envs],
         })
     }
 
@@ -317,9 +410,57 @@ impl Ppo {
         &self.action_space
     }
 
+    /// `[n, obs_dim]`, normalised when `norm_obs`.
     fn obs_tensor(&self, obs: &[f32]) -> Result<Tensor> {
         let n = obs.len() / self.obs_dim.max(1);
-        Ok(Tensor::from_slice(obs, (n, self.obs_dim), &Device::Cpu)?)
+        if !self.cfg.norm_obs {
+            return Ok(Tensor::from_slice(obs, (n, self.obs_dim), &Device::Cpu)?);
+        }
+        let stats = &self.obs_stats;
+        let normalised: Vec<f32> = obs
+            .iter()
+            .enumerate()
+            .map(|(i, x)| {
+                let k = i % self.obs_dim.max(1);
+                let z = (f64::from(*x) - stats.mean[k]) / (stats.var[k] + 1e-8).sqrt();
+                (z as f32).clamp(-NORM_CLIP, NORM_CLIP)
+            })
+            .collect();
+        Ok(Tensor::from_vec(
+            normalised,
+            (n, self.obs_dim),
+            &Device::Cpu,
+        )?)
+    }
+
+    /// The rewards PPO learns from: `buffer.rewards`, scaled by the running standard
+    /// deviation of each env's discounted return when `norm_reward`.
+    fn training_rewards(&mut self, buffer: &RolloutBuffer) -> Vec<f32> {
+        if !self.cfg.norm_reward {
+            return buffer.rewards.clone();
+        }
+        let num_envs = buffer.num_envs.max(1);
+        if self.discounted_returns.len() != num_envs {
+            self.discounted_returns = vec![0.0; num_envs];
+        }
+        let mut returns = Vec::with_capacity(buffer.rewards.len());
+        for (i, r) in buffer.rewards.iter().enumerate() {
+            let e = i % num_envs;
+            let ret = self.discounted_returns[e] * self.cfg.gamma + r;
+            returns.push(ret);
+            self.discounted_returns[e] = if buffer.terminated[i] || buffer.truncated[i] {
+                0.0
+            } else {
+                ret
+            };
+        }
+        self.return_stats.update(&returns);
+        let scale = 1.0 / (self.return_stats.var[0] + 1e-8).sqrt() as f32;
+        buffer
+            .rewards
+            .iter()
+            .map(|r| (r * scale).clamp(-NORM_CLIP, NORM_CLIP))
+            .collect()
     }
 
     /// V(s) for `obs` = `[n * obs_dim]`.
@@ -447,8 +588,9 @@ impl Ppo {
             cfg.learning_rate
         };
         self.opt.set_learning_rate(lr);
+        let rewards = self.training_rewards(buffer);
         let (b_advantages, b_returns) = gae(
-            &buffer.rewards,
+            &rewards,
             &buffer.values,
             &buffer.terminated,
             &buffer.truncated,
@@ -500,7 +642,7 @@ impl Ppo {
                         .for_each(|a| *a = (*a - mean) / std);
                 }
                 let dev = &Device::Cpu;
-                let obs_t = Tensor::from_vec(mb_obs, (m, obs_dim), dev)?;
+                let obs_t = self.obs_tensor(&mb_obs)?;
                 let old_logp = Tensor::from_vec(mb_logprobs, m, dev)?;
                 let adv = Tensor::from_vec(mb_advantages, m, dev)?;
                 let ret = Tensor::from_vec(mb_returns, m, dev)?;
@@ -566,13 +708,20 @@ impl Ppo {
                 }
             }
         }
+        if cfg.norm_obs {
+            // Only now: the rollout was acted on and is learnt from with the same statistics.
+            self.obs_stats.update(&buffer.obs);
+        }
         Ok(stats)
     }
 
     /// Actor, critic (and log-std) weights as safetensors. Optimiser moments are not saved:
     /// a restored agent restarts Adam from zero moments.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        nets::tensors_to_bytes(&nets::varmap_tensors(&self.varmap, "")?)
+        let mut tensors = nets::varmap_tensors(&self.varmap, "")?;
+        tensors.extend(self.obs_stats.to_tensors("obs_norm")?);
+        tensors.extend(self.return_stats.to_tensors("return_norm")?);
+        nets::tensors_to_bytes(&tensors)
     }
 
     /// An agent with the weights saved by [`Ppo::to_bytes`].
@@ -583,8 +732,11 @@ impl Ppo {
         seed: u64,
         bytes: &[u8],
     ) -> Result<Self> {
-        let ppo = Ppo::new(obs_dim, action_space, cfg, seed)?;
-        nets::load_varmap(&ppo.varmap, "", &nets::tensors_from_bytes(bytes)?)?;
+        let mut ppo = Ppo::new(obs_dim, action_space, cfg, seed)?;
+        let tensors = nets::tensors_from_bytes(bytes)?;
+        nets::load_varmap(&ppo.varmap, "", &tensors)?;
+        ppo.obs_stats.load("obs_norm", &tensors)?;
+        ppo.return_stats.load("return_norm", &tensors)?;
         Ok(ppo)
     }
 }

@@ -1,6 +1,6 @@
 //! Fixed-horizon rollouts that fill PPO's buffer and cut segments, and episodic evaluation.
 
-use super::ppo::{Ppo, RolloutBuffer};
+use super::ppo::{Ppo, PpoConfig, RolloutBuffer};
 use super::reward::RewardEnsemble;
 use super::segment::Segment;
 use crate::sim::{self, Env};
@@ -223,5 +223,40 @@ pub fn evaluate(env_id: &str, ppo: &Ppo, episodes: usize, seed: u64) -> Result<E
     Ok(Evaluation {
         mean_return,
         returns,
+    })
+}
+
+/// A PPO run on an environment's hidden true reward (baselines, `bench rl`, tests).
+pub struct TrueRewardRun {
+    pub ppo: Ppo,
+    pub env_steps: usize,
+    /// Seconds spent acting and stepping environments.
+    pub collect_s: f64,
+    /// Seconds spent in PPO's gradient epochs.
+    pub update_s: f64,
+}
+
+/// Trains a fresh PPO agent with `cfg` on `env_id`'s true reward for `cfg.total_timesteps`.
+pub fn train_on_true_reward(env_id: &str, cfg: PpoConfig, seed: u64) -> Result<TrueRewardRun> {
+    let env = sim::make(env_id).with_context(|| format!("unknown environment {env_id:?}"))?;
+    let total = cfg.total_timesteps.max(1);
+    let mut ppo = Ppo::new(env.observation_dim(), env.action_space(), cfg, seed)?;
+    // Segments are not used here: cut them once per episode.
+    let mut rollouts = Rollouts::new(env_id, ppo.config().num_envs, env.feedback_horizon(), seed)?;
+    let (mut env_steps, mut collect_s, mut update_s) = (0, 0.0, 0.0);
+    while env_steps < total {
+        let phase = std::time::Instant::now();
+        let collected = rollouts.collect(&mut ppo, RewardSource::True, 0)?;
+        collect_s += phase.elapsed().as_secs_f64();
+        env_steps += collected.env_steps;
+        let phase = std::time::Instant::now();
+        ppo.update(&collected.buffer, env_steps as f32 / total as f32)?;
+        update_s += phase.elapsed().as_secs_f64();
+    }
+    Ok(TrueRewardRun {
+        ppo,
+        env_steps,
+        collect_s,
+        update_s,
     })
 }

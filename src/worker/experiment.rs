@@ -497,7 +497,9 @@ struct CheckpointMeta {
 /// The learner settings of an experiment: the environment's defaults with the experiment's choices laid on.
 pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig {
     let mut learner = LearnerConfig::for_env(env_id, config.seed);
-    learner.segment_len = config.segment_len;
+    if let Some(len) = config.segment_len {
+        learner.segment_len = len;
+    }
     if let Some(total) = config.total_timesteps {
         learner.ppo.total_timesteps = total as usize;
     }
