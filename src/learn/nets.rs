@@ -23,9 +23,14 @@ pub enum Activation {
 }
 
 /// A stack of linear layers with an activation after every layer but the last.
+///
+/// Each layer is one `[out, in + 1]` variable: the weight matrix with the bias as its last
+/// column, applied to the input with a column of ones appended. One variable a layer
+/// instead of two halves the optimiser's work (candle's AdamW runs ~14 tensor ops per
+/// variable, most of a PPO minibatch step on networks this small).
 #[derive(Clone, Debug)]
 pub struct Mlp {
-    layers: Vec<Linear>,
+    layers: Vec<Tensor>,
     activation: Activation,
 }
 
@@ -98,39 +103,36 @@ impl Mlp {
                 hidden_gain
             };
             let w = orthogonal(fan_out, fan_in, gain, rng);
-            let weight = new_var(
+            // Each row: the weights into one unit, then its bias (0).
+            let mut augmented = Vec::with_capacity(fan_out * (fan_in + 1));
+            for row in w.chunks_exact(fan_in.max(1)) {
+                augmented.extend_from_slice(row);
+                augmented.push(0.0);
+            }
+            let layer = new_var(
                 varmap,
                 &format!("{prefix}.{i}.weight"),
-                w,
-                &[fan_out, fan_in],
+                augmented,
+                &[fan_out, fan_in + 1],
             )?;
-            let bias = new_var(
-                varmap,
-                &format!("{prefix}.{i}.bias"),
-                vec![0.0; fan_out],
-                &[fan_out],
-            )?;
-            layers.push(Linear::new(weight, Some(bias)));
+            layers.push(layer);
         }
         Ok(Mlp { layers, activation })
     }
 
     /// `[batch, sizes[0]] → [batch, sizes.last()]`.
     ///
-    /// Same maths as `candle_nn::Linear::forward`, but the bias is added as `ones · bᵀ` (an
-    /// outer product) and leaky ReLU as `s·x + (1−s)·relu(x)`: candle's backward passes of a
-    /// broadcast add (a strided sum over the batch) and of `maximum`/`minimum` were measured
-    /// to cost several times the matmuls on the reward model's 3000-row batches.
+    /// Each layer is `[h, 1] · Wᵀ` on the augmented weights; leaky ReLU is computed as
+    /// `s·x + (1−s)·relu(x)`: candle's backward passes of a broadcast add (a strided sum over
+    /// the batch) and of `maximum`/`minimum` were measured to cost several times the matmuls
+    /// on the reward model's 3000-row batches.
     pub fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let rows = xs.dim(0)?;
         let ones = Tensor::ones((rows, 1), xs.dtype(), xs.device())?;
         let mut h = xs.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = h.matmul(&layer.weight().t()?)?;
-            if let Some(b) = layer.bias() {
-                h = (h + ones.matmul(&b.unsqueeze(0)?)?)?;
-            }
+            h = Tensor::cat(&[&h, &ones], 1)?.matmul(&layer.t()?)?;
             if i < last {
                 h = match self.activation {
                     Activation::Tanh => h.apply_op1(FastTanh)?,
@@ -141,12 +143,16 @@ impl Mlp {
         Ok(h)
     }
 
-    /// The plain `candle_nn::Linear` forward, kept to check [`Mlp::forward`] against.
+    /// The plain `candle_nn::Linear` forward with libm's tanh, kept to check
+    /// [`Mlp::forward`] against.
     pub fn forward_reference(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let mut h = xs.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h)?;
+            let fan_in = layer.dim(1)? - 1;
+            let weight = layer.narrow(1, 0, fan_in)?;
+            let bias = layer.narrow(1, fan_in, 1)?.squeeze(1)?;
+            h = Linear::new(weight, Some(bias)).forward(&h)?;
             if i < last {
                 h = match self.activation {
                     Activation::Tanh => h.tanh()?,
@@ -157,9 +163,12 @@ impl Mlp {
         Ok(h)
     }
 
-    /// The weight matrices (not biases), for an L2 penalty.
-    pub fn weights(&self) -> Vec<&Tensor> {
-        self.layers.iter().map(|l| l.weight()).collect()
+    /// The weight matrices without their bias columns, for an L2 penalty.
+    pub fn weights(&self) -> candle_core::Result<Vec<Tensor>> {
+        self.layers
+            .iter()
+            .map(|layer| layer.narrow(1, 0, layer.dim(1)? - 1))
+            .collect()
     }
 }
 
@@ -374,9 +383,11 @@ mod tests {
             &mut rng,
         )
         .unwrap();
-        varmap.data().lock().unwrap()["m.0.bias"]
-            .set(&Tensor::new(&[0.3f32; 8], &Device::Cpu).unwrap())
-            .unwrap();
+        // A non-zero bias column, as after training.
+        let w0 = &varmap.data().lock().unwrap()["m.0.weight"];
+        let mut rows = w0.as_tensor().to_vec2::<f32>().unwrap();
+        rows.iter_mut().for_each(|r| r[3] = 0.3);
+        w0.set(&Tensor::new(rows, &Device::Cpu).unwrap()).unwrap();
         let x = Tensor::new(&[[0.1f32, -0.9, 0.3], [1.0, 0.5, -2.0]], &Device::Cpu).unwrap();
         let a = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
         let b = mlp.forward_reference(&x).unwrap().to_vec2::<f32>().unwrap();

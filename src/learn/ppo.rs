@@ -3,7 +3,7 @@
 use super::nets::{self, Activation, Mlp, ACTOR_HEAD_GAIN, CRITIC_HEAD_GAIN, HIDDEN_GAIN};
 use crate::sim::{Action, ActionSpace};
 use anyhow::{Context, Result};
-use candle_core::{DType, Device, Tensor, D};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -558,7 +558,7 @@ impl Ppo {
         let b = out.dim(0)?;
         match &self.head {
             PolicyHead::Categorical => {
-                let logp_all = candle_nn::ops::log_softmax(&out, D::Minus1)?;
+                let logp_all = log_softmax_rows(&out)?;
                 let idx: Vec<u32> = actions.iter().map(|a| *a as u32).collect();
                 let idx = Tensor::from_vec(idx, (b, 1), &Device::Cpu)?;
                 let logp = logp_all.gather(&idx, 1)?.squeeze(1)?;
@@ -741,6 +741,20 @@ impl Ppo {
     }
 }
 
+/// Row-wise log-softmax of `[b, n]` logits. The same maths as `candle_nn::ops::log_softmax`,
+/// but the per-row max and log-sum-exp are spread over the row by an outer product with a
+/// row of ones instead of a broadcast subtraction, whose kernel (and its backward) cost more
+/// than the rest of PPO's loss on rows of two logits. The max is only a shift for numerical
+/// safety, so it is detached: log-softmax does not depend on it.
+fn log_softmax_rows(logits: &Tensor) -> Result<Tensor> {
+    let (_, n) = logits.dims2()?;
+    let ones = Tensor::ones((1, n), logits.dtype(), logits.device())?;
+    let max = logits.max_keepdim(1)?.detach();
+    let shifted = (logits - max.matmul(&ones)?)?;
+    let log_sum_exp = shifted.exp()?.sum_keepdim(1)?.log()?;
+    Ok((shifted - log_sum_exp.matmul(&ones)?)?)
+}
+
 /// Scales all gradients so their global L2 norm is at most `max_norm` (torch's `clip_grad_norm_`).
 fn clip_grad_norm(
     grads: &mut candle_core::backprop::GradStore,
@@ -822,6 +836,35 @@ mod tests {
         // δ0 = 1.5; A0 = 1.5 + 0.25·(−0.25) = 1.4375.
         for (a, w) in adv.iter().zip([1.4375, -0.25, 5.0]) {
             assert!((a - w).abs() < 1e-6, "{adv:?}");
+        }
+    }
+
+    #[test]
+    fn log_softmax_rows_matches_candle_with_its_gradient() {
+        let data = [0.3f32, -1.2, 2.0, 0.0, 50.0, -50.0];
+        let x = candle_core::Var::new(&data, &Device::Cpu).unwrap();
+        let x2 = x.as_tensor().reshape((3, 2)).unwrap();
+        let ours = log_softmax_rows(&x2).unwrap();
+        let theirs = candle_nn::ops::log_softmax(&x2, candle_core::D::Minus1).unwrap();
+        let (a, b) = (
+            ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            theirs.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        for (a, b) in a.iter().zip(&b) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        let weights = Tensor::new(&[[1.0f32, 0.0], [0.5, 2.0], [0.0, 1.0]], &Device::Cpu).unwrap();
+        let grad = |t: &Tensor| {
+            let g = (t * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap()
+        };
+        for (a, b) in grad(&ours).iter().zip(grad(&theirs)) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
     }
 

@@ -443,7 +443,7 @@ impl RewardEnsemble {
                     let mut loss = self.pair_loss(m, &mb)?;
                     if l2 > 0.0 {
                         let mut penalty = Tensor::zeros((), candle_core::DType::F32, &Device::Cpu)?;
-                        for w in m.mlp.weights() {
+                        for w in m.mlp.weights()? {
                             penalty = (penalty + w.sqr()?.sum_all()?)?;
                         }
                         loss = (loss + (penalty * l2)?)?;

@@ -656,14 +656,18 @@ impl Env for Hopper {
         match self.task {
             Task::Hop => {
                 let forward = FORWARD_REWARD_WEIGHT * (after.qpos[0] - before.qpos[0]) / DT;
-                // v5 pays the alive bonus only while healthy, which is also what the
-                // non-terminating feedback rollouts need: a fallen hopper earns nothing.
+                // v5 pays the alive bonus only while healthy (and then ends the episode).
                 let alive = if healthy { HEALTHY_REWARD } else { 0.0 };
-                let reward = forward + alive - ctrl_cost;
+                let episode_reward = forward + alive - ctrl_cost;
+                // Feedback rollouts do not end at a fall, so the hidden reward pays nothing
+                // but the control cost until the hopper is healthy again: paying progress
+                // made on the ground taught PPO (1M steps) to lunge, fall and crawl
+                // (evaluation return 4.5).
+                let reward = if healthy { episode_reward } else { -ctrl_cost };
                 Transition {
                     obs: self.observe(&after),
                     reward,
-                    episode_reward: reward,
+                    episode_reward,
                     terminated: !healthy,
                 }
             }
@@ -955,15 +959,16 @@ mod tests {
         for _ in 0..300 {
             let x = env.state().qpos[0];
             let tr = env.step(&Action::Continuous(vec![0.0; 3]));
-            // Only the forward progress is left (falling forward still moves the torso on).
-            let forward = (env.state().qpos[0] - x) / DT;
             assert!(!Hopper::is_healthy(&env.state()));
+            // The feedback reward stops at the fall (no progress made on the ground pays);
+            // the namesake's reward keeps only the forward term (falling forward moves on).
+            assert_eq!(tr.reward, 0.0);
+            let forward = (env.state().qpos[0] - x) / DT;
             assert!(
-                (tr.reward - forward).abs() < 1e-3,
+                (tr.episode_reward - forward).abs() < 1e-3,
                 "{} vs {forward}",
-                tr.reward
+                tr.episode_reward
             );
-            assert_eq!(tr.reward, tr.episode_reward);
         }
     }
 
