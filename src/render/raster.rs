@@ -320,14 +320,32 @@ fn fill(
     for y in y0..y1 {
         let row = y as usize * tile.stride;
         let cy = y as f32 + 0.5;
-        for x in x0..x1 {
+        let mut x = x0;
+        while x < x1 {
             let d = distance(x as f32 + 0.5, cy);
+            // Every shape's distance is 1-Lipschitz (a rectangle's underestimates outside
+            // its corners, still within 1 a pixel), so deep inside or far outside a run of
+            // pixels is settled by one evaluation: solid needs d ≥ 0.25, empty d < −0.25.
+            if d >= 1.25 {
+                let run = ((d - 0.25) as u32 + 1).min(x1 - x);
+                let start = row + x as usize;
+                tile.pixels[start..start + run as usize].fill(solid);
+                x += run;
+                continue;
+            }
+            if d <= -1.25 {
+                x += ((-d - 0.25) as u32).min(x1 - x);
+                continue;
+            }
             let coverage = (d + 0.5).clamp(0.0, 1.0);
-            let level = (coverage * COVERAGE_LEVELS as f32).round() as u32;
+            // Round half up without a libm call (coverage is never negative).
+            let level = (coverage * COVERAGE_LEVELS as f32 + 0.5) as u32;
+            let here = x;
+            x += 1;
             if level == 0 {
                 continue;
             }
-            let pixel = &mut tile.pixels[row + x as usize];
+            let pixel = &mut tile.pixels[row + here as usize];
             if level >= COVERAGE_LEVELS {
                 *pixel = solid;
                 continue;
