@@ -97,7 +97,7 @@ fn draw_filmstrip(
     let frames = u32::try_from(shown.len()).context("too many frames")?;
     let (columns, rows) = filmstrip_layout(frames, width, height)?;
     let stride = (columns * width) as usize;
-    let mut indices = vec![0u8; stride * (rows * height) as usize];
+    let mut indices = take_buffer(stride * (rows * height) as usize);
     let view = env.clip_view(render_states);
     let scenes = clip_scenes(env, &shown, view);
     let mut palette = Palette::default();
@@ -134,8 +134,36 @@ pub fn render_filmstrip(
     height: u32,
 ) -> Result<(Vec<u8>, ClipMeta)> {
     let (indices, palette, meta) = draw_filmstrip(env, render_states, width, height)?;
-    let png = encode_indexed_png(&indices, &palette, meta.columns * width, meta.rows * height)?;
-    Ok((png, meta))
+    let png = encode_indexed_png(&indices, &palette, meta.columns * width, meta.rows * height);
+    give_back(indices);
+    Ok((png?, meta))
+}
+
+/// Filmstrip buffers are megabytes (75 frames of 320×240 is 6 MB of indices); fresh ones
+/// cost page faults that were a fifth of a clip's time, so a few are kept for reuse.
+static SCRATCH: std::sync::Mutex<Vec<Vec<u8>>> = std::sync::Mutex::new(Vec::new());
+/// Buffers kept: one per rendering thread that is usually busy (workers), no more.
+const SCRATCH_KEPT: usize = 2;
+
+/// A zeroed buffer of `len` bytes, reusing a kept one when there is one.
+fn take_buffer(len: usize) -> Vec<u8> {
+    let mut buffer = SCRATCH
+        .lock()
+        .ok()
+        .and_then(|mut kept| kept.pop())
+        .unwrap_or_default();
+    buffer.clear();
+    buffer.resize(len, 0);
+    buffer
+}
+
+/// Returns a buffer from [`take_buffer`] for reuse.
+fn give_back(buffer: Vec<u8>) {
+    if let Ok(mut kept) = SCRATCH.lock() {
+        if kept.len() < SCRATCH_KEPT {
+            kept.push(buffer);
+        }
+    }
 }
 
 fn encode_indexed_png(
@@ -145,12 +173,12 @@ fn encode_indexed_png(
     height: u32,
 ) -> Result<Vec<u8>> {
     // Few colours: pack to 4 bits when they fit, halving what deflate has to chew through.
-    let (depth, packed) = if palette.len() <= 16 {
-        (png::BitDepth::Four, pack_nibbles(indices, width as usize))
-    } else {
-        (png::BitDepth::Eight, indices.to_vec())
+    let packed = (palette.len() <= 16).then(|| pack_nibbles(indices, width as usize));
+    let (depth, data) = match &packed {
+        Some(packed) => (png::BitDepth::Four, &packed[..]),
+        None => (png::BitDepth::Eight, indices),
     };
-    let mut out = Vec::with_capacity(packed.len() / 16);
+    let mut out = Vec::with_capacity(data.len() / 16);
     {
         let mut encoder = png::Encoder::new(&mut out, width, height);
         encoder.set_color(png::ColorType::Indexed);
@@ -164,8 +192,11 @@ fn encode_indexed_png(
         encoder.set_deflate_compression(png::DeflateCompression::Level(1));
         encoder.set_filter(png::Filter::NoFilter);
         let mut writer = encoder.write_header().context("png header")?;
-        writer.write_image_data(&packed).context("png data")?;
+        writer.write_image_data(data).context("png data")?;
         writer.finish().context("png end")?;
+    }
+    if let Some(packed) = packed {
+        give_back(packed);
     }
     Ok(out)
 }
@@ -174,7 +205,7 @@ fn encode_indexed_png(
 fn pack_nibbles(indices: &[u8], width: usize) -> Vec<u8> {
     let width = width.max(1);
     let row_bytes = width.div_ceil(2);
-    let mut packed = vec![0u8; row_bytes * (indices.len() / width)];
+    let mut packed = take_buffer(row_bytes * (indices.len() / width));
     for (row, out) in indices
         .chunks_exact(width)
         .zip(packed.chunks_exact_mut(row_bytes))
