@@ -225,7 +225,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 overrides,
                 ..
             })) => {
-                let report = tokio::task::spawn_blocking(move || {
+                print_blocking(move || {
                     bench::rl(RlBenchOptions {
                         env,
                         steps,
@@ -233,9 +233,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         overrides,
                     })
                 })
-                .await??;
-                println!("{}", serde_json::to_string(&report)?);
-                Ok(())
+                .await
             }
             Some(Command::Bench(BenchCommand::Clips {
                 env,
@@ -246,7 +244,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 ..
             })) => {
-                let report = tokio::task::spawn_blocking(move || {
+                print_blocking(move || {
                     bench::clips(ClipBenchOptions {
                         env,
                         seconds,
@@ -256,9 +254,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         seed,
                     })
                 })
-                .await??;
-                println!("{}", serde_json::to_string(&report)?);
-                Ok(())
+                .await
             }
             Some(Command::Oracle(args)) => oracle(args).await,
             Some(Command::Render(args)) => {
@@ -284,6 +280,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
     })
+}
+
+/// Runs CPU-bound work off the async threads and prints its report as one JSON line.
+async fn print_blocking<T: serde::Serialize + Send + 'static>(
+    work: impl FnOnce() -> anyhow::Result<T> + Send + 'static,
+) -> anyhow::Result<()> {
+    let report = tokio::task::spawn_blocking(work).await??;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
 }
 
 fn init_tracing(quiet: bool) {

@@ -46,11 +46,6 @@ fn tip_height(theta1: f32, theta2: f32) -> f32 {
     -LINK_LENGTH * theta1.cos() - LINK_LENGTH * (theta1 + theta2).cos()
 }
 
-/// `angle` in `[-π, π)`, as gymnasium's `wrap`.
-fn wrap_angle(angle: f32) -> f32 {
-    (angle + PI).rem_euclid(2.0 * PI) - PI
-}
-
 /// gymnasium's Acrobot-v1 ("book" dynamics, no torque noise), integrated by rapier's
 /// multibody solver.
 pub struct Acrobot {
@@ -119,7 +114,12 @@ impl Acrobot {
     /// gymnasium's state `[θ1, θ2, θ̇1, θ̇2]`, the angles wrapped to `[-π, π)`.
     pub fn state(&self) -> [f32; 4] {
         let [[theta1, omega1], [theta2, omega2]] = self.links.coordinates(&self.world);
-        [wrap_angle(theta1), wrap_angle(theta2), omega1, omega2]
+        [
+            super::wrap_angle(theta1),
+            super::wrap_angle(theta2),
+            omega1,
+            omega2,
+        ]
     }
 
     fn observation(state: [f32; 4]) -> Vec<f32> {
@@ -383,7 +383,7 @@ mod tests {
     }
 
     fn angle_gap(a: f32, b: f32) -> f32 {
-        wrap_angle(a - b).abs()
+        crate::sim::wrap_angle(a - b).abs()
     }
 
     /// Angles compared on the circle, speeds as they are.

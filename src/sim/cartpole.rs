@@ -113,8 +113,8 @@ impl CartPole {
         };
         // Generalised coordinates: the cart's slide and the pole's counter-clockwise angle,
         // at each link's offset in the multibody's degrees of freedom.
-        let slide = link_dof(multibody, cart_link.id);
-        let hinge = link_dof(multibody, pole_link.id);
+        let slide = super::chain::link_dof(multibody, cart_link.id);
+        let hinge = super::chain::link_dof(multibody, pole_link.id);
         let (Some((slide, slide_now)), Some((hinge, hinge_now))) = (slide, hinge) else {
             return;
         };
@@ -144,38 +144,23 @@ impl CartPole {
             return [0.0; 4];
         };
         let (Some((slide, x)), Some((hinge, angle))) = (
-            link_dof(multibody, cart_link.id),
-            link_dof(multibody, pole_link.id),
+            super::chain::link_dof(multibody, cart_link.id),
+            super::chain::link_dof(multibody, pole_link.id),
         ) else {
             return [0.0; 4];
         };
         let velocity = multibody.generalized_velocity();
-        [x, velocity[slide], wrap_angle(-angle), -velocity[hinge]]
+        [
+            x,
+            velocity[slide],
+            super::wrap_angle(-angle),
+            -velocity[hinge],
+        ]
     }
 
     fn in_success_region(state: &[f32; 4]) -> bool {
         state[0].abs() <= X_THRESHOLD && state[2].abs() <= THETA_THRESHOLD
     }
-}
-
-/// `angle` in `[-π, π)`: the hinge coordinate accumulates whole turns once the pole spins
-/// (fixed-horizon rollouts reached |θ| ≈ 96 rad), and a pole is upright after a full turn.
-fn wrap_angle(angle: f32) -> f32 {
-    use std::f32::consts::PI;
-    (angle + PI).rem_euclid(2.0 * PI) - PI
-}
-
-/// Index of a one-dof link's coordinate in the multibody, and its current value.
-fn link_dof(multibody: &Multibody, link: usize) -> Option<(usize, f32)> {
-    let link = multibody.link(link)?;
-    let coords = link.joint.coords();
-    // The one free coordinate: the slide along x for the cart, the angle for the pole.
-    let value = if link.joint.data.locked_axes.contains(JointAxesMask::LIN_X) {
-        coords[2]
-    } else {
-        coords[0]
-    };
-    Some((link.assembly_id(), value))
 }
 
 impl Env for CartPole {

@@ -91,7 +91,7 @@ impl<const N: usize> Chain<N> {
 }
 
 /// Index of a one-dof link's coordinate in the multibody, and its current value.
-fn link_dof(multibody: &Multibody, link: usize) -> Option<(usize, f32)> {
+pub(super) fn link_dof(multibody: &Multibody, link: usize) -> Option<(usize, f32)> {
     let link = multibody.link(link)?;
     let coords = link.joint.coords();
     // A slide along x keeps its coordinate first; a hinge keeps its angle after the two

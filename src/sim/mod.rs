@@ -138,6 +138,13 @@ pub trait Env: Send {
     }
 }
 
+/// `angle` in `[-π, π)` (gymnasium's `wrap` / `angle_normalize`): hinge coordinates
+/// accumulate whole turns, and a pole or link is where it was after a full turn.
+pub(crate) fn wrap_angle(angle: f32) -> f32 {
+    use std::f32::consts::PI;
+    (angle + PI).rem_euclid(2.0 * PI) - PI
+}
+
 /// Ids of every registered environment.
 pub const ENV_IDS: &[&str] = &[
     "cartpole",

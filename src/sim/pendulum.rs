@@ -32,11 +32,6 @@ const MAX_EPISODE_STEPS: usize = 200;
 /// Steps back of the faint ghost of the rod.
 const GHOST_STEPS: usize = 2;
 
-/// `angle` in `[-π, π)`, gymnasium's `angle_normalize`.
-fn angle_normalize(angle: f32) -> f32 {
-    (angle + PI).rem_euclid(2.0 * PI) - PI
-}
-
 /// gymnasium's Pendulum-v1, the rod integrated by rapier's multibody solver.
 pub struct Pendulum {
     world: PhysicsWorld,
@@ -154,7 +149,7 @@ impl Env for Pendulum {
         }
         .clamp(-MAX_TORQUE, MAX_TORQUE);
         let [theta, theta_dot] = self.state();
-        let cost = angle_normalize(theta).powi(2)
+        let cost = super::wrap_angle(theta).powi(2)
             + SPEED_COST * theta_dot * theta_dot
             + TORQUE_COST * torque * torque;
         let body = self
