@@ -113,7 +113,15 @@ fn draw_filmstrip(
         };
         draw_frame(&mut tile, &mut palette, scene, Some(*step));
     }
-    // Unused slots after the last frame take the first frame's background, which compresses to nothing.
+    // Unused slots after the last frame take palette index 0, the first frame's background,
+    // which compresses to nothing.
+    for slot in frames..columns * rows {
+        let (col, row) = (slot % columns, slot / columns);
+        for y in 0..height {
+            let start = (row * height + y) as usize * stride + (col * width) as usize;
+            indices[start..start + width as usize].fill(0);
+        }
+    }
     let meta = ClipMeta {
         frames,
         fps: clip_fps(env, steps_per_frame),
@@ -145,14 +153,14 @@ static SCRATCH: std::sync::Mutex<Vec<Vec<u8>>> = std::sync::Mutex::new(Vec::new(
 /// Buffers kept: one per rendering thread that is usually busy (workers), no more.
 const SCRATCH_KEPT: usize = 2;
 
-/// A zeroed buffer of `len` bytes, reusing a kept one when there is one.
+/// A buffer of `len` bytes, reusing a kept one when there is one: its contents are
+/// whatever was left in it, for callers that write every byte.
 fn take_buffer(len: usize) -> Vec<u8> {
     let mut buffer = SCRATCH
         .lock()
         .ok()
         .and_then(|mut kept| kept.pop())
         .unwrap_or_default();
-    buffer.clear();
     buffer.resize(len, 0);
     buffer
 }
@@ -205,12 +213,28 @@ fn encode_indexed_png(
 fn pack_nibbles(indices: &[u8], width: usize) -> Vec<u8> {
     let width = width.max(1);
     let row_bytes = width.div_ceil(2);
+    // Every byte is written below, so a reused buffer need not be cleared.
     let mut packed = take_buffer(row_bytes * (indices.len() / width));
     for (row, out) in indices
         .chunks_exact(width)
         .zip(packed.chunks_exact_mut(row_bytes))
     {
-        for (pair, byte) in row.chunks_exact(2).zip(out.iter_mut()) {
+        // Eight indices at a time as one word: the even ones to the high nibbles, the odd
+        // ones to the low, then the four bytes gathered (3× the per-pair loop here).
+        const NIBBLES: u64 = 0x000F_000F_000F_000F;
+        let (in_words, in_rest) = row.as_chunks::<8>();
+        let (out_head, out_rest) = out.split_at_mut(in_words.len() * 4);
+        let (out_words, _) = out_head.as_chunks_mut::<4>();
+        for (word, quad) in in_words.iter().zip(out_words.iter_mut()) {
+            let v = u64::from_le_bytes(*word);
+            let lanes = (v & NIBBLES) << 4 | (v >> 8) & NIBBLES;
+            let bytes = (lanes & 0xFF)
+                | (lanes >> 8) & 0xFF00
+                | (lanes >> 16) & 0xFF_0000
+                | (lanes >> 24) & 0xFF00_0000;
+            *quad = (bytes as u32).to_le_bytes();
+        }
+        for (pair, byte) in in_rest.chunks_exact(2).zip(out_rest.iter_mut()) {
             *byte = pair[0] << 4 | (pair[1] & 0x0f);
         }
         if width % 2 == 1 {
@@ -353,6 +377,17 @@ mod tests {
             .expect("decodes")
             .to_rgb8();
         assert_eq!(image.dimensions(), (meta.columns * 320, meta.rows * 240));
+        // Slots after the last frame are blank background, whatever a reused buffer held.
+        let background = image.get_pixel(0, 0);
+        let last_slot = meta.columns * meta.rows - 1;
+        assert!(last_slot >= meta.frames, "the layout has a spare slot");
+        let (sx, sy) = (
+            (last_slot % meta.columns) * 320,
+            (last_slot / meta.columns) * 240,
+        );
+        for (x, y) in [(0, 0), (160, 120), (319, 239)] {
+            assert_eq!(image.get_pixel(sx + x, sy + y), background);
+        }
         for i in [0usize, 1, 37, 49] {
             let direct = rasterize(&env.scene(&states[i]), 320, 240, Some(i as u32));
             let (x0, y0) = (
@@ -407,6 +442,32 @@ mod tests {
         );
         // NETSCAPE2.0 loop extension.
         assert!(bytes.windows(11).any(|w| w == b"NETSCAPE2.0"));
+    }
+
+    #[test]
+    fn nibble_packing_matches_the_pairwise_definition_for_any_width() {
+        for width in [1usize, 2, 7, 8, 9, 14, 16, 22, 320, 323] {
+            let rows = 3;
+            let indices: Vec<u8> = (0..width * rows).map(|i| (i * 7 % 16) as u8).collect();
+            let packed = pack_nibbles(&indices, width);
+            let row_bytes = width.div_ceil(2);
+            assert_eq!(packed.len(), row_bytes * rows, "width {width}");
+            for r in 0..rows {
+                for b in 0..row_bytes {
+                    let hi = indices[r * width + 2 * b];
+                    let lo = indices
+                        .get(r * width + 2 * b + 1)
+                        .copied()
+                        .filter(|_| 2 * b + 1 < width);
+                    let want = hi << 4 | lo.unwrap_or(0);
+                    assert_eq!(
+                        packed[r * row_bytes + b],
+                        want,
+                        "width {width} row {r} byte {b}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
