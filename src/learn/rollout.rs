@@ -109,6 +109,7 @@ impl Rollouts {
             sim::ActionSpace::Continuous { low, .. } => low.len(),
         };
         let mut buffer = RolloutBuffer::new(num_steps, num_envs, obs_dim, act_dim);
+        let space = ppo.action_space().clone();
         let mut true_rewards = vec![0f32; num_steps * num_envs]; // [num_steps, num_envs]
         let mut segments = Vec::new();
         let mut episode_returns = Vec::new();
@@ -136,7 +137,10 @@ impl Rollouts {
                     .partial
                     .observations
                     .push(std::mem::replace(&mut runner.obs, tr.obs));
-                runner.partial.actions.push(stored);
+                // Segments keep the action the env applied (clipped to the box), which is
+                // what a person sees and the reward model should judge; PPO's buffer keeps
+                // the unclipped sample its log-probability belongs to.
+                runner.partial.actions.push(space.clip_stored(&stored));
                 runner.partial.true_rewards.push(tr.reward);
                 true_rewards[i] = tr.reward;
                 runner.episode_true_return += tr.reward;
@@ -176,7 +180,13 @@ impl Rollouts {
         buffer.rewards = match reward {
             RewardSource::True => true_rewards,
             RewardSource::Learned(ensemble) => {
-                ensemble.predict_rows(&buffer.obs, &buffer.stored_actions())?
+                // Judged on the applied (clipped) actions, as the segments it was fit on.
+                let applied: Vec<Vec<f32>> = buffer
+                    .stored_actions()
+                    .iter()
+                    .map(|a| space.clip_stored(a))
+                    .collect();
+                ensemble.predict_rows(&buffer.obs, &applied)?
             }
         };
         let mean_true_episode_return = if episode_returns.is_empty() {

@@ -37,6 +37,19 @@ impl ActionSpace {
         }
     }
 
+    /// A stored action (see [`Action::to_stored`]) as the environment applies it:
+    /// continuous components clipped to the box (non-finite ones to 0).
+    pub fn clip_stored(&self, stored: &[f32]) -> Vec<f32> {
+        match self {
+            ActionSpace::Continuous { low, high } => stored
+                .iter()
+                .zip(low.iter().zip(high))
+                .map(|(x, (l, h))| if x.is_finite() { x.clamp(*l, *h) } else { 0.0 })
+                .collect(),
+            ActionSpace::Discrete(_) => stored.to_vec(),
+        }
+    }
+
     /// An action drawn uniformly from the space (a random policy).
     pub fn sample(&self, rng: &mut impl rand::Rng) -> Action {
         match self {
@@ -211,5 +224,16 @@ mod registry_tests {
             assert_ne!(run(5), run(6), "{id} ignores its seed");
         }
         assert!(make("no-such-env").is_none());
+    }
+
+    #[test]
+    fn stored_actions_are_clipped_to_the_box_as_applied() {
+        let space = ActionSpace::Continuous {
+            low: vec![-1.0, 0.0],
+            high: vec![1.0, 2.0],
+        };
+        assert_eq!(space.clip_stored(&[3.0, -1.0]), vec![1.0, 0.0]);
+        assert_eq!(space.clip_stored(&[f32::NAN, 1.5]), vec![0.0, 1.5]);
+        assert_eq!(ActionSpace::Discrete(3).clip_stored(&[2.0]), vec![2.0]);
     }
 }
