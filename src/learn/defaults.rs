@@ -9,6 +9,12 @@ pub struct EnvDefaults {
     /// Steps per feedback segment (one clip): about 1–2 s of simulated time, long enough to
     /// judge, short enough that the two clips of a pair differ.
     pub segment_len: usize,
+    /// PPO's settings when it trains on the learned r̂ (`bench learn`, experiments); `ppo`
+    /// stays what `bench rl` trains on the true reward with.
+    pub learned_ppo: PpoConfig,
+    /// The reward model sees actions (the paper's r̂(o, a)); when false r̂ depends on the
+    /// observation only (`RewardConfig::use_actions`).
+    pub reward_uses_actions: bool,
 }
 
 /// CleanRL's `ppo_continuous_action.py` settings: one batch of 2048 steps, 10 epochs of
@@ -50,6 +56,7 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         ),
         // rl-zoo's Pendulum-v1 settings without gSDE: γ 0.9, lr 1e-3, 4 envs × 1024 steps,
         // 10 epochs; normalised as CleanRL. 200k steps: −222 (256-step rollouts: −312).
+        // Segments of 60 steps (3 s, a whole swing): see the learned-reward settings below.
         "pendulum" => (
             PpoConfig {
                 learning_rate: 1e-3,
@@ -59,7 +66,7 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
                 total_timesteps: 200_000,
                 ..continuous()
             },
-            30,
+            60,
         ),
         // Short episodes (50 steps): γ 0.9 and small rollouts; 100k steps reached −6.5.
         "reacher" => (
@@ -116,7 +123,44 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         ),
         _ => (PpoConfig::default(), 50),
     };
-    EnvDefaults { ppo, segment_len }
+    // Learned-reward runs. Figures are `clicker bench learn --env ID --labels 100 --seed S`
+    // (oracle teacher), seeds 0 / 1 / 2.
+    let (learned_ppo, reward_uses_actions) = match env_id {
+        // Before: −961 / −710 / −1069 (segments of 30 steps, r̂(o, a), r̂ rescaled by
+        // norm_reward, lr 1e-3). On seed 0: norm_reward off −220 (r̂ is already normalised
+        // per refit; rescaling it by a running return deviation spanning refits broke PPO),
+        // then r̂(o) without actions −167 (the torque cost is 0.001·u², too small for 100
+        // labels to resolve; the action inputs only added noise); seeds 1 / 2 −610 / −172.
+        // 60-step segments (3 s, a whole swing) −154 / −141 / −248 (30: −167 / −610 / −172,
+        // 100: seed 0 −836 with the old settings, seed 2 −841); then lr 5e-4: −181 / −172 / −183.
+        // 400k steps did not help (seed 0, norm_reward on: −1396; off, 300k: −818).
+        "pendulum" => (
+            PpoConfig {
+                learning_rate: 5e-4,
+                norm_reward: false,
+                ..ppo.clone()
+            },
+            false,
+        ),
+        // Before: −195 / −197 / − (r̂(o, a), 300k steps). r̂(o): −148 / −136 / − (the
+        // hidden reward is the car's energy, a function of the state; reward accuracy
+        // 0.98 on seed 0). 600k steps: −123 / −140 / −123; 900k: −120 / −136 (seeds 0, 1).
+        // A first batch of half the labels: seed 0 −157.
+        "mountaincar" => (
+            PpoConfig {
+                total_timesteps: 600_000,
+                ..ppo.clone()
+            },
+            false,
+        ),
+        _ => (ppo.clone(), true),
+    };
+    EnvDefaults {
+        ppo,
+        segment_len,
+        learned_ppo,
+        reward_uses_actions,
+    }
 }
 
 #[cfg(test)]

@@ -30,12 +30,16 @@ pub struct LearnerConfig {
 
 impl LearnerConfig {
     pub fn for_env(id: &str, seed: u64) -> LearnerConfig {
+        let defaults = super::defaults::env_defaults(id);
         LearnerConfig {
             env_id: id.to_string(),
             seed,
-            ppo: PpoConfig::for_env(id),
-            reward: RewardConfig::default(),
-            segment_len: super::defaults::env_defaults(id).segment_len,
+            ppo: defaults.learned_ppo,
+            reward: RewardConfig {
+                use_actions: defaults.reward_uses_actions,
+                ..RewardConfig::default()
+            },
+            segment_len: defaults.segment_len,
             pool_size: 400,
             query: QuerySelection::default(),
         }
