@@ -544,11 +544,12 @@ mod tuning {
     }
 
     /// Learning curve of PPO on the true reward: `cargo test --release --lib -- --ignored true_reward_curve --nocapture`.
-    /// One oracle run with knobs: `SEED=0 STEPS=100000 LABELS=100 cargo test --release --lib -- --ignored oracle_run --nocapture`.
+    /// One oracle run with knobs: `ENV=cartpole SEED=0 STEPS=100000 LABELS=100 cargo test --release --lib -- --ignored oracle_run --nocapture`.
     #[test]
     #[ignore]
     fn oracle_run() {
-        let mut cfg = LearnerConfig::for_env("cartpole", env_usize("SEED", 0) as u64);
+        let env_id = std::env::var("ENV").unwrap_or_else(|_| "cartpole".into());
+        let mut cfg = LearnerConfig::for_env(&env_id, env_usize("SEED", 0) as u64);
         cfg.ppo.total_timesteps = env_usize("STEPS", cfg.ppo.total_timesteps);
         if let Some(lr) = std::env::var("LR").ok().and_then(|s| s.parse().ok()) {
             cfg.ppo.learning_rate = lr;
