@@ -45,6 +45,7 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // one seed in three by 200k, CleanRL's 2.5e-4 stayed near 55; 200k steps leave PPO
         // time to follow a reward model that is still being refit. ent_coef 0.02: with 0.01
         // seed 1 collapsed onto an early r̂ in `bench learn` (500 / 9 / 500 for seeds 0-2).
+        // Learned-reward runs take 0.03 (below).
         "cartpole" => (
             PpoConfig {
                 total_timesteps: 200_000,
@@ -145,10 +146,23 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // Before: −195 / −197 / − (r̂(o, a), 300k steps). r̂(o): −148 / −136 / − (the
         // hidden reward is the car's energy, a function of the state; reward accuracy
         // 0.98 on seed 0). 600k steps: −123 / −140 / −123; 900k: −120 / −136 (seeds 0, 1).
-        // A first batch of half the labels: seed 0 −157.
+        // A first batch of half the labels: seed 0 −157. Also tried on seed 1 (600k): ent_coef
+        // 0 −155, lr 5e-4 −148, γ 0.995 −151, 25-step segments −151, 100-step −138, 256-step
+        // rollouts −151; norm_reward on −116.6, but seeds 0 / 2 then −141.7 / −115.2: no
+        // setting tried has all three seeds at −120 (norm_reward on, 900k steps: seed 0 −126).
         "mountaincar" => (
             PpoConfig {
                 total_timesteps: 600_000,
+                ..ppo.clone()
+            },
+            false,
+        ),
+        // Before: 500 / 279.9 / 500 (r̂(o, a), ent_coef 0.02). r̂(o): 433.8 / 500 / 500 (the
+        // hidden reward, alive or not, is of the state only); with ent_coef 0.03 500 / 500 /
+        // 500 (seed 0 with 0.01: 434.4; 300k steps at 0.02 also reached 500 / 500 / 500).
+        "cartpole" => (
+            PpoConfig {
+                ent_coef: 0.03,
                 ..ppo.clone()
             },
             false,
