@@ -158,8 +158,9 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
             false,
         ),
         // Before: 500 / 279.9 / 500 (r̂(o, a), ent_coef 0.02). r̂(o): 433.8 / 500 / 500 (the
-        // hidden reward, alive or not, is of the state only); with ent_coef 0.03 500 / 500 /
-        // 500 (seed 0 with 0.01: 434.4; 300k steps at 0.02 also reached 500 / 500 / 500).
+        // hidden reward, 1 inside the success region, is of the state only); with ent_coef
+        // 0.03 500 / 500 / 500 (seed 0 with 0.01: 434.4; 300k steps at 0.02 also reached
+        // 500 / 500 / 500).
         "cartpole" => (
             PpoConfig {
                 ent_coef: 0.03,
