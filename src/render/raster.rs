@@ -244,12 +244,22 @@ fn draw_shape(tile: &mut Tile<'_>, palette: &mut Palette, camera: &Camera, shape
             let (sin, cos) = (-angle).sin_cos();
             let reach = hx.abs() + hy.abs();
             let bounds = [c[0] - reach, c[1] - reach, c[0] + reach, c[1] + reach];
-            fill(tile, palette, color, bounds, |x, y| {
+            let distance = |x: f32, y: f32| {
                 let (dx, dy) = (x - c[0], y - c[1]);
                 let u = dx * cos + dy * sin;
                 let v = -dx * sin + dy * cos;
                 (hx - u.abs()).min(hy - v.abs())
-            });
+            };
+            if angle == 0.0 {
+                // Upright: a row that is solid in y is solid across [cx − hx, cx + hx] but
+                // for its rims, so wide, thin bands (grounds, rulers) are filled as spans.
+                let interior = |y: f32| {
+                    (hy - (y - c[1]).abs() >= 0.25).then(|| (c[0] - hx + 0.25, c[0] + hx - 0.25))
+                };
+                fill(tile, palette, color, bounds, distance, interior);
+            } else {
+                fill(tile, palette, color, bounds, distance, |_| None);
+            }
         }
         Shape::Circle {
             center,
@@ -259,9 +269,14 @@ fn draw_shape(tile: &mut Tile<'_>, palette: &mut Palette, camera: &Camera, shape
             let c = camera.project(center);
             let r = camera.length(radius);
             let bounds = [c[0] - r, c[1] - r, c[0] + r, c[1] + r];
-            fill(tile, palette, color, bounds, |x, y| {
-                r - ((x - c[0]).powi(2) + (y - c[1]).powi(2)).sqrt()
-            });
+            fill(
+                tile,
+                palette,
+                color,
+                bounds,
+                |x, y| r - ((x - c[0]).powi(2) + (y - c[1]).powi(2)).sqrt(),
+                |_| None,
+            );
         }
         Shape::Line {
             from,
@@ -281,7 +296,7 @@ fn draw_shape(tile: &mut Tile<'_>, palette: &mut Palette, camera: &Camera, shape
                 a[0].max(b[0]) + r,
                 a[1].max(b[1]) + r,
             ];
-            fill(tile, palette, color, bounds, |x, y| {
+            let distance = |x: f32, y: f32| {
                 let (px, py) = (x - a[0], y - a[1]);
                 let t = if len2 > 0.0 {
                     ((px * ex + py * ey) / len2).clamp(0.0, 1.0)
@@ -289,19 +304,22 @@ fn draw_shape(tile: &mut Tile<'_>, palette: &mut Palette, camera: &Camera, shape
                     0.0
                 };
                 r - ((px - t * ex).powi(2) + (py - t * ey).powi(2)).sqrt()
-            });
+            };
+            fill(tile, palette, color, bounds, distance, |_| None);
         }
     }
 }
 
 /// Paints `color` wherever `distance(x, y)` (pixels inside the shape's edge, negative outside)
-/// covers a pixel centre, blending the one-pixel rim by coverage.
+/// covers a pixel centre, blending the one-pixel rim by coverage. `interior(y)` may name an
+/// x range of pixel centres on row `y` that are certainly solid, filled as one span.
 fn fill(
     tile: &mut Tile<'_>,
     palette: &mut Palette,
     color: Color,
     bounds: [f32; 4],
     distance: impl Fn(f32, f32) -> f32,
+    interior: impl Fn(f32) -> Option<(f32, f32)>,
 ) {
     // `as` saturates, so NaN or huge coordinates clamp into the tile instead of wrapping.
     let x0 = ((bounds[0] - 1.0).floor().max(0.0) as u32).min(tile.width);
@@ -320,8 +338,20 @@ fn fill(
     for y in y0..y1 {
         let row = y as usize * tile.stride;
         let cy = y as f32 + 0.5;
+        // Pixels [span.0, span.1) of this row are solid: centres within the interior range.
+        let span = interior(cy).map_or((x1, x1), |(a, b)| {
+            let first = ((a - 0.5).ceil().max(0.0) as u32).clamp(x0, x1);
+            let end = (((b - 0.5).floor() + 1.0).max(0.0) as u32).clamp(first, x1);
+            (first, end)
+        });
         let mut x = x0;
         while x < x1 {
+            if x >= span.0 && x < span.1 {
+                let start = row + x as usize;
+                tile.pixels[start..start + (span.1 - x) as usize].fill(solid);
+                x = span.1;
+                continue;
+            }
             let d = distance(x as f32 + 0.5, cy);
             // Every shape's distance is 1-Lipschitz (a rectangle's underestimates outside
             // its corners, still within 1 a pixel), so deep inside or far outside a run of
