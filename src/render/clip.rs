@@ -86,42 +86,71 @@ fn clip_fps(env: &dyn Env, stride: u32) -> f32 {
     env.fps() / stride as f32
 }
 
-/// Draws every frame into one palette-indexed filmstrip buffer, the step counter on each.
+/// A filmstrip's image data as the PNG will hold it: 4-bit indices (two a byte) when the
+/// clip has at most 16 colours, else 8-bit.
+struct FilmstripImage {
+    data: Vec<u8>,
+    depth: png::BitDepth,
+    palette: Palette,
+    meta: ClipMeta,
+}
+
+/// Draws every frame, the step counter on each, one band of tiles at a time: a band
+/// (`columns` tiles side by side) is drawn in 8-bit indices into a small buffer that stays in
+/// cache and is packed into the image at once, instead of drawing the whole grid first (6 MB
+/// for 75 frames of 320×240) and packing it afterwards.
 fn draw_filmstrip(
     env: &dyn Env,
     render_states: &[Vec<f32>],
     width: u32,
     height: u32,
-) -> Result<(Vec<u8>, Palette, ClipMeta)> {
+) -> Result<FilmstripImage> {
     let (shown, steps_per_frame) = clip_frames(env, render_states);
     let frames = u32::try_from(shown.len()).context("too many frames")?;
     let (columns, rows) = filmstrip_layout(frames, width, height)?;
-    let stride = (columns * width) as usize;
-    let mut indices = take_buffer(stride * (rows * height) as usize);
     let view = env.clip_view(render_states);
     let scenes = clip_scenes(env, &shown, view);
     let mut palette = Palette::default();
     reserve_colors(&mut palette, scenes.iter().map(|(_, scene)| scene));
-    for (i, (step, scene)) in scenes.iter().enumerate() {
-        let (col, row) = (i as u32 % columns, i as u32 / columns);
-        let origin = (row * height) as usize * stride + (col * width) as usize;
-        let mut tile = Tile {
-            pixels: &mut indices[origin..],
-            stride,
-            width,
-            height,
-        };
-        draw_frame(&mut tile, &mut palette, scene, Some(*step));
-    }
-    // Unused slots after the last frame take palette index 0, the first frame's background,
-    // which compresses to nothing.
-    for slot in frames..columns * rows {
-        let (col, row) = (slot % columns, slot / columns);
-        for y in 0..height {
-            let start = (row * height + y) as usize * stride + (col * width) as usize;
-            indices[start..start + width as usize].fill(0);
+    // Edge blends only join a palette of fewer than 16 colours, so the solid colours alone
+    // decide the depth before anything is drawn.
+    let four_bit = palette.len() <= 16;
+    let stride = (columns * width) as usize;
+    let band_rows = height as usize;
+    let band_bytes = if four_bit { stride.div_ceil(2) } else { stride } * band_rows;
+    let mut data = take_buffer(band_bytes * rows as usize);
+    let mut band = take_buffer(stride * band_rows);
+    for row in 0..rows {
+        for col in 0..columns {
+            let slot = row * columns + col;
+            let origin = (col * width) as usize;
+            match scenes.get(slot as usize) {
+                Some((step, scene)) => {
+                    let mut tile = Tile {
+                        pixels: &mut band[origin..],
+                        stride,
+                        width,
+                        height,
+                    };
+                    draw_frame(&mut tile, &mut palette, scene, Some(*step));
+                }
+                // Unused slots after the last frame take palette index 0, the first
+                // frame's background, which compresses to nothing.
+                None => {
+                    for y in 0..band_rows {
+                        band[y * stride + origin..y * stride + origin + width as usize].fill(0);
+                    }
+                }
+            }
+        }
+        let out = &mut data[row as usize * band_bytes..(row as usize + 1) * band_bytes];
+        if four_bit {
+            pack_nibbles_into(&band, stride, out);
+        } else {
+            out.copy_from_slice(&band);
         }
     }
+    give_back(band);
     let meta = ClipMeta {
         frames,
         fps: clip_fps(env, steps_per_frame),
@@ -131,7 +160,17 @@ fn draw_filmstrip(
         columns,
         rows,
     };
-    Ok((indices, palette, meta))
+    let depth = if four_bit {
+        png::BitDepth::Four
+    } else {
+        png::BitDepth::Eight
+    };
+    Ok(FilmstripImage {
+        data,
+        depth,
+        palette,
+        meta,
+    })
 }
 
 /// Renders the clip as one indexed-colour PNG with all frames tiled (see [`ClipMeta`]).
@@ -141,9 +180,10 @@ pub fn render_filmstrip(
     width: u32,
     height: u32,
 ) -> Result<(Vec<u8>, ClipMeta)> {
-    let (indices, palette, meta) = draw_filmstrip(env, render_states, width, height)?;
-    let png = encode_indexed_png(&indices, &palette, meta.columns * width, meta.rows * height);
-    give_back(indices);
+    let image = draw_filmstrip(env, render_states, width, height)?;
+    let meta = image.meta;
+    let png = encode_indexed_png(&image, meta.columns * width, meta.rows * height);
+    give_back(image.data);
     Ok((png?, meta))
 }
 
@@ -174,24 +214,13 @@ fn give_back(buffer: Vec<u8>) {
     }
 }
 
-fn encode_indexed_png(
-    indices: &[u8],
-    palette: &Palette,
-    width: u32,
-    height: u32,
-) -> Result<Vec<u8>> {
-    // Few colours: pack to 4 bits when they fit, halving what deflate has to chew through.
-    let packed = (palette.len() <= 16).then(|| pack_nibbles(indices, width as usize));
-    let (depth, data) = match &packed {
-        Some(packed) => (png::BitDepth::Four, &packed[..]),
-        None => (png::BitDepth::Eight, indices),
-    };
-    let mut out = Vec::with_capacity(data.len() / 16);
+fn encode_indexed_png(image: &FilmstripImage, width: u32, height: u32) -> Result<Vec<u8>> {
+    let mut out = Vec::with_capacity(image.data.len() / 16);
     {
         let mut encoder = png::Encoder::new(&mut out, width, height);
         encoder.set_color(png::ColorType::Indexed);
-        encoder.set_depth(depth);
-        encoder.set_palette(palette.to_rgb_bytes());
+        encoder.set_depth(image.depth);
+        encoder.set_palette(image.palette.to_rgb_bytes());
         // Consecutive frames sit side by side and repeat each other: plain LZ77 finds that,
         // and indexed data gains nothing from prediction filters. zlib level 1 is the sweet
         // spot measured on CartPole (fdeflate's ultra-fast mode misses the cross-frame
@@ -200,21 +229,25 @@ fn encode_indexed_png(
         encoder.set_deflate_compression(png::DeflateCompression::Level(1));
         encoder.set_filter(png::Filter::NoFilter);
         let mut writer = encoder.write_header().context("png header")?;
-        writer.write_image_data(data).context("png data")?;
+        writer.write_image_data(&image.data).context("png data")?;
         writer.finish().context("png end")?;
-    }
-    if let Some(packed) = packed {
-        give_back(packed);
     }
     Ok(out)
 }
 
 /// Two 4-bit indices per byte, high nibble first, each row padded to a whole byte.
+#[cfg(test)]
 fn pack_nibbles(indices: &[u8], width: usize) -> Vec<u8> {
     let width = width.max(1);
+    let mut packed = vec![0u8; width.div_ceil(2) * (indices.len() / width)];
+    pack_nibbles_into(indices, width, &mut packed);
+    packed
+}
+
+/// [`pack_nibbles`] into `packed` (`width.div_ceil(2)` bytes a row).
+fn pack_nibbles_into(indices: &[u8], width: usize, packed: &mut [u8]) {
+    let width = width.max(1);
     let row_bytes = width.div_ceil(2);
-    // Every byte is written below, so a reused buffer need not be cleared.
-    let mut packed = take_buffer(row_bytes * (indices.len() / width));
     for (row, out) in indices
         .chunks_exact(width)
         .zip(packed.chunks_exact_mut(row_bytes))
@@ -241,7 +274,6 @@ fn pack_nibbles(indices: &[u8], width: usize) -> Vec<u8> {
             out[row_bytes - 1] = row[width - 1] << 4;
         }
     }
-    packed
 }
 
 /// Renders the clip as an animated GIF that loops forever at the environment's frame rate.
@@ -499,19 +531,17 @@ mod tests {
         let start = Instant::now();
         let gif = render_gif(env.as_ref(), &states, 320, 240).expect("renders");
         let gif_ms = start.elapsed().as_secs_f64() * 1e3;
-        let (indices, palette, meta) =
-            draw_filmstrip(env.as_ref(), &states, 320, 240).expect("draws");
+        let image = draw_filmstrip(env.as_ref(), &states, 320, 240).expect("draws");
         let start = Instant::now();
-        let packed = pack_nibbles(&indices, (meta.columns * 320) as usize);
-        let pack_ms = start.elapsed().as_secs_f64() * 1e3;
-        let start = Instant::now();
-        let _ = encode_indexed_png(&indices, &palette, meta.columns * 320, meta.rows * 240)
+        let _ = encode_indexed_png(&image, image.meta.columns * 320, image.meta.rows * 240)
             .expect("encodes");
         println!(
-            "pack {pack_ms:.2} ms ({} bytes), pack+encode {:.2} ms",
-            packed.len(),
-            start.elapsed().as_secs_f64() * 1e3
+            "encode {:.2} ms ({} bytes of {:?} data)",
+            start.elapsed().as_secs_f64() * 1e3,
+            image.data.len(),
+            image.depth
         );
+        let palette = image.palette;
         println!(
             "75 frames 320x240: draw {:.2} ms ({:.3} ms/frame), filmstrip {:.2} ms, {} bytes, {} colours; gif {:.1} ms, {} bytes",
             draw * 1e3,
