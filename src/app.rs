@@ -153,13 +153,7 @@ async fn ensure_default_experiment(store: &Store, config: &Config) -> anyhow::Re
     if !store.list_experiments().await?.is_empty() {
         return Ok(());
     }
-    if crate::sim::make(&config.default_env).is_none() {
-        anyhow::bail!(
-            "unknown environment {:?}; known: {}",
-            config.default_env,
-            crate::sim::ENV_IDS.join(", ")
-        );
-    }
+    crate::sim::try_make(&config.default_env)?;
     config
         .default_experiment
         .validate()

@@ -48,13 +48,7 @@ impl Drop for TempDataDir {
 /// through HTTP until the experiment has its labels and has spent its training budget.
 pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchReport> {
     let started = Instant::now();
-    if crate::sim::make(&options.env).is_none() {
-        bail!(
-            "unknown environment {:?}; known: {}",
-            options.env,
-            crate::sim::ENV_IDS.join(", ")
-        );
-    }
+    crate::sim::try_make(&options.env)?;
     if options.labels == 0 {
         bail!("--labels must be at least 1");
     }
@@ -203,13 +197,7 @@ pub struct RlBenchReport {
 /// learning from feedback.
 pub fn rl(options: RlBenchOptions) -> anyhow::Result<RlBenchReport> {
     use crate::learn::{evaluate, train_on_true_reward, PpoConfig};
-    if crate::sim::make(&options.env).is_none() {
-        bail!(
-            "unknown environment {:?}; known: {}",
-            options.env,
-            crate::sim::ENV_IDS.join(", ")
-        );
-    }
+    crate::sim::try_make(&options.env)?;
     let mut cfg = override_ppo(&PpoConfig::for_env(&options.env), &options.overrides)?;
     if let Some(steps) = options.steps {
         ensure!(steps > 0, "--steps must be at least 1");
@@ -293,13 +281,7 @@ pub struct ClipBenchReport {
 /// encoding are timed.
 pub fn clips(options: ClipBenchOptions) -> anyhow::Result<ClipBenchReport> {
     use rand::SeedableRng;
-    let mut env = crate::sim::make(&options.env).with_context(|| {
-        format!(
-            "unknown environment {:?}; known: {}",
-            options.env,
-            crate::sim::ENV_IDS.join(", ")
-        )
-    })?;
+    let mut env = crate::sim::try_make(&options.env)?;
     ensure!(options.clips > 0, "--clips must be at least 1");
     ensure!(
         options.seconds > 0.0 && options.seconds <= 60.0,

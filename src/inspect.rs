@@ -3,7 +3,7 @@
 use crate::config::ExperimentConfig;
 use crate::domain::ExperimentId;
 use crate::learn::Ppo;
-use crate::render::{self, ClipMeta, MAX_FILMSTRIP_SIDE};
+use crate::render::{self, MAX_FILMSTRIP_SIDE};
 use crate::sim::{self, Action, Env};
 use crate::store::{ModelKind, Store};
 use anyhow::{bail, ensure, Context, Result};
@@ -54,13 +54,7 @@ pub struct RenderReport {
 
 /// Runs one evaluation episode from `seed` and writes it as a clip.
 pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
-    let mut env = sim::make(&options.env).with_context(|| {
-        format!(
-            "unknown environment {:?}; known: {}",
-            options.env,
-            sim::ENV_IDS.join(", ")
-        )
-    })?;
+    let mut env = sim::try_make(&options.env)?;
     let extension = options
         .out
         .extension()
@@ -120,16 +114,10 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
     states.push(env.render_state());
     let (bytes, meta) = if gif {
         let bytes = render::render_gif(env.as_ref(), &states, width, height)?;
-        let meta = ClipMeta {
-            frames: states.len().div_ceil(env.clip_stride().max(1)) as u32,
-            fps: env.fps() / env.clip_stride().max(1) as f32,
-            steps_per_frame: env.clip_stride().max(1) as u32,
-            width,
-            height,
-            columns: 1,
-            rows: 1,
-        };
-        (bytes, meta)
+        (
+            bytes,
+            render::gif_meta(env.as_ref(), &states, width, height),
+        )
     } else {
         render::render_filmstrip(env.as_ref(), &states, width, height)?
     };
@@ -196,6 +184,7 @@ async fn latest_policy(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::render::ClipMeta;
 
     fn options(out: PathBuf, policy: RenderPolicy) -> RenderOptions {
         RenderOptions {

@@ -76,8 +76,7 @@ async fn render_gif(state: &AppState, key: &str) -> Result<Vec<u8>, AppError> {
     let key = key.to_string();
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
         let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
-        let env = crate::sim::make(&segment.env_id)
-            .ok_or_else(|| anyhow::anyhow!("unknown environment {}", segment.env_id))?;
+        let env = crate::sim::try_make(&segment.env_id)?;
         let meta: render::ClipMeta = serde_json::from_str(&segment.clip_meta_json)?;
         let bytes = render::render_gif(env.as_ref(), &data.render_states, meta.width, meta.height)?;
         clips.write(&key, "gif", &bytes)?;

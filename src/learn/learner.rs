@@ -86,8 +86,7 @@ pub struct Learner {
 
 impl Learner {
     pub fn new(cfg: LearnerConfig) -> Result<Self> {
-        let env = sim::make(&cfg.env_id)
-            .with_context(|| format!("unknown environment {:?}", cfg.env_id))?;
+        let env = sim::try_make(&cfg.env_id)?;
         let (obs_dim, action_space) = (env.observation_dim(), env.action_space());
         let ppo = Ppo::new(obs_dim, action_space.clone(), cfg.ppo.clone(), cfg.seed)?;
         let rollouts = Rollouts::new(

@@ -4,7 +4,7 @@ use super::ppo::{Ppo, PpoConfig, RolloutBuffer};
 use super::reward::RewardEnsemble;
 use super::segment::Segment;
 use crate::sim::{self, Env};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -66,8 +66,7 @@ impl Rollouts {
         let mut runners = Vec::with_capacity(num_envs);
         let (mut horizon, mut obs_dim) = (0, 0);
         for _ in 0..num_envs {
-            let mut env =
-                sim::make(env_id).with_context(|| format!("unknown environment {env_id:?}"))?;
+            let mut env = sim::try_make(env_id)?;
             horizon = env.feedback_horizon();
             obs_dim = env.observation_dim();
             let s = seeds.next_u64();
@@ -213,7 +212,7 @@ pub struct Evaluation {
 /// Runs `episodes` episodes with greedy actions, summing `episode_reward` until `terminated`
 /// or the time limit (the gymnasium view, e.g. CartPole-v1's 0–500).
 pub fn evaluate(env_id: &str, ppo: &Ppo, episodes: usize, seed: u64) -> Result<Evaluation> {
-    let mut env = sim::make(env_id).with_context(|| format!("unknown environment {env_id:?}"))?;
+    let mut env = sim::try_make(env_id)?;
     let mut seeds = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_E7A1);
     let mut returns = Vec::with_capacity(episodes);
     for _ in 0..episodes {
@@ -248,7 +247,7 @@ pub struct TrueRewardRun {
 
 /// Trains a fresh PPO agent with `cfg` on `env_id`'s true reward for `cfg.total_timesteps`.
 pub fn train_on_true_reward(env_id: &str, cfg: PpoConfig, seed: u64) -> Result<TrueRewardRun> {
-    let env = sim::make(env_id).with_context(|| format!("unknown environment {env_id:?}"))?;
+    let env = sim::try_make(env_id)?;
     let total = cfg.total_timesteps.max(1);
     let mut ppo = Ppo::new(env.observation_dim(), env.action_space(), cfg, seed)?;
     // Segments are not used here: cut them once per episode.

@@ -86,6 +86,21 @@ fn clip_fps(env: &dyn Env, stride: u32) -> f32 {
     env.fps() / stride as f32
 }
 
+/// The timing of `render_gif`'s GIF of `render_states` (frames, real-time rate, steps per
+/// frame) in the filmstrip's terms, its one frame at a time counted as a 1×1 grid.
+pub fn gif_meta(env: &dyn Env, render_states: &[Vec<f32>], width: u32, height: u32) -> ClipMeta {
+    let (shown, steps_per_frame) = clip_frames(env, render_states);
+    ClipMeta {
+        frames: shown.len() as u32,
+        fps: clip_fps(env, steps_per_frame),
+        steps_per_frame,
+        width,
+        height,
+        columns: 1,
+        rows: 1,
+    }
+}
+
 /// A filmstrip's image data as the PNG will hold it: 4-bit indices (two a byte) when the
 /// clip has at most 16 colours, else 8-bit.
 struct FilmstripImage {

@@ -5,7 +5,9 @@ mod font;
 mod raster;
 mod store;
 
-pub use clip::{filmstrip_layout, render_filmstrip, render_gif, ClipMeta, MAX_FILMSTRIP_SIDE};
+pub use clip::{
+    filmstrip_layout, gif_meta, render_filmstrip, render_gif, ClipMeta, MAX_FILMSTRIP_SIDE,
+};
 pub use raster::{rasterize, RgbFrame};
 pub use store::{clip_key, ClipStore, ClipStoreError, CLIP_KEY_LEN, RENDERER_VERSION};
 

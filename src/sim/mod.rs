@@ -171,6 +171,16 @@ pub const ENV_IDS: &[&str] = &[
     "hopper-backflip",
 ];
 
+/// An environment id that is not in the registry; the message lists the known ones.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown environment {0:?}; known: {known}", known = ENV_IDS.join(", "))]
+pub struct UnknownEnv(pub String);
+
+/// Builds a fresh environment by registry id, or says which ids exist.
+pub fn try_make(id: &str) -> Result<Box<dyn Env>, UnknownEnv> {
+    make(id).ok_or_else(|| UnknownEnv(id.to_string()))
+}
+
 /// Builds a fresh environment by registry id, or `None` for an unknown id.
 pub fn make(id: &str) -> Option<Box<dyn Env>> {
     match id {

@@ -389,8 +389,7 @@ impl ExperimentWorker {
     }
 
     fn store_segment(&mut self, segment: &Arc<Segment>) -> anyhow::Result<SegmentId> {
-        let env = crate::sim::make(&self.env_id)
-            .with_context(|| format!("unknown environment {}", self.env_id))?;
+        let env = crate::sim::try_make(&self.env_id)?;
         let view = env.clip_view(&segment.render_states);
         let (width, height) = render::frame_size(&view, render::DEFAULT_WIDTH);
         let key = render::clip_key(&self.env_id, &segment.render_states, width, height);
