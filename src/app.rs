@@ -5,7 +5,7 @@ use crate::domain::ExperimentId;
 use crate::http::{self, hash_token, new_token, AppState};
 use crate::render::ClipStore;
 use crate::store::{ExperimentStatus, NewExperiment, Store};
-use crate::worker::{WorkerContext, Workers};
+use crate::worker::Workers;
 use anyhow::Context;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -89,7 +89,7 @@ impl App {
     pub fn start_worker(&self, experiment: ExperimentId) {
         self.state
             .workers
-            .start(worker_context(&self.state), experiment);
+            .start(self.state.worker_context(), experiment);
     }
 
     /// Waits until the server stops by itself (it only does on error) or `signal` fires.
@@ -132,18 +132,10 @@ impl App {
     }
 }
 
-fn worker_context(state: &AppState) -> WorkerContext {
-    WorkerContext {
-        store: state.store.clone(),
-        clips: state.clips.clone(),
-        runtime: tokio::runtime::Handle::current(),
-    }
-}
-
 async fn start_workers(state: &AppState) -> anyhow::Result<()> {
     for experiment in state.store.list_experiments().await? {
         if experiment.status == ExperimentStatus::Running {
-            state.workers.start(worker_context(state), experiment.id);
+            state.start_worker(&experiment);
         }
     }
     Ok(())

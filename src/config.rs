@@ -153,6 +153,25 @@ pub struct ExperimentConfig {
     pub final_eval_episodes: usize,
     /// PPO iterations between checkpoints.
     pub checkpoint_every_iterations: u64,
+    /// Markdown shown to trainers before their first task (empty: none).
+    pub instructions: String,
+    /// Labels a trainer gives in this experiment before the completion code is shown;
+    /// `None`: no quota, trainers label as long as they like.
+    pub quota: Option<usize>,
+    /// The code shown at the quota, e.g. the Prolific or MTurk completion code.
+    pub completion_code: Option<String>,
+    /// Share of handed-out tasks that are gold (known answer), 0-0.5.
+    pub gold_rate: f64,
+    /// Built-in environments: pairs whose true returns differ by at least this share of the
+    /// range seen so far become gold tasks, answered by the true return.
+    pub gold_min_return_gap: f64,
+    /// Weight each trainer's labels in the reward model by their estimated reliability (a
+    /// per-trainer noise rate in the Bradley–Terry likelihood).
+    pub weight_by_reliability: bool,
+    /// Pause a trainer whose accuracy on gold falls below this, once they answered
+    /// `min_gold_labels` gold tasks; `None`: never.
+    pub pause_below_gold_accuracy: Option<f64>,
+    pub min_gold_labels: usize,
 }
 
 impl Default for ExperimentConfig {
@@ -174,6 +193,14 @@ impl Default for ExperimentConfig {
             eval_episodes: 5,
             final_eval_episodes: 20,
             checkpoint_every_iterations: 20,
+            instructions: String::new(),
+            quota: None,
+            completion_code: None,
+            gold_rate: 0.0,
+            gold_min_return_gap: 0.5,
+            weight_by_reliability: false,
+            pause_below_gold_accuracy: None,
+            min_gold_labels: 5,
         }
     }
 }
@@ -200,6 +227,45 @@ impl ExperimentConfig {
         }
         if self.total_labels == Some(0) {
             return Err("total_labels must be at least 1 when set".into());
+        }
+        if self.instructions.chars().count() > 20_000 {
+            return Err("instructions must be at most 20000 characters".into());
+        }
+        if let Some(q) = self.quota {
+            if !(1..=100_000).contains(&q) {
+                return Err(format!("quota must be 1-100000 labels; got {q}"));
+            }
+        }
+        if let Some(code) = &self.completion_code {
+            let ok = (1..=64).contains(&code.len())
+                && code
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+            if !ok {
+                return Err(format!(
+                    "completion_code must be 1-64 letters, digits, '-' or '_'; got {code:?}"
+                ));
+            }
+        }
+        if !(0.0..=0.5).contains(&self.gold_rate) {
+            return Err(format!("gold_rate must be 0-0.5; got {}", self.gold_rate));
+        }
+        if !(0.0..=1.0).contains(&self.gold_min_return_gap) {
+            return Err(format!(
+                "gold_min_return_gap must be 0-1; got {}",
+                self.gold_min_return_gap
+            ));
+        }
+        if let Some(a) = self.pause_below_gold_accuracy {
+            if !(0.0..=1.0).contains(&a) {
+                return Err(format!("pause_below_gold_accuracy must be 0-1; got {a}"));
+            }
+        }
+        if !(1..=1000).contains(&self.min_gold_labels) {
+            return Err(format!(
+                "min_gold_labels must be 1-1000; got {}",
+                self.min_gold_labels
+            ));
         }
         Ok(())
     }

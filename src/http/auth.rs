@@ -2,7 +2,7 @@
 
 use super::{AppError, AppState};
 use crate::domain::TrainerId;
-use crate::store::Role;
+use crate::store::{Role, TrainerStatus};
 use axum::extract::FromRequestParts;
 use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, Method};
@@ -12,11 +12,17 @@ use sha2::{Digest, Sha256};
 /// Name of the trainer session cookie.
 pub const SESSION_COOKIE: &str = "clicker_session";
 
+/// Name of the admin's dashboard session cookie, sent only to `/admin` pages.
+pub const ADMIN_COOKIE: &str = "clicker_admin";
+
 /// An authenticated caller: a trainer, or the admin.
 #[derive(Debug, Clone)]
 pub struct Caller {
     pub id: TrainerId,
     pub role: Role,
+    pub status: TrainerStatus,
+    /// The anti-CSRF token of this caller's cookie session, for forms; `None` for bearer tokens.
+    pub csrf: Option<String>,
 }
 
 impl Caller {
@@ -51,7 +57,8 @@ enum Credential {
     Cookie(String),
 }
 
-fn credential(headers: &HeaderMap) -> Result<Option<Credential>, AppError> {
+fn credential(parts: &Parts) -> Result<Option<Credential>, AppError> {
+    let headers = &parts.headers;
     if let Some(value) = headers.get(header::AUTHORIZATION) {
         let value = value
             .to_str()
@@ -61,19 +68,53 @@ fn credential(headers: &HeaderMap) -> Result<Option<Credential>, AppError> {
         })?;
         return Ok(Some(Credential::Bearer(token.trim().to_string())));
     }
-    Ok(session_cookie(headers).map(Credential::Cookie))
+    // Dashboard pages answer to the admin's cookie; everything else to the trainer session,
+    // so a researcher who also labels in the same browser labels as a trainer.
+    let cookie = if parts.uri.path().starts_with("/admin") {
+        cookie_value(headers, ADMIN_COOKIE)
+    } else {
+        session_cookie(headers)
+    };
+    Ok(cookie.map(Credential::Cookie))
 }
 
 /// The session token from the Cookie header, if any.
 pub fn session_cookie(headers: &HeaderMap) -> Option<String> {
+    cookie_value(headers, SESSION_COOKIE)
+}
+
+/// The value of cookie `name` from the Cookie header, if any.
+pub fn cookie_value(headers: &HeaderMap, name: &str) -> Option<String> {
     headers
         .get_all(header::COOKIE)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(';'))
         .filter_map(|pair| pair.trim().split_once('='))
-        .find(|(name, _)| *name == SESSION_COOKIE)
+        .find(|(n, _)| *n == name)
         .map(|(_, value)| value.to_string())
+}
+
+/// The anti-CSRF token for forms of a cookie session: derived from the session's secret, so
+/// a page of another site can neither read nor guess it. Forms send it back as `csrf`.
+pub fn csrf_token(session_token: &str) -> String {
+    hash_token(&format!("csrf:{session_token}"))[..32].to_string()
+}
+
+/// Checks a form's `csrf` field against the caller's session.
+pub fn check_csrf(caller: &Caller, sent: &str) -> Result<(), AppError> {
+    match &caller.csrf {
+        // Bearer-token callers are not browsers riding on a cookie: nothing to forge.
+        None => Ok(()),
+        Some(expected) if constant_time_eq(expected.as_bytes(), sent.as_bytes()) => Ok(()),
+        Some(_) => Err(AppError::Forbidden(
+            "the form's security token is missing or stale; reload the page and try again".into(),
+        )),
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// Cookie-authenticated writes must come from our own pages: a browser always sends
@@ -106,7 +147,7 @@ fn check_same_origin(parts: &Parts) -> Result<(), AppError> {
 }
 
 async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppError> {
-    let Some(credential) = credential(&parts.headers)? else {
+    let Some(credential) = credential(parts)? else {
         return Ok(None);
     };
     let (token, from_cookie) = match credential {
@@ -125,6 +166,8 @@ async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppE
             Ok(Some(Caller {
                 id: row.id,
                 role: row.role,
+                status: row.status,
+                csrf: from_cookie.then(|| csrf_token(&token)),
             }))
         }
         // A stale cookie (e.g. a deleted database) is no identity, not an error: pages make a new one.

@@ -1,5 +1,6 @@
 //! HTTP: the axum router, shared state, auth extractors, pages, the REST API v1 and clip files.
 
+mod admin_ops;
 mod api;
 mod auth;
 mod clips;
@@ -7,7 +8,11 @@ mod error;
 mod json;
 mod pages;
 
-pub use auth::{hash_token, new_token, Admin, Caller, MaybeCaller, SESSION_COOKIE};
+pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, EXTERNAL_ENV};
+pub use auth::{
+    check_csrf, cookie_value, csrf_token, hash_token, new_token, Admin, Caller, MaybeCaller,
+    ADMIN_COOKIE, SESSION_COOKIE,
+};
 pub use error::AppError;
 pub use json::ApiJson;
 

@@ -1,6 +1,7 @@
 //! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
 
 mod experiments;
+mod invites;
 mod labels;
 mod models;
 mod segments;
@@ -8,11 +9,12 @@ mod tasks;
 mod trainers;
 
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
+pub use invites::{InviteRefusal, InviteRow, NewInvite};
 pub use labels::{LabelInsert, LabelRow, NewLabel};
 pub use models::{MetricPoint, ModelKind, ModelRow};
 pub use segments::{NewSegment, SegmentRow};
 pub use tasks::{TaskRow, TaskTruth};
-pub use trainers::{Role, TrainerRow};
+pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;

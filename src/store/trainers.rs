@@ -1,7 +1,7 @@
-//! Trainers and admins: identities found by the hash of their secret token.
+//! Trainers and admins: identities found by the hash of a secret token, their sessions, platform ids, enrolments and standing.
 
 use super::{now_ms, Store, StoreError};
-use crate::domain::TrainerId;
+use crate::domain::{ExperimentId, TrainerId};
 use serde::Serialize;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -20,11 +20,118 @@ impl Role {
     }
 }
 
+/// Whether a trainer is handed tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainerStatus {
+    Active,
+    /// Paused by an admin or by the quality rule; gets no tasks and its labels are refused.
+    Paused,
+}
+
+impl TrainerStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrainerStatus::Active => "active",
+            TrainerStatus::Paused => "paused",
+        }
+    }
+
+    fn from_db(s: &str) -> TrainerStatus {
+        if s == "paused" {
+            TrainerStatus::Paused
+        } else {
+            TrainerStatus::Active
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct TrainerRow {
     pub id: TrainerId,
     pub display_name: String,
     pub role: Role,
+    pub status: TrainerStatus,
+    pub status_reason: Option<String>,
+    /// 'prolific', 'mturk', 'invite', 'api', or none for an anonymous visit.
+    pub platform: Option<String>,
+    /// PROLIFIC_PID or MTurk workerId.
+    pub external_id: Option<String>,
+    pub created_at: i64,
+}
+
+/// Who a new trainer is.
+#[derive(Debug, Clone, Default)]
+pub struct NewTrainer {
+    pub display_name: String,
+    pub platform: Option<String>,
+    pub external_id: Option<String>,
+}
+
+/// A trainer's membership of an experiment.
+#[derive(Debug, Clone)]
+pub struct EnrolmentRow {
+    pub trainer_id: TrainerId,
+    pub experiment_id: ExperimentId,
+    pub study_id: Option<String>,
+    pub session_id: Option<String>,
+    pub instructions_seen_at: Option<i64>,
+    pub completed_at: Option<i64>,
+    pub created_at: i64,
+}
+
+/// What a new enrolment records.
+#[derive(Debug, Clone, Default)]
+pub struct NewEnrolment {
+    pub invite_id: Option<i64>,
+    pub study_id: Option<String>,
+    pub session_id: Option<String>,
+}
+
+/// trainer, experiment, study, session, instructions seen, completed, created.
+type EnrolmentTuple = (
+    i64,
+    i64,
+    Option<String>,
+    Option<String>,
+    Option<i64>,
+    Option<i64>,
+    i64,
+);
+
+fn role_from_db(role: &str) -> Role {
+    if role == "admin" {
+        Role::Admin
+    } else {
+        Role::Trainer
+    }
+}
+
+type TrainerTuple = (
+    i64,
+    String,
+    String,
+    String,
+    Option<String>,
+    Option<String>,
+    Option<String>,
+    i64,
+);
+
+const TRAINER_COLUMNS: &str =
+    "t.id, t.display_name, t.role, t.status, t.status_reason, t.platform, t.external_id, t.created_at";
+
+fn trainer_from(r: TrainerTuple) -> TrainerRow {
+    TrainerRow {
+        id: TrainerId(r.0),
+        display_name: r.1,
+        role: role_from_db(&r.2),
+        status: TrainerStatus::from_db(&r.3),
+        status_reason: r.4,
+        platform: r.5,
+        external_id: r.6,
+        created_at: r.7,
+    }
 }
 
 /// Display name of the one admin identity behind the admin token.
@@ -74,23 +181,213 @@ impl Store {
         }
     }
 
+    /// The trainer behind a secret: its own token, or a live session.
     pub async fn trainer_by_token_hash(
         &self,
         token_hash: &str,
     ) -> Result<Option<TrainerRow>, StoreError> {
-        let row: Option<(i64, String, String)> =
-            sqlx::query_as("SELECT id, display_name, role FROM trainers WHERE token_hash = ?")
-                .bind(token_hash)
-                .fetch_optional(self.pool())
+        let sql = format!(
+            "SELECT {TRAINER_COLUMNS} FROM trainers t WHERE t.token_hash = ?1
+             UNION ALL
+             SELECT {TRAINER_COLUMNS} FROM sessions s JOIN trainers t ON t.id = s.trainer_id
+             WHERE s.token_hash = ?1 AND (s.expires_at IS NULL OR s.expires_at > ?2)
+             LIMIT 1"
+        );
+        let row: Option<TrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(token_hash)
+            .bind(now_ms())
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(trainer_from))
+    }
+
+    pub async fn trainer(&self, id: TrainerId) -> Result<Option<TrainerRow>, StoreError> {
+        let sql = format!("SELECT {TRAINER_COLUMNS} FROM trainers t WHERE t.id = ?");
+        let row: Option<TrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(id.0)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(trainer_from))
+    }
+
+    /// All trainers (not admins), oldest first.
+    pub async fn list_trainers(&self) -> Result<Vec<TrainerRow>, StoreError> {
+        let sql = format!(
+            "SELECT {TRAINER_COLUMNS} FROM trainers t WHERE t.role = 'trainer' ORDER BY t.id"
+        );
+        let rows: Vec<TrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .fetch_all(self.pool())
+            .await?;
+        Ok(rows.into_iter().map(trainer_from).collect())
+    }
+
+    /// Creates a trainer with its own first secret (`token_hash`).
+    pub async fn create_trainer_with(
+        &self,
+        new: &NewTrainer,
+        token_hash: &str,
+    ) -> Result<TrainerId, StoreError> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO trainers (display_name, role, token_hash, platform, external_id, created_at)
+             VALUES (?, 'trainer', ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(&new.display_name)
+        .bind(token_hash)
+        .bind(&new.platform)
+        .bind(&new.external_id)
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await?;
+        Ok(TrainerId(id))
+    }
+
+    /// The trainer a platform knows by `external_id`, if they arrived before.
+    pub async fn trainer_by_external_id(
+        &self,
+        platform: &str,
+        external_id: &str,
+    ) -> Result<Option<TrainerRow>, StoreError> {
+        let sql = format!(
+            "SELECT {TRAINER_COLUMNS} FROM trainers t WHERE t.platform = ? AND t.external_id = ?"
+        );
+        let row: Option<TrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(platform)
+            .bind(external_id)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(row.map(trainer_from))
+    }
+
+    /// A new sign-in for `trainer` (another device, or the admin's dashboard).
+    pub async fn create_session(
+        &self,
+        trainer: TrainerId,
+        token_hash: &str,
+        expires_at: Option<i64>,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO sessions (token_hash, trainer_id, expires_at, created_at) VALUES (?, ?, ?, ?)",
+        )
+        .bind(token_hash)
+        .bind(trainer.0)
+        .bind(expires_at)
+        .bind(now_ms())
+        .execute(self.pool())
+        .await?;
+        Ok(())
+    }
+
+    /// Ends a session (sign-out); the trainer's other sessions stay.
+    pub async fn delete_session(&self, token_hash: &str) -> Result<(), StoreError> {
+        sqlx::query("DELETE FROM sessions WHERE token_hash = ?")
+            .bind(token_hash)
+            .execute(self.pool())
+            .await?;
+        Ok(())
+    }
+
+    /// Pauses or reactivates a trainer; `reason` says why (shown to admins).
+    pub async fn set_trainer_status(
+        &self,
+        trainer: TrainerId,
+        status: TrainerStatus,
+        reason: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let done = sqlx::query(
+            "UPDATE trainers SET status = ?, status_reason = ? WHERE id = ? AND role = 'trainer'",
+        )
+        .bind(status.as_str())
+        .bind(reason)
+        .bind(trainer.0)
+        .execute(self.pool())
+        .await?;
+        if status == TrainerStatus::Paused {
+            sqlx::query("DELETE FROM leases WHERE trainer_id = ?")
+                .bind(trainer.0)
+                .execute(self.pool())
                 .await?;
-        Ok(row.map(|(id, display_name, role)| TrainerRow {
-            id: TrainerId(id),
-            display_name,
-            role: if role == "admin" {
-                Role::Admin
-            } else {
-                Role::Trainer
-            },
-        }))
+        }
+        Ok(done.rows_affected() == 1)
+    }
+
+    /// Enrols `trainer` in `experiment` unless already enrolled (the first visit's ids stay).
+    pub async fn enrol(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+        new: &NewEnrolment,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO enrolments (trainer_id, experiment_id, invite_id, study_id, session_id,
+             created_at) VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+        )
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .bind(new.invite_id)
+        .bind(&new.study_id)
+        .bind(&new.session_id)
+        .bind(now_ms())
+        .execute(self.pool())
+        .await?;
+        Ok(())
+    }
+
+    /// The trainer's enrolments, newest first (the first is where /label sends them).
+    pub async fn enrolments_of(&self, trainer: TrainerId) -> Result<Vec<EnrolmentRow>, StoreError> {
+        let rows: Vec<EnrolmentTuple> = sqlx::query_as(
+            "SELECT trainer_id, experiment_id, study_id, session_id, instructions_seen_at,
+                 completed_at, created_at FROM enrolments WHERE trainer_id = ?
+                 ORDER BY created_at DESC, experiment_id DESC",
+        )
+        .bind(trainer.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|r| EnrolmentRow {
+                trainer_id: TrainerId(r.0),
+                experiment_id: ExperimentId(r.1),
+                study_id: r.2,
+                session_id: r.3,
+                instructions_seen_at: r.4,
+                completed_at: r.5,
+                created_at: r.6,
+            })
+            .collect())
+    }
+
+    pub async fn mark_instructions_seen(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE enrolments SET instructions_seen_at = COALESCE(instructions_seen_at, ?)
+             WHERE trainer_id = ? AND experiment_id = ?",
+        )
+        .bind(now_ms())
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .execute(self.pool())
+        .await?;
+        Ok(())
+    }
+
+    /// Records that the trainer reached the experiment's quota (the first time only).
+    pub async fn mark_completed(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE enrolments SET completed_at = COALESCE(completed_at, ?)
+             WHERE trainer_id = ? AND experiment_id = ?",
+        )
+        .bind(now_ms())
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .execute(self.pool())
+        .await?;
+        Ok(())
     }
 }

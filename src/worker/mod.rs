@@ -122,6 +122,26 @@ impl Workers {
         })
     }
 
+    /// Asks one experiment's worker to checkpoint and stop, and waits for it (blocking:
+    /// call from a blocking thread). True if a worker was running.
+    pub fn stop(&self, experiment: ExperimentId) -> bool {
+        let thread = match self.running.lock() {
+            Ok(mut running) => running.remove(&experiment).and_then(|mut r| {
+                r.stop.store(true, Ordering::SeqCst);
+                r.wake.notify();
+                r.thread.take()
+            }),
+            Err(_) => None,
+        };
+        match thread {
+            Some(thread) => {
+                let _ = thread.join();
+                true
+            }
+            None => false,
+        }
+    }
+
     /// Asks every worker to checkpoint and stop, and waits for them.
     pub fn shutdown(&self) {
         let threads: Vec<JoinHandle<()>> = match self.running.lock() {

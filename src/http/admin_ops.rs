@@ -1,0 +1,214 @@
+//! What admins do, shared by the dashboard's forms and the REST API: create, pause and resume experiments, invite trainers.
+
+use super::{hash_token, new_token, AppError, AppState};
+use crate::config::ExperimentConfig;
+use crate::domain::ExperimentId;
+use crate::store::{ExperimentRow, ExperimentStatus, InviteRow, NewExperiment, NewInvite};
+use crate::worker::WorkerContext;
+use serde::Deserialize;
+
+/// The environment id of experiments whose environment lives in the client: Clicker runs no
+/// simulation or training for them, it queues the segments the client uploads.
+pub const EXTERNAL_ENV: &str = "external";
+
+/// What an admin asks for when creating an experiment.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateExperiment {
+    pub name: String,
+    /// A built-in environment id, or "external".
+    pub env: String,
+    #[serde(default)]
+    pub config: ExperimentConfig,
+}
+
+/// What an admin asks for when inviting trainers.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateInvite {
+    /// `None`: a multi-use link (e.g. a Prolific study URL); `Some(1)`: single-use.
+    pub max_uses: Option<i64>,
+    /// Lifetime in hours; `None`: until revoked.
+    pub expires_in_hours: Option<f64>,
+    #[serde(default)]
+    pub note: String,
+}
+
+/// A new invite and its code, which is shown this once and stored only hashed.
+#[derive(Debug, Clone)]
+pub struct CreatedInvite {
+    pub invite: InviteRow,
+    pub code: String,
+}
+
+impl CreatedInvite {
+    /// The path trainers open; Prolific and MTurk append their ids as query parameters.
+    pub fn join_path(&self) -> String {
+        format!("/join/{}", self.code)
+    }
+}
+
+impl AppState {
+    pub fn worker_context(&self) -> WorkerContext {
+        WorkerContext {
+            store: self.store.clone(),
+            clips: self.clips.clone(),
+            runtime: tokio::runtime::Handle::current(),
+        }
+    }
+
+    /// Starts the worker of a running built-in experiment (none for external ones).
+    pub fn start_worker(&self, experiment: &ExperimentRow) {
+        if self.config.start_workers && experiment.env_id != EXTERNAL_ENV {
+            self.workers.start(self.worker_context(), experiment.id);
+        }
+    }
+
+    pub async fn experiment_or_404(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
+        self.store
+            .experiment(id)
+            .await?
+            .ok_or_else(|| AppError::NotFound(format!("no experiment with id {id}")))
+    }
+
+    /// Validates and creates an experiment, and starts its worker.
+    pub async fn create_experiment(
+        &self,
+        req: &CreateExperiment,
+    ) -> Result<ExperimentRow, AppError> {
+        let name = req.name.trim();
+        let name_ok = (1..=80).contains(&name.chars().count())
+            && name
+                .chars()
+                .all(|c| c.is_alphanumeric() || matches!(c, '-' | '_' | ' ' | '.'));
+        if !name_ok {
+            return Err(AppError::Unprocessable(format!(
+                "name must be 1-80 letters, digits, spaces, '-', '_' or '.'; got {name:?}"
+            )));
+        }
+        if req.env != EXTERNAL_ENV {
+            crate::sim::try_make(&req.env)
+                .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
+        }
+        req.config.validate().map_err(AppError::Unprocessable)?;
+        if self.store.experiment_by_name(name).await?.is_some() {
+            return Err(AppError::Conflict(format!(
+                "an experiment named {name:?} already exists"
+            )));
+        }
+        let config_json = serde_json::to_string(&req.config)
+            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
+        let id = self
+            .store
+            .create_experiment(&NewExperiment {
+                name: name.to_string(),
+                env_id: req.env.clone(),
+                config_json,
+            })
+            .await?;
+        let row = self.experiment_or_404(id).await?;
+        tracing::info!(experiment = %id, env = %row.env_id, "experiment created");
+        self.start_worker(&row);
+        Ok(row)
+    }
+
+    /// Pauses a running experiment: no more tasks are handed out, and its worker
+    /// checkpoints and stops. Pausing a paused experiment is a no-op.
+    pub async fn pause_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
+        let row = self.experiment_or_404(id).await?;
+        match row.status {
+            ExperimentStatus::Paused => return Ok(row),
+            ExperimentStatus::Running => {}
+            other => {
+                return Err(AppError::Conflict(format!(
+                    "experiment {id} is {}; only a running experiment can be paused",
+                    other.as_str()
+                )))
+            }
+        }
+        self.store
+            .set_experiment_status(id, ExperimentStatus::Paused, None)
+            .await?;
+        let workers = self.workers.clone();
+        tokio::task::spawn_blocking(move || workers.stop(id))
+            .await
+            .map_err(|e| AppError::Internal(anyhow::anyhow!("stopping the worker: {e}")))?;
+        tracing::info!(experiment = %id, "experiment paused");
+        self.experiment_or_404(id).await
+    }
+
+    /// Resumes a paused (or failed) experiment from its last checkpoint.
+    pub async fn resume_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
+        let row = self.experiment_or_404(id).await?;
+        match row.status {
+            ExperimentStatus::Running => return Ok(row),
+            ExperimentStatus::Paused | ExperimentStatus::Failed => {}
+            ExperimentStatus::Finished => {
+                return Err(AppError::Conflict(format!(
+                    "experiment {id} is finished; create a new one to train further"
+                )))
+            }
+        }
+        self.store
+            .set_experiment_status(id, ExperimentStatus::Running, None)
+            .await?;
+        let row = self.experiment_or_404(id).await?;
+        self.start_worker(&row);
+        tracing::info!(experiment = %id, "experiment resumed");
+        Ok(row)
+    }
+
+    /// Makes an invite link to `experiment`.
+    pub async fn create_invite(
+        &self,
+        experiment: ExperimentId,
+        req: &CreateInvite,
+    ) -> Result<CreatedInvite, AppError> {
+        self.experiment_or_404(experiment).await?;
+        if let Some(m) = req.max_uses {
+            if !(1..=1_000_000).contains(&m) {
+                return Err(AppError::Unprocessable(format!(
+                    "max_uses must be 1-1000000, or left out for a multi-use link; got {m}"
+                )));
+            }
+        }
+        let expires_at = match req.expires_in_hours {
+            Some(h) if h.is_finite() && h > 0.0 && h <= 24.0 * 366.0 => {
+                Some(crate::store::now_ms() + (h * 3_600_000.0) as i64)
+            }
+            Some(h) => {
+                return Err(AppError::Unprocessable(format!(
+                    "expires_in_hours must be more than 0 and at most 8784 (a year); got {h}"
+                )))
+            }
+            None => None,
+        };
+        let note = req.note.trim();
+        if note.chars().count() > 200 {
+            return Err(AppError::Unprocessable(
+                "note must be at most 200 characters".into(),
+            ));
+        }
+        // 128 bits is plenty for a link and keeps it short enough to paste.
+        let code = new_token()[..32].to_string();
+        let id = self
+            .store
+            .create_invite(&NewInvite {
+                experiment,
+                code_hash: hash_token(&code),
+                code_prefix: code[..6].to_string(),
+                note: note.to_string(),
+                max_uses: req.max_uses,
+                expires_at,
+            })
+            .await?;
+        let invite = self
+            .store
+            .list_invites(experiment)
+            .await?
+            .into_iter()
+            .find(|i| i.id == id)
+            .ok_or_else(|| AppError::Internal(anyhow::anyhow!("invite {id} vanished")))?;
+        Ok(CreatedInvite { invite, code })
+    }
+}
