@@ -37,7 +37,7 @@ impl TrainerStatus {
         }
     }
 
-    fn from_db(s: &str) -> TrainerStatus {
+    pub(crate) fn from_db(s: &str) -> TrainerStatus {
         if s == "paused" {
             TrainerStatus::Paused
         } else {

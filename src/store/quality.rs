@@ -1,0 +1,173 @@
+//! Trainer quality: per-trainer label counts, accuracy on gold tasks, agreement with other trainers and response times.
+
+use super::{Store, StoreError, TrainerStatus};
+use crate::domain::{ExperimentId, TrainerId};
+use serde::Serialize;
+use std::collections::HashMap;
+
+/// One trainer's record in one experiment.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainerStats {
+    pub trainer_id: TrainerId,
+    pub display_name: String,
+    pub platform: Option<String>,
+    pub external_id: Option<String>,
+    pub status: TrainerStatus,
+    pub status_reason: Option<String>,
+    pub labels: i64,
+    /// Gold tasks answered, and answered as the gold answer.
+    pub gold_answered: i64,
+    pub gold_correct: i64,
+    /// Pairs of (this trainer's label, another trainer's label) on the same task, neither
+    /// "can't tell", and how many of them chose the same.
+    pub agreement_pairs: i64,
+    pub agreement_same: i64,
+    pub median_response_ms: Option<i64>,
+    pub last_label_at: Option<i64>,
+    pub completed_at: Option<i64>,
+}
+
+impl TrainerStats {
+    pub fn gold_accuracy(&self) -> Option<f64> {
+        (self.gold_answered > 0).then(|| self.gold_correct as f64 / self.gold_answered as f64)
+    }
+
+    pub fn agreement(&self) -> Option<f64> {
+        (self.agreement_pairs > 0).then(|| self.agreement_same as f64 / self.agreement_pairs as f64)
+    }
+}
+
+/// id, name, platform, external id, status, reason, labels, gold answered, gold correct,
+/// last label, completed.
+type StatsTuple = (
+    i64,
+    String,
+    Option<String>,
+    Option<String>,
+    String,
+    Option<String>,
+    i64,
+    i64,
+    i64,
+    Option<i64>,
+    Option<i64>,
+);
+
+impl Store {
+    /// Every trainer enrolled in or labelling for `experiment`, most labels first.
+    pub async fn trainer_stats(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Vec<TrainerStats>, StoreError> {
+        let rows: Vec<StatsTuple> = sqlx::query_as(
+            "WITH members AS (
+                 SELECT trainer_id FROM enrolments WHERE experiment_id = ?1
+                 UNION SELECT DISTINCT trainer_id FROM labels WHERE experiment_id = ?1
+             )
+             SELECT t.id, t.display_name, t.platform, t.external_id, t.status, t.status_reason,
+                    COUNT(l.id),
+                    COALESCE(SUM(k.gold_choice IS NOT NULL), 0),
+                    COALESCE(SUM(k.gold_choice IS NOT NULL AND l.choice = k.gold_choice), 0),
+                    MAX(l.created_at),
+                    (SELECT completed_at FROM enrolments e
+                     WHERE e.trainer_id = t.id AND e.experiment_id = ?1)
+             FROM members m JOIN trainers t ON t.id = m.trainer_id
+             LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
+             LEFT JOIN tasks k ON k.id = l.task_id
+             WHERE t.role = 'trainer'
+             GROUP BY t.id ORDER BY COUNT(l.id) DESC, t.id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        let agreement: Vec<(i64, i64, i64)> = sqlx::query_as(
+            "SELECT a.trainer_id, COUNT(*), COALESCE(SUM(a.choice = b.choice), 0)
+             FROM labels a JOIN labels b ON b.task_id = a.task_id AND b.trainer_id != a.trainer_id
+             WHERE a.experiment_id = ? AND a.choice != 'cant_tell' AND b.choice != 'cant_tell'
+             GROUP BY a.trainer_id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        let agreement: HashMap<i64, (i64, i64)> =
+            agreement.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
+        let medians = self.median_response_ms(experiment).await?;
+        Ok(rows
+            .into_iter()
+            .map(|r| {
+                let (pairs, same) = agreement.get(&r.0).copied().unwrap_or((0, 0));
+                TrainerStats {
+                    trainer_id: TrainerId(r.0),
+                    display_name: r.1,
+                    platform: r.2,
+                    external_id: r.3,
+                    status: TrainerStatus::from_db(&r.4),
+                    status_reason: r.5,
+                    labels: r.6,
+                    gold_answered: r.7,
+                    gold_correct: r.8,
+                    agreement_pairs: pairs,
+                    agreement_same: same,
+                    median_response_ms: medians.get(&r.0).copied(),
+                    last_label_at: r.9,
+                    completed_at: r.10,
+                }
+            })
+            .collect())
+    }
+
+    /// Gold answered and answered right by one trainer in one experiment.
+    pub async fn gold_record(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<(i64, i64), StoreError> {
+        sqlx::query_as(
+            "SELECT COUNT(*), COALESCE(SUM(l.choice = k.gold_choice), 0)
+             FROM labels l JOIN tasks k ON k.id = l.task_id
+             WHERE l.trainer_id = ? AND l.experiment_id = ? AND k.gold_choice IS NOT NULL",
+        )
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .fetch_one(self.pool())
+        .await
+    }
+
+    /// Gold record of every trainer of an experiment: trainer → (answered, correct).
+    pub async fn gold_records(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<HashMap<TrainerId, (i64, i64)>, StoreError> {
+        let rows: Vec<(i64, i64, i64)> = sqlx::query_as(
+            "SELECT l.trainer_id, COUNT(*), COALESCE(SUM(l.choice = k.gold_choice), 0)
+             FROM labels l JOIN tasks k ON k.id = l.task_id
+             WHERE l.experiment_id = ? AND k.gold_choice IS NOT NULL GROUP BY l.trainer_id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(t, n, c)| (TrainerId(t), (n, c)))
+            .collect())
+    }
+
+    /// Median response time per trainer, from the times they reported.
+    async fn median_response_ms(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<HashMap<i64, i64>, StoreError> {
+        let rows: Vec<(i64, i64)> = sqlx::query_as(
+            "SELECT trainer_id, response_ms FROM labels
+             WHERE experiment_id = ? AND response_ms IS NOT NULL ORDER BY trainer_id, response_ms",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        let mut medians = HashMap::new();
+        for run in rows.chunk_by(|a, b| a.0 == b.0) {
+            medians.insert(run[0].0, run[run.len() / 2].1);
+        }
+        Ok(medians)
+    }
+}
