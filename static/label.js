@@ -28,6 +28,7 @@
     pause: document.getElementById('pause'),
     speed: document.getElementById('speed'),
     choices: Array.from(app.querySelectorAll('[data-choice]')),
+    skip: document.getElementById('skip'),
     controls: Array.from(app.querySelectorAll('[data-control]')),
   };
 
@@ -37,6 +38,9 @@
   let prefetching = null; // Promise while a prefetch request is in flight
   let prefetchTimer = null;
   let speed = 1; // kept from pair to pair
+  // The experiment this page labels for ("" = any), and the trainer's quota in it.
+  const experiment = app.dataset.experiment || '';
+  const quota = app.dataset.quota ? Number(app.dataset.quota) : null;
 
   const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
@@ -45,6 +49,7 @@
     document.body.dataset.state = value;
     const inputOff = value !== 'ready';
     for (const button of el.choices) button.disabled = inputOff;
+    if (el.skip) el.skip.disabled = inputOff;
     for (const button of el.controls) button.disabled = value === 'waiting';
     el.saving.hidden = value !== 'saving';
     el.waiting.hidden = value !== 'waiting';
@@ -58,9 +63,17 @@
 
   function showCount(n) {
     if (typeof n === 'number') {
-      el.count.textContent = n + ' labelled';
+      el.count.textContent = quota ? n + ' of ' + quota + ' done' : n + ' labelled';
       el.count.hidden = false;
     }
+  }
+
+  // The quota is met: the completion page has the code.
+  function finish(url) {
+    clearTask();
+    setState('saving');
+    el.saving.textContent = 'All done — opening your completion code…';
+    window.location.assign(url);
   }
 
   // ---- talking to the server -------------------------------------------------------
@@ -91,13 +104,23 @@
   // The next task, or null when none is available yet (204). Excludes tasks on this page.
   async function fetchTask(exclude) {
     const ids = exclude.filter((id) => id !== null && id !== undefined);
-    const query = ids.length ? '?exclude=' + encodeURIComponent(ids.join(',')) : '';
+    const params = new URLSearchParams();
+    if (experiment) params.set('experiment', experiment);
+    if (ids.length) params.set('exclude', ids.join(','));
+    const query = params.toString() ? '?' + params.toString() : '';
     const response = await fetch(API + '/tasks/next' + query, {
       credentials: 'same-origin',
       headers: { Accept: 'application/json' },
       cache: 'no-store',
     });
-    if (response.status === 204) return null;
+    if (response.status === 204) {
+      const done = response.headers.get('x-clicker-done');
+      if (done && done.startsWith('/')) {
+        finish(done);
+        return new Promise(() => {}); // the page is leaving
+      }
+      return null;
+    }
     if (!response.ok) throw await errorFrom(response);
     const task = await response.json();
     if (!task || !Array.isArray(task.clips) || task.clips.length < 2) {
@@ -284,7 +307,12 @@
     showError('');
     try {
       const result = await submit(pending);
-      showCount(result.labels_by_you);
+      const progress = result.progress;
+      showCount(progress && quota ? progress.labels : result.labels_by_you);
+      if (typeof result.done_url === 'string' && result.done_url.startsWith('/')) {
+        finish(result.done_url);
+        return;
+      }
     } catch (error) {
       showError(error.message);
       if (error.status === 401 || error.status === 403) {
@@ -293,6 +321,24 @@
         el.waiting.hidden = true;
         return;
       }
+    }
+    await advance();
+  }
+
+  // Passes on the pair on screen: the server hands it to others first, and back later.
+  async function skip() {
+    if (state !== 'ready' || !current) return;
+    const taskId = current.task.id;
+    setState('saving');
+    showError('');
+    try {
+      await fetch(API + '/tasks/' + encodeURIComponent(taskId) + '/skip', {
+        method: 'POST',
+        credentials: 'same-origin',
+        headers: { Accept: 'application/json' },
+      });
+    } catch (_) {
+      // A lost skip only means the lease runs out by itself.
     }
     await advance();
   }
@@ -326,6 +372,11 @@
       if (!event.repeat) answer(choice);
       return;
     }
+    if (event.key === 'k') {
+      event.preventDefault();
+      skip();
+      return;
+    }
     const controls = { ' ': 'pause', ',': 'back', '.': 'forward', s: 'speed' };
     const name = controls[event.key];
     if (name) {
@@ -340,6 +391,8 @@
   for (const button of el.controls) {
     button.addEventListener('click', () => control(button.dataset.control));
   }
+  if (el.skip) el.skip.addEventListener('click', skip);
+  if (quota) showCount(Number(app.dataset.labels || 0));
 
   // ---- start ------------------------------------------------------------------------------
 
@@ -352,7 +405,11 @@
       setState('saving');
       try {
         const result = await submit(pending);
-        showCount(result.labels_by_you);
+        showCount(result.progress && quota ? result.progress.labels : result.labels_by_you);
+        if (typeof result.done_url === 'string' && result.done_url.startsWith('/')) {
+          finish(result.done_url);
+          return;
+        }
       } catch (error) {
         showError(error.message);
       }

@@ -33,7 +33,7 @@ fn small_experiment() -> ExperimentConfig {
 fn label_open_tasks(rt: &Handle, store: &Store, trainer: TrainerId, rng: &mut ChaCha8Rng) -> usize {
     let mut answered = 0;
     while let Some(task) = rt
-        .block_on(store.lease_next_task(trainer, Some(EXPERIMENT), &[], 60_000))
+        .block_on(store.lease_next_task(trainer, Some(EXPERIMENT), &[], false, 60_000))
         .expect("lease")
     {
         let rewards = |id| -> Vec<f32> {

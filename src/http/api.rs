@@ -1,5 +1,6 @@
 //! REST API v1: tasks and labels for trainers, experiments, trainers and hidden truths for admins.
 
+use super::crowd::{self, HandOut};
 use super::{hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, MaybeCaller};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId};
 use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow};
@@ -123,15 +124,19 @@ async fn next_task(
         None => None,
     };
     let exclude = parse_exclude(query.exclude.as_deref())?;
-    let ttl_ms = (state.config.lease_ttl_secs * 1000) as i64;
-    let Some(task) = state
-        .store
-        .lease_next_task(caller.id, experiment, &exclude, ttl_ms)
-        .await?
-    else {
-        return Ok(StatusCode::NO_CONTENT.into_response());
-    };
-    Ok(Json(task_json(&state, &task).await?).into_response())
+    match crowd::hand_out(&state, &caller, experiment, &exclude).await? {
+        HandOut::Task(task) => Ok(Json(task_json(&state, &task).await?).into_response()),
+        HandOut::Nothing => Ok(StatusCode::NO_CONTENT.into_response()),
+        // 204 like "nothing now", with where to go: the quota is met for good.
+        HandOut::QuotaMet(progress) => Ok((
+            StatusCode::NO_CONTENT,
+            [(
+                "x-clicker-done",
+                format!("/done?experiment={}", progress.experiment_id),
+            )],
+        )
+            .into_response()),
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -152,6 +157,7 @@ async fn submit_label(
     ApiJson(body): ApiJson<LabelBody>,
 ) -> Result<Response, AppError> {
     let task = TaskId(parse_id(&raw_id, "task")?);
+    crowd::check_may_label(&caller)?;
     let choice = Choice::parse(&body.choice).map_err(AppError::Unprocessable)?;
     if let Some(ms) = body.response_ms {
         if !(0..=MAX_RESPONSE_MS).contains(&ms) {
@@ -193,15 +199,23 @@ async fn submit_label(
         }
         LabelInsert::NoTask => return Err(AppError::NotFound(format!("no task with id {task}"))),
     };
+    let row = state
+        .store
+        .task(task)
+        .await?
+        .ok_or_else(|| AppError::NotFound(format!("no task with id {task}")))?;
     if status == StatusCode::CREATED {
-        if let Some(row) = state.store.task(task).await? {
-            state.workers.wake(row.experiment_id);
-        }
+        state.workers.wake(row.experiment_id);
     }
+    let progress = crowd::after_label(&state, &caller, &row).await?;
     let labels_by_you = state.store.count_labels_by_trainer(caller.id).await?;
     Ok((
         status,
-        Json(json!({"label_id": label_id, "task_id": task, "choice": choice, "labels_by_you": labels_by_you})),
+        Json(json!({
+            "label_id": label_id, "task_id": task, "choice": choice,
+            "labels_by_you": labels_by_you, "progress": progress,
+            "done_url": progress.completed.then(|| format!("/done?experiment={}", row.experiment_id)),
+        })),
     )
         .into_response())
 }

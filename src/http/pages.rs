@@ -1,20 +1,33 @@
-//! Pages for people: the landing page and /label, with the trainer session cookie made on first visit.
+//! Pages for people: joining by invite or recruiting platform, instructions, /label, and the completion page, with the trainer session cookie.
 
-use super::auth::session_cookie;
-use super::{hash_token, new_token, AppError, AppState, SESSION_COOKIE};
-use crate::store::Role;
+use super::auth::{csrf_token, session_cookie};
+use super::crowd::{self, experiment_config};
+use super::{
+    check_csrf, hash_token, new_token, AppError, AppState, Caller, MaybeCaller, SESSION_COOKIE,
+};
+use crate::domain::{ExperimentId, TrainerId};
+use crate::store::{InviteRefusal, NewEnrolment, NewTrainer, Role, TrainerRow};
 use askama::Template;
 use askama_web::WebTemplate;
-use axum::extract::State;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::get;
-use axum::Router;
+use axum::{Form, Router};
+use serde::Deserialize;
+use std::collections::HashMap;
 
 pub fn router() -> Router<AppState> {
     Router::new()
         .route("/", get(|| async { Redirect::to("/label") }))
         .route("/label", get(label_page))
+        .route("/join/{code}", get(join))
+        .route(
+            "/instructions",
+            get(instructions_page).post(instructions_read),
+        )
+        .route("/done", get(done_page))
         .route("/static/player.js", get(player_js))
         .route("/static/label.js", get(label_js))
         .route("/static/style.css", get(style_css))
@@ -24,55 +37,567 @@ pub fn router() -> Router<AppState> {
 #[template(path = "label_pair.html")]
 struct LabelPairPage {
     title: String,
+    /// The experiment this page labels for; empty: any running experiment.
+    experiment: String,
+    labels: i64,
+    quota: Option<usize>,
+}
+
+/// A page that only says something: a refused invite, an MTurk preview, an error.
+#[derive(Template, WebTemplate)]
+#[template(path = "message.html")]
+struct MessagePage {
+    title: String,
+    heading: String,
+    message: String,
+    link: Option<(String, String)>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "instructions.html")]
+struct InstructionsPage {
+    title: String,
+    experiment: i64,
+    /// Rendered from the experiment's Markdown with raw HTML and script links removed.
+    body_html: String,
+    csrf: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "done.html")]
+struct DonePage {
+    title: String,
+    experiment: i64,
+    completed: bool,
+    labels: i64,
+    quota: Option<usize>,
+    code: Option<String>,
+    /// Where the platform wants the participant sent back, if it has such a link.
+    return_url: Option<String>,
+    platform: Option<String>,
+}
+
+fn message(status: StatusCode, heading: &str, text: &str) -> Response {
+    let page = MessagePage {
+        title: format!("{heading} — Clicker"),
+        heading: heading.into(),
+        message: text.into(),
+        link: None,
+    };
+    (status, page).into_response()
 }
 
 /// One year: the session outlives a study; it is only an identity, not a privilege.
 const SESSION_MAX_AGE_S: u64 = 365 * 24 * 3600;
 
-/// Makes sure the visitor has a trainer identity; returns the Set-Cookie for a new one.
-async fn ensure_session(
+/// The visitor's trainer identity from their session cookie, if it is still valid.
+async fn session_trainer(
     state: &AppState,
     headers: &HeaderMap,
-) -> Result<Option<HeaderValue>, AppError> {
-    if let Some(token) = session_cookie(headers) {
-        if state
+) -> Result<Option<TrainerRow>, AppError> {
+    match session_cookie(headers) {
+        Some(token) => Ok(state
             .store
             .trainer_by_token_hash(&hash_token(&token))
-            .await?
-            .is_some()
-        {
-            return Ok(None);
-        }
+            .await?),
+        None => Ok(None),
     }
-    let token = new_token();
-    state
-        .store
-        .create_trainer("anonymous trainer", Role::Trainer, &hash_token(&token))
-        .await?;
+}
+
+fn session_cookie_header(token: &str) -> Result<HeaderValue, AppError> {
     let cookie = format!(
         "{SESSION_COOKIE}={token}; Path=/; Max-Age={SESSION_MAX_AGE_S}; HttpOnly; SameSite=Lax"
     );
     HeaderValue::from_str(&cookie)
-        .map(Some)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad cookie header: {e}")))
 }
 
-async fn label_page(
-    State(state): State<AppState>,
-    headers: HeaderMap,
-) -> Result<Response, AppError> {
-    let set_cookie = ensure_session(&state, &headers).await?;
-    let page = LabelPairPage {
-        title: "Which clip is better? — Clicker".into(),
-    };
-    let mut response = page.into_response();
-    if let Some(cookie) = set_cookie {
+/// Makes sure the visitor has a trainer identity; returns it and the Set-Cookie for a new one.
+async fn ensure_session(
+    state: &AppState,
+    headers: &HeaderMap,
+) -> Result<(TrainerId, Option<HeaderValue>), AppError> {
+    if let Some(trainer) = session_trainer(state, headers).await? {
+        return Ok((trainer.id, None));
+    }
+    let token = new_token();
+    let id = state
+        .store
+        .create_trainer("anonymous trainer", Role::Trainer, &hash_token(&token))
+        .await?;
+    Ok((id, Some(session_cookie_header(&token)?)))
+}
+
+fn with_cookie(mut response: Response, cookie: Option<HeaderValue>) -> Response {
+    if let Some(cookie) = cookie {
         response.headers_mut().insert(header::SET_COOKIE, cookie);
     }
     response
         .headers_mut()
         .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
-    Ok(response)
+    response
+}
+
+#[derive(Debug, Deserialize)]
+struct ExperimentQuery {
+    experiment: Option<String>,
+}
+
+/// `?experiment=N`, or `None`; garbage is a 400 page, not a 500.
+fn experiment_param(query: &ExperimentQuery) -> Result<Option<ExperimentId>, Response> {
+    match query.experiment.as_deref() {
+        None | Some("") => Ok(None),
+        Some(raw) => raw
+            .parse::<i64>()
+            .ok()
+            .filter(|id| *id > 0)
+            .map(|id| Some(ExperimentId(id)))
+            .ok_or_else(|| {
+                message(
+                    StatusCode::BAD_REQUEST,
+                    "Bad link",
+                    "The experiment number in this link is not valid.",
+                )
+            }),
+    }
+}
+
+async fn label_page(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Query(query): Query<ExperimentQuery>,
+) -> Result<Response, AppError> {
+    let asked = match experiment_param(&query) {
+        Ok(asked) => asked,
+        Err(page) => return Ok(page),
+    };
+    let (trainer, set_cookie) = ensure_session(&state, &headers).await?;
+    let scope = match asked {
+        Some(id) => Some(id),
+        None => state
+            .store
+            .enrolments_of(trainer)
+            .await?
+            .first()
+            .map(|e| e.experiment_id),
+    };
+    let mut page = LabelPairPage {
+        title: "Which clip is better? — Clicker".into(),
+        experiment: String::new(),
+        labels: 0,
+        quota: None,
+    };
+    if let Some(id) = scope {
+        let Some(row) = state.store.experiment(id).await? else {
+            let page = message(
+                StatusCode::NOT_FOUND,
+                "No such study",
+                "This link points to a study that does not exist (any more).",
+            );
+            return Ok(with_cookie(page, set_cookie));
+        };
+        let config = experiment_config(&row);
+        // Opening an experiment's page makes the visitor one of its trainers, so its
+        // instructions, quota and completion code apply to them.
+        state
+            .store
+            .enrol(trainer, id, &NewEnrolment::default())
+            .await?;
+        let seen = state
+            .store
+            .enrolments_of(trainer)
+            .await?
+            .into_iter()
+            .find(|e| e.experiment_id == id)
+            .and_then(|e| e.instructions_seen_at)
+            .is_some();
+        if !config.instructions.trim().is_empty() && !seen {
+            let to = format!("/instructions?experiment={id}");
+            return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
+        }
+        let progress = crowd::progress(&state, trainer, &row).await?;
+        if progress.completed {
+            let to = format!("/done?experiment={id}");
+            return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
+        }
+        page.experiment = id.to_string();
+        page.labels = progress.labels;
+        page.quota = progress.quota;
+    }
+    Ok(with_cookie(page.into_response(), set_cookie))
+}
+
+/// Longest platform id accepted (Prolific ids are 24 hex characters, MTurk's about 30).
+const MAX_PLATFORM_ID: usize = 128;
+
+/// The recruiting platform's ids in a join link: (platform, person, study, session).
+type PlatformIds = (&'static str, String, Option<String>, Option<String>);
+
+fn platform_ids(params: &HashMap<String, String>) -> Result<Option<PlatformIds>, String> {
+    let get = |key: &str| -> Result<Option<String>, String> {
+        match params.get(key) {
+            None => Ok(None),
+            Some(v) if v.is_empty() => Ok(None),
+            Some(v)
+                if v.len() <= MAX_PLATFORM_ID
+                    && v.bytes()
+                        .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') =>
+            {
+                Ok(Some(v.clone()))
+            }
+            Some(_) => Err(format!(
+                "{key} must be 1-{MAX_PLATFORM_ID} letters, digits, '-' or '_'"
+            )),
+        }
+    };
+    if let Some(pid) = get("PROLIFIC_PID")? {
+        return Ok(Some((
+            "prolific",
+            pid,
+            get("STUDY_ID")?,
+            get("SESSION_ID")?,
+        )));
+    }
+    if let Some(worker) = get("workerId")? {
+        return Ok(Some(("mturk", worker, get("hitId")?, get("assignmentId")?)));
+    }
+    Ok(None)
+}
+
+/// MTurk shows a HIT's page before it is accepted with this in place of the assignment id.
+const MTURK_PREVIEW: &str = "ASSIGNMENT_ID_NOT_AVAILABLE";
+
+/// `/join/{code}`: the link researchers hand out, or paste into Prolific / MTurk (which
+/// append their ids). One click: it finds or makes the trainer, enrols them (counting one
+/// use of the invite), sets the session cookie and sends them on to the instructions or
+/// the first task. A GET, because that is what platforms open.
+async fn join(
+    State(state): State<AppState>,
+    Path(code): Path<String>,
+    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+    headers: HeaderMap,
+) -> Result<Response, AppError> {
+    if code.is_empty() || code.len() > 128 {
+        return Ok(message(
+            StatusCode::NOT_FOUND,
+            "Invite not found",
+            "This invite link is not valid. Check that you copied all of it.",
+        ));
+    }
+    let invite = match state.store.usable_invite(&hash_token(&code)).await? {
+        Ok(invite) => invite,
+        Err(refusal) => {
+            let (status, text) = match refusal {
+                InviteRefusal::Unknown => (
+                    StatusCode::NOT_FOUND,
+                    "This invite link is not valid. Check that you copied all of it.",
+                ),
+                InviteRefusal::Expired => (StatusCode::GONE, "This invite link has expired."),
+                InviteRefusal::UsedUp => (
+                    StatusCode::GONE,
+                    "This invite link has been used as many times as it allows.",
+                ),
+                InviteRefusal::Revoked => {
+                    (StatusCode::GONE, "This invite link has been withdrawn.")
+                }
+            };
+            return Ok(message(status, "Invite not usable", text));
+        }
+    };
+    let params = query.map(|Query(q)| q).unwrap_or_default();
+    let ids = match platform_ids(&params) {
+        Ok(ids) => ids,
+        Err(e) => return Ok(message(StatusCode::BAD_REQUEST, "Bad link", &e)),
+    };
+    if let Some((_, _, _, Some(session))) = &ids {
+        if session == MTURK_PREVIEW {
+            return Ok(message(
+                StatusCode::OK,
+                "Preview",
+                "Accept the HIT to start labelling. You will compare short clips of a simulated \
+                 agent and say which one is better.",
+            ));
+        }
+    }
+    let cookie_trainer = session_trainer(&state, &headers).await?;
+    // Who this is: the platform's id wins (the same person on a new device), then the
+    // browser's session, then a new trainer.
+    let (trainer, new_token_value) = match &ids {
+        Some((platform, person, _, _)) => {
+            match state.store.trainer_by_external_id(platform, person).await? {
+                Some(known) if cookie_trainer.as_ref().is_some_and(|c| c.id == known.id) => {
+                    (known.id, None)
+                }
+                Some(known) => {
+                    let token = new_token();
+                    state
+                        .store
+                        .create_session(known.id, &hash_token(&token), None)
+                        .await?;
+                    (known.id, Some(token))
+                }
+                None => {
+                    let token = new_token();
+                    let new = NewTrainer {
+                        display_name: format!("{platform} {person}"),
+                        platform: Some(platform.to_string()),
+                        external_id: Some(person.clone()),
+                    };
+                    match state
+                        .store
+                        .create_trainer_with(&new, &hash_token(&token))
+                        .await
+                    {
+                        Ok(id) => (id, Some(token)),
+                        // Two tabs of the same person raced: the other one made the trainer.
+                        Err(e) if is_unique_violation(&e) => {
+                            let known = state
+                                .store
+                                .trainer_by_external_id(platform, person)
+                                .await?
+                                .ok_or_else(|| AppError::Internal(anyhow::anyhow!(e)))?;
+                            let token = new_token();
+                            state
+                                .store
+                                .create_session(known.id, &hash_token(&token), None)
+                                .await?;
+                            (known.id, Some(token))
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
+                }
+            }
+        }
+        None => match &cookie_trainer {
+            Some(known) => (known.id, None),
+            None => {
+                let token = new_token();
+                let new = NewTrainer {
+                    display_name: "invited trainer".into(),
+                    platform: Some("invite".into()),
+                    external_id: None,
+                };
+                let id = state
+                    .store
+                    .create_trainer_with(&new, &hash_token(&token))
+                    .await?;
+                (id, Some(token))
+            }
+        },
+    };
+    let experiment = invite.experiment_id;
+    let already = state
+        .store
+        .enrolments_of(trainer)
+        .await?
+        .iter()
+        .any(|e| e.experiment_id == experiment);
+    if !already {
+        // Counted atomically: two people racing for the last use cannot both get in.
+        if !state.store.use_invite(invite.id).await? {
+            return Ok(message(
+                StatusCode::GONE,
+                "Invite not usable",
+                "This invite link has been used as many times as it allows.",
+            ));
+        }
+        let (study_id, session_id) = match &ids {
+            Some((_, _, study, session)) => (study.clone(), session.clone()),
+            None => (None, None),
+        };
+        state
+            .store
+            .enrol(
+                trainer,
+                experiment,
+                &NewEnrolment {
+                    invite_id: Some(invite.id),
+                    study_id,
+                    session_id,
+                },
+            )
+            .await?;
+        tracing::info!(%trainer, %experiment, invite = invite.id, "trainer joined");
+    }
+    let cookie = match &new_token_value {
+        Some(token) => Some(session_cookie_header(token)?),
+        None => None,
+    };
+    let to = format!("/label?experiment={experiment}");
+    Ok(with_cookie(Redirect::to(&to).into_response(), cookie))
+}
+
+fn is_unique_violation(e: &sqlx::Error) -> bool {
+    matches!(e, sqlx::Error::Database(d) if d.is_unique_violation())
+}
+
+/// Markdown to HTML for instructions written by an admin: raw HTML is shown as text and
+/// links may only be http(s), mailto or relative, so nothing in it can run.
+fn render_markdown(markdown: &str) -> String {
+    use pulldown_cmark::{Event, Options, Parser, Tag};
+    let safe_url = |url: &str| {
+        let lower = url.trim().to_ascii_lowercase();
+        !lower.contains(':')
+            || lower.starts_with("http://")
+            || lower.starts_with("https://")
+            || lower.starts_with("mailto:")
+    };
+    let events = Parser::new_ext(
+        markdown,
+        Options::ENABLE_TABLES | Options::ENABLE_STRIKETHROUGH,
+    )
+    .map(|event| match event {
+        Event::Html(html) | Event::InlineHtml(html) => Event::Text(html),
+        Event::Start(Tag::Link {
+            link_type,
+            dest_url,
+            title,
+            id,
+        }) if !safe_url(&dest_url) => Event::Start(Tag::Link {
+            link_type,
+            dest_url: "#".into(),
+            title,
+            id,
+        }),
+        Event::Start(Tag::Image {
+            link_type,
+            dest_url,
+            title,
+            id,
+        }) if !safe_url(&dest_url) => Event::Start(Tag::Image {
+            link_type,
+            dest_url: "#".into(),
+            title,
+            id,
+        }),
+        other => other,
+    });
+    let mut html = String::new();
+    pulldown_cmark::html::push_html(&mut html, events);
+    html
+}
+
+/// The experiment a page is about: `?experiment=`, else the trainer's latest enrolment.
+async fn page_experiment(
+    state: &AppState,
+    trainer: TrainerId,
+    query: &ExperimentQuery,
+) -> Result<Result<ExperimentId, Response>, AppError> {
+    let asked = match experiment_param(query) {
+        Ok(asked) => asked,
+        Err(page) => return Ok(Err(page)),
+    };
+    let scope = match asked {
+        Some(id) => Some(id),
+        None => state
+            .store
+            .enrolments_of(trainer)
+            .await?
+            .first()
+            .map(|e| e.experiment_id),
+    };
+    Ok(scope.ok_or_else(|| Redirect::to("/label").into_response()))
+}
+
+async fn instructions_page(
+    State(state): State<AppState>,
+    MaybeCaller(caller): MaybeCaller,
+    headers: HeaderMap,
+    Query(query): Query<ExperimentQuery>,
+) -> Result<Response, AppError> {
+    let Some(caller) = caller else {
+        return Ok(Redirect::to("/label").into_response());
+    };
+    let id = match page_experiment(&state, caller.id, &query).await? {
+        Ok(id) => id,
+        Err(page) => return Ok(page),
+    };
+    let Some(row) = state.store.experiment(id).await? else {
+        return Ok(message(
+            StatusCode::NOT_FOUND,
+            "No such study",
+            "This study does not exist.",
+        ));
+    };
+    let config = experiment_config(&row);
+    let csrf = session_cookie(&headers)
+        .map(|t| csrf_token(&t))
+        .unwrap_or_default();
+    let page = InstructionsPage {
+        title: "Instructions — Clicker".into(),
+        experiment: id.0,
+        body_html: render_markdown(&config.instructions),
+        csrf,
+    };
+    Ok(with_cookie(page.into_response(), None))
+}
+
+#[derive(Debug, Deserialize)]
+struct InstructionsForm {
+    experiment: i64,
+    csrf: String,
+}
+
+async fn instructions_read(
+    State(state): State<AppState>,
+    caller: Caller,
+    Form(form): Form<InstructionsForm>,
+) -> Result<Response, AppError> {
+    check_csrf(&caller, &form.csrf)?;
+    let id = ExperimentId(form.experiment);
+    state.experiment_or_404(id).await?;
+    state
+        .store
+        .enrol(caller.id, id, &NewEnrolment::default())
+        .await?;
+    state.store.mark_instructions_seen(caller.id, id).await?;
+    Ok(Redirect::to(&format!("/label?experiment={id}")).into_response())
+}
+
+async fn done_page(
+    State(state): State<AppState>,
+    MaybeCaller(caller): MaybeCaller,
+    Query(query): Query<ExperimentQuery>,
+) -> Result<Response, AppError> {
+    let Some(caller) = caller else {
+        return Ok(Redirect::to("/label").into_response());
+    };
+    let id = match page_experiment(&state, caller.id, &query).await? {
+        Ok(id) => id,
+        Err(page) => return Ok(page),
+    };
+    let Some(row) = state.store.experiment(id).await? else {
+        return Ok(message(
+            StatusCode::NOT_FOUND,
+            "No such study",
+            "This study does not exist.",
+        ));
+    };
+    let config = experiment_config(&row);
+    let progress = crowd::progress(&state, caller.id, &row).await?;
+    let trainer = state.store.trainer(caller.id).await?;
+    let platform = trainer.and_then(|t| t.platform);
+    let code = progress
+        .completed
+        .then(|| config.completion_code.clone())
+        .flatten();
+    let return_url = match (&code, platform.as_deref()) {
+        (Some(code), Some("prolific")) => Some(format!(
+            "https://app.prolific.com/submissions/complete?cc={code}"
+        )),
+        _ => None,
+    };
+    let page = DonePage {
+        title: "Thank you — Clicker".into(),
+        experiment: id.0,
+        completed: progress.completed,
+        labels: progress.labels,
+        quota: progress.quota,
+        code,
+        return_url,
+        platform,
+    };
+    Ok(with_cookie(page.into_response(), None))
 }
 
 fn static_file(content_type: &'static str, body: &'static str) -> Response {

@@ -145,4 +145,16 @@ impl Store {
             .fetch_one(self.pool())
             .await
     }
+
+    pub async fn count_labels_in_experiment_by(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<i64, StoreError> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE trainer_id = ? AND experiment_id = ?")
+            .bind(trainer.0)
+            .bind(experiment.0)
+            .fetch_one(self.pool())
+            .await
+    }
 }

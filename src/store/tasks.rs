@@ -1,7 +1,12 @@
 //! Tasks and their leases: pairs queued for trainers, handed out one lease at a time.
 
 use super::{now_ms, Store, StoreError};
-use crate::domain::{ExperimentId, SegmentId, TaskId, TrainerId};
+use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
+
+/// Gold tasks are shown to every trainer once: their redundancy is unbounded in practice.
+pub const GOLD_REDUNDANCY: i64 = 1_000_000_000;
+/// A task made plain again gets at most this redundancy back.
+const PLAIN_REDUNDANCY_CAP: i64 = 10;
 
 #[derive(Debug, Clone)]
 pub struct TaskRow {
@@ -72,15 +77,19 @@ impl Store {
 
     /// Leases the next task to `trainer` for `ttl_ms`, in one atomic statement.
     ///
-    /// Order: a task this trainer already holds, then tasks already in progress, then the
-    /// highest priority, then the oldest. Skipped: tasks this trainer labelled, tasks whose
-    /// labels plus other trainers' live leases already meet the redundancy wanted, tasks of
-    /// experiments that are not running, and the ids in `exclude`.
+    /// Order: a task this trainer already holds; then tasks this trainer has not skipped;
+    /// then gold tasks first if `prefer_gold`, else last; then tasks already in progress;
+    /// then the highest priority; then the oldest. Skipped: tasks this trainer labelled,
+    /// tasks whose labels plus other trainers' live leases already meet the redundancy
+    /// wanted, tasks of experiments that are not running, and the ids in `exclude`.
+    /// Because gold and skipped tasks are only ordered, never filtered, nobody is told
+    /// "no tasks" while one they could take exists.
     pub async fn lease_next_task(
         &self,
         trainer: TrainerId,
         experiment: Option<ExperimentId>,
         exclude: &[TaskId],
+        prefer_gold: bool,
         ttl_ms: i64,
     ) -> Result<Option<TaskRow>, StoreError> {
         let now = now_ms();
@@ -98,7 +107,10 @@ impl Store {
                     AND o.trainer_id != ?1 AND o.expires_at > ?5) < t.redundancy
              ORDER BY EXISTS (SELECT 1 FROM leases m WHERE m.task_id = t.id AND m.trainer_id = ?1
                               AND m.expires_at > ?5) DESC,
-                      t.labels_count DESC, t.priority DESC, t.id ASC
+                      EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id AND s.trainer_id = ?1) ASC,
+                      (t.gold_choice IS NOT NULL) = ?6 DESC,
+                      CASE WHEN t.gold_choice IS NULL THEN t.labels_count ELSE 0 END DESC,
+                      t.priority DESC, t.id ASC
              LIMIT 1
              ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
              RETURNING task_id",
@@ -108,6 +120,7 @@ impl Store {
         .bind(experiment.map(|e| e.0))
         .bind(exclude_json)
         .bind(now)
+        .bind(prefer_gold)
         .fetch_optional(self.pool())
         .await?;
         match leased {
@@ -116,10 +129,106 @@ impl Store {
         }
     }
 
-    /// Tasks still wanting labels (the queue depth the worker keeps ahead of trainers).
+    /// A trainer passes on a task: their lease is given back and the task comes back to
+    /// them only after every other task. False if there is no such task.
+    pub async fn skip_task(&self, trainer: TrainerId, task: TaskId) -> Result<bool, StoreError> {
+        let mut tx = self.pool().begin().await?;
+        let done = sqlx::query(
+            "INSERT INTO skips (task_id, trainer_id, created_at)
+             SELECT id, ?, ? FROM tasks WHERE id = ?
+             ON CONFLICT (task_id, trainer_id) DO UPDATE SET created_at = excluded.created_at",
+        )
+        .bind(trainer.0)
+        .bind(now_ms())
+        .bind(task.0)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("DELETE FROM leases WHERE task_id = ? AND trainer_id = ?")
+            .bind(task.0)
+            .bind(trainer.0)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    /// Gives back every lease a trainer holds (e.g. when they are paused).
+    pub async fn release_leases_of(&self, trainer: TrainerId) -> Result<u64, StoreError> {
+        let done = sqlx::query("DELETE FROM leases WHERE trainer_id = ?")
+            .bind(trainer.0)
+            .execute(self.pool())
+            .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Makes a task gold with a known answer, shown to every trainer once (so it never
+    /// closes), or plain again with `None`.
+    pub async fn set_task_gold(
+        &self,
+        task: TaskId,
+        answer: Option<Choice>,
+    ) -> Result<bool, StoreError> {
+        let done = sqlx::query(
+            "UPDATE tasks SET gold_choice = ?1,
+             redundancy = CASE WHEN ?1 IS NULL THEN MIN(redundancy, ?2) ELSE ?3 END WHERE id = ?4",
+        )
+        .bind(answer.map(Choice::as_str))
+        .bind(PLAIN_REDUNDANCY_CAP)
+        .bind(GOLD_REDUNDANCY)
+        .bind(task.0)
+        .execute(self.pool())
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    /// Queues a gold pair made by the worker from two segments with widely different returns.
+    pub async fn insert_gold_task(
+        &self,
+        experiment: ExperimentId,
+        left: SegmentId,
+        right: SegmentId,
+        answer: Choice,
+    ) -> Result<TaskId, StoreError> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id, priority,
+             redundancy, gold_choice, created_at) VALUES (?, 'pair', ?, ?, 0, ?, ?, ?) RETURNING id",
+        )
+        .bind(experiment.0)
+        .bind(left.0)
+        .bind(right.0)
+        .bind(GOLD_REDUNDANCY)
+        .bind(answer.as_str())
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await?;
+        Ok(TaskId(id))
+    }
+
+    pub async fn count_gold_tasks(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM tasks WHERE experiment_id = ? AND gold_choice IS NOT NULL",
+        )
+        .bind(experiment.0)
+        .fetch_one(self.pool())
+        .await
+    }
+
+    /// The known answer of a gold task, if it is one.
+    pub async fn gold_answer(&self, task: TaskId) -> Result<Option<Choice>, StoreError> {
+        let answer: Option<Option<String>> =
+            sqlx::query_scalar("SELECT gold_choice FROM tasks WHERE id = ?")
+                .bind(task.0)
+                .fetch_optional(self.pool())
+                .await?;
+        Ok(answer.flatten().and_then(|a| Choice::parse(&a).ok()))
+    }
+
+    /// Tasks still wanting labels (the queue depth the worker keeps ahead of trainers);
+    /// gold tasks never close, so they are not counted.
     pub async fn count_open_tasks(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
         sqlx::query_scalar(
-            "SELECT COUNT(*) FROM tasks WHERE experiment_id = ? AND labels_count < redundancy",
+            "SELECT COUNT(*) FROM tasks WHERE experiment_id = ? AND labels_count < redundancy
+             AND gold_choice IS NULL",
         )
         .bind(experiment.0)
         .fetch_one(self.pool())

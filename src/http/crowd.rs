@@ -1,0 +1,230 @@
+//! The crowd rules around a label: which experiment a trainer works in, gold mixing, skips, quotas and completion, and pausing unreliable trainers.
+
+use super::{Admin, ApiJson, AppError, AppState, Caller};
+use crate::config::ExperimentConfig;
+use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
+use crate::store::{ExperimentRow, TaskRow, TrainerStatus};
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::routing::post;
+use axum::{Json, Router};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/api/v1/tasks/{id}/skip", post(skip_task))
+        .route("/api/v1/tasks/{id}/gold", post(mark_gold))
+}
+
+/// The experiment's settings, or the defaults if its JSON is unreadable (never a 500 for a
+/// trainer because of an admin's old config).
+pub fn experiment_config(row: &ExperimentRow) -> ExperimentConfig {
+    serde_json::from_str(&row.config_json).unwrap_or_else(|e| {
+        tracing::warn!(experiment = %row.id, error = %e, "unreadable experiment config; using defaults");
+        ExperimentConfig::default()
+    })
+}
+
+/// Where a trainer stands in one experiment.
+#[derive(Debug, Clone, Serialize)]
+pub struct Progress {
+    pub experiment_id: ExperimentId,
+    /// Labels this trainer gave in this experiment.
+    pub labels: i64,
+    pub quota: Option<usize>,
+    /// The quota is met: the completion code is on /done.
+    pub completed: bool,
+}
+
+/// What `GET next` found for a trainer.
+pub enum HandOut {
+    Task(TaskRow),
+    /// Nothing to do right now (all tasks labelled, leased by others, or none queued).
+    Nothing,
+    /// This trainer met the experiment's quota: send them to /done.
+    QuotaMet(Progress),
+}
+
+/// The experiment a trainer works in when the request names none: the one they joined
+/// last. `None` for trainers who never joined one (e.g. anonymous visitors of `/label` and
+/// API clients): they work across all running experiments.
+pub async fn scope(
+    state: &AppState,
+    caller: &Caller,
+    asked: Option<ExperimentId>,
+) -> Result<Option<ExperimentId>, AppError> {
+    if asked.is_some() {
+        return Ok(asked);
+    }
+    Ok(state
+        .store
+        .enrolments_of(caller.id)
+        .await?
+        .first()
+        .map(|e| e.experiment_id))
+}
+
+fn refuse_paused(caller: &Caller) -> Result<(), AppError> {
+    if caller.status == TrainerStatus::Paused {
+        return Err(AppError::Forbidden(
+            "your trainer account is paused, so no more tasks are handed to you; \
+             thank you for your work so far"
+                .into(),
+        ));
+    }
+    Ok(())
+}
+
+pub async fn progress(
+    state: &AppState,
+    trainer: TrainerId,
+    experiment: &ExperimentRow,
+) -> Result<Progress, AppError> {
+    let config = experiment_config(experiment);
+    let labels = state
+        .store
+        .count_labels_in_experiment_by(trainer, experiment.id)
+        .await?;
+    Ok(Progress {
+        experiment_id: experiment.id,
+        labels,
+        quota: config.quota,
+        completed: config.quota.is_some_and(|q| labels >= q as i64),
+    })
+}
+
+/// Leases the next task: gold mixed in at the experiment's rate, none once the quota is met.
+pub async fn hand_out(
+    state: &AppState,
+    caller: &Caller,
+    asked: Option<ExperimentId>,
+    exclude: &[TaskId],
+) -> Result<HandOut, AppError> {
+    refuse_paused(caller)?;
+    let experiment = scope(state, caller, asked).await?;
+    let mut gold_rate = 0.0;
+    if let Some(id) = experiment {
+        let row = state.experiment_or_404(id).await?;
+        let progress = progress(state, caller.id, &row).await?;
+        if progress.completed {
+            return Ok(HandOut::QuotaMet(progress));
+        }
+        gold_rate = experiment_config(&row).gold_rate;
+    }
+    let prefer_gold = gold_rate > 0.0 && rand::thread_rng().gen_bool(gold_rate.clamp(0.0, 1.0));
+    let ttl_ms = (state.config.lease_ttl_secs * 1000) as i64;
+    Ok(
+        match state
+            .store
+            .lease_next_task(caller.id, experiment, exclude, prefer_gold, ttl_ms)
+            .await?
+        {
+            Some(task) => HandOut::Task(task),
+            None => HandOut::Nothing,
+        },
+    )
+}
+
+/// Refuses labels from paused trainers (before anything is written).
+pub fn check_may_label(caller: &Caller) -> Result<(), AppError> {
+    refuse_paused(caller)
+}
+
+/// After a label is stored: the trainer's progress (marking completion at the quota) and,
+/// for a gold answer, the pause rule.
+pub async fn after_label(
+    state: &AppState,
+    caller: &Caller,
+    task: &TaskRow,
+) -> Result<Progress, AppError> {
+    let row = state.experiment_or_404(task.experiment_id).await?;
+    let config = experiment_config(&row);
+    let progress = progress(state, caller.id, &row).await?;
+    if progress.completed {
+        // Enrol first: an API trainer who never joined still gets a record of completion.
+        state
+            .store
+            .enrol(caller.id, row.id, &Default::default())
+            .await?;
+        state.store.mark_completed(caller.id, row.id).await?;
+    }
+    if let Some(threshold) = config.pause_below_gold_accuracy {
+        if state.store.gold_answer(task.id).await?.is_some() {
+            let (answered, correct) = state.store.gold_record(caller.id, row.id).await?;
+            if answered >= config.min_gold_labels as i64
+                && (correct as f64) < threshold * answered as f64
+            {
+                let reason = format!(
+                    "gold accuracy {correct}/{answered} below {:.0} % in experiment {}",
+                    threshold * 100.0,
+                    row.id
+                );
+                tracing::info!(trainer = %caller.id, %reason, "trainer paused by the quality rule");
+                state
+                    .store
+                    .set_trainer_status(caller.id, TrainerStatus::Paused, Some(&reason))
+                    .await?;
+            }
+        }
+    }
+    Ok(progress)
+}
+
+/// Parses a numeric path id, answering 404 (not 500) for garbage.
+fn task_id(raw: &str) -> Result<TaskId, AppError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|id| *id > 0)
+        .map(TaskId)
+        .ok_or_else(|| AppError::NotFound(format!("no task with id {raw:?}")))
+}
+
+async fn skip_task(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(raw_id): Path<String>,
+) -> Result<Response, AppError> {
+    let task = task_id(&raw_id)?;
+    if !state.store.skip_task(caller.id, task).await? {
+        return Err(AppError::NotFound(format!("no task with id {task}")));
+    }
+    Ok((
+        StatusCode::OK,
+        Json(json!({"task_id": task, "skipped": true})),
+    )
+        .into_response())
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GoldBody {
+    /// "left", "right" or "equal"; null makes the task plain again.
+    answer: Option<String>,
+}
+
+async fn mark_gold(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    ApiJson(body): ApiJson<GoldBody>,
+) -> Result<Json<serde_json::Value>, AppError> {
+    let task = task_id(&raw_id)?;
+    let answer = match body.answer.as_deref() {
+        None => None,
+        Some(raw) => match Choice::parse(raw).map_err(AppError::Unprocessable)? {
+            Choice::CantTell => {
+                return Err(AppError::Unprocessable(
+                    "a gold answer must be \"left\", \"right\" or \"equal\"".into(),
+                ))
+            }
+            choice => Some(choice),
+        },
+    };
+    if !state.store.set_task_gold(task, answer).await? {
+        return Err(AppError::NotFound(format!("no task with id {task}")));
+    }
+    Ok(Json(json!({"task_id": task, "gold_answer": answer})))
+}
