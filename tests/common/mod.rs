@@ -164,7 +164,7 @@ impl TestApp {
             .expect("task")
     }
 
-    async fn seed_segment(&self, experiment: ExperimentId, true_return: f64) -> SegmentId {
+    pub async fn seed_segment(&self, experiment: ExperimentId, true_return: f64) -> SegmentId {
         let key = rand_key();
         self.app
             .state

@@ -1,0 +1,722 @@
+//! The crowd over real HTTP: invite links, Prolific and MTurk arrivals, instructions, quotas and completion codes, hand-out rules under concurrency, gold tasks and pausing.
+
+mod common;
+
+use clicker::config::ExperimentConfig;
+use clicker::domain::{ExperimentId, TaskId};
+use clicker::http::{CreateExperiment, CreateInvite};
+use common::{TestApp, ADMIN_TOKEN};
+use reqwest::header::{COOKIE, LOCATION, SET_COOKIE};
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use std::collections::HashSet;
+
+/// A browser without JavaScript: keeps the session cookie, does not follow redirects.
+struct Browser {
+    http: reqwest::Client,
+    base: String,
+    cookie: Option<String>,
+}
+
+impl Browser {
+    fn new(app: &TestApp) -> Browser {
+        Browser {
+            http: reqwest::Client::builder()
+                .redirect(reqwest::redirect::Policy::none())
+                .build()
+                .expect("client"),
+            base: app.url.clone(),
+            cookie: None,
+        }
+    }
+
+    fn keep_cookie(&mut self, response: &reqwest::Response) {
+        if let Some(set) = response.headers().get(SET_COOKIE) {
+            let set = set.to_str().expect("cookie text").to_string();
+            self.cookie = set.split(';').next().map(str::to_string);
+        }
+    }
+
+    async fn get(&mut self, path: &str) -> reqwest::Response {
+        let mut req = self.http.get(format!("{}{path}", self.base));
+        if let Some(c) = &self.cookie {
+            req = req.header(COOKIE, c);
+        }
+        let response = req.send().await.expect("request");
+        self.keep_cookie(&response);
+        response
+    }
+
+    async fn post_json(&mut self, path: &str, body: &Value) -> reqwest::Response {
+        let mut req = self.http.post(format!("{}{path}", self.base)).json(body);
+        if let Some(c) = &self.cookie {
+            req = req.header(COOKIE, c);
+        }
+        req.send().await.expect("request")
+    }
+
+    async fn post_form(&mut self, path: &str, form: &[(&str, &str)]) -> reqwest::Response {
+        let body: Vec<String> = form
+            .iter()
+            .map(|(k, v)| format!("{}={}", encode(k), encode(v)))
+            .collect();
+        let mut req = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .header("content-type", "application/x-www-form-urlencoded")
+            .body(body.join("&"));
+        if let Some(c) = &self.cookie {
+            req = req.header(COOKIE, c);
+        }
+        req.send().await.expect("request")
+    }
+
+    async fn me(&mut self) -> Value {
+        self.get("/api/v1/me").await.json().await.expect("me json")
+    }
+}
+
+/// Percent-encodes everything but unreserved characters.
+fn encode(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+fn location(response: &reqwest::Response) -> String {
+    response
+        .headers()
+        .get(LOCATION)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string()
+}
+
+/// An experiment with the given settings (no worker runs in tests).
+async fn experiment(app: &TestApp, name: &str, config: ExperimentConfig) -> ExperimentId {
+    app.app
+        .state
+        .create_experiment(&CreateExperiment {
+            name: name.into(),
+            env: "cartpole".into(),
+            config,
+        })
+        .await
+        .expect("experiment created")
+        .id
+}
+
+async fn invite(app: &TestApp, experiment: ExperimentId, max_uses: Option<i64>) -> String {
+    app.app
+        .state
+        .create_invite(
+            experiment,
+            &CreateInvite {
+                max_uses,
+                ..Default::default()
+            },
+        )
+        .await
+        .expect("invite")
+        .join_path()
+}
+
+async fn queue_pairs(
+    app: &TestApp,
+    experiment: ExperimentId,
+    n: usize,
+    redundancy: i64,
+) -> Vec<TaskId> {
+    let mut ids = Vec::new();
+    for i in 0..n {
+        let left = app.seed_segment(experiment, i as f64).await;
+        let right = app.seed_segment(experiment, -(i as f64)).await;
+        ids.push(
+            app.store()
+                .insert_pair_task(experiment, left, right, 0.0, redundancy)
+                .await
+                .expect("task"),
+        );
+    }
+    ids
+}
+
+#[tokio::test]
+async fn a_prolific_link_enrols_the_participant_with_their_ids_and_knows_them_again() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "study", ExperimentConfig::default()).await;
+    let link = invite(&app, id, None).await;
+    let mut browser = Browser::new(&app);
+    let response = browser
+        .get(&format!(
+            "{link}?PROLIFIC_PID=5f0c1a2b3c4d5e6f7a8b9c0d&STUDY_ID=study42&SESSION_ID=sess7"
+        ))
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&response), format!("/label?experiment={id}"));
+    let set_cookie = response.headers()[SET_COOKIE].to_str().unwrap().to_string();
+    assert!(set_cookie.contains("HttpOnly"), "{set_cookie}");
+    assert!(set_cookie.contains("SameSite=Lax"), "{set_cookie}");
+    let me = browser.me().await;
+    let trainer = me["id"].as_i64().unwrap();
+
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    assert_eq!(stats.len(), 1);
+    assert_eq!(stats[0].platform.as_deref(), Some("prolific"));
+    assert_eq!(
+        stats[0].external_id.as_deref(),
+        Some("5f0c1a2b3c4d5e6f7a8b9c0d")
+    );
+    let enrolment = &app
+        .store()
+        .enrolments_of(clicker::domain::TrainerId(trainer))
+        .await
+        .unwrap()[0];
+    assert_eq!(enrolment.study_id.as_deref(), Some("study42"));
+    assert_eq!(enrolment.session_id.as_deref(), Some("sess7"));
+
+    // The same participant on another device is the same trainer, and the invite counts once.
+    let mut phone = Browser::new(&app);
+    let again = phone
+        .get(&format!("{link}?PROLIFIC_PID=5f0c1a2b3c4d5e6f7a8b9c0d"))
+        .await;
+    assert_eq!(again.status(), StatusCode::SEE_OTHER);
+    assert_eq!(phone.me().await["id"].as_i64().unwrap(), trainer);
+    assert_eq!(browser.me().await["id"].as_i64().unwrap(), trainer);
+    let invites = app.store().list_invites(id).await.unwrap();
+    assert_eq!(invites[0].uses, 1);
+}
+
+#[tokio::test]
+async fn invite_links_refuse_when_used_up_expired_revoked_or_unknown() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "study", ExperimentConfig::default()).await;
+    let single = invite(&app, id, Some(1)).await;
+    assert_eq!(
+        Browser::new(&app).get(&single).await.status(),
+        StatusCode::SEE_OTHER
+    );
+    let second = Browser::new(&app).get(&single).await;
+    assert_eq!(second.status(), StatusCode::GONE);
+    assert!(second.text().await.unwrap().contains("used as many times"));
+
+    assert_eq!(
+        Browser::new(&app).get("/join/not-a-code").await.status(),
+        StatusCode::NOT_FOUND
+    );
+
+    let revoked = app
+        .app
+        .state
+        .create_invite(id, &CreateInvite::default())
+        .await
+        .unwrap();
+    app.store().revoke_invite(revoked.invite.id).await.unwrap();
+    assert_eq!(
+        Browser::new(&app).get(&revoked.join_path()).await.status(),
+        StatusCode::GONE
+    );
+
+    let bad = app
+        .app
+        .state
+        .create_invite(
+            id,
+            &CreateInvite {
+                expires_in_hours: Some(-1.0),
+                ..Default::default()
+            },
+        )
+        .await;
+    assert!(bad.is_err(), "a negative lifetime is refused");
+
+    // A platform id with odd characters is a 400 page, not an enrolment.
+    let multi = invite(&app, id, None).await;
+    let odd = Browser::new(&app)
+        .get(&format!("{multi}?PROLIFIC_PID=%3Cscript%3E"))
+        .await;
+    assert_eq!(odd.status(), StatusCode::BAD_REQUEST);
+}
+
+#[tokio::test]
+async fn an_mturk_preview_does_not_enrol_anyone() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "hit", ExperimentConfig::default()).await;
+    let link = invite(&app, id, None).await;
+    let preview = Browser::new(&app)
+        .get(&format!(
+            "{link}?workerId=A1B2C3&hitId=H1&assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE"
+        ))
+        .await;
+    assert_eq!(preview.status(), StatusCode::OK);
+    assert!(preview.text().await.unwrap().contains("Accept the HIT"));
+    assert!(app.store().trainer_stats(id).await.unwrap().is_empty());
+    let accepted = Browser::new(&app)
+        .get(&format!("{link}?workerId=A1B2C3&hitId=H1&assignmentId=AS9"))
+        .await;
+    assert_eq!(accepted.status(), StatusCode::SEE_OTHER);
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    assert_eq!(stats[0].platform.as_deref(), Some("mturk"));
+}
+
+#[tokio::test]
+async fn instructions_come_first_and_need_the_form_token() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        instructions: "# Balance the pole\n\nPrefer the clip where the pole stays **upright**.\n\n<script>alert(1)</script> [x](javascript:alert(1))".into(),
+        ..Default::default()
+    };
+    let id = experiment(&app, "with-instructions", config).await;
+    let mut browser = Browser::new(&app);
+    let joined = browser.get(&invite(&app, id, None).await).await;
+    let label = browser.get(&location(&joined)).await;
+    assert_eq!(label.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&label), format!("/instructions?experiment={id}"));
+    let page = browser.get(&location(&label)).await.text().await.unwrap();
+    assert!(page.contains("<strong>upright</strong>"), "{page}");
+    assert!(
+        !page.contains("<script>alert"),
+        "raw HTML must not pass: {page}"
+    );
+    assert!(
+        !page.contains("href=\"javascript:"),
+        "script links must not pass: {page}"
+    );
+    let csrf = page
+        .split("name=\"csrf\" value=\"")
+        .nth(1)
+        .and_then(|rest| rest.split('"').next())
+        .expect("csrf field")
+        .to_string();
+    let experiment_field = id.to_string();
+
+    let forged = browser
+        .post_form(
+            "/instructions",
+            &[("experiment", &experiment_field), ("csrf", "wrong")],
+        )
+        .await;
+    assert_eq!(forged.status(), StatusCode::FORBIDDEN);
+    assert_eq!(
+        location(&browser.get(&format!("/label?experiment={id}")).await),
+        format!("/instructions?experiment={id}"),
+        "a forged form changes nothing"
+    );
+
+    let read = browser
+        .post_form(
+            "/instructions",
+            &[("experiment", &experiment_field), ("csrf", &csrf)],
+        )
+        .await;
+    assert_eq!(read.status(), StatusCode::SEE_OTHER);
+    let label = browser.get(&format!("/label?experiment={id}")).await;
+    assert_eq!(label.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn the_completion_code_is_shown_at_the_quota_and_tasks_stop() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        quota: Some(2),
+        completion_code: Some("C0DE42".into()),
+        ..Default::default()
+    };
+    let id = experiment(&app, "quota", config).await;
+    queue_pairs(&app, id, 4, 1).await;
+    let mut browser = Browser::new(&app);
+    browser
+        .get(&format!(
+            "{}?PROLIFIC_PID=abc123",
+            invite(&app, id, None).await
+        ))
+        .await;
+    let done = browser.get(&format!("/done?experiment={id}")).await;
+    assert!(
+        !done.text().await.unwrap().contains("C0DE42"),
+        "not before the quota"
+    );
+
+    let mut last = Value::Null;
+    for _ in 0..2 {
+        let task: Value = browser
+            .get("/api/v1/tasks/next")
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(task["experiment_id"].as_i64(), Some(id.0));
+        let response = browser
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        last = response.json().await.unwrap();
+    }
+    assert_eq!(last["progress"]["completed"], true);
+    assert_eq!(last["done_url"], format!("/done?experiment={id}"));
+
+    let next = browser.get("/api/v1/tasks/next").await;
+    assert_eq!(
+        next.status(),
+        StatusCode::NO_CONTENT,
+        "no tasks past the quota"
+    );
+    assert_eq!(
+        next.headers()["x-clicker-done"],
+        format!("/done?experiment={id}").as_str()
+    );
+    let done = browser
+        .get(&format!("/done?experiment={id}"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(done.contains("C0DE42"), "{done}");
+    assert!(
+        done.contains("app.prolific.com/submissions/complete?cc=C0DE42"),
+        "{done}"
+    );
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    assert!(stats[0].completed_at.is_some());
+    let label = browser.get(&format!("/label?experiment={id}")).await;
+    assert_eq!(location(&label), format!("/done?experiment={id}"));
+}
+
+#[tokio::test]
+async fn many_trainers_at_once_never_share_a_lease_and_never_see_false_no_tasks() {
+    let app = TestApp::spawn_with(|c| c.lease_ttl_secs = 600).await;
+    let id = experiment(&app, "crowd", ExperimentConfig::default()).await;
+    const TASKS: usize = 30;
+    const TRAINERS: usize = 40;
+    const REDUNDANCY: i64 = 2;
+    queue_pairs(&app, id, TASKS, REDUNDANCY).await;
+    let mut tokens = Vec::new();
+    for i in 0..TRAINERS {
+        tokens.push(app.new_trainer(&format!("t{i}")).await);
+    }
+    // Round 1: everyone asks at once. 30 tasks × redundancy 2 = 60 slots ≥ 40 trainers,
+    // so every single trainer must get a task.
+    let leases = futures_all(&app, &tokens, id).await;
+    let got: Vec<i64> = leases.iter().flatten().copied().collect();
+    assert_eq!(
+        got.len(),
+        TRAINERS,
+        "someone was told 'no tasks' while free ones existed"
+    );
+    let mut per_task = std::collections::HashMap::new();
+    for task in &got {
+        *per_task.entry(*task).or_insert(0) += 1;
+    }
+    assert!(
+        per_task.values().all(|n| *n <= REDUNDANCY),
+        "a task was leased more often than its redundancy: {per_task:?}"
+    );
+    // Round 2: the same trainers ask again while holding leases: each keeps their own task.
+    let again = futures_all(&app, &tokens, id).await;
+    assert_eq!(
+        again, leases,
+        "a trainer holding a lease gets the same task back"
+    );
+
+    // Everyone labels their task; then all ask again: the remaining 20 slots go to 20 of
+    // them, each to a trainer who has not labelled that task, with no task over-leased.
+    for (token, task) in tokens.iter().zip(&leases) {
+        let response = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task.unwrap()),
+                Some(token),
+                &json!({"choice": "right"}),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+    }
+    let third = futures_all(&app, &tokens, id).await;
+    let handed: Vec<(usize, i64)> = third
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| t.map(|t| (i, t)))
+        .collect();
+    let slots_left = TASKS as i64 * REDUNDANCY - TRAINERS as i64;
+    assert_eq!(handed.len() as i64, slots_left.min(TRAINERS as i64));
+    for (trainer, task) in &handed {
+        assert_ne!(Some(*task), leases[*trainer], "nobody labels a task twice");
+    }
+    let distinct: HashSet<i64> = handed.iter().map(|(_, t)| *t).collect();
+    let mut counts = std::collections::HashMap::new();
+    for (_, t) in &handed {
+        *counts.entry(*t).or_insert(0i64) += 1;
+    }
+    for t in distinct {
+        let labelled = per_task.get(&t).copied().unwrap_or(0);
+        assert!(labelled + counts[&t] <= REDUNDANCY, "task {t} over-handed");
+    }
+}
+
+/// Every trainer asks for the next task at the same moment; the task id each got.
+async fn futures_all(app: &TestApp, tokens: &[String], id: ExperimentId) -> Vec<Option<i64>> {
+    let mut handles = Vec::new();
+    for token in tokens {
+        let (http, url, token) = (app.http.clone(), app.url.clone(), token.clone());
+        handles.push(tokio::spawn(async move {
+            let response = http
+                .get(format!("{url}/api/v1/tasks/next?experiment={id}"))
+                .bearer_auth(token)
+                .send()
+                .await
+                .expect("request");
+            match response.status() {
+                StatusCode::NO_CONTENT => None,
+                StatusCode::OK => {
+                    let task: Value = response.json().await.expect("json");
+                    task["id"].as_i64()
+                }
+                other => panic!("next answered {other}"),
+            }
+        }));
+    }
+    let mut out = Vec::new();
+    for handle in handles {
+        out.push(handle.await.expect("task"));
+    }
+    out
+}
+
+#[tokio::test]
+async fn a_skipped_task_comes_back_only_after_the_others() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "skips", ExperimentConfig::default()).await;
+    let tasks = queue_pairs(&app, id, 3, 1).await;
+    let token = app.new_trainer("skipper").await;
+    let next = |app: &TestApp, token: String| {
+        let (http, url) = (app.http.clone(), app.url.clone());
+        async move {
+            let task: Value = http
+                .get(format!("{url}/api/v1/tasks/next?experiment={id}"))
+                .bearer_auth(token)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            task["id"].as_i64().unwrap()
+        }
+    };
+    let first = next(&app, token.clone()).await;
+    assert_eq!(first, tasks[0].0);
+    let skipped = app
+        .post_json(
+            &format!("/api/v1/tasks/{first}/skip"),
+            Some(&token),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(skipped.status(), StatusCode::OK);
+    // Another trainer can have it at once: the lease was given back.
+    let other = app.new_trainer("other").await;
+    assert_eq!(next(&app, other).await, first);
+    // The skipper gets the others first; the skipped one only when nothing else is left.
+    let second = next(&app, token.clone()).await;
+    assert_ne!(second, first);
+    app.post_json(
+        &format!("/api/v1/tasks/{second}/label"),
+        Some(&token),
+        &json!({"choice": "left"}),
+    )
+    .await;
+    let third = next(&app, token.clone()).await;
+    assert_ne!(third, first);
+    assert_eq!(
+        app.post_json(
+            &format!("/api/v1/tasks/999999/skip"),
+            Some(&token),
+            &json!({})
+        )
+        .await
+        .status(),
+        StatusCode::NOT_FOUND
+    );
+}
+
+#[tokio::test]
+async fn an_expired_lease_returns_the_task_to_the_pool() {
+    let app = TestApp::spawn_with(|c| c.lease_ttl_secs = 1).await;
+    let id = experiment(&app, "ttl", ExperimentConfig::default()).await;
+    let tasks = queue_pairs(&app, id, 1, 1).await;
+    let a = app.new_trainer("a").await;
+    let b = app.new_trainer("b").await;
+    let path = format!("/api/v1/tasks/next?experiment={id}");
+    assert_eq!(app.get(&path, Some(&a)).await.status(), StatusCode::OK);
+    assert_eq!(
+        app.get(&path, Some(&b)).await.status(),
+        StatusCode::NO_CONTENT,
+        "leased to a"
+    );
+    tokio::time::sleep(std::time::Duration::from_millis(1100)).await;
+    let response = app.get(&path, Some(&b)).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let task: Value = response.json().await.unwrap();
+    assert_eq!(task["id"].as_i64(), Some(tasks[0].0));
+}
+
+#[tokio::test]
+async fn gold_is_shown_once_to_each_trainer_and_a_trainer_failing_it_is_paused() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        gold_rate: 0.5,
+        pause_below_gold_accuracy: Some(0.6),
+        min_gold_labels: 2,
+        ..Default::default()
+    };
+    let id = experiment(&app, "gold", config).await;
+    let plain = queue_pairs(&app, id, 6, 3).await;
+    let gold = queue_pairs(&app, id, 3, 1).await;
+    // An admin marks three tasks gold: "left" is right (left has the higher return).
+    for task in &gold {
+        let marked = app
+            .post_json(
+                &format!("/api/v1/tasks/{task}/gold"),
+                Some(ADMIN_TOKEN),
+                &json!({"answer": "left"}),
+            )
+            .await;
+        assert_eq!(marked.status(), StatusCode::OK);
+    }
+    let trainer_token = app.new_trainer("trainer").await;
+    assert_eq!(
+        app.post_json(
+            &format!("/api/v1/tasks/{}/gold", gold[0]),
+            Some(&trainer_token),
+            &json!({"answer": "left"}),
+        )
+        .await
+        .status(),
+        StatusCode::FORBIDDEN,
+        "trainers cannot mark gold"
+    );
+    assert_eq!(
+        app.post_json(
+            &format!("/api/v1/tasks/{}/gold", gold[0]),
+            Some(ADMIN_TOKEN),
+            &json!({"answer": "cant_tell"}),
+        )
+        .await
+        .status(),
+        StatusCode::UNPROCESSABLE_ENTITY
+    );
+    assert_eq!(
+        app.store().count_open_tasks(id).await.unwrap(),
+        6,
+        "gold is not queue depth"
+    );
+
+    // Two careful trainers and one who always answers "right".
+    let careful: Vec<String> = vec![app.new_trainer("c1").await, app.new_trainer("c2").await];
+    let careless = app.new_trainer("careless").await;
+    let gold_ids: HashSet<i64> = gold.iter().map(|t| t.0).collect();
+    let mut gold_seen = std::collections::HashMap::<String, Vec<i64>>::new();
+    for (token, choice) in careful
+        .iter()
+        .map(|t| (t, "left"))
+        .chain(std::iter::once((&careless, "right")))
+    {
+        for _ in 0..9 {
+            let response = app
+                .get(&format!("/api/v1/tasks/next?experiment={id}"), Some(token))
+                .await;
+            if response.status() != StatusCode::OK {
+                assert_eq!(
+                    response.status(),
+                    StatusCode::FORBIDDEN,
+                    "paused, not a 500"
+                );
+                break;
+            }
+            let task: Value = response.json().await.unwrap();
+            let task_id = task["id"].as_i64().unwrap();
+            if gold_ids.contains(&task_id) {
+                gold_seen.entry(token.clone()).or_default().push(task_id);
+            }
+            app.post_json(
+                &format!("/api/v1/tasks/{task_id}/label"),
+                Some(token),
+                &json!({"choice": choice}),
+            )
+            .await;
+        }
+    }
+    // Gold never closes: both careful trainers saw all three, each once.
+    for token in &careful {
+        let mut seen = gold_seen[token].clone();
+        seen.sort();
+        seen.dedup();
+        assert_eq!(seen.len(), gold_seen[token].len(), "gold shown twice");
+        assert_eq!(seen.len(), 3, "every trainer gets every gold task");
+    }
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    let by_name = |name: &str| stats.iter().find(|s| s.display_name == name).unwrap();
+    assert_eq!(by_name("c1").gold_accuracy(), Some(1.0));
+    assert_eq!(by_name("c1").status, clicker::store::TrainerStatus::Active);
+    let bad = by_name("careless");
+    assert_eq!(bad.gold_accuracy(), Some(0.0));
+    assert_eq!(bad.status, clicker::store::TrainerStatus::Paused);
+    assert!(bad
+        .status_reason
+        .as_deref()
+        .unwrap()
+        .contains("gold accuracy"));
+    assert!(bad.labels < 9, "paused before running out of tasks");
+    // Agreement: the careful two agree on the gold they share, the careless one does not.
+    assert!(by_name("c1").agreement().unwrap() > by_name("careless").agreement().unwrap_or(0.0));
+    // A paused trainer's labels are refused too.
+    let response = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", plain[5]),
+            Some(&careless),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::FORBIDDEN);
+}
+
+#[tokio::test]
+async fn each_task_gets_its_redundancy_from_different_trainers() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "redundant", ExperimentConfig::default()).await;
+    let tasks = queue_pairs(&app, id, 1, 3).await;
+    let mut trainers = Vec::new();
+    for i in 0..4 {
+        trainers.push(app.new_trainer(&format!("r{i}")).await);
+    }
+    let path = format!("/api/v1/tasks/next?experiment={id}");
+    for token in &trainers[..3] {
+        let task: Value = app.get(&path, Some(token)).await.json().await.unwrap();
+        assert_eq!(task["id"].as_i64(), Some(tasks[0].0));
+        let response = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", tasks[0]),
+                Some(token),
+                &json!({"choice": "equal"}),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        assert_eq!(
+            app.get(&path, Some(token)).await.status(),
+            StatusCode::NO_CONTENT,
+            "never the same task twice to one trainer"
+        );
+    }
+    assert_eq!(
+        app.get(&path, Some(&trainers[3])).await.status(),
+        StatusCode::NO_CONTENT,
+        "three labels were wanted and given"
+    );
+}
