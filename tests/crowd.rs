@@ -535,13 +535,9 @@ async fn a_skipped_task_comes_back_only_after_the_others() {
     let third = next(&app, token.clone()).await;
     assert_ne!(third, first);
     assert_eq!(
-        app.post_json(
-            &format!("/api/v1/tasks/999999/skip"),
-            Some(&token),
-            &json!({})
-        )
-        .await
-        .status(),
+        app.post_json("/api/v1/tasks/999999/skip", Some(&token), &json!({}))
+            .await
+            .status(),
         StatusCode::NOT_FOUND
     );
 }
