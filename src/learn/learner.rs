@@ -56,6 +56,8 @@ pub struct IterationReport {
     pub stats: Option<UpdateStats>,
     /// Mean true return of fixed-horizon episodes that ended in this iteration.
     pub mean_true_episode_return: Option<f32>,
+    /// r̂'s value of an episode of this iteration's batch (see `Collected`).
+    pub mean_predicted_episode_return: Option<f32>,
     pub new_segments: usize,
 }
 
@@ -192,6 +194,7 @@ impl Learner {
             updated,
             stats,
             mean_true_episode_return: collected.mean_true_episode_return,
+            mean_predicted_episode_return: collected.mean_predicted_episode_return,
             new_segments,
         })
     }
@@ -330,6 +333,7 @@ pub fn simulate_with(
                         left,
                         right,
                         mu_left,
+                        noise: None,
                     });
                 }
             }
@@ -483,6 +487,7 @@ mod tests {
                 mu_left: 0.5,
                 left,
                 right,
+                noise: None,
             })
             .collect();
         learner.fit_reward(&prefs).unwrap();

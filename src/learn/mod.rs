@@ -15,7 +15,10 @@ pub use defaults::{env_defaults, EnvDefaults};
 pub use learner::{Checkpoint, IterationReport, Learner, LearnerConfig};
 pub use ppo::{gae, Ppo, PpoConfig, RolloutBuffer, UpdateStats};
 pub use query::{select_pairs, QuerySelection};
-pub use reward::{bradley_terry_loss, FitReport, RewardConfig, RewardEnsemble};
+pub use reward::{
+    bradley_terry_loss, bradley_terry_loss_per_pair, noise_rate_from_gold, FitReport, RewardConfig,
+    RewardEnsemble,
+};
 pub use rollout::{
     evaluate, train_on_true_reward, Collected, Evaluation, RewardSource, Rollouts, TrueRewardRun,
 };

@@ -147,6 +147,39 @@ pub fn bradley_terry_loss(
     ll.mean_all()?.neg()
 }
 
+/// The same loss with a noise rate per pair (`noise`: `[pairs]`), for labels weighted by
+/// their trainer's reliability: a trainer who answers at random (ε = 1) adds a constant,
+/// so no gradient; a careful one (ε → 0) counts fully.
+pub fn bradley_terry_loss_per_pair(
+    sum_left: &Tensor,
+    sum_right: &Tensor,
+    mu_left: &Tensor,
+    noise: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let diff = (sum_left - sum_right)?;
+    let keep = (noise.ones_like()? - noise)?;
+    let floor = (noise * 0.5)?;
+    let p_left = ((candle_nn::ops::sigmoid(&diff)? * &keep)? + &floor)?;
+    let p_right = ((candle_nn::ops::sigmoid(&diff.neg()?)? * &keep)? + &floor)?;
+    let mu_right = (mu_left.ones_like()? - mu_left)?;
+    let ll = ((mu_left * p_left.log()?)? + (mu_right * p_right.log()?)?)?;
+    ll.mean_all()?.neg()
+}
+
+/// A trainer's noise rate ε (chance of answering at random) from their gold record.
+///
+/// Under the noise model P = (1−ε)·σ + ε/2, someone who follows the true reward on clear-cut
+/// gold pairs is right with probability 1 − ε/2, so ε = 2(1 − accuracy). The accuracy is
+/// smoothed towards the default noise rate (`prior_noise`, worth 4 gold answers), so a
+/// trainer with no or few gold answers keeps about the default.
+pub fn noise_rate_from_gold(answered: i64, correct: i64, prior_noise: f32) -> f32 {
+    const PRIOR_WEIGHT: f64 = 4.0;
+    let prior_accuracy = 1.0 - prior_noise as f64 / 2.0;
+    let accuracy = (correct.max(0) as f64 + PRIOR_WEIGHT * prior_accuracy)
+        / (answered.max(0) as f64 + PRIOR_WEIGHT);
+    (2.0 * (1.0 - accuracy)).clamp(0.02, 1.0) as f32
+}
+
 /// Appends one row of (observation ++ encoded action); zeros for the action unless `use_actions`.
 fn encode_row(o: &[f32], a: &[f32], space: &ActionSpace, use_actions: bool, out: &mut Vec<f32>) {
     out.extend_from_slice(o);
@@ -187,6 +220,7 @@ struct EncodedPair {
     left_len: usize,
     right_len: usize,
     mu: f32,
+    noise: f32,
 }
 
 impl RewardEnsemble {
@@ -354,12 +388,17 @@ impl RewardEnsemble {
         let sums = self.batch_sums(m, batch)?;
         let mu: Vec<f32> = batch.iter().map(|p| p.mu).collect();
         let mu = Tensor::from_vec(mu, batch.len(), &Device::Cpu)?;
-        bradley_terry_loss(
-            &sums.narrow(1, 0, 1)?.squeeze(1)?,
-            &sums.narrow(1, 1, 1)?.squeeze(1)?,
-            &mu,
-            self.cfg.label_noise,
-        )
+        let (left, right) = (
+            sums.narrow(1, 0, 1)?.squeeze(1)?,
+            sums.narrow(1, 1, 1)?.squeeze(1)?,
+        );
+        if batch.iter().all(|p| p.noise == self.cfg.label_noise) {
+            return bradley_terry_loss(&left, &right, &mu, self.cfg.label_noise);
+        }
+        // ε = 1 would make P exactly ½ everywhere: fine for the loss, and log stays finite.
+        let noise: Vec<f32> = batch.iter().map(|p| p.noise).collect();
+        let noise = Tensor::from_vec(noise, batch.len(), &Device::Cpu)?;
+        bradley_terry_loss_per_pair(&left, &right, &mu, &noise)
     }
 
     /// Mean loss of one member over `pairs`, in chunks, without gradients.
@@ -388,6 +427,7 @@ impl RewardEnsemble {
                 left_len: p.left.len(),
                 right_len: p.right.len(),
                 mu: p.mu_left,
+                noise: p.noise.unwrap_or(self.cfg.label_noise).clamp(0.0, 1.0),
             }
         };
         let threshold = (self.cfg.validation_fraction * u64::MAX as f64) as u64;
@@ -771,6 +811,7 @@ mod tests {
                     left: l,
                     right: r,
                     mu_left,
+                    noise: None,
                 }
             })
             .collect();
@@ -795,6 +836,80 @@ mod tests {
         let b = restored.predict_segment(&segs[0]).unwrap();
         assert_eq!(a, b);
         assert!(ensemble.preference_variance(&segs[0], &segs[1]).unwrap() >= 0.0);
+    }
+    #[test]
+    fn noise_rates_from_gold_follow_accuracy_and_start_at_the_default() {
+        assert!((noise_rate_from_gold(0, 0, 0.1) - 0.1).abs() < 1e-6);
+        assert!(noise_rate_from_gold(20, 20, 0.1) < 0.05);
+        assert_eq!(noise_rate_from_gold(20, 0, 0.1), 1.0);
+        let middling = noise_rate_from_gold(20, 15, 0.1);
+        assert!(middling > 0.3 && middling < 0.6, "{middling}");
+    }
+
+    #[test]
+    fn weighting_labels_by_reliability_outvotes_an_adversarial_majority() {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let reward = |o: &[f32]| if o[0] > 0.0 { 1.0 } else { 0.0 };
+        let segs: Vec<Arc<Segment>> = (0..80)
+            .map(|i| {
+                let c: f32 = rng.gen_range(-1.0..1.0);
+                Arc::new(segment(i, |t| vec![c + 0.05 * t as f32 - 0.25], reward))
+            })
+            .collect();
+        // 40 pairs answered truthfully by a careful trainer, 80 answered backwards by one
+        // who failed every gold task.
+        let truthful = |l: &Arc<Segment>, r: &Arc<Segment>| {
+            let d = l.true_return() - r.true_return();
+            if d > 0.0 {
+                1.0
+            } else if d < 0.0 {
+                0.0
+            } else {
+                0.5
+            }
+        };
+        let (good_noise, bad_noise) = (
+            noise_rate_from_gold(10, 10, 0.1),
+            noise_rate_from_gold(10, 0, 0.1),
+        );
+        let prefs = |weighted: bool| -> Vec<Preference> {
+            (0..120)
+                .map(|i| {
+                    let (l, r) = (segs[i % 80].clone(), segs[(i * 7 + 3) % 80].clone());
+                    let careful = i < 40;
+                    let mu = truthful(&l, &r);
+                    Preference {
+                        mu_left: if careful { mu } else { 1.0 - mu },
+                        noise: weighted.then_some(if careful { good_noise } else { bad_noise }),
+                        left: l,
+                        right: r,
+                    }
+                })
+                .collect()
+        };
+        let pairs: Vec<(&Segment, &Segment)> = (0..79)
+            .map(|i| (segs[i].as_ref(), segs[i + 1].as_ref()))
+            .collect();
+        let space = ActionSpace::Discrete(2);
+        let accuracy = |weighted: bool| {
+            let mut ensemble = RewardEnsemble::new(1, &space, RewardConfig::default(), 0).unwrap();
+            let prefs = prefs(weighted);
+            for _ in 0..3 {
+                ensemble.fit(&prefs).unwrap();
+            }
+            ensemble.accuracy_against_truth(&pairs).unwrap()
+        };
+        let (plain, weighted) = (accuracy(false), accuracy(true));
+        eprintln!("reliability weighting: accuracy plain {plain:.3}, weighted {weighted:.3}");
+        assert!(
+            plain < 0.4,
+            "the backwards majority wins unweighted: {plain}"
+        );
+        assert!(
+            weighted > 0.8,
+            "weighted by reliability: {weighted} (plain {plain})"
+        );
     }
 }
 

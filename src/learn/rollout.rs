@@ -24,6 +24,10 @@ pub struct Collected {
     pub env_steps: usize,
     /// Mean true return of the fixed-horizon episodes that ended during this call.
     pub mean_true_episode_return: Option<f32>,
+    /// What r̂ says an episode of this batch is worth: its mean predicted reward per step
+    /// times the horizon (on r̂'s own scale). Beside the true return, a rise of this alone
+    /// is the reward-hacking alarm. `None` when training on the true reward.
+    pub mean_predicted_episode_return: Option<f32>,
 }
 
 /// One environment running fixed-horizon episodes, with its segment under construction.
@@ -193,11 +197,19 @@ impl Rollouts {
         } else {
             Some(episode_returns.iter().sum::<f32>() / episode_returns.len() as f32)
         };
+        let mean_predicted_episode_return = match reward {
+            RewardSource::Learned(_) if !buffer.rewards.is_empty() => Some(
+                buffer.rewards.iter().sum::<f32>() / buffer.rewards.len() as f32
+                    * self.horizon as f32,
+            ),
+            _ => None,
+        };
         Ok(Collected {
             buffer,
             segments,
             env_steps: num_steps * num_envs,
             mean_true_episode_return,
+            mean_predicted_episode_return,
         })
     }
 }

@@ -45,4 +45,7 @@ pub struct Preference {
     pub right: Arc<Segment>,
     /// Target probability that left is better: 1 left, 0 right, 0.5 equal.
     pub mu_left: f32,
+    /// This label's chance of being an answer at random (the trainer's estimated noise
+    /// rate, 0-1); `None` takes the reward model's default `label_noise`.
+    pub noise: Option<f32>,
 }

@@ -204,6 +204,22 @@ impl Store {
         Ok(TaskId(id))
     }
 
+    /// Segments already shown in a gold task of `experiment`.
+    pub async fn gold_segment_ids(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Vec<SegmentId>, StoreError> {
+        let ids: Vec<i64> = sqlx::query_scalar(
+            "SELECT left_segment_id FROM tasks WHERE experiment_id = ?1 AND gold_choice IS NOT NULL
+             UNION SELECT right_segment_id FROM tasks
+             WHERE experiment_id = ?1 AND gold_choice IS NOT NULL",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(ids.into_iter().map(SegmentId).collect())
+    }
+
     pub async fn count_gold_tasks(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
         sqlx::query_scalar(
             "SELECT COUNT(*) FROM tasks WHERE experiment_id = ? AND gold_choice IS NOT NULL",

@@ -2,14 +2,17 @@
 
 use super::WorkerContext;
 use crate::config::{ExperimentConfig, QueryMode};
-use crate::domain::{ExperimentId, SegmentId};
+use crate::domain::Choice;
+use crate::domain::{ExperimentId, SegmentId, TrainerId};
 use crate::learn::{
-    Checkpoint, LabelSchedule, Learner, LearnerConfig, Preference, QuerySelection, Segment,
+    noise_rate_from_gold, Checkpoint, LabelSchedule, Learner, LearnerConfig, Preference,
+    QuerySelection, Segment,
 };
 use crate::render;
 use crate::store::{ExperimentStatus, ModelKind, NewSegment};
 use anyhow::Context;
 use rand::seq::SliceRandom;
+use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::{HashMap, VecDeque};
@@ -43,6 +46,8 @@ pub struct ExperimentWorker {
     schedule: LabelSchedule,
     /// Trainable labels, newest last.
     preferences: VecDeque<Preference>,
+    /// Who gave each of `preferences`, in the same order.
+    preference_trainers: VecDeque<TrainerId>,
     /// Segments of stored tasks, by id, while a preference or a pending pair holds them.
     segments: HashMap<SegmentId, Arc<Segment>>,
     last_label_id: i64,
@@ -97,6 +102,7 @@ impl ExperimentWorker {
             learner,
             schedule,
             preferences: VecDeque::new(),
+            preference_trainers: VecDeque::new(),
             segments: HashMap::new(),
             last_label_id: 0,
             labels_received: 0,
@@ -179,10 +185,13 @@ impl ExperimentWorker {
                     left,
                     right,
                     mu_left,
+                    noise: None,
                 });
+                self.preference_trainers.push_back(row.trainer_id);
                 self.trainable_received += 1;
                 if self.preferences.len() > LABEL_BUFFER {
                     self.preferences.pop_front();
+                    self.preference_trainers.pop_front();
                 }
             }
             self.forget_unused_segments();
@@ -225,7 +234,16 @@ impl ExperimentWorker {
     }
 
     fn refit(&mut self) -> anyhow::Result<()> {
-        let prefs: Vec<Preference> = self.preferences.iter().cloned().collect();
+        let mut prefs: Vec<Preference> = self.preferences.iter().cloned().collect();
+        if self.config.weight_by_reliability {
+            // Each trainer's noise rate from their gold record, refreshed at every refit.
+            let records = block_on(&self.ctx, self.ctx.store.gold_records(self.id))?;
+            let prior = self.learner.config().reward.label_noise;
+            for (pref, trainer) in prefs.iter_mut().zip(&self.preference_trainers) {
+                let (answered, correct) = records.get(trainer).copied().unwrap_or((0, 0));
+                pref.noise = Some(noise_rate_from_gold(answered, correct, prior));
+            }
+        }
         let report = self.learner.fit_reward(&prefs)?;
         self.trainable_at_last_fit = self.trainable_received;
         let version = self.learner.reward_version();
@@ -256,6 +274,11 @@ impl ExperimentWorker {
         )?;
         if report.val_accuracy.is_finite() {
             self.record_metric("reward_val_accuracy", report.val_accuracy as f64)?;
+        }
+        // Built-in environments know the truth: how often this r̂ orders stored segments
+        // as their true returns do (the dashboard plots it per version).
+        if let Some(agreement) = self.reward_accuracy()? {
+            self.record_metric("reward_true_agreement", agreement as f64)?;
         }
         self.record_progress()?;
         tracing::debug!(experiment = %self.id, version, pairs = report.pairs, val_accuracy = report.val_accuracy, "reward model refit");
@@ -299,6 +322,9 @@ impl ExperimentWorker {
             self.iterations += 1;
             if let Some(r) = report.mean_true_episode_return {
                 self.record_metric("rollout_true_return", r as f64)?;
+            }
+            if let Some(r) = report.mean_predicted_episode_return {
+                self.record_metric("rollout_predicted_return", r as f64)?;
             }
             if self
                 .iterations
@@ -385,7 +411,78 @@ impl ExperimentWorker {
             )?;
             self.tasks_created += 1;
         }
+        if !pairs.is_empty() {
+            self.fill_gold()?;
+        }
         Ok(pairs.len())
+    }
+
+    /// Gold tasks wanted: enough that a trainer meeting the quota sees the gold rate's
+    /// share of gold without repeats (each gold task is shown to a trainer once).
+    fn gold_wanted(&self) -> usize {
+        if self.config.gold_rate <= 0.0 {
+            return 0;
+        }
+        let per_trainer = self
+            .config
+            .quota
+            .or(self.config.total_labels)
+            .unwrap_or(100);
+        ((self.config.gold_rate * per_trainer as f64).ceil() as usize + 2).clamp(3, 200)
+    }
+
+    /// Makes gold tasks from stored segments whose true returns differ by at least
+    /// `gold_min_return_gap` of their range, answered by the true return: the lowest
+    /// against the highest, the second lowest against the second highest, and so on.
+    fn fill_gold(&mut self) -> anyhow::Result<()> {
+        let wanted = self.gold_wanted();
+        let store = &self.ctx.store;
+        let have = block_on(&self.ctx, store.count_gold_tasks(self.id))? as usize;
+        if have >= wanted {
+            return Ok(());
+        }
+        let used: std::collections::HashSet<SegmentId> =
+            block_on(&self.ctx, store.gold_segment_ids(self.id))?
+                .into_iter()
+                .collect();
+        let mut candidates: Vec<(SegmentId, f64)> =
+            block_on(&self.ctx, store.sample_segments(self.id, 400))?
+                .into_iter()
+                .filter(|s| !used.contains(&s.id))
+                .map(|s| (s.id, s.true_return))
+                .collect();
+        candidates.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let (Some(lowest), Some(highest)) = (candidates.first(), candidates.last()) else {
+            return Ok(());
+        };
+        let gap = self.config.gold_min_return_gap * (highest.1 - lowest.1);
+        if gap <= 0.0 {
+            return Ok(());
+        }
+        let mut made = 0;
+        for i in 0..candidates.len() / 2 {
+            if have + made >= wanted {
+                break;
+            }
+            let (low, high) = (candidates[i], candidates[candidates.len() - 1 - i]);
+            if high.1 - low.1 < gap {
+                break;
+            }
+            let (left, right, answer) = if self.rng.gen_bool(0.5) {
+                (high.0, low.0, Choice::Left)
+            } else {
+                (low.0, high.0, Choice::Right)
+            };
+            block_on(
+                &self.ctx,
+                store.insert_gold_task(self.id, left, right, answer),
+            )?;
+            made += 1;
+        }
+        if made > 0 {
+            tracing::info!(experiment = %self.id, made, "gold tasks made from widely different returns");
+        }
+        Ok(())
     }
 
     fn store_segment(&mut self, segment: &Arc<Segment>) -> anyhow::Result<SegmentId> {
