@@ -1,4 +1,4 @@
-//! A real browser on /label: headless Chromium driven over WebDriver presses arrow keys, and label rows appear.
+//! A real browser on the trainer pages: headless Chromium driven over WebDriver labels with arrow keys, and joins a study by a Prolific link through to its completion code.
 
 mod common;
 
@@ -215,4 +215,96 @@ async fn arrow_keys_on_the_label_page_store_labels() {
     assert!(labels
         .iter()
         .all(|l| l.response_ms.is_some_and(|ms| ms >= 0)));
+}
+
+#[tokio::test]
+async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota_and_gets_the_code()
+{
+    use clicker::config::ExperimentConfig;
+    use clicker::http::{CreateExperiment, CreateInvite};
+    let app = TestApp::spawn().await;
+    let experiment = app
+        .app
+        .state
+        .create_experiment(&CreateExperiment {
+            name: "prolific study".into(),
+            env: "cartpole".into(),
+            config: ExperimentConfig {
+                quota: Some(2),
+                completion_code: Some("CLICK2DONE".into()),
+                instructions: "Pick the clip where the **pole stays up** longer.".into(),
+                ..Default::default()
+            },
+        })
+        .await
+        .expect("experiment");
+    for i in 0..3 {
+        app.seed_rendered_pair_in(experiment.id, i as f32 * 0.1)
+            .await;
+    }
+    let invite = app
+        .app
+        .state
+        .create_invite(experiment.id, &CreateInvite::default())
+        .await
+        .expect("invite");
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!(
+            "{}{}?PROLIFIC_PID=60a1b2c3d4e5f60718293a4b&STUDY_ID=s1&SESSION_ID=x9",
+            app.url,
+            invite.join_path()
+        ))
+        .await;
+    let text = driver
+        .eval("return document.getElementById('instructions').innerHTML;")
+        .await;
+    assert!(
+        text.as_str()
+            .unwrap_or("")
+            .contains("<strong>pole stays up</strong>"),
+        "instructions come first: {text}"
+    );
+    driver
+        .eval("document.getElementById('start').click(); return null;")
+        .await;
+    let first = driver.wait_ready(None).await;
+    driver.press(ARROW_LEFT).await;
+    driver.wait_ready(Some(&first)).await;
+    driver.press(ARROW_RIGHT).await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let code = loop {
+        let code = driver
+            .eval(
+                "const c = document.getElementById('completion-code'); \
+                 return c ? c.textContent.trim() : '';",
+            )
+            .await;
+        if code.as_str().is_some_and(|c| !c.is_empty()) {
+            break code;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the completion page never showed a code"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(code, "CLICK2DONE");
+    let back = driver
+        .eval("const a = document.getElementById('return'); return a ? a.href : '';")
+        .await;
+    assert_eq!(
+        back,
+        "https://app.prolific.com/submissions/complete?cc=CLICK2DONE"
+    );
+    let stats = app.store().trainer_stats(experiment.id).await.unwrap();
+    assert_eq!(stats.len(), 1);
+    assert_eq!(stats[0].labels, 2);
+    assert_eq!(
+        stats[0].external_id.as_deref(),
+        Some("60a1b2c3d4e5f60718293a4b")
+    );
+    assert!(stats[0].completed_at.is_some());
 }

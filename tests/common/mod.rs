@@ -115,7 +115,11 @@ impl TestApp {
 
     /// Queues a pair of real CartPole clips (20 frames, pole tilting by `tilt` radians).
     pub async fn seed_rendered_pair(&self, tilt: f32) -> TaskId {
-        let experiment = ExperimentId(1);
+        self.seed_rendered_pair_in(ExperimentId(1), tilt).await
+    }
+
+    /// The same, in another experiment.
+    pub async fn seed_rendered_pair_in(&self, experiment: ExperimentId, tilt: f32) -> TaskId {
         let env = clicker::sim::make("cartpole").expect("cartpole");
         let mut ids = Vec::new();
         for side in [-1.0f32, 1.0] {
