@@ -22,6 +22,7 @@ pub struct App {
     pub admin_token: Secret,
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<JoinHandle<std::io::Result<()>>>,
+    housekeeping: JoinHandle<()>,
 }
 
 impl App {
@@ -62,6 +63,7 @@ impl App {
         if state.config.start_workers {
             start_workers(&state).await?;
         }
+        let housekeeping = tokio::spawn(housekeeping(store.clone()));
         let (tx, rx) = oneshot::channel::<()>();
         let router = http::router(state.clone());
         let server = tokio::spawn(async move {
@@ -78,6 +80,7 @@ impl App {
             admin_token,
             shutdown: Some(tx),
             server: Some(server),
+            housekeeping,
         })
     }
 
@@ -127,8 +130,24 @@ impl App {
     }
 
     async fn stop_workers(&self) {
+        self.housekeeping.abort();
         let workers = self.state.workers.clone();
         let _ = tokio::task::spawn_blocking(move || workers.shutdown()).await;
+    }
+}
+
+/// Every minute: drops expired leases and sessions, so neither table grows without bound
+/// (expired rows already hold nothing back; the lease query ignores them).
+async fn housekeeping(store: Store) {
+    let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
+    loop {
+        every.tick().await;
+        if let Err(e) = store.delete_expired_leases().await {
+            tracing::warn!(error = %e, "cannot delete expired leases");
+        }
+        if let Err(e) = store.delete_expired_sessions().await {
+            tracing::warn!(error = %e, "cannot delete expired sessions");
+        }
     }
 }
 

@@ -277,6 +277,16 @@ impl Store {
         Ok(())
     }
 
+    /// Deletes sessions that ran out (they no longer sign anyone in; this keeps the table small).
+    pub async fn delete_expired_sessions(&self) -> Result<u64, StoreError> {
+        let done =
+            sqlx::query("DELETE FROM sessions WHERE expires_at IS NOT NULL AND expires_at <= ?")
+                .bind(now_ms())
+                .execute(self.pool())
+                .await?;
+        Ok(done.rows_affected())
+    }
+
     /// Ends a session (sign-out); the trainer's other sessions stay.
     pub async fn delete_session(&self, token_hash: &str) -> Result<(), StoreError> {
         sqlx::query("DELETE FROM sessions WHERE token_hash = ?")
