@@ -131,11 +131,20 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
         final_return.is_some_and(|m| m.value >= 1.0 && m.value <= 500.0),
         "{final_return:?}"
     );
-    assert!(store
-        .latest_metric(EXPERIMENT, "reward_accuracy")
-        .await
-        .unwrap()
-        .is_some());
+    for series in [
+        "reward_accuracy",
+        "reward_true_agreement",
+        "rollout_predicted_return",
+    ] {
+        assert!(
+            store
+                .latest_metric(EXPERIMENT, series)
+                .await
+                .unwrap()
+                .is_some(),
+            "no {series} recorded"
+        );
+    }
     // Every queued clip was rendered into the cache.
     let segment = store
         .segment(clicker::domain::SegmentId(1))
@@ -244,4 +253,63 @@ async fn the_worker_learns_to_balance_the_pole_from_100_oracle_labels() {
         "after 100 labels the policy only reaches {learnt}"
     );
     assert_eq!(store.count_labels(EXPERIMENT).await.unwrap(), 100);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_worker_makes_gold_from_pairs_whose_true_returns_differ_widely() {
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = ExperimentConfig {
+            gold_rate: 0.2,
+            ..small_experiment()
+        }
+    })
+    .await;
+    let (ctx, store, _) = worker_and_oracle(&app).await;
+    tokio::task::spawn_blocking({
+        let store = store.clone();
+        move || {
+            let rt = ctx.runtime.clone();
+            let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+            for _ in 0..50 {
+                worker.run_once().expect("worker step");
+                if rt.block_on(store.count_gold_tasks(EXPERIMENT)).unwrap() > 0 {
+                    return;
+                }
+            }
+            panic!("no gold task after 50 steps");
+        }
+    })
+    .await
+    .unwrap();
+    // 20 labels at 20 % gold: ceil(4) + 2 = 6 gold tasks wanted.
+    let gold = store.count_gold_tasks(EXPERIMENT).await.unwrap();
+    assert!((1..=6).contains(&gold), "{gold} gold tasks");
+    let segments = store.sample_segments(EXPERIMENT, 400).await.unwrap();
+    let (lo, hi) = segments.iter().fold((f64::MAX, f64::MIN), |(lo, hi), s| {
+        (lo.min(s.true_return), hi.max(s.true_return))
+    });
+    for id in 1..=store.count_tasks(EXPERIMENT).await.unwrap() {
+        let task = clicker::domain::TaskId(id);
+        let Some(answer) = store.gold_answer(task).await.unwrap() else {
+            continue;
+        };
+        let truth = store.task_truth(task).await.unwrap().unwrap();
+        let better = if truth.left_return > truth.right_return {
+            clicker::domain::Choice::Left
+        } else {
+            clicker::domain::Choice::Right
+        };
+        assert_eq!(answer, better, "gold answers follow the true return");
+        let gap = (truth.left_return - truth.right_return).abs();
+        assert!(
+            gap >= 0.5 * (hi - lo) - 1e-9,
+            "gap {gap} of range {}",
+            hi - lo
+        );
+    }
+    assert_eq!(
+        store.count_open_tasks(EXPERIMENT).await.unwrap(),
+        store.count_tasks(EXPERIMENT).await.unwrap() - gold,
+        "gold is not counted as queue depth"
+    );
 }
