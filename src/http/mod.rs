@@ -4,6 +4,7 @@ mod admin_ops;
 mod api;
 mod auth;
 mod clips;
+mod dashboard;
 mod error;
 mod json;
 mod pages;
@@ -42,6 +43,7 @@ pub fn router(state: AppState) -> Router {
         .merge(pages::router())
         .merge(api::router())
         .merge(clips::router())
+        .merge(dashboard::router())
         .layer(RequestBodyLimitLayer::new(max_body))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,

@@ -1,5 +1,6 @@
 //! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
 
+mod dashboard;
 mod experiments;
 mod invites;
 mod labels;
@@ -9,6 +10,7 @@ mod segments;
 mod tasks;
 mod trainers;
 
+pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
 pub use labels::{LabelInsert, LabelRow, NewLabel};

@@ -1,0 +1,470 @@
+//! The admin dashboard: sign-in, the experiments overview with its create form, and the router of every `/admin` page.
+
+mod experiment;
+mod format;
+mod plot;
+
+use super::{
+    check_csrf, cookie_value, hash_token, new_token, Admin, AppError, AppState, Caller,
+    CreateExperiment, ADMIN_COOKIE, EXTERNAL_ENV,
+};
+use crate::config::{ExperimentConfig, QueryMode};
+use crate::store::{now_ms, ExperimentRow, Role};
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{FromRequestParts, State};
+use axum::http::request::Parts;
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use axum::{Form, Router};
+use plot::Svg;
+use serde::Deserialize;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/admin", get(index))
+        .route("/admin/login", get(login_page).post(login))
+        .route("/admin/logout", post(logout))
+        .route("/admin/experiments", post(create_experiment))
+        .route("/static/admin.css", get(admin_css))
+        .merge(experiment::router())
+}
+
+/// How long a dashboard sign-in lasts.
+const ADMIN_SESSION_S: i64 = 12 * 3600;
+
+// ---- errors and the admin extractor, as HTML ----
+
+/// An error shown as an HTML page (the API's errors are JSON; a browser gets a page).
+pub struct PageError(pub AppError);
+
+impl<E: Into<AppError>> From<E> for PageError {
+    fn from(e: E) -> PageError {
+        PageError(e.into())
+    }
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin_error.html")]
+struct ErrorPage {
+    title: String,
+    csrf: String,
+    status: String,
+    message: String,
+}
+
+impl IntoResponse for PageError {
+    fn into_response(self) -> Response {
+        let status = self.0.status_code();
+        let message = match &self.0 {
+            AppError::Store(e) => {
+                tracing::error!(error = %e, "database error");
+                "Something went wrong on the server; the log has the details.".to_string()
+            }
+            AppError::Internal(e) => {
+                tracing::error!(error = %e, "internal error");
+                "Something went wrong on the server; the log has the details.".to_string()
+            }
+            other => other.to_string(),
+        };
+        let page = ErrorPage {
+            title: format!("{} — Clicker admin", status.as_str()),
+            csrf: String::new(),
+            status: format!(
+                "{} {}",
+                status.as_str(),
+                status.canonical_reason().unwrap_or("")
+            ),
+            message,
+        };
+        no_store((status, page).into_response())
+    }
+}
+
+/// The admin, for pages: no or an unknown cookie redirects to the sign-in page, a
+/// trainer's credentials get an HTML 403.
+pub struct AdminPage(pub Caller);
+
+impl AdminPage {
+    /// The anti-CSRF token every form of the page carries.
+    pub fn csrf(&self) -> String {
+        self.0.csrf.clone().unwrap_or_default()
+    }
+
+    /// Refuses a form whose `csrf` field does not match the session.
+    pub fn check(&self, sent: &str) -> Result<(), PageError> {
+        check_csrf(&self.0, sent).map_err(PageError)
+    }
+}
+
+impl FromRequestParts<AppState> for AdminPage {
+    type Rejection = Response;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Response> {
+        match Admin::from_request_parts(parts, state).await {
+            Ok(Admin(caller)) => Ok(AdminPage(caller)),
+            Err(AppError::Unauthorized(_)) => Err(Redirect::to("/admin/login").into_response()),
+            Err(e) => Err(PageError(e).into_response()),
+        }
+    }
+}
+
+/// Dashboard pages hold secrets (join links) and live figures: never cached.
+fn no_store(mut response: Response) -> Response {
+    response
+        .headers_mut()
+        .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    response
+}
+
+fn page(status: StatusCode, template: impl IntoResponse) -> Response {
+    no_store((status, template).into_response())
+}
+
+// ---- sign-in ----
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin_login.html")]
+struct LoginPage {
+    title: String,
+    csrf: String,
+    message: Option<String>,
+}
+
+fn login_form(status: StatusCode, message: Option<String>) -> Response {
+    page(
+        status,
+        LoginPage {
+            title: "Sign in — Clicker admin".into(),
+            csrf: String::new(),
+            message,
+        },
+    )
+}
+
+async fn login_page() -> Response {
+    login_form(StatusCode::OK, None)
+}
+
+#[derive(Debug, Deserialize)]
+struct LoginForm {
+    #[serde(default)]
+    token: String,
+}
+
+async fn login(
+    State(state): State<AppState>,
+    Form(form): Form<LoginForm>,
+) -> Result<Response, PageError> {
+    let token = form.token.trim();
+    let admin = if token.is_empty() {
+        None
+    } else {
+        state
+            .store
+            .trainer_by_token_hash(&hash_token(token))
+            .await?
+            .filter(|t| t.role == Role::Admin)
+    };
+    let Some(admin) = admin else {
+        return Ok(login_form(
+            StatusCode::UNAUTHORIZED,
+            Some("That is not the admin token. It is printed when the server starts (or set with CLICKER_ADMIN_TOKEN).".into()),
+        ));
+    };
+    let session = new_token();
+    state
+        .store
+        .create_session(
+            admin.id,
+            &hash_token(&session),
+            Some(now_ms() + ADMIN_SESSION_S * 1000),
+        )
+        .await?;
+    tracing::info!("admin signed in to the dashboard");
+    let cookie = format!(
+        "{ADMIN_COOKIE}={session}; Path=/admin; HttpOnly; SameSite=Strict; Max-Age={ADMIN_SESSION_S}"
+    );
+    let cookie = HeaderValue::from_str(&cookie)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("bad cookie header: {e}")))?;
+    let mut response = Redirect::to("/admin").into_response();
+    response.headers_mut().insert(header::SET_COOKIE, cookie);
+    Ok(response)
+}
+
+/// A form that carries nothing but the anti-CSRF token.
+#[derive(Debug, Deserialize)]
+pub struct CsrfForm {
+    #[serde(default)]
+    pub csrf: String,
+}
+
+async fn logout(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    headers: HeaderMap,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    if let Some(session) = cookie_value(&headers, ADMIN_COOKIE) {
+        state.store.delete_session(&hash_token(&session)).await?;
+    }
+    let mut response = Redirect::to("/admin/login").into_response();
+    response.headers_mut().insert(
+        header::SET_COOKIE,
+        HeaderValue::from_static(
+            "clicker_admin=; Path=/admin; HttpOnly; SameSite=Strict; Max-Age=0",
+        ),
+    );
+    Ok(response)
+}
+
+// ---- the overview ----
+
+/// One experiment's line on the overview.
+struct ExperimentCard {
+    id: i64,
+    name: String,
+    env: String,
+    status: &'static str,
+    labels: i64,
+    labels_last_hour: i64,
+    open_tasks: i64,
+    leases: i64,
+    policy_version: i64,
+    reward_version: i64,
+    mean_true_return: String,
+    spark: Svg,
+}
+
+struct Choice {
+    value: String,
+    selected: bool,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin_index.html")]
+struct IndexPage {
+    title: String,
+    csrf: String,
+    experiments: Vec<ExperimentCard>,
+    form: ExperimentForm,
+    envs: Vec<Choice>,
+    queries: Vec<Choice>,
+    error: Option<String>,
+}
+
+/// The create-experiment form as typed: every field text, so a refused form comes back as it was.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default)]
+pub struct ExperimentForm {
+    pub csrf: String,
+    pub name: String,
+    pub env: String,
+    pub redundancy: String,
+    pub gold_rate: String,
+    pub quota: String,
+    pub completion_code: String,
+    pub instructions: String,
+    pub total_labels: String,
+    pub total_timesteps: String,
+    pub seed: String,
+    pub query: String,
+}
+
+impl ExperimentForm {
+    /// The blank form, showing the defaults a new experiment gets.
+    fn with_defaults() -> ExperimentForm {
+        let d = ExperimentConfig::default();
+        let opt = |v: Option<usize>| v.map(|v| v.to_string()).unwrap_or_default();
+        ExperimentForm {
+            env: "cartpole".into(),
+            redundancy: d.redundancy.to_string(),
+            gold_rate: d.gold_rate.to_string(),
+            quota: opt(d.quota),
+            completion_code: d.completion_code.unwrap_or_default(),
+            total_labels: opt(d.total_labels),
+            total_timesteps: d.total_timesteps.map(|v| v.to_string()).unwrap_or_default(),
+            seed: d.seed.to_string(),
+            query: query_name(d.query).into(),
+            ..ExperimentForm::default()
+        }
+    }
+
+    /// The request the form describes; a blank field keeps its default.
+    fn parse(&self) -> Result<CreateExperiment, AppError> {
+        let mut config = ExperimentConfig::default();
+        if let Some(v) = number(&self.redundancy, "redundancy")? {
+            config.redundancy = v;
+        }
+        if let Some(v) = number(&self.gold_rate, "gold rate")? {
+            config.gold_rate = v;
+        }
+        if let Some(v) = number(&self.quota, "quota")? {
+            config.quota = Some(v);
+        }
+        let code = self.completion_code.trim();
+        if !code.is_empty() {
+            config.completion_code = Some(code.to_string());
+        }
+        config.instructions = self.instructions.trim().replace("\r\n", "\n");
+        if let Some(v) = number(&self.total_labels, "total labels")? {
+            config.total_labels = Some(v);
+        }
+        if let Some(v) = number(&self.total_timesteps, "total timesteps")? {
+            config.total_timesteps = Some(v);
+        }
+        if let Some(v) = number(&self.seed, "seed")? {
+            config.seed = v;
+        }
+        config.query = match self.query.trim() {
+            "" | "disagreement" => QueryMode::Disagreement,
+            "uniform" => QueryMode::Uniform,
+            other => {
+                return Err(AppError::Unprocessable(format!(
+                    "query mode must be disagreement or uniform; got {other:?}"
+                )))
+            }
+        };
+        Ok(CreateExperiment {
+            name: self.name.clone(),
+            env: self.env.trim().to_string(),
+            config,
+        })
+    }
+}
+
+fn query_name(q: QueryMode) -> &'static str {
+    match q {
+        QueryMode::Disagreement => "disagreement",
+        QueryMode::Uniform => "uniform",
+    }
+}
+
+/// A form field as a number; blank is `None`.
+fn number<T: std::str::FromStr>(raw: &str, field: &str) -> Result<Option<T>, AppError> {
+    let raw = raw.trim();
+    if raw.is_empty() {
+        return Ok(None);
+    }
+    raw.parse().map(Some).map_err(|_| {
+        AppError::Unprocessable(format!("{field} must be a number in range; got {raw:?}"))
+    })
+}
+
+async fn experiment_card(
+    state: &AppState,
+    row: &ExperimentRow,
+) -> Result<ExperimentCard, AppError> {
+    let store = &state.store;
+    let now = now_ms();
+    let hour = 3_600_000;
+    let buckets = store.label_buckets(row.id, now - 24 * hour, hour).await?;
+    let mut per_hour = vec![0.0; 24];
+    for b in &buckets {
+        let i = ((b.start_ms - (now - 24 * hour)) / hour) as usize;
+        if let Some(slot) = per_hour.get_mut(i) {
+            *slot = b.labels as f64;
+        }
+    }
+    let mean_true_return = store
+        .latest_metric(row.id, "mean_true_return")
+        .await?
+        .map_or_else(|| "—".to_string(), |m| format!("{:.1}", m.value));
+    Ok(ExperimentCard {
+        id: row.id.0,
+        name: row.name.clone(),
+        env: row.env_id.clone(),
+        status: row.status.as_str(),
+        labels: store.count_labels(row.id).await?,
+        labels_last_hour: store.count_labels_since(row.id, now - hour).await?,
+        open_tasks: store.count_open_tasks(row.id).await?,
+        leases: store.count_live_leases(row.id, now).await?,
+        policy_version: row.policy_version,
+        reward_version: row.reward_model_version,
+        mean_true_return,
+        spark: plot::sparkline(
+            &format!(
+                "labels per hour over the last 24 hours: {}",
+                buckets.iter().map(|b| b.labels).sum::<i64>()
+            ),
+            &per_hour,
+        ),
+    })
+}
+
+async fn index_page(
+    state: &AppState,
+    admin: &AdminPage,
+    form: ExperimentForm,
+    error: Option<String>,
+) -> Result<IndexPage, AppError> {
+    let mut experiments = Vec::new();
+    for row in state.store.list_experiments().await? {
+        experiments.push(experiment_card(state, &row).await?);
+    }
+    let envs = crate::sim::ENV_IDS
+        .iter()
+        .copied()
+        .chain([EXTERNAL_ENV])
+        .map(|id| Choice {
+            value: id.to_string(),
+            selected: id == form.env.trim(),
+        })
+        .collect();
+    let queries = [QueryMode::Disagreement, QueryMode::Uniform]
+        .into_iter()
+        .map(|q| Choice {
+            value: query_name(q).to_string(),
+            selected: query_name(q) == form.query.trim(),
+        })
+        .collect();
+    Ok(IndexPage {
+        title: "Experiments — Clicker admin".into(),
+        csrf: admin.csrf(),
+        experiments,
+        form,
+        envs,
+        queries,
+        error,
+    })
+}
+
+async fn index(State(state): State<AppState>, admin: AdminPage) -> Result<Response, PageError> {
+    let page_ = index_page(&state, &admin, ExperimentForm::with_defaults(), None).await?;
+    Ok(page(StatusCode::OK, page_))
+}
+
+async fn create_experiment(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Form(form): Form<ExperimentForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let created = match form.parse() {
+        Ok(req) => state.create_experiment(&req).await,
+        Err(e) => Err(e),
+    };
+    match created {
+        Ok(row) => Ok(Redirect::to(&format!("/admin/experiments/{}", row.id)).into_response()),
+        Err(e @ (AppError::Unprocessable(_) | AppError::Conflict(_) | AppError::BadRequest(_))) => {
+            let status = e.status_code();
+            let page_ = index_page(&state, &admin, form, Some(e.to_string())).await?;
+            Ok(page(status, page_))
+        }
+        Err(e) => Err(PageError(e)),
+    }
+}
+
+async fn admin_css() -> Response {
+    (
+        StatusCode::OK,
+        [
+            (header::CONTENT_TYPE, "text/css; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        include_str!("../../static/admin.css"),
+    )
+        .into_response()
+}

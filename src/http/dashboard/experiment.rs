@@ -1,0 +1,647 @@
+//! One experiment on the dashboard: its plots, clips, trainers and invites, the actions on it, and label export.
+
+use super::format::{duration_ms, percent, utc};
+use super::plot::{self, LineChart, Series, Svg, XTicks};
+use super::{page, AdminPage, CsrfForm, PageError};
+use crate::domain::{ExperimentId, TrainerId};
+use crate::http::{AppError, AppState, CreateInvite, CreatedInvite};
+use crate::store::{now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStatus};
+use askama::Template;
+use askama_web::WebTemplate;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use axum::{Form, Router};
+use serde::Deserialize;
+use serde_json::json;
+use std::fmt::Write;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/admin/experiments/{id}", get(show))
+        .route("/admin/experiments/{id}/pause", post(pause))
+        .route("/admin/experiments/{id}/resume", post(resume))
+        .route("/admin/experiments/{id}/invites", post(create_invite))
+        .route(
+            "/admin/experiments/{id}/invites/{invite}/revoke",
+            post(revoke_invite),
+        )
+        .route(
+            "/admin/experiments/{id}/trainers/{trainer}/{action}",
+            post(set_trainer_status),
+        )
+        .route("/admin/experiments/{id}/export.jsonl", get(export_jsonl))
+        .route("/admin/experiments/{id}/export.csv", get(export_csv))
+}
+
+const HOUR_MS: i64 = 3_600_000;
+/// Points per metric series drawn; the newest are kept.
+const SERIES_POINTS: i64 = 2000;
+/// Clips of the current policy shown.
+const CLIPS_SHOWN: i64 = 6;
+/// Labels read per query while exporting.
+const EXPORT_PAGE: i64 = 1000;
+
+const BLUE: &str = "#2b56b8";
+const ORANGE: &str = "#c2571a";
+const GREEN: &str = "#2e7d32";
+
+struct ClipView {
+    url: String,
+    caption: String,
+}
+
+struct TrainerView {
+    id: i64,
+    name: String,
+    platform: String,
+    labels: i64,
+    gold: String,
+    agreement: String,
+    median_response: String,
+    status: &'static str,
+    reason: String,
+    completed: String,
+    paused: bool,
+}
+
+struct InviteView {
+    id: i64,
+    prefix: String,
+    note: String,
+    uses: String,
+    expires: String,
+    state: &'static str,
+    /// `state` as a CSS class name.
+    state_class: &'static str,
+    revocable: bool,
+}
+
+/// A just-made invite: the only time its code is shown.
+struct NewInviteView {
+    url: String,
+    prolific_url: String,
+    mturk_note: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin_experiment.html")]
+struct ExperimentPage {
+    title: String,
+    csrf: String,
+    id: i64,
+    name: String,
+    env: String,
+    status: &'static str,
+    running: bool,
+    resumable: bool,
+    worker_running: bool,
+    error: Option<String>,
+    created: String,
+    env_steps: i64,
+    policy_version: i64,
+    reward_version: i64,
+    labels: i64,
+    labels_last_hour: i64,
+    open_tasks: i64,
+    leases: i64,
+    config_json: String,
+    labels_cumulative: Svg,
+    labels_hourly: Svg,
+    reward_plot: Svg,
+    returns_plot: Svg,
+    clips: Vec<ClipView>,
+    trainers: Vec<TrainerView>,
+    invites: Vec<InviteView>,
+    new_invite: Option<NewInviteView>,
+    invite_error: Option<String>,
+}
+
+fn experiment_id(raw: &str) -> Result<ExperimentId, AppError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|id| *id > 0)
+        .map(ExperimentId)
+        .ok_or_else(|| AppError::NotFound(format!("no experiment with id {raw:?}")))
+}
+
+async fn series(
+    state: &AppState,
+    id: ExperimentId,
+    name: &str,
+) -> Result<Vec<(f64, f64)>, AppError> {
+    Ok(state
+        .store
+        .metric_series(id, name, SERIES_POINTS)
+        .await?
+        .into_iter()
+        .map(|p| (p.env_steps as f64, p.value))
+        .collect())
+}
+
+/// Cumulative labels since the first one, in minutes for a short history and hours after.
+async fn labels_cumulative(state: &AppState, id: ExperimentId) -> Result<Svg, AppError> {
+    let title = "Labels over time (cumulative)";
+    let Some((first, last)) = state.store.label_time_span(id).await? else {
+        return Ok(plot::line_chart(&LineChart {
+            title: title.into(),
+            x_label: String::new(),
+            y_label: String::new(),
+            y2_label: String::new(),
+            x_ticks: XTicks::Number,
+            y_range: None,
+            series: vec![Series::new("labels", BLUE, vec![])],
+        }));
+    };
+    let span = (last - first).max(1);
+    let (unit_ms, unit) = if span < 3 * HOUR_MS {
+        (60_000.0, "minutes")
+    } else {
+        (HOUR_MS as f64, "hours")
+    };
+    let bucket = (span / 150).max(1000);
+    let mut total = 0i64;
+    let mut points = vec![(0.0, 0.0)];
+    for b in state.store.label_buckets(id, first, bucket).await? {
+        total += b.labels;
+        let end = (b.start_ms + bucket - first) as f64 / unit_ms;
+        points.push((end, total as f64));
+    }
+    Ok(plot::line_chart(&LineChart {
+        title: title.into(),
+        x_label: format!("{unit} since the first label"),
+        y_label: "labels".into(),
+        y2_label: String::new(),
+        x_ticks: XTicks::Number,
+        y_range: None,
+        series: vec![Series::new("labels", BLUE, points)],
+    }))
+}
+
+/// Labels per hour over the last two days.
+async fn labels_hourly(state: &AppState, id: ExperimentId) -> Result<Svg, AppError> {
+    let now = now_ms();
+    let since = now - 48 * HOUR_MS;
+    let bars: Vec<(f64, f64)> = state
+        .store
+        .label_buckets(id, since, HOUR_MS)
+        .await?
+        .into_iter()
+        .map(|b| ((b.start_ms - now) as f64 / HOUR_MS as f64, b.labels as f64))
+        .collect();
+    Ok(plot::bar_chart(
+        "Labels per hour, last 48 hours",
+        "hours ago",
+        "labels / hour",
+        XTicks::HoursAgo,
+        (-48.0, 0.0),
+        1.0,
+        &bars,
+    ))
+}
+
+async fn reward_plot(state: &AppState, id: ExperimentId) -> Result<Svg, AppError> {
+    Ok(plot::line_chart(&LineChart {
+        title: "Reward model versions".into(),
+        x_label: "environment steps".into(),
+        y_label: "share of pairs".into(),
+        y2_label: String::new(),
+        x_ticks: XTicks::Number,
+        y_range: Some((0.0, 1.0)),
+        series: vec![
+            Series::new(
+                "validation accuracy on held-out labels",
+                BLUE,
+                series(state, id, "reward_val_accuracy").await?,
+            ),
+            Series::new(
+                "agreement with the true reward",
+                GREEN,
+                series(state, id, "reward_true_agreement").await?,
+            ),
+        ],
+    }))
+}
+
+async fn returns_plot(state: &AppState, id: ExperimentId) -> Result<Svg, AppError> {
+    Ok(plot::line_chart(&LineChart {
+        title: "The policy's true and predicted return".into(),
+        x_label: "environment steps".into(),
+        y_label: "true return".into(),
+        y2_label: "predicted return (r̂)".into(),
+        x_ticks: XTicks::Number,
+        y_range: None,
+        series: vec![
+            Series::new(
+                "true return (evaluation)",
+                BLUE,
+                series(state, id, "mean_true_return").await?,
+            ),
+            Series::new(
+                "true return (training rollouts)",
+                BLUE,
+                series(state, id, "rollout_true_return").await?,
+            )
+            .dashed(),
+            Series::new(
+                "predicted return r̂ (training rollouts)",
+                ORANGE,
+                series(state, id, "rollout_predicted_return").await?,
+            )
+            .on_right(),
+        ],
+    }))
+}
+
+fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
+    let platform = match (&s.platform, &s.external_id) {
+        (Some(p), Some(x)) => format!("{p}: {x}"),
+        (Some(p), None) => p.clone(),
+        (None, Some(x)) => x.clone(),
+        (None, None) => "—".into(),
+    };
+    let gold = if s.gold_answered > 0 {
+        format!(
+            "{}/{} ({})",
+            s.gold_correct,
+            s.gold_answered,
+            percent(s.gold_accuracy())
+        )
+    } else {
+        "—".into()
+    };
+    TrainerView {
+        id: s.trainer_id.0,
+        name: s.display_name.clone(),
+        platform,
+        labels: s.labels,
+        gold,
+        agreement: percent(s.agreement()),
+        median_response: duration_ms(s.median_response_ms),
+        status: s.status.as_str(),
+        reason: s.status_reason.clone().unwrap_or_default(),
+        completed: s.completed_at.map_or_else(|| "—".into(), utc),
+        paused: s.status == TrainerStatus::Paused,
+    }
+}
+
+fn invite_view(i: &InviteRow, now: i64) -> InviteView {
+    let state = if i.revoked {
+        "revoked"
+    } else if i.expires_at.is_some_and(|t| t <= now) {
+        "expired"
+    } else if i.max_uses.is_some_and(|m| i.uses >= m) {
+        "used up"
+    } else {
+        "active"
+    };
+    InviteView {
+        id: i.id,
+        prefix: i.code_prefix.clone(),
+        note: i.note.clone(),
+        uses: match i.max_uses {
+            Some(m) => format!("{} / {m}", i.uses),
+            None => format!("{} / any", i.uses),
+        },
+        expires: i.expires_at.map_or_else(|| "never".into(), utc),
+        state,
+        state_class: if state == "used up" { "used-up" } else { state },
+        revocable: !i.revoked,
+    }
+}
+
+/// Where this server is reached from the admin's browser, for links to paste elsewhere.
+fn base_url(headers: &HeaderMap) -> String {
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("127.0.0.1:3000");
+    let scheme = headers
+        .get("x-forwarded-proto")
+        .and_then(|h| h.to_str().ok())
+        .filter(|p| *p == "https")
+        .unwrap_or("http");
+    format!("{scheme}://{host}")
+}
+
+fn new_invite_view(created: &CreatedInvite, headers: &HeaderMap) -> NewInviteView {
+    let url = format!("{}{}", base_url(headers), created.join_path());
+    NewInviteView {
+        prolific_url: format!(
+            "{url}?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}&SESSION_ID={{{{%SESSION_ID%}}}}"
+        ),
+        mturk_note: format!(
+            "{url} — as an MTurk ExternalQuestion, MTurk appends workerId, hitId and assignmentId itself."
+        ),
+        url,
+    }
+}
+
+async fn experiment_page(
+    state: &AppState,
+    admin: &AdminPage,
+    row: &ExperimentRow,
+    new_invite: Option<NewInviteView>,
+    invite_error: Option<String>,
+) -> Result<ExperimentPage, AppError> {
+    let store = &state.store;
+    let id = row.id;
+    let now = now_ms();
+    let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
+        .and_then(|v| serde_json::to_string_pretty(&v))
+        .unwrap_or_else(|_| row.config_json.clone());
+    let clips = store
+        .newest_policy_clips(id, CLIPS_SHOWN)
+        .await?
+        .into_iter()
+        .map(|c| ClipView {
+            url: format!("/clips/{}.gif", c.clip_key),
+            caption: format!(
+                "policy v{}, segment {}: true return {:.1}",
+                c.policy_version, c.segment_id, c.true_return
+            ),
+        })
+        .collect();
+    let trainers = store
+        .trainer_stats(id)
+        .await?
+        .iter()
+        .map(trainer_view)
+        .collect();
+    let invites = store
+        .list_invites(id)
+        .await?
+        .iter()
+        .rev()
+        .map(|i| invite_view(i, now))
+        .collect();
+    Ok(ExperimentPage {
+        title: format!("{} — Clicker admin", row.name),
+        csrf: admin.csrf(),
+        id: id.0,
+        name: row.name.clone(),
+        env: row.env_id.clone(),
+        status: row.status.as_str(),
+        running: row.status == ExperimentStatus::Running,
+        resumable: matches!(
+            row.status,
+            ExperimentStatus::Paused | ExperimentStatus::Failed
+        ),
+        worker_running: state.workers.is_running(id),
+        error: row.error.clone(),
+        created: utc(row.created_at),
+        env_steps: row.env_steps,
+        policy_version: row.policy_version,
+        reward_version: row.reward_model_version,
+        labels: store.count_labels(id).await?,
+        labels_last_hour: store.count_labels_since(id, now - HOUR_MS).await?,
+        open_tasks: store.count_open_tasks(id).await?,
+        leases: store.count_live_leases(id, now).await?,
+        config_json,
+        labels_cumulative: labels_cumulative(state, id).await?,
+        labels_hourly: labels_hourly(state, id).await?,
+        reward_plot: reward_plot(state, id).await?,
+        returns_plot: returns_plot(state, id).await?,
+        clips,
+        trainers,
+        invites,
+        new_invite,
+        invite_error,
+    })
+}
+
+async fn show(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    let row = state.experiment_or_404(experiment_id(&raw)?).await?;
+    let view = experiment_page(&state, &admin, &row, None, None).await?;
+    Ok(page(StatusCode::OK, view))
+}
+
+fn back_to(id: ExperimentId) -> Response {
+    Redirect::to(&format!("/admin/experiments/{id}")).into_response()
+}
+
+async fn pause(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    state.pause_experiment(id).await?;
+    Ok(back_to(id))
+}
+
+async fn resume(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    state.resume_experiment(id).await?;
+    Ok(back_to(id))
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+struct InviteForm {
+    csrf: String,
+    max_uses: String,
+    expires_in_hours: String,
+    note: String,
+}
+
+async fn create_invite(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+    headers: HeaderMap,
+    Form(form): Form<InviteForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    let row = state.experiment_or_404(id).await?;
+    let made = async {
+        let req = CreateInvite {
+            max_uses: super::number(&form.max_uses, "max uses")?,
+            expires_in_hours: super::number(&form.expires_in_hours, "expires in hours")?,
+            note: form.note.clone(),
+        };
+        state.create_invite(id, &req).await
+    }
+    .await;
+    match made {
+        Ok(created) => {
+            tracing::info!(experiment = %id, invite = created.invite.id, "invite created from the dashboard");
+            let view = new_invite_view(&created, &headers);
+            let page_ = experiment_page(&state, &admin, &row, Some(view), None).await?;
+            Ok(page(StatusCode::CREATED, page_))
+        }
+        Err(e @ AppError::Unprocessable(_)) => {
+            let page_ = experiment_page(&state, &admin, &row, None, Some(e.to_string())).await?;
+            Ok(page(StatusCode::UNPROCESSABLE_ENTITY, page_))
+        }
+        Err(e) => Err(PageError(e)),
+    }
+}
+
+async fn revoke_invite(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path((raw, raw_invite)): Path<(String, String)>,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    let not_found = || AppError::NotFound(format!("experiment {id} has no invite {raw_invite:?}"));
+    let invite: i64 = raw_invite.parse().map_err(|_| not_found())?;
+    // The invite must belong to the experiment the page is about.
+    let belongs = state
+        .store
+        .list_invites(id)
+        .await?
+        .iter()
+        .any(|i| i.id == invite);
+    if !belongs {
+        return Err(not_found().into());
+    }
+    state.store.revoke_invite(invite).await?;
+    tracing::info!(experiment = %id, invite, "invite revoked from the dashboard");
+    Ok(back_to(id))
+}
+
+async fn set_trainer_status(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path((raw, raw_trainer, action)): Path<(String, String, String)>,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    state.experiment_or_404(id).await?;
+    let (status, reason) = match action.as_str() {
+        "pause" => (TrainerStatus::Paused, Some("paused by an admin")),
+        "resume" => (TrainerStatus::Active, None),
+        other => {
+            return Err(AppError::NotFound(format!(
+                "no trainer action {other:?}; use pause or resume"
+            ))
+            .into())
+        }
+    };
+    let not_found = || AppError::NotFound(format!("no trainer with id {raw_trainer:?}"));
+    let trainer = TrainerId(raw_trainer.parse().map_err(|_| not_found())?);
+    if !state
+        .store
+        .set_trainer_status(trainer, status, reason)
+        .await?
+    {
+        return Err(not_found().into());
+    }
+    tracing::info!(experiment = %id, trainer = %trainer, status = status.as_str(), "trainer status set from the dashboard");
+    Ok(back_to(id))
+}
+
+/// Every label of an experiment, read by cursor, each formatted by `line`.
+///
+/// The file is built in memory page by page: streaming it would need a stream type
+/// (futures / tokio-stream) that is not among the crate's dependencies yet.
+async fn export(
+    state: &AppState,
+    id: ExperimentId,
+    header_line: &str,
+    line: impl Fn(&mut String, &crate::store::LabelRow),
+) -> Result<String, AppError> {
+    state.experiment_or_404(id).await?;
+    let mut out = String::from(header_line);
+    let mut after = 0;
+    loop {
+        let rows = state.store.labels_after(id, after, EXPORT_PAGE).await?;
+        let Some(last) = rows.last() else { break };
+        after = last.id;
+        for row in &rows {
+            line(&mut out, row);
+        }
+        if (rows.len() as i64) < EXPORT_PAGE {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+fn download(body: String, content_type: &'static str, filename: String) -> Response {
+    (
+        StatusCode::OK,
+        [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{filename}\""),
+            ),
+            (header::CACHE_CONTROL, "no-store".to_string()),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+async fn export_jsonl(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    let id = experiment_id(&raw)?;
+    let body = export(&state, id, "", |out, l| {
+        let value = json!({
+            "id": l.id, "task_id": l.task_id, "trainer_id": l.trainer_id,
+            "choice": l.choice.as_str(), "left_segment_id": l.left_segment_id,
+            "right_segment_id": l.right_segment_id, "response_ms": l.response_ms,
+            "created_at_ms": l.created_at,
+        });
+        let _ = writeln!(out, "{value}");
+    })
+    .await?;
+    Ok(download(
+        body,
+        "application/x-ndjson",
+        format!("experiment-{id}-labels.jsonl"),
+    ))
+}
+
+async fn export_csv(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    let id = experiment_id(&raw)?;
+    let header_line =
+        "id,task_id,trainer_id,choice,left_segment_id,right_segment_id,response_ms,created_at_ms\n";
+    // Every field is a number or a choice keyword: nothing needs CSV quoting.
+    let body = export(&state, id, header_line, |out, l| {
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{},{}",
+            l.id,
+            l.task_id,
+            l.trainer_id,
+            l.choice.as_str(),
+            l.left_segment_id,
+            l.right_segment_id,
+            l.response_ms.map(|v| v.to_string()).unwrap_or_default(),
+            l.created_at
+        );
+    })
+    .await?;
+    Ok(download(
+        body,
+        "text/csv; charset=utf-8",
+        format!("experiment-{id}-labels.csv"),
+    ))
+}

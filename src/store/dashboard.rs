@@ -1,0 +1,121 @@
+//! What the admin dashboard reads: label counts over time, live leases and the newest clips of a policy.
+
+use super::{Store, StoreError};
+use crate::domain::{ExperimentId, SegmentId};
+
+/// One bucket of a labels-over-time histogram.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LabelBucket {
+    /// Start of the bucket, Unix ms.
+    pub start_ms: i64,
+    pub labels: i64,
+}
+
+/// A segment to show on the dashboard, with its (admin-only) true return.
+#[derive(Debug, Clone)]
+pub struct ClipSummary {
+    pub segment_id: SegmentId,
+    pub policy_version: i64,
+    pub clip_key: String,
+    pub true_return: f64,
+}
+
+impl Store {
+    /// Labels of `experiment` created at or after `since_ms`.
+    pub async fn count_labels_since(
+        &self,
+        experiment: ExperimentId,
+        since_ms: i64,
+    ) -> Result<i64, StoreError> {
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM labels WHERE experiment_id = ? AND created_at >= ?",
+        )
+        .bind(experiment.0)
+        .bind(since_ms)
+        .fetch_one(self.pool())
+        .await
+    }
+
+    /// Labels per `bucket_ms` window from `since_ms` on, only non-empty buckets, oldest first.
+    pub async fn label_buckets(
+        &self,
+        experiment: ExperimentId,
+        since_ms: i64,
+        bucket_ms: i64,
+    ) -> Result<Vec<LabelBucket>, StoreError> {
+        let bucket_ms = bucket_ms.max(1);
+        let rows: Vec<(i64, i64)> = sqlx::query_as(
+            "SELECT (created_at - ?2) / ?3, COUNT(*) FROM labels
+             WHERE experiment_id = ?1 AND created_at >= ?2 GROUP BY 1 ORDER BY 1",
+        )
+        .bind(experiment.0)
+        .bind(since_ms)
+        .bind(bucket_ms)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(i, labels)| LabelBucket {
+                start_ms: since_ms + i * bucket_ms,
+                labels,
+            })
+            .collect())
+    }
+
+    /// When the first and the last label of `experiment` were given, if any.
+    pub async fn label_time_span(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Option<(i64, i64)>, StoreError> {
+        let row: (Option<i64>, Option<i64>) = sqlx::query_as(
+            "SELECT MIN(created_at), MAX(created_at) FROM labels WHERE experiment_id = ?",
+        )
+        .bind(experiment.0)
+        .fetch_one(self.pool())
+        .await?;
+        Ok(row.0.zip(row.1))
+    }
+
+    /// Leases of `experiment` that have not run out yet (tasks someone is looking at).
+    pub async fn count_live_leases(
+        &self,
+        experiment: ExperimentId,
+        now_ms: i64,
+    ) -> Result<i64, StoreError> {
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM leases l JOIN tasks t ON t.id = l.task_id
+             WHERE t.experiment_id = ? AND l.expires_at > ?",
+        )
+        .bind(experiment.0)
+        .bind(now_ms)
+        .fetch_one(self.pool())
+        .await
+    }
+
+    /// The newest `limit` segments of the experiment's highest policy version, newest first.
+    pub async fn newest_policy_clips(
+        &self,
+        experiment: ExperimentId,
+        limit: i64,
+    ) -> Result<Vec<ClipSummary>, StoreError> {
+        let rows: Vec<(i64, i64, String, f64)> = sqlx::query_as(
+            "SELECT id, policy_version, clip_key, true_return FROM segments
+             WHERE experiment_id = ?1 AND policy_version =
+                 (SELECT MAX(policy_version) FROM segments WHERE experiment_id = ?1)
+             ORDER BY id DESC LIMIT ?2",
+        )
+        .bind(experiment.0)
+        .bind(limit)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(id, policy_version, clip_key, true_return)| ClipSummary {
+                segment_id: SegmentId(id),
+                policy_version,
+                clip_key,
+                true_return,
+            })
+            .collect())
+    }
+}
