@@ -201,3 +201,97 @@ fn rand_key() -> String {
     let n = NEXT.fetch_add(1, Ordering::SeqCst);
     clicker::http::hash_token(&format!("segment-{n}"))[..32].to_string()
 }
+
+// ---- dashboard helpers (tests/dashboard.rs) ----
+
+/// A signed-in dashboard session: the cookie to send and the forms' anti-CSRF token.
+pub struct AdminSession {
+    pub cookie: String,
+    pub csrf: String,
+}
+
+/// A client that shows redirects instead of following them.
+pub fn no_redirects() -> reqwest::Client {
+    reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .expect("client")
+}
+
+/// `application/x-www-form-urlencoded` body of `fields`.
+pub fn form_body(fields: &[(&str, &str)]) -> String {
+    fn encode(s: &str) -> String {
+        s.bytes()
+            .map(|b| match b {
+                b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                    (b as char).to_string()
+                }
+                b' ' => "+".to_string(),
+                b => format!("%{b:02X}"),
+            })
+            .collect()
+    }
+    fields
+        .iter()
+        .map(|(k, v)| format!("{}={}", encode(k), encode(v)))
+        .collect::<Vec<_>>()
+        .join("&")
+}
+
+/// The value of the first `name="csrf"` hidden field of a page.
+pub fn csrf_of(html: &str) -> Option<String> {
+    let start = html.find("name=\"csrf\" value=\"")? + "name=\"csrf\" value=\"".len();
+    let end = html[start..].find('"')?;
+    Some(html[start..start + end].to_string())
+}
+
+impl TestApp {
+    /// POSTs a form without following the redirect, with an optional Cookie header.
+    pub async fn post_form(
+        &self,
+        path: &str,
+        cookie: Option<&str>,
+        fields: &[(&str, &str)],
+    ) -> reqwest::Response {
+        let mut req = no_redirects()
+            .post(format!("{}{path}", self.url))
+            .header("content-type", "application/x-www-form-urlencoded")
+            .body(form_body(fields));
+        if let Some(c) = cookie {
+            req = req.header("cookie", c);
+        }
+        req.send().await.expect("request")
+    }
+
+    /// GETs a page without following the redirect, with an optional Cookie header.
+    pub async fn get_page(&self, path: &str, cookie: Option<&str>) -> reqwest::Response {
+        let mut req = no_redirects().get(format!("{}{path}", self.url));
+        if let Some(c) = cookie {
+            req = req.header("cookie", c);
+        }
+        req.send().await.expect("request")
+    }
+
+    /// Signs in to the dashboard with the admin token.
+    pub async fn admin_session(&self) -> AdminSession {
+        let response = self
+            .post_form("/admin/login", None, &[("token", ADMIN_TOKEN)])
+            .await;
+        assert_eq!(response.status(), StatusCode::SEE_OTHER);
+        let set_cookie = response
+            .headers()
+            .get("set-cookie")
+            .and_then(|v| v.to_str().ok())
+            .expect("a cookie")
+            .to_string();
+        let cookie = set_cookie
+            .split(';')
+            .next()
+            .expect("name=value")
+            .to_string();
+        let page = self.get_page("/admin", Some(&cookie)).await;
+        assert_eq!(page.status(), StatusCode::OK);
+        let csrf = csrf_of(&page.text().await.expect("body")).expect("a csrf field");
+        AdminSession { cookie, csrf }
+    }
+}

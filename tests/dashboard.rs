@@ -1,0 +1,540 @@
+//! The admin dashboard over real HTTP: sign-in, who may see it, CSRF, the forms and the plots.
+
+mod common;
+
+use clicker::domain::{ExperimentId, TrainerId};
+use clicker::http::hash_token;
+use clicker::store::{ExperimentStatus, TrainerStatus};
+use common::{TestApp, ADMIN_TOKEN};
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+fn location(response: &reqwest::Response) -> String {
+    response
+        .headers()
+        .get("location")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string()
+}
+
+async fn status_of(app: &TestApp, id: i64) -> ExperimentStatus {
+    app.store()
+        .experiment(ExperimentId(id))
+        .await
+        .unwrap()
+        .expect("experiment")
+        .status
+}
+
+/// A trainer who labelled one pair of experiment 1; returns their id.
+async fn trainer_with_a_label(app: &TestApp) -> (TrainerId, String) {
+    let token = app.new_trainer("Ada").await;
+    let task = app.seed_pair(1.0, 5.0).await;
+    let next = app.get("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(next.status(), StatusCode::OK);
+    let response = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", task.0),
+            Some(&token),
+            &json!({"choice": "right", "response_ms": 1500}),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let me: Value = app
+        .get("/api/v1/me", Some(&token))
+        .await
+        .json()
+        .await
+        .unwrap();
+    (TrainerId(me["id"].as_i64().unwrap()), token)
+}
+
+#[tokio::test]
+async fn signing_in_sets_an_http_only_strict_cookie_scoped_to_admin() {
+    let app = TestApp::spawn().await;
+    let response = app
+        .post_form("/admin/login", None, &[("token", ADMIN_TOKEN)])
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&response), "/admin");
+    let cookie = response
+        .headers()
+        .get("set-cookie")
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(cookie.starts_with("clicker_admin="), "{cookie}");
+    for part in [
+        "HttpOnly",
+        "SameSite=Strict",
+        "Path=/admin",
+        "Max-Age=43200",
+    ] {
+        assert!(cookie.contains(part), "{part} missing from {cookie}");
+    }
+    let session = cookie.split(';').next().unwrap();
+    let page = app.get_page("/admin", Some(session)).await;
+    assert_eq!(page.status(), StatusCode::OK);
+    let body = page.text().await.unwrap();
+    assert!(body.contains("Experiments"), "{body}");
+    assert!(body.contains("/admin/experiments/1"), "{body}");
+}
+
+#[tokio::test]
+async fn a_wrong_token_gets_the_sign_in_page_again_with_401() {
+    let app = TestApp::spawn().await;
+    let response = app
+        .post_form("/admin/login", None, &[("token", "not-the-token")])
+        .await;
+    assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
+    assert!(response.headers().get("set-cookie").is_none());
+    let body = response.text().await.unwrap();
+    assert!(body.contains("not the admin token"), "{body}");
+    assert!(body.contains("name=\"token\""), "{body}");
+}
+
+#[tokio::test]
+async fn pages_without_a_cookie_redirect_to_the_sign_in_page() {
+    let app = TestApp::spawn().await;
+    for path in [
+        "/admin",
+        "/admin/experiments/1",
+        "/admin/experiments/1/export.csv",
+    ] {
+        let response = app.get_page(path, None).await;
+        assert_eq!(response.status(), StatusCode::SEE_OTHER, "{path}");
+        assert_eq!(location(&response), "/admin/login", "{path}");
+    }
+    let stale = app.get_page("/admin", Some("clicker_admin=deadbeef")).await;
+    assert_eq!(stale.status(), StatusCode::SEE_OTHER);
+    let response = app.post_form("/admin/experiments/1/pause", None, &[]).await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(status_of(&app, 1).await, ExperimentStatus::Running);
+    let login = app.get_page("/admin/login", None).await;
+    assert_eq!(login.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn a_trainers_credentials_do_not_open_the_dashboard() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    // A bearer token of a trainer: an HTML 403.
+    let response = app.get("/admin", Some(&trainer)).await;
+    assert_eq!(response.status(), StatusCode::FORBIDDEN);
+    let content_type = response.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(content_type.starts_with("text/html"), "{content_type}");
+    // A trainer's token in the admin cookie: 403 as well.
+    let cookie = format!("clicker_admin={trainer}");
+    let response = app.get_page("/admin/experiments/1", Some(&cookie)).await;
+    assert_eq!(response.status(), StatusCode::FORBIDDEN);
+    // A trainer's own session cookie is not an admin session: sign in first.
+    let cookie = format!("clicker_session={trainer}");
+    let response = app.get_page("/admin", Some(&cookie)).await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&response), "/admin/login");
+    // Nor can a trainer's token sign in.
+    let response = app
+        .post_form("/admin/login", None, &[("token", &trainer)])
+        .await;
+    assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
+}
+
+#[tokio::test]
+async fn a_form_without_or_with_a_wrong_csrf_token_is_refused_and_changes_nothing() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    for fields in [vec![], vec![("csrf", "0123456789abcdef0123456789abcdef")]] {
+        let response = app
+            .post_form("/admin/experiments/1/pause", Some(&admin.cookie), &fields)
+            .await;
+        assert_eq!(response.status(), StatusCode::FORBIDDEN);
+        assert_eq!(status_of(&app, 1).await, ExperimentStatus::Running);
+
+        let mut create = fields.clone();
+        create.extend([("name", "sneaky"), ("env", "cartpole")]);
+        let response = app
+            .post_form("/admin/experiments", Some(&admin.cookie), &create)
+            .await;
+        assert_eq!(response.status(), StatusCode::FORBIDDEN);
+        assert!(app
+            .store()
+            .experiment_by_name("sneaky")
+            .await
+            .unwrap()
+            .is_none());
+
+        let response = app
+            .post_form("/admin/experiments/1/invites", Some(&admin.cookie), &fields)
+            .await;
+        assert_eq!(response.status(), StatusCode::FORBIDDEN);
+        assert!(app
+            .store()
+            .list_invites(ExperimentId(1))
+            .await
+            .unwrap()
+            .is_empty());
+    }
+}
+
+#[tokio::test]
+async fn the_create_form_makes_an_experiment_with_its_settings() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let response = app
+        .post_form(
+            "/admin/experiments",
+            Some(&admin.cookie),
+            &[
+                ("csrf", &admin.csrf),
+                ("name", "pendulum crowd"),
+                ("env", "pendulum"),
+                ("redundancy", "3"),
+                ("gold_rate", "0.1"),
+                ("quota", "40"),
+                ("completion_code", "C0DE-42"),
+                (
+                    "instructions",
+                    "Pick the clip where the pendulum **stays up**.",
+                ),
+                ("total_labels", "200"),
+                ("total_timesteps", ""),
+                ("seed", "7"),
+                ("query", "uniform"),
+            ],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    let row = app
+        .store()
+        .experiment_by_name("pendulum crowd")
+        .await
+        .unwrap()
+        .expect("created");
+    assert_eq!(
+        location(&response),
+        format!("/admin/experiments/{}", row.id)
+    );
+    assert_eq!(row.env_id, "pendulum");
+    let config: Value = serde_json::from_str(&row.config_json).unwrap();
+    assert_eq!(config["redundancy"], 3);
+    assert_eq!(config["gold_rate"], 0.1);
+    assert_eq!(config["quota"], 40);
+    assert_eq!(config["completion_code"], "C0DE-42");
+    assert_eq!(config["total_labels"], 200);
+    assert_eq!(config["total_timesteps"], Value::Null);
+    assert_eq!(config["seed"], 7);
+    assert_eq!(config["query"], "uniform");
+    // Blank fields keep the defaults.
+    assert_eq!(config["queue_ahead"], 6);
+    let page = app
+        .get_page(&location(&response), Some(&admin.cookie))
+        .await;
+    assert_eq!(page.status(), StatusCode::OK);
+    assert!(page.text().await.unwrap().contains("pendulum crowd"));
+}
+
+#[tokio::test]
+async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    for (field, value, message) in [
+        ("redundancy", "99", "redundancy must be 1-10"),
+        ("seed", "seven", "seed must be a number"),
+        ("env", "tetris", "unknown environment"),
+    ] {
+        let mut fields = vec![
+            ("csrf", admin.csrf.as_str()),
+            ("name", "kept name"),
+            ("env", "cartpole"),
+            ("instructions", "Be careful & <b>quick</b>"),
+        ];
+        fields.retain(|(k, _)| *k != field);
+        fields.push((field, value));
+        let response = app
+            .post_form("/admin/experiments", Some(&admin.cookie), &fields)
+            .await;
+        assert_eq!(
+            response.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{field}"
+        );
+        let body = response.text().await.unwrap();
+        assert!(body.contains(message), "{field}: {body}");
+        assert!(body.contains("value=\"kept name\""), "{body}");
+        assert!(body.contains("Be careful &#38; &#60;b&#62;quick"), "{body}");
+        assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
+    }
+    // A name taken already is refused too, and the form comes back.
+    let taken = app.store().list_experiments().await.unwrap()[0]
+        .name
+        .clone();
+    let response = app
+        .post_form(
+            "/admin/experiments",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf), ("name", &taken), ("env", "cartpole")],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::CONFLICT);
+    assert!(response.text().await.unwrap().contains("already exists"));
+    assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
+}
+
+#[tokio::test]
+async fn pause_and_resume_forms_change_the_status() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let csrf = [("csrf", admin.csrf.as_str())];
+    let response = app
+        .post_form("/admin/experiments/1/pause", Some(&admin.cookie), &csrf)
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&response), "/admin/experiments/1");
+    assert_eq!(status_of(&app, 1).await, ExperimentStatus::Paused);
+    let page = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("/admin/experiments/1/resume"), "{page}");
+    let response = app
+        .post_form("/admin/experiments/1/resume", Some(&admin.cookie), &csrf)
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(status_of(&app, 1).await, ExperimentStatus::Running);
+    let missing = app
+        .post_form("/admin/experiments/99/pause", Some(&admin.cookie), &csrf)
+        .await;
+    assert_eq!(missing.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn an_invite_shows_its_join_url_once_and_can_be_revoked() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let response = app
+        .post_form(
+            "/admin/experiments/1/invites",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf), ("max_uses", "1"), ("note", "pilot")],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let body = response.text().await.unwrap();
+    let start = body.find("/join/").expect("a join URL") + "/join/".len();
+    let code: String = body[start..]
+        .chars()
+        .take_while(|c| c.is_ascii_hexdigit())
+        .collect();
+    assert_eq!(code.len(), 32, "{body}");
+    assert!(body.contains("PROLIFIC_PID={{%PROLIFIC_PID%}}"), "{body}");
+    let invite = app
+        .store()
+        .usable_invite(&hash_token(&code))
+        .await
+        .unwrap()
+        .expect("the code admits someone");
+    assert_eq!(invite.experiment_id, ExperimentId(1));
+    assert_eq!(invite.max_uses, Some(1));
+    assert_eq!(invite.note, "pilot");
+    // Shown once: the page afterwards lists the invite by its prefix only.
+    let page = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(!page.contains(&code));
+    assert!(page.contains(&code[..6]));
+
+    let bad = app
+        .post_form(
+            "/admin/experiments/1/invites",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf), ("max_uses", "0")],
+        )
+        .await;
+    assert_eq!(bad.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(
+        app.store()
+            .list_invites(ExperimentId(1))
+            .await
+            .unwrap()
+            .len(),
+        1
+    );
+
+    let response = app
+        .post_form(
+            &format!("/admin/experiments/1/invites/{}/revoke", invite.id),
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf)],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    let invites = app.store().list_invites(ExperimentId(1)).await.unwrap();
+    assert!(invites[0].revoked);
+}
+
+#[tokio::test]
+async fn the_experiment_page_draws_every_plot_as_inline_svg() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let (trainer, _) = trainer_with_a_label(&app).await;
+    let store = app.store();
+    let e = ExperimentId(1);
+    for (step, value) in [(2048, 20.0), (4096, 80.0), (6144, 200.0)] {
+        store
+            .record_metric(e, step, "mean_true_return", value)
+            .await
+            .unwrap();
+        store
+            .record_metric(e, step, "rollout_true_return", value * 0.9)
+            .await
+            .unwrap();
+        store
+            .record_metric(e, step, "rollout_predicted_return", value / 50.0)
+            .await
+            .unwrap();
+        store
+            .record_metric(e, step, "reward_val_accuracy", 0.8)
+            .await
+            .unwrap();
+    }
+    let response = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await;
+    assert_eq!(response.status(), StatusCode::OK);
+    assert_eq!(response.headers()["cache-control"], "no-store");
+    let body = response.text().await.unwrap();
+    assert!(body.matches("<svg").count() >= 4, "{body}");
+    assert!(body.contains("Reward-hacking alarm"));
+    assert!(body.contains("predicted return r̂"));
+    // reward_true_agreement has no points yet: its legend says so.
+    assert!(
+        body.contains("agreement with the true reward — no data yet"),
+        "{body}"
+    );
+    // The seeded pair's clips, with their true returns (admins may see them).
+    assert!(body.contains(".gif\""), "{body}");
+    assert!(body.contains("true return 5.0") || body.contains("true return 1.0"));
+    // The trainer row, with a pause button.
+    assert!(body.contains("Ada"));
+    assert!(body.contains(&format!("/admin/experiments/1/trainers/{trainer}/pause")));
+    // CSP: no inline script or style.
+    assert!(!body.contains("<script"));
+    assert!(!body.contains("style="));
+
+    let overview = app
+        .get_page("/admin", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(overview.contains("class=\"spark\""), "{overview}");
+    assert!(overview.contains("200.0"), "latest true return: {overview}");
+}
+
+#[tokio::test]
+async fn an_empty_experiment_says_no_data_yet_in_each_plot() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let body = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(body.matches("<svg").count(), 4, "{body}");
+    assert_eq!(body.matches(">no data yet</text>").count(), 4, "{body}");
+    let missing = app
+        .get_page("/admin/experiments/42", Some(&admin.cookie))
+        .await;
+    assert_eq!(missing.status(), StatusCode::NOT_FOUND);
+    let bad = app
+        .get_page("/admin/experiments/abc", Some(&admin.cookie))
+        .await;
+    assert_eq!(bad.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn a_trainer_is_paused_and_resumed_from_the_trainers_table() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let (trainer, token) = trainer_with_a_label(&app).await;
+    let path = format!("/admin/experiments/1/trainers/{trainer}/pause");
+    let response = app
+        .post_form(&path, Some(&admin.cookie), &[("csrf", &admin.csrf)])
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    let row = app.store().trainer(trainer).await.unwrap().unwrap();
+    assert_eq!(row.status, TrainerStatus::Paused);
+    let _ = token;
+    let path = format!("/admin/experiments/1/trainers/{trainer}/resume");
+    app.post_form(&path, Some(&admin.cookie), &[("csrf", &admin.csrf)])
+        .await;
+    let row = app.store().trainer(trainer).await.unwrap().unwrap();
+    assert_eq!(row.status, TrainerStatus::Active);
+}
+
+#[tokio::test]
+async fn labels_export_as_jsonl_and_csv() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let (trainer, _) = trainer_with_a_label(&app).await;
+    let response = app
+        .get_page("/admin/experiments/1/export.csv", Some(&admin.cookie))
+        .await;
+    assert_eq!(response.status(), StatusCode::OK);
+    assert!(response.headers()["content-disposition"]
+        .to_str()
+        .unwrap()
+        .contains("experiment-1-labels.csv"));
+    let csv = response.text().await.unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 2, "{csv}");
+    assert!(lines[0].starts_with("id,task_id,trainer_id,choice"));
+    assert!(lines[1].contains(&format!(",{trainer},right,")), "{csv}");
+
+    let jsonl = app
+        .get_page("/admin/experiments/1/export.jsonl", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    let rows: Vec<Value> = jsonl
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0]["choice"], "right");
+    assert_eq!(rows[0]["response_ms"], 1500);
+}
+
+#[tokio::test]
+async fn signing_out_ends_the_session() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let response = app
+        .post_form(
+            "/admin/logout",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf)],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&response), "/admin/login");
+    let cleared = response.headers()["set-cookie"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(cleared.contains("Max-Age=0"), "{cleared}");
+    let after = app.get_page("/admin", Some(&admin.cookie)).await;
+    assert_eq!(after.status(), StatusCode::SEE_OTHER);
+}
