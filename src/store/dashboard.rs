@@ -92,7 +92,9 @@ impl Store {
         .await
     }
 
-    /// The newest `limit` segments of the experiment's highest policy version, newest first.
+    /// The newest `limit` segments of the experiment's highest policy versions, newest first.
+    /// The current policy often has only one or two segments yet (a segment is stored
+    /// when its pair is queued), so the versions just before it fill the rest.
     pub async fn newest_policy_clips(
         &self,
         experiment: ExperimentId,
@@ -100,9 +102,7 @@ impl Store {
     ) -> Result<Vec<ClipSummary>, StoreError> {
         let rows: Vec<(i64, i64, String, f64)> = sqlx::query_as(
             "SELECT id, policy_version, clip_key, true_return FROM segments
-             WHERE experiment_id = ?1 AND policy_version =
-                 (SELECT MAX(policy_version) FROM segments WHERE experiment_id = ?1)
-             ORDER BY id DESC LIMIT ?2",
+             WHERE experiment_id = ? ORDER BY policy_version DESC, id DESC LIMIT ?",
         )
         .bind(experiment.0)
         .bind(limit)

@@ -155,7 +155,9 @@ async fn labels_cumulative(state: &AppState, id: ExperimentId) -> Result<Svg, Ap
         }));
     };
     let span = (last - first).max(1);
-    let (unit_ms, unit) = if span < 3 * HOUR_MS {
+    let (unit_ms, unit) = if span < 10 * 60_000 {
+        (1000.0, "seconds")
+    } else if span < 3 * HOUR_MS {
         (60_000.0, "minutes")
     } else {
         (HOUR_MS as f64, "hours")

@@ -91,8 +91,10 @@ pub struct LineChart {
     pub series: Vec<Series>,
 }
 
-const WIDTH: f64 = 640.0;
-const HEIGHT: f64 = 280.0;
+// A narrow canvas keeps the text legible when a plot is scaled down to a phone's width.
+const WIDTH: f64 = 480.0;
+const HEIGHT: f64 = 250.0;
+const LEGEND_ROW: f64 = 20.0;
 const TOP: f64 = 14.0;
 const PLOT_BOTTOM: f64 = 200.0;
 const INK: &str = "#1d2330";
@@ -241,11 +243,11 @@ pub fn line_chart(chart: &LineChart) -> Svg {
         return empty_plot(&chart.title, HEIGHT);
     }
     let right_axis = has(Axis::Right);
-    let left = 60.0;
+    let left = 52.0;
     let right = if right_axis {
-        WIDTH - 60.0
+        WIDTH - 52.0
     } else {
-        WIDTH - 16.0
+        WIDTH - 24.0
     };
     let points = |axis: Axis| {
         chart
@@ -279,13 +281,14 @@ pub fn line_chart(chart: &LineChart) -> Svg {
     let (yl, yr) = (ys(y_left), ys(y_right));
 
     let mut out = String::new();
-    open_svg(&mut out, &chart.title, HEIGHT, "plot");
+    let height = PLOT_BOTTOM + 52.0 + LEGEND_ROW * chart.series.len() as f64;
+    open_svg(&mut out, &chart.title, height, "plot");
     // Grid and left ticks.
     for t in nice_ticks(y_left.0, y_left.1, 5) {
         let y = yl.at(t);
         let _ = write!(
             out,
-            r#"<line x1="{left}" y1="{y:.1}" x2="{right}" y2="{y:.1}" stroke="{GRID}"/><text x="{tx}" y="{ty:.1}" text-anchor="end" font-size="12" fill="{MUTED}">{label}</text>"#,
+            r#"<line x1="{left}" y1="{y:.1}" x2="{right}" y2="{y:.1}" stroke="{GRID}"/><text x="{tx}" y="{ty:.1}" text-anchor="end" font-size="14" fill="{MUTED}">{label}</text>"#,
             tx = left - 6.0,
             ty = y + 4.0,
             label = escape(&short_number(t)),
@@ -300,7 +303,7 @@ pub fn line_chart(chart: &LineChart) -> Svg {
         for t in nice_ticks(y_right.0, y_right.1, 5) {
             let _ = write!(
                 out,
-                r#"<text x="{tx}" y="{ty:.1}" font-size="12" fill="{color}">{label}</text>"#,
+                r#"<text x="{tx}" y="{ty:.1}" font-size="14" fill="{color}">{label}</text>"#,
                 tx = right + 6.0,
                 ty = yr.at(t) + 4.0,
                 label = escape(&short_number(t)),
@@ -308,17 +311,17 @@ pub fn line_chart(chart: &LineChart) -> Svg {
         }
         let _ = write!(
             out,
-            r#"<text transform="translate({x} {y}) rotate(90)" text-anchor="middle" font-size="12" fill="{color}">{label}</text>"#,
-            x = WIDTH - 8.0,
+            r#"<text transform="translate({x} {y}) rotate(90)" text-anchor="middle" font-size="14" fill="{color}">{label}</text>"#,
+            x = WIDTH - 6.0,
             y = (TOP + PLOT_BOTTOM) / 2.0,
             label = escape(&chart.y2_label),
         );
     }
-    for t in nice_ticks(x0, x1, 6) {
+    for t in nice_ticks(x0, x1, 5) {
         let x = xs.at(t);
         let _ = write!(
             out,
-            r#"<line x1="{x:.1}" y1="{PLOT_BOTTOM}" x2="{x:.1}" y2="{y2}" stroke="{MUTED}"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="12" fill="{MUTED}">{label}</text>"#,
+            r#"<line x1="{x:.1}" y1="{PLOT_BOTTOM}" x2="{x:.1}" y2="{y2}" stroke="{MUTED}"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="14" fill="{MUTED}">{label}</text>"#,
             y2 = PLOT_BOTTOM + 4.0,
             ty = PLOT_BOTTOM + 18.0,
             label = escape(&x_tick_label(chart.x_ticks, t)),
@@ -330,9 +333,9 @@ pub fn line_chart(chart: &LineChart) -> Svg {
     );
     let _ = write!(
         out,
-        r#"<text x="{x}" y="{y}" text-anchor="middle" font-size="12" fill="{INK}">{label}</text><text transform="translate(14 {ym}) rotate(-90)" text-anchor="middle" font-size="12" fill="{INK}">{yl_label}</text>"#,
+        r#"<text x="{x}" y="{y}" text-anchor="middle" font-size="14" fill="{INK}">{label}</text><text transform="translate(12 {ym}) rotate(-90)" text-anchor="middle" font-size="14" fill="{INK}">{yl_label}</text>"#,
         x = (left + right) / 2.0,
-        y = PLOT_BOTTOM + 36.0,
+        y = PLOT_BOTTOM + 38.0,
         label = escape(&chart.x_label),
         ym = (TOP + PLOT_BOTTOM) / 2.0,
         yl_label = escape(&chart.y_label),
@@ -370,16 +373,16 @@ pub fn line_chart(chart: &LineChart) -> Svg {
             }
         }
     }
-    legend(&mut out, &chart.series, PLOT_BOTTOM + 52.0);
+    legend(&mut out, &chart.series, PLOT_BOTTOM + 62.0);
     out.push_str("</svg>");
     Svg(out)
 }
 
 fn legend(out: &mut String, series: &[Series], y: f64) {
-    // Two entries per row keeps the text readable when the plot is scaled to a phone.
+    // One entry per row: long names never run into each other or off the edge.
     for (i, s) in series.iter().enumerate() {
-        let x = 60.0 + (i % 2) as f64 * 290.0;
-        let y = y + (i / 2) as f64 * 18.0;
+        let x = 20.0;
+        let y = y + i as f64 * LEGEND_ROW;
         let suffix = match (s.points.is_empty(), s.axis) {
             (true, _) => " — no data yet",
             (false, Axis::Right) => " (right axis)",
@@ -392,7 +395,7 @@ fn legend(out: &mut String, series: &[Series], y: f64) {
         };
         let _ = write!(
             out,
-            r#"<line x1="{x}" y1="{ly}" x2="{x2}" y2="{ly}" stroke="{c}" stroke-width="3"{dash}/><text x="{tx}" y="{ty}" font-size="13" fill="{INK}">{name}{suffix}</text>"#,
+            r#"<line x1="{x}" y1="{ly}" x2="{x2}" y2="{ly}" stroke="{c}" stroke-width="3"{dash}/><text x="{tx}" y="{ty}" font-size="15" fill="{INK}">{name}{suffix}</text>"#,
             ly = y - 4.0,
             x2 = x + 22.0,
             c = s.color,
@@ -416,7 +419,7 @@ pub fn bar_chart(
     if bars.is_empty() {
         return empty_plot(title, HEIGHT);
     }
-    let (left, right) = (60.0, WIDTH - 16.0);
+    let (left, right) = (52.0, WIDTH - 24.0);
     let top_value = bars.iter().map(|b| b.1).fold(0.0, f64::max).max(1.0);
     let xs = Scale {
         d0: x_range.0,
@@ -431,12 +434,12 @@ pub fn bar_chart(
         r1: TOP,
     };
     let mut out = String::new();
-    open_svg(&mut out, title, HEIGHT - 40.0, "plot");
+    open_svg(&mut out, title, PLOT_BOTTOM + 46.0, "plot");
     for t in nice_ticks(0.0, top_value, 4) {
         let y = ys.at(t);
         let _ = write!(
             out,
-            r#"<line x1="{left}" y1="{y:.1}" x2="{right}" y2="{y:.1}" stroke="{GRID}"/><text x="{tx}" y="{ty:.1}" text-anchor="end" font-size="12" fill="{MUTED}">{label}</text>"#,
+            r#"<line x1="{left}" y1="{y:.1}" x2="{right}" y2="{y:.1}" stroke="{GRID}"/><text x="{tx}" y="{ty:.1}" text-anchor="end" font-size="14" fill="{MUTED}">{label}</text>"#,
             tx = left - 6.0,
             ty = y + 4.0,
             label = escape(&short_number(t)),
@@ -454,20 +457,20 @@ pub fn bar_chart(
             label = escape(&short_number(v)),
         );
     }
-    for t in nice_ticks(x_range.0, x_range.1, 6) {
+    for t in nice_ticks(x_range.0, x_range.1, 5) {
         let x = xs.at(t);
         let _ = write!(
             out,
-            r#"<text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="12" fill="{MUTED}">{label}</text>"#,
+            r#"<text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="14" fill="{MUTED}">{label}</text>"#,
             ty = PLOT_BOTTOM + 18.0,
             label = escape(&x_tick_label(x_ticks, t)),
         );
     }
     let _ = write!(
         out,
-        r#"<line x1="{left}" y1="{PLOT_BOTTOM}" x2="{right}" y2="{PLOT_BOTTOM}" stroke="{MUTED}"/><text x="{x}" y="{y}" text-anchor="middle" font-size="12" fill="{INK}">{xl}</text><text transform="translate(14 {ym}) rotate(-90)" text-anchor="middle" font-size="12" fill="{INK}">{yl}</text></svg>"#,
+        r#"<line x1="{left}" y1="{PLOT_BOTTOM}" x2="{right}" y2="{PLOT_BOTTOM}" stroke="{MUTED}"/><text x="{x}" y="{y}" text-anchor="middle" font-size="14" fill="{INK}">{xl}</text><text transform="translate(12 {ym}) rotate(-90)" text-anchor="middle" font-size="14" fill="{INK}">{yl}</text></svg>"#,
         x = (left + right) / 2.0,
-        y = PLOT_BOTTOM + 34.0,
+        y = PLOT_BOTTOM + 38.0,
         xl = escape(x_label),
         ym = (TOP + PLOT_BOTTOM) / 2.0,
         yl = escape(y_label),
