@@ -538,3 +538,66 @@ async fn signing_out_ends_the_session() {
     let after = app.get_page("/admin", Some(&admin.cookie)).await;
     assert_eq!(after.status(), StatusCode::SEE_OTHER);
 }
+
+#[tokio::test]
+async fn a_sign_in_posted_from_another_site_is_refused() {
+    let app = TestApp::spawn().await;
+    let response = common::no_redirects()
+        .post(format!("{}/admin/login", app.url))
+        .header("content-type", "application/x-www-form-urlencoded")
+        .header("origin", "https://evil.example")
+        .body(common::form_body(&[("token", ADMIN_TOKEN)]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::FORBIDDEN);
+    assert!(response.headers().get("set-cookie").is_none());
+    // From our own page it works.
+    let response = common::no_redirects()
+        .post(format!("{}/admin/login", app.url))
+        .header("content-type", "application/x-www-form-urlencoded")
+        .header("origin", app.url.clone())
+        .body(common::form_body(&[("token", ADMIN_TOKEN)]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+}
+
+#[tokio::test]
+async fn a_failed_experiment_shows_its_error_config_and_a_resume_button() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    app.store()
+        .set_experiment_status(
+            ExperimentId(1),
+            ExperimentStatus::Failed,
+            Some("worker panicked: <nan> in loss"),
+        )
+        .await
+        .unwrap();
+    let body = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(body.contains("badge-failed"), "{body}");
+    assert!(
+        body.contains("worker panicked: &#60;nan&#62; in loss"),
+        "{body}"
+    );
+    assert!(body.contains("/admin/experiments/1/resume"));
+    assert!(!body.contains("/admin/experiments/1/pause"));
+    assert!(
+        body.contains("&#34;redundancy&#34;: 1"),
+        "config JSON: {body}"
+    );
+    let overview = app
+        .get_page("/admin", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(overview.contains("badge-failed"));
+}

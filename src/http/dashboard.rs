@@ -153,10 +153,30 @@ struct LoginForm {
     token: String,
 }
 
+/// Whether a request's `Origin`, if sent, names this server: browsers send it on every
+/// cross-site POST, so a sign-in posted from another site's page is refused (login CSRF).
+fn same_origin(headers: &HeaderMap) -> bool {
+    let Some(origin) = headers.get(header::ORIGIN) else {
+        return true;
+    };
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
+    let origin_host = origin
+        .to_str()
+        .ok()
+        .map(|o| o.split_once("://").map_or(o, |(_, rest)| rest));
+    host.is_some() && origin_host == host
+}
+
 async fn login(
     State(state): State<AppState>,
+    headers: HeaderMap,
     Form(form): Form<LoginForm>,
 ) -> Result<Response, PageError> {
+    if !same_origin(&headers) {
+        return Err(PageError(AppError::Forbidden(
+            "cross-origin sign-in refused: sign in from Clicker's own page".into(),
+        )));
+    }
     let token = form.token.trim();
     let admin = if token.is_empty() {
         None
