@@ -5,6 +5,7 @@ mod api;
 mod auth;
 mod clips;
 mod crowd;
+mod dashboard;
 mod error;
 mod json;
 mod pages;
@@ -44,6 +45,7 @@ pub fn router(state: AppState) -> Router {
         .merge(api::router())
         .merge(clips::router())
         .merge(crowd::router())
+        .merge(dashboard::router())
         .layer(RequestBodyLimitLayer::new(max_body))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
