@@ -1,62 +1,89 @@
 //! REST API v1: tasks and labels for trainers, experiments, trainers and hidden truths for admins.
 
+use super::openapi::ErrorBody;
 use super::{hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, MaybeCaller};
-use crate::domain::{Choice, ExperimentId, SegmentId, TaskId};
+use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
 use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow};
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
-use axum::{Json, Router};
+use axum::Json;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/api/v1/tasks/next", get(next_task))
-        .route("/api/v1/tasks/{id}/label", post(submit_label))
-        .route("/api/v1/tasks/{id}/truth", get(task_truth))
-        .route("/api/v1/segments/{id}", get(segment))
-        .route("/api/v1/experiments", get(list_experiments))
-        .route("/api/v1/experiments/{id}", get(show_experiment))
-        .route("/api/v1/trainers", post(create_trainer))
-        .route("/api/v1/me", get(me))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(healthz))
+        .routes(routes!(next_task))
+        .routes(routes!(submit_label))
+        .routes(routes!(task_truth))
+        .routes(routes!(segment))
+        .routes(routes!(list_experiments))
+        .routes(routes!(show_experiment))
+        .routes(routes!(create_trainer))
+        .routes(routes!(me))
 }
 
 /// Parses a numeric path id, answering 404 (not 500) for garbage.
-fn parse_id(raw: &str, what: &str) -> Result<i64, AppError> {
+pub(super) fn parse_id(raw: &str, what: &str) -> Result<i64, AppError> {
     raw.parse::<i64>()
         .ok()
         .filter(|id| *id > 0)
         .ok_or_else(|| AppError::NotFound(format!("no {what} with id {raw:?}")))
 }
 
-async fn healthz(State(state): State<AppState>) -> Result<Json<Value>, AppError> {
-    state.store.ping().await?;
-    Ok(Json(json!({"status": "ok"})))
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Health {
+    /// Always "ok": a failing database answers 500 instead.
+    #[schema(example = "ok")]
+    pub status: &'static str,
 }
 
-#[derive(Debug, Deserialize)]
+/// Whether the server and its database answer.
+#[utoipa::path(get, path = "/healthz", tag = "operations",
+    responses(
+        (status = 200, description = "The database answers", body = Health),
+        (status = 500, description = "The database does not answer", body = ErrorBody),
+    ))]
+async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, AppError> {
+    state.store.ping().await?;
+    Ok(Json(Health { status: "ok" }))
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct NextQuery {
+    /// Only tasks of this experiment.
     experiment: Option<String>,
+    /// Comma-separated task ids not to be handed (e.g. the ones the client is showing); at most 20.
     exclude: Option<String>,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct ClipJson {
+    /// The filmstrip PNG the player draws from.
     pub url: String,
+    /// The same clip as an animated GIF.
     pub gif_url: String,
+    #[schema(value_type = i64)]
     pub segment_id: SegmentId,
+    /// The filmstrip's layout: frames, fps, width, height, columns, rows.
     #[serde(flatten)]
+    #[schema(value_type = Object)]
     pub meta: Value,
 }
 
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct TaskJson {
+    #[schema(value_type = i64)]
     pub id: TaskId,
+    /// "pair": pick the better of `clips[0]` (left) and `clips[1]` (right).
     pub kind: String,
+    #[schema(value_type = i64)]
     pub experiment_id: ExperimentId,
     pub clips: Vec<ClipJson>,
     pub prompt: &'static str,
@@ -112,6 +139,18 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     })
 }
 
+/// Leases the next task to the caller: a task they already hold, then tasks in progress,
+/// then the highest priority. 204 when nothing is queued for them.
+#[utoipa::path(get, path = "/api/v1/tasks/next", tag = "trainer",
+    params(NextQuery),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "A task, leased to the caller", body = TaskJson),
+        (status = 204, description = "Nothing to label right now"),
+        (status = 400, description = "A malformed query", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
 async fn next_task(
     State(state): State<AppState>,
     caller: Caller,
@@ -134,16 +173,49 @@ async fn next_task(
     Ok(Json(task_json(&state, &task).await?).into_response())
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct LabelBody {
+    /// "left", "right", "equal" or "cant_tell".
+    #[schema(example = "left")]
     choice: String,
+    /// How long the trainer took to answer, 0 to 3600000.
     response_ms: Option<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct LabelReceipt {
+    label_id: i64,
+    #[schema(value_type = i64)]
+    task_id: TaskId,
+    #[schema(value_type = String, example = "left")]
+    choice: Choice,
+    /// Labels this caller has given in all.
+    labels_by_you: i64,
 }
 
 /// Longest believable time to answer one pair: an hour.
 const MAX_RESPONSE_MS: i64 = 3_600_000;
 
+/// Stores the caller's answer to a task, durably, before answering. A retry with the same
+/// `Idempotency-Key` header returns the first result (200) instead of a conflict.
+#[utoipa::path(post, path = "/api/v1/tasks/{id}/label", tag = "trainer",
+    params(
+        ("id" = i64, Path, description = "Task id"),
+        ("Idempotency-Key" = Option<String>, Header, description = "1-128 characters; a retry with the same key is answered with the first label"),
+    ),
+    request_body = LabelBody,
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Stored", body = LabelReceipt),
+        (status = 200, description = "A replay of an earlier request with the same Idempotency-Key", body = LabelReceipt),
+        (status = 400, description = "Malformed JSON or header", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 404, description = "No such task", body = ErrorBody),
+        (status = 409, description = "The caller already labelled this task", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+        (status = 422, description = "A field out of range", body = ErrorBody),
+    ))]
 async fn submit_label(
     State(state): State<AppState>,
     caller: Caller,
@@ -201,34 +273,83 @@ async fn submit_label(
     let labels_by_you = state.store.count_labels_by_trainer(caller.id).await?;
     Ok((
         status,
-        Json(json!({"label_id": label_id, "task_id": task, "choice": choice, "labels_by_you": labels_by_you})),
+        Json(LabelReceipt {
+            label_id,
+            task_id: task,
+            choice,
+            labels_by_you,
+        }),
     )
         .into_response())
 }
 
+#[derive(Debug, Serialize, ToSchema)]
+struct TaskTruthJson {
+    #[schema(value_type = i64)]
+    task_id: TaskId,
+    left_return: f64,
+    right_return: f64,
+}
+
+/// The hidden true returns of a task's two segments (admin only).
+#[utoipa::path(get, path = "/api/v1/tasks/{id}/truth", tag = "admin",
+    params(("id" = i64, Path, description = "Task id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The true returns", body = TaskTruthJson),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such task", body = ErrorBody),
+    ))]
 async fn task_truth(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<TaskTruthJson>, AppError> {
     let task = TaskId(parse_id(&raw_id, "task")?);
     let truth = state
         .store
         .task_truth(task)
         .await?
         .ok_or_else(|| AppError::NotFound(format!("no task with id {task}")))?;
-    Ok(Json(json!({
-        "task_id": task,
-        "left_return": truth.left_return,
-        "right_return": truth.right_return,
-    })))
+    Ok(Json(TaskTruthJson {
+        task_id: task,
+        left_return: truth.left_return,
+        right_return: truth.right_return,
+    }))
 }
 
+#[derive(Debug, Serialize, ToSchema)]
+struct SegmentJson {
+    #[schema(value_type = i64)]
+    id: SegmentId,
+    #[schema(value_type = i64)]
+    experiment_id: ExperimentId,
+    env: String,
+    policy_version: i64,
+    length: i64,
+    true_return: f64,
+    /// The hidden reward of each step, if the segment kept them.
+    #[schema(value_type = Option<Vec<f64>>)]
+    true_rewards: Option<Value>,
+    clip_url: String,
+}
+
+/// A stored segment with its hidden true return and rewards (admin only).
+#[utoipa::path(get, path = "/api/v1/segments/{id}", tag = "admin",
+    params(("id" = i64, Path, description = "Segment id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The segment", body = SegmentJson),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such segment", body = ErrorBody),
+    ))]
 async fn segment(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<SegmentJson>, AppError> {
     let id = SegmentId(parse_id(&raw_id, "segment")?);
     let row = state
         .store
@@ -236,39 +357,58 @@ async fn segment(
         .await?
         .ok_or_else(|| AppError::NotFound(format!("no segment with id {id}")))?;
     let data: Value = serde_json::from_str(&row.data_json).unwrap_or(Value::Null);
-    Ok(Json(json!({
-        "id": row.id,
-        "experiment_id": row.experiment_id,
-        "env": row.env_id,
-        "policy_version": row.policy_version,
-        "length": row.length,
-        "true_return": row.true_return,
-        "true_rewards": data.get("true_rewards"),
-        "clip_url": format!("/clips/{}.png", row.clip_key),
-    })))
+    Ok(Json(SegmentJson {
+        id: row.id,
+        experiment_id: row.experiment_id,
+        env: row.env_id,
+        policy_version: row.policy_version,
+        length: row.length,
+        true_return: row.true_return,
+        true_rewards: data.get("true_rewards").cloned(),
+        clip_url: format!("/clips/{}.png", row.clip_key),
+    }))
 }
 
-async fn experiment_json(
+/// An experiment as the API shows it; the `admin` fields only to the admin.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExperimentJson {
+    #[schema(value_type = i64)]
+    pub id: ExperimentId,
+    pub name: String,
+    pub env: String,
+    /// running, paused, finished or failed.
+    #[schema(example = "running")]
+    pub status: &'static str,
+    pub labels: i64,
+    pub tasks_open: i64,
+    pub reward_model_version: i64,
+    pub policy_version: i64,
+    pub env_steps: i64,
+    pub created_at_ms: i64,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub admin: Option<ExperimentAdminJson>,
+}
+
+/// What only the admin sees of an experiment: hidden true returns, the error, the config.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExperimentAdminJson {
+    pub mean_true_return: Option<f64>,
+    pub final_mean_true_return: Option<f64>,
+    pub reward_accuracy: Option<f64>,
+    pub reward_val_accuracy: Option<f64>,
+    pub error: Option<String>,
+    #[schema(value_type = Object)]
+    pub config: Value,
+}
+
+pub(super) async fn experiment_json(
     state: &AppState,
     row: &ExperimentRow,
     admin: bool,
-) -> Result<Value, AppError> {
+) -> Result<ExperimentJson, AppError> {
     let labels = state.store.count_labels(row.id).await?;
     let queued = state.store.count_open_tasks(row.id).await?;
-    let config: Value = serde_json::from_str(&row.config_json).unwrap_or(Value::Null);
-    let mut value = json!({
-        "id": row.id,
-        "name": row.name,
-        "env": row.env_id,
-        "status": row.status,
-        "labels": labels,
-        "tasks_open": queued,
-        "reward_model_version": row.reward_model_version,
-        "policy_version": row.policy_version,
-        "env_steps": row.env_steps,
-        "created_at_ms": row.created_at,
-    });
-    if admin {
+    let admin = if admin {
         let metric = |name: &'static str| async move {
             state
                 .store
@@ -276,49 +416,104 @@ async fn experiment_json(
                 .await
                 .map(|m| m.map(|p| p.value))
         };
-        value["mean_true_return"] = json!(metric("mean_true_return").await?);
-        value["final_mean_true_return"] = json!(metric("final_mean_true_return").await?);
-        value["reward_accuracy"] = json!(metric("reward_accuracy").await?);
-        value["reward_val_accuracy"] = json!(metric("reward_val_accuracy").await?);
-        value["error"] = json!(row.error);
-        value["config"] = config;
-    }
-    Ok(value)
+        Some(ExperimentAdminJson {
+            mean_true_return: metric("mean_true_return").await?,
+            final_mean_true_return: metric("final_mean_true_return").await?,
+            reward_accuracy: metric("reward_accuracy").await?,
+            reward_val_accuracy: metric("reward_val_accuracy").await?,
+            error: row.error.clone(),
+            config: serde_json::from_str(&row.config_json).unwrap_or(Value::Null),
+        })
+    } else {
+        None
+    };
+    Ok(ExperimentJson {
+        id: row.id,
+        name: row.name.clone(),
+        env: row.env_id.clone(),
+        status: row.status.as_str(),
+        labels,
+        tasks_open: queued,
+        reward_model_version: row.reward_model_version,
+        policy_version: row.policy_version,
+        env_steps: row.env_steps,
+        created_at_ms: row.created_at,
+        admin,
+    })
 }
 
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExperimentList {
+    pub experiments: Vec<ExperimentJson>,
+}
+
+/// All experiments; the admin also sees their hidden true returns and configs.
+#[utoipa::path(get, path = "/api/v1/experiments", tag = "public",
+    security((), ("bearer" = [])),
+    responses(
+        (status = 200, description = "All experiments, oldest first", body = ExperimentList),
+        (status = 401, description = "An unknown token", body = ErrorBody),
+    ))]
 async fn list_experiments(
     State(state): State<AppState>,
     MaybeCaller(caller): MaybeCaller,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<ExperimentList>, AppError> {
     let admin = caller.as_ref().is_some_and(Caller::is_admin);
-    let mut out = Vec::new();
+    let mut experiments = Vec::new();
     for row in state.store.list_experiments().await? {
-        out.push(experiment_json(&state, &row, admin).await?);
+        experiments.push(experiment_json(&state, &row, admin).await?);
     }
-    Ok(Json(json!({ "experiments": out })))
+    Ok(Json(ExperimentList { experiments }))
 }
 
+/// One experiment; the admin also sees its hidden true returns and config.
+#[utoipa::path(get, path = "/api/v1/experiments/{id}", tag = "public",
+    params(("id" = i64, Path, description = "Experiment id")),
+    security((), ("bearer" = [])),
+    responses(
+        (status = 200, description = "The experiment", body = ExperimentJson),
+        (status = 401, description = "An unknown token", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
 async fn show_experiment(
     State(state): State<AppState>,
     MaybeCaller(caller): MaybeCaller,
     Path(raw_id): Path<String>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<ExperimentJson>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
-    let row = state
-        .store
-        .experiment(id)
-        .await?
-        .ok_or_else(|| AppError::NotFound(format!("no experiment with id {id}")))?;
+    let row = state.experiment_or_404(id).await?;
     let admin = caller.as_ref().is_some_and(Caller::is_admin);
     Ok(Json(experiment_json(&state, &row, admin).await?))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NewTrainerBody {
+    /// 1-80 characters.
     display_name: String,
 }
 
+#[derive(Debug, Serialize, ToSchema)]
+struct NewTrainerJson {
+    #[schema(value_type = i64)]
+    id: TrainerId,
+    display_name: String,
+    /// The trainer's bearer token, shown this once (stored hashed).
+    token: String,
+}
+
+/// Makes a trainer identity for a client program (e.g. a simulated teacher); returns its token.
+#[utoipa::path(post, path = "/api/v1/trainers", tag = "admin",
+    request_body = NewTrainerBody,
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Created", body = NewTrainerJson),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+        (status = 422, description = "A bad display name", body = ErrorBody),
+    ))]
 async fn create_trainer(
     State(state): State<AppState>,
     _admin: Admin,
@@ -337,14 +532,36 @@ async fn create_trainer(
         .await?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"id": id, "display_name": name, "token": token})),
+        Json(NewTrainerJson {
+            id,
+            display_name: name.to_string(),
+            token,
+        }),
     )
         .into_response())
 }
 
-async fn me(State(state): State<AppState>, caller: Caller) -> Result<Json<Value>, AppError> {
+#[derive(Debug, Serialize, ToSchema)]
+struct MeJson {
+    #[schema(value_type = i64)]
+    id: TrainerId,
+    #[schema(value_type = String, example = "trainer")]
+    role: Role,
+    labels: i64,
+}
+
+/// Who the caller is and how many labels they have given.
+#[utoipa::path(get, path = "/api/v1/me", tag = "trainer",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The caller", body = MeJson),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+    ))]
+async fn me(State(state): State<AppState>, caller: Caller) -> Result<Json<MeJson>, AppError> {
     let labels = state.store.count_labels_by_trainer(caller.id).await?;
-    Ok(Json(
-        json!({"id": caller.id, "role": caller.role, "labels": labels}),
-    ))
+    Ok(Json(MeJson {
+        id: caller.id,
+        role: caller.role,
+        labels,
+    }))
 }

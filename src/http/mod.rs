@@ -2,10 +2,14 @@
 
 mod admin_ops;
 mod api;
+mod api_admin;
 mod auth;
 mod clips;
 mod error;
 mod json;
+mod metrics;
+mod model_files;
+mod openapi;
 mod pages;
 
 pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, EXTERNAL_ENV};
@@ -15,13 +19,16 @@ pub use auth::{
 };
 pub use error::AppError;
 pub use json::ApiJson;
+pub use metrics::HttpMetrics;
+pub use model_files::{ensemble_size, tensor_infos, TensorInfo};
+pub use openapi::document as openapi_document;
 
 use crate::config::Config;
 use crate::render::ClipStore;
 use crate::store::Store;
 use crate::worker::Workers;
 use axum::http::{header, HeaderValue};
-use axum::Router;
+use axum::{Extension, Router};
 use std::sync::Arc;
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::set_header::SetResponseHeaderLayer;
@@ -38,10 +45,20 @@ pub struct AppState {
 /// The whole application: pages, API, clips and static files.
 pub fn router(state: AppState) -> Router {
     let max_body = state.config.max_body_bytes;
+    let (api, _) = openapi::api_router().split_for_parts();
+    let http_metrics = Arc::new(HttpMetrics::default());
     Router::new()
         .merge(pages::router())
-        .merge(api::router())
+        .merge(api)
         .merge(clips::router())
+        .fallback(openapi::no_route)
+        .method_not_allowed_fallback(openapi::method_not_allowed)
+        // Innermost, so that the route template is known and the latency is the handler's.
+        .layer(axum::middleware::from_fn_with_state(
+            http_metrics.clone(),
+            metrics::track,
+        ))
+        .layer(Extension(http_metrics))
         .layer(RequestBodyLimitLayer::new(max_body))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,

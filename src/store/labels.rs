@@ -40,6 +40,45 @@ pub struct LabelRow {
 /// id, task, trainer, choice, left segment, right segment, response ms, created at.
 type LabelTuple = (i64, i64, i64, String, i64, i64, Option<i64>, i64);
 
+/// A label with what an admin export adds: the environment and the pair's hidden true returns.
+#[derive(Debug, Clone)]
+pub struct LabelDetail {
+    pub label: LabelRow,
+    pub env_id: String,
+    pub left_true_return: f64,
+    pub right_true_return: f64,
+}
+
+/// A label tuple, then env id, left true return, right true return.
+type LabelDetailTuple = (
+    i64,
+    i64,
+    i64,
+    String,
+    i64,
+    i64,
+    Option<i64>,
+    i64,
+    String,
+    f64,
+    f64,
+);
+
+fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
+    Ok(LabelRow {
+        id: r.0,
+        task_id: TaskId(r.1),
+        trainer_id: TrainerId(r.2),
+        // The column's CHECK allows only valid choices; anything else is a corrupt row, and
+        // an error rather than a silently shorter page (which would end a cursor early).
+        choice: Choice::parse(&r.3).map_err(|e| StoreError::Decode(e.into()))?,
+        left_segment_id: r.4,
+        right_segment_id: r.5,
+        response_ms: r.6,
+        created_at: r.7,
+    })
+}
+
 impl Store {
     /// Stores a label durably (the commit is fsynced) and counts it on its task.
     pub async fn insert_label(&self, label: &NewLabel) -> Result<LabelInsert, StoreError> {
@@ -115,21 +154,50 @@ impl Store {
         .bind(limit)
         .fetch_all(self.pool())
         .await?;
-        Ok(rows
-            .into_iter()
-            .filter_map(|r| {
-                Some(LabelRow {
-                    id: r.0,
-                    task_id: TaskId(r.1),
-                    trainer_id: TrainerId(r.2),
-                    choice: Choice::parse(&r.3).ok()?,
-                    left_segment_id: r.4,
-                    right_segment_id: r.5,
-                    response_ms: r.6,
-                    created_at: r.7,
+        rows.into_iter().map(label_from).collect()
+    }
+
+    /// Like [`Store::labels_after`], with the environment and both segments' true returns
+    /// (for admins: the labels API and `clicker export`).
+    pub async fn labels_with_truth_after(
+        &self,
+        experiment: ExperimentId,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<LabelDetail>, StoreError> {
+        let rows: Vec<LabelDetailTuple> = sqlx::query_as(
+            "SELECT l.id, l.task_id, l.trainer_id, l.choice, t.left_segment_id, t.right_segment_id,
+             l.response_ms, l.created_at, e.env_id, ls.true_return, rs.true_return
+             FROM labels l JOIN tasks t ON t.id = l.task_id
+             JOIN experiments e ON e.id = l.experiment_id
+             JOIN segments ls ON ls.id = t.left_segment_id
+             JOIN segments rs ON rs.id = t.right_segment_id
+             WHERE l.experiment_id = ? AND l.id > ? ORDER BY l.id LIMIT ?",
+        )
+        .bind(experiment.0)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(self.pool())
+        .await?;
+        rows.into_iter()
+            .map(|r| {
+                Ok(LabelDetail {
+                    label: label_from((r.0, r.1, r.2, r.3, r.4, r.5, r.6, r.7))?,
+                    env_id: r.8,
+                    left_true_return: r.9,
+                    right_true_return: r.10,
                 })
             })
-            .collect())
+            .collect()
+    }
+
+    /// Labels given by each trainer who gave any, over all experiments.
+    pub async fn label_counts_by_trainer(&self) -> Result<Vec<(TrainerId, i64)>, StoreError> {
+        let rows: Vec<(i64, i64)> =
+            sqlx::query_as("SELECT trainer_id, COUNT(*) FROM labels GROUP BY trainer_id")
+                .fetch_all(self.pool())
+                .await?;
+        Ok(rows.into_iter().map(|(t, n)| (TrainerId(t), n)).collect())
     }
 
     pub async fn count_labels(&self, experiment: ExperimentId) -> Result<i64, StoreError> {

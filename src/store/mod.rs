@@ -5,14 +5,16 @@ mod invites;
 mod labels;
 mod models;
 mod segments;
+mod stats;
 mod tasks;
 mod trainers;
 
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
-pub use labels::{LabelInsert, LabelRow, NewLabel};
-pub use models::{MetricPoint, ModelKind, ModelRow};
+pub use labels::{LabelDetail, LabelInsert, LabelRow, NewLabel};
+pub use models::{MetricPoint, MetricSample, ModelKind, ModelRow};
 pub use segments::{NewSegment, SegmentRow};
+pub use stats::ExperimentGauges;
 pub use tasks::{TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
 

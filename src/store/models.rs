@@ -34,6 +34,15 @@ pub struct MetricPoint {
     pub value: f64,
 }
 
+/// A point of a series with the time it was recorded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MetricSample {
+    pub env_steps: i64,
+    pub value: f64,
+    /// Unix milliseconds.
+    pub created_at: i64,
+}
+
 impl Store {
     /// Stores a model version and keeps only the newest `keep` weights of that kind.
     pub async fn save_model(
@@ -160,5 +169,42 @@ impl Store {
             .into_iter()
             .map(|(env_steps, value)| MetricPoint { env_steps, value })
             .collect())
+    }
+
+    /// The newest `limit` points of a series with their times, oldest first.
+    pub async fn metric_samples(
+        &self,
+        experiment: ExperimentId,
+        name: &str,
+        limit: i64,
+    ) -> Result<Vec<MetricSample>, StoreError> {
+        let mut rows: Vec<(i64, f64, i64)> = sqlx::query_as(
+            "SELECT env_steps, value, created_at FROM metrics WHERE experiment_id = ? AND name = ?
+             ORDER BY id DESC LIMIT ?",
+        )
+        .bind(experiment.0)
+        .bind(name)
+        .bind(limit)
+        .fetch_all(self.pool())
+        .await?;
+        rows.reverse();
+        Ok(rows
+            .into_iter()
+            .map(|(env_steps, value, created_at)| MetricSample {
+                env_steps,
+                value,
+                created_at,
+            })
+            .collect())
+    }
+
+    /// Names of an experiment's series, sorted.
+    pub async fn metric_names(&self, experiment: ExperimentId) -> Result<Vec<String>, StoreError> {
+        sqlx::query_scalar(
+            "SELECT DISTINCT name FROM metrics WHERE experiment_id = ? ORDER BY name",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await
     }
 }

@@ -1,0 +1,637 @@
+//! REST API v1 for admins: create, pause and resume experiments, page their labels and metrics, invite and steer trainers.
+
+use super::api::{experiment_json, parse_id, ExperimentJson};
+use super::openapi::ErrorBody;
+use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite};
+use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
+use crate::store::{InviteRow, LabelDetail, TrainerStatus};
+use axum::body::Bytes;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::HashMap;
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(create_experiment))
+        .routes(routes!(pause_experiment))
+        .routes(routes!(resume_experiment))
+        .routes(routes!(list_labels))
+        .routes(routes!(metric_series))
+        .routes(routes!(create_invite, list_invites))
+        .routes(routes!(revoke_invite))
+        .routes(routes!(list_trainers))
+        .routes(routes!(pause_trainer))
+        .routes(routes!(resume_trainer))
+}
+
+/// The body of `POST /api/v1/experiments`, for the document only: the handler reads
+/// [`CreateExperiment`] itself, so keep the two alike.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+struct CreateExperimentBody {
+    /// 1-80 letters, digits, spaces, '-', '_' or '.'; unique.
+    #[schema(example = "cartpole-crowd")]
+    name: String,
+    /// A built-in environment id (e.g. "cartpole"), or "external" for one run by the client.
+    #[schema(example = "cartpole")]
+    env: String,
+    /// `ExperimentConfig`: every field optional (seed, total_labels, redundancy, gold_rate, …).
+    #[schema(value_type = Option<Object>)]
+    config: Option<Value>,
+}
+
+/// Creates an experiment and starts its worker.
+#[utoipa::path(post, path = "/api/v1/experiments", tag = "admin",
+    request_body = CreateExperimentBody,
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Created (admin view)", body = ExperimentJson),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 409, description = "The name is taken", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+        (status = 422, description = "A bad name, environment or config field", body = ErrorBody),
+    ))]
+async fn create_experiment(
+    State(state): State<AppState>,
+    _admin: Admin,
+    ApiJson(body): ApiJson<CreateExperiment>,
+) -> Result<Response, AppError> {
+    let row = state.create_experiment(&body).await?;
+    let json = experiment_json(&state, &row, true).await?;
+    Ok((StatusCode::CREATED, Json(json)).into_response())
+}
+
+/// Pauses a running experiment: no more tasks are handed out, its worker checkpoints and stops.
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/pause", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Paused (or already paused)", body = ExperimentJson),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+        (status = 409, description = "Finished or failed: nothing to pause", body = ErrorBody),
+    ))]
+async fn pause_experiment(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<ExperimentJson>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let row = state.pause_experiment(id).await?;
+    Ok(Json(experiment_json(&state, &row, true).await?))
+}
+
+/// Resumes a paused (or failed) experiment from its last checkpoint.
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/resume", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Running", body = ExperimentJson),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+        (status = 409, description = "Finished: create a new experiment instead", body = ErrorBody),
+    ))]
+async fn resume_experiment(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<ExperimentJson>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let row = state.resume_experiment(id).await?;
+    Ok(Json(experiment_json(&state, &row, true).await?))
+}
+
+/// Reads a query string into `T`, or a 400 naming what was wrong.
+fn query<T>(query: Result<Query<T>, QueryRejection>) -> Result<T, AppError> {
+    query
+        .map(|Query(q)| q)
+        .map_err(|e| AppError::BadRequest(e.body_text()))
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct LabelsQuery {
+    /// Only labels with an id greater than this (the `next_cursor` of the previous page); 0 or left out: from the start.
+    after: Option<i64>,
+    /// Labels per page, 1-1000 [default: 500].
+    limit: Option<i64>,
+}
+
+/// Most labels one page carries.
+pub const MAX_LABELS_PAGE: i64 = 1000;
+const DEFAULT_LABELS_PAGE: i64 = 500;
+
+/// One label with its pair and the pair's hidden true returns.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct LabelJson {
+    pub id: i64,
+    #[schema(value_type = i64)]
+    pub task_id: TaskId,
+    #[schema(value_type = i64)]
+    pub trainer_id: TrainerId,
+    /// left, right, equal or cant_tell.
+    #[schema(value_type = String, example = "left")]
+    pub choice: Choice,
+    pub left_segment_id: i64,
+    pub right_segment_id: i64,
+    pub response_ms: Option<i64>,
+    pub created_at_ms: i64,
+    /// Hidden true return of the left segment (admins only, as is this route).
+    pub left_true_return: f64,
+    pub right_true_return: f64,
+}
+
+impl From<&LabelDetail> for LabelJson {
+    fn from(d: &LabelDetail) -> LabelJson {
+        let l = &d.label;
+        LabelJson {
+            id: l.id,
+            task_id: l.task_id,
+            trainer_id: l.trainer_id,
+            choice: l.choice,
+            left_segment_id: l.left_segment_id,
+            right_segment_id: l.right_segment_id,
+            response_ms: l.response_ms,
+            created_at_ms: l.created_at,
+            left_true_return: d.left_true_return,
+            right_true_return: d.right_true_return,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct LabelPage {
+    labels: Vec<LabelJson>,
+    /// Pass as `after` for the next page; null when this page reached the newest label
+    /// (to follow new labels, poll again with the id of the last label you have).
+    next_cursor: Option<i64>,
+}
+
+/// An experiment's labels, oldest first, paged by label id. Ids only grow (SQLite has one
+/// writer, so a label is committed before any label with a higher id), so paging by
+/// `after` never skips or repeats a label while others are being written.
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/labels", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id"), LabelsQuery),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "One page of labels", body = LabelPage),
+        (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
+async fn list_labels(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    q: Result<Query<LabelsQuery>, QueryRejection>,
+) -> Result<Json<LabelPage>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let q = query(q)?;
+    let limit = q.limit.unwrap_or(DEFAULT_LABELS_PAGE);
+    if !(1..=MAX_LABELS_PAGE).contains(&limit) {
+        return Err(AppError::BadRequest(format!(
+            "limit must be 1-{MAX_LABELS_PAGE}; got {limit}"
+        )));
+    }
+    let after = q.after.unwrap_or(0);
+    if after < 0 {
+        return Err(AppError::BadRequest(format!(
+            "after must be a label id (0 or more); got {after}"
+        )));
+    }
+    state.experiment_or_404(id).await?;
+    let rows = state
+        .store
+        .labels_with_truth_after(id, after, limit)
+        .await?;
+    let next_cursor = match rows.last() {
+        Some(last) if rows.len() as i64 == limit => Some(last.label.id),
+        _ => None,
+    };
+    Ok(Json(LabelPage {
+        labels: rows.iter().map(LabelJson::from).collect(),
+        next_cursor,
+    }))
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct MetricQuery {
+    /// The series, e.g. mean_true_return, reward_val_accuracy; an unknown name is answered with the known ones.
+    name: Option<String>,
+    /// The newest this many points, 1-10000 [default: 1000].
+    limit: Option<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct MetricPointJson {
+    env_steps: i64,
+    value: f64,
+    /// When the point was recorded, Unix milliseconds.
+    t: i64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct MetricSeriesJson {
+    #[schema(value_type = i64)]
+    experiment_id: ExperimentId,
+    name: String,
+    /// Oldest first.
+    points: Vec<MetricPointJson>,
+}
+
+const MAX_METRIC_POINTS: i64 = 10_000;
+
+/// One time series of an experiment (training curves, reward-model accuracy, …).
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/metrics", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id"), MetricQuery),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The series' points", body = MetricSeriesJson),
+        (status = 400, description = "No name, or a limit out of range", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment, or no such series (the message lists the known ones)", body = ErrorBody),
+    ))]
+async fn metric_series(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    q: Result<Query<MetricQuery>, QueryRejection>,
+) -> Result<Json<MetricSeriesJson>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let q = query(q)?;
+    state.experiment_or_404(id).await?;
+    let limit = q.limit.unwrap_or(1000);
+    if !(1..=MAX_METRIC_POINTS).contains(&limit) {
+        return Err(AppError::BadRequest(format!(
+            "limit must be 1-{MAX_METRIC_POINTS}; got {limit}"
+        )));
+    }
+    let known = || async { state.store.metric_names(id).await.map(|n| n.join(", ")) };
+    let Some(name) = q.name.filter(|n| !n.is_empty()) else {
+        return Err(AppError::BadRequest(format!(
+            "name is required: one of [{}]",
+            known().await?
+        )));
+    };
+    let points = state.store.metric_samples(id, &name, limit).await?;
+    if points.is_empty() {
+        return Err(AppError::NotFound(format!(
+            "experiment {id} has no series {name:?}; it has [{}]",
+            known().await?
+        )));
+    }
+    Ok(Json(MetricSeriesJson {
+        experiment_id: id,
+        name,
+        points: points
+            .into_iter()
+            .map(|p| MetricPointJson {
+                env_steps: p.env_steps,
+                value: p.value,
+                t: p.created_at,
+            })
+            .collect(),
+    }))
+}
+
+/// An invite link as the API shows it (the code itself only once, on creation).
+#[derive(Debug, Serialize, ToSchema)]
+struct InviteJson {
+    id: i64,
+    #[schema(value_type = i64)]
+    experiment_id: ExperimentId,
+    /// The code's first characters, to tell invites apart.
+    code_prefix: String,
+    note: String,
+    /// null: any number of uses.
+    max_uses: Option<i64>,
+    uses: i64,
+    expires_at_ms: Option<i64>,
+    revoked: bool,
+    created_at_ms: i64,
+}
+
+impl From<InviteRow> for InviteJson {
+    fn from(i: InviteRow) -> InviteJson {
+        InviteJson {
+            id: i.id,
+            experiment_id: i.experiment_id,
+            code_prefix: i.code_prefix,
+            note: i.note,
+            max_uses: i.max_uses,
+            uses: i.uses,
+            expires_at_ms: i.expires_at,
+            revoked: i.revoked,
+            created_at_ms: i.created_at,
+        }
+    }
+}
+
+/// The body of `POST …/invites`, for the document only: the handler reads [`CreateInvite`].
+#[derive(ToSchema)]
+#[allow(dead_code)]
+struct CreateInviteBody {
+    /// null or left out: a multi-use link (e.g. a Prolific study URL); 1: single-use.
+    max_uses: Option<i64>,
+    /// Lifetime in hours, at most 8784; left out: until revoked.
+    expires_in_hours: Option<f64>,
+    /// At most 200 characters, shown to admins.
+    note: Option<String>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct CreatedInviteJson {
+    invite: InviteJson,
+    /// The secret code, shown this once (stored hashed).
+    code: String,
+    /// The absolute join URL to hand out; Prolific and MTurk append their ids to it.
+    url: String,
+}
+
+/// The scheme and host clients reached us by, for absolute URLs (a proxy's X-Forwarded-* first).
+fn origin(headers: &HeaderMap) -> Result<String, AppError> {
+    let text = |name: &str| headers.get(name).and_then(|v| v.to_str().ok());
+    let host = text("x-forwarded-host")
+        .or_else(|| text(header::HOST.as_str()))
+        .filter(|h| !h.is_empty())
+        .ok_or_else(|| {
+            AppError::BadRequest("a Host header is needed to make the join URL".into())
+        })?;
+    let proto = match text("x-forwarded-proto") {
+        Some("https") => "https",
+        _ => "http",
+    };
+    Ok(format!("{proto}://{host}"))
+}
+
+/// Makes an invite link to an experiment.
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/invites", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    request_body = CreateInviteBody,
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Created", body = CreatedInviteJson),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+        (status = 422, description = "max_uses, expires_in_hours or note out of range", body = ErrorBody),
+    ))]
+async fn create_invite(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    headers: HeaderMap,
+    ApiJson(body): ApiJson<CreateInvite>,
+) -> Result<Response, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let origin = origin(&headers)?;
+    let created = state.create_invite(id, &body).await?;
+    let url = format!("{origin}{}", created.join_path());
+    Ok((
+        StatusCode::CREATED,
+        Json(CreatedInviteJson {
+            invite: created.invite.into(),
+            code: created.code,
+            url,
+        }),
+    )
+        .into_response())
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct InviteList {
+    invites: Vec<InviteJson>,
+}
+
+/// An experiment's invite links, oldest first.
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/invites", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The invites", body = InviteList),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
+async fn list_invites(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<InviteList>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    state.experiment_or_404(id).await?;
+    let invites = state.store.list_invites(id).await?;
+    Ok(Json(InviteList {
+        invites: invites.into_iter().map(InviteJson::from).collect(),
+    }))
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct RevokedJson {
+    id: i64,
+    revoked: bool,
+}
+
+/// Revokes an invite: its link admits nobody new (enrolled trainers stay).
+#[utoipa::path(post, path = "/api/v1/invites/{id}/revoke", tag = "admin",
+    params(("id" = i64, Path, description = "Invite id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Revoked (or already revoked)", body = RevokedJson),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such invite", body = ErrorBody),
+    ))]
+async fn revoke_invite(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<RevokedJson>, AppError> {
+    let id = parse_id(&raw_id, "invite")?;
+    if !state.store.revoke_invite(id).await? {
+        return Err(AppError::NotFound(format!("no invite with id {id}")));
+    }
+    Ok(Json(RevokedJson { id, revoked: true }))
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct TrainerJson {
+    #[schema(value_type = i64)]
+    id: TrainerId,
+    display_name: String,
+    /// active or paused.
+    #[schema(value_type = String, example = "active")]
+    status: TrainerStatus,
+    status_reason: Option<String>,
+    /// prolific, mturk, invite, api, or null for an anonymous visit.
+    platform: Option<String>,
+    /// PROLIFIC_PID or MTurk workerId.
+    external_id: Option<String>,
+    /// Labels given, over all experiments.
+    labels: i64,
+    created_at_ms: i64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct TrainerList {
+    trainers: Vec<TrainerJson>,
+}
+
+/// All trainers (not the admin), oldest first, with their standing and label counts.
+#[utoipa::path(get, path = "/api/v1/trainers", tag = "admin",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The trainers", body = TrainerList),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+    ))]
+async fn list_trainers(
+    State(state): State<AppState>,
+    _admin: Admin,
+) -> Result<Json<TrainerList>, AppError> {
+    let counts: HashMap<TrainerId, i64> = state
+        .store
+        .label_counts_by_trainer()
+        .await?
+        .into_iter()
+        .collect();
+    let trainers = state
+        .store
+        .list_trainers()
+        .await?
+        .into_iter()
+        .map(|t| TrainerJson {
+            labels: counts.get(&t.id).copied().unwrap_or(0),
+            id: t.id,
+            display_name: t.display_name,
+            status: t.status,
+            status_reason: t.status_reason,
+            platform: t.platform,
+            external_id: t.external_id,
+            created_at_ms: t.created_at,
+        })
+        .collect();
+    Ok(Json(TrainerList { trainers }))
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct StatusBody {
+    /// Why, shown to admins; at most 200 characters.
+    reason: Option<String>,
+}
+
+/// The optional `{"reason": …}` body of pause and resume: no body at all is fine.
+fn optional_reason(body: &Bytes) -> Result<Option<String>, AppError> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(None);
+    }
+    let parsed: StatusBody = serde_json::from_slice(body).map_err(|e| {
+        if e.is_data() {
+            AppError::Unprocessable(format!("the body must be {{\"reason\": \"…\"}}: {e}"))
+        } else {
+            AppError::BadRequest(format!("the body is not valid JSON: {e}"))
+        }
+    })?;
+    let reason = parsed
+        .reason
+        .map(|r| r.trim().to_string())
+        .filter(|r| !r.is_empty());
+    if reason.as_ref().is_some_and(|r| r.chars().count() > 200) {
+        return Err(AppError::Unprocessable(
+            "reason must be at most 200 characters".into(),
+        ));
+    }
+    Ok(reason)
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct TrainerStatusJson {
+    #[schema(value_type = i64)]
+    id: TrainerId,
+    #[schema(value_type = String, example = "paused")]
+    status: TrainerStatus,
+    reason: Option<String>,
+}
+
+async fn set_status(
+    state: &AppState,
+    raw_id: &str,
+    status: TrainerStatus,
+    reason: Option<String>,
+) -> Result<Json<TrainerStatusJson>, AppError> {
+    let id = TrainerId(parse_id(raw_id, "trainer")?);
+    if !state
+        .store
+        .set_trainer_status(id, status, reason.as_deref())
+        .await?
+    {
+        return Err(AppError::NotFound(format!("no trainer with id {id}")));
+    }
+    tracing::info!(trainer = %id, status = status.as_str(), "trainer status set");
+    Ok(Json(TrainerStatusJson { id, status, reason }))
+}
+
+/// Pauses a trainer: no more tasks, their leases are released and their labels refused.
+#[utoipa::path(post, path = "/api/v1/trainers/{id}/pause", tag = "admin",
+    params(("id" = i64, Path, description = "Trainer id")),
+    request_body(content = StatusBody, description = "Optional"),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Paused", body = TrainerStatusJson),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such trainer", body = ErrorBody),
+        (status = 422, description = "A reason too long", body = ErrorBody),
+    ))]
+async fn pause_trainer(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    body: Bytes,
+) -> Result<Json<TrainerStatusJson>, AppError> {
+    let reason = optional_reason(&body)?;
+    set_status(&state, &raw_id, TrainerStatus::Paused, reason).await
+}
+
+/// Lets a paused trainer label again.
+#[utoipa::path(post, path = "/api/v1/trainers/{id}/resume", tag = "admin",
+    params(("id" = i64, Path, description = "Trainer id")),
+    request_body(content = StatusBody, description = "Optional"),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Active", body = TrainerStatusJson),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such trainer", body = ErrorBody),
+    ))]
+async fn resume_trainer(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    body: Bytes,
+) -> Result<Json<TrainerStatusJson>, AppError> {
+    let reason = optional_reason(&body)?;
+    set_status(&state, &raw_id, TrainerStatus::Active, reason).await
+}

@@ -1,0 +1,877 @@
+//! REST v1 over real HTTP: the OpenAPI document matches the router, admin routes, label paging, model downloads and /metrics.
+
+mod common;
+
+use clicker::domain::{Choice, ExperimentId};
+use clicker::store::{ModelKind, NewLabel};
+use common::{TestApp, ADMIN_TOKEN};
+use reqwest::{Method, StatusCode};
+use serde_json::{json, Value};
+
+/// Every operation of the document: (method, path template, tags).
+fn operations(doc: &Value) -> Vec<(Method, String, Vec<String>)> {
+    let mut out = Vec::new();
+    for (path, item) in doc["paths"].as_object().expect("paths") {
+        for (method, op) in item.as_object().expect("path item") {
+            let Ok(method) = method.to_uppercase().parse::<Method>() else {
+                continue;
+            };
+            if !matches!(
+                method,
+                Method::GET | Method::POST | Method::PUT | Method::DELETE
+            ) {
+                continue;
+            }
+            let tags = op["tags"]
+                .as_array()
+                .map(|t| {
+                    t.iter()
+                        .filter_map(|s| s.as_str().map(String::from))
+                        .collect()
+                })
+                .unwrap_or_default();
+            out.push((method, path.clone(), tags));
+        }
+    }
+    out
+}
+
+/// A template with every `{param}` replaced by 1.
+fn concrete(template: &str) -> String {
+    let mut out = String::new();
+    let mut in_param = false;
+    for c in template.chars() {
+        match c {
+            '{' => in_param = true,
+            '}' => {
+                in_param = false;
+                out.push('1');
+            }
+            _ if in_param => {}
+            _ => out.push(c),
+        }
+    }
+    out
+}
+
+async fn document(app: &TestApp) -> Value {
+    let response = app.get("/api/v1/openapi.json", None).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    response.json().await.expect("json")
+}
+
+async fn call(app: &TestApp, method: Method, path: &str, token: Option<&str>) -> reqwest::Response {
+    let mut req = app.http.request(method, format!("{}{path}", app.url));
+    if let Some(t) = token {
+        req = req.bearer_auth(t);
+    }
+    req.send().await.expect("request")
+}
+
+#[tokio::test]
+async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_documented() {
+    let app = TestApp::spawn().await;
+    let doc = document(&app).await;
+    assert!(
+        doc["openapi"].as_str().unwrap_or("").starts_with('3'),
+        "{}",
+        doc["openapi"]
+    );
+    assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
+    assert!(doc["components"]["schemas"]["ErrorBody"].is_object());
+
+    let ops = operations(&doc);
+    let documented: Vec<(String, String)> = ops
+        .iter()
+        .map(|(m, p, _)| (m.to_string(), p.clone()))
+        .collect();
+    let expected = [
+        ("GET", "/healthz"),
+        ("GET", "/metrics"),
+        ("GET", "/api/v1/openapi.json"),
+        ("GET", "/api/v1/tasks/next"),
+        ("POST", "/api/v1/tasks/{id}/label"),
+        ("GET", "/api/v1/tasks/{id}/truth"),
+        ("GET", "/api/v1/segments/{id}"),
+        ("GET", "/api/v1/experiments"),
+        ("POST", "/api/v1/experiments"),
+        ("GET", "/api/v1/experiments/{id}"),
+        ("POST", "/api/v1/experiments/{id}/pause"),
+        ("POST", "/api/v1/experiments/{id}/resume"),
+        ("GET", "/api/v1/experiments/{id}/labels"),
+        ("GET", "/api/v1/experiments/{id}/metrics"),
+        ("GET", "/api/v1/experiments/{id}/reward-model"),
+        ("GET", "/api/v1/experiments/{id}/reward-model.json"),
+        ("GET", "/api/v1/experiments/{id}/policy"),
+        ("GET", "/api/v1/experiments/{id}/policy.json"),
+        ("POST", "/api/v1/experiments/{id}/invites"),
+        ("GET", "/api/v1/experiments/{id}/invites"),
+        ("POST", "/api/v1/invites/{id}/revoke"),
+        ("GET", "/api/v1/trainers"),
+        ("POST", "/api/v1/trainers"),
+        ("POST", "/api/v1/trainers/{id}/pause"),
+        ("POST", "/api/v1/trainers/{id}/resume"),
+        ("GET", "/api/v1/me"),
+    ];
+    for (method, path) in expected {
+        assert!(
+            documented.contains(&(method.to_string(), path.to_string())),
+            "{method} {path} is not in the document"
+        );
+    }
+
+    for (method, template, _) in &ops {
+        let path = concrete(template);
+        let response = call(&app, method.clone(), &path, Some(ADMIN_TOKEN)).await;
+        let status = response.status();
+        assert_ne!(status, StatusCode::METHOD_NOT_ALLOWED, "{method} {path}");
+        if status == StatusCode::NOT_FOUND {
+            let body: Value = response.json().await.unwrap_or(Value::Null);
+            assert_ne!(
+                body["error"]["code"], "no_route",
+                "{method} {path} is documented but not routed"
+            );
+            assert_eq!(
+                body["error"]["code"], "not_found",
+                "{method} {path}: {body}"
+            );
+        }
+        assert!(
+            !status.is_server_error(),
+            "{method} {path} answered {status}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn unknown_routes_and_methods_get_json_errors_that_say_so() {
+    let app = TestApp::spawn().await;
+    let response = app.get("/api/v1/no-such-thing", Some(ADMIN_TOKEN)).await;
+    assert_eq!(response.status(), StatusCode::NOT_FOUND);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "no_route");
+    assert!(body["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("/api/v1/no-such-thing"));
+
+    let response = call(
+        &app,
+        Method::DELETE,
+        "/api/v1/experiments",
+        Some(ADMIN_TOKEN),
+    )
+    .await;
+    assert_eq!(response.status(), StatusCode::METHOD_NOT_ALLOWED);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "method_not_allowed");
+
+    // An unknown id on a real route is the route's own 404.
+    let body: Value = app
+        .get("/api/v1/experiments/999", None)
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(body["error"]["code"], "not_found");
+}
+
+#[tokio::test]
+async fn a_trainer_token_gets_403_on_every_admin_route() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let doc = document(&app).await;
+    let admin_ops: Vec<_> = operations(&doc)
+        .into_iter()
+        .filter(|(_, _, tags)| tags.iter().any(|t| t == "admin"))
+        .collect();
+    assert!(
+        admin_ops.len() >= 18,
+        "only {} admin operations",
+        admin_ops.len()
+    );
+    for (method, template, _) in admin_ops {
+        let path = concrete(&template);
+        let response = app
+            .http
+            .request(method.clone(), format!("{}{path}", app.url))
+            .bearer_auth(&trainer)
+            .json(&json!({}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), StatusCode::FORBIDDEN, "{method} {path}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "forbidden", "{method} {path}");
+        let anonymous = call(&app, method.clone(), &path, None).await;
+        assert_eq!(
+            anonymous.status(),
+            StatusCode::UNAUTHORIZED,
+            "{method} {path}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn an_admin_creates_pauses_and_resumes_an_experiment() {
+    let app = TestApp::spawn().await;
+    let created = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "crowd-1", "env": "pendulum", "config": {"redundancy": 2}}),
+        )
+        .await;
+    assert_eq!(created.status(), StatusCode::CREATED);
+    let body: Value = created.json().await.unwrap();
+    assert_eq!(body["name"], "crowd-1");
+    assert_eq!(body["env"], "pendulum");
+    assert_eq!(body["status"], "running");
+    assert_eq!(body["config"]["redundancy"], 2);
+    let id = body["id"].as_i64().unwrap();
+
+    let again = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "crowd-1", "env": "pendulum"}),
+        )
+        .await;
+    assert_eq!(again.status(), StatusCode::CONFLICT);
+    let bad_env = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "x", "env": "no-such-env"}),
+        )
+        .await;
+    assert_eq!(bad_env.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let body: Value = bad_env.json().await.unwrap();
+    assert!(
+        body["error"]["message"].as_str().unwrap().contains("env"),
+        "{body}"
+    );
+    let unknown_field = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "y", "env": "cartpole", "colour": "red"}),
+        )
+        .await;
+    assert_eq!(unknown_field.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let not_json = app
+        .post_raw(
+            "/api/v1/experiments",
+            ADMIN_TOKEN,
+            Some("application/json"),
+            "{".into(),
+        )
+        .await;
+    assert_eq!(not_json.status(), StatusCode::BAD_REQUEST);
+
+    let paused: Value = app
+        .post_json(
+            &format!("/api/v1/experiments/{id}/pause"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(paused["status"], "paused");
+    let resumed: Value = app
+        .post_json(
+            &format!("/api/v1/experiments/{id}/resume"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(resumed["status"], "running");
+    let missing = app
+        .post_json(
+            "/api/v1/experiments/999/pause",
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(missing.status(), StatusCode::NOT_FOUND);
+}
+
+/// Stores a label by `trainer` (a token) on `task`, through the API.
+async fn label(app: &TestApp, trainer: &str, task: i64, choice: &str) {
+    let response = app
+        .post_json(
+            &format!("/api/v1/tasks/{task}/label"),
+            Some(trainer),
+            &json!({"choice": choice, "response_ms": 1200}),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+}
+
+async fn labels_page(app: &TestApp, query: &str) -> Value {
+    let response = app
+        .get(
+            &format!("/api/v1/experiments/1/labels{query}"),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::OK, "{query}");
+    response.json().await.unwrap()
+}
+
+#[tokio::test]
+async fn labels_are_cursor_paged_without_gaps_or_repeats_while_new_ones_arrive() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let mut tasks = Vec::new();
+    for i in 0..7 {
+        tasks.push(app.seed_pair(i as f64, 10.0 - i as f64).await.0);
+    }
+    for &task in &tasks[..5] {
+        label(&app, &trainer, task, "left").await;
+    }
+
+    let first = labels_page(&app, "?limit=2").await;
+    let labels = first["labels"].as_array().unwrap();
+    assert_eq!(labels.len(), 2);
+    let l = &labels[0];
+    for key in [
+        "id",
+        "task_id",
+        "trainer_id",
+        "choice",
+        "left_segment_id",
+        "right_segment_id",
+        "response_ms",
+        "created_at_ms",
+        "left_true_return",
+        "right_true_return",
+    ] {
+        assert!(l.get(key).is_some(), "missing {key} in {l}");
+    }
+    assert_eq!(l["choice"], "left");
+    assert_eq!(l["left_true_return"], 0.0);
+    assert_eq!(l["right_true_return"], 10.0);
+
+    // Labels written between pages appear on later pages, none twice.
+    let mut seen: Vec<i64> = labels.iter().map(|l| l["id"].as_i64().unwrap()).collect();
+    let mut cursor = first["next_cursor"]
+        .as_i64()
+        .expect("a full page has a cursor");
+    for &task in &tasks[5..] {
+        label(&app, &trainer, task, "right").await;
+    }
+    loop {
+        let page = labels_page(&app, &format!("?after={cursor}&limit=2")).await;
+        seen.extend(
+            page["labels"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|l| l["id"].as_i64().unwrap()),
+        );
+        match page["next_cursor"].as_i64() {
+            Some(next) => cursor = next,
+            None => break,
+        }
+    }
+    assert_eq!(seen.len(), 7, "{seen:?}");
+    assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+
+    for bad in [
+        "?limit=0",
+        "?limit=1001",
+        "?after=-1",
+        "?after=abc",
+        "?colour=red",
+    ] {
+        let response = app
+            .get(
+                &format!("/api/v1/experiments/1/labels{bad}"),
+                Some(ADMIN_TOKEN),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::BAD_REQUEST, "{bad}");
+        let body: Value = response.json().await.unwrap();
+        assert!(!body["error"]["message"].as_str().unwrap().is_empty());
+    }
+    let none = app
+        .get("/api/v1/experiments/42/labels", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(none.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn a_metric_series_has_steps_values_and_times_and_unknown_names_list_the_known_ones() {
+    let app = TestApp::spawn().await;
+    let store = app.store();
+    for (steps, value) in [(100, 1.0), (200, 2.5), (300, 4.0)] {
+        store
+            .record_metric(ExperimentId(1), steps, "mean_true_return", value)
+            .await
+            .unwrap();
+    }
+    let response = app
+        .get(
+            "/api/v1/experiments/1/metrics?name=mean_true_return",
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let body: Value = response.json().await.unwrap();
+    let points = body["points"].as_array().unwrap();
+    assert_eq!(points.len(), 3);
+    assert_eq!(points[0]["env_steps"], 100);
+    assert_eq!(points[2]["value"], 4.0);
+    assert!(points[0]["t"].as_i64().unwrap() > 0);
+
+    let last_two: Value = app
+        .get(
+            "/api/v1/experiments/1/metrics?name=mean_true_return&limit=2",
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(last_two["points"][0]["env_steps"], 200);
+
+    let unknown = app
+        .get("/api/v1/experiments/1/metrics?name=nope", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
+    let body: Value = unknown.json().await.unwrap();
+    assert!(body["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("mean_true_return"));
+    let nameless = app
+        .get("/api/v1/experiments/1/metrics", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(nameless.status(), StatusCode::BAD_REQUEST);
+}
+
+#[tokio::test]
+async fn models_are_404_until_saved_then_download_as_safetensors_with_a_description() {
+    let app = TestApp::spawn().await;
+    for path in ["reward-model", "reward-model.json", "policy", "policy.json"] {
+        let response = app
+            .get(&format!("/api/v1/experiments/1/{path}"), Some(ADMIN_TOKEN))
+            .await;
+        assert_eq!(response.status(), StatusCode::NOT_FOUND, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert!(
+            body["error"]["message"].as_str().unwrap().contains("yet"),
+            "{body}"
+        );
+    }
+
+    let env = clicker::sim::make("cartpole").unwrap();
+    let reward = clicker::learn::RewardEnsemble::new(
+        env.observation_dim(),
+        &env.action_space(),
+        clicker::learn::RewardConfig::default(),
+        0,
+    )
+    .unwrap()
+    .to_bytes()
+    .unwrap();
+    let policy = clicker::learn::Ppo::new(
+        env.observation_dim(),
+        env.action_space(),
+        clicker::learn::PpoConfig::default(),
+        0,
+    )
+    .unwrap()
+    .to_bytes()
+    .unwrap();
+    let store = app.store();
+    store
+        .save_model(
+            ExperimentId(1),
+            ModelKind::Reward,
+            3,
+            &reward,
+            r#"{"val_accuracy":0.9}"#,
+            5,
+        )
+        .await
+        .unwrap();
+    store
+        .save_model(ExperimentId(1), ModelKind::Checkpoint, 7, &policy, "{}", 5)
+        .await
+        .unwrap();
+
+    let download = app
+        .get("/api/v1/experiments/1/reward-model", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(download.status(), StatusCode::OK);
+    assert_eq!(
+        download.headers()["content-type"],
+        "application/octet-stream"
+    );
+    let disposition = download.headers()["content-disposition"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(disposition.starts_with("attachment;"), "{disposition}");
+    assert!(disposition.contains("v3.safetensors"), "{disposition}");
+    assert_eq!(download.bytes().await.unwrap().as_ref(), reward.as_slice());
+
+    let described: Value = app
+        .get("/api/v1/experiments/1/reward-model.json", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(described["version"], 3);
+    assert_eq!(described["env"], "cartpole");
+    assert_eq!(described["observation_dim"], 4);
+    assert_eq!(described["action_space"]["kind"], "discrete");
+    // Cartpole's r̂ is of the observation only (learn::defaults).
+    assert_eq!(described["inputs"], "observation");
+    assert_eq!(
+        described["ensemble_size"].as_u64().unwrap() as usize,
+        clicker::learn::RewardConfig::default().members
+    );
+    assert_eq!(described["metrics"]["val_accuracy"], 0.9);
+    let norm: Vec<&str> = described["normalisation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert!(
+        norm.contains(&"input_mean") && norm.contains(&"norm_std"),
+        "{norm:?}"
+    );
+    let tensors = described["tensors"].as_array().unwrap();
+    assert!(tensors
+        .iter()
+        .all(|t| t["dtype"] == "F32" && t["shape"].is_array()));
+    assert!(tensors
+        .iter()
+        .any(|t| t["name"].as_str().unwrap().starts_with("member0.")));
+
+    let policy_json: Value = app
+        .get("/api/v1/experiments/1/policy.json", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(policy_json["version"], 7);
+    assert_eq!(policy_json["inputs"], "observation");
+    assert!(policy_json["normalisation"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|n| n == "obs_norm.mean"));
+    let policy_bytes = app
+        .get("/api/v1/experiments/1/policy", Some(ADMIN_TOKEN))
+        .await
+        .bytes()
+        .await
+        .unwrap();
+    assert_eq!(policy_bytes.as_ref(), policy.as_slice());
+}
+
+#[tokio::test]
+async fn an_admin_invites_lists_and_revokes_with_an_absolute_join_url() {
+    let app = TestApp::spawn().await;
+    let created = app
+        .post_json(
+            "/api/v1/experiments/1/invites",
+            Some(ADMIN_TOKEN),
+            &json!({"max_uses": 1, "expires_in_hours": 24, "note": "pilot"}),
+        )
+        .await;
+    assert_eq!(created.status(), StatusCode::CREATED);
+    let body: Value = created.json().await.unwrap();
+    let code = body["code"].as_str().unwrap();
+    assert_eq!(body["url"], format!("{}/join/{code}", app.url));
+    assert_eq!(body["invite"]["max_uses"], 1);
+    assert_eq!(body["invite"]["note"], "pilot");
+    assert!(
+        !body["invite"].to_string().contains(code),
+        "the code is stored hashed only"
+    );
+    let id = body["invite"]["id"].as_i64().unwrap();
+
+    let bad = app
+        .post_json(
+            "/api/v1/experiments/1/invites",
+            Some(ADMIN_TOKEN),
+            &json!({"max_uses": 0}),
+        )
+        .await;
+    assert_eq!(bad.status(), StatusCode::UNPROCESSABLE_ENTITY);
+
+    let revoked = app
+        .post_json(
+            &format!("/api/v1/invites/{id}/revoke"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(revoked.status(), StatusCode::OK);
+    let listed: Value = app
+        .get("/api/v1/experiments/1/invites", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let invites = listed["invites"].as_array().unwrap();
+    assert_eq!(invites.len(), 1);
+    assert_eq!(invites[0]["revoked"], true);
+    let unknown = app
+        .post_json("/api/v1/invites/999/revoke", Some(ADMIN_TOKEN), &json!({}))
+        .await;
+    assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn an_admin_lists_trainers_with_label_counts_and_pauses_and_resumes_them() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("alice").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    label(&app, &trainer, task.0, "right").await;
+
+    let listed: Value = app
+        .get("/api/v1/trainers", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let alice = listed["trainers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["display_name"] == "alice")
+        .expect("alice listed")
+        .clone();
+    assert_eq!(alice["labels"], 1);
+    assert_eq!(alice["status"], "active");
+    for key in ["platform", "external_id", "created_at_ms"] {
+        assert!(alice.get(key).is_some(), "missing {key}");
+    }
+    let id = alice["id"].as_i64().unwrap();
+
+    let paused = app
+        .post_json(
+            &format!("/api/v1/trainers/{id}/pause"),
+            Some(ADMIN_TOKEN),
+            &json!({"reason": "gold accuracy 20 %"}),
+        )
+        .await;
+    assert_eq!(paused.status(), StatusCode::OK);
+    let listed: Value = app
+        .get("/api/v1/trainers", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let alice = &listed["trainers"].as_array().unwrap()[0];
+    assert_eq!(alice["status"], "paused");
+    assert_eq!(alice["status_reason"], "gold accuracy 20 %");
+
+    // No body at all is fine for resume.
+    let resumed = app
+        .http
+        .post(format!("{}/api/v1/trainers/{id}/resume", app.url))
+        .bearer_auth(ADMIN_TOKEN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resumed.status(), StatusCode::OK);
+    let body: Value = resumed.json().await.unwrap();
+    assert_eq!(body["status"], "active");
+
+    let bad = app
+        .post_raw(
+            &format!("/api/v1/trainers/{id}/pause"),
+            ADMIN_TOKEN,
+            Some("application/json"),
+            "{oops".into(),
+        )
+        .await;
+    assert_eq!(bad.status(), StatusCode::BAD_REQUEST);
+    let wrong_field = app
+        .post_json(
+            &format!("/api/v1/trainers/{id}/pause"),
+            Some(ADMIN_TOKEN),
+            &json!({"why": 1}),
+        )
+        .await;
+    assert_eq!(wrong_field.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let unknown = app
+        .post_json("/api/v1/trainers/999/pause", Some(ADMIN_TOKEN), &json!({}))
+        .await;
+    assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
+}
+
+/// A parsed sample line: name, labels, value.
+fn parse_sample(line: &str) -> (String, String, f64) {
+    let (series, value) = line.rsplit_once(' ').expect("name and value");
+    let value: f64 = match value {
+        "+Inf" => f64::INFINITY,
+        v => v
+            .parse()
+            .unwrap_or_else(|_| panic!("bad value in {line:?}")),
+    };
+    let (name, labels) = match series.split_once('{') {
+        Some((name, rest)) => (name, rest.strip_suffix('}').expect("closing brace")),
+        None => (series, ""),
+    };
+    assert!(
+        !name.is_empty()
+            && name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == ':'),
+        "bad metric name in {line:?}"
+    );
+    (name.to_string(), labels.to_string(), value)
+}
+
+/// The value of the sample `name{labels}` where every one of `must` is among the labels.
+fn sample(text: &str, name: &str, must: &[&str]) -> Option<f64> {
+    text.lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+        .map(parse_sample)
+        .find(|(n, labels, _)| n == name && must.iter().all(|m| labels.contains(m)))
+        .map(|(_, _, v)| v)
+}
+
+async fn scrape(app: &TestApp) -> String {
+    let response = app.get("/metrics", None).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    assert!(response.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/plain; version=0.0.4"));
+    response.text().await.unwrap()
+}
+
+#[tokio::test]
+async fn metrics_are_prometheus_text_and_counts_move() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    app.get("/api/v1/tasks/next", Some(&trainer)).await;
+    let text = scrape(&app).await;
+
+    // Every sample belongs to a family announced by HELP and TYPE before it.
+    let mut announced = std::collections::HashMap::new();
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("# HELP ") {
+            let name = rest.split(' ').next().unwrap();
+            announced.entry(name.to_string()).or_insert((true, None));
+        } else if let Some(rest) = line.strip_prefix("# TYPE ") {
+            let (name, kind) = rest.split_once(' ').unwrap();
+            assert!(matches!(kind, "counter" | "gauge" | "histogram"), "{line}");
+            announced.get_mut(name).expect("HELP before TYPE").1 = Some(kind.to_string());
+        } else if !line.is_empty() {
+            let (name, _, _) = parse_sample(line);
+            let family = ["_bucket", "_sum", "_count"]
+                .iter()
+                .find_map(|s| name.strip_suffix(s).filter(|f| announced.contains_key(*f)))
+                .unwrap_or(&name);
+            assert!(
+                announced
+                    .get(family)
+                    .is_some_and(|(_, kind)| kind.is_some()),
+                "{name} has no HELP/TYPE"
+            );
+        }
+    }
+    for family in [
+        "clicker_labels_total",
+        "clicker_tasks_open",
+        "clicker_leases_active",
+        "clicker_env_steps",
+        "clicker_policy_version",
+        "clicker_reward_model_version",
+        "clicker_http_requests_total",
+        "clicker_http_request_duration_seconds",
+    ] {
+        assert!(announced.contains_key(family), "{family} missing");
+    }
+    let default = "experiment=\"1\"";
+    assert_eq!(sample(&text, "clicker_labels_total", &[default]), Some(0.0));
+    assert_eq!(sample(&text, "clicker_tasks_open", &[default]), Some(1.0));
+    assert_eq!(
+        sample(&text, "clicker_leases_active", &[default]),
+        Some(1.0)
+    );
+    let route = ["route=\"/api/v1/tasks/{id}/label\"", "status=\"201\""];
+    assert_eq!(sample(&text, "clicker_http_requests_total", &route), None);
+    assert!(!text.contains("true_return"));
+
+    label(&app, &trainer, task.0, "left").await;
+    let text = scrape(&app).await;
+    assert_eq!(sample(&text, "clicker_labels_total", &[default]), Some(1.0));
+    assert_eq!(sample(&text, "clicker_tasks_open", &[default]), Some(0.0));
+    assert_eq!(
+        sample(&text, "clicker_leases_active", &[default]),
+        Some(0.0)
+    );
+    assert_eq!(
+        sample(&text, "clicker_http_requests_total", &route),
+        Some(1.0)
+    );
+    let count = sample(
+        &text,
+        "clicker_http_request_duration_seconds_count",
+        &["route=\"/api/v1/tasks/{id}/label\""],
+    );
+    assert_eq!(count, Some(1.0));
+
+    // Raw paths never become labels: ids stay in the template, unknown paths are one value.
+    app.get("/api/v1/experiments/12345", None).await;
+    app.get("/nowhere/else", None).await;
+    let text = scrape(&app).await;
+    assert!(!text.contains("/12345"));
+    assert!(!text.contains("nowhere"));
+    assert!(sample(
+        &text,
+        "clicker_http_requests_total",
+        &["route=\"unmatched\""]
+    )
+    .is_some());
+}
+
+#[tokio::test]
+async fn the_store_pages_labels_with_the_true_returns_of_both_segments() {
+    let app = TestApp::spawn().await;
+    let task = app.seed_pair(3.0, 8.0).await;
+    let trainer = app
+        .store()
+        .create_trainer("direct", clicker::store::Role::Trainer, "hash-direct")
+        .await
+        .unwrap();
+    app.store()
+        .insert_label(&NewLabel {
+            task,
+            trainer,
+            choice: Choice::Right,
+            response_ms: None,
+            idempotency_key: None,
+        })
+        .await
+        .unwrap();
+    let rows = app
+        .store()
+        .labels_with_truth_after(ExperimentId(1), 0, 10)
+        .await
+        .unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(rows[0].env_id, "cartpole");
+    assert_eq!(
+        (rows[0].left_true_return, rows[0].right_true_return),
+        (3.0, 8.0)
+    );
+}
