@@ -4,6 +4,7 @@ pub mod app;
 pub mod bench;
 pub mod config;
 pub mod domain;
+pub mod export;
 pub mod http;
 pub mod inspect;
 pub mod learn;

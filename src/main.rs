@@ -5,6 +5,7 @@ use clap::{Args, Parser, Subcommand};
 use clicker::bench::{self, ClipBenchOptions, LearnBenchOptions, RlBenchOptions};
 use clicker::config::{Config, FileConfig};
 use clicker::domain::ExperimentId;
+use clicker::export::{run_export, ExportFormat, ExportOptions};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::Teacher;
 use clicker::oracle::{run_oracle, OracleOptions};
@@ -44,6 +45,24 @@ enum Command {
     Oracle(OracleArgs),
     /// Draw one episode of a task to a clip file (GIF, or the player's PNG filmstrip).
     Render(RenderArgs),
+    /// Write every label of an experiment, with both segments' true returns, as JSON Lines or CSV.
+    Export(ExportArgs),
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// The experiment's id or name.
+    #[arg(long)]
+    experiment: String,
+    /// jsonl (one JSON object per line) | csv (with a header line)
+    #[arg(long, default_value = "jsonl")]
+    format: String,
+    /// Data directory of the server whose labels to export.
+    #[arg(long, env = "CLICKER_DATA_DIR", default_value = "data")]
+    data_dir: PathBuf,
+    /// Output file [default: standard output].
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -187,7 +206,10 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let quiet = matches!(cli.command, Some(Command::Bench(_) | Command::Render(_)));
+    let quiet = matches!(
+        cli.command,
+        Some(Command::Bench(_) | Command::Render(_) | Command::Export(_))
+    );
     init_tracing(quiet);
     clicker::learn::pin_compute_threads();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -257,6 +279,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .await
             }
             Some(Command::Oracle(args)) => oracle(args).await,
+            Some(Command::Export(args)) => export(args).await,
             Some(Command::Render(args)) => {
                 let policy = match args.policy.as_str() {
                     "random" => RenderPolicy::Random,
@@ -348,6 +371,26 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     let terminate = std::future::pending::<()>();
     tokio::select! { _ = ctrl_c => {}, _ = terminate => {} }
+}
+
+async fn export(args: ExportArgs) -> anyhow::Result<()> {
+    let format = ExportFormat::parse(&args.format).map_err(|e| anyhow::anyhow!(e))?;
+    let to_stdout = args.out.is_none();
+    let report = run_export(ExportOptions {
+        data_dir: args.data_dir,
+        experiment: args.experiment,
+        format,
+        out: args.out,
+    })
+    .await?;
+    let line = serde_json::to_string(&report)?;
+    // Standard output carries the labels themselves unless --out was given.
+    if to_stdout {
+        eprintln!("{line}");
+    } else {
+        println!("{line}");
+    }
+    Ok(())
 }
 
 async fn oracle(args: OracleArgs) -> anyhow::Result<()> {

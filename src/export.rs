@@ -1,0 +1,422 @@
+//! `clicker export`: every label of an experiment, read from the database page by page and written as JSON Lines or CSV.
+
+use crate::domain::ExperimentId;
+use crate::store::{ExperimentRow, LabelDetail, Store};
+use anyhow::{bail, ensure, Context};
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Labels read per query: memory stays one page, however many labels there are.
+pub const PAGE: i64 = 1000;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExportFormat {
+    /// One JSON object per line.
+    Jsonl,
+    /// A header line, then one row per label (RFC 4180 quoting).
+    Csv,
+}
+
+impl ExportFormat {
+    pub fn parse(s: &str) -> Result<ExportFormat, String> {
+        match s {
+            "jsonl" => Ok(ExportFormat::Jsonl),
+            "csv" => Ok(ExportFormat::Csv),
+            other => Err(format!("--format must be jsonl or csv, not {other:?}")),
+        }
+    }
+}
+
+/// What `clicker export` was asked for.
+#[derive(Debug, Clone)]
+pub struct ExportOptions {
+    pub data_dir: PathBuf,
+    /// An experiment id, or its name.
+    pub experiment: String,
+    pub format: ExportFormat,
+    /// `None`: standard output.
+    pub out: Option<PathBuf>,
+}
+
+/// What an export wrote.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExportReport {
+    pub experiment_id: ExperimentId,
+    pub experiment: String,
+    pub format: ExportFormat,
+    pub labels: u64,
+    pub out: Option<PathBuf>,
+}
+
+/// One exported label: the API's fields plus the environment and both true returns.
+#[derive(Debug, Clone, Serialize)]
+struct LabelRecord<'a> {
+    id: i64,
+    experiment_id: i64,
+    env: &'a str,
+    task_id: i64,
+    trainer_id: i64,
+    choice: &'static str,
+    left_segment_id: i64,
+    right_segment_id: i64,
+    response_ms: Option<i64>,
+    created_at_ms: i64,
+    left_true_return: f64,
+    right_true_return: f64,
+}
+
+const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
+                          right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return";
+
+impl<'a> LabelRecord<'a> {
+    fn new(experiment: ExperimentId, d: &'a LabelDetail) -> LabelRecord<'a> {
+        LabelRecord {
+            id: d.label.id,
+            experiment_id: experiment.0,
+            env: &d.env_id,
+            task_id: d.label.task_id.0,
+            trainer_id: d.label.trainer_id.0,
+            choice: d.label.choice.as_str(),
+            left_segment_id: d.label.left_segment_id,
+            right_segment_id: d.label.right_segment_id,
+            response_ms: d.label.response_ms,
+            created_at_ms: d.label.created_at,
+            left_true_return: d.left_true_return,
+            right_true_return: d.right_true_return,
+        }
+    }
+
+    fn csv_row(&self) -> String {
+        [
+            self.id.to_string(),
+            self.experiment_id.to_string(),
+            csv_field(self.env),
+            self.task_id.to_string(),
+            self.trainer_id.to_string(),
+            csv_field(self.choice),
+            self.left_segment_id.to_string(),
+            self.right_segment_id.to_string(),
+            self.response_ms.map(|m| m.to_string()).unwrap_or_default(),
+            self.created_at_ms.to_string(),
+            self.left_true_return.to_string(),
+            self.right_true_return.to_string(),
+        ]
+        .join(",")
+    }
+}
+
+/// A CSV field, quoted when it holds a comma, a quote or a line break (quotes doubled).
+pub fn csv_field(value: &str) -> String {
+    if value.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", value.replace('"', "\"\""))
+    } else {
+        value.to_string()
+    }
+}
+
+/// The experiment named by `id_or_name`: an id first, then a name.
+pub async fn find_experiment(store: &Store, id_or_name: &str) -> anyhow::Result<ExperimentRow> {
+    if let Ok(id) = id_or_name.parse::<i64>() {
+        if let Some(row) = store.experiment(ExperimentId(id)).await? {
+            return Ok(row);
+        }
+    }
+    if let Some(row) = store.experiment_by_name(id_or_name).await? {
+        return Ok(row);
+    }
+    let known: Vec<String> = store
+        .list_experiments()
+        .await?
+        .into_iter()
+        .map(|e| format!("{} ({})", e.id, e.name))
+        .collect();
+    bail!(
+        "no experiment with id or name {id_or_name:?}; there are: {}",
+        if known.is_empty() {
+            "none".to_string()
+        } else {
+            known.join(", ")
+        }
+    )
+}
+
+/// Writes every label of `experiment`, oldest first, `page` labels per query.
+pub async fn write_labels(
+    store: &Store,
+    experiment: ExperimentId,
+    format: ExportFormat,
+    page: i64,
+    out: &mut impl Write,
+) -> anyhow::Result<u64> {
+    if format == ExportFormat::Csv {
+        writeln!(out, "{CSV_HEADER}")?;
+    }
+    let mut after = 0;
+    let mut written = 0;
+    loop {
+        let rows = store
+            .labels_with_truth_after(experiment, after, page)
+            .await?;
+        for row in &rows {
+            let record = LabelRecord::new(experiment, row);
+            match format {
+                ExportFormat::Jsonl => {
+                    serde_json::to_writer(&mut *out, &record)?;
+                    writeln!(out)?;
+                }
+                ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
+            }
+            written += 1;
+        }
+        match rows.last() {
+            Some(last) if rows.len() as i64 == page => after = last.label.id,
+            _ => break,
+        }
+    }
+    out.flush()?;
+    Ok(written)
+}
+
+/// `clicker export`: opens the database of `data_dir` and writes the labels to a file
+/// (complete or not at all: it is written beside and renamed) or to standard output.
+pub async fn run_export(options: ExportOptions) -> anyhow::Result<ExportReport> {
+    let db = options.data_dir.join(crate::store::DB_FILE);
+    ensure!(
+        db.exists(),
+        "no database in {} (pass --data-dir of a server that has run)",
+        options.data_dir.display()
+    );
+    let store = Store::open(&options.data_dir)
+        .await
+        .with_context(|| format!("cannot open {}", db.display()))?;
+    let experiment = find_experiment(&store, &options.experiment).await?;
+    let labels = match &options.out {
+        Some(path) => write_file(&store, &experiment, options.format, path).await?,
+        None => {
+            let mut out = std::io::BufWriter::new(std::io::stdout());
+            match write_labels(&store, experiment.id, options.format, PAGE, &mut out).await {
+                Ok(n) => n,
+                // `clicker export … | head` closing the pipe is not a failure of the export.
+                Err(e) if is_broken_pipe(&e) => 0,
+                Err(e) => return Err(e.context("writing the export to standard output")),
+            }
+        }
+    };
+    store.close().await;
+    Ok(ExportReport {
+        experiment_id: experiment.id,
+        experiment: experiment.name,
+        format: options.format,
+        labels,
+        out: options.out,
+    })
+}
+
+async fn write_file(
+    store: &Store,
+    experiment: &ExperimentRow,
+    format: ExportFormat,
+    path: &Path,
+) -> anyhow::Result<u64> {
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    let file = std::fs::File::create(&partial)
+        .with_context(|| format!("cannot create {}", partial.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    let result = write_labels(store, experiment.id, format, PAGE, &mut out).await;
+    drop(out);
+    match result {
+        Ok(n) => {
+            std::fs::rename(&partial, path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+            Ok(n)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&partial);
+            Err(e.context(format!("writing {}", path.display())))
+        }
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domain::Choice;
+    use crate::store::{NewExperiment, NewLabel, NewSegment, Role};
+
+    /// A database with `n` labels on one experiment named "export-me", and its directory.
+    async fn seeded(n: usize) -> (tempfile::TempDir, Store, ExperimentId) {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("store");
+        let experiment = store
+            .create_experiment(&NewExperiment {
+                name: "export-me".into(),
+                env_id: "cartpole".into(),
+                config_json: "{}".into(),
+            })
+            .await
+            .expect("experiment");
+        let trainer = store
+            .create_trainer("t", Role::Trainer, "hash")
+            .await
+            .expect("trainer");
+        for i in 0..n {
+            let segment = |ret: f64| NewSegment {
+                policy_version: 0,
+                env_seed: i as i64,
+                start_step: 0,
+                length: 1,
+                data_json: "{}".into(),
+                true_return: ret,
+                clip_key: format!("{i:032}"),
+                clip_meta_json: "{}".into(),
+            };
+            let left = store
+                .insert_segment(experiment, &segment(i as f64))
+                .await
+                .expect("left");
+            let right = store
+                .insert_segment(experiment, &segment(0.5))
+                .await
+                .expect("right");
+            let task = store
+                .insert_pair_task(experiment, left, right, 0.0, 1)
+                .await
+                .expect("task");
+            store
+                .insert_label(&NewLabel {
+                    task,
+                    trainer,
+                    choice: if i % 2 == 0 {
+                        Choice::Left
+                    } else {
+                        Choice::CantTell
+                    },
+                    response_ms: (i > 0).then_some(1000 + i as i64),
+                    idempotency_key: None,
+                })
+                .await
+                .expect("label");
+        }
+        (dir, store, experiment)
+    }
+
+    #[tokio::test]
+    async fn jsonl_has_one_object_per_label_across_pages() {
+        let (_dir, store, experiment) = seeded(5).await;
+        let mut out = Vec::new();
+        // Pages of 2 make the cursor turn twice and end on a short page.
+        let n = write_labels(&store, experiment, ExportFormat::Jsonl, 2, &mut out)
+            .await
+            .expect("export");
+        assert_eq!(n, 5);
+        let text = String::from_utf8(out).expect("utf-8");
+        let lines: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("json line"))
+            .collect();
+        assert_eq!(lines.len(), 5);
+        let ids: Vec<i64> = lines.iter().map(|l| l["id"].as_i64().unwrap()).collect();
+        assert!(ids.windows(2).all(|w| w[0] < w[1]), "{ids:?}");
+        assert_eq!(lines[0]["env"], "cartpole");
+        assert_eq!(lines[0]["choice"], "left");
+        assert_eq!(lines[1]["choice"], "cant_tell");
+        assert_eq!(lines[3]["left_true_return"], 3.0);
+        assert_eq!(lines[3]["right_true_return"], 0.5);
+        assert!(lines[0]["response_ms"].is_null());
+    }
+
+    #[tokio::test]
+    async fn csv_has_a_header_and_one_row_per_label() {
+        let (_dir, store, experiment) = seeded(3).await;
+        let mut out = Vec::new();
+        write_labels(&store, experiment, ExportFormat::Csv, PAGE, &mut out)
+            .await
+            .expect("export");
+        let text = String::from_utf8(out).expect("utf-8");
+        let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
+        assert_eq!(rows.len(), 4);
+        assert_eq!(rows[0].len(), 12);
+        assert_eq!(rows[0][5], "choice");
+        assert!(rows[1..].iter().all(|r| r.len() == 12));
+        assert_eq!(rows[1][8], "", "a missing response time is an empty field");
+        assert_eq!(rows[2][5], "cant_tell");
+        assert_eq!(rows[3][10], "2");
+    }
+
+    #[tokio::test]
+    async fn an_empty_experiment_exports_only_the_header() {
+        let (_dir, store, experiment) = seeded(0).await;
+        let mut out = Vec::new();
+        let n = write_labels(&store, experiment, ExportFormat::Csv, PAGE, &mut out)
+            .await
+            .expect("export");
+        assert_eq!(n, 0);
+        assert_eq!(String::from_utf8(out).unwrap().lines().count(), 1);
+    }
+
+    #[tokio::test]
+    async fn the_experiment_is_found_by_id_or_name_and_a_miss_lists_the_known_ones() {
+        let (dir, store, experiment) = seeded(1).await;
+        assert_eq!(
+            find_experiment(&store, "export-me").await.unwrap().id,
+            experiment
+        );
+        assert_eq!(
+            find_experiment(&store, &experiment.0.to_string())
+                .await
+                .unwrap()
+                .id,
+            experiment
+        );
+        let miss = find_experiment(&store, "nope")
+            .await
+            .unwrap_err()
+            .to_string();
+        assert!(miss.contains("export-me"), "{miss}");
+        store.close().await;
+
+        let out = dir.path().join("labels.jsonl");
+        let report = run_export(ExportOptions {
+            data_dir: dir.path().to_path_buf(),
+            experiment: "export-me".into(),
+            format: ExportFormat::Jsonl,
+            out: Some(out.clone()),
+        })
+        .await
+        .expect("export");
+        assert_eq!(report.labels, 1);
+        assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 1);
+        let missing = run_export(ExportOptions {
+            data_dir: dir.path().join("elsewhere"),
+            experiment: "1".into(),
+            format: ExportFormat::Csv,
+            out: None,
+        })
+        .await
+        .unwrap_err();
+        assert!(missing.to_string().contains("no database"), "{missing}");
+    }
+
+    #[test]
+    fn csv_fields_are_quoted_only_when_needed() {
+        assert_eq!(csv_field("cartpole"), "cartpole");
+        assert_eq!(csv_field("a,b"), "\"a,b\"");
+        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
+        assert_eq!(csv_field("two\nlines"), "\"two\nlines\"");
+        assert_eq!(ExportFormat::parse("csv"), Ok(ExportFormat::Csv));
+        assert!(ExportFormat::parse("xml")
+            .unwrap_err()
+            .contains("jsonl or csv"));
+    }
+}
