@@ -8,6 +8,7 @@ pub mod export;
 pub mod http;
 pub mod inspect;
 pub mod learn;
+pub mod logging;
 pub mod oracle;
 pub mod render;
 pub mod sim;

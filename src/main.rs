@@ -8,6 +8,7 @@ use clicker::domain::ExperimentId;
 use clicker::export::{run_export, ExportFormat, ExportOptions};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::Teacher;
+use clicker::logging::LogFormat;
 use clicker::oracle::{run_oracle, OracleOptions};
 use clicker::App;
 use std::net::SocketAddr;
@@ -107,6 +108,9 @@ struct ServeArgs {
     /// A TOML file of settings (flags and CLICKER_* variables override it).
     #[arg(long, env = "CLICKER_CONFIG")]
     config: Option<PathBuf>,
+    /// Log lines as text (for people) or json (one object per line, for log collectors) [default: text].
+    #[arg(long, env = "CLICKER_LOG_FORMAT", value_parser = ["text", "json"])]
+    log_format: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -210,7 +214,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         cli.command,
         Some(Command::Bench(_) | Command::Render(_) | Command::Export(_))
     );
-    init_tracing(quiet);
+    let log_format = match &cli.command {
+        Some(Command::Serve(args)) => args.log_format.as_ref(),
+        _ => None,
+    }
+    .or(cli.serve.log_format.as_ref())
+    .map(|f| LogFormat::parse(f))
+    .transpose()
+    .map_err(|e| anyhow::anyhow!(e))?
+    .unwrap_or_default();
+    clicker::logging::init(log_format, quiet);
     clicker::learn::pin_compute_threads();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -312,20 +325,6 @@ async fn print_blocking<T: serde::Serialize + Send + 'static>(
     let report = tokio::task::spawn_blocking(work).await??;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
-}
-
-fn init_tracing(quiet: bool) {
-    let default = if quiet {
-        "warn"
-    } else {
-        "info,sqlx=warn,tower_http=warn"
-    };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
 }
 
 fn server_config(args: ServeArgs) -> anyhow::Result<Config> {

@@ -281,4 +281,53 @@ mod tests {
     fn label_values_are_escaped() {
         assert_eq!(escape("a\"b\\c\nd"), "a\\\"b\\\\c\\nd");
     }
+
+    #[tokio::test]
+    async fn requests_are_counted_and_logged_under_their_route_template() {
+        use crate::logging::tests::Captured;
+        use crate::logging::{subscriber, LogFormat};
+        use axum::body::Body;
+        use tower::ServiceExt;
+
+        let m = Arc::new(HttpMetrics::default());
+        let app = axum::Router::new()
+            .route("/things/{id}", axum::routing::get(|| async { "ok" }))
+            .layer(axum::middleware::from_fn_with_state(m.clone(), track));
+        let out = Captured::default();
+        let sub = subscriber(
+            LogFormat::Json,
+            tracing_subscriber::EnvFilter::new("info"),
+            out.clone(),
+        );
+        let _guard = tracing::subscriber::set_default(sub);
+        for path in ["/things/42", "/things/43", "/elsewhere/44"] {
+            let request = Request::get(path).body(Body::empty()).expect("request");
+            app.clone().oneshot(request).await.expect("response");
+        }
+
+        let mut text = String::new();
+        m.write(&mut text);
+        assert!(text.contains(
+            "clicker_http_requests_total{method=\"GET\",route=\"/things/{id}\",status=\"200\"} 2"
+        ));
+        assert!(text.contains(
+            "clicker_http_requests_total{method=\"GET\",route=\"unmatched\",status=\"404\"} 1"
+        ));
+        assert!(
+            !text.contains("42") && !text.contains("/elsewhere"),
+            "{text}"
+        );
+
+        let logged = String::from_utf8(out.0.lock().expect("log").clone()).expect("utf-8");
+        let lines: Vec<serde_json::Value> = logged
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("JSON line"))
+            .collect();
+        assert_eq!(lines.len(), 3, "{logged}");
+        assert_eq!(lines[0]["method"], "GET");
+        assert_eq!(lines[0]["route"], "/things/{id}");
+        assert_eq!(lines[0]["status"], 200);
+        assert!(lines[0]["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0));
+        assert_eq!(lines[2]["route"], "unmatched");
+    }
 }
