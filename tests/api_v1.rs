@@ -407,7 +407,7 @@ async fn labels_are_cursor_paged_without_gaps_or_repeats_while_new_ones_arrive()
 }
 
 #[tokio::test]
-async fn a_metric_series_has_steps_values_and_times_and_unknown_names_list_the_known_ones() {
+async fn a_metric_series_has_steps_values_and_times_and_a_missing_name_lists_the_known_ones() {
     let app = TestApp::spawn().await;
     let store = app.store();
     for (steps, value) in [(100, 1.0), (200, 2.5), (300, 4.0)] {
@@ -441,19 +441,36 @@ async fn a_metric_series_has_steps_values_and_times_and_unknown_names_list_the_k
         .unwrap();
     assert_eq!(last_two["points"][0]["env_steps"], 200);
 
-    let unknown = app
-        .get("/api/v1/experiments/1/metrics?name=nope", Some(ADMIN_TOKEN))
+    // A series without points yet is empty, so clients can poll from the start.
+    let empty = app
+        .get(
+            "/api/v1/experiments/1/metrics?name=reward_val_accuracy",
+            Some(ADMIN_TOKEN),
+        )
         .await;
-    assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
-    let body: Value = unknown.json().await.unwrap();
-    assert!(body["error"]["message"]
-        .as_str()
-        .unwrap()
-        .contains("mean_true_return"));
+    assert_eq!(empty.status(), StatusCode::OK);
+    let body: Value = empty.json().await.unwrap();
+    assert_eq!(body["points"], json!([]));
+
+    // Without a name the answer lists the series there are.
     let nameless = app
         .get("/api/v1/experiments/1/metrics", Some(ADMIN_TOKEN))
         .await;
     assert_eq!(nameless.status(), StatusCode::BAD_REQUEST);
+    let body: Value = nameless.json().await.unwrap();
+    assert!(body["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("mean_true_return"));
+    for bad in ["?name=a%20b", "?name=x&limit=0", "?name=x&limit=10001"] {
+        let response = app
+            .get(
+                &format!("/api/v1/experiments/1/metrics{bad}"),
+                Some(ADMIN_TOKEN),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::BAD_REQUEST, "{bad}");
+    }
 }
 
 #[tokio::test]
@@ -873,5 +890,48 @@ async fn the_store_pages_labels_with_the_true_returns_of_both_segments() {
     assert_eq!(
         (rows[0].left_true_return, rows[0].right_true_return),
         (3.0, 8.0)
+    );
+}
+
+fn rust_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for entry in std::fs::read_dir(dir).expect("read dir").flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            rust_files(&path, out);
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn no_api_route_is_registered_outside_the_openapi_router() {
+    // A route added with axum's own Router::route would be served but missing from the
+    // document; routes!() on an OpenApiRouter (http::openapi::api_router) documents it.
+    let mut files = Vec::new();
+    rust_files(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src"),
+        &mut files,
+    );
+    let mut offenders = Vec::new();
+    for file in files {
+        let text = std::fs::read_to_string(&file).expect("source");
+        for (n, line) in text.lines().enumerate() {
+            let squeezed: String = line.chars().filter(|c| !c.is_whitespace()).collect();
+            let plain = [
+                ".route(\"/api",
+                ".route(\"/healthz",
+                ".route(\"/metrics",
+                ".nest(\"/api",
+            ];
+            if plain.iter().any(|p| squeezed.contains(p)) {
+                offenders.push(format!("{}:{}: {}", file.display(), n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        offenders.is_empty(),
+        "register these with routes!() on an OpenApiRouter:\n{}",
+        offenders.join("\n")
     );
 }

@@ -6,7 +6,7 @@ use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{InviteRow, LabelDetail, TrainerStatus};
 use axum::body::Bytes;
-use axum::extract::rejection::QueryRejection;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -232,7 +232,7 @@ async fn list_labels(
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 struct MetricQuery {
-    /// The series, e.g. mean_true_return, reward_val_accuracy; an unknown name is answered with the known ones.
+    /// The series, e.g. mean_true_return, reward_val_accuracy; left out, the answer (400) lists the experiment's series.
     name: Option<String>,
     /// The newest this many points, 1-10000 [default: 1000].
     limit: Option<i64>,
@@ -251,7 +251,7 @@ struct MetricSeriesJson {
     #[schema(value_type = i64)]
     experiment_id: ExperimentId,
     name: String,
-    /// Oldest first.
+    /// Oldest first; empty while the series has no points.
     points: Vec<MetricPointJson>,
 }
 
@@ -263,10 +263,10 @@ const MAX_METRIC_POINTS: i64 = 10_000;
     security(("bearer" = [])),
     responses(
         (status = 200, description = "The series' points", body = MetricSeriesJson),
-        (status = 400, description = "No name, or a limit out of range", body = ErrorBody),
+        (status = 400, description = "No name (the message lists the experiment's series), a malformed name, or a limit out of range", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
-        (status = 404, description = "No such experiment, or no such series (the message lists the known ones)", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
     ))]
 async fn metric_series(
     State(state): State<AppState>,
@@ -283,20 +283,25 @@ async fn metric_series(
             "limit must be 1-{MAX_METRIC_POINTS}; got {limit}"
         )));
     }
-    let known = || async { state.store.metric_names(id).await.map(|n| n.join(", ")) };
     let Some(name) = q.name.filter(|n| !n.is_empty()) else {
+        let known = state.store.metric_names(id).await?;
         return Err(AppError::BadRequest(format!(
             "name is required: one of [{}]",
-            known().await?
+            known.join(", ")
         )));
     };
-    let points = state.store.metric_samples(id, &name, limit).await?;
-    if points.is_empty() {
-        return Err(AppError::NotFound(format!(
-            "experiment {id} has no series {name:?}; it has [{}]",
-            known().await?
+    let valid_name = name.len() <= 64
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'.' | b'-'));
+    if !valid_name {
+        return Err(AppError::BadRequest(format!(
+            "name must be up to 64 letters, digits, '_', '.' or '-'; got {name:?}"
         )));
     }
+    // A series with no points yet (e.g. accuracy before the first fit) is empty, not an
+    // error, so a client can poll from the start; leaving out `name` lists the known ones.
+    let points = state.store.metric_samples(id, &name, limit).await?;
     Ok(Json(MetricSeriesJson {
         experiment_id: id,
         name,
@@ -541,11 +546,18 @@ struct StatusBody {
 }
 
 /// The optional `{"reason": …}` body of pause and resume: no body at all is fine.
-fn optional_reason(body: &Bytes) -> Result<Option<String>, AppError> {
+fn optional_reason(body: Result<Bytes, BytesRejection>) -> Result<Option<String>, AppError> {
+    let body = body.map_err(|e| {
+        if e.status().as_u16() == 413 {
+            AppError::PayloadTooLarge("request body too large".into())
+        } else {
+            AppError::BadRequest(e.body_text())
+        }
+    })?;
     if body.iter().all(u8::is_ascii_whitespace) {
         return Ok(None);
     }
-    let parsed: StatusBody = serde_json::from_slice(body).map_err(|e| {
+    let parsed: StatusBody = serde_json::from_slice(&body).map_err(|e| {
         if e.is_data() {
             AppError::Unprocessable(format!("the body must be {{\"reason\": \"…\"}}: {e}"))
         } else {
@@ -608,9 +620,9 @@ async fn pause_trainer(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-    body: Bytes,
+    body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrainerStatusJson>, AppError> {
-    let reason = optional_reason(&body)?;
+    let reason = optional_reason(body)?;
     set_status(&state, &raw_id, TrainerStatus::Paused, reason).await
 }
 
@@ -630,8 +642,8 @@ async fn resume_trainer(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-    body: Bytes,
+    body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrainerStatusJson>, AppError> {
-    let reason = optional_reason(&body)?;
+    let reason = optional_reason(body)?;
     set_status(&state, &raw_id, TrainerStatus::Active, reason).await
 }
