@@ -181,10 +181,19 @@ async fn a_trainer_token_gets_403_on_every_admin_route() {
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;
     let doc = document(&app).await;
-    let admin_ops: Vec<_> = operations(&doc)
+    let (admin_ops, other_ops): (Vec<_>, Vec<_>) = operations(&doc)
         .into_iter()
-        .filter(|(_, _, tags)| tags.iter().any(|t| t == "admin"))
-        .collect();
+        .partition(|(_, _, tags)| tags.iter().any(|t| t == "admin"));
+    // The tag is what this test goes by, so it must be right the other way too.
+    for (method, template, _) in &other_ops {
+        let path = concrete(template);
+        let response = call(&app, method.clone(), &path, Some(&trainer)).await;
+        assert_ne!(
+            response.status(),
+            StatusCode::FORBIDDEN,
+            "{method} {path} refuses trainers but is not tagged admin"
+        );
+    }
     assert!(
         admin_ops.len() >= 18,
         "only {} admin operations",
@@ -404,6 +413,65 @@ async fn labels_are_cursor_paged_without_gaps_or_repeats_while_new_ones_arrive()
         .get("/api/v1/experiments/42/labels", Some(ADMIN_TOKEN))
         .await;
     assert_eq!(none.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn paging_while_many_trainers_label_at_once_sees_every_label_exactly_once() {
+    let app = std::sync::Arc::new(TestApp::spawn().await);
+    let mut tasks = Vec::new();
+    for i in 0..40 {
+        tasks.push(app.seed_pair(i as f64, 1.0).await.0);
+    }
+    let mut trainers = Vec::new();
+    for i in 0..4 {
+        trainers.push(app.new_trainer(&format!("t{i}")).await);
+    }
+    let writers: Vec<_> = trainers
+        .into_iter()
+        .map(|token| {
+            let app = app.clone();
+            let tasks = tasks.clone();
+            tokio::spawn(async move {
+                for task in tasks {
+                    label(&app, &token, task, "left").await;
+                }
+            })
+        })
+        .collect();
+    let mut seen = Vec::new();
+    let mut cursor = 0;
+    let mut writing = true;
+    while writing {
+        writing = !writers.iter().all(|w| w.is_finished());
+        // Follow the stream: page to the end, then poll again from the last id seen.
+        loop {
+            let page = labels_page(&app, &format!("?after={cursor}&limit=7")).await;
+            let ids: Vec<i64> = page["labels"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|l| l["id"].as_i64().unwrap())
+                .collect();
+            if let Some(last) = ids.last() {
+                cursor = *last;
+            }
+            seen.extend(ids);
+            if page["next_cursor"].is_null() {
+                break;
+            }
+        }
+    }
+    for w in writers {
+        w.await.unwrap();
+    }
+    let total = app.store().count_labels(ExperimentId(1)).await.unwrap();
+    assert_eq!(total, 160);
+    let mut unique = seen.clone();
+    unique.sort_unstable();
+    unique.dedup();
+    assert_eq!(unique.len(), seen.len(), "a label was paged twice");
+    assert_eq!(seen.len() as i64, total, "a label was skipped");
+    assert!(seen.windows(2).all(|w| w[0] < w[1]));
 }
 
 #[tokio::test]
