@@ -915,6 +915,24 @@ async fn metrics_are_prometheus_text_and_counts_move() {
     );
     assert_eq!(count, Some(1.0));
 
+    // Answers of the outer layers count too: a body over the limit is a 413 of its route.
+    let huge = "x".repeat(app.app.state.config.max_body_bytes + 1);
+    let response = app
+        .post_raw(
+            "/api/v1/tasks/1/label",
+            &trainer,
+            Some("application/json"),
+            huge,
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    let text = scrape(&app).await;
+    let too_large = ["route=\"/api/v1/tasks/{id}/label\"", "status=\"413\""];
+    assert_eq!(
+        sample(&text, "clicker_http_requests_total", &too_large),
+        Some(1.0)
+    );
+
     // Raw paths never become labels: ids stay in the template, unknown paths are one value.
     app.get("/api/v1/experiments/12345", None).await;
     app.get("/nowhere/else", None).await;

@@ -647,3 +647,51 @@ async fn resume_trainer(
     let reason = optional_reason(body)?;
     set_status(&state, &raw_id, TrainerStatus::Active, reason).await
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+    use utoipa::PartialSchema;
+
+    fn property_names<T: PartialSchema>() -> Vec<String> {
+        let schema = serde_json::to_value(T::schema()).expect("schema as JSON");
+        schema["properties"]
+            .as_object()
+            .expect("properties")
+            .keys()
+            .cloned()
+            .collect()
+    }
+
+    /// A body with every documented field of `T` set, read by the handler's own type `R`
+    /// (which refuses unknown fields): the document names no field the handler ignores.
+    fn read_as<T: PartialSchema, R: serde::de::DeserializeOwned>() -> R {
+        let sample = |name: &str| match name {
+            "name" => json!("x"),
+            "env" => json!("cartpole"),
+            "config" => json!({}),
+            "max_uses" => json!(1),
+            "expires_in_hours" => json!(1.5),
+            "note" => json!("n"),
+            other => panic!("no sample value for documented field {other}"),
+        };
+        let body: serde_json::Map<String, Value> = property_names::<T>()
+            .into_iter()
+            .map(|n| {
+                let v = sample(&n);
+                (n, v)
+            })
+            .collect();
+        serde_json::from_value(Value::Object(body)).expect("the handler reads the documented body")
+    }
+
+    #[test]
+    fn the_documented_request_bodies_match_what_the_handlers_read() {
+        let experiment: CreateExperiment = read_as::<CreateExperimentBody, _>();
+        assert_eq!(experiment.env, "cartpole");
+        let invite: CreateInvite = read_as::<CreateInviteBody, _>();
+        assert_eq!(invite.max_uses, Some(1));
+        assert_eq!(property_names::<CreateInviteBody>().len(), 3);
+    }
+}

@@ -53,12 +53,6 @@ pub fn router(state: AppState) -> Router {
         .merge(clips::router())
         .fallback(openapi::no_route)
         .method_not_allowed_fallback(openapi::method_not_allowed)
-        // Innermost, so that the route template is known and the latency is the handler's.
-        .layer(axum::middleware::from_fn_with_state(
-            http_metrics.clone(),
-            metrics::track,
-        ))
-        .layer(Extension(http_metrics))
         .layer(RequestBodyLimitLayer::new(max_body))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
@@ -74,5 +68,12 @@ pub fn router(state: AppState) -> Router {
             header::REFERRER_POLICY,
             HeaderValue::from_static("same-origin"),
         ))
+        // Outermost, so that answers of the layers above (e.g. 413 for a body too large) are
+        // counted too; Router::layer wraps each route, so the route template is known here.
+        .layer(axum::middleware::from_fn_with_state(
+            http_metrics.clone(),
+            metrics::track,
+        ))
+        .layer(Extension(http_metrics))
         .with_state(state)
 }
