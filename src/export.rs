@@ -142,6 +142,35 @@ pub async fn find_experiment(store: &Store, id_or_name: &str) -> anyhow::Result<
     )
 }
 
+/// Writes the CSV header line (nothing for JSON Lines).
+pub fn write_header(format: ExportFormat, out: &mut impl Write) -> std::io::Result<()> {
+    match format {
+        ExportFormat::Csv => writeln!(out, "{CSV_HEADER}"),
+        ExportFormat::Jsonl => Ok(()),
+    }
+}
+
+/// Writes one page of labels (from [`Store::labels_with_truth_after`]), one line each; a
+/// server route can stream an export page by page with this and [`write_header`].
+pub fn write_page(
+    experiment: ExperimentId,
+    rows: &[LabelDetail],
+    format: ExportFormat,
+    out: &mut impl Write,
+) -> anyhow::Result<()> {
+    for row in rows {
+        let record = LabelRecord::new(experiment, row);
+        match format {
+            ExportFormat::Jsonl => {
+                serde_json::to_writer(&mut *out, &record)?;
+                writeln!(out)?;
+            }
+            ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
+        }
+    }
+    Ok(())
+}
+
 /// Writes every label of `experiment`, oldest first, `page` labels per query.
 pub async fn write_labels(
     store: &Store,
@@ -150,26 +179,15 @@ pub async fn write_labels(
     page: i64,
     out: &mut impl Write,
 ) -> anyhow::Result<u64> {
-    if format == ExportFormat::Csv {
-        writeln!(out, "{CSV_HEADER}")?;
-    }
+    write_header(format, out)?;
     let mut after = 0;
     let mut written = 0;
     loop {
         let rows = store
             .labels_with_truth_after(experiment, after, page)
             .await?;
-        for row in &rows {
-            let record = LabelRecord::new(experiment, row);
-            match format {
-                ExportFormat::Jsonl => {
-                    serde_json::to_writer(&mut *out, &record)?;
-                    writeln!(out)?;
-                }
-                ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
-            }
-            written += 1;
-        }
+        write_page(experiment, &rows, format, out)?;
+        written += rows.len() as u64;
         match rows.last() {
             Some(last) if rows.len() as i64 == page => after = last.label.id,
             _ => break,
