@@ -5,8 +5,10 @@ use clap::{Args, Parser, Subcommand};
 use clicker::bench::{self, ClipBenchOptions, LearnBenchOptions, RlBenchOptions};
 use clicker::config::{Config, FileConfig};
 use clicker::domain::ExperimentId;
+use clicker::export::{run_export, ExportFormat, ExportOptions};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::Teacher;
+use clicker::logging::LogFormat;
 use clicker::oracle::{run_oracle, OracleOptions};
 use clicker::App;
 use std::net::SocketAddr;
@@ -44,6 +46,24 @@ enum Command {
     Oracle(OracleArgs),
     /// Draw one episode of a task to a clip file (GIF, or the player's PNG filmstrip).
     Render(RenderArgs),
+    /// Write every label of an experiment, with both segments' true returns, as JSON Lines or CSV.
+    Export(ExportArgs),
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// The experiment's id or name.
+    #[arg(long)]
+    experiment: String,
+    /// jsonl (one JSON object per line) | csv (with a header line)
+    #[arg(long, default_value = "jsonl")]
+    format: String,
+    /// Data directory of the server whose labels to export.
+    #[arg(long, env = "CLICKER_DATA_DIR", default_value = "data")]
+    data_dir: PathBuf,
+    /// Output file [default: standard output].
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -88,6 +108,9 @@ struct ServeArgs {
     /// A TOML file of settings (flags and CLICKER_* variables override it).
     #[arg(long, env = "CLICKER_CONFIG")]
     config: Option<PathBuf>,
+    /// Log lines as text (for people) or json (one object per line, for log collectors) [default: text].
+    #[arg(long, env = "CLICKER_LOG_FORMAT", value_parser = ["text", "json"])]
+    log_format: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -187,8 +210,20 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let quiet = matches!(cli.command, Some(Command::Bench(_) | Command::Render(_)));
-    init_tracing(quiet);
+    let quiet = matches!(
+        cli.command,
+        Some(Command::Bench(_) | Command::Render(_) | Command::Export(_))
+    );
+    let log_format = match &cli.command {
+        Some(Command::Serve(args)) => args.log_format.as_ref(),
+        _ => None,
+    }
+    .or(cli.serve.log_format.as_ref())
+    .map(|f| LogFormat::parse(f))
+    .transpose()
+    .map_err(|e| anyhow::anyhow!(e))?
+    .unwrap_or_default();
+    clicker::logging::init(log_format, quiet);
     clicker::learn::pin_compute_threads();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -257,6 +292,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .await
             }
             Some(Command::Oracle(args)) => oracle(args).await,
+            Some(Command::Export(args)) => export(args).await,
             Some(Command::Render(args)) => {
                 let policy = match args.policy.as_str() {
                     "random" => RenderPolicy::Random,
@@ -289,20 +325,6 @@ async fn print_blocking<T: serde::Serialize + Send + 'static>(
     let report = tokio::task::spawn_blocking(work).await??;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
-}
-
-fn init_tracing(quiet: bool) {
-    let default = if quiet {
-        "warn"
-    } else {
-        "info,sqlx=warn,tower_http=warn"
-    };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
 }
 
 fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
@@ -348,6 +370,26 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     let terminate = std::future::pending::<()>();
     tokio::select! { _ = ctrl_c => {}, _ = terminate => {} }
+}
+
+async fn export(args: ExportArgs) -> anyhow::Result<()> {
+    let format = ExportFormat::parse(&args.format).map_err(|e| anyhow::anyhow!(e))?;
+    let to_stdout = args.out.is_none();
+    let report = run_export(ExportOptions {
+        data_dir: args.data_dir,
+        experiment: args.experiment,
+        format,
+        out: args.out,
+    })
+    .await?;
+    let line = serde_json::to_string(&report)?;
+    // Standard output carries the labels themselves unless --out was given.
+    if to_stdout {
+        eprintln!("{line}");
+    } else {
+        println!("{line}");
+    }
+    Ok(())
 }
 
 async fn oracle(args: OracleArgs) -> anyhow::Result<()> {

@@ -1,5 +1,6 @@
 //! The crowd rules around a label: which experiment a trainer works in, gold mixing, skips, quotas and completion, and pausing unreliable trainers.
 
+use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, Caller};
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
@@ -7,16 +8,17 @@ use crate::store::{ExperimentRow, TaskRow, TrainerStatus};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
-use axum::routing::post;
-use axum::{Json, Router};
+use axum::Json;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/tasks/{id}/skip", post(skip_task))
-        .route("/api/v1/tasks/{id}/gold", post(mark_gold))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(skip_task))
+        .routes(routes!(mark_gold))
 }
 
 /// The experiment's settings, or the defaults if its JSON is unreadable (never a 500 for a
@@ -29,11 +31,13 @@ pub fn experiment_config(row: &ExperimentRow) -> ExperimentConfig {
 }
 
 /// Where a trainer stands in one experiment.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Progress {
+    #[schema(value_type = i64)]
     pub experiment_id: ExperimentId,
     /// Labels this trainer gave in this experiment.
     pub labels: i64,
+    #[schema(value_type = Option<i64>)]
     pub quota: Option<usize>,
     /// The quota is met: the completion code is on /done.
     pub completed: bool,
@@ -182,6 +186,20 @@ fn task_id(raw: &str) -> Result<TaskId, AppError> {
         .ok_or_else(|| AppError::NotFound(format!("no task with id {raw:?}")))
 }
 
+#[derive(Debug, Serialize, ToSchema)]
+struct Skipped {
+    task_id: i64,
+    skipped: bool,
+}
+
+#[utoipa::path(post, path = "/api/v1/tasks/{id}/skip", tag = "trainer",
+    params(("id" = i64, Path, description = "Task id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The lease is given back; the task comes back to the caller only after every other one", body = Skipped),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 404, description = "No such task", body = ErrorBody),
+    ))]
 async fn skip_task(
     State(state): State<AppState>,
     caller: Caller,
@@ -193,24 +211,45 @@ async fn skip_task(
     }
     Ok((
         StatusCode::OK,
-        Json(json!({"task_id": task, "skipped": true})),
+        Json(Skipped {
+            task_id: task.0,
+            skipped: true,
+        }),
     )
         .into_response())
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct GoldBody {
     /// "left", "right" or "equal"; null makes the task plain again.
+    #[schema(example = "left")]
     answer: Option<String>,
 }
 
+#[derive(Debug, Serialize, ToSchema)]
+struct GoldMarked {
+    task_id: i64,
+    /// The known answer, or null for a plain task.
+    gold_answer: Option<String>,
+}
+
+#[utoipa::path(post, path = "/api/v1/tasks/{id}/gold", tag = "admin",
+    params(("id" = i64, Path, description = "Task id")),
+    request_body = GoldBody,
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The task is gold (shown to every trainer once) or plain again", body = GoldMarked),
+        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 404, description = "No such task", body = ErrorBody),
+        (status = 422, description = "An answer other than left, right or equal", body = ErrorBody),
+    ))]
 async fn mark_gold(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
     ApiJson(body): ApiJson<GoldBody>,
-) -> Result<Json<serde_json::Value>, AppError> {
+) -> Result<Json<GoldMarked>, AppError> {
     let task = task_id(&raw_id)?;
     let answer = match body.answer.as_deref() {
         None => None,
@@ -226,5 +265,8 @@ async fn mark_gold(
     if !state.store.set_task_gold(task, answer).await? {
         return Err(AppError::NotFound(format!("no task with id {task}")));
     }
-    Ok(Json(json!({"task_id": task, "gold_answer": answer})))
+    Ok(Json(GoldMarked {
+        task_id: task.0,
+        gold_answer: answer.map(|a| a.as_str().to_string()),
+    }))
 }

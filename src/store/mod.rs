@@ -7,16 +7,18 @@ mod labels;
 mod models;
 mod quality;
 mod segments;
+mod stats;
 mod tasks;
 mod trainers;
 
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
-pub use labels::{LabelInsert, LabelRow, NewLabel};
-pub use models::{MetricPoint, ModelKind, ModelRow};
+pub use labels::{LabelDetail, LabelInsert, LabelRow, NewLabel};
+pub use models::{MetricPoint, MetricSample, ModelKind, ModelRow};
 pub use quality::TrainerStats;
 pub use segments::{NewSegment, SegmentRow};
+pub use stats::ExperimentGauges;
 pub use tasks::{TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
 
