@@ -4,12 +4,14 @@ mod clip;
 mod font;
 mod raster;
 mod store;
+mod upload;
 
 pub use clip::{
     filmstrip_layout, gif_meta, render_filmstrip, render_gif, ClipMeta, MAX_FILMSTRIP_SIDE,
 };
 pub use raster::{rasterize, RgbFrame};
 pub use store::{clip_key, ClipStore, ClipStoreError, CLIP_KEY_LEN, RENDERER_VERSION};
+pub use upload::{accept_clip, AcceptedClip, ClipRejected, FilmstripHint, UploadFormat};
 
 /// Frame size that reads well on a phone and is scaled up by the browser elsewhere.
 pub const DEFAULT_WIDTH: u32 = 320;

@@ -1,0 +1,327 @@
+//! Clips uploaded by clients that run their own environment: format sniffing, bounded decoding, and GIFs re-tiled as filmstrips for the player.
+
+use super::clip::{filmstrip_layout, ClipMeta};
+use image::codecs::gif::GifDecoder;
+use image::{AnimationDecoder, ImageDecoder, RgbaImage};
+use std::io::Cursor;
+
+/// Largest frame side accepted from a client.
+pub const MAX_UPLOAD_SIDE: u32 = 1024;
+/// Most frames accepted in one uploaded clip.
+pub const MAX_UPLOAD_FRAMES: u32 = 600;
+/// Most decoded pixels (all frames together) a GIF may expand to: bounds the memory a
+/// small, highly compressed file can claim.
+const MAX_DECODED_PIXELS: u64 = 64 * 1024 * 1024;
+
+/// The clip formats a client may upload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UploadFormat {
+    Gif,
+    Png,
+}
+
+impl UploadFormat {
+    /// Recognises a file by its first bytes (never by its name or declared type alone).
+    pub fn sniff(bytes: &[u8]) -> Option<UploadFormat> {
+        if bytes.starts_with(b"GIF87a") || bytes.starts_with(b"GIF89a") {
+            Some(UploadFormat::Gif)
+        } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+            Some(UploadFormat::Png)
+        } else {
+            None
+        }
+    }
+
+    /// Names a video container for the error message when one is sent.
+    pub fn video_name(bytes: &[u8]) -> Option<&'static str> {
+        if bytes.len() >= 12 && &bytes[4..8] == b"ftyp" {
+            Some("MP4")
+        } else if bytes.starts_with(&[0x1A, 0x45, 0xDF, 0xA3]) {
+            Some("WebM")
+        } else {
+            None
+        }
+    }
+}
+
+/// What the client says about a PNG filmstrip (a GIF says it itself).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FilmstripHint {
+    pub frames: Option<u32>,
+    pub columns: Option<u32>,
+    pub fps: Option<f32>,
+}
+
+/// An accepted clip: the filmstrip the player draws, its layout, and the original GIF if any.
+pub struct AcceptedClip {
+    pub filmstrip_png: Vec<u8>,
+    pub meta: ClipMeta,
+    pub gif: Option<Vec<u8>>,
+}
+
+impl std::fmt::Debug for AcceptedClip {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AcceptedClip")
+            .field("filmstrip_bytes", &self.filmstrip_png.len())
+            .field("meta", &self.meta)
+            .field("gif_bytes", &self.gif.as_ref().map(Vec::len))
+            .finish()
+    }
+}
+
+/// Why an uploaded clip was refused; the message says what to change.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ClipRejected(pub String);
+
+fn reject(message: impl Into<String>) -> ClipRejected {
+    ClipRejected(message.into())
+}
+
+/// Checks and converts an uploaded clip.
+pub fn accept_clip(bytes: &[u8], hint: FilmstripHint) -> Result<AcceptedClip, ClipRejected> {
+    match UploadFormat::sniff(bytes) {
+        Some(UploadFormat::Gif) => accept_gif(bytes, hint.fps),
+        Some(UploadFormat::Png) => accept_filmstrip(bytes, hint),
+        None => Err(match UploadFormat::video_name(bytes) {
+            Some(video) => reject(format!(
+                "{video} clips are not accepted yet: upload an animated GIF or a PNG filmstrip"
+            )),
+            None => reject("the clip is neither a GIF nor a PNG (checked by its first bytes)"),
+        }),
+    }
+}
+
+fn check_fps(fps: f32) -> Result<f32, ClipRejected> {
+    if fps.is_finite() && (0.5..=120.0).contains(&fps) {
+        Ok(fps)
+    } else {
+        Err(reject(format!("fps must be 0.5-120; got {fps}")))
+    }
+}
+
+fn check_side(width: u32, height: u32) -> Result<(), ClipRejected> {
+    if width == 0 || height == 0 || width > MAX_UPLOAD_SIDE || height > MAX_UPLOAD_SIDE {
+        return Err(reject(format!(
+            "frames must be 1-{MAX_UPLOAD_SIDE} pixels on each side; got {width}×{height}"
+        )));
+    }
+    Ok(())
+}
+
+/// Decodes an animated GIF (frames composited as a browser shows them) and tiles its frames
+/// into a filmstrip. The frame rate is the client's `fps`, else the GIF's first delay.
+fn accept_gif(bytes: &[u8], fps: Option<f32>) -> Result<AcceptedClip, ClipRejected> {
+    let decoder = GifDecoder::new(Cursor::new(bytes))
+        .map_err(|e| reject(format!("the GIF cannot be read: {e}")))?;
+    let (width, height) = decoder.dimensions();
+    check_side(width, height)?;
+    let mut frames: Vec<RgbaImage> = Vec::new();
+    let mut first_delay_ms: Option<f32> = None;
+    let per_frame = width as u64 * height as u64;
+    for frame in decoder.into_frames() {
+        let frame = frame.map_err(|e| reject(format!("a GIF frame cannot be read: {e}")))?;
+        if frames.len() as u32 >= MAX_UPLOAD_FRAMES
+            || (frames.len() as u64 + 1) * per_frame > MAX_DECODED_PIXELS
+        {
+            return Err(reject(format!(
+                "the GIF has more than {} frames of {width}×{height}",
+                frames.len()
+            )));
+        }
+        if first_delay_ms.is_none() {
+            let (num, den) = frame.delay().numer_denom_ms();
+            first_delay_ms = Some(num as f32 / den.max(1) as f32);
+        }
+        frames.push(frame.into_buffer());
+    }
+    if frames.is_empty() {
+        return Err(reject("the GIF has no frames"));
+    }
+    let fps = match fps {
+        Some(fps) => check_fps(fps)?,
+        // Browsers show delays under 20 ms as 100 ms; treat a missing delay the same way.
+        None => match first_delay_ms {
+            Some(ms) if ms >= 20.0 => check_fps(1000.0 / ms)?,
+            _ => 10.0,
+        },
+    };
+    let count = frames.len() as u32;
+    let (columns, rows) = filmstrip_layout(count, width, height)
+        .map_err(|e| reject(format!("the GIF does not fit a filmstrip: {e}")))?;
+    let mut strip = RgbaImage::new(columns * width, rows * height);
+    for (i, frame) in frames.iter().enumerate() {
+        let (x, y) = ((i as u32 % columns) * width, (i as u32 / columns) * height);
+        image::imageops::replace(&mut strip, frame, x as i64, y as i64);
+    }
+    let mut png = Vec::new();
+    strip
+        .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| reject(format!("the filmstrip cannot be encoded: {e}")))?;
+    Ok(AcceptedClip {
+        filmstrip_png: png,
+        meta: ClipMeta {
+            frames: count,
+            fps,
+            steps_per_frame: 1,
+            width,
+            height,
+            columns,
+            rows,
+        },
+        gif: Some(bytes.to_vec()),
+    })
+}
+
+/// Checks a PNG filmstrip against the client's layout: `frames` tiles in `columns`
+/// columns, row-major, each frame the image's width / columns wide.
+fn accept_filmstrip(bytes: &[u8], hint: FilmstripHint) -> Result<AcceptedClip, ClipRejected> {
+    let frames = hint
+        .frames
+        .ok_or_else(|| reject("a PNG filmstrip needs \"frames\" in the metadata"))?;
+    let columns = hint.columns.unwrap_or(frames);
+    let fps = check_fps(
+        hint.fps
+            .ok_or_else(|| reject("a PNG filmstrip needs \"fps\" in the metadata"))?,
+    )?;
+    if frames == 0 || frames > MAX_UPLOAD_FRAMES {
+        return Err(reject(format!(
+            "frames must be 1-{MAX_UPLOAD_FRAMES}; got {frames}"
+        )));
+    }
+    if columns == 0 || columns > frames {
+        return Err(reject(format!(
+            "columns must be 1-{frames} (the frame count); got {columns}"
+        )));
+    }
+    let rows = frames.div_ceil(columns);
+    let decoder = image::codecs::png::PngDecoder::new(Cursor::new(bytes))
+        .map_err(|e| reject(format!("the PNG cannot be read: {e}")))?;
+    let (w, h) = decoder.dimensions();
+    if w % columns != 0 || h % rows != 0 {
+        return Err(reject(format!(
+            "a {w}×{h} image does not split into {columns} columns × {rows} rows of equal frames"
+        )));
+    }
+    let (width, height) = (w / columns, h / rows);
+    check_side(width, height)?;
+    if w > super::clip::MAX_FILMSTRIP_SIDE || h > super::clip::MAX_FILMSTRIP_SIDE {
+        return Err(reject(format!(
+            "filmstrip sides must be at most {} pixels; got {w}×{h}",
+            super::clip::MAX_FILMSTRIP_SIDE
+        )));
+    }
+    // Decode once to be sure the whole file is a valid image, not only its header.
+    let mut pixels = vec![0u8; decoder.total_bytes() as usize];
+    decoder
+        .read_image(&mut pixels)
+        .map_err(|e| reject(format!("the PNG is damaged: {e}")))?;
+    Ok(AcceptedClip {
+        filmstrip_png: bytes.to_vec(),
+        meta: ClipMeta {
+            frames,
+            fps,
+            steps_per_frame: 1,
+            width,
+            height,
+            columns,
+            rows,
+        },
+        gif: None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::codecs::gif::GifEncoder;
+    use image::{Delay, Frame, Rgba};
+
+    fn gif(frames: u32, width: u32, height: u32, delay_ms: u32) -> Vec<u8> {
+        let mut out = Vec::new();
+        {
+            let mut encoder = GifEncoder::new(&mut out);
+            let frames = (0..frames).map(|i| {
+                let image = RgbaImage::from_pixel(width, height, Rgba([(i * 40) as u8, 0, 0, 255]));
+                Frame::from_parts(image, 0, 0, Delay::from_numer_denom_ms(delay_ms, 1))
+            });
+            encoder.encode_frames(frames).unwrap();
+        }
+        out
+    }
+
+    #[test]
+    fn a_gif_becomes_a_filmstrip_with_its_frames_in_order() {
+        let clip = accept_clip(&gif(5, 40, 30, 50), FilmstripHint::default()).unwrap();
+        assert_eq!(clip.meta.frames, 5);
+        assert_eq!((clip.meta.width, clip.meta.height), (40, 30));
+        assert!((clip.meta.fps - 20.0).abs() < 1e-3, "{}", clip.meta.fps);
+        let strip = image::load_from_memory(&clip.filmstrip_png)
+            .unwrap()
+            .to_rgba8();
+        assert_eq!(strip.width(), clip.meta.columns * 40);
+        for i in 0..5u32 {
+            let (x, y) = (
+                (i % clip.meta.columns) * 40 + 5,
+                (i / clip.meta.columns) * 30 + 5,
+            );
+            let red = strip.get_pixel(x, y)[0] as i32;
+            assert!((red - (i * 40) as i32).abs() <= 8, "frame {i}: red {red}");
+        }
+        assert!(clip.gif.is_some());
+    }
+
+    #[test]
+    fn a_filmstrip_must_match_its_layout() {
+        let strip = RgbaImage::from_pixel(120, 60, Rgba([0, 0, 255, 255]));
+        let mut png = Vec::new();
+        strip
+            .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let hint = FilmstripHint {
+            frames: Some(6),
+            columns: Some(3),
+            fps: Some(10.0),
+        };
+        let clip = accept_clip(&png, hint).unwrap();
+        assert_eq!(
+            (clip.meta.width, clip.meta.height, clip.meta.rows),
+            (40, 30, 2)
+        );
+        let bad = FilmstripHint {
+            columns: Some(7),
+            ..hint
+        };
+        assert!(accept_clip(&png, bad).unwrap_err().0.contains("columns"));
+        let odd = FilmstripHint {
+            columns: Some(7),
+            frames: Some(7),
+            ..hint
+        };
+        assert!(accept_clip(&png, odd).unwrap_err().0.contains("split"));
+        let no_fps = FilmstripHint { fps: None, ..hint };
+        assert!(accept_clip(&png, no_fps).unwrap_err().0.contains("fps"));
+    }
+
+    #[test]
+    fn other_files_are_named_and_refused() {
+        let mp4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00";
+        assert!(accept_clip(mp4, FilmstripHint::default())
+            .unwrap_err()
+            .0
+            .contains("MP4"));
+        assert!(accept_clip(b"hello", FilmstripHint::default())
+            .unwrap_err()
+            .0
+            .contains("neither"));
+        let mut truncated = gif(3, 20, 20, 100);
+        truncated.truncate(40);
+        assert!(accept_clip(&truncated, FilmstripHint::default()).is_err());
+        assert!(
+            accept_clip(&gif(1, 2000, 10, 100), FilmstripHint::default())
+                .unwrap_err()
+                .0
+                .contains("pixels")
+        );
+    }
+}
