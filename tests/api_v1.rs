@@ -420,7 +420,8 @@ async fn paging_while_many_trainers_label_at_once_sees_every_label_exactly_once(
     let app = std::sync::Arc::new(TestApp::spawn().await);
     let mut tasks = Vec::new();
     for i in 0..40 {
-        tasks.push(app.seed_pair(i as f64, 1.0).await.0);
+        // Four labels wanted per pair: one from each of the four trainers below.
+        tasks.push(app.seed_pair_wanting(i as f64, 1.0, 4).await.0);
     }
     let mut trainers = Vec::new();
     for i in 0..4 {

@@ -715,4 +715,22 @@ async fn each_task_gets_its_redundancy_from_different_trainers() {
         StatusCode::NO_CONTENT,
         "three labels were wanted and given"
     );
+    // Nor can a fourth label be posted past the redundancy without a lease.
+    let extra = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", tasks[0]),
+            Some(&trainers[3]),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(extra.status(), StatusCode::CONFLICT);
+    let body: Value = extra.json().await.unwrap();
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("all the labels it wants"),
+        "{body}"
+    );
+    assert_eq!(app.store().count_labels(id).await.unwrap(), 3);
 }

@@ -21,6 +21,9 @@ pub enum LabelInsert {
     Replayed(i64),
     /// This trainer already labelled this task (with another or no key).
     AlreadyLabelled,
+    /// The task has all the labels it wants and this trainer holds no lease on it (a
+    /// trainer who was handed the task may still answer after their lease ran out).
+    Full,
     /// No such task.
     NoTask,
 }
@@ -88,7 +91,9 @@ impl Store {
         let inserted: Option<i64> = sqlx::query_scalar(
             "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
              idempotency_key, created_at)
-             SELECT t.id, t.experiment_id, ?, ?, ?, ?, ? FROM tasks t WHERE t.id = ?
+             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5 FROM tasks t WHERE t.id = ?6
+               AND (t.labels_count < t.redundancy
+                    OR EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1))
              ON CONFLICT DO NOTHING RETURNING id",
         )
         .bind(label.trainer.0)
@@ -116,11 +121,18 @@ impl Store {
                 .bind(label.task.0)
                 .fetch_optional(&mut *tx)
                 .await?;
+            let labelled: Option<i64> =
+                sqlx::query_scalar("SELECT id FROM labels WHERE task_id = ? AND trainer_id = ?")
+                    .bind(label.task.0)
+                    .bind(label.trainer.0)
+                    .fetch_optional(&mut *tx)
+                    .await?;
             tx.rollback().await?;
-            return Ok(match (outcome, exists) {
-                (Some(replayed), _) => replayed,
-                (None, None) => LabelInsert::NoTask,
-                (None, Some(_)) => LabelInsert::AlreadyLabelled,
+            return Ok(match (outcome, exists, labelled) {
+                (Some(replayed), _, _) => replayed,
+                (None, None, _) => LabelInsert::NoTask,
+                (None, Some(_), Some(_)) => LabelInsert::AlreadyLabelled,
+                (None, Some(_), None) => LabelInsert::Full,
             });
         };
         sqlx::query("UPDATE tasks SET labels_count = labels_count + 1 WHERE id = ?")

@@ -104,11 +104,21 @@ impl TestApp {
 
     /// Queues a pair task of two stored segments with the given true returns.
     pub async fn seed_pair(&self, left_return: f64, right_return: f64) -> TaskId {
+        self.seed_pair_wanting(left_return, right_return, 1).await
+    }
+
+    /// The same, wanting `redundancy` labels.
+    pub async fn seed_pair_wanting(
+        &self,
+        left_return: f64,
+        right_return: f64,
+        redundancy: i64,
+    ) -> TaskId {
         let experiment = ExperimentId(1);
         let left = self.seed_segment(experiment, left_return).await;
         let right = self.seed_segment(experiment, right_return).await;
         self.store()
-            .insert_pair_task(experiment, left, right, 0.0, 1)
+            .insert_pair_task(experiment, left, right, 0.0, redundancy)
             .await
             .expect("task")
     }
