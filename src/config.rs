@@ -40,6 +40,8 @@ pub struct Config {
     pub lease_ttl_secs: u64,
     /// Largest request body accepted, in bytes.
     pub max_body_bytes: usize,
+    /// Largest segment upload (clip plus metadata) accepted from a client, in bytes.
+    pub max_upload_bytes: usize,
     /// Start workers for running experiments (off in tests that drive workers themselves).
     pub start_workers: bool,
     /// Settings of the default experiment when it is first created.
@@ -55,6 +57,7 @@ impl Default for Config {
             default_env: "cartpole".into(),
             lease_ttl_secs: 120,
             max_body_bytes: 64 * 1024,
+            max_upload_bytes: 8 * 1024 * 1024,
             start_workers: true,
             default_experiment: ExperimentConfig::default(),
         }
@@ -71,6 +74,7 @@ pub struct FileConfig {
     pub default_env: Option<String>,
     pub lease_ttl_secs: Option<u64>,
     pub max_body_bytes: Option<usize>,
+    pub max_upload_bytes: Option<usize>,
 }
 
 impl FileConfig {
@@ -101,6 +105,9 @@ impl FileConfig {
         if let Some(v) = self.max_body_bytes {
             config.max_body_bytes = v;
         }
+        if let Some(v) = self.max_upload_bytes {
+            config.max_upload_bytes = v;
+        }
     }
 }
 
@@ -112,6 +119,16 @@ pub enum QueryMode {
     Disagreement,
     /// Uniformly random pairs (the ablation).
     Uniform,
+}
+
+/// How an experiment whose environment lives in the client turns uploads into pairs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pairing {
+    /// Each uploaded segment is paired with a uniformly random earlier one.
+    Uniform,
+    /// Only the pairs the client queues itself, with its own priorities.
+    Client,
 }
 
 /// Settings of one experiment, stored as JSON with it.
@@ -172,6 +189,8 @@ pub struct ExperimentConfig {
     /// `min_gold_labels` gold tasks; `None`: never.
     pub pause_below_gold_accuracy: Option<f64>,
     pub min_gold_labels: usize,
+    /// External environments only: how uploaded segments become pairs.
+    pub pairing: Pairing,
 }
 
 impl Default for ExperimentConfig {
@@ -201,6 +220,7 @@ impl Default for ExperimentConfig {
             weight_by_reliability: false,
             pause_below_gold_accuracy: None,
             min_gold_labels: 5,
+            pairing: Pairing::Uniform,
         }
     }
 }

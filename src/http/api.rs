@@ -274,9 +274,11 @@ async fn submit_label(
             )))
         }
         LabelInsert::NoTask => return Err(AppError::NotFound(format!("no task with id {task}"))),
-        LabelInsert::Full => return Err(AppError::Conflict(format!(
+        LabelInsert::Full => {
+            return Err(AppError::Conflict(format!(
             "task {task} already has all the labels it wants; ask /api/v1/tasks/next for another"
-        ))),
+        )))
+        }
     };
     let row = state
         .store

@@ -72,6 +72,12 @@ async fn render_gif(state: &AppState, key: &str) -> Result<Vec<u8>, AppError> {
         .segment_by_clip_key(key)
         .await?
         .ok_or_else(|| AppError::NotFound(format!("no clip with key {key}")))?;
+    if segment.env_id == super::EXTERNAL_ENV {
+        // A client's filmstrip upload came without a GIF, and there is no simulator to draw one.
+        return Err(AppError::NotFound(format!(
+            "clip {key} was uploaded as a filmstrip only; there is no GIF of it"
+        )));
+    }
     let clips = state.clips.clone();
     let key = key.to_string();
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {

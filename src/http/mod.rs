@@ -8,6 +8,7 @@ mod clips;
 mod crowd;
 mod dashboard;
 mod error;
+mod external;
 mod json;
 mod metrics;
 mod model_files;
@@ -47,16 +48,25 @@ pub struct AppState {
 /// The whole application: pages, API, clips and static files.
 pub fn router(state: AppState) -> Router {
     let max_body = state.config.max_body_bytes;
-    let (api, _) = openapi::api_router().split_for_parts();
+    let max_upload = state.config.max_upload_bytes;
+    let (api, _) = openapi::general_router().split_for_parts();
+    let (uploads, _) = external::router().split_for_parts();
     let http_metrics = Arc::new(HttpMetrics::default());
     Router::new()
         .merge(pages::router())
         .merge(api)
         .merge(clips::router())
         .merge(dashboard::router())
+        // Router::layer wraps the routes added so far: uploads, merged after, get their own limit.
+        .layer(RequestBodyLimitLayer::new(max_body))
+        .merge(
+            uploads
+                .layer(RequestBodyLimitLayer::new(max_upload))
+                // The multipart extractor's own 2 MB default would undercut the upload limit.
+                .layer(axum::extract::DefaultBodyLimit::disable()),
+        )
         .fallback(openapi::no_route)
         .method_not_allowed_fallback(openapi::method_not_allowed)
-        .layer(RequestBodyLimitLayer::new(max_body))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),

@@ -1,6 +1,6 @@
 //! The OpenAPI document of REST v1, generated from the handlers' annotations, and the JSON answers for unknown routes and methods.
 
-use super::{api, api_admin, crowd, metrics, model_files, AppState};
+use super::{api, api_admin, crowd, external, metrics, model_files, AppState};
 use axum::http::{Method, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -70,6 +70,11 @@ struct ApiDoc;
 
 /// Every documented route, with the document built from them.
 pub fn api_router() -> OpenApiRouter<AppState> {
+    general_router().merge(external::router())
+}
+
+/// The documented routes under the ordinary body limit (all but segment uploads).
+pub fn general_router() -> OpenApiRouter<AppState> {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .merge(api::router())
         .merge(api_admin::router())

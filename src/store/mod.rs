@@ -17,7 +17,7 @@ pub use invites::{InviteRefusal, InviteRow, NewInvite};
 pub use labels::{LabelDetail, LabelInsert, LabelRow, NewLabel};
 pub use models::{MetricPoint, MetricSample, ModelKind, ModelRow};
 pub use quality::TrainerStats;
-pub use segments::{NewSegment, SegmentRow};
+pub use segments::{NewClientSegment, NewSegment, SegmentRow};
 pub use stats::ExperimentGauges;
 pub use tasks::{TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};

@@ -49,7 +49,85 @@ fn from_row(r: Row) -> SegmentRow {
     }
 }
 
+/// A segment uploaded by a client that runs its own environment.
+#[derive(Debug, Clone)]
+pub struct NewClientSegment {
+    /// The client's own name for it, if it gave one (unique per experiment).
+    pub client_ref: Option<String>,
+    pub length: i64,
+    /// JSON: the observations and actions the client sent (possibly none).
+    pub data_json: String,
+    pub clip_key: String,
+    pub clip_meta_json: String,
+}
+
 impl Store {
+    pub async fn insert_client_segment(
+        &self,
+        experiment: ExperimentId,
+        s: &NewClientSegment,
+    ) -> Result<SegmentId, StoreError> {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
+             data, true_return, clip_key, clip_meta, created_at, source, client_ref)
+             VALUES (?, 0, 0, 0, ?, ?, 0, ?, ?, ?, 'client', ?) RETURNING id",
+        )
+        .bind(experiment.0)
+        .bind(s.length)
+        .bind(&s.data_json)
+        .bind(&s.clip_key)
+        .bind(&s.clip_meta_json)
+        .bind(now_ms())
+        .bind(&s.client_ref)
+        .fetch_one(self.pool())
+        .await?;
+        Ok(SegmentId(id))
+    }
+
+    /// The segment a client named `client_ref` in `experiment`, if any.
+    pub async fn segment_by_client_ref(
+        &self,
+        experiment: ExperimentId,
+        client_ref: &str,
+    ) -> Result<Option<SegmentId>, StoreError> {
+        let id: Option<i64> = sqlx::query_scalar(
+            "SELECT id FROM segments WHERE experiment_id = ? AND client_ref = ? LIMIT 1",
+        )
+        .bind(experiment.0)
+        .bind(client_ref)
+        .fetch_optional(self.pool())
+        .await?;
+        Ok(id.map(SegmentId))
+    }
+
+    /// A uniformly random segment of `experiment` other than `not`, to pair a new one with.
+    pub async fn random_segment_other_than(
+        &self,
+        experiment: ExperimentId,
+        not: SegmentId,
+    ) -> Result<Option<SegmentId>, StoreError> {
+        // Uniform by id rank: count, then an offset, so no ORDER BY random() over the table.
+        let count: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM segments WHERE experiment_id = ? AND id != ?")
+                .bind(experiment.0)
+                .bind(not.0)
+                .fetch_one(self.pool())
+                .await?;
+        if count == 0 {
+            return Ok(None);
+        }
+        let offset = rand::random::<u64>() % count as u64;
+        let id: Option<i64> = sqlx::query_scalar(
+            "SELECT id FROM segments WHERE experiment_id = ? AND id != ? ORDER BY id LIMIT 1 OFFSET ?",
+        )
+        .bind(experiment.0)
+        .bind(not.0)
+        .bind(offset as i64)
+        .fetch_optional(self.pool())
+        .await?;
+        Ok(id.map(SegmentId))
+    }
+
     pub async fn insert_segment(
         &self,
         experiment: ExperimentId,

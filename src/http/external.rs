@@ -1,0 +1,387 @@
+//! Experiments whose environment lives in the client: segment uploads (a clip plus optional observations and actions) and the pairs queued from them.
+
+use super::openapi::ErrorBody;
+use super::{Admin, ApiJson, AppError, AppState, EXTERNAL_ENV};
+use crate::config::Pairing;
+use crate::domain::{ExperimentId, SegmentId, TaskId};
+use crate::render::{self, FilmstripHint};
+use crate::store::{ExperimentRow, ExperimentStatus, NewClientSegment};
+use axum::extract::{Multipart, Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+/// Upload routes: served under their own (larger) body limit.
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(upload_segment))
+        .routes(routes!(queue_pair))
+}
+
+/// Most numbers accepted in a segment's observations and actions together.
+const MAX_SEGMENT_NUMBERS: usize = 200_000;
+
+/// The `meta` part of an upload: everything optional.
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SegmentMeta {
+    /// The client's own name for the segment (1-128 visible characters), unique per experiment.
+    client_ref: Option<String>,
+    /// Playback rate; for a GIF defaults to its own frame delay.
+    fps: Option<f32>,
+    /// PNG filmstrips: how many frames, in how many columns (row-major tiles).
+    frames: Option<u32>,
+    columns: Option<u32>,
+    /// One vector per step, if the client wants them kept with the labels.
+    #[serde(default)]
+    observations: Vec<Vec<f32>>,
+    #[serde(default)]
+    actions: Vec<Vec<f32>>,
+    /// Pair with this earlier segment (its id) right away, instead of the experiment's
+    /// pairing rule.
+    pair_with: Option<i64>,
+    /// Priority of a pair queued by this upload (higher is handed out first).
+    priority: Option<f64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UploadedSegment {
+    segment_id: i64,
+    client_ref: Option<String>,
+    /// The filmstrip trainers see, and its layout.
+    clip_url: String,
+    frames: u32,
+    fps: f32,
+    width: u32,
+    height: u32,
+    /// Pairs queued because of this upload.
+    task_ids: Vec<i64>,
+}
+
+/// The multipart form of an upload (for the OpenAPI document).
+#[derive(ToSchema)]
+#[allow(dead_code)]
+struct SegmentUpload {
+    /// The clip: an animated GIF or a PNG filmstrip (MP4 / WebM are refused for now).
+    #[schema(value_type = String, format = Binary)]
+    clip: Vec<u8>,
+    /// JSON: `SegmentMeta`.
+    meta: Option<SegmentMeta>,
+}
+
+async fn external_experiment(
+    state: &AppState,
+    id: ExperimentId,
+) -> Result<ExperimentRow, AppError> {
+    let row = state.experiment_or_404(id).await?;
+    if row.env_id != EXTERNAL_ENV {
+        return Err(AppError::Conflict(format!(
+            "experiment {id} runs the built-in environment {:?}; segments can only be uploaded \
+             to an experiment created with env \"{EXTERNAL_ENV}\"",
+            row.env_id
+        )));
+    }
+    if row.status != ExperimentStatus::Running {
+        return Err(AppError::Conflict(format!(
+            "experiment {id} is {}; resume it to upload segments",
+            row.status.as_str()
+        )));
+    }
+    Ok(row)
+}
+
+fn parse_experiment(raw: &str) -> Result<ExperimentId, AppError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|id| *id > 0)
+        .map(ExperimentId)
+        .ok_or_else(|| AppError::NotFound(format!("no experiment with id {raw:?}")))
+}
+
+/// Reads the two parts of an upload, `clip` (the file) and `meta` (JSON), refusing others.
+async fn read_upload(mut multipart: Multipart) -> Result<(Vec<u8>, SegmentMeta), AppError> {
+    let bad = |e: axum::extract::multipart::MultipartError| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            AppError::PayloadTooLarge("the upload is larger than the server accepts".into())
+        } else {
+            AppError::BadRequest(format!(
+                "the multipart body cannot be read: {}",
+                e.body_text()
+            ))
+        }
+    };
+    let (mut clip, mut meta) = (None, None);
+    while let Some(field) = multipart.next_field().await.map_err(bad)? {
+        let name = field.name().unwrap_or("").to_string();
+        match name.as_str() {
+            "clip" if clip.is_none() => clip = Some(field.bytes().await.map_err(bad)?.to_vec()),
+            "meta" if meta.is_none() => {
+                let text = field.bytes().await.map_err(bad)?;
+                let parsed: SegmentMeta = serde_json::from_slice(&text)
+                    .map_err(|e| AppError::Unprocessable(format!("meta: {e}")))?;
+                meta = Some(parsed);
+            }
+            "clip" | "meta" => {
+                return Err(AppError::BadRequest(format!("the part {name:?} is sent twice")))
+            }
+            other => {
+                return Err(AppError::BadRequest(format!(
+                    "unknown part {other:?}: an upload has a \"clip\" file and an optional \"meta\" JSON part"
+                )))
+            }
+        }
+    }
+    let clip = clip.ok_or_else(|| {
+        AppError::BadRequest("the upload has no \"clip\" part (the GIF or PNG file)".into())
+    })?;
+    Ok((clip, meta.unwrap_or_default()))
+}
+
+fn check_meta(meta: &SegmentMeta, frames: u32) -> Result<(), AppError> {
+    if let Some(r) = &meta.client_ref {
+        if r.is_empty() || r.len() > 128 || r.chars().any(char::is_control) {
+            return Err(AppError::Unprocessable(
+                "client_ref must be 1-128 visible characters".into(),
+            ));
+        }
+    }
+    for (what, rows) in [
+        ("observations", &meta.observations),
+        ("actions", &meta.actions),
+    ] {
+        if !rows.is_empty() && rows.len() != frames as usize {
+            return Err(AppError::Unprocessable(format!(
+                "{what} must have one row per frame ({frames}); got {}",
+                rows.len()
+            )));
+        }
+        if rows.iter().any(|r| r.iter().any(|x| !x.is_finite())) {
+            return Err(AppError::Unprocessable(format!(
+                "{what} must be finite numbers"
+            )));
+        }
+    }
+    let numbers: usize = meta
+        .observations
+        .iter()
+        .chain(&meta.actions)
+        .map(Vec::len)
+        .sum();
+    if numbers > MAX_SEGMENT_NUMBERS {
+        return Err(AppError::PayloadTooLarge(format!(
+            "observations and actions hold {numbers} numbers; at most {MAX_SEGMENT_NUMBERS}"
+        )));
+    }
+    if let Some(p) = meta.priority {
+        if !p.is_finite() {
+            return Err(AppError::Unprocessable(
+                "priority must be a finite number".into(),
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/segments", tag = "admin",
+    params(("id" = i64, Path, description = "An experiment created with env \"external\"")),
+    request_body(content = SegmentUpload, content_type = "multipart/form-data"),
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Stored; pairs queued by the experiment's pairing rule or `pair_with`", body = UploadedSegment),
+        (status = 400, description = "A malformed multipart body", body = ErrorBody),
+        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 404, description = "No such experiment, or no such `pair_with` segment in it", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, or `client_ref` taken", body = ErrorBody),
+        (status = 413, description = "Larger than the server accepts", body = ErrorBody),
+        (status = 422, description = "The clip or the metadata is not acceptable; the message says why", body = ErrorBody),
+    ))]
+async fn upload_segment(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+) -> Result<Response, AppError> {
+    let id = parse_experiment(&raw_id)?;
+    let multipart = multipart.map_err(|e| {
+        AppError::UnsupportedMediaType(format!(
+            "send the upload as multipart/form-data with a \"clip\" part: {}",
+            e.body_text()
+        ))
+    })?;
+    let row = external_experiment(&state, id).await?;
+    let (bytes, meta) = read_upload(multipart).await?;
+    let hint = FilmstripHint {
+        frames: meta.frames,
+        columns: meta.columns,
+        fps: meta.fps,
+    };
+    // Decoding a GIF is CPU work: off the async executor.
+    let accepted = tokio::task::spawn_blocking(move || render::accept_clip(&bytes, hint))
+        .await
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip check panicked: {e}")))?
+        .map_err(|e| AppError::Unprocessable(format!("clip: {e}")))?;
+    check_meta(&meta, accepted.meta.frames)?;
+    if let Some(r) = &meta.client_ref {
+        if state.store.segment_by_client_ref(id, r).await?.is_some() {
+            return Err(AppError::Conflict(format!(
+                "experiment {id} already has a segment with client_ref {r:?}"
+            )));
+        }
+    }
+    let partner = match meta.pair_with {
+        Some(other) => Some(segment_of(&state, id, other).await?),
+        None => None,
+    };
+    // Content-addressed like rendered clips: the same file is stored once.
+    let key =
+        hex::encode(Sha256::digest(&accepted.filmstrip_png))[..render::CLIP_KEY_LEN].to_string();
+    state
+        .clips
+        .write(&key, "png", &accepted.filmstrip_png)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}")))?;
+    if let Some(gif) = &accepted.gif {
+        state
+            .clips
+            .write(&key, "gif", gif)
+            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}")))?;
+    }
+    let data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
+    let clip_meta = serde_json::to_string(&accepted.meta)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
+    let inserted = state
+        .store
+        .insert_client_segment(
+            id,
+            &NewClientSegment {
+                client_ref: meta.client_ref.clone(),
+                length: accepted.meta.frames as i64,
+                data_json: data.to_string(),
+                clip_key: key.clone(),
+                clip_meta_json: clip_meta,
+            },
+        )
+        .await;
+    let segment = match inserted {
+        Ok(segment) => segment,
+        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+            return Err(AppError::Conflict(format!(
+                "experiment {id} already has a segment with client_ref {:?}",
+                meta.client_ref.as_deref().unwrap_or("")
+            )))
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let config = super::crowd::experiment_config(&row);
+    let partner = match (partner, config.pairing) {
+        (Some(p), _) => Some(p),
+        (None, Pairing::Uniform) => state.store.random_segment_other_than(id, segment).await?,
+        (None, Pairing::Client) => None,
+    };
+    let mut task_ids = Vec::new();
+    if let Some(other) = partner {
+        // Show each pair in a random order so position carries no information.
+        let (left, right) = if rand::random::<bool>() {
+            (segment, other)
+        } else {
+            (other, segment)
+        };
+        let task = state
+            .store
+            .insert_pair_task(
+                id,
+                left,
+                right,
+                meta.priority.unwrap_or(0.0),
+                config.redundancy,
+            )
+            .await?;
+        task_ids.push(task.0);
+    }
+    tracing::info!(experiment = %id, %segment, tasks = task_ids.len(), "client segment uploaded");
+    let body = UploadedSegment {
+        segment_id: segment.0,
+        client_ref: meta.client_ref,
+        clip_url: format!("/clips/{key}.png"),
+        frames: accepted.meta.frames,
+        fps: accepted.meta.fps,
+        width: accepted.meta.width,
+        height: accepted.meta.height,
+        task_ids,
+    };
+    Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+/// A segment id of `experiment`, or a 404 naming it.
+async fn segment_of(
+    state: &AppState,
+    experiment: ExperimentId,
+    id: i64,
+) -> Result<SegmentId, AppError> {
+    let found = state.store.segment(SegmentId(id)).await?;
+    match found {
+        Some(s) if s.experiment_id == experiment => Ok(s.id),
+        _ => Err(AppError::NotFound(format!(
+            "experiment {experiment} has no segment with id {id}"
+        ))),
+    }
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PairRequest {
+    /// Segment ids of this experiment (from the upload answers).
+    left_segment_id: i64,
+    right_segment_id: i64,
+    /// Higher is handed out first; default 0.
+    priority: Option<f64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct QueuedPair {
+    task_id: i64,
+}
+
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/pairs", tag = "admin",
+    params(("id" = i64, Path, description = "An experiment created with env \"external\"")),
+    request_body = PairRequest,
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "The pair is queued for trainers", body = QueuedPair),
+        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 404, description = "No such experiment or segment in it", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, or not running", body = ErrorBody),
+        (status = 422, description = "The same segment twice, or a bad priority", body = ErrorBody),
+    ))]
+async fn queue_pair(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    ApiJson(body): ApiJson<PairRequest>,
+) -> Result<Response, AppError> {
+    let id = parse_experiment(&raw_id)?;
+    let row = external_experiment(&state, id).await?;
+    if body.left_segment_id == body.right_segment_id {
+        return Err(AppError::Unprocessable(
+            "a pair needs two different segments".into(),
+        ));
+    }
+    let priority = body.priority.unwrap_or(0.0);
+    if !priority.is_finite() {
+        return Err(AppError::Unprocessable(
+            "priority must be a finite number".into(),
+        ));
+    }
+    let left = segment_of(&state, id, body.left_segment_id).await?;
+    let right = segment_of(&state, id, body.right_segment_id).await?;
+    let config = super::crowd::experiment_config(&row);
+    let task: TaskId = state
+        .store
+        .insert_pair_task(id, left, right, priority, config.redundancy)
+        .await?;
+    Ok((StatusCode::CREATED, Json(QueuedPair { task_id: task.0 })).into_response())
+}
