@@ -177,13 +177,8 @@ pub async fn after_label(
     Ok(progress)
 }
 
-/// Parses a numeric path id, answering 404 (not 500) for garbage.
 fn task_id(raw: &str) -> Result<TaskId, AppError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|id| *id > 0)
-        .map(TaskId)
-        .ok_or_else(|| AppError::NotFound(format!("no task with id {raw:?}")))
+    super::api::parse_id(raw, "task").map(TaskId)
 }
 
 #[derive(Debug, Serialize, ToSchema)]

@@ -96,11 +96,7 @@ async fn external_experiment(
 }
 
 fn parse_experiment(raw: &str) -> Result<ExperimentId, AppError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|id| *id > 0)
-        .map(ExperimentId)
-        .ok_or_else(|| AppError::NotFound(format!("no experiment with id {raw:?}")))
+    super::api::parse_id(raw, "experiment").map(ExperimentId)
 }
 
 /// Reads the two parts of an upload, `clip` (the file) and `meta` (JSON), refusing others.

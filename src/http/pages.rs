@@ -1,12 +1,12 @@
 //! Pages for people: joining by invite or recruiting platform, instructions, /label, and the completion page, with the trainer session cookie.
 
-use super::auth::{csrf_token, session_cookie};
+use super::auth::session_cookie;
 use super::crowd::{self, experiment_config};
 use super::{
     check_csrf, hash_token, new_token, AppError, AppState, Caller, MaybeCaller, SESSION_COOKIE,
 };
 use crate::domain::{ExperimentId, TrainerId};
-use crate::store::{InviteRefusal, NewEnrolment, NewTrainer, Role, TrainerRow};
+use crate::store::{ExperimentRow, InviteRefusal, NewEnrolment, NewTrainer, Role, TrainerRow};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::rejection::QueryRejection;
@@ -499,35 +499,45 @@ async fn page_experiment(
     Ok(scope.ok_or_else(|| Redirect::to("/label").into_response()))
 }
 
-async fn instructions_page(
-    State(state): State<AppState>,
-    MaybeCaller(caller): MaybeCaller,
-    headers: HeaderMap,
-    Query(query): Query<ExperimentQuery>,
-) -> Result<Response, AppError> {
+/// The signed-in trainer and the experiment a page is about, or the page to answer instead
+/// (to /label without a session, a 400 for a bad link, a 404 for a missing study).
+async fn trainer_and_experiment(
+    state: &AppState,
+    caller: Option<Caller>,
+    query: &ExperimentQuery,
+) -> Result<Result<(Caller, ExperimentRow), Response>, AppError> {
     let Some(caller) = caller else {
-        return Ok(Redirect::to("/label").into_response());
+        return Ok(Err(Redirect::to("/label").into_response()));
     };
-    let id = match page_experiment(&state, caller.id, &query).await? {
+    let id = match page_experiment(state, caller.id, query).await? {
         Ok(id) => id,
-        Err(page) => return Ok(page),
+        Err(page) => return Ok(Err(page)),
     };
-    let Some(row) = state.store.experiment(id).await? else {
-        return Ok(message(
+    Ok(match state.store.experiment(id).await? {
+        Some(row) => Ok((caller, row)),
+        None => Err(message(
             StatusCode::NOT_FOUND,
             "No such study",
             "This study does not exist.",
-        ));
+        )),
+    })
+}
+
+async fn instructions_page(
+    State(state): State<AppState>,
+    MaybeCaller(caller): MaybeCaller,
+    Query(query): Query<ExperimentQuery>,
+) -> Result<Response, AppError> {
+    let (caller, row) = match trainer_and_experiment(&state, caller, &query).await? {
+        Ok(found) => found,
+        Err(page) => return Ok(page),
     };
     let config = experiment_config(&row);
-    let csrf = session_cookie(&headers)
-        .map(|t| csrf_token(&t))
-        .unwrap_or_default();
     let page = InstructionsPage {
         title: "Instructions — Clicker".into(),
-        experiment: id.0,
+        experiment: row.id.0,
         body_html: render_markdown(&config.instructions),
-        csrf,
+        csrf: caller.csrf.unwrap_or_default(),
     };
     Ok(with_cookie(page.into_response(), None))
 }
@@ -559,20 +569,11 @@ async fn done_page(
     MaybeCaller(caller): MaybeCaller,
     Query(query): Query<ExperimentQuery>,
 ) -> Result<Response, AppError> {
-    let Some(caller) = caller else {
-        return Ok(Redirect::to("/label").into_response());
-    };
-    let id = match page_experiment(&state, caller.id, &query).await? {
-        Ok(id) => id,
+    let (caller, row) = match trainer_and_experiment(&state, caller, &query).await? {
+        Ok(found) => found,
         Err(page) => return Ok(page),
     };
-    let Some(row) = state.store.experiment(id).await? else {
-        return Ok(message(
-            StatusCode::NOT_FOUND,
-            "No such study",
-            "This study does not exist.",
-        ));
-    };
+    let id = row.id;
     let config = experiment_config(&row);
     let progress = crowd::progress(&state, caller.id, &row).await?;
     let trainer = state.store.trainer(caller.id).await?;
