@@ -371,16 +371,8 @@ impl Store {
         trainer: TrainerId,
         experiment: ExperimentId,
     ) -> Result<(), StoreError> {
-        sqlx::query(
-            "UPDATE enrolments SET instructions_seen_at = COALESCE(instructions_seen_at, ?)
-             WHERE trainer_id = ? AND experiment_id = ?",
-        )
-        .bind(now_ms())
-        .bind(trainer.0)
-        .bind(experiment.0)
-        .execute(self.pool())
-        .await?;
-        Ok(())
+        self.stamp_enrolment(trainer, experiment, Milestone::InstructionsSeen)
+            .await
     }
 
     /// Records that the trainer reached the experiment's quota (the first time only).
@@ -389,15 +381,40 @@ impl Store {
         trainer: TrainerId,
         experiment: ExperimentId,
     ) -> Result<(), StoreError> {
-        sqlx::query(
-            "UPDATE enrolments SET completed_at = COALESCE(completed_at, ?)
-             WHERE trainer_id = ? AND experiment_id = ?",
-        )
-        .bind(now_ms())
-        .bind(trainer.0)
-        .bind(experiment.0)
-        .execute(self.pool())
-        .await?;
+        self.stamp_enrolment(trainer, experiment, Milestone::Completed)
+            .await
+    }
+
+    /// Sets a milestone's time on an enrolment, keeping the first one.
+    async fn stamp_enrolment(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+        milestone: Milestone,
+    ) -> Result<(), StoreError> {
+        let sql = match milestone {
+            Milestone::InstructionsSeen => {
+                "UPDATE enrolments SET instructions_seen_at = COALESCE(instructions_seen_at, ?)
+                 WHERE trainer_id = ? AND experiment_id = ?"
+            }
+            Milestone::Completed => {
+                "UPDATE enrolments SET completed_at = COALESCE(completed_at, ?)
+                 WHERE trainer_id = ? AND experiment_id = ?"
+            }
+        };
+        sqlx::query(sql)
+            .bind(now_ms())
+            .bind(trainer.0)
+            .bind(experiment.0)
+            .execute(self.pool())
+            .await?;
         Ok(())
     }
+}
+
+/// The moments of an enrolment that are stamped once.
+#[derive(Clone, Copy)]
+enum Milestone {
+    InstructionsSeen,
+    Completed,
 }
