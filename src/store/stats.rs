@@ -26,7 +26,7 @@ impl Store {
             "SELECT e.id, e.name,
                  (SELECT COUNT(*) FROM labels l WHERE l.experiment_id = e.id),
                  (SELECT COUNT(*) FROM tasks t WHERE t.experiment_id = e.id
-                      AND t.labels_count < t.redundancy),
+                      AND t.labels_count < t.redundancy AND t.gold_choice IS NULL),
                  (SELECT COUNT(*) FROM leases s JOIN tasks t ON t.id = s.task_id
                       WHERE t.experiment_id = e.id AND s.expires_at > ?),
                  e.env_steps, e.policy_version, e.reward_model_version
