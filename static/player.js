@@ -1,7 +1,9 @@
 // Clip player for filmstrips: one PNG holds every frame of a clip, tiled in a grid
 // (frame i at column i % columns, row floor(i / columns), each width × height pixels).
 // ClipPlayer draws one frame onto a canvas; Lockstep drives several players from one
-// requestAnimationFrame loop so they always show the same frame index.
+// requestAnimationFrame loop so they always show the same frame index. Clips a client
+// uploaded as video (format "webm" / "mp4") are played by VideoPlayer, which seeks the
+// video to frame i's time and draws it, so the same clock steps them frame by frame.
 'use strict';
 
 (function (global) {
@@ -44,9 +46,118 @@
     if (typeof clip.url !== 'string' || clip.url === '') throw new Error('clip.url is missing');
   }
 
-  class ClipPlayer {
-    // `clip` = {url, frames, fps, width, height, columns, rows}.
+  const isVideo = (clip) => clip && (clip.format === 'webm' || clip.format === 'mp4');
+
+  // Videos are fetched whole into a blob, so seeking never waits on the network.
+  const videos = new Map();
+  const MAX_CACHED_VIDEOS = 8;
+
+  function loadVideo(url) {
+    let entry = videos.get(url);
+    if (!entry) {
+      entry = fetch(url, { credentials: 'same-origin' })
+        .then((response) => {
+          if (!response.ok) throw new Error('could not load clip ' + url);
+          return response.blob();
+        })
+        .then((blob) => URL.createObjectURL(blob))
+        .catch((error) => {
+          videos.delete(url);
+          throw error;
+        });
+      videos.set(url, entry);
+      while (videos.size > MAX_CACHED_VIDEOS) {
+        const oldest = videos.keys().next().value;
+        const dropped = videos.get(oldest);
+        videos.delete(oldest);
+        // Give the memory back once no new player can ask for it.
+        dropped.then((src) => setTimeout(() => URL.revokeObjectURL(src), 60000), () => {});
+      }
+    }
+    return entry;
+  }
+
+  class VideoPlayer {
     constructor(canvas, clip) {
+      checkClip(clip);
+      this.canvas = canvas;
+      this.clip = clip;
+      this.ready = false;
+      this.shown = -1; // frame painted on the canvas
+      this.wanted = 0; // frame the clock asks for
+      this.seeking = false;
+      canvas.width = clip.width;
+      canvas.height = clip.height;
+      this.context = canvas.getContext('2d');
+      const video = document.createElement('video');
+      video.muted = true;
+      video.playsInline = true;
+      video.preload = 'auto';
+      this.video = video;
+      video.addEventListener('seeked', () => {
+        this.context.drawImage(video, 0, 0, clip.width, clip.height);
+        this.shown = this.pending;
+        this.seeking = false;
+        if (this.wanted !== this.shown) this.seek(this.wanted);
+      });
+      this.loaded = loadVideo(clip.url)
+        .then(
+          (src) =>
+            new Promise((resolve, reject) => {
+              video.addEventListener('loadeddata', resolve, { once: true });
+              video.addEventListener('error', () => reject(new Error('could not play clip ' + clip.url)), {
+                once: true,
+              });
+              video.src = src;
+            }),
+        )
+        .then(() => {
+          this.ready = true;
+          this.seek(this.wanted);
+          return this;
+        });
+    }
+
+    load() {
+      return this.loaded;
+    }
+
+    static preload(clip) {
+      checkClip(clip);
+      return loadVideo(clip.url);
+    }
+
+    get frames() {
+      return this.clip.frames;
+    }
+
+    isLoaded() {
+      return this.ready;
+    }
+
+    // The middle of frame i's display time, so rounding never lands on a neighbour.
+    seek(frame) {
+      this.seeking = true;
+      this.pending = frame;
+      this.video.currentTime = (frame + 0.5) / this.clip.fps;
+    }
+
+    draw(i, force) {
+      const frame = Math.min(Math.max(Math.floor(i), 0), this.clip.frames - 1);
+      this.wanted = frame;
+      if (!this.ready || this.seeking) return;
+      if (frame !== this.shown || force) this.seek(frame);
+    }
+
+    shownFrame() {
+      return this.ready ? this.shown : -1;
+    }
+  }
+
+  class ClipPlayer {
+    // `clip` = {url, frames, fps, width, height, columns, rows[, format]}.
+    constructor(canvas, clip) {
+      if (isVideo(clip)) return new VideoPlayer(canvas, clip);
       checkClip(clip);
       this.canvas = canvas;
       this.clip = clip;
@@ -69,6 +180,7 @@
 
     // Starts fetching a clip's filmstrip without a canvas; resolves when it is decoded.
     static preload(clip) {
+      if (isVideo(clip)) return VideoPlayer.preload(clip);
       checkClip(clip);
       return loadImage(clip.url);
     }
@@ -202,5 +314,6 @@
 
   Lockstep.SPEEDS = SPEEDS;
   global.ClipPlayer = ClipPlayer;
+  global.VideoPlayer = VideoPlayer;
   global.Lockstep = Lockstep;
 })(window);

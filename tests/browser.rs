@@ -1,4 +1,4 @@
-//! A real browser on the trainer pages: headless Chromium driven over WebDriver labels with arrow keys, and joins a study by a Prolific link through to its completion code.
+//! A real browser on the trainer pages: headless Chromium driven over WebDriver labels with arrow keys, plays uploaded WebM clips frame by frame, and joins a study by a Prolific link through to its completion code.
 
 mod common;
 
@@ -307,4 +307,96 @@ async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota
         Some("60a1b2c3d4e5f60718293a4b")
     );
     assert!(stats[0].completed_at.is_some());
+}
+
+#[tokio::test]
+async fn uploaded_webm_clips_play_frame_by_frame_and_take_a_label() {
+    let app = TestApp::spawn().await;
+    let created: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(common::ADMIN_TOKEN),
+            &json!({"name": "videos", "env": "external"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_i64().unwrap();
+    let webm = include_bytes!("fixtures/bars.webm");
+    for _ in 0..2 {
+        let boundary = "b0undary";
+        let mut body = format!(
+            "--{boundary}\r\nContent-Disposition: form-data; name=\"clip\"; filename=\"c.webm\"\r\n\r\n"
+        )
+        .into_bytes();
+        body.extend_from_slice(webm);
+        body.extend_from_slice(
+            format!(
+                "\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n\
+                 {{\"frames\":10,\"fps\":10,\"width\":64,\"height\":48}}\r\n--{boundary}--\r\n"
+            )
+            .as_bytes(),
+        );
+        let response = app
+            .http
+            .post(format!("{}/api/v1/experiments/{id}/segments", app.url))
+            .bearer_auth(common::ADMIN_TOKEN)
+            .header(
+                "content-type",
+                format!("multipart/form-data; boundary={boundary}"),
+            )
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), reqwest::StatusCode::CREATED);
+    }
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!("{}/label?experiment={id}", app.url))
+        .await;
+    driver.wait_ready(None).await;
+    // The clock moves through the video's frames, and what is drawn is the video (ffmpeg's
+    // test pattern: bright, coloured), not a blank canvas.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let mut frames_seen = std::collections::HashSet::new();
+    loop {
+        let probe = driver
+            .eval(
+                "const c = document.getElementById('clip-left'); \
+                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
+                 let lit = 0; for (let i = 0; i < d.length; i += 4) { if (d[i] + d[i+1] + d[i+2] > 150) lit++; } \
+                 return [document.getElementById('label-app').dataset.frame, lit, c.width];",
+            )
+            .await;
+        let frame = probe[0].as_str().unwrap_or("").to_string();
+        let lit = probe[1].as_u64().unwrap_or(0);
+        assert_eq!(probe[2], 64, "the canvas takes the video's size");
+        if lit > 500 {
+            frames_seen.insert(frame);
+        }
+        if frames_seen.len() >= 3 {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the video never played: frames drawn {frames_seen:?}, lit pixels {lit}"
+        );
+        tokio::time::sleep(Duration::from_millis(60)).await;
+    }
+    driver.press(ARROW_LEFT).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while app
+        .store()
+        .count_labels(clicker::domain::ExperimentId(id))
+        .await
+        .unwrap()
+        < 1
+    {
+        assert!(Instant::now() < deadline, "the label was not stored");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }

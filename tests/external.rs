@@ -1,4 +1,4 @@
-//! Clients that bring their own environment, over real HTTP: segment uploads (GIF and PNG filmstrips), validation and bounds, pairs queued uniformly or by the client's priority, labels pulled back.
+//! Clients that bring their own environment, over real HTTP: segment uploads (GIF, PNG filmstrips, WebM/MP4), validation and bounds, pairs queued uniformly or by the client's priority, labels pulled back.
 
 mod common;
 
@@ -288,14 +288,17 @@ async fn bad_uploads_get_clear_4xx_and_store_nothing() {
         )
     };
 
-    let mp4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00isommp42";
+    let mp4 = include_bytes!("fixtures/bars.mp4");
     let (status, message) = error(upload(&app, id, ADMIN_TOKEN, mp4, None).await).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
-    assert!(message.contains("MP4"), "{message}");
+    assert!(
+        message.contains("mp4") && message.contains("frames"),
+        "{message}"
+    );
 
     let (status, message) = error(upload(&app, id, ADMIN_TOKEN, b"not an image", None).await).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
-    assert!(message.contains("neither a GIF nor a PNG"), "{message}");
+    assert!(message.contains("not a GIF, PNG, MP4 or WebM"), "{message}");
 
     let png = filmstrip(3, 1, 20, 20);
     let (status, message) =
@@ -396,4 +399,54 @@ async fn bad_uploads_get_clear_4xx_and_store_nothing() {
         .await
         .unwrap();
     assert_eq!(stored.len(), 1, "refused uploads left no rows");
+}
+
+#[tokio::test]
+async fn videos_are_stored_as_sent_and_served_to_the_player_with_their_format() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "videos", json!({})).await;
+    let meta = json!({"frames": 10, "fps": 10.0, "width": 64, "height": 48});
+    for (file, ext, mime) in [
+        (
+            &include_bytes!("fixtures/bars.webm")[..],
+            "webm",
+            "video/webm",
+        ),
+        (&include_bytes!("fixtures/bars.mp4")[..], "mp4", "video/mp4"),
+    ] {
+        let response = upload(&app, id, ADMIN_TOKEN, file, Some(&meta)).await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        let body: Value = response.json().await.unwrap();
+        let url = body["clip_url"].as_str().unwrap();
+        assert!(url.ends_with(&format!(".{ext}")), "{url}");
+        let served = app.get(url, None).await;
+        assert_eq!(served.status(), StatusCode::OK);
+        assert_eq!(served.headers()["content-type"], mime);
+        assert_eq!(
+            &served.bytes().await.unwrap()[..],
+            file,
+            "kept byte for byte"
+        );
+    }
+    let trainer = app.new_trainer("t").await;
+    let task: Value = app
+        .get(
+            &format!("/api/v1/tasks/next?experiment={id}"),
+            Some(&trainer),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let formats: Vec<&str> = task["clips"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["format"].as_str().unwrap())
+        .collect();
+    assert_eq!(formats.len(), 2);
+    assert!(
+        formats.iter().all(|f| *f == "webm" || *f == "mp4"),
+        "{formats:?}"
+    );
 }

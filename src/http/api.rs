@@ -119,8 +119,14 @@ async fn clip_json(state: &AppState, id: SegmentId) -> Result<ClipJson, AppError
     })?;
     let meta: Value = serde_json::from_str(&segment.clip_meta_json)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad clip meta of segment {id}: {e}")))?;
+    // Rendered clips and uploaded filmstrips are PNGs; uploaded videos say their format.
+    let ext = match meta.get("format").and_then(Value::as_str) {
+        Some("webm") => "webm",
+        Some("mp4") => "mp4",
+        _ => "png",
+    };
     Ok(ClipJson {
-        url: format!("/clips/{}.png", segment.clip_key),
+        url: format!("/clips/{}.{ext}", segment.clip_key),
         gif_url: format!("/clips/{}.gif", segment.clip_key),
         segment_id: id,
         meta,

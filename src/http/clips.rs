@@ -1,4 +1,4 @@
-//! Clip files: content-addressed filmstrip PNGs and GIFs, immutable, with long cache lifetimes and ETags.
+//! Clip files: content-addressed filmstrip PNGs, GIFs and uploaded videos, immutable, with long cache lifetimes and ETags.
 
 use super::{AppError, AppState};
 use crate::render;
@@ -26,7 +26,7 @@ async fn clip_file(
 ) -> Result<Response, AppError> {
     let (key, ext) = file
         .rsplit_once('.')
-        .filter(|(key, ext)| valid_key(key) && matches!(*ext, "png" | "gif"))
+        .filter(|(key, ext)| valid_key(key) && matches!(*ext, "png" | "gif" | "webm" | "mp4"))
         .ok_or_else(|| AppError::NotFound(format!("no clip named {file:?}")))?;
     let etag = format!("\"{key}.{ext}\"");
     if headers
@@ -45,10 +45,11 @@ async fn clip_file(
         None if ext == "gif" => render_gif(&state, key).await?,
         None => return Err(AppError::NotFound(format!("no clip named {file:?}"))),
     };
-    let content_type = if ext == "png" {
-        "image/png"
-    } else {
-        "image/gif"
+    let content_type = match ext {
+        "png" => "image/png",
+        "webm" => "video/webm",
+        "mp4" => "video/mp4",
+        _ => "image/gif",
     };
     Ok((
         StatusCode::OK,

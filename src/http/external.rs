@@ -4,7 +4,7 @@ use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, EXTERNAL_ENV};
 use crate::config::Pairing;
 use crate::domain::{ExperimentId, SegmentId, TaskId};
-use crate::render::{self, FilmstripHint};
+use crate::render::{self, ClipHint};
 use crate::store::{ExperimentRow, ExperimentStatus, NewClientSegment};
 use axum::extract::{Multipart, Path, State};
 use axum::http::StatusCode;
@@ -34,9 +34,13 @@ pub struct SegmentMeta {
     client_ref: Option<String>,
     /// Playback rate; for a GIF defaults to its own frame delay.
     fps: Option<f32>,
-    /// PNG filmstrips: how many frames, in how many columns (row-major tiles).
+    /// PNG filmstrips and videos: how many frames; for filmstrips in how many columns
+    /// (row-major tiles).
     frames: Option<u32>,
     columns: Option<u32>,
+    /// Videos: the frame size in pixels.
+    width: Option<u32>,
+    height: Option<u32>,
     /// One vector per step, if the client wants them kept with the labels.
     #[serde(default)]
     observations: Vec<Vec<f32>>,
@@ -67,7 +71,7 @@ pub struct UploadedSegment {
 #[derive(ToSchema)]
 #[allow(dead_code)]
 struct SegmentUpload {
-    /// The clip: an animated GIF or a PNG filmstrip (MP4 / WebM are refused for now).
+    /// The clip: an animated GIF, a PNG filmstrip, or an MP4 / WebM video.
     #[schema(value_type = String, format = Binary)]
     clip: Vec<u8>,
     /// JSON: `SegmentMeta`.
@@ -211,10 +215,12 @@ async fn upload_segment(
     })?;
     let row = external_experiment(&state, id).await?;
     let (bytes, meta) = read_upload(multipart).await?;
-    let hint = FilmstripHint {
+    let hint = ClipHint {
         frames: meta.frames,
         columns: meta.columns,
         fps: meta.fps,
+        width: meta.width,
+        height: meta.height,
     };
     // Decoding a GIF is CPU work: off the async executor.
     let accepted = tokio::task::spawn_blocking(move || render::accept_clip(&bytes, hint))
@@ -234,11 +240,10 @@ async fn upload_segment(
         None => None,
     };
     // Content-addressed like rendered clips: the same file is stored once.
-    let key =
-        hex::encode(Sha256::digest(&accepted.filmstrip_png))[..render::CLIP_KEY_LEN].to_string();
+    let key = hex::encode(Sha256::digest(&accepted.file))[..render::CLIP_KEY_LEN].to_string();
     state
         .clips
-        .write(&key, "png", &accepted.filmstrip_png)
+        .write(&key, accepted.ext, &accepted.file)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}")))?;
     if let Some(gif) = &accepted.gif {
         state
@@ -247,8 +252,11 @@ async fn upload_segment(
             .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}")))?;
     }
     let data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
-    let clip_meta = serde_json::to_string(&accepted.meta)
+    // The player's `format` rides along in the layout: "png" draws tiles, a video seeks.
+    let mut clip_meta = serde_json::to_value(accepted.meta)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
+    clip_meta["format"] = accepted.ext.into();
+    let clip_meta = clip_meta.to_string();
     let inserted = state
         .store
         .insert_client_segment(
@@ -302,7 +310,7 @@ async fn upload_segment(
     let body = UploadedSegment {
         segment_id: segment.0,
         client_ref: meta.client_ref,
-        clip_url: format!("/clips/{key}.png"),
+        clip_url: format!("/clips/{key}.{}", accepted.ext),
         frames: accepted.meta.frames,
         fps: accepted.meta.fps,
         width: accepted.meta.width,

@@ -11,7 +11,7 @@ pub use clip::{
 };
 pub use raster::{rasterize, RgbFrame};
 pub use store::{clip_key, ClipStore, ClipStoreError, CLIP_KEY_LEN, RENDERER_VERSION};
-pub use upload::{accept_clip, AcceptedClip, ClipRejected, FilmstripHint, UploadFormat};
+pub use upload::{accept_clip, AcceptedClip, ClipHint, ClipRejected, UploadFormat};
 
 /// Frame size that reads well on a phone and is scaled up by the browser elsewhere.
 pub const DEFAULT_WIDTH: u32 = 320;

@@ -1,4 +1,4 @@
-//! Clips uploaded by clients that run their own environment: format sniffing, bounded decoding, and GIFs re-tiled as filmstrips for the player.
+//! Clips uploaded by clients that run their own environment: format sniffing, bounded decoding, GIFs re-tiled as filmstrips for the player, videos kept as sent.
 
 use super::clip::{filmstrip_layout, ClipMeta};
 use image::codecs::gif::GifDecoder;
@@ -18,6 +18,8 @@ const MAX_DECODED_PIXELS: u64 = 64 * 1024 * 1024;
 pub enum UploadFormat {
     Gif,
     Png,
+    Mp4,
+    WebM,
 }
 
 impl UploadFormat {
@@ -27,34 +29,33 @@ impl UploadFormat {
             Some(UploadFormat::Gif)
         } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
             Some(UploadFormat::Png)
-        } else {
-            None
-        }
-    }
-
-    /// Names a video container for the error message when one is sent.
-    pub fn video_name(bytes: &[u8]) -> Option<&'static str> {
-        if bytes.len() >= 12 && &bytes[4..8] == b"ftyp" {
-            Some("MP4")
+        } else if bytes.len() >= 12 && &bytes[4..8] == b"ftyp" {
+            Some(UploadFormat::Mp4)
         } else if bytes.starts_with(&[0x1A, 0x45, 0xDF, 0xA3]) {
-            Some("WebM")
+            Some(UploadFormat::WebM)
         } else {
             None
         }
     }
 }
 
-/// What the client says about a PNG filmstrip (a GIF says it itself).
+/// What the client says about its clip: a PNG filmstrip's layout and rate, a video's frame
+/// count, rate and size (a GIF says it all itself).
 #[derive(Debug, Clone, Copy, Default)]
-pub struct FilmstripHint {
+pub struct ClipHint {
     pub frames: Option<u32>,
     pub columns: Option<u32>,
     pub fps: Option<f32>,
+    pub width: Option<u32>,
+    pub height: Option<u32>,
 }
 
-/// An accepted clip: the filmstrip the player draws, its layout, and the original GIF if any.
+/// An accepted clip: the file the player shows (a PNG filmstrip, or the video as sent), its
+/// extension, its layout, and the original GIF if any.
 pub struct AcceptedClip {
-    pub filmstrip_png: Vec<u8>,
+    pub file: Vec<u8>,
+    /// "png", "webm" or "mp4": also the player's `format`.
+    pub ext: &'static str,
     pub meta: ClipMeta,
     pub gif: Option<Vec<u8>>,
 }
@@ -62,7 +63,8 @@ pub struct AcceptedClip {
 impl std::fmt::Debug for AcceptedClip {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("AcceptedClip")
-            .field("filmstrip_bytes", &self.filmstrip_png.len())
+            .field("bytes", &self.file.len())
+            .field("ext", &self.ext)
             .field("meta", &self.meta)
             .field("gif_bytes", &self.gif.as_ref().map(Vec::len))
             .finish()
@@ -79,17 +81,50 @@ fn reject(message: impl Into<String>) -> ClipRejected {
 }
 
 /// Checks and converts an uploaded clip.
-pub fn accept_clip(bytes: &[u8], hint: FilmstripHint) -> Result<AcceptedClip, ClipRejected> {
+pub fn accept_clip(bytes: &[u8], hint: ClipHint) -> Result<AcceptedClip, ClipRejected> {
     match UploadFormat::sniff(bytes) {
         Some(UploadFormat::Gif) => accept_gif(bytes, hint.fps),
         Some(UploadFormat::Png) => accept_filmstrip(bytes, hint),
-        None => Err(match UploadFormat::video_name(bytes) {
-            Some(video) => reject(format!(
-                "{video} clips are not accepted yet: upload an animated GIF or a PNG filmstrip"
-            )),
-            None => reject("the clip is neither a GIF nor a PNG (checked by its first bytes)"),
-        }),
+        Some(UploadFormat::Mp4) => accept_video(bytes, "mp4", hint),
+        Some(UploadFormat::WebM) => accept_video(bytes, "webm", hint),
+        None => Err(reject(
+            "the clip is not a GIF, PNG, MP4 or WebM file (checked by its first bytes)",
+        )),
     }
+}
+
+/// A video is kept as sent and played by the browser, which steps it frame by frame by
+/// time; Clicker does not decode it, so the client states its frames, rate and size.
+fn accept_video(
+    bytes: &[u8],
+    ext: &'static str,
+    hint: ClipHint,
+) -> Result<AcceptedClip, ClipRejected> {
+    let need = |what: &str| reject(format!("a {ext} clip needs \"{what}\" in the metadata"));
+    let frames = hint.frames.ok_or_else(|| need("frames"))?;
+    let fps = check_fps(hint.fps.ok_or_else(|| need("fps"))?)?;
+    let width = hint.width.ok_or_else(|| need("width"))?;
+    let height = hint.height.ok_or_else(|| need("height"))?;
+    if frames == 0 || frames > MAX_UPLOAD_FRAMES {
+        return Err(reject(format!(
+            "frames must be 1-{MAX_UPLOAD_FRAMES}; got {frames}"
+        )));
+    }
+    check_side(width, height)?;
+    Ok(AcceptedClip {
+        file: bytes.to_vec(),
+        ext,
+        meta: ClipMeta {
+            frames,
+            fps,
+            steps_per_frame: 1,
+            width,
+            height,
+            columns: 1,
+            rows: 1,
+        },
+        gif: None,
+    })
 }
 
 fn check_fps(fps: f32) -> Result<f32, ClipRejected> {
@@ -159,7 +194,8 @@ fn accept_gif(bytes: &[u8], fps: Option<f32>) -> Result<AcceptedClip, ClipReject
         .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
         .map_err(|e| reject(format!("the filmstrip cannot be encoded: {e}")))?;
     Ok(AcceptedClip {
-        filmstrip_png: png,
+        file: png,
+        ext: "png",
         meta: ClipMeta {
             frames: count,
             fps,
@@ -175,7 +211,7 @@ fn accept_gif(bytes: &[u8], fps: Option<f32>) -> Result<AcceptedClip, ClipReject
 
 /// Checks a PNG filmstrip against the client's layout: `frames` tiles in `columns`
 /// columns, row-major, each frame the image's width / columns wide.
-fn accept_filmstrip(bytes: &[u8], hint: FilmstripHint) -> Result<AcceptedClip, ClipRejected> {
+fn accept_filmstrip(bytes: &[u8], hint: ClipHint) -> Result<AcceptedClip, ClipRejected> {
     let frames = hint
         .frames
         .ok_or_else(|| reject("a PNG filmstrip needs \"frames\" in the metadata"))?;
@@ -217,7 +253,8 @@ fn accept_filmstrip(bytes: &[u8], hint: FilmstripHint) -> Result<AcceptedClip, C
         .read_image(&mut pixels)
         .map_err(|e| reject(format!("the PNG is damaged: {e}")))?;
     Ok(AcceptedClip {
-        filmstrip_png: bytes.to_vec(),
+        file: bytes.to_vec(),
+        ext: "png",
         meta: ClipMeta {
             frames,
             fps,
@@ -252,13 +289,11 @@ mod tests {
 
     #[test]
     fn a_gif_becomes_a_filmstrip_with_its_frames_in_order() {
-        let clip = accept_clip(&gif(5, 40, 30, 50), FilmstripHint::default()).unwrap();
+        let clip = accept_clip(&gif(5, 40, 30, 50), ClipHint::default()).unwrap();
         assert_eq!(clip.meta.frames, 5);
         assert_eq!((clip.meta.width, clip.meta.height), (40, 30));
         assert!((clip.meta.fps - 20.0).abs() < 1e-3, "{}", clip.meta.fps);
-        let strip = image::load_from_memory(&clip.filmstrip_png)
-            .unwrap()
-            .to_rgba8();
+        let strip = image::load_from_memory(&clip.file).unwrap().to_rgba8();
         assert_eq!(strip.width(), clip.meta.columns * 40);
         for i in 0..5u32 {
             let (x, y) = (
@@ -278,50 +313,73 @@ mod tests {
         strip
             .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
             .unwrap();
-        let hint = FilmstripHint {
+        let hint = ClipHint {
             frames: Some(6),
             columns: Some(3),
             fps: Some(10.0),
+            ..ClipHint::default()
         };
         let clip = accept_clip(&png, hint).unwrap();
         assert_eq!(
             (clip.meta.width, clip.meta.height, clip.meta.rows),
             (40, 30, 2)
         );
-        let bad = FilmstripHint {
+        let bad = ClipHint {
             columns: Some(7),
             ..hint
         };
         assert!(accept_clip(&png, bad).unwrap_err().0.contains("columns"));
-        let odd = FilmstripHint {
+        let odd = ClipHint {
             columns: Some(7),
             frames: Some(7),
             ..hint
         };
         assert!(accept_clip(&png, odd).unwrap_err().0.contains("split"));
-        let no_fps = FilmstripHint { fps: None, ..hint };
+        let no_fps = ClipHint { fps: None, ..hint };
         assert!(accept_clip(&png, no_fps).unwrap_err().0.contains("fps"));
     }
 
     #[test]
-    fn other_files_are_named_and_refused() {
+    fn videos_are_kept_as_sent_with_the_layout_the_client_states() {
         let mp4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00";
-        assert!(accept_clip(mp4, FilmstripHint::default())
+        let missing = accept_clip(mp4, ClipHint::default()).unwrap_err().0;
+        assert!(
+            missing.contains("mp4") && missing.contains("frames"),
+            "{missing}"
+        );
+        let hint = ClipHint {
+            frames: Some(10),
+            fps: Some(10.0),
+            width: Some(64),
+            height: Some(48),
+            columns: None,
+        };
+        let clip = accept_clip(mp4, hint).unwrap();
+        assert_eq!(
+            (clip.ext, clip.meta.frames, clip.meta.width),
+            ("mp4", 10, 64)
+        );
+        let webm = [0x1A, 0x45, 0xDF, 0xA3, 0x9F, 0x42, 0x86, 0x81];
+        assert_eq!(accept_clip(&webm, hint).unwrap().ext, "webm");
+        let huge = ClipHint {
+            width: Some(5000),
+            ..hint
+        };
+        assert!(accept_clip(&webm, huge).unwrap_err().0.contains("pixels"));
+    }
+
+    #[test]
+    fn other_files_are_named_and_refused() {
+        assert!(accept_clip(b"hello", ClipHint::default())
             .unwrap_err()
             .0
-            .contains("MP4"));
-        assert!(accept_clip(b"hello", FilmstripHint::default())
-            .unwrap_err()
-            .0
-            .contains("neither"));
+            .contains("not a GIF, PNG, MP4 or WebM"));
         let mut truncated = gif(3, 20, 20, 100);
         truncated.truncate(40);
-        assert!(accept_clip(&truncated, FilmstripHint::default()).is_err());
-        assert!(
-            accept_clip(&gif(1, 2000, 10, 100), FilmstripHint::default())
-                .unwrap_err()
-                .0
-                .contains("pixels")
-        );
+        assert!(accept_clip(&truncated, ClipHint::default()).is_err());
+        assert!(accept_clip(&gif(1, 2000, 10, 100), ClipHint::default())
+            .unwrap_err()
+            .0
+            .contains("pixels"));
     }
 }
