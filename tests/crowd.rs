@@ -672,6 +672,33 @@ async fn gold_is_shown_once_to_each_trainer_and_a_trainer_failing_it_is_paused()
     assert!(bad.labels < 9, "paused before running out of tasks");
     // Agreement: the careful two agree on the gold they share, the careless one does not.
     assert!(by_name("c1").agreement().unwrap() > by_name("careless").agreement().unwrap_or(0.0));
+    // The API shows the same table as the dashboard.
+    let table: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/trainers"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let row = table["trainers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["display_name"] == "careless")
+        .expect("careless in the table");
+    assert_eq!(row["gold_accuracy"], 0.0);
+    assert_eq!(row["status"], "paused");
+    assert_eq!(
+        app.get(
+            &format!("/api/v1/experiments/{id}/trainers"),
+            Some(&careful[0])
+        )
+        .await
+        .status(),
+        StatusCode::FORBIDDEN
+    );
     // A paused trainer's labels are refused too.
     let response = app
         .post_json(

@@ -425,6 +425,15 @@ pub struct ExperimentAdminJson {
     pub final_mean_true_return: Option<f64>,
     pub reward_accuracy: Option<f64>,
     pub reward_val_accuracy: Option<f64>,
+    /// Agreement of the latest reward model with the true reward (built-in environments).
+    pub reward_true_agreement: Option<f64>,
+    /// r̂'s value of an episode of the latest PPO batch (beside `mean_true_return`, the
+    /// reward-hacking alarm).
+    pub rollout_predicted_return: Option<f64>,
+    /// Labels in the last hour.
+    pub labels_last_hour: i64,
+    /// Tasks leased to trainers right now.
+    pub leases_out: i64,
     pub error: Option<String>,
     #[schema(value_type = Object)]
     pub config: Value,
@@ -450,6 +459,16 @@ pub(super) async fn experiment_json(
             final_mean_true_return: metric("final_mean_true_return").await?,
             reward_accuracy: metric("reward_accuracy").await?,
             reward_val_accuracy: metric("reward_val_accuracy").await?,
+            reward_true_agreement: metric("reward_true_agreement").await?,
+            rollout_predicted_return: metric("rollout_predicted_return").await?,
+            labels_last_hour: state
+                .store
+                .count_labels_since(row.id, crate::store::now_ms() - 3_600_000)
+                .await?,
+            leases_out: state
+                .store
+                .count_live_leases(row.id, crate::store::now_ms())
+                .await?,
             error: row.error.clone(),
             config: serde_json::from_str(&row.config_json).unwrap_or(Value::Null),
         })

@@ -28,6 +28,8 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(create_invite, list_invites))
         .routes(routes!(revoke_invite))
         .routes(routes!(list_trainers))
+        .routes(routes!(experiment_trainers))
+        .routes(routes!(experiment_clips))
         .routes(routes!(pause_trainer))
         .routes(routes!(resume_trainer))
 }
@@ -536,6 +538,138 @@ async fn list_trainers(
         })
         .collect();
     Ok(Json(TrainerList { trainers }))
+}
+
+/// One trainer's record in one experiment: the dashboard's trainers table.
+#[derive(Debug, Serialize, ToSchema)]
+struct TrainerStatsJson {
+    #[schema(value_type = i64)]
+    trainer_id: TrainerId,
+    display_name: String,
+    platform: Option<String>,
+    external_id: Option<String>,
+    #[schema(value_type = String, example = "active")]
+    status: TrainerStatus,
+    status_reason: Option<String>,
+    labels: i64,
+    gold_answered: i64,
+    gold_correct: i64,
+    /// Share of gold answered as the gold answer; null before any gold.
+    gold_accuracy: Option<f64>,
+    /// Share of (this label, another trainer's label on the same pair) that agree.
+    agreement: Option<f64>,
+    median_response_ms: Option<i64>,
+    last_label_at_ms: Option<i64>,
+    completed_at_ms: Option<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct ExperimentTrainers {
+    trainers: Vec<TrainerStatsJson>,
+}
+
+/// Every trainer of an experiment with their quality figures, most labels first.
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/trainers", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The trainers", body = ExperimentTrainers),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
+async fn experiment_trainers(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<ExperimentTrainers>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    state.experiment_or_404(id).await?;
+    let trainers = state
+        .store
+        .trainer_stats(id)
+        .await?
+        .into_iter()
+        .map(|t| TrainerStatsJson {
+            gold_accuracy: t.gold_accuracy(),
+            agreement: t.agreement(),
+            trainer_id: t.trainer_id,
+            display_name: t.display_name,
+            platform: t.platform,
+            external_id: t.external_id,
+            status: t.status,
+            status_reason: t.status_reason,
+            labels: t.labels,
+            gold_answered: t.gold_answered,
+            gold_correct: t.gold_correct,
+            median_response_ms: t.median_response_ms,
+            last_label_at_ms: t.last_label_at,
+            completed_at_ms: t.completed_at,
+        })
+        .collect();
+    Ok(Json(ExperimentTrainers { trainers }))
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct ClipsQuery {
+    /// 1-50, default 6.
+    limit: Option<i64>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct ClipSummaryJson {
+    segment_id: i64,
+    policy_version: i64,
+    true_return: f64,
+    url: String,
+    gif_url: String,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct LatestClips {
+    clips: Vec<ClipSummaryJson>,
+}
+
+/// The newest clips of the experiment's latest policies, with their true returns.
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/clips", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id"), ClipsQuery),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Newest first", body = LatestClips),
+        (status = 400, description = "A bad limit", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
+async fn experiment_clips(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    query: Result<Query<ClipsQuery>, QueryRejection>,
+) -> Result<Json<LatestClips>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let Query(query) = query.map_err(|e| AppError::BadRequest(e.body_text()))?;
+    let limit = query.limit.unwrap_or(6);
+    if !(1..=50).contains(&limit) {
+        return Err(AppError::BadRequest(format!(
+            "limit must be 1-50; got {limit}"
+        )));
+    }
+    state.experiment_or_404(id).await?;
+    let clips = state
+        .store
+        .newest_policy_clips(id, limit)
+        .await?
+        .into_iter()
+        .map(|c| ClipSummaryJson {
+            segment_id: c.segment_id.0,
+            policy_version: c.policy_version,
+            true_return: c.true_return,
+            url: format!("/clips/{}.png", c.clip_key),
+            gif_url: format!("/clips/{}.gif", c.clip_key),
+        })
+        .collect();
+    Ok(Json(LatestClips { clips }))
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
