@@ -1,9 +1,9 @@
 //! Operations: `/metrics` in Prometheus text format, and the middleware that counts, times and logs every request by its route template.
-//!
-//! `/metrics` needs no token: it shows what the public `GET /api/v1/experiments` already
-//! shows (label counts, queue depth, versions, env steps) plus request counts per route, and
-//! nothing secret or hidden (no true returns, no trainer ids), so a scraper needs no admin
-//! token lying in its config.
+
+// `/metrics` needs no token: it shows what the public `GET /api/v1/experiments` already
+// shows (label counts, queue depth, versions, env steps) plus request counts per route, and
+// nothing secret or hidden (no true returns, no trainer ids), so a scraper needs no admin
+// token lying in its config.
 
 use super::openapi::ErrorBody;
 use super::{AppError, AppState};

@@ -1,7 +1,7 @@
 //! Plots for the dashboard as inline SVG drawn on the server: line charts (one or two y-axes), bar charts and sparklines.
-//!
-//! No script and no `style=` attributes (the CSP is `default-src 'self'`): colours are SVG
-//! presentation attributes, sizes come from `viewBox` so a plot scales to its container.
+
+// No script and no `style=` attributes (the CSP is `default-src 'self'`): colours are SVG
+// presentation attributes, sizes come from `viewBox` so a plot scales to its container.
 
 use askama::filters::HtmlSafe;
 use std::fmt::{self, Write};
