@@ -57,7 +57,7 @@ pub enum HandOut {
 /// API clients): they work across all running experiments.
 pub async fn scope(
     state: &AppState,
-    caller: &Caller,
+    trainer: TrainerId,
     asked: Option<ExperimentId>,
 ) -> Result<Option<ExperimentId>, AppError> {
     if asked.is_some() {
@@ -65,7 +65,7 @@ pub async fn scope(
     }
     Ok(state
         .store
-        .enrolments_of(caller.id)
+        .enrolments_of(trainer)
         .await?
         .first()
         .map(|e| e.experiment_id))
@@ -108,7 +108,7 @@ pub async fn hand_out(
     exclude: &[TaskId],
 ) -> Result<HandOut, AppError> {
     refuse_paused(caller)?;
-    let experiment = scope(state, caller, asked).await?;
+    let experiment = scope(state, caller.id, asked).await?;
     let mut gold_rate = 0.0;
     if let Some(id) = experiment {
         let row = state.experiment_or_404(id).await?;

@@ -172,15 +172,7 @@ async fn label_page(
         Err(page) => return Ok(page),
     };
     let (trainer, set_cookie) = ensure_session(&state, &headers).await?;
-    let scope = match asked {
-        Some(id) => Some(id),
-        None => state
-            .store
-            .enrolments_of(trainer)
-            .await?
-            .first()
-            .map(|e| e.experiment_id),
-    };
+    let scope = crowd::scope(&state, trainer, asked).await?;
     let mut page = LabelPairPage {
         title: "Which clip is better? — Clicker".into(),
         experiment: String::new(),
@@ -487,15 +479,7 @@ async fn page_experiment(
         Ok(asked) => asked,
         Err(page) => return Ok(Err(page)),
     };
-    let scope = match asked {
-        Some(id) => Some(id),
-        None => state
-            .store
-            .enrolments_of(trainer)
-            .await?
-            .first()
-            .map(|e| e.experiment_id),
-    };
+    let scope = crowd::scope(state, trainer, asked).await?;
     Ok(scope.ok_or_else(|| Redirect::to("/label").into_response()))
 }
 
