@@ -191,6 +191,10 @@ pub struct ExperimentConfig {
     pub min_gold_labels: usize,
     /// External environments only: how uploaded segments become pairs.
     pub pairing: Pairing,
+    /// Which feedback trainers give: A/B preferences, good / bad presses while watching, or both.
+    pub feedback: FeedbackMode,
+    /// Settings of evaluative (good dog / bad dog) feedback; used when `feedback` includes it.
+    pub evaluative: EvaluativeConfig,
 }
 
 impl Default for ExperimentConfig {
@@ -221,6 +225,8 @@ impl Default for ExperimentConfig {
             pause_below_gold_accuracy: None,
             min_gold_labels: 5,
             pairing: Pairing::Uniform,
+            feedback: FeedbackMode::Pairs,
+            evaluative: EvaluativeConfig::default(),
         }
     }
 }
@@ -287,6 +293,290 @@ impl ExperimentConfig {
                 self.min_gold_labels
             ));
         }
+        self.evaluative
+            .validate()
+            .map_err(|e| format!("evaluative.{e}"))
+    }
+}
+
+/// The feedback kinds an experiment asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeedbackMode {
+    /// A/B preferences between two clips (`/label`).
+    Pairs,
+    /// Good / bad presses while the agent plays (`/watch`).
+    Evaluative,
+    /// Both, feeding one learner: r̂ from preferences plus β·Ĥ.
+    Both,
+}
+
+impl FeedbackMode {
+    pub fn wants_pairs(self) -> bool {
+        matches!(self, FeedbackMode::Pairs | FeedbackMode::Both)
+    }
+    pub fn wants_presses(self) -> bool {
+        matches!(self, FeedbackMode::Evaluative | FeedbackMode::Both)
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FeedbackMode::Pairs => "pairs",
+            FeedbackMode::Evaluative => "evaluative",
+            FeedbackMode::Both => "both",
+        }
+    }
+}
+
+/// One button of the watch page: a word, the key that presses it, and its value.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeedbackWord {
+    /// Stored with each press, e.g. `"good"`: 1-24 lowercase letters, digits or `_`.
+    pub word: String,
+    /// Shown on the button, e.g. `"Good"`.
+    pub label: String,
+    /// `KeyboardEvent.key` that presses it, e.g. `"g"` or `"ArrowUp"`.
+    pub key: String,
+    /// The reinforcement it stands for (+1 good, −1 bad; the graded words +10 … −10, goal +100).
+    pub value: f32,
+}
+
+impl FeedbackWord {
+    fn new(word: &str, label: &str, key: &str, value: f32) -> FeedbackWord {
+        FeedbackWord {
+            word: word.into(),
+            label: label.into(),
+            key: key.into(),
+            value,
+        }
+    }
+
+    /// Good (+1, key `g` or ↑) and bad (−1, key `b` or ↓): classic TAMER's two keys.
+    pub fn good_bad() -> Vec<FeedbackWord> {
+        vec![
+            FeedbackWord::new("good", "Good", "g", 1.0),
+            FeedbackWord::new("bad", "Bad", "b", -1.0),
+        ]
+    }
+
+    /// The graded words of "Teaching a Robot New Tasks through Imitation and Feedback":
+    /// Goal +100, Excellent +10, Good +5, Bad −5, Terrible −10.
+    pub fn graded() -> Vec<FeedbackWord> {
+        vec![
+            FeedbackWord::new("excellent", "Excellent", "e", 10.0),
+            FeedbackWord::new("good", "Good", "g", 5.0),
+            FeedbackWord::new("bad", "Bad", "b", -5.0),
+            FeedbackWord::new("terrible", "Terrible", "t", -10.0),
+            FeedbackWord::new("goal", "Goal", "o", 100.0),
+        ]
+    }
+}
+
+/// How Ĥ (the model of the trainer's reinforcement) is combined with the policy.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "rule", deny_unknown_fields)]
+pub enum Combination {
+    /// TAMER: act on Ĥ alone, greedily (temperature 0) or by a softmax over Ĥ.
+    Tamer { temperature: f32 },
+    /// TAMER+RL reward shaping: PPO on r̂ + β·Ĥ (or the MDP reward + β·Ĥ when asked).
+    RewardShaping,
+    /// TAMER+RL action biasing: β·Ĥ added to the policy's logits only when acting.
+    ActionBiasing,
+    /// TAMER+RL control sharing: with probability min(β, 1) take argmax Ĥ.
+    ControlSharing,
+    /// Policy shaping (Griffith et al. 2013): feedback consistent with probability `consistency`;
+    /// the policy's distribution times C^Δ / (C^Δ + (1 − C)^Δ). Discrete actions only.
+    PolicyShaping { consistency: f32 },
+}
+
+/// How β, the weight of Ĥ, decays with environment steps.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "decay", deny_unknown_fields)]
+pub enum BetaSchedule {
+    Constant { initial: f32 },
+    /// Straight down to 0 at `steps`.
+    Linear { initial: f32, steps: u64 },
+    /// Halves every `half_life_steps`.
+    Exponential { initial: f32, half_life_steps: u64 },
+}
+
+impl BetaSchedule {
+    /// β after `env_steps` steps of training.
+    pub fn beta(&self, env_steps: u64) -> f32 {
+        match *self {
+            BetaSchedule::Constant { initial } => initial,
+            BetaSchedule::Linear { initial, steps } => {
+                initial * (1.0 - env_steps as f32 / steps.max(1) as f32).max(0.0)
+            }
+            BetaSchedule::Exponential {
+                initial,
+                half_life_steps,
+            } => initial * 0.5f32.powf(env_steps as f32 / half_life_steps.max(1) as f32),
+        }
+    }
+}
+
+/// What a stretch of watched frames with no press means.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SilenceModel {
+    /// Nothing: only presses train Ĥ.
+    Ignore,
+    /// SABL (Loftin et al. 2015): each trainer's μ⁺ and μ⁻ (how often they reward a right
+    /// action and punish a wrong one) are estimated, and silence is a weak label from them.
+    Sabl,
+}
+
+/// Settings of evaluative feedback and of the Ĥ model it trains.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvaluativeConfig {
+    /// The buttons and keys of the watch page, with their values.
+    pub vocabulary: Vec<FeedbackWord>,
+    /// A press credits the steps shown between `credit_from_s` and `credit_to_s` before it
+    /// (Deep TAMER: 4.0 s to 0.2 s), uniformly.
+    pub credit_from_s: f32,
+    pub credit_to_s: f32,
+    /// Length of one watched clip, in seconds of playback (5-10 s).
+    pub watch_seconds: f32,
+    /// Playback rate of watch clips in frames per second; `None` takes the environment's
+    /// default for watching (real time, or slowed for fast tasks).
+    pub watch_fps: Option<f32>,
+    pub combination: Combination,
+    pub beta: BetaSchedule,
+    pub silence: SilenceModel,
+    /// New presses that trigger a refit of Ĥ.
+    pub refit_every_presses: usize,
+    /// Unwatched clips kept ready ahead of trainers.
+    pub watch_ahead: usize,
+}
+
+impl Default for EvaluativeConfig {
+    fn default() -> Self {
+        EvaluativeConfig {
+            vocabulary: FeedbackWord::good_bad(),
+            credit_from_s: 4.0,
+            credit_to_s: 0.2,
+            watch_seconds: 8.0,
+            watch_fps: None,
+            combination: Combination::Tamer { temperature: 0.0 },
+            beta: BetaSchedule::Constant { initial: 1.0 },
+            silence: SilenceModel::Ignore,
+            refit_every_presses: 20,
+            watch_ahead: 2,
+        }
+    }
+}
+
+impl EvaluativeConfig {
+    /// Checks ranges; the message names the offending field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.vocabulary.is_empty() || self.vocabulary.len() > 12 {
+            return Err(format!(
+                "vocabulary must have 1-12 words; got {}",
+                self.vocabulary.len()
+            ));
+        }
+        let mut seen = std::collections::HashSet::new();
+        for w in &self.vocabulary {
+            let ok = (1..=24).contains(&w.word.len())
+                && w
+                    .word
+                    .bytes()
+                    .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
+            if !ok {
+                return Err(format!(
+                    "vocabulary: word must be 1-24 lowercase letters, digits or '_'; got {:?}",
+                    w.word
+                ));
+            }
+            if !seen.insert(w.word.as_str()) {
+                return Err(format!("vocabulary: word {:?} appears twice", w.word));
+            }
+            if w.label.trim().is_empty() || w.label.chars().count() > 40 {
+                return Err(format!(
+                    "vocabulary: label of {:?} must be 1-40 characters",
+                    w.word
+                ));
+            }
+            if w.key.is_empty() || w.key.chars().count() > 20 || w.key == " " {
+                return Err(format!(
+                    "vocabulary: key of {:?} must be 1-20 characters and not space (space pauses)",
+                    w.word
+                ));
+            }
+            if !w.value.is_finite() || w.value.abs() > 1000.0 {
+                return Err(format!(
+                    "vocabulary: value of {:?} must be a number within ±1000",
+                    w.word
+                ));
+            }
+        }
+        let keys: std::collections::HashSet<&str> =
+            self.vocabulary.iter().map(|w| w.key.as_str()).collect();
+        if keys.len() != self.vocabulary.len() {
+            return Err("vocabulary: two words share a key".into());
+        }
+        if !(self.credit_to_s >= 0.0
+            && self.credit_from_s > self.credit_to_s
+            && self.credit_from_s <= 10.0)
+        {
+            return Err(format!(
+                "credit window must have 0 ≤ credit_to_s < credit_from_s ≤ 10; got {}-{} s",
+                self.credit_from_s, self.credit_to_s
+            ));
+        }
+        if !(1.0..=30.0).contains(&self.watch_seconds) {
+            return Err(format!(
+                "watch_seconds must be 1-30; got {}",
+                self.watch_seconds
+            ));
+        }
+        if let Some(fps) = self.watch_fps {
+            if !(1.0..=120.0).contains(&fps) {
+                return Err(format!("watch_fps must be 1-120; got {fps}"));
+            }
+        }
+        match self.combination {
+            Combination::Tamer { temperature } if !(0.0..=100.0).contains(&temperature) => {
+                return Err(format!(
+                    "combination: temperature must be 0-100; got {temperature}"
+                ))
+            }
+            Combination::PolicyShaping { consistency }
+                if !(consistency > 0.5 && consistency < 1.0) =>
+            {
+                return Err(format!(
+                    "combination: consistency must be between 0.5 and 1 (exclusive); got {consistency}"
+                ))
+            }
+            _ => {}
+        }
+        let initial = match self.beta {
+            BetaSchedule::Constant { initial }
+            | BetaSchedule::Linear { initial, .. }
+            | BetaSchedule::Exponential { initial, .. } => initial,
+        };
+        if !(0.0..=100.0).contains(&initial) {
+            return Err(format!("beta: initial must be 0-100; got {initial}"));
+        }
+        if !(1..=10_000).contains(&self.refit_every_presses) {
+            return Err(format!(
+                "refit_every_presses must be 1-10000; got {}",
+                self.refit_every_presses
+            ));
+        }
+        if !(1..=20).contains(&self.watch_ahead) {
+            return Err(format!("watch_ahead must be 1-20; got {}", self.watch_ahead));
+        }
         Ok(())
+    }
+
+    /// The value a word stands for, or `None` for a word not in the vocabulary.
+    pub fn value_of(&self, word: &str) -> Option<f32> {
+        self.vocabulary
+            .iter()
+            .find(|w| w.word == word)
+            .map(|w| w.value)
     }
 }

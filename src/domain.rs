@@ -58,12 +58,15 @@ impl fmt::Display for Choice {
 pub enum FeedbackKind {
     /// A/B preferences between two clips.
     Pair,
+    /// Good / bad presses while watching the agent act.
+    Evaluative,
 }
 
 impl FeedbackKind {
     pub fn as_str(self) -> &'static str {
         match self {
             FeedbackKind::Pair => "pair",
+            FeedbackKind::Evaluative => "evaluative",
         }
     }
 }
