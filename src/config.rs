@@ -389,15 +389,34 @@ pub enum Combination {
     PolicyShaping { consistency: f32 },
 }
 
+/// How a press's credit is spread over the frames of its window.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+pub enum CreditShape {
+    /// Equal weight on every frame (Deep TAMER).
+    Uniform,
+    /// Weight by the density of a Gamma(shape, scale) reaction delay at each frame's delay
+    /// (classic TAMER, Knox & Stone 2009: shape 2, scale 0.28 s).
+    Gamma { shape: f32, scale: f32 },
+}
+
 /// How β, the weight of Ĥ, decays with environment steps.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "decay", deny_unknown_fields)]
 pub enum BetaSchedule {
-    Constant { initial: f32 },
+    Constant {
+        initial: f32,
+    },
     /// Straight down to 0 at `steps`.
-    Linear { initial: f32, steps: u64 },
+    Linear {
+        initial: f32,
+        steps: u64,
+    },
     /// Halves every `half_life_steps`.
-    Exponential { initial: f32, half_life_steps: u64 },
+    Exponential {
+        initial: f32,
+        half_life_steps: u64,
+    },
 }
 
 impl BetaSchedule {
@@ -437,6 +456,7 @@ pub struct EvaluativeConfig {
     /// (Deep TAMER: 4.0 s to 0.2 s), uniformly.
     pub credit_from_s: f32,
     pub credit_to_s: f32,
+    pub credit_shape: CreditShape,
     /// Length of one watched clip, in seconds of playback (5-10 s).
     pub watch_seconds: f32,
     /// Playback rate of watch clips in frames per second; `None` takes the environment's
@@ -457,6 +477,7 @@ impl Default for EvaluativeConfig {
             vocabulary: FeedbackWord::good_bad(),
             credit_from_s: 4.0,
             credit_to_s: 0.2,
+            credit_shape: CreditShape::Uniform,
             watch_seconds: 8.0,
             watch_fps: None,
             combination: Combination::Tamer { temperature: 0.0 },
@@ -480,8 +501,7 @@ impl EvaluativeConfig {
         let mut seen = std::collections::HashSet::new();
         for w in &self.vocabulary {
             let ok = (1..=24).contains(&w.word.len())
-                && w
-                    .word
+                && w.word
                     .bytes()
                     .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
             if !ok {
@@ -537,6 +557,13 @@ impl EvaluativeConfig {
                 return Err(format!("watch_fps must be 1-120; got {fps}"));
             }
         }
+        if let CreditShape::Gamma { shape, scale } = self.credit_shape {
+            if !(1.0..=10.0).contains(&shape) || !(0.01..=5.0).contains(&scale) {
+                return Err(format!(
+                    "credit_shape: gamma needs shape 1-10 and scale 0.01-5 s; got {shape}, {scale}"
+                ));
+            }
+        }
         match self.combination {
             Combination::Tamer { temperature } if !(0.0..=100.0).contains(&temperature) => {
                 return Err(format!(
@@ -567,7 +594,10 @@ impl EvaluativeConfig {
             ));
         }
         if !(1..=20).contains(&self.watch_ahead) {
-            return Err(format!("watch_ahead must be 1-20; got {}", self.watch_ahead));
+            return Err(format!(
+                "watch_ahead must be 1-20; got {}",
+                self.watch_ahead
+            ));
         }
         Ok(())
     }

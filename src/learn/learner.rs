@@ -1,15 +1,18 @@
 //! The synchronous learning loop a worker wraps: rollouts, PPO on r̂, the candidate pool, reward refits.
 
-use super::ppo::{Ppo, PpoConfig, UpdateStats};
+use super::evaluative::{self, CreditWindow, FeedbackCounts};
+use super::hmodel::{HConfig, HFitReport, HModel, HSample};
+use super::ppo::{ActBatch, Ppo, PpoConfig, UpdateStats};
 use super::query::{select_pairs, QuerySelection};
 use super::reward::{FitReport, RewardConfig, RewardEnsemble};
-use super::rollout::{self, Evaluation, RewardSource, Rollouts};
+use super::rollout::{self, Evaluation, RewardSource, Rollouts, Shaping};
 use super::schedule::LabelSchedule;
 use super::segment::{Preference, Segment};
 use super::teacher::Teacher;
-use crate::sim::{self, ActionSpace};
+use crate::config::{BetaSchedule, Combination, CreditShape, SilenceModel};
+use crate::sim::{self, Action, ActionSpace, Env};
 use anyhow::{Context, Result};
-use rand::SeedableRng;
+use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -26,6 +29,50 @@ pub struct LearnerConfig {
     /// Most recent segments kept as query candidates.
     pub pool_size: usize,
     pub query: QuerySelection,
+    /// Evaluative feedback (Ĥ and how it is combined with the policy); `None`: pairs only.
+    #[serde(default)]
+    pub evaluative: Option<EvaluativeLearning>,
+}
+
+/// How a learner uses evaluative feedback.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct EvaluativeLearning {
+    pub combination: Combination,
+    pub beta: BetaSchedule,
+    pub credit_from_s: f32,
+    pub credit_to_s: f32,
+    pub credit_shape: CreditShape,
+    pub silence: SilenceModel,
+    /// PPO's base reward when no reward model exists: the environment's own (TAMER+RL on a
+    /// built-in task's MDP reward) instead of nothing but β·Ĥ.
+    pub use_env_reward: bool,
+    pub h: HConfig,
+    /// Policy shaping's state grid, in standard deviations per cell.
+    pub shaping_cell: f32,
+}
+
+impl EvaluativeLearning {
+    pub fn new(combination: Combination, beta: BetaSchedule) -> Self {
+        EvaluativeLearning {
+            combination,
+            beta,
+            credit_from_s: 4.0,
+            credit_to_s: 0.2,
+            credit_shape: CreditShape::Uniform,
+            silence: SilenceModel::Ignore,
+            use_env_reward: false,
+            h: HConfig::default(),
+            shaping_cell: 0.5,
+        }
+    }
+
+    pub fn window(&self) -> CreditWindow {
+        CreditWindow {
+            from_s: self.credit_from_s,
+            to_s: self.credit_to_s,
+            shape: self.credit_shape,
+        }
+    }
 }
 
 impl LearnerConfig {
@@ -42,6 +89,7 @@ impl LearnerConfig {
             segment_len: defaults.segment_len,
             pool_size: 400,
             query: QuerySelection::default(),
+            evaluative: None,
         }
     }
 }
@@ -59,6 +107,11 @@ pub struct IterationReport {
     /// r̂'s value of an episode of this iteration's batch (see `Collected`).
     pub mean_predicted_episode_return: Option<f32>,
     pub new_segments: usize,
+    /// Mean |r̂| (or |true reward| / 0) per step PPO trained on: the preferences' share.
+    pub reward_part_preferences: f32,
+    /// Mean |β·Ĥ| per step: the presses' share; `None` without shaping.
+    pub reward_part_evaluative: Option<f32>,
+    pub beta: Option<f32>,
 }
 
 /// A resumable snapshot of a learner (the candidate pool and optimiser moments are not kept).
@@ -69,6 +122,8 @@ pub struct Checkpoint {
     pub env_steps: usize,
     pub policy_version: i64,
     pub reward_version: i64,
+    pub h: Option<Vec<u8>>,
+    pub h_version: i64,
 }
 
 /// Policy, reward model and candidate pool of one experiment.
@@ -84,6 +139,112 @@ pub struct Learner {
     policy_version: i64,
     reward_version: i64,
     rng: ChaCha8Rng,
+    h: Option<HModel>,
+    counts: FeedbackCounts,
+    h_version: i64,
+    /// The environment watch clips are played in, and the seeds of its episodes.
+    watch_env: Box<dyn Env>,
+    watch_seeds: ChaCha8Rng,
+    /// The watched episode's current observation and step (clips continue it).
+    watch_obs: Option<(Vec<f32>, usize)>,
+    act_rng: ChaCha8Rng,
+}
+
+/// Actions for `obs` (`[n * obs_dim]`) by a combination rule of PPO's policy, Ĥ and the
+/// feedback counts; greedy picks the most likely. Log-probabilities and values are PPO's own,
+/// so PPO learns from the actions taken (as TAMER+RL's agent learns from executed actions).
+#[allow(clippy::too_many_arguments)]
+fn act_combined(
+    ppo: &mut Ppo,
+    h: Option<&HModel>,
+    counts: &FeedbackCounts,
+    rule: Combination,
+    beta: f32,
+    obs: &[f32],
+    greedy: bool,
+    rng: &mut ChaCha8Rng,
+) -> Result<ActBatch> {
+    let space = ppo.action_space().clone();
+    let outputs = ppo.actor_outputs(obs)?;
+    let values = ppo.values(obs)?;
+    let n = outputs.len();
+    let mut actions = Vec::with_capacity(n);
+    match &space {
+        ActionSpace::Discrete(k) => {
+            let h_all = match h {
+                Some(h) => h.predict_all(obs)?,
+                None => vec![vec![0.0; *k]; n],
+            };
+            for (i, (logits, hs)) in outputs.iter().zip(&h_all).enumerate() {
+                let deltas = match rule {
+                    Combination::PolicyShaping { .. } => {
+                        let d = ppo.obs_dim();
+                        counts.deltas(&obs[i * d..(i + 1) * d], *k)
+                    }
+                    _ => vec![0.0; *k],
+                };
+                // Without Ĥ, TAMER has no opinion: act uniformly at random.
+                let probs = match (rule, h) {
+                    (Combination::Tamer { .. }, None) => vec![1.0 / *k as f32; *k],
+                    _ => evaluative::combined_distribution(rule, beta, logits, hs, &deltas),
+                };
+                let a = if greedy {
+                    evaluative::argmax(&probs)
+                } else {
+                    evaluative::sample_index(&probs, rng)
+                };
+                actions.push(Action::Discrete(a));
+            }
+        }
+        ActionSpace::Continuous { low, high } => {
+            let sampled = ppo.act(obs)?;
+            let d = ppo.obs_dim();
+            for (i, (mean, own)) in outputs.iter().zip(sampled.actions).enumerate() {
+                let own = if greedy {
+                    Action::Continuous(mean.clone())
+                } else {
+                    own
+                };
+                let take_h = match rule {
+                    Combination::Tamer { .. } => true,
+                    Combination::ControlSharing => {
+                        rng.gen::<f32>() < evaluative::control_sharing_probability(beta)
+                    }
+                    _ => false,
+                };
+                let chosen = match (take_h, h) {
+                    (true, Some(h)) => {
+                        // argmax over candidates: the policy's action and uniform ones in the box.
+                        let mut cands = vec![own.to_stored()];
+                        for _ in 0..31 {
+                            cands.push(
+                                low.iter()
+                                    .zip(high)
+                                    .map(|(l, u)| rng.gen_range(*l..=*u))
+                                    .collect(),
+                            );
+                        }
+                        let rows: Vec<f32> = (0..cands.len())
+                            .flat_map(|_| obs[i * d..(i + 1) * d].iter().copied())
+                            .collect();
+                        let scores = h.predict(&rows, &cands)?;
+                        Action::Continuous(cands.swap_remove(evaluative::argmax(&scores)))
+                    }
+                    _ => own,
+                };
+                actions.push(chosen);
+            }
+        }
+    }
+    let mut log_probs = Vec::with_capacity(n);
+    for (out, a) in outputs.iter().zip(&actions) {
+        log_probs.push(ppo.log_prob_of(out, &a.to_stored())?);
+    }
+    Ok(ActBatch {
+        actions,
+        log_probs,
+        values,
+    })
 }
 
 impl Learner {
@@ -98,7 +259,27 @@ impl Learner {
             cfg.seed.wrapping_add(1),
         )?;
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(2));
+        if let Some(ev) = &cfg.evaluative {
+            let discrete = matches!(action_space, ActionSpace::Discrete(_));
+            let needs_discrete = matches!(
+                ev.combination,
+                Combination::ActionBiasing | Combination::PolicyShaping { .. }
+            );
+            anyhow::ensure!(
+                discrete || !needs_discrete,
+                "{:?} needs discrete actions; {} has continuous ones (use tamer, reward_shaping or control_sharing)",
+                ev.combination,
+                cfg.env_id
+            );
+        }
         Ok(Learner {
+            h: None,
+            counts: FeedbackCounts::default(),
+            h_version: 0,
+            watch_env: sim::try_make(&cfg.env_id)?,
+            watch_seeds: ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(5)),
+            watch_obs: None,
+            act_rng: ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(6)),
             obs_dim,
             action_space,
             ppo,
@@ -156,25 +337,157 @@ impl Learner {
         Ok(report)
     }
 
-    /// One PPO iteration: a rollout on r̂ then an update. Before any reward model exists the
-    /// untrained policy only collects segments (so the first labels come from it).
-    pub fn train_iteration(&mut self) -> Result<IterationReport> {
-        let (collected, stats) = match &self.ensemble {
-            None => (
-                self.rollouts
-                    .collect(&mut self.ppo, RewardSource::True, self.policy_version)?,
-                None,
-            ),
-            Some(ensemble) => {
-                let c = self.rollouts.collect(
-                    &mut self.ppo,
-                    RewardSource::Learned(ensemble),
-                    self.policy_version,
-                )?;
-                let progress = self.env_steps as f32 / self.cfg.ppo.total_timesteps.max(1) as f32;
-                let stats = self.ppo.update(&c.buffer, progress)?;
-                (c, Some(stats))
+    pub fn h_model(&self) -> Option<&HModel> {
+        self.h.as_ref()
+    }
+    pub fn h_version(&self) -> i64 {
+        self.h_version
+    }
+
+    /// β of the combination rule now (its schedule at the current env step); `None` without
+    /// evaluative feedback.
+    pub fn beta(&self) -> Option<f32> {
+        self.cfg
+            .evaluative
+            .as_ref()
+            .map(|ev| ev.beta.beta(self.env_steps as u64))
+    }
+
+    /// PPO trains (every rule but TAMER alone, which acts on Ĥ only).
+    pub fn uses_ppo(&self) -> bool {
+        !matches!(
+            self.cfg.evaluative.as_ref().map(|e| e.combination),
+            Some(Combination::Tamer { .. })
+        )
+    }
+
+    /// Refits Ĥ on credited presses (creating it on first use) and bumps `h_version`; with
+    /// policy shaping, the feedback counts are rebuilt from the same samples.
+    pub fn fit_h(&mut self, samples: &[HSample]) -> Result<HFitReport> {
+        let ev = self
+            .cfg
+            .evaluative
+            .clone()
+            .context("this learner takes no evaluative feedback")?;
+        if self.h.is_none() {
+            self.h = Some(HModel::new(
+                self.obs_dim,
+                &self.action_space,
+                ev.h.clone(),
+                self.cfg.seed.wrapping_add(7),
+            )?);
+        }
+        let h = self.h.as_mut().context("Ĥ missing")?;
+        let report = h.fit(samples)?;
+        if let Combination::PolicyShaping { .. } = ev.combination {
+            self.counts = FeedbackCounts::from_samples(samples, ev.shaping_cell);
+        }
+        self.h_version += 1;
+        Ok(report)
+    }
+
+    /// Plays one watch clip: the next `steps` steps of the acting policy (the combination
+    /// rule, sampling) in an episode of the namesake task that goes on from clip to clip, as
+    /// if the agent played continuously; a new episode starts when one ends.
+    pub fn watch_clip(&mut self, steps: usize) -> Result<Segment> {
+        let (mut obs, mut episode_steps) = match self.watch_obs.take() {
+            Some(state) => state,
+            None => (self.watch_env.reset(self.watch_seeds.next_u64()), 0),
+        };
+        let mut seg = Segment {
+            env_seed: 0,
+            start_step: episode_steps,
+            policy_version: self.policy_version,
+            observations: Vec::with_capacity(steps),
+            actions: Vec::with_capacity(steps),
+            true_rewards: Vec::with_capacity(steps),
+            render_states: Vec::with_capacity(steps),
+        };
+        let space = self.action_space.clone();
+        for _ in 0..steps {
+            let action = self.choose(&obs, false)?;
+            seg.render_states.push(self.watch_env.render_state());
+            let tr = self.watch_env.step(&action);
+            seg.actions.push(space.clip_stored(&action.to_stored()));
+            seg.observations.push(std::mem::replace(&mut obs, tr.obs));
+            seg.true_rewards.push(tr.reward);
+            episode_steps += 1;
+            if tr.terminated || episode_steps >= self.watch_env.max_episode_steps() {
+                obs = self.watch_env.reset(self.watch_seeds.next_u64());
+                episode_steps = 0;
             }
+        }
+        self.watch_obs = Some((obs, episode_steps));
+        Ok(seg)
+    }
+
+    /// The acting policy's action in one state: PPO's alone, or the combination rule's.
+    pub fn choose(&mut self, obs: &[f32], greedy: bool) -> Result<Action> {
+        let Some(ev) = self.cfg.evaluative.clone() else {
+            return if greedy {
+                self.ppo.greedy_action(obs)
+            } else {
+                Ok(self.ppo.act(obs)?.actions.remove(0))
+            };
+        };
+        let beta = ev.beta.beta(self.env_steps as u64);
+        let mut batch = act_combined(
+            &mut self.ppo,
+            self.h.as_ref(),
+            &self.counts,
+            ev.combination,
+            beta,
+            obs,
+            greedy,
+            &mut self.act_rng,
+        )?;
+        let action = batch.actions.remove(0);
+        Ok(match (&self.action_space, action) {
+            (ActionSpace::Continuous { .. }, Action::Continuous(a)) => {
+                Action::Continuous(self.action_space.clip_stored(&a))
+            }
+            (_, a) => a,
+        })
+    }
+
+    /// One PPO iteration: a rollout on r̂ (plus β·Ĥ with evaluative feedback) then an
+    /// update. Before any reward signal exists the untrained policy only collects segments
+    /// (so the first labels come from it). TAMER alone never trains PPO.
+    pub fn train_iteration(&mut self) -> Result<IterationReport> {
+        let ev = self.cfg.evaluative.clone();
+        let beta = ev.as_ref().map(|e| e.beta.beta(self.env_steps as u64));
+        let shaping = match (&self.h, beta) {
+            (Some(h), Some(beta)) if self.uses_ppo() => Some(Shaping { h, beta }),
+            _ => None,
+        };
+        let source = match (&self.ensemble, &ev) {
+            (Some(ensemble), _) => Some(RewardSource::Learned(ensemble)),
+            (None, Some(e)) if e.use_env_reward => Some(RewardSource::True),
+            (None, Some(_)) if shaping.is_some() => Some(RewardSource::Zero),
+            _ => None,
+        };
+        let train = source.is_some() && self.uses_ppo();
+        let (counts, h_ref, act_rng) = (&self.counts, self.h.as_ref(), &mut self.act_rng);
+        let mut act = ev.as_ref().map(|e| {
+            let rule = e.combination;
+            let beta = beta.unwrap_or(0.0);
+            move |ppo: &mut Ppo, obs: &[f32]| {
+                act_combined(ppo, h_ref, counts, rule, beta, obs, false, act_rng)
+            }
+        });
+        let act_fn = act.as_mut().map(|f| f as &mut super::rollout::ActFn);
+        let collected = self.rollouts.collect_with(
+            &mut self.ppo,
+            source.unwrap_or(RewardSource::True),
+            self.policy_version,
+            act_fn,
+            if train { shaping } else { None },
+        )?;
+        let stats = if train {
+            let progress = self.env_steps as f32 / self.cfg.ppo.total_timesteps.max(1) as f32;
+            Some(self.ppo.update(&collected.buffer, progress)?)
+        } else {
+            None
         };
         self.env_steps += collected.env_steps;
         let updated = stats.is_some();
@@ -196,6 +509,9 @@ impl Learner {
             mean_true_episode_return: collected.mean_true_episode_return,
             mean_predicted_episode_return: collected.mean_predicted_episode_return,
             new_segments,
+            reward_part_preferences: collected.reward_part_base,
+            reward_part_evaluative: collected.reward_part_shaping,
+            beta,
         })
     }
 
@@ -215,9 +531,38 @@ impl Learner {
             .collect())
     }
 
-    /// Greedy episodes of the namesake task.
+    /// Greedy episodes of the namesake task, acting as the combination rule does.
     pub fn evaluate(&self, episodes: usize, seed: u64) -> Result<Evaluation> {
-        rollout::evaluate(&self.cfg.env_id, &self.ppo, episodes, seed)
+        let Some(ev) = self.cfg.evaluative.clone() else {
+            return rollout::evaluate(&self.cfg.env_id, &self.ppo, episodes, seed);
+        };
+        // Evaluation must not disturb the learner: a copy of the policy acts, with its own rng.
+        let mut ppo = Ppo::from_bytes(
+            self.obs_dim,
+            self.action_space.clone(),
+            self.cfg.ppo.clone(),
+            seed,
+            &self.ppo.to_bytes()?,
+        )?;
+        let beta = ev.beta.beta(self.env_steps as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xE7A1);
+        let space = self.action_space.clone();
+        rollout::evaluate_with(&self.cfg.env_id, episodes, seed, |obs| {
+            let mut batch = act_combined(
+                &mut ppo,
+                self.h.as_ref(),
+                &self.counts,
+                ev.combination,
+                beta,
+                obs,
+                true,
+                &mut rng,
+            )?;
+            Ok(match batch.actions.remove(0) {
+                Action::Continuous(a) => Action::Continuous(space.clip_stored(&a)),
+                a => a,
+            })
+        })
     }
 
     pub fn checkpoint(&self) -> Result<Checkpoint> {
@@ -227,6 +572,8 @@ impl Learner {
             env_steps: self.env_steps,
             policy_version: self.policy_version,
             reward_version: self.reward_version,
+            h: self.h.as_ref().map(|h| h.to_bytes()).transpose()?,
+            h_version: self.h_version,
         })
     }
 
@@ -251,9 +598,18 @@ impl Learner {
                 bytes,
             )?);
         }
+        if let (Some(bytes), Some(ev)) = (&checkpoint.h, &learner.cfg.evaluative) {
+            learner.h = Some(HModel::from_bytes(
+                learner.obs_dim,
+                &learner.action_space,
+                ev.h.clone(),
+                bytes,
+            )?);
+        }
         learner.env_steps = checkpoint.env_steps;
         learner.policy_version = checkpoint.policy_version;
         learner.reward_version = checkpoint.reward_version;
+        learner.h_version = checkpoint.h_version;
         Ok(learner)
     }
 }

@@ -1,6 +1,9 @@
-//! Learning: MLPs, the reward ensemble (Bradley–Terry), PPO, rollouts, query selection, label schedule, simulated teachers.
+//! Learning: MLPs, the reward ensemble (Bradley–Terry), Ĥ and the TAMER family, PPO, rollouts, query selection, label schedule, simulated teachers.
 
 pub mod defaults;
+pub mod evaluative;
+pub mod feedback_run;
+pub mod hmodel;
 pub mod learner;
 pub mod nets;
 pub mod ppo;
@@ -12,7 +15,8 @@ pub mod segment;
 pub mod teacher;
 
 pub use defaults::{env_defaults, EnvDefaults};
-pub use learner::{Checkpoint, IterationReport, Learner, LearnerConfig};
+pub use hmodel::{HConfig, HFitReport, HModel, HSample};
+pub use learner::{Checkpoint, EvaluativeLearning, IterationReport, Learner, LearnerConfig};
 pub use ppo::{gae, Ppo, PpoConfig, RolloutBuffer, UpdateStats};
 pub use query::{select_pairs, QuerySelection};
 pub use reward::{

@@ -524,6 +524,43 @@ impl Ppo {
         })
     }
 
+    /// The actor's raw outputs for `obs` = `[n * obs_dim]`: logits (discrete) or Gaussian means.
+    pub fn actor_outputs(&self, obs: &[f32]) -> Result<Vec<Vec<f32>>> {
+        if obs.is_empty() {
+            return Ok(Vec::new());
+        }
+        Ok(self
+            .actor
+            .forward(&self.obs_tensor(obs)?)?
+            .to_vec2::<f32>()?)
+    }
+
+    /// log π(action) under the distribution whose actor outputs are `outputs` (one row of
+    /// [`Ppo::actor_outputs`]); `action` stored as [`Action::to_stored`].
+    pub fn log_prob_of(&self, outputs: &[f32], action: &[f32]) -> Result<f32> {
+        match &self.head {
+            PolicyHead::Categorical => {
+                let i = action.first().copied().unwrap_or(0.0) as usize;
+                let max = outputs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let z: f32 = outputs.iter().map(|l| (l - max).exp()).sum();
+                let l = outputs.get(i).context("action index out of range")?;
+                Ok(l - max - z.ln())
+            }
+            PolicyHead::Gaussian { log_std, .. } => {
+                let log_std = log_std.to_vec1::<f32>()?;
+                Ok(outputs
+                    .iter()
+                    .zip(action)
+                    .zip(&log_std)
+                    .map(|((m, a), ls)| {
+                        let z = (a - m) / ls.exp();
+                        -0.5 * z * z - ls - 0.5 * LN_2PI
+                    })
+                    .sum())
+            }
+        }
+    }
+
     /// The most likely action (mode) for one observation, clipped to the space.
     pub fn greedy_action(&self, obs: &[f32]) -> Result<Action> {
         let out = self

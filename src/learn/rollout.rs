@@ -1,6 +1,7 @@
 //! Fixed-horizon rollouts that fill PPO's buffer and cut segments, and episodic evaluation.
 
-use super::ppo::{Ppo, PpoConfig, RolloutBuffer};
+use super::hmodel::HModel;
+use super::ppo::{ActBatch, Ppo, PpoConfig, RolloutBuffer};
 use super::reward::RewardEnsemble;
 use super::segment::Segment;
 use crate::sim::{self, Env};
@@ -14,6 +15,19 @@ pub enum RewardSource<'a> {
     True,
     /// The ensemble's r̂.
     Learned(&'a RewardEnsemble),
+    /// Nothing but the shaping term (evaluative feedback alone, PPO on β·Ĥ).
+    Zero,
+}
+
+/// How a rollout picks actions when not by PPO's own samples: a combination rule's choice
+/// for the `n` observations `[n * obs_dim]`, with PPO's log-probabilities and values.
+pub type ActFn<'a> = dyn FnMut(&mut Ppo, &[f32]) -> Result<ActBatch> + 'a;
+
+/// TAMER+RL reward shaping: β·Ĥ(s, a) added to every step's reward.
+#[derive(Clone, Copy)]
+pub struct Shaping<'a> {
+    pub h: &'a HModel,
+    pub beta: f32,
 }
 
 /// One collect call's output.
@@ -28,6 +42,10 @@ pub struct Collected {
     /// times the horizon (on r̂'s own scale). Beside the true return, a rise of this alone
     /// is the reward-hacking alarm. `None` when training on the true reward.
     pub mean_predicted_episode_return: Option<f32>,
+    /// Mean |reward| per step before shaping (r̂, the true reward, or 0).
+    pub reward_part_base: f32,
+    /// Mean |β·Ĥ| per step; `None` without shaping.
+    pub reward_part_shaping: Option<f32>,
 }
 
 /// One environment running fixed-horizon episodes, with its segment under construction.
@@ -104,6 +122,19 @@ impl Rollouts {
         reward: RewardSource,
         policy_version: i64,
     ) -> Result<Collected> {
+        self.collect_with(ppo, reward, policy_version, None, None)
+    }
+
+    /// [`Rollouts::collect`] with actions chosen by `act` (default: PPO's samples) and the
+    /// reward shaped by β·Ĥ.
+    pub fn collect_with(
+        &mut self,
+        ppo: &mut Ppo,
+        reward: RewardSource,
+        policy_version: i64,
+        mut act: Option<&mut ActFn>,
+        shaping: Option<Shaping>,
+    ) -> Result<Collected> {
         let num_steps = ppo.config().num_steps;
         let num_envs = self.runners.len();
         let obs_dim = self.obs_dim;
@@ -121,7 +152,10 @@ impl Rollouts {
             for (e, r) in self.runners.iter().enumerate() {
                 next_obs[e * obs_dim..(e + 1) * obs_dim].copy_from_slice(&r.obs);
             }
-            let batch = ppo.act(&next_obs)?;
+            let batch = match act.as_mut() {
+                Some(f) => f(ppo, &next_obs)?,
+                None => ppo.act(&next_obs)?,
+            };
             let mut final_obs: Vec<(usize, Vec<f32>)> = Vec::new();
             for (e, runner) in self.runners.iter_mut().enumerate() {
                 let i = t * num_envs + e;
@@ -180,36 +214,53 @@ impl Rollouts {
             next_obs[e * obs_dim..(e + 1) * obs_dim].copy_from_slice(&r.obs);
         }
         buffer.next_values = ppo.values(&next_obs)?;
+        // Judged on the applied (clipped) actions, as the segments r̂ and Ĥ were fit on.
+        let applied: Vec<Vec<f32>> = buffer
+            .stored_actions()
+            .iter()
+            .map(|a| space.clip_stored(a))
+            .collect();
         buffer.rewards = match reward {
             RewardSource::True => true_rewards,
-            RewardSource::Learned(ensemble) => {
-                // Judged on the applied (clipped) actions, as the segments it was fit on.
-                let applied: Vec<Vec<f32>> = buffer
-                    .stored_actions()
-                    .iter()
-                    .map(|a| space.clip_stored(a))
-                    .collect();
-                ensemble.predict_rows(&buffer.obs, &applied)?
-            }
+            RewardSource::Learned(ensemble) => ensemble.predict_rows(&buffer.obs, &applied)?,
+            RewardSource::Zero => vec![0.0; applied.len()],
         };
-        let mean_true_episode_return = if episode_returns.is_empty() {
-            None
-        } else {
-            Some(episode_returns.iter().sum::<f32>() / episode_returns.len() as f32)
-        };
-        let mean_predicted_episode_return = match reward {
+        let mean_abs = |v: &[f32]| v.iter().map(|x| x.abs()).sum::<f32>() / v.len().max(1) as f32;
+        let reward_part_base = mean_abs(&buffer.rewards);
+        let mean_predicted_return = match reward {
             RewardSource::Learned(_) if !buffer.rewards.is_empty() => Some(
                 buffer.rewards.iter().sum::<f32>() / buffer.rewards.len() as f32
                     * self.horizon as f32,
             ),
             _ => None,
         };
+        let reward_part_shaping = match shaping {
+            Some(Shaping { h, beta }) => {
+                let bonus: Vec<f32> = h
+                    .predict(&buffer.obs, &applied)?
+                    .into_iter()
+                    .map(|x| beta * x)
+                    .collect();
+                for (r, b) in buffer.rewards.iter_mut().zip(&bonus) {
+                    *r += b;
+                }
+                Some(mean_abs(&bonus))
+            }
+            None => None,
+        };
+        let mean_true_episode_return = if episode_returns.is_empty() {
+            None
+        } else {
+            Some(episode_returns.iter().sum::<f32>() / episode_returns.len() as f32)
+        };
         Ok(Collected {
             buffer,
             segments,
             env_steps: num_steps * num_envs,
             mean_true_episode_return,
-            mean_predicted_episode_return,
+            mean_predicted_episode_return: mean_predicted_return,
+            reward_part_base,
+            reward_part_shaping,
         })
     }
 }
@@ -224,6 +275,16 @@ pub struct Evaluation {
 /// Runs `episodes` episodes with greedy actions, summing `episode_reward` until `terminated`
 /// or the time limit (the gymnasium view, e.g. CartPole-v1's 0–500).
 pub fn evaluate(env_id: &str, ppo: &Ppo, episodes: usize, seed: u64) -> Result<Evaluation> {
+    evaluate_with(env_id, episodes, seed, |obs| ppo.greedy_action(obs))
+}
+
+/// [`evaluate`] acting by `choose` (e.g. a combination rule's greedy choice).
+pub fn evaluate_with(
+    env_id: &str,
+    episodes: usize,
+    seed: u64,
+    mut choose: impl FnMut(&[f32]) -> Result<sim::Action>,
+) -> Result<Evaluation> {
     let mut env = sim::try_make(env_id)?;
     let mut seeds = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_E7A1);
     let mut returns = Vec::with_capacity(episodes);
@@ -231,7 +292,7 @@ pub fn evaluate(env_id: &str, ppo: &Ppo, episodes: usize, seed: u64) -> Result<E
         let mut obs = env.reset(seeds.next_u64());
         let mut total = 0.0;
         for _ in 0..env.max_episode_steps() {
-            let tr = env.step(&ppo.greedy_action(&obs)?);
+            let tr = env.step(&choose(&obs)?);
             total += tr.episode_reward;
             obs = tr.obs;
             if tr.terminated {

@@ -9,6 +9,8 @@ pub enum ModelKind {
     Reward,
     /// The worker's whole resumable state (policy, reward model, counters).
     Checkpoint,
+    /// Ĥ, the model of trainers' evaluative feedback (safetensors).
+    Feedback,
 }
 
 impl ModelKind {
@@ -16,6 +18,7 @@ impl ModelKind {
         match self {
             ModelKind::Reward => "reward",
             ModelKind::Checkpoint => "checkpoint",
+            ModelKind::Feedback => "h",
         }
     }
 }

@@ -81,6 +81,8 @@ impl ExperimentWorker {
                     env_steps: meta.env_steps,
                     policy_version: meta.policy_version,
                     reward_version: meta.reward_version,
+                    h: None,
+                    h_version: 0,
                 };
                 tracing::info!(%id, env_steps = meta.env_steps, "resuming from checkpoint");
                 (

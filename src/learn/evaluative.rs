@@ -1,0 +1,803 @@
+//! Evaluative feedback (TAMER family): delayed credit of presses, the combination rules, SABL's silence, and the simulated evaluative teacher.
+
+use super::hmodel::HSample;
+use crate::config::Combination;
+use crate::sim::{Action, ActionSpace};
+use rand::Rng;
+use std::collections::HashMap;
+
+/// A press credits the steps shown between `from_s` and `to_s` seconds before it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CreditWindow {
+    pub from_s: f32,
+    pub to_s: f32,
+    pub shape: CreditShape,
+}
+
+pub use crate::config::CreditShape;
+
+impl Default for CreditWindow {
+    /// Deep TAMER's window (Warnell et al. 2018): 4.0 s to 0.2 s before the press, uniform.
+    fn default() -> Self {
+        CreditWindow {
+            from_s: 4.0,
+            to_s: 0.2,
+            shape: CreditShape::Uniform,
+        }
+    }
+}
+
+/// Density of Gamma(k, θ) at `x`.
+fn gamma_pdf(x: f32, k: f32, theta: f32) -> f32 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    // Γ(k) by Lanczos would be overkill: the weights are normalised, so constants cancel.
+    x.powf(k - 1.0) * (-x / theta).exp()
+}
+
+impl CreditWindow {
+    /// Frames credited by a press while frame `frame` was on screen at `display_fps`, each
+    /// with its weight (uniform, summing to 1): frame `j` is credited when it came on
+    /// screen between `from_s` and `to_s` before frame `frame` did, i.e.
+    /// `frame − from_s·fps ≤ j ≤ frame − to_s·fps`. Empty when the press came too early in
+    /// the clip for any frame to qualify.
+    pub fn credit(&self, frame: usize, display_fps: f32) -> Vec<(usize, f32)> {
+        const EPS: f32 = 1e-4;
+        let f = frame as f32;
+        let first = (f - self.from_s * display_fps - EPS).ceil().max(0.0);
+        let last = (f - self.to_s * display_fps + EPS).floor();
+        if !(last >= first) {
+            return Vec::new();
+        }
+        let (first, last) = (first as usize, last as usize);
+        match self.shape {
+            CreditShape::Uniform => {
+                let n = (last - first + 1) as f32;
+                (first..=last).map(|j| (j, 1.0 / n)).collect()
+            }
+            CreditShape::Gamma { shape, scale } => {
+                // The delay since frame j came on screen, at the middle of its display.
+                let raw: Vec<(usize, f32)> = (first..=last)
+                    .map(|j| {
+                        let delay = (f - j as f32 - 0.5).max(0.0) / display_fps;
+                        (j, gamma_pdf(delay.max(self.to_s), shape, scale))
+                    })
+                    .collect();
+                let total: f32 = raw.iter().map(|(_, w)| w).sum();
+                if total <= 0.0 || !total.is_finite() {
+                    let n = raw.len() as f32;
+                    return raw.into_iter().map(|(j, _)| (j, 1.0 / n)).collect();
+                }
+                raw.into_iter().map(|(j, w)| (j, w / total)).collect()
+            }
+        }
+    }
+}
+
+/// One press as the learner sees it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PressEvent {
+    /// Global frame index of the watched clip on screen at the key event.
+    pub frame: usize,
+    /// The word's value divided by the vocabulary's scale (see [`value_scale`]).
+    pub value: f32,
+    pub display_fps: f32,
+}
+
+/// The unit of a vocabulary's values: its smallest nonzero |value| (good / bad → 1; the graded
+/// words' Good +5 → 5, so Excellent is 2 and Goal 20 in Ĥ's units).
+pub fn value_scale(values: impl IntoIterator<Item = f32>) -> f32 {
+    values
+        .into_iter()
+        .map(f32::abs)
+        .filter(|v| *v > 0.0)
+        .fold(f32::INFINITY, f32::min)
+        .min(1e6)
+        .max(1e-6)
+}
+
+/// Largest |target| Ĥ regresses on, in units of [`value_scale`]: a Goal of +100 among ±5
+/// words would otherwise dominate the squared error.
+pub const MAX_TARGET: f32 = 10.0;
+
+/// The (s, a) pairs credited by `presses` on a clip whose steps are `observations` /
+/// `actions` (step `i` shown on frame `i / steps_per_frame`), as Ĥ training samples.
+/// Returns the samples and how many presses credited nothing (too early in the clip).
+pub fn credited_samples(
+    observations: &[Vec<f32>],
+    actions: &[Vec<f32>],
+    steps_per_frame: usize,
+    presses: &[PressEvent],
+    window: CreditWindow,
+) -> (Vec<HSample>, usize) {
+    let spf = steps_per_frame.max(1);
+    let mut out = Vec::new();
+    let mut dropped = 0;
+    for p in presses {
+        let before = out.len();
+        for (frame, w) in window.credit(p.frame, p.display_fps) {
+            for step in frame * spf..(frame + 1) * spf {
+                if let (Some(o), Some(a)) = (observations.get(step), actions.get(step)) {
+                    out.push(HSample {
+                        obs: o.clone(),
+                        action: a.clone(),
+                        target: p.value.clamp(-MAX_TARGET, MAX_TARGET),
+                        weight: w / spf as f32,
+                    });
+                }
+            }
+        }
+        if out.len() == before {
+            dropped += 1;
+        }
+    }
+    (out, dropped)
+}
+
+/// Which steps of a clip some press credited, per sign: `(positive, negative)`.
+pub fn covered_steps(
+    steps: usize,
+    steps_per_frame: usize,
+    presses: &[PressEvent],
+    window: CreditWindow,
+) -> (Vec<bool>, Vec<bool>) {
+    let spf = steps_per_frame.max(1);
+    let (mut pos, mut neg) = (vec![false; steps], vec![false; steps]);
+    for p in presses {
+        let marks = if p.value > 0.0 {
+            &mut pos
+        } else if p.value < 0.0 {
+            &mut neg
+        } else {
+            continue;
+        };
+        for (frame, _) in window.credit(p.frame, p.display_fps) {
+            for step in frame * spf..((frame + 1) * spf).min(steps) {
+                marks[step] = true;
+            }
+        }
+    }
+    (pos, neg)
+}
+
+/// SABL's feedback rates of one trainer (Loftin et al. 2015): μ⁺ = P(reward | right action),
+/// μ⁻ = P(punish | wrong action), per step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FeedbackRates {
+    pub mu_plus: f32,
+    pub mu_minus: f32,
+}
+
+/// A trainer's running tallies behind [`FeedbackRates`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FeedbackTally {
+    pub right: f32,
+    pub wrong: f32,
+    pub rewarded_right: f32,
+    pub punished_wrong: f32,
+}
+
+impl FeedbackTally {
+    /// Adds the steps of one watched clip: which the current Ĥ calls right (Ĥ > 0), and
+    /// which a positive / negative press of this trainer credited.
+    pub fn add(&mut self, right: &[bool], rewarded: &[bool], punished: &[bool]) {
+        for ((r, p), m) in right.iter().zip(rewarded).zip(punished) {
+            if *r {
+                self.right += 1.0;
+                if *p {
+                    self.rewarded_right += 1.0;
+                }
+            } else {
+                self.wrong += 1.0;
+                if *m {
+                    self.punished_wrong += 1.0;
+                }
+            }
+        }
+    }
+
+    /// Beta(1, 1)-smoothed rates, so a trainer with little data starts at ½.
+    pub fn rates(&self) -> FeedbackRates {
+        FeedbackRates {
+            mu_plus: (self.rewarded_right + 1.0) / (self.right + 2.0),
+            mu_minus: (self.punished_wrong + 1.0) / (self.wrong + 2.0),
+        }
+    }
+}
+
+/// SABL's weak labels for the steps of a clip no press credited: each gets the trainer's
+/// [`FeedbackRates::silence_label`] at `weight` (that of one credited step).
+pub fn silence_samples(
+    observations: &[Vec<f32>],
+    actions: &[Vec<f32>],
+    rewarded: &[bool],
+    punished: &[bool],
+    rates: FeedbackRates,
+    weight: f32,
+) -> Vec<HSample> {
+    let label = rates.silence_label();
+    if label == 0.0 {
+        return Vec::new();
+    }
+    observations
+        .iter()
+        .zip(actions)
+        .zip(rewarded.iter().zip(punished))
+        .filter(|(_, (p, m))| !**p && !**m)
+        .map(|((o, a), _)| HSample {
+            obs: o.clone(),
+            action: a.clone(),
+            target: label,
+            weight,
+        })
+        .collect()
+}
+
+impl FeedbackRates {
+    /// "Infer neutral" from one clip's steps (see [`FeedbackTally::add`]).
+    pub fn estimate(right: &[bool], rewarded: &[bool], punished: &[bool]) -> FeedbackRates {
+        let mut tally = FeedbackTally::default();
+        tally.add(right, rewarded, punished);
+        tally.rates()
+    }
+
+    /// What silence says, as an expected ±1 label: with a prior of ½ on right,
+    /// P(right | silent) = (1 − μ⁺) / ((1 − μ⁺) + (1 − μ⁻)), so
+    /// E[label | silent] = (μ⁻ − μ⁺) / (2 − μ⁺ − μ⁻). A trainer who never punishes (μ⁻ → 0)
+    /// makes silence mean "bad"; one who rewards and punishes alike makes it mean nothing.
+    pub fn silence_label(&self) -> f32 {
+        let denom = 2.0 - self.mu_plus - self.mu_minus;
+        if denom <= 1e-6 {
+            return 0.0;
+        }
+        ((self.mu_minus - self.mu_plus) / denom).clamp(-1.0, 1.0)
+    }
+}
+
+/// TAMER+RL reward shaping: R'(s, a) = R(s, a) + β·Ĥ(s, a).
+pub fn shaped_reward(reward: f32, h: f32, beta: f32) -> f32 {
+    reward + beta * h
+}
+
+/// TAMER+RL action biasing: the policy's logits plus β·Ĥ, used only to choose actions.
+pub fn biased_logits(logits: &[f32], h: &[f32], beta: f32) -> Vec<f32> {
+    logits.iter().zip(h).map(|(l, x)| l + beta * x).collect()
+}
+
+/// TAMER+RL control sharing: the probability of taking argmaxₐ Ĥ instead of the agent's choice.
+pub fn control_sharing_probability(beta: f32) -> f32 {
+    beta.clamp(0.0, 1.0)
+}
+
+/// Policy shaping's P(a is optimal) from feedback: C^Δ / (C^Δ + (1 − C)^Δ), Δ = #right − #wrong.
+pub fn feedback_optimality(delta: f32, consistency: f32) -> f32 {
+    // Divided through by C^Δ for stability: 1 / (1 + ((1 − C) / C)^Δ).
+    let ratio = ((1.0 - consistency) / consistency).powf(delta);
+    1.0 / (1.0 + ratio)
+}
+
+/// Policy shaping's combination: P_q(a)·P_c(a) / Σ P_q·P_c.
+pub fn shaped_policy(policy: &[f32], deltas: &[f32], consistency: f32) -> Vec<f32> {
+    let product: Vec<f32> = policy
+        .iter()
+        .zip(deltas)
+        .map(|(p, d)| p * feedback_optimality(*d, consistency))
+        .collect();
+    let total: f32 = product.iter().sum();
+    if total <= 0.0 || !total.is_finite() {
+        return policy.to_vec();
+    }
+    product.iter().map(|p| p / total).collect()
+}
+
+/// TAMER's own action choice: greedy on Ĥ at temperature 0, else softmax(Ĥ / T).
+pub fn tamer_distribution(h: &[f32], temperature: f32) -> Vec<f32> {
+    if temperature <= 0.0 {
+        let best = argmax(h);
+        return (0..h.len())
+            .map(|i| if i == best { 1.0 } else { 0.0 })
+            .collect();
+    }
+    softmax(&h.iter().map(|x| x / temperature).collect::<Vec<_>>())
+}
+
+pub fn softmax(logits: &[f32]) -> Vec<f32> {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let exp: Vec<f32> = logits.iter().map(|l| (l - max).exp()).collect();
+    let z: f32 = exp.iter().sum();
+    exp.iter().map(|e| e / z).collect()
+}
+
+/// Index of the largest value (the first of ties).
+pub fn argmax(values: &[f32]) -> usize {
+    values
+        .iter()
+        .enumerate()
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |b, (i, &v)| if v > b.1 { (i, v) } else { b },
+        )
+        .0
+}
+
+/// Samples an index from a distribution.
+pub fn sample_index(probs: &[f32], rng: &mut impl Rng) -> usize {
+    let u: f32 = rng.gen();
+    let mut acc = 0.0;
+    for (i, p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return i;
+        }
+    }
+    probs.len().saturating_sub(1)
+}
+
+/// Policy shaping's Δ(s, a) = #right − #wrong labels, over a grid on the standardised state
+/// (Griffith et al. count per state; continuous states share a cell of `cell` std-devs).
+/// Every step a press credits counts as one label of the press's sign.
+#[derive(Clone, Debug, Default)]
+pub struct FeedbackCounts {
+    cell: f32,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    deltas: HashMap<(Vec<i32>, usize), f32>,
+}
+
+impl FeedbackCounts {
+    /// Counts from credited samples (discrete actions), on a grid of `cell` std-devs.
+    pub fn from_samples(samples: &[HSample], cell: f32) -> FeedbackCounts {
+        let mut counts = FeedbackCounts {
+            cell: cell.max(1e-3),
+            ..FeedbackCounts::default()
+        };
+        let Some(first) = samples.first() else {
+            return counts;
+        };
+        let d = first.obs.len();
+        let n = samples.len() as f32;
+        let mut mean = vec![0f32; d];
+        for s in samples {
+            mean.iter_mut().zip(&s.obs).for_each(|(m, x)| *m += x / n);
+        }
+        let mut var = vec![0f32; d];
+        for s in samples {
+            var.iter_mut()
+                .zip(s.obs.iter().zip(&mean))
+                .for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
+        }
+        counts.std = var
+            .into_iter()
+            .map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 })
+            .collect();
+        counts.mean = mean;
+        for s in samples {
+            let sign = s.target.signum();
+            if sign == 0.0 {
+                continue;
+            }
+            let key = (
+                counts.cell_of(&s.obs),
+                s.action.first().copied().unwrap_or(0.0) as usize,
+            );
+            *counts.deltas.entry(key).or_insert(0.0) += sign;
+        }
+        counts
+    }
+
+    fn cell_of(&self, obs: &[f32]) -> Vec<i32> {
+        obs.iter()
+            .zip(self.mean.iter().zip(&self.std))
+            .map(|(x, (m, s))| ((x - m) / s / self.cell).floor() as i32)
+            .collect()
+    }
+
+    /// Δ(s, a) for each of `actions` actions in `obs`.
+    pub fn deltas(&self, obs: &[f32], actions: usize) -> Vec<f32> {
+        if self.deltas.is_empty() {
+            return vec![0.0; actions];
+        }
+        let cell = self.cell_of(obs);
+        (0..actions)
+            .map(|a| self.deltas.get(&(cell.clone(), a)).copied().unwrap_or(0.0))
+            .collect()
+    }
+}
+
+/// The action distribution a combination rule acts with in one state (discrete actions).
+/// `policy_logits`: the RL agent's; `h`: Ĥ of each action; `deltas`: policy shaping's counts.
+pub fn combined_distribution(
+    rule: Combination,
+    beta: f32,
+    policy_logits: &[f32],
+    h: &[f32],
+    deltas: &[f32],
+) -> Vec<f32> {
+    match rule {
+        Combination::Tamer { temperature } => tamer_distribution(h, temperature),
+        Combination::RewardShaping => softmax(policy_logits),
+        Combination::ActionBiasing => softmax(&biased_logits(policy_logits, h, beta)),
+        Combination::ControlSharing => {
+            let p = control_sharing_probability(beta);
+            let best = argmax(h);
+            softmax(policy_logits)
+                .into_iter()
+                .enumerate()
+                .map(|(i, q)| (1.0 - p) * q + if i == best { p } else { 0.0 })
+                .collect()
+        }
+        Combination::PolicyShaping { consistency } => {
+            shaped_policy(&softmax(policy_logits), deltas, consistency)
+        }
+    }
+}
+
+/// A simulated evaluative teacher (REFERENCE §3): while a clip plays it judges the action on
+/// screen every `interval_s` seconds against an expert, stays silent with probability
+/// `silence`, errs with probability `error`, and presses after a human-like delay.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvaluativeTeacher {
+    /// Seconds of playback between judgements (jittered ±50 %).
+    pub interval_s: f32,
+    pub silence: f32,
+    pub error: f32,
+    /// Reaction delay bounds, seconds.
+    pub min_delay_s: f32,
+    pub max_delay_s: f32,
+    /// Press "bad" (not only "good"): a trainer who never punishes has this false.
+    pub punishes: bool,
+}
+
+impl Default for EvaluativeTeacher {
+    fn default() -> Self {
+        EvaluativeTeacher {
+            interval_s: 1.0,
+            silence: 0.1,
+            error: 0.05,
+            min_delay_s: 0.2,
+            max_delay_s: 4.0,
+            punishes: true,
+        }
+    }
+}
+
+/// A press of the simulated teacher.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SimulatedPress {
+    pub frame: usize,
+    /// +1 good, −1 bad.
+    pub value: f32,
+}
+
+impl EvaluativeTeacher {
+    /// A reaction delay in `[min_delay_s, max_delay_s]`: Gamma(2, 0.28 s), the fit of human
+    /// reaction delays behind classic TAMER's credit (Knox & Stone 2009; mode 0.28 s, a long
+    /// right tail), redrawn outside the bounds.
+    pub fn delay(&self, rng: &mut impl Rng) -> f32 {
+        for _ in 0..64 {
+            // Gamma(2, θ) is the sum of two exponentials.
+            let g: f32 =
+                -0.28 * (rng.gen::<f32>().max(1e-9).ln() + rng.gen::<f32>().max(1e-9).ln());
+            if (self.min_delay_s..=self.max_delay_s).contains(&g) {
+                return g;
+            }
+        }
+        self.min_delay_s
+    }
+
+    /// Watches a clip of `frames` frames at `display_fps`; `agrees(frame)` says whether the
+    /// action on screen at that frame is the expert's. Presses later than the clip's end are
+    /// lost, as a person's would be when the next clip starts.
+    pub fn watch(
+        &self,
+        frames: usize,
+        display_fps: f32,
+        mut agrees: impl FnMut(usize) -> bool,
+        rng: &mut impl Rng,
+    ) -> Vec<SimulatedPress> {
+        let mut presses = Vec::new();
+        let duration = frames as f32 / display_fps;
+        let mut t = self.interval_s * rng.gen_range(0.5..1.5);
+        while t < duration {
+            let frame = (t * display_fps) as usize;
+            let mut good = agrees(frame);
+            if rng.gen::<f32>() < self.error {
+                good = !good;
+            }
+            let silent = rng.gen::<f32>() < self.silence || (!good && !self.punishes);
+            if !silent {
+                let at = ((t + self.delay(rng)) * display_fps) as usize;
+                if at < frames {
+                    presses.push(SimulatedPress {
+                        frame: at,
+                        value: if good { 1.0 } else { -1.0 },
+                    });
+                }
+            }
+            t += self.interval_s * rng.gen_range(0.5..1.5);
+        }
+        presses.sort_by_key(|p| p.frame);
+        presses
+    }
+}
+
+/// Whether `action` is what `expert` would do: the same index for discrete actions; within
+/// a quarter of the box's width (mean over dimensions) for continuous ones.
+pub fn agrees_with(space: &ActionSpace, action: &[f32], expert: &Action) -> bool {
+    match (space, expert) {
+        (ActionSpace::Discrete(_), Action::Discrete(e)) => {
+            action.first().map(|a| *a as usize) == Some(*e)
+        }
+        (ActionSpace::Continuous { low, high }, Action::Continuous(e)) => {
+            let n = low.len().max(1) as f32;
+            let gap: f32 = action
+                .iter()
+                .zip(e)
+                .zip(low.iter().zip(high))
+                .map(|((a, b), (lo, hi))| (a - b).abs() / (hi - lo).max(1e-6))
+                .sum::<f32>()
+                / n;
+            gap < 0.25
+        }
+        _ => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn a_press_credits_the_frames_shown_4_to_0_2_s_before_it_uniformly() {
+        let w = CreditWindow::default();
+        // 10 fps, press on frame 50 (t = 5.0 s): frames on screen from 1.0 s to 4.8 s,
+        // i.e. frames 10..=48, 39 of them at 1/39 each.
+        let c = w.credit(50, 10.0);
+        assert_eq!(c.first().map(|x| x.0), Some(10));
+        assert_eq!(c.last().map(|x| x.0), Some(48));
+        assert_eq!(c.len(), 39);
+        assert!(c.iter().all(|(_, wt)| (wt - 1.0 / 39.0).abs() < 1e-7));
+        // Early in the clip the window is cut at frame 0; frame 1 at 10 fps credits nothing
+        // (0.2 s before it is before the clip started).
+        let early = w.credit(12, 10.0);
+        assert_eq!(
+            early.iter().map(|x| x.0).collect::<Vec<_>>(),
+            (0..=10).collect::<Vec<_>>()
+        );
+        assert!(w.credit(1, 10.0).is_empty());
+        // Slowed to half speed (5 frames/s on screen) the same 3.8 s spans half the frames.
+        let slow = w.credit(50, 5.0);
+        assert_eq!(
+            (slow[0].0, slow.last().unwrap().0, slow.len()),
+            (30, 49, 20)
+        );
+        // A configured window of 1.0-0.5 s at 50 fps: frames 50 − 50 = 0 to 50 − 25 = 25.
+        let narrow = CreditWindow {
+            from_s: 1.0,
+            to_s: 0.5,
+            shape: CreditShape::Uniform,
+        };
+        let n = narrow.credit(50, 50.0);
+        assert_eq!((n[0].0, n.last().unwrap().0, n.len()), (0, 25, 26));
+    }
+
+    #[test]
+    fn credited_samples_carry_the_press_value_split_over_the_steps_of_each_frame() {
+        // 6 steps, 2 steps per frame (frames 0-2), at 1 frame/s; a press at frame 2 with a
+        // window of 2.0-1.0 s credits frames 0 and 1 (½ each), i.e. steps 0-3 at ¼ each.
+        let obs: Vec<Vec<f32>> = (0..6).map(|i| vec![i as f32]).collect();
+        let act: Vec<Vec<f32>> = (0..6).map(|i| vec![(i % 2) as f32]).collect();
+        let window = CreditWindow {
+            from_s: 2.0,
+            to_s: 1.0,
+            shape: CreditShape::Uniform,
+        };
+        let presses = [
+            PressEvent {
+                frame: 2,
+                value: -1.0,
+                display_fps: 1.0,
+            },
+            PressEvent {
+                frame: 0,
+                value: 1.0,
+                display_fps: 1.0,
+            },
+        ];
+        let (samples, dropped) = credited_samples(&obs, &act, 2, &presses, window);
+        assert_eq!(dropped, 1, "the press on frame 0 has nothing before it");
+        let steps: Vec<f32> = samples.iter().map(|s| s.obs[0]).collect();
+        assert_eq!(steps, vec![0.0, 1.0, 2.0, 3.0]);
+        assert!(samples
+            .iter()
+            .all(|s| s.target == -1.0 && (s.weight - 0.25).abs() < 1e-7));
+        assert_eq!(samples[1].action, vec![1.0]);
+        let (pos, neg) = covered_steps(6, 2, &presses, window);
+        assert_eq!(neg, vec![true, true, true, true, false, false]);
+        assert!(pos.iter().all(|p| !p));
+        // Values beyond ±10 units (a Goal among ±5 words is +20) are clipped.
+        let goal = [PressEvent {
+            frame: 2,
+            value: 20.0,
+            display_fps: 1.0,
+        }];
+        assert_eq!(
+            credited_samples(&obs, &act, 2, &goal, window).0[0].target,
+            10.0
+        );
+        assert_eq!(value_scale([10.0, 5.0, -5.0, -10.0, 100.0]), 5.0);
+        assert_eq!(value_scale([1.0, -1.0]), 1.0);
+    }
+
+    #[test]
+    fn each_combination_rule_matches_a_hand_computation() {
+        let logits = [0.0f32, (2.0f32).ln()]; // policy 1/3, 2/3
+        let h = [1.0f32, -1.0];
+        // Reward shaping: 0.5 + 2·(−1) = −1.5.
+        assert_eq!(shaped_reward(0.5, -1.0, 2.0), -1.5);
+        // Action biasing with β = ln 2: logits (ln 2, 0) → (2/3, 1/3).
+        let p = combined_distribution(Combination::ActionBiasing, (2.0f32).ln(), &logits, &h, &[]);
+        assert!(
+            (p[0] - 2.0 / 3.0).abs() < 1e-6 && (p[1] - 1.0 / 3.0).abs() < 1e-6,
+            "{p:?}"
+        );
+        // Control sharing with β = 0.25: argmax Ĥ = 0 with 0.25, else the policy:
+        // P(0) = 0.25 + 0.75/3 = 0.5.
+        let p = combined_distribution(Combination::ControlSharing, 0.25, &logits, &h, &[]);
+        assert!(
+            (p[0] - 0.5).abs() < 1e-6 && (p[1] - 0.5).abs() < 1e-6,
+            "{p:?}"
+        );
+        // β ≥ 1 always takes argmax Ĥ.
+        assert_eq!(control_sharing_probability(3.0), 1.0);
+        // Policy shaping, C = 0.8, Δ = (2, −1): P_c = 0.64/0.68 = 0.941176 and
+        // 0.2⁻¹/(0.8⁻¹ + 0.2⁻¹) = 5/6.25 = 0.2; product with (1/3, 2/3) → 0.313725 : 0.133333,
+        // normalised 0.701754 / 0.298246.
+        let pc = feedback_optimality(2.0, 0.8);
+        assert!((pc - 0.941_176).abs() < 1e-5, "{pc}");
+        assert!((feedback_optimality(-1.0, 0.8) - 0.2).abs() < 1e-6);
+        assert_eq!(feedback_optimality(0.0, 0.8), 0.5);
+        let p = combined_distribution(
+            Combination::PolicyShaping { consistency: 0.8 },
+            1.0,
+            &logits,
+            &h,
+            &[2.0, -1.0],
+        );
+        assert!(
+            (p[0] - 0.701_754).abs() < 1e-5 && (p[1] - 0.298_246).abs() < 1e-5,
+            "{p:?}"
+        );
+        // TAMER: greedy on Ĥ, or softmax(Ĥ / T): T = 1 → σ(2) = 0.880797.
+        assert_eq!(
+            combined_distribution(
+                Combination::Tamer { temperature: 0.0 },
+                1.0,
+                &logits,
+                &h,
+                &[]
+            ),
+            vec![1.0, 0.0]
+        );
+        let p = combined_distribution(
+            Combination::Tamer { temperature: 1.0 },
+            1.0,
+            &logits,
+            &h,
+            &[],
+        );
+        assert!((p[0] - 0.880_797).abs() < 1e-5, "{p:?}");
+        // Reward shaping acts with the policy itself.
+        let p = combined_distribution(Combination::RewardShaping, 5.0, &logits, &h, &[]);
+        assert!((p[1] - 2.0 / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn sabl_silence_means_bad_for_a_trainer_who_never_punishes() {
+        // Ĥ calls steps 0-5 right, 6-9 wrong. The trainer rewarded 4 of the 6 right steps and
+        // punished none of the wrong ones: μ⁺ = (4+1)/(6+2) = 0.625, μ⁻ = (0+1)/(4+2) = 1/6.
+        let right = [
+            true, true, true, true, true, true, false, false, false, false,
+        ];
+        let rewarded = [
+            true, true, true, true, false, false, false, false, false, false,
+        ];
+        let punished = [false; 10];
+        let r = FeedbackRates::estimate(&right, &rewarded, &punished);
+        assert!((r.mu_plus - 0.625).abs() < 1e-6 && (r.mu_minus - 1.0 / 6.0).abs() < 1e-6);
+        // (1/6 − 0.625) / (2 − 0.625 − 1/6) = −0.458333 / 1.208333 = −0.379310.
+        assert!(
+            (r.silence_label() + 0.379_310).abs() < 1e-5,
+            "{}",
+            r.silence_label()
+        );
+        // A trainer as quick to punish as to reward: silence carries nothing.
+        let even = FeedbackRates {
+            mu_plus: 0.3,
+            mu_minus: 0.3,
+        };
+        assert_eq!(even.silence_label(), 0.0);
+        // Silent steps (6-9 here, and 4-5) get that label at the given weight; no silence
+        // samples when silence says nothing.
+        let obs: Vec<Vec<f32>> = (0..10).map(|i| vec![i as f32]).collect();
+        let act = vec![vec![0.0]; 10];
+        let quiet = silence_samples(&obs, &act, &rewarded, &punished, r, 0.1);
+        assert_eq!(
+            quiet.iter().map(|s| s.obs[0] as usize).collect::<Vec<_>>(),
+            vec![4, 5, 6, 7, 8, 9]
+        );
+        assert!(quiet
+            .iter()
+            .all(|s| s.target == r.silence_label() && s.weight == 0.1));
+        assert!(silence_samples(&obs, &act, &rewarded, &punished, even, 0.1).is_empty());
+    }
+
+    #[test]
+    fn feedback_counts_are_per_state_cell_and_action() {
+        let s = |x: f32, a: f32, t: f32| HSample {
+            obs: vec![x],
+            action: vec![a],
+            target: t,
+            weight: 0.1,
+        };
+        // Standardised: mean 0, std 1 over {−1, −1, 1, 1}; cells of 1 std: −1 → cell −1, 1 → cell 1.
+        let samples = [
+            s(-1.0, 0.0, 1.0),
+            s(-1.0, 0.0, 1.0),
+            s(1.0, 1.0, -1.0),
+            s(1.0, 0.0, 1.0),
+        ];
+        let c = FeedbackCounts::from_samples(&samples, 1.0);
+        assert_eq!(c.deltas(&[-1.0], 2), vec![2.0, 0.0]);
+        assert_eq!(c.deltas(&[1.0], 2), vec![1.0, -1.0]);
+        assert_eq!(c.deltas(&[0.2], 2), vec![0.0, 0.0]);
+        assert_eq!(FeedbackCounts::default().deltas(&[0.0], 3), vec![0.0; 3]);
+    }
+
+    #[test]
+    fn the_simulated_teacher_presses_late_errs_and_stays_silent_at_its_rates() {
+        let teacher = EvaluativeTeacher {
+            interval_s: 0.5,
+            silence: 0.2,
+            error: 0.1,
+            ..EvaluativeTeacher::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let delays: Vec<f32> = (0..5000).map(|_| teacher.delay(&mut rng)).collect();
+        assert!(delays.iter().all(|d| (0.2..=4.0).contains(d)));
+        // Gamma(2, 0.28) within 0.2-4 s has mean ≈ 0.644 s.
+        let mean = delays.iter().sum::<f32>() / delays.len() as f32;
+        assert!((mean - 0.644).abs() < 0.03, "{mean}");
+        // An agent always right: presses are +1 except the 10 % mistakes; ~80 % of the
+        // judgements (every 0.5 s of 1000 s at 10 fps) are pressed, minus the last 4 s.
+        let presses = teacher.watch(10_000, 10.0, |_| true, &mut rng);
+        let n = presses.len() as f32;
+        assert!((n / 2000.0 - 0.8).abs() < 0.04, "{n}");
+        let wrong = presses.iter().filter(|p| p.value < 0.0).count() as f32 / n;
+        assert!((wrong - 0.1).abs() < 0.02, "{wrong}");
+        // A teacher who never punishes stays silent on wrong actions.
+        let kind = EvaluativeTeacher {
+            punishes: false,
+            error: 0.0,
+            ..teacher.clone()
+        };
+        assert!(kind.watch(1000, 10.0, |_| false, &mut rng).is_empty());
+        assert!(agrees_with(
+            &ActionSpace::Discrete(3),
+            &[2.0],
+            &Action::Discrete(2)
+        ));
+        let boxed = ActionSpace::Continuous {
+            low: vec![-1.0],
+            high: vec![1.0],
+        };
+        assert!(agrees_with(&boxed, &[0.3], &Action::Continuous(vec![0.6])));
+        assert!(!agrees_with(
+            &boxed,
+            &[-0.3],
+            &Action::Continuous(vec![0.6])
+        ));
+    }
+}

@@ -1,0 +1,364 @@
+//! The whole loop in memory with simulated teachers for pairs, presses or both: the engine of `bench learn --feedback`.
+
+use super::evaluative::{
+    agrees_with, covered_steps, credited_samples, silence_samples, EvaluativeTeacher,
+    FeedbackTally, PressEvent,
+};
+use super::hmodel::{HFitReport, HSample};
+use super::learner::{Learner, LearnerConfig};
+use super::ppo::Ppo;
+use super::rollout::{self, Evaluation};
+use super::schedule::LabelSchedule;
+use super::segment::Preference;
+use super::teacher::Teacher;
+use crate::config::SilenceModel;
+use anyhow::{Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Budgets and pacing of a simulated feedback run.
+#[derive(Clone, Debug)]
+pub struct FeedbackRunConfig {
+    /// Presses to give (0: no evaluative feedback).
+    pub presses: usize,
+    /// Pair labels to give (0: none).
+    pub pairs: usize,
+    /// Steps per watch clip.
+    pub watch_steps: usize,
+    /// Playback rate of watch clips, frames per second (one step per frame).
+    pub display_fps: f32,
+    pub refit_every_presses: usize,
+    pub refit_every_pairs: usize,
+    pub eval_episodes: usize,
+}
+
+/// Seconds of a person's time per pair label (Christiano et al.: a few seconds each).
+pub const SECONDS_PER_PAIR: f64 = 4.0;
+
+/// How a simulated feedback run went.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FeedbackRun {
+    pub evaluation: Evaluation,
+    pub presses: usize,
+    pub pairs: usize,
+    /// Simulated human time: 4 s per pair plus the watched time.
+    pub trainer_seconds: f64,
+    pub env_steps: usize,
+    pub h_refits: usize,
+    pub last_h_fit: Option<HFitReport>,
+    pub wall_seconds: f64,
+}
+
+/// An expert for the simulated evaluative teacher: PPO trained on the env's true reward
+/// with the env's `bench rl` settings.
+pub fn train_expert(env_id: &str, seed: u64) -> Result<Ppo> {
+    let cfg = super::defaults::env_defaults(env_id).ppo;
+    Ok(rollout::train_on_true_reward(env_id, cfg, seed)?.ppo)
+}
+
+struct PressSide<'a> {
+    teacher: &'a EvaluativeTeacher,
+    expert: &'a Ppo,
+    rng: ChaCha8Rng,
+    samples: Vec<HSample>,
+    tally: FeedbackTally,
+    given: usize,
+    since_fit: usize,
+    refits: usize,
+    seconds: f64,
+    last_fit: Option<HFitReport>,
+}
+
+impl PressSide<'_> {
+    /// One watch clip: the teacher presses (at most `budget − given`), Ĥ is refit when due.
+    fn watch_once(&mut self, learner: &mut Learner, run: &FeedbackRunConfig) -> Result<()> {
+        let ev = learner
+            .config()
+            .evaluative
+            .clone()
+            .context("presses need an evaluative learner")?;
+        let seg = learner.watch_clip(run.watch_steps)?;
+        let space = learner.ppo().action_space().clone();
+        let expert = self.expert;
+        let mut presses = self.teacher.watch(
+            seg.len(),
+            run.display_fps,
+            |frame| match expert.greedy_action(&seg.observations[frame]) {
+                Ok(best) => agrees_with(&space, &seg.actions[frame], &best),
+                Err(_) => false,
+            },
+            &mut self.rng,
+        );
+        let left = run.presses - self.given;
+        let watched_frames = if presses.len() > left {
+            presses.truncate(left);
+            presses.last().map_or(0, |p| p.frame + 1)
+        } else {
+            seg.len()
+        };
+        self.seconds += watched_frames as f64 / run.display_fps as f64;
+        let events: Vec<PressEvent> = presses
+            .iter()
+            .map(|p| PressEvent {
+                frame: p.frame,
+                value: p.value,
+                display_fps: run.display_fps,
+            })
+            .collect();
+        let window = ev.window();
+        let (credited, _) = credited_samples(&seg.observations, &seg.actions, 1, &events, window);
+        self.samples.extend(credited);
+        if ev.silence == SilenceModel::Sabl {
+            if let Some(h) = learner.h_model() {
+                let n = watched_frames;
+                let flat: Vec<f32> = seg.observations[..n].iter().flatten().copied().collect();
+                let right: Vec<bool> = h
+                    .predict(&flat, &seg.actions[..n])?
+                    .into_iter()
+                    .map(|x| x > 0.0)
+                    .collect();
+                let (pos, neg) = covered_steps(n, 1, &events, window);
+                self.tally.add(&right, &pos, &neg);
+                let weight = 1.0 / ((window.from_s - window.to_s) * run.display_fps).max(1.0);
+                self.samples.extend(silence_samples(
+                    &seg.observations[..n],
+                    &seg.actions[..n],
+                    &pos,
+                    &neg,
+                    self.tally.rates(),
+                    weight,
+                ));
+            }
+        }
+        self.given += presses.len();
+        self.since_fit += presses.len();
+        let done = self.given >= run.presses;
+        if !self.samples.is_empty() && (self.since_fit >= run.refit_every_presses.max(1) || done) {
+            self.last_fit = Some(learner.fit_h(&self.samples)?);
+            self.refits += 1;
+            self.since_fit = 0;
+        }
+        Ok(())
+    }
+}
+
+/// Runs pairs and / or presses against `cfg`'s learner with simulated teachers answering at
+/// once. Pairs follow the label schedule as in [`super::learner::simulate`]; presses follow
+/// the same schedule over PPO's budget, or, for TAMER alone (no PPO), are all given clip
+/// after clip.
+pub fn simulate_feedback(
+    cfg: LearnerConfig,
+    run: &FeedbackRunConfig,
+    pair_teacher: &Teacher,
+    press_teacher: &EvaluativeTeacher,
+    expert: Option<&Ppo>,
+) -> Result<FeedbackRun> {
+    let started = std::time::Instant::now();
+    let seed = cfg.seed;
+    let total_timesteps = cfg.ppo.total_timesteps;
+    let mut learner = Learner::new(cfg)?;
+    anyhow::ensure!(
+        run.presses == 0 || (learner.config().evaluative.is_some() && expert.is_some()),
+        "presses need an evaluative learner and an expert"
+    );
+    anyhow::ensure!(
+        run.pairs > 0 || run.presses > 0,
+        "a run needs pairs or presses"
+    );
+    let placeholder;
+    let expert = match expert {
+        Some(e) => e,
+        None => {
+            placeholder = Ppo::new(
+                learner.ppo().obs_dim(),
+                learner.ppo().action_space().clone(),
+                learner.config().ppo.clone(),
+                0,
+            )?;
+            &placeholder
+        }
+    };
+    let mut side = PressSide {
+        teacher: press_teacher,
+        expert,
+        rng: ChaCha8Rng::seed_from_u64(seed.wrapping_add(8)),
+        samples: Vec::new(),
+        tally: FeedbackTally::default(),
+        given: 0,
+        since_fit: 0,
+        refits: 0,
+        seconds: 0.0,
+        last_fit: None,
+    };
+    if !learner.uses_ppo() {
+        while side.given < run.presses {
+            side.watch_once(&mut learner, run)?;
+        }
+    } else {
+        let press_schedule = LabelSchedule::new(Some(run.presses), total_timesteps);
+        let pair_schedule = LabelSchedule::new(Some(run.pairs), total_timesteps);
+        let mut pair_rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(4));
+        let mut prefs: Vec<Preference> = Vec::new();
+        let mut asked = 0usize;
+        if run.pairs > 0 {
+            let initial = pair_schedule.labels_wanted(0);
+            while learner.pool_len() < (2 * initial).max(8) {
+                learner.train_iteration()?;
+            }
+        }
+        loop {
+            if run.pairs > 0 {
+                let wanted = pair_schedule.labels_wanted(learner.env_steps());
+                let due = wanted.saturating_sub(asked);
+                if due > 0
+                    && (learner.ensemble().is_none()
+                        || due >= run.refit_every_pairs.max(1)
+                        || wanted >= run.pairs)
+                {
+                    for (left, right) in learner.propose_pairs(due)? {
+                        asked += 1;
+                        let choice = pair_teacher.choose(
+                            &left.true_rewards,
+                            &right.true_rewards,
+                            &mut pair_rng,
+                        );
+                        if let Some(mu_left) = choice.mu_left() {
+                            prefs.push(Preference {
+                                left,
+                                right,
+                                mu_left,
+                                noise: None,
+                            });
+                        }
+                    }
+                    if !prefs.is_empty() {
+                        learner.fit_reward(&prefs)?;
+                    }
+                }
+            }
+            if run.presses > 0 {
+                let wanted = press_schedule.labels_wanted(learner.env_steps());
+                while side.given < wanted.min(run.presses) {
+                    side.watch_once(&mut learner, run)?;
+                }
+            }
+            if learner.env_steps() >= total_timesteps {
+                break;
+            }
+            learner.train_iteration()?;
+        }
+        // Presses the schedule still owed (it reaches the total only at the very end).
+        while side.given < run.presses {
+            side.watch_once(&mut learner, run)?;
+        }
+        side.seconds += asked as f64 * SECONDS_PER_PAIR;
+        side.given = side.given.min(run.presses);
+        let evaluation = learner.evaluate(run.eval_episodes, seed.wrapping_add(1000))?;
+        return Ok(FeedbackRun {
+            evaluation,
+            presses: side.given,
+            pairs: asked,
+            trainer_seconds: side.seconds,
+            env_steps: learner.env_steps(),
+            h_refits: side.refits,
+            last_h_fit: side.last_fit,
+            wall_seconds: started.elapsed().as_secs_f64(),
+        });
+    }
+    let evaluation = learner.evaluate(run.eval_episodes, seed.wrapping_add(1000))?;
+    Ok(FeedbackRun {
+        evaluation,
+        presses: side.given,
+        pairs: 0,
+        trainer_seconds: side.seconds,
+        env_steps: learner.env_steps(),
+        h_refits: side.refits,
+        last_h_fit: side.last_fit,
+        wall_seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tuning {
+    use super::*;
+    use crate::config::{BetaSchedule, Combination};
+    use crate::learn::learner::EvaluativeLearning;
+
+    fn env_f(name: &str, default: f64) -> f64 {
+        std::env::var(name)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(default)
+    }
+
+    /// `ENV=cartpole RULE=tamer PRESSES=400 FPS=50 cargo test --release --lib -- --ignored evaluative_run --nocapture`
+    #[test]
+    #[ignore]
+    fn evaluative_run() {
+        let env_id = std::env::var("ENV").unwrap_or_else(|_| "cartpole".into());
+        let seed = env_f("SEED", 0.0) as u64;
+        let t = std::time::Instant::now();
+        let expert = train_expert(&env_id, seed).unwrap();
+        let e = rollout::evaluate(&env_id, &expert, 10, 7)
+            .unwrap()
+            .mean_return;
+        eprintln!("expert {e:.1} in {:.1}s", t.elapsed().as_secs_f64());
+        let rule = match std::env::var("RULE").as_deref().unwrap_or("tamer") {
+            "tamer" => Combination::Tamer {
+                temperature: env_f("TEMP", 0.0) as f32,
+            },
+            "shaping" => Combination::RewardShaping,
+            "biasing" => Combination::ActionBiasing,
+            "sharing" => Combination::ControlSharing,
+            _ => Combination::PolicyShaping { consistency: 0.8 },
+        };
+        let mut cfg = LearnerConfig::for_env(&env_id, seed);
+        let mut ev = EvaluativeLearning::new(
+            rule,
+            BetaSchedule::Constant {
+                initial: env_f("BETA", 1.0) as f32,
+            },
+        );
+        ev.h.steps = env_f("HSTEPS", 300.0) as usize;
+        ev.h.hidden = env_f("HIDDEN", 64.0) as usize;
+        ev.credit_from_s = env_f("FROM", 4.0) as f32;
+        ev.use_env_reward = std::env::var_os("ENVREWARD").is_some();
+        if std::env::var("GAMMA").is_ok_and(|v| !v.is_empty()) {
+            ev.credit_shape = crate::config::CreditShape::Gamma {
+                shape: 2.0,
+                scale: 0.28,
+            };
+        }
+        if std::env::var_os("SABL").is_some() {
+            ev.silence = SilenceModel::Sabl;
+        }
+        cfg.evaluative = Some(ev);
+        let fps = env_f("FPS", 50.0) as f32;
+        let run = FeedbackRunConfig {
+            presses: env_f("PRESSES", 400.0) as usize,
+            pairs: env_f("PAIRS", 0.0) as usize,
+            watch_steps: (env_f("WATCH", 8.0) * fps as f64) as usize,
+            display_fps: fps,
+            refit_every_presses: env_f("REFIT", 20.0) as usize,
+            refit_every_pairs: 10,
+            eval_episodes: 20,
+        };
+        let teacher = EvaluativeTeacher {
+            interval_s: env_f("INTERVAL", 1.0) as f32,
+            max_delay_s: env_f("MAXD", 4.0) as f32,
+            ..EvaluativeTeacher::default()
+        };
+        let out = simulate_feedback(cfg, &run, &Teacher::Oracle, &teacher, Some(&expert)).unwrap();
+        eprintln!(
+            "RESULT mean {:.1} presses {} pairs {} trainer_s {:.0} steps {} refits {} fit {:?} wall {:.1}s",
+            out.evaluation.mean_return,
+            out.presses,
+            out.pairs,
+            out.trainer_seconds,
+            out.env_steps,
+            out.h_refits,
+            out.last_h_fit,
+            out.wall_seconds
+        );
+    }
+}
