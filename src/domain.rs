@@ -102,6 +102,10 @@ id_type!(
     /// Row id of a trainer (a person, a simulated teacher, or an admin).
     TrainerId
 );
+id_type!(
+    /// Row id of a watch clip (consecutive segments of one episode, watched for presses).
+    WatchClipId
+);
 
 /// An environment id as written by users: lower-case letters, digits and dashes.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]

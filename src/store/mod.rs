@@ -10,6 +10,7 @@ mod segments;
 mod stats;
 mod tasks;
 mod trainers;
+mod watch;
 
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
@@ -21,6 +22,7 @@ pub use segments::{NewClientSegment, NewSegment, SegmentRow};
 pub use stats::ExperimentGauges;
 pub use tasks::{TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
+pub use watch::{NewPress, NewWatchClip, PressBatchOutcome, PressRow, WatchClipRow};
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;

@@ -1,0 +1,627 @@
+//! Evaluative feedback: watch clips of the current policy, the good / bad presses given while watching, and who watched how far.
+
+use super::{now_ms, Store, StoreError};
+use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
+
+/// A clip for trainers to watch, as the worker makes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewWatchClip {
+    pub policy_version: i64,
+    pub h_version: i64,
+    /// Playback frames per second of the whole clip.
+    pub fps: f64,
+    /// Total frames over all its segments.
+    pub frames: i64,
+    pub steps_per_frame: i64,
+    /// Consecutive steps of one episode, in playing order.
+    pub segment_ids: Vec<SegmentId>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct WatchClipRow {
+    pub id: WatchClipId,
+    pub experiment_id: ExperimentId,
+    pub policy_version: i64,
+    pub h_version: i64,
+    pub fps: f64,
+    pub frames: i64,
+    pub steps_per_frame: i64,
+    pub segment_ids: Vec<SegmentId>,
+    pub created_at: i64,
+}
+
+/// One press as it is stored: the value is the server's, looked up in the vocabulary.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewPress {
+    /// Global frame index within the clip on screen at the key event.
+    pub frame: i64,
+    pub word: String,
+    pub value: f64,
+    /// Frames per second shown at the press (clip fps × the trainer's speed).
+    pub display_fps: f64,
+    /// The browser's wall clock at the key event, Unix ms.
+    pub client_at_ms: Option<i64>,
+    /// The browser's id for this press; a second press with the same id is a duplicate.
+    pub client_event_id: String,
+}
+
+/// What a batch of presses did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PressBatchOutcome {
+    /// Stored now.
+    pub accepted: usize,
+    /// Stored before (the same trainer sent the same client event id): no new row.
+    pub duplicates: usize,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PressRow {
+    pub id: i64,
+    pub clip_id: WatchClipId,
+    pub trainer_id: TrainerId,
+    pub frame: i64,
+    pub word: String,
+    pub value: f64,
+    pub display_fps: f64,
+    pub client_at_ms: Option<i64>,
+    pub created_at: i64,
+}
+
+type ClipTuple = (i64, i64, i64, i64, f64, i64, i64, String, i64);
+
+const CLIP_COLUMNS: &str = "c.id, c.experiment_id, c.policy_version, c.h_version, c.fps, \
+                            c.frames, c.steps_per_frame, c.segment_ids, c.created_at";
+
+fn clip_from(r: ClipTuple) -> Result<WatchClipRow, StoreError> {
+    // A clip whose segment list does not parse is a corrupt row: an error, not an empty clip.
+    let ids: Vec<i64> = serde_json::from_str(&r.7).map_err(|e| StoreError::Decode(Box::new(e)))?;
+    Ok(WatchClipRow {
+        id: WatchClipId(r.0),
+        experiment_id: ExperimentId(r.1),
+        policy_version: r.2,
+        h_version: r.3,
+        fps: r.4,
+        frames: r.5,
+        steps_per_frame: r.6,
+        segment_ids: ids.into_iter().map(SegmentId).collect(),
+        created_at: r.8,
+    })
+}
+
+type PressTuple = (i64, i64, i64, i64, String, f64, f64, Option<i64>, i64);
+
+fn press_from(r: PressTuple) -> PressRow {
+    PressRow {
+        id: r.0,
+        clip_id: WatchClipId(r.1),
+        trainer_id: TrainerId(r.2),
+        frame: r.3,
+        word: r.4,
+        value: r.5,
+        display_fps: r.6,
+        client_at_ms: r.7,
+        created_at: r.8,
+    }
+}
+
+impl Store {
+    pub async fn insert_watch_clip(
+        &self,
+        experiment: ExperimentId,
+        clip: &NewWatchClip,
+    ) -> Result<WatchClipId, StoreError> {
+        let segment_ids =
+            serde_json::to_string(&clip.segment_ids.iter().map(|s| s.0).collect::<Vec<i64>>())
+                .map_err(|e| StoreError::Encode(Box::new(e)))?;
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO watch_clips (experiment_id, policy_version, h_version, fps, frames,
+             steps_per_frame, segment_ids, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(experiment.0)
+        .bind(clip.policy_version)
+        .bind(clip.h_version)
+        .bind(clip.fps)
+        .bind(clip.frames)
+        .bind(clip.steps_per_frame)
+        .bind(segment_ids)
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await?;
+        Ok(WatchClipId(id))
+    }
+
+    pub async fn watch_clip(&self, id: WatchClipId) -> Result<Option<WatchClipRow>, StoreError> {
+        let sql = format!("SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.id = ?");
+        let row: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(id.0)
+            .fetch_optional(self.pool())
+            .await?;
+        row.map(clip_from).transpose()
+    }
+
+    /// The newest clip of `experiment` that `trainer` has not watched (the newest shows the
+    /// latest policy), or `None`.
+    pub async fn next_watch_clip(
+        &self,
+        experiment: ExperimentId,
+        trainer: TrainerId,
+    ) -> Result<Option<WatchClipRow>, StoreError> {
+        self.next_watch_clip_except(experiment, trainer, &[]).await
+    }
+
+    /// Like [`Store::next_watch_clip`], skipping the clips in `exclude` (e.g. the one the
+    /// trainer's page is playing, whose view may not be recorded yet).
+    pub async fn next_watch_clip_except(
+        &self,
+        experiment: ExperimentId,
+        trainer: TrainerId,
+        exclude: &[WatchClipId],
+    ) -> Result<Option<WatchClipRow>, StoreError> {
+        let exclude_json = serde_json::to_string(&exclude.iter().map(|c| c.0).collect::<Vec<_>>())
+            .map_err(|e| StoreError::Encode(Box::new(e)))?;
+        let sql = format!(
+            "SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.experiment_id = ?1
+             AND NOT EXISTS (SELECT 1 FROM watch_views v WHERE v.clip_id = c.id AND v.trainer_id = ?2)
+             AND c.id NOT IN (SELECT value FROM json_each(?3))
+             ORDER BY c.id DESC LIMIT 1"
+        );
+        let row: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(experiment.0)
+            .bind(trainer.0)
+            .bind(exclude_json)
+            .fetch_optional(self.pool())
+            .await?;
+        row.map(clip_from).transpose()
+    }
+
+    /// Clips nobody has watched yet, made after the newest clip somebody has watched: the
+    /// stock the worker keeps `watch_ahead` deep.
+    pub async fn count_unwatched_clips(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM watch_clips c WHERE c.experiment_id = ?1
+             AND c.id > COALESCE((SELECT MAX(v.clip_id) FROM watch_views v
+                                  JOIN watch_clips w ON w.id = v.clip_id
+                                  WHERE w.experiment_id = ?1), 0)",
+        )
+        .bind(experiment.0)
+        .fetch_one(self.pool())
+        .await
+    }
+
+    /// Stores a batch of presses on one clip and how far the trainer watched it, in one
+    /// transaction (acknowledged only after the commit). A press whose client event id this
+    /// trainer sent before is a duplicate and makes no row. The view's frames watched only
+    /// grows: the larger of the stored one, `frames_watched` and the last pressed frame + 1.
+    pub async fn insert_presses(
+        &self,
+        experiment: ExperimentId,
+        clip: WatchClipId,
+        trainer: TrainerId,
+        presses: &[NewPress],
+        frames_watched: Option<i64>,
+    ) -> Result<PressBatchOutcome, StoreError> {
+        let mut outcome = PressBatchOutcome::default();
+        let watched = presses
+            .iter()
+            .map(|p| p.frame + 1)
+            .chain(frames_watched)
+            .max();
+        let Some(watched) = watched else {
+            return Ok(outcome);
+        };
+        let now = now_ms();
+        let mut tx = self.pool().begin().await?;
+        for press in presses {
+            let done = sqlx::query(
+                "INSERT INTO presses (experiment_id, clip_id, trainer_id, frame, word, value,
+                 display_fps, client_at_ms, client_event_id, created_at)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+                 ON CONFLICT (trainer_id, client_event_id) DO NOTHING",
+            )
+            .bind(experiment.0)
+            .bind(clip.0)
+            .bind(trainer.0)
+            .bind(press.frame)
+            .bind(&press.word)
+            .bind(press.value)
+            .bind(press.display_fps)
+            .bind(press.client_at_ms)
+            .bind(&press.client_event_id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+            if done.rows_affected() == 1 {
+                outcome.accepted += 1;
+            } else {
+                outcome.duplicates += 1;
+            }
+        }
+        sqlx::query(
+            "INSERT INTO watch_views (clip_id, trainer_id, frames_watched, updated_at)
+             VALUES (?, ?, ?, ?)
+             ON CONFLICT (clip_id, trainer_id) DO UPDATE SET
+               frames_watched = MAX(frames_watched, excluded.frames_watched),
+               updated_at = excluded.updated_at",
+        )
+        .bind(clip.0)
+        .bind(trainer.0)
+        .bind(watched.max(0))
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    /// Presses of `experiment` with id > `after_id`, oldest first (a cursor for export and
+    /// for the learner).
+    pub async fn presses_after(
+        &self,
+        experiment: ExperimentId,
+        after_id: i64,
+        limit: i64,
+    ) -> Result<Vec<PressRow>, StoreError> {
+        let rows: Vec<PressTuple> = sqlx::query_as(
+            "SELECT id, clip_id, trainer_id, frame, word, value, display_fps, client_at_ms,
+             created_at FROM presses WHERE experiment_id = ? AND id > ? ORDER BY id LIMIT ?",
+        )
+        .bind(experiment.0)
+        .bind(after_id)
+        .bind(limit)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows.into_iter().map(press_from).collect())
+    }
+
+    /// Every (clip, trainer, frames watched) of `experiment`, by clip then trainer.
+    pub async fn watch_views(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Vec<(WatchClipId, TrainerId, i64)>, StoreError> {
+        let rows: Vec<(i64, i64, i64)> = sqlx::query_as(
+            "SELECT v.clip_id, v.trainer_id, v.frames_watched FROM watch_views v
+             JOIN watch_clips c ON c.id = v.clip_id WHERE c.experiment_id = ?
+             ORDER BY v.clip_id, v.trainer_id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(c, t, n)| (WatchClipId(c), TrainerId(t), n))
+            .collect())
+    }
+
+    pub async fn count_presses(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM presses WHERE experiment_id = ?")
+            .bind(experiment.0)
+            .fetch_one(self.pool())
+            .await
+    }
+
+    /// Presses one trainer gave in one experiment.
+    pub async fn count_presses_by(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<i64, StoreError> {
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM presses WHERE trainer_id = ? AND experiment_id = ?",
+        )
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .fetch_one(self.pool())
+        .await
+    }
+
+    /// Presses of `experiment` per word, the most pressed first.
+    pub async fn press_counts_by_word(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Vec<(String, i64)>, StoreError> {
+        sqlx::query_as(
+            "SELECT word, COUNT(*) FROM presses WHERE experiment_id = ?
+             GROUP BY word ORDER BY COUNT(*) DESC, word",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await
+    }
+
+    pub async fn count_watch_clips(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM watch_clips WHERE experiment_id = ?")
+            .bind(experiment.0)
+            .fetch_one(self.pool())
+            .await
+    }
+
+    /// The Ĥ version of the newest watch clip of `experiment`, if it has any.
+    pub async fn latest_h_version(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Option<i64>, StoreError> {
+        sqlx::query_scalar(
+            "SELECT h_version FROM watch_clips WHERE experiment_id = ? ORDER BY id DESC LIMIT 1",
+        )
+        .bind(experiment.0)
+        .fetch_optional(self.pool())
+        .await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::{NewExperiment, NewSegment, Role};
+
+    struct Fixture {
+        _dir: tempfile::TempDir,
+        store: Store,
+        experiment: ExperimentId,
+        segments: Vec<SegmentId>,
+        alice: TrainerId,
+        bob: TrainerId,
+    }
+
+    async fn fixture() -> Fixture {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("store");
+        let experiment = store
+            .create_experiment(&NewExperiment {
+                name: "watch-me".into(),
+                env_id: "cartpole".into(),
+                config_json: "{}".into(),
+            })
+            .await
+            .expect("experiment");
+        let mut segments = Vec::new();
+        for i in 0..3 {
+            let id = store
+                .insert_segment(
+                    experiment,
+                    &NewSegment {
+                        policy_version: 1,
+                        env_seed: 7,
+                        start_step: i * 20,
+                        length: 20,
+                        data_json: "{}".into(),
+                        true_return: 20.0,
+                        clip_key: format!("{i:032}"),
+                        clip_meta_json: "{}".into(),
+                    },
+                )
+                .await
+                .expect("segment");
+            segments.push(id);
+        }
+        let alice = store
+            .create_trainer("alice", Role::Trainer, "hash-a")
+            .await
+            .expect("alice");
+        let bob = store
+            .create_trainer("bob", Role::Trainer, "hash-b")
+            .await
+            .expect("bob");
+        Fixture {
+            _dir: dir,
+            store,
+            experiment,
+            segments,
+            alice,
+            bob,
+        }
+    }
+
+    fn clip(f: &Fixture, policy_version: i64) -> NewWatchClip {
+        NewWatchClip {
+            policy_version,
+            h_version: policy_version * 10,
+            fps: 12.5,
+            frames: 60,
+            steps_per_frame: 2,
+            segment_ids: f.segments.clone(),
+        }
+    }
+
+    fn press(id: &str, frame: i64, word: &str, value: f64) -> NewPress {
+        NewPress {
+            frame,
+            word: word.into(),
+            value,
+            display_fps: 12.5,
+            client_at_ms: Some(1_700_000_000_000 + frame),
+            client_event_id: id.into(),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_watch_clip_reads_back_as_written() {
+        let f = fixture().await;
+        let id = f
+            .store
+            .insert_watch_clip(f.experiment, &clip(&f, 3))
+            .await
+            .unwrap();
+        let row = f.store.watch_clip(id).await.unwrap().expect("stored");
+        assert_eq!(row.experiment_id, f.experiment);
+        assert_eq!((row.policy_version, row.h_version), (3, 30));
+        assert_eq!((row.fps, row.frames, row.steps_per_frame), (12.5, 60, 2));
+        assert_eq!(row.segment_ids, f.segments);
+        assert!(row.created_at > 0);
+        assert_eq!(f.store.watch_clip(WatchClipId(999)).await.unwrap(), None);
+        assert_eq!(
+            f.store.latest_h_version(f.experiment).await.unwrap(),
+            Some(30)
+        );
+        assert_eq!(f.store.count_watch_clips(f.experiment).await.unwrap(), 1);
+    }
+
+    #[tokio::test]
+    async fn each_trainer_gets_the_newest_clip_they_have_not_watched() {
+        let f = fixture().await;
+        let s = &f.store;
+        assert_eq!(
+            s.next_watch_clip(f.experiment, f.alice).await.unwrap(),
+            None
+        );
+        let old = s
+            .insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        let new = s
+            .insert_watch_clip(f.experiment, &clip(&f, 2))
+            .await
+            .unwrap();
+        let next = |t| async move {
+            s.next_watch_clip(f.experiment, t)
+                .await
+                .unwrap()
+                .map(|c| c.id)
+        };
+        assert_eq!(next(f.alice).await, Some(new));
+        s.insert_presses(f.experiment, new, f.alice, &[], Some(10))
+            .await
+            .unwrap();
+        assert_eq!(next(f.alice).await, Some(old), "then the older one");
+        assert_eq!(next(f.bob).await, Some(new), "bob has watched nothing");
+        let except = s
+            .next_watch_clip_except(f.experiment, f.bob, &[new])
+            .await
+            .unwrap()
+            .map(|c| c.id);
+        assert_eq!(except, Some(old));
+        s.insert_presses(f.experiment, old, f.alice, &[], Some(0))
+            .await
+            .unwrap();
+        assert_eq!(next(f.alice).await, None);
+    }
+
+    #[tokio::test]
+    async fn unwatched_clips_are_those_after_the_newest_watched_one() {
+        let f = fixture().await;
+        let s = &f.store;
+        let a = s
+            .insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        let b = s
+            .insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        s.insert_watch_clip(f.experiment, &clip(&f, 2))
+            .await
+            .unwrap();
+        assert_eq!(s.count_unwatched_clips(f.experiment).await.unwrap(), 3);
+        s.insert_presses(f.experiment, a, f.bob, &[], Some(5))
+            .await
+            .unwrap();
+        assert_eq!(s.count_unwatched_clips(f.experiment).await.unwrap(), 2);
+        // Watching b makes a (older, skipped) stale too: only the clip after b is ahead.
+        s.insert_presses(f.experiment, b, f.alice, &[], Some(5))
+            .await
+            .unwrap();
+        assert_eq!(s.count_unwatched_clips(f.experiment).await.unwrap(), 1);
+    }
+
+    #[tokio::test]
+    async fn a_retried_batch_counts_duplicates_and_writes_no_second_row() {
+        let f = fixture().await;
+        let s = &f.store;
+        let c = s
+            .insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        let batch = [press("e1", 4, "good", 1.0), press("e2", 30, "bad", -1.0)];
+        let first = s
+            .insert_presses(f.experiment, c, f.alice, &batch, Some(20))
+            .await
+            .unwrap();
+        assert_eq!(
+            first,
+            PressBatchOutcome {
+                accepted: 2,
+                duplicates: 0
+            }
+        );
+        let again = s
+            .insert_presses(f.experiment, c, f.alice, &batch, Some(12))
+            .await
+            .unwrap();
+        assert_eq!(
+            again,
+            PressBatchOutcome {
+                accepted: 0,
+                duplicates: 2
+            }
+        );
+        // The same client id from another trainer is another press.
+        let bobs = s
+            .insert_presses(f.experiment, c, f.bob, &batch[..1], None)
+            .await
+            .unwrap();
+        assert_eq!(bobs.accepted, 1);
+        assert_eq!(s.count_presses(f.experiment).await.unwrap(), 3);
+        assert_eq!(s.count_presses_by(f.alice, f.experiment).await.unwrap(), 2);
+        let rows = s.presses_after(f.experiment, 0, 10).await.unwrap();
+        assert_eq!(rows.len(), 3);
+        assert_eq!(
+            (
+                rows[0].clip_id,
+                rows[0].trainer_id,
+                rows[0].frame,
+                rows[0].word.as_str(),
+                rows[0].value
+            ),
+            (c, f.alice, 4, "good", 1.0)
+        );
+        assert_eq!(rows[0].client_at_ms, Some(1_700_000_000_004));
+        assert_eq!(rows[1].display_fps, 12.5);
+        let page = s.presses_after(f.experiment, rows[0].id, 1).await.unwrap();
+        assert_eq!(page.len(), 1);
+        assert_eq!(page[0].id, rows[1].id);
+        // Frames watched only grows: 31 from alice's press on frame 30, not her later 12.
+        let views = s.watch_views(f.experiment).await.unwrap();
+        assert_eq!(views, vec![(c, f.alice, 31), (c, f.bob, 5)]);
+        let by_word = s.press_counts_by_word(f.experiment).await.unwrap();
+        assert_eq!(
+            by_word,
+            vec![("good".to_string(), 2), ("bad".to_string(), 1)]
+        );
+    }
+
+    #[tokio::test]
+    async fn an_empty_batch_without_frames_watched_writes_nothing() {
+        let f = fixture().await;
+        let c = f
+            .store
+            .insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        let outcome = f
+            .store
+            .insert_presses(f.experiment, c, f.alice, &[], None)
+            .await
+            .unwrap();
+        assert_eq!(outcome, PressBatchOutcome::default());
+        assert!(f.store.watch_views(f.experiment).await.unwrap().is_empty());
+    }
+
+    #[tokio::test]
+    async fn a_failing_batch_leaves_no_half_written_rows() {
+        let f = fixture().await;
+        let c = f
+            .store
+            .insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        // The second press breaks the table's CHECK: the first must not stay behind.
+        let batch = [press("ok", 1, "good", 1.0), press("bad", -3, "good", 1.0)];
+        assert!(f
+            .store
+            .insert_presses(f.experiment, c, f.alice, &batch, Some(2))
+            .await
+            .is_err());
+        assert_eq!(f.store.count_presses(f.experiment).await.unwrap(), 0);
+        assert!(f.store.watch_views(f.experiment).await.unwrap().is_empty());
+    }
+}
