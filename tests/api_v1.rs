@@ -112,6 +112,9 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         ("POST", "/api/v1/trainers/{id}/pause"),
         ("POST", "/api/v1/trainers/{id}/resume"),
         ("GET", "/api/v1/me"),
+        ("GET", "/api/v1/watch/next"),
+        ("POST", "/api/v1/watch/{clip_id}/presses"),
+        ("GET", "/api/v1/experiments/{id}/presses"),
     ];
     for (method, path) in expected {
         assert!(

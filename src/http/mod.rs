@@ -14,6 +14,7 @@ mod metrics;
 mod model_files;
 mod openapi;
 mod pages;
+mod watch;
 
 pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, EXTERNAL_ENV};
 pub use auth::{

@@ -1,6 +1,6 @@
 //! The OpenAPI document of REST v1, generated from the handlers' annotations, and the JSON answers for unknown routes and methods.
 
-use super::{api, api_admin, crowd, external, metrics, model_files, AppState};
+use super::{api, api_admin, crowd, external, metrics, model_files, watch, AppState};
 use axum::http::{Method, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -79,6 +79,7 @@ pub fn general_router() -> OpenApiRouter<AppState> {
         .merge(api::router())
         .merge(api_admin::router())
         .merge(crowd::router())
+        .merge(watch::router())
         .merge(model_files::router())
         .merge(metrics::router())
         .routes(routes!(openapi_json))
