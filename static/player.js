@@ -4,6 +4,8 @@
 // requestAnimationFrame loop so they always show the same frame index. Clips a client
 // uploaded as video (format "webm" / "mp4") are played by VideoPlayer, which seeks the
 // video to frame i's time and draws it, so the same clock steps them frame by frame.
+// ClipPlayer.preload and ClipPlayer.drawTile also serve the watch page, which plays the
+// filmstrips of several segments back to back on one canvas.
 'use strict';
 
 (function (global) {
@@ -154,6 +156,15 @@
     }
   }
 
+  // Draws tile `frame` of a filmstrip `image` laid out as `clip` ({width, height, columns})
+  // onto `context`, scaled to `dw` × `dh` pixels at the origin.
+  function drawTile(context, image, clip, frame, dw, dh) {
+    const { width, height, columns } = clip;
+    const sx = (frame % columns) * width;
+    const sy = Math.floor(frame / columns) * height;
+    context.drawImage(image, sx, sy, width, height, 0, 0, dw, dh);
+  }
+
   class ClipPlayer {
     // `clip` = {url, frames, fps, width, height, columns, rows[, format]}.
     constructor(canvas, clip) {
@@ -202,9 +213,7 @@
         return;
       }
       if (frame === this.shown && !force) return;
-      const sx = (frame % columns) * width;
-      const sy = Math.floor(frame / columns) * height;
-      this.context.drawImage(this.image, sx, sy, width, height, 0, 0, width, height);
+      drawTile(this.context, this.image, this.clip, frame, width, height);
       this.shown = frame;
     }
 
@@ -313,6 +322,7 @@
   }
 
   Lockstep.SPEEDS = SPEEDS;
+  ClipPlayer.drawTile = drawTile;
   global.ClipPlayer = ClipPlayer;
   global.VideoPlayer = VideoPlayer;
   global.Lockstep = Lockstep;

@@ -1,10 +1,12 @@
-//! Pages for people: joining by invite or recruiting platform, instructions, /label, and the completion page, with the trainer session cookie.
+//! Pages for people: where to go next, joining by invite or recruiting platform, instructions, /label, /watch, and the completion page, with the trainer session cookie.
 
 use super::auth::session_cookie;
 use super::crowd::{self, experiment_config};
+use super::watch::watch_experiment;
 use super::{
     check_csrf, hash_token, new_token, AppError, AppState, Caller, MaybeCaller, SESSION_COOKIE,
 };
+use crate::config::{ExperimentConfig, FeedbackMode};
 use crate::domain::{ExperimentId, TrainerId};
 use crate::store::{ExperimentRow, InviteRefusal, NewEnrolment, NewTrainer, Role, TrainerRow};
 use askama::Template;
@@ -20,8 +22,9 @@ use std::collections::HashMap;
 
 pub fn router() -> Router<AppState> {
     Router::new()
-        .route("/", get(|| async { Redirect::to("/label") }))
+        .route("/", get(home))
         .route("/label", get(label_page))
+        .route("/watch", get(watch_page))
         .route("/join/{code}", get(join))
         .route(
             "/instructions",
@@ -30,6 +33,7 @@ pub fn router() -> Router<AppState> {
         .route("/done", get(done_page))
         .route("/static/player.js", get(player_js))
         .route("/static/label.js", get(label_js))
+        .route("/static/watch.js", get(watch_js))
         .route("/static/style.css", get(style_css))
 }
 
@@ -41,6 +45,31 @@ struct LabelPairPage {
     experiment: String,
     labels: i64,
     quota: Option<usize>,
+    /// The experiment also takes good / bad presses: a link to /watch.
+    watch_link: Option<String>,
+}
+
+/// One button of the watch page.
+struct WordButton {
+    word: String,
+    label: String,
+    key: String,
+    /// The value as shown, e.g. "+1" or "−5".
+    value_text: String,
+    /// "positive", "negative" or "neutral", for the button's colour.
+    tone: &'static str,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "label_watch.html")]
+struct LabelWatchPage {
+    title: String,
+    experiment: i64,
+    words: Vec<WordButton>,
+    /// Presses this trainer has given in this experiment so far.
+    presses: i64,
+    /// The experiment also takes comparisons of pairs: a link to /label.
+    label_link: Option<String>,
 }
 
 /// A page that only says something: a refused invite, an MTurk preview, an error.
@@ -50,7 +79,8 @@ struct MessagePage {
     title: String,
     heading: String,
     message: String,
-    link: Option<(String, String)>,
+    /// Where to go from here: (href, text).
+    links: Vec<(String, String)>,
 }
 
 #[derive(Template, WebTemplate)]
@@ -61,6 +91,10 @@ struct InstructionsPage {
     /// Rendered from the experiment's Markdown with raw HTML and script links removed.
     body_html: String,
     csrf: String,
+    /// The experiment takes both kinds of feedback: a second button starts on /watch.
+    both: bool,
+    /// It takes only presses: the button says so.
+    watch_only: bool,
 }
 
 #[derive(Template, WebTemplate)]
@@ -82,9 +116,18 @@ fn message(status: StatusCode, heading: &str, text: &str) -> Response {
         title: format!("{heading} — Clicker"),
         heading: heading.into(),
         message: text.into(),
-        link: None,
+        links: Vec::new(),
     };
     (status, page).into_response()
+}
+
+/// The page a trainer starts on in an experiment: /watch when it takes only presses,
+/// else /label (which links to /watch when it takes both).
+fn start_path(id: ExperimentId, config: &ExperimentConfig) -> String {
+    match config.feedback {
+        FeedbackMode::Evaluative => format!("/watch?experiment={id}"),
+        FeedbackMode::Pairs | FeedbackMode::Both => format!("/label?experiment={id}"),
+    }
 }
 
 /// One year: the session outlives a study; it is only an identity, not a privilege.
@@ -178,6 +221,7 @@ async fn label_page(
         experiment: String::new(),
         labels: 0,
         quota: None,
+        watch_link: None,
     };
     if let Some(id) = scope {
         let Some(row) = state.store.experiment(id).await? else {
@@ -189,6 +233,10 @@ async fn label_page(
             return Ok(with_cookie(page, set_cookie));
         };
         let config = experiment_config(&row);
+        if !config.feedback.wants_pairs() {
+            let to = format!("/watch?experiment={id}");
+            return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
+        }
         // Opening an experiment's page makes the visitor one of its trainers, so its
         // instructions, quota and completion code apply to them.
         state
@@ -215,7 +263,164 @@ async fn label_page(
         page.experiment = id.to_string();
         page.labels = progress.labels;
         page.quota = progress.quota;
+        page.watch_link = config
+            .feedback
+            .wants_presses()
+            .then(|| format!("/watch?experiment={id}"));
     }
+    Ok(with_cookie(page.into_response(), set_cookie))
+}
+
+/// `/`: where to go next. A trainer in an experiment that takes only presses goes to
+/// /watch, one that takes both chooses, everyone else labels pairs.
+async fn home(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Query(query): Query<ExperimentQuery>,
+) -> Result<Response, AppError> {
+    let asked = match experiment_param(&query) {
+        Ok(asked) => asked,
+        Err(page) => return Ok(page),
+    };
+    let scope = match session_trainer(&state, &headers).await? {
+        Some(trainer) => crowd::scope(&state, trainer.id, asked).await?,
+        None => asked,
+    };
+    let Some(row) = (match scope {
+        Some(id) => state.store.experiment(id).await?,
+        None => None,
+    }) else {
+        return Ok(Redirect::to("/label").into_response());
+    };
+    let config = experiment_config(&row);
+    if config.feedback != FeedbackMode::Both {
+        return Ok(Redirect::to(&start_path(row.id, &config)).into_response());
+    }
+    let page = MessagePage {
+        title: "Where to start — Clicker".into(),
+        heading: "Two ways to help".into(),
+        message: "Compare pairs of short clips and say which is better, or watch the agent \
+                  act and press good or bad while it does."
+            .into(),
+        links: vec![
+            (
+                format!("/label?experiment={}", row.id),
+                "Compare pairs of clips".into(),
+            ),
+            (
+                format!("/watch?experiment={}", row.id),
+                "Watch and press good / bad".into(),
+            ),
+        ],
+    };
+    Ok(with_cookie(page.into_response(), None))
+}
+
+fn word_button(w: &crate::config::FeedbackWord) -> WordButton {
+    let value_text = if w.value > 0.0 {
+        format!("+{}", w.value)
+    } else if w.value < 0.0 {
+        format!("\u{2212}{}", -w.value)
+    } else {
+        "0".into()
+    };
+    WordButton {
+        word: w.word.clone(),
+        label: w.label.clone(),
+        key: w.key.clone(),
+        value_text,
+        tone: if w.value > 0.0 {
+            "positive"
+        } else if w.value < 0.0 {
+            "negative"
+        } else {
+            "neutral"
+        },
+    }
+}
+
+/// `/watch`: the agent plays continuously and the trainer presses good / bad (or the
+/// experiment's other words) while it does.
+async fn watch_page(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Query(query): Query<ExperimentQuery>,
+) -> Result<Response, AppError> {
+    let asked = match experiment_param(&query) {
+        Ok(asked) => asked,
+        Err(page) => return Ok(page),
+    };
+    let (trainer, set_cookie) = ensure_session(&state, &headers).await?;
+    let row = match watch_experiment(&state, trainer, asked).await {
+        Ok(row) => row,
+        Err(AppError::NotFound(_)) => {
+            let page = if asked.is_some() {
+                message(
+                    StatusCode::NOT_FOUND,
+                    "No such study",
+                    "This link points to a study that does not exist (any more).",
+                )
+            } else {
+                message(
+                    StatusCode::NOT_FOUND,
+                    "Nothing to watch",
+                    "No study is asking for good / bad feedback right now.",
+                )
+            };
+            return Ok(with_cookie(page, set_cookie));
+        }
+        Err(e) => return Err(e),
+    };
+    let id = row.id;
+    let config = experiment_config(&row);
+    if !config.feedback.wants_presses() {
+        let page = MessagePage {
+            title: "Compare clips instead — Clicker".into(),
+            heading: "This study compares clips".into(),
+            message: "This study asks you to pick the better of two clips, not to press good \
+                      or bad while the agent plays."
+                .into(),
+            links: vec![(
+                format!("/label?experiment={id}"),
+                "Compare pairs of clips".into(),
+            )],
+        };
+        return Ok(with_cookie(
+            (StatusCode::CONFLICT, page).into_response(),
+            set_cookie,
+        ));
+    }
+    state
+        .store
+        .enrol(trainer, id, &NewEnrolment::default())
+        .await?;
+    let seen = state
+        .store
+        .enrolments_of(trainer)
+        .await?
+        .into_iter()
+        .find(|e| e.experiment_id == id)
+        .and_then(|e| e.instructions_seen_at)
+        .is_some();
+    if !config.instructions.trim().is_empty() && !seen {
+        let to = format!("/instructions?experiment={id}");
+        return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
+    }
+    let page = LabelWatchPage {
+        title: "Watch and judge — Clicker".into(),
+        experiment: id.0,
+        words: config
+            .evaluative
+            .vocabulary
+            .iter()
+            .map(word_button)
+            .collect(),
+        presses: state.store.count_presses_by(trainer, id).await?,
+        label_link: config
+            .feedback
+            .wants_pairs()
+            .then(|| format!("/label?experiment={id}")),
+    };
     Ok(with_cookie(page.into_response(), set_cookie))
 }
 
@@ -415,7 +620,10 @@ async fn join(
         Some(token) => Some(session_cookie_header(token)?),
         None => None,
     };
-    let to = format!("/label?experiment={experiment}");
+    let to = match state.store.experiment(experiment).await? {
+        Some(row) => start_path(experiment, &experiment_config(&row)),
+        None => format!("/label?experiment={experiment}"),
+    };
     Ok(with_cookie(Redirect::to(&to).into_response(), cookie))
 }
 
@@ -522,6 +730,8 @@ async fn instructions_page(
         experiment: row.id.0,
         body_html: render_markdown(&config.instructions),
         csrf: caller.csrf.unwrap_or_default(),
+        both: config.feedback == FeedbackMode::Both,
+        watch_only: config.feedback == FeedbackMode::Evaluative,
     };
     Ok(with_cookie(page.into_response(), None))
 }
@@ -530,6 +740,9 @@ async fn instructions_page(
 struct InstructionsForm {
     experiment: i64,
     csrf: String,
+    /// "watch" from the second button of an experiment that takes both kinds of feedback.
+    #[serde(default)]
+    to: String,
 }
 
 async fn instructions_read(
@@ -539,13 +752,19 @@ async fn instructions_read(
 ) -> Result<Response, AppError> {
     check_csrf(&caller, &form.csrf)?;
     let id = ExperimentId(form.experiment);
-    state.experiment_or_404(id).await?;
+    let row = state.experiment_or_404(id).await?;
     state
         .store
         .enrol(caller.id, id, &NewEnrolment::default())
         .await?;
     state.store.mark_instructions_seen(caller.id, id).await?;
-    Ok(Redirect::to(&format!("/label?experiment={id}")).into_response())
+    let config = experiment_config(&row);
+    let to = if form.to == "watch" && config.feedback.wants_presses() {
+        format!("/watch?experiment={id}")
+    } else {
+        start_path(id, &config)
+    };
+    Ok(Redirect::to(&to).into_response())
 }
 
 async fn done_page(
@@ -609,6 +828,13 @@ async fn label_js() -> Response {
     static_file(
         "text/javascript; charset=utf-8",
         include_str!("../../static/label.js"),
+    )
+}
+
+async fn watch_js() -> Response {
+    static_file(
+        "text/javascript; charset=utf-8",
+        include_str!("../../static/watch.js"),
     )
 }
 

@@ -1,9 +1,9 @@
 //! TestApp: the real server on a random port with a fresh database, and typed helpers to drive it.
 #![allow(dead_code)]
 
-use clicker::config::{Config, ExperimentConfig, Secret};
-use clicker::domain::{ExperimentId, SegmentId, TaskId};
-use clicker::store::NewSegment;
+use clicker::config::{Config, ExperimentConfig, FeedbackMode, Secret};
+use clicker::domain::{ExperimentId, SegmentId, TaskId, WatchClipId};
+use clicker::store::{NewSegment, NewWatchClip};
 use clicker::App;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
@@ -176,6 +176,99 @@ impl TestApp {
             .insert_pair_task(experiment, ids[0], ids[1], 0.0, 1)
             .await
             .expect("task")
+    }
+
+    /// An experiment asking for `feedback`, otherwise with the default settings.
+    pub async fn experiment_with(&self, name: &str, feedback: FeedbackMode) -> ExperimentId {
+        self.app
+            .state
+            .create_experiment(&clicker::http::CreateExperiment {
+                name: name.into(),
+                env: "cartpole".into(),
+                config: ExperimentConfig {
+                    feedback,
+                    ..Default::default()
+                },
+            })
+            .await
+            .expect("experiment")
+            .id
+    }
+
+    /// A watch clip of `segments` consecutive rendered CartPole segments (20 steps each, the
+    /// cart moving right all along, so every frame differs), played at `fps`; returns its id
+    /// and its total frames.
+    pub async fn seed_watch_clip(
+        &self,
+        experiment: ExperimentId,
+        segments: usize,
+        fps: f64,
+    ) -> (WatchClipId, i64) {
+        let env = clicker::sim::make("cartpole").expect("cartpole");
+        let (w, h) = (
+            clicker::render::DEFAULT_WIDTH,
+            clicker::render::DEFAULT_HEIGHT,
+        );
+        let mut ids = Vec::new();
+        let mut frames = 0i64;
+        let mut steps_per_frame = 1;
+        for s in 0..segments {
+            let states: Vec<Vec<f32>> = (0..20)
+                .map(|t| {
+                    let step = (s * 20 + t) as f32;
+                    vec![-2.0 + 0.03 * step, (step * 0.1).sin() * 0.2]
+                })
+                .collect();
+            let key = clicker::render::clip_key("cartpole", &states, w, h);
+            let (png, meta) =
+                clicker::render::render_filmstrip(env.as_ref(), &states, w, h).expect("clip");
+            self.app
+                .state
+                .clips
+                .write(&key, "png", &png)
+                .expect("clip written");
+            frames += i64::from(meta.frames);
+            steps_per_frame = i64::from(meta.steps_per_frame);
+            let data = json!({
+                "env_seed": 3, "start_step": s * 20, "policy_version": 1,
+                "observations": vec![vec![0.0f32; 4]; 20], "actions": vec![vec![1.0f32]; 20],
+                "true_rewards": vec![1.0f32; 20], "render_states": states,
+            });
+            let id = self
+                .store()
+                .insert_segment(
+                    experiment,
+                    &NewSegment {
+                        policy_version: 1,
+                        env_seed: 3,
+                        start_step: (s * 20) as i64,
+                        length: 20,
+                        data_json: data.to_string(),
+                        true_return: 20.0,
+                        clip_key: key,
+                        clip_meta_json: serde_json::to_string(&meta).expect("meta"),
+                    },
+                )
+                .await
+                .expect("segment");
+            ids.push(id);
+        }
+        let clip = self
+            .store()
+            .insert_watch_clip(
+                experiment,
+                &NewWatchClip {
+                    policy_version: 1,
+                    h_version: 2,
+                    fps,
+                    frames,
+                    steps_per_frame,
+                    segment_ids: ids,
+                },
+            )
+            .await
+            .expect("watch clip");
+        (clip, frames)
     }
 
     pub async fn seed_segment(&self, experiment: ExperimentId, true_return: f64) -> SegmentId {

@@ -1,0 +1,537 @@
+// The /watch page: the current policy acts continuously — each clip's segments played back
+// to back, the next clip fetched and loaded before this one ends — and the trainer presses
+// good / bad (the experiment's words) while it does. Each press is stored with the frame on
+// screen at the key event; presses wait in memory and in localStorage and go out in batches
+// until the server has answered 200 for them.
+//
+// Hooks for browser tests: document.body.dataset.state is "waiting" | "playing" | "paused";
+// the canvas #watch-canvas (and #watch-app) carry data-clip and data-frame, the clip and the
+// global frame index drawn last.
+'use strict';
+
+(function () {
+  const API = '/api/v1';
+  const POLL_MS = 1000; // when no clip is ready (the server says Retry-After: 1)
+  const ERROR_POLL_MS = 10000; // after a refusal that may pass (e.g. a paused experiment)
+  const FLUSH_MS = 1000;
+  const RETRY_MAX_MS = 15000;
+  const PREFETCH_S = 2; // fetch the next clip this long before the current one ends
+  const BATCH_MAX = 200; // well under the server's 500 and fetch keepalive's 64 KB
+  const QUEUE_KEY = 'clicker.watch.queue';
+  const SPEEDS = [1, 0.5, 0.25];
+
+  const app = document.getElementById('watch-app');
+  if (!app || typeof ClipPlayer === 'undefined') return;
+  const canvas = document.getElementById('watch-canvas');
+  const context = canvas.getContext('2d');
+  const el = {
+    stage: document.getElementById('stage'),
+    waiting: document.getElementById('waiting'),
+    toast: document.getElementById('toast'),
+    frame: document.getElementById('frame'),
+    pause: document.getElementById('pause'),
+    speed: document.getElementById('speed'),
+    replay: document.getElementById('replay'),
+    sync: document.getElementById('sync'),
+    note: document.getElementById('note'),
+    error: document.getElementById('error'),
+    controls: Array.from(app.querySelectorAll('[data-control]')),
+  };
+  const words = Array.from(app.querySelectorAll('[data-word]')).map((button) => ({
+    word: button.dataset.word,
+    key: button.dataset.key,
+    label: button.dataset.label,
+    valueText: button.dataset.valueText,
+    button,
+  }));
+  const experiment = app.dataset.experiment || '';
+
+  // ---- playback state -------------------------------------------------------------------
+
+  let current = null; // the clip playing: {id, fps, frames, segments: [{first, frames, meta, image}]}
+  let next = null; // the clip to play after it, loaded
+  let previousId = null; // the clip before the current one (its view may still be in flight)
+  let fetching = false;
+  let pollAt = 0; // no clip request before this time (performance.now)
+  let position = 0; // in frames of the current clip, fractional
+  let speed = 1;
+  let paused = false;
+  let replaying = false; // no next clip came in time: the current one plays again meanwhile
+  let lastTime = null;
+  let shownClip = null; // what the canvas shows: the clip id and global frame drawn last
+  let shownFrame = -1;
+  let stopped = false; // the server refused us for good (401 / 403)
+
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+  function setState() {
+    const state = !current ? 'waiting' : paused ? 'paused' : 'playing';
+    document.body.dataset.state = state;
+    el.stage.classList.toggle('is-empty', !current);
+    el.waiting.hidden = !!current;
+    for (const w of words) w.button.disabled = !current;
+    for (const b of el.controls) b.disabled = !current;
+    el.pause.textContent = paused ? 'Play' : 'Pause';
+    el.speed.textContent = speed + '×';
+  }
+
+  function showError(message) {
+    el.error.textContent = message || '';
+    el.error.hidden = !message;
+  }
+
+  function showNote(message) {
+    el.note.textContent = message || '';
+    el.note.hidden = !message;
+  }
+
+  // ---- talking to the server ------------------------------------------------------------
+
+  class HttpError extends Error {
+    constructor(status, code, message) {
+      super(message);
+      this.status = status;
+      this.code = code;
+    }
+  }
+
+  async function errorFrom(response) {
+    let code = 'http_' + response.status;
+    let message = 'The server answered ' + response.status + '.';
+    try {
+      const body = await response.json();
+      if (body && body.error) {
+        code = body.error.code || code;
+        message = body.error.message || message;
+      }
+    } catch (_) {
+      // Not JSON: keep the generic message.
+    }
+    return new HttpError(response.status, code, message);
+  }
+
+  function transient(error) {
+    return !(error instanceof HttpError) || error.status >= 500 || error.status === 408 || error.status === 429;
+  }
+
+  // The next clip's description, or null with the seconds to wait when none is ready (204).
+  async function requestClip(exclude) {
+    const params = new URLSearchParams();
+    if (experiment) params.set('experiment', experiment);
+    if (exclude.length) params.set('exclude', exclude.join(','));
+    const response = await fetch(API + '/watch/next?' + params.toString(), {
+      credentials: 'same-origin',
+      headers: { Accept: 'application/json' },
+      cache: 'no-store',
+    });
+    if (response.status === 204) {
+      const after = Number(response.headers.get('retry-after'));
+      return { clip: null, retryMs: after > 0 ? after * 1000 : POLL_MS };
+    }
+    if (!response.ok) throw await errorFrom(response);
+    return { clip: await response.json(), retryMs: 0 };
+  }
+
+  // Loads every segment's filmstrip of a clip, so it plays through without a gap.
+  async function loadClip(clip) {
+    if (!clip || !Array.isArray(clip.segments) || clip.segments.length === 0 || !(clip.fps > 0)) {
+      throw new Error('the server sent a clip without segments');
+    }
+    const segments = await Promise.all(
+      clip.segments.map(async (s) => {
+        const meta = {
+          url: s.clip_url,
+          frames: s.frames,
+          fps: clip.fps,
+          width: s.width,
+          height: s.height,
+          columns: s.columns,
+          rows: s.rows,
+        };
+        const image = await ClipPlayer.preload(meta);
+        return { first: s.first_frame, frames: s.frames, meta, image };
+      }),
+    );
+    const total = segments.reduce((n, s) => Math.max(n, s.first + s.frames), 0);
+    return {
+      id: clip.clip_id,
+      fps: clip.fps,
+      frames: Math.max(1, Math.min(clip.frames, total)),
+      segments,
+    };
+  }
+
+  // Fetches and loads the clip after the current one, in the background.
+  async function fetchNext() {
+    fetching = true;
+    try {
+      const exclude = [current && current.id, previousId].filter((id) => id !== null && id !== undefined);
+      const { clip, retryMs } = await requestClip(exclude);
+      if (!clip) {
+        pollAt = performance.now() + retryMs;
+        return;
+      }
+      if (current && clip.clip_id === current.id) {
+        pollAt = performance.now() + POLL_MS;
+        return;
+      }
+      next = await loadClip(clip);
+      showError('');
+    } catch (error) {
+      if (error instanceof HttpError && !transient(error)) {
+        showError(error.message);
+        if (error.status === 401 || error.status === 403) stopped = true;
+        pollAt = performance.now() + ERROR_POLL_MS;
+      } else {
+        pollAt = performance.now() + POLL_MS * 2;
+      }
+    } finally {
+      fetching = false;
+    }
+  }
+
+  // ---- the render loop ------------------------------------------------------------------
+
+  function begin(clip, at) {
+    if (current) previousId = current.id;
+    current = clip;
+    position = Math.min(Math.max(at, 0), clip.frames - 1);
+    replaying = false;
+    showNote('');
+    const first = clip.segments[0].meta;
+    if (canvas.width !== first.width || canvas.height !== first.height) {
+      canvas.width = first.width;
+      canvas.height = first.height;
+    }
+    setState();
+  }
+
+  // The current clip reached its end: the next one takes over at once, or this one replays.
+  function clipEnded(overshoot) {
+    markWatched(current.id, current.frames);
+    dirty.add(current.id);
+    flushSoon();
+    if (next) {
+      const clip = next;
+      next = null;
+      begin(clip, overshoot);
+    } else {
+      position = overshoot % current.frames;
+      replaying = true;
+      showNote('Replaying while the agent’s next attempt is prepared…');
+    }
+  }
+
+  function segmentAt(frame) {
+    const segments = current.segments;
+    for (let i = segments.length - 1; i >= 0; i--) {
+      if (frame >= segments[i].first) return segments[i];
+    }
+    return segments[0];
+  }
+
+  function render() {
+    const frame = Math.min(Math.floor(position), current.frames - 1);
+    if (frame === shownFrame && current.id === shownClip) return;
+    const segment = segmentAt(frame);
+    const local = Math.min(frame - segment.first, segment.frames - 1);
+    ClipPlayer.drawTile(context, segment.image, segment.meta, local, canvas.width, canvas.height);
+    shownClip = current.id;
+    shownFrame = frame;
+    canvas.dataset.clip = app.dataset.clip = String(current.id);
+    canvas.dataset.frame = app.dataset.frame = String(frame);
+    el.frame.textContent = 'frame ' + (frame + 1) + ' / ' + current.frames;
+    markWatched(current.id, frame + 1);
+  }
+
+  function tick(now) {
+    requestAnimationFrame(tick);
+    if (!current && next) {
+      const clip = next;
+      next = null;
+      begin(clip, 0);
+    }
+    if (current) {
+      if (lastTime !== null && !paused) {
+        // A hidden tab pauses rAF; on return carry on rather than jump far ahead.
+        const dt = Math.min((now - lastTime) / 1000, 0.25);
+        position += dt * current.fps * speed;
+        if (position >= current.frames) clipEnded(position - current.frames);
+      }
+      if (replaying && next) {
+        // The replay only filled the wait: the new clip starts now.
+        const clip = next;
+        next = null;
+        begin(clip, 0);
+      }
+      render();
+    }
+    lastTime = now;
+    const remaining = current ? (current.frames - position) / (current.fps * speed) : 0;
+    const wanted = !current || replaying || remaining < PREFETCH_S;
+    if (wanted && !next && !fetching && !stopped && now >= pollAt) fetchNext();
+  }
+
+  // ---- presses --------------------------------------------------------------------------
+
+  // Presses not yet acknowledged: {id, clip, frame, word, at_ms, display_fps}.
+  let queue = loadQueue();
+  const sentIds = new Set(); // ids sent at least once from this page (a duplicate is then ours)
+  const watched = new Map(); // clip id → frames watched (highest frame reached + 1)
+  const reported = new Map(); // clip id → frames watched the server has
+  const dirty = new Set(); // clips whose frames watched should be sent even without presses
+  let saved = Number(app.dataset.saved || 0);
+  let inFlight = false;
+  let retryAt = 0;
+  let backoff = FLUSH_MS;
+
+  function loadQueue() {
+    try {
+      const stored = JSON.parse(localStorage.getItem(QUEUE_KEY) || '[]');
+      return Array.isArray(stored) ? stored.filter((p) => p && p.id && p.clip && p.word) : [];
+    } catch (_) {
+      return [];
+    }
+  }
+
+  function saveQueue() {
+    try {
+      if (queue.length) localStorage.setItem(QUEUE_KEY, JSON.stringify(queue));
+      else localStorage.removeItem(QUEUE_KEY);
+    } catch (_) {
+      // Storage may be unavailable (private mode); the queue in memory still holds the presses.
+    }
+  }
+
+  function markWatched(clip, frames) {
+    if ((watched.get(clip) || 0) < frames) watched.set(clip, frames);
+  }
+
+  let counter = 0;
+  function eventId() {
+    if (window.crypto && typeof window.crypto.randomUUID === 'function') return window.crypto.randomUUID();
+    counter += 1;
+    return Date.now().toString(36) + '-' + counter.toString(36) + '-' + Math.random().toString(36).slice(2, 12);
+  }
+
+  function showSync() {
+    const pending = queue.length;
+    el.sync.textContent = saved + ' saved' + (pending ? ' · ' + pending + ' pending' : '');
+  }
+
+  let toastTimer = null;
+  function acknowledge(w) {
+    const button = w.button;
+    button.classList.remove('flash');
+    void button.offsetWidth; // restart the animation on a quick second press
+    button.classList.add('flash');
+    el.toast.textContent = w.valueText + ' ' + w.label;
+    el.toast.className = 'toast show toast-' + (button.classList.contains('word-negative') ? 'negative' : 'positive');
+    clearTimeout(toastTimer);
+    toastTimer = setTimeout(() => {
+      el.toast.className = 'toast';
+    }, 700);
+  }
+
+  // Records a press on the frame the canvas shows right now.
+  function press(w) {
+    if (!current || shownClip === null) return;
+    queue.push({
+      id: eventId(),
+      clip: shownClip,
+      frame: shownFrame,
+      word: w.word,
+      at_ms: Date.now(),
+      display_fps: Math.round(current.fps * speed * 1000) / 1000,
+    });
+    saveQueue();
+    acknowledge(w);
+    showSync();
+  }
+
+  // The next request to send: up to BATCH_MAX presses of the oldest pending clip, with how
+  // far that clip was watched; or a clip whose frames watched alone is news.
+  function nextBatch() {
+    let clip = queue.length ? queue[0].clip : null;
+    if (clip === null) {
+      for (const id of dirty) {
+        if ((watched.get(id) || 0) > (reported.get(id) || -1)) {
+          clip = id;
+          break;
+        }
+        dirty.delete(id);
+      }
+    }
+    if (clip === null) return null;
+    const presses = queue.filter((p) => p.clip === clip).slice(0, BATCH_MAX);
+    const framesWatched = watched.get(clip);
+    return { clip, presses, framesWatched };
+  }
+
+  function send(batch, keepalive) {
+    const body = {
+      presses: batch.presses.map((p) => ({
+        id: p.id,
+        frame: p.frame,
+        word: p.word,
+        at_ms: p.at_ms,
+        display_fps: p.display_fps,
+      })),
+    };
+    if (batch.framesWatched !== undefined) body.frames_watched = batch.framesWatched;
+    return fetch(API + '/watch/' + encodeURIComponent(batch.clip) + '/presses', {
+      method: 'POST',
+      credentials: 'same-origin',
+      keepalive: !!keepalive,
+      headers: { 'Content-Type': 'application/json', Accept: 'application/json' },
+      body: JSON.stringify(body),
+    });
+  }
+
+  function settle(batch) {
+    const ids = new Set(batch.presses.map((p) => p.id));
+    queue = queue.filter((p) => !ids.has(p.id));
+    saveQueue();
+    if (batch.framesWatched !== undefined) {
+      reported.set(batch.clip, Math.max(reported.get(batch.clip) || 0, batch.framesWatched));
+    }
+    if ((watched.get(batch.clip) || 0) <= (reported.get(batch.clip) || 0)) dirty.delete(batch.clip);
+  }
+
+  async function flush() {
+    if (inFlight || Date.now() < retryAt) return;
+    const batch = nextBatch();
+    if (!batch) return;
+    inFlight = true;
+    const resent = batch.presses.filter((p) => sentIds.has(p.id)).length;
+    for (const p of batch.presses) sentIds.add(p.id);
+    try {
+      const response = await send(batch, false);
+      if (response.ok) {
+        const result = await response.json().catch(() => ({}));
+        // Duplicates of presses sent from this page were stored by a request whose answer
+        // was lost; those restored from an earlier visit were counted in data-saved.
+        saved += (result.accepted || 0) + Math.min(result.duplicates || 0, resent);
+        settle(batch);
+        backoff = FLUSH_MS;
+        retryAt = 0;
+        showError('');
+      } else {
+        const error = await errorFrom(response);
+        if (transient(error)) throw error;
+        // The server will never take these (e.g. an unknown word): drop them, say why.
+        settle(batch);
+        showError('Some presses were not saved: ' + error.message);
+      }
+    } catch (_) {
+      retryAt = Date.now() + backoff;
+      backoff = Math.min(backoff * 2, RETRY_MAX_MS);
+    } finally {
+      inFlight = false;
+      showSync();
+    }
+    if (retryAt === 0 && nextBatch()) flushSoon();
+  }
+
+  function flushSoon() {
+    setTimeout(flush, 0);
+  }
+
+  // The page is going away: send what is pending without waiting for answers. What does not
+  // arrive is still in localStorage and goes out (as duplicates, if it did arrive) next visit.
+  function flushOnExit() {
+    if (current) dirty.add(current.id);
+    const clips = new Set(queue.map((p) => p.clip));
+    for (const id of dirty) clips.add(id);
+    for (const clip of clips) {
+      const presses = queue.filter((p) => p.clip === clip).slice(0, BATCH_MAX);
+      try {
+        send({ clip, presses, framesWatched: watched.get(clip) }, true).catch(() => {});
+      } catch (_) {
+        // Nothing more can be done while the page unloads.
+      }
+    }
+  }
+
+  // ---- input ----------------------------------------------------------------------------
+
+  function togglePause() {
+    if (!current) return;
+    paused = !paused;
+    setState();
+  }
+
+  function slower() {
+    if (!current) return;
+    speed = SPEEDS[(SPEEDS.indexOf(speed) + 1) % SPEEDS.length];
+    setState();
+  }
+
+  function replay() {
+    if (!current) return;
+    position = 0;
+    render();
+  }
+
+  function control(name) {
+    if (name === 'pause') togglePause();
+    else if (name === 'speed') slower();
+    else if (name === 'replay') replay();
+  }
+
+  function wordForKey(key) {
+    const exact = words.find((w) => w.key === key);
+    if (exact) return exact;
+    // Caps lock or shift should not make "g" stop working.
+    return key.length === 1 ? words.find((w) => w.key.length === 1 && w.key.toLowerCase() === key.toLowerCase()) : null;
+  }
+
+  document.addEventListener('keydown', (event) => {
+    if (event.altKey || event.ctrlKey || event.metaKey) return;
+    const target = event.target;
+    if (target && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) return;
+    const w = wordForKey(event.key);
+    if (w) {
+      event.preventDefault();
+      if (!event.repeat) press(w);
+      return;
+    }
+    const controls = { ' ': 'pause', s: 'speed', S: 'speed', r: 'replay', R: 'replay' };
+    const name = controls[event.key];
+    if (name) {
+      event.preventDefault();
+      if (!event.repeat) control(name);
+    }
+  });
+
+  for (const w of words) {
+    // pointerdown, not click: the frame is the one on screen when the finger lands.
+    w.button.addEventListener('pointerdown', (event) => {
+      if (event.button !== 0) return;
+      event.preventDefault();
+      press(w);
+    });
+    // Keyboard activation of a focused button (Enter) arrives as a click with no pointer.
+    w.button.addEventListener('click', (event) => {
+      if (event.detail === 0) press(w);
+    });
+  }
+  for (const b of el.controls) b.addEventListener('click', () => control(b.dataset.control));
+
+  window.addEventListener('pagehide', flushOnExit);
+  document.addEventListener('visibilitychange', () => {
+    if (document.visibilityState === 'hidden') flushOnExit();
+  });
+
+  // ---- start ----------------------------------------------------------------------------
+
+  setState();
+  showSync();
+  setInterval(flush, FLUSH_MS);
+  flushSoon();
+  requestAnimationFrame(tick);
+  // The first clip has nothing to overlap with: say so if it takes a while.
+  sleep(4000).then(() => {
+    if (!current && !el.error.textContent) el.waiting.textContent = 'Waiting for the agent… (its first clip is being made)';
+  });
+})();

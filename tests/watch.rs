@@ -1,0 +1,798 @@
+//! Evaluative feedback over real HTTP: the next clip to watch, good / bad presses (stored once, validated whole), the admin export, the /watch page and the dashboard's figures.
+
+mod common;
+
+use clicker::config::{ExperimentConfig, FeedbackMode, FeedbackWord};
+use clicker::domain::{ExperimentId, TrainerId, WatchClipId};
+use clicker::http::CreateExperiment;
+use clicker::store::TrainerStatus;
+use common::{TestApp, ADMIN_TOKEN};
+use reqwest::header::{COOKIE, LOCATION, RETRY_AFTER, SET_COOKIE};
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+async fn me(app: &TestApp, token: &str) -> TrainerId {
+    let body: Value = app
+        .get("/api/v1/me", Some(token))
+        .await
+        .json()
+        .await
+        .expect("me");
+    TrainerId(body["id"].as_i64().expect("id"))
+}
+
+fn press(id: &str, frame: i64, word: &str) -> Value {
+    json!({"id": id, "frame": frame, "word": word, "at_ms": 1_700_000_000_000i64 + frame, "display_fps": 10.0})
+}
+
+async fn post_presses(
+    app: &TestApp,
+    token: &str,
+    clip: WatchClipId,
+    body: &Value,
+) -> reqwest::Response {
+    app.post_json(&format!("/api/v1/watch/{clip}/presses"), Some(token), body)
+        .await
+}
+
+/// The status and the error body of a refused request, checking its shape.
+async fn refused(response: reqwest::Response) -> (StatusCode, String) {
+    let status = response.status();
+    let body: Value = response.json().await.expect("a JSON error");
+    assert!(body["error"]["code"].is_string(), "{body}");
+    let message = body["error"]["message"].as_str().unwrap_or("").to_string();
+    assert!(!message.is_empty(), "{body}");
+    (status, message)
+}
+
+#[tokio::test]
+async fn next_is_204_until_a_clip_exists_then_hands_out_its_segments_and_vocabulary() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let trainer = app.new_trainer("t").await;
+    let next = format!("/api/v1/watch/next?experiment={experiment}");
+    let response = app.get(&next, Some(&trainer)).await;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    assert_eq!(response.headers()[RETRY_AFTER], "1");
+
+    let (clip, frames) = app.seed_watch_clip(experiment, 3, 10.0).await;
+    let response = app.get(&next, Some(&trainer)).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["clip_id"], clip.0);
+    assert_eq!(body["experiment_id"], experiment.0);
+    assert_eq!(body["fps"], 10.0);
+    assert_eq!(body["frames"], frames);
+    assert_eq!(
+        (body["policy_version"].clone(), body["h_version"].clone()),
+        (json!(1), json!(2))
+    );
+    let segments = body["segments"].as_array().expect("segments");
+    assert_eq!(segments.len(), 3);
+    let mut first = 0;
+    for s in segments {
+        assert_eq!(s["first_frame"], first, "{s}");
+        first += s["frames"].as_i64().unwrap();
+        for key in ["width", "height", "columns", "rows"] {
+            assert!(s[key].as_i64().unwrap() > 0, "{key} in {s}");
+        }
+        let png = app.get(s["clip_url"].as_str().unwrap(), None).await;
+        assert_eq!(png.status(), StatusCode::OK);
+        assert_eq!(png.headers()["content-type"], "image/png");
+    }
+    assert_eq!(first, frames);
+    assert_eq!(
+        body["vocabulary"],
+        json!([
+            {"word": "good", "label": "Good", "key": "g", "value": 1.0},
+            {"word": "bad", "label": "Bad", "key": "b", "value": -1.0},
+        ])
+    );
+    let text = body.to_string();
+    for hidden in [
+        "true_return",
+        "observations",
+        "render_states",
+        "true_rewards",
+    ] {
+        assert!(!text.contains(hidden), "{hidden} leaked: {text}");
+    }
+
+    // Excluding the clip the page plays leaves nothing; once watched, it is not handed again.
+    let response = app
+        .get(&format!("{next}&exclude={clip}"), Some(&trainer))
+        .await;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    let watched = post_presses(
+        &app,
+        &trainer,
+        clip,
+        &json!({"presses": [], "frames_watched": 5}),
+    )
+    .await;
+    assert_eq!(watched.status(), StatusCode::OK);
+    assert_eq!(
+        app.get(&next, Some(&trainer)).await.status(),
+        StatusCode::NO_CONTENT
+    );
+    let other = app.new_trainer("u").await;
+    assert_eq!(app.get(&next, Some(&other)).await.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn the_newest_clip_comes_first() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Both).await;
+    let trainer = app.new_trainer("t").await;
+    let (old, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let (new, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let next = format!("/api/v1/watch/next?experiment={experiment}");
+    let body: Value = app.get(&next, Some(&trainer)).await.json().await.unwrap();
+    assert_eq!(body["clip_id"], new.0);
+    let body: Value = app
+        .get(&format!("{next}&exclude={new}"), Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(body["clip_id"], old.0);
+    assert_eq!(
+        app.store().count_unwatched_clips(experiment).await.unwrap(),
+        2
+    );
+}
+
+#[tokio::test]
+async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_adds_nothing() {
+    let app = TestApp::spawn().await;
+    let experiment = app
+        .app
+        .state
+        .create_experiment(&CreateExperiment {
+            name: "graded".into(),
+            env: "cartpole".into(),
+            config: ExperimentConfig {
+                feedback: FeedbackMode::Evaluative,
+                evaluative: clicker::config::EvaluativeConfig {
+                    vocabulary: FeedbackWord::graded(),
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        })
+        .await
+        .unwrap()
+        .id;
+    let (clip, frames) = app.seed_watch_clip(experiment, 2, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let trainer = me(&app, &token).await;
+    let batch = json!({
+        "presses": [press("a-1", 0, "good"), press("a-2", frames - 1, "terrible"), press("a_3", 7, "goal")],
+        "frames_watched": frames,
+    });
+    let response = post_presses(&app, &token, clip, &batch).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let receipt: Value = response.json().await.unwrap();
+    assert_eq!(receipt, json!({"accepted": 3, "duplicates": 0}));
+
+    let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
+    let stored: Vec<(i64, &str, f64)> = rows
+        .iter()
+        .map(|p| (p.frame, p.word.as_str(), p.value))
+        .collect();
+    assert_eq!(
+        stored,
+        vec![
+            (0, "good", 5.0),
+            (frames - 1, "terrible", -10.0),
+            (7, "goal", 100.0)
+        ]
+    );
+    assert!(rows
+        .iter()
+        .all(|p| p.clip_id == clip && p.trainer_id == trainer));
+    assert_eq!(rows[2].client_at_ms, Some(1_700_000_000_007));
+    assert_eq!(rows[0].display_fps, 10.0);
+    assert_eq!(
+        app.store().watch_views(experiment).await.unwrap(),
+        vec![(clip, trainer, frames)]
+    );
+
+    // The answer to the first request was lost: the same batch again makes no new row.
+    let again: Value = post_presses(&app, &token, clip, &batch)
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again, json!({"accepted": 0, "duplicates": 3}));
+    let mixed = json!({"presses": [press("a-1", 0, "good"), press("a-4", 3, "bad")]});
+    let mixed: Value = post_presses(&app, &token, clip, &mixed)
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(mixed, json!({"accepted": 1, "duplicates": 1}));
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 4);
+}
+
+#[tokio::test]
+async fn every_bad_batch_is_refused_with_a_message_and_writes_nothing() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let (clip, frames) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let many: Vec<Value> = (0..501)
+        .map(|i| press(&format!("m{i}"), 0, "good"))
+        .collect();
+    let mut cases: Vec<(&str, Value, StatusCode, &str)> = vec![
+        (
+            "negative frame",
+            json!({"presses": [press("x", -1, "good")]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "frame",
+        ),
+        (
+            "frame past the end",
+            json!({"presses": [press("x", frames, "good")]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "frame",
+        ),
+        (
+            "unknown word",
+            json!({"presses": [press("x", 0, "meh")]}),
+            StatusCode::BAD_REQUEST,
+            "\"meh\"",
+        ),
+        (
+            "display_fps zero",
+            json!({"presses": [{"id": "x", "frame": 0, "word": "good", "display_fps": 0.0}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "display_fps",
+        ),
+        (
+            "display_fps too high",
+            json!({"presses": [{"id": "x", "frame": 0, "word": "good", "display_fps": 241.0}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "display_fps",
+        ),
+        (
+            "no display_fps",
+            json!({"presses": [{"id": "x", "frame": 0, "word": "good"}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "display_fps",
+        ),
+        (
+            "a client value",
+            json!({"presses": [{"id": "x", "frame": 0, "word": "good", "display_fps": 10.0, "value": 99}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "value",
+        ),
+        (
+            "fractional frame",
+            json!({"presses": [{"id": "x", "frame": 1.5, "word": "good", "display_fps": 10.0}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "frame",
+        ),
+        (
+            "empty id",
+            json!({"presses": [press("", 0, "good")]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "id",
+        ),
+        (
+            "odd id",
+            json!({"presses": [press("a b", 0, "good")]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "id",
+        ),
+        (
+            "long id",
+            json!({"presses": [press(&"x".repeat(65), 0, "good")]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "id",
+        ),
+        (
+            "id twice",
+            json!({"presses": [press("x", 0, "good"), press("x", 1, "bad")]}),
+            StatusCode::BAD_REQUEST,
+            "twice",
+        ),
+        (
+            "negative at_ms",
+            json!({"presses": [{"id": "x", "frame": 0, "word": "good", "display_fps": 10.0, "at_ms": -5}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "at_ms",
+        ),
+        (
+            "frames_watched past the end",
+            json!({"presses": [], "frames_watched": frames + 1}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "frames_watched",
+        ),
+        (
+            "negative frames_watched",
+            json!({"presses": [], "frames_watched": -1}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "frames_watched",
+        ),
+        (
+            "no presses field",
+            json!({"frames_watched": 1}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "presses",
+        ),
+        (
+            "too many presses",
+            json!({"presses": many}),
+            StatusCode::BAD_REQUEST,
+            "500",
+        ),
+    ];
+    // A good press before a bad one must not be stored either.
+    cases.push((
+        "good then bad",
+        json!({"presses": [press("ok", 0, "good"), press("bad", frames + 3, "good")]}),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "presses[1]",
+    ));
+    for (what, body, status, needle) in cases {
+        let (got, message) = refused(post_presses(&app, &token, clip, &body).await).await;
+        assert_eq!(got, status, "{what}: {message}");
+        assert!(
+            message.contains(needle),
+            "{what}: {message:?} should mention {needle:?}"
+        );
+    }
+    let (status, message) = refused(
+        post_presses(
+            &app,
+            &token,
+            clip,
+            &json!({"presses": [press("x", 0, "meh")]}),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(
+        message.contains("\"good\"") && message.contains("\"bad\""),
+        "lists the allowed words: {message}"
+    );
+
+    let (status, _) =
+        refused(post_presses(&app, &token, WatchClipId(9999), &json!({"presses": []})).await).await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+    let garbage = app
+        .post_json(
+            "/api/v1/watch/abc/presses",
+            Some(&token),
+            &json!({"presses": []}),
+        )
+        .await;
+    assert_eq!(refused(garbage).await.0, StatusCode::NOT_FOUND);
+    let raw = app
+        .post_raw(
+            &format!("/api/v1/watch/{clip}/presses"),
+            &token,
+            Some("application/json"),
+            "{not json".into(),
+        )
+        .await;
+    assert_eq!(refused(raw).await.0, StatusCode::BAD_REQUEST);
+    let untyped = app
+        .post_raw(
+            &format!("/api/v1/watch/{clip}/presses"),
+            &token,
+            None,
+            "{}".into(),
+        )
+        .await;
+    assert_eq!(refused(untyped).await.0, StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let anonymous = app
+        .post_json(
+            &format!("/api/v1/watch/{clip}/presses"),
+            None,
+            &json!({"presses": []}),
+        )
+        .await;
+    assert_eq!(refused(anonymous).await.0, StatusCode::UNAUTHORIZED);
+
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 0);
+    assert!(app
+        .store()
+        .watch_views(experiment)
+        .await
+        .unwrap()
+        .is_empty());
+}
+
+#[tokio::test]
+async fn an_experiment_of_pairs_refuses_clips_and_presses_with_a_clear_409() {
+    let app = TestApp::spawn().await;
+    let token = app.new_trainer("t").await;
+    // Experiment 1 is the default one, which asks for pairs.
+    let (status, message) = refused(
+        app.get("/api/v1/watch/next?experiment=1", Some(&token))
+            .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(
+        message.contains("pairs") && message.contains("/api/v1/tasks/next"),
+        "{message}"
+    );
+    let (clip, _) = app.seed_watch_clip(ExperimentId(1), 1, 10.0).await;
+    let (status, message) = refused(
+        post_presses(
+            &app,
+            &token,
+            clip,
+            &json!({"presses": [press("x", 0, "good")]}),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("pairs"), "{message}");
+    assert_eq!(app.store().count_presses(ExperimentId(1)).await.unwrap(), 0);
+    // Asked for no experiment, a trainer who joined none is told none takes presses.
+    let (status, message) = refused(app.get("/api/v1/watch/next", Some(&token)).await).await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+    assert!(message.contains("?experiment="), "{message}");
+    let (status, _) = refused(
+        app.get("/api/v1/watch/next?experiment=77", Some(&token))
+            .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+    let (status, _) = refused(
+        app.get("/api/v1/watch/next?experiment=1&exclude=a", Some(&token))
+            .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+}
+
+#[tokio::test]
+async fn a_paused_experiment_hands_out_no_clips_and_a_paused_trainer_may_not_press() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let next = format!("/api/v1/watch/next?experiment={experiment}");
+    // Without ?experiment= the newest running experiment that takes presses is found.
+    assert_eq!(
+        app.get("/api/v1/watch/next", Some(&token)).await.status(),
+        StatusCode::OK
+    );
+
+    app.app.state.pause_experiment(experiment).await.unwrap();
+    let (status, message) = refused(app.get(&next, Some(&token)).await).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("paused"), "{message}");
+    app.app.state.resume_experiment(experiment).await.unwrap();
+    assert_eq!(app.get(&next, Some(&token)).await.status(), StatusCode::OK);
+
+    let trainer = me(&app, &token).await;
+    app.store()
+        .set_trainer_status(trainer, TrainerStatus::Paused, Some("test"))
+        .await
+        .unwrap();
+    let (status, _) = refused(app.get(&next, Some(&token)).await).await;
+    assert_eq!(status, StatusCode::FORBIDDEN);
+    let (status, message) = refused(
+        post_presses(
+            &app,
+            &token,
+            clip,
+            &json!({"presses": [press("x", 0, "good")]}),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::FORBIDDEN);
+    assert!(message.contains("paused"), "{message}");
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 0);
+}
+
+#[tokio::test]
+async fn the_admin_pages_the_press_export_and_a_trainer_may_not_read_it() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let trainer = me(&app, &token).await;
+    let batch =
+        json!({"presses": [press("p1", 1, "good"), press("p2", 2, "bad"), press("p3", 3, "good")]});
+    assert_eq!(
+        post_presses(&app, &token, clip, &batch).await.status(),
+        StatusCode::OK
+    );
+
+    let path = format!("/api/v1/experiments/{experiment}/presses");
+    let (status, _) = refused(app.get(&path, Some(&token)).await).await;
+    assert_eq!(status, StatusCode::FORBIDDEN);
+    assert_eq!(
+        app.get(&path, None).await.status(),
+        StatusCode::UNAUTHORIZED
+    );
+
+    let page: Value = app
+        .get(&format!("{path}?limit=2"), Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let presses = page["presses"].as_array().unwrap();
+    assert_eq!(presses.len(), 2);
+    assert_eq!(presses[0]["trainer_id"], trainer.0);
+    assert_eq!(presses[0]["clip_id"], clip.0);
+    assert_eq!(
+        (
+            presses[1]["frame"].clone(),
+            presses[1]["word"].clone(),
+            presses[1]["value"].clone()
+        ),
+        (json!(2), json!("bad"), json!(-1.0))
+    );
+    assert_eq!(presses[1]["display_fps"], 10.0);
+    assert_eq!(presses[1]["client_at_ms"], 1_700_000_000_002i64);
+    assert!(presses[1]["created_at_ms"].as_i64().unwrap() > 0);
+    let cursor = page["next_cursor"].as_i64().expect("a cursor");
+    let rest: Value = app
+        .get(&format!("{path}?limit=2&after={cursor}"), Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(rest["presses"].as_array().unwrap().len(), 1);
+    assert_eq!(rest["presses"][0]["frame"], 3);
+    assert!(rest["next_cursor"].is_null());
+    for bad in [
+        "?limit=0",
+        "?limit=1001",
+        "?after=-1",
+        "?after=x",
+        "?nope=1",
+    ] {
+        let (status, _) = refused(app.get(&format!("{path}{bad}"), Some(ADMIN_TOKEN)).await).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{bad}");
+    }
+    let (status, _) = refused(
+        app.get("/api/v1/experiments/99/presses", Some(ADMIN_TOKEN))
+            .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+}
+
+/// A browser without JavaScript: keeps the session cookie, does not follow redirects.
+struct Browser {
+    http: reqwest::Client,
+    base: String,
+    cookie: Option<String>,
+}
+
+impl Browser {
+    fn new(app: &TestApp) -> Browser {
+        Browser {
+            http: common::no_redirects(),
+            base: app.url.clone(),
+            cookie: None,
+        }
+    }
+
+    async fn get(&mut self, path: &str) -> reqwest::Response {
+        let mut req = self.http.get(format!("{}{path}", self.base));
+        if let Some(c) = &self.cookie {
+            req = req.header(COOKIE, c);
+        }
+        let response = req.send().await.expect("request");
+        if let Some(set) = response.headers().get(SET_COOKIE) {
+            self.cookie = set
+                .to_str()
+                .ok()
+                .and_then(|s| s.split(';').next())
+                .map(str::to_string);
+        }
+        response
+    }
+}
+
+fn location(response: &reqwest::Response) -> String {
+    response
+        .headers()
+        .get(LOCATION)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string()
+}
+
+#[tokio::test]
+async fn the_watch_page_shows_the_vocabulary_and_pages_send_trainers_where_their_study_wants_them()
+{
+    let app = TestApp::spawn().await;
+    let watch = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let both = app.experiment_with("both", FeedbackMode::Both).await;
+    let mut browser = Browser::new(&app);
+
+    let page = browser.get(&format!("/watch?experiment={watch}")).await;
+    assert_eq!(page.status(), StatusCode::OK);
+    let csp = page.headers()["content-security-policy"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(!csp.contains("unsafe-inline"), "{csp}");
+    let html = page.text().await.unwrap();
+    assert!(
+        html.contains("data-word=\"good\"") && html.contains("data-key=\"g\""),
+        "{html}"
+    );
+    assert!(html.contains("data-word=\"bad\"") && html.contains("data-key=\"b\""));
+    assert!(html.contains("id=\"watch-canvas\"") && html.contains("data-frame=\"\""));
+    assert!(html.contains("src=\"/static/watch.js\""));
+    assert!(!html.contains("<script>"), "no inline script");
+    assert!(!html.contains("to-label"), "no pairs to compare here");
+    let js = browser.get("/static/watch.js").await;
+    assert_eq!(js.status(), StatusCode::OK);
+    assert!(js.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/javascript"));
+
+    // /label of a study that takes only presses sends the trainer to /watch, and / too.
+    let label = browser.get(&format!("/label?experiment={watch}")).await;
+    assert_eq!(location(&label), format!("/watch?experiment={watch}"));
+    assert_eq!(
+        location(&browser.get("/").await),
+        format!("/watch?experiment={watch}")
+    );
+
+    // A study of both: each page links to the other, and / offers both.
+    let html = browser
+        .get(&format!("/label?experiment={both}"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        html.contains(&format!("href=\"/watch?experiment={both}\"")),
+        "{html}"
+    );
+    let html = browser
+        .get(&format!("/watch?experiment={both}"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        html.contains(&format!("href=\"/label?experiment={both}\"")),
+        "{html}"
+    );
+    let home = browser.get("/").await;
+    assert_eq!(home.status(), StatusCode::OK);
+    let html = home.text().await.unwrap();
+    assert!(
+        html.contains(&format!("/label?experiment={both}"))
+            && html.contains(&format!("/watch?experiment={both}")),
+        "{html}"
+    );
+
+    // A study of pairs: /watch says so and links to /label.
+    let pairs = browser.get("/watch?experiment=1").await;
+    assert_eq!(pairs.status(), StatusCode::CONFLICT);
+    assert!(pairs.text().await.unwrap().contains("/label?experiment=1"));
+    assert_eq!(
+        browser.get("/watch?experiment=x").await.status(),
+        StatusCode::BAD_REQUEST
+    );
+    assert_eq!(
+        browser.get("/watch?experiment=99").await.status(),
+        StatusCode::NOT_FOUND
+    );
+}
+
+#[tokio::test]
+async fn a_cookie_session_may_press_from_our_pages_but_not_from_another_site() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let mut browser = Browser::new(&app);
+    browser
+        .get(&format!("/watch?experiment={experiment}"))
+        .await;
+    let cookie = browser.cookie.clone().expect("a session");
+    let next: Value = app
+        .http
+        .get(format!("{}/api/v1/watch/next", app.url))
+        .header(COOKIE, &cookie)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        next["clip_id"], clip.0,
+        "the page's experiment is the trainer's"
+    );
+    let foreign = app
+        .http
+        .post(format!("{}/api/v1/watch/{clip}/presses", app.url))
+        .header(COOKIE, &cookie)
+        .header("origin", "http://evil.example")
+        .json(&json!({"presses": [press("evil", 0, "good")]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(foreign.status(), StatusCode::FORBIDDEN);
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 0);
+    let host = app.url.trim_start_matches("http://").to_string();
+    let own = app
+        .http
+        .post(format!("{}/api/v1/watch/{clip}/presses", app.url))
+        .header(COOKIE, &cookie)
+        .header("origin", format!("http://{host}"))
+        .json(&json!({"presses": [press("own", 0, "good")]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(own.status(), StatusCode::OK);
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 1);
+}
+
+#[tokio::test]
+async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each_feedback() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Both).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let batch =
+        json!({"presses": [press("p1", 1, "good"), press("p2", 2, "good"), press("p3", 3, "bad")]});
+    assert_eq!(
+        post_presses(&app, &token, clip, &batch).await.status(),
+        StatusCode::OK
+    );
+    for (name, value) in [
+        ("h_train_loss", 0.4),
+        ("beta", 0.9),
+        ("reward_part_preferences", 0.7),
+        ("reward_part_evaluative", 0.2),
+    ] {
+        app.store()
+            .record_metric(experiment, 100, name, value)
+            .await
+            .unwrap();
+    }
+    let session = app.admin_session().await;
+    let page = app
+        .get_page(
+            &format!("/admin/experiments/{experiment}"),
+            Some(&session.cookie),
+        )
+        .await;
+    assert_eq!(page.status(), StatusCode::OK);
+    let html = page.text().await.unwrap();
+    assert!(html.contains("id=\"presses\""), "{html}");
+    assert!(html.contains("<dt>Presses</dt><dd>3</dd>"), "{html}");
+    assert!(
+        html.contains("good: 2") && html.contains("bad: 1"),
+        "{html}"
+    );
+    assert!(html.contains("<dt>Watch clips</dt><dd>1</dd>"), "{html}");
+    assert!(html.contains("<dt>Ĥ model</dt><dd>v2</dd>"), "{html}");
+    assert!(
+        html.contains("contribution of preferences") && html.contains("contribution of presses"),
+        "{html}"
+    );
+    assert!(html.contains("Ĥ training loss"), "{html}");
+
+    // An experiment of pairs shows none of it.
+    let html = app
+        .get_page("/admin/experiments/1", Some(&session.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(!html.contains("id=\"presses\""));
+}
