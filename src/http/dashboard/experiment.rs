@@ -1,4 +1,4 @@
-//! One experiment on the dashboard: its plots, clips, trainers and invites, the actions on it, and label export.
+//! One experiment on the dashboard: its plots, clips, trainers and invites, good / bad presses, the actions on it, and label export.
 
 use super::format::{duration_ms, percent, utc};
 use super::plot::{self, LineChart, Series, Svg, XTicks};
@@ -78,6 +78,20 @@ struct InviteView {
     revocable: bool,
 }
 
+/// What evaluative feedback an experiment has had, shown when it takes presses.
+struct EvaluativeView {
+    presses: i64,
+    /// (word, presses), the most pressed first.
+    by_word: Vec<(String, i64)>,
+    clips: i64,
+    /// "v3", or "—" before the first watch clip.
+    h_version: String,
+    /// The reward each kind of feedback contributes per step, if the worker recorded it.
+    contributions_plot: Option<Svg>,
+    /// Ĥ's training loss and β, if recorded.
+    h_plot: Option<Svg>,
+}
+
 /// A just-made invite: the only time its code is shown.
 struct NewInviteView {
     url: String,
@@ -111,6 +125,7 @@ struct ExperimentPage {
     labels_hourly: Svg,
     reward_plot: Svg,
     returns_plot: Svg,
+    evaluative: Option<EvaluativeView>,
     clips: Vec<ClipView>,
     trainers: Vec<TrainerView>,
     invites: Vec<InviteView>,
@@ -256,6 +271,54 @@ async fn returns_plot(state: &AppState, id: ExperimentId) -> Result<Svg, AppErro
     }))
 }
 
+/// Presses, watch clips and the Ĥ model's series of an experiment that takes presses.
+async fn evaluative_view(state: &AppState, id: ExperimentId) -> Result<EvaluativeView, AppError> {
+    let store = &state.store;
+    let preferences = series(state, id, "reward_part_preferences").await?;
+    let presses = series(state, id, "reward_part_evaluative").await?;
+    let contributions_plot = (!preferences.is_empty() || !presses.is_empty()).then(|| {
+        plot::line_chart(&LineChart {
+            title: "Reward per step from each kind of feedback".into(),
+            x_label: "environment steps".into(),
+            y_label: "mean |reward| per step".into(),
+            y2_label: String::new(),
+            x_ticks: XTicks::Number,
+            y_range: None,
+            series: vec![
+                Series::new("contribution of preferences (|r̂|)", BLUE, preferences),
+                Series::new("contribution of presses (|β·Ĥ|)", ORANGE, presses),
+            ],
+        })
+    });
+    let loss = series(state, id, "h_train_loss").await?;
+    let beta = series(state, id, "beta").await?;
+    let h_plot = (!loss.is_empty() || !beta.is_empty()).then(|| {
+        plot::line_chart(&LineChart {
+            title: "The Ĥ model: training loss and β".into(),
+            x_label: "environment steps".into(),
+            y_label: "Ĥ training loss".into(),
+            y2_label: "β".into(),
+            x_ticks: XTicks::Number,
+            y_range: None,
+            series: vec![
+                Series::new("Ĥ training loss", BLUE, loss),
+                Series::new("β, the weight of Ĥ", GREEN, beta).on_right(),
+            ],
+        })
+    });
+    Ok(EvaluativeView {
+        presses: store.count_presses(id).await?,
+        by_word: store.press_counts_by_word(id).await?,
+        clips: store.count_watch_clips(id).await?,
+        h_version: store
+            .latest_h_version(id)
+            .await?
+            .map_or_else(|| "—".into(), |v| format!("v{v}")),
+        contributions_plot,
+        h_plot,
+    })
+}
+
 fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
     let platform = match (&s.platform, &s.external_id) {
         (Some(p), Some(x)) => format!("{p}: {x}"),
@@ -350,6 +413,14 @@ async fn experiment_page(
     let store = &state.store;
     let id = row.id;
     let now = now_ms();
+    let evaluative = if crate::http::crowd::experiment_config(row)
+        .feedback
+        .wants_presses()
+    {
+        Some(evaluative_view(state, id).await?)
+    } else {
+        None
+    };
     let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .unwrap_or_else(|_| row.config_json.clone());
@@ -405,6 +476,7 @@ async fn experiment_page(
         labels_hourly: labels_hourly(state, id).await?,
         reward_plot: reward_plot(state, id).await?,
         returns_plot: returns_plot(state, id).await?,
+        evaluative,
         clips,
         trainers,
         invites,
