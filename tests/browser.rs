@@ -400,3 +400,202 @@ async fn uploaded_webm_clips_play_frame_by_frame_and_take_a_label() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
+
+/// The watch page's state and the frame its canvas shows: (state, clip, frame).
+async fn watch_probe(driver: &Driver) -> (String, String, Option<i64>) {
+    let probe = driver
+        .eval(
+            "const c = document.getElementById('watch-canvas');\
+             return [document.body.dataset.state || '', c.dataset.clip || '', c.dataset.frame || ''];",
+        )
+        .await;
+    let text = |i: usize| probe[i].as_str().unwrap_or("").to_string();
+    (text(0), text(1), text(2).parse().ok())
+}
+
+/// Waits until `count` presses of `experiment` are stored; returns them.
+async fn stored_presses(
+    app: &TestApp,
+    experiment: clicker::domain::ExperimentId,
+    count: usize,
+) -> Vec<clicker::store::PressRow> {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
+        if rows.len() >= count {
+            return rows;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "only {} of {count} presses were stored",
+            rows.len()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test]
+async fn good_and_bad_keys_on_the_watch_page_store_the_frame_on_screen() {
+    use clicker::config::FeedbackMode;
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    // Three segments of 20 frames at 10 fps: 6 s of play at 1×, 24 s once slowed to 0.25×.
+    let (clip, frames) = app.seed_watch_clip(experiment, 3, 10.0).await;
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!("{}/watch?experiment={experiment}", app.url))
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let first = loop {
+        let (state, shown, frame) = watch_probe(&driver).await;
+        if state == "playing" && shown == clip.to_string() {
+            if let Some(frame) = frame {
+                break frame;
+            }
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the page never played the clip (state {state:?}, clip {shown:?})"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    driver.press("s").await;
+    driver.press("s").await;
+    let speed = driver
+        .eval("return document.getElementById('speed').textContent;")
+        .await;
+    assert_eq!(speed, "0.25×");
+
+    // Playing: the stored frame is the one on screen between the two readings.
+    let (_, _, before) = watch_probe(&driver).await;
+    driver.press("g").await;
+    let (_, _, after) = watch_probe(&driver).await;
+    let (before, after) = (before.unwrap(), after.unwrap());
+    assert!(
+        first <= before && before <= after && after < frames,
+        "the clock moves forward within the clip: {first} ≤ {before} ≤ {after} < {frames}"
+    );
+    let toast = driver
+        .eval("return document.getElementById('toast').textContent;")
+        .await;
+    assert_eq!(toast, "+1 Good", "the press is acknowledged at once");
+    let rows = stored_presses(&app, experiment, 1).await;
+    assert_eq!(rows[0].clip_id, clip);
+    assert_eq!((rows[0].word.as_str(), rows[0].value), ("good", 1.0));
+    assert!(
+        (before - 1..=after + 1).contains(&rows[0].frame),
+        "stored frame {} outside [{before} − 1, {after} + 1]",
+        rows[0].frame
+    );
+    assert_eq!(rows[0].display_fps, 2.5);
+    assert!(rows[0].client_at_ms.is_some_and(|t| t > 1_600_000_000_000));
+
+    // Paused: exactly the frame on screen.
+    driver.press(" ").await;
+    let (state, _, _) = watch_probe(&driver).await;
+    assert_eq!(state, "paused");
+    let (_, _, held) = watch_probe(&driver).await;
+    let held = held.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(
+        watch_probe(&driver).await.2,
+        Some(held),
+        "a paused clip holds its frame"
+    );
+    driver.press("b").await;
+    let rows = stored_presses(&app, experiment, 2).await;
+    assert_eq!((rows[1].word.as_str(), rows[1].value), ("bad", -1.0));
+    assert!(
+        (held - 1..=held + 1).contains(&rows[1].frame),
+        "stored frame {} while paused at {held}",
+        rows[1].frame
+    );
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let sync = driver
+            .eval("return document.getElementById('sync').textContent;")
+            .await;
+        if sync == "2 saved" {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the page says {sync}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // How far the trainer watched went with the presses.
+    let views = app.store().watch_views(experiment).await.unwrap();
+    assert_eq!(views.len(), 1);
+    assert!(views[0].2 > held, "{views:?}");
+}
+
+#[tokio::test]
+async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_replays_while_waiting() {
+    use clicker::config::FeedbackMode;
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    // Two clips of two 20-frame segments at 20 fps: 2 s each. The newer plays first.
+    let (older, frames) = app.seed_watch_clip(experiment, 2, 20.0).await;
+    let (newer, _) = app.seed_watch_clip(experiment, 2, 20.0).await;
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!("{}/watch?experiment={experiment}", app.url))
+        .await;
+    // (clip, frame, share of opaque pixels) as the page shows them, sampled until the older clip replays.
+    let mut seen: Vec<(String, i64, f64)> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let replayed = loop {
+        let probe = driver
+            .eval(
+                "const c = document.getElementById('watch-canvas');\
+                 const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;\
+                 let drawn = 0; for (let i = 0; i < d.length; i += 16) { if (d[i+3] === 255) drawn++; }\
+                 return [c.dataset.clip || '', c.dataset.frame || '', drawn / (d.length / 16)];",
+            )
+            .await;
+        let clip = probe[0].as_str().unwrap_or("").to_string();
+        if let Ok(frame) = probe[1].as_str().unwrap_or("").parse::<i64>() {
+            let drawn = probe[2].as_f64().unwrap_or(0.0);
+            let replay = seen
+                .last()
+                .is_some_and(|(c, f, _)| *c == older.to_string() && clip == *c && frame < *f);
+            seen.push((clip, frame, drawn));
+            if replay {
+                break true;
+            }
+        }
+        if Instant::now() >= deadline {
+            break false;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    };
+    let clips: Vec<&str> = seen.iter().map(|(c, _, _)| c.as_str()).collect();
+    assert!(replayed, "the older clip never replayed: {seen:?}");
+    let newer_id = newer.to_string();
+    let older_id = older.to_string();
+    let switch = clips
+        .iter()
+        .position(|c| *c == older_id)
+        .expect("the older clip played");
+    assert!(
+        clips[..switch].iter().all(|c| *c == newer_id),
+        "the newest clip comes first: {clips:?}"
+    );
+    // The newer clip ran into its second segment, and the older one took over from its
+    // first frames: no wait between them (the sampling is every 25 ms + a round trip).
+    assert!(seen[..switch].iter().any(|(_, f, _)| *f >= 20), "{seen:?}");
+    assert!(
+        seen[switch - 1].1 >= frames - 8 && seen[switch].1 <= 8,
+        "a gap between the clips: {:?} then {:?}",
+        seen[switch - 1],
+        seen[switch]
+    );
+    // Every sampled frame showed a whole drawing, never an empty (transparent) canvas.
+    assert!(seen.iter().all(|(_, _, drawn)| *drawn > 0.99), "{seen:?}");
+    let note = driver
+        .eval("return document.getElementById('note').hidden;")
+        .await;
+    assert_eq!(note, false, "the page says it is replaying while it waits");
+}
