@@ -1,7 +1,7 @@
-//! `clicker export`: every label of an experiment, read from the database page by page and written as JSON Lines or CSV.
+//! `clicker export`: every label (or good / bad press) of an experiment, read from the database page by page and written as JSON Lines or CSV.
 
 use crate::domain::ExperimentId;
-use crate::store::{ExperimentRow, LabelDetail, Store};
+use crate::store::{ExperimentRow, LabelDetail, PressRow, Store};
 use anyhow::{bail, ensure, Context};
 use serde::Serialize;
 use std::io::Write;
@@ -29,6 +29,17 @@ impl ExportFormat {
     }
 }
 
+/// Which records an export writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExportRecords {
+    /// Answers to pairs, with both segments' true returns.
+    #[default]
+    Labels,
+    /// Good / bad presses given while watching, with their frame and value.
+    Presses,
+}
+
 /// What `clicker export` was asked for.
 #[derive(Debug, Clone)]
 pub struct ExportOptions {
@@ -38,6 +49,7 @@ pub struct ExportOptions {
     pub format: ExportFormat,
     /// `None`: standard output.
     pub out: Option<PathBuf>,
+    pub records: ExportRecords,
 }
 
 /// What an export wrote.
@@ -46,7 +58,11 @@ pub struct ExportReport {
     pub experiment_id: ExperimentId,
     pub experiment: String,
     pub format: ExportFormat,
+    pub records: ExportRecords,
+    /// Labels written (0 for an export of presses).
     pub labels: u64,
+    /// Presses written (0 for an export of labels).
+    pub presses: u64,
     pub out: Option<PathBuf>,
 }
 
@@ -104,6 +120,110 @@ impl<'a> LabelRecord<'a> {
             self.right_true_return.to_string(),
         ]
         .join(",")
+    }
+}
+
+/// One exported press: the API's fields plus the experiment and its environment.
+#[derive(Debug, Clone, Serialize)]
+struct PressRecord<'a> {
+    id: i64,
+    experiment_id: i64,
+    env: &'a str,
+    clip_id: i64,
+    trainer_id: i64,
+    frame: i64,
+    word: &'a str,
+    value: f64,
+    display_fps: f64,
+    client_at_ms: Option<i64>,
+    created_at_ms: i64,
+}
+
+const PRESS_CSV_HEADER: &str = "id,experiment_id,env,clip_id,trainer_id,frame,word,value,\
+                                display_fps,client_at_ms,created_at_ms";
+
+impl<'a> PressRecord<'a> {
+    fn new(experiment: ExperimentId, env: &'a str, p: &'a PressRow) -> PressRecord<'a> {
+        PressRecord {
+            id: p.id,
+            experiment_id: experiment.0,
+            env,
+            clip_id: p.clip_id.0,
+            trainer_id: p.trainer_id.0,
+            frame: p.frame,
+            word: &p.word,
+            value: p.value,
+            display_fps: p.display_fps,
+            client_at_ms: p.client_at_ms,
+            created_at_ms: p.created_at,
+        }
+    }
+
+    fn csv_row(&self) -> String {
+        [
+            self.id.to_string(),
+            self.experiment_id.to_string(),
+            csv_field(self.env),
+            self.clip_id.to_string(),
+            self.trainer_id.to_string(),
+            self.frame.to_string(),
+            csv_field(self.word),
+            self.value.to_string(),
+            self.display_fps.to_string(),
+            self.client_at_ms.map(|m| m.to_string()).unwrap_or_default(),
+            self.created_at_ms.to_string(),
+        ]
+        .join(",")
+    }
+}
+
+/// Writes every press of `experiment`, oldest first, `page` presses per query (a CSV
+/// header first).
+pub async fn write_presses(
+    store: &Store,
+    experiment: &ExperimentRow,
+    format: ExportFormat,
+    page: i64,
+    out: &mut impl Write,
+) -> anyhow::Result<u64> {
+    if format == ExportFormat::Csv {
+        writeln!(out, "{PRESS_CSV_HEADER}")?;
+    }
+    let mut after = 0;
+    let mut written = 0;
+    loop {
+        let rows = store.presses_after(experiment.id, after, page).await?;
+        for row in &rows {
+            let record = PressRecord::new(experiment.id, &experiment.env_id, row);
+            match format {
+                ExportFormat::Jsonl => {
+                    serde_json::to_writer(&mut *out, &record)?;
+                    writeln!(out)?;
+                }
+                ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
+            }
+        }
+        written += rows.len() as u64;
+        match rows.last() {
+            Some(last) if rows.len() as i64 == page => after = last.id,
+            _ => break,
+        }
+    }
+    out.flush()?;
+    Ok(written)
+}
+
+/// Writes every record of the kind asked for.
+async fn write_records(
+    store: &Store,
+    experiment: &ExperimentRow,
+    records: ExportRecords,
+    format: ExportFormat,
+    out: &mut impl Write,
+) -> anyhow::Result<u64> {
+    match records {
+        ExportRecords::Labels => write_labels(store, experiment.id, format, PAGE, out).await,
+        ExportRecords::Presses => write_presses(store, experiment, format, PAGE, out).await,
     }
 }
 
@@ -210,11 +330,12 @@ pub async fn run_export(options: ExportOptions) -> anyhow::Result<ExportReport> 
         .await
         .with_context(|| format!("cannot open {}", db.display()))?;
     let experiment = find_experiment(&store, &options.experiment).await?;
-    let labels = match &options.out {
-        Some(path) => write_file(&store, &experiment, options.format, path).await?,
+    let records = options.records;
+    let written = match &options.out {
+        Some(path) => write_file(&store, &experiment, records, options.format, path).await?,
         None => {
             let mut out = std::io::BufWriter::new(std::io::stdout());
-            match write_labels(&store, experiment.id, options.format, PAGE, &mut out).await {
+            match write_records(&store, &experiment, records, options.format, &mut out).await {
                 Ok(n) => n,
                 // `clicker export … | head` closing the pipe is not a failure of the export.
                 Err(e) if is_broken_pipe(&e) => 0,
@@ -223,11 +344,14 @@ pub async fn run_export(options: ExportOptions) -> anyhow::Result<ExportReport> 
         }
     };
     store.close().await;
+    let count = |kind| if records == kind { written } else { 0 };
     Ok(ExportReport {
         experiment_id: experiment.id,
         experiment: experiment.name,
         format: options.format,
-        labels,
+        records,
+        labels: count(ExportRecords::Labels),
+        presses: count(ExportRecords::Presses),
         out: options.out,
     })
 }
@@ -235,6 +359,7 @@ pub async fn run_export(options: ExportOptions) -> anyhow::Result<ExportReport> 
 async fn write_file(
     store: &Store,
     experiment: &ExperimentRow,
+    records: ExportRecords,
     format: ExportFormat,
     path: &Path,
 ) -> anyhow::Result<u64> {
@@ -244,7 +369,7 @@ async fn write_file(
     let file = std::fs::File::create(&partial)
         .with_context(|| format!("cannot create {}", partial.display()))?;
     let mut out = std::io::BufWriter::new(file);
-    let result = write_labels(store, experiment.id, format, PAGE, &mut out).await;
+    let result = write_records(store, experiment, records, format, &mut out).await;
     drop(out);
     match result {
         Ok(n) => {
@@ -410,6 +535,7 @@ mod tests {
             experiment: "export-me".into(),
             format: ExportFormat::Jsonl,
             out: Some(out.clone()),
+            records: ExportRecords::Labels,
         })
         .await
         .expect("export");
@@ -420,10 +546,94 @@ mod tests {
             experiment: "1".into(),
             format: ExportFormat::Csv,
             out: None,
+            records: ExportRecords::Labels,
         })
         .await
         .unwrap_err();
         assert!(missing.to_string().contains("no database"), "{missing}");
+    }
+
+    #[tokio::test]
+    async fn presses_export_with_their_frame_word_and_value_across_pages() {
+        use crate::store::{NewPress, NewWatchClip};
+        let (dir, store, experiment) = seeded(1).await;
+        let trainer = store
+            .create_trainer("p", Role::Trainer, "hash-p")
+            .await
+            .expect("trainer");
+        let segment = store.labels_after(experiment, 0, 1).await.expect("label")[0].left_segment_id;
+        let clip = store
+            .insert_watch_clip(
+                experiment,
+                &NewWatchClip {
+                    policy_version: 0,
+                    h_version: 0,
+                    fps: 10.0,
+                    frames: 30,
+                    steps_per_frame: 1,
+                    segment_ids: vec![crate::domain::SegmentId(segment)],
+                },
+            )
+            .await
+            .expect("clip");
+        let presses: Vec<NewPress> = (0..3)
+            .map(|i| NewPress {
+                frame: i * 10,
+                word: if i == 1 { "bad" } else { "good" }.into(),
+                value: if i == 1 { -1.0 } else { 1.0 },
+                display_fps: 5.0,
+                client_at_ms: (i > 0).then_some(1_700_000_000_000 + i),
+                client_event_id: format!("e{i}"),
+            })
+            .collect();
+        store
+            .insert_presses(experiment, clip, trainer, &presses, None)
+            .await
+            .expect("presses");
+        let row = store.experiment(experiment).await.unwrap().unwrap();
+        let mut out = Vec::new();
+        let n = write_presses(&store, &row, ExportFormat::Jsonl, 2, &mut out)
+            .await
+            .expect("export");
+        assert_eq!(n, 3);
+        let lines: Vec<serde_json::Value> = String::from_utf8(out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("json line"))
+            .collect();
+        assert_eq!(lines.len(), 3);
+        assert_eq!(lines[1]["frame"], 10);
+        assert_eq!(lines[1]["word"], "bad");
+        assert_eq!(lines[1]["value"], -1.0);
+        assert_eq!(lines[1]["clip_id"], clip.0);
+        assert_eq!(lines[1]["trainer_id"], trainer.0);
+        assert_eq!(lines[1]["env"], "cartpole");
+        assert!(lines[0]["client_at_ms"].is_null());
+
+        let mut out = Vec::new();
+        write_presses(&store, &row, ExportFormat::Csv, PAGE, &mut out)
+            .await
+            .expect("export");
+        let text = String::from_utf8(out).unwrap();
+        let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
+        assert_eq!(rows.len(), 4);
+        assert_eq!(rows[0][6], "word");
+        assert!(rows.iter().all(|r| r.len() == 11));
+        assert_eq!((rows[2][5], rows[2][6], rows[2][7]), ("10", "bad", "-1"));
+        store.close().await;
+
+        let file = dir.path().join("presses.csv");
+        let report = run_export(ExportOptions {
+            data_dir: dir.path().to_path_buf(),
+            experiment: "export-me".into(),
+            format: ExportFormat::Csv,
+            out: Some(file.clone()),
+            records: ExportRecords::Presses,
+        })
+        .await
+        .expect("export");
+        assert_eq!((report.presses, report.labels), (3, 0));
+        assert_eq!(std::fs::read_to_string(&file).unwrap().lines().count(), 4);
     }
 
     #[test]

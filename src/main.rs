@@ -5,7 +5,7 @@ use clap::{Args, Parser, Subcommand};
 use clicker::bench::{self, ClipBenchOptions, LearnBenchOptions, RlBenchOptions};
 use clicker::config::{Config, FileConfig};
 use clicker::domain::ExperimentId;
-use clicker::export::{run_export, ExportFormat, ExportOptions};
+use clicker::export::{run_export, ExportFormat, ExportOptions, ExportRecords};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::Teacher;
 use clicker::logging::LogFormat;
@@ -46,7 +46,8 @@ enum Command {
     Oracle(OracleArgs),
     /// Draw one episode of a task to a clip file (GIF, or the player's PNG filmstrip).
     Render(RenderArgs),
-    /// Write every label of an experiment, with both segments' true returns, as JSON Lines or CSV.
+    /// Write every label of an experiment, with both segments' true returns, as JSON Lines or
+    /// CSV (or, with --presses, every good / bad press).
     Export(ExportArgs),
 }
 
@@ -64,6 +65,9 @@ struct ExportArgs {
     /// Output file [default: standard output].
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Export the good / bad presses given on /watch instead of the labels.
+    #[arg(long)]
+    presses: bool,
 }
 
 #[derive(Args)]
@@ -380,6 +384,11 @@ async fn export(args: ExportArgs) -> anyhow::Result<()> {
         experiment: args.experiment,
         format,
         out: args.out,
+        records: if args.presses {
+            ExportRecords::Presses
+        } else {
+            ExportRecords::Labels
+        },
     })
     .await?;
     let line = serde_json::to_string(&report)?;

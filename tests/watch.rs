@@ -787,6 +787,28 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
     );
     assert!(html.contains("Ĥ training loss"), "{html}");
 
+    let csv = app
+        .get_page(
+            &format!("/admin/experiments/{experiment}/presses.csv"),
+            Some(&session.cookie),
+        )
+        .await;
+    assert_eq!(csv.status(), StatusCode::OK);
+    assert!(csv.headers()["content-disposition"]
+        .to_str()
+        .unwrap()
+        .contains("presses.csv"));
+    let text = csv.text().await.unwrap();
+    assert_eq!(text.lines().count(), 4, "{text}");
+    assert!(text.lines().nth(3).unwrap().contains(",bad,-1,"), "{text}");
+    let jsonl = app
+        .get_page(
+            &format!("/admin/experiments/{experiment}/presses.jsonl"),
+            None,
+        )
+        .await;
+    assert_ne!(jsonl.status(), StatusCode::OK, "the export needs the admin");
+
     // An experiment of pairs shows none of it.
     let html = app
         .get_page("/admin/experiments/1", Some(&session.cookie))

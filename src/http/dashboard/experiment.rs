@@ -33,6 +33,8 @@ pub fn router() -> Router<AppState> {
         )
         .route("/admin/experiments/{id}/export.jsonl", get(export_jsonl))
         .route("/admin/experiments/{id}/export.csv", get(export_csv))
+        .route("/admin/experiments/{id}/presses.jsonl", get(presses_jsonl))
+        .route("/admin/experiments/{id}/presses.csv", get(presses_csv))
 }
 
 const HOUR_MS: i64 = 3_600_000;
@@ -718,4 +720,48 @@ async fn export_csv(
         "text/csv; charset=utf-8",
         format!("experiment-{id}-labels.csv"),
     ))
+}
+
+/// Every press of an experiment, as `clicker export --presses` writes them.
+async fn presses_download(
+    state: &AppState,
+    raw: &str,
+    format: crate::export::ExportFormat,
+) -> Result<Response, PageError> {
+    let id = experiment_id(raw)?;
+    let row = state.experiment_or_404(id).await?;
+    let mut body = Vec::new();
+    crate::export::write_presses(&state.store, &row, format, EXPORT_PAGE, &mut body)
+        .await
+        .map_err(AppError::Internal)?;
+    let body = String::from_utf8(body)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("export is not UTF-8: {e}")))?;
+    Ok(match format {
+        crate::export::ExportFormat::Jsonl => download(
+            body,
+            "application/x-ndjson",
+            format!("experiment-{id}-presses.jsonl"),
+        ),
+        crate::export::ExportFormat::Csv => download(
+            body,
+            "text/csv; charset=utf-8",
+            format!("experiment-{id}-presses.csv"),
+        ),
+    })
+}
+
+async fn presses_jsonl(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    presses_download(&state, &raw, crate::export::ExportFormat::Jsonl).await
+}
+
+async fn presses_csv(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    presses_download(&state, &raw, crate::export::ExportFormat::Csv).await
 }
