@@ -818,3 +818,67 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         .unwrap();
     assert!(!html.contains("id=\"presses\""));
 }
+
+#[tokio::test]
+async fn instructions_come_first_and_then_lead_to_the_page_the_study_wants() {
+    let app = TestApp::spawn().await;
+    let mut ids = Vec::new();
+    for (name, feedback) in [
+        ("only presses", FeedbackMode::Evaluative),
+        ("both kinds", FeedbackMode::Both),
+    ] {
+        let row = app
+            .app
+            .state
+            .create_experiment(&CreateExperiment {
+                name: name.into(),
+                env: "cartpole".into(),
+                config: ExperimentConfig {
+                    feedback,
+                    instructions: "Press **good** when the pole stays up.".into(),
+                    ..Default::default()
+                },
+            })
+            .await
+            .unwrap();
+        ids.push(row.id);
+    }
+    let mut browser = Browser::new(&app);
+    for (id, to, expected) in [
+        (ids[0], None, format!("/watch?experiment={}", ids[0])),
+        (ids[1], None, format!("/label?experiment={}", ids[1])),
+        (
+            ids[1],
+            Some("watch"),
+            format!("/watch?experiment={}", ids[1]),
+        ),
+    ] {
+        let watch = browser.get(&format!("/watch?experiment={id}")).await;
+        if to.is_none() {
+            // Until they are read (the second form on the same page reads them again).
+            assert_eq!(location(&watch), format!("/instructions?experiment={id}"));
+        }
+        let html = browser
+            .get(&format!("/instructions?experiment={id}"))
+            .await
+            .text()
+            .await
+            .unwrap();
+        assert!(html.contains("<strong>good</strong>"), "{html}");
+        assert_eq!(html.contains("id=\"start-watch\""), id == ids[1], "{html}");
+        let csrf = common::csrf_of(&html).expect("csrf");
+        let experiment = id.to_string();
+        let mut fields = vec![("experiment", experiment.as_str()), ("csrf", csrf.as_str())];
+        if let Some(to) = to {
+            fields.push(("to", to));
+        }
+        let read = app
+            .post_form("/instructions", browser.cookie.as_deref(), &fields)
+            .await;
+        assert_eq!(location(&read), expected);
+        if to.is_none() && id == ids[1] {
+            continue;
+        }
+        assert_eq!(browser.get(&expected).await.status(), StatusCode::OK);
+    }
+}
