@@ -445,6 +445,7 @@
     for (const id of dirty) clips.add(id);
     for (const clip of clips) {
       const presses = queue.filter((p) => p.clip === clip).slice(0, BATCH_MAX);
+      for (const p of presses) sentIds.add(p.id);
       try {
         send({ clip, presses, framesWatched: watched.get(clip) }, true).catch(() => {});
       } catch (_) {
