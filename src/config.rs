@@ -393,19 +393,11 @@ pub enum Combination {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "decay", deny_unknown_fields)]
 pub enum BetaSchedule {
-    Constant {
-        initial: f32,
-    },
+    Constant { initial: f32 },
     /// Straight down to 0 at `steps`.
-    Linear {
-        initial: f32,
-        steps: u64,
-    },
+    Linear { initial: f32, steps: u64 },
     /// Halves every `half_life_steps`.
-    Exponential {
-        initial: f32,
-        half_life_steps: u64,
-    },
+    Exponential { initial: f32, half_life_steps: u64 },
 }
 
 impl BetaSchedule {
@@ -488,7 +480,8 @@ impl EvaluativeConfig {
         let mut seen = std::collections::HashSet::new();
         for w in &self.vocabulary {
             let ok = (1..=24).contains(&w.word.len())
-                && w.word
+                && w
+                    .word
                     .bytes()
                     .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
             if !ok {
@@ -574,10 +567,7 @@ impl EvaluativeConfig {
             ));
         }
         if !(1..=20).contains(&self.watch_ahead) {
-            return Err(format!(
-                "watch_ahead must be 1-20; got {}",
-                self.watch_ahead
-            ));
+            return Err(format!("watch_ahead must be 1-20; got {}", self.watch_ahead));
         }
         Ok(())
     }
