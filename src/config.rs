@@ -465,6 +465,9 @@ pub struct EvaluativeConfig {
     pub combination: Combination,
     pub beta: BetaSchedule,
     pub silence: SilenceModel,
+    /// Built-in environments: PPO's base reward, before any reward model from pairs, is the
+    /// environment's own (TAMER+RL on the MDP reward) instead of nothing but β·Ĥ.
+    pub use_env_reward: bool,
     /// New presses that trigger a refit of Ĥ.
     pub refit_every_presses: usize,
     /// Unwatched clips kept ready ahead of trainers.
@@ -483,6 +486,7 @@ impl Default for EvaluativeConfig {
             combination: Combination::Tamer { temperature: 0.0 },
             beta: BetaSchedule::Constant { initial: 1.0 },
             silence: SilenceModel::Ignore,
+            use_env_reward: false,
             refit_every_presses: 20,
             watch_ahead: 2,
         }

@@ -313,3 +313,185 @@ async fn the_worker_makes_gold_from_pairs_whose_true_returns_differ_widely() {
         "gold is not counted as queue depth"
     );
 }
+
+/// Presses a simulated evaluative teacher gives on the newest clip `trainer` has not
+/// watched (good when the cart pushes the way the pole leans), stored as the API would;
+/// returns how many, or `None` when no clip is ready.
+fn press_next_clip(
+    rt: &Handle,
+    store: &Store,
+    trainer: TrainerId,
+    rng: &mut ChaCha8Rng,
+    limit: usize,
+) -> Option<usize> {
+    use clicker::learn::evaluative::EvaluativeTeacher;
+    let clip = rt
+        .block_on(store.next_watch_clip(EXPERIMENT, trainer))
+        .expect("query")?;
+    let mut steps: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
+    for id in &clip.segment_ids {
+        let row = rt.block_on(store.segment(*id)).unwrap().unwrap();
+        let seg: Segment = serde_json::from_str(&row.data_json).unwrap();
+        steps.extend(seg.observations.into_iter().zip(seg.actions));
+    }
+    let teacher = EvaluativeTeacher::default();
+    let presses = teacher.watch(
+        clip.frames as usize,
+        clip.fps as f32,
+        |f| {
+            let (obs, action) = &steps[f];
+            let expert = if obs[2] + 0.5 * obs[3] > 0.0 {
+                1.0
+            } else {
+                0.0
+            };
+            action[0] == expert
+        },
+        rng,
+    );
+    let batch: Vec<clicker::store::NewPress> = presses
+        .iter()
+        .take(limit)
+        .enumerate()
+        .map(|(i, p)| clicker::store::NewPress {
+            frame: p.frame as i64,
+            word: if p.value > 0.0 { "good" } else { "bad" }.into(),
+            value: p.value as f64,
+            display_fps: clip.fps,
+            client_at_ms: None,
+            client_event_id: format!("c{}-{i}", clip.id.0),
+        })
+        .collect();
+    rt.block_on(store.insert_presses(EXPERIMENT, clip.id, trainer, &batch, Some(clip.frames)))
+        .expect("presses stored");
+    Some(batch.len())
+}
+
+fn evaluative_experiment(rule: clicker::config::Combination) -> ExperimentConfig {
+    use clicker::config::{EvaluativeConfig, FeedbackMode, SilenceModel};
+    ExperimentConfig {
+        feedback: FeedbackMode::Evaluative,
+        total_labels: Some(60),
+        evaluative: EvaluativeConfig {
+            combination: rule,
+            watch_seconds: 3.0,
+            refit_every_presses: 10,
+            silence: SilenceModel::Sabl,
+            ..EvaluativeConfig::default()
+        },
+        ..small_experiment()
+    }
+}
+
+/// Drives the worker until it finishes, pressing on each clip; returns the worker steps.
+fn run_with_presses(ctx: WorkerContext, store: Store, trainer: TrainerId) -> usize {
+    let rt = ctx.runtime.clone();
+    let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut given = 0;
+    for step in 0..3000 {
+        if worker.run_once().expect("worker step") == Outcome::Finished {
+            return step;
+        }
+        if given < 60 {
+            given += press_next_clip(&rt, &store, trainer, &mut rng, 60 - given).unwrap_or(0);
+        }
+    }
+    panic!("the worker never finished ({given} presses given)");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn presses_refit_h_which_shapes_ppo_and_survives_a_restart() {
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = evaluative_experiment(clicker::config::Combination::RewardShaping)
+    })
+    .await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    let ctx2 = ctx.clone();
+    let steps = tokio::task::spawn_blocking(move || run_with_presses(ctx, store, trainer))
+        .await
+        .unwrap();
+    assert!(steps > 4, "finished suspiciously fast, in {steps} steps");
+    let store = app.store();
+    let experiment = store.experiment(EXPERIMENT).await.unwrap().unwrap();
+    assert_eq!(
+        experiment.status,
+        clicker::store::ExperimentStatus::Finished
+    );
+    assert_eq!(store.count_presses(EXPERIMENT).await.unwrap(), 60);
+    assert_eq!(
+        store.count_tasks(EXPERIMENT).await.unwrap(),
+        0,
+        "no pairs asked for"
+    );
+    assert!(experiment.env_steps >= 4096, "{}", experiment.env_steps);
+    // Ĥ refit every 10 presses, versioned like the reward model.
+    let h = store
+        .latest_model(EXPERIMENT, clicker::store::ModelKind::Feedback)
+        .await
+        .unwrap()
+        .expect("Ĥ saved");
+    assert!(h.version >= 5, "{}", h.version);
+    for series in [
+        "h_train_loss",
+        "reward_part_evaluative",
+        "reward_part_preferences",
+        "beta",
+    ] {
+        assert!(
+            store
+                .latest_metric(EXPERIMENT, series)
+                .await
+                .unwrap()
+                .is_some(),
+            "no {series} recorded"
+        );
+    }
+    // Later clips were played by a policy trained with Ĥ.
+    assert!(
+        store
+            .latest_h_version(EXPERIMENT)
+            .await
+            .unwrap()
+            .unwrap_or(0)
+            >= 1
+    );
+    // A restarted worker picks Ĥ up from the checkpoint with the version it was saved at.
+    let resumed = tokio::task::spawn_blocking(move || {
+        ExperimentWorker::load(ctx2, EXPERIMENT)
+            .expect("resumes")
+            .learner()
+            .h_version()
+    })
+    .await
+    .unwrap();
+    assert!(resumed >= 1, "{resumed}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment =
+            evaluative_experiment(clicker::config::Combination::Tamer { temperature: 0.0 })
+    })
+    .await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    tokio::task::spawn_blocking(move || run_with_presses(ctx, store, trainer))
+        .await
+        .unwrap();
+    let store = app.store();
+    let experiment = store.experiment(EXPERIMENT).await.unwrap().unwrap();
+    assert_eq!(
+        experiment.status,
+        clicker::store::ExperimentStatus::Finished
+    );
+    assert_eq!(
+        experiment.policy_version, 0,
+        "TAMER alone never updates PPO"
+    );
+    assert!(store
+        .latest_metric(EXPERIMENT, "final_mean_true_return")
+        .await
+        .unwrap()
+        .is_some());
+}

@@ -47,7 +47,7 @@ impl CreditWindow {
         let f = frame as f32;
         let first = (f - self.from_s * display_fps - EPS).ceil().max(0.0);
         let last = (f - self.to_s * display_fps + EPS).floor();
-        if !(last >= first) {
+        if last.is_nan() || last < first {
             return Vec::new();
         }
         let (first, last) = (first as usize, last as usize);
@@ -93,8 +93,7 @@ pub fn value_scale(values: impl IntoIterator<Item = f32>) -> f32 {
         .map(f32::abs)
         .filter(|v| *v > 0.0)
         .fold(f32::INFINITY, f32::min)
-        .min(1e6)
-        .max(1e-6)
+        .clamp(1e-6, 1e6)
 }
 
 /// Largest |target| Ĥ regresses on, in units of [`value_scale`]: a Goal of +100 among ±5
@@ -153,9 +152,8 @@ pub fn covered_steps(
             continue;
         };
         for (frame, _) in window.credit(p.frame, p.display_fps) {
-            for step in frame * spf..((frame + 1) * spf).min(steps) {
-                marks[step] = true;
-            }
+            let (lo, hi) = ((frame * spf).min(steps), ((frame + 1) * spf).min(steps));
+            marks[lo..hi].iter_mut().for_each(|m| *m = true);
         }
     }
     (pos, neg)

@@ -1,15 +1,18 @@
 //! One experiment's loop step: pull labels, refit r̂, train PPO, keep the queue of rendered pairs a little ahead.
 
 use super::WorkerContext;
-use crate::config::{ExperimentConfig, QueryMode};
+use crate::config::{Combination, ExperimentConfig, FeedbackMode, QueryMode, SilenceModel};
 use crate::domain::Choice;
-use crate::domain::{ExperimentId, SegmentId, TrainerId};
+use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
+use crate::learn::evaluative::{
+    covered_steps, credited_samples, silence_samples, value_scale, FeedbackTally, PressEvent,
+};
 use crate::learn::{
-    noise_rate_from_gold, Checkpoint, LabelSchedule, Learner, LearnerConfig, Preference,
-    QuerySelection, Segment,
+    noise_rate_from_gold, Checkpoint, EvaluativeLearning, HConfig, HSample, LabelSchedule, Learner,
+    LearnerConfig, Preference, QuerySelection, Segment,
 };
 use crate::render;
-use crate::store::{ExperimentStatus, ModelKind, NewSegment};
+use crate::store::{ExperimentStatus, ModelKind, NewSegment, NewWatchClip, PressRow};
 use anyhow::Context;
 use rand::seq::SliceRandom;
 use rand::Rng;
@@ -35,6 +38,18 @@ const LABEL_BUFFER: usize = 3000;
 /// Reward-model weights kept per experiment (older versions keep only their metrics).
 const KEEP_REWARD_MODELS: i64 = 5;
 const KEEP_CHECKPOINTS: i64 = 2;
+/// Credited (s, a) samples Ĥ trains on (newest kept): ~100 bytes each on CartPole.
+const H_SAMPLES: usize = 100_000;
+/// Watch clips whose steps stay in memory for crediting presses and SABL's silence.
+const CLIPS_CACHED: usize = 16;
+
+/// The steps of a watch clip, in playing order, and the presses given on it per trainer.
+struct WatchedClip {
+    observations: Vec<Vec<f32>>,
+    actions: Vec<Vec<f32>>,
+    steps_per_frame: usize,
+    presses: HashMap<TrainerId, Vec<PressEvent>>,
+}
 
 /// The state of one experiment's worker, driven one step at a time.
 pub struct ExperimentWorker {
@@ -57,6 +72,15 @@ pub struct ExperimentWorker {
     tasks_created: usize,
     iterations: u64,
     rng: ChaCha8Rng,
+    feedback: FeedbackMode,
+    /// Ĥ's unit: the smallest |value| of the vocabulary.
+    value_scale: f32,
+    last_press_id: i64,
+    presses_received: usize,
+    presses_at_last_fit: usize,
+    h_samples: VecDeque<HSample>,
+    clips: HashMap<WatchClipId, WatchedClip>,
+    clip_order: VecDeque<WatchClipId>,
 }
 
 impl ExperimentWorker {
@@ -69,6 +93,7 @@ impl ExperimentWorker {
         let learner_config = learner_config(&row.env_id, &config);
         let checkpoint = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Checkpoint))?;
         let reward = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Reward))?;
+        let h_model = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Feedback))?;
         let (learner, iterations) = match checkpoint {
             Some(row) => {
                 let meta: CheckpointMeta = serde_json::from_str(&row.metrics_json)?;
@@ -81,8 +106,10 @@ impl ExperimentWorker {
                     env_steps: meta.env_steps,
                     policy_version: meta.policy_version,
                     reward_version: meta.reward_version,
-                    h: None,
-                    h_version: 0,
+                    h: h_model
+                        .filter(|h| h.version == meta.h_version)
+                        .map(|h| h.weights),
+                    h_version: meta.h_version,
                 };
                 tracing::info!(%id, env_steps = meta.env_steps, "resuming from checkpoint");
                 (
@@ -99,6 +126,14 @@ impl ExperimentWorker {
             id,
             env_id: row.env_id,
             rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x5eed_0f9a_1e00),
+            feedback: config.feedback,
+            value_scale: value_scale(config.evaluative.vocabulary.iter().map(|w| w.value)),
+            last_press_id: 0,
+            presses_received: 0,
+            presses_at_last_fit: 0,
+            h_samples: VecDeque::new(),
+            clips: HashMap::new(),
+            clip_order: VecDeque::new(),
             config,
             ctx,
             learner,
@@ -119,6 +154,12 @@ impl ExperimentWorker {
         } else {
             0
         };
+        if worker.feedback.wants_presses() {
+            worker.pull_presses()?;
+            if worker.learner.h_version() > 0 {
+                worker.presses_at_last_fit = worker.presses_received;
+            }
+        }
         Ok(worker)
     }
 
@@ -129,30 +170,52 @@ impl ExperimentWorker {
     /// One step of the loop.
     pub fn run_once(&mut self) -> anyhow::Result<Outcome> {
         let mut progressed = false;
-        self.pull_labels()?;
-        if self.config.lockstep_labels && !self.queue_answered() {
+        let (pairs, presses) = (self.feedback.wants_pairs(), self.feedback.wants_presses());
+        if pairs {
+            self.pull_labels()?;
+        }
+        if presses {
+            self.pull_presses()?;
+            if self.should_refit_h() {
+                self.refit_h()?;
+                progressed = true;
+            }
+            if self.fill_watch()? > 0 {
+                progressed = true;
+            }
+        }
+        if pairs && self.config.lockstep_labels && !self.queue_answered() {
             // Act only once every queued task is answered, so each refit, PPO iteration and
             // query sees the same labels in every run.
             return Ok(Outcome::WaitingForLabels);
         }
-        if self.should_refit() {
+        if pairs && self.should_refit() {
             self.refit()?;
             progressed = true;
         }
         let has_reward = self.learner.reward_version() > 0;
+        let has_signal = has_reward
+            || (presses && (self.learner.h_version() > 0 || self.config.evaluative.use_env_reward));
         let budget_left = self.learner.env_steps() < self.learner.config().ppo.total_timesteps;
-        if has_reward && budget_left && self.labels_keep_up() {
+        let uses_ppo = self.learner.uses_ppo();
+        if uses_ppo && has_signal && budget_left && self.labels_keep_up() {
             self.train()?;
             progressed = true;
-        } else if !has_reward && self.learner.pool_len() < self.pool_needed() {
+        } else if pairs && !has_reward && self.learner.pool_len() < self.pool_needed() {
             // Before the first reward model: roll out the initial policy for candidate segments.
             self.train()?;
             progressed = true;
         }
-        if self.fill_queue()? > 0 {
+        if pairs && self.fill_queue()? > 0 {
             progressed = true;
         }
-        if !budget_left && self.all_labels_in() {
+        let done = if uses_ppo {
+            !budget_left && self.all_labels_in()
+        } else {
+            // TAMER alone trains no policy: it is done when the presses wanted are in.
+            self.config.total_labels.is_some() && self.all_labels_in()
+        };
+        if done {
             self.finish()?;
             return Ok(Outcome::Finished);
         }
@@ -293,7 +356,15 @@ impl ExperimentWorker {
         if self.config.total_labels.is_none() {
             return true;
         }
-        self.labels_received >= self.schedule.labels_wanted(self.learner.env_steps())
+        self.feedback_received() >= self.schedule.labels_wanted(self.learner.env_steps())
+    }
+
+    /// What `total_labels` counts: pair labels, or presses in an evaluative-only experiment.
+    fn feedback_received(&self) -> usize {
+        match self.feedback {
+            FeedbackMode::Evaluative => self.presses_received,
+            _ => self.labels_received,
+        }
     }
 
     /// Every task queued so far has all the labels it wants.
@@ -303,7 +374,7 @@ impl ExperimentWorker {
 
     fn all_labels_in(&self) -> bool {
         match self.config.total_labels {
-            Some(total) => self.labels_received >= total,
+            Some(total) => self.feedback_received() >= total,
             None => true,
         }
     }
@@ -327,6 +398,17 @@ impl ExperimentWorker {
             }
             if let Some(r) = report.mean_predicted_episode_return {
                 self.record_metric("rollout_predicted_return", r as f64)?;
+            }
+            if let Some(part) = report.reward_part_evaluative {
+                // Each feedback kind's share of the reward PPO trained on.
+                self.record_metric(
+                    "reward_part_preferences",
+                    report.reward_part_preferences as f64,
+                )?;
+                self.record_metric("reward_part_evaluative", part as f64)?;
+            }
+            if let Some(beta) = report.beta {
+                self.record_metric("beta", beta as f64)?;
             }
             if self
                 .iterations
@@ -509,6 +591,245 @@ impl ExperimentWorker {
         Ok(id)
     }
 
+    /// Reads presses that arrived since the last call and credits them to the steps shown
+    /// before them (Ĥ's samples).
+    fn pull_presses(&mut self) -> anyhow::Result<()> {
+        let window = self
+            .learner
+            .config()
+            .evaluative
+            .as_ref()
+            .context("an evaluative experiment has an evaluative learner")?
+            .window();
+        loop {
+            let rows: Vec<PressRow> = block_on(
+                &self.ctx,
+                self.ctx
+                    .store
+                    .presses_after(self.id, self.last_press_id, 500),
+            )?;
+            if rows.is_empty() {
+                return Ok(());
+            }
+            for row in rows {
+                self.last_press_id = row.id;
+                self.presses_received += 1;
+                let event = PressEvent {
+                    frame: row.frame.max(0) as usize,
+                    value: row.value as f32 / self.value_scale,
+                    display_fps: row.display_fps as f32,
+                };
+                let clip = self.watched_clip(row.clip_id)?;
+                let (samples, _) = credited_samples(
+                    &clip.observations,
+                    &clip.actions,
+                    clip.steps_per_frame,
+                    std::slice::from_ref(&event),
+                    window,
+                );
+                clip.presses.entry(row.trainer_id).or_default().push(event);
+                self.h_samples.extend(samples);
+            }
+            while self.h_samples.len() > H_SAMPLES {
+                self.h_samples.pop_front();
+            }
+        }
+    }
+
+    /// A watch clip's steps, loaded from its segments once and kept for the newest clips.
+    fn watched_clip(&mut self, id: WatchClipId) -> anyhow::Result<&mut WatchedClip> {
+        if !self.clips.contains_key(&id) {
+            let row = block_on(&self.ctx, self.ctx.store.watch_clip(id))?
+                .with_context(|| format!("a press refers to missing watch clip {id}"))?;
+            let (mut observations, mut actions) = (Vec::new(), Vec::new());
+            for seg_id in &row.segment_ids {
+                let seg =
+                    block_on(&self.ctx, self.ctx.store.segment(*seg_id))?.with_context(|| {
+                        format!("watch clip {id} refers to missing segment {seg_id}")
+                    })?;
+                let seg: Segment = serde_json::from_str(&seg.data_json)
+                    .with_context(|| format!("segment {seg_id} has unreadable data"))?;
+                observations.extend(seg.observations);
+                actions.extend(seg.actions);
+            }
+            self.clips.insert(
+                id,
+                WatchedClip {
+                    observations,
+                    actions,
+                    steps_per_frame: row.steps_per_frame.max(1) as usize,
+                    presses: HashMap::new(),
+                },
+            );
+            self.clip_order.push_back(id);
+            while self.clip_order.len() > CLIPS_CACHED {
+                if let Some(old) = self.clip_order.pop_front() {
+                    self.clips.remove(&old);
+                }
+            }
+        }
+        self.clips
+            .get_mut(&id)
+            .context("watch clip cache lost a clip it just loaded")
+    }
+
+    fn should_refit_h(&self) -> bool {
+        let new = self.presses_received - self.presses_at_last_fit;
+        !self.h_samples.is_empty()
+            && (new >= self.config.evaluative.refit_every_presses.max(1)
+                || (new > 0 && self.all_labels_in()))
+    }
+
+    /// Refits Ĥ on the credited presses (plus, with SABL, each trainer's silence on the
+    /// cached clips), saves it as the next version, and records its loss.
+    fn refit_h(&mut self) -> anyhow::Result<()> {
+        let mut samples: Vec<HSample> = self.h_samples.iter().cloned().collect();
+        if self.config.evaluative.silence == SilenceModel::Sabl {
+            samples.extend(self.silence_samples()?);
+        }
+        let report = self.learner.fit_h(&samples)?;
+        self.presses_at_last_fit = self.presses_received;
+        let version = self.learner.h_version();
+        let bytes = self
+            .learner
+            .h_model()
+            .context("a fitted learner has Ĥ")?
+            .to_bytes()?;
+        let metrics = serde_json::json!({
+            "loss": report.loss,
+            "samples": report.samples,
+            "presses": self.presses_received,
+        });
+        block_on(
+            &self.ctx,
+            self.ctx.store.save_model(
+                self.id,
+                ModelKind::Feedback,
+                version,
+                &bytes,
+                &metrics.to_string(),
+                KEEP_REWARD_MODELS,
+            ),
+        )?;
+        self.record_metric("h_train_loss", report.loss as f64)?;
+        self.record_progress()?;
+        tracing::debug!(experiment = %self.id, version, samples = report.samples, loss = report.loss, "Ĥ refit");
+        Ok(())
+    }
+
+    /// SABL: for each trainer and cached clip they watched, the steps none of their presses
+    /// credited, labelled by what silence means for them (their μ⁺, μ⁻ against the current Ĥ).
+    fn silence_samples(&mut self) -> anyhow::Result<Vec<HSample>> {
+        let Some(h) = self.learner.h_model() else {
+            return Ok(Vec::new());
+        };
+        let ev = self
+            .learner
+            .config()
+            .evaluative
+            .clone()
+            .context("an evaluative experiment has an evaluative learner")?;
+        let window = ev.window();
+        let views = block_on(&self.ctx, self.ctx.store.watch_views(self.id))?;
+        let mut tallies: HashMap<TrainerId, FeedbackTally> = HashMap::new();
+        let mut per_view = Vec::new();
+        for (clip_id, trainer, frames_watched) in views {
+            let Some(clip) = self.clips.get(&clip_id) else {
+                continue;
+            };
+            let steps = ((frames_watched.max(0) as usize) * clip.steps_per_frame)
+                .min(clip.observations.len());
+            let presses = clip.presses.get(&trainer).cloned().unwrap_or_default();
+            let (pos, neg) = covered_steps(steps, clip.steps_per_frame, &presses, window);
+            let flat: Vec<f32> = clip.observations[..steps]
+                .iter()
+                .flatten()
+                .copied()
+                .collect();
+            let right: Vec<bool> = h
+                .predict(&flat, &clip.actions[..steps])?
+                .into_iter()
+                .map(|x| x > 0.0)
+                .collect();
+            tallies.entry(trainer).or_default().add(&right, &pos, &neg);
+            per_view.push((clip_id, trainer, steps, pos, neg));
+        }
+        let mut out = Vec::new();
+        for (clip_id, trainer, steps, pos, neg) in per_view {
+            let (Some(clip), Some(tally)) = (self.clips.get(&clip_id), tallies.get(&trainer))
+            else {
+                continue;
+            };
+            let fps = self.watch_fps() as f32;
+            let weight = 1.0 / ((window.from_s - window.to_s) * fps).max(1.0);
+            out.extend(silence_samples(
+                &clip.observations[..steps],
+                &clip.actions[..steps],
+                &pos,
+                &neg,
+                tally.rates(),
+                weight,
+            ));
+        }
+        Ok(out)
+    }
+
+    /// Playback rate of watch clips: the experiment's, else the env's real time.
+    fn watch_fps(&self) -> f64 {
+        match (
+            self.config.evaluative.watch_fps,
+            crate::sim::make(&self.env_id),
+        ) {
+            (Some(fps), _) => fps as f64,
+            (None, Some(env)) => (env.fps() / env.clip_stride().max(1) as f32) as f64,
+            (None, None) => 30.0,
+        }
+    }
+
+    /// Keeps `watch_ahead` unwatched clips of the current acting policy ready; returns how
+    /// many were made.
+    fn fill_watch(&mut self) -> anyhow::Result<usize> {
+        let unwatched = block_on(&self.ctx, self.ctx.store.count_unwatched_clips(self.id))?;
+        if unwatched >= self.config.evaluative.watch_ahead as i64 {
+            return Ok(0);
+        }
+        let env = crate::sim::try_make(&self.env_id)?;
+        let steps_per_frame = env.clip_stride().max(1);
+        let fps = self.watch_fps();
+        let frames = ((self.config.evaluative.watch_seconds as f64 * fps).round() as usize).max(1);
+        let steps = frames * steps_per_frame;
+        let played = Arc::new(self.learner.watch_clip(steps)?);
+        // Cut into segments of whole frames, each rendered as its own filmstrip.
+        let per_segment =
+            (self.learner.config().segment_len / steps_per_frame).max(1) * steps_per_frame;
+        let mut segment_ids = Vec::new();
+        let mut shown = 0i64;
+        for start in (0..steps).step_by(per_segment) {
+            let end = (start + per_segment).min(steps);
+            let piece = Arc::new(Segment {
+                env_seed: played.env_seed,
+                start_step: played.start_step + start,
+                policy_version: played.policy_version,
+                observations: played.observations[start..end].to_vec(),
+                actions: played.actions[start..end].to_vec(),
+                true_rewards: played.true_rewards[start..end].to_vec(),
+                render_states: played.render_states[start..end].to_vec(),
+            });
+            shown += (end - start).div_ceil(steps_per_frame) as i64;
+            segment_ids.push(self.store_segment(&piece)?);
+        }
+        let clip = NewWatchClip {
+            policy_version: self.learner.policy_version(),
+            h_version: self.learner.h_version(),
+            fps,
+            frames: shown,
+            steps_per_frame: steps_per_frame as i64,
+            segment_ids,
+        };
+        block_on(&self.ctx, self.ctx.store.insert_watch_clip(self.id, &clip))?;
+        Ok(1)
+    }
+
     /// Saves everything needed to resume: policy weights here, the reward model by version.
     pub fn checkpoint(&self) -> anyhow::Result<()> {
         let checkpoint = self.learner.checkpoint()?;
@@ -516,6 +837,7 @@ impl ExperimentWorker {
             env_steps: checkpoint.env_steps,
             policy_version: checkpoint.policy_version,
             reward_version: checkpoint.reward_version,
+            h_version: checkpoint.h_version,
             iterations: self.iterations,
         };
         block_on(
@@ -589,6 +911,9 @@ struct CheckpointMeta {
     env_steps: usize,
     policy_version: i64,
     reward_version: i64,
+    /// Checkpoints from before evaluative feedback have none.
+    #[serde(default)]
+    h_version: i64,
     iterations: u64,
 }
 
@@ -607,6 +932,28 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig 
         },
         QueryMode::Uniform => QuerySelection::Uniform,
     };
+    if config.feedback.wants_presses() {
+        let ev = &config.evaluative;
+        // TAMER alone would ignore the preferences: with both kinds, Ĥ shapes r̂ instead.
+        let combination = match (config.feedback, ev.combination) {
+            (FeedbackMode::Both, Combination::Tamer { .. }) => Combination::RewardShaping,
+            (_, rule) => rule,
+        };
+        learner.evaluative = Some(EvaluativeLearning {
+            combination,
+            beta: ev.beta,
+            credit_from_s: ev.credit_from_s,
+            credit_to_s: ev.credit_to_s,
+            credit_shape: ev.credit_shape,
+            silence: ev.silence,
+            use_env_reward: ev.use_env_reward,
+            h: HConfig {
+                max_samples: H_SAMPLES,
+                ..HConfig::default()
+            },
+            shaping_cell: 0.5,
+        });
+    }
     learner
 }
 
