@@ -353,23 +353,8 @@ impl FeedbackCounts {
         let Some(first) = samples.first() else {
             return counts;
         };
-        let d = first.obs.len();
-        let n = samples.len() as f32;
-        let mut mean = vec![0f32; d];
-        for s in samples {
-            mean.iter_mut().zip(&s.obs).for_each(|(m, x)| *m += x / n);
-        }
-        let mut var = vec![0f32; d];
-        for s in samples {
-            var.iter_mut()
-                .zip(s.obs.iter().zip(&mean))
-                .for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
-        }
-        counts.std = var
-            .into_iter()
-            .map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 })
-            .collect();
-        counts.mean = mean;
+        let flat: Vec<f32> = samples.iter().flat_map(|s| s.obs.iter().copied()).collect();
+        (counts.mean, counts.std) = super::nets::column_mean_std(&flat, first.obs.len());
         for s in samples {
             let sign = s.target.signum();
             if sign == 0.0 {

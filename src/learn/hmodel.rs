@@ -186,22 +186,7 @@ impl HModel {
         // Input scale from the states people have seen (fixed at the first fit, so the
         // warm-started weights keep meaning the same thing).
         if self.input_mean.is_empty() {
-            let n = samples.len() as f32;
-            let mut mean = vec![0f32; d];
-            for row in rows.chunks_exact(d) {
-                mean.iter_mut().zip(row).for_each(|(m, x)| *m += x / n);
-            }
-            let mut var = vec![0f32; d];
-            for row in rows.chunks_exact(d) {
-                var.iter_mut()
-                    .zip(row.iter().zip(&mean))
-                    .for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
-            }
-            self.input_std = var
-                .into_iter()
-                .map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 })
-                .collect();
-            self.input_mean = mean;
+            (self.input_mean, self.input_std) = nets::column_mean_std(&rows, d);
         }
         self.standardise(&mut rows);
         let targets: Vec<f32> = samples.iter().map(|s| s.target).collect();

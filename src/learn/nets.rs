@@ -66,6 +66,28 @@ pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut impl Rng) -> Ve
     out
 }
 
+/// Per-column mean and standard deviation of `[n, d]` rows (population; a column without
+/// spread gets std 1), for standardising network inputs.
+pub fn column_mean_std(rows: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
+    let d = d.max(1);
+    let n = (rows.len() / d).max(1) as f32;
+    let mut mean = vec![0f32; d];
+    for row in rows.chunks_exact(d) {
+        mean.iter_mut().zip(row).for_each(|(m, x)| *m += x / n);
+    }
+    let mut var = vec![0f32; d];
+    for row in rows.chunks_exact(d) {
+        var.iter_mut()
+            .zip(row.iter().zip(&mean))
+            .for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
+    }
+    let std = var
+        .into_iter()
+        .map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 })
+        .collect();
+    (mean, std)
+}
+
 /// Inserts a new trainable variable into `varmap` and returns its tensor.
 pub fn new_var(varmap: &VarMap, name: &str, data: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
     let tensor = Tensor::from_vec(data, shape, &Device::Cpu)?;

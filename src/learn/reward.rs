@@ -320,23 +320,7 @@ impl RewardEnsemble {
 
     /// Fixes the input standardisation from `[n, in_dim]` rows.
     fn fit_input_scale(&mut self, rows: &[f32]) {
-        let d = self.in_dim();
-        let n = (rows.len() / d).max(1) as f32;
-        let mut mean = vec![0f32; d];
-        for row in rows.chunks_exact(d) {
-            mean.iter_mut().zip(row).for_each(|(m, x)| *m += x / n);
-        }
-        let mut var = vec![0f32; d];
-        for row in rows.chunks_exact(d) {
-            var.iter_mut()
-                .zip(row.iter().zip(&mean))
-                .for_each(|(v, (x, m))| *v += (x - m).powi(2) / n);
-        }
-        self.input_std = var
-            .into_iter()
-            .map(|v| if v.sqrt() > 1e-6 { v.sqrt() } else { 1.0 })
-            .collect();
-        self.input_mean = mean;
+        (self.input_mean, self.input_std) = nets::column_mean_std(rows, self.in_dim());
     }
 
     /// Raw per-step outputs of one member, `[rows]`.
