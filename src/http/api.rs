@@ -361,10 +361,17 @@ struct SegmentJson {
     /// The hidden reward of each step, if the segment kept them.
     #[schema(value_type = Option<Vec<f64>>)]
     true_rewards: Option<Value>,
+    /// The observation each step's action was taken in, if the segment kept them (a simulated
+    /// evaluative teacher judges the actions against an expert's).
+    #[schema(value_type = Option<Vec<Vec<f64>>>)]
+    observations: Option<Value>,
+    /// Each step's action as stored: `[index]` for discrete actions, the vector otherwise.
+    #[schema(value_type = Option<Vec<Vec<f64>>>)]
+    actions: Option<Value>,
     clip_url: String,
 }
 
-/// A stored segment with its hidden true return and rewards (admin only).
+/// A stored segment with its hidden true return and rewards, observations and actions (admin only).
 #[utoipa::path(get, path = "/api/v1/segments/{id}", tag = "admin",
     params(("id" = i64, Path, description = "Segment id")),
     security(("bearer" = [])),
@@ -394,6 +401,8 @@ async fn segment(
         length: row.length,
         true_return: row.true_return,
         true_rewards: data.get("true_rewards").cloned(),
+        observations: data.get("observations").cloned(),
+        actions: data.get("actions").cloned(),
         clip_url: format!("/clips/{}.png", row.clip_key),
     }))
 }
