@@ -1,10 +1,18 @@
-//! Benchmarks that print JSON figures: `bench learn` runs the whole loop through HTTP with a simulated teacher.
+//! Benchmarks that print JSON figures: `bench learn` runs the whole loop through HTTP with a simulated teacher (pairs), or in memory with simulated pair and press teachers (evaluative feedback).
 
 use crate::app::App;
-use crate::config::{Config, ExperimentConfig, Secret};
+use crate::config::{
+    BetaSchedule, Combination, Config, CreditShape, ExperimentConfig, FeedbackMode, Secret,
+    SilenceModel,
+};
 use crate::http::new_token;
-use crate::learn::Teacher;
-use crate::oracle::{run_oracle, OracleOptions};
+use crate::learn::evaluative::EvaluativeTeacher;
+use crate::learn::feedback_run::{
+    simulate_feedback, train_expert, FeedbackRunConfig, SECONDS_PER_PAIR,
+};
+use crate::learn::{EvaluativeLearning, LearnerConfig, Teacher};
+use crate::oracle::{run_oracle, OracleOptions, OracleTeacher};
+use crate::sim::ActionSpace;
 use anyhow::{bail, ensure, Context};
 use serde::Serialize;
 use serde_json::Value;
@@ -15,24 +23,185 @@ use std::time::{Duration, Instant};
 #[derive(Debug, Clone)]
 pub struct LearnBenchOptions {
     pub env: String,
+    /// Pair labels (`pairs`, `both`) or presses (`evaluative`).
     pub labels: usize,
     pub seed: u64,
     /// PPO budget; the environment's default when `None`.
     pub total_timesteps: Option<u64>,
+    /// The pair teacher.
     pub teacher: Teacher,
+    pub feedback: FeedbackMode,
+    /// How evaluative feedback is given and learnt from; must be `None` for `pairs`.
+    pub evaluative: Option<EvaluativeBench>,
 }
 
-/// The one JSON line `clicker bench learn` prints.
+/// The settings of `bench learn --feedback evaluative|both`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvaluativeBench {
+    /// Presses for `both` (`--presses`); `None`: as many as pairs. Must be `None` for
+    /// `evaluative`, whose presses are `--labels`.
+    pub presses: Option<usize>,
+    /// `None`: tamer for `evaluative`, reward shaping for `both`.
+    pub rule: Option<Rule>,
+    pub credit: Credit,
+    /// Playback rate of the watched clips; `None`: the env's real time, `fps / clip_stride`.
+    pub watch_fps: Option<f32>,
+    pub watch_seconds: f32,
+    /// β, constant.
+    pub beta: f32,
+    /// SABL: silence is a weak label from the trainer's estimated feedback rates.
+    pub sabl: bool,
+    /// TAMER+RL on the MDP reward: PPO's base reward is the env's own plus β·Ĥ.
+    pub env_reward: bool,
+}
+
+impl Default for EvaluativeBench {
+    fn default() -> Self {
+        EvaluativeBench {
+            presses: None,
+            rule: None,
+            credit: Credit::Uniform,
+            watch_fps: None,
+            watch_seconds: 8.0,
+            beta: 1.0,
+            sabl: false,
+            env_reward: false,
+        }
+    }
+}
+
+/// How Ĥ is combined with the agent (REFERENCE §2), by its CLI name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rule {
+    Tamer,
+    RewardShaping,
+    ActionBiasing,
+    ControlSharing,
+    PolicyShaping,
+}
+
+impl Rule {
+    pub const NAMES: &'static str =
+        "tamer, reward_shaping, action_biasing, control_sharing, policy_shaping";
+
+    pub fn parse(name: &str) -> anyhow::Result<Rule> {
+        Ok(match name {
+            "tamer" => Rule::Tamer,
+            "reward_shaping" => Rule::RewardShaping,
+            "action_biasing" => Rule::ActionBiasing,
+            "control_sharing" => Rule::ControlSharing,
+            "policy_shaping" => Rule::PolicyShaping,
+            _ => bail!("--rule must be one of {}; got {name:?}", Rule::NAMES),
+        })
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Rule::Tamer => "tamer",
+            Rule::RewardShaping => "reward_shaping",
+            Rule::ActionBiasing => "action_biasing",
+            Rule::ControlSharing => "control_sharing",
+            Rule::PolicyShaping => "policy_shaping",
+        }
+    }
+
+    /// The rule with its constants: TAMER acts greedily on Ĥ; policy shaping assumes
+    /// feedback consistent with the trainer's policy with probability C = 0.8.
+    pub fn combination(self) -> Combination {
+        match self {
+            Rule::Tamer => Combination::Tamer { temperature: 0.0 },
+            Rule::RewardShaping => Combination::RewardShaping,
+            Rule::ActionBiasing => Combination::ActionBiasing,
+            Rule::ControlSharing => Combination::ControlSharing,
+            Rule::PolicyShaping => Combination::PolicyShaping { consistency: 0.8 },
+        }
+    }
+}
+
+/// How a press's credit spreads over its window (4.0 s to 0.2 s before it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Credit {
+    /// Deep TAMER's equal weights.
+    Uniform,
+    /// Classic TAMER's Gamma(2, 0.28 s) reaction delay.
+    Gamma,
+}
+
+impl Credit {
+    pub fn parse(name: &str) -> anyhow::Result<Credit> {
+        Ok(match name {
+            "uniform" => Credit::Uniform,
+            "gamma" => Credit::Gamma,
+            _ => bail!("--credit must be uniform or gamma; got {name:?}"),
+        })
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Credit::Uniform => "uniform",
+            Credit::Gamma => "gamma",
+        }
+    }
+
+    pub fn shape(self) -> CreditShape {
+        match self {
+            Credit::Uniform => CreditShape::Uniform,
+            Credit::Gamma => CreditShape::Gamma {
+                shape: 2.0,
+                scale: 0.28,
+            },
+        }
+    }
+}
+
+/// `pairs`, `evaluative` or `both`, as `--feedback` names them.
+pub fn parse_feedback(name: &str) -> anyhow::Result<FeedbackMode> {
+    Ok(match name {
+        "pairs" => FeedbackMode::Pairs,
+        "evaluative" => FeedbackMode::Evaluative,
+        "both" => FeedbackMode::Both,
+        _ => bail!("--feedback must be pairs, evaluative or both; got {name:?}"),
+    })
+}
+
+/// The one JSON line `clicker bench learn` prints. `labels` counts what `--labels` counts:
+/// pair labels for `pairs` and `both`, presses for `evaluative`.
 #[derive(Debug, Clone, Serialize)]
 pub struct LearnBenchReport {
     pub env: String,
+    pub feedback: &'static str,
     pub labels: usize,
     pub seed: u64,
     pub mean_true_return: Option<f64>,
     pub eval_episodes: usize,
     pub env_steps: i64,
     pub wall_s: f64,
+    /// Simulated human time: 4 s per pair label plus the seconds of clips watched.
+    pub trainer_seconds: f64,
+    /// Pairs only: how often the final r̂ orders stored segments as their true returns do.
     pub reward_accuracy: Option<f64>,
+    #[serde(flatten)]
+    pub evaluative: Option<EvaluativeReport>,
+}
+
+/// The fields `bench learn --feedback evaluative|both` adds.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvaluativeReport {
+    pub presses: usize,
+    pub pairs: usize,
+    pub rule: &'static str,
+    pub credit: &'static str,
+    pub watch_fps: f32,
+    pub watch_seconds: f32,
+    pub beta: f32,
+    pub sabl: bool,
+    pub env_reward: bool,
+    /// The simulated teacher's expert: mean true return over the same evaluation episodes.
+    pub expert_return: f64,
+    /// Of `wall_s`: training the expert.
+    pub expert_s: f64,
+    /// Refits of Ĥ.
+    pub h_refits: usize,
 }
 
 /// A data directory under the system temp dir, removed on drop.
@@ -47,11 +216,20 @@ impl Drop for TempDataDir {
 /// Starts a server on a random port with a fresh database, runs the teacher against it
 /// through HTTP until the experiment has its labels and has spent its training budget.
 pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchReport> {
-    let started = Instant::now();
     crate::sim::try_make(&options.env)?;
-    if options.labels == 0 {
-        bail!("--labels must be at least 1");
+    ensure!(options.labels > 0, "--labels must be at least 1");
+    if options.feedback != FeedbackMode::Pairs {
+        let plan = EvaluativePlan::new(&options)?;
+        return tokio::task::spawn_blocking(move || learn_in_memory(options, plan))
+            .await
+            .context("the in-memory run panicked")?;
     }
+    ensure!(
+        options.evaluative.is_none(),
+        "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --sabl and \
+         --env-reward apply to --feedback evaluative or both"
+    );
+    let started = Instant::now();
     let dir = TempDataDir(std::env::temp_dir().join(format!("clicker-bench-{}", new_token())));
     let experiment = ExperimentConfig {
         seed: options.seed,
@@ -80,12 +258,13 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         OracleOptions {
             url: url.clone(),
             admin_token: admin_token.clone(),
-            teacher: options.teacher,
+            teacher: OracleTeacher::Pairs(options.teacher),
             experiment: Some(1),
             max_labels: Some(options.labels),
             idle_timeout: None,
             delay: Duration::ZERO,
             seed: options.seed,
+            expert: None,
         },
         stop.clone(),
     )));
@@ -121,15 +300,201 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
             .context("the oracle failed")?;
     }
     app.shutdown().await?;
+    let labels = experiment["labels"].as_u64().unwrap_or(0) as usize;
     Ok(LearnBenchReport {
         env: options.env,
-        labels: experiment["labels"].as_u64().unwrap_or(0) as usize,
+        feedback: FeedbackMode::Pairs.as_str(),
+        labels,
         seed: options.seed,
         mean_true_return: experiment["final_mean_true_return"].as_f64(),
         eval_episodes,
         env_steps: experiment["env_steps"].as_i64().unwrap_or(0),
         wall_s: started.elapsed().as_secs_f64(),
+        trainer_seconds: labels as f64 * SECONDS_PER_PAIR,
         reward_accuracy: experiment["reward_accuracy"].as_f64(),
+        evaluative: None,
+    })
+}
+
+/// A checked `bench learn --feedback evaluative|both`: what to give and how to learn.
+#[derive(Debug, Clone)]
+struct EvaluativePlan {
+    cfg: LearnerConfig,
+    run: FeedbackRunConfig,
+    rule: Rule,
+    settings: EvaluativeBench,
+}
+
+impl EvaluativePlan {
+    /// Checks every option before anything slow runs.
+    fn new(options: &LearnBenchOptions) -> anyhow::Result<EvaluativePlan> {
+        let env = crate::sim::try_make(&options.env)?;
+        let settings = options.evaluative.clone().unwrap_or_default();
+        let both = options.feedback == FeedbackMode::Both;
+        let (presses, pairs) = if both {
+            let presses = settings.presses.unwrap_or(options.labels);
+            ensure!(
+                presses > 0,
+                "--presses must be at least 1 (for pairs alone use --feedback pairs)"
+            );
+            (presses, options.labels)
+        } else {
+            ensure!(
+                settings.presses.is_none(),
+                "--presses is for --feedback both; with evaluative, --labels counts the presses"
+            );
+            (options.labels, 0)
+        };
+        let rule = settings.rule.unwrap_or(if both {
+            Rule::RewardShaping
+        } else {
+            Rule::Tamer
+        });
+        ensure!(
+            !(both && rule == Rule::Tamer),
+            "--rule tamer acts on Ĥ alone and trains no policy on the pairs' r̂: with \
+             --feedback both use reward_shaping, action_biasing, control_sharing or policy_shaping"
+        );
+        if matches!(env.action_space(), ActionSpace::Continuous { .. }) {
+            ensure!(
+                !matches!(rule, Rule::ActionBiasing | Rule::PolicyShaping),
+                "--rule {} needs discrete actions; {} has continuous ones (use tamer, \
+                 reward_shaping or control_sharing)",
+                rule.as_str(),
+                options.env
+            );
+        }
+        if settings.env_reward {
+            ensure!(
+                !both,
+                "--env-reward is for --feedback evaluative: with both, PPO's base reward is the pairs' r̂"
+            );
+            ensure!(
+                rule != Rule::Tamer,
+                "--env-reward needs a rule that trains PPO on the MDP reward; tamer trains none \
+                 (use reward_shaping, action_biasing, control_sharing or policy_shaping)"
+            );
+        }
+        ensure!(
+            settings.beta.is_finite() && settings.beta >= 0.0,
+            "--beta must be a number ≥ 0; got {}",
+            settings.beta
+        );
+        ensure!(
+            settings.watch_seconds.is_finite()
+                && settings.watch_seconds > 0.0
+                && settings.watch_seconds <= 600.0,
+            "--watch-seconds must be in (0, 600]; got {}",
+            settings.watch_seconds
+        );
+        let real_time = env.fps() / env.clip_stride().max(1) as f32;
+        let watch_fps = settings.watch_fps.unwrap_or(real_time);
+        ensure!(
+            watch_fps.is_finite() && (0.1..=240.0).contains(&watch_fps),
+            "--watch-fps must be 0.1-240 frames per second; got {watch_fps}"
+        );
+        let watch_steps = (settings.watch_seconds * watch_fps).round() as usize;
+        ensure!(
+            watch_steps >= 1,
+            "--watch-seconds {} at {watch_fps} fps shows no frame",
+            settings.watch_seconds
+        );
+        let mut cfg = LearnerConfig::for_env(&options.env, options.seed);
+        if let Some(steps) = options.total_timesteps {
+            ensure!(steps > 0, "--timesteps must be at least 1");
+            cfg.ppo.total_timesteps = usize::try_from(steps).context("--timesteps is too large")?;
+        }
+        let mut ev = EvaluativeLearning::new(
+            rule.combination(),
+            BetaSchedule::Constant {
+                initial: settings.beta,
+            },
+        );
+        ev.credit_shape = settings.credit.shape();
+        ev.silence = if settings.sabl {
+            SilenceModel::Sabl
+        } else {
+            SilenceModel::Ignore
+        };
+        ev.use_env_reward = settings.env_reward;
+        cfg.evaluative = Some(ev);
+        let run = FeedbackRunConfig {
+            presses,
+            pairs,
+            watch_steps,
+            display_fps: watch_fps,
+            refit_every_presses: 20,
+            refit_every_pairs: 10,
+            eval_episodes: ExperimentConfig::default().final_eval_episodes,
+        };
+        Ok(EvaluativePlan {
+            cfg,
+            run,
+            rule,
+            settings: EvaluativeBench {
+                watch_fps: Some(watch_fps),
+                ..settings
+            },
+        })
+    }
+}
+
+/// The `f64` that prints as `x` does (8.4, not 8.399999618530273).
+fn shortest_f64(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(f64::from(x))
+}
+
+/// `bench learn --feedback evaluative|both`: trains the simulated teacher's expert on the
+/// true reward, then runs the worker's `Learner` in memory with the teachers answering at
+/// once (the watched time is counted, not waited out).
+fn learn_in_memory(
+    options: LearnBenchOptions,
+    plan: EvaluativePlan,
+) -> anyhow::Result<LearnBenchReport> {
+    let started = Instant::now();
+    let expert = train_expert(&options.env, options.seed)
+        .with_context(|| format!("training the expert for {}", options.env))?;
+    let expert_s = started.elapsed().as_secs_f64();
+    let eval_seed = options.seed.wrapping_add(1000);
+    let expert_return =
+        crate::learn::evaluate(&options.env, &expert, plan.run.eval_episodes, eval_seed)?
+            .mean_return;
+    let out = simulate_feedback(
+        plan.cfg,
+        &plan.run,
+        &options.teacher,
+        &EvaluativeTeacher::default(),
+        Some(&expert),
+    )?;
+    let labels = match options.feedback {
+        FeedbackMode::Evaluative => out.presses,
+        _ => out.pairs,
+    };
+    Ok(LearnBenchReport {
+        env: options.env,
+        feedback: options.feedback.as_str(),
+        labels,
+        seed: options.seed,
+        mean_true_return: Some(shortest_f64(out.evaluation.mean_return)),
+        eval_episodes: plan.run.eval_episodes,
+        env_steps: out.env_steps as i64,
+        wall_s: started.elapsed().as_secs_f64(),
+        trainer_seconds: out.trainer_seconds,
+        reward_accuracy: None,
+        evaluative: Some(EvaluativeReport {
+            presses: out.presses,
+            pairs: out.pairs,
+            rule: plan.rule.as_str(),
+            credit: plan.settings.credit.as_str(),
+            watch_fps: plan.run.display_fps,
+            watch_seconds: plan.settings.watch_seconds,
+            beta: plan.settings.beta,
+            sabl: plan.settings.sabl,
+            env_reward: plan.settings.env_reward,
+            expert_return: shortest_f64(expert_return),
+            expert_s,
+            h_refits: out.h_refits,
+        }),
     })
 }
 

@@ -2,14 +2,16 @@
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use clicker::bench::{self, ClipBenchOptions, LearnBenchOptions, RlBenchOptions};
+use clicker::bench::{
+    self, ClipBenchOptions, Credit, EvaluativeBench, LearnBenchOptions, RlBenchOptions, Rule,
+};
 use clicker::config::{Config, FileConfig};
 use clicker::domain::ExperimentId;
 use clicker::export::{run_export, ExportFormat, ExportOptions, ExportRecords};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::Teacher;
 use clicker::logging::LogFormat;
-use clicker::oracle::{run_oracle, OracleOptions};
+use clicker::oracle::{run_oracle, OracleOptions, OracleTeacher};
 use clicker::App;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -119,23 +121,9 @@ struct ServeArgs {
 
 #[derive(Subcommand)]
 enum BenchCommand {
-    /// The whole loop through HTTP: a simulated teacher labels, the worker learns.
-    Learn {
-        #[arg(long, default_value = "cartpole")]
-        env: String,
-        #[arg(long, default_value_t = 100)]
-        labels: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// PPO budget in env steps [default: the environment's].
-        #[arg(long)]
-        timesteps: Option<u64>,
-        #[arg(long, default_value = "oracle")]
-        teacher: String,
-        /// Print one JSON line (the only output format; kept for scripts).
-        #[arg(long)]
-        json: bool,
-    },
+    /// Learning from simulated feedback: pairs through HTTP (a simulated teacher labels, the
+    /// worker learns); evaluative presses (and both) in memory with the worker's learner.
+    Learn(LearnArgs),
     /// Drawing and encoding clips: time and size per clip.
     Clips {
         #[arg(long, default_value = "cartpole")]
@@ -178,18 +166,109 @@ enum BenchCommand {
 }
 
 #[derive(Args)]
+struct LearnArgs {
+    #[arg(long, default_value = "cartpole")]
+    env: String,
+    /// pairs (through HTTP) | evaluative | both (in memory)
+    #[arg(long, default_value = "pairs")]
+    feedback: String,
+    /// Pair labels (pairs, both) or presses (evaluative).
+    #[arg(long, default_value_t = 100)]
+    labels: usize,
+    /// Presses, with --feedback both [default: --labels].
+    #[arg(long)]
+    presses: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// PPO budget in env steps [default: the environment's].
+    #[arg(long)]
+    timesteps: Option<u64>,
+    /// The pair teacher: oracle | stochastic | myopic | mistake | skip | equal
+    #[arg(long, default_value = "oracle")]
+    teacher: String,
+    /// How Ĥ is combined: tamer | reward_shaping | action_biasing | control_sharing |
+    /// policy_shaping [default: tamer for evaluative, reward_shaping for both].
+    #[arg(long)]
+    rule: Option<String>,
+    /// How a press's credit spreads over 4.0-0.2 s before it: uniform | gamma [default: uniform].
+    #[arg(long)]
+    credit: Option<String>,
+    /// Playback rate of watched clips [default: the env's real time].
+    #[arg(long, allow_negative_numbers = true)]
+    watch_fps: Option<f32>,
+    /// Seconds per watched clip [default: 8].
+    #[arg(long, allow_negative_numbers = true)]
+    watch_seconds: Option<f32>,
+    /// β, the constant weight of Ĥ [default: 1].
+    #[arg(long, allow_negative_numbers = true)]
+    beta: Option<f32>,
+    /// SABL: learn the trainer's feedback rates and read silence as a weak label.
+    #[arg(long)]
+    sabl: bool,
+    /// TAMER+RL on the MDP reward: PPO trains on the env's reward plus β·Ĥ (evaluative only).
+    #[arg(long)]
+    env_reward: bool,
+    /// Print one JSON line (the only output format; kept for scripts).
+    #[arg(long)]
+    json: bool,
+}
+
+impl LearnArgs {
+    fn into_options(self) -> anyhow::Result<LearnBenchOptions> {
+        let feedback = bench::parse_feedback(&self.feedback)?;
+        let teacher = Teacher::parse(&self.teacher).map_err(|e| anyhow::anyhow!(e))?;
+        let given = self.presses.is_some()
+            || self.rule.is_some()
+            || self.credit.is_some()
+            || self.watch_fps.is_some()
+            || self.watch_seconds.is_some()
+            || self.beta.is_some()
+            || self.sabl
+            || self.env_reward;
+        let evaluative = if feedback.wants_presses() || given {
+            let defaults = EvaluativeBench::default();
+            Some(EvaluativeBench {
+                presses: self.presses,
+                rule: self.rule.as_deref().map(Rule::parse).transpose()?,
+                credit: match self.credit.as_deref() {
+                    Some(name) => Credit::parse(name)?,
+                    None => defaults.credit,
+                },
+                watch_fps: self.watch_fps,
+                watch_seconds: self.watch_seconds.unwrap_or(defaults.watch_seconds),
+                beta: self.beta.unwrap_or(defaults.beta),
+                sabl: self.sabl,
+                env_reward: self.env_reward,
+            })
+        } else {
+            None
+        };
+        Ok(LearnBenchOptions {
+            env: self.env,
+            labels: self.labels,
+            seed: self.seed,
+            total_timesteps: self.timesteps,
+            teacher,
+            feedback,
+            evaluative,
+        })
+    }
+}
+
+#[derive(Args)]
 struct OracleArgs {
     #[arg(long, default_value = "http://127.0.0.1:3000")]
     url: String,
     #[arg(long, env = "CLICKER_ADMIN_TOKEN", hide_env_values = true)]
     admin_token: String,
-    /// oracle | stochastic | myopic | mistake | skip | equal
+    /// oracle | stochastic | myopic | mistake | skip | equal (pairs) | evaluative (good / bad
+    /// presses on /watch clips, judged against an expert trained on the true reward)
     #[arg(long, default_value = "oracle")]
     teacher: String,
-    /// Only label this experiment's tasks.
+    /// Only label this experiment's tasks (or watch its clips).
     #[arg(long)]
     experiment: Option<i64>,
-    /// Stop after this many labels.
+    /// Stop after this many labels (presses for evaluative).
     #[arg(long)]
     labels: Option<usize>,
     /// Stop after this many seconds without a task.
@@ -237,23 +316,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         match cli.command {
             None => serve(cli.serve).await,
             Some(Command::Serve(args)) => serve(args).await,
-            Some(Command::Bench(BenchCommand::Learn {
-                env,
-                labels,
-                seed,
-                timesteps,
-                teacher,
-                json: _,
-            })) => {
-                let teacher = Teacher::parse(&teacher).map_err(|e| anyhow::anyhow!(e))?;
-                let report = bench::learn(LearnBenchOptions {
-                    env,
-                    labels,
-                    seed,
-                    total_timesteps: timesteps,
-                    teacher,
-                })
-                .await?;
+            Some(Command::Bench(BenchCommand::Learn(args))) => {
+                let report = bench::learn(args.into_options()?).await?;
                 println!("{}", serde_json::to_string(&report)?);
                 Ok(())
             }
@@ -402,7 +466,7 @@ async fn export(args: ExportArgs) -> anyhow::Result<()> {
 }
 
 async fn oracle(args: OracleArgs) -> anyhow::Result<()> {
-    let teacher = Teacher::parse(&args.teacher).map_err(|e| anyhow::anyhow!(e))?;
+    let teacher = OracleTeacher::parse(&args.teacher).map_err(|e| anyhow::anyhow!(e))?;
     let report = run_oracle(
         OracleOptions {
             url: args.url,
@@ -413,6 +477,7 @@ async fn oracle(args: OracleArgs) -> anyhow::Result<()> {
             idle_timeout: args.idle_exit_s.map(Duration::from_secs),
             delay: Duration::from_millis(args.delay_ms),
             seed: args.seed,
+            expert: None,
         },
         Arc::new(AtomicBool::new(false)),
     )

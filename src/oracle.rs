@@ -1,38 +1,95 @@
-//! Simulated trainers over HTTP: a teacher that labels through the REST API like a person, reading hidden true rewards as admin.
+//! Simulated trainers over HTTP: a teacher that labels pairs or presses good / bad through the REST API like a person, reading hidden data as admin.
 
-use crate::learn::Teacher;
+use crate::learn::evaluative::{agrees_with, EvaluativeTeacher};
+use crate::learn::feedback_run::train_expert;
+use crate::learn::{Ppo, Teacher};
 use anyhow::{bail, Context};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-#[derive(Debug, Clone)]
+/// Which kind of trainer the oracle simulates.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OracleTeacher {
+    /// Answers pair tasks (`/api/v1/tasks/next`) from the segments' true returns.
+    Pairs(Teacher),
+    /// Watches clips (`/api/v1/watch/next`) and presses good / bad by whether the action
+    /// on screen is an expert's.
+    Evaluative(EvaluativeTeacher),
+}
+
+impl OracleTeacher {
+    /// A CLI name: `evaluative` (the default [`EvaluativeTeacher`]) or one of
+    /// [`Teacher::parse`]'s pair teachers.
+    pub fn parse(name: &str) -> Result<OracleTeacher, String> {
+        if name == "evaluative" {
+            return Ok(OracleTeacher::Evaluative(EvaluativeTeacher::default()));
+        }
+        Teacher::parse(name).map(OracleTeacher::Pairs).map_err(|_| {
+            format!(
+                "teacher must be one of oracle, stochastic, myopic, mistake, skip, equal, evaluative; got {name:?}"
+            )
+        })
+    }
+
+    fn display_name(&self) -> String {
+        match self {
+            OracleTeacher::Pairs(t) => format!("oracle ({t:?})"),
+            OracleTeacher::Evaluative(_) => "oracle (evaluative)".to_string(),
+        }
+    }
+}
+
+#[derive(Clone)]
 pub struct OracleOptions {
     /// Base URL of the server, e.g. `http://127.0.0.1:3000`.
     pub url: String,
     pub admin_token: String,
-    pub teacher: Teacher,
-    /// Label only this experiment's tasks.
+    pub teacher: OracleTeacher,
+    /// Label only this experiment's tasks (or watch only its clips).
     pub experiment: Option<i64>,
-    /// Stop after this many labels.
+    /// Stop after this many labels (pairs) or presses (evaluative).
     pub max_labels: Option<usize>,
-    /// Stop after finding no task for this long.
+    /// Stop after finding no task or clip for this long.
     pub idle_timeout: Option<Duration>,
     /// Pause between answers, to look like a person.
     pub delay: Duration,
     pub seed: u64,
+    /// The evaluative teacher's expert; `None` trains one per environment on its true
+    /// reward ([`train_expert`]) before judging. Pair teachers ignore it.
+    pub expert: Option<Arc<Ppo>>,
 }
 
+/// What a pair oracle answered.
 #[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct OracleReport {
+pub struct PairReport {
     pub labels: usize,
     pub left: usize,
     pub right: usize,
     pub equal: usize,
     pub cant_tell: usize,
+}
+
+/// What an evaluative oracle pressed.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct PressReport {
+    pub presses: usize,
+    pub good: usize,
+    pub bad: usize,
+    /// Clips watched (each reported with `frames_watched`).
+    pub clips: usize,
+}
+
+/// The report of either kind of oracle, printed as its JSON object.
+#[derive(Debug, Clone, serde::Serialize)]
+#[serde(untagged)]
+pub enum OracleReport {
+    Pairs(PairReport),
+    Presses(PressReport),
 }
 
 struct Client {
@@ -42,8 +99,44 @@ struct Client {
     admin_token: String,
 }
 
+/// What a GET answered: a body, nothing yet (204), or a conflict (409) with its message.
+enum Answer {
+    Body(Value),
+    Nothing,
+    Conflict(String),
+}
+
 impl Client {
-    async fn get_json(&self, path: &str, token: &str) -> anyhow::Result<Option<Value>> {
+    /// Makes the oracle's trainer account through the admin API.
+    async fn sign_up(options: &OracleOptions) -> anyhow::Result<Client> {
+        let http = reqwest::Client::builder()
+            .timeout(Duration::from_secs(30))
+            .build()?;
+        let base = options.url.trim_end_matches('/').to_string();
+        let created = http
+            .post(format!("{base}/api/v1/trainers"))
+            .bearer_auth(&options.admin_token)
+            .json(&json!({"display_name": options.teacher.display_name()}))
+            .send()
+            .await
+            .context("cannot reach the server")?;
+        if !created.status().is_success() {
+            bail!(
+                "creating the oracle's trainer failed ({}): {}",
+                created.status(),
+                created.text().await.unwrap_or_default()
+            );
+        }
+        let created: Value = created.json().await?;
+        Ok(Client {
+            http,
+            base,
+            trainer_token: created["token"].as_str().context("no token")?.to_string(),
+            admin_token: options.admin_token.clone(),
+        })
+    }
+
+    async fn get(&self, path: &str, token: &str) -> anyhow::Result<Answer> {
         let response = self
             .http
             .get(format!("{}{path}", self.base))
@@ -52,8 +145,9 @@ impl Client {
             .await
             .with_context(|| format!("GET {path}"))?;
         match response.status().as_u16() {
-            204 => Ok(None),
-            200 => Ok(Some(response.json().await?)),
+            204 => Ok(Answer::Nothing),
+            200 => Ok(Answer::Body(response.json().await?)),
+            409 => Ok(Answer::Conflict(response.text().await.unwrap_or_default())),
             status => bail!(
                 "GET {path} answered {status}: {}",
                 response.text().await.unwrap_or_default()
@@ -61,48 +155,52 @@ impl Client {
         }
     }
 
-    async fn true_rewards(&self, segment_id: &Value) -> anyhow::Result<Vec<f32>> {
-        let segment = self
-            .get_json(&format!("/api/v1/segments/{segment_id}"), &self.admin_token)
+    async fn get_json(&self, path: &str, token: &str) -> anyhow::Result<Option<Value>> {
+        match self.get(path, token).await? {
+            Answer::Body(v) => Ok(Some(v)),
+            Answer::Nothing => Ok(None),
+            Answer::Conflict(text) => bail!("GET {path} answered 409: {text}"),
+        }
+    }
+
+    async fn segment(&self, segment_id: &Value) -> anyhow::Result<Value> {
+        self.get_json(&format!("/api/v1/segments/{segment_id}"), &self.admin_token)
             .await?
-            .context("segment vanished")?;
+            .with_context(|| format!("segment {segment_id} vanished"))
+    }
+
+    async fn true_rewards(&self, segment_id: &Value) -> anyhow::Result<Vec<f32>> {
+        let segment = self.segment(segment_id).await?;
         serde_json::from_value(segment["true_rewards"].clone())
             .context("segment without true rewards")
     }
 }
 
-/// Labels tasks until `stop` is set, the label limit is reached, or no task came for the idle timeout.
+/// Labels tasks (or presses on clips) until `stop` is set, the label limit is reached, or
+/// nothing came for the idle timeout.
 pub async fn run_oracle(
     options: OracleOptions,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<OracleReport> {
-    let http = reqwest::Client::builder()
-        .timeout(Duration::from_secs(30))
-        .build()?;
-    let base = options.url.trim_end_matches('/').to_string();
-    let created = http
-        .post(format!("{base}/api/v1/trainers"))
-        .bearer_auth(&options.admin_token)
-        .json(&json!({"display_name": format!("oracle ({:?})", options.teacher)}))
-        .send()
-        .await
-        .context("cannot reach the server")?;
-    if !created.status().is_success() {
-        bail!(
-            "creating the oracle's trainer failed ({}): {}",
-            created.status(),
-            created.text().await.unwrap_or_default()
-        );
+    let client = Client::sign_up(&options).await?;
+    match &options.teacher {
+        OracleTeacher::Pairs(teacher) => run_pairs(&client, &options, teacher, &stop)
+            .await
+            .map(OracleReport::Pairs),
+        OracleTeacher::Evaluative(teacher) => run_presses(&client, &options, teacher, &stop)
+            .await
+            .map(OracleReport::Presses),
     }
-    let created: Value = created.json().await?;
-    let client = Client {
-        http,
-        base,
-        trainer_token: created["token"].as_str().context("no token")?.to_string(),
-        admin_token: options.admin_token.clone(),
-    };
+}
+
+async fn run_pairs(
+    client: &Client,
+    options: &OracleOptions,
+    teacher: &Teacher,
+    stop: &AtomicBool,
+) -> anyhow::Result<PairReport> {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    let mut report = OracleReport::default();
+    let mut report = PairReport::default();
     let next_path = match options.experiment {
         Some(id) => format!("/api/v1/tasks/next?experiment={id}"),
         None => "/api/v1/tasks/next".to_string(),
@@ -126,7 +224,7 @@ pub async fn run_oracle(
         }
         let left = client.true_rewards(&clips[0]["segment_id"]).await?;
         let right = client.true_rewards(&clips[1]["segment_id"]).await?;
-        let choice = options.teacher.choose(&left, &right, &mut rng);
+        let choice = teacher.choose(&left, &right, &mut rng);
         if !options.delay.is_zero() {
             tokio::time::sleep(options.delay).await;
         }
@@ -151,6 +249,305 @@ pub async fn run_oracle(
             crate::domain::Choice::Equal => report.equal += 1,
             crate::domain::Choice::CantTell => report.cant_tell += 1,
         }
+    }
+    Ok(report)
+}
+
+/// The expert of each environment, trained on first use unless one was given.
+struct Experts {
+    given: Option<Arc<Ppo>>,
+    trained: HashMap<String, Arc<Ppo>>,
+    /// Environment of each experiment seen.
+    envs: HashMap<i64, String>,
+    seed: u64,
+}
+
+impl Experts {
+    async fn for_experiment(
+        &mut self,
+        client: &Client,
+        experiment: i64,
+    ) -> anyhow::Result<Arc<Ppo>> {
+        if let Some(expert) = &self.given {
+            return Ok(expert.clone());
+        }
+        let env = match self.envs.get(&experiment) {
+            Some(env) => env.clone(),
+            None => {
+                let row = client
+                    .get_json(
+                        &format!("/api/v1/experiments/{experiment}"),
+                        &client.admin_token,
+                    )
+                    .await?
+                    .with_context(|| format!("experiment {experiment} vanished"))?;
+                let env = row["env"]
+                    .as_str()
+                    .with_context(|| format!("experiment {experiment} names no env"))?
+                    .to_string();
+                self.envs.insert(experiment, env.clone());
+                env
+            }
+        };
+        if let Some(expert) = self.trained.get(&env) {
+            return Ok(expert.clone());
+        }
+        crate::sim::try_make(&env).with_context(|| {
+            format!("experiment {experiment}'s env has no built-in expert to judge against")
+        })?;
+        tracing::info!(env = %env, "training the evaluative oracle's expert on the true reward");
+        let started = Instant::now();
+        let (id, seed) = (env.clone(), self.seed);
+        let expert = tokio::task::spawn_blocking(move || train_expert(&id, seed))
+            .await
+            .context("training the expert panicked")?
+            .with_context(|| format!("training an expert for {env}"))?;
+        tracing::info!(
+            env = %env,
+            seconds = started.elapsed().as_secs_f64(),
+            "trained the evaluative oracle's expert"
+        );
+        let expert = Arc::new(expert);
+        self.trained.insert(env, expert.clone());
+        Ok(expert)
+    }
+}
+
+/// The shown step of each frame of a watch clip: observation and stored action.
+struct ClipSteps {
+    observations: Vec<Vec<f32>>,
+    actions: Vec<Vec<f32>>,
+    steps_per_frame: usize,
+}
+
+impl ClipSteps {
+    /// The (observation, action) on screen at `frame`: step `frame × steps_per_frame` of the
+    /// clip's segments played back to back (the last step past the end).
+    fn at(&self, frame: usize) -> Option<(&[f32], &[f32])> {
+        let last = self
+            .observations
+            .len()
+            .min(self.actions.len())
+            .checked_sub(1)?;
+        let step = frame.saturating_mul(self.steps_per_frame).min(last);
+        Some((&self.observations[step], &self.actions[step]))
+    }
+}
+
+async fn clip_steps(client: &Client, clip: &Value) -> anyhow::Result<ClipSteps> {
+    let mut segments: Vec<&Value> = clip["segments"]
+        .as_array()
+        .context("watch clip without segments")?
+        .iter()
+        .collect();
+    segments.sort_by_key(|s| s["first_frame"].as_u64().unwrap_or(0));
+    let (mut observations, mut actions) = (Vec::new(), Vec::new());
+    for s in segments {
+        let id = &s["segment_id"];
+        let data = client.segment(id).await?;
+        let obs: Vec<Vec<f32>> = serde_json::from_value(data["observations"].clone())
+            .with_context(|| format!("segment {id} without observations"))?;
+        let acts: Vec<Vec<f32>> = serde_json::from_value(data["actions"].clone())
+            .with_context(|| format!("segment {id} without actions"))?;
+        if obs.len() != acts.len() {
+            bail!(
+                "segment {id} has {} observations but {} actions",
+                obs.len(),
+                acts.len()
+            );
+        }
+        observations.extend(obs);
+        actions.extend(acts);
+    }
+    Ok(ClipSteps {
+        observations,
+        actions,
+        steps_per_frame: clip["steps_per_frame"].as_u64().unwrap_or(1).max(1) as usize,
+    })
+}
+
+/// The words a +1 and a −1 press stand for: the highest-valued positive word and the
+/// lowest-valued negative one.
+fn press_words(vocabulary: &Value) -> (Option<String>, Option<String>) {
+    let words: Vec<(String, f64)> = vocabulary
+        .as_array()
+        .map(|ws| {
+            ws.iter()
+                .filter_map(|w| Some((w["word"].as_str()?.to_string(), w["value"].as_f64()?)))
+                .collect()
+        })
+        .unwrap_or_default();
+    let good = words
+        .iter()
+        .filter(|(_, v)| *v > 0.0)
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(w, _)| w.clone());
+    let bad = words
+        .iter()
+        .filter(|(_, v)| *v < 0.0)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(w, _)| w.clone());
+    (good, bad)
+}
+
+fn unix_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// Whether a 409 from `watch/next` ends the run (the experiment finished or failed), is a
+/// pause to wait out, or is an error to report.
+async fn conflict_ends_run(
+    client: &Client,
+    experiment: Option<i64>,
+    message: &str,
+) -> anyhow::Result<bool> {
+    if let Some(id) = experiment {
+        if let Some(row) = client
+            .get_json(&format!("/api/v1/experiments/{id}"), &client.admin_token)
+            .await?
+        {
+            match row["status"].as_str() {
+                Some("finished" | "failed") => return Ok(true),
+                Some("paused") => return Ok(false),
+                _ => {}
+            }
+        }
+    }
+    bail!("no clips to watch: {message}")
+}
+
+async fn run_presses(
+    client: &Client,
+    options: &OracleOptions,
+    teacher: &EvaluativeTeacher,
+    stop: &AtomicBool,
+) -> anyhow::Result<PressReport> {
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let mut report = PressReport::default();
+    let mut experts = Experts {
+        given: options.expert.clone(),
+        trained: HashMap::new(),
+        envs: HashMap::new(),
+        seed: options.seed,
+    };
+    if let Some(id) = options.experiment {
+        // Train before the first clip, so its presses do not wait on it.
+        experts.for_experiment(client, id).await?;
+    }
+    let next_path = match options.experiment {
+        Some(id) => format!("/api/v1/watch/next?experiment={id}"),
+        None => "/api/v1/watch/next".to_string(),
+    };
+    let mut idle_since = Instant::now();
+    while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.presses < m) {
+        let clip = match client.get(&next_path, &client.trainer_token).await? {
+            Answer::Body(clip) => clip,
+            Answer::Nothing => {
+                if options
+                    .idle_timeout
+                    .is_some_and(|t| idle_since.elapsed() > t)
+                {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+            Answer::Conflict(message) => {
+                if conflict_ends_run(client, options.experiment, &message).await? {
+                    break;
+                }
+                if options
+                    .idle_timeout
+                    .is_some_and(|t| idle_since.elapsed() > t)
+                {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+        };
+        idle_since = Instant::now();
+        let clip_id = clip["clip_id"].as_i64().context("watch clip without id")?;
+        let experiment = clip["experiment_id"]
+            .as_i64()
+            .context("watch clip without experiment")?;
+        let frames = clip["frames"]
+            .as_u64()
+            .context("watch clip without frames")? as usize;
+        let fps = clip["fps"]
+            .as_f64()
+            .filter(|f| f.is_finite() && *f > 0.0)
+            .context("watch clip without a positive fps")?;
+        let expert = experts.for_experiment(client, experiment).await?;
+        let steps = clip_steps(client, &clip).await?;
+        let space = expert.action_space().clone();
+        let mut presses = teacher.watch(
+            frames,
+            fps as f32,
+            |frame| match steps.at(frame) {
+                Some((obs, action)) => expert
+                    .greedy_action(obs)
+                    .is_ok_and(|best| agrees_with(&space, action, &best)),
+                None => false,
+            },
+            &mut rng,
+        );
+        let (good_word, bad_word) = press_words(&clip["vocabulary"]);
+        // A press whose sign the vocabulary has no word for is silence.
+        presses.retain(|p| {
+            if p.value > 0.0 {
+                good_word.is_some()
+            } else {
+                bad_word.is_some()
+            }
+        });
+        let mut watched = frames;
+        if let Some(max) = options.max_labels {
+            let left = max - report.presses;
+            if presses.len() > left {
+                presses.truncate(left);
+                // Stopped watching right after the last press.
+                watched = presses.last().map_or(0, |p| p.frame + 1);
+            }
+        }
+        if !options.delay.is_zero() {
+            tokio::time::sleep(options.delay).await;
+        }
+        let now = unix_ms();
+        let body: Vec<Value> = presses
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let word = if p.value > 0.0 { &good_word } else { &bad_word };
+                json!({
+                    "id": format!("oracle-{clip_id}-{i}"),
+                    "frame": p.frame,
+                    "word": word,
+                    "at_ms": now,
+                    "display_fps": fps,
+                })
+            })
+            .collect();
+        let posted = client
+            .http
+            .post(format!("{}/api/v1/watch/{clip_id}/presses", client.base))
+            .bearer_auth(&client.trainer_token)
+            .json(&json!({"presses": body, "frames_watched": watched}))
+            .send()
+            .await?;
+        if !posted.status().is_success() {
+            bail!(
+                "presses on clip {clip_id} rejected ({}): {}",
+                posted.status(),
+                posted.text().await.unwrap_or_default()
+            );
+        }
+        report.clips += 1;
+        report.presses += presses.len();
+        report.good += presses.iter().filter(|p| p.value > 0.0).count();
+        report.bad += presses.iter().filter(|p| p.value <= 0.0).count();
     }
     Ok(report)
 }
