@@ -704,3 +704,145 @@ fn median_usize(values: &mut [usize]) -> usize {
     values.sort_unstable();
     values.get(values.len() / 2).copied().unwrap_or(0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options(feedback: FeedbackMode, evaluative: Option<EvaluativeBench>) -> LearnBenchOptions {
+        LearnBenchOptions {
+            env: "cartpole".into(),
+            labels: 50,
+            seed: 0,
+            total_timesteps: None,
+            teacher: Teacher::Oracle,
+            feedback,
+            evaluative,
+        }
+    }
+
+    fn refusal(feedback: FeedbackMode, settings: EvaluativeBench) -> String {
+        match EvaluativePlan::new(&options(feedback, Some(settings))) {
+            Ok(plan) => panic!("accepted: {plan:?}"),
+            Err(e) => format!("{e:#}"),
+        }
+    }
+
+    #[test]
+    fn evaluative_defaults_to_tamer_at_the_envs_real_time_and_both_to_reward_shaping() {
+        let plan = EvaluativePlan::new(&options(FeedbackMode::Evaluative, None)).unwrap();
+        assert_eq!(plan.rule, Rule::Tamer);
+        assert_eq!((plan.run.presses, plan.run.pairs), (50, 0));
+        assert_eq!(plan.run.display_fps, 50.0);
+        assert_eq!(plan.run.watch_steps, 400);
+        assert_eq!(plan.run.eval_episodes, 20);
+        let both = EvaluativeBench {
+            presses: Some(120),
+            credit: Credit::Gamma,
+            sabl: true,
+            ..EvaluativeBench::default()
+        };
+        let plan = EvaluativePlan::new(&options(FeedbackMode::Both, Some(both))).unwrap();
+        assert_eq!(plan.rule, Rule::RewardShaping);
+        assert_eq!((plan.run.presses, plan.run.pairs), (120, 50));
+        let ev = plan.cfg.evaluative.expect("evaluative learner");
+        assert_eq!(ev.combination, Combination::RewardShaping);
+        assert_eq!(ev.silence, SilenceModel::Sabl);
+        assert_eq!(
+            ev.credit_shape,
+            CreditShape::Gamma {
+                shape: 2.0,
+                scale: 0.28
+            }
+        );
+        // hopper simulates 125 steps/s and shows every 4th: real time is 31.25 frames/s.
+        let mut hopper = options(FeedbackMode::Evaluative, None);
+        hopper.env = "hopper".into();
+        let plan = EvaluativePlan::new(&hopper).unwrap();
+        assert_eq!(plan.run.display_fps, 31.25);
+        assert_eq!(plan.run.watch_steps, 250);
+    }
+
+    #[test]
+    fn contradictory_or_out_of_range_settings_are_refused_with_a_reason() {
+        let tamer = EvaluativeBench {
+            rule: Some(Rule::Tamer),
+            ..EvaluativeBench::default()
+        };
+        assert!(refusal(FeedbackMode::Both, tamer).contains("--rule tamer"));
+        let presses = EvaluativeBench {
+            presses: Some(10),
+            ..EvaluativeBench::default()
+        };
+        assert!(refusal(FeedbackMode::Evaluative, presses).contains("--presses"));
+        let env_reward = EvaluativeBench {
+            env_reward: true,
+            ..EvaluativeBench::default()
+        };
+        assert!(refusal(FeedbackMode::Evaluative, env_reward.clone()).contains("tamer"));
+        assert!(refusal(FeedbackMode::Both, env_reward).contains("--env-reward"));
+        for fps in [0.0, -1.0, f32::NAN, 1000.0] {
+            let bad = EvaluativeBench {
+                watch_fps: Some(fps),
+                ..EvaluativeBench::default()
+            };
+            assert!(refusal(FeedbackMode::Evaluative, bad).contains("--watch-fps"));
+        }
+        let bad = EvaluativeBench {
+            beta: -0.5,
+            ..EvaluativeBench::default()
+        };
+        assert!(refusal(FeedbackMode::Evaluative, bad).contains("--beta"));
+        let mut pendulum = options(
+            FeedbackMode::Evaluative,
+            Some(EvaluativeBench {
+                rule: Some(Rule::PolicyShaping),
+                ..EvaluativeBench::default()
+            }),
+        );
+        pendulum.env = "pendulum".into();
+        let error = format!("{:#}", EvaluativePlan::new(&pendulum).unwrap_err());
+        assert!(error.contains("discrete"), "{error}");
+        assert!(Rule::parse("sharing").is_err() && Credit::parse("beta").is_err());
+        assert!(parse_feedback("presses").is_err());
+    }
+
+    #[test]
+    fn the_pairs_line_keeps_its_fields_and_adds_feedback_and_trainer_seconds() {
+        let report = LearnBenchReport {
+            env: "cartpole".into(),
+            feedback: "pairs",
+            labels: 100,
+            seed: 0,
+            mean_true_return: Some(500.0),
+            eval_episodes: 20,
+            env_steps: 200_000,
+            wall_s: 25.0,
+            trainer_seconds: 400.0,
+            reward_accuracy: Some(0.9),
+            evaluative: None,
+        };
+        let value = serde_json::to_value(&report).unwrap();
+        let keys: Vec<&str> = value
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect();
+        for key in [
+            "env",
+            "labels",
+            "seed",
+            "mean_true_return",
+            "eval_episodes",
+            "env_steps",
+            "wall_s",
+            "reward_accuracy",
+            "feedback",
+            "trainer_seconds",
+        ] {
+            assert!(keys.contains(&key), "{key} missing from {value}");
+        }
+        assert!(!keys.contains(&"presses"), "{value}");
+    }
+}

@@ -1,0 +1,153 @@
+//! The evaluative oracle over real HTTP: it watches a seeded clip, presses words of the vocabulary on frames of the clip, and stops at its press limit.
+
+mod common;
+
+use clicker::config::FeedbackMode;
+use clicker::learn::evaluative::EvaluativeTeacher;
+use clicker::learn::{Ppo, PpoConfig};
+use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
+use clicker::sim::ActionSpace;
+use common::{TestApp, ADMIN_TOKEN};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// An untrained CartPole policy: judging against it is as good as any for plumbing.
+fn untrained_expert() -> Arc<Ppo> {
+    Arc::new(
+        Ppo::new(
+            4,
+            ActionSpace::Discrete(2),
+            PpoConfig::for_env("cartpole"),
+            0,
+        )
+        .expect("ppo"),
+    )
+}
+
+fn options(app: &TestApp, experiment: i64, max_labels: usize) -> OracleOptions {
+    OracleOptions {
+        url: app.url.clone(),
+        admin_token: ADMIN_TOKEN.into(),
+        // Judges often and never stays silent, so a short clip gets several presses.
+        teacher: OracleTeacher::Evaluative(EvaluativeTeacher {
+            interval_s: 0.5,
+            silence: 0.0,
+            ..EvaluativeTeacher::default()
+        }),
+        experiment: Some(experiment),
+        max_labels: Some(max_labels),
+        idle_timeout: Some(Duration::from_millis(500)),
+        delay: Duration::ZERO,
+        seed: 3,
+        expert: Some(untrained_expert()),
+    }
+}
+
+#[tokio::test]
+async fn the_evaluative_oracle_presses_vocabulary_words_on_frames_of_the_clip() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    // 3 segments of 20 frames at 10 fps: 6 s of clip.
+    let (clip, frames) = app.seed_watch_clip(experiment, 3, 10.0).await;
+    let report = run_oracle(
+        options(&app, experiment.0, 3),
+        Arc::new(AtomicBool::new(false)),
+    )
+    .await
+    .expect("the oracle runs");
+    let OracleReport::Presses(report) = report else {
+        panic!("an evaluative oracle reports presses: {report:?}");
+    };
+    assert_eq!(report.clips, 1, "{report:?}");
+    assert_eq!(report.presses, 3, "{report:?}");
+    assert_eq!(report.good + report.bad, report.presses, "{report:?}");
+
+    let stored = app
+        .store()
+        .presses_after(experiment, 0, 100)
+        .await
+        .expect("presses");
+    assert_eq!(stored.len(), 3);
+    for p in &stored {
+        assert_eq!(p.clip_id, clip);
+        assert!(
+            (0..frames).contains(&p.frame),
+            "frame {} of {frames}",
+            p.frame
+        );
+        assert!(
+            (p.word == "good" && p.value == 1.0) || (p.word == "bad" && p.value == -1.0),
+            "{} = {}",
+            p.word,
+            p.value
+        );
+        assert_eq!(p.display_fps, 10.0);
+    }
+    let goods = stored.iter().filter(|p| p.word == "good").count();
+    assert_eq!(goods, report.good);
+}
+
+#[tokio::test]
+async fn the_evaluative_oracle_uses_the_strongest_words_and_stops_when_idle() {
+    let app = TestApp::spawn().await;
+    let experiment = app
+        .app
+        .state
+        .create_experiment(&clicker::http::CreateExperiment {
+            name: "graded".into(),
+            env: "cartpole".into(),
+            config: clicker::config::ExperimentConfig {
+                feedback: FeedbackMode::Both,
+                evaluative: clicker::config::EvaluativeConfig {
+                    vocabulary: clicker::config::FeedbackWord::graded(),
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        })
+        .await
+        .expect("experiment")
+        .id;
+    let (first, _) = app.seed_watch_clip(experiment, 2, 10.0).await;
+    let (second, _) = app.seed_watch_clip(experiment, 2, 10.0).await;
+    // No limit: it watches both clips, then finds none for the idle timeout and stops.
+    let mut opts = options(&app, experiment.0, 0);
+    opts.max_labels = None;
+    let report = run_oracle(opts, Arc::new(AtomicBool::new(false)))
+        .await
+        .expect("the oracle runs");
+    let OracleReport::Presses(report) = report else {
+        panic!("an evaluative oracle reports presses: {report:?}");
+    };
+    assert_eq!(report.clips, 2, "{report:?}");
+    assert!(report.presses > 0, "{report:?}");
+    let stored = app
+        .store()
+        .presses_after(experiment, 0, 100)
+        .await
+        .expect("presses");
+    assert_eq!(stored.len(), report.presses);
+    assert!(stored.iter().any(|p| p.clip_id == first));
+    assert!(stored.iter().any(|p| p.clip_id == second));
+    // Goal (+100) is the strongest positive word, Terrible (−10) the strongest negative one.
+    for p in &stored {
+        assert!(
+            (p.word == "goal" && p.value == 100.0) || (p.word == "terrible" && p.value == -10.0),
+            "{} = {}",
+            p.word,
+            p.value
+        );
+    }
+}
+
+#[tokio::test]
+async fn an_unknown_teacher_name_is_refused_with_the_list() {
+    let error = OracleTeacher::parse("clicky").expect_err("unknown");
+    assert!(error.contains("evaluative"), "{error}");
+    assert!(error.contains("oracle"), "{error}");
+    assert!(matches!(
+        OracleTeacher::parse("mistake"),
+        Ok(OracleTeacher::Pairs(_))
+    ));
+}
