@@ -78,28 +78,7 @@
 
   // ---- talking to the server -------------------------------------------------------
 
-  class HttpError extends Error {
-    constructor(status, code, message) {
-      super(message);
-      this.status = status;
-      this.code = code;
-    }
-  }
-
-  async function errorFrom(response) {
-    let code = 'http_' + response.status;
-    let message = 'The server answered ' + response.status + '.';
-    try {
-      const body = await response.json();
-      if (body && body.error) {
-        code = body.error.code || code;
-        message = body.error.message || message;
-      }
-    } catch (_) {
-      // Not JSON: keep the generic message.
-    }
-    return new HttpError(response.status, code, message);
-  }
+  const { HttpError, errorFrom } = ClipPlayer.http;
 
   // The next task, or null when none is available yet (204). Excludes tasks on this page.
   async function fetchTask(exclude) {

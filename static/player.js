@@ -321,8 +321,33 @@
     }
   }
 
+  // An answer that was not 2xx, with the server's JSON error code and message.
+  class HttpError extends Error {
+    constructor(status, code, message) {
+      super(message);
+      this.status = status;
+      this.code = code;
+    }
+  }
+
+  async function errorFrom(response) {
+    let code = 'http_' + response.status;
+    let message = 'The server answered ' + response.status + '.';
+    try {
+      const body = await response.json();
+      if (body && body.error) {
+        code = body.error.code || code;
+        message = body.error.message || message;
+      }
+    } catch (_) {
+      // Not JSON: keep the generic message.
+    }
+    return new HttpError(response.status, code, message);
+  }
+
   Lockstep.SPEEDS = SPEEDS;
   ClipPlayer.drawTile = drawTile;
+  ClipPlayer.http = { HttpError, errorFrom };
   global.ClipPlayer = ClipPlayer;
   global.VideoPlayer = VideoPlayer;
   global.Lockstep = Lockstep;

@@ -239,20 +239,7 @@ async fn label_page(
         }
         // Opening an experiment's page makes the visitor one of its trainers, so its
         // instructions, quota and completion code apply to them.
-        state
-            .store
-            .enrol(trainer, id, &NewEnrolment::default())
-            .await?;
-        let seen = state
-            .store
-            .enrolments_of(trainer)
-            .await?
-            .into_iter()
-            .find(|e| e.experiment_id == id)
-            .and_then(|e| e.instructions_seen_at)
-            .is_some();
-        if !config.instructions.trim().is_empty() && !seen {
-            let to = format!("/instructions?experiment={id}");
+        if let Some(to) = enrol_until_instructions(&state, trainer, id, &config).await? {
             return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
         }
         let progress = crowd::progress(&state, trainer, &row).await?;
@@ -390,20 +377,7 @@ async fn watch_page(
             set_cookie,
         ));
     }
-    state
-        .store
-        .enrol(trainer, id, &NewEnrolment::default())
-        .await?;
-    let seen = state
-        .store
-        .enrolments_of(trainer)
-        .await?
-        .into_iter()
-        .find(|e| e.experiment_id == id)
-        .and_then(|e| e.instructions_seen_at)
-        .is_some();
-    if !config.instructions.trim().is_empty() && !seen {
-        let to = format!("/instructions?experiment={id}");
+    if let Some(to) = enrol_until_instructions(&state, trainer, id, &config).await? {
         return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
     }
     let page = LabelWatchPage {
@@ -843,4 +817,28 @@ async fn style_css() -> Response {
         "text/css; charset=utf-8",
         include_str!("../../static/style.css"),
     )
+}
+
+/// Enrols `trainer` in experiment `id` (its instructions, quota and completion code then
+/// apply to them); the instructions page to send them to first if they have not seen it.
+async fn enrol_until_instructions(
+    state: &AppState,
+    trainer: TrainerId,
+    id: ExperimentId,
+    config: &ExperimentConfig,
+) -> Result<Option<String>, AppError> {
+    state
+        .store
+        .enrol(trainer, id, &NewEnrolment::default())
+        .await?;
+    let seen = state
+        .store
+        .enrolments_of(trainer)
+        .await?
+        .into_iter()
+        .find(|e| e.experiment_id == id)
+        .and_then(|e| e.instructions_seen_at)
+        .is_some();
+    Ok((!config.instructions.trim().is_empty() && !seen)
+        .then(|| format!("/instructions?experiment={id}")))
 }
