@@ -208,10 +208,7 @@ async fn run_pairs(
     let mut idle_since = Instant::now();
     while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.labels < m) {
         let Some(task) = client.get_json(&next_path, &client.trainer_token).await? else {
-            if options
-                .idle_timeout
-                .is_some_and(|t| idle_since.elapsed() > t)
-            {
+            if idle_too_long(options.idle_timeout, idle_since) {
                 break;
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
@@ -445,10 +442,7 @@ async fn run_presses(
         let clip = match client.get(&next_path, &client.trainer_token).await? {
             Answer::Body(clip) => clip,
             Answer::Nothing => {
-                if options
-                    .idle_timeout
-                    .is_some_and(|t| idle_since.elapsed() > t)
-                {
+                if idle_too_long(options.idle_timeout, idle_since) {
                     break;
                 }
                 tokio::time::sleep(Duration::from_millis(200)).await;
@@ -458,10 +452,7 @@ async fn run_presses(
                 if conflict_ends_run(client, options.experiment, &message).await? {
                     break;
                 }
-                if options
-                    .idle_timeout
-                    .is_some_and(|t| idle_since.elapsed() > t)
-                {
+                if idle_too_long(options.idle_timeout, idle_since) {
                     break;
                 }
                 tokio::time::sleep(Duration::from_millis(200)).await;
@@ -550,4 +541,9 @@ async fn run_presses(
         report.bad += presses.iter().filter(|p| p.value <= 0.0).count();
     }
     Ok(report)
+}
+
+/// No task or clip has come for longer than the oracle's idle timeout (never without one).
+fn idle_too_long(timeout: Option<Duration>, idle_since: Instant) -> bool {
+    timeout.is_some_and(|t| idle_since.elapsed() > t)
 }
