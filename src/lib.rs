@@ -2,6 +2,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod bench_serve;
 pub mod config;
 pub mod domain;
 pub mod export;

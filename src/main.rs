@@ -5,6 +5,7 @@ use clap::{Args, Parser, Subcommand};
 use clicker::bench::{
     self, ClipBenchOptions, Credit, EvaluativeBench, LearnBenchOptions, RlBenchOptions, Rule,
 };
+use clicker::bench_serve::ServeBenchOptions;
 use clicker::config::{Config, FileConfig};
 use clicker::domain::ExperimentId;
 use clicker::export::{run_export, ExportFormat, ExportOptions, ExportRecords};
@@ -138,6 +139,21 @@ enum BenchCommand {
         /// Different clips to render; figures are medians.
         #[arg(long, default_value_t = 30)]
         clips: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON line (the only output format; kept for scripts).
+        #[arg(long)]
+        json: bool,
+    },
+    /// Load: the server with the default experiment training, N simulated trainers over
+    /// loopback HTTP (next task, label, repeat); throughput, latency, errors, lost labels.
+    Serve {
+        #[arg(long, default_value_t = 200)]
+        trainers: usize,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        #[arg(long, default_value = "cartpole")]
+        env: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Print one JSON line (the only output format; kept for scripts).
@@ -358,6 +374,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     })
                 })
                 .await
+            }
+            Some(Command::Bench(BenchCommand::Serve {
+                trainers,
+                seconds,
+                env,
+                seed,
+                ..
+            })) => {
+                let report = clicker::bench_serve::serve(ServeBenchOptions {
+                    trainers,
+                    seconds,
+                    env,
+                    seed,
+                })
+                .await?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
             }
             Some(Command::Oracle(args)) => oracle(args).await,
             Some(Command::Export(args)) => export(args).await,

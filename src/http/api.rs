@@ -114,10 +114,10 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<TaskId>, AppError> {
 }
 
 async fn clip_json(state: &AppState, id: SegmentId) -> Result<ClipJson, AppError> {
-    let segment = state.store.segment(id).await?.ok_or_else(|| {
+    let (clip_key, clip_meta_json) = state.store.segment_clip(id).await?.ok_or_else(|| {
         AppError::Internal(anyhow::anyhow!("task refers to missing segment {id}"))
     })?;
-    let meta: Value = serde_json::from_str(&segment.clip_meta_json)
+    let meta: Value = serde_json::from_str(&clip_meta_json)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad clip meta of segment {id}: {e}")))?;
     // Rendered clips and uploaded filmstrips are PNGs; uploaded videos say their format.
     let ext = match meta.get("format").and_then(Value::as_str) {
@@ -126,8 +126,8 @@ async fn clip_json(state: &AppState, id: SegmentId) -> Result<ClipJson, AppError
         _ => "png",
     };
     Ok(ClipJson {
-        url: format!("/clips/{}.{ext}", segment.clip_key),
-        gif_url: format!("/clips/{}.gif", segment.clip_key),
+        url: format!("/clips/{clip_key}.{ext}"),
+        gif_url: format!("/clips/{clip_key}.gif"),
         segment_id: id,
         meta,
     })

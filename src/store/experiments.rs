@@ -1,6 +1,6 @@
 //! Experiments: creation, lookup, status and the worker's progress counters.
 
-use super::{now_ms, Store, StoreError};
+use super::{cache, now_ms, Store, StoreError};
 use crate::domain::ExperimentId;
 use serde::Serialize;
 
@@ -89,6 +89,11 @@ fn from_row(r: Row) -> ExperimentRow {
 
 impl Store {
     pub async fn create_experiment(&self, new: &NewExperiment) -> Result<ExperimentId, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Experiments,
+        };
         let now = now_ms();
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO experiments (name, env_id, config, created_at, updated_at)
@@ -104,13 +109,20 @@ impl Store {
         Ok(ExperimentId(id))
     }
 
+    /// One experiment; answered from the cache until any experiment is written.
     pub async fn experiment(&self, id: ExperimentId) -> Result<Option<ExperimentRow>, StoreError> {
+        if let Some(cached) = self.caches.experiment(id.0) {
+            return Ok(cached);
+        }
+        let read_under = self.caches.experiments_generation();
         let sql = format!("SELECT {COLUMNS} FROM experiments WHERE id = ?");
         let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(id.0)
             .fetch_optional(self.pool())
             .await?;
-        Ok(row.map(from_row))
+        let row = row.map(from_row);
+        self.caches.put_experiment(id.0, row.clone(), read_under);
+        Ok(row)
     }
 
     pub async fn experiment_by_name(
@@ -139,6 +151,11 @@ impl Store {
         status: ExperimentStatus,
         error: Option<&str>,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Experiments,
+        };
         sqlx::query("UPDATE experiments SET status = ?, error = ?, updated_at = ? WHERE id = ?")
             .bind(status.as_str())
             .bind(error)
@@ -157,6 +174,11 @@ impl Store {
         policy_version: i64,
         reward_model_version: i64,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Experiments,
+        };
         sqlx::query(
             "UPDATE experiments SET env_steps = ?, policy_version = ?, reward_model_version = ?,
              updated_at = ? WHERE id = ?",

@@ -69,6 +69,7 @@ fn from_row(r: InviteTuple) -> InviteRow {
 
 impl Store {
     pub async fn create_invite(&self, new: &NewInvite) -> Result<i64, StoreError> {
+        let _write = self.write_gate().await;
         sqlx::query_scalar(
             "INSERT INTO invites (experiment_id, code_hash, code_prefix, note, max_uses,
              expires_at, created_at) VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING id",
@@ -111,6 +112,7 @@ impl Store {
     /// Counts one use of an invite, atomically refusing it once used up: two people racing
     /// for the last use of a single-use link cannot both get in.
     pub async fn use_invite(&self, id: i64) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
         let done = sqlx::query(
             "UPDATE invites SET uses = uses + 1 WHERE id = ? AND revoked = 0
              AND (max_uses IS NULL OR uses < max_uses)
@@ -136,6 +138,7 @@ impl Store {
     }
 
     pub async fn revoke_invite(&self, id: i64) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
         let done = sqlx::query("UPDATE invites SET revoked = 1 WHERE id = ?")
             .bind(id)
             .execute(self.pool())

@@ -1,7 +1,8 @@
-//! Labels: one row per answer, written with its task's counter in one transaction.
+//! Labels: one row per answer, written by the group-committing writer with its task's counter (a trigger) in the same transaction.
 
 use super::{now_ms, Store, StoreError};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
+use sqlx::SqliteConnection;
 
 #[derive(Debug, Clone)]
 pub struct NewLabel {
@@ -83,69 +84,10 @@ fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
 }
 
 impl Store {
-    /// Stores a label durably (the commit is fsynced) and counts it on its task.
+    /// Stores a label durably and counts it on its task: through the group-committing
+    /// writer, so the answer comes only after the commit holding it is fsynced.
     pub async fn insert_label(&self, label: &NewLabel) -> Result<LabelInsert, StoreError> {
-        let mut tx = self.pool().begin().await?;
-        // Writing first takes the write lock at once, so the transaction never has to
-        // upgrade a read lock (which SQLite refuses under contention instead of waiting).
-        let inserted: Option<i64> = sqlx::query_scalar(
-            "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
-             idempotency_key, created_at)
-             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5 FROM tasks t WHERE t.id = ?6
-               AND (t.labels_count < t.redundancy
-                    OR EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1))
-             ON CONFLICT DO NOTHING RETURNING id",
-        )
-        .bind(label.trainer.0)
-        .bind(label.choice.as_str())
-        .bind(label.response_ms)
-        .bind(&label.idempotency_key)
-        .bind(now_ms())
-        .bind(label.task.0)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let Some(id) = inserted else {
-            let outcome = if let Some(key) = &label.idempotency_key {
-                let first: Option<i64> = sqlx::query_scalar(
-                    "SELECT id FROM labels WHERE trainer_id = ? AND idempotency_key = ?",
-                )
-                .bind(label.trainer.0)
-                .bind(key)
-                .fetch_optional(&mut *tx)
-                .await?;
-                first.map(LabelInsert::Replayed)
-            } else {
-                None
-            };
-            let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM tasks WHERE id = ?")
-                .bind(label.task.0)
-                .fetch_optional(&mut *tx)
-                .await?;
-            let labelled: Option<i64> =
-                sqlx::query_scalar("SELECT id FROM labels WHERE task_id = ? AND trainer_id = ?")
-                    .bind(label.task.0)
-                    .bind(label.trainer.0)
-                    .fetch_optional(&mut *tx)
-                    .await?;
-            tx.rollback().await?;
-            return Ok(match (outcome, exists, labelled) {
-                (Some(replayed), _, _) => replayed,
-                (None, None, _) => LabelInsert::NoTask,
-                (None, Some(_), Some(_)) => LabelInsert::AlreadyLabelled,
-                (None, Some(_), None) => LabelInsert::Full,
-            });
-        };
-        sqlx::query("UPDATE tasks SET labels_count = labels_count + 1 WHERE id = ?")
-            .bind(label.task.0)
-            .execute(&mut *tx)
-            .await?;
-        sqlx::query("DELETE FROM leases WHERE task_id = ? AND trainer_id = ?")
-            .bind(label.task.0)
-            .bind(label.trainer.0)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        Ok(LabelInsert::Inserted(id))
+        self.writer().insert_label(label.clone()).await
     }
 
     /// Labels of an experiment with id > `after`, oldest first, with their pairs' segment ids.
@@ -237,4 +179,72 @@ impl Store {
             .fetch_one(self.pool())
             .await
     }
+}
+
+impl Store {
+    /// Every label id of an experiment, ascending (to check that acknowledged labels are stored).
+    pub async fn label_ids(&self, experiment: ExperimentId) -> Result<Vec<i64>, StoreError> {
+        sqlx::query_scalar("SELECT id FROM labels WHERE experiment_id = ? ORDER BY id")
+            .bind(experiment.0)
+            .fetch_all(self.pool())
+            .await
+    }
+}
+
+/// Inserts one label inside the writer's open transaction. The `labels_counted` trigger
+/// counts it on its task and ends the trainer's lease in the same statement.
+pub(super) async fn insert_label_in(
+    conn: &mut SqliteConnection,
+    label: &NewLabel,
+) -> Result<LabelInsert, StoreError> {
+    let inserted: Option<i64> = sqlx::query_scalar(
+        "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
+         idempotency_key, created_at)
+         SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5 FROM tasks t WHERE t.id = ?6
+           AND (t.labels_count < t.redundancy
+                OR EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1))
+         ON CONFLICT DO NOTHING RETURNING id",
+    )
+    .bind(label.trainer.0)
+    .bind(label.choice.as_str())
+    .bind(label.response_ms)
+    .bind(&label.idempotency_key)
+    .bind(now_ms())
+    .bind(label.task.0)
+    .fetch_optional(&mut *conn)
+    .await?;
+    if let Some(id) = inserted {
+        return Ok(LabelInsert::Inserted(id));
+    }
+    // Not stored: say why (rare, so three cheap lookups are fine).
+    if let Some(key) = &label.idempotency_key {
+        let first: Option<i64> = sqlx::query_scalar(
+            "SELECT id FROM labels WHERE trainer_id = ? AND idempotency_key = ?",
+        )
+        .bind(label.trainer.0)
+        .bind(key)
+        .fetch_optional(&mut *conn)
+        .await?;
+        if let Some(first) = first {
+            return Ok(LabelInsert::Replayed(first));
+        }
+    }
+    let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM tasks WHERE id = ?")
+        .bind(label.task.0)
+        .fetch_optional(&mut *conn)
+        .await?;
+    if exists.is_none() {
+        return Ok(LabelInsert::NoTask);
+    }
+    let labelled: Option<i64> =
+        sqlx::query_scalar("SELECT id FROM labels WHERE task_id = ? AND trainer_id = ?")
+            .bind(label.task.0)
+            .bind(label.trainer.0)
+            .fetch_optional(&mut *conn)
+            .await?;
+    Ok(if labelled.is_some() {
+        LabelInsert::AlreadyLabelled
+    } else {
+        LabelInsert::Full
+    })
 }

@@ -1,5 +1,6 @@
 //! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
 
+mod cache;
 mod dashboard;
 mod experiments;
 mod invites;
@@ -11,6 +12,7 @@ mod stats;
 mod tasks;
 mod trainers;
 mod watch;
+mod writer;
 
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
@@ -36,6 +38,13 @@ pub type StoreError = sqlx::Error;
 #[derive(Clone, Debug)]
 pub struct Store {
     pool: SqlitePool,
+    /// Labels and leases: group-committed by one connection (see `writer`).
+    writer: writer::Writer,
+    /// Taken by every write, the writer's batches included: SQLite admits one writer at a
+    /// time, and a fair queue here replaces its busy handler's sleep-and-retry, which
+    /// starves the worker's writes behind a stream of label commits.
+    gate: std::sync::Arc<tokio::sync::Mutex<()>>,
+    caches: std::sync::Arc<cache::Caches>,
 }
 
 /// The database file inside a data directory.
@@ -56,14 +65,30 @@ impl Store {
             .foreign_keys(true);
         let pool = SqlitePoolOptions::new()
             .max_connections(8)
-            .connect_with(options)
+            .connect_with(options.clone())
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        Ok(Store { pool })
+        let gate = std::sync::Arc::new(tokio::sync::Mutex::new(()));
+        let writer = writer::Writer::start(&options, gate.clone()).await?;
+        Ok(Store {
+            pool,
+            writer,
+            gate,
+            caches: std::sync::Arc::new(cache::Caches::new()),
+        })
     }
 
     pub(crate) fn pool(&self) -> &SqlitePool {
         &self.pool
+    }
+
+    fn writer(&self) -> &writer::Writer {
+        &self.writer
+    }
+
+    /// Waits for this process's turn to write (see `gate`).
+    async fn write_gate(&self) -> tokio::sync::MutexGuard<'_, ()> {
+        self.gate.lock().await
     }
 
     /// Checks the database answers (for `/healthz`).
@@ -74,7 +99,9 @@ impl Store {
             .map(|_| ())
     }
 
+    /// Lets queued writes commit, then closes the writer and the pool.
     pub async fn close(&self) {
+        self.writer.close().await;
         self.pool.close().await;
     }
 }

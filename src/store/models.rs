@@ -57,6 +57,7 @@ impl Store {
         metrics_json: &str,
         keep: i64,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
         let mut tx = self.pool().begin().await?;
         sqlx::query(
             "INSERT INTO models (experiment_id, kind, version, weights, metrics, created_at)
@@ -116,6 +117,7 @@ impl Store {
         name: &str,
         value: f64,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
         // SQLite stores NaN as NULL, which the NOT NULL column refuses: an undefined figure
         // (e.g. accuracy on an empty split) is simply not a point of the series.
         if !value.is_finite() {

@@ -67,6 +67,7 @@ impl Store {
         experiment: ExperimentId,
         s: &NewClientSegment,
     ) -> Result<SegmentId, StoreError> {
+        let _write = self.write_gate().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
              data, true_return, clip_key, clip_meta, created_at, source, client_ref)
@@ -133,6 +134,7 @@ impl Store {
         experiment: ExperimentId,
         s: &NewSegment,
     ) -> Result<SegmentId, StoreError> {
+        let _write = self.write_gate().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
              data, true_return, clip_key, clip_meta, created_at)
@@ -189,5 +191,44 @@ impl Store {
             .fetch_all(self.pool())
             .await?;
         Ok(rows.into_iter().map(from_row).collect())
+    }
+}
+
+impl Store {
+    /// Ids of an experiment's segments, newest first, at most `limit`.
+    pub async fn segment_ids(
+        &self,
+        experiment: ExperimentId,
+        limit: i64,
+    ) -> Result<Vec<SegmentId>, StoreError> {
+        let ids: Vec<i64> = sqlx::query_scalar(
+            "SELECT id FROM segments WHERE experiment_id = ? ORDER BY id DESC LIMIT ?",
+        )
+        .bind(experiment.0)
+        .bind(limit)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(ids.into_iter().map(SegmentId).collect())
+    }
+}
+
+impl Store {
+    /// A segment's clip key and clip meta JSON, which never change once stored (cached).
+    pub async fn segment_clip(
+        &self,
+        id: SegmentId,
+    ) -> Result<Option<(String, String)>, StoreError> {
+        if let Some(clip) = self.caches.clip(id.0) {
+            return Ok(Some(clip));
+        }
+        let clip: Option<(String, String)> =
+            sqlx::query_as("SELECT clip_key, clip_meta FROM segments WHERE id = ?")
+                .bind(id.0)
+                .fetch_optional(self.pool())
+                .await?;
+        if let Some(clip) = &clip {
+            self.caches.put_clip(id.0, clip.clone());
+        }
+        Ok(clip)
     }
 }

@@ -2,6 +2,7 @@
 
 use super::{now_ms, Store, StoreError};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
+use sqlx::SqliteConnection;
 
 /// Gold tasks are shown to every trainer once: their redundancy is unbounded in practice.
 pub const GOLD_REDUNDANCY: i64 = 1_000_000_000;
@@ -49,6 +50,7 @@ impl Store {
         priority: f64,
         redundancy: i64,
     ) -> Result<TaskId, StoreError> {
+        let _write = self.write_gate().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id, priority,
              redundancy, created_at) VALUES (?, 'pair', ?, ?, ?, ?, ?) RETURNING id",
@@ -92,39 +94,18 @@ impl Store {
         prefer_gold: bool,
         ttl_ms: i64,
     ) -> Result<Option<TaskRow>, StoreError> {
-        let now = now_ms();
-        let exclude_json = serde_json::to_string(&exclude.iter().map(|t| t.0).collect::<Vec<_>>())
-            .unwrap_or_else(|_| "[]".into());
-        let leased: Option<i64> = sqlx::query_scalar(
-            "INSERT INTO leases (task_id, trainer_id, expires_at)
-             SELECT t.id, ?1, ?2 FROM tasks t JOIN experiments e ON e.id = t.experiment_id
-             WHERE e.status IN ('running', 'finished')
-               AND (?3 IS NULL OR t.experiment_id = ?3)
-               AND t.labels_count < t.redundancy
-               AND t.id NOT IN (SELECT value FROM json_each(?4))
-               AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id AND l.trainer_id = ?1)
-               AND t.labels_count + (SELECT COUNT(*) FROM leases o WHERE o.task_id = t.id
-                    AND o.trainer_id != ?1 AND o.expires_at > ?5) < t.redundancy
-             ORDER BY EXISTS (SELECT 1 FROM leases m WHERE m.task_id = t.id AND m.trainer_id = ?1
-                              AND m.expires_at > ?5) DESC,
-                      EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id AND s.trainer_id = ?1) ASC,
-                      (t.gold_choice IS NOT NULL) = ?6 DESC,
-                      CASE WHEN t.gold_choice IS NULL THEN t.labels_count ELSE 0 END DESC,
-                      t.priority DESC, t.id ASC
-             LIMIT 1
-             ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
-             RETURNING task_id",
-        )
-        .bind(trainer.0)
-        .bind(now + ttl_ms)
-        .bind(experiment.map(|e| e.0))
-        .bind(exclude_json)
-        .bind(now)
-        .bind(prefer_gold)
-        .fetch_optional(self.pool())
-        .await?;
+        let leased = self
+            .writer()
+            .lease(LeaseRequest {
+                trainer,
+                experiment,
+                exclude: exclude.to_vec(),
+                prefer_gold,
+                ttl_ms,
+            })
+            .await?;
         match leased {
-            Some(id) => self.task(TaskId(id)).await,
+            Some(id) => self.task(id).await,
             None => Ok(None),
         }
     }
@@ -132,6 +113,7 @@ impl Store {
     /// A trainer passes on a task: their lease is given back and the task comes back to
     /// them only after every other task. False if there is no such task.
     pub async fn skip_task(&self, trainer: TrainerId, task: TaskId) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
         let mut tx = self.pool().begin().await?;
         let done = sqlx::query(
             "INSERT INTO skips (task_id, trainer_id, created_at)
@@ -154,6 +136,7 @@ impl Store {
 
     /// Gives back every lease a trainer holds (e.g. when they are paused).
     pub async fn release_leases_of(&self, trainer: TrainerId) -> Result<u64, StoreError> {
+        let _write = self.write_gate().await;
         let done = sqlx::query("DELETE FROM leases WHERE trainer_id = ?")
             .bind(trainer.0)
             .execute(self.pool())
@@ -168,6 +151,7 @@ impl Store {
         task: TaskId,
         answer: Option<Choice>,
     ) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
         let done = sqlx::query(
             "UPDATE tasks SET gold_choice = ?1,
              redundancy = CASE WHEN ?1 IS NULL THEN MIN(redundancy, ?2) ELSE ?3 END WHERE id = ?4",
@@ -189,6 +173,7 @@ impl Store {
         right: SegmentId,
         answer: Choice,
     ) -> Result<TaskId, StoreError> {
+        let _write = self.write_gate().await;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id, priority,
              redundancy, gold_choice, created_at) VALUES (?, 'pair', ?, ?, 0, ?, ?, ?) RETURNING id",
@@ -275,10 +260,134 @@ impl Store {
 
     /// Deletes leases that ran out; they no longer hold anything back, this only keeps the table small.
     pub async fn delete_expired_leases(&self) -> Result<u64, StoreError> {
+        let _write = self.write_gate().await;
         let done = sqlx::query("DELETE FROM leases WHERE expires_at <= ?")
             .bind(now_ms())
             .execute(self.pool())
             .await?;
         Ok(done.rows_affected())
     }
+}
+
+impl Store {
+    /// Queues many pairs at once in one transaction (for load benchmarks and bulk imports).
+    pub async fn insert_pair_tasks(
+        &self,
+        experiment: ExperimentId,
+        pairs: &[(SegmentId, SegmentId)],
+        redundancy: i64,
+    ) -> Result<u64, StoreError> {
+        let _write = self.write_gate().await;
+        let mut tx = self.pool().begin().await?;
+        let now = now_ms();
+        let mut inserted = 0;
+        for (left, right) in pairs {
+            inserted += sqlx::query(
+                "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id,
+                 priority, redundancy, created_at) VALUES (?, 'pair', ?, ?, 0, ?, ?)",
+            )
+            .bind(experiment.0)
+            .bind(left.0)
+            .bind(right.0)
+            .bind(redundancy)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        }
+        tx.commit().await?;
+        Ok(inserted)
+    }
+}
+
+/// What a trainer asks for when they want their next task.
+#[derive(Debug, Clone)]
+pub(super) struct LeaseRequest {
+    pub trainer: TrainerId,
+    pub experiment: Option<ExperimentId>,
+    pub exclude: Vec<TaskId>,
+    pub prefer_gold: bool,
+    pub ttl_ms: i64,
+}
+
+/// Leases the next task inside the writer's open transaction (see [`Store::lease_next_task`]
+/// for the order). The common case — one experiment, no gold wanted, the trainer holding no
+/// lease — walks the `tasks_queue` index in order and stops at the first task that fits;
+/// anything else, or nothing found that way, takes the full ordering over every open task.
+pub(super) async fn lease_next_in(
+    conn: &mut SqliteConnection,
+    req: &LeaseRequest,
+) -> Result<Option<TaskId>, StoreError> {
+    let now = now_ms();
+    let exclude_json = serde_json::to_string(&req.exclude.iter().map(|t| t.0).collect::<Vec<_>>())
+        .unwrap_or_else(|_| "[]".into());
+    if let (Some(experiment), false) = (req.experiment, req.prefer_gold) {
+        let holds: Option<i64> = sqlx::query_scalar(
+            "SELECT 1 FROM leases WHERE trainer_id = ? AND expires_at > ? LIMIT 1",
+        )
+        .bind(req.trainer.0)
+        .bind(now)
+        .fetch_optional(&mut *conn)
+        .await?;
+        if holds.is_none() {
+            let leased: Option<i64> = sqlx::query_scalar(
+                "INSERT INTO leases (task_id, trainer_id, expires_at)
+                 SELECT t.id, ?1, ?2 FROM tasks t INDEXED BY tasks_queue
+                 WHERE t.experiment_id = ?3 AND t.gold_choice IS NULL
+                   AND t.labels_count < t.redundancy
+                   AND EXISTS (SELECT 1 FROM experiments e WHERE e.id = ?3
+                               AND e.status IN ('running', 'finished'))
+                   AND t.id NOT IN (SELECT value FROM json_each(?4))
+                   AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id
+                                   AND l.trainer_id = ?1)
+                   AND NOT EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id
+                                   AND s.trainer_id = ?1)
+                   AND t.labels_count + (SELECT COUNT(*) FROM leases o WHERE o.task_id = t.id
+                        AND o.expires_at > ?5) < t.redundancy
+                 ORDER BY t.labels_count DESC, t.priority DESC, t.id ASC
+                 LIMIT 1
+                 ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
+                 RETURNING task_id",
+            )
+            .bind(req.trainer.0)
+            .bind(now + req.ttl_ms)
+            .bind(experiment.0)
+            .bind(&exclude_json)
+            .bind(now)
+            .fetch_optional(&mut *conn)
+            .await?;
+            if let Some(id) = leased {
+                return Ok(Some(TaskId(id)));
+            }
+        }
+    }
+    let leased: Option<i64> = sqlx::query_scalar(
+        "INSERT INTO leases (task_id, trainer_id, expires_at)
+         SELECT t.id, ?1, ?2 FROM tasks t JOIN experiments e ON e.id = t.experiment_id
+         WHERE e.status IN ('running', 'finished')
+           AND (?3 IS NULL OR t.experiment_id = ?3)
+           AND t.labels_count < t.redundancy
+           AND t.id NOT IN (SELECT value FROM json_each(?4))
+           AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id AND l.trainer_id = ?1)
+           AND t.labels_count + (SELECT COUNT(*) FROM leases o WHERE o.task_id = t.id
+                AND o.trainer_id != ?1 AND o.expires_at > ?5) < t.redundancy
+         ORDER BY EXISTS (SELECT 1 FROM leases m WHERE m.task_id = t.id AND m.trainer_id = ?1
+                          AND m.expires_at > ?5) DESC,
+                  EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id AND s.trainer_id = ?1) ASC,
+                  (t.gold_choice IS NOT NULL) = ?6 DESC,
+                  CASE WHEN t.gold_choice IS NULL THEN t.labels_count ELSE 0 END DESC,
+                  t.priority DESC, t.id ASC
+         LIMIT 1
+         ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
+         RETURNING task_id",
+    )
+    .bind(req.trainer.0)
+    .bind(now + req.ttl_ms)
+    .bind(req.experiment.map(|e| e.0))
+    .bind(&exclude_json)
+    .bind(now)
+    .bind(req.prefer_gold)
+    .fetch_optional(&mut *conn)
+    .await?;
+    Ok(leased.map(TaskId))
 }

@@ -1,6 +1,6 @@
 //! Trainers and admins: identities found by the hash of a secret token, their sessions, platform ids, enrolments and standing.
 
-use super::{now_ms, Store, StoreError};
+use super::{cache, now_ms, Store, StoreError};
 use crate::domain::{ExperimentId, TrainerId};
 use serde::Serialize;
 
@@ -144,6 +144,11 @@ impl Store {
         role: Role,
         token_hash: &str,
     ) -> Result<TrainerId, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO trainers (display_name, role, token_hash, created_at)
              VALUES (?, ?, ?, ?) RETURNING id",
@@ -159,6 +164,11 @@ impl Store {
 
     /// Makes the admin identity answer to `token_hash` (the token may change between runs).
     pub async fn set_admin_token_hash(&self, token_hash: &str) -> Result<TrainerId, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         let existing: Option<i64> = sqlx::query_scalar(
             "SELECT id FROM trainers WHERE role = 'admin' AND display_name = ? ORDER BY id LIMIT 1",
         )
@@ -175,6 +185,8 @@ impl Store {
                 Ok(TrainerId(id))
             }
             None => {
+                drop(_changes);
+                drop(_write);
                 self.create_trainer(ADMIN_NAME, Role::Admin, token_hash)
                     .await
             }
@@ -186,6 +198,10 @@ impl Store {
         &self,
         token_hash: &str,
     ) -> Result<Option<TrainerRow>, StoreError> {
+        if let Some(cached) = self.caches.caller(token_hash) {
+            return Ok(cached);
+        }
+        let read_under = self.caches.callers_generation();
         let sql = format!(
             "SELECT {TRAINER_COLUMNS} FROM trainers t WHERE t.token_hash = ?1
              UNION ALL
@@ -198,7 +214,9 @@ impl Store {
             .bind(now_ms())
             .fetch_optional(self.pool())
             .await?;
-        Ok(row.map(trainer_from))
+        let row = row.map(trainer_from);
+        self.caches.put_caller(token_hash, row.clone(), read_under);
+        Ok(row)
     }
 
     pub async fn trainer(&self, id: TrainerId) -> Result<Option<TrainerRow>, StoreError> {
@@ -227,6 +245,11 @@ impl Store {
         new: &NewTrainer,
         token_hash: &str,
     ) -> Result<TrainerId, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO trainers (display_name, role, token_hash, platform, external_id, created_at)
              VALUES (?, 'trainer', ?, ?, ?, ?) RETURNING id",
@@ -265,6 +288,11 @@ impl Store {
         token_hash: &str,
         expires_at: Option<i64>,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         sqlx::query(
             "INSERT INTO sessions (token_hash, trainer_id, expires_at, created_at) VALUES (?, ?, ?, ?)",
         )
@@ -279,6 +307,11 @@ impl Store {
 
     /// Deletes sessions that ran out (they no longer sign anyone in; this keeps the table small).
     pub async fn delete_expired_sessions(&self) -> Result<u64, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         let done =
             sqlx::query("DELETE FROM sessions WHERE expires_at IS NOT NULL AND expires_at <= ?")
                 .bind(now_ms())
@@ -289,6 +322,11 @@ impl Store {
 
     /// Ends a session (sign-out); the trainer's other sessions stay.
     pub async fn delete_session(&self, token_hash: &str) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         sqlx::query("DELETE FROM sessions WHERE token_hash = ?")
             .bind(token_hash)
             .execute(self.pool())
@@ -303,6 +341,11 @@ impl Store {
         status: TrainerStatus,
         reason: Option<&str>,
     ) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         let done = sqlx::query(
             "UPDATE trainers SET status = ?, status_reason = ? WHERE id = ? AND role = 'trainer'",
         )
@@ -327,6 +370,11 @@ impl Store {
         experiment: ExperimentId,
         new: &NewEnrolment,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         sqlx::query(
             "INSERT INTO enrolments (trainer_id, experiment_id, invite_id, study_id, session_id,
              created_at) VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
@@ -392,6 +440,11 @@ impl Store {
         experiment: ExperimentId,
         milestone: Milestone,
     ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
         let sql = match milestone {
             Milestone::InstructionsSeen => {
                 "UPDATE enrolments SET instructions_seen_at = COALESCE(instructions_seen_at, ?)

@@ -110,6 +110,7 @@ impl Store {
         experiment: ExperimentId,
         clip: &NewWatchClip,
     ) -> Result<WatchClipId, StoreError> {
+        let _write = self.write_gate().await;
         let segment_ids =
             serde_json::to_string(&clip.segment_ids.iter().map(|s| s.0).collect::<Vec<i64>>())
                 .map_err(|e| StoreError::Encode(Box::new(e)))?;
@@ -200,6 +201,7 @@ impl Store {
         presses: &[NewPress],
         frames_watched: Option<i64>,
     ) -> Result<PressBatchOutcome, StoreError> {
+        let _write = self.write_gate().await;
         let mut outcome = PressBatchOutcome::default();
         let watched = presses
             .iter()

@@ -1,0 +1,370 @@
+//! The load benchmark: a real server training the default experiment, N simulated trainers over loopback HTTP, and a count of every acknowledged label.
+
+use crate::app::App;
+use crate::config::{Config, ExperimentConfig, Secret};
+use crate::domain::{ExperimentId, SegmentId};
+use crate::http::{hash_token, new_token};
+use crate::store::{Role, Store};
+use anyhow::{bail, ensure, Context};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// What `clicker bench serve` runs.
+#[derive(Debug, Clone)]
+pub struct ServeBenchOptions {
+    pub trainers: usize,
+    pub seconds: f64,
+    pub env: String,
+    pub seed: u64,
+}
+
+/// One JSON line: throughput, latency of every trainer request, and what went wrong.
+#[derive(Debug, Serialize)]
+pub struct ServeBenchReport {
+    pub trainers: usize,
+    pub seconds: f64,
+    /// Labels the server acknowledged (201) during the run.
+    pub labels: usize,
+    pub labels_per_s: f64,
+    /// Latency of every request (next task and label), in milliseconds.
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    /// Of label posts alone.
+    pub label_p99_ms: f64,
+    /// Answers other than 2xx, and requests that got no answer.
+    pub errors: usize,
+    /// Acknowledged labels missing from the database at the end.
+    pub lost: usize,
+    /// `next` answered 204: nothing to label at that moment.
+    pub no_task: usize,
+    pub requests: usize,
+    /// The worker was training throughout: its experiment's status and the reward-model
+    /// versions it stored during the run.
+    pub worker_status: String,
+    pub reward_refits: i64,
+    /// Tasks still open when the trainers stopped (the feeder keeps `4 × trainers`).
+    pub open_tasks_at_end: i64,
+    /// Peak resident memory of the process (server, worker and clients), in MB.
+    pub peak_rss_mb: Option<f64>,
+}
+
+/// Open tasks kept queued per trainer, so trainers never run dry for want of pairs.
+const OPEN_TASKS_PER_TRAINER: i64 = 4;
+/// Segments the worker must have stored before the trainers start.
+const MIN_SEGMENTS: usize = 4;
+
+/// A data directory under the system temp dir, removed on drop.
+struct TempDataDir(std::path::PathBuf);
+
+impl Drop for TempDataDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Starts the server with the default experiment training, waits for its first segments,
+/// then drives the trainers for `seconds` and counts.
+pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchReport> {
+    ensure!(options.trainers > 0, "--trainers must be at least 1");
+    ensure!(
+        options.seconds > 0.0 && options.seconds <= 3600.0,
+        "--seconds must be in (0, 3600]"
+    );
+    crate::sim::try_make(&options.env)?;
+    let dir = TempDataDir(std::env::temp_dir().join(format!("clicker-serve-{}", new_token())));
+    let config = Config {
+        bind: "127.0.0.1:0".parse()?,
+        data_dir: dir.0.clone(),
+        admin_token: Some(Secret::new(new_token())),
+        default_env: options.env.clone(),
+        default_experiment: ExperimentConfig {
+            seed: options.seed,
+            // Labels arrive far faster than a crowd gives them: the worker keeps learning
+            // from them for the whole run instead of finishing early.
+            total_labels: None,
+            total_timesteps: Some(u64::MAX / 2),
+            ..ExperimentConfig::default()
+        },
+        ..Config::default()
+    };
+    let app = App::start(config).await?;
+    let experiment = ExperimentId(1);
+    let store = app.state.store.clone();
+    wait_for_segments(&store, experiment).await?;
+    let reward_before = latest_reward_version(&store, experiment).await?;
+
+    let mut tokens = Vec::with_capacity(options.trainers);
+    for i in 0..options.trainers {
+        let token = new_token();
+        store
+            .create_trainer(&format!("load-{i}"), Role::Trainer, &hash_token(&token))
+            .await?;
+        tokens.push(token);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let feeder = tokio::spawn(feed_tasks(
+        store.clone(),
+        experiment,
+        options.trainers as i64 * OPEN_TASKS_PER_TRAINER,
+        options.seed,
+        stop.clone(),
+    ));
+    // Let the feeder fill the queue before the clock starts.
+    while store.count_open_tasks(experiment).await?
+        < options.trainers as i64 * OPEN_TASKS_PER_TRAINER / 2
+    {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(options.trainers)
+        .timeout(Duration::from_secs(30))
+        .build()?;
+    let url = app.url();
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs_f64(options.seconds);
+    let mut trainers = Vec::with_capacity(options.trainers);
+    for (i, token) in tokens.into_iter().enumerate() {
+        trainers.push(tokio::spawn(run_trainer(
+            http.clone(),
+            url.clone(),
+            token,
+            i,
+            deadline,
+        )));
+    }
+    let mut tally = Tally::default();
+    for trainer in trainers {
+        tally.merge(trainer.await.context("a simulated trainer panicked")?);
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    let open_tasks_at_end = store.count_open_tasks(experiment).await?;
+    stop.store(true, Ordering::SeqCst);
+    feeder.await.context("the task feeder panicked")??;
+
+    let stored: HashSet<i64> = store.label_ids(experiment).await?.into_iter().collect();
+    let lost = tally.acked.iter().filter(|id| !stored.contains(id)).count();
+    let status = store
+        .experiment(experiment)
+        .await?
+        .map(|e| e.status.as_str().to_string())
+        .unwrap_or_else(|| "missing".into());
+    let reward_refits = latest_reward_version(&store, experiment).await? - reward_before;
+    app.shutdown().await?;
+
+    let mut all = tally.latencies_us.clone();
+    all.extend_from_slice(&tally.label_latencies_us);
+    Ok(ServeBenchReport {
+        trainers: options.trainers,
+        seconds: round3(elapsed),
+        labels: tally.acked.len(),
+        labels_per_s: round1(tally.acked.len() as f64 / elapsed),
+        p50_ms: percentile_ms(&mut all, 0.50),
+        p99_ms: percentile_ms(&mut all, 0.99),
+        label_p99_ms: percentile_ms(&mut tally.label_latencies_us, 0.99),
+        errors: tally.errors,
+        lost,
+        no_task: tally.no_task,
+        requests: all.len(),
+        worker_status: status,
+        reward_refits,
+        open_tasks_at_end,
+        peak_rss_mb: peak_rss_mb(),
+    })
+}
+
+async fn wait_for_segments(store: &Store, experiment: ExperimentId) -> anyhow::Result<()> {
+    let since = Instant::now();
+    loop {
+        let n = store
+            .segment_ids(experiment, MIN_SEGMENTS as i64)
+            .await?
+            .len();
+        if n >= MIN_SEGMENTS {
+            return Ok(());
+        }
+        if since.elapsed() > Duration::from_secs(120) {
+            bail!("the worker stored only {n} segments in 120 s; is the experiment running?");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+async fn latest_reward_version(store: &Store, experiment: ExperimentId) -> anyhow::Result<i64> {
+    Ok(store
+        .latest_model(experiment, crate::store::ModelKind::Reward)
+        .await?
+        .map(|m| m.version)
+        .unwrap_or(0))
+}
+
+/// Keeps `target` open tasks queued: random pairs of the experiment's newest segments (the
+/// worker's own queue is sized for people, a few pairs ahead).
+async fn feed_tasks(
+    store: Store,
+    experiment: ExperimentId,
+    target: i64,
+    seed: u64,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<()> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut segments: Vec<SegmentId> = Vec::new();
+    let mut refreshed = Instant::now() - Duration::from_secs(60);
+    while !stop.load(Ordering::SeqCst) {
+        if refreshed.elapsed() > Duration::from_secs(2) {
+            segments = store.segment_ids(experiment, 256).await?;
+            refreshed = Instant::now();
+        }
+        let open = store.count_open_tasks(experiment).await?;
+        if open < target && segments.len() >= 2 {
+            let pairs: Vec<(SegmentId, SegmentId)> = (0..(target - open).min(2000))
+                .map(|_| {
+                    let a = rng.gen_range(0..segments.len());
+                    let mut b = rng.gen_range(0..segments.len() - 1);
+                    if b >= a {
+                        b += 1;
+                    }
+                    (segments[a], segments[b])
+                })
+                .collect();
+            store.insert_pair_tasks(experiment, &pairs, 1).await?;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    Ok(())
+}
+
+#[derive(Default)]
+struct Tally {
+    acked: Vec<i64>,
+    latencies_us: Vec<u32>,
+    label_latencies_us: Vec<u32>,
+    errors: usize,
+    no_task: usize,
+}
+
+impl Tally {
+    fn merge(&mut self, other: Tally) {
+        self.acked.extend(other.acked);
+        self.latencies_us.extend(other.latencies_us);
+        self.label_latencies_us.extend(other.label_latencies_us);
+        self.errors += other.errors;
+        self.no_task += other.no_task;
+    }
+}
+
+#[derive(Deserialize)]
+struct TaskId {
+    id: i64,
+}
+
+#[derive(Deserialize)]
+struct Receipt {
+    label_id: i64,
+}
+
+const CHOICES: [&str; 4] = ["left", "right", "equal", "cant_tell"];
+
+/// One trainer: next task, label it, repeat until the deadline. Every answer is timed.
+async fn run_trainer(
+    http: reqwest::Client,
+    url: String,
+    token: String,
+    index: usize,
+    deadline: Instant,
+) -> Tally {
+    let mut tally = Tally::default();
+    let mut sequence = 0u64;
+    let next_url = format!("{url}/api/v1/tasks/next?experiment=1");
+    while Instant::now() < deadline {
+        let sent = Instant::now();
+        let answer = http.get(&next_url).bearer_auth(&token).send().await;
+        let task = match answer {
+            Ok(r) if r.status() == reqwest::StatusCode::NO_CONTENT => {
+                tally.latencies_us.push(micros(sent));
+                tally.no_task += 1;
+                tokio::time::sleep(Duration::from_millis(5)).await;
+                continue;
+            }
+            Ok(r) if r.status() == reqwest::StatusCode::OK => r.json::<TaskId>().await,
+            Ok(_) | Err(_) => {
+                tally.latencies_us.push(micros(sent));
+                tally.errors += 1;
+                continue;
+            }
+        };
+        tally.latencies_us.push(micros(sent));
+        let Ok(task) = task else {
+            tally.errors += 1;
+            continue;
+        };
+        sequence += 1;
+        let sent = Instant::now();
+        let answer = http
+            .post(format!("{url}/api/v1/tasks/{}/label", task.id))
+            .bearer_auth(&token)
+            .header("idempotency-key", format!("load-{index}-{sequence}"))
+            .json(&serde_json::json!({
+                "choice": CHOICES[(sequence as usize + index) % CHOICES.len()],
+                "response_ms": 1500,
+            }))
+            .send()
+            .await;
+        let receipt = match answer {
+            Ok(r) if r.status() == reqwest::StatusCode::CREATED => r.json::<Receipt>().await.ok(),
+            _ => None,
+        };
+        tally.label_latencies_us.push(micros(sent));
+        match receipt {
+            Some(receipt) => tally.acked.push(receipt.label_id),
+            None => tally.errors += 1,
+        }
+    }
+    tally
+}
+
+fn micros(since: Instant) -> u32 {
+    since.elapsed().as_micros().min(u32::MAX as u128) as u32
+}
+
+fn percentile_ms(values: &mut [u32], q: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    values.sort_unstable();
+    let rank = ((values.len() as f64 * q).ceil() as usize).clamp(1, values.len()) - 1;
+    round3(values[rank] as f64 / 1000.0)
+}
+
+fn round1(x: f64) -> f64 {
+    (x * 10.0).round() / 10.0
+}
+
+fn round3(x: f64) -> f64 {
+    (x * 1000.0).round() / 1000.0
+}
+
+/// VmHWM from /proc (Linux); `None` elsewhere.
+fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(round1(kb / 1024.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_take_the_nearest_rank() {
+        let mut v: Vec<u32> = (1..=100).map(|x| x * 1000).collect();
+        assert_eq!(percentile_ms(&mut v, 0.50), 50.0);
+        assert_eq!(percentile_ms(&mut v, 0.99), 99.0);
+        assert_eq!(percentile_ms(&mut [], 0.99), 0.0);
+    }
+}
