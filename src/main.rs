@@ -51,6 +51,43 @@ enum Command {
     /// Write every label of an experiment, with both segments' true returns, as JSON Lines or
     /// CSV (or, with --presses, every good / bad press).
     Export(ExportArgs),
+    /// Write a consistent copy of the database to a new file, while the server runs.
+    Backup(BackupArgs),
+}
+
+#[derive(Args)]
+struct BackupArgs {
+    /// The file to write; it must not exist yet. Restore by putting it in a data directory
+    /// as clicker.db (with the server stopped).
+    #[arg(long)]
+    out: PathBuf,
+    /// Data directory of the database to copy.
+    #[arg(long, env = "CLICKER_DATA_DIR", default_value = "data")]
+    data_dir: PathBuf,
+}
+
+/// `clicker backup`: `VACUUM INTO` through the store, then one JSON line of what the copy holds.
+async fn backup(args: BackupArgs) -> anyhow::Result<()> {
+    let db = args.data_dir.join(clicker::store::DB_FILE);
+    anyhow::ensure!(
+        db.exists(),
+        "no database at {}: nothing to back up",
+        db.display()
+    );
+    let store = clicker::store::Store::open(&args.data_dir)
+        .await
+        .with_context(|| format!("cannot open the database in {}", args.data_dir.display()))?;
+    let report = store.backup_to(&args.out).await;
+    store.close().await;
+    let report = report?;
+    anyhow::ensure!(
+        report.check == "ok",
+        "the copy at {} failed its check: {}",
+        report.path.display(),
+        report.check
+    );
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
 }
 
 #[derive(Args)]
@@ -361,6 +398,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Some(Command::Oracle(args)) => oracle(args).await,
             Some(Command::Export(args)) => export(args).await,
+            Some(Command::Backup(args)) => backup(args).await,
             Some(Command::Render(args)) => {
                 let policy = match args.policy.as_str() {
                     "random" => RenderPolicy::Random,

@@ -43,6 +43,7 @@ impl AppError {
             AppError::Conflict(_) => StatusCode::CONFLICT,
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            AppError::Store(e) if is_storage_full(e) => StatusCode::INSUFFICIENT_STORAGE,
             AppError::Store(_) | AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -57,8 +58,53 @@ impl AppError {
             AppError::Conflict(_) => "conflict",
             AppError::PayloadTooLarge(_) => "payload_too_large",
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
+            AppError::Store(e) if is_storage_full(e) => "storage_full",
             AppError::Store(_) | AppError::Internal(_) => "internal",
         }
+    }
+
+    fn message(&self) -> String {
+        match self {
+            AppError::Store(e) if is_storage_full(e) => STORAGE_FULL_MESSAGE.into(),
+            other => other.to_string(),
+        }
+    }
+}
+
+const STORAGE_FULL_MESSAGE: &str =
+    "the server's storage is full, so nothing was saved; try again later";
+
+/// SQLite's SQLITE_FULL (13): the disk, or the database's page limit, has no room. SQLite
+/// rolls the write back, so the database stays sound; only new writes fail.
+pub(crate) fn is_storage_full(e: &StoreError) -> bool {
+    match e {
+        sqlx::Error::Database(db) => db.code().is_some_and(|code| code == "13"),
+        _ => false,
+    }
+}
+
+/// Logs a full disk as one clear error a minute, not one per failed request.
+fn log_storage_full(e: &StoreError) {
+    use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+    static LAST_LOGGED_MS: AtomicI64 = AtomicI64::new(i64::MIN);
+    static SINCE: AtomicU64 = AtomicU64::new(0);
+    let now = crate::store::now_ms();
+    let last = LAST_LOGGED_MS.load(Ordering::Relaxed);
+    let due = last == i64::MIN || now.saturating_sub(last) >= 60_000;
+    if due
+        && LAST_LOGGED_MS
+            .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
+            .is_ok()
+    {
+        let suppressed = SINCE.swap(0, Ordering::Relaxed);
+        tracing::error!(
+            error = %e,
+            failed_writes_since_last_report = suppressed,
+            "storage full: the database cannot grow, writes are refused with 507 until space \
+             is freed (the data already stored is intact)"
+        );
+    } else {
+        SINCE.fetch_add(1, Ordering::Relaxed);
     }
 }
 
@@ -67,11 +113,12 @@ impl IntoResponse for AppError {
         let status = self.status_code();
         match &self {
             // Internal detail goes to the log, never to the client.
+            AppError::Store(e) if is_storage_full(e) => log_storage_full(e),
             AppError::Store(e) => tracing::error!(error = %e, "database error"),
             AppError::Internal(e) => tracing::error!(error = %e, "internal error"),
             _ => {}
         }
-        let body = json!({"error": {"code": self.code(), "message": self.to_string()}});
+        let body = json!({"error": {"code": self.code(), "message": self.message()}});
         (status, Json(body)).into_response()
     }
 }

@@ -1,5 +1,6 @@
 //! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
 
+mod backup;
 mod dashboard;
 mod experiments;
 mod invites;
@@ -12,6 +13,7 @@ mod tasks;
 mod trainers;
 mod watch;
 
+pub use backup::{BackupError, BackupReport};
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};

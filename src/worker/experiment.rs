@@ -96,7 +96,14 @@ impl ExperimentWorker {
         let h_model = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Feedback))?;
         let (learner, iterations) = match checkpoint {
             Some(row) => {
-                let meta: CheckpointMeta = serde_json::from_str(&row.metrics_json)?;
+                let meta: CheckpointMeta =
+                    serde_json::from_str(&row.metrics_json).with_context(|| {
+                        format!(
+                            "experiment {id}: checkpoint version {} has unreadable metadata",
+                            row.version
+                        )
+                    })?;
+                let checkpoint_version = row.version;
                 let reward_bytes = reward
                     .filter(|r| r.version == meta.reward_version)
                     .map(|r| r.weights);
@@ -112,10 +119,13 @@ impl ExperimentWorker {
                     h_version: meta.h_version,
                 };
                 tracing::info!(%id, env_steps = meta.env_steps, "resuming from checkpoint");
-                (
-                    Learner::restore(learner_config, &checkpoint)?,
-                    meta.iterations,
-                )
+                let learner = Learner::restore(learner_config, &checkpoint).with_context(|| {
+                    format!(
+                        "experiment {id}: cannot restore checkpoint version {checkpoint_version} \
+                         (policy, reward model or Ĥ weights are unreadable)"
+                    )
+                })?;
+                (learner, meta.iterations)
             }
             None => (Learner::new(learner_config)?, 0),
         };

@@ -7,10 +7,10 @@ pub use experiment::{learner_config, ExperimentWorker, Outcome};
 use crate::domain::ExperimentId;
 use crate::render::ClipStore;
 use crate::store::{ExperimentStatus, Store};
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, LazyLock, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -161,6 +161,24 @@ impl Workers {
     }
 }
 
+/// Experiments whose worker panics at its next loop step (a test's fault injection).
+static INJECTED_PANICS: LazyLock<Mutex<HashSet<ExperimentId>>> = LazyLock::new(Mutex::default);
+
+/// Makes `experiment`'s worker panic once, at the top of its next loop step, as a bug in
+/// training would: for tests of the panic boundary.
+#[doc(hidden)]
+pub fn inject_panic(experiment: ExperimentId) {
+    if let Ok(mut set) = INJECTED_PANICS.lock() {
+        set.insert(experiment);
+    }
+}
+
+fn take_injected_panic(experiment: ExperimentId) -> bool {
+    INJECTED_PANICS
+        .lock()
+        .is_ok_and(|mut set| set.remove(&experiment))
+}
+
 /// The worker thread: the loop with a panic boundary; a failure marks the experiment failed.
 fn run_worker(
     ctx: WorkerContext,
@@ -172,6 +190,9 @@ fn run_worker(
         let mut worker = ExperimentWorker::load(ctx.clone(), experiment)?;
         tracing::info!(%experiment, "worker started");
         loop {
+            if take_injected_panic(experiment) {
+                panic!("injected fault: experiment {experiment}'s worker panicked on purpose");
+            }
             if stop.load(Ordering::SeqCst) {
                 worker.checkpoint()?;
                 tracing::info!(%experiment, "worker stopped at shutdown");

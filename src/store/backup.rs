@@ -1,0 +1,116 @@
+//! Online backups (`VACUUM INTO` a new file) and, for tests, a cap on the database's size.
+
+use super::{Store, StoreError};
+use serde::Serialize;
+use sqlx::sqlite::SqliteConnectOptions;
+use sqlx::{ConnectOptions, Connection};
+use std::path::{Path, PathBuf};
+
+/// Why a backup was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum BackupError {
+    #[error("{} already exists; a backup never overwrites a file, choose a new name", .0.display())]
+    Exists(PathBuf),
+    #[error("the backup path {} is not valid UTF-8", .0.display())]
+    BadPath(PathBuf),
+    #[error("the backup failed: {0}")]
+    Store(#[from] StoreError),
+}
+
+/// What a finished backup holds, counted in the copy itself.
+#[derive(Debug, Clone, Serialize)]
+pub struct BackupReport {
+    pub path: PathBuf,
+    pub bytes: u64,
+    pub experiments: i64,
+    pub labels: i64,
+    pub presses: i64,
+    pub tasks: i64,
+    /// `PRAGMA quick_check` of the copy: "ok" when it is sound.
+    pub check: String,
+}
+
+impl Store {
+    /// Writes a consistent copy of the database to `out`, a file that must not exist yet.
+    /// `VACUUM INTO` reads one snapshot (WAL mode lets the server keep writing meanwhile)
+    /// and writes a compact database without a WAL, ready to be opened as `clicker.db`.
+    pub async fn backup_to(&self, out: &Path) -> Result<BackupReport, BackupError> {
+        if out.exists() {
+            return Err(BackupError::Exists(out.to_path_buf()));
+        }
+        let target = out
+            .to_str()
+            .ok_or_else(|| BackupError::BadPath(out.to_path_buf()))?;
+        sqlx::query("VACUUM INTO ?")
+            .bind(target)
+            .execute(self.pool())
+            .await?;
+        let bytes = std::fs::metadata(out).map_err(StoreError::Io)?.len();
+        let mut copy = SqliteConnectOptions::new()
+            .filename(out)
+            .read_only(true)
+            .connect()
+            .await?;
+        let mut counts = [0i64; 4];
+        for (n, table) in counts
+            .iter_mut()
+            .zip(["experiments", "labels", "presses", "tasks"])
+        {
+            let sql = format!("SELECT COUNT(*) FROM {table}");
+            *n = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+                .fetch_one(&mut copy)
+                .await?;
+        }
+        let [experiments, labels, presses, tasks] = counts;
+        let check: String = sqlx::query_scalar("PRAGMA quick_check")
+            .fetch_one(&mut copy)
+            .await?;
+        copy.close().await?;
+        Ok(BackupReport {
+            path: out.to_path_buf(),
+            bytes,
+            experiments,
+            labels,
+            presses,
+            tasks,
+            check,
+        })
+    }
+
+    /// Caps the database at its current size (`Some(0)`), `Some(extra)` pages beyond it, or
+    /// lifts the cap (`None`), on every connection of the pool: writes that need a new page
+    /// then fail with SQLITE_FULL, as on a full disk. For tests of that path.
+    #[doc(hidden)]
+    pub async fn cap_database_pages(&self, extra: Option<u64>) -> Result<u64, StoreError> {
+        let pool = self.pool();
+        // Holding every connection at once reaches each one the pool has or will make.
+        let mut held = Vec::new();
+        for _ in 0..pool.options().get_max_connections() {
+            held.push(pool.acquire().await?);
+        }
+        let mut cap = 0;
+        for conn in &mut held {
+            let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
+                .fetch_one(&mut **conn)
+                .await?;
+            // SQLite's own ceiling; it refuses a cap below the current size anyway.
+            let limit = match extra {
+                Some(extra) => pages as u64 + extra,
+                None => 4_294_967_294,
+            };
+            let sql = format!("PRAGMA max_page_count = {limit}");
+            cap = sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql))
+                .fetch_one(&mut **conn)
+                .await? as u64;
+        }
+        Ok(cap)
+    }
+
+    /// `PRAGMA integrity_check`: "ok", or the problems found.
+    pub async fn integrity_check(&self) -> Result<String, StoreError> {
+        let rows: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_all(self.pool())
+            .await?;
+        Ok(rows.join("; "))
+    }
+}
