@@ -1,0 +1,685 @@
+//! Durability: an online backup, the real binary killed with SIGKILL under load, and SIGTERM's drain and checkpoint.
+
+mod common;
+
+use clicker::domain::{ExperimentId, TaskId};
+use clicker::store::{BackupError, ModelKind, Store};
+use common::TestApp;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use std::collections::HashSet;
+use std::future::Future;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+const TOKEN: &str = "durability-admin-token-0123456789";
+/// Leases run out quickly here, so the test sees them come back.
+const LEASE_TTL_SECS: u64 = 2;
+
+/// Tests that train take turns: two cores are shared.
+static TRAINING: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// The `clicker serve` binary on a free port, with its data under `root/data`.
+struct Server {
+    child: Child,
+    url: String,
+    http: reqwest::Client,
+}
+
+impl Server {
+    fn start(root: &Path) -> Server {
+        let config = root.join("clicker.toml");
+        std::fs::write(&config, format!("lease_ttl_secs = {LEASE_TTL_SECS}\n")).expect("config");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_clicker"))
+            .arg("serve")
+            .env("CLICKER_BIND", "127.0.0.1:0")
+            .env("CLICKER_DATA_DIR", root.join("data"))
+            .env("CLICKER_ADMIN_TOKEN", TOKEN)
+            .env("CLICKER_CONFIG", &config)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("the binary starts");
+        let stdout = child.stdout.take().expect("stdout");
+        let (tx, rx) = std::sync::mpsc::channel();
+        // Reads every line, so the server never blocks on a full pipe.
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Some(rest) = line.strip_prefix("Clicker is serving on ") {
+                    let url = rest.split_whitespace().next().unwrap_or_default();
+                    let _ = tx.send(url.to_string());
+                }
+            }
+        });
+        let url = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the server prints its address");
+        Server {
+            child,
+            url,
+            http: reqwest::Client::new(),
+        }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    async fn admin(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> Value {
+        let mut req = self
+            .http
+            .request(method, format!("{}{path}", self.url))
+            .bearer_auth(TOKEN);
+        if let Some(body) = body {
+            req = req.json(&body);
+        }
+        let response = req.send().await.expect("request");
+        let status = response.status();
+        let text = response.text().await.expect("body");
+        assert!(status.is_success(), "{path}: {status} {text}");
+        serde_json::from_str(&text).expect("JSON")
+    }
+
+    async fn get(&self, path: &str) -> Value {
+        self.admin(reqwest::Method::GET, path, None).await
+    }
+
+    async fn post(&self, path: &str, body: Value) -> Value {
+        self.admin(reqwest::Method::POST, path, Some(body)).await
+    }
+
+    async fn new_trainer(&self, name: &str) -> String {
+        let body = self
+            .post("/api/v1/trainers", json!({"display_name": name}))
+            .await;
+        body["token"].as_str().expect("token").to_string()
+    }
+
+    /// Pauses the default experiment (its worker would compete for the cores) and makes one
+    /// that trains PPO after 4 labels without waiting for more.
+    async fn training_experiment(&self, checkpoint_every_iterations: u64) -> ExperimentId {
+        self.post("/api/v1/experiments/1/pause", json!({})).await;
+        let body = self
+            .post(
+                "/api/v1/experiments",
+                json!({"name": "durable", "env": "cartpole", "config": {
+                    "seed": 5, "total_labels": null, "total_timesteps": 10_000_000,
+                    "first_fit_labels": 4, "refit_every_labels": 1000, "queue_ahead": 8,
+                    "eval_every_iterations": 1000,
+                    "checkpoint_every_iterations": checkpoint_every_iterations,
+                }}),
+            )
+            .await;
+        ExperimentId(body["id"].as_i64().expect("id"))
+    }
+
+    async fn experiment(&self, id: ExperimentId) -> Value {
+        self.get(&format!("/api/v1/experiments/{}", id.0)).await
+    }
+
+    /// Every label of `experiment`, through the admin API's pages.
+    async fn labels(&self, experiment: ExperimentId) -> Vec<Value> {
+        let mut all = Vec::new();
+        let mut after = 0;
+        loop {
+            let page = self
+                .get(&format!(
+                    "/api/v1/experiments/{}/labels?after={after}&limit=1000",
+                    experiment.0
+                ))
+                .await;
+            all.extend(page["labels"].as_array().expect("labels").iter().cloned());
+            match page["next_cursor"].as_i64() {
+                Some(cursor) => after = cursor,
+                None => return all,
+            }
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Polls `probe` every 100 ms until it gives a value, or panics after `limit`.
+async fn eventually<T, F: Future<Output = Option<T>>>(
+    what: &str,
+    limit: Duration,
+    mut probe: impl FnMut() -> F,
+) -> T {
+    let start = Instant::now();
+    loop {
+        if let Some(value) = probe().await {
+            return value;
+        }
+        assert!(start.elapsed() < limit, "timed out after {limit:?}: {what}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// One request a client sent, and whether it got an answer (any status but a 5xx).
+struct Sent {
+    at: Instant,
+    answered: bool,
+}
+
+/// What a labelling client saw.
+#[derive(Default)]
+struct ClientLog {
+    /// (label id, task id) of every label the server acknowledged with a 201 and its body.
+    acked: Vec<(i64, i64)>,
+    /// A task leased to this client and not acknowledged as labelled when it stopped.
+    unanswered: Option<i64>,
+    sent: Vec<Sent>,
+}
+
+/// Leases and labels tasks of `experiment` as fast as the server allows, until `stop` or
+/// until the server stops answering.
+async fn label_as_fast_as_possible(
+    http: reqwest::Client,
+    url: String,
+    token: String,
+    experiment: ExperimentId,
+    stop: Arc<AtomicBool>,
+) -> ClientLog {
+    let mut log = ClientLog::default();
+    while !stop.load(Ordering::SeqCst) {
+        let at = Instant::now();
+        let next = http
+            .get(format!("{url}/api/v1/tasks/next?experiment={}", experiment.0))
+            .bearer_auth(&token)
+            .send()
+            .await;
+        let Ok(response) = next else {
+            log.sent.push(Sent {
+                at,
+                answered: false,
+            });
+            break;
+        };
+        let status = response.status();
+        log.sent.push(Sent {
+            at,
+            answered: !status.is_server_error(),
+        });
+        if status != StatusCode::OK {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            continue;
+        }
+        let Ok(task) = response.json::<Value>().await else {
+            break;
+        };
+        let task_id = task["id"].as_i64().expect("task id");
+        log.unanswered = Some(task_id);
+        let choice = if task_id % 2 == 0 { "left" } else { "right" };
+        let at = Instant::now();
+        let sent = http
+            .post(format!("{url}/api/v1/tasks/{task_id}/label"))
+            .bearer_auth(&token)
+            .json(&json!({"choice": choice}))
+            .send()
+            .await;
+        let Ok(response) = sent else {
+            log.sent.push(Sent {
+                at,
+                answered: false,
+            });
+            break;
+        };
+        let status = response.status();
+        log.sent.push(Sent {
+            at,
+            answered: !status.is_server_error(),
+        });
+        if status == StatusCode::CREATED {
+            let Ok(receipt) = response.json::<Value>().await else {
+                break;
+            };
+            log.acked
+                .push((receipt["label_id"].as_i64().expect("label id"), task_id));
+        }
+        log.unanswered = None;
+    }
+    log
+}
+
+fn start_clients(
+    server: &Server,
+    tokens: &[String],
+    experiment: ExperimentId,
+    stop: &Arc<AtomicBool>,
+) -> Vec<tokio::task::JoinHandle<ClientLog>> {
+    tokens
+        .iter()
+        .map(|token| {
+            tokio::spawn(label_as_fast_as_possible(
+                server.http.clone(),
+                server.url.clone(),
+                token.clone(),
+                experiment,
+                stop.clone(),
+            ))
+        })
+        .collect()
+}
+
+async fn join_clients(clients: Vec<tokio::task::JoinHandle<ClientLog>>) -> Vec<ClientLog> {
+    let mut logs = Vec::new();
+    for client in clients {
+        logs.push(client.await.expect("client"));
+    }
+    logs
+}
+
+/// env_steps in the metadata of the experiment's newest checkpoint.
+async fn checkpoint_steps(store: &Store, experiment: ExperimentId) -> Option<i64> {
+    let row = store
+        .latest_model(experiment, ModelKind::Checkpoint)
+        .await
+        .expect("query")?;
+    let meta: Value = serde_json::from_str(&row.metrics_json).expect("checkpoint metadata");
+    meta["env_steps"].as_i64()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_backup_taken_while_the_server_labels_holds_every_label_before_it() {
+    let app = TestApp::spawn().await;
+    let (first, second) = (app.new_trainer("a").await, app.new_trainer("b").await);
+    let mut tasks = Vec::new();
+    for _ in 0..30 {
+        tasks.push(app.seed_pair(1.0, 2.0).await);
+    }
+    let label = |http: reqwest::Client, url: String, token: String, task: TaskId| async move {
+        let response = http
+            .post(format!("{url}/api/v1/tasks/{}/label", task.0))
+            .bearer_auth(token)
+            .json(&json!({"choice": "left"}))
+            .send()
+            .await
+            .expect("request");
+        assert_eq!(response.status(), StatusCode::CREATED);
+        let body: Value = response.json().await.expect("receipt");
+        body["label_id"].as_i64().expect("label id")
+    };
+    let mut before = Vec::new();
+    for &task in &tasks[..10] {
+        before.push(label(app.http.clone(), app.url.clone(), first.clone(), task).await);
+    }
+    // A second trainer keeps labelling while the backup runs.
+    let writer = tokio::spawn({
+        let (http, url, rest) = (app.http.clone(), app.url.clone(), tasks[10..].to_vec());
+        async move {
+            for task in rest {
+                label(http.clone(), url.clone(), second.clone(), task).await;
+            }
+        }
+    });
+    let copies = tempfile::tempdir().expect("temp dir");
+    let out = copies.path().join("clicker.db");
+    let report = app.store().backup_to(&out).await.expect("backup");
+    writer.await.expect("writer");
+    assert_eq!(report.check, "ok");
+    assert!(report.bytes > 0 && report.labels >= 10, "{report:?}");
+    assert_eq!(report.experiments, 1);
+
+    // The copy opens as a data directory of its own, with every label written before it.
+    let copy = Store::open(copies.path()).await.expect("the copy opens");
+    assert_eq!(
+        copy.count_labels(ExperimentId(1)).await.unwrap(),
+        report.labels
+    );
+    let ids: HashSet<i64> = copy
+        .labels_after(ExperimentId(1), 0, 1000)
+        .await
+        .unwrap()
+        .iter()
+        .map(|l| l.id)
+        .collect();
+    assert!(before.iter().all(|id| ids.contains(id)));
+    copy.close().await;
+
+    match app.store().backup_to(&out).await {
+        Err(BackupError::Exists(path)) => assert_eq!(path, out),
+        other => panic!("overwrote a backup: {other:?}"),
+    }
+
+    // The command line, against the running server's data directory.
+    let data_dir: PathBuf = app.app.state.config.data_dir.clone();
+    let cli_out = copies.path().join("cli.db");
+    let backup = |out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_clicker"))
+            .arg("backup")
+            .arg("--out")
+            .arg(out)
+            .arg("--data-dir")
+            .arg(&data_dir)
+            .output()
+            .expect("the binary runs")
+    };
+    let output = backup(&cli_out);
+    assert!(output.status.success(), "{output:?}");
+    let line: Value = serde_json::from_slice(&output.stdout).expect("one JSON line");
+    assert_eq!(line["labels"], 30, "{line}");
+    assert_eq!(line["check"], "ok");
+    assert!(line["bytes"].as_u64().is_some_and(|b| b > 0));
+    let again = backup(&cli_out);
+    assert!(!again.status.success());
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(stderr.contains("already exists"), "{stderr}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_checkpoint() {
+    let _turn = TRAINING.lock().await;
+    let root = tempfile::tempdir().expect("temp dir");
+    let data = root.path().join("data");
+    let mut server = Server::start(root.path());
+    let experiment = server.training_experiment(1).await;
+    let mut tokens = Vec::new();
+    for i in 0..4 {
+        tokens.push(server.new_trainer(&format!("client {i}")).await);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let clients = start_clients(&server, &tokens, experiment, &stop);
+    let s = &server;
+    eventually(
+        "two PPO updates, each checkpointed",
+        Duration::from_secs(240),
+        move || async move { (s.experiment(experiment).await["policy_version"].as_i64() >= Some(2)).then_some(()) },
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+
+    server.child.kill().expect("SIGKILL");
+    server.child.wait().expect("reaped");
+    stop.store(true, Ordering::SeqCst);
+    let logs = join_clients(clients).await;
+    let acked: Vec<(i64, i64)> = logs.iter().flat_map(|l| l.acked.clone()).collect();
+    assert!(acked.len() >= 4, "only {} labels acknowledged", acked.len());
+
+    let store = Store::open(&data).await.expect("the database opens");
+    let steps_at_kill = checkpoint_steps(&store, experiment)
+        .await
+        .expect("a checkpoint before the kill");
+    store.close().await;
+
+    let server = Server::start(root.path());
+    let restarted_at = clicker::store::now_ms();
+    let labels = server.labels(experiment).await;
+    let ids: Vec<i64> = labels.iter().map(|l| l["id"].as_i64().unwrap()).collect();
+    let unique: HashSet<i64> = ids.iter().copied().collect();
+    assert_eq!(unique.len(), ids.len(), "a label id twice");
+    let answers: HashSet<(i64, i64)> = labels
+        .iter()
+        .map(|l| {
+            (
+                l["task_id"].as_i64().unwrap(),
+                l["trainer_id"].as_i64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(answers.len(), labels.len(), "a trainer labelled a task twice");
+    let stored: HashSet<(i64, i64)> = labels
+        .iter()
+        .map(|l| (l["id"].as_i64().unwrap(), l["task_id"].as_i64().unwrap()))
+        .collect();
+    for label in &acked {
+        assert!(stored.contains(label), "acknowledged label {label:?} lost");
+    }
+    eprintln!(
+        "{} labels acknowledged before the kill, {} stored",
+        acked.len(),
+        labels.len()
+    );
+
+    // Leases held at the kill run out, and their tasks go to the next trainer who asks.
+    let store = Store::open(&data).await.expect("the database opens");
+    let st = &store;
+    eventually(
+        "every lease from before the kill expired",
+        Duration::from_secs(LEASE_TTL_SECS + 10),
+        move || async move {
+            (st.count_live_leases(experiment, clicker::store::now_ms())
+                .await
+                .expect("query")
+                == 0)
+                .then_some(())
+        },
+    )
+    .await;
+    let labelled: HashSet<i64> = labels
+        .iter()
+        .map(|l| l["task_id"].as_i64().unwrap())
+        .collect();
+    let mut waiting: HashSet<i64> = logs
+        .iter()
+        .filter_map(|l| l.unanswered)
+        .filter(|task| !labelled.contains(task))
+        .collect();
+    let newcomer = server.new_trainer("newcomer").await;
+    for _ in 0..100 {
+        if waiting.is_empty() {
+            break;
+        }
+        let response = server
+            .http
+            .get(format!(
+                "{}/api/v1/tasks/next?experiment={}",
+                server.url, experiment.0
+            ))
+            .bearer_auth(&newcomer)
+            .send()
+            .await
+            .expect("request");
+        if response.status() != StatusCode::OK {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            continue;
+        }
+        let task = response.json::<Value>().await.unwrap()["id"]
+            .as_i64()
+            .unwrap();
+        waiting.remove(&task);
+        let labelled = server
+            .http
+            .post(format!("{}/api/v1/tasks/{task}/label", server.url))
+            .bearer_auth(&newcomer)
+            .json(&json!({"choice": "equal"}))
+            .send()
+            .await
+            .expect("request");
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+    }
+    assert!(
+        waiting.is_empty(),
+        "tasks leased at the kill never came back: {waiting:?}"
+    );
+
+    // The worker carries on from its checkpoint: its next update is past it, not at 512.
+    let first_update = eventually(
+        "a PPO update after the restart",
+        Duration::from_secs(120),
+        move || async move {
+            st.metric_samples(experiment, "rollout_true_return", 10_000)
+                .await
+                .expect("query")
+                .into_iter()
+                .find(|m| m.created_at >= restarted_at)
+        },
+    )
+    .await;
+    assert!(
+        first_update.env_steps > steps_at_kill,
+        "resumed at {} steps, the checkpoint was at {steps_at_kill}",
+        first_update.env_steps
+    );
+    assert_eq!(server.experiment(experiment).await["status"], "running");
+    store.close().await;
+}
+
+/// A label POST whose headers are sent now and whose body is sent later: a request the
+/// server is in the middle of.
+struct SlowLabel {
+    stream: tokio::net::TcpStream,
+    body: String,
+}
+
+impl SlowLabel {
+    async fn begin(addr: &str, token: &str, task: i64) -> SlowLabel {
+        let body = json!({"choice": "left"}).to_string();
+        let mut stream = tokio::net::TcpStream::connect(addr)
+            .await
+            .expect("connect");
+        let head = format!(
+            "POST /api/v1/tasks/{task}/label HTTP/1.1\r\nHost: {addr}\r\n\
+             Authorization: Bearer {token}\r\nContent-Type: application/json\r\n\
+             Content-Length: {}\r\nConnection: close\r\n\r\n",
+            body.len()
+        );
+        stream.write_all(head.as_bytes()).await.expect("headers");
+        SlowLabel { stream, body }
+    }
+
+    /// Sends the body; returns the status line and the response body.
+    async fn finish(mut self) -> (String, String) {
+        self.stream
+            .write_all(self.body.as_bytes())
+            .await
+            .expect("body");
+        let mut response = Vec::new();
+        self.stream
+            .read_to_end(&mut response)
+            .await
+            .expect("a response, not a reset");
+        let text = String::from_utf8_lossy(&response).to_string();
+        let status = text.lines().next().unwrap_or_default().to_string();
+        let body = text
+            .split_once("\r\n\r\n")
+            .map(|(_, b)| b.to_string())
+            .unwrap_or_default();
+        (status, body)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0() {
+    let _turn = TRAINING.lock().await;
+    let root = tempfile::tempdir().expect("temp dir");
+    let data = root.path().join("data");
+    let mut server = Server::start(root.path());
+    // No periodic checkpoints: the one found afterwards is the shutdown's.
+    let experiment = server.training_experiment(1_000_000).await;
+    let mut tokens = Vec::new();
+    for i in 0..3 {
+        tokens.push(server.new_trainer(&format!("client {i}")).await);
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let clients = start_clients(&server, &tokens, experiment, &stop);
+    let s = &server;
+    eventually(
+        "a PPO update",
+        Duration::from_secs(240),
+        move || async move { (s.experiment(experiment).await["policy_version"].as_i64() >= Some(1)).then_some(()) },
+    )
+    .await;
+    let store = Store::open(&data).await.expect("the database opens");
+    assert_eq!(checkpoint_steps(&store, experiment).await, None);
+    store.close().await;
+    let steps_before = server.experiment(experiment).await["env_steps"]
+        .as_i64()
+        .unwrap();
+
+    // Requests the server has begun (headers in) but not finished when the signal comes.
+    let addr = server.url.trim_start_matches("http://").to_string();
+    let mut slow = Vec::new();
+    for i in 0..2 {
+        let token = server.new_trainer(&format!("slow {i}")).await;
+        let (http, url) = (server.http.clone(), server.url.clone());
+        let task = eventually("a task to hold", Duration::from_secs(60), || {
+            let (http, url, token) = (http.clone(), url.clone(), token.clone());
+            async move {
+                let response = http
+                    .get(format!("{url}/api/v1/tasks/next?experiment={}", experiment.0))
+                    .bearer_auth(&token)
+                    .send()
+                    .await
+                    .expect("request");
+                if response.status() != StatusCode::OK {
+                    return None;
+                }
+                response.json::<Value>().await.ok()?["id"].as_i64()
+            }
+        })
+        .await;
+        slow.push(SlowLabel::begin(&addr, &token, task).await);
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+
+    let signalled = Instant::now();
+    let kill = Command::new("kill")
+        .args(["-TERM", &server.pid().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(kill.success());
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut slow_ids = Vec::new();
+    for request in slow {
+        let (status, body) = request.finish().await;
+        assert!(status.starts_with("HTTP/1.1 201"), "{status}: {body}");
+        let receipt: Value = serde_json::from_str(&body).expect("a receipt");
+        slow_ids.push(receipt["label_id"].as_i64().expect("label id"));
+    }
+
+    let exit = loop {
+        if let Some(status) = server.child.try_wait().expect("wait") {
+            break status;
+        }
+        assert!(
+            signalled.elapsed() < Duration::from_secs(30),
+            "still running 30 s after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    eprintln!("exited {exit:?} {:?} after SIGTERM", signalled.elapsed());
+    assert!(exit.success(), "{exit:?}");
+    stop.store(true, Ordering::SeqCst);
+    let logs = join_clients(clients).await;
+    // Requests sent well before the signal all got an answer; later ones may be refused.
+    let margin = Duration::from_millis(50);
+    let early: Vec<&Sent> = logs
+        .iter()
+        .flat_map(|l| &l.sent)
+        .filter(|s| s.at + margin < signalled)
+        .collect();
+    assert!(!early.is_empty());
+    let unanswered = early.iter().filter(|s| !s.answered).count();
+    assert_eq!(unanswered, 0, "{unanswered} requests sent before SIGTERM lost");
+
+    let store = Store::open(&data).await.expect("the database opens");
+    let steps = checkpoint_steps(&store, experiment)
+        .await
+        .expect("the worker checkpointed at shutdown");
+    assert!(steps >= steps_before, "{steps} < {steps_before}");
+    let stored: HashSet<i64> = store
+        .labels_after(experiment, 0, 100_000)
+        .await
+        .unwrap()
+        .iter()
+        .map(|l| l.id)
+        .collect();
+    assert!(slow_ids.iter().all(|id| stored.contains(id)));
+    assert!(logs
+        .iter()
+        .flat_map(|l| &l.acked)
+        .all(|(id, _)| stored.contains(id)));
+    assert_eq!(store.integrity_check().await.unwrap(), "ok");
+    store.close().await;
+}
