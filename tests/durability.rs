@@ -195,7 +195,10 @@ async fn label_as_fast_as_possible(
     while !stop.load(Ordering::SeqCst) {
         let at = Instant::now();
         let next = http
-            .get(format!("{url}/api/v1/tasks/next?experiment={}", experiment.0))
+            .get(format!(
+                "{url}/api/v1/tasks/next?experiment={}",
+                experiment.0
+            ))
             .bearer_auth(&token)
             .send()
             .await;
@@ -278,6 +281,24 @@ async fn join_clients(clients: Vec<tokio::task::JoinHandle<ClientLog>>) -> Vec<C
         logs.push(client.await.expect("client"));
     }
     logs
+}
+
+/// Leases the next task of `experiment` to the trainer of `token`; its id.
+async fn next_task(server: &Server, token: &str, experiment: ExperimentId) -> Option<i64> {
+    let response = server
+        .http
+        .get(format!(
+            "{}/api/v1/tasks/next?experiment={}",
+            server.url, experiment.0
+        ))
+        .bearer_auth(token)
+        .send()
+        .await
+        .expect("request");
+    if response.status() != StatusCode::OK {
+        return None;
+    }
+    response.json::<Value>().await.ok()?["id"].as_i64()
 }
 
 /// env_steps in the metadata of the experiment's newest checkpoint.
@@ -394,10 +415,18 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
     eventually(
         "two PPO updates, each checkpointed",
         Duration::from_secs(240),
-        move || async move { (s.experiment(experiment).await["policy_version"].as_i64() >= Some(2)).then_some(()) },
+        move || async move {
+            (s.experiment(experiment).await["policy_version"].as_i64() >= Some(2)).then_some(())
+        },
     )
     .await;
     tokio::time::sleep(Duration::from_millis(1500)).await;
+    // A trainer who took a task and walked away: its lease is out at the kill.
+    let holder = server.new_trainer("holder").await;
+    let held = eventually("a task to hold", Duration::from_secs(60), || {
+        next_task(&server, &holder, experiment)
+    })
+    .await;
 
     server.child.kill().expect("SIGKILL");
     server.child.wait().expect("reaped");
@@ -410,6 +439,11 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
     let steps_at_kill = checkpoint_steps(&store, experiment)
         .await
         .expect("a checkpoint before the kill");
+    let leases_at_kill = store
+        .count_live_leases(experiment, clicker::store::now_ms())
+        .await
+        .unwrap();
+    assert!(leases_at_kill >= 1);
     store.close().await;
 
     let server = Server::start(root.path());
@@ -427,7 +461,11 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
             )
         })
         .collect();
-    assert_eq!(answers.len(), labels.len(), "a trainer labelled a task twice");
+    assert_eq!(
+        answers.len(),
+        labels.len(),
+        "a trainer labelled a task twice"
+    );
     let stored: HashSet<(i64, i64)> = labels
         .iter()
         .map(|l| (l["id"].as_i64().unwrap(), l["task_id"].as_i64().unwrap()))
@@ -463,30 +501,22 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
     let mut waiting: HashSet<i64> = logs
         .iter()
         .filter_map(|l| l.unanswered)
+        .chain([held])
         .filter(|task| !labelled.contains(task))
         .collect();
+    eprintln!(
+        "{leases_at_kill} leases out at the kill; tasks to come back: {waiting:?}; \
+         checkpoint at {steps_at_kill} steps"
+    );
     let newcomer = server.new_trainer("newcomer").await;
     for _ in 0..100 {
         if waiting.is_empty() {
             break;
         }
-        let response = server
-            .http
-            .get(format!(
-                "{}/api/v1/tasks/next?experiment={}",
-                server.url, experiment.0
-            ))
-            .bearer_auth(&newcomer)
-            .send()
-            .await
-            .expect("request");
-        if response.status() != StatusCode::OK {
+        let Some(task) = next_task(&server, &newcomer, experiment).await else {
             tokio::time::sleep(Duration::from_millis(100)).await;
             continue;
-        }
-        let task = response.json::<Value>().await.unwrap()["id"]
-            .as_i64()
-            .unwrap();
+        };
         waiting.remove(&task);
         let labelled = server
             .http
@@ -516,6 +546,10 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
         },
     )
     .await;
+    eprintln!(
+        "first update after the restart at {} steps",
+        first_update.env_steps
+    );
     assert!(
         first_update.env_steps > steps_at_kill,
         "resumed at {} steps, the checkpoint was at {steps_at_kill}",
@@ -535,9 +569,7 @@ struct SlowLabel {
 impl SlowLabel {
     async fn begin(addr: &str, token: &str, task: i64) -> SlowLabel {
         let body = json!({"choice": "left"}).to_string();
-        let mut stream = tokio::net::TcpStream::connect(addr)
-            .await
-            .expect("connect");
+        let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
         let head = format!(
             "POST /api/v1/tasks/{task}/label HTTP/1.1\r\nHost: {addr}\r\n\
              Authorization: Bearer {token}\r\nContent-Type: application/json\r\n\
@@ -587,7 +619,9 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
     eventually(
         "a PPO update",
         Duration::from_secs(240),
-        move || async move { (s.experiment(experiment).await["policy_version"].as_i64() >= Some(1)).then_some(()) },
+        move || async move {
+            (s.experiment(experiment).await["policy_version"].as_i64() >= Some(1)).then_some(())
+        },
     )
     .await;
     let store = Store::open(&data).await.expect("the database opens");
@@ -602,21 +636,8 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
     let mut slow = Vec::new();
     for i in 0..2 {
         let token = server.new_trainer(&format!("slow {i}")).await;
-        let (http, url) = (server.http.clone(), server.url.clone());
         let task = eventually("a task to hold", Duration::from_secs(60), || {
-            let (http, url, token) = (http.clone(), url.clone(), token.clone());
-            async move {
-                let response = http
-                    .get(format!("{url}/api/v1/tasks/next?experiment={}", experiment.0))
-                    .bearer_auth(&token)
-                    .send()
-                    .await
-                    .expect("request");
-                if response.status() != StatusCode::OK {
-                    return None;
-                }
-                response.json::<Value>().await.ok()?["id"].as_i64()
-            }
+            next_task(&server, &token, experiment)
         })
         .await;
         slow.push(SlowLabel::begin(&addr, &token, task).await);
@@ -648,7 +669,11 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
-    eprintln!("exited {exit:?} {:?} after SIGTERM", signalled.elapsed());
+    eprintln!(
+        "exited {exit:?} {:?} after SIGTERM; {} requests in flight answered",
+        signalled.elapsed(),
+        slow_ids.len()
+    );
     assert!(exit.success(), "{exit:?}");
     stop.store(true, Ordering::SeqCst);
     let logs = join_clients(clients).await;
@@ -661,7 +686,10 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
         .collect();
     assert!(!early.is_empty());
     let unanswered = early.iter().filter(|s| !s.answered).count();
-    assert_eq!(unanswered, 0, "{unanswered} requests sent before SIGTERM lost");
+    assert_eq!(
+        unanswered, 0,
+        "{unanswered} requests sent before SIGTERM lost"
+    );
 
     let store = Store::open(&data).await.expect("the database opens");
     let steps = checkpoint_steps(&store, experiment)

@@ -52,12 +52,16 @@ async fn eventually<T, F: Future<Output = Option<T>>>(
 /// Labels `n` tasks of `experiment` as `trainer` as soon as the worker queues them.
 async fn label_tasks(store: &Store, trainer: TrainerId, experiment: ExperimentId, n: usize) {
     for _ in 0..n {
-        let task = eventually("a task to label", Duration::from_secs(180), move || async move {
-            store
-                .lease_next_task(trainer, Some(experiment), &[], false, 60_000)
-                .await
-                .expect("lease")
-        })
+        let task = eventually(
+            "a task to label",
+            Duration::from_secs(180),
+            move || async move {
+                store
+                    .lease_next_task(trainer, Some(experiment), &[], false, 60_000)
+                    .await
+                    .expect("lease")
+            },
+        )
         .await;
         store
             .insert_label(&NewLabel {
@@ -135,12 +139,16 @@ async fn a_panicking_worker_fails_its_experiment_alone_and_resumes_from_its_chec
     .await;
 
     clicker::worker::inject_panic(faulty);
-    let error = eventually("the experiment failed", Duration::from_secs(60), move || async move {
-        match status_of(s, faulty).await {
-            (ExperimentStatus::Failed, error) => Some(error),
-            _ => None,
-        }
-    })
+    let error = eventually(
+        "the experiment failed",
+        Duration::from_secs(60),
+        move || async move {
+            match status_of(s, faulty).await {
+                (ExperimentStatus::Failed, error) => Some(error),
+                _ => None,
+            }
+        },
+    )
     .await
     .expect("a failed experiment says why");
     assert!(error.contains("injected fault"), "{error}");
@@ -148,7 +156,10 @@ async fn a_panicking_worker_fails_its_experiment_alone_and_resumes_from_its_chec
     the_rest_still_runs(&app).await;
     let page = dashboard_page(&app, faulty).await;
     assert!(page.contains("The experiment failed"), "no failure shown");
-    assert!(page.contains("injected fault: experiment"), "no message shown");
+    assert!(
+        page.contains("injected fault: experiment"),
+        "no message shown"
+    );
 
     // Where the failed worker left off: its last checkpoint, and the series so far.
     let checkpoint = store
@@ -187,6 +198,10 @@ async fn a_panicking_worker_fails_its_experiment_alone_and_resumes_from_its_chec
         },
     )
     .await;
+    eprintln!(
+        "checkpoint at {checkpoint_steps} steps; first update after the resume at {}",
+        first_new.env_steps
+    );
     // A worker started from scratch would record its first update at 512 steps.
     assert!(
         first_new.env_steps > checkpoint_steps,
@@ -226,12 +241,16 @@ async fn a_corrupt_checkpoint_fails_its_experiment_with_a_clear_message_and_noth
         .unwrap();
     app.app.start_worker(broken);
     let s = &store;
-    let error = eventually("the experiment failed", Duration::from_secs(60), move || async move {
-        match status_of(s, broken).await {
-            (ExperimentStatus::Failed, error) => Some(error),
-            _ => None,
-        }
-    })
+    let error = eventually(
+        "the experiment failed",
+        Duration::from_secs(60),
+        move || async move {
+            match status_of(s, broken).await {
+                (ExperimentStatus::Failed, error) => Some(error),
+                _ => None,
+            }
+        },
+    )
     .await
     .expect("a failed experiment says why");
     assert!(
@@ -261,12 +280,13 @@ async fn a_full_disk_answers_507_storage_full_and_leaves_the_database_sound() {
 
     let app_ref = &app;
     let label = move |task: clicker::domain::TaskId, token: String| async move {
-        app_ref.post_json(
-            &format!("/api/v1/tasks/{}/label", task.0),
-            Some(&token),
-            &json!({"choice": "left"}),
-        )
-        .await
+        app_ref
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task.0),
+                Some(&token),
+                &json!({"choice": "left"}),
+            )
+            .await
     };
     let mut stored = 0;
     let mut refused = None;
@@ -285,6 +305,7 @@ async fn a_full_disk_answers_507_storage_full_and_leaves_the_database_sound() {
         }
     }
     let (task, token, body) = refused.expect("the capped database filled up");
+    eprintln!("{stored} labels stored before the database was full at {cap} pages");
     assert_eq!(body["error"]["code"], "storage_full", "{body}");
     let message = body["error"]["message"].as_str().unwrap();
     assert!(message.contains("storage is full"), "{message}");

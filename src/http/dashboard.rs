@@ -58,6 +58,10 @@ impl IntoResponse for PageError {
     fn into_response(self) -> Response {
         let status = self.0.status_code();
         let message = match &self.0 {
+            AppError::Store(e) if super::error::is_storage_full(e) => {
+                super::error::log_storage_full(e);
+                self.0.message()
+            }
             AppError::Store(e) => {
                 tracing::error!(error = %e, "database error");
                 "Something went wrong on the server; the log has the details.".to_string()

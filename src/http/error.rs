@@ -63,7 +63,8 @@ impl AppError {
         }
     }
 
-    fn message(&self) -> String {
+    /// What the client is told: internal detail stays in the log.
+    pub(crate) fn message(&self) -> String {
         match self {
             AppError::Store(e) if is_storage_full(e) => STORAGE_FULL_MESSAGE.into(),
             other => other.to_string(),
@@ -84,7 +85,7 @@ pub(crate) fn is_storage_full(e: &StoreError) -> bool {
 }
 
 /// Logs a full disk as one clear error a minute, not one per failed request.
-fn log_storage_full(e: &StoreError) {
+pub(crate) fn log_storage_full(e: &StoreError) {
     use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
     static LAST_LOGGED_MS: AtomicI64 = AtomicI64::new(i64::MIN);
     static SINCE: AtomicU64 = AtomicU64::new(0);

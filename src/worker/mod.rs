@@ -56,6 +56,8 @@ impl Wake {
 struct Running {
     wake: Arc<Wake>,
     stop: Arc<AtomicBool>,
+    /// Set when the loop has ended and the thread only records how (e.g. failed).
+    ending: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -75,19 +77,30 @@ impl Workers {
         let Ok(mut running) = self.running.lock() else {
             return;
         };
-        if running
-            .get(&experiment)
-            .is_some_and(|r| r.thread.as_ref().is_some_and(|t| !t.is_finished()))
-        {
-            return;
+        // A thread whose loop has ended may still be writing "failed": a resume right after
+        // must not be ignored as "already running", so the new worker waits for it instead.
+        let mut previous = None;
+        if let Some(r) = running.get_mut(&experiment) {
+            if r.thread.as_ref().is_some_and(|t| !t.is_finished()) {
+                if !r.ending.load(Ordering::SeqCst) {
+                    return;
+                }
+                previous = r.thread.take();
+            }
         }
         let wake = Arc::new(Wake::default());
         let stop = Arc::new(AtomicBool::new(false));
+        let ending = Arc::new(AtomicBool::new(false));
         let thread = std::thread::Builder::new()
             .name(format!("worker-{experiment}"))
             .spawn({
-                let (wake, stop) = (wake.clone(), stop.clone());
-                move || run_worker(ctx, experiment, wake, stop)
+                let (wake, stop, ending) = (wake.clone(), stop.clone(), ending.clone());
+                move || {
+                    if let Some(previous) = previous {
+                        let _ = previous.join();
+                    }
+                    run_worker(ctx, experiment, wake, stop, ending)
+                }
             });
         match thread {
             Ok(thread) => {
@@ -96,6 +109,7 @@ impl Workers {
                     Running {
                         wake,
                         stop,
+                        ending,
                         thread: Some(thread),
                     },
                 );
@@ -185,6 +199,7 @@ fn run_worker(
     experiment: ExperimentId,
     wake: Arc<Wake>,
     stop: Arc<AtomicBool>,
+    ending: Arc<AtomicBool>,
 ) {
     let result = std::panic::catch_unwind(AssertUnwindSafe(|| -> anyhow::Result<()> {
         let mut worker = ExperimentWorker::load(ctx.clone(), experiment)?;
@@ -208,6 +223,7 @@ fn run_worker(
             }
         }
     }));
+    ending.store(true, Ordering::SeqCst);
     let failure = match result {
         Ok(Ok(())) => None,
         Ok(Err(e)) => Some(format!("{e:#}")),
@@ -222,10 +238,13 @@ fn run_worker(
     if let Some(message) = failure {
         tracing::error!(%experiment, error = %message, "worker failed");
         let store = ctx.store.clone();
-        let _ = ctx.runtime.block_on(store.set_experiment_status(
+        if let Err(e) = ctx.runtime.block_on(store.set_experiment_status(
             experiment,
             ExperimentStatus::Failed,
             Some(&message),
-        ));
+        )) {
+            // E.g. a full disk: the experiment still says running until the next start-up.
+            tracing::error!(%experiment, error = %e, "cannot mark the experiment failed");
+        }
     }
 }
