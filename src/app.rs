@@ -12,6 +12,10 @@ use std::sync::Arc;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
+/// How long a shutdown waits for requests still open (a stalled upload, say) before it
+/// drops them; under Docker's default 10 s grace before SIGKILL.
+pub const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(8);
+
 /// Name of the experiment created on first run.
 pub const DEFAULT_EXPERIMENT: &str = "default";
 
@@ -107,7 +111,23 @@ impl App {
                 _ = signal => {
                     tracing::info!("shutting down: draining requests and checkpointing workers");
                     if let Some(tx) = self.shutdown.take() { let _ = tx.send(()); }
-                    server.await??;
+                    // Workers checkpoint while requests drain, so a stalled client can delay
+                    // neither the checkpoint nor, past DRAIN_TIMEOUT, the exit.
+                    let drain = async {
+                        match tokio::time::timeout(DRAIN_TIMEOUT, &mut server).await {
+                            Ok(result) => result?.map_err(anyhow::Error::from),
+                            Err(_) => {
+                                tracing::warn!(
+                                    "requests still open {} s after the signal are dropped",
+                                    DRAIN_TIMEOUT.as_secs()
+                                );
+                                server.abort();
+                                Ok(())
+                            }
+                        }
+                    };
+                    let (drained, ()) = tokio::join!(drain, self.stop_workers());
+                    drained?;
                 }
             }
         }

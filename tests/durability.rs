@@ -429,6 +429,7 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
     .await;
 
     server.child.kill().expect("SIGKILL");
+    let killed_at = clicker::store::now_ms();
     server.child.wait().expect("reaped");
     stop.store(true, Ordering::SeqCst);
     let logs = join_clients(clients).await;
@@ -440,7 +441,7 @@ async fn a_killed_server_keeps_every_acknowledged_label_and_resumes_from_its_che
         .await
         .expect("a checkpoint before the kill");
     let leases_at_kill = store
-        .count_live_leases(experiment, clicker::store::now_ms())
+        .count_live_leases(experiment, killed_at)
         .await
         .unwrap();
     assert!(leases_at_kill >= 1);
@@ -642,6 +643,14 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
         .await;
         slow.push(SlowLabel::begin(&addr, &token, task).await);
     }
+    // And one whose client stalls for good (a phone gone into a tunnel): it must not keep
+    // the server from checkpointing and exiting.
+    let stalled_token = server.new_trainer("stalled").await;
+    let stalled_task = eventually("a task to hold", Duration::from_secs(60), || {
+        next_task(&server, &stalled_token, experiment)
+    })
+    .await;
+    let _stalled = SlowLabel::begin(&addr, &stalled_token, stalled_task).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
 
     let signalled = Instant::now();
@@ -675,6 +684,10 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
         slow_ids.len()
     );
     assert!(exit.success(), "{exit:?}");
+    assert!(
+        signalled.elapsed() >= clicker::app::DRAIN_TIMEOUT,
+        "the stalled request was cut short"
+    );
     stop.store(true, Ordering::SeqCst);
     let logs = join_clients(clients).await;
     // Requests sent well before the signal all got an answer; later ones may be refused.

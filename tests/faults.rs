@@ -152,7 +152,14 @@ async fn a_panicking_worker_fails_its_experiment_alone_and_resumes_from_its_chec
     .await
     .expect("a failed experiment says why");
     assert!(error.contains("injected fault"), "{error}");
-    assert!(!app.app.state.workers.is_running(faulty));
+    // The thread ends just after it records the failure.
+    let workers = &app.app.state.workers;
+    eventually(
+        "the worker thread ended",
+        Duration::from_secs(10),
+        move || async move { (!workers.is_running(faulty)).then_some(()) },
+    )
+    .await;
     the_rest_still_runs(&app).await;
     let page = dashboard_page(&app, faulty).await;
     assert!(page.contains("The experiment failed"), "no failure shown");
