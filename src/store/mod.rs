@@ -1,5 +1,6 @@
 //! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
 
+mod backup;
 mod cache;
 mod dashboard;
 mod experiments;
@@ -14,6 +15,7 @@ mod trainers;
 mod watch;
 mod writer;
 
+pub use backup::{BackupError, BackupReport};
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
