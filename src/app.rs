@@ -67,7 +67,11 @@ impl App {
         let (tx, rx) = oneshot::channel::<()>();
         let router = http::router(state.clone());
         let server = tokio::spawn(async move {
-            axum::serve(listener, router)
+            // Rate limits key unauthenticated requests by the client's address.
+            axum::serve(
+                listener,
+                router.into_make_service_with_connect_info::<SocketAddr>(),
+            )
                 .with_graceful_shutdown(async {
                     let _ = rx.await;
                 })

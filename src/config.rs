@@ -44,6 +44,16 @@ pub struct Config {
     pub max_upload_bytes: usize,
     /// Start workers for running experiments (off in tests that drive workers themselves).
     pub start_workers: bool,
+    /// Requests per second one trainer's credential may sustain; 0 turns the limit off.
+    /// The admin is never limited.
+    pub trainer_requests_per_s: u32,
+    /// Requests one trainer may send at once above the sustained rate.
+    pub trainer_burst: u32,
+    /// Requests per second one client IP may send without a credential (sign-in, /join, new
+    /// sessions), and refused credentials it may try; 0 turns the limit off.
+    pub ip_requests_per_s: u32,
+    /// Requests one IP may send at once above the sustained rate.
+    pub ip_burst: u32,
     /// Settings of the default experiment when it is first created.
     pub default_experiment: ExperimentConfig,
 }
@@ -59,6 +69,11 @@ impl Default for Config {
             max_body_bytes: 64 * 1024,
             max_upload_bytes: 8 * 1024 * 1024,
             start_workers: true,
+            // A load benchmark drives ~50 requests/s per simulated trainer; a person < 2.
+            trainer_requests_per_s: 100,
+            trainer_burst: 200,
+            ip_requests_per_s: 20,
+            ip_burst: 60,
             default_experiment: ExperimentConfig::default(),
         }
     }
@@ -75,6 +90,10 @@ pub struct FileConfig {
     pub lease_ttl_secs: Option<u64>,
     pub max_body_bytes: Option<usize>,
     pub max_upload_bytes: Option<usize>,
+    pub trainer_requests_per_s: Option<u32>,
+    pub trainer_burst: Option<u32>,
+    pub ip_requests_per_s: Option<u32>,
+    pub ip_burst: Option<u32>,
 }
 
 impl FileConfig {
@@ -107,6 +126,18 @@ impl FileConfig {
         }
         if let Some(v) = self.max_upload_bytes {
             config.max_upload_bytes = v;
+        }
+        if let Some(v) = self.trainer_requests_per_s {
+            config.trainer_requests_per_s = v;
+        }
+        if let Some(v) = self.trainer_burst {
+            config.trainer_burst = v;
+        }
+        if let Some(v) = self.ip_requests_per_s {
+            config.ip_requests_per_s = v;
+        }
+        if let Some(v) = self.ip_burst {
+            config.ip_burst = v;
         }
     }
 }

@@ -1,5 +1,6 @@
 //! Who is calling: bearer tokens and session cookies resolved to trainers and admins, as extractors.
 
+use super::rate_limit::AdminMark;
 use super::{AppError, AppState};
 use crate::domain::TrainerId;
 use crate::store::{Role, TrainerStatus};
@@ -162,6 +163,11 @@ async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppE
         Some(row) => {
             if from_cookie {
                 check_same_origin(parts)?;
+            }
+            if row.role == Role::Admin {
+                if let Some(mark) = parts.extensions.get::<AdminMark>() {
+                    mark.mark();
+                }
             }
             Ok(Some(Caller {
                 id: row.id,

@@ -14,6 +14,7 @@ mod metrics;
 mod model_files;
 mod openapi;
 mod pages;
+mod rate_limit;
 mod watch;
 
 pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, EXTERNAL_ENV};
@@ -26,6 +27,7 @@ pub use json::ApiJson;
 pub use metrics::HttpMetrics;
 pub use model_files::{ensemble_size, tensor_infos, TensorInfo};
 pub use openapi::document as openapi_document;
+pub use rate_limit::RateLimiter;
 
 use crate::config::Config;
 use crate::render::ClipStore;
@@ -53,6 +55,7 @@ pub fn router(state: AppState) -> Router {
     let (api, _) = openapi::general_router().split_for_parts();
     let (uploads, _) = external::router().split_for_parts();
     let http_metrics = Arc::new(HttpMetrics::default());
+    let rate_limiter = Arc::new(RateLimiter::new(&state.config));
     Router::new()
         .merge(pages::router())
         .merge(api)
@@ -60,14 +63,27 @@ pub fn router(state: AppState) -> Router {
         .merge(dashboard::router())
         // Router::layer wraps the routes added so far: uploads, merged after, get their own limit.
         .layer(RequestBodyLimitLayer::new(max_body))
+        .layer(axum::middleware::from_fn_with_state(
+            max_body,
+            error::json_payload_too_large,
+        ))
         .merge(
             uploads
                 .layer(RequestBodyLimitLayer::new(max_upload))
+                .layer(axum::middleware::from_fn_with_state(
+                    max_upload,
+                    error::json_payload_too_large,
+                ))
                 // The multipart extractor's own 2 MB default would undercut the upload limit.
                 .layer(axum::extract::DefaultBodyLimit::disable()),
         )
         .fallback(openapi::no_route)
         .method_not_allowed_fallback(openapi::method_not_allowed)
+        // Inside the header layers, so a 429 carries the security headers too.
+        .layer(axum::middleware::from_fn_with_state(
+            rate_limiter,
+            rate_limit::limit,
+        ))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),

@@ -1,0 +1,397 @@
+//! Rate limits: token buckets per trainer credential and per client IP, as middleware that answers 429 with Retry-After.
+//
+// Who is limited by what:
+// - A request carrying a credential (a bearer token, or the session cookie the route reads) is
+//   limited per credential, keyed by a hash of it, without resolving it: no second database
+//   lookup. Crowd workers behind one NAT share an IP, so authenticated traffic is never
+//   limited per IP. The admin is exempt: `resolve` marks the admin's credentials once it has
+//   seen them (`AdminMark`), so only the admin's very first request is counted.
+// - A request without one (sign-in, /join, a new session) is limited per client IP.
+// - A credential that turns out bad costs its IP too: each 401 answer, and each new session
+//   minted for an unknown cookie, takes a token from the IP's failure bucket, and while that is
+//   empty the IP's credentialed requests are refused as well, which stops token guessing.
+// Memory stays bounded: buckets that have refilled (idle ones) are indistinguishable from new
+// ones, so they are swept every few seconds and whenever a shard reaches its cap.
+
+use super::auth::{cookie_value, ADMIN_COOKIE, SESSION_COOKIE};
+use super::AppError;
+use crate::config::Config;
+use axum::extract::{ConnectInfo, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use std::collections::hash_map::RandomState;
+use std::collections::HashMap;
+use std::hash::{BuildHasher, Hash};
+use std::net::{IpAddr, SocketAddr};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Independent locks, so concurrent requests rarely wait for each other.
+const SHARDS: usize = 16;
+/// Buckets kept per shard of one table (so at most 16 × 4096 keys per table).
+const SHARD_CAP: usize = 4096;
+/// How often a shard drops its refilled buckets.
+const SWEEP_EVERY: Duration = Duration::from_secs(10);
+
+/// A sustained rate and a burst; `None` where the configuration turns the limit off.
+#[derive(Debug, Clone, Copy)]
+struct Limit {
+    per_s: f64,
+    burst: f64,
+}
+
+impl Limit {
+    fn new(per_s: u32, burst: u32) -> Option<Limit> {
+        (per_s > 0).then(|| Limit {
+            per_s: f64::from(per_s),
+            burst: f64::from(burst.max(1)),
+        })
+    }
+}
+
+#[derive(Debug)]
+struct Bucket {
+    tokens: f64,
+    last: Instant,
+    /// The admin's credential: never limited.
+    exempt: bool,
+}
+
+impl Bucket {
+    fn full(limit: Limit, now: Instant) -> Bucket {
+        Bucket {
+            tokens: limit.burst,
+            last: now,
+            exempt: false,
+        }
+    }
+
+    fn refill(&mut self, limit: Limit, now: Instant) {
+        let elapsed = now.saturating_duration_since(self.last).as_secs_f64();
+        self.tokens = (self.tokens + elapsed * limit.per_s).min(limit.burst);
+        self.last = now;
+    }
+
+    /// Whole seconds until one token is back (at least 1, as Retry-After wants).
+    fn retry_after_s(&self, limit: Limit) -> u64 {
+        (((1.0 - self.tokens) / limit.per_s).ceil() as u64).max(1)
+    }
+
+    fn is_idle(&self, limit: Limit, now: Instant) -> bool {
+        let elapsed = now.saturating_duration_since(self.last).as_secs_f64();
+        self.tokens + elapsed * limit.per_s >= limit.burst
+    }
+}
+
+struct Shard<K> {
+    buckets: HashMap<K, Bucket>,
+    swept: Instant,
+}
+
+/// One table of buckets, keyed by `K`, sharded by the key's hash.
+struct Buckets<K> {
+    limit: Limit,
+    shards: Vec<Mutex<Shard<K>>>,
+    hasher: RandomState,
+}
+
+/// What a bucket should do with a request.
+#[derive(Clone, Copy, PartialEq)]
+enum Take {
+    /// Spend a token, or refuse when there is none.
+    One,
+    /// Refuse when there is no token, spend nothing.
+    Peek,
+    /// Spend a token if there is one, never refuse (for answers already given).
+    Charge,
+}
+
+impl<K: Hash + Eq + Copy> Buckets<K> {
+    fn new(limit: Limit) -> Buckets<K> {
+        let now = Instant::now();
+        Buckets {
+            limit,
+            shards: (0..SHARDS)
+                .map(|_| {
+                    Mutex::new(Shard {
+                        buckets: HashMap::new(),
+                        swept: now,
+                    })
+                })
+                .collect(),
+            hasher: RandomState::new(),
+        }
+    }
+
+    fn shard(&self, key: &K) -> std::sync::MutexGuard<'_, Shard<K>> {
+        let i = self.hasher.hash_one(key) as usize % SHARDS;
+        // A panic while holding the lock leaves only counters behind: keep using them.
+        self.shards[i].lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// `Err(retry_after_s)` when the key's budget is spent.
+    fn take(&self, key: K, how: Take) -> Result<(), u64> {
+        let limit = self.limit;
+        let now = Instant::now();
+        let mut shard = self.shard(&key);
+        if now.saturating_duration_since(shard.swept) >= SWEEP_EVERY {
+            shard.buckets.retain(|_, b| !b.is_idle(limit, now));
+            shard.swept = now;
+        }
+        if !shard.buckets.contains_key(&key) {
+            if how == Take::Peek {
+                // A key never seen has its whole burst.
+                return Ok(());
+            }
+            make_room(&mut shard.buckets, limit, now);
+        }
+        let bucket = shard
+            .buckets
+            .entry(key)
+            .or_insert_with(|| Bucket::full(limit, now));
+        if bucket.exempt {
+            return Ok(());
+        }
+        bucket.refill(limit, now);
+        if bucket.tokens >= 1.0 {
+            if how != Take::Peek {
+                bucket.tokens -= 1.0;
+            }
+            Ok(())
+        } else if how == Take::Charge {
+            Ok(())
+        } else {
+            Err(bucket.retry_after_s(limit))
+        }
+    }
+
+    fn exempt(&self, key: K) {
+        let limit = self.limit;
+        let now = Instant::now();
+        let mut shard = self.shard(&key);
+        if !shard.buckets.contains_key(&key) {
+            make_room(&mut shard.buckets, limit, now);
+        }
+        shard
+            .buckets
+            .entry(key)
+            .or_insert_with(|| Bucket::full(limit, now))
+            .exempt = true;
+    }
+
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.shards.iter().map(|s| s.lock().unwrap().buckets.len()).sum()
+    }
+}
+
+/// Keeps a shard under its cap before a new key goes in: idle buckets first, then any
+/// bucket (its key starts afresh with a full burst: failing open beats refusing everyone).
+fn make_room<K: Hash + Eq>(buckets: &mut HashMap<K, Bucket>, limit: Limit, now: Instant) {
+    if buckets.len() < SHARD_CAP {
+        return;
+    }
+    buckets.retain(|_, b| !b.is_idle(limit, now));
+    if buckets.len() >= SHARD_CAP {
+        tracing::warn!(
+            keys = buckets.len(),
+            "rate-limit table full of active keys; forgetting a shard"
+        );
+        buckets.clear();
+    }
+}
+
+/// The limits of one server: a table per trainer credential, per IP, and per IP's failures.
+pub struct RateLimiter {
+    trainers: Option<Buckets<u64>>,
+    ips: Option<Buckets<IpAddr>>,
+    ip_failures: Option<Buckets<IpAddr>>,
+    trainer_text: String,
+    ip_text: String,
+    /// Keys credentials; random per process, so keys say nothing about the secrets.
+    hasher: RandomState,
+}
+
+impl RateLimiter {
+    pub fn new(config: &Config) -> RateLimiter {
+        let trainer = Limit::new(config.trainer_requests_per_s, config.trainer_burst);
+        let ip = Limit::new(config.ip_requests_per_s, config.ip_burst);
+        RateLimiter {
+            trainers: trainer.map(Buckets::new),
+            ips: ip.map(Buckets::new),
+            ip_failures: ip.map(Buckets::new),
+            trainer_text: format!(
+                "{} requests/s (bursts of {}) per trainer",
+                config.trainer_requests_per_s, config.trainer_burst
+            ),
+            ip_text: format!(
+                "{} requests/s (bursts of {}) per client IP without a valid token or session",
+                config.ip_requests_per_s, config.ip_burst
+            ),
+            hasher: RandomState::new(),
+        }
+    }
+
+    /// The key of the credential this request's auth will read, if it carries one: the same
+    /// choice of header or cookie as `auth::credential`.
+    fn credential_key(&self, headers: &HeaderMap, path: &str) -> Option<(u64, bool)> {
+        if let Some(value) = headers.get(header::AUTHORIZATION) {
+            return Some((self.hasher.hash_one(value.as_bytes()), false));
+        }
+        let name = if path.starts_with("/admin") {
+            ADMIN_COOKIE
+        } else {
+            SESSION_COOKIE
+        };
+        cookie_value(headers, name).map(|c| (self.hasher.hash_one(c.as_bytes()), true))
+    }
+
+    fn refuse(limit: &str, retry_after_s: u64) -> Response {
+        AppError::TooManyRequests {
+            limit: limit.to_string(),
+            retry_after_s,
+        }
+        .into_response()
+    }
+}
+
+/// Put in a request's extensions by the middleware; `auth` calls `mark` when the credential
+/// turns out to be the admin's, which exempts it from then on.
+#[derive(Clone)]
+pub struct AdminMark {
+    limiter: Arc<RateLimiter>,
+    key: u64,
+}
+
+impl AdminMark {
+    pub fn mark(&self) {
+        if let Some(trainers) = &self.limiter.trainers {
+            trainers.exempt(self.key);
+        }
+    }
+}
+
+/// The middleware: refuses a request over its budget with 429 before it reaches a handler.
+pub async fn limit(
+    State(limiter): State<Arc<RateLimiter>>,
+    mut request: Request,
+    next: Next,
+) -> Response {
+    // Absent when the router is driven without a socket (e.g. `oneshot` in unit tests).
+    let ip = request
+        .extensions()
+        .get::<ConnectInfo<SocketAddr>>()
+        .map(|c| c.0.ip());
+    let credential = limiter.credential_key(request.headers(), request.uri().path());
+    match credential {
+        Some((key, _)) => {
+            if let (Some(failures), Some(ip)) = (&limiter.ip_failures, ip) {
+                if let Err(s) = failures.take(ip, Take::Peek) {
+                    return RateLimiter::refuse(&limiter.ip_text, s);
+                }
+            }
+            if let Some(trainers) = &limiter.trainers {
+                if let Err(s) = trainers.take(key, Take::One) {
+                    return RateLimiter::refuse(&limiter.trainer_text, s);
+                }
+                request.extensions_mut().insert(AdminMark {
+                    limiter: limiter.clone(),
+                    key,
+                });
+            }
+        }
+        None => {
+            if let (Some(ips), Some(ip)) = (&limiter.ips, ip) {
+                if let Err(s) = ips.take(ip, Take::One) {
+                    return RateLimiter::refuse(&limiter.ip_text, s);
+                }
+            }
+        }
+    }
+    let response = next.run(request).await;
+    if let (Some((_, from_cookie)), Some(failures), Some(ip)) =
+        (credential, &limiter.ip_failures, ip)
+    {
+        let refused = response.status() == StatusCode::UNAUTHORIZED;
+        // An unknown cookie gets a fresh session instead of a 401: that costs the IP too.
+        let new_session = from_cookie && sets_session_cookie(&response);
+        if refused || new_session {
+            let _ = failures.take(ip, Take::Charge);
+        }
+    }
+    response
+}
+
+fn sets_session_cookie(response: &Response) -> bool {
+    response
+        .headers()
+        .get_all(header::SET_COOKIE)
+        .iter()
+        .any(|v| v.as_bytes().starts_with(SESSION_COOKIE.as_bytes()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limit(per_s: u32, burst: u32) -> Limit {
+        Limit::new(per_s, burst).unwrap()
+    }
+
+    #[test]
+    fn a_bucket_allows_its_burst_then_refuses_with_a_whole_second_wait() {
+        let buckets = Buckets::<u64>::new(limit(1, 3));
+        for _ in 0..3 {
+            assert_eq!(buckets.take(7, Take::One), Ok(()));
+        }
+        assert_eq!(buckets.take(7, Take::One), Err(1));
+        assert_eq!(buckets.take(8, Take::One), Ok(()), "other keys are apart");
+    }
+
+    #[test]
+    fn peeking_spends_nothing_and_charging_never_refuses() {
+        let buckets = Buckets::<u64>::new(limit(1, 2));
+        assert_eq!(buckets.take(1, Take::Peek), Ok(()));
+        assert_eq!(buckets.len(), 0, "a peek at an unknown key stores nothing");
+        for _ in 0..5 {
+            assert_eq!(buckets.take(1, Take::Charge), Ok(()));
+        }
+        assert_eq!(buckets.take(1, Take::Peek), Err(1));
+    }
+
+    #[test]
+    fn an_exempt_key_is_never_refused() {
+        let buckets = Buckets::<u64>::new(limit(1, 1));
+        buckets.exempt(5);
+        for _ in 0..100 {
+            assert_eq!(buckets.take(5, Take::One), Ok(()));
+        }
+    }
+
+    #[test]
+    fn zero_turns_a_limit_off() {
+        assert!(Limit::new(0, 10).is_none());
+        assert_eq!(limit(5, 0).burst, 1.0, "a burst below one would refuse everything");
+    }
+
+    #[test]
+    fn the_tables_stay_bounded_under_many_keys() {
+        let buckets = Buckets::<u64>::new(limit(1, 1));
+        for key in 0..(SHARDS * SHARD_CAP * 3) as u64 {
+            let _ = buckets.take(key, Take::One);
+        }
+        assert!(buckets.len() <= SHARDS * SHARD_CAP, "{}", buckets.len());
+    }
+
+    #[test]
+    fn refilled_buckets_are_idle_and_may_go() {
+        let l = limit(10, 2);
+        let now = Instant::now();
+        let mut bucket = Bucket::full(l, now);
+        bucket.tokens = 0.0;
+        assert!(!bucket.is_idle(l, now));
+        assert!(bucket.is_idle(l, now + Duration::from_millis(250)));
+        assert_eq!(bucket.retry_after_s(l), 1);
+    }
+}

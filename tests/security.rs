@@ -1,0 +1,355 @@
+//! Hardening over real HTTP: rate limits, security headers, hidden true returns, body limits and secrets kept out of logs.
+
+mod common;
+
+use clicker::config::FeedbackMode;
+use common::{TestApp, ADMIN_TOKEN};
+use reqwest::header::{RETRY_AFTER, SET_COOKIE};
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use std::sync::{Arc, Mutex};
+
+/// Reads a 429's Retry-After (whole seconds) and error body; panics on anything else.
+async fn rate_limited(response: reqwest::Response) -> (u64, String) {
+    assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+    let retry: u64 = response.headers()[RETRY_AFTER]
+        .to_str()
+        .expect("text")
+        .parse()
+        .expect("whole seconds");
+    assert!(retry >= 1);
+    let body: Value = response.json().await.expect("a JSON body");
+    assert_eq!(body["error"]["code"], "rate_limited");
+    (retry, body["error"]["message"].as_str().unwrap().to_string())
+}
+
+#[tokio::test]
+async fn a_trainer_past_their_burst_gets_429_with_retry_after_and_others_do_not() {
+    let app = TestApp::spawn_with(|c| {
+        c.trainer_requests_per_s = 1;
+        c.trainer_burst = 5;
+    })
+    .await;
+    let (busy, calm) = (app.new_trainer("busy").await, app.new_trainer("calm").await);
+    for _ in 0..5 {
+        let ok = app.get("/api/v1/me", Some(&busy)).await;
+        assert_eq!(ok.status(), StatusCode::OK);
+    }
+    let (_, message) = rate_limited(app.get("/api/v1/me", Some(&busy)).await).await;
+    assert!(
+        message.contains("1 requests/s") && message.contains("per trainer"),
+        "{message}"
+    );
+    // Writes are limited the same way.
+    let label = app
+        .post_json("/api/v1/tasks/1/label", Some(&busy), &json!({"choice": "left"}))
+        .await;
+    rate_limited(label).await;
+    let other = app.get("/api/v1/me", Some(&calm)).await;
+    assert_eq!(other.status(), StatusCode::OK, "budgets are per trainer");
+    let anonymous = app.get("/api/v1/experiments", None).await;
+    assert_eq!(anonymous.status(), StatusCode::OK, "and not per IP");
+}
+
+#[tokio::test]
+async fn an_ip_past_its_burst_without_a_credential_gets_429_but_its_trainers_do_not() {
+    let app = TestApp::spawn_with(|c| {
+        c.ip_requests_per_s = 1;
+        c.ip_burst = 5;
+    })
+    .await;
+    let trainer = app.new_trainer("behind the same NAT").await;
+    for _ in 0..5 {
+        let ok = app.get("/api/v1/experiments", None).await;
+        assert_eq!(ok.status(), StatusCode::OK);
+    }
+    let (_, message) = rate_limited(app.get("/api/v1/experiments", None).await).await;
+    assert!(message.contains("per client IP"), "{message}");
+    // New sessions and sign-in attempts come out of the same budget.
+    rate_limited(app.get_page("/label", None).await).await;
+    rate_limited(
+        app.post_form("/admin/login", None, &[("token", "guess")])
+            .await,
+    )
+    .await;
+    let ok = app.get("/api/v1/me", Some(&trainer)).await;
+    assert_eq!(ok.status(), StatusCode::OK, "authenticated callers are apart");
+}
+
+#[tokio::test]
+async fn guessed_tokens_spend_the_ip_budget_through_their_401s() {
+    let app = TestApp::spawn_with(|c| {
+        c.ip_requests_per_s = 1;
+        c.ip_burst = 5;
+    })
+    .await;
+    for i in 0..5 {
+        let guess = app.get("/api/v1/me", Some(&format!("guess-{i}"))).await;
+        assert_eq!(guess.status(), StatusCode::UNAUTHORIZED);
+    }
+    rate_limited(app.get("/api/v1/me", Some("guess-5")).await).await;
+    // Stale cookies mint new sessions, and cost the IP the same way.
+    let stale = app
+        .get_page("/label", Some("clicker_session=not-a-session"))
+        .await;
+    rate_limited(stale).await;
+}
+
+#[tokio::test]
+async fn the_admin_is_never_limited() {
+    let app = TestApp::spawn_with(|c| {
+        c.trainer_requests_per_s = 1;
+        c.trainer_burst = 2;
+        c.ip_requests_per_s = 1;
+        c.ip_burst = 2;
+    })
+    .await;
+    for i in 0..40 {
+        let response = app.get("/api/v1/experiments/1", Some(ADMIN_TOKEN)).await;
+        assert_eq!(response.status(), StatusCode::OK, "request {i}");
+    }
+    let session = app.admin_session().await;
+    for i in 0..20 {
+        let page = app.get_page("/admin", Some(&session.cookie)).await;
+        assert_eq!(page.status(), StatusCode::OK, "dashboard request {i}");
+    }
+}
+
+#[tokio::test]
+async fn zero_turns_the_limits_off() {
+    let app = TestApp::spawn_with(|c| {
+        c.ip_requests_per_s = 0;
+        c.ip_burst = 1;
+    })
+    .await;
+    for _ in 0..100 {
+        assert_eq!(
+            app.get("/api/v1/experiments", None).await.status(),
+            StatusCode::OK
+        );
+    }
+}
+
+fn assert_security_headers(response: &reqwest::Response, what: &str) {
+    let headers = response.headers();
+    let csp = headers
+        .get("content-security-policy")
+        .unwrap_or_else(|| panic!("{what}: no CSP"))
+        .to_str()
+        .unwrap();
+    assert!(csp.contains("frame-ancestors 'none'"), "{what}: {csp}");
+    assert!(csp.contains("default-src 'self'"), "{what}: {csp}");
+    assert_eq!(
+        headers.get("x-content-type-options").map(|v| v.as_bytes()),
+        Some(&b"nosniff"[..]),
+        "{what}"
+    );
+    assert!(headers.get("referrer-policy").is_some(), "{what}");
+}
+
+#[tokio::test]
+async fn pages_api_answers_clips_static_files_and_errors_carry_the_security_headers() {
+    let app = TestApp::spawn_with(|c| {
+        c.trainer_requests_per_s = 1;
+        c.trainer_burst = 4;
+    })
+    .await;
+    app.seed_pair(1.0, 2.0).await;
+    let trainer = app.new_trainer("t").await;
+    let next = app.get("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(next.status(), StatusCode::OK);
+    assert_security_headers(&next, "API JSON");
+    let task: Value = next.json().await.unwrap();
+    let clip_url = task["clips"][0]["url"].as_str().expect("clip url");
+    let clip = app.get(clip_url, None).await;
+    assert_eq!(clip.status(), StatusCode::OK);
+    assert_security_headers(&clip, "clip");
+    for (path, what) in [
+        ("/label", "page"),
+        ("/admin/login", "dashboard page"),
+        ("/static/player.js", "static file"),
+        ("/api/v1/no-such-route", "404 error"),
+        ("/api/v1/tasks/next", "401 error"),
+    ] {
+        assert_security_headers(&app.get_page(path, None).await, what);
+    }
+    let mut last = app.get("/api/v1/me", Some(&trainer)).await;
+    while last.status() != StatusCode::TOO_MANY_REQUESTS {
+        last = app.get("/api/v1/me", Some(&trainer)).await;
+    }
+    assert_security_headers(&last, "429 error");
+}
+
+/// Values no trainer may ever see: the seeded segments' true returns.
+const HIDDEN: [&str; 3] = ["true_return", "4242.125", "1717.5"];
+
+fn assert_hides_true_returns(body: &str, what: &str) {
+    for needle in HIDDEN {
+        assert!(!body.contains(needle), "{what} shows {needle:?}: {body}");
+    }
+}
+
+#[tokio::test]
+async fn no_answer_a_trainer_can_reach_contains_true_returns() {
+    let app = TestApp::spawn().await;
+    app.seed_pair(4242.125, 1717.5).await;
+    let watching = app
+        .experiment_with("watching", FeedbackMode::Evaluative)
+        .await;
+    app.seed_watch_clip(watching, 1, 25.0).await;
+    let trainer = app.new_trainer("curious").await;
+
+    // Every GET of the API document that a trainer may call, ids filled with the seeded ones.
+    let doc: Value = app
+        .get("/api/v1/openapi.json", None)
+        .await
+        .json()
+        .await
+        .unwrap();
+    let mut paths = vec![
+        "/api/v1/tasks/next".to_string(),
+        format!("/api/v1/watch/next?experiment={watching}"),
+        format!("/api/v1/experiments/{watching}"),
+    ];
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        let Some(op) = item.get("get") else { continue };
+        let tags = op["tags"].as_array().cloned().unwrap_or_default();
+        if tags.iter().any(|t| t == "admin") {
+            continue;
+        }
+        paths.push(path.replace("{id}", "1").replace("{clip_id}", "1"));
+    }
+    let mut reached = 0;
+    for path in &paths {
+        let response = app.get(path, Some(&trainer)).await;
+        let status = response.status();
+        let body = response.text().await.unwrap();
+        assert!(status.as_u16() < 500, "{path}: {status} {body}");
+        if status == StatusCode::OK {
+            reached += 1;
+        }
+        if path.ends_with("openapi.json") {
+            // The document names the admin's fields; it must not hold any value.
+            assert!(!body.contains(HIDDEN[1]) && !body.contains(HIDDEN[2]));
+        } else {
+            assert_hides_true_returns(&body, path);
+        }
+    }
+    assert!(reached >= 6, "only {reached} of {} GETs answered", paths.len());
+
+    // The pages, through a browser session.
+    let first = app.get_page("/label", None).await;
+    let cookie = first.headers()[SET_COOKIE]
+        .to_str()
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string();
+    for page in [
+        "/",
+        "/label",
+        "/label?experiment=1",
+        &format!("/watch?experiment={watching}"),
+        "/done",
+    ] {
+        let body = app.get_page(page, Some(&cookie)).await.text().await.unwrap();
+        assert_hides_true_returns(&body, page);
+    }
+}
+
+#[tokio::test]
+async fn oversized_bodies_get_a_413_json_error_on_admin_routes_and_forms() {
+    let app = TestApp::spawn().await;
+    let huge = "x".repeat(200_000);
+    let create = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": huge, "env": "cartpole"}),
+        )
+        .await;
+    assert_eq!(create.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    let body: Value = create.json().await.expect("a JSON body");
+    assert_eq!(body["error"]["code"], "payload_too_large");
+    let form = app
+        .post_form("/admin/login", None, &[("token", huge.as_str())])
+        .await;
+    assert_eq!(form.status(), StatusCode::PAYLOAD_TOO_LARGE);
+}
+
+/// A log writer into a shared buffer.
+#[derive(Clone, Default)]
+struct Captured(Arc<Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'w> tracing_subscriber::fmt::MakeWriter<'w> for Captured {
+    type Writer = Captured;
+    fn make_writer(&'w self) -> Captured {
+        self.clone()
+    }
+}
+
+// The process-wide subscriber, not a thread's: a thread's misses events while other tests
+// run (tracing caches each call site's interest across threads), and what other tests log
+// must not hold the secrets either.
+#[tokio::test]
+async fn neither_the_admin_token_nor_trainer_tokens_appear_in_the_logs() {
+    let out = Captured::default();
+    let subscriber = clicker::logging::subscriber(
+        clicker::logging::LogFormat::Json,
+        tracing_subscriber::EnvFilter::new("trace"),
+        out.clone(),
+    );
+    tracing::subscriber::set_global_default(subscriber).expect("the only subscriber");
+    let app = TestApp::spawn().await;
+    app.seed_pair(1.0, 2.0).await;
+    let trainer = app.new_trainer("t").await;
+    let task: Value = app
+        .get("/api/v1/tasks/next", Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let path = format!("/api/v1/tasks/{}/label", task["id"]);
+    app.post_json(&path, Some(&trainer), &json!({"choice": "left"}))
+        .await;
+    app.post_json(&path, Some(&trainer), &json!({"choice": "nope"}))
+        .await;
+    app.get("/api/v1/experiments/1", Some(ADMIN_TOKEN)).await;
+    app.get("/api/v1/trainers", Some(ADMIN_TOKEN)).await;
+    let session = app.admin_session().await;
+    app.post_form("/admin/login", None, &[("token", "wrong-admin-token")])
+        .await;
+    let page = app.get_page("/label", None).await;
+    let trainer_cookie = page.headers()[SET_COOKIE].to_str().unwrap().to_string();
+    let trainer_session = trainer_cookie
+        .split(';')
+        .next()
+        .unwrap()
+        .trim_start_matches("clicker_session=")
+        .to_string();
+    let admin_session = session.cookie.trim_start_matches("clicker_admin=").to_string();
+
+    let logged = String::from_utf8(out.0.lock().unwrap().clone()).unwrap();
+    assert!(logged.contains("\"request\""), "nothing was captured: {logged}");
+    for (secret, what) in [
+        (ADMIN_TOKEN, "the admin token"),
+        (trainer.as_str(), "a trainer token"),
+        (trainer_session.as_str(), "a trainer session"),
+        (admin_session.as_str(), "an admin session"),
+        ("wrong-admin-token", "a sign-in attempt"),
+    ] {
+        assert!(secret.len() >= 16, "{what}: {secret}");
+        assert!(!logged.contains(secret), "{what} was logged");
+    }
+}
