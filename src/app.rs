@@ -72,10 +72,10 @@ impl App {
                 listener,
                 router.into_make_service_with_connect_info::<SocketAddr>(),
             )
-                .with_graceful_shutdown(async {
-                    let _ = rx.await;
-                })
-                .await
+            .with_graceful_shutdown(async {
+                let _ = rx.await;
+            })
+            .await
         });
         tracing::info!("listening on http://{addr}");
         Ok(App {

@@ -20,7 +20,10 @@ async fn rate_limited(response: reqwest::Response) -> (u64, String) {
     assert!(retry >= 1);
     let body: Value = response.json().await.expect("a JSON body");
     assert_eq!(body["error"]["code"], "rate_limited");
-    (retry, body["error"]["message"].as_str().unwrap().to_string())
+    (
+        retry,
+        body["error"]["message"].as_str().unwrap().to_string(),
+    )
 }
 
 #[tokio::test]
@@ -42,7 +45,11 @@ async fn a_trainer_past_their_burst_gets_429_with_retry_after_and_others_do_not(
     );
     // Writes are limited the same way.
     let label = app
-        .post_json("/api/v1/tasks/1/label", Some(&busy), &json!({"choice": "left"}))
+        .post_json(
+            "/api/v1/tasks/1/label",
+            Some(&busy),
+            &json!({"choice": "left"}),
+        )
         .await;
     rate_limited(label).await;
     let other = app.get("/api/v1/me", Some(&calm)).await;
@@ -73,7 +80,11 @@ async fn an_ip_past_its_burst_without_a_credential_gets_429_but_its_trainers_do_
     )
     .await;
     let ok = app.get("/api/v1/me", Some(&trainer)).await;
-    assert_eq!(ok.status(), StatusCode::OK, "authenticated callers are apart");
+    assert_eq!(
+        ok.status(),
+        StatusCode::OK,
+        "authenticated callers are apart"
+    );
 }
 
 #[tokio::test]
@@ -235,7 +246,11 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
             assert_hides_true_returns(&body, path);
         }
     }
-    assert!(reached >= 6, "only {reached} of {} GETs answered", paths.len());
+    assert!(
+        reached >= 6,
+        "only {reached} of {} GETs answered",
+        paths.len()
+    );
 
     // The pages, through a browser session.
     let first = app.get_page("/label", None).await;
@@ -253,7 +268,12 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
         &format!("/watch?experiment={watching}"),
         "/done",
     ] {
-        let body = app.get_page(page, Some(&cookie)).await.text().await.unwrap();
+        let body = app
+            .get_page(page, Some(&cookie))
+            .await
+            .text()
+            .await
+            .unwrap();
         assert_hides_true_returns(&body, page);
     }
 }
@@ -338,10 +358,16 @@ async fn neither_the_admin_token_nor_trainer_tokens_appear_in_the_logs() {
         .unwrap()
         .trim_start_matches("clicker_session=")
         .to_string();
-    let admin_session = session.cookie.trim_start_matches("clicker_admin=").to_string();
+    let admin_session = session
+        .cookie
+        .trim_start_matches("clicker_admin=")
+        .to_string();
 
     let logged = String::from_utf8(out.0.lock().unwrap().clone()).unwrap();
-    assert!(logged.contains("\"request\""), "nothing was captured: {logged}");
+    assert!(
+        logged.contains("\"request\""),
+        "nothing was captured: {logged}"
+    );
     for (secret, what) in [
         (ADMIN_TOKEN, "the admin token"),
         (trainer.as_str(), "a trainer token"),

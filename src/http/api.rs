@@ -194,6 +194,19 @@ struct LabelBody {
     response_ms: Option<i64>,
 }
 
+/// A label body's fields as domain values, or a 422 naming the field out of range.
+fn parse_label(body: &LabelBody) -> Result<(Choice, Option<i64>), AppError> {
+    let choice = Choice::parse(&body.choice).map_err(AppError::Unprocessable)?;
+    if let Some(ms) = body.response_ms {
+        if !(0..=MAX_RESPONSE_MS).contains(&ms) {
+            return Err(AppError::Unprocessable(format!(
+                "response_ms must be between 0 and {MAX_RESPONSE_MS}; got {ms}"
+            )));
+        }
+    }
+    Ok((choice, body.response_ms))
+}
+
 #[derive(Debug, Serialize, ToSchema)]
 struct LabelReceipt {
     label_id: i64,
@@ -240,14 +253,7 @@ async fn submit_label(
 ) -> Result<Response, AppError> {
     let task = TaskId(parse_id(&raw_id, "task")?);
     crowd::check_may_label(&caller)?;
-    let choice = Choice::parse(&body.choice).map_err(AppError::Unprocessable)?;
-    if let Some(ms) = body.response_ms {
-        if !(0..=MAX_RESPONSE_MS).contains(&ms) {
-            return Err(AppError::Unprocessable(format!(
-                "response_ms must be between 0 and {MAX_RESPONSE_MS}; got {ms}"
-            )));
-        }
-    }
+    let (choice, response_ms) = parse_label(&body)?;
     let idempotency_key = match headers.get("idempotency-key") {
         Some(v) => {
             let key = v
@@ -267,7 +273,7 @@ async fn submit_label(
             task,
             trainer: caller.id,
             choice,
-            response_ms: body.response_ms,
+            response_ms,
             idempotency_key,
         })
         .await?;
@@ -428,6 +434,8 @@ pub struct ExperimentJson {
 }
 
 /// What only the admin sees of an experiment: hidden true returns, the error, the config.
+/// No field is required in the schema: flattened into `ExperimentJson`, the whole part is
+/// absent for everyone else, and the document must still validate their answers.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ExperimentAdminJson {
     pub mean_true_return: Option<f64>,
@@ -440,11 +448,13 @@ pub struct ExperimentAdminJson {
     /// reward-hacking alarm).
     pub rollout_predicted_return: Option<f64>,
     /// Labels in the last hour.
+    #[schema(required = false)]
     pub labels_last_hour: i64,
     /// Tasks leased to trainers right now.
+    #[schema(required = false)]
     pub leases_out: i64,
     pub error: Option<String>,
-    #[schema(value_type = Object)]
+    #[schema(value_type = Object, required = false)]
     pub config: Value,
 }
 
@@ -621,4 +631,97 @@ async fn me(State(state): State<AppState>, caller: Caller) -> Result<Json<MeJson
         role: caller.role,
         labels,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::extract::{FromRequest, Request};
+    use proptest::prelude::*;
+
+    /// What POST /api/v1/tasks/{id}/label makes of a body: the extractor, then the fields.
+    fn label_from(bytes: Vec<u8>) -> Result<(Choice, Option<i64>), AppError> {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .expect("runtime");
+        let request = Request::post("/api/v1/tasks/1/label")
+            .header("content-type", "application/json")
+            .body(axum::body::Body::from(bytes))
+            .expect("request");
+        let ApiJson(body) = runtime.block_on(ApiJson::<LabelBody>::from_request(request, &()))?;
+        parse_label(&body)
+    }
+
+    fn assert_clear_4xx(result: Result<(Choice, Option<i64>), AppError>) {
+        if let Err(e) = result {
+            let status = e.status_code();
+            assert!(status.is_client_error(), "{status}: {e}");
+            assert!(
+                !e.to_string().trim().is_empty(),
+                "{status} without a message"
+            );
+        }
+    }
+
+    fn json_value() -> impl Strategy<Value = Value> {
+        let leaf = prop_oneof![
+            Just(Value::Null),
+            any::<bool>().prop_map(Value::from),
+            any::<i64>().prop_map(Value::from),
+            any::<f64>().prop_map(Value::from),
+            "[a-z_]{0,12}".prop_map(Value::from),
+            any::<String>().prop_map(Value::from),
+        ];
+        leaf.prop_recursive(3, 16, 4, |inner| {
+            prop_oneof![
+                prop::collection::vec(inner.clone(), 0..4).prop_map(Value::from),
+                prop::collection::btree_map(
+                    prop_oneof![
+                        Just("choice".to_string()),
+                        Just("response_ms".to_string()),
+                        "[a-z]{1,8}"
+                    ],
+                    inner,
+                    0..4
+                )
+                .prop_map(|m| Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        #[test]
+        fn arbitrary_bytes_are_a_label_or_a_clear_4xx(bytes in prop::collection::vec(any::<u8>(), 0..256)) {
+            assert_clear_4xx(label_from(bytes));
+        }
+
+        #[test]
+        fn arbitrary_json_is_a_label_or_a_clear_4xx(value in json_value()) {
+            assert_clear_4xx(label_from(value.to_string().into_bytes()));
+        }
+
+        #[test]
+        fn valid_labels_round_trip(
+            choice in prop::sample::select(vec!["left", "right", "equal", "cant_tell"]),
+            response_ms in prop::option::of(0..=MAX_RESPONSE_MS),
+        ) {
+            let mut body = serde_json::json!({"choice": choice});
+            if let Some(ms) = response_ms {
+                body["response_ms"] = ms.into();
+            }
+            let (parsed, ms) = label_from(body.to_string().into_bytes()).expect("a valid label");
+            prop_assert_eq!(parsed.as_str(), choice);
+            prop_assert_eq!(ms, response_ms);
+        }
+
+        #[test]
+        fn response_times_out_of_range_are_422(ms in prop_oneof![i64::MIN..0, (MAX_RESPONSE_MS + 1)..=i64::MAX]) {
+            let body = serde_json::json!({"choice": "left", "response_ms": ms});
+            let e = label_from(body.to_string().into_bytes()).unwrap_err();
+            prop_assert_eq!(e.status_code(), StatusCode::UNPROCESSABLE_ENTITY);
+            prop_assert!(e.to_string().contains("response_ms"));
+        }
+    }
 }

@@ -182,7 +182,10 @@ impl<K: Hash + Eq + Copy> Buckets<K> {
 
     #[cfg(test)]
     fn len(&self) -> usize {
-        self.shards.iter().map(|s| s.lock().unwrap().buckets.len()).sum()
+        self.shards
+            .iter()
+            .map(|s| s.lock().unwrap().buckets.len())
+            .sum()
     }
 }
 
@@ -372,7 +375,11 @@ mod tests {
     #[test]
     fn zero_turns_a_limit_off() {
         assert!(Limit::new(0, 10).is_none());
-        assert_eq!(limit(5, 0).burst, 1.0, "a burst below one would refuse everything");
+        assert_eq!(
+            limit(5, 0).burst,
+            1.0,
+            "a burst below one would refuse everything"
+        );
     }
 
     #[test]

@@ -247,8 +247,17 @@ fn accept_filmstrip(bytes: &[u8], hint: ClipHint) -> Result<AcceptedClip, ClipRe
             super::clip::MAX_FILMSTRIP_SIDE
         )));
     }
+    // A few compressed bytes may claim a huge image: bound what decoding may allocate
+    // (an 8192-pixel square of 16-bit RGBA would be 512 MiB) before allocating it.
+    let decoded_bytes = decoder.total_bytes();
+    if decoded_bytes > MAX_DECODED_PIXELS * 4 {
+        return Err(reject(format!(
+            "a {w}×{h} PNG decodes to {decoded_bytes} bytes; at most {} are accepted",
+            MAX_DECODED_PIXELS * 4
+        )));
+    }
     // Decode once to be sure the whole file is a valid image, not only its header.
-    let mut pixels = vec![0u8; decoder.total_bytes() as usize];
+    let mut pixels = vec![0u8; decoded_bytes as usize];
     decoder
         .read_image(&mut pixels)
         .map_err(|e| reject(format!("the PNG is damaged: {e}")))?;
@@ -381,5 +390,149 @@ mod tests {
             .unwrap_err()
             .0
             .contains("pixels"));
+    }
+
+    mod fuzz {
+        use super::*;
+        use proptest::prelude::*;
+
+        fn png(width: u32, height: u32) -> Vec<u8> {
+            let strip = RgbaImage::from_pixel(width, height, Rgba([0, 90, 200, 255]));
+            let mut out = Vec::new();
+            strip
+                .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+                .unwrap();
+            out
+        }
+
+        fn hint() -> impl Strategy<Value = ClipHint> {
+            (
+                prop::option::of(0u32..700),
+                prop::option::of(0u32..700),
+                prop::option::of(prop_oneof![any::<f32>(), 0.5f32..120.0]),
+                prop::option::of(0u32..2000),
+                prop::option::of(0u32..2000),
+            )
+                .prop_map(|(frames, columns, fps, width, height)| ClipHint {
+                    frames,
+                    columns,
+                    fps,
+                    width,
+                    height,
+                })
+        }
+
+        /// A damaged copy of `file`: bytes overwritten, then maybe cut short.
+        fn mutated(file: Vec<u8>) -> impl Strategy<Value = Vec<u8>> {
+            let len = file.len();
+            (
+                prop::collection::vec((0..len, any::<u8>()), 1..8),
+                prop::option::of(0..len),
+            )
+                .prop_map(move |(edits, cut)| {
+                    let mut bytes = file.clone();
+                    for (at, byte) in edits {
+                        bytes[at] = byte;
+                    }
+                    if let Some(cut) = cut {
+                        bytes.truncate(cut);
+                    }
+                    bytes
+                })
+        }
+
+        /// An accepted clip never exceeds the limits, and a refusal says why.
+        fn check(result: Result<AcceptedClip, ClipRejected>) -> Result<(), TestCaseError> {
+            match result {
+                Ok(clip) => {
+                    let m = clip.meta;
+                    prop_assert!((1..=MAX_UPLOAD_FRAMES).contains(&m.frames), "{m:?}");
+                    prop_assert!((1..=MAX_UPLOAD_SIDE).contains(&m.width), "{m:?}");
+                    prop_assert!((1..=MAX_UPLOAD_SIDE).contains(&m.height), "{m:?}");
+                    prop_assert!(m.fps.is_finite() && (0.5..=120.0).contains(&m.fps));
+                    // A filmstrip holds every frame; a video's layout is 1 × 1 by convention.
+                    if clip.ext == "png" {
+                        prop_assert!(m.columns >= 1 && m.columns * m.rows >= m.frames, "{m:?}");
+                    }
+                }
+                Err(e) => prop_assert!(!e.0.is_empty()),
+            }
+            Ok(())
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+            #[test]
+            fn arbitrary_bytes_are_refused_or_within_the_limits(
+                bytes in prop::collection::vec(any::<u8>(), 0..512), hint in hint()
+            ) {
+                check(accept_clip(&bytes, hint))?;
+            }
+
+            #[test]
+            fn any_header_with_arbitrary_bytes_after_it_is_refused_or_within_the_limits(
+                header in prop::sample::select(vec![
+                    &b"GIF89a"[..], b"GIF87a", b"\x89PNG\r\n\x1a\n", b"\x00\x00\x00\x18ftyp",
+                    &[0x1A, 0x45, 0xDF, 0xA3],
+                ]),
+                rest in prop::collection::vec(any::<u8>(), 0..256),
+                hint in hint(),
+            ) {
+                let bytes: Vec<u8> = header.iter().chain(&rest).copied().collect();
+                check(accept_clip(&bytes, hint))?;
+            }
+
+            #[test]
+            fn damaged_gifs_are_refused_or_within_the_limits(bytes in mutated(gif(3, 16, 12, 40))) {
+                check(accept_clip(&bytes, ClipHint::default()))?;
+            }
+
+            #[test]
+            fn damaged_pngs_are_refused_or_within_the_limits(bytes in mutated(png(48, 12))) {
+                let hint = ClipHint { frames: Some(4), columns: Some(4), fps: Some(10.0), ..ClipHint::default() };
+                check(accept_clip(&bytes, hint))?;
+            }
+        }
+
+        #[test]
+        fn a_tiny_png_claiming_a_huge_image_is_refused_before_decoding() {
+            // Header of an 8192 × 8192, 16-bit RGBA PNG, with its CRC, and an empty data chunk.
+            let mut ihdr = b"IHDR".to_vec();
+            ihdr.extend_from_slice(&8192u32.to_be_bytes());
+            ihdr.extend_from_slice(&8192u32.to_be_bytes());
+            ihdr.extend_from_slice(&[16, 6, 0, 0, 0]);
+            let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+            bytes.extend_from_slice(&13u32.to_be_bytes());
+            bytes.extend_from_slice(&ihdr);
+            bytes.extend_from_slice(&crc32(&ihdr).to_be_bytes());
+            // The decoder reads the header up to the first image-data chunk.
+            bytes.extend_from_slice(&0u32.to_be_bytes());
+            bytes.extend_from_slice(b"IDAT");
+            bytes.extend_from_slice(&crc32(b"IDAT").to_be_bytes());
+            let hint = ClipHint {
+                frames: Some(64),
+                columns: Some(8),
+                fps: Some(10.0),
+                ..ClipHint::default()
+            };
+            let refused = accept_clip(&bytes, hint).unwrap_err().0;
+            assert!(refused.contains("decodes to"), "{refused}");
+        }
+
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut crc = 0xFFFF_FFFFu32;
+            for &b in bytes {
+                crc ^= u32::from(b);
+                for _ in 0..8 {
+                    crc = if crc & 1 == 1 {
+                        (crc >> 1) ^ 0xEDB8_8320
+                    } else {
+                        crc >> 1
+                    };
+                }
+            }
+            !crc
+        }
     }
 }
