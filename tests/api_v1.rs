@@ -188,7 +188,7 @@ async fn a_trainer_token_gets_403_on_every_admin_route() {
         .into_iter()
         .partition(|(_, _, tags)| tags.iter().any(|t| t == "admin"));
     // The tag is what this test goes by, so it must be right the other way too.
-    for (method, template, _) in &other_ops {
+    for (method, template, tags) in &other_ops {
         let path = concrete(template);
         let response = call(&app, method.clone(), &path, Some(&trainer)).await;
         assert_ne!(
@@ -196,6 +196,15 @@ async fn a_trainer_token_gets_403_on_every_admin_route() {
             StatusCode::FORBIDDEN,
             "{method} {path} refuses trainers but is not tagged admin"
         );
+        // Trainer routes act as someone: a stranger without a token is told to sign in.
+        if tags.iter().any(|t| t == "trainer") {
+            let anonymous = call(&app, method.clone(), &path, None).await;
+            assert_eq!(
+                anonymous.status(),
+                StatusCode::UNAUTHORIZED,
+                "{method} {path} answers strangers"
+            );
+        }
     }
     assert!(
         admin_ops.len() >= 18,
