@@ -21,8 +21,8 @@ pub struct ErrorBody {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// Machine-readable: bad_request, invalid_field, unauthorized, forbidden, not_found,
-    /// no_route, method_not_allowed, conflict, payload_too_large, unsupported_media_type, rate_limited (with a
-    /// Retry-After header), internal.
+    /// no_route, method_not_allowed, conflict, payload_too_large, unsupported_media_type,
+    /// rate_limited (with a Retry-After header), internal.
     #[schema(example = "not_found")]
     pub code: String,
     /// For people: names what was wrong.
