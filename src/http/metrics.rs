@@ -313,8 +313,9 @@ mod tests {
         assert!(text.contains(
             "clicker_http_requests_total{method=\"GET\",route=\"unmatched\",status=\"404\"} 1"
         ));
+        // Raw paths never become labels (a bare "42" may be a digit of a latency sum).
         assert!(
-            !text.contains("42") && !text.contains("/elsewhere"),
+            !text.contains("/things/42") && !text.contains("/elsewhere"),
             "{text}"
         );
 

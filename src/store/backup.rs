@@ -78,7 +78,7 @@ impl Store {
     }
 
     /// Caps the database at its current size (`Some(0)`), `Some(extra)` pages beyond it, or
-    /// lifts the cap (`None`), on every connection of the pool: writes that need a new page
+    /// lifts the cap (`None`), on every connection of the pool and the writer's: writes that need a new page
     /// then fail with SQLITE_FULL, as on a full disk. For tests of that path.
     #[doc(hidden)]
     pub async fn cap_database_pages(&self, extra: Option<u64>) -> Result<u64, StoreError> {
@@ -90,19 +90,10 @@ impl Store {
         }
         let mut cap = 0;
         for conn in &mut held {
-            let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
-                .fetch_one(&mut **conn)
-                .await?;
-            // SQLite's own ceiling; it refuses a cap below the current size anyway.
-            let limit = match extra {
-                Some(extra) => pages as u64 + extra,
-                None => 4_294_967_294,
-            };
-            let sql = format!("PRAGMA max_page_count = {limit}");
-            cap = sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql))
-                .fetch_one(&mut **conn)
-                .await? as u64;
+            cap = super::writer::cap_pages_in(conn, extra).await?;
         }
+        // The writer's own connection (labels and leases) too.
+        cap = cap.max(self.writer().cap_pages(extra).await?);
         Ok(cap)
     }
 

@@ -29,12 +29,16 @@ pub(super) struct Writer {
 enum Work {
     Label(NewLabel),
     Lease(LeaseRequest),
+    /// `PRAGMA max_page_count` on the writer's connection: `extra` pages above the current
+    /// size, or SQLite's ceiling for `None` (tests of a full disk).
+    CapPages(Option<u64>),
 }
 
 #[derive(Debug)]
 enum Done {
     Label(LabelInsert),
     Lease(Option<TaskId>),
+    Pages(u64),
 }
 
 #[derive(Debug)]
@@ -65,14 +69,21 @@ impl Writer {
     pub(super) async fn insert_label(&self, label: NewLabel) -> Result<LabelInsert, StoreError> {
         match self.submit(Work::Label(label)).await? {
             Done::Label(outcome) => Ok(outcome),
-            Done::Lease(_) => Err(mismatch()),
+            _ => Err(mismatch()),
         }
     }
 
     pub(super) async fn lease(&self, request: LeaseRequest) -> Result<Option<TaskId>, StoreError> {
         match self.submit(Work::Lease(request)).await? {
             Done::Lease(task) => Ok(task),
-            Done::Label(_) => Err(mismatch()),
+            _ => Err(mismatch()),
+        }
+    }
+
+    pub(super) async fn cap_pages(&self, extra: Option<u64>) -> Result<u64, StoreError> {
+        match self.submit(Work::CapPages(extra)).await? {
+            Done::Pages(cap) => Ok(cap),
+            _ => Err(mismatch()),
         }
     }
 
@@ -191,5 +202,26 @@ async fn execute(conn: &mut SqliteConnection, work: &Work) -> Result<Done, Store
     Ok(match work {
         Work::Label(label) => Done::Label(insert_label_in(conn, label).await?),
         Work::Lease(request) => Done::Lease(lease_next_in(conn, request).await?),
+        Work::CapPages(extra) => Done::Pages(cap_pages_in(conn, *extra).await?),
     })
+}
+
+/// Sets `PRAGMA max_page_count` on one connection: `extra` pages above its current size, or
+/// SQLite's own ceiling for `None`; returns the cap in force.
+pub(super) async fn cap_pages_in(
+    conn: &mut SqliteConnection,
+    extra: Option<u64>,
+) -> Result<u64, StoreError> {
+    let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
+        .fetch_one(&mut *conn)
+        .await?;
+    // SQLite's own ceiling; it refuses a cap below the current size anyway.
+    let limit = match extra {
+        Some(extra) => pages as u64 + extra,
+        None => 4_294_967_294,
+    };
+    let sql = format!("PRAGMA max_page_count = {limit}");
+    Ok(sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql))
+        .fetch_one(&mut *conn)
+        .await? as u64)
 }

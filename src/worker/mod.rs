@@ -99,6 +99,7 @@ impl Workers {
                     if let Some(previous) = previous {
                         let _ = previous.join();
                     }
+                    yield_to_requests();
                     run_worker(ctx, experiment, wake, stop, ending)
                 }
             });
@@ -245,6 +246,25 @@ fn run_worker(
         )) {
             // E.g. a full disk: the experiment still says running until the next start-up.
             tracing::error!(%experiment, error = %e, "cannot mark the experiment failed");
+        }
+    }
+}
+
+/// Niceness of worker threads: training takes the CPU that requests leave idle, so on a
+/// 2-core machine labelling stays fast while the worker trains.
+const WORKER_NICENESS: i32 = 10;
+
+/// Lowers the calling thread's scheduling priority (Linux: niceness is per thread).
+fn yield_to_requests() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid and setpriority take plain integers and touch no memory of ours.
+        let done = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, WORKER_NICENESS)
+        };
+        if done != 0 {
+            tracing::debug!("cannot lower the worker thread's priority");
         }
     }
 }
