@@ -48,6 +48,8 @@ pub struct ServeBenchReport {
     pub reward_refits: i64,
     /// Tasks still open when the trainers stopped (the feeder keeps `4 × trainers`).
     pub open_tasks_at_end: i64,
+    /// Labels and leases the writer wrote per transaction (per fsync) during the run.
+    pub writes_per_commit: f64,
     /// Peak resident memory of the process (server, worker and clients), in MB.
     pub peak_rss_mb: Option<f64>,
 }
@@ -125,6 +127,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         .timeout(Duration::from_secs(30))
         .build()?;
     let url = app.url();
+    let writes_before = store.writer_stats();
     let started = Instant::now();
     let deadline = started + Duration::from_secs_f64(options.seconds);
     let mut trainers = Vec::with_capacity(options.trainers);
@@ -143,6 +146,9 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
     }
     let elapsed = started.elapsed().as_secs_f64();
     let open_tasks_at_end = store.count_open_tasks(experiment).await?;
+    let writes = store.writer_stats();
+    let writes_per_commit = (writes.jobs - writes_before.jobs) as f64
+        / (writes.commits - writes_before.commits).max(1) as f64;
     stop.store(true, Ordering::SeqCst);
     feeder.await.context("the task feeder panicked")??;
 
@@ -173,6 +179,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         worker_status: status,
         reward_refits,
         open_tasks_at_end,
+        writes_per_commit: round1(writes_per_commit),
         peak_rss_mb: peak_rss_mb(),
     })
 }

@@ -242,6 +242,21 @@ async fn metrics(
             );
         }
     }
+    let writes = state.store.writer_stats();
+    family(
+        &mut out,
+        "clicker_store_commits_total",
+        "counter",
+        "Transactions the label and lease writer committed (one fsync each).",
+    );
+    let _ = writeln!(out, "clicker_store_commits_total {}", writes.commits);
+    family(
+        &mut out,
+        "clicker_store_writes_total",
+        "counter",
+        "Labels and leases written; divided by commits, how many share an fsync.",
+    );
+    let _ = writeln!(out, "clicker_store_writes_total {}", writes.jobs);
     http.write(&mut out);
     Ok((
         [(

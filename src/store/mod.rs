@@ -27,6 +27,7 @@ pub use stats::ExperimentGauges;
 pub use tasks::{TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
 pub use watch::{NewPress, NewWatchClip, PressBatchOutcome, PressRow, WatchClipRow};
+pub use writer::WriterStats;
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
@@ -86,6 +87,11 @@ impl Store {
 
     fn writer(&self) -> &writer::Writer {
         &self.writer
+    }
+
+    /// Transactions the writer committed and the jobs they held.
+    pub fn writer_stats(&self) -> WriterStats {
+        self.writer.stats()
     }
 
     /// Waits for this process's turn to write (see `gate`).
