@@ -300,8 +300,7 @@ async fn submit_label(
     if status == StatusCode::CREATED {
         state.workers.wake(row.experiment_id);
     }
-    let progress = crowd::after_label(&state, &caller, &row).await?;
-    let labels_by_you = state.store.count_labels_by_trainer(caller.id).await?;
+    let (progress, labels_by_you) = crowd::after_label(&state, &caller, &row).await?;
     Ok((
         status,
         Json(LabelReceipt {

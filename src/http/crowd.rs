@@ -23,11 +23,33 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// The experiment's settings, or the defaults if its JSON is unreadable (never a 500 for a
 /// trainer because of an admin's old config).
+///
+/// Parsed once per distinct config text: every task handed out and every label reads it.
 pub fn experiment_config(row: &ExperimentRow) -> ExperimentConfig {
-    serde_json::from_str(&row.config_json).unwrap_or_else(|e| {
+    use std::collections::HashMap;
+    use std::hash::{Hash, Hasher};
+    use std::sync::{Mutex, OnceLock};
+    /// Distinct configs kept parsed before the memo is emptied (bounds memory).
+    const KEPT: usize = 256;
+    static PARSED: OnceLock<Mutex<HashMap<(i64, u64), ExperimentConfig>>> = OnceLock::new();
+    let mut hasher = std::collections::hash_map::DefaultHasher::new();
+    row.config_json.hash(&mut hasher);
+    let key = (row.id.0, hasher.finish());
+    let memo = PARSED.get_or_init(|| Mutex::new(HashMap::new()));
+    if let Some(config) = memo.lock().ok().and_then(|m| m.get(&key).cloned()) {
+        return config;
+    }
+    let config: ExperimentConfig = serde_json::from_str(&row.config_json).unwrap_or_else(|e| {
         tracing::warn!(experiment = %row.id, error = %e, "unreadable experiment config; using defaults");
         ExperimentConfig::default()
-    })
+    });
+    if let Ok(mut m) = memo.lock() {
+        if m.len() >= KEPT {
+            m.clear();
+        }
+        m.insert(key, config.clone());
+    }
+    config
 }
 
 /// Where a trainer stands in one experiment.
@@ -87,17 +109,22 @@ pub async fn progress(
     trainer: TrainerId,
     experiment: &ExperimentRow,
 ) -> Result<Progress, AppError> {
-    let config = experiment_config(experiment);
     let labels = state
         .store
         .count_labels_in_experiment_by(trainer, experiment.id)
         .await?;
-    Ok(Progress {
+    Ok(progress_at(experiment, labels))
+}
+
+/// Where a trainer with `labels` labels in `experiment` stands.
+fn progress_at(experiment: &ExperimentRow, labels: i64) -> Progress {
+    let config = experiment_config(experiment);
+    Progress {
         experiment_id: experiment.id,
         labels,
         quota: config.quota,
         completed: config.quota.is_some_and(|q| labels >= q as i64),
-    })
+    }
 }
 
 /// Leases the next task: gold mixed in at the experiment's rate, none once the quota is met.
@@ -137,16 +164,18 @@ pub fn check_may_label(caller: &Caller) -> Result<(), AppError> {
     refuse_paused(caller)
 }
 
-/// After a label is stored: the trainer's progress (marking completion at the quota) and,
+/// After a label is stored: the trainer's progress (marking completion at the quota) and
+/// labels in all, and,
 /// for a gold answer, the pause rule.
 pub async fn after_label(
     state: &AppState,
     caller: &Caller,
     task: &TaskRow,
-) -> Result<Progress, AppError> {
+) -> Result<(Progress, i64), AppError> {
     let row = state.experiment_or_404(task.experiment_id).await?;
     let config = experiment_config(&row);
-    let progress = progress(state, caller.id, &row).await?;
+    let (in_experiment, overall) = state.store.label_counts_of(caller.id, row.id).await?;
+    let progress = progress_at(&row, in_experiment);
     if progress.completed {
         // Enrol first: an API trainer who never joined still gets a record of completion.
         state
@@ -174,7 +203,7 @@ pub async fn after_label(
             }
         }
     }
-    Ok(progress)
+    Ok((progress, overall))
 }
 
 fn task_id(raw: &str) -> Result<TaskId, AppError> {

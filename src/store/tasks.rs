@@ -81,7 +81,8 @@ impl Store {
     ///
     /// Order: a task this trainer already holds; then tasks this trainer has not skipped;
     /// then gold tasks first if `prefer_gold`, else last; then tasks already in progress;
-    /// then the highest priority; then the oldest. Skipped: tasks this trainer labelled,
+    /// then the highest priority; then tasks nobody holds before those held (by the
+    /// latest lease expiry); then the oldest. Skipped: tasks this trainer labelled,
     /// tasks whose labels plus other trainers' live leases already meet the redundancy
     /// wanted, tasks of experiments that are not running, and the ids in `exclude`.
     /// Because gold and skipped tasks are only ordered, never filtered, nobody is told
@@ -312,8 +313,9 @@ pub(super) struct LeaseRequest {
 
 /// Leases the next task inside the writer's open transaction (see [`Store::lease_next_task`]
 /// for the order). The common case — one experiment, no gold wanted, the trainer holding no
-/// lease — walks the `tasks_queue` index in order and stops at the first task that fits;
-/// anything else, or nothing found that way, takes the full ordering over every open task.
+/// live lease — walks the `tasks_queue` index in order and stops at the first task that
+/// fits; anything else, or nothing found that way, takes the full ordering over every open
+/// task (which also hands a trainer back the task they hold).
 pub(super) async fn lease_next_in(
     conn: &mut SqliteConnection,
     req: &LeaseRequest,
@@ -322,43 +324,36 @@ pub(super) async fn lease_next_in(
     let exclude_json = serde_json::to_string(&req.exclude.iter().map(|t| t.0).collect::<Vec<_>>())
         .unwrap_or_else(|_| "[]".into());
     if let (Some(experiment), false) = (req.experiment, req.prefer_gold) {
-        let holds: Option<i64> = sqlx::query_scalar(
-            "SELECT 1 FROM leases WHERE trainer_id = ? AND expires_at > ? LIMIT 1",
+        let leased: Option<i64> = sqlx::query_scalar(
+            "INSERT INTO leases (task_id, trainer_id, expires_at)
+             SELECT t.id, ?1, ?2 FROM tasks t INDEXED BY tasks_queue
+             WHERE t.experiment_id = ?3 AND t.gold_choice IS NULL
+               AND t.labels_count < t.redundancy
+               AND NOT EXISTS (SELECT 1 FROM leases h WHERE h.trainer_id = ?1
+                               AND h.expires_at > ?5)
+               AND EXISTS (SELECT 1 FROM experiments e WHERE e.id = ?3
+                           AND e.status IN ('running', 'finished'))
+               AND t.id NOT IN (SELECT value FROM json_each(?4))
+               AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id
+                               AND l.trainer_id = ?1)
+               AND NOT EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id
+                               AND s.trainer_id = ?1)
+               AND t.labels_count + (SELECT COUNT(*) FROM leases o WHERE o.task_id = t.id
+                    AND o.expires_at > ?5) < t.redundancy
+             ORDER BY t.labels_count DESC, t.priority DESC, t.leased_at ASC, t.id ASC
+             LIMIT 1
+             ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
+             RETURNING task_id",
         )
         .bind(req.trainer.0)
+        .bind(now + req.ttl_ms)
+        .bind(experiment.0)
+        .bind(&exclude_json)
         .bind(now)
         .fetch_optional(&mut *conn)
         .await?;
-        if holds.is_none() {
-            let leased: Option<i64> = sqlx::query_scalar(
-                "INSERT INTO leases (task_id, trainer_id, expires_at)
-                 SELECT t.id, ?1, ?2 FROM tasks t INDEXED BY tasks_queue
-                 WHERE t.experiment_id = ?3 AND t.gold_choice IS NULL
-                   AND t.labels_count < t.redundancy
-                   AND EXISTS (SELECT 1 FROM experiments e WHERE e.id = ?3
-                               AND e.status IN ('running', 'finished'))
-                   AND t.id NOT IN (SELECT value FROM json_each(?4))
-                   AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id
-                                   AND l.trainer_id = ?1)
-                   AND NOT EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id
-                                   AND s.trainer_id = ?1)
-                   AND t.labels_count + (SELECT COUNT(*) FROM leases o WHERE o.task_id = t.id
-                        AND o.expires_at > ?5) < t.redundancy
-                 ORDER BY t.labels_count DESC, t.priority DESC, t.id ASC
-                 LIMIT 1
-                 ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
-                 RETURNING task_id",
-            )
-            .bind(req.trainer.0)
-            .bind(now + req.ttl_ms)
-            .bind(experiment.0)
-            .bind(&exclude_json)
-            .bind(now)
-            .fetch_optional(&mut *conn)
-            .await?;
-            if let Some(id) = leased {
-                return Ok(Some(TaskId(id)));
-            }
+        if let Some(id) = leased {
+            return Ok(Some(TaskId(id)));
         }
     }
     let leased: Option<i64> = sqlx::query_scalar(
@@ -376,7 +371,7 @@ pub(super) async fn lease_next_in(
                   EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id AND s.trainer_id = ?1) ASC,
                   (t.gold_choice IS NOT NULL) = ?6 DESC,
                   CASE WHEN t.gold_choice IS NULL THEN t.labels_count ELSE 0 END DESC,
-                  t.priority DESC, t.id ASC
+                  t.priority DESC, t.leased_at ASC, t.id ASC
          LIMIT 1
          ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
          RETURNING task_id",
