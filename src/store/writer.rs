@@ -1,9 +1,4 @@
 //! The one writer: labels and leases queue here and are group-committed, many to a transaction, each answered only once the commit holding it is fsynced.
-//!
-//! SQLite takes one writer at a time. Many connections writing at once wait on each other
-//! with sleeps (the busy handler) and fsync once per row; one connection that drains a
-//! queue writes a whole batch under one lock and one fsync, so durability and throughput
-//! stop fighting. Reads stay on the pool (WAL lets them run beside the writer).
 
 use super::labels::{insert_label_in, LabelInsert, NewLabel};
 use super::tasks::{lease_next_in, LeaseRequest};
@@ -21,6 +16,11 @@ const MAX_BATCH: usize = 512;
 const QUEUE: usize = 8192;
 
 /// A handle to the writer task; cheap to clone.
+///
+/// SQLite takes one writer at a time. Many connections writing at once wait on each other
+/// with sleeps (the busy handler) and fsync once per row; one connection that drains a
+/// queue writes a whole batch under one lock and one fsync, so durability and throughput
+/// stop fighting. Reads stay on the pool (WAL lets them run beside the writer).
 #[derive(Clone, Debug)]
 pub(super) struct Writer {
     queue: mpsc::Sender<Message>,
