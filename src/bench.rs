@@ -205,7 +205,7 @@ pub struct EvaluativeReport {
 }
 
 /// A data directory under the system temp dir, removed on drop.
-struct TempDataDir(std::path::PathBuf);
+pub(crate) struct TempDataDir(pub(crate) std::path::PathBuf);
 
 impl Drop for TempDataDir {
     fn drop(&mut self) {

@@ -1,6 +1,7 @@
 //! The load benchmark: a real server training the default experiment, N simulated trainers over loopback HTTP, and a count of every acknowledged label.
 
 use crate::app::App;
+use crate::bench::TempDataDir;
 use crate::config::{Config, ExperimentConfig, Secret};
 use crate::domain::{ExperimentId, SegmentId};
 use crate::http::{hash_token, new_token};
@@ -58,15 +59,6 @@ pub struct ServeBenchReport {
 const OPEN_TASKS_PER_TRAINER: i64 = 4;
 /// Segments the worker must have stored before the trainers start.
 const MIN_SEGMENTS: usize = 4;
-
-/// A data directory under the system temp dir, removed on drop.
-struct TempDataDir(std::path::PathBuf);
-
-impl Drop for TempDataDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// Starts the server with the default experiment training, waits for its first segments,
 /// then drives the trainers for `seconds` and counts.
