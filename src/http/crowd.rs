@@ -113,14 +113,17 @@ pub async fn progress(
         .store
         .count_labels_in_experiment_by(trainer, experiment.id)
         .await?;
-    Ok(progress_at(experiment, labels))
+    Ok(progress_at(
+        experiment.id,
+        &experiment_config(experiment),
+        labels,
+    ))
 }
 
-/// Where a trainer with `labels` labels in `experiment` stands.
-fn progress_at(experiment: &ExperimentRow, labels: i64) -> Progress {
-    let config = experiment_config(experiment);
+/// Where a trainer with `labels` labels in an experiment with `config` stands.
+fn progress_at(experiment: ExperimentId, config: &ExperimentConfig, labels: i64) -> Progress {
     Progress {
-        experiment_id: experiment.id,
+        experiment_id: experiment,
         labels,
         quota: config.quota,
         completed: config.quota.is_some_and(|q| labels >= q as i64),
@@ -139,11 +142,16 @@ pub async fn hand_out(
     let mut gold_rate = 0.0;
     if let Some(id) = experiment {
         let row = state.experiment_or_404(id).await?;
-        let progress = progress(state, caller.id, &row).await?;
+        let config = experiment_config(&row);
+        let labels = state
+            .store
+            .count_labels_in_experiment_by(caller.id, id)
+            .await?;
+        let progress = progress_at(id, &config, labels);
         if progress.completed {
             return Ok(HandOut::QuotaMet(progress));
         }
-        gold_rate = experiment_config(&row).gold_rate;
+        gold_rate = config.gold_rate;
     }
     let prefer_gold = gold_rate > 0.0 && rand::thread_rng().gen_bool(gold_rate.clamp(0.0, 1.0));
     let ttl_ms = (state.config.lease_ttl_secs * 1000) as i64;
@@ -175,7 +183,7 @@ pub async fn after_label(
     let row = state.experiment_or_404(task.experiment_id).await?;
     let config = experiment_config(&row);
     let (in_experiment, overall) = state.store.label_counts_of(caller.id, row.id).await?;
-    let progress = progress_at(&row, in_experiment);
+    let progress = progress_at(row.id, &config, in_experiment);
     if progress.completed {
         // Enrol first: an API trainer who never joined still gets a record of completion.
         state
