@@ -267,9 +267,9 @@ async fn submit_label(
         }
         None => None,
     };
-    let outcome = state
+    let stored = state
         .store
-        .insert_label(&NewLabel {
+        .store_label(&NewLabel {
             task,
             trainer: caller.id,
             choice,
@@ -277,7 +277,7 @@ async fn submit_label(
             idempotency_key,
         })
         .await?;
-    let (status, label_id) = match outcome {
+    let (status, label_id) = match stored.outcome {
         LabelInsert::Inserted(id) => (StatusCode::CREATED, id),
         LabelInsert::Replayed(id) => (StatusCode::OK, id),
         LabelInsert::AlreadyLabelled => {
@@ -292,15 +292,15 @@ async fn submit_label(
         )))
         }
     };
-    let row = state
-        .store
-        .task(task)
-        .await?
+    // The writer read the task and the caller's counts in the label's own transaction.
+    let row = stored
+        .task
         .ok_or_else(|| AppError::NotFound(format!("no task with id {task}")))?;
     if status == StatusCode::CREATED {
         state.workers.wake(row.experiment_id);
     }
-    let (progress, labels_by_you) = crowd::after_label(&state, &caller, &row).await?;
+    let labels_by_you = stored.labels_overall;
+    let progress = crowd::after_label(&state, &caller, &row, stored.labels_in_experiment).await?;
     Ok((
         status,
         Json(LabelReceipt {

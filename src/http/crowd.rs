@@ -4,7 +4,7 @@ use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, Caller};
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
-use crate::store::{ExperimentRow, TaskRow, TrainerStatus};
+use crate::store::{ExperimentRow, Lease, LeaseRequest, TaskRow, TrainerStatus};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
@@ -140,31 +140,36 @@ pub async fn hand_out(
     refuse_paused(caller)?;
     let experiment = scope(state, caller.id, asked).await?;
     let mut gold_rate = 0.0;
+    let mut quota = None;
+    let mut config = None;
     if let Some(id) = experiment {
         let row = state.experiment_or_404(id).await?;
-        let config = experiment_config(&row);
-        let labels = state
-            .store
-            .count_labels_in_experiment_by(caller.id, id)
-            .await?;
-        let progress = progress_at(id, &config, labels);
-        if progress.completed {
-            return Ok(HandOut::QuotaMet(progress));
-        }
-        gold_rate = config.gold_rate;
+        let parsed = experiment_config(&row);
+        gold_rate = parsed.gold_rate;
+        quota = parsed.quota.map(|q| q as i64);
+        config = Some(parsed);
     }
     let prefer_gold = gold_rate > 0.0 && rand::thread_rng().gen_bool(gold_rate.clamp(0.0, 1.0));
     let ttl_ms = (state.config.lease_ttl_secs * 1000) as i64;
-    Ok(
-        match state
-            .store
-            .lease_next_task(caller.id, experiment, exclude, prefer_gold, ttl_ms)
-            .await?
-        {
-            Some(task) => HandOut::Task(task),
-            None => HandOut::Nothing,
-        },
-    )
+    // The quota check and the lease are one job of the writer: no count query on the pool.
+    let lease = state
+        .store
+        .lease_task(LeaseRequest {
+            trainer: caller.id,
+            experiment,
+            exclude: exclude.to_vec(),
+            prefer_gold,
+            ttl_ms,
+            quota,
+        })
+        .await?;
+    Ok(match (lease, experiment, config) {
+        (Lease::Task(task), _, _) => HandOut::Task(task),
+        (Lease::QuotaMet { labels }, Some(id), Some(config)) => {
+            HandOut::QuotaMet(progress_at(id, &config, labels))
+        }
+        (Lease::Nothing | Lease::QuotaMet { .. }, _, _) => HandOut::Nothing,
+    })
 }
 
 /// Refuses labels from paused trainers (before anything is written).
@@ -172,17 +177,16 @@ pub fn check_may_label(caller: &Caller) -> Result<(), AppError> {
     refuse_paused(caller)
 }
 
-/// After a label is stored: the trainer's progress (marking completion at the quota) and
-/// labels in all, and,
-/// for a gold answer, the pause rule.
+/// After a label is stored: the trainer's progress from their `in_experiment` labels
+/// (marking completion at the quota) and, for a gold answer, the pause rule.
 pub async fn after_label(
     state: &AppState,
     caller: &Caller,
     task: &TaskRow,
-) -> Result<(Progress, i64), AppError> {
+    in_experiment: i64,
+) -> Result<Progress, AppError> {
     let row = state.experiment_or_404(task.experiment_id).await?;
     let config = experiment_config(&row);
-    let (in_experiment, overall) = state.store.label_counts_of(caller.id, row.id).await?;
     let progress = progress_at(row.id, &config, in_experiment);
     if progress.completed {
         // Enrol first: an API trainer who never joined still gets a record of completion.
@@ -211,7 +215,7 @@ pub async fn after_label(
             }
         }
     }
-    Ok((progress, overall))
+    Ok(progress)
 }
 
 fn task_id(raw: &str) -> Result<TaskId, AppError> {

@@ -90,7 +90,7 @@ impl Store {
         }
         let mut cap = 0;
         for conn in &mut held {
-            cap = super::writer::cap_pages_in(conn, extra).await?;
+            cap = cap_pages_in(conn, extra).await?;
         }
         // The writer's own connection (labels and leases) too.
         cap = cap.max(self.writer().cap_pages(extra).await?);
@@ -103,5 +103,29 @@ impl Store {
             .fetch_all(self.pool())
             .await?;
         Ok(rows.join("; "))
+    }
+}
+
+/// Sets `PRAGMA max_page_count` on one pool connection: `extra` pages above its current
+/// size, or SQLite's own ceiling for `None`; returns the cap in force.
+async fn cap_pages_in(
+    conn: &mut sqlx::SqliteConnection,
+    extra: Option<u64>,
+) -> Result<u64, StoreError> {
+    let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
+        .fetch_one(&mut *conn)
+        .await?;
+    let sql = format!("PRAGMA max_page_count = {}", page_cap(pages, extra));
+    Ok(sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql))
+        .fetch_one(&mut *conn)
+        .await? as u64)
+}
+
+/// The page cap for a database of `pages` pages: `extra` above it, or SQLite's own ceiling
+/// for `None` (it refuses a cap below the current size anyway).
+pub(super) fn page_cap(pages: i64, extra: Option<u64>) -> u64 {
+    match extra {
+        Some(extra) => pages.max(0) as u64 + extra,
+        None => 4_294_967_294,
     }
 }

@@ -1,8 +1,8 @@
 //! Labels: one row per answer, written by the group-committing writer with its task's counter (a trigger) in the same transaction.
 
+use super::tasks::{task_on, TaskRow};
 use super::{now_ms, Store, StoreError};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
-use sqlx::SqliteConnection;
 
 #[derive(Debug, Clone)]
 pub struct NewLabel {
@@ -27,6 +27,17 @@ pub enum LabelInsert {
     Full,
     /// No such task.
     NoTask,
+}
+
+/// A label's outcome, with what the answer to its trainer needs, read in its transaction.
+#[derive(Debug, Clone)]
+pub struct LabelStored {
+    pub outcome: LabelInsert,
+    /// The task labelled, when the label is stored (now, or before for a replay).
+    pub task: Option<TaskRow>,
+    /// Labels the trainer has given in the task's experiment, and in all (0 without a task).
+    pub labels_in_experiment: i64,
+    pub labels_overall: i64,
 }
 
 #[derive(Debug, Clone)]
@@ -87,6 +98,12 @@ impl Store {
     /// Stores a label durably and counts it on its task: through the group-committing
     /// writer, so the answer comes only after the commit holding it is fsynced.
     pub async fn insert_label(&self, label: &NewLabel) -> Result<LabelInsert, StoreError> {
+        Ok(self.store_label(label).await?.outcome)
+    }
+
+    /// Like [`Store::insert_label`], with the task and the trainer's label counts as of
+    /// the same commit (what the answer to the trainer shows).
+    pub async fn store_label(&self, label: &NewLabel) -> Result<LabelStored, StoreError> {
         self.writer().insert_label(label.clone()).await
     }
 
@@ -206,60 +223,73 @@ impl Store {
     }
 }
 
-/// Inserts one label inside the writer's open transaction. The `labels_counted` trigger
-/// counts it on its task and ends the trainer's lease in the same statement.
-pub(super) async fn insert_label_in(
-    conn: &mut SqliteConnection,
+/// Inserts one label inside the writer's open transaction, with the task's row when the
+/// label is stored now or was before (a replay). The `labels_counted` trigger counts it on
+/// its task and ends the trainer's lease in the same statement.
+pub(super) fn insert_label_on(
+    conn: &rusqlite::Connection,
     label: &NewLabel,
-) -> Result<LabelInsert, StoreError> {
-    let inserted: Option<i64> = sqlx::query_scalar(
-        "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
-         idempotency_key, created_at)
-         SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5 FROM tasks t WHERE t.id = ?6
-           AND (t.labels_count < t.redundancy
-                OR EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1))
-         ON CONFLICT DO NOTHING RETURNING id",
-    )
-    .bind(label.trainer.0)
-    .bind(label.choice.as_str())
-    .bind(label.response_ms)
-    .bind(&label.idempotency_key)
-    .bind(now_ms())
-    .bind(label.task.0)
-    .fetch_optional(&mut *conn)
-    .await?;
+) -> rusqlite::Result<(LabelInsert, Option<TaskRow>)> {
+    use rusqlite::{params, OptionalExtension};
+    let inserted: Option<i64> = conn
+        .prepare_cached(
+            "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
+             idempotency_key, created_at)
+             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5 FROM tasks t WHERE t.id = ?6
+               AND (t.labels_count < t.redundancy
+                    OR EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1))
+             ON CONFLICT DO NOTHING RETURNING id",
+        )?
+        .query_row(
+            params![
+                label.trainer.0,
+                label.choice.as_str(),
+                label.response_ms,
+                label.idempotency_key,
+                now_ms(),
+                label.task.0
+            ],
+            |r| r.get(0),
+        )
+        .optional()?;
     if let Some(id) = inserted {
-        return Ok(LabelInsert::Inserted(id));
+        return Ok((LabelInsert::Inserted(id), task_on(conn, label.task)?));
     }
     // Not stored: say why (rare, so three cheap lookups are fine).
     if let Some(key) = &label.idempotency_key {
-        let first: Option<i64> = sqlx::query_scalar(
-            "SELECT id FROM labels WHERE trainer_id = ? AND idempotency_key = ?",
-        )
-        .bind(label.trainer.0)
-        .bind(key)
-        .fetch_optional(&mut *conn)
-        .await?;
+        let first: Option<i64> = conn
+            .prepare_cached("SELECT id FROM labels WHERE trainer_id = ? AND idempotency_key = ?")?
+            .query_row(params![label.trainer.0, key], |r| r.get(0))
+            .optional()?;
         if let Some(first) = first {
-            return Ok(LabelInsert::Replayed(first));
+            return Ok((LabelInsert::Replayed(first), task_on(conn, label.task)?));
         }
     }
-    let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM tasks WHERE id = ?")
-        .bind(label.task.0)
-        .fetch_optional(&mut *conn)
-        .await?;
-    if exists.is_none() {
-        return Ok(LabelInsert::NoTask);
+    if task_on(conn, label.task)?.is_none() {
+        return Ok((LabelInsert::NoTask, None));
     }
-    let labelled: Option<i64> =
-        sqlx::query_scalar("SELECT id FROM labels WHERE task_id = ? AND trainer_id = ?")
-            .bind(label.task.0)
-            .bind(label.trainer.0)
-            .fetch_optional(&mut *conn)
-            .await?;
-    Ok(if labelled.is_some() {
-        LabelInsert::AlreadyLabelled
-    } else {
-        LabelInsert::Full
-    })
+    let labelled: Option<i64> = conn
+        .prepare_cached("SELECT id FROM labels WHERE task_id = ? AND trainer_id = ?")?
+        .query_row(params![label.task.0, label.trainer.0], |r| r.get(0))
+        .optional()?;
+    Ok((
+        if labelled.is_some() {
+            LabelInsert::AlreadyLabelled
+        } else {
+            LabelInsert::Full
+        },
+        None,
+    ))
+}
+
+/// Labels a trainer gave, per experiment (read by the writer, which then keeps them).
+pub(super) fn label_counts_on(
+    conn: &rusqlite::Connection,
+    trainer: TrainerId,
+) -> rusqlite::Result<Vec<(ExperimentId, i64)>> {
+    let mut statement = conn.prepare_cached(
+        "SELECT experiment_id, COUNT(*) FROM labels WHERE trainer_id = ? GROUP BY experiment_id",
+    )?;
+    let rows = statement.query_map([trainer.0], |r| Ok((ExperimentId(r.get(0)?), r.get(1)?)))?;
+    rows.collect()
 }

@@ -19,12 +19,12 @@ pub use backup::{BackupError, BackupReport};
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
-pub use labels::{LabelDetail, LabelInsert, LabelRow, NewLabel};
+pub use labels::{LabelDetail, LabelInsert, LabelRow, LabelStored, NewLabel};
 pub use models::{MetricPoint, MetricSample, ModelKind, ModelRow};
 pub use quality::TrainerStats;
 pub use segments::{NewClientSegment, NewSegment, SegmentRow};
 pub use stats::ExperimentGauges;
-pub use tasks::{TaskRow, TaskTruth};
+pub use tasks::{Lease, LeaseRequest, TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
 pub use watch::{NewPress, NewWatchClip, PressBatchOutcome, PressRow, WatchClipRow};
 pub use writer::WriterStats;
@@ -65,14 +65,16 @@ impl Store {
             // a power cut as well as a killed process.
             .synchronous(SqliteSynchronous::Full)
             .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(true);
+            .foreign_keys(true)
+            // The writer's checkpointer thread checkpoints, outside every commit.
+            .pragma("wal_autocheckpoint", "0");
         let pool = SqlitePoolOptions::new()
             .max_connections(8)
             .connect_with(options.clone())
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
         let gate = std::sync::Arc::new(tokio::sync::Mutex::new(()));
-        let writer = writer::Writer::start(&options, gate.clone()).await?;
+        let writer = writer::Writer::start(&data_dir.join(DB_FILE), gate.clone())?;
         Ok(Store {
             pool,
             writer,

@@ -134,25 +134,12 @@ impl Store {
         experiment: ExperimentId,
         s: &NewSegment,
     ) -> Result<SegmentId, StoreError> {
-        let _write = self.write_gate().await;
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
-             data, true_return, clip_key, clip_meta, created_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
-        )
-        .bind(experiment.0)
-        .bind(s.policy_version)
-        .bind(s.env_seed)
-        .bind(s.start_step)
-        .bind(s.length)
-        .bind(&s.data_json)
-        .bind(s.true_return)
-        .bind(&s.clip_key)
-        .bind(&s.clip_meta_json)
-        .bind(now_ms())
-        .fetch_one(self.pool())
-        .await?;
-        Ok(SegmentId(id))
+        // Group-committed with the labels: the worker stores segments as fast as it rolls
+        // them out, and one transaction (and fsync) each held every label behind them.
+        self.writer()
+            .insert_segment(experiment, s.clone())
+            .await
+            .map(SegmentId)
     }
 
     pub async fn segment(&self, id: SegmentId) -> Result<Option<SegmentRow>, StoreError> {
@@ -231,4 +218,32 @@ impl Store {
         }
         Ok(clip)
     }
+}
+
+/// Inserts one segment inside the writer's open transaction; its id.
+pub(super) fn insert_segment_on(
+    conn: &rusqlite::Connection,
+    experiment: ExperimentId,
+    s: &NewSegment,
+) -> rusqlite::Result<i64> {
+    conn.prepare_cached(
+        "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
+         data, true_return, clip_key, clip_meta, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+    )?
+    .query_row(
+        rusqlite::params![
+            experiment.0,
+            s.policy_version,
+            s.env_seed,
+            s.start_step,
+            s.length,
+            s.data_json,
+            s.true_return,
+            s.clip_key,
+            s.clip_meta_json,
+            now_ms()
+        ],
+        |r| r.get(0),
+    )
 }

@@ -2,7 +2,6 @@
 
 use super::{now_ms, Store, StoreError};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
-use sqlx::SqliteConnection;
 
 /// Gold tasks are shown to every trainer once: their redundancy is unbounded in practice.
 pub const GOLD_REDUNDANCY: i64 = 1_000_000_000;
@@ -50,30 +49,24 @@ impl Store {
         priority: f64,
         redundancy: i64,
     ) -> Result<TaskId, StoreError> {
-        let _write = self.write_gate().await;
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id, priority,
-             redundancy, created_at) VALUES (?, 'pair', ?, ?, ?, ?, ?) RETURNING id",
-        )
-        .bind(experiment.0)
-        .bind(left.0)
-        .bind(right.0)
-        .bind(priority)
-        .bind(redundancy)
-        .bind(now_ms())
-        .fetch_one(self.pool())
-        .await?;
-        Ok(TaskId(id))
+        // Group-committed with the labels, like segments (the worker queues pairs one by one).
+        self.writer()
+            .insert_pair_task(NewPairTask {
+                experiment,
+                left,
+                right,
+                priority,
+                redundancy,
+            })
+            .await
+            .map(TaskId)
     }
 
     pub async fn task(&self, id: TaskId) -> Result<Option<TaskRow>, StoreError> {
-        let row: Option<Row> = sqlx::query_as(
-            "SELECT id, experiment_id, kind, left_segment_id, right_segment_id, labels_count,
-             redundancy FROM tasks WHERE id = ?",
-        )
-        .bind(id.0)
-        .fetch_optional(self.pool())
-        .await?;
+        let row: Option<Row> = sqlx::query_as(TASK_BY_ID)
+            .bind(id.0)
+            .fetch_optional(self.pool())
+            .await?;
         Ok(row.map(from_row))
     }
 
@@ -95,20 +88,26 @@ impl Store {
         prefer_gold: bool,
         ttl_ms: i64,
     ) -> Result<Option<TaskRow>, StoreError> {
-        let leased = self
-            .writer()
-            .lease(LeaseRequest {
+        let lease = self
+            .lease_task(LeaseRequest {
                 trainer,
                 experiment,
                 exclude: exclude.to_vec(),
                 prefer_gold,
                 ttl_ms,
+                quota: None,
             })
             .await?;
-        match leased {
-            Some(id) => self.task(id).await,
-            None => Ok(None),
-        }
+        Ok(match lease {
+            Lease::Task(task) => Some(task),
+            Lease::Nothing | Lease::QuotaMet { .. } => None,
+        })
+    }
+
+    /// Like [`Store::lease_next_task`], refusing a trainer who met `request.quota`, in the
+    /// same transaction as the lease.
+    pub async fn lease_task(&self, request: LeaseRequest) -> Result<Lease, StoreError> {
+        self.writer().lease(request).await
     }
 
     /// A trainer passes on a task: their lease is given back and the task comes back to
@@ -271,44 +270,124 @@ impl Store {
 }
 
 impl Store {
-    /// Queues many pairs at once in one transaction (for load benchmarks and bulk imports).
+    /// Queues many pairs at once, in one statement group-committed with the labels (for
+    /// load benchmarks and bulk imports).
     pub async fn insert_pair_tasks(
         &self,
         experiment: ExperimentId,
         pairs: &[(SegmentId, SegmentId)],
         redundancy: i64,
     ) -> Result<u64, StoreError> {
-        let _write = self.write_gate().await;
-        let mut tx = self.pool().begin().await?;
-        let now = now_ms();
-        let mut inserted = 0;
-        for (left, right) in pairs {
-            inserted += sqlx::query(
-                "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id,
-                 priority, redundancy, created_at) VALUES (?, 'pair', ?, ?, 0, ?, ?)",
-            )
-            .bind(experiment.0)
-            .bind(left.0)
-            .bind(right.0)
-            .bind(redundancy)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
-        }
-        tx.commit().await?;
-        Ok(inserted)
+        self.writer()
+            .insert_pair_tasks(experiment, pairs.to_vec(), redundancy)
+            .await
     }
+}
+
+/// Queues many pairs inside the writer's open transaction, in one statement: a row per
+/// element of a JSON array of id pairs. How many were queued.
+pub(super) fn insert_pair_tasks_on(
+    conn: &rusqlite::Connection,
+    experiment: ExperimentId,
+    pairs: &[(SegmentId, SegmentId)],
+    redundancy: i64,
+) -> rusqlite::Result<u64> {
+    let pairs_json =
+        serde_json::to_string(&pairs.iter().map(|(l, r)| [l.0, r.0]).collect::<Vec<_>>())
+            .map_err(|e| rusqlite::Error::ToSqlConversionFailure(e.into()))?;
+    let inserted = conn
+        .prepare_cached(
+            "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id,
+             priority, redundancy, created_at)
+             SELECT ?1, 'pair', value ->> 0, value ->> 1, 0, ?2, ?3 FROM json_each(?4)",
+        )?
+        .execute(rusqlite::params![
+            experiment.0,
+            redundancy,
+            now_ms(),
+            pairs_json
+        ])?;
+    Ok(inserted as u64)
+}
+
+/// A pair queued for trainers.
+#[derive(Debug, Clone)]
+pub(super) struct NewPairTask {
+    pub experiment: ExperimentId,
+    pub left: SegmentId,
+    pub right: SegmentId,
+    pub priority: f64,
+    pub redundancy: i64,
+}
+
+/// Queues one pair inside the writer's open transaction; its id.
+pub(super) fn insert_pair_task_on(
+    conn: &rusqlite::Connection,
+    t: &NewPairTask,
+) -> rusqlite::Result<i64> {
+    conn.prepare_cached(
+        "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id, priority,
+         redundancy, created_at) VALUES (?, 'pair', ?, ?, ?, ?, ?) RETURNING id",
+    )?
+    .query_row(
+        rusqlite::params![
+            t.experiment.0,
+            t.left.0,
+            t.right.0,
+            t.priority,
+            t.redundancy,
+            now_ms()
+        ],
+        |r| r.get(0),
+    )
 }
 
 /// What a trainer asks for when they want their next task.
 #[derive(Debug, Clone)]
-pub(super) struct LeaseRequest {
+pub struct LeaseRequest {
     pub trainer: TrainerId,
     pub experiment: Option<ExperimentId>,
     pub exclude: Vec<TaskId>,
     pub prefer_gold: bool,
     pub ttl_ms: i64,
+    /// The experiment's quota: a trainer who has given this many labels in `experiment`
+    /// gets [`Lease::QuotaMet`] instead of a task.
+    pub quota: Option<i64>,
+}
+
+/// What asking for the next task got.
+#[derive(Debug, Clone)]
+pub enum Lease {
+    /// This task, leased to the trainer.
+    Task(TaskRow),
+    /// Nothing to do now.
+    Nothing,
+    /// The trainer met the quota, with this many labels in the experiment.
+    QuotaMet { labels: i64 },
+}
+
+const TASK_BY_ID: &str = "SELECT id, experiment_id, kind, left_segment_id, right_segment_id,
+     labels_count, redundancy FROM tasks WHERE id = ?";
+
+/// One task's row on the writer's connection.
+pub(super) fn task_on(
+    conn: &rusqlite::Connection,
+    id: TaskId,
+) -> rusqlite::Result<Option<TaskRow>> {
+    use rusqlite::OptionalExtension;
+    conn.prepare_cached(TASK_BY_ID)?
+        .query_row([id.0], |r| {
+            Ok(from_row((
+                r.get(0)?,
+                r.get(1)?,
+                r.get(2)?,
+                r.get(3)?,
+                r.get(4)?,
+                r.get(5)?,
+                r.get(6)?,
+            )))
+        })
+        .optional()
 }
 
 /// Leases the next task inside the writer's open transaction (see [`Store::lease_next_task`]
@@ -316,16 +395,18 @@ pub(super) struct LeaseRequest {
 /// live lease — walks the `tasks_queue` index in order and stops at the first task that
 /// fits; anything else, or nothing found that way, takes the full ordering over every open
 /// task (which also hands a trainer back the task they hold).
-pub(super) async fn lease_next_in(
-    conn: &mut SqliteConnection,
+pub(super) fn lease_next_on(
+    conn: &rusqlite::Connection,
     req: &LeaseRequest,
-) -> Result<Option<TaskId>, StoreError> {
+) -> rusqlite::Result<Option<TaskId>> {
+    use rusqlite::{params, OptionalExtension};
     let now = now_ms();
     let exclude_json = serde_json::to_string(&req.exclude.iter().map(|t| t.0).collect::<Vec<_>>())
         .unwrap_or_else(|_| "[]".into());
     if let (Some(experiment), false) = (req.experiment, req.prefer_gold) {
-        let leased: Option<i64> = sqlx::query_scalar(
-            "INSERT INTO leases (task_id, trainer_id, expires_at)
+        let leased: Option<i64> = conn
+            .prepare_cached(
+                "INSERT INTO leases (task_id, trainer_id, expires_at)
              SELECT t.id, ?1, ?2 FROM tasks t INDEXED BY tasks_queue
              WHERE t.experiment_id = ?3 AND t.gold_choice IS NULL
                AND t.labels_count < t.redundancy
@@ -344,20 +425,25 @@ pub(super) async fn lease_next_in(
              LIMIT 1
              ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
              RETURNING task_id",
-        )
-        .bind(req.trainer.0)
-        .bind(now + req.ttl_ms)
-        .bind(experiment.0)
-        .bind(&exclude_json)
-        .bind(now)
-        .fetch_optional(&mut *conn)
-        .await?;
+            )?
+            .query_row(
+                params![
+                    req.trainer.0,
+                    now + req.ttl_ms,
+                    experiment.0,
+                    exclude_json,
+                    now
+                ],
+                |r| r.get(0),
+            )
+            .optional()?;
         if let Some(id) = leased {
             return Ok(Some(TaskId(id)));
         }
     }
-    let leased: Option<i64> = sqlx::query_scalar(
-        "INSERT INTO leases (task_id, trainer_id, expires_at)
+    let leased: Option<i64> = conn
+        .prepare_cached(
+            "INSERT INTO leases (task_id, trainer_id, expires_at)
          SELECT t.id, ?1, ?2 FROM tasks t JOIN experiments e ON e.id = t.experiment_id
          WHERE e.status IN ('running', 'finished')
            AND (?3 IS NULL OR t.experiment_id = ?3)
@@ -375,14 +461,18 @@ pub(super) async fn lease_next_in(
          LIMIT 1
          ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
          RETURNING task_id",
-    )
-    .bind(req.trainer.0)
-    .bind(now + req.ttl_ms)
-    .bind(req.experiment.map(|e| e.0))
-    .bind(&exclude_json)
-    .bind(now)
-    .bind(req.prefer_gold)
-    .fetch_optional(&mut *conn)
-    .await?;
+        )?
+        .query_row(
+            params![
+                req.trainer.0,
+                now + req.ttl_ms,
+                req.experiment.map(|e| e.0),
+                exclude_json,
+                now,
+                req.prefer_gold
+            ],
+            |r| r.get(0),
+        )
+        .optional()?;
     Ok(leased.map(TaskId))
 }

@@ -1,26 +1,44 @@
-//! The one writer: labels and leases queue here and are group-committed, many to a transaction, each answered only once the commit holding it is fsynced.
+//! The one writer: labels, leases, segments and pairs queue here and are group-committed, many to a transaction, each answered only once the commit holding it is fsynced.
 
-use super::labels::{insert_label_in, LabelInsert, NewLabel};
-use super::tasks::{lease_next_in, LeaseRequest};
+use super::labels::{insert_label_on, LabelInsert, LabelStored, NewLabel};
+use super::segments::{insert_segment_on, NewSegment};
+use super::tasks::{
+    insert_pair_task_on, insert_pair_tasks_on, lease_next_on, task_on, Lease, LeaseRequest,
+    NewPairTask,
+};
 use super::StoreError;
-use crate::domain::TaskId;
-use sqlx::sqlite::SqliteConnectOptions;
-use sqlx::{ConnectOptions, Connection, SqliteConnection};
+use crate::domain::{ExperimentId, SegmentId, TrainerId};
+use rusqlite::Connection;
+use std::collections::HashMap;
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot, Mutex};
 
 /// Most jobs committed in one transaction: bounds how long one commit holds the lock.
 const MAX_BATCH: usize = 512;
 /// Jobs waiting beyond this make senders wait (backpressure, not unbounded memory).
 const QUEUE: usize = 8192;
+/// Trainers whose label counts the writer keeps; past this it forgets them all and counts
+/// again as they come back, so memory stays bounded by the active crowd.
+const MAX_COUNTED_TRAINERS: usize = 50_000;
+/// The remembered counts are dropped this often and read again from the table, so a label
+/// written by another process (an import against the same file) is counted within a minute.
+const COUNTS_MAX_AGE: Duration = Duration::from_secs(60);
 
-/// A handle to the writer task; cheap to clone.
+/// A handle to the writer thread; cheap to clone.
 ///
 /// SQLite takes one writer at a time. Many connections writing at once wait on each other
 /// with sleeps (the busy handler) and fsync once per row; one connection that drains a
 /// queue writes a whole batch under one lock and one fsync, so durability and throughput
-/// stop fighting. Reads stay on the pool (WAL lets them run beside the writer).
+/// stop fighting. The writer runs on its own OS thread with its own connection and cached
+/// prepared statements: a statement costs SQLite's work only, not two thread hand-offs as
+/// through the async pool. Reads stay on the pool (WAL lets them run beside the writer).
+///
+/// It also answers what a trainer's next request needs from the same transaction — the
+/// leased task's row, the labelled task's row, the trainer's label counts (kept in memory:
+/// every label is written here) — so labelling touches the pool not at all.
 #[derive(Clone, Debug)]
 pub(super) struct Writer {
     queue: mpsc::Sender<Message>,
@@ -45,6 +63,10 @@ pub struct WriterStats {
 enum Work {
     Label(NewLabel),
     Lease(LeaseRequest),
+    Segment(ExperimentId, NewSegment),
+    PairTask(NewPairTask),
+    /// Many pairs of one experiment, with one redundancy.
+    PairTasks(ExperimentId, Vec<(SegmentId, SegmentId)>, i64),
     /// `PRAGMA max_page_count` on the writer's connection: `extra` pages above the current
     /// size, or SQLite's ceiling for `None` (tests of a full disk).
     CapPages(Option<u64>),
@@ -52,8 +74,12 @@ enum Work {
 
 #[derive(Debug)]
 enum Done {
-    Label(LabelInsert),
-    Lease(Option<TaskId>),
+    Label(LabelStored),
+    Lease(Lease),
+    /// The id of a new row.
+    Id(i64),
+    /// Rows written.
+    Rows(u64),
     Pages(u64),
 }
 
@@ -71,15 +97,20 @@ enum Message {
 }
 
 impl Writer {
-    /// Opens the writer's own connection and starts its task on the current runtime.
-    pub(super) async fn start(
-        options: &SqliteConnectOptions,
-        gate: Arc<Mutex<()>>,
-    ) -> Result<Writer, StoreError> {
-        let conn = options.connect().await?;
+    /// Opens the writer's own connection to `path` and starts its thread.
+    pub(super) fn start(path: &Path, gate: Arc<Mutex<()>>) -> Result<Writer, StoreError> {
+        let conn = open(path).map_err(store_error)?;
         let (queue, jobs) = mpsc::channel(QUEUE);
         let stats = Arc::new(Counters::default());
-        tokio::spawn(run(conn, jobs, gate, stats.clone()));
+        let thread_stats = stats.clone();
+        let checkpoints = start_checkpointer(path)?;
+        std::thread::Builder::new()
+            .name("store-writer".into())
+            .spawn(move || {
+                run(Session::new(conn), jobs, gate, thread_stats);
+                // Ends the checkpointer once the last commit is in.
+                drop(checkpoints);
+            })?;
         Ok(Writer { queue, stats })
     }
 
@@ -90,16 +121,49 @@ impl Writer {
         }
     }
 
-    pub(super) async fn insert_label(&self, label: NewLabel) -> Result<LabelInsert, StoreError> {
+    pub(super) async fn insert_label(&self, label: NewLabel) -> Result<LabelStored, StoreError> {
         match self.submit(Work::Label(label)).await? {
-            Done::Label(outcome) => Ok(outcome),
+            Done::Label(stored) => Ok(stored),
             _ => Err(mismatch()),
         }
     }
 
-    pub(super) async fn lease(&self, request: LeaseRequest) -> Result<Option<TaskId>, StoreError> {
+    pub(super) async fn lease(&self, request: LeaseRequest) -> Result<Lease, StoreError> {
         match self.submit(Work::Lease(request)).await? {
-            Done::Lease(task) => Ok(task),
+            Done::Lease(lease) => Ok(lease),
+            _ => Err(mismatch()),
+        }
+    }
+
+    pub(super) async fn insert_segment(
+        &self,
+        experiment: ExperimentId,
+        segment: NewSegment,
+    ) -> Result<i64, StoreError> {
+        match self.submit(Work::Segment(experiment, segment)).await? {
+            Done::Id(id) => Ok(id),
+            _ => Err(mismatch()),
+        }
+    }
+
+    pub(super) async fn insert_pair_task(&self, task: NewPairTask) -> Result<i64, StoreError> {
+        match self.submit(Work::PairTask(task)).await? {
+            Done::Id(id) => Ok(id),
+            _ => Err(mismatch()),
+        }
+    }
+
+    pub(super) async fn insert_pair_tasks(
+        &self,
+        experiment: ExperimentId,
+        pairs: Vec<(SegmentId, SegmentId)>,
+        redundancy: i64,
+    ) -> Result<u64, StoreError> {
+        match self
+            .submit(Work::PairTasks(experiment, pairs, redundancy))
+            .await?
+        {
+            Done::Rows(n) => Ok(n),
             _ => Err(mismatch()),
         }
     }
@@ -133,37 +197,86 @@ fn mismatch() -> StoreError {
     StoreError::Protocol("the writer answered a job with another job's result".into())
 }
 
-async fn run(
-    mut conn: SqliteConnection,
+/// The writer's connection, with the pool's durability settings.
+fn open(path: &Path) -> rusqlite::Result<Connection> {
+    let conn = Connection::open(path)?;
+    conn.busy_timeout(Duration::from_secs(10))?;
+    // The pool made the file WAL already; saying so again costs nothing and keeps this
+    // connection right on its own.
+    let _mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
+    // FULL: a commit is fsynced before it returns, so an acknowledged label survives a
+    // power cut as well as a killed process.
+    conn.pragma_update(None, "synchronous", "FULL")?;
+    conn.pragma_update(None, "foreign_keys", true)?;
+    // The checkpointer thread checkpoints (see `start_checkpointer`).
+    conn.pragma_update(None, "wal_autocheckpoint", 0)?;
+    // 16 MiB of page cache (SQLite's default is 2 MiB): the task queue's index and the
+    // label tables' hot pages stay in memory instead of being read back on every batch.
+    conn.pragma_update(None, "cache_size", -16_384)?;
+    // Statement journals (each insert with a trigger or ON CONFLICT keeps one) in memory,
+    // not in a temporary file.
+    conn.pragma_update(None, "temp_store", "MEMORY")?;
+    // Keep each cached statement's plan: without this, SQLite recompiles a statement on
+    // nearly every step once a bound value might change its plan (a bound value compared
+    // with the partial index's terms does), which was a third of the writer's time.
+    conn.set_db_config(
+        rusqlite::config::DbConfig::SQLITE_DBCONFIG_ENABLE_QPSG,
+        true,
+    )?;
+    conn.set_prepared_statement_cache_capacity(32);
+    Ok(conn)
+}
+
+/// How often the WAL is copied back into the database file.
+const CHECKPOINT_EVERY: Duration = Duration::from_millis(250);
+
+/// Checkpoints the WAL on a thread and connection of its own, every [`CHECKPOINT_EVERY`],
+/// until the returned sender is dropped. Every connection of the store turns SQLite's
+/// automatic checkpoints off (`wal_autocheckpoint = 0`): done automatically, a checkpoint
+/// runs inside whichever commit crosses the threshold — mostly the writer's, which then
+/// holds every trainer waiting on it while the database file is written and fsynced. A
+/// passive checkpoint from here never blocks the writer, which goes on appending to the WAL.
+fn start_checkpointer(path: &Path) -> Result<std::sync::mpsc::Sender<()>, StoreError> {
+    let conn = open(path).map_err(store_error)?;
+    let (stop, stopped) = std::sync::mpsc::channel::<()>();
+    std::thread::Builder::new()
+        .name("store-checkpoint".into())
+        .spawn(move || {
+            while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                stopped.recv_timeout(CHECKPOINT_EVERY)
+            {
+                let done: rusqlite::Result<(i64, i64, i64)> =
+                    conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| {
+                        Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+                    });
+                if let Err(e) = done {
+                    tracing::warn!(error = %e, "WAL checkpoint failed; retrying");
+                }
+            }
+        })?;
+    Ok(stop)
+}
+
+fn run(
+    mut session: Session,
     mut queue: mpsc::Receiver<Message>,
     gate: Arc<Mutex<()>>,
     stats: Arc<Counters>,
 ) {
     let mut batch: Vec<Job> = Vec::with_capacity(MAX_BATCH);
     let mut closing = None;
-    while let Some(message) = queue.recv().await {
+    while let Some(message) = queue.blocking_recv() {
         match message {
             Message::Job(job) => batch.push(job),
             Message::Close(done) => closing = Some(done),
         }
-        while closing.is_none() && batch.len() < MAX_BATCH {
-            match queue.try_recv() {
-                Ok(Message::Job(job)) => batch.push(job),
-                Ok(Message::Close(done)) => closing = Some(done),
-                Err(_) => break,
-            }
-        }
+        drain(&mut queue, &mut batch, &mut closing);
         if !batch.is_empty() {
-            let _write = gate.lock().await;
+            // A plain thread, not a runtime's: blocking on the async gate is allowed here.
+            let _write = gate.blocking_lock();
             // Jobs that queued while the gate was taken join this batch.
-            while closing.is_none() && batch.len() < MAX_BATCH {
-                match queue.try_recv() {
-                    Ok(Message::Job(job)) => batch.push(job),
-                    Ok(Message::Close(done)) => closing = Some(done),
-                    Err(_) => break,
-                }
-            }
-            commit(&mut conn, &mut batch, &stats).await;
+            drain(&mut queue, &mut batch, &mut closing);
+            session.commit(&mut batch, &stats);
         }
         if let Some(done) = closing.take() {
             queue.close();
@@ -171,102 +284,311 @@ async fn run(
             while let Ok(Message::Job(job)) = queue.try_recv() {
                 let _ = job.reply.send(Err(StoreError::PoolClosed));
             }
-            let _ = conn.close().await;
+            drop(session);
             let _ = done.send(());
             return;
         }
     }
-    let _ = conn.close().await;
 }
 
-/// Commits a batch in one transaction and answers every job. If any job or the commit
-/// fails, the batch is rolled back and each job runs alone, so one bad job cannot take the
-/// others down and no answer claims what was not committed.
-async fn commit(conn: &mut SqliteConnection, batch: &mut Vec<Job>, stats: &Counters) {
-    if batch.len() > 1 {
-        if let Ok(results) = run_together(conn, batch).await {
-            stats.commits.fetch_add(1, Ordering::Relaxed);
-            stats
-                .jobs
-                .fetch_add(results.len() as u64, Ordering::Relaxed);
-            for (job, done) in batch.drain(..).zip(results) {
-                let _ = job.reply.send(Ok(done));
+/// Moves what is queued into `batch`, up to a full batch or a close.
+fn drain(
+    queue: &mut mpsc::Receiver<Message>,
+    batch: &mut Vec<Job>,
+    closing: &mut Option<oneshot::Sender<()>>,
+) {
+    while closing.is_none() && batch.len() < MAX_BATCH {
+        match queue.try_recv() {
+            Ok(Message::Job(job)) => batch.push(job),
+            Ok(Message::Close(done)) => *closing = Some(done),
+            Err(_) => break,
+        }
+    }
+}
+
+/// Labels one trainer gave: in all, and per experiment.
+#[derive(Debug, Default, Clone)]
+struct TrainerCounts {
+    overall: i64,
+    by_experiment: HashMap<ExperimentId, i64>,
+}
+
+impl TrainerCounts {
+    fn add(&mut self, experiment: ExperimentId, n: i64) {
+        self.overall += n;
+        *self.by_experiment.entry(experiment).or_default() += n;
+    }
+
+    fn in_experiment(&self, experiment: ExperimentId) -> i64 {
+        self.by_experiment.get(&experiment).copied().unwrap_or(0)
+    }
+}
+
+/// The connection and the label counts it keeps exact.
+///
+/// `committed` holds counts as of the last commit; `pending` what the open transaction
+/// added, merged on commit and dropped on rollback. A trainer's counts are read from the
+/// table before the first job of theirs touches it in a transaction, so the read never
+/// includes the transaction's own rows.
+struct Session {
+    conn: Connection,
+    committed: HashMap<TrainerId, TrainerCounts>,
+    pending: HashMap<TrainerId, TrainerCounts>,
+    counted_since: Instant,
+}
+
+impl Session {
+    fn new(conn: Connection) -> Session {
+        Session {
+            conn,
+            committed: HashMap::new(),
+            pending: HashMap::new(),
+            counted_since: Instant::now(),
+        }
+    }
+
+    /// Commits a batch in one transaction and answers every job. If any job or the commit
+    /// fails, the batch is rolled back and each job runs alone, so one bad job cannot take
+    /// the others down and no answer claims what was not committed.
+    fn commit(&mut self, batch: &mut Vec<Job>, stats: &Counters) {
+        if self.committed.len() > MAX_COUNTED_TRAINERS
+            || self.counted_since.elapsed() > COUNTS_MAX_AGE
+        {
+            self.committed.clear();
+            self.counted_since = Instant::now();
+        }
+        if batch.len() > 1 {
+            if let Ok(results) = self.transaction(batch.iter().map(|job| &job.work)) {
+                stats.commits.fetch_add(1, Ordering::Relaxed);
+                stats
+                    .jobs
+                    .fetch_add(results.len() as u64, Ordering::Relaxed);
+                for (job, done) in batch.drain(..).zip(results) {
+                    let _ = job.reply.send(Ok(done));
+                }
+                return;
             }
-            return;
+        }
+        for job in batch.drain(..) {
+            let result = self
+                .transaction(std::iter::once(&job.work))
+                .map(|mut done| done.remove(0));
+            if result.is_ok() {
+                stats.commits.fetch_add(1, Ordering::Relaxed);
+                stats.jobs.fetch_add(1, Ordering::Relaxed);
+            }
+            let _ = job.reply.send(result);
         }
     }
-    for job in batch.drain(..) {
-        let result = run_alone(conn, &job.work).await;
-        if result.is_ok() {
-            stats.commits.fetch_add(1, Ordering::Relaxed);
-            stats.jobs.fetch_add(1, Ordering::Relaxed);
-        }
-        let _ = job.reply.send(result);
-    }
-}
 
-async fn run_together(conn: &mut SqliteConnection, batch: &[Job]) -> Result<Vec<Done>, StoreError> {
-    let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
-    let mut results = Vec::with_capacity(batch.len());
-    for job in batch {
-        match execute(&mut tx, &job.work).await {
-            Ok(done) => results.push(done),
+    /// Runs `work` in one `BEGIN IMMEDIATE` transaction: all of it commits, or none.
+    fn transaction<'a>(
+        &mut self,
+        work: impl Iterator<Item = &'a Work>,
+    ) -> Result<Vec<Done>, StoreError> {
+        self.pending.clear();
+        let outcome = self.run_all(work);
+        if outcome.is_err() && !self.conn.is_autocommit() {
+            let _ = self.conn.execute_batch("ROLLBACK");
+        }
+        match outcome {
+            Ok(done) => {
+                for (trainer, added) in self.pending.drain() {
+                    let counts = self.committed.entry(trainer).or_default();
+                    for (experiment, n) in added.by_experiment {
+                        counts.add(experiment, n);
+                    }
+                }
+                Ok(done)
+            }
             Err(e) => {
-                let _ = tx.rollback().await;
-                return Err(e);
+                self.pending.clear();
+                Err(e)
             }
         }
     }
-    tx.commit().await?;
-    Ok(results)
+
+    fn run_all<'a>(
+        &mut self,
+        work: impl Iterator<Item = &'a Work>,
+    ) -> Result<Vec<Done>, StoreError> {
+        self.conn
+            .execute_batch("BEGIN IMMEDIATE")
+            .map_err(store_error)?;
+        let mut results = Vec::new();
+        for item in work {
+            results.push(self.execute(item)?);
+        }
+        self.conn.execute_batch("COMMIT").map_err(store_error)?;
+        Ok(results)
+    }
+
+    fn execute(&mut self, work: &Work) -> Result<Done, StoreError> {
+        Ok(match work {
+            Work::Label(label) => Done::Label(self.label(label)?),
+            Work::Lease(request) => Done::Lease(self.lease(request)?),
+            Work::Segment(experiment, segment) => {
+                Done::Id(insert_segment_on(&self.conn, *experiment, segment).map_err(store_error)?)
+            }
+            Work::PairTask(task) => {
+                Done::Id(insert_pair_task_on(&self.conn, task).map_err(store_error)?)
+            }
+            Work::PairTasks(experiment, pairs, redundancy) => Done::Rows(
+                insert_pair_tasks_on(&self.conn, *experiment, pairs, *redundancy)
+                    .map_err(store_error)?,
+            ),
+            Work::CapPages(extra) => Done::Pages(cap_pages_on(&self.conn, *extra)?),
+        })
+    }
+
+    fn label(&mut self, label: &NewLabel) -> Result<LabelStored, StoreError> {
+        self.load_counts(label.trainer)?;
+        let (outcome, task) = insert_label_on(&self.conn, label).map_err(store_error)?;
+        if let (LabelInsert::Inserted(_), Some(task)) = (outcome, &task) {
+            self.pending
+                .entry(label.trainer)
+                .or_default()
+                .add(task.experiment_id, 1);
+        }
+        let (labels_in_experiment, labels_overall) = match &task {
+            Some(task) => self.counts(label.trainer, task.experiment_id),
+            None => (0, 0),
+        };
+        Ok(LabelStored {
+            outcome,
+            task,
+            labels_in_experiment,
+            labels_overall,
+        })
+    }
+
+    fn lease(&mut self, request: &LeaseRequest) -> Result<Lease, StoreError> {
+        if let (Some(experiment), Some(quota)) = (request.experiment, request.quota) {
+            self.load_counts(request.trainer)?;
+            let (labels, _) = self.counts(request.trainer, experiment);
+            if labels >= quota {
+                return Ok(Lease::QuotaMet { labels });
+            }
+        }
+        let leased = lease_next_on(&self.conn, request).map_err(store_error)?;
+        let task = match leased {
+            Some(id) => task_on(&self.conn, id).map_err(store_error)?,
+            None => None,
+        };
+        Ok(task.map_or(Lease::Nothing, Lease::Task))
+    }
+
+    /// Reads a trainer's counts from the table unless they are known.
+    fn load_counts(&mut self, trainer: TrainerId) -> Result<(), StoreError> {
+        if self.committed.contains_key(&trainer) {
+            return Ok(());
+        }
+        let mut counts = TrainerCounts::default();
+        for (experiment, n) in
+            super::labels::label_counts_on(&self.conn, trainer).map_err(store_error)?
+        {
+            counts.add(experiment, n);
+        }
+        self.committed.insert(trainer, counts);
+        Ok(())
+    }
+
+    /// Labels of `trainer` in `experiment` and in all, this transaction's included.
+    fn counts(&self, trainer: TrainerId, experiment: ExperimentId) -> (i64, i64) {
+        let sum = |c: Option<&TrainerCounts>| {
+            c.map_or((0, 0), |c| (c.in_experiment(experiment), c.overall))
+        };
+        let (a, b) = sum(self.committed.get(&trainer));
+        let (c, d) = sum(self.pending.get(&trainer));
+        (a + c, b + d)
+    }
 }
 
-async fn run_alone(conn: &mut SqliteConnection, work: &Work) -> Result<Done, StoreError> {
-    let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
-    match execute(&mut tx, work).await {
-        Ok(done) => {
-            tx.commit().await?;
-            Ok(done)
-        }
-        Err(e) => {
-            let _ = tx.rollback().await;
-            Err(e)
+/// Sets `PRAGMA max_page_count` on the writer's connection: `extra` pages above its current
+/// size, or SQLite's own ceiling for `None`; returns the cap in force.
+fn cap_pages_on(conn: &Connection, extra: Option<u64>) -> Result<u64, StoreError> {
+    let pages: i64 = conn
+        .query_row("PRAGMA page_count", [], |r| r.get(0))
+        .map_err(store_error)?;
+    let limit = super::backup::page_cap(pages, extra);
+    let cap: i64 = conn
+        .query_row(&format!("PRAGMA max_page_count = {limit}"), [], |r| {
+            r.get(0)
+        })
+        .map_err(store_error)?;
+    Ok(cap as u64)
+}
+
+/// An error of the writer's connection, shaped like the pool's so callers see one kind:
+/// SQLite's extended result code as the code (13 is a full disk).
+#[derive(Debug)]
+struct WriterDbError {
+    code: i32,
+    message: String,
+}
+
+impl std::fmt::Display for WriterDbError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "(code: {}) {}", self.code, self.message)
+    }
+}
+
+impl std::error::Error for WriterDbError {}
+
+impl sqlx::error::DatabaseError for WriterDbError {
+    fn message(&self) -> &str {
+        &self.message
+    }
+
+    fn code(&self) -> Option<std::borrow::Cow<'_, str>> {
+        Some(self.code.to_string().into())
+    }
+
+    fn as_error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
+        self
+    }
+
+    fn as_error_mut(&mut self) -> &mut (dyn std::error::Error + Send + Sync + 'static) {
+        self
+    }
+
+    fn into_error(self: Box<Self>) -> Box<dyn std::error::Error + Send + Sync + 'static> {
+        self
+    }
+
+    fn kind(&self) -> sqlx::error::ErrorKind {
+        use rusqlite::ffi;
+        match self.code {
+            ffi::SQLITE_CONSTRAINT_UNIQUE | ffi::SQLITE_CONSTRAINT_PRIMARYKEY => {
+                sqlx::error::ErrorKind::UniqueViolation
+            }
+            ffi::SQLITE_CONSTRAINT_FOREIGNKEY => sqlx::error::ErrorKind::ForeignKeyViolation,
+            ffi::SQLITE_CONSTRAINT_NOTNULL => sqlx::error::ErrorKind::NotNullViolation,
+            ffi::SQLITE_CONSTRAINT_CHECK => sqlx::error::ErrorKind::CheckViolation,
+            _ => sqlx::error::ErrorKind::Other,
         }
     }
 }
 
-async fn execute(conn: &mut SqliteConnection, work: &Work) -> Result<Done, StoreError> {
-    Ok(match work {
-        Work::Label(label) => Done::Label(insert_label_in(conn, label).await?),
-        Work::Lease(request) => Done::Lease(lease_next_in(conn, request).await?),
-        Work::CapPages(extra) => Done::Pages(cap_pages_in(conn, *extra).await?),
-    })
-}
-
-/// Sets `PRAGMA max_page_count` on one connection: `extra` pages above its current size, or
-/// SQLite's own ceiling for `None`; returns the cap in force.
-pub(super) async fn cap_pages_in(
-    conn: &mut SqliteConnection,
-    extra: Option<u64>,
-) -> Result<u64, StoreError> {
-    let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
-        .fetch_one(&mut *conn)
-        .await?;
-    // SQLite's own ceiling; it refuses a cap below the current size anyway.
-    let limit = match extra {
-        Some(extra) => pages as u64 + extra,
-        None => 4_294_967_294,
-    };
-    let sql = format!("PRAGMA max_page_count = {limit}");
-    Ok(sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql))
-        .fetch_one(&mut *conn)
-        .await? as u64)
+/// The store's error for one of the writer connection's.
+fn store_error(e: rusqlite::Error) -> StoreError {
+    match e {
+        rusqlite::Error::SqliteFailure(failure, message) => {
+            StoreError::Database(Box::new(WriterDbError {
+                code: failure.extended_code,
+                message: message.unwrap_or_else(|| failure.to_string()),
+            }))
+        }
+        other => StoreError::Protocol(format!("the writer's connection: {other}")),
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
-    use crate::store::{LabelInsert, NewExperiment, NewLabel, NewSegment, Role, Store};
+    use crate::store::{
+        LabelInsert, NewExperiment, NewLabel, NewSegment, Role, Store, WriterStats,
+    };
 
     struct Fixture {
         _dir: tempfile::TempDir,
@@ -346,6 +668,8 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn concurrent_labels_share_commits_and_every_acknowledged_one_is_stored() {
         let f = fixture(200, 50).await;
+        // The fixture's segments and pairs went through the writer too.
+        let before = f.store.writer_stats();
         let mut handles = Vec::new();
         for (i, task) in f.tasks.iter().enumerate() {
             let store = f.store.clone();
@@ -362,7 +686,11 @@ mod tests {
         assert_eq!(inserted, 200);
         let stored = f.store.label_ids(ExperimentId(1)).await.expect("ids");
         assert_eq!(stored.len(), 200);
-        let stats = f.store.writer_stats();
+        let after = f.store.writer_stats();
+        let stats = WriterStats {
+            commits: after.commits - before.commits,
+            jobs: after.jobs - before.jobs,
+        };
         assert_eq!(stats.jobs, 200);
         assert!(
             stats.commits < stats.jobs / 2,
@@ -423,5 +751,83 @@ mod tests {
             .insert_label(&label(f.tasks[1], f.trainers[0]))
             .await;
         assert!(matches!(after, Err(sqlx::Error::PoolClosed)), "{after:?}");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn label_counts_come_back_exact_even_when_a_batch_is_rolled_back() {
+        let f = fixture(30, 3).await;
+        let mut handles = Vec::new();
+        for (i, task) in f.tasks.iter().take(30).enumerate() {
+            let store = f.store.clone();
+            // Trainer 0 gives ten labels; one label of trainer 1 names no such trainer, so
+            // its batch is rolled back and run again job by job.
+            let trainer = match i % 3 {
+                1 if i == 4 => TrainerId(9_999),
+                n => f.trainers[n],
+            };
+            let job = label(*task, trainer);
+            handles.push(tokio::spawn(async move {
+                (trainer, store.store_label(&job).await)
+            }));
+        }
+        let mut seen: Vec<(TrainerId, i64, i64)> = Vec::new();
+        for handle in handles {
+            let (trainer, stored) = handle.await.expect("join");
+            if let Ok(stored) = stored {
+                assert!(matches!(stored.outcome, LabelInsert::Inserted(_)));
+                assert_eq!(stored.labels_in_experiment, stored.labels_overall);
+                seen.push((trainer, stored.labels_in_experiment, stored.labels_overall));
+            }
+        }
+        for (n, trainer) in f.trainers.iter().enumerate() {
+            let mut counts: Vec<i64> = seen
+                .iter()
+                .filter(|(t, _, _)| t == trainer)
+                .map(|(_, c, _)| *c)
+                .collect();
+            counts.sort_unstable();
+            let given = if n == 1 { 9 } else { 10 };
+            // Each label saw the trainer's count including itself: 1, 2, …, given.
+            assert_eq!(counts, (1..=given).collect::<Vec<i64>>(), "trainer {n}");
+            assert_eq!(
+                f.store
+                    .count_labels_by_trainer(*trainer)
+                    .await
+                    .expect("count"),
+                given
+            );
+        }
+    }
+
+    #[tokio::test]
+    async fn a_trainer_at_the_quota_gets_no_lease() {
+        let f = fixture(5, 1).await;
+        let trainer = f.trainers[0];
+        let request = |quota| crate::store::LeaseRequest {
+            trainer,
+            experiment: Some(ExperimentId(1)),
+            exclude: Vec::new(),
+            prefer_gold: false,
+            ttl_ms: 60_000,
+            quota,
+        };
+        for _ in 0..2 {
+            let lease = f.store.lease_task(request(Some(2))).await.expect("lease");
+            let crate::store::Lease::Task(task) = lease else {
+                panic!("expected a task, got {lease:?}");
+            };
+            f.store
+                .insert_label(&label(task.id, trainer))
+                .await
+                .expect("label");
+        }
+        let lease = f.store.lease_task(request(Some(2))).await.expect("lease");
+        assert!(
+            matches!(lease, crate::store::Lease::QuotaMet { labels: 2 }),
+            "{lease:?}"
+        );
+        // Without a quota the same trainer is handed the next task.
+        let lease = f.store.lease_task(request(None)).await.expect("lease");
+        assert!(matches!(lease, crate::store::Lease::Task(_)), "{lease:?}");
     }
 }
