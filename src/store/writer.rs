@@ -11,7 +11,7 @@ use crate::domain::{ExperimentId, SegmentId, TrainerId};
 use rusqlite::Connection;
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot, Mutex};
@@ -86,7 +86,8 @@ enum Done {
 #[derive(Debug)]
 struct Job {
     work: Work,
-    reply: oneshot::Sender<Result<Done, StoreError>>,
+    /// `None` once answered (a lease answered before its commit).
+    reply: Option<oneshot::Sender<Result<Done, StoreError>>>,
 }
 
 #[derive(Debug)]
@@ -103,11 +104,18 @@ impl Writer {
         let (queue, jobs) = mpsc::channel(QUEUE);
         let stats = Arc::new(Counters::default());
         let thread_stats = stats.clone();
-        let checkpoints = start_checkpointer(path)?;
+        let restart_wanted = Arc::new(AtomicBool::new(false));
+        let checkpoints = start_checkpointer(path, restart_wanted.clone())?;
         std::thread::Builder::new()
             .name("store-writer".into())
             .spawn(move || {
-                run(Session::new(conn), jobs, gate, thread_stats);
+                run(
+                    Session::new(conn),
+                    jobs,
+                    gate,
+                    thread_stats,
+                    &restart_wanted,
+                );
                 // Ends the checkpointer once the last commit is in.
                 drop(checkpoints);
             })?;
@@ -186,7 +194,10 @@ impl Writer {
     async fn submit(&self, work: Work) -> Result<Done, StoreError> {
         let (reply, answer) = oneshot::channel();
         self.queue
-            .send(Message::Job(Job { work, reply }))
+            .send(Message::Job(Job {
+                work,
+                reply: Some(reply),
+            }))
             .await
             .map_err(|_| StoreError::PoolClosed)?;
         answer.await.map_err(|_| StoreError::PoolClosed)?
@@ -210,6 +221,11 @@ fn open(path: &Path) -> rusqlite::Result<Connection> {
     conn.pragma_update(None, "foreign_keys", true)?;
     // The checkpointer thread checkpoints (see `start_checkpointer`).
     conn.pragma_update(None, "wal_autocheckpoint", 0)?;
+    let _limit: i64 = conn.query_row(
+        &format!("PRAGMA journal_size_limit = {WAL_SIZE_LIMIT}"),
+        [],
+        |r| r.get(0),
+    )?;
     // 16 MiB of page cache (SQLite's default is 2 MiB): the task queue's index and the
     // label tables' hot pages stay in memory instead of being read back on every batch.
     conn.pragma_update(None, "cache_size", -16_384)?;
@@ -229,6 +245,12 @@ fn open(path: &Path) -> rusqlite::Result<Connection> {
 
 /// How often the WAL is copied back into the database file.
 const CHECKPOINT_EVERY: Duration = Duration::from_millis(250);
+/// WAL frames (pages) past which the writer restarts the WAL from its beginning: 64 MiB of
+/// 4 KiB pages. Passive checkpoints alone never get to: with writes going on, some reader
+/// or the writer always uses the WAL, so it only ever grows.
+const RESTART_WAL_FRAMES: i64 = 16_384;
+/// What the WAL file is cut back to when it restarts.
+const WAL_SIZE_LIMIT: i64 = 64 << 20;
 
 /// Checkpoints the WAL on a thread and connection of its own, every [`CHECKPOINT_EVERY`],
 /// until the returned sender is dropped. Every connection of the store turns SQLite's
@@ -236,7 +258,12 @@ const CHECKPOINT_EVERY: Duration = Duration::from_millis(250);
 /// runs inside whichever commit crosses the threshold — mostly the writer's, which then
 /// holds every trainer waiting on it while the database file is written and fsynced. A
 /// passive checkpoint from here never blocks the writer, which goes on appending to the WAL.
-fn start_checkpointer(path: &Path) -> Result<std::sync::mpsc::Sender<()>, StoreError> {
+/// Once the WAL is past [`RESTART_WAL_FRAMES`] it sets `restart_wanted`, and the writer,
+/// between two batches, finishes the checkpoint and restarts the WAL (see `Session::restart_wal`).
+fn start_checkpointer(
+    path: &Path,
+    restart_wanted: Arc<AtomicBool>,
+) -> Result<std::sync::mpsc::Sender<()>, StoreError> {
     let conn = open(path).map_err(store_error)?;
     let (stop, stopped) = std::sync::mpsc::channel::<()>();
     std::thread::Builder::new()
@@ -249,8 +276,12 @@ fn start_checkpointer(path: &Path) -> Result<std::sync::mpsc::Sender<()>, StoreE
                     conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| {
                         Ok((r.get(0)?, r.get(1)?, r.get(2)?))
                     });
-                if let Err(e) = done {
-                    tracing::warn!(error = %e, "WAL checkpoint failed; retrying");
+                match done {
+                    Ok((_, frames, _)) if frames >= RESTART_WAL_FRAMES => {
+                        restart_wanted.store(true, Ordering::Relaxed);
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; retrying"),
                 }
             }
         })?;
@@ -262,6 +293,7 @@ fn run(
     mut queue: mpsc::Receiver<Message>,
     gate: Arc<Mutex<()>>,
     stats: Arc<Counters>,
+    restart_wanted: &AtomicBool,
 ) {
     let mut batch: Vec<Job> = Vec::with_capacity(MAX_BATCH);
     let mut closing = None;
@@ -277,12 +309,17 @@ fn run(
             // Jobs that queued while the gate was taken join this batch.
             drain(&mut queue, &mut batch, &mut closing);
             session.commit(&mut batch, &stats);
+            if restart_wanted.swap(false, Ordering::Relaxed) {
+                session.restart_wal();
+            }
         }
         if let Some(done) = closing.take() {
             queue.close();
             // Jobs sent before the queue closed still get an answer.
             while let Ok(Message::Job(job)) = queue.try_recv() {
-                let _ = job.reply.send(Err(StoreError::PoolClosed));
+                if let Some(reply) = job.reply {
+                    let _ = reply.send(Err(StoreError::PoolClosed));
+                }
             }
             drop(session);
             let _ = done.send(());
@@ -347,6 +384,24 @@ impl Session {
         }
     }
 
+    /// Checkpoints what the checkpointer has not yet and restarts the WAL from its start (the
+    /// next commit then writes at its beginning, and the file is cut to [`WAL_SIZE_LIMIT`]).
+    /// It waits for readers of the pool to leave the WAL, so it runs only when the WAL is
+    /// large, between two batches, with the gate held: no other writer is in the way.
+    fn restart_wal(&self) {
+        let done: rusqlite::Result<(i64, i64, i64)> =
+            self.conn
+                .query_row("PRAGMA wal_checkpoint(RESTART)", [], |r| {
+                    Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+                });
+        match done {
+            Ok((0, _, _)) => {}
+            // Readers stayed too long; the checkpointer will ask again.
+            Ok((_, frames, _)) => tracing::debug!(frames, "the WAL could not restart yet"),
+            Err(e) => tracing::warn!(error = %e, "restarting the WAL failed"),
+        }
+    }
+
     /// Commits a batch in one transaction and answers every job. If any job or the commit
     /// fails, the batch is rolled back and each job runs alone, so one bad job cannot take
     /// the others down and no answer claims what was not committed.
@@ -358,36 +413,52 @@ impl Session {
             self.counted_since = Instant::now();
         }
         if batch.len() > 1 {
-            if let Ok(results) = self.transaction(batch.iter().map(|job| &job.work)) {
+            if let Ok(results) = self.transaction(batch, true) {
                 stats.commits.fetch_add(1, Ordering::Relaxed);
                 stats
                     .jobs
                     .fetch_add(results.len() as u64, Ordering::Relaxed);
                 for (job, done) in batch.drain(..).zip(results) {
-                    let _ = job.reply.send(Ok(done));
+                    if let (Some(reply), Some(done)) = (job.reply, done) {
+                        let _ = reply.send(Ok(done));
+                    }
                 }
                 return;
             }
         }
         for job in batch.drain(..) {
+            // A lease answered early from a batch that then failed is not run again: its
+            // lease went with the rollback, and its trainer may still label the task shown.
+            let Some(reply) = job.reply else {
+                continue;
+            };
+            let mut one = [Job {
+                work: job.work,
+                reply: None,
+            }];
             let result = self
-                .transaction(std::iter::once(&job.work))
-                .map(|mut done| done.remove(0));
+                .transaction(&mut one, false)
+                .and_then(|mut done| done.remove(0).ok_or_else(mismatch));
             if result.is_ok() {
                 stats.commits.fetch_add(1, Ordering::Relaxed);
                 stats.jobs.fetch_add(1, Ordering::Relaxed);
             }
-            let _ = job.reply.send(result);
+            let _ = reply.send(result);
         }
     }
 
-    /// Runs `work` in one `BEGIN IMMEDIATE` transaction: all of it commits, or none.
-    fn transaction<'a>(
+    /// Runs `jobs` in one `BEGIN IMMEDIATE` transaction: all of it commits, or none. With
+    /// `answer_leases_early`, a lease is answered as soon as it is made, before the commit
+    /// (its place in the result is then `None`): a lease is not a label, and losing one to
+    /// a crash or a failed commit only means the task is free again, which a lease running
+    /// out means anyway. The trainer then need not wait for the fsync to see their task.
+    fn transaction(
         &mut self,
-        work: impl Iterator<Item = &'a Work>,
-    ) -> Result<Vec<Done>, StoreError> {
+        jobs: &mut [Job],
+        answer_leases_early: bool,
+    ) -> Result<Vec<Option<Done>>, StoreError> {
         self.pending.clear();
-        let outcome = self.run_all(work);
+        let outcome = self.run_all(jobs, answer_leases_early);
         if outcome.is_err() && !self.conn.is_autocommit() {
             let _ = self.conn.execute_batch("ROLLBACK");
         }
@@ -408,16 +479,27 @@ impl Session {
         }
     }
 
-    fn run_all<'a>(
+    fn run_all(
         &mut self,
-        work: impl Iterator<Item = &'a Work>,
-    ) -> Result<Vec<Done>, StoreError> {
+        jobs: &mut [Job],
+        answer_leases_early: bool,
+    ) -> Result<Vec<Option<Done>>, StoreError> {
         self.conn
             .execute_batch("BEGIN IMMEDIATE")
             .map_err(store_error)?;
-        let mut results = Vec::new();
-        for item in work {
-            results.push(self.execute(item)?);
+        let mut results = Vec::with_capacity(jobs.len());
+        for job in jobs.iter_mut() {
+            let done = self.execute(&job.work)?;
+            match (answer_leases_early, &done, job.reply.take()) {
+                (true, Done::Lease(_), Some(reply)) => {
+                    let _ = reply.send(Ok(done));
+                    results.push(None);
+                }
+                (_, _, reply) => {
+                    job.reply = reply;
+                    results.push(Some(done));
+                }
+            }
         }
         self.conn.execute_batch("COMMIT").map_err(store_error)?;
         Ok(results)
