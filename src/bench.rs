@@ -43,8 +43,10 @@ pub struct EvaluativeBench {
     pub presses: Option<usize>,
     /// `None`: tamer for `evaluative`, reward shaping for `both`.
     pub rule: Option<Rule>,
-    pub credit: Credit,
-    /// Playback rate of the watched clips; `None`: the env's real time, `fps / clip_stride`.
+    /// `None`: the env's default (`learn::defaults`).
+    pub credit: Option<Credit>,
+    /// Playback rate of the watched clips; `None`: the env's default (`learn::defaults`:
+    /// 1 frame/s on cartpole, else real time, `fps / clip_stride`).
     pub watch_fps: Option<f32>,
     pub watch_seconds: f32,
     /// β, constant.
@@ -60,7 +62,7 @@ impl Default for EvaluativeBench {
         EvaluativeBench {
             presses: None,
             rule: None,
-            credit: Credit::Uniform,
+            credit: None,
             watch_fps: None,
             watch_seconds: 8.0,
             beta: 1.0,
@@ -140,6 +142,14 @@ impl Credit {
         match self {
             Credit::Uniform => "uniform",
             Credit::Gamma => "gamma",
+        }
+    }
+
+    /// The CLI name of a shape: any gamma is `gamma`.
+    pub fn of_shape(shape: CreditShape) -> Credit {
+        match shape {
+            CreditShape::Uniform => Credit::Uniform,
+            CreditShape::Gamma { .. } => Credit::Gamma,
         }
     }
 
@@ -387,8 +397,9 @@ impl EvaluativePlan {
             "--watch-seconds must be in (0, 600]; got {}",
             settings.watch_seconds
         );
-        let real_time = env.fps() / env.clip_stride().max(1) as f32;
-        let watch_fps = settings.watch_fps.unwrap_or(real_time);
+        let watch_fps = settings
+            .watch_fps
+            .unwrap_or_else(|| crate::learn::defaults::watch_fps(&options.env, env.as_ref()));
         ensure!(
             watch_fps.is_finite() && (0.1..=240.0).contains(&watch_fps),
             "--watch-fps must be 0.1-240 frames per second; got {watch_fps}"
@@ -405,12 +416,16 @@ impl EvaluativePlan {
             cfg.ppo.total_timesteps = usize::try_from(steps).context("--timesteps is too large")?;
         }
         let mut ev = EvaluativeLearning::new(
+            &options.env,
             rule.combination(),
             BetaSchedule::Constant {
                 initial: settings.beta,
             },
         );
-        ev.credit_shape = settings.credit.shape();
+        if let Some(credit) = settings.credit {
+            ev.credit_shape = credit.shape();
+        }
+        let credit = Credit::of_shape(ev.credit_shape);
         ev.silence = if settings.sabl {
             SilenceModel::Sabl
         } else {
@@ -433,6 +448,7 @@ impl EvaluativePlan {
             rule,
             settings: EvaluativeBench {
                 watch_fps: Some(watch_fps),
+                credit: Some(credit),
                 ..settings
             },
         })
@@ -485,7 +501,7 @@ fn learn_in_memory(
             presses: out.presses,
             pairs: out.pairs,
             rule: plan.rule.as_str(),
-            credit: plan.settings.credit.as_str(),
+            credit: plan.settings.credit.map_or("uniform", Credit::as_str),
             watch_fps: plan.run.display_fps,
             watch_seconds: plan.settings.watch_seconds,
             beta: plan.settings.beta,
@@ -729,16 +745,27 @@ mod tests {
     }
 
     #[test]
-    fn evaluative_defaults_to_tamer_at_the_envs_real_time_and_both_to_reward_shaping() {
+    fn evaluative_defaults_to_tamer_at_the_envs_watch_rate_and_both_to_reward_shaping() {
         let plan = EvaluativePlan::new(&options(FeedbackMode::Evaluative, None)).unwrap();
         assert_eq!(plan.rule, Rule::Tamer);
         assert_eq!((plan.run.presses, plan.run.pairs), (50, 0));
-        assert_eq!(plan.run.display_fps, 50.0);
-        assert_eq!(plan.run.watch_steps, 400);
+        // CartPole's default (`learn::defaults`): 1 frame/s with gamma credit.
+        assert_eq!(plan.run.display_fps, 1.0);
+        assert_eq!(plan.run.watch_steps, 8);
         assert_eq!(plan.run.eval_episodes, 20);
+        assert_eq!(plan.settings.credit, Some(Credit::Gamma));
+        let uniform = EvaluativeBench {
+            credit: Some(Credit::Uniform),
+            watch_fps: Some(50.0),
+            ..EvaluativeBench::default()
+        };
+        let plan = EvaluativePlan::new(&options(FeedbackMode::Evaluative, Some(uniform))).unwrap();
+        assert_eq!(plan.run.watch_steps, 400);
+        let ev = plan.cfg.evaluative.as_ref().expect("evaluative learner");
+        assert_eq!(ev.credit_shape, CreditShape::Uniform);
         let both = EvaluativeBench {
             presses: Some(120),
-            credit: Credit::Gamma,
+            credit: Some(Credit::Gamma),
             sabl: true,
             ..EvaluativeBench::default()
         };
@@ -761,6 +788,13 @@ mod tests {
         let plan = EvaluativePlan::new(&hopper).unwrap();
         assert_eq!(plan.run.display_fps, 31.25);
         assert_eq!(plan.run.watch_steps, 250);
+        assert_eq!(plan.settings.credit, Some(Credit::Uniform));
+        // mountaincar: real time (30 fps), gamma credit.
+        let mut car = options(FeedbackMode::Evaluative, None);
+        car.env = "mountaincar".into();
+        let plan = EvaluativePlan::new(&car).unwrap();
+        assert_eq!(plan.run.display_fps, 30.0);
+        assert_eq!(plan.settings.credit, Some(Credit::Gamma));
     }
 
     #[test]

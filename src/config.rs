@@ -426,7 +426,8 @@ pub enum Combination {
 pub enum CreditShape {
     /// Equal weight on every frame (Deep TAMER).
     Uniform,
-    /// Weight by the density of a Gamma(shape, scale) reaction delay at each frame's delay
+    /// Weight by the probability of a Gamma(shape, scale) reaction delay from each frame's
+    /// time on screen to the press's (`learn::evaluative::CreditWindow::credit`)
     /// (classic TAMER, Knox & Stone 2009: shape 2, scale 0.28 s).
     Gamma { shape: f32, scale: f32 },
 }
@@ -487,7 +488,9 @@ pub struct EvaluativeConfig {
     /// (Deep TAMER: 4.0 s to 0.2 s), uniformly.
     pub credit_from_s: f32,
     pub credit_to_s: f32,
-    pub credit_shape: CreditShape,
+    /// `None` takes the environment's default (`learn::defaults`: gamma on cartpole and
+    /// mountaincar, uniform elsewhere).
+    pub credit_shape: Option<CreditShape>,
     /// Length of one watched clip, in seconds of playback (5-10 s).
     pub watch_seconds: f32,
     /// Playback rate of watch clips in frames per second; `None` takes the environment's
@@ -511,7 +514,7 @@ impl Default for EvaluativeConfig {
             vocabulary: FeedbackWord::good_bad(),
             credit_from_s: 4.0,
             credit_to_s: 0.2,
-            credit_shape: CreditShape::Uniform,
+            credit_shape: None,
             watch_seconds: 8.0,
             watch_fps: None,
             combination: Combination::Tamer { temperature: 0.0 },
@@ -592,7 +595,7 @@ impl EvaluativeConfig {
                 return Err(format!("watch_fps must be 1-120; got {fps}"));
             }
         }
-        if let CreditShape::Gamma { shape, scale } = self.credit_shape {
+        if let Some(CreditShape::Gamma { shape, scale }) = self.credit_shape {
             if !(1.0..=10.0).contains(&shape) || !(0.01..=5.0).contains(&scale) {
                 return Err(format!(
                     "credit_shape: gamma needs shape 1-10 and scale 0.01-5 s; got {shape}, {scale}"

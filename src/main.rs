@@ -243,10 +243,11 @@ struct LearnArgs {
     /// policy_shaping [default: tamer for evaluative, reward_shaping for both].
     #[arg(long)]
     rule: Option<String>,
-    /// How a press's credit spreads over 4.0-0.2 s before it: uniform | gamma [default: uniform].
+    /// How a press's credit spreads over 4.0-0.2 s before it: uniform | gamma [default: the
+    /// env's, gamma on cartpole and mountaincar, uniform elsewhere].
     #[arg(long)]
     credit: Option<String>,
-    /// Playback rate of watched clips [default: the env's real time].
+    /// Playback rate of watched clips [default: the env's, 1 on cartpole, else real time].
     #[arg(long, allow_negative_numbers = true)]
     watch_fps: Option<f32>,
     /// Seconds per watched clip [default: 8].
@@ -283,10 +284,7 @@ impl LearnArgs {
             Some(EvaluativeBench {
                 presses: self.presses,
                 rule: self.rule.as_deref().map(Rule::parse).transpose()?,
-                credit: match self.credit.as_deref() {
-                    Some(name) => Credit::parse(name)?,
-                    None => defaults.credit,
-                },
+                credit: self.credit.as_deref().map(Credit::parse).transpose()?,
                 watch_fps: self.watch_fps,
                 watch_seconds: self.watch_seconds.unwrap_or(defaults.watch_seconds),
                 beta: self.beta.unwrap_or(defaults.beta),

@@ -1,6 +1,8 @@
 //! Per-environment default hyperparameters, all in one table: PPO's settings and the feedback segment length.
 
+use super::hmodel::HConfig;
 use super::ppo::PpoConfig;
+use crate::config::CreditShape;
 
 /// What an experiment on an environment starts from unless its config says otherwise.
 #[derive(Clone, Debug)]
@@ -15,6 +17,23 @@ pub struct EnvDefaults {
     /// The reward model sees actions (the paper's r̂(o, a)); when false r̂ depends on the
     /// observation only (`RewardConfig::use_actions`).
     pub reward_uses_actions: bool,
+    /// Evaluative feedback: how a press's credit spreads over its window unless the
+    /// experiment (`credit_shape`) or `bench learn --credit` says otherwise.
+    pub credit_shape: CreditShape,
+    /// Evaluative feedback: the Ĥ network and its fits.
+    pub h: HConfig,
+    /// Evaluative feedback: playback rate of watch clips, frames per second, unless the
+    /// experiment (`watch_fps`) or `bench learn --watch-fps` says otherwise; `None`: real
+    /// time (see [`watch_fps`]).
+    pub watch_fps: Option<f32>,
+}
+
+/// The rate `env_id`'s watch clips play at by default: its [`EnvDefaults::watch_fps`], else
+/// real time, `fps / clip_stride`.
+pub fn watch_fps(env_id: &str, env: &dyn crate::sim::Env) -> f32 {
+    env_defaults(env_id)
+        .watch_fps
+        .unwrap_or_else(|| env.fps() / env.clip_stride().max(1) as f32)
 }
 
 /// CleanRL's `ppo_continuous_action.py` settings: one batch of 2048 steps, 10 epochs of
@@ -170,11 +189,56 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         ),
         _ => (ppo.clone(), true),
     };
+    // Evaluative feedback. Figures are `clicker bench learn --env ID --feedback evaluative
+    // --labels N --seed S` (the simulated teacher of REFERENCE §3), seeds 0 / 1 / 2 (3 / 4).
+    // Gamma credit is classic TAMER's Gamma(2, 0.28 s) reaction delay: the posterior of which
+    // frame a press was about, given the frames' time on screen (`CreditWindow::credit`).
+    let gamma = CreditShape::Gamma {
+        shape: 2.0,
+        scale: 0.28,
+    };
+    let (credit_shape, h, watch_fps) = match env_id {
+        // 1,000 presses at real time (30 fps). Uniform credit −165.1 / −118.9 / −200.0;
+        // gamma −120.6 / −105.8 / −114.2 (−200.0 / −137.4) with Ĥ's lr 1e-3. lr 2e-3:
+        // −103.8 / −111.8 / −112.4 (−154.3 / −115.5), mean of five −119.6 instead of −135.6
+        // (uniform with 2e-3: −105.1 / −125.1 / −171.8). With the frame-time gamma credit and
+        // Ĥ's L2 1e-3 (the defaults now): −104.3 / −125.4 / −113.7 (−123.9 / −133.5), mean
+        // −120.1 (L2 1e-4: −130.5 / −116.1 / −107.0; lr 1e-3: −148.7 / −108.9 / −114.3).
+        // Also tried with the old gamma credit: 600 or 900 steps per refit (−133.8 / −131.7 /
+        // −115.2, −111.9 / −125.9 / −137.5), lr 3e-3 (−103.6 / −134.0 / −114.8), playback at
+        // 10 / 15 fps (seed 1 −131.4 / −130.2).
+        "mountaincar" => (
+            gamma,
+            HConfig {
+                learning_rate: 2e-3,
+                ..HConfig::default()
+            },
+            None,
+        ),
+        // 400 presses. At real time (50 fps) a credit window spans ~20–190 steps whose
+        // actions flip every few steps, so most credited (s, a) carry the wrong label: uniform
+        // 467.8 / 106.2 / 36.7 (69.0 / 31.7), gamma 85.5 / 335.2 / 30.5 (19.7 / 30.4), and no
+        // Ĥ setting tried (lr, steps, refits, L2, width, softmax acting) balanced on most
+        // seeds. Played at 1 frame/s, one step a second, the gamma posterior is two frames
+        // wide: the judged step and the one before. The teacher judges about once a second
+        // either way, so a press still costs ~1.25 s of watching (trainer time 500–526 s).
+        // 1 fps with gamma and Ĥ's L2 1e-3 (the defaults): 464.8 / 500 / 176.5 (135.7 /
+        // 478.2), mean 351; L2 1e-4 266.5 / 68.0 / 299.9, 3e-3 227.6 / 248.0 / 144.3; 2 fps
+        // 180.3 / 97.8 / 341.9; 1 fps with the old gamma credit (no weight on the frame on
+        // screen at the press) 343.2 / 36.1 / 87.3; softmax acting (T 0.3) 424.2 / 226.7 /
+        // 163.9; Ĥ width 32 / 128, 600 steps a refit, refits every 10 presses: all lower.
+        "cartpole" => (gamma, HConfig::default(), Some(1.0)),
+        // Deep TAMER's uniform window and real time elsewhere (not measured).
+        _ => (CreditShape::Uniform, HConfig::default(), None),
+    };
     EnvDefaults {
         ppo,
         segment_len,
         learned_ppo,
         reward_uses_actions,
+        credit_shape,
+        h,
+        watch_fps,
     }
 }
 

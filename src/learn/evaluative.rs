@@ -38,11 +38,15 @@ fn gamma_pdf(x: f32, k: f32, theta: f32) -> f32 {
 
 impl CreditWindow {
     /// Frames credited by a press while frame `frame` was on screen at `display_fps`, each
-    /// with its weight (uniform, summing to 1): frame `j` is credited when it came on
+    /// with its weight (summing to 1). Uniform: frame `j` is credited when it came on
     /// screen between `from_s` and `to_s` before frame `frame` did, i.e.
-    /// `frame − from_s·fps ≤ j ≤ frame − to_s·fps`. Empty when the press came too early in
-    /// the clip for any frame to qualify.
+    /// `frame − from_s·fps ≤ j ≤ frame − to_s·fps`, all alike. Gamma: see
+    /// [`CreditWindow::gamma_credit`]. Empty when the press came too early in the clip for
+    /// any frame to qualify.
     pub fn credit(&self, frame: usize, display_fps: f32) -> Vec<(usize, f32)> {
+        if let CreditShape::Gamma { shape, scale } = self.shape {
+            return self.gamma_credit(frame, display_fps, shape, scale);
+        }
         const EPS: f32 = 1e-4;
         let f = frame as f32;
         let first = (f - self.from_s * display_fps - EPS).ceil().max(0.0);
@@ -51,27 +55,48 @@ impl CreditWindow {
             return Vec::new();
         }
         let (first, last) = (first as usize, last as usize);
-        match self.shape {
-            CreditShape::Uniform => {
-                let n = (last - first + 1) as f32;
-                (first..=last).map(|j| (j, 1.0 / n)).collect()
-            }
-            CreditShape::Gamma { shape, scale } => {
-                // The delay since frame j came on screen, at the middle of its display.
-                let raw: Vec<(usize, f32)> = (first..=last)
-                    .map(|j| {
-                        let delay = (f - j as f32 - 0.5).max(0.0) / display_fps;
-                        (j, gamma_pdf(delay.max(self.to_s), shape, scale))
-                    })
-                    .collect();
-                let total: f32 = raw.iter().map(|(_, w)| w).sum();
-                if total <= 0.0 || !total.is_finite() {
-                    let n = raw.len() as f32;
-                    return raw.into_iter().map(|(j, _)| (j, 1.0 / n)).collect();
+        let n = (last - first + 1) as f32;
+        (first..=last).map(|j| (j, 1.0 / n)).collect()
+    }
+
+    /// Gamma credit: frame `j`'s weight is the probability that a judgement made while `j`
+    /// was on screen, followed by a Gamma(`shape`, `scale`) reaction delay within the
+    /// window, lands while `frame` is on screen (both instants uniform within their frames,
+    /// integrated on an 8 × 8 grid). At real time this is the density at each frame's
+    /// delay; played slowly, the frame on screen at the press gets its share too (with
+    /// 1 s frames a delay of 0.2–1 s often ends in the frame it began in).
+    fn gamma_credit(
+        &self,
+        frame: usize,
+        display_fps: f32,
+        shape: f32,
+        scale: f32,
+    ) -> Vec<(usize, f32)> {
+        const GRID: usize = 8;
+        let f = frame as f32;
+        let first = (f - self.from_s * display_fps - 1.0).floor().max(0.0) as usize;
+        let offsets: Vec<f32> = (0..GRID).map(|i| (i as f32 + 0.5) / GRID as f32).collect();
+        let mut out: Vec<(usize, f32)> = (first..=frame)
+            .filter_map(|j| {
+                let mut w = 0.0;
+                for a in &offsets {
+                    let press = (f + a) / display_fps;
+                    for b in &offsets {
+                        let delay = press - (j as f32 + b) / display_fps;
+                        if (self.to_s..=self.from_s).contains(&delay) {
+                            w += gamma_pdf(delay, shape, scale);
+                        }
+                    }
                 }
-                raw.into_iter().map(|(j, w)| (j, w / total)).collect()
-            }
+                (w > 0.0).then_some((j, w))
+            })
+            .collect();
+        let total: f32 = out.iter().map(|(_, w)| w).sum();
+        if total <= 0.0 || !total.is_finite() {
+            return Vec::new();
         }
+        out.iter_mut().for_each(|(_, w)| *w /= total);
+        out
     }
 }
 
@@ -564,6 +589,36 @@ mod tests {
         };
         let n = narrow.credit(50, 50.0);
         assert_eq!((n[0].0, n.last().unwrap().0, n.len()), (0, 25, 26));
+    }
+
+    #[test]
+    fn gamma_credit_is_where_a_judgement_before_the_press_began_on_screen() {
+        let w = CreditWindow {
+            shape: CreditShape::Gamma {
+                shape: 2.0,
+                scale: 0.28,
+            },
+            ..CreditWindow::default()
+        };
+        // Real time (50 fps): the weight peaks at the mode, 0.28 s (14 frames) before the
+        // press, and nothing is credited much inside the 0.2 s (10 frames) before it.
+        let fast = w.credit(300, 50.0);
+        let total: f32 = fast.iter().map(|(_, x)| x).sum();
+        assert!((total - 1.0).abs() < 1e-4, "{total}");
+        let peak = fast
+            .iter()
+            .fold((0, 0.0), |b, &(j, x)| if x > b.1 { (j, x) } else { b });
+        assert!((300 - 15..=300 - 13).contains(&peak.0), "{fast:?}");
+        assert!(fast
+            .iter()
+            .all(|&(j, _)| (300 - 201..=300 - 9).contains(&j)));
+        // 1 frame/s: a delay of 0.2-1 s often ends in the frame it began in, so the frame
+        // on screen at the press shares the credit with the one before it.
+        let slow = w.credit(5, 1.0);
+        let of = |j: usize| slow.iter().find(|x| x.0 == j).map_or(0.0, |x| x.1);
+        assert!(of(5) > 0.3 && of(4) > 0.3, "{slow:?}");
+        assert!(of(5) + of(4) > 0.9, "{slow:?}");
+        assert!(w.credit(0, 50.0).is_empty());
     }
 
     #[test]

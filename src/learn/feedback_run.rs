@@ -314,6 +314,7 @@ mod tuning {
         };
         let mut cfg = LearnerConfig::for_env(&env_id, seed);
         let mut ev = EvaluativeLearning::new(
+            &env_id,
             rule,
             BetaSchedule::Constant {
                 initial: env_f("BETA", 1.0) as f32,

@@ -30,7 +30,11 @@ impl Default for HConfig {
             learning_rate: 1e-3,
             steps: 300,
             batch: 256,
-            l2: 1e-4,
+            // 1e-3, not 1e-4: a few hundred presses label a few hundred states; the stronger
+            // pull towards 0 keeps Ĥ smooth between them (CartPole at 1 fps, seeds 0-2:
+            // 464.8 / 500 / 176.5 against 266.5 / 68.0 / 299.9; mountaincar no worse, see
+            // `learn::defaults`).
+            l2: 1e-3,
             max_samples: 200_000,
         }
     }

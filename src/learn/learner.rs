@@ -52,16 +52,18 @@ pub struct EvaluativeLearning {
 }
 
 impl EvaluativeLearning {
-    pub fn new(combination: Combination, beta: BetaSchedule) -> Self {
+    /// `env_id`'s defaults (credit shape, Ĥ) with the rule and β given.
+    pub fn new(env_id: &str, combination: Combination, beta: BetaSchedule) -> Self {
+        let defaults = super::defaults::env_defaults(env_id);
         EvaluativeLearning {
             combination,
             beta,
             credit_from_s: 4.0,
             credit_to_s: 0.2,
-            credit_shape: CreditShape::Uniform,
+            credit_shape: defaults.credit_shape,
             silence: SilenceModel::Ignore,
             use_env_reward: false,
-            h: HConfig::default(),
+            h: defaults.h,
             shaping_cell: 0.5,
         }
     }

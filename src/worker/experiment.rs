@@ -784,14 +784,16 @@ impl ExperimentWorker {
         Ok(out)
     }
 
-    /// Playback rate of watch clips: the experiment's, else the env's real time.
+    /// Playback rate of watch clips: the experiment's, else the env's default for watching.
     fn watch_fps(&self) -> f64 {
         match (
             self.config.evaluative.watch_fps,
             crate::sim::make(&self.env_id),
         ) {
             (Some(fps), _) => fps as f64,
-            (None, Some(env)) => (env.fps() / env.clip_stride().max(1) as f32) as f64,
+            (None, Some(env)) => {
+                crate::learn::defaults::watch_fps(&self.env_id, env.as_ref()) as f64
+            }
             (None, None) => 30.0,
         }
     }
@@ -944,6 +946,7 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig 
     };
     if config.feedback.wants_presses() {
         let ev = &config.evaluative;
+        let defaults = crate::learn::defaults::env_defaults(env_id);
         // TAMER alone would ignore the preferences: with both kinds, Ĥ shapes r̂ instead.
         let combination = match (config.feedback, ev.combination) {
             (FeedbackMode::Both, Combination::Tamer { .. }) => Combination::RewardShaping,
@@ -954,12 +957,12 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig 
             beta: ev.beta,
             credit_from_s: ev.credit_from_s,
             credit_to_s: ev.credit_to_s,
-            credit_shape: ev.credit_shape,
+            credit_shape: ev.credit_shape.unwrap_or(defaults.credit_shape),
             silence: ev.silence,
             use_env_reward: ev.use_env_reward,
             h: HConfig {
                 max_samples: H_SAMPLES,
-                ..HConfig::default()
+                ..defaults.h
             },
             shaping_cell: 0.5,
         });
