@@ -114,23 +114,13 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 
-    let http = reqwest::Client::builder()
-        .pool_max_idle_per_host(options.trainers)
-        .timeout(Duration::from_secs(30))
-        .build()?;
-    let url = app.url();
+    let addr = app.addr;
     let writes_before = store.writer_stats();
     let started = Instant::now();
     let deadline = started + Duration::from_secs_f64(options.seconds);
     let mut trainers = Vec::with_capacity(options.trainers);
     for (i, token) in tokens.into_iter().enumerate() {
-        trainers.push(tokio::spawn(run_trainer(
-            http.clone(),
-            url.clone(),
-            token,
-            i,
-            deadline,
-        )));
+        trainers.push(tokio::spawn(run_trainer(addr, token, i, deadline)));
     }
     let mut tally = Tally::default();
     for trainer in trainers {
@@ -268,56 +258,141 @@ struct Receipt {
 
 const CHOICES: [&str; 4] = ["left", "right", "equal", "cant_tell"];
 
+/// One trainer's HTTP/1.1 connection to the server: one request at a time, kept alive.
+///
+/// A plain hyper connection rather than reqwest's pooled client: the clients share the
+/// server's two cores, and every cycle a client spends is one the server does not get.
+struct Connection {
+    sender: hyper::client::conn::http1::SendRequest<http_body_util::Full<axum::body::Bytes>>,
+    host: String,
+    bearer: String,
+}
+
+impl Connection {
+    async fn open(addr: std::net::SocketAddr, token: &str) -> anyhow::Result<Connection> {
+        let stream = tokio::net::TcpStream::connect(addr).await?;
+        stream.set_nodelay(true)?;
+        let (sender, conn) =
+            hyper::client::conn::http1::handshake(hyper_util::rt::TokioIo::new(stream)).await?;
+        tokio::spawn(conn);
+        Ok(Connection {
+            sender,
+            host: addr.to_string(),
+            bearer: format!("Bearer {token}"),
+        })
+    }
+
+    /// Sends one request and reads the whole answer: its status and body.
+    async fn send(
+        &mut self,
+        method: axum::http::Method,
+        path: &str,
+        idempotency_key: Option<String>,
+        body: Option<String>,
+    ) -> anyhow::Result<(axum::http::StatusCode, axum::body::Bytes)> {
+        use axum::http::header;
+        use http_body_util::BodyExt;
+        let mut request = axum::http::Request::builder()
+            .method(method)
+            .uri(path)
+            .header(header::HOST, &self.host)
+            .header(header::AUTHORIZATION, &self.bearer);
+        if let Some(key) = idempotency_key {
+            request = request.header("idempotency-key", key);
+        }
+        if body.is_some() {
+            request = request.header(header::CONTENT_TYPE, "application/json");
+        }
+        let request = request.body(http_body_util::Full::new(axum::body::Bytes::from(
+            body.unwrap_or_default(),
+        )))?;
+        self.sender.ready().await?;
+        let answer = self.sender.send_request(request).await?;
+        let status = answer.status();
+        let body = answer.into_body().collect().await?.to_bytes();
+        Ok((status, body))
+    }
+}
+
 /// One trainer: next task, label it, repeat until the deadline. Every answer is timed.
 async fn run_trainer(
-    http: reqwest::Client,
-    url: String,
+    addr: std::net::SocketAddr,
     token: String,
     index: usize,
     deadline: Instant,
 ) -> Tally {
     let mut tally = Tally::default();
     let mut sequence = 0u64;
-    let next_url = format!("{url}/api/v1/tasks/next?experiment=1");
+    let mut connection = None;
     while Instant::now() < deadline {
+        let conn = match connection.as_mut() {
+            Some(conn) => conn,
+            None => match Connection::open(addr, &token).await {
+                Ok(conn) => connection.insert(conn),
+                Err(_) => {
+                    tally.errors += 1;
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                    continue;
+                }
+            },
+        };
         let sent = Instant::now();
-        let answer = http.get(&next_url).bearer_auth(&token).send().await;
+        let answer = conn
+            .send(
+                axum::http::Method::GET,
+                "/api/v1/tasks/next?experiment=1",
+                None,
+                None,
+            )
+            .await;
+        tally.latencies_us.push(micros(sent));
         let task = match answer {
-            Ok(r) if r.status() == reqwest::StatusCode::NO_CONTENT => {
-                tally.latencies_us.push(micros(sent));
+            Ok((axum::http::StatusCode::NO_CONTENT, _)) => {
                 tally.no_task += 1;
                 tokio::time::sleep(Duration::from_millis(5)).await;
                 continue;
             }
-            Ok(r) if r.status() == reqwest::StatusCode::OK => r.json::<TaskId>().await,
-            Ok(_) | Err(_) => {
-                tally.latencies_us.push(micros(sent));
-                tally.errors += 1;
-                continue;
+            Ok((axum::http::StatusCode::OK, body)) => serde_json::from_slice::<TaskId>(&body).ok(),
+            Ok(_) => None,
+            Err(_) => {
+                // A broken connection: open a new one.
+                connection = None;
+                None
             }
         };
-        tally.latencies_us.push(micros(sent));
-        let Ok(task) = task else {
+        let Some(task) = task else {
             tally.errors += 1;
             continue;
         };
         sequence += 1;
-        let sent = Instant::now();
-        let answer = http
-            .post(format!("{url}/api/v1/tasks/{}/label", task.id))
-            .bearer_auth(&token)
-            .header("idempotency-key", format!("load-{index}-{sequence}"))
-            .json(&serde_json::json!({
-                "choice": CHOICES[(sequence as usize + index) % CHOICES.len()],
-                "response_ms": 1500,
-            }))
-            .send()
-            .await;
-        let receipt = match answer {
-            Ok(r) if r.status() == reqwest::StatusCode::CREATED => r.json::<Receipt>().await.ok(),
-            _ => None,
+        let Some(conn) = connection.as_mut() else {
+            continue;
         };
+        let body = serde_json::json!({
+            "choice": CHOICES[(sequence as usize + index) % CHOICES.len()],
+            "response_ms": 1500,
+        })
+        .to_string();
+        let sent = Instant::now();
+        let answer = conn
+            .send(
+                axum::http::Method::POST,
+                &format!("/api/v1/tasks/{}/label", task.id),
+                Some(format!("load-{index}-{sequence}")),
+                Some(body),
+            )
+            .await;
         tally.label_latencies_us.push(micros(sent));
+        let receipt = match answer {
+            Ok((axum::http::StatusCode::CREATED, body)) => {
+                serde_json::from_slice::<Receipt>(&body).ok()
+            }
+            Ok(_) => None,
+            Err(_) => {
+                connection = None;
+                None
+            }
+        };
         match receipt {
             Some(receipt) => tally.acked.push(receipt.label_id),
             None => tally.errors += 1,

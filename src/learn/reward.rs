@@ -17,6 +17,11 @@ use rand_chacha::ChaCha8Rng;
 const REWARD_HEAD_GAIN: f64 = 0.01;
 
 /// Hyperparameters of the reward ensemble (REFERENCE §1).
+
+/// Segments scored in one forward pass: bounds the activations held at once (scoring every
+/// labelled pair in one pass took hundreds of MB with a full label buffer).
+const SEGMENTS_PER_PASS: usize = 256;
+
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct RewardConfig {
     /// Ensemble size (3 in the paper; 1 is the "no ensemble" ablation).
@@ -583,22 +588,24 @@ impl RewardEnsemble {
             .collect())
     }
 
-    /// `[member][segment]`: raw (unnormalised) Σ r̂ᵢ of each segment, in one batched pass per member.
+    /// `[member][segment]`: raw (unnormalised) Σ r̂ᵢ of each segment, in batched passes of
+    /// [`SEGMENTS_PER_PASS`] segments per member.
     pub fn member_segment_returns(&self, segs: &[&Segment]) -> Result<Vec<Vec<f32>>> {
+        let mut out = vec![Vec::with_capacity(segs.len()); self.members.len()];
         let mut rows = Vec::new();
-        for s in segs {
-            self.encode_segment(s, &mut rows);
-        }
-        let mut out = Vec::with_capacity(self.members.len());
-        for m in &self.members {
-            let raw = self.member_raw(m, &rows)?;
-            let mut sums = Vec::with_capacity(segs.len());
-            let mut at = 0;
-            for s in segs {
-                sums.push(raw[at..at + s.len()].iter().sum());
-                at += s.len();
+        for chunk in segs.chunks(SEGMENTS_PER_PASS) {
+            rows.clear();
+            for s in chunk {
+                self.encode_segment(s, &mut rows);
             }
-            out.push(sums);
+            for (m, sums) in self.members.iter().zip(out.iter_mut()) {
+                let raw = self.member_raw(m, &rows)?;
+                let mut at = 0;
+                for s in chunk {
+                    sums.push(raw[at..at + s.len()].iter().sum());
+                    at += s.len();
+                }
+            }
         }
         Ok(out)
     }
