@@ -16,12 +16,11 @@ use rand_chacha::ChaCha8Rng;
 /// saturating on 50-step sums (measured: gain 1 left the first fits stuck at losses above ln 2).
 const REWARD_HEAD_GAIN: f64 = 0.01;
 
-/// Hyperparameters of the reward ensemble (REFERENCE §1).
-
 /// Segments scored in one forward pass: bounds the activations held at once (scoring every
 /// labelled pair in one pass took hundreds of MB with a full label buffer).
 const SEGMENTS_PER_PASS: usize = 256;
 
+/// Hyperparameters of the reward ensemble (REFERENCE §1).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct RewardConfig {
     /// Ensemble size (3 in the paper; 1 is the "no ensemble" ablation).
