@@ -74,6 +74,11 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         bind: "127.0.0.1:0".parse()?,
         data_dir: dir.0.clone(),
         admin_token: Some(Secret::new(new_token())),
+        // A simulated trainer with no pause asks far faster than a person (past 100
+        // requests/s with few trainers): the per-trainer limit stays on, so its cost is
+        // measured, but set above what the loop can reach, so it refuses nothing.
+        trainer_requests_per_s: 1_000_000,
+        trainer_burst: 1_000_000,
         default_env: options.env.clone(),
         default_experiment: ExperimentConfig {
             seed: options.seed,
