@@ -185,21 +185,6 @@ impl Store {
             .await
     }
 
-    /// Labels a trainer gave in one experiment and in all, in one lookup.
-    pub async fn label_counts_of(
-        &self,
-        trainer: TrainerId,
-        experiment: ExperimentId,
-    ) -> Result<(i64, i64), StoreError> {
-        sqlx::query_as(
-            "SELECT COALESCE(SUM(experiment_id = ?2), 0), COUNT(*) FROM labels WHERE trainer_id = ?1",
-        )
-        .bind(trainer.0)
-        .bind(experiment.0)
-        .fetch_one(self.pool())
-        .await
-    }
-
     pub async fn count_labels_in_experiment_by(
         &self,
         trainer: TrainerId,

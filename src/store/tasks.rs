@@ -62,14 +62,6 @@ impl Store {
             .map(TaskId)
     }
 
-    pub async fn task(&self, id: TaskId) -> Result<Option<TaskRow>, StoreError> {
-        let row: Option<Row> = sqlx::query_as(TASK_BY_ID)
-            .bind(id.0)
-            .fetch_optional(self.pool())
-            .await?;
-        Ok(row.map(from_row))
-    }
-
     /// Leases the next task to `trainer` for `ttl_ms`, in one atomic statement.
     ///
     /// Order: a task this trainer already holds; then tasks this trainer has not skipped;
