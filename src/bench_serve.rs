@@ -21,6 +21,9 @@ pub struct ServeBenchOptions {
     pub seconds: f64,
     pub env: String,
     pub seed: u64,
+    /// Labels per second all trainers together aim at, each paced at `rate / trainers`;
+    /// `None`: closed loop, every trainer asks again the moment it is answered.
+    pub rate: Option<f64>,
 }
 
 /// One JSON line: throughput, latency of every trainer request, and what went wrong.
@@ -28,6 +31,8 @@ pub struct ServeBenchOptions {
 pub struct ServeBenchReport {
     pub trainers: usize,
     pub seconds: f64,
+    /// `--rate`: the labels per second offered; null for the closed loop.
+    pub offered_labels_per_s: Option<f64>,
     /// Labels the server acknowledged (201) during the run.
     pub labels: usize,
     pub labels_per_s: f64,
@@ -68,6 +73,16 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         options.seconds > 0.0 && options.seconds <= 3600.0,
         "--seconds must be in (0, 3600]"
     );
+    if let Some(rate) = options.rate {
+        ensure!(
+            rate.is_finite() && rate > 0.0 && rate <= 1_000_000.0,
+            "--rate must be in (0, 1000000] labels per second"
+        );
+    }
+    // One trainer's time from one label to the next when paced.
+    let cycle = options
+        .rate
+        .map(|rate| Duration::from_secs_f64(options.trainers as f64 / rate));
     crate::sim::try_make(&options.env)?;
     let dir = TempDataDir(std::env::temp_dir().join(format!("clicker-serve-{}", new_token())));
     let config = Config {
@@ -125,7 +140,12 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
     let deadline = started + Duration::from_secs_f64(options.seconds);
     let mut trainers = Vec::with_capacity(options.trainers);
     for (i, token) in tokens.into_iter().enumerate() {
-        trainers.push(tokio::spawn(run_trainer(addr, token, i, deadline)));
+        // Paced trainers start spread over one cycle, not all at once.
+        let pace = cycle.map(|cycle| Pace {
+            cycle,
+            first: started + cycle.mul_f64(i as f64 / options.trainers as f64),
+        });
+        trainers.push(tokio::spawn(run_trainer(addr, token, i, deadline, pace)));
     }
     let mut tally = Tally::default();
     for trainer in trainers {
@@ -154,6 +174,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
     Ok(ServeBenchReport {
         trainers: options.trainers,
         seconds: round3(elapsed),
+        offered_labels_per_s: options.rate,
         labels: tally.acked.len(),
         labels_per_s: round1(tally.acked.len() as f64 / elapsed),
         p50_ms: percentile_ms(&mut all, 0.50),
@@ -319,17 +340,34 @@ impl Connection {
     }
 }
 
+/// When a paced trainer starts each label: at `first`, then every `cycle`, or at once when
+/// the last one ran late (a late trainer does not catch up in a burst).
+#[derive(Clone, Copy)]
+struct Pace {
+    cycle: Duration,
+    first: Instant,
+}
+
 /// One trainer: next task, label it, repeat until the deadline. Every answer is timed.
 async fn run_trainer(
     addr: std::net::SocketAddr,
     token: String,
     index: usize,
     deadline: Instant,
+    pace: Option<Pace>,
 ) -> Tally {
     let mut tally = Tally::default();
     let mut sequence = 0u64;
     let mut connection = None;
-    while Instant::now() < deadline {
+    let mut due = pace.map(|p| p.first);
+    loop {
+        if let (Some(at), Some(pace)) = (due, pace) {
+            tokio::time::sleep_until(at.into()).await;
+            due = Some((at + pace.cycle).max(Instant::now()));
+        }
+        if Instant::now() >= deadline {
+            break;
+        }
         let conn = match connection.as_mut() {
             Some(conn) => conn,
             None => match Connection::open(addr, &token).await {

@@ -193,6 +193,10 @@ enum BenchCommand {
         env: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Labels per second offered by all trainers together, each paced evenly; without
+        /// it every trainer asks again as soon as it is answered (the server's ceiling).
+        #[arg(long)]
+        rate: Option<f64>,
         /// Print one JSON line (the only output format; kept for scripts).
         #[arg(long)]
         json: bool,
@@ -415,6 +419,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seconds,
                 env,
                 seed,
+                rate,
                 ..
             })) => {
                 let report = clicker::bench_serve::serve(ServeBenchOptions {
@@ -422,6 +427,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     seconds,
                     env,
                     seed,
+                    rate,
                 })
                 .await?;
                 println!("{}", serde_json::to_string(&report)?);

@@ -9,6 +9,7 @@ async fn many_trainers_labelling_at_once_lose_nothing_and_get_no_errors() {
         seconds: 3.0,
         env: "cartpole".into(),
         seed: 0,
+        rate: None,
     })
     .await
     .expect("the load run");
@@ -23,5 +24,32 @@ async fn many_trainers_labelling_at_once_lose_nothing_and_get_no_errors() {
     assert!(
         report.writes_per_commit > 1.5,
         "labels should share commits: {report:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn paced_trainers_offer_the_rate_asked_and_no_more() {
+    // 20 trainers at 100 labels/s together: one label every 200 ms each, far below what
+    // the server can take, so the count is set by the pacing.
+    let report = serve(ServeBenchOptions {
+        trainers: 20,
+        seconds: 3.0,
+        env: "cartpole".into(),
+        seed: 0,
+        rate: Some(100.0),
+    })
+    .await
+    .expect("the paced run");
+    assert_eq!(report.offered_labels_per_s, Some(100.0), "{report:?}");
+    assert_eq!(report.errors, 0, "{report:?}");
+    assert_eq!(report.lost, 0, "{report:?}");
+    // 300 offered over 3 s (each trainer's first label at once, 15 per trainer at most).
+    assert!(
+        report.labels <= 320,
+        "pacing should hold trainers to the rate: {report:?}"
+    );
+    assert!(
+        report.labels >= 150,
+        "paced trainers should get about the rate: {report:?}"
     );
 }
