@@ -390,3 +390,61 @@ async fn clips_are_immutable_with_etags() {
         StatusCode::NOT_FOUND
     );
 }
+
+#[tokio::test]
+async fn a_filmstrip_gone_from_disk_is_drawn_again_byte_for_byte() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    app.seed_rendered_pair(0.2).await;
+    let task: Value = app
+        .get("/api/v1/tasks/next", Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let mut originals = Vec::new();
+    for clip in task["clips"].as_array().unwrap() {
+        let url = clip["url"].as_str().unwrap().to_string();
+        let response = app.get(&url, None).await;
+        assert_eq!(response.status(), StatusCode::OK);
+        originals.push((url, response.bytes().await.unwrap()));
+    }
+    // One file deleted, the other left empty: what a power cut can do to a file written
+    // without an fsync, or a restore of the database without the clips directory.
+    for (i, (url, _)) in originals.iter().enumerate() {
+        let key = url.trim_start_matches("/clips/").trim_end_matches(".png");
+        let path = app.app.state.clips.path(key, "png").unwrap();
+        if i == 0 {
+            std::fs::remove_file(&path).unwrap();
+        } else {
+            std::fs::write(&path, b"").unwrap();
+        }
+        assert!(!app.app.state.clips.exists(key, "png"));
+    }
+    for (url, bytes) in &originals {
+        let response = app.get(url, None).await;
+        assert_eq!(response.status(), StatusCode::OK, "{url}");
+        assert_eq!(
+            response.headers()["content-type"].to_str().unwrap(),
+            "image/png"
+        );
+        assert_eq!(
+            &response.bytes().await.unwrap(),
+            bytes,
+            "{url} drawn differently"
+        );
+    }
+    // Cached again on disk.
+    let key = originals[0]
+        .0
+        .trim_start_matches("/clips/")
+        .trim_end_matches(".png");
+    assert!(app.app.state.clips.exists(key, "png"));
+    // A key no segment has stays a 404.
+    assert_eq!(
+        app.get("/clips/0123456789abcdef0123456789abcdef.png", None)
+            .await
+            .status(),
+        StatusCode::NOT_FOUND
+    );
+}

@@ -42,7 +42,7 @@ async fn clip_file(
         .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot read clip {key}: {e}")))?;
     let bytes = match cached {
         Some(bytes) => bytes,
-        None if ext == "gif" => render_gif(&state, key).await?,
+        None if matches!(ext, "gif" | "png") => redraw(&state, key, ext).await?,
         None => return Err(AppError::NotFound(format!("no clip named {file:?}"))),
     };
     let content_type = match ext {
@@ -66,30 +66,38 @@ async fn clip_file(
         .into_response())
 }
 
-/// GIFs are for downloads: drawn on first request from the stored segment, then cached.
-async fn render_gif(state: &AppState, key: &str) -> Result<Vec<u8>, AppError> {
+/// Draws a clip of a built-in environment from its stored segment, then caches it. GIFs
+/// (for downloads) are drawn on first request; a filmstrip is drawn by the worker and again
+/// here only if its file is gone (a power cut after a write without an fsync, or a restore
+/// of the database alone): rendering is deterministic, so it comes back byte for byte.
+async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppError> {
     let segment = state
         .store
         .segment_by_clip_key(key)
         .await?
         .ok_or_else(|| AppError::NotFound(format!("no clip with key {key}")))?;
     if segment.env_id == super::EXTERNAL_ENV {
-        // A client's filmstrip upload came without a GIF, and there is no simulator to draw one.
+        // A client's clip exists only as uploaded; there is no simulator to draw it.
         return Err(AppError::NotFound(format!(
-            "clip {key} was uploaded as a filmstrip only; there is no GIF of it"
+            "clip {key}.{ext} was not uploaded, and a client's clips cannot be drawn here"
         )));
     }
     let clips = state.clips.clone();
     let key = key.to_string();
+    let gif = ext == "gif";
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
         let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
         let env = crate::sim::try_make(&segment.env_id)?;
         let meta: render::ClipMeta = serde_json::from_str(&segment.clip_meta_json)?;
-        let bytes = render::render_gif(env.as_ref(), &data.render_states, meta.width, meta.height)?;
-        clips.write(&key, "gif", &bytes)?;
+        let bytes = if gif {
+            render::render_gif(env.as_ref(), &data.render_states, meta.width, meta.height)?
+        } else {
+            render::render_filmstrip(env.as_ref(), &data.render_states, meta.width, meta.height)?.0
+        };
+        clips.write_redrawable(&key, if gif { "gif" } else { "png" }, &bytes)?;
         Ok(bytes)
     })
     .await
-    .map_err(|e| AppError::Internal(anyhow::anyhow!("gif rendering panicked: {e}")))?
+    .map_err(|e| AppError::Internal(anyhow::anyhow!("clip drawing panicked: {e}")))?
     .map_err(AppError::Internal)
 }

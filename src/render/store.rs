@@ -88,17 +88,37 @@ impl ClipStore {
         Ok(self.dir.join(format!("{key}.{ext}")))
     }
 
-    /// Whether the clip is stored; an invalid key is simply not there.
+    /// Whether the clip is stored; an invalid key is simply not there, nor is an empty file
+    /// (what a power cut can leave of a clip written without an fsync).
     pub fn exists(&self, key: &str, ext: &str) -> bool {
-        self.path(key, ext).is_ok_and(|p| p.is_file())
+        self.path(key, ext).is_ok_and(|p| stored(&p))
     }
 
     /// Stores `bytes` under the key unless it is already present (content addressing: the
     /// same key means the same bytes). Written to a temporary file, synced, then renamed, so
-    /// readers see the whole file or none. Returns whether this call stored it.
+    /// readers see the whole file or none. For what exists nowhere else: a client's upload.
+    /// Returns whether this call stored it.
     pub fn write(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<bool, ClipStoreError> {
+        self.put(key, ext, bytes, true)
+    }
+
+    /// [`ClipStore::write`] without the fsync, for a clip that can be drawn again from its
+    /// segment in the database (every clip of a built-in environment): the worker stores
+    /// one or two a second per trainer, and an fsync each made the disk's journal, which
+    /// the database's commits wait on too, the bottleneck of labelling. A clip a power cut
+    /// loses or leaves empty is drawn again when next asked for (`GET /clips/…`).
+    pub fn write_redrawable(
+        &self,
+        key: &str,
+        ext: &str,
+        bytes: &[u8],
+    ) -> Result<bool, ClipStoreError> {
+        self.put(key, ext, bytes, false)
+    }
+
+    fn put(&self, key: &str, ext: &str, bytes: &[u8], sync: bool) -> Result<bool, ClipStoreError> {
         let path = self.path(key, ext)?;
-        if path.is_file() {
+        if stored(&path) {
             return Ok(false);
         }
         let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
@@ -108,7 +128,9 @@ impl ClipStore {
         let result = (|| {
             let mut file = fs::File::create(&temp)?;
             file.write_all(bytes)?;
-            file.sync_all()?;
+            if sync {
+                file.sync_all()?;
+            }
             // A racing writer of the same key wrote identical bytes, so either rename may win.
             fs::rename(&temp, &path)
         })();
@@ -119,15 +141,21 @@ impl ClipStore {
         Ok(true)
     }
 
-    /// The stored bytes, or `None` if the clip is not stored.
+    /// The stored bytes, or `None` if the clip is not stored (or is an empty file).
     pub fn read(&self, key: &str, ext: &str) -> Result<Option<Vec<u8>>, ClipStoreError> {
         let path = self.path(key, ext)?;
         match fs::read(path) {
+            Ok(bytes) if bytes.is_empty() => Ok(None),
             Ok(bytes) => Ok(Some(bytes)),
             Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(e.into()),
         }
     }
+}
+
+/// A clip file is there and not empty.
+fn stored(path: &Path) -> bool {
+    fs::metadata(path).is_ok_and(|m| m.is_file() && m.len() > 0)
 }
 
 #[cfg(test)]
@@ -174,6 +202,27 @@ mod tests {
         assert!(!store.exists(&key, "gif"));
         let leftovers = fs::read_dir(store.dir()).expect("lists").count();
         assert_eq!(leftovers, 1, "no temporary files are left behind");
+    }
+
+    #[test]
+    fn an_empty_clip_file_counts_as_missing_and_is_written_again() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = ClipStore::new(dir.path()).expect("store");
+        let key = clip_key("cartpole", &states(2.0), 320, 240);
+        fs::write(store.path(&key, "png").expect("path"), b"").expect("empty file");
+        assert!(!store.exists(&key, "png"));
+        assert_eq!(store.read(&key, "png").expect("read"), None);
+        assert!(store
+            .write_redrawable(&key, "png", b"drawn")
+            .expect("write"));
+        assert_eq!(
+            store.read(&key, "png").expect("read"),
+            Some(b"drawn".to_vec())
+        );
+        // Present now: never overwritten.
+        assert!(!store
+            .write_redrawable(&key, "png", b"other")
+            .expect("write"));
     }
 
     #[test]

@@ -586,7 +586,7 @@ impl ExperimentWorker {
         let key = render::clip_key(&self.env_id, &segment.render_states, width, height);
         let (png, meta) =
             render::render_filmstrip(env.as_ref(), &segment.render_states, width, height)?;
-        self.ctx.clips.write(&key, "png", &png)?;
+        self.ctx.clips.write_redrawable(&key, "png", &png)?;
         let new = NewSegment {
             policy_version: segment.policy_version,
             env_seed: segment.env_seed as i64,
