@@ -103,10 +103,10 @@ impl ClipStore {
     }
 
     /// [`ClipStore::write`] without the fsync, for a clip that can be drawn again from its
-    /// segment in the database (every clip of a built-in environment): the worker stores
-    /// one or two a second per trainer, and an fsync each made the disk's journal, which
-    /// the database's commits wait on too, the bottleneck of labelling. A clip a power cut
-    /// loses or leaves empty is drawn again when next asked for (`GET /clips/…`).
+    /// segment in the database (every clip of a built-in environment): under load the
+    /// worker stores over a hundred a second, and an fsync each competes with the label
+    /// commits' own fsyncs for the disk's journal. A clip a power cut loses or leaves empty
+    /// is drawn again when next asked for (`GET /clips/…`).
     pub fn write_redrawable(
         &self,
         key: &str,
