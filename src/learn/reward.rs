@@ -19,6 +19,10 @@ const REWARD_HEAD_GAIN: f64 = 0.01;
 /// Segments scored in one forward pass: bounds the activations held at once (scoring every
 /// labelled pair in one pass took hundreds of MB with a full label buffer).
 const SEGMENTS_PER_PASS: usize = 256;
+/// Steps scored in one forward pass of [`RewardEnsemble::member_raw`], for the same reason:
+/// renormalising after a fit scores every step of a full label buffer (3,000 pairs of 50
+/// steps: 300,000 rows), which in one pass held about 700 MB of activations.
+const ROWS_PER_PASS: usize = 16_384;
 
 /// Hyperparameters of the reward ensemble (REFERENCE §1).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -329,17 +333,21 @@ impl RewardEnsemble {
 
     /// Raw per-step outputs of one member, `[rows]`.
     fn member_raw(&self, m: &Member, rows: &[f32]) -> Result<Vec<f32>> {
-        let n = rows.len() / self.in_dim();
-        if n == 0 {
-            return Ok(Vec::new());
+        let in_dim = self.in_dim();
+        let n = rows.len() / in_dim;
+        let mut out = Vec::with_capacity(n);
+        for chunk in rows[..n * in_dim].chunks(ROWS_PER_PASS * in_dim) {
+            let steps = chunk.len() / in_dim;
+            let mut chunk = chunk.to_vec();
+            self.standardise(&mut chunk);
+            let x = Tensor::from_vec(chunk, (steps, in_dim), &Device::Cpu)?;
+            out.extend(
+                self.member_forward(m, &x)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            );
         }
-        let mut rows = rows.to_vec();
-        self.standardise(&mut rows);
-        let x = Tensor::from_vec(rows, (n, self.in_dim()), &Device::Cpu)?;
-        Ok(self
-            .member_forward(m, &x)?
-            .flatten_all()?
-            .to_vec1::<f32>()?)
+        Ok(out)
     }
 
     /// Per-pair segment sums `[pairs, 2]` of one member (with autograd).
