@@ -169,9 +169,17 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 0 −155, lr 5e-4 −148, γ 0.995 −151, 25-step segments −151, 100-step −138, 256-step
         // rollouts −151; norm_reward on −116.6, but seeds 0 / 2 then −141.7 / −115.2: no
         // setting tried has all three seeds at −120 (norm_reward on, 900k steps: seed 0 −126).
+        // Remeasured on the current tree (the worker's path changed since; 600k steps, lr
+        // 1e-3): −145.3 / −162.6 / −119.7, mean −142.5 (seed 0 at 900k −123.7, 1.2M −120.7).
+        // Now lr 2e-3 and 900k steps: −116.1 / −139.1 / −125.1, mean −126.8 (r̂ is refit and
+        // renormalised until the last labels, so PPO must keep re-adapting; at 1e-3 it lags;
+        // lr 2e-3 at 600k: −146.0 / −143.4 / −137.4). In-memory harness (`oracle_run`, 600k)
+        // on seed 0, none adopted: ent_coef 0.005 / 0.02 −126.7 / −127.6 (0.01: −125.9), lr
+        // 5e-4 −128.0, τ 3·10⁵ −126.8, refits every 5 labels −127.5, uniform queries −126.3.
         "mountaincar" => (
             PpoConfig {
-                total_timesteps: 600_000,
+                learning_rate: 2e-3,
+                total_timesteps: 900_000,
                 ..ppo.clone()
             },
             false,
