@@ -235,6 +235,12 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 180.3 / 97.8 / 341.9; 1 fps with the old gamma credit (no weight on the frame on
         // screen at the press) 343.2 / 36.1 / 87.3; softmax acting (T 0.3) 424.2 / 226.7 /
         // 163.9; Ĥ width 32 / 128, 600 steps a refit, refits every 10 presses: all lower.
+        // Also tried at 1 fps (seeds 0 / 1 / 2, against 464.8 / 500 / 176.5, mean 380.4): clips
+        // of 10 / 12 / 14 s 151.3 / 179.0 / 228.4, 500 / 371.4 / 89.4, 200.5 / 51.3 / 174.7; 4 s
+        // seed 0 84.2; 0.75 fps seed 0 60.3; SABL 463.4 / 40.4 / 69.5; uniform credit 155.2 /
+        // 44.4 / 74.0; Ĥ lr 2e-3 500 / 278.2 / 201.5, 5e-4 390.3 / 146.4 / 193.2; each press also
+        // training the other action's head towards the opposite value (weight 1 / 0.5) 275.6 /
+        // 116.0 / 500, 75.9 / 435.2 / 271.3.
         "cartpole" => (gamma, HConfig::default(), Some(1.0)),
         // Deep TAMER's uniform window and real time elsewhere (not measured).
         _ => (CreditShape::Uniform, HConfig::default(), None),
