@@ -169,9 +169,17 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 0 −155, lr 5e-4 −148, γ 0.995 −151, 25-step segments −151, 100-step −138, 256-step
         // rollouts −151; norm_reward on −116.6, but seeds 0 / 2 then −141.7 / −115.2: no
         // setting tried has all three seeds at −120 (norm_reward on, 900k steps: seed 0 −126).
+        // Remeasured on the current tree (the worker's path changed since; 600k steps, lr
+        // 1e-3): −145.3 / −162.6 / −119.7, mean −142.5 (seed 0 at 900k −123.7, 1.2M −120.7).
+        // Now lr 2e-3 and 900k steps: −116.1 / −139.1 / −125.1, mean −126.8 (r̂ is refit and
+        // renormalised until the last labels, so PPO must keep re-adapting; at 1e-3 it lags;
+        // lr 2e-3 at 600k: −146.0 / −143.4 / −137.4). In-memory harness (`oracle_run`, 600k)
+        // on seed 0, none adopted: ent_coef 0.005 / 0.02 −126.7 / −127.6 (0.01: −125.9), lr
+        // 5e-4 −128.0, τ 3·10⁵ −126.8, refits every 5 labels −127.5, uniform queries −126.3.
         "mountaincar" => (
             PpoConfig {
-                total_timesteps: 600_000,
+                learning_rate: 2e-3,
+                total_timesteps: 900_000,
                 ..ppo.clone()
             },
             false,
@@ -227,6 +235,12 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 180.3 / 97.8 / 341.9; 1 fps with the old gamma credit (no weight on the frame on
         // screen at the press) 343.2 / 36.1 / 87.3; softmax acting (T 0.3) 424.2 / 226.7 /
         // 163.9; Ĥ width 32 / 128, 600 steps a refit, refits every 10 presses: all lower.
+        // Also tried at 1 fps (seeds 0 / 1 / 2, against 464.8 / 500 / 176.5, mean 380.4): clips
+        // of 10 / 12 / 14 s 151.3 / 179.0 / 228.4, 500 / 371.4 / 89.4, 200.5 / 51.3 / 174.7; 4 s
+        // seed 0 84.2; 0.75 fps seed 0 60.3; SABL 463.4 / 40.4 / 69.5; uniform credit 155.2 /
+        // 44.4 / 74.0; Ĥ lr 2e-3 500 / 278.2 / 201.5, 5e-4 390.3 / 146.4 / 193.2; each press also
+        // training the other action's head towards the opposite value (weight 1 / 0.5) 275.6 /
+        // 116.0 / 500, 75.9 / 435.2 / 271.3.
         "cartpole" => (gamma, HConfig::default(), Some(1.0)),
         // Deep TAMER's uniform window and real time elsewhere (not measured).
         _ => (CreditShape::Uniform, HConfig::default(), None),
