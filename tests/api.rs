@@ -405,14 +405,17 @@ async fn a_filmstrip_gone_from_disk_is_drawn_again_byte_for_byte() {
     let mut originals = Vec::new();
     for clip in task["clips"].as_array().unwrap() {
         let url = clip["url"].as_str().unwrap().to_string();
+        let key = url
+            .trim_start_matches("/clips/")
+            .trim_end_matches(".png")
+            .to_string();
         let response = app.get(&url, None).await;
         assert_eq!(response.status(), StatusCode::OK);
-        originals.push((url, response.bytes().await.unwrap()));
+        originals.push((url, key, response.bytes().await.unwrap()));
     }
     // One file deleted, the other left empty: what a power cut can do to a file written
     // without an fsync, or a restore of the database without the clips directory.
-    for (i, (url, _)) in originals.iter().enumerate() {
-        let key = url.trim_start_matches("/clips/").trim_end_matches(".png");
+    for (i, (_, key, _)) in originals.iter().enumerate() {
         let path = app.app.state.clips.path(key, "png").unwrap();
         if i == 0 {
             std::fs::remove_file(&path).unwrap();
@@ -421,7 +424,7 @@ async fn a_filmstrip_gone_from_disk_is_drawn_again_byte_for_byte() {
         }
         assert!(!app.app.state.clips.exists(key, "png"));
     }
-    for (url, bytes) in &originals {
+    for (url, _, bytes) in &originals {
         let response = app.get(url, None).await;
         assert_eq!(response.status(), StatusCode::OK, "{url}");
         assert_eq!(
@@ -435,11 +438,9 @@ async fn a_filmstrip_gone_from_disk_is_drawn_again_byte_for_byte() {
         );
     }
     // Cached again on disk.
-    let key = originals[0]
-        .0
-        .trim_start_matches("/clips/")
-        .trim_end_matches(".png");
-    assert!(app.app.state.clips.exists(key, "png"));
+    for (_, key, _) in &originals {
+        assert!(app.app.state.clips.exists(key, "png"));
+    }
     // A key no segment has stays a 404.
     assert_eq!(
         app.get("/clips/0123456789abcdef0123456789abcdef.png", None)

@@ -84,7 +84,11 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
     }
     let clips = state.clips.clone();
     let key = key.to_string();
-    let gif = ext == "gif";
+    let (gif, ext) = if ext == "gif" {
+        (true, "gif")
+    } else {
+        (false, "png")
+    };
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
         let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
         let env = crate::sim::try_make(&segment.env_id)?;
@@ -94,7 +98,7 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
         } else {
             render::render_filmstrip(env.as_ref(), &data.render_states, meta.width, meta.height)?.0
         };
-        clips.write_redrawable(&key, if gif { "gif" } else { "png" }, &bytes)?;
+        clips.write_redrawable(&key, ext, &bytes)?;
         Ok(bytes)
     })
     .await
