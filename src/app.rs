@@ -193,6 +193,8 @@ async fn ensure_default_experiment(store: &Store, config: &Config) -> anyhow::Re
         .default_experiment
         .validate()
         .map_err(|e| anyhow::anyhow!("default experiment: {e}"))?;
+    crate::worker::learner_config(&config.default_env, &config.default_experiment)
+        .map_err(|e| anyhow::anyhow!("default experiment: {e}"))?;
     let id = store
         .create_experiment(&NewExperiment {
             name: DEFAULT_EXPERIMENT.into(),

@@ -28,6 +28,8 @@ pub struct LearnBenchOptions {
     pub seed: u64,
     /// PPO budget; the environment's default when `None`.
     pub total_timesteps: Option<u64>,
+    /// `name=value` PPO settings laid over the environment's learned-reward defaults.
+    pub ppo: Vec<String>,
     /// The pair teacher.
     pub teacher: Teacher,
     pub feedback: FeedbackMode,
@@ -239,10 +241,12 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --sabl and \
          --env-reward apply to --feedback evaluative or both"
     );
+    let ppo = crate::learn::ppo::parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
     let started = Instant::now();
     let dir = TempDataDir(std::env::temp_dir().join(format!("clicker-bench-{}", new_token())));
     let experiment = ExperimentConfig {
         seed: options.seed,
+        ppo,
         total_labels: Some(options.labels),
         total_timesteps: options.total_timesteps,
         // The teacher answers before PPO goes on, so the figure is reproducible from the seed.
@@ -411,6 +415,8 @@ impl EvaluativePlan {
             settings.watch_seconds
         );
         let mut cfg = LearnerConfig::for_env(&options.env, options.seed);
+        let ppo = crate::learn::ppo::parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
+        cfg.ppo = cfg.ppo.with_settings(&ppo).map_err(anyhow::Error::msg)?;
         if let Some(steps) = options.total_timesteps {
             ensure!(steps > 0, "--timesteps must be at least 1");
             cfg.ppo.total_timesteps = usize::try_from(steps).context("--timesteps is too large")?;
@@ -526,33 +532,6 @@ pub struct RlBenchOptions {
     pub overrides: Vec<String>,
 }
 
-/// `cfg` with each `name=value` of `overrides` laid on, values parsed as JSON (bare words as
-/// strings), so every field of [`PpoConfig`](crate::learn::PpoConfig) can be set by name.
-pub fn override_ppo(
-    cfg: &crate::learn::PpoConfig,
-    overrides: &[String],
-) -> anyhow::Result<crate::learn::PpoConfig> {
-    let mut value = serde_json::to_value(cfg)?;
-    let fields = value
-        .as_object_mut()
-        .context("PPO settings serialise to an object")?;
-    for pair in overrides {
-        let (name, raw) = pair
-            .split_once('=')
-            .with_context(|| format!("{pair:?} is not name=value"))?;
-        let name = name.trim();
-        ensure!(
-            fields.contains_key(name),
-            "unknown PPO setting {name:?}; known: {}",
-            fields.keys().cloned().collect::<Vec<_>>().join(", ")
-        );
-        let parsed = serde_json::from_str(raw.trim())
-            .unwrap_or_else(|_| Value::String(raw.trim().to_string()));
-        fields.insert(name.to_string(), parsed);
-    }
-    serde_json::from_value(value).context("a PPO setting has a value of the wrong type")
-}
-
 /// The one JSON line `clicker bench rl` prints.
 #[derive(Debug, Clone, Serialize)]
 pub struct RlBenchReport {
@@ -579,7 +558,11 @@ pub struct RlBenchReport {
 pub fn rl(options: RlBenchOptions) -> anyhow::Result<RlBenchReport> {
     use crate::learn::{evaluate, train_on_true_reward, PpoConfig};
     crate::sim::try_make(&options.env)?;
-    let mut cfg = override_ppo(&PpoConfig::for_env(&options.env), &options.overrides)?;
+    let settings =
+        crate::learn::ppo::parse_settings(&options.overrides).map_err(anyhow::Error::msg)?;
+    let mut cfg = PpoConfig::for_env(&options.env)
+        .with_settings(&settings)
+        .map_err(anyhow::Error::msg)?;
     if let Some(steps) = options.steps {
         ensure!(steps > 0, "--steps must be at least 1");
         cfg.total_timesteps = steps;
@@ -731,6 +714,7 @@ mod tests {
             labels: 50,
             seed: 0,
             total_timesteps: None,
+            ppo: Vec::new(),
             teacher: Teacher::Oracle,
             feedback,
             evaluative,

@@ -226,6 +226,11 @@ pub struct ExperimentConfig {
     pub feedback: FeedbackMode,
     /// Settings of evaluative (good dog / bad dog) feedback; used when `feedback` includes it.
     pub evaluative: EvaluativeConfig,
+    /// PPO settings laid over the environment's learned-reward defaults, by CleanRL's names
+    /// (e.g. `{"learning_rate": 5e-4, "num_envs": 8}`); checked against the environment when
+    /// the experiment is created. Empty: the defaults. `total_timesteps` above wins over a
+    /// `total_timesteps` here.
+    pub ppo: std::collections::BTreeMap<String, serde_json::Value>,
 }
 
 impl Default for ExperimentConfig {
@@ -258,6 +263,7 @@ impl Default for ExperimentConfig {
             pairing: Pairing::Uniform,
             feedback: FeedbackMode::Pairs,
             evaluative: EvaluativeConfig::default(),
+            ppo: Default::default(),
         }
     }
 }

@@ -170,7 +170,8 @@ async fn latest_policy(
         .await?
         .with_context(|| format!("experiment {experiment} has no policy checkpoint yet"))?;
     store.close().await;
-    let learner = crate::worker::learner_config(&row.env_id, &config);
+    let learner = crate::worker::learner_config(&row.env_id, &config)
+        .map_err(|e| anyhow::anyhow!("experiment {experiment}: {e}"))?;
     let ppo = Ppo::from_bytes(
         env.observation_dim(),
         env.action_space(),

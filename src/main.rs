@@ -240,6 +240,9 @@ struct LearnArgs {
     /// PPO budget in env steps [default: the environment's].
     #[arg(long)]
     timesteps: Option<u64>,
+    /// Override a learned-reward PPO setting, `name=value` with CleanRL's names; repeatable.
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    ppo: Vec<String>,
     /// The pair teacher: oracle | stochastic | myopic | mistake | skip | equal
     #[arg(long, default_value = "oracle")]
     teacher: String,
@@ -303,6 +306,7 @@ impl LearnArgs {
             labels: self.labels,
             seed: self.seed,
             total_timesteps: self.timesteps,
+            ppo: self.ppo,
             teacher,
             feedback,
             evaluative,

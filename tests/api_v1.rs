@@ -280,6 +280,35 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         )
         .await;
     assert_eq!(unknown_field.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    // PPO settings are checked against the environment before anything is stored.
+    for (ppo, named) in [
+        (json!({"learning_rat": 1e-3}), "learning_rat"),
+        (json!({"num_envs": 0}), "num_envs"),
+        (json!({"gamma": "high"}), "wrong type"),
+    ] {
+        let refused = app
+            .post_json(
+                "/api/v1/experiments",
+                Some(ADMIN_TOKEN),
+                &json!({"name": "z", "env": "pendulum", "config": {"ppo": ppo}}),
+            )
+            .await;
+        assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY, "{ppo}");
+        let body: Value = refused.json().await.unwrap();
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(message.contains(named), "{ppo}: {message}");
+    }
+    let tuned: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "z", "env": "pendulum", "config": {"ppo": {"learning_rate": 3e-4}}}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(tuned["config"]["ppo"]["learning_rate"], 3e-4, "{tuned}");
     let not_json = app
         .post_raw(
             "/api/v1/experiments",

@@ -247,7 +247,8 @@ fn describe(
     };
     let config: ExperimentConfig = serde_json::from_str(&experiment.config_json)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("experiment config: {e}")))?;
-    let learner = crate::worker::learner_config(&experiment.env_id, &config);
+    let learner = crate::worker::learner_config(&experiment.env_id, &config)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("experiment config: {e}")))?;
     let space = env.as_ref().map(|e| e.action_space());
     let observation_dim = env.as_ref().map(|e| e.observation_dim());
     let normalisation: Vec<String> = tensors

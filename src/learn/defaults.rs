@@ -154,10 +154,19 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 60-step segments (3 s, a whole swing) −154 / −141 / −248 (30: −167 / −610 / −172,
         // 100: seed 0 −836 with the old settings, seed 2 −841); then lr 5e-4: −181 / −172 / −183.
         // 400k steps did not help (seed 0, norm_reward on: −1396; off, 300k: −818).
+        // Remeasured 18 Dec on the current tree (the worker's path changed since): −265.8 /
+        // −161.3 / −267.0. Minibatches of 64 steps (rl-zoo's batch_size) instead of 128:
+        // −181.9 / −125.3 / −203.0, seeds 3 / 4 −195.8 / −159.0 (mean of five −173.0).
+        // Tried with them (`bench learn --set`), seeds 0-2 unless noted: lr 3e-4 −196.2 /
+        // −186.6 / −171.0 but seeds 3 / 4 −233.7 / −192.0; lr 4e-4 −164.7 / −204.1 / −170.8,
+        // seed 3 −574.8; lr 2e-4 −410.6 / −211.9 / −421.4; 250k steps −191.7 / −136.1 /
+        // −190.9 but seed 3 −852.7; hidden 128 −172.5 / −132.8 / −214.4; 5 epochs −286.0 /
+        // −137.8 / −210.4; 15 epochs seed 2 −682.6; 128 minibatches seed 2 −506.3.
         "pendulum" => (
             PpoConfig {
                 learning_rate: 5e-4,
                 norm_reward: false,
+                num_minibatches: 64,
                 ..ppo.clone()
             },
             false,

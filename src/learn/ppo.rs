@@ -9,6 +9,7 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use std::collections::BTreeMap;
 
 /// PPO hyperparameters, named as CleanRL's `ppo.py` and with its defaults.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -101,6 +102,92 @@ impl PpoConfig {
     pub fn minibatch_size(&self) -> usize {
         self.batch_size() / self.num_minibatches.max(1)
     }
+
+    /// These settings with `settings` (CleanRL's names → JSON values) laid on, checked as
+    /// [`PpoConfig::check`]; the message names an unknown setting or a wrong value.
+    pub fn with_settings(
+        &self,
+        settings: &BTreeMap<String, serde_json::Value>,
+    ) -> std::result::Result<PpoConfig, String> {
+        let mut value = serde_json::to_value(self).map_err(|e| e.to_string())?;
+        let fields = value
+            .as_object_mut()
+            .ok_or("PPO settings serialise to an object")?;
+        for (name, setting) in settings {
+            if !fields.contains_key(name) {
+                let known: Vec<&str> = fields.keys().map(String::as_str).collect();
+                return Err(format!(
+                    "unknown PPO setting {name:?}; known: {}",
+                    known.join(", ")
+                ));
+            }
+            fields.insert(name.clone(), setting.clone());
+        }
+        let cfg: PpoConfig = serde_json::from_value(value)
+            .map_err(|e| format!("a PPO setting has a value of the wrong type: {e}"))?;
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    /// Ranges PPO can train with (a zero batch or a minibatch larger than the rollout would
+    /// fail deep inside an update); the message names the setting.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let finite_in = |name: &str, x: f64, lo: f64, hi: f64| {
+            if x.is_finite() && (lo..=hi).contains(&x) {
+                Ok(())
+            } else {
+                Err(format!("{name} must be {lo}-{hi}; got {x}"))
+            }
+        };
+        let count_in = |name: &str, n: usize, lo: usize, hi: usize| {
+            if (lo..=hi).contains(&n) {
+                Ok(())
+            } else {
+                Err(format!("{name} must be {lo}-{hi}; got {n}"))
+            }
+        };
+        finite_in("learning_rate", self.learning_rate, 1e-7, 1.0)?;
+        count_in("num_envs", self.num_envs, 1, 64)?;
+        count_in("num_steps", self.num_steps, 1, 16_384)?;
+        count_in(
+            "num_minibatches",
+            self.num_minibatches,
+            1,
+            self.batch_size(),
+        )?;
+        count_in("update_epochs", self.update_epochs, 1, 100)?;
+        count_in("total_timesteps", self.total_timesteps, 1, 1_000_000_000)?;
+        count_in("hidden", self.hidden, 1, 1024)?;
+        finite_in("gamma", f64::from(self.gamma), 0.0, 1.0)?;
+        finite_in("gae_lambda", f64::from(self.gae_lambda), 0.0, 1.0)?;
+        finite_in("clip_coef", f64::from(self.clip_coef), 0.0, 10.0)?;
+        finite_in("ent_coef", f64::from(self.ent_coef), 0.0, 10.0)?;
+        finite_in("vf_coef", f64::from(self.vf_coef), 0.0, 100.0)?;
+        finite_in("max_grad_norm", f64::from(self.max_grad_norm), 1e-6, 1e6)?;
+        finite_in("init_log_std", f64::from(self.init_log_std), -10.0, 5.0)?;
+        if let Some(kl) = self.target_kl {
+            finite_in("target_kl", f64::from(kl), 1e-9, 100.0)?;
+        }
+        Ok(())
+    }
+}
+
+/// One `name=value` as `--set` takes it: the value parsed as JSON, a bare word as a string.
+pub fn parse_setting(pair: &str) -> std::result::Result<(String, serde_json::Value), String> {
+    let (name, raw) = pair
+        .split_once('=')
+        .ok_or_else(|| format!("{pair:?} is not name=value"))?;
+    let raw = raw.trim();
+    let value =
+        serde_json::from_str(raw).unwrap_or_else(|_| serde_json::Value::String(raw.to_string()));
+    Ok((name.trim().to_string(), value))
+}
+
+/// `--set name=value` pairs as the settings map [`PpoConfig::with_settings`] takes.
+pub fn parse_settings(
+    pairs: &[String],
+) -> std::result::Result<BTreeMap<String, serde_json::Value>, String> {
+    pairs.iter().map(|p| parse_setting(p)).collect()
 }
 
 /// One rollout of `num_steps × num_envs` transitions, as PPO consumes it.
@@ -827,6 +914,28 @@ fn clip_grad_norm(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn settings_lay_on_by_name_and_refuse_unknown_names_wrong_types_and_ranges() {
+        let base = PpoConfig::default();
+        let settings =
+            parse_settings(&["learning_rate=5e-4".into(), "norm_obs=true".into()]).unwrap();
+        let tuned = base.with_settings(&settings).unwrap();
+        assert_eq!(tuned.learning_rate, 5e-4);
+        assert!(tuned.norm_obs);
+        assert_eq!(tuned.num_envs, base.num_envs);
+        let refusal = |pair: &str| {
+            base.with_settings(&parse_settings(&[pair.to_string()]).unwrap())
+                .unwrap_err()
+        };
+        assert!(refusal("lr=1e-3").contains("unknown PPO setting \"lr\""));
+        assert!(refusal("num_envs=many").contains("wrong type"));
+        assert!(refusal("num_envs=0").contains("num_envs must be 1-64"));
+        // 4 envs x 128 steps cannot split into 1000 minibatches.
+        assert!(refusal("num_minibatches=1000").contains("num_minibatches must be 1-512"));
+        assert!(refusal("gamma=1.5").contains("gamma"));
+        assert!(parse_setting("no-equals-sign").is_err());
+    }
 
     #[test]
     fn gae_handles_a_termination_and_a_time_limit_truncation() {

@@ -90,7 +90,8 @@ impl ExperimentWorker {
             .with_context(|| format!("experiment {id} does not exist"))?;
         let config: ExperimentConfig = serde_json::from_str(&row.config_json)
             .with_context(|| format!("experiment {id} has an invalid config"))?;
-        let learner_config = learner_config(&row.env_id, &config);
+        let learner_config = learner_config(&row.env_id, &config)
+            .map_err(|e| anyhow::anyhow!("experiment {id}: {e}"))?;
         let checkpoint = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Checkpoint))?;
         let reward = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Reward))?;
         let h_model = block_on(&ctx, ctx.store.latest_model(id, ModelKind::Feedback))?;
@@ -929,9 +930,14 @@ struct CheckpointMeta {
     iterations: u64,
 }
 
-/// The learner settings of an experiment: the environment's defaults with the experiment's choices laid on.
-pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig {
+/// The learner settings of an experiment: the environment's defaults with the experiment's
+/// choices laid on; the message names a PPO setting the environment cannot take.
+pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<LearnerConfig, String> {
     let mut learner = LearnerConfig::for_env(env_id, config.seed);
+    learner.ppo = learner
+        .ppo
+        .with_settings(&config.ppo)
+        .map_err(|e| format!("ppo: {e}"))?;
     if let Some(len) = config.segment_len {
         learner.segment_len = len;
     }
@@ -967,7 +973,7 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> LearnerConfig 
             shaping_cell: 0.5,
         });
     }
-    learner
+    Ok(learner)
 }
 
 /// Runs a database call from the worker's own (non-runtime) thread.
