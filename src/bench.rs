@@ -10,6 +10,7 @@ use crate::learn::evaluative::EvaluativeTeacher;
 use crate::learn::feedback_run::{
     simulate_feedback, train_expert, FeedbackRunConfig, SECONDS_PER_PAIR,
 };
+use crate::learn::settings::parse_settings;
 use crate::learn::{EvaluativeLearning, LearnerConfig, Teacher};
 use crate::oracle::{run_oracle, OracleOptions, OracleTeacher};
 use crate::sim::ActionSpace;
@@ -30,6 +31,8 @@ pub struct LearnBenchOptions {
     pub total_timesteps: Option<u64>,
     /// `name=value` PPO settings laid over the environment's learned-reward defaults.
     pub ppo: Vec<String>,
+    /// `name=value` reward-model settings laid over the environment's defaults.
+    pub reward: Vec<String>,
     /// The pair teacher.
     pub teacher: Teacher,
     pub feedback: FeedbackMode,
@@ -241,12 +244,14 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --sabl and \
          --env-reward apply to --feedback evaluative or both"
     );
-    let ppo = crate::learn::ppo::parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
+    let ppo = parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
+    let reward = parse_settings(&options.reward).map_err(anyhow::Error::msg)?;
     let started = Instant::now();
     let dir = TempDataDir(std::env::temp_dir().join(format!("clicker-bench-{}", new_token())));
     let experiment = ExperimentConfig {
         seed: options.seed,
         ppo,
+        reward,
         total_labels: Some(options.labels),
         total_timesteps: options.total_timesteps,
         // The teacher answers before PPO goes on, so the figure is reproducible from the seed.
@@ -415,8 +420,13 @@ impl EvaluativePlan {
             settings.watch_seconds
         );
         let mut cfg = LearnerConfig::for_env(&options.env, options.seed);
-        let ppo = crate::learn::ppo::parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
+        let ppo = parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
         cfg.ppo = cfg.ppo.with_settings(&ppo).map_err(anyhow::Error::msg)?;
+        let reward = parse_settings(&options.reward).map_err(anyhow::Error::msg)?;
+        cfg.reward = cfg
+            .reward
+            .with_settings(&reward)
+            .map_err(anyhow::Error::msg)?;
         if let Some(steps) = options.total_timesteps {
             ensure!(steps > 0, "--timesteps must be at least 1");
             cfg.ppo.total_timesteps = usize::try_from(steps).context("--timesteps is too large")?;
@@ -558,8 +568,7 @@ pub struct RlBenchReport {
 pub fn rl(options: RlBenchOptions) -> anyhow::Result<RlBenchReport> {
     use crate::learn::{evaluate, train_on_true_reward, PpoConfig};
     crate::sim::try_make(&options.env)?;
-    let settings =
-        crate::learn::ppo::parse_settings(&options.overrides).map_err(anyhow::Error::msg)?;
+    let settings = parse_settings(&options.overrides).map_err(anyhow::Error::msg)?;
     let mut cfg = PpoConfig::for_env(&options.env)
         .with_settings(&settings)
         .map_err(anyhow::Error::msg)?;
@@ -715,6 +724,7 @@ mod tests {
             seed: 0,
             total_timesteps: None,
             ppo: Vec::new(),
+            reward: Vec::new(),
             teacher: Teacher::Oracle,
             feedback,
             evaluative,

@@ -231,6 +231,9 @@ pub struct ExperimentConfig {
     /// the experiment is created. Empty: the defaults. `total_timesteps` above wins over a
     /// `total_timesteps` here.
     pub ppo: std::collections::BTreeMap<String, serde_json::Value>,
+    /// Reward-model settings laid over the environment's defaults, by `RewardConfig`'s field
+    /// names (e.g. `{"use_actions": false, "members": 5}`); checked like `ppo`.
+    pub reward: std::collections::BTreeMap<String, serde_json::Value>,
 }
 
 impl Default for ExperimentConfig {
@@ -264,6 +267,7 @@ impl Default for ExperimentConfig {
             feedback: FeedbackMode::Pairs,
             evaluative: EvaluativeConfig::default(),
             ppo: Default::default(),
+            reward: Default::default(),
         }
     }
 }

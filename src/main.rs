@@ -243,6 +243,9 @@ struct LearnArgs {
     /// Override a learned-reward PPO setting, `name=value` with CleanRL's names; repeatable.
     #[arg(long = "set", value_name = "NAME=VALUE")]
     ppo: Vec<String>,
+    /// Override a reward-model setting, `name=value` (e.g. `use_actions=false`); repeatable.
+    #[arg(long = "reward-set", value_name = "NAME=VALUE")]
+    reward: Vec<String>,
     /// The pair teacher: oracle | stochastic | myopic | mistake | skip | equal
     #[arg(long, default_value = "oracle")]
     teacher: String,
@@ -307,6 +310,7 @@ impl LearnArgs {
             seed: self.seed,
             total_timesteps: self.timesteps,
             ppo: self.ppo,
+            reward: self.reward,
             teacher,
             feedback,
             evaluative,

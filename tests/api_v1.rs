@@ -298,17 +298,42 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         let message = body["error"]["message"].as_str().unwrap();
         assert!(message.contains(named), "{ppo}: {message}");
     }
+    // So are the reward model's, for every environment.
+    for (env, reward, named) in [
+        ("pendulum", json!({"members": 0}), "members must be 1-16"),
+        ("external", json!({"use_action": false}), "use_action"),
+    ] {
+        let refused = app
+            .post_json(
+                "/api/v1/experiments",
+                Some(ADMIN_TOKEN),
+                &json!({"name": "z", "env": env, "config": {"reward": reward}}),
+            )
+            .await;
+        assert_eq!(
+            refused.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{reward}"
+        );
+        let body: Value = refused.json().await.unwrap();
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(message.contains(named), "{reward}: {message}");
+    }
     let tuned: Value = app
         .post_json(
             "/api/v1/experiments",
             Some(ADMIN_TOKEN),
-            &json!({"name": "z", "env": "pendulum", "config": {"ppo": {"learning_rate": 3e-4}}}),
+            &json!({"name": "z", "env": "pendulum", "config": {
+                "ppo": {"learning_rate": 3e-4},
+                "reward": {"use_actions": false},
+            }}),
         )
         .await
         .json()
         .await
         .unwrap();
     assert_eq!(tuned["config"]["ppo"]["learning_rate"], 3e-4, "{tuned}");
+    assert_eq!(tuned["config"]["reward"]["use_actions"], false, "{tuned}");
     let not_json = app
         .post_raw(
             "/api/v1/experiments",

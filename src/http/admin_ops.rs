@@ -91,18 +91,13 @@ impl AppState {
                 .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
         }
         req.config.validate().map_err(AppError::Unprocessable)?;
-        if req.env == EXTERNAL_ENV {
-            if !req.config.ppo.is_empty() {
-                return Err(AppError::Unprocessable(
-                    "ppo: an external environment's policy trains in the client; \
-                     leave ppo empty"
-                        .into(),
-                ));
-            }
-        } else {
-            crate::worker::learner_config(&req.env, &req.config)
-                .map_err(AppError::Unprocessable)?;
+        if req.env == EXTERNAL_ENV && !req.config.ppo.is_empty() {
+            return Err(AppError::Unprocessable(
+                "ppo: an external environment's policy trains in the client; leave ppo empty"
+                    .into(),
+            ));
         }
+        crate::worker::learner_config(&req.env, &req.config).map_err(AppError::Unprocessable)?;
         if self.store.experiment_by_name(name).await?.is_some() {
             return Err(AppError::Conflict(format!(
                 "an experiment named {name:?} already exists"

@@ -12,6 +12,7 @@ pub mod reward;
 pub mod rollout;
 pub mod schedule;
 pub mod segment;
+pub mod settings;
 pub mod teacher;
 
 pub use defaults::{env_defaults, EnvDefaults};

@@ -1,6 +1,7 @@
 //! PPO (clipped surrogate) after CleanRL's `ppo.py`: config, rollout buffer, GAE, and the update.
 
 use super::nets::{self, Activation, Mlp, ACTOR_HEAD_GAIN, CRITIC_HEAD_GAIN, HIDDEN_GAIN};
+use super::settings::{lay_settings, Settings};
 use crate::sim::{Action, ActionSpace};
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -9,7 +10,6 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use std::collections::BTreeMap;
 
 /// PPO hyperparameters, named as CleanRL's `ppo.py` and with its defaults.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -105,26 +105,8 @@ impl PpoConfig {
 
     /// These settings with `settings` (CleanRL's names → JSON values) laid on, checked as
     /// [`PpoConfig::check`]; the message names an unknown setting or a wrong value.
-    pub fn with_settings(
-        &self,
-        settings: &BTreeMap<String, serde_json::Value>,
-    ) -> std::result::Result<PpoConfig, String> {
-        let mut value = serde_json::to_value(self).map_err(|e| e.to_string())?;
-        let fields = value
-            .as_object_mut()
-            .ok_or("PPO settings serialise to an object")?;
-        for (name, setting) in settings {
-            if !fields.contains_key(name) {
-                let known: Vec<&str> = fields.keys().map(String::as_str).collect();
-                return Err(format!(
-                    "unknown PPO setting {name:?}; known: {}",
-                    known.join(", ")
-                ));
-            }
-            fields.insert(name.clone(), setting.clone());
-        }
-        let cfg: PpoConfig = serde_json::from_value(value)
-            .map_err(|e| format!("a PPO setting has a value of the wrong type: {e}"))?;
+    pub fn with_settings(&self, settings: &Settings) -> std::result::Result<PpoConfig, String> {
+        let cfg = lay_settings(self, settings, "PPO")?;
         cfg.check()?;
         Ok(cfg)
     }
@@ -132,20 +114,7 @@ impl PpoConfig {
     /// Ranges PPO can train with (a zero batch or a minibatch larger than the rollout would
     /// fail deep inside an update); the message names the setting.
     pub fn check(&self) -> std::result::Result<(), String> {
-        let finite_in = |name: &str, x: f64, lo: f64, hi: f64| {
-            if x.is_finite() && (lo..=hi).contains(&x) {
-                Ok(())
-            } else {
-                Err(format!("{name} must be {lo}-{hi}; got {x}"))
-            }
-        };
-        let count_in = |name: &str, n: usize, lo: usize, hi: usize| {
-            if (lo..=hi).contains(&n) {
-                Ok(())
-            } else {
-                Err(format!("{name} must be {lo}-{hi}; got {n}"))
-            }
-        };
+        use super::settings::{check_count as count_in, check_range as finite_in};
         finite_in("learning_rate", self.learning_rate, 1e-7, 1.0)?;
         count_in("num_envs", self.num_envs, 1, 64)?;
         count_in("num_steps", self.num_steps, 1, 16_384)?;
@@ -170,24 +139,6 @@ impl PpoConfig {
         }
         Ok(())
     }
-}
-
-/// One `name=value` as `--set` takes it: the value parsed as JSON, a bare word as a string.
-pub fn parse_setting(pair: &str) -> std::result::Result<(String, serde_json::Value), String> {
-    let (name, raw) = pair
-        .split_once('=')
-        .ok_or_else(|| format!("{pair:?} is not name=value"))?;
-    let raw = raw.trim();
-    let value =
-        serde_json::from_str(raw).unwrap_or_else(|_| serde_json::Value::String(raw.to_string()));
-    Ok((name.trim().to_string(), value))
-}
-
-/// `--set name=value` pairs as the settings map [`PpoConfig::with_settings`] takes.
-pub fn parse_settings(
-    pairs: &[String],
-) -> std::result::Result<BTreeMap<String, serde_json::Value>, String> {
-    pairs.iter().map(|p| parse_setting(p)).collect()
 }
 
 /// One rollout of `num_steps × num_envs` transitions, as PPO consumes it.
@@ -917,6 +868,7 @@ mod tests {
 
     #[test]
     fn settings_lay_on_by_name_and_refuse_unknown_names_wrong_types_and_ranges() {
+        use crate::learn::settings::parse_settings;
         let base = PpoConfig::default();
         let settings =
             parse_settings(&["learning_rate=5e-4".into(), "norm_obs=true".into()]).unwrap();
@@ -934,7 +886,6 @@ mod tests {
         // 4 envs x 128 steps cannot split into 1000 minibatches.
         assert!(refusal("num_minibatches=1000").contains("num_minibatches must be 1-512"));
         assert!(refusal("gamma=1.5").contains("gamma"));
-        assert!(parse_setting("no-equals-sign").is_err());
     }
 
     #[test]

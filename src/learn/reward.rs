@@ -96,6 +96,45 @@ impl Default for RewardConfig {
     }
 }
 
+impl RewardConfig {
+    /// These settings with `settings` (field names → JSON values) laid on, checked as
+    /// [`RewardConfig::check`]; the message names an unknown setting or a wrong value.
+    pub fn with_settings(
+        &self,
+        settings: &super::settings::Settings,
+    ) -> Result<RewardConfig, String> {
+        let cfg = super::settings::lay_settings(self, settings, "reward model")?;
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    /// Ranges the ensemble can fit with; the message names the setting.
+    pub fn check(&self) -> Result<(), String> {
+        use super::settings::{check_count, check_range};
+        check_count("members", self.members, 1, 16)?;
+        check_count("hidden", self.hidden, 1, 1024)?;
+        check_range("leaky_slope", self.leaky_slope, 0.0, 1.0)?;
+        check_range("label_noise", f64::from(self.label_noise), 0.0, 0.5)?;
+        check_range("learning_rate", self.learning_rate, 1e-7, 1.0)?;
+        check_count("batch_pairs", self.batch_pairs, 1, 4096)?;
+        check_count("epochs", self.epochs, 1, 1000)?;
+        check_count("max_steps", self.max_steps, 1, 100_000)?;
+        check_count("min_steps", self.min_steps, 0, self.max_steps)?;
+        check_range("l2_init", self.l2_init, 0.0, 100.0)?;
+        check_range("l2_ratio_low", f64::from(self.l2_ratio_low), 0.0, 100.0)?;
+        check_range(
+            "l2_ratio_high",
+            f64::from(self.l2_ratio_high),
+            f64::from(self.l2_ratio_low),
+            100.0,
+        )?;
+        check_range("validation_fraction", self.validation_fraction, 0.0, 0.9)?;
+        check_count("label_buffer", self.label_buffer, 1, 1_000_000)?;
+        check_range("input_clip", f64::from(self.input_clip), 0.1, 1000.0)?;
+        Ok(())
+    }
+}
+
 /// What one fit measured.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct FitReport {
@@ -738,6 +777,27 @@ pub fn pair_variance(member_sums: &[Vec<f32>], a: usize, b: usize) -> f32 {
 mod tests {
     use super::*;
     use std::sync::Arc;
+
+    #[test]
+    fn reward_settings_lay_on_by_name_and_refuse_what_cannot_fit() {
+        let base = RewardConfig::default();
+        let one = |pair: &str| {
+            base.with_settings(
+                &crate::learn::settings::parse_settings(&[pair.to_string()]).unwrap(),
+            )
+        };
+        let tuned = one("use_actions=false").unwrap();
+        assert!(!tuned.use_actions);
+        assert_eq!(tuned.members, base.members);
+        assert!(one("members=0")
+            .unwrap_err()
+            .contains("members must be 1-16"));
+        assert!(one("min_steps=1000").unwrap_err().contains("min_steps"));
+        assert!(one("use_action=false")
+            .unwrap_err()
+            .contains("unknown reward model setting"));
+        assert!(one("label_noise=yes").unwrap_err().contains("wrong type"));
+    }
 
     #[test]
     fn the_bradley_terry_loss_with_noise_matches_a_hand_computation() {

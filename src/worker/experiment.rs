@@ -938,6 +938,10 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
         .ppo
         .with_settings(&config.ppo)
         .map_err(|e| format!("ppo: {e}"))?;
+    learner.reward = learner
+        .reward
+        .with_settings(&config.reward)
+        .map_err(|e| format!("reward: {e}"))?;
     if let Some(len) = config.segment_len {
         learner.segment_len = len;
     }
