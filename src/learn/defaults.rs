@@ -204,6 +204,21 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
             },
             false,
         ),
+        // 700 labels. Before (CleanRL's continuous settings, ent_coef 0, 1M steps): seed 0
+        // 4.2, falls at once; norm_reward off 5.2. At 300k steps: 237.4 (norm_reward off 5.2,
+        // r̂(o) 61.7). ent_coef 0.01 at 300k: 956.9 / 1358.2 / 114.3, against `bench rl
+        // --steps 300000` on the true reward 612.2 / 1475.7 / 305.6 (156 % / 92 % / 37 %).
+        // At 1M steps with ent_coef 0.01 seed 0 falls back to 118.8: once the labels are in,
+        // PPO has 700k steps to exploit a fixed r̂. So 300k steps, where r̂ is refit to the
+        // last labels about as long as PPO trains on it.
+        "hopper" => (
+            PpoConfig {
+                ent_coef: 0.01,
+                total_timesteps: 300_000,
+                ..ppo.clone()
+            },
+            true,
+        ),
         _ => (ppo.clone(), true),
     };
     // Evaluative feedback. Figures are `clicker bench learn --env ID --feedback evaluative
