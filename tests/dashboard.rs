@@ -205,6 +205,7 @@ async fn the_create_form_makes_an_experiment_with_its_settings() {
                 ("total_timesteps", ""),
                 ("seed", "7"),
                 ("query", "uniform"),
+                ("feedback", "both"),
             ],
         )
         .await;
@@ -229,6 +230,7 @@ async fn the_create_form_makes_an_experiment_with_its_settings() {
     assert_eq!(config["total_timesteps"], Value::Null);
     assert_eq!(config["seed"], 7);
     assert_eq!(config["query"], "uniform");
+    assert_eq!(config["feedback"], "both");
     // Blank fields keep the defaults.
     assert_eq!(config["queue_ahead"], 6);
     let page = app
@@ -246,6 +248,11 @@ async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
         ("redundancy", "99", "redundancy must be 1-10"),
         ("seed", "seven", "seed must be a number"),
         ("env", "tetris", "unknown environment"),
+        (
+            "feedback",
+            "sometimes",
+            "feedback must be pairs, evaluative or both",
+        ),
     ] {
         let mut fields = vec![
             ("csrf", admin.csrf.as_str()),
@@ -269,6 +276,22 @@ async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
         assert!(body.contains("Be careful &#38; &#60;b&#62;quick"), "{body}");
         assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
     }
+    // Presses need an agent Clicker plays itself.
+    let response = app
+        .post_form(
+            "/admin/experiments",
+            Some(&admin.cookie),
+            &[
+                ("csrf", &admin.csrf),
+                ("name", "watch outside"),
+                ("env", "external"),
+                ("feedback", "evaluative"),
+            ],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(response.text().await.unwrap().contains("presses need"));
+    assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
     // A name taken already is refused too, and the form comes back.
     let taken = app.store().list_experiments().await.unwrap()[0]
         .name

@@ -91,6 +91,13 @@ impl AppState {
                 .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
         }
         req.config.validate().map_err(AppError::Unprocessable)?;
+        if req.env == EXTERNAL_ENV && req.config.feedback.wants_presses() {
+            return Err(AppError::Unprocessable(
+                "feedback: presses need the agent played by one of Clicker's environments; \
+                 an external environment takes pairs"
+                    .into(),
+            ));
+        }
         if req.env == EXTERNAL_ENV && !req.config.ppo.is_empty() {
             return Err(AppError::Unprocessable(
                 "ppo: an external environment's policy trains in the client; leave ppo empty"

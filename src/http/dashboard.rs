@@ -8,7 +8,7 @@ use super::{
     check_csrf, cookie_value, hash_token, new_token, Admin, AppError, AppState, Caller,
     CreateExperiment, ADMIN_COOKIE, EXTERNAL_ENV,
 };
-use crate::config::{ExperimentConfig, QueryMode};
+use crate::config::{ExperimentConfig, FeedbackMode, QueryMode};
 use crate::store::{now_ms, ExperimentRow, Role};
 use askama::Template;
 use askama_web::WebTemplate;
@@ -276,6 +276,7 @@ struct IndexPage {
     form: ExperimentForm,
     envs: Vec<Choice>,
     queries: Vec<Choice>,
+    feedbacks: Vec<Choice>,
     error: Option<String>,
 }
 
@@ -295,6 +296,7 @@ pub struct ExperimentForm {
     pub total_timesteps: String,
     pub seed: String,
     pub query: String,
+    pub feedback: String,
 }
 
 impl ExperimentForm {
@@ -312,6 +314,7 @@ impl ExperimentForm {
             total_timesteps: d.total_timesteps.map(|v| v.to_string()).unwrap_or_default(),
             seed: d.seed.to_string(),
             query: query_name(d.query).into(),
+            feedback: d.feedback.as_str().into(),
             ..ExperimentForm::default()
         }
     }
@@ -351,6 +354,21 @@ impl ExperimentForm {
                 )))
             }
         };
+        config.feedback = FEEDBACK_MODES
+            .into_iter()
+            .find(|mode| self.feedback.trim() == mode.as_str())
+            .or_else(|| {
+                self.feedback
+                    .trim()
+                    .is_empty()
+                    .then_some(FeedbackMode::Pairs)
+            })
+            .ok_or_else(|| {
+                AppError::Unprocessable(format!(
+                    "feedback must be pairs, evaluative or both; got {:?}",
+                    self.feedback.trim()
+                ))
+            })?;
         Ok(CreateExperiment {
             name: self.name.clone(),
             env: self.env.trim().to_string(),
@@ -358,6 +376,13 @@ impl ExperimentForm {
         })
     }
 }
+
+/// The feedback kinds the create form offers, in its order.
+const FEEDBACK_MODES: [FeedbackMode; 3] = [
+    FeedbackMode::Pairs,
+    FeedbackMode::Evaluative,
+    FeedbackMode::Both,
+];
 
 fn query_name(q: QueryMode) -> &'static str {
     match q {
@@ -444,6 +469,13 @@ async fn index_page(
             selected: query_name(q) == form.query.trim(),
         })
         .collect();
+    let feedbacks = FEEDBACK_MODES
+        .into_iter()
+        .map(|mode| Choice {
+            value: mode.as_str().to_string(),
+            selected: mode.as_str() == form.feedback.trim(),
+        })
+        .collect();
     Ok(IndexPage {
         title: "Experiments — Clicker admin".into(),
         csrf: admin.csrf(),
@@ -451,6 +483,7 @@ async fn index_page(
         form,
         envs,
         queries,
+        feedbacks,
         error,
     })
 }
