@@ -354,21 +354,17 @@ impl ExperimentForm {
                 )))
             }
         };
-        config.feedback = FEEDBACK_MODES
-            .into_iter()
-            .find(|mode| self.feedback.trim() == mode.as_str())
-            .or_else(|| {
-                self.feedback
-                    .trim()
-                    .is_empty()
-                    .then_some(FeedbackMode::Pairs)
-            })
-            .ok_or_else(|| {
-                AppError::Unprocessable(format!(
-                    "feedback must be pairs, evaluative or both; got {:?}",
-                    self.feedback.trim()
-                ))
-            })?;
+        let feedback = self.feedback.trim();
+        if !feedback.is_empty() {
+            config.feedback = FEEDBACK_MODES
+                .into_iter()
+                .find(|mode| mode.as_str() == feedback)
+                .ok_or_else(|| {
+                    AppError::Unprocessable(format!(
+                        "feedback must be pairs, evaluative or both; got {feedback:?}"
+                    ))
+                })?;
+        }
         Ok(CreateExperiment {
             name: self.name.clone(),
             env: self.env.trim().to_string(),
