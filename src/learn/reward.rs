@@ -128,8 +128,11 @@ impl RewardConfig {
             f64::from(self.l2_ratio_low),
             100.0,
         )?;
-        check_range("validation_fraction", self.validation_fraction, 0.0, 0.9)?;
-        check_count("label_buffer", self.label_buffer, 1, 1_000_000)?;
+        // Some pairs must be held out, or adaptive L2 has no validation loss to compare.
+        check_range("validation_fraction", self.validation_fraction, 0.05, 0.9)?;
+        // The buffer holds each pair's steps in memory (3,000 pairs by default): 20,000 keep
+        // a fit's working set within the server's memory budget.
+        check_count("label_buffer", self.label_buffer, 1, 20_000)?;
         check_range("input_clip", f64::from(self.input_clip), 0.1, 1000.0)?;
         Ok(())
     }
@@ -793,6 +796,12 @@ mod tests {
             .unwrap_err()
             .contains("members must be 1-16"));
         assert!(one("min_steps=1000").unwrap_err().contains("min_steps"));
+        assert!(one("label_buffer=1000000")
+            .unwrap_err()
+            .contains("label_buffer must be 1-20000"));
+        assert!(one("validation_fraction=0")
+            .unwrap_err()
+            .contains("validation_fraction"));
         assert!(one("use_action=false")
             .unwrap_err()
             .contains("unknown reward model setting"));
