@@ -265,6 +265,15 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 44.4 / 74.0; Ĥ lr 2e-3 500 / 278.2 / 201.5, 5e-4 390.3 / 146.4 / 193.2; each press also
         // training the other action's head towards the opposite value (weight 1 / 0.5) 275.6 /
         // 116.0 / 500, 75.9 / 435.2 / 271.3.
+        // On 20 seeds (0-19; a run takes 5 s) the defaults' mean is 244.6, and the failures
+        // are of two kinds: the pole falls at θ ≈ +0.21 within 20-80 steps, or the cart runs
+        // off the track after ~115 steps, in states the ~450 watched steps never showed. Means
+        // of 20 seeds: an ensemble of 5 Ĥ networks 225.8 (seeds 0-9); input scale refreshed
+        // at every fit instead of fixed at the first 281.3; no input scaling (seeds 0-9)
+        // 311.7; refreshed scale with minibatches of 64 371.7 (444.3 / 479.9 / 500 on seeds
+        // 0-2), but its neighbours are no better than the defaults — minibatches of 32 242.4,
+        // of 128 224.6, 150 steps a refit 280.7, 600 steps 282.1 — so it is a lucky point of
+        // a chaotic landscape, not a setting to adopt.
         "cartpole" => (gamma, HConfig::default(), Some(1.0)),
         // Deep TAMER's uniform window and real time elsewhere (not measured).
         _ => (CreditShape::Uniform, HConfig::default(), None),
