@@ -273,7 +273,13 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // 311.7; refreshed scale with minibatches of 64 371.7 (444.3 / 479.9 / 500 on seeds
         // 0-2), but its neighbours are no better than the defaults — minibatches of 32 242.4,
         // of 128 224.6, 150 steps a refit 280.7, 600 steps 282.1 — so it is a lucky point of
-        // a chaotic landscape, not a setting to adopt.
+        // a chaotic landscape, not a setting to adopt. Also on 20 seeds: the other action's head
+        // trained towards the opposite value (weight 1 / 0.5) 250.7 / 214.5; playback at 0.5 /
+        // 0.75 / 1.5 / 2 fps 310.9 / 176.2 / 233.5 / 239.6. Evaluating after every refit
+        // shows why: seed 3 balances for 500 steps after 116 presses and falls to 65 twenty
+        // presses later (once the agent balances, its actions alternate every step, so the
+        // two frames a press is credited to often carry opposite actions), while seed 6 never
+        // fits (weighted loss ~0.8 against 1.0 for Ĥ = 0).
         "cartpole" => (gamma, HConfig::default(), Some(1.0)),
         // Deep TAMER's uniform window and real time elsewhere (not measured).
         _ => (CreditShape::Uniform, HConfig::default(), None),
