@@ -239,6 +239,7 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // Also tried with the old gamma credit: 600 or 900 steps per refit (−133.8 / −131.7 /
         // −115.2, −111.9 / −125.9 / −137.5), lr 3e-3 (−103.6 / −134.0 / −114.8), playback at
         // 10 / 15 fps (seed 1 −131.4 / −130.2).
+        // With the credit re-weighed by Ĥ (the default since 18 Dec): −105.5 / −109.0 / −111.8.
         "mountaincar" => (
             gamma,
             HConfig {
@@ -280,6 +281,9 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // presses later (once the agent balances, its actions alternate every step, so the
         // two frames a press is credited to often carry opposite actions), while seed 6 never
         // fits (weighted loss ~0.8 against 1.0 for Ĥ = 0).
+        // With each press's credit re-weighed by Ĥ before a refit (`HConfig::credit_posterior_var`
+        // 1.0, the default since 18 Dec): 500 / 500 / 55.5, mean of seeds 0-19 272.2 (244.5
+        // without).
         "cartpole" => (gamma, HConfig::default(), Some(1.0)),
         // Deep TAMER's uniform window and real time elsewhere (not measured).
         _ => (CreditShape::Uniform, HConfig::default(), None),

@@ -103,6 +103,8 @@ impl CreditWindow {
 /// One press as the learner sees it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PressEvent {
+    /// Tells presses apart (the stored row's id): Ĥ's samples credited from one press share it.
+    pub id: u64,
     /// Global frame index of the watched clip on screen at the key event.
     pub frame: usize,
     /// The word's value divided by the vocabulary's scale (see [`value_scale`]).
@@ -148,6 +150,7 @@ pub fn credited_samples(
                         action: a.clone(),
                         target: p.value.clamp(-MAX_TARGET, MAX_TARGET),
                         weight: w / spf as f32,
+                        press: Some(p.id),
                     });
                 }
             }
@@ -253,6 +256,7 @@ pub fn silence_samples(
             action: a.clone(),
             target: label,
             weight,
+            press: None,
         })
         .collect()
 }
@@ -634,11 +638,13 @@ mod tests {
         };
         let presses = [
             PressEvent {
+                id: 1,
                 frame: 2,
                 value: -1.0,
                 display_fps: 1.0,
             },
             PressEvent {
+                id: 2,
                 frame: 0,
                 value: 1.0,
                 display_fps: 1.0,
@@ -657,6 +663,7 @@ mod tests {
         assert!(pos.iter().all(|p| !p));
         // Values beyond ±10 units (a Goal among ±5 words is +20) are clipped.
         let goal = [PressEvent {
+            id: 3,
             frame: 2,
             value: 20.0,
             display_fps: 1.0,
@@ -779,6 +786,7 @@ mod tests {
             action: vec![a],
             target: t,
             weight: 0.1,
+            press: None,
         };
         // Standardised: mean 0, std 1 over {−1, −1, 1, 1}; cells of 1 std: −1 → cell −1, 1 → cell 1.
         let samples = [

@@ -99,7 +99,9 @@ impl PressSide<'_> {
         self.seconds += watched_frames as f64 / run.display_fps as f64;
         let events: Vec<PressEvent> = presses
             .iter()
-            .map(|p| PressEvent {
+            .enumerate()
+            .map(|(i, p)| PressEvent {
+                id: (self.given + i) as u64,
                 frame: p.frame,
                 value: p.value,
                 display_fps: run.display_fps,

@@ -21,6 +21,10 @@ pub struct HConfig {
     pub l2: f64,
     /// Credited samples kept (newest last); older ones are forgotten.
     pub max_samples: usize,
+    /// Re-weighs each press's credit by how well Ĥ explains it (see [`credit_posterior`]),
+    /// with this variance of a press's value around Ĥ; `None`: the credit stays as assigned.
+    #[serde(default = "default_posterior_var")]
+    pub credit_posterior_var: Option<f32>,
 }
 
 impl Default for HConfig {
@@ -36,8 +40,16 @@ impl Default for HConfig {
             // `learn::defaults`).
             l2: 1e-3,
             max_samples: 200_000,
+            // 1.0 (in units of ±1 presses), measured on 20 CartPole seeds at 1 fps: 0.1 48.9,
+            // 0.25 146.6, 0.5 275.6, 1 272.2, 2 267.0, off 244.5; MountainCar 1,000 presses,
+            // seeds 0-2: −105.6 / −109.0 / −111.8 against −104.3 / −125.4 / −113.7 off.
+            credit_posterior_var: default_posterior_var(),
         }
     }
+}
+
+fn default_posterior_var() -> Option<f32> {
+    Some(1.0)
 }
 
 /// One (s, a) a press was credited to, with the press's value and the credit's weight.
@@ -48,6 +60,46 @@ pub struct HSample {
     pub action: Vec<f32>,
     pub target: f32,
     pub weight: f32,
+    /// The press it was credited from (samples of one press share it); `None` for samples
+    /// of no press, e.g. SABL's silence.
+    pub press: Option<u64>,
+}
+
+/// The E-step of credit assignment: a press was about one of the (s, a) it is credited to,
+/// with the credit's weights as the prior. Given Ĥ's predictions, each candidate's weight
+/// becomes prior × exp(−(value − Ĥ)² / 2·var), renormalised so the press keeps its total
+/// weight. Candidates are the runs of consecutive samples with the same `press`; samples of
+/// no press keep their weight. Once the agent acts well its actions alternate from step to
+/// step, and a press credited to two frames credits two opposite actions; this moves the
+/// weight to the one Ĥ already finds consistent with the press.
+pub fn credit_posterior(samples: &[&HSample], predictions: &[f32], var: f32) -> Vec<f32> {
+    let mut weights: Vec<f32> = samples.iter().map(|s| s.weight).collect();
+    let var = var.max(1e-6);
+    let mut start = 0;
+    while start < samples.len() {
+        let press = samples[start].press;
+        let mut end = start + 1;
+        while press.is_some() && end < samples.len() && samples[end].press == press {
+            end += 1;
+        }
+        if press.is_some() && end - start > 1 {
+            let prior: f32 = weights[start..end].iter().sum();
+            let posterior: Vec<f32> = (start..end)
+                .map(|i| {
+                    let gap = samples[i].target - predictions.get(i).copied().unwrap_or(0.0);
+                    weights[i] * (-gap * gap / (2.0 * var)).exp()
+                })
+                .collect();
+            let total: f32 = posterior.iter().sum();
+            if total > 0.0 && total.is_finite() {
+                for (w, p) in weights[start..end].iter_mut().zip(posterior) {
+                    *w = p / total * prior;
+                }
+            }
+        }
+        start = end;
+    }
+    weights
 }
 
 /// How a refit went.
@@ -70,6 +122,8 @@ pub struct HModel {
     opt: AdamW,
     input_mean: Vec<f32>,
     input_std: Vec<f32>,
+    /// Whether Ĥ has been fit (or loaded) at least once.
+    fitted: bool,
     rng: ChaCha8Rng,
 }
 
@@ -128,6 +182,7 @@ impl HModel {
             opt,
             input_mean: Vec::new(),
             input_std: Vec::new(),
+            fitted: false,
             rng,
         })
     }
@@ -194,7 +249,15 @@ impl HModel {
         }
         self.standardise(&mut rows);
         let targets: Vec<f32> = samples.iter().map(|s| s.target).collect();
-        let weights: Vec<f32> = samples.iter().map(|s| s.weight).collect();
+        let weights: Vec<f32> = match self.cfg.credit_posterior_var {
+            // The first fit has no Ĥ to judge by: the credit stays as assigned.
+            Some(var) if self.fitted => {
+                let predictions = self.predict_rows(&rows, &head_of)?;
+                credit_posterior(&samples, &predictions, var)
+            }
+            _ => samples.iter().map(|s| s.weight).collect(),
+        };
+        self.fitted = true;
         let mut order: Vec<usize> = (0..samples.len()).collect();
         let batch = self.cfg.batch.max(1).min(samples.len());
         let mut cursor = order.len();
@@ -235,6 +298,24 @@ impl HModel {
             loss: total / weight.max(1e-12),
             samples: samples.len(),
         })
+    }
+
+    /// Ĥ of standardised `rows`, each on its head.
+    fn predict_rows(&self, rows: &[f32], head_of: &[u32]) -> Result<Vec<f32>> {
+        let d = self.in_dim();
+        let mut out = Vec::with_capacity(head_of.len());
+        for (chunk, heads) in rows.chunks(4096 * d).zip(head_of.chunks(4096)) {
+            let x = Tensor::from_vec(chunk.to_vec(), (heads.len(), d), &Device::Cpu)?;
+            let heads = Tensor::from_vec(heads.to_vec(), (heads.len(), 1), &Device::Cpu)?;
+            out.extend(
+                self.mlp
+                    .forward(&x)?
+                    .gather(&heads, 1)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            );
+        }
+        Ok(out)
     }
 
     /// Σ wᵢ (Ĥᵢ − yᵢ)² / Σ wᵢ over the rows `idx` of standardised `rows`, each on its head.
@@ -329,6 +410,7 @@ impl HModel {
             .get("input_std")
             .context("missing input_std")?
             .to_vec1::<f32>()?;
+        model.fitted = !model.input_mean.is_empty();
         Ok(model)
     }
 }
@@ -336,6 +418,57 @@ impl HModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn sample(press: Option<u64>, target: f32, weight: f32) -> HSample {
+        HSample {
+            obs: vec![0.0],
+            action: vec![0.0],
+            target,
+            weight,
+            press,
+        }
+    }
+
+    /// A "good" (+1) credited ½ / ½ to two frames whose Ĥ is +1 and −1: with var 1 the
+    /// likelihoods are e⁰ = 1 and e⁻² ≈ 0.1353, so the weights become 1 / 1.1353 and
+    /// 0.1353 / 1.1353 of the press's total 1.0, i.e. 0.8808 and 0.1192.
+    #[test]
+    fn credit_moves_to_the_candidate_h_finds_consistent_with_the_press() {
+        let samples = [
+            sample(Some(7), 1.0, 0.5),
+            sample(Some(7), 1.0, 0.5),
+            // Another press (−1, weights 0.3 / 0.1) where Ĥ agrees with neither equally:
+            // gaps 0 and −2 → 0.3 × 1 and 0.1 × e⁻² of a total 0.4: 0.3827 and 0.0173.
+            sample(Some(8), -1.0, 0.3),
+            sample(Some(8), -1.0, 0.1),
+            // A lone candidate and a sample of no press keep their weight.
+            sample(Some(9), 1.0, 0.25),
+            sample(None, 0.2, 0.05),
+            sample(None, 0.2, 0.05),
+        ];
+        let refs: Vec<&HSample> = samples.iter().collect();
+        let predictions = [1.0, -1.0, -1.0, 1.0, -3.0, 0.0, 5.0];
+        let w = credit_posterior(&refs, &predictions, 1.0);
+        let e2 = (-2.0f32).exp();
+        let expected = [
+            1.0 / (1.0 + e2),
+            e2 / (1.0 + e2),
+            0.4 * 0.3 / (0.3 + 0.1 * e2),
+            0.4 * 0.1 * e2 / (0.3 + 0.1 * e2),
+            0.25,
+            0.05,
+            0.05,
+        ];
+        for (got, want) in w.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6, "{w:?} vs {expected:?}");
+        }
+        assert!((w[0] - 0.8808).abs() < 1e-4 && (w[2] - 0.3827).abs() < 1e-4);
+        // Each press keeps its total weight.
+        assert!((w[0] + w[1] - 1.0).abs() < 1e-6 && (w[2] + w[3] - 0.4).abs() < 1e-6);
+        // A wide variance leaves the prior nearly as it was.
+        let flat = credit_posterior(&refs, &predictions, 1e6);
+        assert!((flat[0] - 0.5).abs() < 1e-5 && (flat[3] - 0.1).abs() < 1e-5);
+    }
 
     /// Ĥ learns which action a trainer rewards where: +1 for action 1 when x > 0, −1 for
     /// action 0 there, the mirror image for x < 0.
@@ -352,12 +485,14 @@ mod tests {
                 action: vec![right],
                 target: 1.0,
                 weight: 1.0,
+                press: None,
             });
             samples.push(HSample {
                 obs: vec![x],
                 action: vec![1.0 - right],
                 target: -1.0,
                 weight: 1.0,
+                press: None,
             });
         }
         let report = h.fit(&samples).unwrap();
@@ -381,7 +516,8 @@ mod tests {
                 obs: vec![0.0],
                 action: vec![0.0],
                 target: 1.0,
-                weight: 0.0
+                weight: 0.0,
+                press: None,
             }])
             .is_err());
     }

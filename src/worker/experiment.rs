@@ -626,6 +626,7 @@ impl ExperimentWorker {
                 self.last_press_id = row.id;
                 self.presses_received += 1;
                 let event = PressEvent {
+                    id: row.id as u64,
                     frame: row.frame.max(0) as usize,
                     value: row.value as f32 / self.value_scale,
                     display_fps: row.display_fps as f32,
