@@ -122,8 +122,6 @@ pub struct HModel {
     opt: AdamW,
     input_mean: Vec<f32>,
     input_std: Vec<f32>,
-    /// Whether Ĥ has been fit (or loaded) at least once.
-    fitted: bool,
     rng: ChaCha8Rng,
 }
 
@@ -182,7 +180,6 @@ impl HModel {
             opt,
             input_mean: Vec::new(),
             input_std: Vec::new(),
-            fitted: false,
             rng,
         })
     }
@@ -244,20 +241,20 @@ impl HModel {
         }
         // Input scale from the states people have seen (fixed at the first fit, so the
         // warm-started weights keep meaning the same thing).
-        if self.input_mean.is_empty() {
+        let first_fit = self.input_mean.is_empty();
+        if first_fit {
             (self.input_mean, self.input_std) = nets::column_mean_std(&rows, d);
         }
         self.standardise(&mut rows);
         let targets: Vec<f32> = samples.iter().map(|s| s.target).collect();
         let weights: Vec<f32> = match self.cfg.credit_posterior_var {
             // The first fit has no Ĥ to judge by: the credit stays as assigned.
-            Some(var) if self.fitted => {
+            Some(var) if !first_fit => {
                 let predictions = self.predict_rows(&rows, &head_of)?;
                 credit_posterior(&samples, &predictions, var)
             }
             _ => samples.iter().map(|s| s.weight).collect(),
         };
-        self.fitted = true;
         let mut order: Vec<usize> = (0..samples.len()).collect();
         let batch = self.cfg.batch.max(1).min(samples.len());
         let mut cursor = order.len();
@@ -410,7 +407,6 @@ impl HModel {
             .get("input_std")
             .context("missing input_std")?
             .to_vec1::<f32>()?;
-        model.fitted = !model.input_mean.is_empty();
         Ok(model)
     }
 }
