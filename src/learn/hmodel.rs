@@ -301,7 +301,7 @@ impl HModel {
     fn predict_rows(&self, rows: &[f32], head_of: &[u32]) -> Result<Vec<f32>> {
         let d = self.in_dim();
         let mut out = Vec::with_capacity(head_of.len());
-        for (chunk, heads) in rows.chunks(4096 * d).zip(head_of.chunks(4096)) {
+        for (chunk, heads) in rows.chunks((4096 * d).max(1)).zip(head_of.chunks(4096)) {
             let x = Tensor::from_vec(chunk.to_vec(), (heads.len(), d), &Device::Cpu)?;
             let heads = Tensor::from_vec(heads.to_vec(), (heads.len(), 1), &Device::Cpu)?;
             out.extend(
@@ -355,14 +355,10 @@ impl HModel {
         let mut rows = Vec::with_capacity(actions.len() * self.in_dim());
         let mut head_of = Vec::with_capacity(actions.len());
         for (o, a) in observations.chunks_exact(self.obs_dim.max(1)).zip(actions) {
-            head_of.push(self.encode(o, a, &mut rows));
+            head_of.push(self.encode(o, a, &mut rows) as u32);
         }
-        Ok(self
-            .forward_rows(rows)?
-            .into_iter()
-            .zip(head_of)
-            .map(|(out, h)| out.get(h).copied().unwrap_or(0.0))
-            .collect())
+        self.standardise(&mut rows);
+        self.predict_rows(&rows, &head_of)
     }
 
     /// Discrete actions: `[n][actions]` Ĥ of every action in each of the `n` observations.
