@@ -60,6 +60,9 @@ pub struct EvaluativeBench {
     pub sabl: bool,
     /// TAMER+RL on the MDP reward: PPO's base reward is the env's own plus β·Ĥ.
     pub env_reward: bool,
+    /// `both` only: every press first, then PPO from Ĥ's policy (see
+    /// [`FeedbackRunConfig::presses_first`]).
+    pub presses_first: bool,
 }
 
 impl Default for EvaluativeBench {
@@ -73,6 +76,7 @@ impl Default for EvaluativeBench {
             beta: 1.0,
             sabl: false,
             env_reward: false,
+            presses_first: false,
         }
     }
 }
@@ -211,6 +215,11 @@ pub struct EvaluativeReport {
     pub beta: f32,
     pub sabl: bool,
     pub env_reward: bool,
+    pub presses_first: bool,
+    /// With `presses_first`: the fraction of watched states where PPO, once cloned from Ĥ,
+    /// picks Ĥ's action.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distilled_agreement: Option<f32>,
     /// The simulated teacher's expert: mean true return over the same evaluation episodes.
     pub expert_return: f64,
     /// Of `wall_s`: training the expert.
@@ -241,8 +250,8 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
     }
     ensure!(
         options.evaluative.is_none(),
-        "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --sabl and \
-         --env-reward apply to --feedback evaluative or both"
+        "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --sabl, \
+         --env-reward and --presses-first apply to --feedback evaluative or both"
     );
     let ppo = parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
     let reward = parse_settings(&options.reward).map_err(anyhow::Error::msg)?;
@@ -383,6 +392,19 @@ impl EvaluativePlan {
                 options.env
             );
         }
+        if settings.presses_first {
+            ensure!(
+                both,
+                "--presses-first orders the two kinds of --feedback both; {} has one",
+                options.feedback.as_str()
+            );
+            ensure!(
+                matches!(env.action_space(), ActionSpace::Discrete(_)),
+                "--presses-first starts PPO by cloning argmax Ĥ, which needs discrete actions; \
+                 {} has continuous ones",
+                options.env
+            );
+        }
         if settings.env_reward {
             ensure!(
                 !both,
@@ -457,6 +479,7 @@ impl EvaluativePlan {
             refit_every_presses: 20,
             refit_every_pairs: 10,
             eval_episodes: ExperimentConfig::default().final_eval_episodes,
+            presses_first: settings.presses_first,
         };
         Ok(EvaluativePlan {
             cfg,
@@ -523,6 +546,8 @@ fn learn_in_memory(
             beta: plan.settings.beta,
             sabl: plan.settings.sabl,
             env_reward: plan.settings.env_reward,
+            presses_first: plan.run.presses_first,
+            distilled_agreement: out.distilled_agreement,
             expert_return: shortest_f64(expert_return),
             expert_s,
             h_refits: out.h_refits,
@@ -831,6 +856,24 @@ mod tests {
         pendulum.env = "pendulum".into();
         let error = format!("{:#}", EvaluativePlan::new(&pendulum).unwrap_err());
         assert!(error.contains("discrete"), "{error}");
+        let first = EvaluativeBench {
+            presses_first: true,
+            ..EvaluativeBench::default()
+        };
+        assert!(refusal(FeedbackMode::Evaluative, first.clone()).contains("--presses-first"));
+        assert!(
+            EvaluativePlan::new(&options(FeedbackMode::Both, Some(first.clone())))
+                .unwrap()
+                .run
+                .presses_first
+        );
+        let mut pendulum = options(FeedbackMode::Both, Some(first));
+        pendulum.env = "pendulum".into();
+        let error = format!("{:#}", EvaluativePlan::new(&pendulum).unwrap_err());
+        assert!(
+            error.contains("--presses-first") && error.contains("discrete"),
+            "{error}"
+        );
         assert!(Rule::parse("sharing").is_err() && Credit::parse("beta").is_err());
         assert!(parse_feedback("presses").is_err());
     }

@@ -272,6 +272,10 @@ struct LearnArgs {
     /// TAMER+RL on the MDP reward: PPO trains on the env's reward plus β·Ĥ (evaluative only).
     #[arg(long)]
     env_reward: bool,
+    /// With --feedback both: every press first (TAMER acting on Ĥ), then PPO starts from
+    /// Ĥ's policy and learns from r̂ + β·Ĥ as the pairs come. Discrete actions only.
+    #[arg(long)]
+    presses_first: bool,
     /// Print one JSON line (the only output format; kept for scripts).
     #[arg(long)]
     json: bool,
@@ -288,7 +292,8 @@ impl LearnArgs {
             || self.watch_seconds.is_some()
             || self.beta.is_some()
             || self.sabl
-            || self.env_reward;
+            || self.env_reward
+            || self.presses_first;
         let evaluative = if feedback.wants_presses() || given {
             let defaults = EvaluativeBench::default();
             Some(EvaluativeBench {
@@ -300,6 +305,7 @@ impl LearnArgs {
                 beta: self.beta.unwrap_or(defaults.beta),
                 sabl: self.sabl,
                 env_reward: self.env_reward,
+                presses_first: self.presses_first,
             })
         } else {
             None

@@ -11,7 +11,7 @@ use super::rollout::{self, Evaluation};
 use super::schedule::LabelSchedule;
 use super::segment::Preference;
 use super::teacher::Teacher;
-use crate::config::SilenceModel;
+use crate::config::{Combination, SilenceModel};
 use anyhow::{Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -30,7 +30,14 @@ pub struct FeedbackRunConfig {
     pub refit_every_presses: usize,
     pub refit_every_pairs: usize,
     pub eval_episodes: usize,
+    /// With both kinds: every press first, the agent acting by TAMER on Ĥ as the trainer
+    /// watches; then PPO starts from Ĥ's policy (behaviour cloning on the watched states)
+    /// and learns from r̂ + β·Ĥ as the pairs come.
+    pub presses_first: bool,
 }
+
+/// Minibatch steps of behaviour cloning that start PPO from Ĥ's policy.
+const DISTIL_STEPS: usize = 500;
 
 /// Seconds of a person's time per pair label (Christiano et al.: a few seconds each).
 pub const SECONDS_PER_PAIR: f64 = 4.0;
@@ -46,6 +53,9 @@ pub struct FeedbackRun {
     pub env_steps: usize,
     pub h_refits: usize,
     pub last_h_fit: Option<HFitReport>,
+    /// With presses first: the fraction of watched states where PPO, once cloned from Ĥ,
+    /// picks Ĥ's action.
+    pub distilled_agreement: Option<f32>,
     pub wall_seconds: f64,
 }
 
@@ -67,17 +77,28 @@ struct PressSide<'a> {
     refits: usize,
     seconds: f64,
     last_fit: Option<HFitReport>,
+    /// The observations of every watched frame, flat (kept only when presses come first).
+    watched: Option<Vec<f32>>,
 }
 
 impl PressSide<'_> {
-    /// One watch clip: the teacher presses (at most `budget − given`), Ĥ is refit when due.
-    fn watch_once(&mut self, learner: &mut Learner, run: &FeedbackRunConfig) -> Result<()> {
+    /// One watch clip, the agent acting by `acting` if given, else by the learner's rule:
+    /// the teacher presses (at most `budget − given`), Ĥ is refit when due.
+    fn watch_once(
+        &mut self,
+        learner: &mut Learner,
+        run: &FeedbackRunConfig,
+        acting: Option<Combination>,
+    ) -> Result<()> {
         let ev = learner
             .config()
             .evaluative
             .clone()
             .context("presses need an evaluative learner")?;
-        let seg = learner.watch_clip(run.watch_steps)?;
+        let seg = match acting {
+            Some(rule) => learner.watch_clip_acting(run.watch_steps, rule)?,
+            None => learner.watch_clip(run.watch_steps)?,
+        };
         let space = learner.ppo().action_space().clone();
         let expert = self.expert;
         let mut presses = self.teacher.watch(
@@ -97,6 +118,9 @@ impl PressSide<'_> {
             seg.len()
         };
         self.seconds += watched_frames as f64 / run.display_fps as f64;
+        if let Some(watched) = &mut self.watched {
+            watched.extend(seg.observations[..watched_frames].iter().flatten());
+        }
         let events: Vec<PressEvent> = presses
             .iter()
             .enumerate()
@@ -191,12 +215,22 @@ pub fn simulate_feedback(
         refits: 0,
         seconds: 0.0,
         last_fit: None,
+        watched: run.presses_first.then(Vec::new),
     };
+    let mut distilled = None;
     if !learner.uses_ppo() {
         while side.given < run.presses {
-            side.watch_once(&mut learner, run)?;
+            side.watch_once(&mut learner, run, None)?;
         }
     } else {
+        if run.presses_first {
+            let tamer = Combination::Tamer { temperature: 0.0 };
+            while side.given < run.presses {
+                side.watch_once(&mut learner, run, Some(tamer))?;
+            }
+            let watched = side.watched.take().unwrap_or_default();
+            distilled = learner.distil_h(&watched, DISTIL_STEPS)?;
+        }
         let press_schedule = LabelSchedule::new(Some(run.presses), total_timesteps);
         let pair_schedule = LabelSchedule::new(Some(run.pairs), total_timesteps);
         let mut pair_rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(4));
@@ -241,7 +275,7 @@ pub fn simulate_feedback(
             if run.presses > 0 {
                 let wanted = press_schedule.labels_wanted(learner.env_steps());
                 while side.given < wanted.min(run.presses) {
-                    side.watch_once(&mut learner, run)?;
+                    side.watch_once(&mut learner, run, None)?;
                 }
             }
             if learner.env_steps() >= total_timesteps {
@@ -251,7 +285,7 @@ pub fn simulate_feedback(
         }
         // Presses the schedule still owed (it reaches the total only at the very end).
         while side.given < run.presses {
-            side.watch_once(&mut learner, run)?;
+            side.watch_once(&mut learner, run, None)?;
         }
         side.seconds += asked as f64 * SECONDS_PER_PAIR;
         side.given = side.given.min(run.presses);
@@ -264,6 +298,7 @@ pub fn simulate_feedback(
             env_steps: learner.env_steps(),
             h_refits: side.refits,
             last_h_fit: side.last_fit,
+            distilled_agreement: distilled,
             wall_seconds: started.elapsed().as_secs_f64(),
         });
     }
@@ -276,14 +311,58 @@ pub fn simulate_feedback(
         env_steps: learner.env_steps(),
         h_refits: side.refits,
         last_h_fit: side.last_fit,
+        distilled_agreement: None,
         wall_seconds: started.elapsed().as_secs_f64(),
     })
 }
 
 #[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::BetaSchedule;
+    use crate::learn::learner::EvaluativeLearning;
+
+    /// A short run of both kinds on cartpole, teaching an untrained policy's choices.
+    fn both_run(presses_first: bool) -> FeedbackRun {
+        let mut cfg = LearnerConfig::for_env("cartpole", 0);
+        cfg.ppo.total_timesteps = 4 * cfg.ppo.batch_size();
+        cfg.evaluative = Some(EvaluativeLearning::new(
+            "cartpole",
+            Combination::RewardShaping,
+            BetaSchedule::Constant { initial: 1.0 },
+        ));
+        let expert = Ppo::new(4, crate::sim::ActionSpace::Discrete(2), cfg.ppo.clone(), 9).unwrap();
+        let run = FeedbackRunConfig {
+            presses: 60,
+            pairs: 6,
+            watch_steps: 8,
+            display_fps: 1.0,
+            refit_every_presses: 20,
+            refit_every_pairs: 3,
+            eval_episodes: 2,
+            presses_first,
+        };
+        let teacher = EvaluativeTeacher::default();
+        simulate_feedback(cfg, &run, &Teacher::Oracle, &teacher, Some(&expert)).unwrap()
+    }
+
+    #[test]
+    fn presses_first_starts_ppo_from_the_policy_the_presses_taught() {
+        let first = both_run(true);
+        assert_eq!((first.presses, first.pairs), (60, 6));
+        // PPO, cloned from Ĥ, picks Ĥ's action in nearly every watched state.
+        let agreement = first.distilled_agreement.expect("cloned");
+        assert!(agreement > 0.9, "agreement {agreement}");
+        let spread = both_run(false);
+        assert_eq!((spread.presses, spread.pairs), (60, 6));
+        assert_eq!(spread.distilled_agreement, None);
+    }
+}
+
+#[cfg(test)]
 mod tuning {
     use super::*;
-    use crate::config::{BetaSchedule, Combination};
+    use crate::config::BetaSchedule;
     use crate::learn::learner::EvaluativeLearning;
 
     fn env_f(name: &str, default: f64) -> f64 {
@@ -345,6 +424,7 @@ mod tuning {
             refit_every_presses: env_f("REFIT", 20.0) as usize,
             refit_every_pairs: 10,
             eval_episodes: 20,
+            presses_first: false,
         };
         let teacher = EvaluativeTeacher {
             interval_s: env_f("INTERVAL", 1.0) as f32,

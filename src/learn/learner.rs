@@ -423,6 +423,53 @@ impl Learner {
         Ok(seg)
     }
 
+    /// Like [`Learner::watch_clip`], acting by `rule` instead of the configured combination
+    /// (e.g. TAMER on Ĥ while presses come first in an experiment of both kinds).
+    pub fn watch_clip_acting(&mut self, steps: usize, rule: Combination) -> Result<Segment> {
+        let saved = self
+            .cfg
+            .evaluative
+            .as_mut()
+            .map(|ev| std::mem::replace(&mut ev.combination, rule));
+        let seg = self.watch_clip(steps);
+        if let (Some(old), Some(ev)) = (saved, self.cfg.evaluative.as_mut()) {
+            ev.combination = old;
+        }
+        seg
+    }
+
+    /// Starts PPO's policy from Ĥ's: behaviour cloning of argmaxₐ Ĥ(s, a) in the states of
+    /// `observations` (`[n * obs_dim]`, e.g. the watched ones). Discrete actions only; `None`
+    /// without Ĥ or states. Returns the fraction of those states where PPO's most likely
+    /// action is then Ĥ's.
+    pub fn distil_h(&mut self, observations: &[f32], steps: usize) -> Result<Option<f32>> {
+        let (Some(h), ActionSpace::Discrete(_)) = (&self.h, &self.action_space) else {
+            return Ok(None);
+        };
+        if observations.is_empty() {
+            return Ok(None);
+        }
+        let best: Vec<usize> = h
+            .predict_all(observations)?
+            .iter()
+            .map(|hs| evaluative::argmax(hs))
+            .collect();
+        let stored: Vec<Vec<f32>> = best
+            .iter()
+            .map(|a| Action::Discrete(*a).to_stored())
+            .collect();
+        let minibatch = self.cfg.ppo.minibatch_size();
+        self.ppo.imitate(observations, &stored, steps, minibatch)?;
+        let agreeing = self
+            .ppo
+            .actor_outputs(observations)?
+            .iter()
+            .zip(&best)
+            .filter(|(logits, a)| evaluative::argmax(logits) == **a)
+            .count();
+        Ok(Some(agreeing as f32 / best.len() as f32))
+    }
+
     /// The acting policy's action in one state: PPO's alone, or the combination rule's.
     pub fn choose(&mut self, obs: &[f32], greedy: bool) -> Result<Action> {
         let Some(ev) = self.cfg.evaluative.clone() else {

@@ -790,6 +790,60 @@ impl Ppo {
         Ok(stats)
     }
 
+    /// Behaviour cloning: `steps` minibatch steps of Adam raising the log-probability of
+    /// `actions` (stored form, one per observation of `obs` = `[n * obs_dim]`), e.g. to
+    /// start PPO from the policy a trainer's presses taught. The observation statistics
+    /// first take in `obs`, so the clone acts on the scale PPO will see. Returns the mean
+    /// log-probability of the last minibatch.
+    pub fn imitate(
+        &mut self,
+        obs: &[f32],
+        actions: &[Vec<f32>],
+        steps: usize,
+        minibatch: usize,
+    ) -> Result<f32> {
+        let n = actions.len();
+        anyhow::ensure!(
+            obs.len() == n * self.obs_dim,
+            "{} observation values for {n} actions of obs_dim {}",
+            obs.len(),
+            self.obs_dim
+        );
+        if n == 0 {
+            return Ok(0.0);
+        }
+        if self.cfg.norm_obs {
+            self.obs_stats.update(obs);
+        }
+        self.opt.set_learning_rate(self.cfg.learning_rate);
+        let vars = nets::sorted_vars(&self.varmap)?;
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut last = 0.0;
+        let mut at = n;
+        for _ in 0..steps {
+            if at + minibatch.max(1) > n {
+                order.shuffle(&mut self.rng);
+                at = 0;
+            }
+            let take = &order[at..(at + minibatch.max(1)).min(n)];
+            at += take.len();
+            let mut mb_obs = Vec::with_capacity(take.len() * self.obs_dim);
+            let mut mb_actions = Vec::with_capacity(take.len());
+            for &i in take {
+                mb_obs.extend_from_slice(&obs[i * self.obs_dim..(i + 1) * self.obs_dim]);
+                mb_actions.extend_from_slice(&actions[i]);
+            }
+            let obs_t = self.obs_tensor(&mb_obs)?;
+            let (logp, _) = self.log_prob_entropy(&obs_t, &mb_actions)?;
+            let mean_logp = logp.mean_all()?;
+            let mut grads = mean_logp.neg()?.backward()?;
+            clip_grad_norm(&mut grads, &vars, self.cfg.max_grad_norm)?;
+            self.opt.step(&grads)?;
+            last = mean_logp.to_scalar::<f32>()?;
+        }
+        Ok(last)
+    }
+
     /// Actor, critic (and log-std) weights as safetensors. Optimiser moments are not saved:
     /// a restored agent restarts Adam from zero moments.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
@@ -996,5 +1050,33 @@ mod tests {
         assert!(
             matches!(ppo.greedy_action(&[0.0; 3]).unwrap(), Action::Continuous(v) if v[0].abs() <= 1.0)
         );
+    }
+
+    #[test]
+    fn imitation_makes_the_policy_choose_the_shown_actions() {
+        // A rule on two inputs no untrained policy follows: action 0 when x0 > x1, else 2.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = 400;
+        let obs: Vec<f32> = (0..2 * n).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+        let rule = |o: &[f32]| if o[0] > o[1] { 0 } else { 2 };
+        let actions: Vec<Vec<f32>> = obs
+            .chunks(2)
+            .map(|o| Action::Discrete(rule(o)).to_stored())
+            .collect();
+        let mut ppo = Ppo::new(2, ActionSpace::Discrete(3), PpoConfig::default(), 0).unwrap();
+        let agreement = |ppo: &Ppo| {
+            obs.chunks(2)
+                .filter(|o| matches!(ppo.greedy_action(o).unwrap(), Action::Discrete(a) if a == rule(o)))
+                .count() as f32
+                / n as f32
+        };
+        let before = agreement(&ppo);
+        let logp = ppo.imitate(&obs, &actions, 300, 64).unwrap();
+        let after = agreement(&ppo);
+        assert!(before < 0.7, "untrained agreement {before}");
+        assert!(after > 0.9, "agreement after cloning {after}");
+        // Mean log-probability of the shown action, up from about ln(1/3) = −1.1.
+        assert!(logp > -0.4, "log-probability {logp}");
+        assert!(ppo.imitate(&obs[..3], &actions[..2], 1, 64).is_err());
     }
 }
