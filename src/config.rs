@@ -334,6 +334,19 @@ impl ExperimentConfig {
                 self.min_gold_labels
             ));
         }
+        if let Some(n) = self.evaluative.presses_first {
+            if self.feedback != FeedbackMode::Both {
+                return Err(format!(
+                    "evaluative.presses_first orders the two kinds of feedback \"both\"; this experiment has feedback {:?}",
+                    self.feedback.as_str()
+                ));
+            }
+            if !(1..=100_000).contains(&n) {
+                return Err(format!(
+                    "evaluative.presses_first must be 1-100000 presses; got {n}"
+                ));
+            }
+        }
         self.evaluative
             .validate()
             .map_err(|e| format!("evaluative.{e}"))
@@ -516,6 +529,11 @@ pub struct EvaluativeConfig {
     pub refit_every_presses: usize,
     /// Unwatched clips kept ready ahead of trainers.
     pub watch_ahead: usize,
+    /// With feedback `both` (discrete actions): this many presses come first, the agent
+    /// acting by TAMER on Ĥ as trainers watch, with no pairs and no PPO; then PPO's policy
+    /// is cloned from Ĥ's and learns from r̂ + β·Ĥ as the pairs come (`bench learn
+    /// --presses-first`). `None`: presses and pairs from the start.
+    pub presses_first: Option<usize>,
 }
 
 impl Default for EvaluativeConfig {
@@ -533,6 +551,7 @@ impl Default for EvaluativeConfig {
             use_env_reward: false,
             refit_every_presses: 20,
             watch_ahead: 2,
+            presses_first: None,
         }
     }
 }

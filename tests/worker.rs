@@ -495,3 +495,90 @@ async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
         .unwrap()
         .is_some());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_presses_first_pairs_and_ppo_wait_until_the_presses_taught_the_policy() {
+    use clicker::config::{Combination, EvaluativeConfig, FeedbackMode};
+    const FIRST: usize = 30;
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = ExperimentConfig {
+            feedback: FeedbackMode::Both,
+            evaluative: EvaluativeConfig {
+                combination: Combination::RewardShaping,
+                watch_seconds: 3.0,
+                refit_every_presses: 10,
+                presses_first: Some(FIRST),
+                ..EvaluativeConfig::default()
+            },
+            ..small_experiment()
+        }
+    })
+    .await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    let check = store.clone();
+    let before_pairs = tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut given = 0;
+        let mut before_pairs = None;
+        for _ in 0..3000 {
+            if worker.run_once().expect("worker step") == Outcome::Finished {
+                return before_pairs.expect("pairs were asked");
+            }
+            let tasks = rt.block_on(check.count_tasks(EXPERIMENT)).unwrap();
+            if given < FIRST {
+                // Nothing but watching until the presses that come first are in.
+                assert_eq!(tasks, 0, "a pair was queued after {given} presses");
+                assert_eq!(worker.learner().env_steps(), 0, "PPO trained early");
+                given +=
+                    press_next_clip(&rt, &check, trainer, &mut rng, FIRST - given).unwrap_or(0);
+            } else {
+                if tasks > 0 && before_pairs.is_none() {
+                    before_pairs = Some(worker.learner().env_steps());
+                }
+                label_open_tasks(&rt, &check, trainer, &mut rng);
+            }
+        }
+        panic!("the worker never finished ({given} presses given)");
+    })
+    .await
+    .unwrap();
+    let experiment = store.experiment(EXPERIMENT).await.unwrap().unwrap();
+    assert_eq!(
+        experiment.status,
+        clicker::store::ExperimentStatus::Finished
+    );
+    assert_eq!(store.count_presses(EXPERIMENT).await.unwrap(), FIRST as i64);
+    assert_eq!(store.count_labels(EXPERIMENT).await.unwrap(), 20);
+    assert!(experiment.env_steps >= 4096, "{}", experiment.env_steps);
+    // PPO's first steps came after the cloning, which matched Ĥ on the credited states.
+    assert!(before_pairs < 4096, "{before_pairs}");
+    let agreement = store
+        .latest_metric(EXPERIMENT, "distilled_agreement")
+        .await
+        .unwrap()
+        .expect("the cloning was recorded");
+    assert!(agreement.value > 0.9, "{}", agreement.value);
+}
+
+#[tokio::test]
+async fn presses_first_is_refused_for_one_kind_of_feedback_and_for_continuous_actions() {
+    use clicker::config::{EvaluativeConfig, FeedbackMode};
+    let mut config = ExperimentConfig {
+        feedback: FeedbackMode::Evaluative,
+        evaluative: EvaluativeConfig {
+            presses_first: Some(10),
+            ..EvaluativeConfig::default()
+        },
+        ..ExperimentConfig::default()
+    };
+    assert!(config.validate().unwrap_err().contains("presses_first"));
+    config.feedback = FeedbackMode::Both;
+    assert!(config.validate().is_ok());
+    assert!(clicker::worker::learner_config("cartpole", &config).is_ok());
+    let error = clicker::worker::learner_config("pendulum", &config).unwrap_err();
+    assert!(error.contains("discrete"), "{error}");
+    config.evaluative.presses_first = Some(0);
+    assert!(config.validate().unwrap_err().contains("1-100000"));
+}

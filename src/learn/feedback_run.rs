@@ -5,7 +5,7 @@ use super::evaluative::{
     FeedbackTally, PressEvent,
 };
 use super::hmodel::{HFitReport, HSample};
-use super::learner::{Learner, LearnerConfig};
+use super::learner::{Learner, LearnerConfig, DISTIL_STEPS};
 use super::ppo::Ppo;
 use super::rollout::{self, Evaluation};
 use super::schedule::LabelSchedule;
@@ -35,9 +35,6 @@ pub struct FeedbackRunConfig {
     /// and learns from r̂ + β·Ĥ as the pairs come.
     pub presses_first: bool,
 }
-
-/// Minibatch steps of behaviour cloning that start PPO from Ĥ's policy.
-const DISTIL_STEPS: usize = 500;
 
 /// Seconds of a person's time per pair label (Christiano et al.: a few seconds each).
 pub const SECONDS_PER_PAIR: f64 = 4.0;

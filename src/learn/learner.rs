@@ -17,6 +17,10 @@ use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
+/// Minibatch steps of behaviour cloning that start PPO from Ĥ's policy when presses come
+/// first ([`Learner::distil_h`]).
+pub const DISTIL_STEPS: usize = 500;
+
 /// Everything that defines a learning run.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct LearnerConfig {
@@ -438,7 +442,7 @@ impl Learner {
         seg
     }
 
-    /// Starts PPO's policy from Ĥ's: behaviour cloning of argmaxₐ Ĥ(s, a) in the states of
+    /// Starts PPO's policy from Ĥ's ([`DISTIL_STEPS`] steps are enough): behaviour cloning of argmaxₐ Ĥ(s, a) in the states of
     /// `observations` (`[n * obs_dim]`, e.g. the watched ones). Discrete actions only; `None`
     /// without Ĥ or states. Returns the fraction of those states where PPO's most likely
     /// action is then Ĥ's.

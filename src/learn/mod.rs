@@ -17,7 +17,9 @@ pub mod teacher;
 
 pub use defaults::{env_defaults, EnvDefaults};
 pub use hmodel::{HConfig, HFitReport, HModel, HSample};
-pub use learner::{Checkpoint, EvaluativeLearning, IterationReport, Learner, LearnerConfig};
+pub use learner::{
+    Checkpoint, EvaluativeLearning, IterationReport, Learner, LearnerConfig, DISTIL_STEPS,
+};
 pub use ppo::{gae, Ppo, PpoConfig, RolloutBuffer, UpdateStats};
 pub use query::{select_pairs, QuerySelection};
 pub use reward::{

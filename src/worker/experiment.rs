@@ -9,7 +9,7 @@ use crate::learn::evaluative::{
 };
 use crate::learn::{
     noise_rate_from_gold, Checkpoint, EvaluativeLearning, HConfig, HSample, LabelSchedule, Learner,
-    LearnerConfig, Preference, QuerySelection, Segment,
+    LearnerConfig, Preference, QuerySelection, Segment, DISTIL_STEPS,
 };
 use crate::render;
 use crate::store::{ExperimentStatus, ModelKind, NewSegment, NewWatchClip, PressRow};
@@ -71,6 +71,8 @@ pub struct ExperimentWorker {
     trainable_received: usize,
     tasks_created: usize,
     iterations: u64,
+    /// False while the presses that come first (`evaluative.presses_first`) are awaited.
+    distilled: bool,
     rng: ChaCha8Rng,
     feedback: FeedbackMode,
     /// Ĥ's unit: the smallest |value| of the vocabulary.
@@ -158,6 +160,7 @@ impl ExperimentWorker {
             trainable_received: 0,
             tasks_created,
             iterations,
+            distilled: false,
         };
         worker.pull_labels()?;
         worker.trainable_at_last_fit = if worker.learner.reward_version() > 0 {
@@ -171,6 +174,11 @@ impl ExperimentWorker {
                 worker.presses_at_last_fit = worker.presses_received;
             }
         }
+        // PPO trains only once its policy was cloned from Ĥ's, so a checkpoint with steps
+        // is past the presses that come first. (One saved between the cloning and the first
+        // PPO iteration clones again, from the same presses: no harm.)
+        worker.distilled =
+            worker.config.evaluative.presses_first.is_none() || worker.learner.env_steps() > 0;
         Ok(worker)
     }
 
@@ -180,6 +188,9 @@ impl ExperimentWorker {
 
     /// One step of the loop.
     pub fn run_once(&mut self) -> anyhow::Result<Outcome> {
+        if !self.distilled {
+            return self.run_presses_first();
+        }
         let mut progressed = false;
         let (pairs, presses) = (self.feedback.wants_pairs(), self.feedback.wants_presses());
         if pairs {
@@ -229,6 +240,48 @@ impl ExperimentWorker {
         if done {
             self.finish()?;
             return Ok(Outcome::Finished);
+        }
+        Ok(if progressed {
+            Outcome::Progressed
+        } else {
+            Outcome::WaitingForLabels
+        })
+    }
+
+    /// A step while the presses that come first arrive (`evaluative.presses_first`): the
+    /// agent acts by TAMER on Ĥ, Ĥ is refit as presses come, no pairs are asked and PPO does
+    /// not train. Once they are in, PPO's policy is cloned from Ĥ's on the credited states
+    /// and the usual loop takes over.
+    fn run_presses_first(&mut self) -> anyhow::Result<Outcome> {
+        let first = self.config.evaluative.presses_first.unwrap_or(0);
+        let mut progressed = false;
+        self.pull_presses()?;
+        let all_in = self.presses_received >= first;
+        if !self.h_samples.is_empty()
+            && (self.should_refit_h()
+                || (all_in && self.presses_received > self.presses_at_last_fit))
+        {
+            self.refit_h()?;
+            progressed = true;
+        }
+        // Presses that credited nothing (all too early in their clips) leave no Ĥ to clone:
+        // the loop then goes on without it rather than waiting for ever.
+        if all_in && (self.learner.h_version() > 0 || self.h_samples.is_empty()) {
+            let states: Vec<f32> = self
+                .h_samples
+                .iter()
+                .flat_map(|s| s.obs.iter().copied())
+                .collect();
+            if let Some(agreement) = self.learner.distil_h(&states, DISTIL_STEPS)? {
+                self.record_metric("distilled_agreement", agreement as f64)?;
+            }
+            self.distilled = true;
+            self.checkpoint()?;
+            tracing::info!(experiment = %self.id, presses = self.presses_received, "PPO starts from Ĥ's policy");
+            return Ok(Outcome::Progressed);
+        }
+        if self.fill_watch()? > 0 {
+            progressed = true;
         }
         Ok(if progressed {
             Outcome::Progressed
@@ -812,7 +865,13 @@ impl ExperimentWorker {
         let fps = self.watch_fps();
         let frames = ((self.config.evaluative.watch_seconds as f64 * fps).round() as usize).max(1);
         let steps = frames * steps_per_frame;
-        let played = Arc::new(self.learner.watch_clip(steps)?);
+        let played = Arc::new(if self.distilled {
+            self.learner.watch_clip(steps)?
+        } else {
+            // The presses that come first teach the agent TAMER-style, acting on Ĥ.
+            self.learner
+                .watch_clip_acting(steps, Combination::Tamer { temperature: 0.0 })?
+        });
         // Cut into segments of whole frames, each rendered as its own filmstrip.
         let per_segment =
             (self.learner.config().segment_len / steps_per_frame).max(1) * steps_per_frame;
@@ -957,6 +1016,15 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
     };
     if config.feedback.wants_presses() {
         let ev = &config.evaluative;
+        if ev.presses_first.is_some() {
+            let env = crate::sim::try_make(env_id).map_err(|e| e.to_string())?;
+            if !matches!(env.action_space(), crate::sim::ActionSpace::Discrete(_)) {
+                return Err(format!(
+                    "evaluative.presses_first clones argmax Ĥ into PPO's policy, which needs \
+                     discrete actions; {env_id} has continuous ones"
+                ));
+            }
+        }
         let defaults = crate::learn::defaults::env_defaults(env_id);
         // TAMER alone would ignore the preferences: with both kinds, Ĥ shapes r̂ instead.
         let combination = match (config.feedback, ev.combination) {
