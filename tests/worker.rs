@@ -560,6 +560,17 @@ async fn with_presses_first_pairs_and_ppo_wait_until_the_presses_taught_the_poli
         .unwrap()
         .expect("the cloning was recorded");
     assert!(agreement.value > 0.9, "{}", agreement.value);
+    // The dashboard says the presses came first and how well PPO was cloned.
+    let session = app.admin_session().await;
+    let page = app
+        .get_page("/admin/experiments/1", Some(&session.cookie))
+        .await;
+    let html = page.text().await.unwrap();
+    assert!(
+        html.contains("<dt>Presses first</dt>")
+            && html.contains("30 presses came first; PPO then started from Ĥ"),
+        "{html}"
+    );
 }
 
 #[tokio::test]

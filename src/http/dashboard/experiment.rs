@@ -92,6 +92,8 @@ struct EvaluativeView {
     contributions_plot: Option<Svg>,
     /// Ĥ's training loss and β, if recorded.
     h_plot: Option<Svg>,
+    /// With presses first: how far they are, or how well PPO was cloned from Ĥ.
+    presses_first: Option<String>,
 }
 
 /// A just-made invite: the only time its code is shown.
@@ -274,8 +276,28 @@ async fn returns_plot(state: &AppState, id: ExperimentId) -> Result<Svg, AppErro
 }
 
 /// Presses, watch clips and the Ĥ model's series of an experiment that takes presses.
-async fn evaluative_view(state: &AppState, id: ExperimentId) -> Result<EvaluativeView, AppError> {
+async fn evaluative_view(
+    state: &AppState,
+    id: ExperimentId,
+    presses_first: Option<usize>,
+) -> Result<EvaluativeView, AppError> {
     let store = &state.store;
+    let count = store.count_presses(id).await?;
+    let presses_first = match presses_first {
+        None => None,
+        Some(first) => Some(
+            match store.latest_metric(id, "distilled_agreement").await? {
+                Some(m) => format!(
+                    "{first} presses came first; PPO then started from Ĥ's policy ({} of the credited states agree)",
+                    percent(Some(m.value))
+                ),
+                None if (count as usize) < first => format!(
+                    "{count} of the {first} presses that come first: the agent acts on Ĥ; pairs and PPO wait"
+                ),
+                None => format!("the {first} presses that come first are in"),
+            },
+        ),
+    };
     let preferences = series(state, id, "reward_part_preferences").await?;
     let presses = series(state, id, "reward_part_evaluative").await?;
     let contributions_plot = (!preferences.is_empty() || !presses.is_empty()).then(|| {
@@ -309,7 +331,7 @@ async fn evaluative_view(state: &AppState, id: ExperimentId) -> Result<Evaluativ
         })
     });
     Ok(EvaluativeView {
-        presses: store.count_presses(id).await?,
+        presses: count,
         by_word: store.press_counts_by_word(id).await?,
         clips: store.count_watch_clips(id).await?,
         h_version: store
@@ -318,6 +340,7 @@ async fn evaluative_view(state: &AppState, id: ExperimentId) -> Result<Evaluativ
             .map_or_else(|| "—".into(), |v| format!("v{v}")),
         contributions_plot,
         h_plot,
+        presses_first,
     })
 }
 
@@ -415,11 +438,9 @@ async fn experiment_page(
     let store = &state.store;
     let id = row.id;
     let now = now_ms();
-    let evaluative = if crate::http::crowd::experiment_config(row)
-        .feedback
-        .wants_presses()
-    {
-        Some(evaluative_view(state, id).await?)
+    let config = crate::http::crowd::experiment_config(row);
+    let evaluative = if config.feedback.wants_presses() {
+        Some(evaluative_view(state, id, config.evaluative.presses_first).await?)
     } else {
         None
     };
