@@ -882,3 +882,54 @@ async fn instructions_come_first_and_then_lead_to_the_page_the_study_wants() {
         assert_eq!(browser.get(&expected).await.status(), StatusCode::OK);
     }
 }
+
+#[tokio::test]
+async fn while_presses_come_first_trainers_are_sent_to_watch_then_may_compare_pairs() {
+    let app = TestApp::spawn().await;
+    let id = app
+        .app
+        .state
+        .create_experiment(&CreateExperiment {
+            name: "presses first".into(),
+            env: "cartpole".into(),
+            config: ExperimentConfig {
+                feedback: FeedbackMode::Both,
+                evaluative: clicker::config::EvaluativeConfig {
+                    presses_first: Some(2),
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        })
+        .await
+        .expect("experiment")
+        .id;
+    let mut browser = Browser::new(&app);
+    let watch = format!("/watch?experiment={id}");
+    assert_eq!(
+        location(&browser.get(&format!("/label?experiment={id}")).await),
+        watch
+    );
+    assert_eq!(
+        location(&browser.get(&format!("/?experiment={id}")).await),
+        watch
+    );
+    let html = browser.get(&watch).await.text().await.unwrap();
+    assert!(
+        !html.contains("to-label"),
+        "no pairs to compare yet: {html}"
+    );
+
+    let (clip, _) = app.seed_watch_clip(id, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let batch = json!({"presses": [press("p1", 1, "good"), press("p2", 2, "bad")]});
+    assert_eq!(
+        post_presses(&app, &token, clip, &batch).await.status(),
+        StatusCode::OK
+    );
+    // With the presses in, both kinds are open as in any study of both.
+    let label = browser.get(&format!("/label?experiment={id}")).await;
+    assert_eq!(label.status(), StatusCode::OK);
+    let html = browser.get(&watch).await.text().await.unwrap();
+    assert!(html.contains("to-label"), "{html}");
+}
