@@ -4,7 +4,6 @@ mod common;
 
 use clicker::config::ExperimentConfig;
 use clicker::domain::{Choice, ExperimentId, TrainerId};
-use clicker::http::CreateExperiment;
 use clicker::store::{ExperimentStatus, ModelKind, NewExperiment, NewLabel, Role, Store};
 use common::{TestApp, ADMIN_TOKEN};
 use reqwest::StatusCode;
@@ -110,16 +109,8 @@ async fn a_panicking_worker_fails_its_experiment_alone_and_resumes_from_its_chec
     let app = TestApp::spawn_with(|c| c.start_workers = true).await;
     let store = app.store().clone();
     let faulty = app
-        .app
-        .state
-        .create_experiment(&CreateExperiment {
-            name: "faulty".into(),
-            env: "cartpole".into(),
-            config: training_experiment(),
-        })
-        .await
-        .expect("experiment")
-        .id;
+        .experiment_configured("faulty", training_experiment())
+        .await;
     let trainer = store
         .create_trainer("labeller", Role::Trainer, "labeller-hash")
         .await

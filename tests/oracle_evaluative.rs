@@ -92,12 +92,9 @@ async fn the_evaluative_oracle_presses_vocabulary_words_on_frames_of_the_clip() 
 async fn the_evaluative_oracle_uses_the_strongest_words_and_stops_when_idle() {
     let app = TestApp::spawn().await;
     let experiment = app
-        .app
-        .state
-        .create_experiment(&clicker::http::CreateExperiment {
-            name: "graded".into(),
-            env: "cartpole".into(),
-            config: clicker::config::ExperimentConfig {
+        .experiment_configured(
+            "graded",
+            clicker::config::ExperimentConfig {
                 feedback: FeedbackMode::Both,
                 evaluative: clicker::config::EvaluativeConfig {
                     vocabulary: clicker::config::FeedbackWord::graded(),
@@ -105,10 +102,8 @@ async fn the_evaluative_oracle_uses_the_strongest_words_and_stops_when_idle() {
                 },
                 ..Default::default()
             },
-        })
-        .await
-        .expect("experiment")
-        .id;
+        )
+        .await;
     let (first, _) = app.seed_watch_clip(experiment, 2, 10.0).await;
     let (second, _) = app.seed_watch_clip(experiment, 2, 10.0).await;
     // No limit: it watches both clips, then finds none for the idle timeout and stops.

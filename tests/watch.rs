@@ -146,12 +146,9 @@ async fn the_newest_clip_comes_first() {
 async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_adds_nothing() {
     let app = TestApp::spawn().await;
     let experiment = app
-        .app
-        .state
-        .create_experiment(&CreateExperiment {
-            name: "graded".into(),
-            env: "cartpole".into(),
-            config: ExperimentConfig {
+        .experiment_configured(
+            "graded",
+            ExperimentConfig {
                 feedback: FeedbackMode::Evaluative,
                 evaluative: clicker::config::EvaluativeConfig {
                     vocabulary: FeedbackWord::graded(),
@@ -159,10 +156,8 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
                 },
                 ..Default::default()
             },
-        })
-        .await
-        .unwrap()
-        .id;
+        )
+        .await;
     let (clip, frames) = app.seed_watch_clip(experiment, 2, 10.0).await;
     let token = app.new_trainer("t").await;
     let trainer = me(&app, &token).await;
@@ -887,12 +882,9 @@ async fn instructions_come_first_and_then_lead_to_the_page_the_study_wants() {
 async fn while_presses_come_first_trainers_are_sent_to_watch_then_may_compare_pairs() {
     let app = TestApp::spawn().await;
     let id = app
-        .app
-        .state
-        .create_experiment(&CreateExperiment {
-            name: "presses first".into(),
-            env: "cartpole".into(),
-            config: ExperimentConfig {
+        .experiment_configured(
+            "presses first",
+            ExperimentConfig {
                 feedback: FeedbackMode::Both,
                 evaluative: clicker::config::EvaluativeConfig {
                     presses_first: Some(2),
@@ -900,10 +892,8 @@ async fn while_presses_come_first_trainers_are_sent_to_watch_then_may_compare_pa
                 },
                 ..Default::default()
             },
-        })
-        .await
-        .expect("experiment")
-        .id;
+        )
+        .await;
     let mut browser = Browser::new(&app);
     let watch = format!("/watch?experiment={id}");
     assert_eq!(

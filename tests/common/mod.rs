@@ -180,15 +180,28 @@ impl TestApp {
 
     /// An experiment asking for `feedback`, otherwise with the default settings.
     pub async fn experiment_with(&self, name: &str, feedback: FeedbackMode) -> ExperimentId {
+        self.experiment_configured(
+            name,
+            ExperimentConfig {
+                feedback,
+                ..Default::default()
+            },
+        )
+        .await
+    }
+
+    /// A CartPole experiment named `name` with `config`.
+    pub async fn experiment_configured(
+        &self,
+        name: &str,
+        config: ExperimentConfig,
+    ) -> ExperimentId {
         self.app
             .state
             .create_experiment(&clicker::http::CreateExperiment {
                 name: name.into(),
                 env: "cartpole".into(),
-                config: ExperimentConfig {
-                    feedback,
-                    ..Default::default()
-                },
+                config,
             })
             .await
             .expect("experiment")
