@@ -442,10 +442,10 @@ impl Learner {
         seg
     }
 
-    /// Starts PPO's policy from Ĥ's ([`DISTIL_STEPS`] steps are enough): behaviour cloning of argmaxₐ Ĥ(s, a) in the states of
-    /// `observations` (`[n * obs_dim]`, e.g. the watched ones). Discrete actions only; `None`
-    /// without Ĥ or states. Returns the fraction of those states where PPO's most likely
-    /// action is then Ĥ's.
+    /// Starts PPO's policy from Ĥ's: behaviour cloning of argmaxₐ Ĥ(s, a) in the states of
+    /// `observations` (`[n * obs_dim]`, e.g. the watched ones) for `steps` minibatches
+    /// ([`DISTIL_STEPS`] are enough). Discrete actions only; `None` without Ĥ or states.
+    /// Returns the fraction of those states where PPO's most likely action is then Ĥ's.
     pub fn distil_h(&mut self, observations: &[f32], steps: usize) -> Result<Option<f32>> {
         let (Some(h), ActionSpace::Discrete(_)) = (&self.h, &self.action_space) else {
             return Ok(None);

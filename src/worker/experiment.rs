@@ -42,6 +42,8 @@ const KEEP_CHECKPOINTS: i64 = 2;
 const H_SAMPLES: usize = 100_000;
 /// Watch clips whose steps stay in memory for crediting presses and SABL's silence.
 const CLIPS_CACHED: usize = 16;
+/// Most credited states PPO is cloned on when presses come first.
+const DISTIL_STATES: usize = 20_000;
 
 /// The steps of a watch clip, in playing order, and the presses given on it per trainer.
 struct WatchedClip {
@@ -267,9 +269,12 @@ impl ExperimentWorker {
         // Presses that credited nothing (all too early in their clips) leave no Ĥ to clone:
         // the loop then goes on without it rather than waiting for ever.
         if all_in && (self.learner.h_version() > 0 || self.h_samples.is_empty()) {
+            // The newest credited states, bounded: cloning scores them in one forward pass.
             let states: Vec<f32> = self
                 .h_samples
                 .iter()
+                .rev()
+                .take(DISTIL_STATES)
                 .flat_map(|s| s.obs.iter().copied())
                 .collect();
             if let Some(agreement) = self.learner.distil_h(&states, DISTIL_STEPS)? {
