@@ -88,12 +88,13 @@ pub enum Rule {
     RewardShaping,
     ActionBiasing,
     ControlSharing,
+    QAugmentation,
     PolicyShaping,
 }
 
 impl Rule {
     pub const NAMES: &'static str =
-        "tamer, reward_shaping, action_biasing, control_sharing, policy_shaping";
+        "tamer, reward_shaping, action_biasing, control_sharing, q_augmentation, policy_shaping";
 
     pub fn parse(name: &str) -> anyhow::Result<Rule> {
         Ok(match name {
@@ -101,6 +102,7 @@ impl Rule {
             "reward_shaping" => Rule::RewardShaping,
             "action_biasing" => Rule::ActionBiasing,
             "control_sharing" => Rule::ControlSharing,
+            "q_augmentation" => Rule::QAugmentation,
             "policy_shaping" => Rule::PolicyShaping,
             _ => bail!("--rule must be one of {}; got {name:?}", Rule::NAMES),
         })
@@ -112,6 +114,7 @@ impl Rule {
             Rule::RewardShaping => "reward_shaping",
             Rule::ActionBiasing => "action_biasing",
             Rule::ControlSharing => "control_sharing",
+            Rule::QAugmentation => "q_augmentation",
             Rule::PolicyShaping => "policy_shaping",
         }
     }
@@ -124,6 +127,7 @@ impl Rule {
             Rule::RewardShaping => Combination::RewardShaping,
             Rule::ActionBiasing => Combination::ActionBiasing,
             Rule::ControlSharing => Combination::ControlSharing,
+            Rule::QAugmentation => Combination::QAugmentation,
             Rule::PolicyShaping => Combination::PolicyShaping { consistency: 0.8 },
         }
     }
@@ -875,6 +879,13 @@ mod tests {
             "{error}"
         );
         assert!(Rule::parse("sharing").is_err() && Credit::parse("beta").is_err());
+        for name in Rule::NAMES.split(", ") {
+            assert_eq!(Rule::parse(name).unwrap().as_str(), name);
+        }
+        assert_eq!(
+            Rule::parse("q_augmentation").unwrap().combination(),
+            Combination::QAugmentation
+        );
         assert!(parse_feedback("presses").is_err());
     }
 

@@ -438,6 +438,12 @@ pub enum Combination {
     ActionBiasing,
     /// TAMER+RL control sharing: with probability min(β, 1) take argmax Ĥ.
     ControlSharing,
+    /// TAMER+RL Q augmentation, for an actor-critic: Q'(s, a) = Q(s, a) + β·Ĥ(s, a) enters
+    /// PPO's update as β·(Ĥ(s, a) − the mean of Ĥ(s, ·) over the actions) added to each
+    /// normalised advantage, so the policy also climbs its expected Ĥ at the states it visits.
+    /// Ĥ is not summed into returns (no pull toward states where Ĥ is high); acting is the
+    /// policy's own.
+    QAugmentation,
     /// Policy shaping (Griffith et al. 2013): feedback consistent with probability `consistency`;
     /// the policy's distribution times C^Δ / (C^Δ + (1 − C)^Δ). Discrete actions only.
     PolicyShaping { consistency: f32 },
@@ -675,5 +681,33 @@ impl EvaluativeConfig {
             .iter()
             .find(|w| w.word == word)
             .map(|w| w.value)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_combination_rule_reads_from_an_experiments_json_and_unknown_ones_are_refused() {
+        for (json, rule) in [
+            (
+                r#"{"rule":"tamer","temperature":0.0}"#,
+                Combination::Tamer { temperature: 0.0 },
+            ),
+            (r#"{"rule":"reward_shaping"}"#, Combination::RewardShaping),
+            (r#"{"rule":"action_biasing"}"#, Combination::ActionBiasing),
+            (r#"{"rule":"control_sharing"}"#, Combination::ControlSharing),
+            (r#"{"rule":"q_augmentation"}"#, Combination::QAugmentation),
+            (
+                r#"{"rule":"policy_shaping","consistency":0.8}"#,
+                Combination::PolicyShaping { consistency: 0.8 },
+            ),
+        ] {
+            let parsed: Combination = serde_json::from_str(json).unwrap();
+            assert_eq!(parsed, rule, "{json}");
+            assert_eq!(serde_json::to_string(&rule).unwrap(), json);
+        }
+        assert!(serde_json::from_str::<Combination>(r#"{"rule":"q_boost"}"#).is_err());
     }
 }

@@ -250,7 +250,8 @@ struct LearnArgs {
     #[arg(long, default_value = "oracle")]
     teacher: String,
     /// How Ĥ is combined: tamer | reward_shaping | action_biasing | control_sharing |
-    /// policy_shaping [default: tamer for evaluative, reward_shaping for both].
+    /// q_augmentation | policy_shaping [default: tamer for evaluative, reward_shaping for
+    /// both].
     #[arg(long)]
     rule: Option<String>,
     /// How a press's credit spreads over 4.0-0.2 s before it: uniform | gamma [default: the

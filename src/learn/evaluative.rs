@@ -292,6 +292,14 @@ pub fn biased_logits(logits: &[f32], h: &[f32], beta: f32) -> Vec<f32> {
     logits.iter().zip(h).map(|(l, x)| l + beta * x).collect()
 }
 
+/// TAMER+RL Q augmentation's term in an actor-critic's advantage for action `taken`:
+/// β·(Ĥ(s, taken) − the mean of Ĥ(s, ·)). The mean is a state baseline, so in expectation the
+/// term's policy gradient is that of β·E_π[Ĥ(s, ·)], whatever the baseline.
+pub fn augmented_advantage(h: &[f32], taken: usize, beta: f32) -> f32 {
+    let mean = h.iter().sum::<f32>() / h.len().max(1) as f32;
+    beta * (h.get(taken).copied().unwrap_or(mean) - mean)
+}
+
 /// TAMER+RL control sharing: the probability of taking argmaxₐ Ĥ instead of the agent's choice.
 pub fn control_sharing_probability(beta: f32) -> f32 {
     beta.clamp(0.0, 1.0)
@@ -428,7 +436,7 @@ pub fn combined_distribution(
 ) -> Vec<f32> {
     match rule {
         Combination::Tamer { temperature } => tamer_distribution(h, temperature),
-        Combination::RewardShaping => softmax(policy_logits),
+        Combination::RewardShaping | Combination::QAugmentation => softmax(policy_logits),
         Combination::ActionBiasing => softmax(&biased_logits(policy_logits, h, beta)),
         Combination::ControlSharing => {
             let p = control_sharing_probability(beta);
@@ -737,6 +745,14 @@ mod tests {
         // Reward shaping acts with the policy itself.
         let p = combined_distribution(Combination::RewardShaping, 5.0, &logits, &h, &[]);
         assert!((p[1] - 2.0 / 3.0).abs() < 1e-6);
+        // Q augmentation acts with the policy too, and adds β·(Ĥ(s, a) − mean Ĥ(s, ·)) to the
+        // advantage: β = 2, Ĥ = (1, −0.5, 0.5), mean 1/3 → 4/3 for action 0, −5/3 for action 1.
+        let p = combined_distribution(Combination::QAugmentation, 5.0, &logits, &h, &[]);
+        assert!((p[1] - 2.0 / 3.0).abs() < 1e-6);
+        let h3 = [1.0f32, -0.5, 0.5];
+        assert!((augmented_advantage(&h3, 0, 2.0) - 4.0 / 3.0).abs() < 1e-6);
+        assert!((augmented_advantage(&h3, 1, 2.0) + 5.0 / 3.0).abs() < 1e-6);
+        assert_eq!(augmented_advantage(&h, 0, 0.0), 0.0);
     }
 
     #[test]

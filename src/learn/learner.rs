@@ -2,7 +2,7 @@
 
 use super::evaluative::{self, CreditWindow, FeedbackCounts};
 use super::hmodel::{HConfig, HFitReport, HModel, HSample};
-use super::ppo::{ActBatch, Ppo, PpoConfig, UpdateStats};
+use super::ppo::{ActBatch, Ppo, PpoConfig, RolloutBuffer, UpdateStats};
 use super::query::{select_pairs, QuerySelection};
 use super::reward::{FitReport, RewardConfig, RewardEnsemble};
 use super::rollout::{self, Evaluation, RewardSource, Rollouts, Shaping};
@@ -115,7 +115,8 @@ pub struct IterationReport {
     pub new_segments: usize,
     /// Mean |r̂| (or |true reward| / 0) per step PPO trained on: the preferences' share.
     pub reward_part_preferences: f32,
-    /// Mean |β·Ĥ| per step: the presses' share; `None` without shaping.
+    /// Mean |β·Ĥ| per step: the presses' share; with Q augmentation the mean |β·(Ĥ − mean
+    /// Ĥ)| added to PPO's normalised advantages; `None` when Ĥ does not enter PPO's update.
     pub reward_part_evaluative: Option<f32>,
     pub beta: Option<f32>,
 }
@@ -251,6 +252,44 @@ fn act_combined(
         log_probs,
         values,
     })
+}
+
+/// Q augmentation's advantage term for every transition of `buffer`: β·(Ĥ(s, a) − a state
+/// baseline), the baseline being the mean of Ĥ over the actions (discrete) or Ĥ of the
+/// policy's mean action (continuous).
+fn q_augmentation_bonus(
+    ppo: &Ppo,
+    h: &HModel,
+    beta: f32,
+    buffer: &RolloutBuffer,
+) -> Result<Vec<f32>> {
+    let taken = buffer.stored_actions();
+    match ppo.action_space() {
+        ActionSpace::Discrete(_) => Ok(h
+            .predict_all(&buffer.obs)?
+            .iter()
+            .zip(&taken)
+            .map(|(hs, a)| {
+                let a = a.first().map_or(0, |x| x.max(0.0) as usize);
+                evaluative::augmented_advantage(hs, a, beta)
+            })
+            .collect()),
+        space => {
+            let applied: Vec<Vec<f32>> = taken.iter().map(|a| space.clip_stored(a)).collect();
+            let means: Vec<Vec<f32>> = ppo
+                .actor_outputs(&buffer.obs)?
+                .iter()
+                .map(|m| space.clip_stored(m))
+                .collect();
+            let h_taken = h.predict(&buffer.obs, &applied)?;
+            let h_mean = h.predict(&buffer.obs, &means)?;
+            Ok(h_taken
+                .iter()
+                .zip(&h_mean)
+                .map(|(t, m)| beta * (t - m))
+                .collect())
+        }
+    }
 }
 
 impl Learner {
@@ -529,13 +568,28 @@ impl Learner {
             }
         });
         let act_fn = act.as_mut().map(|f| f as &mut super::rollout::ActFn);
-        let collected = self.rollouts.collect_with(
+        let augments = matches!(
+            ev.as_ref().map(|e| e.combination),
+            Some(Combination::QAugmentation)
+        );
+        let (reward_shaping, augmentation) = match (train, augments) {
+            (false, _) => (None, None),
+            (true, false) => (shaping, None),
+            (true, true) => (None, shaping),
+        };
+        let mut collected = self.rollouts.collect_with(
             &mut self.ppo,
             source.unwrap_or(RewardSource::True),
             self.policy_version,
             act_fn,
-            if train { shaping } else { None },
+            reward_shaping,
         )?;
+        if let Some(Shaping { h, beta }) = augmentation {
+            let bonus = q_augmentation_bonus(&self.ppo, h, beta, &collected.buffer)?;
+            let n = bonus.len().max(1) as f32;
+            collected.reward_part_shaping = Some(bonus.iter().map(|b| b.abs()).sum::<f32>() / n);
+            collected.buffer.advantage_bonus = bonus;
+        }
         let stats = if train {
             let progress = self.env_steps as f32 / self.cfg.ppo.total_timesteps.max(1) as f32;
             Some(self.ppo.update(&collected.buffer, progress)?)
@@ -823,6 +877,51 @@ pub fn simulate_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn q_augmentation_teaches_ppo_the_action_h_favours_without_touching_its_reward() {
+        // Ĥ says "push left" (action 0) is good and "push right" bad in every state; no pairs,
+        // so PPO's reward is zero and only Q augmentation's advantage term can teach it.
+        let mut cfg = LearnerConfig::for_env("cartpole", 0);
+        cfg.evaluative = Some(EvaluativeLearning::new(
+            "cartpole",
+            Combination::QAugmentation,
+            BetaSchedule::Constant { initial: 1.0 },
+        ));
+        let mut learner = Learner::new(cfg).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let samples: Vec<HSample> = (0..200)
+            .map(|i| HSample {
+                obs: (0..4).map(|_| rng.gen_range(-0.2f32..0.2)).collect(),
+                action: vec![(i % 2) as f32],
+                target: if i % 2 == 0 { 1.0 } else { -1.0 },
+                weight: 1.0,
+                press: Some(i as u64),
+            })
+            .collect();
+        learner.fit_h(&samples).unwrap();
+        let left_share = |learner: &Learner| {
+            let obs: Vec<f32> = samples.iter().flat_map(|s| s.obs.clone()).collect();
+            let picks = learner.ppo().actor_outputs(&obs).unwrap();
+            picks.iter().filter(|l| l[0] > l[1]).count() as f32 / picks.len() as f32
+        };
+        let before = left_share(&learner);
+        let mut report = None;
+        for _ in 0..10 {
+            report = Some(learner.train_iteration().unwrap());
+        }
+        let report = report.unwrap();
+        let after = left_share(&learner);
+        assert!(
+            after > 0.95 && after > before,
+            "left before {before}, after {after}"
+        );
+        assert_eq!(report.reward_part_preferences, 0.0);
+        let part = report
+            .reward_part_evaluative
+            .expect("Ĥ entered PPO's update");
+        assert!(part > 0.1, "mean |β·(Ĥ − mean Ĥ)| {part}");
+    }
 
     #[test]
     fn ppo_on_the_true_reward_improves_cartpole() {

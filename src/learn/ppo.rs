@@ -158,6 +158,9 @@ pub struct RolloutBuffer {
     pub truncated: Vec<bool>,  // [num_steps, num_envs] episode hit the time limit after this step
     pub final_values: Vec<f32>, // [num_steps, num_envs] V(last obs of the episode) where truncated
     pub next_values: Vec<f32>, // [num_envs] V(obs after the last step)
+    /// `[num_steps, num_envs]` added to each advantage after normalisation (Q augmentation's
+    /// β·(Ĥ(s, a) − baseline)); zeros otherwise.
+    pub advantage_bonus: Vec<f32>,
 }
 
 impl RolloutBuffer {
@@ -177,6 +180,7 @@ impl RolloutBuffer {
             truncated: vec![false; n],
             final_values: vec![0.0; n],
             next_values: vec![0.0; num_envs],
+            advantage_bonus: vec![0.0; n],
         }
     }
 
@@ -716,6 +720,9 @@ impl Ppo {
                         .iter_mut()
                         .for_each(|a| *a = (*a - mean) / std);
                 }
+                for (a, &i) in mb_advantages.iter_mut().zip(mb_inds) {
+                    *a += buffer.advantage_bonus.get(i).copied().unwrap_or(0.0);
+                }
                 let dev = &Device::Cpu;
                 let obs_t = self.obs_tensor(&mb_obs)?;
                 let old_logp = Tensor::from_vec(mb_logprobs, m, dev)?;
@@ -1050,6 +1057,51 @@ mod tests {
         assert!(
             matches!(ppo.greedy_action(&[0.0; 3]).unwrap(), Action::Continuous(v) if v[0].abs() <= 1.0)
         );
+    }
+
+    #[test]
+    fn an_advantage_bonus_moves_the_policy_toward_the_actions_it_favours() {
+        // Zero reward everywhere: only the bonus (+1 for action 0, −1 for action 1, as Q
+        // augmentation would give with Ĥ = (1, −1) and β = 1) can move the policy.
+        let cfg = PpoConfig {
+            num_envs: 4,
+            num_steps: 16,
+            num_minibatches: 2,
+            ..PpoConfig::default()
+        };
+        let run = |bonus: bool| {
+            let mut ppo = Ppo::new(2, ActionSpace::Discrete(2), cfg.clone(), 0).unwrap();
+            let obs: Vec<f32> = (0..64 * 2).map(|i| ((i * 7) % 11) as f32 / 11.0).collect();
+            for _ in 0..40 {
+                let mut buf = RolloutBuffer::new(16, 4, 2, 1);
+                let b = ppo.act(&obs).unwrap();
+                buf.obs.copy_from_slice(&obs);
+                for (i, a) in b.actions.iter().enumerate() {
+                    buf.actions[i] = a.to_stored()[0];
+                    buf.logprobs[i] = b.log_probs[i];
+                    buf.values[i] = b.values[i];
+                    if bonus {
+                        buf.advantage_bonus[i] = if buf.actions[i] == 0.0 { 1.0 } else { -1.0 };
+                    }
+                }
+                ppo.update(&buf, 0.0).unwrap();
+            }
+            let logits = ppo.actor_outputs(&obs[..2]).unwrap().remove(0);
+            evaluative_probability_of_first(&logits)
+        };
+        let (without, with) = (run(false), run(true));
+        assert!(
+            (without - 0.5).abs() < 0.15,
+            "P(action 0) without a bonus {without}"
+        );
+        assert!(
+            with > 0.8,
+            "P(action 0) with the bonus {with}, without {without}"
+        );
+    }
+
+    fn evaluative_probability_of_first(logits: &[f32]) -> f32 {
+        1.0 / (1.0 + (logits[1] - logits[0]).exp())
     }
 
     #[test]

@@ -280,6 +280,7 @@ async fn evaluative_view(
     state: &AppState,
     id: ExperimentId,
     presses_first: Option<usize>,
+    augments: bool,
 ) -> Result<EvaluativeView, AppError> {
     let store = &state.store;
     let count = store.count_presses(id).await?;
@@ -310,7 +311,15 @@ async fn evaluative_view(
             y_range: None,
             series: vec![
                 Series::new("contribution of preferences (|r̂|)", BLUE, preferences),
-                Series::new("contribution of presses (|β·Ĥ|)", ORANGE, presses),
+                Series::new(
+                    if augments {
+                        "contribution of presses (|β·(Ĥ − mean Ĥ)| added to PPO's advantages)"
+                    } else {
+                        "contribution of presses (|β·Ĥ|)"
+                    },
+                    ORANGE,
+                    presses,
+                ),
             ],
         })
     });
@@ -440,7 +449,8 @@ async fn experiment_page(
     let now = now_ms();
     let config = crate::http::crowd::experiment_config(row);
     let evaluative = if config.feedback.wants_presses() {
-        Some(evaluative_view(state, id, config.evaluative.presses_first).await?)
+        let augments = config.evaluative.combination == crate::config::Combination::QAugmentation;
+        Some(evaluative_view(state, id, config.evaluative.presses_first, augments).await?)
     } else {
         None
     };
