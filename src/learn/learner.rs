@@ -924,6 +924,38 @@ mod tests {
     }
 
     #[test]
+    fn q_augmentation_on_continuous_actions_measures_h_against_the_policys_mean_action() {
+        // Ĥ rewards positive torque on pendulum; the term is Ĥ(s, a) − Ĥ(s, mean action).
+        let mut cfg = LearnerConfig::for_env("pendulum", 0);
+        cfg.evaluative = Some(EvaluativeLearning::new(
+            "pendulum",
+            Combination::QAugmentation,
+            BetaSchedule::Constant { initial: 1.0 },
+        ));
+        let mut learner = Learner::new(cfg).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let samples: Vec<HSample> = (0..200)
+            .map(|i| {
+                let torque = rng.gen_range(-2.0f32..2.0);
+                HSample {
+                    obs: (0..3).map(|_| rng.gen_range(-1.0f32..1.0)).collect(),
+                    action: vec![torque],
+                    target: if torque > 0.0 { 1.0 } else { -1.0 },
+                    weight: 1.0,
+                    press: Some(i as u64),
+                }
+            })
+            .collect();
+        learner.fit_h(&samples).unwrap();
+        let report = learner.train_iteration().unwrap();
+        assert!(report.updated);
+        let part = report
+            .reward_part_evaluative
+            .expect("Ĥ entered PPO's update");
+        assert!(part.is_finite() && part > 0.0, "mean |term| {part}");
+    }
+
+    #[test]
     fn ppo_on_the_true_reward_improves_cartpole() {
         let cfg = PpoConfig {
             total_timesteps: 150_000,
