@@ -878,17 +878,22 @@ pub fn simulate_with(
 mod tests {
     use super::*;
 
+    /// A learner on `env_id` combining Ĥ by Q augmentation with β = 1.
+    fn q_augmenting_learner(env_id: &str) -> Learner {
+        let mut cfg = LearnerConfig::for_env(env_id, 0);
+        cfg.evaluative = Some(EvaluativeLearning::new(
+            env_id,
+            Combination::QAugmentation,
+            BetaSchedule::Constant { initial: 1.0 },
+        ));
+        Learner::new(cfg).unwrap()
+    }
+
     #[test]
     fn q_augmentation_teaches_ppo_the_action_h_favours_without_touching_its_reward() {
         // Ĥ says "push left" (action 0) is good and "push right" bad in every state; no pairs,
         // so PPO's reward is zero and only Q augmentation's advantage term can teach it.
-        let mut cfg = LearnerConfig::for_env("cartpole", 0);
-        cfg.evaluative = Some(EvaluativeLearning::new(
-            "cartpole",
-            Combination::QAugmentation,
-            BetaSchedule::Constant { initial: 1.0 },
-        ));
-        let mut learner = Learner::new(cfg).unwrap();
+        let mut learner = q_augmenting_learner("cartpole");
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let samples: Vec<HSample> = (0..200)
             .map(|i| HSample {
@@ -926,13 +931,7 @@ mod tests {
     #[test]
     fn q_augmentation_on_continuous_actions_measures_h_against_the_policys_mean_action() {
         // Ĥ rewards positive torque on pendulum; the term is Ĥ(s, a) − Ĥ(s, mean action).
-        let mut cfg = LearnerConfig::for_env("pendulum", 0);
-        cfg.evaluative = Some(EvaluativeLearning::new(
-            "pendulum",
-            Combination::QAugmentation,
-            BetaSchedule::Constant { initial: 1.0 },
-        ));
-        let mut learner = Learner::new(cfg).unwrap();
+        let mut learner = q_augmenting_learner("pendulum");
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let samples: Vec<HSample> = (0..200)
             .map(|i| {
