@@ -1087,7 +1087,7 @@ mod tests {
                 ppo.update(&buf, 0.0).unwrap();
             }
             let logits = ppo.actor_outputs(&obs[..2]).unwrap().remove(0);
-            evaluative_probability_of_first(&logits)
+            crate::learn::evaluative::softmax(&logits)[0]
         };
         let (without, with) = (run(false), run(true));
         assert!(
@@ -1098,10 +1098,6 @@ mod tests {
             with > 0.8,
             "P(action 0) with the bonus {with}, without {without}"
         );
-    }
-
-    fn evaluative_probability_of_first(logits: &[f32]) -> f32 {
-        1.0 / (1.0 + (logits[1] - logits[0]).exp())
     }
 
     #[test]
