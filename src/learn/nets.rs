@@ -101,6 +101,17 @@ pub fn new_var(varmap: &VarMap, name: &str, data: Vec<f32>, shape: &[usize]) -> 
     Ok(out)
 }
 
+/// The most rows one matrix product in [`Mlp::forward`] takes. A weight's gradient is a sum
+/// over the batch's rows, and gemm adds them up in blocks whose length it picks from the
+/// CPU's L1 cache at run time: 512 rows on a 32 KiB 8-way L1 (AMD Zen), 1,024 on a 48 KiB
+/// 12-way one (recent Intel). Float addition is not associative and a run learning from r̂
+/// is chaotic, so the reward model's 1,600-row batches made one seed give other figures on
+/// another machine (CartPole, 50 pairs, seed 2: 8.55 or 9.05, reproduced on one machine by
+/// forcing either cache shape into gemm). 512 is the shortest block gemm picks anywhere: a
+/// product of at most 512 rows is one block on every machine, and candle adds the chunks'
+/// gradients in a fixed order.
+pub const ROWS_PER_MATMUL: usize = 512;
+
 impl Mlp {
     /// Layers `sizes[0] → sizes[1] → … → sizes.last()`, named `{prefix}.{i}.weight|bias` in
     /// `varmap`; weights orthogonal with `hidden_gain` (last layer `output_gain`), biases 0.
@@ -148,7 +159,21 @@ impl Mlp {
     /// `s·x + (1−s)·relu(x)`: candle's backward passes of a broadcast add (a strided sum over
     /// the batch) and of `maximum`/`minimum` were measured to cost several times the matmuls
     /// on the reward model's 3000-row batches.
+    ///
+    /// A batch of more than [`ROWS_PER_MATMUL`] rows goes through in chunks of that many.
     pub fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let rows = xs.dim(0)?;
+        if rows <= ROWS_PER_MATMUL {
+            return self.forward_rows(xs);
+        }
+        let chunks = (0..rows)
+            .step_by(ROWS_PER_MATMUL)
+            .map(|at| self.forward_rows(&xs.narrow(0, at, ROWS_PER_MATMUL.min(rows - at))?))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Tensor::cat(&chunks, 0)
+    }
+
+    fn forward_rows(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let rows = xs.dim(0)?;
         let ones = Tensor::ones((rows, 1), xs.dtype(), xs.device())?;
         let mut h = xs.clone();
@@ -415,6 +440,63 @@ mod tests {
         let b = mlp.forward_reference(&x).unwrap().to_vec2::<f32>().unwrap();
         for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
             assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn a_batch_of_many_rows_goes_through_in_chunks_with_the_same_outputs_and_gradients() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let varmap = VarMap::new();
+        let mlp = Mlp::new(
+            &varmap,
+            "m",
+            &[3, 16, 2],
+            Activation::Tanh,
+            HIDDEN_GAIN,
+            1.0,
+            &mut rng,
+        )
+        .unwrap();
+        // Two full chunks and a partial one.
+        let rows = 2 * ROWS_PER_MATMUL + 37;
+        let data: Vec<f32> = (0..rows * 3)
+            .map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0)
+            .collect();
+        let x = Tensor::from_vec(data, (rows, 3), &Device::Cpu).unwrap();
+        let chunked = mlp.forward(&x).unwrap();
+        let whole = mlp.forward_rows(&x).unwrap();
+        assert_eq!(chunked.dims(), &[rows, 2]);
+        // The same outputs up to rounding (gemm's kernel for a block's last rows rounds a
+        // little differently).
+        let (a, b) = (
+            chunked.to_vec2::<f32>().unwrap(),
+            whole.to_vec2::<f32>().unwrap(),
+        );
+        for (a, b) in a.iter().flatten().zip(b.iter().flatten()) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        let loss = |y: &Tensor| y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let (g_chunked, g_whole) = (loss(&chunked), loss(&whole));
+        for layer in &mlp.layers {
+            let a = g_chunked
+                .get(layer)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let b = g_whole
+                .get(layer)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 1.0, "a gradient worth comparing: {scale}");
+            for (a, b) in a.iter().zip(&b) {
+                assert!((a - b).abs() <= 1e-4 * scale, "{a} vs {b}");
+            }
         }
     }
 
