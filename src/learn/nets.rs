@@ -381,6 +381,28 @@ pub fn load_varmap(varmap: &VarMap, prefix: &str, tensors: &HashMap<String, Tens
 mod tests {
     use super::*;
     use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// A small MLP named `m` with the gains the networks use.
+    fn test_mlp(
+        varmap: &VarMap,
+        sizes: &[usize],
+        activation: Activation,
+        rng: &mut ChaCha8Rng,
+    ) -> Mlp {
+        Mlp::new(varmap, "m", sizes, activation, HIDDEN_GAIN, 1.0, rng).unwrap()
+    }
+
+    /// `var`'s gradient, flat.
+    fn flat(grads: &candle_core::backprop::GradStore, var: &Tensor) -> Vec<f32> {
+        grads
+            .get(var)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    }
 
     #[test]
     fn fast_tanh_matches_libm_and_its_gradient_is_one_minus_the_square() {
@@ -404,7 +426,7 @@ mod tests {
 
     #[test]
     fn orthogonal_matrices_have_orthonormal_rows_times_gain() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
         let (rows, cols) = (3, 8);
         let m = orthogonal(rows, cols, 2.0, &mut rng);
         for i in 0..rows {
@@ -418,18 +440,9 @@ mod tests {
 
     #[test]
     fn the_fast_forward_matches_candle_linear() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
         let varmap = VarMap::new();
-        let mlp = Mlp::new(
-            &varmap,
-            "m",
-            &[3, 8, 2],
-            Activation::LeakyRelu(0.01),
-            HIDDEN_GAIN,
-            1.0,
-            &mut rng,
-        )
-        .unwrap();
+        let mlp = test_mlp(&varmap, &[3, 8, 2], Activation::LeakyRelu(0.01), &mut rng);
         // A non-zero bias column, as after training.
         let w0 = &varmap.data().lock().unwrap()["m.0.weight"];
         let mut rows = w0.as_tensor().to_vec2::<f32>().unwrap();
@@ -445,18 +458,9 @@ mod tests {
 
     #[test]
     fn a_batch_of_many_rows_goes_through_in_chunks_with_the_same_outputs_and_gradients() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
         let varmap = VarMap::new();
-        let mlp = Mlp::new(
-            &varmap,
-            "m",
-            &[3, 16, 2],
-            Activation::Tanh,
-            HIDDEN_GAIN,
-            1.0,
-            &mut rng,
-        )
-        .unwrap();
+        let mlp = test_mlp(&varmap, &[3, 16, 2], Activation::Tanh, &mut rng);
         // Two full chunks and a partial one.
         let rows = 2 * ROWS_PER_MATMUL + 37;
         let data: Vec<f32> = (0..rows * 3)
@@ -478,20 +482,7 @@ mod tests {
         let loss = |y: &Tensor| y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         let (g_chunked, g_whole) = (loss(&chunked), loss(&whole));
         for layer in &mlp.layers {
-            let a = g_chunked
-                .get(layer)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let b = g_whole
-                .get(layer)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
+            let (a, b) = (flat(&g_chunked, layer), flat(&g_whole, layer));
             let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
             assert!(scale > 1.0, "a gradient worth comparing: {scale}");
             for (a, b) in a.iter().zip(&b) {
@@ -502,32 +493,14 @@ mod tests {
 
     #[test]
     fn an_mlp_round_trips_through_safetensors() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
         let varmap = VarMap::new();
-        let mlp = Mlp::new(
-            &varmap,
-            "m",
-            &[3, 5, 2],
-            Activation::Tanh,
-            HIDDEN_GAIN,
-            1.0,
-            &mut rng,
-        )
-        .unwrap();
+        let mlp = test_mlp(&varmap, &[3, 5, 2], Activation::Tanh, &mut rng);
         let x = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
         let y = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
         let bytes = tensors_to_bytes(&varmap_tensors(&varmap, "p.").unwrap()).unwrap();
         let other = VarMap::new();
-        let mlp2 = Mlp::new(
-            &other,
-            "m",
-            &[3, 5, 2],
-            Activation::Tanh,
-            HIDDEN_GAIN,
-            1.0,
-            &mut rng,
-        )
-        .unwrap();
+        let mlp2 = test_mlp(&other, &[3, 5, 2], Activation::Tanh, &mut rng);
         load_varmap(&other, "p.", &tensors_from_bytes(&bytes).unwrap()).unwrap();
         assert_eq!(mlp2.forward(&x).unwrap().to_vec2::<f32>().unwrap(), y);
     }
