@@ -162,6 +162,10 @@ pub fn env_defaults(env_id: &str) -> EnvDefaults {
         // seed 3 −574.8; lr 2e-4 −410.6 / −211.9 / −421.4; 250k steps −191.7 / −136.1 /
         // −190.9 but seed 3 −852.7; hidden 128 −172.5 / −132.8 / −214.4; 5 epochs −286.0 /
         // −137.8 / −210.4; 15 epochs seed 2 −682.6; 128 minibatches seed 2 −506.3.
+        // After the machine-independence fix, seeds 0-9 by total_timesteps: 200k 4 of 10 at
+        // −200 or better (median −313), 300k 6 of 10 (median −190), 400k 2 of seeds 0-4;
+        // no trend, so 200k stays (true-reward PPO at 200k: 1 of seeds 0-4). init_log_std
+        // −1 / −0.5: seed 0 −550 / −642.
         "pendulum" => (
             PpoConfig {
                 learning_rate: 5e-4,
