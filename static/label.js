@@ -43,6 +43,17 @@
   const quota = app.dataset.quota ? Number(app.dataset.quota) : null;
 
   const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+  // A retry's wait, cut short when the browser says the network is back.
+  const retryPause = (ms) =>
+    new Promise((resolve) => {
+      const done = () => {
+        clearTimeout(timer);
+        window.removeEventListener('online', done);
+        resolve();
+      };
+      const timer = setTimeout(done, ms);
+      window.addEventListener('online', done);
+    });
 
   function setState(value) {
     state = value;
@@ -178,7 +189,7 @@
           throw error;
         }
         el.saving.textContent = 'saving… (connection trouble, retrying)';
-        await sleep(delay);
+        await retryPause(delay);
         delay = Math.min(delay * 2, RETRY_MAX_MS);
       }
     }

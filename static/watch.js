@@ -498,6 +498,12 @@
   }
   for (const b of el.controls) b.addEventListener('click', () => control(b.dataset.control));
 
+  // Back online after a stutter: send what waits now instead of at the end of a backoff.
+  window.addEventListener('online', () => {
+    retryAt = 0;
+    backoff = FLUSH_MS;
+    flushSoon();
+  });
   window.addEventListener('pagehide', flushOnExit);
   document.addEventListener('visibilitychange', () => {
     if (document.visibilityState === 'hidden') flushOnExit();
