@@ -1,4 +1,4 @@
-//! A real browser on the trainer pages: headless Chromium driven over WebDriver labels with arrow keys, plays uploaded WebM clips frame by frame, and joins a study by a Prolific link through to its completion code.
+//! A real browser on the trainer pages: headless Chromium driven over WebDriver labels with arrow keys, presses good / bad on the frame on screen, keeps labels and presses through a dropped network, plays uploaded WebM clips frame by frame, and joins a study by a Prolific link through to its completion code.
 
 mod common;
 
@@ -140,6 +140,23 @@ impl Driver {
         .await;
     }
 
+    /// Cuts the page off the network (every request fails at once, `navigator.onLine` is
+    /// false) or puts it back, as a trainer's train going through a tunnel would.
+    async fn set_offline(&self, offline: bool) {
+        let answer = self
+            .command(
+                "/chromium/network_conditions",
+                json!({"network_conditions": {
+                    "offline": offline, "latency": 0,
+                    "download_throughput": -1, "upload_throughput": -1,
+                }}),
+            )
+            .await;
+        assert!(answer.is_null(), "network conditions refused: {answer}");
+        let online = self.eval("return navigator.onLine;").await;
+        assert_eq!(online, !offline, "navigator.onLine follows the emulation");
+    }
+
     /// Waits until the page shows a task other than `previous`, ready for input.
     async fn wait_ready(&self, previous: Option<&str>) -> String {
         let deadline = Instant::now() + Duration::from_secs(20);
@@ -221,6 +238,69 @@ async fn arrow_keys_on_the_label_page_store_labels() {
     assert!(labels
         .iter()
         .all(|l| l.response_ms.is_some_and(|ms| ms >= 0)));
+}
+
+/// How long the pages stay offline, and how soon after the network is back what waited must
+/// be stored. After 11 s offline the pages' backoff has its next try 3 s or more away (/label
+/// tries at 0, 0.5, 1.5, 3.5, 7.5, 15.5 s; /watch, on a 1 s tick, by 11 s at the latest, then
+/// 8 s on), so a save within 2 s shows they send when the browser says it is back online.
+const OFFLINE: Duration = Duration::from_secs(11);
+const BACK_ONLINE: Duration = Duration::from_secs(2);
+
+#[tokio::test]
+async fn a_label_given_while_the_network_is_down_is_saved_once_it_is_back() {
+    let app = TestApp::spawn().await;
+    for i in 0..2 {
+        app.seed_rendered_pair(i as f32 * 0.1).await;
+    }
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver.goto(&format!("{}/label", app.url)).await;
+    let shown = driver.wait_ready(None).await;
+    driver.set_offline(true).await;
+    driver.press(ARROW_LEFT).await;
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let saving = driver
+            .eval("return document.getElementById('saving').textContent;")
+            .await;
+        if saving.as_str().is_some_and(|s| s.contains("retrying")) {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the page never said it is retrying: {saving}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    tokio::time::sleep(OFFLINE).await;
+    let experiment = clicker::domain::ExperimentId(1);
+    assert_eq!(app.store().count_labels(experiment).await.unwrap(), 0);
+    let pending = driver
+        .eval("return localStorage.getItem('clicker.pendingLabel');")
+        .await;
+    assert!(
+        pending.as_str().is_some_and(|p| p.contains("\"left\"")),
+        "the answer waits in localStorage: {pending}"
+    );
+
+    driver.set_offline(false).await;
+    let back = Instant::now();
+    while app.store().count_labels(experiment).await.unwrap() < 1 {
+        assert!(
+            back.elapsed() < BACK_ONLINE,
+            "the label was not saved within {BACK_ONLINE:?} of the network coming back"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    driver.wait_ready(Some(&shown)).await;
+    let labels = app.store().labels_after(experiment, 0, 10).await.unwrap();
+    assert_eq!(labels.len(), 1, "saved once, however many tries it took");
+    assert_eq!(
+        (labels[0].task_id.0.to_string(), labels[0].choice.as_str()),
+        (shown, "left")
+    );
 }
 
 #[tokio::test]
@@ -604,4 +684,116 @@ async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_repla
         .eval("return document.getElementById('note').hidden;")
         .await;
     assert_eq!(note, false, "the page says it is replaying while it waits");
+}
+
+#[tokio::test]
+async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_back() {
+    use clicker::config::FeedbackMode;
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    // Three segments of 20 frames at 2 fps: 30 s of play, longer than the test.
+    let (clip, _) = app.seed_watch_clip(experiment, 3, 2.0).await;
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!("{}/watch?experiment={experiment}", app.url))
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while watch_probe(&driver).await.0 != "playing" {
+        assert!(Instant::now() < deadline, "the page never played the clip");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    driver.set_offline(true).await;
+    let mut frames = Vec::new();
+    for key in ["g", "b", "g"] {
+        let (_, _, before) = watch_probe(&driver).await;
+        driver.press(key).await;
+        let (_, _, after) = watch_probe(&driver).await;
+        frames.push((before.unwrap(), after.unwrap()));
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    let sync = driver
+        .eval("return document.getElementById('sync').textContent;")
+        .await;
+    assert_eq!(sync, "0 saved · 3 pending", "the page says what waits");
+    let toast = driver
+        .eval("return document.getElementById('toast').textContent;")
+        .await;
+    assert_eq!(toast, "+1 Good", "presses are acknowledged offline too");
+    tokio::time::sleep(OFFLINE).await;
+    assert!(app
+        .store()
+        .presses_after(experiment, 0, 10)
+        .await
+        .unwrap()
+        .is_empty());
+
+    driver.set_offline(false).await;
+    let back = Instant::now();
+    let rows = loop {
+        let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
+        if rows.len() >= 3 {
+            break rows;
+        }
+        assert!(
+            back.elapsed() < BACK_ONLINE,
+            "{} of 3 presses saved within {BACK_ONLINE:?} of the network coming back",
+            rows.len()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let words: Vec<&str> = rows.iter().map(|r| r.word.as_str()).collect();
+    assert_eq!(words, ["good", "bad", "good"]);
+    for (row, (before, after)) in rows.iter().zip(&frames) {
+        assert_eq!(row.clip_id, clip);
+        assert!(
+            (before - 1..=after + 1).contains(&row.frame),
+            "stored frame {} outside [{before} − 1, {after} + 1]: the frame of the key event, not of the send",
+            row.frame
+        );
+    }
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let sync = driver
+            .eval("return document.getElementById('sync').textContent;")
+            .await;
+        if sync == "3 saved" {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the page says {sync}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    // Closed while offline: the press waits in localStorage. Whichever gets it through — the
+    // page's last send as it closes (Chromium may let it out once the emulation lifts) or
+    // the next visit, which sends it again — it is stored once.
+    driver.set_offline(true).await;
+    driver.press("b").await;
+    let kept = driver
+        .eval("return localStorage.getItem('clicker.watch.queue');")
+        .await;
+    assert!(
+        kept.as_str().is_some_and(|q| q.contains("\"bad\"")),
+        "the press waits in localStorage: {kept}"
+    );
+    driver.goto("about:blank").await;
+    driver.set_offline(false).await;
+    driver
+        .goto(&format!("{}/watch?experiment={experiment}", app.url))
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let queue = driver
+            .eval("return localStorage.getItem('clicker.watch.queue');")
+            .await;
+        if queue.is_null() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "still waiting: {queue}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
+    let words: Vec<&str> = rows.iter().map(|r| r.word.as_str()).collect();
+    assert_eq!(words, ["good", "bad", "good", "bad"], "stored once each");
 }
