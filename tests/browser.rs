@@ -157,6 +157,19 @@ impl Driver {
         assert_eq!(online, !offline, "navigator.onLine follows the emulation");
     }
 
+    /// Evaluates `script` until `done` holds for its value (5 s at most); returns that value.
+    async fn wait_for(&self, script: &str, done: impl Fn(&Value) -> bool) -> Value {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let value = self.eval(script).await;
+            if done(&value) {
+                return value;
+            }
+            assert!(Instant::now() < deadline, "`{script}` still gives {value}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// Waits until the page shows a task other than `previous`, ready for input.
     async fn wait_ready(&self, previous: Option<&str>) -> String {
         let deadline = Instant::now() + Duration::from_secs(20);
@@ -187,17 +200,24 @@ const ARROW_LEFT: &str = "\u{E012}";
 const ARROW_UP: &str = "\u{E013}";
 const ARROW_RIGHT: &str = "\u{E014}";
 
-#[tokio::test]
-async fn arrow_keys_on_the_label_page_store_labels() {
+/// A server with `pairs` rendered pairs and a browser on /label, ready; with the task shown.
+async fn label_page(pairs: usize) -> Option<(TestApp, Driver, String)> {
     let app = TestApp::spawn().await;
-    for i in 0..3 {
+    for i in 0..pairs {
         app.seed_rendered_pair(i as f32 * 0.1).await;
     }
-    let Some(driver) = Driver::start().await else {
+    let driver = Driver::start().await?;
+    driver.goto(&format!("{}/label", app.url)).await;
+    let shown = driver.wait_ready(None).await;
+    Some((app, driver, shown))
+}
+
+#[tokio::test]
+async fn arrow_keys_on_the_label_page_store_labels() {
+    let Some((app, driver, first)) = label_page(3).await else {
         return;
     };
-    driver.goto(&format!("{}/label", app.url)).await;
-    let mut shown = driver.wait_ready(None).await;
+    let mut shown = first;
     let mut expected = Vec::new();
     for (key, choice) in [
         (ARROW_LEFT, "left"),
@@ -249,31 +269,17 @@ const BACK_ONLINE: Duration = Duration::from_secs(2);
 
 #[tokio::test]
 async fn a_label_given_while_the_network_is_down_is_saved_once_it_is_back() {
-    let app = TestApp::spawn().await;
-    for i in 0..2 {
-        app.seed_rendered_pair(i as f32 * 0.1).await;
-    }
-    let Some(driver) = Driver::start().await else {
+    let Some((app, driver, shown)) = label_page(2).await else {
         return;
     };
-    driver.goto(&format!("{}/label", app.url)).await;
-    let shown = driver.wait_ready(None).await;
     driver.set_offline(true).await;
     driver.press(ARROW_LEFT).await;
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
-        let saving = driver
-            .eval("return document.getElementById('saving').textContent;")
-            .await;
-        if saving.as_str().is_some_and(|s| s.contains("retrying")) {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the page never said it is retrying: {saving}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    driver
+        .wait_for(
+            "return document.getElementById('saving').textContent;",
+            |saving| saving.as_str().is_some_and(|s| s.contains("retrying")),
+        )
+        .await;
     tokio::time::sleep(OFFLINE).await;
     let experiment = clicker::domain::ExperimentId(1);
     assert_eq!(app.store().count_labels(experiment).await.unwrap(), 0);
@@ -499,6 +505,36 @@ async fn watch_probe(driver: &Driver) -> (String, String, Option<i64>) {
     (text(0), text(1), text(2).parse().ok())
 }
 
+/// The watch page's count of presses saved and pending, and its queue in localStorage.
+const SYNC: &str = "return document.getElementById('sync').textContent;";
+const WATCH_QUEUE: &str = "return localStorage.getItem('clicker.watch.queue');";
+
+/// Opens /watch and waits until it plays `clip`; returns the first frame seen.
+async fn play_watch(
+    driver: &Driver,
+    app: &TestApp,
+    experiment: clicker::domain::ExperimentId,
+    clip: clicker::domain::WatchClipId,
+) -> i64 {
+    driver
+        .goto(&format!("{}/watch?experiment={experiment}", app.url))
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let (state, shown, frame) = watch_probe(driver).await;
+        if state == "playing" && shown == clip.to_string() {
+            if let Some(frame) = frame {
+                return frame;
+            }
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the page never played the clip (state {state:?}, clip {shown:?})"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// Waits until `count` presses of `experiment` are stored; returns them.
 async fn stored_presses(
     app: &TestApp,
@@ -530,23 +566,7 @@ async fn good_and_bad_keys_on_the_watch_page_store_the_frame_on_screen() {
     let Some(driver) = Driver::start().await else {
         return;
     };
-    driver
-        .goto(&format!("{}/watch?experiment={experiment}", app.url))
-        .await;
-    let deadline = Instant::now() + Duration::from_secs(15);
-    let first = loop {
-        let (state, shown, frame) = watch_probe(&driver).await;
-        if state == "playing" && shown == clip.to_string() {
-            if let Some(frame) = frame {
-                break frame;
-            }
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the page never played the clip (state {state:?}, clip {shown:?})"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    };
+    let first = play_watch(&driver, &app, experiment, clip).await;
     driver.press("s").await;
     driver.press("s").await;
     let speed = driver
@@ -598,17 +618,7 @@ async fn good_and_bad_keys_on_the_watch_page_store_the_frame_on_screen() {
         "stored frame {} while paused at {held}",
         rows[1].frame
     );
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
-        let sync = driver
-            .eval("return document.getElementById('sync').textContent;")
-            .await;
-        if sync == "2 saved" {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the page says {sync}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    driver.wait_for(SYNC, |sync| sync == "2 saved").await;
     // How far the trainer watched went with the presses.
     let views = app.store().watch_views(experiment).await.unwrap();
     assert_eq!(views.len(), 1);
@@ -696,14 +706,7 @@ async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_ba
     let Some(driver) = Driver::start().await else {
         return;
     };
-    driver
-        .goto(&format!("{}/watch?experiment={experiment}", app.url))
-        .await;
-    let deadline = Instant::now() + Duration::from_secs(15);
-    while watch_probe(&driver).await.0 != "playing" {
-        assert!(Instant::now() < deadline, "the page never played the clip");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    play_watch(&driver, &app, experiment, clip).await;
     driver.set_offline(true).await;
     let mut frames = Vec::new();
     for key in ["g", "b", "g"] {
@@ -713,9 +716,7 @@ async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_ba
         frames.push((before.unwrap(), after.unwrap()));
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
-    let sync = driver
-        .eval("return document.getElementById('sync').textContent;")
-        .await;
+    let sync = driver.eval(SYNC).await;
     assert_eq!(sync, "0 saved · 3 pending", "the page says what waits");
     let toast = driver
         .eval("return document.getElementById('toast').textContent;")
@@ -753,26 +754,14 @@ async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_ba
             row.frame
         );
     }
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
-        let sync = driver
-            .eval("return document.getElementById('sync').textContent;")
-            .await;
-        if sync == "3 saved" {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the page says {sync}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    driver.wait_for(SYNC, |sync| sync == "3 saved").await;
 
     // Closed while offline: the press waits in localStorage. Whichever gets it through — the
     // page's last send as it closes (Chromium may let it out once the emulation lifts) or
     // the next visit, which sends it again — it is stored once.
     driver.set_offline(true).await;
     driver.press("b").await;
-    let kept = driver
-        .eval("return localStorage.getItem('clicker.watch.queue');")
-        .await;
+    let kept = driver.eval(WATCH_QUEUE).await;
     assert!(
         kept.as_str().is_some_and(|q| q.contains("\"bad\"")),
         "the press waits in localStorage: {kept}"
@@ -782,17 +771,7 @@ async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_ba
     driver
         .goto(&format!("{}/watch?experiment={experiment}", app.url))
         .await;
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
-        let queue = driver
-            .eval("return localStorage.getItem('clicker.watch.queue');")
-            .await;
-        if queue.is_null() {
-            break;
-        }
-        assert!(Instant::now() < deadline, "still waiting: {queue}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    driver.wait_for(WATCH_QUEUE, Value::is_null).await;
     let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
     let words: Vec<&str> = rows.iter().map(|r| r.word.as_str()).collect();
     assert_eq!(words, ["good", "bad", "good", "bad"], "stored once each");
