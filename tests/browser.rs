@@ -33,6 +33,22 @@ impl Drop for Driver {
 impl Driver {
     /// Starts ChromeDriver and a headless Chromium session, or `None` where they are not installed.
     async fn start() -> Option<Driver> {
+        Driver::start_on(None).await
+    }
+
+    /// A session emulating a phone: a 390 × 844 touch screen at 3× (an iPhone 12–14's size).
+    async fn start_phone() -> Option<Driver> {
+        Driver::start_on(Some(json!({
+            "deviceMetrics": {"width": 390, "height": 844, "pixelRatio": 3.0, "touch": true},
+            "userAgent": "Mozilla/5.0 (Linux; Android 14; Pixel 8) AppleWebKit/537.36 \
+                          (KHTML, like Gecko) Chrome/120.0 Mobile Safari/537.36",
+        })))
+        .await
+    }
+
+    /// Starts ChromeDriver and a headless Chromium session (with `mobile_emulation`, if
+    /// given), or `None` where they are not installed.
+    async fn start_on(mobile_emulation: Option<Value>) -> Option<Driver> {
         if !std::path::Path::new(CHROMEDRIVER).exists() || !std::path::Path::new(CHROMIUM).exists()
         {
             assert!(
@@ -72,17 +88,21 @@ impl Driver {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         let profile = tempfile::tempdir().expect("profile dir");
+        let mut chrome_options = json!({
+            "binary": CHROMIUM,
+            "args": [
+                "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--disable-quic", "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--window-size=1000,800",
+                format!("--user-data-dir={}", profile.path().display()),
+            ]
+        });
+        if let Some(mobile) = mobile_emulation {
+            chrome_options["mobileEmulation"] = mobile;
+        }
         let capabilities = json!({"capabilities": {"alwaysMatch": {
             "browserName": "chrome",
-            "goog:chromeOptions": {
-                "binary": CHROMIUM,
-                "args": [
-                    "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                    "--disable-quic", "--no-first-run", "--disable-background-networking",
-                    "--disable-component-update", "--disable-sync", "--window-size=1000,800",
-                    format!("--user-data-dir={}", profile.path().display()),
-                ]
-            }
+            "goog:chromeOptions": chrome_options,
         }}});
         let created: Value = http
             .post(format!("{base}/session"))
@@ -135,6 +155,26 @@ impl Driver {
             "/actions",
             json!({"actions": [{"type": "key", "id": "keyboard", "actions": [
                 {"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}
+            ]}]}),
+        )
+        .await;
+    }
+
+    /// Taps the centre of the first element `selector` matches with a finger (a WebDriver
+    /// touch pointer: pointerdown, then pointerup, as on a phone's screen).
+    async fn tap(&self, selector: &str) {
+        let script = format!(
+            "const r = document.querySelector({selector:?}).getBoundingClientRect();\
+             return [Math.round(r.left + r.width / 2), Math.round(r.top + r.height / 2)];"
+        );
+        let at = self.eval(&script).await;
+        let (x, y) = (at[0].as_i64().unwrap_or(0), at[1].as_i64().unwrap_or(0));
+        self.command(
+            "/actions",
+            json!({"actions": [{"type": "pointer", "id": "finger",
+                "parameters": {"pointerType": "touch"}, "actions": [
+                {"type": "pointerMove", "duration": 0, "origin": "viewport", "x": x, "y": y},
+                {"type": "pointerDown", "button": 0}, {"type": "pointerUp", "button": 0}
             ]}]}),
         )
         .await;
@@ -775,4 +815,107 @@ async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_ba
     let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
     let words: Vec<&str> = rows.iter().map(|r| r.word.as_str()).collect();
     assert_eq!(words, ["good", "bad", "good", "bad"], "stored once each");
+}
+
+/// How a page lays out: its scroll width, the screen's size, and each `selector`'s box
+/// (left, top, right, bottom, height) in CSS pixels. The screen, not the window: a phone's
+/// browser zooms out to show a page wider than itself, and the window then grows with it.
+async fn layout(driver: &Driver, selectors: &[&str]) -> Value {
+    let script = format!(
+        "const boxes = {selectors:?}.map((s) => {{ const r = document.querySelector(s).getBoundingClientRect();\
+           return [r.left, r.top, r.right, r.bottom, r.height]; }});\
+         return [document.documentElement.scrollWidth, screen.width, screen.height, boxes];"
+    );
+    driver.eval(&script).await
+}
+
+/// Asserts the page needs no sideways scrolling and shows every `(selector, min height)`
+/// whole on the screen, at least that tall: a trainer on a phone answers without scrolling.
+async fn assert_fits_the_phone(driver: &Driver, page: &str, elements: &[(&str, f64)]) {
+    let selectors: Vec<&str> = elements.iter().map(|(s, _)| *s).collect();
+    let seen = layout(driver, &selectors).await;
+    let number = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+    let (scroll_width, width, height) = (number(&seen[0]), number(&seen[1]), number(&seen[2]));
+    assert!(
+        scroll_width <= width,
+        "{page} scrolls sideways: {scroll_width} px wide on a {width} px screen"
+    );
+    for ((selector, min_height), b) in elements
+        .iter()
+        .zip(seen[3].as_array().into_iter().flatten())
+    {
+        let [left, top, right, bottom, tall] = [0, 1, 2, 3, 4].map(|i| number(&b[i]));
+        assert!(
+            left >= 0.0 && top >= 0.0 && right <= width && bottom <= height,
+            "{page}: {selector} at ({left}, {top})–({right}, {bottom}) is not on the {width} × {height} screen"
+        );
+        assert!(
+            tall >= *min_height,
+            "{page}: {selector} is {tall} px tall, under {min_height} px for a finger"
+        );
+    }
+}
+
+#[tokio::test]
+async fn on_a_phone_both_pages_fit_the_screen_and_a_tap_labels_or_presses() {
+    use clicker::config::FeedbackMode;
+    let app = TestApp::spawn().await;
+    app.seed_rendered_pair(0.0).await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let (clip, frames) = app.seed_watch_clip(experiment, 3, 2.0).await;
+    let Some(driver) = Driver::start_phone().await else {
+        return;
+    };
+
+    driver.goto(&format!("{}/label", app.url)).await;
+    let shown = driver.wait_ready(None).await;
+    let choices = [
+        ".choice-left",
+        ".choice-right",
+        ".choice-equal",
+        ".choice-unsure",
+    ];
+    let mut elements = vec![("#clip-left", 100.0), ("#clip-right", 100.0)];
+    elements.extend(choices.map(|c| (c, 44.0)));
+    assert_fits_the_phone(&driver, "/label", &elements).await;
+    driver.tap(".choice-left").await;
+    let pairs = clicker::domain::ExperimentId(1);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while app.store().count_labels(pairs).await.unwrap() < 1 {
+        assert!(Instant::now() < deadline, "the tap stored no label");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let labels = app.store().labels_after(pairs, 0, 10).await.unwrap();
+    assert_eq!(
+        (labels[0].task_id.0.to_string(), labels[0].choice.as_str()),
+        (shown, "left")
+    );
+
+    play_watch(&driver, &app, experiment, clip).await;
+    assert_fits_the_phone(
+        &driver,
+        "/watch",
+        &[
+            ("#watch-canvas", 200.0),
+            (".word-positive", 44.0),
+            (".word-negative", 44.0),
+            ("#pause", 44.0),
+        ],
+    )
+    .await;
+    let (_, _, before) = watch_probe(&driver).await;
+    driver.tap(".word-negative").await;
+    let (_, _, after) = watch_probe(&driver).await;
+    let (before, after) = (before.unwrap(), after.unwrap());
+    let rows = stored_presses(&app, experiment, 1).await;
+    assert_eq!((rows[0].clip_id, rows[0].word.as_str()), (clip, "bad"));
+    assert!(
+        (before - 1..=after + 1).contains(&rows[0].frame) && rows[0].frame < frames,
+        "stored frame {} outside [{before} − 1, {after} + 1]",
+        rows[0].frame
+    );
+    let toast = driver
+        .eval("return document.getElementById('toast').textContent;")
+        .await;
+    assert_eq!(toast, "−1 Bad", "the tap is acknowledged at once");
 }
