@@ -352,6 +352,24 @@ async fn a_label_given_while_the_network_is_down_is_saved_once_it_is_back() {
 #[tokio::test]
 async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota_and_gets_the_code()
 {
+    prolific_visit(Device::Laptop).await;
+}
+
+#[tokio::test]
+async fn a_prolific_participant_on_a_phone_does_the_same_by_tapping_on_pages_that_fit_the_screen() {
+    prolific_visit(Device::Phone).await;
+}
+
+/// How a trainer answers: keys on a laptop's window, taps on a phone's touch screen.
+#[derive(Clone, Copy, PartialEq)]
+enum Device {
+    Laptop,
+    Phone,
+}
+
+/// A participant's whole visit: the study link with Prolific's parameters, the
+/// instructions, two labels (the quota), the completion code and the link back.
+async fn prolific_visit(device: Device) {
     use clicker::config::ExperimentConfig;
     use clicker::http::{CreateExperiment, CreateInvite};
     let app = TestApp::spawn().await;
@@ -380,7 +398,11 @@ async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota
         .create_invite(experiment.id, &CreateInvite::default())
         .await
         .expect("invite");
-    let Some(driver) = Driver::start().await else {
+    let started = match device {
+        Device::Laptop => Driver::start().await,
+        Device::Phone => Driver::start_phone().await,
+    };
+    let Some(driver) = started else {
         return;
     };
     driver
@@ -399,13 +421,25 @@ async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota
             .contains("<strong>pole stays up</strong>"),
         "instructions come first: {text}"
     );
-    driver
-        .eval("document.getElementById('start').click(); return null;")
-        .await;
-    let first = driver.wait_ready(None).await;
-    driver.press(ARROW_LEFT).await;
+    let first = if device == Device::Phone {
+        assert_fits_the_phone(&driver, "the instructions", &[("#start", 44.0)]).await;
+        driver.tap("#start").await;
+        let first = driver.wait_ready(None).await;
+        driver.tap(".choice-left").await;
+        first
+    } else {
+        driver
+            .eval("document.getElementById('start').click(); return null;")
+            .await;
+        let first = driver.wait_ready(None).await;
+        driver.press(ARROW_LEFT).await;
+        first
+    };
     driver.wait_ready(Some(&first)).await;
-    driver.press(ARROW_RIGHT).await;
+    match device {
+        Device::Phone => driver.tap(".choice-right").await,
+        Device::Laptop => driver.press(ARROW_RIGHT).await,
+    }
     let deadline = Instant::now() + Duration::from_secs(20);
     let code = loop {
         let code = driver
@@ -424,6 +458,14 @@ async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     assert_eq!(code, "CLICK2DONE");
+    if device == Device::Phone {
+        assert_fits_the_phone(
+            &driver,
+            "the completion page",
+            &[("#completion-code", 20.0), ("#return", 20.0)],
+        )
+        .await;
+    }
     let back = driver
         .eval("const a = document.getElementById('return'); return a ? a.href : '';")
         .await;
