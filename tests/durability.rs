@@ -1,4 +1,4 @@
-//! Durability: an online backup, the real binary killed with SIGKILL under load, and SIGTERM's drain and checkpoint.
+//! Durability: an online backup, the real binary killed with SIGKILL under load of labels and of presses, and SIGTERM's drain and checkpoint.
 
 mod common;
 
@@ -723,4 +723,179 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
         .all(|(id, _)| stored.contains(id)));
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
     store.close().await;
+}
+
+/// What a pressing client saw: the `at_ms` of every press the server acknowledged (each
+/// unique across clients, so a press can be found again), and its last acknowledged batch.
+#[derive(Default)]
+struct PressLog {
+    acked: Vec<i64>,
+    last_batch: Option<Value>,
+}
+
+/// Sends batches of 20 presses on `clip` as fast as the server takes them, until `stop` or
+/// until the server stops answering. Client `n`'s presses carry `at_ms` values of its own.
+async fn press_as_fast_as_possible(
+    http: reqwest::Client,
+    url: String,
+    token: String,
+    (clip, frames): (i64, i64),
+    n: i64,
+    stop: Arc<AtomicBool>,
+) -> PressLog {
+    let mut log = PressLog::default();
+    let mut seq = 0i64;
+    while !stop.load(Ordering::SeqCst) {
+        let presses: Vec<Value> = (0..20)
+            .map(|i| {
+                seq += 1;
+                json!({"id": format!("c{n}-{seq}"), "frame": (seq * 7) % frames,
+                       "word": if i % 3 == 0 { "bad" } else { "good" },
+                       "at_ms": 1_700_000_000_000 + n * 10_000_000 + seq, "display_fps": 25.0})
+            })
+            .collect();
+        let batch = json!({"presses": presses});
+        let Ok(response) = http
+            .post(format!("{url}/api/v1/watch/{clip}/presses"))
+            .bearer_auth(&token)
+            .json(&batch)
+            .send()
+            .await
+        else {
+            break;
+        };
+        if response.status() != StatusCode::OK {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            continue;
+        }
+        let Ok(receipt) = response.json::<Value>().await else {
+            break;
+        };
+        assert_eq!(receipt["accepted"], 20, "{receipt}");
+        log.acked
+            .extend(presses.iter().filter_map(|p| p["at_ms"].as_i64()));
+        log.last_batch = Some(batch);
+    }
+    log
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds_nothing() {
+    let _turn = TRAINING.lock().await;
+    let root = tempfile::tempdir().expect("temp dir");
+    let mut server = Server::start(root.path());
+    server.post("/api/v1/experiments/1/pause", json!({})).await;
+    let created = server
+        .post(
+            "/api/v1/experiments",
+            json!({"name": "presses", "env": "cartpole",
+                   "config": {"feedback": "evaluative", "total_labels": null}}),
+        )
+        .await;
+    let experiment = created["id"].as_i64().expect("id");
+    let mut tokens = Vec::new();
+    for i in 0..4 {
+        tokens.push(server.new_trainer(&format!("presser {i}")).await);
+    }
+    let (s, token) = (&server, &tokens[0]);
+    let clip = eventually(
+        "a watch clip",
+        Duration::from_secs(120),
+        move || async move {
+            let response = s
+                .http
+                .get(format!(
+                    "{}/api/v1/watch/next?experiment={experiment}",
+                    s.url
+                ))
+                .bearer_auth(token)
+                .send()
+                .await
+                .ok()?;
+            if response.status() != StatusCode::OK {
+                return None;
+            }
+            let clip: Value = response.json().await.ok()?;
+            Some((clip["clip_id"].as_i64()?, clip["frames"].as_i64()?))
+        },
+    )
+    .await;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let clients: Vec<_> = tokens
+        .iter()
+        .zip(0..)
+        .map(|(token, n)| {
+            tokio::spawn(press_as_fast_as_possible(
+                server.http.clone(),
+                server.url.clone(),
+                token.clone(),
+                clip,
+                n,
+                stop.clone(),
+            ))
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    server.child.kill().expect("SIGKILL");
+    server.child.wait().expect("reaped");
+    stop.store(true, Ordering::SeqCst);
+    let mut logs = Vec::new();
+    for client in clients {
+        logs.push(client.await.expect("client"));
+    }
+    let acked: Vec<i64> = logs.iter().flat_map(|l| l.acked.clone()).collect();
+    assert!(
+        acked.len() >= 100,
+        "only {} presses acknowledged",
+        acked.len()
+    );
+
+    let server = Server::start(root.path());
+    let mut stored = Vec::new();
+    let mut after = 0;
+    loop {
+        let page = server
+            .get(&format!(
+                "/api/v1/experiments/{experiment}/presses?after={after}&limit=1000"
+            ))
+            .await;
+        let presses = page["presses"].as_array().expect("presses");
+        stored.extend(presses.iter().filter_map(|p| p["client_at_ms"].as_i64()));
+        match page["next_cursor"].as_i64() {
+            Some(cursor) => after = cursor,
+            None => break,
+        }
+    }
+    let unique: HashSet<i64> = stored.iter().copied().collect();
+    assert_eq!(unique.len(), stored.len(), "a press stored twice");
+    let lost = acked.iter().filter(|at| !unique.contains(at)).count();
+    assert_eq!(
+        lost,
+        0,
+        "{lost} of {} acknowledged presses lost",
+        acked.len()
+    );
+    eprintln!(
+        "{} presses acknowledged before the kill, {} stored",
+        acked.len(),
+        stored.len()
+    );
+
+    // The client whose last answer the kill may have eaten sends its batch again.
+    let batch = logs[0]
+        .last_batch
+        .clone()
+        .expect("client 0 had a batch acknowledged");
+    let retried = server
+        .http
+        .post(format!("{}/api/v1/watch/{}/presses", server.url, clip.0))
+        .bearer_auth(&tokens[0])
+        .json(&batch)
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(retried.status(), StatusCode::OK);
+    let receipt: Value = retried.json().await.expect("receipt");
+    assert_eq!(receipt, json!({"accepted": 0, "duplicates": 20}));
 }
