@@ -617,6 +617,37 @@ async fn play_watch(
     }
 }
 
+/// A server with an evaluative experiment and one clip of three 20-frame segments at `fps`,
+/// and a browser on /watch playing it.
+struct Watching {
+    app: TestApp,
+    experiment: clicker::domain::ExperimentId,
+    clip: clicker::domain::WatchClipId,
+    frames: i64,
+    driver: Driver,
+    /// The first frame the page was seen to show.
+    first: i64,
+}
+
+impl Watching {
+    async fn start(fps: f64) -> Option<Watching> {
+        use clicker::config::FeedbackMode;
+        let app = TestApp::spawn().await;
+        let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+        let (clip, frames) = app.seed_watch_clip(experiment, 3, fps).await;
+        let driver = Driver::start().await?;
+        let first = play_watch(&driver, &app, experiment, clip).await;
+        Some(Watching {
+            app,
+            experiment,
+            clip,
+            frames,
+            driver,
+            first,
+        })
+    }
+}
+
 /// Waits until `count` presses of `experiment` are stored; returns them.
 async fn stored_presses(
     app: &TestApp,
@@ -640,15 +671,18 @@ async fn stored_presses(
 
 #[tokio::test]
 async fn good_and_bad_keys_on_the_watch_page_store_the_frame_on_screen() {
-    use clicker::config::FeedbackMode;
-    let app = TestApp::spawn().await;
-    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
     // Three segments of 20 frames at 10 fps: 6 s of play at 1×, 24 s once slowed to 0.25×.
-    let (clip, frames) = app.seed_watch_clip(experiment, 3, 10.0).await;
-    let Some(driver) = Driver::start().await else {
+    let Some(Watching {
+        app,
+        experiment,
+        clip,
+        frames,
+        driver,
+        first,
+    }) = Watching::start(10.0).await
+    else {
         return;
     };
-    let first = play_watch(&driver, &app, experiment, clip).await;
     driver.press("s").await;
     driver.press("s").await;
     let speed = driver
@@ -780,15 +814,17 @@ async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_repla
 
 #[tokio::test]
 async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_back() {
-    use clicker::config::FeedbackMode;
-    let app = TestApp::spawn().await;
-    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
     // Three segments of 20 frames at 2 fps: 30 s of play, longer than the test.
-    let (clip, _) = app.seed_watch_clip(experiment, 3, 2.0).await;
-    let Some(driver) = Driver::start().await else {
+    let Some(Watching {
+        app,
+        experiment,
+        clip,
+        driver,
+        ..
+    }) = Watching::start(2.0).await
+    else {
         return;
     };
-    play_watch(&driver, &app, experiment, clip).await;
     driver.set_offline(true).await;
     let mut frames = Vec::new();
     for key in ["g", "b", "g"] {

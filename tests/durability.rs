@@ -125,16 +125,26 @@ impl Server {
 
     /// Every label of `experiment`, through the admin API's pages.
     async fn labels(&self, experiment: ExperimentId) -> Vec<Value> {
+        self.every_page(experiment, "labels").await
+    }
+
+    /// Every press of `experiment`, through the admin API's pages.
+    async fn presses(&self, experiment: ExperimentId) -> Vec<Value> {
+        self.every_page(experiment, "presses").await
+    }
+
+    /// Every row of the experiment's paged admin list `list` ("labels", "presses").
+    async fn every_page(&self, experiment: ExperimentId, list: &str) -> Vec<Value> {
         let mut all = Vec::new();
         let mut after = 0;
         loop {
             let page = self
                 .get(&format!(
-                    "/api/v1/experiments/{}/labels?after={after}&limit=1000",
+                    "/api/v1/experiments/{}/{list}?after={after}&limit=1000",
                     experiment.0
                 ))
                 .await;
-            all.extend(page["labels"].as_array().expect("labels").iter().cloned());
+            all.extend(page[list].as_array().expect("rows").iter().cloned());
             match page["next_cursor"].as_i64() {
                 Some(cursor) => after = cursor,
                 None => return all,
@@ -275,7 +285,7 @@ fn start_clients(
         .collect()
 }
 
-async fn join_clients(clients: Vec<tokio::task::JoinHandle<ClientLog>>) -> Vec<ClientLog> {
+async fn join_clients<Log>(clients: Vec<tokio::task::JoinHandle<Log>>) -> Vec<Log> {
     let mut logs = Vec::new();
     for client in clients {
         logs.push(client.await.expect("client"));
@@ -792,7 +802,7 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
                    "config": {"feedback": "evaluative", "total_labels": null}}),
         )
         .await;
-    let experiment = created["id"].as_i64().expect("id");
+    let experiment = ExperimentId(created["id"].as_i64().expect("id"));
     let mut tokens = Vec::new();
     for i in 0..4 {
         tokens.push(server.new_trainer(&format!("presser {i}")).await);
@@ -840,10 +850,7 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
     server.child.kill().expect("SIGKILL");
     server.child.wait().expect("reaped");
     stop.store(true, Ordering::SeqCst);
-    let mut logs = Vec::new();
-    for client in clients {
-        logs.push(client.await.expect("client"));
-    }
+    let logs = join_clients(clients).await;
     let acked: Vec<i64> = logs.iter().flat_map(|l| l.acked.clone()).collect();
     assert!(
         acked.len() >= 100,
@@ -852,21 +859,12 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
     );
 
     let server = Server::start(root.path());
-    let mut stored = Vec::new();
-    let mut after = 0;
-    loop {
-        let page = server
-            .get(&format!(
-                "/api/v1/experiments/{experiment}/presses?after={after}&limit=1000"
-            ))
-            .await;
-        let presses = page["presses"].as_array().expect("presses");
-        stored.extend(presses.iter().filter_map(|p| p["client_at_ms"].as_i64()));
-        match page["next_cursor"].as_i64() {
-            Some(cursor) => after = cursor,
-            None => break,
-        }
-    }
+    let stored: Vec<i64> = server
+        .presses(experiment)
+        .await
+        .iter()
+        .filter_map(|p| p["client_at_ms"].as_i64())
+        .collect();
     let unique: HashSet<i64> = stored.iter().copied().collect();
     assert_eq!(unique.len(), stored.len(), "a press stored twice");
     let lost = acked.iter().filter(|at| !unique.contains(at)).count();
