@@ -736,11 +736,13 @@ async fn sigterm_answers_requests_in_flight_checkpoints_the_worker_and_exits_0()
 }
 
 /// What a pressing client saw: the `at_ms` of every press the server acknowledged (each
-/// unique across clients, so a press can be found again), and its last acknowledged batch.
+/// unique across clients, so a press can be found again), its last acknowledged batch, and
+/// the batch it was sending when the server went away, if its answer never came.
 #[derive(Default)]
 struct PressLog {
     acked: Vec<i64>,
     last_batch: Option<Value>,
+    unanswered: Option<Value>,
 }
 
 /// Sends batches of 20 presses on `clip` as fast as the server takes them, until `stop` or
@@ -772,6 +774,7 @@ async fn press_as_fast_as_possible(
             .send()
             .await
         else {
+            log.unanswered = Some(batch);
             break;
         };
         if response.status() != StatusCode::OK {
@@ -779,6 +782,7 @@ async fn press_as_fast_as_possible(
             continue;
         }
         let Ok(receipt) = response.json::<Value>().await else {
+            log.unanswered = Some(batch);
             break;
         };
         assert_eq!(receipt["accepted"], 20, "{receipt}");
@@ -880,20 +884,62 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
         stored.len()
     );
 
-    // The client whose last answer the kill may have eaten sends its batch again.
-    let batch = logs[0]
+    // Batches sent again after the restart, as the page does: an acknowledged one stores
+    // nothing, one whose answer the kill ate is stored whole (or was already), never twice.
+    let resend = |token: &String, batch: &Value| {
+        server
+            .http
+            .post(format!("{}/api/v1/watch/{}/presses", server.url, clip.0))
+            .bearer_auth(token)
+            .json(batch)
+            .send()
+    };
+    let acknowledged = logs[0]
         .last_batch
-        .clone()
+        .as_ref()
         .expect("client 0 had a batch acknowledged");
-    let retried = server
-        .http
-        .post(format!("{}/api/v1/watch/{}/presses", server.url, clip.0))
-        .bearer_auth(&tokens[0])
-        .json(&batch)
-        .send()
+    let receipt: Value = resend(&tokens[0], acknowledged)
         .await
-        .expect("request");
-    assert_eq!(retried.status(), StatusCode::OK);
-    let receipt: Value = retried.json().await.expect("receipt");
+        .expect("request")
+        .json()
+        .await
+        .expect("receipt");
     assert_eq!(receipt, json!({"accepted": 0, "duplicates": 20}));
+    let mut cut_off = 0;
+    for (log, token) in logs.iter().zip(&tokens) {
+        if let Some(batch) = &log.unanswered {
+            let receipt: Value = resend(token, batch)
+                .await
+                .expect("request")
+                .json()
+                .await
+                .expect("receipt");
+            let (accepted, duplicates) =
+                (receipt["accepted"].as_i64(), receipt["duplicates"].as_i64());
+            assert_eq!(
+                accepted.zip(duplicates).map(|(a, d)| a + d),
+                Some(20),
+                "{receipt}"
+            );
+            cut_off += 1;
+        }
+    }
+    let after: Vec<i64> = server
+        .presses(experiment)
+        .await
+        .iter()
+        .filter_map(|p| p["client_at_ms"].as_i64())
+        .collect();
+    let unique: HashSet<i64> = after.iter().copied().collect();
+    assert_eq!(unique.len(), after.len(), "a resent press stored twice");
+    for batch in logs.iter().filter_map(|l| l.unanswered.as_ref()) {
+        for press in batch["presses"].as_array().into_iter().flatten() {
+            let at = press["at_ms"].as_i64().expect("at_ms");
+            assert!(unique.contains(&at), "a resent press {at} is not stored");
+        }
+    }
+    eprintln!(
+        "{cut_off} batches cut off by the kill, {} presses stored after resending them",
+        after.len()
+    );
 }
