@@ -240,6 +240,28 @@ const ARROW_LEFT: &str = "\u{E012}";
 const ARROW_UP: &str = "\u{E013}";
 const ARROW_RIGHT: &str = "\u{E014}";
 
+/// How long a label may take to be stored after its key or tap.
+const LABEL_WAIT: Duration = Duration::from_secs(10);
+
+/// Waits until `count` labels of `experiment` are stored, for at most `within`; `what` names
+/// the label in the failure.
+async fn stored_labels(
+    app: &TestApp,
+    experiment: clicker::domain::ExperimentId,
+    count: i64,
+    within: Duration,
+    what: &str,
+) {
+    let deadline = Instant::now() + within;
+    while app.store().count_labels(experiment).await.unwrap() < count {
+        assert!(
+            Instant::now() < deadline,
+            "{what} was not stored within {within:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// A server with `pairs` rendered pairs and a browser on /label, ready; with the task shown.
 async fn label_page(pairs: usize) -> Option<(TestApp, Driver, String)> {
     let app = TestApp::spawn().await;
@@ -266,20 +288,15 @@ async fn arrow_keys_on_the_label_page_store_labels() {
     ] {
         driver.press(key).await;
         expected.push((shown.clone(), choice));
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while (app
-            .store()
-            .count_labels(clicker::domain::ExperimentId(1))
-            .await
-            .unwrap() as usize)
-            < expected.len()
-        {
-            assert!(
-                Instant::now() < deadline,
-                "the label for {choice} was not stored"
-            );
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        let (first, count) = (clicker::domain::ExperimentId(1), expected.len() as i64);
+        stored_labels(
+            &app,
+            first,
+            count,
+            LABEL_WAIT,
+            &format!("the label for {choice}"),
+        )
+        .await;
         if expected.len() < 3 {
             shown = driver.wait_ready(Some(&shown)).await;
         }
@@ -332,14 +349,8 @@ async fn a_label_given_while_the_network_is_down_is_saved_once_it_is_back() {
     );
 
     driver.set_offline(false).await;
-    let back = Instant::now();
-    while app.store().count_labels(experiment).await.unwrap() < 1 {
-        assert!(
-            back.elapsed() < BACK_ONLINE,
-            "the label was not saved within {BACK_ONLINE:?} of the network coming back"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let what = "the label given offline, once the network is back,";
+    stored_labels(&app, experiment, 1, BACK_ONLINE, what).await;
     driver.wait_ready(Some(&shown)).await;
     let labels = app.store().labels_after(experiment, 0, 10).await.unwrap();
     assert_eq!(labels.len(), 1, "saved once, however many tries it took");
@@ -562,17 +573,8 @@ async fn uploaded_webm_clips_play_frame_by_frame_and_take_a_label() {
         tokio::time::sleep(Duration::from_millis(60)).await;
     }
     driver.press(ARROW_LEFT).await;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while app
-        .store()
-        .count_labels(clicker::domain::ExperimentId(id))
-        .await
-        .unwrap()
-        < 1
-    {
-        assert!(Instant::now() < deadline, "the label was not stored");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let experiment = clicker::domain::ExperimentId(id);
+    stored_labels(&app, experiment, 1, LABEL_WAIT, "the label").await;
 }
 
 /// The watch page's state and the frame its canvas shows: (state, clip, frame).
@@ -958,11 +960,7 @@ async fn on_a_phone_both_pages_fit_the_screen_and_a_tap_labels_or_presses() {
     assert_fits_the_phone(&driver, "/label", &elements).await;
     driver.tap(".choice-left").await;
     let pairs = clicker::domain::ExperimentId(1);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while app.store().count_labels(pairs).await.unwrap() < 1 {
-        assert!(Instant::now() < deadline, "the tap stored no label");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    stored_labels(&app, pairs, 1, LABEL_WAIT, "the tap's label").await;
     let labels = app.store().labels_after(pairs, 0, 10).await.unwrap();
     assert_eq!(
         (labels[0].task_id.0.to_string(), labels[0].choice.as_str()),

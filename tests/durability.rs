@@ -793,6 +793,34 @@ async fn press_as_fast_as_possible(
     log
 }
 
+/// The `at_ms` of every stored press of `experiment`, asserting none is stored twice.
+async fn stored_once(server: &Server, experiment: ExperimentId) -> HashSet<i64> {
+    let stored: Vec<i64> = server
+        .presses(experiment)
+        .await
+        .iter()
+        .filter_map(|p| p["client_at_ms"].as_i64())
+        .collect();
+    let unique: HashSet<i64> = stored.iter().copied().collect();
+    assert_eq!(unique.len(), stored.len(), "a press stored twice");
+    unique
+}
+
+/// Sends `batch` on `clip` again as the trainer of `token`; the server's receipt.
+async fn resend_presses(server: &Server, token: &str, clip: i64, batch: &Value) -> Value {
+    server
+        .http
+        .post(format!("{}/api/v1/watch/{clip}/presses", server.url))
+        .bearer_auth(token)
+        .json(batch)
+        .send()
+        .await
+        .expect("request")
+        .json()
+        .await
+        .expect("receipt")
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds_nothing() {
     let _turn = TRAINING.lock().await;
@@ -863,15 +891,8 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
     );
 
     let server = Server::start(root.path());
-    let stored: Vec<i64> = server
-        .presses(experiment)
-        .await
-        .iter()
-        .filter_map(|p| p["client_at_ms"].as_i64())
-        .collect();
-    let unique: HashSet<i64> = stored.iter().copied().collect();
-    assert_eq!(unique.len(), stored.len(), "a press stored twice");
-    let lost = acked.iter().filter(|at| !unique.contains(at)).count();
+    let stored = stored_once(&server, experiment).await;
+    let lost = acked.iter().filter(|at| !stored.contains(at)).count();
     assert_eq!(
         lost,
         0,
@@ -886,34 +907,16 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
 
     // Batches sent again after the restart, as the page does: an acknowledged one stores
     // nothing, one whose answer the kill ate is stored whole (or was already), never twice.
-    let resend = |token: &String, batch: &Value| {
-        server
-            .http
-            .post(format!("{}/api/v1/watch/{}/presses", server.url, clip.0))
-            .bearer_auth(token)
-            .json(batch)
-            .send()
-    };
     let acknowledged = logs[0]
         .last_batch
         .as_ref()
         .expect("client 0 had a batch acknowledged");
-    let receipt: Value = resend(&tokens[0], acknowledged)
-        .await
-        .expect("request")
-        .json()
-        .await
-        .expect("receipt");
+    let receipt = resend_presses(&server, &tokens[0], clip.0, acknowledged).await;
     assert_eq!(receipt, json!({"accepted": 0, "duplicates": 20}));
     let mut cut_off = 0;
     for (log, token) in logs.iter().zip(&tokens) {
         if let Some(batch) = &log.unanswered {
-            let receipt: Value = resend(token, batch)
-                .await
-                .expect("request")
-                .json()
-                .await
-                .expect("receipt");
+            let receipt = resend_presses(&server, token, clip.0, batch).await;
             let (accepted, duplicates) =
                 (receipt["accepted"].as_i64(), receipt["duplicates"].as_i64());
             assert_eq!(
@@ -924,18 +927,11 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
             cut_off += 1;
         }
     }
-    let after: Vec<i64> = server
-        .presses(experiment)
-        .await
-        .iter()
-        .filter_map(|p| p["client_at_ms"].as_i64())
-        .collect();
-    let unique: HashSet<i64> = after.iter().copied().collect();
-    assert_eq!(unique.len(), after.len(), "a resent press stored twice");
+    let after = stored_once(&server, experiment).await;
     for batch in logs.iter().filter_map(|l| l.unanswered.as_ref()) {
         for press in batch["presses"].as_array().into_iter().flatten() {
             let at = press["at_ms"].as_i64().expect("at_ms");
-            assert!(unique.contains(&at), "a resent press {at} is not stored");
+            assert!(after.contains(&at), "a resent press {at} is not stored");
         }
     }
     eprintln!(
