@@ -115,6 +115,9 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         ("GET", "/api/v1/watch/next"),
         ("POST", "/api/v1/watch/{clip_id}/presses"),
         ("GET", "/api/v1/experiments/{id}/presses"),
+        ("POST", "/api/v1/experiments/{id}/segments"),
+        ("POST", "/api/v1/experiments/{id}/watch-clips"),
+        ("POST", "/api/v1/experiments/{id}/pairs"),
     ];
     for (method, path) in expected {
         assert!(

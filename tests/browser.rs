@@ -744,6 +744,67 @@ async fn good_and_bad_keys_on_the_watch_page_store_the_frame_on_screen() {
 }
 
 #[tokio::test]
+async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_frame_on_screen() {
+    use serde_json::{json, Value};
+    let app = TestApp::spawn().await;
+    let made = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(common::ADMIN_TOKEN),
+            &json!({"name": "robot", "env": "external", "config": {"feedback": "evaluative"}}),
+        )
+        .await;
+    let experiment: Value = made.json().await.unwrap();
+    let id = experiment["id"].as_i64().expect("experiment id");
+    // 120 frames at the GIF's 25 fps: 4.8 s at 1×, 19.2 s once slowed to 0.25×.
+    let uploaded: Value = app
+        .upload_clip(
+            id,
+            "watch-clips",
+            common::ADMIN_TOKEN,
+            &common::gif(120, 48),
+            None,
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let clip = clicker::domain::WatchClipId(uploaded["clip_id"].as_i64().expect("clip id"));
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    let experiment = clicker::domain::ExperimentId(id);
+    play_watch(&driver, &app, experiment, clip).await;
+    driver.press("s").await;
+    driver.press("s").await;
+    let (_, _, before) = watch_probe(&driver).await;
+    driver.press("b").await;
+    let (_, _, after) = watch_probe(&driver).await;
+    let (before, after) = (before.unwrap(), after.unwrap());
+    let rows = stored_presses(&app, experiment, 1).await;
+    assert_eq!(rows[0].clip_id, clip);
+    assert_eq!((rows[0].word.as_str(), rows[0].value), ("bad", -1.0));
+    assert!(
+        (before - 1..=after + 1).contains(&rows[0].frame),
+        "stored frame {} outside [{before} − 1, {after} + 1]",
+        rows[0].frame
+    );
+    assert_eq!(rows[0].display_fps, 6.25, "25 fps at 0.25×");
+    // The client reads it back with the id its upload was answered with.
+    let presses: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/presses"),
+            Some(common::ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(presses["presses"][0]["clip_id"], uploaded["clip_id"]);
+    assert_eq!(presses["presses"][0]["frame"], rows[0].frame);
+}
+
+#[tokio::test]
 async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_replays_while_waiting() {
     use clicker::config::FeedbackMode;
     let app = TestApp::spawn().await;

@@ -1,29 +1,11 @@
-//! Clients that bring their own environment, over real HTTP: segment uploads (GIF, PNG filmstrips, WebM/MP4), validation and bounds, pairs queued uniformly or by the client's priority, labels pulled back.
+//! Clients that bring their own environment, over real HTTP: segment uploads (GIF, PNG filmstrips, WebM/MP4), validation and bounds, pairs queued uniformly or by the client's priority, labels pulled back; clips uploaded for /watch and the presses on them pulled back.
 
 mod common;
 
-use common::{TestApp, ADMIN_TOKEN};
-use image::codecs::gif::GifEncoder;
-use image::{Delay, Frame, Rgba, RgbaImage};
+use common::{gif, TestApp, ADMIN_TOKEN};
+use image::{Rgba, RgbaImage};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
-
-/// An animated GIF of `frames` frames, `side` pixels square, with a moving bar.
-fn gif(frames: u32, side: u32) -> Vec<u8> {
-    let mut out = Vec::new();
-    {
-        let mut encoder = GifEncoder::new(&mut out);
-        let frames = (0..frames).map(|i| {
-            let mut image = RgbaImage::from_pixel(side, side, Rgba([250, 250, 250, 255]));
-            for y in 0..side {
-                image.put_pixel((i * 3) % side, y, Rgba([20, 60, 200, 255]));
-            }
-            Frame::from_parts(image, 0, 0, Delay::from_numer_denom_ms(40, 1))
-        });
-        encoder.encode_frames(frames).expect("gif encodes");
-    }
-    out
-}
 
 /// A PNG filmstrip of `columns` × `rows` tiles of `w` × `h`.
 fn filmstrip(columns: u32, rows: u32, w: u32, h: u32) -> Vec<u8> {
@@ -35,32 +17,6 @@ fn filmstrip(columns: u32, rows: u32, w: u32, h: u32) -> Vec<u8> {
     png
 }
 
-/// A multipart/form-data body with a `clip` file part and an optional `meta` JSON part.
-fn multipart(clip: &[u8], meta: Option<&Value>) -> (String, Vec<u8>) {
-    let boundary = "clicker-test-boundary-7MA4YWxkTrZu0gW";
-    let mut body = Vec::new();
-    body.extend_from_slice(
-        format!(
-            "--{boundary}\r\nContent-Disposition: form-data; name=\"clip\"; filename=\"clip\"\r\n\
-             Content-Type: application/octet-stream\r\n\r\n"
-        )
-        .as_bytes(),
-    );
-    body.extend_from_slice(clip);
-    body.extend_from_slice(b"\r\n");
-    if let Some(meta) = meta {
-        body.extend_from_slice(
-            format!(
-                "--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\
-                 Content-Type: application/json\r\n\r\n{meta}\r\n"
-            )
-            .as_bytes(),
-        );
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
-}
-
 async fn upload(
     app: &TestApp,
     experiment: i64,
@@ -68,18 +24,8 @@ async fn upload(
     clip: &[u8],
     meta: Option<&Value>,
 ) -> reqwest::Response {
-    let (content_type, body) = multipart(clip, meta);
-    app.http
-        .post(format!(
-            "{}/api/v1/experiments/{experiment}/segments",
-            app.url
-        ))
-        .bearer_auth(token)
-        .header("content-type", content_type)
-        .body(body)
-        .send()
+    app.upload_clip(experiment, "segments", token, clip, meta)
         .await
-        .expect("request")
 }
 
 async fn external_experiment(app: &TestApp, name: &str, config: Value) -> i64 {
@@ -449,4 +395,299 @@ async fn videos_are_stored_as_sent_and_served_to_the_player_with_their_format() 
         formats.iter().all(|f| *f == "webm" || *f == "mp4"),
         "{formats:?}"
     );
+}
+
+/// The status and error message of a refused request.
+async fn refusal(response: reqwest::Response) -> (StatusCode, String) {
+    let status = response.status();
+    let body: Value = response.json().await.unwrap_or(Value::Null);
+    (
+        status,
+        body["error"]["message"].as_str().unwrap_or("").to_string(),
+    )
+}
+
+#[tokio::test]
+async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_frames() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "my-robot-tamer", json!({"feedback": "evaluative"})).await;
+    let actions: Vec<Vec<f32>> = (0..30).map(|i| vec![(i % 3) as f32]).collect();
+    let response = app
+        .upload_clip(
+            id,
+            "watch-clips",
+            ADMIN_TOKEN,
+            &gif(30, 48),
+            Some(&json!({"client_ref": "run1-ep3", "actions": actions})),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let uploaded: Value = response.json().await.unwrap();
+    assert_eq!(uploaded["frames"], 30);
+    assert_eq!(uploaded["fps"], 25.0, "the GIF's own 40 ms delay");
+    assert_eq!(uploaded["client_ref"], "run1-ep3");
+    let clip_id = uploaded["clip_id"].as_i64().expect("clip id");
+
+    // A trainer is handed the clip on /watch like one of the built-in agent's, with the
+    // experiment's words, and its filmstrip is served.
+    let trainer = app.new_trainer("crowd").await;
+    let clip: Value = app
+        .get(
+            &format!("/api/v1/watch/next?experiment={id}"),
+            Some(&trainer),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(clip["clip_id"].as_i64(), Some(clip_id));
+    assert_eq!(clip["frames"], 30);
+    assert_eq!(clip["fps"], 25.0);
+    assert_eq!(clip["segments"].as_array().map(Vec::len), Some(1));
+    assert_eq!(clip["segments"][0]["segment_id"], uploaded["segment_id"]);
+    let words: Vec<&str> = clip["vocabulary"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|w| w["word"].as_str())
+        .collect();
+    assert_eq!(words, ["good", "bad"]);
+    let strip = app
+        .get(clip["segments"][0]["clip_url"].as_str().unwrap(), None)
+        .await;
+    assert_eq!(strip.status(), StatusCode::OK);
+    let strip = image::load_from_memory(&strip.bytes().await.unwrap()).unwrap();
+    let columns = clip["segments"][0]["columns"].as_u64().unwrap() as u32;
+    assert_eq!(strip.width(), columns * 48);
+
+    let pressed = app
+        .post_json(
+            &format!("/api/v1/watch/{clip_id}/presses"),
+            Some(&trainer),
+            &json!({"presses": [
+                {"id": "p1", "frame": 7, "word": "good", "display_fps": 25.0},
+                {"id": "p2", "frame": 21, "word": "bad", "display_fps": 12.5},
+            ], "frames_watched": 30}),
+        )
+        .await;
+    assert_eq!(pressed.status(), StatusCode::OK);
+    let receipt: Value = pressed.json().await.unwrap();
+    assert_eq!(receipt["accepted"], 2);
+
+    // The client reads the presses back: the clip it uploaded, the frame, the value.
+    let presses: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/presses"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let got: Vec<(i64, i64, f64)> = presses["presses"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            (
+                p["clip_id"].as_i64().unwrap(),
+                p["frame"].as_i64().unwrap(),
+                p["value"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(got, [(clip_id, 7, 1.0), (clip_id, 21, -1.0)]);
+
+    // Watched, the clip is not handed to that trainer again; a newer upload is.
+    let none = app
+        .get(
+            &format!("/api/v1/watch/next?experiment={id}"),
+            Some(&trainer),
+        )
+        .await;
+    assert_eq!(none.status(), StatusCode::NO_CONTENT);
+    let second = app
+        .upload_clip(id, "watch-clips", ADMIN_TOKEN, &gif(12, 48), None)
+        .await;
+    assert_eq!(second.status(), StatusCode::CREATED);
+    let second: Value = second.json().await.unwrap();
+    let next: Value = app
+        .get(
+            &format!("/api/v1/watch/next?experiment={id}"),
+            Some(&trainer),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(next["clip_id"], second["clip_id"]);
+    assert!(
+        !app.app
+            .state
+            .workers
+            .is_running(clicker::domain::ExperimentId(id)),
+        "no simulation runs for an external experiment"
+    );
+}
+
+#[tokio::test]
+async fn watch_clip_uploads_that_cannot_be_watched_get_clear_4xx_and_store_nothing() {
+    let app = TestApp::spawn().await;
+    let watched = external_experiment(&app, "watched", json!({"feedback": "evaluative"})).await;
+    let pairs_only = external_experiment(&app, "pairs-only", json!({})).await;
+    let watch_upload = |experiment: i64, clip: Vec<u8>, meta: Option<Value>| {
+        let app = &app;
+        async move {
+            refusal(
+                app.upload_clip(experiment, "watch-clips", ADMIN_TOKEN, &clip, meta.as_ref())
+                    .await,
+            )
+            .await
+        }
+    };
+
+    let (status, message) = watch_upload(pairs_only, gif(8, 16), None).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("\"evaluative\""), "{message}");
+
+    let (status, message) = watch_upload(1, gif(8, 16), None).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{message}");
+    assert!(message.contains("built-in"), "{message}");
+
+    let webm = include_bytes!("fixtures/bars.webm").to_vec();
+    let meta = json!({"frames": 10, "fps": 10.0, "width": 64, "height": 48});
+    let (status, message) = watch_upload(watched, webm, Some(meta)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(message.contains("GIF or a PNG filmstrip"), "{message}");
+
+    let (status, message) = watch_upload(watched, gif(8, 16), Some(json!({"pair_with": 1}))).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(message.contains("not paired"), "{message}");
+
+    let (status, message) =
+        watch_upload(watched, gif(8, 16), Some(json!({"actions": [[1.0]]}))).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(message.contains("one row per frame"), "{message}");
+
+    let trainer = app.new_trainer("t").await;
+    let unauthorised = app
+        .upload_clip(watched, "watch-clips", &trainer, &gif(8, 16), None)
+        .await;
+    assert_eq!(unauthorised.status(), StatusCode::FORBIDDEN);
+
+    let ok = app
+        .upload_clip(
+            watched,
+            "watch-clips",
+            ADMIN_TOKEN,
+            &gif(8, 16),
+            Some(&json!({"client_ref": "once"})),
+        )
+        .await;
+    assert_eq!(ok.status(), StatusCode::CREATED);
+    let (status, message) =
+        watch_upload(watched, gif(9, 16), Some(json!({"client_ref": "once"}))).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("client_ref"), "{message}");
+
+    // Only the one accepted upload made rows.
+    let store = app.store();
+    let experiment = clicker::domain::ExperimentId(watched);
+    assert_eq!(store.count_watch_clips(experiment).await.unwrap(), 1);
+    assert_eq!(store.segment_ids(experiment, 100).await.unwrap().len(), 1);
+
+    // The client trains its own policy: settings for Clicker's learner are refused.
+    let response = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "first", "env": "external",
+                    "config": {"feedback": "both", "evaluative": {"presses_first": 40}}}),
+        )
+        .await;
+    let (status, message) = refusal(response).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(message.contains("presses_first"), "{message}");
+}
+
+#[tokio::test]
+async fn with_both_kinds_the_clips_uploaded_for_watch_are_never_paired() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "both", json!({"feedback": "both", "redundancy": 1})).await;
+    let watch: Value = app
+        .upload_clip(id, "watch-clips", ADMIN_TOKEN, &gif(20, 16), None)
+        .await
+        .json()
+        .await
+        .unwrap();
+    let watch_segment = watch["segment_id"].as_i64().unwrap();
+
+    // The first pair segment has no partner: the watch clip's segment is not one.
+    let first: Value = upload(&app, id, ADMIN_TOKEN, &gif(6, 16), None)
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        first["task_ids"].as_array().map(Vec::len),
+        Some(0),
+        "{first}"
+    );
+    for _ in 0..5 {
+        let next: Value = upload(&app, id, ADMIN_TOKEN, &gif(6, 16), None)
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(next["task_ids"].as_array().map(Vec::len), Some(1), "{next}");
+    }
+    // Every pair a trainer is handed is of two pair segments.
+    let trainer = app.new_trainer("t").await;
+    for _ in 0..5 {
+        let task: Value = app
+            .get(
+                &format!("/api/v1/tasks/next?experiment={id}"),
+                Some(&trainer),
+            )
+            .await
+            .json()
+            .await
+            .unwrap();
+        for clip in task["clips"].as_array().unwrap() {
+            assert_ne!(clip["segment_id"].as_i64(), Some(watch_segment), "{task}");
+        }
+        let labelled = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                Some(&trainer),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+    }
+    let (status, message) = refusal(
+        upload(
+            &app,
+            id,
+            ADMIN_TOKEN,
+            &gif(6, 16),
+            Some(&json!({"pair_with": watch_segment})),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("/watch"), "{message}");
+    let (status, message) = refusal(
+        app.post_json(
+            &format!("/api/v1/experiments/{id}/pairs"),
+            Some(ADMIN_TOKEN),
+            &json!({"left_segment_id": watch_segment,
+                    "right_segment_id": first["segment_id"]}),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("/watch"), "{message}");
 }

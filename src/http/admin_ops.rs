@@ -91,10 +91,10 @@ impl AppState {
                 .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
         }
         req.config.validate().map_err(AppError::Unprocessable)?;
-        if req.env == EXTERNAL_ENV && req.config.feedback.wants_presses() {
+        if req.env == EXTERNAL_ENV && req.config.evaluative.presses_first.is_some() {
             return Err(AppError::Unprocessable(
-                "feedback: presses need the agent played by one of Clicker's environments; \
-                 an external environment takes pairs"
+                "evaluative.presses_first: an external environment's policy trains in the \
+                 client, which decides how to use the presses; leave it out"
                     .into(),
             ));
         }

@@ -1,10 +1,10 @@
-//! Experiments whose environment lives in the client: segment uploads (a clip plus optional observations and actions) and the pairs queued from them.
+//! Experiments whose environment lives in the client: segment uploads (a clip plus optional observations and actions), the pairs queued from them, and clips uploaded for trainers to judge on /watch.
 
 use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, EXTERNAL_ENV};
 use crate::config::Pairing;
 use crate::domain::{ExperimentId, SegmentId, TaskId};
-use crate::render::{self, ClipHint};
+use crate::render::{self, AcceptedClip, ClipHint};
 use crate::store::{ExperimentRow, ExperimentStatus, NewClientSegment};
 use axum::extract::{Multipart, Path, State};
 use axum::http::StatusCode;
@@ -20,6 +20,7 @@ use utoipa_axum::routes;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(upload_segment))
+        .routes(routes!(upload_watch_clip))
         .routes(routes!(queue_pair))
 }
 
@@ -85,14 +86,14 @@ async fn external_experiment(
     let row = state.experiment_or_404(id).await?;
     if row.env_id != EXTERNAL_ENV {
         return Err(AppError::Conflict(format!(
-            "experiment {id} runs the built-in environment {:?}; segments can only be uploaded \
+            "experiment {id} runs the built-in environment {:?}; clips can only be uploaded \
              to an experiment created with env \"{EXTERNAL_ENV}\"",
             row.env_id
         )));
     }
     if row.status != ExperimentStatus::Running {
         return Err(AppError::Conflict(format!(
-            "experiment {id} is {}; resume it to upload segments",
+            "experiment {id} is {}; resume it to upload clips",
             row.status.as_str()
         )));
     }
@@ -187,6 +188,114 @@ fn check_meta(meta: &SegmentMeta, frames: u32) -> Result<(), AppError> {
     Ok(())
 }
 
+/// An upload read and checked against the experiment; its files are not stored yet.
+struct CheckedUpload {
+    meta: SegmentMeta,
+    clip: AcceptedClip,
+    /// Content address of the clip: the same file is stored once.
+    key: String,
+}
+
+impl CheckedUpload {
+    fn clip_url(&self) -> String {
+        format!("/clips/{}.{}", self.key, self.clip.ext)
+    }
+}
+
+/// Reads the multipart body, decodes and checks the clip (off the async executor: decoding
+/// a GIF is CPU work) and the metadata, and refuses a `client_ref` the experiment has.
+async fn check_upload(
+    state: &AppState,
+    experiment: ExperimentId,
+    multipart: Multipart,
+) -> Result<CheckedUpload, AppError> {
+    let (bytes, meta) = read_upload(multipart).await?;
+    let hint = ClipHint {
+        frames: meta.frames,
+        columns: meta.columns,
+        fps: meta.fps,
+        width: meta.width,
+        height: meta.height,
+    };
+    let clip = tokio::task::spawn_blocking(move || render::accept_clip(&bytes, hint))
+        .await
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip check panicked: {e}")))?
+        .map_err(|e| AppError::Unprocessable(format!("clip: {e}")))?;
+    check_meta(&meta, clip.meta.frames)?;
+    if let Some(r) = &meta.client_ref {
+        if state
+            .store
+            .segment_by_client_ref(experiment, r)
+            .await?
+            .is_some()
+        {
+            return Err(client_ref_taken(experiment, r));
+        }
+    }
+    let key = hex::encode(Sha256::digest(&clip.file))[..render::CLIP_KEY_LEN].to_string();
+    Ok(CheckedUpload { meta, clip, key })
+}
+
+fn client_ref_taken(experiment: ExperimentId, client_ref: &str) -> AppError {
+    AppError::Conflict(format!(
+        "experiment {experiment} already has a segment with client_ref {client_ref:?}"
+    ))
+}
+
+/// An insert's error: a `client_ref` taken meanwhile by another upload is a 409.
+fn insert_error(experiment: ExperimentId, upload: &CheckedUpload, e: sqlx::Error) -> AppError {
+    match e {
+        sqlx::Error::Database(d) if d.is_unique_violation() => {
+            client_ref_taken(experiment, upload.meta.client_ref.as_deref().unwrap_or(""))
+        }
+        e => e.into(),
+    }
+}
+
+/// Writes the upload's files (the player's, and the original GIF for download) and gives
+/// the segment row that refers to them.
+fn store_clip_files(
+    state: &AppState,
+    upload: &CheckedUpload,
+) -> Result<NewClientSegment, AppError> {
+    let key = &upload.key;
+    let clip = &upload.clip;
+    let cannot = |e: render::ClipStoreError| {
+        AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}"))
+    };
+    state
+        .clips
+        .write(key, clip.ext, &clip.file)
+        .map_err(cannot)?;
+    if let Some(gif) = &clip.gif {
+        state.clips.write(key, "gif", gif).map_err(cannot)?;
+    }
+    let meta = &upload.meta;
+    let data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
+    // The player's `format` rides along in the layout: "png" draws tiles, a video seeks.
+    let mut clip_meta = serde_json::to_value(clip.meta)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
+    clip_meta["format"] = clip.ext.into();
+    Ok(NewClientSegment {
+        client_ref: meta.client_ref.clone(),
+        length: clip.meta.frames as i64,
+        data_json: data.to_string(),
+        clip_key: key.clone(),
+        clip_meta_json: clip_meta.to_string(),
+    })
+}
+
+fn multipart_or_415(
+    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+) -> Result<Multipart, AppError> {
+    multipart.map_err(|e| {
+        AppError::UnsupportedMediaType(format!(
+            "send the upload as multipart/form-data with a \"clip\" part: {}",
+            e.body_text()
+        ))
+    })
+}
+
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/segments", tag = "admin",
     params(("id" = i64, Path, description = "An experiment created with env \"external\"")),
     request_body(content = SegmentUpload, content_type = "multipart/form-data"),
@@ -196,7 +305,7 @@ fn check_meta(meta: &SegmentMeta, frames: u32) -> Result<(), AppError> {
         (status = 400, description = "A malformed multipart body", body = ErrorBody),
         (status = 403, description = "Not the admin token", body = ErrorBody),
         (status = 404, description = "No such experiment, or no such `pair_with` segment in it", body = ErrorBody),
-        (status = 409, description = "Not an external experiment, not running, or `client_ref` taken", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, `client_ref` taken, or `pair_with` a segment a watch clip plays", body = ErrorBody),
         (status = 413, description = "Larger than the server accepts", body = ErrorBody),
         (status = 422, description = "The clip or the metadata is not acceptable; the message says why", body = ErrorBody),
     ))]
@@ -207,79 +316,19 @@ async fn upload_segment(
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<Response, AppError> {
     let id = parse_experiment(&raw_id)?;
-    let multipart = multipart.map_err(|e| {
-        AppError::UnsupportedMediaType(format!(
-            "send the upload as multipart/form-data with a \"clip\" part: {}",
-            e.body_text()
-        ))
-    })?;
+    let multipart = multipart_or_415(multipart)?;
     let row = external_experiment(&state, id).await?;
-    let (bytes, meta) = read_upload(multipart).await?;
-    let hint = ClipHint {
-        frames: meta.frames,
-        columns: meta.columns,
-        fps: meta.fps,
-        width: meta.width,
-        height: meta.height,
-    };
-    // Decoding a GIF is CPU work: off the async executor.
-    let accepted = tokio::task::spawn_blocking(move || render::accept_clip(&bytes, hint))
-        .await
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip check panicked: {e}")))?
-        .map_err(|e| AppError::Unprocessable(format!("clip: {e}")))?;
-    check_meta(&meta, accepted.meta.frames)?;
-    if let Some(r) = &meta.client_ref {
-        if state.store.segment_by_client_ref(id, r).await?.is_some() {
-            return Err(AppError::Conflict(format!(
-                "experiment {id} already has a segment with client_ref {r:?}"
-            )));
-        }
-    }
-    let partner = match meta.pair_with {
-        Some(other) => Some(segment_of(&state, id, other).await?),
+    let upload = check_upload(&state, id, multipart).await?;
+    let partner = match upload.meta.pair_with {
+        Some(other) => Some(pair_segment_of(&state, id, other).await?),
         None => None,
     };
-    // Content-addressed like rendered clips: the same file is stored once.
-    let key = hex::encode(Sha256::digest(&accepted.file))[..render::CLIP_KEY_LEN].to_string();
-    state
-        .clips
-        .write(&key, accepted.ext, &accepted.file)
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}")))?;
-    if let Some(gif) = &accepted.gif {
-        state
-            .clips
-            .write(&key, "gif", gif)
-            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}")))?;
-    }
-    let data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
-    // The player's `format` rides along in the layout: "png" draws tiles, a video seeks.
-    let mut clip_meta = serde_json::to_value(accepted.meta)
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
-    clip_meta["format"] = accepted.ext.into();
-    let clip_meta = clip_meta.to_string();
-    let inserted = state
+    let new_segment = store_clip_files(&state, &upload)?;
+    let segment = state
         .store
-        .insert_client_segment(
-            id,
-            &NewClientSegment {
-                client_ref: meta.client_ref.clone(),
-                length: accepted.meta.frames as i64,
-                data_json: data.to_string(),
-                clip_key: key.clone(),
-                clip_meta_json: clip_meta,
-            },
-        )
-        .await;
-    let segment = match inserted {
-        Ok(segment) => segment,
-        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
-            return Err(AppError::Conflict(format!(
-                "experiment {id} already has a segment with client_ref {:?}",
-                meta.client_ref.as_deref().unwrap_or("")
-            )))
-        }
-        Err(e) => return Err(e.into()),
-    };
+        .insert_client_segment(id, &new_segment)
+        .await
+        .map_err(|e| insert_error(id, &upload, e))?;
     let config = super::crowd::experiment_config(&row);
     let partner = match (partner, config.pairing) {
         (Some(p), _) => Some(p),
@@ -300,39 +349,134 @@ async fn upload_segment(
                 id,
                 left,
                 right,
-                meta.priority.unwrap_or(0.0),
+                upload.meta.priority.unwrap_or(0.0),
                 config.redundancy,
             )
             .await?;
         task_ids.push(task.0);
     }
     tracing::info!(experiment = %id, %segment, tasks = task_ids.len(), "client segment uploaded");
+    let clip = &upload.clip.meta;
     let body = UploadedSegment {
         segment_id: segment.0,
-        client_ref: meta.client_ref,
-        clip_url: format!("/clips/{key}.{}", accepted.ext),
-        frames: accepted.meta.frames,
-        fps: accepted.meta.fps,
-        width: accepted.meta.width,
-        height: accepted.meta.height,
+        clip_url: upload.clip_url(),
+        frames: clip.frames,
+        fps: clip.fps,
+        width: clip.width,
+        height: clip.height,
         task_ids,
+        client_ref: upload.meta.client_ref,
     };
     Ok((StatusCode::CREATED, Json(body)).into_response())
 }
 
-/// A segment id of `experiment`, or a 404 naming it.
-async fn segment_of(
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UploadedWatchClip {
+    /// The clip trainers are handed by `GET /api/v1/watch/next`; presses name it.
+    clip_id: i64,
+    /// The segment row holding the clip's file and the observations and actions sent.
+    segment_id: i64,
+    client_ref: Option<String>,
+    /// The filmstrip the /watch player draws, and its layout.
+    clip_url: String,
+    /// A press names one of frames 0 to `frames` − 1.
+    frames: u32,
+    fps: f32,
+    width: u32,
+    height: u32,
+}
+
+/// A clip of the client's agent acting, for trainers to judge on /watch with the
+/// experiment's words (good / bad, or its graded vocabulary). Each press comes back through
+/// `GET /api/v1/experiments/{id}/presses` with this clip's id and the frame it was given on.
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/watch-clips", tag = "admin",
+    params(("id" = i64, Path, description = "An experiment created with env \"external\" and feedback \"evaluative\" or \"both\"")),
+    request_body(content = SegmentUpload, content_type = "multipart/form-data"),
+    security(("bearer" = [])),
+    responses(
+        (status = 201, description = "Stored; handed to trainers on /watch, newest first", body = UploadedWatchClip),
+        (status = 400, description = "A malformed multipart body", body = ErrorBody),
+        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, taking pairs only, or `client_ref` taken", body = ErrorBody),
+        (status = 413, description = "Larger than the server accepts", body = ErrorBody),
+        (status = 422, description = "The clip or the metadata is not acceptable (a video, or `pair_with` / `priority` given); the message says why", body = ErrorBody),
+    ))]
+async fn upload_watch_clip(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+) -> Result<Response, AppError> {
+    let id = parse_experiment(&raw_id)?;
+    let multipart = multipart_or_415(multipart)?;
+    let row = external_experiment(&state, id).await?;
+    let config = super::crowd::experiment_config(&row);
+    if !config.feedback.wants_presses() {
+        return Err(AppError::Conflict(format!(
+            "experiment {id} takes pairs only; create it with \"feedback\": \"evaluative\" \
+             (or \"both\") in its config to have trainers judge clips on /watch"
+        )));
+    }
+    let upload = check_upload(&state, id, multipart).await?;
+    if upload.clip.ext != "png" {
+        return Err(AppError::Unprocessable(format!(
+            "clip: a watch clip is an animated GIF or a PNG filmstrip; the /watch player \
+             shows frames itself and does not play {} videos (send those as pair segments)",
+            upload.clip.ext
+        )));
+    }
+    if upload.meta.pair_with.is_some() || upload.meta.priority.is_some() {
+        return Err(AppError::Unprocessable(
+            "meta: pair_with and priority are for pair segments (…/segments); a watch clip \
+             is not paired"
+                .into(),
+        ));
+    }
+    let new_segment = store_clip_files(&state, &upload)?;
+    let (segment, clip_id) = state
+        .store
+        .insert_client_watch_clip(id, &new_segment, f64::from(upload.clip.meta.fps))
+        .await
+        .map_err(|e| insert_error(id, &upload, e))?;
+    tracing::info!(experiment = %id, %segment, clip = %clip_id, "client watch clip uploaded");
+    let clip = &upload.clip.meta;
+    let body = UploadedWatchClip {
+        clip_id: clip_id.0,
+        segment_id: segment.0,
+        clip_url: upload.clip_url(),
+        frames: clip.frames,
+        fps: clip.fps,
+        width: clip.width,
+        height: clip.height,
+        client_ref: upload.meta.client_ref,
+    };
+    Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+/// A segment id of `experiment` that may be paired: a 404 if it has no such segment, a 409
+/// if a watch clip plays it.
+async fn pair_segment_of(
     state: &AppState,
     experiment: ExperimentId,
     id: i64,
 ) -> Result<SegmentId, AppError> {
     let found = state.store.segment(SegmentId(id)).await?;
-    match found {
-        Some(s) if s.experiment_id == experiment => Ok(s.id),
-        _ => Err(AppError::NotFound(format!(
-            "experiment {experiment} has no segment with id {id}"
-        ))),
+    let segment = match found {
+        Some(s) if s.experiment_id == experiment => s.id,
+        _ => {
+            return Err(AppError::NotFound(format!(
+                "experiment {experiment} has no segment with id {id}"
+            )))
+        }
+    };
+    if let Some(clip) = state.store.watch_clip_playing(experiment, segment).await? {
+        return Err(AppError::Conflict(format!(
+            "segment {id} is watch clip {clip}'s, shown on /watch; pairs are made of \
+             segments uploaded to …/segments"
+        )));
     }
+    Ok(segment)
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
@@ -358,7 +502,7 @@ pub struct QueuedPair {
         (status = 201, description = "The pair is queued for trainers", body = QueuedPair),
         (status = 403, description = "Not the admin token", body = ErrorBody),
         (status = 404, description = "No such experiment or segment in it", body = ErrorBody),
-        (status = 409, description = "Not an external experiment, or not running", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, or a segment a watch clip plays", body = ErrorBody),
         (status = 422, description = "The same segment twice, or a bad priority", body = ErrorBody),
     ))]
 async fn queue_pair(
@@ -380,8 +524,8 @@ async fn queue_pair(
             "priority must be a finite number".into(),
         ));
     }
-    let left = segment_of(&state, id, body.left_segment_id).await?;
-    let right = segment_of(&state, id, body.right_segment_id).await?;
+    let left = pair_segment_of(&state, id, body.left_segment_id).await?;
+    let right = pair_segment_of(&state, id, body.right_segment_id).await?;
     let config = super::crowd::experiment_config(&row);
     let task: TaskId = state
         .store

@@ -61,6 +61,11 @@ pub struct NewClientSegment {
     pub clip_meta_json: String,
 }
 
+/// A condition on `segments` (experiment bound as `?1`): the segment is not played by a
+/// watch clip.
+const NOT_WATCHED: &str = "AND id NOT IN (SELECT j.value FROM watch_clips w, \
+                           json_each(w.segment_ids) j WHERE w.experiment_id = ?1)";
+
 impl Store {
     pub async fn insert_client_segment(
         &self,
@@ -108,19 +113,22 @@ impl Store {
         not: SegmentId,
     ) -> Result<Option<SegmentId>, StoreError> {
         // Uniform by id rank: count, then an offset, so no ORDER BY random() over the table.
-        let count: i64 =
-            sqlx::query_scalar("SELECT COUNT(*) FROM segments WHERE experiment_id = ? AND id != ?")
-                .bind(experiment.0)
-                .bind(not.0)
-                .fetch_one(self.pool())
-                .await?;
+        // Segments that watch clips play (uploaded for /watch) are never paired.
+        let count: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT COUNT(*) FROM segments WHERE experiment_id = ?1 AND id != ?2 {NOT_WATCHED}"
+        )))
+        .bind(experiment.0)
+        .bind(not.0)
+        .fetch_one(self.pool())
+        .await?;
         if count == 0 {
             return Ok(None);
         }
         let offset = rand::random::<u64>() % count as u64;
-        let id: Option<i64> = sqlx::query_scalar(
-            "SELECT id FROM segments WHERE experiment_id = ? AND id != ? ORDER BY id LIMIT 1 OFFSET ?",
-        )
+        let id: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+            "SELECT id FROM segments WHERE experiment_id = ?1 AND id != ?2 {NOT_WATCHED}
+             ORDER BY id LIMIT 1 OFFSET ?3"
+        )))
         .bind(experiment.0)
         .bind(not.0)
         .bind(offset as i64)

@@ -1,6 +1,6 @@
 //! Evaluative feedback: watch clips of the current policy, the good / bad presses given while watching, and who watched how far.
 
-use super::{now_ms, Store, StoreError};
+use super::{now_ms, NewClientSegment, Store, StoreError};
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 
 /// A clip for trainers to watch, as the worker makes it.
@@ -348,6 +348,63 @@ impl Store {
         .bind(experiment.0)
         .fetch_optional(self.pool())
         .await
+    }
+
+    /// Stores a client's uploaded clip as a segment and a watch clip that plays it, in one
+    /// transaction: an upload either makes both rows or neither.
+    pub async fn insert_client_watch_clip(
+        &self,
+        experiment: ExperimentId,
+        segment: &NewClientSegment,
+        fps: f64,
+    ) -> Result<(SegmentId, WatchClipId), StoreError> {
+        let _write = self.write_gate().await;
+        let now = now_ms();
+        let mut tx = self.pool().begin().await?;
+        let segment_id: i64 = sqlx::query_scalar(
+            "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
+             data, true_return, clip_key, clip_meta, created_at, source, client_ref)
+             VALUES (?, 0, 0, 0, ?, ?, 0, ?, ?, ?, 'client', ?) RETURNING id",
+        )
+        .bind(experiment.0)
+        .bind(segment.length)
+        .bind(&segment.data_json)
+        .bind(&segment.clip_key)
+        .bind(&segment.clip_meta_json)
+        .bind(now)
+        .bind(&segment.client_ref)
+        .fetch_one(&mut *tx)
+        .await?;
+        let clip_id: i64 = sqlx::query_scalar(
+            "INSERT INTO watch_clips (experiment_id, policy_version, h_version, fps, frames,
+             steps_per_frame, segment_ids, created_at) VALUES (?, 0, 0, ?, ?, 1, ?, ?) RETURNING id",
+        )
+        .bind(experiment.0)
+        .bind(fps)
+        .bind(segment.length)
+        .bind(format!("[{segment_id}]"))
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok((SegmentId(segment_id), WatchClipId(clip_id)))
+    }
+
+    /// The watch clip of `experiment` that plays `segment`, if one does.
+    pub async fn watch_clip_playing(
+        &self,
+        experiment: ExperimentId,
+        segment: SegmentId,
+    ) -> Result<Option<WatchClipId>, StoreError> {
+        let id: Option<i64> = sqlx::query_scalar(
+            "SELECT w.id FROM watch_clips w, json_each(w.segment_ids) j
+             WHERE w.experiment_id = ? AND j.value = ? LIMIT 1",
+        )
+        .bind(experiment.0)
+        .bind(segment.0)
+        .fetch_optional(self.pool())
+        .await?;
+        Ok(id.map(WatchClipId))
     }
 }
 

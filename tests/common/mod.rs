@@ -415,3 +415,73 @@ impl TestApp {
         AdminSession { cookie, csrf }
     }
 }
+
+/// An animated GIF of `frames` frames, `side` pixels square, with a moving bar.
+pub fn gif(frames: u32, side: u32) -> Vec<u8> {
+    let mut out = Vec::new();
+    {
+        let mut encoder = image::codecs::gif::GifEncoder::new(&mut out);
+        let frames = (0..frames).map(|i| {
+            let mut image =
+                image::RgbaImage::from_pixel(side, side, image::Rgba([250, 250, 250, 255]));
+            for y in 0..side {
+                image.put_pixel((i * 3) % side, y, image::Rgba([20, 60, 200, 255]));
+            }
+            image::Frame::from_parts(image, 0, 0, image::Delay::from_numer_denom_ms(40, 1))
+        });
+        encoder.encode_frames(frames).expect("gif encodes");
+    }
+    out
+}
+
+/// A multipart/form-data body with a `clip` file part and an optional `meta` JSON part.
+pub fn multipart(clip: &[u8], meta: Option<&Value>) -> (String, Vec<u8>) {
+    let boundary = "clicker-test-boundary-7MA4YWxkTrZu0gW";
+    let mut body = Vec::new();
+    body.extend_from_slice(
+        format!(
+            "--{boundary}\r\nContent-Disposition: form-data; name=\"clip\"; filename=\"clip\"\r\n\
+             Content-Type: application/octet-stream\r\n\r\n"
+        )
+        .as_bytes(),
+    );
+    body.extend_from_slice(clip);
+    body.extend_from_slice(b"\r\n");
+    if let Some(meta) = meta {
+        body.extend_from_slice(
+            format!(
+                "--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\
+                 Content-Type: application/json\r\n\r\n{meta}\r\n"
+            )
+            .as_bytes(),
+        );
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+impl TestApp {
+    /// Uploads a clip to `…/experiments/{experiment}/{route}` ("segments" or "watch-clips")
+    /// as a multipart form, with an optional `meta` JSON part.
+    pub async fn upload_clip(
+        &self,
+        experiment: i64,
+        route: &str,
+        token: &str,
+        clip: &[u8],
+        meta: Option<&Value>,
+    ) -> reqwest::Response {
+        let (content_type, body) = multipart(clip, meta);
+        self.http
+            .post(format!(
+                "{}/api/v1/experiments/{experiment}/{route}",
+                self.url
+            ))
+            .bearer_auth(token)
+            .header("content-type", content_type)
+            .body(body)
+            .send()
+            .await
+            .expect("request")
+    }
+}
