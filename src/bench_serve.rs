@@ -1,11 +1,11 @@
-//! The load benchmark: a real server training the default experiment, N simulated trainers over loopback HTTP, and a count of every acknowledged label.
+//! The load benchmark: a real server training the default experiment, N simulated trainers over loopback HTTP labelling pairs or pressing good / bad on /watch clips, and a count of everything acknowledged.
 
 use crate::app::App;
 use crate::bench::TempDataDir;
-use crate::config::{Config, ExperimentConfig, Secret};
+use crate::config::{Config, ExperimentConfig, FeedbackMode, Secret};
 use crate::domain::{ExperimentId, SegmentId};
 use crate::http::{hash_token, new_token};
-use crate::store::{Role, Store};
+use crate::store::{ModelKind, Role, Store};
 use anyhow::{bail, ensure, Context};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -21,14 +21,20 @@ pub struct ServeBenchOptions {
     pub seconds: f64,
     pub env: String,
     pub seed: u64,
-    /// Labels per second all trainers together aim at, each paced at `rate / trainers`;
-    /// `None`: closed loop, every trainer asks again the moment it is answered.
+    /// Labels (with presses: batches) per second all trainers together aim at, each paced
+    /// at `rate / trainers`; `None`: closed loop, every trainer asks again the moment it is
+    /// answered.
     pub rate: Option<f64>,
+    /// `Pairs`: next task, label, repeat. `Evaluative`: the default experiment takes
+    /// presses, and every trainer watches clips and posts batches of presses on them.
+    pub feedback: FeedbackMode,
 }
 
 /// One JSON line: throughput, latency of every trainer request, and what went wrong.
 #[derive(Debug, Serialize)]
 pub struct ServeBenchReport {
+    /// "pairs" or "evaluative".
+    pub feedback: &'static str,
     pub trainers: usize,
     pub seconds: f64,
     /// `--rate`: the labels per second offered; null for the closed loop.
@@ -36,22 +42,29 @@ pub struct ServeBenchReport {
     /// Labels the server acknowledged (201) during the run.
     pub labels: usize,
     pub labels_per_s: f64,
-    /// Latency of every request (next task and label), in milliseconds.
+    /// With presses: presses acknowledged (counted from the answers' `accepted`), per
+    /// second, and the p99 latency of the batch posts alone.
+    pub presses: usize,
+    pub presses_per_s: f64,
+    pub press_batch_p99_ms: f64,
+    /// Latency of every request (next task or clip, label or batch), in milliseconds.
     pub p50_ms: f64,
     pub p99_ms: f64,
     /// Of label posts alone.
     pub label_p99_ms: f64,
     /// Answers other than 2xx, and requests that got no answer.
     pub errors: usize,
-    /// Acknowledged labels missing from the database at the end.
+    /// Acknowledged labels (or presses) missing from the database at the end.
     pub lost: usize,
-    /// `next` answered 204: nothing to label at that moment.
+    /// `next` answered 204: nothing to label (or no unwatched clip) at that moment.
     pub no_task: usize,
     pub requests: usize,
     /// The worker was training throughout: its experiment's status and the reward-model
     /// versions it stored during the run.
     pub worker_status: String,
     pub reward_refits: i64,
+    /// Ĥ versions stored during the run (with presses).
+    pub h_refits: i64,
     /// Tasks still open when the trainers stopped (the feeder keeps `4 × trainers`).
     pub open_tasks_at_end: i64,
     /// Labels and leases the writer wrote per transaction (per fsync) during the run.
@@ -79,6 +92,11 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
             "--rate must be in (0, 1000000] labels per second"
         );
     }
+    ensure!(
+        options.feedback != FeedbackMode::Both,
+        "--feedback must be pairs or evaluative: a run drives one kind of trainer"
+    );
+    let presses = options.feedback == FeedbackMode::Evaluative;
     // One trainer's time from one label to the next when paced.
     let cycle = options
         .rate
@@ -101,6 +119,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
             // from them for the whole run instead of finishing early.
             total_labels: None,
             total_timesteps: Some(u64::MAX / 2),
+            feedback: options.feedback,
             ..ExperimentConfig::default()
         },
         ..Config::default()
@@ -108,8 +127,13 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
     let app = App::start(config).await?;
     let experiment = ExperimentId(1);
     let store = app.state.store.clone();
-    wait_for_segments(&store, experiment).await?;
-    let reward_before = latest_reward_version(&store, experiment).await?;
+    if presses {
+        wait_for_watch_clip(&store, experiment).await?;
+    } else {
+        wait_for_segments(&store, experiment).await?;
+    }
+    let reward_before = latest_version(&store, experiment, ModelKind::Reward).await?;
+    let h_before = latest_version(&store, experiment, ModelKind::Feedback).await?;
 
     let mut tokens = Vec::with_capacity(options.trainers);
     for i in 0..options.trainers {
@@ -120,17 +144,22 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         tokens.push(token);
     }
     let stop = Arc::new(AtomicBool::new(false));
+    // Presses need no task queue: the worker keeps clips ready, and a trainer who has
+    // watched them all replays the last one, as the watch page does.
+    let target = if presses {
+        0
+    } else {
+        options.trainers as i64 * OPEN_TASKS_PER_TRAINER
+    };
     let feeder = tokio::spawn(feed_tasks(
         store.clone(),
         experiment,
-        options.trainers as i64 * OPEN_TASKS_PER_TRAINER,
+        target,
         options.seed,
         stop.clone(),
     ));
     // Let the feeder fill the queue before the clock starts.
-    while store.count_open_tasks(experiment).await?
-        < options.trainers as i64 * OPEN_TASKS_PER_TRAINER / 2
-    {
+    while store.count_open_tasks(experiment).await? < target / 2 {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 
@@ -145,7 +174,11 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
             cycle,
             first: started + cycle.mul_f64(i as f64 / options.trainers as f64),
         });
-        trainers.push(tokio::spawn(run_trainer(addr, token, i, deadline, pace)));
+        trainers.push(if presses {
+            tokio::spawn(run_watcher(addr, token, i, deadline, pace))
+        } else {
+            tokio::spawn(run_trainer(addr, token, i, deadline, pace))
+        });
     }
     let mut tally = Tally::default();
     for trainer in trainers {
@@ -160,23 +193,34 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
     feeder.await.context("the task feeder panicked")??;
 
     let stored: HashSet<i64> = store.label_ids(experiment).await?.into_iter().collect();
-    let lost = tally.acked.iter().filter(|id| !stored.contains(id)).count();
+    // Press receipts carry counts, not ids: every press has an id of its own, so fewer rows
+    // than acknowledged presses means some were lost.
+    let stored_presses = store.count_presses(experiment).await?.max(0) as usize;
+    let lost = tally.acked.iter().filter(|id| !stored.contains(id)).count()
+        + tally.pressed.saturating_sub(stored_presses);
     let status = store
         .experiment(experiment)
         .await?
         .map(|e| e.status.as_str().to_string())
         .unwrap_or_else(|| "missing".into());
-    let reward_refits = latest_reward_version(&store, experiment).await? - reward_before;
+    let reward_refits =
+        latest_version(&store, experiment, ModelKind::Reward).await? - reward_before;
+    let h_refits = latest_version(&store, experiment, ModelKind::Feedback).await? - h_before;
     app.shutdown().await?;
 
     let mut all = tally.latencies_us.clone();
     all.extend_from_slice(&tally.label_latencies_us);
+    all.extend_from_slice(&tally.batch_latencies_us);
     Ok(ServeBenchReport {
+        feedback: options.feedback.as_str(),
         trainers: options.trainers,
         seconds: round3(elapsed),
         offered_labels_per_s: options.rate,
         labels: tally.acked.len(),
         labels_per_s: round1(tally.acked.len() as f64 / elapsed),
+        presses: tally.pressed,
+        presses_per_s: round1(tally.pressed as f64 / elapsed),
+        press_batch_p99_ms: percentile_ms(&mut tally.batch_latencies_us, 0.99),
         p50_ms: percentile_ms(&mut all, 0.50),
         p99_ms: percentile_ms(&mut all, 0.99),
         label_p99_ms: percentile_ms(&mut tally.label_latencies_us, 0.99),
@@ -186,6 +230,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         requests: all.len(),
         worker_status: status,
         reward_refits,
+        h_refits,
         open_tasks_at_end,
         writes_per_commit: round1(writes_per_commit),
         peak_rss_mb: peak_rss_mb(),
@@ -209,9 +254,24 @@ async fn wait_for_segments(store: &Store, experiment: ExperimentId) -> anyhow::R
     }
 }
 
-async fn latest_reward_version(store: &Store, experiment: ExperimentId) -> anyhow::Result<i64> {
+async fn wait_for_watch_clip(store: &Store, experiment: ExperimentId) -> anyhow::Result<()> {
+    let since = Instant::now();
+    while store.count_watch_clips(experiment).await? == 0 {
+        if since.elapsed() > Duration::from_secs(120) {
+            bail!("the worker made no watch clip in 120 s; is the experiment running?");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    Ok(())
+}
+
+async fn latest_version(
+    store: &Store,
+    experiment: ExperimentId,
+    kind: ModelKind,
+) -> anyhow::Result<i64> {
     Ok(store
-        .latest_model(experiment, crate::store::ModelKind::Reward)
+        .latest_model(experiment, kind)
         .await?
         .map(|m| m.version)
         .unwrap_or(0))
@@ -256,8 +316,11 @@ async fn feed_tasks(
 #[derive(Default)]
 struct Tally {
     acked: Vec<i64>,
+    /// Presses the server said it stored.
+    pressed: usize,
     latencies_us: Vec<u32>,
     label_latencies_us: Vec<u32>,
+    batch_latencies_us: Vec<u32>,
     errors: usize,
     no_task: usize,
 }
@@ -265,8 +328,10 @@ struct Tally {
 impl Tally {
     fn merge(&mut self, other: Tally) {
         self.acked.extend(other.acked);
+        self.pressed += other.pressed;
         self.latencies_us.extend(other.latencies_us);
         self.label_latencies_us.extend(other.label_latencies_us);
+        self.batch_latencies_us.extend(other.batch_latencies_us);
         self.errors += other.errors;
         self.no_task += other.no_task;
     }
@@ -439,6 +504,145 @@ async fn run_trainer(
         match receipt {
             Some(receipt) => tally.acked.push(receipt.label_id),
             None => tally.errors += 1,
+        }
+    }
+    tally
+}
+
+#[derive(Deserialize)]
+struct WatchClip {
+    clip_id: i64,
+    frames: i64,
+    fps: f64,
+}
+
+#[derive(Deserialize)]
+struct PressReceipt {
+    accepted: usize,
+    duplicates: usize,
+}
+
+/// Presses in one batch: the watch page sends what was pressed since its last send, about
+/// once a second; a few presses a second is a busy trainer.
+const PRESSES_PER_BATCH: usize = 4;
+/// Batches posted on one clip before asking for the next (a 5–10 s clip at one a second).
+const BATCHES_PER_CLIP: usize = 6;
+
+/// One trainer on /watch: the next clip, batches of presses on its frames, the next clip;
+/// with no unwatched clip left, more presses on the last one (the page replays it).
+async fn run_watcher(
+    addr: std::net::SocketAddr,
+    token: String,
+    index: usize,
+    deadline: Instant,
+    pace: Option<Pace>,
+) -> Tally {
+    let mut tally = Tally::default();
+    let mut sequence = 0u64;
+    let mut connection = None;
+    let mut due = pace.map(|p| p.first);
+    let mut clip: Option<WatchClip> = None;
+    let mut batches_left = 0;
+    loop {
+        if let (Some(at), Some(pace)) = (due, pace) {
+            tokio::time::sleep_until(at.into()).await;
+            due = Some((at + pace.cycle).max(Instant::now()));
+        }
+        if Instant::now() >= deadline {
+            break;
+        }
+        let conn = match connection.as_mut() {
+            Some(conn) => conn,
+            None => match Connection::open(addr, &token).await {
+                Ok(conn) => connection.insert(conn),
+                Err(_) => {
+                    tally.errors += 1;
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                    continue;
+                }
+            },
+        };
+        if batches_left == 0 {
+            let exclude = clip
+                .as_ref()
+                .map(|c| format!("&exclude={}", c.clip_id))
+                .unwrap_or_default();
+            let sent = Instant::now();
+            let answer = conn
+                .send(
+                    axum::http::Method::GET,
+                    &format!("/api/v1/watch/next?experiment=1{exclude}"),
+                    None,
+                    None,
+                )
+                .await;
+            tally.latencies_us.push(micros(sent));
+            match answer {
+                Ok((axum::http::StatusCode::OK, body)) => {
+                    match serde_json::from_slice::<WatchClip>(&body) {
+                        Ok(next) => clip = Some(next),
+                        Err(_) => tally.errors += 1,
+                    }
+                }
+                Ok((axum::http::StatusCode::NO_CONTENT, _)) => tally.no_task += 1,
+                Ok(_) => tally.errors += 1,
+                Err(_) => {
+                    tally.errors += 1;
+                    connection = None;
+                    continue;
+                }
+            }
+            batches_left = BATCHES_PER_CLIP;
+        }
+        let Some(shown) = clip.as_ref() else {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            continue;
+        };
+        let Some(conn) = connection.as_mut() else {
+            continue;
+        };
+        let now_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as i64);
+        let presses: Vec<serde_json::Value> = (0..PRESSES_PER_BATCH)
+            .map(|_| {
+                sequence += 1;
+                serde_json::json!({
+                    "id": format!("load-{index}-{sequence}"),
+                    "frame": (sequence as i64 * 7) % shown.frames.max(1),
+                    "word": if sequence % 3 == 0 { "bad" } else { "good" },
+                    "at_ms": now_ms,
+                    "display_fps": shown.fps,
+                })
+            })
+            .collect();
+        let body = serde_json::json!({"presses": presses}).to_string();
+        let sent = Instant::now();
+        let answer = conn
+            .send(
+                axum::http::Method::POST,
+                &format!("/api/v1/watch/{}/presses", shown.clip_id),
+                None,
+                Some(body),
+            )
+            .await;
+        tally.batch_latencies_us.push(micros(sent));
+        batches_left -= 1;
+        match answer {
+            Ok((axum::http::StatusCode::OK, body)) => {
+                match serde_json::from_slice::<PressReceipt>(&body) {
+                    // Every id is new: a duplicate would be a press stored twice or lost.
+                    Ok(r) if r.duplicates == 0 && r.accepted == PRESSES_PER_BATCH => {
+                        tally.pressed += r.accepted
+                    }
+                    _ => tally.errors += 1,
+                }
+            }
+            Ok(_) => tally.errors += 1,
+            Err(_) => {
+                tally.errors += 1;
+                connection = None;
+            }
         }
     }
     tally

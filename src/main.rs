@@ -193,10 +193,15 @@ enum BenchCommand {
         env: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Labels per second offered by all trainers together, each paced evenly; without
-        /// it every trainer asks again as soon as it is answered (the server's ceiling).
+        /// Labels (with `--feedback evaluative`: batches of 4 presses) per second offered by
+        /// all trainers together, each paced evenly; without it every trainer asks again as
+        /// soon as it is answered (the server's ceiling).
         #[arg(long)]
         rate: Option<f64>,
+        /// `pairs`: trainers label pairs; `evaluative`: the default experiment takes presses
+        /// and trainers post batches of presses on /watch clips.
+        #[arg(long, default_value = "pairs", value_parser = ["pairs", "evaluative"])]
+        feedback: String,
         /// Print one JSON line (the only output format; kept for scripts).
         #[arg(long)]
         json: bool,
@@ -435,14 +440,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 env,
                 seed,
                 rate,
+                feedback,
                 ..
             })) => {
+                let feedback = if feedback == "evaluative" {
+                    clicker::config::FeedbackMode::Evaluative
+                } else {
+                    clicker::config::FeedbackMode::Pairs
+                };
                 let report = clicker::bench_serve::serve(ServeBenchOptions {
                     trainers,
                     seconds,
                     env,
                     seed,
                     rate,
+                    feedback,
                 })
                 .await?;
                 println!("{}", serde_json::to_string(&report)?);

@@ -10,6 +10,7 @@ async fn many_trainers_labelling_at_once_lose_nothing_and_get_no_errors() {
         env: "cartpole".into(),
         seed: 0,
         rate: None,
+        feedback: clicker::config::FeedbackMode::Pairs,
     })
     .await
     .expect("the load run");
@@ -37,6 +38,7 @@ async fn paced_trainers_offer_the_rate_asked_and_no_more() {
         env: "cartpole".into(),
         seed: 0,
         rate: Some(100.0),
+        feedback: clicker::config::FeedbackMode::Pairs,
     })
     .await
     .expect("the paced run");
@@ -52,4 +54,26 @@ async fn paced_trainers_offer_the_rate_asked_and_no_more() {
         report.labels >= 150,
         "paced trainers should get about the rate: {report:?}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn many_trainers_pressing_on_watch_clips_at_once_lose_nothing_and_get_no_errors() {
+    let report = serve(ServeBenchOptions {
+        trainers: 40,
+        seconds: 3.0,
+        env: "cartpole".into(),
+        seed: 0,
+        rate: None,
+        feedback: clicker::config::FeedbackMode::Evaluative,
+    })
+    .await
+    .expect("the load run");
+    assert_eq!(report.feedback, "evaluative");
+    assert!(
+        report.presses >= 400,
+        "too few presses to mean anything: {report:?}"
+    );
+    assert_eq!(report.errors, 0, "{report:?}");
+    assert_eq!(report.lost, 0, "{report:?}");
+    assert_eq!(report.labels, 0, "{report:?}");
 }
