@@ -276,22 +276,6 @@ async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
         assert!(body.contains("Be careful &#38; &#60;b&#62;quick"), "{body}");
         assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
     }
-    // Presses need an agent Clicker plays itself.
-    let response = app
-        .post_form(
-            "/admin/experiments",
-            Some(&admin.cookie),
-            &[
-                ("csrf", &admin.csrf),
-                ("name", "watch outside"),
-                ("env", "external"),
-                ("feedback", "evaluative"),
-            ],
-        )
-        .await;
-    assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY);
-    assert!(response.text().await.unwrap().contains("presses need"));
-    assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
     // A name taken already is refused too, and the form comes back.
     let taken = app.store().list_experiments().await.unwrap()[0]
         .name
@@ -306,6 +290,21 @@ async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
     assert_eq!(response.status(), StatusCode::CONFLICT);
     assert!(response.text().await.unwrap().contains("already exists"));
     assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
+    // Presses for a client's own environment are taken: it uploads clips for /watch.
+    let response = app
+        .post_form(
+            "/admin/experiments",
+            Some(&admin.cookie),
+            &[
+                ("csrf", &admin.csrf),
+                ("name", "watch outside"),
+                ("env", "external"),
+                ("feedback", "evaluative"),
+            ],
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
+    assert_eq!(app.store().list_experiments().await.unwrap().len(), 2);
 }
 
 #[tokio::test]
