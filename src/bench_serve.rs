@@ -610,7 +610,7 @@ async fn run_watcher(
                 serde_json::json!({
                     "id": format!("load-{index}-{sequence}"),
                     "frame": (sequence as i64 * 7) % shown.frames.max(1),
-                    "word": if sequence % 3 == 0 { "bad" } else { "good" },
+                    "word": if sequence.is_multiple_of(3) { "bad" } else { "good" },
                     "at_ms": now_ms,
                     "display_fps": shown.fps,
                 })
