@@ -1,4 +1,4 @@
-//! The load benchmark as a test: many trainers labelling at once through the real server while the worker trains; nothing lost, no errors, and labels share commits.
+//! The load benchmark as a test: many trainers labelling (or pressing on /watch clips) at once through the real server while the worker trains; nothing lost, no errors, and writes share commits.
 
 use clicker::bench_serve::{serve, ServeBenchOptions};
 
@@ -76,4 +76,6 @@ async fn many_trainers_pressing_on_watch_clips_at_once_lose_nothing_and_get_no_e
     assert_eq!(report.errors, 0, "{report:?}");
     assert_eq!(report.lost, 0, "{report:?}");
     assert_eq!(report.labels, 0, "{report:?}");
+    // The worker keeps crediting presses and refitting Ĥ while they flood in.
+    assert!(report.h_refits >= 1, "{report:?}");
 }

@@ -54,6 +54,70 @@ pub struct PressBatchOutcome {
     pub duplicates: usize,
 }
 
+/// One request's presses, as the writer stores them.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct PressBatch {
+    pub experiment: ExperimentId,
+    pub clip: WatchClipId,
+    pub trainer: TrainerId,
+    pub presses: Vec<NewPress>,
+    pub frames_watched: Option<i64>,
+}
+
+/// Inserts a batch of presses and grows the trainer's view of the clip, inside the
+/// writer's open transaction.
+pub(super) fn insert_presses_on(
+    conn: &rusqlite::Connection,
+    batch: &PressBatch,
+) -> rusqlite::Result<PressBatchOutcome> {
+    use rusqlite::params;
+    let mut outcome = PressBatchOutcome::default();
+    let watched = batch
+        .presses
+        .iter()
+        .map(|p| p.frame + 1)
+        .chain(batch.frames_watched)
+        .max();
+    let Some(watched) = watched else {
+        return Ok(outcome);
+    };
+    let now = now_ms();
+    let mut insert = conn.prepare_cached(
+        "INSERT INTO presses (experiment_id, clip_id, trainer_id, frame, word, value,
+         display_fps, client_at_ms, client_event_id, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+         ON CONFLICT (trainer_id, client_event_id) DO NOTHING",
+    )?;
+    for press in &batch.presses {
+        let added = insert.execute(params![
+            batch.experiment.0,
+            batch.clip.0,
+            batch.trainer.0,
+            press.frame,
+            press.word,
+            press.value,
+            press.display_fps,
+            press.client_at_ms,
+            press.client_event_id,
+            now,
+        ])?;
+        if added == 1 {
+            outcome.accepted += 1;
+        } else {
+            outcome.duplicates += 1;
+        }
+    }
+    conn.prepare_cached(
+        "INSERT INTO watch_views (clip_id, trainer_id, frames_watched, updated_at)
+         VALUES (?, ?, ?, ?)
+         ON CONFLICT (clip_id, trainer_id) DO UPDATE SET
+           frames_watched = MAX(frames_watched, excluded.frames_watched),
+           updated_at = excluded.updated_at",
+    )?
+    .execute(params![batch.clip.0, batch.trainer.0, watched.max(0), now])?;
+    Ok(outcome)
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct PressRow {
     pub id: i64,
@@ -190,9 +254,10 @@ impl Store {
     }
 
     /// Stores a batch of presses on one clip and how far the trainer watched it, in one
-    /// transaction (acknowledged only after the commit). A press whose client event id this
-    /// trainer sent before is a duplicate and makes no row. The view's frames watched only
-    /// grows: the larger of the stored one, `frames_watched` and the last pressed frame + 1.
+    /// transaction of the group-committing writer (acknowledged only after the commit). A
+    /// press whose client event id this trainer sent before is a duplicate and makes no row.
+    /// The view's frames watched only grows: the larger of the stored one, `frames_watched`
+    /// and the last pressed frame + 1.
     pub async fn insert_presses(
         &self,
         experiment: ExperimentId,
@@ -201,58 +266,18 @@ impl Store {
         presses: &[NewPress],
         frames_watched: Option<i64>,
     ) -> Result<PressBatchOutcome, StoreError> {
-        let _write = self.write_gate().await;
-        let mut outcome = PressBatchOutcome::default();
-        let watched = presses
-            .iter()
-            .map(|p| p.frame + 1)
-            .chain(frames_watched)
-            .max();
-        let Some(watched) = watched else {
-            return Ok(outcome);
-        };
-        let now = now_ms();
-        let mut tx = self.pool().begin().await?;
-        for press in presses {
-            let done = sqlx::query(
-                "INSERT INTO presses (experiment_id, clip_id, trainer_id, frame, word, value,
-                 display_fps, client_at_ms, client_event_id, created_at)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
-                 ON CONFLICT (trainer_id, client_event_id) DO NOTHING",
-            )
-            .bind(experiment.0)
-            .bind(clip.0)
-            .bind(trainer.0)
-            .bind(press.frame)
-            .bind(&press.word)
-            .bind(press.value)
-            .bind(press.display_fps)
-            .bind(press.client_at_ms)
-            .bind(&press.client_event_id)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-            if done.rows_affected() == 1 {
-                outcome.accepted += 1;
-            } else {
-                outcome.duplicates += 1;
-            }
+        if presses.is_empty() && frames_watched.is_none() {
+            return Ok(PressBatchOutcome::default());
         }
-        sqlx::query(
-            "INSERT INTO watch_views (clip_id, trainer_id, frames_watched, updated_at)
-             VALUES (?, ?, ?, ?)
-             ON CONFLICT (clip_id, trainer_id) DO UPDATE SET
-               frames_watched = MAX(frames_watched, excluded.frames_watched),
-               updated_at = excluded.updated_at",
-        )
-        .bind(clip.0)
-        .bind(trainer.0)
-        .bind(watched.max(0))
-        .bind(now)
-        .execute(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(outcome)
+        self.writer()
+            .insert_presses(PressBatch {
+                experiment,
+                clip,
+                trainer,
+                presses: presses.to_vec(),
+                frames_watched,
+            })
+            .await
     }
 
     /// Presses of `experiment` with id > `after_id`, oldest first (a cursor for export and

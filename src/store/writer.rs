@@ -1,4 +1,4 @@
-//! The one writer: labels, leases, segments and pairs queue here and are group-committed, many to a transaction, each answered only once the commit holding it is fsynced.
+//! The one writer: labels, leases, segments, pairs and presses queue here and are group-committed, many to a transaction, each answered only once the commit holding it is fsynced.
 
 use super::labels::{insert_label_on, LabelInsert, LabelStored, NewLabel};
 use super::segments::{insert_segment_on, NewSegment};
@@ -6,6 +6,7 @@ use super::tasks::{
     insert_pair_task_on, insert_pair_tasks_on, lease_next_on, task_on, Lease, LeaseRequest,
     NewPairTask,
 };
+use super::watch::{insert_presses_on, PressBatch, PressBatchOutcome};
 use super::StoreError;
 use crate::domain::{ExperimentId, SegmentId, TrainerId};
 use rusqlite::Connection;
@@ -67,6 +68,7 @@ enum Work {
     PairTask(NewPairTask),
     /// Many pairs of one experiment, with one redundancy.
     PairTasks(ExperimentId, Vec<(SegmentId, SegmentId)>, i64),
+    Presses(PressBatch),
     /// `PRAGMA max_page_count` on the writer's connection: `extra` pages above the current
     /// size, or SQLite's ceiling for `None` (tests of a full disk).
     CapPages(Option<u64>),
@@ -81,6 +83,7 @@ enum Done {
     /// Rows written.
     Rows(u64),
     Pages(u64),
+    Presses(PressBatchOutcome),
 }
 
 #[derive(Debug)]
@@ -172,6 +175,16 @@ impl Writer {
             .await?
         {
             Done::Rows(n) => Ok(n),
+            _ => Err(mismatch()),
+        }
+    }
+
+    pub(super) async fn insert_presses(
+        &self,
+        batch: PressBatch,
+    ) -> Result<PressBatchOutcome, StoreError> {
+        match self.submit(Work::Presses(batch)).await? {
+            Done::Presses(outcome) => Ok(outcome),
             _ => Err(mismatch()),
         }
     }
@@ -519,6 +532,9 @@ impl Session {
                 insert_pair_tasks_on(&self.conn, *experiment, pairs, *redundancy)
                     .map_err(store_error)?,
             ),
+            Work::Presses(batch) => {
+                Done::Presses(insert_presses_on(&self.conn, batch).map_err(store_error)?)
+            }
             Work::CapPages(extra) => Done::Pages(cap_pages_on(&self.conn, *extra)?),
         })
     }

@@ -40,6 +40,11 @@ const KEEP_REWARD_MODELS: i64 = 5;
 const KEEP_CHECKPOINTS: i64 = 2;
 /// Credited (s, a) samples Ĥ trains on (newest kept): ~100 bytes each on CartPole.
 const H_SAMPLES: usize = 100_000;
+/// Presses read from the database per query.
+const PRESS_PAGE: usize = 500;
+/// Presses credited per step of the loop at most, so a flood of them still leaves the
+/// loop time to refit Ĥ and make clips (the rest are read on the next steps).
+const PRESSES_PER_STEP: usize = 5_000;
 /// Watch clips whose steps stay in memory for crediting presses and SABL's silence.
 const CLIPS_CACHED: usize = 16;
 /// Most credited states PPO is cloned on when presses come first.
@@ -171,7 +176,7 @@ impl ExperimentWorker {
             0
         };
         if worker.feedback.wants_presses() {
-            worker.pull_presses()?;
+            worker.pull_presses(None)?;
             if worker.learner.h_version() > 0 {
                 worker.presses_at_last_fit = worker.presses_received;
             }
@@ -199,7 +204,7 @@ impl ExperimentWorker {
             self.pull_labels()?;
         }
         if presses {
-            self.pull_presses()?;
+            self.pull_presses(Some(PRESSES_PER_STEP))?;
             if self.should_refit_h() {
                 self.refit_h()?;
                 progressed = true;
@@ -257,7 +262,7 @@ impl ExperimentWorker {
     fn run_presses_first(&mut self) -> anyhow::Result<Outcome> {
         let first = self.config.evaluative.presses_first.unwrap_or(0);
         let mut progressed = false;
-        self.pull_presses()?;
+        self.pull_presses(Some(PRESSES_PER_STEP))?;
         let all_in = self.presses_received >= first;
         if !self.h_samples.is_empty()
             && (self.should_refit_h()
@@ -660,9 +665,11 @@ impl ExperimentWorker {
         Ok(id)
     }
 
-    /// Reads presses that arrived since the last call and credits them to the steps shown
-    /// before them (Ĥ's samples).
-    fn pull_presses(&mut self) -> anyhow::Result<()> {
+    /// Reads presses that arrived since the last call, at most `limit` of them (`None`:
+    /// every one), and credits them to the steps shown before them (Ĥ's samples). The loop
+    /// passes a limit: presses arriving faster than they are credited would otherwise keep
+    /// it here, and Ĥ would never be refit.
+    fn pull_presses(&mut self, limit: Option<usize>) -> anyhow::Result<()> {
         let window = self
             .learner
             .config()
@@ -670,16 +677,19 @@ impl ExperimentWorker {
             .as_ref()
             .context("an evaluative experiment has an evaluative learner")?
             .window();
-        loop {
+        let mut left = limit.unwrap_or(usize::MAX);
+        while left > 0 {
+            let page = left.min(PRESS_PAGE);
             let rows: Vec<PressRow> = block_on(
                 &self.ctx,
                 self.ctx
                     .store
-                    .presses_after(self.id, self.last_press_id, 500),
+                    .presses_after(self.id, self.last_press_id, page as i64),
             )?;
             if rows.is_empty() {
                 return Ok(());
             }
+            left -= rows.len();
             for row in rows {
                 self.last_press_id = row.id;
                 self.presses_received += 1;
@@ -704,6 +714,7 @@ impl ExperimentWorker {
                 self.h_samples.pop_front();
             }
         }
+        Ok(())
     }
 
     /// A watch clip's steps, loaded from its segments once and kept for the newest clips.
