@@ -413,6 +413,82 @@ struct Pace {
     first: Instant,
 }
 
+/// One simulated trainer's turns: its pace, its deadline and its kept-alive connection.
+struct Turns {
+    addr: std::net::SocketAddr,
+    token: String,
+    deadline: Instant,
+    pace: Option<Pace>,
+    due: Option<Instant>,
+    connection: Option<Connection>,
+}
+
+enum Turn {
+    Go,
+    /// No connection could be opened: try again.
+    Retry,
+    /// The deadline has passed.
+    Stop,
+}
+
+impl Turns {
+    fn new(
+        addr: std::net::SocketAddr,
+        token: String,
+        deadline: Instant,
+        pace: Option<Pace>,
+    ) -> Turns {
+        Turns {
+            addr,
+            token,
+            deadline,
+            pace,
+            due: pace.map(|p| p.first),
+            connection: None,
+        }
+    }
+
+    /// Waits for the trainer's next turn (paced, or at once) and opens a connection if the
+    /// last one broke.
+    async fn next(&mut self, tally: &mut Tally) -> Turn {
+        if let (Some(at), Some(pace)) = (self.due, self.pace) {
+            tokio::time::sleep_until(at.into()).await;
+            self.due = Some((at + pace.cycle).max(Instant::now()));
+        }
+        if Instant::now() >= self.deadline {
+            return Turn::Stop;
+        }
+        if self.connection.is_none() {
+            match Connection::open(self.addr, &self.token).await {
+                Ok(conn) => self.connection = Some(conn),
+                Err(_) => {
+                    tally.errors += 1;
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                    return Turn::Retry;
+                }
+            }
+        }
+        Turn::Go
+    }
+
+    /// Sends one request; a connection that fails is dropped, and the next turn opens
+    /// another.
+    async fn send(
+        &mut self,
+        method: axum::http::Method,
+        path: &str,
+        idempotency_key: Option<String>,
+        body: Option<String>,
+    ) -> anyhow::Result<(axum::http::StatusCode, axum::body::Bytes)> {
+        let conn = self.connection.as_mut().context("no connection")?;
+        let answer = conn.send(method, path, idempotency_key, body).await;
+        if answer.is_err() {
+            self.connection = None;
+        }
+        answer
+    }
+}
+
 /// One trainer: next task, label it, repeat until the deadline. Every answer is timed.
 async fn run_trainer(
     addr: std::net::SocketAddr,
@@ -423,29 +499,15 @@ async fn run_trainer(
 ) -> Tally {
     let mut tally = Tally::default();
     let mut sequence = 0u64;
-    let mut connection = None;
-    let mut due = pace.map(|p| p.first);
+    let mut turns = Turns::new(addr, token, deadline, pace);
     loop {
-        if let (Some(at), Some(pace)) = (due, pace) {
-            tokio::time::sleep_until(at.into()).await;
-            due = Some((at + pace.cycle).max(Instant::now()));
+        match turns.next(&mut tally).await {
+            Turn::Stop => break,
+            Turn::Retry => continue,
+            Turn::Go => {}
         }
-        if Instant::now() >= deadline {
-            break;
-        }
-        let conn = match connection.as_mut() {
-            Some(conn) => conn,
-            None => match Connection::open(addr, &token).await {
-                Ok(conn) => connection.insert(conn),
-                Err(_) => {
-                    tally.errors += 1;
-                    tokio::time::sleep(Duration::from_millis(5)).await;
-                    continue;
-                }
-            },
-        };
         let sent = Instant::now();
-        let answer = conn
+        let answer = turns
             .send(
                 axum::http::Method::GET,
                 "/api/v1/tasks/next?experiment=1",
@@ -461,28 +523,21 @@ async fn run_trainer(
                 continue;
             }
             Ok((axum::http::StatusCode::OK, body)) => serde_json::from_slice::<TaskId>(&body).ok(),
-            Ok(_) => None,
-            Err(_) => {
-                // A broken connection: open a new one.
-                connection = None;
-                None
-            }
+            // A broken connection (the next turn opens a new one) or another answer.
+            Ok(_) | Err(_) => None,
         };
         let Some(task) = task else {
             tally.errors += 1;
             continue;
         };
         sequence += 1;
-        let Some(conn) = connection.as_mut() else {
-            continue;
-        };
         let body = serde_json::json!({
             "choice": CHOICES[(sequence as usize + index) % CHOICES.len()],
             "response_ms": 1500,
         })
         .to_string();
         let sent = Instant::now();
-        let answer = conn
+        let answer = turns
             .send(
                 axum::http::Method::POST,
                 &format!("/api/v1/tasks/{}/label", task.id),
@@ -495,11 +550,7 @@ async fn run_trainer(
             Ok((axum::http::StatusCode::CREATED, body)) => {
                 serde_json::from_slice::<Receipt>(&body).ok()
             }
-            Ok(_) => None,
-            Err(_) => {
-                connection = None;
-                None
-            }
+            Ok(_) | Err(_) => None,
         };
         match receipt {
             Some(receipt) => tally.acked.push(receipt.label_id),
@@ -539,36 +590,22 @@ async fn run_watcher(
 ) -> Tally {
     let mut tally = Tally::default();
     let mut sequence = 0u64;
-    let mut connection = None;
-    let mut due = pace.map(|p| p.first);
+    let mut turns = Turns::new(addr, token, deadline, pace);
     let mut clip: Option<WatchClip> = None;
     let mut batches_left = 0;
     loop {
-        if let (Some(at), Some(pace)) = (due, pace) {
-            tokio::time::sleep_until(at.into()).await;
-            due = Some((at + pace.cycle).max(Instant::now()));
+        match turns.next(&mut tally).await {
+            Turn::Stop => break,
+            Turn::Retry => continue,
+            Turn::Go => {}
         }
-        if Instant::now() >= deadline {
-            break;
-        }
-        let conn = match connection.as_mut() {
-            Some(conn) => conn,
-            None => match Connection::open(addr, &token).await {
-                Ok(conn) => connection.insert(conn),
-                Err(_) => {
-                    tally.errors += 1;
-                    tokio::time::sleep(Duration::from_millis(5)).await;
-                    continue;
-                }
-            },
-        };
         if batches_left == 0 {
             let exclude = clip
                 .as_ref()
                 .map(|c| format!("&exclude={}", c.clip_id))
                 .unwrap_or_default();
             let sent = Instant::now();
-            let answer = conn
+            let answer = turns
                 .send(
                     axum::http::Method::GET,
                     &format!("/api/v1/watch/next?experiment=1{exclude}"),
@@ -588,7 +625,6 @@ async fn run_watcher(
                 Ok(_) => tally.errors += 1,
                 Err(_) => {
                     tally.errors += 1;
-                    connection = None;
                     continue;
                 }
             }
@@ -596,9 +632,6 @@ async fn run_watcher(
         }
         let Some(shown) = clip.as_ref() else {
             tokio::time::sleep(Duration::from_millis(5)).await;
-            continue;
-        };
-        let Some(conn) = connection.as_mut() else {
             continue;
         };
         let now_ms = std::time::SystemTime::now()
@@ -618,7 +651,7 @@ async fn run_watcher(
             .collect();
         let body = serde_json::json!({"presses": presses}).to_string();
         let sent = Instant::now();
-        let answer = conn
+        let answer = turns
             .send(
                 axum::http::Method::POST,
                 &format!("/api/v1/watch/{}/presses", shown.clip_id),
@@ -638,11 +671,7 @@ async fn run_watcher(
                     _ => tally.errors += 1,
                 }
             }
-            Ok(_) => tally.errors += 1,
-            Err(_) => {
-                tally.errors += 1;
-                connection = None;
-            }
+            Ok(_) | Err(_) => tally.errors += 1,
         }
     }
     tally

@@ -28,6 +28,16 @@ async fn upload(
         .await
 }
 
+fn assert_no_simulation_runs(app: &TestApp, experiment: i64) {
+    assert!(
+        !app.app
+            .state
+            .workers
+            .is_running(clicker::domain::ExperimentId(experiment)),
+        "no simulation runs for an external experiment"
+    );
+}
+
 async fn external_experiment(app: &TestApp, name: &str, config: Value) -> i64 {
     let response = app
         .post_json(
@@ -137,13 +147,7 @@ async fn uploaded_gifs_are_paired_uniformly_labelled_by_trainers_and_pulled_back
         ids.contains(&uploaded[0]) && ids.contains(&uploaded[1]),
         "{label}"
     );
-    assert!(
-        !app.app
-            .state
-            .workers
-            .is_running(clicker::domain::ExperimentId(id)),
-        "no simulation runs for an external experiment"
-    );
+    assert_no_simulation_runs(&app, id);
 }
 
 #[tokio::test]
@@ -521,13 +525,7 @@ async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_fr
         .await
         .unwrap();
     assert_eq!(next["clip_id"], second["clip_id"]);
-    assert!(
-        !app.app
-            .state
-            .workers
-            .is_running(clicker::domain::ExperimentId(id)),
-        "no simulation runs for an external experiment"
-    );
+    assert_no_simulation_runs(&app, id);
 }
 
 #[tokio::test]
