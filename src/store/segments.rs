@@ -61,6 +61,30 @@ pub struct NewClientSegment {
     pub clip_meta_json: String,
 }
 
+/// Inserts a client's segment on `conn` (the pool, or an open transaction).
+pub(super) async fn insert_client_segment_on<'e>(
+    conn: impl sqlx::SqliteExecutor<'e>,
+    experiment: ExperimentId,
+    s: &NewClientSegment,
+    now: i64,
+) -> Result<SegmentId, StoreError> {
+    let id: i64 = sqlx::query_scalar(
+        "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
+         data, true_return, clip_key, clip_meta, created_at, source, client_ref)
+         VALUES (?, 0, 0, 0, ?, ?, 0, ?, ?, ?, 'client', ?) RETURNING id",
+    )
+    .bind(experiment.0)
+    .bind(s.length)
+    .bind(&s.data_json)
+    .bind(&s.clip_key)
+    .bind(&s.clip_meta_json)
+    .bind(now)
+    .bind(&s.client_ref)
+    .fetch_one(conn)
+    .await?;
+    Ok(SegmentId(id))
+}
+
 /// A condition on `segments` (experiment bound as `?1`): the segment is not played by a
 /// watch clip.
 const NOT_WATCHED: &str = "AND id NOT IN (SELECT j.value FROM watch_clips w, \
@@ -73,21 +97,7 @@ impl Store {
         s: &NewClientSegment,
     ) -> Result<SegmentId, StoreError> {
         let _write = self.write_gate().await;
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
-             data, true_return, clip_key, clip_meta, created_at, source, client_ref)
-             VALUES (?, 0, 0, 0, ?, ?, 0, ?, ?, ?, 'client', ?) RETURNING id",
-        )
-        .bind(experiment.0)
-        .bind(s.length)
-        .bind(&s.data_json)
-        .bind(&s.clip_key)
-        .bind(&s.clip_meta_json)
-        .bind(now_ms())
-        .bind(&s.client_ref)
-        .fetch_one(self.pool())
-        .await?;
-        Ok(SegmentId(id))
+        insert_client_segment_on(self.pool(), experiment, s, now_ms()).await
     }
 
     /// The segment a client named `client_ref` in `experiment`, if any.

@@ -1,5 +1,6 @@
 //! Evaluative feedback: watch clips of the current policy, the good / bad presses given while watching, and who watched how far.
 
+use super::segments::insert_client_segment_on;
 use super::{now_ms, NewClientSegment, Store, StoreError};
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 
@@ -386,20 +387,7 @@ impl Store {
         let _write = self.write_gate().await;
         let now = now_ms();
         let mut tx = self.pool().begin().await?;
-        let segment_id: i64 = sqlx::query_scalar(
-            "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
-             data, true_return, clip_key, clip_meta, created_at, source, client_ref)
-             VALUES (?, 0, 0, 0, ?, ?, 0, ?, ?, ?, 'client', ?) RETURNING id",
-        )
-        .bind(experiment.0)
-        .bind(segment.length)
-        .bind(&segment.data_json)
-        .bind(&segment.clip_key)
-        .bind(&segment.clip_meta_json)
-        .bind(now)
-        .bind(&segment.client_ref)
-        .fetch_one(&mut *tx)
-        .await?;
+        let segment_id = insert_client_segment_on(&mut *tx, experiment, segment, now).await?;
         let clip_id: i64 = sqlx::query_scalar(
             "INSERT INTO watch_clips (experiment_id, policy_version, h_version, fps, frames,
              steps_per_frame, segment_ids, created_at) VALUES (?, 0, 0, ?, ?, 1, ?, ?) RETURNING id",
@@ -407,12 +395,12 @@ impl Store {
         .bind(experiment.0)
         .bind(fps)
         .bind(segment.length)
-        .bind(format!("[{segment_id}]"))
+        .bind(format!("[{}]", segment_id.0))
         .bind(now)
         .fetch_one(&mut *tx)
         .await?;
         tx.commit().await?;
-        Ok((SegmentId(segment_id), WatchClipId(clip_id)))
+        Ok((segment_id, WatchClipId(clip_id)))
     }
 
     /// The watch clip of `experiment` that plays `segment`, if one does.
