@@ -204,7 +204,7 @@ impl ExperimentWorker {
             self.pull_labels()?;
         }
         if presses {
-            self.pull_presses(Some(PRESSES_PER_STEP))?;
+            progressed |= self.pull_presses(Some(PRESSES_PER_STEP))?;
             if self.should_refit_h() {
                 self.refit_h()?;
                 progressed = true;
@@ -261,8 +261,7 @@ impl ExperimentWorker {
     /// and the usual loop takes over.
     fn run_presses_first(&mut self) -> anyhow::Result<Outcome> {
         let first = self.config.evaluative.presses_first.unwrap_or(0);
-        let mut progressed = false;
-        self.pull_presses(Some(PRESSES_PER_STEP))?;
+        let mut progressed = self.pull_presses(Some(PRESSES_PER_STEP))?;
         let all_in = self.presses_received >= first;
         if !self.h_samples.is_empty()
             && (self.should_refit_h()
@@ -668,8 +667,9 @@ impl ExperimentWorker {
     /// Reads presses that arrived since the last call, at most `limit` of them (`None`:
     /// every one), and credits them to the steps shown before them (Ĥ's samples). The loop
     /// passes a limit: presses arriving faster than they are credited would otherwise keep
-    /// it here, and Ĥ would never be refit.
-    fn pull_presses(&mut self, limit: Option<usize>) -> anyhow::Result<()> {
+    /// it here, and Ĥ would never be refit. True when it stopped at the limit: more may be
+    /// waiting, so the step made progress and the loop should not wait for a wake-up.
+    fn pull_presses(&mut self, limit: Option<usize>) -> anyhow::Result<bool> {
         let window = self
             .learner
             .config()
@@ -687,7 +687,7 @@ impl ExperimentWorker {
                     .presses_after(self.id, self.last_press_id, page as i64),
             )?;
             if rows.is_empty() {
-                return Ok(());
+                return Ok(false);
             }
             left -= rows.len();
             for row in rows {
@@ -714,7 +714,7 @@ impl ExperimentWorker {
                 self.h_samples.pop_front();
             }
         }
-        Ok(())
+        Ok(true)
     }
 
     /// A watch clip's steps, loaded from its segments once and kept for the newest clips.
