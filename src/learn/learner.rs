@@ -190,9 +190,11 @@ fn act_combined(
                     }
                     _ => vec![0.0; *k],
                 };
-                // Without Ĥ, TAMER has no opinion: act uniformly at random.
+                // Without Ĥ there is no opinion to act on: TAMER acts uniformly at random,
+                // control sharing by the policy alone (not by argmax of zeros, action 0).
                 let probs = match (rule, h) {
                     (Combination::Tamer { .. }, None) => vec![1.0 / *k as f32; *k],
+                    (Combination::ControlSharing, None) => evaluative::softmax(logits),
                     _ => evaluative::combined_distribution(rule, beta, logits, hs, &deltas),
                 };
                 let a = if greedy {
@@ -887,6 +889,40 @@ mod tests {
             BetaSchedule::Constant { initial: 1.0 },
         ));
         Learner::new(cfg).unwrap()
+    }
+
+    #[test]
+    fn control_sharing_before_any_press_acts_by_the_policy_not_by_action_0() {
+        // β = 1 would always take argmax Ĥ; with no Ĥ yet there is nothing to take, and a
+        // fresh policy on cartpole pushes both ways.
+        let mut ppo = Ppo::new(
+            4,
+            ActionSpace::Discrete(2),
+            LearnerConfig::for_env("cartpole", 0).ppo,
+            0,
+        )
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let obs: Vec<f32> = (0..4 * 200)
+            .map(|_| rng.gen_range(-0.05f32..0.05))
+            .collect();
+        let batch = act_combined(
+            &mut ppo,
+            None,
+            &FeedbackCounts::default(),
+            Combination::ControlSharing,
+            1.0,
+            &obs,
+            false,
+            &mut rng,
+        )
+        .unwrap();
+        let right = batch
+            .actions
+            .iter()
+            .filter(|a| matches!(a, Action::Discrete(1)))
+            .count();
+        assert!((60..=140).contains(&right), "{right} of 200 pushed right");
     }
 
     #[test]
