@@ -54,8 +54,10 @@ pub struct EvaluativeBench {
     /// 1 frame/s on cartpole, else real time, `fps / clip_stride`).
     pub watch_fps: Option<f32>,
     pub watch_seconds: f32,
-    /// β, constant.
+    /// β: its start, or its constant value.
     pub beta: f32,
+    /// β falls linearly from `beta` to 0 over PPO's budget (else it stays constant).
+    pub beta_decay: bool,
     /// SABL: silence is a weak label from the trainer's estimated feedback rates.
     pub sabl: bool,
     /// TAMER+RL on the MDP reward: PPO's base reward is the env's own plus β·Ĥ.
@@ -74,6 +76,7 @@ impl Default for EvaluativeBench {
             watch_fps: None,
             watch_seconds: 8.0,
             beta: 1.0,
+            beta_decay: false,
             sabl: false,
             env_reward: false,
             presses_first: false,
@@ -217,6 +220,7 @@ pub struct EvaluativeReport {
     pub watch_fps: f32,
     pub watch_seconds: f32,
     pub beta: f32,
+    pub beta_decay: bool,
     pub sabl: bool,
     pub env_reward: bool,
     pub presses_first: bool,
@@ -254,7 +258,7 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
     }
     ensure!(
         options.evaluative.is_none(),
-        "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --sabl, \
+        "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --beta-decay, --sabl, \
          --env-reward and --presses-first apply to --feedback evaluative or both"
     );
     let ppo = parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
@@ -421,6 +425,10 @@ impl EvaluativePlan {
             );
         }
         ensure!(
+            !(settings.beta_decay && rule == Rule::Tamer),
+            "--beta-decay decays Ĥ's weight against PPO's policy; --rule tamer has no PPO to weigh it against"
+        );
+        ensure!(
             settings.beta.is_finite() && settings.beta >= 0.0,
             "--beta must be a number ≥ 0; got {}",
             settings.beta
@@ -457,13 +465,17 @@ impl EvaluativePlan {
             ensure!(steps > 0, "--timesteps must be at least 1");
             cfg.ppo.total_timesteps = usize::try_from(steps).context("--timesteps is too large")?;
         }
-        let mut ev = EvaluativeLearning::new(
-            &options.env,
-            rule.combination(),
+        let beta = if settings.beta_decay {
+            BetaSchedule::Linear {
+                initial: settings.beta,
+                steps: cfg.ppo.total_timesteps as u64,
+            }
+        } else {
             BetaSchedule::Constant {
                 initial: settings.beta,
-            },
-        );
+            }
+        };
+        let mut ev = EvaluativeLearning::new(&options.env, rule.combination(), beta);
         if let Some(credit) = settings.credit {
             ev.credit_shape = credit.shape();
         }
@@ -548,6 +560,7 @@ fn learn_in_memory(
             watch_fps: plan.run.display_fps,
             watch_seconds: plan.settings.watch_seconds,
             beta: plan.settings.beta,
+            beta_decay: plan.settings.beta_decay,
             sabl: plan.settings.sabl,
             env_reward: plan.settings.env_reward,
             presses_first: plan.run.presses_first,
@@ -850,6 +863,11 @@ mod tests {
             ..EvaluativeBench::default()
         };
         assert!(refusal(FeedbackMode::Evaluative, bad).contains("--beta"));
+        let decaying_tamer = EvaluativeBench {
+            beta_decay: true,
+            ..EvaluativeBench::default()
+        };
+        assert!(refusal(FeedbackMode::Evaluative, decaying_tamer).contains("--beta-decay"));
         let mut pendulum = options(
             FeedbackMode::Evaluative,
             Some(EvaluativeBench {

@@ -269,9 +269,12 @@ struct LearnArgs {
     /// Seconds per watched clip [default: 8].
     #[arg(long, allow_negative_numbers = true)]
     watch_seconds: Option<f32>,
-    /// β, the constant weight of Ĥ [default: 1].
+    /// β, the weight of Ĥ (constant, or its start with --beta-decay) [default: 1].
     #[arg(long, allow_negative_numbers = true)]
     beta: Option<f32>,
+    /// β falls linearly from --beta to 0 over PPO's budget instead of staying constant.
+    #[arg(long)]
+    beta_decay: bool,
     /// SABL: learn the trainer's feedback rates and read silence as a weak label.
     #[arg(long)]
     sabl: bool,
@@ -297,6 +300,7 @@ impl LearnArgs {
             || self.watch_fps.is_some()
             || self.watch_seconds.is_some()
             || self.beta.is_some()
+            || self.beta_decay
             || self.sabl
             || self.env_reward
             || self.presses_first;
@@ -309,6 +313,7 @@ impl LearnArgs {
                 watch_fps: self.watch_fps,
                 watch_seconds: self.watch_seconds.unwrap_or(defaults.watch_seconds),
                 beta: self.beta.unwrap_or(defaults.beta),
+                beta_decay: self.beta_decay,
                 sabl: self.sabl,
                 env_reward: self.env_reward,
                 presses_first: self.presses_first,
