@@ -50,12 +50,42 @@ const CLIPS_CACHED: usize = 16;
 /// Most credited states PPO is cloned on when presses come first.
 const DISTIL_STATES: usize = 20_000;
 
-/// The steps of a watch clip, in playing order, and the presses given on it per trainer.
+/// The steps of a watch clip, in playing order, and (with SABL) the presses given on it per
+/// trainer.
 struct WatchedClip {
     observations: Vec<Vec<f32>>,
     actions: Vec<Vec<f32>>,
     steps_per_frame: usize,
     presses: HashMap<TrainerId, Vec<PressEvent>>,
+}
+
+impl WatchedClip {
+    /// Presses kept per trainer on one clip: SABL only asks which steps a trainer's presses
+    /// covered, so a trainer pressing without pause on one clip must not grow the list
+    /// without bound (four a frame is more than anyone presses).
+    fn presses_kept(&self) -> usize {
+        4 * self
+            .observations
+            .len()
+            .div_ceil(self.steps_per_frame.max(1))
+            .max(16)
+    }
+
+    /// Keeps `event` for SABL's coverage of `trainer`'s silence, unless the trainer already
+    /// has a press that covers the same steps (same frame, sign and playback rate) or has
+    /// reached [`WatchedClip::presses_kept`].
+    fn keep_for_silence(&mut self, trainer: TrainerId, event: PressEvent) {
+        let cap = self.presses_kept();
+        let kept = self.presses.entry(trainer).or_default();
+        let same = |p: &PressEvent| {
+            p.frame == event.frame
+                && p.value.signum() == event.value.signum()
+                && p.display_fps.to_bits() == event.display_fps.to_bits()
+        };
+        if kept.len() < cap && !kept.iter().any(same) {
+            kept.push(event);
+        }
+    }
 }
 
 /// The state of one experiment's worker, driven one step at a time.
@@ -677,6 +707,7 @@ impl ExperimentWorker {
             .as_ref()
             .context("an evaluative experiment has an evaluative learner")?
             .window();
+        let sabl = self.config.evaluative.silence == SilenceModel::Sabl;
         let mut left = limit.unwrap_or(usize::MAX);
         while left > 0 {
             let page = left.min(PRESS_PAGE);
@@ -707,7 +738,9 @@ impl ExperimentWorker {
                     std::slice::from_ref(&event),
                     window,
                 );
-                clip.presses.entry(row.trainer_id).or_default().push(event);
+                if sabl {
+                    clip.keep_for_silence(row.trainer_id, event);
+                }
                 self.h_samples.extend(samples);
             }
             while self.h_samples.len() > H_SAMPLES {
@@ -1068,4 +1101,64 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
 /// Runs a database call from the worker's own (non-runtime) thread.
 fn block_on<T>(ctx: &WorkerContext, f: impl Future<Output = T>) -> T {
     ctx.runtime.block_on(f)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::evaluative::CreditWindow;
+
+    fn clip(steps: usize) -> WatchedClip {
+        WatchedClip {
+            observations: vec![vec![0.0; 4]; steps],
+            actions: vec![vec![0.0]; steps],
+            steps_per_frame: 1,
+            presses: HashMap::new(),
+        }
+    }
+
+    fn press(id: u64, frame: usize, value: f32) -> PressEvent {
+        PressEvent {
+            id,
+            frame,
+            value,
+            display_fps: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_trainer_pressing_without_pause_on_one_clip_keeps_a_bounded_list_covering_the_same_steps() {
+        let (mut kept, mut all) = (clip(40), Vec::new());
+        let trainer = TrainerId(7);
+        for i in 0..10_000u64 {
+            let event = press(
+                i,
+                (i as usize * 7) % 40,
+                if i % 3 == 0 { -1.0 } else { 1.0 },
+            );
+            kept.keep_for_silence(trainer, event.clone());
+            all.push(event);
+        }
+        let list = &kept.presses[&trainer];
+        assert!(list.len() <= kept.presses_kept(), "{} kept", list.len());
+        // Each (frame, sign) once: 40 frames × 2 signs at most.
+        assert!(list.len() <= 80, "{} kept", list.len());
+        let window = CreditWindow {
+            from_s: 4.0,
+            to_s: 0.2,
+            shape: crate::config::CreditShape::Uniform,
+        };
+        assert_eq!(
+            covered_steps(40, 1, list, window),
+            covered_steps(40, 1, &all, window)
+        );
+        // Distinct presses beyond the cap are dropped, not grown into.
+        let mut flooded = clip(4);
+        for i in 0..1_000u64 {
+            let mut event = press(i, 0, 1.0);
+            event.display_fps = 1.0 + i as f32 * 0.01;
+            flooded.keep_for_silence(trainer, event);
+        }
+        assert_eq!(flooded.presses[&trainer].len(), flooded.presses_kept());
+    }
 }
