@@ -320,6 +320,37 @@ impl Store {
             .collect())
     }
 
+    /// The (clip, trainer, frames watched) of the given clips only, by clip then trainer: what
+    /// the worker reads for SABL each refit, which must not grow with every view ever made.
+    pub async fn views_of_clips(
+        &self,
+        clips: &[WatchClipId],
+    ) -> Result<Vec<(WatchClipId, TrainerId, i64)>, StoreError> {
+        if clips.is_empty() {
+            return Ok(Vec::new());
+        }
+        // A JSON array of integers, for json_each.
+        let ids = format!(
+            "[{}]",
+            clips
+                .iter()
+                .map(|c| c.0.to_string())
+                .collect::<Vec<_>>()
+                .join(",")
+        );
+        let rows: Vec<(i64, i64, i64)> = sqlx::query_as(
+            "SELECT clip_id, trainer_id, frames_watched FROM watch_views
+             WHERE clip_id IN (SELECT value FROM json_each(?)) ORDER BY clip_id, trainer_id",
+        )
+        .bind(ids)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(c, t, n)| (WatchClipId(c), TrainerId(t), n))
+            .collect())
+    }
+
     pub async fn count_presses(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
         sqlx::query_scalar("SELECT COUNT(*) FROM presses WHERE experiment_id = ?")
             .bind(experiment.0)
@@ -654,6 +685,13 @@ mod tests {
         // Frames watched only grows: 31 from alice's press on frame 30, not her later 12.
         let views = s.watch_views(f.experiment).await.unwrap();
         assert_eq!(views, vec![(c, f.alice, 31), (c, f.bob, 5)]);
+        assert_eq!(s.views_of_clips(&[c]).await.unwrap(), views);
+        assert!(s
+            .views_of_clips(&[WatchClipId(c.0 + 1000)])
+            .await
+            .unwrap()
+            .is_empty());
+        assert!(s.views_of_clips(&[]).await.unwrap().is_empty());
         let by_word = s.press_counts_by_word(f.experiment).await.unwrap();
         assert_eq!(
             by_word,

@@ -844,7 +844,8 @@ impl ExperimentWorker {
             .clone()
             .context("an evaluative experiment has an evaluative learner")?;
         let window = ev.window();
-        let views = block_on(&self.ctx, self.ctx.store.watch_views(self.id))?;
+        let cached: Vec<WatchClipId> = self.clip_order.iter().copied().collect();
+        let views = block_on(&self.ctx, self.ctx.store.views_of_clips(&cached))?;
         let mut tallies: HashMap<TrainerId, FeedbackTally> = HashMap::new();
         let mut per_view = Vec::new();
         for (clip_id, trainer, frames_watched) in views {
