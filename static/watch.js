@@ -498,10 +498,12 @@
   }
   for (const b of el.controls) b.addEventListener('click', () => control(b.dataset.control));
 
-  // Back online after a stutter: send what waits now instead of at the end of a backoff.
+  // Back online after a stutter: send what waits, and fetch the next clip, now instead of
+  // at the end of a backoff (the render loop fetches as soon as `pollAt` has passed).
   window.addEventListener('online', () => {
     retryAt = 0;
     backoff = FLUSH_MS;
+    pollAt = 0;
     flushSoon();
   });
   window.addEventListener('pagehide', flushOnExit);
