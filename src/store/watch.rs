@@ -153,6 +153,13 @@ fn clip_from(r: ClipTuple) -> Result<WatchClipRow, StoreError> {
     })
 }
 
+/// (clip, trainer, frames watched) rows as ids.
+fn views_from(rows: Vec<(i64, i64, i64)>) -> Vec<(WatchClipId, TrainerId, i64)> {
+    rows.into_iter()
+        .map(|(c, t, n)| (WatchClipId(c), TrainerId(t), n))
+        .collect()
+}
+
 type PressTuple = (i64, i64, i64, i64, String, f64, f64, Option<i64>, i64);
 
 fn press_from(r: PressTuple) -> PressRow {
@@ -314,10 +321,7 @@ impl Store {
         .bind(experiment.0)
         .fetch_all(self.pool())
         .await?;
-        Ok(rows
-            .into_iter()
-            .map(|(c, t, n)| (WatchClipId(c), TrainerId(t), n))
-            .collect())
+        Ok(views_from(rows))
     }
 
     /// The (clip, trainer, frames watched) of the given clips only, by clip then trainer: what
@@ -345,10 +349,7 @@ impl Store {
         .bind(ids)
         .fetch_all(self.pool())
         .await?;
-        Ok(rows
-            .into_iter()
-            .map(|(c, t, n)| (WatchClipId(c), TrainerId(t), n))
-            .collect())
+        Ok(views_from(rows))
     }
 
     pub async fn count_presses(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
