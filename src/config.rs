@@ -193,7 +193,7 @@ pub struct ExperimentConfig {
     /// the same points of training in every run, so a run with a simulated teacher is
     /// reproducible from its seed (benchmarks). People should not wait on this: off by default.
     pub lockstep_labels: bool,
-    /// PPO iterations between evaluations on the true reward.
+    /// PPO iterations (with TAMER alone, Ĥ refits) between evaluations on the true reward.
     pub eval_every_iterations: u64,
     /// Episodes per periodic evaluation.
     pub eval_episodes: usize,

@@ -494,6 +494,25 @@ async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
         .await
         .unwrap()
         .is_some());
+    // The agent acts only in the watched clips: their steps are its environment steps, and
+    // every other Ĥ refit (eval_every_iterations = 2) evaluates it, so the dashboard's
+    // true-return curve follows it while the presses come, not only once they are in.
+    let returns = store
+        .metric_series(EXPERIMENT, "mean_true_return", 100)
+        .await
+        .unwrap();
+    let before_the_end = &returns[..returns.len().saturating_sub(1)];
+    assert!(
+        before_the_end.len() >= 2,
+        "evaluated only {} times before the end",
+        before_the_end.len()
+    );
+    assert!(
+        returns.windows(2).all(|w| w[0].env_steps < w[1].env_steps) && returns[0].env_steps > 0,
+        "evaluations at {:?}",
+        returns.iter().map(|p| p.env_steps).collect::<Vec<_>>()
+    );
+    assert_eq!(experiment.env_steps, returns[returns.len() - 1].env_steps);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

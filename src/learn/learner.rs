@@ -435,8 +435,19 @@ impl Learner {
 
     /// Plays one watch clip: the next `steps` steps of the acting policy (the combination
     /// rule, sampling) in an episode of the namesake task that goes on from clip to clip, as
-    /// if the agent played continuously; a new episode starts when one ends.
+    /// if the agent played continuously; a new episode starts when one ends. A learner that
+    /// trains no policy (TAMER alone) acts only in these clips, so their steps are its
+    /// environment steps; PPO's budget counts only its own rollouts.
     pub fn watch_clip(&mut self, steps: usize) -> Result<Segment> {
+        let acts_only_when_watched = !self.uses_ppo();
+        let seg = self.play_watch_clip(steps)?;
+        if acts_only_when_watched {
+            self.env_steps += seg.len();
+        }
+        Ok(seg)
+    }
+
+    fn play_watch_clip(&mut self, steps: usize) -> Result<Segment> {
         let (mut obs, mut episode_steps) = match self.watch_obs.take() {
             Some(state) => state,
             None => (self.watch_env.reset(self.watch_seeds.next_u64()), 0),
@@ -476,7 +487,7 @@ impl Learner {
             .evaluative
             .as_mut()
             .map(|ev| std::mem::replace(&mut ev.combination, rule));
-        let seg = self.watch_clip(steps);
+        let seg = self.play_watch_clip(steps);
         if let (Some(old), Some(ev)) = (saved, self.cfg.evaluative.as_mut()) {
             ev.combination = old;
         }

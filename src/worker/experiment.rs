@@ -826,6 +826,16 @@ impl ExperimentWorker {
             ),
         )?;
         self.record_metric("h_train_loss", report.loss as f64)?;
+        // TAMER alone has no PPO iterations to count: Ĥ's refits pace its evaluations, so
+        // the dashboard's true return follows the agent as the presses teach it.
+        if !self.learner.uses_ppo()
+            && (version as u64).is_multiple_of(self.config.eval_every_iterations.max(1))
+        {
+            let eval = self
+                .learner
+                .evaluate(self.config.eval_episodes, self.config.seed + version as u64)?;
+            self.record_metric("mean_true_return", eval.mean_return as f64)?;
+        }
         self.record_progress()?;
         tracing::debug!(experiment = %self.id, version, samples = report.samples, loss = report.loss, "Ĥ refit");
         Ok(())
