@@ -208,6 +208,20 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
         .unwrap();
     assert_eq!(mixed, json!({"accepted": 1, "duplicates": 1}));
     assert_eq!(app.store().count_presses(experiment).await.unwrap(), 4);
+    // The experiment's API answer counts them: an evaluative experiment's progress.
+    let shown: Value = app
+        .get(
+            &format!("/api/v1/experiments/{}", experiment.0),
+            Some(&token),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        (shown["presses"].clone(), shown["labels"].clone()),
+        (json!(4), json!(0))
+    );
 }
 
 #[tokio::test]

@@ -423,6 +423,9 @@ pub struct ExperimentJson {
     #[schema(example = "running")]
     pub status: &'static str,
     pub labels: i64,
+    /// Good / bad presses given on `/watch` (0 for an experiment of pairs only); an
+    /// evaluative experiment's `total_labels` counts these.
+    pub presses: i64,
     pub tasks_open: i64,
     pub reward_model_version: i64,
     pub policy_version: i64,
@@ -463,6 +466,7 @@ pub(super) async fn experiment_json(
     admin: bool,
 ) -> Result<ExperimentJson, AppError> {
     let labels = state.store.count_labels(row.id).await?;
+    let presses = state.store.count_presses(row.id).await?;
     let queued = state.store.count_open_tasks(row.id).await?;
     let admin = if admin {
         let metric = |name: &'static str| async move {
@@ -499,6 +503,7 @@ pub(super) async fn experiment_json(
         env: row.env_id.clone(),
         status: row.status.as_str(),
         labels,
+        presses,
         tasks_open: queued,
         reward_model_version: row.reward_model_version,
         policy_version: row.policy_version,
