@@ -751,6 +751,33 @@ async fn a_cookie_session_may_press_from_our_pages_but_not_from_another_site() {
 }
 
 #[tokio::test]
+async fn a_tamer_experiments_clips_are_captioned_as_played_on_h_not_by_a_policy_version() {
+    let app = TestApp::spawn().await;
+    let tamer = app.experiment_with("tamer", FeedbackMode::Evaluative).await;
+    let both = app.experiment_with("both", FeedbackMode::Both).await;
+    let session = app.admin_session().await;
+    for (experiment, shown, not_shown) in [
+        (tamer, "acting on Ĥ (TAMER), segment", "policy v"),
+        (both, "policy v1, segment", "acting on Ĥ"),
+    ] {
+        app.seed_watch_clip(experiment, 1, 10.0).await;
+        let html = app
+            .get_page(
+                &format!("/admin/experiments/{experiment}"),
+                Some(&session.cookie),
+            )
+            .await
+            .text()
+            .await
+            .unwrap();
+        assert!(
+            html.contains(shown) && !html.contains(not_shown),
+            "{experiment}: {html}"
+        );
+    }
+}
+
+#[tokio::test]
 async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each_feedback() {
     let app = TestApp::spawn().await;
     let experiment = app.experiment_with("watch", FeedbackMode::Both).await;

@@ -457,16 +457,30 @@ async fn experiment_page(
     let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .unwrap_or_else(|_| row.config_json.clone());
+    // TAMER alone (presses only; with pairs too the worker shapes PPO instead) never trains
+    // PPO: its clips are played on Ĥ, not by "policy v0".
+    let tamer_alone = config.feedback == crate::config::FeedbackMode::Evaluative
+        && matches!(
+            config.evaluative.combination,
+            crate::config::Combination::Tamer { .. }
+        );
     let clips = store
         .newest_policy_clips(id, CLIPS_SHOWN)
         .await?
         .into_iter()
         .map(|c| ClipView {
             url: format!("/clips/{}.gif", c.clip_key),
-            caption: format!(
-                "policy v{}, segment {}: true return {:.1}",
-                c.policy_version, c.segment_id, c.true_return
-            ),
+            caption: if tamer_alone {
+                format!(
+                    "acting on Ĥ (TAMER), segment {}: true return {:.1}",
+                    c.segment_id, c.true_return
+                )
+            } else {
+                format!(
+                    "policy v{}, segment {}: true return {:.1}",
+                    c.policy_version, c.segment_id, c.true_return
+                )
+            },
         })
         .collect();
     let trainers = store
