@@ -222,6 +222,18 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
         (shown["presses"].clone(), shown["labels"].clone()),
         (json!(4), json!(0))
     );
+    let session = app.admin_session().await;
+    let overview = app
+        .get_page("/admin", Some(&session.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        overview.contains("<th class=\"num\">Presses</th>")
+            && overview.contains("<td class=\"num\">4</td>"),
+        "{overview}"
+    );
 }
 
 #[tokio::test]

@@ -253,6 +253,8 @@ struct ExperimentCard {
     env: String,
     status: &'static str,
     labels: i64,
+    /// Good / bad presses on `/watch`.
+    presses: i64,
     labels_last_hour: i64,
     open_tasks: i64,
     leases: i64,
@@ -423,6 +425,7 @@ async fn experiment_card(
         env: row.env_id.clone(),
         status: row.status.as_str(),
         labels: store.count_labels(row.id).await?,
+        presses: store.count_presses(row.id).await?,
         labels_last_hour: store.count_labels_since(row.id, now - hour).await?,
         open_tasks: store.count_open_tasks(row.id).await?,
         leases: store.count_live_leases(row.id, now).await?,
