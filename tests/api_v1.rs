@@ -945,6 +945,7 @@ async fn metrics_are_prometheus_text_and_counts_move() {
     }
     for family in [
         "clicker_labels_total",
+        "clicker_presses_total",
         "clicker_tasks_open",
         "clicker_leases_active",
         "clicker_env_steps",
@@ -957,6 +958,10 @@ async fn metrics_are_prometheus_text_and_counts_move() {
     }
     let default = "experiment=\"1\"";
     assert_eq!(sample(&text, "clicker_labels_total", &[default]), Some(0.0));
+    assert_eq!(
+        sample(&text, "clicker_presses_total", &[default]),
+        Some(0.0)
+    );
     assert_eq!(sample(&text, "clicker_tasks_open", &[default]), Some(1.0));
     assert_eq!(
         sample(&text, "clicker_leases_active", &[default]),

@@ -234,6 +234,12 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
             && overview.contains("<td class=\"num\">4</td>"),
         "{overview}"
     );
+    let scraped = app.get("/metrics", None).await.text().await.unwrap();
+    let line = format!(
+        "clicker_presses_total{{experiment=\"{}\",name=\"graded\"}} 4",
+        experiment.0
+    );
+    assert!(scraped.contains(&line), "{scraped}");
 }
 
 #[tokio::test]

@@ -192,12 +192,18 @@ async fn metrics(
 ) -> Result<Response, AppError> {
     let experiments = state.store.experiment_gauges().await?;
     let mut out = String::new();
-    let gauges: [Gauge; 6] = [
+    let gauges: [Gauge; 7] = [
         (
             "clicker_labels_total",
             "counter",
             "Labels stored for the experiment.",
             |g| g.labels as f64,
+        ),
+        (
+            "clicker_presses_total",
+            "counter",
+            "Good / bad presses stored for the experiment.",
+            |g| g.presses as f64,
         ),
         (
             "clicker_tasks_open",
@@ -214,7 +220,7 @@ async fn metrics(
         (
             "clicker_env_steps",
             "counter",
-            "Environment steps the policy has trained for.",
+            "Environment steps the policy has trained for (TAMER alone: acted in watched clips).",
             |g| g.env_steps as f64,
         ),
         (

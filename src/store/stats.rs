@@ -9,6 +9,8 @@ pub struct ExperimentGauges {
     pub id: ExperimentId,
     pub name: String,
     pub labels: i64,
+    /// Good / bad presses on `/watch`.
+    pub presses: i64,
     pub tasks_open: i64,
     /// Leases not yet expired.
     pub leases_active: i64,
@@ -17,7 +19,7 @@ pub struct ExperimentGauges {
     pub reward_model_version: i64,
 }
 
-type Row = (i64, String, i64, i64, i64, i64, i64, i64);
+type Row = (i64, String, i64, i64, i64, i64, i64, i64, i64);
 
 impl Store {
     /// Every experiment's gauges, by id.
@@ -25,6 +27,7 @@ impl Store {
         let rows: Vec<Row> = sqlx::query_as(
             "SELECT e.id, e.name,
                  (SELECT COUNT(*) FROM labels l WHERE l.experiment_id = e.id),
+                 (SELECT COUNT(*) FROM presses p WHERE p.experiment_id = e.id),
                  (SELECT COUNT(*) FROM tasks t WHERE t.experiment_id = e.id
                       AND t.labels_count < t.redundancy AND t.gold_choice IS NULL),
                  (SELECT COUNT(*) FROM leases s JOIN tasks t ON t.id = s.task_id
@@ -41,11 +44,12 @@ impl Store {
                 id: ExperimentId(r.0),
                 name: r.1,
                 labels: r.2,
-                tasks_open: r.3,
-                leases_active: r.4,
-                env_steps: r.5,
-                policy_version: r.6,
-                reward_model_version: r.7,
+                presses: r.3,
+                tasks_open: r.4,
+                leases_active: r.5,
+                env_steps: r.6,
+                policy_version: r.7,
+                reward_model_version: r.8,
             })
             .collect())
     }
