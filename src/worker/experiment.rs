@@ -797,11 +797,16 @@ impl ExperimentWorker {
     /// Refits Ĥ on the credited presses (plus, with SABL, each trainer's silence on the
     /// cached clips), saves it as the next version, and records its loss.
     fn refit_h(&mut self) -> anyhow::Result<()> {
-        let mut samples: Vec<HSample> = self.h_samples.iter().cloned().collect();
-        if self.config.evaluative.silence == SilenceModel::Sabl {
-            samples.extend(self.silence_samples()?);
-        }
-        let report = self.learner.fit_h(&samples)?;
+        // Up to H_SAMPLES credited steps: fit on them in place rather than on a copy, which
+        // cost a second allocation per sample at every refit.
+        let report = if self.config.evaluative.silence == SilenceModel::Sabl {
+            let silence = self.silence_samples()?;
+            let mut samples: Vec<HSample> = self.h_samples.iter().cloned().collect();
+            samples.extend(silence);
+            self.learner.fit_h(&samples)?
+        } else {
+            self.learner.fit_h(self.h_samples.make_contiguous())?
+        };
         self.presses_at_last_fit = self.presses_received;
         let version = self.learner.h_version();
         let bytes = self
