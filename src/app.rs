@@ -67,7 +67,11 @@ impl App {
         if state.config.start_workers {
             start_workers(&state).await?;
         }
-        let housekeeping = tokio::spawn(housekeeping(store.clone()));
+        let housekeeping = tokio::spawn(housekeeping(
+            store.clone(),
+            state.clips.clone(),
+            state.config.clip_cache_mb.saturating_mul(1024 * 1024),
+        ));
         let (tx, rx) = oneshot::channel::<()>();
         let router = http::router(state.clone());
         let server = tokio::spawn(async move {
@@ -162,10 +166,22 @@ impl App {
 
 /// Every minute: drops expired leases and sessions, so neither table grows without bound
 /// (expired rows already hold nothing back; the lease query ignores them).
-async fn housekeeping(store: Store) {
+async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_budget_bytes: u64) {
     let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
     loop {
         every.tick().await;
+        match http::clips::prune(&store, &clips, clip_budget_bytes).await {
+            Ok(p) if p.removed > 0 => {
+                tracing::info!(
+                    removed = p.removed,
+                    freed_bytes = p.removed_bytes,
+                    kept_bytes = p.kept_bytes,
+                    "clip cache pruned"
+                )
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!(error = %e, "cannot prune the clip cache"),
+        }
         if let Err(e) = store.delete_expired_leases().await {
             tracing::warn!(error = %e, "cannot delete expired leases");
         }

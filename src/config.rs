@@ -54,6 +54,10 @@ pub struct Config {
     pub ip_requests_per_s: u32,
     /// Requests one IP may send at once above the sustained rate.
     pub ip_burst: u32,
+    /// Disk budget of the clip directory, in MiB (0: none). Clips of built-in environments
+    /// are a cache of the database: past the budget the oldest are deleted and drawn again
+    /// if asked for. A client's uploads are never deleted.
+    pub clip_cache_mb: u64,
     /// Settings of the default experiment when it is first created.
     pub default_experiment: ExperimentConfig,
 }
@@ -74,6 +78,7 @@ impl Default for Config {
             trainer_burst: 200,
             ip_requests_per_s: 20,
             ip_burst: 60,
+            clip_cache_mb: 2048,
             default_experiment: ExperimentConfig::default(),
         }
     }
@@ -94,6 +99,7 @@ pub struct FileConfig {
     pub trainer_burst: Option<u32>,
     pub ip_requests_per_s: Option<u32>,
     pub ip_burst: Option<u32>,
+    pub clip_cache_mb: Option<u64>,
 }
 
 impl FileConfig {
@@ -138,6 +144,9 @@ impl FileConfig {
         }
         if let Some(v) = self.ip_burst {
             config.ip_burst = v;
+        }
+        if let Some(v) = self.clip_cache_mb {
+            config.clip_cache_mb = v;
         }
     }
 }
@@ -687,6 +696,16 @@ impl EvaluativeConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_config_file_sets_the_clip_budget_and_refuses_unknown_keys() {
+        let file: FileConfig = toml::from_str("clip_cache_mb = 10\nip_burst = 3").expect("parses");
+        let mut config = Config::default();
+        assert_eq!(config.clip_cache_mb, 2048);
+        file.apply(&mut config);
+        assert_eq!((config.clip_cache_mb, config.ip_burst), (10, 3));
+        assert!(toml::from_str::<FileConfig>("clip_cache = 10").is_err());
+    }
 
     #[test]
     fn every_combination_rule_reads_from_an_experiments_json_and_unknown_ones_are_refused() {

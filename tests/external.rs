@@ -689,3 +689,73 @@ async fn with_both_kinds_the_clips_uploaded_for_watch_are_never_paired() {
     assert_eq!(status, StatusCode::CONFLICT);
     assert!(message.contains("/watch"), "{message}");
 }
+
+#[tokio::test]
+async fn past_its_disk_budget_the_clip_cache_drops_drawable_clips_and_never_an_upload() {
+    let app = TestApp::spawn().await;
+    let external = external_experiment(&app, "uploads", json!({})).await;
+    let meta = json!({"frames": 4, "fps": 10.0, "width": 32, "height": 24});
+    let response = upload(
+        &app,
+        external,
+        ADMIN_TOKEN,
+        &filmstrip(2, 2, 32, 24),
+        Some(&meta),
+    )
+    .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let body: Value = response.json().await.unwrap();
+    let uploaded = body["clip_url"].as_str().unwrap().to_string();
+    let uploaded_key = uploaded
+        .trim_start_matches("/clips/")
+        .trim_end_matches(".png");
+    // The upload is the oldest file, so the first one the pruning would take.
+    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    let builtin = app
+        .experiment_with("drawn", clicker::config::FeedbackMode::Evaluative)
+        .await;
+    let (clip, _) = app.seed_watch_clip(builtin, 2, 10.0).await;
+    let store = app.store();
+    let row = store.watch_clip(clip).await.unwrap().unwrap();
+    let mut drawn = Vec::new();
+    for id in &row.segment_ids {
+        let key = store.segment(*id).await.unwrap().unwrap().clip_key;
+        let bytes = app
+            .get(&format!("/clips/{key}.png"), None)
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        drawn.push((key, bytes));
+    }
+    let clips = app.app.state.clips.clone();
+
+    let untouched = clicker::http::clips::prune(store, &clips, 0).await.unwrap();
+    assert_eq!(untouched.removed, 0, "no budget, no pruning");
+    let roomy = clicker::http::clips::prune(store, &clips, 1 << 30)
+        .await
+        .unwrap();
+    assert_eq!(roomy.removed, 0, "within the budget nothing goes");
+
+    let pruned = clicker::http::clips::prune(store, &clips, 1).await.unwrap();
+    assert_eq!(pruned.removed, drawn.len(), "{pruned:?}");
+    assert!(
+        clips.exists(uploaded_key, "png"),
+        "a client's upload is never deleted"
+    );
+    assert_eq!(
+        pruned.kept_bytes,
+        app.get(&uploaded, None).await.bytes().await.unwrap().len() as u64,
+        "only the upload is left"
+    );
+    for (key, bytes) in &drawn {
+        assert!(!clips.exists(key, "png"));
+        let again = app.get(&format!("/clips/{key}.png"), None).await;
+        assert_eq!(again.status(), StatusCode::OK);
+        assert_eq!(
+            &again.bytes().await.unwrap(),
+            bytes,
+            "drawn again byte for byte"
+        );
+    }
+}

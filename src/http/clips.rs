@@ -105,3 +105,52 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
     .map_err(|e| AppError::Internal(anyhow::anyhow!("clip drawing panicked: {e}")))?
     .map_err(AppError::Internal)
 }
+
+/// What one pass of [`prune`] did.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Pruned {
+    pub removed: usize,
+    pub removed_bytes: u64,
+    /// Bytes of clip files left.
+    pub kept_bytes: u64,
+}
+
+/// Keeps the clip directory within `budget_bytes` (0: no budget): once over it, deletes the
+/// least recently written clips that [`redraw`] can bring back — filmstrips and GIFs of
+/// built-in environments — until the files fit in nine tenths of it. A client's uploads
+/// exist nowhere else and are never deleted, so they alone may keep it over budget.
+pub async fn prune(
+    store: &crate::store::Store,
+    clips: &render::ClipStore,
+    budget_bytes: u64,
+) -> anyhow::Result<Pruned> {
+    if budget_bytes == 0 {
+        return Ok(Pruned::default());
+    }
+    let listing = clips.clone();
+    let mut files = tokio::task::spawn_blocking(move || listing.stored_clips()).await??;
+    let mut total: u64 = files.iter().map(|f| f.bytes).sum();
+    let mut pruned = Pruned::default();
+    if total > budget_bytes {
+        let target = budget_bytes / 10 * 9;
+        files.sort_by_key(|f| f.modified);
+        for file in &files {
+            if total <= target {
+                break;
+            }
+            if !matches!(file.ext.as_str(), "png" | "gif")
+                || !store
+                    .clip_is_redrawable(&file.key, super::EXTERNAL_ENV)
+                    .await?
+            {
+                continue;
+            }
+            clips.remove(&file.key, &file.ext)?;
+            total -= file.bytes;
+            pruned.removed += 1;
+            pruned.removed_bytes += file.bytes;
+        }
+    }
+    pruned.kept_bytes = total;
+    Ok(pruned)
+}

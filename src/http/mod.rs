@@ -4,7 +4,7 @@ mod admin_ops;
 mod api;
 mod api_admin;
 mod auth;
-mod clips;
+pub mod clips;
 mod crowd;
 mod dashboard;
 mod error;

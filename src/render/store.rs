@@ -153,6 +153,53 @@ impl ClipStore {
     }
 }
 
+/// A clip file as the cache's pruning sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredClip {
+    pub key: String,
+    pub ext: String,
+    pub bytes: u64,
+    pub modified: std::time::SystemTime,
+}
+
+impl ClipStore {
+    /// Every clip file of the directory (not the temporary files of writes under way), in
+    /// no particular order.
+    pub fn stored_clips(&self) -> Result<Vec<StoredClip>, ClipStoreError> {
+        let mut out = Vec::new();
+        for entry in fs::read_dir(&self.dir)? {
+            let entry = entry?;
+            let name = entry.file_name();
+            let Some((key, ext)) = name.to_str().and_then(|n| n.rsplit_once('.')) else {
+                continue;
+            };
+            if !valid_key(key) || !valid_ext(ext) {
+                continue;
+            }
+            let Ok(meta) = entry.metadata() else {
+                continue; // removed meanwhile
+            };
+            if meta.is_file() {
+                out.push(StoredClip {
+                    key: key.to_string(),
+                    ext: ext.to_string(),
+                    bytes: meta.len(),
+                    modified: meta.modified()?,
+                });
+            }
+        }
+        Ok(out)
+    }
+
+    /// Deletes a clip file; one already gone is no error.
+    pub fn remove(&self, key: &str, ext: &str) -> Result<(), ClipStoreError> {
+        match fs::remove_file(self.path(key, ext)?) {
+            Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e.into()),
+            _ => Ok(()),
+        }
+    }
+}
+
 /// A clip file is there and not empty.
 fn stored(path: &Path) -> bool {
     fs::metadata(path).is_ok_and(|m| m.is_file() && m.len() > 0)

@@ -179,6 +179,25 @@ impl Store {
         Ok(row.map(from_row))
     }
 
+    /// Whether the clip file `key` can be drawn again from the database: some segment has it
+    /// and every segment that has it belongs to an experiment of a built-in environment
+    /// (`external_env` names the one whose clips exist only as a client uploaded them).
+    pub async fn clip_is_redrawable(
+        &self,
+        key: &str,
+        external_env: &str,
+    ) -> Result<bool, StoreError> {
+        let (segments, external): (i64, Option<i64>) = sqlx::query_as(
+            "SELECT COUNT(*), SUM(e.env_id = ?) FROM segments s
+             JOIN experiments e ON e.id = s.experiment_id WHERE s.clip_key = ?",
+        )
+        .bind(external_env)
+        .bind(key)
+        .fetch_one(self.pool())
+        .await?;
+        Ok(segments > 0 && external == Some(0))
+    }
+
     /// Up to `limit` segments of an experiment spread over its history (for evaluating the
     /// reward model). The order is a fixed hash of the id, not `random()`, so a benchmark
     /// run reports the same figure when it is repeated.
