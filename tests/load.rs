@@ -2,8 +2,13 @@
 
 use clicker::bench_serve::{serve, ServeBenchOptions};
 
+/// One load run at a time: run side by side on two cores, each starves the others' niced
+/// workers (the presses run once saw no Ĥ refit in its 3 s while the labelling runs went on).
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn many_trainers_labelling_at_once_lose_nothing_and_get_no_errors() {
+    let _machine = ONE_AT_A_TIME.lock().await;
     let report = serve(ServeBenchOptions {
         trainers: 40,
         seconds: 3.0,
@@ -30,6 +35,7 @@ async fn many_trainers_labelling_at_once_lose_nothing_and_get_no_errors() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn paced_trainers_offer_the_rate_asked_and_no_more() {
+    let _machine = ONE_AT_A_TIME.lock().await;
     // 20 trainers at 100 labels/s together: one label every 200 ms each, far below what
     // the server can take, so the count is set by the pacing.
     let report = serve(ServeBenchOptions {
@@ -58,6 +64,7 @@ async fn paced_trainers_offer_the_rate_asked_and_no_more() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn many_trainers_pressing_on_watch_clips_at_once_lose_nothing_and_get_no_errors() {
+    let _machine = ONE_AT_A_TIME.lock().await;
     let report = serve(ServeBenchOptions {
         trainers: 40,
         seconds: 3.0,
