@@ -131,10 +131,11 @@ pub async fn prune(
     let mut files = tokio::task::spawn_blocking(move || listing.stored_clips()).await??;
     let mut total: u64 = files.iter().map(|f| f.bytes).sum();
     let mut pruned = Pruned::default();
+    let mut doomed = Vec::new();
     if total > budget_bytes {
         let target = budget_bytes / 10 * 9;
         files.sort_by_key(|f| f.modified);
-        for file in &files {
+        for file in files {
             if total <= target {
                 break;
             }
@@ -145,12 +146,19 @@ pub async fn prune(
             {
                 continue;
             }
-            clips.remove(&file.key, &file.ext)?;
             total -= file.bytes;
             pruned.removed += 1;
             pruned.removed_bytes += file.bytes;
+            doomed.push(file);
         }
     }
+    let removing = clips.clone();
+    tokio::task::spawn_blocking(move || {
+        doomed
+            .iter()
+            .try_for_each(|f| removing.remove(&f.key, &f.ext))
+    })
+    .await??;
     pruned.kept_bytes = total;
     Ok(pruned)
 }

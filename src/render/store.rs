@@ -43,6 +43,15 @@ pub enum ClipStoreError {
     Io(#[from] io::Error),
 }
 
+/// A clip file as the cache's pruning sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredClip {
+    pub key: String,
+    pub ext: String,
+    pub bytes: u64,
+    pub modified: std::time::SystemTime,
+}
+
 /// A directory of immutable clip files named `<key>.<ext>`.
 #[derive(Debug, Clone)]
 pub struct ClipStore {
@@ -151,18 +160,7 @@ impl ClipStore {
             Err(e) => Err(e.into()),
         }
     }
-}
 
-/// A clip file as the cache's pruning sees it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct StoredClip {
-    pub key: String,
-    pub ext: String,
-    pub bytes: u64,
-    pub modified: std::time::SystemTime,
-}
-
-impl ClipStore {
     /// Every clip file of the directory (not the temporary files of writes under way), in
     /// no particular order.
     pub fn stored_clips(&self) -> Result<Vec<StoredClip>, ClipStoreError> {
