@@ -282,6 +282,24 @@ impl Default for ExperimentConfig {
 }
 
 impl ExperimentConfig {
+    /// The rule that combines presses with the policy, as the learner applies it: none
+    /// without presses, and TAMER alone would ignore the preferences, so with both kinds Ĥ
+    /// shapes r̂ instead.
+    pub fn applied_combination(&self) -> Option<Combination> {
+        if !self.feedback.wants_presses() {
+            return None;
+        }
+        Some(match (self.feedback, self.evaluative.combination) {
+            (FeedbackMode::Both, Combination::Tamer { .. }) => Combination::RewardShaping,
+            (_, rule) => rule,
+        })
+    }
+
+    /// TAMER alone: the agent acts on Ĥ and no policy is trained.
+    pub fn is_tamer_alone(&self) -> bool {
+        matches!(self.applied_combination(), Some(Combination::Tamer { .. }))
+    }
+
     /// Checks ranges; the message names the offending field.
     pub fn validate(&self) -> Result<(), String> {
         if let Some(len) = self.segment_len {
@@ -728,5 +746,32 @@ mod tests {
             assert_eq!(serde_json::to_string(&rule).unwrap(), json);
         }
         assert!(serde_json::from_str::<Combination>(r#"{"rule":"q_boost"}"#).is_err());
+    }
+
+    #[test]
+    fn tamer_alone_is_presses_only_and_with_pairs_too_the_rule_becomes_reward_shaping() {
+        let tamer = Combination::Tamer { temperature: 0.0 };
+        let config = |feedback, combination| {
+            let mut c = ExperimentConfig {
+                feedback,
+                ..ExperimentConfig::default()
+            };
+            c.evaluative.combination = combination;
+            c
+        };
+        let evaluative = config(FeedbackMode::Evaluative, tamer);
+        assert_eq!(evaluative.applied_combination(), Some(tamer));
+        assert!(evaluative.is_tamer_alone());
+        let both = config(FeedbackMode::Both, tamer);
+        assert_eq!(both.applied_combination(), Some(Combination::RewardShaping));
+        assert!(!both.is_tamer_alone());
+        let pairs = config(FeedbackMode::Pairs, tamer);
+        assert_eq!(pairs.applied_combination(), None);
+        assert!(!pairs.is_tamer_alone());
+        let biasing = config(FeedbackMode::Both, Combination::ActionBiasing);
+        assert_eq!(
+            biasing.applied_combination(),
+            Some(Combination::ActionBiasing)
+        );
     }
 }

@@ -1091,13 +1091,8 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
             }
         }
         let defaults = crate::learn::defaults::env_defaults(env_id);
-        // TAMER alone would ignore the preferences: with both kinds, Ĥ shapes r̂ instead.
-        let combination = match (config.feedback, ev.combination) {
-            (FeedbackMode::Both, Combination::Tamer { .. }) => Combination::RewardShaping,
-            (_, rule) => rule,
-        };
         learner.evaluative = Some(EvaluativeLearning {
-            combination,
+            combination: config.applied_combination().unwrap_or(ev.combination),
             beta: ev.beta,
             credit_from_s: ev.credit_from_s,
             credit_to_s: ev.credit_to_s,

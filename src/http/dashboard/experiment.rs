@@ -457,13 +457,8 @@ async fn experiment_page(
     let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .unwrap_or_else(|_| row.config_json.clone());
-    // TAMER alone (presses only; with pairs too the worker shapes PPO instead) never trains
-    // PPO: its clips are played on Ĥ, not by "policy v0".
-    let tamer_alone = config.feedback == crate::config::FeedbackMode::Evaluative
-        && matches!(
-            config.evaluative.combination,
-            crate::config::Combination::Tamer { .. }
-        );
+    // TAMER alone never trains PPO: its clips are played on Ĥ, not by "policy v0".
+    let tamer_alone = config.is_tamer_alone();
     let clips = store
         .newest_policy_clips(id, CLIPS_SHOWN)
         .await?
