@@ -202,7 +202,8 @@ pub struct ExperimentConfig {
     /// the same points of training in every run, so a run with a simulated teacher is
     /// reproducible from its seed (benchmarks). People should not wait on this: off by default.
     pub lockstep_labels: bool,
-    /// PPO iterations (with TAMER alone, Ĥ refits) between evaluations on the true reward.
+    /// PPO iterations between evaluations on the true reward (TAMER alone, which trains no
+    /// PPO, follows `evaluative.eval_every_presses`).
     pub eval_every_iterations: u64,
     /// Episodes per periodic evaluation.
     pub eval_episodes: usize,
@@ -560,6 +561,9 @@ pub struct EvaluativeConfig {
     pub use_env_reward: bool,
     /// New presses that trigger a refit of Ĥ.
     pub refit_every_presses: usize,
+    /// TAMER alone: the first Ĥ refit past every this many presses evaluates the agent on
+    /// the true reward, so its curve shows while the presses come.
+    pub eval_every_presses: usize,
     /// Unwatched clips kept ready ahead of trainers.
     pub watch_ahead: usize,
     /// With feedback `both` (discrete actions): this many presses come first, the agent
@@ -583,6 +587,7 @@ impl Default for EvaluativeConfig {
             silence: SilenceModel::Ignore,
             use_env_reward: false,
             refit_every_presses: 20,
+            eval_every_presses: 50,
             watch_ahead: 2,
             presses_first: None,
         }
@@ -691,6 +696,12 @@ impl EvaluativeConfig {
             return Err(format!(
                 "refit_every_presses must be 1-10000; got {}",
                 self.refit_every_presses
+            ));
+        }
+        if !(1..=100_000).contains(&self.eval_every_presses) {
+            return Err(format!(
+                "eval_every_presses must be 1-100000; got {}",
+                self.eval_every_presses
             ));
         }
         if !(1..=20).contains(&self.watch_ahead) {

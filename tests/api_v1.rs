@@ -322,6 +322,37 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         let message = body["error"]["message"].as_str().unwrap();
         assert!(message.contains(named), "{reward}: {message}");
     }
+    // And the evaluative settings, each with the field it got wrong.
+    for (evaluative, named) in [
+        (
+            json!({"eval_every_presses": 0}),
+            "eval_every_presses must be",
+        ),
+        (
+            json!({"refit_every_presses": 0}),
+            "refit_every_presses must be",
+        ),
+        (json!({"watch_ahead": 50}), "watch_ahead must be"),
+        (json!({"credit_from_s": 0.1}), "credit_to_s < credit_from_s"),
+        (json!({"eval_every_press": 10}), "eval_every_press"),
+    ] {
+        let refused = app
+            .post_json(
+                "/api/v1/experiments",
+                Some(ADMIN_TOKEN),
+                &json!({"name": "z", "env": "cartpole",
+                        "config": {"feedback": "evaluative", "evaluative": evaluative}}),
+            )
+            .await;
+        assert_eq!(
+            refused.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{evaluative}"
+        );
+        let body: Value = refused.json().await.unwrap();
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(message.contains(named), "{evaluative}: {message}");
+    }
     let tuned: Value = app
         .post_json(
             "/api/v1/experiments",

@@ -471,8 +471,12 @@ async fn presses_refit_h_which_shapes_ppo_and_survives_a_restart() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
     let app = TestApp::spawn_with(|c| {
-        c.default_experiment =
-            evaluative_experiment(clicker::config::Combination::Tamer { temperature: 0.0 })
+        let mut config =
+            evaluative_experiment(clicker::config::Combination::Tamer { temperature: 0.0 });
+        // No PPO iterations pace TAMER's evaluations; the presses do.
+        config.eval_every_iterations = 1000;
+        config.evaluative.eval_every_presses = 20;
+        c.default_experiment = config;
     })
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
@@ -495,16 +499,16 @@ async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
         .unwrap()
         .is_some());
     // The agent acts only in the watched clips: their steps are its environment steps, and
-    // every other Ĥ refit (eval_every_iterations = 2) evaluates it, so the dashboard's
-    // true-return curve follows it while the presses come, not only once they are in.
+    // Ĥ's first refit and the first past every 20 presses evaluate it, so the dashboard's
+    // true-return curve follows it while the 60 presses come, not only once they are in.
     let returns = store
         .metric_series(EXPERIMENT, "mean_true_return", 100)
         .await
         .unwrap();
     let before_the_end = &returns[..returns.len().saturating_sub(1)];
     assert!(
-        before_the_end.len() >= 2,
-        "evaluated only {} times before the end",
+        (3..=4).contains(&before_the_end.len()),
+        "evaluated {} times before the end",
         before_the_end.len()
     );
     assert!(

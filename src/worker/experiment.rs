@@ -807,6 +807,7 @@ impl ExperimentWorker {
         } else {
             self.learner.fit_h(self.h_samples.make_contiguous())?
         };
+        let presses_at_previous_fit = self.presses_at_last_fit;
         self.presses_at_last_fit = self.presses_received;
         let version = self.learner.h_version();
         let bytes = self
@@ -831,10 +832,11 @@ impl ExperimentWorker {
             ),
         )?;
         self.record_metric("h_train_loss", report.loss as f64)?;
-        // TAMER alone has no PPO iterations to count: Ĥ's refits pace its evaluations, so
-        // the dashboard's true return follows the agent as the presses teach it.
+        // TAMER alone has no PPO iterations to count: the presses pace its evaluations, so
+        // the dashboard's true return follows the agent as they teach it.
+        let every = self.config.evaluative.eval_every_presses.max(1);
         if !self.learner.uses_ppo()
-            && (version as u64).is_multiple_of(self.config.eval_every_iterations.max(1))
+            && (version == 1 || self.presses_received / every > presses_at_previous_fit / every)
         {
             let eval = self
                 .learner
