@@ -137,10 +137,12 @@ struct PressRecord<'a> {
     display_fps: f64,
     client_at_ms: Option<i64>,
     created_at_ms: i64,
+    /// The clip that played to its end right before this pass of `clip_id` (empty: none).
+    after_clip_id: Option<i64>,
 }
 
 const PRESS_CSV_HEADER: &str = "id,experiment_id,env,clip_id,trainer_id,frame,word,value,\
-                                display_fps,client_at_ms,created_at_ms";
+                                display_fps,client_at_ms,created_at_ms,after_clip_id";
 
 impl<'a> PressRecord<'a> {
     fn new(experiment: ExperimentId, env: &'a str, p: &'a PressRow) -> PressRecord<'a> {
@@ -156,6 +158,7 @@ impl<'a> PressRecord<'a> {
             display_fps: p.display_fps,
             client_at_ms: p.client_at_ms,
             created_at_ms: p.created_at,
+            after_clip_id: p.after_clip.map(|c| c.0),
         }
     }
 
@@ -172,6 +175,9 @@ impl<'a> PressRecord<'a> {
             self.display_fps.to_string(),
             self.client_at_ms.map(|m| m.to_string()).unwrap_or_default(),
             self.created_at_ms.to_string(),
+            self.after_clip_id
+                .map(|c| c.to_string())
+                .unwrap_or_default(),
         ]
         .join(",")
     }
@@ -584,6 +590,7 @@ mod tests {
                 display_fps: 5.0,
                 client_at_ms: (i > 0).then_some(1_700_000_000_000 + i),
                 client_event_id: format!("e{i}"),
+                after_clip: (i == 2).then_some(clip),
             })
             .collect();
         store
@@ -609,6 +616,8 @@ mod tests {
         assert_eq!(lines[1]["trainer_id"], trainer.0);
         assert_eq!(lines[1]["env"], "cartpole");
         assert!(lines[0]["client_at_ms"].is_null());
+        assert!(lines[1]["after_clip_id"].is_null());
+        assert_eq!(lines[2]["after_clip_id"], clip.0);
 
         let mut out = Vec::new();
         write_presses(&store, &row, ExportFormat::Csv, PAGE, &mut out)
@@ -618,7 +627,9 @@ mod tests {
         let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 4);
         assert_eq!(rows[0][6], "word");
-        assert!(rows.iter().all(|r| r.len() == 11));
+        assert!(rows.iter().all(|r| r.len() == 12));
+        assert_eq!((rows[0][11], rows[2][11]), ("after_clip_id", ""));
+        assert_eq!(rows[3][11], clip.0.to_string());
         assert_eq!((rows[2][5], rows[2][6], rows[2][7]), ("10", "bad", "-1"));
         store.close().await;
 

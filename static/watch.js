@@ -51,6 +51,9 @@
   let current = null; // the clip playing: {id, fps, frames, segments: [{first, frames, meta, image}]}
   let next = null; // the clip to play after it, loaded
   let previousId = null; // the clip before the current one (its view may still be in flight)
+  // The clip that played to its end right before this pass of the current one (itself when
+  // it replays); a press early in the pass credits its last frames too. Null: none.
+  let afterClip = null;
   let fetching = false;
   let pollAt = 0; // no clip request before this time (performance.now)
   let position = 0; // in frames of the current clip, fractional
@@ -171,8 +174,9 @@
 
   // ---- the render loop ------------------------------------------------------------------
 
-  function begin(clip, at) {
+  function begin(clip, at, after) {
     if (current) previousId = current.id;
+    afterClip = after;
     current = clip;
     position = Math.min(Math.max(at, 0), clip.frames - 1);
     replaying = false;
@@ -193,8 +197,9 @@
     if (next) {
       const clip = next;
       next = null;
-      begin(clip, overshoot);
+      begin(clip, overshoot, current.id);
     } else {
+      afterClip = current.id;
       position = overshoot % current.frames;
       replaying = true;
       showNote('Replaying while the agent’s next attempt is prepared…');
@@ -228,7 +233,7 @@
     if (!current && next) {
       const clip = next;
       next = null;
-      begin(clip, 0);
+      begin(clip, 0, null);
     }
     if (current) {
       if (lastTime !== null && !paused) {
@@ -238,10 +243,10 @@
         if (position >= current.frames) clipEnded(position - current.frames);
       }
       if (replaying && next) {
-        // The replay only filled the wait: the new clip starts now.
+        // The replay only filled the wait: the new clip starts now, after part of a replay.
         const clip = next;
         next = null;
-        begin(clip, 0);
+        begin(clip, 0, null);
       }
       render();
     }
@@ -253,7 +258,7 @@
 
   // ---- presses --------------------------------------------------------------------------
 
-  // Presses not yet acknowledged: {id, clip, frame, word, at_ms, display_fps}.
+  // Presses not yet acknowledged: {id, clip, frame, word, at_ms, display_fps, after_clip}.
   let queue = loadQueue();
   const sentIds = new Set(); // ids sent at least once from this page (a duplicate is then ours)
   const watched = new Map(); // clip id → frames watched (highest frame reached + 1)
@@ -322,6 +327,7 @@
       word: w.word,
       at_ms: Date.now(),
       display_fps: Math.round(current.fps * speed * 1000) / 1000,
+      after_clip: shownClip === current.id ? afterClip : null,
     });
     saveQueue();
     acknowledge(w);
@@ -349,13 +355,11 @@
 
   function send(batch, keepalive) {
     const body = {
-      presses: batch.presses.map((p) => ({
-        id: p.id,
-        frame: p.frame,
-        word: p.word,
-        at_ms: p.at_ms,
-        display_fps: p.display_fps,
-      })),
+      presses: batch.presses.map((p) => {
+        const press = { id: p.id, frame: p.frame, word: p.word, at_ms: p.at_ms, display_fps: p.display_fps };
+        if (p.after_clip !== null && p.after_clip !== undefined) press.after_clip = p.after_clip;
+        return press;
+      }),
     };
     if (batch.framesWatched !== undefined) body.frames_watched = batch.framesWatched;
     return fetch(API + '/watch/' + encodeURIComponent(batch.clip) + '/presses', {
@@ -449,6 +453,7 @@
 
   function replay() {
     if (!current) return;
+    afterClip = null; // what played before frame 0 now is wherever the trainer left it
     position = 0;
     render();
   }

@@ -820,6 +820,7 @@ async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_repla
         .await;
     // (clip, frame, share of opaque pixels) as the page shows them, sampled until the older clip replays.
     let mut seen: Vec<(String, i64, f64)> = Vec::new();
+    let mut pressed = false;
     let deadline = Instant::now() + Duration::from_secs(15);
     let replayed = loop {
         let probe = driver
@@ -836,6 +837,11 @@ async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_repla
             let replay = seen
                 .last()
                 .is_some_and(|(c, f, _)| *c == older.to_string() && clip == *c && frame < *f);
+            // A press as the older clip takes over: it says the newer one played before it.
+            if clip == older.to_string() && !pressed {
+                driver.press("g").await;
+                pressed = true;
+            }
             seen.push((clip, frame, drawn));
             if replay {
                 break true;
@@ -873,6 +879,11 @@ async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_repla
         .eval("return document.getElementById('note').hidden;")
         .await;
     assert_eq!(note, false, "the page says it is replaying while it waits");
+    // A press in the replay says the clip played before is the clip itself.
+    driver.press("b").await;
+    let rows = stored_presses(&app, experiment, 2).await;
+    let after: Vec<_> = rows.iter().map(|r| (r.clip_id, r.after_clip)).collect();
+    assert_eq!(after, [(older, Some(newer)), (older, Some(older))]);
 }
 
 #[tokio::test]

@@ -243,6 +243,60 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
 }
 
 #[tokio::test]
+async fn a_press_names_the_clip_shown_before_its_own_and_only_one_of_the_same_experiment() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let other = app.experiment_with("other", FeedbackMode::Evaluative).await;
+    let (before, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let (elsewhere, _) = app.seed_watch_clip(other, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let after = |id: &str, frame: i64, after_clip: Value| {
+        let mut p = press(id, frame, "good");
+        p["after_clip"] = after_clip;
+        p
+    };
+    for (wrong, named) in [(elsewhere.0, elsewhere.0), (9999, 9999)] {
+        let body = json!({"presses": [press("p-0", 2, "bad"), after("p-1", 1, json!(wrong))]});
+        let (status, message) = refused(post_presses(&app, &token, clip, &body).await).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert!(
+            message.contains(&format!("presses[1].after_clip {named}"))
+                && message.contains(&format!("experiment {experiment}")),
+            "{message}"
+        );
+    }
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 0);
+    // The clip before, the clip itself (a replay), and none.
+    let body = json!({"presses": [
+        after("q-1", 1, json!(before.0)),
+        after("q-2", 2, json!(clip.0)),
+        press("q-3", 3, "bad"),
+    ]});
+    let response = post_presses(&app, &token, clip, &body).await;
+    assert_eq!(response.status(), StatusCode::OK);
+    let rows = app.store().presses_after(experiment, 0, 10).await.unwrap();
+    let stored: Vec<Option<WatchClipId>> = rows.iter().map(|p| p.after_clip).collect();
+    assert_eq!(stored, vec![Some(before), Some(clip), None]);
+    let page: Value = app
+        .get(
+            &format!("/api/v1/experiments/{experiment}/presses"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let shown: Vec<Value> = page["presses"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["after_clip"].clone())
+        .collect();
+    assert_eq!(shown, vec![json!(before.0), json!(clip.0), Value::Null]);
+}
+
+#[tokio::test]
 async fn every_bad_batch_is_refused_with_a_message_and_writes_nothing() {
     let app = TestApp::spawn().await;
     let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;

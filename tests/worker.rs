@@ -360,6 +360,7 @@ fn press_next_clip(
             display_fps: clip.fps,
             client_at_ms: None,
             client_event_id: format!("c{}-{i}", clip.id.0),
+            after_clip: None,
         })
         .collect();
     rt.block_on(store.insert_presses(EXPERIMENT, clip.id, trainer, &batch, Some(clip.frames)))
@@ -615,4 +616,82 @@ async fn presses_first_is_refused_for_one_kind_of_feedback_and_for_continuous_ac
     assert!(error.contains("discrete"), "{error}");
     config.evaluative.presses_first = Some(0);
     assert!(config.validate().unwrap_err().contains("1-100000"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_press_as_a_clip_begins_credits_the_end_of_the_clip_the_trainer_saw_before_it() {
+    use clicker::config::{Combination, CreditShape, SilenceModel};
+    use clicker::domain::WatchClipId;
+    let app = TestApp::spawn_with(|c| {
+        let mut config = evaluative_experiment(Combination::Tamer { temperature: 0.0 });
+        config.evaluative.refit_every_presses = 1;
+        config.evaluative.silence = SilenceModel::Ignore;
+        // Uniform credit, 4.0-0.2 s before the press (cartpole's gamma also credits the
+        // frame on screen at a slow rate).
+        config.evaluative.credit_shape = Some(CreditShape::Uniform);
+        c.default_experiment = config;
+    })
+    .await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let (first, second) = (WatchClipId(1), WatchClipId(2));
+        for _ in 0..100 {
+            if rt.block_on(store.watch_clip(second)).unwrap().is_some() {
+                break;
+            }
+            worker.run_once().expect("worker step");
+        }
+        let clip = rt
+            .block_on(store.watch_clip(second))
+            .unwrap()
+            .expect("two clips made");
+        let press = |id: &str, after_clip| clicker::store::NewPress {
+            frame: 0,
+            word: "good".into(),
+            value: 1.0,
+            display_fps: clip.fps,
+            client_at_ms: None,
+            client_event_id: id.into(),
+            after_clip,
+        };
+        let h_model = || {
+            rt.block_on(store.latest_model(EXPERIMENT, clicker::store::ModelKind::Feedback))
+                .unwrap()
+        };
+        // On its own clip, a press on the first frame has nothing shown before it.
+        rt.block_on(store.insert_presses(EXPERIMENT, second, trainer, &[press("a", None)], None))
+            .unwrap();
+        for _ in 0..5 {
+            worker.run_once().expect("worker step");
+        }
+        assert!(
+            h_model().is_none(),
+            "a press with nothing before it was credited"
+        );
+        // Seen right after the first clip played to its end, it credits that clip's last steps.
+        rt.block_on(store.insert_presses(
+            EXPERIMENT,
+            second,
+            trainer,
+            &[press("b", Some(first))],
+            None,
+        ))
+        .unwrap();
+        for _ in 0..20 {
+            if h_model().is_some() {
+                break;
+            }
+            worker.run_once().expect("worker step");
+        }
+        let h = h_model().expect("Ĥ fitted on the press's credit");
+        let metrics: serde_json::Value = serde_json::from_str(&h.metrics_json).unwrap();
+        let samples = metrics["samples"].as_u64().unwrap();
+        // The window, 4.0-0.2 s before the press, lies in the first clip: at most 4 s of it.
+        let most = (4.0 * clip.fps).ceil() as u64 * clip.steps_per_frame as u64;
+        assert!((1..=most).contains(&samples), "{samples} steps credited");
+    })
+    .await
+    .unwrap();
 }

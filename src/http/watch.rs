@@ -285,6 +285,10 @@ struct PressBody {
     at_ms: Option<i64>,
     /// Frames per second shown at the press (clip fps × the trainer's speed), 0.1-240.
     display_fps: f64,
+    /// The clip that played to its end right before this pass of the clip, on screen with
+    /// no gap (this clip's own id when it replayed); a watch clip of the same experiment.
+    /// A press early in the clip then credits that clip's last frames too. Left out: none.
+    after_clip: Option<i64>,
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
@@ -391,9 +395,37 @@ fn presses_from(
             display_fps: p.display_fps,
             client_at_ms: p.at_ms,
             client_event_id: p.id.clone(),
+            after_clip: p.after_clip.map(WatchClipId),
         });
     }
     Ok(presses)
+}
+
+/// Checks that every clip a press names as played before its own is a watch clip of the
+/// same experiment (each distinct one looked up once).
+async fn check_after_clips(
+    state: &AppState,
+    body: &PressBatchBody,
+    clip: &WatchClipRow,
+) -> Result<(), AppError> {
+    let mut checked = HashSet::new();
+    for (i, p) in body.presses.iter().enumerate() {
+        let Some(before) = p.after_clip else {
+            continue;
+        };
+        if before == clip.id.0 || !checked.insert(before) {
+            continue;
+        }
+        let theirs = state.store.watch_clip(WatchClipId(before)).await?;
+        if theirs.is_none_or(|c| c.experiment_id != clip.experiment_id) {
+            return Err(AppError::Unprocessable(format!(
+                "presses[{i}].after_clip {before} is not a watch clip of experiment {} \
+                 (the clip shown right before clip {})",
+                clip.experiment_id, clip.id
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Stores a batch of presses on one clip, and how far the caller watched it, in one
@@ -411,7 +443,7 @@ fn presses_from(
         (status = 404, description = "No such clip", body = ErrorBody),
         (status = 409, description = "The clip's experiment does not take presses", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
-        (status = 422, description = "A field out of range (frame, display_fps, id, frames_watched)", body = ErrorBody),
+        (status = 422, description = "A field out of range (frame, display_fps, id, frames_watched) or an after_clip of another experiment", body = ErrorBody),
     ))]
 async fn submit_presses(
     State(state): State<AppState>,
@@ -430,6 +462,7 @@ async fn submit_presses(
     let config = experiment_config(&row);
     check_takes_presses(&row, &config)?;
     let presses = presses_from(&body, &clip, &config)?;
+    check_after_clips(&state, &body, &clip).await?;
     let outcome = state
         .store
         .insert_presses(row.id, clip.id, caller.id, &presses, body.frames_watched)
@@ -472,6 +505,9 @@ pub struct PressJson {
     pub display_fps: f64,
     pub client_at_ms: Option<i64>,
     pub created_at_ms: i64,
+    /// The clip that played to its end right before this pass of `clip_id`; null: none.
+    #[schema(value_type = Option<i64>)]
+    pub after_clip: Option<WatchClipId>,
 }
 
 impl From<&PressRow> for PressJson {
@@ -486,6 +522,7 @@ impl From<&PressRow> for PressJson {
             display_fps: p.display_fps,
             client_at_ms: p.client_at_ms,
             created_at_ms: p.created_at,
+            after_clip: p.after_clip,
         }
     }
 }

@@ -137,12 +137,45 @@ pub fn credited_samples(
     presses: &[PressEvent],
     window: CreditWindow,
 ) -> (Vec<HSample>, usize) {
+    credited_samples_after(
+        None,
+        observations,
+        actions,
+        steps_per_frame,
+        presses,
+        window,
+    )
+}
+
+/// The observations and actions of a clip's steps.
+pub type ClipSteps<'a> = (&'a [Vec<f32>], &'a [Vec<f32>]);
+
+/// As [`credited_samples`], for presses on a clip that came on screen right after the clip
+/// `before` (same steps per frame) played to its end: a window reaching back past the
+/// clip's first frame goes on into `before`'s last frames, as the trainer saw them, and is
+/// not cut short.
+pub fn credited_samples_after(
+    before: Option<ClipSteps<'_>>,
+    observations: &[Vec<f32>],
+    actions: &[Vec<f32>],
+    steps_per_frame: usize,
+    presses: &[PressEvent],
+    window: CreditWindow,
+) -> (Vec<HSample>, usize) {
     let spf = steps_per_frame.max(1);
+    let (lead_obs, lead_actions): ClipSteps<'_> = before.unwrap_or((&[], &[]));
+    // Frames of `before` on screen ahead of this clip's frame 0: the window runs over both.
+    let lead = lead_obs.len().min(lead_actions.len()).div_ceil(spf);
     let mut out = Vec::new();
     let mut dropped = 0;
     for p in presses {
         let before = out.len();
-        for (frame, w) in window.credit(p.frame, p.display_fps) {
+        for (shown, w) in window.credit(p.frame + lead, p.display_fps) {
+            let (observations, actions, frame) = if shown < lead {
+                (lead_obs, lead_actions, shown)
+            } else {
+                (observations, actions, shown - lead)
+            };
             for step in frame * spf..(frame + 1) * spf {
                 if let (Some(o), Some(a)) = (observations.get(step), actions.get(step)) {
                     out.push(HSample {
@@ -682,6 +715,71 @@ mod tests {
         );
         assert_eq!(value_scale([10.0, 5.0, -5.0, -10.0, 100.0]), 5.0);
         assert_eq!(value_scale([1.0, -1.0]), 1.0);
+    }
+
+    #[test]
+    fn a_press_early_in_a_clip_credits_the_end_of_the_clip_shown_before_it() {
+        // At 10 fps, a press on frame 5 (0.5 s into the clip) with the 4.0-0.2 s window
+        // credits what was on screen 3.5 s before the clip began to 0.3 s into it.
+        let window = CreditWindow::default();
+        let press = [PressEvent {
+            id: 1,
+            frame: 5,
+            value: 1.0,
+            display_fps: 10.0,
+        }];
+        // The clip before: 50 steps, 2 per frame (25 frames, 2.5 s); this one: 20 steps.
+        let before_obs: Vec<Vec<f32>> = (0..50).map(|i| vec![-(i as f32) - 1.0]).collect();
+        let before_act: Vec<Vec<f32>> = (0..50).map(|_| vec![0.0]).collect();
+        let obs: Vec<Vec<f32>> = (0..20).map(|i| vec![i as f32]).collect();
+        let act: Vec<Vec<f32>> = (0..20).map(|_| vec![1.0]).collect();
+        let (alone, _) = credited_samples(&obs, &act, 2, &press, window);
+        // Alone, the window is cut at frame 0: frames 0-3, steps 0-7, at 1/8 each.
+        assert_eq!(alone.len(), 8);
+        assert!(alone.iter().all(|s| (s.weight - 1.0 / 8.0).abs() < 1e-7));
+        let (after, dropped) = credited_samples_after(
+            Some((&before_obs, &before_act)),
+            &obs,
+            &act,
+            2,
+            &press,
+            window,
+        );
+        assert_eq!(dropped, 0);
+        // After the 25 frames before it, the press is at frame 30 of the two: frames 0-28
+        // (29 frames) — all 25 of the clip before and frames 0-3 of this one — at 1/29 a
+        // frame, 1/58 a step.
+        assert_eq!(after.len(), 58);
+        assert!(after.iter().all(|s| (s.weight - 1.0 / 58.0).abs() < 1e-7));
+        let from_before = after.iter().filter(|s| s.obs[0] < 0.0).count();
+        assert_eq!(from_before, 50);
+        assert_eq!(
+            after[0].obs,
+            vec![-1.0],
+            "the clip before, from its first step"
+        );
+        assert_eq!(after[49].obs, vec![-50.0]);
+        assert_eq!(after[50].obs, vec![0.0], "then this clip's");
+        assert_eq!(after[57].obs, vec![7.0]);
+        assert_eq!(after[0].action, vec![0.0]);
+        // A press on frame 1 credits nothing alone, and the clip before's last frame after it.
+        let first = [PressEvent {
+            frame: 1,
+            ..press[0]
+        }];
+        assert_eq!(credited_samples(&obs, &act, 2, &first, window).1, 1);
+        let (tail, _) = credited_samples_after(
+            Some((&before_obs, &before_act)),
+            &obs,
+            &act,
+            2,
+            &first,
+            window,
+        );
+        let frames: Vec<f32> = tail.iter().map(|s| s.obs[0]).collect();
+        // Window of frames 26 − 40 → 0 to 26 − 2 = 24: every frame of the clip before.
+        assert_eq!(frames.len(), 50);
+        assert_eq!(frames.last(), Some(&-50.0));
     }
 
     #[test]

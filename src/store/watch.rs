@@ -44,6 +44,9 @@ pub struct NewPress {
     pub client_at_ms: Option<i64>,
     /// The browser's id for this press; a second press with the same id is a duplicate.
     pub client_event_id: String,
+    /// The clip that played to its end right before this pass of the clip, on screen with
+    /// no gap (the clip itself when it replayed): the press's credit may reach into it.
+    pub after_clip: Option<WatchClipId>,
 }
 
 /// What a batch of presses did.
@@ -85,8 +88,8 @@ pub(super) fn insert_presses_on(
     let now = now_ms();
     let mut insert = conn.prepare_cached(
         "INSERT INTO presses (experiment_id, clip_id, trainer_id, frame, word, value,
-         display_fps, client_at_ms, client_event_id, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+         display_fps, client_at_ms, client_event_id, after_clip_id, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
          ON CONFLICT (trainer_id, client_event_id) DO NOTHING",
     )?;
     for press in &batch.presses {
@@ -100,6 +103,7 @@ pub(super) fn insert_presses_on(
             press.display_fps,
             press.client_at_ms,
             press.client_event_id,
+            press.after_clip.map(|c| c.0),
             now,
         ])?;
         if added == 1 {
@@ -129,6 +133,8 @@ pub struct PressRow {
     pub value: f64,
     pub display_fps: f64,
     pub client_at_ms: Option<i64>,
+    /// See [`NewPress::after_clip`].
+    pub after_clip: Option<WatchClipId>,
     pub created_at: i64,
 }
 
@@ -160,7 +166,18 @@ fn views_from(rows: Vec<(i64, i64, i64)>) -> Vec<(WatchClipId, TrainerId, i64)> 
         .collect()
 }
 
-type PressTuple = (i64, i64, i64, i64, String, f64, f64, Option<i64>, i64);
+type PressTuple = (
+    i64,
+    i64,
+    i64,
+    i64,
+    String,
+    f64,
+    f64,
+    Option<i64>,
+    Option<i64>,
+    i64,
+);
 
 fn press_from(r: PressTuple) -> PressRow {
     PressRow {
@@ -172,7 +189,8 @@ fn press_from(r: PressTuple) -> PressRow {
         value: r.5,
         display_fps: r.6,
         client_at_ms: r.7,
-        created_at: r.8,
+        after_clip: r.8.map(WatchClipId),
+        created_at: r.9,
     }
 }
 
@@ -298,7 +316,8 @@ impl Store {
     ) -> Result<Vec<PressRow>, StoreError> {
         let rows: Vec<PressTuple> = sqlx::query_as(
             "SELECT id, clip_id, trainer_id, frame, word, value, display_fps, client_at_ms,
-             created_at FROM presses WHERE experiment_id = ? AND id > ? ORDER BY id LIMIT ?",
+             after_clip_id, created_at FROM presses WHERE experiment_id = ? AND id > ?
+             ORDER BY id LIMIT ?",
         )
         .bind(experiment.0)
         .bind(after_id)
@@ -535,6 +554,7 @@ mod tests {
             display_fps: 12.5,
             client_at_ms: Some(1_700_000_000_000 + frame),
             client_event_id: id.into(),
+            after_clip: None,
         }
     }
 

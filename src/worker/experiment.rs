@@ -5,7 +5,7 @@ use crate::config::{Combination, ExperimentConfig, FeedbackMode, QueryMode, Sile
 use crate::domain::Choice;
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 use crate::learn::evaluative::{
-    covered_steps, credited_samples, silence_samples, value_scale, FeedbackTally, PressEvent,
+    covered_steps, credited_samples_after, silence_samples, value_scale, FeedbackTally, PressEvent,
 };
 use crate::learn::{
     noise_rate_from_gold, Checkpoint, EvaluativeLearning, HConfig, HSample, LabelSchedule, Learner,
@@ -730,16 +730,34 @@ impl ExperimentWorker {
                     value: row.value as f32 / self.value_scale,
                     display_fps: row.display_fps as f32,
                 };
-                let clip = self.watched_clip(row.clip_id)?;
-                let (samples, _) = credited_samples(
-                    &clip.observations,
-                    &clip.actions,
-                    clip.steps_per_frame,
-                    std::slice::from_ref(&event),
-                    window,
-                );
+                // Early in a clip the window reaches back into the clip on screen before it.
+                let reaches_back = (event.frame as f32) < window.from_s * event.display_fps + 1.0;
+                let before = match row.after_clip {
+                    Some(id) if reaches_back => self.clip_shown_before(id, row.clip_id),
+                    _ => None,
+                };
+                self.watched_clip(row.clip_id)?;
+                let (samples, _) = {
+                    let clip = self
+                        .clips
+                        .get(&row.clip_id)
+                        .context("watch clip cache lost a clip it just loaded")?;
+                    let lead = before.and_then(|id| self.clips.get(&id)).and_then(|b| {
+                        (b.steps_per_frame == clip.steps_per_frame)
+                            .then_some((b.observations.as_slice(), b.actions.as_slice()))
+                    });
+                    credited_samples_after(
+                        lead,
+                        &clip.observations,
+                        &clip.actions,
+                        clip.steps_per_frame,
+                        std::slice::from_ref(&event),
+                        window,
+                    )
+                };
                 if sabl {
-                    clip.keep_for_silence(row.trainer_id, event);
+                    self.watched_clip(row.clip_id)?
+                        .keep_for_silence(row.trainer_id, event);
                 }
                 self.h_samples.extend(samples);
             }
@@ -748,6 +766,19 @@ impl ExperimentWorker {
             }
         }
         Ok(true)
+    }
+
+    /// Loads the clip a press says played right before its own, for its credit to reach
+    /// into; `None` (and a warning) if it cannot be read: the press then credits its own
+    /// clip only, as it would without the hint.
+    fn clip_shown_before(&mut self, id: WatchClipId, pressed: WatchClipId) -> Option<WatchClipId> {
+        match self.watched_clip(id) {
+            Ok(_) => Some(id),
+            Err(e) => {
+                tracing::warn!(experiment = %self.id, clip = %pressed, before = %id, error = %e, "the clip shown before a press is unreadable");
+                None
+            }
+        }
     }
 
     /// A watch clip's steps, loaded from its segments once and kept for the newest clips.
