@@ -8,7 +8,7 @@ use crate::config::{
 use crate::http::new_token;
 use crate::learn::evaluative::EvaluativeTeacher;
 use crate::learn::feedback_run::{
-    simulate_feedback, train_expert, FeedbackRunConfig, SECONDS_PER_PAIR,
+    simulate_feedback, train_expert, FeedbackRunConfig, LatePresses, SECONDS_PER_PAIR,
 };
 use crate::learn::settings::parse_settings;
 use crate::learn::{EvaluativeLearning, LearnerConfig, Teacher};
@@ -65,6 +65,8 @@ pub struct EvaluativeBench {
     /// `both` only: every press first, then PPO from Ĥ's policy (see
     /// [`FeedbackRunConfig::presses_first`]).
     pub presses_first: bool,
+    /// What becomes of the simulated trainer's presses after a clip's end.
+    pub late_presses: LatePresses,
 }
 
 impl Default for EvaluativeBench {
@@ -80,6 +82,7 @@ impl Default for EvaluativeBench {
             sabl: false,
             env_reward: false,
             presses_first: false,
+            late_presses: LatePresses::Lost,
         }
     }
 }
@@ -224,6 +227,8 @@ pub struct EvaluativeReport {
     pub sabl: bool,
     pub env_reward: bool,
     pub presses_first: bool,
+    /// lost | spill | spill-cut: the simulated trainer's presses after a clip's end.
+    pub late_presses: &'static str,
     /// With `presses_first`: the fraction of watched states where PPO, once cloned from Ĥ,
     /// picks Ĥ's action.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -259,7 +264,7 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
     ensure!(
         options.evaluative.is_none(),
         "--presses, --rule, --credit, --watch-fps, --watch-seconds, --beta, --beta-decay, --sabl, \
-         --env-reward and --presses-first apply to --feedback evaluative or both"
+         --env-reward, --presses-first and --late-presses apply to --feedback evaluative or both"
     );
     let ppo = parse_settings(&options.ppo).map_err(anyhow::Error::msg)?;
     let reward = parse_settings(&options.reward).map_err(anyhow::Error::msg)?;
@@ -496,6 +501,7 @@ impl EvaluativePlan {
             refit_every_pairs: 10,
             eval_episodes: ExperimentConfig::default().final_eval_episodes,
             presses_first: settings.presses_first,
+            late_presses: settings.late_presses,
         };
         Ok(EvaluativePlan {
             cfg,
@@ -564,6 +570,7 @@ fn learn_in_memory(
             sabl: plan.settings.sabl,
             env_reward: plan.settings.env_reward,
             presses_first: plan.run.presses_first,
+            late_presses: plan.run.late_presses.as_str(),
             distilled_agreement: out.distilled_agreement,
             expert_return: shortest_f64(expert_return),
             expert_s,

@@ -10,6 +10,7 @@ use clicker::config::{Config, FileConfig};
 use clicker::domain::ExperimentId;
 use clicker::export::{run_export, ExportFormat, ExportOptions, ExportRecords};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
+use clicker::learn::feedback_run::LatePresses;
 use clicker::learn::Teacher;
 use clicker::logging::LogFormat;
 use clicker::oracle::{run_oracle, OracleOptions, OracleTeacher};
@@ -285,6 +286,12 @@ struct LearnArgs {
     /// Ĥ's policy and learns from r̂ + β·Ĥ as the pairs come. Discrete actions only.
     #[arg(long)]
     presses_first: bool,
+    /// The simulated trainer's presses after a clip's end: lost | spill (they land on the
+    /// next clip and credit runs back into the clip before, as the server credits /watch's
+    /// presses) | spill-cut (they land on the next clip, credit cut at its first frame)
+    /// [default: lost].
+    #[arg(long)]
+    late_presses: Option<String>,
     /// Print one JSON line (the only output format; kept for scripts).
     #[arg(long)]
     json: bool,
@@ -303,7 +310,8 @@ impl LearnArgs {
             || self.beta_decay
             || self.sabl
             || self.env_reward
-            || self.presses_first;
+            || self.presses_first
+            || self.late_presses.is_some();
         let evaluative = if feedback.wants_presses() || given {
             let defaults = EvaluativeBench::default();
             Some(EvaluativeBench {
@@ -317,6 +325,13 @@ impl LearnArgs {
                 sabl: self.sabl,
                 env_reward: self.env_reward,
                 presses_first: self.presses_first,
+                late_presses: self
+                    .late_presses
+                    .as_deref()
+                    .map(LatePresses::parse)
+                    .transpose()
+                    .map_err(|e| anyhow::anyhow!(e))?
+                    .unwrap_or_default(),
             })
         } else {
             None

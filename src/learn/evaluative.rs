@@ -541,8 +541,23 @@ impl EvaluativeTeacher {
 
     /// Watches a clip of `frames` frames at `display_fps`; `agrees(frame)` says whether the
     /// action on screen at that frame is the expert's. Presses later than the clip's end are
-    /// lost, as a person's would be when the next clip starts.
+    /// lost (see [`EvaluativeTeacher::watch_on`] to keep them).
     pub fn watch(
+        &self,
+        frames: usize,
+        display_fps: f32,
+        agrees: impl FnMut(usize) -> bool,
+        rng: &mut impl Rng,
+    ) -> Vec<SimulatedPress> {
+        let mut presses = self.watch_on(frames, display_fps, agrees, rng);
+        presses.retain(|p| p.frame < frames);
+        presses
+    }
+
+    /// As [`EvaluativeTeacher::watch`], keeping the presses that come after the clip's end
+    /// (frame `frames` or more): a person's, reacting to its last frames, land on the next
+    /// clip when it follows without a gap.
+    pub fn watch_on(
         &self,
         frames: usize,
         display_fps: f32,
@@ -561,12 +576,10 @@ impl EvaluativeTeacher {
             let silent = rng.gen::<f32>() < self.silence || (!good && !self.punishes);
             if !silent {
                 let at = ((t + self.delay(rng)) * display_fps) as usize;
-                if at < frames {
-                    presses.push(SimulatedPress {
-                        frame: at,
-                        value: if good { 1.0 } else { -1.0 },
-                    });
-                }
+                presses.push(SimulatedPress {
+                    frame: at,
+                    value: if good { 1.0 } else { -1.0 },
+                });
             }
             t += self.interval_s * rng.gen_range(0.5..1.5);
         }
@@ -944,6 +957,23 @@ mod tests {
             ..teacher.clone()
         };
         assert!(kind.watch(1000, 10.0, |_| false, &mut rng).is_empty());
+        // Watching on past a short clip's end keeps the late presses; `watch` drops just
+        // those, from the same draws.
+        let (mut a, mut b) = (
+            rand_chacha::ChaCha8Rng::seed_from_u64(2),
+            rand_chacha::ChaCha8Rng::seed_from_u64(2),
+        );
+        let (mut lost, mut late) = (0, 0);
+        for _ in 0..200 {
+            let on = teacher.watch_on(20, 10.0, |_| true, &mut a);
+            let cut = teacher.watch(20, 10.0, |_| true, &mut b);
+            let kept: Vec<_> = on.iter().copied().filter(|p| p.frame < 20).collect();
+            assert_eq!(cut, kept);
+            late += on.len() - kept.len();
+            lost += on.iter().filter(|p| p.frame >= 20 + 40).count();
+        }
+        assert!(late > 50, "{late} presses after a 2 s clip's end");
+        assert_eq!(lost, 0, "none more than 4 s after the end");
         assert!(agrees_with(
             &ActionSpace::Discrete(3),
             &[2.0],

@@ -1,8 +1,8 @@
 //! The whole loop in memory with simulated teachers for pairs, presses or both: the engine of `bench learn --feedback`.
 
 use super::evaluative::{
-    agrees_with, covered_steps, credited_samples, silence_samples, EvaluativeTeacher,
-    FeedbackTally, PressEvent,
+    agrees_with, covered_steps, credited_samples_after, silence_samples, EvaluativeTeacher,
+    FeedbackTally, PressEvent, SimulatedPress,
 };
 use super::hmodel::{HFitReport, HSample};
 use super::learner::{Learner, LearnerConfig, DISTIL_STEPS};
@@ -34,6 +34,44 @@ pub struct FeedbackRunConfig {
     /// watches; then PPO starts from Ĥ's policy (behaviour cloning on the watched states)
     /// and learns from r̂ + β·Ĥ as the pairs come.
     pub presses_first: bool,
+    /// What becomes of the teacher's presses that come after a clip's end.
+    pub late_presses: LatePresses,
+}
+
+/// What becomes of a simulated trainer's presses that come after the clip they react to
+/// has ended (its reaction delay ran past the clip's last frame).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum LatePresses {
+    /// Lost, as if the trainer stopped watching at each clip's end.
+    #[default]
+    Lost,
+    /// They land on the next clip's first frames, as a person's do, and their credit runs
+    /// back into the clip before (the server's way: `/watch` names it in `after_clip`).
+    Spill,
+    /// They land on the next clip, and their credit is cut at its first frame (the server
+    /// before `after_clip`): the frames they reacted to are not credited.
+    SpillCut,
+}
+
+impl LatePresses {
+    pub fn parse(s: &str) -> Result<LatePresses, String> {
+        match s {
+            "lost" => Ok(LatePresses::Lost),
+            "spill" => Ok(LatePresses::Spill),
+            "spill-cut" => Ok(LatePresses::SpillCut),
+            other => Err(format!(
+                "late presses must be lost, spill or spill-cut; got {other:?}"
+            )),
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LatePresses::Lost => "lost",
+            LatePresses::Spill => "spill",
+            LatePresses::SpillCut => "spill-cut",
+        }
+    }
 }
 
 /// Seconds of a person's time per pair label (Christiano et al.: a few seconds each).
@@ -76,6 +114,10 @@ struct PressSide<'a> {
     last_fit: Option<HFitReport>,
     /// The observations of every watched frame, flat (kept only when presses come first).
     watched: Option<Vec<f32>>,
+    /// Presses that came after the last clip's end, at their frame in the next clip.
+    carried: Vec<SimulatedPress>,
+    /// The clip watched last (kept only when late presses spill).
+    previous: Option<super::Segment>,
 }
 
 impl PressSide<'_> {
@@ -98,7 +140,7 @@ impl PressSide<'_> {
         };
         let space = learner.ppo().action_space().clone();
         let expert = self.expert;
-        let mut presses = self.teacher.watch(
+        let judged = self.teacher.watch_on(
             seg.len(),
             run.display_fps,
             |frame| match expert.greedy_action(&seg.observations[frame]) {
@@ -107,6 +149,21 @@ impl PressSide<'_> {
             },
             &mut self.rng,
         );
+        // Presses carried over from the clip before come first; this clip's late ones wait
+        // for the next (or are lost).
+        let mut presses = std::mem::take(&mut self.carried);
+        presses.retain(|p| p.frame < seg.len());
+        for p in judged {
+            if p.frame < seg.len() {
+                presses.push(p);
+            } else if run.late_presses != LatePresses::Lost {
+                self.carried.push(SimulatedPress {
+                    frame: p.frame - seg.len(),
+                    ..p
+                });
+            }
+        }
+        presses.sort_by_key(|p| p.frame);
         let left = run.presses - self.given;
         let watched_frames = if presses.len() > left {
             presses.truncate(left);
@@ -129,7 +186,14 @@ impl PressSide<'_> {
             })
             .collect();
         let window = ev.window();
-        let (credited, _) = credited_samples(&seg.observations, &seg.actions, 1, &events, window);
+        let before = match (&self.previous, run.late_presses) {
+            (Some(b), LatePresses::Spill) => {
+                Some((b.observations.as_slice(), b.actions.as_slice()))
+            }
+            _ => None,
+        };
+        let (credited, _) =
+            credited_samples_after(before, &seg.observations, &seg.actions, 1, &events, window);
         self.samples.extend(credited);
         if ev.silence == SilenceModel::Sabl {
             if let Some(h) = learner.h_model() {
@@ -160,6 +224,9 @@ impl PressSide<'_> {
             self.last_fit = Some(learner.fit_h(&self.samples)?);
             self.refits += 1;
             self.since_fit = 0;
+        }
+        if run.late_presses != LatePresses::Lost {
+            self.previous = Some(seg);
         }
         Ok(())
     }
@@ -213,6 +280,8 @@ pub fn simulate_feedback(
         seconds: 0.0,
         last_fit: None,
         watched: run.presses_first.then(Vec::new),
+        carried: Vec::new(),
+        previous: None,
     };
     let mut distilled = None;
     if !learner.uses_ppo() {
@@ -338,6 +407,7 @@ mod tests {
             refit_every_pairs: 3,
             eval_episodes: 2,
             presses_first,
+            late_presses: LatePresses::Lost,
         };
         let teacher = EvaluativeTeacher::default();
         simulate_feedback(cfg, &run, &Teacher::Oracle, &teacher, Some(&expert)).unwrap()
@@ -370,6 +440,15 @@ mod tuning {
     }
 
     /// `ENV=cartpole RULE=tamer PRESSES=400 FPS=50 cargo test --release --lib -- --ignored evaluative_run --nocapture`
+    #[test]
+    fn late_presses_read_by_their_names_and_unknown_ones_are_refused() {
+        for late in [LatePresses::Lost, LatePresses::Spill, LatePresses::SpillCut] {
+            assert_eq!(LatePresses::parse(late.as_str()), Ok(late));
+        }
+        let refused = LatePresses::parse("kept").unwrap_err();
+        assert!(refused.contains("lost, spill or spill-cut"), "{refused}");
+    }
+
     #[test]
     #[ignore]
     fn evaluative_run() {
@@ -422,6 +501,8 @@ mod tuning {
             refit_every_pairs: 10,
             eval_episodes: 20,
             presses_first: false,
+            late_presses: LatePresses::parse(&std::env::var("LATE").unwrap_or("lost".into()))
+                .expect("LATE: lost, spill or spill-cut"),
         };
         let teacher = EvaluativeTeacher {
             interval_s: env_f("INTERVAL", 1.0) as f32,
