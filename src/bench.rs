@@ -306,6 +306,7 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
             delay: Duration::ZERO,
             seed: options.seed,
             expert: None,
+            spill: false,
         },
         stop.clone(),
     )));

@@ -374,6 +374,10 @@ struct OracleArgs {
     delay_ms: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Evaluative: presses the reaction delay pushes past a clip's end land on the next
+    /// clip (naming the clip before, as /watch does for a person) instead of being lost.
+    #[arg(long)]
+    spill: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -600,6 +604,7 @@ async fn oracle(args: OracleArgs) -> anyhow::Result<()> {
             delay: Duration::from_millis(args.delay_ms),
             seed: args.seed,
             expert: None,
+            spill: args.spill,
         },
         Arc::new(AtomicBool::new(false)),
     )

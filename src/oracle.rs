@@ -1,6 +1,6 @@
 //! Simulated trainers over HTTP: a teacher that labels pairs or presses good / bad through the REST API like a person, reading hidden data as admin.
 
-use crate::learn::evaluative::{agrees_with, EvaluativeTeacher};
+use crate::learn::evaluative::{agrees_with, EvaluativeTeacher, SimulatedPress};
 use crate::learn::feedback_run::train_expert;
 use crate::learn::{Ppo, Teacher};
 use anyhow::{bail, Context};
@@ -62,6 +62,10 @@ pub struct OracleOptions {
     /// The evaluative teacher's expert; `None` trains one per environment on its true
     /// reward ([`train_expert`]) before judging. Pair teachers ignore it.
     pub expert: Option<Arc<Ppo>>,
+    /// Evaluative: presses the reaction delay pushes past a clip's end land on the next
+    /// clip, naming the clip before in `after_clip`, as /watch sends a person's (false:
+    /// they are lost).
+    pub spill: bool,
 }
 
 /// What a pair oracle answered.
@@ -438,6 +442,8 @@ async fn run_presses(
         None => "/api/v1/watch/next".to_string(),
     };
     let mut idle_since = Instant::now();
+    // With `spill`: the clip watched last, and its presses that came after its end.
+    let (mut previous, mut carried) = (None::<i64>, Vec::<SimulatedPress>::new());
     while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.presses < m) {
         let clip = match client.get(&next_path, &client.trainer_token).await? {
             Answer::Body(clip) => clip,
@@ -445,10 +451,13 @@ async fn run_presses(
                 if idle_too_long(options.idle_timeout, idle_since) {
                     break;
                 }
+                // A wait between clips: the next one does not follow on screen.
+                (previous, carried) = (None, Vec::new());
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 continue;
             }
             Answer::Conflict(message) => {
+                (previous, carried) = (None, Vec::new());
                 if conflict_ends_run(client, options.experiment, &message).await? {
                     break;
                 }
@@ -474,7 +483,7 @@ async fn run_presses(
         let expert = experts.for_experiment(client, experiment).await?;
         let steps = clip_steps(client, &clip).await?;
         let space = expert.action_space().clone();
-        let mut presses = teacher.watch(
+        let judged = teacher.watch_on(
             frames,
             fps as f32,
             |frame| match steps.at(frame) {
@@ -485,9 +494,27 @@ async fn run_presses(
             },
             &mut rng,
         );
+        // (press, the clip shown before it): late presses of the clip before come first.
+        let before = previous.replace(clip_id);
+        let mut presses: Vec<(SimulatedPress, Option<i64>)> = std::mem::take(&mut carried)
+            .into_iter()
+            .filter(|p| p.frame < frames)
+            .map(|p| (p, before))
+            .collect();
+        for p in judged {
+            if p.frame < frames {
+                presses.push((p, None));
+            } else if options.spill {
+                carried.push(SimulatedPress {
+                    frame: p.frame - frames,
+                    ..p
+                });
+            }
+        }
+        presses.sort_by_key(|(p, _)| p.frame);
         let (good_word, bad_word) = press_words(&clip["vocabulary"]);
         // A press whose sign the vocabulary has no word for is silence.
-        presses.retain(|p| {
+        presses.retain(|(p, _)| {
             if p.value > 0.0 {
                 good_word.is_some()
             } else {
@@ -500,7 +527,7 @@ async fn run_presses(
             if presses.len() > left {
                 presses.truncate(left);
                 // Stopped watching right after the last press.
-                watched = presses.last().map_or(0, |p| p.frame + 1);
+                watched = presses.last().map_or(0, |(p, _)| p.frame + 1);
             }
         }
         if !options.delay.is_zero() {
@@ -510,15 +537,19 @@ async fn run_presses(
         let body: Vec<Value> = presses
             .iter()
             .enumerate()
-            .map(|(i, p)| {
+            .map(|(i, (p, after_clip))| {
                 let word = if p.value > 0.0 { &good_word } else { &bad_word };
-                json!({
+                let mut press = json!({
                     "id": format!("oracle-{clip_id}-{i}"),
                     "frame": p.frame,
                     "word": word,
                     "at_ms": now,
                     "display_fps": fps,
-                })
+                });
+                if let Some(before) = after_clip {
+                    press["after_clip"] = json!(before);
+                }
+                press
             })
             .collect();
         let posted = client
@@ -537,8 +568,8 @@ async fn run_presses(
         }
         report.clips += 1;
         report.presses += presses.len();
-        report.good += presses.iter().filter(|p| p.value > 0.0).count();
-        report.bad += presses.iter().filter(|p| p.value <= 0.0).count();
+        report.good += presses.iter().filter(|(p, _)| p.value > 0.0).count();
+        report.bad += presses.iter().filter(|(p, _)| p.value <= 0.0).count();
     }
     Ok(report)
 }

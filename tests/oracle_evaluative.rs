@@ -41,6 +41,7 @@ fn options(app: &TestApp, experiment: i64, max_labels: usize) -> OracleOptions {
         delay: Duration::ZERO,
         seed: 3,
         expert: Some(untrained_expert()),
+        spill: false,
     }
 }
 
@@ -145,4 +146,45 @@ async fn an_unknown_teacher_name_is_refused_with_the_list() {
         OracleTeacher::parse("mistake"),
         Ok(OracleTeacher::Pairs(_))
     ));
+}
+
+#[tokio::test]
+async fn with_spill_late_presses_land_on_the_next_clip_naming_the_one_before() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    // Two clips of 20 frames at 10 fps (2 s each), both ready: one follows the other.
+    let (older, frames) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let (newer, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let mut late = options(&app, experiment.0, 1000);
+    // Delays of 1-4 s on 2 s clips: many presses come after the clip's end.
+    late.teacher = OracleTeacher::Evaluative(EvaluativeTeacher {
+        interval_s: 0.5,
+        silence: 0.0,
+        min_delay_s: 1.0,
+        ..EvaluativeTeacher::default()
+    });
+    late.spill = true;
+    let report = run_oracle(late, Arc::new(AtomicBool::new(false)))
+        .await
+        .expect("the oracle runs");
+    let OracleReport::Presses(report) = report else {
+        panic!("an evaluative oracle reports presses: {report:?}");
+    };
+    assert_eq!(report.clips, 2, "{report:?}");
+    let stored = app
+        .store()
+        .presses_after(experiment, 0, 100)
+        .await
+        .expect("presses");
+    assert_eq!(stored.len(), report.presses);
+    // The newest clip plays first: nothing came before it; the older one follows it.
+    assert!(stored
+        .iter()
+        .filter(|p| p.clip_id == newer)
+        .all(|p| p.after_clip.is_none()));
+    let carried: Vec<_> = stored.iter().filter(|p| p.after_clip.is_some()).collect();
+    assert!(!carried.is_empty(), "no press spilled: {stored:?}");
+    assert!(carried
+        .iter()
+        .all(|p| p.clip_id == older && p.after_clip == Some(newer) && p.frame < frames));
 }
