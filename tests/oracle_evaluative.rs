@@ -5,7 +5,7 @@ mod common;
 use clicker::config::FeedbackMode;
 use clicker::learn::evaluative::EvaluativeTeacher;
 use clicker::learn::{Ppo, PpoConfig};
-use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
+use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher, PressReport};
 use clicker::sim::ActionSpace;
 use common::{TestApp, ADMIN_TOKEN};
 use std::sync::atomic::AtomicBool;
@@ -45,21 +45,24 @@ fn options(app: &TestApp, experiment: i64, max_labels: usize) -> OracleOptions {
     }
 }
 
+/// Runs the oracle to its end; what it pressed.
+async fn presses_of(options: OracleOptions) -> PressReport {
+    let report = run_oracle(options, Arc::new(AtomicBool::new(false)))
+        .await
+        .expect("the oracle runs");
+    let OracleReport::Presses(report) = report else {
+        panic!("an evaluative oracle reports presses: {report:?}");
+    };
+    report
+}
+
 #[tokio::test]
 async fn the_evaluative_oracle_presses_vocabulary_words_on_frames_of_the_clip() {
     let app = TestApp::spawn().await;
     let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
     // 3 segments of 20 frames at 10 fps: 6 s of clip.
     let (clip, frames) = app.seed_watch_clip(experiment, 3, 10.0).await;
-    let report = run_oracle(
-        options(&app, experiment.0, 3),
-        Arc::new(AtomicBool::new(false)),
-    )
-    .await
-    .expect("the oracle runs");
-    let OracleReport::Presses(report) = report else {
-        panic!("an evaluative oracle reports presses: {report:?}");
-    };
+    let report = presses_of(options(&app, experiment.0, 3)).await;
     assert_eq!(report.clips, 1, "{report:?}");
     assert_eq!(report.presses, 3, "{report:?}");
     assert_eq!(report.good + report.bad, report.presses, "{report:?}");
@@ -110,12 +113,7 @@ async fn the_evaluative_oracle_uses_the_strongest_words_and_stops_when_idle() {
     // No limit: it watches both clips, then finds none for the idle timeout and stops.
     let mut opts = options(&app, experiment.0, 0);
     opts.max_labels = None;
-    let report = run_oracle(opts, Arc::new(AtomicBool::new(false)))
-        .await
-        .expect("the oracle runs");
-    let OracleReport::Presses(report) = report else {
-        panic!("an evaluative oracle reports presses: {report:?}");
-    };
+    let report = presses_of(opts).await;
     assert_eq!(report.clips, 2, "{report:?}");
     assert!(report.presses > 0, "{report:?}");
     let stored = app
@@ -164,12 +162,7 @@ async fn with_spill_late_presses_land_on_the_next_clip_naming_the_one_before() {
         ..EvaluativeTeacher::default()
     });
     late.spill = true;
-    let report = run_oracle(late, Arc::new(AtomicBool::new(false)))
-        .await
-        .expect("the oracle runs");
-    let OracleReport::Presses(report) = report else {
-        panic!("an evaluative oracle reports presses: {report:?}");
-    };
+    let report = presses_of(late).await;
     assert_eq!(report.clips, 2, "{report:?}");
     let stored = app
         .store()
