@@ -414,6 +414,15 @@ mod tests {
     }
 
     #[test]
+    fn late_presses_read_by_their_names_and_unknown_ones_are_refused() {
+        for late in [LatePresses::Lost, LatePresses::Spill, LatePresses::SpillCut] {
+            assert_eq!(LatePresses::parse(late.as_str()), Ok(late));
+        }
+        let refused = LatePresses::parse("kept").unwrap_err();
+        assert!(refused.contains("lost, spill or spill-cut"), "{refused}");
+    }
+
+    #[test]
     fn presses_first_starts_ppo_from_the_policy_the_presses_taught() {
         let first = both_run(true);
         assert_eq!((first.presses, first.pairs), (60, 6));
@@ -440,15 +449,6 @@ mod tuning {
     }
 
     /// `ENV=cartpole RULE=tamer PRESSES=400 FPS=50 cargo test --release --lib -- --ignored evaluative_run --nocapture`
-    #[test]
-    fn late_presses_read_by_their_names_and_unknown_ones_are_refused() {
-        for late in [LatePresses::Lost, LatePresses::Spill, LatePresses::SpillCut] {
-            assert_eq!(LatePresses::parse(late.as_str()), Ok(late));
-        }
-        let refused = LatePresses::parse("kept").unwrap_err();
-        assert!(refused.contains("lost, spill or spill-cut"), "{refused}");
-    }
-
     #[test]
     #[ignore]
     fn evaluative_run() {
