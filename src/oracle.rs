@@ -483,35 +483,25 @@ async fn run_presses(
         let expert = experts.for_experiment(client, experiment).await?;
         let steps = clip_steps(client, &clip).await?;
         let space = expert.action_space().clone();
-        let judged = teacher.watch_on(
-            frames,
-            fps as f32,
-            |frame| match steps.at(frame) {
-                Some((obs, action)) => expert
-                    .greedy_action(obs)
-                    .is_ok_and(|best| agrees_with(&space, action, &best)),
-                None => false,
-            },
-            &mut rng,
-        );
         // (press, the clip shown before it): late presses of the clip before come first.
         let before = previous.replace(clip_id);
-        let mut presses: Vec<(SimulatedPress, Option<i64>)> = std::mem::take(&mut carried)
+        let mut presses: Vec<(SimulatedPress, Option<i64>)> = teacher
+            .watch_next(
+                frames,
+                fps as f32,
+                |frame| match steps.at(frame) {
+                    Some((obs, action)) => expert
+                        .greedy_action(obs)
+                        .is_ok_and(|best| agrees_with(&space, action, &best)),
+                    None => false,
+                },
+                &mut carried,
+                options.spill,
+                &mut rng,
+            )
             .into_iter()
-            .filter(|p| p.frame < frames)
-            .map(|p| (p, before))
+            .map(|(p, late)| (p, before.filter(|_| late)))
             .collect();
-        for p in judged {
-            if p.frame < frames {
-                presses.push((p, None));
-            } else if options.spill {
-                carried.push(SimulatedPress {
-                    frame: p.frame - frames,
-                    ..p
-                });
-            }
-        }
-        presses.sort_by_key(|(p, _)| p.frame);
         let (good_word, bad_word) = press_words(&clip["vocabulary"]);
         // A press whose sign the vocabulary has no word for is silence.
         presses.retain(|(p, _)| {

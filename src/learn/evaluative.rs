@@ -554,6 +554,39 @@ impl EvaluativeTeacher {
         presses
     }
 
+    /// Watches the next clip of a continuous watch: first the presses `carried` holds from
+    /// the clip before that land within this one (marked `true`), then this clip's own, by
+    /// frame. This clip's presses after its end go into `carried` for the next clip when
+    /// `spill`, else they are lost.
+    pub fn watch_next(
+        &self,
+        frames: usize,
+        display_fps: f32,
+        agrees: impl FnMut(usize) -> bool,
+        carried: &mut Vec<SimulatedPress>,
+        spill: bool,
+        rng: &mut impl Rng,
+    ) -> Vec<(SimulatedPress, bool)> {
+        let judged = self.watch_on(frames, display_fps, agrees, rng);
+        let mut presses: Vec<(SimulatedPress, bool)> = std::mem::take(carried)
+            .into_iter()
+            .filter(|p| p.frame < frames)
+            .map(|p| (p, true))
+            .collect();
+        for p in judged {
+            if p.frame < frames {
+                presses.push((p, false));
+            } else if spill {
+                carried.push(SimulatedPress {
+                    frame: p.frame - frames,
+                    ..p
+                });
+            }
+        }
+        presses.sort_by_key(|(p, _)| p.frame);
+        presses
+    }
+
     /// As [`EvaluativeTeacher::watch`], keeping the presses that come after the clip's end
     /// (frame `frames` or more): a person's, reacting to its last frames, land on the next
     /// clip when it follows without a gap.

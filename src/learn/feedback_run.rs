@@ -140,30 +140,24 @@ impl PressSide<'_> {
         };
         let space = learner.ppo().action_space().clone();
         let expert = self.expert;
-        let judged = self.teacher.watch_on(
-            seg.len(),
-            run.display_fps,
-            |frame| match expert.greedy_action(&seg.observations[frame]) {
-                Ok(best) => agrees_with(&space, &seg.actions[frame], &best),
-                Err(_) => false,
-            },
-            &mut self.rng,
-        );
-        // Presses carried over from the clip before come first; this clip's late ones wait
-        // for the next (or are lost).
-        let mut presses = std::mem::take(&mut self.carried);
-        presses.retain(|p| p.frame < seg.len());
-        for p in judged {
-            if p.frame < seg.len() {
-                presses.push(p);
-            } else if run.late_presses != LatePresses::Lost {
-                self.carried.push(SimulatedPress {
-                    frame: p.frame - seg.len(),
-                    ..p
-                });
-            }
-        }
-        presses.sort_by_key(|p| p.frame);
+        // Late presses of the clip before come first; this clip's wait for the next (or
+        // are lost).
+        let mut presses: Vec<SimulatedPress> = self
+            .teacher
+            .watch_next(
+                seg.len(),
+                run.display_fps,
+                |frame| match expert.greedy_action(&seg.observations[frame]) {
+                    Ok(best) => agrees_with(&space, &seg.actions[frame], &best),
+                    Err(_) => false,
+                },
+                &mut self.carried,
+                run.late_presses != LatePresses::Lost,
+                &mut self.rng,
+            )
+            .into_iter()
+            .map(|(p, _)| p)
+            .collect();
         let left = run.presses - self.given;
         let watched_frames = if presses.len() > left {
             presses.truncate(left);
