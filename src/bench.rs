@@ -307,6 +307,7 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
             seed: options.seed,
             expert: None,
             spill: false,
+            real_time: false,
         },
         stop.clone(),
     )));

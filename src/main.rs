@@ -378,6 +378,10 @@ struct OracleArgs {
     /// clip (naming the clip before, as /watch does for a person) instead of being lost.
     #[arg(long)]
     spill: bool,
+    /// Evaluative: watch each clip for as long as it plays, sending presses every second as
+    /// /watch does (a person's pace: an 8 s clip takes 8 s), instead of as fast as it can.
+    #[arg(long)]
+    real_time: bool,
 }
 
 fn main() -> std::process::ExitCode {
@@ -605,6 +609,7 @@ async fn oracle(args: OracleArgs) -> anyhow::Result<()> {
             seed: args.seed,
             expert: None,
             spill: args.spill,
+            real_time: args.real_time,
         },
         Arc::new(AtomicBool::new(false)),
     )

@@ -66,7 +66,13 @@ pub struct OracleOptions {
     /// clip, naming the clip before in `after_clip`, as /watch sends a person's (false:
     /// they are lost).
     pub spill: bool,
+    /// Evaluative: watch each clip for as long as it plays (frames / fps), sending the
+    /// presses due every second as /watch does, instead of all at once as fast as it can.
+    pub real_time: bool,
 }
+
+/// How often a real-time evaluative oracle sends its presses: /watch's flush interval.
+const REAL_TIME_FLUSH: Duration = Duration::from_secs(1);
 
 /// What a pair oracle answered.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -369,7 +375,7 @@ async fn clip_steps(client: &Client, clip: &Value) -> anyhow::Result<ClipSteps> 
 
 /// The words a +1 and a −1 press stand for: the highest-valued positive word and the
 /// lowest-valued negative one.
-fn press_words(vocabulary: &Value) -> (Option<String>, Option<String>) {
+fn press_words(vocabulary: &Value) -> Words {
     let words: Vec<(String, f64)> = vocabulary
         .as_array()
         .map(|ws| {
@@ -502,13 +508,13 @@ async fn run_presses(
             .into_iter()
             .map(|(p, late)| (p, before.filter(|_| late)))
             .collect();
-        let (good_word, bad_word) = press_words(&clip["vocabulary"]);
+        let words = press_words(&clip["vocabulary"]);
         // A press whose sign the vocabulary has no word for is silence.
         presses.retain(|(p, _)| {
             if p.value > 0.0 {
-                good_word.is_some()
+                words.0.is_some()
             } else {
-                bad_word.is_some()
+                words.1.is_some()
             }
         });
         let mut watched = frames;
@@ -523,39 +529,15 @@ async fn run_presses(
         if !options.delay.is_zero() {
             tokio::time::sleep(options.delay).await;
         }
-        let now = unix_ms();
-        let body: Vec<Value> = presses
-            .iter()
-            .enumerate()
-            .map(|(i, (p, after_clip))| {
-                let word = if p.value > 0.0 { &good_word } else { &bad_word };
-                let mut press = json!({
-                    "id": format!("oracle-{clip_id}-{i}"),
-                    "frame": p.frame,
-                    "word": word,
-                    "at_ms": now,
-                    "display_fps": fps,
-                });
-                if let Some(before) = after_clip {
-                    press["after_clip"] = json!(before);
-                }
-                press
-            })
-            .collect();
-        let posted = client
-            .http
-            .post(format!("{}/api/v1/watch/{clip_id}/presses", client.base))
-            .bearer_auth(&client.trainer_token)
-            .json(&json!({"presses": body, "frames_watched": watched}))
-            .send()
-            .await?;
-        if !posted.status().is_success() {
-            bail!(
-                "presses on clip {clip_id} rejected ({}): {}",
-                posted.status(),
-                posted.text().await.unwrap_or_default()
-            );
-        }
+        let sent = if options.real_time {
+            watch_in_real_time(client, clip_id, fps, &words, &presses, watched, stop).await?
+        } else {
+            let now = unix_ms();
+            let body = press_bodies(clip_id, fps, &words, &presses, 0, |_| now);
+            post_presses(client, clip_id, body, watched).await?;
+            presses.len()
+        };
+        let presses = &presses[..sent];
         report.clips += 1;
         report.presses += presses.len();
         report.good += presses.iter().filter(|(p, _)| p.value > 0.0).count();
@@ -564,6 +546,107 @@ async fn run_presses(
     Ok(report)
 }
 
+/// Plays a clip of `watched` frames at `fps` in real time: every [`REAL_TIME_FLUSH`] it
+/// sends the presses whose frame has come on screen (stamped with the wall-clock time of
+/// that frame) and how far it has watched, and it returns when the clip has played out
+/// (or `stop` is set), with how many presses it sent.
+async fn watch_in_real_time(
+    client: &Client,
+    clip_id: i64,
+    fps: f64,
+    words: &Words,
+    presses: &[(SimulatedPress, Option<i64>)],
+    watched: usize,
+    stop: &AtomicBool,
+) -> anyhow::Result<usize> {
+    let started = Instant::now();
+    let started_ms = unix_ms();
+    let frame_ms = |frame: usize| started_ms + (frame as f64 * 1000.0 / fps).round() as i64;
+    let clip_end = Duration::from_secs_f64(watched as f64 / fps);
+    let mut sent = 0;
+    loop {
+        let elapsed = started.elapsed();
+        // Frames that have come on screen so far (all of them once the clip has played).
+        let on_screen = if elapsed >= clip_end {
+            watched
+        } else {
+            ((elapsed.as_secs_f64() * fps).floor() as usize).min(watched)
+        };
+        let due = presses[sent..]
+            .iter()
+            .take_while(|(p, _)| p.frame < on_screen)
+            .count();
+        if due > 0 || on_screen == watched {
+            let body = press_bodies(clip_id, fps, words, &presses[sent..sent + due], sent, |p| {
+                frame_ms(p.frame)
+            });
+            post_presses(client, clip_id, body, on_screen).await?;
+            sent += due;
+        }
+        if on_screen == watched || stop.load(Ordering::SeqCst) {
+            return Ok(sent);
+        }
+        let next_tick = (elapsed + REAL_TIME_FLUSH).min(clip_end);
+        tokio::time::sleep_until((started + next_tick).into()).await;
+    }
+}
+
+/// The vocabulary's words for a good and a bad press (`None`: it has none of that sign).
+type Words = (Option<String>, Option<String>);
+
+/// The JSON of presses on one clip, ids numbered from `first` within the clip, each
+/// stamped with the wall-clock time `at_ms` gives it.
+fn press_bodies(
+    clip_id: i64,
+    fps: f64,
+    (good_word, bad_word): &Words,
+    presses: &[(SimulatedPress, Option<i64>)],
+    first: usize,
+    at_ms: impl Fn(&SimulatedPress) -> i64,
+) -> Vec<Value> {
+    presses
+        .iter()
+        .enumerate()
+        .map(|(i, (p, after_clip))| {
+            let word = if p.value > 0.0 { good_word } else { bad_word };
+            let mut press = json!({
+                "id": format!("oracle-{clip_id}-{}", first + i),
+                "frame": p.frame,
+                "word": word,
+                "at_ms": at_ms(p),
+                "display_fps": fps,
+            });
+            if let Some(before) = after_clip {
+                press["after_clip"] = json!(before);
+            }
+            press
+        })
+        .collect()
+}
+
+/// Sends one batch of presses on a clip and how far it was watched.
+async fn post_presses(
+    client: &Client,
+    clip_id: i64,
+    presses: Vec<Value>,
+    frames_watched: usize,
+) -> anyhow::Result<()> {
+    let posted = client
+        .http
+        .post(format!("{}/api/v1/watch/{clip_id}/presses", client.base))
+        .bearer_auth(&client.trainer_token)
+        .json(&json!({"presses": presses, "frames_watched": frames_watched}))
+        .send()
+        .await?;
+    if !posted.status().is_success() {
+        bail!(
+            "presses on clip {clip_id} rejected ({}): {}",
+            posted.status(),
+            posted.text().await.unwrap_or_default()
+        );
+    }
+    Ok(())
+}
 /// No task or clip has come for longer than the oracle's idle timeout (never without one).
 fn idle_too_long(timeout: Option<Duration>, idle_since: Instant) -> bool {
     timeout.is_some_and(|t| idle_since.elapsed() > t)

@@ -42,6 +42,7 @@ fn options(app: &TestApp, experiment: i64, max_labels: usize) -> OracleOptions {
         seed: 3,
         expert: Some(untrained_expert()),
         spill: false,
+        real_time: false,
     }
 }
 
@@ -180,4 +181,48 @@ async fn with_spill_late_presses_land_on_the_next_clip_naming_the_one_before() {
     assert!(carried
         .iter()
         .all(|p| p.clip_id == older && p.after_clip == Some(newer) && p.frame < frames));
+}
+
+#[tokio::test]
+async fn in_real_time_the_oracle_plays_each_clip_out_and_sends_presses_as_they_come() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    // One clip of 20 frames at 10 fps: 2 s of play.
+    let (clip, frames) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let mut paced = options(&app, experiment.0, 1000);
+    paced.real_time = true;
+    let began = std::time::Instant::now();
+    let report = presses_of(paced).await;
+    let took = began.elapsed();
+    assert_eq!(report.clips, 1, "{report:?}");
+    assert!(
+        took >= Duration::from_secs_f64(frames as f64 / 10.0),
+        "a 2 s clip watched in {took:?}"
+    );
+    let stored = app
+        .store()
+        .presses_after(experiment, 0, 100)
+        .await
+        .expect("presses");
+    assert_eq!(stored.len(), report.presses);
+    assert!(stored.iter().all(|p| p.clip_id == clip));
+    // Presses of the first second go out at its end, those of the second a second later.
+    let (first, second): (Vec<_>, Vec<_>) = stored.iter().partition(|p| p.frame < 10);
+    assert!(!first.is_empty() && !second.is_empty(), "{stored:?}");
+    let first_sent = first.iter().map(|p| p.created_at).max().unwrap_or_default();
+    let second_sent = second
+        .iter()
+        .map(|p| p.created_at)
+        .min()
+        .unwrap_or_default();
+    assert!(
+        second_sent - first_sent >= 300,
+        "presses sent {first_sent} and {second_sent} ms: all at once, not as they came"
+    );
+    // Each press carries the wall-clock time of its frame: 100 ms a frame apart.
+    for pair in stored.windows(2) {
+        let (a, b) = (&pair[0], &pair[1]);
+        let (at_a, at_b) = (a.client_at_ms.unwrap_or(0), b.client_at_ms.unwrap_or(0));
+        assert_eq!(at_b - at_a, (b.frame - a.frame) * 100, "{a:?} {b:?}");
+    }
 }
