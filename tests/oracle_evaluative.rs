@@ -3,10 +3,12 @@
 mod common;
 
 use clicker::config::FeedbackMode;
+use clicker::domain::ExperimentId;
 use clicker::learn::evaluative::EvaluativeTeacher;
 use clicker::learn::{Ppo, PpoConfig};
 use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher, PressReport};
 use clicker::sim::ActionSpace;
+use clicker::store::PressRow;
 use common::{TestApp, ADMIN_TOKEN};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -57,6 +59,21 @@ async fn presses_of(options: OracleOptions) -> PressReport {
     report
 }
 
+/// The presses stored in `experiment`: as many as the oracle reported.
+async fn stored_presses(
+    app: &TestApp,
+    experiment: ExperimentId,
+    report: &PressReport,
+) -> Vec<PressRow> {
+    let stored = app
+        .store()
+        .presses_after(experiment, 0, 100)
+        .await
+        .expect("presses");
+    assert_eq!(stored.len(), report.presses, "stored against {report:?}");
+    stored
+}
+
 #[tokio::test]
 async fn the_evaluative_oracle_presses_vocabulary_words_on_frames_of_the_clip() {
     let app = TestApp::spawn().await;
@@ -68,12 +85,7 @@ async fn the_evaluative_oracle_presses_vocabulary_words_on_frames_of_the_clip() 
     assert_eq!(report.presses, 3, "{report:?}");
     assert_eq!(report.good + report.bad, report.presses, "{report:?}");
 
-    let stored = app
-        .store()
-        .presses_after(experiment, 0, 100)
-        .await
-        .expect("presses");
-    assert_eq!(stored.len(), 3);
+    let stored = stored_presses(&app, experiment, &report).await;
     for p in &stored {
         assert_eq!(p.clip_id, clip);
         assert!(
@@ -117,12 +129,7 @@ async fn the_evaluative_oracle_uses_the_strongest_words_and_stops_when_idle() {
     let report = presses_of(opts).await;
     assert_eq!(report.clips, 2, "{report:?}");
     assert!(report.presses > 0, "{report:?}");
-    let stored = app
-        .store()
-        .presses_after(experiment, 0, 100)
-        .await
-        .expect("presses");
-    assert_eq!(stored.len(), report.presses);
+    let stored = stored_presses(&app, experiment, &report).await;
     assert!(stored.iter().any(|p| p.clip_id == first));
     assert!(stored.iter().any(|p| p.clip_id == second));
     // Goal (+100) is the strongest positive word, Terrible (−10) the strongest negative one.
@@ -165,12 +172,7 @@ async fn with_spill_late_presses_land_on_the_next_clip_naming_the_one_before() {
     late.spill = true;
     let report = presses_of(late).await;
     assert_eq!(report.clips, 2, "{report:?}");
-    let stored = app
-        .store()
-        .presses_after(experiment, 0, 100)
-        .await
-        .expect("presses");
-    assert_eq!(stored.len(), report.presses);
+    let stored = stored_presses(&app, experiment, &report).await;
     // The newest clip plays first: nothing came before it; the older one follows it.
     assert!(stored
         .iter()
@@ -199,12 +201,7 @@ async fn in_real_time_the_oracle_plays_each_clip_out_and_sends_presses_as_they_c
         took >= Duration::from_secs_f64(frames as f64 / 10.0),
         "a 2 s clip watched in {took:?}"
     );
-    let stored = app
-        .store()
-        .presses_after(experiment, 0, 100)
-        .await
-        .expect("presses");
-    assert_eq!(stored.len(), report.presses);
+    let stored = stored_presses(&app, experiment, &report).await;
     assert!(stored.iter().all(|p| p.clip_id == clip));
     // Presses of the first second go out at its end, those of the second a second later.
     let (first, second): (Vec<_>, Vec<_>) = stored.iter().partition(|p| p.frame < 10);
