@@ -647,6 +647,7 @@ async fn post_presses(
     }
     Ok(())
 }
+
 /// No task or clip has come for longer than the oracle's idle timeout (never without one).
 fn idle_too_long(timeout: Option<Duration>, idle_since: Instant) -> bool {
     timeout.is_some_and(|t| idle_since.elapsed() > t)
