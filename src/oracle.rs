@@ -146,6 +146,26 @@ impl Client {
         })
     }
 
+    /// POSTs `body` to `path` with the oracle's trainer token; an error naming `what` was
+    /// rejected, with the server's answer, unless it says 2xx.
+    async fn post_as_trainer(&self, path: &str, body: &Value, what: &str) -> anyhow::Result<()> {
+        let posted = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .bearer_auth(&self.trainer_token)
+            .json(body)
+            .send()
+            .await?;
+        if !posted.status().is_success() {
+            bail!(
+                "{what} rejected ({}): {}",
+                posted.status(),
+                posted.text().await.unwrap_or_default()
+            );
+        }
+        Ok(())
+    }
+
     async fn get(&self, path: &str, token: &str) -> anyhow::Result<Answer> {
         let response = self
             .http
@@ -235,20 +255,13 @@ async fn run_pairs(
         if !options.delay.is_zero() {
             tokio::time::sleep(options.delay).await;
         }
-        let posted = client
-            .http
-            .post(format!("{}/api/v1/tasks/{}/label", client.base, task["id"]))
-            .bearer_auth(&client.trainer_token)
-            .json(&json!({"choice": choice.as_str(), "response_ms": options.delay.as_millis() as u64}))
-            .send()
+        client
+            .post_as_trainer(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                &json!({"choice": choice.as_str(), "response_ms": options.delay.as_millis() as u64}),
+                "label",
+            )
             .await?;
-        if !posted.status().is_success() {
-            bail!(
-                "label rejected ({}): {}",
-                posted.status(),
-                posted.text().await.unwrap_or_default()
-            );
-        }
         report.labels += 1;
         match choice {
             crate::domain::Choice::Left => report.left += 1,
@@ -631,21 +644,13 @@ async fn post_presses(
     presses: Vec<Value>,
     frames_watched: usize,
 ) -> anyhow::Result<()> {
-    let posted = client
-        .http
-        .post(format!("{}/api/v1/watch/{clip_id}/presses", client.base))
-        .bearer_auth(&client.trainer_token)
-        .json(&json!({"presses": presses, "frames_watched": frames_watched}))
-        .send()
-        .await?;
-    if !posted.status().is_success() {
-        bail!(
-            "presses on clip {clip_id} rejected ({}): {}",
-            posted.status(),
-            posted.text().await.unwrap_or_default()
-        );
-    }
-    Ok(())
+    client
+        .post_as_trainer(
+            &format!("/api/v1/watch/{clip_id}/presses"),
+            &json!({"presses": presses, "frames_watched": frames_watched}),
+            &format!("presses on clip {clip_id}"),
+        )
+        .await
 }
 
 /// No task or clip has come for longer than the oracle's idle timeout (never without one).
