@@ -564,8 +564,9 @@ pub struct EvaluativeConfig {
     /// TAMER alone: the first Ĥ refit past every this many presses evaluates the agent on
     /// the true reward, so its curve shows while the presses come.
     pub eval_every_presses: usize,
-    /// Unwatched clips kept ready ahead of trainers.
-    pub watch_ahead: usize,
+    /// Unwatched clips kept ready ahead of trainers; `None`: 1 while the agent acts on Ĥ,
+    /// 2 while PPO's policy acts ([`EvaluativeConfig::watch_stock`]).
+    pub watch_ahead: Option<usize>,
     /// With feedback `both` (discrete actions): this many presses come first, the agent
     /// acting by TAMER on Ĥ as trainers watch, with no pairs and no PPO; then PPO's policy
     /// is cloned from Ĥ's and learns from r̂ + β·Ĥ as the pairs come (`bench learn
@@ -588,7 +589,7 @@ impl Default for EvaluativeConfig {
             use_env_reward: false,
             refit_every_presses: 20,
             eval_every_presses: 50,
-            watch_ahead: 2,
+            watch_ahead: None,
             presses_first: None,
         }
     }
@@ -704,13 +705,26 @@ impl EvaluativeConfig {
                 self.eval_every_presses
             ));
         }
-        if !(1..=20).contains(&self.watch_ahead) {
-            return Err(format!(
-                "watch_ahead must be 1-20; got {}",
-                self.watch_ahead
-            ));
+        if let Some(ahead) = self.watch_ahead.filter(|n| !(1..=20).contains(n)) {
+            return Err(format!("watch_ahead must be 1-20; got {ahead}"));
         }
         Ok(())
+    }
+
+    /// Unwatched clips the worker keeps ready: `watch_ahead`, else 1 while the agent acts on
+    /// Ĥ (TAMER alone, or the presses that come first), since a clip is made in milliseconds
+    /// and the next then acts on Ĥ refit with the presses up to the clip on screen; and 2
+    /// while PPO's policy acts, since an iteration may keep the worker busy for seconds.
+    pub fn watch_stock(&self, acting_on_h: bool) -> usize {
+        self.watch_ahead.unwrap_or(if acting_on_h { 1 } else { 2 })
+    }
+
+    /// How many clips may be newer than the one right after a trainer's last clip for that
+    /// one still to come next, so the trainer sees the episode go on without a gap: the
+    /// stock plus one, which keeps a trainer up to two clips behind another in order.
+    /// Further behind, the trainer gets the newest clip, showing the latest policy.
+    pub fn watch_lag(&self, acting_on_h: bool) -> usize {
+        self.watch_stock(acting_on_h) + 1
     }
 
     /// The value a word stands for, or `None` for a word not in the vocabulary.

@@ -136,10 +136,67 @@ async fn the_newest_clip_comes_first() {
         .await
         .unwrap();
     assert_eq!(body["clip_id"], old.0);
+    // Handed out, neither is in the worker's stock any more: it makes the next at once.
     assert_eq!(
         app.store().count_unwatched_clips(experiment).await.unwrap(),
-        2
+        0
     );
+}
+
+#[tokio::test]
+async fn after_a_clip_comes_the_one_made_right_after_it_unless_the_trainer_fell_far_behind() {
+    let app = TestApp::spawn().await;
+    // TAMER alone: the worker keeps one clip in stock, so a trainer may follow the clip
+    // right after their last while at most two clips are newer than it.
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let mut clips = Vec::new();
+    for _ in 0..3 {
+        clips.push(app.seed_watch_clip(experiment, 1, 10.0).await.0);
+    }
+    let stock = || async { app.store().count_unwatched_clips(experiment).await.unwrap() };
+    assert_eq!(stock().await, 3);
+    let next = format!("/api/v1/watch/next?experiment={experiment}");
+    let handed = |body: Value| body["clip_id"].as_i64().expect("a clip");
+    let watch = |token: String, clip: WatchClipId| {
+        let app = &app;
+        async move {
+            let body = json!({"presses": [], "frames_watched": 1});
+            let response = post_presses(app, &token, clip, &body).await;
+            assert_eq!(response.status(), StatusCode::OK);
+        }
+    };
+    // Someone new starts at the newest clip, the latest policy; handed out, it leaves the
+    // stock (the worker would make the next one now).
+    let newcomer = app.new_trainer("v").await;
+    let body: Value = app.get(&next, Some(&newcomer)).await.json().await.unwrap();
+    assert_eq!(handed(body), clips[2].0);
+    assert_eq!(stock().await, 0);
+    let (trainer, late) = (app.new_trainer("t").await, app.new_trainer("u").await);
+    // After the first clip comes the second, not the newest: the episode goes on.
+    watch(trainer.clone(), clips[0]).await;
+    watch(late.clone(), clips[0]).await;
+    let body: Value = app.get(&next, Some(&trainer)).await.json().await.unwrap();
+    assert_eq!(handed(body), clips[1].0);
+    // While the page plays the second (excluded, its view not yet recorded), the third.
+    let playing = format!("{next}&exclude={}", clips[1]);
+    let body: Value = app
+        .get(&playing, Some(&trainer))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(handed(body), clips[2].0);
+    // Three clips later, the one after the late trainer's last is too old: the newest.
+    for _ in 0..3 {
+        clips.push(app.seed_watch_clip(experiment, 1, 10.0).await.0);
+    }
+    let body: Value = app.get(&next, Some(&late)).await.json().await.unwrap();
+    assert_eq!(handed(body), clips[5].0);
+    // Two newer than the one after the trainer's last still keep them in order.
+    watch(trainer.clone(), clips[2]).await;
+    watch(trainer.clone(), clips[1]).await;
+    let body: Value = app.get(&next, Some(&trainer)).await.json().await.unwrap();
+    assert_eq!(handed(body), clips[3].0);
 }
 
 #[tokio::test]
@@ -552,6 +609,8 @@ async fn a_paused_experiment_hands_out_no_clips_and_a_paused_trainer_may_not_pre
     assert_eq!(status, StatusCode::CONFLICT);
     assert!(message.contains("paused"), "{message}");
     app.app.state.resume_experiment(experiment).await.unwrap();
+    // The first clip was handed out already; the worker's next one is handed again.
+    app.seed_watch_clip(experiment, 1, 10.0).await;
     assert_eq!(app.get(&next, Some(&token)).await.status(), StatusCode::OK);
 
     let trainer = me(&app, &token).await;

@@ -326,7 +326,7 @@ fn press_next_clip(
 ) -> Option<usize> {
     use clicker::learn::evaluative::EvaluativeTeacher;
     let clip = rt
-        .block_on(store.next_watch_clip(EXPERIMENT, trainer))
+        .block_on(store.next_watch_clip(EXPERIMENT, trainer, 3))
         .expect("query")?;
     let mut steps: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
     for id in &clip.segment_ids {
@@ -641,6 +641,11 @@ async fn a_press_as_a_clip_begins_credits_the_end_of_the_clip_the_trainer_saw_be
             if rt.block_on(store.watch_clip(second)).unwrap().is_some() {
                 break;
             }
+            // The first clip, once handed out, leaves the stock: the worker makes the second.
+            if rt.block_on(store.watch_clip(first)).unwrap().is_some() {
+                rt.block_on(store.record_hand_out(EXPERIMENT, first, trainer))
+                    .unwrap();
+            }
             worker.run_once().expect("worker step");
         }
         let clip = rt
@@ -694,4 +699,86 @@ async fn a_press_as_a_clip_begins_credits_the_end_of_the_clip_the_trainer_saw_be
     })
     .await
     .unwrap();
+}
+
+/// Watches `clips` clips as a person would: is handed the next as `GET /api/v1/watch/next`
+/// does it, lets the worker run while it plays, then reports it watched to its end.
+/// Returns each clip's (id, first step, steps) in the order they were handed out.
+fn watch_at_a_persons_pace(
+    ctx: WorkerContext,
+    store: &Store,
+    trainer: TrainerId,
+    clips: usize,
+) -> Vec<(i64, usize, usize)> {
+    let rt = ctx.runtime.clone();
+    let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+    let config: ExperimentConfig = {
+        let row = rt.block_on(store.experiment(EXPERIMENT)).unwrap().unwrap();
+        serde_json::from_str(&row.config_json).unwrap()
+    };
+    let lag = config.evaluative.watch_lag(config.is_tamer_alone());
+    let mut seen = Vec::new();
+    while seen.len() < clips {
+        let mut next = None;
+        for _ in 0..50 {
+            next = rt
+                .block_on(store.next_watch_clip(EXPERIMENT, trainer, lag))
+                .unwrap();
+            if next.is_some() {
+                break;
+            }
+            worker.run_once().expect("worker step");
+        }
+        let clip = next.expect("a clip to watch");
+        rt.block_on(store.record_hand_out(EXPERIMENT, clip.id, trainer))
+            .unwrap();
+        // While it plays, the worker stocks what comes after it.
+        for _ in 0..4 {
+            worker.run_once().expect("worker step");
+        }
+        rt.block_on(store.insert_presses(EXPERIMENT, clip.id, trainer, &[], Some(clip.frames)))
+            .unwrap();
+        let segments: Vec<Segment> = clip
+            .segment_ids
+            .iter()
+            .map(|id| {
+                let row = rt.block_on(store.segment(*id)).unwrap().unwrap();
+                serde_json::from_str(&row.data_json).unwrap()
+            })
+            .collect();
+        let steps = segments.iter().map(Segment::len).sum();
+        seen.push((clip.id.0, segments[0].start_step, steps));
+    }
+    seen
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_a_persons_pace_a_trainer_sees_every_clip_of_the_watched_episode_in_turn() {
+    use clicker::config::Combination;
+    for (rule, stock) in [
+        (Combination::Tamer { temperature: 0.0 }, 1),
+        (Combination::RewardShaping, 2),
+    ] {
+        let app = TestApp::spawn_with(|c| c.default_experiment = evaluative_experiment(rule)).await;
+        let (ctx, store, trainer) = worker_and_oracle(&app).await;
+        let watcher = store.clone();
+        let seen =
+            tokio::task::spawn_blocking(move || watch_at_a_persons_pace(ctx, &watcher, trainer, 5))
+                .await
+                .unwrap();
+        // Each clip is the one made right after the one before it, and goes on from where
+        // that one stopped (or from the start of an episode that began during it).
+        for pair in seen.windows(2) {
+            let ((a, a_start, a_steps), (b, b_start, _)) = (pair[0], pair[1]);
+            assert_eq!(b, a + 1, "{rule:?}: clip {a}, then {b}: {seen:?}");
+            assert!(
+                b_start == a_start + a_steps || b_start < a_steps,
+                "{rule:?}: {seen:?}"
+            );
+        }
+        // The worker keeps the stock for the acting policy: one clip while the agent acts on
+        // Ĥ (each made as the one before it is handed out), two while PPO's policy acts.
+        let made = store.count_watch_clips(EXPERIMENT).await.unwrap();
+        assert_eq!(made, seen[4].0 + stock as i64, "{rule:?}: {seen:?}");
+    }
 }

@@ -223,8 +223,10 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
     Ok(ids)
 }
 
-/// The newest clip of the experiment's policy the caller has not watched. 204 with
-/// `Retry-After` when none is ready (the worker makes them a little ahead of trainers).
+/// The clip the caller watches next: the one made right after the newest they were handed
+/// or watched, so the episode goes on without a gap, or the newest when they are new or far
+/// behind ([`crate::store::Store::next_watch_clip_except`]). Handing it out records a view,
+/// so the worker makes the clip after it at once. 204 with `Retry-After` when none is ready.
 #[utoipa::path(get, path = "/api/v1/watch/next", tag = "trainer",
     params(NextClipQuery),
     security(("bearer" = [])),
@@ -261,10 +263,22 @@ async fn next_clip(
     }
     match state
         .store
-        .next_watch_clip_except(row.id, caller.id, &exclude)
+        .next_watch_clip_except(
+            row.id,
+            caller.id,
+            &exclude,
+            config.evaluative.watch_lag(config.is_tamer_alone()),
+        )
         .await?
     {
-        Some(clip) => Ok(Json(clip_json(&state, &clip, &config).await?).into_response()),
+        Some(clip) => {
+            let body = clip_json(&state, &clip, &config).await?;
+            state
+                .store
+                .record_hand_out(row.id, clip.id, caller.id)
+                .await?;
+            Ok(Json(body).into_response())
+        }
         None => Ok((StatusCode::NO_CONTENT, [(header::RETRY_AFTER, "1")]).into_response()),
     }
 }

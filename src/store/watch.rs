@@ -230,32 +230,79 @@ impl Store {
         row.map(clip_from).transpose()
     }
 
-    /// The newest clip of `experiment` that `trainer` has not watched (the newest shows the
-    /// latest policy), or `None`.
+    /// The clip `trainer` should watch next in `experiment` (see
+    /// [`Store::next_watch_clip_except`]), with nothing excluded, or `None`.
     pub async fn next_watch_clip(
         &self,
         experiment: ExperimentId,
         trainer: TrainerId,
+        max_lag: usize,
     ) -> Result<Option<WatchClipRow>, StoreError> {
-        self.next_watch_clip_except(experiment, trainer, &[]).await
+        self.next_watch_clip_except(experiment, trainer, &[], max_lag)
+            .await
     }
 
-    /// Like [`Store::next_watch_clip`], skipping the clips in `exclude` (e.g. the one the
-    /// trainer's page is playing, whose view may not be recorded yet).
+    /// The clip `trainer` should watch next in `experiment`, never one they watched or one
+    /// in `exclude` (e.g. what their page plays, whose view may not be recorded yet), or
+    /// `None`. The watched episode goes on from clip to clip, so after the newest clip the
+    /// trainer watched or excludes comes the one made right after it, as long as at most
+    /// `max_lag` clips are newer than that one. A trainer new to the experiment, or further
+    /// behind, gets the newest clip (the latest policy).
     pub async fn next_watch_clip_except(
         &self,
         experiment: ExperimentId,
         trainer: TrainerId,
         exclude: &[WatchClipId],
+        max_lag: usize,
     ) -> Result<Option<WatchClipRow>, StoreError> {
         let exclude_json = serde_json::to_string(&exclude.iter().map(|c| c.0).collect::<Vec<_>>())
             .map_err(|e| StoreError::Encode(Box::new(e)))?;
-        let sql = format!(
+        let last_watched: Option<i64> = sqlx::query_scalar(
+            "SELECT v.clip_id FROM watch_views v JOIN watch_clips c ON c.id = v.clip_id
+             WHERE v.trainer_id = ?2 AND c.experiment_id = ?1 ORDER BY v.clip_id DESC LIMIT 1",
+        )
+        .bind(experiment.0)
+        .bind(trainer.0)
+        .fetch_optional(self.pool())
+        .await?;
+        let last_excluded: Option<i64> = sqlx::query_scalar(
+            "SELECT MAX(c.id) FROM watch_clips c WHERE c.experiment_id = ?1
+             AND c.id IN (SELECT value FROM json_each(?2))",
+        )
+        .bind(experiment.0)
+        .bind(&exclude_json)
+        .fetch_one(self.pool())
+        .await?;
+        let unwatched = format!(
             "SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.experiment_id = ?1
              AND NOT EXISTS (SELECT 1 FROM watch_views v WHERE v.clip_id = c.id AND v.trainer_id = ?2)
-             AND c.id NOT IN (SELECT value FROM json_each(?3))
-             ORDER BY c.id DESC LIMIT 1"
+             AND c.id NOT IN (SELECT value FROM json_each(?3))"
         );
+        if let Some(last) = last_watched.max(last_excluded) {
+            let sql = format!("{unwatched} AND c.id > ?4 ORDER BY c.id LIMIT 1");
+            let following: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+                .bind(experiment.0)
+                .bind(trainer.0)
+                .bind(&exclude_json)
+                .bind(last)
+                .fetch_optional(self.pool())
+                .await?;
+            if let Some(following) = following {
+                let newer: i64 = sqlx::query_scalar(
+                    "SELECT COUNT(*) FROM (SELECT 1 FROM watch_clips
+                     WHERE experiment_id = ?1 AND id > ?2 LIMIT ?3)",
+                )
+                .bind(experiment.0)
+                .bind(following.0)
+                .bind(max_lag as i64 + 1)
+                .fetch_one(self.pool())
+                .await?;
+                if newer <= max_lag as i64 {
+                    return clip_from(following).map(Some);
+                }
+            }
+        }
+        let sql = format!("{unwatched} ORDER BY c.id DESC LIMIT 1");
         let row: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(experiment.0)
             .bind(trainer.0)
@@ -265,8 +312,22 @@ impl Store {
         row.map(clip_from).transpose()
     }
 
-    /// Clips nobody has watched yet, made after the newest clip somebody has watched: the
-    /// stock the worker keeps `watch_ahead` deep.
+    /// Records that `clip` was handed to `trainer` to watch next: a view of 0 frames (one
+    /// they already have is left as it is). The clip then leaves the worker's stock, which
+    /// is refilled at once, so the clip after it is ready before this one has played.
+    pub async fn record_hand_out(
+        &self,
+        experiment: ExperimentId,
+        clip: WatchClipId,
+        trainer: TrainerId,
+    ) -> Result<(), StoreError> {
+        self.insert_presses(experiment, clip, trainer, &[], Some(0))
+            .await
+            .map(|_| ())
+    }
+
+    /// Clips nobody has been handed or watched yet, made after the newest clip somebody
+    /// has: the stock the worker keeps `watch_ahead` deep.
     pub async fn count_unwatched_clips(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
         sqlx::query_scalar(
             "SELECT COUNT(*) FROM watch_clips c WHERE c.experiment_id = ?1
@@ -585,7 +646,7 @@ mod tests {
         let f = fixture().await;
         let s = &f.store;
         assert_eq!(
-            s.next_watch_clip(f.experiment, f.alice).await.unwrap(),
+            s.next_watch_clip(f.experiment, f.alice, 3).await.unwrap(),
             None
         );
         let old = s
@@ -597,7 +658,7 @@ mod tests {
             .await
             .unwrap();
         let next = |t| async move {
-            s.next_watch_clip(f.experiment, t)
+            s.next_watch_clip(f.experiment, t, 3)
                 .await
                 .unwrap()
                 .map(|c| c.id)
@@ -609,7 +670,7 @@ mod tests {
         assert_eq!(next(f.alice).await, Some(old), "then the older one");
         assert_eq!(next(f.bob).await, Some(new), "bob has watched nothing");
         let except = s
-            .next_watch_clip_except(f.experiment, f.bob, &[new])
+            .next_watch_clip_except(f.experiment, f.bob, &[new], 3)
             .await
             .unwrap()
             .map(|c| c.id);

@@ -951,11 +951,12 @@ impl ExperimentWorker {
         }
     }
 
-    /// Keeps `watch_ahead` unwatched clips of the current acting policy ready; returns how
-    /// many were made.
+    /// Keeps the stock of unwatched clips of the current acting policy
+    /// ([`crate::config::EvaluativeConfig::watch_stock`]) ready; returns how many were made.
     fn fill_watch(&mut self) -> anyhow::Result<usize> {
         let unwatched = block_on(&self.ctx, self.ctx.store.count_unwatched_clips(self.id))?;
-        if unwatched >= self.config.evaluative.watch_ahead as i64 {
+        let acting_on_h = !self.distilled || self.config.is_tamer_alone();
+        if unwatched >= self.config.evaluative.watch_stock(acting_on_h) as i64 {
             return Ok(0);
         }
         let env = crate::sim::try_make(&self.env_id)?;
