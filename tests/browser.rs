@@ -805,6 +805,56 @@ async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_f
 }
 
 #[tokio::test]
+async fn with_the_worker_running_the_watch_page_plays_each_clip_of_the_episode_in_turn() {
+    use clicker::config::{EvaluativeConfig, ExperimentConfig, FeedbackMode};
+    // The default experiment, TAMER on presses, with its worker: 4 s clips of 30 frames.
+    let app = TestApp::spawn_with(|c| {
+        c.start_workers = true;
+        c.default_experiment = ExperimentConfig {
+            feedback: FeedbackMode::Evaluative,
+            evaluative: EvaluativeConfig {
+                watch_seconds: 4.0,
+                watch_fps: Some(7.5),
+                ..EvaluativeConfig::default()
+            },
+            ..ExperimentConfig::default()
+        };
+    })
+    .await;
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!("{}/watch?experiment=1", app.url))
+        .await;
+    // The clips the page plays, in order, and whether it ever had to replay one meanwhile.
+    let mut played: Vec<i64> = Vec::new();
+    let mut replayed = false;
+    let deadline = Instant::now() + Duration::from_secs(40);
+    while played.len() < 4 && Instant::now() < deadline {
+        let (state, clip, _) = watch_probe(&driver).await;
+        let note = driver
+            .eval("return document.getElementById('note').hidden;")
+            .await;
+        if let (Ok(clip), "playing") = (clip.parse::<i64>(), state.as_str()) {
+            if played.last() != Some(&clip) {
+                played.push(clip);
+            }
+            replayed |= note == Value::Bool(false);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(played.len(), 4, "played {played:?} in 40 s");
+    // Each clip is the one the worker made right after the one before: a trainer at a
+    // person's pace sees the watched episode go on without a stretch left out.
+    assert!(
+        played.windows(2).all(|w| w[1] == w[0] + 1),
+        "clips played: {played:?}"
+    );
+    assert!(!replayed, "the page waited for a clip: {played:?}");
+}
+
+#[tokio::test]
 async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_replays_while_waiting() {
     use clicker::config::FeedbackMode;
     let app = TestApp::spawn().await;
