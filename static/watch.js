@@ -178,6 +178,9 @@
     if (current) previousId = current.id;
     afterClip = after;
     current = clip;
+    // The next send (within a second) says this clip is on screen, presses or not: the
+    // worker then makes the clip after it, with the freshest Ĥ, while this one plays.
+    dirty.add(clip.id);
     position = Math.min(Math.max(at, 0), clip.frames - 1);
     replaying = false;
     showNote('');

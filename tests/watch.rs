@@ -136,10 +136,9 @@ async fn the_newest_clip_comes_first() {
         .await
         .unwrap();
     assert_eq!(body["clip_id"], old.0);
-    // Handed out, neither is in the worker's stock any more: it makes the next at once.
     assert_eq!(
         app.store().count_unwatched_clips(experiment).await.unwrap(),
-        0
+        2
     );
 }
 
@@ -165,11 +164,13 @@ async fn after_a_clip_comes_the_one_made_right_after_it_unless_the_trainer_fell_
             assert_eq!(response.status(), StatusCode::OK);
         }
     };
-    // Someone new starts at the newest clip, the latest policy; handed out, it leaves the
-    // stock (the worker would make the next one now).
+    // Someone new starts at the newest clip, the latest policy; begun, it leaves the stock
+    // (the worker would make the next one now).
     let newcomer = app.new_trainer("v").await;
     let body: Value = app.get(&next, Some(&newcomer)).await.json().await.unwrap();
     assert_eq!(handed(body), clips[2].0);
+    assert_eq!(stock().await, 3, "handing a clip out changes nothing");
+    watch(newcomer.clone(), clips[2]).await;
     assert_eq!(stock().await, 0);
     let (trainer, late) = (app.new_trainer("t").await, app.new_trainer("u").await);
     // After the first clip comes the second, not the newest: the episode goes on.
@@ -609,8 +610,6 @@ async fn a_paused_experiment_hands_out_no_clips_and_a_paused_trainer_may_not_pre
     assert_eq!(status, StatusCode::CONFLICT);
     assert!(message.contains("paused"), "{message}");
     app.app.state.resume_experiment(experiment).await.unwrap();
-    // The first clip was handed out already; the worker's next one is handed again.
-    app.seed_watch_clip(experiment, 1, 10.0).await;
     assert_eq!(app.get(&next, Some(&token)).await.status(), StatusCode::OK);
 
     let trainer = me(&app, &token).await;

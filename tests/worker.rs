@@ -641,9 +641,9 @@ async fn a_press_as_a_clip_begins_credits_the_end_of_the_clip_the_trainer_saw_be
             if rt.block_on(store.watch_clip(second)).unwrap().is_some() {
                 break;
             }
-            // The first clip, once handed out, leaves the stock: the worker makes the second.
+            // Once the first clip is being watched, the worker makes the second.
             if rt.block_on(store.watch_clip(first)).unwrap().is_some() {
-                rt.block_on(store.record_hand_out(EXPERIMENT, first, trainer))
+                rt.block_on(store.insert_presses(EXPERIMENT, first, trainer, &[], Some(1)))
                     .unwrap();
             }
             worker.run_once().expect("worker step");
@@ -701,9 +701,9 @@ async fn a_press_as_a_clip_begins_credits_the_end_of_the_clip_the_trainer_saw_be
     .unwrap();
 }
 
-/// Watches `clips` clips as a person would: is handed the next as `GET /api/v1/watch/next`
-/// does it, lets the worker run while it plays, then reports it watched to its end.
-/// Returns each clip's (id, first step, steps) in the order they were handed out.
+/// Watches `clips` clips as a person would: takes the next, reports its first frame watched
+/// (the page's first report, within a second), lets the worker run while it plays, then
+/// reports it watched to its end. Returns each clip's (id, first step, steps) in turn.
 fn watch_at_a_persons_pace(
     ctx: WorkerContext,
     store: &Store,
@@ -730,7 +730,7 @@ fn watch_at_a_persons_pace(
             worker.run_once().expect("worker step");
         }
         let clip = next.expect("a clip to watch");
-        rt.block_on(store.record_hand_out(EXPERIMENT, clip.id, trainer))
+        rt.block_on(store.insert_presses(EXPERIMENT, clip.id, trainer, &[], Some(1)))
             .unwrap();
         // While it plays, the worker stocks what comes after it.
         for _ in 0..4 {
@@ -777,7 +777,7 @@ async fn at_a_persons_pace_a_trainer_sees_every_clip_of_the_watched_episode_in_t
             );
         }
         // The worker keeps the stock for the acting policy: one clip while the agent acts on
-        // Ĥ (each made as the one before it is handed out), two while PPO's policy acts.
+        // Ĥ (each made as the one before it begins to play), two while PPO's policy acts.
         let made = store.count_watch_clips(EXPERIMENT).await.unwrap();
         assert_eq!(made, seen[4].0 + stock as i64, "{rule:?}: {seen:?}");
     }

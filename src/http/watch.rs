@@ -223,10 +223,10 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
     Ok(ids)
 }
 
-/// The clip the caller watches next: the one made right after the newest they were handed
-/// or watched, so the episode goes on without a gap, or the newest when they are new or far
-/// behind ([`crate::store::Store::next_watch_clip_except`]). Handing it out records a view,
-/// so the worker makes the clip after it at once. 204 with `Retry-After` when none is ready.
+/// The clip the caller watches next: the one made right after the newest they watched or
+/// exclude, so the episode goes on without a gap, or the newest when they are new or far
+/// behind ([`crate::store::Store::next_watch_clip_except`]). 204 with `Retry-After` when
+/// none is ready (the worker makes the next clip as soon as one is being watched).
 #[utoipa::path(get, path = "/api/v1/watch/next", tag = "trainer",
     params(NextClipQuery),
     security(("bearer" = [])),
@@ -271,14 +271,7 @@ async fn next_clip(
         )
         .await?
     {
-        Some(clip) => {
-            let body = clip_json(&state, &clip, &config).await?;
-            state
-                .store
-                .record_hand_out(row.id, clip.id, caller.id)
-                .await?;
-            Ok(Json(body).into_response())
-        }
+        Some(clip) => Ok(Json(clip_json(&state, &clip, &config).await?).into_response()),
         None => Ok((StatusCode::NO_CONTENT, [(header::RETRY_AFTER, "1")]).into_response()),
     }
 }

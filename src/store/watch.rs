@@ -257,77 +257,37 @@ impl Store {
     ) -> Result<Option<WatchClipRow>, StoreError> {
         let exclude_json = serde_json::to_string(&exclude.iter().map(|c| c.0).collect::<Vec<_>>())
             .map_err(|e| StoreError::Encode(Box::new(e)))?;
-        let last_watched: Option<i64> = sqlx::query_scalar(
-            "SELECT v.clip_id FROM watch_views v JOIN watch_clips c ON c.id = v.clip_id
-             WHERE v.trainer_id = ?2 AND c.experiment_id = ?1 ORDER BY v.clip_id DESC LIMIT 1",
-        )
-        .bind(experiment.0)
-        .bind(trainer.0)
-        .fetch_optional(self.pool())
-        .await?;
-        let last_excluded: Option<i64> = sqlx::query_scalar(
-            "SELECT MAX(c.id) FROM watch_clips c WHERE c.experiment_id = ?1
-             AND c.id IN (SELECT value FROM json_each(?2))",
-        )
-        .bind(experiment.0)
-        .bind(&exclude_json)
-        .fetch_one(self.pool())
-        .await?;
-        let unwatched = format!(
-            "SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.experiment_id = ?1
-             AND NOT EXISTS (SELECT 1 FROM watch_views v WHERE v.clip_id = c.id AND v.trainer_id = ?2)
-             AND c.id NOT IN (SELECT value FROM json_each(?3))"
+        // `top`, the experiment's newest `max_lag` + 2 clips, each marked if the trainer
+        // watched or excludes it: the one after the newest such can only be taken when it
+        // lies among them. `following` is that one; failing it, the newest unwatched clip.
+        let sql = format!(
+            "WITH
+             top(id, seen) AS (SELECT c.id,
+                 EXISTS (SELECT 1 FROM watch_views v WHERE v.clip_id = c.id AND v.trainer_id = ?2)
+                 OR c.id IN (SELECT value FROM json_each(?3))
+                 FROM watch_clips c WHERE c.experiment_id = ?1 ORDER BY c.id DESC LIMIT ?4 + 2),
+             following(id) AS (SELECT MIN(id) FROM top
+                 WHERE NOT seen AND id > (SELECT MAX(id) FROM top WHERE seen))
+             SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.id = COALESCE(
+                 (SELECT f.id FROM following f WHERE (SELECT COUNT(*) FROM top WHERE id > f.id) <= ?4),
+                 (SELECT n.id FROM watch_clips n WHERE n.experiment_id = ?1
+                  AND NOT EXISTS (SELECT 1 FROM watch_views v WHERE v.clip_id = n.id AND v.trainer_id = ?2)
+                  AND n.id NOT IN (SELECT value FROM json_each(?3))
+                  ORDER BY n.id DESC LIMIT 1))"
         );
-        if let Some(last) = last_watched.max(last_excluded) {
-            let sql = format!("{unwatched} AND c.id > ?4 ORDER BY c.id LIMIT 1");
-            let following: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
-                .bind(experiment.0)
-                .bind(trainer.0)
-                .bind(&exclude_json)
-                .bind(last)
-                .fetch_optional(self.pool())
-                .await?;
-            if let Some(following) = following {
-                let newer: i64 = sqlx::query_scalar(
-                    "SELECT COUNT(*) FROM (SELECT 1 FROM watch_clips
-                     WHERE experiment_id = ?1 AND id > ?2 LIMIT ?3)",
-                )
-                .bind(experiment.0)
-                .bind(following.0)
-                .bind(max_lag as i64 + 1)
-                .fetch_one(self.pool())
-                .await?;
-                if newer <= max_lag as i64 {
-                    return clip_from(following).map(Some);
-                }
-            }
-        }
-        let sql = format!("{unwatched} ORDER BY c.id DESC LIMIT 1");
         let row: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(experiment.0)
             .bind(trainer.0)
             .bind(exclude_json)
+            .bind(max_lag as i64)
             .fetch_optional(self.pool())
             .await?;
         row.map(clip_from).transpose()
     }
 
-    /// Records that `clip` was handed to `trainer` to watch next: a view of 0 frames (one
-    /// they already have is left as it is). The clip then leaves the worker's stock, which
-    /// is refilled at once, so the clip after it is ready before this one has played.
-    pub async fn record_hand_out(
-        &self,
-        experiment: ExperimentId,
-        clip: WatchClipId,
-        trainer: TrainerId,
-    ) -> Result<(), StoreError> {
-        self.insert_presses(experiment, clip, trainer, &[], Some(0))
-            .await
-            .map(|_| ())
-    }
-
-    /// Clips nobody has been handed or watched yet, made after the newest clip somebody
-    /// has: the stock the worker keeps `watch_ahead` deep.
+    /// Clips nobody has watched yet, made after the newest clip somebody has begun to watch
+    /// (the page reports a clip's first second): the stock the worker keeps `watch_ahead`
+    /// deep.
     pub async fn count_unwatched_clips(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
         sqlx::query_scalar(
             "SELECT COUNT(*) FROM watch_clips c WHERE c.experiment_id = ?1
