@@ -489,6 +489,9 @@ async fn run_presses(
         };
         idle_since = Instant::now();
         let clip_id = clip["clip_id"].as_i64().context("watch clip without id")?;
+        // Like /watch, say at once that the clip is on screen: the worker makes the next
+        // one while this one is judged.
+        post_presses(client, clip_id, Vec::new(), 0).await?;
         let experiment = clip["experiment_id"]
             .as_i64()
             .context("watch clip without experiment")?;
@@ -577,8 +580,6 @@ async fn watch_in_real_time(
     let frame_ms = |frame: usize| started_ms + (frame as f64 * 1000.0 / fps).round() as i64;
     let clip_end = Duration::from_secs_f64(watched as f64 / fps);
     let mut sent = 0;
-    // Like /watch, say at once that the clip is on screen, so the worker makes the next.
-    let mut begun = false;
     loop {
         let elapsed = started.elapsed();
         // Frames that have come on screen so far (all of them once the clip has played).
@@ -591,13 +592,12 @@ async fn watch_in_real_time(
             .iter()
             .take_while(|(p, _)| p.frame < on_screen)
             .count();
-        if due > 0 || on_screen == watched || !begun {
+        if due > 0 || on_screen == watched {
             let body = press_bodies(clip_id, fps, words, &presses[sent..sent + due], sent, |p| {
                 frame_ms(p.frame)
             });
             post_presses(client, clip_id, body, on_screen).await?;
             sent += due;
-            begun = true;
         }
         if on_screen == watched || stop.load(Ordering::SeqCst) {
             return Ok(sent);
