@@ -574,6 +574,14 @@ pub struct EvaluativeConfig {
     pub presses_first: Option<usize>,
 }
 
+/// `/watch` asks for the next clip this long before the one on screen ends, so it has
+/// loaded by then.
+pub const WATCH_PREFETCH_SECONDS: f64 = 2.0;
+
+/// `/watch` says how far into the clip on screen it is this often while it plays, so the
+/// worker can make the next clip as late as it safely can.
+pub const WATCH_REPORT_SECONDS: f64 = 1.0;
+
 impl Default for EvaluativeConfig {
     fn default() -> Self {
         EvaluativeConfig {
@@ -713,10 +721,21 @@ impl EvaluativeConfig {
 
     /// Unwatched clips the worker keeps ready: `watch_ahead`, else 1 while the agent acts on
     /// Ĥ (TAMER alone, or the presses that come first), since a clip is made in milliseconds
-    /// and the next then acts on Ĥ refit with the presses up to the clip on screen; and 2
-    /// while PPO's policy acts, since an iteration may keep the worker busy for seconds.
+    /// and the next then acts on Ĥ refit with the presses on the clip on screen (which
+    /// counts as unwatched until it nears its end, [`EvaluativeConfig::watch_lead_seconds`]);
+    /// and 2 while PPO's policy acts, since an iteration may keep the worker busy for seconds.
     pub fn watch_stock(&self, acting_on_h: bool) -> usize {
         self.watch_ahead.unwrap_or(if acting_on_h { 1 } else { 2 })
+    }
+
+    /// How long before the end of the clip on screen the worker makes the next one while
+    /// the agent acts on Ĥ, given `work`, the time its making (and a refit of Ĥ before it)
+    /// has lately taken: the page asks [`WATCH_PREFETCH_SECONDS`] before the end and says
+    /// how far it is every [`WATCH_REPORT_SECONDS`], so the clip is ready by then with
+    /// room for the work twice over and half a second to spare. The later it is made, the
+    /// more of the presses on the clip on screen it acts on.
+    pub fn watch_lead_seconds(work: f64) -> f64 {
+        WATCH_PREFETCH_SECONDS + WATCH_REPORT_SECONDS + 2.0 * work.max(0.0) + 0.5
     }
 
     /// How many clips may be newer than the one right after a trainer's last clip for that

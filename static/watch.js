@@ -13,15 +13,18 @@
   const API = '/api/v1';
   const POLL_MS = 1000; // when no clip is ready (the server says Retry-After: 1)
   const ERROR_POLL_MS = 10000; // after a refusal that may pass (e.g. a paused experiment)
-  const FLUSH_MS = 1000;
   const RETRY_MAX_MS = 15000;
-  const PREFETCH_S = 2; // fetch the next clip this long before the current one ends
   const BATCH_MAX = 200; // well under the server's 500 and fetch keepalive's 64 KB
   const QUEUE_KEY = 'clicker.watch.queue';
   const SPEEDS = [1, 0.5, 0.25];
 
   const app = document.getElementById('watch-app');
   if (!app || typeof ClipPlayer === 'undefined') return;
+  // The server's timing (the worker makes the next clip just in time for them): send
+  // presses, and say how far into the clip on screen we are, every FLUSH_MS; fetch the next
+  // clip PREFETCH_S before the current one ends.
+  const FLUSH_MS = Number(app.dataset.reportMs) > 0 ? Number(app.dataset.reportMs) : 1000;
+  const PREFETCH_S = Number(app.dataset.prefetchMs) > 0 ? Number(app.dataset.prefetchMs) / 1000 : 2;
   const canvas = document.getElementById('watch-canvas');
   const context = canvas.getContext('2d');
   const el = {
@@ -178,8 +181,9 @@
     if (current) previousId = current.id;
     afterClip = after;
     current = clip;
-    // The next send (within a second) says this clip is on screen, presses or not: the
-    // worker then makes the clip after it, with the freshest Ĥ, while this one plays.
+    // The next send (within a second) says this clip is on screen, presses or not, and
+    // every second after that how far it has played: the worker makes the clip after it,
+    // with Ĥ refit on the presses so far, as it nears its end.
     dirty.add(clip.id);
     position = Math.min(Math.max(at, 0), clip.frames - 1);
     replaying = false;
@@ -523,7 +527,11 @@
 
   setState();
   showSync();
-  setInterval(flush, FLUSH_MS);
+  setInterval(() => {
+    // How far into the clip on screen: the worker makes the next one as this one nears its end.
+    if (current && !paused) dirty.add(current.id);
+    flush();
+  }, FLUSH_MS);
   flushSoon();
   requestAnimationFrame(tick);
   // The first clip has nothing to overlap with: say so if it takes a while.

@@ -807,13 +807,15 @@ async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_f
 #[tokio::test]
 async fn with_the_worker_running_the_watch_page_plays_each_clip_of_the_episode_in_turn() {
     use clicker::config::{EvaluativeConfig, ExperimentConfig, FeedbackMode};
-    // The default experiment, TAMER on presses, with its worker: 4 s clips of 30 frames.
+    // The default experiment, TAMER on presses, with its worker: 6 s clips of 45 frames,
+    // longer than the lead, so each is made from the page's reports while the one before
+    // plays (as it nears its end).
     let app = TestApp::spawn_with(|c| {
         c.start_workers = true;
         c.default_experiment = ExperimentConfig {
             feedback: FeedbackMode::Evaluative,
             evaluative: EvaluativeConfig {
-                watch_seconds: 4.0,
+                watch_seconds: 6.0,
                 watch_fps: Some(7.5),
                 ..EvaluativeConfig::default()
             },
@@ -830,7 +832,7 @@ async fn with_the_worker_running_the_watch_page_plays_each_clip_of_the_episode_i
     // The clips the page plays, in order, and whether it ever had to replay one meanwhile.
     let mut played: Vec<i64> = Vec::new();
     let mut replayed = false;
-    let deadline = Instant::now() + Duration::from_secs(40);
+    let deadline = Instant::now() + Duration::from_secs(50);
     while played.len() < 4 && Instant::now() < deadline {
         let (state, clip, _) = watch_probe(&driver).await;
         let note = driver
@@ -844,7 +846,7 @@ async fn with_the_worker_running_the_watch_page_plays_each_clip_of_the_episode_i
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    assert_eq!(played.len(), 4, "played {played:?} in 40 s");
+    assert_eq!(played.len(), 4, "played {played:?} in 50 s");
     // Each clip is the one the worker made right after the one before: a trainer at a
     // person's pace sees the watched episode go on without a stretch left out.
     assert!(

@@ -777,8 +777,83 @@ async fn at_a_persons_pace_a_trainer_sees_every_clip_of_the_watched_episode_in_t
             );
         }
         // The worker keeps the stock for the acting policy: one clip while the agent acts on
-        // Ĥ (each made as the one before it begins to play), two while PPO's policy acts.
+        // Ĥ (each made once the one before it nears its end: at once for these 3 s clips,
+        // shorter than the lead), two while PPO's policy acts.
         let made = store.count_watch_clips(EXPERIMENT).await.unwrap();
         assert_eq!(made, seen[4].0 + stock as i64, "{rule:?}: {seen:?}");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn while_the_agent_acts_on_h_the_next_clip_waits_for_the_presses_on_the_one_on_screen() {
+    use clicker::config::Combination;
+    let app = TestApp::spawn_with(|c| {
+        let mut config = evaluative_experiment(Combination::Tamer { temperature: 0.0 });
+        // Longer than the lead (a few seconds), so the clip on screen can be early or late.
+        config.evaluative.watch_seconds = 12.0;
+        config.evaluative.refit_every_presses = 5;
+        c.default_experiment = config;
+    })
+    .await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let made = || rt.block_on(store.count_watch_clips(EXPERIMENT)).unwrap();
+        let next = || {
+            rt.block_on(store.next_watch_clip(EXPERIMENT, trainer, 2))
+                .unwrap()
+        };
+        for _ in 0..50 {
+            if made() > 0 {
+                break;
+            }
+            worker.run_once().expect("worker step");
+        }
+        let first = next().expect("a first clip");
+        // The page's first report: nearly all of the clip is still to play.
+        rt.block_on(store.insert_presses(EXPERIMENT, first.id, trainer, &[], Some(1)))
+            .unwrap();
+        for _ in 0..4 {
+            worker.run_once().expect("worker step");
+        }
+        assert_eq!(
+            made(),
+            1,
+            "the next clip was made as the first began to play"
+        );
+        // Presses on its middle, then a report a second before its end.
+        let half = first.frames / 2;
+        let presses: Vec<clicker::store::NewPress> = (0..6)
+            .map(|i| clicker::store::NewPress {
+                frame: half + i,
+                word: if i % 2 == 0 { "good" } else { "bad" }.into(),
+                value: if i % 2 == 0 { 1.0 } else { -1.0 },
+                display_fps: first.fps,
+                client_at_ms: None,
+                client_event_id: format!("p{i}"),
+                after_clip: None,
+            })
+            .collect();
+        let near_end = first.frames - first.fps.ceil() as i64;
+        rt.block_on(store.insert_presses(EXPERIMENT, first.id, trainer, &presses, Some(near_end)))
+            .unwrap();
+        for _ in 0..4 {
+            worker.run_once().expect("worker step");
+        }
+        assert_eq!(made(), 2, "no clip made as the first neared its end");
+        // The clip after it acts on Ĥ refit with the presses on the first.
+        rt.block_on(store.insert_presses(EXPERIMENT, first.id, trainer, &[], Some(first.frames)))
+            .unwrap();
+        let second = next().expect("the second clip");
+        assert_eq!(second.id.0, first.id.0 + 1);
+        assert_eq!(first.h_version, 0);
+        assert!(
+            second.h_version >= 1,
+            "the second clip acts on Ĥ version {}",
+            second.h_version
+        );
+    })
+    .await
+    .unwrap();
 }

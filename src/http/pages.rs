@@ -70,6 +70,11 @@ struct LabelWatchPage {
     presses: i64,
     /// The experiment also takes comparisons of pairs: a link to /label.
     label_link: Option<String>,
+    /// How often the page reports progress ([`crate::config::WATCH_REPORT_SECONDS`]), ms.
+    report_ms: u64,
+    /// How long before a clip's end it fetches the next
+    /// ([`crate::config::WATCH_PREFETCH_SECONDS`]), ms.
+    prefetch_ms: u64,
 }
 
 /// A page that only says something: a refused invite, an MTurk preview, an error.
@@ -413,6 +418,8 @@ async fn watch_page(
             .collect(),
         presses: state.store.count_presses_by(trainer, id).await?,
         label_link: compare_pairs.then(|| format!("/label?experiment={id}")),
+        report_ms: (crate::config::WATCH_REPORT_SECONDS * 1000.0) as u64,
+        prefetch_ms: (crate::config::WATCH_PREFETCH_SECONDS * 1000.0) as u64,
     };
     Ok(with_cookie(page.into_response(), set_cookie))
 }

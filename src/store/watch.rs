@@ -123,6 +123,23 @@ pub(super) fn insert_presses_on(
     Ok(outcome)
 }
 
+/// The newest clip somebody has begun to watch ([`Store::watch_front`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WatchFront {
+    pub clip: WatchClipId,
+    pub frames: i64,
+    pub fps: f64,
+    /// The furthest any trainer has got into it (frames reached + 1).
+    pub frames_watched: i64,
+}
+
+impl WatchFront {
+    /// Seconds of the clip left to play for its furthest viewer, at its own rate.
+    pub fn seconds_left(&self) -> f64 {
+        (self.frames - self.frames_watched).max(0) as f64 / self.fps
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct PressRow {
     pub id: i64,
@@ -298,6 +315,31 @@ impl Store {
         .bind(experiment.0)
         .fetch_one(self.pool())
         .await
+    }
+
+    /// The newest clip somebody has begun to watch, with the furthest any trainer has got
+    /// into it: how soon the clip after it is needed.
+    pub async fn watch_front(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Option<WatchFront>, StoreError> {
+        let row: Option<(i64, i64, f64, i64)> = sqlx::query_as(
+            "SELECT c.id, c.frames, c.fps, MAX(v.frames_watched) FROM watch_views v
+             JOIN watch_clips c ON c.id = v.clip_id
+             WHERE c.experiment_id = ?1 AND c.id = (SELECT MAX(v2.clip_id) FROM watch_views v2
+                                                   JOIN watch_clips w ON w.id = v2.clip_id
+                                                   WHERE w.experiment_id = ?1)
+             GROUP BY c.id",
+        )
+        .bind(experiment.0)
+        .fetch_optional(self.pool())
+        .await?;
+        Ok(row.map(|(id, frames, fps, frames_watched)| WatchFront {
+            clip: WatchClipId(id),
+            frames,
+            fps,
+            frames_watched,
+        }))
     }
 
     /// Stores a batch of presses on one clip and how far the trainer watched it, in one
@@ -666,6 +708,26 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(s.count_unwatched_clips(f.experiment).await.unwrap(), 1);
+        // The front is b, as far as its furthest viewer got; a's views do not count.
+        s.insert_presses(f.experiment, a, f.alice, &[], Some(9))
+            .await
+            .unwrap();
+        s.insert_presses(f.experiment, b, f.bob, &[], Some(7))
+            .await
+            .unwrap();
+        let front = s.watch_front(f.experiment).await.unwrap().unwrap();
+        assert_eq!((front.clip, front.frames_watched), (b, 7));
+        assert_eq!(front.frames, clip(&f, 1).frames);
+    }
+
+    #[tokio::test]
+    async fn nobody_has_begun_a_clip_so_there_is_no_front() {
+        let f = fixture().await;
+        let s = &f.store;
+        s.insert_watch_clip(f.experiment, &clip(&f, 1))
+            .await
+            .unwrap();
+        assert_eq!(s.watch_front(f.experiment).await.unwrap(), None);
     }
 
     #[tokio::test]

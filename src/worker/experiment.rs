@@ -1,7 +1,9 @@
 //! One experiment's loop step: pull labels, refit r̂, train PPO, keep the queue of rendered pairs a little ahead.
 
 use super::WorkerContext;
-use crate::config::{Combination, ExperimentConfig, FeedbackMode, QueryMode, SilenceModel};
+use crate::config::{
+    Combination, EvaluativeConfig, ExperimentConfig, FeedbackMode, QueryMode, SilenceModel,
+};
 use crate::domain::Choice;
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 use crate::learn::evaluative::{
@@ -21,6 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use std::collections::{HashMap, VecDeque};
 use std::future::Future;
 use std::sync::Arc;
+use std::time::Instant;
 
 /// What one call of [`ExperimentWorker::run_once`] achieved.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -120,6 +123,16 @@ pub struct ExperimentWorker {
     h_samples: VecDeque<HSample>,
     clips: HashMap<WatchClipId, WatchedClip>,
     clip_order: VecDeque<WatchClipId>,
+    /// Lately the longest a refit of Ĥ and the making of a watch clip took, seconds (each a
+    /// peak that decays by a fifth per sample): how long before the end of the clip on
+    /// screen the next must be begun.
+    h_refit_seconds: f64,
+    clip_making_seconds: f64,
+}
+
+/// Keeps the larger of `sample` and a peak that decays by a fifth at every sample.
+fn decaying_peak(peak: f64, sample: f64) -> f64 {
+    sample.max(peak * 0.8)
 }
 
 impl ExperimentWorker {
@@ -184,6 +197,8 @@ impl ExperimentWorker {
             h_samples: VecDeque::new(),
             clips: HashMap::new(),
             clip_order: VecDeque::new(),
+            h_refit_seconds: 0.0,
+            clip_making_seconds: 0.0,
             config,
             ctx,
             learner,
@@ -828,6 +843,14 @@ impl ExperimentWorker {
     /// Refits Ĥ on the credited presses (plus, with SABL, each trainer's silence on the
     /// cached clips), saves it as the next version, and records its loss.
     fn refit_h(&mut self) -> anyhow::Result<()> {
+        let started = Instant::now();
+        self.refit_h_untimed()?;
+        self.h_refit_seconds = decaying_peak(self.h_refit_seconds, started.elapsed().as_secs_f64());
+        Ok(())
+    }
+
+    /// [`ExperimentWorker::refit_h`] without the timing.
+    fn refit_h_untimed(&mut self) -> anyhow::Result<()> {
         // Up to H_SAMPLES credited steps: fit on them in place rather than on a copy, which
         // cost a second allocation per sample at every refit.
         let report = if self.config.evaluative.silence == SilenceModel::Sabl {
@@ -953,12 +976,34 @@ impl ExperimentWorker {
 
     /// Keeps the stock of unwatched clips of the current acting policy
     /// ([`crate::config::EvaluativeConfig::watch_stock`]) ready; returns how many were made.
+    /// While the agent acts on Ĥ the clip on screen counts as unwatched until it nears its
+    /// end, so the next one acts on Ĥ refit with the presses on it.
     fn fill_watch(&mut self) -> anyhow::Result<usize> {
-        let unwatched = block_on(&self.ctx, self.ctx.store.count_unwatched_clips(self.id))?;
+        let mut unwatched = block_on(&self.ctx, self.ctx.store.count_unwatched_clips(self.id))?;
         let acting_on_h = !self.distilled || self.config.is_tamer_alone();
-        if unwatched >= self.config.evaluative.watch_stock(acting_on_h) as i64 {
+        let stock = self.config.evaluative.watch_stock(acting_on_h) as i64;
+        if acting_on_h && unwatched < stock {
+            let lead = EvaluativeConfig::watch_lead_seconds(
+                self.h_refit_seconds + self.clip_making_seconds,
+            );
+            let front = block_on(&self.ctx, self.ctx.store.watch_front(self.id))?;
+            if front.is_some_and(|f| f.seconds_left() > lead) {
+                unwatched += 1;
+            }
+        }
+        if unwatched >= stock {
             return Ok(0);
         }
+        let started = Instant::now();
+        self.make_watch_clip()?;
+        let took = started.elapsed().as_secs_f64();
+        self.clip_making_seconds = decaying_peak(self.clip_making_seconds, took);
+        tracing::debug!(experiment = %self.id, took, refit = self.h_refit_seconds, "watch clip made");
+        Ok(1)
+    }
+
+    /// Plays the acting policy on for one watch clip and stores it, cut into segments.
+    fn make_watch_clip(&mut self) -> anyhow::Result<()> {
         let env = crate::sim::try_make(&self.env_id)?;
         let steps_per_frame = env.clip_stride().max(1);
         let fps = self.watch_fps();
@@ -999,7 +1044,7 @@ impl ExperimentWorker {
             segment_ids,
         };
         block_on(&self.ctx, self.ctx.store.insert_watch_clip(self.id, &clip))?;
-        Ok(1)
+        Ok(())
     }
 
     /// Saves everything needed to resume: policy weights here, the reward model by version.
