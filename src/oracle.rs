@@ -71,8 +71,9 @@ pub struct OracleOptions {
     pub real_time: bool,
 }
 
-/// How often a real-time evaluative oracle sends its presses: /watch's flush interval.
-const REAL_TIME_FLUSH: Duration = Duration::from_secs(1);
+/// How often a real-time evaluative oracle sends its presses and progress, as /watch does.
+const REAL_TIME_FLUSH: Duration =
+    Duration::from_millis((crate::config::WATCH_REPORT_SECONDS * 1000.0) as u64);
 
 /// What a pair oracle answered.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -92,6 +93,9 @@ pub struct PressReport {
     pub bad: usize,
     /// Clips watched (each reported with `frames_watched`).
     pub clips: usize,
+    /// Times the next clip was not ready when the one before had been watched: with
+    /// `real_time`, a wait on screen.
+    pub waits: usize,
 }
 
 /// The report of either kind of oracle, printed as its JSON object.
@@ -463,15 +467,27 @@ async fn run_presses(
     let mut idle_since = Instant::now();
     // With `spill`: the clip watched last, and its presses that came after its end.
     let (mut previous, mut carried) = (None::<i64>, Vec::<SimulatedPress>::new());
+    // Between a clip watched and the next one handed out.
+    let mut waiting = false;
     while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.presses < m) {
         let clip = match client.get(&next_path, &client.trainer_token).await? {
-            Answer::Body(clip) => clip,
+            Answer::Body(clip) => {
+                waiting = false;
+                clip
+            }
             Answer::Nothing => {
                 if idle_too_long(options.idle_timeout, idle_since) {
                     break;
                 }
-                // A wait between clips: the next one does not follow on screen.
-                (previous, carried) = (None, Vec::new());
+                if report.clips > 0 && !waiting {
+                    report.waits += 1;
+                }
+                waiting = true;
+                // In real time a wait between clips means the next one does not follow on
+                // screen; at full speed no time passes for the simulated trainer.
+                if options.real_time {
+                    (previous, carried) = (None, Vec::new());
+                }
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 continue;
             }
@@ -579,7 +595,7 @@ async fn watch_in_real_time(
     let started_ms = unix_ms();
     let frame_ms = |frame: usize| started_ms + (frame as f64 * 1000.0 / fps).round() as i64;
     let clip_end = Duration::from_secs_f64(watched as f64 / fps);
-    let mut sent = 0;
+    let (mut sent, mut reported) = (0, 0);
     loop {
         let elapsed = started.elapsed();
         // Frames that have come on screen so far (all of them once the clip has played).
@@ -592,12 +608,14 @@ async fn watch_in_real_time(
             .iter()
             .take_while(|(p, _)| p.frame < on_screen)
             .count();
-        if due > 0 || on_screen == watched {
+        // Like /watch, say how far it has played every tick, presses or not: the worker
+        // makes the next clip as this one nears its end.
+        if due > 0 || on_screen > reported {
             let body = press_bodies(clip_id, fps, words, &presses[sent..sent + due], sent, |p| {
                 frame_ms(p.frame)
             });
             post_presses(client, clip_id, body, on_screen).await?;
-            sent += due;
+            (sent, reported) = (sent + due, on_screen);
         }
         if on_screen == watched || stop.load(Ordering::SeqCst) {
             return Ok(sent);
