@@ -384,6 +384,15 @@ fn evaluative_experiment(rule: clicker::config::Combination) -> ExperimentConfig
     }
 }
 
+/// A test app whose default experiment is [`evaluative_experiment`] with TAMER alone, its
+/// evaluative settings changed by `tweak`.
+async fn tamer_app(tweak: impl FnOnce(&mut clicker::config::EvaluativeConfig)) -> TestApp {
+    let mut config =
+        evaluative_experiment(clicker::config::Combination::Tamer { temperature: 0.0 });
+    tweak(&mut config.evaluative);
+    TestApp::spawn_with(|c| c.default_experiment = config).await
+}
+
 /// Drives the worker until it finishes, pressing on each clip; returns the worker steps.
 fn run_with_presses(ctx: WorkerContext, store: Store, trainer: TrainerId) -> usize {
     let rt = ctx.runtime.clone();
@@ -620,16 +629,14 @@ async fn presses_first_is_refused_for_one_kind_of_feedback_and_for_continuous_ac
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_press_as_a_clip_begins_credits_the_end_of_the_clip_the_trainer_saw_before_it() {
-    use clicker::config::{Combination, CreditShape, SilenceModel};
+    use clicker::config::{CreditShape, SilenceModel};
     use clicker::domain::WatchClipId;
-    let app = TestApp::spawn_with(|c| {
-        let mut config = evaluative_experiment(Combination::Tamer { temperature: 0.0 });
-        config.evaluative.refit_every_presses = 1;
-        config.evaluative.silence = SilenceModel::Ignore;
+    let app = tamer_app(|e| {
+        e.refit_every_presses = 1;
+        e.silence = SilenceModel::Ignore;
         // Uniform credit, 4.0-0.2 s before the press (cartpole's gamma also credits the
         // frame on screen at a slow rate).
-        config.evaluative.credit_shape = Some(CreditShape::Uniform);
-        c.default_experiment = config;
+        e.credit_shape = Some(CreditShape::Uniform);
     })
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
@@ -786,13 +793,10 @@ async fn at_a_persons_pace_a_trainer_sees_every_clip_of_the_watched_episode_in_t
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn while_the_agent_acts_on_h_the_next_clip_waits_for_the_presses_on_the_one_on_screen() {
-    use clicker::config::Combination;
-    let app = TestApp::spawn_with(|c| {
-        let mut config = evaluative_experiment(Combination::Tamer { temperature: 0.0 });
+    let app = tamer_app(|e| {
         // Longer than the lead (a few seconds), so the clip on screen can be early or late.
-        config.evaluative.watch_seconds = 12.0;
-        config.evaluative.refit_every_presses = 5;
-        c.default_experiment = config;
+        e.watch_seconds = 12.0;
+        e.refit_every_presses = 5;
     })
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
