@@ -796,7 +796,8 @@ async fn while_the_agent_acts_on_h_the_next_clip_waits_for_the_presses_on_the_on
     let app = tamer_app(|e| {
         // Longer than the lead (a few seconds), so the clip on screen can be early or late.
         e.watch_seconds = 12.0;
-        e.refit_every_presses = 5;
+        // More than the presses below: the refit is the one before the next clip.
+        e.refit_every_presses = 50;
     })
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;

@@ -994,6 +994,14 @@ impl ExperimentWorker {
         if unwatched >= stock {
             return Ok(0);
         }
+        // Acting on Ĥ, the clip acts on every press stored so far, not only on those up to
+        // the last `refit_every_presses` refit: at a person's pace a refit per clip is cheap.
+        if acting_on_h
+            && !self.h_samples.is_empty()
+            && self.presses_received > self.presses_at_last_fit
+        {
+            self.refit_h()?;
+        }
         let started = Instant::now();
         self.make_watch_clip()?;
         let took = started.elapsed().as_secs_f64();
