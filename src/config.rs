@@ -559,7 +559,8 @@ pub struct EvaluativeConfig {
     /// Built-in environments: PPO's base reward, before any reward model from pairs, is the
     /// environment's own (TAMER+RL on the MDP reward) instead of nothing but β·Ĥ.
     pub use_env_reward: bool,
-    /// New presses that trigger a refit of Ĥ.
+    /// New presses that trigger a refit of Ĥ (while the agent acts on Ĥ, the worker also
+    /// refits before each watch clip if any came since the last fit).
     pub refit_every_presses: usize,
     /// TAMER alone: the first Ĥ refit past every this many presses evaluates the agent on
     /// the true reward, so its curve shows while the presses come.
