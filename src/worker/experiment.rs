@@ -844,13 +844,6 @@ impl ExperimentWorker {
     /// cached clips), saves it as the next version, and records its loss.
     fn refit_h(&mut self) -> anyhow::Result<()> {
         let started = Instant::now();
-        self.refit_h_untimed()?;
-        self.h_refit_seconds = decaying_peak(self.h_refit_seconds, started.elapsed().as_secs_f64());
-        Ok(())
-    }
-
-    /// [`ExperimentWorker::refit_h`] without the timing.
-    fn refit_h_untimed(&mut self) -> anyhow::Result<()> {
         // Up to H_SAMPLES credited steps: fit on them in place rather than on a copy, which
         // cost a second allocation per sample at every refit.
         let report = if self.config.evaluative.silence == SilenceModel::Sabl {
@@ -898,7 +891,9 @@ impl ExperimentWorker {
             self.record_metric("mean_true_return", eval.mean_return as f64)?;
         }
         self.record_progress()?;
-        tracing::debug!(experiment = %self.id, version, samples = report.samples, loss = report.loss, "Ĥ refit");
+        let took = started.elapsed().as_secs_f64();
+        self.h_refit_seconds = decaying_peak(self.h_refit_seconds, took);
+        tracing::debug!(experiment = %self.id, version, samples = report.samples, loss = report.loss, took, "Ĥ refit");
         Ok(())
     }
 
