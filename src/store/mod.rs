@@ -26,7 +26,9 @@ pub use segments::{NewClientSegment, NewSegment, SegmentRow};
 pub use stats::ExperimentGauges;
 pub use tasks::{Lease, LeaseRequest, TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
-pub use watch::{NewPress, NewWatchClip, PressBatchOutcome, PressRow, WatchClipRow, WatchFront};
+pub use watch::{
+    NewPress, NewWatchClip, PressBatchOutcome, PressRow, WatchClipRow, WatchFront, WatchStock,
+};
 pub use writer::WriterStats;
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};

@@ -123,7 +123,15 @@ pub(super) fn insert_presses_on(
     Ok(outcome)
 }
 
-/// The newest clip somebody has begun to watch ([`Store::watch_front`]).
+/// What the worker's stock of watch clips stands at ([`Store::watch_stock`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WatchStock {
+    /// Clips made after the front (all of them while nobody has begun one).
+    pub unwatched: i64,
+    pub front: Option<WatchFront>,
+}
+
+/// The newest clip somebody has begun to watch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WatchFront {
     pub clip: WatchClipId,
@@ -306,40 +314,37 @@ impl Store {
     /// (the page reports a clip's first second): the stock the worker keeps `watch_ahead`
     /// deep.
     pub async fn count_unwatched_clips(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
-        sqlx::query_scalar(
-            "SELECT COUNT(*) FROM watch_clips c WHERE c.experiment_id = ?1
-             AND c.id > COALESCE((SELECT MAX(v.clip_id) FROM watch_views v
-                                  JOIN watch_clips w ON w.id = v.clip_id
-                                  WHERE w.experiment_id = ?1), 0)",
+        Ok(self.watch_stock(experiment).await?.unwatched)
+    }
+
+    /// In one query: the clips made after the newest one somebody has begun to watch, and
+    /// that one (the front) with the furthest any trainer has got into it, which says how
+    /// soon the clip after it is needed.
+    pub async fn watch_stock(&self, experiment: ExperimentId) -> Result<WatchStock, StoreError> {
+        type Row = (i64, Option<i64>, Option<i64>, Option<f64>, Option<i64>);
+        let (unwatched, id, frames, fps, frames_watched): Row = sqlx::query_as(
+            "WITH front(id) AS (SELECT MAX(v.clip_id) FROM watch_views v
+                                JOIN watch_clips w ON w.id = v.clip_id
+                                WHERE w.experiment_id = ?1)
+             SELECT (SELECT COUNT(*) FROM watch_clips n WHERE n.experiment_id = ?1
+                     AND n.id > COALESCE((SELECT id FROM front), 0)),
+                    c.id, c.frames, c.fps,
+                    (SELECT MAX(v.frames_watched) FROM watch_views v WHERE v.clip_id = c.id)
+             FROM (SELECT 1) LEFT JOIN watch_clips c ON c.id = (SELECT id FROM front)",
         )
         .bind(experiment.0)
         .fetch_one(self.pool())
-        .await
-    }
-
-    /// The newest clip somebody has begun to watch, with the furthest any trainer has got
-    /// into it: how soon the clip after it is needed.
-    pub async fn watch_front(
-        &self,
-        experiment: ExperimentId,
-    ) -> Result<Option<WatchFront>, StoreError> {
-        let row: Option<(i64, i64, f64, i64)> = sqlx::query_as(
-            "SELECT c.id, c.frames, c.fps, MAX(v.frames_watched) FROM watch_views v
-             JOIN watch_clips c ON c.id = v.clip_id
-             WHERE c.experiment_id = ?1 AND c.id = (SELECT MAX(v2.clip_id) FROM watch_views v2
-                                                   JOIN watch_clips w ON w.id = v2.clip_id
-                                                   WHERE w.experiment_id = ?1)
-             GROUP BY c.id",
-        )
-        .bind(experiment.0)
-        .fetch_optional(self.pool())
         .await?;
-        Ok(row.map(|(id, frames, fps, frames_watched)| WatchFront {
-            clip: WatchClipId(id),
-            frames,
-            fps,
-            frames_watched,
-        }))
+        let front = match (id, frames, fps, frames_watched) {
+            (Some(id), Some(frames), Some(fps), Some(frames_watched)) => Some(WatchFront {
+                clip: WatchClipId(id),
+                frames,
+                fps,
+                frames_watched,
+            }),
+            _ => None,
+        };
+        Ok(WatchStock { unwatched, front })
     }
 
     /// Stores a batch of presses on one clip and how far the trainer watched it, in one
@@ -715,7 +720,9 @@ mod tests {
         s.insert_presses(f.experiment, b, f.bob, &[], Some(7))
             .await
             .unwrap();
-        let front = s.watch_front(f.experiment).await.unwrap().unwrap();
+        let stock = s.watch_stock(f.experiment).await.unwrap();
+        assert_eq!(stock.unwatched, 1);
+        let front = stock.front.unwrap();
         assert_eq!((front.clip, front.frames_watched), (b, 7));
         assert_eq!(front.frames, clip(&f, 1).frames);
     }
@@ -727,7 +734,8 @@ mod tests {
         s.insert_watch_clip(f.experiment, &clip(&f, 1))
             .await
             .unwrap();
-        assert_eq!(s.watch_front(f.experiment).await.unwrap(), None);
+        let stock = s.watch_stock(f.experiment).await.unwrap();
+        assert_eq!((stock.unwatched, stock.front), (1, None));
     }
 
     #[tokio::test]

@@ -974,17 +974,14 @@ impl ExperimentWorker {
     /// While the agent acts on Ĥ the clip on screen counts as unwatched until it nears its
     /// end, so the next one acts on Ĥ refit with the presses on it.
     fn fill_watch(&mut self) -> anyhow::Result<usize> {
-        let mut unwatched = block_on(&self.ctx, self.ctx.store.count_unwatched_clips(self.id))?;
+        let state = block_on(&self.ctx, self.ctx.store.watch_stock(self.id))?;
+        let mut unwatched = state.unwatched;
         let acting_on_h = !self.distilled || self.config.is_tamer_alone();
         let stock = self.config.evaluative.watch_stock(acting_on_h) as i64;
-        if acting_on_h && unwatched < stock {
-            let lead = EvaluativeConfig::watch_lead_seconds(
-                self.h_refit_seconds + self.clip_making_seconds,
-            );
-            let front = block_on(&self.ctx, self.ctx.store.watch_front(self.id))?;
-            if front.is_some_and(|f| f.seconds_left() > lead) {
-                unwatched += 1;
-            }
+        let lead =
+            EvaluativeConfig::watch_lead_seconds(self.h_refit_seconds + self.clip_making_seconds);
+        if acting_on_h && state.front.is_some_and(|f| f.seconds_left() > lead) {
+            unwatched += 1;
         }
         if unwatched >= stock {
             return Ok(0);
