@@ -241,12 +241,20 @@ async fn run_pairs(
     };
     let mut idle_since = Instant::now();
     while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.labels < m) {
-        let Some(task) = client.get_json(&next_path, &client.trainer_token).await? else {
-            if idle_too_long(options.idle_timeout, idle_since) {
+        let task = match client.get(&next_path, &client.trainer_token).await? {
+            Answer::Body(task) => task,
+            Answer::Nothing => {
+                if idle_too_long(options.idle_timeout, idle_since) {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+                continue;
+            }
+            // No pair will come again (the experiment finished or has all its labels).
+            Answer::Conflict(message) => {
+                tracing::info!(labels = report.labels, %message, "no more pairs to label");
                 break;
             }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-            continue;
         };
         idle_since = Instant::now();
         let clips = task["clips"].as_array().context("task without clips")?;

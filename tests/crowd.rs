@@ -761,3 +761,156 @@ async fn each_task_gets_its_redundancy_from_different_trainers() {
     );
     assert_eq!(app.store().count_labels(id).await.unwrap(), 3);
 }
+
+/// The error message of a JSON error answer.
+async fn error_message(response: reqwest::Response) -> String {
+    let body: Value = response.json().await.expect("json error");
+    body["error"]["message"]
+        .as_str()
+        .expect("error message")
+        .to_string()
+}
+
+#[tokio::test]
+async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
+    let app = TestApp::spawn().await;
+    let token = app.new_trainer("t").await;
+    let config = ExperimentConfig {
+        total_labels: Some(2),
+        ..ExperimentConfig::default()
+    };
+    let id = experiment(&app, "two labels", config).await;
+    queue_pairs(&app, id, 2, 1).await;
+    let path = format!("/api/v1/tasks/next?experiment={}", id.0);
+    for _ in 0..2 {
+        let task: Value = app
+            .get(&path, Some(&token))
+            .await
+            .json()
+            .await
+            .expect("task");
+        let labelled = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                Some(&token),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+    }
+    // All the labels it asks for are in while it still runs (PPO may train on): 409.
+    let done = app.get(&path, Some(&token)).await;
+    assert_eq!(done.status(), StatusCode::CONFLICT);
+    let message = error_message(done).await;
+    assert!(message.contains("has all the 2 labels"), "{message}");
+
+    // A running experiment with labels to come: nothing yet is still 204, paused too.
+    let open = experiment(&app, "open", ExperimentConfig::default()).await;
+    let open_path = format!("/api/v1/tasks/next?experiment={}", open.0);
+    assert_eq!(
+        app.get(&open_path, Some(&token)).await.status(),
+        StatusCode::NO_CONTENT
+    );
+    let store = app.store();
+    store
+        .set_experiment_status(open, clicker::store::ExperimentStatus::Paused, None)
+        .await
+        .expect("paused");
+    assert_eq!(
+        app.get(&open_path, Some(&token)).await.status(),
+        StatusCode::NO_CONTENT
+    );
+    // Named by no experiment, a trainer waits while any experiment may still want pairs.
+    assert_eq!(
+        app.get("/api/v1/tasks/next", Some(&token)).await.status(),
+        StatusCode::NO_CONTENT
+    );
+
+    // Finished, failed, or asking for presses only: 409 each, naming why.
+    for (status, says) in [
+        (clicker::store::ExperimentStatus::Finished, "is finished"),
+        (clicker::store::ExperimentStatus::Failed, "stopped (failed)"),
+    ] {
+        store
+            .set_experiment_status(open, status, None)
+            .await
+            .expect("status");
+        let refused = app.get(&open_path, Some(&token)).await;
+        assert_eq!(refused.status(), StatusCode::CONFLICT);
+        let message = error_message(refused).await;
+        assert!(message.contains(says), "{message}");
+    }
+    let presses = app
+        .experiment_with("presses", clicker::config::FeedbackMode::Evaluative)
+        .await;
+    let refused = app
+        .get(
+            &format!("/api/v1/tasks/next?experiment={}", presses.0),
+            Some(&token),
+        )
+        .await;
+    assert_eq!(refused.status(), StatusCode::CONFLICT);
+    assert!(error_message(refused).await.contains("/watch"));
+
+    // The default experiment (1) is the last that may want pairs; once it is finished,
+    // a trainer who names none hears why from every experiment.
+    store
+        .set_experiment_status(
+            ExperimentId(1),
+            clicker::store::ExperimentStatus::Finished,
+            None,
+        )
+        .await
+        .expect("finished");
+    let refused = app.get("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(refused.status(), StatusCode::CONFLICT);
+    let message = error_message(refused).await;
+    assert!(
+        message.starts_with("no experiment asks for comparisons of pairs any more")
+            && message.contains(&format!("experiment {} has all the 2 labels", id.0))
+            && message.contains(&format!(
+                "experiment {} asks for good / bad presses",
+                presses.0
+            )),
+        "{message}"
+    );
+}
+
+#[tokio::test]
+async fn the_pair_oracle_stops_once_the_experiment_has_all_its_labels() {
+    use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        total_labels: Some(3),
+        ..ExperimentConfig::default()
+    };
+    let id = experiment(&app, "three labels", config).await;
+    queue_pairs(&app, id, 3, 1).await;
+    let options = OracleOptions {
+        url: app.url.clone(),
+        admin_token: ADMIN_TOKEN.into(),
+        teacher: OracleTeacher::parse("oracle").expect("teacher"),
+        experiment: Some(id.0),
+        // More than the experiment asks for, and no idle timeout: only the 409 ends it.
+        max_labels: Some(50),
+        idle_timeout: None,
+        delay: std::time::Duration::ZERO,
+        seed: 0,
+        expert: None,
+        spill: false,
+        real_time: false,
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let report = tokio::time::timeout(
+        std::time::Duration::from_secs(20),
+        run_oracle(options, stop),
+    )
+    .await
+    .expect("the oracle stops by itself")
+    .expect("the oracle runs");
+    let OracleReport::Pairs(report) = report else {
+        panic!("a pair teacher reports pairs: {report:?}");
+    };
+    assert_eq!(report.labels, 3);
+    assert_eq!(app.store().count_labels(id).await.expect("count"), 3);
+}

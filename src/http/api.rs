@@ -147,7 +147,8 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
 }
 
 /// Leases the next task to the caller: a task they already hold, then tasks in progress,
-/// then the highest priority. 204 when nothing is queued for them.
+/// then the highest priority. 204 when nothing is queued for them right now; 409 when
+/// nothing ever will be (the experiment finished or has all its labels).
 #[utoipa::path(get, path = "/api/v1/tasks/next", tag = "trainer",
     params(NextQuery),
     security(("bearer" = [])),
@@ -157,6 +158,7 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
+        (status = 409, description = "No pair will come: the experiment (with none named: every one) is finished or failed, has all the labels it asks for, or takes presses only", body = ErrorBody),
     ))]
 async fn next_task(
     State(state): State<AppState>,

@@ -4,7 +4,7 @@ use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, Caller};
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
-use crate::store::{ExperimentRow, Lease, LeaseRequest, TaskRow, TrainerStatus};
+use crate::store::{ExperimentRow, ExperimentStatus, Lease, LeaseRequest, TaskRow, TrainerStatus};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
@@ -163,13 +163,79 @@ pub async fn hand_out(
             quota,
         })
         .await?;
-    Ok(match (lease, experiment, config) {
-        (Lease::Task(task), _, _) => HandOut::Task(task),
+    match (lease, experiment, config) {
+        (Lease::Task(task), _, _) => Ok(HandOut::Task(task)),
         (Lease::QuotaMet { labels }, Some(id), Some(config)) => {
-            HandOut::QuotaMet(progress_at(id, &config, labels))
+            Ok(HandOut::QuotaMet(progress_at(id, &config, labels)))
         }
-        (Lease::Nothing | Lease::QuotaMet { .. }, _, _) => HandOut::Nothing,
-    })
+        (Lease::Nothing | Lease::QuotaMet { .. }, experiment, _) => {
+            refuse_if_no_pair_will_come(state, experiment).await?;
+            Ok(HandOut::Nothing)
+        }
+    }
+}
+
+/// With nothing to hand out, a 409 saying why if no pair will ever come (the experiment
+/// finished, failed, has all its labels, or takes presses only; with no experiment named:
+/// every experiment is so), instead of a 204 that keeps a trainer waiting for ever. A
+/// paused experiment may go on, so it still answers 204.
+async fn refuse_if_no_pair_will_come(
+    state: &AppState,
+    experiment: Option<ExperimentId>,
+) -> Result<(), AppError> {
+    let rows = match experiment {
+        Some(id) => vec![state.experiment_or_404(id).await?],
+        None => state.store.list_experiments().await?,
+    };
+    let mut reasons = Vec::with_capacity(rows.len());
+    for row in &rows {
+        match closed_to_pairs(state, row).await? {
+            Some(reason) => reasons.push(reason),
+            None => return Ok(()),
+        }
+    }
+    match (experiment, reasons.as_slice()) {
+        (_, []) => Ok(()),
+        (Some(_), [reason]) => Err(AppError::Conflict(format!("{reason}. Thank you!"))),
+        _ => Err(AppError::Conflict(format!(
+            "no experiment asks for comparisons of pairs any more ({}). Thank you!",
+            reasons.join("; ")
+        ))),
+    }
+}
+
+/// Why `row` will never hand out another pair, or `None` while it may.
+async fn closed_to_pairs(
+    state: &AppState,
+    row: &ExperimentRow,
+) -> Result<Option<String>, AppError> {
+    let id = row.id.0;
+    match row.status {
+        ExperimentStatus::Finished => {
+            return Ok(Some(format!(
+                "experiment {id} is finished: it takes no more labels"
+            )))
+        }
+        ExperimentStatus::Failed => {
+            return Ok(Some(format!("experiment {id} has stopped (failed)")))
+        }
+        ExperimentStatus::Running | ExperimentStatus::Paused => {}
+    }
+    let config = experiment_config(row);
+    if !config.feedback.wants_pairs() {
+        return Ok(Some(format!(
+            "experiment {id} asks for good / bad presses on /watch, not comparisons of pairs"
+        )));
+    }
+    if let Some(total) = config.total_labels {
+        let labels = state.store.count_labels(row.id).await?;
+        if labels >= total as i64 {
+            return Ok(Some(format!(
+                "experiment {id} has all the {total} labels it asks for"
+            )));
+        }
+    }
+    Ok(None)
 }
 
 /// Refuses labels from paused trainers (before anything is written).

@@ -254,12 +254,21 @@ async fn next_clip(
     let row = watch_experiment(&state, caller.id, asked).await?;
     let config = experiment_config(&row);
     check_takes_presses(&row, &config)?;
-    if row.status != ExperimentStatus::Running {
-        return Err(AppError::Conflict(format!(
-            "experiment {} is {}, so no clips are handed out; try again when it runs",
-            row.id,
-            row.status.as_str()
-        )));
+    match row.status {
+        ExperimentStatus::Running => {}
+        ExperimentStatus::Paused => {
+            return Err(AppError::Conflict(format!(
+                "experiment {} is paused, so no clips are handed out; try again when it runs",
+                row.id
+            )))
+        }
+        ExperimentStatus::Finished | ExperimentStatus::Failed => {
+            return Err(AppError::Conflict(format!(
+                "experiment {} is {}: it takes no more presses. Thank you!",
+                row.id,
+                row.status.as_str()
+            )))
+        }
     }
     match state
         .store
