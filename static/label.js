@@ -8,6 +8,8 @@
 (function () {
   const API = '/api/v1';
   const POLL_MS = 2000;
+  // How often to look again once the server said no pair will come.
+  const CLOSED_POLL_MS = 15000;
   const RETRY_MIN_MS = 500;
   const RETRY_MAX_MS = 15000;
   const PENDING_KEY = 'clicker.pendingLabel';
@@ -36,6 +38,8 @@
   let current = null; // {task, clock, shownAt}
   let next = null; // {task, ready: Promise<boolean>} — fetched and preloading
   let prefetching = null; // Promise while a prefetch request is in flight
+  let closed = false; // the server said no pair will come
+  const waitingText = el.waiting.textContent;
   let prefetchTimer = null;
   let speed = 1; // kept from pair to pair
   // The experiment this page labels for ("" = any), and the trainer's quota in it.
@@ -266,8 +270,15 @@
         if (next) continue;
         try {
           task = await fetchTask([]);
+          closed = false;
+          el.waiting.textContent = waitingText;
         } catch (error) {
-          if (!transient(error)) {
+          if (error instanceof HttpError && error.status === 409) {
+            // No pair will come (the experiment finished or has all its labels): say so
+            // where the page says it waits, and look again now and then.
+            closed = true;
+            el.waiting.textContent = error.message;
+          } else if (!transient(error)) {
             showError(error.message);
             if (error.status === 401 || error.status === 403) return;
           }
@@ -281,7 +292,7 @@
           showError('Could not load the clips; trying the next pair.');
         }
       }
-      await sleep(POLL_MS);
+      await sleep(closed ? CLOSED_POLL_MS : POLL_MS);
     }
   }
 

@@ -317,6 +317,32 @@ async fn arrow_keys_on_the_label_page_store_labels() {
         .all(|l| l.response_ms.is_some_and(|ms| ms >= 0)));
 }
 
+#[tokio::test]
+async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
+    let Some((app, driver, _shown)) = label_page(1).await else {
+        return;
+    };
+    let experiment = clicker::domain::ExperimentId(1);
+    driver.press(ARROW_LEFT).await;
+    stored_labels(&app, experiment, 1, LABEL_WAIT, "the label").await;
+    app.store()
+        .set_experiment_status(experiment, clicker::store::ExperimentStatus::Finished, None)
+        .await
+        .unwrap();
+    // Where it said it waits for clips: why none will come (it asks within 2 s).
+    driver
+        .wait_for(
+            "const w = document.getElementById('waiting'); return [w.hidden, w.textContent];",
+            |v| {
+                v[0] == Value::Bool(false)
+                    && v[1].as_str().is_some_and(|t| {
+                        t.contains("experiment 1 is finished: it takes no more labels")
+                    })
+            },
+        )
+        .await;
+}
+
 /// How long the pages stay offline, and how soon after the network is back what waited must
 /// be stored. After 11 s offline the pages' backoff has its next try 3 s or more away (/label
 /// tries at 0, 0.5, 1.5, 3.5, 7.5, 15.5 s; /watch, on a 1 s tick, by 11 s at the latest, then
