@@ -181,7 +181,9 @@ impl Client {
         match response.status().as_u16() {
             204 => Ok(Answer::Nothing),
             200 => Ok(Answer::Body(response.json().await?)),
-            409 => Ok(Answer::Conflict(response.text().await.unwrap_or_default())),
+            409 => Ok(Answer::Conflict(error_message(
+                &response.text().await.unwrap_or_default(),
+            ))),
             status => bail!(
                 "GET {path} answered {status}: {}",
                 response.text().await.unwrap_or_default()
@@ -683,6 +685,14 @@ async fn post_presses(
 }
 
 /// No task or clip has come for longer than the oracle's idle timeout (never without one).
+/// The message of a JSON error answer, or the answer as it came.
+fn error_message(body: &str) -> String {
+    serde_json::from_str::<Value>(body)
+        .ok()
+        .and_then(|v| v["error"]["message"].as_str().map(str::to_string))
+        .unwrap_or_else(|| body.to_string())
+}
+
 fn idle_too_long(timeout: Option<Duration>, idle_since: Instant) -> bool {
     timeout.is_some_and(|t| idle_since.elapsed() > t)
 }
