@@ -1094,3 +1094,43 @@ async fn while_presses_come_first_trainers_are_sent_to_watch_then_may_compare_pa
     let html = browser.get(&watch).await.text().await.unwrap();
     assert!(html.contains("to-label"), "{html}");
 }
+
+#[tokio::test]
+async fn with_all_the_presses_it_asks_for_an_experiment_hands_out_no_more_clips() {
+    let app = TestApp::spawn().await;
+    // PPO learns on after the presses (reward shaping): the experiment keeps running.
+    let mut config = ExperimentConfig {
+        feedback: FeedbackMode::Evaluative,
+        total_labels: Some(2),
+        ..ExperimentConfig::default()
+    };
+    config.evaluative.combination = clicker::config::Combination::RewardShaping;
+    let experiment = app.experiment_configured("two presses", config).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let next = format!("/api/v1/watch/next?experiment={experiment}");
+    assert_eq!(app.get(&next, Some(&token)).await.status(), StatusCode::OK);
+    let body = json!({"presses": [press("a", 1, "good"), press("b", 2, "bad")]});
+    assert_eq!(
+        post_presses(&app, &token, clip, &body).await.status(),
+        StatusCode::OK
+    );
+    let (status, message) = refused(app.get(&next, Some(&token)).await).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("has all the 2 presses"), "{message}");
+    // Presses still in flight on the clip on screen are kept, never refused.
+    let late = json!({"presses": [press("c", 3, "good")]});
+    assert_eq!(
+        post_presses(&app, &token, clip, &late).await.status(),
+        StatusCode::OK
+    );
+    assert_eq!(app.store().count_presses(experiment).await.unwrap(), 3);
+
+    app.store()
+        .set_experiment_status(experiment, clicker::store::ExperimentStatus::Finished, None)
+        .await
+        .unwrap();
+    let (status, message) = refused(app.get(&next, Some(&token)).await).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(message.contains("is finished"), "{message}");
+}

@@ -521,12 +521,18 @@ async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
         "evaluated {} times before the end",
         before_the_end.len()
     );
+    // The final evaluation may share the last one's steps: once the presses are in, no
+    // clip is made (nobody would be handed it), so the agent takes no step in between.
+    let steps: Vec<i64> = returns.iter().map(|p| p.env_steps).collect();
     assert!(
-        returns.windows(2).all(|w| w[0].env_steps < w[1].env_steps) && returns[0].env_steps > 0,
-        "evaluations at {:?}",
-        returns.iter().map(|p| p.env_steps).collect::<Vec<_>>()
+        before_the_end
+            .windows(2)
+            .all(|w| w[0].env_steps < w[1].env_steps)
+            && steps[0] > 0
+            && steps[steps.len() - 1] >= steps[steps.len() - 2],
+        "evaluations at {steps:?}"
     );
-    assert_eq!(experiment.env_steps, returns[returns.len() - 1].env_steps);
+    assert_eq!(experiment.env_steps, steps[steps.len() - 1]);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -4,7 +4,7 @@ use super::api::parse_id;
 use super::crowd::{self, experiment_config};
 use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, Caller};
-use crate::config::{ExperimentConfig, FeedbackWord};
+use crate::config::{ExperimentConfig, FeedbackMode, FeedbackWord};
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 use crate::store::{ExperimentRow, ExperimentStatus, NewPress, PressRow, WatchClipRow};
 use axum::extract::rejection::QueryRejection;
@@ -237,7 +237,7 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "The experiment does not take presses, or is paused, finished or failed", body = ErrorBody),
+        (status = 409, description = "The experiment does not take presses, is paused, finished or failed, or has all the presses it asks for", body = ErrorBody),
     ))]
 async fn next_clip(
     State(state): State<AppState>,
@@ -268,6 +268,16 @@ async fn next_clip(
                 row.id,
                 row.status.as_str()
             )))
+        }
+    }
+    // Presses alone count towards `total_labels`: past it none is asked for (TAMER alone
+    // finishes there; with PPO learning on, the experiment runs on without more presses).
+    if let (FeedbackMode::Evaluative, Some(total)) = (config.feedback, config.total_labels) {
+        if state.store.count_presses(row.id).await? >= total as i64 {
+            return Err(AppError::Conflict(format!(
+                "experiment {} has all the {total} presses it asks for. Thank you!",
+                row.id
+            )));
         }
     }
     match state

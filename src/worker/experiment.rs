@@ -974,6 +974,14 @@ impl ExperimentWorker {
     /// While the agent acts on Ĥ the clip on screen counts as unwatched until it nears its
     /// end, so the next one acts on Ĥ refit with the presses on it.
     fn fill_watch(&mut self) -> anyhow::Result<usize> {
+        // Presses alone past `total_labels`: nobody is handed a clip (GET /watch/next
+        // answers 409), so none is made.
+        if self.feedback == FeedbackMode::Evaluative
+            && self.config.total_labels.is_some()
+            && self.all_labels_in()
+        {
+            return Ok(0);
+        }
         let state = block_on(&self.ctx, self.ctx.store.watch_stock(self.id))?;
         let mut unwatched = state.unwatched;
         let acting_on_h = !self.distilled || self.config.is_tamer_alone();
