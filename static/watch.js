@@ -67,6 +67,7 @@
   let shownClip = null; // what the canvas shows: the clip id and global frame drawn last
   let shownFrame = -1;
   let stopped = false; // the server refused us for good (401 / 403)
+  let closed = null; // why the server hands out no clip now (409: paused, finished, all presses in)
 
   const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
@@ -152,6 +153,7 @@
     try {
       const exclude = [current && current.id, previousId].filter((id) => id !== null && id !== undefined);
       const { clip, retryMs } = await requestClip(exclude);
+      closed = null;
       if (!clip) {
         pollAt = performance.now() + retryMs;
         return;
@@ -163,7 +165,14 @@
       next = await loadClip(clip);
       showError('');
     } catch (error) {
-      if (error instanceof HttpError && !transient(error)) {
+      if (error instanceof HttpError && error.status === 409) {
+        // Not an error of the trainer's: say why no clip comes where the page says what it
+        // plays (or waits for), and look again now and then.
+        closed = error.message;
+        if (current) showNote(closed);
+        else el.waiting.textContent = closed;
+        pollAt = performance.now() + ERROR_POLL_MS;
+      } else if (error instanceof HttpError && !transient(error)) {
         showError(error.message);
         if (error.status === 401 || error.status === 403) stopped = true;
         pollAt = performance.now() + ERROR_POLL_MS;
@@ -209,7 +218,7 @@
       afterClip = current.id;
       position = overshoot % current.frames;
       replaying = true;
-      showNote('Replaying while the agent’s next attempt is prepared…');
+      showNote(closed || 'Replaying while the agent’s next attempt is prepared…');
     }
   }
 
@@ -536,6 +545,6 @@
   requestAnimationFrame(tick);
   // The first clip has nothing to overlap with: say so if it takes a while.
   sleep(4000).then(() => {
-    if (!current && !el.error.textContent) el.waiting.textContent = 'Waiting for the agent… (its first clip is being made)';
+    if (!current && !closed && !el.error.textContent) el.waiting.textContent = 'Waiting for the agent… (its first clip is being made)';
   });
 })();

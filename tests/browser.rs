@@ -965,6 +965,43 @@ async fn the_watch_page_plays_segments_and_the_next_clip_back_to_back_then_repla
 }
 
 #[tokio::test]
+async fn once_the_experiment_is_finished_the_watch_page_says_so_as_it_replays() {
+    // One clip of three 20-frame segments at 20 fps: 3 s, then it replays.
+    let Some(Watching {
+        app,
+        experiment,
+        driver,
+        ..
+    }) = Watching::start(20.0).await
+    else {
+        return;
+    };
+    app.store()
+        .set_experiment_status(experiment, clicker::store::ExperimentStatus::Finished, None)
+        .await
+        .unwrap();
+    // The page asks for the next clip within a second or two: the answer says why none comes.
+    driver
+        .wait_for(
+            "const n = document.getElementById('note'); return [n.hidden, n.textContent];",
+            |v| {
+                v[0] == Value::Bool(false)
+                    && v[1]
+                        .as_str()
+                        .is_some_and(|t| t.contains("is finished: it takes no more presses"))
+            },
+        )
+        .await;
+    let error = driver
+        .eval("return document.getElementById('error').hidden;")
+        .await;
+    assert_eq!(
+        error, true,
+        "a finished experiment is no error of the trainer's"
+    );
+}
+
+#[tokio::test]
 async fn presses_given_while_the_network_is_down_are_kept_and_sent_once_it_is_back() {
     // Three segments of 20 frames at 2 fps: 30 s of play, longer than the test.
     let Some(Watching {
