@@ -325,20 +325,36 @@ async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
     let experiment = clicker::domain::ExperimentId(1);
     driver.press(ARROW_LEFT).await;
     stored_labels(&app, experiment, 1, LABEL_WAIT, "the label").await;
+    // Where it said it waits for clips: why none will come (it asks within 2 s).
+    finish_and_see_why(
+        &app,
+        &driver,
+        experiment,
+        "waiting",
+        "experiment 1 is finished: it takes no more labels",
+    )
+    .await;
+}
+
+/// Marks `experiment` finished, then waits until the page's element `id` is shown saying
+/// `says`.
+async fn finish_and_see_why(
+    app: &TestApp,
+    driver: &Driver,
+    experiment: clicker::domain::ExperimentId,
+    id: &str,
+    says: &str,
+) {
     app.store()
         .set_experiment_status(experiment, clicker::store::ExperimentStatus::Finished, None)
         .await
         .unwrap();
-    // Where it said it waits for clips: why none will come (it asks within 2 s).
     driver
         .wait_for(
-            "const w = document.getElementById('waiting'); return [w.hidden, w.textContent];",
-            |v| {
-                v[0] == Value::Bool(false)
-                    && v[1].as_str().is_some_and(|t| {
-                        t.contains("experiment 1 is finished: it takes no more labels")
-                    })
-            },
+            &format!(
+                "const e = document.getElementById('{id}'); return [e.hidden, e.textContent];"
+            ),
+            |v| v[0] == Value::Bool(false) && v[1].as_str().is_some_and(|t| t.contains(says)),
         )
         .await;
 }
@@ -976,22 +992,15 @@ async fn once_the_experiment_is_finished_the_watch_page_says_so_as_it_replays() 
     else {
         return;
     };
-    app.store()
-        .set_experiment_status(experiment, clicker::store::ExperimentStatus::Finished, None)
-        .await
-        .unwrap();
     // The page asks for the next clip within a second or two: the answer says why none comes.
-    driver
-        .wait_for(
-            "const n = document.getElementById('note'); return [n.hidden, n.textContent];",
-            |v| {
-                v[0] == Value::Bool(false)
-                    && v[1]
-                        .as_str()
-                        .is_some_and(|t| t.contains("is finished: it takes no more presses"))
-            },
-        )
-        .await;
+    finish_and_see_why(
+        &app,
+        &driver,
+        experiment,
+        "note",
+        "is finished: it takes no more presses",
+    )
+    .await;
     let error = driver
         .eval("return document.getElementById('error').hidden;")
         .await;
