@@ -39,6 +39,7 @@
   let next = null; // {task, ready: Promise<boolean>} — fetched and preloading
   let prefetching = null; // Promise while a prefetch request is in flight
   let closed = false; // the server said no pair will come
+  let waitingWhy = null; // the server said why none comes for a while (a paused experiment)
   const waitingText = el.waiting.textContent;
   let prefetchTimer = null;
   let speed = 1; // kept from pair to pair
@@ -93,7 +94,7 @@
 
   // ---- talking to the server -------------------------------------------------------
 
-  const { HttpError, errorFrom } = ClipPlayer.http;
+  const { HttpError, errorFrom, sentence } = ClipPlayer.http;
 
   // The next task, or null when none is available yet (204). Excludes tasks on this page.
   async function fetchTask(exclude) {
@@ -113,8 +114,11 @@
         finish(done);
         return new Promise(() => {}); // the page is leaving
       }
+      // Why the wait lasts, if it is known to (the experiment is paused).
+      waitingWhy = response.headers.get('x-clicker-waiting');
       return null;
     }
+    waitingWhy = null;
     if (!response.ok) throw await errorFrom(response);
     const task = await response.json();
     if (!task || !Array.isArray(task.clips) || task.clips.length < 2) {
@@ -271,7 +275,7 @@
         try {
           task = await fetchTask([]);
           closed = false;
-          el.waiting.textContent = waitingText;
+          el.waiting.textContent = waitingWhy ? sentence(waitingWhy) + '…' : waitingText;
         } catch (error) {
           if (error instanceof HttpError && error.status === 409) {
             // No pair will come (the experiment finished or has all its labels): say so

@@ -330,6 +330,11 @@
     }
   }
 
+  // A server's message as a page shows it: a sentence.
+  function sentence(text) {
+    return text ? text.charAt(0).toUpperCase() + text.slice(1) : '';
+  }
+
   async function errorFrom(response) {
     let code = 'http_' + response.status;
     let message = 'The server answered ' + response.status + '.';
@@ -337,7 +342,7 @@
       const body = await response.json();
       if (body && body.error) {
         code = body.error.code || code;
-        message = body.error.message || message;
+        message = sentence(body.error.message) || message;
       }
     } catch (_) {
       // Not JSON: keep the generic message.
@@ -347,7 +352,7 @@
 
   Lockstep.SPEEDS = SPEEDS;
   ClipPlayer.drawTile = drawTile;
-  ClipPlayer.http = { HttpError, errorFrom };
+  ClipPlayer.http = { HttpError, errorFrom, sentence };
   global.ClipPlayer = ClipPlayer;
   global.VideoPlayer = VideoPlayer;
   global.Lockstep = Lockstep;

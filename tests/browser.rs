@@ -325,7 +325,18 @@ async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
     let experiment = clicker::domain::ExperimentId(1);
     driver.press(ARROW_LEFT).await;
     stored_labels(&app, experiment, 1, LABEL_WAIT, "the label").await;
-    // Where it said it waits for clips: why none will come (it asks within 2 s).
+    // Paused, then finished: where it said it waits for clips, why none comes (it asks
+    // every 2 s).
+    app.store()
+        .set_experiment_status(experiment, clicker::store::ExperimentStatus::Paused, None)
+        .await
+        .unwrap();
+    shows(
+        &driver,
+        "waiting",
+        "Experiment 1 is paused by its researcher; pairs come again when it resumes",
+    )
+    .await;
     finish_and_see_why(
         &app,
         &driver,
@@ -334,6 +345,18 @@ async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
         "experiment 1 is finished: it takes no more labels",
     )
     .await;
+}
+
+/// Waits until the page's element `id` is shown saying `says`.
+async fn shows(driver: &Driver, id: &str, says: &str) {
+    driver
+        .wait_for(
+            &format!(
+                "const e = document.getElementById('{id}'); return [e.hidden, e.textContent];"
+            ),
+            |v| v[0] == Value::Bool(false) && v[1].as_str().is_some_and(|t| t.contains(says)),
+        )
+        .await;
 }
 
 /// Marks `experiment` finished, then waits until the page's element `id` is shown saying
@@ -349,14 +372,7 @@ async fn finish_and_see_why(
         .set_experiment_status(experiment, clicker::store::ExperimentStatus::Finished, None)
         .await
         .unwrap();
-    driver
-        .wait_for(
-            &format!(
-                "const e = document.getElementById('{id}'); return [e.hidden, e.textContent];"
-            ),
-            |v| v[0] == Value::Bool(false) && v[1].as_str().is_some_and(|t| t.contains(says)),
-        )
-        .await;
+    shows(driver, id, says).await;
 }
 
 /// How long the pages stay offline, and how soon after the network is back what waited must

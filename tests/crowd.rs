@@ -812,19 +812,34 @@ async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
         StatusCode::NO_CONTENT
     );
     let store = app.store();
+    let waiting = |r: &reqwest::Response| {
+        r.headers()
+            .get("x-clicker-waiting")
+            .map(|v| v.to_str().expect("ascii").to_string())
+    };
+    let nothing_yet = app.get(&open_path, Some(&token)).await;
+    assert_eq!(waiting(&nothing_yet), None);
     store
         .set_experiment_status(open, clicker::store::ExperimentStatus::Paused, None)
         .await
         .expect("paused");
+    let paused = app.get(&open_path, Some(&token)).await;
+    assert_eq!(paused.status(), StatusCode::NO_CONTENT);
     assert_eq!(
-        app.get(&open_path, Some(&token)).await.status(),
-        StatusCode::NO_CONTENT
+        waiting(&paused).as_deref(),
+        Some(
+            format!(
+                "experiment {} is paused by its researcher; pairs come again when it resumes",
+                open.0
+            )
+            .as_str()
+        )
     );
-    // Named by no experiment, a trainer waits while any experiment may still want pairs.
-    assert_eq!(
-        app.get("/api/v1/tasks/next", Some(&token)).await.status(),
-        StatusCode::NO_CONTENT
-    );
+    // Named by no experiment, a trainer waits while any experiment may still want pairs
+    // (the default one, running: no reason to give).
+    let any = app.get("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(any.status(), StatusCode::NO_CONTENT);
+    assert_eq!(waiting(&any), None);
 
     // Finished, failed, or asking for presses only: 409 each, naming why.
     for (status, says) in [

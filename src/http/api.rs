@@ -154,7 +154,7 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     security(("bearer" = [])),
     responses(
         (status = 200, description = "A task, leased to the caller", body = TaskJson),
-        (status = 204, description = "Nothing to label right now"),
+        (status = 204, description = "Nothing to label right now; while the experiment (with none named: every open one) is paused, the header x-clicker-waiting says so"),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
@@ -173,7 +173,16 @@ async fn next_task(
     let exclude = parse_exclude(query.exclude.as_deref())?;
     match crowd::hand_out(&state, &caller, experiment, &exclude).await? {
         HandOut::Task(task) => Ok(Json(task_json(&state, &task).await?).into_response()),
-        HandOut::Nothing => Ok(StatusCode::NO_CONTENT.into_response()),
+        HandOut::Nothing(None) => Ok(StatusCode::NO_CONTENT.into_response()),
+        // 204 like "nothing now", with why it lasts (ASCII: a header value).
+        HandOut::Nothing(Some(why)) => Ok((
+            StatusCode::NO_CONTENT,
+            [(
+                "x-clicker-waiting",
+                why.replace(|c: char| !c.is_ascii() || c.is_ascii_control(), " "),
+            )],
+        )
+            .into_response()),
         // 204 like "nothing now", with where to go: the quota is met for good.
         HandOut::QuotaMet(progress) => Ok((
             StatusCode::NO_CONTENT,

@@ -68,8 +68,9 @@ pub struct Progress {
 /// What `GET next` found for a trainer.
 pub enum HandOut {
     Task(TaskRow),
-    /// Nothing to do right now (all tasks labelled, leased by others, or none queued).
-    Nothing,
+    /// Nothing to do right now (all tasks labelled, leased by others, or none queued);
+    /// with why, when it is known to last a while (the experiment is paused).
+    Nothing(Option<String>),
     /// This trainer met the experiment's quota: send them to /done.
     QuotaMet(Progress),
 }
@@ -169,73 +170,92 @@ pub async fn hand_out(
             Ok(HandOut::QuotaMet(progress_at(id, &config, labels)))
         }
         (Lease::Nothing | Lease::QuotaMet { .. }, experiment, _) => {
-            refuse_if_no_pair_will_come(state, experiment).await?;
-            Ok(HandOut::Nothing)
+            Ok(HandOut::Nothing(why_no_pair(state, experiment).await?))
         }
     }
 }
 
-/// With nothing to hand out, a 409 saying why if no pair will ever come (the experiment
+/// Whether an experiment may still hand out pairs.
+enum PairOutlook {
+    /// Pairs come as its worker queues them.
+    Open,
+    /// None until its researcher resumes it.
+    Paused(String),
+    /// None ever again, and why.
+    Closed(String),
+}
+
+/// With nothing to hand out: a 409 saying why if no pair will ever come (the experiment
 /// finished, failed, has all its labels, or takes presses only; with no experiment named:
-/// every experiment is so), instead of a 204 that keeps a trainer waiting for ever. A
-/// paused experiment may go on, so it still answers 204.
-async fn refuse_if_no_pair_will_come(
+/// every experiment is so), instead of a 204 that keeps a trainer waiting for ever; while
+/// pairs may come, `None`, or why they wait if the experiment (every one open) is paused.
+async fn why_no_pair(
     state: &AppState,
     experiment: Option<ExperimentId>,
-) -> Result<(), AppError> {
+) -> Result<Option<String>, AppError> {
     let rows = match experiment {
         Some(id) => vec![state.experiment_or_404(id).await?],
         None => state.store.list_experiments().await?,
     };
-    let mut reasons = Vec::with_capacity(rows.len());
+    let (mut paused, mut closed) = (Vec::new(), Vec::with_capacity(rows.len()));
     for row in &rows {
-        match closed_to_pairs(state, row).await? {
-            Some(reason) => reasons.push(reason),
-            None => return Ok(()),
+        match pair_outlook(state, row).await? {
+            PairOutlook::Open => return Ok(None),
+            PairOutlook::Paused(why) => paused.push(why),
+            PairOutlook::Closed(why) => closed.push(why),
         }
     }
-    match (experiment, reasons.as_slice()) {
-        (_, []) => Ok(()),
+    if !paused.is_empty() {
+        return Ok(Some(format!(
+            "{}; pairs come again when it resumes",
+            paused.join("; ")
+        )));
+    }
+    match (experiment, closed.as_slice()) {
+        (_, []) => Ok(None),
         (Some(_), [reason]) => Err(AppError::Conflict(format!("{reason}. Thank you!"))),
         _ => Err(AppError::Conflict(format!(
             "no experiment asks for comparisons of pairs any more ({}). Thank you!",
-            reasons.join("; ")
+            closed.join("; ")
         ))),
     }
 }
 
-/// Why `row` will never hand out another pair, or `None` while it may.
-async fn closed_to_pairs(
-    state: &AppState,
-    row: &ExperimentRow,
-) -> Result<Option<String>, AppError> {
+async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlook, AppError> {
     let id = row.id.0;
     match row.status {
         ExperimentStatus::Finished => {
-            return Ok(Some(format!(
+            return Ok(PairOutlook::Closed(format!(
                 "experiment {id} is finished: it takes no more labels"
             )))
         }
         ExperimentStatus::Failed => {
-            return Ok(Some(format!("experiment {id} has stopped (failed)")))
+            return Ok(PairOutlook::Closed(format!(
+                "experiment {id} has stopped (failed)"
+            )))
         }
         ExperimentStatus::Running | ExperimentStatus::Paused => {}
     }
     let config = experiment_config(row);
     if !config.feedback.wants_pairs() {
-        return Ok(Some(format!(
+        return Ok(PairOutlook::Closed(format!(
             "experiment {id} asks for good / bad presses on /watch, not comparisons of pairs"
         )));
     }
     if let Some(total) = config.total_labels {
         let labels = state.store.count_labels(row.id).await?;
         if labels >= total as i64 {
-            return Ok(Some(format!(
+            return Ok(PairOutlook::Closed(format!(
                 "experiment {id} has all the {total} labels it asks for"
             )));
         }
     }
-    Ok(None)
+    Ok(match row.status {
+        ExperimentStatus::Paused => {
+            PairOutlook::Paused(format!("experiment {id} is paused by its researcher"))
+        }
+        _ => PairOutlook::Open,
+    })
 }
 
 /// Refuses labels from paused trainers (before anything is written).
