@@ -447,6 +447,13 @@ async fn conflict_ends_run(
                 Some("paused") => return Ok(false),
                 _ => {}
             }
+            // Presses alone: running on (PPO learning) with all the presses it asks for.
+            let total = row["config"]["total_labels"].as_i64();
+            let presses = row["presses"].as_i64().unwrap_or(0);
+            if row["config"]["feedback"] == "evaluative" && total.is_some_and(|t| presses >= t) {
+                tracing::info!(presses, %message, "no more clips to watch");
+                return Ok(true);
+            }
         }
     }
     bail!("no clips to watch: {message}")

@@ -223,3 +223,28 @@ async fn in_real_time_the_oracle_plays_each_clip_out_and_sends_presses_as_they_c
         assert_eq!(at_b - at_a, (b.frame - a.frame) * 100, "{a:?} {b:?}");
     }
 }
+
+#[tokio::test]
+async fn the_evaluative_oracle_stops_once_the_experiment_has_all_its_presses() {
+    let app = TestApp::spawn().await;
+    // PPO learns on after the presses: the experiment keeps running past them.
+    let mut config = clicker::config::ExperimentConfig {
+        feedback: FeedbackMode::Evaluative,
+        total_labels: Some(3),
+        ..Default::default()
+    };
+    config.evaluative.combination = clicker::config::Combination::RewardShaping;
+    let experiment = app.experiment_configured("three presses", config).await;
+    // 6 s of clip at a press every 0.5 s: more presses than the experiment asks for.
+    app.seed_watch_clip(experiment, 3, 10.0).await;
+    // No limit and no idle timeout: only the experiment's 409 ends the run.
+    let mut opts = options(&app, experiment.0, 0);
+    opts.max_labels = None;
+    opts.idle_timeout = None;
+    let report = tokio::time::timeout(Duration::from_secs(20), presses_of(opts))
+        .await
+        .expect("the oracle stops by itself");
+    assert_eq!(report.clips, 1, "{report:?}");
+    assert!(report.presses >= 3, "{report:?}");
+    stored_presses(&app, experiment, &report).await;
+}
