@@ -117,7 +117,30 @@ struct Client {
 enum Answer {
     Body(Value),
     Nothing,
-    Conflict(String),
+    Conflict(Refusal),
+}
+
+/// A JSON error answer: its code (`closed`: nothing more will come) and message.
+struct Refusal {
+    code: String,
+    message: String,
+}
+
+impl Refusal {
+    /// The error body as it came; not JSON, the text is the message.
+    fn parse(body: &str) -> Refusal {
+        let json = serde_json::from_str::<Value>(body).unwrap_or(Value::Null);
+        let field = |name: &str| json["error"][name].as_str().map(str::to_string);
+        Refusal {
+            code: field("code").unwrap_or_default(),
+            message: field("message").unwrap_or_else(|| body.to_string()),
+        }
+    }
+
+    /// The experiment will hand out nothing more of this kind: the run is over.
+    fn is_closed(&self) -> bool {
+        self.code == "closed"
+    }
 }
 
 impl Client {
@@ -181,7 +204,7 @@ impl Client {
         match response.status().as_u16() {
             204 => Ok(Answer::Nothing),
             200 => Ok(Answer::Body(response.json().await?)),
-            409 => Ok(Answer::Conflict(error_message(
+            409 => Ok(Answer::Conflict(Refusal::parse(
                 &response.text().await.unwrap_or_default(),
             ))),
             status => bail!(
@@ -195,7 +218,7 @@ impl Client {
         match self.get(path, token).await? {
             Answer::Body(v) => Ok(Some(v)),
             Answer::Nothing => Ok(None),
-            Answer::Conflict(text) => bail!("GET {path} answered 409: {text}"),
+            Answer::Conflict(refusal) => bail!("GET {path} answered 409: {}", refusal.message),
         }
     }
 
@@ -253,10 +276,11 @@ async fn run_pairs(
                 continue;
             }
             // No pair will come again (the experiment finished or has all its labels).
-            Answer::Conflict(message) => {
-                tracing::info!(labels = report.labels, %message, "no more pairs to label");
+            Answer::Conflict(refusal) if refusal.is_closed() => {
+                tracing::info!(labels = report.labels, message = %refusal.message, "no more pairs to label");
                 break;
             }
+            Answer::Conflict(refusal) => bail!("no pairs to label: {}", refusal.message),
         };
         idle_since = Instant::now();
         let clips = task["clips"].as_array().context("task without clips")?;
@@ -430,33 +454,28 @@ fn unix_ms() -> i64 {
         .map_or(0, |d| d.as_millis() as i64)
 }
 
-/// Whether a 409 from `watch/next` ends the run (the experiment finished or failed), is a
-/// pause to wait out, or is an error to report.
+/// Whether a 409 from `watch/next` ends the run (the experiment finished, failed, or has
+/// all its presses: code `closed`), is a pause to wait out, or is an error to report.
 async fn conflict_ends_run(
     client: &Client,
     experiment: Option<i64>,
-    message: &str,
+    refusal: &Refusal,
 ) -> anyhow::Result<bool> {
+    if refusal.is_closed() {
+        tracing::info!(message = %refusal.message, "no more clips to watch");
+        return Ok(true);
+    }
     if let Some(id) = experiment {
         if let Some(row) = client
             .get_json(&format!("/api/v1/experiments/{id}"), &client.admin_token)
             .await?
         {
-            match row["status"].as_str() {
-                Some("finished" | "failed") => return Ok(true),
-                Some("paused") => return Ok(false),
-                _ => {}
-            }
-            // Presses alone: running on (PPO learning) with all the presses it asks for.
-            let total = row["config"]["total_labels"].as_i64();
-            let presses = row["presses"].as_i64().unwrap_or(0);
-            if row["config"]["feedback"] == "evaluative" && total.is_some_and(|t| presses >= t) {
-                tracing::info!(presses, %message, "no more clips to watch");
-                return Ok(true);
+            if row["status"] == "paused" {
+                return Ok(false);
             }
         }
     }
-    bail!("no clips to watch: {message}")
+    bail!("no clips to watch: {}", refusal.message)
 }
 
 async fn run_presses(
@@ -508,9 +527,9 @@ async fn run_presses(
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 continue;
             }
-            Answer::Conflict(message) => {
+            Answer::Conflict(refusal) => {
                 (previous, carried) = (None, Vec::new());
-                if conflict_ends_run(client, options.experiment, &message).await? {
+                if conflict_ends_run(client, options.experiment, &refusal).await? {
                     break;
                 }
                 if idle_too_long(options.idle_timeout, idle_since) {
@@ -692,14 +711,6 @@ async fn post_presses(
 }
 
 /// No task or clip has come for longer than the oracle's idle timeout (never without one).
-/// The message of a JSON error answer, or the answer as it came.
-fn error_message(body: &str) -> String {
-    serde_json::from_str::<Value>(body)
-        .ok()
-        .and_then(|v| v["error"]["message"].as_str().map(str::to_string))
-        .unwrap_or_else(|| body.to_string())
-}
-
 fn idle_too_long(timeout: Option<Duration>, idle_since: Instant) -> bool {
     timeout.is_some_and(|t| idle_since.elapsed() > t)
 }

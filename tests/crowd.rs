@@ -762,9 +762,10 @@ async fn each_task_gets_its_redundancy_from_different_trainers() {
     assert_eq!(app.store().count_labels(id).await.unwrap(), 3);
 }
 
-/// The error message of a JSON error answer.
+/// The message of a 409 that says nothing more will come (code `closed`).
 async fn error_message(response: reqwest::Response) -> String {
     let body: Value = response.json().await.expect("json error");
+    assert_eq!(body["error"]["code"], "closed", "{body}");
     body["error"]["message"]
         .as_str()
         .expect("error message")

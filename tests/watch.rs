@@ -1115,8 +1115,12 @@ async fn with_all_the_presses_it_asks_for_an_experiment_hands_out_no_more_clips(
         post_presses(&app, &token, clip, &body).await.status(),
         StatusCode::OK
     );
-    let (status, message) = refused(app.get(&next, Some(&token)).await).await;
-    assert_eq!(status, StatusCode::CONFLICT);
+    let closed = app.get(&next, Some(&token)).await;
+    assert_eq!(closed.status(), StatusCode::CONFLICT);
+    let body: Value = closed.json().await.unwrap();
+    // `closed`, not `conflict`: nothing more will come, so a client stops asking.
+    assert_eq!(body["error"]["code"], "closed", "{body}");
+    let message = body["error"]["message"].as_str().unwrap_or("");
     assert!(message.contains("has all the 2 presses"), "{message}");
     // Presses still in flight on the clip on screen are kept, never refused.
     let late = json!({"presses": [press("c", 3, "good")]});

@@ -158,7 +158,7 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "No pair will come: the experiment (with none named: every one) is finished or failed, has all the labels it asks for, or takes presses only", body = ErrorBody),
+        (status = 409, description = "No pair will come: the experiment (with none named: every one) is finished or failed, has all the labels it asks for, or takes presses only (code closed)", body = ErrorBody),
     ))]
 async fn next_task(
     State(state): State<AppState>,

@@ -213,8 +213,8 @@ async fn why_no_pair(
     }
     match (experiment, closed.as_slice()) {
         (_, []) => Ok(None),
-        (Some(_), [reason]) => Err(AppError::Conflict(format!("{reason}. Thank you!"))),
-        _ => Err(AppError::Conflict(format!(
+        (Some(_), [reason]) => Err(AppError::Closed(format!("{reason}. Thank you!"))),
+        _ => Err(AppError::Closed(format!(
             "no experiment asks for comparisons of pairs any more ({}). Thank you!",
             closed.join("; ")
         ))),
@@ -250,11 +250,10 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
             )));
         }
     }
-    Ok(match row.status {
-        ExperimentStatus::Paused => {
-            PairOutlook::Paused(format!("experiment {id} is paused by its researcher"))
-        }
-        _ => PairOutlook::Open,
+    Ok(if row.status == ExperimentStatus::Paused {
+        PairOutlook::Paused(format!("experiment {id} is paused by its researcher"))
+    } else {
+        PairOutlook::Open
     })
 }
 

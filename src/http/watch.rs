@@ -237,7 +237,7 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "The experiment does not take presses, is paused, finished or failed, or has all the presses it asks for", body = ErrorBody),
+        (status = 409, description = "The experiment does not take presses, is paused (code conflict), or is finished or failed or has all the presses it asks for (code closed)", body = ErrorBody),
     ))]
 async fn next_clip(
     State(state): State<AppState>,
@@ -263,7 +263,7 @@ async fn next_clip(
             )))
         }
         ExperimentStatus::Finished | ExperimentStatus::Failed => {
-            return Err(AppError::Conflict(format!(
+            return Err(AppError::Closed(format!(
                 "experiment {} is {}: it takes no more presses. Thank you!",
                 row.id,
                 row.status.as_str()
@@ -274,7 +274,7 @@ async fn next_clip(
     // finishes there; with PPO learning on, the experiment runs on without more presses).
     if let (FeedbackMode::Evaluative, Some(total)) = (config.feedback, config.total_labels) {
         if state.store.count_presses(row.id).await? >= total as i64 {
-            return Err(AppError::Conflict(format!(
+            return Err(AppError::Closed(format!(
                 "experiment {} has all the {total} presses it asks for. Thank you!",
                 row.id
             )));
