@@ -216,6 +216,10 @@ pub struct ExperimentConfig {
     /// Labels a trainer gives in this experiment before the completion code is shown;
     /// `None`: no quota, trainers label as long as they like.
     pub quota: Option<usize>,
+    /// Seconds of the agent a trainer watches on `/watch` (each clip counted once, up to the
+    /// furthest frame they saw, at its own rate) before the completion code is shown; with
+    /// `quota` too ("both"), a trainer completes once they have met each.
+    pub watch_quota_seconds: Option<f64>,
     /// The code shown at the quota, e.g. the Prolific or MTurk completion code.
     pub completion_code: Option<String>,
     /// Share of handed-out tasks that are gold (known answer), 0-0.5.
@@ -267,6 +271,7 @@ impl Default for ExperimentConfig {
             checkpoint_every_iterations: 20,
             instructions: String::new(),
             quota: None,
+            watch_quota_seconds: None,
             completion_code: None,
             gold_rate: 0.0,
             gold_min_return_gap: 0.5,
@@ -329,6 +334,27 @@ impl ExperimentConfig {
         if let Some(q) = self.quota {
             if !(1..=100_000).contains(&q) {
                 return Err(format!("quota must be 1-100000 labels; got {q}"));
+            }
+        }
+        if self.quota.is_some() && self.feedback == FeedbackMode::Evaluative {
+            return Err(
+                "quota counts a trainer's pair labels, and an evaluative experiment asks for \
+                 none: set watch_quota_seconds (seconds watched) instead"
+                    .into(),
+            );
+        }
+        if let Some(seconds) = self.watch_quota_seconds {
+            if !self.feedback.wants_presses() {
+                return Err(format!(
+                    "watch_quota_seconds counts time watched on /watch, and this experiment has \
+                     feedback {:?} (no watching): set quota (labels) instead",
+                    self.feedback.as_str()
+                ));
+            }
+            if !(1.0..=86_400.0).contains(&seconds) {
+                return Err(format!(
+                    "watch_quota_seconds must be 1-86400 seconds; got {seconds}"
+                ));
             }
         }
         if let Some(code) = &self.completion_code {

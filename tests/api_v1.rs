@@ -353,6 +353,37 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         let message = body["error"]["message"].as_str().unwrap();
         assert!(message.contains(named), "{evaluative}: {message}");
     }
+    // Quotas count what the experiment's trainers do: labels of pairs, or time watched.
+    for (config, named) in [
+        (
+            json!({"feedback": "evaluative", "quota": 10}),
+            "set watch_quota_seconds",
+        ),
+        (
+            json!({"feedback": "pairs", "watch_quota_seconds": 60}),
+            "set quota (labels) instead",
+        ),
+        (
+            json!({"feedback": "both", "watch_quota_seconds": 0.5}),
+            "watch_quota_seconds must be 1-86400",
+        ),
+    ] {
+        let refused = app
+            .post_json(
+                "/api/v1/experiments",
+                Some(ADMIN_TOKEN),
+                &json!({"name": "q", "env": "cartpole", "config": config}),
+            )
+            .await;
+        assert_eq!(
+            refused.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{config}"
+        );
+        let body: Value = refused.json().await.unwrap();
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(message.contains(named), "{config}: {message}");
+    }
     let tuned: Value = app
         .post_json(
             "/api/v1/experiments",

@@ -1138,3 +1138,150 @@ async fn with_all_the_presses_it_asks_for_an_experiment_hands_out_no_more_clips(
     assert_eq!(status, StatusCode::CONFLICT);
     assert!(message.contains("is finished"), "{message}");
 }
+
+#[tokio::test]
+async fn a_trainer_who_has_watched_the_watch_quota_gets_the_completion_code_and_no_more_clips() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        feedback: FeedbackMode::Evaluative,
+        watch_quota_seconds: Some(3.0),
+        completion_code: Some("W4TCHED".into()),
+        ..ExperimentConfig::default()
+    };
+    let experiment = app.experiment_configured("watch quota", config).await;
+    // 20 frames at 10 fps: 2 s each.
+    let (first, frames) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    assert_eq!(frames, 20);
+    let token = app.new_trainer("t").await;
+    let done = format!("/done?experiment={experiment}");
+    let next = format!("/api/v1/watch/next?experiment={experiment}");
+    let report = |clip: WatchClipId, frames_watched: i64, presses: Value| {
+        let app = &app;
+        let token = token.clone();
+        async move {
+            let response = post_presses(
+                app,
+                &token,
+                clip,
+                &json!({"presses": presses, "frames_watched": frames_watched}),
+            )
+            .await;
+            assert_eq!(response.status(), StatusCode::OK);
+            response.json::<Value>().await.unwrap()
+        }
+    };
+
+    let body: Value = app.get(&next, Some(&token)).await.json().await.unwrap();
+    assert_eq!(body["clip_id"].as_i64(), Some(first.0));
+    let receipt = report(first, 10, json!([press("a", 3, "good")])).await;
+    assert_eq!(receipt["progress"]["watched_seconds"], 1.0, "{receipt}");
+    assert_eq!(receipt["progress"]["completed"], false);
+    assert!(receipt.get("done_url").is_none(), "{receipt}");
+    // The whole clip, then a replay of it: each clip counts once, to its furthest frame.
+    report(first, 20, json!([])).await;
+    let receipt = report(first, 20, json!([press("b", 5, "bad")])).await;
+    assert_eq!(receipt["progress"]["watched_seconds"], 2.0, "{receipt}");
+    let page = app.get(&done, Some(&token)).await.text().await.unwrap();
+    assert!(!page.contains("W4TCHED"), "not before the quota: {page}");
+    assert!(page.contains("Watch 1 s more"), "{page}");
+
+    let (second, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let body: Value = app.get(&next, Some(&token)).await.json().await.unwrap();
+    assert_eq!(body["clip_id"].as_i64(), Some(second.0));
+    let receipt = report(second, 10, json!([])).await;
+    assert_eq!(receipt["progress"]["watched_seconds"], 3.0, "{receipt}");
+    assert_eq!(receipt["progress"]["completed"], true);
+    assert_eq!(receipt["done_url"], done.as_str());
+
+    // No more clips; the page to go to comes with the 204, as tasks/next says it for pairs.
+    app.seed_watch_clip(experiment, 1, 10.0).await;
+    let refused = app.get(&next, Some(&token)).await;
+    assert_eq!(refused.status(), StatusCode::NO_CONTENT);
+    assert_eq!(refused.headers()["x-clicker-done"], done.as_str());
+    // Presses still in flight on the clip on screen are kept.
+    let late = report(second, 12, json!([press("c", 11, "good")])).await;
+    assert_eq!(late["accepted"], 1);
+    let page = app.get(&done, Some(&token)).await.text().await.unwrap();
+    assert!(page.contains("W4TCHED"), "{page}");
+    assert!(page.contains("3 s of the 3 s asked for"), "{page}");
+    let stats = app.store().trainer_stats(experiment).await.unwrap();
+    assert!(stats[0].completed_at.is_some(), "{stats:?}");
+
+    // Someone who has not watched yet still gets clips.
+    let other = app.new_trainer("u").await;
+    assert_eq!(app.get(&next, Some(&other)).await.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn in_a_study_of_both_a_trainer_completes_once_each_quota_is_met() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        feedback: FeedbackMode::Both,
+        quota: Some(1),
+        watch_quota_seconds: Some(2.0),
+        completion_code: Some("B0TH".into()),
+        ..ExperimentConfig::default()
+    };
+    let experiment = app.experiment_configured("both quotas", config).await;
+    let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    let token = app.new_trainer("t").await;
+    let done = format!("/done?experiment={experiment}");
+    let receipt: Value = post_presses(
+        &app,
+        &token,
+        clip,
+        &json!({"presses": [], "frames_watched": 20}),
+    )
+    .await
+    .json()
+    .await
+    .unwrap();
+    assert_eq!(receipt["progress"]["watched_seconds"], 2.0, "{receipt}");
+    assert_eq!(
+        receipt["progress"]["completed"], false,
+        "a pair is still owed"
+    );
+    assert!(receipt.get("done_url").is_none(), "{receipt}");
+    let next = app
+        .get(
+            &format!("/api/v1/watch/next?experiment={experiment}"),
+            Some(&token),
+        )
+        .await;
+    assert_eq!(next.headers()["x-clicker-done"], done.as_str());
+    let page = app.get(&done, Some(&token)).await.text().await.unwrap();
+    assert!(
+        page.contains("Not finished yet") && page.contains("Compare 1 more pair"),
+        "{page}"
+    );
+    assert!(
+        page.contains(&format!("href=\"/label?experiment={experiment}\"")),
+        "{page}"
+    );
+    assert!(!page.contains("B0TH"), "{page}");
+
+    app.seed_rendered_pair_in(experiment, 0.1).await;
+    let task: Value = app
+        .get(
+            &format!("/api/v1/tasks/next?experiment={experiment}"),
+            Some(&token),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let labelled: Value = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", task["id"]),
+            Some(&token),
+            &json!({"choice": "left"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(labelled["progress"]["completed"], true, "{labelled}");
+    assert_eq!(labelled["done_url"], done.as_str());
+    let page = app.get(&done, Some(&token)).await.text().await.unwrap();
+    assert!(page.contains("B0TH"), "{page}");
+}

@@ -61,8 +61,25 @@ pub struct Progress {
     pub labels: i64,
     #[schema(value_type = Option<i64>)]
     pub quota: Option<usize>,
-    /// The quota is met: the completion code is on /done.
+    /// Seconds of the experiment's clips this trainer watched on /watch (counted only when
+    /// the experiment has a `watch_quota_seconds`; else 0).
+    pub watched_seconds: f64,
+    pub watch_quota_seconds: Option<f64>,
+    /// Every quota the experiment sets is met: the completion code is on /done.
     pub completed: bool,
+}
+
+impl Progress {
+    /// The pair labels asked of this trainer are in: no more pairs are handed to them.
+    pub fn labels_met(&self) -> bool {
+        self.quota.is_some_and(|q| self.labels >= q as i64)
+    }
+
+    /// The watching asked of this trainer is done: no more clips are handed to them.
+    pub fn watching_met(&self) -> bool {
+        self.watch_quota_seconds
+            .is_some_and(|q| self.watched_seconds >= q)
+    }
 }
 
 /// What `GET next` found for a trainer.
@@ -114,21 +131,76 @@ pub async fn progress(
         .store
         .count_labels_in_experiment_by(trainer, experiment.id)
         .await?;
-    Ok(progress_at(
-        experiment.id,
-        &experiment_config(experiment),
-        labels,
-    ))
+    let config = experiment_config(experiment);
+    let watched = watched_seconds(state, trainer, experiment.id, &config).await?;
+    Ok(progress_at(experiment.id, &config, labels, watched))
 }
 
-/// Where a trainer with `labels` labels in an experiment with `config` stands.
-fn progress_at(experiment: ExperimentId, config: &ExperimentConfig, labels: i64) -> Progress {
-    Progress {
+/// Seconds `trainer` watched of the experiment's clips, read only if a watch quota needs it.
+async fn watched_seconds(
+    state: &AppState,
+    trainer: TrainerId,
+    experiment: ExperimentId,
+    config: &ExperimentConfig,
+) -> Result<f64, AppError> {
+    if config.watch_quota_seconds.is_none() {
+        return Ok(0.0);
+    }
+    Ok(state.store.watched_seconds_by(trainer, experiment).await?)
+}
+
+/// Where a trainer with `labels` labels and `watched` seconds watched in an experiment with
+/// `config` stands: completed once every quota it sets is met (none set: never).
+fn progress_at(
+    experiment: ExperimentId,
+    config: &ExperimentConfig,
+    labels: i64,
+    watched: f64,
+) -> Progress {
+    let mut progress = Progress {
         experiment_id: experiment,
         labels,
         quota: config.quota,
-        completed: config.quota.is_some_and(|q| labels >= q as i64),
+        watched_seconds: watched,
+        watch_quota_seconds: config.watch_quota_seconds,
+        completed: false,
+    };
+    progress.completed = (progress.quota.is_some() || progress.watch_quota_seconds.is_some())
+        && (progress.quota.is_none() || progress.labels_met())
+        && (progress.watch_quota_seconds.is_none() || progress.watching_met());
+    progress
+}
+
+/// Records that `caller` completed experiment `row` (enrolling them first: an API trainer
+/// who never joined still gets a record of completion).
+async fn record_completion(
+    state: &AppState,
+    caller: &Caller,
+    row: &ExperimentRow,
+) -> Result<(), AppError> {
+    state
+        .store
+        .enrol(caller.id, row.id, &Default::default())
+        .await?;
+    state.store.mark_completed(caller.id, row.id).await?;
+    Ok(())
+}
+
+/// After a watch report of `caller` on experiment `row`: with a watch quota, their progress
+/// (marking completion once every quota is met); without one, `None`.
+pub async fn after_watching(
+    state: &AppState,
+    caller: &Caller,
+    row: &ExperimentRow,
+) -> Result<Option<Progress>, AppError> {
+    if experiment_config(row).watch_quota_seconds.is_none() {
+        return Ok(None);
     }
+    let progress = progress(state, caller.id, row).await?;
+    if progress.completed {
+        record_completion(state, caller, row).await?;
+    }
+    Ok(Some(progress))
 }
 
 /// Leases the next task: gold mixed in at the experiment's rate, none once the quota is met.
@@ -167,7 +239,8 @@ pub async fn hand_out(
     match (lease, experiment, config) {
         (Lease::Task(task), _, _) => Ok(HandOut::Task(task)),
         (Lease::QuotaMet { labels }, Some(id), Some(config)) => {
-            Ok(HandOut::QuotaMet(progress_at(id, &config, labels)))
+            let watched = watched_seconds(state, caller.id, id, &config).await?;
+            Ok(HandOut::QuotaMet(progress_at(id, &config, labels, watched)))
         }
         (Lease::Nothing | Lease::QuotaMet { .. }, experiment, _) => {
             Ok(HandOut::Nothing(why_no_pair(state, experiment).await?))
@@ -272,14 +345,10 @@ pub async fn after_label(
 ) -> Result<Progress, AppError> {
     let row = state.experiment_or_404(task.experiment_id).await?;
     let config = experiment_config(&row);
-    let progress = progress_at(row.id, &config, in_experiment);
+    let watched = watched_seconds(state, caller.id, row.id, &config).await?;
+    let progress = progress_at(row.id, &config, in_experiment, watched);
     if progress.completed {
-        // Enrol first: an API trainer who never joined still gets a record of completion.
-        state
-            .store
-            .enrol(caller.id, row.id, &Default::default())
-            .await?;
-        state.store.mark_completed(caller.id, row.id).await?;
+        record_completion(state, caller, &row).await?;
     }
     if let Some(threshold) = config.pause_below_gold_accuracy {
         if state.store.gold_answer(task.id).await?.is_some() {

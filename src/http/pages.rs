@@ -75,6 +75,9 @@ struct LabelWatchPage {
     /// How long before a clip's end it fetches the next
     /// ([`crate::config::WATCH_PREFETCH_SECONDS`]), ms.
     prefetch_ms: u64,
+    /// Seconds this trainer has watched, and the experiment's watch quota (0: none).
+    watched_seconds: u64,
+    watch_quota_seconds: u64,
 }
 
 /// A page that only says something: a refused invite, an MTurk preview, an error.
@@ -106,10 +109,14 @@ struct InstructionsPage {
 #[template(path = "done.html")]
 struct DonePage {
     title: String,
-    experiment: i64,
     completed: bool,
     labels: i64,
     quota: Option<usize>,
+    /// Whole seconds watched, and the watch quota in whole seconds, if there is one.
+    watched_seconds: u64,
+    watch_quota_seconds: Option<u64>,
+    /// Not completed: the pages whose part is not done yet, with what is left there.
+    left: Vec<(String, String)>,
     code: Option<String>,
     /// Where the platform wants the participant sent back, if it has such a link.
     return_url: Option<String>,
@@ -404,6 +411,11 @@ async fn watch_page(
     if let Some(to) = enrol_until_instructions(&state, trainer, id, &config).await? {
         return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
     }
+    let progress = crowd::progress(&state, trainer, &row).await?;
+    if progress.watching_met() {
+        let to = format!("/done?experiment={id}");
+        return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
+    }
     // While the presses that come first are awaited there are no pairs to compare yet.
     let compare_pairs =
         config.feedback.wants_pairs() && !awaiting_first_presses(&state, id, &config).await?;
@@ -420,6 +432,8 @@ async fn watch_page(
         label_link: compare_pairs.then(|| format!("/label?experiment={id}")),
         report_ms: (crate::config::WATCH_REPORT_SECONDS * 1000.0) as u64,
         prefetch_ms: (crate::config::WATCH_PREFETCH_SECONDS * 1000.0) as u64,
+        watched_seconds: progress.watched_seconds as u64,
+        watch_quota_seconds: progress.watch_quota_seconds.map_or(0, |q| q.ceil() as u64),
     };
     Ok(with_cookie(page.into_response(), set_cookie))
 }
@@ -791,17 +805,58 @@ async fn done_page(
         )),
         _ => None,
     };
+    let mut left = Vec::new();
+    if !progress.completed {
+        if let Some(q) = progress.quota.filter(|_| !progress.labels_met()) {
+            let more = q as i64 - progress.labels;
+            left.push((
+                format!("/label?experiment={id}"),
+                format!(
+                    "Compare {more} more pair{}",
+                    if more == 1 { "" } else { "s" }
+                ),
+            ));
+        }
+        if let Some(q) = progress
+            .watch_quota_seconds
+            .filter(|_| !progress.watching_met())
+        {
+            left.push((
+                format!("/watch?experiment={id}"),
+                format!("Watch {} more", duration_text(q - progress.watched_seconds)),
+            ));
+        }
+        if left.is_empty() {
+            left.push(if config.feedback.wants_pairs() {
+                (format!("/label?experiment={id}"), "Go on labelling".into())
+            } else {
+                (format!("/watch?experiment={id}"), "Go on watching".into())
+            });
+        }
+    }
     let page = DonePage {
         title: "Thank you — Clicker".into(),
-        experiment: id.0,
         completed: progress.completed,
         labels: progress.labels,
         quota: progress.quota,
+        watched_seconds: progress.watched_seconds as u64,
+        watch_quota_seconds: progress.watch_quota_seconds.map(|q| q.ceil() as u64),
+        left,
         code,
         return_url,
         platform,
     };
     Ok(with_cookie(page.into_response(), None))
+}
+
+/// A length of time as a person reads it: "45 s", "2 min 5 s", "3 min".
+fn duration_text(seconds: f64) -> String {
+    let whole = seconds.max(0.0).ceil() as u64;
+    match (whole / 60, whole % 60) {
+        (0, s) => format!("{s} s"),
+        (m, 0) => format!("{m} min"),
+        (m, s) => format!("{m} min {s} s"),
+    }
 }
 
 fn static_file(content_type: &'static str, body: &'static str) -> Response {

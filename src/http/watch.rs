@@ -232,7 +232,7 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
     security(("bearer" = [])),
     responses(
         (status = 200, description = "A clip to watch, with the words the caller may press", body = WatchClipJson),
-        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds"),
+        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code"),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
@@ -254,6 +254,18 @@ async fn next_clip(
     let row = watch_experiment(&state, caller.id, asked).await?;
     let config = experiment_config(&row);
     check_takes_presses(&row, &config)?;
+    // The watching asked of this trainer is done: /done has their code (or says what is
+    // left), even once the experiment has closed.
+    if config.watch_quota_seconds.is_some() {
+        let progress = crowd::progress(&state, caller.id, &row).await?;
+        if progress.watching_met() {
+            return Ok((
+                StatusCode::NO_CONTENT,
+                [("x-clicker-done", format!("/done?experiment={}", row.id))],
+            )
+                .into_response());
+        }
+    }
     match row.status {
         ExperimentStatus::Running => {}
         ExperimentStatus::Paused => {
@@ -332,6 +344,13 @@ struct PressReceipt {
     accepted: usize,
     /// Presses stored before (a retry): no second row was made.
     duplicates: usize,
+    /// Where the caller stands in the clip's experiment; only when it has a
+    /// `watch_quota_seconds`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    progress: Option<crowd::Progress>,
+    /// Set once every quota of the experiment is met: the page with the completion code.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    done_url: Option<String>,
 }
 
 fn valid_event_id(id: &str) -> bool {
@@ -496,9 +515,15 @@ async fn submit_presses(
     if outcome.accepted > 0 {
         state.workers.wake(row.id);
     }
+    let progress = crowd::after_watching(&state, &caller, &row).await?;
     Ok(Json(PressReceipt {
         accepted: outcome.accepted,
         duplicates: outcome.duplicates,
+        done_url: progress
+            .as_ref()
+            .filter(|p| p.completed)
+            .map(|_| format!("/done?experiment={}", row.id)),
+        progress,
     }))
 }
 

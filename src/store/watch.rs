@@ -461,6 +461,25 @@ impl Store {
         .await
     }
 
+    /// Seconds of `experiment`'s clips `trainer` has watched: each clip counted once, up to
+    /// the furthest frame they reached, at the clip's own rate (replays and slow motion add
+    /// nothing).
+    pub async fn watched_seconds_by(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<f64, StoreError> {
+        sqlx::query_scalar(
+            "SELECT COALESCE(SUM(v.frames_watched / c.fps), 0.0) FROM watch_views v
+             JOIN watch_clips c ON c.id = v.clip_id
+             WHERE v.trainer_id = ? AND c.experiment_id = ?",
+        )
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .fetch_one(self.pool())
+        .await
+    }
+
     /// Presses of `experiment` per word, the most pressed first.
     pub async fn press_counts_by_word(
         &self,
