@@ -36,6 +36,7 @@
     speed: document.getElementById('speed'),
     replay: document.getElementById('replay'),
     sync: document.getElementById('sync'),
+    watched: document.getElementById('watched'),
     note: document.getElementById('note'),
     error: document.getElementById('error'),
     controls: Array.from(app.querySelectorAll('[data-control]')),
@@ -48,6 +49,8 @@
     button,
   }));
   const experiment = app.dataset.experiment || '';
+  // The experiment's watch quota (seconds of clips watched before the completion code), if any.
+  const WATCH_QUOTA_S = Number(app.dataset.watchQuotaS) > 0 ? Number(app.dataset.watchQuotaS) : 0;
 
   // ---- playback state -------------------------------------------------------------------
 
@@ -92,6 +95,29 @@
     el.note.hidden = !message;
   }
 
+  const clock = (seconds) => {
+    const whole = Math.max(0, Math.floor(seconds));
+    return Math.floor(whole / 60) + ':' + String(whole % 60).padStart(2, '0');
+  };
+
+  // How much of the watch quota is done, as the server counts it.
+  function showWatched(seconds) {
+    if (!WATCH_QUOTA_S || !el.watched || !(seconds >= 0)) return;
+    el.watched.textContent = clock(Math.min(seconds, WATCH_QUOTA_S)) + ' of ' + clock(WATCH_QUOTA_S) + ' watched';
+    el.watched.hidden = false;
+  }
+
+  let finishing = false;
+  // The watching asked for is done: the completion page has the code (or says what is left).
+  // Leaving the page sends what is still pending (flushOnExit); localStorage keeps the rest.
+  function finish(url) {
+    if (finishing) return;
+    finishing = true;
+    paused = true;
+    showNote('All done — opening your completion code…');
+    window.location.assign(url);
+  }
+
   // ---- talking to the server ------------------------------------------------------------
 
   const { HttpError, errorFrom } = ClipPlayer.http;
@@ -111,6 +137,11 @@
       cache: 'no-store',
     });
     if (response.status === 204) {
+      const done = response.headers.get('x-clicker-done');
+      if (done && done.startsWith('/')) {
+        finish(done);
+        return { clip: null, retryMs: ERROR_POLL_MS };
+      }
       const after = Number(response.headers.get('retry-after'));
       return { clip: null, retryMs: after > 0 ? after * 1000 : POLL_MS };
     }
@@ -415,6 +446,8 @@
         backoff = FLUSH_MS;
         retryAt = 0;
         showError('');
+        if (result.progress) showWatched(result.progress.watched_seconds);
+        if (typeof result.done_url === 'string' && result.done_url.startsWith('/')) finish(result.done_url);
       } else {
         const error = await errorFrom(response);
         if (transient(error)) throw error;
@@ -536,6 +569,7 @@
 
   setState();
   showSync();
+  showWatched(Number(app.dataset.watchedS || 0));
   setInterval(() => {
     // How far into the clip on screen: the worker makes the next one as this one nears its end.
     if (current && !paused) dirty.add(current.id);

@@ -552,6 +552,98 @@ async fn prolific_visit(device: Device) {
     assert!(stats[0].completed_at.is_some());
 }
 
+/// A participant of a study of good / bad presses: the study link, /watch, a press, the
+/// watch quota (two 2 s clips), then the completion page with its code.
+#[tokio::test]
+async fn a_prolific_participant_watches_for_the_watch_quota_and_gets_the_code() {
+    use clicker::config::{ExperimentConfig, FeedbackMode};
+    use clicker::http::{CreateExperiment, CreateInvite};
+    let app = TestApp::spawn().await;
+    let experiment = app
+        .app
+        .state
+        .create_experiment(&CreateExperiment {
+            name: "prolific watch study".into(),
+            env: "cartpole".into(),
+            config: ExperimentConfig {
+                feedback: FeedbackMode::Evaluative,
+                watch_quota_seconds: Some(4.0),
+                completion_code: Some("W4TCH2DONE".into()),
+                ..Default::default()
+            },
+        })
+        .await
+        .expect("experiment")
+        .id;
+    // Two clips of 20 frames at 10 fps, 2 s each: the quota is both, played in turn.
+    let (first, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
+    app.seed_watch_clip(experiment, 1, 10.0).await;
+    let invite = app
+        .app
+        .state
+        .create_invite(experiment, &CreateInvite::default())
+        .await
+        .expect("invite");
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!(
+            "{}{}?PROLIFIC_PID=70b1c2d3e4f5a60718293a4c&STUDY_ID=s2&SESSION_ID=y1",
+            app.url,
+            invite.join_path()
+        ))
+        .await;
+    // No instructions: the link leads straight to /watch, which says how long is asked.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while watch_probe(&driver).await.1 != first.to_string() {
+        assert!(
+            Instant::now() < deadline,
+            "the page never played the first clip"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let shown = driver
+        .eval("return document.getElementById('watched').textContent;")
+        .await;
+    assert!(
+        shown
+            .as_str()
+            .is_some_and(|t| t.ends_with("of 0:04 watched")),
+        "{shown}"
+    );
+    driver.press("g").await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let code = loop {
+        let code = driver
+            .eval(
+                "const c = document.getElementById('completion-code'); \
+                 return c ? c.textContent.trim() : '';",
+            )
+            .await;
+        if code.as_str().is_some_and(|c| !c.is_empty()) {
+            break code;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the completion page never showed a code"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(code, "W4TCH2DONE");
+    let back = driver
+        .eval("const a = document.getElementById('return'); return a ? a.href : '';")
+        .await;
+    assert_eq!(
+        back,
+        "https://app.prolific.com/submissions/complete?cc=W4TCH2DONE"
+    );
+    assert_eq!(stored_presses(&app, experiment, 1).await.len(), 1);
+    let stats = app.store().trainer_stats(experiment).await.unwrap();
+    assert_eq!(stats.len(), 1);
+    assert!(stats[0].completed_at.is_some());
+}
+
 #[tokio::test]
 async fn uploaded_webm_clips_play_frame_by_frame_and_take_a_label() {
     let app = TestApp::spawn().await;
