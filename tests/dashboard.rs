@@ -196,6 +196,7 @@ async fn the_create_form_makes_an_experiment_with_its_settings() {
                 ("redundancy", "3"),
                 ("gold_rate", "0.1"),
                 ("quota", "40"),
+                ("watch_quota_seconds", "180"),
                 ("completion_code", "C0DE-42"),
                 (
                     "instructions",
@@ -225,6 +226,7 @@ async fn the_create_form_makes_an_experiment_with_its_settings() {
     assert_eq!(config["redundancy"], 3);
     assert_eq!(config["gold_rate"], 0.1);
     assert_eq!(config["quota"], 40);
+    assert_eq!(config["watch_quota_seconds"], 180.0);
     assert_eq!(config["completion_code"], "C0DE-42");
     assert_eq!(config["total_labels"], 200);
     assert_eq!(config["total_timesteps"], Value::Null);

@@ -292,6 +292,7 @@ pub struct ExperimentForm {
     pub redundancy: String,
     pub gold_rate: String,
     pub quota: String,
+    pub watch_quota_seconds: String,
     pub completion_code: String,
     pub instructions: String,
     pub total_labels: String,
@@ -332,6 +333,9 @@ impl ExperimentForm {
         }
         if let Some(v) = number(&self.quota, "quota")? {
             config.quota = Some(v);
+        }
+        if let Some(v) = number(&self.watch_quota_seconds, "watch quota")? {
+            config.watch_quota_seconds = Some(v);
         }
         let code = self.completion_code.trim();
         if !code.is_empty() {
