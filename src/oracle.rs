@@ -113,10 +113,13 @@ struct Client {
     admin_token: String,
 }
 
-/// What a GET answered: a body, nothing yet (204), or a conflict (409) with its message.
+/// What a GET answered: a body, nothing yet (204), the oracle's trainer has met the
+/// experiment's quota (204 with `x-clicker-done`: nothing more comes to it), or a conflict
+/// (409) with its message.
 enum Answer {
     Body(Value),
     Nothing,
+    QuotaMet,
     Conflict(Refusal),
 }
 
@@ -202,6 +205,7 @@ impl Client {
             .await
             .with_context(|| format!("GET {path}"))?;
         match response.status().as_u16() {
+            204 if response.headers().contains_key("x-clicker-done") => Ok(Answer::QuotaMet),
             204 => Ok(Answer::Nothing),
             200 => Ok(Answer::Body(response.json().await?)),
             409 => Ok(Answer::Conflict(Refusal::parse(
@@ -217,7 +221,7 @@ impl Client {
     async fn get_json(&self, path: &str, token: &str) -> anyhow::Result<Option<Value>> {
         match self.get(path, token).await? {
             Answer::Body(v) => Ok(Some(v)),
-            Answer::Nothing => Ok(None),
+            Answer::Nothing | Answer::QuotaMet => Ok(None),
             Answer::Conflict(refusal) => bail!("GET {path} answered 409: {}", refusal.message),
         }
     }
@@ -274,6 +278,14 @@ async fn run_pairs(
                 }
                 tokio::time::sleep(Duration::from_millis(20)).await;
                 continue;
+            }
+            // One simulated trainer: at the experiment's quota none comes to it again.
+            Answer::QuotaMet => {
+                tracing::info!(
+                    labels = report.labels,
+                    "the oracle's trainer met the experiment's quota"
+                );
+                break;
             }
             // No pair will come again (the experiment finished or has all its labels).
             Answer::Conflict(refusal) if refusal.is_closed() => {
@@ -526,6 +538,13 @@ async fn run_presses(
                 }
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 continue;
+            }
+            Answer::QuotaMet => {
+                tracing::info!(
+                    presses = report.presses,
+                    "the oracle's trainer watched the experiment's watch quota"
+                );
+                break;
             }
             Answer::Conflict(refusal) => {
                 (previous, carried) = (None, Vec::new());

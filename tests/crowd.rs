@@ -894,7 +894,6 @@ async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
 
 #[tokio::test]
 async fn the_pair_oracle_stops_once_the_experiment_has_all_its_labels() {
-    use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
     let app = TestApp::spawn().await;
     let config = ExperimentConfig {
         total_labels: Some(3),
@@ -902,12 +901,41 @@ async fn the_pair_oracle_stops_once_the_experiment_has_all_its_labels() {
     };
     let id = experiment(&app, "three labels", config).await;
     queue_pairs(&app, id, 3, 1).await;
+    // More than the experiment asks for, and no idle timeout: only the 409 ends it.
+    let report = pair_oracle_until_it_stops(&app, id).await;
+    assert_eq!(report.labels, 3);
+    assert_eq!(app.store().count_labels(id).await.expect("count"), 3);
+}
+
+#[tokio::test]
+async fn the_pair_oracle_stops_once_its_trainer_has_met_the_quota() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        quota: Some(2),
+        completion_code: Some("C0DE".into()),
+        ..ExperimentConfig::default()
+    };
+    let id = experiment(&app, "quota of two", config).await;
+    queue_pairs(&app, id, 5, 1).await;
+    // More than its quota, and no idle timeout: only the quota's 204 ends it.
+    let report = pair_oracle_until_it_stops(&app, id).await;
+    assert_eq!(report.labels, 2);
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    assert!(stats[0].completed_at.is_some(), "{stats:?}");
+}
+
+/// Runs the pair oracle on experiment `id` for up to 50 labels with no idle timeout, and
+/// returns its report once it stops by itself (within 20 s).
+async fn pair_oracle_until_it_stops(
+    app: &TestApp,
+    id: ExperimentId,
+) -> clicker::oracle::PairReport {
+    use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
     let options = OracleOptions {
         url: app.url.clone(),
         admin_token: ADMIN_TOKEN.into(),
         teacher: OracleTeacher::parse("oracle").expect("teacher"),
         experiment: Some(id.0),
-        // More than the experiment asks for, and no idle timeout: only the 409 ends it.
         max_labels: Some(50),
         idle_timeout: None,
         delay: std::time::Duration::ZERO,
@@ -927,6 +955,5 @@ async fn the_pair_oracle_stops_once_the_experiment_has_all_its_labels() {
     let OracleReport::Pairs(report) = report else {
         panic!("a pair teacher reports pairs: {report:?}");
     };
-    assert_eq!(report.labels, 3);
-    assert_eq!(app.store().count_labels(id).await.expect("count"), 3);
+    report
 }

@@ -248,3 +248,27 @@ async fn the_evaluative_oracle_stops_once_the_experiment_has_all_its_presses() {
     assert!(report.presses >= 3, "{report:?}");
     stored_presses(&app, experiment, &report).await;
 }
+
+#[tokio::test]
+async fn the_evaluative_oracle_stops_once_its_trainer_has_watched_the_watch_quota() {
+    let app = TestApp::spawn().await;
+    let config = clicker::config::ExperimentConfig {
+        feedback: FeedbackMode::Evaluative,
+        watch_quota_seconds: Some(4.0),
+        ..Default::default()
+    };
+    let experiment = app.experiment_configured("four seconds", config).await;
+    // One clip of 6 s, more than the quota: the GET after it says the trainer is done.
+    app.seed_watch_clip(experiment, 3, 10.0).await;
+    // No limit and no idle timeout: only the quota's 204 ends the run.
+    let mut opts = options(&app, experiment.0, 0);
+    opts.max_labels = None;
+    opts.idle_timeout = None;
+    let report = tokio::time::timeout(Duration::from_secs(20), presses_of(opts))
+        .await
+        .expect("the oracle stops by itself");
+    assert_eq!(report.clips, 1, "{report:?}");
+    stored_presses(&app, experiment, &report).await;
+    let stats = app.store().trainer_stats(experiment).await.unwrap();
+    assert!(stats[0].completed_at.is_some(), "{stats:?}");
+}
