@@ -4,7 +4,9 @@ use super::openapi::ErrorBody;
 use super::{Admin, ApiJson, AppError, AppState, Caller};
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
-use crate::store::{ExperimentRow, ExperimentStatus, Lease, LeaseRequest, TaskRow, TrainerStatus};
+use crate::store::{
+    ExperimentRow, ExperimentStatus, Lease, LeaseRequest, Standing, TaskRow, TrainerStatus,
+};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
@@ -127,12 +129,17 @@ pub async fn progress(
     trainer: TrainerId,
     experiment: &ExperimentRow,
 ) -> Result<Progress, AppError> {
-    let labels = state
-        .store
-        .count_labels_in_experiment_by(trainer, experiment.id)
-        .await?;
     let config = experiment_config(experiment);
-    let watched = watched_seconds(state, trainer, experiment.id, &config).await?;
+    let (labels, watched) = if config.watch_quota_seconds.is_some() {
+        let standing = state.store.standing(trainer, experiment.id).await?;
+        (standing.labels, standing.watched_seconds)
+    } else {
+        let labels = state
+            .store
+            .count_labels_in_experiment_by(trainer, experiment.id)
+            .await?;
+        (labels, 0.0)
+    };
     Ok(progress_at(experiment.id, &config, labels, watched))
 }
 
@@ -146,7 +153,11 @@ async fn watched_seconds(
     if config.watch_quota_seconds.is_none() {
         return Ok(0.0);
     }
-    Ok(state.store.watched_seconds_by(trainer, experiment).await?)
+    Ok(state
+        .store
+        .standing(trainer, experiment)
+        .await?
+        .watched_seconds)
 }
 
 /// Where a trainer with `labels` labels and `watched` seconds watched in an experiment with
@@ -186,17 +197,24 @@ async fn record_completion(
     Ok(())
 }
 
-/// After a watch report of `caller` on experiment `row`: with a watch quota, their progress
-/// (marking completion once every quota is met); without one, `None`.
+/// After a watch report of `caller` on experiment `row`, with where they stand once it is
+/// stored (`None`: read it now): with a watch quota, their progress (marking completion
+/// once every quota is met); without one, `None`.
 pub async fn after_watching(
     state: &AppState,
     caller: &Caller,
     row: &ExperimentRow,
+    standing: Option<Standing>,
 ) -> Result<Option<Progress>, AppError> {
-    if experiment_config(row).watch_quota_seconds.is_none() {
+    let config = experiment_config(row);
+    if config.watch_quota_seconds.is_none() {
         return Ok(None);
     }
-    let progress = progress(state, caller.id, row).await?;
+    let standing = match standing {
+        Some(standing) => standing,
+        None => state.store.standing(caller.id, row.id).await?,
+    };
+    let progress = progress_at(row.id, &config, standing.labels, standing.watched_seconds);
     if progress.completed {
         record_completion(state, caller, row).await?;
     }

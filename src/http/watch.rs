@@ -508,14 +508,29 @@ async fn submit_presses(
     check_takes_presses(&row, &config)?;
     let presses = presses_from(&body, &clip, &config)?;
     check_after_clips(&state, &body, &clip).await?;
-    let outcome = state
-        .store
-        .insert_presses(row.id, clip.id, caller.id, &presses, body.frames_watched)
-        .await?;
+    // With a watch quota the writer also reads where the trainer stands, in the same
+    // transaction: a report needs no query of its own to count their time watched.
+    let outcome = if config.watch_quota_seconds.is_some() {
+        state
+            .store
+            .insert_presses_reading_standing(
+                row.id,
+                clip.id,
+                caller.id,
+                &presses,
+                body.frames_watched,
+            )
+            .await?
+    } else {
+        state
+            .store
+            .insert_presses(row.id, clip.id, caller.id, &presses, body.frames_watched)
+            .await?
+    };
     if outcome.accepted > 0 {
         state.workers.wake(row.id);
     }
-    let progress = crowd::after_watching(&state, &caller, &row).await?;
+    let progress = crowd::after_watching(&state, &caller, &row, outcome.standing).await?;
     Ok(Json(PressReceipt {
         accepted: outcome.accepted,
         duplicates: outcome.duplicates,

@@ -27,7 +27,8 @@ pub use stats::ExperimentGauges;
 pub use tasks::{Lease, LeaseRequest, TaskRow, TaskTruth};
 pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
 pub use watch::{
-    NewPress, NewWatchClip, PressBatchOutcome, PressRow, WatchClipRow, WatchFront, WatchStock,
+    NewPress, NewWatchClip, PressBatchOutcome, PressRow, Standing, WatchClipRow, WatchFront,
+    WatchStock,
 };
 pub use writer::WriterStats;
 

@@ -50,13 +50,33 @@ pub struct NewPress {
 }
 
 /// What a batch of presses did.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PressBatchOutcome {
     /// Stored now.
     pub accepted: usize,
     /// Stored before (the same trainer sent the same client event id): no new row.
     pub duplicates: usize,
+    /// Where the trainer stands in the experiment once the batch is in, if it was asked
+    /// for ([`Store::insert_presses_reading_standing`]).
+    pub standing: Option<Standing>,
 }
+
+/// A trainer's work in one experiment: what its quotas count.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Standing {
+    /// Labels of pairs they gave.
+    pub labels: i64,
+    /// Seconds of its clips they watched: each clip once, up to the furthest frame they
+    /// reached, at the clip's own rate (replays and slow motion add nothing).
+    pub watched_seconds: f64,
+}
+
+/// A trainer's [`Standing`] in an experiment, in one statement.
+const STANDING_SQL: &str =
+    "SELECT (SELECT COUNT(*) FROM labels WHERE trainer_id = ?1 AND experiment_id = ?2),
+            (SELECT COALESCE(SUM(v.frames_watched / c.fps), 0.0) FROM watch_views v
+             JOIN watch_clips c ON c.id = v.clip_id
+             WHERE v.trainer_id = ?1 AND c.experiment_id = ?2)";
 
 /// One request's presses, as the writer stores them.
 #[derive(Debug, Clone, PartialEq)]
@@ -66,6 +86,8 @@ pub(super) struct PressBatch {
     pub trainer: TrainerId,
     pub presses: Vec<NewPress>,
     pub frames_watched: Option<i64>,
+    /// Also read the trainer's [`Standing`] once the batch is in, in the same transaction.
+    pub read_standing: bool,
 }
 
 /// Inserts a batch of presses and grows the trainer's view of the clip, inside the
@@ -120,6 +142,17 @@ pub(super) fn insert_presses_on(
            updated_at = excluded.updated_at",
     )?
     .execute(params![batch.clip.0, batch.trainer.0, watched.max(0), now])?;
+    if batch.read_standing {
+        outcome.standing = Some(conn.prepare_cached(STANDING_SQL)?.query_row(
+            params![batch.trainer.0, batch.experiment.0],
+            |row| {
+                Ok(Standing {
+                    labels: row.get(0)?,
+                    watched_seconds: row.get(1)?,
+                })
+            },
+        )?);
+    }
     Ok(outcome)
 }
 
@@ -360,6 +393,34 @@ impl Store {
         presses: &[NewPress],
         frames_watched: Option<i64>,
     ) -> Result<PressBatchOutcome, StoreError> {
+        self.store_presses(experiment, clip, trainer, presses, frames_watched, false)
+            .await
+    }
+
+    /// [`Store::insert_presses`], with the trainer's [`Standing`] after the batch read in
+    /// the same transaction (what a watch quota needs on every report, without a query of
+    /// its own). `standing` is `None` for a batch with nothing to store.
+    pub async fn insert_presses_reading_standing(
+        &self,
+        experiment: ExperimentId,
+        clip: WatchClipId,
+        trainer: TrainerId,
+        presses: &[NewPress],
+        frames_watched: Option<i64>,
+    ) -> Result<PressBatchOutcome, StoreError> {
+        self.store_presses(experiment, clip, trainer, presses, frames_watched, true)
+            .await
+    }
+
+    async fn store_presses(
+        &self,
+        experiment: ExperimentId,
+        clip: WatchClipId,
+        trainer: TrainerId,
+        presses: &[NewPress],
+        frames_watched: Option<i64>,
+        read_standing: bool,
+    ) -> Result<PressBatchOutcome, StoreError> {
         if presses.is_empty() && frames_watched.is_none() {
             return Ok(PressBatchOutcome::default());
         }
@@ -370,8 +431,26 @@ impl Store {
                 trainer,
                 presses: presses.to_vec(),
                 frames_watched,
+                read_standing,
             })
             .await
+    }
+
+    /// A trainer's [`Standing`] in an experiment.
+    pub async fn standing(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<Standing, StoreError> {
+        let (labels, watched_seconds): (i64, f64) = sqlx::query_as(STANDING_SQL)
+            .bind(trainer.0)
+            .bind(experiment.0)
+            .fetch_one(self.pool())
+            .await?;
+        Ok(Standing {
+            labels,
+            watched_seconds,
+        })
     }
 
     /// Presses of `experiment` with id > `after_id`, oldest first (a cursor for export and
@@ -454,25 +533,6 @@ impl Store {
     ) -> Result<i64, StoreError> {
         sqlx::query_scalar(
             "SELECT COUNT(*) FROM presses WHERE trainer_id = ? AND experiment_id = ?",
-        )
-        .bind(trainer.0)
-        .bind(experiment.0)
-        .fetch_one(self.pool())
-        .await
-    }
-
-    /// Seconds of `experiment`'s clips `trainer` has watched: each clip counted once, up to
-    /// the furthest frame they reached, at the clip's own rate (replays and slow motion add
-    /// nothing).
-    pub async fn watched_seconds_by(
-        &self,
-        trainer: TrainerId,
-        experiment: ExperimentId,
-    ) -> Result<f64, StoreError> {
-        sqlx::query_scalar(
-            "SELECT COALESCE(SUM(v.frames_watched / c.fps), 0.0) FROM watch_views v
-             JOIN watch_clips c ON c.id = v.clip_id
-             WHERE v.trainer_id = ? AND c.experiment_id = ?",
         )
         .bind(trainer.0)
         .bind(experiment.0)
@@ -774,7 +834,8 @@ mod tests {
             first,
             PressBatchOutcome {
                 accepted: 2,
-                duplicates: 0
+                duplicates: 0,
+                standing: None,
             }
         );
         let again = s
@@ -785,7 +846,8 @@ mod tests {
             again,
             PressBatchOutcome {
                 accepted: 0,
-                duplicates: 2
+                duplicates: 2,
+                standing: None,
             }
         );
         // The same client id from another trainer is another press.
@@ -828,6 +890,23 @@ mod tests {
             by_word,
             vec![("good".to_string(), 2), ("bad".to_string(), 1)]
         );
+        // Alice reached frame 31 of the 12.5 fps clip (pressed on frame 30): 2.48 s watched;
+        // a second clip's 25 frames add 2 s. The writer reads it in the batch's transaction.
+        let d = s
+            .insert_watch_clip(f.experiment, &clip(&f, 2))
+            .await
+            .unwrap();
+        let read = s
+            .insert_presses_reading_standing(f.experiment, d, f.alice, &[], Some(25))
+            .await
+            .unwrap();
+        let standing = read.standing.expect("asked for");
+        assert_eq!(standing.labels, 0);
+        assert!(
+            (standing.watched_seconds - 4.48).abs() < 1e-9,
+            "{standing:?}"
+        );
+        assert_eq!(s.standing(f.alice, f.experiment).await.unwrap(), standing);
     }
 
     #[tokio::test]
