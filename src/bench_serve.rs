@@ -28,6 +28,10 @@ pub struct ServeBenchOptions {
     /// `Pairs`: next task, label, repeat. `Evaluative`: the default experiment takes
     /// presses, and every trainer watches clips and posts batches of presses on them.
     pub feedback: FeedbackMode,
+    /// Evaluative: the default experiment's `watch_quota_seconds`, so every press batch and
+    /// clip request also counts the trainer's time watched (set it above what a run
+    /// watches, e.g. 86400, to measure that cost alone).
+    pub watch_quota_seconds: Option<f64>,
 }
 
 /// One JSON line: throughput, latency of every trainer request, and what went wrong.
@@ -35,6 +39,8 @@ pub struct ServeBenchOptions {
 pub struct ServeBenchReport {
     /// "pairs" or "evaluative".
     pub feedback: &'static str,
+    /// `--watch-quota-seconds`: the default experiment's watch quota; null for none.
+    pub watch_quota_seconds: Option<f64>,
     pub trainers: usize,
     pub seconds: f64,
     /// `--rate`: the labels per second offered; null for the closed loop.
@@ -97,6 +103,10 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         "--feedback must be pairs or evaluative: a run drives one kind of trainer"
     );
     let presses = options.feedback == FeedbackMode::Evaluative;
+    ensure!(
+        presses || options.watch_quota_seconds.is_none(),
+        "--watch-quota-seconds counts time watched on /watch: it needs --feedback evaluative"
+    );
     // One trainer's time from one label to the next when paced.
     let cycle = options
         .rate
@@ -120,6 +130,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
             total_labels: None,
             total_timesteps: Some(u64::MAX / 2),
             feedback: options.feedback,
+            watch_quota_seconds: options.watch_quota_seconds,
             ..ExperimentConfig::default()
         },
         ..Config::default()
@@ -213,6 +224,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
     all.extend_from_slice(&tally.batch_latencies_us);
     Ok(ServeBenchReport {
         feedback: options.feedback.as_str(),
+        watch_quota_seconds: options.watch_quota_seconds,
         trainers: options.trainers,
         seconds: round3(elapsed),
         offered_labels_per_s: options.rate,

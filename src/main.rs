@@ -203,6 +203,10 @@ enum BenchCommand {
         /// and trainers post batches of presses on /watch clips.
         #[arg(long, default_value = "pairs", value_parser = ["pairs", "evaluative"])]
         feedback: String,
+        /// With `--feedback evaluative`: the default experiment's watch quota in seconds, so
+        /// each request also counts the trainer's time watched (86400: never met in a run).
+        #[arg(long)]
+        watch_quota_seconds: Option<f64>,
         /// Print one JSON line (the only output format; kept for scripts).
         #[arg(long)]
         json: bool,
@@ -469,6 +473,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 rate,
                 feedback,
+                watch_quota_seconds,
                 ..
             })) => {
                 let feedback = if feedback == "evaluative" {
@@ -483,6 +488,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     seed,
                     rate,
                     feedback,
+                    watch_quota_seconds,
                 })
                 .await?;
                 println!("{}", serde_json::to_string(&report)?);

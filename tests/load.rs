@@ -16,6 +16,7 @@ async fn many_trainers_labelling_at_once_lose_nothing_and_get_no_errors() {
         seed: 0,
         rate: None,
         feedback: clicker::config::FeedbackMode::Pairs,
+        watch_quota_seconds: None,
     })
     .await
     .expect("the load run");
@@ -45,6 +46,7 @@ async fn paced_trainers_offer_the_rate_asked_and_no_more() {
         seed: 0,
         rate: Some(100.0),
         feedback: clicker::config::FeedbackMode::Pairs,
+        watch_quota_seconds: None,
     })
     .await
     .expect("the paced run");
@@ -72,6 +74,8 @@ async fn many_trainers_pressing_on_watch_clips_at_once_lose_nothing_and_get_no_e
         seed: 0,
         rate: None,
         feedback: clicker::config::FeedbackMode::Evaluative,
+        // Every request also counts the trainer's time watched; nobody meets it in 3 s.
+        watch_quota_seconds: Some(86_400.0),
     })
     .await
     .expect("the load run");
