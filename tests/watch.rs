@@ -913,8 +913,8 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
     let experiment = app.experiment_with("watch", FeedbackMode::Both).await;
     let (clip, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
     let token = app.new_trainer("t").await;
-    let batch =
-        json!({"presses": [press("p1", 1, "good"), press("p2", 2, "good"), press("p3", 3, "bad")]});
+    let batch = json!({"presses": [press("p1", 1, "good"), press("p2", 2, "good"), press("p3", 3, "bad")],
+                       "frames_watched": 20});
     assert_eq!(
         post_presses(&app, &token, clip, &batch).await.status(),
         StatusCode::OK
@@ -952,6 +952,26 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         "{html}"
     );
     assert!(html.contains("Ĥ training loss"), "{html}");
+    // Each trainer's presses and time watched (20 frames at 10 fps), in the page and the API.
+    assert!(
+        html.contains("<th class=\"num\">Presses</th><th class=\"num\">Watched</th>")
+            && html.contains("<td class=\"num\">3</td><td class=\"num\">2 s</td>"),
+        "{html}"
+    );
+    let trainers: Value = app
+        .get(
+            &format!("/api/v1/experiments/{experiment}/trainers"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(trainers["trainers"][0]["presses"], 3, "{trainers}");
+    assert_eq!(
+        trainers["trainers"][0]["watched_seconds"], 2.0,
+        "{trainers}"
+    );
 
     let csv = app
         .get_page(
@@ -983,6 +1003,7 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         .await
         .unwrap();
     assert!(!html.contains("id=\"presses\""));
+    assert!(!html.contains("<th class=\"num\">Watched</th>"));
 }
 
 #[tokio::test]

@@ -561,6 +561,10 @@ struct TrainerStatsJson {
     median_response_ms: Option<i64>,
     last_label_at_ms: Option<i64>,
     completed_at_ms: Option<i64>,
+    /// Good / bad presses on the experiment's watch clips.
+    presses: i64,
+    /// Seconds of its watch clips watched (each once, to the furthest frame seen).
+    watched_seconds: f64,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -604,6 +608,8 @@ async fn experiment_trainers(
             median_response_ms: t.median_response_ms,
             last_label_at_ms: t.last_label_at,
             completed_at_ms: t.completed_at,
+            presses: t.presses,
+            watched_seconds: t.watched_seconds,
         })
         .collect();
     Ok(Json(ExperimentTrainers { trainers }))

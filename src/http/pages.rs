@@ -850,7 +850,7 @@ async fn done_page(
 }
 
 /// A length of time as a person reads it: "45 s", "2 min 5 s", "3 min".
-fn duration_text(seconds: f64) -> String {
+pub(crate) fn duration_text(seconds: f64) -> String {
     let whole = seconds.max(0.0).ceil() as u64;
     match (whole / 60, whole % 60) {
         (0, s) => format!("{s} s"),

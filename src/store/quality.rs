@@ -25,6 +25,10 @@ pub struct TrainerStats {
     pub median_response_ms: Option<i64>,
     pub last_label_at: Option<i64>,
     pub completed_at: Option<i64>,
+    /// Good / bad presses they gave on the experiment's watch clips.
+    pub presses: i64,
+    /// Seconds of its watch clips they watched, as the watch quota counts them.
+    pub watched_seconds: f64,
 }
 
 impl TrainerStats {
@@ -63,6 +67,8 @@ impl Store {
             "WITH members AS (
                  SELECT trainer_id FROM enrolments WHERE experiment_id = ?1
                  UNION SELECT DISTINCT trainer_id FROM labels WHERE experiment_id = ?1
+                 UNION SELECT DISTINCT v.trainer_id FROM watch_views v
+                       JOIN watch_clips c ON c.id = v.clip_id WHERE c.experiment_id = ?1
              )
              SELECT t.id, t.display_name, t.platform, t.external_id, t.status, t.status_reason,
                     COUNT(l.id),
@@ -92,10 +98,25 @@ impl Store {
         let agreement: HashMap<i64, (i64, i64)> =
             agreement.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
         let medians = self.median_response_ms(experiment).await?;
+        // A press is always on a clip the trainer has a view of: the views name everyone.
+        let watching: Vec<(i64, i64, f64)> = sqlx::query_as(
+            "SELECT v.trainer_id,
+                    (SELECT COUNT(*) FROM presses p
+                     WHERE p.trainer_id = v.trainer_id AND p.experiment_id = ?1),
+                    SUM(v.frames_watched / c.fps)
+             FROM watch_views v JOIN watch_clips c ON c.id = v.clip_id
+             WHERE c.experiment_id = ?1 GROUP BY v.trainer_id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        let watching: HashMap<i64, (i64, f64)> =
+            watching.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
         Ok(rows
             .into_iter()
             .map(|r| {
                 let (pairs, same) = agreement.get(&r.0).copied().unwrap_or((0, 0));
+                let (presses, watched) = watching.get(&r.0).copied().unwrap_or((0, 0.0));
                 TrainerStats {
                     trainer_id: TrainerId(r.0),
                     display_name: r.1,
@@ -111,6 +132,8 @@ impl Store {
                     median_response_ms: medians.get(&r.0).copied(),
                     last_label_at: r.9,
                     completed_at: r.10,
+                    presses,
+                    watched_seconds: watched,
                 }
             })
             .collect())

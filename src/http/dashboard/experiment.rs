@@ -66,6 +66,9 @@ struct TrainerView {
     reason: String,
     completed: String,
     paused: bool,
+    presses: i64,
+    /// Time watched on /watch, e.g. "3 min 5 s"; "—" for none.
+    watched: String,
 }
 
 struct InviteView {
@@ -382,6 +385,12 @@ fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
         reason: s.status_reason.clone().unwrap_or_default(),
         completed: s.completed_at.map_or_else(|| "—".into(), utc),
         paused: s.status == TrainerStatus::Paused,
+        presses: s.presses,
+        watched: if s.watched_seconds > 0.0 {
+            crate::http::pages::duration_text(s.watched_seconds.round())
+        } else {
+            "—".into()
+        },
     }
 }
 
