@@ -436,6 +436,31 @@ enum Device {
     Phone,
 }
 
+/// The completion code once the page shows one (within 20 s), and the href of its link
+/// back to the platform ('' for none).
+async fn completion_page(driver: &Driver) -> (Value, Value) {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let code = driver
+            .eval(
+                "const c = document.getElementById('completion-code'); \
+                 return c ? c.textContent.trim() : '';",
+            )
+            .await;
+        if code.as_str().is_some_and(|c| !c.is_empty()) {
+            let back = driver
+                .eval("const a = document.getElementById('return'); return a ? a.href : '';")
+                .await;
+            return (code, back);
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the completion page never showed a code"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 /// A participant's whole visit: the study link with Prolific's parameters, the
 /// instructions, two labels (the quota), the completion code and the link back.
 async fn prolific_visit(device: Device) {
@@ -509,23 +534,7 @@ async fn prolific_visit(device: Device) {
         Device::Phone => driver.tap(".choice-right").await,
         Device::Laptop => driver.press(ARROW_RIGHT).await,
     }
-    let deadline = Instant::now() + Duration::from_secs(20);
-    let code = loop {
-        let code = driver
-            .eval(
-                "const c = document.getElementById('completion-code'); \
-                 return c ? c.textContent.trim() : '';",
-            )
-            .await;
-        if code.as_str().is_some_and(|c| !c.is_empty()) {
-            break code;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the completion page never showed a code"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let (code, back) = completion_page(&driver).await;
     assert_eq!(code, "CLICK2DONE");
     if device == Device::Phone {
         assert_fits_the_phone(
@@ -535,9 +544,6 @@ async fn prolific_visit(device: Device) {
         )
         .await;
     }
-    let back = driver
-        .eval("const a = document.getElementById('return'); return a ? a.href : '';")
-        .await;
     assert_eq!(
         back,
         "https://app.prolific.com/submissions/complete?cc=CLICK2DONE"
@@ -613,27 +619,8 @@ async fn a_prolific_participant_watches_for_the_watch_quota_and_gets_the_code() 
         "{shown}"
     );
     driver.press("g").await;
-    let deadline = Instant::now() + Duration::from_secs(20);
-    let code = loop {
-        let code = driver
-            .eval(
-                "const c = document.getElementById('completion-code'); \
-                 return c ? c.textContent.trim() : '';",
-            )
-            .await;
-        if code.as_str().is_some_and(|c| !c.is_empty()) {
-            break code;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the completion page never showed a code"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let (code, back) = completion_page(&driver).await;
     assert_eq!(code, "W4TCH2DONE");
-    let back = driver
-        .eval("const a = document.getElementById('return'); return a ? a.href : '';")
-        .await;
     assert_eq!(
         back,
         "https://app.prolific.com/submissions/complete?cc=W4TCH2DONE"

@@ -59,6 +59,17 @@ async fn presses_of(options: OracleOptions) -> PressReport {
     report
 }
 
+/// Runs the oracle on `experiment` with no press limit and no idle timeout, to its end
+/// (within 20 s): only the server can end the run.
+async fn until_it_stops(app: &TestApp, experiment: ExperimentId) -> PressReport {
+    let mut opts = options(app, experiment.0, 0);
+    opts.max_labels = None;
+    opts.idle_timeout = None;
+    tokio::time::timeout(Duration::from_secs(20), presses_of(opts))
+        .await
+        .expect("the oracle stops by itself")
+}
+
 /// The presses stored in `experiment`: as many as the oracle reported.
 async fn stored_presses(
     app: &TestApp,
@@ -238,12 +249,7 @@ async fn the_evaluative_oracle_stops_once_the_experiment_has_all_its_presses() {
     // 6 s of clip at a press every 0.5 s: more presses than the experiment asks for.
     app.seed_watch_clip(experiment, 3, 10.0).await;
     // No limit and no idle timeout: only the experiment's 409 ends the run.
-    let mut opts = options(&app, experiment.0, 0);
-    opts.max_labels = None;
-    opts.idle_timeout = None;
-    let report = tokio::time::timeout(Duration::from_secs(20), presses_of(opts))
-        .await
-        .expect("the oracle stops by itself");
+    let report = until_it_stops(&app, experiment).await;
     assert_eq!(report.clips, 1, "{report:?}");
     assert!(report.presses >= 3, "{report:?}");
     stored_presses(&app, experiment, &report).await;
@@ -261,12 +267,7 @@ async fn the_evaluative_oracle_stops_once_its_trainer_has_watched_the_watch_quot
     // One clip of 6 s, more than the quota: the GET after it says the trainer is done.
     app.seed_watch_clip(experiment, 3, 10.0).await;
     // No limit and no idle timeout: only the quota's 204 ends the run.
-    let mut opts = options(&app, experiment.0, 0);
-    opts.max_labels = None;
-    opts.idle_timeout = None;
-    let report = tokio::time::timeout(Duration::from_secs(20), presses_of(opts))
-        .await
-        .expect("the oracle stops by itself");
+    let report = until_it_stops(&app, experiment).await;
     assert_eq!(report.clips, 1, "{report:?}");
     stored_presses(&app, experiment, &report).await;
     let stats = app.store().trainer_stats(experiment).await.unwrap();
