@@ -289,38 +289,14 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         (json!({"num_envs": 0}), "num_envs"),
         (json!({"gamma": "high"}), "wrong type"),
     ] {
-        let refused = app
-            .post_json(
-                "/api/v1/experiments",
-                Some(ADMIN_TOKEN),
-                &json!({"name": "z", "env": "pendulum", "config": {"ppo": ppo}}),
-            )
-            .await;
-        assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY, "{ppo}");
-        let body: Value = refused.json().await.unwrap();
-        let message = body["error"]["message"].as_str().unwrap();
-        assert!(message.contains(named), "{ppo}: {message}");
+        refused_naming(&app, "pendulum", json!({"ppo": ppo}), named).await;
     }
     // So are the reward model's, for every environment.
     for (env, reward, named) in [
         ("pendulum", json!({"members": 0}), "members must be 1-16"),
         ("external", json!({"use_action": false}), "use_action"),
     ] {
-        let refused = app
-            .post_json(
-                "/api/v1/experiments",
-                Some(ADMIN_TOKEN),
-                &json!({"name": "z", "env": env, "config": {"reward": reward}}),
-            )
-            .await;
-        assert_eq!(
-            refused.status(),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "{reward}"
-        );
-        let body: Value = refused.json().await.unwrap();
-        let message = body["error"]["message"].as_str().unwrap();
-        assert!(message.contains(named), "{reward}: {message}");
+        refused_naming(&app, env, json!({"reward": reward}), named).await;
     }
     // And the evaluative settings, each with the field it got wrong.
     for (evaluative, named) in [
@@ -336,22 +312,8 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         (json!({"credit_from_s": 0.1}), "credit_to_s < credit_from_s"),
         (json!({"eval_every_press": 10}), "eval_every_press"),
     ] {
-        let refused = app
-            .post_json(
-                "/api/v1/experiments",
-                Some(ADMIN_TOKEN),
-                &json!({"name": "z", "env": "cartpole",
-                        "config": {"feedback": "evaluative", "evaluative": evaluative}}),
-            )
-            .await;
-        assert_eq!(
-            refused.status(),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "{evaluative}"
-        );
-        let body: Value = refused.json().await.unwrap();
-        let message = body["error"]["message"].as_str().unwrap();
-        assert!(message.contains(named), "{evaluative}: {message}");
+        let config = json!({"feedback": "evaluative", "evaluative": evaluative});
+        refused_naming(&app, "cartpole", config, named).await;
     }
     // Quotas count what the experiment's trainers do: labels of pairs, or time watched.
     for (config, named) in [
@@ -368,21 +330,7 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
             "watch_quota_seconds must be 1-86400",
         ),
     ] {
-        let refused = app
-            .post_json(
-                "/api/v1/experiments",
-                Some(ADMIN_TOKEN),
-                &json!({"name": "q", "env": "cartpole", "config": config}),
-            )
-            .await;
-        assert_eq!(
-            refused.status(),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "{config}"
-        );
-        let body: Value = refused.json().await.unwrap();
-        let message = body["error"]["message"].as_str().unwrap();
-        assert!(message.contains(named), "{config}: {message}");
+        refused_naming(&app, "cartpole", config, named).await;
     }
     let tuned: Value = app
         .post_json(
@@ -442,6 +390,26 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
 }
 
 /// Stores a label by `trainer` (a token) on `task`, through the API.
+/// Creating an experiment on `env` with `config` is refused with a 422 whose message
+/// contains `named`.
+async fn refused_naming(app: &TestApp, env: &str, config: Value, named: &str) {
+    let refused = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "z", "env": env, "config": config}),
+        )
+        .await;
+    assert_eq!(
+        refused.status(),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "{config}"
+    );
+    let body: Value = refused.json().await.unwrap();
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(message.contains(named), "{config}: {message}");
+}
+
 async fn label(app: &TestApp, trainer: &str, task: i64, choice: &str) {
     let response = app
         .post_json(
