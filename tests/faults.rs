@@ -5,10 +5,9 @@ mod common;
 use clicker::config::ExperimentConfig;
 use clicker::domain::{Choice, ExperimentId, TrainerId};
 use clicker::store::{ExperimentStatus, ModelKind, NewExperiment, NewLabel, Role, Store};
-use common::{TestApp, ADMIN_TOKEN};
+use common::{eventually, TestApp, ADMIN_TOKEN};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
-use std::future::Future;
 use std::time::Duration;
 
 const DEFAULT: ExperimentId = ExperimentId(1);
@@ -29,22 +28,6 @@ fn training_experiment() -> ExperimentConfig {
         eval_every_iterations: 1000,
         checkpoint_every_iterations: 1,
         ..ExperimentConfig::default()
-    }
-}
-
-/// Polls `probe` every 100 ms until it gives a value, or panics after `limit`.
-async fn eventually<T, F: Future<Output = Option<T>>>(
-    what: &str,
-    limit: Duration,
-    mut probe: impl FnMut() -> F,
-) -> T {
-    let start = std::time::Instant::now();
-    loop {
-        if let Some(value) = probe().await {
-            return value;
-        }
-        assert!(start.elapsed() < limit, "timed out after {limit:?}: {what}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
 
