@@ -5,7 +5,7 @@ mod common;
 use clicker::domain::{ExperimentId, TrainerId};
 use clicker::http::hash_token;
 use clicker::store::{ExperimentStatus, TrainerStatus};
-use common::{TestApp, ADMIN_TOKEN};
+use common::{eventually, TestApp, ADMIN_TOKEN};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 
@@ -624,4 +624,110 @@ async fn a_failed_experiment_shows_its_error_config_and_a_resume_button() {
         .await
         .unwrap();
     assert!(overview.contains("badge-failed"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_experiment_page_says_what_the_worker_waits_for_and_when_no_trainer_can_give_it() {
+    let app = TestApp::spawn_with(|c| {
+        c.start_workers = true;
+        c.default_experiment = clicker::config::ExperimentConfig {
+            seed: 3,
+            total_labels: Some(20),
+            total_timesteps: Some(4096),
+            first_fit_labels: Some(5),
+            quota: Some(1),
+            ..Default::default()
+        };
+    })
+    .await;
+    let admin = app.admin_session().await;
+    let worker_state = || async {
+        let e: Value = app
+            .get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+            .await
+            .json()
+            .await
+            .unwrap();
+        e.get("worker").cloned()
+    };
+    // The initial policy's segments are rolled out for the first pairs, then it waits.
+    let waiting = eventually(
+        "the worker waits for the first labels",
+        std::time::Duration::from_secs(120),
+        || async {
+            worker_state()
+                .await
+                .filter(|w| w["state"] == "waiting_for_labels")
+        },
+    )
+    .await;
+    let message = waiting["message"].as_str().unwrap();
+    assert!(
+        message.contains("first fit once 5 are in") && message.contains("and 0 are"),
+        "{message}"
+    );
+    let page = || async {
+        app.get_page("/admin/experiments/1", Some(&admin.cookie))
+            .await
+            .text()
+            .await
+            .unwrap()
+    };
+    let body = page().await;
+    assert!(body.contains("<dd>waiting for labels</dd>"), "{body}");
+    assert!(
+        body.contains("Worker: waiting for the first labels"),
+        "{body}"
+    );
+    assert!(body.contains("Nobody has joined yet"), "{body}");
+    let overview = app
+        .get_page("/admin", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        overview.contains("class=\"worker-state\" title=\"waiting for the first labels"),
+        "{overview}"
+    );
+
+    // The only trainer gives the one label of their quota: none can give the rest.
+    let token = app.new_trainer("Ada").await;
+    let next = app
+        .get("/api/v1/tasks/next?experiment=1", Some(&token))
+        .await;
+    assert_eq!(next.status(), StatusCode::OK);
+    let task: Value = next.json().await.unwrap();
+    let labelled = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", task["id"]),
+            Some(&token),
+            &json!({"choice": "left", "response_ms": 900}),
+        )
+        .await;
+    assert_eq!(labelled.status(), StatusCode::CREATED);
+    let body = eventually(
+        "the page says no trainer can give more",
+        std::time::Duration::from_secs(30),
+        || async {
+            let body = page().await;
+            body.contains("and 1 are").then_some(body)
+        },
+    )
+    .await;
+    assert!(
+        body.contains("Every trainer has given the quota (1 label) or is paused"),
+        "{body}"
+    );
+    assert!(!body.contains("Nobody has joined yet"));
+
+    // Paused, no worker runs: the page says so and the API leaves the field out.
+    let paused = app
+        .post_json("/api/v1/experiments/1/pause", Some(ADMIN_TOKEN), &json!({}))
+        .await;
+    assert_eq!(paused.status(), StatusCode::OK);
+    assert_eq!(worker_state().await, None);
+    let body = page().await;
+    assert!(body.contains("<dd>stopped</dd>"), "{body}");
+    assert!(!body.contains("Worker: "), "{body}");
 }

@@ -6,7 +6,7 @@ use clicker::config::ExperimentConfig;
 use clicker::domain::{ExperimentId, TrainerId};
 use clicker::learn::{Segment, Teacher};
 use clicker::store::{NewLabel, Role, Store};
-use clicker::worker::{ExperimentWorker, Outcome, WorkerContext};
+use clicker::worker::{ExperimentWorker, Outcome, WorkerContext, WorkerState, WorkerStatus};
 use common::TestApp;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -393,15 +393,23 @@ async fn tamer_app(tweak: impl FnOnce(&mut clicker::config::EvaluativeConfig)) -
     TestApp::spawn_with(|c| c.default_experiment = config).await
 }
 
-/// Drives the worker until it finishes, pressing on each clip; returns the worker steps.
-fn run_with_presses(ctx: WorkerContext, store: Store, trainer: TrainerId) -> usize {
+/// Drives the worker until it finishes, pressing on each clip; returns the worker steps
+/// and what the worker said it was doing after each.
+fn run_with_presses(
+    ctx: WorkerContext,
+    store: Store,
+    trainer: TrainerId,
+) -> (usize, Vec<WorkerStatus>) {
     let rt = ctx.runtime.clone();
     let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut given = 0;
+    let mut said = Vec::new();
     for step in 0..3000 {
-        if worker.run_once().expect("worker step") == Outcome::Finished {
-            return step;
+        let outcome = worker.run_once().expect("worker step");
+        said.push(worker.status(outcome));
+        if outcome == Outcome::Finished {
+            return (step, said);
         }
         if given < 60 {
             given += press_next_clip(&rt, &store, trainer, &mut rng, 60 - given).unwrap_or(0);
@@ -418,10 +426,34 @@ async fn presses_refit_h_which_shapes_ppo_and_survives_a_restart() {
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
     let ctx2 = ctx.clone();
-    let steps = tokio::task::spawn_blocking(move || run_with_presses(ctx, store, trainer))
+    let (steps, said) = tokio::task::spawn_blocking(move || run_with_presses(ctx, store, trainer))
         .await
         .unwrap();
     assert!(steps > 4, "finished suspiciously fast, in {steps} steps");
+    // Presses, not labels, are what it waits for; PPO trains once Ĥ is first fit.
+    let said_first = |state: WorkerState| said.iter().position(|s| s.state == state);
+    let waited = said_first(WorkerState::WaitingForPresses).expect("waited for presses");
+    assert_eq!(
+        said[waited].message,
+        "waiting for the first presses: Ĥ is first fit once 10 are in, and 0 are"
+    );
+    // Each clip's presses let PPO take a step, after which it waits for the next ones.
+    assert!(
+        said.iter()
+            .any(|s| s.state == WorkerState::WaitingForPresses
+                && s.message
+                    .starts_with("PPO waits for presses: the label schedule wants ")
+                && s.message.ends_with(" are in (60 in all)")),
+        "{said:?}"
+    );
+    assert_eq!(
+        said.last().map(|s| s.message.as_str()),
+        Some("finished: all the presses wanted are in")
+    );
+    assert!(
+        said_first(WorkerState::WaitingForLabels).is_none(),
+        "{said:?}"
+    );
     let store = app.store();
     let experiment = store.experiment(EXPERIMENT).await.unwrap().unwrap();
     assert_eq!(
@@ -490,9 +522,22 @@ async fn tamer_alone_trains_no_policy_and_finishes_when_the_presses_are_in() {
     })
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
-    tokio::task::spawn_blocking(move || run_with_presses(ctx, store, trainer))
+    let (_, said) = tokio::task::spawn_blocking(move || run_with_presses(ctx, store, trainer))
         .await
         .unwrap();
+    // Acting on Ĥ all along, as the presses come, then finished.
+    assert!(
+        said.iter().any(|s| s.state == WorkerState::ActingOnH
+            && s.message.starts_with("the agent acts on Ĥ v")
+            && s.message.ends_with(" of 60 presses are in")),
+        "{said:?}"
+    );
+    assert_eq!(said.last().map(|s| s.state), Some(WorkerState::Finished));
+    assert!(
+        said.iter()
+            .all(|s| matches!(s.state, WorkerState::ActingOnH | WorkerState::Finished)),
+        "{said:?}"
+    );
     let store = app.store();
     let experiment = store.experiment(EXPERIMENT).await.unwrap().unwrap();
     assert_eq!(
@@ -562,7 +607,8 @@ async fn with_presses_first_pairs_and_ppo_wait_until_the_presses_taught_the_poli
         let mut given = 0;
         let mut before_pairs = None;
         for _ in 0..3000 {
-            if worker.run_once().expect("worker step") == Outcome::Finished {
+            let outcome = worker.run_once().expect("worker step");
+            if outcome == Outcome::Finished {
                 return before_pairs.expect("pairs were asked");
             }
             let tasks = rt.block_on(check.count_tasks(EXPERIMENT)).unwrap();
@@ -570,6 +616,12 @@ async fn with_presses_first_pairs_and_ppo_wait_until_the_presses_taught_the_poli
                 // Nothing but watching until the presses that come first are in.
                 assert_eq!(tasks, 0, "a pair was queued after {given} presses");
                 assert_eq!(worker.learner().env_steps(), 0, "PPO trained early");
+                let status = worker.status(outcome);
+                assert_eq!(status.state, WorkerState::ActingOnH);
+                assert_eq!(
+                    status.message,
+                    format!("presses come first: {given} of {FIRST} are in; the agent acts on Ĥ, pairs and PPO wait")
+                );
                 given +=
                     press_next_clip(&rt, &check, trainer, &mut rng, FIRST - given).unwrap_or(0);
             } else {
@@ -867,4 +919,76 @@ async fn while_the_agent_acts_on_h_the_next_clip_waits_for_the_presses_on_the_on
     })
     .await
     .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_worker_says_what_it_does_and_what_it_waits_for_at_each_step() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    let seen = tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut seen: Vec<(WorkerState, String)> = Vec::new();
+        let step = |worker: &mut ExperimentWorker, seen: &mut Vec<_>| {
+            let outcome = worker.run_once().expect("worker step");
+            let status = worker.status(outcome);
+            seen.push((status.state, status.message));
+            outcome
+        };
+        // Nobody labels: the initial policy is rolled out, then the worker waits.
+        while step(&mut worker, &mut seen) == Outcome::Progressed {}
+        assert!(seen.len() < 50, "never waited: {seen:?}");
+        // Labels only as far as the first fit, then none: PPO trains, then waits for more.
+        label_open_tasks(&rt, &store, trainer, &mut rng);
+        for _ in 0..200 {
+            if step(&mut worker, &mut seen) == Outcome::WaitingForLabels {
+                break;
+            }
+        }
+        // Then every label, to the end.
+        for _ in 0..2000 {
+            if step(&mut worker, &mut seen) == Outcome::Finished {
+                return seen;
+            }
+            label_open_tasks(&rt, &store, trainer, &mut rng);
+        }
+        panic!("the worker never finished: {seen:?}");
+    })
+    .await
+    .unwrap();
+    let first = |state: WorkerState| {
+        seen.iter()
+            .position(|(s, _)| *s == state)
+            .unwrap_or_else(|| panic!("never {state:?}: {seen:?}"))
+    };
+    assert!(
+        seen[0].1.starts_with("rolling out the initial policy"),
+        "{seen:?}"
+    );
+    let waiting_first = first(WorkerState::WaitingForLabels);
+    assert!(
+        seen[waiting_first].1
+            == "waiting for the first labels: the reward model is first fit once 5 are in (\"can't tell\" aside), and 0 are",
+        "{seen:?}"
+    );
+    let training = first(WorkerState::Training);
+    assert!(training > waiting_first, "{seen:?}");
+    assert!(
+        seen[training].1.starts_with("training PPO: ")
+            && seen[training].1.ends_with(" of 4,096 env steps"),
+        "{seen:?}"
+    );
+    // The schedule asks for more labels than the first few before PPO's budget is spent.
+    assert!(
+        seen.iter().any(|(s, m)| *s == WorkerState::WaitingForLabels
+            && m.starts_with("PPO waits for labels: the label schedule wants ")
+            && m.ends_with(" are in (20 in all)")),
+        "{seen:?}"
+    );
+    assert_eq!(
+        seen.last().map(|(s, _)| *s),
+        Some(WorkerState::Finished),
+        "{seen:?}"
+    );
 }

@@ -5,6 +5,7 @@ use super::openapi::ErrorBody;
 use super::{hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, MaybeCaller};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
 use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow};
+use crate::worker::WorkerStatus;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -467,6 +468,11 @@ pub struct ExperimentAdminJson {
     #[schema(required = false)]
     pub leases_out: i64,
     pub error: Option<String>,
+    /// What the experiment's worker is doing or waiting for; absent when no worker runs
+    /// (paused, finished, failed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false)]
+    pub worker: Option<WorkerStatus>,
     #[schema(value_type = Object, required = false)]
     pub config: Value,
 }
@@ -503,6 +509,7 @@ pub(super) async fn experiment_json(
                 .count_live_leases(row.id, crate::store::now_ms())
                 .await?,
             error: row.error.clone(),
+            worker: state.workers.status(row.id),
             config: serde_json::from_str(&row.config_json).unwrap_or(Value::Null),
         })
     } else {

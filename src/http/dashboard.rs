@@ -10,6 +10,7 @@ use super::{
 };
 use crate::config::{ExperimentConfig, FeedbackMode, QueryMode};
 use crate::store::{now_ms, ExperimentRow, Role};
+use crate::worker::WorkerStatus;
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{FromRequestParts, State};
@@ -252,6 +253,8 @@ struct ExperimentCard {
     name: String,
     env: String,
     status: &'static str,
+    /// What its worker does, in a word or two, and in a sentence (the cell's tooltip).
+    worker: Option<WorkerStatus>,
     labels: i64,
     /// Good / bad presses on `/watch`.
     presses: i64,
@@ -428,6 +431,7 @@ async fn experiment_card(
         name: row.name.clone(),
         env: row.env_id.clone(),
         status: row.status.as_str(),
+        worker: state.workers.status(row.id),
         labels: store.count_labels(row.id).await?,
         presses: store.count_presses(row.id).await?,
         labels_last_hour: store.count_labels_since(row.id, now - hour).await?,

@@ -1,5 +1,6 @@
 //! One experiment's loop step: pull labels, refit r̂, train PPO, keep the queue of rendered pairs a little ahead.
 
+use super::status::{thousands, WorkerState, WorkerStatus};
 use super::WorkerContext;
 use crate::config::{
     Combination, EvaluativeConfig, ExperimentConfig, FeedbackMode, QueryMode, SilenceModel,
@@ -298,6 +299,131 @@ impl ExperimentWorker {
         } else {
             Outcome::WaitingForLabels
         })
+    }
+
+    /// What the worker is doing after its last step, or waiting for: the conditions
+    /// [`ExperimentWorker::run_once`] decides by, in words.
+    pub fn status(&self, outcome: Outcome) -> WorkerStatus {
+        use WorkerState::*;
+        let unit = match self.feedback {
+            FeedbackMode::Evaluative => "presses",
+            _ => "labels",
+        };
+        if outcome == Outcome::Finished {
+            return WorkerStatus::new(Finished, format!("finished: all the {unit} wanted are in"));
+        }
+        let presses_in = thousands(self.presses_received);
+        if !self.distilled {
+            let first = self.config.evaluative.presses_first.unwrap_or(0);
+            return WorkerStatus::new(
+                ActingOnH,
+                format!(
+                    "presses come first: {presses_in} of {} are in; the agent acts on Ĥ, pairs and PPO wait",
+                    thousands(first)
+                ),
+            );
+        }
+        let (pairs, presses) = (self.feedback.wants_pairs(), self.feedback.wants_presses());
+        let waiting = match self.feedback {
+            FeedbackMode::Evaluative => WaitingForPresses,
+            _ => WaitingForLabels,
+        };
+        let have = thousands(self.feedback_received());
+        let of_total = match self.config.total_labels {
+            Some(total) => format!(" ({} in all)", thousands(total)),
+            None => String::new(),
+        };
+        if !self.learner.uses_ppo() {
+            let h = match self.learner.h_version() {
+                0 => "(no Ĥ yet: it is fit once presses credit steps)".to_string(),
+                v => format!("v{v}"),
+            };
+            let message = match self.config.total_labels {
+                Some(total) => format!(
+                    "the agent acts on Ĥ {h}: {presses_in} of {} presses are in",
+                    thousands(total)
+                ),
+                None => format!("the agent acts on Ĥ {h}: {presses_in} presses are in"),
+            };
+            return WorkerStatus::new(ActingOnH, message);
+        }
+        if pairs && self.config.lockstep_labels && !self.queue_answered() {
+            let wanted = self.tasks_created * self.config.redundancy.max(1) as usize;
+            return WorkerStatus::new(
+                WaitingForLabels,
+                format!(
+                    "waiting until every queued pair is answered (lockstep_labels): {} of {} labels are in",
+                    thousands(self.labels_received),
+                    thousands(wanted)
+                ),
+            );
+        }
+        let has_reward = self.learner.reward_version() > 0;
+        let has_signal = has_reward
+            || (presses && (self.learner.h_version() > 0 || self.config.evaluative.use_env_reward));
+        if !has_signal {
+            if pairs && self.learner.pool_len() < self.pool_needed() {
+                return WorkerStatus::new(
+                    RollingOut,
+                    format!(
+                        "rolling out the initial policy for the first pairs' clips: {} of {} segments",
+                        self.learner.pool_len(),
+                        self.pool_needed()
+                    ),
+                );
+            }
+            if pairs {
+                return WorkerStatus::new(
+                    WaitingForLabels,
+                    format!(
+                        "waiting for the first labels: the reward model is first fit once {} are in (\"can't tell\" aside), and {} are",
+                        thousands(self.first_fit_labels()),
+                        thousands(self.trainable_received)
+                    ),
+                );
+            }
+            return WorkerStatus::new(
+                WaitingForPresses,
+                format!(
+                    "waiting for the first presses: Ĥ is first fit once {} are in, and {presses_in} are",
+                    thousands(self.config.evaluative.refit_every_presses.max(1))
+                ),
+            );
+        }
+        let steps = self.learner.env_steps();
+        let budget = self.learner.config().ppo.total_timesteps;
+        if steps < budget {
+            if self.labels_keep_up() {
+                return WorkerStatus::new(
+                    Training,
+                    format!(
+                        "training PPO: {} of {} env steps",
+                        thousands(steps),
+                        thousands(budget)
+                    ),
+                );
+            }
+            return WorkerStatus::new(
+                waiting,
+                format!(
+                    "PPO waits for {unit}: the label schedule wants {} by {} env steps and {have} are in{of_total}",
+                    thousands(self.schedule.labels_wanted(steps)),
+                    thousands(steps)
+                ),
+            );
+        }
+        let left = self
+            .config
+            .total_labels
+            .map_or(0, |total| total.saturating_sub(self.feedback_received()));
+        WorkerStatus::new(
+            waiting,
+            format!(
+                "PPO's budget of {} env steps is spent; waiting for the last {} {unit}{of_total}",
+                thousands(budget),
+                thousands(left)
+            ),
+        )
     }
 
     /// A step while the presses that come first arrive (`evaluative.presses_first`): the

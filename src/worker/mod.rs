@@ -1,8 +1,10 @@
 //! Workers: one thread per running experiment running the loop of rollouts, queries, refits and PPO; start, wake, shut down.
 
 mod experiment;
+mod status;
 
 pub use experiment::{learner_config, ExperimentWorker, Outcome};
+pub use status::{WorkerState, WorkerStatus};
 
 use crate::domain::ExperimentId;
 use crate::render::ClipStore;
@@ -13,6 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, LazyLock, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
+use tokio::sync::watch;
 
 /// What a worker needs from the rest of the application.
 #[derive(Clone)]
@@ -58,6 +61,8 @@ struct Running {
     stop: Arc<AtomicBool>,
     /// Set when the loop has ended and the thread only records how (e.g. failed).
     ending: Arc<AtomicBool>,
+    /// What the loop is doing, published by the thread after every step.
+    status: watch::Receiver<WorkerStatus>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -91,6 +96,7 @@ impl Workers {
         let wake = Arc::new(Wake::default());
         let stop = Arc::new(AtomicBool::new(false));
         let ending = Arc::new(AtomicBool::new(false));
+        let (publish, status) = watch::channel(WorkerStatus::starting());
         let thread = std::thread::Builder::new()
             .name(format!("worker-{experiment}"))
             .spawn({
@@ -100,7 +106,13 @@ impl Workers {
                         let _ = previous.join();
                     }
                     yield_to_requests();
-                    run_worker(ctx, experiment, wake, stop, ending)
+                    let signals = Signals {
+                        wake,
+                        stop,
+                        ending,
+                        publish,
+                    };
+                    run_worker(ctx, experiment, signals)
                 }
             });
         match thread {
@@ -111,6 +123,7 @@ impl Workers {
                         wake,
                         stop,
                         ending,
+                        status,
                         thread: Some(thread),
                     },
                 );
@@ -135,6 +148,14 @@ impl Workers {
                 .get(&experiment)
                 .is_some_and(|r| r.thread.as_ref().is_some_and(|t| !t.is_finished()))
         })
+    }
+
+    /// What the experiment's worker is doing, while its thread is alive.
+    pub fn status(&self, experiment: ExperimentId) -> Option<WorkerStatus> {
+        let running = self.running.lock().ok()?;
+        let r = running.get(&experiment)?;
+        let alive = r.thread.as_ref().is_some_and(|t| !t.is_finished());
+        (alive && !r.ending.load(Ordering::SeqCst)).then(|| r.status.borrow().clone())
     }
 
     /// Asks one experiment's worker to checkpoint and stop, and waits for it (blocking:
@@ -194,14 +215,22 @@ fn take_injected_panic(experiment: ExperimentId) -> bool {
         .is_ok_and(|mut set| set.remove(&experiment))
 }
 
-/// The worker thread: the loop with a panic boundary; a failure marks the experiment failed.
-fn run_worker(
-    ctx: WorkerContext,
-    experiment: ExperimentId,
+/// What a worker thread shares with [`Workers`].
+struct Signals {
     wake: Arc<Wake>,
     stop: Arc<AtomicBool>,
     ending: Arc<AtomicBool>,
-) {
+    publish: watch::Sender<WorkerStatus>,
+}
+
+/// The worker thread: the loop with a panic boundary; a failure marks the experiment failed.
+fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
+    let Signals {
+        wake,
+        stop,
+        ending,
+        publish,
+    } = signals;
     let result = std::panic::catch_unwind(AssertUnwindSafe(|| -> anyhow::Result<()> {
         let mut worker = ExperimentWorker::load(ctx.clone(), experiment)?;
         tracing::info!(%experiment, "worker started");
@@ -214,7 +243,16 @@ fn run_worker(
                 tracing::info!(%experiment, "worker stopped at shutdown");
                 return Ok(());
             }
-            match worker.run_once()? {
+            let outcome = worker.run_once()?;
+            let status = worker.status(outcome);
+            publish.send_if_modified(|published| {
+                let changed = *published != status;
+                if changed {
+                    *published = status;
+                }
+                changed
+            });
+            match outcome {
                 Outcome::Progressed => {}
                 Outcome::WaitingForLabels => wake.wait(Duration::from_millis(500)),
                 Outcome::Finished => {

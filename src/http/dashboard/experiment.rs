@@ -3,9 +3,13 @@
 use super::format::{duration_ms, percent, utc};
 use super::plot::{self, LineChart, Series, Svg, XTicks};
 use super::{page, AdminPage, CsrfForm, PageError};
+use crate::config::ExperimentConfig;
 use crate::domain::{ExperimentId, TrainerId};
 use crate::http::{AppError, AppState, CreateInvite, CreatedInvite};
-use crate::store::{now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStatus};
+use crate::store::{
+    now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStats, TrainerStatus,
+};
+use crate::worker::{WorkerState, WorkerStatus};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Path, State};
@@ -117,7 +121,12 @@ struct ExperimentPage {
     status: &'static str,
     running: bool,
     resumable: bool,
-    worker_running: bool,
+    /// The worker's state in a word or two ("training", "stopped").
+    worker_state: &'static str,
+    /// What it is doing or waiting for, while it runs.
+    worker_message: Option<String>,
+    /// When it waits for trainers none of whom can give more: what to do about it.
+    worker_hint: Option<String>,
     error: Option<String>,
     created: String,
     env_steps: i64,
@@ -356,6 +365,50 @@ async fn evaluative_view(
     })
 }
 
+/// When the worker waits for feedback that no trainer can give, what the researcher can
+/// do: nobody has joined, or everyone who did has met their quota (or is paused), so the
+/// experiment stands still until more trainers are invited.
+fn crowd_hint(
+    worker: &WorkerStatus,
+    config: &ExperimentConfig,
+    trainers: &[TrainerStats],
+) -> Option<String> {
+    if !worker.is_waiting_for_trainers() {
+        return None;
+    }
+    if trainers.is_empty() {
+        return Some(
+            "Nobody has joined yet: create an invite below and share its link.".to_string(),
+        );
+    }
+    let presses = worker.state == WorkerState::WaitingForPresses;
+    let active = || {
+        trainers
+            .iter()
+            .filter(|t| t.status == TrainerStatus::Active)
+    };
+    let all_done = if presses {
+        let quota = config.watch_quota_seconds?;
+        active().all(|t| t.watched_seconds >= quota)
+    } else {
+        let quota = config.quota?;
+        active().all(|t| t.labels >= quota as i64)
+    };
+    all_done.then(|| {
+        let (what, quota) = if presses {
+            let quota = config.watch_quota_seconds.unwrap_or_default();
+            ("watched the watch quota", format!("{quota} s"))
+        } else {
+            let quota = config.quota.unwrap_or_default();
+            let labels = if quota == 1 { "label" } else { "labels" };
+            ("given the quota", format!("{quota} {labels}"))
+        };
+        format!(
+            "Every trainer has {what} ({quota}) or is paused, so no more will come: invite more trainers, or raise the quota."
+        )
+    })
+}
+
 fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
     let platform = match (&s.platform, &s.external_id) {
         (Some(p), Some(x)) => format!("{p}: {x}"),
@@ -487,12 +540,12 @@ async fn experiment_page(
             },
         })
         .collect();
-    let trainers = store
-        .trainer_stats(id)
-        .await?
-        .iter()
-        .map(trainer_view)
-        .collect();
+    let trainer_stats = store.trainer_stats(id).await?;
+    let worker = state.workers.status(id);
+    let worker_hint = worker
+        .as_ref()
+        .and_then(|w| crowd_hint(w, &config, &trainer_stats));
+    let trainers = trainer_stats.iter().map(trainer_view).collect();
     let invites = store
         .list_invites(id)
         .await?
@@ -512,7 +565,9 @@ async fn experiment_page(
             row.status,
             ExperimentStatus::Paused | ExperimentStatus::Failed
         ),
-        worker_running: state.workers.is_running(id),
+        worker_state: worker.as_ref().map_or("stopped", |w| w.state.as_words()),
+        worker_message: worker.map(|w| w.message),
+        worker_hint,
         error: row.error.clone(),
         created: utc(row.created_at),
         env_steps: row.env_steps,
