@@ -18,7 +18,7 @@ fn operations(doc: &Value) -> Vec<(Method, String, Vec<String>)> {
             };
             if !matches!(
                 method,
-                Method::GET | Method::POST | Method::PUT | Method::DELETE
+                Method::GET | Method::POST | Method::PUT | Method::PATCH | Method::DELETE
             ) {
                 continue;
             }
@@ -96,6 +96,7 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         ("GET", "/api/v1/experiments"),
         ("POST", "/api/v1/experiments"),
         ("GET", "/api/v1/experiments/{id}"),
+        ("PATCH", "/api/v1/experiments/{id}"),
         ("POST", "/api/v1/experiments/{id}/pause"),
         ("POST", "/api/v1/experiments/{id}/resume"),
         ("GET", "/api/v1/experiments/{id}/labels"),
@@ -1125,4 +1126,117 @@ fn no_api_route_is_registered_outside_the_openapi_router() {
         "register these with routes!() on an OpenApiRouter:\n{}",
         offenders.join("\n")
     );
+}
+
+#[tokio::test]
+async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainers_meet_them_next() {
+    let app = TestApp::spawn().await;
+    let patch = |body: Value| {
+        let app = &app;
+        async move {
+            app.http
+                .patch(format!("{}/api/v1/experiments/1", app.url))
+                .bearer_auth(ADMIN_TOKEN)
+                .json(&body)
+                .send()
+                .await
+                .unwrap()
+        }
+    };
+    let changed = patch(json!({"quota": 1, "completion_code": "FIRST-1"})).await;
+    assert_eq!(changed.status(), StatusCode::OK);
+    let experiment: Value = changed.json().await.unwrap();
+    assert_eq!(experiment["config"]["quota"], 1);
+    assert_eq!(experiment["config"]["completion_code"], "FIRST-1");
+    // What is left out stays as it was.
+    assert_eq!(experiment["config"]["redundancy"], 1);
+
+    let trainer = app.new_trainer("Ada").await;
+    let first = app.seed_pair(1.0, 5.0).await;
+    app.seed_pair(2.0, 3.0).await;
+    label(&app, &trainer, first.0, "right").await;
+    let next = app.get("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(next.status(), StatusCode::NO_CONTENT, "at the quota of 1");
+    assert!(next.headers().contains_key("x-clicker-done"));
+
+    // Raised: the same trainer gets the next pair at once.
+    assert_eq!(patch(json!({"quota": 2})).await.status(), StatusCode::OK);
+    let next = app.get("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(next.status(), StatusCode::OK, "below the raised quota");
+
+    // null clears; out of range, a setting the worker reads, and the wrong feedback kind
+    // are refused with what was wrong, and change nothing.
+    let cleared: Value = patch(json!({"completion_code": null}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(cleared["config"]["completion_code"], Value::Null);
+    assert_eq!(cleared["config"]["quota"], 2);
+    for (body, named) in [
+        (json!({"quota": 0}), "quota must be 1-100000"),
+        (
+            json!({"completion_code": "no spaces"}),
+            "completion_code must be",
+        ),
+        (json!({"total_labels": 500}), "unknown field `total_labels`"),
+        (
+            json!({"watch_quota_seconds": 60}),
+            "watch_quota_seconds counts time watched",
+        ),
+        (
+            json!({"pause_below_gold_accuracy": 2}),
+            "pause_below_gold_accuracy must be 0-1",
+        ),
+    ] {
+        let refused = patch(body.clone()).await;
+        assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+        let error: Value = refused.json().await.unwrap();
+        let message = error["error"]["message"].as_str().unwrap();
+        assert!(message.contains(named), "{body}: {message}");
+    }
+    let now: Value = app
+        .get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(now["config"]["quota"], 2);
+    let missing = app
+        .http
+        .patch(format!("{}/api/v1/experiments/99", app.url))
+        .bearer_auth(ADMIN_TOKEN)
+        .json(&json!({"quota": 3}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(missing.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn a_trainer_already_past_a_lowered_quota_completes_on_the_done_page() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("Ada").await;
+    let task = app.seed_pair(1.0, 5.0).await;
+    label(&app, &trainer, task.0, "right").await;
+    let changed = app
+        .http
+        .patch(format!("{}/api/v1/experiments/1", app.url))
+        .bearer_auth(ADMIN_TOKEN)
+        .json(&json!({"quota": 1, "completion_code": "LATE-1"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(changed.status(), StatusCode::OK);
+    let done = app.get("/done?experiment=1", Some(&trainer)).await;
+    assert_eq!(done.status(), StatusCode::OK);
+    assert!(done.text().await.unwrap().contains("LATE-1"));
+    let trainers: Value = app
+        .get("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let completed = &trainers["trainers"][0]["completed_at_ms"];
+    assert!(completed.is_i64(), "{trainers}");
 }

@@ -731,3 +731,89 @@ async fn the_experiment_page_says_what_the_worker_waits_for_and_when_no_trainer_
     assert!(body.contains("<dd>stopped</dd>"), "{body}");
     assert!(!body.contains("Worker: "), "{body}");
 }
+
+#[tokio::test]
+async fn the_settings_form_changes_what_trainers_meet_and_a_refused_one_keeps_what_was_typed() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let config = || async {
+        let row = app
+            .store()
+            .experiment(ExperimentId(1))
+            .await
+            .unwrap()
+            .unwrap();
+        serde_json::from_str::<Value>(&row.config_json).unwrap()
+    };
+    let fields = |quota: &'static str, code: &'static str| {
+        vec![
+            ("csrf", admin.csrf.as_str()),
+            ("quota", quota),
+            ("completion_code", code),
+            ("pause_below_gold_accuracy", "0.6"),
+            ("min_gold_labels", "8"),
+            ("instructions", "Pick the clip where the pole stays up."),
+        ]
+    };
+    let saved = app
+        .post_form(
+            "/admin/experiments/1/settings",
+            Some(&admin.cookie),
+            &fields("25", "CODE-25"),
+        )
+        .await;
+    assert_eq!(saved.status(), StatusCode::OK);
+    let body = saved.text().await.unwrap();
+    assert!(
+        body.contains("Saved: trainers see the new settings"),
+        "{body}"
+    );
+    assert!(body.contains("value=\"CODE-25\""), "{body}");
+    let c = config().await;
+    assert_eq!(c["quota"], 25);
+    assert_eq!(c["completion_code"], "CODE-25");
+    assert_eq!(c["pause_below_gold_accuracy"], 0.6);
+    assert_eq!(c["min_gold_labels"], 8);
+    assert_eq!(c["instructions"], "Pick the clip where the pole stays up.");
+    // An experiment of pairs has no watch quota to set.
+    assert!(!body.contains("name=\"watch_quota_seconds\""), "{body}");
+
+    let refused = app
+        .post_form(
+            "/admin/experiments/1/settings",
+            Some(&admin.cookie),
+            &fields("many", "CODE-26"),
+        )
+        .await;
+    assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let body = refused.text().await.unwrap();
+    assert!(body.contains("quota must be a number"), "{body}");
+    assert!(body.contains("value=\"many\"") && body.contains("value=\"CODE-26\""));
+    assert_eq!(
+        config().await["completion_code"],
+        "CODE-25",
+        "nothing changed"
+    );
+
+    // Blank clears; without the CSRF token nothing changes.
+    let forged = app
+        .post_form(
+            "/admin/experiments/1/settings",
+            Some(&admin.cookie),
+            &[("quota", ""), ("completion_code", "")],
+        )
+        .await;
+    assert_eq!(forged.status(), StatusCode::FORBIDDEN);
+    assert_eq!(config().await["quota"], 25);
+    let cleared = app
+        .post_form(
+            "/admin/experiments/1/settings",
+            Some(&admin.cookie),
+            &fields("", ""),
+        )
+        .await;
+    assert_eq!(cleared.status(), StatusCode::OK);
+    let c = config().await;
+    assert_eq!(c["quota"], Value::Null);
+    assert_eq!(c["completion_code"], Value::Null);
+}

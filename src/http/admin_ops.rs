@@ -5,7 +5,7 @@ use crate::config::ExperimentConfig;
 use crate::domain::ExperimentId;
 use crate::store::{ExperimentRow, ExperimentStatus, InviteRow, NewExperiment, NewInvite};
 use crate::worker::WorkerContext;
-use serde::Deserialize;
+use serde::{Deserialize, Deserializer};
 
 /// The environment id of experiments whose environment lives in the client: Clicker runs no
 /// simulation or training for them, it queues the segments the client uploads.
@@ -20,6 +20,62 @@ pub struct CreateExperiment {
     pub env: String,
     #[serde(default)]
     pub config: ExperimentConfig,
+}
+
+/// The settings of an experiment an admin may change while it runs: those the pages and
+/// the hand-out read at every request, never the worker (which reads its config once).
+/// A field left out stays as it is; `null` clears it.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CrowdSettings {
+    #[serde(default)]
+    pub instructions: Option<String>,
+    #[serde(default, deserialize_with = "present")]
+    pub quota: Option<Option<usize>>,
+    #[serde(default, deserialize_with = "present")]
+    pub watch_quota_seconds: Option<Option<f64>>,
+    #[serde(default, deserialize_with = "present")]
+    pub completion_code: Option<Option<String>>,
+    #[serde(default, deserialize_with = "present")]
+    pub pause_below_gold_accuracy: Option<Option<f64>>,
+    #[serde(default)]
+    pub min_gold_labels: Option<usize>,
+}
+
+/// A field that is in the body, `null` or not: `Some(None)` for `null`, so it differs from
+/// a field left out (`None`, through `#[serde(default)]`).
+fn present<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
+    d: D,
+) -> Result<Option<Option<T>>, D::Error> {
+    Option::<T>::deserialize(d).map(Some)
+}
+
+impl CrowdSettings {
+    /// `config` with these settings changed.
+    pub fn apply_to(&self, config: &mut ExperimentConfig) {
+        if let Some(text) = &self.instructions {
+            config.instructions = text.trim().replace("\r\n", "\n");
+        }
+        if let Some(quota) = self.quota {
+            config.quota = quota;
+        }
+        if let Some(seconds) = self.watch_quota_seconds {
+            config.watch_quota_seconds = seconds;
+        }
+        if let Some(code) = &self.completion_code {
+            config.completion_code = code
+                .as_deref()
+                .map(str::trim)
+                .filter(|c| !c.is_empty())
+                .map(String::from);
+        }
+        if let Some(accuracy) = self.pause_below_gold_accuracy {
+            config.pause_below_gold_accuracy = accuracy;
+        }
+        if let Some(n) = self.min_gold_labels {
+            config.min_gold_labels = n;
+        }
+    }
 }
 
 /// What an admin asks for when inviting trainers.
@@ -69,6 +125,34 @@ impl AppState {
             .experiment(id)
             .await?
             .ok_or_else(|| AppError::NotFound(format!("no experiment with id {id}")))
+    }
+
+    /// Changes an experiment's crowd settings; the next request sees them. Refused (422)
+    /// as creation would refuse the result; 409 if another change landed meanwhile.
+    pub async fn change_crowd_settings(
+        &self,
+        id: ExperimentId,
+        settings: &CrowdSettings,
+    ) -> Result<ExperimentRow, AppError> {
+        let row = self.experiment_or_404(id).await?;
+        let mut config: ExperimentConfig = serde_json::from_str(&row.config_json)
+            .map_err(|e| AppError::Internal(anyhow::anyhow!("unreadable config: {e}")))?;
+        settings.apply_to(&mut config);
+        config.validate().map_err(AppError::Unprocessable)?;
+        let config_json = serde_json::to_string(&config)
+            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
+        if !self
+            .store
+            .replace_experiment_config(id, &row.config_json, &config_json)
+            .await?
+        {
+            return Err(AppError::Conflict(
+                "the experiment's settings changed while these were applied: read them again and retry"
+                    .into(),
+            ));
+        }
+        tracing::info!(experiment = %id, "crowd settings changed");
+        self.experiment_or_404(id).await
     }
 
     /// Validates and creates an experiment, and starts its worker.

@@ -2,7 +2,7 @@
 
 use super::api::{experiment_json, parse_id, ExperimentJson};
 use super::openapi::ErrorBody;
-use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite};
+use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite, CrowdSettings};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{InviteRow, LabelDetail, TrainerStatus};
 use axum::body::Bytes;
@@ -21,6 +21,7 @@ use utoipa_axum::routes;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_experiment))
+        .routes(routes!(change_crowd_settings))
         .routes(routes!(pause_experiment))
         .routes(routes!(resume_experiment))
         .routes(routes!(list_labels))
@@ -71,6 +72,57 @@ async fn create_experiment(
     let row = state.create_experiment(&body).await?;
     let json = experiment_json(&state, &row, true).await?;
     Ok((StatusCode::CREATED, Json(json)).into_response())
+}
+
+/// The body of `PATCH /api/v1/experiments/{id}`, for the document only: the handler reads
+/// [`CrowdSettings`] itself, so keep the two alike.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+struct CrowdSettingsBody {
+    /// Markdown shown before the first task ("" for none).
+    instructions: Option<String>,
+    /// Labels a trainer gives before `/done` shows the code; `null`: no quota.
+    #[schema(nullable)]
+    quota: Option<i64>,
+    /// Seconds watched on `/watch` before `/done` shows the code; `null`: none.
+    #[schema(nullable)]
+    watch_quota_seconds: Option<f64>,
+    /// The code `/done` shows at the quota; `null`: none.
+    #[schema(nullable)]
+    completion_code: Option<String>,
+    /// Pause a trainer whose gold accuracy falls below this; `null`: never.
+    #[schema(nullable)]
+    pause_below_gold_accuracy: Option<f64>,
+    /// Gold answers before that rule applies.
+    min_gold_labels: Option<i64>,
+}
+
+/// Changes the settings trainers meet, while the experiment runs: instructions, quotas,
+/// completion code and the gold pause rule. A field left out stays as it is, `null`
+/// clears it; any other field is refused (the worker reads the rest once, at its start).
+#[utoipa::path(patch, path = "/api/v1/experiments/{id}", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    request_body = CrowdSettingsBody,
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Changed (admin view); the next request sees it", body = ExperimentJson),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+        (status = 409, description = "Another change landed meanwhile: read and retry", body = ErrorBody),
+        (status = 415, description = "Not application/json", body = ErrorBody),
+        (status = 422, description = "A field that cannot be changed, a value out of range, or one the experiment's feedback cannot use", body = ErrorBody),
+    ))]
+async fn change_crowd_settings(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+    ApiJson(body): ApiJson<CrowdSettings>,
+) -> Result<Json<ExperimentJson>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let row = state.change_crowd_settings(id, &body).await?;
+    Ok(Json(experiment_json(&state, &row, true).await?))
 }
 
 /// Pauses a running experiment: no more tasks are handed out, its worker checkpoints and stops.

@@ -184,7 +184,7 @@ fn progress_at(
 
 /// Records that `caller` completed experiment `row` (enrolling them first: an API trainer
 /// who never joined still gets a record of completion).
-async fn record_completion(
+pub async fn record_completion(
     state: &AppState,
     caller: &Caller,
     row: &ExperimentRow,

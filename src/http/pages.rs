@@ -793,6 +793,11 @@ async fn done_page(
     let id = row.id;
     let config = experiment_config(&row);
     let progress = crowd::progress(&state, caller.id, &row).await?;
+    if progress.completed {
+        // Normally recorded by the label or watch report that met the quota; this records
+        // it when the quota was lowered under a trainer who had already passed it.
+        crowd::record_completion(&state, &caller, &row).await?;
+    }
     let trainer = state.store.trainer(caller.id).await?;
     let platform = trainer.and_then(|t| t.platform);
     let code = progress

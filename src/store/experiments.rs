@@ -166,6 +166,31 @@ impl Store {
         Ok(())
     }
 
+    /// Replaces an experiment's config if it is still `expected` (so two admins' changes
+    /// cannot silently overwrite each other); false if it was not.
+    pub async fn replace_experiment_config(
+        &self,
+        id: ExperimentId,
+        expected: &str,
+        config_json: &str,
+    ) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Experiments,
+        };
+        let done = sqlx::query(
+            "UPDATE experiments SET config = ?, updated_at = ? WHERE id = ? AND config = ?",
+        )
+        .bind(config_json)
+        .bind(now_ms())
+        .bind(id.0)
+        .bind(expected)
+        .execute(self.pool())
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
     /// The worker's counters, written after each training iteration.
     pub async fn record_progress(
         &self,

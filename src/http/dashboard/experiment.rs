@@ -5,7 +5,7 @@ use super::plot::{self, LineChart, Series, Svg, XTicks};
 use super::{page, AdminPage, CsrfForm, PageError};
 use crate::config::ExperimentConfig;
 use crate::domain::{ExperimentId, TrainerId};
-use crate::http::{AppError, AppState, CreateInvite, CreatedInvite};
+use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, CrowdSettings};
 use crate::store::{
     now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStats, TrainerStatus,
 };
@@ -27,6 +27,7 @@ pub fn router() -> Router<AppState> {
         .route("/admin/experiments/{id}/pause", post(pause))
         .route("/admin/experiments/{id}/resume", post(resume))
         .route("/admin/experiments/{id}/invites", post(create_invite))
+        .route("/admin/experiments/{id}/settings", post(change_settings))
         .route(
             "/admin/experiments/{id}/invites/{invite}/revoke",
             post(revoke_invite),
@@ -103,6 +104,77 @@ struct EvaluativeView {
     presses_first: Option<String>,
 }
 
+/// What a form just posted adds to the experiment page.
+#[derive(Default)]
+struct PageExtras {
+    new_invite: Option<NewInviteView>,
+    invite_error: Option<String>,
+    /// The settings form as posted (when refused), instead of the experiment's settings.
+    settings: Option<SettingsForm>,
+    settings_note: Option<SettingsNote>,
+}
+
+/// How a change of settings went.
+struct SettingsNote {
+    saved: bool,
+    message: String,
+}
+
+/// The crowd-settings form as typed: every field text, so a refused form comes back as it
+/// was. Every field is posted: a blank one clears its setting.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default)]
+struct SettingsForm {
+    csrf: String,
+    instructions: String,
+    quota: String,
+    watch_quota_seconds: String,
+    completion_code: String,
+    pause_below_gold_accuracy: String,
+    min_gold_labels: String,
+}
+
+impl SettingsForm {
+    /// The form showing `config`'s settings.
+    fn of(config: &ExperimentConfig) -> SettingsForm {
+        let text = |v: Option<String>| v.unwrap_or_default();
+        SettingsForm {
+            csrf: String::new(),
+            instructions: config.instructions.clone(),
+            quota: text(config.quota.map(|q| q.to_string())),
+            watch_quota_seconds: text(config.watch_quota_seconds.map(|s| s.to_string())),
+            completion_code: text(config.completion_code.clone()),
+            pause_below_gold_accuracy: text(
+                config.pause_below_gold_accuracy.map(|a| a.to_string()),
+            ),
+            min_gold_labels: config.min_gold_labels.to_string(),
+        }
+    }
+
+    /// The change the form asks for: every setting as posted, a blank one cleared (the
+    /// watch quota only where the experiment takes presses: elsewhere the form has none).
+    fn parse(&self, watches: bool) -> Result<CrowdSettings, AppError> {
+        Ok(CrowdSettings {
+            instructions: Some(self.instructions.clone()),
+            quota: Some(super::number(&self.quota, "quota")?),
+            watch_quota_seconds: if watches {
+                Some(super::number(&self.watch_quota_seconds, "watch quota")?)
+            } else {
+                None
+            },
+            completion_code: Some(Some(self.completion_code.clone())),
+            pause_below_gold_accuracy: Some(super::number(
+                &self.pause_below_gold_accuracy,
+                "pause below gold accuracy",
+            )?),
+            min_gold_labels: Some(
+                super::number(&self.min_gold_labels, "minimum gold labels")?
+                    .unwrap_or(ExperimentConfig::default().min_gold_labels),
+            ),
+        })
+    }
+}
+
 /// A just-made invite: the only time its code is shown.
 struct NewInviteView {
     url: String,
@@ -147,6 +219,10 @@ struct ExperimentPage {
     invites: Vec<InviteView>,
     new_invite: Option<NewInviteView>,
     invite_error: Option<String>,
+    settings: SettingsForm,
+    settings_note: Option<SettingsNote>,
+    /// Whether the experiment takes presses (so the watch quota applies).
+    watches: bool,
 }
 
 fn experiment_id(raw: &str) -> Result<ExperimentId, AppError> {
@@ -503,9 +579,14 @@ async fn experiment_page(
     state: &AppState,
     admin: &AdminPage,
     row: &ExperimentRow,
-    new_invite: Option<NewInviteView>,
-    invite_error: Option<String>,
+    extras: PageExtras,
 ) -> Result<ExperimentPage, AppError> {
+    let PageExtras {
+        new_invite,
+        invite_error,
+        settings,
+        settings_note,
+    } = extras;
     let store = &state.store;
     let id = row.id;
     let now = now_ms();
@@ -588,6 +669,9 @@ async fn experiment_page(
         invites,
         new_invite,
         invite_error,
+        settings: settings.unwrap_or_else(|| SettingsForm::of(&config)),
+        settings_note,
+        watches: config.feedback.wants_presses(),
     })
 }
 
@@ -597,7 +681,7 @@ async fn show(
     Path(raw): Path<String>,
 ) -> Result<Response, PageError> {
     let row = state.experiment_or_404(experiment_id(&raw)?).await?;
-    let view = experiment_page(&state, &admin, &row, None, None).await?;
+    let view = experiment_page(&state, &admin, &row, PageExtras::default()).await?;
     Ok(page(StatusCode::OK, view))
 }
 
@@ -661,12 +745,77 @@ async fn create_invite(
         Ok(created) => {
             tracing::info!(experiment = %id, invite = created.invite.id, "invite created from the dashboard");
             let view = new_invite_view(&created, &headers);
-            let page_ = experiment_page(&state, &admin, &row, Some(view), None).await?;
+            let page_ = experiment_page(
+                &state,
+                &admin,
+                &row,
+                PageExtras {
+                    new_invite: Some(view),
+                    ..PageExtras::default()
+                },
+            )
+            .await?;
             Ok(page(StatusCode::CREATED, page_))
         }
         Err(e @ AppError::Unprocessable(_)) => {
-            let page_ = experiment_page(&state, &admin, &row, None, Some(e.to_string())).await?;
+            let page_ = experiment_page(
+                &state,
+                &admin,
+                &row,
+                PageExtras {
+                    invite_error: Some(e.to_string()),
+                    ..PageExtras::default()
+                },
+            )
+            .await?;
             Ok(page(StatusCode::UNPROCESSABLE_ENTITY, page_))
+        }
+        Err(e) => Err(PageError(e)),
+    }
+}
+
+async fn change_settings(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+    Form(form): Form<SettingsForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    let row = state.experiment_or_404(id).await?;
+    let watches = crate::http::crowd::experiment_config(&row)
+        .feedback
+        .wants_presses();
+    let changed = match form.parse(watches) {
+        Ok(settings) => state.change_crowd_settings(id, &settings).await,
+        Err(e) => Err(e),
+    };
+    match changed {
+        Ok(row) => {
+            tracing::info!(experiment = %id, "crowd settings changed from the dashboard");
+            let extras = PageExtras {
+                settings_note: Some(SettingsNote {
+                    saved: true,
+                    message: "Saved: trainers see the new settings from their next page or task."
+                        .into(),
+                }),
+                ..PageExtras::default()
+            };
+            let page_ = experiment_page(&state, &admin, &row, extras).await?;
+            Ok(page(StatusCode::OK, page_))
+        }
+        Err(e @ (AppError::Unprocessable(_) | AppError::Conflict(_))) => {
+            let status = e.status_code();
+            let extras = PageExtras {
+                settings: Some(form),
+                settings_note: Some(SettingsNote {
+                    saved: false,
+                    message: e.to_string(),
+                }),
+                ..PageExtras::default()
+            };
+            let page_ = experiment_page(&state, &admin, &row, extras).await?;
+            Ok(page(status, page_))
         }
         Err(e) => Err(PageError(e)),
     }
