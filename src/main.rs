@@ -550,11 +550,8 @@ fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let app = App::start(server_config(args)?).await?;
-    println!(
-        "Clicker is serving on {} — label at {}/label",
-        app.url(),
-        app.url()
-    );
+    let url = app.url();
+    println!("Clicker is serving on {url} — label at {url}/label, dashboard at {url}/admin");
     app.serve_until(shutdown_signal()).await
 }
 
