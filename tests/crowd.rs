@@ -957,3 +957,62 @@ async fn pair_oracle_until_it_stops(
     };
     report
 }
+
+#[tokio::test]
+async fn agreement_and_median_time_count_each_label_against_the_others_on_its_task() {
+    use clicker::domain::Choice::{CantTell, Left, Right};
+    use clicker::store::{NewLabel, Role};
+    let app = TestApp::spawn().await;
+    let store = app.store();
+    let one = app.seed_pair_wanting(1.0, 2.0, 4).await;
+    let two = app.seed_pair_wanting(3.0, 4.0, 4).await;
+    let mut trainers = Vec::new();
+    for name in ["a", "b", "c", "d"] {
+        let hash = format!("{name}-hash");
+        trainers.push(
+            store
+                .create_trainer(name, Role::Trainer, &hash)
+                .await
+                .unwrap(),
+        );
+    }
+    let (a, b, c, d) = (trainers[0], trainers[1], trainers[2], trainers[3]);
+    for (task, trainer, choice, response_ms) in [
+        (one, a, Left, Some(300)),
+        (one, b, Left, None),
+        (one, c, Right, Some(500)),
+        (two, a, Right, Some(100)),
+        (two, b, CantTell, Some(40)),
+        (two, c, Right, Some(200)),
+        (two, d, CantTell, None),
+    ] {
+        store
+            .insert_label(&NewLabel {
+                task,
+                trainer,
+                choice,
+                response_ms,
+                idempotency_key: None,
+            })
+            .await
+            .unwrap();
+    }
+    let stats = store.trainer_stats(ExperimentId(1)).await.unwrap();
+    let stats_of = |t| stats.iter().find(|s| s.trainer_id == t).unwrap();
+    let of = |t| (stats_of(t).agreement_pairs, stats_of(t).agreement_same);
+    // a: b agrees and c not on one, c agrees on two (b's "can't tell" is no answer).
+    assert_eq!(of(a), (3, 2));
+    // b: a agrees and c not on one; its "can't tell" on two is compared with no one.
+    assert_eq!(of(b), (2, 1));
+    // c: a and b disagree on one, a agrees on two.
+    assert_eq!(of(c), (3, 1));
+    // d said only "can't tell": no agreement to show.
+    assert_eq!(of(d), (0, 0));
+    assert_eq!(stats_of(d).agreement(), None);
+    // The median response time (the upper one of an even count), of the times given.
+    let median = |t| stats_of(t).median_response_ms;
+    assert_eq!(
+        [median(a), median(b), median(c), median(d)],
+        [Some(300), Some(40), Some(500), None]
+    );
+}

@@ -86,11 +86,24 @@ impl Store {
         .bind(experiment.0)
         .fetch_all(self.pool())
         .await?;
+        // Each label against every other trainer's on its task: a trainer labels a task
+        // once, so that is the task's other labels, n − 1, of which the ones with the same
+        // choice are that choice's count − 1. Counted per task and choice, it reads each
+        // label once; joining labels to labels grew with the square of a task's labels
+        // (a gold task is labelled by everyone: 5,000 trainers took minutes).
         let agreement: Vec<(i64, i64, i64)> = sqlx::query_as(
-            "SELECT a.trainer_id, COUNT(*), COALESCE(SUM(a.choice = b.choice), 0)
-             FROM labels a JOIN labels b ON b.task_id = a.task_id AND b.trainer_id != a.trainer_id
-             WHERE a.experiment_id = ? AND a.choice != 'cant_tell' AND b.choice != 'cant_tell'
-             GROUP BY a.trainer_id",
+            "WITH per_choice AS (
+                 SELECT task_id, choice, COUNT(*) AS n FROM labels
+                 WHERE experiment_id = ?1 AND choice != 'cant_tell' GROUP BY task_id, choice
+             ), per_task AS (
+                 SELECT task_id, SUM(n) AS n FROM per_choice GROUP BY task_id
+             )
+             SELECT l.trainer_id, SUM(t.n - 1), SUM(c.n - 1)
+             FROM labels l
+             JOIN per_choice c ON c.task_id = l.task_id AND c.choice = l.choice
+             JOIN per_task t ON t.task_id = l.task_id
+             WHERE l.experiment_id = ?1 AND l.choice != 'cant_tell'
+             GROUP BY l.trainer_id HAVING SUM(t.n - 1) > 0",
         )
         .bind(experiment.0)
         .fetch_all(self.pool())
@@ -180,16 +193,30 @@ impl Store {
         &self,
         experiment: ExperimentId,
     ) -> Result<HashMap<i64, i64>, StoreError> {
-        let rows: Vec<(i64, i64)> = sqlx::query_as(
+        use futures_util::TryStreamExt;
+        // Streamed in trainer order, so memory holds one trainer's times at once, not every
+        // label of the experiment.
+        let mut rows = sqlx::query_as::<_, (i64, i64)>(
             "SELECT trainer_id, response_ms FROM labels
              WHERE experiment_id = ? AND response_ms IS NOT NULL ORDER BY trainer_id, response_ms",
         )
         .bind(experiment.0)
-        .fetch_all(self.pool())
-        .await?;
+        .fetch(self.pool());
         let mut medians = HashMap::new();
-        for run in rows.chunk_by(|a, b| a.0 == b.0) {
-            medians.insert(run[0].0, run[run.len() / 2].1);
+        let mut run: Vec<i64> = Vec::new();
+        let mut trainer = None;
+        while let Some((t, ms)) = rows.try_next().await? {
+            if trainer != Some(t) {
+                if let (Some(done), Some(&median)) = (trainer, run.get(run.len() / 2)) {
+                    medians.insert(done, median);
+                }
+                run.clear();
+                trainer = Some(t);
+            }
+            run.push(ms);
+        }
+        if let (Some(done), Some(&median)) = (trainer, run.get(run.len() / 2)) {
+            medians.insert(done, median);
         }
         Ok(medians)
     }
