@@ -817,3 +817,63 @@ async fn the_settings_form_changes_what_trainers_meet_and_a_refused_one_keeps_wh
     assert_eq!(c["quota"], Value::Null);
     assert_eq!(c["completion_code"], Value::Null);
 }
+
+#[tokio::test]
+async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all_as_csv() {
+    use clicker::store::Role;
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let (labelled, _) = trainer_with_a_label(&app).await;
+    let store = app.store();
+    for i in 0..200 {
+        let name = format!("p{i}");
+        let hash = format!("p{i}-hash");
+        let t = store
+            .create_trainer(&name, Role::Trainer, &hash)
+            .await
+            .unwrap();
+        store
+            .enrol(t, ExperimentId(1), &Default::default())
+            .await
+            .unwrap();
+    }
+    let body = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        body.contains("The 200 with the most labels of 201 trainers are shown"),
+        "{body}"
+    );
+    assert_eq!(
+        body.matches("/trainers/").count(),
+        200,
+        "one pause form per row"
+    );
+    assert!(
+        body.contains(&format!("/trainers/{labelled}/pause")),
+        "the one with a label"
+    );
+
+    let csv = app
+        .get_page("/admin/experiments/1/trainers.csv", Some(&admin.cookie))
+        .await;
+    assert_eq!(csv.status(), StatusCode::OK);
+    assert_eq!(csv.headers()["content-type"], "text/csv; charset=utf-8");
+    let text = csv.text().await.unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 202, "a header and every trainer");
+    assert!(lines[0].starts_with("trainer_id,display_name,platform,external_id,status,"));
+    assert!(
+        lines[1].starts_with(&format!("{labelled},Ada,,,active,,1,")),
+        "{}",
+        lines[1]
+    );
+    // Without the admin's cookie it is the sign-in page, not the data.
+    let anonymous = app
+        .get_page("/admin/experiments/1/trainers.csv", None)
+        .await;
+    assert_ne!(anonymous.status(), StatusCode::OK);
+}

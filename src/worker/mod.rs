@@ -4,7 +4,7 @@ mod experiment;
 mod status;
 
 pub use experiment::{learner_config, ExperimentWorker, Outcome};
-pub use status::{WorkerState, WorkerStatus};
+pub use status::{thousands, WorkerState, WorkerStatus};
 
 use crate::domain::ExperimentId;
 use crate::render::ClipStore;

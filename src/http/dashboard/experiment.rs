@@ -9,7 +9,7 @@ use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, CrowdSettings
 use crate::store::{
     now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStats, TrainerStatus,
 };
-use crate::worker::{WorkerState, WorkerStatus};
+use crate::worker::{thousands, WorkerState, WorkerStatus};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::{Path, State};
@@ -38,6 +38,7 @@ pub fn router() -> Router<AppState> {
         )
         .route("/admin/experiments/{id}/export.jsonl", get(export_jsonl))
         .route("/admin/experiments/{id}/export.csv", get(export_csv))
+        .route("/admin/experiments/{id}/trainers.csv", get(trainers_csv))
         .route("/admin/experiments/{id}/presses.jsonl", get(presses_jsonl))
         .route("/admin/experiments/{id}/presses.csv", get(presses_csv))
 }
@@ -45,6 +46,9 @@ pub fn router() -> Router<AppState> {
 const HOUR_MS: i64 = 3_600_000;
 /// Points per metric series drawn; the newest are kept.
 const SERIES_POINTS: i64 = 2000;
+/// Trainers listed on the page, those with the most labels first (a study of thousands
+/// would make a page of megabytes): the rest are in the trainers' CSV.
+const TRAINERS_SHOWN: usize = 200;
 /// Clips of the current policy shown.
 const CLIPS_SHOWN: i64 = 6;
 /// Labels read per query while exporting.
@@ -201,7 +205,8 @@ struct ExperimentPage {
     worker_hint: Option<String>,
     error: Option<String>,
     created: String,
-    env_steps: i64,
+    /// With thousands separated, as every count on the page.
+    env_steps: String,
     policy_version: i64,
     reward_version: i64,
     labels: i64,
@@ -216,6 +221,9 @@ struct ExperimentPage {
     evaluative: Option<EvaluativeView>,
     clips: Vec<ClipView>,
     trainers: Vec<TrainerView>,
+    /// Trainers of the experiment in all, and how many the page leaves out.
+    trainers_total: String,
+    trainers_hidden: usize,
     invites: Vec<InviteView>,
     new_invite: Option<NewInviteView>,
     invite_error: Option<String>,
@@ -626,7 +634,12 @@ async fn experiment_page(
     let worker_hint = worker
         .as_ref()
         .and_then(|w| crowd_hint(w, &config, &trainer_stats));
-    let trainers = trainer_stats.iter().map(trainer_view).collect();
+    let trainers_total = trainer_stats.len();
+    let trainers = trainer_stats
+        .iter()
+        .take(TRAINERS_SHOWN)
+        .map(trainer_view)
+        .collect();
     let invites = store
         .list_invites(id)
         .await?
@@ -651,7 +664,7 @@ async fn experiment_page(
         worker_hint,
         error: row.error.clone(),
         created: utc(row.created_at),
-        env_steps: row.env_steps,
+        env_steps: thousands(row.env_steps.max(0) as usize),
         policy_version: row.policy_version,
         reward_version: row.reward_model_version,
         labels: store.count_labels(id).await?,
@@ -666,6 +679,8 @@ async fn experiment_page(
         evaluative,
         clips,
         trainers,
+        trainers_total: thousands(trainers_total),
+        trainers_hidden: trainers_total.saturating_sub(TRAINERS_SHOWN),
         invites,
         new_invite,
         invite_error,
@@ -972,6 +987,52 @@ async fn export_csv(
         body,
         "text/csv; charset=utf-8",
         format!("experiment-{id}-labels.csv"),
+    ))
+}
+
+/// Every trainer of the experiment with the trainers table's figures, as CSV.
+async fn trainers_csv(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    use crate::export::csv_field;
+    let id = experiment_id(&raw)?;
+    state.experiment_or_404(id).await?;
+    let stats = state.store.trainer_stats(id).await?;
+    let mut body = String::from(
+        "trainer_id,display_name,platform,external_id,status,status_reason,labels,\
+         gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,presses,\
+         watched_seconds,last_label_at_ms,completed_at_ms\n",
+    );
+    let number = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_default();
+    let int = |v: Option<i64>| v.map(|v| v.to_string()).unwrap_or_default();
+    for t in &stats {
+        let _ = writeln!(
+            body,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{}",
+            t.trainer_id,
+            csv_field(&t.display_name),
+            csv_field(t.platform.as_deref().unwrap_or_default()),
+            csv_field(t.external_id.as_deref().unwrap_or_default()),
+            t.status.as_str(),
+            csv_field(t.status_reason.as_deref().unwrap_or_default()),
+            t.labels,
+            t.gold_answered,
+            t.gold_correct,
+            number(t.gold_accuracy()),
+            number(t.agreement()),
+            int(t.median_response_ms),
+            t.presses,
+            t.watched_seconds,
+            int(t.last_label_at),
+            int(t.completed_at),
+        );
+    }
+    Ok(download(
+        body,
+        "text/csv; charset=utf-8",
+        format!("experiment-{id}-trainers.csv"),
     ))
 }
 
