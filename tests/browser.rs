@@ -1286,3 +1286,73 @@ async fn on_a_phone_both_pages_fit_the_screen_and_a_tap_labels_or_presses() {
         .await;
     assert_eq!(toast, "−1 Bad", "the tap is acknowledged at once");
 }
+
+#[tokio::test]
+async fn the_experiment_page_shows_new_labels_without_a_reload_and_keeps_what_is_being_typed() {
+    let app = TestApp::spawn().await;
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver.goto(&format!("{}/admin", app.url)).await;
+    driver
+        .eval(&format!(
+            "document.querySelector('input[name=token]').value = {:?};\
+             document.querySelector('input[name=token]').form.submit();",
+            common::ADMIN_TOKEN
+        ))
+        .await;
+    driver
+        .wait_for("return location.pathname;", |p| p == "/admin")
+        .await;
+    driver
+        .goto(&format!("{}/admin/experiments/1", app.url))
+        .await;
+    let labels = "const f = [...document.querySelectorAll('#live .figures div')]\
+                  .find(d => d.querySelector('dt').innerText === 'Labels');\
+                  return f ? f.querySelector('dd').innerText : null;";
+    driver.wait_for(labels, |v| v == "0").await;
+    // The researcher starts typing a new quota, and the page is never reloaded meanwhile.
+    driver
+        .eval(
+            "window.notReloaded = true;\
+             document.querySelector('form[action$=\"/settings#settings\"] input[name=quota]').value = '40';",
+        )
+        .await;
+
+    let trainer = app.new_trainer("Ada").await;
+    let task = app.seed_pair(1.0, 5.0).await;
+    assert_eq!(
+        app.get("/api/v1/tasks/next", Some(&trainer)).await.status(),
+        reqwest::StatusCode::OK
+    );
+    let labelled = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", task.0),
+            Some(&trainer),
+            &json!({"choice": "right", "response_ms": 900}),
+        )
+        .await;
+    assert_eq!(labelled.status(), reqwest::StatusCode::CREATED);
+
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while driver.eval(labels).await != "1" {
+        assert!(
+            Instant::now() < deadline,
+            "the page still shows {} labels",
+            driver.eval(labels).await
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let kept = driver
+        .eval(
+            "return [window.notReloaded === true,\
+             document.querySelector('form[action$=\"/settings#settings\"] input[name=quota]').value,\
+             document.body.innerText.includes('Ada')];",
+        )
+        .await;
+    assert_eq!(
+        kept,
+        json!([true, "40", true]),
+        "not reloaded, typing kept, trainer listed"
+    );
+}

@@ -451,9 +451,28 @@ async fn the_experiment_page_draws_every_plot_as_inline_svg() {
     // The trainer row, with a pause button.
     assert!(body.contains("Ada"));
     assert!(body.contains(&format!("/admin/experiments/1/trainers/{trainer}/pause")));
-    // CSP: no inline script or style.
-    assert!(!body.contains("<script"));
+    // CSP: no inline script or style; the one script is a file of this origin.
+    assert_eq!(
+        body.matches("<script").count(),
+        body.matches("<script src=\"/static/admin.js\" defer></script>")
+            .count(),
+        "{body}"
+    );
     assert!(!body.contains("style="));
+    // The part that changes comes alone too, for that script to put in place.
+    let live = app
+        .get_page("/admin/experiments/1/live", Some(&admin.cookie))
+        .await;
+    assert_eq!(live.status(), StatusCode::OK);
+    assert_eq!(live.headers()["cache-control"], "no-store");
+    let live = live.text().await.unwrap();
+    assert!(
+        live.contains("Reward-hacking alarm") && live.contains("Ada"),
+        "{live}"
+    );
+    assert!(!live.contains("<html") && !live.contains("Settings trainers meet"));
+    let anonymous = app.get_page("/admin/experiments/1/live", None).await;
+    assert_eq!(anonymous.status(), StatusCode::SEE_OTHER);
 
     let overview = app
         .get_page("/admin", Some(&admin.cookie))

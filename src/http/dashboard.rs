@@ -29,6 +29,7 @@ pub fn router() -> Router<AppState> {
         .route("/admin/logout", post(logout))
         .route("/admin/experiments", post(create_experiment))
         .route("/static/admin.css", get(admin_css))
+        .route("/static/admin.js", get(admin_js))
         .merge(experiment::router())
 }
 
@@ -519,6 +520,18 @@ async fn create_experiment(
         }
         Err(e) => Err(PageError(e)),
     }
+}
+
+async fn admin_js() -> Response {
+    (
+        StatusCode::OK,
+        [
+            (header::CONTENT_TYPE, "text/javascript; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        include_str!("../../static/admin.js"),
+    )
+        .into_response()
 }
 
 async fn admin_css() -> Response {

@@ -24,6 +24,7 @@ use std::fmt::Write;
 pub fn router() -> Router<AppState> {
     Router::new()
         .route("/admin/experiments/{id}", get(show))
+        .route("/admin/experiments/{id}/live", get(live))
         .route("/admin/experiments/{id}/pause", post(pause))
         .route("/admin/experiments/{id}/resume", post(resume))
         .route("/admin/experiments/{id}/invites", post(create_invite))
@@ -193,17 +194,37 @@ struct ExperimentPage {
     csrf: String,
     id: i64,
     name: String,
-    env: String,
     status: &'static str,
     running: bool,
     resumable: bool,
+    error: Option<String>,
+    /// [`ExperimentLive`], rendered.
+    live: String,
+    config_json: String,
+    invites: Vec<InviteView>,
+    new_invite: Option<NewInviteView>,
+    invite_error: Option<String>,
+    settings: SettingsForm,
+    settings_note: Option<SettingsNote>,
+    /// Whether the experiment takes presses (so the watch quota applies).
+    watches: bool,
+}
+
+/// The part of the experiment page that changes while it runs: the figures, plots, clips
+/// and trainers. The page's script fetches it again every few seconds
+/// (`/admin/experiments/{id}/live`), leaving the forms below it as they are being typed.
+#[derive(Template)]
+#[template(path = "admin_experiment_live.html")]
+struct ExperimentLive {
+    csrf: String,
+    id: i64,
+    env: String,
     /// The worker's state in a word or two ("training", "stopped").
     worker_state: &'static str,
     /// What it is doing or waiting for, while it runs.
     worker_message: Option<String>,
     /// When it waits for trainers none of whom can give more: what to do about it.
     worker_hint: Option<String>,
-    error: Option<String>,
     created: String,
     /// With thousands separated, as every count on the page.
     env_steps: String,
@@ -213,7 +234,6 @@ struct ExperimentPage {
     labels_last_hour: i64,
     open_tasks: i64,
     leases: i64,
-    config_json: String,
     labels_cumulative: Svg,
     labels_hourly: Svg,
     reward_plot: Svg,
@@ -224,13 +244,7 @@ struct ExperimentPage {
     /// Trainers of the experiment in all, and how many the page leaves out.
     trainers_total: String,
     trainers_hidden: usize,
-    invites: Vec<InviteView>,
-    new_invite: Option<NewInviteView>,
-    invite_error: Option<String>,
-    settings: SettingsForm,
-    settings_note: Option<SettingsNote>,
-    /// Whether the experiment takes presses (so the watch quota applies).
-    watches: bool,
+    takes_presses: bool,
 }
 
 fn experiment_id(raw: &str) -> Result<ExperimentId, AppError> {
@@ -595,19 +609,62 @@ async fn experiment_page(
         settings,
         settings_note,
     } = extras;
+    let config = crate::http::crowd::experiment_config(row);
+    let live = live_view(state, admin, row, &config)
+        .await?
+        .render()
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))?;
+    let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
+        .and_then(|v| serde_json::to_string_pretty(&v))
+        .unwrap_or_else(|_| row.config_json.clone());
+    let now = now_ms();
+    let invites = state
+        .store
+        .list_invites(row.id)
+        .await?
+        .iter()
+        .rev()
+        .map(|i| invite_view(i, now))
+        .collect();
+    Ok(ExperimentPage {
+        title: format!("{} — Clicker admin", row.name),
+        csrf: admin.csrf(),
+        id: row.id.0,
+        name: row.name.clone(),
+        status: row.status.as_str(),
+        running: row.status == ExperimentStatus::Running,
+        resumable: matches!(
+            row.status,
+            ExperimentStatus::Paused | ExperimentStatus::Failed
+        ),
+        error: row.error.clone(),
+        live,
+        config_json,
+        invites,
+        new_invite,
+        invite_error,
+        settings: settings.unwrap_or_else(|| SettingsForm::of(&config)),
+        settings_note,
+        watches: config.feedback.wants_presses(),
+    })
+}
+
+/// The figures, plots, clips and trainers of an experiment as they are now.
+async fn live_view(
+    state: &AppState,
+    admin: &AdminPage,
+    row: &ExperimentRow,
+    config: &ExperimentConfig,
+) -> Result<ExperimentLive, AppError> {
     let store = &state.store;
     let id = row.id;
     let now = now_ms();
-    let config = crate::http::crowd::experiment_config(row);
     let evaluative = if config.feedback.wants_presses() {
         let augments = config.evaluative.combination == crate::config::Combination::QAugmentation;
         Some(evaluative_view(state, id, config.evaluative.presses_first, augments).await?)
     } else {
         None
     };
-    let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
-        .and_then(|v| serde_json::to_string_pretty(&v))
-        .unwrap_or_else(|_| row.config_json.clone());
     // TAMER alone never trains PPO: its clips are played on Ĥ, not by "policy v0".
     let tamer_alone = config.is_tamer_alone();
     let clips = store
@@ -633,36 +690,20 @@ async fn experiment_page(
     let worker = state.workers.status(id);
     let worker_hint = worker
         .as_ref()
-        .and_then(|w| crowd_hint(w, &config, &trainer_stats));
+        .and_then(|w| crowd_hint(w, config, &trainer_stats));
     let trainers_total = trainer_stats.len();
     let trainers = trainer_stats
         .iter()
         .take(TRAINERS_SHOWN)
         .map(trainer_view)
         .collect();
-    let invites = store
-        .list_invites(id)
-        .await?
-        .iter()
-        .rev()
-        .map(|i| invite_view(i, now))
-        .collect();
-    Ok(ExperimentPage {
-        title: format!("{} — Clicker admin", row.name),
+    Ok(ExperimentLive {
         csrf: admin.csrf(),
         id: id.0,
-        name: row.name.clone(),
         env: row.env_id.clone(),
-        status: row.status.as_str(),
-        running: row.status == ExperimentStatus::Running,
-        resumable: matches!(
-            row.status,
-            ExperimentStatus::Paused | ExperimentStatus::Failed
-        ),
         worker_state: worker.as_ref().map_or("stopped", |w| w.state.as_words()),
         worker_message: worker.map(|w| w.message),
         worker_hint,
-        error: row.error.clone(),
         created: utc(row.created_at),
         env_steps: thousands(row.env_steps.max(0) as usize),
         policy_version: row.policy_version,
@@ -671,7 +712,6 @@ async fn experiment_page(
         labels_last_hour: store.count_labels_since(id, now - HOUR_MS).await?,
         open_tasks: store.count_open_tasks(id).await?,
         leases: store.count_live_leases(id, now).await?,
-        config_json,
         labels_cumulative: labels_cumulative(state, id).await?,
         labels_hourly: labels_hourly(state, id).await?,
         reward_plot: reward_plot(state, id).await?,
@@ -681,13 +721,27 @@ async fn experiment_page(
         trainers,
         trainers_total: thousands(trainers_total),
         trainers_hidden: trainers_total.saturating_sub(TRAINERS_SHOWN),
-        invites,
-        new_invite,
-        invite_error,
-        settings: settings.unwrap_or_else(|| SettingsForm::of(&config)),
-        settings_note,
-        watches: config.feedback.wants_presses(),
+        takes_presses: config.feedback.wants_presses(),
     })
+}
+
+/// The live part of the experiment page alone, for its script to put in place.
+async fn live(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    let id = experiment_id(&raw)?;
+    let row = state.experiment_or_404(id).await?;
+    let config = crate::http::crowd::experiment_config(&row);
+    let html = live_view(&state, &admin, &row, &config)
+        .await?
+        .render()
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))?;
+    Ok(page(
+        StatusCode::OK,
+        ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], html),
+    ))
 }
 
 async fn show(
