@@ -1,6 +1,7 @@
-// The experiment page keeps itself current: every few seconds, while the tab is in view, it
-// fetches the part that changes (figures, plots, clips, trainers) and puts it in place.
-// The forms below it are not touched, so nothing being typed is lost.
+// An admin page keeps itself current: every few seconds, while the tab is in view, it
+// fetches the part that changes (#live: the experiments table, or an experiment's figures,
+// plots, clips and trainers) and puts it in place. The forms outside it are not touched,
+// so nothing being typed is lost.
 (function () {
   "use strict";
   const REFRESH_MS = 5000;

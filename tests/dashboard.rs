@@ -482,6 +482,13 @@ async fn the_experiment_page_draws_every_plot_as_inline_svg() {
         .unwrap();
     assert!(overview.contains("class=\"spark\""), "{overview}");
     assert!(overview.contains("200.0"), "latest true return: {overview}");
+    let table = app
+        .get_page("/admin/live", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(table.contains("200.0") && !table.contains("New experiment"), "{table}");
 }
 
 #[tokio::test]

@@ -25,6 +25,7 @@ use serde::Deserialize;
 pub fn router() -> Router<AppState> {
     Router::new()
         .route("/admin", get(index))
+        .route("/admin/live", get(index_live))
         .route("/admin/login", get(login_page).post(login))
         .route("/admin/logout", post(logout))
         .route("/admin/experiments", post(create_experiment))
@@ -278,12 +279,33 @@ struct Choice {
 struct IndexPage {
     title: String,
     csrf: String,
-    experiments: Vec<ExperimentCard>,
+    /// [`IndexLive`], rendered.
+    live: String,
     form: ExperimentForm,
     envs: Vec<Choice>,
     queries: Vec<Choice>,
     feedbacks: Vec<Choice>,
     error: Option<String>,
+}
+
+/// The overview's table of experiments, which changes as they run: the page's script
+/// fetches it again every few seconds (`/admin/live`), leaving the create form alone.
+#[derive(Template)]
+#[template(path = "admin_index_live.html")]
+struct IndexLive {
+    experiments: Vec<ExperimentCard>,
+}
+
+impl IndexLive {
+    async fn now(state: &AppState) -> Result<String, AppError> {
+        let mut experiments = Vec::new();
+        for row in state.store.list_experiments().await? {
+            experiments.push(experiment_card(state, &row).await?);
+        }
+        IndexLive { experiments }
+            .render()
+            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))
+    }
 }
 
 /// The create-experiment form as typed: every field text, so a refused form comes back as it was.
@@ -457,10 +479,7 @@ async fn index_page(
     form: ExperimentForm,
     error: Option<String>,
 ) -> Result<IndexPage, AppError> {
-    let mut experiments = Vec::new();
-    for row in state.store.list_experiments().await? {
-        experiments.push(experiment_card(state, &row).await?);
-    }
+    let live = IndexLive::now(state).await?;
     let envs = crate::sim::ENV_IDS
         .iter()
         .copied()
@@ -487,7 +506,7 @@ async fn index_page(
     Ok(IndexPage {
         title: "Experiments — Clicker admin".into(),
         csrf: admin.csrf(),
-        experiments,
+        live,
         form,
         envs,
         queries,
@@ -499,6 +518,18 @@ async fn index_page(
 async fn index(State(state): State<AppState>, admin: AdminPage) -> Result<Response, PageError> {
     let page_ = index_page(&state, &admin, ExperimentForm::with_defaults(), None).await?;
     Ok(page(StatusCode::OK, page_))
+}
+
+/// The overview's table alone, for its script to put in place.
+async fn index_live(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+) -> Result<Response, PageError> {
+    let html = IndexLive::now(&state).await?;
+    Ok(page(
+        StatusCode::OK,
+        ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], html),
+    ))
 }
 
 async fn create_experiment(
