@@ -488,7 +488,10 @@ async fn the_experiment_page_draws_every_plot_as_inline_svg() {
         .text()
         .await
         .unwrap();
-    assert!(table.contains("200.0") && !table.contains("New experiment"), "{table}");
+    assert!(
+        table.contains("200.0") && !table.contains("New experiment"),
+        "{table}"
+    );
 }
 
 #[tokio::test]

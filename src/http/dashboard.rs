@@ -302,10 +302,22 @@ impl IndexLive {
         for row in state.store.list_experiments().await? {
             experiments.push(experiment_card(state, &row).await?);
         }
-        IndexLive { experiments }
-            .render()
-            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))
+        rendered(&IndexLive { experiments })
     }
+}
+
+/// A page's changing part as HTML, for its page to embed and its script to fetch again.
+fn rendered(part: &impl Template) -> Result<String, AppError> {
+    part.render()
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))
+}
+
+/// A page's changing part alone, as its script fetches it.
+fn live_part(html: String) -> Response {
+    page(
+        StatusCode::OK,
+        ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], html),
+    )
 }
 
 /// The create-experiment form as typed: every field text, so a refused form comes back as it was.
@@ -525,11 +537,7 @@ async fn index_live(
     State(state): State<AppState>,
     _admin: AdminPage,
 ) -> Result<Response, PageError> {
-    let html = IndexLive::now(&state).await?;
-    Ok(page(
-        StatusCode::OK,
-        ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], html),
-    ))
+    Ok(live_part(IndexLive::now(&state).await?))
 }
 
 async fn create_experiment(

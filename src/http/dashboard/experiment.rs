@@ -2,7 +2,7 @@
 
 use super::format::{duration_ms, percent, utc};
 use super::plot::{self, LineChart, Series, Svg, XTicks};
-use super::{page, AdminPage, CsrfForm, PageError};
+use super::{live_part, page, rendered, AdminPage, CsrfForm, PageError};
 use crate::config::ExperimentConfig;
 use crate::domain::{ExperimentId, TrainerId};
 use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, CrowdSettings};
@@ -610,10 +610,7 @@ async fn experiment_page(
         settings_note,
     } = extras;
     let config = crate::http::crowd::experiment_config(row);
-    let live = live_view(state, admin, row, &config)
-        .await?
-        .render()
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))?;
+    let live = rendered(&live_view(state, admin, row, &config).await?)?;
     let config_json = serde_json::from_str::<serde_json::Value>(&row.config_json)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .unwrap_or_else(|_| row.config_json.clone());
@@ -734,14 +731,8 @@ async fn live(
     let id = experiment_id(&raw)?;
     let row = state.experiment_or_404(id).await?;
     let config = crate::http::crowd::experiment_config(&row);
-    let html = live_view(&state, &admin, &row, &config)
-        .await?
-        .render()
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot render the page: {e}")))?;
-    Ok(page(
-        StatusCode::OK,
-        ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], html),
-    ))
+    let html = rendered(&live_view(&state, &admin, &row, &config).await?)?;
+    Ok(live_part(html))
 }
 
 async fn show(
