@@ -5,16 +5,26 @@
 (function () {
   "use strict";
   const REFRESH_MS = 5000;
+  // A big study's part takes long to make: wait this many times as long before the next,
+  // so an open tab never keeps the server busy for more than a twentieth of the time.
+  const IDLE_FACTOR = 20;
   const live = document.getElementById("live");
   if (!live || !live.dataset.live) {
     return;
   }
-  let busy = false;
-  async function refresh() {
-    if (busy || document.hidden) {
-      return;
+  let timer = null;
+  let stopped = false;
+  function later(ms) {
+    clearTimeout(timer);
+    if (!stopped) {
+      timer = setTimeout(refresh, ms);
     }
-    busy = true;
+  }
+  async function refresh() {
+    if (document.hidden) {
+      return; // Asked again when the tab is shown.
+    }
+    const started = performance.now();
     try {
       const response = await fetch(live.dataset.live, {
         credentials: "same-origin",
@@ -23,21 +33,22 @@
       if (response.redirected || response.status === 401) {
         // Signed out meanwhile (sent to the sign-in page): stop asking, and keep what is
         // shown; the next click shows the sign-in page.
-        clearInterval(timer);
-      } else if (response.ok) {
+        stopped = true;
+        return;
+      }
+      if (response.ok) {
         live.innerHTML = await response.text();
         live.dataset.refreshedAt = String(Date.now());
       }
     } catch (e) {
-      // Offline for a moment: the next tick tries again.
-    } finally {
-      busy = false;
+      // Offline for a moment: the next one tries again.
     }
+    later(Math.max(REFRESH_MS, IDLE_FACTOR * (performance.now() - started)));
   }
-  const timer = setInterval(refresh, REFRESH_MS);
   document.addEventListener("visibilitychange", () => {
     if (!document.hidden) {
-      refresh();
+      later(0);
     }
   });
+  later(REFRESH_MS);
 })();
