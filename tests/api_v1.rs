@@ -1179,7 +1179,7 @@ async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainer
             json!({"completion_code": "no spaces"}),
             "completion_code must be",
         ),
-        (json!({"total_labels": 500}), "unknown field `total_labels`"),
+        (json!({"seed": 7}), "unknown field `seed`"),
         (
             json!({"watch_quota_seconds": 60}),
             "watch_quota_seconds counts time watched",
@@ -1239,4 +1239,111 @@ async fn a_trainer_already_past_a_lowered_quota_completes_on_the_done_page() {
         .unwrap();
     let completed = &trainers["trainers"][0]["completed_at_ms"];
     assert!(completed.is_i64(), "{trainers}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_finished_experiment_given_more_labels_and_steps_trains_on_to_them() {
+    let app = TestApp::spawn_with(|c| {
+        c.start_workers = true;
+        c.default_experiment = clicker::config::ExperimentConfig {
+            seed: 3,
+            total_labels: Some(6),
+            total_timesteps: Some(2048),
+            first_fit_labels: Some(3),
+            refit_every_labels: 3,
+            eval_every_iterations: 2,
+            eval_episodes: 1,
+            final_eval_episodes: 2,
+            checkpoint_every_iterations: 1,
+            ..Default::default()
+        };
+    })
+    .await;
+    let trainer = app.new_trainer("Ada").await;
+    let experiment = || async {
+        app.get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+            .await
+            .json::<Value>()
+            .await
+            .unwrap()
+    };
+    // Labels every pair handed out until the experiment says no more will come.
+    let label_until_closed = || async {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(240);
+        loop {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{}",
+                experiment().await
+            );
+            let next = app
+                .get("/api/v1/tasks/next?experiment=1", Some(&trainer))
+                .await;
+            match next.status() {
+                StatusCode::OK => {
+                    let task: Value = next.json().await.unwrap();
+                    label(&app, &trainer, task["id"].as_i64().unwrap(), "left").await;
+                }
+                StatusCode::CONFLICT => return,
+                _ => tokio::time::sleep(std::time::Duration::from_millis(100)).await,
+            }
+        }
+    };
+    label_until_closed().await;
+    let finished = common::eventually(
+        "the experiment finished",
+        std::time::Duration::from_secs(120),
+        || async { Some(experiment().await).filter(|e| e["status"] == "finished") },
+    )
+    .await;
+    assert_eq!(finished["labels"], 6);
+    let steps_before = finished["env_steps"].as_i64().unwrap();
+
+    let patch = |body: Value| {
+        let app = &app;
+        async move {
+            app.http
+                .patch(format!("{}/api/v1/experiments/1", app.url))
+                .bearer_auth(ADMIN_TOKEN)
+                .json(&body)
+                .send()
+                .await
+                .unwrap()
+        }
+    };
+    // A budget below what is done is refused and changes nothing.
+    for (body, named) in [
+        (
+            json!({"total_labels": 5}),
+            "fewer than the 6 labels already in",
+        ),
+        (json!({"total_timesteps": 100}), "env steps PPO has taken"),
+    ] {
+        let refused = patch(body.clone()).await;
+        assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+        let error: Value = refused.json().await.unwrap();
+        let message = error["error"]["message"].as_str().unwrap();
+        assert!(message.contains(named), "{body}: {message}");
+    }
+    assert_eq!(experiment().await["status"], "finished");
+
+    let reopened = patch(json!({"total_labels": 10, "total_timesteps": 4096})).await;
+    assert_eq!(reopened.status(), StatusCode::OK);
+    let reopened: Value = reopened.json().await.unwrap();
+    assert_eq!(reopened["status"], "running");
+    assert_eq!(reopened["config"]["total_labels"], 10);
+    label_until_closed().await;
+    let finished = common::eventually(
+        "the experiment finished again",
+        std::time::Duration::from_secs(120),
+        || async { Some(experiment().await).filter(|e| e["status"] == "finished") },
+    )
+    .await;
+    assert_eq!(finished["labels"], 10);
+    let steps_after = finished["env_steps"].as_i64().unwrap();
+    assert!(
+        steps_after >= 4096 && steps_after > steps_before,
+        "{steps_before} → {steps_after}"
+    );
+    assert!(finished["final_mean_true_return"].is_f64(), "{finished}");
 }

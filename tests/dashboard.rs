@@ -845,6 +845,34 @@ async fn the_settings_form_changes_what_trainers_meet_and_a_refused_one_keeps_wh
     let c = config().await;
     assert_eq!(c["quota"], Value::Null);
     assert_eq!(c["completion_code"], Value::Null);
+
+    // The budget as shown changes nothing; a new one is saved, and says the worker goes on.
+    let mut same = fields("", "");
+    same.push(("total_labels", "100"));
+    let body = app
+        .post_form("/admin/experiments/1/settings", Some(&admin.cookie), &same)
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        body.contains("value=\"100\""),
+        "the form shows the budget: {body}"
+    );
+    assert!(!body.contains("the worker goes on"), "{body}");
+    let mut more = fields("", "");
+    more.push(("total_labels", "150"));
+    let body = app
+        .post_form("/admin/experiments/1/settings", Some(&admin.cookie), &more)
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        body.contains("the worker goes on from its checkpoint"),
+        "{body}"
+    );
+    assert_eq!(config().await["total_labels"], 150);
 }
 
 #[tokio::test]

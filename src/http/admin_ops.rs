@@ -22,12 +22,19 @@ pub struct CreateExperiment {
     pub config: ExperimentConfig,
 }
 
-/// The settings of an experiment an admin may change while it runs: those the pages and
-/// the hand-out read at every request, never the worker (which reads its config once).
-/// A field left out stays as it is; `null` clears it.
+/// The settings of an experiment an admin may change while it runs. The crowd's — those
+/// the pages and the hand-out read at every request — take effect at once; the budgets
+/// (`total_labels`, `total_timesteps`) restart the worker from its checkpoint, and reopen a
+/// finished experiment so it trains on. A field left out stays as it is; `null` clears it.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct CrowdSettings {
+pub struct SettingsChange {
+    /// Labels (presses, for an evaluative experiment) wanted in all: no fewer than are in.
+    #[serde(default)]
+    pub total_labels: Option<usize>,
+    /// PPO's budget of environment steps: no fewer than it has taken.
+    #[serde(default)]
+    pub total_timesteps: Option<u64>,
     #[serde(default)]
     pub instructions: Option<String>,
     #[serde(default, deserialize_with = "present")]
@@ -50,9 +57,20 @@ fn present<'de, D: Deserializer<'de>, T: Deserialize<'de>>(
     Option::<T>::deserialize(d).map(Some)
 }
 
-impl CrowdSettings {
+impl SettingsChange {
+    /// Whether the change touches what the worker reads once, at its start.
+    pub fn changes_budget(&self) -> bool {
+        self.total_labels.is_some() || self.total_timesteps.is_some()
+    }
+
     /// `config` with these settings changed.
     pub fn apply_to(&self, config: &mut ExperimentConfig) {
+        if let Some(total) = self.total_labels {
+            config.total_labels = Some(total);
+        }
+        if let Some(steps) = self.total_timesteps {
+            config.total_timesteps = Some(steps);
+        }
         if let Some(text) = &self.instructions {
             config.instructions = text.trim().replace("\r\n", "\n");
         }
@@ -127,32 +145,101 @@ impl AppState {
             .ok_or_else(|| AppError::NotFound(format!("no experiment with id {id}")))
     }
 
-    /// Changes an experiment's crowd settings; the next request sees them. Refused (422)
-    /// as creation would refuse the result; 409 if another change landed meanwhile.
-    pub async fn change_crowd_settings(
+    /// Changes an experiment's settings: the crowd's for the next request; the budgets by
+    /// restarting its worker from the checkpoint (a finished experiment runs again).
+    /// Refused (422) as creation would refuse the result, or a budget below what is done;
+    /// 409 if another change landed meanwhile.
+    pub async fn change_settings(
         &self,
         id: ExperimentId,
-        settings: &CrowdSettings,
+        settings: &SettingsChange,
     ) -> Result<ExperimentRow, AppError> {
         let row = self.experiment_or_404(id).await?;
         let mut config: ExperimentConfig = serde_json::from_str(&row.config_json)
             .map_err(|e| AppError::Internal(anyhow::anyhow!("unreadable config: {e}")))?;
         settings.apply_to(&mut config);
         config.validate().map_err(AppError::Unprocessable)?;
+        let budget = settings.changes_budget();
+        if budget {
+            self.check_budget(&row, &config, settings).await?;
+        }
         let config_json = serde_json::to_string(&config)
             .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
-        if !self
+        // The worker reads its budgets once: it stops (checkpointing) before they change.
+        let restart = budget
+            && matches!(
+                row.status,
+                ExperimentStatus::Running | ExperimentStatus::Finished
+            );
+        if restart {
+            let workers = self.workers.clone();
+            tokio::task::spawn_blocking(move || workers.stop(id))
+                .await
+                .map_err(|e| AppError::Internal(anyhow::anyhow!("stopping the worker: {e}")))?;
+        }
+        let replaced = self
             .store
             .replace_experiment_config(id, &row.config_json, &config_json)
-            .await?
-        {
+            .await?;
+        if restart {
+            if row.status == ExperimentStatus::Finished && replaced {
+                self.store
+                    .set_experiment_status(id, ExperimentStatus::Running, None)
+                    .await?;
+            }
+            let now = self.experiment_or_404(id).await?;
+            if now.status == ExperimentStatus::Running {
+                self.start_worker(&now);
+            }
+        }
+        if !replaced {
             return Err(AppError::Conflict(
                 "the experiment's settings changed while these were applied: read them again and retry"
                     .into(),
             ));
         }
-        tracing::info!(experiment = %id, "crowd settings changed");
+        tracing::info!(experiment = %id, budget, "settings changed");
         self.experiment_or_404(id).await
+    }
+
+    /// A new budget must leave what is done within it, and suit the experiment.
+    async fn check_budget(
+        &self,
+        row: &ExperimentRow,
+        config: &ExperimentConfig,
+        settings: &SettingsChange,
+    ) -> Result<(), AppError> {
+        if let Some(total) = settings.total_labels {
+            let (done, unit) = if config.feedback == crate::config::FeedbackMode::Evaluative {
+                (self.store.count_presses(row.id).await?, "presses")
+            } else {
+                (self.store.count_labels(row.id).await?, "labels")
+            };
+            if (total as i64) < done {
+                return Err(AppError::Unprocessable(format!(
+                    "total_labels {total} is fewer than the {done} {unit} already in"
+                )));
+            }
+        }
+        if let Some(steps) = settings.total_timesteps {
+            if row.env_id == EXTERNAL_ENV {
+                return Err(AppError::Unprocessable(
+                    "total_timesteps: an external environment's policy trains in the client; \
+                     leave it out"
+                        .into(),
+                ));
+            }
+            if (steps as i64) < row.env_steps {
+                return Err(AppError::Unprocessable(format!(
+                    "total_timesteps {steps} is fewer than the {} env steps PPO has taken",
+                    row.env_steps
+                )));
+            }
+        }
+        if row.env_id != EXTERNAL_ENV {
+            crate::worker::learner_config(&row.env_id, config).map_err(AppError::Unprocessable)?;
+        }
+        Ok(())
     }
 
     /// Validates and creates an experiment, and starts its worker.

@@ -2,7 +2,7 @@
 
 use super::api::{experiment_json, parse_id, ExperimentJson};
 use super::openapi::ErrorBody;
-use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite, CrowdSettings};
+use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite, SettingsChange};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{InviteRow, LabelDetail, TrainerStatus};
 use axum::body::Bytes;
@@ -21,7 +21,7 @@ use utoipa_axum::routes;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_experiment))
-        .routes(routes!(change_crowd_settings))
+        .routes(routes!(change_settings))
         .routes(routes!(pause_experiment))
         .routes(routes!(resume_experiment))
         .routes(routes!(list_labels))
@@ -75,10 +75,16 @@ async fn create_experiment(
 }
 
 /// The body of `PATCH /api/v1/experiments/{id}`, for the document only: the handler reads
-/// [`CrowdSettings`] itself, so keep the two alike.
+/// [`SettingsChange`] itself, so keep the two alike.
 #[derive(ToSchema)]
 #[allow(dead_code)]
-struct CrowdSettingsBody {
+struct SettingsChangeBody {
+    /// Labels (presses, for an evaluative experiment) wanted in all; no fewer than are in.
+    /// Restarts the worker from its checkpoint; a finished experiment runs again.
+    total_labels: Option<i64>,
+    /// PPO's budget of environment steps; no fewer than it has taken. Restarts the worker
+    /// as `total_labels` does.
+    total_timesteps: Option<i64>,
     /// Markdown shown before the first task ("" for none).
     instructions: Option<String>,
     /// Labels a trainer gives before `/done` shows the code; `null`: no quota.
@@ -97,12 +103,14 @@ struct CrowdSettingsBody {
     min_gold_labels: Option<i64>,
 }
 
-/// Changes the settings trainers meet, while the experiment runs: instructions, quotas,
-/// completion code and the gold pause rule. A field left out stays as it is, `null`
-/// clears it; any other field is refused (the worker reads the rest once, at its start).
+/// Changes an experiment's settings while it runs. What trainers meet — instructions,
+/// quotas, completion code, the gold pause rule — applies from their next request; the
+/// budgets (`total_labels`, `total_timesteps`) restart the worker from its checkpoint, and
+/// a finished experiment runs again to the new ones. A field left out stays as it is,
+/// `null` clears it; any other field is refused.
 #[utoipa::path(patch, path = "/api/v1/experiments/{id}", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    request_body = CrowdSettingsBody,
+    request_body = SettingsChangeBody,
     security(("bearer" = [])),
     responses(
         (status = 200, description = "Changed (admin view); the next request sees it", body = ExperimentJson),
@@ -112,16 +120,16 @@ struct CrowdSettingsBody {
         (status = 404, description = "No such experiment", body = ErrorBody),
         (status = 409, description = "Another change landed meanwhile: read and retry", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
-        (status = 422, description = "A field that cannot be changed, a value out of range, or one the experiment's feedback cannot use", body = ErrorBody),
+        (status = 422, description = "A field that cannot be changed, a value out of range, a budget below what is done, or a setting the experiment's feedback cannot use", body = ErrorBody),
     ))]
-async fn change_crowd_settings(
+async fn change_settings(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-    ApiJson(body): ApiJson<CrowdSettings>,
+    ApiJson(body): ApiJson<SettingsChange>,
 ) -> Result<Json<ExperimentJson>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
-    let row = state.change_crowd_settings(id, &body).await?;
+    let row = state.change_settings(id, &body).await?;
     Ok(Json(experiment_json(&state, &row, true).await?))
 }
 

@@ -17,7 +17,7 @@ mod pages;
 mod rate_limit;
 mod watch;
 
-pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, CrowdSettings, EXTERNAL_ENV};
+pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, SettingsChange, EXTERNAL_ENV};
 pub use auth::{
     check_csrf, cookie_value, csrf_token, hash_token, new_token, Admin, Caller, MaybeCaller,
     ADMIN_COOKIE, SESSION_COOKIE,

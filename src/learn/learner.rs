@@ -559,6 +559,18 @@ impl Learner {
     /// update. Before any reward signal exists the untrained policy only collects segments
     /// (so the first labels come from it). TAMER alone never trains PPO.
     pub fn train_iteration(&mut self) -> Result<IterationReport> {
+        self.iteration(true)
+    }
+
+    /// Rolls out the current policy for candidate segments only: no update, and its steps
+    /// do not count against PPO's budget. A learner restored from a checkpoint has an empty
+    /// pool, and while PPO waits for labels nothing else would fill it. Returns the
+    /// segments added.
+    pub fn refill_pool(&mut self) -> Result<usize> {
+        Ok(self.iteration(false)?.new_segments)
+    }
+
+    fn iteration(&mut self, update: bool) -> Result<IterationReport> {
         let ev = self.cfg.evaluative.clone();
         let beta = ev.as_ref().map(|e| e.beta.beta(self.env_steps as u64));
         let shaping = match (&self.h, beta) {
@@ -571,7 +583,7 @@ impl Learner {
             (None, Some(_)) if shaping.is_some() => Some(RewardSource::Zero),
             _ => None,
         };
-        let train = source.is_some() && self.uses_ppo();
+        let train = update && source.is_some() && self.uses_ppo();
         let (counts, h_ref, act_rng) = (&self.counts, self.h.as_ref(), &mut self.act_rng);
         let mut act = ev.as_ref().map(|e| {
             let rule = e.combination;
@@ -609,7 +621,9 @@ impl Learner {
         } else {
             None
         };
-        self.env_steps += collected.env_steps;
+        if update {
+            self.env_steps += collected.env_steps;
+        }
         let updated = stats.is_some();
         if updated {
             self.policy_version += 1;

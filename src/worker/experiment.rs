@@ -280,6 +280,12 @@ impl ExperimentWorker {
             // Before the first reward model: roll out the initial policy for candidate segments.
             self.train()?;
             progressed = true;
+        } else if pairs && self.learner.pool_len() < 2 && self.tasks_wanted() > self.tasks_created {
+            // Restarted from a checkpoint while PPO waits for labels: nothing would roll out
+            // the candidates for the pairs it waits for, and the experiment would stand still.
+            let added = self.learner.refill_pool()?;
+            tracing::debug!(experiment = %self.id, added, "pool of candidate segments refilled");
+            progressed = true;
         }
         if pairs && self.fill_queue()? > 0 {
             progressed = true;

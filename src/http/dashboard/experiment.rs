@@ -5,7 +5,7 @@ use super::plot::{self, LineChart, Series, Svg, XTicks};
 use super::{live_part, page, rendered, AdminPage, CsrfForm, PageError};
 use crate::config::ExperimentConfig;
 use crate::domain::{ExperimentId, TrainerId};
-use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, CrowdSettings};
+use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, SettingsChange};
 use crate::store::{
     now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStats, TrainerStatus,
 };
@@ -131,6 +131,8 @@ struct SettingsNote {
 #[serde(default)]
 struct SettingsForm {
     csrf: String,
+    total_labels: String,
+    total_timesteps: String,
     instructions: String,
     quota: String,
     watch_quota_seconds: String,
@@ -145,6 +147,8 @@ impl SettingsForm {
         let text = |v: Option<String>| v.unwrap_or_default();
         SettingsForm {
             csrf: String::new(),
+            total_labels: text(config.total_labels.map(|n| n.to_string())),
+            total_timesteps: text(config.total_timesteps.map(|n| n.to_string())),
             instructions: config.instructions.clone(),
             quota: text(config.quota.map(|q| q.to_string())),
             watch_quota_seconds: text(config.watch_quota_seconds.map(|s| s.to_string())),
@@ -157,9 +161,18 @@ impl SettingsForm {
     }
 
     /// The change the form asks for: every setting as posted, a blank one cleared (the
-    /// watch quota only where the experiment takes presses: elsewhere the form has none).
-    fn parse(&self, watches: bool) -> Result<CrowdSettings, AppError> {
-        Ok(CrowdSettings {
+    /// watch quota only where the experiment takes presses: elsewhere the form has none);
+    /// a budget only if it differs from `config`'s (a blank one stays), since changing one
+    /// restarts the worker.
+    fn parse(&self, config: &ExperimentConfig) -> Result<SettingsChange, AppError> {
+        let watches = config.feedback.wants_presses();
+        let total_labels = super::number(&self.total_labels, "total labels")?
+            .filter(|&n| Some(n) != config.total_labels);
+        let total_timesteps = super::number(&self.total_timesteps, "total timesteps")?
+            .filter(|&n| Some(n) != config.total_timesteps);
+        Ok(SettingsChange {
+            total_labels,
+            total_timesteps,
             instructions: Some(self.instructions.clone()),
             quota: Some(super::number(&self.quota, "quota")?),
             watch_quota_seconds: if watches {
@@ -208,6 +221,8 @@ struct ExperimentPage {
     settings_note: Option<SettingsNote>,
     /// Whether the experiment takes presses (so the watch quota applies).
     watches: bool,
+    /// What `total_labels` counts: "labels", or "presses" in an evaluative experiment.
+    budget_unit: &'static str,
 }
 
 /// The part of the experiment page that changes while it runs: the figures, plots, clips
@@ -643,6 +658,11 @@ async fn experiment_page(
         settings: settings.unwrap_or_else(|| SettingsForm::of(&config)),
         settings_note,
         watches: config.feedback.wants_presses(),
+        budget_unit: if config.feedback == crate::config::FeedbackMode::Evaluative {
+            "presses"
+        } else {
+            "labels"
+        },
     })
 }
 
@@ -843,11 +863,13 @@ async fn change_settings(
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
     let row = state.experiment_or_404(id).await?;
-    let watches = crate::http::crowd::experiment_config(&row)
-        .feedback
-        .wants_presses();
-    let changed = match form.parse(watches) {
-        Ok(settings) => state.change_crowd_settings(id, &settings).await,
+    let config = crate::http::crowd::experiment_config(&row);
+    let mut budget = false;
+    let changed = match form.parse(&config) {
+        Ok(settings) => {
+            budget = settings.changes_budget();
+            state.change_settings(id, &settings).await
+        }
         Err(e) => Err(e),
     };
     match changed {
@@ -856,8 +878,13 @@ async fn change_settings(
             let extras = PageExtras {
                 settings_note: Some(SettingsNote {
                     saved: true,
-                    message: "Saved: trainers see the new settings from their next page or task."
-                        .into(),
+                    message: if budget {
+                        "Saved: trainers see the new settings from their next page or task, \
+                         and the worker goes on from its checkpoint to the new budget."
+                            .into()
+                    } else {
+                        "Saved: trainers see the new settings from their next page or task.".into()
+                    },
                 }),
                 ..PageExtras::default()
             };
