@@ -1106,6 +1106,19 @@ mod tests {
             learner.ensemble().unwrap().predict_segment(seg).unwrap()
         );
         assert_eq!(restored.env_steps(), learner.env_steps());
+        // Restored, it has no candidates to pair; a refill rolls some out without training
+        // on them or spending PPO's budget.
+        let mut restored = restored;
+        assert_eq!(restored.pool_len(), 0);
+        let added = restored.refill_pool().unwrap();
+        assert!(added > 0 && restored.pool_len() == added, "{added}");
+        assert_eq!(restored.env_steps(), learner.env_steps());
+        assert_eq!(restored.policy_version(), learner.policy_version());
+        assert_eq!(
+            restored.ppo().greedy_action(&obs).unwrap(),
+            learner.ppo().greedy_action(&obs).unwrap(),
+            "not trained"
+        );
     }
 
     /// The product benchmark: `cargo test --release --lib -- --ignored oracle_benchmark --nocapture`.
