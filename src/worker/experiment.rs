@@ -269,8 +269,7 @@ impl ExperimentWorker {
             progressed = true;
         }
         let has_reward = self.learner.reward_version() > 0;
-        let has_signal = has_reward
-            || (presses && (self.learner.h_version() > 0 || self.config.evaluative.use_env_reward));
+        let has_signal = self.has_signal();
         let budget_left = self.learner.env_steps() < self.learner.config().ppo.total_timesteps;
         let uses_ppo = self.learner.uses_ppo();
         if uses_ppo && has_signal && budget_left && self.labels_keep_up() {
@@ -307,6 +306,13 @@ impl ExperimentWorker {
         })
     }
 
+    /// Whether PPO has a reward to train on: r̂, or (with presses) Ĥ or the env's reward.
+    fn has_signal(&self) -> bool {
+        self.learner.reward_version() > 0
+            || (self.feedback.wants_presses()
+                && (self.learner.h_version() > 0 || self.config.evaluative.use_env_reward))
+    }
+
     /// What the worker is doing after its last step, or waiting for: the conditions
     /// [`ExperimentWorker::run_once`] decides by, in words.
     pub fn status(&self, outcome: Outcome) -> WorkerStatus {
@@ -329,7 +335,7 @@ impl ExperimentWorker {
                 ),
             );
         }
-        let (pairs, presses) = (self.feedback.wants_pairs(), self.feedback.wants_presses());
+        let pairs = self.feedback.wants_pairs();
         let waiting = match self.feedback {
             FeedbackMode::Evaluative => WaitingForPresses,
             _ => WaitingForLabels,
@@ -364,10 +370,7 @@ impl ExperimentWorker {
                 ),
             );
         }
-        let has_reward = self.learner.reward_version() > 0;
-        let has_signal = has_reward
-            || (presses && (self.learner.h_version() > 0 || self.config.evaluative.use_env_reward));
-        if !has_signal {
+        if !self.has_signal() {
             if pairs && self.learner.pool_len() < self.pool_needed() {
                 return WorkerStatus::new(
                     RollingOut,
