@@ -1133,15 +1133,7 @@ async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainer
     let app = TestApp::spawn().await;
     let patch = |body: Value| {
         let app = &app;
-        async move {
-            app.http
-                .patch(format!("{}/api/v1/experiments/1", app.url))
-                .bearer_auth(ADMIN_TOKEN)
-                .json(&body)
-                .send()
-                .await
-                .unwrap()
-        }
+        async move { app.patch_json("/api/v1/experiments/1", &body).await }
     };
     let changed = patch(json!({"quota": 1, "completion_code": "FIRST-1"})).await;
     assert_eq!(changed.status(), StatusCode::OK);
@@ -1203,13 +1195,8 @@ async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainer
         .unwrap();
     assert_eq!(now["config"]["quota"], 2);
     let missing = app
-        .http
-        .patch(format!("{}/api/v1/experiments/99", app.url))
-        .bearer_auth(ADMIN_TOKEN)
-        .json(&json!({"quota": 3}))
-        .send()
-        .await
-        .unwrap();
+        .patch_json("/api/v1/experiments/99", &json!({"quota": 3}))
+        .await;
     assert_eq!(missing.status(), StatusCode::NOT_FOUND);
 }
 
@@ -1220,13 +1207,11 @@ async fn a_trainer_already_past_a_lowered_quota_completes_on_the_done_page() {
     let task = app.seed_pair(1.0, 5.0).await;
     label(&app, &trainer, task.0, "right").await;
     let changed = app
-        .http
-        .patch(format!("{}/api/v1/experiments/1", app.url))
-        .bearer_auth(ADMIN_TOKEN)
-        .json(&json!({"quota": 1, "completion_code": "LATE-1"}))
-        .send()
-        .await
-        .unwrap();
+        .patch_json(
+            "/api/v1/experiments/1",
+            &json!({"quota": 1, "completion_code": "LATE-1"}),
+        )
+        .await;
     assert_eq!(changed.status(), StatusCode::OK);
     let done = app.get("/done?experiment=1", Some(&trainer)).await;
     assert_eq!(done.status(), StatusCode::OK);
@@ -1301,15 +1286,7 @@ async fn a_finished_experiment_given_more_labels_and_steps_trains_on_to_them() {
 
     let patch = |body: Value| {
         let app = &app;
-        async move {
-            app.http
-                .patch(format!("{}/api/v1/experiments/1", app.url))
-                .bearer_auth(ADMIN_TOKEN)
-                .json(&body)
-                .send()
-                .await
-                .unwrap()
-        }
+        async move { app.patch_json("/api/v1/experiments/1", &body).await }
     };
     // A budget below what is done is refused and changes nothing.
     for (body, named) in [

@@ -69,6 +69,17 @@ impl TestApp {
         req.send().await.expect("request")
     }
 
+    /// PATCHes `body` to `path` as the admin.
+    pub async fn patch_json(&self, path: &str, body: &Value) -> reqwest::Response {
+        self.http
+            .patch(format!("{}{path}", self.url))
+            .bearer_auth(ADMIN_TOKEN)
+            .json(body)
+            .send()
+            .await
+            .expect("request")
+    }
+
     /// POSTs a raw body with an optional Content-Type, for malformed-input tests.
     pub async fn post_raw(
         &self,
