@@ -79,8 +79,9 @@ struct LabelRecord<'a> {
     right_segment_id: i64,
     response_ms: Option<i64>,
     created_at_ms: i64,
-    left_true_return: f64,
-    right_true_return: f64,
+    /// Empty in CSV, null in JSON, where a client's segment came without its true rewards.
+    left_true_return: Option<f64>,
+    right_true_return: Option<f64>,
 }
 
 const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
@@ -116,8 +117,12 @@ impl<'a> LabelRecord<'a> {
             self.right_segment_id.to_string(),
             self.response_ms.map(|m| m.to_string()).unwrap_or_default(),
             self.created_at_ms.to_string(),
-            self.left_true_return.to_string(),
-            self.right_true_return.to_string(),
+            self.left_true_return
+                .map(|r| r.to_string())
+                .unwrap_or_default(),
+            self.right_true_return
+                .map(|r| r.to_string())
+                .unwrap_or_default(),
         ]
         .join(",")
     }

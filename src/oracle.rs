@@ -234,8 +234,14 @@ impl Client {
 
     async fn true_rewards(&self, segment_id: &Value) -> anyhow::Result<Vec<f32>> {
         let segment = self.segment(segment_id).await?;
+        if segment["true_rewards"].is_null() {
+            bail!(
+                "segment {segment_id} has no true rewards to judge it by: a client's upload \
+                 carries them only if its meta sends `true_rewards`, one per frame"
+            );
+        }
         serde_json::from_value(segment["true_rewards"].clone())
-            .context("segment without true rewards")
+            .with_context(|| format!("segment {segment_id}'s true rewards"))
     }
 }
 

@@ -1081,7 +1081,7 @@ async fn the_store_pages_labels_with_the_true_returns_of_both_segments() {
     assert_eq!(rows[0].env_id, "cartpole");
     assert_eq!(
         (rows[0].left_true_return, rows[0].right_true_return),
-        (3.0, 8.0)
+        (Some(3.0), Some(8.0))
     );
 }
 

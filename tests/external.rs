@@ -270,6 +270,23 @@ async fn bad_uploads_get_clear_4xx_and_store_nothing() {
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
     assert!(message.contains("one row per frame"), "{message}");
 
+    for (meta, says) in [
+        (
+            json!({"observations": [[1.0, 2.0], [1.0], [1.0, 2.0], [1.0, 2.0]]}),
+            "row 1 has 1",
+        ),
+        (json!({"actions": [[], [], [], []]}), "must not be empty"),
+        (
+            json!({"true_rewards": [1.0, 2.0]}),
+            "one number per frame (4)",
+        ),
+    ] {
+        let (status, message) =
+            error(upload(&app, id, ADMIN_TOKEN, &gif(4, 16), Some(&meta)).await).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{meta}");
+        assert!(message.contains(says), "{meta}: {message}");
+    }
+
     let (status, message) = error(
         upload(
             &app,
@@ -757,5 +774,325 @@ async fn past_its_disk_budget_the_clip_cache_drops_drawable_clips_and_never_an_u
             bytes,
             "drawn again byte for byte"
         );
+    }
+}
+
+/// Queues the pair `left`–`right` of `experiment`: the status and the answer.
+async fn queue_pair(
+    app: &TestApp,
+    experiment: i64,
+    left: i64,
+    right: i64,
+    priority: Option<f64>,
+) -> (StatusCode, Value) {
+    let mut body = json!({"left_segment_id": left, "right_segment_id": right});
+    if let Some(p) = priority {
+        body["priority"] = p.into();
+    }
+    let response = app
+        .post_json(
+            &format!("/api/v1/experiments/{experiment}/pairs"),
+            Some(ADMIN_TOKEN),
+            &body,
+        )
+        .await;
+    (response.status(), response.json().await.unwrap())
+}
+
+/// Uploads a 4-frame GIF with `meta`; its segment id.
+async fn upload_segment(app: &TestApp, experiment: i64, meta: Value) -> i64 {
+    let response = upload(app, experiment, ADMIN_TOKEN, &gif(4, 16), Some(&meta)).await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let body: Value = response.json().await.unwrap();
+    body["segment_id"].as_i64().expect("segment id")
+}
+
+#[tokio::test]
+async fn a_pair_queued_again_is_the_same_task_so_a_retried_request_asks_nobody_twice() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(
+        &app,
+        "retrying",
+        json!({"pairing": "client", "redundancy": 1}),
+    )
+    .await;
+    let mut s = Vec::new();
+    for i in 0..4 {
+        s.push(upload_segment(&app, id, json!({"client_ref": format!("s{i}")})).await);
+    }
+    let (status, first) = queue_pair(&app, id, s[0], s[1], Some(1.0)).await;
+    assert_eq!(status, StatusCode::CREATED);
+    assert_eq!(first["created"], true);
+    let (status, other) = queue_pair(&app, id, s[2], s[3], Some(2.0)).await;
+    assert_eq!(status, StatusCode::CREATED);
+
+    // The same two segments, in the other order and with a new priority: the same task.
+    let (status, again) = queue_pair(&app, id, s[1], s[0], Some(5.0)).await;
+    assert_eq!(status, StatusCode::OK, "{again}");
+    assert_eq!(again["created"], false);
+    assert_eq!(again["task_id"], first["task_id"]);
+    let (status, unchanged) = queue_pair(&app, id, s[0], s[1], None).await;
+    assert_eq!(
+        (status, &unchanged["task_id"]),
+        (StatusCode::OK, &first["task_id"])
+    );
+
+    let trainer = app.new_trainer("t").await;
+    let mut handed = Vec::new();
+    loop {
+        let response = app
+            .get(
+                &format!("/api/v1/tasks/next?experiment={id}"),
+                Some(&trainer),
+            )
+            .await;
+        if response.status() == StatusCode::NO_CONTENT {
+            break;
+        }
+        let task: Value = response.json().await.unwrap();
+        let labelled = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                Some(&trainer),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+        handed.push(task["id"].clone());
+        assert!(handed.len() <= 2, "a pair was handed out twice: {handed:?}");
+    }
+    assert_eq!(
+        handed,
+        vec![first["task_id"].clone(), other["task_id"].clone()],
+        "the second request raised the first pair's priority above the other's, and made no copy"
+    );
+}
+
+#[tokio::test]
+async fn true_returns_are_null_for_client_segments_unless_the_client_sends_true_rewards() {
+    let app = TestApp::spawn().await;
+    let id =
+        external_experiment(&app, "truth", json!({"pairing": "client", "redundancy": 1})).await;
+    let unknown = upload_segment(&app, id, json!({})).await;
+    let known = upload_segment(&app, id, json!({"true_rewards": [1.0, 0.5, 0.5, 2.0]})).await;
+    let (_, task) = queue_pair(&app, id, unknown, known, None).await;
+    let task = task["task_id"].as_i64().unwrap();
+
+    let segment = |s: i64| {
+        let app = &app;
+        async move {
+            app.get(&format!("/api/v1/segments/{s}"), Some(ADMIN_TOKEN))
+                .await
+                .json::<Value>()
+                .await
+                .unwrap()
+        }
+    };
+    let (a, b) = (segment(unknown).await, segment(known).await);
+    assert_eq!(a["true_return"], Value::Null, "{a}");
+    assert_eq!(a["true_rewards"], Value::Null);
+    assert_eq!(b["true_return"], 4.0);
+    assert_eq!(b["true_rewards"], json!([1.0, 0.5, 0.5, 2.0]));
+
+    let truth: Value = app
+        .get(&format!("/api/v1/tasks/{task}/truth"), Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let mut returns = [truth["left_return"].clone(), truth["right_return"].clone()];
+    returns.sort_by_key(|r| r.is_null());
+    assert_eq!(returns, [json!(4.0), Value::Null], "{truth}");
+
+    let trainer = app.new_trainer("t").await;
+    let labelled = app
+        .post_json(
+            &format!("/api/v1/tasks/{task}/label"),
+            Some(&trainer),
+            &json!({"choice": "right"}),
+        )
+        .await;
+    assert_eq!(labelled.status(), StatusCode::CREATED);
+    let labels: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/labels"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let label = &labels["labels"][0];
+    let side = |s: i64| {
+        if label["left_segment_id"] == s {
+            label["left_true_return"].clone()
+        } else {
+            label["right_true_return"].clone()
+        }
+    };
+    assert_eq!(
+        (side(unknown), side(known)),
+        (Value::Null, json!(4.0)),
+        "{label}"
+    );
+
+    let mut csv = Vec::new();
+    clicker::export::write_labels(
+        app.store(),
+        clicker::domain::ExperimentId(id),
+        clicker::export::ExportFormat::Csv,
+        100,
+        &mut csv,
+    )
+    .await
+    .unwrap();
+    let csv = String::from_utf8(csv).unwrap();
+    let row = csv.lines().nth(1).expect("one label");
+    let cells: Vec<&str> = row.split(',').collect();
+    let (left, right) = (cells[10], cells[11]);
+    assert!(
+        (left.is_empty() && right == "4") || (left == "4" && right.is_empty()),
+        "an unknown true return is an empty cell, not 0: {row}"
+    );
+
+    let clips: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/clips"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let returns: Vec<&Value> = clips["clips"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| &c["true_return"])
+        .collect();
+    assert_eq!(returns, [&json!(4.0), &Value::Null], "{clips}");
+}
+
+#[tokio::test]
+async fn the_clips_api_names_each_uploads_own_files_and_a_gif_only_where_there_is_one() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "formats", json!({"pairing": "client"})).await;
+    let gif_segment = upload_segment(&app, id, json!({})).await;
+    let strip = upload(
+        &app,
+        id,
+        ADMIN_TOKEN,
+        &filmstrip(2, 2, 32, 24),
+        Some(&json!({"frames": 4, "columns": 2, "fps": 10.0})),
+    )
+    .await;
+    assert_eq!(strip.status(), StatusCode::CREATED);
+    let video = upload(
+        &app,
+        id,
+        ADMIN_TOKEN,
+        include_bytes!("fixtures/bars.webm"),
+        Some(&json!({"frames": 10, "fps": 10.0, "width": 64, "height": 48})),
+    )
+    .await;
+    assert_eq!(video.status(), StatusCode::CREATED);
+    let video: Value = video.json().await.unwrap();
+
+    let clips: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/clips"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let clips = clips["clips"].as_array().unwrap();
+    assert_eq!(clips.len(), 3);
+    for clip in clips {
+        let url = clip["url"].as_str().unwrap();
+        assert_eq!(app.get(url, None).await.status(), StatusCode::OK, "{clip}");
+        match clip["gif_url"].as_str() {
+            Some(gif) => {
+                assert_eq!(clip["segment_id"], gif_segment, "{clip}");
+                assert_eq!(app.get(gif, None).await.status(), StatusCode::OK);
+            }
+            None => assert_ne!(clip["segment_id"], gif_segment, "{clip}"),
+        }
+    }
+    let served: Value = app
+        .get(
+            &format!("/api/v1/segments/{}", video["segment_id"]),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        served["clip_url"], video["clip_url"],
+        "the video, not a .png"
+    );
+}
+
+#[tokio::test]
+async fn the_pair_oracle_labels_a_clients_pairs_by_the_true_rewards_it_sent() {
+    use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
+    let app = TestApp::spawn().await;
+    let id = external_experiment(
+        &app,
+        "tested-integration",
+        json!({"pairing": "client", "redundancy": 1, "total_labels": 3}),
+    )
+    .await;
+    let mut s = Vec::new();
+    for reward in [0.0, 1.0, 2.0, 3.0] {
+        s.push(upload_segment(&app, id, json!({"true_rewards": vec![reward; 4]})).await);
+    }
+    for (left, right) in [(s[0], s[1]), (s[3], s[2]), (s[1], s[3])] {
+        let (status, _) = queue_pair(&app, id, left, right, None).await;
+        assert_eq!(status, StatusCode::CREATED);
+    }
+    let options = OracleOptions {
+        url: app.url.clone(),
+        admin_token: ADMIN_TOKEN.into(),
+        teacher: OracleTeacher::parse("oracle").expect("teacher"),
+        experiment: Some(id),
+        max_labels: Some(3),
+        idle_timeout: None,
+        delay: std::time::Duration::ZERO,
+        seed: 0,
+        expert: None,
+        spill: false,
+        real_time: false,
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let report = tokio::time::timeout(
+        std::time::Duration::from_secs(20),
+        run_oracle(options, stop),
+    )
+    .await
+    .expect("the oracle stops by itself")
+    .expect("the oracle runs");
+    let OracleReport::Pairs(report) = report else {
+        panic!("a pair teacher reports pairs: {report:?}");
+    };
+    assert_eq!(report.labels, 3);
+    let labels: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/labels"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    for label in labels["labels"].as_array().unwrap() {
+        let (l, r) = (
+            label["left_true_return"].as_f64().unwrap(),
+            label["right_true_return"].as_f64().unwrap(),
+        );
+        let wanted = if l > r { "left" } else { "right" };
+        assert_eq!(label["choice"], wanted, "{label}");
     }
 }

@@ -285,22 +285,24 @@ async fn the_worker_makes_gold_from_pairs_whose_true_returns_differ_widely() {
     let gold = store.count_gold_tasks(EXPERIMENT).await.unwrap();
     assert!((1..=6).contains(&gold), "{gold} gold tasks");
     let segments = store.sample_segments(EXPERIMENT, 400).await.unwrap();
-    let (lo, hi) = segments.iter().fold((f64::MAX, f64::MIN), |(lo, hi), s| {
-        (lo.min(s.true_return), hi.max(s.true_return))
-    });
+    let (lo, hi) = segments
+        .iter()
+        .map(|s| s.true_return.expect("a simulated segment's true return"))
+        .fold((f64::MAX, f64::MIN), |(lo, hi), r| (lo.min(r), hi.max(r)));
     for id in 1..=store.count_tasks(EXPERIMENT).await.unwrap() {
         let task = clicker::domain::TaskId(id);
         let Some(answer) = store.gold_answer(task).await.unwrap() else {
             continue;
         };
         let truth = store.task_truth(task).await.unwrap().unwrap();
-        let better = if truth.left_return > truth.right_return {
+        let (left, right) = (truth.left_return.unwrap(), truth.right_return.unwrap());
+        let better = if left > right {
             clicker::domain::Choice::Left
         } else {
             clicker::domain::Choice::Right
         };
         assert_eq!(answer, better, "gold answers follow the true return");
-        let gap = (truth.left_return - truth.right_return).abs();
+        let gap = (left - right).abs();
         assert!(
             gap >= 0.5 * (hi - lo) - 1e-9,
             "gap {gap} of range {}",

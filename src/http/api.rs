@@ -333,8 +333,9 @@ async fn submit_label(
 struct TaskTruthJson {
     #[schema(value_type = i64)]
     task_id: TaskId,
-    left_return: f64,
-    right_return: f64,
+    /// Null for a client's segment uploaded without its true rewards.
+    left_return: Option<f64>,
+    right_return: Option<f64>,
 }
 
 /// The hidden true returns of a task's two segments (admin only).
@@ -374,8 +375,9 @@ struct SegmentJson {
     env: String,
     policy_version: i64,
     length: i64,
-    true_return: f64,
-    /// The hidden reward of each step, if the segment kept them.
+    /// Null for a client's segment uploaded without its true rewards.
+    true_return: Option<f64>,
+    /// The hidden reward of each step, if the segment kept them (a client's, if it sent them).
     #[schema(value_type = Option<Vec<f64>>)]
     true_rewards: Option<Value>,
     /// The observation each step's action was taken in, if the segment kept them (a simulated
@@ -420,8 +422,21 @@ async fn segment(
         true_rewards: data.get("true_rewards").cloned(),
         observations: data.get("observations").cloned(),
         actions: data.get("actions").cloned(),
-        clip_url: format!("/clips/{}.png", row.clip_key),
+        clip_url: format!(
+            "/clips/{}.{}",
+            row.clip_key,
+            clip_format(&row.clip_meta_json)
+        ),
     }))
+}
+
+/// The extension of a segment's player file: `png` (a filmstrip) unless a client uploaded a
+/// video, whose format its clip layout names.
+fn clip_format(clip_meta_json: &str) -> String {
+    serde_json::from_str::<Value>(clip_meta_json)
+        .ok()
+        .and_then(|meta| meta.get("format")?.as_str().map(str::to_string))
+        .unwrap_or_else(|| "png".to_string())
 }
 
 /// An experiment as the API shows it; the `admin` fields only to the admin.

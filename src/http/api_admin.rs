@@ -212,8 +212,9 @@ pub struct LabelJson {
     pub response_ms: Option<i64>,
     pub created_at_ms: i64,
     /// Hidden true return of the left segment (admins only, as is this route).
-    pub left_true_return: f64,
-    pub right_true_return: f64,
+    /// Null where a client's segment came without its true rewards.
+    pub left_true_return: Option<f64>,
+    pub right_true_return: Option<f64>,
 }
 
 impl From<&LabelDetail> for LabelJson {
@@ -687,9 +688,12 @@ struct ClipsQuery {
 struct ClipSummaryJson {
     segment_id: i64,
     policy_version: i64,
-    true_return: f64,
+    /// Null for a client's segment uploaded without its true rewards.
+    true_return: Option<f64>,
+    /// The player's file: a filmstrip PNG, or a client's uploaded video.
     url: String,
-    gif_url: String,
+    /// A GIF to download; null for a client's PNG filmstrip or video upload.
+    gif_url: Option<String>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -727,12 +731,15 @@ async fn experiment_clips(
         .newest_policy_clips(id, limit)
         .await?
         .into_iter()
-        .map(|c| ClipSummaryJson {
-            segment_id: c.segment_id.0,
-            policy_version: c.policy_version,
-            true_return: c.true_return,
-            url: format!("/clips/{}.png", c.clip_key),
-            gif_url: format!("/clips/{}.gif", c.clip_key),
+        .map(|c| {
+            let urls = super::clips::clip_urls(&state, &c);
+            ClipSummaryJson {
+                segment_id: c.segment_id.0,
+                policy_version: c.policy_version,
+                true_return: c.true_return,
+                url: urls.player,
+                gif_url: urls.gif,
+            }
         })
         .collect();
     Ok(Json(LatestClips { clips }))

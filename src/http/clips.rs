@@ -2,6 +2,7 @@
 
 use super::{AppError, AppState};
 use crate::render;
+use crate::store::ClipSummary;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -10,6 +11,27 @@ use axum::Router;
 
 pub fn router() -> Router<AppState> {
     Router::new().route("/clips/{file}", get(clip_file))
+}
+
+/// Where a stored segment's clip can be fetched.
+pub(super) struct ClipUrls {
+    /// The player's file: a filmstrip PNG, or a client's video.
+    pub player: String,
+    /// A GIF of it: always for built-in environments (drawn again if evicted); for a
+    /// client's upload only if it sent a GIF.
+    pub gif: Option<String>,
+    /// The player's file is a video (for a `<video>` element rather than an `<img>`).
+    pub video: bool,
+}
+
+pub(super) fn clip_urls(state: &AppState, clip: &ClipSummary) -> ClipUrls {
+    let key = &clip.clip_key;
+    let has_gif = !clip.uploaded || state.clips.exists(key, "gif");
+    ClipUrls {
+        player: format!("/clips/{key}.{}", clip.player_format),
+        gif: has_gif.then(|| format!("/clips/{key}.gif")),
+        video: matches!(clip.player_format.as_str(), "webm" | "mp4"),
+    }
 }
 
 fn valid_key(key: &str) -> bool {

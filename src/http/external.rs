@@ -47,6 +47,11 @@ pub struct SegmentMeta {
     observations: Vec<Vec<f32>>,
     #[serde(default)]
     actions: Vec<Vec<f32>>,
+    /// The reward of each step in the client's own terms, one per frame, if it knows them:
+    /// labels then carry the segments' true returns (their sums), and `clicker oracle` can
+    /// label its pairs. Left out, true returns read null.
+    #[serde(default)]
+    true_rewards: Vec<f32>,
     /// Pair with this earlier segment (its id) right away, instead of the experiment's
     /// pairing rule.
     pair_with: Option<i64>,
@@ -166,13 +171,40 @@ fn check_meta(meta: &SegmentMeta, frames: u32) -> Result<(), AppError> {
                 "{what} must be finite numbers"
             )));
         }
+        if let Some(first) = rows.first() {
+            if first.is_empty() {
+                return Err(AppError::Unprocessable(format!(
+                    "{what} rows must not be empty"
+                )));
+            }
+            if let Some(step) = rows.iter().position(|r| r.len() != first.len()) {
+                return Err(AppError::Unprocessable(format!(
+                    "{what} rows must all be as long as the first ({}); row {step} has {}",
+                    first.len(),
+                    rows[step].len()
+                )));
+            }
+        }
+    }
+    let rewards = &meta.true_rewards;
+    if !rewards.is_empty() && rewards.len() != frames as usize {
+        return Err(AppError::Unprocessable(format!(
+            "true_rewards must have one number per frame ({frames}); got {}",
+            rewards.len()
+        )));
+    }
+    if rewards.iter().any(|x| !x.is_finite()) {
+        return Err(AppError::Unprocessable(
+            "true_rewards must be finite numbers".into(),
+        ));
     }
     let numbers: usize = meta
         .observations
         .iter()
         .chain(&meta.actions)
         .map(Vec::len)
-        .sum();
+        .sum::<usize>()
+        + meta.true_rewards.len();
     if numbers > MAX_SEGMENT_NUMBERS {
         return Err(AppError::PayloadTooLarge(format!(
             "observations and actions hold {numbers} numbers; at most {MAX_SEGMENT_NUMBERS}"
@@ -271,7 +303,11 @@ fn store_clip_files(
         state.clips.write(key, "gif", gif).map_err(cannot)?;
     }
     let meta = &upload.meta;
-    let data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
+    let mut data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
+    let true_return = (!meta.true_rewards.is_empty()).then(|| {
+        data["true_rewards"] = meta.true_rewards.clone().into();
+        meta.true_rewards.iter().map(|&r| f64::from(r)).sum()
+    });
     // The player's `format` rides along in the layout: "png" draws tiles, a video seeks.
     let mut clip_meta = serde_json::to_value(clip.meta)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
@@ -280,6 +316,7 @@ fn store_clip_files(
         client_ref: meta.client_ref.clone(),
         length: clip.meta.frames as i64,
         data_json: data.to_string(),
+        true_return,
         clip_key: key.clone(),
         clip_meta_json: clip_meta.to_string(),
     })
@@ -492,6 +529,9 @@ pub struct PairRequest {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct QueuedPair {
     task_id: i64,
+    /// False when the experiment already had this pair (in either order): `task_id` is
+    /// that task, and a retried request queues nothing twice.
+    created: bool,
 }
 
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/pairs", tag = "admin",
@@ -500,6 +540,7 @@ pub struct QueuedPair {
     security(("bearer" = [])),
     responses(
         (status = 201, description = "The pair is queued for trainers", body = QueuedPair),
+        (status = 200, description = "The pair was queued before (in either order): its task, with the priority given", body = QueuedPair),
         (status = 403, description = "Not the admin token", body = ErrorBody),
         (status = 404, description = "No such experiment or segment in it", body = ErrorBody),
         (status = 409, description = "Not an external experiment, not running, or a segment a watch clip plays", body = ErrorBody),
@@ -518,8 +559,7 @@ async fn queue_pair(
             "a pair needs two different segments".into(),
         ));
     }
-    let priority = body.priority.unwrap_or(0.0);
-    if !priority.is_finite() {
+    if body.priority.is_some_and(|p| !p.is_finite()) {
         return Err(AppError::Unprocessable(
             "priority must be a finite number".into(),
         ));
@@ -527,9 +567,18 @@ async fn queue_pair(
     let left = pair_segment_of(&state, id, body.left_segment_id).await?;
     let right = pair_segment_of(&state, id, body.right_segment_id).await?;
     let config = super::crowd::experiment_config(&row);
-    let task: TaskId = state
+    let (task, created): (TaskId, bool) = state
         .store
-        .insert_pair_task(id, left, right, priority, config.redundancy)
+        .queue_client_pair(id, left, right, body.priority, config.redundancy)
         .await?;
-    Ok((StatusCode::CREATED, Json(QueuedPair { task_id: task.0 })).into_response())
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    let body = QueuedPair {
+        task_id: task.0,
+        created,
+    };
+    Ok((status, Json(body)).into_response())
 }

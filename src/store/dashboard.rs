@@ -17,7 +17,12 @@ pub struct ClipSummary {
     pub segment_id: SegmentId,
     pub policy_version: i64,
     pub clip_key: String,
-    pub true_return: f64,
+    /// The player's file: `png` (a filmstrip), or `webm` / `mp4` for a client's video.
+    pub player_format: String,
+    /// Uploaded by a client: its files exist only as sent (a GIF only if it sent one).
+    pub uploaded: bool,
+    /// None for a client's segment uploaded without its true rewards.
+    pub true_return: Option<f64>,
 }
 
 impl Store {
@@ -100,8 +105,9 @@ impl Store {
         experiment: ExperimentId,
         limit: i64,
     ) -> Result<Vec<ClipSummary>, StoreError> {
-        let rows: Vec<(i64, i64, String, f64)> = sqlx::query_as(
-            "SELECT id, policy_version, clip_key, true_return FROM segments
+        let rows: Vec<(i64, i64, String, String, bool, Option<f64>)> = sqlx::query_as(
+            "SELECT id, policy_version, clip_key, COALESCE(clip_meta ->> 'format', 'png'),
+             source = 'client', CASE WHEN true_return_known THEN true_return END FROM segments
              WHERE experiment_id = ? ORDER BY policy_version DESC, id DESC LIMIT ?",
         )
         .bind(experiment.0)
@@ -110,12 +116,18 @@ impl Store {
         .await?;
         Ok(rows
             .into_iter()
-            .map(|(id, policy_version, clip_key, true_return)| ClipSummary {
-                segment_id: SegmentId(id),
-                policy_version,
-                clip_key,
-                true_return,
-            })
+            .map(
+                |(id, policy_version, clip_key, player_format, uploaded, true_return)| {
+                    ClipSummary {
+                        segment_id: SegmentId(id),
+                        policy_version,
+                        clip_key,
+                        player_format,
+                        uploaded,
+                        true_return,
+                    }
+                },
+            )
             .collect())
     }
 }

@@ -60,8 +60,9 @@ type LabelTuple = (i64, i64, i64, String, i64, i64, Option<i64>, i64);
 pub struct LabelDetail {
     pub label: LabelRow,
     pub env_id: String,
-    pub left_true_return: f64,
-    pub right_true_return: f64,
+    /// None where a client's segment came without its true rewards.
+    pub left_true_return: Option<f64>,
+    pub right_true_return: Option<f64>,
 }
 
 /// A label tuple, then env id, left true return, right true return.
@@ -75,8 +76,8 @@ type LabelDetailTuple = (
     Option<i64>,
     i64,
     String,
-    f64,
-    f64,
+    Option<f64>,
+    Option<f64>,
 );
 
 fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
@@ -138,7 +139,9 @@ impl Store {
     ) -> Result<Vec<LabelDetail>, StoreError> {
         let rows: Vec<LabelDetailTuple> = sqlx::query_as(
             "SELECT l.id, l.task_id, l.trainer_id, l.choice, t.left_segment_id, t.right_segment_id,
-             l.response_ms, l.created_at, e.env_id, ls.true_return, rs.true_return
+             l.response_ms, l.created_at, e.env_id,
+             CASE WHEN ls.true_return_known THEN ls.true_return END,
+             CASE WHEN rs.true_return_known THEN rs.true_return END
              FROM labels l JOIN tasks t ON t.id = l.task_id
              JOIN experiments e ON e.id = l.experiment_id
              JOIN segments ls ON ls.id = t.left_segment_id

@@ -24,15 +24,26 @@ pub struct SegmentRow {
     pub policy_version: i64,
     pub length: i64,
     pub data_json: String,
-    pub true_return: f64,
+    /// None for a client's segment uploaded without its per-step rewards.
+    pub true_return: Option<f64>,
     pub clip_key: String,
     pub clip_meta_json: String,
 }
 
-type Row = (i64, i64, String, i64, i64, String, f64, String, String);
+type Row = (
+    i64,
+    i64,
+    String,
+    i64,
+    i64,
+    String,
+    Option<f64>,
+    String,
+    String,
+);
 
 const SELECT: &str = "SELECT s.id, s.experiment_id, e.env_id, s.policy_version, s.length, s.data, \
-                      s.true_return, s.clip_key, s.clip_meta \
+                      CASE WHEN s.true_return_known THEN s.true_return END, s.clip_key, s.clip_meta \
                       FROM segments s JOIN experiments e ON e.id = s.experiment_id";
 
 fn from_row(r: Row) -> SegmentRow {
@@ -55,8 +66,10 @@ pub struct NewClientSegment {
     /// The client's own name for it, if it gave one (unique per experiment).
     pub client_ref: Option<String>,
     pub length: i64,
-    /// JSON: the observations and actions the client sent (possibly none).
+    /// JSON: the observations, actions and true rewards the client sent (possibly none).
     pub data_json: String,
+    /// The sum of the true rewards the client sent, if it sent them.
+    pub true_return: Option<f64>,
     pub clip_key: String,
     pub clip_meta_json: String,
 }
@@ -70,12 +83,15 @@ pub(super) async fn insert_client_segment_on<'e>(
 ) -> Result<SegmentId, StoreError> {
     let id: i64 = sqlx::query_scalar(
         "INSERT INTO segments (experiment_id, policy_version, env_seed, start_step, length,
-         data, true_return, clip_key, clip_meta, created_at, source, client_ref)
-         VALUES (?, 0, 0, 0, ?, ?, 0, ?, ?, ?, 'client', ?) RETURNING id",
+         data, true_return, true_return_known, clip_key, clip_meta, created_at, source,
+         client_ref)
+         VALUES (?, 0, 0, 0, ?, ?, ?, ?, ?, ?, ?, 'client', ?) RETURNING id",
     )
     .bind(experiment.0)
     .bind(s.length)
     .bind(&s.data_json)
+    .bind(s.true_return.unwrap_or(0.0))
+    .bind(s.true_return.is_some())
     .bind(&s.clip_key)
     .bind(&s.clip_meta_json)
     .bind(now)

@@ -22,8 +22,9 @@ pub struct TaskRow {
 /// The hidden true returns of a pair's two segments (admin only).
 #[derive(Debug, Clone)]
 pub struct TaskTruth {
-    pub left_return: f64,
-    pub right_return: f64,
+    /// None for a client's segment uploaded without its true rewards.
+    pub left_return: Option<f64>,
+    pub right_return: Option<f64>,
 }
 
 type Row = (i64, i64, String, i64, i64, i64, i64);
@@ -60,6 +61,63 @@ impl Store {
             })
             .await
             .map(TaskId)
+    }
+
+    /// Queues a pair a client asked for, unless the experiment has a task for the same two
+    /// segments already (in either order): then that one, its priority set to `priority`
+    /// if one is given. Whether a task was made. One transaction, so a client's retried
+    /// request never queues the pair twice.
+    pub async fn queue_client_pair(
+        &self,
+        experiment: ExperimentId,
+        left: SegmentId,
+        right: SegmentId,
+        priority: Option<f64>,
+        redundancy: i64,
+    ) -> Result<(TaskId, bool), StoreError> {
+        let _write = self.write_gate().await;
+        let mut tx = self.pool().begin().await?;
+        let existing: Option<i64> = sqlx::query_scalar(
+            "SELECT id FROM tasks WHERE experiment_id = ?1 AND kind = 'pair'
+             AND ((left_segment_id = ?2 AND right_segment_id = ?3)
+               OR (left_segment_id = ?3 AND right_segment_id = ?2))
+             ORDER BY id LIMIT 1",
+        )
+        .bind(experiment.0)
+        .bind(left.0)
+        .bind(right.0)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let queued = match existing {
+            Some(id) => {
+                if let Some(p) = priority {
+                    sqlx::query("UPDATE tasks SET priority = ? WHERE id = ?")
+                        .bind(p)
+                        .bind(id)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                (TaskId(id), false)
+            }
+            None => {
+                let id: i64 = sqlx::query_scalar(
+                    "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id,
+                     priority, redundancy, created_at)
+                     VALUES (?, 'pair', ?, ?, ?, ?, ?) RETURNING id",
+                )
+                .bind(experiment.0)
+                .bind(left.0)
+                .bind(right.0)
+                .bind(priority.unwrap_or(0.0))
+                .bind(redundancy)
+                .bind(now_ms())
+                .fetch_one(&mut *tx)
+                .await?;
+                (TaskId(id), true)
+            }
+        };
+        tx.commit().await?;
+        Ok(queued)
     }
 
     /// Leases the next task to `trainer` for `ttl_ms`, in one atomic statement.
@@ -236,8 +294,9 @@ impl Store {
     }
 
     pub async fn task_truth(&self, id: TaskId) -> Result<Option<TaskTruth>, StoreError> {
-        let row: Option<(f64, f64)> = sqlx::query_as(
-            "SELECT l.true_return, r.true_return FROM tasks t
+        let row: Option<(Option<f64>, Option<f64>)> = sqlx::query_as(
+            "SELECT CASE WHEN l.true_return_known THEN l.true_return END,
+             CASE WHEN r.true_return_known THEN r.true_return END FROM tasks t
              JOIN segments l ON l.id = t.left_segment_id
              JOIN segments r ON r.id = t.right_segment_id WHERE t.id = ?",
         )

@@ -786,7 +786,7 @@ impl ExperimentWorker {
             block_on(&self.ctx, store.sample_segments(self.id, 400))?
                 .into_iter()
                 .filter(|s| !used.contains(&s.id))
-                .map(|s| (s.id, s.true_return))
+                .filter_map(|s| Some((s.id, s.true_return?)))
                 .collect();
         candidates.sort_by(|a, b| a.1.total_cmp(&b.1));
         let (Some(lowest), Some(highest)) = (candidates.first(), candidates.last()) else {

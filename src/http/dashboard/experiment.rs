@@ -60,7 +60,9 @@ const ORANGE: &str = "#c2571a";
 const GREEN: &str = "#2e7d32";
 
 struct ClipView {
+    /// A GIF where there is one, else the player's file (a filmstrip or a video).
     url: String,
+    video: bool,
     caption: String,
 }
 
@@ -688,19 +690,26 @@ async fn live_view(
         .newest_policy_clips(id, CLIPS_SHOWN)
         .await?
         .into_iter()
-        .map(|c| ClipView {
-            url: format!("/clips/{}.gif", c.clip_key),
-            caption: if tamer_alone {
-                format!(
-                    "acting on Ĥ (TAMER), segment {}: true return {:.1}",
-                    c.segment_id, c.true_return
-                )
-            } else {
-                format!(
-                    "policy v{}, segment {}: true return {:.1}",
-                    c.policy_version, c.segment_id, c.true_return
-                )
-            },
+        .map(|c| {
+            let urls = crate::http::clips::clip_urls(state, &c);
+            ClipView {
+                video: urls.gif.is_none() && urls.video,
+                url: urls.gif.unwrap_or(urls.player),
+                caption: if tamer_alone {
+                    format!(
+                        "acting on Ĥ (TAMER), segment {}: true return {}",
+                        c.segment_id,
+                        true_return_text(c.true_return)
+                    )
+                } else {
+                    format!(
+                        "policy v{}, segment {}: true return {}",
+                        c.policy_version,
+                        c.segment_id,
+                        true_return_text(c.true_return)
+                    )
+                },
+            }
         })
         .collect();
     let trainer_stats = store.trainer_stats(id).await?;
@@ -743,6 +752,11 @@ async fn live_view(
 }
 
 /// The live part of the experiment page alone, for its script to put in place.
+/// A clip caption's true return: unknown for a client's segment sent without true rewards.
+fn true_return_text(true_return: Option<f64>) -> String {
+    true_return.map_or_else(|| "not sent".to_string(), |r| format!("{r:.1}"))
+}
+
 async fn live(
     State(state): State<AppState>,
     admin: AdminPage,
