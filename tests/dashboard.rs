@@ -934,3 +934,85 @@ async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all
         .await;
     assert_ne!(anonymous.status(), StatusCode::OK);
 }
+
+#[tokio::test]
+async fn an_external_experiments_page_shows_its_uploads_and_nothing_of_a_worker_it_has_not() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let created: serde_json::Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &serde_json::json!({"name": "robot", "env": "external", "config": {"pairing": "client"}}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_i64().unwrap();
+    let meta = serde_json::json!({"true_rewards": [1.0, 1.0, 1.0, 0.5]});
+    for meta in [None, Some(&meta)] {
+        let uploaded = app
+            .upload_clip(id, "segments", ADMIN_TOKEN, &common::gif(4, 16), meta)
+            .await;
+        assert_eq!(uploaded.status(), StatusCode::CREATED);
+    }
+    let body = app
+        .get_page(&format!("/admin/experiments/{id}"), Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(body.contains("none: your client trains"), "{body}");
+    assert!(body.contains("Latest uploads"), "{body}");
+    assert!(body.contains("true return 3.5"), "{body}");
+    assert!(body.contains("true return not sent"), "{body}");
+    for absent in [
+        "Env steps",
+        "Reward model",
+        "Reward-hacking alarm",
+        "Total timesteps",
+        "stopped",
+    ] {
+        assert!(
+            !body.contains(absent),
+            "{absent:?} on an external experiment's page"
+        );
+    }
+    let overview = app
+        .get_page("/admin/live", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    let row = overview
+        .split("<tr>")
+        .find(|r| r.contains(">robot</a>"))
+        .expect("the overview lists it");
+    assert!(
+        !row.contains(">v0<"),
+        "no policy or reward model of ours: {row}"
+    );
+    assert!(
+        overview.contains(">v0<"),
+        "the default experiment's versions"
+    );
+    // A built-in experiment's page still has them all.
+    let builtin = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    for present in [
+        "Env steps",
+        "Reward model",
+        "Reward-hacking alarm",
+        "Total timesteps",
+    ] {
+        assert!(
+            builtin.contains(present),
+            "{present:?} missing on a built-in experiment's page"
+        );
+    }
+}

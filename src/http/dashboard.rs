@@ -263,8 +263,9 @@ struct ExperimentCard {
     labels_last_hour: i64,
     open_tasks: i64,
     leases: i64,
-    policy_version: i64,
-    reward_version: i64,
+    /// "v3", or "—" for an external experiment (its client trains).
+    policy_version: String,
+    reward_version: String,
     mean_true_return: String,
     spark: Svg,
 }
@@ -442,6 +443,15 @@ fn number<T: std::str::FromStr>(raw: &str, field: &str) -> Result<Option<T>, App
     })
 }
 
+/// A model's version for the overview: "—" where the client trains its own (external).
+fn version_text(row: &ExperimentRow, version: i64) -> String {
+    if row.env_id == EXTERNAL_ENV {
+        "—".to_string()
+    } else {
+        format!("v{version}")
+    }
+}
+
 async fn experiment_card(
     state: &AppState,
     row: &ExperimentRow,
@@ -472,8 +482,8 @@ async fn experiment_card(
         labels_last_hour: store.count_labels_since(row.id, now - hour).await?,
         open_tasks: store.count_open_tasks(row.id).await?,
         leases: store.count_live_leases(row.id, now).await?,
-        policy_version: row.policy_version,
-        reward_version: row.reward_model_version,
+        policy_version: version_text(row, row.policy_version),
+        reward_version: version_text(row, row.reward_model_version),
         mean_true_return,
         spark: plot::sparkline(
             &format!(

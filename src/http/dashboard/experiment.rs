@@ -225,6 +225,8 @@ struct ExperimentPage {
     watches: bool,
     /// What `total_labels` counts: "labels", or "presses" in an evaluative experiment.
     budget_unit: &'static str,
+    /// The client trains its own policy: no PPO budget to set.
+    external: bool,
 }
 
 /// The part of the experiment page that changes while it runs: the figures, plots, clips
@@ -262,6 +264,8 @@ struct ExperimentLive {
     trainers_total: String,
     trainers_hidden: usize,
     takes_presses: bool,
+    /// The client runs the environment and trains: no worker, policy or models here.
+    external: bool,
 }
 
 fn experiment_id(raw: &str) -> Result<ExperimentId, AppError> {
@@ -660,6 +664,7 @@ async fn experiment_page(
         settings: settings.unwrap_or_else(|| SettingsForm::of(&config)),
         settings_note,
         watches: config.feedback.wants_presses(),
+        external: row.env_id == crate::http::EXTERNAL_ENV,
         budget_unit: if config.feedback == crate::config::FeedbackMode::Evaluative {
             "presses"
         } else {
@@ -684,8 +689,10 @@ async fn live_view(
     } else {
         None
     };
-    // TAMER alone never trains PPO: its clips are played on Ĥ, not by "policy v0".
+    // TAMER alone never trains PPO: its clips are played on Ĥ, not by "policy v0"; a
+    // client's clips are its uploads.
     let tamer_alone = config.is_tamer_alone();
+    let external = row.env_id == crate::http::EXTERNAL_ENV;
     let clips = store
         .newest_policy_clips(id, CLIPS_SHOWN)
         .await?
@@ -695,7 +702,13 @@ async fn live_view(
             ClipView {
                 video: urls.gif.is_none() && urls.video,
                 url: urls.gif.unwrap_or(urls.player),
-                caption: if tamer_alone {
+                caption: if external {
+                    format!(
+                        "uploaded segment {}: true return {}",
+                        c.segment_id,
+                        true_return_text(c.true_return)
+                    )
+                } else if tamer_alone {
                     format!(
                         "acting on Ĥ (TAMER), segment {}: true return {}",
                         c.segment_id,
@@ -748,15 +761,16 @@ async fn live_view(
         trainers_total: thousands(trainers_total),
         trainers_hidden: trainers_total.saturating_sub(TRAINERS_SHOWN),
         takes_presses: config.feedback.wants_presses(),
+        external,
     })
 }
 
-/// The live part of the experiment page alone, for its script to put in place.
 /// A clip caption's true return: unknown for a client's segment sent without true rewards.
 fn true_return_text(true_return: Option<f64>) -> String {
     true_return.map_or_else(|| "not sent".to_string(), |r| format!("{r:.1}"))
 }
 
+/// The live part of the experiment page alone, for its script to put in place.
 async fn live(
     State(state): State<AppState>,
     admin: AdminPage,
