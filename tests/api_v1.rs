@@ -119,6 +119,7 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         ("POST", "/api/v1/experiments/{id}/segments"),
         ("POST", "/api/v1/experiments/{id}/watch-clips"),
         ("POST", "/api/v1/experiments/{id}/pairs"),
+        ("POST", "/api/v1/tasks/{id}/withdraw"),
     ];
     for (method, path) in expected {
         assert!(

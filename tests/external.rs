@@ -1096,3 +1096,94 @@ async fn the_pair_oracle_labels_a_clients_pairs_by_the_true_rewards_it_sent() {
         assert_eq!(label["choice"], wanted, "{label}");
     }
 }
+
+#[tokio::test]
+async fn a_withdrawn_pair_is_handed_to_nobody_new_and_a_trainer_holding_it_may_still_answer() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(
+        &app,
+        "moving-on",
+        json!({"pairing": "client", "redundancy": 2}),
+    )
+    .await;
+    let mut s = Vec::new();
+    for _ in 0..4 {
+        s.push(upload_segment(&app, id, json!({})).await);
+    }
+    let (_, stale) = queue_pair(&app, id, s[0], s[1], Some(9.0)).await;
+    let (_, fresh) = queue_pair(&app, id, s[2], s[3], Some(1.0)).await;
+    let (stale, fresh) = (stale["task_id"].clone(), fresh["task_id"].clone());
+
+    let next = |token: String| {
+        let app = &app;
+        async move {
+            let response = app
+                .get(&format!("/api/v1/tasks/next?experiment={id}"), Some(&token))
+                .await;
+            if response.status() == StatusCode::NO_CONTENT {
+                return Value::Null;
+            }
+            response.json::<Value>().await.unwrap()["id"].clone()
+        }
+    };
+    let holder = app.new_trainer("holder").await;
+    assert_eq!(
+        next(holder.clone()).await,
+        stale,
+        "the higher priority first"
+    );
+
+    let withdraw = |task: Value, token: String| {
+        let app = &app;
+        async move {
+            let response = app
+                .post_json(
+                    &format!("/api/v1/tasks/{task}/withdraw"),
+                    Some(&token),
+                    &json!({}),
+                )
+                .await;
+            let status = response.status();
+            (
+                status,
+                response.json::<Value>().await.unwrap_or(Value::Null),
+            )
+        }
+    };
+    let (status, _) = withdraw(stale.clone(), holder.clone()).await;
+    assert_eq!(status, StatusCode::FORBIDDEN, "trainers cannot withdraw");
+    let (status, body) = withdraw(stale.clone(), ADMIN_TOKEN.to_string()).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(body["labels"], 0);
+
+    let newcomer = app.new_trainer("newcomer").await;
+    assert_eq!(
+        next(newcomer.clone()).await,
+        fresh,
+        "nobody new is handed it"
+    );
+    let labelled = app
+        .post_json(
+            &format!("/api/v1/tasks/{stale}/label"),
+            Some(&holder),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(
+        labelled.status(),
+        StatusCode::CREATED,
+        "the trainer who held it still answers"
+    );
+    let experiment: Value = app
+        .get(&format!("/api/v1/experiments/{id}"), Some(ADMIN_TOKEN))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(experiment["tasks_open"], 1, "only the fresh pair is open");
+
+    let (status, again) = withdraw(stale.clone(), ADMIN_TOKEN.to_string()).await;
+    assert_eq!((status, &again["labels"]), (StatusCode::OK, &json!(1)));
+    let (status, _) = withdraw(json!(99_999), ADMIN_TOKEN.to_string()).await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+}

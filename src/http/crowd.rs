@@ -21,6 +21,7 @@ pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(skip_task))
         .routes(routes!(mark_gold))
+        .routes(routes!(withdraw_task))
 }
 
 /// The experiment's settings, or the defaults if its JSON is unreadable (never a 500 for a
@@ -476,5 +477,41 @@ async fn mark_gold(
     Ok(Json(GoldMarked {
         task_id: task.0,
         gold_answer: answer.map(|a| a.as_str().to_string()),
+    }))
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct Withdrawn {
+    task_id: i64,
+    /// The labels it has: it gets no more, except from a trainer who held it already.
+    labels: i64,
+}
+
+/// Withdraws a queued pair: trainers are no longer handed it (e.g. a client's pair made
+/// stale by a newer policy). Labels it has are kept, and a trainer who holds it may still
+/// answer. Withdrawing it again changes nothing.
+#[utoipa::path(post, path = "/api/v1/tasks/{id}/withdraw", tag = "admin",
+    params(("id" = i64, Path, description = "Task id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "No trainer is handed it any more", body = Withdrawn),
+        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 404, description = "No such task", body = ErrorBody),
+    ))]
+async fn withdraw_task(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<Withdrawn>, AppError> {
+    let task = task_id(&raw_id)?;
+    let labels = state
+        .store
+        .withdraw_task(task)
+        .await?
+        .ok_or_else(|| AppError::NotFound(format!("no task with id {task}")))?;
+    tracing::info!(%task, labels, "task withdrawn");
+    Ok(Json(Withdrawn {
+        task_id: task.0,
+        labels,
     }))
 }

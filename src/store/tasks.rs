@@ -215,6 +215,19 @@ impl Store {
         Ok(done.rows_affected() == 1)
     }
 
+    /// Stops handing `task` out: its redundancy becomes the labels it has, so it counts as
+    /// complete. A trainer who holds a lease on it may still answer. The labels it has, or
+    /// None if there is no such task.
+    pub async fn withdraw_task(&self, task: TaskId) -> Result<Option<i64>, StoreError> {
+        let _write = self.write_gate().await;
+        sqlx::query_scalar(
+            "UPDATE tasks SET redundancy = labels_count WHERE id = ? RETURNING labels_count",
+        )
+        .bind(task.0)
+        .fetch_optional(self.pool())
+        .await
+    }
+
     /// Queues a gold pair made by the worker from two segments with widely different returns.
     pub async fn insert_gold_task(
         &self,
