@@ -82,10 +82,14 @@ struct LabelRecord<'a> {
     /// Empty in CSV, null in JSON, where a client's segment came without its true rewards.
     left_true_return: Option<f64>,
     right_true_return: Option<f64>,
+    /// A client's names for the two segments; empty / null where it gave none.
+    left_client_ref: Option<&'a str>,
+    right_client_ref: Option<&'a str>,
 }
 
 const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
-                          right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return";
+                          right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return,\
+                          left_client_ref,right_client_ref";
 
 impl<'a> LabelRecord<'a> {
     fn new(experiment: ExperimentId, d: &'a LabelDetail) -> LabelRecord<'a> {
@@ -102,6 +106,8 @@ impl<'a> LabelRecord<'a> {
             created_at_ms: d.label.created_at,
             left_true_return: d.left_true_return,
             right_true_return: d.right_true_return,
+            left_client_ref: d.left_client_ref.as_deref(),
+            right_client_ref: d.right_client_ref.as_deref(),
         }
     }
 
@@ -123,6 +129,8 @@ impl<'a> LabelRecord<'a> {
             self.right_true_return
                 .map(|r| r.to_string())
                 .unwrap_or_default(),
+            self.left_client_ref.map(csv_field).unwrap_or_default(),
+            self.right_client_ref.map(csv_field).unwrap_or_default(),
         ]
         .join(",")
     }
@@ -500,9 +508,9 @@ mod tests {
         let text = String::from_utf8(out).expect("utf-8");
         let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 4);
-        assert_eq!(rows[0].len(), 12);
+        assert_eq!(rows[0].len(), 14);
         assert_eq!(rows[0][5], "choice");
-        assert!(rows[1..].iter().all(|r| r.len() == 12));
+        assert!(rows[1..].iter().all(|r| r.len() == 14));
         assert_eq!(rows[1][8], "", "a missing response time is an empty field");
         assert_eq!(rows[2][5], "cant_tell");
         assert_eq!(rows[3][10], "2");

@@ -147,6 +147,16 @@ async fn uploaded_gifs_are_paired_uniformly_labelled_by_trainers_and_pulled_back
         ids.contains(&uploaded[0]) && ids.contains(&uploaded[1]),
         "{label}"
     );
+    // …and the names it gave them, so it need not have kept the ids.
+    let name_of = |side: &str| {
+        let id = label[format!("{side}_segment_id")].as_i64().unwrap();
+        let wanted = if id == uploaded[0] { "ep1-a" } else { "ep1-b" };
+        (label[format!("{side}_client_ref")].clone(), wanted)
+    };
+    for side in ["left", "right"] {
+        let (got, wanted) = name_of(side);
+        assert_eq!(got, wanted, "{label}");
+    }
     assert_no_simulation_runs(&app, id);
 }
 

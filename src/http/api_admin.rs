@@ -215,6 +215,10 @@ pub struct LabelJson {
     /// Null where a client's segment came without its true rewards.
     pub left_true_return: Option<f64>,
     pub right_true_return: Option<f64>,
+    /// The `client_ref`s a client uploaded the two segments with; null where it gave none
+    /// (and for built-in environments).
+    pub left_client_ref: Option<String>,
+    pub right_client_ref: Option<String>,
 }
 
 impl From<&LabelDetail> for LabelJson {
@@ -231,6 +235,8 @@ impl From<&LabelDetail> for LabelJson {
             created_at_ms: l.created_at,
             left_true_return: d.left_true_return,
             right_true_return: d.right_true_return,
+            left_client_ref: d.left_client_ref.clone(),
+            right_client_ref: d.right_client_ref.clone(),
         }
     }
 }

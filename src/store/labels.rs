@@ -63,6 +63,9 @@ pub struct LabelDetail {
     /// None where a client's segment came without its true rewards.
     pub left_true_return: Option<f64>,
     pub right_true_return: Option<f64>,
+    /// The client's names for the two segments, where it gave them.
+    pub left_client_ref: Option<String>,
+    pub right_client_ref: Option<String>,
 }
 
 /// A label tuple, then env id, left true return, right true return.
@@ -78,6 +81,8 @@ type LabelDetailTuple = (
     String,
     Option<f64>,
     Option<f64>,
+    Option<String>,
+    Option<String>,
 );
 
 fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
@@ -141,7 +146,8 @@ impl Store {
             "SELECT l.id, l.task_id, l.trainer_id, l.choice, t.left_segment_id, t.right_segment_id,
              l.response_ms, l.created_at, e.env_id,
              CASE WHEN ls.true_return_known THEN ls.true_return END,
-             CASE WHEN rs.true_return_known THEN rs.true_return END
+             CASE WHEN rs.true_return_known THEN rs.true_return END,
+             ls.client_ref, rs.client_ref
              FROM labels l JOIN tasks t ON t.id = l.task_id
              JOIN experiments e ON e.id = l.experiment_id
              JOIN segments ls ON ls.id = t.left_segment_id
@@ -160,6 +166,8 @@ impl Store {
                     env_id: r.8,
                     left_true_return: r.9,
                     right_true_return: r.10,
+                    left_client_ref: r.11,
+                    right_client_ref: r.12,
                 })
             })
             .collect()
