@@ -690,6 +690,37 @@ async fn gold_is_shown_once_to_each_trainer_and_a_trainer_failing_it_is_paused()
         .expect("careless in the table");
     assert_eq!(row["gold_accuracy"], 0.0);
     assert_eq!(row["status"], "paused");
+    // A page at a time: every trainer once, in the table's order.
+    let all = table["trainers"].as_array().unwrap().clone();
+    assert!(all.len() > 2, "enough trainers for more than one page");
+    assert_eq!(table["total"], all.len());
+    assert_eq!(table["next_offset"], Value::Null);
+    let mut paged = Vec::new();
+    let mut offset = Some(0);
+    while let Some(at) = offset {
+        let page: Value = app
+            .get(
+                &format!("/api/v1/experiments/{id}/trainers?offset={at}&limit=2"),
+                Some(ADMIN_TOKEN),
+            )
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert!(page["trainers"].as_array().unwrap().len() <= 2);
+        paged.extend(page["trainers"].as_array().unwrap().iter().cloned());
+        offset = page["next_offset"].as_u64();
+    }
+    assert_eq!(paged, all);
+    for bad in ["limit=0", "limit=5001", "offset=-1", "limit=many"] {
+        let response = app
+            .get(
+                &format!("/api/v1/experiments/{id}/trainers?{bad}"),
+                Some(ADMIN_TOKEN),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::BAD_REQUEST, "{bad}");
+    }
     assert_eq!(
         app.get(
             &format!("/api/v1/experiments/{id}/trainers"),

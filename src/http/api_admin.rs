@@ -637,14 +637,35 @@ struct TrainerStatsJson {
 #[derive(Debug, Serialize, ToSchema)]
 struct ExperimentTrainers {
     trainers: Vec<TrainerStatsJson>,
+    /// Trainers of the experiment in all.
+    total: usize,
+    /// Pass as `offset` for the next page; null on the last one.
+    next_offset: Option<usize>,
 }
 
-/// Every trainer of an experiment with their quality figures, most labels first.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct TrainersQuery {
+    /// Trainers to skip, in the table's order [default: 0].
+    offset: Option<usize>,
+    /// Trainers per page, 1-5000 [default: 1000].
+    limit: Option<usize>,
+}
+
+const MAX_TRAINERS_PAGE: usize = 5000;
+const DEFAULT_TRAINERS_PAGE: usize = 1000;
+
+/// An experiment's trainers with their quality figures, most labels first (ties by id),
+/// a page at a time: each page is counted afresh, so a trainer whose labels move them
+/// across a page boundary between two requests may be seen twice or not at all (the
+/// dashboard's `trainers.csv` has them all at one moment).
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/trainers", tag = "admin",
-    params(("id" = i64, Path, description = "Experiment id")),
+    params(("id" = i64, Path, description = "Experiment id"), TrainersQuery),
     security(("bearer" = [])),
     responses(
-        (status = 200, description = "The trainers", body = ExperimentTrainers),
+        (status = 200, description = "A page of the trainers", body = ExperimentTrainers),
+        (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
     ))]
@@ -652,14 +673,26 @@ async fn experiment_trainers(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
+    q: Result<Query<TrainersQuery>, QueryRejection>,
 ) -> Result<Json<ExperimentTrainers>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    let q = query(q)?;
+    let limit = q.limit.unwrap_or(DEFAULT_TRAINERS_PAGE);
+    if !(1..=MAX_TRAINERS_PAGE).contains(&limit) {
+        return Err(AppError::BadRequest(format!(
+            "limit must be 1-{MAX_TRAINERS_PAGE}; got {limit}"
+        )));
+    }
+    let offset = q.offset.unwrap_or(0);
     state.experiment_or_404(id).await?;
-    let trainers = state
-        .store
-        .trainer_stats(id)
-        .await?
+    let all = state.store.trainer_stats(id).await?;
+    let total = all.len();
+    let end = offset.saturating_add(limit).min(total);
+    let next_offset = (end < total).then_some(end);
+    let trainers = all
         .into_iter()
+        .skip(offset)
+        .take(limit)
         .map(|t| TrainerStatsJson {
             gold_accuracy: t.gold_accuracy(),
             agreement: t.agreement(),
@@ -679,7 +712,11 @@ async fn experiment_trainers(
             watched_seconds: t.watched_seconds,
         })
         .collect();
-    Ok(Json(ExperimentTrainers { trainers }))
+    Ok(Json(ExperimentTrainers {
+        trainers,
+        total,
+        next_offset,
+    }))
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
