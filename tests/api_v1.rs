@@ -120,6 +120,9 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         ("POST", "/api/v1/experiments/{id}/watch-clips"),
         ("POST", "/api/v1/experiments/{id}/pairs"),
         ("POST", "/api/v1/tasks/{id}/withdraw"),
+        ("POST", "/api/v1/experiments/{id}/client-tokens"),
+        ("GET", "/api/v1/experiments/{id}/client-tokens"),
+        ("POST", "/api/v1/client-tokens/{id}/revoke"),
     ];
     for (method, path) in expected {
         assert!(

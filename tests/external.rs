@@ -1197,3 +1197,169 @@ async fn a_withdrawn_pair_is_handed_to_nobody_new_and_a_trainer_holding_it_may_s
     let (status, _) = withdraw(json!(99_999), ADMIN_TOKEN.to_string()).await;
     assert_eq!(status, StatusCode::NOT_FOUND);
 }
+
+#[tokio::test]
+async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_else() {
+    let app = TestApp::spawn().await;
+    let own = external_experiment(
+        &app,
+        "lab-robot",
+        json!({"pairing": "client", "redundancy": 1}),
+    )
+    .await;
+    let other = external_experiment(&app, "someone-else", json!({"pairing": "client"})).await;
+    let made = app
+        .post_json(
+            &format!("/api/v1/experiments/{own}/client-tokens"),
+            Some(ADMIN_TOKEN),
+            &json!({"note": "robot 2"}),
+        )
+        .await;
+    assert_eq!(made.status(), StatusCode::CREATED);
+    let made: Value = made.json().await.unwrap();
+    let client = made["token"]
+        .as_str()
+        .expect("the token, shown once")
+        .to_string();
+    let token_id = made["client_token"]["id"].as_i64().unwrap();
+
+    // Its own experiment: uploads, pairs, withdrawal, gold, labels and presses.
+    let mut s = Vec::new();
+    for _ in 0..3 {
+        let response = upload(&app, own, &client, &gif(4, 16), Some(&json!({}))).await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        s.push(
+            response.json::<Value>().await.unwrap()["segment_id"]
+                .as_i64()
+                .unwrap(),
+        );
+    }
+    let queued = app
+        .post_json(
+            &format!("/api/v1/experiments/{own}/pairs"),
+            Some(&client),
+            &json!({"left_segment_id": s[0], "right_segment_id": s[1]}),
+        )
+        .await;
+    assert_eq!(queued.status(), StatusCode::CREATED);
+    let task = queued.json::<Value>().await.unwrap()["task_id"].clone();
+    for (route, body) in [
+        (
+            format!("/api/v1/tasks/{task}/gold"),
+            json!({"answer": "left"}),
+        ),
+        (format!("/api/v1/tasks/{task}/withdraw"), json!({})),
+    ] {
+        let response = app.post_json(&route, Some(&client), &body).await;
+        assert_eq!(response.status(), StatusCode::OK, "{route}");
+    }
+    for route in [
+        format!("/api/v1/experiments/{own}/labels"),
+        format!("/api/v1/experiments/{own}/presses"),
+    ] {
+        assert_eq!(
+            app.get(&route, Some(&client)).await.status(),
+            StatusCode::OK,
+            "{route}"
+        );
+    }
+
+    // Another experiment's client routes: 403, naming why; nothing stored there.
+    let (status, message) = refusal(upload(&app, other, &client, &gif(4, 16), None).await).await;
+    assert_eq!(status, StatusCode::FORBIDDEN);
+    assert!(
+        message.contains(&format!("experiment {own}'s")),
+        "{message}"
+    );
+    let foreign_task = {
+        let a = upload_segment(&app, other, json!({})).await;
+        let b = upload_segment(&app, other, json!({})).await;
+        queue_pair(&app, other, a, b, None).await.1["task_id"].clone()
+    };
+    for response in [
+        app.get(
+            &format!("/api/v1/experiments/{other}/labels"),
+            Some(&client),
+        )
+        .await,
+        app.post_json(
+            &format!("/api/v1/tasks/{foreign_task}/withdraw"),
+            Some(&client),
+            &json!({}),
+        )
+        .await,
+    ] {
+        assert_eq!(response.status(), StatusCode::FORBIDDEN);
+    }
+    // Every admin route: 403 saying what a client token reaches.
+    for response in [
+        app.get("/api/v1/trainers", Some(&client)).await,
+        app.get(
+            &format!("/api/v1/experiments/{own}/trainers"),
+            Some(&client),
+        )
+        .await,
+        app.get(&format!("/api/v1/segments/{}", s[0]), Some(&client))
+            .await,
+        app.post_json(
+            "/api/v1/experiments",
+            Some(&client),
+            &json!({"name": "mine now", "env": "external"}),
+        )
+        .await,
+        app.post_json(
+            &format!("/api/v1/experiments/{own}/client-tokens"),
+            Some(&client),
+            &json!({}),
+        )
+        .await,
+    ] {
+        let (status, message) = refusal(response).await;
+        assert_eq!(status, StatusCode::FORBIDDEN);
+        assert!(message.contains("client token reaches only"), "{message}");
+    }
+    let trainer = app.new_trainer("t").await;
+    let response = app
+        .post_json(
+            &format!("/api/v1/experiments/{own}/client-tokens"),
+            Some(&trainer),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(
+        response.status(),
+        StatusCode::FORBIDDEN,
+        "trainers cannot make them"
+    );
+
+    // Listed without the secret; revoked, it is refused from its next request on.
+    let listed: Value = app
+        .get(
+            &format!("/api/v1/experiments/{own}/client-tokens"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(listed["client_tokens"][0]["note"], "robot 2");
+    assert!(!listed.to_string().contains(&client), "{listed}");
+    let revoked = app
+        .post_json(
+            &format!("/api/v1/client-tokens/{token_id}/revoke"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(revoked.status(), StatusCode::OK);
+    let response = upload(&app, own, &client, &gif(4, 16), None).await;
+    assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
+    let response = app.get("/api/v1/trainers", Some(&client)).await;
+    assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
+    let stored = app
+        .store()
+        .sample_segments(clicker::domain::ExperimentId(own), 100)
+        .await
+        .unwrap();
+    assert_eq!(stored.len(), 3, "refused uploads stored nothing");
+}

@@ -2,7 +2,10 @@
 
 use super::api::{experiment_json, parse_id, ExperimentJson};
 use super::openapi::ErrorBody;
-use super::{Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite, SettingsChange};
+use super::{
+    Admin, ApiJson, AppError, AppState, CreateExperiment, CreateInvite, ExperimentClient,
+    SettingsChange,
+};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{InviteRow, LabelDetail, TrainerStatus};
 use axum::body::Bytes;
@@ -259,16 +262,17 @@ struct LabelPage {
         (status = 200, description = "One page of labels", body = LabelPage),
         (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
-        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
     ))]
 async fn list_labels(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
     q: Result<Query<LabelsQuery>, QueryRejection>,
 ) -> Result<Json<LabelPage>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    client.may_act_on(id)?;
     let q = query(q)?;
     let limit = q.limit.unwrap_or(DEFAULT_LABELS_PAGE);
     if !(1..=MAX_LABELS_PAGE).contains(&limit) {

@@ -2,7 +2,7 @@
 
 use super::rate_limit::AdminMark;
 use super::{AppError, AppState};
-use crate::domain::TrainerId;
+use crate::domain::{ExperimentId, TrainerId};
 use crate::store::{Role, TrainerStatus};
 use axum::extract::FromRequestParts;
 use axum::http::request::Parts;
@@ -35,6 +35,31 @@ impl Caller {
 /// The admin, or a 401/403.
 #[derive(Debug, Clone)]
 pub struct Admin(pub Caller);
+
+/// Who may act on a client's experiment: the admin, or a client token of one experiment
+/// (`POST /api/v1/experiments/{id}/client-tokens`). Handlers check the experiment they
+/// act on with [`ExperimentClient::may_act_on`].
+#[derive(Debug, Clone, Copy)]
+pub enum ExperimentClient {
+    Admin,
+    Of(ExperimentId),
+}
+
+impl ExperimentClient {
+    /// A 403 unless this caller may act on `experiment`.
+    pub fn may_act_on(self, experiment: ExperimentId) -> Result<(), AppError> {
+        match self {
+            ExperimentClient::Of(own) if own != experiment => Err(AppError::Forbidden(format!(
+                "this client token is experiment {own}'s; it cannot act on experiment {experiment}"
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// What a client token reaches, for the 403 a client token gets elsewhere.
+const CLIENT_TOKEN_REACH: &str = "a client token reaches only its own experiment's uploads, \
+    pairs, tasks, labels and presses; this route needs the admin token";
 
 /// A caller if credentials were sent; a bad credential is still an error, never `None`.
 #[derive(Debug, Clone)]
@@ -178,7 +203,16 @@ async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppE
         }
         // A stale cookie (e.g. a deleted database) is no identity, not an error: pages make a new one.
         None if from_cookie => Ok(None),
-        None => Err(AppError::Unauthorized("unknown or revoked token".into())),
+        None => match state
+            .store
+            .client_token_by_hash(&hash_token(&token))
+            .await?
+        {
+            Some(client) if client.revoked_at.is_none() => {
+                Err(AppError::Forbidden(CLIENT_TOKEN_REACH.into()))
+            }
+            _ => Err(AppError::Unauthorized("unknown or revoked token".into())),
+        },
     }
 }
 
@@ -207,6 +241,31 @@ impl FromRequestParts<AppState> for Admin {
                 "this route needs the admin token".into(),
             ))
         }
+    }
+}
+
+impl FromRequestParts<AppState> for ExperimentClient {
+    type Rejection = AppError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        if let Some(Credential::Bearer(token)) = credential(parts)? {
+            if let Some(client) = state
+                .store
+                .client_token_by_hash(&hash_token(&token))
+                .await?
+            {
+                if client.revoked_at.is_some() {
+                    return Err(AppError::Unauthorized("unknown or revoked token".into()));
+                }
+                // The researcher's own program, like the admin: not rate-limited.
+                if let Some(mark) = parts.extensions.get::<AdminMark>() {
+                    mark.mark();
+                }
+                return Ok(ExperimentClient::Of(client.experiment_id));
+            }
+        }
+        Admin::from_request_parts(parts, state).await?;
+        Ok(ExperimentClient::Admin)
     }
 }
 

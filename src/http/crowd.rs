@@ -1,7 +1,7 @@
 //! The crowd rules around a label: which experiment a trainer works in, gold mixing, skips, quotas and completion, and pausing unreliable trainers.
 
 use super::openapi::ErrorBody;
-use super::{Admin, ApiJson, AppError, AppState, Caller};
+use super::{ApiJson, AppError, AppState, Caller, ExperimentClient};
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{
@@ -449,17 +449,18 @@ struct GoldMarked {
     security(("bearer" = [])),
     responses(
         (status = 200, description = "The task is gold (shown to every trainer once) or plain again", body = GoldMarked),
-        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such task", body = ErrorBody),
         (status = 422, description = "An answer other than left, right or equal", body = ErrorBody),
     ))]
 async fn mark_gold(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
     ApiJson(body): ApiJson<GoldBody>,
 ) -> Result<Json<GoldMarked>, AppError> {
     let task = task_id(&raw_id)?;
+    client_may_act_on_task(&state, client, task).await?;
     let answer = match body.answer.as_deref() {
         None => None,
         Some(raw) => match Choice::parse(raw).map_err(AppError::Unprocessable)? {
@@ -480,6 +481,20 @@ async fn mark_gold(
     }))
 }
 
+/// A 404 if there is no such task, a 403 if it is not of the client token's experiment.
+async fn client_may_act_on_task(
+    state: &AppState,
+    client: ExperimentClient,
+    task: TaskId,
+) -> Result<(), AppError> {
+    let experiment = state
+        .store
+        .task_experiment(task)
+        .await?
+        .ok_or_else(|| AppError::NotFound(format!("no task with id {task}")))?;
+    client.may_act_on(experiment)
+}
+
 #[derive(Debug, Serialize, ToSchema)]
 struct Withdrawn {
     task_id: i64,
@@ -495,15 +510,16 @@ struct Withdrawn {
     security(("bearer" = [])),
     responses(
         (status = 200, description = "No trainer is handed it any more", body = Withdrawn),
-        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such task", body = ErrorBody),
     ))]
 async fn withdraw_task(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
 ) -> Result<Json<Withdrawn>, AppError> {
     let task = task_id(&raw_id)?;
+    client_may_act_on_task(&state, client, task).await?;
     let labels = state
         .store
         .withdraw_task(task)

@@ -1,7 +1,7 @@
 //! Experiments whose environment lives in the client: segment uploads (a clip plus optional observations and actions), the pairs queued from them, and clips uploaded for trainers to judge on /watch.
 
 use super::openapi::ErrorBody;
-use super::{Admin, ApiJson, AppError, AppState, EXTERNAL_ENV};
+use super::{ApiJson, AppError, AppState, ExperimentClient, EXTERNAL_ENV};
 use crate::config::Pairing;
 use crate::domain::{ExperimentId, SegmentId, TaskId};
 use crate::render::{self, AcceptedClip, ClipHint};
@@ -340,7 +340,7 @@ fn multipart_or_415(
     responses(
         (status = 201, description = "Stored; pairs queued by the experiment's pairing rule or `pair_with`", body = UploadedSegment),
         (status = 400, description = "A malformed multipart body", body = ErrorBody),
-        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment, or no such `pair_with` segment in it", body = ErrorBody),
         (status = 409, description = "Not an external experiment, not running, `client_ref` taken, or `pair_with` a segment a watch clip plays", body = ErrorBody),
         (status = 413, description = "Larger than the server accepts", body = ErrorBody),
@@ -348,11 +348,12 @@ fn multipart_or_415(
     ))]
 async fn upload_segment(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<Response, AppError> {
     let id = parse_experiment(&raw_id)?;
+    client.may_act_on(id)?;
     let multipart = multipart_or_415(multipart)?;
     let row = external_experiment(&state, id).await?;
     let upload = check_upload(&state, id, multipart).await?;
@@ -433,7 +434,7 @@ pub struct UploadedWatchClip {
     responses(
         (status = 201, description = "Stored; handed to trainers on /watch, newest first", body = UploadedWatchClip),
         (status = 400, description = "A malformed multipart body", body = ErrorBody),
-        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
         (status = 409, description = "Not an external experiment, not running, taking pairs only, or `client_ref` taken", body = ErrorBody),
         (status = 413, description = "Larger than the server accepts", body = ErrorBody),
@@ -441,11 +442,12 @@ pub struct UploadedWatchClip {
     ))]
 async fn upload_watch_clip(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<Response, AppError> {
     let id = parse_experiment(&raw_id)?;
+    client.may_act_on(id)?;
     let multipart = multipart_or_415(multipart)?;
     let row = external_experiment(&state, id).await?;
     let config = super::crowd::experiment_config(&row);
@@ -541,18 +543,19 @@ pub struct QueuedPair {
     responses(
         (status = 201, description = "The pair is queued for trainers", body = QueuedPair),
         (status = 200, description = "The pair was queued before (in either order): its task, with the priority given", body = QueuedPair),
-        (status = 403, description = "Not the admin token", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment or segment in it", body = ErrorBody),
         (status = 409, description = "Not an external experiment, not running, or a segment a watch clip plays", body = ErrorBody),
         (status = 422, description = "The same segment twice, or a bad priority", body = ErrorBody),
     ))]
 async fn queue_pair(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
     ApiJson(body): ApiJson<PairRequest>,
 ) -> Result<Response, AppError> {
     let id = parse_experiment(&raw_id)?;
+    client.may_act_on(id)?;
     let row = external_experiment(&state, id).await?;
     if body.left_segment_id == body.right_segment_id {
         return Err(AppError::Unprocessable(

@@ -4,6 +4,7 @@ mod admin_ops;
 mod api;
 mod api_admin;
 mod auth;
+mod client_tokens;
 pub mod clips;
 mod crowd;
 mod dashboard;
@@ -19,8 +20,8 @@ mod watch;
 
 pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, SettingsChange, EXTERNAL_ENV};
 pub use auth::{
-    check_csrf, cookie_value, csrf_token, hash_token, new_token, Admin, Caller, MaybeCaller,
-    ADMIN_COOKIE, SESSION_COOKIE,
+    check_csrf, cookie_value, csrf_token, hash_token, new_token, Admin, Caller, ExperimentClient,
+    MaybeCaller, ADMIN_COOKIE, SESSION_COOKIE,
 };
 pub use error::AppError;
 pub use json::ApiJson;

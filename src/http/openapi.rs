@@ -1,6 +1,8 @@
 //! The OpenAPI document of REST v1, generated from the handlers' annotations, and the JSON answers for unknown routes and methods.
 
-use super::{api, api_admin, crowd, external, metrics, model_files, watch, AppState};
+use super::{
+    api, api_admin, client_tokens, crowd, external, metrics, model_files, watch, AppState,
+};
 use axum::http::{Method, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -80,6 +82,7 @@ pub fn general_router() -> OpenApiRouter<AppState> {
         .merge(api::router())
         .merge(api_admin::router())
         .merge(crowd::router())
+        .merge(client_tokens::router())
         .merge(watch::router())
         .merge(model_files::router())
         .merge(metrics::router())

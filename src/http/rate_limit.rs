@@ -260,7 +260,8 @@ impl RateLimiter {
 }
 
 /// Put in a request's extensions by the middleware; `auth` calls `mark` when the credential
-/// turns out to be the admin's, which exempts it from then on.
+/// turns out to be the admin's or a client token (the researcher's own program), which
+/// exempts it from then on.
 #[derive(Clone)]
 pub struct AdminMark {
     limiter: Arc<RateLimiter>,

@@ -3,7 +3,7 @@
 use super::api::parse_id;
 use super::crowd::{self, experiment_config};
 use super::openapi::ErrorBody;
-use super::{Admin, ApiJson, AppError, AppState, Caller};
+use super::{ApiJson, AppError, AppState, Caller, ExperimentClient};
 use crate::config::{ExperimentConfig, FeedbackMode, FeedbackWord};
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 use crate::store::{ExperimentRow, ExperimentStatus, NewPress, PressRow, WatchClipRow};
@@ -608,16 +608,17 @@ struct PressPage {
         (status = 200, description = "One page of presses", body = PressPage),
         (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
-        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
     ))]
 async fn list_presses(
     State(state): State<AppState>,
-    _admin: Admin,
+    client: ExperimentClient,
     Path(raw_id): Path<String>,
     q: Result<Query<PressesQuery>, QueryRejection>,
 ) -> Result<Json<PressPage>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    client.may_act_on(id)?;
     let Query(q) = q.map_err(|e| AppError::BadRequest(e.body_text()))?;
     let limit = q.limit.unwrap_or(DEFAULT_PRESSES_PAGE);
     if !(1..=MAX_PRESSES_PAGE).contains(&limit) {

@@ -2,6 +2,7 @@
 
 mod backup;
 mod cache;
+mod client_tokens;
 mod dashboard;
 mod experiments;
 mod invites;
@@ -16,6 +17,7 @@ mod watch;
 mod writer;
 
 pub use backup::{BackupError, BackupReport};
+pub use client_tokens::ClientTokenRow;
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};

@@ -215,6 +215,15 @@ impl Store {
         Ok(done.rows_affected() == 1)
     }
 
+    /// The experiment `task` belongs to, if there is such a task.
+    pub async fn task_experiment(&self, task: TaskId) -> Result<Option<ExperimentId>, StoreError> {
+        let id: Option<i64> = sqlx::query_scalar("SELECT experiment_id FROM tasks WHERE id = ?")
+            .bind(task.0)
+            .fetch_optional(self.pool())
+            .await?;
+        Ok(id.map(ExperimentId))
+    }
+
     /// Stops handing `task` out: its redundancy becomes the labels it has, so it counts as
     /// complete. A trainer who holds a lease on it may still answer. The labels it has, or
     /// None if there is no such task.
