@@ -1016,3 +1016,104 @@ async fn an_external_experiments_page_shows_its_uploads_and_nothing_of_a_worker_
         );
     }
 }
+
+#[tokio::test]
+async fn a_client_token_made_on_the_page_is_shown_once_works_and_is_revoked_there() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let created: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "robot", "env": "external"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_i64().unwrap();
+    let made = app
+        .post_form(
+            &format!("/admin/experiments/{id}/client-tokens"),
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf), ("note", "lab machine")],
+        )
+        .await;
+    assert_eq!(made.status(), StatusCode::CREATED);
+    let body = made.text().await.unwrap();
+    let start = body
+        .find("<code class=\"join-url\">")
+        .expect("the new token")
+        + 23;
+    let token: String = body[start..]
+        .chars()
+        .take_while(|c| c.is_ascii_hexdigit())
+        .collect();
+    assert_eq!(token.len(), 64, "{body}");
+    let upload = app
+        .upload_clip(id, "segments", &token, &common::gif(4, 16), None)
+        .await;
+    assert_eq!(upload.status(), StatusCode::CREATED, "the token works");
+
+    let page = app
+        .get_page(&format!("/admin/experiments/{id}"), Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(!page.contains(&token), "shown only once");
+    assert!(page.contains("lab machine"));
+    let listed = app
+        .store()
+        .list_client_tokens(ExperimentId(id))
+        .await
+        .unwrap();
+    let revoked = app
+        .post_form(
+            &format!(
+                "/admin/experiments/{id}/client-tokens/{}/revoke",
+                listed[0].id
+            ),
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf)],
+        )
+        .await;
+    assert_eq!(revoked.status(), StatusCode::SEE_OTHER);
+    let upload = app
+        .upload_clip(id, "segments", &token, &common::gif(4, 16), None)
+        .await;
+    assert_eq!(upload.status(), StatusCode::UNAUTHORIZED, "revoked");
+
+    // Without the form's CSRF token nothing is made; a built-in experiment has no client.
+    let forged = app
+        .post_form(
+            &format!("/admin/experiments/{id}/client-tokens"),
+            Some(&admin.cookie),
+            &[("note", "forged")],
+        )
+        .await;
+    assert_eq!(forged.status(), StatusCode::FORBIDDEN);
+    let builtin = app
+        .post_form(
+            "/admin/experiments/1/client-tokens",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf)],
+        )
+        .await;
+    assert_eq!(builtin.status(), StatusCode::CONFLICT);
+    let builtin_page = app
+        .get_page("/admin/experiments/1", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(!builtin_page.contains("Client tokens"));
+    assert_eq!(
+        app.store()
+            .list_client_tokens(ExperimentId(id))
+            .await
+            .unwrap()
+            .len(),
+        1
+    );
+}

@@ -3,7 +3,9 @@
 use super::{hash_token, new_token, AppError, AppState};
 use crate::config::ExperimentConfig;
 use crate::domain::ExperimentId;
-use crate::store::{ExperimentRow, ExperimentStatus, InviteRow, NewExperiment, NewInvite};
+use crate::store::{
+    ClientTokenRow, ExperimentRow, ExperimentStatus, InviteRow, NewExperiment, NewInvite,
+};
 use crate::worker::WorkerContext;
 use serde::{Deserialize, Deserializer};
 
@@ -341,6 +343,29 @@ impl AppState {
         self.start_worker(&row);
         tracing::info!(experiment = %id, "experiment resumed");
         Ok(row)
+    }
+
+    /// Makes a client token for `experiment` (see `http::client_tokens`): the row and the
+    /// token itself, which is not kept.
+    pub async fn create_client_token(
+        &self,
+        experiment: ExperimentId,
+        note: &str,
+    ) -> Result<(ClientTokenRow, String), AppError> {
+        let note = note.trim();
+        if note.chars().count() > 200 {
+            return Err(AppError::Unprocessable(
+                "note must be at most 200 characters".into(),
+            ));
+        }
+        self.experiment_or_404(experiment).await?;
+        let token = new_token();
+        let row = self
+            .store
+            .create_client_token(experiment, &hash_token(&token), note)
+            .await?;
+        tracing::info!(%experiment, client_token = row.id, "client token made");
+        Ok((row, token))
     }
 
     /// Makes an invite link to `experiment`.

@@ -1,7 +1,7 @@
 //! Client tokens over the API: the admin makes, lists and revokes tokens that reach one experiment's client routes only.
 
 use super::openapi::ErrorBody;
-use super::{new_token, Admin, ApiJson, AppError, AppState};
+use super::{Admin, ApiJson, AppError, AppState};
 use crate::domain::ExperimentId;
 use crate::store::ClientTokenRow;
 use axum::extract::{Path, State};
@@ -18,9 +18,6 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(create_client_token, list_client_tokens))
         .routes(routes!(revoke_client_token))
 }
-
-/// Longest note kept with a token.
-const MAX_NOTE_CHARS: usize = 200;
 
 #[derive(Debug, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -89,18 +86,7 @@ async fn create_client_token(
     ApiJson(body): ApiJson<CreateClientToken>,
 ) -> Result<Response, AppError> {
     let id = experiment_id(&raw_id)?;
-    if body.note.chars().count() > MAX_NOTE_CHARS {
-        return Err(AppError::Unprocessable(format!(
-            "note must be at most {MAX_NOTE_CHARS} characters"
-        )));
-    }
-    state.experiment_or_404(id).await?;
-    let token = new_token();
-    let row = state
-        .store
-        .create_client_token(id, &super::hash_token(&token), &body.note)
-        .await?;
-    tracing::info!(experiment = %id, client_token = row.id, "client token made");
+    let (row, token) = state.create_client_token(id, &body.note).await?;
     let body = CreatedClientToken {
         client_token: row.into(),
         token,

@@ -30,6 +30,14 @@ pub fn router() -> Router<AppState> {
         .route("/admin/experiments/{id}/invites", post(create_invite))
         .route("/admin/experiments/{id}/settings", post(change_settings))
         .route(
+            "/admin/experiments/{id}/client-tokens",
+            post(create_client_token),
+        )
+        .route(
+            "/admin/experiments/{id}/client-tokens/{token}/revoke",
+            post(revoke_client_token),
+        )
+        .route(
             "/admin/experiments/{id}/invites/{invite}/revoke",
             post(revoke_invite),
         )
@@ -95,6 +103,14 @@ struct InviteView {
     revocable: bool,
 }
 
+/// A client token as the page lists it (never the token itself).
+struct ClientTokenView {
+    id: i64,
+    note: String,
+    created: String,
+    revoked: bool,
+}
+
 /// What evaluative feedback an experiment has had, shown when it takes presses.
 struct EvaluativeView {
     presses: i64,
@@ -116,6 +132,9 @@ struct EvaluativeView {
 struct PageExtras {
     new_invite: Option<NewInviteView>,
     invite_error: Option<String>,
+    /// A client token just made: the only time it is shown.
+    new_client_token: Option<String>,
+    client_token_error: Option<String>,
     /// The settings form as posted (when refused), instead of the experiment's settings.
     settings: Option<SettingsForm>,
     settings_note: Option<SettingsNote>,
@@ -219,6 +238,10 @@ struct ExperimentPage {
     invites: Vec<InviteView>,
     new_invite: Option<NewInviteView>,
     invite_error: Option<String>,
+    /// An external experiment's client tokens (built-in ones have no client).
+    client_tokens: Vec<ClientTokenView>,
+    new_client_token: Option<String>,
+    client_token_error: Option<String>,
     settings: SettingsForm,
     settings_note: Option<SettingsNote>,
     /// Whether the experiment takes presses (so the watch quota applies).
@@ -627,6 +650,8 @@ async fn experiment_page(
     let PageExtras {
         new_invite,
         invite_error,
+        new_client_token,
+        client_token_error,
         settings,
         settings_note,
     } = extras;
@@ -644,6 +669,24 @@ async fn experiment_page(
         .rev()
         .map(|i| invite_view(i, now))
         .collect();
+    let external = row.env_id == crate::http::EXTERNAL_ENV;
+    let client_tokens = if external {
+        state
+            .store
+            .list_client_tokens(row.id)
+            .await?
+            .into_iter()
+            .rev()
+            .map(|t| ClientTokenView {
+                id: t.id,
+                note: t.note,
+                created: utc(t.created_at),
+                revoked: t.revoked_at.is_some(),
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     Ok(ExperimentPage {
         title: format!("{} — Clicker admin", row.name),
         csrf: admin.csrf(),
@@ -661,10 +704,13 @@ async fn experiment_page(
         invites,
         new_invite,
         invite_error,
+        client_tokens,
+        new_client_token,
+        client_token_error,
         settings: settings.unwrap_or_else(|| SettingsForm::of(&config)),
         settings_note,
         watches: config.feedback.wants_presses(),
-        external: row.env_id == crate::http::EXTERNAL_ENV,
+        external,
         budget_unit: if config.feedback == crate::config::FeedbackMode::Evaluative {
             "presses"
         } else {
@@ -934,6 +980,75 @@ async fn change_settings(
         }
         Err(e) => Err(PageError(e)),
     }
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+struct ClientTokenForm {
+    csrf: String,
+    note: String,
+}
+
+async fn create_client_token(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path(raw): Path<String>,
+    Form(form): Form<ClientTokenForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    let row = state.experiment_or_404(id).await?;
+    if row.env_id != crate::http::EXTERNAL_ENV {
+        return Err(AppError::Conflict(format!(
+            "experiment {id} runs a built-in environment: it has no client program to give a token"
+        ))
+        .into());
+    }
+    let (status, extras) = match state.create_client_token(id, &form.note).await {
+        Ok((_, token)) => (
+            StatusCode::CREATED,
+            PageExtras {
+                new_client_token: Some(token),
+                ..PageExtras::default()
+            },
+        ),
+        Err(e @ AppError::Unprocessable(_)) => (
+            StatusCode::UNPROCESSABLE_ENTITY,
+            PageExtras {
+                client_token_error: Some(e.to_string()),
+                ..PageExtras::default()
+            },
+        ),
+        Err(e) => return Err(PageError(e)),
+    };
+    let page_ = experiment_page(&state, &admin, &row, extras).await?;
+    Ok(page(status, page_))
+}
+
+async fn revoke_client_token(
+    State(state): State<AppState>,
+    admin: AdminPage,
+    Path((raw, raw_token)): Path<(String, String)>,
+    Form(form): Form<CsrfForm>,
+) -> Result<Response, PageError> {
+    admin.check(&form.csrf)?;
+    let id = experiment_id(&raw)?;
+    let not_found =
+        || AppError::NotFound(format!("experiment {id} has no client token {raw_token:?}"));
+    let token: i64 = raw_token.parse().map_err(|_| not_found())?;
+    // The token must belong to the experiment the page is about.
+    let belongs = state
+        .store
+        .list_client_tokens(id)
+        .await?
+        .iter()
+        .any(|t| t.id == token);
+    if !belongs {
+        return Err(not_found().into());
+    }
+    state.store.revoke_client_token(token).await?;
+    tracing::info!(experiment = %id, client_token = token, "client token revoked from the dashboard");
+    Ok(Redirect::to(&format!("/admin/experiments/{id}#client-tokens")).into_response())
 }
 
 async fn revoke_invite(
