@@ -1264,6 +1264,23 @@ async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_el
         );
     }
 
+    // Its experiment as the admin sees it (the queue, the config); others as anyone does.
+    let seen: Value = app
+        .get(&format!("/api/v1/experiments/{own}"), Some(&client))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(seen["tasks_open"], 0, "{seen}");
+    assert_eq!(seen["config"]["pairing"], "client", "{seen}");
+    let public: Value = app
+        .get(&format!("/api/v1/experiments/{other}"), Some(&client))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(public["config"], Value::Null, "{public}");
+
     // Another experiment's client routes: 403, naming why; nothing stored there.
     let (status, message) = refusal(upload(&app, other, &client, &gif(4, 16), None).await).await;
     assert_eq!(status, StatusCode::FORBIDDEN);

@@ -2,7 +2,9 @@
 
 use super::crowd::{self, HandOut, Progress};
 use super::openapi::ErrorBody;
-use super::{hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, MaybeCaller};
+use super::{
+    hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, MaybeCaller, Viewer,
+};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
 use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow};
 use crate::worker::WorkerStatus;
@@ -570,7 +572,8 @@ async fn list_experiments(
     Ok(Json(ExperimentList { experiments }))
 }
 
-/// One experiment; the admin also sees its hidden true returns and config.
+/// One experiment; the admin (and a client token, of its own) also sees its hidden true
+/// returns, config and worker.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}", tag = "public",
     params(("id" = i64, Path, description = "Experiment id")),
     security((), ("bearer" = [])),
@@ -581,13 +584,14 @@ async fn list_experiments(
     ))]
 async fn show_experiment(
     State(state): State<AppState>,
-    MaybeCaller(caller): MaybeCaller,
+    viewer: Viewer,
     Path(raw_id): Path<String>,
 ) -> Result<Json<ExperimentJson>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
     let row = state.experiment_or_404(id).await?;
-    let admin = caller.as_ref().is_some_and(Caller::is_admin);
-    Ok(Json(experiment_json(&state, &row, admin).await?))
+    Ok(Json(
+        experiment_json(&state, &row, viewer.sees_all_of(id)).await?,
+    ))
 }
 
 #[derive(Debug, Deserialize, ToSchema)]

@@ -172,7 +172,23 @@ fn check_same_origin(parts: &Parts) -> Result<(), AppError> {
     }
 }
 
+/// Whom a credential names: a trainer or the admin, or a client token's experiment.
+enum Identity {
+    Caller(Caller),
+    Client(ExperimentId),
+}
+
+/// A caller, or a 403 for a client token: every extractor but [`ExperimentClient`] and
+/// [`Viewer`] wants a trainer or the admin.
 async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppError> {
+    match identify(parts, state).await? {
+        Some(Identity::Caller(caller)) => Ok(Some(caller)),
+        Some(Identity::Client(_)) => Err(AppError::Forbidden(CLIENT_TOKEN_REACH.into())),
+        None => Ok(None),
+    }
+}
+
+async fn identify(parts: &Parts, state: &AppState) -> Result<Option<Identity>, AppError> {
     let Some(credential) = credential(parts)? else {
         return Ok(None);
     };
@@ -194,12 +210,12 @@ async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppE
                     mark.mark();
                 }
             }
-            Ok(Some(Caller {
+            Ok(Some(Identity::Caller(Caller {
                 id: row.id,
                 role: row.role,
                 status: row.status,
                 csrf: from_cookie.then(|| csrf_token(&token)),
-            }))
+            })))
         }
         // A stale cookie (e.g. a deleted database) is no identity, not an error: pages make a new one.
         None if from_cookie => Ok(None),
@@ -209,7 +225,11 @@ async fn resolve(parts: &Parts, state: &AppState) -> Result<Option<Caller>, AppE
             .await?
         {
             Some(client) if client.revoked_at.is_none() => {
-                Err(AppError::Forbidden(CLIENT_TOKEN_REACH.into()))
+                // The researcher's own program, like the admin: not rate-limited.
+                if let Some(mark) = parts.extensions.get::<AdminMark>() {
+                    mark.mark();
+                }
+                Ok(Some(Identity::Client(client.experiment_id)))
             }
             _ => Err(AppError::Unauthorized("unknown or revoked token".into())),
         },
@@ -248,24 +268,45 @@ impl FromRequestParts<AppState> for ExperimentClient {
     type Rejection = AppError;
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
-        if let Some(Credential::Bearer(token)) = credential(parts)? {
-            if let Some(client) = state
-                .store
-                .client_token_by_hash(&hash_token(&token))
-                .await?
-            {
-                if client.revoked_at.is_some() {
-                    return Err(AppError::Unauthorized("unknown or revoked token".into()));
-                }
-                // The researcher's own program, like the admin: not rate-limited.
-                if let Some(mark) = parts.extensions.get::<AdminMark>() {
-                    mark.mark();
-                }
-                return Ok(ExperimentClient::Of(client.experiment_id));
-            }
+        match identify(parts, state).await? {
+            Some(Identity::Client(experiment)) => Ok(ExperimentClient::Of(experiment)),
+            Some(Identity::Caller(caller)) if caller.is_admin() => Ok(ExperimentClient::Admin),
+            Some(Identity::Caller(_)) => Err(AppError::Forbidden(
+                "this route needs the admin token or a client token of this experiment".into(),
+            )),
+            None => Err(AppError::Unauthorized(
+                "send \"Authorization: Bearer <token>\": the admin token or a client token".into(),
+            )),
         }
-        Admin::from_request_parts(parts, state).await?;
-        Ok(ExperimentClient::Admin)
+    }
+}
+
+/// Who reads a page of public data that admins see more of: nobody signed in, a trainer or
+/// the admin, or a client token (which sees its own experiment as the admin does).
+pub enum Viewer {
+    Caller(Option<Caller>),
+    Client(ExperimentId),
+}
+
+impl Viewer {
+    /// Whether this viewer gets the admin's view of `experiment`.
+    pub fn sees_all_of(&self, experiment: ExperimentId) -> bool {
+        match self {
+            Viewer::Caller(caller) => caller.as_ref().is_some_and(Caller::is_admin),
+            Viewer::Client(own) => *own == experiment,
+        }
+    }
+}
+
+impl FromRequestParts<AppState> for Viewer {
+    type Rejection = AppError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, AppError> {
+        Ok(match identify(parts, state).await? {
+            Some(Identity::Client(experiment)) => Viewer::Client(experiment),
+            Some(Identity::Caller(caller)) => Viewer::Caller(Some(caller)),
+            None => Viewer::Caller(None),
+        })
     }
 }
 

@@ -21,7 +21,7 @@ mod watch;
 pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, SettingsChange, EXTERNAL_ENV};
 pub use auth::{
     check_csrf, cookie_value, csrf_token, hash_token, new_token, Admin, Caller, ExperimentClient,
-    MaybeCaller, ADMIN_COOKIE, SESSION_COOKIE,
+    MaybeCaller, Viewer, ADMIN_COOKIE, SESSION_COOKIE,
 };
 pub use error::AppError;
 pub use json::ApiJson;
