@@ -71,6 +71,7 @@
   let shownFrame = -1;
   let stopped = false; // the server refused us for good (401 / 403)
   let closed = null; // why the server hands out no clip now (409: paused, finished, all presses in)
+  let waitingWhy = null; // why no clip is ready yet, when the server says (204 x-clicker-waiting)
 
   const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
@@ -143,10 +144,11 @@
         return { clip: null, retryMs: ERROR_POLL_MS };
       }
       const after = Number(response.headers.get('retry-after'));
-      return { clip: null, retryMs: after > 0 ? after * 1000 : POLL_MS };
+      const why = response.headers.get('x-clicker-waiting');
+      return { clip: null, retryMs: after > 0 ? after * 1000 : POLL_MS, why };
     }
     if (!response.ok) throw await errorFrom(response);
-    return { clip: await response.json(), retryMs: 0 };
+    return { clip: await response.json(), retryMs: 0, why: null };
   }
 
   // Loads every segment's filmstrip of a clip, so it plays through without a gap.
@@ -183,9 +185,11 @@
     fetching = true;
     try {
       const exclude = [current && current.id, previousId].filter((id) => id !== null && id !== undefined);
-      const { clip, retryMs } = await requestClip(exclude);
+      const { clip, retryMs, why } = await requestClip(exclude);
       closed = null;
+      waitingWhy = why;
       if (!clip) {
+        if (replaying && why) showNote(why);
         pollAt = performance.now() + retryMs;
         return;
       }
@@ -249,7 +253,7 @@
       afterClip = current.id;
       position = overshoot % current.frames;
       replaying = true;
-      showNote(closed || 'Replaying while the agent’s next attempt is prepared…');
+      showNote(closed || waitingWhy || 'Replaying while the agent’s next attempt is prepared…');
     }
   }
 

@@ -942,6 +942,54 @@ async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_f
 }
 
 #[tokio::test]
+async fn when_a_clients_clips_run_out_the_watch_page_says_they_come_from_its_program() {
+    use serde_json::{json, Value};
+    let app = TestApp::spawn().await;
+    let made: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(common::ADMIN_TOKEN),
+            &json!({"name": "robot", "env": "external", "config": {"feedback": "evaluative"}}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = made["id"].as_i64().expect("experiment id");
+    // 10 frames at 25 fps: over in 0.4 s, and nothing comes after it.
+    let uploaded: Value = app
+        .upload_clip(
+            id,
+            "watch-clips",
+            common::ADMIN_TOKEN,
+            &common::gif(10, 48),
+            None,
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let clip = clicker::domain::WatchClipId(uploaded["clip_id"].as_i64().expect("clip id"));
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    play_watch(&driver, &app, clicker::domain::ExperimentId(id), clip).await;
+    let note = driver
+        .wait_for(
+            "const n = document.getElementById('note'); return n.hidden ? '' : n.textContent;",
+            |v| {
+                v.as_str()
+                    .is_some_and(|t| t.contains("researcher's own program"))
+            },
+        )
+        .await;
+    assert!(
+        note.as_str().unwrap().contains("replays meanwhile"),
+        "{note}"
+    );
+}
+
+#[tokio::test]
 async fn with_the_worker_running_the_watch_page_plays_each_clip_of_the_episode_in_turn() {
     use clicker::config::{EvaluativeConfig, ExperimentConfig, FeedbackMode};
     // The default experiment, TAMER on presses, with its worker: 6 s clips of 45 frames,

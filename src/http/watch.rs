@@ -223,6 +223,10 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
     Ok(ids)
 }
 
+/// What `/watch` says while an external experiment has no clip its trainer has not seen.
+const CLIENT_CLIPS_AWAITED: &str = "No new clip yet: this study's clips come from the \
+    researcher's own program as it runs. The last one replays meanwhile.";
+
 /// The clip the caller watches next: the one made right after the newest they watched or
 /// exclude, so the episode goes on without a gap, or the newest when they are new or far
 /// behind ([`crate::store::Store::next_watch_clip_except`]). 204 with `Retry-After` when
@@ -232,7 +236,7 @@ fn parse_exclude(raw: Option<&str>) -> Result<Vec<WatchClipId>, AppError> {
     security(("bearer" = [])),
     responses(
         (status = 200, description = "A clip to watch, with the words the caller may press", body = WatchClipJson),
-        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code"),
+        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code. With x-clicker-waiting: why none is ready (an external experiment's clips come as its client uploads them)"),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
@@ -303,6 +307,19 @@ async fn next_clip(
         .await?
     {
         Some(clip) => Ok(Json(clip_json(&state, &clip, &config).await?).into_response()),
+        // A client's clips come when its program uploads them, maybe not for a while: say
+        // so, and ask less often than for a worker's next clip (made within a second).
+        None if row.env_id == crate::http::EXTERNAL_ENV => Ok((
+            StatusCode::NO_CONTENT,
+            [
+                (header::RETRY_AFTER, "3"),
+                (
+                    header::HeaderName::from_static("x-clicker-waiting"),
+                    CLIENT_CLIPS_AWAITED,
+                ),
+            ],
+        )
+            .into_response()),
         None => Ok((StatusCode::NO_CONTENT, [(header::RETRY_AFTER, "1")]).into_response()),
     }
 }
