@@ -1380,3 +1380,29 @@ async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_el
         .unwrap();
     assert_eq!(stored.len(), 3, "refused uploads stored nothing");
 }
+
+#[tokio::test]
+async fn with_no_pair_queued_a_trainer_is_told_the_clips_come_from_the_researchers_program() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "quiet", json!({"pairing": "client"})).await;
+    let trainer = app.new_trainer("t").await;
+    let response = app
+        .get(
+            &format!("/api/v1/tasks/next?experiment={id}"),
+            Some(&trainer),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    let why = response
+        .headers()
+        .get("x-clicker-waiting")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    assert!(why.contains("researcher's own program"), "{why:?}");
+    // A built-in experiment's worker makes its pairs: nothing to explain there.
+    let builtin = app
+        .get("/api/v1/tasks/next?experiment=1", Some(&trainer))
+        .await;
+    assert!(builtin.headers().get("x-clicker-waiting").is_none());
+}

@@ -1,7 +1,7 @@
 //! The crowd rules around a label: which experiment a trainer works in, gold mixing, skips, quotas and completion, and pausing unreliable trainers.
 
 use super::openapi::ErrorBody;
-use super::{ApiJson, AppError, AppState, Caller, ExperimentClient};
+use super::{ApiJson, AppError, AppState, Caller, ExperimentClient, EXTERNAL_ENV};
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{
@@ -277,6 +277,10 @@ enum PairOutlook {
     Closed(String),
 }
 
+/// Why an external experiment has no pair for a trainer right now.
+const CLIENT_PAIRS_AWAITED: &str =
+    "No pair right now: this study's clips come from the researcher's own program as it runs";
+
 /// With nothing to hand out: a 409 saying why if no pair will ever come (the experiment
 /// finished, failed, has all its labels, or takes presses only; with no experiment named:
 /// every experiment is so), instead of a 204 that keeps a trainer waiting for ever; while
@@ -292,6 +296,10 @@ async fn why_no_pair(
     let (mut paused, mut closed) = (Vec::new(), Vec::with_capacity(rows.len()));
     for row in &rows {
         match pair_outlook(state, row).await? {
+            // A client's pairs come when its program uploads or queues them.
+            PairOutlook::Open if experiment.is_some() && row.env_id == EXTERNAL_ENV => {
+                return Ok(Some(CLIENT_PAIRS_AWAITED.into()))
+            }
             PairOutlook::Open => return Ok(None),
             PairOutlook::Paused(why) => paused.push(why),
             PairOutlook::Closed(why) => closed.push(why),
