@@ -880,26 +880,27 @@ async fn good_and_bad_keys_on_the_watch_page_store_the_frame_on_screen() {
     assert!(views[0].2 > held, "{views:?}");
 }
 
-#[tokio::test]
-async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_frame_on_screen() {
+/// An external experiment taking presses, with one uploaded watch clip of `frames` frames
+/// at 25 fps: the experiment's id and the clip's.
+async fn client_watch_clip(app: &TestApp, frames: u32) -> (i64, clicker::domain::WatchClipId) {
     use serde_json::{json, Value};
-    let app = TestApp::spawn().await;
-    let made = app
+    let made: Value = app
         .post_json(
             "/api/v1/experiments",
             Some(common::ADMIN_TOKEN),
             &json!({"name": "robot", "env": "external", "config": {"feedback": "evaluative"}}),
         )
-        .await;
-    let experiment: Value = made.json().await.unwrap();
-    let id = experiment["id"].as_i64().expect("experiment id");
-    // 120 frames at the GIF's 25 fps: 4.8 s at 1×, 19.2 s once slowed to 0.25×.
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = made["id"].as_i64().expect("experiment id");
     let uploaded: Value = app
         .upload_clip(
             id,
             "watch-clips",
             common::ADMIN_TOKEN,
-            &common::gif(120, 48),
+            &common::gif(frames, 48),
             None,
         )
         .await
@@ -907,6 +908,15 @@ async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_f
         .await
         .unwrap();
     let clip = clicker::domain::WatchClipId(uploaded["clip_id"].as_i64().expect("clip id"));
+    (id, clip)
+}
+
+#[tokio::test]
+async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_frame_on_screen() {
+    use serde_json::Value;
+    let app = TestApp::spawn().await;
+    // 120 frames at the GIF's 25 fps: 4.8 s at 1×, 19.2 s once slowed to 0.25×.
+    let (id, clip) = client_watch_clip(&app, 120).await;
     let Some(driver) = Driver::start().await else {
         return;
     };
@@ -937,39 +947,15 @@ async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_f
         .json()
         .await
         .unwrap();
-    assert_eq!(presses["presses"][0]["clip_id"], uploaded["clip_id"]);
+    assert_eq!(presses["presses"][0]["clip_id"], clip.0);
     assert_eq!(presses["presses"][0]["frame"], rows[0].frame);
 }
 
 #[tokio::test]
 async fn when_a_clients_clips_run_out_the_watch_page_says_they_come_from_its_program() {
-    use serde_json::{json, Value};
     let app = TestApp::spawn().await;
-    let made: Value = app
-        .post_json(
-            "/api/v1/experiments",
-            Some(common::ADMIN_TOKEN),
-            &json!({"name": "robot", "env": "external", "config": {"feedback": "evaluative"}}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let id = made["id"].as_i64().expect("experiment id");
     // 10 frames at 25 fps: over in 0.4 s, and nothing comes after it.
-    let uploaded: Value = app
-        .upload_clip(
-            id,
-            "watch-clips",
-            common::ADMIN_TOKEN,
-            &common::gif(10, 48),
-            None,
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let clip = clicker::domain::WatchClipId(uploaded["clip_id"].as_i64().expect("clip id"));
+    let (id, clip) = client_watch_clip(&app, 10).await;
     let Some(driver) = Driver::start().await else {
         return;
     };

@@ -933,7 +933,7 @@ async fn the_pair_oracle_stops_once_the_experiment_has_all_its_labels() {
     let id = experiment(&app, "three labels", config).await;
     queue_pairs(&app, id, 3, 1).await;
     // More than the experiment asks for, and no idle timeout: only the 409 ends it.
-    let report = pair_oracle_until_it_stops(&app, id).await;
+    let report = app.pair_oracle_until_it_stops(id.0, 50).await;
     assert_eq!(report.labels, 3);
     assert_eq!(app.store().count_labels(id).await.expect("count"), 3);
 }
@@ -949,44 +949,10 @@ async fn the_pair_oracle_stops_once_its_trainer_has_met_the_quota() {
     let id = experiment(&app, "quota of two", config).await;
     queue_pairs(&app, id, 5, 1).await;
     // More than its quota, and no idle timeout: only the quota's 204 ends it.
-    let report = pair_oracle_until_it_stops(&app, id).await;
+    let report = app.pair_oracle_until_it_stops(id.0, 50).await;
     assert_eq!(report.labels, 2);
     let stats = app.store().trainer_stats(id).await.unwrap();
     assert!(stats[0].completed_at.is_some(), "{stats:?}");
-}
-
-/// Runs the pair oracle on experiment `id` for up to 50 labels with no idle timeout, and
-/// returns its report once it stops by itself (within 20 s).
-async fn pair_oracle_until_it_stops(
-    app: &TestApp,
-    id: ExperimentId,
-) -> clicker::oracle::PairReport {
-    use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
-    let options = OracleOptions {
-        url: app.url.clone(),
-        admin_token: ADMIN_TOKEN.into(),
-        teacher: OracleTeacher::parse("oracle").expect("teacher"),
-        experiment: Some(id.0),
-        max_labels: Some(50),
-        idle_timeout: None,
-        delay: std::time::Duration::ZERO,
-        seed: 0,
-        expert: None,
-        spill: false,
-        real_time: false,
-    };
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let report = tokio::time::timeout(
-        std::time::Duration::from_secs(20),
-        run_oracle(options, stop),
-    )
-    .await
-    .expect("the oracle stops by itself")
-    .expect("the oracle runs");
-    let OracleReport::Pairs(report) = report else {
-        panic!("a pair teacher reports pairs: {report:?}");
-    };
-    report
 }
 
 #[tokio::test]

@@ -1047,7 +1047,6 @@ async fn the_clips_api_names_each_uploads_own_files_and_a_gif_only_where_there_i
 
 #[tokio::test]
 async fn the_pair_oracle_labels_a_clients_pairs_by_the_true_rewards_it_sent() {
-    use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
     let app = TestApp::spawn().await;
     let id = external_experiment(
         &app,
@@ -1063,30 +1062,7 @@ async fn the_pair_oracle_labels_a_clients_pairs_by_the_true_rewards_it_sent() {
         let (status, _) = queue_pair(&app, id, left, right, None).await;
         assert_eq!(status, StatusCode::CREATED);
     }
-    let options = OracleOptions {
-        url: app.url.clone(),
-        admin_token: ADMIN_TOKEN.into(),
-        teacher: OracleTeacher::parse("oracle").expect("teacher"),
-        experiment: Some(id),
-        max_labels: Some(3),
-        idle_timeout: None,
-        delay: std::time::Duration::ZERO,
-        seed: 0,
-        expert: None,
-        spill: false,
-        real_time: false,
-    };
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let report = tokio::time::timeout(
-        std::time::Duration::from_secs(20),
-        run_oracle(options, stop),
-    )
-    .await
-    .expect("the oracle stops by itself")
-    .expect("the oracle runs");
-    let OracleReport::Pairs(report) = report else {
-        panic!("a pair teacher reports pairs: {report:?}");
-    };
+    let report = app.pair_oracle_until_it_stops(id, 3).await;
     assert_eq!(report.labels, 3);
     let labels: Value = app
         .get(

@@ -420,6 +420,41 @@ impl TestApp {
     }
 
     /// Signs in to the dashboard with the admin token.
+    /// Runs the pair oracle on `experiment` for up to `max_labels` labels with no idle
+    /// timeout, and returns its report once it stops by itself (within 20 s).
+    pub async fn pair_oracle_until_it_stops(
+        &self,
+        experiment: i64,
+        max_labels: usize,
+    ) -> clicker::oracle::PairReport {
+        use clicker::oracle::{run_oracle, OracleOptions, OracleReport, OracleTeacher};
+        let options = OracleOptions {
+            url: self.url.clone(),
+            admin_token: ADMIN_TOKEN.into(),
+            teacher: OracleTeacher::parse("oracle").expect("teacher"),
+            experiment: Some(experiment),
+            max_labels: Some(max_labels),
+            idle_timeout: None,
+            delay: std::time::Duration::ZERO,
+            seed: 0,
+            expert: None,
+            spill: false,
+            real_time: false,
+        };
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let report = tokio::time::timeout(
+            std::time::Duration::from_secs(20),
+            run_oracle(options, stop),
+        )
+        .await
+        .expect("the oracle stops by itself")
+        .expect("the oracle runs");
+        let OracleReport::Pairs(report) = report else {
+            panic!("a pair teacher reports pairs: {report:?}");
+        };
+        report
+    }
+
     pub async fn admin_session(&self) -> AdminSession {
         let response = self
             .post_form("/admin/login", None, &[("token", ADMIN_TOKEN)])
