@@ -633,6 +633,16 @@ async fn watch_clip_uploads_that_cannot_be_watched_get_clear_4xx_and_store_nothi
     let (status, message) = refusal(response).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
     assert!(message.contains("presses_first"), "{message}");
+    let response = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "budgeted", "env": "external", "config": {"total_timesteps": 1000}}),
+        )
+        .await;
+    let (status, message) = refusal(response).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(message.contains("total_timesteps"), "{message}");
 }
 
 #[tokio::test]

@@ -124,6 +124,10 @@ impl CreatedInvite {
     }
 }
 
+/// Why an external experiment takes no PPO budget, at creation and when changed.
+const EXTERNAL_TIMESTEPS: &str =
+    "total_timesteps: an external environment's policy trains in the client; leave it out";
+
 impl AppState {
     pub fn worker_context(&self) -> WorkerContext {
         WorkerContext {
@@ -225,11 +229,7 @@ impl AppState {
         }
         if let Some(steps) = settings.total_timesteps {
             if row.env_id == EXTERNAL_ENV {
-                return Err(AppError::Unprocessable(
-                    "total_timesteps: an external environment's policy trains in the client; \
-                     leave it out"
-                        .into(),
-                ));
+                return Err(AppError::Unprocessable(EXTERNAL_TIMESTEPS.into()));
             }
             if (steps as i64) < row.env_steps {
                 return Err(AppError::Unprocessable(format!(
@@ -264,6 +264,9 @@ impl AppState {
                 .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
         }
         req.config.validate().map_err(AppError::Unprocessable)?;
+        if req.env == EXTERNAL_ENV && req.config.total_timesteps.is_some() {
+            return Err(AppError::Unprocessable(EXTERNAL_TIMESTEPS.into()));
+        }
         if req.env == EXTERNAL_ENV && req.config.evaluative.presses_first.is_some() {
             return Err(AppError::Unprocessable(
                 "evaluative.presses_first: an external environment's policy trains in the \
