@@ -122,14 +122,8 @@ async fn clip_json(state: &AppState, id: SegmentId) -> Result<ClipJson, AppError
     })?;
     let meta: Value = serde_json::from_str(&clip_meta_json)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad clip meta of segment {id}: {e}")))?;
-    // Rendered clips and uploaded filmstrips are PNGs; uploaded videos say their format.
-    let ext = match meta.get("format").and_then(Value::as_str) {
-        Some("webm") => "webm",
-        Some("mp4") => "mp4",
-        _ => "png",
-    };
     Ok(ClipJson {
-        url: format!("/clips/{clip_key}.{ext}"),
+        url: format!("/clips/{clip_key}.{}", player_ext(&meta)),
         gif_url: format!("/clips/{clip_key}.gif"),
         segment_id: id,
         meta,
@@ -427,18 +421,19 @@ async fn segment(
         clip_url: format!(
             "/clips/{}.{}",
             row.clip_key,
-            clip_format(&row.clip_meta_json)
+            player_ext(&serde_json::from_str(&row.clip_meta_json).unwrap_or(Value::Null))
         ),
     }))
 }
 
-/// The extension of a segment's player file: `png` (a filmstrip) unless a client uploaded a
-/// video, whose format its clip layout names.
-fn clip_format(clip_meta_json: &str) -> String {
-    serde_json::from_str::<Value>(clip_meta_json)
-        .ok()
-        .and_then(|meta| meta.get("format")?.as_str().map(str::to_string))
-        .unwrap_or_else(|| "png".to_string())
+/// The extension of a segment's player file from its clip layout: rendered clips and
+/// uploaded filmstrips are PNGs; uploaded videos say their format.
+fn player_ext(clip_meta: &Value) -> &'static str {
+    match clip_meta.get("format").and_then(Value::as_str) {
+        Some("webm") => "webm",
+        Some("mp4") => "mp4",
+        _ => "png",
+    }
 }
 
 /// An experiment as the API shows it; the `admin` fields only to the admin.
