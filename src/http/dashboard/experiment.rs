@@ -748,26 +748,12 @@ async fn live_view(
             ClipView {
                 video: urls.gif.is_none() && urls.video,
                 url: urls.gif.unwrap_or(urls.player),
-                caption: if external {
-                    format!(
-                        "uploaded segment {}: true return {}",
-                        c.segment_id,
-                        true_return_text(c.true_return)
-                    )
-                } else if tamer_alone {
-                    format!(
-                        "acting on Ĥ (TAMER), segment {}: true return {}",
-                        c.segment_id,
-                        true_return_text(c.true_return)
-                    )
-                } else {
-                    format!(
-                        "policy v{}, segment {}: true return {}",
-                        c.policy_version,
-                        c.segment_id,
-                        true_return_text(c.true_return)
-                    )
-                },
+                caption: format!(
+                    "{} {}: true return {}",
+                    clip_source(&c, external, tamer_alone),
+                    c.segment_id,
+                    true_return_text(c.true_return)
+                ),
             }
         })
         .collect();
@@ -809,6 +795,17 @@ async fn live_view(
         takes_presses: config.feedback.wants_presses(),
         external,
     })
+}
+
+/// Where a clip caption's segment came from.
+fn clip_source(clip: &crate::store::ClipSummary, external: bool, tamer_alone: bool) -> String {
+    if external {
+        "uploaded segment".to_string()
+    } else if tamer_alone {
+        "acting on Ĥ (TAMER), segment".to_string()
+    } else {
+        format!("policy v{}, segment", clip.policy_version)
+    }
 }
 
 /// A clip caption's true return: unknown for a client's segment sent without true rewards.
