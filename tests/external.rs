@@ -556,6 +556,118 @@ async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_fr
 }
 
 #[tokio::test]
+async fn the_presses_api_tells_a_client_which_frames_each_press_credits() {
+    let app = TestApp::spawn().await;
+    // A press credits the frames shown 1.0 to 0.2 s before it, alike.
+    let id = external_experiment(
+        &app,
+        "credited",
+        json!({"feedback": "evaluative",
+               "evaluative": {"credit_from_s": 1.0, "credit_to_s": 0.2}}),
+    )
+    .await;
+    let mut clips = Vec::new();
+    for frames in [20, 12] {
+        let response = app
+            .upload_clip(id, "watch-clips", ADMIN_TOKEN, &gif(frames, 32), None)
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        let body: Value = response.json().await.unwrap();
+        clips.push(body["clip_id"].as_i64().expect("clip id"));
+    }
+    let (first, second) = (clips[0], clips[1]);
+    let trainer = app.new_trainer("crowd").await;
+    let pressed = app
+        .post_json(
+            &format!("/api/v1/watch/{second}/presses"),
+            Some(&trainer),
+            &json!({"presses": [
+                // Frame 3 at 10 frames/s, right after the first clip played to its end:
+                // frames 13-21 of the 32 seen in a row, i.e. the first clip's 13-19 and
+                // this one's 0-1, nine frames of 1/9 each.
+                {"id": "a", "frame": 3, "word": "good", "display_fps": 10.0, "after_clip": first},
+                // Frame 11 slowed to 5 frames/s: frames 6-10 of this clip, 1/5 each.
+                {"id": "b", "frame": 11, "word": "bad", "display_fps": 5.0},
+                // Frame 1 at 10 frames/s with nothing before it: too early to credit any.
+                {"id": "c", "frame": 1, "word": "good", "display_fps": 10.0},
+            ], "frames_watched": 12}),
+        )
+        .await;
+    assert_eq!(pressed.status(), StatusCode::OK);
+
+    let page: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/presses?credit=true"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        page["credit_window"],
+        json!({"from_s": 1.0, "to_s": 0.2, "shape": {"kind": "uniform"}})
+    );
+    let credit: Vec<Vec<(i64, u64, f64)>> = page["presses"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            p["credit"]
+                .as_array()
+                .expect("credit asked for")
+                .iter()
+                .map(|c| {
+                    (
+                        c["clip_id"].as_i64().unwrap(),
+                        c["frame"].as_u64().unwrap(),
+                        c["weight"].as_f64().unwrap(),
+                    )
+                })
+                .collect()
+        })
+        .collect();
+    let frames =
+        |c: &[(i64, u64, f64)]| c.iter().map(|(clip, f, _)| (*clip, *f)).collect::<Vec<_>>();
+    let expected_a: Vec<(i64, u64)> = (13..20)
+        .map(|f| (first, f))
+        .chain((0..2).map(|f| (second, f)))
+        .collect();
+    assert_eq!(frames(&credit[0]), expected_a);
+    assert!(credit[0]
+        .iter()
+        .all(|(_, _, w)| (w - 1.0 / 9.0).abs() < 1e-6));
+    assert_eq!(
+        frames(&credit[1]),
+        (6..11).map(|f| (second, f)).collect::<Vec<_>>()
+    );
+    assert!(credit[1].iter().all(|(_, _, w)| (w - 0.2).abs() < 1e-6));
+    assert!(credit[2].is_empty(), "{:?}", credit[2]);
+
+    // Unasked, the presses come as before: no credit, no window.
+    let plain: Value = app
+        .get(
+            &format!("/api/v1/experiments/{id}/presses"),
+            Some(ADMIN_TOKEN),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert!(plain.get("credit_window").is_none());
+    assert!(plain["presses"][0].get("credit").is_none());
+    let bad = app
+        .get(
+            &format!("/api/v1/experiments/{id}/presses?credit=yes"),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    let (status, message) = refusal(bad).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(message.contains("credit"), "{message}");
+}
+
+#[tokio::test]
 async fn watch_clip_uploads_that_cannot_be_watched_get_clear_4xx_and_store_nothing() {
     let app = TestApp::spawn().await;
     let watched = external_experiment(&app, "watched", json!({"feedback": "evaluative"})).await;

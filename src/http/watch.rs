@@ -14,7 +14,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -567,6 +567,10 @@ struct PressesQuery {
     after: Option<i64>,
     /// Presses per page, 1-1000 [default: 500].
     limit: Option<i64>,
+    /// true: each press also carries `credit`, the frames it credits under the experiment's
+    /// credit window, with their weights (as the worker credits them, before it re-weighs
+    /// them by Ĥ; a client's experiment has no Ĥ).
+    credit: Option<bool>,
 }
 
 const MAX_PRESSES_PAGE: i64 = 1000;
@@ -591,6 +595,32 @@ pub struct PressJson {
     /// The clip that played to its end right before this pass of `clip_id`; null: none.
     #[schema(value_type = Option<i64>)]
     pub after_clip: Option<WatchClipId>,
+    /// With `credit=true`: the frames this press credits, weights summing to 1 (empty when
+    /// it came too early in its clip for any frame to qualify).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub credit: Option<Vec<CreditJson>>,
+}
+
+/// One frame a press credits.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CreditJson {
+    /// The pressed clip, or early in it the `after_clip` shown before it.
+    #[schema(value_type = i64)]
+    pub clip_id: WatchClipId,
+    /// The frame's index in that clip (a client's clip: its row of observations and actions).
+    pub frame: usize,
+    pub weight: f32,
+}
+
+/// The window presses credit by, as the experiment's config sets it.
+#[derive(Debug, Serialize, ToSchema)]
+struct CreditWindowJson {
+    /// Frames shown from `from_s` to `to_s` seconds before the press (at its display rate).
+    from_s: f32,
+    to_s: f32,
+    /// `{"kind": "uniform"}`, or `{"kind": "gamma", "shape", "scale"}` (seconds of reaction delay).
+    #[schema(value_type = Object)]
+    shape: crate::config::CreditShape,
 }
 
 impl From<&PressRow> for PressJson {
@@ -606,6 +636,7 @@ impl From<&PressRow> for PressJson {
             client_at_ms: p.client_at_ms,
             created_at_ms: p.created_at,
             after_clip: p.after_clip,
+            credit: None,
         }
     }
 }
@@ -615,6 +646,9 @@ struct PressPage {
     presses: Vec<PressJson>,
     /// Pass as `after` for the next page; null when this page reached the newest press.
     next_cursor: Option<i64>,
+    /// With `credit=true`: the window each press's `credit` follows.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    credit_window: Option<CreditWindowJson>,
 }
 
 /// An experiment's presses, oldest first, paged by press id like its labels.
@@ -649,14 +683,76 @@ async fn list_presses(
             "after must be a press id (0 or more); got {after}"
         )));
     }
-    state.experiment_or_404(id).await?;
+    let row = state.experiment_or_404(id).await?;
     let rows = state.store.presses_after(id, after, limit).await?;
     let next_cursor = match rows.last() {
         Some(last) if rows.len() as i64 == limit => Some(last.id),
         _ => None,
     };
+    let mut presses: Vec<PressJson> = rows.iter().map(PressJson::from).collect();
+    let credit_window = if q.credit == Some(true) {
+        let window = crate::worker::credit_window(&row.env_id, &experiment_config(&row));
+        credit_presses(&state, &mut presses, window).await?;
+        Some(CreditWindowJson {
+            from_s: window.from_s,
+            to_s: window.to_s,
+            shape: window.shape,
+        })
+    } else {
+        None
+    };
     Ok(Json(PressPage {
-        presses: rows.iter().map(PressJson::from).collect(),
+        presses,
         next_cursor,
+        credit_window,
     }))
+}
+
+/// Fills in each press's `credit` as the worker credits it: the window runs back from the
+/// frame pressed into the clip shown before, when the press names one with as many steps
+/// per frame. Each clip is read once.
+async fn credit_presses(
+    state: &AppState,
+    presses: &mut [PressJson],
+    window: crate::worker::CreditWindow,
+) -> Result<(), AppError> {
+    let mut clips: HashMap<WatchClipId, Option<WatchClipRow>> = HashMap::new();
+    for press in presses.iter_mut() {
+        for id in [Some(press.clip_id), press.after_clip]
+            .into_iter()
+            .flatten()
+        {
+            if let std::collections::hash_map::Entry::Vacant(slot) = clips.entry(id) {
+                slot.insert(state.store.watch_clip(id).await?);
+            }
+        }
+        let spf = |id: WatchClipId| {
+            clips
+                .get(&id)
+                .and_then(|c| c.as_ref())
+                .map(|c| c.steps_per_frame)
+        };
+        let before = press
+            .after_clip
+            .filter(|b| spf(*b).is_some() && spf(*b) == spf(press.clip_id));
+        let lead = before
+            .and_then(|b| clips.get(&b).and_then(|c| c.as_ref()))
+            .map_or(0, |c| c.frames.max(0) as usize);
+        let credit =
+            window.credit_after(lead, press.frame.max(0) as usize, press.display_fps as f32);
+        press.credit = Some(
+            credit
+                .into_iter()
+                .map(|c| CreditJson {
+                    clip_id: match before {
+                        Some(b) if c.before => b,
+                        _ => press.clip_id,
+                    },
+                    frame: c.frame,
+                    weight: c.weight,
+                })
+                .collect(),
+        );
+    }
+    Ok(())
 }

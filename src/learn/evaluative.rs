@@ -100,6 +100,35 @@ impl CreditWindow {
     }
 }
 
+/// A frame a press credits, and its share of the press's weight.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CreditedFrame {
+    /// True when the frame is the clip's that played to its end right before the pressed
+    /// clip came on screen (the window reached back past the pressed clip's first frame).
+    pub before: bool,
+    /// The frame's index in its own clip.
+    pub frame: usize,
+    pub weight: f32,
+}
+
+impl CreditWindow {
+    /// As [`CreditWindow::credit`], for a press on frame `frame` of a clip that came on
+    /// screen right after `lead` frames of another played to their end (0: none): a window
+    /// reaching back past the clip's first frame goes on into that clip's last frames, as
+    /// the trainer saw them, and is not cut short. The one rule the worker credits by and
+    /// the presses API reports to clients.
+    pub fn credit_after(&self, lead: usize, frame: usize, display_fps: f32) -> Vec<CreditedFrame> {
+        self.credit(frame + lead, display_fps)
+            .into_iter()
+            .map(|(shown, weight)| CreditedFrame {
+                before: shown < lead,
+                frame: if shown < lead { shown } else { shown - lead },
+                weight,
+            })
+            .collect()
+    }
+}
+
 /// One press as the learner sees it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PressEvent {
@@ -170,12 +199,13 @@ pub fn credited_samples_after(
     let mut dropped = 0;
     for p in presses {
         let before = out.len();
-        for (shown, w) in window.credit(p.frame + lead, p.display_fps) {
-            let (observations, actions, frame) = if shown < lead {
-                (lead_obs, lead_actions, shown)
+        for shown in window.credit_after(lead, p.frame, p.display_fps) {
+            let (observations, actions) = if shown.before {
+                (lead_obs, lead_actions)
             } else {
-                (observations, actions, shown - lead)
+                (observations, actions)
             };
+            let (frame, w) = (shown.frame, shown.weight);
             for step in frame * spf..(frame + 1) * spf {
                 if let (Some(o), Some(a)) = (observations.get(step), actions.get(step)) {
                     out.push(HSample {
@@ -680,6 +710,26 @@ mod tests {
         };
         let n = narrow.credit(50, 50.0);
         assert_eq!((n[0].0, n.last().unwrap().0, n.len()), (0, 25, 26));
+    }
+
+    #[test]
+    fn credit_after_another_clip_reaches_into_its_last_frames() {
+        // 1 frame/s, 4.0-0.2 s: frame 1 after a 5-frame clip is frame 6 of the 6 seen in a
+        // row, crediting 2-5 of them: the clip before's frames 2, 3 and 4, and its own 0.
+        let credit = CreditWindow::default().credit_after(5, 1, 1.0);
+        let got: Vec<(bool, usize)> = credit.iter().map(|c| (c.before, c.frame)).collect();
+        assert_eq!(got, [(true, 2), (true, 3), (true, 4), (false, 0)]);
+        assert!(credit.iter().all(|c| (c.weight - 0.25).abs() < 1e-6));
+        // With nothing before it, the same press credits its own frame 0 alone.
+        let alone = CreditWindow::default().credit_after(0, 1, 1.0);
+        assert_eq!(
+            alone,
+            [CreditedFrame {
+                before: false,
+                frame: 0,
+                weight: 1.0
+            }]
+        );
     }
 
     #[test]

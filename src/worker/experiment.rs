@@ -8,7 +8,8 @@ use crate::config::{
 use crate::domain::Choice;
 use crate::domain::{ExperimentId, SegmentId, TrainerId, WatchClipId};
 use crate::learn::evaluative::{
-    covered_steps, credited_samples_after, silence_samples, value_scale, FeedbackTally, PressEvent,
+    covered_steps, credited_samples_after, silence_samples, value_scale, CreditWindow,
+    FeedbackTally, PressEvent,
 };
 use crate::learn::{
     noise_rate_from_gold, Checkpoint, EvaluativeLearning, HConfig, HSample, LabelSchedule, Learner,
@@ -1313,12 +1314,13 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
             }
         }
         let defaults = crate::learn::defaults::env_defaults(env_id);
+        let window = credit_window(env_id, config);
         learner.evaluative = Some(EvaluativeLearning {
             combination: config.applied_combination().unwrap_or(ev.combination),
             beta: ev.beta,
-            credit_from_s: ev.credit_from_s,
-            credit_to_s: ev.credit_to_s,
-            credit_shape: ev.credit_shape.unwrap_or(defaults.credit_shape),
+            credit_from_s: window.from_s,
+            credit_to_s: window.to_s,
+            credit_shape: window.shape,
             silence: ev.silence,
             use_env_reward: ev.use_env_reward,
             h: HConfig {
@@ -1329,6 +1331,19 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
         });
     }
     Ok(learner)
+}
+
+/// How an experiment's presses credit the frames shown before them: its config's window,
+/// in the environment's shape unless the config names one (a client's clips: uniform).
+pub fn credit_window(env_id: &str, config: &ExperimentConfig) -> CreditWindow {
+    let ev = &config.evaluative;
+    CreditWindow {
+        from_s: ev.credit_from_s,
+        to_s: ev.credit_to_s,
+        shape: ev
+            .credit_shape
+            .unwrap_or(crate::learn::defaults::env_defaults(env_id).credit_shape),
+    }
 }
 
 /// Runs a database call from the worker's own (non-runtime) thread.

@@ -3,7 +3,8 @@
 mod experiment;
 mod status;
 
-pub use experiment::{learner_config, ExperimentWorker, Outcome};
+pub use crate::learn::evaluative::{CreditWindow, CreditedFrame};
+pub use experiment::{credit_window, learner_config, ExperimentWorker, Outcome};
 pub use status::{thousands, WorkerState, WorkerStatus};
 
 use crate::domain::ExperimentId;
