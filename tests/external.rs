@@ -1165,6 +1165,27 @@ async fn the_clips_api_names_each_uploads_own_files_and_a_gif_only_where_there_i
         served["clip_url"], video["clip_url"],
         "the video, not a .png"
     );
+
+    // A trainer's task names the same files: a GIF for the GIF upload, none for the video.
+    let video_segment = video["segment_id"].as_i64().unwrap();
+    let (status, _) = queue_pair(&app, id, gif_segment, video_segment, None).await;
+    assert_eq!(status, StatusCode::CREATED);
+    let trainer = app.new_trainer("crowd").await;
+    let task: Value = app
+        .get(
+            &format!("/api/v1/tasks/next?experiment={id}"),
+            Some(&trainer),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let clips = task["clips"].as_array().unwrap();
+    assert_eq!(clips[0]["segment_id"], gif_segment);
+    let gif = clips[0]["gif_url"].as_str().expect("the GIF upload's GIF");
+    assert_eq!(app.get(gif, None).await.status(), StatusCode::OK);
+    assert_eq!(clips[1]["gif_url"], Value::Null, "{task}");
+    assert_eq!(clips[1]["url"], video["clip_url"]);
 }
 
 #[tokio::test]

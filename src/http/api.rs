@@ -71,8 +71,9 @@ struct NextQuery {
 pub struct ClipJson {
     /// The filmstrip PNG the player draws from.
     pub url: String,
-    /// The same clip as an animated GIF.
-    pub gif_url: String,
+    /// The same clip as an animated GIF; null for a client's upload sent as a PNG
+    /// filmstrip or a video, which has none.
+    pub gif_url: Option<String>,
     #[schema(value_type = i64)]
     pub segment_id: SegmentId,
     /// The filmstrip's layout: frames, fps, width, height, columns, rows.
@@ -122,9 +123,11 @@ async fn clip_json(state: &AppState, id: SegmentId) -> Result<ClipJson, AppError
     })?;
     let meta: Value = serde_json::from_str(&clip_meta_json)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad clip meta of segment {id}: {e}")))?;
+    // A client's upload names its player format; the worker's clips do not.
+    let uploaded = meta.get("format").is_some();
     Ok(ClipJson {
         url: format!("/clips/{clip_key}.{}", player_ext(&meta)),
-        gif_url: format!("/clips/{clip_key}.gif"),
+        gif_url: super::clips::gif_url(state, &clip_key, uploaded),
         segment_id: id,
         meta,
     })

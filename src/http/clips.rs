@@ -26,12 +26,17 @@ pub(super) struct ClipUrls {
 
 pub(super) fn clip_urls(state: &AppState, clip: &ClipSummary) -> ClipUrls {
     let key = &clip.clip_key;
-    let has_gif = !clip.uploaded || state.clips.exists(key, "gif");
     ClipUrls {
         player: format!("/clips/{key}.{}", clip.player_format),
-        gif: has_gif.then(|| format!("/clips/{key}.gif")),
+        gif: gif_url(state, key, clip.uploaded),
         video: matches!(clip.player_format.as_str(), "webm" | "mp4"),
     }
+}
+
+/// A clip's GIF: the worker's can always be drawn, a client's upload has one only if it
+/// was sent as a GIF (a look at the file, never a redraw).
+pub(super) fn gif_url(state: &AppState, key: &str, uploaded: bool) -> Option<String> {
+    (!uploaded || state.clips.exists(key, "gif")).then(|| format!("/clips/{key}.gif"))
 }
 
 fn valid_key(key: &str) -> bool {
