@@ -49,6 +49,11 @@ pub struct Config {
     pub trainer_requests_per_s: u32,
     /// Requests one trainer may send at once above the sustained rate.
     pub trainer_burst: u32,
+    /// Requests per second one client token (a researcher's program) may sustain; 0 turns
+    /// its limit off.
+    pub client_requests_per_s: u32,
+    /// Requests one client token may send at once above the sustained rate.
+    pub client_burst: u32,
     /// Requests per second one client IP may send without a credential (sign-in, /join, new
     /// sessions), and refused credentials it may try; 0 turns the limit off.
     pub ip_requests_per_s: u32,
@@ -76,6 +81,8 @@ impl Default for Config {
             // A load benchmark drives ~50 requests/s per simulated trainer; a person < 2.
             trainer_requests_per_s: 100,
             trainer_burst: 200,
+            client_requests_per_s: 500,
+            client_burst: 1000,
             ip_requests_per_s: 20,
             ip_burst: 60,
             clip_cache_mb: 2048,
@@ -97,6 +104,8 @@ pub struct FileConfig {
     pub max_upload_bytes: Option<usize>,
     pub trainer_requests_per_s: Option<u32>,
     pub trainer_burst: Option<u32>,
+    pub client_requests_per_s: Option<u32>,
+    pub client_burst: Option<u32>,
     pub ip_requests_per_s: Option<u32>,
     pub ip_burst: Option<u32>,
     pub clip_cache_mb: Option<u64>,
@@ -138,6 +147,12 @@ impl FileConfig {
         }
         if let Some(v) = self.trainer_burst {
             config.trainer_burst = v;
+        }
+        if let Some(v) = self.client_requests_per_s {
+            config.client_requests_per_s = v;
+        }
+        if let Some(v) = self.client_burst {
+            config.client_burst = v;
         }
         if let Some(v) = self.ip_requests_per_s {
             config.ip_requests_per_s = v;

@@ -127,6 +127,57 @@ async fn the_admin_is_never_limited() {
 }
 
 #[tokio::test]
+async fn a_client_token_spends_a_budget_of_its_own_and_gets_429_past_it() {
+    let app = TestApp::spawn_with(|c| {
+        c.trainer_requests_per_s = 1;
+        c.trainer_burst = 2;
+        c.client_requests_per_s = 1;
+        c.client_burst = 6;
+    })
+    .await;
+    let created = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "robot", "env": "external"}),
+        )
+        .await;
+    assert_eq!(created.status(), StatusCode::CREATED);
+    let id = created.json::<Value>().await.unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    let made: Value = app
+        .post_json(
+            &format!("/api/v1/experiments/{id}/client-tokens"),
+            Some(ADMIN_TOKEN),
+            &json!({"note": "lab program"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let client = made["token"].as_str().expect("the token").to_string();
+    // More than a trainer's burst of 2, up to its own of 6; then 429 naming its limit.
+    for i in 0..6 {
+        let ok = app
+            .get(&format!("/api/v1/experiments/{id}"), Some(&client))
+            .await;
+        assert_eq!(ok.status(), StatusCode::OK, "request {i}");
+    }
+    let (_, message) = rate_limited(
+        app.get(&format!("/api/v1/experiments/{id}"), Some(&client))
+            .await,
+    )
+    .await;
+    assert!(message.contains("per client token"), "{message}");
+    // The admin is still not limited.
+    let admin = app
+        .get(&format!("/api/v1/experiments/{id}"), Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(admin.status(), StatusCode::OK);
+}
+
+#[tokio::test]
 async fn zero_turns_the_limits_off() {
     let app = TestApp::spawn_with(|c| {
         c.ip_requests_per_s = 0;

@@ -225,9 +225,9 @@ async fn identify(parts: &Parts, state: &AppState) -> Result<Option<Identity>, A
             .await?
         {
             Some(client) if client.revoked_at.is_none() => {
-                // The researcher's own program, like the admin: not rate-limited.
+                // The researcher's own program: a budget of its own, larger than a trainer's.
                 if let Some(mark) = parts.extensions.get::<AdminMark>() {
-                    mark.mark();
+                    mark.mark_client();
                 }
                 Ok(Some(Identity::Client(client.experiment_id)))
             }

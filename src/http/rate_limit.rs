@@ -5,7 +5,9 @@
 //   limited per credential, keyed by a hash of it, without resolving it: no second database
 //   lookup. Crowd workers behind one NAT share an IP, so authenticated traffic is never
 //   limited per IP. The admin is exempt: `resolve` marks the admin's credentials once it has
-//   seen them (`AdminMark`), so only the admin's very first request is counted.
+//   seen them (`AdminMark`), so only the admin's very first request is counted. A client
+//   token (the researcher's program) is marked likewise and from then on spends its own,
+//   larger budget: a leaked one cannot flood the server until it is revoked.
 // - A request without one (sign-in, /join, a new session) is limited per client IP.
 // - A credential that turns out bad costs its IP too: each 401 answer, and each new session
 //   minted for an unknown cookie, takes a token from the IP's failure bucket, and while that is
@@ -56,6 +58,8 @@ struct Bucket {
     last: Instant,
     /// The admin's credential: never limited.
     exempt: bool,
+    /// A client token's budget, instead of its table's.
+    own: Option<Limit>,
 }
 
 impl Bucket {
@@ -64,6 +68,7 @@ impl Bucket {
             tokens: limit.burst,
             last: now,
             exempt: false,
+            own: None,
         }
     }
 
@@ -130,13 +135,16 @@ impl<K: Hash + Eq + Copy> Buckets<K> {
         self.shards[i].lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// `Err(retry_after_s)` when the key's budget is spent.
-    fn take(&self, key: K, how: Take) -> Result<(), u64> {
-        let limit = self.limit;
+    /// `Err(retry_after_s)` when the key's budget is spent (`Refused::own`: a budget of
+    /// its own, not the table's).
+    fn take(&self, key: K, how: Take) -> Result<(), Refused> {
+        let table = self.limit;
         let now = Instant::now();
         let mut shard = self.shard(&key);
         if now.saturating_duration_since(shard.swept) >= SWEEP_EVERY {
-            shard.buckets.retain(|_, b| !b.is_idle(limit, now));
+            shard
+                .buckets
+                .retain(|_, b| !b.is_idle(b.own.unwrap_or(table), now));
             shard.swept = now;
         }
         if !shard.buckets.contains_key(&key) {
@@ -144,15 +152,16 @@ impl<K: Hash + Eq + Copy> Buckets<K> {
                 // A key never seen has its whole burst.
                 return Ok(());
             }
-            make_room(&mut shard.buckets, limit, now);
+            make_room(&mut shard.buckets, table, now);
         }
         let bucket = shard
             .buckets
             .entry(key)
-            .or_insert_with(|| Bucket::full(limit, now));
+            .or_insert_with(|| Bucket::full(table, now));
         if bucket.exempt {
             return Ok(());
         }
+        let limit = bucket.own.unwrap_or(table);
         bucket.refill(limit, now);
         if bucket.tokens >= 1.0 {
             if how != Take::Peek {
@@ -162,22 +171,41 @@ impl<K: Hash + Eq + Copy> Buckets<K> {
         } else if how == Take::Charge {
             Ok(())
         } else {
-            Err(bucket.retry_after_s(limit))
+            Err(Refused {
+                retry_after_s: bucket.retry_after_s(limit),
+                own: bucket.own.is_some(),
+            })
         }
     }
 
-    fn exempt(&self, key: K) {
+    fn bucket_of(&self, key: K, change: impl FnOnce(&mut Bucket)) {
         let limit = self.limit;
         let now = Instant::now();
         let mut shard = self.shard(&key);
         if !shard.buckets.contains_key(&key) {
             make_room(&mut shard.buckets, limit, now);
         }
-        shard
-            .buckets
-            .entry(key)
-            .or_insert_with(|| Bucket::full(limit, now))
-            .exempt = true;
+        change(
+            shard
+                .buckets
+                .entry(key)
+                .or_insert_with(|| Bucket::full(limit, now)),
+        );
+    }
+
+    fn exempt(&self, key: K) {
+        self.bucket_of(key, |b| b.exempt = true);
+    }
+
+    /// From now on the key spends `limit` instead of the table's, starting from its burst
+    /// less the request that found out whose key it is.
+    fn give_own(&self, key: K, limit: Limit) {
+        self.bucket_of(key, |b| {
+            if b.own.is_none() {
+                b.own = Some(limit);
+                b.tokens = (limit.burst - 1.0).max(0.0);
+            }
+        });
     }
 
     #[cfg(test)]
@@ -189,13 +217,20 @@ impl<K: Hash + Eq + Copy> Buckets<K> {
     }
 }
 
+/// A refusal: when to come back, and whether the key's own budget refused it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Refused {
+    retry_after_s: u64,
+    own: bool,
+}
+
 /// Keeps a shard under its cap before a new key goes in: idle buckets first, then any
 /// bucket (its key starts afresh with a full burst: failing open beats refusing everyone).
 fn make_room<K: Hash + Eq>(buckets: &mut HashMap<K, Bucket>, limit: Limit, now: Instant) {
     if buckets.len() < SHARD_CAP {
         return;
     }
-    buckets.retain(|_, b| !b.is_idle(limit, now));
+    buckets.retain(|_, b| !b.is_idle(b.own.unwrap_or(limit), now));
     if buckets.len() >= SHARD_CAP {
         tracing::warn!(
             keys = buckets.len(),
@@ -210,7 +245,10 @@ pub struct RateLimiter {
     trainers: Option<Buckets<u64>>,
     ips: Option<Buckets<IpAddr>>,
     ip_failures: Option<Buckets<IpAddr>>,
+    /// A client token's budget; `None`: not limited.
+    client: Option<Limit>,
     trainer_text: String,
+    client_text: String,
     ip_text: String,
     /// Keys credentials; random per process, so keys say nothing about the secrets.
     hasher: RandomState,
@@ -224,9 +262,14 @@ impl RateLimiter {
             trainers: trainer.map(Buckets::new),
             ips: ip.map(Buckets::new),
             ip_failures: ip.map(Buckets::new),
+            client: Limit::new(config.client_requests_per_s, config.client_burst),
             trainer_text: format!(
                 "{} requests/s (bursts of {}) per trainer",
                 config.trainer_requests_per_s, config.trainer_burst
+            ),
+            client_text: format!(
+                "{} requests/s (bursts of {}) per client token",
+                config.client_requests_per_s, config.client_burst
             ),
             ip_text: format!(
                 "{} requests/s (bursts of {}) per client IP without a valid token or session",
@@ -260,8 +303,8 @@ impl RateLimiter {
 }
 
 /// Put in a request's extensions by the middleware; `auth` calls `mark` when the credential
-/// turns out to be the admin's or a client token (the researcher's own program), which
-/// exempts it from then on.
+/// turns out to be the admin's, which exempts it from then on, and `mark_client` when it is
+/// a client token (the researcher's own program), which gives it the client budget.
 #[derive(Clone)]
 pub struct AdminMark {
     limiter: Arc<RateLimiter>,
@@ -272,6 +315,15 @@ impl AdminMark {
     pub fn mark(&self) {
         if let Some(trainers) = &self.limiter.trainers {
             trainers.exempt(self.key);
+        }
+    }
+
+    pub fn mark_client(&self) {
+        if let Some(trainers) = &self.limiter.trainers {
+            match self.limiter.client {
+                Some(limit) => trainers.give_own(self.key, limit),
+                None => trainers.exempt(self.key),
+            }
         }
     }
 }
@@ -291,13 +343,18 @@ pub async fn limit(
     match credential {
         Some((key, _)) => {
             if let (Some(failures), Some(ip)) = (&limiter.ip_failures, ip) {
-                if let Err(s) = failures.take(ip, Take::Peek) {
-                    return RateLimiter::refuse(&limiter.ip_text, s);
+                if let Err(r) = failures.take(ip, Take::Peek) {
+                    return RateLimiter::refuse(&limiter.ip_text, r.retry_after_s);
                 }
             }
             if let Some(trainers) = &limiter.trainers {
-                if let Err(s) = trainers.take(key, Take::One) {
-                    return RateLimiter::refuse(&limiter.trainer_text, s);
+                if let Err(r) = trainers.take(key, Take::One) {
+                    let text = if r.own {
+                        &limiter.client_text
+                    } else {
+                        &limiter.trainer_text
+                    };
+                    return RateLimiter::refuse(text, r.retry_after_s);
                 }
                 request.extensions_mut().insert(AdminMark {
                     limiter: limiter.clone(),
@@ -307,8 +364,8 @@ pub async fn limit(
         }
         None => {
             if let (Some(ips), Some(ip)) = (&limiter.ips, ip) {
-                if let Err(s) = ips.take(ip, Take::One) {
-                    return RateLimiter::refuse(&limiter.ip_text, s);
+                if let Err(r) = ips.take(ip, Take::One) {
+                    return RateLimiter::refuse(&limiter.ip_text, r.retry_after_s);
                 }
             }
         }
@@ -349,7 +406,13 @@ mod tests {
         for _ in 0..3 {
             assert_eq!(buckets.take(7, Take::One), Ok(()));
         }
-        assert_eq!(buckets.take(7, Take::One), Err(1));
+        assert_eq!(
+            buckets.take(7, Take::One),
+            Err(Refused {
+                retry_after_s: 1,
+                own: false
+            })
+        );
         assert_eq!(buckets.take(8, Take::One), Ok(()), "other keys are apart");
     }
 
@@ -361,7 +424,10 @@ mod tests {
         for _ in 0..5 {
             assert_eq!(buckets.take(1, Take::Charge), Ok(()));
         }
-        assert_eq!(buckets.take(1, Take::Peek), Err(1));
+        assert_eq!(
+            buckets.take(1, Take::Peek).map_err(|r| r.retry_after_s),
+            Err(1)
+        );
     }
 
     #[test]
@@ -371,6 +437,31 @@ mod tests {
         for _ in 0..100 {
             assert_eq!(buckets.take(5, Take::One), Ok(()));
         }
+    }
+
+    #[test]
+    fn a_key_with_a_budget_of_its_own_spends_that_and_says_so() {
+        let buckets = Buckets::<u64>::new(limit(1, 1));
+        assert_eq!(
+            buckets.take(5, Take::One),
+            Ok(()),
+            "its first request: the table's"
+        );
+        buckets.give_own(5, limit(1, 4));
+        buckets.give_own(5, limit(1, 4));
+        for _ in 0..3 {
+            assert_eq!(buckets.take(5, Take::One), Ok(()));
+        }
+        assert_eq!(
+            buckets.take(5, Take::One),
+            Err(Refused {
+                retry_after_s: 1,
+                own: true
+            }),
+            "4 in all, marking twice gave no more"
+        );
+        assert_eq!(buckets.take(6, Take::One), Ok(()));
+        assert!(buckets.take(6, Take::One).is_err_and(|r| !r.own));
     }
 
     #[test]
