@@ -125,17 +125,10 @@ impl Rule {
         }
     }
 
-    /// The rule with its constants: TAMER acts greedily on Ĥ; policy shaping assumes
-    /// feedback consistent with the trainer's policy with probability C = 0.8.
+    /// The rule with its constants ([`Combination::named`]; every rule's name is one of
+    /// its, which a test checks).
     pub fn combination(self) -> Combination {
-        match self {
-            Rule::Tamer => Combination::Tamer { temperature: 0.0 },
-            Rule::RewardShaping => Combination::RewardShaping,
-            Rule::ActionBiasing => Combination::ActionBiasing,
-            Rule::ControlSharing => Combination::ControlSharing,
-            Rule::QAugmentation => Combination::QAugmentation,
-            Rule::PolicyShaping => Combination::PolicyShaping { consistency: 0.8 },
-        }
+        Combination::named(self.as_str()).unwrap_or(Combination::RewardShaping)
     }
 }
 
@@ -907,8 +900,14 @@ mod tests {
         );
         assert!(Rule::parse("sharing").is_err() && Credit::parse("beta").is_err());
         for name in Rule::NAMES.split(", ") {
-            assert_eq!(Rule::parse(name).unwrap().as_str(), name);
+            let rule = Rule::parse(name).unwrap();
+            assert_eq!(rule.as_str(), name);
+            assert_eq!(rule.combination().name(), name, "a name Combination knows");
         }
+        assert_eq!(
+            Rule::NAMES.split(", ").collect::<Vec<_>>(),
+            Combination::NAMES
+        );
         assert_eq!(
             Rule::parse("q_augmentation").unwrap().combination(),
             Combination::QAugmentation

@@ -518,6 +518,43 @@ pub enum Combination {
     PolicyShaping { consistency: f32 },
 }
 
+impl Combination {
+    /// The rules by name, as `{"rule": …}` spells them.
+    pub const NAMES: [&'static str; 6] = [
+        "tamer",
+        "reward_shaping",
+        "action_biasing",
+        "control_sharing",
+        "q_augmentation",
+        "policy_shaping",
+    ];
+
+    /// The rule of that name with its constants: TAMER acts greedily on Ĥ; policy shaping
+    /// assumes feedback consistent with the trainer's policy with probability C = 0.8.
+    pub fn named(name: &str) -> Option<Combination> {
+        Some(match name {
+            "tamer" => Combination::Tamer { temperature: 0.0 },
+            "reward_shaping" => Combination::RewardShaping,
+            "action_biasing" => Combination::ActionBiasing,
+            "control_sharing" => Combination::ControlSharing,
+            "q_augmentation" => Combination::QAugmentation,
+            "policy_shaping" => Combination::PolicyShaping { consistency: 0.8 },
+            _ => return None,
+        })
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Combination::Tamer { .. } => "tamer",
+            Combination::RewardShaping => "reward_shaping",
+            Combination::ActionBiasing => "action_biasing",
+            Combination::ControlSharing => "control_sharing",
+            Combination::QAugmentation => "q_augmentation",
+            Combination::PolicyShaping { .. } => "policy_shaping",
+        }
+    }
+}
+
 /// How a press's credit is spread over the frames of its window.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
@@ -576,11 +613,43 @@ pub enum SilenceModel {
     Sabl,
 }
 
+/// The vocabularies a config may name instead of listing their words.
+pub const VOCABULARY_PRESETS: [&str; 2] = ["good_bad", "graded"];
+
+impl FeedbackWord {
+    /// The words of a preset ([`VOCABULARY_PRESETS`]).
+    pub fn preset(name: &str) -> Option<Vec<FeedbackWord>> {
+        match name {
+            "good_bad" => Some(FeedbackWord::good_bad()),
+            "graded" => Some(FeedbackWord::graded()),
+            _ => None,
+        }
+    }
+}
+
+/// A vocabulary as its list of words, or as the name of a preset.
+fn words_or_preset<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> Result<Vec<FeedbackWord>, D::Error> {
+    use serde::de::Error;
+    match serde_json::Value::deserialize(deserializer)? {
+        serde_json::Value::String(name) => FeedbackWord::preset(&name).ok_or_else(|| {
+            D::Error::custom(format!(
+                "a vocabulary is a list of words or one of {}; got {name:?}",
+                VOCABULARY_PRESETS.join(", ")
+            ))
+        }),
+        words => serde_json::from_value(words).map_err(D::Error::custom),
+    }
+}
+
 /// Settings of evaluative feedback and of the Ĥ model it trains.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvaluativeConfig {
-    /// The buttons and keys of the watch page, with their values.
+    /// The buttons and keys of the watch page, with their values; in JSON either the words
+    /// or a preset's name ([`VOCABULARY_PRESETS`]).
+    #[serde(deserialize_with = "words_or_preset")]
     pub vocabulary: Vec<FeedbackWord>,
     /// A press credits the steps shown between `credit_from_s` and `credit_to_s` before it
     /// (Deep TAMER: 4.0 s to 0.2 s), uniformly.
@@ -809,6 +878,38 @@ mod tests {
         file.apply(&mut config);
         assert_eq!((config.clip_cache_mb, config.ip_burst), (10, 3));
         assert!(toml::from_str::<FileConfig>("clip_cache = 10").is_err());
+    }
+
+    #[test]
+    fn a_vocabulary_is_its_words_or_a_presets_name() {
+        let config = |json: &str| serde_json::from_str::<EvaluativeConfig>(json);
+        let graded = config(r#"{"vocabulary": "graded"}"#).expect("a preset");
+        assert_eq!(graded.vocabulary, FeedbackWord::graded());
+        assert_eq!(graded.validate(), Ok(()));
+        let listed = config(
+            r#"{"vocabulary": [{"word": "yes", "label": "Yes", "key": "y", "value": 2.0}]}"#,
+        )
+        .expect("a list");
+        assert_eq!(
+            listed.vocabulary,
+            [FeedbackWord::new("yes", "Yes", "y", 2.0)]
+        );
+        let unknown = config(r#"{"vocabulary": "loud"}"#).unwrap_err().to_string();
+        assert!(
+            unknown.contains("good_bad, graded") && unknown.contains("loud"),
+            "{unknown}"
+        );
+        let broken = config(r#"{"vocabulary": [{"word": "yes"}]}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(broken.contains("label"), "a list's own error: {broken}");
+        // Stored, it is the words themselves.
+        let stored = serde_json::to_value(&graded).unwrap();
+        assert_eq!(stored["vocabulary"].as_array().map(Vec::len), Some(5));
+        for name in Combination::NAMES {
+            assert_eq!(Combination::named(name).map(|c| c.name()), Some(name));
+        }
+        assert_eq!(Combination::named("magic"), None);
     }
 
     #[test]

@@ -207,6 +207,8 @@ async fn the_create_form_makes_an_experiment_with_its_settings() {
                 ("seed", "7"),
                 ("query", "uniform"),
                 ("feedback", "both"),
+                ("words", "graded"),
+                ("rule", "control_sharing"),
             ],
         )
         .await;
@@ -233,13 +235,38 @@ async fn the_create_form_makes_an_experiment_with_its_settings() {
     assert_eq!(config["seed"], 7);
     assert_eq!(config["query"], "uniform");
     assert_eq!(config["feedback"], "both");
+    let words: Vec<(&str, f64)> = config["evaluative"]["vocabulary"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| (w["word"].as_str().unwrap(), w["value"].as_f64().unwrap()))
+        .collect();
+    assert_eq!(
+        words,
+        [
+            ("excellent", 10.0),
+            ("good", 5.0),
+            ("bad", -5.0),
+            ("terrible", -10.0),
+            ("goal", 100.0)
+        ]
+    );
+    assert_eq!(
+        config["evaluative"]["combination"],
+        json!({"rule": "control_sharing"})
+    );
     // Blank fields keep the defaults.
     assert_eq!(config["queue_ahead"], 6);
     let page = app
         .get_page(&location(&response), Some(&admin.cookie))
         .await;
     assert_eq!(page.status(), StatusCode::OK);
-    assert!(page.text().await.unwrap().contains("pendulum crowd"));
+    let page = page.text().await.unwrap();
+    assert!(page.contains("pendulum crowd"));
+    assert!(
+        page.contains("<dt>Presses teach by</dt><dd>control_sharing</dd>"),
+        "{page}"
+    );
 }
 
 #[tokio::test]
@@ -254,6 +281,12 @@ async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
             "feedback",
             "sometimes",
             "feedback must be pairs, evaluative or both",
+        ),
+        ("words", "loud", "words must be one of good_bad, graded"),
+        (
+            "rule",
+            "magic",
+            "the rule must be one of tamer, reward_shaping",
         ),
     ] {
         let mut fields = vec![

@@ -8,7 +8,7 @@ use super::{
     check_csrf, cookie_value, hash_token, new_token, Admin, AppError, AppState, Caller,
     CreateExperiment, ADMIN_COOKIE, EXTERNAL_ENV,
 };
-use crate::config::{ExperimentConfig, FeedbackMode, QueryMode};
+use crate::config::{Combination, ExperimentConfig, FeedbackMode, FeedbackWord, QueryMode};
 use crate::store::{now_ms, ExperimentRow, Role};
 use crate::worker::WorkerStatus;
 use askama::Template;
@@ -275,6 +275,52 @@ struct Choice {
     selected: bool,
 }
 
+/// An option whose text says more than its value.
+struct Described {
+    value: &'static str,
+    text: &'static str,
+    selected: bool,
+}
+
+/// The watch page's words the form offers: [`crate::config::VOCABULARY_PRESETS`], described.
+const WORDS: [(&str, &str); 2] = [
+    ("good_bad", "good / bad (±1)"),
+    (
+        "graded",
+        "graded: Excellent +10, Good +5, Bad −5, Terrible −10, Goal +100",
+    ),
+];
+
+/// How presses may teach the agent, as the form offers them ([`Combination::NAMES`]).
+const RULES: [(&str, &str); 6] = [
+    ("tamer", "TAMER: the agent acts greedily on Ĥ"),
+    ("reward_shaping", "reward shaping: PPO on r̂ + β·Ĥ"),
+    (
+        "action_biasing",
+        "action biasing: β·Ĥ added to PPO's logits when acting",
+    ),
+    (
+        "control_sharing",
+        "control sharing: argmax Ĥ with probability β",
+    ),
+    ("q_augmentation", "Q augmentation: β·Ĥ in PPO's advantages"),
+    (
+        "policy_shaping",
+        "policy shaping (C = 0.8), discrete actions",
+    ),
+];
+
+fn described(options: &[(&'static str, &'static str)], picked: &str) -> Vec<Described> {
+    options
+        .iter()
+        .map(|&(value, text)| Described {
+            value,
+            text,
+            selected: value == picked.trim(),
+        })
+        .collect()
+}
+
 #[derive(Template, WebTemplate)]
 #[template(path = "admin_index.html")]
 struct IndexPage {
@@ -286,6 +332,8 @@ struct IndexPage {
     envs: Vec<Choice>,
     queries: Vec<Choice>,
     feedbacks: Vec<Choice>,
+    words: Vec<Described>,
+    rules: Vec<Described>,
     error: Option<String>,
 }
 
@@ -339,6 +387,10 @@ pub struct ExperimentForm {
     pub seed: String,
     pub query: String,
     pub feedback: String,
+    /// A vocabulary preset's name; blank: good / bad.
+    pub words: String,
+    /// A combination rule's name; blank: TAMER alone, reward shaping with both kinds.
+    pub rule: String,
 }
 
 impl ExperimentForm {
@@ -409,6 +461,24 @@ impl ExperimentForm {
                         "feedback must be pairs, evaluative or both; got {feedback:?}"
                     ))
                 })?;
+        }
+        let words = self.words.trim();
+        if !words.is_empty() {
+            config.evaluative.vocabulary = FeedbackWord::preset(words).ok_or_else(|| {
+                AppError::Unprocessable(format!(
+                    "words must be one of {}; got {words:?}",
+                    crate::config::VOCABULARY_PRESETS.join(", ")
+                ))
+            })?;
+        }
+        let rule = self.rule.trim();
+        if !rule.is_empty() {
+            config.evaluative.combination = Combination::named(rule).ok_or_else(|| {
+                AppError::Unprocessable(format!(
+                    "the rule must be one of {}; got {rule:?}",
+                    Combination::NAMES.join(", ")
+                ))
+            })?;
         }
         Ok(CreateExperiment {
             name: self.name.clone(),
@@ -525,6 +595,10 @@ async fn index_page(
             selected: mode.as_str() == form.feedback.trim(),
         })
         .collect();
+    let (words, rules) = (
+        described(&WORDS, &form.words),
+        described(&RULES, &form.rule),
+    );
     Ok(IndexPage {
         title: "Experiments — Clicker admin".into(),
         csrf: admin.csrf(),
@@ -533,6 +607,8 @@ async fn index_page(
         envs,
         queries,
         feedbacks,
+        words,
+        rules,
         error,
     })
 }

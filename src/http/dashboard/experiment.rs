@@ -3,7 +3,7 @@
 use super::format::{duration_ms, percent, utc};
 use super::plot::{self, LineChart, Series, Svg, XTicks};
 use super::{live_part, page, rendered, AdminPage, CsrfForm, PageError};
-use crate::config::ExperimentConfig;
+use crate::config::{Combination, ExperimentConfig};
 use crate::domain::{ExperimentId, TrainerId};
 use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, SettingsChange};
 use crate::store::{
@@ -125,6 +125,8 @@ struct EvaluativeView {
     h_plot: Option<Svg>,
     /// With presses first: how far they are, or how well PPO was cloned from Ĥ.
     presses_first: Option<String>,
+    /// How presses teach the agent (`Combination::name`); none for a client's experiment.
+    rule: Option<&'static str>,
 }
 
 /// What a form just posted adds to the experiment page.
@@ -434,8 +436,9 @@ async fn evaluative_view(
     state: &AppState,
     id: ExperimentId,
     presses_first: Option<usize>,
-    augments: bool,
+    rule: Option<Combination>,
 ) -> Result<EvaluativeView, AppError> {
+    let augments = rule == Some(Combination::QAugmentation);
     let store = &state.store;
     let count = store.count_presses(id).await?;
     let presses_first = match presses_first {
@@ -504,6 +507,7 @@ async fn evaluative_view(
         contributions_plot,
         h_plot,
         presses_first,
+        rule: rule.map(|r| r.name()),
     })
 }
 
@@ -729,16 +733,16 @@ async fn live_view(
     let store = &state.store;
     let id = row.id;
     let now = now_ms();
-    let evaluative = if config.feedback.wants_presses() {
-        let augments = config.evaluative.combination == crate::config::Combination::QAugmentation;
-        Some(evaluative_view(state, id, config.evaluative.presses_first, augments).await?)
-    } else {
-        None
-    };
     // TAMER alone never trains PPO: its clips are played on Ĥ, not by "policy v0"; a
     // client's clips are its uploads.
     let tamer_alone = config.is_tamer_alone();
     let external = row.env_id == crate::http::EXTERNAL_ENV;
+    let evaluative = if config.feedback.wants_presses() {
+        let rule = config.applied_combination().filter(|_| !external);
+        Some(evaluative_view(state, id, config.evaluative.presses_first, rule).await?)
+    } else {
+        None
+    };
     let clips = store
         .newest_policy_clips(id, CLIPS_SHOWN)
         .await?
