@@ -952,6 +952,33 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         "{html}"
     );
     assert!(html.contains("Ĥ training loss"), "{html}");
+    // With both kinds Ĥ is weighed by β into PPO's reward, and the page says so.
+    assert!(html.contains("β, the weight of Ĥ"), "{html}");
+    assert!(
+        html.contains("<dt>Presses teach by</dt><dd>reward_shaping</dd>"),
+        "{html}"
+    );
+    // TAMER alone: the agent acts on Ĥ, and no β weighs it.
+    let tamer = app.experiment_with("tamer", FeedbackMode::Evaluative).await;
+    app.store()
+        .record_metric(tamer, 100, "h_train_loss", 0.4)
+        .await
+        .unwrap();
+    let tamer_html = app
+        .get_page(
+            &format!("/admin/experiments/{tamer}"),
+            Some(&session.cookie),
+        )
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        tamer_html.contains("Ĥ training loss")
+            && !tamer_html.contains("β")
+            && tamer_html.contains("<dt>Presses teach by</dt><dd>tamer</dd>"),
+        "{tamer_html}"
+    );
     // Each trainer's presses and time watched (20 frames at 10 fps), in the page and the API.
     assert!(
         html.contains("<th class=\"num\">Presses</th><th class=\"num\">Watched</th>")

@@ -127,6 +127,8 @@ struct EvaluativeView {
     presses_first: Option<String>,
     /// How presses teach the agent (`Combination::name`); none for a client's experiment.
     rule: Option<&'static str>,
+    /// The agent acts on Ĥ and nothing weighs it by β.
+    tamer_alone: bool,
 }
 
 /// What a form just posted adds to the experiment page.
@@ -439,6 +441,7 @@ async fn evaluative_view(
     rule: Option<Combination>,
 ) -> Result<EvaluativeView, AppError> {
     let augments = rule == Some(Combination::QAugmentation);
+    let tamer_alone = matches!(rule, Some(Combination::Tamer { .. }));
     let store = &state.store;
     let count = store.count_presses(id).await?;
     let presses_first = match presses_first {
@@ -483,17 +486,23 @@ async fn evaluative_view(
     let loss = series(state, id, "h_train_loss").await?;
     let beta = series(state, id, "beta").await?;
     let h_plot = (!loss.is_empty() || !beta.is_empty()).then(|| {
+        let mut series = vec![Series::new("Ĥ training loss", BLUE, loss)];
+        if !tamer_alone {
+            series.push(Series::new("β, the weight of Ĥ", GREEN, beta).on_right());
+        }
         plot::line_chart(&LineChart {
-            title: "The Ĥ model: training loss and β".into(),
+            title: if tamer_alone {
+                "The Ĥ model: training loss"
+            } else {
+                "The Ĥ model: training loss and β"
+            }
+            .into(),
             x_label: "environment steps".into(),
             y_label: "Ĥ training loss".into(),
-            y2_label: "β".into(),
+            y2_label: if tamer_alone { "" } else { "β" }.into(),
             x_ticks: XTicks::Number,
             y_range: None,
-            series: vec![
-                Series::new("Ĥ training loss", BLUE, loss),
-                Series::new("β, the weight of Ĥ", GREEN, beta).on_right(),
-            ],
+            series,
         })
     });
     Ok(EvaluativeView {
@@ -508,6 +517,7 @@ async fn evaluative_view(
         h_plot,
         presses_first,
         rule: rule.map(|r| r.name()),
+        tamer_alone,
     })
 }
 
