@@ -18,12 +18,7 @@ async fn healthz_answers_ok() {
 #[tokio::test]
 async fn a_fresh_database_has_the_default_cartpole_experiment() {
     let app = TestApp::spawn().await;
-    let body: Value = app
-        .get("/api/v1/experiments", None)
-        .await
-        .json()
-        .await
-        .unwrap();
+    let body: Value = app.get_json("/api/v1/experiments", None).await;
     let experiments = body["experiments"].as_array().unwrap();
     assert_eq!(experiments.len(), 1);
     let e = &experiments[0];
@@ -47,19 +42,11 @@ async fn a_fresh_database_has_the_default_cartpole_experiment() {
 async fn only_admins_see_true_returns_of_an_experiment() {
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;
-    let as_trainer: Value = app
-        .get("/api/v1/experiments/1", Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let as_trainer: Value = app.get_json("/api/v1/experiments/1", Some(&trainer)).await;
     assert!(as_trainer.get("mean_true_return").is_none());
     let as_admin: Value = app
-        .get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+        .await;
     assert!(as_admin.get("mean_true_return").is_some(), "{as_admin}");
 }
 
@@ -76,12 +63,7 @@ async fn a_trainer_labels_a_pair_and_the_label_is_stored() {
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;
     let task_id = app.seed_pair(10.0, 20.0).await;
-    let task: Value = app
-        .get("/api/v1/tasks/next", Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let task: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
     assert_eq!(task["id"], task_id.0);
     assert_eq!(task["kind"], "pair");
     let clips = task["clips"].as_array().unwrap();
@@ -109,12 +91,7 @@ async fn a_trainer_labels_a_pair_and_the_label_is_stored() {
     assert_eq!(labels.len(), 1);
     assert_eq!(labels[0].choice, clicker::domain::Choice::Right);
     assert_eq!(labels[0].response_ms, Some(2300));
-    let experiment: Value = app
-        .get("/api/v1/experiments/1", None)
-        .await
-        .json()
-        .await
-        .unwrap();
+    let experiment: Value = app.get_json("/api/v1/experiments/1", None).await;
     assert_eq!(experiment["labels"], 1);
 }
 
@@ -272,14 +249,11 @@ async fn admin_routes_refuse_trainers_and_strangers() {
         .await;
     assert_eq!(create.status(), StatusCode::FORBIDDEN);
     let truth: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/tasks/{}/truth", task.0),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(truth["left_return"], 1.0);
     assert_eq!(truth["right_return"], 2.0);
 }
@@ -289,24 +263,14 @@ async fn a_leased_task_is_skipped_by_other_trainers_until_labelled() {
     let app = TestApp::spawn().await;
     let (a, b) = (app.new_trainer("a").await, app.new_trainer("b").await);
     let task = app.seed_pair(1.0, 2.0).await;
-    let got: Value = app
-        .get("/api/v1/tasks/next", Some(&a))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let got: Value = app.get_json("/api/v1/tasks/next", Some(&a)).await;
     assert_eq!(got["id"], task.0);
     assert_eq!(
         app.get("/api/v1/tasks/next", Some(&b)).await.status(),
         StatusCode::NO_CONTENT
     );
     // The holder asking again gets the same task back (a reload loses nothing).
-    let again: Value = app
-        .get("/api/v1/tasks/next", Some(&a))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let again: Value = app.get_json("/api/v1/tasks/next", Some(&a)).await;
     assert_eq!(again["id"], task.0);
     // Preloading: excluding the shown task leaves nothing else.
     let excluded = app
@@ -358,12 +322,7 @@ async fn clips_are_immutable_with_etags() {
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;
     app.seed_pair(1.0, 2.0).await;
-    let task: Value = app
-        .get("/api/v1/tasks/next", Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let task: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
     let url = task["clips"][0]["url"].as_str().unwrap();
     let response = app.get(url, None).await;
     assert_eq!(response.status(), StatusCode::OK);
@@ -396,12 +355,7 @@ async fn a_filmstrip_gone_from_disk_is_drawn_again_byte_for_byte() {
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;
     app.seed_rendered_pair(0.2).await;
-    let task: Value = app
-        .get("/api/v1/tasks/next", Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let task: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
     let mut originals = Vec::new();
     for clip in task["clips"].as_array().unwrap() {
         let url = clip["url"].as_str().unwrap().to_string();

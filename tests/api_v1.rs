@@ -178,12 +178,7 @@ async fn unknown_routes_and_methods_get_json_errors_that_say_so() {
     assert_eq!(body["error"]["code"], "method_not_allowed");
 
     // An unknown id on a real route is the route's own 404.
-    let body: Value = app
-        .get("/api/v1/experiments/999", None)
-        .await
-        .json()
-        .await
-        .unwrap();
+    let body: Value = app.get_json("/api/v1/experiments/999", None).await;
     assert_eq!(body["error"]["code"], "not_found");
 }
 
@@ -604,14 +599,11 @@ async fn a_metric_series_has_steps_values_and_times_and_a_missing_name_lists_the
     assert!(points[0]["t"].as_i64().unwrap() > 0);
 
     let last_two: Value = app
-        .get(
+        .get_json(
             "/api/v1/experiments/1/metrics?name=mean_true_return&limit=2",
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(last_two["points"][0]["env_steps"], 200);
 
     // A series without points yet is empty, so clients can poll from the start.
@@ -714,11 +706,8 @@ async fn models_are_404_until_saved_then_download_as_safetensors_with_a_descript
     assert_eq!(download.bytes().await.unwrap().as_ref(), reward.as_slice());
 
     let described: Value = app
-        .get("/api/v1/experiments/1/reward-model.json", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json("/api/v1/experiments/1/reward-model.json", Some(ADMIN_TOKEN))
+        .await;
     assert_eq!(described["version"], 3);
     assert_eq!(described["env"], "cartpole");
     assert_eq!(described["observation_dim"], 4);
@@ -749,11 +738,8 @@ async fn models_are_404_until_saved_then_download_as_safetensors_with_a_descript
         .any(|t| t["name"].as_str().unwrap().starts_with("member0.")));
 
     let policy_json: Value = app
-        .get("/api/v1/experiments/1/policy.json", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json("/api/v1/experiments/1/policy.json", Some(ADMIN_TOKEN))
+        .await;
     assert_eq!(policy_json["version"], 7);
     assert_eq!(policy_json["inputs"], "observation");
     assert!(policy_json["normalisation"]
@@ -810,11 +796,8 @@ async fn an_admin_invites_lists_and_revokes_with_an_absolute_join_url() {
         .await;
     assert_eq!(revoked.status(), StatusCode::OK);
     let listed: Value = app
-        .get("/api/v1/experiments/1/invites", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json("/api/v1/experiments/1/invites", Some(ADMIN_TOKEN))
+        .await;
     let invites = listed["invites"].as_array().unwrap();
     assert_eq!(invites.len(), 1);
     assert_eq!(invites[0]["revoked"], true);
@@ -831,12 +814,7 @@ async fn an_admin_lists_trainers_with_label_counts_and_pauses_and_resumes_them()
     let task = app.seed_pair(1.0, 2.0).await;
     label(&app, &trainer, task.0, "right").await;
 
-    let listed: Value = app
-        .get("/api/v1/trainers", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let listed: Value = app.get_json("/api/v1/trainers", Some(ADMIN_TOKEN)).await;
     let alice = listed["trainers"]
         .as_array()
         .unwrap()
@@ -859,12 +837,7 @@ async fn an_admin_lists_trainers_with_label_counts_and_pauses_and_resumes_them()
         )
         .await;
     assert_eq!(paused.status(), StatusCode::OK);
-    let listed: Value = app
-        .get("/api/v1/trainers", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let listed: Value = app.get_json("/api/v1/trainers", Some(ADMIN_TOKEN)).await;
     let alice = &listed["trainers"].as_array().unwrap()[0];
     assert_eq!(alice["status"], "paused");
     assert_eq!(alice["status_reason"], "gold accuracy 20 %");
@@ -1192,11 +1165,8 @@ async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainer
         assert!(message.contains(named), "{body}: {message}");
     }
     let now: Value = app
-        .get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+        .await;
     assert_eq!(now["config"]["quota"], 2);
     let missing = app
         .patch_json("/api/v1/experiments/99", &json!({"quota": 3}))
@@ -1221,11 +1191,8 @@ async fn a_trainer_already_past_a_lowered_quota_completes_on_the_done_page() {
     assert_eq!(done.status(), StatusCode::OK);
     assert!(done.text().await.unwrap().contains("LATE-1"));
     let trainers: Value = app
-        .get("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
+        .await;
     let completed = &trainers["trainers"][0]["completed_at_ms"];
     assert!(completed.is_i64(), "{trainers}");
 }

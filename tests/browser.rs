@@ -939,14 +939,11 @@ async fn a_clip_a_client_uploaded_plays_on_the_watch_page_and_a_key_stores_the_f
     assert_eq!(rows[0].display_fps, 6.25, "25 fps at 0.25×");
     // The client reads it back with the id its upload was answered with.
     let presses: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/presses"),
             Some(common::ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(presses["presses"][0]["clip_id"], clip.0);
     assert_eq!(presses["presses"][0]["frame"], rows[0].frame);
 }

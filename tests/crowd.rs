@@ -674,14 +674,11 @@ async fn gold_is_shown_once_to_each_trainer_and_a_trainer_failing_it_is_paused()
     assert!(by_name("c1").agreement().unwrap() > by_name("careless").agreement().unwrap_or(0.0));
     // The API shows the same table as the dashboard.
     let table: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/trainers"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let row = table["trainers"]
         .as_array()
         .unwrap()
@@ -699,14 +696,11 @@ async fn gold_is_shown_once_to_each_trainer_and_a_trainer_failing_it_is_paused()
     let mut offset = Some(0);
     while let Some(at) = offset {
         let page: Value = app
-            .get(
+            .get_json(
                 &format!("/api/v1/experiments/{id}/trainers?offset={at}&limit=2"),
                 Some(ADMIN_TOKEN),
             )
-            .await
-            .json()
-            .await
-            .unwrap();
+            .await;
         assert!(page["trainers"].as_array().unwrap().len() <= 2);
         paged.extend(page["trainers"].as_array().unwrap().iter().cloned());
         offset = page["next_offset"].as_u64();
@@ -752,7 +746,7 @@ async fn each_task_gets_its_redundancy_from_different_trainers() {
     }
     let path = format!("/api/v1/tasks/next?experiment={id}");
     for token in &trainers[..3] {
-        let task: Value = app.get(&path, Some(token)).await.json().await.unwrap();
+        let task: Value = app.get_json(&path, Some(token)).await;
         assert_eq!(task["id"].as_i64(), Some(tasks[0].0));
         let response = app
             .post_json(

@@ -41,12 +41,7 @@ async fn trainer_with_a_label(app: &TestApp) -> (TrainerId, String) {
         )
         .await;
     assert_eq!(response.status(), StatusCode::CREATED);
-    let me: Value = app
-        .get("/api/v1/me", Some(&token))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let me: Value = app.get_json("/api/v1/me", Some(&token)).await;
     (TrainerId(me["id"].as_i64().unwrap()), token)
 }
 
@@ -705,11 +700,8 @@ async fn the_experiment_page_says_what_the_worker_waits_for_and_when_no_trainer_
     let admin = app.admin_session().await;
     let worker_state = || async {
         let e: Value = app
-            .get("/api/v1/experiments/1", Some(ADMIN_TOKEN))
-            .await
-            .json()
-            .await
-            .unwrap();
+            .get_json("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+            .await;
         e.get("worker").cloned()
     };
     // The initial policy's segments are rolled out for the first pairs, then it waits.

@@ -89,14 +89,11 @@ async fn uploaded_gifs_are_paired_uniformly_labelled_by_trainers_and_pulled_back
     // A trainer gets the pair like any other, with both filmstrips served.
     let trainer = app.new_trainer("crowd").await;
     let task: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/tasks/next?experiment={id}"),
             Some(&trainer),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(task["id"].as_i64(), Some(task_id));
     for clip in task["clips"].as_array().unwrap() {
         let png = app.get(clip["url"].as_str().unwrap(), None).await;
@@ -125,14 +122,11 @@ async fn uploaded_gifs_are_paired_uniformly_labelled_by_trainers_and_pulled_back
 
     // The client pulls the label back, with the segment ids its uploads were answered with.
     let labels: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/labels"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let label = &labels["labels"][0];
     assert_eq!(label["choice"], "right");
     let ids = [
@@ -203,14 +197,11 @@ async fn a_client_queues_its_own_pairs_by_priority() {
     let high: Value = high.json().await.unwrap();
     let trainer = app.new_trainer("t").await;
     let task: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/tasks/next?experiment={id}"),
             Some(&trainer),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(
         task["id"], high["task_id"],
         "the higher priority goes first"
@@ -361,11 +352,8 @@ async fn bad_uploads_get_clear_4xx_and_store_nothing() {
     assert!(message.contains("once"), "{message}");
 
     let experiment: Value = app
-        .get(&format!("/api/v1/experiments/{id}"), Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/api/v1/experiments/{id}"), Some(ADMIN_TOKEN))
+        .await;
     assert_eq!(
         experiment["tasks_open"], 0,
         "one good segment, nothing to pair it with"
@@ -407,14 +395,11 @@ async fn videos_are_stored_as_sent_and_served_to_the_player_with_their_format() 
     }
     let trainer = app.new_trainer("t").await;
     let task: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/tasks/next?experiment={id}"),
             Some(&trainer),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let formats: Vec<&str> = task["clips"]
         .as_array()
         .unwrap()
@@ -463,14 +448,11 @@ async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_fr
     // experiment's words, and its filmstrip is served.
     let trainer = app.new_trainer("crowd").await;
     let clip: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/watch/next?experiment={id}"),
             Some(&trainer),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(clip["clip_id"].as_i64(), Some(clip_id));
     assert_eq!(clip["frames"], 30);
     assert_eq!(clip["fps"], 25.0);
@@ -507,14 +489,11 @@ async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_fr
 
     // The client reads the presses back: the clip it uploaded, the frame, the value.
     let presses: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/presses"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let got: Vec<(i64, i64, f64)> = presses["presses"]
         .as_array()
         .unwrap()
@@ -543,14 +522,11 @@ async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_fr
     assert_eq!(second.status(), StatusCode::CREATED);
     let second: Value = second.json().await.unwrap();
     let next: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/watch/next?experiment={id}"),
             Some(&trainer),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(next["clip_id"], second["clip_id"]);
     assert_no_simulation_runs(&app, id);
 }
@@ -596,14 +572,11 @@ async fn the_presses_api_tells_a_client_which_frames_each_press_credits() {
     assert_eq!(pressed.status(), StatusCode::OK);
 
     let page: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/presses?credit=true"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(
         page["credit_window"],
         json!({"from_s": 1.0, "to_s": 0.2, "shape": {"kind": "uniform"}})
@@ -646,14 +619,11 @@ async fn the_presses_api_tells_a_client_which_frames_each_press_credits() {
 
     // Unasked, the presses come as before: no credit, no window.
     let plain: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/presses"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert!(plain.get("credit_window").is_none());
     assert!(plain["presses"][0].get("credit").is_none());
     let bad = app
@@ -792,14 +762,11 @@ async fn with_both_kinds_the_clips_uploaded_for_watch_are_never_paired() {
     let trainer = app.new_trainer("t").await;
     for _ in 0..5 {
         let task: Value = app
-            .get(
+            .get_json(
                 &format!("/api/v1/tasks/next?experiment={id}"),
                 Some(&trainer),
             )
-            .await
-            .json()
-            .await
-            .unwrap();
+            .await;
         for clip in task["clips"].as_array().unwrap() {
             assert_ne!(clip["segment_id"].as_i64(), Some(watch_segment), "{task}");
         }
@@ -1027,11 +994,8 @@ async fn true_returns_are_null_for_client_segments_unless_the_client_sends_true_
     assert_eq!(b["true_rewards"], json!([1.0, 0.5, 0.5, 2.0]));
 
     let truth: Value = app
-        .get(&format!("/api/v1/tasks/{task}/truth"), Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/api/v1/tasks/{task}/truth"), Some(ADMIN_TOKEN))
+        .await;
     let mut returns = [truth["left_return"].clone(), truth["right_return"].clone()];
     returns.sort_by_key(|r| r.is_null());
     assert_eq!(returns, [json!(4.0), Value::Null], "{truth}");
@@ -1046,14 +1010,11 @@ async fn true_returns_are_null_for_client_segments_unless_the_client_sends_true_
         .await;
     assert_eq!(labelled.status(), StatusCode::CREATED);
     let labels: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/labels"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let label = &labels["labels"][0];
     let side = |s: i64| {
         if label["left_segment_id"] == s {
@@ -1088,14 +1049,11 @@ async fn true_returns_are_null_for_client_segments_unless_the_client_sends_true_
     );
 
     let clips: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/clips"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let returns: Vec<&Value> = clips["clips"]
         .as_array()
         .unwrap()
@@ -1131,14 +1089,11 @@ async fn the_clips_api_names_each_uploads_own_files_and_a_gif_only_where_there_i
     let video: Value = video.json().await.unwrap();
 
     let clips: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/clips"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let clips = clips["clips"].as_array().unwrap();
     assert_eq!(clips.len(), 3);
     for clip in clips {
@@ -1153,14 +1108,11 @@ async fn the_clips_api_names_each_uploads_own_files_and_a_gif_only_where_there_i
         }
     }
     let served: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/segments/{}", video["segment_id"]),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(
         served["clip_url"], video["clip_url"],
         "the video, not a .png"
@@ -1172,14 +1124,11 @@ async fn the_clips_api_names_each_uploads_own_files_and_a_gif_only_where_there_i
     assert_eq!(status, StatusCode::CREATED);
     let trainer = app.new_trainer("crowd").await;
     let task: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/tasks/next?experiment={id}"),
             Some(&trainer),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let clips = task["clips"].as_array().unwrap();
     assert_eq!(clips[0]["segment_id"], gif_segment);
     let gif = clips[0]["gif_url"].as_str().expect("the GIF upload's GIF");
@@ -1208,14 +1157,11 @@ async fn the_pair_oracle_labels_a_clients_pairs_by_the_true_rewards_it_sent() {
     let report = app.pair_oracle_until_it_stops(id, 3).await;
     assert_eq!(report.labels, 3);
     let labels: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{id}/labels"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     for label in labels["labels"].as_array().unwrap() {
         let (l, r) = (
             label["left_true_return"].as_f64().unwrap(),
@@ -1304,11 +1250,8 @@ async fn a_withdrawn_pair_is_handed_to_nobody_new_and_a_trainer_holding_it_may_s
         "the trainer who held it still answers"
     );
     let experiment: Value = app
-        .get(&format!("/api/v1/experiments/{id}"), Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/api/v1/experiments/{id}"), Some(ADMIN_TOKEN))
+        .await;
     assert_eq!(experiment["tasks_open"], 1, "only the fresh pair is open");
 
     let (status, again) = withdraw(stale.clone(), ADMIN_TOKEN.to_string()).await;
@@ -1385,19 +1328,13 @@ async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_el
 
     // Its experiment as the admin sees it (the queue, the config); others as anyone does.
     let seen: Value = app
-        .get(&format!("/api/v1/experiments/{own}"), Some(&client))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/api/v1/experiments/{own}"), Some(&client))
+        .await;
     assert_eq!(seen["tasks_open"], 0, "{seen}");
     assert_eq!(seen["config"]["pairing"], "client", "{seen}");
     let public: Value = app
-        .get(&format!("/api/v1/experiments/{other}"), Some(&client))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("/api/v1/experiments/{other}"), Some(&client))
+        .await;
     assert_eq!(public["config"], Value::Null, "{public}");
 
     // Another experiment's client routes: 403, naming why; nothing stored there.
@@ -1470,14 +1407,11 @@ async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_el
 
     // Listed without the secret; revoked, it is refused from its next request on.
     let listed: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{own}/client-tokens"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(listed["client_tokens"][0]["note"], "robot 2");
     assert!(!listed.to_string().contains(&client), "{listed}");
     let revoked = app

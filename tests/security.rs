@@ -262,12 +262,7 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
     let trainer = app.new_trainer("curious").await;
 
     // Every GET of the API document that a trainer may call, ids filled with the seeded ones.
-    let doc: Value = app
-        .get("/api/v1/openapi.json", None)
-        .await
-        .json()
-        .await
-        .unwrap();
+    let doc: Value = app.get_json("/api/v1/openapi.json", None).await;
     let mut paths = vec![
         "/api/v1/tasks/next".to_string(),
         format!("/api/v1/watch/next?experiment={watching}"),
@@ -385,12 +380,7 @@ async fn neither_the_admin_token_nor_trainer_tokens_appear_in_the_logs() {
     let app = TestApp::spawn().await;
     app.seed_pair(1.0, 2.0).await;
     let trainer = app.new_trainer("t").await;
-    let task: Value = app
-        .get("/api/v1/tasks/next", Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let task: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
     let path = format!("/api/v1/tasks/{}/label", task["id"]);
     app.post_json(&path, Some(&trainer), &json!({"choice": "left"}))
         .await;

@@ -127,14 +127,11 @@ async fn the_newest_clip_comes_first() {
     let (old, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
     let (new, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
     let next = format!("/api/v1/watch/next?experiment={experiment}");
-    let body: Value = app.get(&next, Some(&trainer)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&trainer)).await;
     assert_eq!(body["clip_id"], new.0);
     let body: Value = app
-        .get(&format!("{next}&exclude={new}"), Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("{next}&exclude={new}"), Some(&trainer))
+        .await;
     assert_eq!(body["clip_id"], old.0);
     assert_eq!(
         app.store().count_unwatched_clips(experiment).await.unwrap(),
@@ -167,7 +164,7 @@ async fn after_a_clip_comes_the_one_made_right_after_it_unless_the_trainer_fell_
     // Someone new starts at the newest clip, the latest policy; begun, it leaves the stock
     // (the worker would make the next one now).
     let newcomer = app.new_trainer("v").await;
-    let body: Value = app.get(&next, Some(&newcomer)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&newcomer)).await;
     assert_eq!(handed(body), clips[2].0);
     assert_eq!(stock().await, 3, "handing a clip out changes nothing");
     watch(newcomer.clone(), clips[2]).await;
@@ -176,27 +173,22 @@ async fn after_a_clip_comes_the_one_made_right_after_it_unless_the_trainer_fell_
     // After the first clip comes the second, not the newest: the episode goes on.
     watch(trainer.clone(), clips[0]).await;
     watch(late.clone(), clips[0]).await;
-    let body: Value = app.get(&next, Some(&trainer)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&trainer)).await;
     assert_eq!(handed(body), clips[1].0);
     // While the page plays the second (excluded, its view not yet recorded), the third.
     let playing = format!("{next}&exclude={}", clips[1]);
-    let body: Value = app
-        .get(&playing, Some(&trainer))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let body: Value = app.get_json(&playing, Some(&trainer)).await;
     assert_eq!(handed(body), clips[2].0);
     // Three clips later, the one after the late trainer's last is too old: the newest.
     for _ in 0..3 {
         clips.push(app.seed_watch_clip(experiment, 1, 10.0).await.0);
     }
-    let body: Value = app.get(&next, Some(&late)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&late)).await;
     assert_eq!(handed(body), clips[5].0);
     // Two newer than the one after the trainer's last still keep them in order.
     watch(trainer.clone(), clips[2]).await;
     watch(trainer.clone(), clips[1]).await;
-    let body: Value = app.get(&next, Some(&trainer)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&trainer)).await;
     assert_eq!(handed(body), clips[3].0);
 }
 
@@ -268,14 +260,11 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
     assert_eq!(app.store().count_presses(experiment).await.unwrap(), 4);
     // The experiment's API answer counts them: an evaluative experiment's progress.
     let shown: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{}", experiment.0),
             Some(&token),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(
         (shown["presses"].clone(), shown["labels"].clone()),
         (json!(4), json!(0))
@@ -337,14 +326,11 @@ async fn a_press_names_the_clip_shown_before_its_own_and_only_one_of_the_same_ex
     let stored: Vec<Option<WatchClipId>> = rows.iter().map(|p| p.after_clip).collect();
     assert_eq!(stored, vec![Some(before), Some(clip), None]);
     let page: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{experiment}/presses"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let shown: Vec<Value> = page["presses"]
         .as_array()
         .unwrap()
@@ -657,11 +643,8 @@ async fn the_admin_pages_the_press_export_and_a_trainer_may_not_read_it() {
     );
 
     let page: Value = app
-        .get(&format!("{path}?limit=2"), Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("{path}?limit=2"), Some(ADMIN_TOKEN))
+        .await;
     let presses = page["presses"].as_array().unwrap();
     assert_eq!(presses.len(), 2);
     assert_eq!(presses[0]["trainer_id"], trainer.0);
@@ -679,11 +662,8 @@ async fn the_admin_pages_the_press_export_and_a_trainer_may_not_read_it() {
     assert!(presses[1]["created_at_ms"].as_i64().unwrap() > 0);
     let cursor = page["next_cursor"].as_i64().expect("a cursor");
     let rest: Value = app
-        .get(&format!("{path}?limit=2&after={cursor}"), Some(ADMIN_TOKEN))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .get_json(&format!("{path}?limit=2&after={cursor}"), Some(ADMIN_TOKEN))
+        .await;
     assert_eq!(rest["presses"].as_array().unwrap().len(), 1);
     assert_eq!(rest["presses"][0]["frame"], 3);
     assert!(rest["next_cursor"].is_null());
@@ -986,14 +966,11 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         "{html}"
     );
     let trainers: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/experiments/{experiment}/trainers"),
             Some(ADMIN_TOKEN),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(trainers["trainers"][0]["presses"], 3, "{trainers}");
     assert_eq!(
         trainers["trainers"][0]["watched_seconds"], 2.0,
@@ -1219,7 +1196,7 @@ async fn a_trainer_who_has_watched_the_watch_quota_gets_the_completion_code_and_
         }
     };
 
-    let body: Value = app.get(&next, Some(&token)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&token)).await;
     assert_eq!(body["clip_id"].as_i64(), Some(first.0));
     let receipt = report(first, 10, json!([press("a", 3, "good")])).await;
     assert_eq!(receipt["progress"]["watched_seconds"], 1.0, "{receipt}");
@@ -1234,7 +1211,7 @@ async fn a_trainer_who_has_watched_the_watch_quota_gets_the_completion_code_and_
     assert!(page.contains("Watch 1 s more"), "{page}");
 
     let (second, _) = app.seed_watch_clip(experiment, 1, 10.0).await;
-    let body: Value = app.get(&next, Some(&token)).await.json().await.unwrap();
+    let body: Value = app.get_json(&next, Some(&token)).await;
     assert_eq!(body["clip_id"].as_i64(), Some(second.0));
     let receipt = report(second, 10, json!([])).await;
     assert_eq!(receipt["progress"]["watched_seconds"], 3.0, "{receipt}");
@@ -1310,14 +1287,11 @@ async fn in_a_study_of_both_a_trainer_completes_once_each_quota_is_met() {
 
     app.seed_rendered_pair_in(experiment, 0.1).await;
     let task: Value = app
-        .get(
+        .get_json(
             &format!("/api/v1/tasks/next?experiment={experiment}"),
             Some(&token),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     let labelled: Value = app
         .post_json(
             &format!("/api/v1/tasks/{}/label", task["id"]),

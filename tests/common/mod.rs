@@ -56,6 +56,16 @@ impl TestApp {
         req.send().await.expect("request")
     }
 
+    /// GET and the JSON body, whatever the status (check it with [`TestApp::get`] first
+    /// where it matters).
+    pub async fn get_json(&self, path: &str, token: Option<&str>) -> Value {
+        self.get(path, token)
+            .await
+            .json()
+            .await
+            .expect("a JSON body")
+    }
+
     pub async fn post_json(
         &self,
         path: &str,
