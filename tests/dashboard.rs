@@ -349,11 +349,8 @@ async fn pause_and_resume_forms_change_the_status() {
     assert_eq!(location(&response), "/admin/experiments/1");
     assert_eq!(status_of(&app, 1).await, ExperimentStatus::Paused);
     let page = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     assert!(page.contains("/admin/experiments/1/resume"), "{page}");
     let response = app
         .post_form("/admin/experiments/1/resume", Some(&admin.cookie), &csrf)
@@ -397,11 +394,8 @@ async fn an_invite_shows_its_join_url_once_and_can_be_revoked() {
     assert_eq!(invite.note, "pilot");
     // Shown once: the page afterwards lists the invite by its prefix only.
     let page = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     assert!(!page.contains(&code));
     assert!(page.contains(&code[..6]));
 
@@ -502,20 +496,10 @@ async fn the_experiment_page_draws_every_plot_as_inline_svg() {
     let anonymous = app.get_page("/admin/experiments/1/live", None).await;
     assert_eq!(anonymous.status(), StatusCode::SEE_OTHER);
 
-    let overview = app
-        .get_page("/admin", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+    let overview = app.page_text("/admin", Some(&admin.cookie)).await;
     assert!(overview.contains("class=\"spark\""), "{overview}");
     assert!(overview.contains("200.0"), "latest true return: {overview}");
-    let table = app
-        .get_page("/admin/live", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+    let table = app.page_text("/admin/live", Some(&admin.cookie)).await;
     assert!(
         table.contains("200.0") && !table.contains("New experiment"),
         "{table}"
@@ -527,11 +511,8 @@ async fn an_empty_experiment_says_no_data_yet_in_each_plot() {
     let app = TestApp::spawn().await;
     let admin = app.admin_session().await;
     let body = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     assert_eq!(body.matches("<svg").count(), 4, "{body}");
     assert_eq!(body.matches(">no data yet</text>").count(), 4, "{body}");
     let missing = app
@@ -584,11 +565,8 @@ async fn labels_export_as_jsonl_and_csv() {
     assert!(lines[1].contains(&format!(",{trainer},right,")), "{csv}");
 
     let jsonl = app
-        .get_page("/admin/experiments/1/export.jsonl", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1/export.jsonl", Some(&admin.cookie))
+        .await;
     let rows: Vec<Value> = jsonl
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
@@ -658,11 +636,8 @@ async fn a_failed_experiment_shows_its_error_config_and_a_resume_button() {
         .await
         .unwrap();
     let body = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     assert!(body.contains("badge-failed"), "{body}");
     assert!(
         body.contains("worker panicked: &#60;nan&#62; in loss"),
@@ -674,12 +649,7 @@ async fn a_failed_experiment_shows_its_error_config_and_a_resume_button() {
         body.contains("&#34;redundancy&#34;: 1"),
         "config JSON: {body}"
     );
-    let overview = app
-        .get_page("/admin", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+    let overview = app.page_text("/admin", Some(&admin.cookie)).await;
     assert!(overview.contains("badge-failed"));
 }
 
@@ -721,11 +691,8 @@ async fn the_experiment_page_says_what_the_worker_waits_for_and_when_no_trainer_
         "{message}"
     );
     let page = || async {
-        app.get_page("/admin/experiments/1", Some(&admin.cookie))
+        app.page_text("/admin/experiments/1", Some(&admin.cookie))
             .await
-            .text()
-            .await
-            .unwrap()
     };
     let body = page().await;
     assert!(body.contains("<dd>waiting for labels</dd>"), "{body}");
@@ -734,12 +701,7 @@ async fn the_experiment_page_says_what_the_worker_waits_for_and_when_no_trainer_
         "{body}"
     );
     assert!(body.contains("Nobody has joined yet"), "{body}");
-    let overview = app
-        .get_page("/admin", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+    let overview = app.page_text("/admin", Some(&admin.cookie)).await;
     assert!(
         overview.contains("class=\"worker-state\" title=\"waiting for the first labels"),
         "{overview}"
@@ -920,11 +882,8 @@ async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all
             .unwrap();
     }
     let body = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     assert!(
         body.contains("The 200 with the most labels of 201 trainers are shown"),
         "{body}"
@@ -983,11 +942,8 @@ async fn an_external_experiments_page_shows_its_uploads_and_nothing_of_a_worker_
         assert_eq!(uploaded.status(), StatusCode::CREATED);
     }
     let body = app
-        .get_page(&format!("/admin/experiments/{id}"), Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text(&format!("/admin/experiments/{id}"), Some(&admin.cookie))
+        .await;
     assert!(body.contains("none: your client trains"), "{body}");
     assert!(body.contains("Latest uploads"), "{body}");
     assert!(body.contains("true return 3.5"), "{body}");
@@ -1004,12 +960,7 @@ async fn an_external_experiments_page_shows_its_uploads_and_nothing_of_a_worker_
             "{absent:?} on an external experiment's page"
         );
     }
-    let overview = app
-        .get_page("/admin/live", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+    let overview = app.page_text("/admin/live", Some(&admin.cookie)).await;
     let row = overview
         .split("<tr>")
         .find(|r| r.contains(">robot</a>"))
@@ -1024,11 +975,8 @@ async fn an_external_experiments_page_shows_its_uploads_and_nothing_of_a_worker_
     );
     // A built-in experiment's page still has them all.
     let builtin = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     for present in [
         "Env steps",
         "Reward model",
@@ -1081,11 +1029,8 @@ async fn a_client_token_made_on_the_page_is_shown_once_works_and_is_revoked_ther
     assert_eq!(upload.status(), StatusCode::CREATED, "the token works");
 
     let page = app
-        .get_page(&format!("/admin/experiments/{id}"), Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text(&format!("/admin/experiments/{id}"), Some(&admin.cookie))
+        .await;
     assert!(!page.contains(&token), "shown only once");
     assert!(page.contains("lab machine"));
     let listed = app
@@ -1127,11 +1072,8 @@ async fn a_client_token_made_on_the_page_is_shown_once_works_and_is_revoked_ther
         .await;
     assert_eq!(builtin.status(), StatusCode::CONFLICT);
     let builtin_page = app
-        .get_page("/admin/experiments/1", Some(&admin.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
     assert!(!builtin_page.contains("Client tokens"));
     assert_eq!(
         app.store()

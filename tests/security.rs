@@ -314,12 +314,7 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
         &format!("/watch?experiment={watching}"),
         "/done",
     ] {
-        let body = app
-            .get_page(page, Some(&cookie))
-            .await
-            .text()
-            .await
-            .unwrap();
+        let body = app.page_text(page, Some(&cookie)).await;
         assert_hides_true_returns(&body, page);
     }
 }

@@ -270,12 +270,7 @@ async fn presses_are_stored_with_their_frame_and_the_servers_value_and_a_retry_a
         (json!(4), json!(0))
     );
     let session = app.admin_session().await;
-    let overview = app
-        .get_page("/admin", Some(&session.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+    let overview = app.page_text("/admin", Some(&session.cookie)).await;
     assert!(
         overview.contains("<th class=\"num\">Presses</th>")
             && overview.contains("<td class=\"num\">4</td>"),
@@ -872,14 +867,11 @@ async fn a_tamer_experiments_clips_are_captioned_as_played_on_h_not_by_a_policy_
     ] {
         app.seed_watch_clip(experiment, 1, 10.0).await;
         let html = app
-            .get_page(
+            .page_text(
                 &format!("/admin/experiments/{experiment}"),
                 Some(&session.cookie),
             )
-            .await
-            .text()
-            .await
-            .unwrap();
+            .await;
         assert!(
             html.contains(shown) && !html.contains(not_shown),
             "{experiment}: {html}"
@@ -945,14 +937,11 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         .await
         .unwrap();
     let tamer_html = app
-        .get_page(
+        .page_text(
             &format!("/admin/experiments/{tamer}"),
             Some(&session.cookie),
         )
-        .await
-        .text()
-        .await
-        .unwrap();
+        .await;
     assert!(
         tamer_html.contains("Ĥ training loss")
             && !tamer_html.contains("β")
@@ -1001,11 +990,8 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
 
     // An experiment of pairs shows none of it.
     let html = app
-        .get_page("/admin/experiments/1", Some(&session.cookie))
-        .await
-        .text()
-        .await
-        .unwrap();
+        .page_text("/admin/experiments/1", Some(&session.cookie))
+        .await;
     assert!(!html.contains("id=\"presses\""));
     assert!(!html.contains("<th class=\"num\">Watched</th>"));
 }

@@ -429,6 +429,15 @@ impl TestApp {
         req.send().await.expect("request")
     }
 
+    /// A page's HTML, whatever the status.
+    pub async fn page_text(&self, path: &str, cookie: Option<&str>) -> String {
+        self.get_page(path, cookie)
+            .await
+            .text()
+            .await
+            .expect("a body")
+    }
+
     /// Signs in to the dashboard with the admin token.
     /// Runs the pair oracle on `experiment` for up to `max_labels` labels with no idle
     /// timeout, and returns its report once it stops by itself (within 20 s).
