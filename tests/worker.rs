@@ -994,3 +994,62 @@ async fn the_worker_says_what_it_does_and_what_it_waits_for_at_each_step() {
         "{seen:?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_worker_says_how_far_it_is_in_crediting_the_presses_stored() {
+    use clicker::config::{EvaluativeConfig, FeedbackMode};
+    use clicker::store::NewPress;
+    use std::sync::Mutex;
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = ExperimentConfig {
+            feedback: FeedbackMode::Evaluative,
+            total_labels: Some(100_000),
+            evaluative: EvaluativeConfig::default(),
+            ..small_experiment()
+        }
+    })
+    .await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    let (clip, frames) = app.seed_watch_clip(EXPERIMENT, 3, 10.0).await;
+    // 12,000 presses, more than the 5,000 a step credits.
+    let presses: Vec<NewPress> = (0..12_000)
+        .map(|i| NewPress {
+            frame: i % frames,
+            word: if i % 2 == 0 { "good" } else { "bad" }.into(),
+            value: if i % 2 == 0 { 1.0 } else { -1.0 },
+            display_fps: 10.0,
+            client_at_ms: None,
+            client_event_id: format!("p{i}"),
+            after_clip: None,
+        })
+        .collect();
+    store
+        .insert_presses(EXPERIMENT, clip, trainer, &presses, Some(frames))
+        .await
+        .unwrap();
+    let reports = tokio::task::spawn_blocking(move || {
+        let reports = Mutex::new(Vec::new());
+        let report = |s: WorkerStatus| reports.lock().unwrap().push(s);
+        ExperimentWorker::load_reporting(ctx, EXPERIMENT, &report).expect("worker loads");
+        reports.into_inner().unwrap()
+    })
+    .await
+    .unwrap();
+    let said: Vec<(WorkerState, &str)> = reports
+        .iter()
+        .map(|s| (s.state, s.message.as_str()))
+        .collect();
+    assert_eq!(
+        said,
+        [
+            (
+                WorkerState::Starting,
+                "starting: crediting the presses stored so far (5,000 of 12,000)"
+            ),
+            (
+                WorkerState::Starting,
+                "starting: crediting the presses stored so far (10,000 of 12,000)"
+            ),
+        ]
+    );
+}

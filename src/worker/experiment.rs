@@ -140,6 +140,16 @@ fn decaying_peak(peak: f64, sample: f64) -> f64 {
 impl ExperimentWorker {
     /// Loads an experiment, resuming from its last checkpoint if it has one.
     pub fn load(ctx: WorkerContext, id: ExperimentId) -> anyhow::Result<ExperimentWorker> {
+        Self::load_reporting(ctx, id, &|_| {})
+    }
+
+    /// As [`ExperimentWorker::load`], saying through `report` how far it is: an experiment
+    /// with many presses spends a while crediting them again (Ĥ's samples are not stored).
+    pub fn load_reporting(
+        ctx: WorkerContext,
+        id: ExperimentId,
+        report: &dyn Fn(WorkerStatus),
+    ) -> anyhow::Result<ExperimentWorker> {
         let row = block_on(&ctx, ctx.store.experiment(id))?
             .with_context(|| format!("experiment {id} does not exist"))?;
         let config: ExperimentConfig = serde_json::from_str(&row.config_json)
@@ -223,7 +233,17 @@ impl ExperimentWorker {
             0
         };
         if worker.feedback.wants_presses() {
-            worker.pull_presses(None)?;
+            let stored = block_on(&worker.ctx, worker.ctx.store.count_presses(id))?.max(0) as usize;
+            while worker.pull_presses(Some(PRESSES_PER_STEP))? {
+                report(WorkerStatus::new(
+                    WorkerState::Starting,
+                    format!(
+                        "starting: crediting the presses stored so far ({} of {})",
+                        thousands(worker.presses_received),
+                        thousands(stored.max(worker.presses_received))
+                    ),
+                ));
+            }
             if worker.learner.h_version() > 0 {
                 worker.presses_at_last_fit = worker.presses_received;
             }

@@ -233,7 +233,10 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
         publish,
     } = signals;
     let result = std::panic::catch_unwind(AssertUnwindSafe(|| -> anyhow::Result<()> {
-        let mut worker = ExperimentWorker::load(ctx.clone(), experiment)?;
+        let report = |status: WorkerStatus| {
+            publish.send_replace(status);
+        };
+        let mut worker = ExperimentWorker::load_reporting(ctx.clone(), experiment, &report)?;
         tracing::info!(%experiment, "worker started");
         loop {
             if take_injected_panic(experiment) {
