@@ -167,8 +167,12 @@ impl App {
     }
 }
 
-/// Every minute: drops expired leases and sessions, so neither table grows without bound
-/// (expired rows already hold nothing back; the lease query ignores them).
+/// How long an anonymous visitor who does no work keeps their identity.
+const VISITOR_GRACE_MS: i64 = 24 * 3600 * 1000;
+
+/// Every minute: drops expired leases and sessions, and anonymous visitors who did nothing
+/// for a day, so none of those tables grows without bound (expired rows already hold
+/// nothing back; the lease query ignores them).
 async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_budget_bytes: u64) {
     let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
     loop {
@@ -190,6 +194,12 @@ async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_b
         }
         if let Err(e) = store.delete_expired_sessions().await {
             tracing::warn!(error = %e, "cannot delete expired sessions");
+        }
+        let a_day_ago = crate::store::now_ms() - VISITOR_GRACE_MS;
+        match store.forget_idle_visitors(a_day_ago, 1000).await {
+            Ok(n) if n > 0 => tracing::info!(forgotten = n, "idle anonymous visitors forgotten"),
+            Ok(_) => {}
+            Err(e) => tracing::warn!(error = %e, "cannot forget idle visitors"),
         }
     }
 }

@@ -1089,3 +1089,88 @@ async fn agreement_and_median_time_count_each_label_against_the_others_on_its_ta
         [Some(300), Some(40), Some(500), None]
     );
 }
+
+#[tokio::test]
+async fn anonymous_visitors_who_did_nothing_for_a_day_are_forgotten_and_everyone_else_kept() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "open study", ExperimentConfig::default()).await;
+    queue_pairs(&app, id, 2, 1).await;
+    let page = format!("/label?experiment={id}");
+    // A drive-by visit, a visitor who answers a pair, one who only holds a task, an invited
+    // visitor who does nothing, and a trainer the admin made.
+    let mut drive_by = Browser::new(&app);
+    drive_by.get(&page).await;
+    let idle = drive_by.me().await["id"].as_i64().expect("an id");
+    let mut worker = Browser::new(&app);
+    worker.get(&page).await;
+    let task: Value = worker.get("/api/v1/tasks/next").await.json().await.unwrap();
+    let answered = worker
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", task["id"]),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(answered.status(), StatusCode::CREATED);
+    let mut holder = Browser::new(&app);
+    holder.get(&page).await;
+    let held: Value = holder.get("/api/v1/tasks/next").await.json().await.unwrap();
+    assert!(held["id"].is_i64(), "{held}");
+    let mut invited = Browser::new(&app);
+    invited.get(&invite(&app, id, None).await).await;
+    let made = app
+        .post_json(
+            "/api/v1/trainers",
+            Some(ADMIN_TOKEN),
+            &json!({"display_name": "anonymous trainer"}),
+        )
+        .await;
+    assert_eq!(made.status(), StatusCode::CREATED);
+    let joined = app.store().trainer_stats(id).await.unwrap().len();
+    assert_eq!(joined, 4, "four visitors joined the study");
+
+    let now = clicker::store::now_ms();
+    assert_eq!(
+        app.store()
+            .forget_idle_visitors(now - 86_400_000, 1000)
+            .await
+            .unwrap(),
+        0,
+        "nobody is forgotten on their first day"
+    );
+    assert_eq!(
+        app.store()
+            .forget_idle_visitors(now + 1, 1000)
+            .await
+            .unwrap(),
+        1,
+        "only the drive-by visit is forgotten"
+    );
+    let ids: Vec<i64> = app
+        .store()
+        .list_trainers()
+        .await
+        .unwrap()
+        .iter()
+        .map(|t| t.id.0)
+        .collect();
+    assert!(!ids.contains(&idle), "{ids:?}");
+    assert_eq!(
+        ids.len(),
+        4,
+        "worker, holder, invited and the admin-made trainer"
+    );
+    assert_eq!(app.store().trainer_stats(id).await.unwrap().len(), 3);
+    // The forgotten visitor's cookie no longer signs them in; coming back makes them anew.
+    assert_eq!(
+        drive_by.get("/api/v1/me").await.status(),
+        StatusCode::UNAUTHORIZED
+    );
+    drive_by.get(&page).await;
+    let again = drive_by.me().await["id"].as_i64().expect("an id");
+    assert_ne!(again, idle);
+    assert_eq!(
+        worker.get("/api/v1/me").await.status(),
+        StatusCode::OK,
+        "a visitor who worked keeps their identity"
+    );
+}

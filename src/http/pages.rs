@@ -8,7 +8,7 @@ use super::{
 };
 use crate::config::{ExperimentConfig, FeedbackMode};
 use crate::domain::{ExperimentId, TrainerId};
-use crate::store::{ExperimentRow, InviteRefusal, NewEnrolment, NewTrainer, Role, TrainerRow};
+use crate::store::{ExperimentRow, InviteRefusal, NewEnrolment, NewTrainer, TrainerRow};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::rejection::QueryRejection;
@@ -193,10 +193,7 @@ async fn ensure_session(
         return Ok((trainer.id, None));
     }
     let token = new_token();
-    let id = state
-        .store
-        .create_trainer("anonymous trainer", Role::Trainer, &hash_token(&token))
-        .await?;
+    let id = state.store.create_visitor(&hash_token(&token)).await?;
     Ok((id, Some(session_cookie_header(&token, headers)?)))
 }
 

@@ -253,6 +253,79 @@ impl Store {
         Ok(rows.into_iter().map(trainer_from).collect())
     }
 
+    /// A new anonymous trainer: a visitor of a trainer page without a session. Forgotten
+    /// by [`Store::forget_idle_visitors`] if they do no work within a day.
+    pub async fn create_visitor(&self, token_hash: &str) -> Result<TrainerId, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO trainers (display_name, role, token_hash, anonymous, created_at)
+             VALUES ('anonymous trainer', 'trainer', ?, 1, ?) RETURNING id",
+        )
+        .bind(token_hash)
+        .bind(now_ms())
+        .fetch_one(self.pool())
+        .await?;
+        Ok(TrainerId(id))
+    }
+
+    /// Deletes up to `limit` anonymous visitors made before `made_before` (ms) who left no
+    /// trace worth keeping: no label, press, watched clip, skip or lease, no invite used, and
+    /// not paused by an admin. Their enrolments and sessions go with them. Returns how many.
+    /// Without this every cookieless visit (a crawler, a link preview) would add a trainer
+    /// and an enrolment for good.
+    pub async fn forget_idle_visitors(
+        &self,
+        made_before: i64,
+        limit: i64,
+    ) -> Result<u64, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Callers,
+        };
+        let mut tx = self.pool().begin().await?;
+        let idle: Vec<i64> = sqlx::query_scalar(
+            "SELECT t.id FROM trainers t
+              WHERE t.anonymous = 1 AND t.role = 'trainer' AND t.status = 'active'
+                AND t.created_at < ?1
+                AND NOT EXISTS (SELECT 1 FROM labels x WHERE x.trainer_id = t.id)
+                AND NOT EXISTS (SELECT 1 FROM presses x WHERE x.trainer_id = t.id)
+                AND NOT EXISTS (SELECT 1 FROM watch_views x WHERE x.trainer_id = t.id)
+                AND NOT EXISTS (SELECT 1 FROM skips x WHERE x.trainer_id = t.id)
+                AND NOT EXISTS (SELECT 1 FROM leases x WHERE x.trainer_id = t.id)
+                AND NOT EXISTS (SELECT 1 FROM enrolments x
+                                 WHERE x.trainer_id = t.id AND x.invite_id IS NOT NULL)
+              ORDER BY t.id LIMIT ?2",
+        )
+        .bind(made_before)
+        .bind(limit)
+        .fetch_all(&mut *tx)
+        .await?;
+        if idle.is_empty() {
+            return Ok(0);
+        }
+        let ids = serde_json::to_string(&idle)
+            .map_err(|e| StoreError::Configuration(e.to_string().into()))?;
+        for table in ["sessions", "enrolments"] {
+            let sql =
+                format!("DELETE FROM {table} WHERE trainer_id IN (SELECT value FROM json_each(?))");
+            sqlx::query(sqlx::AssertSqlSafe(sql))
+                .bind(&ids)
+                .execute(&mut *tx)
+                .await?;
+        }
+        let done = sqlx::query("DELETE FROM trainers WHERE id IN (SELECT value FROM json_each(?))")
+            .bind(&ids)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(done.rows_affected())
+    }
+
     /// Creates a trainer with its own first secret (`token_hash`).
     pub async fn create_trainer_with(
         &self,
