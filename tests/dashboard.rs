@@ -140,41 +140,147 @@ async fn a_trainers_credentials_do_not_open_the_dashboard() {
     assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
 }
 
+/// Everything a dashboard form could change, to compare before and after forged posts.
+async fn dashboard_state(app: &TestApp, admin: &common::AdminSession, external: i64) -> String {
+    let experiments: Vec<_> = app
+        .store()
+        .list_experiments()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| (e.id.0, e.name, e.status, e.config_json))
+        .collect();
+    let invites: Vec<_> = app
+        .store()
+        .list_invites(ExperimentId(1))
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|i| (i.id, i.revoked))
+        .collect();
+    let tokens: Vec<_> = app
+        .store()
+        .list_client_tokens(ExperimentId(external))
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|t| (t.id, t.revoked_at))
+        .collect();
+    let trainers: Vec<_> = app
+        .store()
+        .list_trainers()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|t| (t.id.0, t.status))
+        .collect();
+    let signed_in = app.get_page("/admin", Some(&admin.cookie)).await.status();
+    format!("{experiments:?} {invites:?} {tokens:?} {trainers:?} {signed_in}")
+}
+
 #[tokio::test]
-async fn a_form_without_or_with_a_wrong_csrf_token_is_refused_and_changes_nothing() {
+async fn every_dashboard_form_without_or_with_a_wrong_csrf_token_is_refused_and_changes_nothing() {
     let app = TestApp::spawn().await;
     let admin = app.admin_session().await;
-    for fields in [vec![], vec![("csrf", "0123456789abcdef0123456789abcdef")]] {
-        let response = app
-            .post_form("/admin/experiments/1/pause", Some(&admin.cookie), &fields)
-            .await;
-        assert_eq!(response.status(), StatusCode::FORBIDDEN);
-        assert_eq!(status_of(&app, 1).await, ExperimentStatus::Running);
-
-        let mut create = fields.clone();
-        create.extend([("name", "sneaky"), ("env", "cartpole")]);
-        let response = app
-            .post_form("/admin/experiments", Some(&admin.cookie), &create)
-            .await;
-        assert_eq!(response.status(), StatusCode::FORBIDDEN);
-        assert!(app
-            .store()
-            .experiment_by_name("sneaky")
-            .await
-            .unwrap()
-            .is_none());
-
-        let response = app
-            .post_form("/admin/experiments/1/invites", Some(&admin.cookie), &fields)
-            .await;
-        assert_eq!(response.status(), StatusCode::FORBIDDEN);
-        assert!(app
-            .store()
-            .list_invites(ExperimentId(1))
-            .await
-            .unwrap()
-            .is_empty());
+    let (trainer, _) = trainer_with_a_label(&app).await;
+    let external: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "robot", "env": "external"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let external = external["id"].as_i64().unwrap();
+    let ok = [("csrf", admin.csrf.as_str())];
+    let made = app
+        .post_form(
+            &format!("/admin/experiments/{external}/client-tokens"),
+            Some(&admin.cookie),
+            &ok,
+        )
+        .await;
+    assert_eq!(made.status(), StatusCode::CREATED);
+    let made = app
+        .post_form("/admin/experiments/1/invites", Some(&admin.cookie), &ok)
+        .await;
+    assert_eq!(made.status(), StatusCode::CREATED);
+    let token = app
+        .store()
+        .list_client_tokens(ExperimentId(external))
+        .await
+        .unwrap()[0]
+        .id;
+    let invite = app.store().list_invites(ExperimentId(1)).await.unwrap()[0].id;
+    // Each form that changes something while everything is running and valid…
+    let while_running = [
+        "/admin/logout".to_string(),
+        "/admin/experiments".into(),
+        "/admin/experiments/1/pause".into(),
+        "/admin/experiments/1/invites".into(),
+        "/admin/experiments/1/settings".into(),
+        format!("/admin/experiments/{external}/client-tokens"),
+        format!("/admin/experiments/{external}/client-tokens/{token}/revoke"),
+        format!("/admin/experiments/1/invites/{invite}/revoke"),
+        format!("/admin/experiments/1/trainers/{trainer}/pause"),
+    ];
+    // …and the two that undo a pause.
+    let while_paused = [
+        "/admin/experiments/1/resume".to_string(),
+        format!("/admin/experiments/1/trainers/{trainer}/resume"),
+    ];
+    // Every POST route of the dashboard but the sign-in is listed (the trainer route twice).
+    let routes = include_str!("../src/http/dashboard.rs")
+        .matches("post(")
+        .count()
+        + include_str!("../src/http/dashboard/experiment.rs")
+            .matches("post(")
+            .count();
+    assert_eq!(
+        while_running.len() + while_paused.len() - 1,
+        routes - 1,
+        "a dashboard POST route is missing from this test"
+    );
+    // What a valid form would send, so only the CSRF token is wrong or missing.
+    let fields = [
+        ("name", "forged"),
+        ("env", "cartpole"),
+        ("note", "forged"),
+        ("redundancy", "5"),
+        ("max_uses", "9"),
+    ];
+    let forge = |paths: Vec<String>| {
+        let app = &app;
+        let admin = &admin;
+        async move {
+            for csrf in [None, Some("0123456789abcdef0123456789abcdef")] {
+                let mut form: Vec<(&str, &str)> = fields.to_vec();
+                if let Some(csrf) = csrf {
+                    form.push(("csrf", csrf));
+                }
+                for path in &paths {
+                    let before = dashboard_state(app, admin, external).await;
+                    let response = app.post_form(path, Some(&admin.cookie), &form).await;
+                    assert_eq!(response.status(), StatusCode::FORBIDDEN, "{path} {csrf:?}");
+                    let after = dashboard_state(app, admin, external).await;
+                    assert_eq!(before, after, "{path} {csrf:?} changed something");
+                }
+            }
+        }
+    };
+    forge(while_running.to_vec()).await;
+    for path in [
+        "/admin/experiments/1/pause".to_string(),
+        format!("/admin/experiments/1/trainers/{trainer}/pause"),
+    ] {
+        let response = app.post_form(&path, Some(&admin.cookie), &ok).await;
+        assert_eq!(response.status(), StatusCode::SEE_OTHER, "{path}");
     }
+    assert_eq!(status_of(&app, 1).await, ExperimentStatus::Paused);
+    forge(while_paused.to_vec()).await;
+    assert_eq!(status_of(&app, 1).await, ExperimentStatus::Paused);
 }
 
 #[tokio::test]
@@ -562,12 +668,18 @@ async fn a_trainer_is_paused_and_resumed_from_the_trainers_table() {
     assert_eq!(response.status(), StatusCode::SEE_OTHER);
     let row = app.store().trainer(trainer).await.unwrap().unwrap();
     assert_eq!(row.status, TrainerStatus::Paused);
-    let _ = token;
+    app.seed_pair(2.0, 6.0).await;
+    let refused = app.get("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(refused.status(), StatusCode::FORBIDDEN, "paused: no tasks");
     let path = format!("/admin/experiments/1/trainers/{trainer}/resume");
-    app.post_form(&path, Some(&admin.cookie), &[("csrf", &admin.csrf)])
+    let response = app
+        .post_form(&path, Some(&admin.cookie), &[("csrf", &admin.csrf)])
         .await;
+    assert_eq!(response.status(), StatusCode::SEE_OTHER);
     let row = app.store().trainer(trainer).await.unwrap().unwrap();
     assert_eq!(row.status, TrainerStatus::Active);
+    let next = app.get("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(next.status(), StatusCode::OK, "resumed: tasks again");
 }
 
 #[tokio::test]

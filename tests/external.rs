@@ -28,7 +28,16 @@ async fn upload(
         .await
 }
 
+/// Workers on (the tests that call this start the app with them), so the check can fail:
+/// the default experiment's worker runs, the external experiment's must not.
 fn assert_no_simulation_runs(app: &TestApp, experiment: i64) {
+    assert!(
+        app.app
+            .state
+            .workers
+            .is_running(clicker::domain::ExperimentId(1)),
+        "the default experiment's worker runs (workers are on)"
+    );
     assert!(
         !app.app
             .state
@@ -53,7 +62,7 @@ async fn external_experiment(app: &TestApp, name: &str, config: Value) -> i64 {
 
 #[tokio::test]
 async fn uploaded_gifs_are_paired_uniformly_labelled_by_trainers_and_pulled_back() {
-    let app = TestApp::spawn().await;
+    let app = TestApp::spawn_with(|c| c.start_workers = true).await;
     let id = external_experiment(&app, "my-robot", json!({"redundancy": 1})).await;
 
     let first = upload(
@@ -425,7 +434,7 @@ async fn refusal(response: reqwest::Response) -> (StatusCode, String) {
 
 #[tokio::test]
 async fn a_client_uploads_clips_for_watch_and_pulls_back_the_presses_on_their_frames() {
-    let app = TestApp::spawn().await;
+    let app = TestApp::spawn_with(|c| c.start_workers = true).await;
     let id = external_experiment(&app, "my-robot-tamer", json!({"feedback": "evaluative"})).await;
     let actions: Vec<Vec<f32>> = (0..30).map(|i| vec![(i % 3) as f32]).collect();
     let response = app

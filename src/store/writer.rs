@@ -756,6 +756,32 @@ mod tests {
         tasks: Vec<TaskId>,
     }
 
+    /// What "an acknowledged label is on disk" rests on: every connection that writes runs
+    /// WAL with `synchronous = FULL` (2), so a commit is fsynced before it returns. A
+    /// kill -9 test cannot tell FULL from NORMAL (only a power cut can), so this reads them.
+    #[tokio::test]
+    async fn every_writing_connection_fsyncs_each_commit() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("store");
+        let synchronous: i64 = sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(store.pool())
+            .await
+            .expect("pragma");
+        let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
+            .fetch_one(store.pool())
+            .await
+            .expect("pragma");
+        assert_eq!((synchronous, mode.as_str()), (2, "wal"), "the pool");
+        let writer = super::open(&dir.path().join(crate::store::DB_FILE)).expect("writer");
+        let synchronous: i64 = writer
+            .query_row("PRAGMA synchronous", [], |r| r.get(0))
+            .expect("pragma");
+        let mode: String = writer
+            .query_row("PRAGMA journal_mode", [], |r| r.get(0))
+            .expect("pragma");
+        assert_eq!((synchronous, mode.as_str()), (2, "wal"), "the writer");
+    }
+
     /// One experiment, `tasks` pairs wanting one label each, `trainers` trainers.
     async fn fixture(tasks: usize, trainers: usize) -> Fixture {
         let dir = tempfile::tempdir().expect("temp dir");
