@@ -8,6 +8,7 @@ use reqwest::header::{RETRY_AFTER, SET_COOKIE};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 /// Reads a 429's Retry-After (whole seconds) and error body; panics on anything else.
 async fn rate_limited(response: reqwest::Response) -> (u64, String) {
@@ -26,6 +27,64 @@ async fn rate_limited(response: reqwest::Response) -> (u64, String) {
     )
 }
 
+/// What one rate-limit bucket may let through: its burst, and `per_s` more for every second
+/// since it was first asked. The tests refill at 1 request/s, so a machine slow enough to take
+/// a second over a sequence sees a request more pass; they assert this bound, which a bucket
+/// holds however slow the machine, not an exact count.
+struct Budget {
+    burst: u32,
+    per_s: f64,
+    since: Instant,
+    granted: u32,
+}
+
+impl Budget {
+    /// Starts counting; make it before the bucket's first request.
+    fn new(burst: u32, per_s: u32) -> Budget {
+        Budget {
+            burst,
+            per_s: f64::from(per_s),
+            since: Instant::now(),
+            granted: 0,
+        }
+    }
+
+    /// How many answers the bucket may have given by now.
+    fn allowed(&self) -> u32 {
+        self.burst + (self.since.elapsed().as_secs_f64() * self.per_s).ceil() as u32
+    }
+
+    /// Counts an answer the bucket let through (anything but a 429); panics past the bound.
+    fn passed(&mut self, what: &str) {
+        self.granted += 1;
+        assert!(
+            self.granted <= self.allowed(),
+            "{what}: {} answers let through in {:?}, more than a burst of {} and {} per second",
+            self.granted,
+            self.since.elapsed(),
+            self.burst,
+            self.per_s
+        );
+    }
+
+    /// Sends `request` until it is refused with 429, counting the answers before it against
+    /// the budget; returns the refusal.
+    async fn refused<F: std::future::Future<Output = reqwest::Response>>(
+        &mut self,
+        what: &str,
+        mut request: impl FnMut() -> F,
+    ) -> reqwest::Response {
+        for _ in 0..50 {
+            let response = request().await;
+            if response.status() == StatusCode::TOO_MANY_REQUESTS {
+                return response;
+            }
+            self.passed(what);
+        }
+        panic!("{what}: 50 requests and no 429");
+    }
+}
+
 #[tokio::test]
 async fn a_trainer_past_their_burst_gets_429_with_retry_after_and_others_do_not() {
     let app = TestApp::spawn_with(|c| {
@@ -34,22 +93,26 @@ async fn a_trainer_past_their_burst_gets_429_with_retry_after_and_others_do_not(
     })
     .await;
     let (busy, calm) = (app.new_trainer("busy").await, app.new_trainer("calm").await);
+    let mut budget = Budget::new(5, 1);
     for _ in 0..5 {
         let ok = app.get("/api/v1/me", Some(&busy)).await;
         assert_eq!(ok.status(), StatusCode::OK);
+        budget.passed("reads");
     }
-    let (_, message) = rate_limited(app.get("/api/v1/me", Some(&busy)).await).await;
+    let refused = budget
+        .refused("reads", || app.get("/api/v1/me", Some(&busy)))
+        .await;
+    let (_, message) = rate_limited(refused).await;
     assert!(
         message.contains("1 requests/s") && message.contains("per trainer"),
         "{message}"
     );
-    // Writes are limited the same way.
-    let label = app
-        .post_json(
-            "/api/v1/tasks/1/label",
-            Some(&busy),
-            &json!({"choice": "left"}),
-        )
+    // Writes are limited the same way, out of the same budget.
+    let choice = json!({"choice": "left"});
+    let label = budget
+        .refused("writes after the reads", || {
+            app.post_json("/api/v1/tasks/1/label", Some(&busy), &choice)
+        })
         .await;
     rate_limited(label).await;
     let other = app.get("/api/v1/me", Some(&calm)).await;
@@ -66,19 +129,30 @@ async fn an_ip_past_its_burst_without_a_credential_gets_429_but_its_trainers_do_
     })
     .await;
     let trainer = app.new_trainer("behind the same NAT").await;
+    let mut budget = Budget::new(5, 1);
     for _ in 0..5 {
         let ok = app.get("/api/v1/experiments", None).await;
         assert_eq!(ok.status(), StatusCode::OK);
+        budget.passed("anonymous requests");
     }
-    let (_, message) = rate_limited(app.get("/api/v1/experiments", None).await).await;
+    let refused = budget
+        .refused("anonymous requests", || {
+            app.get("/api/v1/experiments", None)
+        })
+        .await;
+    let (_, message) = rate_limited(refused).await;
     assert!(message.contains("per client IP"), "{message}");
     // New sessions and sign-in attempts come out of the same budget.
-    rate_limited(app.get_page("/label", None).await).await;
-    rate_limited(
-        app.post_form("/admin/login", None, &[("token", "guess")])
-            .await,
-    )
-    .await;
+    let session = budget
+        .refused("new sessions", || app.get_page("/label", None))
+        .await;
+    rate_limited(session).await;
+    let sign_in = budget
+        .refused("sign-in attempts", || {
+            app.post_form("/admin/login", None, &[("token", "guess")])
+        })
+        .await;
+    rate_limited(sign_in).await;
     let ok = app.get("/api/v1/me", Some(&trainer)).await;
     assert_eq!(
         ok.status(),
@@ -88,20 +162,62 @@ async fn an_ip_past_its_burst_without_a_credential_gets_429_but_its_trainers_do_
 }
 
 #[tokio::test]
+async fn a_spoofed_forwarded_for_is_not_trusted_so_it_cannot_mint_a_fresh_ip_budget() {
+    let app = TestApp::spawn_with(|c| {
+        c.ip_requests_per_s = 1;
+        c.ip_burst = 3;
+    })
+    .await;
+    // Each request claims another client address, in every header a proxy might set; the
+    // limiter keys on the socket's peer, so they all spend one budget.
+    let (app, mut i) = (&app, 0u32);
+    let mut budget = Budget::new(3, 1);
+    let refused = budget
+        .refused("anonymous requests from claimed addresses", || {
+            i += 1;
+            let claimed = format!("203.0.113.{i}");
+            let request = app
+                .http
+                .get(format!("{}/api/v1/experiments", app.url))
+                .header("x-forwarded-for", claimed.clone())
+                .header("x-real-ip", claimed.clone())
+                .header("forwarded", format!("for={claimed}"))
+                .send();
+            async { request.await.expect("request") }
+        })
+        .await;
+    let (_, message) = rate_limited(refused).await;
+    assert!(message.contains("per client IP"), "{message}");
+    assert!(budget.granted >= 3, "the burst was let through first");
+}
+
+#[tokio::test]
 async fn guessed_tokens_spend_the_ip_budget_through_their_401s() {
     let app = TestApp::spawn_with(|c| {
         c.ip_requests_per_s = 1;
         c.ip_burst = 5;
     })
     .await;
+    let mut budget = Budget::new(5, 1);
     for i in 0..5 {
         let guess = app.get("/api/v1/me", Some(&format!("guess-{i}"))).await;
         assert_eq!(guess.status(), StatusCode::UNAUTHORIZED);
+        budget.passed("guesses");
     }
-    rate_limited(app.get("/api/v1/me", Some("guess-5")).await).await;
+    let (app, mut i) = (&app, 5);
+    let refused = budget
+        .refused("guesses", || {
+            i += 1;
+            let guess = format!("guess-{i}");
+            async move { app.get("/api/v1/me", Some(&guess)).await }
+        })
+        .await;
+    rate_limited(refused).await;
     // Stale cookies mint new sessions, and cost the IP the same way.
-    let stale = app
-        .get_page("/label", Some("clicker_session=not-a-session"))
+    let stale = budget
+        .refused("stale cookies after the guesses", || {
+            app.get_page("/label", Some("clicker_session=not-a-session"))
+        })
         .await;
     rate_limited(stale).await;
 }
@@ -158,17 +274,17 @@ async fn a_client_token_spends_a_budget_of_its_own_and_gets_429_past_it() {
         .unwrap();
     let client = made["token"].as_str().expect("the token").to_string();
     // More than a trainer's burst of 2, up to its own of 6; then 429 naming its limit.
+    let mut budget = Budget::new(6, 1);
+    let path = format!("/api/v1/experiments/{id}");
     for i in 0..6 {
-        let ok = app
-            .get(&format!("/api/v1/experiments/{id}"), Some(&client))
-            .await;
+        let ok = app.get(&path, Some(&client)).await;
         assert_eq!(ok.status(), StatusCode::OK, "request {i}");
+        budget.passed("the client's requests");
     }
-    let (_, message) = rate_limited(
-        app.get(&format!("/api/v1/experiments/{id}"), Some(&client))
-            .await,
-    )
-    .await;
+    let refused = budget
+        .refused("the client's requests", || app.get(&path, Some(&client)))
+        .await;
+    let (_, message) = rate_limited(refused).await;
     assert!(message.contains("per client token"), "{message}");
     // The admin is still not limited.
     let admin = app
@@ -235,10 +351,20 @@ async fn pages_api_answers_clips_static_files_and_errors_carry_the_security_head
     ] {
         assert_security_headers(&app.get_page(path, None).await, what);
     }
+    // Past the trainer's burst of 4 (the task already took one): a 429 comes within a
+    // handful of requests, or the limiter is not there.
     let mut last = app.get("/api/v1/me", Some(&trainer)).await;
-    while last.status() != StatusCode::TOO_MANY_REQUESTS {
+    for _ in 0..50 {
+        if last.status() == StatusCode::TOO_MANY_REQUESTS {
+            break;
+        }
         last = app.get("/api/v1/me", Some(&trainer)).await;
     }
+    assert_eq!(
+        last.status(),
+        StatusCode::TOO_MANY_REQUESTS,
+        "50 requests past a burst of 4 and no 429"
+    );
     assert_security_headers(&last, "429 error");
 }
 
@@ -424,27 +550,31 @@ async fn padding_the_authorization_header_is_the_same_credential_to_the_rate_lim
     })
     .await;
     let trainer = app.new_trainer("padder").await;
-    for pad in 0..3 {
-        let response = app
-            .http
+    let mut budget = Budget::new(3, 1);
+    let padded = |pad: usize| {
+        app.http
             .get(format!("{}/api/v1/me", app.url))
             .header(
                 "authorization",
-                format!("Bearer {}{trainer}", " ".repeat(pad)),
+                format!("Bearer {}{trainer}{}", " ".repeat(pad), " ".repeat(pad % 3)),
             )
             .send()
-            .await
-            .unwrap();
+    };
+    for pad in 0..3 {
+        let response = padded(pad).await.unwrap();
         assert_eq!(response.status(), StatusCode::OK, "pad {pad}");
+        budget.passed("padded tokens");
     }
-    let padded = app
-        .http
-        .get(format!("{}/api/v1/me", app.url))
-        .header("authorization", format!("Bearer     {trainer}  "))
-        .send()
-        .await
-        .unwrap();
-    rate_limited(padded).await;
+    // Each further padding is yet another spelling of the same token, and is refused.
+    let mut pad = 3;
+    let refused = budget
+        .refused("padded tokens", || {
+            pad += 1;
+            let request = padded(pad);
+            async { request.await.unwrap() }
+        })
+        .await;
+    rate_limited(refused).await;
     // A bearer with no token is a clear 401, not a credential (HTTP drops the trailing
     // space, so the header reads "Bearer").
     let empty = app
@@ -472,6 +602,7 @@ async fn random_cookies_on_public_routes_spend_the_ip_budget() {
         c.ip_burst = 5;
     })
     .await;
+    let mut budget = Budget::new(5, 1);
     for i in 0..5 {
         let ok = app
             .get_page(
@@ -480,9 +611,15 @@ async fn random_cookies_on_public_routes_spend_the_ip_budget() {
             )
             .await;
         assert_eq!(ok.status(), StatusCode::OK, "request {i}");
+        budget.passed("made-up cookies");
     }
-    let refused = app
-        .get_page("/api/v1/experiments", Some("clicker_session=made-up-5"))
+    let (app, mut i) = (&app, 5);
+    let refused = budget
+        .refused("made-up cookies", || {
+            i += 1;
+            let cookie = format!("clicker_session=made-up-{i}");
+            async move { app.get_page("/api/v1/experiments", Some(&cookie)).await }
+        })
         .await;
     let (_, message) = rate_limited(refused).await;
     assert!(message.contains("per client IP"), "{message}");
