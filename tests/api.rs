@@ -142,6 +142,67 @@ async fn a_retried_post_with_the_same_idempotency_key_returns_the_first_label() 
 }
 
 #[tokio::test]
+async fn a_retry_with_another_answer_is_refused_naming_the_stored_one_and_a_paused_trainer_gets_the_replay(
+) {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let (task, other) = (app.seed_pair(1.0, 2.0).await, app.seed_pair(3.0, 4.0).await);
+    let post = |task: clicker::domain::TaskId, key: &'static str, body: Value| {
+        app.http
+            .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
+            .bearer_auth(&trainer)
+            .header("Idempotency-Key", key)
+            .json(&body)
+            .send()
+    };
+    let sent = json!({"choice": "left", "response_ms": 900});
+    let first = post(task, "k-1", sent.clone()).await.unwrap();
+    assert_eq!(first.status(), StatusCode::CREATED);
+    for changed in [
+        json!({"choice": "right", "response_ms": 900}),
+        json!({"choice": "left"}),
+    ] {
+        let refused = post(task, "k-1", changed.clone()).await.unwrap();
+        assert_eq!(
+            refused.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{changed}"
+        );
+        let body: Value = refused.json().await.unwrap();
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains("\"left\"") && message.contains("900"),
+            "{message}"
+        );
+    }
+    let labels = app
+        .get_json("/api/v1/experiments/1/labels", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(labels["labels"].as_array().unwrap().len(), 1);
+    assert_eq!(labels["labels"][0]["choice"], "left");
+
+    // Paused after answering (as a failed gold answer pauses): the retry of that answer is
+    // still its replay, so the client learns it was stored; a new answer is refused.
+    let me = app.get_json("/api/v1/me", Some(&trainer)).await;
+    let paused = app
+        .post_json(
+            &format!("/api/v1/trainers/{}/pause", me["id"]),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(paused.status(), StatusCode::OK);
+    let replay = post(task, "k-1", sent.clone()).await.unwrap();
+    assert_eq!(replay.status(), StatusCode::OK);
+    let replay: Value = replay.json().await.unwrap();
+    assert_eq!(replay["choice"], "left");
+    let new = post(other, "k-2", sent.clone()).await.unwrap();
+    assert_eq!(new.status(), StatusCode::FORBIDDEN);
+    let reused = post(other, "k-1", sent).await.unwrap();
+    assert_eq!(reused.status(), StatusCode::FORBIDDEN, "another task's key");
+}
+
+#[tokio::test]
 async fn an_idempotency_key_used_for_another_task_is_refused_not_replayed() {
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;

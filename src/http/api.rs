@@ -251,7 +251,9 @@ const MAX_RESPONSE_MS: i64 = 3_600_000;
         (status = 404, description = "No such task", body = ErrorBody),
         (status = 409, description = "The caller already labelled this task (code already_labelled), or it was not handed to them and cannot be now (a paused experiment, their quota met)", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
-        (status = 422, description = "A field out of range", body = ErrorBody),
+        (status = 403, description = "The caller's trainer account is paused, or a client token", body = ErrorBody),
+        (status = 413, description = "Body too large", body = ErrorBody),
+        (status = 422, description = "A field out of range, or an Idempotency-Key used before for another task or another answer", body = ErrorBody),
     ))]
 async fn submit_label(
     State(state): State<AppState>,
@@ -261,7 +263,6 @@ async fn submit_label(
     ApiJson(body): ApiJson<LabelBody>,
 ) -> Result<Response, AppError> {
     let task = TaskId(parse_id(&raw_id, "task")?);
-    crowd::check_may_label(&caller)?;
     let (choice, response_ms) = parse_label(&body)?;
     let idempotency_key = match headers.get("idempotency-key") {
         Some(v) => {
@@ -276,6 +277,17 @@ async fn submit_label(
         }
         None => None,
     };
+    if let Err(paused) = crowd::check_may_label(&caller) {
+        // A retry of the label that paused its trainer (a gold answer) is the replay it is:
+        // the client learns its label was stored. Anything new is refused.
+        let replay = match &idempotency_key {
+            Some(key) => state.store.task_labelled_with_key(caller.id, key).await?,
+            None => None,
+        };
+        if replay != Some(task) {
+            return Err(paused);
+        }
+    }
     let stored = state
         .store
         .store_label(&NewLabel {
@@ -311,6 +323,15 @@ async fn submit_label(
                 "you have given the {quota} labels this study asks for, and task {task} was not \
                  handed to you; your completion code is on /done"
             )))
+        }
+        LabelInsert::KeyUsedWith(stored, stored_ms) => {
+            let ms = stored_ms.map_or("none".to_string(), |ms| ms.to_string());
+            return Err(AppError::Unprocessable(format!(
+                "this Idempotency-Key was used for your label of task {task} with choice \
+                 {stored:?} and response_ms {ms}; a retry must send the same answer, a new \
+                 answer needs a new key (and a task is labelled once)",
+                stored = stored.as_str()
+            )));
         }
         LabelInsert::KeyUsedFor(first) => {
             return Err(AppError::Unprocessable(format!(

@@ -34,6 +34,9 @@ pub enum LabelInsert {
     QuotaMet(i64),
     /// The idempotency key was used before for another task (which got that label).
     KeyUsedFor(TaskId),
+    /// The idempotency key was used before for this task with another answer, the one
+    /// stored (a retry must send the same body).
+    KeyUsedWith(Choice, Option<i64>),
 }
 
 /// The labels a restarted worker need not read ([`Store::label_backlog`]).
@@ -123,6 +126,22 @@ impl Store {
     /// writer, so the answer comes only after the commit holding it is fsynced.
     pub async fn insert_label(&self, label: &NewLabel) -> Result<LabelInsert, StoreError> {
         Ok(self.store_label(label).await?.outcome)
+    }
+
+    /// The task `trainer` labelled with this Idempotency-Key, if any.
+    pub async fn task_labelled_with_key(
+        &self,
+        trainer: TrainerId,
+        key: &str,
+    ) -> Result<Option<TaskId>, StoreError> {
+        let task: Option<i64> = sqlx::query_scalar(
+            "SELECT task_id FROM labels WHERE trainer_id = ? AND idempotency_key = ?",
+        )
+        .bind(trainer.0)
+        .bind(key)
+        .fetch_optional(self.pool())
+        .await?;
+        Ok(task.map(TaskId))
     }
 
     /// Like [`Store::insert_label`], with the task and the trainer's label counts as of
@@ -306,19 +325,25 @@ pub(super) fn insert_label_on(
     }
     // Not stored: say why (rare, so a few cheap lookups are fine).
     if let Some(key) = &label.idempotency_key {
-        let first: Option<(i64, i64)> = conn
+        let first: Option<(i64, i64, String, Option<i64>)> = conn
             .prepare_cached(
-                "SELECT id, task_id FROM labels WHERE trainer_id = ? AND idempotency_key = ?",
+                "SELECT id, task_id, choice, response_ms FROM labels
+                 WHERE trainer_id = ? AND idempotency_key = ?",
             )?
             .query_row(params![label.trainer.0, key], |r| {
-                Ok((r.get(0)?, r.get(1)?))
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?))
             })
             .optional()?;
         match first {
-            Some((first, task)) if task == label.task.0 => {
+            Some((first, task, choice, response_ms)) if task == label.task.0 => {
+                let stored = Choice::parse(&choice)
+                    .map_err(|e| rusqlite::Error::ToSqlConversionFailure(e.into()))?;
+                if (stored, response_ms) != (label.choice, label.response_ms) {
+                    return Ok((LabelInsert::KeyUsedWith(stored, response_ms), None));
+                }
                 return Ok((LabelInsert::Replayed(first), task_on(conn, label.task)?));
             }
-            Some((_, task)) => return Ok((LabelInsert::KeyUsedFor(TaskId(task)), None)),
+            Some((_, task, _, _)) => return Ok((LabelInsert::KeyUsedFor(TaskId(task)), None)),
             None => {}
         }
     }
