@@ -1269,6 +1269,97 @@ async fn a_withdrawn_pair_is_handed_to_nobody_new_and_a_trainer_holding_it_may_s
     assert_eq!(status, StatusCode::NOT_FOUND);
 }
 
+/// `n` new trainers each ask for a task of `experiment` and label what they get; how many
+/// were handed one.
+async fn trainers_handed_a_task(app: &TestApp, experiment: i64, n: usize) -> usize {
+    let mut handed = 0;
+    for i in 0..n {
+        let token = app.new_trainer(&format!("crowd {i}")).await;
+        let next = app
+            .get(
+                &format!("/api/v1/tasks/next?experiment={experiment}"),
+                Some(&token),
+            )
+            .await;
+        if next.status() != StatusCode::OK {
+            continue;
+        }
+        let task: Value = next.json().await.unwrap();
+        let labelled = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                Some(&token),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+        handed += 1;
+    }
+    handed
+}
+
+#[tokio::test]
+async fn gold_and_plain_again_keeps_a_pairs_redundancy_and_queueing_a_withdrawn_pair_reopens_it() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(
+        &app,
+        "toggled",
+        json!({"pairing": "client", "redundancy": 2}),
+    )
+    .await;
+    let mut s = Vec::new();
+    for _ in 0..4 {
+        s.push(upload_segment(&app, id, json!({})).await);
+    }
+    let gold = |task: Value, answer: Value| {
+        let app = &app;
+        async move {
+            let response = app
+                .post_json(
+                    &format!("/api/v1/tasks/{task}/gold"),
+                    Some(ADMIN_TOKEN),
+                    &json!({ "answer": answer }),
+                )
+                .await;
+            assert_eq!(response.status(), StatusCode::OK);
+        }
+    };
+    let (_, first) = queue_pair(&app, id, s[0], s[1], None).await;
+    gold(first["task_id"].clone(), json!("left")).await;
+    gold(first["task_id"].clone(), Value::Null).await;
+    assert_eq!(
+        trainers_handed_a_task(&app, id, 5).await,
+        2,
+        "plain again, it takes its two labels, not ten"
+    );
+
+    let (_, second) = queue_pair(&app, id, s[2], s[3], None).await;
+    let task = second["task_id"].clone();
+    let withdrawn = app
+        .post_json(
+            &format!("/api/v1/tasks/{task}/withdraw"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(withdrawn.status(), StatusCode::OK);
+    gold(task.clone(), json!("right")).await;
+    gold(task.clone(), Value::Null).await;
+    assert_eq!(
+        trainers_handed_a_task(&app, id, 3).await,
+        0,
+        "withdrawn, gold and plain again: still withdrawn"
+    );
+    let (status, again) = queue_pair(&app, id, s[3], s[2], None).await;
+    assert_eq!((status, &again["task_id"]), (StatusCode::OK, &task));
+    assert_eq!(again["created"], false);
+    assert_eq!(
+        trainers_handed_a_task(&app, id, 3).await,
+        2,
+        "queued again, the withdrawn pair is reopened"
+    );
+}
+
 #[tokio::test]
 async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_else() {
     let app = TestApp::spawn().await;

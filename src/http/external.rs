@@ -530,7 +530,7 @@ pub struct PairRequest {
 pub struct QueuedPair {
     task_id: i64,
     /// False when the experiment already had this pair (in either order): `task_id` is
-    /// that task, and a retried request queues nothing twice.
+    /// that task, and a retried request queues nothing twice (a withdrawn one is reopened).
     created: bool,
 }
 
@@ -540,7 +540,7 @@ pub struct QueuedPair {
     security(("bearer" = [])),
     responses(
         (status = 201, description = "The pair is queued for trainers", body = QueuedPair),
-        (status = 200, description = "The pair was queued before (in either order): its task, with the priority given", body = QueuedPair),
+        (status = 200, description = "The pair was queued before (in either order): its task, with the priority given, reopened if it was withdrawn", body = QueuedPair),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment or segment in it", body = ErrorBody),
         (status = 409, description = "Not an external experiment, not running, or a segment a watch clip plays", body = ErrorBody),

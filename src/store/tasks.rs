@@ -5,8 +5,9 @@ use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
 
 /// Gold tasks are shown to every trainer once: their redundancy is unbounded in practice.
 pub const GOLD_REDUNDANCY: i64 = 1_000_000_000;
-/// A task made plain again gets at most this redundancy back.
-const PLAIN_REDUNDANCY_CAP: i64 = 10;
+/// A gold task made by the worker and made plain gets its experiment's redundancy, or this
+/// if the experiment's settings name none.
+const PLAIN_REDUNDANCY_DEFAULT: i64 = 1;
 
 #[derive(Debug, Clone)]
 pub struct TaskRow {
@@ -65,8 +66,8 @@ impl Store {
 
     /// Queues a pair a client asked for, unless the experiment has a task for the same two
     /// segments already (in either order): then that one, its priority set to `priority`
-    /// if one is given. Whether a task was made. One transaction, so a client's retried
-    /// request never queues the pair twice.
+    /// if one is given, reopened if it was withdrawn. Whether a task was made. One
+    /// transaction, so a client's retried request never queues the pair twice.
     pub async fn queue_client_pair(
         &self,
         experiment: ExperimentId,
@@ -97,6 +98,21 @@ impl Store {
                         .execute(&mut *tx)
                         .await?;
                 }
+                // Asked for again, a withdrawn pair is reopened to the experiment's
+                // redundancy (a gold one is shown to every trainer again).
+                sqlx::query(
+                    "UPDATE tasks SET withdrawn_at = NULL,
+                     redundancy = CASE WHEN gold_choice IS NULL THEN MAX(redundancy, ?2)
+                                       ELSE ?3 END,
+                     plain_redundancy = CASE WHEN gold_choice IS NULL THEN NULL
+                                             ELSE MAX(plain_redundancy, ?2) END
+                     WHERE id = ?1 AND withdrawn_at IS NOT NULL",
+                )
+                .bind(id)
+                .bind(redundancy)
+                .bind(GOLD_REDUNDANCY)
+                .execute(&mut *tx)
+                .await?;
                 (TaskId(id), false)
             }
             None => {
@@ -196,12 +212,24 @@ impl Store {
         answer: Option<Choice>,
     ) -> Result<bool, StoreError> {
         let _write = self.write_gate().await;
+        // Gold keeps the task's own redundancy aside (a withdrawn task's is its labels) and
+        // plain gives it back; a task born gold (the worker's) gets its experiment's.
         let done = sqlx::query(
             "UPDATE tasks SET gold_choice = ?1,
-             redundancy = CASE WHEN ?1 IS NULL THEN MIN(redundancy, ?2) ELSE ?3 END WHERE id = ?4",
+             plain_redundancy = CASE WHEN ?1 IS NULL THEN NULL
+                                     WHEN gold_choice IS NULL THEN redundancy
+                                     ELSE plain_redundancy END,
+             redundancy = CASE
+                 WHEN ?1 IS NOT NULL THEN ?3
+                 WHEN gold_choice IS NULL THEN redundancy
+                 ELSE COALESCE(plain_redundancy,
+                               (SELECT json_extract(e.config, '$.redundancy') FROM experiments e
+                                 WHERE e.id = tasks.experiment_id),
+                               ?2) END
+             WHERE id = ?4",
         )
         .bind(answer.map(Choice::as_str))
-        .bind(PLAIN_REDUNDANCY_CAP)
+        .bind(PLAIN_REDUNDANCY_DEFAULT)
         .bind(GOLD_REDUNDANCY)
         .bind(task.0)
         .execute(self.pool())
@@ -223,10 +251,16 @@ impl Store {
     /// None if there is no such task.
     pub async fn withdraw_task(&self, task: TaskId) -> Result<Option<i64>, StoreError> {
         let _write = self.write_gate().await;
+        // A gold task withdrawn stays withdrawn when it is made plain again.
         sqlx::query_scalar(
-            "UPDATE tasks SET redundancy = labels_count WHERE id = ? RETURNING labels_count",
+            "UPDATE tasks SET redundancy = labels_count,
+                    plain_redundancy = CASE WHEN plain_redundancy IS NULL THEN NULL
+                                            ELSE labels_count END,
+                    withdrawn_at = COALESCE(withdrawn_at, ?2)
+             WHERE id = ?1 RETURNING labels_count",
         )
         .bind(task.0)
+        .bind(now_ms())
         .fetch_optional(self.pool())
         .await
     }
