@@ -27,6 +27,38 @@ pub struct App {
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<JoinHandle<std::io::Result<()>>>,
     housekeeping: JoinHandle<()>,
+    /// Held while the app lives: a second server on the same data directory is refused.
+    _data_dir_lock: std::fs::File,
+}
+
+/// The lock file that keeps two servers off one data directory.
+pub const LOCK_FILE: &str = "clicker.lock";
+
+/// Creates `data_dir` if needed and takes its lock, or says which directory is in use.
+/// Two servers on one database would each run every experiment's worker, interleaving
+/// contradictory curves and policies. The commands that only read (`backup`, `export`,
+/// `render`) take no lock and run beside a server.
+fn lock_data_dir(data_dir: &std::path::Path) -> anyhow::Result<std::fs::File> {
+    std::fs::create_dir_all(data_dir)
+        .with_context(|| format!("cannot create the data directory {}", data_dir.display()))?;
+    let path = data_dir.join(LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(anyhow::anyhow!(
+            "another clicker server is using the data directory {}; stop it first, or give \
+             this one another --data-dir",
+            data_dir.display()
+        )),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(anyhow::Error::new(e).context(format!("cannot lock {}", path.display())))
+        }
+    }
 }
 
 impl App {
@@ -36,6 +68,12 @@ impl App {
         config
             .validate()
             .map_err(|e| anyhow::anyhow!("invalid configuration: {e}"))?;
+        // The data directory first (one server to it), then the address: a start that fails
+        // on either has changed nothing, the admin token of a server running there included.
+        let data_dir_lock = lock_data_dir(&config.data_dir)?;
+        let listener = tokio::net::TcpListener::bind(config.bind)
+            .await
+            .with_context(|| format!("cannot listen on {}", config.bind))?;
         let store = Store::open(&config.data_dir).await.with_context(|| {
             format!("cannot open the database in {}", config.data_dir.display())
         })?;
@@ -57,9 +95,6 @@ impl App {
             .await?;
         ensure_default_experiment(&store, &config).await?;
 
-        let listener = tokio::net::TcpListener::bind(config.bind)
-            .await
-            .with_context(|| format!("cannot listen on {}", config.bind))?;
         let addr = listener.local_addr()?;
         let state = AppState {
             store: store.clone(),
@@ -96,6 +131,7 @@ impl App {
             shutdown: Some(tx),
             server: Some(server),
             housekeeping,
+            _data_dir_lock: data_dir_lock,
         })
     }
 

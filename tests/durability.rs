@@ -1005,3 +1005,65 @@ async fn the_commands_that_read_a_database_leave_its_schema_alone_and_flags_go_a
     let said = String::from_utf8_lossy(&serve.stderr).to_string();
     assert!(said.contains("cannot be used with"), "{said}");
 }
+
+#[tokio::test]
+async fn a_second_server_on_the_same_data_directory_is_refused_and_changes_nothing() {
+    let app = TestApp::spawn().await;
+    let config = |bind: &str| clicker::config::Config {
+        bind: bind.parse().expect("addr"),
+        data_dir: app.app.state.config.data_dir.clone(),
+        admin_token: Some(clicker::config::Secret::new(
+            "another-admin-token-0123456789",
+        )),
+        start_workers: false,
+        ..clicker::config::Config::default()
+    };
+    // On another port, and on the first one's port (where the bind would fail too).
+    for bind in ["127.0.0.1:0".to_string(), app.app.addr.to_string()] {
+        let error = match clicker::App::start(config(&bind)).await {
+            Ok(_) => panic!("a second server started on the same data directory"),
+            Err(e) => format!("{e:#}"),
+        };
+        assert!(
+            error.contains("another clicker server is using the data directory"),
+            "{error}"
+        );
+    }
+    // The first one's admin token still works: the refused start replaced nothing.
+    let listed = app
+        .get("/api/v1/experiments", Some(common::ADMIN_TOKEN))
+        .await;
+    assert_eq!(listed.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn a_start_that_cannot_listen_leaves_the_admin_token_alone() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let config = |bind: std::net::SocketAddr, token: &str| clicker::config::Config {
+        bind,
+        data_dir: dir.path().to_path_buf(),
+        admin_token: Some(clicker::config::Secret::new(token)),
+        start_workers: false,
+        ..clicker::config::Config::default()
+    };
+    let first = clicker::App::start(config("127.0.0.1:0".parse().unwrap(), common::ADMIN_TOKEN))
+        .await
+        .expect("starts");
+    first.shutdown().await.expect("stops");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("a port");
+    let refused = clicker::App::start(config(
+        taken.local_addr().expect("addr"),
+        "another-admin-token-0123456789",
+    ))
+    .await;
+    let error = format!("{:#}", refused.err().expect("the port is taken"));
+    assert!(error.contains("cannot listen on"), "{error}");
+    let store = Store::open_existing(dir.path())
+        .await
+        .expect("the database");
+    let admin = store
+        .trainer_by_token_hash(&clicker::http::hash_token(common::ADMIN_TOKEN))
+        .await
+        .expect("lookup");
+    assert!(admin.is_some(), "the old admin token is still the admin's");
+}
