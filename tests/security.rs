@@ -368,23 +368,128 @@ async fn pages_api_answers_clips_static_files_and_errors_carry_the_security_head
     assert_security_headers(&last, "429 error");
 }
 
-/// Values no trainer may ever see: the seeded segments' true returns.
-const HIDDEN: [&str; 3] = ["true_return", "4242.125", "1717.5"];
+/// What no trainer may ever see: the names of the hidden fields, and the values seeded in
+/// them — the pair's one-step segments' true returns (each its step's reward too), the watch
+/// clip's true reward of 31.0625 a step and 621.25 a segment.
+const HIDDEN_KEYS: [&str; 2] = ["true_return", "true_rewards"];
+const HIDDEN_VALUES: [&str; 4] = ["4242.125", "1717.5", "31.0625", "621.25"];
 
 fn assert_hides_true_returns(body: &str, what: &str) {
-    for needle in HIDDEN {
+    for needle in HIDDEN_KEYS.iter().chain(&HIDDEN_VALUES) {
         assert!(!body.contains(needle), "{what} shows {needle:?}: {body}");
     }
+}
+
+/// How a trainer's requests say who they are: a bearer token, or a browser session's cookie.
+#[derive(Clone, Copy)]
+enum Caller<'a> {
+    Token(&'a str),
+    Cookie(&'a str),
+}
+
+impl Caller<'_> {
+    fn on(self, request: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
+        match self {
+            Caller::Token(token) => request.bearer_auth(token),
+            Caller::Cookie(cookie) => request.header(reqwest::header::COOKIE, cookie),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Caller::Token(_) => "with a token",
+            Caller::Cookie(_) => "with a session cookie",
+        }
+    }
+
+    /// The status and body of a GET of `path` (redirects not followed).
+    async fn get(self, app: &TestApp, path: &str) -> (StatusCode, String) {
+        let response = self
+            .on(common::no_redirects().get(format!("{}{path}", app.url)))
+            .send()
+            .await
+            .expect("request");
+        let status = response.status();
+        (status, response.text().await.expect("a body"))
+    }
+
+    /// The status and body of a POST of `body` as JSON to `path`.
+    async fn post(self, app: &TestApp, path: &str, body: &Value) -> (StatusCode, String) {
+        let response = self
+            .on(app.http.post(format!("{}{path}", app.url)).json(body))
+            .send()
+            .await
+            .expect("request");
+        let status = response.status();
+        (status, response.text().await.expect("a body"))
+    }
+}
+
+/// GETs every one of `paths` as `caller`, checks that no answer holds a hidden value, and
+/// returns how many answered 200.
+async fn gets_hide_true_returns(app: &TestApp, caller: Caller<'_>, paths: &[String]) -> usize {
+    let mut reached = 0;
+    for path in paths {
+        let (status, body) = caller.get(app, path).await;
+        let what = format!("{path} {}", caller.name());
+        assert!(status.as_u16() < 500, "{what}: {status} {body}");
+        if status == StatusCode::OK {
+            reached += 1;
+        }
+        if path.ends_with("openapi.json") {
+            // The document names the admin's fields; it must not hold any value.
+            for value in HIDDEN_VALUES {
+                assert!(!body.contains(value), "{what} shows {value:?}");
+            }
+        } else {
+            assert_hides_true_returns(&body, &what);
+        }
+    }
+    reached
+}
+
+/// Takes a pair and labels it, and presses on the watch clip of `watching`, as `caller`:
+/// neither the answers handing them out nor the receipts hold a hidden value.
+async fn receipts_hide_true_returns(app: &TestApp, caller: Caller<'_>, watching: i64) {
+    let who = caller.name();
+    let (status, body) = caller.get(app, "/api/v1/tasks/next?experiment=1").await;
+    assert_eq!(status, StatusCode::OK, "a pair {who}: {body}");
+    assert_hides_true_returns(&body, &format!("the pair handed out {who}"));
+    let task: Value = serde_json::from_str(&body).expect("a task");
+    let label = format!("/api/v1/tasks/{}/label", task["id"]);
+    let choice = json!({"choice": "left", "response_ms": 900});
+    let (status, receipt) = caller.post(app, &label, &choice).await;
+    assert_eq!(status, StatusCode::CREATED, "a label {who}: {receipt}");
+    assert_hides_true_returns(&receipt, &format!("the label's receipt {who}"));
+
+    let next = format!("/api/v1/watch/next?experiment={watching}");
+    let (status, body) = caller.get(app, &next).await;
+    assert_eq!(status, StatusCode::OK, "a watch clip {who}: {body}");
+    let clip: Value = serde_json::from_str(&body).expect("a watch clip");
+    let presses = format!("/api/v1/watch/{}/presses", clip["clip_id"]);
+    let batch = json!({
+        "presses": [{"id": "p-1", "frame": 3, "word": "good",
+                     "at_ms": 1_700_000_000_000i64, "display_fps": 25.0}],
+        "frames_watched": 5,
+    });
+    let (status, receipt) = caller.post(app, &presses, &batch).await;
+    assert_eq!(status, StatusCode::OK, "presses {who}: {receipt}");
+    assert!(receipt.contains("\"accepted\":1"), "{receipt}");
+    assert_hides_true_returns(&receipt, &format!("the presses' receipt {who}"));
 }
 
 #[tokio::test]
 async fn no_answer_a_trainer_can_reach_contains_true_returns() {
     let app = TestApp::spawn().await;
-    app.seed_pair(4242.125, 1717.5).await;
+    // A pair for the trainer with a token, and one for the browser session.
+    for _ in 0..2 {
+        app.seed_pair(4242.125, 1717.5).await;
+    }
     let watching = app
         .experiment_with("watching", FeedbackMode::Evaluative)
         .await;
-    app.seed_watch_clip(watching, 1, 25.0).await;
+    app.seed_watch_clip_rewarding(watching, 1, 25.0, 31.0625)
+        .await;
     let trainer = app.new_trainer("curious").await;
 
     // Every GET of the API document that a trainer may call, ids filled with the seeded ones.
@@ -402,29 +507,16 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
         }
         paths.push(path.replace("{id}", "1").replace("{clip_id}", "1"));
     }
-    let mut reached = 0;
-    for path in &paths {
-        let response = app.get(path, Some(&trainer)).await;
-        let status = response.status();
-        let body = response.text().await.unwrap();
-        assert!(status.as_u16() < 500, "{path}: {status} {body}");
-        if status == StatusCode::OK {
-            reached += 1;
-        }
-        if path.ends_with("openapi.json") {
-            // The document names the admin's fields; it must not hold any value.
-            assert!(!body.contains(HIDDEN[1]) && !body.contains(HIDDEN[2]));
-        } else {
-            assert_hides_true_returns(&body, path);
-        }
-    }
+    let by_token = Caller::Token(&trainer);
+    let reached = gets_hide_true_returns(&app, by_token, &paths).await;
     assert!(
         reached >= 6,
         "only {reached} of {} GETs answered",
         paths.len()
     );
+    receipts_hide_true_returns(&app, by_token, watching.0).await;
 
-    // The pages, through a browser session.
+    // The pages, through a browser session, and the same GETs and writes with its cookie.
     let first = app.get_page("/label", None).await;
     let cookie = first.headers()[SET_COOKIE]
         .to_str()
@@ -443,6 +535,14 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
         let body = app.page_text(page, Some(&cookie)).await;
         assert_hides_true_returns(&body, page);
     }
+    let by_cookie = Caller::Cookie(&cookie);
+    let reached = gets_hide_true_returns(&app, by_cookie, &paths).await;
+    assert!(
+        reached >= 6,
+        "only {reached} of {} GETs answered the session",
+        paths.len()
+    );
+    receipts_hide_true_returns(&app, by_cookie, watching.0).await;
 }
 
 #[tokio::test]

@@ -238,6 +238,19 @@ impl TestApp {
         segments: usize,
         fps: f64,
     ) -> (WatchClipId, i64) {
+        self.seed_watch_clip_rewarding(experiment, segments, fps, 1.0)
+            .await
+    }
+
+    /// The same, with a hidden true reward of `reward` on every step (so each segment's true
+    /// return is 20 × `reward`).
+    pub async fn seed_watch_clip_rewarding(
+        &self,
+        experiment: ExperimentId,
+        segments: usize,
+        fps: f64,
+        reward: f32,
+    ) -> (WatchClipId, i64) {
         let env = clicker::sim::make("cartpole").expect("cartpole");
         let (w, h) = (
             clicker::render::DEFAULT_WIDTH,
@@ -266,7 +279,7 @@ impl TestApp {
             let data = json!({
                 "env_seed": 3, "start_step": s * 20, "policy_version": 1,
                 "observations": vec![vec![0.0f32; 4]; 20], "actions": vec![vec![1.0f32]; 20],
-                "true_rewards": vec![1.0f32; 20], "render_states": states,
+                "true_rewards": vec![reward; 20], "render_states": states,
             });
             let id = self
                 .store()
@@ -278,7 +291,7 @@ impl TestApp {
                         start_step: (s * 20) as i64,
                         length: 20,
                         data_json: data.to_string(),
-                        true_return: 20.0,
+                        true_return: 20.0 * f64::from(reward),
                         clip_key: key,
                         clip_meta_json: serde_json::to_string(&meta).expect("meta"),
                     },
