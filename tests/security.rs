@@ -624,6 +624,54 @@ async fn neither_the_admin_token_nor_trainer_tokens_appear_in_the_logs() {
         .cookie
         .trim_start_matches("clicker_admin=")
         .to_string();
+    // A participant's study link: the invite's code in the path, their Prolific id in the query.
+    let invite = app
+        .app
+        .state
+        .create_invite(
+            clicker::domain::ExperimentId(1),
+            &clicker::http::CreateInvite::default(),
+        )
+        .await
+        .expect("invite");
+    let prolific_pid = "5f0c1d2e3a4b5c6d7e8f9a0b";
+    let joined = app
+        .get_page(
+            &format!(
+                "{}?PROLIFIC_PID={prolific_pid}&STUDY_ID=s1&SESSION_ID=x1",
+                invite.join_path()
+            ),
+            None,
+        )
+        .await;
+    assert_eq!(joined.status(), StatusCode::SEE_OTHER, "the invite admits");
+    // A researcher's program with its client token.
+    let external: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "robot", "env": "external"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = external["id"].as_i64().expect("experiment id");
+    let made: Value = app
+        .post_json(
+            &format!("/api/v1/experiments/{id}/client-tokens"),
+            Some(ADMIN_TOKEN),
+            &json!({"note": "lab program"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let client = made["token"].as_str().expect("the token").to_string();
+    let read = app
+        .get(&format!("/api/v1/experiments/{id}"), Some(&client))
+        .await;
+    assert_eq!(read.status(), StatusCode::OK, "the client token reads");
 
     let logged = String::from_utf8(out.0.lock().unwrap().clone()).unwrap();
     assert!(
@@ -636,6 +684,9 @@ async fn neither_the_admin_token_nor_trainer_tokens_appear_in_the_logs() {
         (trainer_session.as_str(), "a trainer session"),
         (admin_session.as_str(), "an admin session"),
         ("wrong-admin-token", "a sign-in attempt"),
+        (invite.code.as_str(), "an invite code"),
+        (prolific_pid, "a participant's Prolific id"),
+        (client.as_str(), "a client token"),
     ] {
         assert!(secret.len() >= 16, "{what}: {secret}");
         assert!(!logged.contains(secret), "{what} was logged");
@@ -746,6 +797,28 @@ async fn a_new_admin_token_ends_the_dashboard_sessions_signed_in_with_the_old_on
     assert_eq!(new.status(), StatusCode::OK);
 }
 
+/// Starts a server (without workers, on a fresh data directory) with the admin token
+/// `token` and the test's `adjust`ments; the error it refuses with, if it does.
+async fn start_with(
+    token: &str,
+    adjust: impl FnOnce(&mut clicker::config::Config),
+) -> Result<(), String> {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = clicker::config::Config {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.path().to_path_buf(),
+        admin_token: Some(clicker::config::Secret::new(token)),
+        start_workers: false,
+        ..clicker::config::Config::default()
+    };
+    adjust(&mut config);
+    let app = clicker::App::start(config)
+        .await
+        .map_err(|e| format!("{e:#}"))?;
+    app.shutdown().await.expect("it shuts down");
+    Ok(())
+}
+
 #[tokio::test]
 async fn the_server_refuses_to_start_with_an_empty_or_short_admin_token() {
     for (token, expected) in [
@@ -753,18 +826,45 @@ async fn the_server_refuses_to_start_with_an_empty_or_short_admin_token() {
         ("secret", "at least 16 characters (it is 6)"),
         ("a long token with spaces", "spaces"),
     ] {
-        let dir = tempfile::tempdir().unwrap();
-        let config = clicker::config::Config {
-            bind: "127.0.0.1:0".parse().unwrap(),
-            data_dir: dir.path().to_path_buf(),
-            admin_token: Some(clicker::config::Secret::new(token)),
-            start_workers: false,
-            ..clicker::config::Config::default()
-        };
-        let error = match clicker::App::start(config).await {
-            Ok(_) => panic!("started with the admin token {token:?}"),
-            Err(e) => format!("{e:#}"),
+        let error = match start_with(token, |_| {}).await {
+            Ok(()) => panic!("started with the admin token {token:?}"),
+            Err(e) => e,
         };
         assert!(error.contains(expected), "{token:?}: {error}");
+    }
+}
+
+#[tokio::test]
+async fn the_server_starts_with_a_lease_or_body_limit_at_its_bounds_and_refuses_one_past_naming_it()
+{
+    type Set = fn(&mut clicker::config::Config, u64);
+    let settings: [(&str, Set, u64, u64); 3] = [
+        ("lease_ttl_secs", |c, v| c.lease_ttl_secs = v, 1, 86_400),
+        (
+            "max_body_bytes",
+            |c, v| c.max_body_bytes = v as usize,
+            4 * 1024,
+            64 * 1024 * 1024,
+        ),
+        (
+            "max_upload_bytes",
+            |c, v| c.max_upload_bytes = v as usize,
+            64 * 1024,
+            1024 * 1024 * 1024,
+        ),
+    ];
+    for (name, set, low, high) in settings {
+        for value in [low, high] {
+            let started = start_with(ADMIN_TOKEN, |c| set(c, value)).await;
+            assert_eq!(started, Ok(()), "{name} = {value} is within its bounds");
+        }
+        for value in [low - 1, high + 1] {
+            let error = match start_with(ADMIN_TOKEN, |c| set(c, value)).await {
+                Ok(()) => panic!("started with {name} = {value}"),
+                Err(e) => e,
+            };
+            let says = format!("{name} must be between {low} and {high} (it is {value})");
+            assert!(error.contains(&says), "{name} = {value}: {error}");
+        }
     }
 }
