@@ -621,6 +621,26 @@ impl Combination {
         })
     }
 
+    /// Action biasing and policy shaping work on a distribution over discrete actions.
+    pub fn needs_discrete_actions(&self) -> bool {
+        matches!(
+            self,
+            Combination::ActionBiasing | Combination::PolicyShaping { .. }
+        )
+    }
+
+    /// Why this rule cannot drive `env_id`, whose actions are `discrete` or not.
+    pub fn check_fits(&self, env_id: &str, discrete: bool) -> Result<(), String> {
+        if self.needs_discrete_actions() && !discrete {
+            return Err(format!(
+                "evaluative.combination {} needs discrete actions; {env_id} has continuous \
+                 ones (use tamer, reward_shaping, control_sharing or q_augmentation)",
+                self.name()
+            ));
+        }
+        Ok(())
+    }
+
     pub fn name(&self) -> &'static str {
         match self {
             Combination::Tamer { .. } => "tamer",

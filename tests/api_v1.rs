@@ -346,6 +346,18 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
     ] {
         refused_naming(&app, "cartpole", config, named).await;
     }
+    // Rules on a distribution over discrete actions, on a task with continuous ones, are
+    // refused at creation (the experiment used to fail at its first step, for good).
+    for (env, rule) in [
+        (
+            "pendulum",
+            json!({"rule": "policy_shaping", "consistency": 0.8}),
+        ),
+        ("hopper", json!({"rule": "action_biasing"})),
+    ] {
+        let config = json!({"feedback": "both", "evaluative": {"combination": rule}});
+        refused_naming(&app, env, config, "needs discrete actions").await;
+    }
     let tuned: Value = app
         .post_json(
             "/api/v1/experiments",

@@ -260,8 +260,16 @@ impl AppState {
             )));
         }
         if req.env != EXTERNAL_ENV {
-            crate::sim::try_make(&req.env)
+            let env = crate::sim::try_make(&req.env)
                 .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
+            if req.config.feedback.wants_presses() {
+                let discrete = matches!(env.action_space(), crate::sim::ActionSpace::Discrete(_));
+                req.config
+                    .evaluative
+                    .combination
+                    .check_fits(&req.env, discrete)
+                    .map_err(AppError::Unprocessable)?;
+            }
         }
         req.config.validate().map_err(AppError::Unprocessable)?;
         if req.env == EXTERNAL_ENV && req.config.total_timesteps.is_some() {

@@ -308,16 +308,9 @@ impl Learner {
         let rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(2));
         if let Some(ev) = &cfg.evaluative {
             let discrete = matches!(action_space, ActionSpace::Discrete(_));
-            let needs_discrete = matches!(
-                ev.combination,
-                Combination::ActionBiasing | Combination::PolicyShaping { .. }
-            );
-            anyhow::ensure!(
-                discrete || !needs_discrete,
-                "{:?} needs discrete actions; {} has continuous ones (use tamer, reward_shaping or control_sharing)",
-                ev.combination,
-                cfg.env_id
-            );
+            ev.combination
+                .check_fits(&cfg.env_id, discrete)
+                .map_err(anyhow::Error::msg)?;
         }
         Ok(Learner {
             h: None,
