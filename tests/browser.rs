@@ -237,18 +237,13 @@ impl Driver {
         self.pointer("touch", selector, vec![down, slide, up]).await;
     }
 
-    /// Double-clicks `selector` with the mouse, `gap_ms` between the clicks.
-    async fn double_click(&self, selector: &str, gap_ms: u64) {
-        let click = || {
-            [
-                json!({"type": "pointerDown", "button": 0}),
-                json!({"type": "pointerUp", "button": 0}),
-            ]
-        };
-        let mut actions = click().to_vec();
-        actions.push(json!({"type": "pause", "duration": gap_ms}));
-        actions.extend(click());
-        self.pointer("mouse", selector, actions).await;
+    /// Clicks the centre of the first element `selector` matches with the mouse.
+    async fn click(&self, selector: &str) {
+        let (down, up) = (
+            json!({"type": "pointerDown", "button": 0}),
+            json!({"type": "pointerUp", "button": 0}),
+        );
+        self.pointer("mouse", selector, vec![down, up]).await;
     }
 
     /// Cuts the page off the network (every request fails at once, `navigator.onLine` is
@@ -279,13 +274,27 @@ impl Driver {
 
     /// Evaluates `script` until `done` holds for its value (5 s at most); returns that value.
     async fn wait_for(&self, script: &str, done: impl Fn(&Value) -> bool) -> Value {
-        let deadline = Instant::now() + Duration::from_secs(5);
+        self.wait_for_within(script, Duration::from_secs(5), done)
+            .await
+    }
+
+    /// The same, for at most `within`.
+    async fn wait_for_within(
+        &self,
+        script: &str,
+        within: Duration,
+        done: impl Fn(&Value) -> bool,
+    ) -> Value {
+        let deadline = Instant::now() + within;
         loop {
             let value = self.eval(script).await;
             if done(&value) {
                 return value;
             }
-            assert!(Instant::now() < deadline, "`{script}` still gives {value}");
+            assert!(
+                Instant::now() < deadline,
+                "`{script}` still gives {value} after {within:?}"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
@@ -392,9 +401,13 @@ async fn arrow_keys_on_the_label_page_store_labels() {
         .collect();
     let expected: Vec<(String, &str)> = expected.into_iter().collect();
     assert_eq!(stored, expected);
-    assert!(labels
-        .iter()
-        .all(|l| l.response_ms.is_some_and(|ms| ms >= 0)));
+    // A pair takes answers only once it has been on screen for 0.4 s (MIN_VIEW_MS in
+    // static/label.js), and its response time counts from when it was shown.
+    let times: Vec<Option<i64>> = labels.iter().map(|l| l.response_ms).collect();
+    assert!(
+        times.iter().all(|ms| ms.is_some_and(|ms| ms >= 400)),
+        "response times under the 0.4 s a pair is shown before it takes answers: {times:?}"
+    );
 }
 
 #[tokio::test]
@@ -457,23 +470,101 @@ async fn finish_and_see_why(
 
 #[tokio::test]
 async fn a_double_click_on_an_answer_stores_one_label_not_one_for_the_next_pair_too() {
-    let Some((app, driver, first)) = label_page(3).await else {
+    // Pairs for five tries (two each at most): a try needs its second click within the next
+    // pair's first 0.4 s, which a loaded machine may miss.
+    let Some((app, driver, first)) = label_page(12).await else {
         return;
     };
-    // The next pair is loaded meanwhile, so it replaces this one as soon as the answer is in.
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    driver.double_click(".choice-left", 150).await;
     let experiment = clicker::domain::ExperimentId(1);
-    stored_labels(&app, experiment, 1, LABEL_WAIT, "the first click's label").await;
-    driver.wait_ready(Some(&first)).await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let labels = app.store().labels_after(experiment, 0, 10).await.unwrap();
-    let stored: Vec<String> = labels.iter().map(|l| l.task_id.0.to_string()).collect();
-    assert_eq!(
-        stored,
-        [first],
-        "the second click landed on a pair nobody had seen"
-    );
+    // When each pair began to take answers, by task id, on the page's clock.
+    driver
+        .eval(
+            "window.readyAt = {}; const app = document.getElementById('label-app');\
+             new MutationObserver(() => { if (document.body.dataset.state === 'ready') \
+               window.readyAt[app.dataset.taskId] = performance.now(); })\
+             .observe(document.body, {attributes: true, attributeFilter: ['data-state']});\
+             return true;",
+        )
+        .await;
+    let page = "return [document.body.dataset.state || '', \
+                document.getElementById('label-app').dataset.taskId || ''];";
+    let mut shown = first;
+    for _ in 0..5 {
+        // The first click answers the pair on screen; the next pair, loaded meanwhile,
+        // replaces it as soon as the answer is in.
+        let before = app.store().count_labels(experiment).await.unwrap();
+        driver.click(".choice-left").await;
+        stored_labels(
+            &app,
+            experiment,
+            before + 1,
+            LABEL_WAIT,
+            "the first click's label",
+        )
+        .await;
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let (state, next) = loop {
+            let seen = driver.eval(page).await;
+            let (state, task) = (
+                seen[0].as_str().unwrap_or(""),
+                seen[1].as_str().unwrap_or(""),
+            );
+            if !task.is_empty() && task != shown {
+                break (state.to_string(), task.to_string());
+            }
+            assert!(Instant::now() < deadline, "the next pair never showed");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        };
+        // The second click lands at once on the new pair, as a double-click's would.
+        if state == "showing" {
+            driver.click(".choice-left").await;
+            let when = driver
+                .eval(&format!(
+                    "return [performance.now(), window.readyAt[{next:?}] ?? null];"
+                ))
+                .await;
+            // Before the pair took answers (or it never did): a real test of the guard.
+            let in_time = when[1]
+                .as_f64()
+                .is_none_or(|ready| ready > when[0].as_f64().unwrap());
+            if in_time {
+                tokio::time::sleep(Duration::from_millis(500)).await;
+                let labels = app.store().labels_after(experiment, 0, 20).await.unwrap();
+                assert_eq!(
+                    labels.len() as i64,
+                    before + 1,
+                    "the second click landed on a pair nobody had seen"
+                );
+                assert_eq!(
+                    driver.eval(page).await,
+                    json!(["ready", next]),
+                    "the new pair is still on screen, now taking answers"
+                );
+                // Once it has been on screen for 0.4 s, a click answers it.
+                driver.click(".choice-left").await;
+                stored_labels(
+                    &app,
+                    experiment,
+                    before + 2,
+                    LABEL_WAIT,
+                    "the later click's label",
+                )
+                .await;
+                let labels = app.store().labels_after(experiment, 0, 20).await.unwrap();
+                let last = labels.last().expect("a label");
+                assert_eq!(
+                    (last.task_id.0.to_string(), last.choice.as_str()),
+                    (next, "left")
+                );
+                return;
+            }
+        }
+        // This machine took over 0.4 s to click (the click may have answered the pair,
+        // rightly): try again on the pair after it.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        shown = driver.wait_ready(None).await;
+    }
+    panic!("no try clicked a new pair before it took answers (it waits 0.4 s for them)");
 }
 
 /// A pair in experiment 1 whose clips answer 404 (as a clip the browser cannot load would
