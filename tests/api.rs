@@ -505,3 +505,61 @@ async fn a_filmstrip_gone_from_disk_is_drawn_again_byte_for_byte() {
         StatusCode::NOT_FOUND
     );
 }
+
+/// One raw HTTP/1.1 exchange; the response head, lower-cased.
+async fn raw_head(app: &TestApp, request: String) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut stream = tokio::net::TcpStream::connect(app.app.addr)
+        .await
+        .expect("connects");
+    stream.write_all(request.as_bytes()).await.expect("sent");
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !got.windows(4).any(|w| w == b"\r\n\r\n") {
+        let n = stream.read(&mut buf).await.expect("reads");
+        assert!(n > 0, "closed before a response");
+        got.extend_from_slice(&buf[..n]);
+    }
+    let end = got.windows(4).position(|w| w == b"\r\n\r\n").unwrap_or(0);
+    String::from_utf8_lossy(&got[..end]).to_lowercase()
+}
+
+#[tokio::test]
+async fn a_refused_request_with_a_body_says_the_connection_closes_so_pooled_clients_reconnect() {
+    let app = TestApp::spawn().await;
+    let body = r#"{"left_segment_id":1,"right_segment_id":2}"#;
+    let refused = raw_head(
+        &app,
+        format!(
+            "POST /api/v1/experiments/1/pairs HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer \
+             not-a-token\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+            body.len()
+        ),
+    )
+    .await;
+    assert!(refused.starts_with("http/1.1 401"), "{refused}");
+    assert!(refused.contains("connection: close"), "{refused}");
+    // A refusal without a body, and a request that succeeds, keep the connection.
+    let plain = raw_head(
+        &app,
+        "GET /api/v1/me HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer not-a-token\r\n\r\n".into(),
+    )
+    .await;
+    assert!(plain.starts_with("http/1.1 401"), "{plain}");
+    assert!(!plain.contains("connection: close"), "{plain}");
+    let trainer = app.new_trainer("t").await;
+    let task = app.seed_pair(1.0, 2.0).await;
+    let label = r#"{"choice":"left"}"#;
+    let stored = raw_head(
+        &app,
+        format!(
+            "POST /api/v1/tasks/{}/label HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {trainer}\r\n\
+             Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{label}",
+            task.0,
+            label.len()
+        ),
+    )
+    .await;
+    assert!(stored.starts_with("http/1.1 201"), "{stored}");
+    assert!(!stored.contains("connection: close"), "{stored}");
+}

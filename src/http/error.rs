@@ -183,3 +183,23 @@ pub async fn json_payload_too_large(
     }
     response
 }
+
+/// A refusal (4xx, 5xx) of a request that came with a body says `Connection: close`. The
+/// handler may answer before reading the body (a wrong token, a paused experiment, a body
+/// over the limit); hyper then cannot reuse the connection and drops it, and without the
+/// header a pooled client sends its next request down the dead socket and sees it fail.
+pub async fn close_after_refused_body(request: Request, next: Next) -> Response {
+    let headers = request.headers();
+    let has_body = headers.contains_key(header::TRANSFER_ENCODING)
+        || headers
+            .get(header::CONTENT_LENGTH)
+            .is_some_and(|v| v.as_bytes() != b"0");
+    let mut response = next.run(request).await;
+    let refused = response.status().is_client_error() || response.status().is_server_error();
+    if has_body && refused {
+        response
+            .headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    response
+}

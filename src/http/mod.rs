@@ -106,5 +106,6 @@ pub fn router(state: AppState) -> Router {
             metrics::track,
         ))
         .layer(Extension(http_metrics))
+        .layer(axum::middleware::from_fn(error::close_after_refused_body))
         .with_state(state)
 }
