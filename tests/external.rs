@@ -1361,6 +1361,63 @@ async fn gold_and_plain_again_keeps_a_pairs_redundancy_and_queueing_a_withdrawn_
 }
 
 #[tokio::test]
+async fn no_pair_is_handed_out_past_total_labels_nor_in_an_experiment_of_presses() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(
+        &app,
+        "budget",
+        json!({"pairing": "client", "redundancy": 1, "total_labels": 2}),
+    )
+    .await;
+    let mut s = Vec::new();
+    for _ in 0..8 {
+        s.push(upload_segment(&app, id, json!({})).await);
+    }
+    for pair in s.chunks(2) {
+        let (status, _) = queue_pair(&app, id, pair[0], pair[1], None).await;
+        assert_eq!(status, StatusCode::CREATED);
+    }
+    assert_eq!(
+        trainers_handed_a_task(&app, id, 6).await,
+        2,
+        "four pairs queued, two labels asked for"
+    );
+    let late = app.new_trainer("late").await;
+    let closed = app
+        .get(&format!("/api/v1/tasks/next?experiment={id}"), Some(&late))
+        .await;
+    assert_eq!(closed.status(), StatusCode::CONFLICT);
+    let body: Value = closed.json().await.unwrap();
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("all the 2 labels"),
+        "{body}"
+    );
+    let refused = upload(&app, id, ADMIN_TOKEN, &gif(4, 16), Some(&json!({}))).await;
+    assert_eq!(
+        refused.status(),
+        StatusCode::CONFLICT,
+        "no segments past it"
+    );
+    let (status, _) = queue_pair(&app, id, s[0], s[2], None).await;
+    assert_eq!(status, StatusCode::CONFLICT, "no pairs past it");
+
+    let presses = external_experiment(&app, "presses", json!({"feedback": "evaluative"})).await;
+    let refused = upload(&app, presses, ADMIN_TOKEN, &gif(4, 16), Some(&json!({}))).await;
+    assert_eq!(refused.status(), StatusCode::CONFLICT);
+    let body: Value = refused.json().await.unwrap();
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("takes good / bad presses only"),
+        "{body}"
+    );
+}
+
+#[tokio::test]
 async fn a_client_token_reaches_its_own_experiments_client_routes_and_nothing_else() {
     let app = TestApp::spawn().await;
     let own = external_experiment(

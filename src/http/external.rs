@@ -348,6 +348,31 @@ fn multipart_or_415(
     })
 }
 
+/// Segments and pairs are for an experiment that asks trainers to compare pairs and still
+/// wants labels (its `total_labels` not reached).
+async fn refuse_pairs_unwanted(
+    state: &AppState,
+    id: ExperimentId,
+    config: &crate::config::ExperimentConfig,
+) -> Result<(), AppError> {
+    if !config.feedback.wants_pairs() {
+        return Err(AppError::Conflict(format!(
+            "experiment {id} takes good / bad presses only: upload clips to \
+             /api/v1/experiments/{id}/watch-clips, or create it with \"feedback\": \"pairs\" \
+             (or \"both\") to have trainers compare segments"
+        )));
+    }
+    if let Some(total) = config.total_labels {
+        if state.store.count_labels(id).await? >= total as i64 {
+            return Err(AppError::Conflict(format!(
+                "experiment {id} has all the {total} labels it asks for (total_labels): no \
+                 trainer is handed a new pair; PATCH a larger total_labels to ask for more"
+            )));
+        }
+    }
+    Ok(())
+}
+
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/segments", tag = "admin",
     params(("id" = i64, Path, description = "An experiment created with env \"external\"")),
     request_body(content = SegmentUpload, content_type = "multipart/form-data"),
@@ -357,7 +382,7 @@ fn multipart_or_415(
         (status = 400, description = "A malformed multipart body", body = ErrorBody),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment, or no such `pair_with` segment in it", body = ErrorBody),
-        (status = 409, description = "Not an external experiment, not running, `client_ref` taken, or `pair_with` a segment a watch clip plays", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, taking presses only or all its total_labels, `client_ref` taken, or `pair_with` a segment a watch clip plays", body = ErrorBody),
         (status = 413, description = "Larger than the server accepts", body = ErrorBody),
         (status = 422, description = "The clip or the metadata is not acceptable; the message says why", body = ErrorBody),
     ))]
@@ -371,8 +396,9 @@ async fn upload_segment(
     client.may_act_on(id)?;
     let multipart = multipart_or_415(multipart)?;
     let row = external_experiment(&state, id).await?;
-    let upload = check_upload(&state, id, multipart).await?;
     let config = super::crowd::experiment_config(&row);
+    refuse_pairs_unwanted(&state, id, &config).await?;
+    let upload = check_upload(&state, id, multipart).await?;
     let partner = match (upload.meta.pair_with, config.pairing) {
         (Some(other), _) => UploadPartner::Named(pair_segment_of(&state, id, other).await?),
         (None, Pairing::Uniform) => UploadPartner::Random,
@@ -543,7 +569,7 @@ pub struct QueuedPair {
         (status = 200, description = "The pair was queued before (in either order): its task, with the priority given, reopened if it was withdrawn", body = QueuedPair),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment or segment in it", body = ErrorBody),
-        (status = 409, description = "Not an external experiment, not running, or a segment a watch clip plays", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, taking presses only or all its total_labels, or a segment a watch clip plays", body = ErrorBody),
         (status = 422, description = "The same segment twice, or a bad priority", body = ErrorBody),
     ))]
 async fn queue_pair(
@@ -555,6 +581,7 @@ async fn queue_pair(
     let id = parse_experiment(&raw_id)?;
     client.may_act_on(id)?;
     let row = external_experiment(&state, id).await?;
+    refuse_pairs_unwanted(&state, id, &super::crowd::experiment_config(&row)).await?;
     if body.left_segment_id == body.right_segment_id {
         return Err(AppError::Unprocessable(
             "a pair needs two different segments".into(),

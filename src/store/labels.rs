@@ -245,11 +245,15 @@ impl Store {
         Ok(rows.into_iter().map(|(t, n)| (TrainerId(t), n)).collect())
     }
 
+    /// The experiment's labels, from the count each stored label adds (migration 0014),
+    /// not a scan of them; 0 for no such experiment.
     pub async fn count_labels(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
-        sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE experiment_id = ?")
-            .bind(experiment.0)
-            .fetch_one(self.pool())
-            .await
+        let count: Option<i64> =
+            sqlx::query_scalar("SELECT labels_count FROM experiments WHERE id = ?")
+                .bind(experiment.0)
+                .fetch_optional(self.pool())
+                .await?;
+        Ok(count.unwrap_or(0))
     }
 
     pub async fn count_labels_by_trainer(&self, trainer: TrainerId) -> Result<i64, StoreError> {

@@ -547,7 +547,9 @@ pub(super) fn lease_next_on(
                AND NOT EXISTS (SELECT 1 FROM leases h WHERE h.trainer_id = ?1
                                AND h.expires_at > ?5)
                AND EXISTS (SELECT 1 FROM experiments e WHERE e.id = ?3
-                           AND e.status IN ('running', 'finished'))
+                           AND e.status IN ('running', 'finished')
+                           AND (json_extract(e.config, '$.total_labels') IS NULL
+                                OR e.labels_count < json_extract(e.config, '$.total_labels')))
                AND t.id NOT IN (SELECT value FROM json_each(?4))
                AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id
                                AND l.trainer_id = ?1)
@@ -580,6 +582,8 @@ pub(super) fn lease_next_on(
             "INSERT INTO leases (task_id, trainer_id, expires_at)
          SELECT t.id, ?1, ?2 FROM tasks t JOIN experiments e ON e.id = t.experiment_id
          WHERE e.status IN ('running', 'finished')
+           AND (json_extract(e.config, '$.total_labels') IS NULL
+                OR e.labels_count < json_extract(e.config, '$.total_labels'))
            AND (?3 IS NULL OR t.experiment_id = ?3)
            AND t.labels_count < t.redundancy
            AND t.id NOT IN (SELECT value FROM json_each(?4))
