@@ -1768,6 +1768,18 @@ async fn the_experiment_page_shows_new_labels_without_a_reload_and_keeps_what_is
     );
 }
 
+/// How long the dashboard may take to show what changed: it refreshes every 5 s, or after 20
+/// times as long as its last fetch took when that was slower (static/admin.js), so this
+/// leaves a loaded machine a second a fetch.
+const DASHBOARD_REFRESH: Duration = Duration::from_secs(30);
+
+/// The start times of the dashboard's refreshes so far (its fetches of the live part), on
+/// the page's clock.
+const REFRESHES: &str =
+    "const url = new URL(document.getElementById('live').dataset.live, location.href).href;\
+                         return performance.getEntriesByType('resource')\
+                         .filter(e => e.name === url).map(e => e.startTime);";
+
 #[tokio::test]
 async fn the_dashboard_asks_before_revoking_and_its_refresh_leaves_a_focused_button_alone() {
     let app = TestApp::spawn().await;
@@ -1804,7 +1816,9 @@ async fn the_dashboard_asks_before_revoking_and_its_refresh_leaves_a_focused_but
     assert_eq!(labelled.status(), reqwest::StatusCode::CREATED);
     let pause = "return [...document.querySelectorAll('#live button')]\
                  .some(b => (b.getAttribute('aria-label') || '').startsWith('Pause trainer Grace'));";
-    driver.wait_for(pause, |v| v == true).await;
+    driver
+        .wait_for_within(pause, DASHBOARD_REFRESH, |v| v == true)
+        .await;
     // Focus on it, then another label arrives: the button keeps the focus (the part is
     // not swapped under it).
     let focused = driver
@@ -1828,17 +1842,34 @@ async fn the_dashboard_asks_before_revoking_and_its_refresh_leaves_a_focused_but
         )
         .await;
     assert_eq!(labelled.status(), reqwest::StatusCode::CREATED);
-    tokio::time::sleep(Duration::from_secs(7)).await;
+    // Two refreshes that began after it: the first fetched the part with both labels, and
+    // had put it in or left it by the time the second began (admin.js asks again only once
+    // one is done).
+    let stored_at = driver.eval("return performance.now();").await;
+    let stored_at = stored_at.as_f64().expect("the page's clock");
+    driver
+        .wait_for_within(REFRESHES, DASHBOARD_REFRESH * 2, |v| {
+            let started = v.as_array().into_iter().flatten();
+            started.filter(|t| t.as_f64() > Some(stored_at)).count() >= 2
+        })
+        .await;
     let still = driver
         .eval("return document.activeElement === window.focused && document.body.contains(window.focused);")
         .await;
     assert_eq!(still, json!(true), "the focused button was swapped away");
+    let labels = LABELS_SHOWN;
+    assert_eq!(
+        driver.eval(labels).await,
+        "1",
+        "the part was left as it was, not swapped"
+    );
     // Once the focus leaves, the part catches up.
     driver
         .eval("document.activeElement.blur(); return true;")
         .await;
-    let labels = LABELS_SHOWN;
-    driver.wait_for(labels, |v| v == "2").await;
+    driver
+        .wait_for_within(labels, DASHBOARD_REFRESH, |v| v == "2")
+        .await;
 
     // Revoking asks first: declined, the invite still admits; accepted, it does not.
     let revoke = "const b = [...document.querySelectorAll('button.danger')]\
@@ -1860,17 +1891,10 @@ async fn the_dashboard_asks_before_revoking_and_its_refresh_leaves_a_focused_but
     driver
         .eval(&format!("window.confirm = () => true; {revoke}"))
         .await;
-    driver
-        .wait_for(
-            "return document.readyState === 'complete' && !!document.querySelector('#live');",
-            |v| v == true,
-        )
-        .await;
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    let join = app.get_page(&invite_url.replace(&app.url, ""), None).await;
-    assert_eq!(
-        join.status(),
-        reqwest::StatusCode::GONE,
-        "accepted: revoked"
-    );
+    let join = invite_url.replace(&app.url, "");
+    common::eventually("accepted: revoked", Duration::from_secs(10), || async {
+        let status = app.get_page(&join, None).await.status();
+        (status == reqwest::StatusCode::GONE).then_some(())
+    })
+    .await;
 }
