@@ -1276,6 +1276,15 @@ async fn claiming_whole_clips_at_once_is_credited_what_real_time_allows_not_the_
         "the first report's allowance and the seconds that passed, not 60: {receipt}"
     );
     assert_eq!(receipt["progress"]["completed"], false, "{receipt}");
+    // The trainers table counts the same seconds as the quota.
+    let trainers = app
+        .get_json(
+            &format!("/api/v1/experiments/{experiment}/trainers"),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    let listed = trainers["trainers"][0]["watched_seconds"].as_f64().unwrap();
+    assert!((5.0..10.0).contains(&listed), "{trainers}");
     let page = app
         .page_text(&format!("/done?experiment={experiment}"), None)
         .await;

@@ -112,11 +112,17 @@ impl Store {
             agreement.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
         let medians = self.median_response_ms(experiment).await?;
         // A press is always on a clip the trainer has a view of: the views name everyone.
+        // Time watched as the watch quota counts it (`watch::STANDING_SQL`): no more than
+        // real time since the trainer's first report, plus 5 s.
         let watching: Vec<(i64, i64, f64)> = sqlx::query_as(
             "SELECT v.trainer_id,
                     (SELECT COUNT(*) FROM presses p
                      WHERE p.trainer_id = v.trainer_id AND p.experiment_id = ?1),
-                    SUM(v.frames_watched / c.fps)
+                    CASE WHEN MIN(v.created_at) IS NULL
+                         THEN COALESCE(SUM(v.frames_watched / c.fps), 0.0)
+                         ELSE MIN(SUM(v.frames_watched / c.fps),
+                                  (MAX(v.updated_at) - MIN(v.created_at)) / 1000.0 + 5.0)
+                    END
              FROM watch_views v JOIN watch_clips c ON c.id = v.clip_id
              WHERE c.experiment_id = ?1 GROUP BY v.trainer_id",
         )
