@@ -209,6 +209,42 @@ impl FileConfig {
             config.clip_cache_mb = v;
         }
     }
+
+    /// The settings that have no flag, from `CLICKER_` and the TOML key in capitals (e.g.
+    /// `CLICKER_LEASE_TTL_SECS`), read with `var`. A value that is not a number is an error
+    /// naming the variable, not a silently ignored setting.
+    pub fn from_env(var: impl Fn(&str) -> Option<String>) -> anyhow::Result<FileConfig> {
+        fn read<T: std::str::FromStr>(
+            var: &impl Fn(&str) -> Option<String>,
+            key: &str,
+        ) -> anyhow::Result<Option<T>>
+        where
+            T::Err: fmt::Display,
+        {
+            let name = format!("CLICKER_{}", key.to_ascii_uppercase());
+            match var(&name) {
+                None => Ok(None),
+                Some(raw) => raw.trim().parse().map(Some).map_err(|e| {
+                    anyhow::anyhow!(
+                        "{name}={raw:?} is not a valid {key} ({e}): give a whole number"
+                    )
+                }),
+            }
+        }
+        Ok(FileConfig {
+            lease_ttl_secs: read(&var, "lease_ttl_secs")?,
+            max_body_bytes: read(&var, "max_body_bytes")?,
+            max_upload_bytes: read(&var, "max_upload_bytes")?,
+            trainer_requests_per_s: read(&var, "trainer_requests_per_s")?,
+            trainer_burst: read(&var, "trainer_burst")?,
+            client_requests_per_s: read(&var, "client_requests_per_s")?,
+            client_burst: read(&var, "client_burst")?,
+            ip_requests_per_s: read(&var, "ip_requests_per_s")?,
+            ip_burst: read(&var, "ip_burst")?,
+            clip_cache_mb: read(&var, "clip_cache_mb")?,
+            ..FileConfig::default()
+        })
+    }
 }
 
 /// How candidate pairs are chosen for labelling.
@@ -967,6 +1003,36 @@ impl EvaluativeConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn clicker_variables_set_the_settings_without_flags_over_the_file_and_name_a_bad_one() {
+        let vars = |pairs: &'static [(&'static str, &'static str)]| {
+            move |name: &str| {
+                pairs
+                    .iter()
+                    .find(|(k, _)| *k == name)
+                    .map(|(_, v)| v.to_string())
+            }
+        };
+        let mut config = Config::default();
+        toml::from_str::<FileConfig>("lease_ttl_secs = 90\nip_burst = 3")
+            .expect("parses")
+            .apply(&mut config);
+        FileConfig::from_env(vars(&[
+            ("CLICKER_LEASE_TTL_SECS", "45"),
+            ("CLICKER_CLIP_CACHE_MB", " 0 "),
+        ]))
+        .expect("read")
+        .apply(&mut config);
+        assert_eq!(
+            (config.lease_ttl_secs, config.clip_cache_mb, config.ip_burst),
+            (45, 0, 3),
+            "the variables over the file, the file's other keys kept"
+        );
+        let bad = FileConfig::from_env(vars(&[("CLICKER_MAX_BODY_BYTES", "64k")]))
+            .expect_err("not a number");
+        assert!(bad.to_string().contains("CLICKER_MAX_BODY_BYTES"), "{bad}");
+    }
 
     #[test]
     fn a_config_file_sets_the_clip_budget_and_refuses_unknown_keys() {

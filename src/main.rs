@@ -540,6 +540,7 @@ fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
     if let Some(path) = &args.config {
         FileConfig::read(path)?.apply(&mut config);
     }
+    FileConfig::from_env(|name| std::env::var(name).ok())?.apply(&mut config);
     // Flags and CLICKER_* variables are the last layer, laid on the same way as the file.
     FileConfig {
         bind: args.bind,
