@@ -1174,3 +1174,51 @@ async fn anonymous_visitors_who_did_nothing_for_a_day_are_forgotten_and_everyone
         "a visitor who worked keeps their identity"
     );
 }
+
+#[tokio::test]
+async fn a_used_up_link_lets_back_in_whoever_joined_through_it_still_paused_if_paused() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "one seat", ExperimentConfig::default()).await;
+    queue_pairs(&app, id, 2, 1).await;
+    let link = invite(&app, id, Some(1)).await;
+    let with_pid = format!("{link}?PROLIFIC_PID=aaaa1111bbbb2222cccc3333");
+    let mut laptop = Browser::new(&app);
+    assert_eq!(laptop.get(&with_pid).await.status(), StatusCode::SEE_OTHER);
+    let trainer = laptop.me().await["id"].as_i64().unwrap();
+
+    // The same participant again, on this browser and on another device: let in.
+    assert_eq!(laptop.get(&link).await.status(), StatusCode::SEE_OTHER);
+    let mut phone = Browser::new(&app);
+    let back = phone.get(&with_pid).await;
+    assert_eq!(back.status(), StatusCode::SEE_OTHER);
+    assert_eq!(location(&back), format!("/label?experiment={id}"));
+    assert_eq!(phone.me().await["id"].as_i64(), Some(trainer));
+    // Anyone else: the link is used up.
+    let mut stranger = Browser::new(&app);
+    let other = stranger
+        .get(&format!("{link}?PROLIFIC_PID=dddd4444eeee5555ffff6666"))
+        .await;
+    assert_eq!(other.status(), StatusCode::GONE);
+    assert_eq!(
+        Browser::new(&app).get(&link).await.status(),
+        StatusCode::GONE
+    );
+    assert_eq!(app.store().list_invites(id).await.unwrap()[0].uses, 1);
+
+    // Paused, the participant coming back on a new device is the same trainer, still paused.
+    let paused = app
+        .post_json(
+            &format!("/api/v1/trainers/{trainer}/pause"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(paused.status(), StatusCode::OK);
+    let mut tablet = Browser::new(&app);
+    assert_eq!(tablet.get(&with_pid).await.status(), StatusCode::SEE_OTHER);
+    assert_eq!(tablet.me().await["id"].as_i64(), Some(trainer));
+    let next = tablet
+        .get(&format!("/api/v1/tasks/next?experiment={id}"))
+        .await;
+    assert_eq!(next.status(), StatusCode::FORBIDDEN, "still paused");
+}

@@ -516,8 +516,15 @@ async fn join(
             "This invite link is not valid. Check that you copied all of it.",
         ));
     }
-    let invite = match state.store.usable_invite(&hash_token(&code)).await? {
-        Ok(invite) => invite,
+    let code_hash = hash_token(&code);
+    let (invite, used_up) = match state.store.usable_invite(&code_hash).await? {
+        Ok(invite) => (invite, false),
+        // Used up, a link still lets in whoever joined the study before (a participant
+        // coming back, perhaps on another device); nobody new.
+        Err(InviteRefusal::UsedUp) => match state.store.invite_by_code(&code_hash).await? {
+            Some(invite) => (invite, true),
+            None => return Ok(used_up_page()),
+        },
         Err(refusal) => {
             let (status, text) = match refusal {
                 InviteRefusal::Unknown => (
@@ -525,10 +532,7 @@ async fn join(
                     "This invite link is not valid. Check that you copied all of it.",
                 ),
                 InviteRefusal::Expired => (StatusCode::GONE, "This invite link has expired."),
-                InviteRefusal::UsedUp => (
-                    StatusCode::GONE,
-                    "This invite link has been used as many times as it allows.",
-                ),
+                InviteRefusal::UsedUp => return Ok(used_up_page()),
                 InviteRefusal::Revoked => {
                     (StatusCode::GONE, "This invite link has been withdrawn.")
                 }
@@ -561,6 +565,10 @@ async fn join(
                     (known.id, None)
                 }
                 Some(known) => {
+                    // No new sign-in for someone a used-up link will not let in.
+                    if used_up && !is_enrolled(&state, known.id, invite.experiment_id).await? {
+                        return Ok(used_up_page());
+                    }
                     let token = new_token();
                     state
                         .store
@@ -568,6 +576,7 @@ async fn join(
                         .await?;
                     (known.id, Some(token))
                 }
+                None if used_up => return Ok(used_up_page()),
                 None => {
                     let token = new_token();
                     let new = NewTrainer {
@@ -602,6 +611,7 @@ async fn join(
         }
         None => match &cookie_trainer {
             Some(known) => (known.id, None),
+            None if used_up => return Ok(used_up_page()),
             None => {
                 let token = new_token();
                 let new = NewTrainer {
@@ -618,12 +628,7 @@ async fn join(
         },
     };
     let experiment = invite.experiment_id;
-    let already = state
-        .store
-        .enrolments_of(trainer)
-        .await?
-        .iter()
-        .any(|e| e.experiment_id == experiment);
+    let already = is_enrolled(&state, trainer, experiment).await?;
     if !already {
         let (study_id, session_id) = match &ids {
             Some((_, _, study, session)) => (study.clone(), session.clone()),
@@ -636,16 +641,13 @@ async fn join(
         };
         // The use is counted and the visitor enrolled atomically: two people racing for the
         // last use cannot both get in.
-        if !state
-            .store
-            .join_with_invite(invite.id, trainer, experiment, &enrolment)
-            .await?
+        if used_up
+            || !state
+                .store
+                .join_with_invite(invite.id, trainer, experiment, &enrolment)
+                .await?
         {
-            return Ok(message(
-                StatusCode::GONE,
-                "Invite not usable",
-                "This invite link has been used as many times as it allows.",
-            ));
+            return Ok(used_up_page());
         }
         tracing::info!(%trainer, %experiment, invite = invite.id, "trainer joined");
     }
@@ -658,6 +660,27 @@ async fn join(
         None => format!("/label?experiment={experiment}"),
     };
     Ok(with_cookie(Redirect::to(&to).into_response(), cookie))
+}
+
+async fn is_enrolled(
+    state: &AppState,
+    trainer: TrainerId,
+    experiment: ExperimentId,
+) -> Result<bool, AppError> {
+    Ok(state
+        .store
+        .enrolments_of(trainer)
+        .await?
+        .iter()
+        .any(|e| e.experiment_id == experiment))
+}
+
+fn used_up_page() -> Response {
+    message(
+        StatusCode::GONE,
+        "Invite not usable",
+        "This invite link has been used as many times as it allows.",
+    )
 }
 
 fn is_unique_violation(e: &sqlx::Error) -> bool {

@@ -86,17 +86,22 @@ impl Store {
         .await
     }
 
-    /// The invite behind a code, if it still admits someone (it is not used up here).
-    pub async fn usable_invite(
-        &self,
-        code_hash: &str,
-    ) -> Result<Result<InviteRow, InviteRefusal>, StoreError> {
+    /// The invite behind a code, usable or not.
+    pub async fn invite_by_code(&self, code_hash: &str) -> Result<Option<InviteRow>, StoreError> {
         let sql = format!("SELECT {COLUMNS} FROM invites WHERE code_hash = ?");
         let row: Option<InviteTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(code_hash)
             .fetch_optional(self.pool())
             .await?;
-        let Some(invite) = row.map(from_row) else {
+        Ok(row.map(from_row))
+    }
+
+    /// The invite behind a code, if it still admits someone (it is not used up here).
+    pub async fn usable_invite(
+        &self,
+        code_hash: &str,
+    ) -> Result<Result<InviteRow, InviteRefusal>, StoreError> {
+        let Some(invite) = self.invite_by_code(code_hash).await? else {
             return Ok(Err(InviteRefusal::Unknown));
         };
         Ok(if invite.revoked {
