@@ -225,7 +225,7 @@ impl HModel {
         }
         self.standardise(&mut rows);
         let x = Tensor::from_vec(rows, (n, self.in_dim()), &Device::Cpu)?;
-        Ok(self.mlp.forward(&x)?.to_vec2::<f32>()?)
+        Ok(self.mlp.predict(&x)?.to_vec2::<f32>()?)
     }
 
     /// Refits on `samples` (the newest `max_samples`), warm-started from the current weights.
@@ -306,7 +306,7 @@ impl HModel {
             let heads = Tensor::from_vec(heads.to_vec(), (heads.len(), 1), &Device::Cpu)?;
             out.extend(
                 self.mlp
-                    .forward(&x)?
+                    .predict(&x)?
                     .gather(&heads, 1)?
                     .flatten_all()?
                     .to_vec1::<f32>()?,

@@ -173,6 +173,19 @@ impl Mlp {
         Tensor::cat(&chunks, 0)
     }
 
+    /// [`Mlp::forward`] without autograd, for scoring and acting: on detached weights no
+    /// operation is recorded, so each chunk's activations are freed as the next is computed.
+    /// (With the trainable weights, the output kept every chunk's intermediates alive until
+    /// it was dropped: scoring 16,384 rows of a reward member held ~75 MB at once.) The
+    /// numbers are the same.
+    pub fn predict(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let detached = Mlp {
+            layers: self.layers.iter().map(Tensor::detach).collect(),
+            activation: self.activation,
+        };
+        detached.forward(xs)
+    }
+
     fn forward_rows(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let rows = xs.dim(0)?;
         let ones = Tensor::ones((rows, 1), xs.dtype(), xs.device())?;
@@ -391,6 +404,50 @@ mod tests {
         rng: &mut ChaCha8Rng,
     ) -> Mlp {
         Mlp::new(varmap, "m", sizes, activation, HIDDEN_GAIN, 1.0, rng).unwrap()
+    }
+
+    /// This process's peak resident set in KiB since the last reset, and a reset.
+    fn peak_rss_kib(reset: bool) -> u64 {
+        let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+        let peak = status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmHWM:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap_or(0);
+        if reset {
+            let _ = std::fs::write("/proc/self/clear_refs", "5");
+        }
+        peak
+    }
+
+    /// The measurement behind [`Mlp::predict`]: scoring 16,384 rows (a reward member's pass)
+    /// with autograd held every chunk's activations at once; without, a chunk's worth.
+    /// Prints both peaks; by hand: `cargo test --release --lib scoring_memory -- --ignored
+    /// --nocapture` (alone: the peak is the process's).
+    #[test]
+    #[ignore = "a measurement of this process's peak memory; run alone, by hand"]
+    fn scoring_memory_with_and_without_autograd() {
+        let varmap = VarMap::new();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mlp = test_mlp(
+            &varmap,
+            &[6, 64, 64, 1],
+            Activation::LeakyRelu(0.01),
+            &mut rng,
+        );
+        let rows = 16_384;
+        let x = Tensor::from_vec(vec![0.5f32; rows * 6], (rows, 6), &Device::Cpu).unwrap();
+        let base = peak_rss_kib(true);
+        let with = mlp.predict(&x).unwrap().to_vec2::<f32>().unwrap();
+        let predict_peak = peak_rss_kib(true);
+        let tracked = mlp.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        let forward_peak = peak_rss_kib(false);
+        assert_eq!(with, tracked, "the same numbers");
+        println!(
+            "peak above the start: predict {} KiB, forward with autograd {} KiB",
+            predict_peak.saturating_sub(base),
+            forward_peak.saturating_sub(base)
+        );
     }
 
     /// `var`'s gradient, flat.

@@ -523,7 +523,7 @@ impl Ppo {
         }
         Ok(self
             .critic
-            .forward(&self.obs_tensor(obs)?)?
+            .predict(&self.obs_tensor(obs)?)?
             .flatten_all()?
             .to_vec1::<f32>()?)
     }
@@ -531,8 +531,8 @@ impl Ppo {
     /// Samples an action for each of the `n` observations in `obs` = `[n * obs_dim]`.
     pub fn act(&mut self, obs: &[f32]) -> Result<ActBatch> {
         let x = self.obs_tensor(obs)?;
-        let out = self.actor.forward(&x)?.to_vec2::<f32>()?; // [n, act_out]
-        let values = self.critic.forward(&x)?.flatten_all()?.to_vec1::<f32>()?;
+        let out = self.actor.predict(&x)?.to_vec2::<f32>()?; // [n, act_out]
+        let values = self.critic.predict(&x)?.flatten_all()?.to_vec1::<f32>()?;
         let mut actions = Vec::with_capacity(out.len());
         let mut log_probs = Vec::with_capacity(out.len());
         match &self.head {
@@ -584,7 +584,7 @@ impl Ppo {
         }
         Ok(self
             .actor
-            .forward(&self.obs_tensor(obs)?)?
+            .predict(&self.obs_tensor(obs)?)?
             .to_vec2::<f32>()?)
     }
 
@@ -618,7 +618,7 @@ impl Ppo {
     pub fn greedy_action(&self, obs: &[f32]) -> Result<Action> {
         let out = self
             .actor
-            .forward(&self.obs_tensor(obs)?)?
+            .predict(&self.obs_tensor(obs)?)?
             .to_vec2::<f32>()?;
         let row = out.into_iter().next().context("no observation given")?;
         Ok(match &self.action_space {

@@ -388,11 +388,13 @@ impl RewardEnsemble {
             let mut chunk = chunk.to_vec();
             self.standardise(&mut chunk);
             let x = Tensor::from_vec(chunk, (steps, in_dim), &Device::Cpu)?;
-            out.extend(
-                self.member_forward(m, &x)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-            );
+            let raw = m.mlp.predict(&x)?;
+            let raw = if self.cfg.output_tanh {
+                raw.tanh()?
+            } else {
+                raw
+            };
+            out.extend(raw.flatten_all()?.to_vec1::<f32>()?);
         }
         Ok(out)
     }
