@@ -144,33 +144,50 @@ fn check_side(width: u32, height: u32) -> Result<(), ClipRejected> {
     Ok(())
 }
 
+/// Most pixels of the filmstrip a GIF is re-tiled into (128 MiB of RGBA): 300 frames of
+/// 320×240 fit, 600 of 240×180.
+const MAX_GIF_STRIP_PIXELS: u64 = 32 * 1024 * 1024;
+
+/// One GIF re-tiled at a time: each holds its filmstrip in memory while it is drawn.
+static GIF_RETILING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Decodes an animated GIF (frames composited as a browser shows them) and tiles its frames
 /// into a filmstrip. The frame rate is the client's `fps`, else the GIF's first delay.
+///
+/// Two passes, so memory holds the filmstrip and a frame, never every frame besides: the
+/// first counts the frames (refusing as soon as more are found than a filmstrip of that
+/// size holds), the second draws each into its tile.
 fn accept_gif(bytes: &[u8], fps: Option<f32>) -> Result<AcceptedClip, ClipRejected> {
-    let decoder = GifDecoder::new(Cursor::new(bytes))
-        .map_err(|e| reject(format!("the GIF cannot be read: {e}")))?;
-    let (width, height) = decoder.dimensions();
+    let _one_at_a_time = GIF_RETILING.lock().unwrap_or_else(|p| p.into_inner());
+    let decoder = || {
+        GifDecoder::new(Cursor::new(bytes))
+            .map_err(|e| reject(format!("the GIF cannot be read: {e}")))
+    };
+    let (width, height) = decoder()?.dimensions();
     check_side(width, height)?;
-    let mut frames: Vec<RgbaImage> = Vec::new();
-    let mut first_delay_ms: Option<f32> = None;
     let per_frame = width as u64 * height as u64;
-    for frame in decoder.into_frames() {
+    let tiles = (super::clip::MAX_FILMSTRIP_SIDE / width) as u64
+        * (super::clip::MAX_FILMSTRIP_SIDE / height) as u64;
+    let most = (MAX_UPLOAD_FRAMES as u64)
+        .min(MAX_GIF_STRIP_PIXELS / per_frame.max(1))
+        .min(tiles) as u32;
+    let mut count = 0u32;
+    let mut first_delay_ms: Option<f32> = None;
+    for frame in decoder()?.into_frames() {
         let frame = frame.map_err(|e| reject(format!("a GIF frame cannot be read: {e}")))?;
-        if frames.len() as u32 >= MAX_UPLOAD_FRAMES
-            || (frames.len() as u64 + 1) * per_frame > MAX_DECODED_PIXELS
-        {
+        if count >= most {
             return Err(reject(format!(
-                "the GIF has more than {} frames of {width}×{height}",
-                frames.len()
+                "the GIF has more than {most} frames of {width}×{height}, the most a clip of \
+                 that size may have"
             )));
         }
         if first_delay_ms.is_none() {
             let (num, den) = frame.delay().numer_denom_ms();
             first_delay_ms = Some(num as f32 / den.max(1) as f32);
         }
-        frames.push(frame.into_buffer());
+        count += 1;
     }
-    if frames.is_empty() {
+    if count == 0 {
         return Err(reject("the GIF has no frames"));
     }
     let fps = match fps {
@@ -181,13 +198,13 @@ fn accept_gif(bytes: &[u8], fps: Option<f32>) -> Result<AcceptedClip, ClipReject
             _ => 10.0,
         },
     };
-    let count = frames.len() as u32;
     let (columns, rows) = filmstrip_layout(count, width, height)
         .map_err(|e| reject(format!("the GIF does not fit a filmstrip: {e}")))?;
     let mut strip = RgbaImage::new(columns * width, rows * height);
-    for (i, frame) in frames.iter().enumerate() {
+    for (i, frame) in decoder()?.into_frames().take(count as usize).enumerate() {
+        let frame = frame.map_err(|e| reject(format!("a GIF frame cannot be read: {e}")))?;
         let (x, y) = ((i as u32 % columns) * width, (i as u32 / columns) * height);
-        image::imageops::replace(&mut strip, frame, x as i64, y as i64);
+        image::imageops::replace(&mut strip, frame.buffer(), x as i64, y as i64);
     }
     let mut png = Vec::new();
     strip
@@ -256,11 +273,14 @@ fn accept_filmstrip(bytes: &[u8], hint: ClipHint) -> Result<AcceptedClip, ClipRe
             MAX_DECODED_PIXELS * 4
         )));
     }
-    // Decode once to be sure the whole file is a valid image, not only its header.
-    let mut pixels = vec![0u8; decoded_bytes as usize];
-    decoder
-        .read_image(&mut pixels)
-        .map_err(|e| reject(format!("the PNG is damaged: {e}")))?;
+    // Decode once to be sure the whole file is a valid image, not only its header: a row at
+    // a time, so a large filmstrip is checked without holding its pixels.
+    drop(decoder);
+    let damaged = |e: png::DecodingError| reject(format!("the PNG is damaged: {e}"));
+    let mut rows_of = png::Decoder::new(Cursor::new(bytes))
+        .read_info()
+        .map_err(damaged)?;
+    while rows_of.next_row().map_err(damaged)?.is_some() {}
     Ok(AcceptedClip {
         file: bytes.to_vec(),
         ext: "png",
@@ -313,6 +333,21 @@ mod tests {
             assert!((red - (i * 40) as i32).abs() <= 8, "frame {i}: red {red}");
         }
         assert!(clip.gif.is_some());
+    }
+
+    #[test]
+    fn a_gif_with_more_frames_than_a_clip_may_have_is_refused() {
+        let long = accept_clip(&gif(601, 4, 4, 50), ClipHint::default()).unwrap_err();
+        assert!(long.0.contains("more than 600 frames"), "{}", long.0);
+        // 1024² frames: 32 fit the filmstrip budget, the 33rd is refused while counting.
+        let big = accept_clip(&gif(33, 1024, 1024, 50), ClipHint::default()).unwrap_err();
+        assert!(
+            big.0.contains("more than 32 frames of 1024×1024"),
+            "{}",
+            big.0
+        );
+        let fits = accept_clip(&gif(32, 1024, 1024, 50), ClipHint::default()).unwrap();
+        assert_eq!(fits.meta.frames, 32);
     }
 
     #[test]
