@@ -205,27 +205,76 @@ pub async fn write_presses(
     page: i64,
     out: &mut impl Write,
 ) -> anyhow::Result<u64> {
-    if format == ExportFormat::Csv {
-        writeln!(out, "{PRESS_CSV_HEADER}")?;
+    write_all(store, experiment, ExportRecords::Presses, format, page, out).await
+}
+
+/// The CSV header line of a kind of record, with its line break (nothing for JSON Lines).
+pub fn header(records: ExportRecords, format: ExportFormat) -> String {
+    match (records, format) {
+        (_, ExportFormat::Jsonl) => String::new(),
+        (ExportRecords::Labels, ExportFormat::Csv) => format!("{CSV_HEADER}\n"),
+        (ExportRecords::Presses, ExportFormat::Csv) => format!("{PRESS_CSV_HEADER}\n"),
     }
-    let mut after = 0;
-    let mut written = 0;
-    loop {
-        let rows = store.presses_after(experiment.id, after, page).await?;
-        for row in &rows {
-            let record = PressRecord::new(experiment.id, &experiment.env_id, row);
-            match format {
-                ExportFormat::Jsonl => {
-                    serde_json::to_writer(&mut *out, &record)?;
-                    writeln!(out)?;
-                }
-                ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
-            }
+}
+
+/// One page of an export: the lines of up to `page` records after record id `after`, how
+/// many, and the id to continue after (`None` once this was the last page). A server route
+/// streams an export page by page with this, holding one page at a time.
+pub async fn export_page(
+    store: &Store,
+    experiment: &ExperimentRow,
+    records: ExportRecords,
+    format: ExportFormat,
+    after: i64,
+    page: i64,
+) -> anyhow::Result<(Vec<u8>, u64, Option<i64>)> {
+    let mut out = Vec::new();
+    let (count, last) = match records {
+        ExportRecords::Labels => {
+            let rows = store
+                .labels_with_truth_after(experiment.id, after, page)
+                .await?;
+            write_page(experiment.id, &rows, format, &mut out)?;
+            (rows.len(), rows.last().map(|r| r.label.id))
         }
-        written += rows.len() as u64;
-        match rows.last() {
-            Some(last) if rows.len() as i64 == page => after = last.id,
-            _ => break,
+        ExportRecords::Presses => {
+            let rows = store.presses_after(experiment.id, after, page).await?;
+            for row in &rows {
+                let record = PressRecord::new(experiment.id, &experiment.env_id, row);
+                match format {
+                    ExportFormat::Jsonl => {
+                        serde_json::to_writer(&mut out, &record)?;
+                        writeln!(out)?;
+                    }
+                    ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
+                }
+            }
+            (rows.len(), rows.last().map(|r| r.id))
+        }
+    };
+    let next = last.filter(|_| count as i64 == page);
+    Ok((out, count as u64, next))
+}
+
+/// Writes every record of a kind, oldest first, `page` per query, header first.
+async fn write_all(
+    store: &Store,
+    experiment: &ExperimentRow,
+    records: ExportRecords,
+    format: ExportFormat,
+    page: i64,
+    out: &mut impl Write,
+) -> anyhow::Result<u64> {
+    out.write_all(header(records, format).as_bytes())?;
+    let (mut after, mut written) = (0, 0);
+    loop {
+        let (bytes, count, next) =
+            export_page(store, experiment, records, format, after, page).await?;
+        out.write_all(&bytes)?;
+        written += count;
+        match next {
+            Some(next) => after = next,
+            None => break,
         }
     }
     out.flush()?;
@@ -240,10 +289,7 @@ async fn write_records(
     format: ExportFormat,
     out: &mut impl Write,
 ) -> anyhow::Result<u64> {
-    match records {
-        ExportRecords::Labels => write_labels(store, experiment.id, format, PAGE, out).await,
-        ExportRecords::Presses => write_presses(store, experiment, format, PAGE, out).await,
-    }
+    write_all(store, experiment, records, format, PAGE, out).await
 }
 
 /// A CSV field, quoted when it holds a comma, a quote or a line break (quotes doubled).
@@ -289,17 +335,8 @@ pub async fn find_experiment(store: &Store, id_or_name: &str) -> anyhow::Result<
     )
 }
 
-/// Writes the CSV header line (nothing for JSON Lines).
-pub fn write_header(format: ExportFormat, out: &mut impl Write) -> std::io::Result<()> {
-    match format {
-        ExportFormat::Csv => writeln!(out, "{CSV_HEADER}"),
-        ExportFormat::Jsonl => Ok(()),
-    }
-}
-
-/// Writes one page of labels (from [`Store::labels_with_truth_after`]), one line each; a
-/// server route can stream an export page by page with this and [`write_header`].
-pub fn write_page(
+/// Writes one page of labels (from [`Store::labels_with_truth_after`]), one line each.
+fn write_page(
     experiment: ExperimentId,
     rows: &[LabelDetail],
     format: ExportFormat,
@@ -326,22 +363,11 @@ pub async fn write_labels(
     page: i64,
     out: &mut impl Write,
 ) -> anyhow::Result<u64> {
-    write_header(format, out)?;
-    let mut after = 0;
-    let mut written = 0;
-    loop {
-        let rows = store
-            .labels_with_truth_after(experiment, after, page)
-            .await?;
-        write_page(experiment, &rows, format, out)?;
-        written += rows.len() as u64;
-        match rows.last() {
-            Some(last) if rows.len() as i64 == page => after = last.label.id,
-            _ => break,
-        }
-    }
-    out.flush()?;
-    Ok(written)
+    let row = store
+        .experiment(experiment)
+        .await?
+        .ok_or_else(|| anyhow::anyhow!("no experiment {experiment}"))?;
+    write_all(store, &row, ExportRecords::Labels, format, page, out).await
 }
 
 /// `clicker export`: opens the database of `data_dir` and writes the labels to a file

@@ -698,8 +698,14 @@ async fn labels_export_as_jsonl_and_csv() {
     let csv = response.text().await.unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 2, "{csv}");
-    assert!(lines[0].starts_with("id,task_id,trainer_id,choice"));
+    // The records of `clicker export`: with the env and both segments' true returns.
+    assert!(
+        lines[0].starts_with("id,experiment_id,env,task_id,trainer_id,choice"),
+        "{csv}"
+    );
+    assert!(lines[0].contains("left_true_return,right_true_return"), "{csv}");
     assert!(lines[1].contains(&format!(",{trainer},right,")), "{csv}");
+    assert!(lines[1].contains(",cartpole,"), "{csv}");
 
     let jsonl = app
         .page_text("/admin/experiments/1/export.jsonl", Some(&admin.cookie))
@@ -711,6 +717,8 @@ async fn labels_export_as_jsonl_and_csv() {
     assert_eq!(rows.len(), 1);
     assert_eq!(rows[0]["choice"], "right");
     assert_eq!(rows[0]["response_ms"], 1500);
+    assert_eq!(rows[0]["left_true_return"], 1.0, "{jsonl}");
+    assert_eq!(rows[0]["right_true_return"], 5.0, "{jsonl}");
 }
 
 #[tokio::test]

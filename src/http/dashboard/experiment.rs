@@ -18,7 +18,6 @@ use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 use axum::{Form, Router};
 use serde::Deserialize;
-use serde_json::json;
 use std::fmt::Write;
 
 pub fn router() -> Router<AppState> {
@@ -1136,34 +1135,58 @@ async fn set_trainer_status(
     Ok(back_to(id))
 }
 
-/// Every label of an experiment, read by cursor, each formatted by `line`.
-///
-/// The file is built in memory page by page: streaming it would need a stream type
-/// (futures / tokio-stream) that is not among the crate's dependencies yet.
-async fn export(
+/// An export as a download streamed a page at a time, the records of `clicker export`
+/// (true returns, env and client refs included): memory holds one page, not the file (a
+/// study of 400,000 labels made a 63 MB body). A failure half-way is logged and cuts the
+/// download short, which the browser shows as failed.
+async fn streamed_export(
     state: &AppState,
-    id: ExperimentId,
-    header_line: &str,
-    line: impl Fn(&mut String, &crate::store::LabelRow),
-) -> Result<String, AppError> {
-    state.experiment_or_404(id).await?;
-    let mut out = String::from(header_line);
-    let mut after = 0;
-    loop {
-        let rows = state.store.labels_after(id, after, EXPORT_PAGE).await?;
-        let Some(last) = rows.last() else { break };
-        after = last.id;
-        for row in &rows {
-            line(&mut out, row);
+    raw: &str,
+    records: crate::export::ExportRecords,
+    format: crate::export::ExportFormat,
+) -> Result<Response, PageError> {
+    use crate::export::{export_page, header, ExportFormat, ExportRecords};
+    let id = experiment_id(raw)?;
+    let row = state.experiment_or_404(id).await?;
+    let store = state.store.clone();
+    let first = header(records, format).into_bytes();
+    // (the header, then pages; the id to continue after, or None when done)
+    let pages = futures_util::stream::unfold((Some(first), Some(0i64)), move |(first, after)| {
+        let (store, row) = (store.clone(), row.clone());
+        async move {
+            if let Some(first) = first {
+                return Some((Ok(axum::body::Bytes::from(first)), (None, after)));
+            }
+            let after = after?;
+            match export_page(&store, &row, records, format, after, EXPORT_PAGE).await {
+                Ok((bytes, _, next)) => Some((Ok(axum::body::Bytes::from(bytes)), (None, next))),
+                Err(e) => {
+                    tracing::warn!(experiment = %row.id, error = %e, "export cut short");
+                    Some((Err(std::io::Error::other(e.to_string())), (None, None)))
+                }
+            }
         }
-        if (rows.len() as i64) < EXPORT_PAGE {
-            break;
-        }
-    }
-    Ok(out)
+    });
+    let what = match records {
+        ExportRecords::Labels => "labels",
+        ExportRecords::Presses => "presses",
+    };
+    let (content_type, ext) = match format {
+        ExportFormat::Jsonl => ("application/x-ndjson", "jsonl"),
+        ExportFormat::Csv => ("text/csv; charset=utf-8", "csv"),
+    };
+    Ok(attachment(
+        axum::body::Body::from_stream(pages),
+        content_type,
+        format!("experiment-{id}-{what}.{ext}"),
+    ))
 }
 
 fn download(body: String, content_type: &'static str, filename: String) -> Response {
+    attachment(axum::body::Body::from(body), content_type, filename)
+}
+
+fn attachment(body: axum::body::Body, content_type: &'static str, filename: String) -> Response {
     (
         StatusCode::OK,
         [
@@ -1184,22 +1207,8 @@ async fn export_jsonl(
     _admin: AdminPage,
     Path(raw): Path<String>,
 ) -> Result<Response, PageError> {
-    let id = experiment_id(&raw)?;
-    let body = export(&state, id, "", |out, l| {
-        let value = json!({
-            "id": l.id, "task_id": l.task_id, "trainer_id": l.trainer_id,
-            "choice": l.choice.as_str(), "left_segment_id": l.left_segment_id,
-            "right_segment_id": l.right_segment_id, "response_ms": l.response_ms,
-            "created_at_ms": l.created_at,
-        });
-        let _ = writeln!(out, "{value}");
-    })
-    .await?;
-    Ok(download(
-        body,
-        "application/x-ndjson",
-        format!("experiment-{id}-labels.jsonl"),
-    ))
+    use crate::export::{ExportFormat, ExportRecords};
+    streamed_export(&state, &raw, ExportRecords::Labels, ExportFormat::Jsonl).await
 }
 
 async fn export_csv(
@@ -1207,33 +1216,10 @@ async fn export_csv(
     _admin: AdminPage,
     Path(raw): Path<String>,
 ) -> Result<Response, PageError> {
-    let id = experiment_id(&raw)?;
-    let header_line =
-        "id,task_id,trainer_id,choice,left_segment_id,right_segment_id,response_ms,created_at_ms\n";
-    // Every field is a number or a choice keyword: nothing needs CSV quoting.
-    let body = export(&state, id, header_line, |out, l| {
-        let _ = writeln!(
-            out,
-            "{},{},{},{},{},{},{},{}",
-            l.id,
-            l.task_id,
-            l.trainer_id,
-            l.choice.as_str(),
-            l.left_segment_id,
-            l.right_segment_id,
-            l.response_ms.map(|v| v.to_string()).unwrap_or_default(),
-            l.created_at
-        );
-    })
-    .await?;
-    Ok(download(
-        body,
-        "text/csv; charset=utf-8",
-        format!("experiment-{id}-labels.csv"),
-    ))
+    use crate::export::{ExportFormat, ExportRecords};
+    streamed_export(&state, &raw, ExportRecords::Labels, ExportFormat::Csv).await
 }
 
-/// Every trainer of the experiment with the trainers table's figures, as CSV.
 async fn trainers_csv(
     State(state): State<AppState>,
     _admin: AdminPage,
@@ -1285,26 +1271,7 @@ async fn presses_download(
     raw: &str,
     format: crate::export::ExportFormat,
 ) -> Result<Response, PageError> {
-    let id = experiment_id(raw)?;
-    let row = state.experiment_or_404(id).await?;
-    let mut body = Vec::new();
-    crate::export::write_presses(&state.store, &row, format, EXPORT_PAGE, &mut body)
-        .await
-        .map_err(AppError::Internal)?;
-    let body = String::from_utf8(body)
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("export is not UTF-8: {e}")))?;
-    Ok(match format {
-        crate::export::ExportFormat::Jsonl => download(
-            body,
-            "application/x-ndjson",
-            format!("experiment-{id}-presses.jsonl"),
-        ),
-        crate::export::ExportFormat::Csv => download(
-            body,
-            "text/csv; charset=utf-8",
-            format!("experiment-{id}-presses.csv"),
-        ),
-    })
+    streamed_export(state, raw, crate::export::ExportRecords::Presses, format).await
 }
 
 async fn presses_jsonl(
