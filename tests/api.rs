@@ -442,10 +442,18 @@ async fn clips_are_immutable_with_etags() {
         .await
         .unwrap();
     assert_eq!(cached.status(), StatusCode::NOT_MODIFIED);
-    assert_eq!(
-        app.get("/clips/../../etc/passwd", None).await.status(),
-        StatusCode::NOT_FOUND
-    );
+    // Dot segments sent as they are (reqwest would resolve plain ones before sending) and
+    // percent-encoded: the clip route's own 404, not a file outside the clip directory.
+    for path in [
+        "/clips/..%2F..%2Fetc%2Fpasswd",
+        "/clips/%2e%2e%2f%2e%2e%2fetc%2fpasswd",
+        "/clips/..%2Fclicker.db",
+    ] {
+        let response = app.get(path, None).await;
+        assert_eq!(response.status(), StatusCode::NOT_FOUND, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "not_found", "{path}: {body}");
+    }
     assert_eq!(
         app.get("/clips/zzzz.png", None).await.status(),
         StatusCode::NOT_FOUND

@@ -234,6 +234,23 @@ async fn invite_links_refuse_when_used_up_expired_revoked_or_unknown() {
         )
         .await;
     assert!(bad.is_err(), "a negative lifetime is refused");
+    // A link whose lifetime (about a second here) has run out.
+    let brief = app
+        .app
+        .state
+        .create_invite(
+            id,
+            &CreateInvite {
+                expires_in_hours: Some(0.0003),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(1300)).await;
+    let expired = Browser::new(&app).get(&brief.join_path()).await;
+    assert_eq!(expired.status(), StatusCode::GONE);
+    assert!(expired.text().await.unwrap().contains("has expired"));
 
     // A platform id with odd characters is a 400 page, not an enrolment.
     let multi = invite(&app, id, None).await;
