@@ -327,6 +327,19 @@ async fn run_pairs(
 ) -> anyhow::Result<PairReport> {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     let mut report = PairReport::default();
+    // A study of presses has no pairs: say which teacher it needs instead of "no more pairs".
+    if let Some(id) = options.experiment {
+        let row = client
+            .get_json(&format!("/api/v1/experiments/{id}"), &client.admin_token)
+            .await?
+            .with_context(|| format!("there is no experiment {id}"))?;
+        if row["config"]["feedback"].as_str() == Some("evaluative") {
+            bail!(
+                "experiment {id} asks for good / bad presses (feedback \"evaluative\"), not \
+                 comparisons of pairs: label it with --teacher evaluative"
+            );
+        }
+    }
     let next_path = match options.experiment {
         Some(id) => format!("/api/v1/tasks/next?experiment={id}"),
         None => "/api/v1/tasks/next".to_string(),

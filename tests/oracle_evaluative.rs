@@ -290,3 +290,18 @@ async fn the_evaluative_oracle_refuses_a_study_of_pairs_before_it_trains_an_expe
     let said = format!("{error:#}");
     assert!(said.contains("asks for comparisons of pairs"), "{said}");
 }
+
+#[tokio::test]
+async fn the_pair_oracle_refuses_a_study_of_presses_naming_the_teacher_it_needs() {
+    let app = TestApp::spawn().await;
+    let experiment = app.experiment_with("watch", FeedbackMode::Evaluative).await;
+    let opts = OracleOptions {
+        teacher: OracleTeacher::Pairs(clicker::learn::teacher::Teacher::Oracle),
+        ..options(&app, experiment.0, 10)
+    };
+    let error = run_oracle(opts, Arc::new(AtomicBool::new(false)))
+        .await
+        .expect_err("a study of presses has no pairs");
+    let said = format!("{error:#}");
+    assert!(said.contains("--teacher evaluative"), "{said}");
+}

@@ -59,7 +59,8 @@ impl ExperimentClient {
 
 /// What a client token reaches, for the 403 a client token gets elsewhere.
 const CLIENT_TOKEN_REACH: &str = "a client token reaches only its own experiment's uploads, \
-    pairs, tasks, labels and presses; this route needs the admin token";
+    pairs, tasks, labels and presses; this route needs a trainer's token (labelling: \
+    POST /api/v1/trainers makes one) or the admin token";
 
 /// A caller if credentials were sent; a bad credential is still an error, never `None`.
 #[derive(Debug, Clone)]
