@@ -1239,3 +1239,38 @@ async fn a_used_up_link_lets_back_in_whoever_joined_through_it_still_paused_if_p
         .await;
     assert_eq!(next.status(), StatusCode::FORBIDDEN, "still paused");
 }
+
+#[tokio::test]
+async fn a_trainer_in_no_experiment_is_handed_no_task_of_a_study() {
+    let app = TestApp::spawn().await;
+    let study = experiment(
+        &app,
+        "study",
+        ExperimentConfig {
+            instructions: "Read this first.".into(),
+            quota: Some(5),
+            ..Default::default()
+        },
+    )
+    .await;
+    queue_pairs(&app, study, 2, 1).await;
+    let token = app.new_trainer("api trainer").await;
+    // Only the study has tasks: nothing for a trainer who did not join it.
+    let none = app.get("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(none.status(), StatusCode::NO_CONTENT);
+    let open = app.seed_pair(1.0, 2.0).await;
+    let task: Value = app.get_json("/api/v1/tasks/next", Some(&token)).await;
+    assert_eq!(
+        task["id"].as_i64(),
+        Some(open.0),
+        "the default experiment's"
+    );
+    // Named, the study's tasks come (an API trainer is not held to its instructions).
+    let named: Value = app
+        .get_json(
+            &format!("/api/v1/tasks/next?experiment={study}"),
+            Some(&token),
+        )
+        .await;
+    assert_eq!(named["experiment_id"].as_i64(), Some(study.0), "{named}");
+}

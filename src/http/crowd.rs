@@ -97,7 +97,8 @@ pub enum HandOut {
 
 /// The experiment a trainer works in when the request names none: the one they joined
 /// last. `None` for trainers who never joined one (e.g. anonymous visitors of `/label` and
-/// API clients): they work across all running experiments.
+/// API clients): they work across the running experiments that are not studies (no
+/// instructions, quota or completion code: those are for the people who join them).
 pub async fn scope(
     state: &AppState,
     trainer: TrainerId,

@@ -528,7 +528,10 @@ pub(super) fn task_on(
 /// for the order). The common case — one experiment, no gold wanted, the trainer holding no
 /// live lease — walks the `tasks_queue` index in order and stops at the first task that
 /// fits; anything else, or nothing found that way, takes the full ordering over every open
-/// task (which also hands a trainer back the task they hold).
+/// task (which also hands a trainer back the task they hold). A trainer in no experiment
+/// (an API trainer, a visitor of the bare `/label`) is handed only tasks of experiments that
+/// are not studies: none with instructions, a quota or a completion code, which apply to
+/// those who join through the study's link.
 pub(super) fn lease_next_on(
     conn: &rusqlite::Connection,
     req: &LeaseRequest,
@@ -584,7 +587,10 @@ pub(super) fn lease_next_on(
          WHERE e.status IN ('running', 'finished')
            AND (json_extract(e.config, '$.total_labels') IS NULL
                 OR e.labels_count < json_extract(e.config, '$.total_labels'))
-           AND (?3 IS NULL OR t.experiment_id = ?3)
+           AND (t.experiment_id = ?3
+                OR (?3 IS NULL AND COALESCE(json_extract(e.config, '$.instructions'), '') = ''
+                    AND json_extract(e.config, '$.quota') IS NULL
+                    AND json_extract(e.config, '$.completion_code') IS NULL))
            AND t.labels_count < t.redundancy
            AND t.id NOT IN (SELECT value FROM json_each(?4))
            AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id AND l.trainer_id = ?1)
