@@ -583,14 +583,17 @@ pub(super) fn lease_next_on(
     let leased: Option<i64> = conn
         .prepare_cached(
             "INSERT INTO leases (task_id, trainer_id, expires_at)
-         SELECT t.id, ?1, ?2 FROM tasks t JOIN experiments e ON e.id = t.experiment_id
-         WHERE e.status IN ('running', 'finished')
-           AND (json_extract(e.config, '$.total_labels') IS NULL
-                OR e.labels_count < json_extract(e.config, '$.total_labels'))
-           AND (t.experiment_id = ?3
-                OR (?3 IS NULL AND COALESCE(json_extract(e.config, '$.instructions'), '') = ''
-                    AND json_extract(e.config, '$.quota') IS NULL
-                    AND json_extract(e.config, '$.completion_code') IS NULL))
+         SELECT t.id, ?1, ?2 FROM tasks t
+         WHERE t.experiment_id IN (
+                 SELECT e.id FROM experiments e
+                 WHERE e.status IN ('running', 'finished')
+                   AND (json_extract(e.config, '$.total_labels') IS NULL
+                        OR e.labels_count < json_extract(e.config, '$.total_labels'))
+                   AND (e.id = ?3
+                        OR (?3 IS NULL
+                            AND COALESCE(json_extract(e.config, '$.instructions'), '') = ''
+                            AND json_extract(e.config, '$.quota') IS NULL
+                            AND json_extract(e.config, '$.completion_code') IS NULL)))
            AND t.labels_count < t.redundancy
            AND t.id NOT IN (SELECT value FROM json_each(?4))
            AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id AND l.trainer_id = ?1)
