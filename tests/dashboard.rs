@@ -183,17 +183,7 @@ async fn every_dashboard_form_without_or_with_a_wrong_csrf_token_is_refused_and_
     let app = TestApp::spawn().await;
     let admin = app.admin_session().await;
     let (trainer, _) = trainer_with_a_label(&app).await;
-    let external: Value = app
-        .post_json(
-            "/api/v1/experiments",
-            Some(ADMIN_TOKEN),
-            &json!({"name": "robot", "env": "external"}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let external = external["id"].as_i64().unwrap();
+    let external = app.external_experiment("robot", json!({})).await;
     let ok = [("csrf", admin.csrf.as_str())];
     let made = app
         .post_form(
@@ -703,7 +693,10 @@ async fn labels_export_as_jsonl_and_csv() {
         lines[0].starts_with("id,experiment_id,env,task_id,trainer_id,choice"),
         "{csv}"
     );
-    assert!(lines[0].contains("left_true_return,right_true_return"), "{csv}");
+    assert!(
+        lines[0].contains("left_true_return,right_true_return"),
+        "{csv}"
+    );
     assert!(lines[1].contains(&format!(",{trainer},right,")), "{csv}");
     assert!(lines[1].contains(",cartpole,"), "{csv}");
 
@@ -1139,17 +1132,7 @@ async fn an_external_experiments_page_shows_its_uploads_and_nothing_of_a_worker_
 async fn a_client_token_made_on_the_page_is_shown_once_works_and_is_revoked_there() {
     let app = TestApp::spawn().await;
     let admin = app.admin_session().await;
-    let created: Value = app
-        .post_json(
-            "/api/v1/experiments",
-            Some(ADMIN_TOKEN),
-            &json!({"name": "robot", "env": "external"}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let id = created["id"].as_i64().unwrap();
+    let id = app.external_experiment("robot", json!({})).await;
     let made = app
         .post_form(
             &format!("/admin/experiments/{id}/client-tokens"),

@@ -48,16 +48,7 @@ fn assert_no_simulation_runs(app: &TestApp, experiment: i64) {
 }
 
 async fn external_experiment(app: &TestApp, name: &str, config: Value) -> i64 {
-    let response = app
-        .post_json(
-            "/api/v1/experiments",
-            Some(ADMIN_TOKEN),
-            &json!({"name": name, "env": "external", "config": config}),
-        )
-        .await;
-    assert_eq!(response.status(), StatusCode::CREATED);
-    let body: Value = response.json().await.unwrap();
-    body["id"].as_i64().expect("experiment id")
+    app.external_experiment(name, config).await
 }
 
 #[tokio::test]

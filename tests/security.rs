@@ -251,28 +251,8 @@ async fn a_client_token_spends_a_budget_of_its_own_and_gets_429_past_it() {
         c.client_burst = 6;
     })
     .await;
-    let created = app
-        .post_json(
-            "/api/v1/experiments",
-            Some(ADMIN_TOKEN),
-            &json!({"name": "robot", "env": "external"}),
-        )
-        .await;
-    assert_eq!(created.status(), StatusCode::CREATED);
-    let id = created.json::<Value>().await.unwrap()["id"]
-        .as_i64()
-        .unwrap();
-    let made: Value = app
-        .post_json(
-            &format!("/api/v1/experiments/{id}/client-tokens"),
-            Some(ADMIN_TOKEN),
-            &json!({"note": "lab program"}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let client = made["token"].as_str().expect("the token").to_string();
+    let id = app.external_experiment("robot", json!({})).await;
+    let client = app.client_token(id, "lab program").await;
     // More than a trainer's burst of 2, up to its own of 6; then 429 naming its limit.
     let mut budget = Budget::new(6, 1);
     let path = format!("/api/v1/experiments/{id}");
@@ -646,28 +626,8 @@ async fn neither_the_admin_token_nor_trainer_tokens_appear_in_the_logs() {
         .await;
     assert_eq!(joined.status(), StatusCode::SEE_OTHER, "the invite admits");
     // A researcher's program with its client token.
-    let external: Value = app
-        .post_json(
-            "/api/v1/experiments",
-            Some(ADMIN_TOKEN),
-            &json!({"name": "robot", "env": "external"}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let id = external["id"].as_i64().expect("experiment id");
-    let made: Value = app
-        .post_json(
-            &format!("/api/v1/experiments/{id}/client-tokens"),
-            Some(ADMIN_TOKEN),
-            &json!({"note": "lab program"}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    let client = made["token"].as_str().expect("the token").to_string();
+    let id = app.external_experiment("robot", json!({})).await;
+    let client = app.client_token(id, "lab program").await;
     let read = app
         .get(&format!("/api/v1/experiments/{id}"), Some(&client))
         .await;

@@ -123,6 +123,35 @@ impl TestApp {
         body["token"].as_str().expect("token").to_string()
     }
 
+    /// An experiment with env `external` (a client brings the environment) made through
+    /// the admin API; returns its id.
+    pub async fn external_experiment(&self, name: &str, config: Value) -> i64 {
+        let response = self
+            .post_json(
+                "/api/v1/experiments",
+                Some(ADMIN_TOKEN),
+                &json!({"name": name, "env": "external", "config": config}),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        let body: Value = response.json().await.expect("json");
+        body["id"].as_i64().expect("experiment id")
+    }
+
+    /// A new client token of `experiment` made through the admin API; returns the token.
+    pub async fn client_token(&self, experiment: i64, note: &str) -> String {
+        let response = self
+            .post_json(
+                &format!("/api/v1/experiments/{experiment}/client-tokens"),
+                Some(ADMIN_TOKEN),
+                &json!({ "note": note }),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        let body: Value = response.json().await.expect("json");
+        body["token"].as_str().expect("the token").to_string()
+    }
+
     /// Queues a pair task of two stored segments with the given true returns.
     pub async fn seed_pair(&self, left_return: f64, right_return: f64) -> TaskId {
         self.seed_pair_wanting(left_return, right_return, 1).await
