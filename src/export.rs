@@ -234,21 +234,16 @@ pub async fn export_page(
             let rows = store
                 .labels_with_truth_after(experiment.id, after, page)
                 .await?;
-            write_page(experiment.id, &rows, format, &mut out)?;
+            let records = rows.iter().map(|r| LabelRecord::new(experiment.id, r));
+            write_lines(records, LabelRecord::csv_row, format, &mut out)?;
             (rows.len(), rows.last().map(|r| r.label.id))
         }
         ExportRecords::Presses => {
             let rows = store.presses_after(experiment.id, after, page).await?;
-            for row in &rows {
-                let record = PressRecord::new(experiment.id, &experiment.env_id, row);
-                match format {
-                    ExportFormat::Jsonl => {
-                        serde_json::to_writer(&mut out, &record)?;
-                        writeln!(out)?;
-                    }
-                    ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
-                }
-            }
+            let records = rows
+                .iter()
+                .map(|r| PressRecord::new(experiment.id, &experiment.env_id, r));
+            write_lines(records, PressRecord::csv_row, format, &mut out)?;
             (rows.len(), rows.last().map(|r| r.id))
         }
     };
@@ -335,21 +330,20 @@ pub async fn find_experiment(store: &Store, id_or_name: &str) -> anyhow::Result<
     )
 }
 
-/// Writes one page of labels (from [`Store::labels_with_truth_after`]), one line each.
-fn write_page(
-    experiment: ExperimentId,
-    rows: &[LabelDetail],
+/// Writes records one line each: a JSON object, or the record's CSV row.
+fn write_lines<R: Serialize>(
+    records: impl Iterator<Item = R>,
+    csv_row: impl Fn(&R) -> String,
     format: ExportFormat,
     out: &mut impl Write,
 ) -> anyhow::Result<()> {
-    for row in rows {
-        let record = LabelRecord::new(experiment, row);
+    for record in records {
         match format {
             ExportFormat::Jsonl => {
                 serde_json::to_writer(&mut *out, &record)?;
                 writeln!(out)?;
             }
-            ExportFormat::Csv => writeln!(out, "{}", record.csv_row())?,
+            ExportFormat::Csv => writeln!(out, "{}", csv_row(&record))?,
         }
     }
     Ok(())
