@@ -392,6 +392,22 @@ async fn videos_are_stored_as_sent_and_served_to_the_player_with_their_format() 
             file,
             "kept byte for byte"
         );
+        // Safari plays a video only from a server that answers byte ranges.
+        let part = app
+            .http
+            .get(format!("{}{url}", app.url))
+            .header("range", "bytes=4-19")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(part.status(), StatusCode::PARTIAL_CONTENT, "{url}");
+        assert_eq!(
+            part.headers()["content-range"].to_str().unwrap(),
+            format!("bytes 4-19/{}", file.len())
+        );
+        assert_eq!(part.headers()["content-type"], mime);
+        assert!(part.headers().contains_key("etag"));
+        assert_eq!(&part.bytes().await.unwrap()[..], &file[4..20]);
     }
     let trainer = app.new_trainer("t").await;
     let task: Value = app

@@ -3,11 +3,14 @@
 use super::{AppError, AppState};
 use crate::render;
 use crate::store::ClipSummary;
-use axum::extract::{Path, State};
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::body::Body;
+use axum::extract::{Path, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
+use tower::ServiceExt;
+use tower_http::services::ServeFile;
 
 pub fn router() -> Router<AppState> {
     Router::new().route("/clips/{file}", get(clip_file))
@@ -49,48 +52,73 @@ fn valid_key(key: &str) -> bool {
 async fn clip_file(
     State(state): State<AppState>,
     Path(file): Path<String>,
-    headers: HeaderMap,
+    request: Request,
 ) -> Result<Response, AppError> {
     let (key, ext) = file
         .rsplit_once('.')
         .filter(|(key, ext)| valid_key(key) && matches!(*ext, "png" | "gif" | "webm" | "mp4"))
         .ok_or_else(|| AppError::NotFound(format!("no clip named {file:?}")))?;
     let etag = format!("\"{key}.{ext}\"");
-    if headers
+    if request
+        .headers()
         .get(header::IF_NONE_MATCH)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v == etag)
     {
         return Ok((StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response());
     }
-    let cached = state
-        .clips
-        .read(key, ext)
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot read clip {key}: {e}")))?;
-    let bytes = match cached {
-        Some(bytes) => bytes,
-        None if matches!(ext, "gif" | "png") => redraw(&state, key, ext).await?,
-        None => return Err(AppError::NotFound(format!("no clip named {file:?}"))),
-    };
     let content_type = match ext {
         "png" => "image/png",
         "webm" => "video/webm",
         "mp4" => "video/mp4",
         _ => "image/gif",
     };
-    Ok((
-        StatusCode::OK,
-        [
-            (header::CONTENT_TYPE, content_type.to_string()),
-            (
-                header::CACHE_CONTROL,
-                "public, max-age=31536000, immutable".to_string(),
-            ),
-            (header::ETAG, etag),
-        ],
-        bytes,
-    )
-        .into_response())
+    let mut response = if state.clips.exists(key, ext) {
+        // Streamed from disk a chunk at a time, with byte ranges: Safari plays a `<video>`
+        // only from a server that answers `Range` with 206, and a client's video may be
+        // megabytes that a whole-file read would hold per request.
+        let path = state
+            .clips
+            .path(key, ext)
+            .map_err(|e| AppError::NotFound(format!("no clip named {file:?}: {e}")))?;
+        let served = match ServeFile::new(path).oneshot(request).await {
+            Ok(served) => served,
+            Err(never) => match never {},
+        };
+        if served.status() == StatusCode::NOT_FOUND {
+            // Pruned between the look and the open: drawn again below if it can be.
+            redrawn_or_missing(&state, key, ext, &file).await?
+        } else {
+            served.map(Body::new)
+        }
+    } else {
+        redrawn_or_missing(&state, key, ext, &file).await?
+    };
+    let headers = response.headers_mut();
+    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    headers.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("public, max-age=31536000, immutable"),
+    );
+    if let Ok(etag) = HeaderValue::from_str(&etag) {
+        headers.insert(header::ETAG, etag);
+    }
+    Ok(response)
+}
+
+/// A clip not on disk: a built-in environment's filmstrip or GIF is drawn again, whole
+/// (they are small); anything else is gone.
+async fn redrawn_or_missing(
+    state: &AppState,
+    key: &str,
+    ext: &str,
+    file: &str,
+) -> Result<Response, AppError> {
+    if matches!(ext, "gif" | "png") {
+        Ok(redraw(state, key, ext).await?.into_response())
+    } else {
+        Err(AppError::NotFound(format!("no clip named {file:?}")))
+    }
 }
 
 /// Draws a clip of a built-in environment from its stored segment, then caches it. GIFs
