@@ -1623,3 +1623,93 @@ async fn with_no_pair_queued_a_trainer_is_told_the_clips_come_from_the_researche
         .await;
     assert!(builtin.headers().get("x-clicker-waiting").is_none());
 }
+
+#[tokio::test]
+async fn an_upload_retried_with_its_client_ref_is_answered_with_what_was_stored() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "retries", json!({"redundancy": 1})).await;
+    let first = upload(&app, id, ADMIN_TOKEN, &gif(6, 16), None).await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let meta = json!({"client_ref": "ep7", "observations": vec![vec![0.25f32; 2]; 8]});
+    let stored = upload(&app, id, ADMIN_TOKEN, &gif(8, 16), Some(&meta)).await;
+    assert_eq!(stored.status(), StatusCode::CREATED);
+    let stored: Value = stored.json().await.unwrap();
+    assert_eq!(stored["task_ids"].as_array().unwrap().len(), 1, "{stored}");
+
+    // The response was lost; the client sends the same upload again.
+    let retry = upload(&app, id, ADMIN_TOKEN, &gif(8, 16), Some(&meta)).await;
+    assert_eq!(retry.status(), StatusCode::OK);
+    let retry: Value = retry.json().await.unwrap();
+    assert_eq!(retry, stored, "the same answer, ids and all");
+    // A later upload paired with it is not one of its own tasks.
+    let later = upload(&app, id, ADMIN_TOKEN, &gif(5, 16), None).await;
+    assert_eq!(later.status(), StatusCode::CREATED);
+    let again: Value = upload(&app, id, ADMIN_TOKEN, &gif(8, 16), Some(&meta))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again["task_ids"], stored["task_ids"]);
+
+    // Another clip, or other steps, under the taken name: a conflict naming the segment.
+    let other_steps = json!({"client_ref": "ep7", "observations": vec![vec![0.5f32; 2]; 8]});
+    for (clip, meta) in [(gif(8, 32), &meta), (gif(8, 16), &other_steps)] {
+        let (status, message) =
+            refusal(upload(&app, id, ADMIN_TOKEN, &clip, Some(meta)).await).await;
+        assert_eq!(status, StatusCode::CONFLICT);
+        let segment = stored["segment_id"].as_i64().unwrap();
+        assert!(message.contains(&format!("segment {segment}")), "{message}");
+    }
+    let segments = app
+        .store()
+        .sample_segments(clicker::domain::ExperimentId(id), 100)
+        .await
+        .unwrap();
+    assert_eq!(segments.len(), 3, "retries stored nothing more");
+
+    // A watch clip retried likewise; a pair segment's name is not a watch clip's.
+    let watched = external_experiment(&app, "retries-watch", json!({"feedback": "both"})).await;
+    let clip_meta = json!({"client_ref": "w1"});
+    let first = watch_clip(&app, watched, &clip_meta).await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let first: Value = first.json().await.unwrap();
+    let retry = watch_clip(&app, watched, &clip_meta).await;
+    assert_eq!(retry.status(), StatusCode::OK);
+    assert_eq!(retry.json::<Value>().await.unwrap(), first);
+    let pair_segment = json!({"client_ref": "p1"});
+    let pair = app
+        .upload_clip(
+            watched,
+            "segments",
+            ADMIN_TOKEN,
+            &gif(8, 16),
+            Some(&pair_segment),
+        )
+        .await;
+    assert_eq!(pair.status(), StatusCode::CREATED);
+    let (status, _) = refusal(watch_clip(&app, watched, &pair_segment).await).await;
+    assert_eq!(status, StatusCode::CONFLICT, "p1 is a pair segment");
+    let (status, _) = refusal(
+        app.upload_clip(
+            watched,
+            "segments",
+            ADMIN_TOKEN,
+            &gif(8, 16),
+            Some(&clip_meta),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT, "w1 is a watch clip");
+}
+
+async fn watch_clip(app: &TestApp, experiment: i64, meta: &Value) -> reqwest::Response {
+    app.upload_clip(
+        experiment,
+        "watch-clips",
+        ADMIN_TOKEN,
+        &gif(8, 16),
+        Some(meta),
+    )
+    .await
+}

@@ -3,9 +3,9 @@
 use super::openapi::ErrorBody;
 use super::{ApiJson, AppError, AppState, ExperimentClient, EXTERNAL_ENV};
 use crate::config::Pairing;
-use crate::domain::{ExperimentId, SegmentId, TaskId};
+use crate::domain::{ExperimentId, SegmentId, TaskId, WatchClipId};
 use crate::render::{self, AcceptedClip, ClipHint};
-use crate::store::{ExperimentRow, ExperimentStatus, NewClientSegment, UploadPartner};
+use crate::store::{ExperimentRow, ExperimentStatus, NewClientSegment, SegmentRow, UploadPartner};
 use axum::extract::{Multipart, Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
@@ -235,12 +235,12 @@ impl CheckedUpload {
 }
 
 /// Reads the multipart body, decodes and checks the clip (off the async executor: decoding
-/// a GIF is CPU work) and the metadata, and refuses a `client_ref` the experiment has.
+/// a GIF is CPU work) and the metadata, and looks up a `client_ref` the experiment has.
 async fn check_upload(
     state: &AppState,
     experiment: ExperimentId,
     multipart: Multipart,
-) -> Result<CheckedUpload, AppError> {
+) -> Result<Checked, AppError> {
     let (bytes, meta) = read_upload(multipart).await?;
     let hint = ClipHint {
         frames: meta.frames,
@@ -254,32 +254,68 @@ async fn check_upload(
         .map_err(|e| AppError::Internal(anyhow::anyhow!("clip check panicked: {e}")))?
         .map_err(|e| AppError::Unprocessable(format!("clip: {e}")))?;
     check_meta(&meta, clip.meta.frames)?;
-    if let Some(r) = &meta.client_ref {
-        if state
-            .store
-            .segment_by_client_ref(experiment, r)
-            .await?
-            .is_some()
-        {
-            return Err(client_ref_taken(experiment, r));
-        }
-    }
     let key = hex::encode(Sha256::digest(&clip.file))[..render::CLIP_KEY_LEN].to_string();
-    Ok(CheckedUpload { meta, clip, key })
+    let upload = CheckedUpload { meta, clip, key };
+    let Some(r) = &upload.meta.client_ref else {
+        return Ok(Checked::New(upload));
+    };
+    let Some(stored) = state.store.segment_by_client_ref(experiment, r).await? else {
+        return Ok(Checked::New(upload));
+    };
+    let stored = state
+        .store
+        .segment(stored)
+        .await?
+        .ok_or_else(|| client_ref_taken(experiment, r, None))?;
+    // The same clip and steps under the same name: a retry of an upload whose response was
+    // lost, answered with what was stored instead of a conflict the client cannot resolve.
+    if stored.clip_key == upload.key
+        && stored.data_json == segment_data(&upload.meta).0
+        && stored.clip_meta_json == clip_meta_json(&upload.clip)?
+    {
+        Ok(Checked::Retry(upload, stored))
+    } else {
+        Err(client_ref_taken(experiment, r, Some(stored.id)))
+    }
 }
 
-fn client_ref_taken(experiment: ExperimentId, client_ref: &str) -> AppError {
+/// What [`check_upload`] found: a new segment, or one stored before under its `client_ref`.
+enum Checked {
+    New(CheckedUpload),
+    Retry(CheckedUpload, SegmentRow),
+}
+
+fn client_ref_taken(
+    experiment: ExperimentId,
+    client_ref: &str,
+    segment: Option<SegmentId>,
+) -> AppError {
+    let which = segment.map_or("a segment".to_string(), |s| format!("segment {s}"));
     AppError::Conflict(format!(
-        "experiment {experiment} already has a segment with client_ref {client_ref:?}"
+        "experiment {experiment} already has {which} with client_ref {client_ref:?}, \
+         and another clip or other steps; a retry of the same upload (the same clip file and \
+         meta) is answered with the stored segment"
     ))
+}
+
+/// The JSON stored as a client segment's steps, and its true return if the rewards came.
+fn segment_data(meta: &SegmentMeta) -> (String, Option<f64>) {
+    let mut data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
+    let true_return = (!meta.true_rewards.is_empty()).then(|| {
+        data["true_rewards"] = meta.true_rewards.clone().into();
+        meta.true_rewards.iter().map(|&r| f64::from(r)).sum()
+    });
+    (data.to_string(), true_return)
 }
 
 /// An insert's error: a `client_ref` taken meanwhile by another upload is a 409.
 fn insert_error(experiment: ExperimentId, upload: &CheckedUpload, e: sqlx::Error) -> AppError {
     match e {
-        sqlx::Error::Database(d) if d.is_unique_violation() => {
-            client_ref_taken(experiment, upload.meta.client_ref.as_deref().unwrap_or(""))
-        }
+        sqlx::Error::Database(d) if d.is_unique_violation() => client_ref_taken(
+            experiment,
+            upload.meta.client_ref.as_deref().unwrap_or(""),
+            None,
+        ),
         e => e.into(),
     }
 }
@@ -318,23 +354,24 @@ fn store_clip_files(
         state.clips.write(key, "gif", gif).map_err(cannot)?;
     }
     let meta = &upload.meta;
-    let mut data = serde_json::json!({"observations": meta.observations, "actions": meta.actions});
-    let true_return = (!meta.true_rewards.is_empty()).then(|| {
-        data["true_rewards"] = meta.true_rewards.clone().into();
-        meta.true_rewards.iter().map(|&r| f64::from(r)).sum()
-    });
-    // The player's `format` rides along in the layout: "png" draws tiles, a video seeks.
-    let mut clip_meta = serde_json::to_value(clip.meta)
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
-    clip_meta["format"] = clip.ext.into();
+    let (data_json, true_return) = segment_data(meta);
     Ok(NewClientSegment {
         client_ref: meta.client_ref.clone(),
         length: clip.meta.frames as i64,
-        data_json: data.to_string(),
+        data_json,
         true_return,
         clip_key: key.clone(),
-        clip_meta_json: clip_meta.to_string(),
+        clip_meta_json: clip_meta_json(clip)?,
     })
+}
+
+/// The layout stored with a client's clip; the player's `format` rides along in it ("png"
+/// draws tiles, a video seeks).
+fn clip_meta_json(clip: &AcceptedClip) -> Result<String, AppError> {
+    let mut clip_meta = serde_json::to_value(clip.meta)
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip meta: {e}")))?;
+    clip_meta["format"] = clip.ext.into();
+    Ok(clip_meta.to_string())
 }
 
 fn multipart_or_415(
@@ -379,10 +416,11 @@ async fn refuse_pairs_unwanted(
     security(("bearer" = [])),
     responses(
         (status = 201, description = "Stored; pairs queued by the experiment's pairing rule or `pair_with`", body = UploadedSegment),
+        (status = 200, description = "A retry of an upload stored before (the same `client_ref`, clip and steps): what was stored", body = UploadedSegment),
         (status = 400, description = "A malformed multipart body", body = ErrorBody),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment, or no such `pair_with` segment in it", body = ErrorBody),
-        (status = 409, description = "Not an external experiment, not running, taking presses only or all its total_labels, `client_ref` taken, or `pair_with` a segment a watch clip plays", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, taking presses only or all its total_labels, `client_ref` taken by another clip, or `pair_with` a segment a watch clip plays", body = ErrorBody),
         (status = 413, description = "Larger than the server accepts", body = ErrorBody),
         (status = 422, description = "The clip or the metadata is not acceptable; the message says why", body = ErrorBody),
     ))]
@@ -398,7 +436,23 @@ async fn upload_segment(
     let row = external_experiment(&state, id).await?;
     let config = super::crowd::experiment_config(&row);
     refuse_pairs_unwanted(&state, id, &config).await?;
-    let upload = check_upload(&state, id, multipart).await?;
+    let upload = match check_upload(&state, id, multipart).await? {
+        Checked::New(upload) => upload,
+        Checked::Retry(upload, stored) => {
+            if state
+                .store
+                .watch_clip_playing(id, stored.id)
+                .await?
+                .is_some()
+            {
+                return Err(client_ref_taken(id, &stored_ref(&upload), Some(stored.id)));
+            }
+            let task_ids = state.store.tasks_made_with_segment(id, stored.id).await?;
+            let task_ids = task_ids.into_iter().map(|t| t.0).collect();
+            let body = uploaded_segment(&upload, stored.id, task_ids);
+            return Ok((StatusCode::OK, Json(body)).into_response());
+        }
+    };
     let partner = match (upload.meta.pair_with, config.pairing) {
         (Some(other), _) => UploadPartner::Named(pair_segment_of(&state, id, other).await?),
         (None, Pairing::Uniform) => UploadPartner::Random,
@@ -418,8 +472,22 @@ async fn upload_segment(
         .map_err(|e| insert_error(id, &upload, e))?;
     let task_ids: Vec<i64> = task.map(|t| t.0).into_iter().collect();
     tracing::info!(experiment = %id, %segment, tasks = task_ids.len(), "client segment uploaded");
+    let body = uploaded_segment(&upload, segment, task_ids);
+    Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+fn stored_ref(upload: &CheckedUpload) -> String {
+    upload.meta.client_ref.clone().unwrap_or_default()
+}
+
+/// The answer to a segment upload (its retry is answered the same, stored ids and all).
+fn uploaded_segment(
+    upload: &CheckedUpload,
+    segment: SegmentId,
+    task_ids: Vec<i64>,
+) -> UploadedSegment {
     let clip = &upload.clip.meta;
-    let body = UploadedSegment {
+    UploadedSegment {
         segment_id: segment.0,
         clip_url: upload.clip_url(),
         frames: clip.frames,
@@ -427,9 +495,27 @@ async fn upload_segment(
         width: clip.width,
         height: clip.height,
         task_ids,
-        client_ref: upload.meta.client_ref,
-    };
-    Ok((StatusCode::CREATED, Json(body)).into_response())
+        client_ref: upload.meta.client_ref.clone(),
+    }
+}
+
+/// The answer to a watch clip upload (and to its retry).
+fn uploaded_watch_clip(
+    upload: &CheckedUpload,
+    segment: SegmentId,
+    clip_id: WatchClipId,
+) -> UploadedWatchClip {
+    let clip = &upload.clip.meta;
+    UploadedWatchClip {
+        clip_id: clip_id.0,
+        segment_id: segment.0,
+        clip_url: upload.clip_url(),
+        frames: clip.frames,
+        fps: clip.fps,
+        width: clip.width,
+        height: clip.height,
+        client_ref: upload.meta.client_ref.clone(),
+    }
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -457,10 +543,11 @@ pub struct UploadedWatchClip {
     security(("bearer" = [])),
     responses(
         (status = 201, description = "Stored; handed to trainers on /watch, newest first", body = UploadedWatchClip),
+        (status = 200, description = "A retry of an upload stored before (the same `client_ref`, clip and steps): what was stored", body = UploadedWatchClip),
         (status = 400, description = "A malformed multipart body", body = ErrorBody),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "Not an external experiment, not running, taking pairs only, or `client_ref` taken", body = ErrorBody),
+        (status = 409, description = "Not an external experiment, not running, taking pairs only, or `client_ref` taken by another clip", body = ErrorBody),
         (status = 413, description = "Larger than the server accepts", body = ErrorBody),
         (status = 422, description = "The clip or the metadata is not acceptable (a video, or `pair_with` / `priority` given); the message says why", body = ErrorBody),
     ))]
@@ -481,7 +568,16 @@ async fn upload_watch_clip(
              (or \"both\") in its config to have trainers judge clips on /watch"
         )));
     }
-    let upload = check_upload(&state, id, multipart).await?;
+    let upload = match check_upload(&state, id, multipart).await? {
+        Checked::New(upload) => upload,
+        Checked::Retry(upload, stored) => {
+            let Some(clip_id) = state.store.watch_clip_playing(id, stored.id).await? else {
+                return Err(client_ref_taken(id, &stored_ref(&upload), Some(stored.id)));
+            };
+            let body = uploaded_watch_clip(&upload, stored.id, clip_id);
+            return Ok((StatusCode::OK, Json(body)).into_response());
+        }
+    };
     if upload.clip.ext != "png" {
         return Err(AppError::Unprocessable(format!(
             "clip: a watch clip is an animated GIF or a PNG filmstrip; the /watch player \
@@ -503,17 +599,7 @@ async fn upload_watch_clip(
         .await
         .map_err(|e| insert_error(id, &upload, e))?;
     tracing::info!(experiment = %id, %segment, clip = %clip_id, "client watch clip uploaded");
-    let clip = &upload.clip.meta;
-    let body = UploadedWatchClip {
-        clip_id: clip_id.0,
-        segment_id: segment.0,
-        clip_url: upload.clip_url(),
-        frames: clip.frames,
-        fps: clip.fps,
-        width: clip.width,
-        height: clip.height,
-        client_ref: upload.meta.client_ref,
-    };
+    let body = uploaded_watch_clip(&upload, segment, clip_id);
     Ok((StatusCode::CREATED, Json(body)).into_response())
 }
 

@@ -203,6 +203,26 @@ impl Store {
         Ok(id.map(SegmentId))
     }
 
+    /// The pairs queued when `segment` was stored: those it is the newer segment of (a later
+    /// upload paired with it is the newer one of its own pair).
+    pub async fn tasks_made_with_segment(
+        &self,
+        experiment: ExperimentId,
+        segment: SegmentId,
+    ) -> Result<Vec<TaskId>, StoreError> {
+        let ids: Vec<i64> = sqlx::query_scalar(
+            "SELECT id FROM tasks WHERE experiment_id = ?1
+             AND ((left_segment_id = ?2 AND right_segment_id < ?2)
+               OR (right_segment_id = ?2 AND left_segment_id < ?2))
+             ORDER BY id",
+        )
+        .bind(experiment.0)
+        .bind(segment.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(ids.into_iter().map(TaskId).collect())
+    }
+
     pub async fn insert_segment(
         &self,
         experiment: ExperimentId,
