@@ -1168,6 +1168,22 @@ async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainer
         .unwrap();
     assert_eq!(cleared["config"]["completion_code"], Value::Null);
     assert_eq!(cleared["config"]["quota"], 2);
+    let written: Value = patch(json!({"instructions": "Pick the upright pole."}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(written["config"]["instructions"], "Pick the upright pole.");
+    assert_eq!(written["config"]["total_labels"], 100);
+    let cleared = patch(json!({"instructions": null, "total_labels": null})).await;
+    assert_eq!(cleared.status(), StatusCode::OK);
+    let cleared: Value = cleared.json().await.unwrap();
+    assert_eq!(cleared["config"]["instructions"], "");
+    assert_eq!(
+        cleared["config"]["total_labels"],
+        Value::Null,
+        "no budget: labels until stopped"
+    );
     for (body, named) in [
         (json!({"quota": 0}), "quota must be 1-100000"),
         (
@@ -1182,6 +1198,14 @@ async fn an_admin_changes_the_quota_and_code_of_a_running_experiment_and_trainer
         (
             json!({"pause_below_gold_accuracy": 2}),
             "pause_below_gold_accuracy must be 0-1",
+        ),
+        (
+            json!({"total_timesteps": null}),
+            "total_timesteps cannot be cleared",
+        ),
+        (
+            json!({"min_gold_labels": null}),
+            "min_gold_labels cannot be cleared",
         ),
     ] {
         let refused = patch(body.clone()).await;

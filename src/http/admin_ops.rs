@@ -31,14 +31,15 @@ pub struct CreateExperiment {
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SettingsChange {
-    /// Labels (presses, for an evaluative experiment) wanted in all: no fewer than are in.
-    #[serde(default)]
-    pub total_labels: Option<usize>,
-    /// PPO's budget of environment steps: no fewer than it has taken.
-    #[serde(default)]
-    pub total_timesteps: Option<u64>,
-    #[serde(default)]
-    pub instructions: Option<String>,
+    /// Labels (presses, for an evaluative experiment) wanted in all: no fewer than are in;
+    /// `null`, no budget (labels are taken until the experiment is stopped).
+    #[serde(default, deserialize_with = "present")]
+    pub total_labels: Option<Option<usize>>,
+    /// PPO's budget of environment steps: no fewer than it has taken; cannot be cleared.
+    #[serde(default, deserialize_with = "present")]
+    pub total_timesteps: Option<Option<u64>>,
+    #[serde(default, deserialize_with = "present")]
+    pub instructions: Option<Option<String>>,
     #[serde(default, deserialize_with = "present")]
     pub quota: Option<Option<usize>>,
     #[serde(default, deserialize_with = "present")]
@@ -47,8 +48,9 @@ pub struct SettingsChange {
     pub completion_code: Option<Option<String>>,
     #[serde(default, deserialize_with = "present")]
     pub pause_below_gold_accuracy: Option<Option<f64>>,
-    #[serde(default)]
-    pub min_gold_labels: Option<usize>,
+    /// Cannot be cleared.
+    #[serde(default, deserialize_with = "present")]
+    pub min_gold_labels: Option<Option<usize>>,
 }
 
 /// A field that is in the body, `null` or not: `Some(None)` for `null`, so it differs from
@@ -65,16 +67,28 @@ impl SettingsChange {
         self.total_labels.is_some() || self.total_timesteps.is_some()
     }
 
-    /// `config` with these settings changed.
-    pub fn apply_to(&self, config: &mut ExperimentConfig) {
+    /// `config` with these settings changed; a 422 for a `null` that has nothing to clear
+    /// to (PPO's budget, the gold minimum).
+    pub fn apply_to(&self, config: &mut ExperimentConfig) -> Result<(), AppError> {
+        let not_clearable = |field: &str| {
+            AppError::Unprocessable(format!(
+                "{field} cannot be cleared (null); give a number, or leave it out to keep it"
+            ))
+        };
         if let Some(total) = self.total_labels {
-            config.total_labels = Some(total);
+            config.total_labels = total;
         }
-        if let Some(steps) = self.total_timesteps {
-            config.total_timesteps = Some(steps);
+        match self.total_timesteps {
+            Some(Some(steps)) => config.total_timesteps = Some(steps),
+            Some(None) => return Err(not_clearable("total_timesteps")),
+            None => {}
         }
         if let Some(text) = &self.instructions {
-            config.instructions = text.trim().replace("\r\n", "\n");
+            config.instructions = text
+                .as_deref()
+                .unwrap_or_default()
+                .trim()
+                .replace("\r\n", "\n");
         }
         if let Some(quota) = self.quota {
             config.quota = quota;
@@ -92,9 +106,12 @@ impl SettingsChange {
         if let Some(accuracy) = self.pause_below_gold_accuracy {
             config.pause_below_gold_accuracy = accuracy;
         }
-        if let Some(n) = self.min_gold_labels {
-            config.min_gold_labels = n;
+        match self.min_gold_labels {
+            Some(Some(n)) => config.min_gold_labels = n,
+            Some(None) => return Err(not_clearable("min_gold_labels")),
+            None => {}
         }
+        Ok(())
     }
 }
 
@@ -163,7 +180,7 @@ impl AppState {
         let row = self.experiment_or_404(id).await?;
         let mut config: ExperimentConfig = serde_json::from_str(&row.config_json)
             .map_err(|e| AppError::Internal(anyhow::anyhow!("unreadable config: {e}")))?;
-        settings.apply_to(&mut config);
+        settings.apply_to(&mut config)?;
         config.validate().map_err(AppError::Unprocessable)?;
         let budget = settings.changes_budget();
         if budget {
@@ -215,7 +232,7 @@ impl AppState {
         config: &ExperimentConfig,
         settings: &SettingsChange,
     ) -> Result<(), AppError> {
-        if let Some(total) = settings.total_labels {
+        if let Some(Some(total)) = settings.total_labels {
             let (done, unit) = if config.feedback == crate::config::FeedbackMode::Evaluative {
                 (self.store.count_presses(row.id).await?, "presses")
             } else {
@@ -227,7 +244,7 @@ impl AppState {
                 )));
             }
         }
-        if let Some(steps) = settings.total_timesteps {
+        if let Some(Some(steps)) = settings.total_timesteps {
             if row.env_id == EXTERNAL_ENV {
                 return Err(AppError::Unprocessable(EXTERNAL_TIMESTEPS.into()));
             }

@@ -199,9 +199,9 @@ impl SettingsForm {
         let total_timesteps = super::number(&self.total_timesteps, "total timesteps")?
             .filter(|&n| Some(n) != config.total_timesteps);
         Ok(SettingsChange {
-            total_labels,
-            total_timesteps,
-            instructions: Some(self.instructions.clone()),
+            total_labels: total_labels.map(Some),
+            total_timesteps: total_timesteps.map(Some),
+            instructions: Some(Some(self.instructions.clone())),
             quota: Some(super::number(&self.quota, "quota")?),
             watch_quota_seconds: if watches {
                 Some(super::number(&self.watch_quota_seconds, "watch quota")?)
@@ -213,10 +213,10 @@ impl SettingsForm {
                 &self.pause_below_gold_accuracy,
                 "pause below gold accuracy",
             )?),
-            min_gold_labels: Some(
+            min_gold_labels: Some(Some(
                 super::number(&self.min_gold_labels, "minimum gold labels")?
                     .unwrap_or(ExperimentConfig::default().min_gold_labels),
-            ),
+            )),
         })
     }
 }
