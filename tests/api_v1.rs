@@ -542,7 +542,10 @@ async fn labels_are_cursor_paged_without_gaps_or_repeats_while_new_ones_arrive()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn paging_while_many_trainers_label_at_once_sees_every_label_exactly_once() {
-    let app = std::sync::Arc::new(TestApp::spawn().await);
+    // 160 labels: more than the default experiment's budget of 100.
+    let app = std::sync::Arc::new(
+        TestApp::spawn_with(|c| c.default_experiment.total_labels = None).await,
+    );
     let mut tasks = Vec::new();
     for i in 0..40 {
         // Four labels wanted per pair: one from each of the four trainers below.

@@ -885,7 +885,7 @@ async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
         ..ExperimentConfig::default()
     };
     let id = experiment(&app, "two labels", config).await;
-    queue_pairs(&app, id, 2, 1).await;
+    let mut unlabelled = queue_pairs(&app, id, 3, 1).await;
     let path = format!("/api/v1/tasks/next?experiment={}", id.0);
     for _ in 0..2 {
         let task: Value = app
@@ -894,6 +894,7 @@ async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
             .json()
             .await
             .expect("task");
+        unlabelled.retain(|t| Some(t.0) != task["id"].as_i64());
         let labelled = app
             .post_json(
                 &format!("/api/v1/tasks/{}/label", task["id"]),
@@ -908,6 +909,23 @@ async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
     assert_eq!(done.status(), StatusCode::CONFLICT);
     let message = error_message(done).await;
     assert!(message.contains("has all the 2 labels"), "{message}");
+    // Nor does a task it was never handed take a third label by its id.
+    assert_eq!(unlabelled.len(), 1);
+    let unasked = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", unlabelled[0].0),
+            Some(&token),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(unasked.status(), StatusCode::CONFLICT);
+    let body: Value = unasked.json().await.expect("json error");
+    let message = body["error"]["message"].as_str().expect("message");
+    assert!(
+        message.contains("all the 2 labels it asks for"),
+        "{message}"
+    );
+    assert_eq!(app.store().label_ids(id).await.expect("labels").len(), 2);
 
     // A running experiment with labels to come: nothing yet is still 204, paused too.
     let open = experiment(&app, "open", ExperimentConfig::default()).await;

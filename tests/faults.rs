@@ -246,7 +246,8 @@ async fn a_corrupt_checkpoint_fails_its_experiment_with_a_clear_message_and_noth
 
 #[tokio::test]
 async fn a_full_disk_answers_507_storage_full_and_leaves_the_database_sound() {
-    let app = TestApp::spawn().await;
+    // Up to 400 labels: more than the default experiment's budget of 100.
+    let app = TestApp::spawn_with(|c| c.default_experiment.total_labels = None).await;
     let mut trainers = Vec::new();
     for i in 0..10 {
         trainers.push(app.new_trainer(&format!("t{i}")).await);

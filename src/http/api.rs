@@ -324,6 +324,12 @@ async fn submit_label(
                  handed to you; your completion code is on /done"
             )))
         }
+        LabelInsert::BudgetMet(budget) => {
+            return Err(AppError::Conflict(format!(
+                "this experiment has all the {budget} labels it asks for (total_labels), and \
+                 task {task} was not handed to you"
+            )))
+        }
         LabelInsert::KeyUsedWith(stored, stored_ms) => {
             let ms = stored_ms.map_or("none".to_string(), |ms| ms.to_string());
             return Err(AppError::Unprocessable(format!(

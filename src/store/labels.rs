@@ -32,6 +32,9 @@ pub enum LabelInsert {
     Closed,
     /// The trainer holds no lease on the task and has given the experiment's `quota`.
     QuotaMet(i64),
+    /// The trainer holds no lease on the task and its experiment has all the
+    /// `total_labels` it asks for.
+    BudgetMet(i64),
     /// The idempotency key was used before for another task (which got that label).
     KeyUsedFor(TaskId),
     /// The idempotency key was used before for this task with another answer, the one
@@ -296,7 +299,8 @@ pub(super) fn insert_label_on(
     use rusqlite::{params, OptionalExtension};
     // A trainer holding the task's lease may always answer it. Without one (it ran out, or
     // a script names task ids) the task must be one `tasks/next` could hand them now: open,
-    // in an experiment handing out tasks, and the trainer short of its quota.
+    // in an experiment handing out tasks and short of its label budget, and the trainer
+    // short of its quota.
     let inserted: Option<i64> = conn
         .prepare_cached(
             "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
@@ -306,6 +310,8 @@ pub(super) fn insert_label_on(
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy
                         AND e.status IN ('running', 'finished')
+                        AND (json_extract(e.config, '$.total_labels') IS NULL
+                             OR e.labels_count < json_extract(e.config, '$.total_labels'))
                         AND (json_extract(e.config, '$.quota') IS NULL
                              OR (SELECT COUNT(*) FROM labels m
                                  WHERE m.trainer_id = ?1 AND m.experiment_id = t.experiment_id)
@@ -364,18 +370,20 @@ pub(super) fn insert_label_on(
     if task.labels_count >= task.redundancy {
         return Ok((LabelInsert::Full, None));
     }
-    let (status, quota, given): (String, Option<i64>, i64) = conn
+    let (status, quota, given, budget, labels): (String, Option<i64>, i64, Option<i64>, i64) = conn
         .prepare_cached(
             "SELECT e.status, json_extract(e.config, '$.quota'),
-                    (SELECT COUNT(*) FROM labels m WHERE m.trainer_id = ?1 AND m.experiment_id = e.id)
+                    (SELECT COUNT(*) FROM labels m WHERE m.trainer_id = ?1 AND m.experiment_id = e.id),
+                    json_extract(e.config, '$.total_labels'), e.labels_count
              FROM experiments e WHERE e.id = ?2",
         )?
         .query_row(params![label.trainer.0, task.experiment_id.0], |r| {
-            Ok((r.get(0)?, r.get(1)?, r.get(2)?))
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
         })?;
     Ok((
-        match quota {
-            Some(quota) if given >= quota => LabelInsert::QuotaMet(quota),
+        match (quota, budget) {
+            (Some(quota), _) if given >= quota => LabelInsert::QuotaMet(quota),
+            (_, Some(budget)) if labels >= budget => LabelInsert::BudgetMet(budget),
             _ if status != "running" && status != "finished" => LabelInsert::Closed,
             _ => LabelInsert::Full,
         },
