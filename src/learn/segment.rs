@@ -36,6 +36,17 @@ impl Segment {
     pub fn true_return(&self) -> f32 {
         self.true_rewards.iter().sum()
     }
+
+    /// What a reward model trains on: observations and actions, without the render states
+    /// and true rewards only drawing and evaluation read (a third of a stored segment's
+    /// memory, kept for every segment of the worker's label buffer).
+    pub fn for_training(mut self) -> Segment {
+        self.render_states = Vec::new();
+        self.true_rewards = Vec::new();
+        self.observations.shrink_to_fit();
+        self.actions.shrink_to_fit();
+        self
+    }
 }
 
 /// One trainer's comparison of two segments.

@@ -577,10 +577,9 @@ impl ExperimentWorker {
         }
         let row = block_on(&self.ctx, self.ctx.store.segment(id))?
             .with_context(|| format!("label refers to missing segment {id}"))?;
-        let segment: Arc<Segment> = Arc::new(
-            serde_json::from_str(&row.data_json)
-                .with_context(|| format!("segment {id} has unreadable data"))?,
-        );
+        let segment: Segment = serde_json::from_str(&row.data_json)
+            .with_context(|| format!("segment {id} has unreadable data"))?;
+        let segment = Arc::new(segment.for_training());
         self.segments.insert(id, segment.clone());
         Ok(segment)
     }
