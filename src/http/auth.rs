@@ -111,9 +111,13 @@ fn credential(parts: &Parts) -> Result<Option<Credential>, AppError> {
 }
 
 /// The token of an `Authorization` value `Bearer <token>`, as auth reads it; the rate
-/// limiter keys on the same, so padding the header does not make a new credential.
+/// limiter keys on the same, so padding the header does not make a new credential. The
+/// scheme is matched in any case, as HTTP's authentication schemes are (RFC 9110 §11.1).
 pub fn bearer_token(value: &str) -> Option<&str> {
-    value.strip_prefix("Bearer ").map(str::trim)
+    let scheme = value.get(..7)?;
+    scheme
+        .eq_ignore_ascii_case("bearer ")
+        .then(|| value[7..].trim())
 }
 
 /// `; Secure` when the request came over HTTPS (a TLS-terminating proxy in front says so in
@@ -359,6 +363,16 @@ impl FromRequestParts<AppState> for MaybeCaller {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bearer_scheme_is_read_in_any_case() {
+        for value in ["Bearer abc", "bearer abc", "BEARER  abc ", "bEaReR abc"] {
+            assert_eq!(bearer_token(value), Some("abc"), "{value:?}");
+        }
+        for value in ["Basic abc", "Bearerabc", "Bear", "", "Béarer abc"] {
+            assert_eq!(bearer_token(value), None, "{value:?}");
+        }
+    }
 
     #[test]
     fn the_session_cookie_is_found_among_others() {
