@@ -122,7 +122,8 @@ struct Client {
 /// (409) with its message.
 enum Answer {
     Body(Value),
-    Nothing,
+    /// Nothing yet, with why when the server says (`x-clicker-waiting`: paused, say).
+    Nothing(Option<String>),
     QuotaMet,
     Conflict(Refusal),
 }
@@ -263,7 +264,13 @@ impl Client {
             .await?;
         match response.status().as_u16() {
             204 if response.headers().contains_key("x-clicker-done") => Ok(Answer::QuotaMet),
-            204 => Ok(Answer::Nothing),
+            204 => Ok(Answer::Nothing(
+                response
+                    .headers()
+                    .get("x-clicker-waiting")
+                    .and_then(|v| v.to_str().ok())
+                    .map(str::to_string),
+            )),
             200 => Ok(Answer::Body(response.json().await?)),
             409 => Ok(Answer::Conflict(Refusal::parse(
                 &response.text().await.unwrap_or_default(),
@@ -278,7 +285,7 @@ impl Client {
     async fn get_json(&self, path: &str, token: &str) -> anyhow::Result<Option<Value>> {
         match self.get(path, token).await? {
             Answer::Body(v) => Ok(Some(v)),
-            Answer::Nothing | Answer::QuotaMet => Ok(None),
+            Answer::Nothing(_) | Answer::QuotaMet => Ok(None),
             Answer::Conflict(refusal) => bail!("GET {path} answered 409: {}", refusal.message),
         }
     }
@@ -345,10 +352,15 @@ async fn run_pairs(
         None => "/api/v1/tasks/next".to_string(),
     };
     let mut idle_since = Instant::now();
+    let mut waiting_for = None;
     while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.labels < m) {
         let task = match client.get(&next_path, &client.trainer_token).await? {
-            Answer::Body(task) => task,
-            Answer::Nothing => {
+            Answer::Body(task) => {
+                waiting_for = None;
+                task
+            }
+            Answer::Nothing(why) => {
+                say_why_waiting(&mut waiting_for, why);
                 if idle_too_long(options.idle_timeout, idle_since) {
                     break;
                 }
@@ -602,13 +614,16 @@ async fn run_presses(
     let (mut previous, mut carried) = (None::<i64>, Vec::<SimulatedPress>::new());
     // Between a clip watched and the next one handed out.
     let mut waiting = false;
+    let mut waiting_for = None;
     while !stop.load(Ordering::SeqCst) && options.max_labels.is_none_or(|m| report.presses < m) {
         let clip = match client.get(&next_path, &client.trainer_token).await? {
             Answer::Body(clip) => {
                 waiting = false;
+                waiting_for = None;
                 clip
             }
-            Answer::Nothing => {
+            Answer::Nothing(why) => {
+                say_why_waiting(&mut waiting_for, why);
                 if idle_too_long(options.idle_timeout, idle_since) {
                     break;
                 }
@@ -814,6 +829,17 @@ async fn post_presses(
             None,
         )
         .await
+}
+
+/// Logs the server's reason for handing out nothing (the experiment is paused, say) once
+/// each time it changes, so a run that waits says what it waits for.
+fn say_why_waiting(said: &mut Option<String>, why: Option<String>) {
+    if let Some(why) = why {
+        if said.as_deref() != Some(why.as_str()) {
+            tracing::info!("waiting: {why}");
+            *said = Some(why);
+        }
+    }
 }
 
 /// No task or clip has come for longer than the oracle's idle timeout (never without one).
