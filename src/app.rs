@@ -1,6 +1,6 @@
 //! App: wires store, clip cache, workers and router into a running server (used by `serve`, benches and tests).
 
-use crate::config::{Config, Secret};
+use crate::config::{Config, Secret, DEFAULT_ENV};
 use crate::domain::ExperimentId;
 use crate::http::{self, hash_token, new_token, AppState};
 use crate::render::ClipStore;
@@ -250,23 +250,37 @@ async fn start_workers(state: &AppState) -> anyhow::Result<()> {
 }
 
 async fn ensure_default_experiment(store: &Store, config: &Config) -> anyhow::Result<()> {
-    if !store.list_experiments().await?.is_empty() {
+    let experiments = store.list_experiments().await?;
+    if !experiments.is_empty() {
+        // The environment setting makes the first experiment only: say so rather than
+        // serve the old one as if the new setting had been taken.
+        if let Some(env) = &config.default_env {
+            if !experiments.iter().any(|e| &e.env_id == env) {
+                tracing::warn!(
+                    "the environment setting ({env}) only chooses the default experiment of a \
+                     new data directory, and {} already has experiments (none on {env}): \
+                     create one on the dashboard, or start with a new --data-dir",
+                    config.data_dir.display()
+                );
+            }
+        }
         return Ok(());
     }
-    crate::sim::try_make(&config.default_env)?;
+    let env = config.default_env.as_deref().unwrap_or(DEFAULT_ENV);
+    crate::sim::try_make(env)?;
     config
         .default_experiment
         .validate()
         .map_err(|e| anyhow::anyhow!("default experiment: {e}"))?;
-    crate::worker::learner_config(&config.default_env, &config.default_experiment)
+    crate::worker::learner_config(env, &config.default_experiment)
         .map_err(|e| anyhow::anyhow!("default experiment: {e}"))?;
     let id = store
         .create_experiment(&NewExperiment {
             name: DEFAULT_EXPERIMENT.into(),
-            env_id: config.default_env.clone(),
+            env_id: env.to_string(),
             config_json: serde_json::to_string(&config.default_experiment)?,
         })
         .await?;
-    tracing::info!(experiment = %id, env = %config.default_env, "created the default experiment");
+    tracing::info!(experiment = %id, env, "created the default experiment");
     Ok(())
 }

@@ -280,7 +280,7 @@ pub async fn learn(options: LearnBenchOptions) -> anyhow::Result<LearnBenchRepor
         bind: "127.0.0.1:0".parse()?,
         data_dir: dir.0.clone(),
         admin_token: Some(Secret::new(new_token())),
-        default_env: options.env.clone(),
+        default_env: Some(options.env.clone()),
         default_experiment: experiment,
         ..Config::default()
     };

@@ -122,7 +122,7 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         // measured, but set above what the loop can reach, so it refuses nothing.
         trainer_requests_per_s: 1_000_000,
         trainer_burst: 1_000_000,
-        default_env: options.env.clone(),
+        default_env: Some(options.env.clone()),
         default_experiment: ExperimentConfig {
             seed: options.seed,
             // Labels arrive far faster than a crowd gives them: the worker keeps learning

@@ -25,6 +25,9 @@ impl fmt::Debug for Secret {
     }
 }
 
+/// Environment of the default experiment when none is set.
+pub const DEFAULT_ENV: &str = "cartpole";
+
 /// Settings of one server process.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -34,8 +37,9 @@ pub struct Config {
     pub data_dir: PathBuf,
     /// The admin token; generated and printed at start-up when unset.
     pub admin_token: Option<Secret>,
-    /// Environment of the default experiment created on first run.
-    pub default_env: String,
+    /// Environment of the default experiment created on first run ([`DEFAULT_ENV`] when
+    /// unset); on a data directory that has experiments it changes nothing.
+    pub default_env: Option<String>,
     /// How long a leased task stays reserved for the trainer it was handed to.
     pub lease_ttl_secs: u64,
     /// Largest request body accepted, in bytes.
@@ -73,7 +77,7 @@ impl Default for Config {
             bind: SocketAddr::from(([127, 0, 0, 1], 3000)),
             data_dir: PathBuf::from("data"),
             admin_token: None,
-            default_env: "cartpole".into(),
+            default_env: None,
             lease_ttl_secs: 120,
             max_body_bytes: 64 * 1024,
             max_upload_bytes: 8 * 1024 * 1024,
@@ -176,7 +180,7 @@ impl FileConfig {
             config.admin_token = Some(Secret::new(v));
         }
         if let Some(v) = self.default_env {
-            config.default_env = v;
+            config.default_env = Some(v);
         }
         if let Some(v) = self.lease_ttl_secs {
             config.lease_ttl_secs = v;
@@ -662,6 +666,14 @@ impl Combination {
         matches!(
             self,
             Combination::ActionBiasing | Combination::PolicyShaping { .. }
+        )
+    }
+
+    /// The agent acts on Ĥ (alone or with PPO's policy), not on PPO's policy alone.
+    pub fn acts_on_h(&self) -> bool {
+        !matches!(
+            self,
+            Combination::RewardShaping | Combination::QAugmentation
         )
     }
 

@@ -1067,3 +1067,74 @@ async fn a_start_that_cannot_listen_leaves_the_admin_token_alone() {
         .expect("lookup");
     assert!(admin.is_some(), "the old admin token is still the admin's");
 }
+
+#[tokio::test]
+async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not_taken() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    // Starts `clicker serve --env ENV`; answers its address and every stderr line so far.
+    let serve = |env: &str| {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_clicker"))
+            .args(["serve", "--env", env])
+            .env("CLICKER_BIND", "127.0.0.1:0")
+            .env("CLICKER_DATA_DIR", dir.path())
+            .env("CLICKER_ADMIN_TOKEN", TOKEN)
+            .env("RUST_LOG", "warn")
+            .env("NO_COLOR", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("the binary starts");
+        let (tx, rx) = std::sync::mpsc::channel();
+        let stdout = child.stdout.take().expect("stdout");
+        let stderr = child.stderr.take().expect("stderr");
+        let out = tx.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = out.send(line);
+            }
+        });
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let mut said = Vec::new();
+        let url = loop {
+            let line = rx
+                .recv_timeout(Duration::from_secs(60))
+                .unwrap_or_else(|_| panic!("the server prints its address; it said {said:?}"));
+            if let Some(rest) = line.strip_prefix("Clicker is serving on ") {
+                break rest
+                    .split_whitespace()
+                    .next()
+                    .unwrap_or_default()
+                    .to_string();
+            }
+            said.push(line);
+        };
+        (child, url, said.join("\n"))
+    };
+    let stop = |mut child: Child| {
+        child.kill().expect("kill");
+        child.wait().expect("wait");
+    };
+    let (first, _, said) = serve("mountaincar");
+    assert!(!said.contains("only chooses"), "{said}");
+    stop(first);
+    let (second, url, said) = serve("pendulum");
+    assert!(
+        said.contains("the environment setting (pendulum) only chooses the default experiment"),
+        "{said}"
+    );
+    let experiment: Value = reqwest::Client::new()
+        .get(format!("{url}/api/v1/experiments/1"))
+        .bearer_auth(TOKEN)
+        .send()
+        .await
+        .expect("request")
+        .json()
+        .await
+        .expect("JSON");
+    assert_eq!(experiment["env"], "mountaincar", "{experiment}");
+    stop(second);
+}
