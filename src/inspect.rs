@@ -25,7 +25,8 @@ pub enum RenderPolicy {
 
 #[derive(Debug, Clone)]
 pub struct RenderOptions {
-    pub env: String,
+    /// The task; `None`: cartpole for a random policy, the experiment's for its latest.
+    pub env: Option<String>,
     pub seed: u64,
     pub policy: RenderPolicy,
     /// `.gif` for a looping GIF, `.png` for the player's filmstrip (its layout is written
@@ -57,7 +58,6 @@ pub struct RenderReport {
 
 /// Runs one evaluation episode from `seed` and writes it as a clip.
 pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
-    let mut env = sim::try_make(&options.env)?;
     let extension = options
         .out
         .extension()
@@ -75,14 +75,20 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
         (16..=1920).contains(&options.width),
         "--width must be between 16 and 1920 pixels"
     );
-    let (policy, label) = match &options.policy {
-        RenderPolicy::Random => (None, "random".to_string()),
+    let (mut env, policy, label) = match &options.policy {
+        RenderPolicy::Random => (
+            sim::try_make(options.env.as_deref().unwrap_or(crate::config::DEFAULT_ENV))?,
+            None,
+            "random".to_string(),
+        ),
         RenderPolicy::Latest {
             data_dir,
             experiment,
         } => {
-            let (ppo, version) = latest_policy(env.as_ref(), data_dir, *experiment).await?;
+            let (env, ppo, version) =
+                latest_policy(options.env.as_deref(), data_dir, *experiment).await?;
             (
+                env,
                 Some(ppo),
                 format!("experiment {experiment} policy v{version}"),
             )
@@ -144,7 +150,7 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
     }
     Ok(RenderReport {
         out: options.out,
-        env: options.env,
+        env: env.id().to_string(),
         policy: label,
         steps,
         frames: meta.frames,
@@ -156,12 +162,13 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
     })
 }
 
-/// The newest policy checkpoint of `experiment` in the database under `data_dir`.
+/// The task of `experiment` in the database under `data_dir` (which must be `env` when
+/// named) and its newest policy checkpoint.
 async fn latest_policy(
-    env: &dyn Env,
+    env: Option<&str>,
     data_dir: &std::path::Path,
     experiment: ExperimentId,
-) -> Result<(Ppo, i64)> {
+) -> Result<(Box<dyn Env>, Ppo, i64)> {
     ensure!(
         data_dir.join(crate::store::DB_FILE).exists(),
         "no database in {} (pass --data-dir of a server that has run)",
@@ -172,14 +179,24 @@ async fn latest_policy(
         .experiment(experiment)
         .await?
         .with_context(|| format!("no experiment {experiment}"))?;
-    ensure!(
-        row.env_id == env.id(),
-        "experiment {experiment} trains {:?}, not {:?}",
-        row.env_id,
-        env.id()
-    );
+    if let Some(env) = env {
+        sim::try_make(env)?;
+        ensure!(
+            row.env_id == env,
+            "experiment {experiment} trains {:?}, not {env:?} (leave out --env to draw its own task)",
+            row.env_id,
+        );
+    }
+    let env = sim::try_make(&row.env_id)?;
     let config: ExperimentConfig = serde_json::from_str(&row.config_json)
         .with_context(|| format!("experiment {experiment} has an invalid config"))?;
+    let combination = &config.evaluative.combination;
+    ensure!(
+        !(config.feedback.wants_presses() && combination.acts_on_h()),
+        "experiment {experiment}'s agent acts on Ĥ (rule {}), not on PPO's policy alone, which \
+         is all `render` draws: watch it act on /watch, and its evaluations on the dashboard",
+        combination.name()
+    );
     let checkpoint = store
         .latest_model(experiment, ModelKind::Checkpoint)
         .await?
@@ -194,7 +211,7 @@ async fn latest_policy(
         config.seed,
         &checkpoint.weights,
     )?;
-    Ok((ppo, checkpoint.version))
+    Ok((env, ppo, checkpoint.version))
 }
 
 #[cfg(test)]
@@ -204,7 +221,7 @@ mod tests {
 
     fn options(out: PathBuf, policy: RenderPolicy) -> RenderOptions {
         RenderOptions {
-            env: "pendulum".into(),
+            env: Some("pendulum".into()),
             seed: 4,
             policy,
             out,
@@ -255,8 +272,55 @@ mod tests {
             .expect_err("no database");
         assert!(err.to_string().contains("no database"), "{err}");
         let mut unknown = options(dir.path().join("x.gif"), RenderPolicy::Random);
-        unknown.env = "nope".into();
+        unknown.env = Some("nope".into());
         let err = render_episode(unknown).await.expect_err("unknown env");
         assert!(err.to_string().contains("known:"), "{err}");
+    }
+
+    #[tokio::test]
+    async fn the_latest_policy_is_of_the_experiments_task_and_only_where_ppo_acts_alone() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("store");
+        let tamer = ExperimentConfig {
+            feedback: crate::config::FeedbackMode::Evaluative,
+            ..ExperimentConfig::default()
+        };
+        for (name, config) in [("pairs", ExperimentConfig::default()), ("presses", tamer)] {
+            store
+                .create_experiment(&crate::store::NewExperiment {
+                    name: name.into(),
+                    env_id: "mountaincar".into(),
+                    config_json: serde_json::to_string(&config).expect("json"),
+                })
+                .await
+                .expect("experiment");
+        }
+        store.close().await;
+        let render = |experiment: i64, env: Option<&str>| {
+            let mut options = options(
+                dir.path().join("x.gif"),
+                RenderPolicy::Latest {
+                    data_dir: dir.path().to_path_buf(),
+                    experiment: ExperimentId(experiment),
+                },
+            );
+            options.env = env.map(str::to_string);
+            render_episode(options)
+        };
+        // Without --env the experiment's own task is drawn: here it has no checkpoint yet.
+        let err = render(1, None).await.expect_err("no checkpoint");
+        assert!(
+            err.to_string().contains("no policy checkpoint yet"),
+            "{err}"
+        );
+        let err = render(1, Some("pendulum")).await.expect_err("another task");
+        assert!(
+            err.to_string()
+                .contains("trains \"mountaincar\", not \"pendulum\""),
+            "{err}"
+        );
+        // A TAMER agent acts on Ĥ: its PPO weights (untrained) are not the agent.
+        let err = render(2, None).await.expect_err("acts on Ĥ");
+        assert!(err.to_string().contains("acts on Ĥ (rule tamer)"), "{err}");
     }
 }

@@ -117,8 +117,9 @@ struct ExportArgs {
 
 #[derive(Args)]
 struct RenderArgs {
-    #[arg(long, default_value = "cartpole")]
-    env: String,
+    /// The task [default: cartpole; with `--policy latest`, the experiment's].
+    #[arg(long)]
+    env: Option<String>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// random | latest (the newest checkpoint of --experiment in --data-dir)
