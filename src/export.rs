@@ -1,6 +1,6 @@
 //! `clicker export`: every label (or good / bad press) of an experiment, read from the database page by page and written as JSON Lines or CSV.
 
-use crate::domain::ExperimentId;
+use crate::domain::{Choice, ExperimentId};
 use crate::store::{ExperimentRow, LabelDetail, PressRow, Store};
 use anyhow::{bail, ensure, Context};
 use serde::Serialize;
@@ -85,11 +85,17 @@ struct LabelRecord<'a> {
     /// A client's names for the two segments; empty / null where it gave none.
     left_client_ref: Option<&'a str>,
     right_client_ref: Option<&'a str>,
+    /// The pair's gold answer when the label was given (an attention check); empty / null:
+    /// an ordinary pair.
+    gold_choice: Option<&'static str>,
+    left_policy_version: i64,
+    right_policy_version: i64,
 }
 
 const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
                           right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return,\
-                          left_client_ref,right_client_ref";
+                          left_client_ref,right_client_ref,gold_choice,left_policy_version,\
+                          right_policy_version";
 
 impl<'a> LabelRecord<'a> {
     fn new(experiment: ExperimentId, d: &'a LabelDetail) -> LabelRecord<'a> {
@@ -108,6 +114,9 @@ impl<'a> LabelRecord<'a> {
             right_true_return: d.right_true_return,
             left_client_ref: d.left_client_ref.as_deref(),
             right_client_ref: d.right_client_ref.as_deref(),
+            gold_choice: d.gold_choice.map(Choice::as_str),
+            left_policy_version: d.left_policy_version,
+            right_policy_version: d.right_policy_version,
         }
     }
 
@@ -131,6 +140,9 @@ impl<'a> LabelRecord<'a> {
                 .unwrap_or_default(),
             self.left_client_ref.map(csv_field).unwrap_or_default(),
             self.right_client_ref.map(csv_field).unwrap_or_default(),
+            self.gold_choice.unwrap_or_default().to_string(),
+            self.left_policy_version.to_string(),
+            self.right_policy_version.to_string(),
         ]
         .join(",")
     }
@@ -493,7 +505,7 @@ mod tests {
             .expect("trainer");
         for i in 0..n {
             let segment = |ret: f64| NewSegment {
-                policy_version: 0,
+                policy_version: 10 + i as i64,
                 env_seed: i as i64,
                 start_step: 0,
                 length: 1,
@@ -514,6 +526,13 @@ mod tests {
                 .insert_pair_task(experiment, left, right, 0.0, 1)
                 .await
                 .expect("task");
+            // The second pair is an attention check when it is answered.
+            if i == 1 {
+                store
+                    .set_task_gold(task, Some(Choice::Right))
+                    .await
+                    .expect("gold");
+            }
             store
                 .insert_label(&NewLabel {
                     task,
@@ -528,6 +547,10 @@ mod tests {
                 })
                 .await
                 .expect("label");
+            // Made plain again afterwards: the label keeps the answer its pair had.
+            if i == 1 {
+                store.set_task_gold(task, None).await.expect("plain");
+            }
         }
         (dir, store, experiment)
     }
@@ -555,6 +578,10 @@ mod tests {
         assert_eq!(lines[3]["left_true_return"], 3.0);
         assert_eq!(lines[3]["right_true_return"], 0.5);
         assert!(lines[0]["response_ms"].is_null());
+        assert!(lines[0]["gold_choice"].is_null());
+        assert_eq!(lines[1]["gold_choice"], "right");
+        assert_eq!(lines[3]["left_policy_version"], 13);
+        assert_eq!(lines[3]["right_policy_version"], 13);
     }
 
     #[tokio::test]
@@ -567,12 +594,18 @@ mod tests {
         let text = String::from_utf8(out).expect("utf-8");
         let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 4);
-        assert_eq!(rows[0].len(), 14);
+        assert_eq!(rows[0].len(), 17);
         assert_eq!(rows[0][5], "choice");
-        assert!(rows[1..].iter().all(|r| r.len() == 14));
+        assert!(rows[1..].iter().all(|r| r.len() == 17));
         assert_eq!(rows[1][8], "", "a missing response time is an empty field");
         assert_eq!(rows[2][5], "cant_tell");
         assert_eq!(rows[3][10], "2");
+        assert_eq!(
+            rows[0][14..],
+            ["gold_choice", "left_policy_version", "right_policy_version"]
+        );
+        assert_eq!(rows[1][14], "", "an ordinary pair has no gold answer");
+        assert_eq!(rows[2][14..], ["right", "11", "11"]);
     }
 
     #[tokio::test]
@@ -580,6 +613,15 @@ mod tests {
         let (dir, store, _) = seeded(1).await;
         store.close().await;
         let db = dir.path().join(crate::store::DB_FILE);
+        // The last connection to close moves the WAL into the file and deletes it, which
+        // a pool connection may do just after `close` returns: wait for it to be done.
+        let wal = dir.path().join(format!("{}-wal", crate::store::DB_FILE));
+        for _ in 0..500 {
+            if !wal.exists() {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
         let before = std::fs::metadata(&db).unwrap().len();
         let error = run_export(ExportOptions {
             data_dir: dir.path().to_path_buf(),

@@ -222,6 +222,13 @@ pub struct LabelJson {
     /// (and for built-in environments).
     pub left_client_ref: Option<String>,
     pub right_client_ref: Option<String>,
+    /// The pair's gold answer when the label was given (an attention check); null: an
+    /// ordinary pair.
+    #[schema(value_type = Option<String>, example = "left")]
+    pub gold_choice: Option<Choice>,
+    /// Versions of the policies that acted in the two segments.
+    pub left_policy_version: i64,
+    pub right_policy_version: i64,
 }
 
 impl From<&LabelDetail> for LabelJson {
@@ -240,6 +247,9 @@ impl From<&LabelDetail> for LabelJson {
             right_true_return: d.right_true_return,
             left_client_ref: d.left_client_ref.clone(),
             right_client_ref: d.right_client_ref.clone(),
+            gold_choice: d.gold_choice,
+            left_policy_version: d.left_policy_version,
+            right_policy_version: d.right_policy_version,
         }
     }
 }

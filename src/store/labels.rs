@@ -90,6 +90,11 @@ pub struct LabelDetail {
     /// The client's names for the two segments, where it gave them.
     pub left_client_ref: Option<String>,
     pub right_client_ref: Option<String>,
+    /// The pair's gold answer when the label was given; `None`: not a gold pair then.
+    pub gold_choice: Option<Choice>,
+    /// Versions of the policies that acted in the two segments.
+    pub left_policy_version: i64,
+    pub right_policy_version: i64,
 }
 
 /// A label tuple, then env id, left true return, right true return.
@@ -107,6 +112,9 @@ type LabelDetailTuple = (
     Option<f64>,
     Option<String>,
     Option<String>,
+    Option<String>,
+    i64,
+    i64,
 );
 
 fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
@@ -213,7 +221,7 @@ impl Store {
              l.response_ms, l.created_at, e.env_id,
              CASE WHEN ls.true_return_known THEN ls.true_return END,
              CASE WHEN rs.true_return_known THEN rs.true_return END,
-             ls.client_ref, rs.client_ref
+             ls.client_ref, rs.client_ref, l.gold_choice, ls.policy_version, rs.policy_version
              FROM labels l JOIN tasks t ON t.id = l.task_id
              JOIN experiments e ON e.id = l.experiment_id
              JOIN segments ls ON ls.id = t.left_segment_id
@@ -234,6 +242,14 @@ impl Store {
                     right_true_return: r.10,
                     left_client_ref: r.11,
                     right_client_ref: r.12,
+                    gold_choice: r
+                        .13
+                        .as_deref()
+                        .map(Choice::parse)
+                        .transpose()
+                        .map_err(|e| StoreError::Decode(e.into()))?,
+                    left_policy_version: r.14,
+                    right_policy_version: r.15,
                 })
             })
             .collect()
@@ -304,8 +320,8 @@ pub(super) fn insert_label_on(
     let inserted: Option<i64> = conn
         .prepare_cached(
             "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
-             idempotency_key, created_at)
-             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5
+             idempotency_key, created_at, gold_choice)
+             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice
              FROM tasks t JOIN experiments e ON e.id = t.experiment_id WHERE t.id = ?6
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy
