@@ -1348,3 +1348,41 @@ async fn a_finished_experiment_given_more_labels_and_steps_trains_on_to_them() {
     );
     assert!(finished["final_mean_true_return"].is_f64(), "{finished}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn creates_of_one_name_at_once_make_one_experiment_and_409s() {
+    let app = std::sync::Arc::new(TestApp::spawn().await);
+    let creates: Vec<_> = (0..8)
+        .map(|_| {
+            let app = app.clone();
+            tokio::spawn(async move {
+                let response = app
+                    .post_json(
+                        "/api/v1/experiments",
+                        Some(ADMIN_TOKEN),
+                        &json!({"name": "twin", "env": "cartpole", "config": {}}),
+                    )
+                    .await;
+                let status = response.status();
+                let body: Value = response.json().await.unwrap();
+                (status, body)
+            })
+        })
+        .collect();
+    let mut created = 0;
+    for create in creates {
+        let (status, body) = create.await.unwrap();
+        match status {
+            StatusCode::CREATED => created += 1,
+            StatusCode::CONFLICT => assert!(
+                body["error"]["message"]
+                    .as_str()
+                    .unwrap()
+                    .contains("already exists"),
+                "{body}"
+            ),
+            other => panic!("{other}: {body}"),
+        }
+    }
+    assert_eq!(created, 1);
+}

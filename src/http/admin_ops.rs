@@ -306,13 +306,12 @@ impl AppState {
             ));
         }
         crate::worker::learner_config(&req.env, &req.config).map_err(AppError::Unprocessable)?;
-        if self.store.experiment_by_name(name).await?.is_some() {
-            return Err(AppError::Conflict(format!(
-                "an experiment named {name:?} already exists"
-            )));
-        }
         let config_json = serde_json::to_string(&req.config)
             .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
+        let taken = || AppError::Conflict(format!("an experiment named {name:?} already exists"));
+        if self.store.experiment_by_name(name).await?.is_some() {
+            return Err(taken());
+        }
         let id = self
             .store
             .create_experiment(&NewExperiment {
@@ -320,7 +319,12 @@ impl AppState {
                 env_id: req.env.clone(),
                 config_json,
             })
-            .await?;
+            .await
+            // Two creates of one name at once both pass the check above; the index decides.
+            .map_err(|e| match e {
+                e if crate::store::is_unique_violation(&e) => taken(),
+                e => AppError::from(e),
+            })?;
         let row = self.experiment_or_404(id).await?;
         tracing::info!(experiment = %id, env = %row.env_id, "experiment created");
         self.start_worker(&row);

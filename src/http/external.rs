@@ -311,7 +311,7 @@ fn segment_data(meta: &SegmentMeta) -> (String, Option<f64>) {
 /// An insert's error: a `client_ref` taken meanwhile by another upload is a 409.
 fn insert_error(experiment: ExperimentId, upload: &CheckedUpload, e: sqlx::Error) -> AppError {
     match e {
-        sqlx::Error::Database(d) if d.is_unique_violation() => client_ref_taken(
+        e if crate::store::is_unique_violation(&e) => client_ref_taken(
             experiment,
             upload.meta.client_ref.as_deref().unwrap_or(""),
             None,

@@ -591,7 +591,7 @@ async fn join(
                     {
                         Ok(id) => (id, Some(token)),
                         // Two tabs of the same person raced: the other one made the trainer.
-                        Err(e) if is_unique_violation(&e) => {
+                        Err(e) if crate::store::is_unique_violation(&e) => {
                             let known = state
                                 .store
                                 .trainer_by_external_id(platform, person)
@@ -681,10 +681,6 @@ fn used_up_page() -> Response {
         "Invite not usable",
         "This invite link has been used as many times as it allows.",
     )
-}
-
-fn is_unique_violation(e: &sqlx::Error) -> bool {
-    matches!(e, sqlx::Error::Database(d) if d.is_unique_violation())
 }
 
 /// Markdown to HTML for instructions written by an admin: raw HTML is shown as text and

@@ -42,6 +42,11 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 /// Errors from the database layer.
 pub type StoreError = sqlx::Error;
 
+/// A UNIQUE constraint refused the write: another request took the name (or key) first.
+pub fn is_unique_violation(e: &StoreError) -> bool {
+    matches!(e, sqlx::Error::Database(d) if d.is_unique_violation())
+}
+
 /// SQLite's SQLITE_BUSY (5) or SQLITE_LOCKED (6), extended codes included: another process
 /// (an operator's `sqlite3`, `clicker backup`) held the database past the busy timeout.
 /// Nothing was written; the same write may well succeed a moment later.
