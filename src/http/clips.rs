@@ -106,6 +106,12 @@ async fn clip_file(
     Ok(response)
 }
 
+/// Clips drawn on request at once (the worker draws the rest).
+static REDRAWS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
+
+/// How long a request waits for its turn to draw a clip before a 429.
+const REDRAW_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// A clip not on disk: a built-in environment's filmstrip or GIF is drawn again, whole
 /// (they are small); anything else is gone.
 async fn redrawn_or_missing(
@@ -126,6 +132,15 @@ async fn redrawn_or_missing(
 /// here only if its file is gone (a power cut after a write without an fsync, or a restore
 /// of the database alone): rendering is deterministic, so it comes back byte for byte.
 async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppError> {
+    // A burst of GIF downloads (any trainer has their URLs) waits here for a turn rather
+    // than taking a blocking thread and a core each.
+    let _turn = tokio::time::timeout(REDRAW_WAIT, REDRAWS.acquire())
+        .await
+        .map_err(|_| AppError::TooManyRequests {
+            limit: "2 clips drawn on request at a time".into(),
+            retry_after_s: REDRAW_WAIT.as_secs(),
+        })?
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip drawing closed: {e}")))?;
     let segment = state
         .store
         .segment_by_clip_key(key)
@@ -145,6 +160,10 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
         (false, "png")
     };
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
+        // Another request for the same clip may have drawn it while this one waited.
+        if let Some(bytes) = clips.read(&key, ext)? {
+            return Ok(bytes);
+        }
         let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
         let env = crate::sim::try_make(&segment.env_id)?;
         let meta: render::ClipMeta = serde_json::from_str(&segment.clip_meta_json)?;

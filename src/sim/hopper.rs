@@ -1,11 +1,11 @@
 //! Hopper on rapier2d: gymnasium's Hopper-v5 one-legged hopper as a free-rooted multibody, and a backflip task on the same body.
-//!
-//! Conventions: gymnasium's (MuJoCo's) generalised coordinates are `qpos = [x, z, rooty,
-//! thigh, leg, foot]`. The xml's `rooty` hinge turns about +y, which points into the screen
-//! when x is right and z is up, so a positive torso angle leans the hopper forward
-//! (clockwise on screen); rapier's angles are counter-clockwise, so `rooty = −angle`. The
-//! three leg hinges turn about −y (out of the screen): their angles are rapier's
-//! counter-clockwise relative angles, child against parent, unchanged.
+
+// Conventions: gymnasium's (MuJoCo's) generalised coordinates are `qpos = [x, z, rooty,
+// thigh, leg, foot]`. The xml's `rooty` hinge turns about +y, which points into the screen
+// when x is right and z is up, so a positive torso angle leans the hopper forward
+// (clockwise on screen); rapier's angles are counter-clockwise, so `rooty = −angle`. The
+// three leg hinges turn about −y (out of the screen): their angles are rapier's
+// counter-clockwise relative angles, child against parent, unchanged.
 
 use super::{Action, ActionSpace, Color, Env, Scene, Shape, Transition, View};
 use rand::{Rng, SeedableRng};
