@@ -1,7 +1,7 @@
-//! `clicker export`: every label (or good / bad press) of an experiment, read from the database page by page and written as JSON Lines or CSV.
+//! `clicker export`: every label (or good / bad press, or watch clip) of an experiment, read from the database page by page and written as JSON Lines or CSV.
 
 use crate::domain::{Choice, ExperimentId};
-use crate::store::{ExperimentRow, LabelDetail, PressRow, Store};
+use crate::store::{ExperimentRow, LabelDetail, PressRow, Store, WatchClipRow};
 use anyhow::{bail, ensure, Context};
 use serde::Serialize;
 use std::io::Write;
@@ -38,6 +38,9 @@ pub enum ExportRecords {
     Labels,
     /// Good / bad presses given while watching, with their frame and value.
     Presses,
+    /// The watch clips presses were given on: the policy and Ĥ that acted, the playback
+    /// rate, and the segments whose steps the frames show.
+    WatchClips,
 }
 
 /// What `clicker export` was asked for.
@@ -63,6 +66,8 @@ pub struct ExportReport {
     pub labels: u64,
     /// Presses written (0 for an export of labels).
     pub presses: u64,
+    /// Watch clips written (0 unless they were asked for).
+    pub watch_clips: u64,
     pub out: Option<PathBuf>,
 }
 
@@ -208,6 +213,60 @@ impl<'a> PressRecord<'a> {
     }
 }
 
+/// One exported watch clip. Frame `f` of a clip shows steps `f·steps_per_frame` to
+/// `(f+1)·steps_per_frame − 1` of its segments played one after another.
+#[derive(Debug, Clone, Serialize)]
+struct WatchClipRecord<'a> {
+    id: i64,
+    experiment_id: i64,
+    env: &'a str,
+    policy_version: i64,
+    h_version: i64,
+    fps: f64,
+    frames: i64,
+    steps_per_frame: i64,
+    /// In playing order; space-separated in CSV.
+    segment_ids: Vec<i64>,
+    created_at_ms: i64,
+}
+
+const WATCH_CLIP_CSV_HEADER: &str = "id,experiment_id,env,policy_version,h_version,fps,frames,\
+                                     steps_per_frame,segment_ids,created_at_ms";
+
+impl<'a> WatchClipRecord<'a> {
+    fn new(experiment: ExperimentId, env: &'a str, c: &WatchClipRow) -> WatchClipRecord<'a> {
+        WatchClipRecord {
+            id: c.id.0,
+            experiment_id: experiment.0,
+            env,
+            policy_version: c.policy_version,
+            h_version: c.h_version,
+            fps: c.fps,
+            frames: c.frames,
+            steps_per_frame: c.steps_per_frame,
+            segment_ids: c.segment_ids.iter().map(|s| s.0).collect(),
+            created_at_ms: c.created_at,
+        }
+    }
+
+    fn csv_row(&self) -> String {
+        let segments: Vec<String> = self.segment_ids.iter().map(i64::to_string).collect();
+        [
+            self.id.to_string(),
+            self.experiment_id.to_string(),
+            csv_field(self.env),
+            self.policy_version.to_string(),
+            self.h_version.to_string(),
+            self.fps.to_string(),
+            self.frames.to_string(),
+            self.steps_per_frame.to_string(),
+            segments.join(" "),
+            self.created_at_ms.to_string(),
+        ]
+        .join(",")
+    }
+}
+
 /// Writes every press of `experiment`, oldest first, `page` presses per query (a CSV
 /// header first).
 pub async fn write_presses(
@@ -226,6 +285,7 @@ pub fn header(records: ExportRecords, format: ExportFormat) -> String {
         (_, ExportFormat::Jsonl) => String::new(),
         (ExportRecords::Labels, ExportFormat::Csv) => format!("{CSV_HEADER}\n"),
         (ExportRecords::Presses, ExportFormat::Csv) => format!("{PRESS_CSV_HEADER}\n"),
+        (ExportRecords::WatchClips, ExportFormat::Csv) => format!("{WATCH_CLIP_CSV_HEADER}\n"),
     }
 }
 
@@ -257,6 +317,14 @@ pub async fn export_page(
                 .map(|r| PressRecord::new(experiment.id, &experiment.env_id, r));
             write_lines(records, PressRecord::csv_row, format, &mut out)?;
             (rows.len(), rows.last().map(|r| r.id))
+        }
+        ExportRecords::WatchClips => {
+            let rows = store.watch_clips_after(experiment.id, after, page).await?;
+            let records = rows
+                .iter()
+                .map(|r| WatchClipRecord::new(experiment.id, &experiment.env_id, r));
+            write_lines(records, WatchClipRecord::csv_row, format, &mut out)?;
+            (rows.len(), rows.last().map(|r| r.id.0))
         }
     };
     let next = last.filter(|_| count as i64 == page);
@@ -418,6 +486,7 @@ pub async fn run_export(options: ExportOptions) -> anyhow::Result<ExportReport> 
         records,
         labels: count(ExportRecords::Labels),
         presses: count(ExportRecords::Presses),
+        watch_clips: count(ExportRecords::WatchClips),
         out: options.out,
     })
 }
@@ -793,6 +862,81 @@ mod tests {
         .expect("export");
         assert_eq!((report.presses, report.labels), (3, 0));
         assert_eq!(std::fs::read_to_string(&file).unwrap().lines().count(), 4);
+    }
+
+    #[tokio::test]
+    async fn watch_clips_export_with_their_versions_rate_and_segments_across_pages() {
+        use crate::domain::SegmentId;
+        use crate::store::NewWatchClip;
+        let (dir, store, experiment) = seeded(2).await;
+        let labels = store.labels_after(experiment, 0, 2).await.expect("labels");
+        let segments = [labels[0].left_segment_id, labels[1].right_segment_id];
+        for i in 0..3 {
+            store
+                .insert_watch_clip(
+                    experiment,
+                    &NewWatchClip {
+                        policy_version: 4 + i,
+                        h_version: i,
+                        fps: 12.5,
+                        frames: 30,
+                        steps_per_frame: 2,
+                        segment_ids: segments.iter().map(|&s| SegmentId(s)).collect(),
+                    },
+                )
+                .await
+                .expect("clip");
+        }
+        store.close().await;
+        let export = |format: ExportFormat| {
+            run_export(ExportOptions {
+                data_dir: dir.path().to_path_buf(),
+                experiment: "export-me".into(),
+                format,
+                out: Some(dir.path().join("clips")),
+                records: ExportRecords::WatchClips,
+            })
+        };
+        let report = export(ExportFormat::Jsonl).await.expect("export");
+        assert_eq!(
+            (report.watch_clips, report.labels, report.presses),
+            (3, 0, 0)
+        );
+        let text = std::fs::read_to_string(dir.path().join("clips")).unwrap();
+        let lines: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("json line"))
+            .collect();
+        assert_eq!(lines.len(), 3);
+        assert_eq!(lines[2]["policy_version"], 6);
+        assert_eq!(lines[2]["h_version"], 2);
+        assert_eq!(lines[2]["fps"], 12.5);
+        assert_eq!(lines[2]["steps_per_frame"], 2);
+        assert_eq!(lines[2]["segment_ids"], serde_json::json!(segments));
+        assert_eq!(lines[0]["env"], "cartpole");
+
+        export(ExportFormat::Csv).await.expect("export");
+        let text = std::fs::read_to_string(dir.path().join("clips")).unwrap();
+        let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
+        assert_eq!(rows.len(), 4);
+        assert!(rows.iter().all(|r| r.len() == 10));
+        assert_eq!(rows[0][8], "segment_ids");
+        assert_eq!(rows[1][8], format!("{} {}", segments[0], segments[1]));
+        // Pages of one clip each turn the cursor past every clip.
+        let store = Store::open_existing(dir.path()).await.expect("store");
+        let row = store.experiment(experiment).await.unwrap().unwrap();
+        let mut out = Vec::new();
+        let n = write_all(
+            &store,
+            &row,
+            ExportRecords::WatchClips,
+            ExportFormat::Jsonl,
+            1,
+            &mut out,
+        )
+        .await
+        .expect("export");
+        assert_eq!(n, 3);
     }
 
     #[test]

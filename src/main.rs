@@ -111,8 +111,12 @@ struct ExportArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Export the good / bad presses given on /watch instead of the labels.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "watch_clips")]
     presses: bool,
+    /// Export the watch clips the presses were given on (policy and Ĥ versions, rate,
+    /// segments) instead of the labels.
+    #[arg(long)]
+    watch_clips: bool,
 }
 
 #[derive(Args)]
@@ -589,6 +593,8 @@ async fn export(args: ExportArgs) -> anyhow::Result<()> {
         out: args.out,
         records: if args.presses {
             ExportRecords::Presses
+        } else if args.watch_clips {
+            ExportRecords::WatchClips
         } else {
             ExportRecords::Labels
         },

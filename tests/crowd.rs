@@ -172,6 +172,12 @@ async fn a_prolific_link_enrols_the_participant_with_their_ids_and_knows_them_ag
         stats[0].external_id.as_deref(),
         Some("5f0c1a2b3c4d5e6f7a8b9c0d")
     );
+    // The id is in external_id alone: a trainers file without that column names nobody.
+    assert_eq!(stats[0].display_name, "prolific participant");
+    // The visit's ids are in the trainers export, to match Prolific's submissions.
+    assert_eq!(stats[0].study_id.as_deref(), Some("study42"));
+    assert_eq!(stats[0].session_id.as_deref(), Some("sess7"));
+    assert!(stats[0].enrolled_at.is_some());
     let enrolment = &app
         .store()
         .enrolments_of(clicker::domain::TrainerId(trainer))
@@ -1085,7 +1091,13 @@ async fn agreement_and_median_time_count_each_label_against_the_others_on_its_ta
         );
     }
     let (a, b, c, d) = (trainers[0], trainers[1], trainers[2], trainers[3]);
+    // A gold pair counts for gold accuracy, not agreement (everyone labels it).
+    let gold = app.seed_pair_wanting(5.0, 6.0, 4).await;
+    store.set_task_gold(gold, Some(Right)).await.unwrap();
     for (task, trainer, choice, response_ms) in [
+        (gold, a, Right, None),
+        (gold, b, Right, None),
+        (gold, c, Left, None),
         (one, a, Left, Some(300)),
         (one, b, Left, None),
         (one, c, Right, Some(500)),

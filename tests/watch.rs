@@ -1006,6 +1006,39 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
         )
         .await;
     assert_ne!(jsonl.status(), StatusCode::OK, "the export needs the admin");
+    // The clips the presses were given on, linked from the page.
+    assert!(html.contains(&format!("/admin/experiments/{experiment}/watch-clips.csv")));
+    for (path, cookie) in [
+        ("watch-clips.csv", Some(&session.cookie)),
+        ("watch-clips.jsonl", None),
+    ] {
+        let response = app
+            .get_page(
+                &format!("/admin/experiments/{experiment}/{path}"),
+                cookie.map(|c| c.as_str()),
+            )
+            .await;
+        if cookie.is_none() {
+            assert_ne!(
+                response.status(),
+                StatusCode::OK,
+                "the export needs the admin"
+            );
+            continue;
+        }
+        assert_eq!(response.status(), StatusCode::OK);
+        let text = response.text().await.unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert!(
+            lines[0].starts_with("id,experiment_id,env,policy_version,h_version,fps"),
+            "{text}"
+        );
+        assert_eq!(lines.len(), 2, "the clip pressed on: {text}");
+        assert!(
+            lines[1].starts_with(&format!("{},{experiment},", clip.0)),
+            "{text}"
+        );
+    }
 
     // An experiment of pairs shows none of it.
     let html = app

@@ -637,11 +637,18 @@ struct TrainerStatsJson {
     gold_correct: i64,
     /// Share of gold answered as the gold answer; null before any gold.
     gold_accuracy: Option<f64>,
-    /// Share of (this label, another trainer's label on the same pair) that agree.
+    /// Share of (this label, another trainer's label on the same pair) that agree, over
+    /// ordinary pairs (gold ones are left out: everyone labels them).
     agreement: Option<f64>,
     median_response_ms: Option<i64>,
     last_label_at_ms: Option<i64>,
     completed_at_ms: Option<i64>,
+    /// Prolific STUDY_ID / MTurk hitId of their visit; null without one.
+    study_id: Option<String>,
+    /// Prolific SESSION_ID / MTurk assignmentId (to approve the assignment).
+    session_id: Option<String>,
+    /// When they enrolled; null for a trainer who labelled without enrolling.
+    enrolled_at_ms: Option<i64>,
     /// Good / bad presses on the experiment's watch clips.
     presses: i64,
     /// Seconds of its watch clips watched (each once, to the furthest frame seen).
@@ -722,6 +729,9 @@ async fn experiment_trainers(
             median_response_ms: t.median_response_ms,
             last_label_at_ms: t.last_label_at,
             completed_at_ms: t.completed_at,
+            study_id: t.study_id,
+            session_id: t.session_id,
+            enrolled_at_ms: t.enrolled_at,
             presses: t.presses,
             watched_seconds: t.watched_seconds,
         })

@@ -579,8 +579,10 @@ async fn join(
                 None if used_up => return Ok(used_up_page()),
                 None => {
                     let token = new_token();
+                    // The platform's id is kept in `external_id` alone, so a trainers
+                    // file shared without that column names nobody.
                     let new = NewTrainer {
-                        display_name: format!("{platform} {person}"),
+                        display_name: format!("{platform} participant"),
                         platform: Some(platform.to_string()),
                         external_id: Some(person.clone()),
                     };

@@ -18,13 +18,21 @@ pub struct TrainerStats {
     /// Gold tasks answered, and answered as the gold answer.
     pub gold_answered: i64,
     pub gold_correct: i64,
-    /// Pairs of (this trainer's label, another trainer's label) on the same task, neither
-    /// "can't tell", and how many of them chose the same.
+    /// Pairs of (this trainer's label, another trainer's label) on the same ordinary
+    /// (not gold) task, neither "can't tell", and how many of them chose the same. Gold
+    /// pairs are left out: everyone labels them, so they would outweigh the pairs that
+    /// train the reward model.
     pub agreement_pairs: i64,
     pub agreement_same: i64,
     pub median_response_ms: Option<i64>,
     pub last_label_at: Option<i64>,
     pub completed_at: Option<i64>,
+    /// The platform's ids for this study visit (Prolific STUDY_ID and SESSION_ID, MTurk
+    /// hitId and assignmentId) and when they enrolled; `None` for a trainer who labelled
+    /// without enrolling (an API trainer).
+    pub study_id: Option<String>,
+    pub session_id: Option<String>,
+    pub enrolled_at: Option<i64>,
     /// Good / bad presses they gave on the experiment's watch clips.
     pub presses: i64,
     /// Seconds of its watch clips they watched, as the watch quota counts them.
@@ -42,7 +50,7 @@ impl TrainerStats {
 }
 
 /// id, name, platform, external id, status, reason, labels, gold answered, gold correct,
-/// last label, completed.
+/// last label, completed, study id, session id, enrolled.
 type StatsTuple = (
     i64,
     String,
@@ -54,6 +62,9 @@ type StatsTuple = (
     i64,
     i64,
     Option<i64>,
+    Option<i64>,
+    Option<String>,
+    Option<String>,
     Option<i64>,
 );
 
@@ -74,10 +85,9 @@ impl Store {
                     COUNT(l.id),
                     COALESCE(SUM(k.gold_choice IS NOT NULL), 0),
                     COALESCE(SUM(k.gold_choice IS NOT NULL AND l.choice = k.gold_choice), 0),
-                    MAX(l.created_at),
-                    (SELECT completed_at FROM enrolments e
-                     WHERE e.trainer_id = t.id AND e.experiment_id = ?1)
+                    MAX(l.created_at), en.completed_at, en.study_id, en.session_id, en.created_at
              FROM members m JOIN trainers t ON t.id = m.trainer_id
+             LEFT JOIN enrolments en ON en.trainer_id = t.id AND en.experiment_id = ?1
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
              LEFT JOIN tasks k ON k.id = l.task_id
              WHERE t.role = 'trainer'
@@ -94,7 +104,8 @@ impl Store {
         let agreement: Vec<(i64, i64, i64)> = sqlx::query_as(
             "WITH per_choice AS (
                  SELECT task_id, choice, COUNT(*) AS n FROM labels
-                 WHERE experiment_id = ?1 AND choice != 'cant_tell' GROUP BY task_id, choice
+                 WHERE experiment_id = ?1 AND choice != 'cant_tell' AND gold_choice IS NULL
+                 GROUP BY task_id, choice
              ), per_task AS (
                  SELECT task_id, SUM(n) AS n FROM per_choice GROUP BY task_id
              )
@@ -102,7 +113,7 @@ impl Store {
              FROM labels l
              JOIN per_choice c ON c.task_id = l.task_id AND c.choice = l.choice
              JOIN per_task t ON t.task_id = l.task_id
-             WHERE l.experiment_id = ?1 AND l.choice != 'cant_tell'
+             WHERE l.experiment_id = ?1 AND l.choice != 'cant_tell' AND l.gold_choice IS NULL
              GROUP BY l.trainer_id HAVING SUM(t.n - 1) > 0",
         )
         .bind(experiment.0)
@@ -151,6 +162,9 @@ impl Store {
                     median_response_ms: medians.get(&r.0).copied(),
                     last_label_at: r.9,
                     completed_at: r.10,
+                    study_id: r.11,
+                    session_id: r.12,
+                    enrolled_at: r.13,
                     presses,
                     watched_seconds: watched,
                 }

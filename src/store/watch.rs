@@ -287,6 +287,27 @@ impl Store {
         Ok(WatchClipId(id))
     }
 
+    /// An experiment's watch clips after clip id `after`, oldest first, at most `limit`
+    /// (`clicker export --watch-clips`).
+    pub async fn watch_clips_after(
+        &self,
+        experiment: ExperimentId,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<WatchClipRow>, StoreError> {
+        let sql = format!(
+            "SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.experiment_id = ? AND c.id > ?
+             ORDER BY c.id LIMIT ?"
+        );
+        let rows: Vec<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(experiment.0)
+            .bind(after)
+            .bind(limit)
+            .fetch_all(self.pool())
+            .await?;
+        rows.into_iter().map(clip_from).collect()
+    }
+
     pub async fn watch_clip(&self, id: WatchClipId) -> Result<Option<WatchClipRow>, StoreError> {
         let sql = format!("SELECT {CLIP_COLUMNS} FROM watch_clips c WHERE c.id = ?");
         let row: Option<ClipTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))

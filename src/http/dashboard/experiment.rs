@@ -49,6 +49,14 @@ pub fn router() -> Router<AppState> {
         .route("/admin/experiments/{id}/trainers.csv", get(trainers_csv))
         .route("/admin/experiments/{id}/presses.jsonl", get(presses_jsonl))
         .route("/admin/experiments/{id}/presses.csv", get(presses_csv))
+        .route(
+            "/admin/experiments/{id}/watch-clips.jsonl",
+            get(watch_clips_jsonl),
+        )
+        .route(
+            "/admin/experiments/{id}/watch-clips.csv",
+            get(watch_clips_csv),
+        )
 }
 
 const HOUR_MS: i64 = 3_600_000;
@@ -1170,6 +1178,7 @@ async fn streamed_export(
     let what = match records {
         ExportRecords::Labels => "labels",
         ExportRecords::Presses => "presses",
+        ExportRecords::WatchClips => "watch-clips",
     };
     let (content_type, ext) = match format {
         ExportFormat::Jsonl => ("application/x-ndjson", "jsonl"),
@@ -1232,14 +1241,14 @@ async fn trainers_csv(
     let mut body = String::from(
         "trainer_id,display_name,platform,external_id,status,status_reason,labels,\
          gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,presses,\
-         watched_seconds,last_label_at_ms,completed_at_ms\n",
+         watched_seconds,last_label_at_ms,completed_at_ms,study_id,session_id,enrolled_at_ms\n",
     );
     let number = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_default();
     let int = |v: Option<i64>| v.map(|v| v.to_string()).unwrap_or_default();
     for t in &stats {
         let _ = writeln!(
             body,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{}",
             t.trainer_id,
             csv_field(&t.display_name),
             csv_field(t.platform.as_deref().unwrap_or_default()),
@@ -1256,6 +1265,9 @@ async fn trainers_csv(
             t.watched_seconds,
             int(t.last_label_at),
             int(t.completed_at),
+            csv_field(t.study_id.as_deref().unwrap_or_default()),
+            csv_field(t.session_id.as_deref().unwrap_or_default()),
+            int(t.enrolled_at),
         );
     }
     Ok(download(
@@ -1288,4 +1300,23 @@ async fn presses_csv(
     Path(raw): Path<String>,
 ) -> Result<Response, PageError> {
     presses_download(&state, &raw, crate::export::ExportFormat::Csv).await
+}
+
+/// Every watch clip of an experiment, as `clicker export --watch-clips` writes them.
+async fn watch_clips_jsonl(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    use crate::export::{ExportFormat, ExportRecords};
+    streamed_export(&state, &raw, ExportRecords::WatchClips, ExportFormat::Jsonl).await
+}
+
+async fn watch_clips_csv(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    use crate::export::{ExportFormat, ExportRecords};
+    streamed_export(&state, &raw, ExportRecords::WatchClips, ExportFormat::Csv).await
 }
