@@ -1386,3 +1386,41 @@ async fn creates_of_one_name_at_once_make_one_experiment_and_409s() {
     }
     assert_eq!(created, 1);
 }
+
+#[tokio::test]
+async fn a_segment_says_which_episode_and_step_it_starts_at() {
+    let app = TestApp::spawn().await;
+    let segment = app
+        .store()
+        .insert_segment(
+            ExperimentId(1),
+            &clicker::store::NewSegment {
+                policy_version: 3,
+                env_seed: 7,
+                start_step: 40,
+                length: 1,
+                data_json: json!({"observations": [[0.0, 0.0, 0.0, 0.0]], "actions": [[1.0]]})
+                    .to_string(),
+                true_return: 1.0,
+                clip_key: "0123456789abcdef0123456789abcdef".into(),
+                clip_meta_json: "{}".into(),
+            },
+        )
+        .await
+        .unwrap();
+    let body: Value = app
+        .get_json(
+            &format!("/api/v1/segments/{}", segment.0),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    assert_eq!(
+        (
+            &body["policy_version"],
+            &body["env_seed"],
+            &body["start_step"]
+        ),
+        (&json!(3), &json!(7), &json!(40)),
+        "{body}"
+    );
+}

@@ -416,6 +416,9 @@ struct SegmentJson {
     experiment_id: ExperimentId,
     env: String,
     policy_version: i64,
+    /// The episode's reset seed and the segment's first step in it (0 / 0 for a client's).
+    env_seed: i64,
+    start_step: i64,
     length: i64,
     /// Null for a client's segment uploaded without its true rewards.
     true_return: Option<f64>,
@@ -459,6 +462,8 @@ async fn segment(
         experiment_id: row.experiment_id,
         env: row.env_id,
         policy_version: row.policy_version,
+        env_seed: row.env_seed,
+        start_step: row.start_step,
         length: row.length,
         true_return: row.true_return,
         true_rewards: data.get("true_rewards").cloned(),

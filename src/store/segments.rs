@@ -23,6 +23,9 @@ pub struct SegmentRow {
     pub experiment_id: ExperimentId,
     pub env_id: String,
     pub policy_version: i64,
+    /// The episode's reset seed and the segment's first step in it (0 / 0 for a client's).
+    pub env_seed: i64,
+    pub start_step: i64,
     pub length: i64,
     pub data_json: String,
     /// None for a client's segment uploaded without its per-step rewards.
@@ -37,13 +40,16 @@ type Row = (
     String,
     i64,
     i64,
+    i64,
+    i64,
     String,
     Option<f64>,
     String,
     String,
 );
 
-const SELECT: &str = "SELECT s.id, s.experiment_id, e.env_id, s.policy_version, s.length, s.data, \
+const SELECT: &str = "SELECT s.id, s.experiment_id, e.env_id, s.policy_version, s.env_seed, \
+                      s.start_step, s.length, s.data, \
                       CASE WHEN s.true_return_known THEN s.true_return END, s.clip_key, s.clip_meta \
                       FROM segments s JOIN experiments e ON e.id = s.experiment_id";
 
@@ -53,11 +59,13 @@ fn from_row(r: Row) -> SegmentRow {
         experiment_id: ExperimentId(r.1),
         env_id: r.2,
         policy_version: r.3,
-        length: r.4,
-        data_json: r.5,
-        true_return: r.6,
-        clip_key: r.7,
-        clip_meta_json: r.8,
+        env_seed: r.4,
+        start_step: r.5,
+        length: r.6,
+        data_json: r.7,
+        true_return: r.8,
+        clip_key: r.9,
+        clip_meta_json: r.10,
     }
 }
 
