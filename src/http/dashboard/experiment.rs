@@ -5,6 +5,7 @@ use super::plot::{self, LineChart, Series, Svg, XTicks};
 use super::{live_part, page, rendered, AdminPage, CsrfForm, PageError};
 use crate::config::{Combination, ExperimentConfig};
 use crate::domain::{ExperimentId, TrainerId};
+use crate::export::{ExportFormat, ExportRecords};
 use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, SettingsChange};
 use crate::store::{
     now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStats, TrainerStatus,
@@ -15,7 +16,7 @@ use askama_web::WebTemplate;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Redirect, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, MethodRouter};
 use axum::{Form, Router};
 use serde::Deserialize;
 use std::fmt::Write;
@@ -44,19 +45,40 @@ pub fn router() -> Router<AppState> {
             "/admin/experiments/{id}/trainers/{trainer}/{action}",
             post(set_trainer_status),
         )
-        .route("/admin/experiments/{id}/export.jsonl", get(export_jsonl))
-        .route("/admin/experiments/{id}/export.csv", get(export_csv))
         .route("/admin/experiments/{id}/trainers.csv", get(trainers_csv))
-        .route("/admin/experiments/{id}/presses.jsonl", get(presses_jsonl))
-        .route("/admin/experiments/{id}/presses.csv", get(presses_csv))
+        .route(
+            "/admin/experiments/{id}/export.jsonl",
+            download_of(ExportRecords::Labels, ExportFormat::Jsonl),
+        )
+        .route(
+            "/admin/experiments/{id}/export.csv",
+            download_of(ExportRecords::Labels, ExportFormat::Csv),
+        )
+        .route(
+            "/admin/experiments/{id}/presses.jsonl",
+            download_of(ExportRecords::Presses, ExportFormat::Jsonl),
+        )
+        .route(
+            "/admin/experiments/{id}/presses.csv",
+            download_of(ExportRecords::Presses, ExportFormat::Csv),
+        )
         .route(
             "/admin/experiments/{id}/watch-clips.jsonl",
-            get(watch_clips_jsonl),
+            download_of(ExportRecords::WatchClips, ExportFormat::Jsonl),
         )
         .route(
             "/admin/experiments/{id}/watch-clips.csv",
-            get(watch_clips_csv),
+            download_of(ExportRecords::WatchClips, ExportFormat::Csv),
         )
+}
+
+/// The admin's download of every record of a kind, as `clicker export` writes them.
+fn download_of(records: ExportRecords, format: ExportFormat) -> MethodRouter<AppState> {
+    get(
+        move |State(state): State<AppState>, _admin: AdminPage, Path(raw): Path<String>| async move {
+            streamed_export(&state, &raw, records, format).await
+        },
+    )
 }
 
 const HOUR_MS: i64 = 3_600_000;
@@ -1150,10 +1172,10 @@ async fn set_trainer_status(
 async fn streamed_export(
     state: &AppState,
     raw: &str,
-    records: crate::export::ExportRecords,
-    format: crate::export::ExportFormat,
+    records: ExportRecords,
+    format: ExportFormat,
 ) -> Result<Response, PageError> {
-    use crate::export::{export_page, header, ExportFormat, ExportRecords};
+    use crate::export::{export_page, header};
     let id = experiment_id(raw)?;
     let row = state.experiment_or_404(id).await?;
     let store = state.store.clone();
@@ -1211,24 +1233,6 @@ fn attachment(body: axum::body::Body, content_type: &'static str, filename: Stri
         .into_response()
 }
 
-async fn export_jsonl(
-    State(state): State<AppState>,
-    _admin: AdminPage,
-    Path(raw): Path<String>,
-) -> Result<Response, PageError> {
-    use crate::export::{ExportFormat, ExportRecords};
-    streamed_export(&state, &raw, ExportRecords::Labels, ExportFormat::Jsonl).await
-}
-
-async fn export_csv(
-    State(state): State<AppState>,
-    _admin: AdminPage,
-    Path(raw): Path<String>,
-) -> Result<Response, PageError> {
-    use crate::export::{ExportFormat, ExportRecords};
-    streamed_export(&state, &raw, ExportRecords::Labels, ExportFormat::Csv).await
-}
-
 async fn trainers_csv(
     State(state): State<AppState>,
     _admin: AdminPage,
@@ -1275,48 +1279,4 @@ async fn trainers_csv(
         "text/csv; charset=utf-8",
         format!("experiment-{id}-trainers.csv"),
     ))
-}
-
-/// Every press of an experiment, as `clicker export --presses` writes them.
-async fn presses_download(
-    state: &AppState,
-    raw: &str,
-    format: crate::export::ExportFormat,
-) -> Result<Response, PageError> {
-    streamed_export(state, raw, crate::export::ExportRecords::Presses, format).await
-}
-
-async fn presses_jsonl(
-    State(state): State<AppState>,
-    _admin: AdminPage,
-    Path(raw): Path<String>,
-) -> Result<Response, PageError> {
-    presses_download(&state, &raw, crate::export::ExportFormat::Jsonl).await
-}
-
-async fn presses_csv(
-    State(state): State<AppState>,
-    _admin: AdminPage,
-    Path(raw): Path<String>,
-) -> Result<Response, PageError> {
-    presses_download(&state, &raw, crate::export::ExportFormat::Csv).await
-}
-
-/// Every watch clip of an experiment, as `clicker export --watch-clips` writes them.
-async fn watch_clips_jsonl(
-    State(state): State<AppState>,
-    _admin: AdminPage,
-    Path(raw): Path<String>,
-) -> Result<Response, PageError> {
-    use crate::export::{ExportFormat, ExportRecords};
-    streamed_export(&state, &raw, ExportRecords::WatchClips, ExportFormat::Jsonl).await
-}
-
-async fn watch_clips_csv(
-    State(state): State<AppState>,
-    _admin: AdminPage,
-    Path(raw): Path<String>,
-) -> Result<Response, PageError> {
-    use crate::export::{ExportFormat, ExportRecords};
-    streamed_export(&state, &raw, ExportRecords::WatchClips, ExportFormat::Csv).await
 }
