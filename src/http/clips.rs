@@ -132,15 +132,6 @@ async fn redrawn_or_missing(
 /// here only if its file is gone (a power cut after a write without an fsync, or a restore
 /// of the database alone): rendering is deterministic, so it comes back byte for byte.
 async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppError> {
-    // A burst of GIF downloads (any trainer has their URLs) waits here for a turn rather
-    // than taking a blocking thread and a core each.
-    let _turn = tokio::time::timeout(REDRAW_WAIT, REDRAWS.acquire())
-        .await
-        .map_err(|_| AppError::TooManyRequests {
-            limit: "2 clips drawn on request at a time".into(),
-            retry_after_s: REDRAW_WAIT.as_secs(),
-        })?
-        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip drawing closed: {e}")))?;
     let segment = state
         .store
         .segment_by_clip_key(key)
@@ -152,6 +143,16 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
             "clip {key}.{ext} was not uploaded, and a client's clips cannot be drawn here"
         )));
     }
+    // A burst of GIF downloads (any trainer has their URLs) waits here for a turn rather
+    // than taking a blocking thread and a core each. The drawing holds the turn, so a
+    // client that goes away meanwhile does not free it early.
+    let turn = tokio::time::timeout(REDRAW_WAIT, REDRAWS.acquire())
+        .await
+        .map_err(|_| AppError::TooManyRequests {
+            limit: "2 clips drawn on request at a time".into(),
+            retry_after_s: REDRAW_WAIT.as_secs(),
+        })?
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("clip drawing closed: {e}")))?;
     let clips = state.clips.clone();
     let key = key.to_string();
     let (gif, ext) = if ext == "gif" {
@@ -160,6 +161,7 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
         (false, "png")
     };
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
+        let _turn = turn;
         // Another request for the same clip may have drawn it while this one waited.
         if let Some(bytes) = clips.read(&key, ext)? {
             return Ok(bytes);
