@@ -97,7 +97,8 @@ pub struct LabelDetail {
     pub right_policy_version: i64,
 }
 
-/// A label tuple, then env id, left true return, right true return.
+/// A label tuple, then env id, left and right true returns, left and right client refs, the
+/// gold answer, left and right policy versions.
 type LabelDetailTuple = (
     i64,
     i64,
