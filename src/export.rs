@@ -95,12 +95,14 @@ struct LabelRecord<'a> {
     gold_choice: Option<&'static str>,
     left_policy_version: i64,
     right_policy_version: i64,
+    /// When the pair was withdrawn as stale; empty / null if it is open.
+    pair_withdrawn_at_ms: Option<i64>,
 }
 
 const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
                           right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return,\
                           left_client_ref,right_client_ref,gold_choice,left_policy_version,\
-                          right_policy_version";
+                          right_policy_version,pair_withdrawn_at_ms";
 
 impl<'a> LabelRecord<'a> {
     fn new(experiment: ExperimentId, d: &'a LabelDetail) -> LabelRecord<'a> {
@@ -122,6 +124,7 @@ impl<'a> LabelRecord<'a> {
             gold_choice: d.gold_choice.map(Choice::as_str),
             left_policy_version: d.left_policy_version,
             right_policy_version: d.right_policy_version,
+            pair_withdrawn_at_ms: d.pair_withdrawn_at,
         }
     }
 
@@ -148,6 +151,9 @@ impl<'a> LabelRecord<'a> {
             self.gold_choice.unwrap_or_default().to_string(),
             self.left_policy_version.to_string(),
             self.right_policy_version.to_string(),
+            self.pair_withdrawn_at_ms
+                .map(|t| t.to_string())
+                .unwrap_or_default(),
         ]
         .join(",")
     }
@@ -620,6 +626,10 @@ mod tests {
             if i == 1 {
                 store.set_task_gold(task, None).await.expect("plain");
             }
+            // The third pair is withdrawn as stale after its label: it says so.
+            if i == 2 {
+                store.withdraw_task(task).await.expect("withdrawn");
+            }
         }
         (dir, store, experiment)
     }
@@ -651,6 +661,8 @@ mod tests {
         assert_eq!(lines[1]["gold_choice"], "right");
         assert_eq!(lines[3]["left_policy_version"], 13);
         assert_eq!(lines[3]["right_policy_version"], 13);
+        assert!(lines[2]["pair_withdrawn_at_ms"].is_i64(), "{}", lines[2]);
+        assert!(lines[3]["pair_withdrawn_at_ms"].is_null());
     }
 
     #[tokio::test]
@@ -663,18 +675,24 @@ mod tests {
         let text = String::from_utf8(out).expect("utf-8");
         let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 4);
-        assert_eq!(rows[0].len(), 17);
+        assert_eq!(rows[0].len(), 18);
         assert_eq!(rows[0][5], "choice");
-        assert!(rows[1..].iter().all(|r| r.len() == 17));
+        assert!(rows[1..].iter().all(|r| r.len() == 18));
         assert_eq!(rows[1][8], "", "a missing response time is an empty field");
         assert_eq!(rows[2][5], "cant_tell");
         assert_eq!(rows[3][10], "2");
         assert_eq!(
             rows[0][14..],
-            ["gold_choice", "left_policy_version", "right_policy_version"]
+            [
+                "gold_choice",
+                "left_policy_version",
+                "right_policy_version",
+                "pair_withdrawn_at_ms"
+            ]
         );
+        assert!(!rows[3][17].is_empty(), "the third pair was withdrawn");
         assert_eq!(rows[1][14], "", "an ordinary pair has no gold answer");
-        assert_eq!(rows[2][14..], ["right", "11", "11"]);
+        assert_eq!(rows[2][14..], ["right", "11", "11", ""]);
     }
 
     #[tokio::test]

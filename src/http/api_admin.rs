@@ -229,6 +229,8 @@ pub struct LabelJson {
     /// Versions of the policies that acted in the two segments.
     pub left_policy_version: i64,
     pub right_policy_version: i64,
+    /// When the pair was withdrawn as stale; null if it is open.
+    pub pair_withdrawn_at_ms: Option<i64>,
 }
 
 impl From<&LabelDetail> for LabelJson {
@@ -250,6 +252,7 @@ impl From<&LabelDetail> for LabelJson {
             gold_choice: d.gold_choice,
             left_policy_version: d.left_policy_version,
             right_policy_version: d.right_policy_version,
+            pair_withdrawn_at_ms: d.pair_withdrawn_at,
         }
     }
 }

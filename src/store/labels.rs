@@ -95,28 +95,32 @@ pub struct LabelDetail {
     /// Versions of the policies that acted in the two segments.
     pub left_policy_version: i64,
     pub right_policy_version: i64,
+    /// When the label's pair was withdrawn (stale: no more labels wanted); `None` if it is
+    /// open or was queued again.
+    pub pair_withdrawn_at: Option<i64>,
 }
 
-/// A label tuple, then env id, left and right true returns, left and right client refs, the
-/// gold answer, left and right policy versions.
-type LabelDetailTuple = (
-    i64,
-    i64,
-    i64,
-    String,
-    i64,
-    i64,
-    Option<i64>,
-    i64,
-    String,
-    Option<f64>,
-    Option<f64>,
-    Option<String>,
-    Option<String>,
-    Option<String>,
-    i64,
-    i64,
-);
+/// A row of [`Store::labels_with_truth_after`], by column name.
+#[derive(sqlx::FromRow)]
+struct LabelDetailColumns {
+    id: i64,
+    task_id: i64,
+    trainer_id: i64,
+    choice: String,
+    left_segment_id: i64,
+    right_segment_id: i64,
+    response_ms: Option<i64>,
+    created_at: i64,
+    env_id: String,
+    left_true_return: Option<f64>,
+    right_true_return: Option<f64>,
+    left_client_ref: Option<String>,
+    right_client_ref: Option<String>,
+    gold_choice: Option<String>,
+    left_policy_version: i64,
+    right_policy_version: i64,
+    withdrawn_at: Option<i64>,
+}
 
 fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
     Ok(LabelRow {
@@ -217,12 +221,14 @@ impl Store {
         after: i64,
         limit: i64,
     ) -> Result<Vec<LabelDetail>, StoreError> {
-        let rows: Vec<LabelDetailTuple> = sqlx::query_as(
+        let rows: Vec<LabelDetailColumns> = sqlx::query_as(
             "SELECT l.id, l.task_id, l.trainer_id, l.choice, t.left_segment_id, t.right_segment_id,
              l.response_ms, l.created_at, e.env_id,
-             CASE WHEN ls.true_return_known THEN ls.true_return END,
-             CASE WHEN rs.true_return_known THEN rs.true_return END,
-             ls.client_ref, rs.client_ref, l.gold_choice, ls.policy_version, rs.policy_version
+             CASE WHEN ls.true_return_known THEN ls.true_return END AS left_true_return,
+             CASE WHEN rs.true_return_known THEN rs.true_return END AS right_true_return,
+             ls.client_ref AS left_client_ref, rs.client_ref AS right_client_ref, l.gold_choice,
+             ls.policy_version AS left_policy_version, rs.policy_version AS right_policy_version,
+             t.withdrawn_at
              FROM labels l JOIN tasks t ON t.id = l.task_id
              JOIN experiments e ON e.id = l.experiment_id
              JOIN segments ls ON ls.id = t.left_segment_id
@@ -234,23 +240,34 @@ impl Store {
         .bind(limit)
         .fetch_all(self.pool())
         .await?;
+        let decode = |e: String| StoreError::Decode(e.into());
         rows.into_iter()
             .map(|r| {
                 Ok(LabelDetail {
-                    label: label_from((r.0, r.1, r.2, r.3, r.4, r.5, r.6, r.7))?,
-                    env_id: r.8,
-                    left_true_return: r.9,
-                    right_true_return: r.10,
-                    left_client_ref: r.11,
-                    right_client_ref: r.12,
+                    label: label_from((
+                        r.id,
+                        r.task_id,
+                        r.trainer_id,
+                        r.choice,
+                        r.left_segment_id,
+                        r.right_segment_id,
+                        r.response_ms,
+                        r.created_at,
+                    ))?,
+                    env_id: r.env_id,
+                    left_true_return: r.left_true_return,
+                    right_true_return: r.right_true_return,
+                    left_client_ref: r.left_client_ref,
+                    right_client_ref: r.right_client_ref,
                     gold_choice: r
-                        .13
+                        .gold_choice
                         .as_deref()
                         .map(Choice::parse)
                         .transpose()
-                        .map_err(|e| StoreError::Decode(e.into()))?,
-                    left_policy_version: r.14,
-                    right_policy_version: r.15,
+                        .map_err(decode)?,
+                    left_policy_version: r.left_policy_version,
+                    right_policy_version: r.right_policy_version,
+                    pair_withdrawn_at: r.withdrawn_at,
                 })
             })
             .collect()
