@@ -1129,12 +1129,34 @@ async fn agreement_and_median_time_count_each_label_against_the_others_on_its_ta
     // d said only "can't tell": no agreement to show.
     assert_eq!(of(d), (0, 0));
     assert_eq!(stats_of(d).agreement(), None);
-    // The median response time (the upper one of an even count), of the times given.
+    // The median response time of the times given: the mean of the middle two of an
+    // even count (a: 100 and 300; c: 200 and 500).
     let median = |t| stats_of(t).median_response_ms;
     assert_eq!(
         [median(a), median(b), median(c), median(d)],
-        [Some(300), Some(40), Some(500), None]
+        [Some(200), Some(40), Some(350), None]
     );
+    let gold_of = |stats: &[clicker::store::TrainerStats], t| {
+        let s = stats.iter().find(|s| s.trainer_id == t).unwrap();
+        (s.gold_answered, s.gold_correct)
+    };
+    assert_eq!(
+        [gold_of(&stats, a), gold_of(&stats, b), gold_of(&stats, c)],
+        [(1, 1), (1, 1), (1, 0)]
+    );
+    // Gold accuracy (and the auto-pause reading it) is judged by the gold answer a label
+    // was given against, as the exports give it: changing a pair's gold, or making an
+    // answered pair gold, rewrites no one's record.
+    store.set_task_gold(gold, Some(Left)).await.unwrap();
+    store.set_task_gold(one, Some(Right)).await.unwrap();
+    let stats = store.trainer_stats(ExperimentId(1)).await.unwrap();
+    assert_eq!(
+        [gold_of(&stats, a), gold_of(&stats, b), gold_of(&stats, c)],
+        [(1, 1), (1, 1), (1, 0)]
+    );
+    assert_eq!(store.gold_record(c, ExperimentId(1)).await.unwrap(), (1, 0));
+    let records = store.gold_records(ExperimentId(1)).await.unwrap();
+    assert_eq!(records.get(&a), Some(&(1, 1)));
 }
 
 #[tokio::test]

@@ -83,13 +83,12 @@ impl Store {
              )
              SELECT t.id, t.display_name, t.platform, t.external_id, t.status, t.status_reason,
                     COUNT(l.id),
-                    COALESCE(SUM(k.gold_choice IS NOT NULL), 0),
-                    COALESCE(SUM(k.gold_choice IS NOT NULL AND l.choice = k.gold_choice), 0),
+                    COALESCE(SUM(l.gold_choice IS NOT NULL), 0),
+                    COALESCE(SUM(l.gold_choice IS NOT NULL AND l.choice = l.gold_choice), 0),
                     MAX(l.created_at), en.completed_at, en.study_id, en.session_id, en.created_at
              FROM members m JOIN trainers t ON t.id = m.trainer_id
              LEFT JOIN enrolments en ON en.trainer_id = t.id AND en.experiment_id = ?1
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
-             LEFT JOIN tasks k ON k.id = l.task_id
              WHERE t.role = 'trainer'
              GROUP BY t.id ORDER BY COUNT(l.id) DESC, t.id",
         )
@@ -179,9 +178,8 @@ impl Store {
         experiment: ExperimentId,
     ) -> Result<(i64, i64), StoreError> {
         sqlx::query_as(
-            "SELECT COUNT(*), COALESCE(SUM(l.choice = k.gold_choice), 0)
-             FROM labels l JOIN tasks k ON k.id = l.task_id
-             WHERE l.trainer_id = ? AND l.experiment_id = ? AND k.gold_choice IS NOT NULL",
+            "SELECT COUNT(*), COALESCE(SUM(choice = gold_choice), 0) FROM labels
+             WHERE trainer_id = ? AND experiment_id = ? AND gold_choice IS NOT NULL",
         )
         .bind(trainer.0)
         .bind(experiment.0)
@@ -195,9 +193,8 @@ impl Store {
         experiment: ExperimentId,
     ) -> Result<HashMap<TrainerId, (i64, i64)>, StoreError> {
         let rows: Vec<(i64, i64, i64)> = sqlx::query_as(
-            "SELECT l.trainer_id, COUNT(*), COALESCE(SUM(l.choice = k.gold_choice), 0)
-             FROM labels l JOIN tasks k ON k.id = l.task_id
-             WHERE l.experiment_id = ? AND k.gold_choice IS NOT NULL GROUP BY l.trainer_id",
+            "SELECT trainer_id, COUNT(*), COALESCE(SUM(choice = gold_choice), 0) FROM labels
+             WHERE experiment_id = ? AND gold_choice IS NOT NULL GROUP BY trainer_id",
         )
         .bind(experiment.0)
         .fetch_all(self.pool())
@@ -227,7 +224,7 @@ impl Store {
         let mut trainer = None;
         while let Some((t, ms)) = rows.try_next().await? {
             if trainer != Some(t) {
-                if let (Some(done), Some(&median)) = (trainer, run.get(run.len() / 2)) {
+                if let (Some(done), Some(median)) = (trainer, median_of_sorted(&run)) {
                     medians.insert(done, median);
                 }
                 run.clear();
@@ -235,9 +232,20 @@ impl Store {
             }
             run.push(ms);
         }
-        if let (Some(done), Some(&median)) = (trainer, run.get(run.len() / 2)) {
+        if let (Some(done), Some(median)) = (trainer, median_of_sorted(&run)) {
             medians.insert(done, median);
         }
         Ok(medians)
+    }
+}
+
+/// The median of sorted times: the middle one, or the mean of the middle two (rounded
+/// half up) for an even count; `None` for none.
+fn median_of_sorted(sorted: &[i64]) -> Option<i64> {
+    let n = sorted.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(sorted[n / 2]),
+        _ => Some((sorted[n / 2 - 1] + sorted[n / 2] + 1).div_euclid(2)),
     }
 }
