@@ -112,6 +112,7 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         ("POST", "/api/v1/trainers"),
         ("POST", "/api/v1/trainers/{id}/pause"),
         ("POST", "/api/v1/trainers/{id}/resume"),
+        ("GET", "/api/v1/trainers/{id}/status-changes"),
         ("GET", "/api/v1/me"),
         ("GET", "/api/v1/watch/next"),
         ("POST", "/api/v1/watch/{clip_id}/presses"),
@@ -882,6 +883,38 @@ async fn an_admin_lists_trainers_with_label_counts_and_pauses_and_resumes_them()
     assert_eq!(resumed.status(), StatusCode::OK);
     let body: Value = resumed.json().await.unwrap();
     assert_eq!(body["status"], "active");
+    // The resume cleared the reason on the trainer; the history keeps both changes.
+    let history: Value = app
+        .get_json(
+            &format!("/api/v1/trainers/{id}/status-changes"),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    assert_eq!(history["trainer_id"], id);
+    let changes = history["changes"].as_array().expect("changes");
+    let summary: Vec<(&str, &str, &str, bool)> = changes
+        .iter()
+        .map(|c| {
+            (
+                c["status"].as_str().unwrap(),
+                c["reason"].as_str().unwrap_or("-"),
+                c["changed_by"].as_str().unwrap(),
+                c["experiment_id"].is_null(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        summary,
+        [
+            ("paused", "gold accuracy 20 %", "admin", true),
+            ("active", "-", "admin", true)
+        ]
+    );
+    assert!(changes[0]["created_at_ms"].as_i64().unwrap() > 1_600_000_000_000);
+    let unknown = app
+        .get("/api/v1/trainers/999/status-changes", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
 
     let bad = app
         .post_raw(

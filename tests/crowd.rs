@@ -755,6 +755,16 @@ async fn gold_is_shown_once_to_each_trainer_and_a_trainer_failing_it_is_paused()
         .unwrap()
         .contains("gold accuracy"));
     assert!(bad.labels < 9, "paused before running out of tasks");
+    // The pause is in the trainer's history, made by the rule in this experiment.
+    let history = app.store().status_changes_in(id).await.unwrap();
+    assert_eq!(history.len(), 1, "{history:?}");
+    assert_eq!(history[0].trainer_id, bad.trainer_id);
+    assert_eq!(
+        history[0].changed_by,
+        clicker::store::ChangedBy::QualityRule
+    );
+    assert_eq!(history[0].experiment_id, Some(id));
+    assert_eq!(history[0].reason, bad.status_reason);
     // Agreement: the careful two agree on the gold they share, the careless one does not.
     assert!(by_name("c1").agreement().unwrap() > by_name("careless").agreement().unwrap_or(0.0));
     // The API shows the same table as the dashboard.

@@ -670,6 +670,37 @@ async fn a_trainer_is_paused_and_resumed_from_the_trainers_table() {
     assert_eq!(row.status, TrainerStatus::Active);
     let next = app.get("/api/v1/tasks/next", Some(&token)).await;
     assert_eq!(next.status(), StatusCode::OK, "resumed: tasks again");
+    // Both changes are kept, made by the admin on experiment 1's page, for the audit.
+    let csv = app
+        .get_page(
+            "/admin/experiments/1/status-changes.csv",
+            Some(&admin.cookie),
+        )
+        .await;
+    assert_eq!(csv.status(), StatusCode::OK);
+    assert!(csv.headers()["content-disposition"]
+        .to_str()
+        .unwrap()
+        .contains("experiment-1-status-changes.csv"));
+    let text = csv.text().await.unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(
+        lines[0],
+        "id,trainer_id,status,reason,changed_by,experiment_id,created_at_ms"
+    );
+    assert_eq!(lines.len(), 3, "{text}");
+    assert!(
+        lines[1].starts_with(&format!("1,{trainer},paused,paused by an admin,admin,1,")),
+        "{text}"
+    );
+    assert!(
+        lines[2].starts_with(&format!("2,{trainer},active,,admin,1,")),
+        "{text}"
+    );
+    let anonymous = app
+        .get_page("/admin/experiments/1/status-changes.csv", None)
+        .await;
+    assert_ne!(anonymous.status(), StatusCode::OK);
 }
 
 #[tokio::test]

@@ -595,7 +595,13 @@ async fn a_paused_experiment_hands_out_no_clips_and_a_paused_trainer_may_not_pre
 
     let trainer = me(&app, &token).await;
     app.store()
-        .set_trainer_status(trainer, TrainerStatus::Paused, Some("test"))
+        .set_trainer_status(&clicker::store::StatusChange {
+            trainer,
+            status: TrainerStatus::Paused,
+            reason: Some("test"),
+            by: clicker::store::ChangedBy::Admin,
+            experiment: None,
+        })
         .await
         .unwrap();
     let (status, _) = refused(app.get(&next, Some(&token)).await).await;

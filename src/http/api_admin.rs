@@ -7,7 +7,7 @@ use super::{
     SettingsChange,
 };
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
-use crate::store::{InviteRow, LabelDetail, TrainerStatus};
+use crate::store::{ChangedBy, InviteRow, LabelDetail, Role, StatusChange, TrainerStatus};
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
@@ -36,6 +36,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(experiment_clips))
         .routes(routes!(pause_trainer))
         .routes(routes!(resume_trainer))
+        .routes(routes!(trainer_status_changes))
 }
 
 /// The body of `POST /api/v1/experiments`, for the document only: the handler reads
@@ -871,7 +872,13 @@ async fn set_status(
     let id = TrainerId(parse_id(raw_id, "trainer")?);
     if !state
         .store
-        .set_trainer_status(id, status, reason.as_deref())
+        .set_trainer_status(&StatusChange {
+            trainer: id,
+            status,
+            reason: reason.as_deref(),
+            by: ChangedBy::Admin,
+            experiment: None,
+        })
         .await?
     {
         return Err(AppError::NotFound(format!("no trainer with id {id}")));
@@ -923,6 +930,76 @@ async fn resume_trainer(
 ) -> Result<Json<TrainerStatusJson>, AppError> {
     let reason = optional_reason(body)?;
     set_status(&state, &raw_id, TrainerStatus::Active, reason).await
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct StatusChangeJson {
+    id: i64,
+    #[schema(value_type = String, example = "paused")]
+    status: TrainerStatus,
+    reason: Option<String>,
+    /// `admin` (the dashboard or this API) or `quality_rule` (the gold-accuracy pause).
+    #[schema(value_type = String, example = "quality_rule")]
+    changed_by: ChangedBy,
+    /// The experiment the change was made in (the quality rule's, or the dashboard page's);
+    /// null for this API's pause and resume. A pause holds in every experiment.
+    #[schema(value_type = Option<i64>)]
+    experiment_id: Option<ExperimentId>,
+    created_at_ms: i64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct StatusChanges {
+    #[schema(value_type = i64)]
+    trainer_id: TrainerId,
+    /// Oldest first.
+    changes: Vec<StatusChangeJson>,
+}
+
+/// Every pause and resume of a trainer, who made it, why and where: the audit of a
+/// study's exclusions (the trainer's `status_reason` is only the latest).
+#[utoipa::path(get, path = "/api/v1/trainers/{id}/status-changes", tag = "admin",
+    params(("id" = i64, Path, description = "Trainer id")),
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "The trainer's status changes, oldest first", body = StatusChanges),
+        (status = 400, description = "A malformed id", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such trainer", body = ErrorBody),
+    ))]
+async fn trainer_status_changes(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<StatusChanges>, AppError> {
+    let id = TrainerId(parse_id(&raw_id, "trainer")?);
+    if !state
+        .store
+        .trainer(id)
+        .await?
+        .is_some_and(|t| t.role == Role::Trainer)
+    {
+        return Err(AppError::NotFound(format!("no trainer with id {id}")));
+    }
+    let changes = state
+        .store
+        .status_changes_of(id)
+        .await?
+        .into_iter()
+        .map(|c| StatusChangeJson {
+            id: c.id,
+            status: c.status,
+            reason: c.reason,
+            changed_by: c.changed_by,
+            experiment_id: c.experiment_id,
+            created_at_ms: c.created_at,
+        })
+        .collect();
+    Ok(Json(StatusChanges {
+        trainer_id: id,
+        changes,
+    }))
 }
 
 #[cfg(test)]

@@ -5,7 +5,8 @@ use super::{ApiJson, AppError, AppState, Caller, ExperimentClient, EXTERNAL_ENV}
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{
-    ExperimentRow, ExperimentStatus, Lease, LeaseRequest, Standing, TaskRow, TrainerStatus,
+    ChangedBy, ExperimentRow, ExperimentStatus, Lease, LeaseRequest, Standing, StatusChange,
+    TaskRow, TrainerStatus,
 };
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
@@ -392,7 +393,13 @@ pub async fn after_label(
                 tracing::info!(trainer = %caller.id, %reason, "trainer paused by the quality rule");
                 state
                     .store
-                    .set_trainer_status(caller.id, TrainerStatus::Paused, Some(&reason))
+                    .set_trainer_status(&StatusChange {
+                        trainer: caller.id,
+                        status: TrainerStatus::Paused,
+                        reason: Some(&reason),
+                        by: ChangedBy::QualityRule,
+                        experiment: Some(row.id),
+                    })
                     .await?;
             }
         }

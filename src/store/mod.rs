@@ -27,7 +27,10 @@ pub use quality::TrainerStats;
 pub use segments::{NewClientSegment, NewSegment, SegmentRow, UploadPartner};
 pub use stats::ExperimentGauges;
 pub use tasks::{Lease, LeaseRequest, TaskRow, TaskTruth};
-pub use trainers::{EnrolmentRow, NewEnrolment, NewTrainer, Role, TrainerRow, TrainerStatus};
+pub use trainers::{
+    ChangedBy, EnrolmentRow, NewEnrolment, NewTrainer, Role, StatusChange, StatusChangeRow,
+    TrainerRow, TrainerStatus,
+};
 pub use watch::{
     NewPress, NewWatchClip, PressBatchOutcome, PressRow, Standing, WatchClipRow, WatchFront,
     WatchStock,

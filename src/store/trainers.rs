@@ -46,6 +46,73 @@ impl TrainerStatus {
     }
 }
 
+/// Who changed a trainer's status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ChangedBy {
+    /// The admin, on the dashboard or through the API.
+    Admin,
+    /// The gold-accuracy rule (`pause_below_gold_accuracy`).
+    QualityRule,
+}
+
+impl ChangedBy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ChangedBy::Admin => "admin",
+            ChangedBy::QualityRule => "quality_rule",
+        }
+    }
+
+    fn from_db(s: &str) -> ChangedBy {
+        if s == "quality_rule" {
+            ChangedBy::QualityRule
+        } else {
+            ChangedBy::Admin
+        }
+    }
+}
+
+/// A pause or resume to make: of whom, to what, why, by whom and in which experiment
+/// (none: through the admin API, for every experiment).
+#[derive(Debug, Clone, Copy)]
+pub struct StatusChange<'a> {
+    pub trainer: TrainerId,
+    pub status: TrainerStatus,
+    pub reason: Option<&'a str>,
+    pub by: ChangedBy,
+    pub experiment: Option<ExperimentId>,
+}
+
+/// A status change as kept in a trainer's history.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StatusChangeRow {
+    pub id: i64,
+    pub trainer_id: TrainerId,
+    pub status: TrainerStatus,
+    pub reason: Option<String>,
+    pub changed_by: ChangedBy,
+    pub experiment_id: Option<ExperimentId>,
+    /// When, in ms since the Unix epoch.
+    pub created_at: i64,
+}
+
+type StatusChangeTuple = (i64, i64, String, Option<String>, String, Option<i64>, i64);
+
+impl From<StatusChangeTuple> for StatusChangeRow {
+    fn from(r: StatusChangeTuple) -> Self {
+        StatusChangeRow {
+            id: r.0,
+            trainer_id: TrainerId(r.1),
+            status: TrainerStatus::from_db(&r.2),
+            reason: r.3,
+            changed_by: ChangedBy::from_db(&r.4),
+            experiment_id: r.5.map(ExperimentId),
+            created_at: r.6,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct TrainerRow {
     pub id: TrainerId,
@@ -297,6 +364,8 @@ impl Store {
                 AND NOT EXISTS (SELECT 1 FROM watch_views x WHERE x.trainer_id = t.id)
                 AND NOT EXISTS (SELECT 1 FROM skips x WHERE x.trainer_id = t.id)
                 AND NOT EXISTS (SELECT 1 FROM leases x WHERE x.trainer_id = t.id)
+                AND NOT EXISTS (SELECT 1 FROM trainer_status_changes x
+                                 WHERE x.trainer_id = t.id)
                 AND NOT EXISTS (SELECT 1 FROM enrolments x
                                  WHERE x.trainer_id = t.id AND x.invite_id IS NOT NULL)
               ORDER BY t.id LIMIT ?2",
@@ -421,36 +490,91 @@ impl Store {
         Ok(())
     }
 
-    /// Pauses or reactivates a trainer; `reason` says why (shown to admins).
-    pub async fn set_trainer_status(
-        &self,
-        trainer: TrainerId,
-        status: TrainerStatus,
-        reason: Option<&str>,
-    ) -> Result<bool, StoreError> {
+    /// Pauses or reactivates a trainer, and keeps the change with who made it and why in
+    /// the trainer's history (the trainer row holds only the latest). False: no such
+    /// trainer (or an admin), and nothing is written.
+    pub async fn set_trainer_status(&self, change: &StatusChange<'_>) -> Result<bool, StoreError> {
         let _write = self.write_gate().await;
         let _changes = cache::Changes {
             caches: &self.caches,
             table: cache::Table::Callers,
         };
-        // One transaction: a paused trainer never keeps the tasks leased to them.
+        // One transaction: a paused trainer never keeps the tasks leased to them, and a
+        // status is never set without its history.
         let mut tx = self.pool().begin().await?;
         let done = sqlx::query(
             "UPDATE trainers SET status = ?, status_reason = ? WHERE id = ? AND role = 'trainer'",
         )
-        .bind(status.as_str())
-        .bind(reason)
-        .bind(trainer.0)
+        .bind(change.status.as_str())
+        .bind(change.reason)
+        .bind(change.trainer.0)
         .execute(&mut *tx)
         .await?;
-        if status == TrainerStatus::Paused {
+        if done.rows_affected() != 1 {
+            return Ok(false);
+        }
+        sqlx::query(
+            "INSERT INTO trainer_status_changes
+                 (trainer_id, status, reason, changed_by, experiment_id, created_at)
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(change.trainer.0)
+        .bind(change.status.as_str())
+        .bind(change.reason)
+        .bind(change.by.as_str())
+        .bind(change.experiment.map(|e| e.0))
+        .bind(now_ms())
+        .execute(&mut *tx)
+        .await?;
+        if change.status == TrainerStatus::Paused {
             sqlx::query("DELETE FROM leases WHERE trainer_id = ?")
-                .bind(trainer.0)
+                .bind(change.trainer.0)
                 .execute(&mut *tx)
                 .await?;
         }
         tx.commit().await?;
-        Ok(done.rows_affected() == 1)
+        Ok(true)
+    }
+
+    /// Every status change of one trainer, oldest first.
+    pub async fn status_changes_of(
+        &self,
+        trainer: TrainerId,
+    ) -> Result<Vec<StatusChangeRow>, StoreError> {
+        let rows: Vec<StatusChangeTuple> = sqlx::query_as(
+            "SELECT id, trainer_id, status, reason, changed_by, experiment_id, created_at
+             FROM trainer_status_changes WHERE trainer_id = ? ORDER BY id",
+        )
+        .bind(trainer.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows.into_iter().map(StatusChangeRow::from).collect())
+    }
+
+    /// Every status change of the trainers of `experiment` (enrolled, labelling or
+    /// watching in it), oldest first: changes made in other experiments and by the admin
+    /// API included, since a pause holds everywhere.
+    pub async fn status_changes_in(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Vec<StatusChangeRow>, StoreError> {
+        let rows: Vec<StatusChangeTuple> = sqlx::query_as(
+            "WITH members AS (
+                 SELECT trainer_id FROM enrolments WHERE experiment_id = ?1
+                 UNION SELECT DISTINCT trainer_id FROM labels WHERE experiment_id = ?1
+                 UNION SELECT DISTINCT v.trainer_id FROM watch_views v
+                       JOIN watch_clips c ON c.id = v.clip_id WHERE c.experiment_id = ?1
+                 UNION SELECT trainer_id FROM trainer_status_changes WHERE experiment_id = ?1
+             )
+             SELECT s.id, s.trainer_id, s.status, s.reason, s.changed_by, s.experiment_id,
+                    s.created_at
+             FROM trainer_status_changes s JOIN members m ON m.trainer_id = s.trainer_id
+             ORDER BY s.id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows.into_iter().map(StatusChangeRow::from).collect())
     }
 
     /// Enrols `trainer` in `experiment` unless already enrolled (the first visit's ids stay).

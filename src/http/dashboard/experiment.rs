@@ -8,7 +8,8 @@ use crate::domain::{ExperimentId, TrainerId};
 use crate::export::{ExportFormat, ExportRecords};
 use crate::http::{AppError, AppState, CreateInvite, CreatedInvite, SettingsChange};
 use crate::store::{
-    now_ms, ExperimentRow, ExperimentStatus, InviteRow, TrainerStats, TrainerStatus,
+    now_ms, ChangedBy, ExperimentRow, ExperimentStatus, InviteRow, StatusChange, TrainerStats,
+    TrainerStatus,
 };
 use crate::worker::{thousands, WorkerState, WorkerStatus};
 use askama::Template;
@@ -46,6 +47,10 @@ pub fn router() -> Router<AppState> {
             post(set_trainer_status),
         )
         .route("/admin/experiments/{id}/trainers.csv", get(trainers_csv))
+        .route(
+            "/admin/experiments/{id}/status-changes.csv",
+            get(status_changes_csv),
+        )
         .route(
             "/admin/experiments/{id}/export.jsonl",
             download_of(ExportRecords::Labels, ExportFormat::Jsonl),
@@ -1156,13 +1161,52 @@ async fn set_trainer_status(
     let trainer = TrainerId(raw_trainer.parse().map_err(|_| not_found())?);
     if !state
         .store
-        .set_trainer_status(trainer, status, reason)
+        .set_trainer_status(&StatusChange {
+            trainer,
+            status,
+            reason,
+            by: ChangedBy::Admin,
+            experiment: Some(id),
+        })
         .await?
     {
         return Err(not_found().into());
     }
     tracing::info!(experiment = %id, trainer = %trainer, status = status.as_str(), "trainer status set from the dashboard");
     Ok(back_to(id))
+}
+
+/// Every pause and resume of the experiment's trainers, oldest first: who, when, by whom,
+/// why and in which experiment (empty: the admin API's, for every experiment).
+async fn status_changes_csv(
+    State(state): State<AppState>,
+    _admin: AdminPage,
+    Path(raw): Path<String>,
+) -> Result<Response, PageError> {
+    use crate::export::csv_field;
+    let id = experiment_id(&raw)?;
+    state.experiment_or_404(id).await?;
+    let changes = state.store.status_changes_in(id).await?;
+    let mut body =
+        String::from("id,trainer_id,status,reason,changed_by,experiment_id,created_at_ms\n");
+    for c in &changes {
+        let _ = writeln!(
+            body,
+            "{},{},{},{},{},{},{}",
+            c.id,
+            c.trainer_id,
+            c.status.as_str(),
+            csv_field(c.reason.as_deref().unwrap_or_default()),
+            c.changed_by.as_str(),
+            c.experiment_id.map(|e| e.to_string()).unwrap_or_default(),
+            c.created_at,
+        );
+    }
+    Ok(download(
+        body,
+        "text/csv; charset=utf-8",
+        format!("experiment-{id}-status-changes.csv"),
+    ))
 }
 
 /// An export as a download streamed a page at a time, the records of `clicker export`
