@@ -203,6 +203,7 @@
       waitingWhy = why;
       if (!clip) {
         if (replaying && why) showNote(why);
+        if (!current && why) el.waiting.textContent = why;
         pollAt = performance.now() + retryMs;
         return;
       }
@@ -637,6 +638,6 @@
   requestAnimationFrame(tick);
   // The first clip has nothing to overlap with: say so if it takes a while.
   sleep(4000).then(() => {
-    if (!current && !closed && !el.error.textContent) el.waiting.textContent = 'Waiting for the agent… (its first clip is being made)';
+    if (!current && !closed && !waitingWhy && !el.error.textContent) el.waiting.textContent = 'Waiting for the agent… (its first clip is being made)';
   });
 })();

@@ -1457,3 +1457,36 @@ async fn a_segment_says_which_episode_and_step_it_starts_at() {
         "{body}"
     );
 }
+
+#[tokio::test]
+async fn a_path_that_is_not_utf8_and_a_401_answer_as_every_error_does() {
+    let app = TestApp::spawn().await;
+    for path in [
+        "/api/v1/experiments/%FF",
+        "/api/v1/tasks/%FF/truth",
+        "/api/v1/experiments/%C3/labels",
+    ] {
+        let response = app.get(path, Some(ADMIN_TOKEN)).await;
+        let status = response.status();
+        assert!(status.is_client_error(), "{path}: {status}");
+        assert_eq!(
+            response.headers()["content-type"],
+            "application/json",
+            "{path}"
+        );
+        let body: Value = response.json().await.unwrap();
+        assert!(body["error"]["code"].is_string(), "{path}: {body}");
+        assert!(
+            body["error"]["message"]
+                .as_str()
+                .is_some_and(|m| m.contains("UTF-8")),
+            "{path}: {body}"
+        );
+    }
+    let unknown = app.get("/api/v1/me", Some("an-unknown-token")).await;
+    assert_eq!(unknown.status(), StatusCode::UNAUTHORIZED);
+    assert_eq!(
+        unknown.headers()["www-authenticate"],
+        "Bearer realm=\"clicker\""
+    );
+}

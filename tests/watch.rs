@@ -541,6 +541,14 @@ async fn an_experiment_of_pairs_refuses_clips_and_presses_with_a_clear_409() {
         message.contains("pairs") && message.contains("/api/v1/tasks/next"),
         "{message}"
     );
+    // For good (feedback is fixed): code `closed`, which tells a client to stop asking.
+    let body: Value = app
+        .get("/api/v1/watch/next?experiment=1", Some(&token))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(body["error"]["code"], "closed", "{body}");
     let (clip, _) = app.seed_watch_clip(ExperimentId(1), 1, 10.0).await;
     let (status, message) = refused(
         post_presses(
@@ -587,9 +595,12 @@ async fn a_paused_experiment_hands_out_no_clips_and_a_paused_trainer_may_not_pre
     );
 
     app.app.state.pause_experiment(experiment).await.unwrap();
-    let (status, message) = refused(app.get(&next, Some(&token)).await).await;
-    assert_eq!(status, StatusCode::CONFLICT);
-    assert!(message.contains("paused"), "{message}");
+    // As tasks/next answers a pause: nothing now, why, and when to ask again.
+    let waiting = app.get(&next, Some(&token)).await;
+    assert_eq!(waiting.status(), StatusCode::NO_CONTENT);
+    assert_eq!(waiting.headers()["retry-after"], "5");
+    let why = waiting.headers()["x-clicker-waiting"].to_str().unwrap();
+    assert!(why.contains("is paused by its researcher"), "{why}");
     app.app.state.resume_experiment(experiment).await.unwrap();
     assert_eq!(app.get(&next, Some(&token)).await.status(), StatusCode::OK);
 

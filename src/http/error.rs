@@ -157,6 +157,13 @@ impl IntoResponse for AppError {
                     .headers_mut()
                     .insert(header::RETRY_AFTER, HeaderValue::from_static("2"));
             }
+            // RFC 9110 §11.6.1: a 401 names the scheme to authenticate with.
+            AppError::Unauthorized(_) => {
+                response.headers_mut().insert(
+                    header::WWW_AUTHENTICATE,
+                    HeaderValue::from_static("Bearer realm=\"clicker\""),
+                );
+            }
             _ => {}
         }
         response
@@ -182,6 +189,46 @@ pub async fn json_payload_too_large(
         .into_response();
     }
     response
+}
+
+/// Middleware of the API's routes: a refusal made by an extractor before any handler ran
+/// (axum's plain-text 400 for a path that is not UTF-8, say) becomes the JSON error body
+/// every other answer has, so a client can parse every error the same way.
+pub async fn json_rejections(request: Request, next: Next) -> Response {
+    let response = next.run(request).await;
+    let status = response.status();
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
+    if !status.is_client_error() || is_json {
+        return response;
+    }
+    // Rejection texts are a line or two; anything longer is not a rejection.
+    let text = match axum::body::to_bytes(response.into_body(), 4096).await {
+        Ok(bytes) => String::from_utf8_lossy(&bytes).trim().to_string(),
+        Err(_) => String::new(),
+    };
+    let text = if text.is_empty() {
+        status
+            .canonical_reason()
+            .unwrap_or("refused")
+            .to_lowercase()
+    } else {
+        text
+    };
+    let error = match status {
+        StatusCode::UNPROCESSABLE_ENTITY => AppError::Unprocessable(text),
+        StatusCode::NOT_FOUND => AppError::NotFound(text),
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => AppError::UnsupportedMediaType(text),
+        StatusCode::PAYLOAD_TOO_LARGE => AppError::PayloadTooLarge(text),
+        StatusCode::UNAUTHORIZED => AppError::Unauthorized(text),
+        StatusCode::FORBIDDEN => AppError::Forbidden(text),
+        _ => AppError::BadRequest(text),
+    };
+    let mut refused = error.into_response();
+    *refused.status_mut() = status;
+    refused
 }
 
 /// A refusal (4xx, 5xx) of a request that came with a body says `Connection: close`. The

@@ -55,6 +55,8 @@ pub fn router(state: AppState) -> Router {
     let max_upload = state.config.max_upload_bytes;
     let (api, _) = openapi::general_router().split_for_parts();
     let (uploads, _) = external::router().split_for_parts();
+    let api = api.layer(axum::middleware::from_fn(error::json_rejections));
+    let uploads = uploads.layer(axum::middleware::from_fn(error::json_rejections));
     let http_metrics = Arc::new(HttpMetrics::default());
     let rate_limiter = Arc::new(RateLimiter::new(&state.config));
     Router::new()

@@ -66,7 +66,8 @@ pub fn check_takes_presses(row: &ExperimentRow, config: &ExperimentConfig) -> Re
     if config.feedback.wants_presses() {
         return Ok(());
     }
-    Err(AppError::Conflict(format!(
+    // For good (feedback is fixed at creation): `closed`, so a client stops asking.
+    Err(AppError::Closed(format!(
         "experiment {} asks for comparisons of pairs (feedback \"{}\"), not good / bad presses; \
          ask /api/v1/tasks/next for its tasks",
         row.id,
@@ -236,12 +237,12 @@ const CLIENT_CLIPS_AWAITED: &str = "No new clip yet: this study's clips come fro
     security(("bearer" = [])),
     responses(
         (status = 200, description = "A clip to watch, with the words the caller may press", body = WatchClipJson),
-        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code. With x-clicker-waiting: why none is ready (an external experiment's clips come as its client uploads them)"),
+        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code. With x-clicker-waiting: why none is ready (the experiment is paused by its researcher, or an external experiment's clips come as its client uploads them)"),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "The experiment does not take presses, is paused (code conflict), or is finished or failed or has all the presses it asks for (code closed)", body = ErrorBody),
+        (status = 409, description = "Code closed, for good: the experiment does not take presses, is finished or failed, or has all the presses it asks for", body = ErrorBody),
     ))]
 async fn next_clip(
     State(state): State<AppState>,
@@ -272,11 +273,23 @@ async fn next_clip(
     }
     match row.status {
         ExperimentStatus::Running => {}
+        // As `tasks/next` answers a pause: nothing now, and why.
         ExperimentStatus::Paused => {
-            return Err(AppError::Conflict(format!(
-                "experiment {} is paused, so no clips are handed out; try again when it runs",
-                row.id
-            )))
+            return Ok((
+                StatusCode::NO_CONTENT,
+                [
+                    (header::RETRY_AFTER, "5".to_string()),
+                    (
+                        header::HeaderName::from_static("x-clicker-waiting"),
+                        format!(
+                            "experiment {} is paused by its researcher; clips come again when \
+                             it resumes",
+                            row.id
+                        ),
+                    ),
+                ],
+            )
+                .into_response())
         }
         ExperimentStatus::Finished | ExperimentStatus::Failed => {
             return Err(AppError::Closed(format!(
