@@ -1459,7 +1459,7 @@ async fn a_segment_says_which_episode_and_step_it_starts_at() {
 }
 
 #[tokio::test]
-async fn a_path_that_is_not_utf8_and_a_401_answer_as_every_error_does() {
+async fn a_path_that_is_not_utf8_a_query_id_that_is_no_id_and_a_401_answer_as_every_error_does() {
     let app = TestApp::spawn().await;
     for path in [
         "/api/v1/experiments/%FF",
@@ -1480,6 +1480,22 @@ async fn a_path_that_is_not_utf8_and_a_401_answer_as_every_error_does() {
             body["error"]["message"]
                 .as_str()
                 .is_some_and(|m| m.contains("UTF-8")),
+            "{path}: {body}"
+        );
+    }
+    // A query's id that is no id is a malformed request, as any bad query value is.
+    for path in [
+        "/api/v1/tasks/next?experiment=abc",
+        "/api/v1/watch/next?experiment=0",
+    ] {
+        let trainer = app.new_trainer("q").await;
+        let response = app.get(path, Some(&trainer)).await;
+        assert_eq!(response.status(), StatusCode::BAD_REQUEST, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert!(
+            body["error"]["message"]
+                .as_str()
+                .is_some_and(|m| m.contains("experiment must be a positive id")),
             "{path}: {body}"
         );
     }

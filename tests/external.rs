@@ -287,6 +287,21 @@ async fn bad_uploads_get_clear_4xx_and_store_nothing() {
         assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{meta}");
         assert!(message.contains(says), "{meta}: {message}");
     }
+    // A meta that is not JSON at all is malformed (400), as a JSON body's syntax is.
+    let (content_type, body) = common::multipart(&gif(4, 16), Some(&json!({"MARK": 1})));
+    let text = String::from_utf8_lossy(&body).replace(r#"{"MARK":1}"#, "{not json");
+    let raw = app
+        .http
+        .post(format!("{}/api/v1/experiments/{id}/segments", app.url))
+        .bearer_auth(ADMIN_TOKEN)
+        .header("content-type", content_type)
+        .body(text.into_bytes())
+        .send()
+        .await
+        .unwrap();
+    let (status, message) = error(raw).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(message.contains("meta is not valid JSON"), "{message}");
 
     let (status, message) = error(
         upload(

@@ -360,7 +360,7 @@ async fn every_bad_batch_is_refused_with_a_message_and_writes_nothing() {
         (
             "unknown word",
             json!({"presses": [press("x", 0, "meh")]}),
-            StatusCode::BAD_REQUEST,
+            StatusCode::UNPROCESSABLE_ENTITY,
             "\"meh\"",
         ),
         (
@@ -473,7 +473,7 @@ async fn every_bad_batch_is_refused_with_a_message_and_writes_nothing() {
         .await,
     )
     .await;
-    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
     assert!(
         message.contains("\"good\"") && message.contains("\"bad\""),
         "lists the allowed words: {message}"

@@ -37,6 +37,15 @@ pub(super) fn parse_id(raw: &str, what: &str) -> Result<i64, AppError> {
         .ok_or_else(|| AppError::NotFound(format!("no {what} with id {raw:?}")))
 }
 
+/// Parses an id given in a query string: garbage there is a malformed request (400), as
+/// any other bad query value is, while a well-formed id of nothing is the handler's 404.
+pub(super) fn parse_query_id(raw: &str, what: &str) -> Result<i64, AppError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|id| *id > 0)
+        .ok_or_else(|| AppError::BadRequest(format!("{what} must be a positive id; got {raw:?}")))
+}
+
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Health {
     /// Always "ok": a failing database answers 500 instead.
@@ -74,10 +83,31 @@ pub struct ClipJson {
     pub gif_url: Option<String>,
     #[schema(value_type = i64)]
     pub segment_id: SegmentId,
-    /// The filmstrip's layout: frames, fps, width, height, columns, rows.
+    /// The filmstrip's layout (the clip's meta as stored, of the shape `ClipLayout`).
     #[serde(flatten)]
-    #[schema(value_type = Object)]
+    #[schema(value_type = ClipLayout)]
     pub meta: Value,
+}
+
+/// How a player shows a clip: frame `i` is the tile at column `i % columns`, row
+/// `i / columns` of the filmstrip, each `width × height` px (a video plays as it is).
+/// Documents the fields `ClipJson` carries; the clip's meta is served as stored.
+#[derive(Debug, ToSchema)]
+#[allow(dead_code)]
+pub struct ClipLayout {
+    frames: u32,
+    /// Frames per second: real time at the env's rate.
+    fps: f32,
+    /// Env steps between frames: frame `i` shows step `i · steps_per_frame` of the segment
+    /// (1 for a client's upload).
+    steps_per_frame: u32,
+    width: u32,
+    height: u32,
+    columns: u32,
+    rows: u32,
+    /// A client's upload only: the player file's kind (`png`, `mp4` or `webm`).
+    #[schema(example = "png")]
+    format: Option<String>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -165,7 +195,7 @@ async fn next_task(
 ) -> Result<Response, AppError> {
     let Query(query) = query.map_err(|e| AppError::BadRequest(e.body_text()))?;
     let experiment = match query.experiment.as_deref() {
-        Some(raw) => Some(ExperimentId(parse_id(raw, "experiment")?)),
+        Some(raw) => Some(ExperimentId(parse_query_id(raw, "experiment")?)),
         None => None,
     };
     let exclude = parse_exclude(query.exclude.as_deref())?;

@@ -128,8 +128,14 @@ async fn read_upload(mut multipart: Multipart) -> Result<(Vec<u8>, SegmentMeta),
             "clip" if clip.is_none() => clip = Some(field.bytes().await.map_err(bad)?.to_vec()),
             "meta" if meta.is_none() => {
                 let text = field.bytes().await.map_err(bad)?;
-                let parsed: SegmentMeta = serde_json::from_slice(&text)
-                    .map_err(|e| AppError::Unprocessable(format!("meta: {e}")))?;
+                // As a JSON body's: bad syntax is malformed (400), a bad field 422.
+                let parsed: SegmentMeta = serde_json::from_slice(&text).map_err(|e| {
+                    if e.is_data() {
+                        AppError::Unprocessable(format!("meta: {e}"))
+                    } else {
+                        AppError::BadRequest(format!("meta is not valid JSON: {e}"))
+                    }
+                })?;
                 meta = Some(parsed);
             }
             "clip" | "meta" => {

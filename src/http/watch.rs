@@ -251,7 +251,7 @@ async fn next_clip(
 ) -> Result<Response, AppError> {
     let Query(query) = query.map_err(|e| AppError::BadRequest(e.body_text()))?;
     let asked = match query.experiment.as_deref() {
-        Some(raw) => Some(ExperimentId(parse_id(raw, "experiment")?)),
+        Some(raw) => Some(ExperimentId(super::api::parse_query_id(raw, "experiment")?)),
         None => None,
     };
     let exclude = parse_exclude(query.exclude.as_deref())?;
@@ -442,7 +442,7 @@ fn presses_from(
                 .iter()
                 .map(|w| format!("{:?}", w.word))
                 .collect();
-            return Err(AppError::BadRequest(format!(
+            return Err(AppError::Unprocessable(format!(
                 "presses[{i}].word {:?} is not in this experiment's vocabulary; use one of {}",
                 p.word,
                 allowed.join(", ")
@@ -512,13 +512,13 @@ async fn check_after_clips(
     security(("bearer" = [])),
     responses(
         (status = 200, description = "Stored (or stored before)", body = PressReceipt),
-        (status = 400, description = "Malformed JSON, a word not in the vocabulary, an id twice in the batch, or more than 500 presses", body = ErrorBody),
+        (status = 400, description = "Malformed JSON, an id twice in the batch, or more than 500 presses", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
         (status = 404, description = "No such clip", body = ErrorBody),
         (status = 409, description = "The clip's experiment does not take presses", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
-        (status = 422, description = "A field out of range (frame, display_fps, id, frames_watched) or an after_clip of another experiment", body = ErrorBody),
+        (status = 422, description = "A field out of range (frame, display_fps, id, frames_watched), a word not in the experiment's vocabulary, or an after_clip of another experiment", body = ErrorBody),
     ))]
 async fn submit_presses(
     State(state): State<AppState>,
