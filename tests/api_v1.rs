@@ -77,7 +77,12 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
         "{}",
         doc["openapi"]
     );
-    assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
+    for scheme in ["admin", "client", "trainer", "session"] {
+        assert!(
+            doc["components"]["securitySchemes"][scheme].is_object(),
+            "{scheme}"
+        );
+    }
     assert!(doc["components"]["schemas"]["ErrorBody"].is_object());
 
     let ops = operations(&doc);
@@ -190,7 +195,7 @@ async fn a_trainer_token_gets_403_on_every_admin_route() {
     let doc = document(&app).await;
     let (admin_ops, other_ops): (Vec<_>, Vec<_>) = operations(&doc)
         .into_iter()
-        .partition(|(_, _, tags)| tags.iter().any(|t| t == "admin"));
+        .partition(|(_, _, tags)| tags.iter().any(|t| t == "admin" || t == "client"));
     // The tag is what this test goes by, so it must be right the other way too.
     for (method, template, tags) in &other_ops {
         let path = concrete(template);
@@ -198,7 +203,7 @@ async fn a_trainer_token_gets_403_on_every_admin_route() {
         assert_ne!(
             response.status(),
             StatusCode::FORBIDDEN,
-            "{method} {path} refuses trainers but is not tagged admin"
+            "{method} {path} refuses trainers but is not tagged admin or client"
         );
         // Trainer routes act as someone: a stranger without a token is told to sign in.
         if tags.iter().any(|t| t == "trainer") {
@@ -1505,4 +1510,79 @@ async fn a_path_that_is_not_utf8_a_query_id_that_is_no_id_and_a_401_answer_as_ev
         unknown.headers()["www-authenticate"],
         "Bearer realm=\"clicker\""
     );
+}
+
+#[tokio::test]
+async fn the_document_says_who_may_call_each_route_and_a_client_token_finds_it_so() {
+    let app = TestApp::spawn().await;
+    let doc = document(&app).await;
+    let created: Value = app
+        .post_json(
+            "/api/v1/experiments/1/client-tokens",
+            Some(ADMIN_TOKEN),
+            &json!({"note": "robot"}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let client = created["token"]
+        .as_str()
+        .expect("a client token")
+        .to_string();
+    let mut client_ops = 0;
+    for (method, template, tags) in operations(&doc) {
+        let op = &doc["paths"][&template][method.as_str().to_lowercase()];
+        let schemes: Vec<String> = op["security"]
+            .as_array()
+            .expect("every operation says who may call it")
+            .iter()
+            .flat_map(|r| r.as_object().unwrap().keys().cloned().collect::<Vec<_>>())
+            .collect();
+        // The layers' answers are documented on every operation.
+        assert!(
+            op["responses"]["429"].is_object(),
+            "{method} {template}: no 429"
+        );
+        if !schemes.is_empty() && !tags.iter().any(|t| t == "public") {
+            assert!(
+                op["responses"]["401"].is_object(),
+                "{method} {template}: no 401"
+            );
+        }
+        if method != Method::GET {
+            assert!(
+                op["responses"]["503"].is_object(),
+                "{method} {template}: no 503"
+            );
+        }
+        let path = concrete(&template);
+        let response = app
+            .http
+            .request(method.clone(), format!("{}{path}", app.url))
+            .bearer_auth(&client)
+            .json(&json!({}))
+            .send()
+            .await
+            .unwrap();
+        let status = response.status();
+        let body: Value = response.json().await.unwrap_or(Value::Null);
+        let refused_as_client = status == StatusCode::FORBIDDEN
+            && body["error"]["message"]
+                .as_str()
+                .is_some_and(|m| m.contains("client token reaches only"));
+        if schemes.contains(&"client".to_string()) {
+            client_ops += 1;
+            assert!(
+                !refused_as_client,
+                "{method} {path} lists the client token but refuses it: {body}"
+            );
+        } else if !schemes.is_empty() {
+            assert!(
+                refused_as_client,
+                "{method} {path} does not list the client token but took it: {status} {body}"
+            );
+        }
+    }
+    assert!(client_ops >= 7, "only {client_ops} client operations");
 }

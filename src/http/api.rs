@@ -179,7 +179,6 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
 /// nothing ever will be (the experiment finished or has all its labels).
 #[utoipa::path(get, path = "/api/v1/tasks/next", tag = "trainer",
     params(NextQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "A task, leased to the caller", body = TaskJson),
         (status = 204, description = "Nothing to label right now; while the experiment (with none named: every open one) is paused, the header x-clicker-waiting says so"),
@@ -272,7 +271,6 @@ const MAX_RESPONSE_MS: i64 = 3_600_000;
         ("Idempotency-Key" = Option<String>, Header, description = "1-128 characters; a retry with the same key is answered with the first label"),
     ),
     request_body = LabelBody,
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Stored", body = LabelReceipt),
         (status = 200, description = "A replay of an earlier request with the same Idempotency-Key", body = LabelReceipt),
@@ -413,7 +411,6 @@ struct TaskTruthJson {
 /// The hidden true returns of a task's two segments (admin only).
 #[utoipa::path(get, path = "/api/v1/tasks/{id}/truth", tag = "admin",
     params(("id" = i64, Path, description = "Task id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The true returns", body = TaskTruthJson),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -468,7 +465,6 @@ struct SegmentJson {
 /// A stored segment with its hidden true return and rewards, observations and actions (admin only).
 #[utoipa::path(get, path = "/api/v1/segments/{id}", tag = "admin",
     params(("id" = i64, Path, description = "Segment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The segment", body = SegmentJson),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -631,7 +627,6 @@ pub struct ExperimentList {
 
 /// All experiments; the admin also sees their hidden true returns and configs.
 #[utoipa::path(get, path = "/api/v1/experiments", tag = "public",
-    security((), ("bearer" = [])),
     responses(
         (status = 200, description = "All experiments, oldest first", body = ExperimentList),
         (status = 401, description = "An unknown token", body = ErrorBody),
@@ -653,7 +648,6 @@ async fn list_experiments(
 /// returns, config and worker.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}", tag = "public",
     params(("id" = i64, Path, description = "Experiment id")),
-    security((), ("bearer" = [])),
     responses(
         (status = 200, description = "The experiment", body = ExperimentJson),
         (status = 401, description = "An unknown token", body = ErrorBody),
@@ -690,7 +684,6 @@ struct NewTrainerJson {
 /// Makes a trainer identity for a client program (e.g. a simulated teacher); returns its token.
 #[utoipa::path(post, path = "/api/v1/trainers", tag = "admin",
     request_body = NewTrainerBody,
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Created", body = NewTrainerJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -737,7 +730,6 @@ struct MeJson {
 
 /// Who the caller is and how many labels they have given.
 #[utoipa::path(get, path = "/api/v1/me", tag = "trainer",
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The caller", body = MeJson),
         (status = 401, description = "No or an unknown token", body = ErrorBody),

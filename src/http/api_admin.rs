@@ -58,7 +58,6 @@ struct CreateExperimentBody {
 /// Creates an experiment and starts its worker.
 #[utoipa::path(post, path = "/api/v1/experiments", tag = "admin",
     request_body = CreateExperimentBody,
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Created (admin view)", body = ExperimentJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -115,7 +114,6 @@ struct SettingsChangeBody {
 #[utoipa::path(patch, path = "/api/v1/experiments/{id}", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
     request_body = SettingsChangeBody,
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Changed (admin view); the next request sees it", body = ExperimentJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -140,7 +138,6 @@ async fn change_settings(
 /// Pauses a running experiment: no more tasks are handed out, its worker checkpoints and stops.
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/pause", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Paused (or already paused)", body = ExperimentJson),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -161,7 +158,6 @@ async fn pause_experiment(
 /// Resumes a paused (or failed) experiment from its last checkpoint.
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/resume", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Running", body = ExperimentJson),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -269,9 +265,8 @@ struct LabelPage {
 /// An experiment's labels, oldest first, paged by label id. Ids only grow (SQLite has one
 /// writer, so a label is committed before any label with a higher id), so paging by
 /// `after` never skips or repeats a label while others are being written.
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/labels", tag = "admin",
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/labels", tag = "client",
     params(("id" = i64, Path, description = "Experiment id"), LabelsQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "One page of labels", body = LabelPage),
         (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
@@ -347,7 +342,6 @@ const MAX_METRIC_POINTS: i64 = 10_000;
 /// One time series of an experiment (training curves, reward-model accuracy, …).
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/metrics", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id"), MetricQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The series' points", body = MetricSeriesJson),
         (status = 400, description = "No name (the message lists the experiment's series), a malformed name, or a limit out of range", body = ErrorBody),
@@ -477,7 +471,6 @@ fn origin(headers: &HeaderMap) -> Result<String, AppError> {
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/invites", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
     request_body = CreateInviteBody,
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Created", body = CreatedInviteJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -517,7 +510,6 @@ struct InviteList {
 /// An experiment's invite links, oldest first.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/invites", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The invites", body = InviteList),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -546,7 +538,6 @@ struct RevokedJson {
 /// Revokes an invite: its link admits nobody new (enrolled trainers stay).
 #[utoipa::path(post, path = "/api/v1/invites/{id}/revoke", tag = "admin",
     params(("id" = i64, Path, description = "Invite id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Revoked (or already revoked)", body = RevokedJson),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -590,7 +581,6 @@ struct TrainerList {
 
 /// All trainers (not the admin), oldest first, with their standing and label counts.
 #[utoipa::path(get, path = "/api/v1/trainers", tag = "admin",
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The trainers", body = TrainerList),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -687,7 +677,6 @@ const DEFAULT_TRAINERS_PAGE: usize = 1000;
 /// dashboard's `trainers.csv` has them all at one moment).
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/trainers", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id"), TrainersQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "A page of the trainers", body = ExperimentTrainers),
         (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
@@ -775,7 +764,6 @@ struct LatestClips {
 /// The newest clips of the experiment's latest policies, with their true returns.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/clips", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id"), ClipsQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Newest first", body = LatestClips),
         (status = 400, description = "A bad limit", body = ErrorBody),
@@ -891,7 +879,6 @@ async fn set_status(
 #[utoipa::path(post, path = "/api/v1/trainers/{id}/pause", tag = "admin",
     params(("id" = i64, Path, description = "Trainer id")),
     request_body(content = StatusBody, description = "Optional"),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Paused", body = TrainerStatusJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -914,7 +901,6 @@ async fn pause_trainer(
 #[utoipa::path(post, path = "/api/v1/trainers/{id}/resume", tag = "admin",
     params(("id" = i64, Path, description = "Trainer id")),
     request_body(content = StatusBody, description = "Optional"),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Active", body = TrainerStatusJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -960,7 +946,6 @@ struct StatusChanges {
 /// study's exclusions (the trainer's `status_reason` is only the latest).
 #[utoipa::path(get, path = "/api/v1/trainers/{id}/status-changes", tag = "admin",
     params(("id" = i64, Path, description = "Trainer id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The trainer's status changes, oldest first", body = StatusChanges),
         (status = 400, description = "A malformed id", body = ErrorBody),

@@ -72,7 +72,6 @@ fn experiment_id(raw: &str) -> Result<ExperimentId, AppError> {
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/client-tokens", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
     request_body = CreateClientToken,
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Made; the token is in this answer only", body = CreatedClientToken),
         (status = 403, description = "Not the admin token", body = ErrorBody),
@@ -97,7 +96,6 @@ async fn create_client_token(
 /// The experiment's client tokens, oldest first, without their secrets.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/client-tokens", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The tokens", body = ClientTokenList),
         (status = 403, description = "Not the admin token", body = ErrorBody),
@@ -119,7 +117,6 @@ async fn list_client_tokens(
 /// Revokes a client token: it is refused (401) from its next request on.
 #[utoipa::path(post, path = "/api/v1/client-tokens/{id}/revoke", tag = "admin",
     params(("id" = i64, Path, description = "Client token id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Revoked (again: unchanged)", body = ClientTokenJson),
         (status = 403, description = "Not the admin token", body = ErrorBody),

@@ -419,7 +419,6 @@ struct Skipped {
 
 #[utoipa::path(post, path = "/api/v1/tasks/{id}/skip", tag = "trainer",
     params(("id" = i64, Path, description = "Task id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The lease is given back; the task comes back to the caller only after every other one", body = Skipped),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -459,10 +458,9 @@ struct GoldMarked {
     gold_answer: Option<String>,
 }
 
-#[utoipa::path(post, path = "/api/v1/tasks/{id}/gold", tag = "admin",
+#[utoipa::path(post, path = "/api/v1/tasks/{id}/gold", tag = "client",
     params(("id" = i64, Path, description = "Task id")),
     request_body = GoldBody,
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The task is gold (shown to every trainer once) or plain again", body = GoldMarked),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),
@@ -521,9 +519,8 @@ struct Withdrawn {
 /// Withdraws a queued pair: trainers are no longer handed it (e.g. a client's pair made
 /// stale by a newer policy). Labels it has are kept, and a trainer who holds it may still
 /// answer. Withdrawing it again changes nothing.
-#[utoipa::path(post, path = "/api/v1/tasks/{id}/withdraw", tag = "admin",
+#[utoipa::path(post, path = "/api/v1/tasks/{id}/withdraw", tag = "client",
     params(("id" = i64, Path, description = "Task id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "No trainer is handed it any more", body = Withdrawn),
         (status = 403, description = "Neither the admin token nor a client token of this experiment", body = ErrorBody),

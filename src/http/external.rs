@@ -416,10 +416,9 @@ async fn refuse_pairs_unwanted(
     Ok(())
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/segments", tag = "admin",
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/segments", tag = "client",
     params(("id" = i64, Path, description = "An experiment created with env \"external\"")),
     request_body(content = SegmentUpload, content_type = "multipart/form-data"),
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Stored; pairs queued by the experiment's pairing rule or `pair_with`", body = UploadedSegment),
         (status = 200, description = "A retry of an upload stored before (the same `client_ref`, clip and steps): what was stored", body = UploadedSegment),
@@ -543,10 +542,9 @@ pub struct UploadedWatchClip {
 /// A clip of the client's agent acting, for trainers to judge on /watch with the
 /// experiment's words (good / bad, or its graded vocabulary). Each press comes back through
 /// `GET /api/v1/experiments/{id}/presses` with this clip's id and the frame it was given on.
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/watch-clips", tag = "admin",
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/watch-clips", tag = "client",
     params(("id" = i64, Path, description = "An experiment created with env \"external\" and feedback \"evaluative\" or \"both\"")),
     request_body(content = SegmentUpload, content_type = "multipart/form-data"),
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "Stored; handed to trainers on /watch, newest first", body = UploadedWatchClip),
         (status = 200, description = "A retry of an upload stored before (the same `client_ref`, clip and steps): what was stored", body = UploadedWatchClip),
@@ -652,10 +650,9 @@ pub struct QueuedPair {
     created: bool,
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/pairs", tag = "admin",
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/pairs", tag = "client",
     params(("id" = i64, Path, description = "An experiment created with env \"external\"")),
     request_body = PairRequest,
-    security(("bearer" = [])),
     responses(
         (status = 201, description = "The pair is queued for trainers", body = QueuedPair),
         (status = 200, description = "The pair was queued before (in either order): its task, with the priority given, reopened if it was withdrawn", body = QueuedPair),

@@ -96,7 +96,6 @@ fn attachment(experiment: &ExperimentRow, model: ModelRow, which: Which) -> Resp
 /// The latest reward model (the r̂ ensemble) as safetensors.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/reward-model", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "safetensors bytes", content_type = "application/octet-stream", body = Vec<u8>),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -115,7 +114,6 @@ async fn reward_model(
 /// The latest policy (actor, critic and observation/return normalisation) as safetensors.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/policy", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "safetensors bytes", content_type = "application/octet-stream", body = Vec<u8>),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -315,7 +313,6 @@ fn describe(
 /// What the latest reward model takes and holds: inputs, normalisation, ensemble size, tensors.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/reward-model.json", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The description", body = ModelDescription),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
@@ -334,7 +331,6 @@ async fn reward_model_json(
 /// What the latest policy takes and holds: observation size, action space, normalisation, tensors.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/policy.json", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "The description", body = ModelDescription),
         (status = 401, description = "No or an unknown token", body = ErrorBody),

@@ -7,9 +7,9 @@ use axum::http::{Method, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Serialize;
-use serde_json::json;
+use serde_json::{json, Value};
 use std::sync::OnceLock;
-use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -23,8 +23,10 @@ pub struct ErrorBody {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// Machine-readable: bad_request, invalid_field, unauthorized, forbidden, not_found,
-    /// no_route, method_not_allowed, conflict, payload_too_large, unsupported_media_type,
-    /// rate_limited (with a Retry-After header), internal.
+    /// no_route, method_not_allowed, conflict, closed (nothing more of this kind will come:
+    /// stop asking), already_labelled, payload_too_large, unsupported_media_type,
+    /// rate_limited (with a Retry-After header), database_busy (503, Retry-After),
+    /// storage_full (507), internal.
     #[schema(example = "not_found")]
     pub code: String,
     /// For people: names what was wrong.
@@ -32,22 +34,42 @@ pub struct ErrorDetail {
     pub message: String,
 }
 
-/// Adds the bearer-token scheme that the operations' `security(("bearer" = []))` name.
-struct BearerScheme;
+/// The ways to call: three kinds of bearer token and the pages' session cookie. Each
+/// operation's `security` is set from its tag (see [`complete`]).
+struct SecuritySchemes;
 
-impl Modify for BearerScheme {
+impl Modify for SecuritySchemes {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme(
-            "bearer",
+        let bearer = |description: &str| {
             SecurityScheme::Http(
                 HttpBuilder::new()
                     .scheme(HttpAuthScheme::Bearer)
-                    .description(Some(
-                        "A trainer's token (POST /api/v1/trainers) or the admin token",
-                    ))
+                    .description(Some(description))
                     .build(),
+            )
+        };
+        components.add_security_scheme(
+            "admin",
+            bearer("The admin token (`clicker serve --admin-token`, or the one it printed)"),
+        );
+        components.add_security_scheme(
+            "client",
+            bearer(
+                "A client token of one experiment (POST /api/v1/experiments/{id}/client-tokens): \
+                 that experiment's client routes only",
             ),
+        );
+        components.add_security_scheme(
+            "trainer",
+            bearer("A trainer's token (POST /api/v1/trainers)"),
+        );
+        components.add_security_scheme(
+            "session",
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::with_description(
+                super::auth::SESSION_COOKIE,
+                "The labelling pages' trainer session (set by /join, Prolific and MTurk links)",
+            ))),
         );
     }
 }
@@ -60,12 +82,13 @@ impl Modify for BearerScheme {
         description = "Train reinforcement-learning agents from crowdsourced human feedback. \
                        Errors are {\"error\": {\"code\", \"message\"}} with the right status."
     ),
-    modifiers(&BearerScheme),
+    modifiers(&SecuritySchemes),
     components(schemas(ErrorBody, ErrorDetail)),
     tags(
-        (name = "trainer", description = "Labelling: any trainer's token"),
-        (name = "public", description = "No token needed; the admin token shows more"),
-        (name = "admin", description = "The admin token only; trainers get 403"),
+        (name = "trainer", description = "Labelling: a trainer's token or session; a client token gets 403"),
+        (name = "public", description = "No token needed; the admin token, or a client token on its own experiment, shows more"),
+        (name = "admin", description = "The admin token only; a trainer's or a client token gets 403"),
+        (name = "client", description = "The admin token, or a client token of the experiment the route acts on (403 on any other)"),
         (name = "operations", description = "Health, metrics and this document"),
     )
 )]
@@ -90,15 +113,98 @@ pub fn general_router() -> OpenApiRouter<AppState> {
 }
 
 /// The document, built once.
-pub fn document() -> &'static utoipa::openapi::OpenApi {
-    static DOC: OnceLock<utoipa::openapi::OpenApi> = OnceLock::new();
-    DOC.get_or_init(|| api_router().into_openapi())
+pub fn document() -> &'static Value {
+    static DOC: OnceLock<Value> = OnceLock::new();
+    DOC.get_or_init(|| {
+        let mut doc = serde_json::to_value(api_router().into_openapi())
+            .unwrap_or_else(|e| json!({"error": format!("the document did not build: {e}")}));
+        complete(&mut doc);
+        doc
+    })
+}
+
+/// What every operation shares, added where its annotation does not say it: who may call
+/// it (by its tag), and the answers of the layers around every handler — rate limits,
+/// tokens, body limits and content types, and a database that is locked or full.
+fn complete(doc: &mut Value) {
+    let error_body =
+        json!({"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}});
+    let retry_after = json!({"Retry-After": {
+        "description": "Seconds to wait before asking again",
+        "schema": {"type": "integer"},
+    }});
+    let Some(paths) = doc.get_mut("paths").and_then(Value::as_object_mut) else {
+        return;
+    };
+    for item in paths.values_mut() {
+        let Some(item) = item.as_object_mut() else {
+            continue;
+        };
+        for (method, op) in item.iter_mut() {
+            if !matches!(method.as_str(), "get" | "post" | "put" | "patch" | "delete") {
+                continue;
+            }
+            let tag = op["tags"][0].as_str().unwrap_or_default().to_string();
+            let (security, takes_token) = match tag.as_str() {
+                "admin" => (json!([{"admin": []}]), true),
+                "client" => (json!([{"admin": []}, {"client": []}]), true),
+                "trainer" => (json!([{"trainer": []}, {"session": []}]), true),
+                "public" => (json!([{}, {"admin": []}, {"client": []}]), false),
+                _ => (json!([]), false),
+            };
+            op["security"] = security;
+            let writes = method != "get";
+            let has_body = op.get("requestBody").is_some();
+            let Some(responses) = op.get_mut("responses").and_then(Value::as_object_mut) else {
+                continue;
+            };
+            let mut add = |status: &str, description: &str, headers: Option<&Value>| {
+                let response = responses.entry(status).or_insert_with(
+                    || json!({"description": description, "content": error_body.clone()}),
+                );
+                if let (Some(headers), Some(r)) = (headers, response.as_object_mut()) {
+                    r.entry("headers").or_insert_with(|| headers.clone());
+                }
+            };
+            add(
+                "429",
+                "Too many requests: a rate limit (per token, or per client IP without a valid \
+                 one) is spent",
+                Some(&retry_after),
+            );
+            if takes_token {
+                add("401", "No token or session, or an unknown one", None);
+                add("403", "This caller may not use this route", None);
+            }
+            if has_body {
+                add("400", "A malformed body", None);
+                add("413", "The body is over this route's limit", None);
+                add(
+                    "415",
+                    "The body is not of the content type this route takes",
+                    None,
+                );
+            }
+            if writes {
+                add(
+                    "503",
+                    "The database is locked by another program; nothing was saved",
+                    Some(&retry_after),
+                );
+                add(
+                    "507",
+                    "The server's storage is full; nothing was saved",
+                    None,
+                );
+            }
+        }
+    }
 }
 
 /// This document: every REST v1 route, its parameters, bodies, answers and security.
 #[utoipa::path(get, path = "/api/v1/openapi.json", tag = "operations",
     responses((status = 200, description = "The OpenAPI document", content_type = "application/json")))]
-async fn openapi_json() -> Json<&'static utoipa::openapi::OpenApi> {
+async fn openapi_json() -> Json<&'static Value> {
     Json(document())
 }
 

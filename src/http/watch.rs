@@ -234,7 +234,6 @@ const CLIENT_CLIPS_AWAITED: &str = "No new clip yet: this study's clips come fro
 /// none is ready (the worker makes the next clip as soon as one is being watched).
 #[utoipa::path(get, path = "/api/v1/watch/next", tag = "trainer",
     params(NextClipQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "A clip to watch, with the words the caller may press", body = WatchClipJson),
         (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code. With x-clicker-waiting: why none is ready (the experiment is paused by its researcher, or an external experiment's clips come as its client uploads them)"),
@@ -509,7 +508,6 @@ async fn check_after_clips(
 #[utoipa::path(post, path = "/api/v1/watch/{clip_id}/presses", tag = "trainer",
     params(("clip_id" = i64, Path, description = "Watch clip id")),
     request_body = PressBatchBody,
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "Stored (or stored before)", body = PressReceipt),
         (status = 400, description = "Malformed JSON, an id twice in the batch, or more than 500 presses", body = ErrorBody),
@@ -665,9 +663,8 @@ struct PressPage {
 }
 
 /// An experiment's presses, oldest first, paged by press id like its labels.
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/presses", tag = "admin",
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/presses", tag = "client",
     params(("id" = i64, Path, description = "Experiment id"), PressesQuery),
-    security(("bearer" = [])),
     responses(
         (status = 200, description = "One page of presses", body = PressPage),
         (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
