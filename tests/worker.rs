@@ -1101,3 +1101,42 @@ async fn a_restarted_worker_says_how_far_it_is_in_crediting_the_presses_stored()
         ]
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_study_of_many_labels_rolls_out_a_full_pool_once_and_then_waits_for_labels() {
+    // A quarter of 4,000 labels come first: twice that is more segments than the pool
+    // keeps (400), which once kept the worker rolling out for ever.
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = ExperimentConfig {
+            total_labels: Some(4000),
+            total_timesteps: Some(200_000),
+            ..small_experiment()
+        }
+    })
+    .await;
+    let (ctx, _store, _trainer) = worker_and_oracle(&app).await;
+    let (steps, status, env_steps) = tokio::task::spawn_blocking(move || {
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let mut steps = 0;
+        loop {
+            let outcome = worker.run_once().expect("worker step");
+            steps += 1;
+            if outcome != Outcome::Progressed || steps > 1000 {
+                return (steps, worker.status(outcome), worker.env_steps());
+            }
+        }
+    })
+    .await
+    .unwrap();
+    assert_eq!(status.state, WorkerState::WaitingForLabels, "{status:?}");
+    assert!(
+        status.message.starts_with("waiting for the first labels"),
+        "{status:?}"
+    );
+    assert!(steps < 1000, "never waited");
+    // At most the pool's 400 segments of 50 steps (plus the last iteration's rest).
+    assert!(
+        env_steps <= 400 * 50 + 2048,
+        "{env_steps} env steps rolled out"
+    );
+}

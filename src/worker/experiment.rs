@@ -364,6 +364,11 @@ impl ExperimentWorker {
 
     /// What the worker is doing after its last step, or waiting for: the conditions
     /// [`ExperimentWorker::run_once`] decides by, in words.
+    /// Env steps taken so far, rollouts for the candidate pool included.
+    pub fn env_steps(&self) -> usize {
+        self.learner.env_steps()
+    }
+
     pub fn status(&self, outcome: Outcome) -> WorkerStatus {
         use WorkerState::*;
         let unit = match self.feedback {
@@ -687,13 +692,19 @@ impl ExperimentWorker {
     }
 
     /// Segments of the initial policy to gather before the first pairs are chosen: twice
-    /// the first batch of labels, so that batch has distinct segments to compare.
+    /// the first batch of labels, so that batch has distinct segments to compare — but no
+    /// more than the pool keeps. A study of 802 labels or more asked for more than that
+    /// (a quarter of the labels come first), so the pool never filled: the worker rolled
+    /// out for ever and spent PPO's budget without training.
     fn pool_needed(&self) -> usize {
         let first_batch = match self.config.total_labels {
             Some(_) => self.schedule.labels_wanted(0),
             None => self.first_fit_labels(),
         };
-        (2 * first_batch).max(2 * self.config.queue_ahead).max(16)
+        (2 * first_batch)
+            .max(2 * self.config.queue_ahead)
+            .max(16)
+            .min(self.learner.config().pool_size.max(2))
     }
 
     fn train(&mut self) -> anyhow::Result<()> {
