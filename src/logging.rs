@@ -25,7 +25,8 @@ impl LogFormat {
     }
 }
 
-/// A subscriber writing `format` lines that pass `filter` to `writer`.
+/// A subscriber writing `format` lines that pass `filter` to `writer`, without colour
+/// codes (see [`init`] for a terminal's).
 pub fn subscriber<W>(
     format: LogFormat,
     filter: EnvFilter,
@@ -34,8 +35,21 @@ pub fn subscriber<W>(
 where
     W: for<'w> MakeWriter<'w> + Send + Sync + 'static,
 {
+    coloured_subscriber(format, filter, writer, false)
+}
+
+fn coloured_subscriber<W>(
+    format: LogFormat,
+    filter: EnvFilter,
+    writer: W,
+    ansi: bool,
+) -> Box<dyn Subscriber + Send + Sync>
+where
+    W: for<'w> MakeWriter<'w> + Send + Sync + 'static,
+{
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(ansi)
         .with_writer(writer);
     match format {
         LogFormat::Text => Box::new(builder.finish()),
@@ -58,8 +72,12 @@ pub fn init(format: LogFormat, quiet: bool) {
         "info,sqlx=warn,tower_http=warn"
     };
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    // Colour for a person at a terminal only: in a file, journald or `docker logs` the
+    // escape codes broke `grep` and took a third of each line. NO_COLOR turns it off.
+    use std::io::IsTerminal;
+    let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
     // Fails only if a subscriber is already installed, which then keeps logging.
-    let _ = subscriber(format, filter, std::io::stderr).try_init();
+    let _ = coloured_subscriber(format, filter, std::io::stderr, ansi).try_init();
 }
 
 #[cfg(test)]
@@ -106,6 +124,21 @@ pub(crate) mod tests {
         assert_eq!(lines[0]["status"], 200);
         assert_eq!(lines[0]["message"], "request");
         assert_eq!(lines[0]["level"], "INFO");
+    }
+
+    #[test]
+    fn text_lines_carry_no_colour_codes() {
+        let out = Captured::default();
+        let sub = subscriber(LogFormat::Text, EnvFilter::new("info"), out.clone());
+        tracing::subscriber::with_default(sub, || {
+            tracing::info!(status = 200u16, "request");
+        });
+        let text = String::from_utf8(out.0.lock().unwrap().clone()).unwrap();
+        assert!(
+            text.contains("INFO") && text.contains("status=200"),
+            "{text}"
+        );
+        assert!(!text.contains('\u{1b}'), "{text:?}");
     }
 
     #[test]

@@ -578,9 +578,22 @@ async fn shutdown_signal() {
             Err(_) => std::future::pending::<()>().await,
         }
     };
+    // A closed terminal or ssh session (and logrotate's `kill -HUP`) sends SIGHUP, whose
+    // default kills at once like `kill -9`: shut down as cleanly as on SIGTERM instead.
+    #[cfg(unix)]
+    let hangup = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
     #[cfg(not(unix))]
     let terminate = std::future::pending::<()>();
-    tokio::select! { _ = ctrl_c => {}, _ = terminate => {} }
+    #[cfg(not(unix))]
+    let hangup = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = terminate => {}, _ = hangup => {} }
 }
 
 async fn export(args: ExportArgs) -> anyhow::Result<()> {

@@ -1138,3 +1138,34 @@ async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not
     assert_eq!(experiment["env"], "mountaincar", "{experiment}");
     stop(second);
 }
+
+#[tokio::test]
+async fn a_hangup_shuts_the_server_down_as_cleanly_as_sigterm() {
+    // A closed terminal or ssh session, or logrotate's `kill -HUP`: by default SIGHUP
+    // kills at once (exit 129), with no checkpoint and the WAL left behind.
+    let root = tempfile::tempdir().expect("temp dir");
+    let mut server = Server::start(root.path());
+    server.post("/api/v1/experiments/1/pause", json!({})).await;
+    let kill = Command::new("kill")
+        .args(["-HUP", &server.pid().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(kill.success());
+    let signalled = Instant::now();
+    let exit = loop {
+        if let Some(status) = server.child.try_wait().expect("wait") {
+            break status;
+        }
+        assert!(
+            signalled.elapsed() < Duration::from_secs(30),
+            "still running 30 s after SIGHUP"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert!(exit.success(), "{exit:?}");
+    // The shutdown checkpointed SQLite's log into the database and removed it.
+    assert!(
+        !root.path().join("data").join("clicker.db-wal").exists(),
+        "the WAL is left behind"
+    );
+}
