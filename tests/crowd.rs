@@ -1336,3 +1336,51 @@ async fn a_trainer_in_no_experiment_is_handed_no_task_of_a_study() {
         .await;
     assert_eq!(named["experiment_id"].as_i64(), Some(study.0), "{named}");
 }
+
+#[tokio::test]
+async fn a_finished_experiment_hands_out_none_of_its_queued_pairs_but_takes_the_answers_in_hand() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        total_labels: None,
+        ..Default::default()
+    };
+    let id = experiment(&app, "done early", config).await;
+    let tasks = queue_pairs(&app, id, 3, 1).await;
+    let next = format!("/api/v1/tasks/next?experiment={}", id.0);
+    let holder = app.new_trainer("holder").await;
+    let held: Value = app.get(&next, Some(&holder)).await.json().await.unwrap();
+    // PPO's budget is spent (with no label budget, the worker finishes there).
+    app.store()
+        .set_experiment_status(id, clicker::store::ExperimentStatus::Finished, None)
+        .await
+        .expect("finished");
+    let late = app.new_trainer("late").await;
+    let refused = app.get(&next, Some(&late)).await;
+    assert_eq!(refused.status(), StatusCode::CONFLICT);
+    assert!(error_message(refused).await.contains("is finished"));
+    // Naming a queued task without a lease is refused too, with the same code.
+    let other = tasks
+        .iter()
+        .find(|t| Some(t.0) != held["id"].as_i64())
+        .expect("another task");
+    let unleased = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", other.0),
+            Some(&late),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(unleased.status(), StatusCode::CONFLICT);
+    error_message(unleased).await;
+    // The trainer who held a pair when it finished may still answer it: nothing they did
+    // is thrown away.
+    let answered = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", held["id"]),
+            Some(&holder),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(answered.status(), StatusCode::CREATED);
+    assert_eq!(app.store().label_ids(id).await.unwrap().len(), 1);
+}

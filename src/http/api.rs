@@ -340,10 +340,16 @@ async fn submit_label(
             "task {task} already has all the labels it wants; ask /api/v1/tasks/next for another"
         )))
         }
-        LabelInsert::Closed => {
+        LabelInsert::Paused => {
             return Err(AppError::Conflict(format!(
-                "task {task} was not handed to you and its experiment hands out no tasks now \
-                 (paused or stopped); ask /api/v1/tasks/next when it runs"
+                "task {task} was not handed to you and its experiment is paused; ask \
+                 /api/v1/tasks/next when it runs"
+            )))
+        }
+        LabelInsert::Closed(status) => {
+            return Err(AppError::Closed(format!(
+                "task {task} was not handed to you and its experiment is {status}: it takes no \
+                 more labels. Thank you!"
             )))
         }
         LabelInsert::QuotaMet(quota) => {

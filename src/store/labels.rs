@@ -27,9 +27,12 @@ pub enum LabelInsert {
     Full,
     /// No such task.
     NoTask,
-    /// The trainer holds no lease on the task and its experiment hands out no tasks now
-    /// (paused or failed): only a trainer it was handed to may still answer.
-    Closed,
+    /// The trainer holds no lease on the task and its experiment is paused: only a trainer
+    /// it was handed to may answer it now.
+    Paused,
+    /// The trainer holds no lease on the task and its experiment is finished or failed
+    /// (its status): no new answers but those of trainers it was handed to.
+    Closed(&'static str),
     /// The trainer holds no lease on the task and has given the experiment's `quota`.
     QuotaMet(i64),
     /// The trainer holds no lease on the task and its experiment has all the
@@ -343,7 +346,7 @@ pub(super) fn insert_label_on(
              FROM tasks t JOIN experiments e ON e.id = t.experiment_id WHERE t.id = ?6
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy
-                        AND e.status IN ('running', 'finished')
+                        AND e.status = 'running'
                         AND (json_extract(e.config, '$.total_labels') IS NULL
                              OR e.labels_count < json_extract(e.config, '$.total_labels'))
                         AND (json_extract(e.config, '$.quota') IS NULL
@@ -418,7 +421,9 @@ pub(super) fn insert_label_on(
         match (quota, budget) {
             (Some(quota), _) if given >= quota => LabelInsert::QuotaMet(quota),
             (_, Some(budget)) if labels >= budget => LabelInsert::BudgetMet(budget),
-            _ if status != "running" && status != "finished" => LabelInsert::Closed,
+            _ if status == "paused" => LabelInsert::Paused,
+            _ if status == "failed" => LabelInsert::Closed("failed"),
+            _ if status != "running" => LabelInsert::Closed("finished"),
             _ => LabelInsert::Full,
         },
         None,

@@ -550,7 +550,7 @@ pub(super) fn lease_next_on(
                AND NOT EXISTS (SELECT 1 FROM leases h WHERE h.trainer_id = ?1
                                AND h.expires_at > ?5)
                AND EXISTS (SELECT 1 FROM experiments e WHERE e.id = ?3
-                           AND e.status IN ('running', 'finished')
+                           AND e.status = 'running'
                            AND (json_extract(e.config, '$.total_labels') IS NULL
                                 OR e.labels_count < json_extract(e.config, '$.total_labels')))
                AND t.id NOT IN (SELECT value FROM json_each(?4))
@@ -586,7 +586,7 @@ pub(super) fn lease_next_on(
          SELECT t.id, ?1, ?2 FROM tasks t
          WHERE t.experiment_id IN (
                  SELECT e.id FROM experiments e
-                 WHERE e.status IN ('running', 'finished')
+                 WHERE e.status = 'running'
                    AND (json_extract(e.config, '$.total_labels') IS NULL
                         OR e.labels_count < json_extract(e.config, '$.total_labels'))
                    AND (e.id = ?3

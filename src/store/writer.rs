@@ -285,6 +285,9 @@ fn start_checkpointer(
     std::thread::Builder::new()
         .name("store-checkpoint".into())
         .spawn(move || {
+            // A full disk fails every try (4 a second): say so once a minute, with how
+            // many failed since, and once when it works again.
+            let mut failing: Option<(std::time::Instant, u64)> = None;
             while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
                 stopped.recv_timeout(CHECKPOINT_EVERY)
             {
@@ -292,12 +295,26 @@ fn start_checkpointer(
                     conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| {
                         Ok((r.get(0)?, r.get(1)?, r.get(2)?))
                     });
-                match done {
-                    Ok((_, frames, _)) if frames >= RESTART_WAL_FRAMES => {
-                        restart_wanted.store(true, Ordering::Relaxed);
+                match (done, &mut failing) {
+                    (Ok((_, frames, _)), _) => {
+                        if let Some((_, failed)) = failing.take() {
+                            tracing::info!(failed, "WAL checkpoint works again");
+                        }
+                        if frames >= RESTART_WAL_FRAMES {
+                            restart_wanted.store(true, Ordering::Relaxed);
+                        }
                     }
-                    Ok(_) => {}
-                    Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed; retrying"),
+                    (Err(e), Some((since, failed))) => {
+                        *failed += 1;
+                        if since.elapsed() >= std::time::Duration::from_secs(60) {
+                            tracing::warn!(error = %e, failed = *failed, "WAL checkpoint still failing; retrying");
+                            *since = std::time::Instant::now();
+                        }
+                    }
+                    (Err(e), None) => {
+                        tracing::warn!(error = %e, "WAL checkpoint failed; retrying (said again once a minute while it fails)");
+                        failing = Some((std::time::Instant::now(), 1));
+                    }
                 }
             }
         })?;
