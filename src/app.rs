@@ -39,7 +39,7 @@ pub const LOCK_FILE: &str = "clicker.lock";
 /// contradictory curves and policies. The commands that only read (`backup`, `export`,
 /// `render`) take no lock and run beside a server.
 fn lock_data_dir(data_dir: &std::path::Path) -> anyhow::Result<std::fs::File> {
-    std::fs::create_dir_all(data_dir)
+    crate::store::create_private_dir(data_dir)
         .with_context(|| format!("cannot create the data directory {}", data_dir.display()))?;
     let path = data_dir.join(LOCK_FILE);
     let file = std::fs::OpenOptions::new()

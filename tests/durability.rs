@@ -344,6 +344,13 @@ async fn a_backup_taken_while_the_server_labels_holds_every_label_before_it() {
     assert_eq!(report.check, "ok");
     assert!(report.bytes > 0 && report.labels >= 10, "{report:?}");
     assert_eq!(report.experiments, 1);
+    // It holds participants' ids: its owner's alone.
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(&out)
+        .expect("the copy")
+        .permissions()
+        .mode();
+    assert_eq!(mode & 0o777, 0o600, "{mode:o}");
 
     // The copy opens as a data directory of its own, with every label written before it.
     let copy = Store::open(copies.path()).await.expect("the copy opens");
@@ -818,6 +825,13 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
     let root = tempfile::tempdir().expect("temp dir");
     let mut server = Server::start(root.path());
     server.post("/api/v1/experiments/1/pause", json!({})).await;
+    // The data directory it made is its owner's alone (it holds participants' ids).
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(root.path().join("data"))
+        .expect("the data directory")
+        .permissions()
+        .mode();
+    assert_eq!(mode & 0o777, 0o700, "{mode:o}");
     let created = server
         .post(
             "/api/v1/experiments",
@@ -1140,7 +1154,7 @@ async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not
 }
 
 #[tokio::test]
-async fn a_hangup_shuts_the_server_down_as_cleanly_as_sigterm() {
+async fn a_server_makes_its_data_directory_private_and_a_hangup_stops_it_as_sigterm_does() {
     // A closed terminal or ssh session, or logrotate's `kill -HUP`: by default SIGHUP
     // kills at once (exit 129), with no checkpoint and the WAL left behind.
     let root = tempfile::tempdir().expect("temp dir");

@@ -143,18 +143,40 @@ pub async fn track(
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_string())
         .unwrap_or_else(|| UNMATCHED.to_string());
+    let client = request
+        .extensions()
+        .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+        .map(|c| c.0.ip());
     let response = next.run(request).await;
     let elapsed = started.elapsed();
     let status = response.status().as_u16();
     metrics.record(method, &route, status, elapsed.as_secs_f64());
-    tracing::info!(
-        target: "clicker::http",
-        method,
-        route = %route,
-        status,
-        latency_ms = elapsed.as_secs_f64() * 1000.0,
-        "request"
-    );
+    let latency_ms = elapsed.as_secs_f64() * 1000.0;
+    match status {
+        // Refused credentials and spent limits name the address they came from, so an
+        // operator sees who guesses tokens (ordinary requests do not: a participant's
+        // address is theirs).
+        401 | 403 | 429 => tracing::info!(
+            target: "clicker::http",
+            method,
+            route = %route,
+            status,
+            latency_ms,
+            client = %client.map_or_else(|| "-".to_string(), |ip| ip.to_string()),
+            "request refused"
+        ),
+        // Polls that found nothing (a waiting page asks every second or two), probes and
+        // unchanged files: three quarters of a study's lines, at debug.
+        204 | 304 => {
+            tracing::debug!(target: "clicker::http", method, route = %route, status, latency_ms, "request")
+        }
+        _ if route == "/healthz" || route == "/metrics" => {
+            tracing::debug!(target: "clicker::http", method, route = %route, status, latency_ms, "request")
+        }
+        _ => {
+            tracing::info!(target: "clicker::http", method, route = %route, status, latency_ms, "request")
+        }
+    }
     response
 }
 
@@ -351,5 +373,55 @@ mod tests {
         assert_eq!(lines[0]["status"], 200);
         assert!(lines[0]["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0));
         assert_eq!(lines[2]["route"], "unmatched");
+    }
+
+    #[tokio::test]
+    async fn polls_that_find_nothing_are_logged_at_debug_and_refusals_with_their_address() {
+        use crate::logging::tests::Captured;
+        use crate::logging::{subscriber, LogFormat};
+        use axum::body::Body;
+        use axum::http::StatusCode;
+        use tower::ServiceExt;
+
+        let m = Arc::new(HttpMetrics::default());
+        let app = axum::Router::new()
+            .route(
+                "/next",
+                axum::routing::get(|| async { StatusCode::NO_CONTENT }),
+            )
+            .route(
+                "/secret",
+                axum::routing::get(|| async { StatusCode::UNAUTHORIZED }),
+            )
+            .route("/healthz", axum::routing::get(|| async { "ok" }))
+            .layer(axum::middleware::from_fn_with_state(m.clone(), track));
+        let out = Captured::default();
+        let sub = subscriber(
+            LogFormat::Json,
+            tracing_subscriber::EnvFilter::new("info"),
+            out.clone(),
+        );
+        let _guard = tracing::subscriber::set_default(sub);
+        for path in ["/next", "/healthz", "/secret"] {
+            let mut request = Request::get(path).body(Body::empty()).expect("request");
+            request.extensions_mut().insert(axum::extract::ConnectInfo(
+                std::net::SocketAddr::from(([192, 0, 2, 7], 5555)),
+            ));
+            app.clone().oneshot(request).await.expect("response");
+        }
+        let logged = String::from_utf8(out.0.lock().expect("log").clone()).expect("utf-8");
+        let lines: Vec<serde_json::Value> = logged
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("JSON line"))
+            .collect();
+        assert_eq!(lines.len(), 1, "{logged}");
+        assert_eq!(lines[0]["route"], "/secret");
+        assert_eq!(lines[0]["status"], 401);
+        assert_eq!(lines[0]["client"], "192.0.2.7");
+        assert_eq!(lines[0]["message"], "request refused");
+        // Every request is still counted.
+        let mut text = String::new();
+        m.write(&mut text);
+        assert!(text.contains("route=\"/next\",status=\"204\"} 1"), "{text}");
     }
 }

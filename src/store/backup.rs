@@ -73,6 +73,13 @@ impl Store {
             path: out.to_path_buf(),
             error: StoreError::Io(e),
         };
+        // The copy holds what the database does: its owner's alone, wherever it is put.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(partial, std::fs::Permissions::from_mode(0o600))
+                .map_err(io)?;
+        }
         std::fs::File::open(partial)
             .and_then(|f| f.sync_all())
             .map_err(io)?;

@@ -122,7 +122,7 @@ impl Store {
 
     async fn open_as(data_dir: &Path, migrate: bool) -> Result<Store, StoreError> {
         if migrate {
-            std::fs::create_dir_all(data_dir)?;
+            create_private_dir(data_dir)?;
         }
         let options = SqliteConnectOptions::new()
             .filename(data_dir.join(DB_FILE))
@@ -189,6 +189,22 @@ impl Store {
 }
 
 /// Milliseconds since the Unix epoch, the timestamp format of every table.
+/// Creates `dir` (and its parents) readable by its owner only, when it does not exist: the
+/// database holds participants' platform ids, and the files in it take the process's
+/// umask (world-readable by default). A directory that exists keeps its mode.
+pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
+    if dir.exists() {
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))?;
+    }
+    Ok(())
+}
+
 pub fn now_ms() -> i64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
