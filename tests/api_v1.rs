@@ -1026,6 +1026,7 @@ async fn metrics_are_prometheus_text_and_counts_move() {
         "clicker_env_steps",
         "clicker_policy_version",
         "clicker_reward_model_version",
+        "clicker_experiment_status",
         "clicker_http_requests_total",
         "clicker_http_request_duration_seconds",
     ] {
@@ -1038,6 +1039,14 @@ async fn metrics_are_prometheus_text_and_counts_move() {
         Some(0.0)
     );
     assert_eq!(sample(&text, "clicker_tasks_open", &[default]), Some(1.0));
+    for (status, value) in [("running", 1.0), ("failed", 0.0)] {
+        let status = format!("status=\"{status}\"");
+        assert_eq!(
+            sample(&text, "clicker_experiment_status", &[default, &status]),
+            Some(value),
+            "{status}"
+        );
+    }
     assert_eq!(
         sample(&text, "clicker_leases_active", &[default]),
         Some(1.0)

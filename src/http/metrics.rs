@@ -270,6 +270,24 @@ async fn metrics(
             );
         }
     }
+    // One series per status, 1 for the experiment's own: alert on `status="failed"`.
+    family(
+        &mut out,
+        "clicker_experiment_status",
+        "gauge",
+        "1 for the experiment's status (running, paused, finished or failed), else 0.",
+    );
+    for g in &experiments {
+        for status in ["running", "paused", "finished", "failed"] {
+            let _ = writeln!(
+                out,
+                "clicker_experiment_status{{experiment=\"{}\",name=\"{}\",status=\"{status}\"}} {}",
+                g.id,
+                escape(&g.name),
+                u8::from(g.status == status)
+            );
+        }
+    }
     let writes = state.store.writer_stats();
     family(
         &mut out,

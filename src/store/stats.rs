@@ -17,9 +17,11 @@ pub struct ExperimentGauges {
     pub env_steps: i64,
     pub policy_version: i64,
     pub reward_model_version: i64,
+    /// running, paused, finished or failed.
+    pub status: String,
 }
 
-type Row = (i64, String, i64, i64, i64, i64, i64, i64, i64);
+type Row = (i64, String, i64, i64, i64, i64, i64, i64, i64, String);
 
 impl Store {
     /// Every experiment's gauges, by id.
@@ -32,7 +34,7 @@ impl Store {
                       AND t.labels_count < t.redundancy AND t.gold_choice IS NULL),
                  (SELECT COUNT(*) FROM leases s JOIN tasks t ON t.id = s.task_id
                       WHERE t.experiment_id = e.id AND s.expires_at > ?),
-                 e.env_steps, e.policy_version, e.reward_model_version
+                 e.env_steps, e.policy_version, e.reward_model_version, e.status
              FROM experiments e ORDER BY e.id",
         )
         .bind(now_ms())
@@ -50,6 +52,7 @@ impl Store {
                 env_steps: r.6,
                 policy_version: r.7,
                 reward_model_version: r.8,
+                status: r.9,
             })
             .collect())
     }

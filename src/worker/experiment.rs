@@ -658,7 +658,7 @@ impl ExperimentWorker {
             self.record_metric("reward_true_agreement", agreement as f64)?;
         }
         self.record_progress()?;
-        tracing::debug!(experiment = %self.id, version, pairs = report.pairs, val_accuracy = report.val_accuracy, "reward model refit");
+        tracing::info!(experiment = %self.id, version, pairs = report.pairs, val_accuracy = report.val_accuracy, "reward model refit");
         Ok(())
     }
 
@@ -737,6 +737,13 @@ impl ExperimentWorker {
                     self.config.seed + self.iterations,
                 )?;
                 self.record_metric("mean_true_return", eval.mean_return as f64)?;
+                tracing::info!(
+                    experiment = %self.id,
+                    env_steps = self.learner.env_steps(),
+                    policy_version = self.learner.policy_version(),
+                    mean_true_return = eval.mean_return,
+                    "policy evaluated"
+                );
             }
             if self
                 .iterations
@@ -1093,6 +1100,13 @@ impl ExperimentWorker {
                 .learner
                 .evaluate(self.config.eval_episodes, self.config.seed + version as u64)?;
             self.record_metric("mean_true_return", eval.mean_return as f64)?;
+            tracing::info!(
+                experiment = %self.id,
+                h_version = version,
+                presses = self.presses_received,
+                mean_true_return = eval.mean_return,
+                "TAMER's policy evaluated"
+            );
         }
         self.record_progress()?;
         let took = started.elapsed().as_secs_f64();
@@ -1303,6 +1317,12 @@ impl ExperimentWorker {
         let store = self.ctx.store.clone();
         self.record_metric("final_mean_true_return", eval.mean_return as f64)?;
         self.record_metric("mean_true_return", eval.mean_return as f64)?;
+        tracing::info!(
+            experiment = %self.id,
+            env_steps = self.learner.env_steps(),
+            final_mean_true_return = eval.mean_return,
+            "final evaluation"
+        );
         if let Some(accuracy) = self.reward_accuracy()? {
             self.record_metric("reward_accuracy", accuracy as f64)?;
         }
