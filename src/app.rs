@@ -68,6 +68,10 @@ impl App {
         config
             .validate()
             .map_err(|e| anyhow::anyhow!("invalid configuration: {e}"))?;
+        // An unknown environment is refused before anything is made on disk.
+        if let Some(env) = &config.default_env {
+            crate::sim::try_make(env)?;
+        }
         // The data directory first (one server to it), then the address: a start that fails
         // on either has changed nothing, the admin token of a server running there included.
         let data_dir_lock = lock_data_dir(&config.data_dir)?;
@@ -92,7 +96,14 @@ impl App {
         };
         store
             .set_admin_token_hash(&hash_token(admin_token.expose()))
-            .await?;
+            .await
+            .with_context(|| {
+                format!(
+                    "cannot write to the database in {} (may this user write to it and its \
+                     directory?)",
+                    config.data_dir.display()
+                )
+            })?;
         ensure_default_experiment(&store, &config).await?;
 
         let addr = listener.local_addr()?;
@@ -242,8 +253,18 @@ async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_b
 
 async fn start_workers(state: &AppState) -> anyhow::Result<()> {
     for experiment in state.store.list_experiments().await? {
-        if experiment.status == ExperimentStatus::Running {
-            state.start_worker(&experiment);
+        match experiment.status {
+            ExperimentStatus::Running => state.start_worker(&experiment),
+            // Stopped by an error before this start: nothing else would say so here.
+            ExperimentStatus::Failed => tracing::warn!(
+                experiment = %experiment.id,
+                error = experiment.error.as_deref().unwrap_or("unknown"),
+                "experiment failed before this start and stays stopped: once the cause is \
+                 fixed, resume it on its dashboard page or with POST \
+                 /api/v1/experiments/{}/resume",
+                experiment.id
+            ),
+            _ => {}
         }
     }
     Ok(())

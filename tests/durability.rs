@@ -1080,6 +1080,21 @@ async fn a_start_that_cannot_listen_leaves_the_admin_token_alone() {
         .await
         .expect("lookup");
     assert!(admin.is_some(), "the old admin token is still the admin's");
+
+    // An unknown environment is refused before anything is made on disk.
+    let fresh = dir.path().join("never-made");
+    let refused = clicker::App::start(clicker::config::Config {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        data_dir: fresh.clone(),
+        admin_token: Some(clicker::config::Secret::new(common::ADMIN_TOKEN)),
+        default_env: Some("nosuchenv".into()),
+        start_workers: false,
+        ..clicker::config::Config::default()
+    })
+    .await;
+    let error = format!("{:#}", refused.err().expect("no such environment"));
+    assert!(error.contains("nosuchenv"), "{error}");
+    assert!(!fresh.exists(), "a refused start made {}", fresh.display());
 }
 
 #[tokio::test]

@@ -40,8 +40,13 @@ pub enum ClipStoreError {
     InvalidKey,
     #[error("clip extension must be 1 to 8 lowercase letters or digits")]
     InvalidExtension,
-    #[error("clip store i/o: {0}")]
-    Io(#[from] io::Error),
+    /// Its source (shown after it in an error chain) says what failed: named once.
+    #[error("cannot read or write the clip directory {}", dir.display())]
+    Io {
+        dir: PathBuf,
+        #[source]
+        source: io::Error,
+    },
 }
 
 /// A clip file as the cache's pruning sees it.
@@ -82,7 +87,10 @@ impl ClipStore {
     /// Opens the store at `dir`, creating the directory if needed.
     pub fn new(dir: impl Into<PathBuf>) -> Result<ClipStore, ClipStoreError> {
         let dir = dir.into();
-        fs::create_dir_all(&dir)?;
+        fs::create_dir_all(&dir).map_err(|source| ClipStoreError::Io {
+            dir: dir.clone(),
+            source,
+        })?;
         let store = ClipStore { dir };
         store.remove_stale_temp_files(STALE_TEMP_AGE)?;
         Ok(store)
@@ -93,8 +101,8 @@ impl ClipStore {
     /// the budget does not count them. How many were deleted.
     pub fn remove_stale_temp_files(&self, age: Duration) -> Result<usize, ClipStoreError> {
         let mut removed = 0;
-        for entry in fs::read_dir(&self.dir)? {
-            let entry = entry?;
+        for entry in fs::read_dir(&self.dir).map_err(|e| self.io(e))? {
+            let entry = entry.map_err(|e| self.io(e))?;
             let name = entry.file_name();
             let Some(name) = name.to_str() else {
                 continue;
@@ -117,6 +125,13 @@ impl ClipStore {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    fn io(&self, source: io::Error) -> ClipStoreError {
+        ClipStoreError::Io {
+            dir: self.dir.clone(),
+            source,
+        }
     }
 
     /// Where the clip lives; only validated keys and extensions ever become paths.
@@ -184,7 +199,7 @@ impl ClipStore {
         })();
         if let Err(e) = result {
             let _ = fs::remove_file(&temp);
-            return Err(e.into());
+            return Err(self.io(e));
         }
         Ok(true)
     }
@@ -196,7 +211,7 @@ impl ClipStore {
             Ok(bytes) if bytes.is_empty() => Ok(None),
             Ok(bytes) => Ok(Some(bytes)),
             Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e.into()),
+            Err(e) => Err(self.io(e)),
         }
     }
 
@@ -204,8 +219,8 @@ impl ClipStore {
     /// no particular order.
     pub fn stored_clips(&self) -> Result<Vec<StoredClip>, ClipStoreError> {
         let mut out = Vec::new();
-        for entry in fs::read_dir(&self.dir)? {
-            let entry = entry?;
+        for entry in fs::read_dir(&self.dir).map_err(|e| self.io(e))? {
+            let entry = entry.map_err(|e| self.io(e))?;
             let name = entry.file_name();
             let Some((key, ext)) = name.to_str().and_then(|n| n.rsplit_once('.')) else {
                 continue;
@@ -221,7 +236,7 @@ impl ClipStore {
                     key: key.to_string(),
                     ext: ext.to_string(),
                     bytes: meta.len(),
-                    modified: meta.modified()?,
+                    modified: meta.modified().map_err(|e| self.io(e))?,
                 });
             }
         }
@@ -231,7 +246,7 @@ impl ClipStore {
     /// Deletes a clip file; one already gone is no error.
     pub fn remove(&self, key: &str, ext: &str) -> Result<(), ClipStoreError> {
         match fs::remove_file(self.path(key, ext)?) {
-            Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e.into()),
+            Err(e) if e.kind() != io::ErrorKind::NotFound => Err(self.io(e)),
             _ => Ok(()),
         }
     }
