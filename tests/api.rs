@@ -118,6 +118,19 @@ async fn a_retried_post_with_the_same_idempotency_key_returns_the_first_label() 
     let app = TestApp::spawn().await;
     let trainer = app.new_trainer("t").await;
     let task = app.seed_pair(1.0, 2.0).await;
+    // A key is 1-128 visible characters: spaces and tabs are refused, nothing stored.
+    for bad in ["a b", "a\tb", ""] {
+        let refused = app
+            .http
+            .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
+            .bearer_auth(&trainer)
+            .header("Idempotency-Key", bad)
+            .json(&json!({"choice": "equal"}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(refused.status(), StatusCode::BAD_REQUEST, "{bad:?}");
+    }
     let post = || {
         app.http
             .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
@@ -184,6 +197,7 @@ async fn a_retry_with_another_answer_is_refused_naming_the_stored_one_and_a_paus
     // Paused after answering (as a failed gold answer pauses): the retry of that answer is
     // still its replay, so the client learns it was stored; a new answer is refused.
     let me = app.get_json("/api/v1/me", Some(&trainer)).await;
+    assert_eq!(me["status"], "active");
     let paused = app
         .post_json(
             &format!("/api/v1/trainers/{}/pause", me["id"]),
@@ -192,6 +206,9 @@ async fn a_retry_with_another_answer_is_refused_naming_the_stored_one_and_a_paus
         )
         .await;
     assert_eq!(paused.status(), StatusCode::OK);
+    // The trainer can learn it without being refused first.
+    let me = app.get_json("/api/v1/me", Some(&trainer)).await;
+    assert_eq!(me["status"], "paused");
     let replay = post(task, "k-1", sent.clone()).await.unwrap();
     assert_eq!(replay.status(), StatusCode::OK);
     let replay: Value = replay.json().await.unwrap();

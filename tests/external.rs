@@ -1728,3 +1728,21 @@ async fn watch_clip(app: &TestApp, experiment: i64, meta: &Value) -> reqwest::Re
     )
     .await
 }
+
+#[tokio::test]
+async fn a_pair_is_queued_under_the_json_body_limit_not_the_uploads() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(&app, "limits", json!({"pairing": "client"})).await;
+    // 100 KB of JSON: past the ordinary limit (64 KiB), far below the upload limit.
+    let padding = "x".repeat(100_000);
+    let response = app
+        .post_json(
+            &format!("/api/v1/experiments/{id}/pairs"),
+            Some(ADMIN_TOKEN),
+            &json!({"left_segment_id": 1, "right_segment_id": 2, "note": padding}),
+        )
+        .await;
+    assert_eq!(response.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "payload_too_large", "{body}");
+}

@@ -4,7 +4,7 @@ use super::crowd::{self, HandOut, Progress};
 use super::openapi::ErrorBody;
 use super::{hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, Viewer};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
-use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow};
+use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow, TrainerStatus};
 use crate::worker::WorkerStatus;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
@@ -297,7 +297,8 @@ async fn submit_label(
             let key = v
                 .to_str()
                 .ok()
-                .filter(|k| !k.is_empty() && k.len() <= 128)
+                // `to_str` lets spaces and tabs through; a key is visible ASCII only.
+                .filter(|k| (1..=128).contains(&k.len()) && k.bytes().all(|b| b.is_ascii_graphic()))
                 .ok_or_else(|| {
                     AppError::BadRequest("Idempotency-Key must be 1-128 visible characters".into())
                 })?;
@@ -731,6 +732,10 @@ struct MeJson {
     id: TrainerId,
     #[schema(value_type = String, example = "trainer")]
     role: Role,
+    /// `active`, or `paused` (by the admin or the gold-accuracy rule): no tasks are handed
+    /// out and labels are refused until resumed.
+    #[schema(value_type = String, example = "active")]
+    status: TrainerStatus,
     labels: i64,
 }
 
@@ -745,6 +750,7 @@ async fn me(State(state): State<AppState>, caller: Caller) -> Result<Json<MeJson
     Ok(Json(MeJson {
         id: caller.id,
         role: caller.role,
+        status: caller.status,
         labels,
     }))
 }

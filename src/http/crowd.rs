@@ -477,13 +477,14 @@ async fn mark_gold(
     client_may_act_on_task(&state, client, task).await?;
     let answer = match body.answer.as_deref() {
         None => None,
-        Some(raw) => match Choice::parse(raw).map_err(AppError::Unprocessable)? {
-            Choice::CantTell => {
-                return Err(AppError::Unprocessable(
-                    "a gold answer must be \"left\", \"right\" or \"equal\"".into(),
-                ))
+        Some(raw) => match Choice::parse(raw) {
+            Ok(Choice::CantTell) | Err(_) => {
+                return Err(AppError::Unprocessable(format!(
+                    "a gold answer must be \"left\", \"right\" or \"equal\" (or null to \
+                     make the pair ordinary again); got {raw:?}"
+                )))
             }
-            choice => Some(choice),
+            Ok(choice) => Some(choice),
         },
     };
     if !state.store.set_task_gold(task, answer).await? {

@@ -17,11 +17,17 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 /// Upload routes: served under their own (larger) body limit.
+/// The uploads, under the upload body limit.
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(upload_segment))
         .routes(routes!(upload_watch_clip))
-        .routes(routes!(queue_pair))
+}
+
+/// The client's JSON routes, under the ordinary body limit like every other JSON route
+/// (a pair's body is a few ids: under the upload limit it took 8 MiB of JSON).
+pub fn json_router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(queue_pair))
 }
 
 /// Most numbers accepted in a segment's observations and actions together.

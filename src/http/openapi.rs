@@ -107,6 +107,7 @@ pub fn general_router() -> OpenApiRouter<AppState> {
         .merge(crowd::router())
         .merge(client_tokens::router())
         .merge(watch::router())
+        .merge(external::json_router())
         .merge(model_files::router())
         .merge(metrics::router())
         .routes(routes!(openapi_json))
