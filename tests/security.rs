@@ -212,7 +212,12 @@ async fn guessed_tokens_spend_the_ip_budget_through_their_401s() {
             async move { app.get("/api/v1/me", Some(&guess)).await }
         })
         .await;
-    rate_limited(refused).await;
+    let (_, message) = rate_limited(refused).await;
+    // It says what spent the budget: the address's refused credentials, not "no token".
+    assert!(
+        message.contains("spent on tokens or sessions that were refused"),
+        "{message}"
+    );
     // Stale cookies mint new sessions, and cost the IP the same way.
     let stale = budget
         .refused("stale cookies after the guesses", || {

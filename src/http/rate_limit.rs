@@ -251,6 +251,8 @@ pub struct RateLimiter {
     trainer_text: String,
     client_text: String,
     ip_text: String,
+    /// A credential's request from an address whose refused credentials spent its budget.
+    ip_failures_text: String,
     /// Keys credentials; random per process, so keys say nothing about the secrets.
     hasher: RandomState,
 }
@@ -274,6 +276,11 @@ impl RateLimiter {
             ),
             ip_text: format!(
                 "{} requests/s (bursts of {}) per client IP without a valid token or session",
+                config.ip_requests_per_s, config.ip_burst
+            ),
+            ip_failures_text: format!(
+                "{} requests/s (bursts of {}) per client IP, which this address spent on \
+                 tokens or sessions that were refused; valid ones from it wait too",
                 config.ip_requests_per_s, config.ip_burst
             ),
             hasher: RandomState::new(),
@@ -358,7 +365,7 @@ pub async fn limit(
         Some((key, _)) => {
             if let (Some(failures), Some(ip)) = (&limiter.ip_failures, ip) {
                 if let Err(r) = failures.take(ip, Take::Peek) {
-                    return RateLimiter::refuse(&limiter.ip_text, r.retry_after_s);
+                    return RateLimiter::refuse(&limiter.ip_failures_text, r.retry_after_s);
                 }
             }
             if let Some(trainers) = &limiter.trainers {
