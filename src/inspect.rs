@@ -19,7 +19,8 @@ pub enum RenderPolicy {
     /// The newest policy checkpoint of an experiment, acting greedily.
     Latest {
         data_dir: PathBuf,
-        experiment: ExperimentId,
+        /// The experiment's id or name, as `clicker export` takes it.
+        experiment: String,
     },
 }
 
@@ -85,13 +86,9 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
             data_dir,
             experiment,
         } => {
-            let (env, ppo, version) =
-                latest_policy(options.env.as_deref(), data_dir, *experiment).await?;
-            (
-                env,
-                Some(ppo),
-                format!("experiment {experiment} policy v{version}"),
-            )
+            let (env, ppo, version, id) =
+                latest_policy(options.env.as_deref(), data_dir, experiment).await?;
+            (env, Some(ppo), format!("experiment {id} policy v{version}"))
         }
     };
     let (width, height) = render::frame_size(&env.clip_view(&[env.render_state()]), options.width);
@@ -167,18 +164,16 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
 async fn latest_policy(
     env: Option<&str>,
     data_dir: &std::path::Path,
-    experiment: ExperimentId,
-) -> Result<(Box<dyn Env>, Ppo, i64)> {
+    id_or_name: &str,
+) -> Result<(Box<dyn Env>, Ppo, i64, ExperimentId)> {
     ensure!(
         data_dir.join(crate::store::DB_FILE).exists(),
         "no database in {} (pass --data-dir of a server that has run)",
         data_dir.display()
     );
     let store = Store::open_existing(data_dir).await?;
-    let row = store
-        .experiment(experiment)
-        .await?
-        .with_context(|| format!("no experiment {experiment}"))?;
+    let row = crate::export::find_experiment(&store, id_or_name).await?;
+    let experiment = row.id;
     if let Some(env) = env {
         sim::try_make(env)?;
         ensure!(
@@ -211,7 +206,7 @@ async fn latest_policy(
         config.seed,
         &checkpoint.weights,
     )?;
-    Ok((env, ppo, checkpoint.version))
+    Ok((env, ppo, checkpoint.version, experiment))
 }
 
 #[cfg(test)]
@@ -265,7 +260,7 @@ mod tests {
         assert!(err.to_string().contains(".gif"), "{err}");
         let latest = RenderPolicy::Latest {
             data_dir: dir.path().to_path_buf(),
-            experiment: ExperimentId(1),
+            experiment: "1".into(),
         };
         let err = render_episode(options(dir.path().join("x.gif"), latest))
             .await
@@ -296,31 +291,42 @@ mod tests {
                 .expect("experiment");
         }
         store.close().await;
-        let render = |experiment: i64, env: Option<&str>| {
+        let render = |experiment: &str, env: Option<&str>| {
             let mut options = options(
                 dir.path().join("x.gif"),
                 RenderPolicy::Latest {
                     data_dir: dir.path().to_path_buf(),
-                    experiment: ExperimentId(experiment),
+                    experiment: experiment.to_string(),
                 },
             );
             options.env = env.map(str::to_string);
             render_episode(options)
         };
         // Without --env the experiment's own task is drawn: here it has no checkpoint yet.
-        let err = render(1, None).await.expect_err("no checkpoint");
+        let err = render("1", None).await.expect_err("no checkpoint");
         assert!(
             err.to_string().contains("no policy checkpoint yet"),
             "{err}"
         );
-        let err = render(1, Some("pendulum")).await.expect_err("another task");
+        let err = render("1", Some("pendulum"))
+            .await
+            .expect_err("another task");
         assert!(
             err.to_string()
                 .contains("trains \"mountaincar\", not \"pendulum\""),
             "{err}"
         );
-        // A TAMER agent acts on Ĥ: its PPO weights (untrained) are not the agent.
-        let err = render(2, None).await.expect_err("acts on Ĥ");
-        assert!(err.to_string().contains("acts on Ĥ (rule tamer)"), "{err}");
+        // A TAMER agent acts on Ĥ: its PPO weights (untrained) are not the agent. Named
+        // by its name as `clicker export` takes it.
+        let err = render("presses", None).await.expect_err("acts on Ĥ");
+        assert!(
+            err.to_string()
+                .contains("experiment 2's agent acts on Ĥ (rule tamer)"),
+            "{err}"
+        );
+        let err = render("nobody", None)
+            .await
+            .expect_err("no such experiment");
+        assert!(err.to_string().contains("1 (pairs), 2 (presses)"), "{err}");
     }
 }

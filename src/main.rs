@@ -7,7 +7,6 @@ use clicker::bench::{
 };
 use clicker::bench_serve::ServeBenchOptions;
 use clicker::config::{Config, FileConfig};
-use clicker::domain::ExperimentId;
 use clicker::export::{run_export, ExportFormat, ExportOptions, ExportRecords};
 use clicker::inspect::{render_episode, RenderOptions, RenderPolicy};
 use clicker::learn::feedback_run::LatePresses;
@@ -135,8 +134,9 @@ struct RenderArgs {
     /// Data directory of the server whose policy `latest` reads.
     #[arg(long, env = "CLICKER_DATA_DIR", default_value = "data")]
     data_dir: PathBuf,
-    #[arg(long, default_value_t = 1)]
-    experiment: i64,
+    /// The experiment whose policy `latest` draws: its id or name.
+    #[arg(long, default_value = "1")]
+    experiment: String,
     /// At most this many env steps [default: the episode's time limit].
     #[arg(long)]
     steps: Option<usize>,
@@ -511,7 +511,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "random" => RenderPolicy::Random,
                     "latest" => RenderPolicy::Latest {
                         data_dir: args.data_dir,
-                        experiment: ExperimentId(args.experiment),
+                        experiment: args.experiment,
                     },
                     other => anyhow::bail!("--policy must be random or latest, not {other:?}"),
                 };
