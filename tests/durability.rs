@@ -339,7 +339,18 @@ async fn a_backup_taken_while_the_server_labels_holds_every_label_before_it() {
     });
     let copies = tempfile::tempdir().expect("temp dir");
     let out = copies.path().join("clicker.db");
+    // What a killed backup to this name leaves (no process has pid 999,999,999) goes; a
+    // copy for another name is not this backup's to remove.
+    let abandoned = copies.path().join(".clicker.db.partial-999999999");
+    let abandoned_journal = copies.path().join(".clicker.db.partial-999999999-journal");
+    let running = copies.path().join(".other.db.partial-999999999");
+    for file in [&abandoned, &abandoned_journal, &running] {
+        std::fs::write(file, b"half a copy").expect("a leftover");
+    }
     let report = app.store().backup_to(&out).await.expect("backup");
+    assert!(!abandoned.exists() && !abandoned_journal.exists());
+    assert!(running.exists(), "another backup's name is not this one's");
+    std::fs::remove_file(&running).expect("removed");
     writer.await.expect("writer");
     assert_eq!(report.check, "ok");
     assert!(report.bytes > 0 && report.labels >= 10, "{report:?}");

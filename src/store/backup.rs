@@ -47,6 +47,7 @@ impl Store {
             .file_name()
             .and_then(|n| n.to_str())
             .ok_or_else(|| BackupError::BadPath(out.to_path_buf()))?;
+        remove_abandoned_partials(out, name);
         let partial = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
         let result = self.backup_via(&partial, out).await;
         let _ = std::fs::remove_file(&partial);
@@ -184,5 +185,41 @@ pub(super) fn page_cap(pages: i64, extra: Option<u64>) -> u64 {
     match extra {
         Some(extra) => pages.max(0) as u64 + extra,
         None => 4_294_967_294,
+    }
+}
+
+/// Deletes the temporary copies (and SQLite journals) that earlier backups to `out` left
+/// when killed: hidden beside it, nothing else would ever remove them, and a cron job cut
+/// short each night piles them up. Only those of processes no longer running (on Linux,
+/// where /proc says; elsewhere none is deleted).
+fn remove_abandoned_partials(out: &Path, name: &str) {
+    let Some(dir) = out.parent().map(|d| {
+        if d.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            d
+        }
+    }) else {
+        return;
+    };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let prefix = format!(".{name}.partial-");
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let Some(rest) = file.to_str().and_then(|f| f.strip_prefix(&prefix)) else {
+            continue;
+        };
+        let pid = rest.strip_suffix("-journal").unwrap_or(rest);
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
+        let gone = cfg!(target_os = "linux")
+            && Path::new("/proc/self").exists()
+            && !Path::new(&format!("/proc/{pid}")).exists();
+        if gone && std::fs::remove_file(entry.path()).is_ok() {
+            tracing::info!(file = %entry.path().display(), "removed an abandoned backup copy");
+        }
     }
 }
