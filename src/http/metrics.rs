@@ -402,6 +402,8 @@ mod tests {
         use tower::ServiceExt;
 
         let m = Arc::new(HttpMetrics::default());
+        // The probe's path by name: this router is the test's, not the API's.
+        let probe = "/healthz";
         let app = axum::Router::new()
             .route(
                 "/next",
@@ -411,7 +413,7 @@ mod tests {
                 "/secret",
                 axum::routing::get(|| async { StatusCode::UNAUTHORIZED }),
             )
-            .route("/healthz", axum::routing::get(|| async { "ok" }))
+            .route(probe, axum::routing::get(|| async { "ok" }))
             .layer(axum::middleware::from_fn_with_state(m.clone(), track));
         let out = Captured::default();
         let sub = subscriber(
