@@ -74,13 +74,10 @@ impl Store {
         &self,
         experiment: ExperimentId,
     ) -> Result<Vec<TrainerStats>, StoreError> {
-        let rows: Vec<StatsTuple> = sqlx::query_as(
-            "WITH members AS (
-                 SELECT trainer_id FROM enrolments WHERE experiment_id = ?1
-                 UNION SELECT DISTINCT trainer_id FROM labels WHERE experiment_id = ?1
-                 UNION SELECT DISTINCT v.trainer_id FROM watch_views v
-                       JOIN watch_clips c ON c.id = v.clip_id WHERE c.experiment_id = ?1
-             )
+        let rows: Vec<StatsTuple> = sqlx::query_as(concat!(
+            "WITH members AS (",
+            experiment_members_sql!(),
+            ")
              SELECT t.id, t.display_name, t.platform, t.external_id, t.status, t.status_reason,
                     COUNT(l.id),
                     COALESCE(SUM(l.gold_choice IS NOT NULL), 0),
@@ -91,7 +88,7 @@ impl Store {
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
              WHERE t.role = 'trainer'
              GROUP BY t.id ORDER BY COUNT(l.id) DESC, t.id",
-        )
+        ))
         .bind(experiment.0)
         .fetch_all(self.pool())
         .await?;

@@ -558,19 +558,16 @@ impl Store {
         &self,
         experiment: ExperimentId,
     ) -> Result<Vec<StatusChangeRow>, StoreError> {
-        let rows: Vec<StatusChangeTuple> = sqlx::query_as(
-            "WITH members AS (
-                 SELECT trainer_id FROM enrolments WHERE experiment_id = ?1
-                 UNION SELECT DISTINCT trainer_id FROM labels WHERE experiment_id = ?1
-                 UNION SELECT DISTINCT v.trainer_id FROM watch_views v
-                       JOIN watch_clips c ON c.id = v.clip_id WHERE c.experiment_id = ?1
-                 UNION SELECT trainer_id FROM trainer_status_changes WHERE experiment_id = ?1
+        let rows: Vec<StatusChangeTuple> = sqlx::query_as(concat!(
+            "WITH members AS (",
+            experiment_members_sql!(),
+            "    UNION SELECT trainer_id FROM trainer_status_changes WHERE experiment_id = ?1
              )
              SELECT s.id, s.trainer_id, s.status, s.reason, s.changed_by, s.experiment_id,
                     s.created_at
              FROM trainer_status_changes s JOIN members m ON m.trainer_id = s.trainer_id
              ORDER BY s.id",
-        )
+        ))
         .bind(experiment.0)
         .fetch_all(self.pool())
         .await?;
