@@ -31,18 +31,17 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// Parses a numeric path id, answering 404 (not 500) for garbage.
 pub(super) fn parse_id(raw: &str, what: &str) -> Result<i64, AppError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|id| *id > 0)
-        .ok_or_else(|| AppError::NotFound(format!("no {what} with id {raw:?}")))
+    positive_id(raw).ok_or_else(|| AppError::NotFound(format!("no {what} with id {raw:?}")))
+}
+
+fn positive_id(raw: &str) -> Option<i64> {
+    raw.parse::<i64>().ok().filter(|id| *id > 0)
 }
 
 /// Parses an id given in a query string: garbage there is a malformed request (400), as
 /// any other bad query value is, while a well-formed id of nothing is the handler's 404.
 pub(super) fn parse_query_id(raw: &str, what: &str) -> Result<i64, AppError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|id| *id > 0)
+    positive_id(raw)
         .ok_or_else(|| AppError::BadRequest(format!("{what} must be a positive id; got {raw:?}")))
 }
 

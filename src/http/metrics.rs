@@ -343,10 +343,32 @@ mod tests {
         assert_eq!(escape("a\"b\\c\nd"), "a\\\"b\\\\c\\nd");
     }
 
+    /// This thread's info-level events as JSON lines into a buffer, while the guard lives.
+    fn capture_info_log() -> (
+        crate::logging::tests::Captured,
+        tracing::subscriber::DefaultGuard,
+    ) {
+        let out = crate::logging::tests::Captured::default();
+        let sub = crate::logging::subscriber(
+            crate::logging::LogFormat::Json,
+            tracing_subscriber::EnvFilter::new("info"),
+            out.clone(),
+        );
+        (out, tracing::subscriber::set_default(sub))
+    }
+
+    /// What was logged, as text and as one JSON value a line.
+    fn logged_lines(out: &crate::logging::tests::Captured) -> (String, Vec<serde_json::Value>) {
+        let logged = String::from_utf8(out.0.lock().expect("log").clone()).expect("utf-8");
+        let lines = logged
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("JSON line"))
+            .collect();
+        (logged, lines)
+    }
+
     #[tokio::test]
     async fn requests_are_counted_and_logged_under_their_route_template() {
-        use crate::logging::tests::Captured;
-        use crate::logging::{subscriber, LogFormat};
         use axum::body::Body;
         use tower::ServiceExt;
 
@@ -354,13 +376,7 @@ mod tests {
         let app = axum::Router::new()
             .route("/things/{id}", axum::routing::get(|| async { "ok" }))
             .layer(axum::middleware::from_fn_with_state(m.clone(), track));
-        let out = Captured::default();
-        let sub = subscriber(
-            LogFormat::Json,
-            tracing_subscriber::EnvFilter::new("info"),
-            out.clone(),
-        );
-        let _guard = tracing::subscriber::set_default(sub);
+        let (out, _guard) = capture_info_log();
         for path in ["/things/42", "/things/43", "/elsewhere/44"] {
             let request = Request::get(path).body(Body::empty()).expect("request");
             app.clone().oneshot(request).await.expect("response");
@@ -380,11 +396,7 @@ mod tests {
             "{text}"
         );
 
-        let logged = String::from_utf8(out.0.lock().expect("log").clone()).expect("utf-8");
-        let lines: Vec<serde_json::Value> = logged
-            .lines()
-            .map(|l| serde_json::from_str(l).expect("JSON line"))
-            .collect();
+        let (logged, lines) = logged_lines(&out);
         assert_eq!(lines.len(), 3, "{logged}");
         assert_eq!(lines[0]["method"], "GET");
         assert_eq!(lines[0]["route"], "/things/{id}");
@@ -395,8 +407,6 @@ mod tests {
 
     #[tokio::test]
     async fn polls_that_find_nothing_are_logged_at_debug_and_refusals_with_their_address() {
-        use crate::logging::tests::Captured;
-        use crate::logging::{subscriber, LogFormat};
         use axum::body::Body;
         use axum::http::StatusCode;
         use tower::ServiceExt;
@@ -415,13 +425,7 @@ mod tests {
             )
             .route(probe, axum::routing::get(|| async { "ok" }))
             .layer(axum::middleware::from_fn_with_state(m.clone(), track));
-        let out = Captured::default();
-        let sub = subscriber(
-            LogFormat::Json,
-            tracing_subscriber::EnvFilter::new("info"),
-            out.clone(),
-        );
-        let _guard = tracing::subscriber::set_default(sub);
+        let (out, _guard) = capture_info_log();
         for path in ["/next", "/healthz", "/secret"] {
             let mut request = Request::get(path).body(Body::empty()).expect("request");
             request.extensions_mut().insert(axum::extract::ConnectInfo(
@@ -429,11 +433,7 @@ mod tests {
             ));
             app.clone().oneshot(request).await.expect("response");
         }
-        let logged = String::from_utf8(out.0.lock().expect("log").clone()).expect("utf-8");
-        let lines: Vec<serde_json::Value> = logged
-            .lines()
-            .map(|l| serde_json::from_str(l).expect("JSON line"))
-            .collect();
+        let (logged, lines) = logged_lines(&out);
         assert_eq!(lines.len(), 1, "{logged}");
         assert_eq!(lines[0]["route"], "/secret");
         assert_eq!(lines[0]["status"], 401);
