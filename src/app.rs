@@ -123,17 +123,13 @@ impl App {
         ));
         let (tx, rx) = oneshot::channel::<()>();
         let router = http::router(state.clone());
-        let server = tokio::spawn(async move {
-            // Rate limits key unauthenticated requests by the client's address.
-            axum::serve(
-                listener,
-                router.into_make_service_with_connect_info::<SocketAddr>(),
-            )
-            .with_graceful_shutdown(async {
-                let _ = rx.await;
-            })
-            .await
-        });
+        let limits = http::server::ConnectionLimits {
+            read_timeout: std::time::Duration::from_secs(state.config.read_timeout_secs),
+            max_connections: state.config.max_connections,
+        };
+        let server = tokio::spawn(http::server::serve(listener, router, limits, async {
+            let _ = rx.await;
+        }));
         tracing::info!("listening on http://{addr}");
         Ok(App {
             addr,

@@ -67,6 +67,11 @@ pub struct Config {
     /// are a cache of the database: past the budget the oldest are deleted and drawn again
     /// if asked for. A client's uploads are never deleted.
     pub clip_cache_mb: u64,
+    /// Longest wait, in seconds, for a request's headers and longest stall inside its body
+    /// before the connection is closed (slow or stuck clients cannot hold one for ever).
+    pub read_timeout_secs: u64,
+    /// Connections open at once; past it new clients wait in the listen backlog.
+    pub max_connections: usize,
     /// Settings of the default experiment when it is first created.
     pub default_experiment: ExperimentConfig,
 }
@@ -90,6 +95,9 @@ impl Default for Config {
             ip_requests_per_s: 20,
             ip_burst: 60,
             clip_cache_mb: 2048,
+            read_timeout_secs: 30,
+            // Under the usual 1,024 open files, leaving room for the database and clips.
+            max_connections: 768,
             default_experiment: ExperimentConfig::default(),
         }
     }
@@ -136,6 +144,8 @@ impl Config {
             64 * 1024,
             1024 * 1024 * 1024,
         )?;
+        within("read_timeout_secs", self.read_timeout_secs, 1, 3_600)?;
+        within("max_connections", self.max_connections as u64, 1, 100_000)?;
         Ok(())
     }
 }
@@ -158,6 +168,8 @@ pub struct FileConfig {
     pub ip_requests_per_s: Option<u32>,
     pub ip_burst: Option<u32>,
     pub clip_cache_mb: Option<u64>,
+    pub read_timeout_secs: Option<u64>,
+    pub max_connections: Option<usize>,
 }
 
 impl FileConfig {
@@ -212,6 +224,12 @@ impl FileConfig {
         if let Some(v) = self.clip_cache_mb {
             config.clip_cache_mb = v;
         }
+        if let Some(v) = self.read_timeout_secs {
+            config.read_timeout_secs = v;
+        }
+        if let Some(v) = self.max_connections {
+            config.max_connections = v;
+        }
     }
 
     /// The settings that have no flag, from `CLICKER_` and the TOML key in capitals (e.g.
@@ -246,6 +264,8 @@ impl FileConfig {
             ip_requests_per_s: read(&var, "ip_requests_per_s")?,
             ip_burst: read(&var, "ip_burst")?,
             clip_cache_mb: read(&var, "clip_cache_mb")?,
+            read_timeout_secs: read(&var, "read_timeout_secs")?,
+            max_connections: read(&var, "max_connections")?,
             ..FileConfig::default()
         })
     }

@@ -550,6 +550,100 @@ async fn oversized_bodies_get_a_413_json_error_on_admin_routes_and_forms() {
     assert_eq!(form.status(), StatusCode::PAYLOAD_TOO_LARGE);
 }
 
+/// Reads what the server sends on `stream` until it closes the connection, or `within` passes
+/// (then `None`: the server still holds it).
+async fn read_until_closed(
+    stream: &mut tokio::net::TcpStream,
+    within: std::time::Duration,
+) -> Option<String> {
+    use tokio::io::AsyncReadExt;
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    let read_all = async {
+        loop {
+            match stream.read(&mut buf).await {
+                Ok(0) | Err(_) => break,
+                Ok(n) => got.extend_from_slice(&buf[..n]),
+            }
+        }
+    };
+    tokio::time::timeout(within, read_all).await.ok()?;
+    Some(String::from_utf8_lossy(&got).into_owned())
+}
+
+#[tokio::test]
+async fn a_client_that_stalls_in_its_headers_or_body_is_cut_off_and_connections_are_capped() {
+    use tokio::io::AsyncWriteExt;
+    let app = TestApp::spawn_with(|c| {
+        c.read_timeout_secs = 1;
+        c.max_connections = 3;
+    })
+    .await;
+    let connect = || tokio::net::TcpStream::connect(app.app.addr);
+    let long = std::time::Duration::from_secs(10);
+
+    // Headers sent a piece at a time and never finished: closed after the read timeout.
+    let started = Instant::now();
+    let mut headers = connect().await.expect("connects");
+    headers
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .expect("sent");
+    let answer = read_until_closed(&mut headers, long).await;
+    assert!(
+        answer.is_some(),
+        "a stalled request head holds its connection"
+    );
+    assert!(started.elapsed() >= std::time::Duration::from_millis(900));
+    assert!(
+        !answer.unwrap_or_default().contains("200 OK"),
+        "an unfinished request was answered"
+    );
+
+    // A body that stops half-way: a 400 naming the body, not a connection held for ever.
+    let trainer = app.new_trainer("stall").await;
+    let mut body = connect().await.expect("connects");
+    body.write_all(
+        format!(
+            "POST /api/v1/tasks/1/label HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {trainer}\r\n\
+             Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{{\"choice\":"
+        )
+        .as_bytes(),
+    )
+    .await
+    .expect("sent");
+    let answer = read_until_closed(&mut body, long)
+        .await
+        .expect("a stalled body holds its connection");
+    assert!(answer.starts_with("HTTP/1.1 400"), "{answer}");
+    assert!(
+        answer.contains("\"error\"") && answer.contains("timeout"),
+        "not the JSON error naming the timeout: {answer}"
+    );
+
+    // Three idle connections take every slot: a fourth client waits in the backlog until
+    // the read timeout frees one, then is served.
+    let mut idle = Vec::new();
+    for _ in 0..3 {
+        idle.push(connect().await.expect("connects"));
+    }
+    let waited = Instant::now();
+    let health = app
+        .http
+        .get(format!("{}/healthz", app.url))
+        .timeout(long)
+        .send()
+        .await
+        .expect("served once a slot frees");
+    assert_eq!(health.status(), StatusCode::OK);
+    assert!(
+        waited.elapsed() >= std::time::Duration::from_millis(500),
+        "served at once though every slot was taken ({:?})",
+        waited.elapsed()
+    );
+    drop(idle);
+}
+
 /// A log writer into a shared buffer.
 #[derive(Clone, Default)]
 struct Captured(Arc<Mutex<Vec<u8>>>);

@@ -16,6 +16,7 @@ mod model_files;
 mod openapi;
 mod pages;
 mod rate_limit;
+pub mod server;
 mod watch;
 
 pub use admin_ops::{CreateExperiment, CreateInvite, CreatedInvite, SettingsChange, EXTERNAL_ENV};

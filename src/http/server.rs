@@ -1,0 +1,128 @@
+//! The accept loop: serves the router over HTTP/1.1 with read timeouts and a connection cap, and drains on shutdown.
+//!
+//! `axum::serve` sets no timer on hyper, so a client that sends its headers a byte at a
+//! time (or never) held a connection and its file descriptor for ever; enough of them
+//! and the server could accept nobody. Here a request's headers must arrive within
+//! `read_timeout`, a body may not stall longer than that between chunks (the routes
+//! answer 400), and at most `max_connections` are open at once: past it the loop stops
+//! accepting, and new clients wait in the kernel's backlog instead of being handed an
+//! error.
+
+use axum::extract::ConnectInfo;
+use axum::Router;
+use hyper_util::rt::{TokioIo, TokioTimer};
+use hyper_util::service::TowerToHyperService;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tokio::sync::{watch, Semaphore};
+use tower::ServiceExt;
+
+/// Bounds on what one connection may hold.
+#[derive(Clone, Copy, Debug)]
+pub struct ConnectionLimits {
+    /// Longest wait for a request's headers, and longest stall inside its body.
+    pub read_timeout: Duration,
+    /// Connections open at once.
+    pub max_connections: usize,
+}
+
+/// Serves `router` on `listener` until `shutdown` resolves, then lets open requests
+/// finish (the caller bounds how long it waits) and returns.
+pub async fn serve(
+    listener: TcpListener,
+    router: Router,
+    limits: ConnectionLimits,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> std::io::Result<()> {
+    let router = router.layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+        limits.read_timeout,
+    ));
+    let slots = Arc::new(Semaphore::new(limits.max_connections.max(1)));
+    // Each connection holds a receiver; shutdown is a send, and the drain waits until
+    // every receiver is dropped.
+    let (closing, closing_rx) = watch::channel(false);
+    let mut shutdown = std::pin::pin!(shutdown);
+    let mut warned_full = false;
+    loop {
+        let slot = tokio::select! {
+            slot = slots.clone().acquire_owned() => match slot {
+                Ok(slot) => slot,
+                Err(_) => break,
+            },
+            () = &mut shutdown => break,
+        };
+        let (stream, remote) = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok(accepted) => accepted,
+                Err(e) => {
+                    // Out of file descriptors and the like: say so, and back off instead
+                    // of spinning on the error.
+                    if !is_per_connection_error(&e) {
+                        tracing::warn!(error = %e, "cannot accept a connection");
+                        tokio::time::sleep(Duration::from_millis(200)).await;
+                    }
+                    continue;
+                }
+            },
+            () = &mut shutdown => break,
+        };
+        if slots.available_permits() == 0 {
+            if !warned_full {
+                tracing::warn!(
+                    max_connections = limits.max_connections,
+                    "every connection slot is taken; new clients wait until one closes"
+                );
+                warned_full = true;
+            }
+        } else {
+            warned_full = false;
+        }
+        let _ = stream.set_nodelay(true);
+        let router = router.clone();
+        let service = tower::service_fn(move |mut request: hyper::Request<_>| {
+            // What `into_make_service_with_connect_info` gave: rate limits key
+            // unauthenticated requests by the client's address.
+            request.extensions_mut().insert(ConnectInfo(remote));
+            router.clone().oneshot(request.map(axum::body::Body::new))
+        });
+        let mut closing = closing_rx.clone();
+        tokio::spawn(async move {
+            let mut builder = hyper::server::conn::http1::Builder::new();
+            builder
+                .timer(TokioTimer::new())
+                .header_read_timeout(limits.read_timeout);
+            let connection =
+                builder.serve_connection(TokioIo::new(stream), TowerToHyperService::new(service));
+            let mut connection = std::pin::pin!(connection);
+            tokio::select! {
+                result = connection.as_mut() => {
+                    if let Err(e) = result {
+                        tracing::debug!(error = %e, %remote, "connection ended with an error");
+                    }
+                }
+                _ = closing.changed() => {
+                    connection.as_mut().graceful_shutdown();
+                    let _ = connection.await;
+                }
+            }
+            drop(slot);
+        });
+    }
+    drop(listener);
+    let _ = closing.send(true);
+    drop(closing_rx);
+    closing.closed().await;
+    Ok(())
+}
+
+/// Errors of one half-open connection (the client gave up before we accepted it): the
+/// listener itself is fine.
+fn is_per_connection_error(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::ConnectionRefused
+            | std::io::ErrorKind::ConnectionAborted
+            | std::io::ErrorKind::ConnectionReset
+    )
+}
