@@ -16,6 +16,30 @@ use tokio::task::JoinHandle;
 /// drops them; under Docker's default 10 s grace before SIGKILL.
 pub const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(8);
 
+/// Says at start-up which build runs with which settings, so a log shows what a study ran
+/// under (the admin token only as given or generated).
+fn log_settings(config: &Config) {
+    tracing::info!(
+        version = env!("CARGO_PKG_VERSION"),
+        data_dir = %config.data_dir.display(),
+        admin_token = if config.admin_token.is_some() { "given" } else { "generated" },
+        lease_ttl_secs = config.lease_ttl_secs,
+        max_body_bytes = config.max_body_bytes,
+        max_upload_bytes = config.max_upload_bytes,
+        trainer_requests_per_s = config.trainer_requests_per_s,
+        trainer_burst = config.trainer_burst,
+        client_requests_per_s = config.client_requests_per_s,
+        client_burst = config.client_burst,
+        ip_requests_per_s = config.ip_requests_per_s,
+        ip_burst = config.ip_burst,
+        clip_cache_mb = config.clip_cache_mb,
+        read_timeout_secs = config.read_timeout_secs,
+        max_connections = config.max_connections,
+        "clicker {} starting",
+        env!("CARGO_PKG_VERSION")
+    );
+}
+
 /// Name of the experiment created on first run.
 pub const DEFAULT_EXPERIMENT: &str = "default";
 
@@ -68,6 +92,7 @@ impl App {
         config
             .validate()
             .map_err(|e| anyhow::anyhow!("invalid configuration: {e}"))?;
+        log_settings(&config);
         // An unknown environment is refused before anything is made on disk.
         if let Some(env) = &config.default_env {
             crate::sim::try_make(env)?;

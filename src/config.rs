@@ -154,6 +154,7 @@ impl Config {
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FileConfig {
+    #[serde(default, deserialize_with = "deserialize_bind")]
     pub bind: Option<SocketAddr>,
     pub data_dir: Option<PathBuf>,
     pub admin_token: Option<String>,
@@ -170,6 +171,49 @@ pub struct FileConfig {
     pub clip_cache_mb: Option<u64>,
     pub read_timeout_secs: Option<u64>,
     pub max_connections: Option<usize>,
+}
+
+/// Reads a listen address: `IP:port` (`0.0.0.0:8080`, `[::1]:3000`) or `name:port`
+/// (`localhost:3000`), a name resolved once at start-up to its first IPv4 address if it has
+/// one (`localhost` is `::1` first on many systems, and a server there answers nobody who
+/// types `127.0.0.1`).
+pub fn parse_bind(text: &str) -> Result<SocketAddr, String> {
+    use std::net::ToSocketAddrs;
+    let text = text.trim();
+    if let Ok(addr) = text.parse::<SocketAddr>() {
+        return Ok(addr);
+    }
+    let Some((host, port)) = text.rsplit_once(':') else {
+        return Err(format!(
+            "{text:?} is not an address to listen on: give IP:port or host:port, e.g. \
+             127.0.0.1:3000, 0.0.0.0:8080 or localhost:3000"
+        ));
+    };
+    if host.is_empty() || port.parse::<u16>().is_err() {
+        return Err(format!(
+            "{text:?} is not an address to listen on: give IP:port or host:port with a port \
+             of 0–65535, e.g. 127.0.0.1:3000 or localhost:3000"
+        ));
+    }
+    let addrs: Vec<SocketAddr> = text
+        .to_socket_addrs()
+        .map_err(|e| format!("cannot resolve {host:?} to listen on ({e}): give an IP address"))?
+        .collect();
+    addrs
+        .iter()
+        .find(|a| a.is_ipv4())
+        .or(addrs.first())
+        .copied()
+        .ok_or_else(|| format!("{host:?} resolves to no address to listen on"))
+}
+
+fn deserialize_bind<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> Result<Option<SocketAddr>, D::Error> {
+    let text = String::deserialize(deserializer)?;
+    parse_bind(&text)
+        .map(Some)
+        .map_err(serde::de::Error::custom)
 }
 
 impl FileConfig {
@@ -1035,6 +1079,34 @@ impl EvaluativeConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_listen_address_is_an_ip_or_a_host_name_with_a_port_and_a_bad_one_says_how_to_write_it() {
+        assert_eq!(
+            parse_bind("0.0.0.0:8080"),
+            Ok(SocketAddr::from(([0, 0, 0, 0], 8080)))
+        );
+        assert_eq!(parse_bind("[::1]:3000").map(|a| a.port()), Ok(3000));
+        // A name resolves, IPv4 first: localhost is 127.0.0.1, not ::1.
+        assert_eq!(
+            parse_bind("localhost:3000"),
+            Ok(SocketAddr::from(([127, 0, 0, 1], 3000)))
+        );
+        for bad in [
+            "localhost",
+            "3000",
+            ":3000",
+            "localhost:70000",
+            "localhost:http",
+        ] {
+            let message = parse_bind(bad).expect_err(bad);
+            assert!(message.contains("host:port"), "{bad}: {message}");
+        }
+        let file: FileConfig = toml::from_str("bind = \"localhost:3001\"").expect("parses");
+        assert_eq!(file.bind, Some(SocketAddr::from(([127, 0, 0, 1], 3001))));
+        let bad = toml::from_str::<FileConfig>("bind = \"nowhere\"").expect_err("refused");
+        assert!(bad.to_string().contains("host:port"), "{bad}");
+    }
 
     #[test]
     fn clicker_variables_set_the_settings_without_flags_over_the_file_and_name_a_bad_one() {

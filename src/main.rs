@@ -147,8 +147,8 @@ struct RenderArgs {
 
 #[derive(Args, Clone, Default)]
 struct ServeArgs {
-    /// Address to listen on [default: 127.0.0.1:3000].
-    #[arg(long, env = "CLICKER_BIND")]
+    /// Address to listen on, IP:port or host:port [default: 127.0.0.1:3000].
+    #[arg(long, env = "CLICKER_BIND", value_parser = clicker::config::parse_bind)]
     bind: Option<SocketAddr>,
     /// Directory of the SQLite file and clip cache [default: ./data].
     #[arg(long, env = "CLICKER_DATA_DIR")]

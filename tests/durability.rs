@@ -1109,16 +1109,18 @@ async fn a_start_that_cannot_listen_leaves_the_admin_token_alone() {
 }
 
 #[tokio::test]
-async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not_taken() {
+async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not_taken_and_a_start_says_its_settings(
+) {
     let dir = tempfile::tempdir().expect("temp dir");
     // Starts `clicker serve --env ENV`; answers its address and every stderr line so far.
     let serve = |env: &str| {
         let mut child = Command::new(env!("CARGO_BIN_EXE_clicker"))
             .args(["serve", "--env", env])
-            .env("CLICKER_BIND", "127.0.0.1:0")
+            // A host name, as people type it, resolved to IPv4.
+            .env("CLICKER_BIND", "localhost:0")
             .env("CLICKER_DATA_DIR", dir.path())
             .env("CLICKER_ADMIN_TOKEN", TOKEN)
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -1158,8 +1160,20 @@ async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not
         child.kill().expect("kill");
         child.wait().expect("wait");
     };
-    let (first, _, said) = serve("mountaincar");
+    let (first, url, said) = serve("mountaincar");
     assert!(!said.contains("only chooses"), "{said}");
+    assert!(url.starts_with("http://127.0.0.1:"), "{url}");
+    // The log says which build ran with which settings, and not the token.
+    let starting = format!("clicker {} starting", env!("CARGO_PKG_VERSION"));
+    assert!(said.contains(&starting), "{said}");
+    for setting in [
+        "lease_ttl_secs=120",
+        "clip_cache_mb=2048",
+        "read_timeout_secs=30",
+    ] {
+        assert!(said.contains(setting), "{setting} not in {said}");
+    }
+    assert!(!said.contains(TOKEN), "{said}");
     stop(first);
     let (second, url, said) = serve("pendulum");
     assert!(
