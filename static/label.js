@@ -362,8 +362,14 @@
           el.waiting.textContent = waitingWhy ? sentence(waitingWhy) + '…' : waitingText;
         } catch (error) {
           if (error instanceof HttpError && error.status === 409) {
-            // No pair will come (the experiment finished or has all its labels): say so
-            // where the page says it waits, and look again now and then.
+            // No pair will come (the experiment finished or has all its labels). A study's
+            // participant goes to /done, which gives the code for the work done or says
+            // what to do; anyone else is told where the page waits, which looks again now
+            // and then.
+            if (quota && experiment) {
+              finish('/done?experiment=' + encodeURIComponent(experiment));
+              return;
+            }
             closed = true;
             el.waiting.textContent = error.message;
           } else if (!transient(error)) {
@@ -401,6 +407,9 @@
       responseMs: Math.min(MAX_RESPONSE_MS, Math.max(0, Math.round(performance.now() - current.shownAt))),
       key: randomKey(),
     };
+    // The answer button that had the focus gets it back on the next pair: disabled while
+    // saving, it would leave a keyboard user at the top of the page.
+    const focused = el.choices.find((b) => b === document.activeElement);
     setState('saving');
     showError('');
     try {
@@ -412,7 +421,12 @@
         return;
       }
     } catch (error) {
-      showError(error.message);
+      if (error.code === 'already_labelled') {
+        // The same pair is open in another tab or window, which answered it first.
+        showError('You already answered this pair (in another tab or window?) — here is the next one.');
+      } else {
+        showError(error.message);
+      }
       if (error.status === 401 || error.status === 403) {
         clearTask();
         setState('waiting');
@@ -421,6 +435,10 @@
       }
     }
     await advance();
+    if (focused && state === 'ready') {
+      const again = el.choices.find((b) => b.dataset.choice === focused.dataset.choice);
+      if (again) again.focus();
+    }
   }
 
   // Passes on the pair on screen: the server hands it to others first, and back later.
@@ -464,6 +482,9 @@
     if (event.altKey || event.ctrlKey || event.metaKey) return;
     const target = event.target;
     if (target && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) return;
+    // Space and Enter on a focused button or link are its own activation (a keyboard or
+    // switch user's way to answer), not the page's pause.
+    if ((event.key === ' ' || event.key === 'Enter') && target && /^(BUTTON|A)$/.test(target.tagName)) return;
     const choice = KEY_CHOICES[event.key];
     if (choice) {
       event.preventDefault();
@@ -515,6 +536,12 @@
     }
     await advance();
   }
+
+  // Back from /done (or any page) restores this one from the browser's cache, frozen where
+  // it left: load it afresh instead, and the server says where the participant stands.
+  window.addEventListener('pageshow', (event) => {
+    if (event.persisted) window.location.reload();
+  });
 
   start();
 })();

@@ -219,6 +219,12 @@
         // Not an error of the trainer's: say why no clip comes where the page says what it
         // plays (or waits for), and look again now and then.
         closed = error.message;
+        // A study's participant goes to /done, which gives the code for the watching done
+        // or says what to do.
+        if (WATCH_QUOTA_S && experiment) {
+          finish('/done?experiment=' + encodeURIComponent(experiment));
+          return;
+        }
         if (current) showNote(closed);
         else el.waiting.textContent = closed;
         pollAt = performance.now() + ERROR_POLL_MS;
@@ -562,6 +568,9 @@
     if (event.altKey || event.ctrlKey || event.metaKey) return;
     const target = event.target;
     if (target && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) return;
+    // Space and Enter on a focused button are its own activation (its click presses the
+    // word, or works the control), not the page's pause.
+    if ((event.key === ' ' || event.key === 'Enter') && target && /^(BUTTON|A)$/.test(target.tagName)) return;
     const w = wordForKey(event.key);
     if (w) {
       event.preventDefault();
@@ -620,6 +629,10 @@
     flushSoon();
   });
   window.addEventListener('pagehide', flushOnExit);
+  // Back from /done restores this page from the browser's cache, frozen: load it afresh.
+  window.addEventListener('pageshow', (event) => {
+    if (event.persisted) window.location.reload();
+  });
   document.addEventListener('visibilitychange', () => {
     if (document.visibilityState === 'hidden') flushOnExit();
   });

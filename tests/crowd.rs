@@ -158,7 +158,10 @@ async fn a_prolific_link_enrols_the_participant_with_their_ids_and_knows_them_ag
         ))
         .await;
     assert_eq!(response.status(), StatusCode::SEE_OTHER);
-    assert_eq!(location(&response), format!("/label?experiment={id}"));
+    assert_eq!(
+        location(&response),
+        format!("/label?experiment={id}&joined=1")
+    );
     let set_cookie = response.headers()[SET_COOKIE].to_str().unwrap().to_string();
     assert!(set_cookie.contains("HttpOnly"), "{set_cookie}");
     assert!(set_cookie.contains("SameSite=Lax"), "{set_cookie}");
@@ -1270,7 +1273,7 @@ async fn a_used_up_link_lets_back_in_whoever_joined_through_it_still_paused_if_p
     let mut phone = Browser::new(&app);
     let back = phone.get(&with_pid).await;
     assert_eq!(back.status(), StatusCode::SEE_OTHER);
-    assert_eq!(location(&back), format!("/label?experiment={id}"));
+    assert_eq!(location(&back), format!("/label?experiment={id}&joined=1"));
     assert_eq!(phone.me().await["id"].as_i64(), Some(trainer));
     // Anyone else: the link is used up.
     let mut stranger = Browser::new(&app);
@@ -1383,4 +1386,310 @@ async fn a_finished_experiment_hands_out_none_of_its_queued_pairs_but_takes_the_
         .await;
     assert_eq!(answered.status(), StatusCode::CREATED);
     assert_eq!(app.store().label_ids(id).await.unwrap().len(), 1);
+}
+
+/// Answers `n` pairs as `browser`'s trainer; the last answer's body.
+async fn answer_pairs(browser: &mut Browser, experiment: ExperimentId, n: usize) -> Value {
+    let mut last = Value::Null;
+    for _ in 0..n {
+        let task: Value = browser
+            .get(&format!("/api/v1/tasks/next?experiment={experiment}"))
+            .await
+            .json()
+            .await
+            .expect("a task");
+        let response = browser
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task["id"]),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(response.status(), StatusCode::CREATED);
+        last = response.json().await.expect("JSON");
+    }
+    last
+}
+
+async fn page(browser: &mut Browser, path: &str) -> (StatusCode, String) {
+    let response = browser.get(path).await;
+    (response.status(), response.text().await.expect("text"))
+}
+
+#[tokio::test]
+async fn an_mturk_preview_without_a_worker_id_counts_no_use_of_a_single_use_link() {
+    // MTurk previews a HIT with assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE and no workerId.
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "hit", ExperimentConfig::default()).await;
+    let single = invite(&app, id, Some(1)).await;
+    let mut browser = Browser::new(&app);
+    let (status, text) = page(
+        &mut browser,
+        &format!("{single}?assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE&hitId=H1"),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(text.contains("Accept the HIT"), "{text}");
+    assert!(browser.cookie.is_none(), "a preview got a session");
+    assert!(app.store().trainer_stats(id).await.unwrap().is_empty());
+    assert_eq!(app.store().list_invites(id).await.unwrap()[0].uses, 0);
+    // The worker who accepts, in the same browser, gets in with the link's one use.
+    let accepted = browser
+        .get(&format!("{single}?workerId=W1&assignmentId=A1&hitId=H1"))
+        .await;
+    assert_eq!(accepted.status(), StatusCode::SEE_OTHER);
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    assert_eq!(stats.len(), 1);
+    assert_eq!(stats[0].external_id.as_deref(), Some("W1"));
+    assert_eq!(stats[0].session_id.as_deref(), Some("A1"));
+}
+
+#[tokio::test]
+async fn a_join_link_that_cannot_name_its_participant_is_a_bad_link_not_an_anonymous_one() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "study", ExperimentConfig::default()).await;
+    let link = invite(&app, id, None).await;
+    for (query, says) in [
+        // Prolific's placeholder left unfilled: the study and session ids alone.
+        ("PROLIFIC_PID=&STUDY_ID=s1&SESSION_ID=x1", "no PROLIFIC_PID"),
+        ("STUDY_ID=s1&SESSION_ID=x1", "no PROLIFIC_PID"),
+        ("PROLIFIC_PID=abc&PROLIFIC_PID=def", "twice"),
+        ("hitId=H1&assignmentId=A1", "no workerId"),
+    ] {
+        let mut browser = Browser::new(&app);
+        let (status, text) = page(&mut browser, &format!("{link}?{query}")).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{query}");
+        assert!(
+            text.contains("Bad link") && text.contains(says),
+            "{query}: {text}"
+        );
+        assert!(browser.cookie.is_none(), "{query} got a session");
+    }
+    assert!(app.store().trainer_stats(id).await.unwrap().is_empty());
+    // Keys in another case are read as the platform's, ids and all.
+    let mut browser = Browser::new(&app);
+    let joined = browser
+        .get(&format!(
+            "{link}?prolific_pid=abc123&study_id=s1&session_id=x1"
+        ))
+        .await;
+    assert_eq!(joined.status(), StatusCode::SEE_OTHER);
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    assert_eq!(stats[0].platform.as_deref(), Some("prolific"));
+    assert_eq!(stats[0].external_id.as_deref(), Some("abc123"));
+    assert_eq!(
+        (stats[0].study_id.as_deref(), stats[0].session_id.as_deref()),
+        (Some("s1"), Some("x1"))
+    );
+    // The same value twice is one value.
+    let mut again = Browser::new(&app);
+    let twice = again
+        .get(&format!("{link}?PROLIFIC_PID=abc123&PROLIFIC_PID=abc123"))
+        .await;
+    assert_eq!(twice.status(), StatusCode::SEE_OTHER);
+}
+
+#[tokio::test]
+async fn a_completion_stands_when_the_quota_is_raised_and_the_study_closing_on_a_participant_completes_them(
+) {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        quota: Some(2),
+        completion_code: Some("CODE77".into()),
+        total_labels: Some(5),
+        ..Default::default()
+    };
+    let id = experiment(&app, "study", config).await;
+    queue_pairs(&app, id, 8, 2).await;
+    let link = invite(&app, id, None).await;
+    let mut first = Browser::new(&app);
+    first.get(&format!("{link}?PROLIFIC_PID=first1")).await;
+    let done = answer_pairs(&mut first, id, 2).await;
+    assert_eq!(done["progress"]["completed"], true);
+
+    // Raising the quota asks for more, but the code the participant earned stays on /done.
+    let raised = app
+        .patch_json(&format!("/api/v1/experiments/{id}"), &json!({"quota": 3}))
+        .await;
+    assert_eq!(raised.status(), StatusCode::OK);
+    let (_, text) = page(&mut first, &format!("/done?experiment={id}")).await;
+    assert!(text.contains("CODE77"), "the code was taken back: {text}");
+    assert!(text.contains("your code stands"), "{text}");
+    assert!(text.contains("(optional)"), "{text}");
+
+    // A second participant is mid-way when a third fills the study's five labels.
+    let mut second = Browser::new(&app);
+    second.get(&format!("{link}?PROLIFIC_PID=second2")).await;
+    answer_pairs(&mut second, id, 1).await;
+    let mut late = Browser::new(&app);
+    late.get(&format!("{link}?PROLIFIC_PID=late3")).await;
+    let mut third = Browser::new(&app);
+    third.get(&format!("{link}?PROLIFIC_PID=third3")).await;
+    answer_pairs(&mut third, id, 2).await;
+    assert_eq!(app.store().count_labels(id).await.unwrap(), 5);
+    let next = second
+        .get(&format!("/api/v1/tasks/next?experiment={id}"))
+        .await;
+    assert_eq!(next.status(), StatusCode::CONFLICT, "the study is full");
+    // The study stopped them, not they it: their one answer earns the code.
+    let (_, text) = page(&mut second, &format!("/done?experiment={id}")).await;
+    assert!(text.contains("CODE77"), "{text}");
+    assert!(text.contains("all the answers it needs"), "{text}");
+    assert!(!text.contains("Compare"), "{text}");
+    // Someone who had not begun is told to return the study, with no code.
+    let (_, text) = page(&mut late, &format!("/done?experiment={id}")).await;
+    assert!(!text.contains("CODE77"), "{text}");
+    assert!(
+        text.contains("Nothing left to do") && text.contains("return the study"),
+        "{text}"
+    );
+
+    // The researcher can tell the two kinds of completion apart.
+    let table = app
+        .get_json(
+            &format!("/api/v1/experiments/{id}/trainers"),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    let by = |pid: &str| {
+        table["trainers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["external_id"] == pid)
+            .map(|t| t["completed_by"].clone())
+            .unwrap_or_else(|| panic!("{pid} in {table}"))
+    };
+    assert_eq!(by("first1"), "quota");
+    assert_eq!(by("second2"), "study_closed");
+    assert_eq!(by("late3"), Value::Null);
+}
+
+#[tokio::test]
+async fn a_paused_participant_is_told_no_more_tasks_come_not_to_compare_more() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        quota: Some(4),
+        completion_code: Some("CODE88".into()),
+        ..Default::default()
+    };
+    let id = experiment(&app, "study", config).await;
+    queue_pairs(&app, id, 4, 1).await;
+    let mut browser = Browser::new(&app);
+    browser
+        .get(&format!(
+            "{}?PROLIFIC_PID=paused1",
+            invite(&app, id, None).await
+        ))
+        .await;
+    answer_pairs(&mut browser, id, 1).await;
+    let trainer = browser.me().await["id"].as_i64().unwrap();
+    let paused = app
+        .post_json(
+            &format!("/api/v1/trainers/{trainer}/pause"),
+            Some(ADMIN_TOKEN),
+            &json!({"reason": "bad answers"}),
+        )
+        .await;
+    assert_eq!(paused.status(), StatusCode::OK);
+    let (_, text) = page(&mut browser, &format!("/done?experiment={id}")).await;
+    assert!(text.contains("No more tasks for you"), "{text}");
+    assert!(text.contains("message the researcher"), "{text}");
+    assert!(
+        !text.contains("Compare") && !text.contains("CODE88"),
+        "{text}"
+    );
+}
+
+#[tokio::test]
+async fn a_later_visit_keeps_its_session_id_and_a_second_mturk_assignment_is_not_completed_for_free(
+) {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        quota: Some(1),
+        completion_code: Some("CODE99".into()),
+        ..Default::default()
+    };
+    let id = experiment(&app, "study", config).await;
+    queue_pairs(&app, id, 4, 2).await;
+    let link = invite(&app, id, None).await;
+    // Prolific: the same participant on a second device, with a new session.
+    let mut laptop = Browser::new(&app);
+    laptop
+        .get(&format!(
+            "{link}?PROLIFIC_PID=pp1&STUDY_ID=s1&SESSION_ID=sess1"
+        ))
+        .await;
+    let mut phone = Browser::new(&app);
+    let back = phone
+        .get(&format!(
+            "{link}?PROLIFIC_PID=pp1&STUDY_ID=s1&SESSION_ID=sess2"
+        ))
+        .await;
+    assert_eq!(back.status(), StatusCode::SEE_OTHER);
+    // Again with the same session: kept once.
+    Browser::new(&app)
+        .get(&format!(
+            "{link}?PROLIFIC_PID=pp1&STUDY_ID=s1&SESSION_ID=sess2"
+        ))
+        .await;
+    // MTurk: a worker completes one assignment, then opens the link from a second HIT.
+    let mut worker = Browser::new(&app);
+    worker
+        .get(&format!("{link}?workerId=W9&hitId=H1&assignmentId=ASG1"))
+        .await;
+    answer_pairs(&mut worker, id, 1).await;
+    let (status, text) = page(
+        &mut worker,
+        &format!("{link}?workerId=W9&hitId=H2&assignmentId=ASG2"),
+    )
+    .await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    assert!(
+        text.contains("already completed") && text.contains("ASG1"),
+        "{text}"
+    );
+    assert!(!text.contains("CODE99"), "{text}");
+    // The same assignment again (copying the code) is let in.
+    let same = worker
+        .get(&format!("{link}?workerId=W9&hitId=H1&assignmentId=ASG1"))
+        .await;
+    assert_eq!(same.status(), StatusCode::SEE_OTHER);
+
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    let of = |pid: &str| {
+        stats
+            .iter()
+            .find(|t| t.external_id.as_deref() == Some(pid))
+            .unwrap()
+    };
+    assert_eq!(of("pp1").session_id.as_deref(), Some("sess1"));
+    assert_eq!(of("pp1").later_session_ids, vec!["sess2".to_string()]);
+    assert_eq!(of("W9").session_id.as_deref(), Some("ASG1"));
+    assert_eq!(of("W9").later_session_ids, vec!["ASG2".to_string()]);
+}
+
+#[tokio::test]
+async fn a_browser_that_sends_no_cookie_back_after_joining_is_told_to_allow_cookies() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "study", ExperimentConfig::default()).await;
+    let mut browser = Browser::new(&app);
+    let joined = browser
+        .get(&format!(
+            "{}?PROLIFIC_PID=nocookie1",
+            invite(&app, id, None).await
+        ))
+        .await;
+    let next = location(&joined);
+    assert_eq!(next, format!("/label?experiment={id}&joined=1"));
+    let before = app.store().trainer_stats(id).await.unwrap().len();
+    // Cookies blocked: the browser comes back without the one just set.
+    let mut blocked = Browser::new(&app);
+    let (status, text) = page(&mut blocked, &next).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert!(text.contains("Cookies needed"), "{text}");
+    assert!(blocked.cookie.is_none());
+    assert_eq!(app.store().trainer_stats(id).await.unwrap().len(), before);
+    // With its cookie, the same address is the study's page.
+    let (status, _) = page(&mut browser, &next).await;
+    assert_eq!(status, StatusCode::OK);
 }

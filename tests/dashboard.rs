@@ -1076,8 +1076,10 @@ async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), 202, "a header and every trainer");
     assert!(lines[0].starts_with("trainer_id,display_name,platform,external_id,status,"));
-    assert!(lines[0].ends_with(",completed_at_ms,study_id,session_id,enrolled_at_ms"));
-    assert!(lines.iter().all(|l| l.split(',').count() == 19), "{text}");
+    assert!(lines[0].ends_with(
+        ",completed_at_ms,completed_by,study_id,session_id,later_session_ids,enrolled_at_ms"
+    ));
+    assert!(lines.iter().all(|l| l.split(',').count() == 21), "{text}");
     assert!(
         lines[1].starts_with(&format!("{labelled},Ada,,,active,,1,")),
         "{}",

@@ -637,10 +637,18 @@ struct TrainerStatsJson {
     median_response_ms: Option<i64>,
     last_label_at_ms: Option<i64>,
     completed_at_ms: Option<i64>,
+    /// How they completed: `quota` (every quota met) or `study_closed` (the study filled up
+    /// or finished while they were in it, after some work; shown the code all the same);
+    /// null until they complete.
+    #[schema(value_type = Option<String>)]
+    completed_by: Option<crate::store::CompletedBy>,
     /// Prolific STUDY_ID / MTurk hitId of their visit; null without one.
     study_id: Option<String>,
     /// Prolific SESSION_ID / MTurk assignmentId (to approve the assignment).
     session_id: Option<String>,
+    /// Session ids of their later visits that differ from `session_id` (a new Prolific
+    /// SESSION_ID on another device, a second MTurk assignment), oldest first.
+    later_session_ids: Vec<String>,
     /// When they enrolled; null for a trainer who labelled without enrolling.
     enrolled_at_ms: Option<i64>,
     /// Good / bad presses on the experiment's watch clips.
@@ -722,8 +730,10 @@ async fn experiment_trainers(
             median_response_ms: t.median_response_ms,
             last_label_at_ms: t.last_label_at,
             completed_at_ms: t.completed_at,
+            completed_by: t.completed_by,
             study_id: t.study_id,
             session_id: t.session_id,
+            later_session_ids: t.later_session_ids,
             enrolled_at_ms: t.enrolled_at,
             presses: t.presses,
             watched_seconds: t.watched_seconds,

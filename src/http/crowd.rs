@@ -5,8 +5,8 @@ use super::{ApiJson, AppError, AppState, Caller, ExperimentClient, EXTERNAL_ENV}
 use crate::config::ExperimentConfig;
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{
-    ChangedBy, ExperimentRow, ExperimentStatus, Lease, LeaseRequest, Standing, StatusChange,
-    TaskRow, TrainerStatus,
+    ChangedBy, CompletedBy, ExperimentRow, ExperimentStatus, Lease, LeaseRequest, Standing,
+    StatusChange, TaskRow, TrainerStatus,
 };
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
@@ -191,13 +191,35 @@ pub async fn record_completion(
     state: &AppState,
     caller: &Caller,
     row: &ExperimentRow,
+    by: CompletedBy,
 ) -> Result<(), AppError> {
     state
         .store
         .enrol(caller.id, row.id, &Default::default())
         .await?;
-    state.store.mark_completed(caller.id, row.id).await?;
+    state.store.mark_completed(caller.id, row.id, by).await?;
     Ok(())
+}
+
+/// Why experiment `row` takes no more work from anyone (finished, failed, or its label
+/// budget met), as a participant reads it; `None` while it may.
+pub async fn study_closed(
+    state: &AppState,
+    row: &ExperimentRow,
+) -> Result<Option<&'static str>, AppError> {
+    match row.status {
+        ExperimentStatus::Finished | ExperimentStatus::Failed => {
+            return Ok(Some("The study has ended"))
+        }
+        ExperimentStatus::Running | ExperimentStatus::Paused => {}
+    }
+    let config = experiment_config(row);
+    if let (Some(total), true) = (config.total_labels, config.feedback.wants_pairs()) {
+        if state.store.count_labels(row.id).await? >= total as i64 {
+            return Ok(Some("The study has all the answers it needs"));
+        }
+    }
+    Ok(None)
 }
 
 /// After a watch report of `caller` on experiment `row`, with where they stand once it is
@@ -219,7 +241,7 @@ pub async fn after_watching(
     };
     let progress = progress_at(row.id, &config, standing.labels, standing.watched_seconds);
     if progress.completed {
-        record_completion(state, caller, row).await?;
+        record_completion(state, caller, row, CompletedBy::Quota).await?;
     }
     Ok(Some(progress))
 }
@@ -377,7 +399,7 @@ pub async fn after_label(
     let watched = watched_seconds(state, caller.id, row.id, &config).await?;
     let progress = progress_at(row.id, &config, in_experiment, watched);
     if progress.completed {
-        record_completion(state, caller, &row).await?;
+        record_completion(state, caller, &row, CompletedBy::Quota).await?;
     }
     if let Some(threshold) = config.pause_below_gold_accuracy {
         if state.store.gold_answer(task.id).await?.is_some() {

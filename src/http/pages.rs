@@ -8,7 +8,9 @@ use super::{
 };
 use crate::config::{ExperimentConfig, FeedbackMode};
 use crate::domain::{ExperimentId, TrainerId};
-use crate::store::{ExperimentRow, InviteRefusal, NewEnrolment, NewTrainer, TrainerRow};
+use crate::store::{
+    CompletedBy, ExperimentRow, InviteRefusal, NewEnrolment, NewTrainer, TrainerRow, TrainerStatus,
+};
 use askama::Template;
 use askama_web::WebTemplate;
 use axum::extract::rejection::QueryRejection;
@@ -19,7 +21,6 @@ use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::get;
 use axum::{Form, Router};
 use serde::Deserialize;
-use std::collections::HashMap;
 
 pub fn router() -> Router<AppState> {
     Router::new()
@@ -122,6 +123,11 @@ struct DonePage {
     /// Where the platform wants the participant sent back, if it has such a link.
     return_url: Option<String>,
     platform: Option<String>,
+    /// Not completed: the heading ("Not finished yet", or why nothing is left to do).
+    heading: String,
+    /// Why the page says what it does when that is not the plain quota (the study ended on
+    /// them, the quota was raised after they completed, they are paused).
+    note: Option<String>,
 }
 
 fn message(status: StatusCode, heading: &str, text: &str) -> Response {
@@ -185,6 +191,26 @@ fn session_cookie_header(token: &str, headers: &HeaderMap) -> Result<HeaderValue
 }
 
 /// Makes sure the visitor has a trainer identity; returns it and the Set-Cookie for a new one.
+/// The page of a visitor whose browser did not send back the cookie `/join` just set
+/// (cookies blocked, some private modes): without it every page would make them a new
+/// anonymous trainer and their work would match nobody.
+async fn cookie_missing(
+    state: &AppState,
+    headers: &HeaderMap,
+    query: &ExperimentQuery,
+) -> Result<Option<Response>, AppError> {
+    if query.joined.is_none() || session_trainer(state, headers).await?.is_some() {
+        return Ok(None);
+    }
+    Ok(Some(message(
+        StatusCode::BAD_REQUEST,
+        "Cookies needed",
+        "This study keeps your place with a cookie, and your browser did not send it back. \
+         Allow cookies for this site (or leave private browsing), then open the study link \
+         you were given again.",
+    )))
+}
+
 async fn ensure_session(
     state: &AppState,
     headers: &HeaderMap,
@@ -210,6 +236,8 @@ fn with_cookie(mut response: Response, cookie: Option<HeaderValue>) -> Response 
 #[derive(Debug, Deserialize)]
 struct ExperimentQuery {
     experiment: Option<String>,
+    /// Set by `/join`'s redirect: the visitor was just given a session cookie.
+    joined: Option<String>,
 }
 
 /// A page's `?experiment=` query; one that cannot be read (e.g. `experiment` given twice)
@@ -262,6 +290,9 @@ async fn label_page(
         Ok(asked) => asked,
         Err(page) => return Ok(page),
     };
+    if let Some(page) = cookie_missing(&state, &headers, &query).await? {
+        return Ok(page);
+    }
     let (trainer, set_cookie) = ensure_session(&state, &headers).await?;
     let scope = crowd::scope(&state, trainer, asked).await?;
     let mut page = LabelPairPage {
@@ -389,6 +420,9 @@ async fn watch_page(
         Ok(asked) => asked,
         Err(page) => return Ok(page),
     };
+    if let Some(page) = cookie_missing(&state, &headers, &query).await? {
+        return Ok(page);
+    }
     let (trainer, set_cookie) = ensure_session(&state, &headers).await?;
     let row = match watch_experiment(&state, trainer, asked).await {
         Ok(row) => row,
@@ -465,9 +499,29 @@ const MAX_PLATFORM_ID: usize = 128;
 /// The recruiting platform's ids in a join link: (platform, person, study, session).
 type PlatformIds = (&'static str, String, Option<String>, Option<String>);
 
-fn platform_ids(params: &HashMap<String, String>) -> Result<Option<PlatformIds>, String> {
+/// The recruiting platform's ids in a join link's query, with its keys matched as the
+/// platforms write them or in any case (`prolific_pid`). A link that carries a platform's
+/// study or session id but not the person's (an unfilled `PROLIFIC_PID=`), or one key twice
+/// with two values, is refused: enrolled anonymously, the participant could label to the
+/// quota and the researcher could not match their work to a submission.
+fn platform_ids(params: &[(String, String)]) -> Result<Option<PlatformIds>, String> {
     let get = |key: &str| -> Result<Option<String>, String> {
-        match params.get(key) {
+        let mut found: Option<&String> = None;
+        for (k, v) in params {
+            if !k.eq_ignore_ascii_case(key) {
+                continue;
+            }
+            match found {
+                Some(earlier) if earlier != v => {
+                    return Err(format!(
+                        "{key} is in the link twice, with two values; open the study again \
+                         from the page that sent you"
+                    ))
+                }
+                _ => found = Some(v),
+            }
+        }
+        match found {
             None => Ok(None),
             Some(v) if v.is_empty() => Ok(None),
             Some(v)
@@ -482,16 +536,28 @@ fn platform_ids(params: &HashMap<String, String>) -> Result<Option<PlatformIds>,
             )),
         }
     };
+    let has = |key: &str| params.iter().any(|(k, _)| k.eq_ignore_ascii_case(key));
+    let (study, session) = (get("STUDY_ID")?, get("SESSION_ID")?);
     if let Some(pid) = get("PROLIFIC_PID")? {
-        return Ok(Some((
-            "prolific",
-            pid,
-            get("STUDY_ID")?,
-            get("SESSION_ID")?,
-        )));
+        return Ok(Some(("prolific", pid, study, session)));
     }
+    if has("PROLIFIC_PID") || study.is_some() || session.is_some() {
+        return Err(
+            "this Prolific link has no PROLIFIC_PID, so your answers could not be matched to \
+             your submission; open the study again from Prolific"
+                .into(),
+        );
+    }
+    let (hit, assignment) = (get("hitId")?, get("assignmentId")?);
     if let Some(worker) = get("workerId")? {
-        return Ok(Some(("mturk", worker, get("hitId")?, get("assignmentId")?)));
+        return Ok(Some(("mturk", worker, hit, assignment)));
+    }
+    if has("workerId") || hit.is_some() || assignment.is_some() {
+        return Err(
+            "this MTurk link has no workerId, so your answers could not be matched to your \
+             assignment; open the study again from the HIT"
+                .into(),
+        );
     }
     Ok(None)
 }
@@ -506,7 +572,7 @@ const MTURK_PREVIEW: &str = "ASSIGNMENT_ID_NOT_AVAILABLE";
 async fn join(
     State(state): State<AppState>,
     Path(code): Path<String>,
-    query: Result<Query<HashMap<String, String>>, QueryRejection>,
+    query: Result<Query<Vec<(String, String)>>, QueryRejection>,
     headers: HeaderMap,
 ) -> Result<Response, AppError> {
     if code.is_empty() || code.len() > 128 {
@@ -541,20 +607,23 @@ async fn join(
         }
     };
     let params = query.map(|Query(q)| q).unwrap_or_default();
+    // MTurk previews a HIT with this assignment id and no workerId (it does not know the
+    // worker yet): nobody is enrolled and no use of the link is counted.
+    if params
+        .iter()
+        .any(|(k, v)| k.eq_ignore_ascii_case("assignmentId") && v == MTURK_PREVIEW)
+    {
+        return Ok(message(
+            StatusCode::OK,
+            "Preview",
+            "This is a preview of the HIT. Accept the HIT on MTurk first, then open this \
+             link to start.",
+        ));
+    }
     let ids = match platform_ids(&params) {
         Ok(ids) => ids,
         Err(e) => return Ok(message(StatusCode::BAD_REQUEST, "Bad link", &e)),
     };
-    if let Some((_, _, _, Some(session))) = &ids {
-        if session == MTURK_PREVIEW {
-            return Ok(message(
-                StatusCode::OK,
-                "Preview",
-                "This is a preview of the HIT. Accept the HIT on MTurk first, then open this \
-                 link to start.",
-            ));
-        }
-    }
     let cookie_trainer = session_trainer(&state, &headers).await?;
     // Who this is: the platform's id wins (the same person on a new device), then the
     // browser's session, then a new trainer.
@@ -630,8 +699,34 @@ async fn join(
         },
     };
     let experiment = invite.experiment_id;
-    let already = is_enrolled(&state, trainer, experiment).await?;
-    if !already {
+    let enrolment = state
+        .store
+        .enrolments_of(trainer)
+        .await?
+        .into_iter()
+        .find(|e| e.experiment_id == experiment);
+    if let (Some(enrolment), Some((platform, _, study, session))) = (&enrolment, &ids) {
+        // Coming back: a new session or assignment is kept beside the first, so every
+        // submission can be matched to the work.
+        state
+            .store
+            .record_visit(trainer, experiment, study.as_deref(), session.as_deref())
+            .await?;
+        let another_assignment = session.is_some() && *session != enrolment.session_id;
+        if *platform == "mturk" && enrolment.completed_at.is_some() && another_assignment {
+            // One piece of work must not submit a second HIT of the batch.
+            return Ok(message(
+                StatusCode::CONFLICT,
+                "Already completed",
+                &format!(
+                    "You have already completed this study, in assignment {}. Each worker \
+                     takes part once: please return this HIT.",
+                    enrolment.session_id.as_deref().unwrap_or("another")
+                ),
+            ));
+        }
+    }
+    if enrolment.is_none() {
         let (study_id, session_id) = match &ids {
             Some((_, _, study, session)) => (study.clone(), session.clone()),
             None => (None, None),
@@ -657,10 +752,14 @@ async fn join(
         Some(token) => Some(session_cookie_header(token, &headers)?),
         None => None,
     };
-    let to = match state.store.experiment(experiment).await? {
+    let mut to = match state.store.experiment(experiment).await? {
         Some(row) => start_path(experiment, &experiment_config(&row)),
         None => format!("/label?experiment={experiment}"),
     };
+    if cookie.is_some() {
+        // The next page checks that the browser sent the cookie back.
+        to.push_str("&joined=1");
+    }
     Ok(with_cookie(Redirect::to(&to).into_response(), cookie))
 }
 
@@ -833,17 +932,68 @@ async fn done_page(
     let id = row.id;
     let config = experiment_config(&row);
     let progress = crowd::progress(&state, caller.id, &row).await?;
+    let enrolment = state
+        .store
+        .enrolments_of(caller.id)
+        .await?
+        .into_iter()
+        .find(|e| e.experiment_id == id);
+    let completed_by = enrolment.as_ref().and_then(|e| e.completed_by);
+    let mut completed = progress.completed || completed_by.is_some();
+    let mut heading = "Not finished yet".to_string();
+    let mut note = None;
+    let mut more_to_do = !completed;
     if progress.completed {
         // Normally recorded by the label or watch report that met the quota; this records
         // it when the quota was lowered under a trainer who had already passed it.
-        crowd::record_completion(&state, &caller, &row).await?;
+        crowd::record_completion(&state, &caller, &row, CompletedBy::Quota).await?;
+    } else if let Some(by) = completed_by {
+        // A completion stands: raising the quota afterwards does not take the code back.
+        note = Some(match by {
+            CompletedBy::StudyClosed => {
+                "The study ended before you reached the number asked for; the answers you \
+                 gave count."
+                    .to_string()
+            }
+            CompletedBy::Quota => {
+                "You completed this study. The researcher has since asked for more: the \
+                 answers below are welcome, but your code stands."
+                    .to_string()
+            }
+        });
+        more_to_do = by == CompletedBy::Quota
+            && crowd::study_closed(&state, &row).await?.is_none()
+            && caller.status != TrainerStatus::Paused;
+    } else if caller.status == TrainerStatus::Paused {
+        heading = "No more tasks for you".into();
+        note = Some(
+            "The researcher has paused your answers in this study, so no more tasks will be \
+             handed to you. If you came from Prolific or MTurk, message the researcher there \
+             about your submission."
+                .into(),
+        );
+        more_to_do = false;
+    } else if let Some(why) = crowd::study_closed(&state, &row).await? {
+        more_to_do = false;
+        if progress.labels > 0 || progress.watched_seconds > 0.0 {
+            // The study stopped them, not they it: their work counts, and the researcher
+            // sees the completion as the study's end, not a met quota.
+            crowd::record_completion(&state, &caller, &row, CompletedBy::StudyClosed).await?;
+            completed = true;
+            note = Some(format!(
+                "{why} before you reached the number asked for; the answers you gave count."
+            ));
+        } else {
+            heading = "Nothing left to do".into();
+            note = Some(format!(
+                "{why} before you began, so there is nothing for you to do. If you came from \
+                 Prolific, please return the study; on MTurk, return the HIT."
+            ));
+        }
     }
     let trainer = state.store.trainer(caller.id).await?;
     let platform = trainer.and_then(|t| t.platform);
-    let code = progress
-        .completed
-        .then(|| config.completion_code.clone())
-        .flatten();
+    let code = completed.then(|| config.completion_code.clone()).flatten();
     let return_url = match (&code, platform.as_deref()) {
         (Some(code), Some("prolific")) => Some(format!(
             "https://app.prolific.com/submissions/complete?cc={code}"
@@ -851,7 +1001,7 @@ async fn done_page(
         _ => None,
     };
     let mut left = Vec::new();
-    if !progress.completed {
+    if more_to_do {
         if let Some(q) = progress.quota.filter(|_| !progress.labels_met()) {
             let more = q as i64 - progress.labels;
             left.push((
@@ -871,7 +1021,7 @@ async fn done_page(
                 format!("Watch {} more", duration_text(q - progress.watched_seconds)),
             ));
         }
-        if left.is_empty() {
+        if left.is_empty() && !completed {
             left.push(if config.feedback.wants_pairs() {
                 (format!("/label?experiment={id}"), "Go on labelling".into())
             } else {
@@ -881,7 +1031,7 @@ async fn done_page(
     }
     let page = DonePage {
         title: "Thank you — Clicker".into(),
-        completed: progress.completed,
+        completed,
         labels: progress.labels,
         quota: progress.quota,
         watched_seconds: progress.watched_seconds as u64,
@@ -890,6 +1040,8 @@ async fn done_page(
         code,
         return_url,
         platform,
+        heading,
+        note,
     };
     Ok(with_cookie(page.into_response(), None))
 }

@@ -41,8 +41,8 @@ pub use segments::{NewClientSegment, NewSegment, SegmentRow, UploadPartner};
 pub use stats::ExperimentGauges;
 pub use tasks::{Lease, LeaseRequest, TaskRow, TaskTruth};
 pub use trainers::{
-    ChangedBy, EnrolmentRow, NewEnrolment, NewTrainer, Role, StatusChange, StatusChangeRow,
-    TrainerRow, TrainerStatus,
+    ChangedBy, CompletedBy, EnrolmentRow, NewEnrolment, NewTrainer, Role, StatusChange,
+    StatusChangeRow, TrainerRow, TrainerStatus,
 };
 pub use watch::{
     NewPress, NewWatchClip, PressBatchOutcome, PressRow, Standing, WatchClipRow, WatchFront,

@@ -27,12 +27,17 @@ pub struct TrainerStats {
     pub median_response_ms: Option<i64>,
     pub last_label_at: Option<i64>,
     pub completed_at: Option<i64>,
+    /// How they completed (set with `completed_at`).
+    pub completed_by: Option<super::trainers::CompletedBy>,
     /// The platform's ids for this study visit (Prolific STUDY_ID and SESSION_ID, MTurk
     /// hitId and assignmentId) and when they enrolled; `None` for a trainer who labelled
     /// without enrolling (an API trainer).
     pub study_id: Option<String>,
     pub session_id: Option<String>,
     pub enrolled_at: Option<i64>,
+    /// Session ids (Prolific SESSION_ID, MTurk assignmentId) of their later visits that
+    /// differ from the enrolment's, oldest first.
+    pub later_session_ids: Vec<String>,
     /// Good / bad presses they gave on the experiment's watch clips.
     pub presses: i64,
     /// Seconds of its watch clips they watched, as the watch quota counts them.
@@ -50,7 +55,8 @@ impl TrainerStats {
 }
 
 /// id, name, platform, external id, status, reason, labels, gold answered, gold correct,
-/// last label, completed, study id, session id, enrolled.
+/// last label, completed, study id, session id, enrolled, completed by, later session ids
+/// (a JSON array).
 type StatsTuple = (
     i64,
     String,
@@ -66,6 +72,8 @@ type StatsTuple = (
     Option<String>,
     Option<String>,
     Option<i64>,
+    Option<String>,
+    Option<String>,
 );
 
 impl Store {
@@ -82,7 +90,12 @@ impl Store {
                     COUNT(l.id),
                     COALESCE(SUM(l.gold_choice IS NOT NULL), 0),
                     COALESCE(SUM(l.gold_choice IS NOT NULL AND l.choice = l.gold_choice), 0),
-                    MAX(l.created_at), en.completed_at, en.study_id, en.session_id, en.created_at
+                    MAX(l.created_at), en.completed_at, en.study_id, en.session_id, en.created_at,
+                    en.completed_by,
+                    (SELECT json_group_array(v.session_id) FROM
+                        (SELECT session_id FROM enrolment_visits
+                          WHERE trainer_id = t.id AND experiment_id = ?1
+                            AND session_id IS NOT NULL ORDER BY id) v)
              FROM members m JOIN trainers t ON t.id = m.trainer_id
              LEFT JOIN enrolments en ON en.trainer_id = t.id AND en.experiment_id = ?1
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
@@ -161,6 +174,14 @@ impl Store {
                     study_id: r.11,
                     session_id: r.12,
                     enrolled_at: r.13,
+                    completed_by: r
+                        .10
+                        .map(|_| super::trainers::CompletedBy::from_db(r.14.as_deref())),
+                    later_session_ids: r
+                        .15
+                        .as_deref()
+                        .and_then(|json| serde_json::from_str(json).ok())
+                        .unwrap_or_default(),
                     presses,
                     watched_seconds: watched,
                 }

@@ -144,6 +144,7 @@ pub struct EnrolmentRow {
     pub session_id: Option<String>,
     pub instructions_seen_at: Option<i64>,
     pub completed_at: Option<i64>,
+    pub completed_by: Option<CompletedBy>,
     pub created_at: i64,
 }
 
@@ -155,7 +156,7 @@ pub struct NewEnrolment {
     pub session_id: Option<String>,
 }
 
-/// trainer, experiment, study, session, instructions seen, completed, created.
+/// trainer, experiment, study, session, instructions seen, completed, created, completed by.
 type EnrolmentTuple = (
     i64,
     i64,
@@ -164,6 +165,7 @@ type EnrolmentTuple = (
     Option<i64>,
     Option<i64>,
     i64,
+    Option<String>,
 );
 
 fn role_from_db(role: &str) -> Role {
@@ -593,7 +595,7 @@ impl Store {
     pub async fn enrolments_of(&self, trainer: TrainerId) -> Result<Vec<EnrolmentRow>, StoreError> {
         let rows: Vec<EnrolmentTuple> = sqlx::query_as(
             "SELECT trainer_id, experiment_id, study_id, session_id, instructions_seen_at,
-                 completed_at, created_at FROM enrolments WHERE trainer_id = ?
+                 completed_at, created_at, completed_by FROM enrolments WHERE trainer_id = ?
                  ORDER BY created_at DESC, experiment_id DESC",
         )
         .bind(trainer.0)
@@ -608,6 +610,7 @@ impl Store {
                 session_id: r.3,
                 instructions_seen_at: r.4,
                 completed_at: r.5,
+                completed_by: r.5.map(|_| CompletedBy::from_db(r.7.as_deref())),
                 created_at: r.6,
             })
             .collect())
@@ -622,14 +625,45 @@ impl Store {
             .await
     }
 
-    /// Records that the trainer reached the experiment's quota (the first time only).
+    /// Records that the trainer completed the experiment, and how (the first time only).
     pub async fn mark_completed(
         &self,
         trainer: TrainerId,
         experiment: ExperimentId,
+        by: CompletedBy,
     ) -> Result<(), StoreError> {
-        self.stamp_enrolment(trainer, experiment, Milestone::Completed)
+        self.stamp_enrolment(trainer, experiment, Milestone::Completed(by))
             .await
+    }
+
+    /// Keeps a later visit's platform ids when they differ from the enrolment's and from
+    /// every visit kept before; `true` if they were new.
+    pub async fn record_visit(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+        study_id: Option<&str>,
+        session_id: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
+        let done = sqlx::query(
+            "INSERT INTO enrolment_visits (trainer_id, experiment_id, study_id, session_id,
+                 created_at)
+             SELECT ?1, ?2, ?3, ?4, ?5 FROM enrolments en
+              WHERE en.trainer_id = ?1 AND en.experiment_id = ?2
+                AND NOT (en.study_id IS ?3 AND en.session_id IS ?4)
+                AND NOT EXISTS (SELECT 1 FROM enrolment_visits v
+                                 WHERE v.trainer_id = ?1 AND v.experiment_id = ?2
+                                   AND v.study_id IS ?3 AND v.session_id IS ?4)",
+        )
+        .bind(trainer.0)
+        .bind(experiment.0)
+        .bind(study_id)
+        .bind(session_id)
+        .bind(now_ms())
+        .execute(self.pool())
+        .await?;
+        Ok(done.rows_affected() > 0)
     }
 
     /// Sets a milestone's time on an enrolment, keeping the first one.
@@ -649,18 +683,55 @@ impl Store {
                 "UPDATE enrolments SET instructions_seen_at = COALESCE(instructions_seen_at, ?)
                  WHERE trainer_id = ? AND experiment_id = ?"
             }
-            Milestone::Completed => {
-                "UPDATE enrolments SET completed_at = COALESCE(completed_at, ?)
-                 WHERE trainer_id = ? AND experiment_id = ?"
+            Milestone::Completed(_) => {
+                "UPDATE enrolments SET completed_by = CASE WHEN completed_at IS NULL THEN ?4
+                                                      ELSE completed_by END,
+                                       completed_at = COALESCE(completed_at, ?1)
+                 WHERE trainer_id = ?2 AND experiment_id = ?3"
             }
         };
-        sqlx::query(sql)
+        let by = match milestone {
+            Milestone::Completed(by) => Some(by.as_str()),
+            Milestone::InstructionsSeen => None,
+        };
+        let query = sqlx::query(sql)
             .bind(now_ms())
             .bind(trainer.0)
-            .bind(experiment.0)
-            .execute(self.pool())
-            .await?;
+            .bind(experiment.0);
+        match by {
+            Some(by) => query.bind(by),
+            None => query,
+        }
+        .execute(self.pool())
+        .await?;
         Ok(())
+    }
+}
+
+/// How a trainer came to complete an experiment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CompletedBy {
+    /// Every quota the experiment sets was met.
+    Quota,
+    /// The study filled up or finished while they were in it, after they did some work.
+    StudyClosed,
+}
+
+impl CompletedBy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CompletedBy::Quota => "quota",
+            CompletedBy::StudyClosed => "study_closed",
+        }
+    }
+
+    /// Completions recorded before `completed_by` existed were all by quota.
+    pub fn from_db(text: Option<&str>) -> CompletedBy {
+        match text {
+            Some("study_closed") => CompletedBy::StudyClosed,
+            _ => CompletedBy::Quota,
+        }
     }
 }
 
@@ -668,7 +739,7 @@ impl Store {
 #[derive(Clone, Copy)]
 enum Milestone {
     InstructionsSeen,
-    Completed,
+    Completed(CompletedBy),
 }
 
 /// Enrols `trainer` in `experiment` unless already enrolled, on `conn` (a transaction's, or

@@ -1289,14 +1289,15 @@ async fn trainers_csv(
     let mut body = String::from(
         "trainer_id,display_name,platform,external_id,status,status_reason,labels,\
          gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,presses,\
-         watched_seconds,last_label_at_ms,completed_at_ms,study_id,session_id,enrolled_at_ms\n",
+         watched_seconds,last_label_at_ms,completed_at_ms,completed_by,study_id,session_id,\
+         later_session_ids,enrolled_at_ms\n",
     );
     let number = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_default();
     let int = |v: Option<i64>| v.map(|v| v.to_string()).unwrap_or_default();
     for t in &stats {
         let _ = writeln!(
             body,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
             t.trainer_id,
             csv_field(&t.display_name),
             csv_field(t.platform.as_deref().unwrap_or_default()),
@@ -1313,8 +1314,10 @@ async fn trainers_csv(
             t.watched_seconds,
             int(t.last_label_at),
             int(t.completed_at),
+            t.completed_by.map(|by| by.as_str()).unwrap_or_default(),
             csv_field(t.study_id.as_deref().unwrap_or_default()),
             csv_field(t.session_id.as_deref().unwrap_or_default()),
+            csv_field(&t.later_session_ids.join(" ")),
             int(t.enrolled_at),
         );
     }
