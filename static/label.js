@@ -50,6 +50,7 @@
   let next = null; // {task, ready: Promise<boolean>} — fetched and preloading
   let prefetching = null; // Promise while a prefetch request is in flight
   let closed = false; // the server said no pair will come
+  let refocus = null; // the answer button to focus again once the next pair takes answers
   let waitingWhy = null; // the server said why none comes for a while (a paused experiment)
   const waitingText = el.waiting.textContent;
   let prefetchTimer = null;
@@ -94,6 +95,11 @@
     document.body.dataset.state = value;
     const inputOff = value !== 'ready';
     for (const button of el.choices) button.disabled = inputOff;
+    if (value === 'ready' && refocus) {
+      const again = el.choices.find((b) => b.dataset.choice === refocus);
+      refocus = null;
+      if (again) again.focus();
+    }
     if (el.skip) el.skip.disabled = inputOff;
     for (const button of el.controls) button.disabled = value === 'waiting';
     el.saving.hidden = value !== 'saving';
@@ -434,11 +440,8 @@
         return;
       }
     }
+    refocus = focused ? focused.dataset.choice : null;
     await advance();
-    if (focused && state === 'ready') {
-      const again = el.choices.find((b) => b.dataset.choice === focused.dataset.choice);
-      if (again) again.focus();
-    }
   }
 
   // Passes on the pair on screen: the server hands it to others first, and back later.

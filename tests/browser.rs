@@ -411,6 +411,57 @@ async fn arrow_keys_on_the_label_page_store_labels() {
 }
 
 #[tokio::test]
+async fn space_on_a_focused_answer_button_answers_with_it_and_the_focus_stays_for_the_next_pair() {
+    let Some((app, driver, first)) = label_page(3).await else {
+        return;
+    };
+    // A keyboard or switch user: Tab to "Right", then Space (the page's pause key elsewhere).
+    driver
+        .eval("document.querySelector('[data-choice=\"right\"]').focus(); return null;")
+        .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    driver.press(" ").await;
+    let experiment = clicker::domain::ExperimentId(1);
+    stored_labels(
+        &app,
+        experiment,
+        1,
+        LABEL_WAIT,
+        "the label given with Space",
+    )
+    .await;
+    let labels = app.store().labels_after(experiment, 0, 10).await.unwrap();
+    assert_eq!(
+        (labels[0].task_id.0.to_string(), labels[0].choice.as_str()),
+        (first.clone(), "right")
+    );
+    let second = driver.wait_ready(Some(&first)).await;
+    let focused = driver
+        .eval("const a = document.activeElement; return a && a.dataset ? a.dataset.choice || a.tagName : null;")
+        .await;
+    assert_eq!(focused, "right", "the focus left the answer button");
+    // The clips still play: Space answered, it did not pause.
+    let paused = driver
+        .eval("return document.querySelector('[data-control=\"pause\"]').textContent;")
+        .await;
+    assert_eq!(paused, "Pause");
+    // Enter on it again answers the second pair.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    driver.press("\u{E007}").await;
+    stored_labels(
+        &app,
+        experiment,
+        2,
+        LABEL_WAIT,
+        "the label given with Enter",
+    )
+    .await;
+    let labels = app.store().labels_after(experiment, 0, 10).await.unwrap();
+    assert_eq!(labels[1].task_id.0.to_string(), second);
+    assert_eq!(labels[1].choice.as_str(), "right");
+}
+
+#[tokio::test]
 async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
     let Some((app, driver, _shown)) = label_page(1).await else {
         return;
@@ -707,6 +758,88 @@ async fn a_prolific_participant_joins_reads_the_instructions_labels_to_the_quota
 #[tokio::test]
 async fn a_prolific_participant_on_a_phone_does_the_same_by_tapping_on_pages_that_fit_the_screen() {
     prolific_visit(Device::Phone).await;
+}
+
+#[tokio::test]
+async fn a_participant_on_the_label_page_when_the_study_fills_up_is_taken_to_the_code_for_their_work(
+) {
+    use clicker::config::ExperimentConfig;
+    use clicker::http::{CreateExperiment, CreateInvite};
+    let app = TestApp::spawn().await;
+    let experiment = app
+        .app
+        .state
+        .create_experiment(&CreateExperiment {
+            name: "small study".into(),
+            env: "cartpole".into(),
+            config: ExperimentConfig {
+                quota: Some(3),
+                total_labels: Some(1),
+                completion_code: Some("FILLEDUP1".into()),
+                ..Default::default()
+            },
+        })
+        .await
+        .expect("experiment");
+    for i in 0..3 {
+        app.seed_rendered_pair_in(experiment.id, i as f32 * 0.1)
+            .await;
+    }
+    let invite = app
+        .app
+        .state
+        .create_invite(experiment.id, &CreateInvite::default())
+        .await
+        .expect("invite");
+    let Some(driver) = Driver::start().await else {
+        return;
+    };
+    driver
+        .goto(&format!(
+            "{}{}?PROLIFIC_PID=70c1d2e3f4a5b60718293a4d",
+            app.url,
+            invite.join_path()
+        ))
+        .await;
+    let mut shown = driver.wait_ready(None).await;
+    // One answer of the three asked for fills the study's one label; the pair the page
+    // fetched ahead is in the participant's hands and may still be answered. Then no pair
+    // comes, and the page goes to /done by itself.
+    driver.press(ARROW_LEFT).await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let now = driver
+            .eval(
+                "const c = document.getElementById('completion-code'); \
+                 const t = document.querySelector('[data-task-id]'); \
+                 return [c ? 'done' : (document.body.dataset.state || ''), t ? t.dataset.taskId : ''];",
+            )
+            .await;
+        if now[0] == "done" {
+            break;
+        }
+        if now[0] == "ready" && now[1].as_str().is_some_and(|t| !t.is_empty() && t != shown) {
+            shown = now[1].as_str().unwrap_or_default().to_string();
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            driver.press(ARROW_LEFT).await;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the page never went to /done: {now}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let (code, _) = completion_page(&driver).await;
+    assert_eq!(code, "FILLEDUP1");
+    let note = driver
+        .eval("const n = document.getElementById('note'); return n ? n.textContent : '';")
+        .await;
+    assert!(
+        note.as_str()
+            .unwrap_or("")
+            .contains("all the answers it needs"),
+        "{note}"
+    );
 }
 
 /// How a trainer answers: keys on a laptop's window, taps on a phone's touch screen.
