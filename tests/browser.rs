@@ -65,6 +65,16 @@ impl Driver {
         .await
     }
 
+    /// The smallest phone still sold: a 320 × 568 touch screen (iPhone SE, first model).
+    async fn start_small_phone() -> Option<Driver> {
+        Driver::start_on(Some(json!({
+            "deviceMetrics": {"width": 320, "height": 568, "pixelRatio": 2.0, "touch": true},
+            "userAgent": "Mozilla/5.0 (iPhone; CPU iPhone OS 15_8 like Mac OS X) \
+                          AppleWebKit/605.1.15 (KHTML, like Gecko) Version/15.6 Mobile/15E148",
+        })))
+        .await
+    }
+
     /// The same phone turned sideways: an 844 × 390 touch screen.
     async fn start_phone_landscape() -> Option<Driver> {
         Driver::start_on(Some(json!({
@@ -1755,6 +1765,28 @@ async fn assert_fits_the_phone(driver: &Driver, page: &str, elements: &[(&str, f
             "{page}: {selector} is {tall} px tall, under {min_height} px for a finger"
         );
     }
+}
+
+#[tokio::test]
+async fn on_the_smallest_phone_both_clips_and_every_answer_are_on_one_screen() {
+    let app = TestApp::spawn().await;
+    app.seed_rendered_pair(0.0).await;
+    let Some(driver) = Driver::start_small_phone().await else {
+        return;
+    };
+    driver.goto(&format!("{}/label", app.url)).await;
+    driver.wait_ready(None).await;
+    let mut elements = vec![("#clip-left", 90.0), ("#clip-right", 90.0)];
+    elements.extend(
+        [
+            ".choice-left",
+            ".choice-right",
+            ".choice-equal",
+            ".choice-unsure",
+        ]
+        .map(|c| (c, 44.0)),
+    );
+    assert_fits_the_phone(&driver, "/label on 320 × 568", &elements).await;
 }
 
 #[tokio::test]
