@@ -56,6 +56,16 @@ async fn next_task_is_204_when_nothing_is_queued() {
     let trainer = app.new_trainer("t").await;
     let response = app.get("/api/v1/tasks/next", Some(&trainer)).await;
     assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    // A client is told when to ask again: soon, or later while the experiment is paused.
+    assert_eq!(response.headers()["retry-after"], "2");
+    let paused = app
+        .post_json("/api/v1/experiments/1/pause", Some(ADMIN_TOKEN), &json!({}))
+        .await;
+    assert!(paused.status().is_success());
+    let response = app.get("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    assert_eq!(response.headers()["retry-after"], "5");
+    assert!(response.headers().contains_key("x-clicker-waiting"));
 }
 
 #[tokio::test]
@@ -294,6 +304,29 @@ async fn bad_label_bodies_get_clear_4xx_errors() {
         .post_raw(&path, &trainer, None, "choice=left".into())
         .await;
     assert_eq!(not_json.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    // The body's fields in an array, which serde would read as the struct.
+    let array = app
+        .post_raw(&path, &trainer, JSON, "[\"left\"]".into())
+        .await;
+    assert_eq!(array.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let error: Value = array.json().await.unwrap();
+    assert!(
+        error["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("JSON object"),
+        "{error}"
+    );
+    // A `+json` media type with parameters is JSON.
+    let typed = app
+        .post_raw(
+            &path,
+            &trainer,
+            Some("application/vnd.api+json; charset=utf-8"),
+            "{\"choice\": \"sideways\"}".into(),
+        )
+        .await;
+    assert_eq!(typed.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let huge_body = format!("{{\"choice\": \"{}\"}}", "x".repeat(200_000));
     let huge = app.post_raw(&path, &trainer, JSON, huge_body).await;
     assert_eq!(huge.status(), StatusCode::PAYLOAD_TOO_LARGE);

@@ -253,7 +253,9 @@ async fn an_admin_creates_pauses_and_resumes_an_experiment() {
         )
         .await;
     assert_eq!(created.status(), StatusCode::CREATED);
+    let location = created.headers()["location"].to_str().unwrap().to_string();
     let body: Value = created.json().await.unwrap();
+    assert_eq!(location, format!("/api/v1/experiments/{}", body["id"]));
     assert_eq!(body["name"], "crowd-1");
     assert_eq!(body["env"], "pendulum");
     assert_eq!(body["status"], "running");

@@ -180,7 +180,8 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     params(NextQuery),
     responses(
         (status = 200, description = "A task, leased to the caller", body = TaskJson),
-        (status = 204, description = "Nothing to label right now; while the experiment (with none named: every open one) is paused, the header x-clicker-waiting says so"),
+        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused, which the header x-clicker-waiting says)",
+            headers(("Retry-After" = u32, description = "seconds before asking again"))),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
@@ -199,14 +200,23 @@ async fn next_task(
     let exclude = parse_exclude(query.exclude.as_deref())?;
     match crowd::hand_out(&state, &caller, experiment, &exclude).await? {
         HandOut::Task(task) => Ok(Json(task_json(&state, &task).await?).into_response()),
-        HandOut::Nothing(None) => Ok(StatusCode::NO_CONTENT.into_response()),
+        // When to ask again: a pair may come any moment (others' leases run out, the
+        // worker queues more); a pause lasts longer, as `watch/next` says of one.
+        HandOut::Nothing(None) => Ok((
+            StatusCode::NO_CONTENT,
+            [(axum::http::header::RETRY_AFTER, "2")],
+        )
+            .into_response()),
         // 204 like "nothing now", with why it lasts (ASCII: a header value).
         HandOut::Nothing(Some(why)) => Ok((
             StatusCode::NO_CONTENT,
-            [(
-                "x-clicker-waiting",
-                why.replace(|c: char| !c.is_ascii() || c.is_ascii_control(), " "),
-            )],
+            [
+                (
+                    axum::http::header::HeaderName::from_static("x-clicker-waiting"),
+                    why.replace(|c: char| !c.is_ascii() || c.is_ascii_control(), " "),
+                ),
+                (axum::http::header::RETRY_AFTER, "5".to_string()),
+            ],
         )
             .into_response()),
         // 204 like "nothing now", with where to go: the quota is met for good.

@@ -59,7 +59,8 @@ struct CreateExperimentBody {
 #[utoipa::path(post, path = "/api/v1/experiments", tag = "admin",
     request_body = CreateExperimentBody,
     responses(
-        (status = 201, description = "Created (admin view)", body = ExperimentJson),
+        (status = 201, description = "Created (admin view); `Location` is its URL", body = ExperimentJson,
+            headers(("Location" = String, description = "/api/v1/experiments/{id}"))),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
@@ -74,7 +75,13 @@ async fn create_experiment(
 ) -> Result<Response, AppError> {
     let row = state.create_experiment(&body).await?;
     let json = experiment_json(&state, &row, true).await?;
-    Ok((StatusCode::CREATED, Json(json)).into_response())
+    let location = format!("/api/v1/experiments/{}", row.id);
+    Ok((
+        StatusCode::CREATED,
+        [(axum::http::header::LOCATION, location)],
+        Json(json),
+    )
+        .into_response())
 }
 
 /// The body of `PATCH /api/v1/experiments/{id}`, for the document only: the handler reads
