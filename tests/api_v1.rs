@@ -1597,3 +1597,53 @@ async fn the_document_says_who_may_call_each_route_and_a_client_token_finds_it_s
     }
     assert!(client_ops >= 7, "only {client_ops} client operations");
 }
+
+#[tokio::test]
+async fn every_configuration_an_experiment_ran_under_is_kept_with_the_version_that_set_it() {
+    let app = TestApp::spawn().await;
+    let created: Value = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "audited", "env": "cartpole", "config": {"quota": 4}}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_i64().unwrap();
+    let path = format!("/api/v1/experiments/{id}");
+    assert_eq!(
+        app.patch_json(&path, &json!({"quota": 6})).await.status(),
+        StatusCode::OK
+    );
+    // A refused change is no configuration the experiment ran under.
+    assert_eq!(
+        app.patch_json(&path, &json!({"quota": 0})).await.status(),
+        StatusCode::UNPROCESSABLE_ENTITY
+    );
+    let history = app
+        .get_json(&format!("{path}/config-changes"), Some(ADMIN_TOKEN))
+        .await;
+    let changes = history["changes"].as_array().expect("changes");
+    let quotas: Vec<&Value> = changes.iter().map(|c| &c["config"]["quota"]).collect();
+    assert_eq!(quotas, [&json!(4), &json!(6)], "{history}");
+    for change in changes {
+        assert_eq!(change["software_version"], env!("CARGO_PKG_VERSION"));
+        assert!(change["created_at_ms"].as_i64().is_some());
+    }
+    // The latest is what the experiment says it runs with.
+    let now = app.get_json(&path, Some(ADMIN_TOKEN)).await;
+    assert_eq!(changes[1]["config"], now["config"]);
+    let trainer = app.new_trainer("t").await;
+    let refused = app
+        .get(&format!("{path}/config-changes"), Some(&trainer))
+        .await;
+    assert_eq!(refused.status(), StatusCode::FORBIDDEN);
+    assert_eq!(
+        app.get("/api/v1/experiments/99/config-changes", Some(ADMIN_TOKEN))
+            .await
+            .status(),
+        StatusCode::NOT_FOUND
+    );
+}

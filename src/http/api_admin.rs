@@ -37,6 +37,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(pause_trainer))
         .routes(routes!(resume_trainer))
         .routes(routes!(trainer_status_changes))
+        .routes(routes!(experiment_config_changes))
 }
 
 /// The body of `POST /api/v1/experiments`, for the document only: the handler reads
@@ -1000,6 +1001,61 @@ async fn trainer_status_changes(
         .collect();
     Ok(Json(StatusChanges {
         trainer_id: id,
+        changes,
+    }))
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct ConfigChangeJson {
+    id: i64,
+    /// The whole configuration from then on, as `GET /api/v1/experiments/{id}` gives it.
+    #[schema(value_type = Object)]
+    config: Value,
+    /// The Clicker version that set it.
+    software_version: String,
+    created_at_ms: i64,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct ConfigChanges {
+    #[schema(value_type = i64)]
+    experiment_id: ExperimentId,
+    /// Oldest first: the creation's, then one per settings change.
+    changes: Vec<ConfigChangeJson>,
+}
+
+/// Every configuration an experiment ran under, with the Clicker version that set it and
+/// when: what a paper reports a study was run with (the experiment gives only the current).
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/config-changes", tag = "admin",
+    params(("id" = i64, Path, description = "Experiment id")),
+    responses(
+        (status = 200, description = "The experiment's configurations, oldest first", body = ConfigChanges),
+        (status = 400, description = "A malformed id", body = ErrorBody),
+        (status = 401, description = "No or an unknown token", body = ErrorBody),
+        (status = 403, description = "Not the admin", body = ErrorBody),
+        (status = 404, description = "No such experiment", body = ErrorBody),
+    ))]
+async fn experiment_config_changes(
+    State(state): State<AppState>,
+    _admin: Admin,
+    Path(raw_id): Path<String>,
+) -> Result<Json<ConfigChanges>, AppError> {
+    let id = ExperimentId(parse_id(&raw_id, "experiment")?);
+    state.experiment_or_404(id).await?;
+    let changes = state
+        .store
+        .config_changes_of(id)
+        .await?
+        .into_iter()
+        .map(|c| ConfigChangeJson {
+            id: c.id,
+            config: serde_json::from_str(&c.config_json).unwrap_or(Value::Null),
+            software_version: c.software_version,
+            created_at_ms: c.created_at,
+        })
+        .collect();
+    Ok(Json(ConfigChanges {
+        experiment_id: id,
         changes,
     }))
 }

@@ -95,6 +95,7 @@ impl Store {
             table: cache::Table::Experiments,
         };
         let now = now_ms();
+        let mut tx = self.pool().begin().await?;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO experiments (name, env_id, config, created_at, updated_at)
              VALUES (?, ?, ?, ?, ?) RETURNING id",
@@ -104,9 +105,37 @@ impl Store {
         .bind(&new.config_json)
         .bind(now)
         .bind(now)
-        .fetch_one(self.pool())
+        .fetch_one(&mut *tx)
         .await?;
+        insert_config_change(&mut *tx, ExperimentId(id), &new.config_json, now).await?;
+        tx.commit().await?;
         Ok(ExperimentId(id))
+    }
+
+    /// The configurations `experiment` ran under, oldest first: its creation's, then one
+    /// per settings change, each with the Clicker version that set it.
+    pub async fn config_changes_of(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<Vec<ConfigChangeRow>, StoreError> {
+        let rows: Vec<(i64, String, String, i64)> = sqlx::query_as(
+            "SELECT id, config, software_version, created_at FROM experiment_config_changes
+             WHERE experiment_id = ? ORDER BY id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(
+                |(id, config_json, software_version, created_at)| ConfigChangeRow {
+                    id,
+                    config_json,
+                    software_version,
+                    created_at,
+                },
+            )
+            .collect())
     }
 
     /// One experiment; answered from the cache until any experiment is written.
@@ -179,16 +208,23 @@ impl Store {
             caches: &self.caches,
             table: cache::Table::Experiments,
         };
+        let now = now_ms();
+        let mut tx = self.pool().begin().await?;
         let done = sqlx::query(
             "UPDATE experiments SET config = ?, updated_at = ? WHERE id = ? AND config = ?",
         )
         .bind(config_json)
-        .bind(now_ms())
+        .bind(now)
         .bind(id.0)
         .bind(expected)
-        .execute(self.pool())
+        .execute(&mut *tx)
         .await?;
-        Ok(done.rows_affected() == 1)
+        let replaced = done.rows_affected() == 1;
+        if replaced {
+            insert_config_change(&mut *tx, id, config_json, now).await?;
+        }
+        tx.commit().await?;
+        Ok(replaced)
     }
 
     /// The worker's counters, written after each training iteration.
@@ -217,4 +253,34 @@ impl Store {
         .await?;
         Ok(())
     }
+}
+
+/// One configuration an experiment ran under (`experiment_config_changes`).
+#[derive(Debug, Clone)]
+pub struct ConfigChangeRow {
+    pub id: i64,
+    pub config_json: String,
+    /// The Clicker version that set it (`CARGO_PKG_VERSION`).
+    pub software_version: String,
+    pub created_at: i64,
+}
+
+/// Keeps `config_json` as the configuration `experiment` runs under from `now`.
+async fn insert_config_change<'e>(
+    conn: impl sqlx::SqliteExecutor<'e>,
+    experiment: ExperimentId,
+    config_json: &str,
+    now: i64,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO experiment_config_changes (experiment_id, config, software_version,
+             created_at) VALUES (?, ?, ?, ?)",
+    )
+    .bind(experiment.0)
+    .bind(config_json)
+    .bind(env!("CARGO_PKG_VERSION"))
+    .bind(now)
+    .execute(conn)
+    .await?;
+    Ok(())
 }

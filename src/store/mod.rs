@@ -32,7 +32,7 @@ mod writer;
 pub use backup::{BackupError, BackupReport};
 pub use client_tokens::ClientTokenRow;
 pub use dashboard::{ClipSummary, LabelBucket};
-pub use experiments::{ExperimentRow, ExperimentStatus, NewExperiment};
+pub use experiments::{ConfigChangeRow, ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
 pub use labels::{LabelBacklog, LabelDetail, LabelInsert, LabelRow, LabelStored, NewLabel};
 pub use models::{MetricPoint, MetricSample, ModelKind, ModelRow};
