@@ -628,6 +628,19 @@ async fn a_skipped_task_comes_back_only_after_the_others() {
             .status(),
         StatusCode::NOT_FOUND
     );
+    // The trainers table counts the pairs each trainer passed on, each once.
+    app.post_json(
+        &format!("/api/v1/tasks/{first}/skip"),
+        Some(&token),
+        &json!({}),
+    )
+    .await;
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    let skips: Vec<(&str, i64)> = stats
+        .iter()
+        .map(|t| (t.display_name.as_str(), t.skips))
+        .collect();
+    assert_eq!(skips, [("skipper", 1)]);
 }
 
 #[tokio::test]

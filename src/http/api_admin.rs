@@ -659,6 +659,8 @@ struct TrainerStatsJson {
     later_session_ids: Vec<String>,
     /// When they enrolled; null for a trainer who labelled without enrolling.
     enrolled_at_ms: Option<i64>,
+    /// Pairs passed on (Skip, or clips that did not load on their page), each once.
+    skips: i64,
     /// Good / bad presses on the experiment's watch clips.
     presses: i64,
     /// Seconds of its watch clips watched (each once, to the furthest frame seen).
@@ -743,6 +745,7 @@ async fn experiment_trainers(
             session_id: t.session_id,
             later_session_ids: t.later_session_ids,
             enrolled_at_ms: t.enrolled_at,
+            skips: t.skips,
             presses: t.presses,
             watched_seconds: t.watched_seconds,
         })

@@ -38,6 +38,9 @@ pub struct TrainerStats {
     /// Session ids (Prolific SESSION_ID, MTurk assignmentId) of their later visits that
     /// differ from the enrolment's, oldest first.
     pub later_session_ids: Vec<String>,
+    /// Pairs of the experiment they passed on (Skip, or a pair whose clips did not load on
+    /// their page), each counted once however often.
+    pub skips: i64,
     /// Good / bad presses they gave on the experiment's watch clips.
     pub presses: i64,
     /// Seconds of its watch clips they watched, as the watch quota counts them.
@@ -151,6 +154,15 @@ impl Store {
         .await?;
         let watching: HashMap<i64, (i64, f64)> =
             watching.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
+        let skips: HashMap<i64, i64> = sqlx::query_as::<_, (i64, i64)>(
+            "SELECT s.trainer_id, COUNT(*) FROM skips s JOIN tasks t ON t.id = s.task_id
+             WHERE t.experiment_id = ? GROUP BY s.trainer_id",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?
+        .into_iter()
+        .collect();
         Ok(rows
             .into_iter()
             .map(|r| {
@@ -182,6 +194,7 @@ impl Store {
                         .as_deref()
                         .and_then(|json| serde_json::from_str(json).ok())
                         .unwrap_or_default(),
+                    skips: skips.get(&r.0).copied().unwrap_or(0),
                     presses,
                     watched_seconds: watched,
                 }

@@ -1288,7 +1288,7 @@ async fn trainers_csv(
     let stats = state.store.trainer_stats(id).await?;
     let mut body = String::from(
         "trainer_id,display_name,platform,external_id,status,status_reason,labels,\
-         gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,presses,\
+         gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,skips,presses,\
          watched_seconds,last_label_at_ms,completed_at_ms,completed_by,study_id,session_id,\
          later_session_ids,enrolled_at_ms\n",
     );
@@ -1297,7 +1297,7 @@ async fn trainers_csv(
     for t in &stats {
         let _ = writeln!(
             body,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
             t.trainer_id,
             csv_field(&t.display_name),
             csv_field(t.platform.as_deref().unwrap_or_default()),
@@ -1310,6 +1310,7 @@ async fn trainers_csv(
             number(t.gold_accuracy()),
             number(t.agreement()),
             int(t.median_response_ms),
+            t.skips,
             t.presses,
             t.watched_seconds,
             int(t.last_label_at),
