@@ -21,7 +21,10 @@ pub const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(8)
 fn log_settings(config: &Config) {
     tracing::info!(
         version = env!("CARGO_PKG_VERSION"),
+        bind = %config.bind,
         data_dir = %config.data_dir.display(),
+        default_env = config.default_env.as_deref().unwrap_or(DEFAULT_ENV),
+        start_workers = config.start_workers,
         admin_token = if config.admin_token.is_some() { "given" } else { "generated" },
         lease_ttl_secs = config.lease_ttl_secs,
         max_body_bytes = config.max_body_bytes,

@@ -404,7 +404,7 @@
     }
   }
 
-  async function answer(choice) {
+  async function answer(choice, byKeyboard) {
     if (state !== 'ready' || !current) return;
     const pending = {
       taskId: current.task.id,
@@ -413,9 +413,10 @@
       responseMs: Math.min(MAX_RESPONSE_MS, Math.max(0, Math.round(performance.now() - current.shownAt))),
       key: randomKey(),
     };
-    // The answer button that had the focus gets it back on the next pair: disabled while
-    // saving, it would leave a keyboard user at the top of the page.
-    const focused = el.choices.find((b) => b === document.activeElement);
+    // An answer button activated by keyboard gets the focus back on the next pair:
+    // disabled while saving, it would leave a keyboard user at the top of the page. (Not
+    // after a click: Space would then answer the next pair instead of pausing it.)
+    const focused = byKeyboard ? el.choices.find((b) => b === document.activeElement) : null;
     setState('saving');
     showError('');
     try {
@@ -485,9 +486,15 @@
     if (event.altKey || event.ctrlKey || event.metaKey) return;
     const target = event.target;
     if (target && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) return;
-    // Space and Enter on a focused button or link are its own activation (a keyboard or
-    // switch user's way to answer), not the page's pause.
-    if ((event.key === ' ' || event.key === 'Enter') && target && /^(BUTTON|A)$/.test(target.tagName)) return;
+    // Space and Enter on a button or link focused by keyboard are its own activation (a
+    // keyboard or switch user's way to answer), not the page's pause; held, they do not
+    // answer each new pair. A button focused by a mouse click (not :focus-visible) leaves
+    // Space the pause.
+    if ((event.key === ' ' || event.key === 'Enter') && target && /^(BUTTON|A)$/.test(target.tagName)
+        && target.matches(':focus-visible')) {
+      if (event.repeat) event.preventDefault();
+      return;
+    }
     const choice = KEY_CHOICES[event.key];
     if (choice) {
       event.preventDefault();
@@ -509,7 +516,8 @@
   });
 
   for (const button of el.choices) {
-    button.addEventListener('click', () => answer(button.dataset.choice));
+    // A click with no pointer (detail 0) is a keyboard's Space or Enter on the button.
+    button.addEventListener('click', (event) => answer(button.dataset.choice, event.detail === 0));
   }
   for (const button of el.controls) {
     button.addEventListener('click', () => control(button.dataset.control));

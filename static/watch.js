@@ -132,6 +132,19 @@
     window.location.assign(url);
   }
 
+  // As `finish`, once what waits (presses, time watched) is stored, or 3 s have passed: the
+  // completion page reads them, so a participant's last presses count towards their code.
+  async function finishAfterSending(url) {
+    if (finishing) return;
+    if (current) dirty.add(current.id);
+    const deadline = Date.now() + 3000;
+    while ((queue.length || dirty.size || inFlight) && Date.now() < deadline) {
+      await flush();
+      await sleep(100);
+    }
+    finish(url);
+  }
+
   // ---- talking to the server ------------------------------------------------------------
 
   const { HttpError, errorFrom } = ClipPlayer.http;
@@ -222,7 +235,7 @@
         // A study's participant goes to /done, which gives the code for the watching done
         // or says what to do.
         if (WATCH_QUOTA_S && experiment) {
-          finish('/done?experiment=' + encodeURIComponent(experiment));
+          finishAfterSending('/done?experiment=' + encodeURIComponent(experiment));
           return;
         }
         if (current) showNote(closed);
@@ -568,9 +581,14 @@
     if (event.altKey || event.ctrlKey || event.metaKey) return;
     const target = event.target;
     if (target && (target.isContentEditable || /^(INPUT|TEXTAREA|SELECT)$/.test(target.tagName))) return;
-    // Space and Enter on a focused button are its own activation (its click presses the
-    // word, or works the control), not the page's pause.
-    if ((event.key === ' ' || event.key === 'Enter') && target && /^(BUTTON|A)$/.test(target.tagName)) return;
+    // Space and Enter on a button focused by keyboard are its own activation (its click
+    // presses the word, or works the control), not the page's pause; held, they do not
+    // repeat it. A button focused by a click (not :focus-visible) leaves Space the pause.
+    if ((event.key === ' ' || event.key === 'Enter') && target && /^(BUTTON|A)$/.test(target.tagName)
+        && target.matches(':focus-visible')) {
+      if (event.repeat) event.preventDefault();
+      return;
+    }
     const w = wordForKey(event.key);
     if (w) {
       event.preventDefault();

@@ -472,6 +472,33 @@ async fn space_on_a_focused_answer_button_answers_with_it_and_the_focus_stays_fo
 }
 
 #[tokio::test]
+async fn after_a_mouse_click_on_an_answer_space_pauses_the_next_pair_and_answers_nothing() {
+    let Some((app, driver, first)) = label_page(3).await else {
+        return;
+    };
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    driver.click(".choice-left").await;
+    let experiment = clicker::domain::ExperimentId(1);
+    stored_labels(&app, experiment, 1, LABEL_WAIT, "the clicked label").await;
+    driver.wait_ready(Some(&first)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    driver.press(" ").await;
+    let paused = driver
+        .wait_for(
+            "return document.querySelector('[data-control=\"pause\"]').textContent;",
+            |text| text == "Play",
+        )
+        .await;
+    assert_eq!(paused, "Play");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(
+        app.store().count_labels(experiment).await.unwrap(),
+        1,
+        "Space answered the pair after a click"
+    );
+}
+
+#[tokio::test]
 async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
     let Some((app, driver, _shown)) = label_page(1).await else {
         return;

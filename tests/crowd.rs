@@ -996,20 +996,27 @@ async fn once_no_pair_will_come_next_says_why_instead_of_nothing_yet() {
     assert_eq!(any.status(), StatusCode::NO_CONTENT);
     assert_eq!(waiting(&any), None);
 
-    // Finished, failed, or asking for presses only: 409 each, naming why.
-    for (status, says) in [
-        (clicker::store::ExperimentStatus::Finished, "is finished"),
-        (clicker::store::ExperimentStatus::Failed, "stopped (failed)"),
-    ] {
-        store
-            .set_experiment_status(open, status, None)
-            .await
-            .expect("status");
-        let refused = app.get(&open_path, Some(&token)).await;
-        assert_eq!(refused.status(), StatusCode::CONFLICT);
-        let message = error_message(refused).await;
-        assert!(message.contains(says), "{message}");
-    }
+    // Failed: its researcher may resume it, so a wait, with why, as a pause is.
+    store
+        .set_experiment_status(open, clicker::store::ExperimentStatus::Failed, None)
+        .await
+        .expect("status");
+    let failed = app.get(&open_path, Some(&token)).await;
+    assert_eq!(failed.status(), StatusCode::NO_CONTENT);
+    assert!(
+        waiting(&failed).is_some_and(|why| why.contains("stopped on an error")),
+        "{:?}",
+        waiting(&failed)
+    );
+    // Finished, or asking for presses only: 409 each, naming why.
+    store
+        .set_experiment_status(open, clicker::store::ExperimentStatus::Finished, None)
+        .await
+        .expect("status");
+    let refused = app.get(&open_path, Some(&token)).await;
+    assert_eq!(refused.status(), StatusCode::CONFLICT);
+    let message = error_message(refused).await;
+    assert!(message.contains("is finished"), "{message}");
     let presses = app
         .experiment_with("presses", clicker::config::FeedbackMode::Evaluative)
         .await;
@@ -1578,6 +1585,80 @@ async fn a_completion_stands_when_the_quota_is_raised_and_the_study_closing_on_a
 }
 
 #[tokio::test]
+async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_presses() {
+    let app = TestApp::spawn().await;
+    let config = ExperimentConfig {
+        quota: Some(3),
+        completion_code: Some("CODE55".into()),
+        ..Default::default()
+    };
+    let id = experiment(&app, "fails", config).await;
+    queue_pairs(&app, id, 4, 1).await;
+    let mut browser = Browser::new(&app);
+    browser
+        .get(&format!(
+            "{}?PROLIFIC_PID=failing1",
+            invite(&app, id, None).await
+        ))
+        .await;
+    answer_pairs(&mut browser, id, 1).await;
+    app.store()
+        .set_experiment_status(id, clicker::store::ExperimentStatus::Failed, None)
+        .await
+        .unwrap();
+    // A worker's failure may be resumed from: the participant waits, and is not completed.
+    let (_, text) = page(&mut browser, &format!("/done?experiment={id}")).await;
+    assert!(
+        text.contains("Not finished yet") && !text.contains("CODE55"),
+        "{text}"
+    );
+    assert!(app.store().trainer_stats(id).await.unwrap()[0]
+        .completed_at
+        .is_none());
+
+    // Presses alone: `total_labels` counts presses, and once they are in the study is closed.
+    let presses = app
+        .experiment_configured(
+            "presses",
+            ExperimentConfig {
+                feedback: clicker::config::FeedbackMode::Evaluative,
+                total_labels: Some(1),
+                watch_quota_seconds: Some(60.0),
+                completion_code: Some("CODE66".into()),
+                ..Default::default()
+            },
+        )
+        .await;
+    let (clip, _) = app.seed_watch_clip(presses, 3, 2.0).await;
+    let mut watcher = Browser::new(&app);
+    watcher
+        .get(&format!(
+            "{}?PROLIFIC_PID=watcher1",
+            invite(&app, presses, None).await
+        ))
+        .await;
+    let pressed = watcher
+        .post_json(
+            &format!("/api/v1/watch/{clip}/presses"),
+            &json!({
+                "presses": [{"id": "p1", "frame": 1, "word": "good", "display_fps": 2.0}],
+                "frames_watched": 3
+            }),
+        )
+        .await;
+    assert!(pressed.status().is_success(), "{:?}", pressed.text().await);
+    let next = watcher
+        .get(&format!("/api/v1/watch/next?experiment={presses}"))
+        .await;
+    assert_eq!(next.status(), StatusCode::CONFLICT);
+    let (_, text) = page(&mut watcher, &format!("/done?experiment={presses}")).await;
+    assert!(
+        text.contains("CODE66") && text.contains("all the answers it needs"),
+        "{text}"
+    );
+}
+
+#[tokio::test]
 async fn a_paused_participant_is_told_no_more_tasks_come_not_to_compare_more() {
     let app = TestApp::spawn().await;
     let config = ExperimentConfig {
@@ -1678,7 +1759,8 @@ async fn a_later_visit_keeps_its_session_id_and_a_second_mturk_assignment_is_not
     assert_eq!(of("pp1").session_id.as_deref(), Some("sess1"));
     assert_eq!(of("pp1").later_session_ids, vec!["sess2".to_string()]);
     assert_eq!(of("W9").session_id.as_deref(), Some("ASG1"));
-    assert_eq!(of("W9").later_session_ids, vec!["ASG2".to_string()]);
+    // The refused assignment is not kept: nothing in it is to be paid.
+    assert!(of("W9").later_session_ids.is_empty());
 }
 
 #[tokio::test]

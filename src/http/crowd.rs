@@ -201,21 +201,27 @@ pub async fn record_completion(
     Ok(())
 }
 
-/// Why experiment `row` takes no more work from anyone (finished, failed, or its label
-/// budget met), as a participant reads it; `None` while it may.
+/// Why experiment `row` will never again take the work its participants are asked for,
+/// as a participant reads it; `None` while it may. Finished, or its `total_labels` in:
+/// pair labels (presses, for an experiment of presses alone) — with both kinds, a pair
+/// quota can no longer be met once the pairs are in. A failed experiment is not closed:
+/// its researcher may resume it. `tasks/next` and `watch/next` answer 409 `closed` for the
+/// same reasons.
 pub async fn study_closed(
     state: &AppState,
     row: &ExperimentRow,
 ) -> Result<Option<&'static str>, AppError> {
-    match row.status {
-        ExperimentStatus::Finished | ExperimentStatus::Failed => {
-            return Ok(Some("The study has ended"))
-        }
-        ExperimentStatus::Running | ExperimentStatus::Paused => {}
+    if row.status == ExperimentStatus::Finished {
+        return Ok(Some("The study has ended"));
     }
     let config = experiment_config(row);
-    if let (Some(total), true) = (config.total_labels, config.feedback.wants_pairs()) {
-        if state.store.count_labels(row.id).await? >= total as i64 {
+    if let Some(total) = config.total_labels {
+        let done = if config.feedback == crate::config::FeedbackMode::Evaluative {
+            state.store.count_presses(row.id).await?
+        } else {
+            state.store.count_labels(row.id).await?
+        };
+        if done >= total as i64 {
             return Ok(Some("The study has all the answers it needs"));
         }
     }
@@ -353,9 +359,12 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
                 "experiment {id} is finished: it takes no more labels"
             )))
         }
+        // Its researcher may resume it from its checkpoint: a wait, as a pause is, not
+        // "never" (trainers sent to /done would be completed by a passing failure).
         ExperimentStatus::Failed => {
-            return Ok(PairOutlook::Closed(format!(
-                "experiment {id} has stopped (failed)"
+            return Ok(PairOutlook::Paused(format!(
+                "experiment {id} has stopped on an error; pairs come again if its researcher \
+                 resumes it"
             )))
         }
         ExperimentStatus::Running | ExperimentStatus::Paused => {}

@@ -706,12 +706,6 @@ async fn join(
         .into_iter()
         .find(|e| e.experiment_id == experiment);
     if let (Some(enrolment), Some((platform, _, study, session))) = (&enrolment, &ids) {
-        // Coming back: a new session or assignment is kept beside the first, so every
-        // submission can be matched to the work.
-        state
-            .store
-            .record_visit(trainer, experiment, study.as_deref(), session.as_deref())
-            .await?;
         let another_assignment = session.is_some() && *session != enrolment.session_id;
         if *platform == "mturk" && enrolment.completed_at.is_some() && another_assignment {
             // One piece of work must not submit a second HIT of the batch.
@@ -724,6 +718,14 @@ async fn join(
                     enrolment.session_id.as_deref().unwrap_or("another")
                 ),
             ));
+        }
+        // Coming back: a new session or assignment is kept beside the first, so every
+        // submission can be matched to the work (not a refused one above: nothing to pay).
+        if let Some(session) = session {
+            state
+                .store
+                .record_visit(trainer, experiment, study.as_deref(), session)
+                .await?;
         }
     }
     if enrolment.is_none() {
@@ -901,8 +903,23 @@ struct InstructionsForm {
 async fn instructions_read(
     State(state): State<AppState>,
     caller: Caller,
-    Form(form): Form<InstructionsForm>,
+    form: Result<Form<InstructionsForm>, axum::extract::rejection::FormRejection>,
 ) -> Result<Response, AppError> {
+    // A form that cannot be read (a field missing or mangled) is a page saying so, as a
+    // link that cannot be is, not axum's plain-text 422.
+    let Form(form) = match form {
+        Ok(form) => form,
+        Err(rejection) => {
+            return Ok(message(
+                StatusCode::BAD_REQUEST,
+                "Bad form",
+                &format!(
+                    "This form could not be read ({}). Open the study link you were given again.",
+                    rejection.body_text()
+                ),
+            ))
+        }
+    };
     check_csrf(&caller, &form.csrf)?;
     let id = ExperimentId(form.experiment);
     let row = state.experiment_or_404(id).await?;

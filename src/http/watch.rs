@@ -290,11 +290,28 @@ async fn next_clip(
             )
                 .into_response())
         }
-        ExperimentStatus::Finished | ExperimentStatus::Failed => {
+        // Its researcher may resume it: a wait, as a pause is (see `crowd::study_closed`).
+        ExperimentStatus::Failed => {
+            return Ok((
+                StatusCode::NO_CONTENT,
+                [
+                    (header::RETRY_AFTER, "5".to_string()),
+                    (
+                        header::HeaderName::from_static("x-clicker-waiting"),
+                        format!(
+                            "experiment {} has stopped on an error; clips come again if its \
+                             researcher resumes it",
+                            row.id
+                        ),
+                    ),
+                ],
+            )
+                .into_response())
+        }
+        ExperimentStatus::Finished => {
             return Err(AppError::Closed(format!(
-                "experiment {} is {}: it takes no more presses. Thank you!",
-                row.id,
-                row.status.as_str()
+                "experiment {} is finished: it takes no more presses. Thank you!",
+                row.id
             )))
         }
     }

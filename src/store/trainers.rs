@@ -636,14 +636,14 @@ impl Store {
             .await
     }
 
-    /// Keeps a later visit's platform ids when they differ from the enrolment's and from
-    /// every visit kept before; `true` if they were new.
+    /// Keeps a later visit's session id (with its study id) when it differs from the
+    /// enrolment's and from every visit kept before; `true` if it was new.
     pub async fn record_visit(
         &self,
         trainer: TrainerId,
         experiment: ExperimentId,
         study_id: Option<&str>,
-        session_id: Option<&str>,
+        session_id: &str,
     ) -> Result<bool, StoreError> {
         let _write = self.write_gate().await;
         let done = sqlx::query(
@@ -651,10 +651,10 @@ impl Store {
                  created_at)
              SELECT ?1, ?2, ?3, ?4, ?5 FROM enrolments en
               WHERE en.trainer_id = ?1 AND en.experiment_id = ?2
-                AND NOT (en.study_id IS ?3 AND en.session_id IS ?4)
+                AND en.session_id IS NOT ?4
                 AND NOT EXISTS (SELECT 1 FROM enrolment_visits v
                                  WHERE v.trainer_id = ?1 AND v.experiment_id = ?2
-                                   AND v.study_id IS ?3 AND v.session_id IS ?4)",
+                                   AND v.session_id = ?4)",
         )
         .bind(trainer.0)
         .bind(experiment.0)
