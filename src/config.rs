@@ -96,8 +96,9 @@ impl Default for Config {
             ip_burst: 60,
             clip_cache_mb: 2048,
             read_timeout_secs: 30,
-            // Under the usual 1,024 open files, leaving room for the database and clips.
-            max_connections: 768,
+            // A participant's page keeps 2-6 open (polls, two clips, a prefetch). The
+            // server raises its open-files limit to fit, or serves fewer, saying so.
+            max_connections: 4096,
             default_experiment: ExperimentConfig::default(),
         }
     }

@@ -1500,6 +1500,15 @@ async fn a_join_link_that_cannot_name_its_participant_is_a_bad_link_not_an_anony
         (stats[0].study_id.as_deref(), stats[0].session_id.as_deref()),
         (Some("s1"), Some("x1"))
     );
+    // Another recruiter's keys (CloudResearch's assignmentId with its participantId) are
+    // not MTurk's: no refusal.
+    let mut other = Browser::new(&app);
+    let connect = other
+        .get(&format!(
+            "{link}?assignmentId=A1&participantId=P1&projectId=X"
+        ))
+        .await;
+    assert_eq!(connect.status(), StatusCode::SEE_OTHER);
     // The same value twice is one value.
     let mut again = Browser::new(&app);
     let twice = again

@@ -621,6 +621,34 @@ async fn a_client_that_stalls_in_its_headers_or_body_is_cut_off_and_connections_
         "not the JSON error naming the timeout: {answer}"
     );
 
+    // A body fed a byte just inside each read timeout: the whole request has ten read
+    // timeouts (10 s here), then a 408.
+    let started = Instant::now();
+    let mut drip = connect().await.expect("connects");
+    drip.write_all(
+        format!(
+            "POST /api/v1/tasks/1/label HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {trainer}\r\n\
+             Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{{"
+        )
+        .as_bytes(),
+    )
+    .await
+    .expect("sent");
+    let dripping = async {
+        loop {
+            tokio::time::sleep(std::time::Duration::from_millis(400)).await;
+            if drip.write_all(b" ").await.is_err() {
+                break;
+            }
+        }
+    };
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(11), dripping).await;
+    let answer = read_until_closed(&mut drip, long)
+        .await
+        .expect("a drip-fed body holds its connection");
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(started.elapsed() >= std::time::Duration::from_secs(9));
+
     // Three idle connections take every slot: a fourth client waits in the backlog until
     // the read timeout frees one, then is served.
     let mut idle = Vec::new();

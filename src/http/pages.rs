@@ -190,7 +190,6 @@ fn session_cookie_header(token: &str, headers: &HeaderMap) -> Result<HeaderValue
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad cookie header: {e}")))
 }
 
-/// Makes sure the visitor has a trainer identity; returns it and the Set-Cookie for a new one.
 /// The page of a visitor whose browser did not send back the cookie `/join` just set
 /// (cookies blocked, some private modes): without it every page would make them a new
 /// anonymous trainer and their work would match nobody.
@@ -211,6 +210,7 @@ async fn cookie_missing(
     )))
 }
 
+/// Makes sure the visitor has a trainer identity; returns it and the Set-Cookie for a new one.
 async fn ensure_session(
     state: &AppState,
     headers: &HeaderMap,
@@ -500,15 +500,17 @@ const MAX_PLATFORM_ID: usize = 128;
 type PlatformIds = (&'static str, String, Option<String>, Option<String>);
 
 /// The recruiting platform's ids in a join link's query, with its keys matched as the
-/// platforms write them or in any case (`prolific_pid`). A link that carries a platform's
-/// study or session id but not the person's (an unfilled `PROLIFIC_PID=`), or one key twice
-/// with two values, is refused: enrolled anonymously, the participant could label to the
-/// quota and the researcher could not match their work to a submission.
+/// platforms write them or in lower case (`prolific_pid`). A link that carries Prolific's
+/// study or session id but not the person's (an unfilled `PROLIFIC_PID=`), MTurk's `hitId`
+/// but no `workerId`, or one key twice with two values, is refused: enrolled anonymously,
+/// the participant could label to the quota and the researcher could not match their work
+/// to a submission. (Other recruiters' keys, e.g. CloudResearch's `assignmentId` with its
+/// `participantId`, are left alone.)
 fn platform_ids(params: &[(String, String)]) -> Result<Option<PlatformIds>, String> {
     let get = |key: &str| -> Result<Option<String>, String> {
         let mut found: Option<&String> = None;
         for (k, v) in params {
-            if !k.eq_ignore_ascii_case(key) {
+            if k != key && *k != key.to_ascii_lowercase() {
                 continue;
             }
             match found {
@@ -536,7 +538,11 @@ fn platform_ids(params: &[(String, String)]) -> Result<Option<PlatformIds>, Stri
             )),
         }
     };
-    let has = |key: &str| params.iter().any(|(k, _)| k.eq_ignore_ascii_case(key));
+    let has = |key: &str| {
+        params
+            .iter()
+            .any(|(k, _)| k == key || *k == key.to_ascii_lowercase())
+    };
     let (study, session) = (get("STUDY_ID")?, get("SESSION_ID")?);
     if let Some(pid) = get("PROLIFIC_PID")? {
         return Ok(Some(("prolific", pid, study, session)));
@@ -552,7 +558,7 @@ fn platform_ids(params: &[(String, String)]) -> Result<Option<PlatformIds>, Stri
     if let Some(worker) = get("workerId")? {
         return Ok(Some(("mturk", worker, hit, assignment)));
     }
-    if has("workerId") || hit.is_some() || assignment.is_some() {
+    if has("workerId") || hit.is_some() {
         return Err(
             "this MTurk link has no workerId, so your answers could not be matched to your \
              assignment; open the study again from the HIT"
@@ -611,7 +617,7 @@ async fn join(
     // worker yet): nobody is enrolled and no use of the link is counted.
     if params
         .iter()
-        .any(|(k, v)| k.eq_ignore_ascii_case("assignmentId") && v == MTURK_PREVIEW)
+        .any(|(k, v)| (k == "assignmentId" || k == "assignmentid") && v == MTURK_PREVIEW)
     {
         return Ok(message(
             StatusCode::OK,
@@ -699,12 +705,7 @@ async fn join(
         },
     };
     let experiment = invite.experiment_id;
-    let enrolment = state
-        .store
-        .enrolments_of(trainer)
-        .await?
-        .into_iter()
-        .find(|e| e.experiment_id == experiment);
+    let enrolment = state.store.enrolment(trainer, experiment).await?;
     if let (Some(enrolment), Some((platform, _, study, session))) = (&enrolment, &ids) {
         let another_assignment = session.is_some() && *session != enrolment.session_id;
         if *platform == "mturk" && enrolment.completed_at.is_some() && another_assignment {
@@ -770,12 +771,7 @@ async fn is_enrolled(
     trainer: TrainerId,
     experiment: ExperimentId,
 ) -> Result<bool, AppError> {
-    Ok(state
-        .store
-        .enrolments_of(trainer)
-        .await?
-        .iter()
-        .any(|e| e.experiment_id == experiment))
+    Ok(state.store.enrolment(trainer, experiment).await?.is_some())
 }
 
 fn used_up_page() -> Response {
@@ -949,12 +945,7 @@ async fn done_page(
     let id = row.id;
     let config = experiment_config(&row);
     let progress = crowd::progress(&state, caller.id, &row).await?;
-    let enrolment = state
-        .store
-        .enrolments_of(caller.id)
-        .await?
-        .into_iter()
-        .find(|e| e.experiment_id == id);
+    let enrolment = state.store.enrolment(caller.id, id).await?;
     let completed_by = enrolment.as_ref().and_then(|e| e.completed_by);
     let mut completed = progress.completed || completed_by.is_some();
     let mut heading = "Not finished yet".to_string();
@@ -992,7 +983,10 @@ async fn done_page(
         more_to_do = false;
     } else if let Some(why) = crowd::study_closed(&state, &row).await? {
         more_to_do = false;
-        if progress.labels > 0 || progress.watched_seconds > 0.0 {
+        let pressed = progress.labels == 0
+            && progress.watched_seconds == 0.0
+            && state.store.count_presses_by(caller.id, id).await? > 0;
+        if progress.labels > 0 || progress.watched_seconds > 0.0 || pressed {
             // The study stopped them, not they it: their work counts, and the researcher
             // sees the completion as the study's end, not a met quota.
             crowd::record_completion(&state, &caller, &row, CompletedBy::StudyClosed).await?;

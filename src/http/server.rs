@@ -6,7 +6,9 @@
 //! `read_timeout`, a body may not stall longer than that between chunks (the routes
 //! answer 400), and at most `max_connections` are open at once: past it the loop stops
 //! accepting, and new clients wait in the kernel's backlog instead of being handed an
-//! error.
+//! error. Not bounded here: a client that reads its answer very slowly (no write timeout),
+//! and how many connections one address opens (behind a proxy every client has its
+//! address).
 
 use axum::extract::ConnectInfo;
 use axum::Router;
@@ -35,10 +37,19 @@ pub async fn serve(
     limits: ConnectionLimits,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> std::io::Result<()> {
-    let router = router.layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
-        limits.read_timeout,
-    ));
-    let slots = Arc::new(Semaphore::new(limits.max_connections.max(1)));
+    // A body fed a byte just inside each read timeout would hold its connection for days:
+    // a whole request (its body read and its handler run; a streamed download is not
+    // counted) must be done within ten read timeouts, or it is a 408.
+    let router = router
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+            limits.read_timeout,
+        ))
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            axum::http::StatusCode::REQUEST_TIMEOUT,
+            limits.read_timeout * 10,
+        ));
+    let max_connections = within_open_files(limits.max_connections);
+    let slots = Arc::new(Semaphore::new(max_connections));
     // Each connection holds a receiver; shutdown is a send, and the drain waits until
     // every receiver is dropped.
     let (closing, closing_rx) = watch::channel(false);
@@ -70,7 +81,7 @@ pub async fn serve(
         if slots.available_permits() == 0 {
             if !warned_full {
                 tracing::warn!(
-                    max_connections = limits.max_connections,
+                    max_connections,
                     "every connection slot is taken; new clients wait until one closes"
                 );
                 warned_full = true;
@@ -125,4 +136,51 @@ fn is_per_connection_error(e: &std::io::Error) -> bool {
             | std::io::ErrorKind::ConnectionAborted
             | std::io::ErrorKind::ConnectionReset
     )
+}
+
+/// Open files kept for the database, its WAL, clips being served and logs.
+const FILES_BESIDE_CONNECTIONS: u64 = 128;
+
+/// `wanted` connections, or fewer if the process may not open that many files: each is
+/// one, and past the limit `accept` fails for everyone. Raises the soft limit on open files
+/// to the hard one first (the usual soft 1,024 is a default, not a choice).
+fn within_open_files(wanted: usize) -> usize {
+    let wanted = wanted.max(1);
+    #[cfg(unix)]
+    {
+        let mut limit = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: getrlimit / setrlimit only read and write the struct passed to them.
+        if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit) } != 0 {
+            return wanted;
+        }
+        let needed = wanted as u64 + FILES_BESIDE_CONNECTIONS;
+        if limit.rlim_cur < needed && limit.rlim_cur < limit.rlim_max {
+            let raised = libc::rlimit {
+                rlim_cur: needed.min(limit.rlim_max),
+                rlim_max: limit.rlim_max,
+            };
+            // SAFETY: as above.
+            if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &raised) } == 0 {
+                limit.rlim_cur = raised.rlim_cur;
+            }
+        }
+        let room = limit
+            .rlim_cur
+            .saturating_sub(FILES_BESIDE_CONNECTIONS)
+            .max(1);
+        if (wanted as u64) > room {
+            tracing::warn!(
+                max_connections = wanted,
+                open_files = limit.rlim_cur,
+                "the process may open only {} files: serving at most {room} connections at once \
+                 (raise `ulimit -n`)",
+                limit.rlim_cur
+            );
+            return room as usize;
+        }
+    }
+    wanted
 }

@@ -95,10 +95,10 @@ impl Store {
                     COALESCE(SUM(l.gold_choice IS NOT NULL AND l.choice = l.gold_choice), 0),
                     MAX(l.created_at), en.completed_at, en.study_id, en.session_id, en.created_at,
                     en.completed_by,
-                    (SELECT json_group_array(v.session_id) FROM
-                        (SELECT session_id FROM enrolment_visits
-                          WHERE trainer_id = t.id AND experiment_id = ?1
-                            AND session_id IS NOT NULL ORDER BY id) v)
+                    (SELECT json_group_array(v.session_id ORDER BY v.id)
+                       FROM enrolment_visits v
+                      WHERE v.trainer_id = t.id AND v.experiment_id = ?1
+                        AND v.session_id IS NOT NULL)
              FROM members m JOIN trainers t ON t.id = m.trainer_id
              LEFT JOIN enrolments en ON en.trainer_id = t.id AND en.experiment_id = ?1
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1

@@ -616,6 +616,19 @@ impl Store {
             .collect())
     }
 
+    /// The trainer's enrolment in `experiment`, if they are in it.
+    pub async fn enrolment(
+        &self,
+        trainer: TrainerId,
+        experiment: ExperimentId,
+    ) -> Result<Option<EnrolmentRow>, StoreError> {
+        Ok(self
+            .enrolments_of(trainer)
+            .await?
+            .into_iter()
+            .find(|e| e.experiment_id == experiment))
+    }
+
     pub async fn mark_instructions_seen(
         &self,
         trainer: TrainerId,
