@@ -97,12 +97,16 @@ struct LabelRecord<'a> {
     right_policy_version: i64,
     /// When the pair was withdrawn as stale; empty / null if it is open.
     pair_withdrawn_at_ms: Option<i64>,
+    /// How the trainer played the pair (the label page reports it): time paused or stepped
+    /// frame by frame, and the slowest speed; empty / null where not reported.
+    paused_ms: Option<i64>,
+    slowest_speed: Option<f64>,
 }
 
 const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
                           right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return,\
                           left_client_ref,right_client_ref,gold_choice,left_policy_version,\
-                          right_policy_version,pair_withdrawn_at_ms";
+                          right_policy_version,pair_withdrawn_at_ms,paused_ms,slowest_speed";
 
 impl<'a> LabelRecord<'a> {
     fn new(experiment: ExperimentId, d: &'a LabelDetail) -> LabelRecord<'a> {
@@ -125,6 +129,8 @@ impl<'a> LabelRecord<'a> {
             left_policy_version: d.left_policy_version,
             right_policy_version: d.right_policy_version,
             pair_withdrawn_at_ms: d.pair_withdrawn_at,
+            paused_ms: d.playback.paused_ms,
+            slowest_speed: d.playback.slowest_speed,
         }
     }
 
@@ -153,6 +159,10 @@ impl<'a> LabelRecord<'a> {
             self.right_policy_version.to_string(),
             self.pair_withdrawn_at_ms
                 .map(|t| t.to_string())
+                .unwrap_or_default(),
+            self.paused_ms.map(|m| m.to_string()).unwrap_or_default(),
+            self.slowest_speed
+                .map(|s| s.to_string())
                 .unwrap_or_default(),
         ]
         .join(",")
@@ -619,6 +629,10 @@ mod tests {
                     },
                     response_ms: (i > 0).then_some(1000 + i as i64),
                     idempotency_key: None,
+                    playback: crate::store::Playback {
+                        paused_ms: (i > 0).then_some(250),
+                        slowest_speed: (i > 0).then_some(0.5),
+                    },
                 })
                 .await
                 .expect("label");
@@ -663,6 +677,11 @@ mod tests {
         assert_eq!(lines[3]["right_policy_version"], 13);
         assert!(lines[2]["pair_withdrawn_at_ms"].is_i64(), "{}", lines[2]);
         assert!(lines[3]["pair_withdrawn_at_ms"].is_null());
+        assert!(lines[0]["paused_ms"].is_null() && lines[0]["slowest_speed"].is_null());
+        assert_eq!(
+            (&lines[3]["paused_ms"], &lines[3]["slowest_speed"]),
+            (&250.into(), &0.5.into())
+        );
     }
 
     #[tokio::test]
@@ -675,9 +694,12 @@ mod tests {
         let text = String::from_utf8(out).expect("utf-8");
         let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 4);
-        assert_eq!(rows[0].len(), 18);
+        assert_eq!(rows[0].len(), 20);
         assert_eq!(rows[0][5], "choice");
-        assert!(rows[1..].iter().all(|r| r.len() == 18));
+        assert!(rows[1..].iter().all(|r| r.len() == 20));
+        assert_eq!(rows[0][18..], ["paused_ms", "slowest_speed"]);
+        assert_eq!(rows[1][18..], ["", ""]);
+        assert_eq!(rows[2][18..], ["250", "0.5"]);
         assert_eq!(rows[1][8], "", "a missing response time is an empty field");
         assert_eq!(rows[2][5], "cant_tell");
         assert_eq!(rows[3][10], "2");
@@ -687,12 +709,14 @@ mod tests {
                 "gold_choice",
                 "left_policy_version",
                 "right_policy_version",
-                "pair_withdrawn_at_ms"
+                "pair_withdrawn_at_ms",
+                "paused_ms",
+                "slowest_speed"
             ]
         );
         assert!(!rows[3][17].is_empty(), "the third pair was withdrawn");
         assert_eq!(rows[1][14], "", "an ordinary pair has no gold answer");
-        assert_eq!(rows[2][14..], ["right", "11", "11", ""]);
+        assert_eq!(rows[2][14..18], ["right", "11", "11", ""]);
     }
 
     #[tokio::test]

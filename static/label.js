@@ -246,7 +246,13 @@
             Accept: 'application/json',
             'Idempotency-Key': answer.key,
           },
-          body: JSON.stringify({ choice: answer.choice, response_ms: answer.responseMs }),
+          body: JSON.stringify({
+            choice: answer.choice,
+            response_ms: answer.responseMs,
+            // How the pair was played (an answer kept from an older page has neither).
+            paused_ms: answer.pausedMs,
+            slowest_speed: answer.slowestSpeed,
+          }),
         });
         if (response.ok) {
           remember(null);
@@ -322,7 +328,9 @@
       },
     });
     clock.setSpeed(speed);
-    current = { task, clock, shownAt: 0 };
+    // How the trainer plays this pair, sent with the answer: time paused (or stepped frame
+    // by frame) and the slowest speed used.
+    current = { task, clock, shownAt: 0, pausedMs: 0, pausedSince: null, slowest: speed };
     el.prompt.textContent = task.prompt || 'Which clip is better?';
     app.dataset.taskId = String(task.id);
     clock.start();
@@ -411,6 +419,8 @@
       choice,
       // The server refuses more than an hour; a pair left open longer still counts.
       responseMs: Math.min(MAX_RESPONSE_MS, Math.max(0, Math.round(performance.now() - current.shownAt))),
+      pausedMs: Math.min(MAX_RESPONSE_MS, pausedSoFar(current)),
+      slowestSpeed: current.slowest,
       key: randomKey(),
     };
     // An answer button activated by keyboard gets the focus back on the next pair:
@@ -465,20 +475,37 @@
 
   // ---- input ----------------------------------------------------------------------------
 
+  // Time the pair on screen has stood paused so far.
+  function pausedSoFar(shown) {
+    return Math.round(shown.pausedMs + (shown.pausedSince === null ? 0 : performance.now() - shown.pausedSince));
+  }
+
   function control(name) {
     if (!current) return;
     const clock = current.clock;
+    const pausing = () => {
+      if (current.pausedSince === null) current.pausedSince = performance.now();
+    };
     if (name === 'pause') {
-      el.pause.textContent = clock.toggle() ? 'Play' : 'Pause';
+      const paused = clock.toggle();
+      el.pause.textContent = paused ? 'Play' : 'Pause';
+      if (paused) pausing();
+      else {
+        current.pausedMs = pausedSoFar(current);
+        current.pausedSince = null;
+      }
     } else if (name === 'back') {
       clock.step(-1);
       el.pause.textContent = 'Play';
+      pausing();
     } else if (name === 'forward') {
       clock.step(1);
       el.pause.textContent = 'Play';
+      pausing();
     } else if (name === 'speed') {
       speed = clock.cycleSpeed();
       el.speed.textContent = speed + '×';
+      current.slowest = Math.min(current.slowest, speed);
     }
   }
 

@@ -1124,6 +1124,7 @@ async fn the_store_pages_labels_with_the_true_returns_of_both_segments() {
             choice: Choice::Right,
             response_ms: None,
             idempotency_key: None,
+            playback: Default::default(),
         })
         .await
         .unwrap();

@@ -499,6 +499,33 @@ async fn after_a_mouse_click_on_an_answer_space_pauses_the_next_pair_and_answers
 }
 
 #[tokio::test]
+async fn a_label_says_how_long_its_pair_stood_paused_and_its_slowest_speed() {
+    let Some((app, driver, _first)) = label_page(2).await else {
+        return;
+    };
+    // Slowed to 0.5×, paused for about 0.8 s, played again, then answered.
+    driver.press("s").await;
+    driver.press(" ").await;
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    driver.press(" ").await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    driver.press(ARROW_LEFT).await;
+    let experiment = clicker::domain::ExperimentId(1);
+    stored_labels(&app, experiment, 1, LABEL_WAIT, "the label").await;
+    let labels = app
+        .store()
+        .labels_with_truth_after(experiment, 0, 10)
+        .await
+        .unwrap();
+    let playback = labels[0].playback;
+    assert_eq!(playback.slowest_speed, Some(0.5), "{playback:?}");
+    let paused = playback.paused_ms.expect("paused time reported");
+    assert!((700..=3000).contains(&paused), "{playback:?}");
+    let response = labels[0].label.response_ms.expect("response time");
+    assert!(paused < response, "{playback:?} within {response} ms");
+}
+
+#[tokio::test]
 async fn once_the_experiment_takes_no_more_labels_the_label_page_says_so() {
     let Some((app, driver, _shown)) = label_page(1).await else {
         return;

@@ -1146,6 +1146,7 @@ async fn agreement_and_median_time_count_each_label_against_the_others_on_its_ta
                 choice,
                 response_ms,
                 idempotency_key: None,
+                playback: Default::default(),
             })
             .await
             .unwrap();

@@ -52,6 +52,7 @@ async fn label_tasks(store: &Store, trainer: TrainerId, experiment: ExperimentId
                 choice: Choice::Left,
                 response_ms: Some(1),
                 idempotency_key: None,
+                playback: Default::default(),
             })
             .await
             .expect("label stored");

@@ -55,6 +55,7 @@ fn label_open_tasks(rt: &Handle, store: &Store, trainer: TrainerId, rng: &mut Ch
             choice,
             response_ms: Some(1),
             idempotency_key: None,
+            playback: Default::default(),
         }))
         .expect("label stored");
         answered += 1;

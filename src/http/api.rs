@@ -4,7 +4,7 @@ use super::crowd::{self, HandOut, Progress};
 use super::openapi::ErrorBody;
 use super::{hash_token, new_token, Admin, ApiJson, AppError, AppState, Caller, Viewer};
 use crate::domain::{Choice, ExperimentId, SegmentId, TaskId, TrainerId};
-use crate::store::{ExperimentRow, LabelInsert, NewLabel, Role, TaskRow, TrainerStatus};
+use crate::store::{ExperimentRow, LabelInsert, NewLabel, Playback, Role, TaskRow, TrainerStatus};
 use crate::worker::WorkerStatus;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
@@ -239,19 +239,41 @@ struct LabelBody {
     choice: String,
     /// How long the trainer took to answer, 0 to 3600000.
     response_ms: Option<i64>,
+    /// Of that time, how long the pair stood paused or stepped frame by frame, 0 to 3600000
+    /// (the label page reports it).
+    paused_ms: Option<i64>,
+    /// The slowest speed the pair played at while on screen, above 0 and at most 16 (the
+    /// label page's are 1, 0.5 and 0.25).
+    slowest_speed: Option<f64>,
 }
 
 /// A label body's fields as domain values, or a 422 naming the field out of range.
-fn parse_label(body: &LabelBody) -> Result<(Choice, Option<i64>), AppError> {
+fn parse_label(body: &LabelBody) -> Result<(Choice, Option<i64>, Playback), AppError> {
     let choice = Choice::parse(&body.choice).map_err(AppError::Unprocessable)?;
-    if let Some(ms) = body.response_ms {
-        if !(0..=MAX_RESPONSE_MS).contains(&ms) {
+    for (name, value) in [
+        ("response_ms", body.response_ms),
+        ("paused_ms", body.paused_ms),
+    ] {
+        if let Some(ms) = value {
+            if !(0..=MAX_RESPONSE_MS).contains(&ms) {
+                return Err(AppError::Unprocessable(format!(
+                    "{name} must be between 0 and {MAX_RESPONSE_MS}; got {ms}"
+                )));
+            }
+        }
+    }
+    if let Some(speed) = body.slowest_speed {
+        if !(speed > 0.0 && speed <= 16.0) {
             return Err(AppError::Unprocessable(format!(
-                "response_ms must be between 0 and {MAX_RESPONSE_MS}; got {ms}"
+                "slowest_speed must be above 0 and at most 16; got {speed}"
             )));
         }
     }
-    Ok((choice, body.response_ms))
+    let playback = Playback {
+        paused_ms: body.paused_ms,
+        slowest_speed: body.slowest_speed,
+    };
+    Ok((choice, body.response_ms, playback))
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -300,7 +322,7 @@ async fn submit_label(
     ApiJson(body): ApiJson<LabelBody>,
 ) -> Result<Response, AppError> {
     let task = TaskId(parse_id(&raw_id, "task")?);
-    let (choice, response_ms) = parse_label(&body)?;
+    let (choice, response_ms, playback) = parse_label(&body)?;
     let idempotency_key = match headers.get("idempotency-key") {
         Some(v) => {
             let key = v
@@ -334,6 +356,7 @@ async fn submit_label(
             choice,
             response_ms,
             idempotency_key,
+            playback,
         })
         .await?;
     let (status, label_id) = match stored.outcome {
@@ -771,7 +794,7 @@ mod tests {
     use proptest::prelude::*;
 
     /// What POST /api/v1/tasks/{id}/label makes of a body: the extractor, then the fields.
-    fn label_from(bytes: Vec<u8>) -> Result<(Choice, Option<i64>), AppError> {
+    fn label_from(bytes: Vec<u8>) -> Result<(Choice, Option<i64>, Playback), AppError> {
         let runtime = tokio::runtime::Builder::new_current_thread()
             .build()
             .expect("runtime");
@@ -783,7 +806,7 @@ mod tests {
         parse_label(&body)
     }
 
-    fn assert_clear_4xx(result: Result<(Choice, Option<i64>), AppError>) {
+    fn assert_clear_4xx(result: Result<(Choice, Option<i64>, Playback), AppError>) {
         if let Err(e) = result {
             let status = e.status_code();
             assert!(status.is_client_error(), "{status}: {e}");
@@ -842,9 +865,38 @@ mod tests {
             if let Some(ms) = response_ms {
                 body["response_ms"] = ms.into();
             }
-            let (parsed, ms) = label_from(body.to_string().into_bytes()).expect("a valid label");
+            let (parsed, ms, _) = label_from(body.to_string().into_bytes()).expect("a valid label");
             prop_assert_eq!(parsed.as_str(), choice);
             prop_assert_eq!(ms, response_ms);
+        }
+
+        #[test]
+        fn playback_is_read_and_out_of_range_is_422(
+            paused_ms in prop::option::of(-10i64..=MAX_RESPONSE_MS + 10),
+            speed in prop::option::of(-1.0f64..20.0),
+        ) {
+            let mut body = serde_json::json!({"choice": "left"});
+            if let Some(ms) = paused_ms {
+                body["paused_ms"] = ms.into();
+            }
+            if let Some(speed) = speed {
+                body["slowest_speed"] = speed.into();
+            }
+            let valid = paused_ms.is_none_or(|ms| (0..=MAX_RESPONSE_MS).contains(&ms))
+                && speed.is_none_or(|s| s > 0.0 && s <= 16.0);
+            match label_from(body.to_string().into_bytes()) {
+                Ok((_, _, playback)) => {
+                    prop_assert!(valid, "{body} was taken");
+                    prop_assert_eq!(playback.paused_ms, paused_ms);
+                    // serde_json parses a float to within a unit in the last place.
+                    let read = playback.slowest_speed.zip(speed).map(|(a, b)| (a - b).abs() <= 1e-12 * b);
+                    prop_assert!(read.unwrap_or(playback.slowest_speed.is_none() && speed.is_none()));
+                }
+                Err(e) => {
+                    prop_assert!(!valid, "{body}: {e}");
+                    prop_assert_eq!(e.status_code().as_u16(), 422);
+                }
+            }
         }
 
         #[test]

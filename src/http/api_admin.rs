@@ -236,6 +236,10 @@ pub struct LabelJson {
     pub right_policy_version: i64,
     /// When the pair was withdrawn as stale; null if it is open.
     pub pair_withdrawn_at_ms: Option<i64>,
+    /// How the trainer played the pair before answering, as their page reported it: time
+    /// paused or stepped frame by frame, and the slowest speed; null where not reported.
+    pub paused_ms: Option<i64>,
+    pub slowest_speed: Option<f64>,
 }
 
 impl From<&LabelDetail> for LabelJson {
@@ -258,6 +262,8 @@ impl From<&LabelDetail> for LabelJson {
             left_policy_version: d.left_policy_version,
             right_policy_version: d.right_policy_version,
             pair_withdrawn_at_ms: d.pair_withdrawn_at,
+            paused_ms: d.playback.paused_ms,
+            slowest_speed: d.playback.slowest_speed,
         }
     }
 }

@@ -11,6 +11,16 @@ pub struct NewLabel {
     pub choice: Choice,
     pub response_ms: Option<i64>,
     pub idempotency_key: Option<String>,
+    pub playback: Playback,
+}
+
+/// How the trainer played a pair before answering, as their page reports it.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Playback {
+    /// Time the pair stood paused or stepped frame by frame while on screen.
+    pub paused_ms: Option<i64>,
+    /// The slowest speed it played at (1, 0.5, 0.25 on the label page).
+    pub slowest_speed: Option<f64>,
 }
 
 /// What happened to a submitted label.
@@ -101,6 +111,7 @@ pub struct LabelDetail {
     /// When the label's pair was withdrawn (stale: no more labels wanted); `None` if it is
     /// open or was queued again.
     pub pair_withdrawn_at: Option<i64>,
+    pub playback: Playback,
 }
 
 /// A row of [`Store::labels_with_truth_after`], by column name.
@@ -123,6 +134,8 @@ struct LabelDetailColumns {
     left_policy_version: i64,
     right_policy_version: i64,
     withdrawn_at: Option<i64>,
+    paused_ms: Option<i64>,
+    slowest_speed: Option<f64>,
 }
 
 fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
@@ -231,7 +244,7 @@ impl Store {
              CASE WHEN rs.true_return_known THEN rs.true_return END AS right_true_return,
              ls.client_ref AS left_client_ref, rs.client_ref AS right_client_ref, l.gold_choice,
              ls.policy_version AS left_policy_version, rs.policy_version AS right_policy_version,
-             t.withdrawn_at
+             t.withdrawn_at, l.paused_ms, l.slowest_speed
              FROM labels l JOIN tasks t ON t.id = l.task_id
              JOIN experiments e ON e.id = l.experiment_id
              JOIN segments ls ON ls.id = t.left_segment_id
@@ -271,6 +284,10 @@ impl Store {
                     left_policy_version: r.left_policy_version,
                     right_policy_version: r.right_policy_version,
                     pair_withdrawn_at: r.withdrawn_at,
+                    playback: Playback {
+                        paused_ms: r.paused_ms,
+                        slowest_speed: r.slowest_speed,
+                    },
                 })
             })
             .collect()
@@ -341,8 +358,8 @@ pub(super) fn insert_label_on(
     let inserted: Option<i64> = conn
         .prepare_cached(
             "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
-             idempotency_key, created_at, gold_choice)
-             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice
+             idempotency_key, created_at, gold_choice, paused_ms, slowest_speed)
+             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice, ?7, ?8
              FROM tasks t JOIN experiments e ON e.id = t.experiment_id WHERE t.id = ?6
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy
@@ -362,7 +379,9 @@ pub(super) fn insert_label_on(
                 label.response_ms,
                 label.idempotency_key,
                 now_ms(),
-                label.task.0
+                label.task.0,
+                label.playback.paused_ms,
+                label.playback.slowest_speed
             ],
             |r| r.get(0),
         )

@@ -34,7 +34,9 @@ pub use client_tokens::ClientTokenRow;
 pub use dashboard::{ClipSummary, LabelBucket};
 pub use experiments::{ConfigChangeRow, ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
-pub use labels::{LabelBacklog, LabelDetail, LabelInsert, LabelRow, LabelStored, NewLabel};
+pub use labels::{
+    LabelBacklog, LabelDetail, LabelInsert, LabelRow, LabelStored, NewLabel, Playback,
+};
 pub use models::{MetricPoint, MetricSample, ModelKind, ModelRow};
 pub use quality::TrainerStats;
 pub use segments::{NewClientSegment, NewSegment, SegmentRow, UploadPartner};

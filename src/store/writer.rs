@@ -864,6 +864,7 @@ mod tests {
             choice: Choice::Left,
             response_ms: Some(10),
             idempotency_key: None,
+            playback: Default::default(),
         }
     }
 
