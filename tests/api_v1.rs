@@ -865,6 +865,36 @@ async fn an_admin_lists_trainers_with_label_counts_and_pauses_and_resumes_them()
         assert!(alice.get(key).is_some(), "missing {key}");
     }
     let id = alice["id"].as_i64().unwrap();
+    // A page at a time, oldest first.
+    app.new_trainer("bob").await;
+    app.new_trainer("carol").await;
+    let first: Value = app
+        .get_json("/api/v1/trainers?limit=2", Some(ADMIN_TOKEN))
+        .await;
+    let names = |page: &Value| -> Vec<String> {
+        page["trainers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| t["display_name"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(names(&first), ["alice", "bob"]);
+    assert_eq!(
+        (&first["total"], &first["next_offset"]),
+        (&json!(3), &json!(2))
+    );
+    let last: Value = app
+        .get_json("/api/v1/trainers?offset=2&limit=2", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(names(&last), ["carol"]);
+    assert!(last["next_offset"].is_null());
+    for bad in ["limit=0", "limit=5001", "offset=-1", "page=2"] {
+        let refused = app
+            .get(&format!("/api/v1/trainers?{bad}"), Some(ADMIN_TOKEN))
+            .await;
+        assert_eq!(refused.status(), StatusCode::BAD_REQUEST, "{bad}");
+    }
 
     let paused = app
         .post_json(

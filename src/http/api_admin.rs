@@ -591,30 +591,58 @@ struct TrainerJson {
 #[derive(Debug, Serialize, ToSchema)]
 struct TrainerList {
     trainers: Vec<TrainerJson>,
+    /// Trainers in all.
+    total: usize,
+    /// Pass as `offset` for the next page; null on the last one.
+    next_offset: Option<usize>,
 }
 
-/// All trainers (not the admin), oldest first, with their standing and label counts.
+/// A page of `TrainersQuery` over `total` items: (offset, limit, next offset), or a 400
+/// naming a limit out of range.
+fn trainers_page(
+    q: &TrainersQuery,
+    total: usize,
+) -> Result<(usize, usize, Option<usize>), AppError> {
+    let limit = q.limit.unwrap_or(DEFAULT_TRAINERS_PAGE);
+    if !(1..=MAX_TRAINERS_PAGE).contains(&limit) {
+        return Err(AppError::BadRequest(format!(
+            "limit must be 1-{MAX_TRAINERS_PAGE}; got {limit}"
+        )));
+    }
+    let offset = q.offset.unwrap_or(0);
+    let end = offset.saturating_add(limit).min(total);
+    Ok((offset, limit, (end < total).then_some(end)))
+}
+
+/// All trainers (not the admin), oldest first, with their standing and label counts, a
+/// page at a time (every anonymous visitor is one: a study may have thousands).
 #[utoipa::path(get, path = "/api/v1/trainers", tag = "admin",
+    params(TrainersQuery),
     responses(
-        (status = 200, description = "The trainers", body = TrainerList),
+        (status = 200, description = "A page of the trainers", body = TrainerList),
+        (status = 400, description = "A malformed query or a limit out of range", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
     ))]
 async fn list_trainers(
     State(state): State<AppState>,
     _admin: Admin,
+    q: Result<Query<TrainersQuery>, QueryRejection>,
 ) -> Result<Json<TrainerList>, AppError> {
+    let q = query(q)?;
+    let all = state.store.list_trainers().await?;
+    let total = all.len();
+    let (offset, limit, next_offset) = trainers_page(&q, total)?;
     let counts: HashMap<TrainerId, i64> = state
         .store
         .label_counts_by_trainer()
         .await?
         .into_iter()
         .collect();
-    let trainers = state
-        .store
-        .list_trainers()
-        .await?
+    let trainers = all
         .into_iter()
+        .skip(offset)
+        .take(limit)
         .map(|t| TrainerJson {
             labels: counts.get(&t.id).copied().unwrap_or(0),
             id: t.id,
@@ -626,7 +654,11 @@ async fn list_trainers(
             created_at_ms: t.created_at,
         })
         .collect();
-    Ok(Json(TrainerList { trainers }))
+    Ok(Json(TrainerList {
+        trainers,
+        total,
+        next_offset,
+    }))
 }
 
 /// One trainer's record in one experiment: the dashboard's trainers table.
@@ -715,18 +747,11 @@ async fn experiment_trainers(
 ) -> Result<Json<ExperimentTrainers>, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
     let q = query(q)?;
-    let limit = q.limit.unwrap_or(DEFAULT_TRAINERS_PAGE);
-    if !(1..=MAX_TRAINERS_PAGE).contains(&limit) {
-        return Err(AppError::BadRequest(format!(
-            "limit must be 1-{MAX_TRAINERS_PAGE}; got {limit}"
-        )));
-    }
-    let offset = q.offset.unwrap_or(0);
+    trainers_page(&q, 0)?;
     state.experiment_or_404(id).await?;
     let all = state.store.trainer_stats(id).await?;
     let total = all.len();
-    let end = offset.saturating_add(limit).min(total);
-    let next_offset = (end < total).then_some(end);
+    let (offset, limit, next_offset) = trainers_page(&q, total)?;
     let trainers = all
         .into_iter()
         .skip(offset)
