@@ -828,33 +828,17 @@ async fn a_prolific_participant_on_a_phone_does_the_same_by_tapping_on_pages_tha
 async fn a_participant_on_the_label_page_when_the_study_fills_up_is_taken_to_the_code_for_their_work(
 ) {
     use clicker::config::ExperimentConfig;
-    use clicker::http::{CreateExperiment, CreateInvite};
     let app = TestApp::spawn().await;
-    let experiment = app
-        .app
-        .state
-        .create_experiment(&CreateExperiment {
-            name: "small study".into(),
-            env: "cartpole".into(),
-            config: ExperimentConfig {
-                quota: Some(3),
-                total_labels: Some(1),
-                completion_code: Some("FILLEDUP1".into()),
-                ..Default::default()
-            },
-        })
-        .await
-        .expect("experiment");
-    for i in 0..3 {
-        app.seed_rendered_pair_in(experiment.id, i as f32 * 0.1)
-            .await;
-    }
-    let invite = app
-        .app
-        .state
-        .create_invite(experiment.id, &CreateInvite::default())
-        .await
-        .expect("invite");
+    let invite = study_of_three_pairs(
+        &app,
+        ExperimentConfig {
+            quota: Some(3),
+            total_labels: Some(1),
+            completion_code: Some("FILLEDUP1".into()),
+            ..Default::default()
+        },
+    )
+    .await;
     let Some(driver) = Driver::start().await else {
         return;
     };
@@ -906,6 +890,32 @@ async fn a_participant_on_the_label_page_when_the_study_fills_up_is_taken_to_the
     );
 }
 
+/// A study made with `config`, three rendered pairs queued in it, and its invite.
+async fn study_of_three_pairs(
+    app: &TestApp,
+    config: clicker::config::ExperimentConfig,
+) -> clicker::http::CreatedInvite {
+    let experiment = app
+        .app
+        .state
+        .create_experiment(&clicker::http::CreateExperiment {
+            name: "prolific study".into(),
+            env: "cartpole".into(),
+            config,
+        })
+        .await
+        .expect("experiment");
+    for i in 0..3 {
+        app.seed_rendered_pair_in(experiment.id, i as f32 * 0.1)
+            .await;
+    }
+    app.app
+        .state
+        .create_invite(experiment.id, &clicker::http::CreateInvite::default())
+        .await
+        .expect("invite")
+}
+
 /// How a trainer answers: keys on a laptop's window, taps on a phone's touch screen.
 #[derive(Clone, Copy, PartialEq)]
 enum Device {
@@ -942,33 +952,17 @@ async fn completion_page(driver: &Driver) -> (Value, Value) {
 /// instructions, two labels (the quota), the completion code and the link back.
 async fn prolific_visit(device: Device) {
     use clicker::config::ExperimentConfig;
-    use clicker::http::{CreateExperiment, CreateInvite};
     let app = TestApp::spawn().await;
-    let experiment = app
-        .app
-        .state
-        .create_experiment(&CreateExperiment {
-            name: "prolific study".into(),
-            env: "cartpole".into(),
-            config: ExperimentConfig {
-                quota: Some(2),
-                completion_code: Some("CLICK2DONE".into()),
-                instructions: "Pick the clip where the **pole stays up** longer.".into(),
-                ..Default::default()
-            },
-        })
-        .await
-        .expect("experiment");
-    for i in 0..3 {
-        app.seed_rendered_pair_in(experiment.id, i as f32 * 0.1)
-            .await;
-    }
-    let invite = app
-        .app
-        .state
-        .create_invite(experiment.id, &CreateInvite::default())
-        .await
-        .expect("invite");
+    let invite = study_of_three_pairs(
+        &app,
+        ExperimentConfig {
+            quota: Some(2),
+            completion_code: Some("CLICK2DONE".into()),
+            instructions: "Pick the clip where the **pole stays up** longer.".into(),
+            ..Default::default()
+        },
+    )
+    .await;
     let started = match device {
         Device::Laptop => Driver::start().await,
         Device::Phone => Driver::start_phone().await,
@@ -1025,7 +1019,11 @@ async fn prolific_visit(device: Device) {
         back,
         "https://app.prolific.com/submissions/complete?cc=CLICK2DONE"
     );
-    let stats = app.store().trainer_stats(experiment.id).await.unwrap();
+    let stats = app
+        .store()
+        .trainer_stats(invite.invite.experiment_id)
+        .await
+        .unwrap();
     assert_eq!(stats.len(), 1);
     assert_eq!(stats[0].labels, 2);
     assert_eq!(

@@ -1431,6 +1431,32 @@ async fn answer_pairs(browser: &mut Browser, experiment: ExperimentId, n: usize)
     last
 }
 
+/// A study asking `quota` pairs for `code`, four pairs queued, and a Prolific participant
+/// `pid` who joined and answered one.
+async fn study_with_one_answer(
+    app: &TestApp,
+    quota: usize,
+    code: &str,
+    pid: &str,
+) -> (ExperimentId, Browser) {
+    let config = ExperimentConfig {
+        quota: Some(quota),
+        completion_code: Some(code.into()),
+        ..Default::default()
+    };
+    let id = experiment(app, "study", config).await;
+    queue_pairs(app, id, 4, 1).await;
+    let mut browser = Browser::new(app);
+    browser
+        .get(&format!(
+            "{}?PROLIFIC_PID={pid}",
+            invite(app, id, None).await
+        ))
+        .await;
+    answer_pairs(&mut browser, id, 1).await;
+    (id, browser)
+}
+
 async fn page(browser: &mut Browser, path: &str) -> (StatusCode, String) {
     let response = browser.get(path).await;
     (response.status(), response.text().await.expect("text"))
@@ -1597,21 +1623,7 @@ async fn a_completion_stands_when_the_quota_is_raised_and_the_study_closing_on_a
 #[tokio::test]
 async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_presses() {
     let app = TestApp::spawn().await;
-    let config = ExperimentConfig {
-        quota: Some(3),
-        completion_code: Some("CODE55".into()),
-        ..Default::default()
-    };
-    let id = experiment(&app, "fails", config).await;
-    queue_pairs(&app, id, 4, 1).await;
-    let mut browser = Browser::new(&app);
-    browser
-        .get(&format!(
-            "{}?PROLIFIC_PID=failing1",
-            invite(&app, id, None).await
-        ))
-        .await;
-    answer_pairs(&mut browser, id, 1).await;
+    let (id, mut browser) = study_with_one_answer(&app, 3, "CODE55", "failing1").await;
     app.store()
         .set_experiment_status(id, clicker::store::ExperimentStatus::Failed, None)
         .await
@@ -1671,21 +1683,7 @@ async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_pr
 #[tokio::test]
 async fn a_paused_participant_is_told_no_more_tasks_come_not_to_compare_more() {
     let app = TestApp::spawn().await;
-    let config = ExperimentConfig {
-        quota: Some(4),
-        completion_code: Some("CODE88".into()),
-        ..Default::default()
-    };
-    let id = experiment(&app, "study", config).await;
-    queue_pairs(&app, id, 4, 1).await;
-    let mut browser = Browser::new(&app);
-    browser
-        .get(&format!(
-            "{}?PROLIFIC_PID=paused1",
-            invite(&app, id, None).await
-        ))
-        .await;
-    answer_pairs(&mut browser, id, 1).await;
+    let (id, mut browser) = study_with_one_answer(&app, 4, "CODE88", "paused1").await;
     let trainer = browser.me().await["id"].as_i64().unwrap();
     let paused = app
         .post_json(
