@@ -1618,6 +1618,15 @@ async fn a_completion_stands_when_the_quota_is_raised_and_the_study_closing_on_a
     assert_eq!(by("first1"), "quota");
     assert_eq!(by("second2"), "study_closed");
     assert_eq!(by("late3"), Value::Null);
+    // And so does the dashboard's trainers table.
+    let admin = app.admin_session().await;
+    let live = app
+        .page_text(
+            &format!("/admin/experiments/{id}/live"),
+            Some(&admin.cookie),
+        )
+        .await;
+    assert_eq!(live.matches("(study closed)").count(), 1, "{live}");
 }
 
 #[tokio::test]

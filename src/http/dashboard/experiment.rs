@@ -633,7 +633,15 @@ fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
         median_response: duration_ms(s.median_response_ms),
         status: s.status.as_str(),
         reason: s.status_reason.clone().unwrap_or_default(),
-        completed: s.completed_at.map_or_else(|| "—".into(), utc),
+        // A completion the study's end gave (it filled up under them) says so: the
+        // researcher pays it, but it is not a met quota.
+        completed: match (s.completed_at, s.completed_by) {
+            (None, _) => "—".into(),
+            (Some(at), Some(crate::store::CompletedBy::StudyClosed)) => {
+                format!("{} (study closed)", utc(at))
+            }
+            (Some(at), _) => utc(at),
+        },
         paused: s.status == TrainerStatus::Paused,
         presses: s.presses,
         watched: if s.watched_seconds > 0.0 {
