@@ -441,6 +441,10 @@
       if (error.code === 'already_labelled') {
         // The same pair is open in another tab or window, which answered it first.
         showError('You already answered this pair (in another tab or window?) — here is the next one.');
+      } else if (error.status === 409 && error.code === 'conflict') {
+        // Its lease ran out while it was open here, and it may not be answered now (others
+        // answered it, the study paused or filled up): the next step says which.
+        showError('This pair no longer takes answers (it was open a long time) — moving on.');
       } else {
         showError(error.message);
       }
