@@ -1627,6 +1627,14 @@ async fn a_completion_stands_when_the_quota_is_raised_and_the_study_closing_on_a
         )
         .await;
     assert_eq!(live.matches("(study closed)").count(), 1, "{live}");
+    // first1 met the quota, second2 was completed by the study's end; third3 (2 of the
+    // raised 3, not back on /done yet) and late3 are not, and the page says why.
+    assert!(
+        live.contains(
+            "<strong>1</strong> completed, <strong>1</strong> completed by the study's end"
+        ) && live.contains("<strong>0</strong> paused, <strong>2</strong> not completed: the study takes no more work"),
+        "{live}"
+    );
 }
 
 #[tokio::test]

@@ -6,7 +6,7 @@ mod api_admin;
 mod auth;
 mod client_tokens;
 pub mod clips;
-mod crowd;
+pub(crate) mod crowd;
 mod dashboard;
 mod error;
 mod external;

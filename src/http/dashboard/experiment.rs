@@ -331,9 +331,45 @@ struct ExperimentLive {
     /// Trainers of the experiment in all, and how many the page leaves out.
     trainers_total: String,
     trainers_hidden: usize,
+    /// The study at a glance: how many completed (by the quota, by the study's end), are
+    /// paused, and are still in it with work to do.
+    crowd: CrowdSummary,
     takes_presses: bool,
     /// The client runs the environment and trains: no worker, policy or models here.
     external: bool,
+}
+
+/// Where an experiment's trainers stand, counted from its trainers table.
+#[derive(Debug, Default, PartialEq)]
+struct CrowdSummary {
+    completed: usize,
+    completed_by_study_end: usize,
+    paused: usize,
+    /// Neither completed nor paused.
+    in_progress: usize,
+    /// The study takes no more work: those in progress are completed for the work they did
+    /// when they next open it (`/done`).
+    closed: bool,
+}
+
+impl CrowdSummary {
+    fn of(stats: &[crate::store::TrainerStats], closed: bool) -> CrowdSummary {
+        let mut summary = CrowdSummary {
+            closed,
+            ..CrowdSummary::default()
+        };
+        for t in stats {
+            match (t.completed_by, t.status) {
+                (Some(crate::store::CompletedBy::StudyClosed), _) => {
+                    summary.completed_by_study_end += 1
+                }
+                (Some(_), _) => summary.completed += 1,
+                (None, TrainerStatus::Paused) => summary.paused += 1,
+                (None, _) => summary.in_progress += 1,
+            }
+        }
+        summary
+    }
 }
 
 fn experiment_id(raw: &str) -> Result<ExperimentId, AppError> {
@@ -863,6 +899,12 @@ async fn live_view(
         trainers,
         trainers_total: thousands(trainers_total),
         trainers_hidden: trainers_total.saturating_sub(TRAINERS_SHOWN),
+        crowd: CrowdSummary::of(
+            &trainer_stats,
+            crate::http::crowd::study_closed(state, row)
+                .await?
+                .is_some(),
+        ),
         takes_presses: config.feedback.wants_presses(),
         external,
     })
