@@ -328,6 +328,14 @@ async fn instructions_come_first_and_need_the_form_token() {
         )
         .await;
     assert_eq!(forged.status(), StatusCode::FORBIDDEN);
+    // A form without its experiment is a page saying so, not axum's plain-text 422.
+    let mangled = browser.post_form("/instructions", &[("csrf", &csrf)]).await;
+    assert_eq!(mangled.status(), StatusCode::BAD_REQUEST);
+    let page = mangled.text().await.unwrap();
+    assert!(
+        page.contains("Bad form") && page.contains("experiment"),
+        "{page}"
+    );
     assert_eq!(
         location(&browser.get(&format!("/label?experiment={id}")).await),
         format!("/instructions?experiment={id}"),

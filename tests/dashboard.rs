@@ -403,6 +403,25 @@ async fn a_bad_field_re_renders_the_form_with_422_its_values_and_no_row() {
         assert!(body.contains("Be careful &#38; &#60;b&#62;quick"), "{body}");
         assert_eq!(app.store().list_experiments().await.unwrap().len(), 1);
     }
+    // A form that cannot be read at all (a field twice) is the dashboard's error page, not
+    // axum's plain text.
+    let unreadable = app
+        .post_form(
+            "/admin/experiments",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf), ("name", "x"), ("name", "y")],
+        )
+        .await;
+    assert_eq!(unreadable.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(unreadable.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/html"));
+    let body = unreadable.text().await.unwrap();
+    assert!(
+        body.contains("this form could not be read") && body.contains("duplicate field"),
+        "{body}"
+    );
     // A name taken already is refused too, and the form comes back.
     let taken = app.store().list_experiments().await.unwrap()[0]
         .name

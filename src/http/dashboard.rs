@@ -48,6 +48,32 @@ impl<E: Into<AppError>> From<E> for PageError {
     }
 }
 
+/// Like `axum::Form`, but a form that cannot be read is the dashboard's error page naming
+/// the field (422), not axum's plain text; too large a body stays a 413.
+pub struct AdminForm<T>(pub T);
+
+impl<S, T> axum::extract::FromRequest<S> for AdminForm<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = PageError;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, PageError> {
+        use axum::extract::rejection::FormRejection;
+        match Form::<T>::from_request(req, state).await {
+            Ok(Form(value)) => Ok(AdminForm(value)),
+            Err(FormRejection::BytesRejection(e)) if e.status().as_u16() == 413 => Err(PageError(
+                AppError::PayloadTooLarge("request body too large".into()),
+            )),
+            Err(e) => Err(PageError(AppError::Unprocessable(format!(
+                "this form could not be read: {}",
+                e.body_text()
+            )))),
+        }
+    }
+}
+
 #[derive(Template, WebTemplate)]
 #[template(path = "admin_error.html")]
 struct ErrorPage {
@@ -177,7 +203,7 @@ fn same_origin(headers: &HeaderMap) -> bool {
 async fn login(
     State(state): State<AppState>,
     headers: HeaderMap,
-    Form(form): Form<LoginForm>,
+    AdminForm(form): AdminForm<LoginForm>,
 ) -> Result<Response, PageError> {
     if !same_origin(&headers) {
         return Err(PageError(AppError::Forbidden(
@@ -232,7 +258,7 @@ async fn logout(
     State(state): State<AppState>,
     admin: AdminPage,
     headers: HeaderMap,
-    Form(form): Form<CsrfForm>,
+    AdminForm(form): AdminForm<CsrfForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     if let Some(session) = cookie_value(&headers, ADMIN_COOKIE) {
@@ -630,7 +656,7 @@ async fn index_live(
 async fn create_experiment(
     State(state): State<AppState>,
     admin: AdminPage,
-    Form(form): Form<ExperimentForm>,
+    AdminForm(form): AdminForm<ExperimentForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let created = match form.parse() {

@@ -2,7 +2,7 @@
 
 use super::format::{duration_ms, percent, utc};
 use super::plot::{self, LineChart, Series, Svg, XTicks};
-use super::{live_part, page, rendered, AdminPage, CsrfForm, PageError};
+use super::{live_part, page, rendered, AdminForm, AdminPage, CsrfForm, PageError};
 use crate::config::{Combination, ExperimentConfig};
 use crate::domain::{ExperimentId, TrainerId};
 use crate::export::{ExportFormat, ExportRecords};
@@ -18,7 +18,7 @@ use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post, MethodRouter};
-use axum::{Form, Router};
+use axum::Router;
 use serde::Deserialize;
 use std::fmt::Write;
 
@@ -957,7 +957,7 @@ async fn pause(
     State(state): State<AppState>,
     admin: AdminPage,
     Path(raw): Path<String>,
-    Form(form): Form<CsrfForm>,
+    AdminForm(form): AdminForm<CsrfForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -969,7 +969,7 @@ async fn resume(
     State(state): State<AppState>,
     admin: AdminPage,
     Path(raw): Path<String>,
-    Form(form): Form<CsrfForm>,
+    AdminForm(form): AdminForm<CsrfForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -991,7 +991,7 @@ async fn create_invite(
     admin: AdminPage,
     Path(raw): Path<String>,
     headers: HeaderMap,
-    Form(form): Form<InviteForm>,
+    AdminForm(form): AdminForm<InviteForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -1043,7 +1043,7 @@ async fn change_settings(
     State(state): State<AppState>,
     admin: AdminPage,
     Path(raw): Path<String>,
-    Form(form): Form<SettingsForm>,
+    AdminForm(form): AdminForm<SettingsForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -1104,7 +1104,7 @@ async fn create_client_token(
     State(state): State<AppState>,
     admin: AdminPage,
     Path(raw): Path<String>,
-    Form(form): Form<ClientTokenForm>,
+    AdminForm(form): AdminForm<ClientTokenForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -1141,7 +1141,7 @@ async fn revoke_client_token(
     State(state): State<AppState>,
     admin: AdminPage,
     Path((raw, raw_token)): Path<(String, String)>,
-    Form(form): Form<CsrfForm>,
+    AdminForm(form): AdminForm<CsrfForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -1167,7 +1167,7 @@ async fn revoke_invite(
     State(state): State<AppState>,
     admin: AdminPage,
     Path((raw, raw_invite)): Path<(String, String)>,
-    Form(form): Form<CsrfForm>,
+    AdminForm(form): AdminForm<CsrfForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
@@ -1192,7 +1192,7 @@ async fn set_trainer_status(
     State(state): State<AppState>,
     admin: AdminPage,
     Path((raw, raw_trainer, action)): Path<(String, String, String)>,
-    Form(form): Form<CsrfForm>,
+    AdminForm(form): AdminForm<CsrfForm>,
 ) -> Result<Response, PageError> {
     admin.check(&form.csrf)?;
     let id = experiment_id(&raw)?;
