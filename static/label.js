@@ -57,6 +57,21 @@
   let speed = 1; // kept from pair to pair
   // The experiment this page labels for ("" = any), and the trainer's quota in it.
   const experiment = app.dataset.experiment || '';
+  // This tab's id for itself, kept across reloads (sessionStorage is per tab): the server
+  // hands a pair this trainer holds only to the tab holding it, so two tabs of one
+  // participant are not shown the same pair.
+  const TAB = (() => {
+    try {
+      let id = sessionStorage.getItem('clicker-tab');
+      if (!id) {
+        id = randomKey();
+        sessionStorage.setItem('clicker-tab', id);
+      }
+      return id;
+    } catch (_) {
+      return randomKey(); // storage blocked: a tab of its own until it reloads
+    }
+  })();
   const quota = app.dataset.quota ? Number(app.dataset.quota) : null;
   // Tasks whose clips did not load on this page: skipped, and never asked for again here.
   const failed = new Set();
@@ -147,6 +162,7 @@
     const params = new URLSearchParams();
     if (experiment) params.set('experiment', experiment);
     if (ids.length) params.set('exclude', ids.join(','));
+    params.set('tab', TAB);
     const query = params.toString() ? '?' + params.toString() : '';
     const response = await fetch(API + '/tasks/next' + query, {
       credentials: 'same-origin',

@@ -1821,3 +1821,53 @@ async fn a_browser_that_sends_no_cookie_back_after_joining_is_told_to_allow_cook
     let (status, _) = page(&mut browser, &next).await;
     assert_eq!(status, StatusCode::OK);
 }
+
+#[tokio::test]
+async fn two_tabs_of_one_trainer_are_handed_different_pairs_and_a_reload_its_own() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "tabs", ExperimentConfig::default()).await;
+    queue_pairs(&app, id, 4, 2).await;
+    let token = app.new_trainer("two tabs").await;
+    let next = |tab: Option<&str>| {
+        let path = match tab {
+            Some(tab) => format!("/api/v1/tasks/next?experiment={id}&tab={tab}"),
+            None => format!("/api/v1/tasks/next?experiment={id}"),
+        };
+        let (app, token) = (&app, token.clone());
+        async move {
+            let task: Value = app.get_json(&path, Some(&token)).await;
+            task["id"].as_i64().expect("a task")
+        }
+    };
+    let first = next(Some("tab-a")).await;
+    let second = next(Some("tab-b")).await;
+    assert_ne!(
+        first, second,
+        "the second tab was handed the first tab's pair"
+    );
+    // A reload is the same tab: its pair comes back.
+    assert_eq!(next(Some("tab-a")).await, first);
+    assert_eq!(next(Some("tab-b")).await, second);
+    // The second tab answers its own pair; the first's is still its own.
+    let answered = app
+        .post_json(
+            &format!("/api/v1/tasks/{second}/label"),
+            Some(&token),
+            &json!({"choice": "left"}),
+        )
+        .await;
+    assert_eq!(answered.status(), StatusCode::CREATED);
+    let third = next(Some("tab-b")).await;
+    assert!(![first, second].contains(&third), "{third}");
+    // A client naming no tab gets back what the trainer holds, as before.
+    assert!([first, third].contains(&next(None).await));
+    for bad in ["a%20b", &"x".repeat(65)] {
+        let refused = app
+            .get(
+                &format!("/api/v1/tasks/next?experiment={id}&tab={bad}"),
+                Some(&token),
+            )
+            .await;
+        assert_eq!(refused.status(), StatusCode::BAD_REQUEST, "{bad}");
+    }
+}

@@ -71,6 +71,10 @@ struct NextQuery {
     experiment: Option<String>,
     /// Comma-separated task ids not to be handed (e.g. the ones the client is showing); at most 20.
     exclude: Option<String>,
+    /// The asking browser tab's id for itself, 1-64 letters, digits, '-' or '_': a task the
+    /// trainer holds in another tab is not handed to this one (left out: whatever the
+    /// trainer holds comes back first).
+    tab: Option<String>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -198,7 +202,19 @@ async fn next_task(
         None => None,
     };
     let exclude = parse_exclude(query.exclude.as_deref())?;
-    match crowd::hand_out(&state, &caller, experiment, &exclude).await? {
+    let tab = query.tab.as_deref().filter(|t| !t.is_empty());
+    if let Some(tab) = tab {
+        if tab.len() > 64
+            || !tab
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+        {
+            return Err(AppError::BadRequest(
+                "tab must be 1-64 letters, digits, '-' or '_'".into(),
+            ));
+        }
+    }
+    match crowd::hand_out(&state, &caller, experiment, &exclude, tab).await? {
         HandOut::Task(task) => Ok(Json(task_json(&state, &task).await?).into_response()),
         // When to ask again: a pair may come any moment (others' leases run out, the
         // worker queues more); a pause lasts longer, as `watch/next` says of one.

@@ -258,6 +258,7 @@ pub async fn hand_out(
     caller: &Caller,
     asked: Option<ExperimentId>,
     exclude: &[TaskId],
+    tab: Option<&str>,
 ) -> Result<HandOut, AppError> {
     refuse_paused(caller)?;
     let experiment = scope(state, caller.id, asked).await?;
@@ -283,6 +284,7 @@ pub async fn hand_out(
             prefer_gold,
             ttl_ms,
             quota,
+            tab: tab.map(str::to_string),
         })
         .await?;
     match (lease, experiment, config) {

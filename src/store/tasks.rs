@@ -156,6 +156,7 @@ impl Store {
                 prefer_gold,
                 ttl_ms,
                 quota: None,
+                tab: None,
             })
             .await?;
         Ok(match lease {
@@ -487,6 +488,9 @@ pub struct LeaseRequest {
     /// The experiment's quota: a trainer who has given this many labels in `experiment`
     /// gets [`Lease::QuotaMet`] instead of a task.
     pub quota: Option<i64>,
+    /// The browser tab asking (the label page's id for itself): a task the trainer holds
+    /// in another tab is not handed to this one. `None`: any of theirs comes back first.
+    pub tab: Option<String>,
 }
 
 /// What asking for the next task got.
@@ -543,8 +547,8 @@ pub(super) fn lease_next_on(
     if let (Some(experiment), false) = (req.experiment, req.prefer_gold) {
         let leased: Option<i64> = conn
             .prepare_cached(
-                "INSERT INTO leases (task_id, trainer_id, expires_at)
-             SELECT t.id, ?1, ?2 FROM tasks t INDEXED BY tasks_queue
+                "INSERT INTO leases (task_id, trainer_id, expires_at, tab)
+             SELECT t.id, ?1, ?2, ?6 FROM tasks t INDEXED BY tasks_queue
              WHERE t.experiment_id = ?3 AND t.gold_choice IS NULL
                AND t.labels_count < t.redundancy
                AND NOT EXISTS (SELECT 1 FROM leases h WHERE h.trainer_id = ?1
@@ -562,7 +566,8 @@ pub(super) fn lease_next_on(
                     AND o.expires_at > ?5) < t.redundancy
              ORDER BY t.labels_count DESC, t.priority DESC, t.leased_at ASC, t.id ASC
              LIMIT 1
-             ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
+             ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at,
+                                                             tab = excluded.tab
              RETURNING task_id",
             )?
             .query_row(
@@ -571,7 +576,8 @@ pub(super) fn lease_next_on(
                     now + req.ttl_ms,
                     experiment.0,
                     exclude_json,
-                    now
+                    now,
+                    req.tab
                 ],
                 |r| r.get(0),
             )
@@ -582,8 +588,8 @@ pub(super) fn lease_next_on(
     }
     let leased: Option<i64> = conn
         .prepare_cached(
-            "INSERT INTO leases (task_id, trainer_id, expires_at)
-         SELECT t.id, ?1, ?2 FROM tasks t
+            "INSERT INTO leases (task_id, trainer_id, expires_at, tab)
+         SELECT t.id, ?1, ?2, ?7 FROM tasks t
          WHERE t.experiment_id IN (
                  SELECT e.id FROM experiments e
                  WHERE e.status = 'running'
@@ -599,6 +605,10 @@ pub(super) fn lease_next_on(
            AND NOT EXISTS (SELECT 1 FROM labels l WHERE l.task_id = t.id AND l.trainer_id = ?1)
            AND t.labels_count + (SELECT COUNT(*) FROM leases o WHERE o.task_id = t.id
                 AND o.trainer_id != ?1 AND o.expires_at > ?5) < t.redundancy
+           -- Not a task the trainer holds in another of their tabs.
+           AND NOT EXISTS (SELECT 1 FROM leases x WHERE x.task_id = t.id AND x.trainer_id = ?1
+                           AND x.expires_at > ?5 AND ?7 IS NOT NULL AND x.tab IS NOT NULL
+                           AND x.tab != ?7)
          ORDER BY EXISTS (SELECT 1 FROM leases m WHERE m.task_id = t.id AND m.trainer_id = ?1
                           AND m.expires_at > ?5) DESC,
                   EXISTS (SELECT 1 FROM skips s WHERE s.task_id = t.id AND s.trainer_id = ?1) ASC,
@@ -606,7 +616,8 @@ pub(super) fn lease_next_on(
                   CASE WHEN t.gold_choice IS NULL THEN t.labels_count ELSE 0 END DESC,
                   t.priority DESC, t.leased_at ASC, t.id ASC
          LIMIT 1
-         ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at
+         ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at,
+                                                         tab = excluded.tab
          RETURNING task_id",
         )?
         .query_row(
@@ -616,7 +627,8 @@ pub(super) fn lease_next_on(
                 req.experiment.map(|e| e.0),
                 exclude_json,
                 now,
-                req.prefer_gold
+                req.prefer_gold,
+                req.tab
             ],
             |r| r.get(0),
         )

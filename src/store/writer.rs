@@ -1061,6 +1061,7 @@ mod tests {
             prefer_gold: false,
             ttl_ms: 60_000,
             quota,
+            tab: None,
         };
         for _ in 0..2 {
             let lease = f.store.lease_task(request(Some(2))).await.expect("lease");
