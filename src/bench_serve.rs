@@ -605,6 +605,8 @@ async fn run_watcher(
     let mut turns = Turns::new(addr, token, deadline, pace);
     let mut clip: Option<WatchClip> = None;
     let mut batches_left = 0;
+    // Presses sent on the clip shown: the server stores a bounded number per clip.
+    let mut pressed_on_clip = 0i64;
     loop {
         match turns.next(&mut tally).await {
             Turn::Stop => break,
@@ -629,7 +631,12 @@ async fn run_watcher(
             match answer {
                 Ok((axum::http::StatusCode::OK, body)) => {
                     match serde_json::from_slice::<WatchClip>(&body) {
-                        Ok(next) => clip = Some(next),
+                        Ok(next) => {
+                            if clip.as_ref().is_none_or(|c| c.clip_id != next.clip_id) {
+                                pressed_on_clip = 0;
+                            }
+                            clip = Some(next)
+                        }
                         Err(_) => tally.errors += 1,
                     }
                 }
@@ -646,6 +653,15 @@ async fn run_watcher(
             tokio::time::sleep(Duration::from_millis(5)).await;
             continue;
         };
+        // At the clip's bound (replaying the last clip while none is new): wait for the
+        // next clip, as a trainer who has pressed all they would on a replay.
+        let most = shown.frames.max(1) * crate::store::MAX_PRESSES_PER_CLIP_FRAME;
+        if pressed_on_clip + PRESSES_PER_BATCH as i64 > most {
+            batches_left = 0;
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            continue;
+        }
+        pressed_on_clip += PRESSES_PER_BATCH as i64;
         let now_ms = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_millis() as i64);

@@ -1703,6 +1703,37 @@ async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_pr
         text.contains("CODE66") && text.contains("all the answers it needs"),
         "{text}"
     );
+    // A visitor the study did not recruit (no invite: they opened its page) is thanked for
+    // their presses, not paid for the study's end.
+    let mut stranger = Browser::new(&app);
+    stranger.get(&format!("/watch?experiment={presses}")).await;
+    let late = stranger
+        .post_json(
+            &format!("/api/v1/watch/{clip}/presses"),
+            &json!({
+                "presses": [{"id": "s1", "frame": 1, "word": "good", "display_fps": 2.0}],
+                "frames_watched": 3
+            }),
+        )
+        .await;
+    assert!(late.status().is_success(), "{:?}", late.text().await);
+    let (_, text) = page(&mut stranger, &format!("/done?experiment={presses}")).await;
+    assert!(
+        !text.contains("CODE66") && text.contains("Thank you for your answers"),
+        "{text}"
+    );
+    // No trainer floods a clip: at most four presses per frame of it.
+    let flood: Vec<Value> = (0..500)
+        .map(|i| json!({"id": format!("f{i}"), "frame": 0, "word": "good", "display_fps": 2.0}))
+        .collect();
+    let refused = watcher
+        .post_json(
+            &format!("/api/v1/watch/{clip}/presses"),
+            &json!({ "presses": flood }),
+        )
+        .await;
+    assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(refused.text().await.unwrap().contains("per frame"));
 }
 
 #[tokio::test]
@@ -1870,4 +1901,52 @@ async fn two_tabs_of_one_trainer_are_handed_different_pairs_and_a_reload_its_own
             .await;
         assert_eq!(refused.status(), StatusCode::BAD_REQUEST, "{bad}");
     }
+}
+
+#[tokio::test]
+async fn one_trainer_holds_at_most_four_pairs_so_the_rest_stay_for_others() {
+    let app = TestApp::spawn().await;
+    let id = experiment(&app, "hoard", ExperimentConfig::default()).await;
+    queue_pairs(&app, id, 6, 1).await;
+    let hoarder = app.new_trainer("hoarder").await;
+    let mut held = Vec::new();
+    for _ in 0..6 {
+        let exclude: Vec<String> = held.iter().map(|t: &i64| t.to_string()).collect();
+        let task: Value = app
+            .get_json(
+                &format!(
+                    "/api/v1/tasks/next?experiment={id}&exclude={}",
+                    exclude.join(",")
+                ),
+                Some(&hoarder),
+            )
+            .await;
+        held.push(task["id"].as_i64().expect("a task"));
+    }
+    // Asking for all six leased each in turn, but the oldest two were given back.
+    let other = app.new_trainer("other").await;
+    let mut theirs = Vec::new();
+    for _ in 0..2 {
+        let exclude: Vec<String> = theirs.iter().map(|t: &i64| t.to_string()).collect();
+        let task: Value = app
+            .get_json(
+                &format!(
+                    "/api/v1/tasks/next?experiment={id}&exclude={}",
+                    exclude.join(",")
+                ),
+                Some(&other),
+            )
+            .await;
+        theirs.push(task["id"].as_i64().expect("another trainer gets a pair"));
+    }
+    assert_eq!(
+        theirs.iter().collect::<HashSet<_>>(),
+        held[..2].iter().collect::<HashSet<_>>()
+    );
+    // The hoarder's latest four are still theirs: a third trainer finds nothing.
+    let third = app.new_trainer("third").await;
+    let none = app
+        .get(&format!("/api/v1/tasks/next?experiment={id}"), Some(&third))
+        .await;
+    assert_eq!(none.status(), StatusCode::NO_CONTENT);
 }

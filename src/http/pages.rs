@@ -986,7 +986,15 @@ async fn done_page(
         let pressed = progress.labels == 0
             && progress.watched_seconds == 0.0
             && state.store.count_presses_by(caller.id, id).await? > 0;
-        if progress.labels > 0 || progress.watched_seconds > 0.0 || pressed {
+        let did_work = progress.labels > 0 || progress.watched_seconds > 0.0 || pressed;
+        // Only a participant the study recruited (through its invite) is paid for the
+        // stop: anyone may open a study's page and label, and a script of throwaway
+        // visitors filled one to collect the code.
+        let recruited = enrolment.as_ref().is_some_and(|e| e.invite_id.is_some());
+        if did_work && !recruited {
+            heading = "Thank you".into();
+            note = Some(format!("{why}. Thank you for your answers."));
+        } else if did_work {
             // The study stopped them, not they it: their work counts, and the researcher
             // sees the completion as the study's end, not a met quota.
             crowd::record_completion(&state, &caller, &row, CompletedBy::StudyClosed).await?;

@@ -533,7 +533,7 @@ async fn check_after_clips(
         (status = 404, description = "No such clip", body = ErrorBody),
         (status = 409, description = "The clip's experiment does not take presses", body = ErrorBody),
         (status = 415, description = "Not application/json", body = ErrorBody),
-        (status = 422, description = "A field out of range (frame, display_fps, id, frames_watched), a word not in the experiment's vocabulary, or an after_clip of another experiment", body = ErrorBody),
+        (status = 422, description = "A field out of range (frame, display_fps, id, frames_watched), a word not in the experiment's vocabulary, an after_clip of another experiment, or more presses on the clip than 4 per frame", body = ErrorBody),
     ))]
 async fn submit_presses(
     State(state): State<AppState>,
@@ -553,6 +553,25 @@ async fn submit_presses(
     check_takes_presses(&row, &config)?;
     let presses = presses_from(&body, &clip, &config)?;
     check_after_clips(&state, &body, &clip).await?;
+    let batch_ids: Vec<&str> = presses.iter().map(|p| p.client_event_id.as_str()).collect();
+    // Presses in flight when the experiment pauses or ends are stored (the page may not
+    // have reported on its clip yet): `/done` pays the study's end only to those it
+    // recruited, and a clip takes a bounded number from each trainer.
+    let stored = state
+        .store
+        .presses_on_clip_besides(caller.id, clip.id, &batch_ids)
+        .await?;
+    // A bounded number of presses on a clip (see `MAX_PRESSES_PER_CLIP_FRAME`).
+    let most = clip.frames.max(1) * crate::store::MAX_PRESSES_PER_CLIP_FRAME;
+    if stored + presses.len() as i64 > most {
+        return Err(AppError::Unprocessable(format!(
+            "at most {most} presses on clip {} ({} per frame): {stored} are stored and this \
+             batch has {}",
+            clip.id,
+            crate::store::MAX_PRESSES_PER_CLIP_FRAME,
+            presses.len()
+        )));
+    }
     // With a watch quota the writer also reads where the trainer stands, in the same
     // transaction: a report needs no query of its own to count their time watched.
     let outcome = if config.watch_quota_seconds.is_some() {

@@ -48,7 +48,7 @@ pub use trainers::{
 };
 pub use watch::{
     NewPress, NewWatchClip, PressBatchOutcome, PressRow, Standing, WatchClipRow, WatchFront,
-    WatchStock,
+    WatchStock, MAX_PRESSES_PER_CLIP_FRAME,
 };
 pub use writer::WriterStats;
 

@@ -528,6 +528,26 @@ pub(super) fn task_on(
         .optional()
 }
 
+/// Live leases one trainer may hold: a page's pair and the one it fetched ahead, in two
+/// tabs. Past it the oldest are given back as a new one is taken, so one identity cannot
+/// hold a study's every pair away from the others by asking again and again.
+pub const MAX_LEASES_PER_TRAINER: i64 = 4;
+
+/// Gives back `trainer`'s leases beyond the [`MAX_LEASES_PER_TRAINER`] latest to expire,
+/// never `kept` (the one just taken).
+pub(super) fn release_leases_beyond_on(
+    conn: &rusqlite::Connection,
+    trainer: TrainerId,
+    kept: TaskId,
+) -> rusqlite::Result<usize> {
+    conn.prepare_cached(
+        "DELETE FROM leases WHERE trainer_id = ?1 AND task_id != ?2 AND task_id NOT IN (
+             SELECT task_id FROM leases WHERE trainer_id = ?1
+             ORDER BY task_id = ?2 DESC, expires_at DESC LIMIT ?3)",
+    )?
+    .execute(rusqlite::params![trainer.0, kept.0, MAX_LEASES_PER_TRAINER])
+}
+
 /// Leases the next task inside the writer's open transaction (see [`Store::lease_next_task`]
 /// for the order). The common case — one experiment, no gold wanted, the trainer holding no
 /// live lease — walks the `tasks_queue` index in order and stops at the first task that

@@ -146,6 +146,8 @@ pub struct EnrolmentRow {
     pub completed_at: Option<i64>,
     pub completed_by: Option<CompletedBy>,
     pub created_at: i64,
+    /// The invite they joined through; `None` for a visitor who opened the study's page.
+    pub invite_id: Option<i64>,
 }
 
 /// What a new enrolment records.
@@ -156,7 +158,8 @@ pub struct NewEnrolment {
     pub session_id: Option<String>,
 }
 
-/// trainer, experiment, study, session, instructions seen, completed, created, completed by.
+/// trainer, experiment, study, session, instructions seen, completed, created, completed by,
+/// invite.
 type EnrolmentTuple = (
     i64,
     i64,
@@ -166,6 +169,7 @@ type EnrolmentTuple = (
     Option<i64>,
     i64,
     Option<String>,
+    Option<i64>,
 );
 
 fn role_from_db(role: &str) -> Role {
@@ -595,7 +599,8 @@ impl Store {
     pub async fn enrolments_of(&self, trainer: TrainerId) -> Result<Vec<EnrolmentRow>, StoreError> {
         let rows: Vec<EnrolmentTuple> = sqlx::query_as(
             "SELECT trainer_id, experiment_id, study_id, session_id, instructions_seen_at,
-                 completed_at, created_at, completed_by FROM enrolments WHERE trainer_id = ?
+                 completed_at, created_at, completed_by, invite_id FROM enrolments
+                 WHERE trainer_id = ?
                  ORDER BY created_at DESC, experiment_id DESC",
         )
         .bind(trainer.0)
@@ -612,6 +617,7 @@ impl Store {
                 completed_at: r.5,
                 completed_by: r.5.map(|_| CompletedBy::from_db(r.7.as_deref())),
                 created_at: r.6,
+                invite_id: r.8,
             })
             .collect())
     }

@@ -18,6 +18,11 @@ pub struct NewWatchClip {
     pub segment_ids: Vec<SegmentId>,
 }
 
+/// Presses one trainer may store on one clip, per frame of it: a person presses a few
+/// times a second, on replays too; one script's 400 presses on an 8-frame clip filled a
+/// study's press budget.
+pub const MAX_PRESSES_PER_CLIP_FRAME: i64 = 4;
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct WatchClipRow {
     pub id: WatchClipId,
@@ -552,6 +557,27 @@ impl Store {
             .bind(experiment.0)
             .fetch_one(self.pool())
             .await
+    }
+
+    /// How many of `trainer`'s presses on one clip are stored under ids other than
+    /// `batch_ids` (a retried batch's own presses are not counted against it).
+    pub async fn presses_on_clip_besides(
+        &self,
+        trainer: TrainerId,
+        clip: WatchClipId,
+        batch_ids: &[&str],
+    ) -> Result<i64, StoreError> {
+        let ids = serde_json::to_string(batch_ids)
+            .map_err(|e| StoreError::Configuration(e.to_string().into()))?;
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM presses WHERE clip_id = ?1 AND trainer_id = ?2
+                AND client_event_id NOT IN (SELECT value FROM json_each(?3))",
+        )
+        .bind(clip.0)
+        .bind(trainer.0)
+        .bind(ids)
+        .fetch_one(self.pool())
+        .await
     }
 
     /// Presses one trainer gave in one experiment.

@@ -640,7 +640,11 @@ impl Session {
         }
         let leased = lease_next_on(&self.conn, request).map_err(store_error)?;
         let task = match leased {
-            Some(id) => task_on(&self.conn, id).map_err(store_error)?,
+            Some(id) => {
+                super::tasks::release_leases_beyond_on(&self.conn, request.trainer, id)
+                    .map_err(store_error)?;
+                task_on(&self.conn, id).map_err(store_error)?
+            }
             None => None,
         };
         Ok(task.map_or(Lease::Nothing, Lease::Task))
