@@ -1908,36 +1908,31 @@ async fn one_trainer_holds_at_most_four_pairs_so_the_rest_stay_for_others() {
     let app = TestApp::spawn().await;
     let id = experiment(&app, "hoard", ExperimentConfig::default()).await;
     queue_pairs(&app, id, 6, 1).await;
+    // Asks for a pair as `token`, excluding `held`, and adds it to them.
+    let lease = |token: String, held: Vec<i64>| {
+        let app = &app;
+        async move {
+            let exclude: Vec<String> = held.iter().map(i64::to_string).collect();
+            let path = format!(
+                "/api/v1/tasks/next?experiment={id}&exclude={}",
+                exclude.join(",")
+            );
+            let task: Value = app.get_json(&path, Some(&token)).await;
+            let mut held = held;
+            held.push(task["id"].as_i64().expect("a task"));
+            held
+        }
+    };
     let hoarder = app.new_trainer("hoarder").await;
     let mut held = Vec::new();
     for _ in 0..6 {
-        let exclude: Vec<String> = held.iter().map(|t: &i64| t.to_string()).collect();
-        let task: Value = app
-            .get_json(
-                &format!(
-                    "/api/v1/tasks/next?experiment={id}&exclude={}",
-                    exclude.join(",")
-                ),
-                Some(&hoarder),
-            )
-            .await;
-        held.push(task["id"].as_i64().expect("a task"));
+        held = lease(hoarder.clone(), held).await;
     }
     // Asking for all six leased each in turn, but the oldest two were given back.
     let other = app.new_trainer("other").await;
     let mut theirs = Vec::new();
     for _ in 0..2 {
-        let exclude: Vec<String> = theirs.iter().map(|t: &i64| t.to_string()).collect();
-        let task: Value = app
-            .get_json(
-                &format!(
-                    "/api/v1/tasks/next?experiment={id}&exclude={}",
-                    exclude.join(",")
-                ),
-                Some(&other),
-            )
-            .await;
-        theirs.push(task["id"].as_i64().expect("another trainer gets a pair"));
+        theirs = lease(other.clone(), theirs).await;
     }
     assert_eq!(
         theirs.iter().collect::<HashSet<_>>(),
