@@ -786,6 +786,10 @@ async fn press_as_fast_as_possible(
             log.unanswered = Some(batch);
             break;
         };
+        // The clip takes a bounded number of presses from one trainer: this one is done.
+        if response.status() == StatusCode::UNPROCESSABLE_ENTITY {
+            break;
+        }
         if response.status() != StatusCode::OK {
             tokio::time::sleep(Duration::from_millis(20)).await;
             continue;
@@ -851,8 +855,9 @@ async fn a_killed_server_keeps_every_acknowledged_press_and_a_retried_batch_adds
         )
         .await;
     let experiment = ExperimentId(created["id"].as_i64().expect("id"));
+    // Sixteen trainers: a clip takes at most 4 presses per frame from each.
     let mut tokens = Vec::new();
-    for i in 0..4 {
+    for i in 0..16 {
         tokens.push(server.new_trainer(&format!("presser {i}")).await);
     }
     let (s, token) = (&server, &tokens[0]);
