@@ -1465,6 +1465,21 @@ async fn study_with_one_answer(
     (id, browser)
 }
 
+/// One "good" press (id `id`) on frame 1 of `clip` as `browser`'s trainer, three frames
+/// watched; asserts it is stored.
+async fn press_once(browser: &mut Browser, clip: clicker::domain::WatchClipId, id: &str) {
+    let pressed = browser
+        .post_json(
+            &format!("/api/v1/watch/{clip}/presses"),
+            &json!({
+                "presses": [{"id": id, "frame": 1, "word": "good", "display_fps": 2.0}],
+                "frames_watched": 3
+            }),
+        )
+        .await;
+    assert!(pressed.status().is_success(), "{:?}", pressed.text().await);
+}
+
 async fn page(browser: &mut Browser, path: &str) -> (StatusCode, String) {
     let response = browser.get(path).await;
     (response.status(), response.text().await.expect("text"))
@@ -1684,16 +1699,7 @@ async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_pr
             invite(&app, presses, None).await
         ))
         .await;
-    let pressed = watcher
-        .post_json(
-            &format!("/api/v1/watch/{clip}/presses"),
-            &json!({
-                "presses": [{"id": "p1", "frame": 1, "word": "good", "display_fps": 2.0}],
-                "frames_watched": 3
-            }),
-        )
-        .await;
-    assert!(pressed.status().is_success(), "{:?}", pressed.text().await);
+    press_once(&mut watcher, clip, "p1").await;
     let next = watcher
         .get(&format!("/api/v1/watch/next?experiment={presses}"))
         .await;
@@ -1707,16 +1713,7 @@ async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_pr
     // their presses, not paid for the study's end.
     let mut stranger = Browser::new(&app);
     stranger.get(&format!("/watch?experiment={presses}")).await;
-    let late = stranger
-        .post_json(
-            &format!("/api/v1/watch/{clip}/presses"),
-            &json!({
-                "presses": [{"id": "s1", "frame": 1, "word": "good", "display_fps": 2.0}],
-                "frames_watched": 3
-            }),
-        )
-        .await;
-    assert!(late.status().is_success(), "{:?}", late.text().await);
+    press_once(&mut stranger, clip, "s1").await;
     let (_, text) = page(&mut stranger, &format!("/done?experiment={presses}")).await;
     assert!(
         !text.contains("CODE66") && text.contains("Thank you for your answers"),
