@@ -101,12 +101,15 @@ struct LabelRecord<'a> {
     /// frame by frame, and the slowest speed; empty / null where not reported.
     paused_ms: Option<i64>,
     slowest_speed: Option<f64>,
+    /// Time from the pair's hand-out to the label by the server's clock; empty / null for
+    /// a label given without a lease.
+    held_ms: Option<i64>,
 }
 
 const CSV_HEADER: &str = "id,experiment_id,env,task_id,trainer_id,choice,left_segment_id,\
                           right_segment_id,response_ms,created_at_ms,left_true_return,right_true_return,\
                           left_client_ref,right_client_ref,gold_choice,left_policy_version,\
-                          right_policy_version,pair_withdrawn_at_ms,paused_ms,slowest_speed";
+                          right_policy_version,pair_withdrawn_at_ms,paused_ms,slowest_speed,held_ms";
 
 impl<'a> LabelRecord<'a> {
     fn new(experiment: ExperimentId, d: &'a LabelDetail) -> LabelRecord<'a> {
@@ -131,6 +134,7 @@ impl<'a> LabelRecord<'a> {
             pair_withdrawn_at_ms: d.pair_withdrawn_at,
             paused_ms: d.playback.paused_ms,
             slowest_speed: d.playback.slowest_speed,
+            held_ms: d.held_ms,
         }
     }
 
@@ -164,6 +168,7 @@ impl<'a> LabelRecord<'a> {
             self.slowest_speed
                 .map(|s| s.to_string())
                 .unwrap_or_default(),
+            self.held_ms.map(|m| m.to_string()).unwrap_or_default(),
         ]
         .join(",")
     }
@@ -694,12 +699,12 @@ mod tests {
         let text = String::from_utf8(out).expect("utf-8");
         let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
         assert_eq!(rows.len(), 4);
-        assert_eq!(rows[0].len(), 20);
+        assert_eq!(rows[0].len(), 21);
         assert_eq!(rows[0][5], "choice");
-        assert!(rows[1..].iter().all(|r| r.len() == 20));
-        assert_eq!(rows[0][18..], ["paused_ms", "slowest_speed"]);
-        assert_eq!(rows[1][18..], ["", ""]);
-        assert_eq!(rows[2][18..], ["250", "0.5"]);
+        assert!(rows[1..].iter().all(|r| r.len() == 21));
+        assert_eq!(rows[0][18..], ["paused_ms", "slowest_speed", "held_ms"]);
+        assert_eq!(rows[1][18..], ["", "", ""], "labels given without a lease");
+        assert_eq!(rows[2][18..], ["250", "0.5", ""]);
         assert_eq!(rows[1][8], "", "a missing response time is an empty field");
         assert_eq!(rows[2][5], "cant_tell");
         assert_eq!(rows[3][10], "2");
@@ -711,7 +716,8 @@ mod tests {
                 "right_policy_version",
                 "pair_withdrawn_at_ms",
                 "paused_ms",
-                "slowest_speed"
+                "slowest_speed",
+                "held_ms"
             ]
         );
         assert!(!rows[3][17].is_empty(), "the third pair was withdrawn");

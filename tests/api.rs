@@ -621,3 +621,45 @@ async fn a_refused_request_with_a_body_says_the_connection_closes_so_pooled_clie
     assert!(stored.starts_with("http/1.1 201"), "{stored}");
     assert!(!stored.contains("connection: close"), "{stored}");
 }
+
+#[tokio::test]
+async fn a_label_says_how_long_its_pair_was_held_by_the_servers_clock_whatever_the_page_reports() {
+    let app = TestApp::spawn().await;
+    let trainer = app.new_trainer("t").await;
+    let (held, unleased) = (app.seed_pair(1.0, 2.0).await, app.seed_pair(3.0, 4.0).await);
+    let handed: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(handed["id"], held.0);
+    tokio::time::sleep(std::time::Duration::from_millis(400)).await;
+    // Handed again (a reload): the pair's time runs from its first hand-out.
+    let again: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(again["id"], held.0);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    // The page claims a long look; the server measured what it measured.
+    let post = |task: clicker::domain::TaskId| {
+        app.http
+            .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
+            .bearer_auth(&trainer)
+            .json(&json!({"choice": "left", "response_ms": 60000}))
+            .send()
+    };
+    assert_eq!(post(held).await.unwrap().status(), StatusCode::CREATED);
+    // A task named by id without being handed out has no hand-out to measure from.
+    assert_eq!(post(unleased).await.unwrap().status(), StatusCode::CREATED);
+    let labels = app
+        .get_json("/api/v1/experiments/1/labels", Some(ADMIN_TOKEN))
+        .await;
+    let labels = labels["labels"].as_array().unwrap();
+    let ms = labels[0]["held_ms"]
+        .as_i64()
+        .expect("held_ms of a leased pair");
+    assert!((700..30_000).contains(&ms), "held {ms} ms");
+    assert_eq!(labels[0]["response_ms"], 60000);
+    assert!(labels[1]["held_ms"].is_null(), "{}", labels[1]);
+    // The trainers' table gives each one's median of it beside their own reports'.
+    let trainers = app
+        .get_json("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
+        .await;
+    let row = &trainers["trainers"][0];
+    assert_eq!(row["median_held_ms"], ms, "{row}");
+    assert_eq!(row["median_response_ms"], 60000);
+}

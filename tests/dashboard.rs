@@ -1098,7 +1098,7 @@ async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all
     assert!(lines[0].ends_with(
         ",completed_at_ms,completed_by,study_id,session_id,later_session_ids,enrolled_at_ms"
     ));
-    assert!(lines.iter().all(|l| l.split(',').count() == 22), "{text}");
+    assert!(lines.iter().all(|l| l.split(',').count() == 23), "{text}");
     assert!(
         lines[1].starts_with(&format!("{labelled},Ada,,,active,,1,")),
         "{}",

@@ -240,6 +240,10 @@ pub struct LabelJson {
     /// paused or stepped frame by frame, and the slowest speed; null where not reported.
     pub paused_ms: Option<i64>,
     pub slowest_speed: Option<f64>,
+    /// Time from the server handing the pair to the trainer to their label arriving, by the
+    /// server's clock (a reload handing the same pair back does not restart it), where
+    /// `response_ms` is their page's own figure; null for a label given without a lease.
+    pub held_ms: Option<i64>,
 }
 
 impl From<&LabelDetail> for LabelJson {
@@ -264,6 +268,7 @@ impl From<&LabelDetail> for LabelJson {
             pair_withdrawn_at_ms: d.pair_withdrawn_at,
             paused_ms: d.playback.paused_ms,
             slowest_speed: d.playback.slowest_speed,
+            held_ms: d.held_ms,
         }
     }
 }
@@ -680,7 +685,11 @@ struct TrainerStatsJson {
     /// Share of (this label, another trainer's label on the same pair) that agree, over
     /// ordinary pairs (gold ones are left out: everyone labels them).
     agreement: Option<f64>,
+    /// Median of the times their page reported from a pair's showing to their answer.
     median_response_ms: Option<i64>,
+    /// Median of the times the server measured from a pair's hand-out to their answer
+    /// (`held_ms` of the labels; a script cannot set it); null without leased labels.
+    median_held_ms: Option<i64>,
     last_label_at_ms: Option<i64>,
     completed_at_ms: Option<i64>,
     /// How they completed: `quota` (every quota met) or `study_closed` (the study filled up
@@ -769,6 +778,7 @@ async fn experiment_trainers(
             gold_answered: t.gold_answered,
             gold_correct: t.gold_correct,
             median_response_ms: t.median_response_ms,
+            median_held_ms: t.median_held_ms,
             last_label_at_ms: t.last_label_at,
             completed_at_ms: t.completed_at,
             completed_by: t.completed_by,

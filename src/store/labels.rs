@@ -112,6 +112,9 @@ pub struct LabelDetail {
     /// open or was queued again.
     pub pair_withdrawn_at: Option<i64>,
     pub playback: Playback,
+    /// Time from the pair's hand-out to the label's arrival by the server's clock (the
+    /// trainer's `response_ms` is their page's own figure); `None` without a lease.
+    pub held_ms: Option<i64>,
 }
 
 /// A row of [`Store::labels_with_truth_after`], by column name.
@@ -136,6 +139,7 @@ struct LabelDetailColumns {
     withdrawn_at: Option<i64>,
     paused_ms: Option<i64>,
     slowest_speed: Option<f64>,
+    held_ms: Option<i64>,
 }
 
 fn label_from(r: LabelTuple) -> Result<LabelRow, StoreError> {
@@ -244,7 +248,7 @@ impl Store {
              CASE WHEN rs.true_return_known THEN rs.true_return END AS right_true_return,
              ls.client_ref AS left_client_ref, rs.client_ref AS right_client_ref, l.gold_choice,
              ls.policy_version AS left_policy_version, rs.policy_version AS right_policy_version,
-             t.withdrawn_at, l.paused_ms, l.slowest_speed
+             t.withdrawn_at, l.paused_ms, l.slowest_speed, l.held_ms
              FROM labels l JOIN tasks t ON t.id = l.task_id
              JOIN experiments e ON e.id = l.experiment_id
              JOIN segments ls ON ls.id = t.left_segment_id
@@ -288,6 +292,7 @@ impl Store {
                         paused_ms: r.paused_ms,
                         slowest_speed: r.slowest_speed,
                     },
+                    held_ms: r.held_ms,
                 })
             })
             .collect()
@@ -358,8 +363,10 @@ pub(super) fn insert_label_on(
     let inserted: Option<i64> = conn
         .prepare_cached(
             "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
-             idempotency_key, created_at, gold_choice, paused_ms, slowest_speed)
-             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice, ?7, ?8
+             idempotency_key, created_at, gold_choice, paused_ms, slowest_speed, held_ms)
+             SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice, ?7, ?8,
+                    ?5 - (SELECT l.handed_at FROM leases l
+                          WHERE l.task_id = t.id AND l.trainer_id = ?1)
              FROM tasks t JOIN experiments e ON e.id = t.experiment_id WHERE t.id = ?6
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy

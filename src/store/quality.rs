@@ -24,7 +24,10 @@ pub struct TrainerStats {
     /// train the reward model.
     pub agreement_pairs: i64,
     pub agreement_same: i64,
+    /// Median of the times their page reported (`response_ms`), and of the times the
+    /// server measured from each pair's hand-out (`held_ms`, which a script cannot set).
     pub median_response_ms: Option<i64>,
+    pub median_held_ms: Option<i64>,
     pub last_label_at: Option<i64>,
     pub completed_at: Option<i64>,
     /// How they completed (set with `completed_at`).
@@ -133,7 +136,8 @@ impl Store {
         .await?;
         let agreement: HashMap<i64, (i64, i64)> =
             agreement.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
-        let medians = self.median_response_ms(experiment).await?;
+        let medians = self.median_times(experiment, LabelTime::Reported).await?;
+        let held = self.median_times(experiment, LabelTime::Held).await?;
         // A press is always on a clip the trainer has a view of: the views name everyone.
         // Time watched as the watch quota counts it (`watch::STANDING_SQL`): no more than
         // real time since the trainer's first report, plus 5 s.
@@ -181,6 +185,7 @@ impl Store {
                     agreement_pairs: pairs,
                     agreement_same: same,
                     median_response_ms: medians.get(&r.0).copied(),
+                    median_held_ms: held.get(&r.0).copied(),
                     last_label_at: r.9,
                     completed_at: r.10,
                     study_id: r.11,
@@ -236,18 +241,26 @@ impl Store {
             .collect())
     }
 
-    /// Median response time per trainer, from the times they reported.
-    async fn median_response_ms(
+    /// Median time per trainer, of the times they reported or the server measured.
+    async fn median_times(
         &self,
         experiment: ExperimentId,
+        time: LabelTime,
     ) -> Result<HashMap<i64, i64>, StoreError> {
         use futures_util::TryStreamExt;
         // Streamed in trainer order, so memory holds one trainer's times at once, not every
         // label of the experiment.
-        let mut rows = sqlx::query_as::<_, (i64, i64)>(
-            "SELECT trainer_id, response_ms FROM labels
-             WHERE experiment_id = ? AND response_ms IS NOT NULL ORDER BY trainer_id, response_ms",
-        )
+        let mut rows = sqlx::query_as::<_, (i64, i64)>(match time {
+            LabelTime::Reported => {
+                "SELECT trainer_id, response_ms FROM labels
+                 WHERE experiment_id = ? AND response_ms IS NOT NULL
+                 ORDER BY trainer_id, response_ms"
+            }
+            LabelTime::Held => {
+                "SELECT trainer_id, held_ms FROM labels
+                 WHERE experiment_id = ? AND held_ms IS NOT NULL ORDER BY trainer_id, held_ms"
+            }
+        })
         .bind(experiment.0)
         .fetch(self.pool());
         let mut medians = HashMap::new();
@@ -268,6 +281,15 @@ impl Store {
         }
         Ok(medians)
     }
+}
+
+/// Which of a label's times [`Store::median_times`] takes.
+#[derive(Debug, Clone, Copy)]
+enum LabelTime {
+    /// `response_ms`, the trainer's page's own figure.
+    Reported,
+    /// `held_ms`, from the pair's hand-out by the server's clock.
+    Held,
 }
 
 /// The median of sorted times: the middle one, or the mean of the middle two (rounded

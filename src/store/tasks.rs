@@ -567,8 +567,8 @@ pub(super) fn lease_next_on(
     if let (Some(experiment), false) = (req.experiment, req.prefer_gold) {
         let leased: Option<i64> = conn
             .prepare_cached(
-                "INSERT INTO leases (task_id, trainer_id, expires_at, tab)
-             SELECT t.id, ?1, ?2, ?6 FROM tasks t INDEXED BY tasks_queue
+                "INSERT INTO leases (task_id, trainer_id, expires_at, tab, handed_at)
+             SELECT t.id, ?1, ?2, ?6, ?5 FROM tasks t INDEXED BY tasks_queue
              WHERE t.experiment_id = ?3 AND t.gold_choice IS NULL
                AND t.labels_count < t.redundancy
                AND NOT EXISTS (SELECT 1 FROM leases h WHERE h.trainer_id = ?1
@@ -587,7 +587,10 @@ pub(super) fn lease_next_on(
              ORDER BY t.labels_count DESC, t.priority DESC, t.leased_at ASC, t.id ASC
              LIMIT 1
              ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at,
-                                                             tab = excluded.tab
+                 tab = excluded.tab,
+                 -- A live lease handed again (a reload) keeps its start; an expired one starts anew.
+                 handed_at = CASE WHEN leases.expires_at > ?5 THEN leases.handed_at
+                                  ELSE excluded.handed_at END
              RETURNING task_id",
             )?
             .query_row(
@@ -608,8 +611,8 @@ pub(super) fn lease_next_on(
     }
     let leased: Option<i64> = conn
         .prepare_cached(
-            "INSERT INTO leases (task_id, trainer_id, expires_at, tab)
-         SELECT t.id, ?1, ?2, ?7 FROM tasks t
+            "INSERT INTO leases (task_id, trainer_id, expires_at, tab, handed_at)
+         SELECT t.id, ?1, ?2, ?7, ?5 FROM tasks t
          WHERE t.experiment_id IN (
                  SELECT e.id FROM experiments e
                  WHERE e.status = 'running'
@@ -637,7 +640,9 @@ pub(super) fn lease_next_on(
                   t.priority DESC, t.leased_at ASC, t.id ASC
          LIMIT 1
          ON CONFLICT (task_id, trainer_id) DO UPDATE SET expires_at = excluded.expires_at,
-                                                         tab = excluded.tab
+             tab = excluded.tab,
+             handed_at = CASE WHEN leases.expires_at > ?5 THEN leases.handed_at
+                              ELSE excluded.handed_at END
          RETURNING task_id",
         )?
         .query_row(

@@ -115,7 +115,11 @@ struct TrainerView {
     labels: i64,
     gold: String,
     agreement: String,
+    /// Median time per answer: by the server's clock from each pair's hand-out where it
+    /// has one, else the page's reports.
     median_response: String,
+    /// The page's own reports' median, shown on hover.
+    median_reported: String,
     status: &'static str,
     reason: String,
     completed: String,
@@ -666,7 +670,8 @@ fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
         labels: s.labels,
         gold,
         agreement: percent(s.agreement()),
-        median_response: duration_ms(s.median_response_ms),
+        median_response: duration_ms(s.median_held_ms.or(s.median_response_ms)),
+        median_reported: duration_ms(s.median_response_ms),
         status: s.status.as_str(),
         reason: s.status_reason.clone().unwrap_or_default(),
         // A completion the study's end gave (it filled up under them) says so: the
@@ -1338,7 +1343,8 @@ async fn trainers_csv(
     let stats = state.store.trainer_stats(id).await?;
     let mut body = String::from(
         "trainer_id,display_name,platform,external_id,status,status_reason,labels,\
-         gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,skips,presses,\
+         gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,median_held_ms,\
+         skips,presses,\
          watched_seconds,last_label_at_ms,completed_at_ms,completed_by,study_id,session_id,\
          later_session_ids,enrolled_at_ms\n",
     );
@@ -1347,7 +1353,7 @@ async fn trainers_csv(
     for t in &stats {
         let _ = writeln!(
             body,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
             t.trainer_id,
             csv_field(&t.display_name),
             csv_field(t.platform.as_deref().unwrap_or_default()),
@@ -1360,6 +1366,7 @@ async fn trainers_csv(
             number(t.gold_accuracy()),
             number(t.agreement()),
             int(t.median_response_ms),
+            int(t.median_held_ms),
             t.skips,
             t.presses,
             t.watched_seconds,
