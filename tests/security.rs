@@ -647,6 +647,10 @@ async fn a_client_that_stalls_in_its_headers_or_body_is_cut_off_and_connections_
         .await
         .expect("a drip-fed body holds its connection");
     assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(
+        answer.contains("\"request_timeout\"") && answer.contains("within 10 s"),
+        "not the JSON error naming the timeout: {answer}"
+    );
     assert!(started.elapsed() >= std::time::Duration::from_secs(9));
 
     // Three idle connections take every slot: a fourth client waits in the backlog until

@@ -29,6 +29,35 @@ pub struct ConnectionLimits {
     pub max_connections: usize,
 }
 
+/// The timeout layer's 408 has no body: it gets the JSON error every other refusal has,
+/// saying what ran out.
+async fn explain_timeout(
+    response: axum::response::Response,
+    limit: Duration,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    if response.status() != axum::http::StatusCode::REQUEST_TIMEOUT
+        || response
+            .headers()
+            .contains_key(axum::http::header::CONTENT_TYPE)
+    {
+        return response;
+    }
+    let message = format!(
+        "request timeout: the request was not received and answered within {} s; a label \
+         sent again with its Idempotency-Key is stored once",
+        limit.as_secs()
+    );
+    let body = serde_json::json!({"error": {"code": "request_timeout", "message": message}});
+    let mut timed_out = (axum::http::StatusCode::REQUEST_TIMEOUT, axum::Json(body)).into_response();
+    // Its body may be half read: the connection cannot be reused.
+    timed_out.headers_mut().insert(
+        axum::http::header::CONNECTION,
+        axum::http::HeaderValue::from_static("close"),
+    );
+    timed_out
+}
+
 /// Serves `router` on `listener` until `shutdown` resolves, then lets open requests
 /// finish (the caller bounds how long it waits) and returns.
 pub async fn serve(
@@ -47,7 +76,10 @@ pub async fn serve(
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             axum::http::StatusCode::REQUEST_TIMEOUT,
             limits.read_timeout * 10,
-        ));
+        ))
+        .layer(axum::middleware::map_response(move |response| {
+            explain_timeout(response, limits.read_timeout * 10)
+        }));
     let max_connections = within_open_files(limits.max_connections);
     let slots = Arc::new(Semaphore::new(max_connections));
     // Each connection holds a receiver; shutdown is a send, and the drain waits until
