@@ -38,6 +38,16 @@ fn log_settings(config: &Config) {
         clip_cache_mb = config.clip_cache_mb,
         read_timeout_secs = config.read_timeout_secs,
         max_connections = config.max_connections,
+        public_url = config
+            .public_url
+            .as_ref()
+            .map_or_else(|| "(from each request's Host)".to_string(), |u| u.origin()),
+        trusted_proxies = %config
+            .trusted_proxies
+            .iter()
+            .map(|net| net.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
         "clicker {} starting",
         env!("CARGO_PKG_VERSION")
     );

@@ -72,6 +72,14 @@ pub struct Config {
     pub read_timeout_secs: u64,
     /// Connections open at once; past it new clients wait in the listen backlog.
     pub max_connections: usize,
+    /// Where participants and the admin reach the server (a reverse proxy's address), for
+    /// the join URLs handed out, the cross-origin check and the cookies' `Secure` flag;
+    /// unset: read from each request's `Host` (or a proxy's `X-Forwarded-Host` / `-Proto`).
+    pub public_url: Option<PublicUrl>,
+    /// Addresses of reverse proxies whose `X-Forwarded-For` names the client: rate limits
+    /// and logs then see each client's own address, not the proxy's. Empty: none trusted
+    /// (the header is ignored, so nobody can choose their address).
+    pub trusted_proxies: Vec<IpNet>,
     /// Settings of the default experiment when it is first created.
     pub default_experiment: ExperimentConfig,
 }
@@ -99,6 +107,8 @@ impl Default for Config {
             // A participant's page keeps 2-6 open (polls, two clips, a prefetch). The
             // server raises its open-files limit to fit, or serves fewer, saying so.
             max_connections: 4096,
+            public_url: None,
+            trusted_proxies: Vec::new(),
             default_experiment: ExperimentConfig::default(),
         }
     }
@@ -172,6 +182,168 @@ pub struct FileConfig {
     pub clip_cache_mb: Option<u64>,
     pub read_timeout_secs: Option<u64>,
     pub max_connections: Option<usize>,
+    #[serde(default, deserialize_with = "deserialize_public_url")]
+    pub public_url: Option<PublicUrl>,
+    #[serde(default, deserialize_with = "deserialize_trusted_proxies")]
+    pub trusted_proxies: Option<Vec<IpNet>>,
+    /// A file holding the admin token (e.g. systemd's `LoadCredential=`), read at start.
+    pub admin_token_file: Option<PathBuf>,
+}
+
+/// The public address of the server: `http` or `https`, and the host with its port if it
+/// has one, as browsers write them in `Origin`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PublicUrl {
+    pub https: bool,
+    /// Lower case, e.g. `study.example.org` or `study.example.org:8443`.
+    pub host: String,
+}
+
+impl PublicUrl {
+    /// `https://study.example.org`, with no trailing slash.
+    pub fn origin(&self) -> String {
+        format!(
+            "{}://{}",
+            if self.https { "https" } else { "http" },
+            self.host
+        )
+    }
+}
+
+impl fmt::Display for PublicUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.origin())
+    }
+}
+
+/// Reads `public_url`: `https://host[:port]`, optionally with a trailing `/`. A path is
+/// refused: the pages, their scripts and cookies live at the root, so Clicker needs a host
+/// (or subdomain) of its own behind a proxy.
+pub fn parse_public_url(text: &str) -> Result<PublicUrl, String> {
+    let text = text.trim();
+    let example = "give the scheme and host participants open, e.g. https://study.example.org";
+    let (scheme, rest) = text
+        .split_once("://")
+        .ok_or_else(|| format!("public_url {text:?} has no http:// or https://: {example}"))?;
+    let https = match scheme.to_ascii_lowercase().as_str() {
+        "https" => true,
+        "http" => false,
+        _ => {
+            return Err(format!(
+                "public_url {text:?} is not http or https: {example}"
+            ))
+        }
+    };
+    let host = rest.strip_suffix('/').unwrap_or(rest);
+    if host.contains('/') {
+        return Err(format!(
+            "public_url {text:?} has a path: Clicker must be served at the root of a host or \
+             subdomain of its own (its pages, scripts and cookies live at /), e.g. \
+             https://clicker.example.org"
+        ));
+    }
+    let bad = |c: char| c.is_whitespace() || c.is_control() || "?#@\\,\"<>".contains(c);
+    if host.is_empty() || host.chars().any(bad) {
+        return Err(format!("public_url {text:?} has no valid host: {example}"));
+    }
+    if let Some((_, port)) = host.rsplit_once(':').filter(|_| !host.ends_with(']')) {
+        if port.parse::<u16>().is_err() {
+            return Err(format!("public_url {text:?} has a bad port: {example}"));
+        }
+    }
+    Ok(PublicUrl {
+        https,
+        host: host.to_ascii_lowercase(),
+    })
+}
+
+/// An address or a block of them, `10.0.0.0/8` or `::1`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IpNet {
+    pub addr: std::net::IpAddr,
+    pub prefix: u8,
+}
+
+impl IpNet {
+    pub fn contains(&self, ip: std::net::IpAddr) -> bool {
+        use std::net::IpAddr;
+        // An IPv4 peer on a dual-stack socket reads as ::ffff:a.b.c.d.
+        let ip = match ip {
+            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
+            v4 => v4,
+        };
+        match (self.addr, ip) {
+            (IpAddr::V4(net), IpAddr::V4(ip)) => {
+                let mask = u32::MAX
+                    .checked_shl(32 - u32::from(self.prefix))
+                    .unwrap_or(0);
+                u32::from(net) & mask == u32::from(ip) & mask
+            }
+            (IpAddr::V6(net), IpAddr::V6(ip)) => {
+                let mask = u128::MAX
+                    .checked_shl(128 - u32::from(self.prefix))
+                    .unwrap_or(0);
+                u128::from(net) & mask == u128::from(ip) & mask
+            }
+            _ => false,
+        }
+    }
+}
+
+impl fmt::Display for IpNet {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}/{}", self.addr, self.prefix)
+    }
+}
+
+/// Reads `trusted_proxies`: addresses or CIDR blocks separated by commas or spaces
+/// (`127.0.0.1, 10.0.0.0/8, ::1`).
+pub fn parse_trusted_proxies(text: &str) -> Result<Vec<IpNet>, String> {
+    text.split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|item| !item.is_empty())
+        .map(parse_ip_net)
+        .collect()
+}
+
+fn parse_ip_net(item: &str) -> Result<IpNet, String> {
+    let bad = || {
+        format!(
+            "trusted proxy {item:?} is not an IP address or block: give e.g. 127.0.0.1, \
+             10.0.0.0/8 or ::1"
+        )
+    };
+    let (addr, prefix) = match item.split_once('/') {
+        Some((addr, prefix)) => (addr, Some(prefix.parse::<u8>().map_err(|_| bad())?)),
+        None => (item, None),
+    };
+    let addr: std::net::IpAddr = addr.parse().map_err(|_| bad())?;
+    let most = if addr.is_ipv4() { 32 } else { 128 };
+    let prefix = prefix.unwrap_or(most);
+    if prefix > most {
+        return Err(bad());
+    }
+    Ok(IpNet { addr, prefix })
+}
+
+fn deserialize_public_url<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> Result<Option<PublicUrl>, D::Error> {
+    let text = String::deserialize(deserializer)?;
+    parse_public_url(&text)
+        .map(Some)
+        .map_err(serde::de::Error::custom)
+}
+
+fn deserialize_trusted_proxies<'de, D: serde::Deserializer<'de>>(
+    deserializer: D,
+) -> Result<Option<Vec<IpNet>>, D::Error> {
+    let items = Vec::<String>::deserialize(deserializer)?;
+    items
+        .iter()
+        .map(|item| parse_ip_net(item.trim()))
+        .collect::<Result<Vec<_>, _>>()
+        .map(Some)
+        .map_err(serde::de::Error::custom)
 }
 
 /// Reads a listen address: `IP:port` (`0.0.0.0:8080`, `[::1]:3000`) or `name:port`
@@ -225,8 +397,14 @@ impl FileConfig {
             .map_err(|e| anyhow::anyhow!("config file {} is invalid: {e}", path.display()))
     }
 
-    /// Lays the file's values over `config`.
-    pub fn apply(self, config: &mut Config) {
+    /// Lays the file's values over `config`; a token file that cannot be read is an error.
+    pub fn apply(self, config: &mut Config) -> anyhow::Result<()> {
+        if let Some(path) = &self.admin_token_file {
+            let token = std::fs::read_to_string(path).map_err(|e| {
+                anyhow::anyhow!("cannot read the admin token file {}: {e}", path.display())
+            })?;
+            config.admin_token = Some(Secret::new(token.trim()));
+        }
         if let Some(v) = self.bind {
             config.bind = v;
         }
@@ -275,6 +453,13 @@ impl FileConfig {
         if let Some(v) = self.max_connections {
             config.max_connections = v;
         }
+        if let Some(v) = self.public_url {
+            config.public_url = Some(v);
+        }
+        if let Some(v) = self.trusted_proxies {
+            config.trusted_proxies = v;
+        }
+        Ok(())
     }
 
     /// The settings that have no flag, from `CLICKER_` and the TOML key in capitals (e.g.
@@ -1122,13 +1307,15 @@ mod tests {
         let mut config = Config::default();
         toml::from_str::<FileConfig>("lease_ttl_secs = 90\nip_burst = 3")
             .expect("parses")
-            .apply(&mut config);
+            .apply(&mut config)
+            .expect("applies");
         FileConfig::from_env(vars(&[
             ("CLICKER_LEASE_TTL_SECS", "45"),
             ("CLICKER_CLIP_CACHE_MB", " 0 "),
         ]))
         .expect("read")
-        .apply(&mut config);
+        .apply(&mut config)
+        .expect("applies");
         assert_eq!(
             (config.lease_ttl_secs, config.clip_cache_mb, config.ip_burst),
             (45, 0, 3),
@@ -1140,11 +1327,73 @@ mod tests {
     }
 
     #[test]
+    fn a_public_url_is_a_scheme_and_host_and_a_path_or_other_scheme_says_how_to_write_it() {
+        let url = parse_public_url(" HTTPS://Study.Example.org:8443/ ").expect("parses");
+        assert_eq!(url.origin(), "https://study.example.org:8443");
+        assert!(!parse_public_url("http://[::1]:3000").expect("ipv6").https);
+        for (bad, says) in [
+            ("study.example.org", "https://"),
+            ("ftp://study.example.org", "http or https"),
+            ("https://study.example.org/clicker", "root"),
+            ("https://", "no valid host"),
+            ("https://user@host", "no valid host"),
+            ("https://host:port", "bad port"),
+        ] {
+            let message = parse_public_url(bad).expect_err(bad);
+            assert!(message.contains(says), "{bad}: {message}");
+        }
+        let file: FileConfig = toml::from_str(
+            "public_url = \"https://a.example\"\ntrusted_proxies = [\"10.0.0.0/8\"]",
+        )
+        .expect("parses");
+        let mut config = Config::default();
+        file.apply(&mut config).expect("applies");
+        assert_eq!(config.public_url.expect("set").host, "a.example");
+        assert!(config.trusted_proxies[0].contains("10.9.8.7".parse().unwrap()));
+        assert!(!config.trusted_proxies[0].contains("11.0.0.1".parse().unwrap()));
+        let bad = toml::from_str::<FileConfig>("trusted_proxies = [\"10.0.0.0/33\"]")
+            .expect_err("refused");
+        assert!(bad.to_string().contains("10.0.0.0/33"), "{bad}");
+        let nets = parse_trusted_proxies("127.0.0.1, ::1 192.168.0.0/16").expect("parses");
+        assert_eq!(nets.len(), 3);
+        assert!(nets[1].contains("::1".parse().unwrap()));
+        assert!(parse_trusted_proxies("localhost").is_err());
+    }
+
+    #[test]
+    fn an_admin_token_file_sets_the_token_and_one_that_cannot_be_read_stops_the_start() {
+        let dir = tempfile::tempdir().expect("dir");
+        let path = dir.path().join("admin-token");
+        std::fs::write(&path, "a-token-from-a-credential-file\n").expect("written");
+        let mut config = Config::default();
+        FileConfig {
+            admin_token_file: Some(path),
+            ..FileConfig::default()
+        }
+        .apply(&mut config)
+        .expect("applies");
+        assert_eq!(
+            config.admin_token.expect("set").expose(),
+            "a-token-from-a-credential-file"
+        );
+        let missing = FileConfig {
+            admin_token_file: Some(dir.path().join("nowhere")),
+            ..FileConfig::default()
+        }
+        .apply(&mut Config::default())
+        .expect_err("unreadable");
+        assert!(
+            missing.to_string().contains("admin token file"),
+            "{missing}"
+        );
+    }
+
+    #[test]
     fn a_config_file_sets_the_clip_budget_and_refuses_unknown_keys() {
         let file: FileConfig = toml::from_str("clip_cache_mb = 10\nip_burst = 3").expect("parses");
         let mut config = Config::default();
         assert_eq!(config.clip_cache_mb, 2048);
-        file.apply(&mut config);
+        file.apply(&mut config).expect("applies");
         assert_eq!((config.clip_cache_mb, config.ip_burst), (10, 3));
         assert!(toml::from_str::<FileConfig>("clip_cache = 10").is_err());
     }

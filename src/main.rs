@@ -165,6 +165,17 @@ struct ServeArgs {
     /// Log lines as text (for people) or json (one object per line, for log collectors) [default: text].
     #[arg(long, env = "CLICKER_LOG_FORMAT", value_parser = ["text", "json"])]
     log_format: Option<String>,
+    /// A file holding the admin token (read at start; e.g. systemd's LoadCredential=).
+    #[arg(long, env = "CLICKER_ADMIN_TOKEN_FILE", conflicts_with = "admin_token")]
+    admin_token_file: Option<PathBuf>,
+    /// Where participants reach the server behind a reverse proxy, e.g.
+    /// https://study.example.org: join URLs, the cross-origin check and Secure cookies use it.
+    #[arg(long, env = "CLICKER_PUBLIC_URL", value_parser = clicker::config::parse_public_url)]
+    public_url: Option<clicker::config::PublicUrl>,
+    /// Reverse proxies whose X-Forwarded-For names the client (rate limits and logs then see
+    /// each client's address), e.g. 127.0.0.1,::1 [default: none].
+    #[arg(long, env = "CLICKER_TRUSTED_PROXIES")]
+    trusted_proxies: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -543,18 +554,26 @@ async fn print_blocking<T: serde::Serialize + Send + 'static>(
 fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
     let mut config = Config::default();
     if let Some(path) = &args.config {
-        FileConfig::read(path)?.apply(&mut config);
+        FileConfig::read(path)?.apply(&mut config)?;
     }
-    FileConfig::from_env(|name| std::env::var(name).ok())?.apply(&mut config);
+    FileConfig::from_env(|name| std::env::var(name).ok())?.apply(&mut config)?;
     // Flags and CLICKER_* variables are the last layer, laid on the same way as the file.
     FileConfig {
         bind: args.bind,
         data_dir: args.data_dir,
         admin_token: args.admin_token,
         default_env: args.env,
+        admin_token_file: args.admin_token_file,
+        public_url: args.public_url,
+        trusted_proxies: args
+            .trusted_proxies
+            .as_deref()
+            .map(clicker::config::parse_trusted_proxies)
+            .transpose()
+            .map_err(|e| anyhow::anyhow!("--trusted-proxies: {e}"))?,
         ..FileConfig::default()
     }
-    .apply(&mut config);
+    .apply(&mut config)?;
     Ok(config)
 }
 

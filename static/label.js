@@ -284,7 +284,9 @@
         throw error;
       } catch (error) {
         if (!transient(error)) {
-          remember(null);
+          // Refused as cross-origin, the server is set up wrongly behind its proxy: the
+          // answer stays on this device and goes with the page's next load once fixed.
+          if (error.code !== 'cross_origin') remember(null);
           throw error;
         }
         el.saving.textContent = 'saving… (connection trouble, retrying)';

@@ -504,6 +504,12 @@
       } else {
         const error = await errorFrom(response);
         if (transient(error)) throw error;
+        // Refused as cross-origin, the server is set up wrongly behind its proxy: the
+        // presses stay on this device and go with the page's next load once fixed.
+        if (error.code === 'cross_origin') {
+          stop(error.message);
+          return;
+        }
         // The server will never take these (e.g. an unknown word): drop them, say why.
         settle(batch);
         if (error.status === 401 || error.status === 403) stop(error.message);

@@ -3,7 +3,7 @@
 mod common;
 
 use clicker::config::FeedbackMode;
-use common::{TestApp, ADMIN_TOKEN};
+use common::{form_body, no_redirects, TestApp, ADMIN_TOKEN};
 use reqwest::header::{RETRY_AFTER, SET_COOKIE};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
@@ -189,6 +189,132 @@ async fn a_spoofed_forwarded_for_is_not_trusted_so_it_cannot_mint_a_fresh_ip_bud
     let (_, message) = rate_limited(refused).await;
     assert!(message.contains("per client IP"), "{message}");
     assert!(budget.granted >= 3, "the burst was let through first");
+}
+
+#[tokio::test]
+async fn behind_a_trusted_proxy_each_client_has_its_own_ip_budget_and_health_checks_are_never_refused(
+) {
+    let app = TestApp::spawn_with(|c| {
+        c.ip_requests_per_s = 1;
+        c.ip_burst = 3;
+        c.trusted_proxies = clicker::config::parse_trusted_proxies("127.0.0.1, ::1").unwrap();
+    })
+    .await;
+    let trainer = app.new_trainer("behind the proxy").await;
+    let from = |client: &'static str, token: Option<String>| {
+        let mut request = app
+            .http
+            .get(format!("{}/api/v1/me", app.url))
+            .header("x-forwarded-for", format!("6.6.6.6, {client}"));
+        if let Some(token) = token {
+            request = request.bearer_auth(token);
+        }
+        async { request.send().await.expect("request") }
+    };
+    // One client behind the proxy guesses tokens until its address is refused …
+    let (mut budget, mut i) = (Budget::new(3, 1), 0);
+    let refused = budget
+        .refused("guesses from one client behind the proxy", || {
+            i += 1;
+            from("203.0.113.5", Some(format!("guess-{i}")))
+        })
+        .await;
+    rate_limited(refused).await;
+    // … and another client behind the same proxy is not: its participant labels on. (The
+    // left-most address is what the client wrote itself, and is not believed.)
+    let other = from("198.51.100.7", Some(trainer.clone())).await;
+    assert_eq!(
+        other.status(),
+        StatusCode::OK,
+        "another client behind the proxy"
+    );
+    let valid_from_guesser = from("203.0.113.5", Some(trainer)).await;
+    assert_eq!(
+        valid_from_guesser.status(),
+        StatusCode::TOO_MANY_REQUESTS,
+        "the guessing address waits, valid tokens too"
+    );
+    // A health check through the proxy is answered whatever the budgets.
+    for _ in 0..10 {
+        let health = app
+            .http
+            .get(format!("{}/healthz", app.url))
+            .header("x-forwarded-for", "203.0.113.5")
+            .send()
+            .await
+            .expect("request");
+        assert_eq!(health.status(), StatusCode::OK);
+    }
+}
+
+#[tokio::test]
+async fn behind_a_proxy_that_rewrites_host_the_public_url_lets_our_pages_write_and_makes_the_links()
+{
+    let app = TestApp::spawn_with(|c| {
+        c.public_url =
+            Some(clicker::config::parse_public_url("https://study.example.org").unwrap());
+    })
+    .await;
+    // The proxy reaches the server as 127.0.0.1:port (nginx's default Host); the browser
+    // is on https://study.example.org.
+    let page = app.get_page("/label", None).await;
+    let set_cookie = page.headers()["set-cookie"].to_str().unwrap().to_string();
+    assert!(set_cookie.contains("; Secure"), "{set_cookie}");
+    let session = set_cookie.split(';').next().unwrap().to_string();
+    let task = app.seed_pair(1.0, 2.0).await;
+    let answer = |origin: &'static str| {
+        app.http
+            .post(format!("{}/api/v1/tasks/{}/label", app.url, task.0))
+            .header("cookie", session.clone())
+            .header("origin", origin)
+            .json(&json!({"choice": "left"}))
+            .send()
+    };
+    let other_site = answer("https://evil.example").await.unwrap();
+    assert_eq!(other_site.status(), StatusCode::FORBIDDEN);
+    let body: Value = other_site.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "cross_origin", "{body}");
+    let ours = answer("https://study.example.org").await.unwrap();
+    assert_eq!(ours.status(), StatusCode::CREATED);
+    // The admin signs in from the dashboard's own page.
+    let sign_in = no_redirects()
+        .post(format!("{}/admin/login", app.url))
+        .header("content-type", "application/x-www-form-urlencoded")
+        .header("origin", "https://study.example.org")
+        .body(form_body(&[("token", ADMIN_TOKEN)]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(sign_in.status(), StatusCode::SEE_OTHER);
+    assert!(sign_in.headers()["set-cookie"]
+        .to_str()
+        .unwrap()
+        .contains("; Secure"));
+    // Join links are on the public URL, whatever Host the proxy sent.
+    let invite = app
+        .post_json(
+            "/api/v1/experiments/1/invites",
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(invite.status(), StatusCode::CREATED);
+    let invite: Value = invite.json().await.unwrap();
+    let url = invite["url"].as_str().unwrap();
+    assert!(url.starts_with("https://study.example.org/join/"), "{url}");
+    let admin = app.admin_session().await;
+    let created = app
+        .post_form(
+            "/admin/experiments/1/invites",
+            Some(&admin.cookie),
+            &[("csrf", &admin.csrf)],
+        )
+        .await;
+    let html = created.text().await.unwrap();
+    assert!(
+        html.contains("https://study.example.org/join/") && !html.contains("127.0.0.1"),
+        "the dashboard's links"
+    );
 }
 
 #[tokio::test]

@@ -11,7 +11,7 @@ use crate::store::{ChangedBy, InviteRow, LabelDetail, Role, StatusChange, Traine
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
@@ -470,22 +470,6 @@ struct CreatedInviteJson {
     url: String,
 }
 
-/// The scheme and host clients reached us by, for absolute URLs (a proxy's X-Forwarded-* first).
-fn origin(headers: &HeaderMap) -> Result<String, AppError> {
-    let text = |name: &str| headers.get(name).and_then(|v| v.to_str().ok());
-    let host = text("x-forwarded-host")
-        .or_else(|| text(header::HOST.as_str()))
-        .filter(|h| !h.is_empty())
-        .ok_or_else(|| {
-            AppError::BadRequest("a Host header is needed to make the join URL".into())
-        })?;
-    let proto = match text("x-forwarded-proto") {
-        Some("https") => "https",
-        _ => "http",
-    };
-    Ok(format!("{proto}://{host}"))
-}
-
 /// Makes an invite link to an experiment.
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/invites", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
@@ -507,7 +491,12 @@ async fn create_invite(
     ApiJson(body): ApiJson<CreateInvite>,
 ) -> Result<Response, AppError> {
     let id = ExperimentId(parse_id(&raw_id, "experiment")?);
-    let origin = origin(&headers)?;
+    // Public URL, else the proxy's or the request's host (checked before the invite is made).
+    let origin = super::public::public_origin(&state.config, &headers).ok_or_else(|| {
+        AppError::BadRequest(
+            "a Host header (or the public_url setting) is needed to make the join URL".into(),
+        )
+    })?;
     let created = state.create_invite(id, &body).await?;
     let url = format!("{origin}{}", created.join_path());
     Ok((

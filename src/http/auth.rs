@@ -2,6 +2,7 @@
 
 use super::rate_limit::AdminMark;
 use super::{AppError, AppState};
+use crate::config::Config;
 use crate::domain::{ExperimentId, TrainerId};
 use crate::store::{Role, TrainerStatus};
 use axum::extract::FromRequestParts;
@@ -120,16 +121,11 @@ pub fn bearer_token(value: &str) -> Option<&str> {
         .then(|| value[7..].trim())
 }
 
-/// `; Secure` when the request came over HTTPS (a TLS-terminating proxy in front says so in
-/// `X-Forwarded-Proto`), so the browser never sends the cookie over plain HTTP; nothing on
-/// plain HTTP, where a Secure cookie would not be kept at all.
-pub fn secure_attribute(headers: &HeaderMap) -> &'static str {
-    let https = headers
-        .get("x-forwarded-proto")
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.split(',').next())
-        .is_some_and(|proto| proto.trim().eq_ignore_ascii_case("https"));
-    if https {
+/// `; Secure` when the client reached us over HTTPS (`public_url`, or a TLS-terminating
+/// proxy's `X-Forwarded-Proto`), so the browser never sends the cookie over plain HTTP;
+/// nothing on plain HTTP, where a Secure cookie would not be kept at all.
+pub fn secure_attribute(config: &Config, headers: &HeaderMap) -> &'static str {
+    if super::public::is_https(config, headers) {
         "; Secure"
     } else {
         ""
@@ -180,31 +176,19 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 
 /// Cookie-authenticated writes must come from our own pages: a browser always sends
 /// `Origin` on cross-site POSTs, so one that names another host is refused (CSRF).
-fn check_same_origin(parts: &Parts) -> Result<(), AppError> {
-    if matches!(parts.method, Method::GET | Method::HEAD | Method::OPTIONS) {
+fn check_same_origin(parts: &Parts, config: &Config) -> Result<(), AppError> {
+    if matches!(parts.method, Method::GET | Method::HEAD | Method::OPTIONS)
+        || super::public::same_origin(config, &parts.headers)
+    {
         return Ok(());
     }
-    let Some(origin) = parts.headers.get(header::ORIGIN) else {
-        return Ok(());
-    };
-    let host = parts
-        .headers
-        .get(header::HOST)
-        .and_then(|h| h.to_str().ok())
-        .unwrap_or("");
-    let origin = origin.to_str().unwrap_or("");
-    let origin_host = origin
-        .split_once("://")
-        .map(|(_, rest)| rest)
-        .unwrap_or(origin);
-    if origin_host == host {
-        Ok(())
-    } else {
-        Err(AppError::Forbidden(
-            "cross-origin request refused: this endpoint only accepts writes from Clicker's own pages"
-                .into(),
-        ))
-    }
+    Err(AppError::CrossOrigin(
+        "cross-origin request refused: this endpoint only accepts writes from Clicker's own \
+         pages (if this is Clicker's own page behind a proxy, the proxy rewrites the Host: \
+         its operator must set public_url or pass Host through; your answers are kept on \
+         this device)"
+            .into(),
+    ))
 }
 
 /// Whom a credential names: a trainer or the admin, or a client token's experiment.
@@ -238,7 +222,7 @@ async fn identify(parts: &Parts, state: &AppState) -> Result<Option<Identity>, A
     match found {
         Some(row) => {
             if from_cookie {
-                check_same_origin(parts)?;
+                check_same_origin(parts, &state.config)?;
             }
             if row.role == Role::Admin {
                 if let Some(mark) = parts.extensions.get::<AdminMark>() {

@@ -186,26 +186,14 @@ struct LoginForm {
     token: String,
 }
 
-/// Whether a request's `Origin`, if sent, names this server: browsers send it on every
-/// cross-site POST, so a sign-in posted from another site's page is refused (login CSRF).
-fn same_origin(headers: &HeaderMap) -> bool {
-    let Some(origin) = headers.get(header::ORIGIN) else {
-        return true;
-    };
-    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
-    let origin_host = origin
-        .to_str()
-        .ok()
-        .map(|o| o.split_once("://").map_or(o, |(_, rest)| rest));
-    host.is_some() && origin_host == host
-}
-
 async fn login(
     State(state): State<AppState>,
     headers: HeaderMap,
     AdminForm(form): AdminForm<LoginForm>,
 ) -> Result<Response, PageError> {
-    if !same_origin(&headers) {
+    // Browsers send `Origin` on every cross-site POST: a sign-in posted from another
+    // site's page is refused (login CSRF).
+    if !super::public::same_origin(&state.config, &headers) {
         return Err(PageError(AppError::Forbidden(
             "cross-origin sign-in refused: sign in from Clicker's own page".into(),
         )));
@@ -236,7 +224,7 @@ async fn login(
         )
         .await?;
     tracing::info!("admin signed in to the dashboard");
-    let secure = super::auth::secure_attribute(&headers);
+    let secure = super::auth::secure_attribute(&state.config, &headers);
     let cookie = format!(
         "{ADMIN_COOKIE}={session}; Path=/admin; HttpOnly; SameSite=Strict; Max-Age={ADMIN_SESSION_S}{secure}"
     );

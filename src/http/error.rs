@@ -20,6 +20,11 @@ pub enum AppError {
     Unauthorized(String),
     #[error("{0}")]
     Forbidden(String),
+    /// 403 for a browser's write whose `Origin` is not this server (CSRF, or a proxy set up
+    /// without `public_url`); code `cross_origin`, so a page keeps the answer it could not
+    /// send instead of dropping it as refused for good.
+    #[error("{0}")]
+    CrossOrigin(String),
     #[error("{0}")]
     NotFound(String),
     #[error("{0}")]
@@ -51,7 +56,7 @@ impl AppError {
             AppError::BadRequest(_) => StatusCode::BAD_REQUEST,
             AppError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,
             AppError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
-            AppError::Forbidden(_) => StatusCode::FORBIDDEN,
+            AppError::Forbidden(_) | AppError::CrossOrigin(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
             AppError::Conflict(_) | AppError::Closed(_) | AppError::AlreadyLabelled(_) => {
                 StatusCode::CONFLICT
@@ -71,6 +76,7 @@ impl AppError {
             AppError::Unprocessable(_) => "invalid_field",
             AppError::Unauthorized(_) => "unauthorized",
             AppError::Forbidden(_) => "forbidden",
+            AppError::CrossOrigin(_) => "cross_origin",
             AppError::NotFound(_) => "not_found",
             AppError::Conflict(_) => "conflict",
             AppError::Closed(_) => "closed",

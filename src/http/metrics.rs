@@ -145,8 +145,8 @@ pub async fn track(
         .unwrap_or_else(|| UNMATCHED.to_string());
     let client = request
         .extensions()
-        .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
-        .map(|c| c.0.ip());
+        .get::<super::public::ClientIp>()
+        .map(|c| c.0);
     let response = next.run(request).await;
     let elapsed = started.elapsed();
     let status = response.status().as_u16();

@@ -15,6 +15,7 @@ mod metrics;
 mod model_files;
 mod openapi;
 mod pages;
+pub(crate) mod public;
 mod rate_limit;
 pub mod server;
 mod watch;
@@ -60,6 +61,7 @@ pub fn router(state: AppState) -> Router {
     let uploads = uploads.layer(axum::middleware::from_fn(error::json_rejections));
     let http_metrics = Arc::new(HttpMetrics::default());
     let rate_limiter = Arc::new(RateLimiter::new(&state.config));
+    let trusted_proxies = Arc::new(state.config.trusted_proxies.clone());
     Router::new()
         .merge(pages::router())
         .merge(api)
@@ -110,5 +112,10 @@ pub fn router(state: AppState) -> Router {
         ))
         .layer(Extension(http_metrics))
         .layer(axum::middleware::from_fn(error::close_after_refused_body))
+        // Outermost: the rate limits and the logs see each request's client address.
+        .layer(axum::middleware::from_fn_with_state(
+            trusted_proxies,
+            public::record_client_ip,
+        ))
         .with_state(state)
 }

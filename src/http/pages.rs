@@ -181,8 +181,12 @@ async fn session_trainer(
     }
 }
 
-fn session_cookie_header(token: &str, headers: &HeaderMap) -> Result<HeaderValue, AppError> {
-    let secure = secure_attribute(headers);
+fn session_cookie_header(
+    token: &str,
+    config: &crate::config::Config,
+    headers: &HeaderMap,
+) -> Result<HeaderValue, AppError> {
+    let secure = secure_attribute(config, headers);
     let cookie = format!(
         "{SESSION_COOKIE}={token}; Path=/; Max-Age={SESSION_MAX_AGE_S}; HttpOnly; SameSite=Lax{secure}"
     );
@@ -220,7 +224,10 @@ async fn ensure_session(
     }
     let token = new_token();
     let id = state.store.create_visitor(&hash_token(&token)).await?;
-    Ok((id, Some(session_cookie_header(&token, headers)?)))
+    Ok((
+        id,
+        Some(session_cookie_header(&token, &state.config, headers)?),
+    ))
 }
 
 fn with_cookie(mut response: Response, cookie: Option<HeaderValue>) -> Response {
@@ -752,7 +759,7 @@ async fn join(
         tracing::info!(%trainer, %experiment, invite = invite.id, "trainer joined");
     }
     let cookie = match &new_token_value {
-        Some(token) => Some(session_cookie_header(token, &headers)?),
+        Some(token) => Some(session_cookie_header(token, &state.config, &headers)?),
         None => None,
     };
     let mut to = match state.store.experiment(experiment).await? {

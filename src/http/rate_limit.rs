@@ -18,14 +18,14 @@
 use super::auth::{bearer_token, cookie_value, ADMIN_COOKIE, SESSION_COOKIE};
 use super::AppError;
 use crate::config::Config;
-use axum::extract::{ConnectInfo, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use std::collections::hash_map::RandomState;
 use std::collections::HashMap;
 use std::hash::{BuildHasher, Hash};
-use std::net::{IpAddr, SocketAddr};
+use std::net::IpAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -354,11 +354,16 @@ pub async fn limit(
     mut request: Request,
     next: Next,
 ) -> Response {
+    // A proxy's or monitor's health check is never refused: a burst of joins behind one
+    // proxy address would otherwise mark the server down when it is busiest.
+    if request.uri().path() == "/healthz" {
+        return next.run(request).await;
+    }
     // Absent when the router is driven without a socket (e.g. `oneshot` in unit tests).
     let ip = request
         .extensions()
-        .get::<ConnectInfo<SocketAddr>>()
-        .map(|c| c.0.ip());
+        .get::<super::public::ClientIp>()
+        .map(|c| c.0);
     let credential = limiter.credential_key(request.headers(), request.uri().path());
     let unknown_cookie = Arc::new(AtomicBool::new(false));
     match credential {

@@ -718,22 +718,16 @@ fn invite_view(i: &InviteRow, now: i64) -> InviteView {
     }
 }
 
-/// Where this server is reached from the admin's browser, for links to paste elsewhere.
-fn base_url(headers: &HeaderMap) -> String {
-    let host = headers
-        .get(header::HOST)
-        .and_then(|h| h.to_str().ok())
-        .unwrap_or("127.0.0.1:3000");
-    let scheme = headers
-        .get("x-forwarded-proto")
-        .and_then(|h| h.to_str().ok())
-        .filter(|p| *p == "https")
-        .unwrap_or("http");
-    format!("{scheme}://{host}")
-}
-
-fn new_invite_view(created: &CreatedInvite, headers: &HeaderMap) -> NewInviteView {
-    let url = format!("{}{}", base_url(headers), created.join_path());
+/// The invite's links to paste elsewhere, on the public URL (else the host the admin's
+/// browser reached, through a proxy or not).
+fn new_invite_view(
+    created: &CreatedInvite,
+    config: &crate::config::Config,
+    headers: &HeaderMap,
+) -> NewInviteView {
+    let base = crate::http::public::public_origin(config, headers)
+        .unwrap_or_else(|| format!("http://{}", config.bind));
+    let url = format!("{base}{}", created.join_path());
     NewInviteView {
         prolific_url: format!(
             "{url}?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}&SESSION_ID={{{{%SESSION_ID%}}}}"
@@ -1013,7 +1007,7 @@ async fn create_invite(
     match made {
         Ok(created) => {
             tracing::info!(experiment = %id, invite = created.invite.id, "invite created from the dashboard");
-            let view = new_invite_view(&created, &headers);
+            let view = new_invite_view(&created, &state.config, &headers);
             let page_ = experiment_page(
                 &state,
                 &admin,
