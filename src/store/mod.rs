@@ -138,6 +138,7 @@ impl Store {
     async fn open_as(data_dir: &Path, migrate: bool) -> Result<Store, StoreError> {
         if migrate {
             create_private_dir(data_dir)?;
+            keep_database_private(&data_dir.join(DB_FILE))?;
         }
         let options = SqliteConnectOptions::new()
             .filename(data_dir.join(DB_FILE))
@@ -220,9 +221,93 @@ pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Makes the database file its owner's alone (0600), creating it empty so, if missing:
+/// SQLite gives its `-wal` and `-shm` files the database's mode, and the process's umask
+/// (0022 under systemd and most shells) would make all three readable by every account —
+/// in a data directory that already existed (systemd's `StateDirectory=` makes it 0755),
+/// nothing else stood in the way. An existing database readable by others is made private,
+/// saying so.
+fn keep_database_private(db: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+        match std::fs::metadata(db) {
+            Ok(meta) => {
+                let mode = meta.permissions().mode() & 0o777;
+                if mode & 0o077 != 0 {
+                    std::fs::set_permissions(db, std::fs::Permissions::from_mode(0o600))?;
+                    for suffix in ["-wal", "-shm"] {
+                        let side = db.with_file_name(format!("{DB_FILE}{suffix}"));
+                        if side.exists() {
+                            std::fs::set_permissions(
+                                &side,
+                                std::fs::Permissions::from_mode(0o600),
+                            )?;
+                        }
+                    }
+                    tracing::warn!(
+                        database = %db.display(),
+                        "the database was readable by other accounts (mode {mode:o}): made it 0600, its owner's alone"
+                    );
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .create_new(true)
+                    .mode(0o600)
+                    .open(db)?;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = db;
+    Ok(())
+}
+
 pub fn now_ms() -> i64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_millis() as i64)
         .unwrap_or(0)
+}
+
+#[cfg(all(test, unix))]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    fn mode(path: &Path) -> u32 {
+        std::fs::metadata(path)
+            .expect("exists")
+            .permissions()
+            .mode()
+            & 0o777
+    }
+
+    #[tokio::test]
+    async fn the_database_and_its_wal_are_the_owners_alone_in_a_directory_open_to_others() {
+        // As systemd's StateDirectory= or a Docker volume leaves it: made before, 0755.
+        let root = tempfile::tempdir().expect("temp dir");
+        let dir = root.path().join("state");
+        std::fs::create_dir(&dir).expect("dir");
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).expect("0755");
+        let store = Store::open(&dir).await.expect("opens");
+        store
+            .create_visitor("probe")
+            .await
+            .expect("a write makes the WAL");
+        for file in [DB_FILE, "clicker.db-wal", "clicker.db-shm"] {
+            assert_eq!(mode(&dir.join(file)), 0o600, "{file}");
+        }
+        assert_eq!(mode(&dir), 0o755, "the operator's directory keeps its mode");
+        store.close().await;
+        // A database left readable by others (copied in, an older version) is made private.
+        std::fs::set_permissions(dir.join(DB_FILE), std::fs::Permissions::from_mode(0o644))
+            .expect("0644");
+        let store = Store::open(&dir).await.expect("opens again");
+        assert_eq!(mode(&dir.join(DB_FILE)), 0o600);
+        store.close().await;
+    }
 }
