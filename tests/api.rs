@@ -663,3 +663,63 @@ async fn a_label_says_how_long_its_pair_was_held_by_the_servers_clock_whatever_t
     assert_eq!(row["median_held_ms"], ms, "{row}");
     assert_eq!(row["median_response_ms"], 60000);
 }
+
+#[tokio::test]
+async fn the_pages_scripts_and_styles_come_gzipped_and_an_unchanged_copy_is_a_304() {
+    use std::io::Read;
+    let app = TestApp::spawn().await;
+    for path in [
+        "/static/label.js",
+        "/static/watch.js",
+        "/static/player.js",
+        "/static/style.css",
+        "/static/admin.js",
+        "/static/admin.css",
+    ] {
+        let url = format!("{}{path}", app.url);
+        let plain = app.http.get(&url).send().await.unwrap();
+        assert_eq!(plain.status(), StatusCode::OK, "{path}");
+        assert!(plain.headers().get("content-encoding").is_none(), "{path}");
+        let etag = plain.headers()["etag"].to_str().unwrap().to_string();
+        let text = plain.text().await.unwrap();
+        let gzipped = app
+            .http
+            .get(&url)
+            .header("accept-encoding", "gzip, deflate, br")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(gzipped.headers()["content-encoding"], "gzip", "{path}");
+        assert_eq!(gzipped.headers()["vary"], "accept-encoding");
+        let bytes = gzipped.bytes().await.unwrap();
+        assert!(
+            bytes.len() * 2 < text.len(),
+            "{path}: {} of {}",
+            bytes.len(),
+            text.len()
+        );
+        let mut unzipped = String::new();
+        flate2::read::GzDecoder::new(&bytes[..])
+            .read_to_string(&mut unzipped)
+            .unwrap();
+        assert_eq!(unzipped, text, "{path}");
+        let again = app
+            .http
+            .get(&url)
+            .header("if-none-match", etag.clone())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(again.status(), StatusCode::NOT_MODIFIED, "{path}");
+        assert_eq!(again.headers()["etag"], etag.as_str());
+        assert!(again.bytes().await.unwrap().is_empty());
+        let stale = app
+            .http
+            .get(&url)
+            .header("if-none-match", "\"an-older-build\"")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(stale.status(), StatusCode::OK, "{path}");
+    }
+}

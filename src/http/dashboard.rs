@@ -662,26 +662,10 @@ async fn create_experiment(
     }
 }
 
-async fn admin_js() -> Response {
-    (
-        StatusCode::OK,
-        [
-            (header::CONTENT_TYPE, "text/javascript; charset=utf-8"),
-            (header::CACHE_CONTROL, "no-cache"),
-        ],
-        include_str!("../../static/admin.js"),
-    )
-        .into_response()
+async fn admin_js(headers: HeaderMap) -> Response {
+    super::assets::ADMIN_JS.respond(&headers)
 }
 
-async fn admin_css() -> Response {
-    (
-        StatusCode::OK,
-        [
-            (header::CONTENT_TYPE, "text/css; charset=utf-8"),
-            (header::CACHE_CONTROL, "no-cache"),
-        ],
-        include_str!("../../static/admin.css"),
-    )
-        .into_response()
+async fn admin_css(headers: HeaderMap) -> Response {
+    super::assets::ADMIN_CSS.respond(&headers)
 }

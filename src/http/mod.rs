@@ -3,6 +3,7 @@
 mod admin_ops;
 mod api;
 mod api_admin;
+mod assets;
 mod auth;
 mod client_tokens;
 pub mod clips;

@@ -1056,7 +1056,12 @@ async fn done_page(
         }
     }
     let page = DonePage {
-        title: "Thank you — Clicker".into(),
+        // The title is what a screen reader says first: "Thank you" only when it is so.
+        title: if completed {
+            "Thank you — Clicker".into()
+        } else {
+            format!("{heading} — Clicker")
+        },
         completed,
         labels: progress.labels,
         quota: progress.quota,
@@ -1082,45 +1087,21 @@ pub(crate) fn duration_text(seconds: f64) -> String {
     }
 }
 
-fn static_file(content_type: &'static str, body: &'static str) -> Response {
-    (
-        StatusCode::OK,
-        [
-            (header::CONTENT_TYPE, content_type),
-            (header::CACHE_CONTROL, "no-cache"),
-        ],
-        body,
-    )
-        .into_response()
-}
-
 // Static files are compiled in, so the binary runs from any directory (and in the container).
-async fn player_js() -> Response {
-    static_file(
-        "text/javascript; charset=utf-8",
-        include_str!("../../static/player.js"),
-    )
+async fn player_js(headers: HeaderMap) -> Response {
+    super::assets::PLAYER_JS.respond(&headers)
 }
 
-async fn label_js() -> Response {
-    static_file(
-        "text/javascript; charset=utf-8",
-        include_str!("../../static/label.js"),
-    )
+async fn label_js(headers: HeaderMap) -> Response {
+    super::assets::LABEL_JS.respond(&headers)
 }
 
-async fn watch_js() -> Response {
-    static_file(
-        "text/javascript; charset=utf-8",
-        include_str!("../../static/watch.js"),
-    )
+async fn watch_js(headers: HeaderMap) -> Response {
+    super::assets::WATCH_JS.respond(&headers)
 }
 
-async fn style_css() -> Response {
-    static_file(
-        "text/css; charset=utf-8",
-        include_str!("../../static/style.css"),
-    )
+async fn style_css(headers: HeaderMap) -> Response {
+    super::assets::STYLE_CSS.respond(&headers)
 }
 
 /// Enrols `trainer` in experiment `id` (its instructions, quota and completion code then
