@@ -50,7 +50,7 @@
   let next = null; // {task, ready: Promise<boolean>} — fetched and preloading
   let prefetching = null; // Promise while a prefetch request is in flight
   let closed = false; // the server said no pair will come
-  let refocus = null; // the answer button to focus again once the next pair takes answers
+  let refocus = null; // the button to focus again once the next pair takes answers
   let waitingWhy = null; // the server said why none comes for a while (a paused experiment)
   const waitingText = el.waiting.textContent;
   let prefetchTimer = null;
@@ -109,14 +109,20 @@
     state = value;
     document.body.dataset.state = value;
     const inputOff = value !== 'ready';
+    // A keyboard user's focused button that is about to be disabled (Skip, Pause while
+    // the next pair loads) would drop the focus past the end of the page: it comes back.
+    const had = document.activeElement;
+    const buttons = [...el.choices, ...el.controls, el.skip].filter(Boolean);
+    if (inputOff && had && buttons.includes(had) && had.matches(':focus-visible')) refocus = had;
     for (const button of el.choices) button.disabled = inputOff;
-    if (value === 'ready' && refocus) {
-      const again = el.choices.find((b) => b.dataset.choice === refocus);
-      refocus = null;
-      if (again) again.focus();
-    }
     if (el.skip) el.skip.disabled = inputOff;
     for (const button of el.controls) button.disabled = value === 'waiting';
+    if (value === 'ready' && refocus) {
+      const again = refocus;
+      refocus = null;
+      const lost = !document.activeElement || document.activeElement === document.body;
+      if (lost && !again.disabled) again.focus();
+    }
     el.saving.hidden = value !== 'saving';
     el.waiting.hidden = value !== 'waiting';
     el.pair.classList.toggle('is-empty', current === null);
@@ -144,7 +150,7 @@
 
   // ---- talking to the server -------------------------------------------------------
 
-  const { HttpError, errorFrom, sentence } = ClipPlayer.http;
+  const { HttpError, errorFrom, sentence, timeoutSignal } = ClipPlayer.http;
 
   // `ids` (tasks on this page) and, as far as the server's limit allows, the latest ones
   // whose clips failed to load.
@@ -165,6 +171,7 @@
     params.set('tab', TAB);
     const query = params.toString() ? '?' + params.toString() : '';
     const response = await fetch(API + '/tasks/next' + query, {
+      signal: timeoutSignal(),
       credentials: 'same-origin',
       headers: { Accept: 'application/json' },
       cache: 'no-store',
@@ -255,6 +262,7 @@
     for (let attempt = 1; ; attempt++) {
       try {
         const response = await fetch(API + '/tasks/' + encodeURIComponent(answer.taskId) + '/label', {
+          signal: timeoutSignal(),
           method: 'POST',
           credentials: 'same-origin',
           headers: {
@@ -354,6 +362,7 @@
     clock.start();
     el.pause.textContent = 'Pause';
     el.speed.textContent = clock.speed + '×';
+    el.speed.setAttribute('aria-label', clock.speed + '× speed');
     current.shownAt = performance.now();
     if (el.error.textContent === LOAD_ERROR) showError('');
     // Answers (and Skip) wait MIN_VIEW_MS: a double-click's second click finds them disabled.
@@ -473,7 +482,7 @@
         return;
       }
     }
-    refocus = focused ? focused.dataset.choice : null;
+    refocus = focused;
     await advance();
   }
 
@@ -485,6 +494,7 @@
     showError('');
     try {
       await fetch(API + '/tasks/' + encodeURIComponent(taskId) + '/skip', {
+        signal: timeoutSignal(),
         method: 'POST',
         credentials: 'same-origin',
         headers: { Accept: 'application/json' },
@@ -527,6 +537,7 @@
     } else if (name === 'speed') {
       speed = clock.cycleSpeed();
       el.speed.textContent = speed + '×';
+      el.speed.setAttribute('aria-label', speed + '× speed');
       current.slowest = Math.min(current.slowest, speed);
     }
   }

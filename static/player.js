@@ -367,9 +367,18 @@
     return new HttpError(response.status, code, message, Number(response.headers.get('retry-after')));
   }
 
+  // An API request stalled this long (a phone between networks: no error, no answer) is
+  // given up and retried like a network failure; labels and presses are safe to send again.
+  const REQUEST_TIMEOUT_MS = 20000;
+  function timeoutSignal() {
+    return typeof AbortSignal !== 'undefined' && typeof AbortSignal.timeout === 'function'
+      ? AbortSignal.timeout(REQUEST_TIMEOUT_MS)
+      : undefined;
+  }
+
   Lockstep.SPEEDS = SPEEDS;
   ClipPlayer.drawTile = drawTile;
-  ClipPlayer.http = { HttpError, errorFrom, sentence };
+  ClipPlayer.http = { HttpError, errorFrom, sentence, timeoutSignal };
   global.ClipPlayer = ClipPlayer;
   global.VideoPlayer = VideoPlayer;
   global.Lockstep = Lockstep;

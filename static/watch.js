@@ -62,6 +62,8 @@
   // it replays); a press early in the pass credits its last frames too. Null: none.
   let afterClip = null;
   let fetching = false;
+  let downloading = false; // a clip described by the server is being downloaded
+  let loadSeconds = null; // recent clips' download time, smoothed
   let pollAt = 0; // no clip request before this time (performance.now)
   let position = 0; // in frames of the current clip, fractional
   let speed = 1;
@@ -86,6 +88,7 @@
     for (const b of el.controls) b.disabled = off;
     el.pause.textContent = paused ? 'Play' : 'Pause';
     el.speed.textContent = speed + '×';
+    el.speed.setAttribute('aria-label', speed + '× speed');
   }
 
   function showError(message) {
@@ -147,7 +150,7 @@
 
   // ---- talking to the server ------------------------------------------------------------
 
-  const { HttpError, errorFrom } = ClipPlayer.http;
+  const { HttpError, errorFrom, timeoutSignal } = ClipPlayer.http;
 
   function transient(error) {
     return !(error instanceof HttpError) || error.status >= 500 || error.status === 408 || error.status === 429;
@@ -159,6 +162,7 @@
     if (experiment) params.set('experiment', experiment);
     if (exclude.length) params.set('exclude', exclude.join(','));
     const response = await fetch(API + '/watch/next?' + params.toString(), {
+      signal: timeoutSignal(),
       credentials: 'same-origin',
       headers: { Accept: 'application/json' },
       cache: 'no-store',
@@ -224,7 +228,12 @@
         pollAt = performance.now() + POLL_MS;
         return;
       }
+      // Time the download: on a slow link the next clip is asked for that much earlier.
+      const started = performance.now();
+      downloading = true;
       const loaded = await loadClip(clip);
+      const took = (performance.now() - started) / 1000;
+      loadSeconds = loadSeconds === null ? took : 0.5 * loadSeconds + 0.5 * took;
       if (!stopped) next = loaded;
       showError('');
     } catch (error) {
@@ -251,7 +260,15 @@
       }
     } finally {
       fetching = false;
+      downloading = false;
     }
+  }
+
+  // How long before the current clip ends to ask for the next: the server's lead, or, on a
+  // link slower than that, the recent downloads' time with a margin (on 3G a clip's
+  // filmstrips take ~6 s, and with 2 s of lead a third of the time went on replays).
+  function prefetchLead() {
+    return loadSeconds === null ? PREFETCH_S : Math.max(PREFETCH_S, 1.5 * loadSeconds + 0.5);
   }
 
   // ---- the render loop ------------------------------------------------------------------
@@ -288,7 +305,13 @@
       afterClip = current.id;
       position = overshoot % current.frames;
       replaying = true;
-      showNote(closed || waitingWhy || 'Replaying while the agent’s next attempt is prepared…');
+      showNote(
+        closed ||
+          waitingWhy ||
+          (downloading
+            ? 'Replaying while the next clip downloads (slow connection)…'
+            : 'Replaying while the agent’s next attempt is prepared…'),
+      );
     }
   }
 
@@ -339,7 +362,7 @@
     }
     lastTime = now;
     const remaining = current ? (current.frames - position) / (current.fps * speed) : 0;
-    const wanted = !current || replaying || remaining < PREFETCH_S;
+    const wanted = !current || replaying || remaining < prefetchLead();
     if (wanted && !next && !fetching && !stopped && now >= pollAt) fetchNext();
   }
 
@@ -399,7 +422,8 @@
     void button.offsetWidth; // restart the animation on a quick second press
     button.classList.add('flash');
     el.toast.textContent = w.valueText + ' ' + w.label;
-    el.toast.className = 'toast show toast-' + (button.classList.contains('word-negative') ? 'negative' : 'positive');
+    const tone = ['negative', 'neutral'].find((t) => button.classList.contains('word-' + t)) || 'positive';
+    el.toast.className = 'toast show toast-' + tone;
     clearTimeout(toastTimer);
     toastTimer = setTimeout(() => {
       el.toast.className = 'toast';
@@ -466,6 +490,8 @@
       method: 'POST',
       credentials: 'same-origin',
       keepalive: !!keepalive,
+      // A page going away sends and forgets; otherwise a stalled send is retried.
+      signal: keepalive ? undefined : timeoutSignal(),
       headers: { 'Content-Type': 'application/json', Accept: 'application/json' },
       body: JSON.stringify(body),
     });
@@ -675,6 +701,9 @@
   requestAnimationFrame(tick);
   // The first clip has nothing to overlap with: say so if it takes a while.
   sleep(4000).then(() => {
-    if (!current && !closed && !waitingWhy && !el.error.textContent) el.waiting.textContent = 'Waiting for the agent… (its first clip is being made)';
+    if (current || closed || waitingWhy || el.error.textContent) return;
+    el.waiting.textContent = downloading
+      ? 'Loading the first clip… (slow connection)'
+      : 'Waiting for the agent… (its first clip is being made)';
   });
 })();

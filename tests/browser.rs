@@ -472,6 +472,23 @@ async fn space_on_a_focused_answer_button_answers_with_it_and_the_focus_stays_fo
 }
 
 #[tokio::test]
+async fn a_keyboard_user_who_skips_a_pair_keeps_the_focus_on_skip_for_the_next() {
+    let Some((_app, driver, first)) = label_page(3).await else {
+        return;
+    };
+    driver
+        .eval("document.getElementById('skip').focus(); return null;")
+        .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    driver.press("\u{E007}").await;
+    driver.wait_ready(Some(&first)).await;
+    let focused = driver
+        .eval("const a = document.activeElement; return a ? a.id || a.tagName : null;")
+        .await;
+    assert_eq!(focused, "skip", "the focus fell off the page after a skip");
+}
+
+#[tokio::test]
 async fn after_a_mouse_click_on_an_answer_space_pauses_the_next_pair_and_answers_nothing() {
     let Some((app, driver, first)) = label_page(3).await else {
         return;
