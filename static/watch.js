@@ -486,6 +486,8 @@
       }),
     };
     if (batch.framesWatched !== undefined) body.frames_watched = batch.framesWatched;
+    // On a slow link the worker makes the next clip this much earlier.
+    if (loadSeconds !== null) body.load_ms = Math.min(60000, Math.round(loadSeconds * 1000));
     return fetch(API + '/watch/' + encodeURIComponent(batch.clip) + '/presses', {
       method: 'POST',
       credentials: 'same-origin',

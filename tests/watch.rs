@@ -436,6 +436,12 @@ async fn every_bad_batch_is_refused_with_a_message_and_writes_nothing() {
             "frames_watched",
         ),
         (
+            "a download time past a minute",
+            json!({"presses": [], "load_ms": 60_001}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "load_ms",
+        ),
+        (
             "no presses field",
             json!({"frames_watched": 1}),
             StatusCode::UNPROCESSABLE_ENTITY,

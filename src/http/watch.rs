@@ -382,6 +382,9 @@ struct PressBatchBody {
     presses: Vec<PressBody>,
     /// Highest frame reached + 1, 0 to frames.
     frames_watched: Option<i64>,
+    /// How long the page lately took to download a clip, 0–60,000 ms: on a slow link the
+    /// worker makes the next clip that much earlier, so it is there when this one ends.
+    load_ms: Option<i64>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -398,6 +401,9 @@ struct PressReceipt {
     #[serde(skip_serializing_if = "Option::is_none")]
     done_url: Option<String>,
 }
+
+/// Longest clip download a page may report, ms.
+const MAX_LOAD_MS: i64 = 60_000;
 
 fn valid_event_id(id: &str) -> bool {
     (1..=MAX_EVENT_ID).contains(&id.len())
@@ -418,6 +424,13 @@ fn presses_from(
             "a batch carries at most {MAX_PRESSES_PER_BATCH} presses; got {}",
             body.presses.len()
         )));
+    }
+    if let Some(ms) = body.load_ms {
+        if !(0..=MAX_LOAD_MS).contains(&ms) {
+            return Err(AppError::Unprocessable(format!(
+                "load_ms must be 0-{MAX_LOAD_MS}; got {ms}"
+            )));
+        }
     }
     if let Some(watched) = body.frames_watched {
         if !(0..=clip.frames).contains(&watched) {
@@ -593,6 +606,11 @@ async fn submit_presses(
     };
     if outcome.accepted > 0 {
         state.workers.wake(row.id);
+    }
+    if let Some(ms) = body.load_ms {
+        state
+            .workers
+            .note_viewer_download(row.id, ms.unsigned_abs());
     }
     let progress = crowd::after_watching(&state, &caller, &row, outcome.standing).await?;
     Ok(Json(PressReceipt {

@@ -94,6 +94,9 @@ impl WatchedClip {
     }
 }
 
+/// Longest download time of watchers' pages the worker makes clips ahead for, seconds.
+const MAX_VIEWER_DOWNLOAD_S: f64 = 30.0;
+
 /// The state of one experiment's worker, driven one step at a time.
 pub struct ExperimentWorker {
     id: ExperimentId,
@@ -131,6 +134,9 @@ pub struct ExperimentWorker {
     /// screen the next must be begun.
     h_refit_seconds: f64,
     clip_making_seconds: f64,
+    /// Watchers' recent clip download time, ms, as their pages report it
+    /// ([`crate::worker::Workers::note_viewer_download`]); none when driven without pages.
+    viewer_download_ms: Option<Arc<std::sync::atomic::AtomicU64>>,
 }
 
 /// Keeps the larger of `sample` and a peak that decays by a fifth at every sample.
@@ -224,6 +230,7 @@ impl ExperimentWorker {
             clip_order: VecDeque::new(),
             h_refit_seconds: 0.0,
             clip_making_seconds: 0.0,
+            viewer_download_ms: None,
             config,
             ctx,
             learner,
@@ -1215,8 +1222,16 @@ impl ExperimentWorker {
         let mut unwatched = state.unwatched;
         let acting_on_h = !self.distilled || self.config.is_tamer_alone();
         let stock = self.config.evaluative.watch_stock(acting_on_h) as i64;
+        // On a slow link the page needs the clip its download time earlier (on 3G a clip's
+        // filmstrips take ~6 s; made for the 2 s the page asks ahead, a third of the
+        // watching went on replays). Fresher Ĥ is traded for no gap.
+        let download = self.viewer_download_ms.as_ref().map_or(0.0, |ms| {
+            (ms.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1000.0)
+                .min(MAX_VIEWER_DOWNLOAD_S)
+        });
         let lead =
-            EvaluativeConfig::watch_lead_seconds(self.h_refit_seconds + self.clip_making_seconds);
+            EvaluativeConfig::watch_lead_seconds(self.h_refit_seconds + self.clip_making_seconds)
+                + download;
         if acting_on_h && state.front.is_some_and(|f| f.seconds_left() > lead) {
             unwatched += 1;
         }
@@ -1237,6 +1252,11 @@ impl ExperimentWorker {
         self.clip_making_seconds = decaying_peak(self.clip_making_seconds, took);
         tracing::debug!(experiment = %self.id, took, refit = self.h_refit_seconds, "watch clip made");
         Ok(1)
+    }
+
+    /// Follows the download times watchers' pages report (see `viewer_download_ms`).
+    pub fn follow_viewer_downloads(&mut self, ms: Arc<std::sync::atomic::AtomicU64>) {
+        self.viewer_download_ms = Some(ms);
     }
 
     /// Plays the acting policy on for one watch clip and stores it, cut into segments.

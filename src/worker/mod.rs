@@ -12,7 +12,7 @@ use crate::render::ClipStore;
 use crate::store::{ExperimentStatus, Store};
 use std::collections::{HashMap, HashSet};
 use std::panic::AssertUnwindSafe;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, LazyLock, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -68,6 +68,8 @@ struct Running {
     exited: Arc<Exited>,
     /// What the loop is doing, published by the thread after every step.
     status: watch::Receiver<WorkerStatus>,
+    /// How long watchers' pages lately took to download a watch clip, ms (a decaying max).
+    viewer_download_ms: Arc<AtomicU64>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -154,10 +156,12 @@ impl Workers {
         let ending = Arc::new(AtomicBool::new(false));
         let exited = Arc::new(Exited::default());
         let (publish, status) = watch::channel(WorkerStatus::starting());
+        let viewer_download_ms = Arc::new(AtomicU64::new(0));
         let thread = std::thread::Builder::new()
             .name(format!("worker-{experiment}"))
             .spawn({
                 let (wake, stop, ending) = (wake.clone(), stop.clone(), ending.clone());
+                let downloads = viewer_download_ms.clone();
                 let exit = ExitGuard(exited.clone());
                 move || {
                     let _exit = exit;
@@ -170,6 +174,7 @@ impl Workers {
                         stop,
                         ending,
                         publish,
+                        viewer_download_ms: downloads,
                     };
                     run_worker(ctx, experiment, signals)
                 }
@@ -185,6 +190,7 @@ impl Workers {
                         stopping: false,
                         exited,
                         status,
+                        viewer_download_ms,
                         thread: Some(thread),
                     },
                 );
@@ -198,6 +204,21 @@ impl Workers {
         if let Ok(running) = self.running.lock() {
             if let Some(r) = running.get(&experiment) {
                 r.wake.notify();
+            }
+        }
+    }
+
+    /// Tells an experiment's worker how long a watcher's page took to download its last
+    /// clips, so it makes the next clip that much earlier (a decaying max over watchers: a
+    /// slow one's reports every second hold it up, fast ones' bring it down by an eighth).
+    pub fn note_viewer_download(&self, experiment: ExperimentId, ms: u64) {
+        if let Ok(running) = self.running.lock() {
+            if let Some(r) = running.get(&experiment) {
+                let _ = r.viewer_download_ms.fetch_update(
+                    Ordering::Relaxed,
+                    Ordering::Relaxed,
+                    |old| Some(ms.max(old - old / 8)),
+                );
             }
         }
     }
@@ -291,6 +312,7 @@ struct Signals {
     stop: Arc<AtomicBool>,
     ending: Arc<AtomicBool>,
     publish: watch::Sender<WorkerStatus>,
+    viewer_download_ms: Arc<AtomicU64>,
 }
 
 /// The worker thread: the loop with a panic boundary; a failure marks the experiment failed.
@@ -300,12 +322,14 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
         stop,
         ending,
         publish,
+        viewer_download_ms,
     } = signals;
     let result = std::panic::catch_unwind(AssertUnwindSafe(|| -> anyhow::Result<()> {
         let report = |status: WorkerStatus| {
             publish.send_replace(status);
         };
         let mut worker = ExperimentWorker::load_reporting(ctx.clone(), experiment, &report)?;
+        worker.follow_viewer_downloads(viewer_download_ms);
         tracing::info!(%experiment, "worker started");
         loop {
             if take_injected_panic(experiment) {
