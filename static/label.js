@@ -542,6 +542,7 @@
     }
   }
 
+  const letterKeyAllowed = ClipPlayer.letterKeys(document.getElementById('letter-keys'));
   document.addEventListener('keydown', (event) => {
     if (event.altKey || event.ctrlKey || event.metaKey) return;
     const target = event.target;
@@ -555,6 +556,7 @@
       if (event.repeat) event.preventDefault();
       return;
     }
+    if (!letterKeyAllowed(event.key)) return;
     const choice = KEY_CHOICES[event.key];
     if (choice) {
       event.preventDefault();

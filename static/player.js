@@ -376,7 +376,39 @@
       : undefined;
   }
 
+  // Letter and punctuation shortcuts can be turned off (WCAG 2.1.4): speech input and a
+  // screen reader's browse mode send letters the page would take as answers or presses.
+  // Arrows, Space and Enter stay. Remembered on the device; returns whether a key may act.
+  function letterKeys(button) {
+    const KEY = 'clicker.letterKeys';
+    let on = true;
+    try {
+      on = localStorage.getItem(KEY) !== 'off';
+    } catch (_) {
+      // No storage: on, for this page.
+    }
+    const show = () => {
+      if (!button) return;
+      button.textContent = 'Letter keys: ' + (on ? 'on' : 'off');
+      button.setAttribute('aria-pressed', String(on));
+    };
+    if (button) {
+      button.addEventListener('click', () => {
+        on = !on;
+        try {
+          localStorage.setItem(KEY, on ? 'on' : 'off');
+        } catch (_) {
+          // Not remembered, but off for this page.
+        }
+        show();
+      });
+    }
+    show();
+    return (key) => on || key.length !== 1 || key === ' ';
+  }
+
   Lockstep.SPEEDS = SPEEDS;
+  ClipPlayer.letterKeys = letterKeys;
   ClipPlayer.drawTile = drawTile;
   ClipPlayer.http = { HttpError, errorFrom, sentence, timeoutSignal };
   global.ClipPlayer = ClipPlayer;

@@ -611,6 +611,7 @@
     return key.length === 1 ? words.find((w) => w.key.length === 1 && w.key.toLowerCase() === key.toLowerCase()) : null;
   }
 
+  const letterKeyAllowed = ClipPlayer.letterKeys(document.getElementById('letter-keys'));
   document.addEventListener('keydown', (event) => {
     if (event.altKey || event.ctrlKey || event.metaKey) return;
     const target = event.target;
@@ -623,6 +624,7 @@
       if (event.repeat) event.preventDefault();
       return;
     }
+    if (!letterKeyAllowed(event.key)) return;
     const w = wordForKey(event.key);
     if (w) {
       event.preventDefault();

@@ -489,6 +489,40 @@ async fn a_keyboard_user_who_skips_a_pair_keeps_the_focus_on_skip_for_the_next()
 }
 
 #[tokio::test]
+async fn letter_shortcuts_can_be_turned_off_and_stay_off_while_the_arrows_still_answer() {
+    let Some((app, driver, first)) = label_page(3).await else {
+        return;
+    };
+    // Speech input or a screen reader's browse mode would send "k" as a skip.
+    driver
+        .eval("document.getElementById('letter-keys').scrollIntoView({block: 'center'}); return null;")
+        .await;
+    driver.click("#letter-keys").await;
+    let toggle = "const t = document.getElementById('letter-keys'); \
+                  return t.textContent + '|' + t.getAttribute('aria-pressed');";
+    assert_eq!(driver.eval(toggle).await, "Letter keys: off|false");
+    driver.press("k").await;
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let shown = driver
+        .eval("return document.getElementById('label-app').dataset.taskId;")
+        .await;
+    assert_eq!(shown, first, "k skipped the pair with letter keys off");
+    driver.press(ARROW_LEFT).await;
+    stored_labels(
+        &app,
+        clicker::domain::ExperimentId(1),
+        1,
+        LABEL_WAIT,
+        "the arrow's label",
+    )
+    .await;
+    // Remembered on the device.
+    driver.goto(&format!("{}/label", app.url)).await;
+    driver.wait_ready(None).await;
+    assert_eq!(driver.eval(toggle).await, "Letter keys: off|false");
+}
+
+#[tokio::test]
 async fn after_a_mouse_click_on_an_answer_space_pauses_the_next_pair_and_answers_nothing() {
     let Some((app, driver, first)) = label_page(3).await else {
         return;
