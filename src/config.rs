@@ -251,10 +251,11 @@ pub fn parse_public_url(text: &str) -> Result<PublicUrl, String> {
             return Err(format!("public_url {text:?} has a bad port: {example}"));
         }
     }
-    Ok(PublicUrl {
-        https,
-        host: host.to_ascii_lowercase(),
-    })
+    // Browsers leave the scheme's default port out of `Origin`.
+    let host = host.to_ascii_lowercase();
+    let default_port = if https { ":443" } else { ":80" };
+    let host = host.strip_suffix(default_port).unwrap_or(&host).to_string();
+    Ok(PublicUrl { https, host })
 }
 
 /// An address or a block of them, `10.0.0.0/8` or `::1`.
@@ -321,6 +322,15 @@ fn parse_ip_net(item: &str) -> Result<IpNet, String> {
     let prefix = prefix.unwrap_or(most);
     if prefix > most {
         return Err(bad());
+    }
+    // `::ffff:127.0.0.1` is an IPv4 address written as IPv6: peers are compared as IPv4.
+    if let std::net::IpAddr::V6(v6) = addr {
+        if let (Some(v4), true) = (v6.to_ipv4_mapped(), prefix >= 96) {
+            return Ok(IpNet {
+                addr: std::net::IpAddr::V4(v4),
+                prefix: prefix - 96,
+            });
+        }
     }
     Ok(IpNet { addr, prefix })
 }
@@ -1330,6 +1340,9 @@ mod tests {
     fn a_public_url_is_a_scheme_and_host_and_a_path_or_other_scheme_says_how_to_write_it() {
         let url = parse_public_url(" HTTPS://Study.Example.org:8443/ ").expect("parses");
         assert_eq!(url.origin(), "https://study.example.org:8443");
+        // As browsers write it in Origin: without the scheme's default port.
+        let url = parse_public_url("https://study.example.org:443").expect("parses");
+        assert_eq!(url.origin(), "https://study.example.org");
         assert!(!parse_public_url("http://[::1]:3000").expect("ipv6").https);
         for (bad, says) in [
             ("study.example.org", "https://"),
@@ -1357,6 +1370,8 @@ mod tests {
         let nets = parse_trusted_proxies("127.0.0.1, ::1 192.168.0.0/16").expect("parses");
         assert_eq!(nets.len(), 3);
         assert!(nets[1].contains("::1".parse().unwrap()));
+        let mapped = parse_trusted_proxies("::ffff:127.0.0.1").expect("parses");
+        assert!(mapped[0].contains("127.0.0.1".parse().unwrap()));
         assert!(parse_trusted_proxies("localhost").is_err());
     }
 

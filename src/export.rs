@@ -101,8 +101,8 @@ struct LabelRecord<'a> {
     /// frame by frame, and the slowest speed; empty / null where not reported.
     paused_ms: Option<i64>,
     slowest_speed: Option<f64>,
-    /// Time from the pair's hand-out to the label by the server's clock; empty / null for
-    /// a label given without a lease.
+    /// Time from the pair's hand-out (or the trainer's previous answer or skip, if later)
+    /// to the label by the server's clock; empty / null for a label given without a lease.
     held_ms: Option<i64>,
 }
 

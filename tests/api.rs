@@ -655,12 +655,40 @@ async fn a_label_says_how_long_its_pair_was_held_by_the_servers_clock_whatever_t
     assert!((700..30_000).contains(&ms), "held {ms} ms");
     assert_eq!(labels[0]["response_ms"], 60000);
     assert!(labels[1]["held_ms"].is_null(), "{}", labels[1]);
+
+    // The label page fetches the next pair while one is shown: that pair's time runs from
+    // the answer before it, not from its hand-out.
+    let (shown, prefetched) = (app.seed_pair(5.0, 6.0).await, app.seed_pair(7.0, 8.0).await);
+    let first: Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
+    assert_eq!(first["id"], shown.0);
+    let path = format!("/api/v1/tasks/next?exclude={}", shown.0);
+    let next: Value = app.get_json(&path, Some(&trainer)).await;
+    assert_eq!(next["id"], prefetched.0);
+    tokio::time::sleep(std::time::Duration::from_millis(600)).await;
+    assert_eq!(post(shown).await.unwrap().status(), StatusCode::CREATED);
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    assert_eq!(
+        post(prefetched).await.unwrap().status(),
+        StatusCode::CREATED
+    );
+    let labels = app
+        .get_json("/api/v1/experiments/1/labels", Some(ADMIN_TOKEN))
+        .await;
+    let held = |i: usize| labels["labels"][i]["held_ms"].as_i64().expect("held_ms");
+    assert!(held(2) >= 600, "the shown pair: {}", held(2));
+    assert!(
+        (200..600).contains(&held(3)),
+        "the prefetched pair counts from the answer before it: {}",
+        held(3)
+    );
     // The trainers' table gives each one's median of it beside their own reports'.
     let trainers = app
         .get_json("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
         .await;
     let row = &trainers["trainers"][0];
-    assert_eq!(row["median_held_ms"], ms, "{row}");
+    let mut mine = [ms, held(2), held(3)];
+    mine.sort_unstable();
+    assert_eq!(row["median_held_ms"], mine[1], "{row}");
     assert_eq!(row["median_response_ms"], 60000);
 }
 
@@ -690,6 +718,8 @@ async fn the_pages_scripts_and_styles_come_gzipped_and_an_unchanged_copy_is_a_30
             .await
             .unwrap();
         assert_eq!(gzipped.headers()["content-encoding"], "gzip", "{path}");
+        let gzip_etag = gzipped.headers()["etag"].to_str().unwrap().to_string();
+        assert_ne!(gzip_etag, etag, "{path}: one strong tag per representation");
         assert_eq!(gzipped.headers()["vary"], "accept-encoding");
         let bytes = gzipped.bytes().await.unwrap();
         assert!(

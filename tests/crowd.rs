@@ -1674,6 +1674,11 @@ async fn a_failed_study_completes_nobody_and_a_study_of_presses_closes_on_its_pr
         text.contains("Not finished yet") && !text.contains("CODE55"),
         "{text}"
     );
+    // A screen reader reads the title first: not "Thank you".
+    assert!(
+        text.contains("<title>Not finished yet — Clicker</title>"),
+        "{text}"
+    );
     assert!(app.store().trainer_stats(id).await.unwrap()[0]
         .completed_at
         .is_none());

@@ -240,8 +240,9 @@ pub struct LabelJson {
     /// paused or stepped frame by frame, and the slowest speed; null where not reported.
     pub paused_ms: Option<i64>,
     pub slowest_speed: Option<f64>,
-    /// Time from the server handing the pair to the trainer to their label arriving, by the
-    /// server's clock (a reload handing the same pair back does not restart it), where
+    /// Time from the server handing the pair to the trainer (or their previous answer or
+    /// skip, if later: the label page fetches the next pair while one is shown) to their
+    /// label arriving, by the server's clock (a reload does not restart it), where
     /// `response_ms` is their page's own figure; null for a label given without a lease.
     pub held_ms: Option<i64>,
 }

@@ -14,6 +14,8 @@ pub struct Asset {
 
 struct Prepared {
     etag: HeaderValue,
+    /// The gzipped bytes' own tag (a strong ETag names one representation).
+    gzip_etag: HeaderValue,
     /// `None` if gzip did not make it smaller (or failed).
     gzip: Option<Vec<u8>>,
 }
@@ -32,6 +34,8 @@ impl Asset {
             let digest = super::auth::hash_token(self.body);
             let etag = HeaderValue::from_str(&format!("\"{}\"", &digest[..16]))
                 .unwrap_or_else(|_| HeaderValue::from_static("\"static\""));
+            let gzip_etag = HeaderValue::from_str(&format!("\"{}-gz\"", &digest[..16]))
+                .unwrap_or_else(|_| HeaderValue::from_static("\"static-gz\""));
             let mut encoder =
                 flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
             let gzip = encoder
@@ -39,7 +43,11 @@ impl Asset {
                 .and_then(|()| encoder.finish())
                 .ok()
                 .filter(|bytes| bytes.len() < self.body.len());
-            Prepared { etag, gzip }
+            Prepared {
+                etag,
+                gzip_etag,
+                gzip,
+            }
         })
     }
 
@@ -48,6 +56,12 @@ impl Asset {
     /// its bytes (a participant's page loads four of them, ~47 KB, on every page).
     pub fn respond(&'static self, headers: &HeaderMap) -> Response {
         let prepared = self.prepared();
+        let gzipped = prepared.gzip.as_ref().filter(|_| accepts_gzip(headers));
+        let etag = match gzipped {
+            Some(_) => &prepared.gzip_etag,
+            None => &prepared.etag,
+        };
+        // Either representation's tag: both are this file.
         let fresh = headers
             .get_all(header::IF_NONE_MATCH)
             .iter()
@@ -55,11 +69,14 @@ impl Asset {
             .flat_map(|v| v.split(','))
             .any(|tag| {
                 let tag = tag.trim();
-                tag == "*" || tag.trim_start_matches("W/").as_bytes() == prepared.etag.as_bytes()
+                let tag = tag.trim_start_matches("W/").as_bytes();
+                tag == b"*"
+                    || tag == prepared.etag.as_bytes()
+                    || tag == prepared.gzip_etag.as_bytes()
             });
         let common = [
             (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
-            (header::ETAG, prepared.etag.clone()),
+            (header::ETAG, etag.clone()),
             (header::VARY, HeaderValue::from_static("accept-encoding")),
         ];
         if fresh {
@@ -69,8 +86,8 @@ impl Asset {
             header::CONTENT_TYPE,
             HeaderValue::from_static(self.content_type),
         );
-        match &prepared.gzip {
-            Some(gzip) if accepts_gzip(headers) => (
+        match gzipped {
+            Some(gzip) => (
                 StatusCode::OK,
                 common,
                 [
@@ -85,23 +102,27 @@ impl Asset {
     }
 }
 
-/// Whether `Accept-Encoding` takes gzip (not refused with `q=0`).
+/// Whether `Accept-Encoding` takes gzip: named with a weight above 0, or not named and
+/// `*` taken (RFC 9110 §12.5.3: a coding named wins over `*`).
 fn accepts_gzip(headers: &HeaderMap) -> bool {
-    headers
+    let codings: Vec<(String, bool)> = headers
         .get_all(header::ACCEPT_ENCODING)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(','))
-        .any(|coding| {
+        .map(|coding| {
             let mut parts = coding.split(';').map(str::trim);
-            let name = parts.next().unwrap_or("");
+            let name = parts.next().unwrap_or("").to_ascii_lowercase();
             let refused = parts.any(|p| {
                 p.strip_prefix("q=")
                     .and_then(|q| q.parse::<f32>().ok())
                     .is_some_and(|q| q == 0.0)
             });
-            (name.eq_ignore_ascii_case("gzip") || name == "*") && !refused
+            (name, !refused)
         })
+        .collect();
+    let weight = |name: &str| codings.iter().find(|(n, _)| n == name).map(|(_, ok)| *ok);
+    weight("gzip").or_else(|| weight("*")).unwrap_or(false)
 }
 
 pub static PLAYER_JS: Asset = Asset::new(
@@ -144,6 +165,8 @@ mod tests {
         assert!(with("br;q=1.0, GZIP;q=0.5"));
         assert!(with("*"));
         assert!(!with("gzip;q=0"));
+        assert!(!with("gzip;q=0, *"), "named wins over *");
+        assert!(!with("*;q=0"));
         assert!(!with("br, identity"));
         assert!(!accepts_gzip(&HeaderMap::new()));
     }

@@ -185,7 +185,7 @@ fn check_same_origin(parts: &Parts, config: &Config) -> Result<(), AppError> {
     Err(AppError::CrossOrigin(
         "cross-origin request refused: this endpoint only accepts writes from Clicker's own \
          pages (if this is Clicker's own page behind a proxy, the proxy rewrites the Host: \
-         its operator must set public_url or pass Host through; your answers are kept on \
+         its operator must set public_url or pass Host through; your answer is kept on \
          this device)"
             .into(),
     ))

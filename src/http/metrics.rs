@@ -428,9 +428,12 @@ mod tests {
         let (out, _guard) = capture_info_log();
         for path in ["/next", "/healthz", "/secret"] {
             let mut request = Request::get(path).body(Body::empty()).expect("request");
-            request.extensions_mut().insert(axum::extract::ConnectInfo(
-                std::net::SocketAddr::from(([192, 0, 2, 7], 5555)),
-            ));
+            // As `public::record_client_ip` records it for every request.
+            request
+                .extensions_mut()
+                .insert(super::super::public::ClientIp(std::net::IpAddr::from([
+                    192, 0, 2, 7,
+                ])));
             app.clone().oneshot(request).await.expect("response");
         }
         let (logged, lines) = logged_lines(&out);

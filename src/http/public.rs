@@ -61,7 +61,11 @@ pub fn same_origin(config: &Config, headers: &HeaderMap) -> bool {
     };
     let origin_host = origin.split_once("://").map_or(origin, |(_, rest)| rest);
     let matches = |host: &str| !host.is_empty() && origin_host.eq_ignore_ascii_case(host);
-    config.public_url.as_ref().is_some_and(|u| matches(&u.host))
+    // The public URL names its scheme too: a page served over plain HTTP is not ours.
+    config
+        .public_url
+        .as_ref()
+        .is_some_and(|u| origin.eq_ignore_ascii_case(&u.origin()))
         || first_forwarded(headers, "x-forwarded-host").is_some_and(matches)
         || first_forwarded(headers, header::HOST.as_str()).is_some_and(matches)
 }
@@ -220,6 +224,10 @@ mod tests {
         config.public_url = Some(parse_public_url("https://study.example.org").expect("url"));
         assert!(same_origin(&config, &page));
         assert!(!same_origin(&config, &from("https://evil.example", &[])));
+        assert!(
+            !same_origin(&config, &from("http://study.example.org", &[])),
+            "plain HTTP"
+        );
         config.public_url = None;
         // A proxy naming the host it was reached by.
         let forwarded = [("x-forwarded-host", "study.example.org")];

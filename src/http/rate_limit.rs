@@ -37,6 +37,10 @@ const SHARD_CAP: usize = 4096;
 /// How often a shard drops its refilled buckets.
 const SWEEP_EVERY: Duration = Duration::from_secs(10);
 
+/// `/healthz` requests per second the server answers, all callers together (a proxy or
+/// monitor asks about once a second).
+const HEALTH_CHECKS_PER_S: f64 = 50.0;
+
 /// A sustained rate and a burst; `None` where the configuration turns the limit off.
 #[derive(Debug, Clone, Copy)]
 struct Limit {
@@ -246,6 +250,10 @@ pub struct RateLimiter {
     trainers: Option<Buckets<u64>>,
     ips: Option<Buckets<IpAddr>>,
     ip_failures: Option<Buckets<IpAddr>>,
+    /// `/healthz`, one bucket for every caller: apart from the per-IP one, so a burst of
+    /// joins behind one proxy address never fails the proxy's or monitor's health check,
+    /// and bounded, since each check is a database round trip.
+    health: Buckets<()>,
     /// A client token's budget; `None`: not limited.
     client: Option<Limit>,
     trainer_text: String,
@@ -253,6 +261,7 @@ pub struct RateLimiter {
     ip_text: String,
     /// A credential's request from an address whose refused credentials spent its budget.
     ip_failures_text: String,
+    health_text: String,
     /// Keys credentials; random per process, so keys say nothing about the secrets.
     hasher: RandomState,
 }
@@ -265,6 +274,10 @@ impl RateLimiter {
             trainers: trainer.map(Buckets::new),
             ips: ip.map(Buckets::new),
             ip_failures: ip.map(Buckets::new),
+            health: Buckets::new(Limit {
+                per_s: HEALTH_CHECKS_PER_S,
+                burst: HEALTH_CHECKS_PER_S * 2.0,
+            }),
             client: Limit::new(config.client_requests_per_s, config.client_burst),
             trainer_text: format!(
                 "{} requests/s (bursts of {}) per trainer",
@@ -283,6 +296,7 @@ impl RateLimiter {
                  tokens or sessions that were refused; valid ones from it wait too",
                 config.ip_requests_per_s, config.ip_burst
             ),
+            health_text: format!("{HEALTH_CHECKS_PER_S} health checks/s from all callers together"),
             hasher: RandomState::new(),
         }
     }
@@ -354,9 +368,12 @@ pub async fn limit(
     mut request: Request,
     next: Next,
 ) -> Response {
-    // A proxy's or monitor's health check is never refused: a burst of joins behind one
-    // proxy address would otherwise mark the server down when it is busiest.
+    // A proxy's or monitor's health check has a budget of its own: a burst of joins
+    // behind one proxy address would otherwise mark the server down when it is busiest.
     if request.uri().path() == "/healthz" {
+        if let Err(r) = limiter.health.take((), Take::One) {
+            return RateLimiter::refuse(&limiter.health_text, r.retry_after_s);
+        }
         return next.run(request).await;
     }
     // Absent when the router is driven without a socket (e.g. `oneshot` in unit tests).

@@ -112,8 +112,10 @@ pub struct LabelDetail {
     /// open or was queued again.
     pub pair_withdrawn_at: Option<i64>,
     pub playback: Playback,
-    /// Time from the pair's hand-out to the label's arrival by the server's clock (the
-    /// trainer's `response_ms` is their page's own figure); `None` without a lease.
+    /// Time from the pair's hand-out (or the trainer's previous answer or skip, if later:
+    /// the page fetches the next pair while one is shown) to the label's arrival, by the
+    /// server's clock (the trainer's `response_ms` is their page's own figure); `None`
+    /// without a lease.
     pub held_ms: Option<i64>,
 }
 
@@ -365,8 +367,16 @@ pub(super) fn insert_label_on(
             "INSERT INTO labels (task_id, experiment_id, trainer_id, choice, response_ms,
              idempotency_key, created_at, gold_choice, paused_ms, slowest_speed, held_ms)
              SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice, ?7, ?8,
-                    ?5 - (SELECT l.handed_at FROM leases l
-                          WHERE l.task_id = t.id AND l.trainer_id = ?1)
+                    -- From when the pair could first be on their screen: its hand-out, or
+                    -- their last answer or skip if later (the page fetches the next pair
+                    -- while one is shown). Never below 0 (a clock stepped back).
+                    MAX(0, ?5 - MAX(
+                        (SELECT l.handed_at FROM leases l
+                         WHERE l.task_id = t.id AND l.trainer_id = ?1),
+                        COALESCE((SELECT MAX(m.created_at) FROM labels m
+                                  WHERE m.trainer_id = ?1 AND m.experiment_id = t.experiment_id), 0),
+                        COALESCE((SELECT MAX(s.created_at) FROM skips s
+                                  WHERE s.trainer_id = ?1), 0)))
              FROM tasks t JOIN experiments e ON e.id = t.experiment_id WHERE t.id = ?6
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy

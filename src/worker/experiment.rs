@@ -1228,6 +1228,8 @@ impl ExperimentWorker {
         let download = self.viewer_download_ms.as_ref().map_or(0.0, |ms| {
             (ms.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1000.0)
                 .min(MAX_VIEWER_DOWNLOAD_S)
+                // More than a clip ahead buys nothing (the stock is what lies ahead).
+                .min(self.config.evaluative.watch_seconds as f64)
         });
         let lead =
             EvaluativeConfig::watch_lead_seconds(self.h_refit_seconds + self.clip_making_seconds)
