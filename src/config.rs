@@ -409,6 +409,12 @@ impl FileConfig {
 
     /// Lays the file's values over `config`; a token file that cannot be read is an error.
     pub fn apply(self, config: &mut Config) -> anyhow::Result<()> {
+        if self.admin_token.is_some() && self.admin_token_file.is_some() {
+            anyhow::bail!(
+                "admin_token and admin_token_file are both set: give one (the file, to keep \
+                 the token out of the configuration)"
+            );
+        }
         if let Some(path) = &self.admin_token_file {
             let token = std::fs::read_to_string(path).map_err(|e| {
                 anyhow::anyhow!("cannot read the admin token file {}: {e}", path.display())
@@ -1401,6 +1407,12 @@ mod tests {
             missing.to_string().contains("admin token file"),
             "{missing}"
         );
+        let both: FileConfig = toml::from_str(
+            "admin_token = \"a-token-in-the-file-itself\"\nadmin_token_file = \"/run/x\"",
+        )
+        .expect("parses");
+        let both = both.apply(&mut Config::default()).expect_err("ambiguous");
+        assert!(both.to_string().contains("both set"), "{both}");
     }
 
     #[test]
