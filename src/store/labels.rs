@@ -369,14 +369,17 @@ pub(super) fn insert_label_on(
              SELECT t.id, t.experiment_id, ?1, ?2, ?3, ?4, ?5, t.gold_choice, ?7, ?8,
                     -- From when the pair could first be on their screen: its hand-out, or
                     -- their last answer or skip if later (the page fetches the next pair
-                    -- while one is shown). Never below 0 (a clock stepped back).
+                    -- while one is shown). Never below 0 (a clock stepped back). The last
+                    -- rows by rowid are one seek down each trainer index (a MAX over the
+                    -- column read every row of the trainer's: a fifth of the labels/s).
                     MAX(0, ?5 - MAX(
                         (SELECT l.handed_at FROM leases l
                          WHERE l.task_id = t.id AND l.trainer_id = ?1),
-                        COALESCE((SELECT MAX(m.created_at) FROM labels m
-                                  WHERE m.trainer_id = ?1 AND m.experiment_id = t.experiment_id), 0),
-                        COALESCE((SELECT MAX(s.created_at) FROM skips s
-                                  WHERE s.trainer_id = ?1), 0)))
+                        COALESCE((SELECT m.created_at FROM labels m
+                                  WHERE m.trainer_id = ?1 AND m.experiment_id = t.experiment_id
+                                  ORDER BY m.id DESC LIMIT 1), 0),
+                        COALESCE((SELECT s.created_at FROM skips s INDEXED BY skips_by_trainer
+                                  WHERE s.trainer_id = ?1 ORDER BY s.rowid DESC LIMIT 1), 0)))
              FROM tasks t JOIN experiments e ON e.id = t.experiment_id WHERE t.id = ?6
                AND (EXISTS (SELECT 1 FROM leases l WHERE l.task_id = t.id AND l.trainer_id = ?1)
                     OR (t.labels_count < t.redundancy
