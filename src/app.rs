@@ -38,6 +38,7 @@ fn log_settings(config: &Config) {
         clip_cache_mb = config.clip_cache_mb,
         read_timeout_secs = config.read_timeout_secs,
         max_connections = config.max_connections,
+        max_connections_per_ip = config.max_connections_per_ip,
         public_url = config
             .public_url
             .as_ref()
@@ -164,6 +165,8 @@ impl App {
         let limits = http::server::ConnectionLimits {
             read_timeout: std::time::Duration::from_secs(state.config.read_timeout_secs),
             max_connections: state.config.max_connections,
+            max_connections_per_ip: state.config.max_connections_per_ip,
+            trusted_proxies: state.config.trusted_proxies.clone(),
         };
         let server = tokio::spawn(http::server::serve(listener, router, limits, async {
             let _ = rx.await;

@@ -122,6 +122,8 @@ pub async fn serve(options: ServeBenchOptions) -> anyhow::Result<ServeBenchRepor
         // measured, but set above what the loop can reach, so it refuses nothing.
         trainer_requests_per_s: 1_000_000,
         trainer_burst: 1_000_000,
+        // Every simulated trainer connects from this machine's address.
+        max_connections_per_ip: 100_000,
         default_env: Some(options.env.clone()),
         default_experiment: ExperimentConfig {
             seed: options.seed,

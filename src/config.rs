@@ -72,6 +72,10 @@ pub struct Config {
     pub read_timeout_secs: u64,
     /// Connections open at once; past it new clients wait in the listen backlog.
     pub max_connections: usize,
+    /// Connections one client address (an IPv6 client's /64) may hold open at once; past
+    /// it that address is answered 503 while everyone else is served. Trusted proxies
+    /// carry everyone's connections and are not counted.
+    pub max_connections_per_ip: usize,
     /// Where participants and the admin reach the server (a reverse proxy's address), for
     /// the join URLs handed out, the cross-origin check and the cookies' `Secure` flag;
     /// unset: read from each request's `Host` (or a proxy's `X-Forwarded-Host` / `-Proto`).
@@ -107,6 +111,9 @@ impl Default for Config {
             // A participant's page keeps 2-6 open (polls, two clips, a prefetch). The
             // server raises its open-files limit to fit, or serves fewer, saying so.
             max_connections: 4096,
+            // A browser opens at most 6 per host; this leaves room for ~40 participants
+            // behind one NAT (a lab, a campus) while one address cannot take every slot.
+            max_connections_per_ip: 256,
             public_url: None,
             trusted_proxies: Vec::new(),
             default_experiment: ExperimentConfig::default(),
@@ -157,6 +164,12 @@ impl Config {
         )?;
         within("read_timeout_secs", self.read_timeout_secs, 1, 3_600)?;
         within("max_connections", self.max_connections as u64, 1, 100_000)?;
+        within(
+            "max_connections_per_ip",
+            self.max_connections_per_ip as u64,
+            1,
+            100_000,
+        )?;
         Ok(())
     }
 }
@@ -182,6 +195,7 @@ pub struct FileConfig {
     pub clip_cache_mb: Option<u64>,
     pub read_timeout_secs: Option<u64>,
     pub max_connections: Option<usize>,
+    pub max_connections_per_ip: Option<usize>,
     #[serde(default, deserialize_with = "deserialize_public_url")]
     pub public_url: Option<PublicUrl>,
     #[serde(default, deserialize_with = "deserialize_trusted_proxies")]
@@ -469,6 +483,9 @@ impl FileConfig {
         if let Some(v) = self.max_connections {
             config.max_connections = v;
         }
+        if let Some(v) = self.max_connections_per_ip {
+            config.max_connections_per_ip = v;
+        }
         if let Some(v) = self.public_url {
             config.public_url = Some(v);
         }
@@ -512,6 +529,7 @@ impl FileConfig {
             clip_cache_mb: read(&var, "clip_cache_mb")?,
             read_timeout_secs: read(&var, "read_timeout_secs")?,
             max_connections: read(&var, "max_connections")?,
+            max_connections_per_ip: read(&var, "max_connections_per_ip")?,
             ..FileConfig::default()
         })
     }

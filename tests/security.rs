@@ -802,6 +802,115 @@ async fn a_client_that_stalls_in_its_headers_or_body_is_cut_off_and_connections_
     drop(idle);
 }
 
+#[tokio::test]
+async fn one_address_cannot_hold_every_connection_and_is_told_why_it_waits() {
+    let app = TestApp::spawn_with(|c| c.max_connections_per_ip = 2).await;
+    let connect = || tokio::net::TcpStream::connect(app.app.addr);
+    let fresh = || reqwest::Client::builder().build().expect("client");
+    let mut idle = vec![
+        connect().await.expect("connects"),
+        connect().await.expect("connects"),
+    ];
+    // Let the server count both before the third arrives.
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let refused = fresh()
+        .get(format!("{}/healthz", app.url))
+        .send()
+        .await
+        .expect("answered");
+    assert_eq!(refused.status(), StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(
+        refused
+            .headers()
+            .get(RETRY_AFTER)
+            .and_then(|v| v.to_str().ok()),
+        Some("5")
+    );
+    let body: Value = refused.json().await.expect("json");
+    assert_eq!(body["error"]["code"], "too_many_connections", "{body}");
+
+    // One closed, a new connection is served.
+    idle.pop();
+    let mut served = None;
+    for _ in 0..40 {
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        let status = fresh()
+            .get(format!("{}/healthz", app.url))
+            .send()
+            .await
+            .expect("answered")
+            .status();
+        if status == StatusCode::OK {
+            served = Some(status);
+            break;
+        }
+    }
+    assert_eq!(
+        served,
+        Some(StatusCode::OK),
+        "the closed connection's place was not freed"
+    );
+    drop(idle);
+
+    // A trusted proxy carries everyone's connections: it is not counted.
+    let proxied = TestApp::spawn_with(|c| {
+        c.max_connections_per_ip = 1;
+        c.trusted_proxies = clicker::config::parse_trusted_proxies("127.0.0.1").expect("parses");
+    })
+    .await;
+    let _held = tokio::net::TcpStream::connect(proxied.app.addr)
+        .await
+        .expect("connects");
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let status = fresh()
+        .get(format!("{}/healthz", proxied.url))
+        .send()
+        .await
+        .expect("answered")
+        .status();
+    assert_eq!(status, StatusCode::OK);
+}
+
+#[tokio::test]
+async fn a_client_that_stops_reading_its_answers_is_cut_off_and_frees_its_connection() {
+    use tokio::io::AsyncWriteExt;
+    let app = TestApp::spawn_with(|c| {
+        c.read_timeout_secs = 1;
+        c.max_connections = 1;
+        c.ip_requests_per_s = 0;
+    })
+    .await;
+    // Far more answer than the socket buffers hold (each copy ~28 KB), asked for in one
+    // go and never read.
+    let socket = tokio::net::TcpSocket::new_v4().expect("socket");
+    socket.set_recv_buffer_size(4096).expect("buffer size");
+    let mut stuck = socket.connect(app.app.addr).await.expect("connects");
+    let requests = "GET /static/watch.js HTTP/1.1\r\nHost: x\r\nAccept-Encoding: identity\r\n\r\n"
+        .repeat(3000);
+    let writer = tokio::spawn(async move {
+        let _ = stuck.write_all(requests.as_bytes()).await;
+        // Held open, unread, until the test ends.
+        tokio::time::sleep(std::time::Duration::from_secs(60)).await;
+        drop(stuck);
+    });
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    // The only slot is the stuck client's: the next is served once its stall is cut off.
+    let waited = Instant::now();
+    let health = reqwest::Client::new()
+        .get(format!("{}/healthz", app.url))
+        .timeout(std::time::Duration::from_secs(20))
+        .send()
+        .await
+        .expect("served once the stuck client is cut off");
+    assert_eq!(health.status(), StatusCode::OK);
+    assert!(
+        waited.elapsed() >= std::time::Duration::from_millis(500),
+        "served at once: the stuck client did not hold the slot ({:?})",
+        waited.elapsed()
+    );
+    writer.abort();
+}
+
 /// A log writer into a shared buffer.
 #[derive(Clone, Default)]
 struct Captured(Arc<Mutex<Vec<u8>>>);

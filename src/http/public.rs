@@ -74,6 +74,22 @@ pub fn same_origin(config: &Config, headers: &HeaderMap) -> bool {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ClientIp(pub IpAddr);
 
+/// The block one client is counted as, by rate limits and the per-address connection cap:
+/// an IPv6 client's /64, since one subscriber is given a whole /64 and may take a new
+/// address inside it for every request; an IPv4 one (also when written IPv4-mapped) as is.
+pub fn address_block(ip: IpAddr) -> IpAddr {
+    match ip {
+        IpAddr::V4(_) => ip,
+        IpAddr::V6(v6) => match v6.to_ipv4_mapped() {
+            Some(v4) => IpAddr::V4(v4),
+            None => {
+                let prefix = u128::from(v6) & !((1u128 << 64) - 1);
+                IpAddr::V6(std::net::Ipv6Addr::from(prefix))
+            }
+        },
+    }
+}
+
 /// The client of a connection from `peer`: the peer itself, unless it is a trusted proxy,
 /// whose `X-Forwarded-For` is then read from the right (each proxy appends the address it
 /// was reached from) to the first address that is not a trusted proxy. Entries further

@@ -380,7 +380,7 @@ pub async fn limit(
     let ip = request
         .extensions()
         .get::<super::public::ClientIp>()
-        .map(|c| c.0);
+        .map(|c| super::public::address_block(c.0));
     let credential = limiter.credential_key(request.headers(), request.uri().path());
     let unknown_cookie = Arc::new(AtomicBool::new(false));
     match credential {
@@ -440,10 +440,35 @@ fn sets_session_cookie(response: &Response) -> bool {
 
 #[cfg(test)]
 mod tests {
+    use super::super::public::address_block;
     use super::*;
 
     fn limit(per_s: u32, burst: u32) -> Limit {
         Limit::new(per_s, burst).unwrap()
+    }
+
+    #[test]
+    fn an_ipv6_client_has_one_budget_for_its_64_and_an_ipv4_one_for_its_address() {
+        let ip = |s: &str| s.parse::<IpAddr>().expect("ip");
+        let same = address_block(ip("2001:db8:1:2:aaaa::1"));
+        assert_eq!(same, address_block(ip("2001:db8:1:2:ffff:1:2:3")));
+        assert_eq!(same, ip("2001:db8:1:2::"));
+        assert_ne!(same, address_block(ip("2001:db8:1:3::1")));
+        assert_eq!(address_block(ip("10.0.0.7")), ip("10.0.0.7"));
+        assert_ne!(address_block(ip("10.0.0.7")), address_block(ip("10.0.0.8")));
+        assert_eq!(address_block(ip("::ffff:10.0.0.7")), ip("10.0.0.7"));
+        // One /64's rotating addresses spend one bucket.
+        let buckets = Buckets::new(limit(1, 2));
+        for host in 1..=2 {
+            let addr = ip(&format!("2001:db8:1:2::{host}"));
+            assert!(buckets.take(address_block(addr), Take::One).is_ok());
+        }
+        assert!(buckets
+            .take(address_block(ip("2001:db8:1:2::3")), Take::One)
+            .is_err());
+        assert!(buckets
+            .take(address_block(ip("2001:db8:1:3::3")), Take::One)
+            .is_ok());
     }
 
     #[test]

@@ -1,32 +1,45 @@
-//! The accept loop: serves the router over HTTP/1.1 with read timeouts and a connection cap, and drains on shutdown.
+//! The accept loop: serves the router over HTTP/1.1 with read and write timeouts and connection caps, and drains on shutdown.
 //!
 //! `axum::serve` sets no timer on hyper, so a client that sends its headers a byte at a
 //! time (or never) held a connection and its file descriptor for ever; enough of them
 //! and the server could accept nobody. Here a request's headers must arrive within
 //! `read_timeout`, a body may not stall longer than that between chunks (the routes
-//! answer 400), and at most `max_connections` are open at once: past it the loop stops
-//! accepting, and new clients wait in the kernel's backlog instead of being handed an
-//! error. Not bounded here: a client that reads its answer very slowly (no write timeout),
-//! and how many connections one address opens (behind a proxy every client has its
-//! address).
+//! answer 400), an answer the client stops reading fails the connection after as long
+//! (hyper has no write timeout: the stream is wrapped), and at most `max_connections` are
+//! open at once: past it the loop stops accepting, and new clients wait in the kernel's
+//! backlog instead of being handed an error. One address (an IPv6 client's /64) may hold
+//! `max_connections_per_ip` of them; past that it is answered 503, so it cannot take every
+//! slot from the rest. Trusted proxies, which carry everyone's connections, are not counted.
 
+use crate::config::IpNet;
 use axum::extract::ConnectInfo;
 use axum::Router;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
-use std::sync::Arc;
-use std::time::Duration;
-use tokio::net::TcpListener;
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::IpAddr;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{watch, Semaphore};
 use tower::ServiceExt;
 
 /// Bounds on what one connection may hold.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct ConnectionLimits {
-    /// Longest wait for a request's headers, and longest stall inside its body.
+    /// Longest wait for a request's headers, longest stall inside its body, and longest
+    /// a client may leave its answer unread.
     pub read_timeout: Duration,
     /// Connections open at once.
     pub max_connections: usize,
+    /// Connections one address (an IPv6 client's /64) may hold open at once.
+    pub max_connections_per_ip: usize,
+    /// Peers not counted per address: they carry many clients' connections.
+    pub trusted_proxies: Vec<IpNet>,
 }
 
 /// The timeout layer's 408 has no body: it gets the JSON error every other refusal has,
@@ -69,19 +82,21 @@ pub async fn serve(
     // A body fed a byte just inside each read timeout would hold its connection for days:
     // a whole request (its body read and its handler run; a streamed download is not
     // counted) must be done within ten read timeouts, or it is a 408.
+    let whole_request = limits.read_timeout * 10;
     let router = router
         .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
             limits.read_timeout,
         ))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             axum::http::StatusCode::REQUEST_TIMEOUT,
-            limits.read_timeout * 10,
+            whole_request,
         ))
         .layer(axum::middleware::map_response(move |response| {
-            explain_timeout(response, limits.read_timeout * 10)
+            explain_timeout(response, whole_request)
         }));
     let max_connections = within_open_files(limits.max_connections);
     let slots = Arc::new(Semaphore::new(max_connections));
+    let per_address = Arc::new(PerAddress::new(limits.max_connections_per_ip));
     // Each connection holds a receiver; shutdown is a send, and the drain waits until
     // every receiver is dropped.
     let (closing, closing_rx) = watch::channel(false);
@@ -122,6 +137,25 @@ pub async fn serve(
             warned_full = false;
         }
         let _ = stream.set_nodelay(true);
+        let read_timeout = limits.read_timeout;
+        let address_slot = if limits
+            .trusted_proxies
+            .iter()
+            .any(|net| net.contains(remote.ip()))
+        {
+            None
+        } else {
+            match per_address.hold(remote.ip()) {
+                Some(held) => Some(held),
+                None => {
+                    tokio::spawn(async move {
+                        refuse_busy_address(stream, read_timeout).await;
+                        drop(slot);
+                    });
+                    continue;
+                }
+            }
+        };
         let router = router.clone();
         let service = tower::service_fn(move |mut request: hyper::Request<_>| {
             // What `into_make_service_with_connect_info` gave: rate limits key
@@ -134,7 +168,8 @@ pub async fn serve(
             let mut builder = hyper::server::conn::http1::Builder::new();
             builder
                 .timer(TokioTimer::new())
-                .header_read_timeout(limits.read_timeout);
+                .header_read_timeout(read_timeout);
+            let stream = WriteDeadline::new(stream, read_timeout);
             let connection =
                 builder.serve_connection(TokioIo::new(stream), TowerToHyperService::new(service));
             let mut connection = std::pin::pin!(connection);
@@ -149,6 +184,7 @@ pub async fn serve(
                     let _ = connection.await;
                 }
             }
+            drop(address_slot);
             drop(slot);
         });
     }
@@ -157,6 +193,205 @@ pub async fn serve(
     drop(closing_rx);
     closing.closed().await;
     Ok(())
+}
+
+/// How many connections each address holds, for `max_connections_per_ip`; an entry lives
+/// while its address has one open, so the table is never larger than the open connections.
+struct PerAddress {
+    cap: usize,
+    open: Mutex<HashMap<IpAddr, usize>>,
+    /// When an address was last refused in the log (once a minute, not per connection).
+    last_warned: Mutex<Option<Instant>>,
+}
+
+/// One connection counted against its address until dropped.
+struct AddressSlot {
+    table: Arc<PerAddress>,
+    block: IpAddr,
+}
+
+impl PerAddress {
+    fn new(cap: usize) -> PerAddress {
+        PerAddress {
+            cap: cap.max(1),
+            open: Mutex::new(HashMap::new()),
+            last_warned: Mutex::new(None),
+        }
+    }
+
+    /// A slot for a connection from `ip`, or `None` when its address holds the cap already.
+    fn hold(self: &Arc<Self>, ip: IpAddr) -> Option<AddressSlot> {
+        let block = super::public::address_block(ip);
+        let mut open = self.open.lock().unwrap_or_else(|e| e.into_inner());
+        let count = open.entry(block).or_insert(0);
+        if *count >= self.cap {
+            drop(open);
+            let mut last = self.last_warned.lock().unwrap_or_else(|e| e.into_inner());
+            if last.is_none_or(|at| at.elapsed() >= Duration::from_secs(60)) {
+                *last = Some(Instant::now());
+                tracing::warn!(
+                    client = %block,
+                    max_connections_per_ip = self.cap,
+                    "an address holds every connection it may; its new ones are answered 503 \
+                     (behind a reverse proxy, name it in trusted_proxies)"
+                );
+            }
+            return None;
+        }
+        *count += 1;
+        Some(AddressSlot {
+            table: self.clone(),
+            block,
+        })
+    }
+}
+
+impl Drop for AddressSlot {
+    fn drop(&mut self) {
+        let mut open = self.table.open.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(count) = open.get_mut(&self.block) {
+            *count -= 1;
+            if *count == 0 {
+                open.remove(&self.block);
+            }
+        }
+    }
+}
+
+/// Answers a connection from an address over its cap: one 503 saying why, then closed.
+async fn refuse_busy_address(stream: TcpStream, read_timeout: Duration) {
+    let service =
+        hyper::service::service_fn(|_request: hyper::Request<hyper::body::Incoming>| async {
+            use axum::response::IntoResponse;
+            let body = serde_json::json!({"error": {
+                "code": "too_many_connections",
+                "message": "too many connections from your address are open at once; close some \
+                            or retry shortly",
+            }});
+            let mut response = (
+                axum::http::StatusCode::SERVICE_UNAVAILABLE,
+                axum::Json(body),
+            )
+                .into_response();
+            let headers = response.headers_mut();
+            headers.insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from_static("5"),
+            );
+            headers.insert(
+                axum::http::header::CONNECTION,
+                axum::http::HeaderValue::from_static("close"),
+            );
+            Ok::<_, std::convert::Infallible>(response)
+        });
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    builder
+        .timer(TokioTimer::new())
+        .header_read_timeout(read_timeout)
+        .keep_alive(false);
+    let stream = WriteDeadline::new(stream, read_timeout);
+    let _ = builder
+        .serve_connection(TokioIo::new(stream), service)
+        .await;
+}
+
+/// A connection whose writes fail once the client has taken nothing for `limit`: hyper
+/// would otherwise wait for ever on a client that stops reading its answer, holding the
+/// connection's slot and the answer's buffers. A slow reader that keeps taking bytes is
+/// not cut off.
+struct WriteDeadline {
+    stream: TcpStream,
+    limit: Duration,
+    /// Armed when a write cannot proceed; cleared when one does.
+    stalled: Option<Pin<Box<tokio::time::Sleep>>>,
+}
+
+impl WriteDeadline {
+    fn new(stream: TcpStream, limit: Duration) -> WriteDeadline {
+        WriteDeadline {
+            stream,
+            limit,
+            stalled: None,
+        }
+    }
+
+    /// After a write returned `Pending`: still pending, or an error once the stall is long.
+    fn poll_stall<T>(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Result<T>> {
+        let limit = self.limit;
+        let stall = self
+            .stalled
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep(limit)));
+        match stall.as_mut().poll(cx) {
+            Poll::Ready(()) => Poll::Ready(Err(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                format!(
+                    "the client read nothing of its answer for {} s",
+                    limit.as_secs()
+                ),
+            ))),
+            Poll::Pending => Poll::Pending,
+        }
+    }
+
+    fn progressed<T>(
+        &mut self,
+        result: Poll<std::io::Result<T>>,
+        cx: &mut Context<'_>,
+    ) -> Poll<std::io::Result<T>> {
+        match result {
+            Poll::Ready(done) => {
+                self.stalled = None;
+                Poll::Ready(done)
+            }
+            Poll::Pending => self.poll_stall(cx),
+        }
+    }
+}
+
+impl AsyncRead for WriteDeadline {
+    fn poll_read(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.get_mut().stream).poll_read(cx, buf)
+    }
+}
+
+impl AsyncWrite for WriteDeadline {
+    fn poll_write(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<std::io::Result<usize>> {
+        let this = self.get_mut();
+        let result = Pin::new(&mut this.stream).poll_write(cx, buf);
+        this.progressed(result, cx)
+    }
+
+    fn poll_write_vectored(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        let this = self.get_mut();
+        let result = Pin::new(&mut this.stream).poll_write_vectored(cx, bufs);
+        this.progressed(result, cx)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.stream.is_write_vectored()
+    }
+
+    fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        let this = self.get_mut();
+        let result = Pin::new(&mut this.stream).poll_flush(cx);
+        this.progressed(result, cx)
+    }
+
+    fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.get_mut().stream).poll_shutdown(cx)
+    }
 }
 
 /// Errors of one half-open connection (the client gave up before we accepted it): the
