@@ -126,9 +126,12 @@ impl App {
             None => {
                 let token = Secret::new(new_token());
                 // Printed once so the researcher can use it; it is never logged again.
-                println!(
-                    "admin token (set CLICKER_ADMIN_TOKEN to choose one): {}",
-                    token.expose()
+                crate::logging::announce(
+                    &format!(
+                        "admin token (set CLICKER_ADMIN_TOKEN to choose one): {}",
+                        token.expose()
+                    ),
+                    serde_json::json!({"admin_token": token.expose()}),
                 );
                 token
             }

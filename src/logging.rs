@@ -63,6 +63,34 @@ where
     }
 }
 
+/// The format `init` chose, for the lines written on stdout for the person who started
+/// the server (its address, a generated admin token).
+static CHOSEN: std::sync::OnceLock<LogFormat> = std::sync::OnceLock::new();
+
+/// A line for the person who started the server, on stdout: as written in text, and in the
+/// JSON format an object with `message` and `fields`, so a collector reading stdout as JSON
+/// lines parses it too.
+pub fn announce(message: &str, fields: serde_json::Value) {
+    println!(
+        "{}",
+        announcement(CHOSEN.get().copied().unwrap_or_default(), message, fields)
+    );
+}
+
+fn announcement(format: LogFormat, message: &str, fields: serde_json::Value) -> String {
+    match format {
+        LogFormat::Text => message.to_string(),
+        LogFormat::Json => {
+            let mut line = match fields {
+                serde_json::Value::Object(map) => map,
+                _ => serde_json::Map::new(),
+            };
+            line.insert("message".into(), message.into());
+            serde_json::Value::Object(line).to_string()
+        }
+    }
+}
+
 /// Installs the process's subscriber on stderr. `RUST_LOG` overrides the default filter:
 /// info (warnings only when `quiet`), with the noisy libraries at warn.
 pub fn init(format: LogFormat, quiet: bool) {
@@ -78,6 +106,7 @@ pub fn init(format: LogFormat, quiet: bool) {
     let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
     // Fails only if a subscriber is already installed, which then keeps logging.
     let _ = coloured_subscriber(format, filter, std::io::stderr, ansi).try_init();
+    let _ = CHOSEN.set(format);
 }
 
 #[cfg(test)]
@@ -146,5 +175,19 @@ pub(crate) mod tests {
         assert_eq!(LogFormat::parse("json"), Ok(LogFormat::Json));
         assert_eq!(LogFormat::parse("text"), Ok(LogFormat::Text));
         assert!(LogFormat::parse("xml").is_err());
+    }
+
+    #[test]
+    fn an_announcement_is_its_text_or_one_json_object_with_its_fields() {
+        let fields = serde_json::json!({"url": "http://127.0.0.1:3000"});
+        assert_eq!(
+            announcement(LogFormat::Text, "serving on x", fields.clone()),
+            "serving on x"
+        );
+        let line: serde_json::Value =
+            serde_json::from_str(&announcement(LogFormat::Json, "serving on x", fields))
+                .expect("one JSON object");
+        assert_eq!(line["message"], "serving on x");
+        assert_eq!(line["url"], "http://127.0.0.1:3000");
     }
 }

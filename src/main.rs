@@ -580,7 +580,25 @@ fn server_config(args: ServeArgs) -> anyhow::Result<Config> {
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let app = App::start(server_config(args)?).await?;
     let url = app.url();
-    println!("Clicker is serving on {url} — label at {url}/label, dashboard at {url}/admin");
+    // Behind a proxy the links to hand out are the public ones.
+    let public = app
+        .state
+        .config
+        .public_url
+        .as_ref()
+        .map_or_else(|| url.clone(), |u| u.origin());
+    let reached = if public == url {
+        String::new()
+    } else {
+        format!(" (reached at {public})")
+    };
+    clicker::logging::announce(
+        &format!(
+            "Clicker is serving on {url}{reached} — label at {public}/label, dashboard at \
+             {public}/admin"
+        ),
+        serde_json::json!({"listening": url, "public_url": public}),
+    );
     app.serve_until(shutdown_signal()).await
 }
 
