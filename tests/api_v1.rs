@@ -160,6 +160,164 @@ async fn every_route_in_the_openapi_document_exists_and_every_expected_route_is_
     }
 }
 
+/// The schema `schema` names, following one `$ref`.
+fn resolved<'d>(doc: &'d Value, schema: &'d Value) -> &'d Value {
+    match schema["$ref"].as_str() {
+        Some(r) => doc
+            .pointer(r.trim_start_matches('#'))
+            .unwrap_or_else(|| panic!("{r} does not resolve")),
+        None => schema,
+    }
+}
+
+#[tokio::test]
+async fn a_generated_client_reads_the_answers_and_sends_the_bodies_the_document_describes() {
+    let app = TestApp::spawn().await;
+    let doc = document(&app).await;
+    let schema = |name: &str| doc["components"]["schemas"][name].clone();
+
+    // The model downloads are bytes, not a JSON array of integers.
+    for path in [
+        "/api/v1/experiments/{id}/reward-model",
+        "/api/v1/experiments/{id}/policy",
+    ] {
+        let ok = &doc["paths"][path]["get"]["responses"]["200"];
+        let body = resolved(&doc, &ok["content"]["application/octet-stream"]["schema"]);
+        assert_eq!(body["type"], "string", "{path}: {body}");
+        assert_eq!(body["format"], "binary", "{path}: {body}");
+        assert!(ok["headers"]["Content-Disposition"].is_object(), "{path}");
+    }
+
+    // The admin part of an experiment is a plain reference a generator can type.
+    let experiment = schema("ExperimentJson").to_string();
+    assert!(
+        experiment.contains("#/components/schemas/ExperimentAdminJson"),
+        "{experiment}"
+    );
+    assert!(!experiment.contains("oneOf"), "{experiment}");
+
+    // Closed sets are enums: choices, statuses, error codes.
+    let choice = resolved(&doc, &schema("LabelBody")["properties"]["choice"]).clone();
+    assert_eq!(
+        choice["enum"],
+        json!(["left", "right", "equal", "cant_tell"]),
+        "{choice}"
+    );
+    let status = resolved(
+        &doc,
+        &schema("ExperimentJson")["allOf"][1]["properties"]["status"],
+    )
+    .clone();
+    let status = if status.is_null() {
+        resolved(&doc, &schema("ExperimentJson")["properties"]["status"]).clone()
+    } else {
+        status
+    };
+    assert_eq!(
+        status["enum"],
+        json!(["running", "paused", "finished", "failed"]),
+        "{status}"
+    );
+    let codes = schema("ErrorDetail")["properties"]["code"]["enum"].clone();
+    for code in [
+        "cross_origin",
+        "closed",
+        "already_labelled",
+        "too_many_connections",
+    ] {
+        assert!(
+            codes.as_array().is_some_and(|c| c.contains(&json!(code))),
+            "{code} not in {codes}"
+        );
+    }
+
+    // Fields the document calls nullable take null.
+    let created = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "nulls", "env": "external", "config": null}),
+        )
+        .await;
+    assert_eq!(created.status(), StatusCode::CREATED);
+    let created: Value = created.json().await.expect("json");
+    let invite = app
+        .post_json(
+            &format!("/api/v1/experiments/{}/invites", created["id"]),
+            Some(ADMIN_TOKEN),
+            &json!({"note": null, "max_uses": null}),
+        )
+        .await;
+    assert!(invite.status().is_success(), "{}", invite.status());
+    // Those it does not, say so.
+    let settings = &schema("SettingsChangeBody")["properties"];
+    assert_eq!(settings["total_timesteps"]["type"], "integer", "{settings}");
+    assert_eq!(settings["quota"]["type"], json!(["integer", "null"]));
+
+    // A HEAD of tasks/next hands nothing out: another trainer still gets the only pair.
+    let task = app.seed_pair(1.0, 2.0).await;
+    let (prober, labeller) = (app.new_trainer("probe").await, app.new_trainer("l").await);
+    let head = call(&app, Method::HEAD, "/api/v1/tasks/next", Some(&prober)).await;
+    assert_eq!(head.status(), StatusCode::METHOD_NOT_ALLOWED);
+    assert_eq!(
+        head.headers().get("allow").and_then(|v| v.to_str().ok()),
+        Some("GET")
+    );
+    let head = call(&app, Method::HEAD, "/api/v1/watch/next", Some(&prober)).await;
+    assert_eq!(head.status(), StatusCode::METHOD_NOT_ALLOWED);
+    let next: Value = app.get_json("/api/v1/tasks/next", Some(&labeller)).await;
+    assert_eq!(next["id"], task.0, "{next}");
+
+    // A full last page ends the walk: no cursor to an empty page.
+    for (trainer, task) in [(&labeller, task), (&prober, app.seed_pair(3.0, 1.0).await)] {
+        if trainer == &prober {
+            let next: Value = app.get_json("/api/v1/tasks/next", Some(trainer)).await;
+            assert_eq!(next["id"], task.0);
+        }
+        let labelled = app
+            .post_json(
+                &format!("/api/v1/tasks/{}/label", task.0),
+                Some(trainer),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+    }
+    let page: Value = app
+        .get_json("/api/v1/experiments/1/labels?limit=2", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(page["labels"].as_array().map(Vec::len), Some(2));
+    assert!(page["next_cursor"].is_null(), "{page}");
+    let page: Value = app
+        .get_json("/api/v1/experiments/1/labels?limit=1", Some(ADMIN_TOKEN))
+        .await;
+    assert!(page["next_cursor"].is_i64(), "{page}");
+
+    // Pause's optional body: none is fine, JSON is read, anything else is a 415.
+    let me: Value = app.get_json("/api/v1/me", Some(&prober)).await;
+    let pause = format!("{}/api/v1/trainers/{}/pause", app.url, me["id"]);
+    let bodyless = app
+        .http
+        .post(&pause)
+        .bearer_auth(ADMIN_TOKEN)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(bodyless.status(), StatusCode::OK);
+    let text = app
+        .http
+        .post(&pause)
+        .bearer_auth(ADMIN_TOKEN)
+        .header("content-type", "text/plain")
+        .body("{\"reason\": \"spam\"}")
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(text.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let pause_body = &doc["paths"]["/api/v1/trainers/{id}/pause"]["post"]["requestBody"];
+    assert_ne!(pause_body["required"], json!(true), "{pause_body}");
+}
+
 #[tokio::test]
 async fn unknown_routes_and_methods_get_json_errors_that_say_so() {
     let app = TestApp::spawn().await;

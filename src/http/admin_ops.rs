@@ -20,8 +20,18 @@ pub struct CreateExperiment {
     pub name: String,
     /// A built-in environment id, or "external".
     pub env: String,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_is_default")]
     pub config: ExperimentConfig,
+}
+
+/// `null` read as the field left out (the document calls these fields nullable, and
+/// generated clients send `null` for a field they were not given).
+fn null_is_default<'de, D, T>(deserializer: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de> + Default,
+{
+    Ok(Option::<T>::deserialize(deserializer)?.unwrap_or_default())
 }
 
 /// The settings of an experiment an admin may change while it runs. The crowd's — those
@@ -123,7 +133,7 @@ pub struct CreateInvite {
     pub max_uses: Option<i64>,
     /// Lifetime in hours; `None`: until revoked.
     pub expires_in_hours: Option<f64>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_is_default")]
     pub note: String,
 }
 

@@ -68,12 +68,15 @@ async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, AppError
 #[into_params(parameter_in = Query)]
 struct NextQuery {
     /// Only tasks of this experiment.
+    #[param(value_type = Option<i64>, minimum = 1)]
     experiment: Option<String>,
     /// Comma-separated task ids not to be handed (e.g. the ones the client is showing); at most 20.
+    #[param(value_type = Option<Vec<i64>>, style = Form, explode = false, max_items = 20)]
     exclude: Option<String>,
     /// The asking browser tab's id for itself, 1-64 letters, digits, '-' or '_': a task the
     /// trainer holds in another tab is not handed to this one (left out: whatever the
     /// trainer holds comes back first).
+    #[param(min_length = 1, max_length = 64, pattern = r"^[A-Za-z0-9_-]+$")]
     tab: Option<String>,
 }
 
@@ -152,8 +155,15 @@ async fn clip_json(state: &AppState, id: SegmentId) -> Result<ClipJson, AppError
     let (clip_key, clip_meta_json) = state.store.segment_clip(id).await?.ok_or_else(|| {
         AppError::Internal(anyhow::anyhow!("task refers to missing segment {id}"))
     })?;
-    let meta: Value = serde_json::from_str(&clip_meta_json)
+    let mut meta: Value = serde_json::from_str(&clip_meta_json)
         .map_err(|e| AppError::Internal(anyhow::anyhow!("bad clip meta of segment {id}: {e}")))?;
+    // Clips drawn before `steps_per_frame` was stored showed every step (as `ClipMeta`
+    // reads them): the document's `ClipLayout` requires the field.
+    if let Some(fields) = meta.as_object_mut() {
+        fields
+            .entry("steps_per_frame")
+            .or_insert_with(|| Value::from(1));
+    }
     // A client's upload names its player format; the worker's clips do not.
     let uploaded = meta.get("format").is_some();
     Ok(ClipJson {
@@ -184,8 +194,12 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     params(NextQuery),
     responses(
         (status = 200, description = "A task, leased to the caller", body = TaskJson),
-        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused, which the header x-clicker-waiting says)",
-            headers(("Retry-After" = u32, description = "seconds before asking again"))),
+        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused, which the header x-clicker-waiting says). With x-clicker-done instead, the caller has met the experiment's quota: no Retry-After, stop asking",
+            headers(
+                ("Retry-After" = u32, description = "Seconds before asking again; absent with x-clicker-done"),
+                ("x-clicker-waiting" = String, description = "Why nothing is handed out for now, for people (the experiment is paused)"),
+                ("x-clicker-done" = String, description = "The caller's quota is met: the path of the page with their completion code"),
+            )),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
@@ -193,9 +207,13 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     ))]
 async fn next_task(
     State(state): State<AppState>,
+    method: axum::http::Method,
     caller: Caller,
     query: Result<Query<NextQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, AppError> {
+    if let Some(refused) = refuse_head(&method) {
+        return Ok(refused);
+    }
     let Query(query) = query.map_err(|e| AppError::BadRequest(e.body_text()))?;
     let experiment = match query.experiment.as_deref() {
         Some(raw) => Some(ExperimentId(parse_query_id(raw, "experiment")?)),
@@ -250,16 +268,18 @@ async fn next_task(
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct LabelBody {
-    /// "left", "right", "equal" or "cant_tell".
-    #[schema(example = "left")]
+    #[schema(value_type = Choice)]
     choice: String,
     /// How long the trainer took to answer, 0 to 3600000.
+    #[schema(minimum = 0, maximum = 3_600_000)]
     response_ms: Option<i64>,
     /// Of that time, how long the pair stood paused or stepped frame by frame, 0 to 3600000
     /// (the label page reports it).
+    #[schema(minimum = 0, maximum = 3_600_000)]
     paused_ms: Option<i64>,
     /// The slowest speed the pair played at while on screen, above 0 and at most 16 (the
     /// label page's are 1, 0.5 and 0.25).
+    #[schema(exclusive_minimum = 0, maximum = 16)]
     slowest_speed: Option<f64>,
 }
 
@@ -297,7 +317,6 @@ struct LabelReceipt {
     label_id: i64,
     #[schema(value_type = i64)]
     task_id: TaskId,
-    #[schema(value_type = String, example = "left")]
     choice: Choice,
     /// Labels this caller has given in all.
     labels_by_you: i64,
@@ -315,7 +334,7 @@ const MAX_RESPONSE_MS: i64 = 3_600_000;
 #[utoipa::path(post, path = "/api/v1/tasks/{id}/label", tag = "trainer",
     params(
         ("id" = i64, Path, description = "Task id"),
-        ("Idempotency-Key" = Option<String>, Header, description = "1-128 characters; a retry with the same key is answered with the first label"),
+        ("Idempotency-Key" = Option<String>, Header, nullable = false, min_length = 1, max_length = 128, pattern = r"^[!-~]+$", description = "1-128 visible ASCII characters; a retry with the same key is answered with the first label"),
     ),
     request_body = LabelBody,
     responses(
@@ -568,6 +587,28 @@ fn player_ext(clip_meta: &Value) -> &'static str {
     }
 }
 
+/// A HEAD of a route whose GET hands something out (and holds it for the caller): 405,
+/// since axum would run the GET, and a link checker or an "exists?" probe must not take a
+/// pair from everyone else for the lease's length.
+pub(crate) fn refuse_head(method: &axum::http::Method) -> Option<Response> {
+    if method != axum::http::Method::HEAD {
+        return None;
+    }
+    let mut refused = (
+        StatusCode::METHOD_NOT_ALLOWED,
+        Json(serde_json::json!({"error": {
+            "code": "method_not_allowed",
+            "message": "HEAD would hand out a task as GET does: use GET",
+        }})),
+    )
+        .into_response();
+    refused.headers_mut().insert(
+        axum::http::header::ALLOW,
+        axum::http::HeaderValue::from_static("GET"),
+    );
+    Some(refused)
+}
+
 /// An experiment as the API shows it; the `admin` fields only to the admin.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ExperimentJson {
@@ -575,8 +616,7 @@ pub struct ExperimentJson {
     pub id: ExperimentId,
     pub name: String,
     pub env: String,
-    /// running, paused, finished or failed.
-    #[schema(example = "running")]
+    #[schema(value_type = crate::store::ExperimentStatus)]
     pub status: &'static str,
     pub labels: i64,
     /// Good / bad presses given on `/watch` (0 for an experiment of pairs only); an
@@ -588,6 +628,7 @@ pub struct ExperimentJson {
     pub env_steps: i64,
     pub created_at_ms: i64,
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    #[schema(nullable = false)]
     pub admin: Option<ExperimentAdminJson>,
 }
 
@@ -778,11 +819,9 @@ async fn create_trainer(
 struct MeJson {
     #[schema(value_type = i64)]
     id: TrainerId,
-    #[schema(value_type = String, example = "trainer")]
     role: Role,
     /// `active`, or `paused` (by the admin or the gold-accuracy rule): no tasks are handed
     /// out and labels are refused until resumed.
-    #[schema(value_type = String, example = "active")]
     status: TrainerStatus,
     labels: i64,
 }

@@ -46,7 +46,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 #[allow(dead_code)]
 struct CreateExperimentBody {
     /// 1-80 letters, digits, spaces, '-', '_' or '.'; unique.
-    #[schema(example = "cartpole-crowd")]
+    #[schema(example = "cartpole-crowd", min_length = 1, max_length = 80)]
     name: String,
     /// A built-in environment id (e.g. "cartpole"), or "external" for one run by the client.
     #[schema(example = "cartpole")]
@@ -94,7 +94,8 @@ struct SettingsChangeBody {
     /// Restarts the worker from its checkpoint; a finished experiment runs again.
     total_labels: Option<i64>,
     /// PPO's budget of environment steps; no fewer than it has taken. Restarts the worker
-    /// as `total_labels` does.
+    /// as `total_labels` does. Cannot be cleared (not null).
+    #[schema(nullable = false)]
     total_timesteps: Option<i64>,
     /// Markdown shown before the first task ("" for none).
     instructions: Option<String>,
@@ -110,7 +111,8 @@ struct SettingsChangeBody {
     /// Pause a trainer whose gold accuracy falls below this; `null`: never.
     #[schema(nullable)]
     pause_below_gold_accuracy: Option<f64>,
-    /// Gold answers before that rule applies.
+    /// Gold answers before that rule applies. Cannot be cleared (not null).
+    #[schema(nullable = false)]
     min_gold_labels: Option<i64>,
 }
 
@@ -195,8 +197,10 @@ fn query<T>(query: Result<Query<T>, QueryRejection>) -> Result<T, AppError> {
 #[into_params(parameter_in = Query)]
 struct LabelsQuery {
     /// Only labels with an id greater than this (the `next_cursor` of the previous page); 0 or left out: from the start.
+    #[param(minimum = 0)]
     after: Option<i64>,
     /// Labels per page, 1-1000 [default: 500].
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<i64>,
 }
 
@@ -212,8 +216,6 @@ pub struct LabelJson {
     pub task_id: TaskId,
     #[schema(value_type = i64)]
     pub trainer_id: TrainerId,
-    /// left, right, equal or cant_tell.
-    #[schema(value_type = String, example = "left")]
     pub choice: Choice,
     pub left_segment_id: i64,
     pub right_segment_id: i64,
@@ -229,7 +231,6 @@ pub struct LabelJson {
     pub right_client_ref: Option<String>,
     /// The pair's gold answer when the label was given (an attention check); null: an
     /// ordinary pair.
-    #[schema(value_type = Option<String>, example = "left")]
     pub gold_choice: Option<Choice>,
     /// Versions of the policies that acted in the two segments.
     pub left_policy_version: i64,
@@ -316,14 +317,15 @@ async fn list_labels(
         )));
     }
     state.experiment_or_404(id).await?;
-    let rows = state
+    // One more than the page, to know whether another follows: a full last page then
+    // ends the walk without an extra, empty one.
+    let mut rows = state
         .store
-        .labels_with_truth_after(id, after, limit)
+        .labels_with_truth_after(id, after, limit + 1)
         .await?;
-    let next_cursor = match rows.last() {
-        Some(last) if rows.len() as i64 == limit => Some(last.label.id),
-        _ => None,
-    };
+    let more = rows.len() as i64 > limit;
+    rows.truncate(limit as usize);
+    let next_cursor = rows.last().filter(|_| more).map(|last| last.label.id);
     Ok(Json(LabelPage {
         labels: rows.iter().map(LabelJson::from).collect(),
         next_cursor,
@@ -337,6 +339,7 @@ struct MetricQuery {
     /// The series, e.g. mean_true_return, reward_val_accuracy; left out, the answer (400) lists the experiment's series.
     name: Option<String>,
     /// The newest this many points, 1-10000 [default: 1000].
+    #[param(minimum = 1, maximum = 10000)]
     limit: Option<i64>,
 }
 
@@ -455,10 +458,13 @@ impl From<InviteRow> for InviteJson {
 #[allow(dead_code)]
 struct CreateInviteBody {
     /// null or left out: a multi-use link (e.g. a Prolific study URL); 1: single-use.
+    #[schema(minimum = 1, maximum = 1_000_000)]
     max_uses: Option<i64>,
     /// Lifetime in hours, at most 8784; left out: until revoked.
+    #[schema(exclusive_minimum = 0, maximum = 8784)]
     expires_in_hours: Option<f64>,
     /// At most 200 characters, shown to admins.
+    #[schema(max_length = 200)]
     note: Option<String>,
 }
 
@@ -570,8 +576,6 @@ struct TrainerJson {
     #[schema(value_type = i64)]
     id: TrainerId,
     display_name: String,
-    /// active or paused.
-    #[schema(value_type = String, example = "active")]
     status: TrainerStatus,
     status_reason: Option<String>,
     /// prolific, mturk, invite, api, or null for an anonymous visit.
@@ -664,7 +668,6 @@ struct TrainerStatsJson {
     display_name: String,
     platform: Option<String>,
     external_id: Option<String>,
-    #[schema(value_type = String, example = "active")]
     status: TrainerStatus,
     status_reason: Option<String>,
     labels: i64,
@@ -685,7 +688,6 @@ struct TrainerStatsJson {
     /// How they completed: `quota` (every quota met) or `study_closed` (the study filled up
     /// or finished while they were in it, after some work; shown the code all the same);
     /// null until they complete.
-    #[schema(value_type = Option<String>)]
     completed_by: Option<crate::store::CompletedBy>,
     /// Prolific STUDY_ID / MTurk hitId of their visit; null without one.
     study_id: Option<String>,
@@ -720,6 +722,7 @@ struct TrainersQuery {
     /// Trainers to skip, in the table's order [default: 0].
     offset: Option<usize>,
     /// Trainers per page, 1-5000 [default: 1000].
+    #[param(minimum = 1, maximum = 5000)]
     limit: Option<usize>,
 }
 
@@ -793,6 +796,7 @@ async fn experiment_trainers(
 #[into_params(parameter_in = Query)]
 struct ClipsQuery {
     /// 1-50, default 6.
+    #[param(minimum = 1, maximum = 50)]
     limit: Option<i64>,
 }
 
@@ -860,11 +864,15 @@ async fn experiment_clips(
 #[serde(deny_unknown_fields)]
 struct StatusBody {
     /// Why, shown to admins; at most 200 characters.
+    #[schema(max_length = 200)]
     reason: Option<String>,
 }
 
 /// The optional `{"reason": …}` body of pause and resume: no body at all is fine.
-fn optional_reason(body: Result<Bytes, BytesRejection>) -> Result<Option<String>, AppError> {
+fn optional_reason(
+    headers: &HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Option<String>, AppError> {
     let body = body.map_err(|e| {
         if e.status().as_u16() == 413 {
             AppError::PayloadTooLarge("request body too large".into())
@@ -874,6 +882,13 @@ fn optional_reason(body: Result<Bytes, BytesRejection>) -> Result<Option<String>
     })?;
     if body.iter().all(u8::is_ascii_whitespace) {
         return Ok(None);
+    }
+    if !super::json::is_json(headers) {
+        return Err(AppError::UnsupportedMediaType(
+            "a body here must be JSON ({\"reason\": \"…\"}) with Content-Type: \
+             application/json; or send none"
+                .into(),
+        ));
     }
     let parsed: StatusBody = serde_json::from_slice(&body).map_err(|e| {
         if e.is_data() {
@@ -898,7 +913,6 @@ fn optional_reason(body: Result<Bytes, BytesRejection>) -> Result<Option<String>
 struct TrainerStatusJson {
     #[schema(value_type = i64)]
     id: TrainerId,
-    #[schema(value_type = String, example = "paused")]
     status: TrainerStatus,
     reason: Option<String>,
 }
@@ -930,7 +944,7 @@ async fn set_status(
 /// Pauses a trainer: no more tasks, their leases are released and their labels refused.
 #[utoipa::path(post, path = "/api/v1/trainers/{id}/pause", tag = "admin",
     params(("id" = i64, Path, description = "Trainer id")),
-    request_body(content = StatusBody, description = "Optional"),
+    request_body(content = Option<StatusBody>, description = "Optional: no body, or JSON"),
     responses(
         (status = 200, description = "Paused", body = TrainerStatusJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -943,16 +957,17 @@ async fn pause_trainer(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
+    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrainerStatusJson>, AppError> {
-    let reason = optional_reason(body)?;
+    let reason = optional_reason(&headers, body)?;
     set_status(&state, &raw_id, TrainerStatus::Paused, reason).await
 }
 
 /// Lets a paused trainer label again.
 #[utoipa::path(post, path = "/api/v1/trainers/{id}/resume", tag = "admin",
     params(("id" = i64, Path, description = "Trainer id")),
-    request_body(content = StatusBody, description = "Optional"),
+    request_body(content = Option<StatusBody>, description = "Optional: no body, or JSON"),
     responses(
         (status = 200, description = "Active", body = TrainerStatusJson),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -964,20 +979,19 @@ async fn resume_trainer(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
+    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrainerStatusJson>, AppError> {
-    let reason = optional_reason(body)?;
+    let reason = optional_reason(&headers, body)?;
     set_status(&state, &raw_id, TrainerStatus::Active, reason).await
 }
 
 #[derive(Debug, Serialize, ToSchema)]
 struct StatusChangeJson {
     id: i64,
-    #[schema(value_type = String, example = "paused")]
     status: TrainerStatus,
     reason: Option<String>,
     /// `admin` (the dashboard or this API) or `quality_rule` (the gold-accuracy pause).
-    #[schema(value_type = String, example = "quality_rule")]
     changed_by: ChangedBy,
     /// The experiment the change was made in (the quality rule's, or the dashboard page's);
     /// null for this API's pause and resume. A pause holds in every experiment.
@@ -1000,7 +1014,6 @@ struct StatusChanges {
     params(("id" = i64, Path, description = "Trainer id")),
     responses(
         (status = 200, description = "The trainer's status changes, oldest first", body = StatusChanges),
-        (status = 400, description = "A malformed id", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
         (status = 404, description = "No such trainer", body = ErrorBody),
@@ -1064,7 +1077,6 @@ struct ConfigChanges {
     params(("id" = i64, Path, description = "Experiment id")),
     responses(
         (status = 200, description = "The experiment's configurations, oldest first", body = ConfigChanges),
-        (status = 400, description = "A malformed id", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),

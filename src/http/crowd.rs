@@ -479,15 +479,26 @@ async fn skip_task(
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct GoldBody {
-    /// "left", "right" or "equal"; null makes the task plain again.
-    #[schema(example = "left")]
+    /// The known answer; null makes the task plain again.
+    #[schema(value_type = Option<GoldAnswer>)]
     answer: Option<String>,
+}
+
+/// A gold pair's known answer: a clear one, so never `cant_tell`.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+#[allow(dead_code)]
+enum GoldAnswer {
+    Left,
+    Right,
+    Equal,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
 struct GoldMarked {
     task_id: i64,
     /// The known answer, or null for a plain task.
+    #[schema(value_type = Option<GoldAnswer>)]
     gold_answer: Option<String>,
 }
 

@@ -256,3 +256,43 @@ pub async fn close_after_refused_body(request: Request, next: Next) -> Response 
     }
     response
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_error_code_is_one_the_document_lists() {
+        let full = sqlx::Error::Protocol("x".into());
+        let errors = [
+            AppError::BadRequest(String::new()),
+            AppError::Unprocessable(String::new()),
+            AppError::Unauthorized(String::new()),
+            AppError::Forbidden(String::new()),
+            AppError::CrossOrigin(String::new()),
+            AppError::NotFound(String::new()),
+            AppError::Conflict(String::new()),
+            AppError::Closed(String::new()),
+            AppError::AlreadyLabelled(String::new()),
+            AppError::PayloadTooLarge(String::new()),
+            AppError::UnsupportedMediaType(String::new()),
+            AppError::TooManyRequests {
+                limit: String::new(),
+                retry_after_s: 1,
+            },
+            AppError::Store(full),
+            AppError::Internal(anyhow::anyhow!("x")),
+        ];
+        for error in &errors {
+            assert!(
+                super::super::openapi::ERROR_CODES.contains(&error.code()),
+                "{} is not in the document's list",
+                error.code()
+            );
+        }
+        // The two the database's state picks are listed too.
+        for code in ["database_busy", "storage_full"] {
+            assert!(super::super::openapi::ERROR_CODES.contains(&code));
+        }
+    }
+}

@@ -38,6 +38,7 @@ const MAX_SEGMENT_NUMBERS: usize = 200_000;
 #[serde(deny_unknown_fields)]
 pub struct SegmentMeta {
     /// The client's own name for the segment (1-128 visible characters), unique per experiment.
+    #[schema(min_length = 1, max_length = 128)]
     client_ref: Option<String>,
     /// Playback rate; for a GIF defaults to its own frame delay.
     fps: Option<f32>,
@@ -87,6 +88,7 @@ struct SegmentUpload {
     #[schema(value_type = String, format = Binary)]
     clip: Vec<u8>,
     /// JSON: `SegmentMeta`.
+    #[schema(nullable = false)]
     meta: Option<SegmentMeta>,
 }
 

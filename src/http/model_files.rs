@@ -93,11 +93,18 @@ fn attachment(experiment: &ExperimentRow, model: ModelRow, which: Which) -> Resp
         .into_response()
 }
 
+/// A safetensors file: bytes, not JSON (its layout: the `.json` route beside it).
+#[derive(ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)]
+struct Safetensors(Vec<u8>);
+
 /// The latest reward model (the r̂ ensemble) as safetensors.
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/reward-model", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
     responses(
-        (status = 200, description = "safetensors bytes", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 200, description = "safetensors bytes", content_type = "application/octet-stream", body = Safetensors,
+            headers(("Content-Disposition" = String, description = "attachment; filename=\"clicker-ID-reward-vN.safetensors\""))),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
         (status = 404, description = "No such experiment, or no reward model yet", body = ErrorBody),
@@ -115,7 +122,8 @@ async fn reward_model(
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/policy", tag = "admin",
     params(("id" = i64, Path, description = "Experiment id")),
     responses(
-        (status = 200, description = "safetensors bytes", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 200, description = "safetensors bytes", content_type = "application/octet-stream", body = Safetensors,
+            headers(("Content-Disposition" = String, description = "attachment; filename=\"clicker-ID-policy-vN.safetensors\""))),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "Not the admin", body = ErrorBody),
         (status = 404, description = "No such experiment, or no policy yet", body = ErrorBody),
@@ -196,23 +204,42 @@ impl From<&ActionSpace> for ActionSpaceJson {
     }
 }
 
+/// Which model a description is of (the document's names for `ModelDescription.model`).
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+#[allow(dead_code)]
+enum ModelName {
+    RewardModel,
+    Policy,
+}
+
+/// What a model's network reads (the document's names for `ModelDescription.inputs`).
+#[derive(Serialize, ToSchema)]
+#[allow(dead_code)]
+enum ModelInputs {
+    #[serde(rename = "observation")]
+    Observation,
+    #[serde(rename = "observation+action")]
+    ObservationAndAction,
+}
+
 /// What a client needs to run a downloaded model without reading Clicker's source.
 #[derive(Debug, Serialize, ToSchema)]
 struct ModelDescription {
     #[schema(value_type = i64)]
     experiment_id: ExperimentId,
-    /// "reward_model" or "policy".
+    #[schema(value_type = ModelName)]
     model: &'static str,
     version: i64,
     created_at_ms: i64,
     env: String,
     /// Length of one observation vector (null for external environments).
     observation_dim: Option<usize>,
-    #[schema(value_type = Option<Object>)]
     action_space: Option<ActionSpaceJson>,
     /// What the network reads: "observation", or "observation+action" (r̂(o, a)). A reward
     /// model that ignores actions still takes a row of observation ++ encoded action, with
     /// the action part zero.
+    #[schema(value_type = ModelInputs)]
     inputs: &'static str,
     /// Columns of one input row.
     input_dim: Option<usize>,

@@ -22,17 +22,42 @@ pub struct ErrorBody {
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
-    /// Machine-readable: bad_request, invalid_field, unauthorized, forbidden, not_found,
-    /// no_route, method_not_allowed, conflict, closed (nothing more of this kind will come:
-    /// stop asking), already_labelled, payload_too_large, unsupported_media_type,
-    /// rate_limited (with a Retry-After header), database_busy (503, Retry-After),
-    /// storage_full (507), internal.
+    /// Machine-readable: `closed` (nothing more of this kind will come: stop asking),
+    /// `already_labelled` (stored before: a retry can stop), `cross_origin` (a browser write
+    /// from another site, or a proxy set up without `public_url`), `rate_limited` (429,
+    /// Retry-After), `too_many_connections` (503, Retry-After), `database_busy` (503,
+    /// Retry-After), `storage_full` (507); the rest name their status. One of
+    /// [`ERROR_CODES`], which the document lists as the enum.
     #[schema(example = "not_found")]
     pub code: String,
     /// For people: names what was wrong.
     #[schema(example = "no experiment with id 7")]
     pub message: String,
 }
+
+/// Every `error.code` the server answers with: `AppError`'s, the router's (`no_route`,
+/// `method_not_allowed`) and the accept loop's (`request_timeout`, `too_many_connections`).
+pub const ERROR_CODES: &[&str] = &[
+    "bad_request",
+    "invalid_field",
+    "unauthorized",
+    "forbidden",
+    "cross_origin",
+    "not_found",
+    "no_route",
+    "method_not_allowed",
+    "conflict",
+    "closed",
+    "already_labelled",
+    "payload_too_large",
+    "unsupported_media_type",
+    "rate_limited",
+    "request_timeout",
+    "too_many_connections",
+    "database_busy",
+    "storage_full",
+    "internal",
+];
 
 /// The ways to call: three kinds of bearer token and the pages' session cookie. Each
 /// operation's `security` is set from its tag (see [`complete`]).
@@ -134,6 +159,13 @@ fn complete(doc: &mut Value) {
         "description": "Seconds to wait before asking again",
         "schema": {"type": "integer"},
     }});
+    if let Some(code) = doc.pointer_mut("/components/schemas/ErrorDetail/properties/code") {
+        code["enum"] = json!(ERROR_CODES);
+    }
+    let unauthorized_headers = json!({"WWW-Authenticate": {
+        "description": "Bearer realm=\"clicker\"",
+        "schema": {"type": "string"},
+    }});
     let Some(paths) = doc.get_mut("paths").and_then(Value::as_object_mut) else {
         return;
     };
@@ -149,11 +181,24 @@ fn complete(doc: &mut Value) {
             let (security, takes_token) = match tag.as_str() {
                 "admin" => (json!([{"admin": []}]), true),
                 "client" => (json!([{"admin": []}, {"client": []}]), true),
-                "trainer" => (json!([{"trainer": []}, {"session": []}]), true),
-                "public" => (json!([{}, {"admin": []}, {"client": []}]), false),
+                // The admin may label too (to try a study out).
+                "trainer" => (
+                    json!([{"trainer": []}, {"session": []}, {"admin": []}]),
+                    true,
+                ),
+                // Any caller: a token shows more where the route says so, and an unknown
+                // one is a 401 (see the route's answers).
+                "public" => (
+                    json!([{}, {"admin": []}, {"client": []}, {"trainer": []}, {"session": []}]),
+                    false,
+                ),
                 _ => (json!([]), false),
             };
             op["security"] = security;
+            // An upload's `meta` part is JSON, not text.
+            if let Some(form) = op.pointer_mut("/requestBody/content/multipart~1form-data") {
+                form["encoding"] = json!({"meta": {"contentType": "application/json"}});
+            }
             let writes = method != "get";
             let has_body = op.get("requestBody").is_some();
             let Some(responses) = op.get_mut("responses").and_then(Value::as_object_mut) else {
@@ -174,7 +219,11 @@ fn complete(doc: &mut Value) {
                 Some(&retry_after),
             );
             if takes_token {
-                add("401", "No token or session, or an unknown one", None);
+                add(
+                    "401",
+                    "No token or session, or an unknown one",
+                    Some(&unauthorized_headers),
+                );
                 add("403", "This caller may not use this route", None);
             }
             if has_body {
@@ -204,7 +253,7 @@ fn complete(doc: &mut Value) {
 
 /// This document: every REST v1 route, its parameters, bodies, answers and security.
 #[utoipa::path(get, path = "/api/v1/openapi.json", tag = "operations",
-    responses((status = 200, description = "The OpenAPI document", content_type = "application/json")))]
+    responses((status = 200, description = "The OpenAPI document (3.1)", content_type = "application/json", body = Object)))]
 async fn openapi_json() -> Json<&'static Value> {
     Json(document())
 }

@@ -80,8 +80,10 @@ pub fn check_takes_presses(row: &ExperimentRow, config: &ExperimentConfig) -> Re
 #[into_params(parameter_in = Query)]
 struct NextClipQuery {
     /// The experiment to watch; left out: the one the caller joined last.
+    #[param(value_type = Option<i64>, minimum = 1)]
     experiment: Option<String>,
     /// Comma-separated clip ids not to be handed (e.g. the one the page is playing); at most 20.
+    #[param(value_type = Option<Vec<i64>>, style = Form, explode = false, max_items = 20)]
     exclude: Option<String>,
 }
 
@@ -236,7 +238,12 @@ const CLIENT_CLIPS_AWAITED: &str = "No new clip yet: this study's clips come fro
     params(NextClipQuery),
     responses(
         (status = 200, description = "A clip to watch, with the words the caller may press", body = WatchClipJson),
-        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code. With x-clicker-waiting: why none is ready (the experiment is paused by its researcher, or an external experiment's clips come as its client uploads them)"),
+        (status = 204, description = "No clip ready yet; ask again after Retry-After seconds. With the header x-clicker-done (a path): the caller has watched the experiment's watch_quota_seconds, and no more clips come; that page has their completion code. With x-clicker-waiting: why none is ready (the experiment is paused by its researcher, or an external experiment's clips come as its client uploads them)",
+            headers(
+                ("Retry-After" = u32, description = "Seconds before asking again (1, 3 or 5); absent with x-clicker-done"),
+                ("x-clicker-waiting" = String, description = "Why no clip is ready, for people"),
+                ("x-clicker-done" = String, description = "The watch quota is met: the path of the page with the completion code"),
+            )),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
@@ -245,9 +252,13 @@ const CLIENT_CLIPS_AWAITED: &str = "No new clip yet: this study's clips come fro
     ))]
 async fn next_clip(
     State(state): State<AppState>,
+    method: axum::http::Method,
     caller: Caller,
     query: Result<Query<NextClipQuery>, QueryRejection>,
 ) -> Result<Response, AppError> {
+    if let Some(refused) = super::api::refuse_head(&method) {
+        return Ok(refused);
+    }
     let Query(query) = query.map_err(|e| AppError::BadRequest(e.body_text()))?;
     let asked = match query.experiment.as_deref() {
         Some(raw) => Some(ExperimentId(super::api::parse_query_id(raw, "experiment")?)),
@@ -358,9 +369,15 @@ async fn next_clip(
 struct PressBody {
     /// The client's id for this press, 1-64 letters, digits, '-' or '_': a retried batch
     /// never stores it twice.
-    #[schema(example = "3f2b9c1e-7d4a-4b8e-9f00-1a2b3c4d5e6f")]
+    #[schema(
+        example = "3f2b9c1e-7d4a-4b8e-9f00-1a2b3c4d5e6f",
+        min_length = 1,
+        max_length = 64,
+        pattern = r"^[A-Za-z0-9_-]+$"
+    )]
     id: String,
     /// Global frame index within the clip on screen at the key event, 0 to frames − 1.
+    #[schema(minimum = 0)]
     frame: i64,
     /// A word of the experiment's vocabulary; its value is the server's.
     #[schema(example = "good")]
@@ -368,6 +385,7 @@ struct PressBody {
     /// The browser's wall clock at the key event, Unix ms.
     at_ms: Option<i64>,
     /// Frames per second shown at the press (clip fps × the trainer's speed), 0.1-240.
+    #[schema(minimum = 0.1, maximum = 240)]
     display_fps: f64,
     /// The clip that played to its end right before this pass of the clip, on screen with
     /// no gap (this clip's own id when it replayed); a watch clip of the same experiment.
@@ -379,11 +397,14 @@ struct PressBody {
 #[serde(deny_unknown_fields)]
 struct PressBatchBody {
     /// At most 500 presses, each id once; may be empty to report only `frames_watched`.
+    #[schema(max_items = 500)]
     presses: Vec<PressBody>,
     /// Highest frame reached + 1, 0 to frames.
+    #[schema(minimum = 0)]
     frames_watched: Option<i64>,
     /// How long the page lately took to download a clip, 0–60,000 ms: on a slow link the
     /// worker makes the next clip that much earlier, so it is there when this one ends.
+    #[schema(minimum = 0, maximum = 60_000)]
     load_ms: Option<i64>,
 }
 
@@ -629,8 +650,10 @@ async fn submit_presses(
 #[into_params(parameter_in = Query)]
 struct PressesQuery {
     /// Only presses with an id greater than this (the `next_cursor` of the previous page); 0 or left out: from the start.
+    #[param(minimum = 0)]
     after: Option<i64>,
     /// Presses per page, 1-1000 [default: 500].
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<i64>,
     /// true: each press also carries `credit`, the frames it credits under the experiment's
     /// credit window, with their weights (as the worker credits them, before it re-weighs
@@ -748,11 +771,11 @@ async fn list_presses(
         )));
     }
     let row = state.experiment_or_404(id).await?;
-    let rows = state.store.presses_after(id, after, limit).await?;
-    let next_cursor = match rows.last() {
-        Some(last) if rows.len() as i64 == limit => Some(last.id),
-        _ => None,
-    };
+    // One more than the page, to know whether another follows (as for labels).
+    let mut rows = state.store.presses_after(id, after, limit + 1).await?;
+    let more = rows.len() as i64 > limit;
+    rows.truncate(limit as usize);
+    let next_cursor = rows.last().filter(|_| more).map(|last| last.id);
     let mut presses: Vec<PressJson> = rows.iter().map(PressJson::from).collect();
     let credit_window = if q.credit == Some(true) {
         let window = crate::worker::credit_window(&row.env_id, &experiment_config(&row));

@@ -5,7 +5,7 @@ use crate::domain::ExperimentId;
 use serde::Serialize;
 
 /// Where an experiment's worker stands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ExperimentStatus {
     Running,

@@ -4,7 +4,7 @@ use super::{cache, now_ms, Store, StoreError};
 use crate::domain::{ExperimentId, TrainerId};
 use serde::Serialize;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Role {
     Trainer,
@@ -21,7 +21,7 @@ impl Role {
 }
 
 /// Whether a trainer is handed tasks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum TrainerStatus {
     Active,
@@ -47,7 +47,7 @@ impl TrainerStatus {
 }
 
 /// Who changed a trainer's status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ChangedBy {
     /// The admin, on the dashboard or through the API.
@@ -728,7 +728,7 @@ impl Store {
 }
 
 /// How a trainer came to complete an experiment.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum CompletedBy {
     /// Every quota the experiment sets was met.
