@@ -536,7 +536,7 @@ impl FileConfig {
 }
 
 /// How candidate pairs are chosen for labelling.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum QueryMode {
     /// Keep the pairs the reward ensemble disagrees on most (Christiano et al.).
@@ -546,7 +546,7 @@ pub enum QueryMode {
 }
 
 /// How an experiment whose environment lives in the client turns uploads into pairs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Pairing {
     /// Each uploaded segment is paired with a uniformly random earlier one.
@@ -562,7 +562,7 @@ pub const MAX_TOTAL_LABELS: usize = 1_000_000_000;
 pub const MAX_TOTAL_TIMESTEPS: u64 = 1_000_000_000;
 
 /// Settings of one experiment, stored as JSON with it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExperimentConfig {
     /// Seeds environments, networks and query sampling.
@@ -825,7 +825,7 @@ impl ExperimentConfig {
 }
 
 /// The feedback kinds an experiment asks for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum FeedbackMode {
     /// A/B preferences between two clips (`/label`).
@@ -853,7 +853,7 @@ impl FeedbackMode {
 }
 
 /// One button of the watch page: a word, the key that presses it, and its value.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FeedbackWord {
     /// Stored with each press, e.g. `"good"`: 1-24 lowercase letters, digits or `_`.
@@ -898,7 +898,7 @@ impl FeedbackWord {
 }
 
 /// How Ĥ (the model of the trainer's reinforcement) is combined with the policy.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case", tag = "rule", deny_unknown_fields)]
 pub enum Combination {
     /// TAMER: act on Ĥ alone, greedily (temperature 0) or by a softmax over Ĥ.
@@ -986,7 +986,7 @@ impl Combination {
 }
 
 /// How a press's credit is spread over the frames of its window.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
 pub enum CreditShape {
     /// Equal weight on every frame (Deep TAMER).
@@ -998,7 +998,7 @@ pub enum CreditShape {
 }
 
 /// How β, the weight of Ĥ, decays with environment steps.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case", tag = "decay", deny_unknown_fields)]
 pub enum BetaSchedule {
     Constant {
@@ -1033,7 +1033,7 @@ impl BetaSchedule {
 }
 
 /// What a stretch of watched frames with no press means.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SilenceModel {
     /// Nothing: only presses train Ĥ.
@@ -1074,7 +1074,7 @@ fn words_or_preset<'de, D: serde::Deserializer<'de>>(
 }
 
 /// Settings of evaluative feedback and of the Ĥ model it trains.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvaluativeConfig {
     /// The buttons and keys of the watch page, with their values; in JSON either the words

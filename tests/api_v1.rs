@@ -231,6 +231,28 @@ async fn a_generated_client_reads_the_answers_and_sends_the_bodies_the_document_
         );
     }
 
+    // The experiment's settings are typed, down to the rule that combines presses.
+    let config = schema("ExperimentConfig");
+    for key in [
+        "seed",
+        "total_labels",
+        "feedback",
+        "evaluative",
+        "gold_rate",
+    ] {
+        assert!(config["properties"][key].is_object(), "{key}: {config}");
+    }
+    assert_eq!(config["additionalProperties"], json!(false), "{config}");
+    let rules = schema("Combination").to_string();
+    for rule in ["tamer", "policy_shaping", "control_sharing"] {
+        assert!(rules.contains(rule), "{rule}: {rules}");
+    }
+    let body = schema("CreateExperimentBody").to_string();
+    assert!(
+        body.contains("#/components/schemas/ExperimentConfig"),
+        "{body}"
+    );
+
     // Fields the document calls nullable take null.
     let created = app
         .post_json(

@@ -658,7 +658,7 @@ pub struct ExperimentAdminJson {
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(required = false)]
     pub worker: Option<WorkerStatus>,
-    #[schema(value_type = Object, required = false)]
+    #[schema(value_type = crate::config::ExperimentConfig, required = false)]
     pub config: Value,
 }
 

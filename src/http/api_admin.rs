@@ -51,8 +51,8 @@ struct CreateExperimentBody {
     /// A built-in environment id (e.g. "cartpole"), or "external" for one run by the client.
     #[schema(example = "cartpole")]
     env: String,
-    /// `ExperimentConfig`: every field optional (seed, total_labels, redundancy, gold_rate, …).
-    #[schema(value_type = Option<Object>)]
+    /// Every field optional (left out: its default); null: all defaults.
+    #[schema(value_type = Option<crate::config::ExperimentConfig>)]
     config: Option<Value>,
 }
 
@@ -1056,7 +1056,7 @@ async fn trainer_status_changes(
 struct ConfigChangeJson {
     id: i64,
     /// The whole configuration from then on, as `GET /api/v1/experiments/{id}` gives it.
-    #[schema(value_type = Object)]
+    #[schema(value_type = crate::config::ExperimentConfig)]
     config: Value,
     /// The Clicker version that set it.
     software_version: String,

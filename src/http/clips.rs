@@ -42,6 +42,12 @@ pub(super) fn gif_url(state: &AppState, key: &str, uploaded: bool) -> Option<Str
     (!uploaded || state.clips.exists(key, "gif")).then(|| format!("/clips/{key}.gif"))
 }
 
+/// A clip file's bytes (for the OpenAPI document).
+#[derive(utoipa::ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)]
+struct ClipBytes(Vec<u8>);
+
 fn valid_key(key: &str) -> bool {
     key.len() == 32
         && key
@@ -49,7 +55,23 @@ fn valid_key(key: &str) -> bool {
             .all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase())
 }
 
-async fn clip_file(
+/// A clip file, as the `url` / `gif_url` fields of tasks, segments and watch clips link
+/// it: immutable (its name is a hash of its content), cached for a year, with an ETag and
+/// byte ranges (a `<video>` seeks with them).
+#[utoipa::path(get, path = "/clips/{file}", tag = "public",
+    params(("file" = String, Path, description = "32 lower-case hex characters and .png, .gif, .mp4 or .webm", pattern = r"^[0-9a-f]{32}\.(png|gif|mp4|webm)$")),
+    responses(
+        (status = 200, description = "The clip", content(
+            (ClipBytes = "image/png"), (ClipBytes = "image/gif"), (ClipBytes = "video/mp4"), (ClipBytes = "video/webm")),
+            headers(("ETag" = String), ("Cache-Control" = String))),
+        (status = 206, description = "The byte range asked for with Range", content(
+            (ClipBytes = "video/mp4"), (ClipBytes = "video/webm"), (ClipBytes = "image/png"), (ClipBytes = "image/gif"))),
+        (status = 304, description = "Unchanged (If-None-Match named its ETag)"),
+        (status = 404, description = "No such clip", body = super::openapi::ErrorBody),
+        (status = 416, description = "A range past the file's end"),
+        (status = 429, description = "Too many clips being drawn again at once (a pruned cache)", body = super::openapi::ErrorBody),
+    ))]
+pub(super) async fn clip_file(
     State(state): State<AppState>,
     Path(file): Path<String>,
     request: Request,

@@ -108,6 +108,8 @@ impl Modify for SecuritySchemes {
                        Errors are {\"error\": {\"code\", \"message\"}} with the right status."
     ),
     modifiers(&SecuritySchemes),
+    // Served apart from the API's router (no body limit, its own caching), documented here.
+    paths(super::clips::clip_file),
     components(schemas(ErrorBody, ErrorDetail)),
     tags(
         (name = "trainer", description = "Labelling: a trainer's token or session; a client token gets 403"),

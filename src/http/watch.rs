@@ -707,7 +707,6 @@ struct CreditWindowJson {
     from_s: f32,
     to_s: f32,
     /// `{"kind": "uniform"}`, or `{"kind": "gamma", "shape", "scale"}` (seconds of reaction delay).
-    #[schema(value_type = Object)]
     shape: crate::config::CreditShape,
 }
 

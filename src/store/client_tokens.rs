@@ -36,6 +36,8 @@ impl Store {
         note: &str,
     ) -> Result<ClientTokenRow, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let sql = format!(
             "INSERT INTO client_tokens (experiment_id, token_hash, note, created_at)
              VALUES (?, ?, ?, ?) RETURNING {COLUMNS}"
@@ -45,8 +47,9 @@ impl Store {
             .bind(token_hash)
             .bind(note)
             .bind(now_ms())
-            .fetch_one(self.pool())
+            .fetch_one(&mut *tx)
             .await?;
+        tx.commit().await?;
         Ok(from_row(row))
     }
 
@@ -80,6 +83,8 @@ impl Store {
     /// None if there is no such token.
     pub async fn revoke_client_token(&self, id: i64) -> Result<Option<ClientTokenRow>, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let sql = format!(
             "UPDATE client_tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?
              RETURNING {COLUMNS}"
@@ -87,8 +92,9 @@ impl Store {
         let row: Option<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(now_ms())
             .bind(id)
-            .fetch_optional(self.pool())
+            .fetch_optional(&mut *tx)
             .await?;
+        tx.commit().await?;
         Ok(row.map(from_row))
     }
 }

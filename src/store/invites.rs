@@ -71,7 +71,9 @@ fn from_row(r: InviteTuple) -> InviteRow {
 impl Store {
     pub async fn create_invite(&self, new: &NewInvite) -> Result<i64, StoreError> {
         let _write = self.write_gate().await;
-        sqlx::query_scalar(
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
+        let answer = sqlx::query_scalar(
             "INSERT INTO invites (experiment_id, code_hash, code_prefix, note, max_uses,
              expires_at, created_at) VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
@@ -82,8 +84,10 @@ impl Store {
         .bind(new.max_uses)
         .bind(new.expires_at)
         .bind(now_ms())
-        .fetch_one(self.pool())
-        .await
+        .fetch_one(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(answer)
     }
 
     /// The invite behind a code, usable or not.

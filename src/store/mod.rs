@@ -171,6 +171,11 @@ impl Store {
         })
     }
 
+    /// The connection pool. A write whose answer comes from `RETURNING` runs in a
+    /// transaction of its own and commits it: run bare, sqlx hands back the first row
+    /// before the statement's implicit commit, and a commit that fails (a full disk, an
+    /// I/O error) is dropped with the rest of the stream, so the caller was told of a row
+    /// that was rolled back (a 201 with a token that does not exist).
     pub(crate) fn pool(&self) -> &SqlitePool {
         &self.pool
     }
@@ -271,6 +276,178 @@ pub fn now_ms() -> i64 {
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_millis() as i64)
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod commit_tests {
+    use super::*;
+    use crate::domain::Choice;
+
+    /// Makes every commit that wrote a row of `table` fail, as a full disk or an I/O error
+    /// fails it: a deferred foreign key to an empty table, which SQLite checks at COMMIT,
+    /// after the statement (and its `RETURNING` row) is done.
+    async fn fail_commits_of(store: &Store, table: &str, event: &str) {
+        let guard = format!("{table}_{}_guard", event.to_ascii_lowercase());
+        for sql in [
+            "CREATE TABLE IF NOT EXISTS commit_guard_parent (id INTEGER PRIMARY KEY)".to_string(),
+            format!(
+                "CREATE TABLE {guard} (parent INTEGER REFERENCES commit_guard_parent(id) \
+                 DEFERRABLE INITIALLY DEFERRED)"
+            ),
+            format!(
+                "CREATE TRIGGER {guard}_t AFTER {event} ON {table} BEGIN \
+                 INSERT INTO {guard} VALUES (1); END"
+            ),
+        ] {
+            sqlx::query(sqlx::AssertSqlSafe(sql))
+                .execute(store.pool())
+                .await
+                .expect("guard");
+        }
+    }
+
+    #[test]
+    fn no_returning_write_runs_bare_on_the_pool() {
+        let sources = [
+            ("backup.rs", include_str!("backup.rs")),
+            ("cache.rs", include_str!("cache.rs")),
+            ("client_tokens.rs", include_str!("client_tokens.rs")),
+            ("dashboard.rs", include_str!("dashboard.rs")),
+            ("experiments.rs", include_str!("experiments.rs")),
+            ("invites.rs", include_str!("invites.rs")),
+            ("labels.rs", include_str!("labels.rs")),
+            ("models.rs", include_str!("models.rs")),
+            ("quality.rs", include_str!("quality.rs")),
+            ("segments.rs", include_str!("segments.rs")),
+            ("stats.rs", include_str!("stats.rs")),
+            ("tasks.rs", include_str!("tasks.rs")),
+            ("trainers.rs", include_str!("trainers.rs")),
+            ("watch.rs", include_str!("watch.rs")),
+            ("writer.rs", include_str!("writer.rs")),
+        ];
+        for (file, text) in sources {
+            let lines: Vec<&str> = text.lines().collect();
+            for (i, line) in lines.iter().enumerate() {
+                if !line.contains("RETURNING") {
+                    continue;
+                }
+                let statement = lines[i..(i + 12).min(lines.len())].join("\n");
+                let until_await = statement.split(".await").next().unwrap_or_default();
+                assert!(
+                    !until_await.contains("(self.pool())"),
+                    "{file}:{}: a RETURNING write bare on the pool loses a failed commit",
+                    i + 1
+                );
+            }
+        }
+    }
+
+    async fn count(store: &Store, sql: &str) -> i64 {
+        sqlx::query_scalar(sqlx::AssertSqlSafe(sql.to_string()))
+            .fetch_one(store.pool())
+            .await
+            .expect("count")
+    }
+
+    #[tokio::test]
+    async fn a_write_whose_commit_fails_is_an_error_not_a_row_that_is_not_there() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("store");
+        let experiment = store
+            .create_experiment(&NewExperiment {
+                name: "commits".into(),
+                env_id: "cartpole".into(),
+                config_json: "{}".into(),
+            })
+            .await
+            .expect("experiment");
+        let mut segments = Vec::new();
+        for i in 0..2 {
+            segments.push(
+                store
+                    .insert_segment(
+                        experiment,
+                        &NewSegment {
+                            policy_version: 1,
+                            env_seed: 7,
+                            start_step: i * 20,
+                            length: 20,
+                            data_json: "{}".into(),
+                            true_return: 20.0 * i as f64,
+                            clip_key: format!("{i:032}"),
+                            clip_meta_json: "{}".into(),
+                        },
+                    )
+                    .await
+                    .expect("segment"),
+            );
+        }
+        let task = store
+            .insert_pair_task(experiment, segments[0], segments[1], 0.0, 1)
+            .await
+            .expect("task");
+        let token = store
+            .create_client_token(experiment, "client-hash", "")
+            .await
+            .expect("token");
+
+        fail_commits_of(&store, "trainers", "INSERT").await;
+        assert!(store
+            .create_trainer("t", Role::Trainer, "t-hash")
+            .await
+            .is_err());
+        assert!(store.create_visitor("v-hash").await.is_err());
+        let new = NewTrainer {
+            display_name: "p".into(),
+            platform: Some("prolific".into()),
+            external_id: Some("pid".into()),
+        };
+        assert!(store.create_trainer_with(&new, "p-hash").await.is_err());
+        assert_eq!(count(&store, "SELECT COUNT(*) FROM trainers").await, 0);
+
+        fail_commits_of(&store, "client_tokens", "INSERT").await;
+        assert!(store
+            .create_client_token(experiment, "other-hash", "")
+            .await
+            .is_err());
+        fail_commits_of(&store, "client_tokens", "UPDATE").await;
+        assert!(store.revoke_client_token(token.id).await.is_err());
+        assert_eq!(
+            count(&store, "SELECT COUNT(*) FROM client_tokens WHERE revoked_at IS NULL").await,
+            1,
+            "the revoke was rolled back, and must not have been reported done"
+        );
+
+        fail_commits_of(&store, "invites", "INSERT").await;
+        let invite = NewInvite {
+            experiment,
+            code_hash: "code-hash".into(),
+            code_prefix: "abc".into(),
+            note: String::new(),
+            max_uses: None,
+            expires_at: None,
+        };
+        assert!(store.create_invite(&invite).await.is_err());
+
+        fail_commits_of(&store, "tasks", "UPDATE").await;
+        assert!(store.withdraw_task(task).await.is_err());
+        fail_commits_of(&store, "tasks", "INSERT").await;
+        assert!(store
+            .insert_gold_task(experiment, segments[1], segments[0], Choice::Left)
+            .await
+            .is_err());
+
+        fail_commits_of(&store, "watch_clips", "INSERT").await;
+        let clip = NewWatchClip {
+            policy_version: 1,
+            h_version: 0,
+            fps: 10.0,
+            frames: 40,
+            steps_per_frame: 1,
+            segment_ids: segments.clone(),
+        };
+        assert!(store.insert_watch_clip(experiment, &clip).await.is_err());
+    }
 }
 
 #[cfg(all(test, unix))]

@@ -252,8 +252,10 @@ impl Store {
     /// None if there is no such task.
     pub async fn withdraw_task(&self, task: TaskId) -> Result<Option<i64>, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         // A gold task withdrawn stays withdrawn when it is made plain again.
-        sqlx::query_scalar(
+        let answer = sqlx::query_scalar(
             "UPDATE tasks SET redundancy = labels_count,
                     plain_redundancy = CASE WHEN plain_redundancy IS NULL THEN NULL
                                             ELSE labels_count END,
@@ -262,8 +264,10 @@ impl Store {
         )
         .bind(task.0)
         .bind(now_ms())
-        .fetch_optional(self.pool())
-        .await
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(answer)
     }
 
     /// Queues a gold pair made by the worker from two segments with widely different returns.
@@ -275,6 +279,8 @@ impl Store {
         answer: Choice,
     ) -> Result<TaskId, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO tasks (experiment_id, kind, left_segment_id, right_segment_id, priority,
              redundancy, gold_choice, created_at) VALUES (?, 'pair', ?, ?, 0, ?, ?, ?) RETURNING id",
@@ -285,8 +291,9 @@ impl Store {
         .bind(GOLD_REDUNDANCY)
         .bind(answer.as_str())
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(TaskId(id))
     }
 

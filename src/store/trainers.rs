@@ -218,6 +218,8 @@ impl Store {
         token_hash: &str,
     ) -> Result<TrainerId, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let _changes = cache::Changes {
             caches: &self.caches,
             table: cache::Table::Callers,
@@ -230,8 +232,9 @@ impl Store {
         .bind(role.as_str())
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(TrainerId(id))
     }
 
@@ -330,6 +333,8 @@ impl Store {
     /// by [`Store::forget_idle_visitors`] if they do no work within a day.
     pub async fn create_visitor(&self, token_hash: &str) -> Result<TrainerId, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let _changes = cache::Changes {
             caches: &self.caches,
             table: cache::Table::Callers,
@@ -340,8 +345,9 @@ impl Store {
         )
         .bind(token_hash)
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(TrainerId(id))
     }
 
@@ -408,6 +414,8 @@ impl Store {
         token_hash: &str,
     ) -> Result<TrainerId, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let _changes = cache::Changes {
             caches: &self.caches,
             table: cache::Table::Callers,
@@ -421,8 +429,9 @@ impl Store {
         .bind(&new.platform)
         .bind(&new.external_id)
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(TrainerId(id))
     }
 

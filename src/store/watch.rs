@@ -272,6 +272,8 @@ impl Store {
         clip: &NewWatchClip,
     ) -> Result<WatchClipId, StoreError> {
         let _write = self.write_gate().await;
+        // Its own transaction: see `Store::pool`.
+        let mut tx = self.pool().begin().await?;
         let segment_ids =
             serde_json::to_string(&clip.segment_ids.iter().map(|s| s.0).collect::<Vec<i64>>())
                 .map_err(|e| StoreError::Encode(Box::new(e)))?;
@@ -287,8 +289,9 @@ impl Store {
         .bind(clip.steps_per_frame)
         .bind(segment_ids)
         .bind(now_ms())
-        .fetch_one(self.pool())
+        .fetch_one(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(WatchClipId(id))
     }
 
