@@ -264,6 +264,9 @@ async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_b
     let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
     loop {
         every.tick().await;
+        if let Some(gone) = store.database_file_gone() {
+            tracing::error!("{gone}");
+        }
         match http::clips::prune(&store, &clips, clip_budget_bytes).await {
             Ok(p) if p.removed > 0 => {
                 tracing::info!(

@@ -60,6 +60,9 @@ pub struct Health {
     ))]
 async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, AppError> {
     state.store.ping().await?;
+    if let Some(gone) = state.store.database_file_gone() {
+        return Err(AppError::Internal(anyhow::anyhow!(gone)));
+    }
     Ok(Json(Health { status: "ok" }))
 }
 

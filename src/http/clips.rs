@@ -196,7 +196,10 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
         } else {
             render::render_filmstrip(env.as_ref(), &data.render_states, meta.width, meta.height)?.0
         };
-        clips.write_redrawable(&key, ext, &bytes)?;
+        // Drawn, so served even if it cannot be cached (a full disk).
+        if let Err(e) = clips.write_redrawable(&key, ext, &bytes) {
+            render::log_uncached_clip(&e);
+        }
         Ok(bytes)
     })
     .await

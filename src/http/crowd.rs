@@ -365,8 +365,7 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
         // "never" (trainers sent to /done would be completed by a passing failure).
         ExperimentStatus::Failed => {
             return Ok(PairOutlook::Paused(format!(
-                "experiment {id} has stopped on an error; pairs come again if its researcher \
-                 resumes it"
+                "experiment {id} has stopped on an error, which its researcher may fix"
             )))
         }
         ExperimentStatus::Running | ExperimentStatus::Paused => {}

@@ -44,6 +44,14 @@ pub enum AppError {
     /// A rate limit is spent; `limit` says which one, for people.
     #[error("too many requests: the limit is {limit}; retry in {retry_after_s} s")]
     TooManyRequests { limit: String, retry_after_s: u64 },
+    /// 503 with `Retry-After`: a shared resource is taken for now (e.g. every upload slot);
+    /// code `busy`.
+    #[error("{0}")]
+    Busy(String),
+    /// 507: a file (an upload) could not be written for want of room; the database's own
+    /// SQLITE_FULL comes as `Store`.
+    #[error("the server's storage is full, so nothing was saved; try again later")]
+    StorageFull,
     #[error("database error")]
     Store(#[from] StoreError),
     #[error("internal error")]
@@ -64,6 +72,8 @@ impl AppError {
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             AppError::Store(e) if is_storage_full(e) => StatusCode::INSUFFICIENT_STORAGE,
+            AppError::StorageFull => StatusCode::INSUFFICIENT_STORAGE,
+            AppError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Store(e) if crate::store::is_busy(e) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
             AppError::Store(_) | AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -84,6 +94,8 @@ impl AppError {
             AppError::PayloadTooLarge(_) => "payload_too_large",
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
             AppError::Store(e) if is_storage_full(e) => "storage_full",
+            AppError::StorageFull => "storage_full",
+            AppError::Busy(_) => "busy",
             AppError::Store(e) if crate::store::is_busy(e) => "database_busy",
             AppError::TooManyRequests { .. } => "rate_limited",
             AppError::Store(_) | AppError::Internal(_) => "internal",
@@ -162,6 +174,11 @@ impl IntoResponse for AppError {
                 response
                     .headers_mut()
                     .insert(header::RETRY_AFTER, HeaderValue::from_static("2"));
+            }
+            AppError::Busy(_) => {
+                response
+                    .headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
             }
             // RFC 9110 §11.6.1: a 401 names the scheme to authenticate with.
             AppError::Unauthorized(_) => {
@@ -281,6 +298,8 @@ mod tests {
                 retry_after_s: 1,
             },
             AppError::Store(full),
+            AppError::StorageFull,
+            AppError::Busy(String::new()),
             AppError::Internal(anyhow::anyhow!("x")),
         ];
         for error in &errors {

@@ -255,6 +255,7 @@ async fn check_upload(
     experiment: ExperimentId,
     multipart: Multipart,
 ) -> Result<Checked, AppError> {
+    let _turn = upload_turn().await?;
     let (bytes, meta) = read_upload(multipart).await?;
     let hint = ClipHint {
         frames: meta.frames,
@@ -349,6 +350,31 @@ async fn store_clip_files_off_runtime(
     .map_err(|e| AppError::Internal(anyhow::anyhow!("storing the clip files stopped: {e}")))?
 }
 
+/// Upload bodies read and checked at once: each is held whole (up to `max_upload_bytes`)
+/// while it is decoded, so without a bound a client sending many in parallel (150 at 8 MB
+/// took 1.3 GB) could have the server killed for memory.
+const UPLOADS_AT_ONCE: usize = 4;
+
+/// How long an upload waits for its turn before a 503.
+const UPLOAD_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// A turn among [`UPLOADS_AT_ONCE`] to read and check an upload's body, taken once its
+/// caller is known (so clients without a token cannot hold the turns), or a 503 with
+/// `Retry-After` after [`UPLOAD_WAIT`].
+async fn upload_turn() -> Result<tokio::sync::SemaphorePermit<'static>, AppError> {
+    static TURNS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(UPLOADS_AT_ONCE);
+    tokio::time::timeout(UPLOAD_WAIT, TURNS.acquire())
+        .await
+        .map_err(|_| {
+            AppError::Busy(format!(
+                "{UPLOADS_AT_ONCE} uploads are being read at once and this one waited {} s \
+                 for its turn; send it again shortly",
+                UPLOAD_WAIT.as_secs()
+            ))
+        })?
+        .map_err(|e| AppError::Internal(e.into()))
+}
+
 /// Writes the upload's files (the player's, and the original GIF for download) and gives
 /// the segment row that refers to them.
 fn store_clip_files(
@@ -358,7 +384,15 @@ fn store_clip_files(
     let key = &upload.key;
     let clip = &upload.clip;
     let cannot = |e: render::ClipStoreError| {
-        AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e}"))
+        if e.is_storage_full() {
+            tracing::error!(
+                error = format!("{e:#}"),
+                "an upload could not be stored: storage full"
+            );
+            AppError::StorageFull
+        } else {
+            AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e:#}"))
+        }
     };
     state
         .clips

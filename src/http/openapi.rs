@@ -54,6 +54,7 @@ pub const ERROR_CODES: &[&str] = &[
     "rate_limited",
     "request_timeout",
     "too_many_connections",
+    "busy",
     "database_busy",
     "storage_full",
     "internal",

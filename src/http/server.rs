@@ -434,10 +434,10 @@ fn within_open_files(wanted: usize) -> usize {
                 limit.rlim_cur = raised.rlim_cur;
             }
         }
-        let room = limit
-            .rlim_cur
-            .saturating_sub(FILES_BESIDE_CONNECTIONS)
-            .max(1);
+        // Under a low limit half of it is kept for files (the process holds ~25 at rest):
+        // a fixed 128 left a limit of 64 one connection, which one idle client held.
+        let reserve = FILES_BESIDE_CONNECTIONS.min(limit.rlim_cur / 2);
+        let room = limit.rlim_cur.saturating_sub(reserve).max(1);
         if (wanted as u64) > room {
             tracing::warn!(
                 max_connections = wanted,

@@ -10,7 +10,10 @@ pub use clip::{
     filmstrip_layout, gif_meta, render_filmstrip, render_gif, ClipMeta, MAX_FILMSTRIP_SIDE,
 };
 pub use raster::{rasterize, RgbFrame};
-pub use store::{clip_key, ClipStore, ClipStoreError, StoredClip, CLIP_KEY_LEN, RENDERER_VERSION};
+pub use store::{
+    clip_key, log_uncached_clip, ClipStore, ClipStoreError, StoredClip, CLIP_KEY_LEN,
+    RENDERER_VERSION,
+};
 pub use upload::{accept_clip, AcceptedClip, ClipHint, ClipRejected, UploadFormat};
 
 /// Frame size that reads well on a phone and is scaled up by the browser elsewhere.

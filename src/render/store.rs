@@ -49,6 +49,43 @@ pub enum ClipStoreError {
     },
 }
 
+impl ClipStoreError {
+    /// The disk (or the user's quota) has no room.
+    pub fn is_storage_full(&self) -> bool {
+        match self {
+            ClipStoreError::Io { source, .. } => matches!(
+                source.raw_os_error(),
+                Some(code) if code == libc::ENOSPC || code == libc::EDQUOT
+            ),
+            _ => false,
+        }
+    }
+}
+
+/// Logs a clip that could not be cached, at most once a minute: it is drawn again when
+/// asked for, so the work goes on, but a disk that keeps refusing should be seen.
+pub fn log_uncached_clip(e: &ClipStoreError) {
+    static LAST_LOGGED_S: AtomicU64 = AtomicU64::new(0);
+    static SINCE: AtomicU64 = AtomicU64::new(0);
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let last = LAST_LOGGED_S.load(Ordering::Relaxed);
+    if now.saturating_sub(last) >= 60
+        && LAST_LOGGED_S
+            .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
+            .is_ok()
+    {
+        tracing::warn!(
+            error = format!("{e:#}"),
+            uncached_since_last_report = SINCE.swap(0, Ordering::Relaxed),
+            "a clip could not be cached; it is drawn again from the database when asked for"
+        );
+    } else {
+        SINCE.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 /// A clip file as the cache's pruning sees it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StoredClip {
@@ -260,6 +297,18 @@ fn stored(path: &Path) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_full_disk_or_quota_is_told_apart_from_other_failures() {
+        let io = |code: i32| ClipStoreError::Io {
+            dir: PathBuf::from("clips"),
+            source: io::Error::from_raw_os_error(code),
+        };
+        assert!(io(libc::ENOSPC).is_storage_full());
+        assert!(io(libc::EDQUOT).is_storage_full());
+        assert!(!io(libc::EACCES).is_storage_full());
+        assert!(!ClipStoreError::InvalidKey.is_storage_full());
+    }
 
     fn states(v: f32) -> Vec<Vec<f32>> {
         vec![vec![0.0, 0.1], vec![v, 0.2]]

@@ -89,6 +89,24 @@ pub struct Store {
     /// starves the worker's writes behind a stream of label commits.
     gate: std::sync::Arc<tokio::sync::Mutex<()>>,
     caches: std::sync::Arc<cache::Caches>,
+    /// The database file and which file it was when opened (device and inode on Unix).
+    file: std::sync::Arc<(std::path::PathBuf, Option<FileIdentity>)>,
+}
+
+/// Which file a path named: a database removed or replaced while served keeps taking
+/// writes into the unlinked file, all lost at exit, so `/healthz` compares.
+type FileIdentity = (u64, u64);
+
+fn file_identity(path: &Path) -> Option<FileIdentity> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
+    }
+    #[cfg(not(unix))]
+    {
+        std::fs::metadata(path).ok().map(|_| (0, 0))
+    }
 }
 
 /// The database file inside a data directory.
@@ -138,6 +156,7 @@ impl Store {
     async fn open_as(data_dir: &Path, migrate: bool) -> Result<Store, StoreError> {
         if migrate {
             create_private_dir(data_dir)?;
+            refuse_emptied_database(data_dir)?;
             keep_database_private(&data_dir.join(DB_FILE))?;
         }
         let options = SqliteConnectOptions::new()
@@ -163,11 +182,14 @@ impl Store {
         }
         let gate = std::sync::Arc::new(tokio::sync::Mutex::new(()));
         let writer = writer::Writer::start(&data_dir.join(DB_FILE), gate.clone())?;
+        let path = data_dir.join(DB_FILE);
+        let identity = file_identity(&path);
         Ok(Store {
             pool,
             writer,
             gate,
             caches: std::sync::Arc::new(cache::Caches::new()),
+            file: std::sync::Arc::new((path, identity)),
         })
     }
 
@@ -194,12 +216,33 @@ impl Store {
         self.gate.lock().await
     }
 
-    /// Checks the database answers (for `/healthz`).
+    /// Checks the database answers (for `/healthz`): a read of a table's pages, not only
+    /// of SQLite itself.
     pub async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1")
-            .execute(&self.pool)
+        sqlx::query("SELECT id FROM experiments ORDER BY id LIMIT 1")
+            .fetch_optional(&self.pool)
             .await
             .map(|_| ())
+    }
+
+    /// Why the database file this store writes is no longer the one its path names (it
+    /// was removed or replaced while served: what is written now is lost at exit), or
+    /// `None` while it is.
+    pub fn database_file_gone(&self) -> Option<String> {
+        let (path, opened) = self.file.as_ref();
+        let now = file_identity(path);
+        (opened.is_some() && now != *opened).then(|| {
+            let what = if now.is_none() {
+                "was removed"
+            } else {
+                "was replaced by another file"
+            };
+            format!(
+                "the database {} {what} while the server ran: what it writes now is lost when \
+                 it stops; stop it, restore the data directory, and start it again",
+                path.display()
+            )
+        })
     }
 
     /// Lets queued writes commit, then closes the writer and the pool.
@@ -232,6 +275,32 @@ pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
 /// in a data directory that already existed (systemd's `StateDirectory=` makes it 0755),
 /// nothing else stood in the way. An existing database readable by others is made private,
 /// saying so.
+/// An empty `clicker.db` beside an earlier study's clips is a database lost (a truncated
+/// copy or restore, a `>` typo), not a new study: opened, it would be one, and the
+/// researcher told nothing.
+fn refuse_emptied_database(data_dir: &Path) -> Result<(), StoreError> {
+    let db = data_dir.join(DB_FILE);
+    let empty = std::fs::metadata(&db).is_ok_and(|m| m.len() == 0);
+    let wal_empty =
+        std::fs::metadata(data_dir.join(format!("{DB_FILE}-wal"))).map_or(true, |m| m.len() == 0);
+    let clips = std::fs::read_dir(data_dir.join("clips"))
+        .map(|entries| entries.filter_map(Result::ok).take(1).count())
+        .unwrap_or(0);
+    if empty && wal_empty && clips > 0 {
+        return Err(StoreError::Configuration(
+            format!(
+                "{} is empty, but {} holds an earlier study's clips: the database was lost \
+                 (a truncated copy or restore?). Restore it from a backup (`clicker backup` \
+                 makes them), or move the data directory aside to start a new study",
+                db.display(),
+                data_dir.join("clips").display()
+            )
+            .into(),
+        ));
+    }
+    Ok(())
+}
+
 fn keep_database_private(db: &Path) -> std::io::Result<()> {
     #[cfg(unix)]
     {
@@ -413,7 +482,11 @@ mod commit_tests {
         fail_commits_of(&store, "client_tokens", "UPDATE").await;
         assert!(store.revoke_client_token(token.id).await.is_err());
         assert_eq!(
-            count(&store, "SELECT COUNT(*) FROM client_tokens WHERE revoked_at IS NULL").await,
+            count(
+                &store,
+                "SELECT COUNT(*) FROM client_tokens WHERE revoked_at IS NULL"
+            )
+            .await,
             1,
             "the revoke was rolled back, and must not have been reported done"
         );
@@ -461,6 +534,42 @@ mod tests {
             .permissions()
             .mode()
             & 0o777
+    }
+
+    #[tokio::test]
+    async fn an_emptied_database_beside_an_earlier_studys_clips_is_refused_not_made_new() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        drop(Store::open(dir.path()).await.expect("opens"));
+        std::fs::create_dir_all(dir.path().join("clips/ab")).expect("clips");
+        std::fs::write(dir.path().join(DB_FILE), b"").expect("truncated");
+        let _ = std::fs::remove_file(dir.path().join(format!("{DB_FILE}-wal")));
+        let Err(refused) = Store::open(dir.path()).await else {
+            panic!("an emptied database was opened as a new study");
+        };
+        assert!(refused.to_string().contains("is empty"), "{refused}");
+        // A new directory's first start (the empty file made before SQLite) is no such case.
+        let fresh = tempfile::tempdir().expect("temp dir");
+        Store::open(fresh.path()).await.expect("a new study opens");
+    }
+
+    #[tokio::test]
+    async fn a_database_removed_or_replaced_while_served_is_noticed() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("opens");
+        store.ping().await.expect("answers");
+        assert_eq!(store.database_file_gone(), None);
+        let db = dir.path().join(DB_FILE);
+        let aside = dir.path().join("aside.db");
+        std::fs::rename(&db, &aside).expect("moved");
+        let gone = store.database_file_gone().expect("noticed");
+        assert!(gone.contains("was removed"), "{gone}");
+        // A copy put back is another file: writes would still go to the moved one.
+        std::fs::copy(&aside, &db).expect("copied back");
+        let gone = store.database_file_gone().expect("noticed");
+        assert!(gone.contains("replaced"), "{gone}");
+        std::fs::remove_file(&db).expect("removed");
+        std::fs::rename(&aside, &db).expect("the same file back");
+        assert_eq!(store.database_file_gone(), None);
     }
 
     #[tokio::test]

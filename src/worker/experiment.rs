@@ -908,7 +908,11 @@ impl ExperimentWorker {
         let key = render::clip_key(&self.env_id, &segment.render_states, width, height);
         let (png, meta) =
             render::render_filmstrip(env.as_ref(), &segment.render_states, width, height)?;
-        self.ctx.clips.write_redrawable(&key, "png", &png)?;
+        // A cache: a full disk must not stop the experiment while the database has room
+        // (the clip is drawn again from the segment row when asked for).
+        if let Err(e) = self.ctx.clips.write_redrawable(&key, "png", &png) {
+            render::log_uncached_clip(&e);
+        }
         let new = NewSegment {
             policy_version: segment.policy_version,
             env_seed: segment.env_seed as i64,
