@@ -111,9 +111,10 @@ impl Default for Config {
             // A participant's page keeps 2-6 open (polls, two clips, a prefetch). The
             // server raises its open-files limit to fit, or serves fewer, saying so.
             max_connections: 4096,
-            // A browser opens at most 6 per host; this leaves room for ~40 participants
-            // behind one NAT (a lab, a campus) while one address cannot take every slot.
-            max_connections_per_ip: 256,
+            // A browser opens at most 6 per host; this leaves room for ~85 participants
+            // behind one NAT (a lab, a campus, a carrier's) while one address cannot take
+            // more than an eighth of the slots.
+            max_connections_per_ip: 512,
             public_url: None,
             trusted_proxies: Vec::new(),
             default_experiment: ExperimentConfig::default(),
@@ -1073,6 +1074,16 @@ fn words_or_preset<'de, D: serde::Deserializer<'de>>(
     }
 }
 
+/// The vocabulary as a client may write it (for the OpenAPI document): the words, or the
+/// name of a preset (`good_bad`, `graded`); it is always answered as the words.
+#[derive(Serialize, utoipa::ToSchema)]
+#[allow(dead_code)]
+#[serde(untagged)]
+enum VocabularyJson {
+    Words(Vec<FeedbackWord>),
+    Preset(String),
+}
+
 /// Settings of evaluative feedback and of the Ĥ model it trains.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -1080,6 +1091,7 @@ pub struct EvaluativeConfig {
     /// The buttons and keys of the watch page, with their values; in JSON either the words
     /// or a preset's name ([`VOCABULARY_PRESETS`]).
     #[serde(deserialize_with = "words_or_preset")]
+    #[schema(value_type = VocabularyJson)]
     pub vocabulary: Vec<FeedbackWord>,
     /// A press credits the steps shown between `credit_from_s` and `credit_to_s` before it
     /// (Deep TAMER: 4.0 s to 0.2 s), uniformly.

@@ -68,8 +68,9 @@ where
 static CHOSEN: std::sync::OnceLock<LogFormat> = std::sync::OnceLock::new();
 
 /// A line for the person who started the server, on stdout: as written in text, and in the
-/// JSON format an object with `message` and `fields`, so a collector reading stdout as JSON
-/// lines parses it too.
+/// JSON format one object with `timestamp`, `level`, `message` and the fields given at its
+/// top level (as the log lines on stderr), so a collector reading stdout as JSON lines
+/// parses it too.
 pub fn announce(message: &str, fields: serde_json::Value) {
     println!(
         "{}",
@@ -86,6 +87,14 @@ fn announcement(format: LogFormat, message: &str, fields: serde_json::Value) -> 
                 _ => serde_json::Map::new(),
             };
             line.insert("message".into(), message.into());
+            line.insert("level".into(), "INFO".into());
+            // The clock the stderr lines are stamped with, formatted the same way.
+            use tracing_subscriber::fmt::time::FormatTime;
+            let mut stamp = String::new();
+            let _ = tracing_subscriber::fmt::time::SystemTime.format_time(
+                &mut tracing_subscriber::fmt::format::Writer::new(&mut stamp),
+            );
+            line.insert("timestamp".into(), stamp.into());
             serde_json::Value::Object(line).to_string()
         }
     }
@@ -189,5 +198,12 @@ pub(crate) mod tests {
                 .expect("one JSON object");
         assert_eq!(line["message"], "serving on x");
         assert_eq!(line["url"], "http://127.0.0.1:3000");
+        assert_eq!(line["level"], "INFO");
+        assert!(
+            line["timestamp"]
+                .as_str()
+                .is_some_and(|t| t.starts_with("20")),
+            "{line}"
+        );
     }
 }

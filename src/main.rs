@@ -173,7 +173,8 @@ struct ServeArgs {
     #[arg(long, env = "CLICKER_PUBLIC_URL", value_parser = clicker::config::parse_public_url)]
     public_url: Option<clicker::config::PublicUrl>,
     /// Reverse proxies whose X-Forwarded-For names the client (rate limits and logs then see
-    /// each client's address), e.g. 127.0.0.1,::1 [default: none].
+    /// each client's address; their connections are not capped per address), e.g.
+    /// 127.0.0.1,::1 [default: none].
     #[arg(long, env = "CLICKER_TRUSTED_PROXIES")]
     trusted_proxies: Option<String>,
 }

@@ -16,6 +16,23 @@ async fn healthz_answers_ok() {
 }
 
 #[tokio::test]
+async fn healthz_fails_once_the_database_file_is_removed_while_served() {
+    let app = TestApp::spawn().await;
+    let db = app.app.state.config.data_dir.join("clicker.db");
+    std::fs::rename(&db, db.with_extension("moved")).expect("moved away");
+    let response = app.get("/healthz", None).await;
+    assert_eq!(response.status(), StatusCode::SERVICE_UNAVAILABLE);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "database_gone", "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("was removed")),
+        "{body}"
+    );
+}
+
+#[tokio::test]
 async fn a_fresh_database_has_the_default_cartpole_experiment() {
     let app = TestApp::spawn().await;
     let body: Value = app.get_json("/api/v1/experiments", None).await;

@@ -315,7 +315,8 @@ async fn a_generated_client_reads_the_answers_and_sends_the_bodies_the_document_
         .await;
     assert!(page["next_cursor"].is_i64(), "{page}");
 
-    // Pause's optional body: none is fine, JSON is read, anything else is a 415.
+    // Pause's optional body: none, JSON null, or JSON under any content type (`curl -d`
+    // sends a form's), and the document says so.
     let me: Value = app.get_json("/api/v1/me", Some(&prober)).await;
     let pause = format!("{}/api/v1/trainers/{}/pause", app.url, me["id"]);
     let bodyless = app
@@ -326,18 +327,40 @@ async fn a_generated_client_reads_the_answers_and_sends_the_bodies_the_document_
         .await
         .expect("sent");
     assert_eq!(bodyless.status(), StatusCode::OK);
-    let text = app
-        .http
-        .post(&pause)
-        .bearer_auth(ADMIN_TOKEN)
-        .header("content-type", "text/plain")
-        .body("{\"reason\": \"spam\"}")
-        .send()
-        .await
-        .expect("sent");
-    assert_eq!(text.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
-    let pause_body = &doc["paths"]["/api/v1/trainers/{id}/pause"]["post"]["requestBody"];
-    assert_ne!(pause_body["required"], json!(true), "{pause_body}");
+    for (content_type, body) in [
+        (
+            "application/x-www-form-urlencoded",
+            "{\"reason\": \"spam\"}",
+        ),
+        ("application/json", "null"),
+    ] {
+        let sent = app
+            .http
+            .post(&pause)
+            .bearer_auth(ADMIN_TOKEN)
+            .header("content-type", content_type)
+            .body(body)
+            .send()
+            .await
+            .expect("sent");
+        assert_eq!(sent.status(), StatusCode::OK, "{content_type} {body}");
+    }
+    let changes: Value = app
+        .get_json(
+            &format!("/api/v1/trainers/{}/status-changes", me["id"]),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    assert!(changes.to_string().contains("spam"), "{changes}");
+    let pause_op = &doc["paths"]["/api/v1/trainers/{id}/pause"]["post"];
+    assert_ne!(
+        pause_op["requestBody"]["required"],
+        json!(true),
+        "{pause_op}"
+    );
+    assert!(pause_op["responses"]["415"].is_null(), "{pause_op}");
+    let create_op = &doc["paths"]["/api/v1/experiments"]["post"];
+    assert!(create_op["responses"]["415"].is_object(), "{create_op}");
 }
 
 #[tokio::test]

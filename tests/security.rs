@@ -872,6 +872,46 @@ async fn one_address_cannot_hold_every_connection_and_is_told_why_it_waits() {
 }
 
 #[tokio::test]
+async fn refused_connections_of_one_address_do_not_keep_another_waiting() {
+    let app = TestApp::spawn_with(|c| {
+        c.max_connections = 6;
+        c.max_connections_per_ip = 2;
+        c.read_timeout_secs = 15;
+    })
+    .await;
+    // 127.0.0.1 holds its two and opens six more, answered 503 and left open: each keeps
+    // a slot only for the refusal's grace, not until the 15 s read timeout.
+    let mut held = Vec::new();
+    for _ in 0..8 {
+        held.push(
+            tokio::net::TcpStream::connect(app.app.addr)
+                .await
+                .expect("connects"),
+        );
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let other = reqwest::Client::builder()
+        .local_address(std::net::IpAddr::from([127, 0, 0, 2]))
+        .build()
+        .expect("client");
+    let started = Instant::now();
+    let status = other
+        .get(format!("{}/healthz", app.url))
+        .timeout(std::time::Duration::from_secs(30))
+        .send()
+        .await
+        .expect("served")
+        .status();
+    assert_eq!(status, StatusCode::OK);
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(7),
+        "another address waited {:?} behind one address's refused connections",
+        started.elapsed()
+    );
+    drop(held);
+}
+
+#[tokio::test]
 async fn a_client_that_stops_reading_its_answers_is_cut_off_and_frees_its_connection() {
     use tokio::io::AsyncWriteExt;
     let app = TestApp::spawn_with(|c| {

@@ -57,11 +57,12 @@ pub struct Health {
     responses(
         (status = 200, description = "The database answers", body = Health),
         (status = 500, description = "The database does not answer", body = ErrorBody),
+        (status = 503, description = "The database file was removed or replaced while served (code database_gone): what is written now is lost at exit", body = ErrorBody),
     ))]
 async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, AppError> {
     state.store.ping().await?;
     if let Some(gone) = state.store.database_file_gone() {
-        return Err(AppError::Internal(anyhow::anyhow!(gone)));
+        return Err(AppError::DatabaseGone(gone));
     }
     Ok(Json(Health { status: "ok" }))
 }

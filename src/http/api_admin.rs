@@ -869,10 +869,7 @@ struct StatusBody {
 }
 
 /// The optional `{"reason": …}` body of pause and resume: no body at all is fine.
-fn optional_reason(
-    headers: &HeaderMap,
-    body: Result<Bytes, BytesRejection>,
-) -> Result<Option<String>, AppError> {
+fn optional_reason(body: Result<Bytes, BytesRejection>) -> Result<Option<String>, AppError> {
     let body = body.map_err(|e| {
         if e.status().as_u16() == 413 {
             AppError::PayloadTooLarge("request body too large".into())
@@ -883,12 +880,9 @@ fn optional_reason(
     if body.iter().all(u8::is_ascii_whitespace) {
         return Ok(None);
     }
-    if !super::json::is_json(headers) {
-        return Err(AppError::UnsupportedMediaType(
-            "a body here must be JSON ({\"reason\": \"…\"}) with Content-Type: \
-             application/json; or send none"
-                .into(),
-        ));
+    // Read as JSON whatever its content type says (`curl -d` sends a form's).
+    if body.trim_ascii() == b"null" {
+        return Ok(None);
     }
     let parsed: StatusBody = serde_json::from_slice(&body).map_err(|e| {
         if e.is_data() {
@@ -957,10 +951,9 @@ async fn pause_trainer(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrainerStatusJson>, AppError> {
-    let reason = optional_reason(&headers, body)?;
+    let reason = optional_reason(body)?;
     set_status(&state, &raw_id, TrainerStatus::Paused, reason).await
 }
 
@@ -979,10 +972,9 @@ async fn resume_trainer(
     State(state): State<AppState>,
     _admin: Admin,
     Path(raw_id): Path<String>,
-    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrainerStatusJson>, AppError> {
-    let reason = optional_reason(&headers, body)?;
+    let reason = optional_reason(body)?;
     set_status(&state, &raw_id, TrainerStatus::Active, reason).await
 }
 

@@ -48,6 +48,10 @@ pub enum AppError {
     /// code `busy`.
     #[error("{0}")]
     Busy(String),
+    /// 503 from `/healthz`: the database file was removed or replaced while served; code
+    /// `database_gone`, the message says what to do.
+    #[error("{0}")]
+    DatabaseGone(String),
     /// 507: a file (an upload) could not be written for want of room; the database's own
     /// SQLITE_FULL comes as `Store`.
     #[error("the server's storage is full, so nothing was saved; try again later")]
@@ -73,7 +77,7 @@ impl AppError {
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             AppError::Store(e) if is_storage_full(e) => StatusCode::INSUFFICIENT_STORAGE,
             AppError::StorageFull => StatusCode::INSUFFICIENT_STORAGE,
-            AppError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
+            AppError::Busy(_) | AppError::DatabaseGone(_) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Store(e) if crate::store::is_busy(e) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
             AppError::Store(_) | AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -96,6 +100,7 @@ impl AppError {
             AppError::Store(e) if is_storage_full(e) => "storage_full",
             AppError::StorageFull => "storage_full",
             AppError::Busy(_) => "busy",
+            AppError::DatabaseGone(_) => "database_gone",
             AppError::Store(e) if crate::store::is_busy(e) => "database_busy",
             AppError::TooManyRequests { .. } => "rate_limited",
             AppError::Store(_) | AppError::Internal(_) => "internal",
@@ -129,6 +134,11 @@ pub(crate) fn is_storage_full(e: &StoreError) -> bool {
 
 /// Logs a full disk as one clear error a minute, not one per failed request.
 pub(crate) fn log_storage_full(e: &StoreError) {
+    log_full(e);
+}
+
+/// [`log_storage_full`] for any error (a clip file that could not be written).
+pub(crate) fn log_full(e: &dyn std::fmt::Display) {
     use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
     static LAST_LOGGED_MS: AtomicI64 = AtomicI64::new(i64::MIN);
     static SINCE: AtomicU64 = AtomicU64::new(0);
@@ -144,8 +154,8 @@ pub(crate) fn log_storage_full(e: &StoreError) {
         tracing::error!(
             error = %e,
             failed_writes_since_last_report = suppressed,
-            "storage full: the database cannot grow, writes are refused with 507 until space \
-             is freed (the data already stored is intact)"
+            "storage full: the database or the clip directory cannot grow, writes are \
+             refused with 507 until space is freed (the data already stored is intact)"
         );
     } else {
         SINCE.fetch_add(1, Ordering::Relaxed);
@@ -280,7 +290,7 @@ mod tests {
 
     #[test]
     fn every_error_code_is_one_the_document_lists() {
-        let full = sqlx::Error::Protocol("x".into());
+        let database = sqlx::Error::Protocol("x".into());
         let errors = [
             AppError::BadRequest(String::new()),
             AppError::Unprocessable(String::new()),
@@ -297,9 +307,10 @@ mod tests {
                 limit: String::new(),
                 retry_after_s: 1,
             },
-            AppError::Store(full),
+            AppError::Store(database),
             AppError::StorageFull,
             AppError::Busy(String::new()),
+            AppError::DatabaseGone(String::new()),
             AppError::Internal(anyhow::anyhow!("x")),
         ];
         for error in &errors {
@@ -308,10 +319,6 @@ mod tests {
                 "{} is not in the document's list",
                 error.code()
             );
-        }
-        // The two the database's state picks are listed too.
-        for code in ["database_busy", "storage_full"] {
-            assert!(super::super::openapi::ERROR_CODES.contains(&code));
         }
     }
 }

@@ -255,7 +255,6 @@ async fn check_upload(
     experiment: ExperimentId,
     multipart: Multipart,
 ) -> Result<Checked, AppError> {
-    let _turn = upload_turn().await?;
     let (bytes, meta) = read_upload(multipart).await?;
     let hint = ClipHint {
         frames: meta.frames,
@@ -350,25 +349,40 @@ async fn store_clip_files_off_runtime(
     .map_err(|e| AppError::Internal(anyhow::anyhow!("storing the clip files stopped: {e}")))?
 }
 
-/// Upload bodies read and checked at once: each is held whole (up to `max_upload_bytes`)
-/// while it is decoded, so without a bound a client sending many in parallel (150 at 8 MB
-/// took 1.3 GB) could have the server killed for memory.
-const UPLOADS_AT_ONCE: usize = 4;
+/// MiB of upload bodies the server holds at once, all clients together: each is held
+/// whole while it is decoded and stored, so without a bound a client sending many in
+/// parallel (150 at 8 MB took 1.2 GB) could have the server killed for memory.
+const UPLOAD_BUDGET_MIB: u32 = 64;
 
-/// How long an upload waits for its turn before a 503.
+/// How long an upload waits for room before a 503.
 const UPLOAD_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
 
-/// A turn among [`UPLOADS_AT_ONCE`] to read and check an upload's body, taken once its
-/// caller is known (so clients without a token cannot hold the turns), or a 503 with
-/// `Retry-After` after [`UPLOAD_WAIT`].
-async fn upload_turn() -> Result<tokio::sync::SemaphorePermit<'static>, AppError> {
-    static TURNS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(UPLOADS_AT_ONCE);
-    tokio::time::timeout(UPLOAD_WAIT, TURNS.acquire())
+/// Room for one upload in [`UPLOAD_BUDGET_MIB`], by the size it declares (the most an
+/// upload may be, when it declares none), held until it is stored; taken once its caller
+/// is known, so clients without a token cannot take it. A 503 with `Retry-After` after
+/// [`UPLOAD_WAIT`]. Small clips (tens of KB) take 1 MiB each: 64 go at once.
+async fn upload_room(
+    headers: &axum::http::HeaderMap,
+    max_upload_bytes: usize,
+) -> Result<tokio::sync::SemaphorePermit<'static>, AppError> {
+    static BUDGET: tokio::sync::Semaphore =
+        tokio::sync::Semaphore::const_new(UPLOAD_BUDGET_MIB as usize);
+    let most = max_upload_bytes as u64;
+    let declared = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    let mib = declared
+        .unwrap_or(most)
+        .min(most)
+        .div_ceil(1 << 20)
+        .clamp(1, u64::from(UPLOAD_BUDGET_MIB)) as u32;
+    tokio::time::timeout(UPLOAD_WAIT, BUDGET.acquire_many(mib))
         .await
         .map_err(|_| {
             AppError::Busy(format!(
-                "{UPLOADS_AT_ONCE} uploads are being read at once and this one waited {} s \
-                 for its turn; send it again shortly",
+                "the server holds {UPLOAD_BUDGET_MIB} MiB of uploads at once and this one \
+                 waited {} s for room; send it again shortly",
                 UPLOAD_WAIT.as_secs()
             ))
         })?
@@ -385,10 +399,7 @@ fn store_clip_files(
     let clip = &upload.clip;
     let cannot = |e: render::ClipStoreError| {
         if e.is_storage_full() {
-            tracing::error!(
-                error = format!("{e:#}"),
-                "an upload could not be stored: storage full"
-            );
+            super::error::log_full(&format!("{e:#}"));
             AppError::StorageFull
         } else {
             AppError::Internal(anyhow::anyhow!("cannot store clip {key}: {e:#}"))
@@ -475,11 +486,13 @@ async fn upload_segment(
     State(state): State<AppState>,
     client: ExperimentClient,
     Path(raw_id): Path<String>,
+    headers: axum::http::HeaderMap,
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<Response, AppError> {
     let id = parse_experiment(&raw_id)?;
     client.may_act_on(id)?;
     let multipart = multipart_or_415(multipart)?;
+    let _room = upload_room(&headers, state.config.max_upload_bytes).await?;
     let row = external_experiment(&state, id).await?;
     let config = super::crowd::experiment_config(&row);
     refuse_pairs_unwanted(&state, id, &config).await?;
@@ -601,11 +614,13 @@ async fn upload_watch_clip(
     State(state): State<AppState>,
     client: ExperimentClient,
     Path(raw_id): Path<String>,
+    headers: axum::http::HeaderMap,
     multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> Result<Response, AppError> {
     let id = parse_experiment(&raw_id)?;
     client.may_act_on(id)?;
     let multipart = multipart_or_415(multipart)?;
+    let _room = upload_room(&headers, state.config.max_upload_bytes).await?;
     let row = external_experiment(&state, id).await?;
     let config = super::crowd::experiment_config(&row);
     if !config.feedback.wants_presses() {

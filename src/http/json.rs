@@ -53,7 +53,7 @@ where
 }
 
 /// `Content-Type: application/json`, or a `+json` type, as `axum::Json` accepts.
-pub(crate) fn is_json(headers: &axum::http::HeaderMap) -> bool {
+fn is_json(headers: &axum::http::HeaderMap) -> bool {
     let Some(value) = headers
         .get(axum::http::header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())

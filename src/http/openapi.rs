@@ -26,8 +26,8 @@ pub struct ErrorDetail {
     /// `already_labelled` (stored before: a retry can stop), `cross_origin` (a browser write
     /// from another site, or a proxy set up without `public_url`), `rate_limited` (429,
     /// Retry-After), `too_many_connections` (503, Retry-After), `database_busy` (503,
-    /// Retry-After), `storage_full` (507); the rest name their status. One of
-    /// [`ERROR_CODES`], which the document lists as the enum.
+    /// Retry-After), `storage_full` (507); the rest name their status. The enum lists every
+    /// code this version sends.
     #[schema(example = "not_found")]
     pub code: String,
     /// For people: names what was wrong.
@@ -55,6 +55,7 @@ pub const ERROR_CODES: &[&str] = &[
     "request_timeout",
     "too_many_connections",
     "busy",
+    "database_gone",
     "database_busy",
     "storage_full",
     "internal",
@@ -148,8 +149,27 @@ pub fn document() -> &'static Value {
         let mut doc = serde_json::to_value(api_router().into_openapi())
             .unwrap_or_else(|e| json!({"error": format!("the document did not build: {e}")}));
         complete(&mut doc);
+        plain_descriptions(&mut doc);
         doc
     })
+}
+
+/// Descriptions come from doc comments: their intra-doc links ("[`Foo`]") read as code.
+fn plain_descriptions(value: &mut Value) {
+    match value {
+        Value::Object(map) => {
+            for (key, v) in map.iter_mut() {
+                match v {
+                    Value::String(text) if key == "description" => {
+                        *text = text.replace("[`", "`").replace("`]", "`");
+                    }
+                    other => plain_descriptions(other),
+                }
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(plain_descriptions),
+        _ => {}
+    }
 }
 
 /// What every operation shares, added where its annotation does not say it: who may call
@@ -204,6 +224,8 @@ fn complete(doc: &mut Value) {
             }
             let writes = method != "get";
             let has_body = op.get("requestBody").is_some();
+            // An optional body (pause / resume) is read as JSON whatever its type says.
+            let typed_body = op["requestBody"]["required"] == json!(true);
             let Some(responses) = op.get_mut("responses").and_then(Value::as_object_mut) else {
                 continue;
             };
@@ -232,11 +254,13 @@ fn complete(doc: &mut Value) {
             if has_body {
                 add("400", "A malformed body", None);
                 add("413", "The body is over this route's limit", None);
-                add(
-                    "415",
-                    "The body is not of the content type this route takes",
-                    None,
-                );
+                if typed_body {
+                    add(
+                        "415",
+                        "The body is not of the content type this route takes",
+                        None,
+                    );
+                }
             }
             if writes {
                 add(

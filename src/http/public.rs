@@ -139,9 +139,30 @@ pub async fn record_client_ip(
         .map(|c| c.0.ip());
     if let Some(peer) = peer {
         let ip = client_ip(&trusted, peer, request.headers());
+        if ip == peer && request.headers().contains_key("x-forwarded-for") {
+            warn_untrusted_proxy(peer, &trusted);
+        }
         request.extensions_mut().insert(ClientIp(ip));
     }
     next.run(request).await
+}
+
+/// Says once that a proxy's requests are read as its own: behind it every participant
+/// counts as its address, in rate limits, logs and `max_connections_per_ip`.
+fn warn_untrusted_proxy(peer: IpAddr, trusted: &[IpNet]) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    static WARNED: AtomicBool = AtomicBool::new(false);
+    // A trusted proxy's chain that ends in trusted hops is read as the nearest: not this.
+    if trusted.iter().any(|net| net.contains(peer)) || WARNED.swap(true, Ordering::Relaxed) {
+        return;
+    }
+    tracing::warn!(
+        peer = %peer,
+        "requests from {peer} name a client in X-Forwarded-For, but {peer} is not in \
+         trusted_proxies: every client behind it counts as {peer} (rate limits, logs, and \
+         max_connections_per_ip, past which they are refused). If it is your reverse proxy, \
+         add it to trusted_proxies"
+    );
 }
 
 #[cfg(test)]

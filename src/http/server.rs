@@ -149,7 +149,7 @@ pub async fn serve(
                 Some(held) => Some(held),
                 None => {
                     tokio::spawn(async move {
-                        refuse_busy_address(stream, read_timeout).await;
+                        refuse_busy_address(stream).await;
                         drop(slot);
                     });
                     continue;
@@ -258,41 +258,36 @@ impl Drop for AddressSlot {
     }
 }
 
-/// Answers a connection from an address over its cap: one 503 saying why, then closed.
-async fn refuse_busy_address(stream: TcpStream, read_timeout: Duration) {
-    let service =
-        hyper::service::service_fn(|_request: hyper::Request<hyper::body::Incoming>| async {
-            use axum::response::IntoResponse;
-            let body = serde_json::json!({"error": {
-                "code": "too_many_connections",
-                "message": "too many connections from your address are open at once; close some \
-                            or retry shortly",
-            }});
-            let mut response = (
-                axum::http::StatusCode::SERVICE_UNAVAILABLE,
-                axum::Json(body),
-            )
-                .into_response();
-            let headers = response.headers_mut();
-            headers.insert(
-                axum::http::header::RETRY_AFTER,
-                axum::http::HeaderValue::from_static("5"),
-            );
-            headers.insert(
-                axum::http::header::CONNECTION,
-                axum::http::HeaderValue::from_static("close"),
-            );
-            Ok::<_, std::convert::Infallible>(response)
-        });
-    let mut builder = hyper::server::conn::http1::Builder::new();
-    builder
-        .timer(TokioTimer::new())
-        .header_read_timeout(read_timeout)
-        .keep_alive(false);
-    let stream = WriteDeadline::new(stream, read_timeout);
-    let _ = builder
-        .serve_connection(TokioIo::new(stream), service)
-        .await;
+/// How long a refused connection may keep its slot: the answer written, the client's
+/// request read away until it closes.
+const REFUSAL_GRACE: Duration = Duration::from_secs(2);
+
+/// Answers a connection from an address over its cap at once (before its request: hyper
+/// would wait up to the read timeout for that, each refusal holding a slot, so one address
+/// could still fill every slot with refused connections), then closes it.
+async fn refuse_busy_address(mut stream: TcpStream) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let body = serde_json::json!({"error": {
+        "code": "too_many_connections",
+        "message": "too many connections from your address are open at once; close some or \
+                    retry shortly",
+    }})
+    .to_string();
+    let answer = format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\n\
+         retry-after: 5\r\nconnection: close\r\ncontent-length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    let exchange = async {
+        stream.write_all(answer.as_bytes()).await?;
+        stream.shutdown().await?;
+        // Closing with the request unread would reset the connection, and the client could
+        // lose the answer: read until it closes its side.
+        let mut sink = [0u8; 1024];
+        while stream.read(&mut sink).await? > 0 {}
+        Ok::<_, std::io::Error>(())
+    };
+    let _ = tokio::time::timeout(REFUSAL_GRACE, exchange).await;
 }
 
 /// A connection whose writes fail once the client has taken nothing for `limit`: hyper

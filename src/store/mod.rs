@@ -269,12 +269,6 @@ pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
     Ok(())
 }
 
-/// Makes the database file its owner's alone (0600), creating it empty so, if missing:
-/// SQLite gives its `-wal` and `-shm` files the database's mode, and the process's umask
-/// (0022 under systemd and most shells) would make all three readable by every account —
-/// in a data directory that already existed (systemd's `StateDirectory=` makes it 0755),
-/// nothing else stood in the way. An existing database readable by others is made private,
-/// saying so.
 /// An empty `clicker.db` beside an earlier study's clips is a database lost (a truncated
 /// copy or restore, a `>` typo), not a new study: opened, it would be one, and the
 /// researcher told nothing.
@@ -301,6 +295,12 @@ fn refuse_emptied_database(data_dir: &Path) -> Result<(), StoreError> {
     Ok(())
 }
 
+/// Makes the database file its owner's alone (0600), creating it empty so, if missing:
+/// SQLite gives its `-wal` and `-shm` files the database's mode, and the process's umask
+/// (0022 under systemd and most shells) would make all three readable by every account —
+/// in a data directory that already existed (systemd's `StateDirectory=` makes it 0755),
+/// nothing else stood in the way. An existing database readable by others is made private,
+/// saying so.
 fn keep_database_private(db: &Path) -> std::io::Result<()> {
     #[cfg(unix)]
     {
@@ -377,24 +377,18 @@ mod commit_tests {
 
     #[test]
     fn no_returning_write_runs_bare_on_the_pool() {
-        let sources = [
-            ("backup.rs", include_str!("backup.rs")),
-            ("cache.rs", include_str!("cache.rs")),
-            ("client_tokens.rs", include_str!("client_tokens.rs")),
-            ("dashboard.rs", include_str!("dashboard.rs")),
-            ("experiments.rs", include_str!("experiments.rs")),
-            ("invites.rs", include_str!("invites.rs")),
-            ("labels.rs", include_str!("labels.rs")),
-            ("models.rs", include_str!("models.rs")),
-            ("quality.rs", include_str!("quality.rs")),
-            ("segments.rs", include_str!("segments.rs")),
-            ("stats.rs", include_str!("stats.rs")),
-            ("tasks.rs", include_str!("tasks.rs")),
-            ("trainers.rs", include_str!("trainers.rs")),
-            ("watch.rs", include_str!("watch.rs")),
-            ("writer.rs", include_str!("writer.rs")),
-        ];
-        for (file, text) in sources {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/store");
+        let mut sources = Vec::new();
+        for entry in std::fs::read_dir(&dir).expect("src/store") {
+            let path = entry.expect("entry").path();
+            if path.extension().is_some_and(|e| e == "rs") {
+                let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+                let text = std::fs::read_to_string(&path).expect("source");
+                sources.push((name.unwrap_or_default(), text));
+            }
+        }
+        assert!(sources.len() > 10, "found {} store files", sources.len());
+        for (file, text) in &sources {
             let lines: Vec<&str> = text.lines().collect();
             for (i, line) in lines.iter().enumerate() {
                 if !line.contains("RETURNING") {
