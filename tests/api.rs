@@ -30,6 +30,19 @@ async fn healthz_fails_once_the_database_file_is_removed_while_served() {
             .is_some_and(|m| m.contains("was removed")),
         "{body}"
     );
+    // A write is refused, not acknowledged into the file that is gone (it is looked at
+    // once a second), and reads go on.
+    tokio::time::sleep(std::time::Duration::from_millis(1100)).await;
+    let write = app
+        .post_json(
+            "/api/v1/trainers",
+            Some(ADMIN_TOKEN),
+            &json!({"display_name": "after"}),
+        )
+        .await;
+    assert_eq!(write.status(), StatusCode::SERVICE_UNAVAILABLE);
+    let body: Value = write.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "database_gone", "{body}");
 }
 
 #[tokio::test]

@@ -67,6 +67,26 @@ async fn healthz(State(state): State<AppState>) -> Result<Json<Health>, AppError
     Ok(Json(Health { status: "ok" }))
 }
 
+/// Middleware: a write is refused with 503 `database_gone` once the database file was
+/// removed or replaced while served, instead of being acknowledged into a file that is
+/// lost at exit. Reads go on.
+pub(super) async fn refuse_writes_to_a_lost_database(
+    State(state): State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let reads = matches!(
+        *request.method(),
+        axum::http::Method::GET | axum::http::Method::HEAD | axum::http::Method::OPTIONS
+    );
+    if !reads && state.store.database_file_lost() {
+        if let Some(gone) = state.store.database_file_gone() {
+            return AppError::DatabaseGone(gone).into_response();
+        }
+    }
+    next.run(request).await
+}
+
 #[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]

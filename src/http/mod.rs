@@ -113,6 +113,10 @@ pub fn router(state: AppState) -> Router {
         ))
         .layer(Extension(http_metrics))
         .layer(axum::middleware::from_fn(error::close_after_refused_body))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            api::refuse_writes_to_a_lost_database,
+        ))
         // Outermost: the rate limits and the logs see each request's client address.
         .layer(axum::middleware::from_fn_with_state(
             trusted_proxies,

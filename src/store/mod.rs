@@ -91,6 +91,8 @@ pub struct Store {
     caches: std::sync::Arc<cache::Caches>,
     /// The database file and which file it was when opened (device and inode on Unix).
     file: std::sync::Arc<(std::path::PathBuf, Option<FileIdentity>)>,
+    /// When the file was last found the one opened (ms), for [`Store::database_file_lost`].
+    file_seen_ms: std::sync::Arc<std::sync::atomic::AtomicI64>,
 }
 
 /// Which file a path named: a database removed or replaced while served keeps taking
@@ -190,6 +192,7 @@ impl Store {
             gate,
             caches: std::sync::Arc::new(cache::Caches::new()),
             file: std::sync::Arc::new((path, identity)),
+            file_seen_ms: std::sync::Arc::new(std::sync::atomic::AtomicI64::new(now_ms())),
         })
     }
 
@@ -223,6 +226,21 @@ impl Store {
             .fetch_optional(&self.pool)
             .await
             .map(|_| ())
+    }
+
+    /// Whether the database file is no longer the one opened, looked at no more than once
+    /// a second (for every write request: a `stat` each would be cheap, but is not needed).
+    pub fn database_file_lost(&self) -> bool {
+        use std::sync::atomic::Ordering;
+        let now = now_ms();
+        if now - self.file_seen_ms.load(Ordering::Relaxed) < 1_000 {
+            return false;
+        }
+        let lost = self.database_file_gone().is_some();
+        if !lost {
+            self.file_seen_ms.store(now, Ordering::Relaxed);
+        }
+        lost
     }
 
     /// Why the database file this store writes is no longer the one its path names (it
