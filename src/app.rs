@@ -118,7 +118,17 @@ impl App {
             .await
             .with_context(|| format!("cannot listen on {}", config.bind))?;
         let store = Store::open(&config.data_dir).await.with_context(|| {
-            format!("cannot open the database in {}", config.data_dir.display())
+            let room = match free_bytes(&config.data_dir) {
+                // SQLite says "disk I/O error" when its -shm file cannot grow.
+                Some(free) if free < 16 * 1024 * 1024 => {
+                    format!(" (the disk is full: {} KB free there)", free / 1024)
+                }
+                _ => String::new(),
+            };
+            format!(
+                "cannot open the database in {}{room}",
+                config.data_dir.display()
+            )
         })?;
         let clips = Arc::new(ClipStore::new(config.data_dir.join("clips"))?);
         let admin_token = match &config.admin_token {
@@ -260,6 +270,30 @@ const VISITOR_GRACE_MS: i64 = 24 * 3600 * 1000;
 /// Every minute: drops expired leases and sessions, and anonymous visitors who did nothing
 /// for a day, so none of those tables grows without bound (expired rows already hold
 /// nothing back; the lease query ignores them).
+/// Bytes free for this user on the filesystem holding `dir` (or its nearest existing
+/// ancestor); `None` where that cannot be told.
+fn free_bytes(dir: &std::path::Path) -> Option<u64> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let existing = dir.ancestors().find(|d| d.exists())?;
+        let path = std::ffi::CString::new(existing.as_os_str().as_bytes()).ok()?;
+        // SAFETY: statvfs writes the struct passed to it and reads a NUL-terminated path.
+        let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };
+        if unsafe { libc::statvfs(path.as_ptr(), &mut stats) } != 0 {
+            return None;
+        }
+        // The field types differ between platforms (u64 on 64-bit Linux).
+        #[allow(clippy::unnecessary_cast)]
+        Some((stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = dir;
+        None
+    }
+}
+
 async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_budget_bytes: u64) {
     let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
     loop {

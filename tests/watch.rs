@@ -685,6 +685,12 @@ async fn the_admin_pages_the_press_export_and_a_trainer_may_not_read_it() {
     assert_eq!(rest["presses"].as_array().unwrap().len(), 1);
     assert_eq!(rest["presses"][0]["frame"], 3);
     assert!(rest["next_cursor"].is_null());
+    // A full last page ends the walk too: no cursor to an empty page.
+    let all: Value = app
+        .get_json(&format!("{path}?limit=3"), Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(all["presses"].as_array().map(Vec::len), Some(3));
+    assert!(all["next_cursor"].is_null(), "{all}");
     for bad in [
         "?limit=0",
         "?limit=1001",

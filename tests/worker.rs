@@ -162,6 +162,49 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_clip_that_cannot_be_cached_stops_neither_the_worker_nor_the_page_that_shows_it() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    // Every clip write and read now fails (a full or broken disk, as the cache sees it).
+    let clips = app.app.state.config.data_dir.join("clips");
+    std::fs::remove_dir_all(&clips).expect("clips removed");
+    std::fs::write(&clips, b"not a directory").expect("a file in its place");
+    let (ctx, store, _) = worker_and_oracle(&app).await;
+    let queued = tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        for _ in 0..200 {
+            worker
+                .run_once()
+                .expect("a worker step, though its clips cannot be cached");
+            if rt
+                .block_on(store.count_open_tasks(EXPERIMENT))
+                .expect("count")
+                > 0
+            {
+                return true;
+            }
+        }
+        false
+    })
+    .await
+    .expect("worker thread");
+    assert!(queued, "no pair was queued");
+    // The page's clip is drawn from the database for it, uncached.
+    let trainer = app.new_trainer("t").await;
+    let task: serde_json::Value = app.get_json("/api/v1/tasks/next", Some(&trainer)).await;
+    let url = task["clips"][0]["url"].as_str().expect("a clip url");
+    let clip = app.get(url, None).await;
+    assert_eq!(clip.status(), reqwest::StatusCode::OK, "{url}");
+    assert_eq!(
+        clip.headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok()),
+        Some("image/png")
+    );
+    assert!(clip.bytes().await.expect("bytes").starts_with(b"\x89PNG"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_restarted_worker_resumes_from_its_checkpoint() {
     let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;

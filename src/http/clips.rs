@@ -184,9 +184,12 @@ async fn redraw(state: &AppState, key: &str, ext: &str) -> Result<Vec<u8>, AppEr
     };
     tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
         let _turn = turn;
-        // Another request for the same clip may have drawn it while this one waited.
-        if let Some(bytes) = clips.read(&key, ext)? {
-            return Ok(bytes);
+        // Another request for the same clip may have drawn it while this one waited; a
+        // cache that cannot be read is drawn past.
+        match clips.read(&key, ext) {
+            Ok(Some(bytes)) => return Ok(bytes),
+            Ok(None) => {}
+            Err(e) => render::log_uncached_clip(&e),
         }
         let data: crate::learn::Segment = serde_json::from_str(&segment.data_json)?;
         let env = crate::sim::try_make(&segment.env_id)?;
