@@ -16,7 +16,6 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use std::collections::HashMap;
 use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -629,21 +628,14 @@ async fn list_trainers(
     q: Result<Query<TrainersQuery>, QueryRejection>,
 ) -> Result<Json<TrainerList>, AppError> {
     let q = query(q)?;
-    let all = state.store.list_trainers().await?;
-    let total = all.len();
-    let (offset, limit, next_offset) = trainers_page(&q, total)?;
-    let counts: HashMap<TrainerId, i64> = state
-        .store
-        .label_counts_by_trainer()
-        .await?
+    // The limit checked before the page is read (the total is not known yet).
+    let (offset, limit, _) = trainers_page(&q, 0)?;
+    let (page, total) = state.store.trainers_page(offset, limit).await?;
+    let next_offset = trainers_page(&q, total)?.2;
+    let trainers = page
         .into_iter()
-        .collect();
-    let trainers = all
-        .into_iter()
-        .skip(offset)
-        .take(limit)
-        .map(|t| TrainerJson {
-            labels: counts.get(&t.id).copied().unwrap_or(0),
+        .map(|(t, labels)| TrainerJson {
+            labels,
             id: t.id,
             display_name: t.display_name,
             status: t.status,

@@ -300,15 +300,6 @@ impl Store {
             .collect()
     }
 
-    /// Labels given by each trainer who gave any, over all experiments.
-    pub async fn label_counts_by_trainer(&self) -> Result<Vec<(TrainerId, i64)>, StoreError> {
-        let rows: Vec<(i64, i64)> =
-            sqlx::query_as("SELECT trainer_id, COUNT(*) FROM labels GROUP BY trainer_id")
-                .fetch_all(self.pool())
-                .await?;
-        Ok(rows.into_iter().map(|(t, n)| (TrainerId(t), n)).collect())
-    }
-
     /// The experiment's labels, from the count each stored label adds (migration 0014),
     /// not a scan of them; 0 for no such experiment.
     pub async fn count_labels(&self, experiment: ExperimentId) -> Result<i64, StoreError> {

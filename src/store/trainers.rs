@@ -191,6 +191,19 @@ type TrainerTuple = (
     i64,
 );
 
+/// A [`TrainerTuple`] and the labels the trainer gave.
+type CountedTrainerTuple = (
+    i64,
+    String,
+    String,
+    String,
+    Option<String>,
+    Option<String>,
+    Option<String>,
+    i64,
+    i64,
+);
+
 const TRAINER_COLUMNS: &str =
     "t.id, t.display_name, t.role, t.status, t.status_reason, t.platform, t.external_id, t.created_at";
 
@@ -316,6 +329,43 @@ impl Store {
             .fetch_optional(self.pool())
             .await?;
         Ok(row.map(trainer_from))
+    }
+
+    /// A page of the trainers (not admins), oldest first: up to `limit` from `offset`, each
+    /// with the labels they gave over all experiments, and how many trainers there are in
+    /// all. Reads the page's rows only (a study may have thousands of anonymous visitors),
+    /// and counts each one's labels by the `labels_by_trainer` index.
+    pub async fn trainers_page(
+        &self,
+        offset: usize,
+        limit: usize,
+    ) -> Result<(Vec<(TrainerRow, i64)>, usize), StoreError> {
+        let sql = format!(
+            "SELECT {TRAINER_COLUMNS}, (SELECT COUNT(*) FROM labels l WHERE l.trainer_id = t.id)
+             FROM trainers t WHERE t.role = 'trainer' ORDER BY t.id LIMIT ? OFFSET ?"
+        );
+        // One read transaction, so the page and the total agree.
+        let mut tx = self.pool().begin().await?;
+        let rows: Vec<CountedTrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+            .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+            .bind(i64::try_from(offset).unwrap_or(i64::MAX))
+            .fetch_all(&mut *tx)
+            .await?;
+        let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM trainers WHERE role = 'trainer'")
+            .fetch_one(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        let page = rows
+            .into_iter()
+            .map(|r| {
+                let labels = r.8;
+                (
+                    trainer_from((r.0, r.1, r.2, r.3, r.4, r.5, r.6, r.7)),
+                    labels,
+                )
+            })
+            .collect();
+        Ok((page, usize::try_from(total).unwrap_or(0)))
     }
 
     /// All trainers (not admins), oldest first.
