@@ -161,6 +161,58 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
         .is_some());
 }
 
+/// Reopened by a raised label budget after PPO's budget is spent, an experiment finishes
+/// again with the same policy: its final return is not evaluated and plotted once more.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_label_budget_raised_after_the_step_budget_is_spent_evaluates_the_policy_once() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    let run_to_the_end = |ctx: WorkerContext, store: Store| {
+        tokio::task::spawn_blocking(move || {
+            let rt = ctx.runtime.clone();
+            let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            for _ in 0..2000 {
+                if worker.run_once().expect("worker step") == Outcome::Finished {
+                    return worker.learner().env_steps();
+                }
+                label_open_tasks(&rt, &store, trainer, &mut rng);
+            }
+            panic!("the worker never finished");
+        })
+    };
+    let steps = run_to_the_end(ctx.clone(), store.clone()).await.unwrap();
+    let row = store.experiment(EXPERIMENT).await.unwrap().unwrap();
+    let mut config: ExperimentConfig = serde_json::from_str(&row.config_json).unwrap();
+    config.total_labels = Some(25);
+    let raised = serde_json::to_string(&config).unwrap();
+    assert!(store
+        .replace_experiment_config(EXPERIMENT, &row.config_json, &raised)
+        .await
+        .unwrap());
+    store
+        .set_experiment_status(EXPERIMENT, clicker::store::ExperimentStatus::Running, None)
+        .await
+        .unwrap();
+    let steps_again = run_to_the_end(ctx, store.clone()).await.unwrap();
+    assert_eq!(steps_again, steps, "PPO's budget was spent: no more steps");
+    assert_eq!(store.count_labels(EXPERIMENT).await.unwrap(), 25);
+    let finals = store
+        .metric_series(EXPERIMENT, "final_mean_true_return", 100)
+        .await
+        .unwrap();
+    assert_eq!(finals.len(), 1, "{finals:?}");
+    let returns = store
+        .metric_series(EXPERIMENT, "mean_true_return", 100)
+        .await
+        .unwrap();
+    let at_the_end = returns
+        .iter()
+        .filter(|p| p.env_steps == steps as i64)
+        .count();
+    assert_eq!(at_the_end, 1, "{returns:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_clip_that_cannot_be_cached_stops_neither_the_worker_nor_the_page_that_shows_it() {
     let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;

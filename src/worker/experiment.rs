@@ -1335,20 +1335,40 @@ impl ExperimentWorker {
     }
 
     /// Final evaluation, the reward model's agreement with the truth, a checkpoint, and done.
+    /// A policy is evaluated once: an experiment reopened by a raised label budget after
+    /// PPO's budget was spent finishes again with the same policy (the new labels changed
+    /// only r̂), and its final return stands rather than being plotted again beside labels
+    /// it never saw.
     fn finish(&mut self) -> anyhow::Result<()> {
-        let eval = self.learner.evaluate(
-            self.config.final_eval_episodes,
-            self.config.seed + 1_000_003,
-        )?;
         let store = self.ctx.store.clone();
-        self.record_metric("final_mean_true_return", eval.mean_return as f64)?;
-        self.record_metric("mean_true_return", eval.mean_return as f64)?;
-        tracing::info!(
-            experiment = %self.id,
-            env_steps = self.learner.env_steps(),
-            final_mean_true_return = eval.mean_return,
-            "final evaluation"
-        );
+        let env_steps = self.learner.env_steps();
+        let evaluated = block_on(
+            &self.ctx,
+            store.latest_metric(self.id, "final_mean_true_return"),
+        )?
+        .is_some_and(|last| last.env_steps == env_steps as i64);
+        if evaluated {
+            tracing::info!(
+                experiment = %self.id,
+                env_steps,
+                "the final evaluation of this policy stands: PPO's budget was spent before, \
+                 so the labels since changed only the reward model (raise total_timesteps \
+                 to train the policy on)"
+            );
+        } else {
+            let eval = self.learner.evaluate(
+                self.config.final_eval_episodes,
+                self.config.seed + 1_000_003,
+            )?;
+            self.record_metric("final_mean_true_return", eval.mean_return as f64)?;
+            self.record_metric("mean_true_return", eval.mean_return as f64)?;
+            tracing::info!(
+                experiment = %self.id,
+                env_steps,
+                final_mean_true_return = eval.mean_return,
+                "final evaluation"
+            );
+        }
         if let Some(accuracy) = self.reward_accuracy()? {
             self.record_metric("reward_accuracy", accuracy as f64)?;
         }
