@@ -1050,6 +1050,91 @@ async fn the_settings_form_changes_what_trainers_meet_and_a_refused_one_keeps_wh
     assert_eq!(config().await["total_labels"], 150);
 }
 
+/// The trainers table adds up to the experiment's labels: the admin token's own labels (it
+/// may label, to try a study out) are a row marked as the admin's, without a pause button
+/// and outside the crowd's counts; a trainer who only skipped is a row with their skips.
+#[tokio::test]
+async fn the_trainers_table_adds_up_to_the_labels_with_the_admins_own_and_a_skippers_row() {
+    let app = TestApp::spawn().await;
+    let admin = app.admin_session().await;
+    let (labeller, _) = trainer_with_a_label(&app).await;
+    let pair = app.seed_pair(1.0, 2.0).await;
+    let handed: Value = app
+        .get_json("/api/v1/tasks/next?experiment=1", Some(ADMIN_TOKEN))
+        .await;
+    assert_eq!(handed["id"], pair.0);
+    let labelled = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/label", pair.0),
+            Some(ADMIN_TOKEN),
+            &json!({"choice": "right"}),
+        )
+        .await;
+    assert_eq!(labelled.status(), StatusCode::CREATED);
+    let skipper = app.new_trainer("Skipper").await;
+    let skipped_pair = app.seed_pair(3.0, 4.0).await;
+    let skipped = app
+        .post_json(
+            &format!("/api/v1/tasks/{}/skip", skipped_pair.0),
+            Some(&skipper),
+            &json!({}),
+        )
+        .await;
+    assert!(skipped.status().is_success(), "{}", skipped.status());
+
+    let experiment = app
+        .get_json("/api/v1/experiments/1", Some(ADMIN_TOKEN))
+        .await;
+    let table = app
+        .get_json("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
+        .await;
+    let rows = table["trainers"].as_array().unwrap();
+    let sum: i64 = rows.iter().map(|r| r["labels"].as_i64().unwrap()).sum();
+    assert_eq!(sum, experiment["labels"].as_i64().unwrap(), "{table}");
+    assert_eq!(rows.len(), 3, "{table}");
+    let admin_row = rows
+        .iter()
+        .find(|r| r["role"] == "admin")
+        .expect("the admin's row");
+    assert_eq!(admin_row["labels"], 1);
+    let skipper_row = rows
+        .iter()
+        .find(|r| r["display_name"] == "Skipper")
+        .expect("the skipper's row");
+    assert_eq!(
+        (skipper_row["skips"].clone(), skipper_row["role"].clone()),
+        (json!(1), json!("trainer"))
+    );
+
+    let page = app
+        .page_text("/admin/experiments/1", Some(&admin.cookie))
+        .await;
+    assert!(page.contains("admin token</span>"), "{page}");
+    let admin_id = admin_row["trainer_id"].as_i64().unwrap();
+    assert!(
+        !page.contains(&format!("/trainers/{admin_id}/pause")),
+        "{page}"
+    );
+    assert!(page.contains(&format!("/trainers/{labeller}/pause")));
+    // The crowd is the two trainers, not the admin.
+    assert!(
+        page.contains("3 in all (one of them the admin token's own labels):")
+            && page.contains("<strong>2</strong> still in it"),
+        "{page}"
+    );
+    let csv = app
+        .get_page("/admin/experiments/1/trainers.csv", Some(&admin.cookie))
+        .await
+        .text()
+        .await
+        .unwrap();
+    let admin_line = csv
+        .lines()
+        .find(|l| l.starts_with(&format!("{admin_id},")))
+        .expect("the admin's line");
+    assert!(admin_line.ends_with(",admin,0"), "{admin_line}");
+}
+
 #[tokio::test]
 async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all_as_csv() {
     use clicker::store::Role;
@@ -1096,9 +1181,10 @@ async fn a_study_of_many_trainers_lists_the_200_with_most_labels_and_exports_all
     assert_eq!(lines.len(), 202, "a header and every trainer");
     assert!(lines[0].starts_with("trainer_id,display_name,platform,external_id,status,"));
     assert!(lines[0].ends_with(
-        ",completed_at_ms,completed_by,study_id,session_id,later_session_ids,enrolled_at_ms"
+        ",completed_at_ms,completed_by,study_id,session_id,later_session_ids,enrolled_at_ms,\
+         role,agreement_pairs"
     ));
-    assert!(lines.iter().all(|l| l.split(',').count() == 23), "{text}");
+    assert!(lines.iter().all(|l| l.split(',').count() == 25), "{text}");
     assert!(
         lines[1].starts_with(&format!("{labelled},Ada,,,active,,1,")),
         "{}",

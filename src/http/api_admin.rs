@@ -657,6 +657,9 @@ async fn list_trainers(
 struct TrainerStatsJson {
     #[schema(value_type = i64)]
     trainer_id: TrainerId,
+    /// `admin` for the admin token's own labels (it may label, to try a study out): listed
+    /// so that the table adds up to the experiment's labels; not the crowd.
+    role: crate::store::Role,
     display_name: String,
     platform: Option<String>,
     external_id: Option<String>,
@@ -670,6 +673,8 @@ struct TrainerStatsJson {
     /// Share of (this label, another trainer's label on the same pair) that agree, over
     /// ordinary pairs (gold ones are left out: everyone labels them).
     agreement: Option<f64>,
+    /// How many such (label, label) comparisons `agreement` rests on.
+    agreement_pairs: i64,
     /// Median of the times their page reported from a pair's showing to their answer.
     median_response_ms: Option<i64>,
     /// Median of the times the server measured from a pair's hand-out to their answer
@@ -751,8 +756,14 @@ async fn experiment_trainers(
         .skip(offset)
         .take(limit)
         .map(|t| TrainerStatsJson {
+            role: if t.admin {
+                crate::store::Role::Admin
+            } else {
+                crate::store::Role::Trainer
+            },
             gold_accuracy: t.gold_accuracy(),
             agreement: t.agreement(),
+            agreement_pairs: t.agreement_pairs,
             trainer_id: t.trainer_id,
             display_name: t.display_name,
             platform: t.platform,

@@ -964,11 +964,15 @@ async fn done_page(
         crowd::record_completion(&state, &caller, &row, CompletedBy::Quota).await?;
     } else if let Some(by) = completed_by {
         // A completion stands: raising the quota afterwards does not take the code back.
+        let open = crowd::study_closed(&state, &row).await?.is_none();
         note = Some(match by {
             CompletedBy::StudyClosed => {
                 "The study ended before you reached the number asked for; the answers you \
                  gave count."
                     .to_string()
+            }
+            CompletedBy::Quota if !open => {
+                "You completed this study, and it has since ended; your code stands.".to_string()
             }
             CompletedBy::Quota => {
                 "You completed this study. The researcher has since asked for more: the \
@@ -976,9 +980,7 @@ async fn done_page(
                     .to_string()
             }
         });
-        more_to_do = by == CompletedBy::Quota
-            && crowd::study_closed(&state, &row).await?.is_none()
-            && caller.status != TrainerStatus::Paused;
+        more_to_do = by == CompletedBy::Quota && open && caller.status != TrainerStatus::Paused;
     } else if caller.status == TrainerStatus::Paused {
         heading = "No more tasks for you".into();
         note = Some(

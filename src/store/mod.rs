@@ -1,13 +1,15 @@
 //! SQLite storage: the pool, its pragmas, migrations, and one file of named queries per aggregate.
 
-/// The trainers who take part in experiment `?1` — enrolled in it, or labelling or watching
-/// in it — as SQL for a `WITH members AS (…)`: one definition for every list of an
+/// The trainers who take part in experiment `?1` — enrolled in it, or labelling, skipping
+/// or watching in it — as SQL for a `WITH members AS (…)`: one definition for every list of an
 /// experiment's trainers (a new way of taking part is added here once). Before the `mod`
 /// lines, so that every query file sees it.
 macro_rules! experiment_members_sql {
     () => {
         "SELECT trainer_id FROM enrolments WHERE experiment_id = ?1
          UNION SELECT DISTINCT trainer_id FROM labels WHERE experiment_id = ?1
+         UNION SELECT DISTINCT s.trainer_id FROM skips s
+               JOIN tasks t ON t.id = s.task_id WHERE t.experiment_id = ?1
          UNION SELECT DISTINCT v.trainer_id FROM watch_views v
                JOIN watch_clips c ON c.id = v.clip_id WHERE c.experiment_id = ?1"
     };

@@ -9,6 +9,9 @@ use std::collections::HashMap;
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainerStats {
     pub trainer_id: TrainerId,
+    /// The admin token's own labels (it may label, to try a study out): listed so that the
+    /// table adds up to the experiment's labels, and marked, as the admin is not the crowd.
+    pub admin: bool,
     pub display_name: String,
     pub platform: Option<String>,
     pub external_id: Option<String>,
@@ -83,7 +86,8 @@ type StatsTuple = (
 );
 
 impl Store {
-    /// Every trainer enrolled in or labelling for `experiment`, most labels first.
+    /// Every trainer enrolled in, labelling, skipping or watching in `experiment`, most
+    /// labels first; the admin too if it labelled there.
     pub async fn trainer_stats(
         &self,
         experiment: ExperimentId,
@@ -105,7 +109,6 @@ impl Store {
              FROM members m JOIN trainers t ON t.id = m.trainer_id
              LEFT JOIN enrolments en ON en.trainer_id = t.id AND en.experiment_id = ?1
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
-             WHERE t.role = 'trainer'
              GROUP BY t.id ORDER BY COUNT(l.id) DESC, t.id",
         ))
         .bind(experiment.0)
@@ -158,6 +161,12 @@ impl Store {
         .await?;
         let watching: HashMap<i64, (i64, f64)> =
             watching.into_iter().map(|(t, n, s)| (t, (n, s))).collect();
+        let admins: std::collections::HashSet<i64> =
+            sqlx::query_scalar::<_, i64>("SELECT id FROM trainers WHERE role = 'admin'")
+                .fetch_all(self.pool())
+                .await?
+                .into_iter()
+                .collect();
         let skips: HashMap<i64, i64> = sqlx::query_as::<_, (i64, i64)>(
             "SELECT s.trainer_id, COUNT(*) FROM skips s JOIN tasks t ON t.id = s.task_id
              WHERE t.experiment_id = ? GROUP BY s.trainer_id",
@@ -174,6 +183,7 @@ impl Store {
                 let (presses, watched) = watching.get(&r.0).copied().unwrap_or((0, 0.0));
                 TrainerStats {
                     trainer_id: TrainerId(r.0),
+                    admin: admins.contains(&r.0),
                     display_name: r.1,
                     platform: r.2,
                     external_id: r.3,

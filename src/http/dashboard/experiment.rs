@@ -111,6 +111,8 @@ struct ClipView {
 struct TrainerView {
     id: i64,
     name: String,
+    /// The admin token's own labels: marked, and no pause button.
+    admin: bool,
     platform: String,
     labels: i64,
     gold: String,
@@ -351,6 +353,8 @@ struct CrowdSummary {
     paused: usize,
     /// Neither completed nor paused.
     in_progress: usize,
+    /// Rows of the admin token's own labels (not the crowd: in none of the counts above).
+    admin: usize,
     /// The study takes no more work: those in progress are completed for the work they did
     /// when they next open it (`/done`).
     closed: bool,
@@ -362,7 +366,12 @@ impl CrowdSummary {
             closed,
             ..CrowdSummary::default()
         };
+        // The admin's own labels (trying the study out) are not the crowd's.
         for t in stats {
+            if t.admin {
+                summary.admin += 1;
+                continue;
+            }
             match (t.completed_by, t.status) {
                 (Some(crate::store::CompletedBy::StudyClosed), _) => {
                     summary.completed_by_study_end += 1
@@ -666,10 +675,15 @@ fn trainer_view(s: &crate::store::TrainerStats) -> TrainerView {
     TrainerView {
         id: s.trainer_id.0,
         name: s.display_name.clone(),
+        admin: s.admin,
         platform,
         labels: s.labels,
         gold,
-        agreement: percent(s.agreement()),
+        // With the comparisons it rests on: 100 % of one is not 100 % of fifty.
+        agreement: match s.agreement() {
+            Some(share) => format!("{} of {}", percent(Some(share)), s.agreement_pairs),
+            None => "—".into(),
+        },
         median_response: duration_ms(s.median_held_ms.or(s.median_response_ms)),
         median_reported: duration_ms(s.median_response_ms),
         status: s.status.as_str(),
@@ -1340,14 +1354,14 @@ async fn trainers_csv(
          gold_answered,gold_correct,gold_accuracy,agreement,median_response_ms,median_held_ms,\
          skips,presses,\
          watched_seconds,last_label_at_ms,completed_at_ms,completed_by,study_id,session_id,\
-         later_session_ids,enrolled_at_ms\n",
+         later_session_ids,enrolled_at_ms,role,agreement_pairs\n",
     );
     let number = |v: Option<f64>| v.map(|v| format!("{v:.4}")).unwrap_or_default();
     let int = |v: Option<i64>| v.map(|v| v.to_string()).unwrap_or_default();
     for t in &stats {
         let _ = writeln!(
             body,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{},{}",
             t.trainer_id,
             csv_field(&t.display_name),
             csv_field(t.platform.as_deref().unwrap_or_default()),
@@ -1371,6 +1385,8 @@ async fn trainers_csv(
             csv_field(t.session_id.as_deref().unwrap_or_default()),
             csv_field(&t.later_session_ids.join(" ")),
             int(t.enrolled_at),
+            if t.admin { "admin" } else { "trainer" },
+            t.agreement_pairs,
         );
     }
     Ok(download(
