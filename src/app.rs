@@ -376,7 +376,10 @@ async fn ensure_default_experiment(store: &Store, config: &Config) -> anyhow::Re
         .create_experiment(&NewExperiment {
             name: DEFAULT_EXPERIMENT.into(),
             env_id: env.to_string(),
-            config_json: serde_json::to_string(&config.default_experiment)?,
+            config_json: serde_json::to_string(&crate::worker::config_as_run(
+                env,
+                &config.default_experiment,
+            ))?,
         })
         .await?;
     tracing::info!(experiment = %id, env, "created the default experiment");

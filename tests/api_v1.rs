@@ -1832,6 +1832,43 @@ async fn the_document_says_who_may_call_each_route_and_a_client_token_finds_it_s
     assert!(client_ops >= 7, "only {client_ops} client operations");
 }
 
+/// The stored config says what runs, not what was left to defaults: with both kinds the
+/// default rule (TAMER alone, which would ignore the preferences) runs as reward shaping,
+/// and a press's credit has the environment's shape (gamma on CartPole).
+#[tokio::test]
+async fn an_experiments_config_names_the_rule_and_the_credit_shape_that_run() {
+    let app = TestApp::spawn().await;
+    let app = &app;
+    let create = |name: &'static str, feedback: &'static str| async move {
+        let body = json!({"name": name, "env": "cartpole", "config": {"feedback": feedback}});
+        let created = app
+            .post_json("/api/v1/experiments", Some(ADMIN_TOKEN), &body)
+            .await;
+        assert_eq!(created.status(), StatusCode::CREATED, "{name}");
+        created
+    };
+    let both: Value = create("both", "both").await.json().await.unwrap();
+    let evaluative = &both["config"]["evaluative"];
+    assert_eq!(evaluative["combination"]["rule"], "reward_shaping", "{both}");
+    assert_eq!(evaluative["credit_shape"]["kind"], "gamma", "{both}");
+    let history = app
+        .get_json(
+            &format!("/api/v1/experiments/{}/config-changes", both["id"]),
+            Some(ADMIN_TOKEN),
+        )
+        .await;
+    assert_eq!(
+        history["changes"][0]["config"]["evaluative"]["combination"]["rule"],
+        "reward_shaping",
+        "{history}"
+    );
+    let presses: Value = create("presses", "evaluative").await.json().await.unwrap();
+    assert_eq!(presses["config"]["evaluative"]["combination"]["rule"], "tamer");
+    assert_eq!(presses["config"]["evaluative"]["credit_shape"]["kind"], "gamma");
+    let pairs: Value = create("pairs", "pairs").await.json().await.unwrap();
+    assert!(pairs["config"]["evaluative"]["credit_shape"].is_null(), "{pairs}");
+}
+
 #[tokio::test]
 async fn every_configuration_an_experiment_ran_under_is_kept_with_the_version_that_set_it() {
     let app = TestApp::spawn().await;

@@ -316,8 +316,9 @@ impl AppState {
             ));
         }
         crate::worker::learner_config(&req.env, &req.config).map_err(AppError::Unprocessable)?;
-        let config_json = serde_json::to_string(&req.config)
-            .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
+        let config_json =
+            serde_json::to_string(&crate::worker::config_as_run(&req.env, &req.config))
+                .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
         let taken = || AppError::Conflict(format!("an experiment named {name:?} already exists"));
         if self.store.experiment_by_name(name).await?.is_some() {
             return Err(taken());

@@ -1491,6 +1491,19 @@ pub fn credit_window(env_id: &str, config: &ExperimentConfig) -> CreditWindow {
     }
 }
 
+/// The config as it runs, stored when an experiment is made so that it and its history
+/// (`config-changes`, for a paper's methods section) say what ran rather than what was left
+/// to defaults: the rule the learner applies (TAMER alone would ignore the preferences, so
+/// with both kinds Ĥ shapes r̂) and the credit shape of the environment.
+pub fn config_as_run(env_id: &str, config: &ExperimentConfig) -> ExperimentConfig {
+    let mut run = config.clone();
+    if let Some(rule) = run.applied_combination() {
+        run.evaluative.combination = rule;
+        run.evaluative.credit_shape = Some(credit_window(env_id, &run).shape);
+    }
+    run
+}
+
 /// Runs a database call from the worker's own (non-runtime) thread.
 fn block_on<T>(ctx: &WorkerContext, f: impl Future<Output = T>) -> T {
     ctx.runtime.block_on(f)

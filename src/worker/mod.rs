@@ -4,7 +4,7 @@ mod experiment;
 mod status;
 
 pub use crate::learn::evaluative::{CreditWindow, CreditedFrame};
-pub use experiment::{credit_window, learner_config, ExperimentWorker, Outcome};
+pub use experiment::{config_as_run, credit_window, learner_config, ExperimentWorker, Outcome};
 pub use status::{thousands, WorkerState, WorkerStatus};
 
 use crate::domain::ExperimentId;
