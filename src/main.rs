@@ -79,7 +79,7 @@ async fn backup(args: BackupArgs) -> anyhow::Result<()> {
         "no database at {}: nothing to back up",
         db.display()
     );
-    let store = clicker::store::Store::open_existing(&args.data_dir)
+    let store = clicker::store::Store::open_any_schema(&args.data_dir)
         .await
         .with_context(|| format!("cannot open the database in {}", args.data_dir.display()))?;
     let report = store.backup_to(&args.out).await;
@@ -414,10 +414,24 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(error) => {
             // The chain of causes on one line, without a backtrace: these are users' errors.
-            eprintln!("error: {error:#}");
+            eprintln!("error: {}", error_chain(&error));
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// An error and its causes as `a: b: c`, a cause left out where the text before already
+/// says it (sqlx's errors repeat their source: "disk I/O error: disk I/O error").
+fn error_chain(error: &anyhow::Error) -> String {
+    let mut text = error.to_string();
+    for cause in error.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.contains(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {

@@ -1849,7 +1849,10 @@ async fn an_experiments_config_names_the_rule_and_the_credit_shape_that_run() {
     };
     let both: Value = create("both", "both").await.json().await.unwrap();
     let evaluative = &both["config"]["evaluative"];
-    assert_eq!(evaluative["combination"]["rule"], "reward_shaping", "{both}");
+    assert_eq!(
+        evaluative["combination"]["rule"], "reward_shaping",
+        "{both}"
+    );
     assert_eq!(evaluative["credit_shape"]["kind"], "gamma", "{both}");
     let history = app
         .get_json(
@@ -1858,15 +1861,23 @@ async fn an_experiments_config_names_the_rule_and_the_credit_shape_that_run() {
         )
         .await;
     assert_eq!(
-        history["changes"][0]["config"]["evaluative"]["combination"]["rule"],
-        "reward_shaping",
+        history["changes"][0]["config"]["evaluative"]["combination"]["rule"], "reward_shaping",
         "{history}"
     );
     let presses: Value = create("presses", "evaluative").await.json().await.unwrap();
-    assert_eq!(presses["config"]["evaluative"]["combination"]["rule"], "tamer");
-    assert_eq!(presses["config"]["evaluative"]["credit_shape"]["kind"], "gamma");
+    assert_eq!(
+        presses["config"]["evaluative"]["combination"]["rule"],
+        "tamer"
+    );
+    assert_eq!(
+        presses["config"]["evaluative"]["credit_shape"]["kind"],
+        "gamma"
+    );
     let pairs: Value = create("pairs", "pairs").await.json().await.unwrap();
-    assert!(pairs["config"]["evaluative"]["credit_shape"].is_null(), "{pairs}");
+    assert!(
+        pairs["config"]["evaluative"]["credit_shape"].is_null(),
+        "{pairs}"
+    );
 }
 
 #[tokio::test]

@@ -28,6 +28,9 @@ pub struct BackupReport {
     pub labels: i64,
     pub presses: i64,
     pub tasks: i64,
+    /// The newest migration the copy's schema has (0 without any): the clicker that opens
+    /// it must be of that schema or newer.
+    pub schema: i64,
     /// `PRAGMA quick_check` of the copy: "ok" when it is sound.
     pub check: String,
 }
@@ -114,12 +117,28 @@ impl Store {
             .iter_mut()
             .zip(["experiments", "labels", "presses", "tasks"])
         {
+            // An older schema may lack a table (presses came later): none of it.
+            let exists: bool = sqlx::query_scalar(
+                "SELECT EXISTS (SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?)",
+            )
+            .bind(table)
+            .fetch_one(&mut copy)
+            .await?;
+            if !exists {
+                continue;
+            }
             let sql = format!("SELECT COUNT(*) FROM {table}");
             *n = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
                 .fetch_one(&mut copy)
                 .await?;
         }
         let [experiments, labels, presses, tasks] = counts;
+        let schema: i64 = sqlx::query_scalar(
+            "SELECT COALESCE(MAX(version), 0) FROM _sqlx_migrations WHERE success",
+        )
+        .fetch_one(&mut copy)
+        .await
+        .unwrap_or(0);
         let check: String = sqlx::query_scalar("PRAGMA quick_check")
             .fetch_one(&mut copy)
             .await?;
@@ -131,6 +150,7 @@ impl Store {
             labels,
             presses,
             tasks,
+            schema,
             check,
         })
     }

@@ -113,27 +113,48 @@ fn file_identity(path: &Path) -> Option<FileIdentity> {
     }
 }
 
+/// How [`Store::open_as`] treats a database's schema.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Schema {
+    /// Create or migrate to this binary's (`serve`).
+    Migrate,
+    /// This binary's exactly (the commands that read tables).
+    Exact,
+    /// Whatever it is (`backup`).
+    AsItIs,
+}
+
 /// The database file inside a data directory.
 pub const DB_FILE: &str = "clicker.db";
 
-/// Refuses a database whose applied migrations are not exactly this binary's.
-async fn check_schema(
-    pool: &SqlitePool,
-    migrator: &sqlx::migrate::Migrator,
-) -> Result<(), StoreError> {
+/// The newest migration applied to a database (0 for a new one), and this binary's.
+async fn schema_versions(pool: &SqlitePool, migrator: &sqlx::migrate::Migrator) -> (i64, i64) {
     let ours = migrator.iter().map(|m| m.version).max().unwrap_or(0);
     let theirs: i64 =
         sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) FROM _sqlx_migrations WHERE success")
             .fetch_one(pool)
             .await
             .unwrap_or(0);
-    if theirs == ours {
+    (theirs, ours)
+}
+
+/// Refuses a database whose applied migrations are not exactly this binary's (with
+/// `upgrade`, only a newer one: an older one is migrated).
+async fn check_schema(
+    pool: &SqlitePool,
+    migrator: &sqlx::migrate::Migrator,
+    upgrade: bool,
+) -> Result<(), StoreError> {
+    let (theirs, ours) = schema_versions(pool, migrator).await;
+    if theirs == ours || (upgrade && theirs < ours) {
         return Ok(());
     }
     let what = if theirs < ours {
-        "start `clicker serve` of this version on it once to upgrade it, or use the version that made it"
+        "back it up first (`clicker backup` of any version copies it as it is), then start \
+         `clicker serve` of this version on it once to upgrade it; or use the version that made it"
     } else {
-        "use the newer version of clicker that made it"
+        "use the newer version of clicker that made it, or restore the backup taken before \
+         the upgrade"
     };
     Err(StoreError::Configuration(
         format!(
@@ -144,9 +165,10 @@ async fn check_schema(
 }
 
 impl Store {
-    /// Opens (creating if missing) `data_dir/clicker.db` in WAL mode and runs migrations.
+    /// Opens (creating if missing) `data_dir/clicker.db` in WAL mode and runs migrations;
+    /// a database of a newer clicker is refused, saying so.
     pub async fn open(data_dir: &Path) -> Result<Store, StoreError> {
-        Self::open_as(data_dir, true).await
+        Self::open_as(data_dir, Schema::Migrate).await
     }
 
     /// Opens an existing database as it is, for the commands that read one (`export`,
@@ -154,10 +176,18 @@ impl Store {
     /// taken before an upgrade can still be restored under the older one. A database
     /// whose schema is not this binary's is refused, saying which to run.
     pub async fn open_existing(data_dir: &Path) -> Result<Store, StoreError> {
-        Self::open_as(data_dir, false).await
+        Self::open_as(data_dir, Schema::Exact).await
     }
 
-    async fn open_as(data_dir: &Path, migrate: bool) -> Result<Store, StoreError> {
+    /// Opens an existing database whatever its schema, migrating nothing: for `backup`,
+    /// which copies any version's database as it is (the backup an operator takes with the
+    /// new binary before upgrading).
+    pub async fn open_any_schema(data_dir: &Path) -> Result<Store, StoreError> {
+        Self::open_as(data_dir, Schema::AsItIs).await
+    }
+
+    async fn open_as(data_dir: &Path, schema: Schema) -> Result<Store, StoreError> {
+        let migrate = schema == Schema::Migrate;
         if migrate {
             create_private_dir(data_dir)?;
             refuse_emptied_database(data_dir)?;
@@ -179,10 +209,22 @@ impl Store {
             .connect_with(options.clone())
             .await?;
         let migrator = sqlx::migrate!("./migrations");
-        if migrate {
-            migrator.run(&pool).await?;
-        } else {
-            check_schema(&pool, &migrator).await?;
+        match schema {
+            Schema::Migrate => {
+                check_schema(&pool, &migrator, true).await?;
+                let (before, ours) = schema_versions(&pool, &migrator).await;
+                migrator.run(&pool).await?;
+                if before > 0 && before < ours {
+                    tracing::warn!(
+                        from = before,
+                        to = ours,
+                        "upgraded the database's schema: a clicker older than this one cannot \
+                         open it now (a backup taken before the upgrade can)"
+                    );
+                }
+            }
+            Schema::Exact => check_schema(&pool, &migrator, false).await?,
+            Schema::AsItIs => {}
         }
         let gate = std::sync::Arc::new(tokio::sync::Mutex::new(()));
         let writer = writer::Writer::start(&data_dir.join(DB_FILE), gate.clone())?;
@@ -564,6 +606,111 @@ mod tests {
         // A new directory's first start (the empty file made before SQLite) is no such case.
         let fresh = tempfile::tempdir().expect("temp dir");
         Store::open(fresh.path()).await.expect("a new study opens");
+    }
+
+    /// `backup` copies a database of any schema as it is — the backup an operator takes
+    /// with the new binary before upgrading — and says which schema the copy has; `serve`
+    /// refuses a newer clicker's database in words, not sqlx's "previously applied but
+    /// missing", and the commands that read tables refuse another schema saying to back up.
+    #[tokio::test]
+    async fn an_older_schema_is_backed_up_as_it_is_and_a_newer_one_refused_in_words() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("opens");
+        let ours: i64 = sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations")
+            .fetch_one(store.pool())
+            .await
+            .expect("version");
+        // As an older clicker left it: its last migrations not applied.
+        sqlx::query("DELETE FROM _sqlx_migrations WHERE version > 11")
+            .execute(store.pool())
+            .await
+            .expect("older");
+        store.close().await;
+        let Err(refused) = Store::open_existing(dir.path()).await else {
+            panic!("an older schema was read as this one");
+        };
+        assert!(
+            refused.to_string().contains("back it up first"),
+            "{refused}"
+        );
+        let old = Store::open_any_schema(dir.path())
+            .await
+            .expect("opens as it is");
+        let out = dir.path().join("before-the-upgrade.db");
+        let report = old.backup_to(&out).await.expect("backed up");
+        old.close().await;
+        assert_eq!((report.schema, report.check.as_str()), (11, "ok"));
+
+        let newer = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(newer.path()).await.expect("opens");
+        sqlx::query(
+            "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time)
+             VALUES (?, 'a newer clicker', 1, x'00', 1)",
+        )
+        .bind(ours + 1)
+        .execute(store.pool())
+        .await
+        .expect("newer");
+        store.close().await;
+        let Err(refused) = Store::open(newer.path()).await else {
+            panic!("a newer clicker's database was served");
+        };
+        let text = refused.to_string();
+        assert!(
+            text.contains(&format!(
+                "at migration {} and this clicker's at {ours}",
+                ours + 1
+            )) && text.contains("use the newer version"),
+            "{text}"
+        );
+    }
+
+    /// Participants named after their platform id by an older clicker are renamed on the
+    /// upgrade (migration 0023); an admin's own names stay.
+    #[tokio::test]
+    async fn participants_named_after_their_platform_id_are_renamed_on_the_upgrade() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("opens");
+        for (name, platform, id) in [
+            ("prolific 5f3a9c", Some("prolific"), Some("5f3a9c")),
+            ("mturk A1B2", Some("mturk"), Some("A1B2")),
+            ("Ada", Some("prolific"), Some("77")),
+            ("api robot", None, None),
+        ] {
+            sqlx::query(
+                "INSERT INTO trainers (display_name, role, token_hash, platform, external_id, created_at)
+                 VALUES (?, 'trainer', ?, ?, ?, 0)",
+            )
+            .bind(name)
+            .bind(format!("hash-{name}"))
+            .bind(platform)
+            .bind(id)
+            .execute(store.pool())
+            .await
+            .expect("trainer");
+        }
+        // As the older clicker left it: migration 0023 not applied yet.
+        sqlx::query("DELETE FROM _sqlx_migrations WHERE version = 23")
+            .execute(store.pool())
+            .await
+            .expect("older");
+        store.close().await;
+        let store = Store::open(dir.path()).await.expect("upgrades");
+        let names: Vec<String> = sqlx::query_scalar(
+            "SELECT display_name FROM trainers WHERE role = 'trainer' ORDER BY id",
+        )
+        .fetch_all(store.pool())
+        .await
+        .expect("names");
+        assert_eq!(
+            names,
+            [
+                "prolific participant",
+                "mturk participant",
+                "Ada",
+                "api robot"
+            ]
+        );
     }
 
     #[tokio::test]
