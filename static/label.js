@@ -441,12 +441,14 @@
 
   async function answer(choice, byKeyboard) {
     if (state !== 'ready' || !current) return;
+    // The server refuses more than an hour; a pair left open longer still counts.
+    const responseMs = Math.min(MAX_RESPONSE_MS, Math.max(0, Math.round(performance.now() - current.shownAt)));
     const pending = {
       taskId: current.task.id,
       choice,
-      // The server refuses more than an hour; a pair left open longer still counts.
-      responseMs: Math.min(MAX_RESPONSE_MS, Math.max(0, Math.round(performance.now() - current.shownAt))),
-      pausedMs: Math.min(MAX_RESPONSE_MS, pausedSoFar(current)),
+      responseMs,
+      // Part of the response time (each is rounded on its own, so held to it).
+      pausedMs: Math.min(responseMs, pausedSoFar(current)),
       slowestSpeed: current.slowest,
       key: randomKey(),
     };

@@ -996,6 +996,31 @@ async fn the_dashboard_shows_presses_by_word_clips_and_the_contributions_of_each
             && tamer_html.contains("<dt>Presses teach by</dt><dd>tamer</dd>"),
         "{tamer_html}"
     );
+    // Q augmentation: presses enter PPO's advantages, and the captions say so.
+    let mut config = clicker::config::ExperimentConfig {
+        feedback: FeedbackMode::Both,
+        ..Default::default()
+    };
+    config.evaluative.combination = clicker::config::Combination::QAugmentation;
+    let augmented = app.experiment_configured("augmented", config).await;
+    for (name, value) in [("beta", 0.9), ("reward_part_evaluative", 0.2)] {
+        app.store()
+            .record_metric(augmented, 100, name, value)
+            .await
+            .unwrap();
+    }
+    let augmented_html = app
+        .page_text(
+            &format!("/admin/experiments/{augmented}"),
+            Some(&session.cookie),
+        )
+        .await;
+    assert!(
+        augmented_html.contains("presses through the advantages")
+            && augmented_html.contains("β, the weight of Ĥ in PPO")
+            && !augmented_html.contains("adds to the reward PPO trains on"),
+        "{augmented_html}"
+    );
     // Each trainer's presses and time watched (20 frames at 10 fps), in the page and the API.
     assert!(
         html.contains("<th class=\"num\">Presses</th><th class=\"num\">Watched</th>")

@@ -169,6 +169,25 @@ struct EvaluativeView {
     rule: Option<&'static str>,
     /// The agent acts on Ĥ and nothing weighs it by β.
     tamer_alone: bool,
+    /// What β weighs under the rule, for the Ĥ plot's caption.
+    beta_role: &'static str,
+    /// Presses enter PPO's advantages (Q augmentation), not its reward.
+    augments: bool,
+}
+
+/// What β weighs under each rule that has one, in the words of the Ĥ plot's caption.
+fn beta_role(rule: Option<Combination>) -> &'static str {
+    match rule {
+        Some(Combination::QAugmentation) => "the weight of Ĥ in PPO's advantages",
+        Some(Combination::ActionBiasing) => {
+            "the weight of Ĥ added to the policy's logits when acting"
+        }
+        Some(Combination::ControlSharing) => "the chance min(β, 1) of acting on argmax Ĥ",
+        Some(Combination::PolicyShaping { .. }) => {
+            "the weight of Ĥ in the agent's choice of action"
+        }
+        _ => "the weight Ĥ gets in the reward",
+    }
 }
 
 /// What a form just posted adds to the experiment page.
@@ -597,6 +616,8 @@ async fn evaluative_view(
     });
     Ok(EvaluativeView {
         presses: count,
+        beta_role: beta_role(rule),
+        augments,
         by_word: store.press_counts_by_word(id).await?,
         clips: store.count_watch_clips(id).await?,
         h_version: store
