@@ -3,7 +3,7 @@
 mod common;
 
 use clicker::domain::{Choice, ExperimentId};
-use clicker::store::{ModelKind, NewLabel};
+use clicker::store::{ExperimentStatus, ModelKind, NewLabel};
 use common::{TestApp, ADMIN_TOKEN};
 use reqwest::{Method, StatusCode};
 use serde_json::{json, Value};
@@ -1308,6 +1308,22 @@ async fn metrics_are_prometheus_text_and_counts_move() {
         &["route=\"/api/v1/tasks/{id}/label\""],
     );
     assert_eq!(count, Some(1.0));
+
+    // A finished experiment's open pairs are handed to nobody: its queue is empty.
+    app.seed_pair(1.0, 2.0).await;
+    let open = |text: &str| sample(text, "clicker_tasks_open", &[default]);
+    assert_eq!(open(&scrape(&app).await), Some(1.0));
+    app.store()
+        .set_experiment_status(ExperimentId(1), ExperimentStatus::Finished, None)
+        .await
+        .unwrap();
+    assert_eq!(open(&scrape(&app).await), Some(0.0));
+    let experiment = app.get_json("/api/v1/experiments/1", None).await;
+    assert_eq!(experiment["tasks_open"], 0, "{experiment}");
+    app.store()
+        .set_experiment_status(ExperimentId(1), ExperimentStatus::Running, None)
+        .await
+        .unwrap();
 
     // Answers of the outer layers count too: a body over the limit is a 413 of its route.
     let huge = "x".repeat(app.app.state.config.max_body_bytes + 1);

@@ -28,10 +28,11 @@ impl Store {
     pub async fn experiment_gauges(&self) -> Result<Vec<ExperimentGauges>, StoreError> {
         let rows: Vec<Row> = sqlx::query_as(
             "SELECT e.id, e.name,
-                 (SELECT COUNT(*) FROM labels l WHERE l.experiment_id = e.id),
+                 e.labels_count,
                  (SELECT COUNT(*) FROM presses p WHERE p.experiment_id = e.id),
-                 (SELECT COUNT(*) FROM tasks t WHERE t.experiment_id = e.id
-                      AND t.labels_count < t.redundancy AND t.gold_choice IS NULL),
+                 CASE WHEN e.status = 'finished' THEN 0 ELSE
+                     (SELECT COUNT(*) FROM tasks t WHERE t.experiment_id = e.id
+                      AND t.labels_count < t.redundancy AND t.gold_choice IS NULL) END,
                  (SELECT COUNT(*) FROM leases s JOIN tasks t ON t.id = s.task_id
                       WHERE t.experiment_id = e.id AND s.expires_at > ?),
                  e.env_steps, e.policy_version, e.reward_model_version, e.status

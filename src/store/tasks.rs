@@ -333,11 +333,13 @@ impl Store {
     }
 
     /// Tasks still wanting labels (the queue depth the worker keeps ahead of trainers);
-    /// gold tasks never close, so they are not counted.
+    /// gold tasks never close, so they are not counted, and a finished experiment's are
+    /// handed to nobody (until a raised budget reopens it), so it has none.
     pub async fn count_open_tasks(&self, experiment: ExperimentId) -> Result<i64, StoreError> {
         sqlx::query_scalar(
-            "SELECT COUNT(*) FROM tasks WHERE experiment_id = ? AND labels_count < redundancy
-             AND gold_choice IS NULL",
+            "SELECT COUNT(*) FROM tasks WHERE experiment_id = ?1 AND labels_count < redundancy
+             AND gold_choice IS NULL
+             AND NOT EXISTS (SELECT 1 FROM experiments e WHERE e.id = ?1 AND e.status = 'finished')",
         )
         .bind(experiment.0)
         .fetch_one(self.pool())
