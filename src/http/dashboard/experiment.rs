@@ -527,7 +527,7 @@ async fn returns_plot(state: &AppState, id: ExperimentId) -> Result<Svg, AppErro
                 series(state, id, "mean_true_return").await?,
             ),
             Series::new(
-                "true return (training rollouts)",
+                "hidden feedback reward of the training rollouts (its own scale)",
                 BLUE,
                 series(state, id, "rollout_true_return").await?,
             )
