@@ -20,7 +20,7 @@ pub const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(8)
 /// under (the admin token only as given or generated).
 fn log_settings(config: &Config) {
     tracing::info!(
-        version = env!("CARGO_PKG_VERSION"),
+        version = crate::VERSION,
         bind = %config.bind,
         data_dir = %config.data_dir.display(),
         default_env = config.default_env.as_deref().unwrap_or(DEFAULT_ENV),
@@ -50,7 +50,7 @@ fn log_settings(config: &Config) {
             .collect::<Vec<_>>()
             .join(","),
         "clicker {} starting",
-        env!("CARGO_PKG_VERSION")
+        crate::VERSION
     );
 }
 

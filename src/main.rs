@@ -28,7 +28,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Parser)]
 #[command(
     name = "clicker",
-    version,
+    version = clicker::VERSION,
     about = "Train RL agents from crowdsourced human feedback",
     // `clicker --data-dir X serve` would otherwise drop the flags given before the
     // subcommand and serve (or export, or back up) ./data instead, silently.

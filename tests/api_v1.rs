@@ -1927,7 +1927,7 @@ async fn every_configuration_an_experiment_ran_under_is_kept_with_the_version_th
     let quotas: Vec<&Value> = changes.iter().map(|c| &c["config"]["quota"]).collect();
     assert_eq!(quotas, [&json!(4), &json!(6)], "{history}");
     for change in changes {
-        assert_eq!(change["software_version"], env!("CARGO_PKG_VERSION"));
+        assert_eq!(change["software_version"], clicker::VERSION);
         assert!(change["created_at_ms"].as_i64().is_some());
     }
     // The latest is what the experiment says it runs with.

@@ -1002,6 +1002,8 @@ async fn the_commands_that_read_a_database_leave_its_schema_alone_and_flags_go_a
     let said = String::from_utf8_lossy(&export.stderr).to_string();
     assert!(said.contains("schema is at migration"), "{said}");
     assert!(!out.exists());
+    // A backup copies it as it is (the one an operator takes before upgrading) and says
+    // which schema the copy has.
     let backup = run(&[
         "backup",
         "--data-dir",
@@ -1009,7 +1011,12 @@ async fn the_commands_that_read_a_database_leave_its_schema_alone_and_flags_go_a
         "--out",
         dir.path().join("b.db").to_str().unwrap(),
     ]);
-    assert!(!backup.status.success());
+    assert!(backup.status.success(), "{backup:?}");
+    let report: Value = serde_json::from_slice(&backup.stdout).expect("its JSON");
+    let migrations = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations"))
+        .unwrap()
+        .count() as i64;
+    assert_eq!(report["schema"], migrations - 1, "{report}");
     // Neither migrated it: the version before still opens it as it was.
     let mut db = {
         use sqlx::Connection;
@@ -1024,9 +1031,6 @@ async fn the_commands_that_read_a_database_leave_its_schema_alone_and_flags_go_a
         .fetch_one(&mut db)
         .await
         .unwrap();
-    let migrations = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations"))
-        .unwrap()
-        .count() as i64;
     assert_eq!(applied, migrations - 1);
 
     // Flags before the command would be dropped: clap refuses them instead.
@@ -1169,7 +1173,7 @@ async fn an_environment_set_on_a_data_directory_with_experiments_is_reported_not
     assert!(!said.contains("only chooses"), "{said}");
     assert!(url.starts_with("http://127.0.0.1:"), "{url}");
     // The log says which build ran with which settings, and not the token.
-    let starting = format!("clicker {} starting", env!("CARGO_PKG_VERSION"));
+    let starting = format!("clicker {} starting", clicker::VERSION);
     assert!(said.contains(&starting), "{said}");
     for setting in [
         "lease_ttl_secs=120",

@@ -260,7 +260,7 @@ impl Store {
 pub struct ConfigChangeRow {
     pub id: i64,
     pub config_json: String,
-    /// The Clicker version that set it (`CARGO_PKG_VERSION`).
+    /// The Clicker build that set it ([`crate::VERSION`]: version and git commit).
     pub software_version: String,
     pub created_at: i64,
 }
@@ -278,7 +278,7 @@ async fn insert_config_change<'e>(
     )
     .bind(experiment.0)
     .bind(config_json)
-    .bind(env!("CARGO_PKG_VERSION"))
+    .bind(crate::VERSION)
     .bind(now)
     .execute(conn)
     .await?;
