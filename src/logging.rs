@@ -5,6 +5,47 @@ use tracing_subscriber::fmt::MakeWriter;
 use tracing_subscriber::util::SubscriberInitExt;
 use tracing_subscriber::EnvFilter;
 
+/// At most one log line a minute for a condition that repeats (a full disk, a clip that
+/// cannot be cached), counting the occurrences held back in between.
+pub struct OncePerMinute {
+    last_ms: std::sync::atomic::AtomicI64,
+    held_back: std::sync::atomic::AtomicU64,
+}
+
+impl OncePerMinute {
+    pub const fn new() -> OncePerMinute {
+        OncePerMinute {
+            last_ms: std::sync::atomic::AtomicI64::new(i64::MIN),
+            held_back: std::sync::atomic::AtomicU64::new(0),
+        }
+    }
+
+    /// For an occurrence at `now_ms`: `Some(occurrences held back since the last line)` if
+    /// this one is to be logged (the first, or a minute after the last logged), else `None`.
+    pub fn due(&self, now_ms: i64) -> Option<u64> {
+        use std::sync::atomic::Ordering;
+        let last = self.last_ms.load(Ordering::Relaxed);
+        let due = last == i64::MIN || now_ms.saturating_sub(last) >= 60_000;
+        if due
+            && self
+                .last_ms
+                .compare_exchange(last, now_ms, Ordering::Relaxed, Ordering::Relaxed)
+                .is_ok()
+        {
+            Some(self.held_back.swap(0, Ordering::Relaxed))
+        } else {
+            self.held_back.fetch_add(1, Ordering::Relaxed);
+            None
+        }
+    }
+}
+
+impl Default for OncePerMinute {
+    fn default() -> OncePerMinute {
+        OncePerMinute::new()
+    }
+}
+
 /// How log lines are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LogFormat {
@@ -122,6 +163,20 @@ pub fn init(format: LogFormat, quiet: bool) {
 pub(crate) mod tests {
     use super::*;
     use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn a_repeated_condition_is_logged_once_a_minute_with_the_count_held_back() {
+        let throttle = OncePerMinute::new();
+        assert_eq!(throttle.due(1_000), Some(0), "the first is logged");
+        assert_eq!(throttle.due(30_000), None);
+        assert_eq!(throttle.due(60_999), None);
+        assert_eq!(
+            throttle.due(61_000),
+            Some(2),
+            "a minute on, with the two between"
+        );
+        assert_eq!(throttle.due(61_001), None);
+    }
 
     /// A writer into a shared buffer, to read what was logged.
     #[derive(Clone, Default)]

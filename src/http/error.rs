@@ -139,26 +139,14 @@ pub(crate) fn log_storage_full(e: &StoreError) {
 
 /// [`log_storage_full`] for any error (a clip file that could not be written).
 pub(crate) fn log_full(e: &dyn std::fmt::Display) {
-    use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
-    static LAST_LOGGED_MS: AtomicI64 = AtomicI64::new(i64::MIN);
-    static SINCE: AtomicU64 = AtomicU64::new(0);
-    let now = crate::store::now_ms();
-    let last = LAST_LOGGED_MS.load(Ordering::Relaxed);
-    let due = last == i64::MIN || now.saturating_sub(last) >= 60_000;
-    if due
-        && LAST_LOGGED_MS
-            .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
-            .is_ok()
-    {
-        let suppressed = SINCE.swap(0, Ordering::Relaxed);
+    static FULL: crate::logging::OncePerMinute = crate::logging::OncePerMinute::new();
+    if let Some(suppressed) = FULL.due(crate::store::now_ms()) {
         tracing::error!(
             error = %e,
             failed_writes_since_last_report = suppressed,
             "storage full: the database or the clip directory cannot grow, writes are \
              refused with 507 until space is freed (the data already stored is intact)"
         );
-    } else {
-        SINCE.fetch_add(1, Ordering::Relaxed);
     }
 }
 

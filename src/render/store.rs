@@ -65,24 +65,16 @@ impl ClipStoreError {
 /// Logs a clip that could not be cached, at most once a minute: it is drawn again when
 /// asked for, so the work goes on, but a disk that keeps refusing should be seen.
 pub fn log_uncached_clip(e: &ClipStoreError) {
-    static LAST_LOGGED_S: AtomicU64 = AtomicU64::new(0);
-    static SINCE: AtomicU64 = AtomicU64::new(0);
-    let now = std::time::SystemTime::now()
+    static UNCACHED: crate::logging::OncePerMinute = crate::logging::OncePerMinute::new();
+    let now_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    let last = LAST_LOGGED_S.load(Ordering::Relaxed);
-    if now.saturating_sub(last) >= 60
-        && LAST_LOGGED_S
-            .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
-            .is_ok()
-    {
+        .map_or(0, |d| d.as_millis() as i64);
+    if let Some(held_back) = UNCACHED.due(now_ms) {
         tracing::warn!(
             error = format!("{e:#}"),
-            uncached_since_last_report = SINCE.swap(0, Ordering::Relaxed),
+            uncached_since_last_report = held_back,
             "a clip could not be cached; it is drawn again from the database when asked for"
         );
-    } else {
-        SINCE.fetch_add(1, Ordering::Relaxed);
     }
 }
 
