@@ -1085,6 +1085,18 @@ async fn the_trainers_table_adds_up_to_the_labels_with_the_admins_own_and_a_skip
     let experiment = app
         .get_json("/api/v1/experiments/1", Some(ADMIN_TOKEN))
         .await;
+    // The labels by answer add up too: Ada's one and the admin's "right".
+    let by_choice = &experiment["labels_by_choice"];
+    let answers: i64 = ["left", "right", "equal", "cant_tell"]
+        .iter()
+        .map(|c| by_choice[c].as_i64().expect("a count"))
+        .sum();
+    assert_eq!(
+        answers,
+        experiment["labels"].as_i64().unwrap(),
+        "{experiment}"
+    );
+    assert!(by_choice["right"].as_i64().unwrap() >= 1, "{experiment}");
     let table = app
         .get_json("/api/v1/experiments/1/trainers", Some(ADMIN_TOKEN))
         .await;
@@ -1097,6 +1109,10 @@ async fn the_trainers_table_adds_up_to_the_labels_with_the_admins_own_and_a_skip
         .find(|r| r["role"] == "admin")
         .expect("the admin's row");
     assert_eq!(admin_row["labels"], 1);
+    assert_eq!(
+        admin_row["agreement_pairs"], 0,
+        "nobody else labelled its pair"
+    );
     let skipper_row = rows
         .iter()
         .find(|r| r["display_name"] == "Skipper")
@@ -1110,6 +1126,7 @@ async fn the_trainers_table_adds_up_to_the_labels_with_the_admins_own_and_a_skip
         .page_text("/admin/experiments/1", Some(&admin.cookie))
         .await;
     assert!(page.contains("admin token</span>"), "{page}");
+    assert!(page.contains("<dt>Answers</dt><dd>left "), "{page}");
     let admin_id = admin_row["trainer_id"].as_i64().unwrap();
     assert!(
         !page.contains(&format!("/trainers/{admin_id}/pause")),

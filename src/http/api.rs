@@ -676,6 +676,9 @@ pub struct ExperimentAdminJson {
     /// Tasks leased to trainers right now.
     #[schema(required = false)]
     pub leases_out: i64,
+    /// The labels by answer.
+    #[schema(required = false)]
+    pub labels_by_choice: crate::store::ChoiceCounts,
     pub error: Option<String>,
     /// What the experiment's worker is doing or waiting for; absent when no worker runs
     /// (paused, finished, failed).
@@ -717,6 +720,7 @@ pub(super) async fn experiment_json(
                 .store
                 .count_live_leases(row.id, crate::store::now_ms())
                 .await?,
+            labels_by_choice: state.store.count_labels_by_choice(row.id).await?,
             error: row.error.clone(),
             worker: state.workers.status(row.id),
             config: serde_json::from_str(&row.config_json).unwrap_or(Value::Null),

@@ -11,6 +11,15 @@ pub struct LabelBucket {
     pub labels: i64,
 }
 
+/// An experiment's labels by answer.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct ChoiceCounts {
+    pub left: i64,
+    pub right: i64,
+    pub equal: i64,
+    pub cant_tell: i64,
+}
+
 /// A segment to show on the dashboard, with its (admin-only) true return.
 #[derive(Debug, Clone)]
 pub struct ClipSummary {
@@ -26,6 +35,29 @@ pub struct ClipSummary {
 }
 
 impl Store {
+    /// The experiment's labels by answer (gold pairs' included, as in its label count).
+    pub async fn count_labels_by_choice(
+        &self,
+        experiment: ExperimentId,
+    ) -> Result<ChoiceCounts, StoreError> {
+        let rows: Vec<(String, i64)> = sqlx::query_as(
+            "SELECT choice, COUNT(*) FROM labels WHERE experiment_id = ? GROUP BY choice",
+        )
+        .bind(experiment.0)
+        .fetch_all(self.pool())
+        .await?;
+        let mut counts = ChoiceCounts::default();
+        for (choice, n) in rows {
+            match choice.as_str() {
+                "left" => counts.left = n,
+                "right" => counts.right = n,
+                "equal" => counts.equal = n,
+                _ => counts.cant_tell += n,
+            }
+        }
+        Ok(counts)
+    }
+
     /// Labels of `experiment` created at or after `since_ms`.
     pub async fn count_labels_since(
         &self,

@@ -33,7 +33,7 @@ mod writer;
 
 pub use backup::{BackupError, BackupReport};
 pub use client_tokens::ClientTokenRow;
-pub use dashboard::{ClipSummary, LabelBucket};
+pub use dashboard::{ChoiceCounts, ClipSummary, LabelBucket};
 pub use experiments::{ConfigChangeRow, ExperimentRow, ExperimentStatus, NewExperiment};
 pub use invites::{InviteRefusal, InviteRow, NewInvite};
 pub use labels::{

@@ -344,6 +344,8 @@ struct ExperimentLive {
     reward_version: i64,
     labels: i64,
     labels_last_hour: i64,
+    /// The labels by answer, e.g. "left 51 · right 50 · equal 6 · can't tell 3".
+    answers: String,
     open_tasks: i64,
     leases: i64,
     labels_cumulative: Svg,
@@ -922,6 +924,13 @@ async fn live_view(
         reward_version: row.reward_model_version,
         labels: store.count_labels(id).await?,
         labels_last_hour: store.count_labels_since(id, now - HOUR_MS).await?,
+        answers: {
+            let c = store.count_labels_by_choice(id).await?;
+            format!(
+                "left {} · right {} · equal {} · can't tell {}",
+                c.left, c.right, c.equal, c.cant_tell
+            )
+        },
         open_tasks: store.count_open_tasks(id).await?,
         leases: store.count_live_leases(id, now).await?,
         labels_cumulative: labels_cumulative(state, id).await?,
