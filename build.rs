@@ -1,7 +1,8 @@
-//! Rebuilds the crate when a migration is added or changed (`sqlx::migrate!` embeds the
-//! migrations at compile time, and cargo does not otherwise watch that directory), and
-//! names the git commit the binary is built from (`CLICKER_COMMIT`, "unknown" outside a
-//! checkout), so a study's records say which build ran it.
+//! Build script: rebuilds on a changed migration, and names the git commit of the build.
+//!
+//! `sqlx::migrate!` embeds the migrations at compile time, and cargo does not otherwise
+//! watch that directory. `CLICKER_COMMIT` is HEAD's commit ("unknown" outside a checkout;
+//! uncommitted changes are not marked), so a study's records say which build ran it.
 fn main() {
     println!("cargo:rerun-if-changed=migrations");
     let git = |args: &[&str]| {
@@ -15,15 +16,13 @@ fn main() {
     };
     let commit = git(&["rev-parse", "--short=12", "HEAD"]).unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=CLICKER_COMMIT={commit}");
-    // A new commit moves HEAD or the branch it names.
-    if let Some(dir) = git(&["rev-parse", "--git-dir"]) {
-        println!("cargo:rerun-if-changed={dir}/HEAD");
-        // A missing file would rerun this script at every build: a packed branch is in
-        // `packed-refs`.
-        let branch = git(&["symbolic-ref", "-q", "HEAD"]).map(|b| format!("{dir}/{b}"));
-        let packed = format!("{dir}/packed-refs");
-        for file in branch.iter().chain([&packed]) {
-            if std::path::Path::new(file).exists() {
+    // A new commit moves HEAD, or the branch it names: a loose ref in `refs/heads` (a
+    // watched directory is scanned, so a new file there counts) or a line of `packed-refs`.
+    // `--git-path` finds them in a worktree too. A missing path would rerun this script at
+    // every build, so only existing ones are watched.
+    for path in ["HEAD", "refs/heads", "packed-refs"] {
+        if let Some(file) = git(&["rev-parse", "--git-path", path]) {
+            if std::path::Path::new(&file).exists() {
                 println!("cargo:rerun-if-changed={file}");
             }
         }

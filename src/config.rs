@@ -1094,7 +1094,7 @@ pub struct EvaluativeConfig {
     #[schema(value_type = VocabularyJson)]
     pub vocabulary: Vec<FeedbackWord>,
     /// A press credits the steps shown between `credit_from_s` and `credit_to_s` before it
-    /// (Deep TAMER: 4.0 s to 0.2 s), uniformly.
+    /// (Deep TAMER: 4.0 s to 0.2 s), weighted by `credit_shape`.
     pub credit_from_s: f32,
     pub credit_to_s: f32,
     /// `None` takes the environment's default (`learn::defaults`: gamma on cartpole and

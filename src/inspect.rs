@@ -185,7 +185,10 @@ async fn latest_policy(
     let env = sim::try_make(&row.env_id)?;
     let config: ExperimentConfig = serde_json::from_str(&row.config_json)
         .with_context(|| format!("experiment {experiment} has an invalid config"))?;
-    let combination = &config.evaluative.combination;
+    // The rule as the learner applies it (with both kinds, a stored `tamer` shapes r̂).
+    let combination = config
+        .applied_combination()
+        .unwrap_or(config.evaluative.combination);
     ensure!(
         !(config.feedback.wants_presses() && combination.acts_on_h()),
         "experiment {experiment}'s agent acts on Ĥ (rule {}), not on PPO's policy alone, which \

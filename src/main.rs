@@ -421,12 +421,12 @@ fn main() -> std::process::ExitCode {
 }
 
 /// An error and its causes as `a: b: c`, a cause left out where the text before already
-/// says it (sqlx's errors repeat their source: "disk I/O error: disk I/O error").
+/// ends with it (sqlx's errors repeat their source: "disk I/O error: disk I/O error").
 fn error_chain(error: &anyhow::Error) -> String {
     let mut text = error.to_string();
     for cause in error.chain().skip(1) {
         let cause = cause.to_string();
-        if !text.contains(&cause) {
+        if !text.ends_with(&cause) {
             text.push_str(": ");
             text.push_str(&cause);
         }
@@ -710,4 +710,26 @@ async fn oracle(args: OracleArgs) -> anyhow::Result<()> {
     .context("the oracle stopped")?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_error_chain_says_each_cause_once() {
+        let io = std::io::Error::other("disk I/O error");
+        let repeated = anyhow::Error::new(sqlx::Error::Io(io)).context("cannot open the database");
+        assert_eq!(
+            error_chain(&repeated),
+            "cannot open the database: error communicating with database: disk I/O error"
+        );
+        let distinct = anyhow::anyhow!("no such file")
+            .context("the config file")
+            .context("start");
+        assert_eq!(
+            error_chain(&distinct),
+            "start: the config file: no such file"
+        );
+    }
 }

@@ -9,9 +9,7 @@ use crate::store::{
 use crate::worker::WorkerContext;
 use serde::{Deserialize, Deserializer};
 
-/// The environment id of experiments whose environment lives in the client: Clicker runs no
-/// simulation or training for them, it queues the segments the client uploads.
-pub const EXTERNAL_ENV: &str = "external";
+pub use crate::sim::EXTERNAL_ENV;
 
 /// What an admin asks for when creating an experiment.
 #[derive(Debug, Clone, Deserialize)]

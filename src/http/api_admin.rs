@@ -659,7 +659,7 @@ struct TrainerStatsJson {
     trainer_id: TrainerId,
     /// `admin` for the admin token's own labels (it may label, to try a study out): listed
     /// so that the table adds up to the experiment's labels; not the crowd.
-    role: crate::store::Role,
+    role: Role,
     display_name: String,
     platform: Option<String>,
     external_id: Option<String>,
@@ -706,7 +706,7 @@ struct TrainerStatsJson {
 #[derive(Debug, Serialize, ToSchema)]
 struct ExperimentTrainers {
     trainers: Vec<TrainerStatsJson>,
-    /// Trainers of the experiment in all.
+    /// Rows in all: the experiment's trainers, and the admin's if it labelled there.
     total: usize,
     /// Pass as `offset` for the next page; null on the last one.
     next_offset: Option<usize>,
@@ -756,11 +756,7 @@ async fn experiment_trainers(
         .skip(offset)
         .take(limit)
         .map(|t| TrainerStatsJson {
-            role: if t.admin {
-                crate::store::Role::Admin
-            } else {
-                crate::store::Role::Trainer
-            },
+            role: if t.admin { Role::Admin } else { Role::Trainer },
             gold_accuracy: t.gold_accuracy(),
             agreement: t.agreement(),
             agreement_pairs: t.agreement_pairs,
@@ -1053,7 +1049,7 @@ struct ConfigChangeJson {
     /// The whole configuration from then on, as `GET /api/v1/experiments/{id}` gives it.
     #[schema(value_type = crate::config::ExperimentConfig)]
     config: Value,
-    /// The Clicker version that set it.
+    /// The Clicker build that set it: its version and git commit, e.g. `0.1.0 (3f2a9c1d0b7e)`.
     software_version: String,
     created_at_ms: i64,
 }

@@ -176,6 +176,10 @@ pub const ENV_IDS: &[&str] = &[
 #[error("unknown environment {0:?}; known: {known}", known = ENV_IDS.join(", "))]
 pub struct UnknownEnv(pub String);
 
+/// The environment id of experiments whose environment lives in the client: Clicker runs no
+/// simulation or training for them, it queues the segments the client uploads.
+pub const EXTERNAL_ENV: &str = "external";
+
 /// Builds a fresh environment by registry id, or says which ids exist.
 pub fn try_make(id: &str) -> Result<Box<dyn Env>, UnknownEnv> {
     make(id).ok_or_else(|| UnknownEnv(id.to_string()))

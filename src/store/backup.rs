@@ -133,12 +133,7 @@ impl Store {
                 .await?;
         }
         let [experiments, labels, presses, tasks] = counts;
-        let schema: i64 = sqlx::query_scalar(
-            "SELECT COALESCE(MAX(version), 0) FROM _sqlx_migrations WHERE success",
-        )
-        .fetch_one(&mut copy)
-        .await
-        .unwrap_or(0);
+        let schema = super::applied_schema(&mut copy).await?;
         let check: String = sqlx::query_scalar("PRAGMA quick_check")
             .fetch_one(&mut copy)
             .await?;

@@ -128,14 +128,30 @@ enum Schema {
 pub const DB_FILE: &str = "clicker.db";
 
 /// The newest migration applied to a database (0 for a new one), and this binary's.
-async fn schema_versions(pool: &SqlitePool, migrator: &sqlx::migrate::Migrator) -> (i64, i64) {
+async fn schema_versions(
+    pool: &SqlitePool,
+    migrator: &sqlx::migrate::Migrator,
+) -> Result<(i64, i64), StoreError> {
     let ours = migrator.iter().map(|m| m.version).max().unwrap_or(0);
-    let theirs: i64 =
-        sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) FROM _sqlx_migrations WHERE success")
-            .fetch_one(pool)
-            .await
-            .unwrap_or(0);
-    (theirs, ours)
+    let theirs = applied_schema(&mut *pool.acquire().await?).await?;
+    Ok((theirs, ours))
+}
+
+/// The newest migration applied to a database: 0 without the migrations table (a new
+/// database); an error reading it is an error, not "none".
+pub(crate) async fn applied_schema(db: &mut sqlx::SqliteConnection) -> Result<i64, StoreError> {
+    let table: bool = sqlx::query_scalar(
+        "SELECT EXISTS (SELECT 1 FROM sqlite_master
+                        WHERE type = 'table' AND name = '_sqlx_migrations')",
+    )
+    .fetch_one(&mut *db)
+    .await?;
+    if !table {
+        return Ok(0);
+    }
+    sqlx::query_scalar("SELECT COALESCE(MAX(version), 0) FROM _sqlx_migrations WHERE success")
+        .fetch_one(&mut *db)
+        .await
 }
 
 /// Refuses a database whose applied migrations are not exactly this binary's (with
@@ -145,12 +161,12 @@ async fn check_schema(
     migrator: &sqlx::migrate::Migrator,
     upgrade: bool,
 ) -> Result<(), StoreError> {
-    let (theirs, ours) = schema_versions(pool, migrator).await;
+    let (theirs, ours) = schema_versions(pool, migrator).await?;
     if theirs == ours || (upgrade && theirs < ours) {
         return Ok(());
     }
     let what = if theirs < ours {
-        "back it up first (`clicker backup` of any version copies it as it is), then start \
+        "back it up first (`clicker backup` of this version copies it as it is), then start \
          `clicker serve` of this version on it once to upgrade it; or use the version that made it"
     } else {
         "use the newer version of clicker that made it, or restore the backup taken before \
@@ -171,10 +187,9 @@ impl Store {
         Self::open_as(data_dir, Schema::Migrate).await
     }
 
-    /// Opens an existing database as it is, for the commands that read one (`export`,
-    /// `backup`, `render --policy latest`): no migration runs, so a newer binary's backup
-    /// taken before an upgrade can still be restored under the older one. A database
-    /// whose schema is not this binary's is refused, saying which to run.
+    /// Opens an existing database as it is, for the commands that read its tables
+    /// (`export`, `render --policy latest`): no migration runs. A database whose schema is
+    /// not this binary's is refused, saying which to run.
     pub async fn open_existing(data_dir: &Path) -> Result<Store, StoreError> {
         Self::open_as(data_dir, Schema::Exact).await
     }
@@ -212,7 +227,7 @@ impl Store {
         match schema {
             Schema::Migrate => {
                 check_schema(&pool, &migrator, true).await?;
-                let (before, ours) = schema_versions(&pool, &migrator).await;
+                let (before, ours) = schema_versions(&pool, &migrator).await?;
                 migrator.run(&pool).await?;
                 if before > 0 && before < ours {
                     tracing::warn!(
@@ -625,6 +640,11 @@ mod tests {
             .execute(store.pool())
             .await
             .expect("older");
+        // An older schema may lack a table a newer one has.
+        sqlx::query("DROP TABLE presses")
+            .execute(store.pool())
+            .await
+            .expect("no presses");
         store.close().await;
         let Err(refused) = Store::open_existing(dir.path()).await else {
             panic!("an older schema was read as this one");
@@ -640,6 +660,7 @@ mod tests {
         let report = old.backup_to(&out).await.expect("backed up");
         old.close().await;
         assert_eq!((report.schema, report.check.as_str()), (11, "ok"));
+        assert_eq!((report.experiments, report.presses), (0, 0));
 
         let newer = tempfile::tempdir().expect("temp dir");
         let store = Store::open(newer.path()).await.expect("opens");

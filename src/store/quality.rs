@@ -109,7 +109,10 @@ impl Store {
              FROM members m JOIN trainers t ON t.id = m.trainer_id
              LEFT JOIN enrolments en ON en.trainer_id = t.id AND en.experiment_id = ?1
              LEFT JOIN labels l ON l.trainer_id = t.id AND l.experiment_id = ?1
-             GROUP BY t.id ORDER BY COUNT(l.id) DESC, t.id",
+             GROUP BY t.id
+             -- The admin only with labels: previewing /watch or skipping is not work.
+             HAVING t.role = 'trainer' OR COUNT(l.id) > 0
+             ORDER BY COUNT(l.id) DESC, t.id",
         ))
         .bind(experiment.0)
         .fetch_all(self.pool())

@@ -1335,18 +1335,24 @@ impl ExperimentWorker {
     }
 
     /// Final evaluation, the reward model's agreement with the truth, a checkpoint, and done.
-    /// A policy is evaluated once: an experiment reopened by a raised label budget after
+    /// An agent is evaluated once: an experiment reopened by a raised label budget after
     /// PPO's budget was spent finishes again with the same policy (the new labels changed
     /// only r̂), and its final return stands rather than being plotted again beside labels
-    /// it never saw.
+    /// it never saw. Where the agent also acts on Ĥ (TAMER, action biasing, control
+    /// sharing, policy shaping), new presses change it, so it is evaluated again.
     fn finish(&mut self) -> anyhow::Result<()> {
         let store = self.ctx.store.clone();
         let env_steps = self.learner.env_steps();
-        let evaluated = block_on(
-            &self.ctx,
-            store.latest_metric(self.id, "final_mean_true_return"),
-        )?
-        .is_some_and(|last| last.env_steps == env_steps as i64);
+        let acts_on_h = self
+            .config
+            .applied_combination()
+            .is_some_and(|rule| rule.acts_on_h());
+        let evaluated = !acts_on_h
+            && block_on(
+                &self.ctx,
+                store.latest_metric(self.id, "final_mean_true_return"),
+            )?
+            .is_some_and(|last| last.env_steps == env_steps as i64);
         if evaluated {
             tracing::info!(
                 experiment = %self.id,
@@ -1495,10 +1501,13 @@ pub fn credit_window(env_id: &str, config: &ExperimentConfig) -> CreditWindow {
 /// (`config-changes`, for a paper's methods section) say what ran rather than what was left
 /// to defaults: the rule the learner applies (TAMER alone would ignore the preferences, so
 /// with both kinds Ĥ shapes r̂) and the credit shape of the environment.
+/// (A client's experiment runs no rule here: its client decides; its presses are credited.)
 pub fn config_as_run(env_id: &str, config: &ExperimentConfig) -> ExperimentConfig {
     let mut run = config.clone();
     if let Some(rule) = run.applied_combination() {
-        run.evaluative.combination = rule;
+        if env_id != crate::sim::EXTERNAL_ENV {
+            run.evaluative.combination = rule;
+        }
         run.evaluative.credit_shape = Some(credit_window(env_id, &run).shape);
     }
     run

@@ -645,6 +645,8 @@ fn crowd_hint(
     if !worker.is_waiting_for_trainers() {
         return None;
     }
+    // The admin trying the study out is not the crowd that will come or not.
+    let trainers: Vec<&TrainerStats> = trainers.iter().filter(|t| !t.admin).collect();
     if trainers.is_empty() {
         return Some(
             "Nobody has joined yet: create an invite below and share its link.".to_string(),
