@@ -110,6 +110,27 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
         20,
         "no pair beyond the budget"
     );
+    // A pool segment paired again is the row it got when first queued, not a copy.
+    let mut db = {
+        use sqlx::Connection;
+        let path = app.app.state.config.data_dir.join("clicker.db");
+        sqlx::SqliteConnection::connect(&format!("sqlite://{}?mode=ro", path.display()))
+            .await
+            .unwrap()
+    };
+    let rows: Vec<(i64, i64, i64, i64)> = sqlx::query_as(
+        "SELECT env_seed, start_step, length, policy_version FROM segments WHERE experiment_id = 1",
+    )
+    .fetch_all(&mut db)
+    .await
+    .unwrap();
+    let distinct: std::collections::HashSet<_> = rows.iter().collect();
+    assert_eq!(
+        distinct.len(),
+        rows.len(),
+        "copies among {} segment rows",
+        rows.len()
+    );
     assert!(experiment.env_steps >= 4096, "{}", experiment.env_steps);
     // 8 iterations of 512 steps, less the one or two that rolled out the initial policy for
     // the first pairs before any reward model existed.

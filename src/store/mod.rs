@@ -734,6 +734,27 @@ mod tests {
         );
     }
 
+    /// The dashboard's newest clips read the index in order, not every segment of the
+    /// experiment sorted (which grew with the study: migration 0024).
+    #[tokio::test]
+    async fn the_newest_clips_are_read_by_index_not_sorted_from_every_segment() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("opens");
+        let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(
+            "EXPLAIN QUERY PLAN SELECT id, policy_version FROM segments
+             WHERE experiment_id = 1 ORDER BY policy_version DESC, id DESC LIMIT 12",
+        )
+        .fetch_all(store.pool())
+        .await
+        .expect("plan");
+        let plan: Vec<&str> = plan.iter().map(|row| row.3.as_str()).collect();
+        assert!(
+            plan.iter().any(|step| step.contains("segments_by_policy"))
+                && !plan.iter().any(|step| step.contains("TEMP B-TREE")),
+            "{plan:?}"
+        );
+    }
+
     #[tokio::test]
     async fn a_database_removed_or_replaced_while_served_is_noticed() {
         let dir = tempfile::tempdir().expect("temp dir");

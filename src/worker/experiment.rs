@@ -111,6 +111,11 @@ pub struct ExperimentWorker {
     preference_trainers: VecDeque<TrainerId>,
     /// Segments of stored tasks, by id, while a preference or a pending pair holds them.
     segments: HashMap<SegmentId, Arc<Segment>>,
+    /// The stored id of each pool segment already queued in a pair, by what names it (see
+    /// [`pool_key`]): query selection pairs a pool segment many times, and storing it again
+    /// each time made dozens of copies of it (its clip drawn again, the database and the
+    /// reward model's reads grown by as much). Forgotten as a whole past a few pools' worth.
+    stored_segments: HashMap<PoolKey, SegmentId>,
     last_label_id: i64,
     labels_received: usize,
     trainable_at_last_fit: usize,
@@ -238,6 +243,7 @@ impl ExperimentWorker {
             preferences: VecDeque::new(),
             preference_trainers: VecDeque::new(),
             segments: HashMap::new(),
+            stored_segments: HashMap::new(),
             last_label_id: 0,
             labels_received: 0,
             trainable_at_last_fit: 0,
@@ -811,8 +817,8 @@ impl ExperimentWorker {
         let n = wanted - self.tasks_created;
         let pairs = self.learner.propose_pairs(n)?;
         for (left, right) in &pairs {
-            let left_id = self.store_segment(left)?;
-            let right_id = self.store_segment(right)?;
+            let left_id = self.store_pool_segment(left)?;
+            let right_id = self.store_pool_segment(right)?;
             // Show each pair in a random order so position carries no information.
             let (a, b) = if [true, false].choose(&mut self.rng) == Some(&true) {
                 (left_id, right_id)
@@ -899,6 +905,20 @@ impl ExperimentWorker {
             tracing::info!(experiment = %self.id, made, "gold tasks made from widely different returns");
         }
         Ok(())
+    }
+
+    /// A pool segment's stored id: the one it got when first queued, else a new row.
+    fn store_pool_segment(&mut self, segment: &Arc<Segment>) -> anyhow::Result<SegmentId> {
+        let key = pool_key(segment);
+        if let Some(&id) = self.stored_segments.get(&key) {
+            return Ok(id);
+        }
+        if self.stored_segments.len() >= 4 * self.learner.config().pool_size.max(1) {
+            self.stored_segments.clear();
+        }
+        let id = self.store_segment(segment)?;
+        self.stored_segments.insert(key, id);
+        Ok(id)
     }
 
     fn store_segment(&mut self, segment: &Arc<Segment>) -> anyhow::Result<SegmentId> {
@@ -1511,6 +1531,19 @@ pub fn config_as_run(env_id: &str, config: &ExperimentConfig) -> ExperimentConfi
         run.evaluative.credit_shape = Some(credit_window(env_id, &run).shape);
     }
     run
+}
+
+/// What names a rollout's segment: the episode's seed, where in it the segment starts, its
+/// length and the policy that acted (seeds are 64 random bits a batch).
+type PoolKey = (u64, usize, usize, i64);
+
+fn pool_key(segment: &Segment) -> PoolKey {
+    (
+        segment.env_seed,
+        segment.start_step,
+        segment.len(),
+        segment.policy_version,
+    )
 }
 
 /// Runs a database call from the worker's own (non-runtime) thread.
