@@ -191,19 +191,6 @@ type TrainerTuple = (
     i64,
 );
 
-/// A [`TrainerTuple`] and the labels the trainer gave.
-type CountedTrainerTuple = (
-    i64,
-    String,
-    String,
-    String,
-    Option<String>,
-    Option<String>,
-    Option<String>,
-    i64,
-    i64,
-);
-
 const TRAINER_COLUMNS: &str =
     "t.id, t.display_name, t.role, t.status, t.status_reason, t.platform, t.external_id, t.created_at";
 
@@ -341,30 +328,39 @@ impl Store {
         limit: usize,
     ) -> Result<(Vec<(TrainerRow, i64)>, usize), StoreError> {
         let sql = format!(
-            "SELECT {TRAINER_COLUMNS}, (SELECT COUNT(*) FROM labels l WHERE l.trainer_id = t.id)
-             FROM trainers t WHERE t.role = 'trainer' ORDER BY t.id LIMIT ? OFFSET ?"
+            "SELECT {TRAINER_COLUMNS} FROM trainers t WHERE t.role = 'trainer'
+             ORDER BY t.id LIMIT ? OFFSET ?"
         );
-        // One read transaction, so the page and the total agree.
+        // One read transaction, so the page, its counts and the total agree.
         let mut tx = self.pool().begin().await?;
-        let rows: Vec<CountedTrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+        let rows: Vec<TrainerTuple> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
             .bind(i64::try_from(limit).unwrap_or(i64::MAX))
             .bind(i64::try_from(offset).unwrap_or(i64::MAX))
             .fetch_all(&mut *tx)
             .await?;
+        // The page's label counts by the `labels_by_trainer` index, in one statement.
+        let counts: std::collections::HashMap<i64, i64> = sqlx::query_as::<_, (i64, i64)>(
+            "SELECT trainer_id, COUNT(*) FROM labels WHERE trainer_id IN
+                 (SELECT id FROM trainers WHERE role = 'trainer' ORDER BY id LIMIT ? OFFSET ?)
+             GROUP BY trainer_id",
+        )
+        .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+        .bind(i64::try_from(offset).unwrap_or(i64::MAX))
+        .fetch_all(&mut *tx)
+        .await?
+        .into_iter()
+        .collect();
+        let page = rows
+            .into_iter()
+            .map(|row| {
+                let labels = counts.get(&row.0).copied().unwrap_or(0);
+                (trainer_from(row), labels)
+            })
+            .collect();
         let total: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM trainers WHERE role = 'trainer'")
             .fetch_one(&mut *tx)
             .await?;
         tx.commit().await?;
-        let page = rows
-            .into_iter()
-            .map(|r| {
-                let labels = r.8;
-                (
-                    trainer_from((r.0, r.1, r.2, r.3, r.4, r.5, r.6, r.7)),
-                    labels,
-                )
-            })
-            .collect();
         Ok((page, usize::try_from(total).unwrap_or(0)))
     }
 
