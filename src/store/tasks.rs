@@ -543,7 +543,9 @@ pub(super) fn task_on(
 pub const MAX_LEASES_PER_TRAINER: i64 = 4;
 
 /// Gives back `trainer`'s leases beyond the [`MAX_LEASES_PER_TRAINER`] latest to expire,
-/// never `kept` (the one just taken).
+/// never `kept` (the one just taken); of leases taken in the same millisecond, the later
+/// taken (the higher rowid) stays (the order was SQLite's choice, and a fast client saw its
+/// newer pair given back).
 pub(super) fn release_leases_beyond_on(
     conn: &rusqlite::Connection,
     trainer: TrainerId,
@@ -552,7 +554,7 @@ pub(super) fn release_leases_beyond_on(
     conn.prepare_cached(
         "DELETE FROM leases WHERE trainer_id = ?1 AND task_id != ?2 AND task_id NOT IN (
              SELECT task_id FROM leases WHERE trainer_id = ?1
-             ORDER BY task_id = ?2 DESC, expires_at DESC LIMIT ?3)",
+             ORDER BY task_id = ?2 DESC, expires_at DESC, rowid DESC LIMIT ?3)",
     )?
     .execute(rusqlite::params![trainer.0, kept.0, MAX_LEASES_PER_TRAINER])
 }
