@@ -151,7 +151,9 @@ pub async fn track(
     let elapsed = started.elapsed();
     let status = response.status().as_u16();
     metrics.record(method, &route, status, elapsed.as_secs_f64());
-    let latency_ms = elapsed.as_secs_f64() * 1000.0;
+    // Whole microseconds: the log reads 0.169, not 0.16942300000000002. The time is to the
+    // response's headers; a streamed download goes on after it.
+    let latency_ms = elapsed.as_micros() as f64 / 1000.0;
     match status {
         // Refused credentials and spent limits name the address they came from, so an
         // operator sees who guesses tokens (ordinary requests do not: a participant's

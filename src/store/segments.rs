@@ -53,6 +53,16 @@ const SELECT: &str = "SELECT s.id, s.experiment_id, e.env_id, s.policy_version, 
                       CASE WHEN s.true_return_known THEN s.true_return END, s.clip_key, s.clip_meta \
                       FROM segments s JOIN experiments e ON e.id = s.experiment_id";
 
+/// [`Store::sample_segments`]' statement: the ids by a fixed hash from the index, then
+/// those rows.
+static SAMPLE_SQL: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
+        "{SELECT} WHERE s.id IN (SELECT id FROM segments WHERE experiment_id = ? \
+         ORDER BY (id * 2654435761) % 4294967291 LIMIT ?) \
+         ORDER BY (s.id * 2654435761) % 4294967291"
+    )
+});
+
 fn from_row(r: Row) -> SegmentRow {
     SegmentRow {
         id: SegmentId(r.0),
@@ -284,16 +294,15 @@ impl Store {
 
     /// Up to `limit` segments of an experiment spread over its history (for evaluating the
     /// reward model). The order is a fixed hash of the id, not `random()`, so a benchmark
-    /// run reports the same figure when it is repeated.
+    /// run reports the same figure when it is repeated. The ids are chosen from the
+    /// `segments_by_experiment` index alone and only the chosen rows are read: ordering the
+    /// rows themselves read every segment's data at each refit (23 ms at 21,000 segments).
     pub async fn sample_segments(
         &self,
         experiment: ExperimentId,
         limit: i64,
     ) -> Result<Vec<SegmentRow>, StoreError> {
-        let sql = format!(
-            "{SELECT} WHERE s.experiment_id = ? ORDER BY (s.id * 2654435761) % 4294967291 LIMIT ?"
-        );
-        let rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+        let rows: Vec<Row> = sqlx::query_as(sqlx::AssertSqlSafe(SAMPLE_SQL.as_str()))
             .bind(experiment.0)
             .bind(limit)
             .fetch_all(self.pool())
@@ -367,4 +376,68 @@ pub(super) fn insert_segment_on(
         ],
         |r| r.get(0),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::NewExperiment;
+
+    /// The reward model's evaluation sample reads only the rows it chose, in the same fixed
+    /// order every time, and picks them from the index without reading each segment.
+    #[tokio::test]
+    async fn a_sample_of_segments_reads_only_the_chosen_rows_in_a_fixed_order() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("store");
+        let experiment = store
+            .create_experiment(&NewExperiment {
+                name: "sampled".into(),
+                env_id: "cartpole".into(),
+                config_json: "{}".into(),
+            })
+            .await
+            .expect("experiment");
+        for i in 0..30 {
+            store
+                .insert_segment(
+                    experiment,
+                    &NewSegment {
+                        policy_version: 1,
+                        env_seed: i,
+                        start_step: 0,
+                        length: 20,
+                        data_json: "{}".into(),
+                        true_return: i as f64,
+                        clip_key: format!("{i:032}"),
+                        clip_meta_json: "{}".into(),
+                    },
+                )
+                .await
+                .expect("segment");
+        }
+        let hash = |id: i64| (id * 2654435761) % 4294967291;
+        let mut all: Vec<i64> = (1..=30).collect();
+        all.sort_by_key(|&id| hash(id));
+        let sample = store.sample_segments(experiment, 10).await.expect("sample");
+        let ids: Vec<i64> = sample.iter().map(|row| row.id.0).collect();
+        assert_eq!(ids, all[..10]);
+        assert!(sample.iter().all(|row| row.env_id == "cartpole"));
+
+        let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "EXPLAIN QUERY PLAN {}",
+            SAMPLE_SQL.as_str()
+        )))
+        .bind(experiment.0)
+        .bind(10)
+        .fetch_all(store.pool())
+        .await
+        .expect("plan");
+        let plan: Vec<&str> = plan.iter().map(|row| row.3.as_str()).collect();
+        assert!(
+            plan.iter()
+                .any(|step| step.contains("COVERING INDEX segments_by_experiment"))
+                && plan.iter().any(|step| step.contains("INTEGER PRIMARY KEY")),
+            "{plan:?}"
+        );
+    }
 }

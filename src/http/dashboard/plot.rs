@@ -342,12 +342,23 @@ pub fn line_chart(chart: &LineChart) -> Svg {
     );
     for s in &chart.series {
         let scale = if s.axis == Axis::Left { yl } else { yr };
-        let coords: Vec<String> = s
+        let drawn: Vec<(f64, f64)> = s
             .points
             .iter()
             .filter(|p| p.0.is_finite() && p.1.is_finite())
-            .map(|&(x, y)| format!("{:.1},{:.1}", xs.at(x), scale.at(y)))
+            .map(|&(x, y)| (xs.at(x), scale.at(y)))
             .collect();
+        let coords: Vec<String> = if drawn.len() <= 40 {
+            drawn
+                .iter()
+                .map(|&(x, y)| format!("{x:.1},{y:.1}"))
+                .collect()
+        } else {
+            column_extremes(&drawn)
+                .into_iter()
+                .map(|(x, y)| format!("{x:.1},{y:.1}"))
+                .collect()
+        };
         let dash = if s.dashed {
             r#" stroke-dasharray="6 4""#
         } else {
@@ -361,7 +372,7 @@ pub fn line_chart(chart: &LineChart) -> Svg {
                 pts = coords.join(" "),
             );
         }
-        if coords.len() <= 40 {
+        if drawn.len() <= 40 {
             for xy in &coords {
                 if let Some((x, y)) = xy.split_once(',') {
                     let _ = write!(
@@ -376,6 +387,40 @@ pub fn line_chart(chart: &LineChart) -> Svg {
     legend(&mut out, &chart.series, PLOT_BOTTOM + 62.0);
     out.push_str("</svg>");
     Svg(out)
+}
+
+/// The points a line needs at the plot's resolution: in each pixel column the lowest and
+/// the highest, in the order they came. A series of 2,000 points drew 2,000 vertices in 400
+/// columns, 24 KB a series in every refresh of the dashboard, for the same picture.
+fn column_extremes(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let mut kept = Vec::with_capacity(points.len().min(1024));
+    let mut column: Option<(i64, usize, usize)> = None;
+    let flush = |kept: &mut Vec<(f64, f64)>, (_, lo, hi): (i64, usize, usize)| {
+        kept.push(points[lo.min(hi)]);
+        if lo != hi {
+            kept.push(points[lo.max(hi)]);
+        }
+    };
+    for (i, p) in points.iter().enumerate() {
+        let x = p.0.floor() as i64;
+        column = match column {
+            Some((cx, lo, hi)) if cx == x => {
+                // SVG's y grows downwards; "lowest" and "highest" are on screen, either way.
+                let lo = if p.1 < points[lo].1 { i } else { lo };
+                let hi = if p.1 > points[hi].1 { i } else { hi };
+                Some((cx, lo, hi))
+            }
+            Some(done) => {
+                flush(&mut kept, done);
+                Some((x, i, i))
+            }
+            None => Some((x, i, i)),
+        };
+    }
+    if let Some(done) = column {
+        flush(&mut kept, done);
+    }
+    kept
 }
 
 fn legend(out: &mut String, series: &[Series], y: f64) {
@@ -537,6 +582,48 @@ mod tests {
         assert!(!svg.as_str().contains("<b>"));
         assert!(svg.as_str().contains("&lt;b&gt;"));
         assert!(svg.as_str().contains("a&amp;b"));
+    }
+
+    /// 2,000 points in a plot 400-odd pixels wide draw as at most two vertices a column,
+    /// and a one-point spike and dip are still drawn.
+    #[test]
+    fn a_long_series_draws_each_pixel_columns_extremes_only() {
+        let points: Vec<(f64, f64)> = (0..2000)
+            .map(|i| {
+                let y = match i {
+                    777 => -50.0,
+                    1234 => 100.0,
+                    _ => (i as f64 / 50.0).sin(),
+                };
+                (i as f64, y)
+            })
+            .collect();
+        let chart = LineChart {
+            title: "t".into(),
+            x_label: String::new(),
+            y_label: String::new(),
+            y2_label: String::new(),
+            x_ticks: XTicks::Number,
+            y_range: None,
+            series: vec![Series::new("s", "#000", points)],
+        };
+        let svg = line_chart(&chart);
+        let svg = svg.as_str();
+        let (_, rest) = svg.split_once(r#"points=""#).expect("a polyline");
+        let (vertices, _) = rest.split_once('"').expect("closed");
+        let vertices: Vec<(f64, f64)> = vertices
+            .split(' ')
+            .map(|xy| {
+                let (x, y) = xy.split_once(',').expect("x,y");
+                (x.parse().expect("x"), y.parse().expect("y"))
+            })
+            .collect();
+        assert!(vertices.len() <= 2 * 430, "{} vertices", vertices.len());
+        assert!(vertices.len() >= 400, "{} vertices", vertices.len());
+        assert!(vertices.windows(2).all(|w| w[0].0 <= w[1].0), "x in order");
+        assert!(vertices.iter().any(|v| v.1 == TOP), "the spike");
+        assert!(vertices.iter().any(|v| v.1 == PLOT_BOTTOM), "the dip");
+        assert!(!svg.contains("<circle"));
     }
 
     #[test]
