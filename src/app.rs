@@ -131,6 +131,7 @@ impl App {
             )
         })?;
         let clips = Arc::new(ClipStore::new(config.data_dir.join("clips"))?);
+        warn_of_missing_uploads(&store, &clips).await;
         let admin_token = match &config.admin_token {
             Some(token) => token.clone(),
             None => {
@@ -291,6 +292,27 @@ fn free_bytes(dir: &std::path::Path) -> Option<u64> {
     {
         let _ = dir;
         None
+    }
+}
+
+/// Says which experiments' uploaded clips are not in `clips/`: they exist nowhere else, so
+/// a database restored without its clips directory serves pairs no one can play.
+async fn warn_of_missing_uploads(store: &Store, clips: &Arc<ClipStore>) {
+    match http::clips::missing_uploads(store, clips).await {
+        Ok(missing) => {
+            for m in missing.iter().filter(|m| m.missing > 0) {
+                tracing::warn!(
+                    experiment = %m.experiment,
+                    uploaded = m.uploaded,
+                    missing = m.missing,
+                    "uploaded clips are missing from {} (a database restored without its \
+                     clips directory?): their pairs and watch clips cannot be played; copy \
+                     clips/ back from where the database came from",
+                    clips.dir().display()
+                );
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "cannot check the uploaded clips"),
     }
 }
 

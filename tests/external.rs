@@ -905,6 +905,24 @@ async fn past_its_disk_budget_the_clip_cache_drops_drawable_clips_and_never_an_u
             "drawn again byte for byte"
         );
     }
+
+    // A restore without clips/: the start-up check counts the upload, and only it, missing
+    // (the built-in experiment's clips are drawn again, so they are never counted).
+    let counted = |missing| {
+        vec![clicker::http::clips::MissingUploads {
+            experiment: clicker::domain::ExperimentId(external),
+            uploaded: 1,
+            missing,
+        }]
+    };
+    let missing = clicker::http::clips::missing_uploads(store, &clips).await;
+    assert_eq!(missing.unwrap(), counted(0));
+    for (key, _) in &drawn {
+        clips.remove(key, "png").unwrap();
+    }
+    clips.remove(uploaded_key, "png").unwrap();
+    let missing = clicker::http::clips::missing_uploads(store, &clips).await;
+    assert_eq!(missing.unwrap(), counted(1));
 }
 
 /// Queues the pair `left`–`right` of `experiment`: the status and the answer.

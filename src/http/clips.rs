@@ -223,6 +223,46 @@ pub struct Pruned {
 /// least recently written clips that [`redraw`] can bring back — filmstrips and GIFs of
 /// built-in environments — until the files fit in nine tenths of it. A client's uploads
 /// exist nowhere else and are never deleted, so they alone may keep it over budget.
+/// An experiment's uploaded clips, and how many of them are not on disk.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MissingUploads {
+    pub experiment: crate::domain::ExperimentId,
+    pub uploaded: usize,
+    pub missing: usize,
+}
+
+/// Per experiment with uploads, how many of its clips `clips` lacks (a client's clip exists
+/// nowhere else; a built-in environment's is drawn again when asked for).
+pub async fn missing_uploads(
+    store: &crate::store::Store,
+    clips: &render::ClipStore,
+) -> anyhow::Result<Vec<MissingUploads>> {
+    let uploaded = store.uploaded_clips(super::EXTERNAL_ENV).await?;
+    let clips = clips.clone();
+    let counted = tokio::task::spawn_blocking(move || {
+        let mut per_experiment: Vec<MissingUploads> = Vec::new();
+        for (experiment, key, ext) in uploaded {
+            if per_experiment
+                .last()
+                .is_none_or(|m| m.experiment != experiment)
+            {
+                per_experiment.push(MissingUploads {
+                    experiment,
+                    uploaded: 0,
+                    missing: 0,
+                });
+            }
+            if let Some(m) = per_experiment.last_mut() {
+                m.uploaded += 1;
+                m.missing += usize::from(!clips.exists(&key, &ext));
+            }
+        }
+        per_experiment
+    })
+    .await?;
+    Ok(counted)
+}
+
 pub async fn prune(
     store: &crate::store::Store,
     clips: &render::ClipStore,

@@ -273,6 +273,28 @@ impl Store {
         Ok(row.map(from_row))
     }
 
+    /// Every clip a client uploaded, as (experiment, clip key, file extension): the files
+    /// that exist nowhere but in `clips/` (`external_env` names the environment of the
+    /// experiments whose clips are uploaded).
+    pub async fn uploaded_clips(
+        &self,
+        external_env: &str,
+    ) -> Result<Vec<(ExperimentId, String, String)>, StoreError> {
+        let rows: Vec<(i64, String, String)> = sqlx::query_as(
+            "SELECT DISTINCT s.experiment_id, s.clip_key,
+                    COALESCE(json_extract(s.clip_meta, '$.format'), 'png')
+             FROM segments s JOIN experiments e ON e.id = s.experiment_id
+             WHERE e.env_id = ? ORDER BY s.experiment_id",
+        )
+        .bind(external_env)
+        .fetch_all(self.pool())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(experiment, key, ext)| (ExperimentId(experiment), key, ext))
+            .collect())
+    }
+
     /// Whether the clip file `key` can be drawn again from the database: some segment has it
     /// and every segment that has it belongs to an experiment of a built-in environment
     /// (`external_env` names the one whose clips exist only as a client uploaded them).
