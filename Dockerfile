@@ -1,7 +1,10 @@
 # Build the release binary, then run it on a slim base with the data directory as a volume.
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
-COPY Cargo.toml Cargo.lock ./
+# The commit the binary names (`--version`, the start-up line, exports): `.git` is not sent
+# to the build, so pass it: docker build --build-arg CLICKER_COMMIT=$(git rev-parse --short=12 HEAD) .
+ARG CLICKER_COMMIT=unknown
+COPY Cargo.toml Cargo.lock build.rs ./
 COPY src ./src
 COPY migrations ./migrations
 COPY templates ./templates

@@ -1,8 +1,9 @@
 //! Build script: rebuilds on a changed migration, and names the git commit of the build.
 //!
 //! `sqlx::migrate!` embeds the migrations at compile time, and cargo does not otherwise
-//! watch that directory. `CLICKER_COMMIT` is HEAD's commit ("unknown" outside a checkout;
-//! uncommitted changes are not marked), so a study's records say which build ran it.
+//! watch that directory. `CLICKER_COMMIT` is HEAD's commit ("unknown" outside a checkout,
+//! unless the environment's `CLICKER_COMMIT` names it; uncommitted changes are not marked),
+//! so a study's records say which build ran it.
 fn main() {
     println!("cargo:rerun-if-changed=migrations");
     let git = |args: &[&str]| {
@@ -14,7 +15,13 @@ fn main() {
             .and_then(|out| String::from_utf8(out.stdout).ok())
             .map(|text| text.trim().to_string())
     };
-    let commit = git(&["rev-parse", "--short=12", "HEAD"]).unwrap_or_else(|| "unknown".into());
+    // A build without the repository (a Docker image's: `.git` is not sent) may be told it.
+    println!("cargo:rerun-if-env-changed=CLICKER_COMMIT");
+    let commit = std::env::var("CLICKER_COMMIT")
+        .ok()
+        .filter(|given| !given.trim().is_empty())
+        .or_else(|| git(&["rev-parse", "--short=12", "HEAD"]))
+        .unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=CLICKER_COMMIT={commit}");
     // A new commit moves HEAD, or the branch it names: a loose ref in `refs/heads` (a
     // watched directory is scanned, so a new file there counts) or a line of `packed-refs`.

@@ -1384,6 +1384,11 @@ async fn gold_and_plain_again_keeps_a_pairs_redundancy_and_queueing_a_withdrawn_
         .await;
     assert_eq!(withdrawn.status(), StatusCode::OK);
     gold(task.clone(), json!("right")).await;
+    assert_eq!(
+        trainers_handed_a_task(&app, id, 3).await,
+        0,
+        "withdrawn, then gold: still withdrawn"
+    );
     gold(task.clone(), Value::Null).await;
     assert_eq!(
         trainers_handed_a_task(&app, id, 3).await,

@@ -214,13 +214,15 @@ impl Store {
     ) -> Result<bool, StoreError> {
         let _write = self.write_gate().await;
         // Gold keeps the task's own redundancy aside (a withdrawn task's is its labels) and
-        // plain gives it back; a task born gold (the worker's) gets its experiment's.
+        // plain gives it back; a task born gold (the worker's) gets its experiment's. A
+        // withdrawn task made gold stays closed: its answer grades the labels it has.
         let done = sqlx::query(
             "UPDATE tasks SET gold_choice = ?1,
              plain_redundancy = CASE WHEN ?1 IS NULL THEN NULL
                                      WHEN gold_choice IS NULL THEN redundancy
                                      ELSE plain_redundancy END,
              redundancy = CASE
+                 WHEN ?1 IS NOT NULL AND withdrawn_at IS NOT NULL THEN redundancy
                  WHEN ?1 IS NOT NULL THEN ?3
                  WHEN gold_choice IS NULL THEN redundancy
                  ELSE COALESCE(plain_redundancy,
