@@ -36,7 +36,14 @@ fn main() {
     // `--git-path` finds them in a worktree too. A missing path would rerun this script at
     // every build, so only existing ones are watched.
     // An edit makes the build dirty and undoing it clean again: the sources are watched too.
-    for dir in ["src", "migrations", "templates", "static", "Cargo.toml", "Cargo.lock"] {
+    for dir in [
+        "src",
+        "migrations",
+        "templates",
+        "static",
+        "Cargo.toml",
+        "Cargo.lock",
+    ] {
         println!("cargo:rerun-if-changed={dir}");
     }
     for path in ["HEAD", "refs/heads", "packed-refs", "index"] {

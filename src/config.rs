@@ -730,6 +730,16 @@ impl ExperimentConfig {
                 ));
             }
         }
+        // An evaluation is one worker step: 300,000 episodes held a pause or a settings
+        // change for minutes.
+        for (name, episodes) in [
+            ("eval_episodes", self.eval_episodes),
+            ("final_eval_episodes", self.final_eval_episodes),
+        ] {
+            if !(1..=1000).contains(&episodes) {
+                return Err(format!("{name} must be 1-1000; got {episodes}"));
+            }
+        }
         if self.instructions.chars().count() > 20_000 {
             return Err("instructions must be at most 20000 characters".into());
         }
@@ -1534,6 +1544,24 @@ mod tests {
         assert_eq!(
             biasing.applied_combination(),
             Some(Combination::ActionBiasing)
+        );
+    }
+
+    #[test]
+    fn an_evaluation_is_bounded_so_no_worker_step_runs_for_minutes() {
+        let with = |eval: usize, last: usize| ExperimentConfig {
+            eval_episodes: eval,
+            final_eval_episodes: last,
+            ..ExperimentConfig::default()
+        };
+        assert_eq!(with(1000, 1000).validate(), Ok(()));
+        assert_eq!(
+            with(300_000, 20).validate(),
+            Err("eval_episodes must be 1-1000; got 300000".into())
+        );
+        assert_eq!(
+            with(5, 0).validate(),
+            Err("final_eval_episodes must be 1-1000; got 0".into())
         );
     }
 }

@@ -1915,11 +1915,20 @@ async fn every_configuration_an_experiment_ran_under_is_kept_with_the_version_th
         app.patch_json(&path, &json!({"quota": 6})).await.status(),
         StatusCode::OK
     );
-    // A refused change is no configuration the experiment ran under.
+    // A refused change is no configuration the experiment ran under, and the same
+    // settings again are no change.
     assert_eq!(
         app.patch_json(&path, &json!({"quota": 0})).await.status(),
         StatusCode::UNPROCESSABLE_ENTITY
     );
+    for _ in 0..2 {
+        assert_eq!(
+            app.patch_json(&path, &json!({"quota": 6, "instructions": null}))
+                .await
+                .status(),
+            StatusCode::OK
+        );
+    }
     let history = app
         .get_json(&format!("{path}/config-changes"), Some(ADMIN_TOKEN))
         .await;

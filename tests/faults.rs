@@ -306,3 +306,164 @@ async fn a_full_disk_answers_507_storage_full_and_leaves_the_database_sound() {
     assert_eq!(store.count_labels(DEFAULT).await.unwrap(), stored + 1);
     assert_eq!(store.integrity_check().await.unwrap(), "ok");
 }
+
+/// Waits until `experiment`'s worker is inside the slow step injected for it.
+async fn in_a_slow_step(experiment: ExperimentId, extra: Duration) {
+    clicker::worker::inject_slow_step(experiment, extra);
+    eventually(
+        "the worker began its slow step",
+        Duration::from_secs(60),
+        move || async move { (!clicker::worker::slow_step_pending(experiment)).then_some(()) },
+    )
+    .await;
+}
+
+/// A budget change waits for the worker's step to end; a client (or a proxy) that gives up
+/// meanwhile left the worker stopped and the change unmade, under "running", for good.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_budget_change_given_up_by_its_client_is_still_made_and_the_worker_restarted() {
+    let _turn = TRAINING.lock().await;
+    let app = TestApp::spawn_with(|c| c.start_workers = true).await;
+    let id = app
+        .experiment_configured("patched", training_experiment())
+        .await;
+    let workers = &app.app.state.workers;
+    eventually(
+        "its worker runs",
+        Duration::from_secs(60),
+        move || async move { workers.is_running(id).then_some(()) },
+    )
+    .await;
+    in_a_slow_step(id, Duration::from_secs(3)).await;
+    let given_up = reqwest::Client::new()
+        .patch(format!("{}/api/v1/experiments/{}", app.url, id.0))
+        .bearer_auth(ADMIN_TOKEN)
+        .json(&json!({"total_timesteps": 12_000_000}))
+        .timeout(Duration::from_millis(300))
+        .send()
+        .await;
+    assert!(given_up.is_err(), "the client gave up before the answer");
+    let store = app.store();
+    eventually(
+        "the change made and a worker running again",
+        Duration::from_secs(60),
+        move || async move {
+            let row = store.experiment(id).await.expect("query").expect("exists");
+            let config: Value = serde_json::from_str(&row.config_json).expect("config");
+            (config["total_timesteps"] == 12_000_000 && workers.is_running(id)).then_some(())
+        },
+    )
+    .await;
+    assert_eq!(
+        status_of(store, id).await,
+        (ExperimentStatus::Running, None)
+    );
+    app.app.shutdown().await.expect("clean shutdown");
+}
+
+/// SIGTERM while a pause waits for a worker's step: the shutdown waits for that worker too,
+/// which checkpoints before the database closes (it used to find the pool closed, lose the
+/// checkpoint and fail to mark itself failed).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_shutdown_while_a_pause_waits_for_the_worker_keeps_its_checkpoint() {
+    let _turn = TRAINING.lock().await;
+    let app = TestApp::spawn_with(|c| c.start_workers = true).await;
+    let store = app.store().clone();
+    let id = app
+        .experiment_configured(
+            "paused at shutdown",
+            ExperimentConfig {
+                checkpoint_every_iterations: 1_000,
+                ..training_experiment()
+            },
+        )
+        .await;
+    let trainer = store
+        .create_trainer("labeller", Role::Trainer, "labeller-hash")
+        .await
+        .unwrap();
+    label_tasks(&store, trainer, id, 4).await;
+    let s = &store;
+    eventually(
+        "two PPO updates",
+        Duration::from_secs(240),
+        move || async move {
+            let row = s.experiment(id).await.expect("query").expect("exists");
+            (row.policy_version >= 2).then_some(())
+        },
+    )
+    .await;
+    // Longer than the 8 s the server lets requests in flight finish in.
+    in_a_slow_step(id, Duration::from_secs(10)).await;
+    let pause = tokio::spawn({
+        let http = reqwest::Client::new();
+        let url = format!("{}/api/v1/experiments/{}/pause", app.url, id.0);
+        async move { http.post(url).bearer_auth(ADMIN_TOKEN).send().await }
+    });
+    let paused = &store;
+    eventually("the pause stored", Duration::from_secs(10), move || async move {
+        (status_of(paused, id).await.0 == ExperimentStatus::Paused).then_some(())
+    })
+    .await;
+    let data = app.app.state.config.data_dir.clone();
+    // As SIGTERM stops the binary: requests drain while the workers stop.
+    app.app
+        .serve_until(std::future::ready(()))
+        .await
+        .expect("clean shutdown");
+    let _ = pause.await;
+    let store = Store::open(&data).await.expect("reopens");
+    let row = store.experiment(id).await.unwrap().unwrap();
+    let checkpoint = store
+        .latest_model(id, ModelKind::Checkpoint)
+        .await
+        .unwrap()
+        .expect("the stopping worker's checkpoint");
+    let meta: Value = serde_json::from_str(&checkpoint.metrics_json).unwrap();
+    assert_eq!(meta["env_steps"].as_i64(), Some(row.env_steps));
+    assert_eq!(row.status, ExperimentStatus::Paused);
+    store.close().await;
+}
+
+/// A budget raised while the worker's last step finishes the experiment: the worker writes
+/// "finished" as it stops for the change, and the change reopens it as it would have
+/// reopened an experiment finished before (it answered 200 and left it finished).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_budget_raised_as_the_worker_finishes_the_experiment_reopens_it() {
+    let _turn = TRAINING.lock().await;
+    let app = TestApp::spawn_with(|c| c.start_workers = true).await;
+    let id = app
+        .experiment_configured("finishing", training_experiment())
+        .await;
+    let workers = &app.app.state.workers;
+    eventually(
+        "its worker runs",
+        Duration::from_secs(60),
+        move || async move { workers.is_running(id).then_some(()) },
+    )
+    .await;
+    in_a_slow_step(id, Duration::from_secs(3)).await;
+    let patch = tokio::spawn({
+        let http = reqwest::Client::new();
+        let url = format!("{}/api/v1/experiments/{}", app.url, id.0);
+        async move {
+            http.patch(url)
+                .bearer_auth(ADMIN_TOKEN)
+                .json(&json!({"total_timesteps": 12_000_000}))
+                .send()
+                .await
+        }
+    });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    // What `finish` writes at the end of the step the change waits for.
+    app.store()
+        .set_experiment_status(id, ExperimentStatus::Finished, None)
+        .await
+        .unwrap();
+    let answer = patch.await.unwrap().expect("an answer");
+    assert_eq!(answer.status(), StatusCode::OK);
+    let body: Value = answer.json().await.unwrap();
+    assert_eq!(body["status"], "running", "{body}");
+    assert!(workers.is_running(id));
+    app.app.shutdown().await.expect("clean shutdown");
+}

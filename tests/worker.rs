@@ -325,8 +325,9 @@ async fn a_worker_restarted_after_a_crash_keeps_the_reward_model_fitted_since_it
     })
     .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
-    let (steps_at_checkpoint, newest_reward) = tokio::task::spawn_blocking({
+    let (steps_at_checkpoint, newest_reward, version_at_crash) = tokio::task::spawn_blocking({
         let ctx = ctx.clone();
+        let store = store.clone();
         move || {
             let rt = ctx.runtime.clone();
             let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
@@ -338,27 +339,69 @@ async fn a_worker_restarted_after_a_crash_keeps_the_reward_model_fitted_since_it
             worker.checkpoint().expect("checkpoint");
             let steps = worker.learner().env_steps();
             let at_checkpoint = worker.learner().reward_version();
-            while worker.learner().reward_version() == at_checkpoint {
+            let version_at_checkpoint = worker.learner().policy_version();
+            while worker.learner().reward_version() == at_checkpoint
+                || worker.learner().policy_version() < version_at_checkpoint + 2
+            {
                 worker.run_once().expect("worker step");
                 label_open_tasks(&rt, &store, trainer, &mut rng);
             }
-            // The crash: no checkpoint after that refit.
-            (steps, worker.learner().reward_version())
+            // The crash: no checkpoint after that refit and those PPO updates.
+            (
+                steps,
+                worker.learner().reward_version(),
+                worker.learner().policy_version(),
+            )
         }
     })
     .await
     .unwrap();
+    let series = |name: &'static str| {
+        let store = store.clone();
+        async move {
+            store
+                .metric_series(EXPERIMENT, name, 10_000)
+                .await
+                .expect("series")
+        }
+    };
+    assert!(
+        series("rollout_true_return")
+            .await
+            .iter()
+            .any(|p| p.env_steps > steps_at_checkpoint as i64),
+        "the crash came after PPO updates the checkpoint does not have"
+    );
+    let refits_before = series("reward_val_accuracy").await.len();
     let resumed = tokio::task::spawn_blocking(move || {
         let worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker reloads");
         (
             worker.learner().env_steps(),
             worker.learner().reward_version(),
             worker.learner().ensemble().is_some(),
+            worker.learner().policy_version(),
         )
     })
     .await
     .unwrap();
-    assert_eq!(resumed, (steps_at_checkpoint, newest_reward, true));
+    assert_eq!(
+        resumed,
+        (steps_at_checkpoint, newest_reward, true, version_at_crash),
+        "the next policy is numbered past the versions the crash lost"
+    );
+    // The iterations done again would have drawn a second, different curve over the same
+    // steps: their lost points are gone, the reward model's refits (which stand) are not.
+    for name in ["rollout_true_return", "rollout_predicted_return"] {
+        let points = series(name).await;
+        assert!(
+            points
+                .iter()
+                .all(|p| p.env_steps <= steps_at_checkpoint as i64),
+            "{name}: {:?}",
+            points.iter().map(|p| p.env_steps).collect::<Vec<_>>()
+        );
+    }
+    assert_eq!(series("reward_val_accuracy").await.len(), refits_before);
 }
 
 /// The learning test: the worker, labelled synchronously by the oracle between its steps (so

@@ -196,12 +196,48 @@ impl AppState {
         }
         let config_json = serde_json::to_string(&config)
             .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
+        if config_json == row.config_json {
+            // Nothing changes: no worker restart, no row in the history.
+            return Ok(row);
+        }
         // The worker reads its budgets once: it stops (checkpointing) before they change.
         let restart = budget
             && matches!(
                 row.status,
                 ExperimentStatus::Running | ExperimentStatus::Finished
             );
+        // Stop, replace and start run in a task of their own: a request given up while the
+        // worker finished its step (a client's or a proxy's timeout) left the worker stopped
+        // and the change unmade, under "running", for good.
+        let state = self.clone();
+        let before = row.config_json.clone();
+        let replaced = tokio::spawn(async move {
+            state
+                .replace_settings(id, &before, &config_json, restart)
+                .await
+        })
+        .await
+        .map_err(|e| AppError::Internal(anyhow::anyhow!("changing the settings: {e}")))??;
+        if !replaced {
+            return Err(AppError::Conflict(
+                "the experiment's settings changed while these were applied: read them again and retry"
+                    .into(),
+            ));
+        }
+        tracing::info!(experiment = %id, budget, "settings changed");
+        self.experiment_or_404(id).await
+    }
+
+    /// Stores the new config if the stored one is still `before`, stopping the worker first
+    /// and starting it again after when `restart`. A study that finished meanwhile (the
+    /// worker's last step ended as it was asked to stop) is reopened as one finished before.
+    async fn replace_settings(
+        &self,
+        id: ExperimentId,
+        before: &str,
+        config_json: &str,
+        restart: bool,
+    ) -> Result<bool, AppError> {
         if restart {
             let workers = self.workers.clone();
             tokio::task::spawn_blocking(move || workers.stop(id))
@@ -210,10 +246,11 @@ impl AppState {
         }
         let replaced = self
             .store
-            .replace_experiment_config(id, &row.config_json, &config_json)
+            .replace_experiment_config(id, before, config_json)
             .await?;
         if restart {
-            if row.status == ExperimentStatus::Finished && replaced {
+            let stopped = self.experiment_or_404(id).await?;
+            if stopped.status == ExperimentStatus::Finished && replaced {
                 self.store
                     .set_experiment_status(id, ExperimentStatus::Running, None)
                     .await?;
@@ -223,14 +260,7 @@ impl AppState {
                 self.start_worker(&now);
             }
         }
-        if !replaced {
-            return Err(AppError::Conflict(
-                "the experiment's settings changed while these were applied: read them again and retry"
-                    .into(),
-            ));
-        }
-        tracing::info!(experiment = %id, budget, "settings changed");
-        self.experiment_or_404(id).await
+        Ok(replaced)
     }
 
     /// A new budget must leave what is done within it, and suit the experiment.
@@ -369,11 +399,17 @@ impl AppState {
     pub async fn resume_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
         let row = self.experiment_or_404(id).await?;
         match row.status {
-            ExperimentStatus::Running => return Ok(row),
+            // Running without a worker (one that stopped for a change it never saw through)
+            // gets one; a live worker is left alone.
+            ExperimentStatus::Running => {
+                self.start_worker(&row);
+                return Ok(row);
+            }
             ExperimentStatus::Paused | ExperimentStatus::Failed => {}
             ExperimentStatus::Finished => {
                 return Err(AppError::Conflict(format!(
-                    "experiment {id} is finished; create a new one to train further"
+                    "experiment {id} is finished; raise its total_labels or total_timesteps \
+                     (PATCH) to train it further"
                 )))
             }
         }

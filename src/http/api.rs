@@ -218,16 +218,16 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     params(NextQuery),
     responses(
         (status = 200, description = "A task, leased to the caller", body = TaskJson),
-        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused, which the header x-clicker-waiting says). With x-clicker-done instead, the caller has met the experiment's quota: no Retry-After, stop asking",
+        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused or stopped on an error, which the header x-clicker-waiting says). With x-clicker-done instead, the caller has met the experiment's quota: no Retry-After, stop asking",
             headers(
                 ("Retry-After" = u32, description = "Seconds before asking again; absent with x-clicker-done"),
-                ("x-clicker-waiting" = String, description = "Why nothing is handed out for now, for people (the experiment is paused)"),
+                ("x-clicker-waiting" = String, description = "Why nothing is handed out for now, for people (the experiment is paused or stopped on an error)"),
                 ("x-clicker-done" = String, description = "The caller's quota is met: the path of the page with their completion code"),
             )),
         (status = 400, description = "A malformed query", body = ErrorBody),
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "No pair will come: the experiment (with none named: every one) is finished or failed, has all the labels it asks for, or takes presses only (code closed)", body = ErrorBody),
+        (status = 409, description = "No pair will come: the experiment (with none named: every one) is finished, has all the labels it asks for, or takes presses only (code closed)", body = ErrorBody),
     ))]
 async fn next_task(
     State(state): State<AppState>,
@@ -436,6 +436,14 @@ async fn submit_label(
             return Err(AppError::Conflict(format!(
                 "task {task} was not handed to you and its experiment is paused; ask \
                  /api/v1/tasks/next when it runs"
+            )))
+        }
+        // Stopped on an error, not closed: its researcher may resume it (`tasks/next` says
+        // the same with a 204 and a reason).
+        LabelInsert::Closed("failed") => {
+            return Err(AppError::Conflict(format!(
+                "task {task} was not handed to you and its experiment stopped on an error; ask \
+                 /api/v1/tasks/next when its researcher has resumed it"
             )))
         }
         LabelInsert::Closed(status) => {

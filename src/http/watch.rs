@@ -248,7 +248,7 @@ const CLIENT_CLIPS_AWAITED: &str = "No new clip yet: this study's clips come fro
         (status = 401, description = "No or an unknown token", body = ErrorBody),
         (status = 403, description = "The caller's trainer account is paused", body = ErrorBody),
         (status = 404, description = "No such experiment", body = ErrorBody),
-        (status = 409, description = "Code closed, for good: the experiment does not take presses, is finished or failed, or has all the presses it asks for", body = ErrorBody),
+        (status = 409, description = "Code closed, for good: the experiment does not take presses, is finished, or has all the presses it asks for", body = ErrorBody),
     ))]
 async fn next_clip(
     State(state): State<AppState>,

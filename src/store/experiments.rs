@@ -220,7 +220,8 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         let replaced = done.rows_affected() == 1;
-        if replaced {
+        // The history has a row per change: the same settings again add none.
+        if replaced && config_json != expected {
             insert_config_change(&mut *tx, id, config_json, now).await?;
         }
         tx.commit().await?;

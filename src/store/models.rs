@@ -137,6 +137,31 @@ impl Store {
         Ok(())
     }
 
+    /// Deletes the points of `names` recorded past `env_steps`: the training iterations a
+    /// worker resumed from an older checkpoint does again (after a kill or a restore), whose
+    /// first points described a policy that is gone. The points deleted.
+    pub async fn drop_metrics_after(
+        &self,
+        experiment: ExperimentId,
+        env_steps: i64,
+        names: &[&str],
+    ) -> Result<u64, StoreError> {
+        let _write = self.write_gate().await;
+        let mut dropped = 0;
+        for name in names {
+            dropped += sqlx::query(
+                "DELETE FROM metrics WHERE experiment_id = ? AND name = ? AND env_steps > ?",
+            )
+            .bind(experiment.0)
+            .bind(name)
+            .bind(env_steps)
+            .execute(self.pool())
+            .await?
+            .rows_affected();
+        }
+        Ok(dropped)
+    }
+
     pub async fn latest_metric(
         &self,
         experiment: ExperimentId,

@@ -53,6 +53,16 @@ const PRESS_PAGE: usize = 500;
 const PRESSES_PER_STEP: usize = 5_000;
 /// Watch clips whose steps stay in memory for crediting presses and SABL's silence.
 const CLIPS_CACHED: usize = 16;
+/// The series `train` adds a point to at each PPO iteration (the evaluation's every
+/// `eval_every_iterations`): a resume from an older checkpoint trains those iterations again.
+const ITERATION_SERIES: &[&str] = &[
+    "rollout_true_return",
+    "rollout_predicted_return",
+    "reward_part_preferences",
+    "reward_part_evaluative",
+    "beta",
+    "mean_true_return",
+];
 /// Most credited states PPO is cloned on when presses come first.
 const DISTIL_STATES: usize = 20_000;
 
@@ -184,6 +194,8 @@ impl ExperimentWorker {
         let fitted_presses = h_model.as_ref().and_then(|h| fitted_count(h, "presses"));
         let reward = reward.map(|r| (r.weights, r.version));
         let h_model = h_model.map(|h| (h.weights, h.version));
+        // Versions past the checkpoint's named policies a crash lost: the next ones are new.
+        let recorded_policy_version = row.policy_version;
         let (mut learner, iterations) = match checkpoint {
             Some(row) => {
                 let meta: CheckpointMeta =
@@ -198,7 +210,7 @@ impl ExperimentWorker {
                     policy: row.weights,
                     reward: None,
                     env_steps: meta.env_steps,
-                    policy_version: meta.policy_version,
+                    policy_version: meta.policy_version.max(recorded_policy_version),
                     reward_version: 0,
                     h: None,
                     h_version: 0,
@@ -252,6 +264,25 @@ impl ExperimentWorker {
             iterations,
             distilled: false,
         };
+        if worker.learner.uses_ppo() {
+            let env_steps = worker.learner.env_steps() as i64;
+            let dropped = block_on(
+                &worker.ctx,
+                worker
+                    .ctx
+                    .store
+                    .drop_metrics_after(id, env_steps, ITERATION_SERIES),
+            )?;
+            if dropped > 0 {
+                tracing::info!(
+                    %id,
+                    env_steps,
+                    dropped,
+                    "dropped the plot points of training iterations after the checkpoint: \
+                     they are trained again"
+                );
+            }
+        }
         // Only the newest `label_buffer` labels are trained on: the older ones are counted,
         // not read with both their segments (a restart at 100,000 labels read 200,000).
         let backlog = block_on(

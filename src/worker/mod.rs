@@ -126,6 +126,9 @@ impl Drop for ExitGuard {
 #[derive(Clone, Default)]
 pub struct Workers {
     running: Arc<Mutex<HashMap<ExperimentId, Running>>>,
+    /// Set by `shutdown`: no worker starts after it (a settings change finishing late
+    /// would start one on a database about to close).
+    shut_down: Arc<AtomicBool>,
 }
 
 impl Workers {
@@ -138,6 +141,9 @@ impl Workers {
         let Ok(mut running) = self.running.lock() else {
             return;
         };
+        if self.shut_down.load(Ordering::SeqCst) {
+            return;
+        }
         // A thread whose loop has ended may still be writing "failed", and one asked to stop
         // may still be writing its checkpoint: a resume right after must not be ignored as
         // "already running", nor load before that checkpoint, so the new worker waits for
@@ -268,22 +274,33 @@ impl Workers {
         true
     }
 
-    /// Asks every worker to checkpoint and stop, and waits for them.
+    /// Asks every worker to checkpoint and stop, and waits for them: also for those a pause
+    /// or a settings change is already stopping (their thread is that caller's to join, and
+    /// the database closed under them lost their checkpoint).
     pub fn shutdown(&self) {
-        let threads: Vec<JoinHandle<()>> = match self.running.lock() {
-            Ok(mut running) => running
-                .values_mut()
-                .filter_map(|r| {
+        let (threads, exits): (Vec<JoinHandle<()>>, Vec<Arc<Exited>>) = match self.running.lock() {
+            Ok(mut running) => {
+                self.shut_down.store(true, Ordering::SeqCst);
+                let mut threads = Vec::new();
+                let mut exits = Vec::new();
+                for r in running.values_mut() {
                     r.stop.store(true, Ordering::SeqCst);
                     r.stopping = true;
                     r.wake.notify();
-                    r.thread.take()
-                })
-                .collect(),
-            Err(_) => Vec::new(),
+                    match r.thread.take() {
+                        Some(thread) => threads.push(thread),
+                        None => exits.push(r.exited.clone()),
+                    }
+                }
+                (threads, exits)
+            }
+            Err(_) => (Vec::new(), Vec::new()),
         };
         for thread in threads {
             let _ = thread.join();
+        }
+        for exited in exits {
+            exited.wait();
         }
     }
 }
@@ -304,6 +321,35 @@ fn take_injected_panic(experiment: ExperimentId) -> bool {
     INJECTED_PANICS
         .lock()
         .is_ok_and(|mut set| set.remove(&experiment))
+}
+
+/// Experiments whose worker's next loop step takes this much longer (a test's stand-in for
+/// a long evaluation or fit).
+static INJECTED_SLOW_STEPS: LazyLock<Mutex<HashMap<ExperimentId, Duration>>> =
+    LazyLock::new(Mutex::default);
+
+/// Makes `experiment`'s next worker step last `extra` longer, once, as a long evaluation,
+/// fit or slow environment would: for tests of what happens while a step runs.
+#[doc(hidden)]
+pub fn inject_slow_step(experiment: ExperimentId, extra: Duration) {
+    if let Ok(mut steps) = INJECTED_SLOW_STEPS.lock() {
+        steps.insert(experiment, extra);
+    }
+}
+
+/// True while an injected slow step has not begun.
+#[doc(hidden)]
+pub fn slow_step_pending(experiment: ExperimentId) -> bool {
+    INJECTED_SLOW_STEPS
+        .lock()
+        .is_ok_and(|steps| steps.contains_key(&experiment))
+}
+
+fn take_injected_slow_step(experiment: ExperimentId) -> Option<Duration> {
+    INJECTED_SLOW_STEPS
+        .lock()
+        .ok()
+        .and_then(|mut steps| steps.remove(&experiment))
 }
 
 /// What a worker thread shares with [`Workers`].
@@ -339,6 +385,9 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
                 worker.checkpoint()?;
                 tracing::info!(%experiment, "worker stopped at shutdown");
                 return Ok(());
+            }
+            if let Some(extra) = take_injected_slow_step(experiment) {
+                std::thread::sleep(extra);
             }
             let outcome = worker.run_once()?;
             let status = worker.status(outcome);
