@@ -434,6 +434,21 @@ fn error_chain(error: &anyhow::Error) -> String {
     text
 }
 
+/// Keeps the server's memory in 4 KiB pages. With transparent huge pages (most distributions
+/// enable them) the kernel backed mimalloc's heap with 2 MiB pages and kept refilling them:
+/// a soak of the default experiment at 20,000 labels held a median 163 MB against 111 MB
+/// without (137 against 85 MB idle after a restart). The benchmarks keep them.
+fn no_transparent_huge_pages() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: prctl with PR_SET_THP_DISABLE takes plain integers and touches no memory.
+        let done = unsafe { libc::prctl(libc::PR_SET_THP_DISABLE, 1, 0, 0, 0) };
+        if done != 0 {
+            tracing::debug!("cannot turn transparent huge pages off");
+        }
+    }
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     let quiet = matches!(
         cli.command,
@@ -449,6 +464,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     .map_err(|e| anyhow::anyhow!(e))?
     .unwrap_or_default();
     clicker::logging::init(log_format, quiet);
+    if matches!(cli.command, None | Some(Command::Serve(_))) {
+        no_transparent_huge_pages();
+    }
     clicker::learn::pin_compute_threads();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

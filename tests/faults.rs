@@ -318,15 +318,11 @@ async fn in_a_slow_step(experiment: ExperimentId, extra: Duration) {
     .await;
 }
 
-/// A budget change waits for the worker's step to end; a client (or a proxy) that gives up
-/// meanwhile left the worker stopped and the change unmade, under "running", for good.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_budget_change_given_up_by_its_client_is_still_made_and_the_worker_restarted() {
-    let _turn = TRAINING.lock().await;
+/// A server whose experiment `name` (of [`training_experiment`]) has its worker 3 s into a
+/// step.
+async fn a_worker_in_a_slow_step(name: &str) -> (TestApp, ExperimentId) {
     let app = TestApp::spawn_with(|c| c.start_workers = true).await;
-    let id = app
-        .experiment_configured("patched", training_experiment())
-        .await;
+    let id = app.experiment_configured(name, training_experiment()).await;
     let workers = &app.app.state.workers;
     eventually(
         "its worker runs",
@@ -335,6 +331,16 @@ async fn a_budget_change_given_up_by_its_client_is_still_made_and_the_worker_res
     )
     .await;
     in_a_slow_step(id, Duration::from_secs(3)).await;
+    (app, id)
+}
+
+/// A budget change waits for the worker's step to end; a client (or a proxy) that gives up
+/// meanwhile left the worker stopped and the change unmade, under "running", for good.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_budget_change_given_up_by_its_client_is_still_made_and_the_worker_restarted() {
+    let _turn = TRAINING.lock().await;
+    let (app, id) = a_worker_in_a_slow_step("patched").await;
+    let workers = &app.app.state.workers;
     let given_up = reqwest::Client::new()
         .patch(format!("{}/api/v1/experiments/{}", app.url, id.0))
         .bearer_auth(ADMIN_TOKEN)
@@ -431,18 +437,8 @@ async fn a_shutdown_while_a_pause_waits_for_the_worker_keeps_its_checkpoint() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_budget_raised_as_the_worker_finishes_the_experiment_reopens_it() {
     let _turn = TRAINING.lock().await;
-    let app = TestApp::spawn_with(|c| c.start_workers = true).await;
-    let id = app
-        .experiment_configured("finishing", training_experiment())
-        .await;
+    let (app, id) = a_worker_in_a_slow_step("finishing").await;
     let workers = &app.app.state.workers;
-    eventually(
-        "its worker runs",
-        Duration::from_secs(60),
-        move || async move { workers.is_running(id).then_some(()) },
-    )
-    .await;
-    in_a_slow_step(id, Duration::from_secs(3)).await;
     let patch = tokio::spawn({
         let http = reqwest::Client::new();
         let url = format!("{}/api/v1/experiments/{}", app.url, id.0);

@@ -124,8 +124,11 @@ pub struct ExperimentWorker {
     /// The stored id of each pool segment already queued in a pair, by what names it (see
     /// [`pool_key`]): query selection pairs a pool segment many times, and storing it again
     /// each time made dozens of copies of it (its clip drawn again, the database and the
-    /// reward model's reads grown by as much). Forgotten as a whole past a few pools' worth.
+    /// reward model's reads grown by as much). Past a few pools' worth the oldest is
+    /// forgotten (forgetting them all at once stored a segment still in the pool again).
     stored_segments: HashMap<PoolKey, SegmentId>,
+    /// `stored_segments`' keys, oldest first.
+    stored_order: VecDeque<PoolKey>,
     last_label_id: i64,
     labels_received: usize,
     trainable_at_last_fit: usize,
@@ -256,6 +259,7 @@ impl ExperimentWorker {
             preference_trainers: VecDeque::new(),
             segments: HashMap::new(),
             stored_segments: HashMap::new(),
+            stored_order: VecDeque::new(),
             last_label_id: 0,
             labels_received: 0,
             trainable_at_last_fit: 0,
@@ -944,11 +948,15 @@ impl ExperimentWorker {
         if let Some(&id) = self.stored_segments.get(&key) {
             return Ok(id);
         }
-        if self.stored_segments.len() >= 4 * self.learner.config().pool_size.max(1) {
-            self.stored_segments.clear();
-        }
         let id = self.store_segment(segment)?;
+        let cap = 4 * self.learner.config().pool_size.max(1);
+        while self.stored_order.len() >= cap {
+            if let Some(oldest) = self.stored_order.pop_front() {
+                self.stored_segments.remove(&oldest);
+            }
+        }
         self.stored_segments.insert(key, id);
+        self.stored_order.push_back(key);
         Ok(id)
     }
 

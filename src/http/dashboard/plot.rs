@@ -584,6 +584,19 @@ mod tests {
         assert!(svg.as_str().contains("a&amp;b"));
     }
 
+    /// A chart of one series, "s", without titles.
+    fn one_series(points: Vec<(f64, f64)>) -> LineChart {
+        LineChart {
+            title: "t".into(),
+            x_label: String::new(),
+            y_label: String::new(),
+            y2_label: String::new(),
+            x_ticks: XTicks::Number,
+            y_range: None,
+            series: vec![Series::new("s", "#000", points)],
+        }
+    }
+
     /// 2,000 points in a plot 400-odd pixels wide draw as at most two vertices a column,
     /// and a one-point spike and dip are still drawn.
     #[test]
@@ -598,16 +611,7 @@ mod tests {
                 (i as f64, y)
             })
             .collect();
-        let chart = LineChart {
-            title: "t".into(),
-            x_label: String::new(),
-            y_label: String::new(),
-            y2_label: String::new(),
-            x_ticks: XTicks::Number,
-            y_range: None,
-            series: vec![Series::new("s", "#000", points)],
-        };
-        let svg = line_chart(&chart);
+        let svg = line_chart(&one_series(points));
         let svg = svg.as_str();
         let (_, rest) = svg.split_once(r#"points=""#).expect("a polyline");
         let (vertices, _) = rest.split_once('"').expect("closed");
@@ -628,16 +632,7 @@ mod tests {
 
     #[test]
     fn a_chart_without_points_says_no_data_yet() {
-        let chart = LineChart {
-            title: "t".into(),
-            x_label: String::new(),
-            y_label: String::new(),
-            y2_label: String::new(),
-            x_ticks: XTicks::Number,
-            y_range: None,
-            series: vec![Series::new("s", "#000", vec![])],
-        };
-        let svg = line_chart(&chart);
+        let svg = line_chart(&one_series(vec![]));
         assert!(svg.as_str().starts_with("<svg"));
         assert!(svg.as_str().contains("no data yet"));
     }
