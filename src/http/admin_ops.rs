@@ -238,6 +238,7 @@ impl AppState {
         config_json: &str,
         restart: bool,
     ) -> Result<bool, AppError> {
+        let _lifecycle = self.workers.lifecycle(id).await;
         if restart {
             let workers = self.workers.clone();
             tokio::task::spawn_blocking(move || workers.stop(id))
@@ -373,6 +374,7 @@ impl AppState {
     /// Pauses a running experiment: no more tasks are handed out, and its worker
     /// checkpoints and stops. Pausing a paused experiment is a no-op.
     pub async fn pause_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
+        let _lifecycle = self.workers.lifecycle(id).await;
         let row = self.experiment_or_404(id).await?;
         match row.status {
             ExperimentStatus::Paused => return Ok(row),
@@ -397,6 +399,7 @@ impl AppState {
 
     /// Resumes a paused (or failed) experiment from its last checkpoint.
     pub async fn resume_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
+        let _lifecycle = self.workers.lifecycle(id).await;
         let row = self.experiment_or_404(id).await?;
         match row.status {
             // Running without a worker (one that stopped for a change it never saw through)

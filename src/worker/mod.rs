@@ -129,6 +129,11 @@ pub struct Workers {
     /// Set by `shutdown`: no worker starts after it (a settings change finishing late
     /// would start one on a database about to close).
     shut_down: Arc<AtomicBool>,
+    /// Held by a pause, a resume or a settings change of an experiment for its whole
+    /// stop-and-start, so none runs inside another (a resume between a change's stop and
+    /// start began a worker on the old budgets; a pause there left a live worker under
+    /// "paused"). One lock per experiment, kept (a few bytes each).
+    lifecycles: Arc<Mutex<HashMap<ExperimentId, Arc<tokio::sync::Mutex<()>>>>>,
 }
 
 impl Workers {
@@ -203,6 +208,17 @@ impl Workers {
             }
             Err(e) => tracing::error!(%experiment, error = %e, "cannot spawn worker thread"),
         }
+    }
+
+    /// Waits for any other pause, resume or settings change of `experiment` to end; hold
+    /// the guard for the whole of one.
+    pub async fn lifecycle(&self, experiment: ExperimentId) -> tokio::sync::OwnedMutexGuard<()> {
+        let lock = match self.lifecycles.lock() {
+            Ok(mut locks) => locks.entry(experiment).or_default().clone(),
+            // A poisoned map (a panic while it was held): a lock of its own, as before.
+            Err(_) => Arc::new(tokio::sync::Mutex::new(())),
+        };
+        lock.lock_owned().await
     }
 
     /// Tells an experiment's worker that labels arrived.
