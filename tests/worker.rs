@@ -80,7 +80,14 @@ async fn worker_and_oracle(app: &TestApp) -> (WorkerContext, Store, TrainerId) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
-    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    // Evaluated every iteration, so the last one's evaluation meets the final one.
+    let app = TestApp::spawn_with(|c| {
+        c.default_experiment = ExperimentConfig {
+            eval_every_iterations: 1,
+            ..small_experiment()
+        }
+    })
+    .await;
     let (ctx, store, trainer) = worker_and_oracle(&app).await;
     let steps = tokio::task::spawn_blocking(move || {
         let rt = ctx.runtime.clone();
@@ -152,6 +159,26 @@ async fn the_worker_queues_pairs_refits_and_trains_as_labels_arrive() {
     assert!(
         final_return.is_some_and(|m| m.value >= 1.0 && m.value <= 500.0),
         "{final_return:?}"
+    );
+    // One point per step on the true-return curve: the final evaluation takes the place
+    // of the periodic one the last iteration made.
+    let curve: Vec<(i64, f64)> = sqlx::query_as(
+        "SELECT env_steps, value FROM metrics
+         WHERE experiment_id = 1 AND name = 'mean_true_return' ORDER BY id",
+    )
+    .fetch_all(&mut db)
+    .await
+    .unwrap();
+    let steps: std::collections::HashSet<i64> = curve.iter().map(|p| p.0).collect();
+    assert_eq!(
+        steps.len(),
+        curve.len(),
+        "two points at one step: {curve:?}"
+    );
+    assert_eq!(
+        curve.last().map(|p| (p.0, p.1)),
+        final_return.map(|m| (m.env_steps, m.value)),
+        "the curve ends on the final evaluation"
     );
     for series in [
         "reward_accuracy",

@@ -137,6 +137,46 @@ impl Store {
         Ok(())
     }
 
+    /// Records a point of `name` at `env_steps` in place of the series' newest point if that
+    /// one is at the same step: the final evaluation, which replaces the periodic one the
+    /// last training iteration made, so a curve has one point per step.
+    pub async fn replace_metric(
+        &self,
+        experiment: ExperimentId,
+        env_steps: i64,
+        name: &str,
+        value: f64,
+    ) -> Result<(), StoreError> {
+        let _write = self.write_gate().await;
+        if !value.is_finite() {
+            return Ok(());
+        }
+        let mut tx = self.pool().begin().await?;
+        sqlx::query(
+            "DELETE FROM metrics WHERE id = (
+                 SELECT id FROM metrics WHERE experiment_id = ?1 AND name = ?2
+                 ORDER BY id DESC LIMIT 1
+             ) AND env_steps = ?3",
+        )
+        .bind(experiment.0)
+        .bind(name)
+        .bind(env_steps)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query(
+            "INSERT INTO metrics (experiment_id, env_steps, name, value, created_at)
+             VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(experiment.0)
+        .bind(env_steps)
+        .bind(name)
+        .bind(value)
+        .bind(now_ms())
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await
+    }
+
     /// Deletes the points of `names` recorded past `env_steps`: the training iterations a
     /// worker resumed from an older checkpoint does again (after a kill or a restore), whose
     /// first points described a policy that is gone. The points deleted.

@@ -1426,7 +1426,17 @@ impl ExperimentWorker {
                 self.config.seed + 1_000_003,
             )?;
             self.record_metric("final_mean_true_return", eval.mean_return as f64)?;
-            self.record_metric("mean_true_return", eval.mean_return as f64)?;
+            // The last iteration's periodic evaluation is at this step too: the final one,
+            // of more episodes, takes its place on the curve.
+            block_on(
+                &self.ctx,
+                store.replace_metric(
+                    self.id,
+                    env_steps as i64,
+                    "mean_true_return",
+                    eval.mean_return as f64,
+                ),
+            )?;
             tracing::info!(
                 experiment = %self.id,
                 env_steps,
