@@ -1200,6 +1200,21 @@ async fn while_presses_come_first_trainers_are_sent_to_watch_then_may_compare_pa
 
     let (clip, _) = app.seed_watch_clip(id, 1, 10.0).await;
     let token = app.new_trainer("t").await;
+    // A client asking for pairs meanwhile is told why none come, and to ask again later.
+    let next = app
+        .get(&format!("/api/v1/tasks/next?experiment={id}"), Some(&token))
+        .await;
+    assert_eq!(next.status(), StatusCode::NO_CONTENT);
+    let waiting = next
+        .headers()
+        .get("x-clicker-waiting")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    assert!(
+        waiting.contains("takes 2 good / bad presses on /watch before its first pairs (0 so far)"),
+        "{waiting:?}"
+    );
     let batch = json!({"presses": [press("p1", 1, "good"), press("p2", 2, "bad")]});
     assert_eq!(
         post_presses(&app, &token, clip, &batch).await.status(),

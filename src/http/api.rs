@@ -218,10 +218,10 @@ pub async fn task_json(state: &AppState, task: &TaskRow) -> Result<TaskJson, App
     params(NextQuery),
     responses(
         (status = 200, description = "A task, leased to the caller", body = TaskJson),
-        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused or stopped on an error, which the header x-clicker-waiting says). With x-clicker-done instead, the caller has met the experiment's quota: no Retry-After, stop asking",
+        (status = 204, description = "Nothing to label right now: ask again after `Retry-After` seconds (2; 5 while the experiment, with none named every open one, is paused, stopped on an error or waits for the good / bad presses that come first (evaluative.presses_first), which the header x-clicker-waiting says). With x-clicker-done instead, the caller has met the experiment's quota: no Retry-After, stop asking",
             headers(
                 ("Retry-After" = u32, description = "Seconds before asking again; absent with x-clicker-done"),
-                ("x-clicker-waiting" = String, description = "Why nothing is handed out for now, for people (the experiment is paused or stopped on an error)"),
+                ("x-clicker-waiting" = String, description = "Why nothing is handed out for now, for people (the experiment is paused, stopped on an error, or takes its first presses on /watch before pairs)"),
                 ("x-clicker-done" = String, description = "The caller's quota is met: the path of the page with their completion code"),
             )),
         (status = 400, description = "A malformed query", body = ErrorBody),

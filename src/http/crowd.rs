@@ -2,7 +2,7 @@
 
 use super::openapi::ErrorBody;
 use super::{ApiJson, AppError, AppState, Caller, ExperimentClient, EXTERNAL_ENV};
-use crate::config::ExperimentConfig;
+use crate::config::{ExperimentConfig, FeedbackMode};
 use crate::domain::{Choice, ExperimentId, TaskId, TrainerId};
 use crate::store::{
     ChangedBy, CompletedBy, ExperimentRow, ExperimentStatus, Lease, LeaseRequest, Standing,
@@ -305,6 +305,8 @@ enum PairOutlook {
     Open,
     /// None until its researcher resumes it.
     Paused(String),
+    /// None until the presses that come first are in (`evaluative.presses_first`).
+    AwaitingPresses(String),
     /// None ever again, and why.
     Closed(String),
 }
@@ -326,6 +328,7 @@ async fn why_no_pair(
         None => state.store.list_experiments().await?,
     };
     let (mut paused, mut closed) = (Vec::new(), Vec::with_capacity(rows.len()));
+    let mut awaiting = Vec::new();
     for row in &rows {
         match pair_outlook(state, row).await? {
             // A client's pairs come when its program uploads or queues them.
@@ -334,14 +337,18 @@ async fn why_no_pair(
             }
             PairOutlook::Open => return Ok(None),
             PairOutlook::Paused(why) => paused.push(why),
+            PairOutlook::AwaitingPresses(why) => awaiting.push(why),
             PairOutlook::Closed(why) => closed.push(why),
         }
     }
     if !paused.is_empty() {
-        return Ok(Some(format!(
+        awaiting.push(format!(
             "{}; pairs come again when it resumes",
             paused.join("; ")
-        )));
+        ));
+    }
+    if !awaiting.is_empty() {
+        return Ok(Some(awaiting.join("; ")));
     }
     match (experiment, closed.as_slice()) {
         (_, []) => Ok(None),
@@ -384,10 +391,34 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
             )));
         }
     }
-    Ok(if row.status == ExperimentStatus::Paused {
-        PairOutlook::Paused(format!("experiment {id} is paused by its researcher"))
-    } else {
-        PairOutlook::Open
+    if row.status == ExperimentStatus::Paused {
+        return Ok(PairOutlook::Paused(format!(
+            "experiment {id} is paused by its researcher"
+        )));
+    }
+    if awaiting_first_presses(state, row.id, &config).await? {
+        let first = config.evaluative.presses_first.unwrap_or(0);
+        let so_far = state.store.count_presses(row.id).await?;
+        return Ok(PairOutlook::AwaitingPresses(format!(
+            "experiment {id} takes {first} good / bad presses on /watch before its first \
+             pairs ({so_far} so far)"
+        )));
+    }
+    Ok(PairOutlook::Open)
+}
+
+/// True while an experiment of both kinds still waits for the presses that come first
+/// (`evaluative.presses_first`): until then it queues no pairs, so trainers go to /watch.
+pub async fn awaiting_first_presses(
+    state: &AppState,
+    id: ExperimentId,
+    config: &ExperimentConfig,
+) -> Result<bool, AppError> {
+    Ok(match config.evaluative.presses_first {
+        Some(first) if config.feedback == FeedbackMode::Both => {
+            (state.store.count_presses(id).await? as usize) < first
+        }
+        _ => false,
     })
 }
 

@@ -149,21 +149,6 @@ fn start_path(id: ExperimentId, config: &ExperimentConfig) -> String {
     }
 }
 
-/// True while an experiment of both kinds still waits for the presses that come first
-/// (`evaluative.presses_first`): until then it queues no pairs, so trainers go to /watch.
-async fn awaiting_first_presses(
-    state: &AppState,
-    id: ExperimentId,
-    config: &ExperimentConfig,
-) -> Result<bool, AppError> {
-    Ok(match config.evaluative.presses_first {
-        Some(first) if config.feedback == FeedbackMode::Both => {
-            (state.store.count_presses(id).await? as usize) < first
-        }
-        _ => false,
-    })
-}
-
 /// One year: the session outlives a study; it is only an identity, not a privilege.
 const SESSION_MAX_AGE_S: u64 = 365 * 24 * 3600;
 
@@ -319,7 +304,9 @@ async fn label_page(
             return Ok(with_cookie(page, set_cookie));
         };
         let config = experiment_config(&row);
-        if !config.feedback.wants_pairs() || awaiting_first_presses(&state, id, &config).await? {
+        if !config.feedback.wants_pairs()
+            || crowd::awaiting_first_presses(&state, id, &config).await?
+        {
             let to = format!("/watch?experiment={id}");
             return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
         }
@@ -369,7 +356,7 @@ async fn home(
     if config.feedback != FeedbackMode::Both {
         return Ok(Redirect::to(&start_path(row.id, &config)).into_response());
     }
-    if awaiting_first_presses(&state, row.id, &config).await? {
+    if crowd::awaiting_first_presses(&state, row.id, &config).await? {
         let to = format!("/watch?experiment={}", row.id);
         return Ok(Redirect::to(&to).into_response());
     }
@@ -479,8 +466,8 @@ async fn watch_page(
         return Ok(with_cookie(Redirect::to(&to).into_response(), set_cookie));
     }
     // While the presses that come first are awaited there are no pairs to compare yet.
-    let compare_pairs =
-        config.feedback.wants_pairs() && !awaiting_first_presses(&state, id, &config).await?;
+    let compare_pairs = config.feedback.wants_pairs()
+        && !crowd::awaiting_first_presses(&state, id, &config).await?;
     let page = LabelWatchPage {
         title: "Watch and judge — Clicker".into(),
         experiment: id.0,
