@@ -127,8 +127,14 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
              (a .gif, or a smaller --width, shows it all)"
         );
     }
-    // The last state shown is the one the episode ended in.
-    states.push(env.render_state());
+    // The last state shown is the one the episode ended in: a task drawn every k-th step
+    // (hopper) holds it until the next frame, which would otherwise skip it and the fall.
+    let last = env.render_state();
+    let stride = env.clip_stride().max(1);
+    while !states.len().is_multiple_of(stride) {
+        states.push(last.clone());
+    }
+    states.push(last);
     let (bytes, meta) = if gif {
         let bytes = render::render_gif(env.as_ref(), &states, width, height)?;
         (
@@ -252,6 +258,24 @@ mod tests {
         assert!(std::fs::read(&gif)
             .expect("gif written")
             .starts_with(b"GIF89a"));
+    }
+
+    /// Hopper is drawn every 4th step: the state it fell in is still the last frame.
+    #[tokio::test]
+    async fn a_strided_clip_ends_on_the_state_the_episode_ended_in() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut hopper = options(dir.path().join("fall.gif"), RenderPolicy::Random);
+        hopper.env = Some("hopper".into());
+        hopper.seed = 1;
+        hopper.max_steps = None;
+        let report = render_episode(hopper).await.expect("renders");
+        assert!(report.terminated, "{report:?}");
+        assert_ne!(report.steps % 4, 0, "a fall between frames: {report:?}");
+        assert_eq!(
+            report.frames as usize,
+            report.steps.div_ceil(4) + 1,
+            "{report:?}"
+        );
     }
 
     #[tokio::test]

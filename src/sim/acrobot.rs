@@ -178,7 +178,7 @@ impl Env for Acrobot {
     fn step(&mut self, action: &Action) -> Transition {
         let torque = match action {
             Action::Discrete(i) => AVAIL_TORQUE[(*i).min(AVAIL_TORQUE.len() - 1)],
-            Action::Continuous(v) => v.first().copied().unwrap_or(0.0).clamp(-1.0, 1.0),
+            Action::Continuous(v) => super::clip_action(v.first().copied().unwrap_or(0.0), 1.0),
         };
         let before = self.state();
         let [upper, lower] = *self.links.links();

@@ -213,7 +213,9 @@ impl Env for CartPole {
         let push = match action {
             Action::Discrete(1) => FORCE_MAG,
             Action::Discrete(_) => -FORCE_MAG,
-            Action::Continuous(v) => v.first().copied().unwrap_or(0.0).clamp(-1.0, 1.0) * FORCE_MAG,
+            Action::Continuous(v) => {
+                super::clip_action(v.first().copied().unwrap_or(0.0), 1.0) * FORCE_MAG
+            }
         };
         let cart = &mut self.world.bodies[self.cart];
         cart.reset_forces(true);

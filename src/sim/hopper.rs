@@ -637,12 +637,7 @@ impl Env for Hopper {
         let mut a = [0.0f32; 3];
         if let Action::Continuous(v) = action {
             for (slot, value) in a.iter_mut().zip(v) {
-                // NaN would poison the physics for the rest of the episode.
-                *slot = if value.is_finite() {
-                    value.clamp(-1.0, 1.0)
-                } else {
-                    0.0
-                };
+                *slot = super::clip_action(*value, 1.0);
             }
         }
         let before = self.state();

@@ -151,6 +151,17 @@ pub trait Env: Send {
     }
 }
 
+/// A continuous action's component clipped to `[-limit, limit]`; a non-finite one (a
+/// policy or a client that diverged) reads as 0, as `f32::clamp` would pass NaN through
+/// and poison the physics for the rest of the episode.
+pub(crate) fn clip_action(value: f32, limit: f32) -> f32 {
+    if value.is_finite() {
+        value.clamp(-limit, limit)
+    } else {
+        0.0
+    }
+}
+
 /// `angle` in `[-π, π)` (gymnasium's `wrap` / `angle_normalize`): hinge coordinates
 /// accumulate whole turns, and a pole or link is where it was after a full turn.
 pub(crate) fn wrap_angle(angle: f32) -> f32 {
@@ -238,6 +249,31 @@ mod registry_tests {
             assert_ne!(run(5), run(6), "{id} ignores its seed");
         }
         assert!(make("no-such-env").is_none());
+    }
+
+    /// A diverged policy's NaN or infinite action is no push at all: the episode goes on
+    /// with finite states and rewards (`f32::clamp` passes NaN through).
+    #[test]
+    fn a_non_finite_action_is_applied_as_zero() {
+        for id in ENV_IDS {
+            let mut env = make(id).expect("registered ids build");
+            let ActionSpace::Continuous { low, .. } = env.action_space() else {
+                continue;
+            };
+            env.reset(1);
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                let tr = env.step(&Action::Continuous(vec![bad; low.len()]));
+                assert!(
+                    tr.obs.iter().all(|x| x.is_finite()),
+                    "{id} {bad}: {:?}",
+                    tr.obs
+                );
+                assert!(
+                    tr.reward.is_finite() && tr.episode_reward.is_finite(),
+                    "{id} {bad}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -156,7 +156,7 @@ impl MountainCar {
     fn throttle(action: &Action) -> f32 {
         match action {
             Action::Discrete(i) => (*i).min(2) as f32 - 1.0,
-            Action::Continuous(v) => v.first().copied().unwrap_or(0.0).clamp(-1.0, 1.0),
+            Action::Continuous(v) => super::clip_action(v.first().copied().unwrap_or(0.0), 1.0),
         }
     }
 

@@ -143,11 +143,12 @@ impl Env for Pendulum {
     /// hidden `reward` is the same, being already dense and free of ties.
     fn step(&mut self, action: &Action) -> Transition {
         let torque = match action {
-            Action::Continuous(v) => v.first().copied().unwrap_or(0.0),
+            Action::Continuous(v) => {
+                super::clip_action(v.first().copied().unwrap_or(0.0), MAX_TORQUE)
+            }
             // Discrete actions as the extremes and the middle: 0 ⇒ −2, 1 ⇒ 0, 2 ⇒ +2.
             Action::Discrete(i) => ((*i).min(2) as f32 - 1.0) * MAX_TORQUE,
-        }
-        .clamp(-MAX_TORQUE, MAX_TORQUE);
+        };
         let [theta, theta_dot] = self.state();
         let cost = super::wrap_angle(theta).powi(2)
             + SPEED_COST * theta_dot * theta_dot

@@ -279,7 +279,7 @@ impl Env for Reacher {
     fn step(&mut self, action: &Action) -> Transition {
         let a: [f32; 2] = match action {
             Action::Continuous(v) => {
-                std::array::from_fn(|i| v.get(i).copied().unwrap_or(0.0).clamp(-1.0, 1.0))
+                std::array::from_fn(|i| super::clip_action(v.get(i).copied().unwrap_or(0.0), 1.0))
             }
             // Not part of Reacher's space; read as the sign of a torque on the shoulder.
             Action::Discrete(i) => [if *i == 0 { -1.0 } else { 1.0 }, 0.0],
