@@ -353,6 +353,11 @@ async fn housekeeping(store: Store, clips: Arc<crate::render::ClipStore>, clip_b
 async fn start_workers(state: &AppState) -> anyhow::Result<()> {
     for experiment in state.store.list_experiments().await? {
         match experiment.status {
+            // A client's experiment whose labels were all in before a restart of the
+            // release that left it running.
+            ExperimentStatus::Running if experiment.env_id == http::EXTERNAL_ENV => {
+                http::crowd::finish_external_at_budget(state, experiment.id).await?
+            }
             ExperimentStatus::Running => state.start_worker(&experiment),
             // Stopped by an error before this start: nothing else would say so here.
             ExperimentStatus::Failed => tracing::warn!(

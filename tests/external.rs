@@ -1448,6 +1448,33 @@ async fn no_pair_is_handed_out_past_total_labels_nor_in_an_experiment_of_presses
     );
     let (status, _) = queue_pair(&app, id, s[0], s[2], None).await;
     assert_eq!(status, StatusCode::CONFLICT, "no pairs past it");
+    // With no worker to finish it, the experiment reads finished once its labels are in,
+    // and a raised budget opens it again.
+    async fn status_of(app: &TestApp, id: i64) -> String {
+        let path = format!("/api/v1/experiments/{id}");
+        let body: Value = app
+            .get(&path, Some(ADMIN_TOKEN))
+            .await
+            .json()
+            .await
+            .unwrap();
+        body["status"].as_str().unwrap_or("").to_string()
+    }
+    assert_eq!(status_of(&app, id).await, "finished");
+    let raised = app
+        .patch_json(
+            &format!("/api/v1/experiments/{id}"),
+            &json!({"total_labels": 4}),
+        )
+        .await;
+    assert_eq!(raised.status(), StatusCode::OK);
+    assert_eq!(status_of(&app, id).await, "running");
+    assert_eq!(
+        trainers_handed_a_task(&app, id, 6).await,
+        2,
+        "two more labels"
+    );
+    assert_eq!(status_of(&app, id).await, "finished");
 
     let presses = external_experiment(&app, "presses", json!({"feedback": "evaluative"})).await;
     let refused = upload(&app, presses, ADMIN_TOKEN, &gif(4, 16), Some(&json!({}))).await;

@@ -225,6 +225,10 @@ impl AppState {
             ));
         }
         tracing::info!(experiment = %id, budget, "settings changed");
+        if budget {
+            // A client's budget lowered to what is in finishes it.
+            super::crowd::finish_external_at_budget(self, id).await?;
+        }
         self.experiment_or_404(id).await
     }
 

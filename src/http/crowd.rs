@@ -214,18 +214,55 @@ pub async fn study_closed(
     if row.status == ExperimentStatus::Finished {
         return Ok(Some("The study has ended"));
     }
-    let config = experiment_config(row);
-    if let Some(total) = config.total_labels {
-        let done = if config.feedback == crate::config::FeedbackMode::Evaluative {
-            state.store.count_presses(row.id).await?
-        } else {
-            state.store.count_labels(row.id).await?
-        };
-        if done >= total as i64 {
-            return Ok(Some("The study has all the answers it needs"));
-        }
+    if label_budget_met(state, row, &experiment_config(row)).await? {
+        return Ok(Some("The study has all the answers it needs"));
     }
     Ok(None)
+}
+
+/// True once an experiment has its `total_labels`: pair labels, or presses for one of
+/// presses alone.
+async fn label_budget_met(
+    state: &AppState,
+    row: &ExperimentRow,
+    config: &ExperimentConfig,
+) -> Result<bool, AppError> {
+    let Some(total) = config.total_labels else {
+        return Ok(false);
+    };
+    let done = if config.feedback == FeedbackMode::Evaluative {
+        state.store.count_presses(row.id).await?
+    } else {
+        state.store.count_labels(row.id).await?
+    };
+    Ok(done >= total as i64)
+}
+
+/// A client's experiment has no worker to finish it: once its `total_labels` are in it
+/// reads `finished`, as a built-in one does when its worker is done (a raised budget
+/// reopens it, PATCH). Called after its labels or presses are stored and its settings
+/// change, and at start-up.
+pub async fn finish_external_at_budget(state: &AppState, id: ExperimentId) -> Result<(), AppError> {
+    let row = state.experiment_or_404(id).await?;
+    if row.env_id != EXTERNAL_ENV || row.status != ExperimentStatus::Running {
+        return Ok(());
+    }
+    if !label_budget_met(state, &row, &experiment_config(&row)).await? {
+        return Ok(());
+    }
+    // Again under the lock a settings change holds: a budget raised meanwhile stands.
+    let _lifecycle = state.workers.lifecycle(id).await;
+    let row = state.experiment_or_404(id).await?;
+    if row.status == ExperimentStatus::Running
+        && label_budget_met(state, &row, &experiment_config(&row)).await?
+    {
+        state
+            .store
+            .set_experiment_status(id, ExperimentStatus::Finished, None)
+            .await?;
+        tracing::info!(experiment = %id, "the client's experiment has all its labels: finished");
+    }
+    Ok(())
 }
 
 /// After a watch report of `caller` on experiment `row`, with where they stand once it is
@@ -364,9 +401,13 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
     let id = row.id.0;
     match row.status {
         ExperimentStatus::Finished => {
-            return Ok(PairOutlook::Closed(format!(
-                "experiment {id} is finished: it takes no more labels"
-            )))
+            let config = experiment_config(row);
+            return Ok(PairOutlook::Closed(match config.total_labels {
+                Some(total) if label_budget_met(state, row, &config).await? => format!(
+                    "experiment {id} is finished: it has all the {total} labels it asks for"
+                ),
+                _ => format!("experiment {id} is finished: it takes no more labels"),
+            }));
         }
         // Its researcher may resume it from its checkpoint: a wait, as a pause is, not
         // "never" (trainers sent to /done would be completed by a passing failure).
@@ -437,6 +478,9 @@ pub async fn after_label(
 ) -> Result<Progress, AppError> {
     let row = state.experiment_or_404(task.experiment_id).await?;
     let config = experiment_config(&row);
+    if row.env_id == EXTERNAL_ENV && config.total_labels.is_some() {
+        finish_external_at_budget(state, row.id).await?;
+    }
     let watched = watched_seconds(state, caller.id, row.id, &config).await?;
     let progress = progress_at(row.id, &config, in_experiment, watched);
     if progress.completed {

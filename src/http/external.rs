@@ -104,6 +104,12 @@ async fn external_experiment(
             row.env_id
         )));
     }
+    if row.status == ExperimentStatus::Finished {
+        return Err(AppError::Conflict(format!(
+            "experiment {id} is finished: it has all the labels it asks for (total_labels); \
+             PATCH a larger total_labels to upload more"
+        )));
+    }
     if row.status != ExperimentStatus::Running {
         return Err(AppError::Conflict(format!(
             "experiment {id} is {}; resume it to upload clips",
