@@ -730,6 +730,41 @@ impl ExperimentConfig {
                 ));
             }
         }
+        if let Some(first) = self.first_fit_labels {
+            if !(1..=MAX_TOTAL_LABELS).contains(&first) {
+                return Err(format!(
+                    "first_fit_labels must be 1-{MAX_TOTAL_LABELS} when set; got {first}"
+                ));
+            }
+            // The reward model would never be fitted: PPO would wait for good.
+            if let Some(total) = self.total_labels.filter(|_| self.feedback.wants_pairs()) {
+                if first > total {
+                    return Err(format!(
+                        "first_fit_labels {first} is more than total_labels {total}: the reward \
+                         model would never be fitted, so the policy would never train"
+                    ));
+                }
+            }
+        }
+        if !(1..=MAX_TOTAL_LABELS).contains(&self.refit_every_labels) {
+            return Err(format!(
+                "refit_every_labels must be 1-{MAX_TOTAL_LABELS}; got {}",
+                self.refit_every_labels
+            ));
+        }
+        // A million iterations is never, in practice (the benchmarks turn periodic
+        // evaluations off so; a pause, a change and a shutdown still checkpoint).
+        for (name, every) in [
+            ("eval_every_iterations", self.eval_every_iterations),
+            (
+                "checkpoint_every_iterations",
+                self.checkpoint_every_iterations,
+            ),
+        ] {
+            if !(1..=1_000_000).contains(&every) {
+                return Err(format!("{name} must be 1-1000000; got {every}"));
+            }
+        }
         // An evaluation is one worker step: 300,000 episodes held a pause or a settings
         // change for minutes.
         for (name, episodes) in [
@@ -783,9 +818,10 @@ impl ExperimentConfig {
         if !(0.0..=0.5).contains(&self.gold_rate) {
             return Err(format!("gold_rate must be 0-0.5; got {}", self.gold_rate));
         }
-        if !(0.0..=1.0).contains(&self.gold_min_return_gap) {
+        // 0 would make pairs of equal returns gold, whose answer is no answer: none is made.
+        if !(self.gold_min_return_gap >= 0.01 && self.gold_min_return_gap <= 1.0) {
             return Err(format!(
-                "gold_min_return_gap must be 0-1; got {}",
+                "gold_min_return_gap must be 0.01-1 (a share of the returns' range); got {}",
                 self.gold_min_return_gap
             ));
         }
@@ -1264,6 +1300,15 @@ impl EvaluativeConfig {
         if !(0.0..=100.0).contains(&initial) {
             return Err(format!("beta: initial must be 0-100; got {initial}"));
         }
+        match self.beta {
+            BetaSchedule::Linear { steps: 0, .. } => {
+                return Err("beta: steps (to reach 0) must be at least 1".into())
+            }
+            BetaSchedule::Exponential {
+                half_life_steps: 0, ..
+            } => return Err("beta: half_life_steps must be at least 1".into()),
+            _ => {}
+        }
         if !(1..=10_000).contains(&self.refit_every_presses) {
             return Err(format!(
                 "refit_every_presses must be 1-10000; got {}",
@@ -1545,6 +1590,57 @@ mod tests {
             biasing.applied_combination(),
             Some(Combination::ActionBiasing)
         );
+    }
+
+    /// Counts that would stall or silently change a study are refused, naming the field.
+    #[test]
+    fn a_first_fit_past_the_label_budget_and_unbounded_intervals_are_refused() {
+        let refused = |edit: &dyn Fn(&mut ExperimentConfig), field: &str| {
+            let mut config = ExperimentConfig::default();
+            edit(&mut config);
+            let error = config.validate().expect_err(field);
+            assert!(error.contains(field), "{field}: {error}");
+        };
+        // 100 labels asked for, the first fit at 101: PPO would wait for ever.
+        refused(&|c| c.first_fit_labels = Some(101), "first_fit_labels");
+        refused(&|c| c.first_fit_labels = Some(0), "first_fit_labels");
+        refused(&|c| c.refit_every_labels = 0, "refit_every_labels");
+        refused(
+            &|c| c.eval_every_iterations = u64::MAX,
+            "eval_every_iterations",
+        );
+        refused(
+            &|c| c.checkpoint_every_iterations = u64::MAX,
+            "checkpoint_every_iterations",
+        );
+        refused(&|c| c.gold_min_return_gap = 0.0, "gold_min_return_gap");
+        refused(
+            &|c| {
+                c.evaluative.beta = BetaSchedule::Linear {
+                    initial: 1.0,
+                    steps: 0,
+                }
+            },
+            "steps",
+        );
+        refused(
+            &|c| {
+                c.evaluative.beta = BetaSchedule::Exponential {
+                    initial: 1.0,
+                    half_life_steps: 0,
+                }
+            },
+            "half_life_steps",
+        );
+        // Within the budget, or with none, the first fit may come as late as the budget.
+        let mut fine = ExperimentConfig {
+            first_fit_labels: Some(100),
+            ..ExperimentConfig::default()
+        };
+        assert_eq!(fine.validate(), Ok(()));
+        fine.total_labels = None;
+        fine.first_fit_labels = Some(5_000);
+        assert_eq!(fine.validate(), Ok(()));
     }
 
     #[test]

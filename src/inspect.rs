@@ -76,6 +76,7 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
         (16..=1920).contains(&options.width),
         "--width must be between 16 and 1920 pixels"
     );
+    ensure!(options.max_steps != Some(0), "--steps must be at least 1");
     let (mut env, policy, label) = match &options.policy {
         RenderPolicy::Random => (
             sim::try_make(options.env.as_deref().unwrap_or(crate::config::DEFAULT_ENV))?,
@@ -297,6 +298,10 @@ mod tests {
         unknown.env = Some("nope".into());
         let err = render_episode(unknown).await.expect_err("unknown env");
         assert!(err.to_string().contains("known:"), "{err}");
+        let mut none = options(dir.path().join("x.gif"), RenderPolicy::Random);
+        none.max_steps = Some(0);
+        let err = render_episode(none).await.expect_err("no steps");
+        assert!(err.to_string().contains("--steps"), "{err}");
     }
 
     #[tokio::test]

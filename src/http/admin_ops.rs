@@ -467,12 +467,14 @@ impl AppState {
             }
         }
         let expires_at = match req.expires_in_hours {
-            Some(h) if h.is_finite() && h > 0.0 && h <= 24.0 * 366.0 => {
+            // At least a second: a link that has expired when it is made is no link.
+            Some(h) if (1.0 / 3600.0..=24.0 * 366.0).contains(&h) => {
                 Some(crate::store::now_ms() + (h * 3_600_000.0) as i64)
             }
             Some(h) => {
                 return Err(AppError::Unprocessable(format!(
-                    "expires_in_hours must be more than 0 and at most 8784 (a year); got {h}"
+                    "expires_in_hours must be at least 1/3600 (a second) and at most 8784 \
+                     (a year); got {h}"
                 )))
             }
             None => None,

@@ -397,7 +397,14 @@ pub fn tamer_distribution(h: &[f32], temperature: f32) -> Vec<f32> {
             .map(|i| if i == best { 1.0 } else { 0.0 })
             .collect();
     }
-    softmax(&h.iter().map(|x| x / temperature).collect::<Vec<_>>())
+    // The largest taken off before dividing: Ĥ / T overflows to ±∞ for a tiny T (1e-45),
+    // and ∞ − ∞ made every probability NaN, so the sampler always took the last action.
+    let max = h.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    softmax(
+        &h.iter()
+            .map(|x| (x - max) / temperature)
+            .collect::<Vec<_>>(),
+    )
 }
 
 pub fn softmax(logits: &[f32]) -> Vec<f32> {
@@ -938,6 +945,12 @@ mod tests {
             &[],
         );
         assert!((p[0] - 0.880_797).abs() < 1e-5, "{p:?}");
+        // A temperature so small that Ĥ / T overflows is greedy, not NaN (which the
+        // sampler read as the last action).
+        for tiny in [1e-45, 1e-30] {
+            let p = tamer_distribution(&[1.0, -0.5, 0.5], tiny);
+            assert_eq!(p, vec![1.0, 0.0, 0.0], "T = {tiny}");
+        }
         // Reward shaping acts with the policy itself.
         let p = combined_distribution(Combination::RewardShaping, 5.0, &logits, &h, &[]);
         assert!((p[1] - 2.0 / 3.0).abs() < 1e-6);

@@ -749,7 +749,8 @@ impl ExperimentWorker {
             Some(_) => self.schedule.labels_wanted(0),
             None => self.first_fit_labels(),
         };
-        (2 * first_batch)
+        first_batch
+            .saturating_mul(2)
             .max(2 * self.config.queue_ahead)
             .max(16)
             .min(self.learner.config().pool_size.max(2))
