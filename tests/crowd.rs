@@ -1947,3 +1947,43 @@ async fn one_trainer_holds_at_most_four_pairs_so_the_rest_stay_for_others() {
         .await;
     assert_eq!(none.status(), StatusCode::NO_CONTENT);
 }
+
+/// A gold pair the worker made (born gold, with no redundancy of its own to give back),
+/// withdrawn and then made plain, stays withdrawn: it was handed out again and labelled.
+#[tokio::test]
+async fn a_withdrawn_gold_pair_the_worker_made_stays_withdrawn_when_made_plain() {
+    let app = TestApp::spawn().await;
+    let left = app.seed_segment(ExperimentId(1), 10.0).await;
+    let right = app.seed_segment(ExperimentId(1), 90.0).await;
+    let task = app
+        .store()
+        .insert_gold_task(ExperimentId(1), left, right, clicker::domain::Choice::Right)
+        .await
+        .expect("gold task");
+    let withdrawn = app
+        .post_json(
+            &format!("/api/v1/tasks/{task}/withdraw"),
+            Some(ADMIN_TOKEN),
+            &json!({}),
+        )
+        .await;
+    assert_eq!(withdrawn.status(), StatusCode::OK);
+    let plain = app
+        .post_json(
+            &format!("/api/v1/tasks/{task}/gold"),
+            Some(ADMIN_TOKEN),
+            &json!({"answer": null}),
+        )
+        .await;
+    assert_eq!(plain.status(), StatusCode::OK);
+    let trainer = app.new_trainer("after").await;
+    let next = app
+        .get("/api/v1/tasks/next?experiment=1", Some(&trainer))
+        .await;
+    assert_eq!(
+        next.status(),
+        StatusCode::NO_CONTENT,
+        "the withdrawn pair was handed out: {:?}",
+        next.text().await
+    );
+}

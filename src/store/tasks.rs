@@ -215,14 +215,16 @@ impl Store {
         let _write = self.write_gate().await;
         // Gold keeps the task's own redundancy aside (a withdrawn task's is its labels) and
         // plain gives it back; a task born gold (the worker's) gets its experiment's. A
-        // withdrawn task made gold stays closed: its answer grades the labels it has.
+        // withdrawn task made gold or plain stays closed (its redundancy the labels it has):
+        // a gold answer grades those labels. A worker's gold pair withdrawn has no plain
+        // redundancy to keep, and made plain took its experiment's and was handed out again.
         let done = sqlx::query(
             "UPDATE tasks SET gold_choice = ?1,
              plain_redundancy = CASE WHEN ?1 IS NULL THEN NULL
                                      WHEN gold_choice IS NULL THEN redundancy
                                      ELSE plain_redundancy END,
              redundancy = CASE
-                 WHEN ?1 IS NOT NULL AND withdrawn_at IS NOT NULL THEN redundancy
+                 WHEN withdrawn_at IS NOT NULL THEN MIN(redundancy, labels_count)
                  WHEN ?1 IS NOT NULL THEN ?3
                  WHEN gold_choice IS NULL THEN redundancy
                  ELSE COALESCE(plain_redundancy,
