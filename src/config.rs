@@ -567,27 +567,36 @@ pub const MAX_TOTAL_TIMESTEPS: u64 = 1_000_000_000;
 #[serde(default, deny_unknown_fields)]
 pub struct ExperimentConfig {
     /// Seeds environments, networks and query sampling.
+    #[schema(minimum = 0)]
     pub seed: u64,
     /// Total labels wanted; `None` keeps asking as long as trainers answer, and then PPO
     /// does not wait for them.
+    #[schema(minimum = 1, maximum = 1_000_000_000)]
     pub total_labels: Option<usize>,
     /// PPO's training budget in environment steps; `None` takes the environment's default.
+    #[schema(minimum = 1, maximum = 1_000_000_000)]
     pub total_timesteps: Option<u64>,
     /// Steps per segment (one clip); `None` takes the environment's default.
+    #[schema(minimum = 10, maximum = 200)]
     pub segment_len: Option<usize>,
     pub query: QueryMode,
     /// Oversampling factor of candidate pairs for disagreement selection.
+    #[schema(minimum = 1, maximum = 100)]
     pub oversample: usize,
     /// Labels wanted per task from different trainers.
+    #[schema(minimum = 1, maximum = 10)]
     pub redundancy: i64,
     /// Unlabelled tasks kept queued ahead of trainers.
+    #[schema(minimum = 1, maximum = 1000)]
     pub queue_ahead: usize,
     /// Labels needed before the first reward-model fit (and so before PPO starts); `None`
     /// waits for the schedule's whole first batch from the initial policy (25 % of the
     /// budget), or 10 labels when the budget is open. A first model fitted on fewer of those
     /// labels than PPO then trains on was seen to collapse the policy for good.
+    #[schema(minimum = 1, maximum = 1_000_000_000)]
     pub first_fit_labels: Option<usize>,
     /// New labels that trigger a refit of the reward model.
+    #[schema(minimum = 1, maximum = 1_000_000_000)]
     pub refit_every_labels: usize,
     /// PPO also waits until every queued task is answered: labels then reach the learner at
     /// the same points of training in every run, so a run with a simulated teacher is
@@ -595,35 +604,45 @@ pub struct ExperimentConfig {
     pub lockstep_labels: bool,
     /// PPO iterations between evaluations on the true reward (TAMER alone, which trains no
     /// PPO, follows `evaluative.eval_every_presses`).
+    #[schema(minimum = 1, maximum = 1_000_000)]
     pub eval_every_iterations: u64,
     /// Episodes per periodic evaluation.
+    #[schema(minimum = 1, maximum = 1000)]
     pub eval_episodes: usize,
     /// Episodes of the final evaluation once training is done.
+    #[schema(minimum = 1, maximum = 1000)]
     pub final_eval_episodes: usize,
     /// PPO iterations between checkpoints.
+    #[schema(minimum = 1, maximum = 1_000_000)]
     pub checkpoint_every_iterations: u64,
     /// Markdown shown to trainers before their first task (empty: none).
     pub instructions: String,
     /// Labels a trainer gives in this experiment before the completion code is shown;
     /// `None`: no quota, trainers label as long as they like.
+    #[schema(minimum = 1, maximum = 100_000)]
     pub quota: Option<usize>,
     /// Seconds of the agent a trainer watches on `/watch` (each clip counted once, up to the
     /// furthest frame they saw, at its own rate) before the completion code is shown; with
     /// `quota` too ("both"), a trainer completes once they have met each.
+    #[schema(minimum = 1, maximum = 86_400)]
     pub watch_quota_seconds: Option<f64>,
     /// The code shown at the quota, e.g. the Prolific or MTurk completion code.
     pub completion_code: Option<String>,
     /// Share of handed-out tasks that are gold (known answer), 0-0.5.
+    #[schema(minimum = 0, maximum = 0.5)]
     pub gold_rate: f64,
     /// Built-in environments: pairs whose true returns differ by at least this share of the
     /// range seen so far become gold tasks, answered by the true return.
+    #[schema(minimum = 0.01, maximum = 1)]
     pub gold_min_return_gap: f64,
     /// Weight each trainer's labels in the reward model by their estimated reliability (a
     /// per-trainer noise rate in the Bradley–Terry likelihood).
     pub weight_by_reliability: bool,
     /// Pause a trainer whose accuracy on gold falls below this, once they answered
     /// `min_gold_labels` gold tasks; `None`: never.
+    #[schema(minimum = 0, maximum = 1)]
     pub pause_below_gold_accuracy: Option<f64>,
+    #[schema(minimum = 1, maximum = 1000)]
     pub min_gold_labels: usize,
     /// External environments only: how uploaded segments become pairs.
     pub pairing: Pairing,

@@ -195,6 +195,25 @@ impl Store {
         Ok(())
     }
 
+    /// Marks a running experiment finished (its worker's last step); false, changing
+    /// nothing, if it is no longer running: a pause stored while that step ran stands.
+    pub async fn finish_running_experiment(&self, id: ExperimentId) -> Result<bool, StoreError> {
+        let _write = self.write_gate().await;
+        let _changes = cache::Changes {
+            caches: &self.caches,
+            table: cache::Table::Experiments,
+        };
+        let done = sqlx::query(
+            "UPDATE experiments SET status = 'finished', error = NULL, updated_at = ?
+             WHERE id = ? AND status = 'running'",
+        )
+        .bind(now_ms())
+        .bind(id.0)
+        .execute(self.pool())
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
     /// Replaces an experiment's config if it is still `expected` (so two admins' changes
     /// cannot silently overwrite each other); false if it was not.
     pub async fn replace_experiment_config(

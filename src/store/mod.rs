@@ -607,6 +607,42 @@ mod tests {
             & 0o777
     }
 
+    /// A worker's last step marks a running experiment finished, and leaves a pause
+    /// stored meanwhile as it is (the pause had answered "paused").
+    #[tokio::test]
+    async fn a_worker_finishing_does_not_overwrite_a_pause() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let store = Store::open(dir.path()).await.expect("opens");
+        let id = store
+            .create_experiment(&NewExperiment {
+                name: "finishing".into(),
+                env_id: "cartpole".into(),
+                config_json: "{}".into(),
+            })
+            .await
+            .expect("experiment");
+        store
+            .set_experiment_status(id, ExperimentStatus::Paused, None)
+            .await
+            .expect("paused");
+        assert!(!store.finish_running_experiment(id).await.expect("write"));
+        async fn status(store: &Store, id: crate::domain::ExperimentId) -> ExperimentStatus {
+            store
+                .experiment(id)
+                .await
+                .expect("read")
+                .expect("exists")
+                .status
+        }
+        assert_eq!(status(&store, id).await, ExperimentStatus::Paused);
+        store
+            .set_experiment_status(id, ExperimentStatus::Running, None)
+            .await
+            .expect("resumed");
+        assert!(store.finish_running_experiment(id).await.expect("write"));
+        assert_eq!(status(&store, id).await, ExperimentStatus::Finished);
+    }
+
     #[tokio::test]
     async fn an_emptied_database_beside_an_earlier_studys_clips_is_refused_not_made_new() {
         let dir = tempfile::tempdir().expect("temp dir");

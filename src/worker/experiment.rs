@@ -16,7 +16,7 @@ use crate::learn::{
     LearnerConfig, Preference, QuerySelection, Segment, DISTIL_STEPS,
 };
 use crate::render;
-use crate::store::{ExperimentStatus, ModelKind, ModelRow, NewSegment, NewWatchClip, PressRow};
+use crate::store::{ModelKind, ModelRow, NewSegment, NewWatchClip, PressRow};
 use anyhow::Context;
 use rand::seq::SliceRandom;
 use rand::Rng;
@@ -1450,10 +1450,14 @@ impl ExperimentWorker {
         }
         self.checkpoint()?;
         self.record_progress()?;
-        block_on(
-            &self.ctx,
-            store.set_experiment_status(self.id, ExperimentStatus::Finished, None),
-        )?;
+        // A pause stored while this step ran stands (the pause answered "paused"): resumed,
+        // the worker finds its budgets spent and finishes then.
+        if !block_on(&self.ctx, store.finish_running_experiment(self.id))? {
+            tracing::info!(
+                experiment = %self.id,
+                "done, but paused meanwhile: it stays paused and finishes when resumed"
+            );
+        }
         Ok(())
     }
 
