@@ -1521,6 +1521,16 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
     if let Some(total) = config.total_timesteps {
         learner.ppo.total_timesteps = total as usize;
     }
+    // One rollout is the smallest step PPO takes: a larger one ran past the budget (64 ×
+    // 16,384 steps for a budget of 1,000 ran 1,048,576).
+    let batch = learner.ppo.num_envs.saturating_mul(learner.ppo.num_steps);
+    if !config.is_tamer_alone() && batch > learner.ppo.total_timesteps {
+        return Err(format!(
+            "ppo: one rollout of num_envs × num_steps = {batch} env steps is more than \
+             total_timesteps {}: lower num_envs or num_steps, or raise total_timesteps",
+            learner.ppo.total_timesteps
+        ));
+    }
     learner.query = match config.query {
         QueryMode::Disagreement => QuerySelection::Disagreement {
             oversample: config.oversample,
@@ -1609,6 +1619,31 @@ fn block_on<T>(ctx: &WorkerContext, f: impl Future<Output = T>) -> T {
 mod tests {
     use super::*;
     use crate::learn::evaluative::CreditWindow;
+
+    /// A first rollout larger than PPO's whole budget is refused (it ran past it), unless
+    /// no PPO trains (TAMER alone).
+    #[test]
+    fn a_rollout_larger_than_the_step_budget_is_refused() {
+        let mut config = ExperimentConfig {
+            total_timesteps: Some(1000),
+            ..ExperimentConfig::default()
+        };
+        config.ppo.insert("num_envs".into(), 64.into());
+        config.ppo.insert("num_steps".into(), 16_384.into());
+        let error = learner_config("cartpole", &config).expect_err("refused");
+        assert!(
+            error.contains("1048576") && error.contains("1000"),
+            "{error}"
+        );
+        config.total_timesteps = Some(2_000_000);
+        assert!(learner_config("cartpole", &config).is_ok());
+        config.total_timesteps = Some(1000);
+        config.feedback = crate::config::FeedbackMode::Evaluative;
+        assert!(
+            learner_config("cartpole", &config).is_ok(),
+            "TAMER trains no PPO"
+        );
+    }
 
     fn clip(steps: usize) -> WatchedClip {
         WatchedClip {
