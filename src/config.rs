@@ -633,7 +633,7 @@ pub struct ExperimentConfig {
     pub gold_rate: f64,
     /// Built-in environments: pairs whose true returns differ by at least this share of the
     /// range seen so far become gold tasks, answered by the true return.
-    #[schema(minimum = 0.01, maximum = 1)]
+    #[schema(minimum = 0, maximum = 1)]
     pub gold_min_return_gap: f64,
     /// Weight each trainer's labels in the reward model by their estimated reliability (a
     /// per-trainer noise rate in the Bradley–Terry likelihood).
@@ -714,6 +714,26 @@ impl ExperimentConfig {
     /// TAMER alone: the agent acts on Ĥ and no policy is trained.
     pub fn is_tamer_alone(&self) -> bool {
         matches!(self.applied_combination(), Some(Combination::Tamer { .. }))
+    }
+
+    /// A stored config as this release reads it: counts an older release took out of
+    /// today's ranges (0, which its worker ran as 1, or u64::MAX) become the value it ran
+    /// with, so that a PATCH of such an experiment (a raised budget) is not refused for a
+    /// field it cannot send.
+    pub fn upgraded(mut self) -> ExperimentConfig {
+        let most = 1_000_000;
+        self.eval_every_iterations = self.eval_every_iterations.clamp(1, most);
+        self.checkpoint_every_iterations = self.checkpoint_every_iterations.clamp(1, most);
+        self.refit_every_labels = self.refit_every_labels.clamp(1, MAX_TOTAL_LABELS);
+        self.first_fit_labels = self.first_fit_labels.map(|n| n.clamp(1, MAX_TOTAL_LABELS));
+        match &mut self.evaluative.beta {
+            BetaSchedule::Linear { steps, .. } => *steps = (*steps).max(1),
+            BetaSchedule::Exponential {
+                half_life_steps, ..
+            } => *half_life_steps = (*half_life_steps).max(1),
+            BetaSchedule::Constant { .. } => {}
+        }
+        self
     }
 
     /// Checks ranges; the message names the offending field.
@@ -837,10 +857,11 @@ impl ExperimentConfig {
         if !(0.0..=0.5).contains(&self.gold_rate) {
             return Err(format!("gold_rate must be 0-0.5; got {}", self.gold_rate));
         }
-        // 0 would make pairs of equal returns gold, whose answer is no answer: none is made.
-        if !(self.gold_min_return_gap >= 0.01 && self.gold_min_return_gap <= 1.0) {
+        // 0: the worker makes no gold pairs of its own (a pair of equal returns has no
+        // answer); the admin's and a client's gold are still handed out.
+        if !(0.0..=1.0).contains(&self.gold_min_return_gap) {
             return Err(format!(
-                "gold_min_return_gap must be 0.01-1 (a share of the returns' range); got {}",
+                "gold_min_return_gap must be 0-1; got {}",
                 self.gold_min_return_gap
             ));
         }
@@ -1632,7 +1653,7 @@ mod tests {
             &|c| c.checkpoint_every_iterations = u64::MAX,
             "checkpoint_every_iterations",
         );
-        refused(&|c| c.gold_min_return_gap = 0.0, "gold_min_return_gap");
+        refused(&|c| c.gold_min_return_gap = -0.1, "gold_min_return_gap");
         refused(
             &|c| {
                 c.evaluative.beta = BetaSchedule::Linear {
@@ -1660,6 +1681,29 @@ mod tests {
         fine.total_labels = None;
         fine.first_fit_labels = Some(5_000);
         assert_eq!(fine.validate(), Ok(()));
+        // An older release's config with counts it took out of today's ranges is read as
+        // it ran, so it can still be changed.
+        let mut legacy = ExperimentConfig {
+            eval_every_iterations: 0,
+            checkpoint_every_iterations: u64::MAX,
+            refit_every_labels: 0,
+            ..ExperimentConfig::default()
+        };
+        legacy.evaluative.beta = BetaSchedule::Linear {
+            initial: 1.0,
+            steps: 0,
+        };
+        assert!(legacy.validate().is_err());
+        let upgraded = legacy.upgraded();
+        assert_eq!(upgraded.validate(), Ok(()));
+        assert_eq!(
+            (
+                upgraded.eval_every_iterations,
+                upgraded.checkpoint_every_iterations,
+                upgraded.refit_every_labels
+            ),
+            (1, 1_000_000, 1)
+        );
     }
 
     #[test]

@@ -100,7 +100,10 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
     let limit = if gif {
         wanted
     } else {
-        wanted.min(max_frames * env.clip_stride().max(1)).max(1)
+        // One frame is kept for the state the episode ends in (see below).
+        wanted
+            .min(max_frames.saturating_sub(1) * env.clip_stride().max(1))
+            .max(1)
     };
     let space = env.action_space();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(options.seed);
@@ -298,6 +301,15 @@ mod tests {
         unknown.env = Some("nope".into());
         let err = render_episode(unknown).await.expect_err("unknown env");
         assert!(err.to_string().contains("known:"), "{err}");
+        // A filmstrip cut at its size still fits: the last frame was one too many.
+        for (env, seed, width) in [("hopper", 2621, 1822), ("mountaincar", 0, 1920)] {
+            let mut wide = options(dir.path().join("wide.png"), RenderPolicy::Random);
+            wide.env = Some(env.into());
+            wide.seed = seed;
+            wide.width = width;
+            wide.max_steps = None;
+            render_episode(wide).await.expect(env);
+        }
         let mut none = options(dir.path().join("x.gif"), RenderPolicy::Random);
         none.max_steps = Some(0);
         let err = render_episode(none).await.expect_err("no steps");

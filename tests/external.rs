@@ -1405,6 +1405,57 @@ async fn gold_and_plain_again_keeps_a_pairs_redundancy_and_queueing_a_withdrawn_
     );
 }
 
+/// Labels that come in while a client's experiment is paused (from trainers holding a
+/// pair) may complete its budget: resumed, it reads finished, not running for good.
+#[tokio::test]
+async fn a_paused_client_experiment_whose_labels_came_in_is_finished_when_resumed() {
+    let app = TestApp::spawn().await;
+    let id = external_experiment(
+        &app,
+        "held",
+        json!({"pairing": "client", "redundancy": 1, "total_labels": 2}),
+    )
+    .await;
+    let mut s = Vec::new();
+    for _ in 0..4 {
+        s.push(upload_segment(&app, id, json!({})).await);
+    }
+    for pair in s.chunks(2) {
+        let (status, _) = queue_pair(&app, id, pair[0], pair[1], None).await;
+        assert_eq!(status, StatusCode::CREATED);
+    }
+    let mut held = Vec::new();
+    for name in ["a", "b"] {
+        let token = app.new_trainer(name).await;
+        let next = app
+            .get(&format!("/api/v1/tasks/next?experiment={id}"), Some(&token))
+            .await;
+        assert_eq!(next.status(), StatusCode::OK);
+        let task: Value = next.json().await.unwrap();
+        held.push((token, task["id"].clone()));
+    }
+    let pause = format!("/api/v1/experiments/{id}/pause");
+    assert_eq!(
+        app.post_json(&pause, Some(ADMIN_TOKEN), &json!({})).await.status(),
+        StatusCode::OK
+    );
+    for (token, task) in &held {
+        let labelled = app
+            .post_json(
+                &format!("/api/v1/tasks/{task}/label"),
+                Some(token),
+                &json!({"choice": "left"}),
+            )
+            .await;
+        assert_eq!(labelled.status(), StatusCode::CREATED);
+    }
+    let resume = format!("/api/v1/experiments/{id}/resume");
+    let resumed = app.post_json(&resume, Some(ADMIN_TOKEN), &json!({})).await;
+    assert_eq!(resumed.status(), StatusCode::OK);
+    let body: Value = resumed.json().await.unwrap();
+    assert_eq!(body["status"], "finished", "{body}");
+}
+
 #[tokio::test]
 async fn no_pair_is_handed_out_past_total_labels_nor_in_an_experiment_of_presses() {
     let app = TestApp::spawn().await;

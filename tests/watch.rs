@@ -1212,7 +1212,7 @@ async fn while_presses_come_first_trainers_are_sent_to_watch_then_may_compare_pa
         .unwrap_or("")
         .to_string();
     assert!(
-        waiting.contains("takes 2 good / bad presses on /watch before its first pairs (0 so far)"),
+        waiting.contains("takes 2 good / bad presses on /watch before its first pairs"),
         "{waiting:?}"
     );
     let batch = json!({"presses": [press("p1", 1, "good"), press("p2", 2, "bad")]});

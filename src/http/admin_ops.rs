@@ -186,8 +186,10 @@ impl AppState {
         settings: &SettingsChange,
     ) -> Result<ExperimentRow, AppError> {
         let row = self.experiment_or_404(id).await?;
-        let mut config: ExperimentConfig = serde_json::from_str(&row.config_json)
-            .map_err(|e| AppError::Internal(anyhow::anyhow!("unreadable config: {e}")))?;
+        let mut config: ExperimentConfig =
+            serde_json::from_str::<ExperimentConfig>(&row.config_json)
+                .map_err(|e| AppError::Internal(anyhow::anyhow!("unreadable config: {e}")))?
+                .upgraded();
         settings.apply_to(&mut config)?;
         config.validate().map_err(AppError::Unprocessable)?;
         let budget = settings.changes_budget();
@@ -403,6 +405,17 @@ impl AppState {
 
     /// Resumes a paused (or failed) experiment from its last checkpoint.
     pub async fn resume_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
+        let row = self.resume_under_lock(id).await?;
+        if row.env_id != EXTERNAL_ENV {
+            return Ok(row);
+        }
+        // A client's experiment whose labels came in while it was paused (from trainers
+        // holding a pair) has no worker to finish it. After the lock: it takes it too.
+        super::crowd::finish_external_at_budget(self, id).await?;
+        self.experiment_or_404(id).await
+    }
+
+    async fn resume_under_lock(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
         let _lifecycle = self.workers.lifecycle(id).await;
         let row = self.experiment_or_404(id).await?;
         match row.status {
@@ -413,6 +426,12 @@ impl AppState {
                 return Ok(row);
             }
             ExperimentStatus::Paused | ExperimentStatus::Failed => {}
+            ExperimentStatus::Finished if row.env_id == EXTERNAL_ENV => {
+                return Err(AppError::Conflict(format!(
+                    "experiment {id} is finished: it has all its total_labels; raise them \
+                     (PATCH, as the admin) to ask for more"
+                )))
+            }
             ExperimentStatus::Finished => {
                 return Err(AppError::Conflict(format!(
                     "experiment {id} is finished; raise its total_labels or total_timesteps \

@@ -404,7 +404,12 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
             let config = experiment_config(row);
             return Ok(PairOutlook::Closed(match config.total_labels {
                 Some(total) if label_budget_met(state, row, &config).await? => format!(
-                    "experiment {id} is finished: it has all the {total} labels it asks for"
+                    "experiment {id} is finished: it has all the {total} {} it asks for",
+                    if config.feedback == FeedbackMode::Evaluative {
+                        "presses"
+                    } else {
+                        "labels"
+                    }
                 ),
                 _ => format!("experiment {id} is finished: it takes no more labels"),
             }));
@@ -437,12 +442,11 @@ async fn pair_outlook(state: &AppState, row: &ExperimentRow) -> Result<PairOutlo
             "experiment {id} is paused by its researcher"
         )));
     }
+    // Without a running count: a client logs the reason each time it changes.
     if awaiting_first_presses(state, row.id, &config).await? {
         let first = config.evaluative.presses_first.unwrap_or(0);
-        let so_far = state.store.count_presses(row.id).await?;
         return Ok(PairOutlook::AwaitingPresses(format!(
-            "experiment {id} takes {first} good / bad presses on /watch before its first \
-             pairs ({so_far} so far)"
+            "experiment {id} takes {first} good / bad presses on /watch before its first pairs"
         )));
     }
     Ok(PairOutlook::Open)

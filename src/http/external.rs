@@ -106,8 +106,8 @@ async fn external_experiment(
     }
     if row.status == ExperimentStatus::Finished {
         return Err(AppError::Conflict(format!(
-            "experiment {id} is finished: it has all the labels it asks for (total_labels); \
-             PATCH a larger total_labels to upload more"
+            "experiment {id} is finished: it has all the labels (or presses) it asks for \
+             (total_labels); the admin may raise total_labels (PATCH) to ask for more"
         )));
     }
     if row.status != ExperimentStatus::Running {
