@@ -948,6 +948,19 @@ async fn queue_pair(
 }
 
 /// Uploads a 4-frame GIF with `meta`; its segment id.
+/// Uploads `2 × pairs` segments and queues them as that many pairs; the segment ids.
+async fn queued_pairs(app: &TestApp, experiment: i64, pairs: usize) -> Vec<i64> {
+    let mut s = Vec::new();
+    for _ in 0..2 * pairs {
+        s.push(upload_segment(app, experiment, json!({})).await);
+    }
+    for pair in s.chunks(2) {
+        let (status, _) = queue_pair(app, experiment, pair[0], pair[1], None).await;
+        assert_eq!(status, StatusCode::CREATED);
+    }
+    s
+}
+
 async fn upload_segment(app: &TestApp, experiment: i64, meta: Value) -> i64 {
     let response = upload(app, experiment, ADMIN_TOKEN, &gif(4, 16), Some(&meta)).await;
     assert_eq!(response.status(), StatusCode::CREATED);
@@ -1416,14 +1429,7 @@ async fn a_paused_client_experiment_whose_labels_came_in_is_finished_when_resume
         json!({"pairing": "client", "redundancy": 1, "total_labels": 2}),
     )
     .await;
-    let mut s = Vec::new();
-    for _ in 0..4 {
-        s.push(upload_segment(&app, id, json!({})).await);
-    }
-    for pair in s.chunks(2) {
-        let (status, _) = queue_pair(&app, id, pair[0], pair[1], None).await;
-        assert_eq!(status, StatusCode::CREATED);
-    }
+    queued_pairs(&app, id, 2).await;
     let mut held = Vec::new();
     for name in ["a", "b"] {
         let token = app.new_trainer(name).await;
@@ -1436,7 +1442,9 @@ async fn a_paused_client_experiment_whose_labels_came_in_is_finished_when_resume
     }
     let pause = format!("/api/v1/experiments/{id}/pause");
     assert_eq!(
-        app.post_json(&pause, Some(ADMIN_TOKEN), &json!({})).await.status(),
+        app.post_json(&pause, Some(ADMIN_TOKEN), &json!({}))
+            .await
+            .status(),
         StatusCode::OK
     );
     for (token, task) in &held {
@@ -1465,14 +1473,7 @@ async fn no_pair_is_handed_out_past_total_labels_nor_in_an_experiment_of_presses
         json!({"pairing": "client", "redundancy": 1, "total_labels": 2}),
     )
     .await;
-    let mut s = Vec::new();
-    for _ in 0..8 {
-        s.push(upload_segment(&app, id, json!({})).await);
-    }
-    for pair in s.chunks(2) {
-        let (status, _) = queue_pair(&app, id, pair[0], pair[1], None).await;
-        assert_eq!(status, StatusCode::CREATED);
-    }
+    let s = queued_pairs(&app, id, 4).await;
     assert_eq!(
         trainers_handed_a_task(&app, id, 6).await,
         2,

@@ -123,18 +123,7 @@ impl Store {
         if !value.is_finite() {
             return Ok(());
         }
-        sqlx::query(
-            "INSERT INTO metrics (experiment_id, env_steps, name, value, created_at)
-             VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(experiment.0)
-        .bind(env_steps)
-        .bind(name)
-        .bind(value)
-        .bind(now_ms())
-        .execute(self.pool())
-        .await?;
-        Ok(())
+        insert_metric(self.pool(), experiment, env_steps, name, value).await
     }
 
     /// Records a point of `name` at `env_steps` in place of the series' newest point if that
@@ -163,17 +152,7 @@ impl Store {
         .bind(env_steps)
         .execute(&mut *tx)
         .await?;
-        sqlx::query(
-            "INSERT INTO metrics (experiment_id, env_steps, name, value, created_at)
-             VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(experiment.0)
-        .bind(env_steps)
-        .bind(name)
-        .bind(value)
-        .bind(now_ms())
-        .execute(&mut *tx)
-        .await?;
+        insert_metric(&mut *tx, experiment, env_steps, name, value).await?;
         tx.commit().await
     }
 
@@ -277,4 +256,26 @@ impl Store {
         .fetch_all(self.pool())
         .await
     }
+}
+
+/// One point of a series, on the pool or in a transaction.
+async fn insert_metric<'e>(
+    db: impl sqlx::Executor<'e, Database = sqlx::Sqlite>,
+    experiment: ExperimentId,
+    env_steps: i64,
+    name: &str,
+    value: f64,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO metrics (experiment_id, env_steps, name, value, created_at)
+         VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(experiment.0)
+    .bind(env_steps)
+    .bind(name)
+    .bind(value)
+    .bind(now_ms())
+    .execute(db)
+    .await?;
+    Ok(())
 }
