@@ -365,7 +365,8 @@ async fn why_no_pair(
         None => state.store.list_experiments().await?,
     };
     let (mut paused, mut closed) = (Vec::new(), Vec::with_capacity(rows.len()));
-    let mut awaiting = Vec::new();
+    // Why pairs wait, for a while: paused, or presses first.
+    let mut waits = Vec::new();
     for row in &rows {
         match pair_outlook(state, row).await? {
             // A client's pairs come when its program uploads or queues them.
@@ -374,18 +375,18 @@ async fn why_no_pair(
             }
             PairOutlook::Open => return Ok(None),
             PairOutlook::Paused(why) => paused.push(why),
-            PairOutlook::AwaitingPresses(why) => awaiting.push(why),
+            PairOutlook::AwaitingPresses(why) => waits.push(why),
             PairOutlook::Closed(why) => closed.push(why),
         }
     }
     if !paused.is_empty() {
-        awaiting.push(format!(
+        waits.push(format!(
             "{}; pairs come again when it resumes",
             paused.join("; ")
         ));
     }
-    if !awaiting.is_empty() {
-        return Ok(Some(awaiting.join("; ")));
+    if !waits.is_empty() {
+        return Ok(Some(waits.join("; ")));
     }
     match (experiment, closed.as_slice()) {
         (_, []) => Ok(None),
