@@ -723,8 +723,9 @@ pub fn clips(options: ClipBenchOptions) -> anyhow::Result<ClipBenchReport> {
         env.reset_feedback(options.seed.wrapping_add(i as u64));
         let mut states = Vec::with_capacity(steps);
         for _ in 0..steps {
-            states.push(env.render_state());
-            env.step(&space.sample(&mut rng));
+            let action = space.sample(&mut rng);
+            states.push(env.render_state_acting(&action));
+            env.step(&action);
         }
         rollouts.push(states);
     }

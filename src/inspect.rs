@@ -111,11 +111,11 @@ pub async fn render_episode(options: RenderOptions) -> Result<RenderReport> {
     let mut states = Vec::with_capacity(limit + 1);
     let (mut episode_return, mut terminated) = (0.0, false);
     while states.len() < limit && !terminated {
-        states.push(env.render_state());
         let action: Action = match &policy {
             Some(ppo) => ppo.greedy_action(&obs)?,
             None => space.sample(&mut rng),
         };
+        states.push(env.render_state_acting(&action));
         let transition = env.step(&action);
         episode_return += transition.episode_reward;
         terminated = transition.terminated;

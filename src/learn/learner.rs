@@ -466,7 +466,8 @@ impl Learner {
         let space = self.action_space.clone();
         for _ in 0..steps {
             let action = self.choose(&obs, false)?;
-            seg.render_states.push(self.watch_env.render_state());
+            seg.render_states
+                .push(self.watch_env.render_state_acting(&action));
             let tr = self.watch_env.step(&action);
             seg.actions.push(space.clip_stored(&action.to_stored()));
             seg.observations.push(std::mem::replace(&mut obs, tr.obs));
@@ -1030,6 +1031,24 @@ mod tests {
             .reward_part_evaluative
             .expect("Ĥ entered PPO's update");
         assert!(part > 0.1, "mean |β·(Ĥ − mean Ĥ)| {part}");
+    }
+
+    /// Each frame of a watched clip draws the action its segment pairs with it (mountaincar's
+    /// exhaust is the throttle of `actions[k]`), not the previous one.
+    #[test]
+    fn a_watched_frame_draws_the_action_taken_in_it() {
+        let mut learner = Learner::new(LearnerConfig::for_env("mountaincar", 0)).unwrap();
+        let clip = learner.watch_clip(40).unwrap();
+        assert_eq!(clip.actions.len(), clip.render_states.len());
+        for (k, (action, state)) in clip.actions.iter().zip(&clip.render_states).enumerate() {
+            assert_eq!(
+                state[1],
+                action[0] - 1.0,
+                "frame {k}: throttle {} for action {}",
+                state[1],
+                action[0]
+            );
+        }
     }
 
     #[test]

@@ -168,7 +168,10 @@ impl Rollouts {
                 if runner.partial.is_empty() {
                     runner.partial = empty_segment(runner.seed, runner.step, policy_version);
                 }
-                runner.partial.render_states.push(runner.env.render_state());
+                runner
+                    .partial
+                    .render_states
+                    .push(runner.env.render_state_acting(action));
                 let tr = runner.env.step(action);
                 runner
                     .partial

@@ -64,6 +64,14 @@ impl Default for Acrobot {
 }
 
 impl Acrobot {
+    /// The elbow torque an action applies.
+    fn torque_of(action: &Action) -> f32 {
+        match action {
+            Action::Discrete(i) => AVAIL_TORQUE[(*i).min(AVAIL_TORQUE.len() - 1)],
+            Action::Continuous(v) => super::clip_action(v.first().copied().unwrap_or(0.0), 1.0),
+        }
+    }
+
     pub fn new() -> Acrobot {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, -GRAVITY);
@@ -176,10 +184,7 @@ impl Env for Acrobot {
     /// tie every pair of segments that miss the bar; the height grows as the swing is pumped
     /// up, and what a person sees is how high the tip gets.
     fn step(&mut self, action: &Action) -> Transition {
-        let torque = match action {
-            Action::Discrete(i) => AVAIL_TORQUE[(*i).min(AVAIL_TORQUE.len() - 1)],
-            Action::Continuous(v) => super::clip_action(v.first().copied().unwrap_or(0.0), 1.0),
-        };
+        let torque = Acrobot::torque_of(action);
         let before = self.state();
         let [upper, lower] = *self.links.links();
         for _ in 0..SUBSTEPS {
@@ -231,6 +236,12 @@ impl Env for Acrobot {
             self.previous[0],
             self.previous[1],
         ]
+    }
+
+    fn render_state_acting(&self, action: &Action) -> Vec<f32> {
+        let mut state = self.render_state();
+        state[2] = Acrobot::torque_of(action);
+        state
     }
 
     fn scene(&self, render_state: &[f32]) -> Scene {

@@ -140,6 +140,14 @@ pub trait Env: Send {
     fn step(&mut self, action: &Action) -> Transition;
     /// A compact vector from which [`Env::scene`] redraws the current frame.
     fn render_state(&self) -> Vec<f32>;
+    /// The current frame's render state with `action`, the one about to be taken in it,
+    /// drawn (an engine's exhaust, a torque arrow): a frame shows its state and the action
+    /// chosen there, as a segment pairs them and a trainer's press judges them. By default
+    /// the state alone; [`Env::render_state`] after a step draws the action just applied.
+    fn render_state_acting(&self, action: &Action) -> Vec<f32> {
+        let _ = action;
+        self.render_state()
+    }
     /// The shapes to draw for a stored render state, with the env's camera for that state.
     fn scene(&self, render_state: &[f32]) -> Scene;
     /// The one camera every frame of a clip is drawn with, so motion reads against a still
@@ -249,6 +257,36 @@ mod registry_tests {
             assert_ne!(run(5), run(6), "{id} ignores its seed");
         }
         assert!(make("no-such-env").is_none());
+    }
+
+    /// A frame draws the action chosen in it (the exhaust, the torque arrow), the one its
+    /// segment pairs with its state, not the one that led there; stepping applies it.
+    #[test]
+    fn a_frame_draws_the_action_taken_in_it() {
+        for (id, action, slot, drawn) in [
+            ("mountaincar", Action::Discrete(2), 1, 1.0),
+            (
+                "mountaincar-continuous",
+                Action::Continuous(vec![0.5]),
+                1,
+                0.5,
+            ),
+            ("pendulum", Action::Continuous(vec![1.5]), 1, 1.5),
+            ("acrobot", Action::Discrete(0), 2, -1.0),
+        ] {
+            let mut env = make(id).expect("registered ids build");
+            env.reset(0);
+            let before = env.render_state();
+            let acting = env.render_state_acting(&action);
+            assert_eq!(acting[slot], drawn, "{id}");
+            for (i, (a, b)) in acting.iter().zip(&before).enumerate() {
+                if i != slot {
+                    assert_eq!(a, b, "{id}: slot {i} is the state's");
+                }
+            }
+            env.step(&action);
+            assert_eq!(env.render_state()[slot], drawn, "{id}: the action applied");
+        }
     }
 
     /// A diverged policy's NaN or infinite action is no push at all: the episode goes on

@@ -289,6 +289,12 @@ impl Env for MountainCar {
         ]
     }
 
+    fn render_state_acting(&self, action: &Action) -> Vec<f32> {
+        let mut state = self.render_state();
+        state[1] = MountainCar::throttle(action);
+        state
+    }
+
     fn scene(&self, render_state: &[f32]) -> Scene {
         let get = |i: usize| render_state.get(i).copied().unwrap_or(0.0);
         let (x, throttle) = (get(0), get(1));

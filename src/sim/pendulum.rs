@@ -49,6 +49,17 @@ impl Default for Pendulum {
 }
 
 impl Pendulum {
+    /// The torque an action applies.
+    fn torque_of(action: &Action) -> f32 {
+        match action {
+            Action::Continuous(v) => {
+                super::clip_action(v.first().copied().unwrap_or(0.0), MAX_TORQUE)
+            }
+            // Discrete actions as the extremes and the middle: 0 ⇒ −2, 1 ⇒ 0, 2 ⇒ +2.
+            Action::Discrete(i) => ((*i).min(2) as f32 - 1.0) * MAX_TORQUE,
+        }
+    }
+
     pub fn new() -> Pendulum {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, -GRAVITY);
@@ -142,13 +153,7 @@ impl Env for Pendulum {
     /// Pendulum-v1 never terminates; its cost is of the state the step starts from, and the
     /// hidden `reward` is the same, being already dense and free of ties.
     fn step(&mut self, action: &Action) -> Transition {
-        let torque = match action {
-            Action::Continuous(v) => {
-                super::clip_action(v.first().copied().unwrap_or(0.0), MAX_TORQUE)
-            }
-            // Discrete actions as the extremes and the middle: 0 ⇒ −2, 1 ⇒ 0, 2 ⇒ +2.
-            Action::Discrete(i) => ((*i).min(2) as f32 - 1.0) * MAX_TORQUE,
-        };
+        let torque = Pendulum::torque_of(action);
         let [theta, theta_dot] = self.state();
         let cost = super::wrap_angle(theta).powi(2)
             + SPEED_COST * theta_dot * theta_dot
@@ -185,6 +190,12 @@ impl Env for Pendulum {
     fn render_state(&self) -> Vec<f32> {
         let ghost = self.trail.front().copied().unwrap_or(0.0);
         vec![self.state()[0], self.torque, ghost]
+    }
+
+    fn render_state_acting(&self, action: &Action) -> Vec<f32> {
+        let mut state = self.render_state();
+        state[1] = Pendulum::torque_of(action);
+        state
     }
 
     fn scene(&self, render_state: &[f32]) -> Scene {
