@@ -356,7 +356,7 @@ async fn start_workers(state: &AppState) -> anyhow::Result<()> {
             // A client's experiment whose labels were all in before a restart of the
             // release that left it running.
             ExperimentStatus::Running if experiment.env_id == http::EXTERNAL_ENV => {
-                http::crowd::finish_external_at_budget(state, experiment.id).await?
+                http::crowd::finish_external_at_budget(state, &experiment).await?;
             }
             ExperimentStatus::Running => state.start_worker(&experiment),
             // Stopped by an error before this start: nothing else would say so here.

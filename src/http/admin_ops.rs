@@ -227,11 +227,12 @@ impl AppState {
             ));
         }
         tracing::info!(experiment = %id, budget, "settings changed");
-        if budget {
-            // A client's budget lowered to what is in finishes it.
-            super::crowd::finish_external_at_budget(self, id).await?;
+        let row = self.experiment_or_404(id).await?;
+        // A client's budget lowered to what is in finishes it.
+        if budget && super::crowd::finish_external_at_budget(self, &row).await? {
+            return self.experiment_or_404(id).await;
         }
-        self.experiment_or_404(id).await
+        Ok(row)
     }
 
     /// Stores the new config if the stored one is still `before`, stopping the worker first
@@ -406,13 +407,12 @@ impl AppState {
     /// Resumes a paused (or failed) experiment from its last checkpoint.
     pub async fn resume_experiment(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {
         let row = self.resume_under_lock(id).await?;
-        if row.env_id != EXTERNAL_ENV {
-            return Ok(row);
-        }
         // A client's experiment whose labels came in while it was paused (from trainers
         // holding a pair) has no worker to finish it. After the lock: it takes it too.
-        super::crowd::finish_external_at_budget(self, id).await?;
-        self.experiment_or_404(id).await
+        if super::crowd::finish_external_at_budget(self, &row).await? {
+            return self.experiment_or_404(id).await;
+        }
+        Ok(row)
     }
 
     async fn resume_under_lock(&self, id: ExperimentId) -> Result<ExperimentRow, AppError> {

@@ -241,28 +241,33 @@ async fn label_budget_met(
 /// A client's experiment has no worker to finish it: once its `total_labels` are in it
 /// reads `finished`, as a built-in one does when its worker is done (a raised budget
 /// reopens it, PATCH). Called after its labels or presses are stored and its settings
-/// change, and at start-up.
-pub async fn finish_external_at_budget(state: &AppState, id: ExperimentId) -> Result<(), AppError> {
-    let row = state.experiment_or_404(id).await?;
+/// change, on resume and at start-up, with the caller's read of it (`row`); true if it
+/// finished it.
+pub async fn finish_external_at_budget(
+    state: &AppState,
+    row: &ExperimentRow,
+) -> Result<bool, AppError> {
     if row.env_id != EXTERNAL_ENV || row.status != ExperimentStatus::Running {
-        return Ok(());
+        return Ok(false);
     }
-    if !label_budget_met(state, &row, &experiment_config(&row)).await? {
-        return Ok(());
+    if !label_budget_met(state, row, &experiment_config(row)).await? {
+        return Ok(false);
     }
     // Again under the lock a settings change holds: a budget raised meanwhile stands.
+    let id = row.id;
     let _lifecycle = state.workers.lifecycle(id).await;
     let row = state.experiment_or_404(id).await?;
-    if row.status == ExperimentStatus::Running
-        && label_budget_met(state, &row, &experiment_config(&row)).await?
+    if row.status != ExperimentStatus::Running
+        || !label_budget_met(state, &row, &experiment_config(&row)).await?
     {
-        state
-            .store
-            .set_experiment_status(id, ExperimentStatus::Finished, None)
-            .await?;
-        tracing::info!(experiment = %id, "the client's experiment has all its labels: finished");
+        return Ok(false);
     }
-    Ok(())
+    state
+        .store
+        .set_experiment_status(id, ExperimentStatus::Finished, None)
+        .await?;
+    tracing::info!(experiment = %id, "the client's experiment has all its labels: finished");
+    Ok(true)
 }
 
 /// After a watch report of `caller` on experiment `row`, with where they stand once it is
@@ -484,7 +489,7 @@ pub async fn after_label(
     let row = state.experiment_or_404(task.experiment_id).await?;
     let config = experiment_config(&row);
     if row.env_id == EXTERNAL_ENV && config.total_labels.is_some() {
-        finish_external_at_budget(state, row.id).await?;
+        finish_external_at_budget(state, &row).await?;
     }
     let watched = watched_seconds(state, caller.id, row.id, &config).await?;
     let progress = progress_at(row.id, &config, in_experiment, watched);

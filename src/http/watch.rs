@@ -628,7 +628,7 @@ async fn submit_presses(
     if outcome.accepted > 0 {
         state.workers.wake(row.id);
         if row.env_id == crate::http::EXTERNAL_ENV && config.total_labels.is_some() {
-            crowd::finish_external_at_budget(&state, row.id).await?;
+            crowd::finish_external_at_budget(&state, &row).await?;
         }
     }
     if let Some(ms) = body.load_ms {
