@@ -261,6 +261,59 @@ async fn a_label_budget_raised_after_the_step_budget_is_spent_evaluates_the_poli
     assert_eq!(at_the_end, 1, "{returns:?}");
 }
 
+/// A pause stored while the worker's last step runs stands: the step ends the loop as done
+/// while paused (and says so), and the experiment finishes only when resumed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pause_stored_during_the_last_step_stands_and_the_experiment_finishes_when_resumed() {
+    let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;
+    let (ctx, store, trainer) = worker_and_oracle(&app).await;
+    let labels_store = store.clone();
+    let (outcome, said, status_then) = tokio::task::spawn_blocking(move || {
+        let rt = ctx.runtime.clone();
+        let mut worker = ExperimentWorker::load(ctx, EXPERIMENT).expect("worker loads");
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for _ in 0..2000 {
+            // The pause lands while the step runs: the worker loop only reads it between
+            // steps, as the thread's stop flag.
+            if rt.block_on(labels_store.count_labels(EXPERIMENT)).unwrap() == 20 {
+                rt.block_on(labels_store.set_experiment_status(
+                    EXPERIMENT,
+                    clicker::store::ExperimentStatus::Paused,
+                    None,
+                ))
+                .unwrap();
+            }
+            let outcome = worker.run_once().expect("worker step");
+            if !matches!(outcome, Outcome::Progressed | Outcome::WaitingForLabels) {
+                let said = worker.status(outcome).message;
+                let status = rt
+                    .block_on(labels_store.experiment(EXPERIMENT))
+                    .unwrap()
+                    .unwrap()
+                    .status;
+                // Resumed, the next step finishes it.
+                rt.block_on(labels_store.set_experiment_status(
+                    EXPERIMENT,
+                    clicker::store::ExperimentStatus::Running,
+                    None,
+                ))
+                .unwrap();
+                assert_eq!(worker.run_once().expect("worker step"), Outcome::Finished);
+                return (outcome, said, status);
+            }
+            label_open_tasks(&rt, &labels_store, trainer, &mut rng);
+        }
+        panic!("the worker never got to the end");
+    })
+    .await
+    .unwrap();
+    assert_eq!(outcome, Outcome::DoneWhilePaused);
+    assert_eq!(status_then, clicker::store::ExperimentStatus::Paused);
+    assert!(said.contains("paused meanwhile"), "{said}");
+    let row = store.experiment(EXPERIMENT).await.unwrap().unwrap();
+    assert_eq!(row.status, clicker::store::ExperimentStatus::Finished);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_clip_that_cannot_be_cached_stops_neither_the_worker_nor_the_page_that_shows_it() {
     let app = TestApp::spawn_with(|c| c.default_experiment = small_experiment()).await;

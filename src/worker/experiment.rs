@@ -36,6 +36,9 @@ pub enum Outcome {
     WaitingForLabels,
     /// Training budget spent and every label wanted is in.
     Finished,
+    /// Done as [`Outcome::Finished`], but a pause stored while the last step ran stands:
+    /// the loop ends and the experiment finishes when resumed.
+    DoneWhilePaused,
 }
 
 /// Reward-model weights kept per experiment (older versions keep only their metrics).
@@ -393,8 +396,7 @@ impl ExperimentWorker {
             self.config.total_labels.is_some() && self.all_labels_in()
         };
         if done {
-            self.finish()?;
-            return Ok(Outcome::Finished);
+            return self.finish();
         }
         Ok(if progressed {
             Outcome::Progressed
@@ -423,8 +425,22 @@ impl ExperimentWorker {
             FeedbackMode::Evaluative => "presses",
             _ => "labels",
         };
-        if outcome == Outcome::Finished {
-            return WorkerStatus::new(Finished, format!("finished: all the {unit} wanted are in"));
+        match outcome {
+            Outcome::Finished => {
+                return WorkerStatus::new(
+                    Finished,
+                    format!("finished: all the {unit} wanted are in"),
+                )
+            }
+            Outcome::DoneWhilePaused => {
+                return WorkerStatus::new(
+                    Finished,
+                    format!(
+                    "all the {unit} wanted are in, but paused meanwhile: it finishes when resumed"
+                ),
+                )
+            }
+            Outcome::Progressed | Outcome::WaitingForLabels => {}
         }
         let presses_in = thousands(self.presses_received);
         if !self.distilled {
@@ -1400,7 +1416,7 @@ impl ExperimentWorker {
     /// only r̂), and its final return stands rather than being plotted again beside labels
     /// it never saw. Where the agent also acts on Ĥ (TAMER, action biasing, control
     /// sharing, policy shaping), new presses change it, so it is evaluated again.
-    fn finish(&mut self) -> anyhow::Result<()> {
+    fn finish(&mut self) -> anyhow::Result<Outcome> {
         let store = self.ctx.store.clone();
         let env_steps = self.learner.env_steps();
         let acts_on_h = self
@@ -1452,13 +1468,13 @@ impl ExperimentWorker {
         self.record_progress()?;
         // A pause stored while this step ran stands (the pause answered "paused"): resumed,
         // the worker finds its budgets spent and finishes then.
-        if !block_on(&self.ctx, store.finish_running_experiment(self.id))? {
-            tracing::info!(
-                experiment = %self.id,
-                "done, but paused meanwhile: it stays paused and finishes when resumed"
-            );
-        }
-        Ok(())
+        Ok(
+            if block_on(&self.ctx, store.finish_running_experiment(self.id))? {
+                Outcome::Finished
+            } else {
+                Outcome::DoneWhilePaused
+            },
+        )
     }
 
     /// Agreement of r̂ with the true return on random pairs of this experiment's segments.
@@ -1531,6 +1547,7 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
             learner.ppo.total_timesteps
         ));
     }
+    check_update_size(&learner, config)?;
     learner.query = match config.query {
         QueryMode::Disagreement => QuerySelection::Disagreement {
             oversample: config.oversample,
@@ -1566,6 +1583,45 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
         });
     }
     Ok(learner)
+}
+
+/// Rows × hidden units one gradient step may hold (PPO's minibatch, r̂'s batch of pairs):
+/// its activations and gradients cost ~35 bytes a unit (measured: a CartPole minibatch of
+/// 8,192 steps at hidden 1,024 peaked at 384 MB against 90 MB at 512 × 64), so this is ~75 MB,
+/// 16× the largest default. Past it one study's settings could take the server, and every
+/// study on it, out of memory (a review's 64 × 4,096 steps in one minibatch at hidden 1,024
+/// passed 3.5 GB).
+pub const MAX_UPDATE_UNITS: usize = 1 << 21;
+
+/// Refuses settings whose one gradient step would pass [`MAX_UPDATE_UNITS`].
+fn check_update_size(learner: &LearnerConfig, config: &ExperimentConfig) -> Result<(), String> {
+    let ppo = &learner.ppo;
+    let units = ppo.minibatch_size().saturating_mul(ppo.hidden);
+    if !config.is_tamer_alone() && units > MAX_UPDATE_UNITS {
+        return Err(format!(
+            "ppo: a minibatch of num_envs × num_steps / num_minibatches = {} steps at hidden \
+             {} is {units} units, more than the {MAX_UPDATE_UNITS} one update may hold (about \
+             75 MB of the server's memory): raise num_minibatches, or lower num_envs, \
+             num_steps or hidden",
+            ppo.minibatch_size(),
+            ppo.hidden
+        ));
+    }
+    let reward = &learner.reward;
+    let rows = reward
+        .batch_pairs
+        .saturating_mul(2)
+        .saturating_mul(learner.segment_len);
+    let units = rows.saturating_mul(reward.hidden);
+    if config.feedback.wants_pairs() && units > MAX_UPDATE_UNITS {
+        return Err(format!(
+            "reward: a batch of batch_pairs × 2 segments × segment_len = {rows} steps at hidden \
+             {} is {units} units, more than the {MAX_UPDATE_UNITS} one fit step may hold \
+             (about 75 MB of the server's memory): lower batch_pairs, segment_len or hidden",
+            reward.hidden
+        ));
+    }
+    Ok(())
 }
 
 /// How an experiment's presses credit the frames shown before them: its config's window,
@@ -1636,13 +1692,70 @@ mod tests {
             "{error}"
         );
         config.total_timesteps = Some(2_000_000);
-        assert!(learner_config("cartpole", &config).is_ok());
+        config.ppo.insert("num_minibatches".into(), 64.into());
+        assert_eq!(learner_config("cartpole", &config).err(), None);
         config.total_timesteps = Some(1000);
         config.feedback = crate::config::FeedbackMode::Evaluative;
         assert!(
             learner_config("cartpole", &config).is_ok(),
             "TAMER trains no PPO"
         );
+    }
+
+    #[test]
+    fn an_update_too_large_for_a_shared_server_is_refused_naming_what_to_change() {
+        // The review's settings: 64 × 4,096 steps in one minibatch at hidden 1,024.
+        let mut config = ExperimentConfig {
+            total_timesteps: Some(2_000_000),
+            ..ExperimentConfig::default()
+        };
+        for (name, value) in [
+            ("num_envs", 64),
+            ("num_steps", 4096),
+            ("num_minibatches", 1),
+            ("hidden", 1024),
+        ] {
+            config.ppo.insert(name.into(), value.into());
+        }
+        let error = learner_config("cartpole", &config).expect_err("refused");
+        assert!(
+            error.starts_with("ppo:")
+                && error.contains("262144 steps")
+                && error.contains("num_minibatches"),
+            "{error}"
+        );
+        // At the bound: 2,048 steps a minibatch at hidden 1,024.
+        config.ppo.insert("num_minibatches".into(), 128.into());
+        assert_eq!(learner_config("cartpole", &config).err(), None);
+        config.ppo.insert("num_minibatches".into(), 64.into());
+        assert!(learner_config("cartpole", &config).is_err());
+        // TAMER alone trains no PPO.
+        config.feedback = crate::config::FeedbackMode::Evaluative;
+        assert_eq!(learner_config("cartpole", &config).err(), None);
+
+        // r̂: 4,096 pairs of 200-step segments at hidden 1,024.
+        let mut config = ExperimentConfig {
+            segment_len: Some(200),
+            ..ExperimentConfig::default()
+        };
+        config.reward.insert("batch_pairs".into(), 4096.into());
+        config.reward.insert("hidden".into(), 1024.into());
+        let error = learner_config("cartpole", &config).expect_err("refused");
+        assert!(
+            error.starts_with("reward:") && error.contains("1638400 steps"),
+            "{error}"
+        );
+        config.reward.insert("hidden".into(), 64.into());
+        config.reward.insert("batch_pairs".into(), 80.into());
+        assert_eq!(learner_config("cartpole", &config).err(), None);
+        // Every environment's defaults fit, for every kind of feedback.
+        for env in crate::sim::ENV_IDS {
+            assert_eq!(
+                learner_config(env, &ExperimentConfig::default()).err(),
+                None,
+                "{env}"
+            );
+        }
     }
 
     fn clip(steps: usize) -> WatchedClip {

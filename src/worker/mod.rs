@@ -421,6 +421,13 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
                     tracing::info!(%experiment, "experiment finished");
                     return Ok(());
                 }
+                Outcome::DoneWhilePaused => {
+                    tracing::info!(
+                        %experiment,
+                        "done, but paused meanwhile: it stays paused and finishes when resumed"
+                    );
+                    return Ok(());
+                }
             }
         }
     }));
