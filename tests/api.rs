@@ -208,12 +208,14 @@ async fn a_retry_with_another_answer_is_refused_naming_the_stored_one_and_a_paus
             .json(&body)
             .send()
     };
-    let sent = json!({"choice": "left", "response_ms": 900});
+    let sent = json!({"choice": "left", "response_ms": 900, "paused_ms": 300});
     let first = post(task, "k-1", sent.clone()).await.unwrap();
     assert_eq!(first.status(), StatusCode::CREATED);
     for changed in [
-        json!({"choice": "right", "response_ms": 900}),
-        json!({"choice": "left"}),
+        json!({"choice": "right", "response_ms": 900, "paused_ms": 300}),
+        json!({"choice": "left", "paused_ms": 300}),
+        json!({"choice": "left", "response_ms": 900}),
+        json!({"choice": "left", "response_ms": 900, "paused_ms": 300, "slowest_speed": 0.5}),
     ] {
         let refused = post(task, "k-1", changed.clone()).await.unwrap();
         assert_eq!(
@@ -224,7 +226,10 @@ async fn a_retry_with_another_answer_is_refused_naming_the_stored_one_and_a_paus
         let body: Value = refused.json().await.unwrap();
         let message = body["error"]["message"].as_str().unwrap();
         assert!(
-            message.contains("\"left\"") && message.contains("900"),
+            message.contains("\"left\"")
+                && message.contains("response_ms 900")
+                && message.contains("paused_ms 300")
+                && message.contains("slowest_speed none"),
             "{message}"
         );
     }

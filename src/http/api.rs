@@ -464,13 +464,17 @@ async fn submit_label(
                  task {task} was not handed to you"
             )))
         }
-        LabelInsert::KeyUsedWith(stored, stored_ms) => {
-            let ms = stored_ms.map_or("none".to_string(), |ms| ms.to_string());
+        LabelInsert::KeyUsedWith(stored) => {
+            let or_none = |v: Option<String>| v.unwrap_or_else(|| "none".to_string());
             return Err(AppError::Unprocessable(format!(
                 "this Idempotency-Key was used for your label of task {task} with choice \
-                 {stored:?} and response_ms {ms}; a retry must send the same answer, a new \
-                 answer needs a new key (and a task is labelled once)",
-                stored = stored.as_str()
+                 {choice:?}, response_ms {ms}, paused_ms {paused} and slowest_speed {speed}; \
+                 a retry must send the same body, a new answer needs a new key (and a task is \
+                 labelled once)",
+                choice = stored.choice.as_str(),
+                ms = or_none(stored.response_ms.map(|v| v.to_string())),
+                paused = or_none(stored.playback.paused_ms.map(|v| v.to_string())),
+                speed = or_none(stored.playback.slowest_speed.map(|v| v.to_string())),
             )));
         }
         LabelInsert::KeyUsedFor(first) => {

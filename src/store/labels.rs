@@ -24,7 +24,7 @@ pub struct Playback {
 }
 
 /// What happened to a submitted label.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LabelInsert {
     /// Stored now, with this id.
     Inserted(i64),
@@ -52,7 +52,15 @@ pub enum LabelInsert {
     KeyUsedFor(TaskId),
     /// The idempotency key was used before for this task with another answer, the one
     /// stored (a retry must send the same body).
-    KeyUsedWith(Choice, Option<i64>),
+    KeyUsedWith(StoredAnswer),
+}
+
+/// A stored label's answer as its body gave it: what a retry under its key must repeat.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StoredAnswer {
+    pub choice: Choice,
+    pub response_ms: Option<i64>,
+    pub playback: Playback,
 }
 
 /// The labels a restarted worker need not read ([`Store::label_backlog`]).
@@ -402,25 +410,47 @@ pub(super) fn insert_label_on(
     }
     // Not stored: say why (rare, so a few cheap lookups are fine).
     if let Some(key) = &label.idempotency_key {
-        let first: Option<(i64, i64, String, Option<i64>)> = conn
+        type FirstRow = (i64, i64, String, Option<i64>, Option<i64>, Option<f64>);
+        let first: Option<FirstRow> = conn
             .prepare_cached(
-                "SELECT id, task_id, choice, response_ms FROM labels
+                "SELECT id, task_id, choice, response_ms, paused_ms, slowest_speed FROM labels
                  WHERE trainer_id = ? AND idempotency_key = ?",
             )?
             .query_row(params![label.trainer.0, key], |r| {
-                Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?))
+                Ok((
+                    r.get(0)?,
+                    r.get(1)?,
+                    r.get(2)?,
+                    r.get(3)?,
+                    r.get(4)?,
+                    r.get(5)?,
+                ))
             })
             .optional()?;
         match first {
-            Some((first, task, choice, response_ms)) if task == label.task.0 => {
-                let stored = Choice::parse(&choice)
-                    .map_err(|e| rusqlite::Error::ToSqlConversionFailure(e.into()))?;
-                if (stored, response_ms) != (label.choice, label.response_ms) {
-                    return Ok((LabelInsert::KeyUsedWith(stored, response_ms), None));
+            Some((first, task, choice, response_ms, paused_ms, slowest_speed))
+                if task == label.task.0 =>
+            {
+                let stored = StoredAnswer {
+                    choice: Choice::parse(&choice)
+                        .map_err(|e| rusqlite::Error::ToSqlConversionFailure(e.into()))?,
+                    response_ms,
+                    playback: Playback {
+                        paused_ms,
+                        slowest_speed,
+                    },
+                };
+                let sent = StoredAnswer {
+                    choice: label.choice,
+                    response_ms: label.response_ms,
+                    playback: label.playback,
+                };
+                if stored != sent {
+                    return Ok((LabelInsert::KeyUsedWith(stored), None));
                 }
                 return Ok((LabelInsert::Replayed(first), task_on(conn, label.task)?));
             }
-            Some((_, task, _, _)) => return Ok((LabelInsert::KeyUsedFor(TaskId(task)), None)),
+            Some((_, task, ..)) => return Ok((LabelInsert::KeyUsedFor(TaskId(task)), None)),
             None => {}
         }
     }
