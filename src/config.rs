@@ -134,6 +134,15 @@ impl Config {
             if token.chars().any(|c| c.is_whitespace() || c.is_control()) {
                 return Err("the admin token must not contain spaces or control characters".into());
             }
+            // It travels in an `Authorization` header, which carries visible ASCII only.
+            if !token.chars().all(|c| c.is_ascii_graphic()) {
+                return Err(
+                    "the admin token must be visible ASCII (letters a-z and A-Z, digits and \
+                     punctuation): it is sent in an HTTP header, which cannot carry other \
+                     characters"
+                        .into(),
+                );
+            }
             if token.chars().count() < MIN_ADMIN_TOKEN_CHARS {
                 return Err(format!(
                     "the admin token must be at least {MIN_ADMIN_TOKEN_CHARS} characters (it is {}); leave CLICKER_ADMIN_TOKEN unset to have one generated",
@@ -266,6 +275,21 @@ pub fn parse_public_url(text: &str) -> Result<PublicUrl, String> {
             return Err(format!("public_url {text:?} has a bad port: {example}"));
         }
     }
+    // Browsers send an internationalised host in its ASCII (punycode) form in `Origin`.
+    let host = if host.is_ascii() {
+        host.to_ascii_lowercase()
+    } else {
+        let (name, port) = match host.rsplit_once(':') {
+            Some((name, port)) if !host.ends_with(']') => (name, Some(port)),
+            _ => (host, None),
+        };
+        let ascii = idna::domain_to_ascii(name)
+            .map_err(|_| format!("public_url {text:?} has no valid host: {example}"))?;
+        match port {
+            Some(port) => format!("{ascii}:{port}"),
+            None => ascii,
+        }
+    };
     // Browsers leave the scheme's default port out of `Origin`.
     let host = host.to_ascii_lowercase();
     let default_port = if https { ":443" } else { ":80" };
@@ -616,6 +640,7 @@ pub struct ExperimentConfig {
     #[schema(minimum = 1, maximum = 1_000_000)]
     pub checkpoint_every_iterations: u64,
     /// Markdown shown to trainers before their first task (empty: none).
+    #[schema(max_length = 20_000)]
     pub instructions: String,
     /// Labels a trainer gives in this experiment before the completion code is shown;
     /// `None`: no quota, trainers label as long as they like.
@@ -627,6 +652,7 @@ pub struct ExperimentConfig {
     #[schema(minimum = 1, maximum = 86_400)]
     pub watch_quota_seconds: Option<f64>,
     /// The code shown at the quota, e.g. the Prolific or MTurk completion code.
+    #[schema(pattern = "^[A-Za-z0-9_-]{1,64}$", max_length = 64)]
     pub completion_code: Option<String>,
     /// Share of handed-out tasks that are gold (known answer), 0-0.5.
     #[schema(minimum = 0, maximum = 0.5)]
@@ -944,10 +970,14 @@ impl FeedbackMode {
 #[serde(deny_unknown_fields)]
 pub struct FeedbackWord {
     /// Stored with each press, e.g. `"good"`: 1-24 lowercase letters, digits or `_`.
+    #[schema(pattern = "^[a-z0-9_]{1,24}$", min_length = 1, max_length = 24)]
     pub word: String,
-    /// Shown on the button, e.g. `"Good"`.
+    /// Shown on the button, e.g. `"Good"`: no control or invisible characters.
+    #[schema(min_length = 1, max_length = 40)]
     pub label: String,
-    /// `KeyboardEvent.key` that presses it, e.g. `"g"` or `"ArrowUp"`.
+    /// `KeyboardEvent.key` that presses it, e.g. `"g"` or `"ArrowUp"`: not space, `s` or
+    /// `r` (the watch page's pause, slow-down and replay).
+    #[schema(min_length = 1, max_length = 20)]
     pub key: String,
     /// The reinforcement it stands for (+1 good, −1 bad; the graded words +10 … −10, goal +100).
     pub value: f32,
@@ -1272,10 +1302,29 @@ impl EvaluativeConfig {
                     w.word
                 ));
             }
-            if w.key.is_empty() || w.key.chars().count() > 20 || w.key == " " {
+            if let Some(c) = crate::domain::unseen_character(&w.label) {
+                return Err(crate::domain::unseen_character_message(
+                    &format!("vocabulary: label of {:?}", w.word),
+                    c,
+                ));
+            }
+            // A `KeyboardEvent.key`: one visible character, or a key's name ("ArrowUp").
+            let key_ok = !w.key.is_empty()
+                && w.key.chars().count() <= 20
+                && !w.key.chars().any(char::is_whitespace)
+                && crate::domain::unseen_character(&w.key).is_none();
+            if !key_ok {
                 return Err(format!(
-                    "vocabulary: key of {:?} must be 1-20 characters and not space (space pauses)",
-                    w.word
+                    "vocabulary: key of {:?} must be one visible character or a key's name such \
+                     as \"ArrowUp\" (1-20 characters, no spaces: space pauses); got {:?}",
+                    w.word, w.key
+                ));
+            }
+            if matches!(w.key.as_str(), "s" | "S" | "r" | "R") {
+                return Err(format!(
+                    "vocabulary: key of {:?} is {:?}, which the watch page keeps for slowing \
+                     down (s) and replaying (r); choose another",
+                    w.word, w.key
                 ));
             }
             if !w.value.is_finite() || w.value.abs() > 1000.0 {
@@ -1475,6 +1524,9 @@ mod tests {
         let url = parse_public_url("https://study.example.org:443").expect("parses");
         assert_eq!(url.origin(), "https://study.example.org");
         assert!(!parse_public_url("http://[::1]:3000").expect("ipv6").https);
+        // An internationalised host is compared in the punycode form browsers send.
+        let url = parse_public_url("https://Stüdy.Example.org:8443").expect("parses");
+        assert_eq!(url.origin(), "https://xn--stdy-1ra.example.org:8443");
         for (bad, says) in [
             ("study.example.org", "https://"),
             ("ftp://study.example.org", "http or https"),
@@ -1580,6 +1632,33 @@ mod tests {
             assert_eq!(Combination::named(name).map(|c| c.name()), Some(name));
         }
         assert_eq!(Combination::named("magic"), None);
+    }
+
+    #[test]
+    fn a_vocabulary_label_or_key_that_hides_text_or_takes_a_control_is_refused() {
+        let with = |label: &str, key: &str| EvaluativeConfig {
+            vocabulary: vec![
+                FeedbackWord::new("good", label, key, 1.0),
+                FeedbackWord::new("bad", "Bad", "b", -1.0),
+            ],
+            ..EvaluativeConfig::default()
+        };
+        assert_eq!(with("Güt 👍", "ArrowUp").validate(), Ok(()));
+        assert_eq!(with("Good", "👍").validate(), Ok(()));
+        for (label, key, says) in [
+            ("\u{202e}Good", "g", "U+202E"),
+            ("Go\u{0}od", "g", "U+0000"),
+            ("\u{200b}", "g", "U+200B"),
+            ("Good\r\n", "g", "U+000D"),
+            ("Good", "s", "slowing"),
+            ("Good", "R", "replaying"),
+            ("Good", "\u{0}", "one visible character"),
+            ("Good", "a b", "one visible character"),
+            ("Good", "\t", "one visible character"),
+        ] {
+            let error = with(label, key).validate().expect_err(label);
+            assert!(error.contains(says), "{label:?} / {key:?}: {error}");
+        }
     }
 
     #[test]

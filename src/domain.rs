@@ -138,6 +138,29 @@ impl fmt::Display for EnvId {
     }
 }
 
+/// The first character of `text` that shows as nothing, or moves or hides the text around
+/// it: a control character (NUL, ESC, a line break) or an invisible format character
+/// (zero-width, bidi overrides, soft hyphen, BOM). Labels, names and notes typed by a
+/// researcher are refused with one: a CSV reader stops at NUL, and a right-to-left override
+/// in a button's label turns the rest of the trainer's line backwards.
+pub fn unseen_character(text: &str) -> Option<char> {
+    text.chars().find(|&c| {
+        c.is_control()
+            || matches!(c,
+                '\u{00ad}' | '\u{061c}' | '\u{180e}' | '\u{200b}'..='\u{200f}'
+                | '\u{2028}'..='\u{202e}' | '\u{2060}'..='\u{2064}' | '\u{2066}'..='\u{2069}'
+                | '\u{feff}')
+    })
+}
+
+/// The message for a field holding an [`unseen_character`].
+pub fn unseen_character_message(field: &str, c: char) -> String {
+    format!(
+        "{field} must not contain control or invisible characters; found U+{:04X}",
+        c as u32
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

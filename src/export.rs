@@ -405,14 +405,26 @@ pub fn csv_field(value: &str) -> String {
     }
 }
 
-/// The experiment named by `id_or_name`: an id first, then a name.
+/// The experiment named by `id_or_name`: an id first, then a name (in composed form, as
+/// names are stored). Names of digits alone are refused since 25 Dec; an older database's
+/// such name, when it is also another experiment's id, is reported on stderr.
 pub async fn find_experiment(store: &Store, id_or_name: &str) -> anyhow::Result<ExperimentRow> {
+    use unicode_normalization::UnicodeNormalization;
+    let name: String = id_or_name.trim().nfc().collect();
+    let by_name = store.experiment_by_name(&name).await?;
     if let Ok(id) = id_or_name.parse::<i64>() {
         if let Some(row) = store.experiment(ExperimentId(id)).await? {
+            if let Some(other) = by_name.filter(|other| other.id != row.id) {
+                eprintln!(
+                    "note: {id_or_name:?} is read as the id of experiment {} ({:?}); experiment \
+                     {} is named {id_or_name:?}: pass --experiment {} for that one",
+                    row.id, row.name, other.id, other.id
+                );
+            }
             return Ok(row);
         }
     }
-    if let Some(row) = store.experiment_by_name(id_or_name).await? {
+    if let Some(row) = by_name {
         return Ok(row);
     }
     let known: Vec<String> = store

@@ -1648,6 +1648,112 @@ async fn a_finished_experiment_given_more_labels_and_steps_trains_on_to_them() {
     assert!(finished["final_mean_true_return"].is_f64(), "{finished}");
 }
 
+#[tokio::test]
+async fn names_are_stored_composed_and_look_alikes_digits_alone_and_bare_marks_are_refused() {
+    let app = TestApp::spawn().await;
+    let create = |name: &str| {
+        let body = json!({"name": name, "env": "external", "config": {"total_labels": null}});
+        let app = &app;
+        async move {
+            let response = app
+                .post_json("/api/v1/experiments", Some(ADMIN_TOKEN), &body)
+                .await;
+            let status = response.status();
+            let body: Value = response.json().await.unwrap();
+            (status, body)
+        }
+    };
+    // Hangul typed decomposed (NFD) is stored composed, and the composed name is then taken.
+    let (status, body) = create("\u{1112}\u{1161}\u{11ab} study").await;
+    assert_eq!(status, StatusCode::CREATED, "{body}");
+    assert_eq!(body["name"], "\u{d55c} study");
+    let (status, body) = create("\u{d55c} study").await;
+    assert_eq!(status, StatusCode::CONFLICT, "{body}");
+    // Scripts whose letters take combining marks (a virama) are names like any other.
+    for name in ["हिन्दी", "தமிழ்", "cafe\u{301}"] {
+        let (status, body) = create(name).await;
+        assert_eq!(status, StatusCode::CREATED, "{name}: {body}");
+    }
+    assert_eq!(create("Foo bar").await.0, StatusCode::CREATED);
+    for alike in ["foo bar", "FOO  BAR"] {
+        let (status, body) = create(alike).await;
+        assert_eq!(status, StatusCode::CONFLICT, "{alike}: {body}");
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains("\"Foo bar\"") && message.contains("look"),
+            "{message}"
+        );
+    }
+    for refused in ["2", "2024", "\u{301}mark first", "a\u{202e}b"] {
+        let (status, body) = create(refused).await;
+        assert_eq!(
+            status,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{refused}: {body}"
+        );
+    }
+    let (_, body) = create("2").await;
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("digits alone"),
+        "{body}"
+    );
+    assert_eq!(create("study 2").await.0, StatusCode::CREATED);
+}
+
+#[tokio::test]
+async fn names_notes_and_reasons_with_control_or_invisible_characters_are_refused() {
+    let app = TestApp::spawn().await;
+    let trainer = app
+        .post_json(
+            "/api/v1/trainers",
+            Some(ADMIN_TOKEN),
+            &json!({"display_name": "Ada"}),
+        )
+        .await;
+    assert_eq!(trainer.status(), StatusCode::CREATED);
+    let trainer: Value = trainer.json().await.unwrap();
+    for (path, body, says) in [
+        (
+            "/api/v1/trainers".to_string(),
+            json!({"display_name": "=cmd\u{0}"}),
+            "U+0000",
+        ),
+        (
+            "/api/v1/trainers".to_string(),
+            json!({"display_name": "\u{200b}"}),
+            "U+200B",
+        ),
+        (
+            "/api/v1/experiments/1/invites".to_string(),
+            json!({"note": "batch \u{202e}1"}),
+            "U+202E",
+        ),
+        (
+            "/api/v1/experiments/1/client-tokens".to_string(),
+            json!({"note": "lab\u{1b}[31m"}),
+            "U+001B",
+        ),
+        (
+            format!("/api/v1/trainers/{}/pause", trainer["id"]),
+            json!({"reason": "fake\r\nlog line"}),
+            "U+000D",
+        ),
+    ] {
+        let response = app.post_json(&path, Some(ADMIN_TOKEN), &body).await;
+        assert_eq!(
+            response.status(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{path} {body}"
+        );
+        let answer: Value = response.json().await.unwrap();
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(message.contains(says), "{path}: {message}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn creates_of_one_name_at_once_make_one_experiment_and_409s() {
     let app = std::sync::Arc::new(TestApp::spawn().await);

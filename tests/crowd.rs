@@ -1827,6 +1827,23 @@ async fn a_later_visit_keeps_its_session_id_and_a_second_mturk_assignment_is_not
     assert_eq!(of("W9").session_id.as_deref(), Some("ASG1"));
     // The refused assignment is not kept: nothing in it is to be paid.
     assert!(of("W9").later_session_ids.is_empty());
+
+    // A link opened again and again keeps the first 50 later sessions, not all of them.
+    let pp1 = of("pp1").trainer_id;
+    for i in 0..60 {
+        app.store()
+            .record_visit(pp1, id, Some("s1"), &format!("again{i}"))
+            .await
+            .unwrap();
+    }
+    let stats = app.store().trainer_stats(id).await.unwrap();
+    let kept = &stats
+        .iter()
+        .find(|t| t.trainer_id == pp1)
+        .unwrap()
+        .later_session_ids;
+    assert_eq!(kept.len() as i64, clicker::store::MAX_LATER_VISITS);
+    assert_eq!(kept[0], "sess2");
 }
 
 #[tokio::test]

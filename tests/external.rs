@@ -281,6 +281,8 @@ async fn bad_uploads_get_clear_4xx_and_store_nothing() {
             json!({"true_rewards": [1.0, 2.0]}),
             "one number per frame (4)",
         ),
+        (json!({"client_ref": "x".repeat(129)}), "1-128"),
+        (json!({"client_ref": "\u{202e}gnp.exe"}), "U+202E"),
     ] {
         let (status, message) =
             error(upload(&app, id, ADMIN_TOKEN, &gif(4, 16), Some(&meta)).await).await;

@@ -659,7 +659,20 @@ async fn no_answer_a_trainer_can_reach_contains_true_returns() {
 #[tokio::test]
 async fn oversized_bodies_get_a_413_json_error_on_admin_routes_and_forms() {
     let app = TestApp::spawn().await;
-    let huge = "x".repeat(200_000);
+    // A route that takes an experiment's settings takes instructions of 20,000 characters
+    // in any script (emoji: 80 KB of JSON, more than the 64 KiB of other routes)...
+    let emoji = "\u{1f600}".repeat(20_000);
+    let create = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "emoji", "env": "external",
+                    "config": {"instructions": emoji, "total_labels": null}}),
+        )
+        .await;
+    assert_eq!(create.status(), StatusCode::CREATED);
+    // ... and no more.
+    let huge = "x".repeat(400_000);
     let create = app
         .post_json(
             "/api/v1/experiments",
@@ -670,6 +683,14 @@ async fn oversized_bodies_get_a_413_json_error_on_admin_routes_and_forms() {
     assert_eq!(create.status(), StatusCode::PAYLOAD_TOO_LARGE);
     let body: Value = create.json().await.expect("a JSON body");
     assert_eq!(body["error"]["code"], "payload_too_large");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("305536 bytes"),
+        "{body}"
+    );
+    let huge = "x".repeat(200_000);
     let form = app
         .post_form("/admin/login", None, &[("token", huge.as_str())])
         .await;
@@ -1186,11 +1207,14 @@ async fn start_with(
 }
 
 #[tokio::test]
-async fn the_server_refuses_to_start_with_an_empty_or_short_admin_token() {
+async fn the_server_refuses_to_start_with_an_empty_short_or_non_ascii_admin_token() {
     for (token, expected) in [
         ("", "at least 16 characters"),
         ("secret", "at least 16 characters (it is 6)"),
         ("a long token with spaces", "spaces"),
+        // An `Authorization` header carries visible ASCII only: the API could never be
+        // reached with it, though the dashboard's form would take it.
+        ("Grüße-aus-München-2026", "visible ASCII"),
     ] {
         let error = match start_with(token, |_| {}).await {
             Ok(()) => panic!("started with the admin token {token:?}"),

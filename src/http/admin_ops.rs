@@ -312,16 +312,8 @@ impl AppState {
         &self,
         req: &CreateExperiment,
     ) -> Result<ExperimentRow, AppError> {
-        let name = req.name.trim();
-        let name_ok = (1..=80).contains(&name.chars().count())
-            && name
-                .chars()
-                .all(|c| c.is_alphanumeric() || matches!(c, '-' | '_' | ' ' | '.'));
-        if !name_ok {
-            return Err(AppError::Unprocessable(format!(
-                "name must be 1-80 letters, digits, spaces, '-', '_' or '.'; got {name:?}"
-            )));
-        }
+        let name = experiment_name(&req.name).map_err(AppError::Unprocessable)?;
+        let name = name.as_str();
         if req.env != EXTERNAL_ENV {
             let env = crate::sim::try_make(&req.env)
                 .map_err(|e| AppError::Unprocessable(format!("env: {e}")))?;
@@ -356,8 +348,24 @@ impl AppState {
             serde_json::to_string(&crate::worker::config_as_run(&req.env, &req.config))
                 .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
         let taken = || AppError::Conflict(format!("an experiment named {name:?} already exists"));
-        if self.store.experiment_by_name(name).await?.is_some() {
-            return Err(taken());
+        // Names that differ only by case or spacing look alike on every page and export.
+        let folded = name_folded(name);
+        if let Some(alike) = self
+            .store
+            .list_experiments()
+            .await?
+            .into_iter()
+            .find(|e| name_folded(&e.name) == folded)
+        {
+            if alike.name == name {
+                return Err(taken());
+            }
+            return Err(AppError::Conflict(format!(
+                "an experiment named {:?} (id {}) already exists, and {name:?} would look \
+                 the same on the pages and in exports; choose a name that differs by more \
+                 than case or spacing",
+                alike.name, alike.id
+            )));
         }
         let id = self
             .store
@@ -461,6 +469,11 @@ impl AppState {
                 "note must be at most 200 characters".into(),
             ));
         }
+        if let Some(c) = crate::domain::unseen_character(note) {
+            return Err(AppError::Unprocessable(
+                crate::domain::unseen_character_message("note", c),
+            ));
+        }
         self.experiment_or_404(experiment).await?;
         let token = new_token();
         let row = self
@@ -504,6 +517,11 @@ impl AppState {
                 "note must be at most 200 characters".into(),
             ));
         }
+        if let Some(c) = crate::domain::unseen_character(note) {
+            return Err(AppError::Unprocessable(
+                crate::domain::unseen_character_message("note", c),
+            ));
+        }
         // 128 bits is plenty for a link and keeps it short enough to paste.
         let code = new_token()[..32].to_string();
         let id = self
@@ -526,4 +544,42 @@ impl AppState {
             .ok_or_else(|| AppError::Internal(anyhow::anyhow!("invite {id} vanished")))?;
         Ok(CreatedInvite { invite, code })
     }
+}
+
+/// An experiment's name as given, checked and in Unicode's composed form (NFC), so one
+/// name typed on two keyboards is one name: 1–80 letters (with their combining marks, as
+/// Devanagari or Tamil need), digits, spaces, '-', '_' or '.', not digits alone (those read
+/// as an id where a command takes an id or a name).
+pub fn experiment_name(raw: &str) -> Result<String, String> {
+    use unicode_normalization::{char::is_combining_mark, UnicodeNormalization};
+    let name: String = raw.trim().nfc().collect();
+    let mut after_letter = false;
+    let chars_ok = name.chars().all(|c| {
+        let ok = c.is_alphanumeric()
+            || matches!(c, '-' | '_' | ' ' | '.')
+            || (after_letter && is_combining_mark(c));
+        after_letter = c.is_alphanumeric() || (after_letter && is_combining_mark(c));
+        ok
+    });
+    if !(1..=80).contains(&name.chars().count()) || !chars_ok {
+        return Err(format!(
+            "name must be 1-80 letters, digits, spaces, '-', '_' or '.'; got {name:?}"
+        ));
+    }
+    if name.chars().all(|c| c.is_ascii_digit()) {
+        return Err(format!(
+            "name {name:?} is digits alone, which `clicker export --experiment` and `clicker \
+             render` would read as an experiment's id; add a letter (e.g. \"study {name}\")"
+        ));
+    }
+    Ok(name)
+}
+
+/// A name as the eye reads it: lower case, runs of spaces as one.
+fn name_folded(name: &str) -> String {
+    name.split(' ')
+        .filter(|w| !w.is_empty())
+        .map(str::to_lowercase)
+        .collect::<Vec<_>>()
+        .join(" ")
 }

@@ -804,7 +804,8 @@ async fn show_experiment(
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NewTrainerBody {
-    /// 1-80 characters.
+    /// 1-80 characters, no control or invisible ones.
+    #[schema(min_length = 1, max_length = 80)]
     display_name: String,
 }
 
@@ -837,6 +838,11 @@ async fn create_trainer(
     if name.is_empty() || name.chars().count() > 80 {
         return Err(AppError::Unprocessable(
             "display_name must be 1-80 characters".into(),
+        ));
+    }
+    if let Some(c) = crate::domain::unseen_character(name) {
+        return Err(AppError::Unprocessable(
+            crate::domain::unseen_character_message("display_name", c),
         ));
     }
     let token = new_token();

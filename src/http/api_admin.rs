@@ -44,7 +44,9 @@ pub fn router() -> OpenApiRouter<AppState> {
 #[derive(ToSchema)]
 #[allow(dead_code)]
 struct CreateExperimentBody {
-    /// 1-80 letters, digits, spaces, '-', '_' or '.'; unique.
+    /// 1-80 letters (with their combining marks), digits, spaces, '-', '_' or '.', not
+    /// digits alone; stored in Unicode's composed form (NFC); unique, also against names
+    /// differing only by case or spacing.
     #[schema(example = "cartpole-crowd", min_length = 1, max_length = 80)]
     name: String,
     /// A built-in environment id (e.g. "cartpole"), or "external" for one run by the client.
@@ -897,6 +899,11 @@ fn optional_reason(body: Result<Bytes, BytesRejection>) -> Result<Option<String>
     if reason.as_ref().is_some_and(|r| r.chars().count() > 200) {
         return Err(AppError::Unprocessable(
             "reason must be at most 200 characters".into(),
+        ));
+    }
+    if let Some(c) = reason.as_deref().and_then(crate::domain::unseen_character) {
+        return Err(AppError::Unprocessable(
+            crate::domain::unseen_character_message("reason", c),
         ));
     }
     Ok(reason)

@@ -24,6 +24,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 pub struct CreateClientToken {
     /// What the token is for (e.g. "lab robot 2"), at most 200 characters.
     #[serde(default)]
+    #[schema(max_length = 200)]
     note: String,
 }
 

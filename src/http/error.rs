@@ -191,14 +191,68 @@ impl IntoResponse for AppError {
     }
 }
 
-/// Middleware around a body limit: its own 413 (sent before any extractor ran, when the
-/// Content-Length is over the limit) becomes the JSON error body every other answer has.
-pub async fn json_payload_too_large(
-    State(limit): State<usize>,
+/// The body limits of the routes other than uploads.
+#[derive(Debug, Clone, Copy)]
+pub struct BodyLimits {
+    /// `max_body_bytes`: labels, presses, forms.
+    pub body: usize,
+    /// An experiment's settings (create, PATCH, the dashboard's two forms): instructions of
+    /// 20,000 characters take up to 12 bytes each, form-encoded (`%F0%9F%98%80`) or as a
+    /// JSON escape pair (`\ud83d\ude00`).
+    pub settings: usize,
+}
+
+impl BodyLimits {
+    pub fn new(max_body_bytes: usize) -> BodyLimits {
+        BodyLimits {
+            body: max_body_bytes,
+            settings: max_body_bytes.max(20_000 * 12 + 64 * 1024),
+        }
+    }
+
+    /// The limit of one request's body, by its route.
+    fn of(&self, method: &axum::http::Method, path: &str) -> usize {
+        use axum::http::Method;
+        let segments: Vec<&str> = path.trim_matches('/').split('/').collect();
+        let settings = matches!(
+            (method, segments.as_slice()),
+            (
+                &Method::POST,
+                ["api", "v1", "experiments"] | ["admin", "experiments"]
+            ) | (&Method::PATCH, ["api", "v1", "experiments", _])
+                | (&Method::POST, ["admin", "experiments", _, "settings"])
+        );
+        if settings {
+            self.settings
+        } else {
+            self.body
+        }
+    }
+}
+
+/// Middleware: bounds each request's body by its route ([`BodyLimits`]); a 413 becomes the
+/// JSON error body every other answer has, naming the limit.
+pub async fn limit_body(
+    State(limits): State<BodyLimits>,
     request: Request,
     next: Next,
 ) -> Response {
-    let response = next.run(request).await;
+    use tower::{Layer, ServiceExt};
+    let limit = limits.of(request.method(), request.uri().path());
+    let limited = tower_http::limit::RequestBodyLimitLayer::new(limit).layer(
+        tower::util::MapRequestLayer::new(|r: axum::http::Request<_>| r.map(axum::body::Body::new))
+            .layer(next),
+    );
+    let response = match limited.oneshot(request).await {
+        Ok(response) => response.map(axum::body::Body::new),
+        Err(never) => match never {},
+    };
+    too_large_as_json(response, limit)
+}
+
+/// A 413 without a JSON body (the limit layer's own, sent before any extractor ran when the
+/// Content-Length is over the limit) as the JSON error body every other answer has.
+fn too_large_as_json(response: Response, limit: usize) -> Response {
     let is_json = response
         .headers()
         .get(header::CONTENT_TYPE)
@@ -210,6 +264,16 @@ pub async fn json_payload_too_large(
         .into_response();
     }
     response
+}
+
+/// Middleware around a body limit: its own 413 (sent before any extractor ran, when the
+/// Content-Length is over the limit) becomes the JSON error body every other answer has.
+pub async fn json_payload_too_large(
+    State(limit): State<usize>,
+    request: Request,
+    next: Next,
+) -> Response {
+    too_large_as_json(next.run(request).await, limit)
 }
 
 /// Middleware of the API's routes: a refusal made by an extractor before any handler ran
@@ -275,6 +339,31 @@ pub async fn close_after_refused_body(request: Request, next: Next) -> Response 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_the_routes_that_take_an_experiments_settings_take_the_larger_body() {
+        use axum::http::Method;
+        let limits = BodyLimits::new(64 * 1024);
+        for (method, path) in [
+            (Method::POST, "/api/v1/experiments"),
+            (Method::PATCH, "/api/v1/experiments/3"),
+            (Method::POST, "/admin/experiments"),
+            (Method::POST, "/admin/experiments/3/settings"),
+        ] {
+            assert_eq!(limits.of(&method, path), 305_536, "{method} {path}");
+        }
+        for (method, path) in [
+            (Method::POST, "/api/v1/tasks/3/label"),
+            (Method::POST, "/api/v1/experiments/3/pause"),
+            (Method::PATCH, "/api/v1/experiments/3/x"),
+            (Method::POST, "/admin/login"),
+            (Method::GET, "/api/v1/experiments"),
+        ] {
+            assert_eq!(limits.of(&method, path), 64 * 1024, "{method} {path}");
+        }
+        // A server set to take more everywhere takes no less on these.
+        assert_eq!(BodyLimits::new(1 << 20).settings, 1 << 20);
+    }
 
     #[test]
     fn every_error_code_is_one_the_document_lists() {

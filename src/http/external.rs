@@ -170,9 +170,15 @@ async fn read_upload(mut multipart: Multipart) -> Result<(Vec<u8>, SegmentMeta),
 
 fn check_meta(meta: &SegmentMeta, frames: u32) -> Result<(), AppError> {
     if let Some(r) = &meta.client_ref {
-        if r.is_empty() || r.len() > 128 || r.chars().any(char::is_control) {
+        // Characters, as the OpenAPI schema's maxLength counts them.
+        if r.is_empty() || r.chars().count() > 128 {
             return Err(AppError::Unprocessable(
                 "client_ref must be 1-128 visible characters".into(),
+            ));
+        }
+        if let Some(c) = crate::domain::unseen_character(r) {
+            return Err(AppError::Unprocessable(
+                crate::domain::unseen_character_message("client_ref", c),
             ));
         }
     }

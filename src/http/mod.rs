@@ -69,10 +69,9 @@ pub fn router(state: AppState) -> Router {
         .merge(clips::router())
         .merge(dashboard::router())
         // Router::layer wraps the routes added so far: uploads, merged after, get their own limit.
-        .layer(RequestBodyLimitLayer::new(max_body))
         .layer(axum::middleware::from_fn_with_state(
-            max_body,
-            error::json_payload_too_large,
+            error::BodyLimits::new(max_body),
+            error::limit_body,
         ))
         .merge(
             uploads

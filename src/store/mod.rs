@@ -46,7 +46,7 @@ pub use stats::ExperimentGauges;
 pub use tasks::{Lease, LeaseRequest, TaskRow, TaskTruth};
 pub use trainers::{
     ChangedBy, CompletedBy, EnrolmentRow, NewEnrolment, NewTrainer, Role, StatusChange,
-    StatusChangeRow, TrainerRow, TrainerStatus,
+    StatusChangeRow, TrainerRow, TrainerStatus, MAX_LATER_VISITS,
 };
 pub use watch::{
     NewPress, NewWatchClip, PressBatchOutcome, PressRow, Standing, WatchClipRow, WatchFront,

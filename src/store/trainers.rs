@@ -4,6 +4,11 @@ use super::{cache, now_ms, Store, StoreError};
 use crate::domain::{ExperimentId, TrainerId};
 use serde::Serialize;
 
+/// Later visits' session ids kept per enrolment: the first 50. More is a link opened again
+/// and again (the list is one cell of `trainers.csv`, and a spreadsheet cell holds 32,767
+/// characters, ~250 ids of 128).
+pub const MAX_LATER_VISITS: i64 = 50;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Role {
@@ -711,7 +716,8 @@ impl Store {
     }
 
     /// Keeps a later visit's session id (with its study id) when it differs from the
-    /// enrolment's and from every visit kept before; `true` if it was new.
+    /// enrolment's and from every visit kept before, up to [`MAX_LATER_VISITS`] per
+    /// enrolment; `true` if it was kept.
     pub async fn record_visit(
         &self,
         trainer: TrainerId,
@@ -728,13 +734,16 @@ impl Store {
                 AND en.session_id IS NOT ?4
                 AND NOT EXISTS (SELECT 1 FROM enrolment_visits v
                                  WHERE v.trainer_id = ?1 AND v.experiment_id = ?2
-                                   AND v.session_id = ?4)",
+                                   AND v.session_id = ?4)
+                AND (SELECT COUNT(*) FROM enrolment_visits v
+                      WHERE v.trainer_id = ?1 AND v.experiment_id = ?2) < ?6",
         )
         .bind(trainer.0)
         .bind(experiment.0)
         .bind(study_id)
         .bind(session_id)
         .bind(now_ms())
+        .bind(MAX_LATER_VISITS)
         .execute(self.pool())
         .await?;
         Ok(done.rows_affected() > 0)
