@@ -158,6 +158,9 @@ pub struct ExperimentWorker {
     /// Watchers' recent clip download time, ms, as their pages report it
     /// ([`crate::worker::Workers::note_viewer_download`]); none when driven without pages.
     viewer_download_ms: Option<Arc<std::sync::atomic::AtomicU64>>,
+    /// The server's gate PPO iterations take turns through, and this worker's stop flag
+    /// (a worker waiting for its turn gives it up when asked to stop); `None`: no gate.
+    compute: Option<(Arc<super::ComputeGate>, Arc<std::sync::atomic::AtomicBool>)>,
 }
 
 /// Keeps the larger of `sample` and a peak that decays by a fifth at every sample.
@@ -254,6 +257,7 @@ impl ExperimentWorker {
             h_refit_seconds: 0.0,
             clip_making_seconds: 0.0,
             viewer_download_ms: None,
+            compute: None,
             config,
             ctx,
             learner,
@@ -773,6 +777,17 @@ impl ExperimentWorker {
     }
 
     fn train(&mut self) -> anyhow::Result<()> {
+        // Many studies training at once take turns: each gets the cores in turn, and
+        // refits (not gated) are not queued behind every other study's PPO.
+        let compute = self.compute.clone();
+        let _turn = match &compute {
+            Some((gate, stop)) => match gate.take_turn(Some(stop)) {
+                Some(turn) => Some(turn),
+                // Stopping: the loop checkpoints and ends before another step.
+                None => return Ok(()),
+            },
+            None => None,
+        };
         let report = self.learner.train_iteration()?;
         if report.updated {
             self.iterations += 1;
@@ -1339,6 +1354,15 @@ impl ExperimentWorker {
     /// Follows the download times watchers' pages report (see `viewer_download_ms`).
     pub fn follow_viewer_downloads(&mut self, ms: Arc<std::sync::atomic::AtomicU64>) {
         self.viewer_download_ms = Some(ms);
+    }
+
+    /// Takes PPO's turns through `gate`; `stop` is this worker's stop flag.
+    pub fn share_compute(
+        &mut self,
+        gate: Arc<super::ComputeGate>,
+        stop: Arc<std::sync::atomic::AtomicBool>,
+    ) {
+        self.compute = Some((gate, stop));
     }
 
     /// Plays the acting policy on for one watch clip and stores it, cut into segments.

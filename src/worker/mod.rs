@@ -1,10 +1,12 @@
 //! Workers: one thread per running experiment running the loop of rollouts, queries, refits and PPO; start, wake, shut down.
 
 mod experiment;
+mod gate;
 mod status;
 
 pub use crate::learn::evaluative::{CreditWindow, CreditedFrame};
 pub use experiment::{config_as_run, credit_window, learner_config, ExperimentWorker, Outcome};
+pub use gate::ComputeGate;
 pub use status::{thousands, WorkerState, WorkerStatus};
 
 use crate::domain::ExperimentId;
@@ -134,6 +136,8 @@ pub struct Workers {
     /// start began a worker on the old budgets; a pause there left a live worker under
     /// "paused"). One lock per experiment, kept (a few bytes each).
     lifecycles: Arc<Mutex<HashMap<ExperimentId, Arc<tokio::sync::Mutex<()>>>>>,
+    /// PPO iterations take turns through it, one per core at once (see [`ComputeGate`]).
+    compute: Arc<ComputeGate>,
 }
 
 impl Workers {
@@ -173,6 +177,7 @@ impl Workers {
             .spawn({
                 let (wake, stop, ending) = (wake.clone(), stop.clone(), ending.clone());
                 let downloads = viewer_download_ms.clone();
+                let compute = self.compute.clone();
                 let exit = ExitGuard(exited.clone());
                 move || {
                     let _exit = exit;
@@ -186,6 +191,7 @@ impl Workers {
                         ending,
                         publish,
                         viewer_download_ms: downloads,
+                        compute,
                     };
                     run_worker(ctx, experiment, signals)
                 }
@@ -375,6 +381,7 @@ struct Signals {
     ending: Arc<AtomicBool>,
     publish: watch::Sender<WorkerStatus>,
     viewer_download_ms: Arc<AtomicU64>,
+    compute: Arc<ComputeGate>,
 }
 
 /// The worker thread: the loop with a panic boundary; a failure marks the experiment failed.
@@ -385,6 +392,7 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
         ending,
         publish,
         viewer_download_ms,
+        compute,
     } = signals;
     let result = std::panic::catch_unwind(AssertUnwindSafe(|| -> anyhow::Result<()> {
         let report = |status: WorkerStatus| {
@@ -392,6 +400,7 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
         };
         let mut worker = ExperimentWorker::load_reporting(ctx.clone(), experiment, &report)?;
         worker.follow_viewer_downloads(viewer_download_ms);
+        worker.share_compute(compute, stop.clone());
         tracing::info!(%experiment, "worker started");
         loop {
             if take_injected_panic(experiment) {
