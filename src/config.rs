@@ -1273,6 +1273,40 @@ impl Default for EvaluativeConfig {
 }
 
 impl EvaluativeConfig {
+    /// The rules on the vocabulary's text added on 25 Dec, checked when an experiment is
+    /// created only: a study stored before them keeps its words (the vocabulary cannot be
+    /// PATCHed, so refusing them there would refuse every change of its settings).
+    pub fn check_vocabulary_text(&self) -> Result<(), String> {
+        for w in &self.vocabulary {
+            if let Some(c) = crate::domain::unseen_character(&w.label) {
+                return Err(crate::domain::unseen_character_message(
+                    &format!("vocabulary: label of {:?}", w.word),
+                    c,
+                ));
+            }
+            // A `KeyboardEvent.key`: one visible character, or a key's name ("ArrowUp").
+            let key_ok = !w.key.is_empty()
+                && w.key.chars().count() <= 20
+                && !w.key.chars().any(char::is_whitespace)
+                && crate::domain::unseen_character(&w.key).is_none();
+            if !key_ok {
+                return Err(format!(
+                    "vocabulary: key of {:?} must be one visible character or a key's name such \
+                     as \"ArrowUp\" (1-20 characters, no spaces: space pauses); got {:?}",
+                    w.word, w.key
+                ));
+            }
+            if matches!(w.key.as_str(), "s" | "S" | "r" | "R") {
+                return Err(format!(
+                    "vocabulary: key of {:?} is {:?}, which the watch page keeps for slowing \
+                     down (s) and replaying (r); choose another",
+                    w.word, w.key
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Checks ranges; the message names the offending field.
     pub fn validate(&self) -> Result<(), String> {
         if self.vocabulary.is_empty() || self.vocabulary.len() > 12 {
@@ -1302,29 +1336,10 @@ impl EvaluativeConfig {
                     w.word
                 ));
             }
-            if let Some(c) = crate::domain::unseen_character(&w.label) {
-                return Err(crate::domain::unseen_character_message(
-                    &format!("vocabulary: label of {:?}", w.word),
-                    c,
-                ));
-            }
-            // A `KeyboardEvent.key`: one visible character, or a key's name ("ArrowUp").
-            let key_ok = !w.key.is_empty()
-                && w.key.chars().count() <= 20
-                && !w.key.chars().any(char::is_whitespace)
-                && crate::domain::unseen_character(&w.key).is_none();
-            if !key_ok {
+            if w.key.is_empty() || w.key.chars().count() > 20 || w.key == " " {
                 return Err(format!(
-                    "vocabulary: key of {:?} must be one visible character or a key's name such \
-                     as \"ArrowUp\" (1-20 characters, no spaces: space pauses); got {:?}",
-                    w.word, w.key
-                ));
-            }
-            if matches!(w.key.as_str(), "s" | "S" | "r" | "R") {
-                return Err(format!(
-                    "vocabulary: key of {:?} is {:?}, which the watch page keeps for slowing \
-                     down (s) and replaying (r); choose another",
-                    w.word, w.key
+                    "vocabulary: key of {:?} must be 1-20 characters and not space (space pauses)",
+                    w.word
                 ));
             }
             if !w.value.is_finite() || w.value.abs() > 1000.0 {
@@ -1643,12 +1658,23 @@ mod tests {
             ],
             ..EvaluativeConfig::default()
         };
-        assert_eq!(with("Güt 👍", "ArrowUp").validate(), Ok(()));
-        assert_eq!(with("Good", "👍").validate(), Ok(()));
+        assert_eq!(with("Güt 👍", "ArrowUp").check_vocabulary_text(), Ok(()));
+        assert_eq!(with("Good", "👍").check_vocabulary_text(), Ok(()));
+        // Joiners and direction marks are text: an emoji sequence, Persian with a ZWNJ.
+        assert_eq!(
+            with("\u{1f469}\u{200d}\u{1f52c}", "g").check_vocabulary_text(),
+            Ok(())
+        );
+        assert_eq!(with("می\u{200c}خواهم", "g").check_vocabulary_text(), Ok(()));
+        // Checked at creation only: a study stored before the rules keeps its words, and
+        // its other settings can still be changed.
+        assert_eq!(with("Good", "s").validate(), Ok(()));
+        assert_eq!(with("\u{202e}Good", "g").validate(), Ok(()));
         for (label, key, says) in [
             ("\u{202e}Good", "g", "U+202E"),
             ("Go\u{0}od", "g", "U+0000"),
             ("\u{200b}", "g", "U+200B"),
+            ("\u{3164}", "g", "U+3164"),
             ("Good\r\n", "g", "U+000D"),
             ("Good", "s", "slowing"),
             ("Good", "R", "replaying"),
@@ -1656,7 +1682,7 @@ mod tests {
             ("Good", "a b", "one visible character"),
             ("Good", "\t", "one visible character"),
         ] {
-            let error = with(label, key).validate().expect_err(label);
+            let error = with(label, key).check_vocabulary_text().expect_err(label);
             assert!(error.contains(says), "{label:?} / {key:?}: {error}");
         }
     }

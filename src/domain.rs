@@ -139,17 +139,19 @@ impl fmt::Display for EnvId {
 }
 
 /// The first character of `text` that shows as nothing, or moves or hides the text around
-/// it: a control character (NUL, ESC, a line break) or an invisible format character
-/// (zero-width, bidi overrides, soft hyphen, BOM). Labels, names and notes typed by a
-/// researcher are refused with one: a CSV reader stops at NUL, and a right-to-left override
-/// in a button's label turns the rest of the trainer's line backwards.
+/// it: a control character (NUL, ESC, a line break), a zero-width space, a bidi embedding,
+/// override or isolate, a line or paragraph separator, a BOM or a Hangul filler. Joiners
+/// (ZWJ in emoji sequences, ZWNJ in Persian) and direction marks (LRM, RLM, ALM) are text.
+/// Labels, names and notes typed by a researcher are refused with one: a CSV reader stops
+/// at NUL, and a right-to-left override in a button's label turns the rest of the
+/// trainer's line backwards.
 pub fn unseen_character(text: &str) -> Option<char> {
     text.chars().find(|&c| {
         c.is_control()
             || matches!(c,
-                '\u{00ad}' | '\u{061c}' | '\u{180e}' | '\u{200b}'..='\u{200f}'
-                | '\u{2028}'..='\u{202e}' | '\u{2060}'..='\u{2064}' | '\u{2066}'..='\u{2069}'
-                | '\u{feff}')
+                '\u{115f}' | '\u{1160}' | '\u{180e}' | '\u{200b}' | '\u{2028}'..='\u{202e}'
+                | '\u{2060}'..='\u{2064}' | '\u{2066}'..='\u{2069}' | '\u{3164}' | '\u{feff}'
+                | '\u{ffa0}')
     })
 }
 

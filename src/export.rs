@@ -411,7 +411,11 @@ pub fn csv_field(value: &str) -> String {
 pub async fn find_experiment(store: &Store, id_or_name: &str) -> anyhow::Result<ExperimentRow> {
     use unicode_normalization::UnicodeNormalization;
     let name: String = id_or_name.trim().nfc().collect();
-    let by_name = store.experiment_by_name(&name).await?;
+    // As typed first: a name stored before names were composed may be decomposed.
+    let by_name = match store.experiment_by_name(id_or_name).await? {
+        Some(row) => Some(row),
+        None => store.experiment_by_name(&name).await?,
+    };
     if let Ok(id) = id_or_name.parse::<i64>() {
         if let Some(row) = store.experiment(ExperimentId(id)).await? {
             if let Some(other) = by_name.filter(|other| other.id != row.id) {

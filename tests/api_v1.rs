@@ -1754,6 +1754,51 @@ async fn names_notes_and_reasons_with_control_or_invisible_characters_are_refuse
     }
 }
 
+/// The rules added on 25 Dec (a vocabulary's text, an update's size) apply when a study is
+/// created: one stored before them keeps running and its settings can still be changed.
+#[tokio::test]
+async fn a_study_stored_before_todays_rules_can_still_be_changed() {
+    let app = TestApp::spawn().await;
+    let mut config = clicker::config::ExperimentConfig {
+        feedback: clicker::config::FeedbackMode::Both,
+        ..clicker::config::ExperimentConfig::default()
+    };
+    config.evaluative.vocabulary[0].key = "s".into();
+    config.evaluative.vocabulary[1].label = "Bad\u{200b}".into();
+    for (name, value) in [("num_minibatches", 1), ("hidden", 1024), ("num_envs", 64)] {
+        config.ppo.insert(name.into(), value.into());
+    }
+    config.total_timesteps = Some(2_000_000);
+    let created = app
+        .post_json(
+            "/api/v1/experiments",
+            Some(ADMIN_TOKEN),
+            &json!({"name": "today", "env": "cartpole", "config": config}),
+        )
+        .await;
+    assert_eq!(created.status(), StatusCode::UNPROCESSABLE_ENTITY, "refused when new");
+    let id = app
+        .store()
+        .create_experiment(&clicker::store::NewExperiment {
+            name: "stored earlier".into(),
+            env_id: "cartpole".into(),
+            config_json: serde_json::to_string(&config).unwrap(),
+        })
+        .await
+        .unwrap();
+    for change in [
+        json!({"instructions": "Watch the pole."}),
+        json!({"total_labels": 200}),
+    ] {
+        let response = app
+            .patch_json(&format!("/api/v1/experiments/{}", id.0), &change)
+            .await;
+        let status = response.status();
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(status, StatusCode::OK, "{change}: {body}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn creates_of_one_name_at_once_make_one_experiment_and_409s() {
     let app = std::sync::Arc::new(TestApp::spawn().await);

@@ -344,6 +344,12 @@ impl AppState {
             ));
         }
         crate::worker::learner_config(&req.env, &req.config).map_err(AppError::Unprocessable)?;
+        // Checked at creation only (a stored study cannot change these; see each).
+        crate::worker::check_update_size(&req.env, &req.config).map_err(AppError::Unprocessable)?;
+        req.config
+            .evaluative
+            .check_vocabulary_text()
+            .map_err(AppError::Unprocessable)?;
         let config_json =
             serde_json::to_string(&crate::worker::config_as_run(&req.env, &req.config))
                 .map_err(|e| AppError::Internal(anyhow::anyhow!("cannot serialise config: {e}")))?;
@@ -575,8 +581,11 @@ pub fn experiment_name(raw: &str) -> Result<String, String> {
     Ok(name)
 }
 
-/// A name as the eye reads it: lower case, runs of spaces as one.
+/// A name as the eye reads it: composed (a name stored before names were), lower case,
+/// runs of spaces as one.
 fn name_folded(name: &str) -> String {
+    use unicode_normalization::UnicodeNormalization;
+    let name: String = name.nfc().collect();
     name.split(' ')
         .filter(|w| !w.is_empty())
         .map(str::to_lowercase)

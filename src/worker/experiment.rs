@@ -36,6 +36,8 @@ pub enum Outcome {
     WaitingForLabels,
     /// Training budget spent and every label wanted is in.
     Finished,
+    /// PPO waits for its turn among the server's studies (see [`super::ComputeGate`]).
+    WaitingForTurn,
     /// Done as [`Outcome::Finished`], but a pause stored while the last step ran stands:
     /// the loop ends and the experiment finishes when resumed.
     DoneWhilePaused,
@@ -158,9 +160,10 @@ pub struct ExperimentWorker {
     /// Watchers' recent clip download time, ms, as their pages report it
     /// ([`crate::worker::Workers::note_viewer_download`]); none when driven without pages.
     viewer_download_ms: Option<Arc<std::sync::atomic::AtomicU64>>,
-    /// The server's gate PPO iterations take turns through, and this worker's stop flag
-    /// (a worker waiting for its turn gives it up when asked to stop); `None`: no gate.
-    compute: Option<(Arc<super::ComputeGate>, Arc<std::sync::atomic::AtomicBool>)>,
+    /// The server's gate PPO iterations take turns through (`None`: no gate), and this
+    /// worker's place in its line while it waits for a turn.
+    compute: Option<Arc<super::ComputeGate>>,
+    place: Option<super::gate::Place>,
 }
 
 /// Keeps the larger of `sample` and a peak that decays by a fifth at every sample.
@@ -258,6 +261,7 @@ impl ExperimentWorker {
             clip_making_seconds: 0.0,
             viewer_download_ms: None,
             compute: None,
+            place: None,
             config,
             ctx,
             learner,
@@ -376,19 +380,31 @@ impl ExperimentWorker {
         let has_signal = self.has_signal();
         let budget_left = self.learner.env_steps() < self.learner.config().ppo.total_timesteps;
         let uses_ppo = self.learner.uses_ppo();
+        let mut waiting_for_turn = false;
         if uses_ppo && has_signal && budget_left && self.labels_keep_up() {
-            self.train()?;
-            progressed = true;
+            if self.train()? {
+                progressed = true;
+            } else {
+                waiting_for_turn = true;
+            }
         } else if pairs && !has_reward && self.learner.pool_len() < self.pool_needed() {
             // Before the first reward model: roll out the initial policy for candidate segments.
-            self.train()?;
-            progressed = true;
+            if self.train()? {
+                progressed = true;
+            } else {
+                waiting_for_turn = true;
+            }
         } else if pairs && self.learner.pool_len() < 2 && self.tasks_wanted() > self.tasks_created {
             // Restarted from a checkpoint while PPO waits for labels: nothing would roll out
             // the candidates for the pairs it waits for, and the experiment would stand still.
             let added = self.learner.refill_pool()?;
             tracing::debug!(experiment = %self.id, added, "pool of candidate segments refilled");
             progressed = true;
+        }
+        if !waiting_for_turn {
+            // No longer waiting to train (labels fell behind, the budget is spent): a place
+            // kept in line would hold up the studies behind it.
+            self.place = None;
         }
         if pairs && self.fill_queue()? > 0 {
             progressed = true;
@@ -404,6 +420,8 @@ impl ExperimentWorker {
         }
         Ok(if progressed {
             Outcome::Progressed
+        } else if waiting_for_turn {
+            Outcome::WaitingForTurn
         } else {
             Outcome::WaitingForLabels
         })
@@ -443,6 +461,16 @@ impl ExperimentWorker {
                     "all the {unit} wanted are in, but paused meanwhile: it finishes when resumed"
                 ),
                 )
+            }
+            Outcome::WaitingForTurn => {
+                let (training, waiting) = self.compute.as_ref().map_or((0, 0), |g| g.load());
+                return WorkerStatus::new(
+                    Training,
+                    format!(
+                        "PPO waits for its turn: {training} studies train at once, {waiting} \
+                         wait (one turn per core); refits and pairs go on meanwhile"
+                    ),
+                );
             }
             Outcome::Progressed | Outcome::WaitingForLabels => {}
         }
@@ -776,19 +804,28 @@ impl ExperimentWorker {
             .min(self.learner.config().pool_size.max(2))
     }
 
-    fn train(&mut self) -> anyhow::Result<()> {
-        // Many studies training at once take turns: each gets the cores in turn, and
-        // refits (not gated) are not queued behind every other study's PPO.
-        let compute = self.compute.clone();
-        let _turn = match &compute {
-            Some((gate, stop)) => match gate.take_turn(Some(stop)) {
-                Some(turn) => Some(turn),
-                // Stopping: the loop checkpoints and ends before another step.
-                None => return Ok(()),
-            },
+    /// One PPO iteration, when this worker's turn has come; `false` while it waits for one
+    /// (its place in line kept: it goes on refitting, queueing pairs and making clips).
+    fn train(&mut self) -> anyhow::Result<bool> {
+        let turn = match &self.compute {
+            Some(gate) => {
+                let place = self
+                    .place
+                    .take()
+                    .unwrap_or_else(|| super::ComputeGate::join_line(gate));
+                match place.try_turn() {
+                    Ok(turn) => Some(turn),
+                    Err(place) => {
+                        self.place = Some(place);
+                        return Ok(false);
+                    }
+                }
+            }
             None => None,
         };
         let report = self.learner.train_iteration()?;
+        // The turn is the rollout and update; evaluating and writing need none.
+        drop(turn);
         if report.updated {
             self.iterations += 1;
             if let Some(r) = report.mean_true_episode_return {
@@ -832,7 +869,8 @@ impl ExperimentWorker {
                 self.checkpoint()?;
             }
         }
-        self.record_progress()
+        self.record_progress()?;
+        Ok(true)
     }
 
     /// Appends a point to one of the experiment's series, at the current env step.
@@ -1356,13 +1394,9 @@ impl ExperimentWorker {
         self.viewer_download_ms = Some(ms);
     }
 
-    /// Takes PPO's turns through `gate`; `stop` is this worker's stop flag.
-    pub fn share_compute(
-        &mut self,
-        gate: Arc<super::ComputeGate>,
-        stop: Arc<std::sync::atomic::AtomicBool>,
-    ) {
-        self.compute = Some((gate, stop));
+    /// Takes PPO's turns through `gate`.
+    pub fn share_compute(&mut self, gate: Arc<super::ComputeGate>) {
+        self.compute = Some(gate);
     }
 
     /// Plays the acting policy on for one watch clip and stores it, cut into segments.
@@ -1571,7 +1605,6 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
             learner.ppo.total_timesteps
         ));
     }
-    check_update_size(&learner, config)?;
     learner.query = match config.query {
         QueryMode::Disagreement => QuerySelection::Disagreement {
             oversample: config.oversample,
@@ -1617,8 +1650,11 @@ pub fn learner_config(env_id: &str, config: &ExperimentConfig) -> Result<Learner
 /// passed 3.5 GB).
 pub const MAX_UPDATE_UNITS: usize = 1 << 21;
 
-/// Refuses settings whose one gradient step would pass [`MAX_UPDATE_UNITS`].
-fn check_update_size(learner: &LearnerConfig, config: &ExperimentConfig) -> Result<(), String> {
+/// Refuses, at creation, settings whose one gradient step would pass [`MAX_UPDATE_UNITS`].
+/// Only at creation: a study stored before the bound (25 Dec) runs as it did, since its
+/// `ppo` and `reward` settings cannot be PATCHed and refusing it there would strand it.
+pub fn check_update_size(env_id: &str, config: &ExperimentConfig) -> Result<(), String> {
+    let learner = learner_config(env_id, config)?;
     let ppo = &learner.ppo;
     let units = ppo.minibatch_size().saturating_mul(ppo.hidden);
     if !config.is_tamer_alone() && units > MAX_UPDATE_UNITS {
@@ -1741,7 +1777,7 @@ mod tests {
         ] {
             config.ppo.insert(name.into(), value.into());
         }
-        let error = learner_config("cartpole", &config).expect_err("refused");
+        let error = check_update_size("cartpole", &config).expect_err("refused");
         assert!(
             error.starts_with("ppo:")
                 && error.contains("262144 steps")
@@ -1750,12 +1786,12 @@ mod tests {
         );
         // At the bound: 2,048 steps a minibatch at hidden 1,024.
         config.ppo.insert("num_minibatches".into(), 128.into());
-        assert_eq!(learner_config("cartpole", &config).err(), None);
+        assert_eq!(check_update_size("cartpole", &config).err(), None);
         config.ppo.insert("num_minibatches".into(), 64.into());
-        assert!(learner_config("cartpole", &config).is_err());
+        assert!(check_update_size("cartpole", &config).is_err());
         // TAMER alone trains no PPO.
         config.feedback = crate::config::FeedbackMode::Evaluative;
-        assert_eq!(learner_config("cartpole", &config).err(), None);
+        assert_eq!(check_update_size("cartpole", &config).err(), None);
 
         // r̂: 4,096 pairs of 200-step segments at hidden 1,024.
         let mut config = ExperimentConfig {
@@ -1764,18 +1800,20 @@ mod tests {
         };
         config.reward.insert("batch_pairs".into(), 4096.into());
         config.reward.insert("hidden".into(), 1024.into());
-        let error = learner_config("cartpole", &config).expect_err("refused");
+        let error = check_update_size("cartpole", &config).expect_err("refused");
         assert!(
             error.starts_with("reward:") && error.contains("1638400 steps"),
             "{error}"
         );
+        // Only at creation: a study stored with such settings still loads and runs.
+        assert_eq!(learner_config("cartpole", &config).err(), None);
         config.reward.insert("hidden".into(), 64.into());
         config.reward.insert("batch_pairs".into(), 80.into());
-        assert_eq!(learner_config("cartpole", &config).err(), None);
+        assert_eq!(check_update_size("cartpole", &config).err(), None);
         // Every environment's defaults fit, for every kind of feedback.
         for env in crate::sim::ENV_IDS {
             assert_eq!(
-                learner_config(env, &ExperimentConfig::default()).err(),
+                check_update_size(env, &ExperimentConfig::default()).err(),
                 None,
                 "{env}"
             );

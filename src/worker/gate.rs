@@ -1,16 +1,16 @@
 //! The compute gate: PPO iterations of a server's experiments take turns, at most one per core at once, so refits, clips and requests keep CPU and memory while many studies train.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-/// A fair counting semaphore for PPO iterations: waiters are let in in the order they
-/// came, and a waiter whose worker is asked to stop gives up its place.
+/// A fair counting semaphore for PPO iterations: a worker takes a place in line and keeps
+/// doing its other work (refits, pairs, clips) until its place comes up; places are served
+/// in the order they were taken (the first as many as cores are free).
 pub struct ComputeGate {
     permits: usize,
     state: Mutex<GateState>,
-    turn: Condvar,
+    turn_ended: Condvar,
 }
 
 #[derive(Default)]
@@ -20,9 +20,17 @@ struct GateState {
     waiting: VecDeque<u64>,
 }
 
-/// One PPO iteration's turn; the next waiter goes when it is dropped.
-pub struct Turn<'a> {
-    gate: &'a ComputeGate,
+/// A worker's place in line; dropped (the worker stopped), it leaves the line.
+pub struct Place {
+    gate: Arc<ComputeGate>,
+    ticket: u64,
+    /// Taken out of the line by its turn.
+    served: bool,
+}
+
+/// One PPO iteration's turn; the next place in line may go when it is dropped.
+pub struct Turn {
+    gate: Arc<ComputeGate>,
 }
 
 impl Default for ComputeGate {
@@ -37,62 +45,103 @@ impl ComputeGate {
         ComputeGate {
             permits: permits.max(1),
             state: Mutex::new(GateState::default()),
-            turn: Condvar::new(),
+            turn_ended: Condvar::new(),
         }
     }
 
-    /// Waits for a turn; `None` once `stop` is set while waiting (the worker is stopping).
-    pub fn take_turn(&self, stop: Option<&AtomicBool>) -> Option<Turn<'_>> {
-        let stopping = || stop.is_some_and(|s| s.load(Ordering::SeqCst));
-        let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+    fn state(&self) -> std::sync::MutexGuard<'_, GateState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A place at the end of the line.
+    pub fn join_line(gate: &Arc<ComputeGate>) -> Place {
+        let mut state = gate.state();
         let ticket = state.next_ticket;
         state.next_ticket += 1;
         state.waiting.push_back(ticket);
-        loop {
-            if state.running < self.permits && state.waiting.front() == Some(&ticket) {
-                state.waiting.pop_front();
-                state.running += 1;
-                // The next in line may fit too.
-                self.turn.notify_all();
-                return Some(Turn { gate: self });
-            }
-            if stopping() {
-                state.waiting.retain(|&t| t != ticket);
-                self.turn.notify_all();
-                return None;
-            }
-            // Woken by a turn ending; the timeout is for `stop`, which no one signals here.
-            state = self
-                .turn
-                .wait_timeout(state, Duration::from_millis(100))
-                .unwrap_or_else(|e| e.into_inner())
-                .0;
+        Place {
+            gate: gate.clone(),
+            ticket,
+            served: false,
         }
     }
 
-    /// Turns being taken now and waiters, for the worker's status line.
+    /// Waits until a turn ends or `timeout` passes (a worker whose place has not come up).
+    pub fn wait_for_a_turn_to_end(&self, timeout: Duration) {
+        let state = self.state();
+        let _ = self.turn_ended.wait_timeout(state, timeout);
+    }
+
+    /// Turns being taken now and places in line, for the worker's status line.
     pub fn load(&self) -> (usize, usize) {
-        let state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let state = self.state();
         (state.running, state.waiting.len())
     }
 }
 
-impl Drop for Turn<'_> {
+impl Place {
+    /// The turn, if a core is free for this place (see below); else the place back.
+    pub fn try_turn(mut self) -> Result<Turn, Place> {
+        let gate = self.gate.clone();
+        let mut state = gate.state();
+        // The first places in line, as many as cores are free, may go: one at the front
+        // still busy refitting does not keep a free core idle for the one behind it.
+        let free = gate.permits.saturating_sub(state.running);
+        let position = state.waiting.iter().position(|&t| t == self.ticket);
+        if let Some(position) = position.filter(|&p| p < free) {
+            state.waiting.remove(position);
+            state.running += 1;
+            drop(state);
+            self.served = true;
+            // The next in line may fit too.
+            gate.turn_ended.notify_all();
+            return Ok(Turn { gate });
+        }
+        drop(state);
+        Err(self)
+    }
+}
+
+impl Drop for Place {
     fn drop(&mut self) {
-        let mut state = self.gate.state.lock().unwrap_or_else(|e| e.into_inner());
+        if self.served {
+            return;
+        }
+        let mut state = self.gate.state();
+        state.waiting.retain(|&t| t != self.ticket);
+        drop(state);
+        self.gate.turn_ended.notify_all();
+    }
+}
+
+impl Drop for Turn {
+    fn drop(&mut self) {
+        let mut state = self.gate.state();
         state.running -= 1;
-        self.gate.turn.notify_all();
+        drop(state);
+        self.gate.turn_ended.notify_all();
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::atomic::AtomicUsize;
-    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Waits for a turn as a worker does, between its other work.
+    fn turn(gate: &Arc<ComputeGate>) -> Turn {
+        let mut place = ComputeGate::join_line(gate);
+        loop {
+            match place.try_turn() {
+                Ok(turn) => return turn,
+                Err(back) => place = back,
+            }
+            gate.wait_for_a_turn_to_end(Duration::from_millis(50));
+        }
+    }
 
     #[test]
-    fn at_most_one_turn_per_permit_runs_and_waiters_go_in_the_order_they_came() {
+    fn at_most_one_turn_per_permit_runs_and_places_are_served_in_the_order_taken() {
         let gate = Arc::new(ComputeGate::new(2));
         let inside = Arc::new(AtomicUsize::new(0));
         let most = Arc::new(AtomicUsize::new(0));
@@ -101,7 +150,7 @@ mod tests {
                 let (gate, inside, most) = (gate.clone(), inside.clone(), most.clone());
                 std::thread::spawn(move || {
                     for _ in 0..20 {
-                        let _turn = gate.take_turn(None).expect("a turn");
+                        let _turn = turn(&gate);
                         let now = inside.fetch_add(1, Ordering::SeqCst) + 1;
                         most.fetch_max(now, Ordering::SeqCst);
                         std::thread::sleep(Duration::from_micros(200));
@@ -116,52 +165,32 @@ mod tests {
         assert_eq!(most.load(Ordering::SeqCst), 2, "two permits, two at once");
         assert_eq!(gate.load(), (0, 0));
 
-        // FIFO: with the one permit held, waiters queue; they are let in as they came.
+        // With the one permit held, places wait; the first taken is served first, and a
+        // later one cannot jump it while it waits.
         let gate = Arc::new(ComputeGate::new(1));
-        let held = gate.take_turn(None).expect("a turn");
-        let order = Arc::new(Mutex::new(Vec::new()));
-        let mut waiters = Vec::new();
-        for i in 0..4 {
-            let (waiter, order) = (gate.clone(), order.clone());
-            waiters.push(std::thread::spawn(move || {
-                let _turn = waiter.take_turn(None).expect("a turn");
-                order.lock().unwrap().push(i);
-            }));
-            // Each is queued before the next comes.
-            while gate.load().1 < i + 1 {
-                std::thread::sleep(Duration::from_millis(1));
-            }
-        }
+        let held = turn(&gate);
+        let first = ComputeGate::join_line(&gate);
+        let second = ComputeGate::join_line(&gate);
+        let first = first.try_turn().err().expect("the permit is held");
         drop(held);
-        for w in waiters {
-            w.join().unwrap();
-        }
-        assert_eq!(*order.lock().unwrap(), vec![0, 1, 2, 3]);
+        let second = second.try_turn().err().expect("the first place goes first");
+        let first = first.try_turn().ok().expect("its place came up");
+        let second = second.try_turn().err().expect("one permit");
+        drop(first);
+        assert!(second.try_turn().is_ok());
+        assert_eq!(gate.load(), (0, 0));
     }
 
     #[test]
-    fn a_waiter_asked_to_stop_gives_up_its_place_and_the_next_one_goes() {
+    fn a_place_given_up_leaves_the_line_and_the_next_one_goes() {
         let gate = Arc::new(ComputeGate::new(1));
-        let held = gate.take_turn(None).expect("a turn");
-        let stop = Arc::new(AtomicBool::new(false));
-        let stopping = {
-            let (gate, stop) = (gate.clone(), stop.clone());
-            std::thread::spawn(move || gate.take_turn(Some(&stop)).is_none())
-        };
-        while gate.load().1 < 1 {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        let next = {
-            let gate = gate.clone();
-            std::thread::spawn(move || gate.take_turn(None).is_some())
-        };
-        while gate.load().1 < 2 {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        stop.store(true, Ordering::SeqCst);
-        assert!(stopping.join().unwrap(), "gave up without a turn");
+        let held = turn(&gate);
+        let stopping = ComputeGate::join_line(&gate);
+        let next = ComputeGate::join_line(&gate);
+        assert_eq!(gate.load(), (1, 2));
+        drop(stopping); // its worker stopped
         drop(held);
-        assert!(next.join().unwrap(), "the one behind it got the turn");
+        assert!(next.try_turn().is_ok(), "the one behind it got the turn");
         assert_eq!(gate.load(), (0, 0));
     }
 }

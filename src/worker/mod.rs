@@ -5,7 +5,9 @@ mod gate;
 mod status;
 
 pub use crate::learn::evaluative::{CreditWindow, CreditedFrame};
-pub use experiment::{config_as_run, credit_window, learner_config, ExperimentWorker, Outcome};
+pub use experiment::{
+    check_update_size, config_as_run, credit_window, learner_config, ExperimentWorker, Outcome,
+};
 pub use gate::ComputeGate;
 pub use status::{thousands, WorkerState, WorkerStatus};
 
@@ -400,7 +402,7 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
         };
         let mut worker = ExperimentWorker::load_reporting(ctx.clone(), experiment, &report)?;
         worker.follow_viewer_downloads(viewer_download_ms);
-        worker.share_compute(compute, stop.clone());
+        worker.share_compute(compute.clone());
         tracing::info!(%experiment, "worker started");
         loop {
             if take_injected_panic(experiment) {
@@ -426,6 +428,9 @@ fn run_worker(ctx: WorkerContext, experiment: ExperimentId, signals: Signals) {
             match outcome {
                 Outcome::Progressed => {}
                 Outcome::WaitingForLabels => wake.wait(Duration::from_millis(500)),
+                Outcome::WaitingForTurn => {
+                    compute.wait_for_a_turn_to_end(Duration::from_millis(200))
+                }
                 Outcome::Finished => {
                     tracing::info!(%experiment, "experiment finished");
                     return Ok(());
