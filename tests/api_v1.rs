@@ -1776,7 +1776,11 @@ async fn a_study_stored_before_todays_rules_can_still_be_changed() {
             &json!({"name": "today", "env": "cartpole", "config": config}),
         )
         .await;
-    assert_eq!(created.status(), StatusCode::UNPROCESSABLE_ENTITY, "refused when new");
+    assert_eq!(
+        created.status(),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "refused when new"
+    );
     let id = app
         .store()
         .create_experiment(&clicker::store::NewExperiment {

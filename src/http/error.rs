@@ -213,14 +213,31 @@ impl BodyLimits {
     /// The limit of one request's body, by its route.
     fn of(&self, method: &axum::http::Method, path: &str) -> usize {
         use axum::http::Method;
-        let segments: Vec<&str> = path.trim_matches('/').split('/').collect();
+        // Without allocating: every request passes here (a label's POST too).
+        if method != Method::POST && method != Method::PATCH {
+            return self.body;
+        }
+        let mut parts = path.trim_matches('/').split('/');
+        let p: [Option<&str>; 5] = std::array::from_fn(|_| parts.next());
         let settings = matches!(
-            (method, segments.as_slice()),
+            (method, p),
             (
                 &Method::POST,
-                ["api", "v1", "experiments"] | ["admin", "experiments"]
-            ) | (&Method::PATCH, ["api", "v1", "experiments", _])
-                | (&Method::POST, ["admin", "experiments", _, "settings"])
+                [Some("api"), Some("v1"), Some("experiments"), None, None]
+                    | [Some("admin"), Some("experiments"), None, None, None]
+            ) | (
+                &Method::PATCH,
+                [Some("api"), Some("v1"), Some("experiments"), Some(_), None]
+            ) | (
+                &Method::POST,
+                [
+                    Some("admin"),
+                    Some("experiments"),
+                    Some(_),
+                    Some("settings"),
+                    None
+                ]
+            )
         );
         if settings {
             self.settings
@@ -356,6 +373,8 @@ mod tests {
             (Method::POST, "/api/v1/tasks/3/label"),
             (Method::POST, "/api/v1/experiments/3/pause"),
             (Method::PATCH, "/api/v1/experiments/3/x"),
+            (Method::POST, "/admin/experiments/3/settings/x"),
+            (Method::PUT, "/api/v1/experiments"),
             (Method::POST, "/admin/login"),
             (Method::GET, "/api/v1/experiments"),
         ] {
