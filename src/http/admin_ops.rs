@@ -343,9 +343,10 @@ impl AppState {
                     .into(),
             ));
         }
-        crate::worker::learner_config(&req.env, &req.config).map_err(AppError::Unprocessable)?;
+        let learner = crate::worker::learner_config(&req.env, &req.config)
+            .map_err(AppError::Unprocessable)?;
         // Checked at creation only (a stored study cannot change these; see each).
-        crate::worker::check_update_size(&req.env, &req.config).map_err(AppError::Unprocessable)?;
+        crate::worker::check_update_size(&learner, &req.config).map_err(AppError::Unprocessable)?;
         req.config
             .evaluative
             .check_vocabulary_text()
@@ -470,16 +471,7 @@ impl AppState {
         note: &str,
     ) -> Result<(ClientTokenRow, String), AppError> {
         let note = note.trim();
-        if note.chars().count() > 200 {
-            return Err(AppError::Unprocessable(
-                "note must be at most 200 characters".into(),
-            ));
-        }
-        if let Some(c) = crate::domain::unseen_character(note) {
-            return Err(AppError::Unprocessable(
-                crate::domain::unseen_character_message("note", c),
-            ));
-        }
+        check_note(note)?;
         self.experiment_or_404(experiment).await?;
         let token = new_token();
         let row = self
@@ -518,16 +510,7 @@ impl AppState {
             None => None,
         };
         let note = req.note.trim();
-        if note.chars().count() > 200 {
-            return Err(AppError::Unprocessable(
-                "note must be at most 200 characters".into(),
-            ));
-        }
-        if let Some(c) = crate::domain::unseen_character(note) {
-            return Err(AppError::Unprocessable(
-                crate::domain::unseen_character_message("note", c),
-            ));
-        }
+        check_note(note)?;
         // 128 bits is plenty for a link and keeps it short enough to paste.
         let code = new_token()[..32].to_string();
         let id = self
@@ -591,4 +574,19 @@ fn name_folded(name: &str) -> String {
         .map(str::to_lowercase)
         .collect::<Vec<_>>()
         .join(" ")
+}
+
+/// An invite's or a client token's note: at most 200 characters, none unseen.
+fn check_note(note: &str) -> Result<(), AppError> {
+    if note.chars().count() > 200 {
+        return Err(AppError::Unprocessable(
+            "note must be at most 200 characters".into(),
+        ));
+    }
+    if let Some(c) = crate::domain::unseen_character(note) {
+        return Err(AppError::Unprocessable(
+            crate::domain::unseen_character_message("note", c),
+        ));
+    }
+    Ok(())
 }

@@ -1653,8 +1653,7 @@ pub const MAX_UPDATE_UNITS: usize = 1 << 21;
 /// Refuses, at creation, settings whose one gradient step would pass [`MAX_UPDATE_UNITS`].
 /// Only at creation: a study stored before the bound (25 Dec) runs as it did, since its
 /// `ppo` and `reward` settings cannot be PATCHed and refusing it there would strand it.
-pub fn check_update_size(env_id: &str, config: &ExperimentConfig) -> Result<(), String> {
-    let learner = learner_config(env_id, config)?;
+pub fn check_update_size(learner: &LearnerConfig, config: &ExperimentConfig) -> Result<(), String> {
     let ppo = &learner.ppo;
     let units = ppo.minibatch_size().saturating_mul(ppo.hidden);
     if !config.is_tamer_alone() && units > MAX_UPDATE_UNITS {
@@ -1777,7 +1776,11 @@ mod tests {
         ] {
             config.ppo.insert(name.into(), value.into());
         }
-        let error = check_update_size("cartpole", &config).expect_err("refused");
+        let error = check_update_size(
+            &learner_config("cartpole", &config).expect("loads"),
+            &config,
+        )
+        .expect_err("refused");
         assert!(
             error.starts_with("ppo:")
                 && error.contains("262144 steps")
@@ -1786,12 +1789,30 @@ mod tests {
         );
         // At the bound: 2,048 steps a minibatch at hidden 1,024.
         config.ppo.insert("num_minibatches".into(), 128.into());
-        assert_eq!(check_update_size("cartpole", &config).err(), None);
+        assert_eq!(
+            check_update_size(
+                &learner_config("cartpole", &config).expect("loads"),
+                &config
+            )
+            .err(),
+            None
+        );
         config.ppo.insert("num_minibatches".into(), 64.into());
-        assert!(check_update_size("cartpole", &config).is_err());
+        assert!(check_update_size(
+            &learner_config("cartpole", &config).expect("loads"),
+            &config
+        )
+        .is_err());
         // TAMER alone trains no PPO.
         config.feedback = crate::config::FeedbackMode::Evaluative;
-        assert_eq!(check_update_size("cartpole", &config).err(), None);
+        assert_eq!(
+            check_update_size(
+                &learner_config("cartpole", &config).expect("loads"),
+                &config
+            )
+            .err(),
+            None
+        );
 
         // r̂: 4,096 pairs of 200-step segments at hidden 1,024.
         let mut config = ExperimentConfig {
@@ -1800,7 +1821,11 @@ mod tests {
         };
         config.reward.insert("batch_pairs".into(), 4096.into());
         config.reward.insert("hidden".into(), 1024.into());
-        let error = check_update_size("cartpole", &config).expect_err("refused");
+        let error = check_update_size(
+            &learner_config("cartpole", &config).expect("loads"),
+            &config,
+        )
+        .expect_err("refused");
         assert!(
             error.starts_with("reward:") && error.contains("1638400 steps"),
             "{error}"
@@ -1809,11 +1834,22 @@ mod tests {
         assert_eq!(learner_config("cartpole", &config).err(), None);
         config.reward.insert("hidden".into(), 64.into());
         config.reward.insert("batch_pairs".into(), 80.into());
-        assert_eq!(check_update_size("cartpole", &config).err(), None);
+        assert_eq!(
+            check_update_size(
+                &learner_config("cartpole", &config).expect("loads"),
+                &config
+            )
+            .err(),
+            None
+        );
         // Every environment's defaults fit, for every kind of feedback.
         for env in crate::sim::ENV_IDS {
             assert_eq!(
-                check_update_size(env, &ExperimentConfig::default()).err(),
+                check_update_size(
+                    &learner_config(env, &ExperimentConfig::default()).expect("loads"),
+                    &ExperimentConfig::default()
+                )
+                .err(),
                 None,
                 "{env}"
             );
